@@ -1,0 +1,1 @@
+"""hierloc_export: offline tooling (torch, onnx) that trains and exports the retrieval student."""

@@ -1,0 +1,256 @@
+"""Typed configuration: a profile is a set of dataclasses loaded from ``profiles/*.yaml``.
+
+``load_profile("default")`` reads the profile shipped with hierloc; a path reads a user's file.
+A profile may name ``base: OTHER`` to start from another profile and override a few keys.
+Unknown keys, wrong types and out-of-range values are refused with the file and key named.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import yaml
+
+
+class ProfileError(ValueError):
+    """A profile file is missing, is not valid YAML, or has a wrong key or value."""
+
+
+@dataclass
+class FeaturesConfig:
+    max_keypoints: int = 2000
+    resize_max: int = 640  # longer image side the query is resized to (intrinsics follow)
+    contrast_threshold: float = 0.02
+    edge_threshold: float = 10.0
+    root_sift: bool = False
+
+    def validate(self) -> None:
+        _check(self.max_keypoints > 0, "max_keypoints must be > 0")
+        _check(self.resize_max >= 64, "resize_max must be >= 64")
+        _check(self.contrast_threshold > 0, "contrast_threshold must be > 0")
+
+
+@dataclass
+class RetrievalConfig:
+    model: str = "default"  # path to an .onnx, or "default": the student shipped in models/
+    providers: list[str] = field(default_factory=lambda: ["tensorrt", "cuda", "cpu"])
+    threads: int = 2
+    num_prior_frames: int = 10  # the paper's N
+    pca_dim: int = 512
+    tensorrt_fp16: bool = True
+    tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
+    tensorrt_workspace_mb: int = 1024
+
+    def validate(self) -> None:
+        _check(self.num_prior_frames > 0, "num_prior_frames must be > 0")
+        _check(self.pca_dim > 0, "pca_dim must be > 0")
+        _check(self.threads >= 0, "threads must be >= 0 (0: onnxruntime's default)")
+        unknown = set(self.providers) - {"tensorrt", "cuda", "cpu"}
+        _check(not unknown, f"providers: unknown {sorted(unknown)}; use tensorrt, cuda, cpu")
+        _check(len(self.providers) > 0, "providers must name at least one")
+
+
+@dataclass
+class MatchingConfig:
+    epsilon: float = 3.0  # the paper's approximation factor; 0 = exact nearest neighbours
+    ratio: float = 0.8  # Lowe's ratio test on descriptor distances
+    max_place_points: int = 100_000  # buffers are sized for this; larger places are truncated
+
+    def validate(self) -> None:
+        _check(self.epsilon >= 0, "epsilon must be >= 0")
+        _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
+        _check(self.max_place_points > 0, "max_place_points must be > 0")
+
+
+@dataclass
+class PoseConfig:
+    solver: str = "p3p"  # p3p | magsac
+    reprojection_error_px: float = 8.0  # RANSAC threshold at the working resolution
+    iterations: int = 10_000
+    confidence: float = 0.9999
+    min_inliers: int = 12
+    refine: bool = True
+
+    def validate(self) -> None:
+        _check(self.solver in ("p3p", "magsac"), f"solver must be p3p or magsac, got {self.solver!r}")
+        _check(self.reprojection_error_px > 0, "reprojection_error_px must be > 0")
+        _check(self.iterations > 0, "iterations must be > 0")
+        _check(0 < self.confidence < 1, "confidence must be in (0, 1) (OpenCV asserts it)")
+        _check(self.min_inliers >= 4, "min_inliers must be >= 4")
+
+
+@dataclass
+class LocalizerConfig:
+    prior: str = "retrieval"  # retrieval | oracle | all
+    stop_at_first_valid: bool = True  # the paper; False tries every place and keeps the best (hloc)
+    max_places: int = 0  # 0: no limit
+
+    def validate(self) -> None:
+        _check(self.prior in ("retrieval", "oracle", "all"), f"prior must be retrieval, oracle or all, got {self.prior!r}")
+        _check(self.max_places >= 0, "max_places must be >= 0")
+
+
+@dataclass
+class GovernorConfig:
+    enabled: bool = False
+    frame_budget_ms: float = 451.0  # the paper's total on a Jetson TX2
+
+    def validate(self) -> None:
+        _check(self.frame_budget_ms > 0, "frame_budget_ms must be > 0")
+
+
+@dataclass
+class ProfilerConfig:
+    window: int = 512  # frames kept in the ring buffer
+
+    def validate(self) -> None:
+        _check(self.window > 0, "window must be > 0")
+
+
+@dataclass
+class Profile:
+    name: str = "default"
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    governor: GovernorConfig = field(default_factory=GovernorConfig)
+    profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if dataclasses.is_dataclass(value):
+                try:
+                    value.validate()
+                except ProfileError as error:
+                    raise ProfileError(f"{f.name}.{error}") from None
+
+    def replace(self, **sections: dict) -> "Profile":
+        """A copy with some keys overridden, e.g. ``profile.replace(matching={"epsilon": 0})``."""
+        merged = to_dict(self)
+        for section, values in sections.items():
+            if isinstance(values, dict):
+                merged.setdefault(section, {}).update(values)
+            else:
+                merged[section] = values
+        return from_dict(merged, "<override>")
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ProfileError(message)
+
+
+def to_dict(profile: Profile) -> dict:
+    return dataclasses.asdict(profile)
+
+
+def _coerce(value, annotation, where: str):
+    origin = typing.get_origin(annotation)
+    if dataclasses.is_dataclass(annotation):
+        if not isinstance(value, dict):
+            raise ProfileError(f"{where}: expected a mapping, got {type(value).__name__}")
+        return _build(annotation, value, where)
+    if origin is list:
+        (item,) = typing.get_args(annotation)
+        if not isinstance(value, list):
+            raise ProfileError(f"{where}: expected a list, got {type(value).__name__}")
+        return [_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], where)
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ProfileError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ProfileError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ProfileError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ProfileError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls, data: dict, where: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ProfileError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(names)}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def from_dict(data: dict, source: str = "<dict>") -> Profile:
+    data = {k: v for k, v in data.items() if k != "base"}
+    profile = _build(Profile, data, "")
+    try:
+        profile.validate()
+    except ProfileError as error:
+        raise ProfileError(f"{source}: {error}") from None
+    return profile
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        with open(path) as handle:
+            data = yaml.safe_load(handle)
+    except FileNotFoundError:
+        raise ProfileError(f"{path}: profile file not found") from None
+    except yaml.YAMLError as error:
+        raise ProfileError(f"{path}: not valid YAML ({error})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ProfileError(f"{path}: a profile must be a mapping of sections")
+    return data
+
+
+def profile_path(name_or_path: str | os.PathLike) -> Path:
+    """A shipped profile by name (``default``, ``jetson-tx2``, ...) or a path to a YAML file."""
+    text = str(name_or_path)
+    if text.endswith((".yaml", ".yml")) or os.sep in text:
+        return Path(text)
+    shipped = resources.files("hierloc.profiles") / f"{text}.yaml"
+    if not shipped.is_file():
+        available = sorted(p.name[:-5] for p in resources.files("hierloc.profiles").iterdir() if p.name.endswith(".yaml"))
+        raise ProfileError(f"no shipped profile named {text!r}; available: {available}")
+    return Path(str(shipped))
+
+
+def load_profile(name_or_path: str | os.PathLike = "default") -> Profile:
+    path = profile_path(name_or_path)
+    data = _read_yaml(path)
+    merged: dict = {}
+    base = data.get("base")
+    if base is not None:
+        if not isinstance(base, str) or base == path.stem:
+            raise ProfileError(f"{path}: base must name another profile")
+        merged = to_dict(load_profile(base))
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **value}
+        else:
+            merged[key] = value
+    try:
+        return from_dict(merged, str(path))
+    except ProfileError as error:
+        message = str(error)
+        raise ProfileError(message if message.startswith(str(path)) else f"{path}: {message}") from None

@@ -1,0 +1,206 @@
+"""Pose and camera conventions, stated once for all of hierloc.
+
+Poses
+-----
+A pose is a 4x4 float64 rigid transform named ``<to>_from_<from>``:
+
+* ``world_from_camera`` maps a point in camera coordinates to world coordinates,
+  ``X_world = R @ X_camera + t``; its translation is the camera centre in the world.
+* ``camera_from_world`` is its inverse. It is what COLMAP's ``images.txt`` (``qvec``,
+  ``tvec``) and hloc's ``queries_gt.txt`` store, and what ``cv2.solvePnP`` returns.
+
+Camera coordinates are OpenCV's and COLMAP's: x right, y down, z forward (looking direction).
+Quaternions are Hamilton, scalar first ``(w, x, y, z)``, as in COLMAP.
+
+Pixels
+------
+All 2D coordinates in hierloc (map observations, query keypoints, camera principal points)
+follow COLMAP: the centre of the top-left pixel is (0.5, 0.5). OpenCV keypoints put it at
+(0, 0), so :func:`opencv_to_pixel` adds 0.5 once, where keypoints are detected. With that,
+``K`` from :attr:`Camera.K` projects straight to hierloc pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Camera models the map and the localizer understand (COLMAP names and parameter order).
+CAMERA_MODELS = {
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+}
+
+OPENCV_PIXEL_OFFSET = 0.5
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics of one camera, COLMAP model names and parameter order."""
+
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if self.model not in CAMERA_MODELS:
+            raise ValueError(f"unsupported camera model {self.model!r}; supported: {sorted(CAMERA_MODELS)}")
+        expected = len(CAMERA_MODELS[self.model])
+        if len(self.params) != expected:
+            raise ValueError(f"camera model {self.model} takes {expected} parameters, got {len(self.params)}")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+        if not all(np.isfinite(self.params)):
+            raise ValueError(f"camera parameters must be finite, got {self.params}")
+        object.__setattr__(self, "params", tuple(float(p) for p in self.params))
+
+    @classmethod
+    def from_string(cls, text: str) -> "Camera":
+        """Parse ``"PINHOLE W H fx fy cx cy"`` (hloc's query list and COLMAP's cameras.txt)."""
+        fields = text.split()
+        if len(fields) < 3:
+            raise ValueError(f"camera string {text!r}: expected 'MODEL W H PARAMS...'")
+        try:
+            return cls(fields[0], int(fields[1]), int(fields[2]), tuple(float(v) for v in fields[3:]))
+        except ValueError as error:
+            raise ValueError(f"camera string {text!r}: {error}") from None
+
+    def to_string(self) -> str:
+        return " ".join([self.model, str(self.width), str(self.height)] + [repr(p) for p in self.params])
+
+    def to_dict(self) -> dict:
+        return {"model": self.model, "width": self.width, "height": self.height, "params": list(self.params)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Camera":
+        return cls(str(data["model"]), int(data["width"]), int(data["height"]), tuple(data["params"]))
+
+    @property
+    def K(self) -> np.ndarray:
+        names = CAMERA_MODELS[self.model]
+        p = dict(zip(names, self.params))
+        fx = p.get("fx", p.get("f"))
+        fy = p.get("fy", p.get("f"))
+        return np.array([[fx, 0.0, p["cx"]], [0.0, fy, p["cy"]], [0.0, 0.0, 1.0]])
+
+    @property
+    def distortion(self) -> np.ndarray:
+        """OpenCV distortion coefficients (k1, k2, p1, p2), zeros for pinhole models."""
+        p = dict(zip(CAMERA_MODELS[self.model], self.params))
+        return np.array(
+            [p.get("k1", p.get("k", 0.0)), p.get("k2", 0.0), p.get("p1", 0.0), p.get("p2", 0.0)], dtype=np.float64
+        )
+
+    def scaled(self, scale_x: float, scale_y: float | None = None) -> "Camera":
+        """The same camera for an image resized by ``scale`` (pixel-centre convention kept)."""
+        scale_y = scale_x if scale_y is None else scale_y
+        width = int(round(self.width * scale_x))
+        height = int(round(self.height * scale_y))
+        params = list(self.params)
+        for i, name in enumerate(CAMERA_MODELS[self.model]):
+            if name in ("f", "fx", "cx"):
+                params[i] *= scale_x if name != "f" else (scale_x + scale_y) / 2
+            elif name in ("fy", "cy"):
+                params[i] *= scale_y
+        return Camera(self.model, width, height, tuple(params))
+
+
+def opencv_to_pixel(points_xy: np.ndarray) -> np.ndarray:
+    """OpenCV keypoint coordinates -> hierloc (COLMAP) pixel coordinates."""
+    return np.asarray(points_xy, dtype=np.float64) + OPENCV_PIXEL_OFFSET
+
+
+def qvec_to_rotmat(qvec) -> np.ndarray:
+    w, x, y, z = np.asarray(qvec, dtype=np.float64) / np.linalg.norm(qvec)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, dtype=np.float64)
+    Rxx, Ryx, Rzx, Rxy, Ryy, Rzy, Rxz, Ryz, Rzz = R.flat
+    K = (
+        np.array(
+            [
+                [Rxx - Ryy - Rzz, 0, 0, 0],
+                [Ryx + Rxy, Ryy - Rxx - Rzz, 0, 0],
+                [Rzx + Rxz, Rzy + Ryz, Rzz - Rxx - Ryy, 0],
+                [Ryz - Rzy, Rzx - Rxz, Rxy - Ryx, Rxx + Ryy + Rzz],
+            ]
+        )
+        / 3.0
+    )
+    eigvals, eigvecs = np.linalg.eigh(K)
+    qvec = eigvecs[[3, 0, 1, 2], np.argmax(eigvals)]
+    if qvec[0] < 0:
+        qvec = -qvec
+    return qvec
+
+
+def pose_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def pose_from_qt(qvec, tvec) -> np.ndarray:
+    """A 4x4 pose from a COLMAP quaternion and translation (same direction as the input)."""
+    return pose_matrix(qvec_to_rotmat(qvec), tvec)
+
+
+def pose_to_qt(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return rotmat_to_qvec(T[:3, :3]), np.array(T[:3, 3], dtype=np.float64)
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform: ``camera_from_world`` <-> ``world_from_camera``."""
+    R = T[:3, :3]
+    t = T[:3, 3]
+    Ti = np.eye(4)
+    Ti[:3, :3] = R.T
+    Ti[:3, 3] = -R.T @ t
+    return Ti
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def project(camera_from_world: np.ndarray, K: np.ndarray, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project world points; returns (pixels Nx2 in hierloc convention, depths N)."""
+    points_camera = transform_points(camera_from_world, points_world)
+    depth = points_camera[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = points_camera[:, :2] / depth[:, None]
+    pixels = uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+    return pixels, depth
+
+
+def camera_center(world_from_camera: np.ndarray) -> np.ndarray:
+    return np.array(world_from_camera[:3, 3])
+
+
+def viewing_direction(world_from_camera: np.ndarray) -> np.ndarray:
+    """Unit optical axis (camera +z) in world coordinates."""
+    return np.array(world_from_camera[:3, 2])
+
+
+def pose_error(world_from_camera_estimate: np.ndarray, world_from_camera_truth: np.ndarray) -> tuple[float, float]:
+    """(position error in map units, rotation error in degrees) between two poses."""
+    dt = float(np.linalg.norm(world_from_camera_estimate[:3, 3] - world_from_camera_truth[:3, 3]))
+    dR = world_from_camera_estimate[:3, :3].T @ world_from_camera_truth[:3, :3]
+    cos = np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)
+    return dt, float(np.degrees(np.arccos(cos)))
