@@ -1,0 +1,131 @@
+"""The ``hierloc`` command line. Each verb calls one entry function of a stage module."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _cmd_map_info(args) -> int:
+    from .map import Map
+
+    print(json.dumps(Map.load(args.map).summary(), indent=2))
+    return 0
+
+
+def _cmd_map_verify(args) -> int:
+    from .map import verify_map
+
+    m = verify_map(args.map)
+    print(f"{args.map}: OK ({m.num_keyframes} keyframes, {m.num_points} points, {m.num_observations} observations)")
+    return 0
+
+
+def _cmd_map_build(args) -> int:
+    from .build import cli_build
+
+    return cli_build(args)
+
+
+def _cmd_map_import_colmap(args) -> int:
+    from .build import cli_import_colmap
+
+    return cli_import_colmap(args)
+
+
+def _cmd_map_import_kapture(args) -> int:
+    from .build import cli_import_kapture
+
+    return cli_import_kapture(args)
+
+
+def _cmd_demo(args) -> int:
+    from .demo import cli_demo
+
+    return cli_demo(args)
+
+
+def _cmd_replay(args) -> int:
+    from .replay import cli_replay
+
+    return cli_replay(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hierloc", description=__doc__)
+    verbs = parser.add_subparsers(dest="verb", required=True)
+
+    map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
+    map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
+
+    p = map_verbs.add_parser("build", help="triangulate a map from images with known poses (COLMAP model)")
+    p.add_argument("--colmap", required=True, help="COLMAP model folder (text or binary) with the keyframe poses")
+    p.add_argument("--images", required=True, help="folder the model's image names are relative to")
+    p.add_argument("--out", required=True, help="map directory to write")
+    p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
+    p.add_argument("--units", default="metres", help="units of the poses (default: metres)")
+    p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
+    p.set_defaults(func=_cmd_map_build)
+
+    p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")
+    p.add_argument("sparse", help="COLMAP sparse model folder (cameras, images, points3D)")
+    p.add_argument("--database", required=True, help="COLMAP database.db with keypoints and descriptors")
+    p.add_argument("--images", required=True, help="image folder")
+    p.add_argument("--out", required=True, help="map directory to write")
+    p.add_argument("--units", default="unknown", help="units of the reconstruction")
+    p.add_argument("--profile", default="default")
+    p.add_argument("--no-retrieval", action="store_true")
+    p.set_defaults(func=_cmd_map_import_colmap)
+
+    p = map_verbs.add_parser("import-kapture", help="triangulate a map from a kapture dataset (rigs, trajectories)")
+    p.add_argument("kapture", help="kapture folder (sensors/, sensors/records_data/)")
+    p.add_argument("--out", required=True, help="map directory to write")
+    p.add_argument("--profile", default="default")
+    p.add_argument("--no-retrieval", action="store_true")
+    p.set_defaults(func=_cmd_map_import_kapture)
+
+    p = map_verbs.add_parser("info", help="print a map's summary")
+    p.add_argument("map")
+    p.set_defaults(func=_cmd_map_info)
+
+    p = map_verbs.add_parser("verify", help="run the full checks (shapes, ranges, checksums) on a map")
+    p.add_argument("map")
+    p.set_defaults(func=_cmd_map_verify)
+
+    p = verbs.add_parser("demo", help="build the built-in synthetic scene's map and localize its second trajectory")
+    p.add_argument("--cache", default=None, help="cache directory (default: ~/.cache/hierloc/demo)")
+    p.add_argument("--profile", default="default")
+    p.add_argument("--rebuild", action="store_true", help="regenerate the scene and rebuild its map")
+    p.set_defaults(func=_cmd_demo)
+
+    p = verbs.add_parser("replay", help="localize recorded images against a map, writing poses and a report")
+    p.add_argument("--map", required=True)
+    p.add_argument("--images", required=True, help="image folder")
+    p.add_argument("--queries", default=None, help="queries_with_intrinsics.txt (name MODEL W H params...)")
+    p.add_argument("--camera", default=None, help='one camera for every image: "PINHOLE W H fx fy cx cy"')
+    p.add_argument("--gt", default=None, help="queries_gt.txt (name qw qx qy qz tx ty tz, camera_from_world)")
+    p.add_argument("--prior", default=None, choices=["retrieval", "oracle", "all"], help="prior frame source")
+    p.add_argument("--profile", default="default")
+    p.add_argument("--out", required=True, help="poses.jsonl, one JSON line per query")
+    p.add_argument("--report", default=None, help="report.json")
+    p.add_argument("--resume", action="store_true", help="skip queries already in --out")
+    p.set_defaults(func=_cmd_replay)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, OSError) as error:
+        # Expected failures (bad input files, bad profiles) end with one clear line, no traceback.
+        print(f"hierloc: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

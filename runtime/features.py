@@ -1,0 +1,109 @@
+"""Local features: SIFT (OpenCV) on a grayscale image at the profile's working resolution.
+
+Used both when a map is built and for every query, so that both sides see the same detector.
+Keypoints are returned in hierloc pixels (see :mod:`hierloc.geometry`) of the *resized* image,
+with the camera scaled to match.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import FeaturesConfig
+from .geometry import Camera, opencv_to_pixel
+
+
+@dataclass
+class Features:
+    keypoints: np.ndarray  # float64 Nx2, hierloc pixels in the working image
+    descriptors: np.ndarray  # uint8 Nx128
+    scales: np.ndarray  # float32 N, keypoint size in working pixels
+    camera: Camera  # intrinsics of the working image
+    scale: float  # working size / original size
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+def to_grayscale(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        gray = image
+    elif image.ndim == 3 and image.shape[2] in (3, 4):
+        gray = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if image.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        gray = image[:, :, 0]
+    else:
+        raise ValueError(f"expected a grayscale or BGR image, got an array of shape {image.shape}")
+    if gray.dtype != np.uint8:
+        if gray.dtype.kind == "f":
+            gray = np.clip(gray * (255.0 if gray.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
+        else:
+            gray = np.clip(gray, 0, 255).astype(np.uint8)
+    return gray
+
+
+def read_image(path) -> np.ndarray:
+    """Read an image file as grayscale uint8, with an error naming the file."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise ValueError(f"{path}: cannot read image (missing, truncated or not an image)")
+    return image
+
+
+class SiftExtractor:
+    """One SIFT detector, created once and reused for every image."""
+
+    def __init__(self, config: FeaturesConfig | None = None):
+        self.config = config or FeaturesConfig()
+        # descriptorType by keyword: positionally the 6th argument is enable_precise_upscale.
+        self._sift = cv2.SIFT_create(
+            nfeatures=self.config.max_keypoints,
+            contrastThreshold=self.config.contrast_threshold,
+            edgeThreshold=self.config.edge_threshold,
+            descriptorType=cv2.CV_8U,
+        )
+
+    def working_scale(self, width: int, height: int) -> float:
+        longest = max(width, height)
+        return min(1.0, self.config.resize_max / longest)
+
+    def __call__(self, image: np.ndarray, camera: Camera | None = None) -> Features:
+        gray = to_grayscale(image)
+        height, width = gray.shape
+        if camera is not None and (camera.width, camera.height) != (width, height):
+            # The camera may describe the original image while the frame arrives resized.
+            camera = camera.scaled(width / camera.width, height / camera.height)
+        scale = self.working_scale(width, height)
+        if scale < 1.0:
+            size = (int(round(width * scale)), int(round(height * scale)))
+            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+            scale_x, scale_y = size[0] / width, size[1] / height
+        else:
+            scale_x = scale_y = 1.0
+        keypoints, descriptors = self._sift.detectAndCompute(gray, None)
+        if descriptors is None or len(keypoints) == 0:
+            xy = np.zeros((0, 2), dtype=np.float64)
+            descriptors = np.zeros((0, 128), dtype=np.uint8)
+            sizes = np.zeros(0, dtype=np.float32)
+        else:
+            keypoints = keypoints[: self.config.max_keypoints]
+            descriptors = descriptors[: self.config.max_keypoints]
+            xy = opencv_to_pixel(np.array([k.pt for k in keypoints], dtype=np.float64))
+            sizes = np.array([k.size for k in keypoints], dtype=np.float32)
+            if descriptors.dtype != np.uint8:
+                descriptors = np.clip(descriptors, 0, 255).astype(np.uint8)
+            if self.config.root_sift:
+                descriptors = root_sift(descriptors)
+        working_camera = camera.scaled(scale_x, scale_y) if camera is not None else None
+        return Features(xy, np.ascontiguousarray(descriptors), sizes, working_camera, scale_x)
+
+
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT (Arandjelovic & Zisserman 2012), requantised to uint8."""
+    d = descriptors.astype(np.float32)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    d = np.sqrt(d)
+    return np.clip(np.round(d * 512.0), 0, 255).astype(np.uint8)
