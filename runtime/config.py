@@ -61,9 +61,15 @@ class MatchingConfig:
     epsilon: float = 3.0  # the paper's approximation factor; 0 = exact nearest neighbours
     ratio: float = 0.8  # Lowe's ratio test on descriptor distances
     max_place_points: int = 100_000  # buffers are sized for this; larger places are truncated
+    exact_max_points: int = 4096  # places up to this size are matched exactly whatever epsilon
+    flann_trees: int = 4  # randomized k-d trees of the approximate path (epsilon > 0)
+    flann_checks_base: int = 256  # approximate path: checks = base / (1 + epsilon)
 
     def validate(self) -> None:
         _check(self.epsilon >= 0, "epsilon must be >= 0")
+        _check(self.exact_max_points >= 0, "exact_max_points must be >= 0")
+        _check(self.flann_trees > 0, "flann_trees must be > 0")
+        _check(self.flann_checks_base > 0, "flann_checks_base must be > 0")
         _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
         _check(self.max_place_points > 0, "max_place_points must be > 0")
 

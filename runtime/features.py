@@ -61,8 +61,10 @@ class SiftExtractor:
         # descriptorType by keyword: positionally the 6th argument is enable_precise_upscale.
         self._sift = cv2.SIFT_create(
             nfeatures=self.config.max_keypoints,
+            nOctaveLayers=3,  # OpenCV's defaults; the descriptorType overload requires all of them
             contrastThreshold=self.config.contrast_threshold,
             edgeThreshold=self.config.edge_threshold,
+            sigma=1.6,
             descriptorType=cv2.CV_8U,
         )
 

@@ -1,0 +1,132 @@
+"""ONNX export of the retrieval network, its parity check, metadata and int8 variant.
+
+The graph has one input ``image`` (float32 1x1x480x640, see :data:`student.PREPROCESSING`) and
+one output ``descriptor`` (float32 1xD, L2-normalised). hierloc's runtime reads the metadata
+below and refuses a model without it (:mod:`hierloc.retrieval`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+
+from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING
+
+OPSET = 17  # the legacy exporter's highest; TensorRT 8.5+ (JetPack 5) parses it
+INPUT_NAME = "image"
+OUTPUT_NAME = "descriptor"
+METADATA_FORMAT = "hierloc-global-descriptor-1"
+PARITY_TOLERANCE = 1e-4
+
+
+def provider_hints(tensorrt_fp16: bool = True, cache: str = "~/.cache/hierloc/tensorrt", workspace_mb: int = 1024) -> dict:
+    return {
+        "order": ["tensorrt", "cuda", "cpu"],
+        "tensorrt": {"fp16": tensorrt_fp16, "engine_cache_path": cache, "workspace_mb": workspace_mb},
+        "cuda": {},
+        "cpu": {"fallback": True, "note": "fp32; the *_int8 variant (dynamic int8 MatMul/Gemm) is CPU only"},
+    }
+
+
+def _set_metadata(model: onnx.ModelProto, metadata: dict[str, str]) -> None:
+    keep = [p for p in model.metadata_props if p.key not in metadata]
+    del model.metadata_props[:]
+    model.metadata_props.extend(keep)
+    for key, value in metadata.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+
+
+def _atomic_save(model: onnx.ModelProto, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temp = path.with_name(f".{path.name}.tmp")
+    onnx.save(model, str(temp))
+    os.replace(temp, path)
+
+
+def sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metadata: dict | None = None) -> dict:
+    """Export ``module`` at 1x1x480x640, check it, store the metadata; returns a parity report."""
+    out = Path(out)
+    module = module.eval()
+    dummy = torch.zeros(1, 1, INPUT_HEIGHT, INPUT_WIDTH)
+    with torch.no_grad():
+        dim = int(module(dummy).shape[1])
+    temp = out.with_name(f".{out.name}.export")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(module, (dummy,), str(temp), opset_version=OPSET, dynamo=False,
+                      input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], do_constant_folding=True)
+    model = onnx.load(str(temp))
+    temp.unlink()
+    onnx.checker.check_model(model, full_check=True)
+    metadata = {
+        "hierloc.format": METADATA_FORMAT,
+        "hierloc.name": name,
+        "hierloc.descriptor_dim": str(dim),
+        "hierloc.input": json.dumps({"name": INPUT_NAME, "shape": [1, 1, INPUT_HEIGHT, INPUT_WIDTH], "dtype": "float32"}),
+        "hierloc.output": json.dumps({"name": OUTPUT_NAME, "shape": [1, dim], "dtype": "float32", "l2_normalised": True}),
+        "hierloc.preprocessing": PREPROCESSING,
+        "hierloc.providers": json.dumps(provider_hints()),
+        "hierloc.architecture": json.dumps({"class": type(module).__name__, **module.config.to_dict()}),
+        **(extra_metadata or {}),
+    }
+    _set_metadata(model, metadata)
+    model.doc_string = f"hierloc retrieval network {name}: {PREPROCESSING}"
+    _atomic_save(model, out)
+    report = parity(module, out)
+    report.update({"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out), "descriptor_dim": dim, "opset": OPSET})
+    return report
+
+
+def parity(module: torch.nn.Module, onnx_path: str | Path, seed: int = 0) -> dict:
+    """Max abs difference between torch and onnxruntime (CPU) on a random and a smooth image."""
+    import onnxruntime as ort
+
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (1, 1, INPUT_HEIGHT, INPUT_WIDTH)).astype(np.float32)
+    ys, xs = np.mgrid[0:INPUT_HEIGHT, 0:INPUT_WIDTH]
+    smooth = (127.5 + 100 * np.sin(xs / 37.0) * np.cos(ys / 23.0)).astype(np.float32)[None, None]
+    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for image in (noise, smooth):
+        with torch.no_grad():
+            expected = module.eval()(torch.from_numpy(image)).numpy()
+        got = session.run([OUTPUT_NAME], {INPUT_NAME: image})[0]
+        worst = max(worst, float(np.abs(expected - got).max()))
+    return {"max_abs_diff": worst, "parity_ok": worst < PARITY_TOLERANCE}
+
+
+def quantize_int8(fp32_path: str | Path, out: str | Path) -> dict:
+    """Dynamic int8 of the MatMul/Gemm weights only (convolutions stay fp32), metadata kept."""
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    fp32_path, out = Path(fp32_path), Path(out)
+    source = onnx.load(str(fp32_path))
+    temp = out.with_name(f".{out.name}.quant")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    quantize_dynamic(str(fp32_path), str(temp), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)
+    model = onnx.load(str(temp))
+    temp.unlink()
+    metadata = {p.key: p.value for p in source.metadata_props}
+    metadata["hierloc.name"] = metadata.get("hierloc.name", fp32_path.stem) + "_int8"
+    metadata["hierloc.quantization"] = "dynamic int8 (onnxruntime quantize_dynamic), MatMul/Gemm weights only"
+    hints = json.loads(metadata.get("hierloc.providers", "{}") or "{}")
+    hints["order"] = ["cpu"]
+    metadata["hierloc.providers"] = json.dumps(hints)
+    _set_metadata(model, metadata)
+    onnx.checker.check_model(model)
+    _atomic_save(model, out)
+    return {"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out)}

@@ -1,0 +1,237 @@
+"""Local 2D-3D matching: query SIFT descriptors against the descriptors of one place's points.
+
+Nearest neighbour in L2 with Lowe's ratio test (``d1 < ratio * d2``), into buffers allocated once
+for ``matching.max_place_points`` points and ``features.max_keypoints`` queries.
+
+How the paper's approximation factor ε (``matching.epsilon``) maps to what runs
+-------------------------------------------------------------------------------------
+The paper (Table 5) trades accuracy for speed with an approximate k-d tree search of factor ε
+(0.5, 3, 9). Measured on this project's target CPU, exact search via BLAS beats every tree
+below a few thousand points, and OpenCV's *single* k-d tree with ``eps`` is slower than exact
+below 100k points (see ``/work/shared/NOTES.md``). So:
+
+* **exact** (float32 BLAS ``Q @ P.T`` in blocks of ``CHUNK`` points, then numpy's row argmin/min)
+  whenever ``ε == 0`` or the place has at most ``matching.exact_max_points`` points. Results are
+  exactly brute force (ties aside).
+* **approximate** otherwise: FLANN with ``matching.flann_trees`` randomized k-d trees built on
+  the place's points, searched with ``checks = clip(round(flann_checks_base / (1 + ε)), 16, 1024)``
+  leaves and FLANN's own ``eps = ε``. FLANN applies ``eps`` to *squared* distances: a branch is
+  skipped when ``(1 + ε) * mindist² > worst²``, i.e. a distance factor of ``sqrt(1 + ε)``. With
+  the defaults (base 256): ε=0.5 -> 171 checks, ε=3 -> 64, ε=9 -> 26.
+
+Larger ε is therefore faster and less exact, ε=0 is exact, as in the paper; only the
+approximate path allocates (inside OpenCV: the tree and its small Qx2 outputs).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .numba_setup import njit
+
+CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) stays in memory
+FLANN_INDEX_KDTREE = 1
+
+
+def flann_checks(epsilon: float, base: int) -> int:
+    """FLANN ``checks`` for the approximate path (see the module docstring)."""
+    return int(np.clip(round(base / (1.0 + epsilon)), 16, 1024))
+
+
+@njit(cache=True, nogil=True)
+def _merge_top2(block_min1, block_arg1, block_min2, offset, best1, best2, index1):
+    """Fold one block's two smallest values per query into the running two smallest."""
+    for i in range(best1.shape[0]):
+        m1 = block_min1[i]
+        if m1 < best1[i]:
+            best2[i] = min(best1[i], block_min2[i])
+            best1[i] = m1
+            index1[i] = offset + block_arg1[i]
+        else:
+            best2[i] = min(best2[i], m1)
+
+
+@njit(cache=True, nogil=True)
+def _ratio_select(query_sqnorm, best1, best2, index1, ratio_sq, num_points, out_query, out_point, out_dist):
+    """Keep the matches passing the ratio test; returns how many were written."""
+    n = 0
+    for i in range(best1.shape[0]):
+        if index1[i] < 0:
+            continue
+        d1 = max(best1[i] + query_sqnorm[i], 0.0)
+        if num_points > 1:
+            d2 = max(best2[i] + query_sqnorm[i], 0.0)
+            if not d1 < ratio_sq * d2:
+                continue
+        out_query[n] = i
+        out_point[n] = index1[i]
+        out_dist[n] = np.sqrt(d1)
+        n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _sqnorm_u8(descriptors, out):
+    for i in range(descriptors.shape[0]):
+        s = 0.0
+        for k in range(descriptors.shape[1]):
+            v = float(descriptors[i, k])
+            s += v * v
+        out[i] = s
+
+
+class Matcher:
+    """Ratio-test matcher for one map, with buffers sized from the profile."""
+
+    def __init__(self, map, matching_config, max_queries: int):
+        self.config = matching_config
+        self.descriptors = map.points_descriptor  # uint8 P x 128 (may be memory-mapped)
+        self.max_queries = int(max_queries)
+        self.max_points = int(matching_config.max_place_points)
+        self.exact_max_points = int(matching_config.exact_max_points)
+        dim = self.descriptors.shape[1]
+        capacity = max(1, min(self.max_points, len(self.descriptors)))
+        self._place_u8 = np.empty((capacity, dim), dtype=np.uint8)
+        self._place_f32 = np.empty((capacity, dim), dtype=np.float32)
+        self._place_sqnorm = np.empty(capacity, dtype=np.float32)
+        self._query_f32 = np.empty((self.max_queries, dim), dtype=np.float32)
+        self._query_sqnorm = np.empty(self.max_queries, dtype=np.float32)
+        self._gram = np.empty(self.max_queries * min(CHUNK, capacity), dtype=np.float32)
+        self._row_offset = np.arange(self.max_queries, dtype=np.int64)
+        self._flat_index = np.empty(self.max_queries, dtype=np.int64)
+        self._block_arg1 = np.empty(self.max_queries, dtype=np.int64)
+        self._block_min1 = np.empty(self.max_queries, dtype=np.float32)
+        self._block_min2 = np.empty(self.max_queries, dtype=np.float32)
+        self._best1 = np.empty(self.max_queries, dtype=np.float32)
+        self._best2 = np.empty(self.max_queries, dtype=np.float32)
+        self._index1 = np.empty(self.max_queries, dtype=np.int32)
+        self.match_query = np.empty(self.max_queries, dtype=np.int32)
+        self._match_local = np.empty(self.max_queries, dtype=np.int32)  # index into the place
+        self.match_point = np.empty(self.max_queries, dtype=np.int32)  # global point index
+        self.match_distance = np.empty(self.max_queries, dtype=np.float32)
+        self.last_method = ""
+        self.last_truncated = False
+
+    def warm_up(self) -> None:
+        """Compile (or load from cache) the numba kernels now, not on the first frame."""
+        if len(self.descriptors):
+            query = np.zeros((2, self.descriptors.shape[1]), dtype=np.uint8)
+            self(query, np.arange(min(2, len(self.descriptors)), dtype=np.int32), 0.0)
+
+    def __call__(self, query_descriptors: np.ndarray, point_indices: np.ndarray, epsilon: float | None = None):
+        """Match; returns ``(query_index, point_index, distance)`` views of length = matches.
+
+        ``point_indices`` are global map point indices (a place's points); the returned point
+        indices are global too. The views are overwritten by the next call.
+        """
+        epsilon = self.config.epsilon if epsilon is None else float(epsilon)
+        query = query_descriptors
+        if query.ndim != 2 or (len(query) and query.shape[1] != self.descriptors.shape[1]):
+            raise ValueError(
+                f"query descriptors must be N x {self.descriptors.shape[1]}, got shape {query.shape}"
+            )
+        num_queries = min(len(query), self.max_queries)
+        num_points = len(point_indices)
+        self.last_truncated = num_points > self.max_points or len(query) > self.max_queries
+        # Points come ordered by the rank of the prior frame that saw them first, so truncating
+        # keeps those of the best-ranked frames.
+        num_points = min(num_points, self.max_points)
+        if num_queries == 0 or num_points == 0:
+            self.last_method = "empty"
+            return self.match_query[:0], self.match_point[:0], self.match_distance[:0]
+        points = point_indices[:num_points]
+        place_u8 = self._place_u8[:num_points]
+        # mode="clip": with the default "raise", numpy copies through a hidden temporary as large
+        # as `out`; these indices come from the map's own CSR arrays and are in range.
+        np.take(self.descriptors, points, axis=0, out=place_u8, mode="clip")
+        place_f32 = self._place_f32[:num_points]
+        place_f32[...] = place_u8
+        query_f32 = self._query_f32[:num_queries]
+        query_f32[...] = query[:num_queries]
+        if epsilon == 0.0 or num_points <= self.exact_max_points:
+            self.last_method = "exact"
+            count = self._exact(query_f32, place_u8, place_f32, num_points)
+        else:
+            self.last_method = "flann"
+            count = self._flann(query_f32, place_f32, epsilon)
+        # Back from place-local to global point indices.
+        np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
+        return self.match_query[:count], self.match_point[:count], self.match_distance[:count]
+
+    def _exact(self, query_f32, place_u8, place_f32, num_points) -> int:
+        num_queries = len(query_f32)
+        sqnorm = self._place_sqnorm[:num_points]
+        _sqnorm_u8(place_u8, sqnorm)
+        best1 = self._best1[:num_queries]
+        best2 = self._best2[:num_queries]
+        index1 = self._index1[:num_queries]
+        best1.fill(np.inf)
+        best2.fill(np.inf)
+        index1.fill(-1)
+        # numpy's SIMD argmin/min over rows beat a scalar numba loop over the block 10x here.
+        rows = self._row_offset[:num_queries]
+        block_arg1 = self._block_arg1[:num_queries]
+        block_min1 = self._block_min1[:num_queries]
+        block_min2 = self._block_min2[:num_queries]
+        for start in range(0, num_points, CHUNK):
+            stop = min(start + CHUNK, num_points)
+            width = stop - start
+            gram = self._gram[: num_queries * width].reshape(num_queries, width)
+            np.matmul(query_f32, place_f32[start:stop].T, out=gram)
+            gram *= -2.0
+            gram += sqnorm[start:stop]  # |p|^2 - 2 q.p: |q - p|^2 up to the per-query |q|^2
+            np.argmin(gram, axis=1, out=block_arg1)
+            flat = self._flat_index[:num_queries]
+            np.multiply(rows, width, out=flat)
+            flat += block_arg1
+            flat_gram = gram.reshape(-1)
+            np.take(flat_gram, flat, out=block_min1, mode="clip")
+            if width > 1:
+                np.put(flat_gram, flat, np.inf)
+                np.min(gram, axis=1, out=block_min2)
+            else:
+                block_min2.fill(np.inf)
+            _merge_top2(block_min1, block_arg1, block_min2, start, best1, best2, index1)
+        query_sqnorm = self._query_sqnorm[:num_queries]
+        np.einsum("ij,ij->i", query_f32, query_f32, out=query_sqnorm)
+        ratio_sq = np.float32(self.config.ratio) ** 2
+        return _ratio_select(
+            query_sqnorm, best1, best2, index1, ratio_sq, num_points,
+            self.match_query, self._match_local, self.match_distance,
+        )
+
+    def _flann(self, query_f32, place_f32, epsilon) -> int:
+        index = cv2.flann_Index(place_f32, dict(algorithm=FLANN_INDEX_KDTREE, trees=self.config.flann_trees))
+        checks = flann_checks(epsilon, self.config.flann_checks_base)
+        indices, dists_sq = index.knnSearch(query_f32, 2, params=dict(checks=checks, eps=float(epsilon)))
+        num_queries = len(query_f32)
+        best1 = self._best1[:num_queries]
+        best2 = self._best2[:num_queries]
+        index1 = self._index1[:num_queries]
+        # FLANN returns squared distances; reuse the exact path's selection with |q|^2 = 0.
+        best1[...] = dists_sq[:, 0]
+        best2[...] = dists_sq[:, 1]
+        index1[...] = indices[:, 0]
+        zeros = self._query_sqnorm[:num_queries]
+        zeros.fill(0.0)
+        ratio_sq = np.float32(self.config.ratio) ** 2
+        return _ratio_select(
+            zeros, best1, best2, index1, ratio_sq, len(place_f32),
+            self.match_query, self._match_local, self.match_distance,
+        )
+
+
+def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0.0, exact_max_points=8192):
+    """One-shot matching of two descriptor sets (allocates): returns (query_idx, point_idx, dist)."""
+    from types import SimpleNamespace
+
+    point_descriptors = np.asarray(point_descriptors, dtype=np.uint8)
+    fake_map = SimpleNamespace(points_descriptor=point_descriptors)
+    config = SimpleNamespace(
+        epsilon=epsilon, ratio=ratio, max_place_points=max(len(point_descriptors), 1),
+        exact_max_points=exact_max_points, flann_trees=4, flann_checks_base=256,
+    )
+    matcher = Matcher(fake_map, config, max(len(query_descriptors), 1))
+    q, p, d = matcher(np.asarray(query_descriptors, dtype=np.uint8), np.arange(len(point_descriptors), dtype=np.int32))
+    return q.copy(), p.copy(), d.copy()

@@ -1,0 +1,108 @@
+"""Per-stage wall time of the localizer, in a fixed-size ring buffer.
+
+Stages (milliseconds in reports): ``network`` and ``global_search`` (retrieval), ``sift``,
+``clustering``, ``matching`` and ``pnp`` (summed over the places tried), ``total``.
+Times are ``time.perf_counter_ns`` differences written into one preallocated int64 array of
+``window x stages``; recording a frame allocates nothing. Statistics are computed on demand.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+STAGES = ("network", "global_search", "sift", "clustering", "matching", "pnp", "total")
+STAGE_INDEX = {name: i for i, name in enumerate(STAGES)}
+
+
+class Profiler:
+    def __init__(self, window: int = 512):
+        if window <= 0:
+            raise ValueError("profiler window must be > 0")
+        self.window = int(window)
+        self._ns = np.zeros((self.window, len(STAGES)), dtype=np.int64)
+        self._current = np.zeros(len(STAGES), dtype=np.int64)
+        self._frames = 0  # frames recorded since start (the ring holds the last `window`)
+        self._started = 0
+
+    # --- recording (no allocation) ------------------------------------------------------
+    def begin_frame(self) -> None:
+        self._current[:] = 0
+        self._started = time.perf_counter_ns()
+
+    def add(self, stage: str, nanoseconds: int) -> None:
+        self._current[STAGE_INDEX[stage]] += nanoseconds
+
+    def add_ms(self, stage: str, milliseconds: float) -> None:
+        """For times measured elsewhere (e.g. the retrieval module's own timings)."""
+        self._current[STAGE_INDEX[stage]] += int(milliseconds * 1e6)
+
+    def end_frame(self) -> None:
+        """Close the frame: ``total`` is the wall time since :meth:`begin_frame`."""
+        self._current[STAGE_INDEX["total"]] = time.perf_counter_ns() - self._started
+        self._ns[self._frames % self.window] = self._current
+        self._frames += 1
+
+    def current_ms(self, stage: str) -> float:
+        return float(self._current[STAGE_INDEX[stage]]) / 1e6
+
+    def frame_ms(self) -> dict[str, float]:
+        """The frame just recorded (or in progress), in milliseconds per stage."""
+        return {name: float(self._current[i]) / 1e6 for i, name in enumerate(STAGES)}
+
+    # --- statistics (allocate; call from reports, not per frame) -------------------------
+    @property
+    def num_frames(self) -> int:
+        return min(self._frames, self.window)
+
+    def recent_ms(self, stage: str = "total", count: int | None = None) -> np.ndarray:
+        """The last ``count`` frames' times for one stage, oldest first, in milliseconds."""
+        n = self.num_frames if count is None else min(int(count), self.num_frames)
+        if n == 0:
+            return np.zeros(0)
+        end = self._frames
+        rows = np.arange(end - n, end) % self.window
+        return self._ns[rows, STAGE_INDEX[stage]] / 1e6
+
+    def stats(self) -> dict[str, dict[str, float]]:
+        """``{stage: {"p50", "p95", "max"}}`` in milliseconds over the frames in the window."""
+        n = self.num_frames
+        if n == 0:
+            return {name: {"p50": 0.0, "p95": 0.0, "max": 0.0} for name in STAGES}
+        values = self._ns[:n] / 1e6
+        p50, p95 = np.percentile(values, [50, 95], axis=0)
+        peak = values.max(axis=0)
+        return {
+            name: {"p50": round(float(p50[i]), 3), "p95": round(float(p95[i]), 3), "max": round(float(peak[i]), 3)}
+            for i, name in enumerate(STAGES)
+        }
+
+    def reset(self) -> None:
+        self._ns[:] = 0
+        self._frames = 0
+
+
+class Stage:
+    """``with profiler.stage("sift"): ...`` adds the block's wall time to that stage."""
+
+    __slots__ = ("_profiler", "_index", "_start")
+
+    def __init__(self, profiler: Profiler, stage: str):
+        self._profiler = profiler
+        self._index = STAGE_INDEX[stage]
+        self._start = 0
+
+    def __enter__(self) -> "Stage":
+        self._start = time.perf_counter_ns()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._profiler._current[self._index] += time.perf_counter_ns() - self._start
+
+
+def stage_timer(profiler: Profiler, stage: str) -> Stage:
+    return Stage(profiler, stage)
+
+
+Profiler.stage = stage_timer

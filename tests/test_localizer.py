@@ -1,0 +1,193 @@
+"""Localizer on a rendered synthetic room (exact ground truth), and on real data when present."""
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from hierloc.config import load_profile
+from hierloc.features import SiftExtractor, to_grayscale
+from hierloc.geometry import invert_pose, pose_error
+from hierloc.localizer import Localizer, Result
+from hierloc.map import Map
+from hierloc.priors import oracle_prior_frames
+
+
+def build_synthetic_map(num_map_frames=16, num_query_frames=4, seed=0):
+    """Map from rendered views with known depth: each SIFT keypoint back-projected through the
+    depth buffer is a 3D point; it is also observed in the next keyframe where it projects
+    visibly (so neighbouring keyframes share points and clustering has work to do).
+    Returns (map, [(query image, camera, world_from_camera)])."""
+    from hierloc.synthetic import build_scene, render_view
+
+    scene = build_scene(num_map_frames, num_query_frames, seed=seed)
+    camera = scene.map_camera
+    extractor = SiftExtractor(load_profile("default").features)
+    K = camera.K
+    depths, xyz, descriptors, obs_keyframe, obs_point, obs_xy = [], [], [], [], [], []
+    camera_from_world = scene.map_camera_from_world
+    for k in range(num_map_frames):
+        image, depth, _ = render_view(scene, camera, camera_from_world[k], scene.map_lighting[k])
+        depths.append(depth)
+        features = extractor(image, camera)
+        u, v = features.keypoints[:, 0], features.keypoints[:, 1]
+        col = np.clip(u.astype(int), 1, camera.width - 2)
+        row = np.clip(v.astype(int), 1, camera.height - 2)
+        z = depth[row, col]
+        patch = np.stack([depth[row + dr, col + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1)])
+        smooth = np.isfinite(z) & (np.ptp(patch, axis=0) < 0.02 * z)  # no depth edge under it
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
+        points_camera = rays[smooth] * z[smooth, None]
+        world_from_camera = invert_pose(camera_from_world[k])
+        points_world = points_camera @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
+        first = sum(len(p) for p in xyz)
+        xyz.append(points_world)
+        descriptors.append(features.descriptors[smooth])
+        obs_keyframe.append(np.full(len(points_world), k))
+        obs_point.append(first + np.arange(len(points_world)))
+        obs_xy.append(features.keypoints[smooth])
+    xyz_all = np.concatenate(xyz)
+    # Second observation in the next keyframe, where the point is visible there (depth test).
+    for k in range(num_map_frames):
+        nxt = (k + 1) % num_map_frames
+        first = int(np.concatenate(obs_point[:k]).size) if k else 0
+        ids = first + np.arange(len(xyz[k]))
+        pc = xyz[k] @ camera_from_world[nxt][:3, :3].T + camera_from_world[nxt][:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+        inside = (pc[:, 2] > 0.1) & (uv[:, 0] >= 1) & (uv[:, 0] < camera.width - 1) & (uv[:, 1] >= 1) & (uv[:, 1] < camera.height - 1)
+        uv_in, ids_in, z_in = uv[inside], ids[inside], pc[inside, 2]
+        visible = np.abs(depths[nxt][uv_in[:, 1].astype(int), uv_in[:, 0].astype(int)] - z_in) < 0.01 * z_in
+        obs_keyframe.append(np.full(visible.sum(), nxt))
+        obs_point.append(ids_in[visible])
+        obs_xy.append(uv_in[visible])
+    map = Map.from_observations(
+        scene.map_names,
+        [camera],
+        np.zeros(num_map_frames, np.int32),
+        np.array([invert_pose(T) for T in camera_from_world]),
+        xyz_all,
+        np.concatenate(descriptors),
+        np.concatenate(obs_keyframe),
+        np.concatenate(obs_point),
+        np.concatenate(obs_xy),
+    )
+    queries = []
+    for j in range(num_query_frames):
+        image, _, _ = render_view(scene, scene.query_camera, scene.query_camera_from_world[j], scene.query_lighting[j])
+        queries.append((image, scene.query_camera, invert_pose(scene.query_camera_from_world[j])))
+    return map, queries
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    return build_synthetic_map()
+
+
+@pytest.fixture(scope="module")
+def profile():
+    return load_profile("default").replace(localizer={"prior": "all"})
+
+
+def test_localizes_synthetic_queries_with_oracle_prior(synthetic, profile):
+    map, queries = synthetic
+    localizer = Localizer(map, profile)
+    localized = 0
+    for image, camera, truth in queries:
+        prior = oracle_prior_frames(map, truth, 5)
+        result = localizer.localize(image, camera, prior_frames=prior)
+        assert isinstance(result, Result)
+        assert result.places_found >= 1 and result.places_tried >= 1
+        np.testing.assert_array_equal(result.prior_frames, prior)
+        assert set(result.timings) == {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
+        if result.success:
+            dt, dr = pose_error(result.world_from_camera, truth)
+            assert dt < 0.05 and dr < 1.0, (dt, dr)
+            np.testing.assert_allclose(result.world_from_camera @ result.camera_from_world, np.eye(4), atol=1e-9)
+            assert result.num_inliers >= profile.pose.min_inliers
+            assert result.reason == ""
+            localized += 1
+    assert localized >= 3
+
+
+def test_all_prior_and_try_all_places(synthetic, profile):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    first = Localizer(map, profile).localize(image, camera)
+    best = Localizer(map, profile.replace(localizer={"stop_at_first_valid": False})).localize(image, camera)
+    assert first.success and best.success
+    assert len(first.prior_frames) == map.num_keyframes
+    assert best.places_tried == best.places_found >= first.places_tried
+    assert pose_error(best.world_from_camera, truth)[0] < 0.05
+    # Two keyframes on opposite sides of the room share no point: two places. The first place
+    # (the frame facing the query) localizes; try-all tries both.
+    facing = int(oracle_prior_frames(map, truth, 1)[0])
+    opposite = (facing + map.num_keyframes // 2) % map.num_keyframes
+    prior = np.array([facing, opposite], np.int32)
+    first = Localizer(map, profile).localize(image, camera, prior_frames=prior)
+    best = Localizer(map, profile.replace(localizer={"stop_at_first_valid": False})).localize(image, camera, prior_frames=prior)
+    assert first.places_found == best.places_found == 2
+    # Places are ordered by size, so the facing frame's place may come second: the loop goes on
+    # past a place that fails and stops at the one that localizes.
+    assert first.success and first.place_frames.tolist() == [facing]
+    assert first.places_tried == first.place + 1
+    assert best.success and best.places_tried == 2
+    assert best.num_inliers >= first.num_inliers * 0.9  # RANSAC is random; same place wins
+
+
+def test_failure_is_a_result(synthetic, profile):
+    map, queries = synthetic
+    localizer = Localizer(map, profile)
+    noise = np.random.default_rng(0).integers(0, 256, (480, 640), dtype=np.uint8)
+    result = localizer.localize(noise, queries[0][1])
+    assert not result.success and result.reason and result.world_from_camera is None
+    blank = np.zeros((480, 640), np.uint8)
+    result = localizer.localize(blank, queries[0][1])
+    assert not result.success and "keypoints" in result.reason
+    result = localizer.localize(queries[0][0], queries[0][1], prior_frames=np.zeros(0, np.int32))
+    assert not result.success and result.places_found == 0
+    assert result.to_dict()["success"] is False
+    with pytest.raises(ValueError, match="oracle"):
+        Localizer(map, profile.replace(localizer={"prior": "oracle"})).localize(blank, queries[0][1])
+
+
+def test_steady_state_allocates_no_large_arrays(synthetic, profile):
+    map, queries = synthetic
+    localizer = Localizer(map, profile)
+    image, camera, truth = queries[0]
+    gray = to_grayscale(image)
+    prior = oracle_prior_frames(map, truth, 10)
+    for _ in range(3):
+        localizer.localize(gray, camera, prior_frames=prior)
+    tracemalloc.start()
+    baseline, _ = tracemalloc.get_traced_memory()
+    peaks = []
+    for _ in range(50):
+        tracemalloc.reset_peak()
+        start, _ = tracemalloc.get_traced_memory()
+        result = localizer.localize(gray, camera, prior_frames=prior)
+        _, peak = tracemalloc.get_traced_memory()
+        peaks.append(peak - start)
+        del result
+    end, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert result_ok(localizer, gray, camera, prior)
+    # What a frame allocates is SIFT's own output (2,000 x 128 descriptors, keypoints: ~0.4 MB)
+    # and small per-match arrays; the buffers sized for max_place_points (the place
+    # descriptors, the 32 MB BLAS block) are never allocated again.
+    assert max(peaks) < 2_000_000, max(peaks)
+    assert end - baseline < 200_000, end - baseline  # nothing accumulates frame after frame
+
+
+def result_ok(localizer, gray, camera, prior):
+    return localizer.localize(gray, camera, prior_frames=prior).success
+
+
+def test_profiler_accumulates(synthetic, profile):
+    map, queries = synthetic
+    localizer = Localizer(map, profile)
+    for image, camera, truth in queries:
+        localizer.localize(image, camera, prior_frames=oracle_prior_frames(map, truth, 3))
+    stats = localizer.profiler.stats()
+    assert localizer.profiler.num_frames == len(queries)
+    assert stats["total"]["p50"] >= stats["sift"]["p50"] > 0

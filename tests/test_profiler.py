@@ -1,0 +1,64 @@
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from hierloc.profiler import STAGES, Profiler
+
+
+def test_stage_keys():
+    assert STAGES == ("network", "global_search", "sift", "clustering", "matching", "pnp", "total")
+
+
+def test_stats_on_fed_times_and_ring_wraps():
+    profiler = Profiler(window=10)
+    for frame in range(25):  # frames 15..24 remain in the ring
+        profiler.begin_frame()
+        profiler.add("sift", (frame + 1) * 1_000_000)  # (frame + 1) ms
+        profiler.add("matching", 2_000_000)
+        profiler.add("matching", 1_000_000)  # summed over places
+        profiler.add_ms("network", 4.5)
+        profiler.end_frame()
+    assert profiler.num_frames == 10
+    stats = profiler.stats()
+    assert set(stats) == set(STAGES)
+    sift = np.arange(16, 26, dtype=float)
+    assert stats["sift"]["p50"] == pytest.approx(np.percentile(sift, 50))
+    assert stats["sift"]["p95"] == pytest.approx(np.percentile(sift, 95))
+    assert stats["sift"]["max"] == 25.0
+    assert stats["matching"]["p50"] == 3.0
+    assert stats["network"]["max"] == 4.5
+    assert stats["total"]["p50"] >= 0
+    np.testing.assert_allclose(profiler.recent_ms("sift", 3), [23, 24, 25])
+    assert profiler.frame_ms()["sift"] == 25.0
+
+
+def test_empty_profiler():
+    profiler = Profiler(window=4)
+    assert profiler.stats()["total"] == {"p50": 0.0, "p95": 0.0, "max": 0.0}
+    assert profiler.recent_ms().shape == (0,)
+    with pytest.raises(ValueError):
+        Profiler(window=0)
+
+
+def test_stage_context_manager_and_no_allocation_per_frame():
+    profiler = Profiler(window=64)
+
+    def frame():
+        profiler.begin_frame()
+        with profiler.stage("sift"):
+            pass
+        profiler.add("pnp", 10_000)
+        profiler.end_frame()
+
+    for _ in range(5):
+        frame()
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for _ in range(200):
+        frame()
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
+    assert grown < 4096
+    assert profiler.stats()["pnp"]["p50"] == pytest.approx(0.01)
