@@ -10,8 +10,10 @@
    those whose optical axes are within ``max_view_angle_deg``;
 3. mutual nearest neighbours with Lowe's ratio test, kept when their Sampson distance to the
    epipolar geometry of the known relative pose is under ``epipolar_px``;
-4. tracks: connected components of the verified matches (union-find); a track holding two
-   keypoints of one image is ambiguous and dropped;
+4. tracks: union-find over the verified matches, best descriptor distance first; a match that
+   would put two keypoints of one image into one track is refused (that edge only, not the
+   track: measured on herzjesu, dropping whole conflicting tracks lost 10 % of the matched
+   keypoints);
 5. multi-view DLT triangulation, a few Gauss-Newton steps on the reprojection error, then
    per-observation checks (cheirality, ``max_reprojection_px``) that drop bad observations and
    re-triangulate, and a per-point triangulation-angle check;
@@ -40,14 +42,15 @@ import numpy as np
 
 from .config import Profile, load_profile
 from .features import SiftExtractor, read_image
-from .geometry import Camera, camera_center, invert_pose, viewing_direction
+from .geometry import Camera, invert_pose
 from .map import Map
+from .numba_setup import njit
 
 
 @dataclass
 class BuildConfig:
     resize_max: int | None = None  # longer side for map features; None: the profile's (query) size
-    num_pairs: int = 10  # nearest keyframes matched per keyframe
+    num_pairs: int = 5  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
     max_view_angle_deg: float = 60.0  # optical axes further apart than this do not overlap
     ratio: float = 0.8  # Lowe's ratio (on L2 distances)
     epipolar_px: float = 2.0  # Sampson distance to the known epipolar geometry
@@ -82,6 +85,23 @@ class Progress:
 
 
 # --- features ------------------------------------------------------------------------------------
+def undistort_keypoints(xy: np.ndarray, camera: Camera) -> np.ndarray:
+    """Pixels of ``camera`` -> the pixels its pinhole part (``camera.K``) would see.
+
+    Identity for pinhole models. The geometry of map building (epipolar checks, triangulation)
+    runs on these; the map stores the measured keypoints with the distorted camera.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    distortion = camera.distortion
+    if not distortion.any() or not len(xy):
+        return xy
+    # cx, cy are in hierloc pixels and so are the keypoints: the offset cancels out. Iterate to
+    # convergence: the default 5 fixed iterations leave errors in the corners.
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    undistorted = cv2.undistortPoints(xy.reshape(-1, 1, 2), camera.K, distortion, R=None, P=camera.K, criteria=criteria)
+    return undistorted.reshape(-1, 2)
+
+
 @dataclass
 class _KeyframeFeatures:
     keypoints: np.ndarray  # float64 Nx2, hierloc pixels of the working image
@@ -150,42 +170,47 @@ def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_d
     num = len(centres)
     if num < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    distance = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
-    cos = np.clip(directions @ directions.T, -1.0, 1.0)
-    allowed = cos >= np.cos(np.radians(max_view_angle_deg))
-    np.fill_diagonal(allowed, False)
+    min_cos = np.cos(np.radians(max_view_angle_deg))
     # Cameras at the same centre (a rotating rig) have no baseline to triangulate with.
-    extent = max(float(np.median(distance)), 1e-12)
-    allowed &= distance > 1e-9 * extent
-    score = np.where(allowed, distance, np.inf)
-    pairs = set()
+    extent = max(float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0))), 1e-12)
     k = min(num_pairs, num - 1)
-    for i in range(num):
-        nearest = np.argsort(score[i], kind="stable")[:k]
-        for j in nearest[np.isfinite(score[i, nearest])]:
-            pairs.add((min(i, int(j)), max(i, int(j))))
+    pairs = set()
+    for i in range(num):  # row by row: memory stays O(K) for maps of many keyframes
+        distance = np.linalg.norm(centres - centres[i], axis=1)
+        allowed = (directions @ directions[i] >= min_cos) & (distance > 1e-9 * extent)
+        allowed[i] = False
+        candidates = np.flatnonzero(allowed)
+        nearest = candidates[np.argsort(distance[candidates], kind="stable")[:k]]
+        pairs.update((min(i, int(j)), max(i, int(j))) for j in nearest)
     return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
 
 
-def match_ratio_mutual(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float) -> np.ndarray:
-    """Mutual nearest neighbours passing Lowe's ratio test: int64 Mx2 (index in a, index in b)."""
+def match_ratio_mutual(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float, return_distance: bool = False):
+    """Mutual nearest neighbours passing Lowe's ratio test: int64 Mx2 (index in a, index in b),
+    and with ``return_distance`` their L2 descriptor distances."""
     if len(desc_a) == 0 or len(desc_b) < 2:
-        return np.zeros((0, 2), dtype=np.int64)
+        empty = np.zeros((0, 2), dtype=np.int64)
+        return (empty, np.zeros(0)) if return_distance else empty
     a = desc_a.astype(np.float32)
     b = desc_b.astype(np.float32)
-    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None] - 2.0 * (a @ b.T)
+    # Squared distances built in place (temporaries of 2k x 2k cost more than the matmul).
+    d2 = a @ b.T
+    d2 *= -2.0
+    d2 += (a * a).sum(1)[:, None]
+    d2 += (b * b).sum(1)[None]
     np.maximum(d2, 0.0, out=d2)
     rows = np.arange(len(a))
     # argmin, then the min with the best masked: 5x faster than argpartition on 2k x 2k.
     nearest = np.argmin(d2, axis=1)
     best = d2[rows, nearest].copy()
+    column_min = d2.min(axis=0)  # min along axis 0 is fast; argmin along it is not
     d2[rows, nearest] = np.inf
     second = d2.min(axis=1)
-    d2[rows, nearest] = best
-    keep = best <= (ratio * ratio) * second  # ratio on distances = ratio^2 on squared distances
-    mutual = np.argmin(d2, axis=0)[nearest] == rows
+    keep = best < (ratio * ratio) * second  # ratio on distances = ratio^2 on squared distances
+    mutual = best <= column_min[nearest]
     index = np.flatnonzero(keep & mutual)
-    return np.stack([index, nearest[index]], axis=1).astype(np.int64)
+    pairs = np.stack([index, nearest[index]], axis=1).astype(np.int64)
+    return (pairs, np.sqrt(best[index])) if return_distance else pairs
 
 
 def fundamental_from_poses(camera_from_world_a, K_a, camera_from_world_b, K_b) -> np.ndarray:
@@ -208,43 +233,85 @@ def sampson_distance(F: np.ndarray, xy_a: np.ndarray, xy_b: np.ndarray) -> np.nd
 
 
 # --- tracks --------------------------------------------------------------------------------------
-def connected_components(num_nodes: int, edges: np.ndarray) -> np.ndarray:
-    """Union-find by hooking and pointer jumping: the smallest node id of each node's component."""
-    parent = np.arange(num_nodes, dtype=np.int64)
-    if len(edges) == 0:
-        return parent
-    a, b = edges[:, 0], edges[:, 1]
-    while True:
-        pa, pb = parent[a], parent[b]
-        if (pa == pb).all():
-            return parent
-        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
+@njit(cache=True)
+def _find(parent, node):
+    root = node
+    while parent[root] != root:
+        root = parent[root]
+    while parent[node] != root:  # path compression
+        parent[node], node = root, parent[node]
+    return root
+
+
+@njit(cache=True)
+def _greedy_union(num_nodes, node_image, edge_a, edge_b, num_images):
+    """Union-find over edges in the given order, refusing a union that would put two keypoints
+    of one image into one track. Returns (root per node, number of refused edges)."""
+    parent = np.arange(num_nodes)
+    size = np.ones(num_nodes, dtype=np.int64)
+    next_member = np.arange(num_nodes)  # circular linked list of each component's nodes
+    mark = np.full(num_images, -1, dtype=np.int64)
+    refused = 0
+    for e in range(len(edge_a)):
+        ra = _find(parent, edge_a[e])
+        rb = _find(parent, edge_b[e])
+        if ra == rb:
+            continue
+        if size[ra] < size[rb]:
+            ra, rb = rb, ra
+        # A track holds at most one keypoint per image, so these walks are at most K long.
+        node = ra
         while True:
-            jumped = parent[parent]
-            if (jumped == parent).all():
+            mark[node_image[node]] = e
+            node = next_member[node]
+            if node == ra:
                 break
-            parent = jumped
+        conflict = False
+        node = rb
+        while True:
+            if mark[node_image[node]] == e:
+                conflict = True
+                break
+            node = next_member[node]
+            if node == rb:
+                break
+        if conflict:
+            refused += 1
+            continue
+        parent[rb] = ra
+        size[ra] += size[rb]
+        next_member[ra], next_member[rb] = next_member[rb], next_member[ra]
+    for node in range(num_nodes):
+        parent[node] = _find(parent, node)
+    return parent, refused
 
 
-def build_tracks(offsets: np.ndarray, matches: list[tuple[int, int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Tracks from pairwise matches -> (obs_track, obs_image, obs_keypoint, dropped_conflicts)."""
-    num_nodes = int(offsets[-1])
+def build_tracks(offsets: np.ndarray, matches: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Tracks from verified pairwise matches -> (obs_track, obs_image, obs_keypoint, refused).
+
+    ``matches`` holds ``(i, j, M)`` with ``M`` an Mx2 array of keypoint indices in images i and
+    j, or ``(i, j, M, distances)``. Matches are joined best (smallest descriptor distance) first;
+    a match that would merge two keypoints of one image into one track is refused and counted,
+    so an ambiguous match costs one edge instead of a whole track.
+    """
     if not matches:
         empty = np.zeros(0, dtype=np.int64)
         return empty, empty, empty, 0
-    edges = np.concatenate([np.stack([offsets[i] + m[:, 0], offsets[j] + m[:, 1]], axis=1) for i, j, m in matches])
-    root = connected_components(num_nodes, edges)
+    edges = np.concatenate([np.stack([offsets[m[0]] + m[2][:, 0], offsets[m[1]] + m[2][:, 1]], axis=1) for m in matches])
+    distances = np.concatenate([m[3] if len(m) > 3 else np.zeros(len(m[2])) for m in matches])
+    order = np.argsort(distances, kind="stable")
+    edges = edges[order].astype(np.int64)
+    num_nodes = int(offsets[-1])
+    node_image = (np.searchsorted(offsets, np.arange(num_nodes), side="right") - 1).astype(np.int64)
+    root, refused = _greedy_union(num_nodes, node_image, edges[:, 0], edges[:, 1], len(offsets) - 1)
     nodes = np.unique(edges)
     labels = root[nodes]
-    image = np.searchsorted(offsets, nodes, side="right") - 1
-    order = np.lexsort((image, labels))
-    nodes, labels, image = nodes[order], labels[order], image[order]
-    conflict = (labels[1:] == labels[:-1]) & (image[1:] == image[:-1])
-    bad = np.unique(labels[1:][conflict])
-    keep = ~np.isin(labels, bad)
-    nodes, labels, image = nodes[keep], labels[keep], image[keep]
+    # A keypoint whose only matches were refused is a track of one: nothing to triangulate.
+    _, inverse, counts = np.unique(labels, return_inverse=True, return_counts=True)
+    nodes, labels = nodes[counts[inverse] >= 2], labels[counts[inverse] >= 2]
     _, track = np.unique(labels, return_inverse=True)
-    return track.astype(np.int64), image.astype(np.int64), (nodes - offsets[image]).astype(np.int64), len(bad)
+    image = node_image[nodes]
+    return track.astype(np.int64), image, (nodes - offsets[image]).astype(np.int64), int(refused)
 
 
 # --- triangulation -------------------------------------------------------------------------------
@@ -304,7 +371,7 @@ def triangulate_tracks(
 
 
 def reproject(points, obs_track, obs_image, obs_xy, camera_from_world, K) -> tuple[np.ndarray, np.ndarray]:
-    """(reprojection error px, depth) per observation (pinhole; distortion-free working cameras)."""
+    """(reprojection error px, depth) per observation, pinhole (``obs_xy`` undistorted)."""
     X = points[obs_track]
     camera_points = np.einsum("oij,oj->oi", camera_from_world[obs_image, :3, :3], X) + camera_from_world[obs_image, :3, 3]
     depth = camera_points[:, 2]
@@ -417,14 +484,21 @@ def build_map(
     matches = []
     raw_matches = 0
     for i, j in pairs:
-        m = match_ratio_mutual(keyframes[i].descriptors, keyframes[j].descriptors, config.ratio)
+        m, descriptor_distance = match_ratio_mutual(
+            keyframes[i].descriptors, keyframes[j].descriptors, config.ratio, return_distance=True
+        )
         raw_matches += len(m)
         if len(m):
             F = fundamental_from_poses(camera_from_world[i], K[i], camera_from_world[j], K[j])
-            distance = sampson_distance(F, keyframes[i].keypoints[m[:, 0]], keyframes[j].keypoints[m[:, 1]])
-            m = m[distance <= config.epipolar_px]
+            epipolar = sampson_distance(
+                F,
+                undistort_keypoints(keyframes[i].keypoints[m[:, 0]], keyframes[i].camera),
+                undistort_keypoints(keyframes[j].keypoints[m[:, 1]], keyframes[j].camera),
+            )
+            verified = epipolar <= config.epipolar_px
+            m, descriptor_distance = m[verified], descriptor_distance[verified]
         if len(m):
-            matches.append((int(i), int(j), m))
+            matches.append((int(i), int(j), m, descriptor_distance))
         bar.update()
     timings["matching_s"] = time.perf_counter() - t0
 
@@ -432,10 +506,15 @@ def build_map(
     offsets = np.concatenate([[0], np.cumsum([len(kf.keypoints) for kf in keyframes])]).astype(np.int64)
     obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
     all_xy = np.concatenate([kf.keypoints for kf in keyframes]) if offsets[-1] else np.zeros((0, 2))
+    all_pinhole_xy = (
+        np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else all_xy
+    )
     all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if offsets[-1] else np.zeros((0, 128), np.uint8)
     obs_global = offsets[obs_image] + obs_keypoint
     obs_xy = all_xy[obs_global]
-    points, keep, valid_track = _filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config)
+    points, keep, valid_track = _filter_and_triangulate(
+        obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K, centres, config
+    )
     timings["triangulation_s"] = time.perf_counter() - t0
 
     # Renumber surviving tracks 0..P-1 and keep only their surviving observations.
@@ -474,7 +553,7 @@ def build_map(
     medoid_obs = np.zeros(num_points, dtype=np.int64)
     medoid_obs[obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
     points_descriptor = all_desc[obs_global[medoid_obs]] if num_points else np.zeros((0, 128), np.uint8)
-    errors, _ = reproject(points, obs_track, obs_image, obs_xy, camera_from_world, K)
+    errors, _ = reproject(points, obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K)
 
     cameras: list[Camera] = []
     keyframe_camera = []
@@ -488,8 +567,8 @@ def build_map(
         "keyframes": len(images),
         "pairs": int(len(pairs)),
         "ratio_matches": int(raw_matches),
-        "verified_matches": int(sum(len(m) for _, _, m in matches)),
-        "tracks_dropped_conflict": int(conflicts),
+        "verified_matches": int(sum(len(m[2]) for m in matches)),
+        "matches_refused_conflict": int(conflicts),
         "points": int(num_points),
         "observations": int(len(obs_track)),
         "mean_track_length": float(track_lengths.mean()) if num_points else 0.0,
@@ -515,8 +594,13 @@ def build_map(
     if retrieval:
         built = _with_global_descriptors(built, [path for _, path, _, _ in images], profile)
     stats["build_time_s"] = round(time.perf_counter() - started, 3)
-    built.metadata["build"]["stats"] = {k: v for k, v in stats.items() if k != "working_cameras"}
+    built.metadata["build"]["stats"] = _json_stats({k: v for k, v in stats.items() if k != "working_cameras"})
     return built, stats
+
+
+def _json_stats(stats: dict) -> dict:
+    # NaN (no observations) is not JSON: the manifest stores null instead.
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in stats.items()}
 
 
 def _with_global_descriptors(built: Map, image_paths: list[Path], profile: Profile) -> Map:
@@ -609,8 +693,21 @@ def import_colmap(
     obs_point = np.array(obs_point, dtype=np.int64)
     obs_keyframe = np.array(obs_keyframe, dtype=np.int64)
     obs_keypoint = np.array(obs_keypoint, dtype=np.int64)
-    # Keypoints from the database (the model's POINTS2D are the same keypoints, same order).
+    # Keypoints from the database; the model's POINTS2D are the same keypoints in the same
+    # order when the model was made from this database, which is checked where it has them.
     obs_xy = np.array([db_rows[k].keypoints[i] for k, i in zip(obs_keyframe, obs_keypoint)]).reshape(-1, 2)
+    by_keyframe = np.argsort(obs_keyframe, kind="stable")
+    bounds = np.searchsorted(obs_keyframe[by_keyframe], np.arange(len(image_ids) + 1))
+    observations_of = [by_keyframe[bounds[k] : bounds[k + 1]] for k in range(len(image_ids))]
+    for k, image_id in enumerate(image_ids):
+        model_xy = model.images[image_id].xys
+        mine = observations_of[k]
+        if len(model_xy) and len(mine):
+            if len(model_xy) != len(db_rows[k].keypoints) or np.abs(model_xy[obs_keypoint[mine]] - obs_xy[mine]).max() > 1e-2:
+                raise ColmapError(
+                    f"{database}: the keypoints of {db_rows[k].name} differ from the POINTS2D of {sparse_dir} "
+                    "(is this the database the model was reconstructed from?)"
+                )
     obs_desc = np.array([db_rows[k].descriptors[i] for k, i in zip(obs_keyframe, obs_keypoint)], dtype=np.uint8).reshape(-1, 128)
     num_points = len(point_ids)
     ranks = medoid_ranks(obs_point, obs_desc, num_points)
@@ -627,7 +724,7 @@ def import_colmap(
         obs_freak = np.zeros((len(obs_point), _FREAK_BYTES), dtype=np.uint8)
         obs_valid = np.zeros(len(obs_point), dtype=bool)
         for k, row in enumerate(db_rows):
-            mine = np.flatnonzero(obs_keyframe == k)
+            mine = observations_of[k]
             if not len(mine):
                 continue
             image = read_image(Path(images_dir) / row.name)
@@ -678,7 +775,7 @@ def import_colmap(
         "points_without_freak": without_freak,
         "build_time_s": round(time.perf_counter() - started, 3),
     }
-    built.metadata["build"] = {"stats": stats}
+    built.metadata["build"] = {"stats": _json_stats(stats)}
     return built, stats
 
 

@@ -365,9 +365,14 @@ def read_model(path: str | os.PathLike, ext: str | None = None) -> ColmapModel:
     for image in images.values():
         if image.camera_id not in cameras:
             raise ColmapError(f"{images_file}: image {image.id} ({image.name}) refers to camera {image.camera_id}, which cameras{ext} lacks")
-    for point in points.values():
-        if len(point.image_ids) and not np.isin(point.image_ids, list(images)).all():
-            raise ColmapError(f"{path / f'points3D{ext}'}: point {point.id} is observed by an image not in images{ext}")
+    if points:
+        observed = np.concatenate([p.image_ids for p in points.values()])
+        unknown = ~np.isin(observed, np.fromiter(images, dtype=np.int64, count=len(images)))
+        if unknown.any():
+            owner = next(p.id for p in points.values() if not np.isin(p.image_ids, list(images)).all())
+            raise ColmapError(
+                f"{path / f'points3D{ext}'}: point {owner} is observed by image {int(observed[unknown][0])}, which images{ext} lacks"
+            )
     return ColmapModel(cameras, images, points, path)
 
 

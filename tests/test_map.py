@@ -1,0 +1,280 @@
+"""Map format v1: round trips, atomic saves, and loaders refusing every kind of bad file."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import numpy as np
+import pytest
+
+from hierloc import map as map_module
+from hierloc.geometry import Camera, pose_matrix
+from hierloc.map import MANIFEST, Map, MapError, verify_map
+
+
+def small_map(seed: int = 0, num_points: int = 30, freak: bool = True) -> Map:
+    rng = np.random.default_rng(seed)
+    cameras = [Camera("PINHOLE", 640, 480, (500.0, 501.0, 320.5, 240.5)), Camera("SIMPLE_PINHOLE", 320, 240, (250.0, 160.0, 120.0))]
+    num_keyframes = 4
+    poses = np.stack([pose_matrix(np.eye(3), [0.1 * k, 0.0, 0.0]) for k in range(num_keyframes)])
+    obs_keyframe, obs_point = [], []
+    for p in range(num_points):
+        seen = rng.choice(num_keyframes, size=int(rng.integers(2, num_keyframes + 1)), replace=False)
+        obs_keyframe += list(seen)
+        obs_point += [p] * len(seen)
+    optional = {}
+    if freak:
+        optional["points_freak"] = rng.integers(0, 256, (num_points, 64), dtype=np.uint8)
+    optional["keyframe_global_descriptors"] = rng.standard_normal((num_keyframes, 16)).astype(np.float32)
+    optional["pca_mean"] = rng.standard_normal(16).astype(np.float32)
+    optional["pca_components"] = rng.standard_normal((16, 8)).astype(np.float32)
+    optional["keyframe_global_pca"] = rng.standard_normal((num_keyframes, 8)).astype(np.float32)
+    return Map.from_observations(
+        keyframe_names=[f"images/frame {k:03d}.png" for k in range(num_keyframes)],
+        cameras=cameras,
+        keyframe_camera=np.array([0, 0, 1, 0], dtype=np.int32),
+        keyframe_world_from_camera=poses,
+        points_xyz=rng.standard_normal((num_points, 3)) + [0, 0, 5],
+        points_descriptor=rng.integers(0, 256, (num_points, 128), dtype=np.uint8),
+        obs_keyframe=np.array(obs_keyframe),
+        obs_point=np.array(obs_point),
+        obs_xy=rng.uniform(0, 320, (len(obs_point), 2)),
+        units="metres",
+        metadata={"note": "test"},
+        **optional,
+    )
+
+
+def assert_same(a: Map, b: Map) -> None:
+    assert a.keyframe_names == b.keyframe_names
+    assert a.cameras == b.cameras
+    assert a.units == b.units
+    assert sorted(a.arrays) == sorted(b.arrays)
+    for name in a.arrays:
+        assert a.arrays[name].dtype == b.arrays[name].dtype, name
+        np.testing.assert_array_equal(np.asarray(a.arrays[name]), np.asarray(b.arrays[name]), err_msg=name)
+
+
+def rewrite_array(path, name: str, array: np.ndarray) -> None:
+    """Replace one array file and make the manifest agree, so only the content check can catch it."""
+    file = path / f"{name}.npy"
+    with open(file, "wb") as handle:
+        np.save(handle, array, allow_pickle=False)
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["arrays"][name].update(
+        bytes=file.stat().st_size, shape=list(array.shape), dtype=str(array.dtype),
+        sha256=hashlib.sha256(file.read_bytes()).hexdigest(),
+    )
+    (path / MANIFEST).write_text(json.dumps(manifest))
+
+
+@pytest.fixture
+def saved(tmp_path):
+    original = small_map()
+    path = tmp_path / "map"
+    original.save(path)
+    return original, path
+
+
+def test_round_trip_exact(saved):
+    original, path = saved
+    loaded = Map.load(path)
+    assert_same(original, loaded)
+    assert loaded.metadata["note"] == "test"
+    assert isinstance(loaded.points_xyz, np.memmap)  # large arrays are memory-mapped
+    assert_same(original, verify_map(path))
+    assert_same(original, Map.load(path, mmap=False))
+
+
+def test_csr_both_ways_agree(saved):
+    _, path = saved
+    m = Map.load(path)
+    pairs_by_keyframe = {(k, int(p)) for k in range(m.num_keyframes) for p in m.keyframe_points(k)}
+    pairs_by_point = {(int(k), p) for p in range(m.num_points) for k in m.point_keyframes(p)}
+    assert pairs_by_keyframe == pairs_by_point
+    assert len(pairs_by_keyframe) == m.num_observations
+
+
+def test_empty_map_round_trip(tmp_path):
+    empty = Map.from_observations(
+        keyframe_names=["a.png", "b.png"],
+        cameras=[Camera("PINHOLE", 64, 48, (50.0, 50.0, 32.0, 24.0))],
+        keyframe_camera=np.zeros(2, dtype=np.int32),
+        keyframe_world_from_camera=np.stack([np.eye(4), np.eye(4)]),
+        points_xyz=np.zeros((0, 3)),
+        points_descriptor=np.zeros((0, 128), dtype=np.uint8),
+        obs_keyframe=np.zeros(0, dtype=np.int64),
+        obs_point=np.zeros(0, dtype=np.int64),
+        obs_xy=np.zeros((0, 2)),
+        points_freak=np.zeros((0, 64), dtype=np.uint8),
+    )
+    empty.save(tmp_path / "empty")
+    loaded = verify_map(tmp_path / "empty")
+    assert (loaded.num_keyframes, loaded.num_points, loaded.num_observations) == (2, 0, 0)
+    assert loaded.points_xyz.shape == (0, 3) and loaded.points_freak.shape == (0, 64)
+    np.testing.assert_array_equal(loaded.keyframe_obs_indptr, [0, 0, 0])
+    assert_same(empty, loaded)
+
+
+def test_save_replaces_existing_map(saved):
+    _, path = saved
+    other = small_map(seed=1, num_points=12, freak=False)
+    other.save(path)
+    assert_same(other, Map.load(path, verify=True))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["map"]  # no temp or aside left
+
+
+def test_crash_mid_save_keeps_old_map(saved, monkeypatch):
+    original, path = saved
+    real_save = np.save
+    calls = {"n": 0}
+
+    def failing_save(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise OSError("disk full (simulated)")
+        return real_save(*args, **kwargs)
+
+    monkeypatch.setattr(map_module.np, "save", failing_save)
+    with pytest.raises(OSError, match="simulated"):
+        small_map(seed=2).save(path)
+    monkeypatch.undo()
+    assert calls["n"] == 4
+    assert_same(original, Map.load(path, verify=True))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["map"]
+
+
+def test_crash_between_renames_is_recovered(saved, monkeypatch):
+    original, path = saved
+    real_rename = os.rename
+    calls = {"n": 0}
+
+    def failing_rename(src, dst):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the old map is already aside, the new one not yet in place
+            raise OSError("power cut (simulated)")
+        return real_rename(src, dst)
+
+    monkeypatch.setattr(map_module.os, "rename", failing_rename)
+    with pytest.raises(OSError, match="simulated"):
+        small_map(seed=3).save(path)
+    monkeypatch.undo()
+    assert not path.exists()
+    assert_same(original, Map.load(path, verify=True))
+
+
+def test_refuses_truncated_file(saved):
+    _, path = saved
+    file = path / "points_xyz.npy"
+    data = file.read_bytes()
+    file.write_bytes(data[: len(data) - 40])
+    with pytest.raises(MapError, match=r"points_xyz\.npy: size is \d+ bytes, manifest says \d+ \(truncated"):
+        Map.load(path)
+
+
+def test_refuses_corrupted_file_on_verify(saved):
+    _, path = saved
+    file = path / "points_descriptor.npy"
+    data = bytearray(file.read_bytes())
+    data[-5] ^= 0xFF  # same size: only the checksum can tell
+    file.write_bytes(bytes(data))
+    Map.load(path)  # the fast path checks sizes only
+    with pytest.raises(MapError, match=r"points_descriptor\.npy: checksum mismatch \(corrupted\)"):
+        verify_map(path)
+
+
+def test_refuses_wrong_dtype(saved):
+    original, path = saved
+    rewrite_array(path, "points_descriptor", np.asarray(original.points_descriptor, dtype=np.float32))
+    with pytest.raises(MapError, match=r"points_descriptor\.npy: dtype is float32, expected uint8"):
+        Map.load(path)
+
+
+def test_refuses_out_of_range_index(saved):
+    original, path = saved
+    bad = np.array(original.keyframe_obs_point)
+    bad[3] = original.num_points
+    rewrite_array(path, "keyframe_obs_point", bad)
+    with pytest.raises(MapError, match=rf"keyframe_obs_point\.npy: index out of range.*valid 0\.\.{original.num_points - 1}"):
+        Map.load(path)
+
+
+def test_refuses_bad_camera_index(saved):
+    _, path = saved
+    rewrite_array(path, "keyframe_camera", np.array([0, 0, 5, 0], dtype=np.int32))
+    with pytest.raises(MapError, match=r"keyframe_camera\.npy: camera index outside 0\.\.1"):
+        Map.load(path)
+
+
+def test_refuses_nan_coordinates(saved):
+    original, path = saved
+    bad = np.array(original.points_xyz)
+    bad[7, 1] = np.nan
+    rewrite_array(path, "points_xyz", bad)
+    with pytest.raises(MapError, match=r"points_xyz\.npy: non-finite value \(NaN or inf\) at row 7"):
+        Map.load(path)
+
+
+def test_refuses_wrong_shape(saved):
+    original, path = saved
+    rewrite_array(path, "points_freak", np.asarray(original.points_freak)[:-1])
+    with pytest.raises(MapError, match=r"points_freak\.npy: shape is \(29, 64\), expected \(30, 64\)"):
+        Map.load(path)
+
+
+def test_refuses_pickled_array(saved):
+    _, path = saved
+    file = path / "points_xyz.npy"
+    objects = np.empty(3, dtype=object)
+    with open(file, "wb") as handle:
+        np.save(handle, objects, allow_pickle=True)
+    rewrite_manifest_size = json.loads((path / MANIFEST).read_text())
+    rewrite_manifest_size["arrays"]["points_xyz"]["bytes"] = file.stat().st_size
+    (path / MANIFEST).write_text(json.dumps(rewrite_manifest_size))
+    with pytest.raises(MapError, match=r"points_xyz\.npy: not a readable \.npy array"):
+        Map.load(path)
+
+
+def test_refuses_missing_manifest(saved):
+    _, path = saved
+    (path / MANIFEST).unlink()
+    with pytest.raises(MapError, match=r"manifest\.json: missing: not a hierloc map"):
+        Map.load(path)
+
+
+def test_refuses_missing_array_file(saved):
+    _, path = saved
+    (path / "point_obs_xy.npy").unlink()
+    with pytest.raises(MapError, match=r"point_obs_xy\.npy: missing"):
+        Map.load(path)
+
+
+def test_refuses_bad_format_version(saved):
+    _, path = saved
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["format_version"] = 2
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(MapError, match=r"manifest\.json: format version 2, this hierloc reads version 1"):
+        Map.load(path)
+
+
+def test_refuses_manifest_that_is_not_json(saved):
+    _, path = saved
+    (path / MANIFEST).write_text("{not json")
+    with pytest.raises(MapError, match=r"manifest\.json: not valid JSON"):
+        Map.load(path)
+
+
+def test_refuses_not_a_directory(tmp_path):
+    with pytest.raises(MapError, match="no map directory here"):
+        Map.load(tmp_path / "nothing")
+
+
+def test_in_memory_validation_names_the_problem():
+    m = small_map()
+    with pytest.raises(MapError, match=r"points_freak\.npy: shape is \(3, 64\)"):
+        m.with_arrays(points_freak=np.zeros((3, 64), dtype=np.uint8))
+    with pytest.raises(MapError, match="unknown map array"):
+        m.with_arrays(colours=np.zeros((30, 3)))
