@@ -33,10 +33,11 @@ def machine_description() -> dict:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc-bench", description=__doc__)
     verbs = parser.add_subparsers(dest="verb", required=True)
-    from . import bench_localizer, bench_retrieval
+    from . import bench_baselines, bench_localizer, bench_retrieval
 
     bench_retrieval.add_parsers(verbs)
     bench_localizer.add_parsers(verbs)
+    bench_baselines.add_parsers(verbs)
     return parser
 
 

@@ -4,10 +4,12 @@
    ground truth) is rendered once into the cache directory;
 2. its map is built once (:func:`hierloc.build.build_map_from_colmap`) and cached beside it,
    one map per profile, rebuilt when the scene or the profile's feature settings change;
-3. the query trajectory (another camera, other lighting) is localized against it with the
-   retrieval prior when hierloc has one and the map carries keyframe descriptors, otherwise with
-   the ``all`` prior (every keyframe, clustered into places); accuracy against the ground truth
-   and per-stage timing are printed.
+3. the query trajectory (another camera, other lighting) is localized against it by
+   :func:`hierloc.replay.replay`, with the retrieval prior when hierloc has a retrieval model and
+   the map carries keyframe descriptors, otherwise with the ``all`` prior (every keyframe,
+   clustered into places); accuracy against the ground truth (recall at the paper's position
+   thresholds, median errors) and per-stage timing are printed. Poses, the replay report and
+   the demo report go to ``CACHE/run-<profile>/`` (poses.jsonl, localization.json, report.json).
 
 Cache directory: ``--cache``, else ``$HIERLOC_CACHE/demo``, else ``$XDG_CACHE_HOME/hierloc/demo``,
 else ``~/.cache/hierloc/demo``.
@@ -15,20 +17,16 @@ else ``~/.cache/hierloc/demo``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 from .config import Profile, load_profile, to_dict
 
 #: The demo scene (see :func:`hierloc.synthetic.generate_scene`).
 DEMO_SCENE = {"num_map_frames": 30, "num_query_frames": 20, "width": 640, "height": 480, "seed": 0}
-#: (position metres, rotation degrees): the room is 10 x 8 m and its ground truth is exact.
-THRESHOLDS = ((0.01, 0.5), (0.05, 2.0), (0.25, 5.0))
 
 
 def default_cache_dir() -> Path:
@@ -46,10 +44,10 @@ def _say(message: str, quiet: bool) -> None:
 
 def prepare_scene(cache_dir: Path, scene: dict, rebuild: bool = False, quiet: bool = False) -> tuple[Path, float, bool]:
     """The generated scene in ``cache_dir/scene`` -> (path, seconds spent, whether generated now)."""
-    from .synthetic import _scene_parameters, generate_scene, read_scene_parameters
+    from .synthetic import generate_scene, read_scene_parameters, scene_parameters
 
     scene_dir = cache_dir / "scene"
-    wanted = _scene_parameters(**scene)
+    wanted = scene_parameters(**scene)
     if not rebuild and read_scene_parameters(scene_dir) == wanted:
         return scene_dir, 0.0, False
     _say(f"generating the synthetic scene into {scene_dir} ...", quiet)
@@ -59,8 +57,11 @@ def prepare_scene(cache_dir: Path, scene: dict, rebuild: bool = False, quiet: bo
 
 
 def _map_key(scene: dict, profile: Profile) -> dict:
-    # What the cached map depends on: the scene and the profile's feature settings.
-    return {"scene": dict(scene), "features": to_dict(profile)["features"]}
+    # What the cached map depends on: the scene, the profile's feature settings, and the
+    # retrieval model and PCA size its keyframe descriptors come from.
+    return {"scene": dict(scene), "features": to_dict(profile)["features"],
+            "retrieval": {"model": profile.retrieval.model, "pca_dim": profile.retrieval.pca_dim,
+                          "model_sha256": retrieval_model_sha256(profile)}}
 
 
 def prepare_map(cache_dir: Path, scene_dir: Path, scene: dict, profile: Profile, rebuild: bool = False,
@@ -87,66 +88,33 @@ def prepare_map(cache_dir: Path, scene_dir: Path, scene: dict, profile: Profile,
     return Map.load(map_dir), stats, time.perf_counter() - started, True
 
 
-def choose_prior(map, profile: Profile) -> tuple[str, str]:
-    """("retrieval", "") when it can run on this map, else ("all", why not)."""
-    from .priors import retrieval_available
+def retrieval_model_sha256(profile: Profile) -> str | None:
+    """sha256 of the profile's retrieval model, or None when hierloc has none (the map cache
+    depends on it: a map built without descriptors is rebuilt once a model appears)."""
+    try:
+        from .retrieval import resolve_model_path
 
-    available, why = retrieval_available()
-    if not available:
-        return "all", why
-    if not (map.has("keyframe_global_pca") or map.has("keyframe_global_descriptors")):
-        return "all", "the map has no keyframe global descriptors"
-    return "retrieval", ""
-
-
-def accuracy(errors: np.ndarray, num_queries: int, thresholds=THRESHOLDS) -> dict:
-    """Recall at each (metres, degrees) threshold over all queries (failures count as misses)
-    and median errors over the localized ones. ``errors``: Nx2, inf for a failed query."""
-    errors = np.asarray(errors, dtype=np.float64).reshape(-1, 2)
-    localized = np.isfinite(errors).all(axis=1)
-    recall = {
-        f"{metres * 100:g}cm_{degrees:g}deg": float(
-            ((errors[:, 0] <= metres) & (errors[:, 1] <= degrees)).sum() / max(num_queries, 1)
-        )
-        for metres, degrees in thresholds
-    }
-    return {
-        "queries": int(num_queries),
-        "localized": int(localized.sum()),
-        "recall": recall,
-        "median_position_error_m": float(np.median(errors[localized, 0])) if localized.any() else None,
-        "median_rotation_error_deg": float(np.median(errors[localized, 1])) if localized.any() else None,
-        "max_position_error_m": float(errors[localized, 0].max()) if localized.any() else None,
-    }
+        path = resolve_model_path(profile.retrieval.model)
+    except (ImportError, FileNotFoundError):
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
-def localize_queries(map, scene_dir: Path, profile: Profile, prior: str, run_dir: Path, quiet: bool = False) -> dict:
-    """Localize every query of the scene; returns per-query errors and per-stage timings."""
-    from .colmap import load_dataset_queries, load_queries_gt
-    from .features import read_image
-    from .geometry import pose_error
+def make_localizer(map, profile: Profile):
+    """A localizer with the retrieval prior when it can run on this map, else the ``all`` prior.
+    Returns (localizer, prior name, why retrieval is not used or "")."""
     from .localizer import Localizer
+    from .priors import RetrievalSource
 
-    queries = load_dataset_queries(scene_dir)
-    ground_truth = load_queries_gt(scene_dir / "queries_gt.txt")
-    localizer = Localizer(map, profile.replace(localizer={"prior": prior}))
-    errors = np.full((len(queries), 2), np.inf)
-    timings: dict[str, list[float]] = {}
-    run_dir.mkdir(parents=True, exist_ok=True)
-    lines = []
-    for i, (name, camera) in enumerate(queries):
-        result = localizer.localize(read_image(scene_dir / "images" / name), camera)
-        if result.success:
-            errors[i] = pose_error(result.world_from_camera, ground_truth[name])
-        for stage, ms in result.timings.items():
-            timings.setdefault(stage, []).append(ms)
-        lines.append(json.dumps({"name": name, **result.to_dict(),
-                                 "position_error_m": float(errors[i, 0]) if result.success else None,
-                                 "rotation_error_deg": float(errors[i, 1]) if result.success else None}))
-    temp = run_dir / ".poses.jsonl.tmp"
-    temp.write_text("\n".join(lines) + "\n")
-    os.replace(temp, run_dir / "poses.jsonl")
-    return {"names": [n for n, _ in queries], "errors": errors, "timings_ms": timings}
+    try:
+        source = RetrievalSource(map, profile)
+        return Localizer(map, profile.replace(localizer={"prior": "retrieval"}), prior_source=source), "retrieval", ""
+    except (RuntimeError, ValueError, FileNotFoundError) as error:  # no module, no model, no descriptors
+        return Localizer(map, profile.replace(localizer={"prior": "all"})), "all", str(error)
 
 
 def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: dict | None = None,
@@ -160,15 +128,19 @@ def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: di
 
     scene_dir, generate_s, generated = prepare_scene(cache_dir, scene, rebuild, quiet)
     built_map, build_stats, build_s, built = prepare_map(cache_dir, scene_dir, scene, profile, rebuild or generated, quiet)
-    prior, why = choose_prior(built_map, profile)
-    if why:
-        _say(f"prior: all keyframes ({why})", quiet)
+    from .replay import replay, write_json_atomic
 
+    localizer, prior, why = make_localizer(built_map, profile)
+    run_dir = cache_dir / f"run-{profile.name}"
     t0 = time.perf_counter()
-    run = localize_queries(built_map, scene_dir, profile, prior, cache_dir / f"run-{profile.name}", quiet)
+    localization = replay(
+        built_map, scene_dir / "images", run_dir / "poses.jsonl",
+        queries=scene_dir / "queries_with_intrinsics.txt", gt=scene_dir / "queries_gt.txt",
+        prior=prior, profile=localizer.profile, report_path=run_dir / "localization.json",
+        progress=not quiet, localizer=localizer,
+    )
     localize_s = time.perf_counter() - t0
 
-    stage_ms = {stage: float(np.median(v)) for stage, v in run["timings_ms"].items() if np.max(v) > 0}
     report = {
         "cache_dir": str(cache_dir),
         "scene": scene,
@@ -180,8 +152,7 @@ def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: di
         },
         "prior": prior,
         "prior_note": why,
-        "accuracy": accuracy(run["errors"], len(run["names"])),
-        "median_stage_ms": stage_ms,
+        "localization": localization,
         "wall_s": {
             "generate": round(generate_s, 2),
             "build": round(build_s, 2),
@@ -190,40 +161,38 @@ def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: di
         },
         "cached": {"scene": not generated, "map": not built},
     }
-    with open(cache_dir / f"run-{profile.name}" / "report.json", "w") as handle:
-        json.dump(report, handle, indent=1)
+    write_json_atomic(run_dir / "report.json", report)
     if not quiet:
         print(format_report(report))
     return report
-
-
 def format_report(report: dict) -> str:
-    acc = report["accuracy"]
+    loc = report["localization"]
     m = report["map"]
+    scene = report["scene"]
     lines = [
-        f"scene: {report['scene']['num_map_frames']} map + {report['scene']['num_query_frames']} query frames "
-        f"({'cached' if report['cached']['scene'] else 'generated'}) in {report['cache_dir']}",
-        f"map: {m['keyframes']} keyframes, {m['points']} points, mean track {m['mean_track_length']:.2f}, "
-        f"median reprojection error {m['median_reprojection_error_px']:.3f} px"
-        if m["median_reprojection_error_px"] is not None
-        else f"map: {m['keyframes']} keyframes, {m['points']} points",
-        f"prior: {report['prior']}" + (f" ({report['prior_note']})" if report["prior_note"] else ""),
-        f"localized: {acc['localized']}/{acc['queries']}",
-        "recall: " + ", ".join(f"{k.replace('_', ' / ')} {100 * v:.0f}%" for k, v in acc["recall"].items()),
+        f"scene: {scene['num_map_frames']} map + {scene['num_query_frames']} query frames, "
+        f"{scene['width']}x{scene['height']} ({'cached' if report['cached']['scene'] else 'generated'}) in {report['cache_dir']}",
     ]
-    if acc["median_position_error_m"] is not None:
-        lines.append(
-            f"median error: {100 * acc['median_position_error_m']:.2f} cm, {acc['median_rotation_error_deg']:.3f} deg"
-        )
-    lines.append("median per frame (ms): " + ", ".join(f"{k} {v:.1f}" for k, v in report["median_stage_ms"].items()))
+    if m["median_reprojection_error_px"] is not None:
+        lines.append(f"map: {m['keyframes']} keyframes, {m['points']} points, mean track {m['mean_track_length']:.2f}, "
+                     f"median reprojection error {m['median_reprojection_error_px']:.3f} px")
+    else:
+        lines.append(f"map: {m['keyframes']} keyframes, {m['points']} points")
+    lines.append(f"prior: {report['prior']}" + (f" (retrieval not used: {report['prior_note']})" if report["prior_note"] else ""))
+    lines.append(f"localized: {loc['localized']}/{loc['queries']}")
+    recall = loc.get("recall") or {}
+    lines.append("recall: " + ", ".join(f"{100 * v:.0f}% within {k}" for k, v in recall.items()))
+    if loc.get("median_position_error_m") is not None:
+        lines.append(f"median error: {100 * loc['median_position_error_m']:.2f} cm, "
+                     f"{loc['median_rotation_error_deg']:.3f} deg (localized queries)")
+    timing = {k: v for k, v in loc["timing_ms"].items() if v["p95"] > 0}
+    lines.append("per frame, ms p50/p95: " + ", ".join(f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in timing.items()))
     wall = report["wall_s"]
-    lines.append(
-        f"wall time: generate {wall['generate']:.1f} s, build {wall['build']:.1f} s, "
-        f"localize {wall['localize']:.1f} s, total {wall['total']:.1f} s"
-    )
+    lines.append(f"wall time: generate {wall['generate']:.1f} s, build map {wall['build']:.1f} s, "
+                 f"localize {wall['localize']:.1f} s, total {wall['total']:.1f} s")
     return "\n".join(lines)
 
 
 def cli_demo(args) -> int:
     report = run_demo(args.cache, args.profile, rebuild=bool(getattr(args, "rebuild", False)))
-    return 0 if report["accuracy"]["localized"] > 0 else 1
+    return 0 if report["localization"]["localized"] > 0 else 1

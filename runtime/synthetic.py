@@ -176,14 +176,12 @@ def _room_planes(rng: np.random.Generator) -> list[Plane]:
         ("ceiling", (-X, -Y, Z), ex, ey, 2 * X, 2 * Y),
     ]
     # Free-standing panels between the trajectories and the walls: they occlude the walls and
-    # add depth discontinuities. (centre x, centre y, facing angle, width, bottom, top)
+    # add depth discontinuities. (centre x, centre y, width, bottom, top), each facing the centre.
     for i, (cx, cy, width, bottom, top) in enumerate(
         [(3.1, 1.5, 1.6, 0.3, 2.2), (-2.9, -2.0, 1.4, 0.0, 1.9), (-0.8, 3.0, 1.8, 0.5, 2.5)]
     ):
-        facing = np.array([-cx, -cy, 0.0]) / np.hypot(cx, cy)  # towards the room centre
-        u_axis = np.cross(facing, [0.0, 0.0, 1.0])  # right, as seen by a viewer facing the panel
-        u_axis /= np.linalg.norm(u_axis)
-        u_axis = -u_axis
+        towards_viewer = np.array([-cx, -cy, 0.0]) / np.hypot(cx, cy)
+        u_axis = np.cross(-towards_viewer, [0.0, 0.0, 1.0])  # the viewer's right, as in look_pose
         origin = np.array([cx, cy, top]) - u_axis * width / 2
         layout.append((f"panel_{i}", tuple(origin), u_axis, down, width, top - bottom))
     planes = []
@@ -387,7 +385,8 @@ def _write_text(path: Path, lines: list[str]) -> None:
         handle.write("\n".join(lines) + "\n")
 
 
-def _scene_parameters(num_map_frames, num_query_frames, width, height, seed) -> dict:
+def scene_parameters(num_map_frames, num_query_frames, width, height, seed) -> dict:
+    """What scene.json records: enough to tell whether a cached scene is the one asked for."""
     return {
         "generator": "hierloc.synthetic",
         "generator_version": GENERATOR_VERSION,
@@ -461,7 +460,7 @@ def generate_scene(out_dir: str | os.PathLike, num_map_frames: int = 30, num_que
             f"Map images: {num_map_frames}. Queries: {num_query_frames}. Layout as in ../shared/data/README.md.",
         ])
         with open(temp / "scene.json", "w") as handle:
-            json.dump(_scene_parameters(num_map_frames, num_query_frames, width, height, seed), handle, indent=1)
+            json.dump(scene_parameters(num_map_frames, num_query_frames, width, height, seed), handle, indent=1)
         aside = None
         if out_dir.exists():
             aside = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"

@@ -47,6 +47,11 @@ def test_layout_files_and_counts(small_scene):
         image = cv2.imread(str(small_scene / "images" / name), cv2.IMREAD_UNCHANGED)
         assert image.shape == (240, 320, 3) and image.dtype == np.uint8
         assert image.std() > 20  # textured, not blank
+    # The query trajectory is lit differently: dimmer and warmer (less blue than red).
+    map_image = cv2.imread(str(small_scene / "images" / "map_0000.png")).reshape(-1, 3).mean(axis=0)
+    query_image = cv2.imread(str(small_scene / "images" / "query_0000.png")).reshape(-1, 3).mean(axis=0)
+    assert query_image.mean() < 0.85 * map_image.mean()
+    assert query_image[0] / query_image[2] < map_image[0] / map_image[2]
     # No leftover temp directories beside the scene.
     assert [p.name for p in small_scene.parent.iterdir()] == ["scene"]
     assert synthetic.read_scene_parameters(small_scene)["seed"] == 3
