@@ -46,9 +46,17 @@ class RetrievalConfig:
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = 1024
+    # global search: exact up to this many keyframes; above, the first coarse_dim PCA dims
+    # shortlist `shortlist` keyframes, re-ranked on all dims (a full pass is memory-bound)
+    exhaustive_max_keyframes: int = 20000
+    coarse_dim: int = 64
+    shortlist: int = 1000
 
     def validate(self) -> None:
         _check(self.num_prior_frames > 0, "num_prior_frames must be > 0")
+        _check(self.exhaustive_max_keyframes >= 0, "exhaustive_max_keyframes must be >= 0")
+        _check(self.coarse_dim > 0, "coarse_dim must be > 0")
+        _check(self.shortlist > 0, "shortlist must be > 0")
         _check(self.pca_dim > 0, "pca_dim must be > 0")
         _check(self.threads >= 0, "threads must be >= 0 (0: onnxruntime's default)")
         unknown = set(self.providers) - {"tensorrt", "cuda", "cpu"}
@@ -61,13 +69,13 @@ class MatchingConfig:
     epsilon: float = 3.0  # the paper's approximation factor; 0 = exact nearest neighbours
     ratio: float = 0.8  # Lowe's ratio test on descriptor distances
     max_place_points: int = 100_000  # buffers are sized for this; larger places are truncated
-    exact_max_points: int = 4096  # places up to this size are matched exactly whatever epsilon
+    exact_points_per_check: int = 100  # exact search when points <= this x FLANN checks (measured crossover)
     flann_trees: int = 4  # randomized k-d trees of the approximate path (epsilon > 0)
     flann_checks_base: int = 256  # approximate path: checks = base / (1 + epsilon)
 
     def validate(self) -> None:
         _check(self.epsilon >= 0, "epsilon must be >= 0")
-        _check(self.exact_max_points >= 0, "exact_max_points must be >= 0")
+        _check(self.exact_points_per_check >= 0, "exact_points_per_check must be >= 0")
         _check(self.flann_trees > 0, "flann_trees must be > 0")
         _check(self.flann_checks_base > 0, "flann_checks_base must be > 0")
         _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
@@ -106,9 +114,13 @@ class LocalizerConfig:
 class GovernorConfig:
     enabled: bool = False
     frame_budget_ms: float = 451.0  # the paper's total on a Jetson TX2
+    recover_fraction: float = 0.8  # climb back only if the richer setting is predicted under this share
+    min_frames: int = 8  # frames at a setting before the governor decides again (median over them)
 
     def validate(self) -> None:
         _check(self.frame_budget_ms > 0, "frame_budget_ms must be > 0")
+        _check(0 < self.recover_fraction <= 1, "recover_fraction must be in (0, 1]")
+        _check(self.min_frames >= 1, "min_frames must be >= 1")
 
 
 @dataclass

@@ -22,12 +22,13 @@ there too, so the first frame costs what the others do.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .clustering import Clusterer
-from .features import SiftExtractor, to_grayscale
+from .features import SiftExtractor, read_image, to_grayscale
 from .matching import Matcher
 from .pose import estimate_pose
 from .priors import make_prior_source
@@ -112,13 +113,15 @@ class Localizer:
         return self.governor.epsilon if self.governor else float(self.profile.matching.epsilon)
 
     def localize(self, image: np.ndarray, camera, prior_frames=None) -> Result:
-        """Localize one image (grayscale or BGR array; ``camera`` describes it).
+        """Localize one image (grayscale or BGR array, or an image file; ``camera`` describes it).
 
         ``prior_frames`` given (e.g. the oracle prior computed by an evaluation harness) are
         used as they are; otherwise the profile's prior source supplies N of them.
         """
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
+        if isinstance(image, (str, os.PathLike)):
+            image = read_image(image)
         profiler = self.profiler
         profiler.begin_frame()
         num = self.num_prior_frames

@@ -11,8 +11,10 @@ below a few thousand points, and OpenCV's *single* k-d tree with ``eps`` is slow
 below 100k points (see ``/work/shared/NOTES.md``). So:
 
 * **exact** (float32 BLAS ``Q @ P.T`` in blocks of ``CHUNK`` points, then numpy's row argmin/min)
-  whenever ``ε == 0`` or the place has at most ``matching.exact_max_points`` points. Results are
-  exactly brute force (ties aside).
+  whenever ``ε == 0`` or the place has at most ``matching.exact_points_per_check x checks(ε)``
+  points (100 x: 2,600 points at ε=9, 6,400 at ε=3, 17,100 at ε=0.5), where exact search was
+  measured faster than the tree for that ε (table below). Results are exactly brute force
+  (ties aside), and exact search trivially meets any (1 + ε) bound.
 * **approximate** otherwise: FLANN with ``matching.flann_trees`` randomized k-d trees built on
   the place's points, searched with ``checks = clip(round(flann_checks_base / (1 + ε)), 16, 1024)``
   leaves and FLANN's own ``eps = ε``. FLANN applies ``eps`` to *squared* distances: a branch is
@@ -21,6 +23,21 @@ below 100k points (see ``/work/shared/NOTES.md``). So:
 
 Larger ε is therefore faster and less exact, ε=0 is exact, as in the paper; only the
 approximate path allocates (inside OpenCV: the tree and its small Qx2 outputs).
+
+Measured (2 shared cores, busy machine, so +-30 %; 2,000 SIFT queries of a herzjesu query image
+against SIFT of the herzjesu map images; FLANN time includes building the trees; "agree" is the
+share of exact ratio-test matches the approximate search returns identically)::
+
+    points   exact    ε=0.5 (171 checks)   ε=3 (64)          ε=9 (26)
+    2,000    26 ms     83 ms, agree 1.00    37 ms, 0.99       22 ms, 0.98
+    5,000    54 ms    104 ms, 1.00          57 ms, 0.99       36 ms, 0.98
+    10,000  128 ms    147 ms, 1.00          88 ms, 0.98       59 ms, 0.97
+    20,000  211 ms    371 ms, 1.00         237 ms, 0.98      147 ms, 0.96
+    40,000  702 ms    610 ms, 0.99         403 ms, 0.98      284 ms, 0.96
+
+The crossovers are near 2k (ε=9), 5k (ε=3) and 30k (ε=0.5) points, i.e. 80-175 points per
+FLANN check, hence ``exact_points_per_check = 100``. With it, a smaller ε is never faster
+than a larger one, as in the paper.
 """
 
 from __future__ import annotations
@@ -89,7 +106,7 @@ class Matcher:
         self.descriptors = map.points_descriptor  # uint8 P x 128 (may be memory-mapped)
         self.max_queries = int(max_queries)
         self.max_points = int(matching_config.max_place_points)
-        self.exact_max_points = int(matching_config.exact_max_points)
+        self.exact_points_per_check = int(matching_config.exact_points_per_check)
         dim = self.descriptors.shape[1]
         capacity = max(1, min(self.max_points, len(self.descriptors)))
         self._place_u8 = np.empty((capacity, dim), dtype=np.uint8)
@@ -112,6 +129,12 @@ class Matcher:
         self.match_distance = np.empty(self.max_queries, dtype=np.float32)
         self.last_method = ""
         self.last_truncated = False
+
+    def exact_limit(self, epsilon: float) -> int:
+        """Largest place matched exactly at this ε (exact search is the faster one up to it)."""
+        if epsilon == 0.0:
+            return self.max_points
+        return self.exact_points_per_check * flann_checks(epsilon, self.config.flann_checks_base)
 
     def warm_up(self) -> None:
         """Compile (or load from cache) the numba kernels now, not on the first frame."""
@@ -149,7 +172,7 @@ class Matcher:
         place_f32[...] = place_u8
         query_f32 = self._query_f32[:num_queries]
         query_f32[...] = query[:num_queries]
-        if epsilon == 0.0 or num_points <= self.exact_max_points:
+        if epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN needs k=2 neighbours
             self.last_method = "exact"
             count = self._exact(query_f32, place_u8, place_f32, num_points)
         else:
@@ -222,7 +245,7 @@ class Matcher:
         )
 
 
-def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0.0, exact_max_points=8192):
+def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0.0, exact_points_per_check=100):
     """One-shot matching of two descriptor sets (allocates): returns (query_idx, point_idx, dist)."""
     from types import SimpleNamespace
 
@@ -230,7 +253,7 @@ def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0
     fake_map = SimpleNamespace(points_descriptor=point_descriptors)
     config = SimpleNamespace(
         epsilon=epsilon, ratio=ratio, max_place_points=max(len(point_descriptors), 1),
-        exact_max_points=exact_max_points, flann_trees=4, flann_checks_base=256,
+        exact_points_per_check=exact_points_per_check, flann_trees=4, flann_checks_base=256,
     )
     matcher = Matcher(fake_map, config, max(len(query_descriptors), 1))
     q, p, d = matcher(np.asarray(query_descriptors, dtype=np.uint8), np.arange(len(point_descriptors), dtype=np.int32))

@@ -70,7 +70,13 @@ class RetrievalSource:
             )
         from .retrieval import RetrievalPrior
 
-        self._prior = RetrievalPrior(map, profile)
+        try:
+            self._prior = RetrievalPrior(map, profile)
+        except (ValueError, OSError) as error:  # no model file, a map without keyframe descriptors
+            raise RuntimeError(
+                f"prior source 'retrieval' is not usable: {error}; use --prior all or oracle, "
+                "or pass prior_frames to localize()"
+            ) from None
 
     def prior_frames(self, image_gray: np.ndarray, num: int) -> np.ndarray:
         frames = np.asarray(self._prior.prior_frames(image_gray, int(num)), dtype=np.int32)

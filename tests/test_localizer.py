@@ -151,18 +151,21 @@ def test_failure_is_a_result(synthetic, profile):
         Localizer(map, profile.replace(localizer={"prior": "oracle"})).localize(blank, queries[0][1])
 
 
-def test_steady_state_allocates_no_large_arrays(synthetic, profile):
+@pytest.mark.parametrize("epsilon", [0.0, 3.0])  # exact path, and FLANN's for the 18k-point place
+def test_steady_state_allocates_no_large_arrays(synthetic, profile, epsilon):
     map, queries = synthetic
-    localizer = Localizer(map, profile)
+    # 1,000 keypoints and a 4-frame prior keep 50 frames under tracemalloc quick; the 4 frames
+    # still make an ~9k-point place (above 100 x 64 checks: epsilon 3 takes the FLANN path).
+    localizer = Localizer(map, profile.replace(matching={"epsilon": epsilon}, features={"max_keypoints": 1000}))
     image, camera, truth = queries[0]
     gray = to_grayscale(image)
-    prior = oracle_prior_frames(map, truth, 10)
+    prior = oracle_prior_frames(map, truth, 4)
     for _ in range(3):
         localizer.localize(gray, camera, prior_frames=prior)
     tracemalloc.start()
     baseline, _ = tracemalloc.get_traced_memory()
     peaks = []
-    for _ in range(50):
+    for _ in range(50 if epsilon == 0 else 10):
         tracemalloc.reset_peak()
         start, _ = tracemalloc.get_traced_memory()
         result = localizer.localize(gray, camera, prior_frames=prior)
@@ -172,10 +175,11 @@ def test_steady_state_allocates_no_large_arrays(synthetic, profile):
     end, _ = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert result_ok(localizer, gray, camera, prior)
-    # What a frame allocates is SIFT's own output (2,000 x 128 descriptors, keypoints: ~0.4 MB)
-    # and small per-match arrays; the buffers sized for max_place_points (the place
-    # descriptors, the 32 MB BLAS block) are never allocated again.
-    assert max(peaks) < 2_000_000, max(peaks)
+    assert localizer.matcher.last_method == ("exact" if epsilon == 0 else "flann")
+    # What a frame allocates is SIFT's own output (2,000 x 128 descriptors, keypoints: ~0.5 MB)
+    # and small per-match arrays; the buffers sized for max_place_points (the place's
+    # descriptors: 2.4 MB here, the 32 MB BLAS block) are never allocated again.
+    assert max(peaks) < 1_000_000, max(peaks)
     assert end - baseline < 200_000, end - baseline  # nothing accumulates frame after frame
 
 
@@ -191,3 +195,27 @@ def test_profiler_accumulates(synthetic, profile):
     stats = localizer.profiler.stats()
     assert localizer.profiler.num_frames == len(queries)
     assert stats["total"]["p50"] >= stats["sift"]["p50"] > 0
+
+
+def test_governor_steps_down_on_slow_frames(synthetic, profile):
+    map, queries = synthetic
+    governed = profile.replace(governor={"enabled": True, "frame_budget_ms": 0.001, "min_frames": 1})
+    localizer = Localizer(map, governed, warm_up=False)
+    blank = np.zeros((480, 640), np.uint8)  # cheap frames; every one is over a 1 us budget
+    used = [(r.num_prior_frames, r.epsilon) for r in
+            (localizer.localize(blank, queries[0][1]) for _ in range(4))]
+    # prior "all": N is the map's keyframes; epsilon follows the ladder (10,3) -> (5,3) -> (20,9) -> (10,9)
+    assert [e for _, e in used] == [3.0, 3.0, 9.0, 9.0]
+    assert (localizer.num_prior_frames, localizer.epsilon) == (5, 9.0)
+
+
+def test_numba_cache_dir_choice(monkeypatch, tmp_path):
+    from hierloc.numba_setup import choose_cache_dir
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    assert choose_cache_dir() == tmp_path / "mine"
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocker / "cache"))  # cannot be created: falls back
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert choose_cache_dir() == tmp_path / "xdg" / "hierloc" / "numba"

@@ -55,7 +55,7 @@ def test_exact_across_chunks_and_epsilon_zero_above_threshold():
     rng = np.random.default_rng(3)
     points = sift_like(rng, 9000)  # > CHUNK: several BLAS blocks
     query = np.concatenate([points[:80], sift_like(rng, 40)])
-    config = MatchingConfig(epsilon=0.0, max_place_points=9000, exact_max_points=100)
+    config = MatchingConfig(epsilon=0.0, max_place_points=9000, exact_points_per_check=0)
     matcher = Matcher(FakeMap(points), config, max_queries=200)
     q, p, d = matcher(query, np.arange(9000, dtype=np.int32))
     eq, ep, ed = brute_force(query, points, config.ratio)
@@ -70,7 +70,7 @@ def test_approximate_path_finds_most_true_neighbours():
     points = sift_like(rng, 20000)
     true = rng.integers(0, 20000, 300)
     query = np.clip(points[true].astype(int) + rng.integers(-6, 7, (300, 128)), 0, 255).astype(np.uint8)
-    config = MatchingConfig(epsilon=3.0, max_place_points=20000, exact_max_points=1000)
+    config = MatchingConfig(epsilon=3.0, max_place_points=20000)  # 20k > 100 x 64 checks: FLANN
     matcher = Matcher(FakeMap(points), config, max_queries=300)
     q, p, _ = matcher(query, np.arange(20000, dtype=np.int32))
     assert matcher.last_method == "flann"
@@ -106,3 +106,9 @@ def test_one_shot_helper():
     points = sift_like(rng, 100)
     q, p, _ = match_descriptors(points[:10], points)
     assert (q == np.arange(10)).all() and (p == np.arange(10)).all()
+
+
+def test_exact_limit_follows_epsilon():
+    matcher = Matcher(FakeMap(np.zeros((10, 128), np.uint8)), MatchingConfig(max_place_points=10), max_queries=4)
+    assert matcher.exact_limit(0.0) == 10
+    assert matcher.exact_limit(9.0) == 2600 and matcher.exact_limit(3.0) == 6400 and matcher.exact_limit(0.5) == 17100

@@ -1,0 +1,63 @@
+"""Localization metrics, as the paper defines them, and the replay report.
+
+* recall at a threshold: share of **all** queries localized with a position error within it;
+* precision at a threshold: share of **localized** queries within it;
+* median position / rotation errors over the localized queries;
+* timing: p50 / p95 per profiler stage over all queries (failed ones cost time too).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .profiler import STAGES
+
+THRESHOLDS_M = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
+
+
+def threshold_key(threshold_m: float) -> str:
+    return f"{threshold_m}m"  # "0.01m", ..., "0.1m", "1.0m"
+
+
+def accuracy(position_errors, num_queries: int, thresholds=THRESHOLDS_M) -> tuple[dict, dict]:
+    """(recall, precision) keyed by :func:`threshold_key`; errors of the localized queries."""
+    errors = np.asarray(position_errors, dtype=np.float64)
+    recall, precision = {}, {}
+    for t in thresholds:
+        within = int((errors <= t).sum())
+        recall[threshold_key(t)] = within / num_queries if num_queries else 0.0
+        precision[threshold_key(t)] = within / len(errors) if len(errors) else 0.0
+    return recall, precision
+
+
+def timing_summary(timings: list[dict]) -> dict:
+    """``{stage: {"p50": ms, "p95": ms}}`` over the given per-query timing dicts."""
+    summary = {}
+    for stage in STAGES:
+        values = np.array([t.get(stage, 0.0) for t in timings], dtype=np.float64)
+        if len(values) == 0:
+            summary[stage] = {"p50": 0.0, "p95": 0.0}
+        else:
+            p50, p95 = np.percentile(values, [50, 95])
+            summary[stage] = {"p50": round(float(p50), 3), "p95": round(float(p95), 3)}
+    return summary
+
+
+def build_report(records: list[dict], with_ground_truth: bool) -> dict:
+    """The replay report from the per-query JSON records (see :mod:`hierloc.replay`).
+
+    Keys: ``queries``, ``localized``, ``recall``, ``precision``, ``median_position_error_m``,
+    ``median_rotation_error_deg``, ``timing_ms``; the accuracy keys only with ground truth.
+    """
+    localized = [r for r in records if r.get("success")]
+    report: dict = {"queries": len(records), "localized": len(localized)}
+    if with_ground_truth:
+        position = [r["position_error_m"] for r in localized if r.get("position_error_m") is not None]
+        rotation = [r["rotation_error_deg"] for r in localized if r.get("rotation_error_deg") is not None]
+        recall, precision = accuracy(position, len(records))
+        report["recall"] = recall
+        report["precision"] = precision
+        report["median_position_error_m"] = float(np.median(position)) if position else None
+        report["median_rotation_error_deg"] = float(np.median(rotation)) if rotation else None
+    report["timing_ms"] = timing_summary([r.get("timings_ms", {}) for r in records])
+    return report

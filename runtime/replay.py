@@ -1,0 +1,241 @@
+"""Replay: localize recorded query images against a map, one JSON line per query, and a report.
+
+``hierloc replay --map MAP --images DIR --queries LIST [--gt GT] [--prior retrieval|oracle|all]
+--out poses.jsonl --report report.json [--resume]``
+
+* queries: hloc's ``queries_with_intrinsics.txt`` (``name MODEL W H params...``), or every
+  image of ``--images`` (sorted) with the one camera ``--camera "PINHOLE W H fx fy cx cy"``;
+* ground truth: ``queries_gt.txt`` (``name qw qx qy qz tx ty tz``, camera_from_world as COLMAP);
+* a kapture folder (``.../query`` with ``sensors/``) works for both: its records are the queries
+  (``--images`` is then its ``sensors/records_data``) and its trajectories the ground truth;
+* poses.jsonl: one line per query, written and flushed as soon as the query is done, so a crash
+  loses nothing written; ``--resume`` skips the queries already there;
+* report.json (written atomically): see :func:`hierloc.metrics.build_report`.
+
+A line of poses.jsonl: ``name``, ``success``, ``world_from_camera`` and ``camera_from_world``
+(4x4 lists, null when not localized), ``qvec``/``tvec`` (camera_from_world, COLMAP order),
+``num_inliers``, ``num_matches``, ``num_keypoints``, ``places_found``, ``places_tried``,
+``prior_frames``, ``num_prior_frames``, ``epsilon``, ``timings_ms``, ``reason``, and with ground
+truth ``position_error_m`` and ``rotation_error_deg``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .config import Profile, load_profile
+from .features import read_image
+from .geometry import Camera, pose_error, pose_to_qt
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
+
+
+def list_images(images_dir: Path) -> list[str]:
+    """Image files under ``images_dir`` (recursive), as sorted relative paths."""
+    names = [
+        str(p.relative_to(images_dir))
+        for p in images_dir.rglob("*")
+        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
+    ]
+    return sorted(names)
+
+
+def read_done(out_path: Path) -> list[dict]:
+    """The records already in a poses.jsonl; a torn last line (a crash mid-write) is cut off."""
+    if not out_path.exists():
+        return []
+    data = out_path.read_bytes()
+    complete = data[: data.rfind(b"\n") + 1]
+    if len(complete) != len(data):
+        with open(out_path, "r+b") as handle:
+            handle.truncate(len(complete))
+    records = []
+    for number, line in enumerate(complete.decode("utf-8").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{out_path}:{number}: not a JSON line ({error}); remove it or run without --resume") from None
+        if not isinstance(record, dict) or "name" not in record:
+            raise ValueError(f"{out_path}:{number}: not a hierloc pose record")
+        records.append(record)
+    return records
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, temp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(data, handle, indent=1)
+            handle.write("\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        if os.path.exists(temp):
+            os.unlink(temp)
+        raise
+
+
+def _kapture_records(path):
+    from .kapture import read_kapture
+
+    return read_kapture(path, require_poses=False)
+
+
+def _record(name: str, result, truth) -> dict:
+    record = {"name": name, **result.to_dict()}
+    if result.success:
+        qvec, tvec = pose_to_qt(result.camera_from_world)
+        record["qvec"] = [float(v) for v in qvec]
+        record["tvec"] = [float(v) for v in tvec]
+    else:
+        record["qvec"] = record["tvec"] = None
+    if truth is not None:
+        if result.success:
+            dt, dr = pose_error(result.world_from_camera, truth)
+            record["position_error_m"], record["rotation_error_deg"] = dt, dr
+        else:
+            record["position_error_m"] = record["rotation_error_deg"] = None
+    return record
+
+
+def _progress(done: int, total: int, localized: int, last_ms: float, started: float, stream) -> None:
+    width = 24
+    filled = int(width * done / total) if total else width
+    rate = (time.perf_counter() - started) / max(done, 1)
+    stream.write(
+        f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} localized {localized} "
+        f"| last {last_ms:.0f} ms | {rate:.2f} s/query"
+    )
+    stream.flush()
+
+
+def replay(
+    map,
+    images_dir,
+    out_path,
+    queries=None,
+    camera: Camera | str | None = None,
+    gt=None,
+    prior: str | None = None,
+    profile: Profile | str = "default",
+    report_path=None,
+    resume: bool = False,
+    progress: bool = True,
+    localizer=None,
+) -> dict:
+    """Localize every query, writing ``out_path`` (JSON lines) and ``report_path``; returns the report.
+
+    ``map``: a :class:`hierloc.map.Map` or its path. ``queries``: a ``queries_with_intrinsics.txt``
+    path or a list of ``(name, Camera)``; ``None`` with ``camera`` given: every image in
+    ``images_dir`` with that camera. ``gt``: a ``queries_gt.txt`` path or ``{name:
+    world_from_camera}``. ``prior``: ``retrieval``, ``oracle`` (needs ``gt``) or ``all``;
+    ``None``: the profile's. ``localizer``: reuse an existing :class:`hierloc.localizer.Localizer`
+    (its map and profile win). The report is also returned when ``report_path`` is ``None``.
+    """
+    from .colmap import load_dataset_queries, load_queries_gt
+    from .localizer import Localizer
+    from .map import Map
+    from .metrics import build_report
+    from .priors import PRIOR_SOURCES, oracle_prior_frames
+
+    images_dir = Path(images_dir)
+    out_path = Path(out_path)
+    if not images_dir.is_dir():
+        raise ValueError(f"{images_dir}: image folder not found")
+    if isinstance(profile, (str, os.PathLike)):
+        profile = load_profile(profile)
+    if prior is not None:
+        if prior not in PRIOR_SOURCES:
+            raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
+        profile = profile.replace(localizer={"prior": prior})
+    prior = profile.localizer.prior
+    if isinstance(camera, str):
+        camera = Camera.from_string(camera)
+    if queries is None:
+        if camera is None:
+            raise ValueError("give a query list (queries_with_intrinsics.txt) or one --camera for every image")
+        queries = [(name, camera) for name in list_images(images_dir)]
+        if not queries:
+            raise ValueError(f"{images_dir}: no images ({', '.join(IMAGE_EXTENSIONS)})")
+    elif isinstance(queries, (str, os.PathLike)):
+        if (Path(queries) / "sensors").is_dir():  # a kapture folder (e.g. virtual_gallery/query)
+            queries = [(r.name, r.camera) for r in _kapture_records(queries)]
+        else:
+            queries = load_dataset_queries(queries)
+    if isinstance(gt, (str, os.PathLike)):
+        if (Path(gt) / "sensors").is_dir():
+            gt = {r.name: r.world_from_camera for r in _kapture_records(gt)}
+        else:
+            gt = load_queries_gt(gt)
+    if prior == "oracle" and gt is None:
+        raise ValueError("the oracle prior needs ground truth (--gt queries_gt.txt)")
+    if localizer is None:
+        if not isinstance(map, Map):
+            map = Map.load(map)
+        localizer = Localizer(map, profile)
+        if prior == "retrieval" and localizer.prior_source is None:
+            raise ValueError(localizer._prior_error or "retrieval prior unavailable")
+    map = localizer.map
+    num_prior = int(localizer.profile.retrieval.num_prior_frames)
+
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    records = read_done(out_path) if resume else []
+    done = {r["name"] for r in records}
+    todo = [(name, cam) for name, cam in queries if name not in done]
+    stream = sys.stderr
+    started = time.perf_counter()
+    localized = sum(1 for r in records if r.get("success"))
+    total = len(records) + len(todo)
+    with open(out_path, "a" if resume else "w") as handle:
+        for name, query_camera in todo:
+            truth = gt.get(name) if gt is not None else None
+            prior_frames = None
+            if prior == "oracle":
+                if truth is None:
+                    raise ValueError(f"oracle prior: no ground truth for query {name!r}")
+                prior_frames = oracle_prior_frames(map, truth, num_prior)
+            image = read_image(images_dir / name)
+            result = localizer.localize(image, query_camera, prior_frames=prior_frames)
+            record = _record(name, result, truth)
+            handle.write(json.dumps(record) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+            records.append(record)
+            localized += bool(result.success)
+            if progress:
+                _progress(len(records), total, localized, result.timings["total"], started, stream)
+    if progress and todo:
+        stream.write("\n")
+    report = build_report(records, with_ground_truth=gt is not None)
+    if report_path is not None:
+        write_json_atomic(Path(report_path), report)
+    return report
+
+
+def cli_replay(args) -> int:
+    report = replay(
+        args.map,
+        args.images,
+        args.out,
+        queries=args.queries,
+        camera=args.camera,
+        gt=args.gt,
+        prior=args.prior,
+        profile=args.profile,
+        report_path=args.report,
+        resume=args.resume,
+    )
+    summary = {k: report[k] for k in ("queries", "localized", "recall", "median_position_error_m") if k in report}
+    summary["total_ms_p50"] = report["timing_ms"]["total"]["p50"]
+    print(json.dumps(summary))
+    return 0

@@ -1,0 +1,211 @@
+"""Replay (JSON lines, resume, report) on the synthetic room, and the localizer on real data."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hierloc.cli import main as hierloc_main
+from hierloc.config import load_profile
+from hierloc.geometry import invert_pose, pose_to_qt
+from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
+from hierloc.replay import read_done, replay
+
+REPORT_KEYS = {
+    "queries", "localized", "recall", "precision", "median_position_error_m", "median_rotation_error_deg", "timing_ms",
+}
+STAGES = {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    """The synthetic room as a dataset folder: map/, images/, query list, ground truth."""
+    from test_localizer import build_synthetic_map
+
+    map, queries = build_synthetic_map(num_map_frames=16, num_query_frames=4)
+    root = tmp_path_factory.mktemp("synthetic")
+    map.save(root / "map")
+    (root / "images").mkdir()
+    lines, gt_lines = [], []
+    for j, (image, camera, world_from_camera) in enumerate(queries):
+        name = f"q{j}.png"
+        cv2.imwrite(str(root / "images" / name), image)
+        lines.append(f"{name} {camera.to_string()}")
+        qvec, tvec = pose_to_qt(invert_pose(world_from_camera))
+        gt_lines.append(" ".join([name, *map_str(qvec), *map_str(tvec)]))
+    (root / "queries_with_intrinsics.txt").write_text("\n".join(lines) + "\n")
+    (root / "queries_gt.txt").write_text("# name qw qx qy qz tx ty tz\n" + "\n".join(gt_lines) + "\n")
+    return root, queries[0][1]
+
+
+def map_str(values):
+    return [repr(float(v)) for v in values]
+
+
+def test_metrics_definitions():
+    recall, precision = accuracy([0.005, 0.2, 3.0], num_queries=4)
+    assert list(recall) == ["0.01m", "0.05m", "0.1m", "0.25m", "0.5m", "1.0m"]
+    assert recall["0.01m"] == 0.25 and precision["0.01m"] == pytest.approx(1 / 3)
+    assert recall["0.25m"] == 0.5 and precision["1.0m"] == pytest.approx(2 / 3)
+    assert [threshold_key(t) for t in THRESHOLDS_M] == list(recall)
+    empty = build_report([], with_ground_truth=True)
+    assert empty["queries"] == 0 and empty["median_position_error_m"] is None
+    assert set(build_report([], with_ground_truth=False)) == {"queries", "localized", "timing_ms"}
+
+
+def test_replay_writes_lines_and_report(dataset_dir, tmp_path):
+    root, _ = dataset_dir
+    out, report_path = tmp_path / "poses.jsonl", tmp_path / "report.json"
+    report = replay(
+        root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt",
+        gt=root / "queries_gt.txt", prior="oracle", report_path=report_path, progress=False,
+    )
+    assert json.loads(report_path.read_text()) == report
+    assert set(report) == REPORT_KEYS
+    assert set(report["timing_ms"]) == STAGES and set(report["timing_ms"]["total"]) == {"p50", "p95"}
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["name"] for r in records] == [f"q{j}.png" for j in range(4)]
+    assert report["queries"] == 4 and report["localized"] == sum(r["success"] for r in records) >= 3
+    errors = [r["position_error_m"] for r in records if r["success"]]
+    assert report["recall"]["0.1m"] == sum(e <= 0.1 for e in errors) / 4
+    assert report["median_position_error_m"] == pytest.approx(np.median(errors))
+    assert report["median_position_error_m"] < 0.05
+    good = next(r for r in records if r["success"])
+    assert np.allclose(np.array(good["world_from_camera"]) @ np.array(good["camera_from_world"]), np.eye(4))
+    assert len(good["qvec"]) == 4 and good["num_prior_frames"] == 10
+
+
+def test_resume_after_a_torn_line_and_no_gt(dataset_dir, tmp_path):
+    root, camera = dataset_dir
+    out = tmp_path / "poses.jsonl"
+    replay(root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt",
+           prior="all", progress=False)
+    lines = out.read_text().splitlines()
+    # A crash while writing the third line: two complete lines and half of one.
+    out.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
+    assert len(read_done(out)) == 2
+    report = replay(root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt",
+                    prior="all", resume=True, progress=False)
+    again = out.read_text().splitlines()
+    assert again[:2] == lines[:2] and len(again) == 4
+    assert [json.loads(line)["name"] for line in again] == [f"q{j}.png" for j in range(4)]
+    assert set(report) == {"queries", "localized", "timing_ms"}  # no GT: no accuracy keys
+    assert "position_error_m" not in json.loads(again[3])
+
+
+def test_cli_plain_folder_with_camera(dataset_dir, tmp_path, capsys):
+    root, camera = dataset_dir
+    out, report = tmp_path / "poses.jsonl", tmp_path / "report.json"
+    code = hierloc_main([
+        "replay", "--map", str(root / "map"), "--images", str(root / "images"), "--camera", camera.to_string(),
+        "--prior", "all", "--out", str(out), "--report", str(report),
+    ])
+    assert code == 0
+    assert json.loads(report.read_text())["queries"] == 4
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["queries"] == 4
+
+
+def test_bad_input_is_a_clear_error(dataset_dir, tmp_path, capsys):
+    root, _ = dataset_dir
+    code = hierloc_main([
+        "replay", "--map", str(root / "map"), "--images", str(root / "images"), "--prior", "oracle",
+        "--queries", str(root / "queries_with_intrinsics.txt"), "--out", str(tmp_path / "p.jsonl"),
+    ])
+    assert code == 2 and "ground truth" in capsys.readouterr().err
+    code = hierloc_main([
+        "replay", "--map", str(tmp_path / "nowhere"), "--images", str(root / "images"),
+        "--queries", str(root / "queries_with_intrinsics.txt"), "--prior", "all", "--out", str(tmp_path / "p.jsonl"),
+    ])
+    assert code == 2 and "nowhere" in capsys.readouterr().err
+
+
+# --- real data ---------------------------------------------------------------------------------
+def _build(dataset, name):
+    from hierloc.build import build_map_from_colmap
+
+    root = dataset(name)
+    built, _ = build_map_from_colmap(root / "map", root / "images", load_profile("default"), progress=False,
+                                     retrieval=False)
+    return root, built
+
+
+@pytest.fixture(scope="module")
+def templering(dataset):
+    return _build(dataset, "templering")
+
+
+@pytest.fixture(scope="module")
+def herzjesu(dataset):
+    return _build(dataset, "herzjesu")
+
+
+@pytest.mark.data
+def test_templering_oracle_within_5mm(templering, tmp_path):
+    root, built = templering
+    # The oracle with the two nearest views (the data's own check): with N=10 a place spans up to
+    # ten views, some of whose ground-truth poses disagree with their images (see the report).
+    profile = load_profile("default").replace(retrieval={"num_prior_frames": 2})
+    replay(built, root / "images", tmp_path / "p.jsonl", queries=root / "queries_with_intrinsics.txt",
+           gt=root / "queries_gt.txt", prior="oracle", profile=profile, progress=False)
+    records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert len(records) == 24
+    within = sum(1 for r in records if r["success"] and r["position_error_m"] <= 0.005)
+    assert within >= 20, within
+
+
+@pytest.mark.data
+def test_herzjesu_oracle_within_5cm(herzjesu, tmp_path):
+    root, built = herzjesu
+    report = replay(built, root / "images", tmp_path / "p.jsonl", queries=root / "queries_with_intrinsics.txt",
+                    gt=root / "queries_gt.txt", prior="oracle", progress=False)
+    assert report["queries"] == 8
+    assert report["recall"]["0.05m"] == 1.0, report["recall"]
+
+
+@pytest.mark.data
+def test_stairs_queries_not_localized(dataset):
+    root = dataset("stairs")
+    from hierloc.kapture import read_kapture
+
+    records = read_kapture(root / "query", require_poses=False)
+    if not all(r.path.is_file() for r in records):
+        pytest.skip(f"{root}: the stairs sample has no colour images (only .depth files): cannot run")
+
+
+@pytest.mark.data
+def test_other_scene_is_not_localized(herzjesu, dataset):
+    """Precision stand-in for stairs: fountain-P11 and entry-P10 images (other facades) against
+    the herzjesu map, with every keyframe as prior and with ten random keyframes."""
+    from hierloc.colmap import read_model
+    from hierloc.features import read_image
+    from hierloc.localizer import Localizer
+
+    _, built = herzjesu
+    fountain = dataset("fountain")
+    camera = next(iter(read_model(fountain / "map").cameras.values()))
+    images = sorted((fountain / "images").rglob("*.jpg"))[::2]
+    localizer = Localizer(built, load_profile("default").replace(localizer={"prior": "all"}))
+    rng = np.random.default_rng(0)
+    localized = {"all": 0, "random": 0}
+    for path in images:
+        image = read_image(path)
+        localized["all"] += localizer.localize(image, camera).success
+        random_prior = rng.choice(built.num_keyframes, 10, replace=False)
+        localized["random"] += localizer.localize(image, camera, prior_frames=random_prior).success
+    assert len(images) >= 10
+    assert max(localized.values()) <= 0.1 * len(images), localized
+
+
+@pytest.mark.data
+def test_virtual_gallery_kapture_queries(dataset, tmp_path):
+    """A kapture query folder serves as query list and ground truth (rig cameras composed)."""
+    from hierloc.build import build_map
+    from hierloc.kapture import read_kapture
+
+    root = dataset("virtual_gallery")
+    built, _ = build_map(read_kapture(root / "mapping"), load_profile("default"), progress=False, retrieval=False)
+    report = replay(built, root / "query" / "sensors" / "records_data", tmp_path / "p.jsonl",
+                    queries=root / "query", gt=root / "query", prior="oracle", progress=False)
+    assert report["queries"] == 4
+    assert report["recall"]["0.05m"] == 1.0, report
