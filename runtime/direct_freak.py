@@ -1,0 +1,187 @@
+"""The paper's Direct+FREAK baseline: the query's binary descriptors against every map point.
+
+Sarlin et al. 2018 (Table 1, 20.1 % recall) compare the hierarchical localizer with direct
+2D-3D matching of FREAK descriptors against the whole map, with no prior frames and no places.
+Pipeline per frame:
+
+1. SIFT keypoints of the query (:class:`hierloc.features.SiftExtractor`, the profile's working
+   resolution, the same detector as the localizer);
+2. FREAK at those keypoints with :func:`hierloc.build.compute_freak`, the function that made the
+   map's ``points_freak``, on the same working image; keypoints whose pattern leaves the image
+   get no descriptor and are not matched;
+3. the two nearest map points in Hamming distance, brute force over all ``points_freak``, and
+   Lowe's ratio test on those distances;
+4. PnP-RANSAC + refinement (:func:`hierloc.pose.estimate_pose`, the profile's ``pose``).
+
+Timings use the localizer's profiler keys: ``sift`` (SIFT *and* FREAK: both are the feature
+stage of this baseline), ``matching``, ``pnp`` and ``total``.
+
+Brute-force Hamming search is a numba kernel, popcount over 64-bit words (LLVM turns the
+bit-trick into ``popcnt`` / ``vpopcntq``), queries spread over the cores. Measured here (2
+cores, 2,000 queries, nearest two, median of 3): 36 / 200 / 388 ms at 5k / 20k / 50k points,
+against 77 / 310 / 829 ms for ``cv2.BFMatcher(NORM_HAMMING).knnMatch(k=2)``, same distances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .build import compute_freak
+from .features import SiftExtractor, to_grayscale
+from .localizer import Result
+from .numba_setup import numba, njit
+from .pose import estimate_pose
+from .profiler import Profiler
+
+FREAK_BYTES = 64
+# Through numba_setup, which must import numba first (it chooses numba's cache folder).
+prange = numba.prange
+
+
+@dataclass
+class DirectFreakConfig:
+    # Lowe's ratio on Hamming distances (integers: best and second often tie, and a tie is
+    # ambiguous, so the test is a strict "<"). 0.9 gave more matches but no more localized
+    # queries on templering (24/24 either way), with lower inlier ratios for RANSAC.
+    ratio: float = 0.8
+
+
+@njit(inline="always")
+def _popcount64(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@njit(parallel=True, cache=True)
+def _hamming_two_nearest(queries, points, best_index, best_distance, second_distance):
+    """For each query row (uint64 words), the nearest point and the two smallest distances."""
+    num_queries, num_words = queries.shape
+    num_points = points.shape[0]
+    for i in prange(num_queries):
+        best = 1 << 30
+        second = 1 << 30
+        index = -1
+        for j in range(num_points):
+            distance = 0
+            for w in range(num_words):
+                distance += _popcount64(queries[i, w] ^ points[j, w])
+            if distance < second:
+                if distance < best:
+                    second = best
+                    best = distance
+                    index = j
+                else:
+                    second = distance
+        best_index[i] = index
+        best_distance[i] = best
+        second_distance[i] = second
+
+
+def hamming_two_nearest(query_descriptors: np.ndarray, point_descriptors: np.ndarray):
+    """Brute-force nearest two in Hamming distance: (index int64 Q, best int64 Q, second int64 Q).
+
+    Both inputs are uint8 rows of the same byte count, a multiple of 8. With a single point,
+    ``second`` is 2**30 (no second neighbour: every ratio test passes).
+    """
+    queries = np.ascontiguousarray(query_descriptors, dtype=np.uint8)
+    points = np.ascontiguousarray(point_descriptors, dtype=np.uint8)
+    if queries.ndim != 2 or points.ndim != 2 or queries.shape[1] != points.shape[1] or queries.shape[1] % 8:
+        raise ValueError(
+            f"binary descriptors must be two uint8 arrays of the same width (a multiple of 8 bytes), "
+            f"got {queries.shape} and {points.shape}"
+        )
+    num = len(queries)
+    index = np.full(num, -1, dtype=np.int64)
+    best = np.full(num, 1 << 30, dtype=np.int64)
+    second = np.full(num, 1 << 30, dtype=np.int64)
+    if num and len(points):
+        _hamming_two_nearest(queries.view(np.uint64), points.view(np.uint64), index, best, second)
+    return index, best, second
+
+
+class DirectFreakLocalizer:
+    """``DirectFreakLocalizer(map, profile).localize(image, camera) -> hierloc.localizer.Result``."""
+
+    def __init__(self, map, profile, config: DirectFreakConfig | None = None, warm_up: bool = True):
+        if not map.has("points_freak"):
+            where = f" {map.path}" if getattr(map, "path", None) else ""
+            raise ValueError(
+                f"map{where} has no points_freak (FREAK descriptors per 3D point), which Direct+FREAK "
+                "matches against; rebuild it with FREAK (hierloc map build, BuildConfig.freak=True)"
+            )
+        self.map = map
+        self.profile = profile
+        self.config = config or DirectFreakConfig()
+        self.extractor = SiftExtractor(profile.features)
+        self.freak = cv2.xfeatures2d.FREAK_create()
+        self.profiler = Profiler(profile.profiler.window)
+        # One contiguous in-memory copy: a memory-mapped map would page in on every frame.
+        self._points_freak = np.ascontiguousarray(map.points_freak, dtype=np.uint8)
+        if self._points_freak.shape[1:] != (FREAK_BYTES,):
+            raise ValueError(f"points_freak must be Px{FREAK_BYTES} bytes, got {self._points_freak.shape}")
+        self._points_xyz = np.ascontiguousarray(map.points_xyz, dtype=np.float64)
+        if warm_up:  # compile (or load from the cache) before the first frame is timed
+            probe = np.zeros((2, FREAK_BYTES), dtype=np.uint8)
+            hamming_two_nearest(probe, probe)
+
+    def match(self, query_freak: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ratio-test survivors: (query row, map point), int64 each."""
+        nearest, best, second = hamming_two_nearest(query_freak, self._points_freak)
+        keep = (nearest >= 0) & (best < self.config.ratio * second)
+        query_index = np.flatnonzero(keep)
+        return query_index, nearest[query_index]
+
+    def localize(self, image: np.ndarray, camera) -> Result:
+        if camera is None:
+            raise ValueError("localize() needs the query camera (intrinsics of the image given)")
+        profiler = self.profiler
+        profiler.begin_frame()
+        config = self.profile.pose
+        with profiler.stage("sift"):
+            gray = to_grayscale(image)
+            # Resize first, exactly as the map builder does, so FREAK sees the image SIFT saw.
+            height, width = gray.shape
+            scale = self.extractor.working_scale(width, height)
+            if scale < 1.0:
+                size = (int(round(width * scale)), int(round(height * scale)))
+                gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+            features = self.extractor(gray, camera)
+            freak_descriptors, valid = compute_freak(self.freak, gray, features.keypoints, features.scales)
+            described = np.flatnonzero(valid)
+        num_matches = 0
+        tried = 0
+        reason = ""
+        estimate = None
+        if len(features) == 0:
+            reason = "no keypoints in the query image"
+        elif len(described) == 0:
+            reason = "no FREAK descriptor in the query image (every keypoint too close to the border)"
+        else:
+            tried = 1
+            with profiler.stage("matching"):
+                rows, point_index = self.match(freak_descriptors[described])
+                query_index = described[rows]
+                num_matches = len(query_index)
+            if num_matches < config.min_inliers:
+                reason = f"{num_matches} matches (< {config.min_inliers})"
+            else:
+                with profiler.stage("pnp"):
+                    estimate = estimate_pose(
+                        features.keypoints[query_index], self._points_xyz[point_index], features.camera, config
+                    )
+                if not estimate.success:
+                    reason = estimate.reason
+        profiler.end_frame()
+        timings = profiler.frame_ms()
+        no_prior = np.zeros(0, dtype=np.int32)
+        # The whole map is the one "place"; no prior frames, exact search (epsilon 0).
+        if estimate is None or not estimate.success:
+            return Result(False, None, None, 0, num_matches, 1, tried, no_prior, timings, 0, 0.0,
+                          reason or "no valid pose", len(features))
+        return Result(True, estimate.world_from_camera, estimate.camera_from_world, estimate.num_inliers,
+                      num_matches, 1, 1, no_prior, timings, 0, 0.0, "", len(features), 0)
