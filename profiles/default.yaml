@@ -18,7 +18,7 @@ matching:
   exact_points_per_check: 100  # exact BLAS search while the place has <= 100 x FLANN checks points (faster, measured)
 pose:
   solver: p3p
-  reprojection_error_px: 8.0
+  reprojection_error_px: 4.0
   min_inliers: 12
 localizer:
   prior: retrieval

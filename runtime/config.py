@@ -85,7 +85,9 @@ class MatchingConfig:
 @dataclass
 class PoseConfig:
     solver: str = "p3p"  # p3p | magsac
-    reprojection_error_px: float = 8.0  # RANSAC threshold at the working resolution
+    # RANSAC threshold in working-resolution pixels (640 px): 4 px beat 8 px on templering
+    # (22 vs 17 of 24 queries within 5 mm), herzjesu and virtual_gallery (lower median errors).
+    reprojection_error_px: float = 4.0
     iterations: int = 10_000
     confidence: float = 0.9999
     min_inliers: int = 12

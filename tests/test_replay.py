@@ -143,11 +143,9 @@ def herzjesu(dataset):
 @pytest.mark.data
 def test_templering_oracle_within_5mm(templering, tmp_path):
     root, built = templering
-    # The oracle with the two nearest views (the data's own check): with N=10 a place spans up to
-    # ten views, some of whose ground-truth poses disagree with their images (see the report).
-    profile = load_profile("default").replace(retrieval={"num_prior_frames": 2})
+    # The default profile: N=10 oracle prior frames, 4 px RANSAC threshold (22/24 measured).
     replay(built, root / "images", tmp_path / "p.jsonl", queries=root / "queries_with_intrinsics.txt",
-           gt=root / "queries_gt.txt", prior="oracle", profile=profile, progress=False)
+           gt=root / "queries_gt.txt", prior="oracle", profile=load_profile("default"), progress=False)
     records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
     assert len(records) == 24
     within = sum(1 for r in records if r["success"] and r["position_error_m"] <= 0.005)
