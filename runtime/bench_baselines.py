@@ -210,7 +210,7 @@ def run_baselines(args) -> int:
     text = json.dumps(report, indent=1)
     print(text)
     if args.out:
-        from .replay import write_json_atomic
+        from .atomic import write_json_atomic
 
         write_json_atomic(Path(args.out), report)
     return 0

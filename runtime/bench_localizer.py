@@ -49,7 +49,7 @@ def _emit(report: dict, out: str | None) -> int:
     text = json.dumps(report, indent=1)
     print(text)
     if out:
-        from .replay import write_json_atomic
+        from .atomic import write_json_atomic
 
         write_json_atomic(Path(out), report)
     return 0

@@ -15,12 +15,12 @@ from __future__ import annotations
 import os
 import sqlite3
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_bytes_atomic
 from .geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
 
 
@@ -188,7 +188,7 @@ def write_cameras_text(cameras: dict[int, Camera], path: Path) -> None:
     lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
     for camera_id, camera in sorted(cameras.items()):
         lines.append(" ".join([str(camera_id), camera.model, str(camera.width), str(camera.height)] + [repr(p) for p in camera.params]))
-    _write_atomic(path, ("\n".join(lines) + "\n").encode())
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
 def write_images_text(images: dict[int, ColmapImage], path: Path) -> None:
@@ -203,7 +203,7 @@ def write_images_text(images: dict[int, ColmapImage], path: Path) -> None:
         lines.append(
             " ".join(f"{float(x)!r} {float(y)!r} {int(p)}" for (x, y), p in zip(image.xys, image.point3D_ids))
         )
-    _write_atomic(path, ("\n".join(lines) + "\n").encode())
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
 def write_points3D_text(points: dict[int, ColmapPoint3D], path: Path) -> None:
@@ -215,7 +215,7 @@ def write_points3D_text(points: dict[int, ColmapPoint3D], path: Path) -> None:
         track = " ".join(f"{int(i)} {int(k)}" for i, k in zip(p.image_ids, p.point2D_idxs))
         head = " ".join([str(point_id)] + [repr(float(v)) for v in p.xyz] + [str(int(c)) for c in p.rgb] + [repr(float(p.error))])
         lines.append(f"{head} {track}".rstrip())
-    _write_atomic(path, ("\n".join(lines) + "\n").encode())
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
 # --- binary ------------------------------------------------------------------------------------
@@ -310,7 +310,7 @@ def write_cameras_binary(cameras: dict[int, Camera], path: Path) -> None:
     for camera_id, camera in sorted(cameras.items()):
         parts.append(struct.pack("<iiQQ", camera_id, MODEL_IDS[camera.model], camera.width, camera.height))
         parts.append(struct.pack("<" + "d" * len(camera.params), *camera.params))
-    _write_atomic(path, b"".join(parts))
+    write_bytes_atomic(path, b"".join(parts))
 
 
 def write_images_binary(images: dict[int, ColmapImage], path: Path) -> None:
@@ -321,7 +321,7 @@ def write_images_binary(images: dict[int, ColmapImage], path: Path) -> None:
         table = np.zeros(len(image.xys), dtype=[("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
         table["x"], table["y"], table["id"] = image.xys[:, 0], image.xys[:, 1], image.point3D_ids
         parts.append(struct.pack("<Q", len(table)) + table.tobytes())
-    _write_atomic(path, b"".join(parts))
+    write_bytes_atomic(path, b"".join(parts))
 
 
 def write_points3D_binary(points: dict[int, ColmapPoint3D], path: Path) -> None:
@@ -329,7 +329,7 @@ def write_points3D_binary(points: dict[int, ColmapPoint3D], path: Path) -> None:
     for point_id, p in sorted(points.items()):
         parts.append(struct.pack("<QdddBBBdQ", point_id, *map(float, p.xyz), *map(int, p.rgb), float(p.error), len(p.image_ids)))
         parts.append(np.stack([p.image_ids, p.point2D_idxs], axis=1).astype("<i4").tobytes())
-    _write_atomic(path, b"".join(parts))
+    write_bytes_atomic(path, b"".join(parts))
 
 
 # --- models ------------------------------------------------------------------------------------
@@ -568,16 +568,3 @@ def load_queries_gt(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return poses
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path = Path(path)
-    fd, temp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise

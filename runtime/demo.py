@@ -128,7 +128,8 @@ def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: di
 
     scene_dir, generate_s, generated = prepare_scene(cache_dir, scene, rebuild, quiet)
     built_map, build_stats, build_s, built = prepare_map(cache_dir, scene_dir, scene, profile, rebuild or generated, quiet)
-    from .replay import replay, write_json_atomic
+    from .atomic import write_json_atomic
+    from .replay import replay
 
     localizer, prior, why = make_localizer(built_map, profile)
     run_dir = cache_dir / f"run-{profile.name}"

@@ -38,7 +38,6 @@ those two renames is recovered by :meth:`Map.load`).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -49,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import sha256_file
 from .geometry import Camera
 
 FORMAT = "hierloc-map"
@@ -289,7 +289,7 @@ class Map:
                     "dtype": str(array.dtype),
                     "shape": list(array.shape),
                     "bytes": file.stat().st_size,
-                    "sha256": _sha256(file),
+                    "sha256": sha256_file(file),
                 }
             with open(temp / MANIFEST, "w") as handle:
                 json.dump(manifest, handle, indent=1)
@@ -349,7 +349,7 @@ class Map:
             size = file.stat().st_size
             if size != entry.get("bytes"):
                 raise _fail(file, f"size is {size} bytes, manifest says {entry.get('bytes')} (truncated or replaced)")
-            if verify and _sha256(file) != entry.get("sha256"):
+            if verify and sha256_file(file) != entry.get("sha256"):
                 raise _fail(file, "checksum mismatch (corrupted)")
             try:
                 arrays[name] = np.load(file, mmap_mode="r" if mmap else None, allow_pickle=False)
@@ -411,12 +411,6 @@ def _check_csr(root: Path, prefix: str, indptr: np.ndarray, indices: np.ndarray,
         )
 
 
-def _sha256(file: Path) -> str:
-    digest = hashlib.sha256()
-    with open(file, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _fsync_dir(path: Path) -> None:

@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+from .atomic import write_text_atomic
+
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff"}
 
 
@@ -46,13 +48,6 @@ def _log(message: str) -> None:
     print(f"hierloc serve: {message}", file=sys.stderr, flush=True)
 
 
-def write_atomic(path: Path, text: str) -> None:
-    temp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(temp, "w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temp, path)
 
 
 def pending_frames(folder: Path) -> list[Path]:
@@ -115,7 +110,7 @@ class Service:
         self._out.flush()
         os.fsync(self._out.fileno())
         if self.latest is not None:
-            write_atomic(self.latest, line + "\n")
+            write_text_atomic(self.latest, line + "\n")
         return record
 
     def run(self, poll_s: float = 0.02, max_frames: int = 0, idle_exit_s: float = 0.0) -> int:
