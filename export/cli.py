@@ -60,13 +60,15 @@ def _cmd_distill(args) -> int:
         encoder_lr=args.encoder_lr,
         seed=args.seed,
         weights=args.weights or "",
+        slice_weights=args.slice_weights,
         teacher=args.teacher,
         images=list(args.images),
         images_per_folder=args.images_per_folder,
         excluded_queries=list(args.exclude_queries or []),
     )
-    if config.width != 1.0 and config.weights:
-        raise ValueError("--weights are ImageNet MobileNetV2 at width 1.0; drop them to train another width from scratch")
+    if config.width != 1.0 and config.weights and not config.slice_weights:
+        raise ValueError("--weights are ImageNet MobileNetV2 at width 1.0: add --slice-weights to start another "
+                         "width from their leading channels, or drop --weights to train from scratch")
     distill(config, args.out, log=lambda line: print(line, flush=True))
     return 0
 
@@ -75,11 +77,12 @@ def _cmd_onnx(args) -> int:
     from .distill import load_run
     from .onnx_export import export_onnx, quantize_int8
 
-    model, info = load_run(args.run)
+    model, info = load_run(args.run, args.checkpoint)
     out = Path(args.out)
     extra = {
         "hierloc.teacher": json.dumps(info.get("teacher", {})),
-        "hierloc.training": json.dumps({k: info["distill"][k] for k in ("images", "excluded_queries", "images_per_folder", "epochs", "trainable_from", "augmentations")}),
+        "hierloc.training": json.dumps({**{k: info["distill"][k] for k in ("images", "excluded_queries", "images_per_folder", "epochs", "trainable_from", "augmentations")},
+                                         "num_images": info.get("num_images"), "checkpoint": info["exported_checkpoint"]}),
     }
     report = export_onnx(model, out, args.name or out.stem, extra)
     if args.int8:
@@ -130,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="ImageNet MobileNetV2 .pt (hierloc-export weights); none: random init")
     p.add_argument("--out", required=True, help="run directory (resumes when it holds a checkpoint)")
     p.add_argument("--width", type=float, default=1.0, help="MobileNetV2 depth multiplier")
+    p.add_argument("--slice-weights", action="store_true", help="width < 1: keep the leading channels of the 1.0 weights")
     p.add_argument("--trainable-from", type=int, default=18, help="first trained encoder block (18: none, 17: the last one, 0: all; slower each)")
     p.add_argument("--augmentations", type=int, default=2)
     p.add_argument("--epochs", type=int, default=30)
@@ -144,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--name", help="model name stored in the metadata (default: the file stem)")
     p.add_argument("--int8", help="also write the dynamic int8 (MatMul/Gemm) variant here")
+    p.add_argument("--checkpoint", default="last", choices=["best", "last"],
+                   help="last epoch, or best: lowest held-out MSE (which tracked recall badly here, see models/README.md)")
     p.set_defaults(func=_cmd_onnx)
 
     p = verbs.add_parser("baseline", help="export the ImageNet encoder + global max pooling baseline")

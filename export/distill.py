@@ -9,10 +9,15 @@ weights and are run once per image (and per augmented copy) with onnxruntime at 
 encoder blocks, NetVLAD and the projection on the cached features. With ``trainable_from=0``
 the whole network trains on augmented images decoded on the fly (slow on a CPU).
 
+The default, ``trainable_from=18``, trains no encoder block: NetVLAD (centroids from k-means of
+the encoder's features, as NetVLAD initialises) and the projection (started by ridge regression
+onto the teacher's descriptors) learn on the cached 15x20x320 features.
+
 A run directory holds ``config.json``, ``targets.npz`` (teacher descriptors + image names),
 ``teacher.npz`` (when DenseVLAD was fitted here), ``cache/``, ``checkpoint.pt`` (state_dicts,
-saved atomically after every epoch, loaded with ``weights_only=True``) and ``log.jsonl``.
-Running the same command again resumes from the last completed epoch.
+saved atomically after every epoch, loaded with ``weights_only=True``), ``best.pt`` (lowest
+held-out loss) and ``log.jsonl`` (one JSON line an epoch: train and held-out loss).
+Running the same command again resumes after the last completed epoch.
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ class DistillConfig:
     validation_fraction: float = 0.05
     seed: int = 0
     weights: str = ""  # ImageNet MobileNetV2 .pt; "" trains from random weights
+    slice_weights: bool = False  # width < 1: start from the leading channels of the 1.0 weights
     teacher: str = "densevlad"
     images: list[str] = field(default_factory=list)
     images_per_folder: int = 0  # 0: all
@@ -82,15 +88,17 @@ def collect_images(folders: list[str], excluded_datasets: list[str] = (), per_fo
 
     ``per_folder`` > 0 keeps at most that many of each folder, evenly spaced.
     """
-    excluded: set[str] = set()
+    # by resolved path: query names are relative to DATASET/images/ (e.g. P8/0000.jpg), and a
+    # bare file name would also drop same-named map images of other folders
+    excluded: set[Path] = set()
     for dataset in excluded_datasets:
-        excluded |= {Path(n).name for n in query_names(Path(dataset))}
+        excluded |= {(Path(dataset) / "images" / n).resolve() for n in query_names(Path(dataset))}
     images = []
     for folder in folders:
         root = Path(folder)
         if not root.is_dir():
             raise FileNotFoundError(f"{root}: image folder not found")
-        found = [p for p in sorted(root.rglob("*")) if p.suffix.lower() in IMAGE_SUFFIXES and p.name not in excluded]
+        found = [p for p in sorted(root.rglob("*")) if p.suffix.lower() in IMAGE_SUFFIXES and p.resolve() not in excluded]
         if per_folder and len(found) > per_folder:
             found = [found[i] for i in np.linspace(0, len(found) - 1, per_folder).round().astype(int)]
         images += [(path, f"{root.parent.name}/{root.name}/{path.relative_to(root).as_posix()}") for path in found]
@@ -144,17 +152,27 @@ def build_student(config: DistillConfig, output_dim: int) -> MobileNetVLAD:
     return MobileNetVLAD(StudentConfig(width=config.width, clusters=config.clusters, output_dim=output_dim))
 
 
-def load_run(run_dir: str | Path) -> tuple[MobileNetVLAD, dict]:
-    """The trained student of a run (eval mode) and the run's config.json."""
+def load_run(run_dir: str | Path, checkpoint: str = "last") -> tuple[MobileNetVLAD, dict]:
+    """The student of a run (eval mode) and the run's config.json (with the epoch exported).
+
+    ``checkpoint``: ``best`` (lowest held-out loss; the last one when the run has no best.pt)
+    or ``last``.
+    """
     run_dir = Path(run_dir)
     config_file, checkpoint_file = run_dir / "config.json", run_dir / "checkpoint.pt"
+    if checkpoint == "best" and (run_dir / "best.pt").is_file():
+        checkpoint_file = run_dir / "best.pt"
+    elif checkpoint not in ("best", "last"):
+        raise ValueError(f"checkpoint must be best or last, got {checkpoint!r}")
     for file in (config_file, checkpoint_file):
         if not file.is_file():
             raise FileNotFoundError(f"{file}: not found (is {run_dir} a distillation run?)")
     info = json.loads(config_file.read_text())
     model = MobileNetVLAD(StudentConfig(**info["student"]))
-    checkpoint = torch.load(checkpoint_file, map_location="cpu", weights_only=True)
-    model.load_state_dict(checkpoint["model"])
+    state = torch.load(checkpoint_file, map_location="cpu", weights_only=True)
+    model.load_state_dict(state["model"])
+    info["exported_checkpoint"] = {"file": checkpoint_file.name, "epoch": int(state["epoch"]),
+                                   "validation_loss": float(state.get("validation_loss", float("nan")))}
     return model.eval(), info
 
 
@@ -223,9 +241,10 @@ def _initialise_head(model, config, head_inputs, targets, log, validation_inputs
     cv2.setRNGSeed(config.seed)
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     _, _, centroids = cv2.kmeans(sample, config.clusters, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
-    centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
+    # an all-zero centroid (dead features of an untrained encoder) must not become NaN
+    centroids /= np.maximum(np.linalg.norm(centroids, axis=1, keepdims=True), 1e-12)
     distances = np.sort(((sample[:, None, :] - centroids[None]) ** 2).sum(-1), axis=1)
-    alpha = float(-math.log(0.01) / np.mean(distances[:, 1] - distances[:, 0]))
+    alpha = float(-math.log(0.01) / max(float(np.mean(distances[:, 1] - distances[:, 0])), 1e-3))
     model.netvlad.init_from_centroids(torch.from_numpy(centroids), alpha)
     def vlad_of(x):
         return torch.cat([model.netvlad(head(x[s : s + 64])) for s in range(0, len(x), 64)]).double()
@@ -236,7 +255,7 @@ def _initialise_head(model, config, head_inputs, targets, log, validation_inputs
     # N < dim: an unregularised fit interpolates the training set, so the ridge is chosen on
     # the held-out images
     best = None
-    for ridge in (1e-3, 1e-2, 1e-1, 1.0):
+    for ridge in (1e-2, 1e-1, 1.0, 10.0, 100.0):
         weight = vlads.T @ torch.linalg.solve(gram + ridge * scale * torch.eye(len(gram), dtype=gram.dtype), t)
         if validation_inputs is None or len(validation_inputs) == 0:
             best = (0.0, ridge, weight)
@@ -283,7 +302,8 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
     model = build_student(config, targets.shape[1])
     if config.weights:
         state = torch.load(config.weights, map_location="cpu", weights_only=True)
-        log(f"encoder: {load_imagenet_features(model, state)} ImageNet tensors from {config.weights}")
+        log(f"encoder: {load_imagenet_features(model, state, config.slice_weights)} ImageNet tensors from {config.weights}"
+            + (" (sliced to width %g)" % config.width if config.slice_weights and config.width != 1.0 else ""))
     info = {
         "student": model.config.to_dict(),
         "distill": asdict(config),
@@ -341,9 +361,12 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
         init_images = np.sort(training_images if frozen else rng.choice(training_images, min(256, len(training_images)), replace=False))
         _initialise_head(model, config, inputs(init_images * copies, rng), targets[init_images], log,
                          inputs(np.sort(validation_samples), rng), targets[np.sort(validation_images)])
-    for group, base in zip(optimiser.param_groups, (config.encoder_lr, config.lr)):
-        group.setdefault("initial_lr", base)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, max(config.epochs, 1), last_epoch=first_epoch - 1)
+
+    def set_learning_rate(epoch: int) -> None:
+        # closed-form cosine decay, so a resumed run (even with another --epochs) gets the right rate
+        factor = 0.5 * (1.0 + math.cos(math.pi * epoch / max(config.epochs, 1)))
+        for group, base in zip(optimiser.param_groups, (config.encoder_lr, config.lr)):
+            group["lr"] = base * factor
 
     def evaluate(samples: np.ndarray) -> float:
         if len(samples) == 0:
@@ -357,10 +380,26 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
                 losses.append(((out - torch.from_numpy(targets[chunk // copies])) ** 2).sum(dim=1))
         return float(torch.cat(losses).mean())
 
+    best_file = run_dir / "best.pt"
+    best_loss = float("inf")
+    if best_file.is_file():
+        best_loss = float(torch.load(best_file, map_location="cpu", weights_only=True)["validation_loss"])
+
+    def keep_if_best(epoch: int, validation_loss: float) -> None:
+        # best.pt: lowest held-out MSE (distillation overfits a few hundred images quickly);
+        # exported only on request, since on Nordland it tracked recall badly
+        nonlocal best_loss
+        if not np.isfinite(validation_loss) or validation_loss < best_loss:
+            best_loss = validation_loss if np.isfinite(validation_loss) else best_loss
+            _atomic_torch_save({"model": model.state_dict(), "epoch": epoch, "validation_loss": validation_loss}, best_file)
+
     if first_epoch == 0:
-        record(epoch=-1, train_loss=evaluate(training_images * copies), validation_loss=evaluate(validation_samples), seconds=0.0)
+        validation_loss = evaluate(validation_samples)
+        record(epoch=-1, train_loss=evaluate(training_images * copies), validation_loss=validation_loss, seconds=0.0)
+        keep_if_best(-1, validation_loss)
     for epoch in range(first_epoch, config.epochs):
         start = time.perf_counter()
+        set_learning_rate(epoch)
         model.train()
         model.features.eval()  # batch-norm statistics stay ImageNet's: batches are small and correlated
         epoch_rng = np.random.default_rng(config.seed + 1000 + epoch)
@@ -375,9 +414,10 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
             optimiser.step()
             total += loss.item() * len(chunk)
             count += len(chunk)
-        scheduler.step()
-        record(epoch=epoch, train_loss=total / max(count, 1), validation_loss=evaluate(validation_samples),
+        validation_loss = evaluate(validation_samples)
+        record(epoch=epoch, train_loss=total / max(count, 1), validation_loss=validation_loss,
                seconds=time.perf_counter() - start)
+        keep_if_best(epoch, validation_loss)
         _atomic_torch_save({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch}, checkpoint_file)
     if not checkpoint_file.is_file():
         _atomic_torch_save({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": -1}, checkpoint_file)

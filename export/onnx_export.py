@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnx.numpy_helper
 import torch
 
 from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING
@@ -58,6 +59,14 @@ def sha256(path: str | Path) -> str:
     return digest.hexdigest()
 
 
+def weights_digest(model: onnx.ModelProto) -> str:
+    digest = hashlib.sha256()
+    for tensor in sorted(model.graph.initializer, key=lambda t: t.name):
+        digest.update(tensor.name.encode())
+        digest.update(onnx.numpy_helper.to_array(tensor).tobytes())
+    return digest.hexdigest()
+
+
 def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metadata: dict | None = None) -> dict:
     """Export ``module`` at 1x1x480x640, check it, store the metadata; returns a parity report."""
     out = Path(out)
@@ -73,6 +82,9 @@ def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metad
     temp.unlink()
     onnx.checker.check_model(model, full_check=True)
     metadata = {
+        # what a map's descriptors are comparable with: the weights, not the file (the int8
+        # variant keeps it, since it approximates the same descriptors)
+        "hierloc.descriptor_space": f"{name}:{weights_digest(model)[:16]}",
         "hierloc.format": METADATA_FORMAT,
         "hierloc.name": name,
         "hierloc.descriptor_dim": str(dim),

@@ -155,15 +155,17 @@ class MobileNetVLAD(nn.Module):
         return F.normalize(self.projection(self.vlad(image)), dim=1)
 
 
-def load_imagenet_features(model: MobileNetVLAD, state_dict: dict[str, torch.Tensor]) -> int:
+def load_imagenet_features(model: MobileNetVLAD, state_dict: dict[str, torch.Tensor], slice_to_width: bool = False) -> int:
     """Copy torchvision MobileNetV2 ``features.*`` weights (width 1.0) into the encoder.
 
     The stem's RGB filters become one grayscale filter: for a gray image replicated to RGB,
     sum_c w_c (g - m_c) / s_c equals (g - m) / s times sum_c w_c s / s_c up to a constant that
     the following batch norm absorbs (exactly away from the zero-padded border).
-    Returns the number of tensors copied; refuses a width other than 1.0.
+    Returns the number of tensors copied. A width other than 1.0 is refused unless
+    ``slice_to_width``: then every tensor keeps its leading channels (a crude start, not a
+    pretrained narrow network: the dropped channels fed the kept ones).
     """
-    if model.config.width != 1.0:
+    if model.config.width != 1.0 and not slice_to_width:
         raise ValueError(f"the ImageNet weights are for width 1.0, the model has width {model.config.width}")
     own = model.state_dict()
     copied = 0
@@ -174,6 +176,10 @@ def load_imagenet_features(model: MobileNetVLAD, state_dict: dict[str, torch.Ten
         if key == "features.0.0.weight" and value.shape[1] == 3:
             scale = torch.tensor([GRAY_STD / s for s in IMAGENET_STD], dtype=value.dtype)
             value = (value * scale[None, :, None, None]).sum(dim=1, keepdim=True)
+        if slice_to_width and value.dim() == own[key].dim() and value.dim() > 0:
+            value = value[tuple(slice(0, n) for n in own[key].shape)]
+            if own[key].dim() == 4 and own[key].shape[1] == 1 and key != "features.0.0.weight":
+                value = value[:, :1]  # depthwise
         if own[key].shape != value.shape:
             raise ValueError(f"{name}: shape {tuple(value.shape)} does not fit {tuple(own[key].shape)}")
         own[key].copy_(value)

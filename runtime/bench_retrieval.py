@@ -1,5 +1,278 @@
-"""Placeholder: filled by its issue."""
+"""``hierloc-bench retrieval``: Recall@1/5/10 and time per image of the retrieval methods.
+
+Methods, all run in the same process on the same images:
+
+* ``teacher``: DenseVLAD (:mod:`hierloc.densevlad`, numpy + OpenCV), the student's teacher;
+* ``student_fp32`` / ``student_int8``: MobileNetVLAD in onnxruntime (the default model and its
+  dynamic int8 variant);
+* ``baseline``: the ImageNet MobileNetV2 encoder with global max pooling, in onnxruntime;
+* ``thumbnail``: a patch-normalised 32x24 thumbnail (the trivial reference).
+
+Datasets (``../shared/data``):
+
+* ``nordland``: winter queries against the summer database (all 1788 frames); a retrieved frame
+  is correct within +-2 frames. ``--nordland-step K`` keeps every K-th query.
+* ``herzjesu``, ``templering``: queries against the map images; a retrieved keyframe is correct
+  when its camera centre is within the dataset's distance of the query's and its viewing
+  direction within 90 degrees.
+
+The time per image covers resizing and the network (or DenseVLAD); the global search is timed
+apart, at 1,400 and 100,000 keyframes (random unit vectors with a PCA-like spectrum), exact and
+two-stage (see :mod:`hierloc.retrieval`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+SCENE_DISTANCE = {"herzjesu": 3.0, "templering": 0.1}  # metres: "sees the query's scene"
+MAX_ANGLE_DEG = 90.0
+RECALL_AT = (1, 5, 10)
+TEACHER_FILE = "densevlad_teacher.npz"
 
 
 def add_parsers(verbs) -> None:
-    pass
+    p = verbs.add_parser("retrieval", help="Recall@1/5/10 and ms per image: teacher, student fp32/int8, baselines")
+    p.add_argument("--data", default=None, help="the shared data folder (default: $HIERLOC_DATA or ../shared/data)")
+    p.add_argument("--datasets", nargs="+", default=["nordland", "herzjesu", "templering"])
+    p.add_argument("--student", default="default", help="fp32 student .onnx (default: the shipped one)")
+    p.add_argument("--student-int8", default=None, help="int8 student .onnx (default: beside the fp32 one, *_int8.onnx)")
+    p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
+    p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
+    p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail"])
+    p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--out", default=None, help="also write the JSON report here")
+    p.set_defaults(func=run)
+
+
+# --- datasets ---------------------------------------------------------------------------------
+def _data_root(arg: str | None) -> Path:
+    if arg:
+        return Path(arg)
+    if os.environ.get("HIERLOC_DATA"):
+        return Path(os.environ["HIERLOC_DATA"])
+    return Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def nordland(root: Path, step: int) -> dict:
+    summer = sorted((root / "nordland" / "summer").glob("*.png"))
+    winter = sorted((root / "nordland" / "winter").glob("*.png"))
+    if not summer or [p.name for p in summer] != [p.name for p in winter]:
+        raise FileNotFoundError(f"{root / 'nordland'}: summer/ and winter/ must hold the same frames")
+    queries = list(range(0, len(winter), step))
+    database_index = np.arange(len(summer))
+
+    def correct(q: int, retrieved: np.ndarray) -> np.ndarray:
+        return np.abs(database_index[retrieved] - queries[q]) <= 2
+
+    return {"database": summer, "queries": [winter[i] for i in queries], "correct": correct,
+            "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries (every {step}), {len(summer)} database frames"}
+
+
+def map_and_queries(root: Path, name: str) -> dict:
+    from .colmap import read_images_text
+    from .geometry import invert_pose, pose_from_qt
+
+    folder = root / name
+    images = sorted(read_images_text(folder / "map" / "images.txt").values(), key=lambda im: im.name)
+    database = [folder / "images" / im.name for im in images]
+    db_poses = np.stack([im.world_from_camera for im in images])
+    names, poses = [], []
+    for line in (folder / "queries_gt.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            fields = line.split()
+            names.append(fields[0])
+            poses.append(invert_pose(pose_from_qt(np.array(fields[1:5], float), np.array(fields[5:8], float))))
+    distance_limit = SCENE_DISTANCE[name]
+    cos_limit = np.cos(np.radians(MAX_ANGLE_DEG))
+
+    def correct(q: int, retrieved: np.ndarray) -> np.ndarray:
+        pose = poses[q]
+        distance = np.linalg.norm(db_poses[retrieved, :3, 3] - pose[:3, 3], axis=1)
+        cos_angle = db_poses[retrieved, :3, 2] @ pose[:3, 2]
+        return (distance <= distance_limit) & (cos_angle >= cos_limit)
+
+    return {"database": database, "queries": [folder / "images" / n for n in names], "correct": correct,
+            "protocol": f"{len(names)} queries vs {len(database)} map images; correct within {distance_limit} m and {MAX_ANGLE_DEG:.0f} deg"}
+
+
+# --- methods ------------------------------------------------------------------------------------
+class Thumbnail:
+    """Patch-normalised 32x24 thumbnail, the trivial reference."""
+
+    name = "thumbnail"
+
+    def __call__(self, gray: np.ndarray) -> np.ndarray:
+        small = cv2.resize(gray, (32, 24), interpolation=cv2.INTER_AREA).astype(np.float32)
+        patches = small.reshape(3, 8, 4, 8).transpose(0, 2, 1, 3).reshape(12, 64)
+        patches = (patches - patches.mean(axis=1, keepdims=True)) / (patches.std(axis=1, keepdims=True) + 1e-3)
+        flat = patches.reshape(-1)
+        return flat / (np.linalg.norm(flat) + 1e-12)
+
+
+def _onnx_method(path: str, threads: int):
+    from .config import RetrievalConfig
+    from .retrieval import GlobalDescriptorModel
+
+    model = GlobalDescriptorModel(RetrievalConfig(model=path, providers=["cpu"], threads=threads))
+
+    def describe(gray):
+        return model(gray).copy()
+
+    file = Path(model.path)
+    return describe, {"model": str(file), "name": model.info.name, "bytes": file.stat().st_size,
+                      "sha256": model.info.sha256, "dim": model.dim, "providers": model.providers}
+
+
+def _methods(args) -> dict:
+    from importlib import resources
+
+    from .retrieval import resolve_model_path
+
+    models_dir = Path(str(resources.files("hierloc.models")))
+    methods = {}
+    wanted = set(args.methods)
+    if "teacher" in wanted:
+        from .densevlad import DenseVLAD
+
+        candidates = [Path(args.teacher)] if args.teacher else [models_dir / TEACHER_FILE, Path("build/models") / TEACHER_FILE]
+        path = next((c for c in candidates if c.is_file()), candidates[-1])
+        if path.is_file():
+            teacher = DenseVLAD.load(path)
+            methods["teacher"] = (teacher, {"model": str(path), "kind": "DenseVLAD", "dim": teacher.dim, "config": teacher.config.__dict__})
+        else:
+            print(f"hierloc-bench: skipping teacher: {path} not found", file=sys.stderr)
+    student = None
+    if "student_fp32" in wanted or "student_int8" in wanted:
+        try:
+            student = resolve_model_path(args.student)
+        except FileNotFoundError as error:
+            print(f"hierloc-bench: skipping the student: {error}", file=sys.stderr)
+    if student is not None and "student_fp32" in wanted:
+        methods["student_fp32"] = _onnx_method(str(student), args.threads)
+    if student is not None and "student_int8" in wanted:
+        int8 = Path(args.student_int8) if args.student_int8 else student.with_name(student.stem + "_int8.onnx")
+        if not int8.is_file() and not args.student_int8:
+            int8 = Path("build/models") / (student.stem + "_int8.onnx")
+        if int8.is_file():
+            methods["student_int8"] = _onnx_method(str(int8), args.threads)
+        else:
+            print(f"hierloc-bench: skipping student_int8: {int8} not found (hierloc-export onnx --int8)", file=sys.stderr)
+    if "baseline" in wanted:
+        if Path(args.baseline).is_file():
+            methods["baseline"] = _onnx_method(args.baseline, args.threads)
+        else:
+            print(f"hierloc-bench: skipping baseline: {args.baseline} not found (hierloc-export baseline)", file=sys.stderr)
+    if "thumbnail" in wanted:
+        methods["thumbnail"] = (Thumbnail(), {"kind": "patch-normalised 32x24 thumbnail"})
+    return methods
+
+
+def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
+    from .features import read_image
+
+    rows, times = [], []
+    for path in paths:
+        gray = read_image(path)
+        start = time.perf_counter()
+        rows.append(np.asarray(describe(gray), np.float32))
+        times.append((time.perf_counter() - start) * 1e3)
+    return np.stack(rows), times
+
+
+def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim: int) -> dict:
+    """Recall@k as the runtime retrieves: PCA fitted on the database (as ``map build`` does),
+    inner product of the PCA'd, L2-normalised descriptors; k in RECALL_AT."""
+    from .retrieval import fit_pca, project
+
+    mean, components = fit_pca(database, pca_dim)
+    scores = project(queries, mean, components) @ project(database, mean, components).T
+    top = np.argsort(-scores, axis=1, kind="stable")[:, : max(RECALL_AT)]
+    hits = np.stack([correct(q, top[q]) for q in range(len(queries))])
+    return {f"R@{k}": round(float(hits[:, :k].any(axis=1).mean()), 4) for k in RECALL_AT}
+
+
+def search_timing(dim: int, config) -> dict:
+    from .retrieval import GlobalIndex
+
+    rng = np.random.default_rng(0)
+    spectrum = np.geomspace(1.0, 0.05, dim).astype(np.float32)
+    report = {}
+    for count in (1_400, 100_000):
+        database = rng.standard_normal((count, dim)).astype(np.float32) * spectrum
+        database /= np.linalg.norm(database, axis=1, keepdims=True)
+        queries = database[rng.choice(count, 50, replace=False)] + 0.05 * rng.standard_normal((50, dim)).astype(np.float32) * spectrum
+        for mode, index in (("exact", GlobalIndex(database, config.__class__(**{**config.__dict__, "exhaustive_max_keyframes": 10**9}))),
+                            ("two_stage", GlobalIndex(database, config.__class__(**{**config.__dict__, "exhaustive_max_keyframes": 0})))):
+            times, results = [], []
+            for query in queries:
+                query = query / np.linalg.norm(query)
+                start = time.perf_counter()
+                results.append(index.search(query, 10))
+                times.append((time.perf_counter() - start) * 1e3)
+            report[f"{count}_{mode}_ms"] = round(float(np.median(times[5:])), 3)
+            report.setdefault(f"_{count}_results", {})[mode] = results
+        exact, approximate = report.pop(f"_{count}_results").values()
+        overlap = np.mean([len(np.intersect1d(a, b)) / 10 for a, b in zip(exact, approximate)])
+        report[f"{count}_two_stage_top10_overlap"] = round(float(overlap), 4)
+    report["dim"] = dim
+    report["two_stage"] = {"coarse_dim": config.coarse_dim, "shortlist": config.shortlist,
+                           "used_above_keyframes": config.exhaustive_max_keyframes}
+    return report
+
+
+def run(args) -> int:
+    from .bench import machine_description
+    from .config import RetrievalConfig
+
+    cv2.setNumThreads(args.threads)
+    root = _data_root(args.data)
+    methods = _methods(args)
+    if not methods:
+        raise FileNotFoundError("no retrieval method available to benchmark")
+    report = {"machine": machine_description(), "threads": args.threads, "methods": {k: v[1] for k, v in methods.items()},
+              "datasets": {}, "time_per_image_ms": {}}
+    all_times = {name: [] for name in methods}
+    for dataset in args.datasets:
+        if dataset == "nordland":
+            spec = nordland(root, args.nordland_step)
+        elif dataset in SCENE_DISTANCE:
+            spec = map_and_queries(root, dataset)
+        else:
+            raise ValueError(f"unknown dataset {dataset!r}; known: nordland, {', '.join(SCENE_DISTANCE)}")
+        entry = {"protocol": spec["protocol"]}
+        for name, (describe, _) in methods.items():
+            started = time.perf_counter()
+            database, t_db = _describe_all(describe, spec["database"])
+            queries, t_q = _describe_all(describe, spec["queries"])
+            all_times[name] += t_db + t_q
+            entry[name] = {**recall(database, queries, spec["correct"], RetrievalConfig().pca_dim), "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
+                           "wall_s": round(time.perf_counter() - started, 1)}
+            print(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}", file=sys.stderr, flush=True)
+        report["datasets"][dataset] = entry
+    for name, times in all_times.items():
+        report["time_per_image_ms"][name] = {"median": round(float(np.median(times)), 2), "p90": round(float(np.percentile(times, 90)), 2), "images": len(times)}
+    teacher_ms = report["time_per_image_ms"].get("teacher", {}).get("median")
+    if teacher_ms:
+        report["teacher_over_method_speed_ratio"] = {
+            name: round(teacher_ms / t["median"], 1) for name, t in report["time_per_image_ms"].items() if name != "teacher"}
+    dims = [v[1].get("dim") for k, v in methods.items() if k.startswith("student")]
+    config = RetrievalConfig()
+    report["global_search"] = search_timing(min(int(dims[0]) if dims else 256, config.pca_dim), config)
+    text = json.dumps(report, indent=2)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        temp = out.with_name(f".{out.name}.tmp")
+        temp.write_text(text)
+        os.replace(temp, out)
+    return 0

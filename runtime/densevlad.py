@@ -143,6 +143,7 @@ class DenseVLAD:
                 pca_mean=self.pca_mean,
                 pca_projection=self.pca_projection,
             )
+            os.chmod(temp, 0o644)  # mkstemp makes it private
             os.replace(temp, path)
         except BaseException:
             Path(temp).unlink(missing_ok=True)
@@ -168,6 +169,7 @@ def fit_densevlad(
     images: list[np.ndarray],
     config: DenseVLADConfig | None = None,
     descriptors_per_image: int = 500,
+    vocabulary_images: int = 200,
     seed: int = 0,
 ) -> tuple[DenseVLAD, np.ndarray]:
     """Learn the vocabulary (k-means of sampled RootSIFT) and the PCA whitening from ``images``.
@@ -180,14 +182,18 @@ def fit_densevlad(
         raise ValueError("DenseVLAD needs at least 2 training images")
     rng = np.random.default_rng(seed)
     dense = DenseRootSIFT(config)
-    per_image = [dense(image) for image in images]
-    sample = np.concatenate(
-        [d[rng.choice(len(d), min(descriptors_per_image, len(d)), replace=False)] for d in per_image]
-    )
+    # The vocabulary comes from a sample of images, so that all dense descriptors (16k x 128
+    # float32 an image) never have to be held at once.
+    vocabulary_images = rng.choice(len(images), min(vocabulary_images, len(images)), replace=False)
+    samples = []
+    for i in np.sort(vocabulary_images):
+        d = dense(images[i])
+        samples.append(d[rng.choice(len(d), min(descriptors_per_image, len(d)), replace=False)])
+    sample = np.concatenate(samples)
     cv2.setRNGSeed(seed)
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-    _, _, centroids = cv2.kmeans(sample, config.clusters, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
-    raw = np.stack([vlad(d, centroids) for d in per_image])
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-4)
+    _, _, centroids = cv2.kmeans(sample, config.clusters, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    raw = np.stack([vlad(dense(image), centroids) for image in images])
     dim = min(config.dim, len(images) - 1)
     if dim != config.dim:
         config = DenseVLADConfig(**{**asdict(config), "dim": dim})

@@ -1,0 +1,349 @@
+"""Global-descriptor retrieval: the N prior keyframes of a query (the first stage of the paper).
+
+The network (MobileNetVLAD, exported by ``hierloc-export``) runs in onnxruntime with the
+providers the profile asks for, in order, among those this onnxruntime build has (TensorRT >
+CUDA > CPU; ``onnxruntime-gpu`` replaces the ``onnxruntime`` module): a missing one is skipped
+with a warning and the CPU always remains as the fallback. Input and output live in buffers
+allocated once and bound with IOBinding.
+
+A model is accepted only with hierloc's metadata (written by ``hierloc-export onnx``): input
+float32 1x1x480x640, output float32 1xD, ``hierloc.descriptor_dim`` = D. A map records the
+descriptor space its keyframe descriptors came from (``map.metadata["global_descriptor"]``);
+a model of another space (another network or training) is refused, since its descriptors
+cannot be compared with the map's.
+
+Global search: inner product of the PCA'd, L2-normalised query with every keyframe's,
+top-N. Up to ``exhaustive_max_keyframes`` it is exact; above, the first ``coarse_dim`` PCA
+dimensions (those of highest variance) shortlist ``shortlist`` keyframes that are re-ranked on
+all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~16 ms here).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .config import Profile, RetrievalConfig
+from .features import read_image, to_grayscale
+
+DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
+METADATA_FORMAT = "hierloc-global-descriptor-1"
+INPUT_SHAPE = (1, 1, 480, 640)
+PROVIDER_NAMES = {
+    "tensorrt": "TensorrtExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "cpu": "CPUExecutionProvider",
+}
+
+
+class RetrievalError(ValueError):
+    """A retrieval model or map does not fit (wrong shape, metadata or descriptor space)."""
+
+
+def resolve_model_path(model: str) -> Path:
+    """``"default"``: the student shipped in ``hierloc.models``; otherwise a path to an .onnx."""
+    if model == "default":
+        path = Path(str(resources.files("hierloc.models") / DEFAULT_MODEL))
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"{path}: the default retrieval model is missing; build it with hierloc-export (see models/README.md)"
+            )
+        return path
+    path = Path(model).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: retrieval model not found")
+    return path
+
+
+def select_providers(config: RetrievalConfig, available: list[str] | None = None) -> list:
+    """onnxruntime providers (with options) for ``config.providers``, in order, among ``available``.
+
+    A requested provider this onnxruntime lacks is skipped with a warning; the CPU provider is
+    always last, so a session can always be made.
+    """
+    import onnxruntime as ort
+
+    available = list(ort.get_available_providers() if available is None else available)
+    chosen: list = []
+    missing = []
+    for name in config.providers:
+        provider = PROVIDER_NAMES[name]
+        if provider not in available:
+            missing.append(name)
+            continue
+        if name == "tensorrt":
+            cache = Path(config.tensorrt_cache_dir).expanduser()
+            chosen.append((provider, {
+                "trt_fp16_enable": bool(config.tensorrt_fp16),
+                "trt_engine_cache_enable": True,
+                "trt_engine_cache_path": str(cache),
+                "trt_max_workspace_size": int(config.tensorrt_workspace_mb) << 20,
+            }))
+        elif name == "cuda":
+            chosen.append((provider, {}))
+        else:
+            chosen.append(provider)
+    if missing:
+        message = (f"retrieval: onnxruntime here has no {', '.join(missing)} provider "
+                   f"(available: {', '.join(available)}); falling back to "
+                   f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}")
+        warnings.warn(message, RuntimeWarning, stacklevel=2)
+    if not any((p if isinstance(p, str) else p[0]) == "CPUExecutionProvider" for p in chosen):
+        chosen.append("CPUExecutionProvider")
+    return chosen
+
+
+@dataclass
+class ModelInfo:
+    path: Path
+    name: str
+    sha256: str
+    dim: int
+    descriptor_space: str
+    input_name: str
+    output_name: str
+    metadata: dict
+
+    def map_metadata(self, pca_dim: int) -> dict:
+        return {
+            "model": self.name,
+            "sha256": self.sha256,
+            "descriptor_space": self.descriptor_space,
+            "dim": self.dim,
+            "pca_dim": int(pca_dim),
+            "preprocessing": self.metadata.get("hierloc.preprocessing", ""),
+            "search": "inner product on PCA'd, L2-normalised descriptors",
+        }
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def check_model(session, path: Path) -> ModelInfo:
+    """Refuse a model whose input, output or metadata is not hierloc's (error names the file)."""
+    metadata = dict(session.get_modelmeta().custom_metadata_map)
+    if metadata.get("hierloc.format") != METADATA_FORMAT:
+        raise RetrievalError(f"{path}: not a hierloc retrieval model (metadata hierloc.format is "
+                             f"{metadata.get('hierloc.format')!r}, expected {METADATA_FORMAT!r}); export it with hierloc-export onnx")
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if len(inputs) != 1 or len(outputs) != 1:
+        raise RetrievalError(f"{path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")
+    if tuple(inputs[0].shape) != INPUT_SHAPE or inputs[0].type != "tensor(float)":
+        raise RetrievalError(f"{path}: input {inputs[0].name!r} is {inputs[0].type} {inputs[0].shape}, "
+                             f"expected tensor(float) {list(INPUT_SHAPE)}")
+    try:
+        dim = int(metadata["hierloc.descriptor_dim"])
+    except (KeyError, ValueError):
+        raise RetrievalError(f"{path}: metadata hierloc.descriptor_dim is missing or not an integer") from None
+    if tuple(outputs[0].shape) != (1, dim) or outputs[0].type != "tensor(float)":
+        raise RetrievalError(f"{path}: output {outputs[0].name!r} is {outputs[0].type} {outputs[0].shape}, "
+                             f"expected tensor(float) [1, {dim}] (hierloc.descriptor_dim)")
+    return ModelInfo(
+        path=path,
+        name=metadata.get("hierloc.name", path.stem),
+        sha256=_sha256(path),
+        dim=dim,
+        descriptor_space=metadata.get("hierloc.descriptor_space", ""),
+        input_name=inputs[0].name,
+        output_name=outputs[0].name,
+        metadata=metadata,
+    )
+
+
+class GlobalDescriptorModel:
+    """The retrieval network in onnxruntime: ``model(image_gray) -> float32 D`` (a view)."""
+
+    def __init__(self, config: RetrievalConfig | None = None, model: str | None = None):
+        import onnxruntime as ort
+
+        self.config = config or RetrievalConfig()
+        self.path = resolve_model_path(model or self.config.model)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = int(self.config.threads)
+        options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        providers = select_providers(self.config)
+        if any(not isinstance(p, str) and p[0] == "TensorrtExecutionProvider" for p in providers):
+            Path(self.config.tensorrt_cache_dir).expanduser().mkdir(parents=True, exist_ok=True)
+        try:
+            self.session = ort.InferenceSession(str(self.path), options, providers=providers)
+        except Exception as error:  # onnxruntime raises its own exception types
+            raise RetrievalError(f"{self.path}: onnxruntime cannot load the model ({error})") from None
+        self.info = check_model(self.session, self.path)
+        self.providers = self.session.get_providers()
+        _, _, height, width = INPUT_SHAPE
+        self._resized = np.empty((height, width), np.uint8)
+        self._input = np.empty(INPUT_SHAPE, np.float32)
+        self._output = np.empty((1, self.info.dim), np.float32)
+        self._binding = self.session.io_binding()
+        self._binding.bind_cpu_input(self.info.input_name, self._input)
+        self._binding.bind_ortvalue_output(self.info.output_name, ort.OrtValue.ortvalue_from_numpy(self._output))
+
+    @property
+    def dim(self) -> int:
+        return self.info.dim
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """The descriptor of a grayscale (or BGR) image; valid until the next call."""
+        gray = to_grayscale(image)
+        if gray.size == 0:
+            raise ValueError("retrieval: empty image")
+        _, _, height, width = INPUT_SHAPE
+        interpolation = cv2.INTER_AREA if gray.shape[1] > width else cv2.INTER_LINEAR
+        cv2.resize(gray, (width, height), dst=self._resized, interpolation=interpolation)
+        np.copyto(self._input[0, 0], self._resized)
+        self.session.run_with_iobinding(self._binding)
+        return self._output[0]
+
+
+def fit_pca(descriptors: np.ndarray, pca_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (D) and components (D x d, d = min(pca_dim, K, D)), highest variance first."""
+    descriptors = np.asarray(descriptors, np.float64)
+    k, d = descriptors.shape
+    dim = min(int(pca_dim), k, d)
+    mean = descriptors.mean(axis=0) if k else np.zeros(d)
+    if dim == 0:
+        return mean.astype(np.float32), np.zeros((d, 0), np.float32)
+    _, _, vt = np.linalg.svd(descriptors - mean, full_matrices=False)
+    return mean.astype(np.float32), np.ascontiguousarray(vt[:dim].T, dtype=np.float32)
+
+
+def project(descriptors: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
+    projected = (np.atleast_2d(descriptors) - mean) @ components
+    norms = np.linalg.norm(projected, axis=1, keepdims=True)
+    return (projected / np.maximum(norms, 1e-12)).astype(np.float32)
+
+
+def add_global_descriptors(map, image_paths: list, profile: Profile, model: GlobalDescriptorModel | None = None):
+    """The map with keyframe descriptors, their PCA and ``metadata["global_descriptor"]``.
+
+    ``image_paths`` are the keyframe images in keyframe order (one per keyframe).
+    """
+    if len(image_paths) != map.num_keyframes:
+        raise ValueError(f"add_global_descriptors: {len(image_paths)} images for {map.num_keyframes} keyframes")
+    model = model or GlobalDescriptorModel(profile.retrieval)
+    descriptors = np.empty((len(image_paths), model.dim), np.float32)
+    for i, path in enumerate(image_paths):
+        descriptors[i] = model(read_image(path))
+    mean, components = fit_pca(descriptors, profile.retrieval.pca_dim)
+    result = map.with_arrays(
+        keyframe_global_descriptors=descriptors,
+        pca_mean=mean,
+        pca_components=components,
+        keyframe_global_pca=project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32),
+    )
+    result.metadata["global_descriptor"] = model.info.map_metadata(components.shape[1])
+    return result
+
+
+def check_map_fits_model(map, info: ModelInfo) -> None:
+    """Refuse a map whose descriptors did not come from this model's descriptor space."""
+    where = getattr(map, "path", None) or "<map>"
+    for name in ("keyframe_global_pca", "pca_mean", "pca_components"):
+        if not map.has(name):
+            raise RetrievalError(f"{where}: the map has no {name}; rebuild it with retrieval "
+                                 "(hierloc map build without --no-retrieval)")
+    recorded = map.metadata.get("global_descriptor") or {}
+    if int(map.pca_mean.shape[0]) != info.dim or int(recorded.get("dim", info.dim)) != info.dim:
+        raise RetrievalError(f"{where}: the map's global descriptors have dimension {int(map.pca_mean.shape[0])}, "
+                             f"the model {info.path} outputs {info.dim}")
+    space = recorded.get("descriptor_space", "")
+    if space and info.descriptor_space and space != info.descriptor_space:
+        raise RetrievalError(f"{where}: the map's descriptors come from model {recorded.get('model')!r} "
+                             f"(descriptor space {space}), not from {info.path} ({info.name}, {info.descriptor_space}); "
+                             "rebuild the map's descriptors with this model or set retrieval.model to the map's")
+    if not space and recorded.get("sha256") and recorded["sha256"] != info.sha256:
+        raise RetrievalError(f"{where}: the map's descriptors come from a model with sha256 {recorded['sha256']}, "
+                             f"not {info.path} ({info.sha256})")
+
+
+class GlobalIndex:
+    """Top-N keyframes by inner product on PCA'd, L2-normalised descriptors."""
+
+    def __init__(self, keyframe_pca: np.ndarray, config: RetrievalConfig | None = None):
+        config = config or RetrievalConfig()
+        self.database = np.ascontiguousarray(keyframe_pca, dtype=np.float32)
+        count, dim = self.database.shape
+        self.exhaustive = count <= config.exhaustive_max_keyframes or dim <= config.coarse_dim
+        self.shortlist = int(config.shortlist)
+        self.coarse = None if self.exhaustive else np.ascontiguousarray(self.database[:, : config.coarse_dim])
+        self._scores = np.empty(count, np.float32)
+
+    def __len__(self) -> int:
+        return len(self.database)
+
+    def search(self, query: np.ndarray, num: int) -> np.ndarray:
+        count = len(self.database)
+        num = min(int(num), count)
+        if num <= 0:
+            return np.zeros(0, np.int32)
+        if self.exhaustive:
+            candidates = None
+            scores = np.dot(self.database, query, out=self._scores)
+        else:
+            coarse = np.dot(self.coarse, query[: self.coarse.shape[1]], out=self._scores)
+            keep = min(max(self.shortlist, num), count)
+            candidates = np.argpartition(-coarse, keep - 1)[:keep]
+            scores = self.database[candidates] @ query
+        if num < len(scores):
+            top = np.argpartition(-scores, num - 1)[:num]
+        else:
+            top = np.arange(len(scores))
+        # best first; equal scores keep the lower keyframe index first
+        keys = candidates[top] if candidates is not None else top
+        order = np.lexsort((keys, -scores[top]))
+        return keys[order].astype(np.int32)
+
+
+class RetrievalPrior:
+    """``prior_frames(image_gray, num)``: the ``num`` keyframes most similar to the image.
+
+    ``last_timings``: milliseconds of the last call, ``network`` and ``global_search``.
+    """
+
+    def __init__(self, map, profile: Profile, model: GlobalDescriptorModel | None = None):
+        self.map = map
+        self.config = profile.retrieval
+        self.model = model or GlobalDescriptorModel(self.config)
+        if map.num_keyframes == 0:
+            self.index = GlobalIndex(np.zeros((0, 1), np.float32), self.config)
+            self.mean = np.zeros(self.model.dim, np.float32)
+            self.components = np.zeros((self.model.dim, 1), np.float32)
+        else:
+            check_map_fits_model(map, self.model.info)
+            self.mean = np.ascontiguousarray(map.pca_mean, np.float32)
+            self.components = np.ascontiguousarray(map.pca_components, np.float32)
+            self.index = GlobalIndex(map.keyframe_global_pca, self.config)
+        self._projected = np.empty(self.components.shape[1], np.float32)
+        self.last_timings: dict[str, float] = {}
+
+    def _project(self, raw: np.ndarray) -> np.ndarray:
+        np.dot(raw - self.mean, self.components, out=self._projected)
+        self._projected /= max(float(np.linalg.norm(self._projected)), 1e-12)
+        return self._projected
+
+    def prior_frames(self, image_gray: np.ndarray, num: int | None = None) -> np.ndarray:
+        num = int(self.config.num_prior_frames if num is None else num)
+        start = time.perf_counter()
+        raw = self.model(image_gray)
+        network = time.perf_counter()
+        if len(self.index) == 0:
+            frames = np.zeros(0, np.int32)
+        else:
+            frames = self.index.search(self._project(raw), num)
+        end = time.perf_counter()
+        self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
+        return frames
