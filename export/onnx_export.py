@@ -17,6 +17,8 @@ import onnx
 import onnx.numpy_helper
 import torch
 
+from hierloc.atomic import sha256_file
+
 from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING
 
 OPSET = 17  # the legacy exporter's highest; TensorRT 8.5+ (JetPack 5) parses it
@@ -52,11 +54,7 @@ def _atomic_save(model: onnx.ModelProto, path: Path) -> None:
 
 
 def sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return sha256_file(path)
 
 
 def weights_digest(model: onnx.ModelProto) -> str:

@@ -17,12 +17,12 @@ else ``~/.cache/hierloc/demo``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
 from pathlib import Path
 
+from .atomic import sha256_file
 from .config import Profile, load_profile, to_dict
 
 #: The demo scene (see :func:`hierloc.synthetic.generate_scene`).
@@ -97,11 +97,7 @@ def retrieval_model_sha256(profile: Profile) -> str | None:
         path = resolve_model_path(profile.retrieval.model)
     except (ImportError, FileNotFoundError):
         return None
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return sha256_file(path)
 
 
 def make_localizer(map, profile: Profile):

@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .atomic import sha256_file
 from .config import Profile, RetrievalConfig
 from .features import read_image, to_grayscale
 
@@ -122,14 +123,6 @@ class ModelInfo:
         }
 
 
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def check_model(session, path: Path) -> ModelInfo:
@@ -154,7 +147,7 @@ def check_model(session, path: Path) -> ModelInfo:
     return ModelInfo(
         path=path,
         name=metadata.get("hierloc.name", path.stem),
-        sha256=_sha256(path),
+        sha256=sha256_file(path),
         dim=dim,
         descriptor_space=metadata.get("hierloc.descriptor_space", ""),
         input_name=inputs[0].name,
