@@ -4,6 +4,7 @@
     hierloc-export distill --images DIR... --teacher densevlad --weights W.pt --out RUN/
     hierloc-export onnx RUN/ --out models/NAME.onnx [--int8 models/NAME_int8.onnx]
     hierloc-export baseline --weights W.pt --out build/baseline.onnx
+    hierloc-export quantize MODEL.onnx --static --calibration DIR... --out MODEL_static_int8.onnx
 """
 
 from __future__ import annotations
@@ -109,9 +110,20 @@ def _cmd_baseline(args) -> int:
 
 
 def _cmd_quantize(args) -> int:
-    from .onnx_export import quantize_int8
+    from .onnx_export import quantize_int8, quantize_static_int8
 
-    print(json.dumps(quantize_int8(args.model, args.out), indent=2))
+    if not args.static:
+        if args.calibration:
+            raise ValueError("--calibration is for --static (dynamic int8 needs no calibration)")
+        print(json.dumps(quantize_int8(args.model, args.out), indent=2))
+        return 0
+    from .distill import collect_images
+
+    if not args.calibration:
+        raise ValueError("--static needs --calibration DIR... (training images, never evaluation queries)")
+    per_folder = max(1, args.calibration_images // len(args.calibration))
+    images = [path for path, _ in collect_images(args.calibration, args.exclude_queries or [], per_folder)]
+    print(json.dumps(quantize_static_int8(args.model, args.out, images, args.fp32_blocks), indent=2))
     return 0
 
 
@@ -157,9 +169,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_baseline)
 
-    p = verbs.add_parser("quantize", help="dynamic int8 of an exported model's MatMul/Gemm")
+    p = verbs.add_parser("quantize", help="int8 of an exported model: dynamic MatMul/Gemm, or --static convolutions")
     p.add_argument("model")
     p.add_argument("--out", required=True)
+    p.add_argument("--static", action="store_true", help="static int8 (QDQ, per-channel) of the encoder convolutions; CPU only")
+    p.add_argument("--calibration", nargs="+", metavar="DIR", help="--static: training image folders (recursive)")
+    p.add_argument("--calibration-images", type=int, default=100, help="--static: about this many, evenly spread over the folders")
+    p.add_argument("--exclude-queries", nargs="*", metavar="DATASET", help="--static: never calibrate on these datasets' queries")
+    p.add_argument("--fp32-blocks", type=int, default=4, help="--static: leading encoder blocks kept fp32 (see onnx_export.STATIC_FP32_BLOCKS)")
     p.set_defaults(func=_cmd_quantize)
     return parser
 

@@ -140,3 +140,72 @@ def quantize_int8(fp32_path: str | Path, out: str | Path) -> dict:
     onnx.checker.check_model(model)
     _atomic_save(model, out)
     return {"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out)}
+
+
+# The convolutions of the first encoder blocks stay fp32 in the static variant: measured on the
+# trained width-1.0 student, int8 there wrecks the descriptors of smooth, low-contrast images
+# (Nordland summer frames held out from calibration: mean cosine to fp32 0.14 with every block
+# int8, 0.25 with blocks 0-1 fp32, 0.89 with blocks 0-2, 0.91 with blocks 0-3; models/README.md),
+# while they cost little of the time. Even so, recall dropped (R@10 18.6 vs 22.4 %): not shipped. NetVLAD, the projection and the final L2 stay fp32 too: the soft assignment
+# (alpha ~30) and the intra-normalisation amplify quantisation error.
+STATIC_FP32_BLOCKS = 4
+
+
+def _static_excluded_nodes(model: onnx.ModelProto, fp32_blocks: int) -> list[str]:
+    early = tuple(f"/features/features.{b}/" for b in range(fp32_blocks))
+    return [n.name for n in model.graph.node if not n.name.startswith("/features/") or n.name.startswith(early)]
+
+
+def quantize_static_int8(fp32_path: str | Path, out: str | Path, calibration_images: list[str | Path],
+                         fp32_blocks: int = STATIC_FP32_BLOCKS) -> dict:
+    """Static int8 (QDQ; weights int8 per channel, activations uint8, min-max calibration) of the
+    encoder's convolutions from block ``fp32_blocks`` on, calibrated on ``calibration_images``
+    (training images, never evaluation queries). CPU only: TensorRT takes the fp32 graph."""
+    import tempfile
+
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    from hierloc.features import read_image
+
+    from .distill import to_input
+
+    fp32_path, out = Path(fp32_path), Path(out)
+    if not calibration_images:
+        raise ValueError("static int8 needs calibration images (--calibration DIR...)")
+    source = onnx.load(str(fp32_path))
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self._paths = iter(calibration_images)
+
+        def get_next(self):
+            path = next(self._paths, None)
+            return None if path is None else {INPUT_NAME: to_input(read_image(path))[None, None]}
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as temp:
+        prepared = Path(temp) / "prepared.onnx"
+        quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
+        quantized = Path(temp) / "static.onnx"
+        quantize_static(str(prepared), str(quantized), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        op_types_to_quantize=["Conv", "Clip", "Add"],
+                        nodes_to_exclude=_static_excluded_nodes(onnx.load(str(prepared)), fp32_blocks),
+                        calibrate_method=CalibrationMethod.MinMax)
+        model = onnx.load(str(quantized))
+    metadata = {p.key: p.value for p in source.metadata_props}
+    metadata["hierloc.name"] = metadata.get("hierloc.name", fp32_path.stem) + "_static_int8"
+    metadata["hierloc.quantization"] = json.dumps({
+        "kind": "static int8 (onnxruntime quantize_static, QDQ, per-channel int8 weights, uint8 activations, min-max)",
+        "quantized": f"encoder Conv/Clip/Add from block {fp32_blocks} on", "fp32": f"encoder blocks 0-{fp32_blocks - 1}, NetVLAD, projection",
+        "calibration_images": len(calibration_images)})
+    hints = json.loads(metadata.get("hierloc.providers", "{}") or "{}")
+    hints["order"] = ["cpu"]
+    hints["cpu"] = {"fallback": True, "note": "static int8 QDQ for x86/ARM CPUs; TensorRT/CUDA: use the fp32 model"}
+    metadata["hierloc.providers"] = json.dumps(hints)
+    _set_metadata(model, metadata)
+    onnx.checker.check_model(model)
+    _atomic_save(model, out)
+    return {"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out), "fp32_blocks": fp32_blocks,
+            "calibration_images": len(calibration_images)}

@@ -42,8 +42,9 @@ def add_parsers(verbs) -> None:
     p = verbs.add_parser("retrieval", help="Recall@1/5/10 and ms per image: teacher, student fp32/int8, baselines")
     p.add_argument("--data", default=None, help="the shared data folder (default: $HIERLOC_DATA or ../shared/data)")
     p.add_argument("--datasets", nargs="+", default=["nordland", "herzjesu", "templering"])
-    p.add_argument("--student", default="default", help="fp32 student .onnx (default: the shipped one)")
-    p.add_argument("--student-int8", default=None, help="int8 student .onnx (default: beside the fp32 one, *_int8.onnx)")
+    p.add_argument("--student", default="default-fp32", help="fp32 student .onnx (default: the shipped one)")
+    p.add_argument("--student-int8", default="default-int8",
+                   help="int8 student .onnx (default: the shipped static-int8 one)")
     p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
     p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
     p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail"])
@@ -159,13 +160,10 @@ def _methods(args) -> dict:
     if student is not None and "student_fp32" in wanted:
         methods["student_fp32"] = _onnx_method(str(student), args.threads)
     if student is not None and "student_int8" in wanted:
-        int8 = Path(args.student_int8) if args.student_int8 else student.with_name(student.stem + "_int8.onnx")
-        if not int8.is_file() and not args.student_int8:
-            int8 = Path("build/models") / (student.stem + "_int8.onnx")
-        if int8.is_file():
-            methods["student_int8"] = _onnx_method(str(int8), args.threads)
-        else:
-            print(f"hierloc-bench: skipping student_int8: {int8} not found (hierloc-export onnx --int8)", file=sys.stderr)
+        try:
+            methods["student_int8"] = _onnx_method(str(resolve_model_path(args.student_int8)), args.threads)
+        except FileNotFoundError as error:
+            print(f"hierloc-bench: skipping student_int8: {error}", file=sys.stderr)
     if "baseline" in wanted:
         if Path(args.baseline).is_file():
             methods["baseline"] = _onnx_method(args.baseline, args.threads)

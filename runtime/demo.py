@@ -94,7 +94,7 @@ def retrieval_model_sha256(profile: Profile) -> str | None:
     try:
         from .retrieval import resolve_model_path
 
-        path = resolve_model_path(profile.retrieval.model)
+        path = resolve_model_path(profile.retrieval.model, profile.retrieval)
     except (ImportError, FileNotFoundError):
         return None
     return sha256_file(path)

@@ -33,7 +33,11 @@ from .atomic import sha256_file
 from .config import Profile, RetrievalConfig
 from .features import read_image, to_grayscale
 
+# "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own
+# fp16 engine from it) and to the static-int8 graph on CPU-only machines, where it is measured
+# 1.5x faster (models/README.md). Both share one descriptor space, so maps built with either work.
 DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
+DEFAULT_CPU_MODEL = "mobilenetvlad_w1_densevlad256_static_int8.onnx"
 METADATA_FORMAT = "hierloc-global-descriptor-1"
 INPUT_SHAPE = (1, 1, 480, 640)
 PROVIDER_NAMES = {
@@ -47,10 +51,24 @@ class RetrievalError(ValueError):
     """A retrieval model or map does not fit (wrong shape, metadata or descriptor space)."""
 
 
-def resolve_model_path(model: str) -> Path:
-    """``"default"``: the student shipped in ``hierloc.models``; otherwise a path to an .onnx."""
-    if model == "default":
-        path = Path(str(resources.files("hierloc.models") / DEFAULT_MODEL))
+def _gpu_provider_available(config: RetrievalConfig | None) -> bool:
+    import onnxruntime as ort
+
+    available = set(ort.get_available_providers())
+    wanted = config.providers if config is not None else ["tensorrt", "cuda"]
+    return any(name != "cpu" and PROVIDER_NAMES[name] in available for name in wanted)
+
+
+def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Path:
+    """A model path. Shipped students in ``hierloc.models``: ``"default-fp32"``, ``"default-int8"``
+    (static int8, for CPUs), and ``"default"``: fp32 when ``config`` names a GPU provider this
+    onnxruntime has, else int8 (fp32 if the int8 file is absent). Anything else is a path."""
+    if model in ("default", "default-fp32", "default-int8"):
+        shipped = Path(str(resources.files("hierloc.models")))
+        cpu_only = model == "default-int8" or (model == "default" and not _gpu_provider_available(config))
+        path = shipped / (DEFAULT_CPU_MODEL if cpu_only else DEFAULT_MODEL)
+        if model == "default" and not path.is_file():
+            path = shipped / DEFAULT_MODEL
         if not path.is_file():
             raise FileNotFoundError(
                 f"{path}: the default retrieval model is missing; build it with hierloc-export (see models/README.md)"
@@ -163,7 +181,7 @@ class GlobalDescriptorModel:
         import onnxruntime as ort
 
         self.config = config or RetrievalConfig()
-        self.path = resolve_model_path(model or self.config.model)
+        self.path = resolve_model_path(model or self.config.model, self.config)
         options = ort.SessionOptions()
         options.intra_op_num_threads = int(self.config.threads)
         options.inter_op_num_threads = 1

@@ -164,3 +164,35 @@ def test_collect_images_never_takes_a_query(tmp_path):
     assert sorted(relative for _, relative in found) == ["scene/images/map/0000.png", "scene/images/map/0001.png"]
     with pytest.raises(FileNotFoundError, match="queries_with_intrinsics.txt"):
         collect_images([str(dataset / "images")], [str(tmp_path)])
+
+
+def test_static_int8_quantizes_only_the_later_encoder_blocks(exported, tmp_path):
+    from hierloc.config import RetrievalConfig
+    from hierloc.retrieval import GlobalDescriptorModel
+    from hierloc_export.onnx_export import quantize_static_int8
+
+    _, out, _, _ = exported
+    rng = np.random.default_rng(5)
+    paths = []
+    for i in range(4):
+        path = tmp_path / f"calibration_{i}.png"
+        cv2.imwrite(str(path), cv2.GaussianBlur(rng.integers(0, 255, (240, 320), dtype=np.uint8), (0, 0), 2))
+        paths.append(path)
+    with pytest.raises(ValueError, match="calibration"):
+        quantize_static_int8(out, tmp_path / "none.onnx", [])
+    report = quantize_static_int8(out, tmp_path / "static.onnx", paths, fp32_blocks=4)
+    model = onnx.load(report["path"])
+    quantized_convs = {n.input[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
+    assert quantized_convs, "nothing was quantized"
+    convs = [n for n in model.graph.node if n.op_type == "Conv"]
+    produced_by_dq = {n.output[0] for n in model.graph.node if n.op_type == "DequantizeLinear"}
+    int8_convs = [n.name for n in convs if n.input[0] in produced_by_dq]
+    assert int8_convs and all(not n.startswith(("/features/features.0/", "/features/features.3/", "/netvlad")) for n in int8_convs)
+    assert any(n.startswith("/features/features.17/") for n in int8_convs)
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert json.loads(meta["hierloc.providers"])["order"] == ["cpu"] and "static int8" in meta["hierloc.quantization"]
+    fp32 = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=str(out))
+    static = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=report["path"])
+    assert static.info.descriptor_space == fp32.info.descriptor_space
+    image = cv2.imread(str(paths[0]), cv2.IMREAD_GRAYSCALE)
+    assert static(image).shape == (32,) and np.isclose(np.linalg.norm(static(image)), 1.0, atol=1e-4)

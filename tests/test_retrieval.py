@@ -300,3 +300,24 @@ def test_densevlad_fit_save_load_round_trip(tmp_path):
     np.savez(tmp_path / "bad.npz", centroids=np.zeros((4, 128)))
     with pytest.raises(ValueError, match="bad.npz: not a DenseVLAD file"):
         DenseVLAD.load(tmp_path / "bad.npz")
+
+
+def test_default_model_is_int8_on_cpu_and_fp32_where_a_gpu_provider_runs(monkeypatch):
+    import onnxruntime
+
+    from hierloc.retrieval import DEFAULT_CPU_MODEL, DEFAULT_MODEL
+
+    try:
+        resolve_model_path("default-fp32")
+        resolve_model_path("default-int8")
+    except FileNotFoundError as error:
+        pytest.skip(str(error))
+    cpu = load_profile("default").retrieval
+    monkeypatch.setattr(onnxruntime, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    assert resolve_model_path("default", cpu).name == DEFAULT_CPU_MODEL
+    monkeypatch.setattr(onnxruntime, "get_available_providers",
+                        lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert resolve_model_path("default", cpu).name == DEFAULT_MODEL
+    cpu_only = load_profile("default").replace(retrieval={"providers": ["cpu"]}).retrieval
+    assert resolve_model_path("default", cpu_only).name == DEFAULT_CPU_MODEL
+    assert resolve_model_path("default-fp32", cpu_only).name == DEFAULT_MODEL
