@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from .atomic import write_text_atomic
+from .features import read_image
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff"}
 
@@ -89,8 +90,6 @@ class Service:
             os.replace(frame, self.done / frame.name)
 
     def process(self, frame: Path) -> dict:
-        from .features import read_image
-
         record = {"name": frame.name, "time": time.time()}
         try:
             image = read_image(frame)
