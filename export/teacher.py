@@ -2,7 +2,7 @@
 
 ``--teacher`` takes one of
 
-* ``densevlad`` -- fit the built-in DenseVLAD (:mod:`hierloc.densevlad`: dense RootSIFT, VLAD,
+* ``densevlad`` -- fit the built-in DenseVLAD (:mod:`hierloc.bench.densevlad`: dense RootSIFT, VLAD,
   PCA whitening; no download) on the training images and save it as ``RUN/teacher.npz``;
 * ``densevlad:FILE.npz`` -- a DenseVLAD fitted before (``hierloc-export teacher`` writes one);
 * ``npz:FILE.npz`` -- descriptors computed by any other model (e.g. NetVLAD): arrays ``names``
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hierloc.densevlad import DenseVLAD, DenseVLADConfig, fit_densevlad
+from hierloc.bench.densevlad import DenseVLAD, DenseVLADConfig, fit_densevlad
 from hierloc.features import read_image
 
 

@@ -636,7 +636,7 @@ def reprojection_errors(built: Map) -> np.ndarray:
 
 def build_map_from_colmap(model_dir, images_dir, profile: Profile | None = None, **kwargs) -> tuple[Map, dict]:
     """``build_map`` on the registered images of a COLMAP model (its points3D are ignored)."""
-    from .colmap import read_model
+    from .formats.colmap import read_model
 
     model = read_model(model_dir)
     images_dir = Path(images_dir)
@@ -659,7 +659,7 @@ def import_colmap(
 ) -> tuple[Map, dict]:
     """A map from a COLMAP reconstruction: its cameras, poses, 3D points and tracks; keypoints
     and descriptors from ``database.db``. Keypoints stay at the model's camera resolution."""
-    from .colmap import ColmapError, read_database, read_model
+    from .formats.colmap import ColmapError, read_database, read_model
 
     started = time.perf_counter()
     profile = profile or load_profile("default")
@@ -811,7 +811,7 @@ def cli_import_colmap(args) -> int:
 
 
 def cli_import_kapture(args) -> int:
-    from .kapture import read_kapture, resolve_kapture_dir
+    from .formats.kapture import read_kapture, resolve_kapture_dir
 
     folder = resolve_kapture_dir(args.kapture, "mapping")
     images = read_kapture(folder)

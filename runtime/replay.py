@@ -71,7 +71,7 @@ def read_done(out_path: Path) -> list[dict]:
 
 
 def _kapture_records(path):
-    from .kapture import read_kapture
+    from .formats.kapture import read_kapture
 
     return read_kapture(path, require_poses=False)
 
@@ -127,7 +127,7 @@ def replay(
     ``None``: the profile's. ``localizer``: reuse an existing :class:`hierloc.localizer.Localizer`
     (its map and profile win). The report is also returned when ``report_path`` is ``None``.
     """
-    from .colmap import load_dataset_queries, load_queries_gt
+    from .formats.queries import load_dataset_queries, load_queries_gt
     from .localizer import Localizer
     from .map import Map
     from .metrics import build_report

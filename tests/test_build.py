@@ -20,7 +20,7 @@ from hierloc.build import (
     undistort_keypoints,
 )
 from hierloc.cli import main
-from hierloc.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
+from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
 from hierloc.config import load_profile
 from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
 from hierloc.map import Map
@@ -327,7 +327,7 @@ def test_import_colmap_refuses_unknown_image(templering_map, tmp_path, capsys):
 def test_import_colmap_refuses_a_database_from_another_model(templering_map, tmp_path, capsys):
     original = Map.load(templering_map)
     sparse, database = map_to_colmap(original, tmp_path)
-    from hierloc.colmap import read_database
+    from hierloc.formats.colmap import read_database
 
     cameras, rows = read_database(database)
     rows["templeR0004.png"].keypoints[:] += 1.0  # not the keypoints the model's POINTS2D index

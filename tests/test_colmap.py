@@ -7,20 +7,19 @@ import struct
 import numpy as np
 import pytest
 
-from hierloc.colmap import (
+from hierloc.formats.colmap import (
     ColmapError,
     ColmapImage,
     ColmapModel,
     ColmapPoint3D,
     DatabaseImage,
     detect_model_format,
-    load_dataset_queries,
-    load_queries_gt,
     read_database,
     read_model,
     write_database,
     write_model,
 )
+from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera, invert_pose, pose_from_qt, rotmat_to_qvec
 
 

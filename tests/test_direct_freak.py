@@ -1,4 +1,4 @@
-"""Direct+FREAK baseline (hierloc.direct_freak) and the ``hierloc-bench baselines`` pieces."""
+"""Direct+FREAK baseline (hierloc.bench.direct_freak) and the ``hierloc-bench baselines`` pieces."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hierloc.bench_baselines import (
+from hierloc.bench.baselines import (
     METHODS,
     OBJECT_THRESHOLDS_M,
     add_parsers,
@@ -19,7 +19,7 @@ from hierloc.bench_baselines import (
 )
 from hierloc.build import build_map
 from hierloc.config import load_profile
-from hierloc.direct_freak import DirectFreakLocalizer, hamming_two_nearest
+from hierloc.bench.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.features import read_image
 from hierloc.geometry import pose_error
 from hierloc.map import Map

@@ -10,7 +10,7 @@ from hierloc.cli import main
 from hierloc.config import load_profile
 from hierloc.features import SiftExtractor, read_image
 from hierloc.geometry import invert_pose, pose_from_qt
-from hierloc.kapture import KaptureError, read_kapture, resolve_kapture_dir
+from hierloc.formats.kapture import KaptureError, read_kapture, resolve_kapture_dir
 from hierloc.map import Map
 
 # Measured: 2,162 points from the 12 mapping images (default profile); floor with margin.

@@ -164,7 +164,7 @@ def test_herzjesu_oracle_within_5cm(herzjesu, tmp_path):
 @pytest.mark.data
 def test_stairs_queries_not_localized(dataset):
     root = dataset("stairs")
-    from hierloc.kapture import read_kapture
+    from hierloc.formats.kapture import read_kapture
 
     records = read_kapture(root / "query", require_poses=False)
     if not all(r.path.is_file() for r in records):
@@ -175,7 +175,7 @@ def test_stairs_queries_not_localized(dataset):
 def test_other_scene_is_not_localized(herzjesu, dataset):
     """Precision stand-in for stairs: fountain-P11 and entry-P10 images (other facades) against
     the herzjesu map, with every keyframe as prior and with ten random keyframes."""
-    from hierloc.colmap import read_model
+    from hierloc.formats.colmap import read_model
     from hierloc.features import read_image
     from hierloc.localizer import Localizer
 
@@ -199,7 +199,7 @@ def test_other_scene_is_not_localized(herzjesu, dataset):
 def test_virtual_gallery_kapture_queries(dataset, tmp_path):
     """A kapture query folder serves as query list and ground truth (rig cameras composed)."""
     from hierloc.build import build_map
-    from hierloc.kapture import read_kapture
+    from hierloc.formats.kapture import read_kapture
 
     root = dataset("virtual_gallery")
     built, _ = build_map(read_kapture(root / "mapping"), load_profile("default"), progress=False, retrieval=False)

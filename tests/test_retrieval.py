@@ -273,7 +273,7 @@ def test_default_student_retrieves_map_images_themselves(dataset):
 
 # --- DenseVLAD (the torch-free teacher) -----------------------------------------------------------
 def test_vlad_on_a_known_case():
-    from hierloc.densevlad import vlad
+    from hierloc.bench.densevlad import vlad
 
     centroids = np.array([[0.0, 0.0], [10.0, 0.0]], np.float32)
     descriptors = np.array([[1.0, 0.0], [0.0, 1.0], [9.0, 0.0]], np.float32)
@@ -285,7 +285,7 @@ def test_vlad_on_a_known_case():
 
 
 def test_densevlad_fit_save_load_round_trip(tmp_path):
-    from hierloc.densevlad import DenseVLAD, DenseVLADConfig, fit_densevlad
+    from hierloc.bench.densevlad import DenseVLAD, DenseVLADConfig, fit_densevlad
 
     rng = np.random.default_rng(0)
     import cv2

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from hierloc import synthetic
-from hierloc.colmap import load_dataset_queries, load_queries_gt, read_model
+from hierloc.formats.colmap import read_model
+from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera, invert_pose, project
 from hierloc.map import Map, verify_map
 from hierloc.synthetic import Plane, build_scene, generate_scene, look_pose, render_view, synthetic_map

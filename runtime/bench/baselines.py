@@ -5,7 +5,7 @@
 Methods, each over every query that has ground truth:
 
 * ``direct_freak``: FREAK of the query against all map points, PnP-RANSAC
-  (:mod:`hierloc.direct_freak`; the paper: 20.1 % recall);
+  (:mod:`hierloc.bench.direct_freak`; the paper: 20.1 % recall);
 * ``perfect_sift``: the hierarchical localizer with the oracle prior, the N keyframes nearest the
   ground-truth pose (the paper's "Perfect+SIFT", 39.3 %);
 * ``hierarchical_all``: the hierarchical localizer with every keyframe as prior frames;
@@ -57,11 +57,12 @@ def load_benchmark_dataset(root) -> tuple[list, list, dict]:
     ``map_images``: ``[(name, path, Camera, world_from_camera)]`` for ``build.build_map``;
     ``queries``: ``[(name, image path, Camera)]``; ``gt``: ``{name: world_from_camera}``.
     """
-    from .colmap import load_dataset_queries, load_queries_gt, read_model
+    from ..formats.colmap import read_model
+    from ..formats.queries import load_dataset_queries, load_queries_gt
 
     root = Path(root)
     if (root / "mapping" / "sensors").is_dir():
-        from .kapture import read_kapture
+        from ..formats.kapture import read_kapture
 
         map_images = [tuple(image) for image in read_kapture(root / "mapping")]
         records = read_kapture(root / "query", require_poses=False) if (root / "query" / "sensors").is_dir() else []
@@ -93,8 +94,8 @@ def default_thresholds(map) -> tuple[float, ...]:
 # --- one method ----------------------------------------------------------------------------------
 def evaluate_method(localize, queries, images: dict, gt: dict, thresholds) -> dict:
     """Run ``localize(name, image, camera) -> Result`` on every query; recall, errors, timings."""
-    from .geometry import pose_error
-    from .metrics import accuracy, build_report
+    from ..geometry import pose_error
+    from ..metrics import accuracy, build_report
 
     records = []
     for name, _, camera in queries:
@@ -119,8 +120,8 @@ def _skip(reason: str) -> dict:
 
 def run_method(method: str, map, profile, queries, images, gt, thresholds) -> dict:
     """One row of the table; ``{"skipped": why}`` when the method cannot run on this map."""
-    from .localizer import Localizer
-    from .priors import RetrievalSource, oracle_prior_frames
+    from ..localizer import Localizer
+    from ..priors import RetrievalSource, oracle_prior_frames
 
     if method == "direct_freak":
         from .direct_freak import DirectFreakLocalizer
@@ -160,11 +161,11 @@ def run_method(method: str, map, profile, queries, images, gt, thresholds) -> di
 def baselines_report(dataset, map=None, profile="default", methods=METHODS, thresholds=None,
                      save_map=None, progress: bool = True) -> dict:
     """The whole report as a dict (``run_baselines`` prints it). ``map``: a Map, a path or None."""
-    from .bench import machine_description
-    from .build import build_map
-    from .config import load_profile
-    from .features import read_image
-    from .map import Map
+    from .machine import machine_description
+    from ..build import build_map
+    from ..config import load_profile
+    from ..features import read_image
+    from ..map import Map
 
     root = Path(dataset)
     if isinstance(profile, str):
@@ -210,7 +211,7 @@ def run_baselines(args) -> int:
     text = json.dumps(report, indent=1)
     print(text)
     if args.out:
-        from .atomic import write_json_atomic
+        from ..atomic import write_json_atomic
 
         write_json_atomic(Path(args.out), report)
     return 0

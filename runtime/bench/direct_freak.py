@@ -29,12 +29,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .build import compute_freak
-from .features import SiftExtractor, to_grayscale
-from .localizer import Result
-from .numba_setup import numba, njit
-from .pose import estimate_pose
-from .profiler import Profiler
+from ..build import compute_freak
+from ..features import SiftExtractor, to_grayscale
+from ..localizer import Result
+from ..numba_setup import numba, njit
+from ..pose import estimate_pose
+from ..profiler import Profiler
 
 FREAK_BYTES = 64
 # Through numba_setup, which must import numba first (it chooses numba's cache folder).

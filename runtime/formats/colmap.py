@@ -1,4 +1,4 @@
-"""COLMAP and hloc file formats: sparse models (text and binary), ``database.db``, query lists.
+"""COLMAP file formats: sparse models (text and binary) and ``database.db``.
 
 A COLMAP model is a folder with ``cameras``, ``images`` and ``points3D`` as ``.txt`` or ``.bin``
 (:func:`read_model` detects which). Poses in ``images`` are ``camera_from_world`` (qvec, tvec);
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_bytes_atomic
-from .geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
+from ..atomic import write_bytes_atomic
+from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
 
 
 class ColmapError(ValueError):
@@ -93,7 +93,7 @@ def _camera(model: str, width: int, height: int, params, where: str) -> Camera:
 
 
 # --- text --------------------------------------------------------------------------------------
-def _data_lines(path: Path):
+def data_lines(path: Path):
     """(line number, stripped text) of non-comment, non-empty lines."""
     with open(path) as handle:
         for number, line in enumerate(handle, start=1):
@@ -105,7 +105,7 @@ def _data_lines(path: Path):
 def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
     path = Path(path)
     cameras = {}
-    for number, line in _data_lines(path):
+    for number, line in data_lines(path):
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 4:
@@ -165,7 +165,7 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
 def read_points3D_text(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
     path = Path(path)
     points = {}
-    for number, line in _data_lines(path):
+    for number, line in data_lines(path):
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 8 or (len(fields) - 8) % 2:
@@ -523,48 +523,3 @@ def write_database(path: str | os.PathLike, cameras: dict[int, Camera], images: 
     finally:
         connection.close()
     return path
-
-
-# --- hloc query lists --------------------------------------------------------------------------
-def load_dataset_queries(dataset_dir: str | os.PathLike) -> list[tuple[str, Camera]]:
-    """``[(name, Camera)]`` from ``queries_with_intrinsics.txt`` (a dataset folder or the file)."""
-    path = Path(dataset_dir)
-    if path.is_dir():
-        path = path / "queries_with_intrinsics.txt"
-    if not path.is_file():
-        raise ColmapError(f"{path}: query list not found")
-    queries = []
-    for number, line in _data_lines(path):
-        fields = line.split()
-        if len(fields) < 4:
-            raise ColmapError(f"{path}:{number}: expected 'NAME MODEL WIDTH HEIGHT PARAMS...', got {line!r}")
-        try:
-            camera = Camera.from_string(" ".join(fields[1:]))
-        except ValueError as error:
-            raise ColmapError(f"{path}:{number}: {error}") from None
-        queries.append((fields[0], camera))
-    return queries
-
-
-def load_queries_gt(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """``{name: world_from_camera}`` from ``queries_gt.txt`` (the file stores camera_from_world)."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "queries_gt.txt"
-    if not path.is_file():
-        raise ColmapError(f"{path}: ground-truth file not found")
-    poses = {}
-    for number, line in _data_lines(path):
-        fields = line.split()
-        if len(fields) != 8:
-            raise ColmapError(f"{path}:{number}: expected 'NAME QW QX QY QZ TX TY TZ', got {len(fields)} fields")
-        try:
-            values = np.array([float(v) for v in fields[1:]])
-        except ValueError:
-            raise ColmapError(f"{path}:{number}: not a number in {line!r}") from None
-        if not np.isfinite(values).all() or np.linalg.norm(values[:4]) < 1e-9:
-            raise ColmapError(f"{path}:{number}: pose is not finite or the quaternion is zero")
-        poses[fields[0]] = invert_pose(pose_from_qt(values[:4], values[4:]))
-    return poses
-
-

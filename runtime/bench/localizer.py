@@ -49,7 +49,7 @@ def _emit(report: dict, out: str | None) -> int:
     text = json.dumps(report, indent=1)
     print(text)
     if out:
-        from .atomic import write_json_atomic
+        from ..atomic import write_json_atomic
 
         write_json_atomic(Path(out), report)
     return 0
@@ -64,16 +64,16 @@ def _percentiles(values) -> dict:
 
 
 def run_localize(args) -> int:
-    from .bench import machine_description
-    from .build import build_map_from_colmap
-    from .colmap import load_dataset_queries, load_queries_gt
-    from .config import load_profile
-    from .features import read_image
-    from .geometry import pose_error
-    from .localizer import Localizer
-    from .map import Map
-    from .metrics import timing_summary
-    from .priors import oracle_prior_frames
+    from .machine import machine_description
+    from ..build import build_map_from_colmap
+    from ..formats.queries import load_dataset_queries, load_queries_gt
+    from ..config import load_profile
+    from ..features import read_image
+    from ..geometry import pose_error
+    from ..localizer import Localizer
+    from ..map import Map
+    from ..metrics import timing_summary
+    from ..priors import oracle_prior_frames
 
     root = Path(args.dataset)
     profile = load_profile(args.profile).replace(localizer={"prior": args.prior})
@@ -136,11 +136,11 @@ def run_localize(args) -> int:
 
 
 def run_scale(args) -> int:
-    from .bench import machine_description
-    from .clustering import Clusterer
-    from .config import load_profile
-    from .matching import Matcher
-    from .synthetic import random_sift_descriptors, synthetic_map
+    from .machine import machine_description
+    from ..clustering import Clusterer
+    from ..config import load_profile
+    from ..matching import Matcher
+    from ..synthetic import random_sift_descriptors, synthetic_map
 
     started = time.perf_counter()
     built = synthetic_map(args.keyframes, args.points, seed=0)

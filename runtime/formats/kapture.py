@@ -21,7 +21,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
+from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
 
 
 class KaptureError(ValueError):

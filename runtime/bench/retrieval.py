@@ -2,7 +2,7 @@
 
 Methods, all run in the same process on the same images:
 
-* ``teacher``: DenseVLAD (:mod:`hierloc.densevlad`, numpy + OpenCV), the student's teacher;
+* ``teacher``: DenseVLAD (:mod:`hierloc.bench.densevlad`, numpy + OpenCV), the student's teacher;
 * ``student_fp32`` / ``student_int8``: MobileNetVLAD in onnxruntime (the default model and its
   dynamic int8 variant);
 * ``baseline``: the ImageNet MobileNetV2 encoder with global max pooling, in onnxruntime;
@@ -79,19 +79,15 @@ def nordland(root: Path, step: int) -> dict:
 
 
 def map_and_queries(root: Path, name: str) -> dict:
-    from .colmap import read_images_text
-    from .geometry import invert_pose, pose_from_qt
+    from ..formats.colmap import read_images_text
+    from ..formats.queries import load_queries_gt
 
     folder = root / name
     images = sorted(read_images_text(folder / "map" / "images.txt").values(), key=lambda im: im.name)
     database = [folder / "images" / im.name for im in images]
     db_poses = np.stack([im.world_from_camera for im in images])
-    names, poses = [], []
-    for line in (folder / "queries_gt.txt").read_text().splitlines():
-        if line.strip() and not line.startswith("#"):
-            fields = line.split()
-            names.append(fields[0])
-            poses.append(invert_pose(pose_from_qt(np.array(fields[1:5], float), np.array(fields[5:8], float))))
+    truth = load_queries_gt(folder / "queries_gt.txt")
+    names, poses = list(truth), list(truth.values())
     distance_limit = SCENE_DISTANCE[name]
     cos_limit = np.cos(np.radians(MAX_ANGLE_DEG))
 
@@ -120,8 +116,8 @@ class Thumbnail:
 
 
 def _onnx_method(path: str, threads: int):
-    from .config import RetrievalConfig
-    from .retrieval import GlobalDescriptorModel
+    from ..config import RetrievalConfig
+    from ..retrieval import GlobalDescriptorModel
 
     model = GlobalDescriptorModel(RetrievalConfig(model=path, providers=["cpu"], threads=threads))
 
@@ -136,7 +132,7 @@ def _onnx_method(path: str, threads: int):
 def _methods(args) -> dict:
     from importlib import resources
 
-    from .retrieval import resolve_model_path
+    from ..retrieval import resolve_model_path
 
     models_dir = Path(str(resources.files("hierloc.models")))
     methods = {}
@@ -175,7 +171,7 @@ def _methods(args) -> dict:
 
 
 def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
-    from .features import read_image
+    from ..features import read_image
 
     rows, times = [], []
     for path in paths:
@@ -189,7 +185,7 @@ def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
 def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim: int) -> dict:
     """Recall@k as the runtime retrieves: PCA fitted on the database (as ``map build`` does),
     inner product of the PCA'd, L2-normalised descriptors; k in RECALL_AT."""
-    from .retrieval import fit_pca, project
+    from ..retrieval import fit_pca, project
 
     mean, components = fit_pca(database, pca_dim)
     scores = project(queries, mean, components) @ project(database, mean, components).T
@@ -199,7 +195,7 @@ def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim: int) -> 
 
 
 def search_timing(dim: int, config) -> dict:
-    from .retrieval import GlobalIndex
+    from ..retrieval import GlobalIndex
 
     rng = np.random.default_rng(0)
     spectrum = np.geomspace(1.0, 0.05, dim).astype(np.float32)
@@ -228,8 +224,8 @@ def search_timing(dim: int, config) -> dict:
 
 
 def run(args) -> int:
-    from .bench import machine_description
-    from .config import RetrievalConfig
+    from .machine import machine_description
+    from ..config import RetrievalConfig
 
     cv2.setNumThreads(args.threads)
     root = _data_root(args.data)

@@ -7,37 +7,17 @@ quotes medians (and ratios measured in the same run).
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 
-import psutil
-
-
-def machine_description() -> dict:
-    import cv2
-    import numpy as np
-    import onnxruntime
-
-    return {
-        "cpu": platform.processor() or platform.machine(),
-        "logical_cores": psutil.cpu_count(logical=True),
-        "memory_gib": round(psutil.virtual_memory().total / 2**30, 1),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
-        "onnxruntime": onnxruntime.__version__,
-        "platform": platform.platform(),
-    }
+from . import baselines, localizer, retrieval
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc-bench", description=__doc__)
     verbs = parser.add_subparsers(dest="verb", required=True)
-    from . import bench_baselines, bench_localizer, bench_retrieval
-
-    bench_retrieval.add_parsers(verbs)
-    bench_localizer.add_parsers(verbs)
-    bench_baselines.add_parsers(verbs)
+    retrieval.add_parsers(verbs)
+    localizer.add_parsers(verbs)
+    baselines.add_parsers(verbs)
     return parser
 
 
