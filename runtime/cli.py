@@ -1,4 +1,5 @@
-"""The ``hierloc`` command line. Each verb calls one entry function of a stage module."""
+"""The ``hierloc`` command line: one ``cmd_<verb>`` per verb, each calling one entry function of a
+stage module. Logs go to stderr (``--log-level``, ``-v``, ``-q``); what a verb produces to stdout."""
 
 from __future__ import annotations
 
@@ -6,15 +7,17 @@ import argparse
 import json
 import sys
 
+from .log import add_log_arguments, get_logger, level_from_args, setup_logging
 
-def _cmd_map_info(args) -> int:
+
+def cmd_map_info(args) -> int:
     from .map import Map
 
     print(json.dumps(Map.load(args.map).summary(), indent=2))
     return 0
 
 
-def _cmd_map_verify(args) -> int:
+def cmd_map_verify(args) -> int:
     from .map import verify_map
 
     m = verify_map(args.map)
@@ -22,44 +25,113 @@ def _cmd_map_verify(args) -> int:
     return 0
 
 
-def _cmd_map_build(args) -> int:
-    from .build import cli_build
-
-    return cli_build(args)
-
-
-def _cmd_map_import_colmap(args) -> int:
-    from .build import cli_import_colmap
-
-    return cli_import_colmap(args)
-
-
-def _cmd_map_import_kapture(args) -> int:
-    from .build import cli_import_kapture
-
-    return cli_import_kapture(args)
+def _print_build_stats(stats: dict, out) -> None:
+    """A built map's summary: the command's output (stdout)."""
+    print(f"map written to {out}")
+    main_keys = ("keyframes", "points", "observations", "mean_track_length", "median_reprojection_error_px", "build_time_s")
+    for key in main_keys:
+        if key in stats:
+            value = stats[key]
+            print(f"  {key}: {value:.3f}" if isinstance(value, float) else f"  {key}: {value}")
+    extras = {k: v for k, v in stats.items() if k not in main_keys}
+    if extras:
+        print("  " + ", ".join(f"{k}={v}" for k, v in extras.items()))
 
 
-def _cmd_demo(args) -> int:
-    from .demo import cli_demo
+def cmd_map_build(args) -> int:
+    from .build import build_map_from_colmap
+    from .config import load_profile
 
-    return cli_demo(args)
+    built, stats = build_map_from_colmap(
+        args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+    )
+    built.save(args.out)
+    _print_build_stats(stats, args.out)
+    return 0
 
 
-def _cmd_replay(args) -> int:
-    from .replay import cli_replay
+def cmd_map_import_colmap(args) -> int:
+    from .config import load_profile
+    from .import_colmap import import_colmap
 
-    return cli_replay(args)
+    built, stats = import_colmap(
+        args.sparse, args.database, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+    )
+    built.save(args.out)
+    _print_build_stats(stats, args.out)
+    return 0
 
 
-def _cmd_serve(args) -> int:
-    from .service import cli_serve
+def cmd_map_import_kapture(args) -> int:
+    from .build import build_map
+    from .config import load_profile
+    from .formats.kapture import read_kapture, resolve_kapture_dir
 
-    return cli_serve(args)
+    folder = resolve_kapture_dir(args.kapture, "mapping")
+    images = read_kapture(folder)
+    built, stats = build_map(images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval)
+    built.metadata["source"] = {"kapture": str(folder)}
+    built.save(args.out)
+    _print_build_stats(stats, args.out)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    report = run_demo(args.cache, args.profile, rebuild=bool(args.rebuild))
+    return 0 if report["localization"]["localized"] > 0 else 1
+
+
+def cmd_replay(args) -> int:
+    from .replay import replay
+
+    if args.camera is not None and args.queries is not None:
+        raise ValueError("give --queries (a camera per query) or --camera (one for every image), not both")
+    report = replay(
+        args.map,
+        args.images,
+        args.out,
+        queries=args.queries,
+        camera=args.camera,
+        gt=args.gt,
+        prior=args.prior,
+        profile=args.profile,
+        report_path=args.report,
+        resume=args.resume,
+    )
+    summary = {k: report[k] for k in ("queries", "localized", "recall", "median_position_error_m") if k in report}
+    summary["total_ms_p50"] = report["timing_ms"]["total"]["p50"]
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_serve(args) -> int:
+    import signal
+    from pathlib import Path
+
+    from .config import load_profile
+    from .geometry import Camera
+    from .localizer import Localizer
+    from .map import Map
+    from .service import Service
+
+    profile = load_profile(args.profile)
+    if args.prior:
+        profile = profile.replace(localizer={"prior": args.prior})
+    camera = Camera.from_string(args.camera)
+    localizer = Localizer(Map.load(args.map), profile)
+    service = Service(localizer, camera, Path(args.watch), Path(args.out),
+                      Path(args.latest) if args.latest else None,
+                      Path(args.done) if args.done else None, args.delete)
+    signal.signal(signal.SIGTERM, service.stop)
+    signal.signal(signal.SIGINT, service.stop)
+    return service.run(args.poll, args.max_frames, args.idle_exit)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc", description=__doc__)
+    add_log_arguments(parser)
     verbs = parser.add_subparsers(dest="verb", required=True)
 
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
@@ -72,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
     p.add_argument("--units", default="metres", help="units of the poses (default: metres)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
-    p.set_defaults(func=_cmd_map_build)
+    p.set_defaults(func=cmd_map_build)
 
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")
     p.add_argument("sparse", help="COLMAP sparse model folder (cameras, images, points3D)")
@@ -82,28 +154,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--units", default="unknown", help="units of the reconstruction")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
-    p.set_defaults(func=_cmd_map_import_colmap)
+    p.set_defaults(func=cmd_map_import_colmap)
 
     p = map_verbs.add_parser("import-kapture", help="triangulate a map from a kapture dataset (rigs, trajectories)")
     p.add_argument("kapture", help="kapture folder (sensors/, sensors/records_data/)")
     p.add_argument("--out", required=True, help="map directory to write")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
-    p.set_defaults(func=_cmd_map_import_kapture)
+    p.set_defaults(func=cmd_map_import_kapture)
 
     p = map_verbs.add_parser("info", help="print a map's summary")
     p.add_argument("map")
-    p.set_defaults(func=_cmd_map_info)
+    p.set_defaults(func=cmd_map_info)
 
     p = map_verbs.add_parser("verify", help="run the full checks (shapes, ranges, checksums) on a map")
     p.add_argument("map")
-    p.set_defaults(func=_cmd_map_verify)
+    p.set_defaults(func=cmd_map_verify)
 
     p = verbs.add_parser("demo", help="build the built-in synthetic scene's map and localize its second trajectory")
     p.add_argument("--cache", default=None, help="cache directory (default: ~/.cache/hierloc/demo)")
     p.add_argument("--profile", default="default")
     p.add_argument("--rebuild", action="store_true", help="regenerate the scene and rebuild its map")
-    p.set_defaults(func=_cmd_demo)
+    p.set_defaults(func=cmd_demo)
 
     p = verbs.add_parser("replay", help="localize recorded images against a map, writing poses and a report")
     p.add_argument("--map", required=True)
@@ -116,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="poses.jsonl, one JSON line per query")
     p.add_argument("--report", default=None, help="report.json")
     p.add_argument("--resume", action="store_true", help="skip queries already in --out")
-    p.set_defaults(func=_cmd_replay)
+    p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("serve", help="the robot's service: localize frames dropped into a folder (systemd)")
     p.add_argument("--map", required=True)
@@ -131,18 +203,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")
-    p.set_defaults(func=_cmd_serve)
+    p.set_defaults(func=cmd_serve)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    setup_logging(level_from_args(args))
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, OSError) as error:
         # Expected failures (bad input files, bad profiles) end with one clear line, no traceback.
-        print(f"hierloc: error: {error}", file=sys.stderr)
+        get_logger().error("%s", error)
         return 2
     except KeyboardInterrupt:
         return 130

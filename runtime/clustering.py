@@ -37,7 +37,8 @@ class Place:
 
 
 @njit(cache=True, nogil=True)
-def _find(parent, i):
+def find_root(parent, i):
+    """Union-find root of ``i`` with path compression (also used by :mod:`hierloc.triangulation`)."""
     root = i
     while parent[root] != root:
         root = parent[root]
@@ -78,8 +79,8 @@ def _cluster_kernel(
                 touched[num_touched] = point
                 num_touched += 1
             else:
-                a = _find(parent, i)
-                b = _find(parent, owner)
+                a = find_root(parent, i)
+                b = find_root(parent, owner)
                 if a != b:
                     # The lower rank becomes the root: labels follow retrieval order.
                     if a < b:
@@ -91,7 +92,7 @@ def _cluster_kernel(
     for i in range(n):
         frame_label[i] = -1
     for i in range(n):
-        root = _find(parent, i)
+        root = find_root(parent, i)
         if frame_label[root] < 0:
             frame_label[root] = num_places
             place_frame_count[num_places] = 0
@@ -102,7 +103,7 @@ def _cluster_kernel(
         place_frame_count[frame_label[i]] += 1
     for t in range(num_touched):
         point = touched[t]
-        label = frame_label[_find(parent, point_owner[point])]
+        label = frame_label[find_root(parent, point_owner[point])]
         point_label[t] = label
         place_point_count[label] += 1
         point_owner[point] = -1  # leave the table clean for the next call

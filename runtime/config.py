@@ -134,6 +134,32 @@ class ProfilerConfig:
 
 
 @dataclass
+class BuildConfig:
+    """Map building from known poses (``hierloc map build``, ``import-kapture``): the ``build:``
+    section of a profile."""
+
+    resize_max: int | None = None  # longer side for map features; None: the profile's (query) size
+    num_pairs: int = 5  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
+    max_view_angle_deg: float = 60.0  # optical axes further apart than this do not overlap
+    ratio: float = 0.8  # Lowe's ratio (on L2 distances)
+    epipolar_px: float = 2.0  # Sampson distance to the known epipolar geometry
+    max_reprojection_px: float = 2.0  # per observation, at the working resolution
+    min_triangulation_angle_deg: float = 1.5  # the widest pair of rays of a point
+    refine_iterations: int = 3  # Gauss-Newton steps per triangulation
+    freak: bool = True  # FREAK per point (points_freak), for the Direct+FREAK baseline
+
+    def validate(self) -> None:
+        _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")
+        _check(self.num_pairs > 0, "num_pairs must be > 0")
+        _check(0 < self.max_view_angle_deg <= 180, "max_view_angle_deg must be in (0, 180]")
+        _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
+        _check(self.epipolar_px > 0, "epipolar_px must be > 0")
+        _check(self.max_reprojection_px > 0, "max_reprojection_px must be > 0")
+        _check(self.min_triangulation_angle_deg >= 0, "min_triangulation_angle_deg must be >= 0")
+        _check(self.refine_iterations >= 0, "refine_iterations must be >= 0")
+
+
+@dataclass
 class Profile:
     name: str = "default"
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
@@ -143,6 +169,7 @@ class Profile:
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
     governor: GovernorConfig = field(default_factory=GovernorConfig)
     profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
+    build: BuildConfig = field(default_factory=BuildConfig)
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):

@@ -24,6 +24,9 @@ from pathlib import Path
 
 from .atomic import sha256_file
 from .config import Profile, load_profile, to_dict
+from .log import get_logger
+
+logger = get_logger("demo")
 
 #: The demo scene (see :func:`hierloc.synthetic.generate_scene`).
 DEMO_SCENE = {"num_map_frames": 30, "num_query_frames": 20, "width": 640, "height": 480, "seed": 0}
@@ -37,11 +40,6 @@ def default_cache_dir() -> Path:
     return Path("~/.cache/hierloc/demo").expanduser()
 
 
-def _say(message: str, quiet: bool) -> None:
-    if not quiet:
-        print(message, flush=True)
-
-
 def prepare_scene(cache_dir: Path, scene: dict, rebuild: bool = False, quiet: bool = False) -> tuple[Path, float, bool]:
     """The generated scene in ``cache_dir/scene`` -> (path, seconds spent, whether generated now)."""
     from .synthetic import generate_scene, read_scene_parameters, scene_parameters
@@ -50,7 +48,7 @@ def prepare_scene(cache_dir: Path, scene: dict, rebuild: bool = False, quiet: bo
     wanted = scene_parameters(**scene)
     if not rebuild and read_scene_parameters(scene_dir) == wanted:
         return scene_dir, 0.0, False
-    _say(f"generating the synthetic scene into {scene_dir} ...", quiet)
+    logger.info(f"generating the synthetic scene into {scene_dir} ...")
     started = time.perf_counter()
     generate_scene(scene_dir, **scene)
     return scene_dir, time.perf_counter() - started, True
@@ -77,10 +75,10 @@ def prepare_map(cache_dir: Path, scene_dir: Path, scene: dict, profile: Profile,
             cached = Map.load(map_dir)
             if cached.metadata.get("demo") == json.loads(json.dumps(key)):
                 return cached, dict(cached.metadata.get("build", {}).get("stats", {})), 0.0, False
-            _say(f"the cached map {map_dir} was built for another scene or profile: rebuilding", quiet)
+            logger.info(f"the cached map {map_dir} was built for another scene or profile: rebuilding")
         except MapError as error:
-            _say(f"the cached map is unusable ({error}): rebuilding", quiet)
-    _say(f"building the map into {map_dir} ...", quiet)
+            logger.info(f"the cached map is unusable ({error}): rebuilding")
+    logger.info(f"building the map into {map_dir} ...")
     started = time.perf_counter()
     built, stats = build_map_from_colmap(scene_dir / "map", scene_dir / "images", profile, progress=not quiet)
     built.metadata["demo"] = key
@@ -188,8 +186,3 @@ def format_report(report: dict) -> str:
     lines.append(f"wall time: generate {wall['generate']:.1f} s, build map {wall['build']:.1f} s, "
                  f"localize {wall['localize']:.1f} s, total {wall['total']:.1f} s")
     return "\n".join(lines)
-
-
-def cli_demo(args) -> int:
-    report = run_demo(args.cache, args.profile, rebuild=bool(getattr(args, "rebuild", False)))
-    return 0 if report["localization"]["localized"] > 0 else 1

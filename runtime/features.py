@@ -72,19 +72,25 @@ class SiftExtractor:
         longest = max(width, height)
         return min(1.0, self.config.resize_max / longest)
 
+    def resize_to_working(self, image: np.ndarray) -> np.ndarray:
+        """The image at the working resolution (longer side at most ``resize_max``, INTER_AREA),
+        or the image itself. The one resize rule: map building and the FREAK baseline call it
+        so that FREAK sees the very image SIFT saw."""
+        height, width = image.shape[:2]
+        scale = self.working_scale(width, height)
+        if scale >= 1.0:
+            return image
+        size = (int(round(width * scale)), int(round(height * scale)))
+        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
     def __call__(self, image: np.ndarray, camera: Camera | None = None) -> Features:
         gray = to_grayscale(image)
         height, width = gray.shape
         if camera is not None and (camera.width, camera.height) != (width, height):
             # The camera may describe the original image while the frame arrives resized.
             camera = camera.scaled(width / camera.width, height / camera.height)
-        scale = self.working_scale(width, height)
-        if scale < 1.0:
-            size = (int(round(width * scale)), int(round(height * scale)))
-            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-            scale_x, scale_y = size[0] / width, size[1] / height
-        else:
-            scale_x = scale_y = 1.0
+        gray = self.resize_to_working(gray)
+        scale_x, scale_y = gray.shape[1] / width, gray.shape[0] / height
         keypoints, descriptors = self._sift.detectAndCompute(gray, None)
         if descriptors is None or len(keypoints) == 0:
             xy = np.zeros((0, 2), dtype=np.float64)

@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import json
 import os
-import sys
-import time
 from pathlib import Path
 
 from .atomic import write_json_atomic
 from .config import Profile, load_profile
 from .features import read_image
 from .geometry import Camera, pose_error, pose_to_qt
+from .log import Progress
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 
@@ -91,17 +90,6 @@ def _record(name: str, result, truth) -> dict:
         else:
             record["position_error_m"] = record["rotation_error_deg"] = None
     return record
-
-
-def _progress(done: int, total: int, localized: int, last_ms: float, started: float, stream) -> None:
-    width = 24
-    filled = int(width * done / total) if total else width
-    rate = (time.perf_counter() - started) / max(done, 1)
-    stream.write(
-        f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} localized {localized} "
-        f"| last {last_ms:.0f} ms | {rate:.2f} s/query"
-    )
-    stream.flush()
 
 
 def replay(
@@ -177,10 +165,9 @@ def replay(
     records = read_done(out_path) if resume else []
     done = {r["name"] for r in records}
     todo = [(name, cam) for name, cam in queries if name not in done]
-    stream = sys.stderr
-    started = time.perf_counter()
     localized = sum(1 for r in records if r.get("success"))
     total = len(records) + len(todo)
+    bar = Progress(len(todo), "replay", progress)
     with open(out_path, "a" if resume else "w") as handle:
         for name, query_camera in todo:
             truth = gt.get(name) if gt is not None else None
@@ -197,30 +184,8 @@ def replay(
             os.fsync(handle.fileno())
             records.append(record)
             localized += bool(result.success)
-            if progress:
-                _progress(len(records), total, localized, result.timings["total"], started, stream)
-    if progress and todo:
-        stream.write("\n")
+            bar.update(note=f"{len(records)}/{total} done, {localized} localized, last {result.timings['total']:.0f} ms")
     report = build_report(records, with_ground_truth=gt is not None)
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
-
-
-def cli_replay(args) -> int:
-    report = replay(
-        args.map,
-        args.images,
-        args.out,
-        queries=args.queries,
-        camera=args.camera,
-        gt=args.gt,
-        prior=args.prior,
-        profile=args.profile,
-        report_path=args.report,
-        resume=args.resume,
-    )
-    summary = {k: report[k] for k in ("queries", "localized", "recall", "median_position_error_m") if k in report}
-    summary["total_ms_p50"] = report["timing_ms"]["total"]["p50"]
-    print(json.dumps(summary))
-    return 0

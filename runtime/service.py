@@ -19,14 +19,15 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import socket
-import sys
 import time
 from pathlib import Path
 
 from .atomic import write_text_atomic
 from .features import read_image
+from .log import get_logger
+
+logger = get_logger("service")
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff"}
 
@@ -43,12 +44,6 @@ def _notify(message: str) -> None:
             sock.sendto(message.encode(), address)
     except OSError:
         pass
-
-
-def _log(message: str) -> None:
-    print(f"hierloc serve: {message}", file=sys.stderr, flush=True)
-
-
 
 
 def pending_frames(folder: Path) -> list[Path]:
@@ -98,7 +93,7 @@ class Service:
         except Exception as error:  # a bad frame must never stop the robot's localization
             record.update({"success": False, "reason": f"error: {type(error).__name__}: {error}"})
             self.failed_frames += 1
-            _log(f"{frame}: {record['reason']}")
+            logger.warning(f"{frame}: {record['reason']}")
             self._retire(frame, rejected=True)
         else:
             self._retire(frame, rejected=False)
@@ -114,7 +109,7 @@ class Service:
 
     def run(self, poll_s: float = 0.02, max_frames: int = 0, idle_exit_s: float = 0.0) -> int:
         _notify("READY=1")
-        _log(f"watching {self.watch}, writing {self.out}")
+        logger.info(f"watching {self.watch}, writing {self.out}")
         idle_since = time.monotonic()
         while not self.stopping:
             _notify("WATCHDOG=1")
@@ -135,24 +130,5 @@ class Service:
                     self.stopping = True
         _notify("STOPPING=1")
         self._out.close()
-        _log(f"stopped after {self.frames} frames ({self.localized} localized, {self.failed_frames} bad)")
+        logger.info(f"stopped after {self.frames} frames ({self.localized} localized, {self.failed_frames} bad)")
         return 0
-
-
-def cli_serve(args) -> int:
-    from .config import load_profile
-    from .geometry import Camera
-    from .localizer import Localizer
-    from .map import Map
-
-    profile = load_profile(args.profile)
-    if args.prior:
-        profile = profile.replace(localizer={"prior": args.prior})
-    camera = Camera.from_string(args.camera)
-    localizer = Localizer(Map.load(args.map), profile)
-    service = Service(localizer, camera, Path(args.watch), Path(args.out),
-                      Path(args.latest) if args.latest else None,
-                      Path(args.done) if args.done else None, args.delete)
-    signal.signal(signal.SIGTERM, service.stop)
-    signal.signal(signal.SIGINT, service.stop)
-    return service.run(args.poll, args.max_frames, args.idle_exit)

@@ -6,22 +6,19 @@ import numpy as np
 import pytest
 
 from hierloc.build import (
-    BuildConfig,
     build_map,
     build_map_from_colmap,
-    build_tracks,
     fundamental_from_poses,
     match_ratio_mutual,
-    medoid_ranks,
     reprojection_errors,
     sampson_distance,
     select_pairs,
-    triangulate_tracks,
     undistort_keypoints,
 )
 from hierloc.cli import main
+from hierloc.config import BuildConfig, load_profile
 from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
-from hierloc.config import load_profile
+from hierloc.triangulation import build_tracks, medoid_ranks, triangulate_tracks
 from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
 from hierloc.map import Map
 

@@ -25,11 +25,14 @@ over all queries of a method, failed ones included. One JSON document, the machi
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ..log import get_logger
+
+logger = get_logger("bench")
 
 METHODS = ("direct_freak", "perfect_sift", "hierarchical_all", "hierarchical_retrieval")
 METRIC_THRESHOLDS_M = (0.05, 0.1, 0.25)
@@ -47,7 +50,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--thresholds", type=float, nargs="+", default=None,
                    help="recall thresholds in metres (default: by scene scale, see the module doc)")
     p.add_argument("--out", default=None, help="also write the JSON here")
-    p.set_defaults(func=run_baselines)
+    p.set_defaults(func=cmd_baselines)
 
 
 # --- the dataset ---------------------------------------------------------------------------------
@@ -160,7 +163,7 @@ def run_method(method: str, map, profile, queries, images, gt, thresholds) -> di
 # --- the entry functions -------------------------------------------------------------------------
 def baselines_report(dataset, map=None, profile="default", methods=METHODS, thresholds=None,
                      save_map=None, progress: bool = True) -> dict:
-    """The whole report as a dict (``run_baselines`` prints it). ``map``: a Map, a path or None."""
+    """The whole report as a dict (``cmd_baselines`` prints it). ``map``: a Map, a path or None."""
     from .machine import machine_description
     from ..build import build_map
     from ..config import load_profile
@@ -193,7 +196,7 @@ def baselines_report(dataset, map=None, profile="default", methods=METHODS, thre
             row = results[method]
             summary = row if "skipped" in row else {"localized": row["localized"], "recall": row["recall"],
                                                     "total_ms_p50": row["total_ms_p50"]}
-            print(json.dumps({"method": method, **summary, "wall_s": round(time.perf_counter() - t0, 1)}), file=sys.stderr)
+            logger.info(json.dumps({"method": method, **summary, "wall_s": round(time.perf_counter() - t0, 1)}))
     return {
         "machine": machine_description(),
         "dataset": str(root),
@@ -206,7 +209,7 @@ def baselines_report(dataset, map=None, profile="default", methods=METHODS, thre
     }
 
 
-def run_baselines(args) -> int:
+def cmd_baselines(args) -> int:
     report = baselines_report(args.dataset, args.map, args.profile, args.methods, args.thresholds, args.save_map)
     text = json.dumps(report, indent=1)
     print(text)

@@ -1,7 +1,8 @@
 """``hierloc-bench``: timing and accuracy reports, one verb per report.
 
 Speed is measured here, never in unit tests. Every report names the machine it ran on and
-quotes medians (and ratios measured in the same run).
+quotes medians (and ratios measured in the same run). The JSON report is the output (stdout);
+progress is logged to stderr.
 """
 
 from __future__ import annotations
@@ -9,11 +10,13 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..log import add_log_arguments, get_logger, level_from_args, setup_logging
 from . import baselines, localizer, retrieval
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc-bench", description=__doc__)
+    add_log_arguments(parser)
     verbs = parser.add_subparsers(dest="verb", required=True)
     retrieval.add_parsers(verbs)
     localizer.add_parsers(verbs)
@@ -23,10 +26,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(level_from_args(args))
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, OSError) as error:
-        print(f"hierloc-bench: error: {error}", file=sys.stderr)
+        get_logger("bench").error("%s", error)
         return 2
 
 

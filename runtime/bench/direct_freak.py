@@ -6,7 +6,7 @@ Pipeline per frame:
 
 1. SIFT keypoints of the query (:class:`hierloc.features.SiftExtractor`, the profile's working
    resolution, the same detector as the localizer);
-2. FREAK at those keypoints with :func:`hierloc.build.compute_freak`, the function that made the
+2. FREAK at those keypoints with :func:`hierloc.freak.compute_freak`, the function that made the
    map's ``points_freak``, on the same working image; keypoints whose pattern leaves the image
    get no descriptor and are not matched;
 3. the two nearest map points in Hamming distance, brute force over all ``points_freak``, and
@@ -26,17 +26,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from ..build import compute_freak
 from ..features import SiftExtractor, to_grayscale
+from ..freak import FREAK_BYTES, compute_freak, create_freak
 from ..localizer import Result
 from ..numba_setup import numba, njit
 from ..pose import estimate_pose
 from ..profiler import Profiler
 
-FREAK_BYTES = 64
 # Through numba_setup, which must import numba first (it chooses numba's cache folder).
 prange = numba.prange
 
@@ -118,7 +116,7 @@ class DirectFreakLocalizer:
         self.profile = profile
         self.config = config or DirectFreakConfig()
         self.extractor = SiftExtractor(profile.features)
-        self.freak = cv2.xfeatures2d.FREAK_create()
+        self.freak = create_freak()
         self.profiler = Profiler(profile.profiler.window)
         # One contiguous in-memory copy: a memory-mapped map would page in on every frame.
         self._points_freak = np.ascontiguousarray(map.points_freak, dtype=np.uint8)
@@ -145,11 +143,7 @@ class DirectFreakLocalizer:
         with profiler.stage("sift"):
             gray = to_grayscale(image)
             # Resize first, exactly as the map builder does, so FREAK sees the image SIFT saw.
-            height, width = gray.shape
-            scale = self.extractor.working_scale(width, height)
-            if scale < 1.0:
-                size = (int(round(width * scale)), int(round(height * scale)))
-                gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+            gray = self.extractor.resize_to_working(gray)
             features = self.extractor(gray, camera)
             freak_descriptors, valid = compute_freak(self.freak, gray, features.keypoints, features.scales)
             described = np.flatnonzero(valid)

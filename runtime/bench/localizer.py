@@ -13,11 +13,14 @@ Both print one JSON document with the machine description first.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ..log import get_logger
+
+logger = get_logger("bench")
 
 
 def add_parsers(verbs) -> None:
@@ -32,7 +35,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--profile", default="default")
     p.add_argument("--repeats", type=int, default=1, help="passes over the queries per setting")
     p.add_argument("--out", default=None, help="also write the JSON here")
-    p.set_defaults(func=run_localize)
+    p.set_defaults(func=cmd_localize)
 
     p = verbs.add_parser("scale", help="clustering + matching on a synthetic map of the paper's size")
     p.add_argument("--keyframes", type=int, default=1400)
@@ -42,12 +45,12 @@ def add_parsers(verbs) -> None:
     p.add_argument("--queries", type=int, default=2000, help="query descriptors per frame")
     p.add_argument("--frames", type=int, default=10, help="prior sets timed per setting")
     p.add_argument("--out", default=None)
-    p.set_defaults(func=run_scale)
+    p.set_defaults(func=cmd_scale)
 
 
 def _emit(report: dict, out: str | None) -> int:
     text = json.dumps(report, indent=1)
-    print(text)
+    print(text)  # the report is the output (stdout)
     if out:
         from ..atomic import write_json_atomic
 
@@ -63,7 +66,7 @@ def _percentiles(values) -> dict:
     return {"p50": round(float(p50), 3), "p95": round(float(p95), 3)}
 
 
-def run_localize(args) -> int:
+def cmd_localize(args) -> int:
     from .machine import machine_description
     from ..build import build_map_from_colmap
     from ..formats.queries import load_dataset_queries, load_queries_gt
@@ -121,8 +124,8 @@ def run_localize(args) -> int:
                     "mean_places_tried": float(np.mean(tried)) if tried else 0.0,
                     "timing_ms": timing_summary(timings),
                 })
-                print(json.dumps({k: runs[-1][k] for k in ("loop", "num_prior_frames", "epsilon", "localized")}
-                                 | {"total_p50": runs[-1]["timing_ms"]["total"]["p50"]}), file=sys.stderr)
+                logger.info(json.dumps({k: runs[-1][k] for k in ("loop", "num_prior_frames", "epsilon", "localized")}
+                                       | {"total_p50": runs[-1]["timing_ms"]["total"]["p50"]}))
     report = {
         "machine": machine_description(),
         "dataset": str(root),
@@ -135,7 +138,7 @@ def run_localize(args) -> int:
     return _emit(report, args.out)
 
 
-def run_scale(args) -> int:
+def cmd_scale(args) -> int:
     from .machine import machine_description
     from ..clustering import Clusterer
     from ..config import load_profile
@@ -185,8 +188,8 @@ def run_scale(args) -> int:
                 "matching_method": sorted(methods),
                 "true_match_rate": round(float(np.mean(counts)), 4),
             })
-            print(json.dumps({k: runs[-1][k] for k in ("num_prior_frames", "epsilon")}
-                             | {"match_p50": runs[-1]["matching_ms"]["p50"]}), file=sys.stderr)
+            logger.info(json.dumps({k: runs[-1][k] for k in ("num_prior_frames", "epsilon")}
+                             | {"match_p50": runs[-1]["matching_ms"]["p50"]}))
     report = {
         "machine": machine_description(),
         "map": {"keyframes": built.num_keyframes, "points": built.num_points, "observations": built.num_observations,

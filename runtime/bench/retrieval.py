@@ -25,12 +25,15 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from ..log import get_logger
+
+logger = get_logger("bench")
 
 SCENE_DISTANCE = {"herzjesu": 3.0, "templering": 0.1}  # metres: "sees the query's scene"
 MAX_ANGLE_DEG = 90.0
@@ -51,7 +54,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default=None, help="also write the JSON report here")
-    p.set_defaults(func=run)
+    p.set_defaults(func=cmd_retrieval)
 
 
 # --- datasets ---------------------------------------------------------------------------------
@@ -146,25 +149,25 @@ def _methods(args) -> dict:
             teacher = DenseVLAD.load(path)
             methods["teacher"] = (teacher, {"model": str(path), "kind": "DenseVLAD", "dim": teacher.dim, "config": teacher.config.__dict__})
         else:
-            print(f"hierloc-bench: skipping teacher: {path} not found", file=sys.stderr)
+            logger.warning(f"skipping teacher: {path} not found")
     student = None
     if "student_fp32" in wanted or "student_int8" in wanted:
         try:
             student = resolve_model_path(args.student)
         except FileNotFoundError as error:
-            print(f"hierloc-bench: skipping the student: {error}", file=sys.stderr)
+            logger.warning(f"skipping the student: {error}")
     if student is not None and "student_fp32" in wanted:
         methods["student_fp32"] = _onnx_method(str(student), args.threads)
     if student is not None and "student_int8" in wanted:
         try:
             methods["student_int8"] = _onnx_method(str(resolve_model_path(args.student_int8)), args.threads)
         except FileNotFoundError as error:
-            print(f"hierloc-bench: skipping student_int8: {error}", file=sys.stderr)
+            logger.warning(f"skipping student_int8: {error}")
     if "baseline" in wanted:
         if Path(args.baseline).is_file():
             methods["baseline"] = _onnx_method(args.baseline, args.threads)
         else:
-            print(f"hierloc-bench: skipping baseline: {args.baseline} not found (hierloc-export baseline)", file=sys.stderr)
+            logger.warning(f"skipping baseline: {args.baseline} not found (hierloc-export baseline)")
     if "thumbnail" in wanted:
         methods["thumbnail"] = (Thumbnail(), {"kind": "patch-normalised 32x24 thumbnail"})
     return methods
@@ -223,7 +226,7 @@ def search_timing(dim: int, config) -> dict:
     return report
 
 
-def run(args) -> int:
+def cmd_retrieval(args) -> int:
     from .machine import machine_description
     from ..config import RetrievalConfig
 
@@ -250,7 +253,7 @@ def run(args) -> int:
             all_times[name] += t_db + t_q
             entry[name] = {**recall(database, queries, spec["correct"], RetrievalConfig().pca_dim), "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
                            "wall_s": round(time.perf_counter() - started, 1)}
-            print(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}", file=sys.stderr, flush=True)
+            logger.info(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}")
         report["datasets"][dataset] = entry
     for name, times in all_times.items():
         report["time_per_image_ms"][name] = {"median": round(float(np.median(times)), 2), "p90": round(float(np.percentile(times, 90)), 2), "images": len(times)}

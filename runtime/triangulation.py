@@ -1,0 +1,216 @@
+"""Tracks and triangulation for map building from known poses (:mod:`hierloc.build`).
+
+Union-find over verified pairwise matches (best first, refusing a match that would put two
+keypoints of one image into one track), multi-view DLT refined by Gauss-Newton on the
+reprojection error, per-observation cheirality and reprojection checks, the triangulation-angle
+check, and each point's medoid descriptor.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .clustering import find_root
+from .numba_setup import njit
+
+
+@njit(cache=True)
+def _greedy_union(num_nodes, node_image, edge_a, edge_b, num_images):
+    """Union-find over edges in the given order, refusing a union that would put two keypoints
+    of one image into one track. Returns (root per node, number of refused edges)."""
+    parent = np.arange(num_nodes)
+    size = np.ones(num_nodes, dtype=np.int64)
+    next_member = np.arange(num_nodes)  # circular linked list of each component's nodes
+    mark = np.full(num_images, -1, dtype=np.int64)
+    refused = 0
+    for e in range(len(edge_a)):
+        ra = find_root(parent, edge_a[e])
+        rb = find_root(parent, edge_b[e])
+        if ra == rb:
+            continue
+        if size[ra] < size[rb]:
+            ra, rb = rb, ra
+        # A track holds at most one keypoint per image, so these walks are at most K long.
+        node = ra
+        while True:
+            mark[node_image[node]] = e
+            node = next_member[node]
+            if node == ra:
+                break
+        conflict = False
+        node = rb
+        while True:
+            if mark[node_image[node]] == e:
+                conflict = True
+                break
+            node = next_member[node]
+            if node == rb:
+                break
+        if conflict:
+            refused += 1
+            continue
+        parent[rb] = ra
+        size[ra] += size[rb]
+        next_member[ra], next_member[rb] = next_member[rb], next_member[ra]
+    for node in range(num_nodes):
+        parent[node] = find_root(parent, node)
+    return parent, refused
+
+
+def build_tracks(offsets: np.ndarray, matches: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Tracks from verified pairwise matches -> (obs_track, obs_image, obs_keypoint, refused).
+
+    ``matches`` holds ``(i, j, M)`` with ``M`` an Mx2 array of keypoint indices in images i and
+    j, or ``(i, j, M, distances)``. Matches are joined best (smallest descriptor distance) first;
+    a match that would merge two keypoints of one image into one track is refused and counted,
+    so an ambiguous match costs one edge instead of a whole track.
+    """
+    if not matches:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, 0
+    edges = np.concatenate([np.stack([offsets[m[0]] + m[2][:, 0], offsets[m[1]] + m[2][:, 1]], axis=1) for m in matches])
+    distances = np.concatenate([m[3] if len(m) > 3 else np.zeros(len(m[2])) for m in matches])
+    order = np.argsort(distances, kind="stable")
+    edges = edges[order].astype(np.int64)
+    num_nodes = int(offsets[-1])
+    node_image = (np.searchsorted(offsets, np.arange(num_nodes), side="right") - 1).astype(np.int64)
+    root, refused = _greedy_union(num_nodes, node_image, edges[:, 0], edges[:, 1], len(offsets) - 1)
+    nodes = np.unique(edges)
+    labels = root[nodes]
+    # A keypoint whose only matches were refused is a track of one: nothing to triangulate.
+    _, inverse, counts = np.unique(labels, return_inverse=True, return_counts=True)
+    nodes, labels = nodes[counts[inverse] >= 2], labels[counts[inverse] >= 2]
+    _, track = np.unique(labels, return_inverse=True)
+    image = node_image[nodes]
+    return track.astype(np.int64), image, (nodes - offsets[image]).astype(np.int64), int(refused)
+
+
+# --- triangulation -------------------------------------------------------------------------------
+def triangulate_tracks(
+    obs_track: np.ndarray,
+    obs_image: np.ndarray,
+    obs_xy: np.ndarray,
+    camera_from_world: np.ndarray,
+    K: np.ndarray,
+    num_tracks: int,
+    refine_iterations: int = 3,
+) -> np.ndarray:
+    """Multi-view DLT (normalized coordinates) refined by Gauss-Newton on pixel reprojection error.
+
+    ``camera_from_world`` (Kx4x4) and ``K`` (Kx3x3) per image; the world must already be
+    centred near the cameras (the caller shifts it) for the float64 DLT to be well conditioned.
+    Returns Nx3 points; tracks with fewer than 2 observations come out NaN.
+    """
+    P = camera_from_world[obs_image, :3, :]  # O x 3 x 4
+    Kinv = np.linalg.inv(K)[obs_image]
+    normalized = np.einsum("oij,oj->oi", Kinv, np.column_stack([obs_xy, np.ones(len(obs_xy))]))
+    rows_x = normalized[:, 0:1] * P[:, 2] - P[:, 0]
+    rows_y = normalized[:, 1:2] * P[:, 2] - P[:, 1]
+    AtA = np.zeros((num_tracks, 4, 4))
+    np.add.at(AtA, obs_track, np.einsum("oi,oj->oij", rows_x, rows_x) + np.einsum("oi,oj->oij", rows_y, rows_y))
+    _, vectors = np.linalg.eigh(AtA)
+    homogeneous = vectors[:, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        points = homogeneous[:, :3] / homogeneous[:, 3:4]
+    counts = np.bincount(obs_track, minlength=num_tracks)
+    points[counts < 2] = np.nan
+    KP = np.einsum("oij,ojk->oik", K[obs_image], P)  # pixel projection matrices, O x 3 x 4
+    for _ in range(refine_iterations):
+        X = points[obs_track]
+        projected = np.einsum("oij,oj->oi", KP[:, :, :3], X) + KP[:, :, 3]
+        z = projected[:, 2]
+        ok = np.isfinite(z) & (np.abs(z) > 1e-12)
+        z = np.where(ok, z, 1.0)
+        u, v = projected[:, 0] / z, projected[:, 1] / z
+        residual = np.stack([u - obs_xy[:, 0], v - obs_xy[:, 1]], axis=1)
+        J = np.stack(
+            [(KP[:, 0, :3] - u[:, None] * KP[:, 2, :3]) / z[:, None], (KP[:, 1, :3] - v[:, None] * KP[:, 2, :3]) / z[:, None]],
+            axis=1,
+        )  # O x 2 x 3
+        J[~ok] = 0.0
+        residual[~ok] = 0.0
+        JtJ = np.zeros((num_tracks, 3, 3))
+        Jtr = np.zeros((num_tracks, 3))
+        np.add.at(JtJ, obs_track, np.einsum("oki,okj->oij", J, J))
+        np.add.at(Jtr, obs_track, np.einsum("oki,ok->oi", J, residual))
+        JtJ += np.eye(3) * 1e-9 * np.maximum(np.trace(JtJ, axis1=1, axis2=2), 1e-12)[:, None, None]
+        finite = np.isfinite(points).all(axis=1) & np.isfinite(JtJ).all(axis=(1, 2))
+        step = np.zeros_like(points)
+        step[finite] = np.linalg.solve(JtJ[finite], Jtr[finite][:, :, None])[:, :, 0]
+        points = points - step
+    return points
+
+
+def reproject(points, obs_track, obs_image, obs_xy, camera_from_world, K) -> tuple[np.ndarray, np.ndarray]:
+    """(reprojection error px, depth) per observation, pinhole (``obs_xy`` undistorted)."""
+    X = points[obs_track]
+    camera_points = np.einsum("oij,oj->oi", camera_from_world[obs_image, :3, :3], X) + camera_from_world[obs_image, :3, 3]
+    depth = camera_points[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvw = np.einsum("oij,oj->oi", K[obs_image], camera_points)
+        uv = uvw[:, :2] / uvw[:, 2:3]
+        error = np.linalg.norm(uv - obs_xy, axis=1)
+    error[~np.isfinite(error)] = np.inf
+    return error, depth
+
+
+def max_triangulation_angle(points, obs_track, obs_image, centres, num_tracks) -> np.ndarray:
+    """The widest angle (degrees) between two viewing rays of each point."""
+    rays = points[obs_track] - centres[obs_image]
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-300)
+    order = np.argsort(obs_track, kind="stable")
+    counts = np.bincount(obs_track, minlength=num_tracks)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    angles = np.zeros(num_tracks)
+    for length in np.unique(counts[counts >= 2]):
+        tracks = np.flatnonzero(counts == length)
+        index = order[starts[tracks][:, None] + np.arange(length)]
+        r = rays[index]  # n x L x 3
+        cos = np.einsum("nid,njd->nij", r, r).min(axis=(1, 2))
+        angles[tracks] = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return angles
+
+
+def medoid_ranks(obs_track: np.ndarray, descriptors: np.ndarray, num_tracks: int) -> np.ndarray:
+    """Per observation, its rank within its track by summed L2 distance to the track's others
+    (0 = the medoid; ties broken by observation order)."""
+    order = np.argsort(obs_track, kind="stable")
+    counts = np.bincount(obs_track, minlength=num_tracks)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ranks = np.zeros(len(obs_track), dtype=np.int64)
+    for length in np.unique(counts[counts >= 1]):
+        tracks = np.flatnonzero(counts == length)
+        index = order[starts[tracks][:, None] + np.arange(length)]  # n x L observation ids
+        d = descriptors[index].astype(np.float32)
+        squared = (d * d).sum(-1)
+        d2 = squared[:, :, None] + squared[:, None, :] - 2.0 * np.einsum("nid,njd->nij", d, d)
+        total = np.sqrt(np.maximum(d2, 0.0)).sum(-1)
+        rank_of = np.argsort(np.argsort(total, axis=1, kind="stable"), axis=1, kind="stable")
+        ranks[index] = rank_of
+    return ranks
+
+
+def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config):
+    """Triangulate, drop bad observations, re-triangulate until stable, then the angle filter.
+
+    ``config``: a :class:`hierloc.config.BuildConfig` (refine_iterations, max_reprojection_px,
+    min_triangulation_angle_deg)."""
+    num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
+    keep = np.ones(len(obs_track), dtype=bool)
+    points = np.zeros((num_tracks, 3))
+    for _ in range(4):
+        points = triangulate_tracks(
+            obs_track[keep], obs_image[keep], obs_xy[keep], camera_from_world, K, num_tracks, config.refine_iterations
+        )
+        error, depth = reproject(points, obs_track, obs_image, obs_xy, camera_from_world, K)
+        good = keep & (depth > 0) & (error <= config.max_reprojection_px)
+        # Tracks reduced below two observations cannot be triangulated at all.
+        good &= np.bincount(obs_track[good], minlength=num_tracks)[obs_track] >= 2
+        if (good == keep).all():
+            break
+        keep = good
+    angles = max_triangulation_angle(points, obs_track[keep], obs_image[keep], centres, num_tracks)
+    valid_track = np.isfinite(points).all(axis=1) & (np.bincount(obs_track[keep], minlength=num_tracks) >= 2)
+    valid_track &= angles >= config.min_triangulation_angle_deg
+    keep &= valid_track[obs_track]
+    return points, keep, valid_track
