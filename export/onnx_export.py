@@ -146,7 +146,8 @@ def quantize_int8(fp32_path: str | Path, out: str | Path) -> dict:
 # trained width-1.0 student, int8 there wrecks the descriptors of smooth, low-contrast images
 # (Nordland summer frames held out from calibration: mean cosine to fp32 0.14 with every block
 # int8, 0.25 with blocks 0-1 fp32, 0.89 with blocks 0-2, 0.91 with blocks 0-3; models/README.md),
-# while they cost little of the time. Even so, recall dropped (R@10 18.6 vs 22.4 %): not shipped. NetVLAD, the projection and the final L2 stay fp32 too: the soft assignment
+# while they cost little of the time. Even so, recall dropped (R@10 18.6 vs 22.4 %): not shipped.
+# NetVLAD, the projection and the final L2 stay fp32 too: the soft assignment
 # (alpha ~30) and the intra-normalisation amplify quantisation error.
 STATIC_FP32_BLOCKS = 4
 

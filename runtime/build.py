@@ -3,7 +3,8 @@
 ``build_map(images, profile)`` runs, for keyframes ``(name, path, camera, world_from_camera)``:
 
 1. SIFT per keyframe (:class:`hierloc.features.SiftExtractor`, the profile's features settings,
-   at the profile's ``build.resize_max`` (:class:`hierloc.config.BuildConfig`) or else the query resolution ``features.resize_max``); the map
+   at the profile's ``build.resize_max`` (:class:`hierloc.config.BuildConfig`) or else the query
+   resolution ``features.resize_max``); the map
    stores each keyframe's camera at that working resolution, so its keypoints and its camera
    share one pixel frame;
 2. pairs from the known poses: for each keyframe the ``num_pairs`` nearest camera centres among

@@ -7,7 +7,7 @@ import argparse
 import json
 import sys
 
-from .log import add_log_arguments, get_logger, level_from_args, setup_logging
+from .log import add_log_arguments, run_command
 
 
 def cmd_map_info(args) -> int:
@@ -77,9 +77,13 @@ def cmd_map_import_kapture(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    from pathlib import Path
+
     from .demo import run_demo
 
-    report = run_demo(args.cache, args.profile, rebuild=bool(args.rebuild))
+    # --cache means what HIERLOC_CACHE means (the hierloc cache root): the demo lives in its demo/.
+    cache_dir = Path(args.cache).expanduser() / "demo" if args.cache else None
+    report = run_demo(cache_dir, args.profile, rebuild=bool(args.rebuild))
     return 0 if report["localization"]["localized"] > 0 else 1
 
 
@@ -172,7 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_map_verify)
 
     p = verbs.add_parser("demo", help="build the built-in synthetic scene's map and localize its second trajectory")
-    p.add_argument("--cache", default=None, help="cache directory (default: ~/.cache/hierloc/demo)")
+    p.add_argument("--cache", default=None,
+                   help="hierloc cache directory, as $HIERLOC_CACHE: the demo writes into CACHE/demo "
+                        "(default: $HIERLOC_CACHE, else $XDG_CACHE_HOME/hierloc, else ~/.cache/hierloc)")
     p.add_argument("--profile", default="default")
     p.add_argument("--rebuild", action="store_true", help="regenerate the scene and rebuild its map")
     p.set_defaults(func=cmd_demo)
@@ -208,17 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    setup_logging(level_from_args(args))
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, OSError) as error:
-        # Expected failures (bad input files, bad profiles) end with one clear line, no traceback.
-        get_logger().error("%s", error)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@
    thresholds, median errors) and per-stage timing are printed. Poses, the replay report and
    the demo report go to ``CACHE/run-<profile>/`` (poses.jsonl, localization.json, report.json).
 
-Cache directory: ``--cache``, else ``$HIERLOC_CACHE/demo``, else ``$XDG_CACHE_HOME/hierloc/demo``,
+Cache directory: ``--cache CACHE`` (the hierloc cache root, like ``$HIERLOC_CACHE``) gives
+``CACHE/demo``; else ``$HIERLOC_CACHE/demo``, else ``$XDG_CACHE_HOME/hierloc/demo``,
 else ``~/.cache/hierloc/demo``.
 """
 
@@ -102,12 +103,10 @@ def make_localizer(map, profile: Profile):
     """A localizer with the retrieval prior when it can run on this map, else the ``all`` prior.
     Returns (localizer, prior name, why retrieval is not used or "")."""
     from .localizer import Localizer
-    from .priors import RetrievalSource
 
     try:
-        source = RetrievalSource(map, profile)
-        return Localizer(map, profile.replace(localizer={"prior": "retrieval"}), prior_source=source), "retrieval", ""
-    except (RuntimeError, ValueError, FileNotFoundError) as error:  # no module, no model, no descriptors
+        return Localizer(map, profile.replace(localizer={"prior": "retrieval"})), "retrieval", ""
+    except ValueError as error:  # no model, or a map without keyframe descriptors
         return Localizer(map, profile.replace(localizer={"prior": "all"})), "all", str(error)
 
 

@@ -115,3 +115,31 @@ def root_sift(descriptors: np.ndarray) -> np.ndarray:
     d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
     d = np.sqrt(d)
     return np.clip(np.round(d * 512.0), 0, 255).astype(np.uint8)
+
+
+# Feature settings a map's point descriptors depend on, checked when a map is loaded for
+# localization (see check_feature_settings). Each setting, and why it is or is not checked:
+# - root_sift: checked. RootSIFT and SIFT descriptors live in different spaces; L2 distances and
+#   the ratio test between them mean nothing, so matching would silently degrade.
+# - resize_max: not checked. SIFT descriptors are scale-normalised, and a map may be built at
+#   another resolution on purpose (the profile's build.resize_max); only keypoint scales differ.
+# - max_keypoints, contrast_threshold, edge_threshold: not checked. They choose which keypoints
+#   are found, not how a keypoint is described.
+DESCRIPTOR_SETTINGS = ("root_sift",)
+
+
+def check_feature_settings(map, config: FeaturesConfig) -> None:
+    """Refuse (``ValueError`` naming both values) a profile whose descriptor settings differ from
+    those the map was built with (``metadata.build.features``; maps that do not record them, e.g.
+    synthetic ones, are not checked)."""
+    recorded = ((getattr(map, "metadata", None) or {}).get("build") or {}).get("features")
+    if not isinstance(recorded, dict):
+        return
+    where = f"map {map.path}" if getattr(map, "path", None) else "the map"
+    for name in DESCRIPTOR_SETTINGS:
+        if name in recorded and recorded[name] != getattr(config, name):
+            raise ValueError(
+                f"{where} was built with features.{name} = {recorded[name]!r} but the profile has "
+                f"features.{name} = {getattr(config, name)!r}: its point descriptors cannot be matched; "
+                "use a profile with the map's setting or rebuild the map with this profile"
+            )

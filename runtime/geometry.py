@@ -189,15 +189,6 @@ def project(camera_from_world: np.ndarray, K: np.ndarray, points_world: np.ndarr
     return pixels, depth
 
 
-def camera_center(world_from_camera: np.ndarray) -> np.ndarray:
-    return np.array(world_from_camera[:3, 3])
-
-
-def viewing_direction(world_from_camera: np.ndarray) -> np.ndarray:
-    """Unit optical axis (camera +z) in world coordinates."""
-    return np.array(world_from_camera[:3, 2])
-
-
 def pose_error(world_from_camera_estimate: np.ndarray, world_from_camera_truth: np.ndarray) -> tuple[float, float]:
     """(position error in map units, rotation error in degrees) between two poses."""
     dt = float(np.linalg.norm(world_from_camera_estimate[:3, 3] - world_from_camera_truth[:3, 3]))

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .clustering import Clusterer
-from .features import SiftExtractor, read_image, to_grayscale
+from .features import SiftExtractor, check_feature_settings, read_image, to_grayscale
 from .matching import Matcher
 from .pose import estimate_pose
 from .priors import make_prior_source
@@ -76,7 +76,11 @@ class Result:
 class Localizer:
     def __init__(self, map, profile, prior_source=None, warm_up: bool = True):
         """``prior_source``: an object with ``prior_frames(image_gray, num)`` (and optionally
-        ``last_timings``); default: the profile's ``localizer.prior``."""
+        ``last_timings``); default: the profile's ``localizer.prior``.
+
+        Raises ``ValueError`` naming the reason when the profile's prior cannot run on this map
+        (``retrieval`` without the model or without keyframe descriptors in the map) and no
+        ``prior_source`` is given: refused here, not on every frame."""
         self.map = map
         self.profile = profile
         self.extractor = SiftExtractor(profile.features)
@@ -87,14 +91,17 @@ class Localizer:
         self._points_2d = np.empty((max_keypoints, 2), dtype=np.float64)
         self._points_3d = np.empty((max_keypoints, 3), dtype=np.float64)
         self._points_xyz = map.points_xyz
-        self._prior_error = ""
         self.prior_source = prior_source
         if prior_source is None:
             try:
                 self.prior_source = make_prior_source(profile.localizer.prior, map, profile)
-            except RuntimeError as error:
-                # Reported when a frame needs it, so callers passing prior_frames still work.
-                self._prior_error = str(error)
+            except (ValueError, OSError) as error:
+                raise ValueError(
+                    f"prior {profile.localizer.prior!r} cannot run on this map: {error}; build the map with "
+                    "keyframe descriptors (hierloc map build without --no-retrieval), use prior 'all' or "
+                    "'oracle', or pass prior_source"
+                ) from None
+        check_feature_settings(map, profile.features)
         self.governor = None
         if profile.governor.enabled:
             from .governor import Governor
@@ -131,8 +138,6 @@ class Localizer:
             features = self.extractor(gray, camera)
         if prior_frames is None:
             if self.prior_source is None:
-                if self._prior_error:
-                    raise RuntimeError(self._prior_error)
                 raise ValueError(
                     "the oracle prior needs the ground truth: compute it with "
                     "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"

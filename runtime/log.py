@@ -67,6 +67,20 @@ def setup_logging(level: int = logging.INFO) -> logging.Logger:
     return logger
 
 
+def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, errors: tuple = (ValueError, OSError)) -> int:
+    """The one ``main`` of hierloc's command lines: parse, set up logging, run ``args.func``.
+    Expected failures (bad input files, bad profiles) end with one log line and status 2."""
+    args = parser.parse_args(argv)
+    setup_logging(level_from_args(args))
+    try:
+        return int(args.func(args) or 0)
+    except errors as error:
+        get_logger().error("%s", error)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
 class Progress:
     """Progress of a loop: a redrawn bar on a terminal; otherwise an INFO line every ``every``
     items (and at the end), so that a log file or the journal gets a few lines, not a bar."""

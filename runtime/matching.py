@@ -8,7 +8,8 @@ How the paper's approximation factor ε (``matching.epsilon``) maps to what runs
 The paper (Table 5) trades accuracy for speed with an approximate k-d tree search of factor ε
 (0.5, 3, 9). Measured on this project's target CPU, exact search via BLAS beats every tree
 below a few thousand points, and OpenCV's *single* k-d tree with ``eps`` is slower than exact
-below 100k points (see ``/work/shared/NOTES.md``). So:
+below 100k points (2,000 queries, 2 threads: 254 / 715 / 1,893 ms at 5k / 20k / 100k points,
+against 15 / 85 / 534 ms exact; 4 randomized trees with 64 checks: 33 / 43 / 91 ms). So:
 
 * **exact** (float32 BLAS ``Q @ P.T`` in blocks of ``CHUNK`` points, then numpy's row argmin/min)
   whenever ``ε == 0`` or the place has at most ``matching.exact_points_per_check x checks(ε)``

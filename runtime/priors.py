@@ -1,7 +1,7 @@
 """Sources of prior frames: the N map keyframes a query is matched against.
 
-* ``retrieval``: global-descriptor retrieval (:mod:`hierloc.retrieval`, the paper's pipeline);
-  plugged in when that module is installed and the map carries keyframe descriptors.
+* ``retrieval``: global-descriptor retrieval (:class:`hierloc.retrieval.RetrievalPrior`, the
+  paper's pipeline); needs the retrieval model and a map that carries keyframe descriptors.
 * ``oracle``: the keyframes nearest to the ground-truth pose, in position and viewing direction
   (the paper's "Perfect" baseline). Needs the ground truth, so it is for evaluation only: the
   caller computes it with :func:`oracle_prior_frames` and passes it to ``localize``.
@@ -43,50 +43,6 @@ def oracle_prior_frames(map, world_from_camera: np.ndarray, num: int, max_angle_
     return np.concatenate([near, rest])[: int(num)].astype(np.int32)
 
 
-def retrieval_available() -> tuple[bool, str]:
-    """Whether the retrieval source can be used here, and why not."""
-    try:
-        from . import retrieval  # noqa: F401
-    except ImportError as error:
-        return False, f"hierloc.retrieval is not available ({error})"
-    if not hasattr(retrieval, "RetrievalPrior"):
-        return False, "hierloc.retrieval has no RetrievalPrior"
-    return True, ""
-
-
-class RetrievalSource:
-    """Adapter over ``hierloc.retrieval.RetrievalPrior(map, profile)``.
-
-    ``prior_frames(image_gray, num)`` returns keyframe indices; ``last_timings`` holds the
-    ``network`` and ``global_search`` milliseconds of the last call.
-    """
-
-    def __init__(self, map, profile):
-        available, why = retrieval_available()
-        if not available:
-            raise RuntimeError(
-                f"prior source 'retrieval' is not usable: {why}; use --prior all or oracle, "
-                "or pass prior_frames to localize()"
-            )
-        from .retrieval import RetrievalPrior
-
-        try:
-            self._prior = RetrievalPrior(map, profile)
-        except (ValueError, OSError) as error:  # no model file, a map without keyframe descriptors
-            raise RuntimeError(
-                f"prior source 'retrieval' is not usable: {error}; use --prior all or oracle, "
-                "or pass prior_frames to localize()"
-            ) from None
-
-    def prior_frames(self, image_gray: np.ndarray, num: int) -> np.ndarray:
-        frames = np.asarray(self._prior.prior_frames(image_gray, int(num)), dtype=np.int32)
-        return frames
-
-    @property
-    def last_timings(self) -> dict:
-        return dict(getattr(self._prior, "last_timings", {}) or {})
-
-
 class AllSource:
     def __init__(self, map):
         self._frames = all_prior_frames(map)
@@ -101,7 +57,9 @@ def make_prior_source(name: str, map, profile):
     if name == "all":
         return AllSource(map)
     if name == "retrieval":
-        return RetrievalSource(map, profile)
+        from .retrieval import RetrievalPrior
+
+        return RetrievalPrior(map, profile)  # ValueError/OSError: no model, no keyframe descriptors
     if name == "oracle":
         return None
     raise ValueError(f"unknown prior source {name!r}; use one of {PRIOR_SOURCES}")

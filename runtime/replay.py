@@ -155,9 +155,7 @@ def replay(
     if localizer is None:
         if not isinstance(map, Map):
             map = Map.load(map)
-        localizer = Localizer(map, profile)
-        if prior == "retrieval" and localizer.prior_source is None:
-            raise ValueError(localizer._prior_error or "retrieval prior unavailable")
+        localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)
 

@@ -20,8 +20,8 @@ all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~1
 
 from __future__ import annotations
 
+import logging
 import time
-import warnings
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -32,6 +32,9 @@ import numpy as np
 from .atomic import sha256_file
 from .config import Profile, RetrievalConfig
 from .features import read_image, to_grayscale
+from .log import get_logger
+
+logger = get_logger("retrieval")
 
 # "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own
 # fp16 engine from it) and to the static-int8 graph on CPU-only machines, where it is measured
@@ -80,10 +83,13 @@ def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Pat
     return path
 
 
+_PROVIDER_MESSAGES_LOGGED: set[str] = set()
+
+
 def select_providers(config: RetrievalConfig, available: list[str] | None = None) -> list:
     """onnxruntime providers (with options) for ``config.providers``, in order, among ``available``.
 
-    A requested provider this onnxruntime lacks is skipped with a warning; the CPU provider is
+    A requested provider this onnxruntime lacks is skipped with one log line; the CPU provider is
     always last, so a session can always be made.
     """
     import onnxruntime as ort
@@ -112,7 +118,13 @@ def select_providers(config: RetrievalConfig, available: list[str] | None = None
         message = (f"retrieval: onnxruntime here has no {', '.join(missing)} provider "
                    f"(available: {', '.join(available)}); falling back to "
                    f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}")
-        warnings.warn(message, RuntimeWarning, stacklevel=2)
+        # One log line per process, not a Python warning with a source line. A profile that lists
+        # cpu too (the default: tensorrt, cuda, cpu) asked for the best there is, so falling back
+        # on a CPU-only machine is expected (info); one that named GPU providers only asked for a
+        # GPU it does not get (warning).
+        if message not in _PROVIDER_MESSAGES_LOGGED:
+            _PROVIDER_MESSAGES_LOGGED.add(message)
+            logger.log(logging.INFO if "cpu" in config.providers else logging.WARNING, "%s", message)
     if not any((p if isinstance(p, str) else p[0]) == "CPUExecutionProvider" for p in chosen):
         chosen.append("CPUExecutionProvider")
     return chosen

@@ -18,9 +18,9 @@ from hierloc.build import (
 from hierloc.cli import main
 from hierloc.config import BuildConfig, load_profile
 from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
-from hierloc.triangulation import build_tracks, medoid_ranks, triangulate_tracks
 from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
 from hierloc.map import Map
+from hierloc.triangulation import build_tracks, medoid_ranks, triangulate_tracks
 
 # Floors measured on this machine (default profile and BuildConfig, 640 px features), with
 # ~30 % margin: templering 4,342 points, herzjesu 7,104 points.
@@ -172,6 +172,7 @@ def test_build_refuses_image_of_wrong_size(tmp_path):
         build_map([("a.png", tmp_path / "a.png", camera, np.eye(4))], retrieval=False, progress=False)
 
 
+@pytest.mark.slow
 def test_synthetic_room_points_lie_on_its_planes(tmp_path):
     """Data-free end to end: the generated room has exact poses and geometry, so every
     triangulated point must lie on one of its textured planes."""

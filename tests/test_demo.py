@@ -22,15 +22,13 @@ def test_cache_dir_honours_environment(monkeypatch, tmp_path):
     assert demo.default_cache_dir() == tmp_path / "x" / "hierloc" / "demo"
 
 
+@pytest.mark.slow
 def test_demo_localizes_the_queries_and_caches(tmp_path, capsys, monkeypatch):
-    pytest.importorskip("hierloc.build", reason="hierloc.build (map building) is not there yet")
-    pytest.importorskip("hierloc.localizer", reason="hierloc.localizer is not there yet")
-    pytest.importorskip("hierloc.replay", reason="hierloc.replay is not there yet")
-    report = demo.run_demo(tmp_path / "cache", "default", scene=SMALL)
+    report = demo.run_demo(tmp_path / "demo", "default", scene=SMALL)
     acc = report["localization"]
     # Exact ground truth and sub-pixel rendering: at least 5 of the 6 queries within 2 cm and
     # 1 degree (the full demo scene measures about 1.3 mm / 0.02 degree medians).
-    errors = [(e["position_error_m"], e["rotation_error_deg"]) for e in _poses(tmp_path / "cache", "default")]
+    errors = [(e["position_error_m"], e["rotation_error_deg"]) for e in _poses(tmp_path / "demo", "default")]
     within = sum(1 for t, r in errors if t is not None and t <= 0.02 and r <= 1.0)
     assert within >= 5, errors
     assert acc["queries"] == 6 and acc["localized"] >= 5
@@ -41,14 +39,15 @@ def test_demo_localizes_the_queries_and_caches(tmp_path, capsys, monkeypatch):
 
     # Second run: through the command line, scene and map come from the cache.
     monkeypatch.setattr(demo, "DEMO_SCENE", {**demo.DEMO_SCENE, **SMALL})
-    assert main(["demo", "--cache", str(tmp_path / "cache")]) == 0
-    again = json.loads((tmp_path / "cache" / "run-default" / "report.json").read_text())
+    # --cache is the cache root, as HIERLOC_CACHE is: the demo lives in its demo/.
+    assert main(["demo", "--cache", str(tmp_path)]) == 0
+    again = json.loads((tmp_path / "demo" / "run-default" / "report.json").read_text())
     assert again["cached"] == {"scene": True, "map": True}
     assert again["map"]["points"] == report["map"]["points"]
     assert again["localization"]["localized"] == acc["localized"]
 
     # Asking for another scene in the same cache regenerates it instead of reusing stale files.
-    other = demo.prepare_scene(tmp_path / "cache", {**demo.DEMO_SCENE, **SMALL, "seed": 2}, quiet=True)
+    other = demo.prepare_scene(tmp_path / "demo", {**demo.DEMO_SCENE, **SMALL, "seed": 2}, quiet=True)
     assert other[2] is True
 
 
@@ -58,8 +57,7 @@ def _poses(cache, profile):
 
 
 def test_prior_is_retrieval_when_it_can_run_else_all(monkeypatch):
-    pytest.importorskip("hierloc.localizer", reason="hierloc.localizer is not there yet")
-    from hierloc import priors
+    from hierloc import retrieval
     from hierloc.config import load_profile
     from hierloc.synthetic import synthetic_map
 
@@ -73,15 +71,15 @@ def test_prior_is_retrieval_when_it_can_run_else_all(monkeypatch):
         def prior_frames(self, image_gray, num):
             return np.arange(min(num, 8), dtype=np.int32)
 
-    monkeypatch.setattr(priors, "RetrievalSource", StubRetrieval)
+    monkeypatch.setattr(retrieval, "RetrievalPrior", StubRetrieval)
     localizer, prior, why = demo.make_localizer(small_map, profile)
     assert (prior, why) == ("retrieval", "") and isinstance(localizer.prior_source, StubRetrieval)
     assert localizer.profile.localizer.prior == "retrieval"
 
     def unavailable(map, profile):
-        raise RuntimeError("no retrieval model here")
+        raise FileNotFoundError("no retrieval model here")
 
-    monkeypatch.setattr(priors, "RetrievalSource", unavailable)
+    monkeypatch.setattr(retrieval, "RetrievalPrior", unavailable)
     localizer, prior, why = demo.make_localizer(small_map, profile)
     assert prior == "all" and "no retrieval model here" in why
     assert localizer.profile.localizer.prior == "all"

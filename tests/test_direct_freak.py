@@ -17,9 +17,9 @@ from hierloc.bench.baselines import (
     load_benchmark_dataset,
     run_method,
 )
+from hierloc.bench.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.build import build_map
 from hierloc.config import load_profile
-from hierloc.bench.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.features import read_image
 from hierloc.geometry import pose_error
 from hierloc.map import Map
@@ -146,7 +146,7 @@ def test_kapture_dataset_and_parser(dataset):
     assert all(T.shape == (4, 4) for _, _, _, T in map_images)
     parser = argparse.ArgumentParser()
     add_parsers(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(["baselines", "--dataset", "x", "--thresholds", "0.1", "0.2"])
+    args = parser.parse_args(["baselines", "x", "--thresholds", "0.1", "0.2"])
     assert args.methods == list(METHODS) and args.thresholds == [0.1, 0.2] and args.map is None
     with pytest.raises(ValueError, match="not a dataset folder"):
         load_benchmark_dataset(dataset("nordland"))

@@ -111,6 +111,7 @@ def test_runtime_runs_the_export_like_torch(exported):
     assert int8["bytes"] < out.stat().st_size
 
 
+@pytest.mark.slow
 def test_distill_runs_logs_and_resumes(tmp_path):
     from hierloc_export.distill import DistillConfig, distill, load_run
 

@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 
 from hierloc.geometry import (
-    Camera, invert_pose, pose_error, pose_from_qt, pose_to_qt, project, qvec_to_rotmat, rotmat_to_qvec,
+    Camera,
+    invert_pose,
+    pose_error,
+    pose_from_qt,
+    pose_to_qt,
+    project,
+    qvec_to_rotmat,
+    rotmat_to_qvec,
 )
 
 

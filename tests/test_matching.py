@@ -27,6 +27,7 @@ def brute_force(query, points, ratio):
     return np.flatnonzero(keep), order[keep, 0], d1[keep]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("num_points", [1, 2, 300, 5000])
 def test_exact_equals_brute_force(num_points):
     rng = np.random.default_rng(num_points)

@@ -19,10 +19,8 @@ STAGES = {"network", "global_search", "sift", "clustering", "matching", "pnp", "
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(tmp_path_factory):
+def dataset_dir(tmp_path_factory, build_synthetic_map):
     """The synthetic room as a dataset folder: map/, images/, query list, ground truth."""
-    from test_localizer import build_synthetic_map
-
     map, queries = build_synthetic_map(num_map_frames=16, num_query_frames=4)
     root = tmp_path_factory.mktemp("synthetic")
     map.save(root / "map")
@@ -140,6 +138,7 @@ def herzjesu(dataset):
     return _build(dataset, "herzjesu")
 
 
+@pytest.mark.slow
 @pytest.mark.data
 def test_templering_oracle_within_5mm(templering, tmp_path):
     root, built = templering
@@ -152,6 +151,7 @@ def test_templering_oracle_within_5mm(templering, tmp_path):
     assert within >= 20, within
 
 
+@pytest.mark.slow
 @pytest.mark.data
 def test_herzjesu_oracle_within_5cm(herzjesu, tmp_path):
     root, built = herzjesu
@@ -161,22 +161,14 @@ def test_herzjesu_oracle_within_5cm(herzjesu, tmp_path):
     assert report["recall"]["0.05m"] == 1.0, report["recall"]
 
 
-@pytest.mark.data
-def test_stairs_queries_not_localized(dataset):
-    root = dataset("stairs")
-    from hierloc.formats.kapture import read_kapture
-
-    records = read_kapture(root / "query", require_poses=False)
-    if not all(r.path.is_file() for r in records):
-        pytest.skip(f"{root}: the stairs sample has no colour images (only .depth files): cannot run")
-
-
+@pytest.mark.slow
 @pytest.mark.data
 def test_other_scene_is_not_localized(herzjesu, dataset):
-    """Precision stand-in for stairs: fountain-P11 and entry-P10 images (other facades) against
-    the herzjesu map, with every keyframe as prior and with ten random keyframes."""
-    from hierloc.formats.colmap import read_model
+    """Precision: another scene's queries (fountain-P11 images, another facade) against the
+    herzjesu map, with every keyframe as prior and with ten random keyframes: at most 10 % may
+    come back localized. (The stairs sample, meant for this, has no colour images.)"""
     from hierloc.features import read_image
+    from hierloc.formats.colmap import read_model
     from hierloc.localizer import Localizer
 
     _, built = herzjesu
@@ -195,6 +187,7 @@ def test_other_scene_is_not_localized(herzjesu, dataset):
     assert max(localized.values()) <= 0.1 * len(images), localized
 
 
+@pytest.mark.slow
 @pytest.mark.data
 def test_virtual_gallery_kapture_queries(dataset, tmp_path):
     """A kapture query folder serves as query list and ground truth (rig cameras composed)."""

@@ -153,13 +153,32 @@ def test_refuses_a_model_of_another_dimension_or_space():
 
 
 # --- providers ----------------------------------------------------------------------------------
-def test_provider_selection_falls_back_to_cpu_with_a_warning():
-    config = RetrievalConfig(providers=["tensorrt", "cuda", "cpu"])
-    with pytest.warns(RuntimeWarning, match="no tensorrt, cuda provider"):
-        chosen = select_providers(config, available=["CPUExecutionProvider"])
-    assert chosen == ["CPUExecutionProvider"]
-    with pytest.warns(RuntimeWarning):
+def test_provider_selection_falls_back_to_cpu_with_one_log_line(monkeypatch):
+    import logging
+
+    from hierloc import retrieval
+
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("hierloc.retrieval")
+    monkeypatch.setattr(retrieval, "_PROVIDER_MESSAGES_LOGGED", set())
+    monkeypatch.setattr(logger, "level", logging.INFO)
+    logger.addHandler(handler)
+    try:
+        config = RetrievalConfig(providers=["tensorrt", "cuda", "cpu"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no Python warning any more
+            chosen = select_providers(config, available=["CPUExecutionProvider"])
+            select_providers(config, available=["CPUExecutionProvider"])  # logged once per process
+        assert chosen == ["CPUExecutionProvider"]
+        assert len(records) == 1 and "no tensorrt, cuda provider" in records[0].getMessage()
+        assert records[0].levelno == logging.INFO  # cpu was listed: the expected fallback
+        records.clear()
         assert select_providers(RetrievalConfig(providers=["cuda"]), ["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+        assert [r.levelno for r in records] == [logging.WARNING]  # a GPU was asked for, and only a GPU
+    finally:
+        logger.removeHandler(handler)
 
 
 def test_provider_selection_keeps_order_and_tensorrt_options():

@@ -1,6 +1,6 @@
 """``hierloc-bench baselines``: the paper's comparison (Sarlin et al. 2018, Table 1) on one dataset.
 
-``hierloc-bench baselines --dataset DIR [--map MAP] [--thresholds M ...] [--out report.json]``
+``hierloc-bench baselines DIR [--map MAP] [--thresholds M ...] [--out report.json]``
 
 Methods, each over every query that has ground truth:
 
@@ -42,7 +42,7 @@ OBJECT_SCALE_M = 0.5  # map points within this of their median: an object, not a
 
 def add_parsers(verbs) -> None:
     p = verbs.add_parser("baselines", help="Direct+FREAK, Perfect+SIFT and the hierarchical localizer on a dataset")
-    p.add_argument("--dataset", required=True, help="dataset folder (COLMAP layout of ../shared/data, or kapture mapping/ + query/)")
+    p.add_argument("dataset", help="dataset folder (COLMAP layout of ../shared/data, or kapture mapping/ + query/)")
     p.add_argument("--map", default=None, help="an existing hierloc map with points_freak (default: build one)")
     p.add_argument("--save-map", default=None, help="write the map built from the dataset here")
     p.add_argument("--profile", default="default")
@@ -124,7 +124,7 @@ def _skip(reason: str) -> dict:
 def run_method(method: str, map, profile, queries, images, gt, thresholds) -> dict:
     """One row of the table; ``{"skipped": why}`` when the method cannot run on this map."""
     from ..localizer import Localizer
-    from ..priors import RetrievalSource, oracle_prior_frames
+    from ..priors import oracle_prior_frames
 
     if method == "direct_freak":
         from .direct_freak import DirectFreakLocalizer
@@ -150,10 +150,9 @@ def run_method(method: str, map, profile, queries, images, gt, thresholds) -> di
         return report
     if method == "hierarchical_retrieval":
         try:
-            source = RetrievalSource(map, profile)
-        except RuntimeError as error:
+            localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}))
+        except ValueError as error:  # no model, or a map without keyframe descriptors
             return _skip(str(error))
-        localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}), prior_source=source)
         report = evaluate_method(lambda name, image, camera: localizer.localize(image, camera), queries, images, gt, thresholds)
         report["num_prior_frames"] = int(profile.retrieval.num_prior_frames)
         return report
@@ -164,11 +163,11 @@ def run_method(method: str, map, profile, queries, images, gt, thresholds) -> di
 def baselines_report(dataset, map=None, profile="default", methods=METHODS, thresholds=None,
                      save_map=None, progress: bool = True) -> dict:
     """The whole report as a dict (``cmd_baselines`` prints it). ``map``: a Map, a path or None."""
-    from .machine import machine_description
     from ..build import build_map
     from ..config import load_profile
     from ..features import read_image
     from ..map import Map
+    from .machine import machine_description
 
     root = Path(dataset)
     if isinstance(profile, str):

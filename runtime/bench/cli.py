@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..log import add_log_arguments, get_logger, level_from_args, setup_logging
+from ..log import add_log_arguments, run_command
 from . import baselines, localizer, retrieval
 
 
@@ -25,13 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(level_from_args(args))
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, OSError) as error:
-        get_logger("bench").error("%s", error)
-        return 2
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ import numpy as np
 from ..features import SiftExtractor, to_grayscale
 from ..freak import FREAK_BYTES, compute_freak, create_freak
 from ..localizer import Result
-from ..numba_setup import numba, njit
+from ..numba_setup import njit, numba
 from ..pose import estimate_pose
 from ..profiler import Profiler
 

@@ -67,16 +67,16 @@ def _percentiles(values) -> dict:
 
 
 def cmd_localize(args) -> int:
-    from .machine import machine_description
     from ..build import build_map_from_colmap
-    from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..config import load_profile
     from ..features import read_image
+    from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_error
     from ..localizer import Localizer
     from ..map import Map
     from ..metrics import timing_summary
     from ..priors import oracle_prior_frames
+    from .machine import machine_description
 
     root = Path(args.dataset)
     profile = load_profile(args.profile).replace(localizer={"prior": args.prior})
@@ -84,7 +84,10 @@ def cmd_localize(args) -> int:
     if args.map:
         built = Map.load(args.map)
     else:
-        built, _ = build_map_from_colmap(root / "map", root / "images", profile, progress=False, retrieval=False)
+        # Keyframe descriptors only when the retrieval prior needs them (they cost a network pass per keyframe).
+        built, _ = build_map_from_colmap(
+            root / "map", root / "images", profile, progress=False, retrieval=args.prior == "retrieval"
+        )
     build_s = time.perf_counter() - started
     queries = load_dataset_queries(root)
     gt = load_queries_gt(root / "queries_gt.txt") if (root / "queries_gt.txt").is_file() else None
@@ -139,11 +142,11 @@ def cmd_localize(args) -> int:
 
 
 def cmd_scale(args) -> int:
-    from .machine import machine_description
     from ..clustering import Clusterer
     from ..config import load_profile
     from ..matching import Matcher
     from ..synthetic import random_sift_descriptors, synthetic_map
+    from .machine import machine_description
 
     started = time.perf_counter()
     built = synthetic_map(args.keyframes, args.points, seed=0)

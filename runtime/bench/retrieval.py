@@ -3,8 +3,8 @@
 Methods, all run in the same process on the same images:
 
 * ``teacher``: DenseVLAD (:mod:`hierloc.bench.densevlad`, numpy + OpenCV), the student's teacher;
-* ``student_fp32`` / ``student_int8``: MobileNetVLAD in onnxruntime (the default model and its
-  dynamic int8 variant);
+* ``student_fp32`` / ``student_int8``: MobileNetVLAD in onnxruntime (the default fp32 model and
+  its static int8 variant, the CPU default);
 * ``baseline``: the ImageNet MobileNetV2 encoder with global max pooling, in onnxruntime;
 * ``thumbnail``: a patch-normalised 32x24 thumbnail (the trivial reference).
 
@@ -43,8 +43,11 @@ TEACHER_FILE = "densevlad_teacher.npz"
 
 def add_parsers(verbs) -> None:
     p = verbs.add_parser("retrieval", help="Recall@1/5/10 and ms per image: teacher, student fp32/int8, baselines")
-    p.add_argument("--data", default=None, help="the shared data folder (default: $HIERLOC_DATA or ../shared/data)")
-    p.add_argument("--datasets", nargs="+", default=["nordland", "herzjesu", "templering"])
+    p.add_argument("datasets", nargs="*", metavar="DATASET",
+                   help="dataset folders: Nordland (summer/ + winter/) or the COLMAP layout (map/, images/, queries_gt.txt) "
+                        "(default: nordland, herzjesu, templering of $HIERLOC_DATA or ../shared/data)")
+    p.add_argument("--max-distance", type=float, default=None,
+                   help="metres within which a retrieved map image counts as correct (default: by scene, see SCENE_DISTANCE)")
     p.add_argument("--student", default="default-fp32", help="fp32 student .onnx (default: the shipped one)")
     p.add_argument("--student-int8", default="default-int8",
                    help="int8 student .onnx (default: the shipped static-int8 one)")
@@ -66,11 +69,11 @@ def _data_root(arg: str | None) -> Path:
     return Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-def nordland(root: Path, step: int) -> dict:
-    summer = sorted((root / "nordland" / "summer").glob("*.png"))
-    winter = sorted((root / "nordland" / "winter").glob("*.png"))
+def nordland(folder: Path, step: int) -> dict:
+    summer = sorted((folder / "summer").glob("*.png"))
+    winter = sorted((folder / "winter").glob("*.png"))
     if not summer or [p.name for p in summer] != [p.name for p in winter]:
-        raise FileNotFoundError(f"{root / 'nordland'}: summer/ and winter/ must hold the same frames")
+        raise FileNotFoundError(f"{folder}: summer/ and winter/ must hold the same frames")
     queries = list(range(0, len(winter), step))
     database_index = np.arange(len(summer))
 
@@ -78,20 +81,23 @@ def nordland(root: Path, step: int) -> dict:
         return np.abs(database_index[retrieved] - queries[q]) <= 2
 
     return {"database": summer, "queries": [winter[i] for i in queries], "correct": correct,
-            "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries (every {step}), {len(summer)} database frames"}
+            "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries "
+                        f"(every {step}), {len(summer)} database frames"}
 
 
-def map_and_queries(root: Path, name: str) -> dict:
+def map_and_queries(folder: Path, distance_limit: float | None = None) -> dict:
     from ..formats.colmap import read_images_text
     from ..formats.queries import load_queries_gt
 
-    folder = root / name
+    if distance_limit is None:
+        if folder.name not in SCENE_DISTANCE:
+            raise ValueError(f"{folder}: no correctness distance known for this scene; pass --max-distance METRES")
+        distance_limit = SCENE_DISTANCE[folder.name]
     images = sorted(read_images_text(folder / "map" / "images.txt").values(), key=lambda im: im.name)
     database = [folder / "images" / im.name for im in images]
     db_poses = np.stack([im.world_from_camera for im in images])
     truth = load_queries_gt(folder / "queries_gt.txt")
     names, poses = list(truth), list(truth.values())
-    distance_limit = SCENE_DISTANCE[name]
     cos_limit = np.cos(np.radians(MAX_ANGLE_DEG))
 
     def correct(q: int, retrieved: np.ndarray) -> np.ndarray:
@@ -101,7 +107,8 @@ def map_and_queries(root: Path, name: str) -> dict:
         return (distance <= distance_limit) & (cos_angle >= cos_limit)
 
     return {"database": database, "queries": [folder / "images" / n for n in names], "correct": correct,
-            "protocol": f"{len(names)} queries vs {len(database)} map images; correct within {distance_limit} m and {MAX_ANGLE_DEG:.0f} deg"}
+            "protocol": f"{len(names)} queries vs {len(database)} map images; "
+                        f"correct within {distance_limit} m and {MAX_ANGLE_DEG:.0f} deg"}
 
 
 # --- methods ------------------------------------------------------------------------------------
@@ -227,24 +234,25 @@ def search_timing(dim: int, config) -> dict:
 
 
 def cmd_retrieval(args) -> int:
-    from .machine import machine_description
     from ..config import RetrievalConfig
+    from .machine import machine_description
 
     cv2.setNumThreads(args.threads)
-    root = _data_root(args.data)
+    folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]
     methods = _methods(args)
     if not methods:
         raise FileNotFoundError("no retrieval method available to benchmark")
     report = {"machine": machine_description(), "threads": args.threads, "methods": {k: v[1] for k, v in methods.items()},
               "datasets": {}, "time_per_image_ms": {}}
     all_times = {name: [] for name in methods}
-    for dataset in args.datasets:
-        if dataset == "nordland":
-            spec = nordland(root, args.nordland_step)
-        elif dataset in SCENE_DISTANCE:
-            spec = map_and_queries(root, dataset)
+    for folder in folders:
+        dataset = folder.name
+        if (folder / "summer").is_dir() and (folder / "winter").is_dir():
+            spec = nordland(folder, args.nordland_step)
+        elif (folder / "map").is_dir():
+            spec = map_and_queries(folder, args.max_distance)
         else:
-            raise ValueError(f"unknown dataset {dataset!r}; known: nordland, {', '.join(SCENE_DISTANCE)}")
+            raise ValueError(f"{folder}: neither Nordland (summer/, winter/) nor the COLMAP layout (map/, images/)")
         entry = {"protocol": spec["protocol"]}
         for name, (describe, _) in methods.items():
             started = time.perf_counter()
@@ -267,9 +275,9 @@ def cmd_retrieval(args) -> int:
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:
+        from ..atomic import write_text_atomic
+
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        temp = out.with_name(f".{out.name}.tmp")
-        temp.write_text(text)
-        os.replace(temp, out)
+        write_text_atomic(out, text)
     return 0

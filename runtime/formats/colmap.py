@@ -364,7 +364,9 @@ def read_model(path: str | os.PathLike, ext: str | None = None) -> ColmapModel:
     images_file = path / f"images{ext}"
     for image in images.values():
         if image.camera_id not in cameras:
-            raise ColmapError(f"{images_file}: image {image.id} ({image.name}) refers to camera {image.camera_id}, which cameras{ext} lacks")
+            raise ColmapError(
+                f"{images_file}: image {image.id} ({image.name}) refers to camera {image.camera_id}, which cameras{ext} lacks"
+            )
     if points:
         observed = np.concatenate([p.image_ids for p in points.values()])
         unknown = ~np.isin(observed, np.fromiter(images, dtype=np.int64, count=len(images)))
@@ -479,7 +481,10 @@ def _blob(path: Path, table: str, image_id: int, rows: int, cols: int, data, dty
         raise ColmapError(f"{path}: table {table}: image {image_id} has {cols} columns, expected one of {allowed_cols}")
     expected = rows * cols * np.dtype(dtype).itemsize
     if data is None or len(data) != expected:
-        raise ColmapError(f"{path}: table {table}: image {image_id} blob is {0 if data is None else len(data)} bytes, expected {expected} ({rows}x{cols} {np.dtype(dtype)})")
+        raise ColmapError(
+            f"{path}: table {table}: image {image_id} blob is {0 if data is None else len(data)} bytes, "
+            f"expected {expected} ({rows}x{cols} {np.dtype(dtype)})"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(rows, cols)
 
 
