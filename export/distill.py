@@ -166,8 +166,11 @@ def load_run(run_dir: str | Path, checkpoint: str = "last") -> tuple[MobileNetVL
     model = MobileNetVLAD(StudentConfig(**info["student"]))
     state = torch.load(checkpoint_file, map_location="cpu", weights_only=True)
     model.load_state_dict(state["model"])
-    info["exported_checkpoint"] = {"file": checkpoint_file.name, "epoch": int(state["epoch"]),
-                                   "validation_loss": float(state.get("validation_loss", float("nan")))}
+    info["exported_checkpoint"] = {
+        "file": checkpoint_file.name,
+        "epoch": int(state["epoch"]),
+        "validation_loss": float(state.get("validation_loss", float("nan"))),
+    }
     return model.eval(), info
 
 
@@ -195,8 +198,15 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
     cache_dir.mkdir(parents=True, exist_ok=True)
     trunk_file = cache_dir / "trunk.onnx"
     dummy = torch.zeros(1, 1, INPUT_HEIGHT, INPUT_WIDTH)
-    torch.onnx.export(_Trunk(model, config.trainable_from).eval(), (dummy,), str(trunk_file), opset_version=17,
-                      dynamo=False, input_names=["image"], output_names=["features"])
+    torch.onnx.export(
+        _Trunk(model, config.trainable_from).eval(),
+        (dummy,),
+        str(trunk_file),
+        opset_version=17,
+        dynamo=False,
+        input_names=["image"],
+        output_names=["features"],
+    )
     options = ort.SessionOptions()
     options.intra_op_num_threads = int(os.environ.get("HIERLOC_THREADS", "2"))
     session = ort.InferenceSession(str(trunk_file), options, providers=["CPUExecutionProvider"])
@@ -209,8 +219,9 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
             image = clean if copy == 0 else augment(clean, rng)
             features = session.run(None, {"image": image[None, None]})[0][0]
             if out is None:
-                out = np.lib.format.open_memmap(cache_dir / ".trunk_features.partial.npy", "w+", np.float16,
-                                                (len(images) * copies, *features.shape))
+                out = np.lib.format.open_memmap(
+                    cache_dir / ".trunk_features.partial.npy", "w+", np.float16, (len(images) * copies, *features.shape)
+                )
             out[i * copies + copy] = features
         if (i + 1) % 200 == 0:
             log(f"cache: {i + 1}/{len(images)} images, {time.perf_counter() - start:.0f} s")
@@ -241,6 +252,7 @@ def _initialise_head(model, config, head_inputs, targets, log, validation_inputs
     distances = np.sort(((sample[:, None, :] - centroids[None]) ** 2).sum(-1), axis=1)
     alpha = float(-math.log(0.01) / max(float(np.mean(distances[:, 1] - distances[:, 0])), 1e-3))
     model.netvlad.init_from_centroids(torch.from_numpy(centroids), alpha)
+
     def vlad_of(x):
         return torch.cat([model.netvlad(head(x[s : s + 64])) for s in range(0, len(x), 64)]).double()
 
@@ -297,8 +309,10 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
     model = build_student(config, targets.shape[1])
     if config.weights:
         state = torch.load(config.weights, map_location="cpu", weights_only=True)
-        log(f"encoder: {load_imagenet_features(model, state, config.slice_weights)} ImageNet tensors from {config.weights}"
-            + (" (sliced to width %g)" % config.width if config.slice_weights and config.width != 1.0 else ""))
+        log(
+            f"encoder: {load_imagenet_features(model, state, config.slice_weights)} ImageNet tensors from {config.weights}"
+            + (" (sliced to width %g)" % config.width if config.slice_weights and config.width != 1.0 else "")
+        )
     info = {
         "student": model.config.to_dict(),
         "distill": asdict(config),
@@ -354,8 +368,15 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
     else:
         # all training images when their trunk features are cached, a subset when decoded on the fly
         init_images = np.sort(training_images if frozen else rng.choice(training_images, min(256, len(training_images)), replace=False))
-        _initialise_head(model, config, inputs(init_images * copies, rng), targets[init_images], log,
-                         inputs(np.sort(validation_samples), rng), targets[np.sort(validation_images)])
+        _initialise_head(
+            model,
+            config,
+            inputs(init_images * copies, rng),
+            targets[init_images],
+            log,
+            inputs(np.sort(validation_samples), rng),
+            targets[np.sort(validation_images)],
+        )
 
     def set_learning_rate(epoch: int) -> None:
         # closed-form cosine decay, so a resumed run (even with another --epochs) gets the right rate
@@ -410,8 +431,7 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
             total += loss.item() * len(chunk)
             count += len(chunk)
         validation_loss = evaluate(validation_samples)
-        record(epoch=epoch, train_loss=total / max(count, 1), validation_loss=validation_loss,
-               seconds=time.perf_counter() - start)
+        record(epoch=epoch, train_loss=total / max(count, 1), validation_loss=validation_loss, seconds=time.perf_counter() - start)
         keep_if_best(epoch, validation_loss)
         _atomic_torch_save({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch}, checkpoint_file)
     if not checkpoint_file.is_file():

@@ -74,8 +74,16 @@ def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metad
         dim = int(module(dummy).shape[1])
     temp = out.with_name(f".{out.name}.export")
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(module, (dummy,), str(temp), opset_version=OPSET, dynamo=False,
-                      input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], do_constant_folding=True)
+    torch.onnx.export(
+        module,
+        (dummy,),
+        str(temp),
+        opset_version=OPSET,
+        dynamo=False,
+        input_names=[INPUT_NAME],
+        output_names=[OUTPUT_NAME],
+        do_constant_folding=True,
+    )
     model = onnx.load(str(temp))
     temp.unlink()
     onnx.checker.check_model(model, full_check=True)
@@ -157,8 +165,9 @@ def _static_excluded_nodes(model: onnx.ModelProto, fp32_blocks: int) -> list[str
     return [n.name for n in model.graph.node if not n.name.startswith("/features/") or n.name.startswith(early)]
 
 
-def quantize_static_int8(fp32_path: str | Path, out: str | Path, calibration_images: list[str | Path],
-                         fp32_blocks: int = STATIC_FP32_BLOCKS) -> dict:
+def quantize_static_int8(
+    fp32_path: str | Path, out: str | Path, calibration_images: list[str | Path], fp32_blocks: int = STATIC_FP32_BLOCKS
+) -> dict:
     """Static int8 (QDQ; weights int8 per channel, activations uint8, min-max calibration) of the
     encoder's convolutions from block ``fp32_blocks`` on, calibrated on ``calibration_images``
     (training images, never evaluation queries). CPU only: TensorRT takes the fp32 graph."""
@@ -189,18 +198,29 @@ def quantize_static_int8(fp32_path: str | Path, out: str | Path, calibration_ima
         prepared = Path(temp) / "prepared.onnx"
         quant_pre_process(str(fp32_path), str(prepared), skip_symbolic_shape=True)
         quantized = Path(temp) / "static.onnx"
-        quantize_static(str(prepared), str(quantized), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=["Conv", "Clip", "Add"],
-                        nodes_to_exclude=_static_excluded_nodes(onnx.load(str(prepared)), fp32_blocks),
-                        calibrate_method=CalibrationMethod.MinMax)
+        quantize_static(
+            str(prepared),
+            str(quantized),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            op_types_to_quantize=["Conv", "Clip", "Add"],
+            nodes_to_exclude=_static_excluded_nodes(onnx.load(str(prepared)), fp32_blocks),
+            calibrate_method=CalibrationMethod.MinMax,
+        )
         model = onnx.load(str(quantized))
     metadata = {p.key: p.value for p in source.metadata_props}
     metadata["hierloc.name"] = metadata.get("hierloc.name", fp32_path.stem) + "_static_int8"
-    metadata["hierloc.quantization"] = json.dumps({
-        "kind": "static int8 (onnxruntime quantize_static, QDQ, per-channel int8 weights, uint8 activations, min-max)",
-        "quantized": f"encoder Conv/Clip/Add from block {fp32_blocks} on", "fp32": f"encoder blocks 0-{fp32_blocks - 1}, NetVLAD, projection",
-        "calibration_images": len(calibration_images)})
+    metadata["hierloc.quantization"] = json.dumps(
+        {
+            "kind": "static int8 (onnxruntime quantize_static, QDQ, per-channel int8 weights, uint8 activations, min-max)",
+            "quantized": f"encoder Conv/Clip/Add from block {fp32_blocks} on",
+            "fp32": f"encoder blocks 0-{fp32_blocks - 1}, NetVLAD, projection",
+            "calibration_images": len(calibration_images),
+        }
+    )
     hints = json.loads(metadata.get("hierloc.providers", "{}") or "{}")
     hints["order"] = ["cpu"]
     hints["cpu"] = {"fallback": True, "note": "static int8 QDQ for x86/ARM CPUs; TensorRT/CUDA: use the fp32 model"}
@@ -208,5 +228,10 @@ def quantize_static_int8(fp32_path: str | Path, out: str | Path, calibration_ima
     _set_metadata(model, metadata)
     onnx.checker.check_model(model)
     _atomic_save(model, out)
-    return {"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out), "fp32_blocks": fp32_blocks,
-            "calibration_images": len(calibration_images)}
+    return {
+        "path": str(out),
+        "bytes": out.stat().st_size,
+        "sha256": sha256(out),
+        "fp32_blocks": fp32_blocks,
+        "calibration_images": len(calibration_images),
+    }

@@ -86,9 +86,7 @@ def extract_keyframes(images, extractor: SiftExtractor, with_freak: bool, progre
     for name, path, camera, _ in images:
         image = read_image(path)
         if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
-            raise ValueError(
-                f"{path}: image is {image.shape[1]}x{image.shape[0]} but its camera says {camera.width}x{camera.height}"
-            )
+            raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but its camera says {camera.width}x{camera.height}")
         # Resized here, by the extractor's rule, so that FREAK sees the very image SIFT saw.
         working = extractor.resize_to_working(image)
         features = extractor(working, camera)
@@ -212,9 +210,7 @@ def build_map(
     matches = []
     raw_matches = 0
     for i, j in pairs:
-        m, descriptor_distance = match_ratio_mutual(
-            keyframes[i].descriptors, keyframes[j].descriptors, config.ratio, return_distance=True
-        )
+        m, descriptor_distance = match_ratio_mutual(keyframes[i].descriptors, keyframes[j].descriptors, config.ratio, return_distance=True)
         raw_matches += len(m)
         if len(m):
             F = fundamental_from_poses(camera_from_world[i], K[i], camera_from_world[j], K[j])
@@ -234,9 +230,7 @@ def build_map(
     offsets = np.concatenate([[0], np.cumsum([len(kf.keypoints) for kf in keyframes])]).astype(np.int64)
     obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
     all_xy = np.concatenate([kf.keypoints for kf in keyframes]) if offsets[-1] else np.zeros((0, 2))
-    all_pinhole_xy = (
-        np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else all_xy
-    )
+    all_pinhole_xy = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else all_xy
     all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if offsets[-1] else np.zeros((0, 128), np.uint8)
     obs_global = offsets[obs_image] + obs_keypoint
     obs_xy = all_xy[obs_global]
@@ -247,9 +241,7 @@ def build_map(
 
     # Renumber surviving tracks 0..P-1 and keep only their surviving observations.
     new_index = np.cumsum(valid_track) - 1
-    obs_track, obs_image, obs_global, obs_xy = (
-        new_index[obs_track[keep]], obs_image[keep], obs_global[keep], obs_xy[keep]
-    )
+    obs_track, obs_image, obs_global, obs_xy = (new_index[obs_track[keep]], obs_image[keep], obs_global[keep], obs_xy[keep])
     points = points[valid_track]
     num_points = len(points)
     ranks = medoid_ranks(obs_track, all_desc[obs_global], num_points)
@@ -267,7 +259,11 @@ def build_map(
             remap[survivors] = np.arange(len(survivors))
             obs_keep = has_freak[obs_track]
             obs_track, obs_image, obs_global, obs_xy, ranks = (
-                remap[obs_track[obs_keep]], obs_image[obs_keep], obs_global[obs_keep], obs_xy[obs_keep], ranks[obs_keep]
+                remap[obs_track[obs_keep]],
+                obs_image[obs_keep],
+                obs_global[obs_keep],
+                obs_xy[obs_keep],
+                ranks[obs_keep],
             )
             points = points[survivors]
             first = first[has_freak]
@@ -353,7 +349,10 @@ def reprojection_errors(built: Map) -> np.ndarray:
         # cv2 adds no pixel offset: with hierloc's K it projects to hierloc pixels directly.
         projected, _ = cv2.projectPoints(
             np.asarray(built.points_xyz[built.keyframe_obs_point[start:end]], dtype=np.float64),
-            rvec, camera_from_world[:3, 3], camera.K, camera.distortion,
+            rvec,
+            camera_from_world[:3, 3],
+            camera.K,
+            camera.distortion,
         )
         errors[start:end] = np.linalg.norm(projected[:, 0] - built.keyframe_obs_xy[start:end], axis=1)
     return errors

@@ -125,9 +125,15 @@ def cmd_serve(args) -> int:
         profile = profile.replace(localizer={"prior": args.prior})
     camera = Camera.from_string(args.camera)
     localizer = Localizer(Map.load(args.map), profile)
-    service = Service(localizer, camera, Path(args.watch), Path(args.out),
-                      Path(args.latest) if args.latest else None,
-                      Path(args.done) if args.done else None, args.delete)
+    service = Service(
+        localizer,
+        camera,
+        Path(args.watch),
+        Path(args.out),
+        Path(args.latest) if args.latest else None,
+        Path(args.done) if args.done else None,
+        args.delete,
+    )
     signal.signal(signal.SIGTERM, service.stop)
     signal.signal(signal.SIGINT, service.stop)
     return service.run(args.poll, args.max_frames, args.idle_exit)
@@ -176,9 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_map_verify)
 
     p = verbs.add_parser("demo", help="build the built-in synthetic scene's map and localize its second trajectory")
-    p.add_argument("--cache", default=None,
-                   help="hierloc cache directory, as $HIERLOC_CACHE: the demo writes into CACHE/demo "
-                        "(default: $HIERLOC_CACHE, else $XDG_CACHE_HOME/hierloc, else ~/.cache/hierloc)")
+    p.add_argument(
+        "--cache",
+        default=None,
+        help="hierloc cache directory, as $HIERLOC_CACHE: the demo writes into CACHE/demo "
+        "(default: $HIERLOC_CACHE, else $XDG_CACHE_HOME/hierloc, else ~/.cache/hierloc)",
+    )
     p.add_argument("--profile", default="default")
     p.add_argument("--rebuild", action="store_true", help="regenerate the scene and rebuild its map")
     p.set_defaults(func=cmd_demo)

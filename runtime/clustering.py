@@ -177,9 +177,19 @@ class Clusterer:
             buffer = self._prior[:n]
             buffer[:] = kept
         num_places, _ = _cluster_kernel(
-            self.indptr, self.obs_point, buffer, self._point_owner, self._touched, self._point_label,
-            self._parent, self._frame_label, self._frame_count, self._point_count, self._first_frame,
-            self._sorted_points, self._point_start,
+            self.indptr,
+            self.obs_point,
+            buffer,
+            self._point_owner,
+            self._touched,
+            self._point_label,
+            self._parent,
+            self._frame_label,
+            self._frame_count,
+            self._point_count,
+            self._first_frame,
+            self._sorted_points,
+            self._point_start,
         )
         # Frames grouped by place label (stable), for cheap per-place views.
         labels = self._frame_label[:n]
@@ -188,9 +198,7 @@ class Clusterer:
         frame_start = np.zeros(num_places + 1, dtype=np.int64)
         np.cumsum(self._frame_count[:num_places], out=frame_start[1:])
         # Descending frames, then points, then ascending best rank: lexsort's last key is primary.
-        ranking = np.lexsort(
-            (self._first_frame[:num_places], -self._point_count[:num_places], -self._frame_count[:num_places])
-        )
+        ranking = np.lexsort((self._first_frame[:num_places], -self._point_count[:num_places], -self._frame_count[:num_places]))
         places = []
         for label in ranking:
             frames = self._frames_by_place[frame_start[label] : frame_start[label + 1]]

@@ -58,13 +58,18 @@ def prepare_scene(cache_dir: Path, scene: dict, rebuild: bool = False, quiet: bo
 def _map_key(scene: dict, profile: Profile) -> dict:
     # What the cached map depends on: the scene, the profile's feature settings, and the
     # retrieval model and PCA size its keyframe descriptors come from.
-    return {"scene": dict(scene), "features": to_dict(profile)["features"],
-            "retrieval": {"model": profile.retrieval.model, "pca_dim": profile.retrieval.pca_dim,
-                          "model_sha256": retrieval_model_sha256(profile)}}
+    return {
+        "scene": dict(scene),
+        "features": to_dict(profile)["features"],
+        "retrieval": {
+            "model": profile.retrieval.model,
+            "pca_dim": profile.retrieval.pca_dim,
+            "model_sha256": retrieval_model_sha256(profile),
+        },
+    }
 
 
-def prepare_map(cache_dir: Path, scene_dir: Path, scene: dict, profile: Profile, rebuild: bool = False,
-                quiet: bool = False):
+def prepare_map(cache_dir: Path, scene_dir: Path, scene: dict, profile: Profile, rebuild: bool = False, quiet: bool = False):
     """The scene's map in ``cache_dir/map-<profile>`` -> (Map, build stats, seconds, whether built now)."""
     from .build import build_map_from_colmap
     from .map import Map, MapError
@@ -110,8 +115,7 @@ def make_localizer(map, profile: Profile):
         return Localizer(map, profile.replace(localizer={"prior": "all"})), "all", str(error)
 
 
-def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: dict | None = None,
-             quiet: bool = False) -> dict:
+def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: dict | None = None, quiet: bool = False) -> dict:
     """Generate (once), build (once), localize, and return the report (also printed)."""
     started = time.perf_counter()
     cache_dir = Path(cache_dir).expanduser() if cache_dir else default_cache_dir()
@@ -128,10 +132,16 @@ def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: di
     run_dir = cache_dir / f"run-{profile.name}"
     t0 = time.perf_counter()
     localization = replay(
-        built_map, scene_dir / "images", run_dir / "poses.jsonl",
-        queries=scene_dir / "queries_with_intrinsics.txt", gt=scene_dir / "queries_gt.txt",
-        prior=prior, profile=localizer.profile, report_path=run_dir / "localization.json",
-        progress=not quiet, localizer=localizer,
+        built_map,
+        scene_dir / "images",
+        run_dir / "poses.jsonl",
+        queries=scene_dir / "queries_with_intrinsics.txt",
+        gt=scene_dir / "queries_gt.txt",
+        prior=prior,
+        profile=localizer.profile,
+        report_path=run_dir / "localization.json",
+        progress=not quiet,
+        localizer=localizer,
     )
     localize_s = time.perf_counter() - t0
 
@@ -159,6 +169,8 @@ def run_demo(cache_dir=None, profile="default", rebuild: bool = False, scene: di
     if not quiet:
         print(format_report(report))
     return report
+
+
 def format_report(report: dict) -> str:
     loc = report["localization"]
     m = report["map"]
@@ -168,8 +180,10 @@ def format_report(report: dict) -> str:
         f"{scene['width']}x{scene['height']} ({'cached' if report['cached']['scene'] else 'generated'}) in {report['cache_dir']}",
     ]
     if m["median_reprojection_error_px"] is not None:
-        lines.append(f"map: {m['keyframes']} keyframes, {m['points']} points, mean track {m['mean_track_length']:.2f}, "
-                     f"median reprojection error {m['median_reprojection_error_px']:.3f} px")
+        lines.append(
+            f"map: {m['keyframes']} keyframes, {m['points']} points, mean track {m['mean_track_length']:.2f}, "
+            f"median reprojection error {m['median_reprojection_error_px']:.3f} px"
+        )
     else:
         lines.append(f"map: {m['keyframes']} keyframes, {m['points']} points")
     lines.append(f"prior: {report['prior']}" + (f" (retrieval not used: {report['prior_note']})" if report["prior_note"] else ""))
@@ -177,11 +191,14 @@ def format_report(report: dict) -> str:
     recall = loc.get("recall") or {}
     lines.append("recall: " + ", ".join(f"{100 * v:.0f}% within {k}" for k, v in recall.items()))
     if loc.get("median_position_error_m") is not None:
-        lines.append(f"median error: {100 * loc['median_position_error_m']:.2f} cm, "
-                     f"{loc['median_rotation_error_deg']:.3f} deg (localized queries)")
+        lines.append(
+            f"median error: {100 * loc['median_position_error_m']:.2f} cm, {loc['median_rotation_error_deg']:.3f} deg (localized queries)"
+        )
     timing = {k: v for k, v in loc["timing_ms"].items() if v["p95"] > 0}
     lines.append("per frame, ms p50/p95: " + ", ".join(f"{k} {v['p50']:.1f}/{v['p95']:.1f}" for k, v in timing.items()))
     wall = report["wall_s"]
-    lines.append(f"wall time: generate {wall['generate']:.1f} s, build map {wall['build']:.1f} s, "
-                 f"localize {wall['localize']:.1f} s, total {wall['total']:.1f} s")
+    lines.append(
+        f"wall time: generate {wall['generate']:.1f} s, build map {wall['build']:.1f} s, "
+        f"localize {wall['localize']:.1f} s, total {wall['total']:.1f} s"
+    )
     return "\n".join(lines)

@@ -16,8 +16,7 @@ def create_freak():
 def compute_freak(freak, image: np.ndarray, keypoints_xy: np.ndarray, sizes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """FREAK at hierloc-pixel keypoints: (descriptors uint8 Nx64, valid bool N)."""
     cv_keypoints = [
-        cv2.KeyPoint(float(x) - 0.5, float(y) - 0.5, float(s), -1, 0, 0, i)
-        for i, ((x, y), s) in enumerate(zip(keypoints_xy, sizes))
+        cv2.KeyPoint(float(x) - 0.5, float(y) - 0.5, float(s), -1, 0, 0, i) for i, ((x, y), s) in enumerate(zip(keypoints_xy, sizes))
     ]
     descriptors = np.zeros((len(cv_keypoints), FREAK_BYTES), dtype=np.uint8)
     valid = np.zeros(len(cv_keypoints), dtype=bool)

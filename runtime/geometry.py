@@ -92,9 +92,7 @@ class Camera:
     def distortion(self) -> np.ndarray:
         """OpenCV distortion coefficients (k1, k2, p1, p2), zeros for pinhole models."""
         p = dict(zip(CAMERA_MODELS[self.model], self.params))
-        return np.array(
-            [p.get("k1", p.get("k", 0.0)), p.get("k2", 0.0), p.get("p1", 0.0), p.get("p2", 0.0)], dtype=np.float64
-        )
+        return np.array([p.get("k1", p.get("k", 0.0)), p.get("k2", 0.0), p.get("p1", 0.0), p.get("p2", 0.0)], dtype=np.float64)
 
     def scaled(self, scale_x: float, scale_y: float | None = None) -> "Camera":
         """The same camera for an image resized by ``scale`` (pixel-centre convention kept)."""

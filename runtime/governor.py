@@ -37,13 +37,12 @@ def predicted_ms(num_prior_frames: int, epsilon: float) -> float:
 
 
 #: (N, ε) from the cheapest to the richest predicted setting.
-LADDER: tuple[tuple[int, float], ...] = tuple(
-    sorted(((n, e) for n in TABLE_N for e in TABLE_EPSILON), key=lambda s: predicted_ms(*s))
-)
+LADDER: tuple[tuple[int, float], ...] = tuple(sorted(((n, e) for n in TABLE_N for e in TABLE_EPSILON), key=lambda s: predicted_ms(*s)))
 
 
 def nearest_rung(num_prior_frames: int, epsilon: float) -> int:
     """The rung whose setting is closest to the given one (log scale on both knobs)."""
+
     def distance(setting):
         n, e = setting
         return abs(np.log(n / max(num_prior_frames, 1))) + abs(np.log(e / max(epsilon, 1e-3)))

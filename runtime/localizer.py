@@ -175,9 +175,7 @@ class Localizer:
                 reason = f"place {place_index}: {num_matches} matches (< {config.min_inliers})"
                 continue
             with profiler.stage("pnp"):
-                estimate = estimate_pose(
-                    self._points_2d[:num_matches], self._points_3d[:num_matches], features.camera, config
-                )
+                estimate = estimate_pose(self._points_2d[:num_matches], self._points_3d[:num_matches], features.camera, config)
             if not estimate.success:
                 reason = f"place {place_index}: {estimate.reason}"
                 continue
@@ -192,10 +190,34 @@ class Localizer:
         timings = profiler.frame_ms()
         if best is None:
             return Result(
-                False, None, None, 0, num_matches, len(places), tried, prior.copy(), timings, len(prior),
-                epsilon, reason or "no valid pose", len(features),
+                False,
+                None,
+                None,
+                0,
+                num_matches,
+                len(places),
+                tried,
+                prior.copy(),
+                timings,
+                len(prior),
+                epsilon,
+                reason or "no valid pose",
+                len(features),
             )
         return Result(
-            True, best.world_from_camera, best.camera_from_world, best.num_inliers, best_matches, len(places),
-            tried, prior.copy(), timings, len(prior), epsilon, "", len(features), best_place, place_frames,
+            True,
+            best.world_from_camera,
+            best.camera_from_world,
+            best.num_inliers,
+            best_matches,
+            len(places),
+            tried,
+            prior.copy(),
+            timings,
+            len(prior),
+            epsilon,
+            "",
+            len(features),
+            best_place,
+            place_frames,
         )

@@ -85,8 +85,7 @@ class Progress:
     """Progress of a loop: a redrawn bar on a terminal; otherwise an INFO line every ``every``
     items (and at the end), so that a log file or the journal gets a few lines, not a bar."""
 
-    def __init__(self, total: int, label: str, enabled: bool = True, every: int | None = None,
-                 logger: logging.Logger | None = None):
+    def __init__(self, total: int, label: str, enabled: bool = True, every: int | None = None, logger: logging.Logger | None = None):
         self.total, self.label = total, label
         self.enabled = enabled and total > 0
         self.every = every or max(1, total // 10)

@@ -261,9 +261,7 @@ class Map:
             "pose_convention": POSE_CONVENTION,
             "local_descriptor": {"kind": "sift", "dim": 128, "dtype": "uint8", "selection": "medoid"},
             "global_descriptor": self.metadata.get("global_descriptor"),
-            "binary_descriptor": (
-                {"kind": "freak", "bytes": 64} if "points_freak" in self.arrays else None
-            ),
+            "binary_descriptor": ({"kind": "freak", "bytes": 64} if "points_freak" in self.arrays else None),
             "cameras": [camera.to_dict() for camera in self.cameras],
             "keyframes": self.keyframe_names,
             "metadata": {k: v for k, v in self.metadata.items() if k != "global_descriptor"},
@@ -362,8 +360,7 @@ class Map:
             metadata["global_descriptor"] = manifest["global_descriptor"]
         result = cls(names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path)
         result.validate(path)
-        if counts != {"keyframes": result.num_keyframes, "points": result.num_points,
-                      "observations": result.num_observations}:
+        if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:
             raise _fail(manifest_path, f"counts {counts} do not match the arrays")
         return result
 
@@ -409,8 +406,6 @@ def _check_csr(root: Path, prefix: str, indptr: np.ndarray, indices: np.ndarray,
             root / f"{prefix}_{'point' if prefix == 'keyframe_obs' else 'keyframe'}.npy",
             f"index out of range: values span {int(indices.min())}..{int(indices.max())}, valid 0..{num_targets - 1}",
         )
-
-
 
 
 def _fsync_dir(path: Path) -> None:

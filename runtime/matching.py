@@ -152,9 +152,7 @@ class Matcher:
         epsilon = self.config.epsilon if epsilon is None else float(epsilon)
         query = query_descriptors
         if query.ndim != 2 or (len(query) and query.shape[1] != self.descriptors.shape[1]):
-            raise ValueError(
-                f"query descriptors must be N x {self.descriptors.shape[1]}, got shape {query.shape}"
-            )
+            raise ValueError(f"query descriptors must be N x {self.descriptors.shape[1]}, got shape {query.shape}")
         num_queries = min(len(query), self.max_queries)
         num_points = len(point_indices)
         self.last_truncated = num_points > self.max_points or len(query) > self.max_queries
@@ -221,8 +219,15 @@ class Matcher:
         np.einsum("ij,ij->i", query_f32, query_f32, out=query_sqnorm)
         ratio_sq = np.float32(self.config.ratio) ** 2
         return _ratio_select(
-            query_sqnorm, best1, best2, index1, ratio_sq, num_points,
-            self.match_query, self._match_local, self.match_distance,
+            query_sqnorm,
+            best1,
+            best2,
+            index1,
+            ratio_sq,
+            num_points,
+            self.match_query,
+            self._match_local,
+            self.match_distance,
         )
 
     def _flann(self, query_f32, place_f32, epsilon) -> int:
@@ -241,8 +246,15 @@ class Matcher:
         zeros.fill(0.0)
         ratio_sq = np.float32(self.config.ratio) ** 2
         return _ratio_select(
-            zeros, best1, best2, index1, ratio_sq, len(place_f32),
-            self.match_query, self._match_local, self.match_distance,
+            zeros,
+            best1,
+            best2,
+            index1,
+            ratio_sq,
+            len(place_f32),
+            self.match_query,
+            self._match_local,
+            self.match_distance,
         )
 
 
@@ -253,8 +265,12 @@ def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0
     point_descriptors = np.asarray(point_descriptors, dtype=np.uint8)
     fake_map = SimpleNamespace(points_descriptor=point_descriptors)
     config = SimpleNamespace(
-        epsilon=epsilon, ratio=ratio, max_place_points=max(len(point_descriptors), 1),
-        exact_points_per_check=exact_points_per_check, flann_trees=4, flann_checks_base=256,
+        epsilon=epsilon,
+        ratio=ratio,
+        max_place_points=max(len(point_descriptors), 1),
+        exact_points_per_check=exact_points_per_check,
+        flann_trees=4,
+        flann_checks_base=256,
     )
     matcher = Matcher(fake_map, config, max(len(query_descriptors), 1))
     q, p, d = matcher(np.asarray(query_descriptors, dtype=np.uint8), np.arange(len(point_descriptors), dtype=np.int32))

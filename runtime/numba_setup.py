@@ -44,9 +44,7 @@ def choose_cache_dir() -> Path:
         if _writable(candidate):
             return candidate
     raise OSError(
-        "no writable numba cache directory: tried "
-        + ", ".join(str(c) for c in candidates)
-        + " (set NUMBA_CACHE_DIR to a writable folder)"
+        "no writable numba cache directory: tried " + ", ".join(str(c) for c in candidates) + " (set NUMBA_CACHE_DIR to a writable folder)"
     )
 
 

@@ -36,11 +36,7 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".
 
 def list_images(images_dir: Path) -> list[str]:
     """Image files under ``images_dir`` (recursive), as sorted relative paths."""
-    names = [
-        str(p.relative_to(images_dir))
-        for p in images_dir.rglob("*")
-        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
-    ]
+    names = [str(p.relative_to(images_dir)) for p in images_dir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
     return sorted(names)
 
 
@@ -65,8 +61,6 @@ def read_done(out_path: Path) -> list[dict]:
             raise ValueError(f"{out_path}:{number}: not a hierloc pose record")
         records.append(record)
     return records
-
-
 
 
 def _kapture_records(path):

@@ -73,9 +73,7 @@ def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Pat
         if model == "default" and not path.is_file():
             path = shipped / DEFAULT_MODEL
         if not path.is_file():
-            raise FileNotFoundError(
-                f"{path}: the default retrieval model is missing; build it with hierloc-export (see models/README.md)"
-            )
+            raise FileNotFoundError(f"{path}: the default retrieval model is missing; build it with hierloc-export (see models/README.md)")
         return path
     path = Path(model).expanduser()
     if not path.is_file():
@@ -104,20 +102,27 @@ def select_providers(config: RetrievalConfig, available: list[str] | None = None
             continue
         if name == "tensorrt":
             cache = Path(config.tensorrt_cache_dir).expanduser()
-            chosen.append((provider, {
-                "trt_fp16_enable": bool(config.tensorrt_fp16),
-                "trt_engine_cache_enable": True,
-                "trt_engine_cache_path": str(cache),
-                "trt_max_workspace_size": int(config.tensorrt_workspace_mb) << 20,
-            }))
+            chosen.append(
+                (
+                    provider,
+                    {
+                        "trt_fp16_enable": bool(config.tensorrt_fp16),
+                        "trt_engine_cache_enable": True,
+                        "trt_engine_cache_path": str(cache),
+                        "trt_max_workspace_size": int(config.tensorrt_workspace_mb) << 20,
+                    },
+                )
+            )
         elif name == "cuda":
             chosen.append((provider, {}))
         else:
             chosen.append(provider)
     if missing:
-        message = (f"retrieval: onnxruntime here has no {', '.join(missing)} provider "
-                   f"(available: {', '.join(available)}); falling back to "
-                   f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}")
+        message = (
+            f"retrieval: onnxruntime here has no {', '.join(missing)} provider "
+            f"(available: {', '.join(available)}); falling back to "
+            f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}"
+        )
         # One log line per process, not a Python warning with a source line. A profile that lists
         # cpu too (the default: tensorrt, cuda, cpu) asked for the best there is, so falling back
         # on a CPU-only machine is expected (info); one that named GPU providers only asked for a
@@ -153,27 +158,30 @@ class ModelInfo:
         }
 
 
-
-
 def check_model(session, path: Path) -> ModelInfo:
     """Refuse a model whose input, output or metadata is not hierloc's (error names the file)."""
     metadata = dict(session.get_modelmeta().custom_metadata_map)
     if metadata.get("hierloc.format") != METADATA_FORMAT:
-        raise RetrievalError(f"{path}: not a hierloc retrieval model (metadata hierloc.format is "
-                             f"{metadata.get('hierloc.format')!r}, expected {METADATA_FORMAT!r}); export it with hierloc-export onnx")
+        raise RetrievalError(
+            f"{path}: not a hierloc retrieval model (metadata hierloc.format is "
+            f"{metadata.get('hierloc.format')!r}, expected {METADATA_FORMAT!r}); export it with hierloc-export onnx"
+        )
     inputs, outputs = session.get_inputs(), session.get_outputs()
     if len(inputs) != 1 or len(outputs) != 1:
         raise RetrievalError(f"{path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")
     if tuple(inputs[0].shape) != INPUT_SHAPE or inputs[0].type != "tensor(float)":
-        raise RetrievalError(f"{path}: input {inputs[0].name!r} is {inputs[0].type} {inputs[0].shape}, "
-                             f"expected tensor(float) {list(INPUT_SHAPE)}")
+        raise RetrievalError(
+            f"{path}: input {inputs[0].name!r} is {inputs[0].type} {inputs[0].shape}, expected tensor(float) {list(INPUT_SHAPE)}"
+        )
     try:
         dim = int(metadata["hierloc.descriptor_dim"])
     except (KeyError, ValueError):
         raise RetrievalError(f"{path}: metadata hierloc.descriptor_dim is missing or not an integer") from None
     if tuple(outputs[0].shape) != (1, dim) or outputs[0].type != "tensor(float)":
-        raise RetrievalError(f"{path}: output {outputs[0].name!r} is {outputs[0].type} {outputs[0].shape}, "
-                             f"expected tensor(float) [1, {dim}] (hierloc.descriptor_dim)")
+        raise RetrievalError(
+            f"{path}: output {outputs[0].name!r} is {outputs[0].type} {outputs[0].shape}, "
+            f"expected tensor(float) [1, {dim}] (hierloc.descriptor_dim)"
+        )
     return ModelInfo(
         path=path,
         name=metadata.get("hierloc.name", path.stem),
@@ -277,20 +285,23 @@ def check_map_fits_model(map, info: ModelInfo) -> None:
     where = getattr(map, "path", None) or "<map>"
     for name in ("keyframe_global_pca", "pca_mean", "pca_components"):
         if not map.has(name):
-            raise RetrievalError(f"{where}: the map has no {name}; rebuild it with retrieval "
-                                 "(hierloc map build without --no-retrieval)")
+            raise RetrievalError(f"{where}: the map has no {name}; rebuild it with retrieval (hierloc map build without --no-retrieval)")
     recorded = map.metadata.get("global_descriptor") or {}
     if int(map.pca_mean.shape[0]) != info.dim or int(recorded.get("dim", info.dim)) != info.dim:
-        raise RetrievalError(f"{where}: the map's global descriptors have dimension {int(map.pca_mean.shape[0])}, "
-                             f"the model {info.path} outputs {info.dim}")
+        raise RetrievalError(
+            f"{where}: the map's global descriptors have dimension {int(map.pca_mean.shape[0])}, the model {info.path} outputs {info.dim}"
+        )
     space = recorded.get("descriptor_space", "")
     if space and info.descriptor_space and space != info.descriptor_space:
-        raise RetrievalError(f"{where}: the map's descriptors come from model {recorded.get('model')!r} "
-                             f"(descriptor space {space}), not from {info.path} ({info.name}, {info.descriptor_space}); "
-                             "rebuild the map's descriptors with this model or set retrieval.model to the map's")
+        raise RetrievalError(
+            f"{where}: the map's descriptors come from model {recorded.get('model')!r} "
+            f"(descriptor space {space}), not from {info.path} ({info.name}, {info.descriptor_space}); "
+            "rebuild the map's descriptors with this model or set retrieval.model to the map's"
+        )
     if not space and recorded.get("sha256") and recorded["sha256"] != info.sha256:
-        raise RetrievalError(f"{where}: the map's descriptors come from a model with sha256 {recorded['sha256']}, "
-                             f"not {info.path} ({info.sha256})")
+        raise RetrievalError(
+            f"{where}: the map's descriptors come from a model with sha256 {recorded['sha256']}, not {info.path} ({info.sha256})"
+        )
 
 
 class GlobalIndex:

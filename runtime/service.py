@@ -47,16 +47,14 @@ def _notify(message: str) -> None:
 
 
 def pending_frames(folder: Path) -> list[Path]:
-    frames = [
-        p for p in folder.iterdir()
-        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
-    ]
+    frames = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")]
     return sorted(frames, key=lambda p: (p.stat().st_mtime_ns, p.name))
 
 
 class Service:
-    def __init__(self, localizer, camera, watch: Path, out: Path, latest: Path | None = None,
-                 done: Path | None = None, delete: bool = False):
+    def __init__(
+        self, localizer, camera, watch: Path, out: Path, latest: Path | None = None, done: Path | None = None, delete: bool = False
+    ):
         self.localizer = localizer
         self.camera = camera
         self.watch = Path(watch)

@@ -71,9 +71,7 @@ class Plane:
     def texture_to_world(self) -> np.ndarray:
         """3x3 matrix mapping homogeneous texture coordinates (s, t, 1) to world points."""
         width, height = self.texture_size
-        return np.column_stack(
-            [self.u_axis * (self.u_length / width), self.v_axis * (self.v_length / height), self.origin]
-        )
+        return np.column_stack([self.u_axis * (self.u_length / width), self.v_axis * (self.v_length / height), self.origin])
 
     def world_point(self, s: np.ndarray, t: np.ndarray) -> np.ndarray:
         st1 = np.stack([np.asarray(s, float), np.asarray(t, float), np.ones_like(s, dtype=float)], axis=-1)
@@ -179,9 +177,7 @@ def _room_planes(rng: np.random.Generator) -> list[Plane]:
     ]
     # Free-standing panels between the trajectories and the walls: they occlude the walls and
     # add depth discontinuities. (centre x, centre y, width, bottom, top), each facing the centre.
-    for i, (cx, cy, width, bottom, top) in enumerate(
-        [(3.1, 1.5, 1.6, 0.3, 2.2), (-2.9, -2.0, 1.4, 0.0, 1.9), (-0.8, 3.0, 1.8, 0.5, 2.5)]
-    ):
+    for i, (cx, cy, width, bottom, top) in enumerate([(3.1, 1.5, 1.6, 0.3, 2.2), (-2.9, -2.0, 1.4, 0.0, 1.9), (-0.8, 3.0, 1.8, 0.5, 2.5)]):
         towards_viewer = np.array([-cx, -cy, 0.0]) / np.hypot(cx, cy)
         u_axis = np.cross(-towards_viewer, [0.0, 0.0, 1.0])  # the viewer's right, as in look_pose
         origin = np.array([cx, cy, top]) - u_axis * width / 2
@@ -191,8 +187,15 @@ def _room_planes(rng: np.random.Generator) -> list[Plane]:
         width = int(round(u_length * TEXTURE_PIXELS_PER_METRE))
         height = int(round(v_length * TEXTURE_PIXELS_PER_METRE))
         planes.append(
-            Plane(name, np.array(origin, float), np.array(u_axis, float), np.array(v_axis, float),
-                  float(u_length), float(v_length), make_texture(rng, width, height))
+            Plane(
+                name,
+                np.array(origin, float),
+                np.array(u_axis, float),
+                np.array(v_axis, float),
+                float(u_length),
+                float(v_length),
+                make_texture(rng, width, height),
+            )
         )
     return planes
 
@@ -239,8 +242,7 @@ def _trajectories(rng: np.random.Generator, num_map: int, num_query: int):
 def _lightings(rng: np.random.Generator, num_map: int, num_query: int, seed: int):
     window = ((0.6, 0.8, 0.0), 1.0, 0.6, 0.18)  # a faint shadow over part of the room, daytime
     map_lighting = [
-        Lighting(gain=(1.0, 1.0, 1.0), gamma=1.0, shadows=[window], noise_sigma=1.5, noise_seed=seed * 7919 + k)
-        for k in range(num_map)
+        Lighting(gain=(1.0, 1.0, 1.0), gamma=1.0, shadows=[window], noise_sigma=1.5, noise_seed=seed * 7919 + k) for k in range(num_map)
     ]
     evening = [((-0.8, 0.6, 0.0), 0.5, 0.4, 0.45), ((0.0, -0.6, 0.8), 0.9, 0.3, 0.3)]
     query_lighting = []
@@ -259,15 +261,16 @@ def _lightings(rng: np.random.Generator, num_map: int, num_query: int, seed: int
     return map_lighting, query_lighting
 
 
-def build_scene(num_map_frames: int = 30, num_query_frames: int = 20, width: int = 640, height: int = 480,
-                seed: int = 0) -> Scene:
+def build_scene(num_map_frames: int = 30, num_query_frames: int = 20, width: int = 640, height: int = 480, seed: int = 0) -> Scene:
     """The scene in memory: planes with textures, cameras, exact poses and lighting per frame."""
     if num_map_frames < 2 or num_query_frames < 1:
         raise ValueError(f"need at least 2 map frames and 1 query frame, got {num_map_frames} and {num_query_frames}")
     rng = np.random.default_rng(seed)
     sx, sy = width / 640.0, height / 480.0
     map_camera = Camera("PINHOLE", width, height, (MAP_CAMERA[0] * sx, MAP_CAMERA[1] * sy, MAP_CAMERA[2] * sx, MAP_CAMERA[3] * sy))
-    query_camera = Camera("PINHOLE", width, height, (QUERY_CAMERA[0] * sx, QUERY_CAMERA[1] * sy, QUERY_CAMERA[2] * sx, QUERY_CAMERA[3] * sy))
+    query_camera = Camera(
+        "PINHOLE", width, height, (QUERY_CAMERA[0] * sx, QUERY_CAMERA[1] * sy, QUERY_CAMERA[2] * sx, QUERY_CAMERA[3] * sy)
+    )
     planes = _room_planes(rng)
     map_poses, query_poses = _trajectories(rng, num_map_frames, num_query_frames)
     map_lighting, query_lighting = _lightings(rng, num_map_frames, num_query_frames, seed)
@@ -309,8 +312,13 @@ def plane_homography(plane: Plane, camera: Camera, camera_from_world: np.ndarray
     return P @ np.vstack([plane.texture_to_world(), [0.0, 0.0, 1.0]])
 
 
-def render_view(scene: Scene, camera: Camera, camera_from_world: np.ndarray, lighting: Lighting | None = None,
-                rays: tuple[np.ndarray, np.ndarray] | None = None):
+def render_view(
+    scene: Scene,
+    camera: Camera,
+    camera_from_world: np.ndarray,
+    lighting: Lighting | None = None,
+    rays: tuple[np.ndarray, np.ndarray] | None = None,
+):
     """Render one view: (image uint8 HxWx3, depth float32 HxW (inf where nothing), plane index
     int16 HxW (-1 where nothing)). ``lighting=None`` renders the bare textures."""
     rays = _pixel_rays(camera) if rays is None else rays
@@ -341,8 +349,11 @@ def render_view(scene: Scene, camera: Camera, camera_from_world: np.ndarray, lig
         H = plane_homography(plane, camera, camera_from_world)
         texture_index_from_image_index = _INDEX_FROM_PIXEL @ np.linalg.inv(H) @ _PIXEL_FROM_INDEX
         warped = cv2.warpPerspective(
-            plane.texture, texture_index_from_image_index, (width, height),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT,
+            plane.texture,
+            texture_index_from_image_index,
+            (width, height),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REFLECT,
         )
         cv2.copyTo(warped, mask.view(np.uint8), image)
     if lighting is not None:
@@ -405,8 +416,9 @@ def read_scene_parameters(out_dir: str | os.PathLike) -> dict | None:
         return None
 
 
-def generate_scene(out_dir: str | os.PathLike, num_map_frames: int = 30, num_query_frames: int = 20,
-                   width: int = 640, height: int = 480, seed: int = 0) -> Path:
+def generate_scene(
+    out_dir: str | os.PathLike, num_map_frames: int = 30, num_query_frames: int = 20, width: int = 640, height: int = 480, seed: int = 0
+) -> Path:
     """Render the scene and write it in the shared-dataset layout into ``out_dir`` (replaced
     atomically: written beside it, then renamed). Returns ``out_dir``."""
     out_dir = Path(out_dir)
@@ -433,14 +445,17 @@ def generate_scene(out_dir: str | os.PathLike, num_map_frames: int = 30, num_que
         write_model(ColmapModel({1: scene.map_camera}, map_images, {}), temp / "map")
         write_query_list(temp / "queries_with_intrinsics.txt", [(name, scene.query_camera) for name in scene.query_names])
         write_queries_gt(temp / "queries_gt.txt", dict(zip(scene.query_names, scene.query_camera_from_world)))
-        _write_text(temp / "README.md", [
-            "# hierloc synthetic room (generated, exact ground truth)",
-            f"Generated by hierloc.synthetic.generate_scene(seed={seed}): a 10 x 8 x 3 m room of textured",
-            "planes (4 walls, floor, ceiling, 3 free-standing panels). Map: a circle of radius 1.2 m at",
-            "1.5 m height, daytime light. Queries: another camera, radius 1.55-2.05 m, height 1.15-1.85 m,",
-            "warm dim light with gamma 1.25, soft shadows, gradient and noise. Units: metres.",
-            f"Map images: {num_map_frames}. Queries: {num_query_frames}. Layout as in ../shared/data/README.md.",
-        ])
+        _write_text(
+            temp / "README.md",
+            [
+                "# hierloc synthetic room (generated, exact ground truth)",
+                f"Generated by hierloc.synthetic.generate_scene(seed={seed}): a 10 x 8 x 3 m room of textured",
+                "planes (4 walls, floor, ceiling, 3 free-standing panels). Map: a circle of radius 1.2 m at",
+                "1.5 m height, daytime light. Queries: another camera, radius 1.55-2.05 m, height 1.15-1.85 m,",
+                "warm dim light with gamma 1.25, soft shadows, gradient and noise. Units: metres.",
+                f"Map images: {num_map_frames}. Queries: {num_query_frames}. Layout as in ../shared/data/README.md.",
+            ],
+        )
         with open(temp / "scene.json", "w") as handle:
             json.dump(scene_parameters(num_map_frames, num_query_frames, width, height, seed), handle, indent=1)
         aside = None
@@ -484,12 +499,18 @@ def random_sift_descriptors(rng: np.random.Generator, count: int, chunk: int = 6
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         d = np.minimum(d, 0.2)  # SIFT's clamp before renormalising
         d *= 512.0 / np.linalg.norm(d, axis=1, keepdims=True)
-        out[start:start + len(d)] = np.minimum(np.rint(d), 255)
+        out[start : start + len(d)] = np.minimum(np.rint(d), 255)
     return out
 
 
-def synthetic_map(num_keyframes: int, num_points: int, observations_per_point: float = 4.0, seed: int = 0,
-                  camera: Camera | None = None, pixel_noise: float = 0.5):
+def synthetic_map(
+    num_keyframes: int,
+    num_points: int,
+    observations_per_point: float = 4.0,
+    seed: int = 0,
+    camera: Camera | None = None,
+    pixel_noise: float = 0.5,
+):
     """A random map of any size with realistic covisibility, built without rendering.
 
     Keyframes follow :func:`synthetic_trajectory` (1 m apart, looking ahead). Each point is placed

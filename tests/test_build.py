@@ -199,8 +199,7 @@ def test_synthetic_room_points_lie_on_its_planes(tmp_path):
 def templering_map(dataset, tmp_path_factory):
     root = dataset("templering")
     out = tmp_path_factory.mktemp("maps") / "templering"
-    status = main(["map", "build", "--colmap", str(root / "map"), "--images", str(root / "images"),
-                   "--out", str(out), "--no-retrieval"])
+    status = main(["map", "build", "--colmap", str(root / "map"), "--images", str(root / "images"), "--out", str(out), "--no-retrieval"])
     assert status == 0
     return out
 
@@ -251,8 +250,19 @@ def test_herzjesu_build(herzjesu_build, tmp_path):
 def test_build_refuses_missing_image(dataset, tmp_path, capsys):
     root = dataset("templering")
     (tmp_path / "images").mkdir()
-    status = main(["map", "build", "--colmap", str(root / "map"), "--images", str(tmp_path / "images"),
-                   "--out", str(tmp_path / "out"), "--no-retrieval"])
+    status = main(
+        [
+            "map",
+            "build",
+            "--colmap",
+            str(root / "map"),
+            "--images",
+            str(tmp_path / "images"),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-retrieval",
+        ]
+    )
     assert status == 2
     assert "templeR0002.png: cannot read image" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
@@ -273,11 +283,15 @@ def map_to_colmap(m: Map, folder, images_dir_scale: float = 1.0):
         for index, p in enumerate(point_ids):
             tracks[int(p)][0].append(k + 1)
             tracks[int(p)][1].append(index)
-        rows.append(DatabaseImage(k + 1, name, int(m.keyframe_camera[k]) + 1, xys,
-                                  np.asarray(m.points_descriptor)[point_ids], np.full(len(xys), 2.0)))
+        rows.append(
+            DatabaseImage(
+                k + 1, name, int(m.keyframe_camera[k]) + 1, xys, np.asarray(m.points_descriptor)[point_ids], np.full(len(xys), 2.0)
+            )
+        )
     for p, (image_ids, indices) in tracks.items():
-        points[p + 1] = ColmapPoint3D(p + 1, np.asarray(m.points_xyz[p]), np.zeros(3, np.uint8), 0.5,
-                                      np.array(image_ids), np.array(indices))
+        points[p + 1] = ColmapPoint3D(
+            p + 1, np.asarray(m.points_xyz[p]), np.zeros(3, np.uint8), 0.5, np.array(image_ids), np.array(indices)
+        )
     write_model(ColmapModel(cameras, images, points), folder / "sparse", ".bin")
     write_database(folder / "database.db", cameras, rows)
     return folder / "sparse", folder / "database.db"
@@ -287,9 +301,22 @@ def test_import_colmap_round_trip(dataset, templering_map, tmp_path, capsys):
     original = Map.load(templering_map)
     sparse, database = map_to_colmap(original, tmp_path)
     out = tmp_path / "imported"
-    status = main(["map", "import-colmap", str(sparse), "--database", str(database),
-                   "--images", str(dataset("templering") / "images"), "--out", str(out), "--units", "metres",
-                   "--no-retrieval"])
+    status = main(
+        [
+            "map",
+            "import-colmap",
+            str(sparse),
+            "--database",
+            str(database),
+            "--images",
+            str(dataset("templering") / "images"),
+            "--out",
+            str(out),
+            "--units",
+            "metres",
+            "--no-retrieval",
+        ]
+    )
     assert status == 0
     assert "median_reprojection_error_px" in capsys.readouterr().out
     imported = Map.load(out, verify=True)
@@ -297,6 +324,7 @@ def test_import_colmap_round_trip(dataset, templering_map, tmp_path, capsys):
     np.testing.assert_allclose(imported.keyframe_world_from_camera, original.keyframe_world_from_camera, atol=1e-12)
     # FREAK may drop a few border points; every kept point must be an original one, unchanged
     assert imported.num_points >= 0.95 * original.num_points
+
     # SIFT puts several orientations at one location, so xyz alone is not unique: key on both.
     def keys(m):
         return [tuple(x) + (d.tobytes(),) for x, d in zip(np.asarray(m.points_xyz), np.asarray(m.points_descriptor))]
@@ -316,8 +344,20 @@ def test_import_colmap_refuses_unknown_image(templering_map, tmp_path, capsys):
     original = Map.load(templering_map)
     sparse, database = map_to_colmap(original, tmp_path)
     write_database(database, {c + 1: cam for c, cam in enumerate(original.cameras)}, [])
-    status = main(["map", "import-colmap", str(sparse), "--database", str(database), "--images", str(tmp_path),
-                   "--out", str(tmp_path / "out"), "--no-retrieval"])
+    status = main(
+        [
+            "map",
+            "import-colmap",
+            str(sparse),
+            "--database",
+            str(database),
+            "--images",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-retrieval",
+        ]
+    )
     assert status == 2
     assert "is not in the database" in capsys.readouterr().err
 
@@ -330,7 +370,19 @@ def test_import_colmap_refuses_a_database_from_another_model(templering_map, tmp
     cameras, rows = read_database(database)
     rows["templeR0004.png"].keypoints[:] += 1.0  # not the keypoints the model's POINTS2D index
     write_database(database, cameras, list(rows.values()))
-    status = main(["map", "import-colmap", str(sparse), "--database", str(database), "--images", str(tmp_path),
-                   "--out", str(tmp_path / "out"), "--no-retrieval"])
+    status = main(
+        [
+            "map",
+            "import-colmap",
+            str(sparse),
+            "--database",
+            str(database),
+            "--images",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-retrieval",
+        ]
+    )
     assert status == 2
     assert "the keypoints of templeR0004.png differ from the POINTS2D" in capsys.readouterr().err

@@ -182,8 +182,14 @@ def test_database_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     cameras = {1: Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))}
     images = [
-        DatabaseImage(1, "a.png", 1, rng.uniform(0, 640, (50, 2)).astype(np.float32).astype(np.float64),
-                      rng.integers(0, 256, (50, 128), dtype=np.uint8), rng.uniform(1, 5, 50).astype(np.float32).astype(np.float64)),
+        DatabaseImage(
+            1,
+            "a.png",
+            1,
+            rng.uniform(0, 640, (50, 2)).astype(np.float32).astype(np.float64),
+            rng.integers(0, 256, (50, 128), dtype=np.uint8),
+            rng.uniform(1, 5, 50).astype(np.float32).astype(np.float64),
+        ),
         DatabaseImage(2, "b.png", 1, np.zeros((0, 2)), np.zeros((0, 128), np.uint8)),
     ]
     path = write_database(tmp_path / "database.db", cameras, images)

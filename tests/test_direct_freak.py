@@ -31,7 +31,7 @@ QUERY_VIEWS = range(1, 12)
 
 
 def _view(name: str) -> int:
-    return int(name[len("templeR"):len("templeR") + 4])
+    return int(name[len("templeR") : len("templeR") + 4])
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +72,9 @@ def test_hamming_matches_opencv():
     knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(queries, points, k=2)
     np.testing.assert_array_equal(best, [m[0].distance for m in knn])
     np.testing.assert_array_equal(second, [m[1].distance for m in knn])
-    np.testing.assert_array_equal(np.take_along_axis(
-        np.unpackbits(queries[:, None] ^ points[None], axis=2).sum(2), index[:, None], 1)[:, 0], best)
+    np.testing.assert_array_equal(
+        np.take_along_axis(np.unpackbits(queries[:, None] ^ points[None], axis=2).sum(2), index[:, None], 1)[:, 0], best
+    )
 
 
 def test_hamming_shapes_and_empty():

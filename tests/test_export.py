@@ -125,8 +125,9 @@ def test_distill_runs_logs_and_resumes(tmp_path):
         names.append(f"{tmp_path.name}/images/{i:02d}.png")
     targets = rng.standard_normal((12, 16)).astype(np.float32)
     np.savez(tmp_path / "teacher.npz", names=np.array(names), descriptors=targets)
-    config = DistillConfig(width=0.35, augmentations=1, epochs=1, batch_size=8, teacher=f"npz:{tmp_path / 'teacher.npz'}",
-                           images=[str(folder)])
+    config = DistillConfig(
+        width=0.35, augmentations=1, epochs=1, batch_size=8, teacher=f"npz:{tmp_path / 'teacher.npz'}", images=[str(folder)]
+    )
     run = tmp_path / "run"
     lines = []
     distill(config, run, log=lines.append)

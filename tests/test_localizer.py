@@ -136,8 +136,7 @@ def test_governor_steps_down_on_slow_frames(synthetic, profile):
     governed = profile.replace(governor={"enabled": True, "frame_budget_ms": 0.001, "min_frames": 1})
     localizer = Localizer(map, governed, warm_up=False)
     blank = np.zeros((480, 640), np.uint8)  # cheap frames; every one is over a 1 us budget
-    used = [(r.num_prior_frames, r.epsilon) for r in
-            (localizer.localize(blank, queries[0][1]) for _ in range(4))]
+    used = [(r.num_prior_frames, r.epsilon) for r in (localizer.localize(blank, queries[0][1]) for _ in range(4))]
     # prior "all": N is the map's keyframes; epsilon follows the ladder (10,3) -> (5,3) -> (20,9) -> (10,9)
     assert [e for _, e in used] == [3.0, 3.0, 9.0, 9.0]
     assert (localizer.num_prior_frames, localizer.epsilon) == (5, 9.0)

@@ -64,7 +64,9 @@ def rewrite_array(path, name: str, array: np.ndarray) -> None:
         np.save(handle, array, allow_pickle=False)
     manifest = json.loads((path / MANIFEST).read_text())
     manifest["arrays"][name].update(
-        bytes=file.stat().st_size, shape=list(array.shape), dtype=str(array.dtype),
+        bytes=file.stat().st_size,
+        shape=list(array.shape),
+        dtype=str(array.dtype),
         sha256=hashlib.sha256(file.read_bytes()).hexdigest(),
     )
     (path / MANIFEST).write_text(json.dumps(manifest))

@@ -10,9 +10,7 @@ CAMERA = Camera.from_string("PINHOLE 640 480 500 510 320.5 240.5")
 
 def scene(rng, num, outlier_ratio, camera=CAMERA):
     world_from_camera = pose_matrix(qvec_to_rotmat(rng.normal(size=4)), rng.normal(size=3))
-    points_camera = np.stack(
-        [rng.uniform(-2, 2, num), rng.uniform(-1.5, 1.5, num), rng.uniform(3, 8, num)], axis=1
-    )
+    points_camera = np.stack([rng.uniform(-2, 2, num), rng.uniform(-1.5, 1.5, num), rng.uniform(3, 8, num)], axis=1)
     points_world = points_camera @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
     pixels, _ = project(invert_pose(world_from_camera), camera.K, points_world)
     pixels += rng.normal(scale=0.5, size=pixels.shape)

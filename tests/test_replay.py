@@ -13,7 +13,13 @@ from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
 from hierloc.replay import read_done, replay
 
 REPORT_KEYS = {
-    "queries", "localized", "recall", "precision", "median_position_error_m", "median_rotation_error_deg", "timing_ms",
+    "queries",
+    "localized",
+    "recall",
+    "precision",
+    "median_position_error_m",
+    "median_rotation_error_deg",
+    "timing_ms",
 }
 STAGES = {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
 
@@ -56,8 +62,14 @@ def test_replay_writes_lines_and_report(dataset_dir, tmp_path):
     root, _ = dataset_dir
     out, report_path = tmp_path / "poses.jsonl", tmp_path / "report.json"
     report = replay(
-        root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt",
-        gt=root / "queries_gt.txt", prior="oracle", report_path=report_path, progress=False,
+        root / "map",
+        root / "images",
+        out,
+        queries=root / "queries_with_intrinsics.txt",
+        gt=root / "queries_gt.txt",
+        prior="oracle",
+        report_path=report_path,
+        progress=False,
     )
     assert json.loads(report_path.read_text()) == report
     assert set(report) == REPORT_KEYS
@@ -77,14 +89,14 @@ def test_replay_writes_lines_and_report(dataset_dir, tmp_path):
 def test_resume_after_a_torn_line_and_no_gt(dataset_dir, tmp_path):
     root, camera = dataset_dir
     out = tmp_path / "poses.jsonl"
-    replay(root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt",
-           prior="all", progress=False)
+    replay(root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt", prior="all", progress=False)
     lines = out.read_text().splitlines()
     # A crash while writing the third line: two complete lines and half of one.
     out.write_text("\n".join(lines[:2]) + "\n" + lines[2][: len(lines[2]) // 2])
     assert len(read_done(out)) == 2
-    report = replay(root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt",
-                    prior="all", resume=True, progress=False)
+    report = replay(
+        root / "map", root / "images", out, queries=root / "queries_with_intrinsics.txt", prior="all", resume=True, progress=False
+    )
     again = out.read_text().splitlines()
     assert again[:2] == lines[:2] and len(again) == 4
     assert [json.loads(line)["name"] for line in again] == [f"q{j}.png" for j in range(4)]
@@ -95,10 +107,23 @@ def test_resume_after_a_torn_line_and_no_gt(dataset_dir, tmp_path):
 def test_cli_plain_folder_with_camera(dataset_dir, tmp_path, capsys):
     root, camera = dataset_dir
     out, report = tmp_path / "poses.jsonl", tmp_path / "report.json"
-    code = hierloc_main([
-        "replay", "--map", str(root / "map"), "--images", str(root / "images"), "--camera", camera.to_string(),
-        "--prior", "all", "--out", str(out), "--report", str(report),
-    ])
+    code = hierloc_main(
+        [
+            "replay",
+            "--map",
+            str(root / "map"),
+            "--images",
+            str(root / "images"),
+            "--camera",
+            camera.to_string(),
+            "--prior",
+            "all",
+            "--out",
+            str(out),
+            "--report",
+            str(report),
+        ]
+    )
     assert code == 0
     assert json.loads(report.read_text())["queries"] == 4
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["queries"] == 4
@@ -106,15 +131,37 @@ def test_cli_plain_folder_with_camera(dataset_dir, tmp_path, capsys):
 
 def test_bad_input_is_a_clear_error(dataset_dir, tmp_path, capsys):
     root, _ = dataset_dir
-    code = hierloc_main([
-        "replay", "--map", str(root / "map"), "--images", str(root / "images"), "--prior", "oracle",
-        "--queries", str(root / "queries_with_intrinsics.txt"), "--out", str(tmp_path / "p.jsonl"),
-    ])
+    code = hierloc_main(
+        [
+            "replay",
+            "--map",
+            str(root / "map"),
+            "--images",
+            str(root / "images"),
+            "--prior",
+            "oracle",
+            "--queries",
+            str(root / "queries_with_intrinsics.txt"),
+            "--out",
+            str(tmp_path / "p.jsonl"),
+        ]
+    )
     assert code == 2 and "ground truth" in capsys.readouterr().err
-    code = hierloc_main([
-        "replay", "--map", str(tmp_path / "nowhere"), "--images", str(root / "images"),
-        "--queries", str(root / "queries_with_intrinsics.txt"), "--prior", "all", "--out", str(tmp_path / "p.jsonl"),
-    ])
+    code = hierloc_main(
+        [
+            "replay",
+            "--map",
+            str(tmp_path / "nowhere"),
+            "--images",
+            str(root / "images"),
+            "--queries",
+            str(root / "queries_with_intrinsics.txt"),
+            "--prior",
+            "all",
+            "--out",
+            str(tmp_path / "p.jsonl"),
+        ]
+    )
     assert code == 2 and "nowhere" in capsys.readouterr().err
 
 
@@ -123,8 +170,7 @@ def _build(dataset, name):
     from hierloc.build import build_map_from_colmap
 
     root = dataset(name)
-    built, _ = build_map_from_colmap(root / "map", root / "images", load_profile("default"), progress=False,
-                                     retrieval=False)
+    built, _ = build_map_from_colmap(root / "map", root / "images", load_profile("default"), progress=False, retrieval=False)
     return root, built
 
 
@@ -143,8 +189,16 @@ def herzjesu(dataset):
 def test_templering_oracle_within_5mm(templering, tmp_path):
     root, built = templering
     # The default profile: N=10 oracle prior frames, 4 px RANSAC threshold (22/24 measured).
-    replay(built, root / "images", tmp_path / "p.jsonl", queries=root / "queries_with_intrinsics.txt",
-           gt=root / "queries_gt.txt", prior="oracle", profile=load_profile("default"), progress=False)
+    replay(
+        built,
+        root / "images",
+        tmp_path / "p.jsonl",
+        queries=root / "queries_with_intrinsics.txt",
+        gt=root / "queries_gt.txt",
+        prior="oracle",
+        profile=load_profile("default"),
+        progress=False,
+    )
     records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
     assert len(records) == 24
     within = sum(1 for r in records if r["success"] and r["position_error_m"] <= 0.005)
@@ -155,8 +209,15 @@ def test_templering_oracle_within_5mm(templering, tmp_path):
 @pytest.mark.data
 def test_herzjesu_oracle_within_5cm(herzjesu, tmp_path):
     root, built = herzjesu
-    report = replay(built, root / "images", tmp_path / "p.jsonl", queries=root / "queries_with_intrinsics.txt",
-                    gt=root / "queries_gt.txt", prior="oracle", progress=False)
+    report = replay(
+        built,
+        root / "images",
+        tmp_path / "p.jsonl",
+        queries=root / "queries_with_intrinsics.txt",
+        gt=root / "queries_gt.txt",
+        prior="oracle",
+        progress=False,
+    )
     assert report["queries"] == 8
     assert report["recall"]["0.05m"] == 1.0, report["recall"]
 
@@ -196,7 +257,14 @@ def test_virtual_gallery_kapture_queries(dataset, tmp_path):
 
     root = dataset("virtual_gallery")
     built, _ = build_map(read_kapture(root / "mapping"), load_profile("default"), progress=False, retrieval=False)
-    report = replay(built, root / "query" / "sensors" / "records_data", tmp_path / "p.jsonl",
-                    queries=root / "query", gt=root / "query", prior="oracle", progress=False)
+    report = replay(
+        built,
+        root / "query" / "sensors" / "records_data",
+        tmp_path / "p.jsonl",
+        queries=root / "query",
+        gt=root / "query",
+        prior="oracle",
+        progress=False,
+    )
     assert report["queries"] == 4
     assert report["recall"]["0.05m"] == 1.0, report

@@ -219,8 +219,12 @@ def _write_model(path: Path, input_shape, output_dim: int, metadata: dict) -> Pa
     return path
 
 
-GOOD_METADATA = {"hierloc.format": "hierloc-global-descriptor-1", "hierloc.descriptor_dim": "4",
-                 "hierloc.name": "tiny", "hierloc.descriptor_space": "tiny-space"}
+GOOD_METADATA = {
+    "hierloc.format": "hierloc-global-descriptor-1",
+    "hierloc.descriptor_dim": "4",
+    "hierloc.name": "tiny",
+    "hierloc.descriptor_space": "tiny-space",
+}
 
 
 @pytest.mark.parametrize(
@@ -334,8 +338,7 @@ def test_default_model_is_int8_on_cpu_and_fp32_where_a_gpu_provider_runs(monkeyp
     cpu = load_profile("default").retrieval
     monkeypatch.setattr(onnxruntime, "get_available_providers", lambda: ["CPUExecutionProvider"])
     assert resolve_model_path("default", cpu).name == DEFAULT_CPU_MODEL
-    monkeypatch.setattr(onnxruntime, "get_available_providers",
-                        lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    monkeypatch.setattr(onnxruntime, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
     assert resolve_model_path("default", cpu).name == DEFAULT_MODEL
     cpu_only = load_profile("default").replace(retrieval={"providers": ["cpu"]}).retrieval
     assert resolve_model_path("default", cpu_only).name == DEFAULT_CPU_MODEL

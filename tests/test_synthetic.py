@@ -39,8 +39,15 @@ def _bilinear(image: np.ndarray, xy_index: np.ndarray) -> np.ndarray:
 
 # --- layout -------------------------------------------------------------------------------------
 def test_layout_files_and_counts(small_scene):
-    for relative in ("map/cameras.txt", "map/images.txt", "map/points3D.txt", "queries_with_intrinsics.txt",
-                     "queries_gt.txt", "README.md", "scene.json"):
+    for relative in (
+        "map/cameras.txt",
+        "map/images.txt",
+        "map/points3D.txt",
+        "queries_with_intrinsics.txt",
+        "queries_gt.txt",
+        "README.md",
+        "scene.json",
+    ):
         assert (small_scene / relative).is_file(), relative
     images = sorted(p.name for p in (small_scene / "images").iterdir())
     assert images == [f"map_{k:04d}.png" for k in range(6)] + [f"query_{j:04d}.png" for j in range(3)]
@@ -177,8 +184,7 @@ def test_rendered_dots_sit_at_their_projections_subpixel():
     for cx, cy in centres:
         blobs += np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 2.5**2))
     texture[:] = np.clip(blobs * 250, 0, 255).astype(np.uint8)[..., None]
-    plane = Plane("dots", np.array([-3.0, 1.0, 2.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0]),
-                  6.0, 4.0, texture)
+    plane = Plane("dots", np.array([-3.0, 1.0, 2.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0]), 6.0, 4.0, texture)
     camera = Camera("PINHOLE", 640, 480, (510.0, 505.0, 331.7, 229.2))
     camera_from_world = invert_pose(look_pose((0.7, -3.2, 0.4), np.radians(80), np.radians(-8), np.radians(5)))
     image, _, plane_index = render_view(types.SimpleNamespace(planes=[plane]), camera, camera_from_world)

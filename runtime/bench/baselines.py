@@ -47,8 +47,13 @@ def add_parsers(verbs) -> None:
     p.add_argument("--save-map", default=None, help="write the map built from the dataset here")
     p.add_argument("--profile", default="default")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    p.add_argument("--thresholds", type=float, nargs="+", default=None,
-                   help="recall thresholds in metres (default: by scene scale, see the module doc)")
+    p.add_argument(
+        "--thresholds",
+        type=float,
+        nargs="+",
+        default=None,
+        help="recall thresholds in metres (default: by scene scale, see the module doc)",
+    )
     p.add_argument("--out", default=None, help="also write the JSON here")
     p.set_defaults(func=cmd_baselines)
 
@@ -160,8 +165,7 @@ def run_method(method: str, map, profile, queries, images, gt, thresholds) -> di
 
 
 # --- the entry functions -------------------------------------------------------------------------
-def baselines_report(dataset, map=None, profile="default", methods=METHODS, thresholds=None,
-                     save_map=None, progress: bool = True) -> dict:
+def baselines_report(dataset, map=None, profile="default", methods=METHODS, thresholds=None, save_map=None, progress: bool = True) -> dict:
     """The whole report as a dict (``cmd_baselines`` prints it). ``map``: a Map, a path or None."""
     from ..build import build_map
     from ..config import load_profile
@@ -193,8 +197,9 @@ def baselines_report(dataset, map=None, profile="default", methods=METHODS, thre
         results[method] = run_method(method, map, profile, queries, images, gt, thresholds)
         if progress:
             row = results[method]
-            summary = row if "skipped" in row else {"localized": row["localized"], "recall": row["recall"],
-                                                    "total_ms_p50": row["total_ms_p50"]}
+            summary = (
+                row if "skipped" in row else {"localized": row["localized"], "recall": row["recall"], "total_ms_p50": row["total_ms_p50"]}
+            )
             logger.info(json.dumps({"method": method, **summary, "wall_s": round(time.perf_counter() - t0, 1)}))
     return {
         "machine": machine_description(),

@@ -90,8 +90,7 @@ def hamming_two_nearest(query_descriptors: np.ndarray, point_descriptors: np.nda
     points = np.ascontiguousarray(point_descriptors, dtype=np.uint8)
     if queries.ndim != 2 or points.ndim != 2 or queries.shape[1] != points.shape[1] or queries.shape[1] % 8:
         raise ValueError(
-            f"binary descriptors must be two uint8 arrays of the same width (a multiple of 8 bytes), "
-            f"got {queries.shape} and {points.shape}"
+            f"binary descriptors must be two uint8 arrays of the same width (a multiple of 8 bytes), got {queries.shape} and {points.shape}"
         )
     num = len(queries)
     index = np.full(num, -1, dtype=np.int64)
@@ -165,9 +164,7 @@ class DirectFreakLocalizer:
                 reason = f"{num_matches} matches (< {config.min_inliers})"
             else:
                 with profiler.stage("pnp"):
-                    estimate = estimate_pose(
-                        features.keypoints[query_index], self._points_xyz[point_index], features.camera, config
-                    )
+                    estimate = estimate_pose(features.keypoints[query_index], self._points_xyz[point_index], features.camera, config)
                 if not estimate.success:
                     reason = estimate.reason
         profiler.end_frame()
@@ -175,7 +172,20 @@ class DirectFreakLocalizer:
         no_prior = np.zeros(0, dtype=np.int32)
         # The whole map is the one "place"; no prior frames, exact search (epsilon 0).
         if estimate is None or not estimate.success:
-            return Result(False, None, None, 0, num_matches, 1, tried, no_prior, timings, 0, 0.0,
-                          reason or "no valid pose", len(features))
-        return Result(True, estimate.world_from_camera, estimate.camera_from_world, estimate.num_inliers,
-                      num_matches, 1, 1, no_prior, timings, 0, 0.0, "", len(features), 0)
+            return Result(False, None, None, 0, num_matches, 1, tried, no_prior, timings, 0, 0.0, reason or "no valid pose", len(features))
+        return Result(
+            True,
+            estimate.world_from_camera,
+            estimate.camera_from_world,
+            estimate.num_inliers,
+            num_matches,
+            1,
+            1,
+            no_prior,
+            timings,
+            0,
+            0.0,
+            "",
+            len(features),
+            0,
+        )

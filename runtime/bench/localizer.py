@@ -30,8 +30,13 @@ def add_parsers(verbs) -> None:
     p.add_argument("--prior", default="oracle", choices=["retrieval", "oracle", "all"])
     p.add_argument("--num-prior", type=int, nargs="+", default=[10], help="N values (ignored by --prior all)")
     p.add_argument("--epsilon", type=float, nargs="+", default=[3.0])
-    p.add_argument("--loop", nargs="+", default=["first"], choices=["first", "all"],
-                   help="first: stop at the first valid place (paper); all: try every place (hloc)")
+    p.add_argument(
+        "--loop",
+        nargs="+",
+        default=["first"],
+        choices=["first", "all"],
+        help="first: stop at the first valid place (paper); all: try every place (hloc)",
+    )
     p.add_argument("--profile", default="default")
     p.add_argument("--repeats", type=int, default=1, help="passes over the queries per setting")
     p.add_argument("--out", default=None, help="also write the JSON here")
@@ -85,9 +90,7 @@ def cmd_localize(args) -> int:
         built = Map.load(args.map)
     else:
         # Keyframe descriptors only when the retrieval prior needs them (they cost a network pass per keyframe).
-        built, _ = build_map_from_colmap(
-            root / "map", root / "images", profile, progress=False, retrieval=args.prior == "retrieval"
-        )
+        built, _ = build_map_from_colmap(root / "map", root / "images", profile, progress=False, retrieval=args.prior == "retrieval")
     build_s = time.perf_counter() - started
     queries = load_dataset_queries(root)
     gt = load_queries_gt(root / "queries_gt.txt") if (root / "queries_gt.txt").is_file() else None
@@ -117,18 +120,27 @@ def cmd_localize(args) -> int:
                             if gt is not None and name in gt:
                                 errors.append(pose_error(result.world_from_camera, gt[name]))
                 errors = np.array(errors).reshape(-1, 2)
-                runs.append({
-                    "loop": loop, "num_prior_frames": num, "epsilon": epsilon,
-                    "frames": len(timings), "localized": localized,
-                    "median_position_error_m": float(np.median(errors[:, 0])) if len(errors) else None,
-                    "median_rotation_error_deg": float(np.median(errors[:, 1])) if len(errors) else None,
-                    "within_5mm": int((errors[:, 0] <= 0.005).sum()) if len(errors) else 0,
-                    "within_5cm": int((errors[:, 0] <= 0.05).sum()) if len(errors) else 0,
-                    "mean_places_tried": float(np.mean(tried)) if tried else 0.0,
-                    "timing_ms": timing_summary(timings),
-                })
-                logger.info(json.dumps({k: runs[-1][k] for k in ("loop", "num_prior_frames", "epsilon", "localized")}
-                                       | {"total_p50": runs[-1]["timing_ms"]["total"]["p50"]}))
+                runs.append(
+                    {
+                        "loop": loop,
+                        "num_prior_frames": num,
+                        "epsilon": epsilon,
+                        "frames": len(timings),
+                        "localized": localized,
+                        "median_position_error_m": float(np.median(errors[:, 0])) if len(errors) else None,
+                        "median_rotation_error_deg": float(np.median(errors[:, 1])) if len(errors) else None,
+                        "within_5mm": int((errors[:, 0] <= 0.005).sum()) if len(errors) else 0,
+                        "within_5cm": int((errors[:, 0] <= 0.05).sum()) if len(errors) else 0,
+                        "mean_places_tried": float(np.mean(tried)) if tried else 0.0,
+                        "timing_ms": timing_summary(timings),
+                    }
+                )
+                logger.info(
+                    json.dumps(
+                        {k: runs[-1][k] for k in ("loop", "num_prior_frames", "epsilon", "localized")}
+                        | {"total_p50": runs[-1]["timing_ms"]["total"]["p50"]}
+                    )
+                )
     report = {
         "machine": machine_description(),
         "dataset": str(root),
@@ -173,8 +185,9 @@ def cmd_scale(args) -> int:
             for points in largest:
                 # Queries: noisy copies of 500 of the place's points + unrelated descriptors.
                 true = rng.choice(points, min(500, len(points)), replace=False)
-                noisy = np.clip(built.points_descriptor[true].astype(np.int16)
-                                + rng.integers(-10, 11, (len(true), 128)), 0, 255).astype(np.uint8)
+                noisy = np.clip(built.points_descriptor[true].astype(np.int16) + rng.integers(-10, 11, (len(true), 128)), 0, 255).astype(
+                    np.uint8
+                )
                 query = np.concatenate([noisy, random_sift_descriptors(rng, args.queries - len(true))])
                 matcher(query, points, epsilon)
                 t = time.perf_counter_ns()
@@ -182,21 +195,29 @@ def cmd_scale(args) -> int:
                 match_ms.append((time.perf_counter_ns() - t) / 1e6)
                 methods.add(matcher.last_method)
                 counts.append(float(np.mean(p[q < len(true)] == true[q[q < len(true)]])) if len(q) else 0.0)
-            runs.append({
-                "num_prior_frames": num, "epsilon": epsilon,
-                "clustering_ms": _percentiles(cluster_ms),
-                "places": _percentiles([s[0] for s in sizes]),
-                "largest_place_points": _percentiles([s[1] for s in sizes]),
-                "matching_ms": _percentiles(match_ms),
-                "matching_method": sorted(methods),
-                "true_match_rate": round(float(np.mean(counts)), 4),
-            })
-            logger.info(json.dumps({k: runs[-1][k] for k in ("num_prior_frames", "epsilon")}
-                             | {"match_p50": runs[-1]["matching_ms"]["p50"]}))
+            runs.append(
+                {
+                    "num_prior_frames": num,
+                    "epsilon": epsilon,
+                    "clustering_ms": _percentiles(cluster_ms),
+                    "places": _percentiles([s[0] for s in sizes]),
+                    "largest_place_points": _percentiles([s[1] for s in sizes]),
+                    "matching_ms": _percentiles(match_ms),
+                    "matching_method": sorted(methods),
+                    "true_match_rate": round(float(np.mean(counts)), 4),
+                }
+            )
+            logger.info(
+                json.dumps({k: runs[-1][k] for k in ("num_prior_frames", "epsilon")} | {"match_p50": runs[-1]["matching_ms"]["p50"]})
+            )
     report = {
         "machine": machine_description(),
-        "map": {"keyframes": built.num_keyframes, "points": built.num_points, "observations": built.num_observations,
-                "build_s": round(build_s, 2)},
+        "map": {
+            "keyframes": built.num_keyframes,
+            "points": built.num_points,
+            "observations": built.num_observations,
+            "build_s": round(build_s, 2),
+        },
         "queries": args.queries,
         "runs": runs,
     }

@@ -43,14 +43,21 @@ TEACHER_FILE = "densevlad_teacher.npz"
 
 def add_parsers(verbs) -> None:
     p = verbs.add_parser("retrieval", help="Recall@1/5/10 and ms per image: teacher, student fp32/int8, baselines")
-    p.add_argument("datasets", nargs="*", metavar="DATASET",
-                   help="dataset folders: Nordland (summer/ + winter/) or the COLMAP layout (map/, images/, queries_gt.txt) "
-                        "(default: nordland, herzjesu, templering of $HIERLOC_DATA or ../shared/data)")
-    p.add_argument("--max-distance", type=float, default=None,
-                   help="metres within which a retrieved map image counts as correct (default: by scene, see SCENE_DISTANCE)")
+    p.add_argument(
+        "datasets",
+        nargs="*",
+        metavar="DATASET",
+        help="dataset folders: Nordland (summer/ + winter/) or the COLMAP layout (map/, images/, queries_gt.txt) "
+        "(default: nordland, herzjesu, templering of $HIERLOC_DATA or ../shared/data)",
+    )
+    p.add_argument(
+        "--max-distance",
+        type=float,
+        default=None,
+        help="metres within which a retrieved map image counts as correct (default: by scene, see SCENE_DISTANCE)",
+    )
     p.add_argument("--student", default="default-fp32", help="fp32 student .onnx (default: the shipped one)")
-    p.add_argument("--student-int8", default="default-int8",
-                   help="int8 student .onnx (default: the shipped static-int8 one)")
+    p.add_argument("--student-int8", default="default-int8", help="int8 student .onnx (default: the shipped static-int8 one)")
     p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
     p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
     p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail"])
@@ -80,9 +87,13 @@ def nordland(folder: Path, step: int) -> dict:
     def correct(q: int, retrieved: np.ndarray) -> np.ndarray:
         return np.abs(database_index[retrieved] - queries[q]) <= 2
 
-    return {"database": summer, "queries": [winter[i] for i in queries], "correct": correct,
-            "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries "
-                        f"(every {step}), {len(summer)} database frames"}
+    return {
+        "database": summer,
+        "queries": [winter[i] for i in queries],
+        "correct": correct,
+        "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries "
+        f"(every {step}), {len(summer)} database frames",
+    }
 
 
 def map_and_queries(folder: Path, distance_limit: float | None = None) -> dict:
@@ -106,9 +117,12 @@ def map_and_queries(folder: Path, distance_limit: float | None = None) -> dict:
         cos_angle = db_poses[retrieved, :3, 2] @ pose[:3, 2]
         return (distance <= distance_limit) & (cos_angle >= cos_limit)
 
-    return {"database": database, "queries": [folder / "images" / n for n in names], "correct": correct,
-            "protocol": f"{len(names)} queries vs {len(database)} map images; "
-                        f"correct within {distance_limit} m and {MAX_ANGLE_DEG:.0f} deg"}
+    return {
+        "database": database,
+        "queries": [folder / "images" / n for n in names],
+        "correct": correct,
+        "protocol": f"{len(names)} queries vs {len(database)} map images; correct within {distance_limit} m and {MAX_ANGLE_DEG:.0f} deg",
+    }
 
 
 # --- methods ------------------------------------------------------------------------------------
@@ -135,8 +149,14 @@ def _onnx_method(path: str, threads: int):
         return model(gray).copy()
 
     file = Path(model.path)
-    return describe, {"model": str(file), "name": model.info.name, "bytes": file.stat().st_size,
-                      "sha256": model.info.sha256, "dim": model.dim, "providers": model.providers}
+    return describe, {
+        "model": str(file),
+        "name": model.info.name,
+        "bytes": file.stat().st_size,
+        "sha256": model.info.sha256,
+        "dim": model.dim,
+        "providers": model.providers,
+    }
 
 
 def _methods(args) -> dict:
@@ -214,8 +234,10 @@ def search_timing(dim: int, config) -> dict:
         database = rng.standard_normal((count, dim)).astype(np.float32) * spectrum
         database /= np.linalg.norm(database, axis=1, keepdims=True)
         queries = database[rng.choice(count, 50, replace=False)] + 0.05 * rng.standard_normal((50, dim)).astype(np.float32) * spectrum
-        for mode, index in (("exact", GlobalIndex(database, config.__class__(**{**config.__dict__, "exhaustive_max_keyframes": 10**9}))),
-                            ("two_stage", GlobalIndex(database, config.__class__(**{**config.__dict__, "exhaustive_max_keyframes": 0})))):
+        for mode, index in (
+            ("exact", GlobalIndex(database, config.__class__(**{**config.__dict__, "exhaustive_max_keyframes": 10**9}))),
+            ("two_stage", GlobalIndex(database, config.__class__(**{**config.__dict__, "exhaustive_max_keyframes": 0}))),
+        ):
             times, results = [], []
             for query in queries:
                 query = query / np.linalg.norm(query)
@@ -228,8 +250,11 @@ def search_timing(dim: int, config) -> dict:
         overlap = np.mean([len(np.intersect1d(a, b)) / 10 for a, b in zip(exact, approximate)])
         report[f"{count}_two_stage_top10_overlap"] = round(float(overlap), 4)
     report["dim"] = dim
-    report["two_stage"] = {"coarse_dim": config.coarse_dim, "shortlist": config.shortlist,
-                           "used_above_keyframes": config.exhaustive_max_keyframes}
+    report["two_stage"] = {
+        "coarse_dim": config.coarse_dim,
+        "shortlist": config.shortlist,
+        "used_above_keyframes": config.exhaustive_max_keyframes,
+    }
     return report
 
 
@@ -242,8 +267,13 @@ def cmd_retrieval(args) -> int:
     methods = _methods(args)
     if not methods:
         raise FileNotFoundError("no retrieval method available to benchmark")
-    report = {"machine": machine_description(), "threads": args.threads, "methods": {k: v[1] for k, v in methods.items()},
-              "datasets": {}, "time_per_image_ms": {}}
+    report = {
+        "machine": machine_description(),
+        "threads": args.threads,
+        "methods": {k: v[1] for k, v in methods.items()},
+        "datasets": {},
+        "time_per_image_ms": {},
+    }
     all_times = {name: [] for name in methods}
     for folder in folders:
         dataset = folder.name
@@ -259,16 +289,24 @@ def cmd_retrieval(args) -> int:
             database, t_db = _describe_all(describe, spec["database"])
             queries, t_q = _describe_all(describe, spec["queries"])
             all_times[name] += t_db + t_q
-            entry[name] = {**recall(database, queries, spec["correct"], RetrievalConfig().pca_dim), "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
-                           "wall_s": round(time.perf_counter() - started, 1)}
+            entry[name] = {
+                **recall(database, queries, spec["correct"], RetrievalConfig().pca_dim),
+                "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
+                "wall_s": round(time.perf_counter() - started, 1),
+            }
             logger.info(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}")
         report["datasets"][dataset] = entry
     for name, times in all_times.items():
-        report["time_per_image_ms"][name] = {"median": round(float(np.median(times)), 2), "p90": round(float(np.percentile(times, 90)), 2), "images": len(times)}
+        report["time_per_image_ms"][name] = {
+            "median": round(float(np.median(times)), 2),
+            "p90": round(float(np.percentile(times, 90)), 2),
+            "images": len(times),
+        }
     teacher_ms = report["time_per_image_ms"].get("teacher", {}).get("median")
     if teacher_ms:
         report["teacher_over_method_speed_ratio"] = {
-            name: round(teacher_ms / t["median"], 1) for name, t in report["time_per_image_ms"].items() if name != "teacher"}
+            name: round(teacher_ms / t["median"], 1) for name, t in report["time_per_image_ms"].items() if name != "teacher"
+        }
     dims = [v[1].get("dim") for k, v in methods.items() if k.startswith("student")]
     config = RetrievalConfig()
     report["global_search"] = search_timing(min(int(dims[0]) if dims else 256, config.pca_dim), config)

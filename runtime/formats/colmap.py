@@ -156,9 +156,7 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
             table = np.array(values, dtype=np.float64).reshape(-1, 3)
         except ValueError:
             raise ColmapError(f"{path}:{number}: not a number in the POINTS2D line") from None
-        images[image_id] = ColmapImage(
-            image_id, qvec, tvec, camera_id, name, table[:, :2].copy(), table[:, 2].astype(np.int64)
-        )
+        images[image_id] = ColmapImage(image_id, qvec, tvec, camera_id, name, table[:, :2].copy(), table[:, 2].astype(np.int64))
     return images
 
 
@@ -200,9 +198,7 @@ def write_images_text(images: dict[int, ColmapImage], path: Path) -> None:
     for image_id, image in sorted(images.items()):
         pose = " ".join(repr(float(v)) for v in list(image.qvec) + list(image.tvec))
         lines.append(f"{image_id} {pose} {image.camera_id} {image.name}")
-        lines.append(
-            " ".join(f"{float(x)!r} {float(y)!r} {int(p)}" for (x, y), p in zip(image.xys, image.point3D_ids))
-        )
+        lines.append(" ".join(f"{float(x)!r} {float(y)!r} {int(p)}" for (x, y), p in zip(image.xys, image.point3D_ids)))
     write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
 
 
@@ -342,9 +338,7 @@ def detect_model_format(path: str | os.PathLike) -> str:
     if not path.is_dir():
         raise ColmapError(f"{path}: no such model folder")
     present = sorted(p.name for p in path.iterdir())
-    raise ColmapError(
-        f"{path}: no COLMAP model here (need cameras, images, points3D as .bin or .txt; found {present[:10]})"
-    )
+    raise ColmapError(f"{path}: no COLMAP model here (need cameras, images, points3D as .bin or .txt; found {present[:10]})")
 
 
 def read_model(path: str | os.PathLike, ext: str | None = None) -> ColmapModel:
@@ -440,9 +434,7 @@ def read_database(path: str | os.PathLike) -> tuple[dict[int, Camera], dict[str,
         raise ColmapError(f"{path}: cannot open as SQLite ({error})") from None
     try:
         cameras = {}
-        for camera_id, model_id, width, height, params in connection.execute(
-            "SELECT camera_id, model, width, height, params FROM cameras"
-        ):
+        for camera_id, model_id, width, height, params in connection.execute("SELECT camera_id, model, width, height, params FROM cameras"):
             if model_id not in COLMAP_MODELS:
                 raise ColmapError(f"{path}: table cameras: camera {camera_id} has unknown model id {model_id}")
             model, num_params = COLMAP_MODELS[model_id]
