@@ -188,36 +188,21 @@ class Localizer:
         if self.governor is not None:
             self.governor.update(profiler)
         timings = profiler.frame_ms()
-        if best is None:
-            return Result(
-                False,
-                None,
-                None,
-                0,
-                num_matches,
-                len(places),
-                tried,
-                prior.copy(),
-                timings,
-                len(prior),
-                epsilon,
-                reason or "no valid pose",
-                len(features),
-            )
+        found = best is not None
         return Result(
-            True,
-            best.world_from_camera,
-            best.camera_from_world,
-            best.num_inliers,
-            best_matches,
-            len(places),
-            tried,
-            prior.copy(),
-            timings,
-            len(prior),
-            epsilon,
-            "",
-            len(features),
-            best_place,
-            place_frames,
+            success=found,
+            world_from_camera=best.world_from_camera if found else None,
+            camera_from_world=best.camera_from_world if found else None,
+            num_inliers=best.num_inliers if found else 0,
+            num_matches=best_matches if found else num_matches,
+            places_found=len(places),
+            places_tried=tried,
+            prior_frames=prior.copy(),
+            timings=timings,
+            num_prior_frames=len(prior),
+            epsilon=epsilon,
+            reason="" if found else (reason or "no valid pose"),
+            num_keypoints=len(features),
+            place=best_place,
+            place_frames=place_frames,
         )

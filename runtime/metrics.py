@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .profiler import STAGES
+from .profiler import STAGES, percentiles
 
 THRESHOLDS_M = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
 
@@ -32,15 +32,7 @@ def accuracy(position_errors, num_queries: int, thresholds=THRESHOLDS_M) -> tupl
 
 def timing_summary(timings: list[dict]) -> dict:
     """``{stage: {"p50": ms, "p95": ms}}`` over the given per-query timing dicts."""
-    summary = {}
-    for stage in STAGES:
-        values = np.array([t.get(stage, 0.0) for t in timings], dtype=np.float64)
-        if len(values) == 0:
-            summary[stage] = {"p50": 0.0, "p95": 0.0}
-        else:
-            p50, p95 = np.percentile(values, [50, 95])
-            summary[stage] = {"p50": round(float(p50), 3), "p95": round(float(p95), 3)}
-    return summary
+    return {stage: percentiles([t.get(stage, 0.0) for t in timings], empty=0.0) for stage in STAGES}
 
 
 def build_report(records: list[dict], with_ground_truth: bool) -> dict:

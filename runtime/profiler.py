@@ -16,6 +16,34 @@ STAGES = ("network", "global_search", "sift", "clustering", "matching", "pnp", "
 STAGE_INDEX = {name: i for i, name in enumerate(STAGES)}
 
 
+def percentiles(values, qs=(50, 95), digits: int = 3, empty: float | None = None) -> dict[str, float | None]:
+    """``{"p50": ..., "p95": ...}`` (one key ``p<q>`` per q) of a 1-D sequence, rounded to
+    ``digits``; every value is ``empty`` when there are no values. The one percentile helper of
+    the profiler, the replay report and the benches."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    if len(values) == 0:
+        return {f"p{q:g}": empty for q in qs}
+    return {f"p{q:g}": round(float(v), digits) for q, v in zip(qs, np.percentile(values, qs))}
+
+
+class Stage:
+    """``with profiler.stage("sift"): ...`` adds the block's wall time to that stage."""
+
+    __slots__ = ("_profiler", "_index", "_start")
+
+    def __init__(self, profiler: Profiler, stage: str):
+        self._profiler = profiler
+        self._index = STAGE_INDEX[stage]
+        self._start = 0
+
+    def __enter__(self) -> "Stage":
+        self._start = time.perf_counter_ns()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._profiler._current[self._index] += time.perf_counter_ns() - self._start
+
+
 class Profiler:
     def __init__(self, window: int = 512):
         if window <= 0:
@@ -44,6 +72,10 @@ class Profiler:
         self._ns[self._frames % self.window] = self._current
         self._frames += 1
 
+    def stage(self, stage: str) -> Stage:
+        """``with profiler.stage("sift"): ...`` adds the block's wall time to that stage."""
+        return Stage(self, stage)
+
     def current_ms(self, stage: str) -> float:
         return float(self._current[STAGE_INDEX[stage]]) / 1e6
 
@@ -67,42 +99,12 @@ class Profiler:
 
     def stats(self) -> dict[str, dict[str, float]]:
         """``{stage: {"p50", "p95", "max"}}`` in milliseconds over the frames in the window."""
-        n = self.num_frames
-        if n == 0:
-            return {name: {"p50": 0.0, "p95": 0.0, "max": 0.0} for name in STAGES}
-        values = self._ns[:n] / 1e6
-        p50, p95 = np.percentile(values, [50, 95], axis=0)
-        peak = values.max(axis=0)
+        values = self._ns[: self.num_frames] / 1e6
         return {
-            name: {"p50": round(float(p50[i]), 3), "p95": round(float(p95[i]), 3), "max": round(float(peak[i]), 3)}
+            name: percentiles(values[:, i], empty=0.0) | {"max": round(float(values[:, i].max()), 3) if len(values) else 0.0}
             for i, name in enumerate(STAGES)
         }
 
     def reset(self) -> None:
         self._ns[:] = 0
         self._frames = 0
-
-
-class Stage:
-    """``with profiler.stage("sift"): ...`` adds the block's wall time to that stage."""
-
-    __slots__ = ("_profiler", "_index", "_start")
-
-    def __init__(self, profiler: Profiler, stage: str):
-        self._profiler = profiler
-        self._index = STAGE_INDEX[stage]
-        self._start = 0
-
-    def __enter__(self) -> "Stage":
-        self._start = time.perf_counter_ns()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._profiler._current[self._index] += time.perf_counter_ns() - self._start
-
-
-def stage_timer(profiler: Profiler, stage: str) -> Stage:
-    return Stage(profiler, stage)
-
-
-Profiler.stage = stage_timer

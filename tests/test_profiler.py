@@ -3,7 +3,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from hierloc.profiler import STAGES, Profiler
+from hierloc.profiler import STAGES, Profiler, percentiles
 
 
 def test_stage_keys():
@@ -62,3 +62,10 @@ def test_stage_context_manager_and_no_allocation_per_frame():
     grown = sum(s.size_diff for s in after.compare_to(before, "filename") if s.size_diff > 0)
     assert grown < 4096
     assert profiler.stats()["pnp"]["p50"] == pytest.approx(0.01)
+
+
+def test_percentiles_exact_values_keys_and_empty():
+    assert percentiles([1, 2, 3, 4, 5]) == {"p50": 3.0, "p95": 4.8}
+    assert percentiles([0.1234567, 0.2], qs=(50, 90), digits=2) == {"p50": 0.16, "p90": 0.19}
+    assert percentiles([]) == {"p50": None, "p95": None}
+    assert percentiles([], empty=0.0) == {"p50": 0.0, "p95": 0.0}

@@ -171,21 +171,20 @@ class DirectFreakLocalizer:
         timings = profiler.frame_ms()
         no_prior = np.zeros(0, dtype=np.int32)
         # The whole map is the one "place"; no prior frames, exact search (epsilon 0).
-        if estimate is None or not estimate.success:
-            return Result(False, None, None, 0, num_matches, 1, tried, no_prior, timings, 0, 0.0, reason or "no valid pose", len(features))
+        found = estimate is not None and estimate.success
         return Result(
-            True,
-            estimate.world_from_camera,
-            estimate.camera_from_world,
-            estimate.num_inliers,
-            num_matches,
-            1,
-            1,
-            no_prior,
-            timings,
-            0,
-            0.0,
-            "",
-            len(features),
-            0,
+            success=found,
+            world_from_camera=estimate.world_from_camera if found else None,
+            camera_from_world=estimate.camera_from_world if found else None,
+            num_inliers=estimate.num_inliers if found else 0,
+            num_matches=num_matches,
+            places_found=1,
+            places_tried=tried,
+            prior_frames=no_prior,
+            timings=timings,
+            num_prior_frames=0,
+            epsilon=0.0,
+            reason="" if found else (reason or "no valid pose"),
+            num_keypoints=len(features),
+            place=0 if found else -1,
         )

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..log import get_logger
+from ..profiler import percentiles
 
 logger = get_logger("bench")
 
@@ -61,14 +62,6 @@ def _emit(report: dict, out: str | None) -> int:
 
         write_json_atomic(Path(out), report)
     return 0
-
-
-def _percentiles(values) -> dict:
-    values = np.asarray(values, dtype=np.float64)
-    if len(values) == 0:
-        return {"p50": None, "p95": None}
-    p50, p95 = np.percentile(values, [50, 95])
-    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3)}
 
 
 def cmd_localize(args) -> int:
@@ -199,10 +192,10 @@ def cmd_scale(args) -> int:
                 {
                     "num_prior_frames": num,
                     "epsilon": epsilon,
-                    "clustering_ms": _percentiles(cluster_ms),
-                    "places": _percentiles([s[0] for s in sizes]),
-                    "largest_place_points": _percentiles([s[1] for s in sizes]),
-                    "matching_ms": _percentiles(match_ms),
+                    "clustering_ms": percentiles(cluster_ms),
+                    "places": percentiles([s[0] for s in sizes]),
+                    "largest_place_points": percentiles([s[1] for s in sizes]),
+                    "matching_ms": percentiles(match_ms),
                     "matching_method": sorted(methods),
                     "true_match_rate": round(float(np.mean(counts)), 4),
                 }

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from ..log import get_logger
+from ..profiler import percentiles
 
 logger = get_logger("bench")
 
@@ -297,11 +298,8 @@ def cmd_retrieval(args) -> int:
             logger.info(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}")
         report["datasets"][dataset] = entry
     for name, times in all_times.items():
-        report["time_per_image_ms"][name] = {
-            "median": round(float(np.median(times)), 2),
-            "p90": round(float(np.percentile(times, 90)), 2),
-            "images": len(times),
-        }
+        spread = percentiles(times, (50, 90), digits=2)
+        report["time_per_image_ms"][name] = {"median": spread["p50"], "p90": spread["p90"], "images": len(times)}
     teacher_ms = report["time_per_image_ms"].get("teacher", {}).get("median")
     if teacher_ms:
         report["teacher_over_method_speed_ratio"] = {
