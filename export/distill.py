@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from hierloc.atomic import write_atomic, write_json_atomic, write_npz_atomic
 from hierloc.features import read_image
 
 from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features
@@ -126,21 +127,7 @@ def augment(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 # --- the run directory ------------------------------------------------------------------------
 def _atomic_torch_save(obj, path: Path) -> None:
-    temp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, temp)
-    os.replace(temp, path)
-
-
-def _atomic_npz(path: Path, **arrays) -> None:
-    temp = path.with_name(f".{path.name}.tmp.npz")
-    np.savez(temp, **arrays)
-    os.replace(temp, path)
-
-
-def _atomic_npy(path: Path, array: np.ndarray) -> None:
-    temp = path.with_name(f".{path.name}.tmp.npy")
-    np.save(temp, array)
-    os.replace(temp, path)
+    write_atomic(path, lambda handle: torch.save(obj, handle))
 
 
 def build_student(config: DistillConfig, output_dim: int) -> MobileNetVLAD:
@@ -286,8 +273,10 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
 
     def record(**entry):
         log(" ".join(f"{k} {v:.5f}" if isinstance(v, float) else f"{k} {v}" for k, v in entry.items()))
-        with open(log_file, "a") as handle:
+        with open(log_file, "a") as handle:  # append-only: flushed and fsync'ed per line (see hierloc.atomic)
             handle.write(json.dumps(entry) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
 
     images = collect_images(config.images, config.excluded_queries, config.images_per_folder)
     names = [relative for _, relative in images]
@@ -303,7 +292,7 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
     else:
         start = time.perf_counter()
         targets, teacher_info = teacher_targets(config.teacher, images, run_dir, log)
-        _atomic_npz(targets_file, names=np.array(names), descriptors=targets, teacher=np.array(json.dumps(teacher_info)))
+        write_npz_atomic(targets_file, names=np.array(names), descriptors=targets, teacher=np.array(json.dumps(teacher_info)))
         log(f"teacher: {len(targets)} descriptors of dim {targets.shape[1]} in {time.perf_counter() - start:.0f} s")
 
     model = build_student(config, targets.shape[1])
@@ -319,7 +308,7 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
         "teacher": teacher_info,
         "num_images": len(images),
     }
-    (run_dir / "config.json").write_text(json.dumps(info, indent=2))
+    write_json_atomic(run_dir / "config.json", info)
 
     copies = 1 + config.augmentations
     frozen = config.trainable_from > 0

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +16,7 @@ import onnx
 import onnx.numpy_helper
 import torch
 
-from hierloc.atomic import sha256_file
+from hierloc.atomic import sha256_file, write_bytes_atomic
 
 from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING
 
@@ -47,10 +46,7 @@ def _set_metadata(model: onnx.ModelProto, metadata: dict[str, str]) -> None:
 
 
 def _atomic_save(model: onnx.ModelProto, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.name}.tmp")
-    onnx.save(model, str(temp))
-    os.replace(temp, path)
+    write_bytes_atomic(path, model.SerializeToString())
 
 
 def sha256(path: str | Path) -> str:

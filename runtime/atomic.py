@@ -1,7 +1,25 @@
 """Atomic file writes (temp file beside the target, fsync, rename) and file checksums.
 
-Every file hierloc writes goes through here, so that a crash or power cut leaves either the old
-file or the new one, never a torn one.
+A crash or power cut during a write leaves the old file or the new one, never a torn one.
+Every file that hierloc and ``hierloc-export`` write whole goes through :func:`write_atomic`
+(or its bytes / text / JSON / ``.npy`` / ``.npz`` forms): reports, COLMAP and query-list files,
+the synthetic scene's files, bench outputs, the ImageNet weights file, ONNX models, distillation
+run files (``config.json``, ``targets.npz``, ``checkpoint.pt``, ``best.pt``) and the DenseVLAD
+teacher.
+
+What does not, and why:
+
+* A map is a directory: :meth:`hierloc.map.Map.save` writes its files into a temporary
+  directory beside the target and renames the directory (a directory-level atomic save).
+  The synthetic scene is written the same way, its files through this module.
+* Append-only JSON-lines logs (replay's ``poses.jsonl``, the service's output, distillation's
+  ``log.jsonl``) are appended to, never replaced: each line is written, flushed and fsync'ed,
+  so a crash loses at most the line being written, and ``replay --resume`` reads the complete
+  lines back. Replacing the whole file per line would cost O(lines) per frame.
+* ``numba_setup`` writes an empty probe file to test that a cache directory is writable.
+* Distillation's scratch cache (``cache/trunk.onnx``, re-exported every run, and
+  ``cache/trunk_features.npy``, a memory map filled in place under a ``.partial`` name and
+  renamed when complete) is rebuilt whenever it is missing or of the wrong shape.
 """
 
 from __future__ import annotations
@@ -10,23 +28,35 @@ import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -> None:
+    """``write(handle)`` fills a temporary file beside ``path``; it is fsync'ed and renamed onto
+    ``path`` only if ``write`` returns (an exception leaves ``path`` as it was)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, temp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
+        with open(temp, "wb") as handle:  # by name: some writers (onnx.save) read handle.name
+            write(handle)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(temp, 0o644)  # mkstemp makes the file private; the file it replaces was not
         os.replace(temp, path)
     except BaseException:
         if os.path.exists(temp):
             os.unlink(temp)
         raise
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    write_atomic(path, lambda handle: handle.write(data))
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
@@ -35,6 +65,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 def write_json_atomic(path: str | os.PathLike, data) -> None:
     write_text_atomic(path, json.dumps(data, indent=1) + "\n")
+
+
+def write_npy_atomic(path: str | os.PathLike, array: np.ndarray) -> None:
+    write_atomic(path, lambda handle: np.save(handle, np.ascontiguousarray(array), allow_pickle=False))
+
+
+def write_npz_atomic(path: str | os.PathLike, **arrays: np.ndarray) -> None:
+    # np.savez needs a seekable file (a zip): the real one is.
+    write_atomic(path, lambda handle: np.savez(handle, **arrays))
 
 
 def sha256_file(path: str | os.PathLike, block_size: int = 1 << 22) -> str:

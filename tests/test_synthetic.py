@@ -109,15 +109,15 @@ def test_generation_replaces_atomically_and_failure_keeps_old(tmp_path, monkeypa
     generate_scene(out, num_map_frames=2, num_query_frames=1, width=160, height=120, seed=0)
     before = (out / "queries_gt.txt").read_text()
     calls = {"n": 0}
-    real_imwrite = cv2.imwrite
+    real_imencode = cv2.imencode
 
-    def failing_imwrite(*args, **kwargs):
+    def failing_imencode(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 2:
             raise OSError("disk full (simulated)")
-        return real_imwrite(*args, **kwargs)
+        return real_imencode(*args, **kwargs)
 
-    monkeypatch.setattr(synthetic.cv2, "imwrite", failing_imwrite)
+    monkeypatch.setattr(synthetic.cv2, "imencode", failing_imencode)
     with pytest.raises(OSError, match="simulated"):
         generate_scene(out, num_map_frames=2, num_query_frames=1, width=160, height=120, seed=1)
     assert (out / "queries_gt.txt").read_text() == before

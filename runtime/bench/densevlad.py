@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from ..atomic import write_npz_atomic
 
 FORMAT = "hierloc-densevlad-1"
 
@@ -131,23 +132,14 @@ class DenseVLAD:
     # --- persistence ------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-        os.close(handle)
-        try:
-            np.savez(
-                temp,
-                format=np.array(FORMAT),
-                config=np.array(json.dumps(asdict(self.config))),
-                centroids=self.centroids,
-                pca_mean=self.pca_mean,
-                pca_projection=self.pca_projection,
-            )
-            os.chmod(temp, 0o644)  # mkstemp makes it private
-            os.replace(temp, path)
-        except BaseException:
-            Path(temp).unlink(missing_ok=True)
-            raise
+        write_npz_atomic(
+            path,
+            format=np.array(FORMAT),
+            config=np.array(json.dumps(asdict(self.config))),
+            centroids=self.centroids,
+            pca_mean=self.pca_mean,
+            pca_projection=self.pca_projection,
+        )
         return path
 
     @classmethod
