@@ -35,12 +35,10 @@ import torch
 import torch.nn.functional as F
 
 from hierloc.atomic import write_atomic, write_json_atomic, write_npz_atomic
-from hierloc.features import read_image
+from hierloc.features import IMAGE_SUFFIXES, read_image
 
 from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features
 from .teacher import teacher_targets
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp")
 
 
 @dataclass

@@ -47,6 +47,7 @@ from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_fr
 from .geometry import Camera, invert_pose
 from .log import Progress, get_logger
 from .map import Map
+from .retrieval import add_global_descriptors
 from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks, reproject
 
 logger = get_logger("build")
@@ -326,10 +327,8 @@ def json_stats(stats: dict) -> dict:
 
 def with_global_descriptors(built: Map, image_paths: list[Path], profile: Profile) -> Map:
     try:
-        from .retrieval import add_global_descriptors
-
         return add_global_descriptors(built, image_paths, profile)
-    except (ImportError, FileNotFoundError) as error:
+    except FileNotFoundError as error:  # no retrieval model: the map is still usable with prior "all"
         logger.warning("no keyframe global descriptors (%s); the map is saved without them", error)
         return built
 

@@ -207,14 +207,23 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = verbs.add_parser("serve", help="the robot's service: localize frames dropped into a folder (systemd)")
     p.add_argument("--map", required=True)
-    p.add_argument("--camera", required=True, help='the camera: "PINHOLE W H fx fy cx cy"')
+    p.add_argument(
+        "--camera",
+        required=True,
+        help='the intrinsics of every frame, COLMAP style: "MODEL W H PARAMS..." (e.g. "PINHOLE 640 480 fx fy cx cy")',
+    )
     p.add_argument("--watch", required=True, help="incoming folder; write frames as dotfiles, then rename")
     p.add_argument("--out", required=True, help="poses.jsonl, one line per frame (appended)")
     p.add_argument("--latest", default=None, help="file replaced atomically with the newest result")
     p.add_argument("--done", default=None, help="folder for processed frames (default: WATCH/done)")
     p.add_argument("--delete", action="store_true", help="delete processed frames instead of moving them")
     p.add_argument("--profile", default="default")
-    p.add_argument("--prior", default=None, choices=["retrieval", "all"])
+    p.add_argument(
+        "--prior",
+        default=None,
+        choices=["retrieval", "all"],
+        help="prior frames: retrieval (the map needs keyframe descriptors) or all keyframes (default: the profile's localizer.prior)",
+    )
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")

@@ -26,6 +26,7 @@ from pathlib import Path
 from .atomic import sha256_file
 from .config import Profile, load_profile, to_dict
 from .log import get_logger
+from .retrieval import resolve_model_path
 
 logger = get_logger("demo")
 
@@ -96,10 +97,8 @@ def retrieval_model_sha256(profile: Profile) -> str | None:
     """sha256 of the profile's retrieval model, or None when hierloc has none (the map cache
     depends on it: a map built without descriptors is rebuilt once a model appears)."""
     try:
-        from .retrieval import resolve_model_path
-
         path = resolve_model_path(profile.retrieval.model, profile.retrieval)
-    except (ImportError, FileNotFoundError):
+    except FileNotFoundError:
         return None
     return sha256_file(path)
 

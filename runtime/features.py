@@ -45,6 +45,11 @@ def to_grayscale(image: np.ndarray) -> np.ndarray:
     return gray
 
 
+# Image files hierloc reads (replay, the service, distillation): the formats OpenCV decodes in
+# every wheel and cameras write; a file of another suffix is not taken for an image.
+IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".pnm", ".bmp", ".tif", ".tiff", ".webp"})
+
+
 def read_image(path) -> np.ndarray:
     """Read an image file as grayscale uint8, with an error naming the file."""
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)

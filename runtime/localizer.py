@@ -98,7 +98,7 @@ class Localizer:
             except (ValueError, OSError) as error:
                 raise ValueError(
                     f"prior {profile.localizer.prior!r} cannot run on this map: {error}; build the map with "
-                    "keyframe descriptors (hierloc map build without --no-retrieval), use prior 'all' or "
+                    "keyframe global descriptors (hierloc map build computes them with the profile's retrieval model), use prior 'all' or "
                     "'oracle', or pass prior_source"
                 ) from None
         check_feature_settings(map, profile.features)

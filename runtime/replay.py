@@ -27,16 +27,14 @@ from pathlib import Path
 
 from .atomic import write_json_atomic
 from .config import Profile, load_profile
-from .features import read_image
+from .features import IMAGE_SUFFIXES, read_image
 from .geometry import Camera, pose_error, pose_to_qt
 from .log import Progress
-
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 
 
 def list_images(images_dir: Path) -> list[str]:
     """Image files under ``images_dir`` (recursive), as sorted relative paths."""
-    names = [str(p.relative_to(images_dir)) for p in images_dir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
+    names = [str(p.relative_to(images_dir)) for p in images_dir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
     return sorted(names)
 
 
@@ -133,7 +131,7 @@ def replay(
             raise ValueError("give a query list (queries_with_intrinsics.txt) or one --camera for every image")
         queries = [(name, camera) for name in list_images(images_dir)]
         if not queries:
-            raise ValueError(f"{images_dir}: no images ({', '.join(IMAGE_EXTENSIONS)})")
+            raise ValueError(f"{images_dir}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
     elif isinstance(queries, (str, os.PathLike)):
         if (Path(queries) / "sensors").is_dir():  # a kapture folder (e.g. virtual_gallery/query)
             queries = [(r.name, r.camera) for r in _kapture_records(queries)]

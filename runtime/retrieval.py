@@ -285,7 +285,10 @@ def check_map_fits_model(map, info: ModelInfo) -> None:
     where = getattr(map, "path", None) or "<map>"
     for name in ("keyframe_global_pca", "pca_mean", "pca_components"):
         if not map.has(name):
-            raise RetrievalError(f"{where}: the map has no {name}; rebuild it with retrieval (hierloc map build without --no-retrieval)")
+            raise RetrievalError(
+                f"{where}: the map has no {name}; rebuild it with keyframe global descriptors "
+                "(hierloc map build computes them with the profile's retrieval model)"
+            )
     recorded = map.metadata.get("global_descriptor") or {}
     if int(map.pca_mean.shape[0]) != info.dim or int(recorded.get("dim", info.dim)) != info.dim:
         raise RetrievalError(

@@ -24,12 +24,10 @@ import time
 from pathlib import Path
 
 from .atomic import write_text_atomic
-from .features import read_image
+from .features import IMAGE_SUFFIXES, read_image
 from .log import get_logger
 
 logger = get_logger("service")
-
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tiff"}
 
 
 def _notify(message: str) -> None:
