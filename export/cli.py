@@ -66,16 +66,29 @@ def _check_distill_inputs(args) -> None:
             raise FileNotFoundError(f"{dataset}: --exclude-queries needs a dataset folder with queries_with_intrinsics.txt")
 
 
+def datasets_holding(folders: list[str]) -> list[Path]:
+    """The dataset folders (those with a queries_with_intrinsics.txt) that image folders lie in:
+    each folder's nearest such ancestor, itself included."""
+    found: list[Path] = []
+    for folder in folders:
+        resolved = Path(folder).resolve()
+        dataset = next((d for d in (resolved, *resolved.parents) if (d / "queries_with_intrinsics.txt").is_file()), None)
+        if dataset is not None and dataset not in found:
+            found.append(dataset)
+    return found
+
+
 def cmd_distill(args) -> int:
     from .distill import DistillConfig, distill
 
     _check_distill_inputs(args)
-    if args.exclude_queries is None:
-        logger.warning(
-            "training on every image under --images, query images included: evaluating on those queries "
-            "afterwards measures memorisation. Pass --exclude-queries DATASET... (or --exclude-queries with "
-            "no folder to say you mean it)"
-        )
+    excluded = [str(Path(d).resolve()) for d in args.exclude_queries or []]
+    if args.include_queries:
+        logger.warning("--include-queries: query images are trained on; evaluating on those queries afterwards measures memorisation")
+    else:
+        excluded += [str(d) for d in datasets_holding(args.images) if str(d) not in excluded]
+    if excluded:
+        logger.info("never trained on: the queries of %s", ", ".join(excluded))
 
     config = DistillConfig(
         width=args.width,
@@ -91,7 +104,7 @@ def cmd_distill(args) -> int:
         teacher=args.teacher,
         images=list(args.images),
         images_per_folder=args.images_per_folder,
-        excluded_queries=list(args.exclude_queries or []),
+        excluded_queries=excluded,
     )
     if config.width != 1.0 and config.weights and not config.slice_weights:
         raise ValueError(
@@ -188,10 +201,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", nargs="+", required=True, help="image folders (recursive)")
     p.add_argument(
         "--exclude-queries",
-        nargs="*",
+        nargs="+",
         metavar="DATASET",
-        help="dataset folders whose queries_with_intrinsics.txt images are never trained on "
-        "(omitted: a warning, every image is trained on; given with no folder: none excluded, quietly)",
+        help="more dataset folders whose queries_with_intrinsics.txt images are never trained on (the datasets "
+        "that the --images folders lie in are excluded without it)",
+    )
+    p.add_argument(
+        "--include-queries",
+        action="store_true",
+        help="also train on the query images of the datasets the --images folders lie in (a warning says so)",
     )
     p.add_argument("--images-per-folder", type=int, default=0, help="at most this many images per folder, evenly spaced")
     p.add_argument("--teacher", default="densevlad", help="densevlad | densevlad:FILE.npz | npz:DESCRIPTORS.npz")

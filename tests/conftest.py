@@ -125,3 +125,18 @@ def build_synthetic_map(num_map_frames=16, num_query_frames=4, seed=0):
 def build_synthetic_map_fixture():
     """:func:`build_synthetic_map`, for tests and module fixtures."""
     return build_synthetic_map
+
+
+@pytest.fixture
+def run_hierloc(capsys):
+    """``run_hierloc("replay", "--map", path, ...)`` -> (status, stdout, stderr) of the ``hierloc``
+    command line run in-process; arguments are str()'d (paths may be given as they are)."""
+    from hierloc.cli import main
+
+    def run(*argv):
+        capsys.readouterr()  # what came before is not this command's
+        status = main([str(a) for a in argv])
+        captured = capsys.readouterr()
+        return status, captured.out, captured.err
+
+    return run

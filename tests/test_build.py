@@ -297,28 +297,23 @@ def map_to_colmap(m: Map, folder, images_dir_scale: float = 1.0):
     return folder / "sparse", folder / "database.db"
 
 
-def test_import_colmap_round_trip(dataset, templering_map, tmp_path, capsys):
+@pytest.fixture
+def colmap_copy(templering_map, tmp_path):
+    """(the templering map, its COLMAP sparse folder, its database.db), written by map_to_colmap."""
     original = Map.load(templering_map)
-    sparse, database = map_to_colmap(original, tmp_path)
+    return (original, *map_to_colmap(original, tmp_path))
+
+
+def import_colmap_args(sparse, database, images, out):
+    return ("map", "import-colmap", sparse, "--database", database, "--images", images, "--out", out, "--no-retrieval")
+
+
+def test_import_colmap_round_trip(dataset, colmap_copy, tmp_path, run_hierloc):
+    original, sparse, database = colmap_copy
     out = tmp_path / "imported"
-    status = main(
-        [
-            "map",
-            "import-colmap",
-            str(sparse),
-            "--database",
-            str(database),
-            "--images",
-            str(dataset("templering") / "images"),
-            "--out",
-            str(out),
-            "--units",
-            "metres",
-            "--no-retrieval",
-        ]
-    )
+    status, stdout, _ = run_hierloc(*import_colmap_args(sparse, database, dataset("templering") / "images", out), "--units", "metres")
     assert status == 0
-    assert "median_reprojection_error_px" in capsys.readouterr().out
+    assert "median_reprojection_error_px" in stdout
     imported = Map.load(out, verify=True)
     assert imported.keyframe_names == original.keyframe_names
     np.testing.assert_allclose(imported.keyframe_world_from_camera, original.keyframe_world_from_camera, atol=1e-12)
@@ -340,49 +335,21 @@ def test_import_colmap_round_trip(dataset, templering_map, tmp_path, capsys):
     assert np.median(errors) < 1.0
 
 
-def test_import_colmap_refuses_unknown_image(templering_map, tmp_path, capsys):
-    original = Map.load(templering_map)
-    sparse, database = map_to_colmap(original, tmp_path)
+def test_import_colmap_refuses_unknown_image(colmap_copy, tmp_path, run_hierloc):
+    original, sparse, database = colmap_copy
     write_database(database, {c + 1: cam for c, cam in enumerate(original.cameras)}, [])
-    status = main(
-        [
-            "map",
-            "import-colmap",
-            str(sparse),
-            "--database",
-            str(database),
-            "--images",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "out"),
-            "--no-retrieval",
-        ]
-    )
+    status, _, err = run_hierloc(*import_colmap_args(sparse, database, tmp_path, tmp_path / "out"))
     assert status == 2
-    assert "is not in the database" in capsys.readouterr().err
+    assert "is not in the database" in err
 
 
-def test_import_colmap_refuses_a_database_from_another_model(templering_map, tmp_path, capsys):
-    original = Map.load(templering_map)
-    sparse, database = map_to_colmap(original, tmp_path)
+def test_import_colmap_refuses_a_database_from_another_model(colmap_copy, tmp_path, run_hierloc):
+    _, sparse, database = colmap_copy
     from hierloc.formats.colmap import read_database
 
     cameras, rows = read_database(database)
     rows["templeR0004.png"].keypoints[:] += 1.0  # not the keypoints the model's POINTS2D index
     write_database(database, cameras, list(rows.values()))
-    status = main(
-        [
-            "map",
-            "import-colmap",
-            str(sparse),
-            "--database",
-            str(database),
-            "--images",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "out"),
-            "--no-retrieval",
-        ]
-    )
+    status, _, err = run_hierloc(*import_colmap_args(sparse, database, tmp_path, tmp_path / "out"))
     assert status == 2
-    assert "the keypoints of templeR0004.png differ from the POINTS2D" in capsys.readouterr().err
+    assert "the keypoints of templeR0004.png differ from the POINTS2D" in err

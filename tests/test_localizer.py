@@ -152,3 +152,17 @@ def test_numba_cache_dir_choice(monkeypatch, tmp_path):
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocker / "cache"))  # cannot be created: falls back
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert choose_cache_dir() == tmp_path / "xdg" / "hierloc" / "numba"
+
+
+def test_map_built_with_other_feature_settings_is_refused(synthetic, profile):
+    map, _ = synthetic
+    saved = map.metadata
+    map.metadata = {**saved, "build": {"features": {"root_sift": False}}}
+    try:
+        with pytest.raises(ValueError) as error:
+            Localizer(map, profile.replace(features={"root_sift": True}))
+        Localizer(map, profile.replace(features={"root_sift": False}))  # the map's own setting is accepted
+    finally:
+        map.metadata = saved
+    message = str(error.value)
+    assert "features.root_sift = False" in message and "features.root_sift = True" in message

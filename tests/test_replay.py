@@ -6,7 +6,6 @@ import cv2
 import numpy as np
 import pytest
 
-from hierloc.cli import main as hierloc_main
 from hierloc.config import load_profile
 from hierloc.geometry import invert_pose, pose_to_qt
 from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
@@ -104,65 +103,31 @@ def test_resume_after_a_torn_line_and_no_gt(dataset_dir, tmp_path):
     assert "position_error_m" not in json.loads(again[3])
 
 
-def test_cli_plain_folder_with_camera(dataset_dir, tmp_path, capsys):
+def test_cli_plain_folder_with_camera(dataset_dir, tmp_path, run_hierloc):
     root, camera = dataset_dir
     out, report = tmp_path / "poses.jsonl", tmp_path / "report.json"
-    code = hierloc_main(
-        [
-            "replay",
-            "--map",
-            str(root / "map"),
-            "--images",
-            str(root / "images"),
-            "--camera",
-            camera.to_string(),
-            "--prior",
-            "all",
-            "--out",
-            str(out),
-            "--report",
-            str(report),
-        ]
-    )
-    assert code == 0
+    where = ("--map", root / "map", "--images", root / "images", "--out", out, "--report", report)
+    status, stdout, _ = run_hierloc("replay", *where, "--camera", camera.to_string(), "--prior", "all")
+    assert status == 0
     assert json.loads(report.read_text())["queries"] == 4
-    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["queries"] == 4
+    assert json.loads(stdout.strip().splitlines()[-1])["queries"] == 4
 
 
-def test_bad_input_is_a_clear_error(dataset_dir, tmp_path, capsys):
-    root, _ = dataset_dir
-    code = hierloc_main(
-        [
-            "replay",
-            "--map",
-            str(root / "map"),
-            "--images",
-            str(root / "images"),
-            "--prior",
-            "oracle",
-            "--queries",
-            str(root / "queries_with_intrinsics.txt"),
-            "--out",
-            str(tmp_path / "p.jsonl"),
-        ]
-    )
-    assert code == 2 and "ground truth" in capsys.readouterr().err
-    code = hierloc_main(
-        [
-            "replay",
-            "--map",
-            str(tmp_path / "nowhere"),
-            "--images",
-            str(root / "images"),
-            "--queries",
-            str(root / "queries_with_intrinsics.txt"),
-            "--prior",
-            "all",
-            "--out",
-            str(tmp_path / "p.jsonl"),
-        ]
-    )
-    assert code == 2 and "nowhere" in capsys.readouterr().err
+def test_bad_input_is_a_clear_error(dataset_dir, tmp_path, run_hierloc):
+    root, camera = dataset_dir
+    queries = root / "queries_with_intrinsics.txt"
+
+    def replay_with(*args, map=root / "map"):
+        return run_hierloc("replay", "--map", map, "--images", root / "images", "--out", tmp_path / "p.jsonl", *args)
+
+    status, _, err = replay_with("--prior", "oracle", "--queries", queries)
+    assert status == 2 and "ground truth" in err
+    status, _, err = replay_with("--queries", queries, "--prior", "all", map=tmp_path / "nowhere")
+    assert status == 2 and "nowhere" in err
+    # --camera would be silently ignored beside --queries (a camera per query): the pair is refused
+    status, _, err = replay_with("--queries", queries, "--camera", camera.to_string(), "--prior", "all")
+    assert status == 2 and "--queries" in err and "--camera" in err and "not both" in err
+    assert not (tmp_path / "p.jsonl").exists()
 
 
 # --- real data ---------------------------------------------------------------------------------
