@@ -87,6 +87,12 @@ def cmd_demo(args) -> int:
     return 0 if report["localization"]["localized"] > 0 else 1
 
 
+def cmd_evaluate(args) -> int:
+    from .bench.evaluate import cli_evaluate
+
+    return cli_evaluate(args)
+
+
 def cmd_replay(args) -> int:
     from .replay import replay
 
@@ -204,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", default=None, help="report.json")
     p.add_argument("--resume", action="store_true", help="skip queries already in --out")
     p.set_defaults(func=cmd_replay)
+
+    p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
+    from .bench.evaluate import add_arguments
+
+    add_arguments(p)
+    p.set_defaults(func=cmd_evaluate)
 
     p = verbs.add_parser("serve", help="the robot's service: localize frames dropped into a folder (systemd)")
     p.add_argument("--map", required=True)

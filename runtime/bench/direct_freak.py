@@ -9,9 +9,22 @@ Pipeline per frame:
 2. FREAK at those keypoints with :func:`hierloc.freak.compute_freak`, the function that made the
    map's ``points_freak``, on the same working image; keypoints whose pattern leaves the image
    get no descriptor and are not matched;
-3. the two nearest map points in Hamming distance, brute force over all ``points_freak``, and
-   Lowe's ratio test on those distances;
-4. PnP-RANSAC + refinement (:func:`hierloc.pose.estimate_pose`, the profile's ``pose``).
+3. the two nearest map points in Hamming distance through :class:`hierloc.bench.freak_index.FreakIndex`
+   (FLANN LSH; it does not scan every point per query feature), and Lowe's ratio test on them;
+4. covisibility filtering, as maplab does after its descriptor search: every match votes for the
+   keyframes that observe its point; the ``max_voted_keyframes`` most-voted keyframes are grouped
+   into places by :class:`hierloc.clustering.Clusterer` (keyframes sharing points), and the matches
+   whose point lies in a place are that place's candidate set, largest first;
+5. PnP-RANSAC + refinement (:func:`hierloc.pose.estimate_pose`, the profile's ``pose``) on each
+   candidate set in turn (at most ``max_places``) until one gives a valid pose.
+
+How close this is to maplab's (the paper's Direct+FREAK): maplab projects FREAK into a learned
+low-dimensional real space and searches an inverted multi-index with product quantization,
+keeps k nearest neighbours per feature without a ratio test, then filters by covisibility and
+runs P3P-RANSAC. Here: the raw 512 bits, LSH, two neighbours and the ratio test, the same kind
+of covisibility filter, the same P3P-RANSAC as the other methods. Same family of method (direct
+2D-3D search with an index, then covisibility), not a port; its accuracy and cost differ with
+the projection and the quantizer, which we do not have (maplab trains them on its own data).
 
 Timings use the localizer's profiler keys: ``sift`` (SIFT *and* FREAK: both are the feature
 stage of this baseline), ``matching``, ``pnp`` and ``total``.
@@ -24,16 +37,18 @@ against 77 / 310 / 829 ms for ``cv2.BFMatcher(NORM_HAMMING).knnMatch(k=2)``, sam
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..clustering import Clusterer
 from ..features import SiftExtractor, to_grayscale
 from ..freak import FREAK_BYTES, compute_freak, create_freak
 from ..localizer import Result
 from ..numba_setup import njit, numba
 from ..pose import estimate_pose
 from ..profiler import Profiler
+from .freak_index import FreakIndex, FreakIndexConfig
 
 # Through numba_setup, which must import numba first (it chooses numba's cache folder).
 prange = numba.prange
@@ -45,6 +60,10 @@ class DirectFreakConfig:
     # ambiguous, so the test is a strict "<"). 0.9 gave more matches but no more localized
     # queries on templering (24/24 either way), with lower inlier ratios for RANSAC.
     ratio: float = 0.8
+    index: FreakIndexConfig = field(default_factory=FreakIndexConfig)
+    covisibility: bool = True  # False: PnP on all ratio-test matches at once
+    max_voted_keyframes: int = 20  # keyframes kept from the vote before clustering (2 x N)
+    max_places: int = 3
 
 
 @njit(inline="always")
@@ -122,16 +141,38 @@ class DirectFreakLocalizer:
         if self._points_freak.shape[1:] != (FREAK_BYTES,):
             raise ValueError(f"points_freak must be Px{FREAK_BYTES} bytes, got {self._points_freak.shape}")
         self._points_xyz = np.ascontiguousarray(map.points_xyz, dtype=np.float64)
+        self.index = FreakIndex(self._points_freak, self.config.index)
+        self.clusterer = Clusterer(map, max(int(self.config.max_voted_keyframes), 1))
         if warm_up:  # compile (or load from the cache) before the first frame is timed
             probe = np.zeros((2, FREAK_BYTES), dtype=np.uint8)
             hamming_two_nearest(probe, probe)
+            self.clusterer.warm_up()
 
     def match(self, query_freak: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ratio-test survivors: (query row, map point), int64 each."""
-        nearest, best, second = hamming_two_nearest(query_freak, self._points_freak)
+        nearest, best, second = self.index.two_nearest(query_freak)
         keep = (nearest >= 0) & (best < self.config.ratio * second)
         query_index = np.flatnonzero(keep)
         return query_index, nearest[query_index]
+
+    def covisible_sets(self, point_index: np.ndarray) -> list[np.ndarray]:
+        """Indices into the matches, one array per covisible place, most matches first."""
+        if not self.config.covisibility or len(point_index) == 0:
+            return [np.arange(len(point_index))]
+        map = self.map
+        indptr = map.point_obs_indptr
+        starts, ends = indptr[point_index], indptr[point_index + 1]
+        observers = np.concatenate([map.point_obs_keyframe[a:b] for a, b in zip(starts, ends)]) if len(starts) else []
+        votes = np.bincount(np.asarray(observers, dtype=np.int64), minlength=map.num_keyframes)
+        voted = np.flatnonzero(votes)
+        voted = voted[np.argsort(-votes[voted], kind="stable")][: self.config.max_voted_keyframes]
+        sets = []
+        for place in self.clusterer(voted.astype(np.int32)):
+            members = np.flatnonzero(np.isin(point_index, place.point_indices))
+            if len(members):
+                sets.append(members)
+        sets.sort(key=len, reverse=True)
+        return sets[: self.config.max_places]
 
     def localize(self, image: np.ndarray, camera) -> Result:
         if camera is None:
@@ -150,42 +191,40 @@ class DirectFreakLocalizer:
         tried = 0
         reason = ""
         estimate = None
+        sets = []
         if len(features) == 0:
             reason = "no keypoints in the query image"
         elif len(described) == 0:
             reason = "no FREAK descriptor in the query image (every keypoint too close to the border)"
         else:
-            tried = 1
             with profiler.stage("matching"):
                 rows, point_index = self.match(freak_descriptors[described])
                 query_index = described[rows]
-                num_matches = len(query_index)
-            if num_matches < config.min_inliers:
-                reason = f"{num_matches} matches (< {config.min_inliers})"
-            else:
+            with profiler.stage("clustering"):
+                sets = self.covisible_sets(point_index)
+            tried = 0
+            num_matches = len(query_index)
+            for place, members in enumerate(sets):
+                tried += 1
+                num_matches = len(members)
+                if num_matches < config.min_inliers:
+                    reason = f"place {place}: {num_matches} matches (< {config.min_inliers})"
+                    break  # sorted by size: the next places have fewer
                 with profiler.stage("pnp"):
-                    estimate = estimate_pose(features.keypoints[query_index], self._points_xyz[point_index], features.camera, config)
-                if not estimate.success:
-                    reason = estimate.reason
+                    estimate = estimate_pose(
+                        features.keypoints[query_index[members]], self._points_xyz[point_index[members]],
+                        features.camera, config,
+                    )
+                if estimate.success:
+                    break
+                reason = f"place {place}: {estimate.reason}"
         profiler.end_frame()
         timings = profiler.frame_ms()
         no_prior = np.zeros(0, dtype=np.int32)
-        # The whole map is the one "place"; no prior frames, exact search (epsilon 0).
+        places_found = len(sets)
+        # No prior frames: the places come from the matches' votes; epsilon 0 (LSH has none).
         if estimate is None or not estimate.success:
-            return Result(False, None, None, 0, num_matches, 1, tried, no_prior, timings, 0, 0.0, reason or "no valid pose", len(features))
-        return Result(
-            True,
-            estimate.world_from_camera,
-            estimate.camera_from_world,
-            estimate.num_inliers,
-            num_matches,
-            1,
-            1,
-            no_prior,
-            timings,
-            0,
-            0.0,
-            "",
-            len(features),
-            0,
-        )
+            return Result(False, None, None, 0, num_matches, places_found, tried, no_prior, timings, 0, 0.0,
+                          reason or "no valid pose", len(features))
+        return Result(True, estimate.world_from_camera, estimate.camera_from_world, estimate.num_inliers,
+                      num_matches, places_found, tried, no_prior, timings, 0, 0.0, "", len(features), tried - 1)

@@ -1,0 +1,255 @@
+"""``hierloc evaluate``: every localization method on the same map and queries, one report.
+
+``hierloc evaluate --map MAP --images DIR --queries LIST --gt GT --methods all --out DIR
+[--thresholds M ...] [--profile P] [--resume]``
+
+* methods: :mod:`hierloc.bench.methods` (``direct_freak``, ``mnv_freak``, ``mnv_sift``,
+  ``perfect_sift``, ``direct_sift``, ``hloc``); ``all`` is every one that can run here, the
+  others are listed in the report with the reason;
+* queries and ground truth as :mod:`hierloc.replay` reads them (``queries_with_intrinsics.txt`` +
+  ``queries_gt.txt``, or a kapture ``query/`` folder for both);
+* the methods are **interleaved frame by frame** (each query is run by every method before the
+  next), so their times are measured under the same machine load;
+* written under ``--out``: ``<method>/poses.jsonl`` (replay's records, one line per query,
+  flushed as it is done; ``timestamp`` is the query's index in the list) and
+  ``<method>/trajectory.tum`` (``timestamp tx ty tz qx qy qz qw``, world_from_camera, localized
+  queries only), ``report.json`` and ``report.md`` (:mod:`hierloc.bench.report`), ``cdf.png`` and
+  ``topview.png`` (:mod:`hierloc.bench.plots`; with the extra ``[plot]``);
+* ``--resume`` keeps the records already in each ``poses.jsonl`` and runs the rest.
+
+Thresholds default by scene scale, as ``hierloc-bench baselines`` always did: 5 / 10 / 25 cm,
+or 2 / 5 / 10 mm for an object-scale map (points within 0.5 m).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..log import Progress, get_logger
+
+log = get_logger("evaluate")
+
+METRIC_THRESHOLDS_M = (0.05, 0.1, 0.25)
+OBJECT_THRESHOLDS_M = (0.002, 0.005, 0.01)
+OBJECT_SCALE_M = 0.5  # map points within this of their median: an object, not a room or a street
+
+
+def default_thresholds(map) -> tuple[float, ...]:
+    """Object-scale thresholds when the map's points lie within ``OBJECT_SCALE_M`` of their median."""
+    points = np.asarray(map.points_xyz)
+    if len(points) == 0:
+        return METRIC_THRESHOLDS_M
+    spread = np.percentile(np.linalg.norm(points - np.median(points, axis=0), axis=1), 95)
+    return OBJECT_THRESHOLDS_M if spread < OBJECT_SCALE_M else METRIC_THRESHOLDS_M
+
+
+def load_queries(queries, gt) -> tuple[list, dict]:
+    """``([(name, Camera)], {name: world_from_camera})`` from paths (or already loaded values)."""
+    from ..formats.kapture import read_kapture
+    from ..formats.queries import load_dataset_queries, load_queries_gt
+
+    if isinstance(queries, (str, os.PathLike)):
+        if (Path(queries) / "sensors").is_dir():
+            queries = [(r.name, r.camera) for r in read_kapture(queries, require_poses=False)]
+        else:
+            queries = load_dataset_queries(queries)
+    if isinstance(gt, (str, os.PathLike)):
+        if (Path(gt) / "sensors").is_dir():
+            gt = {r.name: r.world_from_camera for r in read_kapture(gt, require_poses=False)}
+        else:
+            gt = load_queries_gt(gt)
+    return list(queries), dict(gt)
+
+
+def _load_average() -> list[float] | None:
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def evaluate(
+    map,
+    images_dir,
+    queries,
+    gt,
+    out_dir,
+    methods=("all",),
+    thresholds=None,
+    profile="default",
+    resume: bool = False,
+    progress: bool = True,
+    plots: bool = True,
+    name: str = "",
+) -> dict:
+    """Run the methods, write everything under ``out_dir``; returns the report (``report.json``).
+
+    ``map``: a :class:`hierloc.map.Map` or its path; ``queries``/``gt``: paths (see
+    :func:`load_queries`) or ``[(name, Camera)]`` / ``{name: world_from_camera}``.
+    """
+    from ..atomic import write_json_atomic, write_text_atomic
+    from ..config import load_profile
+    from ..features import read_image
+    from ..formats.tum import write_tum
+    from ..map import Map
+    from ..replay import _record, read_done
+    from .machine import machine_description
+    from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
+    from .report import markdown_report, summarize
+
+    images_dir = Path(images_dir)
+    out_dir = Path(out_dir)
+    if not images_dir.is_dir():
+        raise ValueError(f"{images_dir}: image folder not found")
+    if isinstance(profile, (str, os.PathLike)):
+        profile = load_profile(profile)
+    if not isinstance(map, Map):
+        map = Map.load(map)
+    queries, gt = load_queries(queries, gt)
+    without_truth = [n for n, _ in queries if n not in gt]
+    if without_truth:
+        raise ValueError(f"{len(without_truth)} queries have no ground truth (first: {without_truth[0]!r}); "
+                         "evaluate needs it for every query")
+    if not queries:
+        raise ValueError("no queries to evaluate")
+    thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(map)
+    if any(t <= 0 for t in thresholds):
+        raise ValueError(f"thresholds must be > 0 metres, got {list(thresholds)}")
+    ids = resolve_methods(methods)
+    explicit = "all" not in list(methods)
+    load_start = _load_average()
+
+    # Which methods run: the others are in the report with the reason (a warning when asked by name).
+    localizers, skipped = {}, {}
+    for method_id in ids:
+        method = METHODS[method_id]
+        ok, why = method.available(map)
+        if not ok:
+            skipped[method_id] = why
+            (log.warning if explicit else log.info)("%s skipped: %s", method_id, why)
+            continue
+        localizers[method_id] = method.make(map, profile)
+
+    records = {}
+    handles = {}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    index_of = {n: i for i, (n, _) in enumerate(queries)}
+    try:
+        for method_id in localizers:
+            path = out_dir / method_id / "poses.jsonl"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            kept = [r for r in read_done(path) if r["name"] in index_of] if resume else []
+            records[method_id] = {r["name"]: r for r in kept}
+            handles[method_id] = open(path, "a" if resume else "w")
+        todo = sum(1 for m in localizers for n, _ in queries if n not in records[m])
+        bar = Progress(todo, "evaluate", enabled=progress, logger=log)
+        for name_, camera in queries:
+            pending = [m for m in localizers if name_ not in records[m]]
+            if not pending:
+                continue
+            image = read_image(images_dir / name_)
+            truth = gt[name_]
+            for method_id in pending:
+                result = localizers[method_id](image, camera, truth)
+                record = {"timestamp": index_of[name_], **_record(name_, result, truth)}
+                handle = handles[method_id]
+                handle.write(json.dumps(record) + "\n")
+                handle.flush()
+                os.fsync(handle.fileno())
+                records[method_id][name_] = record
+                bar.update(1, f"{method_id} {name_}")
+    finally:
+        for handle in handles.values():
+            handle.close()
+
+    results = {}
+    for method_id in ids:
+        if method_id in skipped:
+            results[method_id] = {"skipped": skipped[method_id]}
+            continue
+        rows = [records[method_id][n] for n, _ in queries]
+        results[method_id] = summarize(rows, thresholds)
+        results[method_id]["failures"] = {r["name"]: r["reason"] for r in rows if not r["success"]}
+        write_tum(out_dir / method_id / "trajectory.tum",
+                  [(r["timestamp"], np.array(r["world_from_camera"])) for r in rows if r["success"]],
+                  comment=f"hierloc evaluate, method {method_id}; timestamp = index of the query in the query list")
+    report = {
+        "name": name,
+        "machine": machine_description(),
+        "load_average": {"start": load_start, "end": _load_average()},
+        "map": map.summary(),
+        "profile": profile.name,
+        "queries": len(queries),
+        "thresholds_m": list(thresholds),
+        "interleaved": True,
+        "titles": {m: METHODS[m].title for m in ids},
+        "paper_recall_0_1m": {m: PAPER_RECALL_0_1M[m] for m in ids if m in PAPER_RECALL_0_1M},
+        "methods": results,
+    }
+    written = {}
+    if plots:
+        written = write_plots(report, records, map, queries, gt, out_dir)
+    report["plots"] = written
+    write_json_atomic(out_dir / "report.json", report)
+    write_text_atomic(out_dir / "report.md", markdown_report(report, {k: Path(v).name for k, v in written.items() if v}))
+    return report
+
+
+def write_plots(report: dict, records: dict, map, queries, gt, out_dir: Path) -> dict:
+    """``cdf.png`` and ``topview.png`` under ``out_dir``; ``{}`` (and a log line) without matplotlib."""
+    from .plots import plot_cdf, plot_topview, plots_available
+
+    ok, why = plots_available()
+    if not ok:
+        log.warning("no plots: %s", why)
+        return {}
+    ran = [m for m in report["methods"] if "skipped" not in report["methods"][m]]
+    if not ran:
+        return {}
+    titles = report["titles"]
+    errors = {titles[m]: [r["position_error_m"] for r in records[m].values() if r["success"]] for m in ran}
+    totals = {titles[m]: len(queries) for m in ran}
+    name = report.get("name") or ""
+    cdf = plot_cdf(errors, totals, out_dir / "cdf.png", report["thresholds_m"],
+                   title=f"{name}: position error, cumulative".strip(": "))
+    shown = "mnv_sift" if "mnv_sift" in ran else ran[0]
+    points = [{"position": gt[n][:3, 3], "error_m": records[shown][n]["position_error_m"]} for n, _ in queries]
+    middle = report["thresholds_m"][len(report["thresholds_m"]) // 2]
+    top = plot_topview(map, points, out_dir / "topview.png", middle, title=f"{name} top view: {titles[shown]}".strip())
+    return {"cdf": str(cdf), "topview": str(top)}
+
+
+# --- command line --------------------------------------------------------------------------------
+def add_arguments(p) -> None:
+    from .methods import METHOD_IDS
+
+    p.add_argument("--map", required=True, help="a hierloc map (hierloc map build; with FREAK for the FREAK methods)")
+    p.add_argument("--images", required=True, help="folder the query names are relative to")
+    p.add_argument("--queries", required=True, help="queries_with_intrinsics.txt, or a kapture query/ folder")
+    p.add_argument("--gt", required=True, help="queries_gt.txt (camera_from_world, as COLMAP), or a kapture query/ folder")
+    p.add_argument("--methods", nargs="+", default=["all"], metavar="METHOD",
+                   help=f"method ids ({', '.join(METHOD_IDS)}) or all (default: every one that can run here)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--thresholds", type=float, nargs="+", default=None, metavar="M",
+                   help="position thresholds in metres (default: 0.05 0.1 0.25, or 0.002 0.005 0.01 for an object-scale map)")
+    p.add_argument("--profile", default="default")
+    p.add_argument("--name", default="", help="a title for the report (e.g. the dataset)")
+    p.add_argument("--resume", action="store_true", help="keep the queries already in each method's poses.jsonl")
+    p.add_argument("--no-plots", action="store_true")
+
+
+def cli_evaluate(args) -> int:
+    report = evaluate(args.map, args.images, args.queries, args.gt, args.out, methods=args.methods,
+                      thresholds=args.thresholds, profile=args.profile, resume=args.resume,
+                      plots=not args.no_plots, name=args.name)
+    print(json.dumps({m: ({"skipped": r["skipped"]} if "skipped" in r else
+                          {"localized": r["localized"], "recall": r["recall"], "total_ms_p50": r["total_ms_p50"]})
+                      for m, r in report["methods"].items()}))
+    print(f"hierloc: wrote {Path(args.out) / 'report.md'}", file=sys.stderr)
+    return 0

@@ -1,0 +1,202 @@
+"""The localization methods that ``hierloc evaluate`` compares, one small registered object each.
+
+A method has an ``id``, a ``title`` (the paper's name), the paper's Recall@0.1m where the paper
+has one, ``available(map) -> (bool, reason)`` and ``make(map, profile) -> localize`` where
+``localize(image, camera, truth) -> hierloc.localizer.Result`` (``truth``: the query's ground
+truth ``world_from_camera``, used by the oracle prior only).
+
+========================  ==============================================================
+``direct_freak``          query FREAK against every map point through an LSH index,
+                          covisibility filtering, PnP (:mod:`hierloc.bench.direct_freak`)
+``mnv_freak``             retrieval prior (MobileNetVLAD), places, FREAK matching against
+                          the place's ``points_freak`` (Hamming, ratio test), PnP
+``mnv_sift``              hierloc's default: retrieval prior, places, SIFT, PnP
+``perfect_sift``          the oracle prior (N keyframes nearest the ground truth): upper bound
+``direct_sift``           every keyframe as prior frames: the brute-force reference
+``hloc``                  the hloc-style reference (issue 8: same prior frames, 2D-2D matching
+                          lifted to 3D, pycolmap's pose); looked up as
+                          ``hierloc.bench.hloc.HlocLocalizer`` and skipped while it is absent
+========================  ==============================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+# Sarlin et al. 2018, Table 4 (Recall@0.1m on their dataset); None where the paper has no row.
+PAPER_RECALL_0_1M = {"direct_freak": 0.201, "mnv_freak": 0.139, "mnv_sift": 0.385, "perfect_sift": 0.393}
+
+
+@dataclass(frozen=True)
+class Method:
+    id: str
+    title: str
+    available: Callable  # (map) -> (bool, reason)
+    make: Callable  # (map, profile) -> localize(image, camera, truth) -> Result
+
+    @property
+    def paper_recall(self) -> float | None:
+        return PAPER_RECALL_0_1M.get(self.id)
+
+
+def _always(map) -> tuple[bool, str]:
+    return True, ""
+
+
+def _needs_freak(map) -> tuple[bool, str]:
+    if not map.has("points_freak"):
+        return False, "the map has no points_freak (build it with FREAK: hierloc map build does by default)"
+    return True, ""
+
+
+def _retrieval(map) -> tuple[bool, str]:
+    from ..priors import retrieval_available
+
+    ok, why = retrieval_available()
+    if not ok:
+        return False, why
+    if not map.has("keyframe_global_pca"):
+        return False, "the map has no keyframe global descriptors (build it without --no-retrieval)"
+    return True, ""
+
+
+def _retrieval_and_freak(map) -> tuple[bool, str]:
+    ok, why = _retrieval(map)
+    return (ok, why) if not ok else _needs_freak(map)
+
+
+# --- the hierarchical localizer, SIFT ------------------------------------------------------------
+def _make_hierarchical(prior: str):
+    def make(map, profile):
+        from ..localizer import Localizer
+        from ..priors import RetrievalSource, oracle_prior_frames
+
+        source = RetrievalSource(map, profile) if prior == "retrieval" else None
+        localizer = Localizer(map, profile.replace(localizer={"prior": prior}), prior_source=source)
+        num = int(profile.retrieval.num_prior_frames)
+        if prior != "oracle":
+            return lambda image, camera, truth: localizer.localize(image, camera)
+
+        def localize(image, camera, truth):
+            return localizer.localize(image, camera, prior_frames=oracle_prior_frames(map, truth, num))
+
+        return localize
+
+    return make
+
+
+# --- MNV+FREAK: the same loop, FREAK features and a Hamming matcher ------------------------------
+class FreakFeatures:
+    """SIFT keypoints with FREAK descriptors, as the map builder computes ``points_freak``: the
+    SIFT detector on the working image, FREAK at its keypoints; undescribed keypoints dropped."""
+
+    def __init__(self, features_config):
+        from ..features import SiftExtractor
+        from ..freak import create_freak
+
+        self.sift = SiftExtractor(features_config)
+        self.freak = create_freak()
+
+    def __call__(self, image, camera):
+        from ..features import Features, to_grayscale
+        from ..freak import compute_freak
+
+        original = to_grayscale(image)
+        # Resize here, as the builder does, so FREAK sees the very image SIFT saw (the extractor
+        # scales the camera to the image it is given).
+        gray = self.sift.resize_to_working(original)
+        features = self.sift(gray, camera)
+        descriptors, valid = compute_freak(self.freak, gray, features.keypoints, features.scales)
+        keep = np.flatnonzero(valid)
+        return Features(features.keypoints[keep], np.ascontiguousarray(descriptors[keep]), features.scales[keep],
+                        features.camera, gray.shape[1] / original.shape[1])
+
+
+class FreakPlaceMatcher:
+    """The localizer's matcher interface over ``points_freak``: nearest two in Hamming distance
+    among the place's points (exact scan: a place has a few thousand points), ratio test."""
+
+    def __init__(self, map, ratio: float):
+        self.points_freak = np.ascontiguousarray(map.points_freak, dtype=np.uint8)
+        self.ratio = float(ratio)
+
+    def warm_up(self) -> None:
+        from .direct_freak import hamming_two_nearest
+
+        probe = np.zeros((2, self.points_freak.shape[1]), dtype=np.uint8)
+        hamming_two_nearest(probe, probe)
+
+    def __call__(self, query_descriptors, point_indices, epsilon=None):
+        from .direct_freak import hamming_two_nearest
+
+        points = np.asarray(point_indices, dtype=np.int64)
+        nearest, best, second = hamming_two_nearest(query_descriptors, self.points_freak[points])
+        keep = np.flatnonzero((nearest >= 0) & (best < self.ratio * second))
+        return keep, points[nearest[keep]], best[keep].astype(np.float32)
+
+
+def _make_mnv_freak(map, profile):
+    from ..localizer import Localizer
+    from ..priors import RetrievalSource
+    from .direct_freak import DirectFreakConfig
+
+    localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}),
+                          prior_source=RetrievalSource(map, profile), warm_up=False)
+    # The localizer's loop (prior, places, matching, PnP) with FREAK in place of SIFT.
+    localizer.extractor = FreakFeatures(profile.features)
+    localizer.matcher = FreakPlaceMatcher(map, DirectFreakConfig().ratio)
+    localizer.clusterer.warm_up()
+    localizer.matcher.warm_up()
+    return lambda image, camera, truth: localizer.localize(image, camera)
+
+
+def _make_direct_freak(map, profile):
+    from .direct_freak import DirectFreakLocalizer
+
+    localizer = DirectFreakLocalizer(map, profile)
+    return lambda image, camera, truth: localizer.localize(image, camera)
+
+
+# --- the hloc-style reference (issue 8) ----------------------------------------------------------
+def _hloc_available(map) -> tuple[bool, str]:
+    try:
+        from . import hloc  # noqa: F401  (issue 8's module)
+    except ImportError as error:
+        return False, f"not available: the hloc-style reference (hierloc.bench.hloc, issue 8) is not here ({error})"
+    probe = getattr(hloc, "available", None)
+    return probe() if callable(probe) else (True, "")
+
+
+def _make_hloc(map, profile):
+    from . import hloc
+
+    localizer = hloc.HlocLocalizer(map, profile)
+    return lambda image, camera, truth: localizer.localize(image, camera)
+
+
+METHODS: dict[str, Method] = {
+    m.id: m
+    for m in (
+        Method("direct_freak", "Direct+FREAK", _needs_freak, _make_direct_freak),
+        Method("mnv_freak", "MNV+FREAK", _retrieval_and_freak, _make_mnv_freak),
+        Method("mnv_sift", "MNV+SIFT (hierloc)", _retrieval, _make_hierarchical("retrieval")),
+        Method("perfect_sift", "Perfect+SIFT", _always, _make_hierarchical("oracle")),
+        Method("direct_sift", "Direct+SIFT (all keyframes)", _always, _make_hierarchical("all")),
+        Method("hloc", "hloc-style (pycolmap)", _hloc_available, _make_hloc),
+    )
+}
+METHOD_IDS = tuple(METHODS)
+
+
+def resolve_methods(names) -> list[str]:
+    """Method ids from the command line: ids, or ``all`` (every registered method)."""
+    names = list(names or ["all"])
+    if "all" in names:
+        return list(METHOD_IDS)
+    unknown = [n for n in names if n not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; use {', '.join(METHOD_IDS)} or all")
+    return list(dict.fromkeys(names))

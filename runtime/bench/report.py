@@ -1,0 +1,141 @@
+"""The evaluation report: one summary per method from its per-query records, and its Markdown table.
+
+Per method (``report.json`` ``"methods": {id: ...}``; threshold keys as replay's report, e.g.
+``"0.1m"``, from :func:`hierloc.metrics.threshold_key`):
+
+* ``queries``, ``localized``;
+* ``recall`` (share of all queries within the threshold) and ``precision`` (share of the
+  localized ones), :func:`hierloc.metrics.accuracy`;
+* ``median_position_error_m``, ``median_rotation_error_deg`` over the localized queries;
+* the paper's Table 2 statistics: ``inlier_matches`` (mean inliers of the localized queries),
+  ``places_retrieved`` (mean places found per query), ``places_evaluated_until_success`` (mean
+  places tried by the localized queries);
+* ``timing_ms``: p50 / p95 per profiler stage over all queries (failed ones cost time too);
+  ``total_ms_p50``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..metrics import accuracy, threshold_key, timing_summary
+from ..profiler import STAGES
+
+
+def _mean(values) -> float | None:
+    return float(np.mean(values)) if len(values) else None
+
+
+def _median(values) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
+def summarize(records: list[dict], thresholds) -> dict:
+    """The summary of one method (see the module doc) from its poses.jsonl records."""
+    localized = [r for r in records if r.get("success")]
+    position = [r["position_error_m"] for r in localized if r.get("position_error_m") is not None]
+    rotation = [r["rotation_error_deg"] for r in localized if r.get("rotation_error_deg") is not None]
+    recall, precision = accuracy(position, len(records), thresholds)
+    timing = timing_summary([r.get("timings_ms", {}) for r in records])
+    return {
+        "queries": len(records),
+        "localized": len(localized),
+        "recall": recall,
+        "precision": precision,
+        "median_position_error_m": _median(position),
+        "median_rotation_error_deg": _median(rotation),
+        "inlier_matches": _mean([r["num_inliers"] for r in localized]),
+        "places_retrieved": _mean([r["places_found"] for r in records]),
+        "places_evaluated_until_success": _mean([r["places_tried"] for r in localized]),
+        "timing_ms": timing,
+        "total_ms_p50": timing["total"]["p50"],
+    }
+
+
+# --- Markdown ------------------------------------------------------------------------------------
+def format_threshold(threshold_m: float) -> str:
+    if threshold_m < 0.01:
+        return f"{threshold_m * 1000:g} mm"
+    if threshold_m < 1.0:
+        return f"{threshold_m * 100:g} cm"
+    return f"{threshold_m:g} m"
+
+
+def format_length(metres) -> str:
+    if metres is None:
+        return "-"
+    if metres < 0.01:
+        return f"{metres * 1000:.2f} mm"
+    if metres < 1.0:
+        return f"{metres * 100:.1f} cm"
+    return f"{metres:.2f} m"
+
+
+def _number(value, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def markdown_table(report: dict) -> str:
+    """The methods as columns, one row per statistic; skipped methods say why under the table."""
+    methods = report["methods"]
+    ran = [m for m, row in methods.items() if "skipped" not in row]
+    thresholds = report["thresholds_m"]
+    titles = report.get("titles", {})
+    lines = []
+    if ran:
+        lines.append("| | " + " | ".join(titles.get(m, m) for m in ran) + " |")
+        lines.append("|---|" + "---|" * len(ran))
+
+        def row(label, cell):
+            lines.append(f"| {label} | " + " | ".join(cell(methods[m], m) for m in ran) + " |")
+
+        row("localized", lambda r, m: f"{r['localized']} / {r['queries']}")
+        for t in thresholds:
+            key = threshold_key(t)
+            row(f"Recall @ {format_threshold(t)}", lambda r, m, key=key: f"{100 * r['recall'][key]:.1f} %")
+        for t in thresholds:
+            key = threshold_key(t)
+            row(f"Precision @ {format_threshold(t)}", lambda r, m, key=key: f"{100 * r['precision'][key]:.1f} %")
+        row("median position error", lambda r, m: format_length(r["median_position_error_m"]))
+        row("median rotation error", lambda r, m: "-" if r["median_rotation_error_deg"] is None
+            else f"{r['median_rotation_error_deg']:.2f}°")
+        row("inlier matches (mean, localized)", lambda r, m: _number(r["inlier_matches"]))
+        row("places retrieved (mean)", lambda r, m: _number(r["places_retrieved"], 2))
+        row("places evaluated until success (mean)", lambda r, m: _number(r["places_evaluated_until_success"], 2))
+        for stage in STAGES:
+            if any(methods[m]["timing_ms"][stage]["p95"] > 0 for m in ran):
+                row(f"{stage} p50 / p95 ms", lambda r, m, s=stage: f"{r['timing_ms'][s]['p50']:.1f} / {r['timing_ms'][s]['p95']:.1f}")
+        paper = report.get("paper_recall_0_1m", {})
+        if any(m in paper for m in ran):
+            row("paper: Recall @ 10 cm (Table 4)", lambda r, m: f"{100 * paper[m]:.1f} %" if m in paper else "-")
+    skipped = [(m, row["skipped"]) for m, row in methods.items() if "skipped" in row]
+    if skipped:
+        lines.append("")
+        lines += [f"- `{m}` skipped: {why}" for m, why in skipped]
+    return "\n".join(lines) + "\n"
+
+
+def _load(report: dict, when: str) -> str:
+    values = (report.get("load_average") or {}).get(when)
+    return " / ".join(f"{v:.1f}" for v in values) if values else "?"
+
+
+def markdown_report(report: dict, plots: dict | None = None) -> str:
+    """The whole report.md: what ran where, the table, the plots."""
+    machine = report.get("machine", {})
+    lines = [
+        f"# hierloc evaluate: {report.get('name') or report.get('map', {}).get('path', '')}",
+        "",
+        f"- map: `{report['map'].get('path', '')}` ({report['map'].get('keyframes')} keyframes, "
+        f"{report['map'].get('points')} points); queries: {report['queries']}; profile: `{report['profile']}`",
+        f"- machine: {machine.get('cpu', '?')}, {machine.get('logical_cores', '?')} logical cores, "
+        f"{machine.get('memory_gib', '?')} GiB, Python {machine.get('python', '?')}; load average (1/5/15 min) "
+        f"{_load(report, 'start')} at the start, {_load(report, 'end')} at the end; methods interleaved frame by frame",
+        "- recall: share of all queries within the position threshold; precision: share of the localized ones",
+        "",
+        markdown_table(report),
+    ]
+    for name, path in (plots or {}).items():
+        if path:
+            lines += [f"![{name}]({path})", ""]
+    return "\n".join(lines)
