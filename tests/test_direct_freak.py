@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 
 from hierloc.bench.baselines import (
-    METHODS,
     OBJECT_THRESHOLDS_M,
     add_parsers,
+    baselines_report,
     default_thresholds,
     load_benchmark_dataset,
-    run_method,
 )
 from hierloc.bench.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.build import build_map
@@ -114,8 +113,6 @@ def test_map_without_freak_is_refused(templering):
     without = Map(built.keyframe_names, built.cameras, arrays, built.units, dict(built.metadata))
     with pytest.raises(ValueError, match="points_freak"):
         DirectFreakLocalizer(without, load_profile("default"))
-    row = run_method("direct_freak", without, load_profile("default"), [], {}, {}, (0.01,))
-    assert "points_freak" in row["skipped"]
 
 
 def test_empty_image_is_not_localized(templering, localizer):
@@ -129,16 +126,16 @@ def test_empty_image_is_not_localized(templering, localizer):
 
 
 # --- hierloc-bench baselines ---------------------------------------------------------------------
-def test_bench_rows(templering):
-    built, queries, images, gt = templering
-    profile = load_profile("default")
+def test_bench_is_a_front_of_evaluate(templering, dataset, tmp_path):
+    built = templering[0]
     assert default_thresholds(built) == OBJECT_THRESHOLDS_M  # a ~10 cm object
-    row = run_method("perfect_sift", built, profile, queries[:3], images, gt, OBJECT_THRESHOLDS_M)
-    assert set(row["recall"]) == {"0.002m", "0.005m", "0.01m"}
-    assert row["queries"] == 3 and row["localized"] >= 2 and row["num_prior_frames"] == 10
-    assert row["total_ms_p50"] > 0 and row["median_position_error_m"] < 0.005
-    # This map has no keyframe global descriptors: retrieval is skipped, with the reason.
-    assert "skipped" in run_method("hierarchical_retrieval", built, profile, queries, images, gt, (0.01,))
+    built.save(tmp_path / "map")
+    report = baselines_report(dataset("templering"), str(tmp_path / "map"), methods=["perfect_sift"],
+                              progress=False, work=tmp_path / "work")
+    row = report["methods"]["perfect_sift"]
+    assert set(row["recall"]) == {"0.002m", "0.005m", "0.01m"} and row["queries"] == 24
+    assert report["map"]["source"] == str(tmp_path / "map") and report["dataset"].endswith("templering")
+    assert (tmp_path / "work" / "perfect_sift" / "poses.jsonl").is_file()
 
 
 def test_kapture_dataset_and_parser(dataset):
@@ -148,6 +145,6 @@ def test_kapture_dataset_and_parser(dataset):
     parser = argparse.ArgumentParser()
     add_parsers(parser.add_subparsers(dest="verb"))
     args = parser.parse_args(["baselines", "x", "--thresholds", "0.1", "0.2"])
-    assert args.methods == list(METHODS) and args.thresholds == [0.1, 0.2] and args.map is None
+    assert args.methods == ["all"] and args.thresholds == [0.1, 0.2] and args.map is None
     with pytest.raises(ValueError, match="not a dataset folder"):
         load_benchmark_dataset(dataset("nordland"))

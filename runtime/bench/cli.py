@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, localizer, retrieval
+from . import baselines, localizer, results, retrieval
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     retrieval.add_parsers(verbs)
     localizer.add_parsers(verbs)
     baselines.add_parsers(verbs)
+    results.add_parsers(verbs)
     return parser
 
 

@@ -17,7 +17,7 @@
   ``topview.png`` (:mod:`hierloc.bench.plots`; with the extra ``[plot]``);
 * ``--resume`` keeps the records already in each ``poses.jsonl`` and runs the rest.
 
-Thresholds default by scene scale, as ``hierloc-bench baselines`` always did: 5 / 10 / 25 cm,
+Thresholds default by scene scale: 5 / 10 / 25 cm,
 or 2 / 5 / 10 mm for an object-scale map (points within 0.5 m).
 """
 

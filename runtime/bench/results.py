@@ -1,0 +1,186 @@
+"""``hierloc-bench results --out docs/``: regenerate ``docs/RESULTS.md`` and its plots.
+
+For each dataset of ``../shared/data`` with queries (herzjesu, templering, kitti_b,
+virtual_gallery): build the map from the known poses (``--reuse-maps`` takes the one built last
+time from the cache), run ``hierloc evaluate`` with every method that can run here
+(:func:`hierloc.bench.baselines.baselines_report`), and write one page: the machine, the table of
+each dataset, its ``cdf.png`` and ``topview.png`` (under ``OUT/results/<dataset>/``), and where
+the ordering of the methods agrees with the paper's Table 4. The evaluation's own files (poses,
+trajectories, report.json) stay in the cache: ``$HIERLOC_CACHE/results/<dataset>/``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import shutil
+from pathlib import Path
+
+from ..log import get_logger
+
+log = get_logger("bench")
+
+DATASETS = ("herzjesu", "templering", "kitti_b", "virtual_gallery")
+PAPER_ORDER = ("mnv_freak", "direct_freak", "mnv_sift", "perfect_sift")  # Table 4 at 0.1 m, worst first
+COMMAND = "hierloc-bench results --out docs/"
+
+
+def add_parsers(verbs) -> None:
+    p = verbs.add_parser("results", help="regenerate docs/RESULTS.md: evaluate every method on the shared datasets")
+    p.add_argument("--out", required=True, help="docs folder: RESULTS.md and results/<dataset>/*.png are written there")
+    p.add_argument("--data", default=None, help="the shared data folder (default: $HIERLOC_DATA or ../shared/data)")
+    p.add_argument("--datasets", nargs="+", default=list(DATASETS))
+    p.add_argument("--profile", default="default")
+    p.add_argument("--reuse-maps", action="store_true", help="use the maps built by the last run (from the cache)")
+    p.set_defaults(func=cmd_results)
+
+
+def _cache() -> Path:
+    root = os.environ.get("HIERLOC_CACHE") or Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "hierloc"
+    return Path(root).expanduser() / "results"
+
+
+def _data(data) -> Path:
+    if data:
+        return Path(data)
+    if os.environ.get("HIERLOC_DATA"):
+        return Path(os.environ["HIERLOC_DATA"])
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def ordering_notes(report: dict) -> list[str]:
+    """Where the measured recall order of the paper's four methods agrees with Table 4's, pair by pair."""
+    from ..metrics import threshold_key
+    from .report import format_threshold
+
+    thresholds = report["thresholds_m"]
+    middle = thresholds[len(thresholds) // 2]
+    key = threshold_key(middle)
+    methods = report["methods"]
+    ran = [m for m in PAPER_ORDER if m in methods and "skipped" not in methods[m]]
+    recall = {m: methods[m]["recall"][key] for m in ran}
+    titles = report["titles"]
+    agree, disagree, ties = [], [], []
+    for i, low in enumerate(ran):
+        for high in ran[i + 1:]:  # the paper has low < high
+            pair = f"{titles[low]} < {titles[high]}"
+            if recall[low] < recall[high]:
+                agree.append(pair)
+            elif recall[low] == recall[high]:
+                ties.append(f"{titles[low]} = {titles[high]}")
+            else:
+                disagree.append(f"{titles[low]} > {titles[high]}")
+    order = " < ".join(f"{titles[m]} {100 * recall[m]:.1f} %" for m in sorted(ran, key=lambda m: recall[m]))
+    lines = [f"measured at {format_threshold(middle)}: {order}"]
+    lines.append(f"agrees with the paper: {', '.join(agree) or 'none'}")
+    if disagree:
+        lines.append(f"reversed: {', '.join(disagree)}")
+    if ties:
+        lines.append(f"tied: {', '.join(ties)}")
+    return lines
+
+
+WHY = """\
+## Why the ordering differs from the paper's
+
+The paper's numbers (Table 4: Direct+FREAK 20.1 %, MNV+FREAK 13.9 %, MNV+SIFT 38.5 %,
+Perfect+SIFT 39.3 % at 0.1 m) come from one large, hard dataset (its own robot sequences, 1,400
+keyframes, 455k points, seasonal and lighting change). The shared datasets here are small
+(12-26 keyframes, 2-7k points) with queries taken between the map's views under the same light.
+That changes what separates the methods:
+
+- **The prior is nearly the whole map.** N = 10 of 12-26 keyframes: retrieval (MNV), the oracle
+  (Perfect) and every keyframe (Direct+SIFT) give almost the same places, so MNV+SIFT, Perfect+SIFT
+  and Direct+SIFT land within a query or two of each other. The paper's gap between retrieval and
+  the oracle (38.5 vs 39.3 %) is as small, for a different reason (good retrieval); the gap
+  between MNV and *direct* matching, which on a large map comes from ambiguity among 455k points,
+  cannot show on 5k points.
+- **FREAK vs SIFT is the real difference here.** FREAK is less distinctive than SIFT, which shows
+  as fewer inliers (the Table 2 rows) and, where the views differ most (kitti_b's turn,
+  herzjesu's wide baselines), as lost queries and larger errors. The paper's FREAK numbers also
+  reflect maplab's learned projection and multi-index, which we do not have (see
+  `hierloc/bench/direct_freak.py`).
+- **Direct+FREAK vs MNV+FREAK.** The paper has Direct+FREAK above MNV+FREAK: direct matching sees
+  every point, the prior restricts FREAK to the retrieved places. On these small maps the prior
+  restricts little, and the covisibility filter of Direct+FREAK and the place loop of MNV+FREAK
+  select about the same points, so the two are close, and their order can flip by a query.
+- **Templering is an object** (~10 cm): its thresholds are 2 / 5 / 10 mm, not the paper's metres.
+- Few queries (4-25 per dataset): one query is 4-25 percentage points, so orders within a few
+  points are ties in all but name.
+"""
+
+
+def results_page(reports: dict, out_dir: Path) -> str:
+    from .report import format_threshold, markdown_table
+
+    any_report = next(iter(reports.values()))
+    machine = any_report["machine"]
+    lines = [
+        "# Results: the paper's baselines and hierloc on the shared datasets",
+        "",
+        f"Regenerate this page and its plots with `{COMMAND}` (from the repository root, with the",
+        "`[plot]` extra installed and `../shared/data` beside the repository; a few minutes on 2 cores).",
+        "Each dataset: map built from the known poses (`hierloc map build` settings, default profile),",
+        "then `hierloc evaluate --methods all` on every query with ground truth, the methods interleaved",
+        "frame by frame so that they share the machine's load. Recall: share of all queries localized within",
+        "the position threshold (the paper's metric); precision: share of the localized ones.",
+        "",
+        f"- generated: {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
+        f"- machine: {machine.get('cpu')}, {machine.get('logical_cores')} logical cores, {machine.get('memory_gib')} GiB, "
+        f"{machine.get('platform')}; Python {machine.get('python')}, numpy {machine.get('numpy')}, "
+        f"OpenCV {machine.get('opencv')}, ONNX Runtime {machine.get('onnxruntime')}",
+        "- the machine is shared (other engineers' jobs run beside this one): load averages per dataset are below;",
+        "  compare times within a table (same run), not across tables",
+        "",
+    ]
+    for name, report in reports.items():
+        thresholds = ", ".join(format_threshold(t) for t in report["thresholds_m"])
+        load = report.get("load_average") or {}
+        m = report["map"]
+        lines += [
+            f"## {name}",
+            "",
+            f"Map: {m.get('keyframes')} keyframes, {m.get('points')} points (built in {m.get('build_s')} s); "
+            f"{report['queries']} queries; thresholds {thresholds}; load average (1 min) "
+            f"{(load.get('start') or ['?'])[0]} at the start, {(load.get('end') or ['?'])[0]} at the end.",
+            "",
+            markdown_table(report),
+            "Ordering against the paper's Table 4 (MNV+FREAK < Direct+FREAK < MNV+SIFT < Perfect+SIFT):",
+            "",
+            *[f"- {line}" for line in ordering_notes(report)],
+            "",
+        ]
+        for plot in ("cdf", "topview"):
+            if (out_dir / "results" / name / f"{plot}.png").is_file():
+                lines += [f"![{name} {plot}](results/{name}/{plot}.png)", ""]
+    lines.append(WHY)
+    return "\n".join(lines)
+
+
+def cmd_results(args) -> int:
+    from ..atomic import write_text_atomic
+    from .baselines import baselines_report
+
+    out_dir = Path(args.out)
+    data = _data(args.data)
+    reports = {}
+    for name in args.datasets:
+        root = data / name
+        if not root.is_dir():
+            raise ValueError(f"{root}: dataset not found (give --data, or set HIERLOC_DATA)")
+        cache = _cache() / name
+        map_dir = cache / "map"
+        reuse = args.reuse_maps and (map_dir / "manifest.json").is_file()
+        log.info("results: %s (%s)", name, "cached map" if reuse else "building the map")
+        if cache.exists() and not reuse:
+            shutil.rmtree(cache)
+        report = baselines_report(root, str(map_dir) if reuse else None, args.profile, ("all",),
+                                  save_map=None if reuse else map_dir, work=cache / "evaluate")
+        plots = out_dir / "results" / name
+        plots.mkdir(parents=True, exist_ok=True)
+        for key, path in report.get("plots", {}).items():
+            shutil.copyfile(path, plots / f"{key}.png")
+        reports[name] = report
+    write_text_atomic(out_dir / "RESULTS.md", results_page(reports, out_dir))
+    print(f"wrote {out_dir / 'RESULTS.md'}")
+    return 0
