@@ -20,7 +20,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from .evaluate import METRIC_THRESHOLDS_M, OBJECT_SCALE_M, OBJECT_THRESHOLDS_M, default_thresholds, evaluate
+from .evaluate import (
+    METRIC_THRESHOLDS_M,
+    OBJECT_SCALE_M,
+    OBJECT_THRESHOLDS_M,
+    default_thresholds,
+    evaluate,
+)
 from .methods import METHOD_IDS
 
 __all__ = ["METHOD_IDS", "METRIC_THRESHOLDS_M", "OBJECT_SCALE_M", "OBJECT_THRESHOLDS_M", "add_parsers",

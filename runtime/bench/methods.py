@@ -21,8 +21,8 @@ truth ``world_from_camera``, used by the oracle prior only).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -163,9 +163,9 @@ def _make_direct_freak(map, profile):
 # --- the hloc-style reference (issue 8) ----------------------------------------------------------
 def _hloc_available(map) -> tuple[bool, str]:
     try:
-        from . import hloc  # noqa: F401  (issue 8's module)
-    except ImportError as error:
-        return False, f"not available: the hloc-style reference (hierloc.bench.hloc, issue 8) is not here ({error})"
+        from . import hloc
+    except ImportError:
+        return False, "not available: the hloc-style reference (hierloc.bench.hloc, issue 8) is not in this build"
     probe = getattr(hloc, "available", None)
     return probe() if callable(probe) else (True, "")
 

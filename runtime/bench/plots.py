@@ -36,8 +36,9 @@ def _pyplot():
 
 
 def _save(fig, path: Path) -> Path:
-    from ..atomic import write_bytes_atomic
     import io
+
+    from ..atomic import write_bytes_atomic
 
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=80)

@@ -72,6 +72,12 @@ def ordering_notes(report: dict) -> list[str]:
                 disagree.append(f"{titles[low]} > {titles[high]}")
     order = " < ".join(f"{titles[m]} {100 * recall[m]:.1f} %" for m in sorted(ran, key=lambda m: recall[m]))
     lines = [f"measured at {format_threshold(middle)}: {order}"]
+    errors = {m: methods[m]["median_position_error_m"] for m in ran if methods[m]["median_position_error_m"] is not None}
+    if errors:
+        from .report import format_length
+
+        lines.append("median position error, best first: " + ", ".join(
+            f"{titles[m]} {format_length(errors[m])}" for m in sorted(errors, key=errors.get)))
     lines.append(f"agrees with the paper: {', '.join(agree) or 'none'}")
     if disagree:
         lines.append(f"reversed: {', '.join(disagree)}")
@@ -95,11 +101,14 @@ That changes what separates the methods:
   the oracle (38.5 vs 39.3 %) is as small, for a different reason (good retrieval); the gap
   between MNV and *direct* matching, which on a large map comes from ambiguity among 455k points,
   cannot show on 5k points.
-- **FREAK vs SIFT is the real difference here.** FREAK is less distinctive than SIFT, which shows
-  as fewer inliers (the Table 2 rows) and, where the views differ most (kitti_b's turn,
-  herzjesu's wide baselines), as lost queries and larger errors. The paper's FREAK numbers also
+- **Recall saturates.** Where every method localizes every query within the middle threshold,
+  the ordering there is all ties; the median errors and the tightest threshold still separate
+  the methods, and that is where to read them.
+- **FREAK vs SIFT is the real difference here.** FREAK is less distinctive than SIFT: it shows as
+  fewer inliers per query (the "inlier matches" row) and larger median errors for both FREAK
+  methods, and at the tightest thresholds as lower recall. The paper's FREAK numbers also
   reflect maplab's learned projection and multi-index, which we do not have (see
-  `hierloc/bench/direct_freak.py`).
+  `runtime/bench/direct_freak.py`).
 - **Direct+FREAK vs MNV+FREAK.** The paper has Direct+FREAK above MNV+FREAK: direct matching sees
   every point, the prior restricts FREAK to the retrieved places. On these small maps the prior
   restricts little, and the covisibility filter of Direct+FREAK and the place loop of MNV+FREAK
