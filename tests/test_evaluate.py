@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+
 from hierloc.bench.baselines import load_benchmark_dataset
 from hierloc.bench.direct_freak import hamming_two_nearest
 from hierloc.bench.evaluate import OBJECT_THRESHOLDS_M, evaluate
@@ -25,7 +26,7 @@ QUERY_VIEWS = (3, 7, 11)
 
 
 def _view(name: str) -> int:
-    return int(name[len("templeR"):len("templeR") + 4])
+    return int(name[len("templeR") : len("templeR") + 4])
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +34,7 @@ def small(dataset, tmp_path_factory):
     """A map with FREAK and keyframe global descriptors, its query list and ground truth."""
     root = dataset("templering")
     map_images, queries, gt = load_benchmark_dataset(root)
-    built, _ = build_map([i for i in map_images if _view(i[0]) in MAP_VIEWS], load_profile("default"),
-                         progress=False, retrieval=True)
+    built, _ = build_map([i for i in map_images if _view(i[0]) in MAP_VIEWS], load_profile("default"), progress=False, retrieval=True)
     queries = [(name, camera) for name, _, camera in queries if _view(name) in QUERY_VIEWS]
     return built, root / "images", queries, gt
 
@@ -79,8 +79,7 @@ def test_resume_runs_only_what_is_missing(small, tmp_path):
     marked = json.loads(first[0])
     marked["reason"] = "kept by resume"
     path.write_text("\n".join([json.dumps(marked), first[1]]) + "\n" + '{"name": "torn')  # a torn last line
-    report = evaluate(built, images, queries, gt, tmp_path, methods=["perfect_sift"], resume=True,
-                      progress=False, plots=False)
+    report = evaluate(built, images, queries, gt, tmp_path, methods=["perfect_sift"], resume=True, progress=False, plots=False)
     records = [json.loads(line) for line in path.read_text().splitlines()]
     assert [r["name"] for r in records] == [n for n, _ in queries]
     assert records[0]["reason"] == "kept by resume"  # not run again
@@ -102,8 +101,9 @@ def test_unavailable_methods_are_skipped_with_the_reason(small, tmp_path):
     bare = Map(built.keyframe_names, built.cameras, arrays, built.units, dict(built.metadata))
     assert "points_freak" in METHODS["direct_freak"].available(bare)[1]
     assert not METHODS["mnv_sift"].available(bare)[0]
-    report = evaluate(bare, small[1], small[2][:1], small[3], tmp_path,
-                      methods=["direct_freak", "mnv_sift", "direct_sift"], progress=False, plots=False)
+    report = evaluate(
+        bare, small[1], small[2][:1], small[3], tmp_path, methods=["direct_freak", "mnv_sift", "direct_sift"], progress=False, plots=False
+    )
     assert "points_freak" in report["methods"]["direct_freak"]["skipped"]
     assert "skipped" in report["methods"]["mnv_sift"]
     assert report["methods"]["direct_sift"]["queries"] == 1
@@ -120,9 +120,16 @@ def test_missing_ground_truth_is_a_clear_error(small, tmp_path):
 
 # --- the report's metrics ------------------------------------------------------------------------
 def _record(name, error, success=True, inliers=0, found=1, tried=1, total=10.0):
-    return {"name": name, "success": success, "position_error_m": error if success else None,
-            "rotation_error_deg": (error * 10 if success else None), "num_inliers": inliers,
-            "places_found": found, "places_tried": tried, "timings_ms": {"total": total, "sift": total / 2}}
+    return {
+        "name": name,
+        "success": success,
+        "position_error_m": error if success else None,
+        "rotation_error_deg": (error * 10 if success else None),
+        "num_inliers": inliers,
+        "places_found": found,
+        "places_tried": tried,
+        "timings_ms": {"total": total, "sift": total / 2},
+    }
 
 
 def test_report_metrics_equal_a_hand_computation():
@@ -289,9 +296,24 @@ def test_cli_evaluate(small, tmp_path, capsys):
     built.save(tmp_path / "map")
     write_query_list(tmp_path / "q.txt", queries[:1])
     write_queries_gt(tmp_path / "gt.txt", {n: invert_pose(gt[n]) for n, _ in queries[:1]})
-    args = ["evaluate", "--map", str(tmp_path / "map"), "--images", str(images), "--queries", str(tmp_path / "q.txt"),
-            "--gt", str(tmp_path / "gt.txt"), "--methods", "direct_sift", "--out", str(tmp_path / "out"),
-            "--thresholds", "0.01", "--no-plots"]
+    args = [
+        "evaluate",
+        "--map",
+        str(tmp_path / "map"),
+        "--images",
+        str(images),
+        "--queries",
+        str(tmp_path / "q.txt"),
+        "--gt",
+        str(tmp_path / "gt.txt"),
+        "--methods",
+        "direct_sift",
+        "--out",
+        str(tmp_path / "out"),
+        "--thresholds",
+        "0.01",
+        "--no-plots",
+    ]
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["direct_sift"]["recall"].keys() == {"0.01m"}

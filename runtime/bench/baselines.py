@@ -29,8 +29,16 @@ from .evaluate import (
 )
 from .methods import METHOD_IDS
 
-__all__ = ["METHOD_IDS", "METRIC_THRESHOLDS_M", "OBJECT_SCALE_M", "OBJECT_THRESHOLDS_M", "add_parsers",
-           "baselines_report", "default_thresholds", "load_benchmark_dataset"]
+__all__ = [
+    "METHOD_IDS",
+    "METRIC_THRESHOLDS_M",
+    "OBJECT_SCALE_M",
+    "OBJECT_THRESHOLDS_M",
+    "add_parsers",
+    "baselines_report",
+    "default_thresholds",
+    "load_benchmark_dataset",
+]
 
 
 def add_parsers(verbs) -> None:
@@ -40,8 +48,13 @@ def add_parsers(verbs) -> None:
     p.add_argument("--save-map", default=None, help="write the map built from the dataset here")
     p.add_argument("--profile", default="default")
     p.add_argument("--methods", nargs="+", default=["all"], choices=[*METHOD_IDS, "all"])
-    p.add_argument("--thresholds", type=float, nargs="+", default=None,
-                   help="recall thresholds in metres (default: by scene scale, see hierloc evaluate)")
+    p.add_argument(
+        "--thresholds",
+        type=float,
+        nargs="+",
+        default=None,
+        help="recall thresholds in metres (default: by scene scale, see hierloc evaluate)",
+    )
     p.add_argument("--out", default=None, help="also write the JSON here")
     p.add_argument("--work", default=None, help="evaluate's output folder (poses, trajectories, plots; default: a temporary one)")
     p.set_defaults(func=cmd_baselines)
@@ -107,8 +120,9 @@ def dataset_map(root, map_images, profile, map=None, save_map=None, progress: bo
 
 
 # --- the entry function --------------------------------------------------------------------------
-def baselines_report(dataset, map=None, profile="default", methods=("all",), thresholds=None,
-                     save_map=None, progress: bool = True, work=None) -> dict:
+def baselines_report(
+    dataset, map=None, profile="default", methods=("all",), thresholds=None, save_map=None, progress: bool = True, work=None
+) -> dict:
     """The report of :func:`hierloc.bench.evaluate.evaluate` on a dataset folder, with the map's origin."""
     from ..config import load_profile
 
@@ -118,17 +132,26 @@ def baselines_report(dataset, map=None, profile="default", methods=("all",), thr
     map_images, images_dir, queries, gt = dataset_queries(root)
     map, source, build_s = dataset_map(root, map_images, profile, map, save_map, progress)
     with tempfile.TemporaryDirectory(prefix="hierloc-baselines-") as temporary:
-        report = evaluate(map, images_dir, queries, gt, Path(work or temporary), methods=methods,
-                          thresholds=thresholds, profile=profile, progress=progress, plots=work is not None,
-                          name=root.name)
+        report = evaluate(
+            map,
+            images_dir,
+            queries,
+            gt,
+            Path(work or temporary),
+            methods=methods,
+            thresholds=thresholds,
+            profile=profile,
+            progress=progress,
+            plots=work is not None,
+            name=root.name,
+        )
     report["dataset"] = str(root)
     report["map"] = {"source": source, **report["map"], "build_s": build_s}
     return report
 
 
 def cmd_baselines(args) -> int:
-    report = baselines_report(args.dataset, args.map, args.profile, args.methods, args.thresholds, args.save_map,
-                              work=args.work)
+    report = baselines_report(args.dataset, args.map, args.profile, args.methods, args.thresholds, args.save_map, work=args.work)
     print(json.dumps(report, indent=1))
     if args.out:
         from ..atomic import write_json_atomic

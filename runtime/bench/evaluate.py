@@ -113,8 +113,9 @@ def evaluate(
     queries, gt = load_queries(queries, gt)
     without_truth = [n for n, _ in queries if n not in gt]
     if without_truth:
-        raise ValueError(f"{len(without_truth)} queries have no ground truth (first: {without_truth[0]!r}); "
-                         "evaluate needs it for every query")
+        raise ValueError(
+            f"{len(without_truth)} queries have no ground truth (first: {without_truth[0]!r}); evaluate needs it for every query"
+        )
     if not queries:
         raise ValueError("no queries to evaluate")
     thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(map)
@@ -133,7 +134,11 @@ def evaluate(
             skipped[method_id] = why
             (log.warning if explicit else log.info)("%s skipped: %s", method_id, why)
             continue
-        localizers[method_id] = method.make(map, profile)
+        try:
+            localizers[method_id] = method.make(map, profile)
+        except (ValueError, OSError) as error:  # e.g. the retrieval model is missing
+            skipped[method_id] = str(error)
+            log.warning("%s skipped: %s", method_id, error)
 
     records = {}
     handles = {}
@@ -175,9 +180,11 @@ def evaluate(
         rows = [records[method_id][n] for n, _ in queries]
         results[method_id] = summarize(rows, thresholds)
         results[method_id]["failures"] = {r["name"]: r["reason"] for r in rows if not r["success"]}
-        write_tum(out_dir / method_id / "trajectory.tum",
-                  [(r["timestamp"], np.array(r["world_from_camera"])) for r in rows if r["success"]],
-                  comment=f"hierloc evaluate, method {method_id}; timestamp = index of the query in the query list")
+        write_tum(
+            out_dir / method_id / "trajectory.tum",
+            [(r["timestamp"], np.array(r["world_from_camera"])) for r in rows if r["success"]],
+            comment=f"hierloc evaluate, method {method_id}; timestamp = index of the query in the query list",
+        )
     report = {
         "name": name,
         "machine": machine_description(),
@@ -215,8 +222,7 @@ def write_plots(report: dict, records: dict, map, queries, gt, out_dir: Path) ->
     errors = {titles[m]: [r["position_error_m"] for r in records[m].values() if r["success"]] for m in ran}
     totals = {titles[m]: len(queries) for m in ran}
     name = report.get("name") or ""
-    cdf = plot_cdf(errors, totals, out_dir / "cdf.png", report["thresholds_m"],
-                   title=f"{name}: position error, cumulative".strip(": "))
+    cdf = plot_cdf(errors, totals, out_dir / "cdf.png", report["thresholds_m"], title=f"{name}: position error, cumulative".strip(": "))
     shown = "mnv_sift" if "mnv_sift" in ran else ran[0]
     points = [{"position": gt[n][:3, 3], "error_m": records[shown][n]["position_error_m"]} for n, _ in queries]
     middle = report["thresholds_m"][len(report["thresholds_m"]) // 2]
@@ -232,11 +238,22 @@ def add_arguments(p) -> None:
     p.add_argument("--images", required=True, help="folder the query names are relative to")
     p.add_argument("--queries", required=True, help="queries_with_intrinsics.txt, or a kapture query/ folder")
     p.add_argument("--gt", required=True, help="queries_gt.txt (camera_from_world, as COLMAP), or a kapture query/ folder")
-    p.add_argument("--methods", nargs="+", default=["all"], metavar="METHOD",
-                   help=f"method ids ({', '.join(METHOD_IDS)}) or all (default: every one that can run here)")
+    p.add_argument(
+        "--methods",
+        nargs="+",
+        default=["all"],
+        metavar="METHOD",
+        help=f"method ids ({', '.join(METHOD_IDS)}) or all (default: every one that can run here)",
+    )
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--thresholds", type=float, nargs="+", default=None, metavar="M",
-                   help="position thresholds in metres (default: 0.05 0.1 0.25, or 0.002 0.005 0.01 for an object-scale map)")
+    p.add_argument(
+        "--thresholds",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="M",
+        help="position thresholds in metres (default: 0.05 0.1 0.25, or 0.002 0.005 0.01 for an object-scale map)",
+    )
     p.add_argument("--profile", default="default")
     p.add_argument("--name", default="", help="a title for the report (e.g. the dataset)")
     p.add_argument("--resume", action="store_true", help="keep the queries already in each method's poses.jsonl")
@@ -244,11 +261,30 @@ def add_arguments(p) -> None:
 
 
 def cli_evaluate(args) -> int:
-    report = evaluate(args.map, args.images, args.queries, args.gt, args.out, methods=args.methods,
-                      thresholds=args.thresholds, profile=args.profile, resume=args.resume,
-                      plots=not args.no_plots, name=args.name)
-    print(json.dumps({m: ({"skipped": r["skipped"]} if "skipped" in r else
-                          {"localized": r["localized"], "recall": r["recall"], "total_ms_p50": r["total_ms_p50"]})
-                      for m, r in report["methods"].items()}))
+    report = evaluate(
+        args.map,
+        args.images,
+        args.queries,
+        args.gt,
+        args.out,
+        methods=args.methods,
+        thresholds=args.thresholds,
+        profile=args.profile,
+        resume=args.resume,
+        plots=not args.no_plots,
+        name=args.name,
+    )
+    print(
+        json.dumps(
+            {
+                m: (
+                    {"skipped": r["skipped"]}
+                    if "skipped" in r
+                    else {"localized": r["localized"], "recall": r["recall"], "total_ms_p50": r["total_ms_p50"]}
+                )
+                for m, r in report["methods"].items()
+            }
+        )
+    )
     print(f"hierloc: wrote {Path(args.out) / 'report.md'}", file=sys.stderr)
     return 0

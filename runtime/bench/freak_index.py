@@ -73,12 +73,15 @@ class FreakIndex:
         self._points = points
         self._flann = None
         if self.config.kind == "lsh" and len(points) >= 2:
-            self._flann = cv2.flann_Index(points, {
-                "algorithm": FLANN_INDEX_LSH,
-                "table_number": int(self.config.table_number),
-                "key_size": int(self.config.key_size),
-                "multi_probe_level": int(self.config.multi_probe_level),
-            })
+            self._flann = cv2.flann_Index(
+                points,
+                {
+                    "algorithm": FLANN_INDEX_LSH,
+                    "table_number": int(self.config.table_number),
+                    "key_size": int(self.config.key_size),
+                    "multi_probe_level": int(self.config.multi_probe_level),
+                },
+            )
 
     def __len__(self) -> int:
         return len(self._points)

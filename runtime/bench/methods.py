@@ -53,11 +53,7 @@ def _needs_freak(map) -> tuple[bool, str]:
 
 
 def _retrieval(map) -> tuple[bool, str]:
-    from ..priors import retrieval_available
-
-    ok, why = retrieval_available()
-    if not ok:
-        return False, why
+    # The model itself is checked when the method is made (Localizer refuses an unusable prior).
     if not map.has("keyframe_global_pca"):
         return False, "the map has no keyframe global descriptors (build it without --no-retrieval)"
     return True, ""
@@ -72,10 +68,9 @@ def _retrieval_and_freak(map) -> tuple[bool, str]:
 def _make_hierarchical(prior: str):
     def make(map, profile):
         from ..localizer import Localizer
-        from ..priors import RetrievalSource, oracle_prior_frames
+        from ..priors import oracle_prior_frames
 
-        source = RetrievalSource(map, profile) if prior == "retrieval" else None
-        localizer = Localizer(map, profile.replace(localizer={"prior": prior}), prior_source=source)
+        localizer = Localizer(map, profile.replace(localizer={"prior": prior}))
         num = int(profile.retrieval.num_prior_frames)
         if prior != "oracle":
             return lambda image, camera, truth: localizer.localize(image, camera)
@@ -111,8 +106,13 @@ class FreakFeatures:
         features = self.sift(gray, camera)
         descriptors, valid = compute_freak(self.freak, gray, features.keypoints, features.scales)
         keep = np.flatnonzero(valid)
-        return Features(features.keypoints[keep], np.ascontiguousarray(descriptors[keep]), features.scales[keep],
-                        features.camera, gray.shape[1] / original.shape[1])
+        return Features(
+            features.keypoints[keep],
+            np.ascontiguousarray(descriptors[keep]),
+            features.scales[keep],
+            features.camera,
+            gray.shape[1] / original.shape[1],
+        )
 
 
 class FreakPlaceMatcher:
@@ -140,11 +140,9 @@ class FreakPlaceMatcher:
 
 def _make_mnv_freak(map, profile):
     from ..localizer import Localizer
-    from ..priors import RetrievalSource
     from .direct_freak import DirectFreakConfig
 
-    localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}),
-                          prior_source=RetrievalSource(map, profile), warm_up=False)
+    localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}), warm_up=False)
     # The localizer's loop (prior, places, matching, PnP) with FREAK in place of SIFT.
     localizer.extractor = FreakFeatures(profile.features)
     localizer.matcher = FreakPlaceMatcher(map, DirectFreakConfig().ratio)

@@ -106,8 +106,9 @@ def plot_topview(map, queries: list[dict], path, threshold_m: float | None = Non
         from matplotlib.colors import LogNorm
 
         norm = LogNorm(vmin=errors.min(), vmax=max(errors.max(), errors.min() * 10))
-        sc = ax.scatter(xy[:, a], xy[:, b], s=30, c=errors, cmap="viridis_r", norm=norm,
-                        edgecolors="k", linewidths=0.4, label="queries (ground truth)")
+        sc = ax.scatter(
+            xy[:, a], xy[:, b], s=30, c=errors, cmap="viridis_r", norm=norm, edgecolors="k", linewidths=0.4, label="queries (ground truth)"
+        )
         bar = fig.colorbar(sc, ax=ax)
         bar.set_label("position error (m)")
         if threshold_m:

@@ -97,8 +97,10 @@ def markdown_table(report: dict) -> str:
             key = threshold_key(t)
             row(f"Precision @ {format_threshold(t)}", lambda r, m, key=key: f"{100 * r['precision'][key]:.1f} %")
         row("median position error", lambda r, m: format_length(r["median_position_error_m"]))
-        row("median rotation error", lambda r, m: "-" if r["median_rotation_error_deg"] is None
-            else f"{r['median_rotation_error_deg']:.2f}°")
+        row(
+            "median rotation error",
+            lambda r, m: "-" if r["median_rotation_error_deg"] is None else f"{r['median_rotation_error_deg']:.2f}°",
+        )
         row("inlier matches (mean, localized)", lambda r, m: _number(r["inlier_matches"]))
         row("places retrieved (mean)", lambda r, m: _number(r["places_retrieved"], 2))
         row("places evaluated until success (mean)", lambda r, m: _number(r["places_evaluated_until_success"], 2))

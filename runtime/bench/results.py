@@ -62,7 +62,7 @@ def ordering_notes(report: dict) -> list[str]:
     titles = report["titles"]
     agree, disagree, ties = [], [], []
     for i, low in enumerate(ran):
-        for high in ran[i + 1:]:  # the paper has low < high
+        for high in ran[i + 1 :]:  # the paper has low < high
             pair = f"{titles[low]} < {titles[high]}"
             if recall[low] < recall[high]:
                 agree.append(pair)
@@ -76,8 +76,10 @@ def ordering_notes(report: dict) -> list[str]:
     if errors:
         from .report import format_length
 
-        lines.append("median position error, best first: " + ", ".join(
-            f"{titles[m]} {format_length(errors[m])}" for m in sorted(errors, key=errors.get)))
+        lines.append(
+            "median position error, best first: "
+            + ", ".join(f"{titles[m]} {format_length(errors[m])}" for m in sorted(errors, key=errors.get))
+        )
     lines.append(f"agrees with the paper: {', '.join(agree) or 'none'}")
     if disagree:
         lines.append(f"reversed: {', '.join(disagree)}")
@@ -183,8 +185,9 @@ def cmd_results(args) -> int:
         log.info("results: %s (%s)", name, "cached map" if reuse else "building the map")
         if cache.exists() and not reuse:
             shutil.rmtree(cache)
-        report = baselines_report(root, str(map_dir) if reuse else None, args.profile, ("all",),
-                                  save_map=None if reuse else map_dir, work=cache / "evaluate")
+        report = baselines_report(
+            root, str(map_dir) if reuse else None, args.profile, ("all",), save_map=None if reuse else map_dir, work=cache / "evaluate"
+        )
         plots = out_dir / "results" / name
         plots.mkdir(parents=True, exist_ok=True)
         for key, path in report.get("plots", {}).items():
