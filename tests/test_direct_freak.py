@@ -130,8 +130,9 @@ def test_bench_is_a_front_of_evaluate(templering, dataset, tmp_path):
     built = templering[0]
     assert default_thresholds(built) == OBJECT_THRESHOLDS_M  # a ~10 cm object
     built.save(tmp_path / "map")
-    report = baselines_report(dataset("templering"), str(tmp_path / "map"), methods=["perfect_sift"],
-                              progress=False, work=tmp_path / "work")
+    report = baselines_report(
+        dataset("templering"), str(tmp_path / "map"), methods=["perfect_sift"], progress=False, work=tmp_path / "work"
+    )
     row = report["methods"]["perfect_sift"]
     assert set(row["recall"]) == {"0.002m", "0.005m", "0.01m"} and row["queries"] == 24
     assert report["map"]["source"] == str(tmp_path / "map") and report["dataset"].endswith("templering")

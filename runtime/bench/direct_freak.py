@@ -212,8 +212,10 @@ class DirectFreakLocalizer:
                     break  # sorted by size: the next places have fewer
                 with profiler.stage("pnp"):
                     estimate = estimate_pose(
-                        features.keypoints[query_index[members]], self._points_xyz[point_index[members]],
-                        features.camera, config,
+                        features.keypoints[query_index[members]],
+                        self._points_xyz[point_index[members]],
+                        features.camera,
+                        config,
                     )
                 if estimate.success:
                     break
@@ -224,7 +226,22 @@ class DirectFreakLocalizer:
         places_found = len(sets)
         # No prior frames: the places come from the matches' votes; epsilon 0 (LSH has none).
         if estimate is None or not estimate.success:
-            return Result(False, None, None, 0, num_matches, places_found, tried, no_prior, timings, 0, 0.0,
-                          reason or "no valid pose", len(features))
-        return Result(True, estimate.world_from_camera, estimate.camera_from_world, estimate.num_inliers,
-                      num_matches, places_found, tried, no_prior, timings, 0, 0.0, "", len(features), tried - 1)
+            return Result(
+                False, None, None, 0, num_matches, places_found, tried, no_prior, timings, 0, 0.0, reason or "no valid pose", len(features)
+            )
+        return Result(
+            True,
+            estimate.world_from_camera,
+            estimate.camera_from_world,
+            estimate.num_inliers,
+            num_matches,
+            places_found,
+            tried,
+            no_prior,
+            timings,
+            0,
+            0.0,
+            "",
+            len(features),
+            tried - 1,
+        )
