@@ -8,6 +8,7 @@ Unknown keys, wrong types and out-of-range values are refused with the file and 
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
@@ -22,12 +23,37 @@ class ProfileError(ValueError):
     """A profile file is missing, is not valid YAML, or has a wrong key or value."""
 
 
+#: Largest profile file read (bytes) and longest error message (characters).
+MAX_PROFILE_BYTES = 1 << 20
+MAX_MESSAGE_CHARS = 600
+#: Deepest chain of ``base:`` profiles.
+MAX_BASE_DEPTH = 8
+
+
+def _num(default, low, high):
+    """A numeric field with its valid range [low, high] (finite: every number has one)."""
+    return field(default=default, metadata={"range": (low, high)})
+
+
+def _short(value, limit: int = 60) -> str:
+    """repr() of a value from a file, cut short: an error names keys, never dumps a file."""
+    text = repr(value) if not isinstance(value, str) else repr(value[: limit + 1])
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _cap(message: str) -> str:
+    return message if len(message) <= MAX_MESSAGE_CHARS else message[: MAX_MESSAGE_CHARS - 20] + " ... (cut short)"
+
+
 @dataclass
 class FeaturesConfig:
-    max_keypoints: int = 2000
-    resize_max: int = 640  # longer image side the query is resized to (intrinsics follow)
-    contrast_threshold: float = 0.02
-    edge_threshold: float = 10.0
+    max_keypoints: int = _num(2000, 1, 100_000)
+    resize_max: int = _num(640, 64, 16384)  # longer image side the query is resized to (intrinsics follow)
+    contrast_threshold: float = _num(0.02, 1e-6, 1.0)
+    edge_threshold: float = _num(10.0, 1.0, 1000.0)
+    # refuse images above this many pixels before decoding (a 30000x30000 PNG needs 2 GB); 16 MP
+    # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
+    max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
     root_sift: bool = False
 
     def validate(self) -> None:
@@ -40,17 +66,17 @@ class FeaturesConfig:
 class RetrievalConfig:
     model: str = "default"  # path to an .onnx, or "default": the student shipped in models/
     providers: list[str] = field(default_factory=lambda: ["tensorrt", "cuda", "cpu"])
-    threads: int = 2
-    num_prior_frames: int = 10  # the paper's N
-    pca_dim: int = 512
+    threads: int = _num(2, 0, 256)
+    num_prior_frames: int = _num(10, 1, 1000)  # the paper's N
+    pca_dim: int = _num(512, 1, 65536)
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
-    tensorrt_workspace_mb: int = 1024
+    tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)
     # global search: exact up to this many keyframes; above, the first coarse_dim PCA dims
     # shortlist `shortlist` keyframes, re-ranked on all dims (a full pass is memory-bound)
-    exhaustive_max_keyframes: int = 20000
-    coarse_dim: int = 64
-    shortlist: int = 1000
+    exhaustive_max_keyframes: int = _num(20000, 0, 100_000_000)
+    coarse_dim: int = _num(64, 1, 65536)
+    shortlist: int = _num(1000, 1, 1_000_000)
 
     def validate(self) -> None:
         _check(self.num_prior_frames > 0, "num_prior_frames must be > 0")
@@ -66,12 +92,12 @@ class RetrievalConfig:
 
 @dataclass
 class MatchingConfig:
-    epsilon: float = 3.0  # the paper's approximation factor; 0 = exact nearest neighbours
-    ratio: float = 0.8  # Lowe's ratio test on descriptor distances
-    max_place_points: int = 100_000  # buffers are sized for this; larger places are truncated
-    exact_points_per_check: int = 100  # exact search when points <= this x FLANN checks (measured crossover)
-    flann_trees: int = 4  # randomized k-d trees of the approximate path (epsilon > 0)
-    flann_checks_base: int = 256  # approximate path: checks = base / (1 + epsilon)
+    epsilon: float = _num(3.0, 0.0, 100.0)  # the paper's approximation factor; 0 = exact nearest neighbours
+    ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio test on descriptor distances
+    max_place_points: int = _num(100_000, 1, 10_000_000)  # buffers are sized for this; larger places are truncated
+    exact_points_per_check: int = _num(100, 0, 1_000_000)  # exact search when points <= this x FLANN checks (measured crossover)
+    flann_trees: int = _num(4, 1, 64)  # randomized k-d trees of the approximate path (epsilon > 0)
+    flann_checks_base: int = _num(256, 1, 1_000_000)  # approximate path: checks = base / (1 + epsilon)
 
     def validate(self) -> None:
         _check(self.epsilon >= 0, "epsilon must be >= 0")
@@ -87,10 +113,10 @@ class PoseConfig:
     solver: str = "p3p"  # p3p | magsac
     # RANSAC threshold in working-resolution pixels (640 px): 4 px beat 8 px on templering
     # (22 vs 17 of 24 queries within 5 mm), herzjesu and virtual_gallery (lower median errors).
-    reprojection_error_px: float = 4.0
-    iterations: int = 10_000
-    confidence: float = 0.9999
-    min_inliers: int = 12
+    reprojection_error_px: float = _num(4.0, 0.0, 100.0)
+    iterations: int = _num(10_000, 1, 1_000_000)
+    confidence: float = _num(0.9999, 0.0, 1.0)
+    min_inliers: int = _num(12, 4, 100_000)
     refine: bool = True
 
     def validate(self) -> None:
@@ -105,7 +131,7 @@ class PoseConfig:
 class LocalizerConfig:
     prior: str = "retrieval"  # retrieval | oracle | all
     stop_at_first_valid: bool = True  # the paper; False tries every place and keeps the best (hloc)
-    max_places: int = 0  # 0: no limit
+    max_places: int = _num(0, 0, 10_000)  # 0: no limit
 
     def validate(self) -> None:
         _check(self.prior in ("retrieval", "oracle", "all"), f"prior must be retrieval, oracle or all, got {self.prior!r}")
@@ -115,9 +141,9 @@ class LocalizerConfig:
 @dataclass
 class GovernorConfig:
     enabled: bool = False
-    frame_budget_ms: float = 451.0  # the paper's total on a Jetson TX2
-    recover_fraction: float = 0.8  # climb back only if the richer setting is predicted under this share
-    min_frames: int = 8  # frames at a setting before the governor decides again (median over them)
+    frame_budget_ms: float = _num(451.0, 0.0, 600_000.0)  # the paper's total on a Jetson TX2
+    recover_fraction: float = _num(0.8, 0.0, 1.0)  # climb back only if the richer setting is predicted under this share
+    min_frames: int = _num(8, 1, 100_000)  # frames at a setting before the governor decides again (median over them)
 
     def validate(self) -> None:
         _check(self.frame_budget_ms > 0, "frame_budget_ms must be > 0")
@@ -127,7 +153,7 @@ class GovernorConfig:
 
 @dataclass
 class ProfilerConfig:
-    window: int = 512  # frames kept in the ring buffer
+    window: int = _num(512, 1, 1_000_000)  # frames kept in the ring buffer
 
     def validate(self) -> None:
         _check(self.window > 0, "window must be > 0")
@@ -176,6 +202,7 @@ class Profile:
             value = getattr(self, f.name)
             if dataclasses.is_dataclass(value):
                 try:
+                    _check_ranges(value)
                     value.validate()
                 except ProfileError as error:
                     raise ProfileError(f"{f.name}.{error}") from None
@@ -194,6 +221,17 @@ class Profile:
 def _check(condition: bool, message: str) -> None:
     if not condition:
         raise ProfileError(message)
+
+
+def _check_ranges(section) -> None:
+    """Every numeric field is finite and inside its declared range (``_num``)."""
+    for f in dataclasses.fields(section):
+        value = getattr(section, f.name)
+        if "range" not in f.metadata or isinstance(value, bool) or not isinstance(value, (int, float)):
+            continue
+        low, high = f.metadata["range"]
+        _check(math.isfinite(value), f"{f.name} must be finite, got {_short(value)}")
+        _check(low <= value <= high, f"{f.name} must be in [{low}, {high}], got {_short(value)}")
 
 
 def to_dict(profile: Profile) -> dict:
@@ -218,19 +256,23 @@ def _coerce(value, annotation, where: str):
         return _coerce(value, args[0], where)
     if annotation is bool:
         if not isinstance(value, bool):
-            raise ProfileError(f"{where}: expected true or false, got {value!r}")
+            raise ProfileError(f"{where}: expected true or false, got {_short(value)}")
         return value
     if annotation is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ProfileError(f"{where}: expected an integer, got {value!r}")
+            raise ProfileError(f"{where}: expected an integer, got {_short(value)}")
         return value
     if annotation is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ProfileError(f"{where}: expected a number, got {value!r}")
+            raise ProfileError(f"{where}: expected a number, got {_short(value)}")
+        if isinstance(value, int) and abs(value) > 1e300:
+            raise ProfileError(f"{where}: number out of range, got {_short(value)}")
+        if not math.isfinite(value):
+            raise ProfileError(f"{where}: expected a finite number, got {_short(value)}")
         return float(value)
     if annotation is str:
         if not isinstance(value, str):
-            raise ProfileError(f"{where}: expected a string, got {value!r}")
+            raise ProfileError(f"{where}: expected a string, got {_short(value)}")
         return value
     return value
 
@@ -238,66 +280,125 @@ def _coerce(value, annotation, where: str):
 def _build(cls, data: dict, where: str):
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
+    unknown = [k for k in data if k not in names]
     if unknown:
-        raise ProfileError(f"{where}: unknown key(s) {sorted(unknown)}; known: {sorted(names)}")
+        shown = ", ".join(_short(k, 40) for k in unknown[:5]) + (f" and {len(unknown) - 5} more" if len(unknown) > 5 else "")
+        raise ProfileError(f"{where or 'top level'}: unknown key(s) {shown}; known: {sorted(names)}")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
     return cls(**kwargs)
 
 
 def from_dict(data: dict, source: str = "<dict>") -> Profile:
-    data = {k: v for k, v in data.items() if k != "base"}
-    profile = _build(Profile, data, "")
     try:
+        if not isinstance(data, dict):
+            raise ProfileError(f"a profile must be a mapping of sections, got {type(data).__name__}")
+        data = {k: v for k, v in data.items() if k != "base"}
+        profile = _build(Profile, data, "")
         profile.validate()
     except ProfileError as error:
-        raise ProfileError(f"{source}: {error}") from None
+        raise ProfileError(_cap(f"{source}: {error}")) from None
     return profile
+
+
+class _NoAliasLoader(yaml.SafeLoader):
+    """safe_load without anchors and aliases: an alias bomb expands a few KB into GB."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent) or getattr(self.peek_event(), "anchor", None):
+            mark = self.peek_event().start_mark
+            raise ProfileError(f"line {mark.line + 1}: YAML anchors and aliases (&, *) are not allowed in a profile")
+        return super().compose_node(parent, index)
 
 
 def _read_yaml(path: Path) -> dict:
     try:
-        with open(path) as handle:
-            data = yaml.safe_load(handle)
+        with open(path, "rb") as handle:
+            raw = handle.read(MAX_PROFILE_BYTES + 1)
     except FileNotFoundError:
         raise ProfileError(f"{path}: profile file not found") from None
+    except IsADirectoryError:
+        raise ProfileError(f"{path}: is a directory, not a profile file") from None
+    except OSError as error:
+        raise ProfileError(f"{path}: cannot read ({error.strerror or type(error).__name__})") from None
+    if len(raw) > MAX_PROFILE_BYTES:
+        raise ProfileError(f"{path}: larger than {MAX_PROFILE_BYTES} bytes: not a profile")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise ProfileError(f"{path}: not UTF-8 text (byte {error.start})") from None
+    try:
+        data = yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+    except ProfileError as error:
+        raise ProfileError(f"{path}: {error}") from None
     except yaml.YAMLError as error:
-        raise ProfileError(f"{path}: not valid YAML ({error})") from None
+        # The problem and its line only: PyYAML's message quotes the file's text.
+        mark = getattr(error, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
+        problem = getattr(error, "problem", None) or type(error).__name__
+        raise ProfileError(_cap(f"{path}: not valid YAML ({where}{problem})")) from None
+    except (RecursionError, MemoryError):
+        raise ProfileError(f"{path}: not valid YAML (nested too deeply)") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ProfileError(f"{path}: a profile must be a mapping of sections")
+        raise ProfileError(f"{path}: a profile must be a mapping of sections, got {type(data).__name__}")
     return data
 
 
-def profile_path(name_or_path: str | os.PathLike) -> Path:
-    """A shipped profile by name (``default``, ``jetson-tx2``, ...) or a path to a YAML file."""
+def _shipped_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("hierloc.profiles").iterdir() if p.name.endswith(".yaml"))
+
+
+def profile_path(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> Path:
+    """A shipped profile by name (``default``, ``jetson-tx2``, ...) or a path to a ``.yaml`` file.
+
+    ``relative_to``: the folder a ``base:`` path is read from (the profile naming it)."""
     text = str(name_or_path)
-    if text.endswith((".yaml", ".yml")) or os.sep in text:
-        return Path(text)
+    if text.endswith((".yaml", ".yml")):
+        path = Path(text).expanduser()
+        return path if path.is_absolute() or relative_to is None else relative_to / path
+    if os.sep in text or "/" in text or text.startswith("."):
+        raise ProfileError(
+            f"profile {_short(text)}: name a shipped profile ({', '.join(_shipped_names())}) or a .yaml file"
+        )
     shipped = resources.files("hierloc.profiles") / f"{text}.yaml"
     if not shipped.is_file():
-        available = sorted(p.name[:-5] for p in resources.files("hierloc.profiles").iterdir() if p.name.endswith(".yaml"))
-        raise ProfileError(f"no shipped profile named {text!r}; available: {available}")
+        raise ProfileError(f"no shipped profile named {_short(text)}; available: {_shipped_names()}")
     return Path(str(shipped))
 
 
 def load_profile(name_or_path: str | os.PathLike = "default") -> Profile:
-    path = profile_path(name_or_path)
+    return _load(profile_path(name_or_path), [])
+
+
+def _load(path: Path, chain: list[Path]) -> Profile:
+    try:
+        key = path.resolve()
+    except (OSError, RuntimeError):
+        key = path
+    if key in chain:
+        cycle = " -> ".join(str(p) for p in [*chain, key])
+        raise ProfileError(_cap(f"{path}: base profiles form a cycle ({cycle})"))
+    if len(chain) >= MAX_BASE_DEPTH:
+        raise ProfileError(f"{path}: base profiles nest deeper than {MAX_BASE_DEPTH}")
     data = _read_yaml(path)
     merged: dict = {}
     base = data.get("base")
     if base is not None:
-        if not isinstance(base, str) or base == path.stem:
-            raise ProfileError(f"{path}: base must name another profile")
-        merged = to_dict(load_profile(base))
-    for key, value in data.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = {**merged[key], **value}
+        if not isinstance(base, str) or not base:
+            raise ProfileError(f"{path}: base must name a shipped profile or a .yaml file, got {_short(base)}")
+        try:
+            base_path = profile_path(base, relative_to=path.parent)
+        except ProfileError as error:
+            raise ProfileError(_cap(f"{path}: base: {error}")) from None
+        merged = to_dict(_load(base_path, [*chain, key]))
+    for name, value in data.items():
+        if isinstance(value, dict) and isinstance(merged.get(name), dict):
+            merged[name] = {**merged[name], **value}
         else:
-            merged[key] = value
+            merged[name] = value
     try:
         return from_dict(merged, str(path))
     except ProfileError as error:
         message = str(error)
-        raise ProfileError(message if message.startswith(str(path)) else f"{path}: {message}") from None
+        raise ProfileError(_cap(message if message.startswith(str(path)) else f"{path}: {message}")) from None

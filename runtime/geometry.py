@@ -36,6 +36,7 @@ CAMERA_MODELS = {
 }
 
 OPENCV_PIXEL_OFFSET = 0.5
+MAX_CAMERA_SIDE = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -53,10 +54,14 @@ class Camera:
         expected = len(CAMERA_MODELS[self.model])
         if len(self.params) != expected:
             raise ValueError(f"camera model {self.model} takes {expected} parameters, got {len(self.params)}")
-        if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+        if not (0 < self.width <= MAX_CAMERA_SIDE and 0 < self.height <= MAX_CAMERA_SIDE):
+            raise ValueError(f"camera size must be in 1..{MAX_CAMERA_SIDE} pixels a side, got {self.width}x{self.height}")
         if not all(np.isfinite(self.params)):
             raise ValueError(f"camera parameters must be finite, got {self.params}")
+        focal = [p for n, p in zip(CAMERA_MODELS[self.model], self.params) if n in ("f", "fx", "fy")]
+        if not all(f > 0 for f in focal):
+            # A negative focal length mirrors the image: PnP then "succeeds" rotated by 180 degrees.
+            raise ValueError(f"camera focal length must be > 0, got {self.model} {self.params}")
         object.__setattr__(self, "params", tuple(float(p) for p in self.params))
 
     @classmethod

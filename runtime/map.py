@@ -33,16 +33,19 @@ points_freak                    uint8 Px64   optional: binary FREAK descriptor p
 
 Saving is atomic: everything is written and fsync'ed into a sibling temp directory, which
 then replaces the map (the old one is moved aside first and removed last; a crash between
-those two renames is recovered by :meth:`Map.load`).
+those two renames is recovered by :meth:`Map.load` and by the next save, which also removes
+leftovers). Only a hierloc map is ever replaced. Loading checks every file's sha256 and the
+manifest's own (``manifest_sha256``), so a corrupted map never localizes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
-import tempfile
-import uuid
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -54,6 +57,10 @@ from .geometry import Camera
 FORMAT = "hierloc-map"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+#: Manifest field holding the sha256 of the rest of the manifest (see _manifest_checksum).
+MANIFEST_CHECKSUM = "manifest_sha256"
+MAX_MANIFEST_BYTES = 256 << 20
+MAX_MANIFEST_DEPTH = 32
 POSE_CONVENTION = (
     "keyframe_world_from_camera: X_world = R @ X_camera + t (camera x right, y down, z forward); "
     "pixels: COLMAP convention, centre of the top-left pixel at (0.5, 0.5)"
@@ -101,6 +108,7 @@ class Map:
     units: str = "metres"
     metadata: dict = field(default_factory=dict)
     path: Path | None = None
+    integrity: str = "not checked (not loaded from disk)"
 
     # --- construction ---------------------------------------------------------------------
     @classmethod
@@ -239,6 +247,7 @@ class Map:
             raise _fail(root / "keyframe_camera.npy", f"camera index outside 0..{len(self.cameras) - 1}")
         _check_csr(root, "keyframe_obs", self.arrays["keyframe_obs_indptr"], self.arrays["keyframe_obs_point"], dims["P"])
         _check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
+        _check_csr_directions_agree(root, self.arrays)
         if len(set(self.keyframe_names)) != len(self.keyframe_names):
             raise _fail(root / MANIFEST, "keyframe names are not unique")
         rotations = self.arrays["keyframe_world_from_camera"][:, :3, :3]
@@ -268,11 +277,23 @@ class Map:
         }
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the map atomically to ``path`` (a directory), replacing any map there."""
+        """Write the map atomically to ``path`` (a directory), replacing the hierloc map there.
+
+        Anything at ``path`` other than a hierloc map (or an empty directory) is refused, never
+        deleted. Steps: write and fsync every file into ``.NAME.tmp-<stamp>``; move the old map
+        to ``.NAME.old-<stamp>``; move the new one in; fsync the parent; remove the old one.
+        ``<stamp>`` is a zero-padded nanosecond time and the pid, bumped past any stamp already
+        there, so the newest leftover is the one that sorts last (see :func:`_recover_interrupted_save`).
+        """
         path = Path(path)
         self.validate(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        temp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        _recover_interrupted_save(path)
+        _refuse_to_replace(path)
+        _remove_leftovers(path)
+        stamp = _next_stamp(path)
+        temp = path.parent / f".{path.name}.tmp-{stamp}"
+        temp.mkdir()
         try:
             manifest = self.manifest()
             manifest["arrays"] = {}
@@ -289,6 +310,7 @@ class Map:
                     "bytes": file.stat().st_size,
                     "sha256": sha256_file(file),
                 }
+            manifest[MANIFEST_CHECKSUM] = _manifest_checksum(manifest)
             with open(temp / MANIFEST, "w") as handle:
                 json.dump(manifest, handle, indent=1)
                 handle.flush()
@@ -296,21 +318,29 @@ class Map:
             _fsync_dir(temp)
             aside = None
             if path.exists():
-                aside = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
+                aside = path.parent / f".{path.name}.old-{stamp}"
                 os.rename(path, aside)
             os.rename(temp, path)
             _fsync_dir(path.parent)
-            if aside is not None:
-                shutil.rmtree(aside, ignore_errors=True)
         except BaseException:
             shutil.rmtree(temp, ignore_errors=True)
             raise
+        if aside is not None:
+            shutil.rmtree(aside, ignore_errors=True)  # a crash here leaves a leftover the next save removes
         self.path = path
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, verify: bool = False, mmap: bool = True) -> "Map":
-        """Load and validate a map. ``verify=True`` also checks every file's sha256."""
+    def load(cls, path: str | os.PathLike, verify: bool = True, mmap: bool = True) -> "Map":
+        """Load and validate a map, checking every file's sha256 (``verify=False`` skips it).
+
+        The checksums are checked by default because a map with flipped bytes or shifted
+        points loads and localizes with confident wrong poses. Cost measured at the paper's map
+        size (1,400 keyframes, 455k points, 1.8M observations, 149 MB with FREAK and retrieval
+        arrays): sha256 104 ms, crc32 47 ms, reading alone 16 ms (files in the page cache, one
+        x86 core with SHA extensions; ARMv8 has them too). sha256 needs no new format field and
+        is not forgeable by accident, so it is what the loader checks.
+        """
         path = Path(path)
         _recover_interrupted_save(path)
         manifest_path = path / MANIFEST
@@ -318,50 +348,54 @@ class Map:
             raise _fail(path, "no map directory here")
         if not manifest_path.is_file():
             raise _fail(manifest_path, "missing: not a hierloc map (no manifest)")
-        try:
-            with open(manifest_path) as handle:
-                manifest = json.load(handle)
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise _fail(manifest_path, f"not valid JSON ({error})") from None
-        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        manifest = _read_manifest(manifest_path)
+        if manifest.get("format") != FORMAT:
             raise _fail(manifest_path, f"not a {FORMAT} manifest")
         if manifest.get("format_version") != FORMAT_VERSION:
             raise _fail(
                 manifest_path,
-                f"format version {manifest.get('format_version')!r}, this hierloc reads version {FORMAT_VERSION}",
+                f"format version {_short(manifest.get('format_version'))}, this hierloc reads version {FORMAT_VERSION}",
             )
+        _check_manifest_shape(manifest, manifest_path)
+        if verify:
+            if MANIFEST_CHECKSUM not in manifest:
+                raise _fail(manifest_path, f"no {MANIFEST_CHECKSUM}: written by an older hierloc; rebuild the map")
+            if manifest[MANIFEST_CHECKSUM] != _manifest_checksum(manifest):
+                raise _fail(manifest_path, "checksum mismatch (the manifest was changed or corrupted)")
         try:
             cameras = [Camera.from_dict(c) for c in manifest["cameras"]]
-            names = [str(n) for n in manifest["keyframes"]]
-            entries = dict(manifest["arrays"])
-            counts = manifest["counts"]
         except (KeyError, TypeError, ValueError) as error:
-            raise _fail(manifest_path, f"malformed manifest ({error!r})") from None
+            raise _fail(manifest_path, f"bad camera ({_short(str(error), 200)})") from None
+        names = list(manifest["keyframes"])
+        entries = manifest["arrays"]
+        counts = manifest["counts"]
         arrays = {}
         for name, entry in entries.items():
-            if name not in ALL_ARRAYS:
-                raise _fail(manifest_path, f"unknown array {name!r}")
-            file = path / str(entry.get("file", f"{name}.npy"))
+            file = path / entry["file"]
             if not file.is_file():
                 raise _fail(file, "missing")
             size = file.stat().st_size
-            if size != entry.get("bytes"):
-                raise _fail(file, f"size is {size} bytes, manifest says {entry.get('bytes')} (truncated or replaced)")
-            if verify and sha256_file(file) != entry.get("sha256"):
+            if size != entry["bytes"]:
+                raise _fail(file, f"size is {size} bytes, manifest says {entry['bytes']} (truncated or replaced)")
+            if verify and sha256_file(file) != entry["sha256"]:
                 raise _fail(file, "checksum mismatch (corrupted)")
             try:
                 arrays[name] = np.load(file, mmap_mode="r" if mmap else None, allow_pickle=False)
             except (ValueError, OSError, EOFError) as error:
-                raise _fail(file, f"not a readable .npy array ({error})") from None
-            if list(arrays[name].shape) != list(entry.get("shape", [])):
-                raise _fail(file, f"shape {arrays[name].shape} differs from the manifest's {entry.get('shape')}")
+                raise _fail(file, f"not a readable .npy array ({_short(str(error), 200)})") from None
+            if list(arrays[name].shape) != list(entry["shape"]):
+                raise _fail(file, f"shape {arrays[name].shape} differs from the manifest's {_short(entry['shape'])}")
+            if str(arrays[name].dtype) != entry["dtype"]:
+                raise _fail(file, f"dtype {arrays[name].dtype} differs from the manifest's {_short(entry['dtype'])}")
         metadata = dict(manifest.get("metadata") or {})
         if manifest.get("global_descriptor") is not None:
             metadata["global_descriptor"] = manifest["global_descriptor"]
         result = cls(names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path)
         result.validate(path)
-        if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:
-            raise _fail(manifest_path, f"counts {counts} do not match the arrays")
+        if counts != {"keyframes": result.num_keyframes, "points": result.num_points,
+                      "observations": result.num_observations}:
+            raise _fail(manifest_path, f"counts {_short(counts, 200)} do not match the arrays")
+        result.integrity = "sha256 checked" if verify else "not checked (verify=False)"
         return result
 
     def summary(self) -> dict:
@@ -378,6 +412,7 @@ class Map:
             "units": self.units,
             "optional_arrays": sorted(set(self.arrays) - set(REQUIRED_ARRAYS)),
             "global_descriptor": self.metadata.get("global_descriptor"),
+            "integrity": self.integrity,
         }
 
 
@@ -408,6 +443,34 @@ def _check_csr(root: Path, prefix: str, indptr: np.ndarray, indices: np.ndarray,
         )
 
 
+
+
+def _check_csr_directions_agree(root: Path, arrays: dict) -> None:
+    """keyframe -> points and point -> keyframes must list the same observations, with the same
+    keypoints: both are read by the localizer (clustering one way, matching the other).
+
+    The keyframe direction is sorted by (keyframe, point) (what :meth:`Map.from_observations`
+    writes); the point direction is put in that order with one stable argsort. Cost at the
+    paper's size (1.8M observations): about 0.2 s, paid once at load."""
+    k_indptr, p_indptr = arrays["keyframe_obs_indptr"], arrays["point_obs_indptr"]
+    num_points = len(p_indptr) - 1
+    k_point = np.asarray(arrays["keyframe_obs_point"], dtype=np.int64)
+    p_keyframe = np.asarray(arrays["point_obs_keyframe"], dtype=np.int64)
+    if len(k_point) == 0:
+        return
+    k_keyframe = np.repeat(np.arange(len(k_indptr) - 1, dtype=np.int64), np.diff(k_indptr))
+    p_point = np.repeat(np.arange(num_points, dtype=np.int64), np.diff(p_indptr))
+    k_key = k_keyframe * num_points + k_point
+    if (np.diff(k_key) <= 0).any():
+        raise _fail(root / "keyframe_obs_point.npy", "observations not sorted by (keyframe, point) or a point listed twice")
+    p_key = p_keyframe * num_points + p_point
+    order = np.argsort(p_key, kind="stable")
+    if not np.array_equal(p_key[order], k_key):
+        raise _fail(root / "point_obs_keyframe.npy", "the point -> keyframe observations differ from the keyframe -> point ones")
+    if not np.array_equal(np.asarray(arrays["point_obs_xy"])[order], np.asarray(arrays["keyframe_obs_xy"])):
+        raise _fail(root / "point_obs_xy.npy", "keypoints differ from keyframe_obs_xy for the same observations")
+
+
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -416,10 +479,156 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _recover_interrupted_save(path: Path) -> None:
-    """A crash between moving the old map aside and moving the new one in: restore the old."""
-    if path.exists() or not path.parent.is_dir():
+def _short(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _manifest_checksum(manifest: dict) -> str:
+    """sha256 of the manifest's canonical JSON without this field: cameras, names and counts
+    are checked like the arrays (a flipped focal length localizes wrongly too)."""
+    content = {k: v for k, v in manifest.items() if k != MANIFEST_CHECKSUM}
+    text = json.dumps(content, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode("ascii")).hexdigest()
+
+
+def _read_manifest(manifest_path: Path) -> dict:
+    size = manifest_path.stat().st_size
+    if size > MAX_MANIFEST_BYTES:
+        raise _fail(manifest_path, f"{size} bytes, more than a manifest may be ({MAX_MANIFEST_BYTES})")
+    try:
+        with open(manifest_path, "rb") as handle:
+            manifest = json.loads(handle.read().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise _fail(manifest_path, f"not valid JSON ({_short(str(error), 200)})") from None
+    except RecursionError:
+        raise _fail(manifest_path, "not a hierloc manifest (JSON nested too deeply)") from None
+    if not isinstance(manifest, dict):
+        raise _fail(manifest_path, f"not a {FORMAT} manifest (a JSON {type(manifest).__name__}, not an object)")
+    return manifest
+
+
+def _depth(value, limit: int) -> int:
+    """Nesting depth of a JSON value, without recursion (stops counting past ``limit``)."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        deepest = max(deepest, depth)
+        if deepest > limit:
+            break
+        if isinstance(item, dict):
+            stack.extend((v, depth + 1) for v in item.values())
+        elif isinstance(item, list):
+            stack.extend((v, depth + 1) for v in item)
+    return deepest
+
+
+def _check_manifest_shape(manifest: dict, where: Path) -> None:
+    """The manifest's JSON types, before any of its contents are used."""
+
+    def need(condition: bool, problem: str) -> None:
+        if not condition:
+            raise _fail(where, f"malformed manifest: {problem}")
+
+    def is_int(value) -> bool:
+        return isinstance(value, int) and not isinstance(value, bool)
+
+    need(_depth(manifest, MAX_MANIFEST_DEPTH) <= MAX_MANIFEST_DEPTH, f"nested deeper than {MAX_MANIFEST_DEPTH}")
+    for key, kind in (("cameras", list), ("keyframes", list), ("arrays", dict), ("counts", dict)):
+        need(key in manifest, f"no {key!r}")
+        need(isinstance(manifest[key], kind), f"{key!r} must be a JSON {'array' if kind is list else 'object'}")
+    need(isinstance(manifest.get("metadata", {}), (dict, type(None))), "'metadata' must be an object")
+    need(isinstance(manifest.get("global_descriptor"), (dict, type(None))), "'global_descriptor' must be an object or null")
+    need(isinstance(manifest.get("units", ""), str), "'units' must be a string")
+    if MANIFEST_CHECKSUM in manifest:
+        need(isinstance(manifest[MANIFEST_CHECKSUM], str), f"{MANIFEST_CHECKSUM!r} must be a string")
+    for i, camera in enumerate(manifest["cameras"]):
+        need(isinstance(camera, dict), f"cameras[{i}] must be an object")
+        need(isinstance(camera.get("model"), str), f"cameras[{i}].model must be a string")
+        need(is_int(camera.get("width")) and is_int(camera.get("height")), f"cameras[{i}] width and height must be integers")
+        params = camera.get("params")
+        need(isinstance(params, list) and all(isinstance(p, (int, float)) and not isinstance(p, bool) for p in params),
+             f"cameras[{i}].params must be an array of numbers")
+    need(all(isinstance(n, str) for n in manifest["keyframes"]), "keyframe names must be strings")
+    for key in ("keyframes", "points", "observations"):
+        need(is_int(manifest["counts"].get(key)), f"counts.{key} must be an integer")
+    for name, entry in manifest["arrays"].items():
+        need(name in ALL_ARRAYS, f"unknown array {_short(name)}")
+        need(isinstance(entry, dict), f"arrays.{name} must be an object")
+        # A plain name inside the map directory, never a path: "../x.npy" or "/etc/x" would
+        # read (and reveal the existence and size of) files elsewhere.
+        need(entry.get("file") == f"{name}.npy", f"arrays.{name}.file must be {name + '.npy'!r}, got {_short(entry.get('file'))}")
+        need(is_int(entry.get("bytes")) and entry["bytes"] >= 0, f"arrays.{name}.bytes must be an integer")
+        need(isinstance(entry.get("shape"), list) and all(is_int(d) and d >= 0 for d in entry["shape"]),
+             f"arrays.{name}.shape must be an array of sizes")
+        need(isinstance(entry.get("dtype"), str), f"arrays.{name}.dtype must be a string")
+        need(isinstance(entry.get("sha256"), str), f"arrays.{name}.sha256 must be a string")
+
+
+def _is_map_dir(path: Path) -> bool:
+    try:
+        with open(path / MANIFEST, "rb") as handle:
+            head = handle.read(4096)
+    except OSError:
+        return False
+    return f'"format": "{FORMAT}"'.encode() in head or f'"format":"{FORMAT}"'.encode() in head
+
+
+def _refuse_to_replace(path: Path) -> None:
+    """Only a hierloc map (or an empty directory) at ``path`` may be replaced."""
+    if not os.path.lexists(path):
         return
-    aside = sorted(path.parent.glob(f".{path.name}.old-*"))
-    if aside and (aside[-1] / MANIFEST).is_file():
-        os.rename(aside[-1], path)
+    if path.is_symlink() or not path.is_dir():
+        raise _fail(path, "exists and is not a directory; refusing to replace it with a map")
+    if _is_map_dir(path):
+        return
+    if any(path.iterdir()):
+        raise _fail(path, "exists and is not a hierloc map (no manifest.json); refusing to replace it")
+
+
+def _leftovers(path: Path, kind: str) -> list[Path]:
+    """``.NAME.<kind>-<stamp>`` siblings of a map, oldest first (stamps sort by time)."""
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.{kind}-(\d{{20}})-(\d+)$")
+    found = [p for p in path.parent.iterdir() if pattern.match(p.name)] if path.parent.is_dir() else []
+    return sorted(found, key=lambda p: p.name)
+
+
+def _next_stamp(path: Path) -> str:
+    """A time stamp (ns, zero-padded) and the pid, later than any leftover's even if the clock
+    went back: so 'newest' is never decided by a random name."""
+    now = time.time_ns()
+    for kind in ("tmp", "old"):
+        for leftover in _leftovers(path, kind):
+            now = max(now, int(leftover.name.rsplit("-", 2)[-2]) + 1)
+    return f"{now:020d}-{os.getpid()}"
+
+
+def _remove_leftovers(path: Path) -> None:
+    """Temp and old directories of interrupted saves (the map at ``path`` is newer than all)."""
+    for kind in ("tmp", "old"):
+        for leftover in _leftovers(path, kind):
+            pid = int(leftover.name.rsplit("-", 1)[-1])
+            if kind == "tmp" and pid != os.getpid() and _alive(pid):
+                continue  # another process is saving there right now
+            shutil.rmtree(leftover, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def _recover_interrupted_save(path: Path) -> None:
+    """A crash between moving the old map aside and moving the new one in: restore the newest
+    old map (a temp directory may be incomplete and is never restored)."""
+    if os.path.lexists(path) or not path.parent.is_dir():
+        return
+    for aside in reversed(_leftovers(path, "old")):
+        if (aside / MANIFEST).is_file():
+            os.rename(aside, path)
+            return

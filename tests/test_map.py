@@ -11,7 +11,7 @@ import pytest
 
 from hierloc import map as map_module
 from hierloc.geometry import Camera, pose_matrix
-from hierloc.map import MANIFEST, Map, MapError, verify_map
+from hierloc.map import MANIFEST, MANIFEST_CHECKSUM, Map, MapError, verify_map
 
 
 def small_map(seed: int = 0, num_points: int = 30, freak: bool = True) -> Map:
@@ -69,6 +69,12 @@ def rewrite_array(path, name: str, array: np.ndarray) -> None:
         dtype=str(array.dtype),
         sha256=hashlib.sha256(file.read_bytes()).hexdigest(),
     )
+    write_manifest(path, manifest)
+
+
+def write_manifest(path, manifest: dict) -> None:
+    """Write a changed manifest with its own checksum updated (as a careful forger would)."""
+    manifest[MANIFEST_CHECKSUM] = map_module._manifest_checksum(manifest)
     (path / MANIFEST).write_text(json.dumps(manifest))
 
 
@@ -176,13 +182,15 @@ def test_refuses_truncated_file(saved):
         Map.load(path)
 
 
-def test_refuses_corrupted_file_on_verify(saved):
+def test_refuses_corrupted_file_on_load(saved):
     _, path = saved
     file = path / "points_descriptor.npy"
     data = bytearray(file.read_bytes())
     data[-5] ^= 0xFF  # same size: only the checksum can tell
     file.write_bytes(bytes(data))
-    Map.load(path)  # the fast path checks sizes only
+    Map.load(path, verify=False)  # the unchecked path (tools) sees sizes only
+    with pytest.raises(MapError, match=r"points_descriptor\.npy: checksum mismatch \(corrupted\)"):
+        Map.load(path)  # what replay and serve use
     with pytest.raises(MapError, match=r"points_descriptor\.npy: checksum mismatch \(corrupted\)"):
         verify_map(path)
 
@@ -234,7 +242,8 @@ def test_refuses_pickled_array(saved):
         np.save(handle, objects, allow_pickle=True)
     rewrite_manifest_size = json.loads((path / MANIFEST).read_text())
     rewrite_manifest_size["arrays"]["points_xyz"]["bytes"] = file.stat().st_size
-    (path / MANIFEST).write_text(json.dumps(rewrite_manifest_size))
+    rewrite_manifest_size["arrays"]["points_xyz"]["sha256"] = hashlib.sha256(file.read_bytes()).hexdigest()
+    write_manifest(path, rewrite_manifest_size)
     with pytest.raises(MapError, match=r"points_xyz\.npy: not a readable \.npy array"):
         Map.load(path)
 
