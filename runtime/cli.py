@@ -13,7 +13,7 @@ from .log import add_log_arguments, run_command
 def cmd_map_info(args) -> int:
     from .map import Map
 
-    print(json.dumps(Map.load(args.map).summary(), indent=2))
+    print(json.dumps(Map.load(args.map).summary(), indent=2))  # loading checks every file's sha256
     return 0
 
 
@@ -21,7 +21,8 @@ def cmd_map_verify(args) -> int:
     from .map import verify_map
 
     m = verify_map(args.map)
-    print(f"{args.map}: OK ({m.num_keyframes} keyframes, {m.num_points} points, {m.num_observations} observations)")
+    print(f"{args.map}: OK ({m.num_keyframes} keyframes, {m.num_points} points, {m.num_observations} observations; "
+          f"integrity: {m.integrity})")
     return 0
 
 
@@ -41,7 +42,9 @@ def _print_build_stats(stats: dict, out) -> None:
 def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
     from .config import load_profile
+    from .map import check_can_save
 
+    check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     built, stats = build_map_from_colmap(
         args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
     )
@@ -53,7 +56,9 @@ def cmd_map_build(args) -> int:
 def cmd_map_import_colmap(args) -> int:
     from .config import load_profile
     from .import_colmap import import_colmap
+    from .map import check_can_save
 
+    check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     built, stats = import_colmap(
         args.sparse, args.database, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
     )
@@ -66,7 +71,9 @@ def cmd_map_import_kapture(args) -> int:
     from .build import build_map
     from .config import load_profile
     from .formats.kapture import read_kapture, resolve_kapture_dir
+    from .map import check_can_save
 
+    check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     folder = resolve_kapture_dir(args.kapture, "mapping")
     images = read_kapture(folder)
     built, stats = build_map(images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval)

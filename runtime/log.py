@@ -16,6 +16,7 @@ import time
 LOGGER_NAME = "hierloc"
 FORMAT = "%(name)s %(levelname)s: %(message)s"
 LEVELS = ("debug", "info", "warning", "error")
+MAX_ERROR_CHARS = 2000  # longest error line a command prints
 
 
 def get_logger(name: str | None = None) -> logging.Logger:
@@ -75,7 +76,11 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, errors:
     try:
         return int(args.func(args) or 0)
     except errors as error:
-        get_logger().error("%s", error)
+        # Capped: a message built from a hostile file must not flood the journal.
+        message = str(error)
+        if len(message) > MAX_ERROR_CHARS:
+            message = message[: MAX_ERROR_CHARS - 20] + " ... (cut short)"
+        get_logger().error("%s", message)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -574,6 +574,11 @@ def _is_map_dir(path: Path) -> bool:
     return f'"format": "{FORMAT}"'.encode() in head or f'"format":"{FORMAT}"'.encode() in head
 
 
+def check_can_save(path: str | os.PathLike) -> None:
+    """Raise :class:`MapError` now if :meth:`Map.save` would refuse ``path`` (before a long build)."""
+    _refuse_to_replace(Path(path))
+
+
 def _refuse_to_replace(path: Path) -> None:
     """Only a hierloc map (or an empty directory) at ``path`` may be replaced."""
     if not os.path.lexists(path):

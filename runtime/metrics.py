@@ -1,6 +1,7 @@
 """Localization metrics, as the paper defines them, and the replay report.
 
-* recall at a threshold: share of **all** queries localized with a position error within it;
+* recall at a threshold: share of **all** queries localized with a position error within it
+  (the paper's); ``recall_pose``: within a position and a rotation threshold both;
 * precision at a threshold: share of **localized** queries within it;
 * median position / rotation errors over the localized queries;
 * timing: p50 / p95 per profiler stage over all queries (failed ones cost time too).
@@ -13,6 +14,9 @@ import numpy as np
 from .profiler import STAGES, percentiles
 
 THRESHOLDS_M = (0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
+#: (position m, rotation deg) pairs for recall on the full pose: position alone counts a pose
+#: rotated by 180 degrees (e.g. from a negative focal length) as correct.
+POSE_THRESHOLDS = ((0.01, 1.0), (0.05, 2.0), (0.1, 5.0), (0.25, 5.0), (0.5, 10.0), (1.0, 10.0))
 
 
 def threshold_key(threshold_m: float) -> str:
@@ -30,6 +34,21 @@ def accuracy(position_errors, num_queries: int, thresholds=THRESHOLDS_M) -> tupl
     return recall, precision
 
 
+def pose_threshold_key(threshold_m: float, threshold_deg: float) -> str:
+    return f"{threshold_m}m,{threshold_deg}deg"  # "0.1m,5.0deg"
+
+
+def pose_recall(errors, num_queries: int, thresholds=POSE_THRESHOLDS) -> dict:
+    """Share of all queries within both the position and the rotation threshold.
+
+    ``errors``: (position_m, rotation_deg) of the localized queries."""
+    pairs = np.asarray(errors, dtype=np.float64).reshape(-1, 2)
+    return {
+        pose_threshold_key(t, r): (int(((pairs[:, 0] <= t) & (pairs[:, 1] <= r)).sum()) / num_queries if num_queries else 0.0)
+        for t, r in thresholds
+    }
+
+
 def timing_summary(timings: list[dict]) -> dict:
     """``{stage: {"p50": ms, "p95": ms}}`` over the given per-query timing dicts."""
     return {stage: percentiles([t.get(stage, 0.0) for t in timings], empty=0.0) for stage in STAGES}
@@ -38,7 +57,7 @@ def timing_summary(timings: list[dict]) -> dict:
 def build_report(records: list[dict], with_ground_truth: bool) -> dict:
     """The replay report from the per-query JSON records (see :mod:`hierloc.replay`).
 
-    Keys: ``queries``, ``localized``, ``recall``, ``precision``, ``median_position_error_m``,
+    Keys: ``queries``, ``localized``, ``recall``, ``recall_pose``, ``precision``, ``median_position_error_m``,
     ``median_rotation_error_deg``, ``timing_ms``; the accuracy keys only with ground truth.
     """
     localized = [r for r in records if r.get("success")]
@@ -49,6 +68,11 @@ def build_report(records: list[dict], with_ground_truth: bool) -> dict:
         recall, precision = accuracy(position, len(records))
         report["recall"] = recall
         report["precision"] = precision
+        pairs = [
+            (r["position_error_m"], r["rotation_error_deg"]) for r in localized
+            if r.get("position_error_m") is not None and r.get("rotation_error_deg") is not None
+        ]
+        report["recall_pose"] = pose_recall(pairs, len(records))
         report["median_position_error_m"] = float(np.median(position)) if position else None
         report["median_rotation_error_deg"] = float(np.median(rotation)) if rotation else None
     report["timing_ms"] = timing_summary([r.get("timings_ms", {}) for r in records])

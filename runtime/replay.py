@@ -67,6 +67,27 @@ def _kapture_records(path):
     return read_kapture(path, require_poses=False)
 
 
+def query_path(images_dir: Path, name: str) -> Path:
+    """The query's file: a relative path inside ``images_dir`` (no ``..``, not absolute)."""
+    parts = Path(name).parts
+    if not name or Path(name).is_absolute() or ".." in parts or name.startswith("~"):
+        raise ValueError(f"query name {name!r}: not a relative path inside --images; refused")
+    return images_dir / name
+
+
+def _failed_record(name: str, reason: str, truth) -> dict:
+    """A query that never reached the localizer (bad image): failed, with the reason."""
+    record = {
+        "name": name, "success": False, "world_from_camera": None, "camera_from_world": None,
+        "qvec": None, "tvec": None, "num_inliers": 0, "num_matches": 0, "num_keypoints": 0,
+        "places_found": 0, "places_tried": 0, "prior_frames": [], "timings_ms": {},
+        "reason": f"bad input: {reason}",
+    }
+    if truth is not None:
+        record["position_error_m"] = record["rotation_error_deg"] = None
+    return record
+
+
 def _record(name: str, result, truth) -> dict:
     record = {"name": name, **result.to_dict()}
     if result.success:
@@ -166,15 +187,21 @@ def replay(
                 if truth is None:
                     raise ValueError(f"oracle prior: no ground truth for query {name!r}")
                 prior_frames = oracle_prior_frames(map, truth, num_prior)
-            image = read_image(images_dir / name)
-            result = localizer.localize(image, query_camera, prior_frames=prior_frames)
-            record = _record(name, result, truth)
+            try:
+                image = read_image(query_path(images_dir, name), localizer.profile.features.max_image_pixels)
+                result = localizer.localize(image, query_camera, prior_frames=prior_frames)
+            except ValueError as error:  # a missing, empty, corrupt or oversized image; wrong intrinsics
+                record = _failed_record(name, str(error), truth)
+                result = None
+            else:
+                record = _record(name, result, truth)
             handle.write(json.dumps(record) + "\n")
             handle.flush()
             os.fsync(handle.fileno())
             records.append(record)
-            localized += bool(result.success)
-            bar.update(note=f"{len(records)}/{total} done, {localized} localized, last {result.timings['total']:.0f} ms")
+            localized += bool(record["success"])
+            last_ms = result.timings["total"] if result is not None else 0.0
+            bar.update(note=f"{len(records)}/{total} done, {localized} localized, last {last_ms:.0f} ms")
     report = build_report(records, with_ground_truth=gt is not None)
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
