@@ -164,14 +164,14 @@ class BuildConfig:
     """Map building from known poses (``hierloc map build``, ``import-kapture``): the ``build:``
     section of a profile."""
 
-    resize_max: int | None = None  # longer side for map features; None: the profile's (query) size
-    num_pairs: int = 5  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
-    max_view_angle_deg: float = 60.0  # optical axes further apart than this do not overlap
-    ratio: float = 0.8  # Lowe's ratio (on L2 distances)
-    epipolar_px: float = 2.0  # Sampson distance to the known epipolar geometry
-    max_reprojection_px: float = 2.0  # per observation, at the working resolution
-    min_triangulation_angle_deg: float = 1.5  # the widest pair of rays of a point
-    refine_iterations: int = 3  # Gauss-Newton steps per triangulation
+    resize_max: int | None = _num(None, 64, 16384)  # longer side for map features; None: the profile's (query) size
+    num_pairs: int = _num(5, 1, 1000)  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
+    max_view_angle_deg: float = _num(60.0, 0.0, 180.0)  # optical axes further apart than this do not overlap
+    ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio (on L2 distances)
+    epipolar_px: float = _num(2.0, 0.0, 100.0)  # Sampson distance to the known epipolar geometry
+    max_reprojection_px: float = _num(2.0, 0.0, 100.0)  # per observation, at the working resolution
+    min_triangulation_angle_deg: float = _num(1.5, 0.0, 90.0)  # the widest pair of rays of a point
+    refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
     freak: bool = True  # FREAK per point (points_freak), for the Direct+FREAK baseline
 
     def validate(self) -> None:
