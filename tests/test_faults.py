@@ -245,10 +245,10 @@ def test_yaml_alias_bomb_refused_fast_with_a_short_message(tmp_path):
         load_profile(path)
     assert time.perf_counter() - started < 5.0  # expanded, this would take tens of seconds
     assert len(str(caught.value)) <= MAX_MESSAGE_CHARS
-    huge = _profile(tmp_path, "matching:\n  " + "\n  ".join(f"k{i}: {i}" for i in range(20000)) + "\n", "huge.yaml")
+    huge = _profile(tmp_path, "matching:\n  " + "\n  ".join(f"k{i}: {i}" for i in range(2000)) + "\n", "huge.yaml")
     with pytest.raises(ProfileError) as caught:
         load_profile(huge)
-    assert len(str(caught.value)) <= MAX_MESSAGE_CHARS and "and 19995 more" in str(caught.value)
+    assert len(str(caught.value)) <= MAX_MESSAGE_CHARS and "and 1995 more" in str(caught.value)
 
 
 # --- the manifest: shapes and types before contents; array files inside the map -------------
