@@ -4,7 +4,8 @@
   every query for each (N, ε, place loop) setting of the sweep; per-stage p50/p95, localized
   count and median errors. The map is built once (``--map`` reuses one).
 * ``scale``: clustering and matching alone on a synthetic map of the paper's size (1,400
-  keyframes, 455k points): prior frames are N consecutive keyframes (what retrieval returns near
+  keyframes, 455k points), and the cost of loading it with and without the integrity checks
+  (``map.load_ms``): prior frames are N consecutive keyframes (what retrieval returns near
   one place), the queries 2,000 random SIFT-like descriptors, every ε of the sweep.
 
 Both print one JSON document with the machine description first.
@@ -146,6 +147,31 @@ def cmd_localize(args) -> int:
     return _emit(report, args.out)
 
 
+def _load_cost(built, repeats: int = 5) -> dict:
+    """Map.load with and without its integrity checks (sha256 of every file, CSR cross-check),
+    interleaved, medians; the map saved to a temp dir (files in the page cache, as on a robot
+    that just wrote or read its map)."""
+    import tempfile
+
+    from ..atomic import sha256_file
+    from ..map import Map
+
+    with tempfile.TemporaryDirectory(prefix="hierloc-scale-") as folder:
+        path = Path(folder) / "map"
+        built.save(path)
+        files = sorted(path.glob("*.npy"))
+        times: dict[str, list[float]] = {"unchecked": [], "checked": [], "sha256_only": []}
+        for _ in range(repeats):
+            for name, step in (("unchecked", lambda: Map.load(path, verify=False)),
+                               ("checked", lambda: Map.load(path)),
+                               ("sha256_only", lambda: [sha256_file(f) for f in files])):
+                t = time.perf_counter()
+                step()
+                times[name].append((time.perf_counter() - t) * 1e3)
+        total = sum(f.stat().st_size for f in files)
+    return {name: round(float(np.median(v)), 1) for name, v in times.items()} | {"map_mb": round(total / 1e6, 1)}
+
+
 def cmd_scale(args) -> int:
     from ..clustering import Clusterer
     from ..config import load_profile
@@ -156,6 +182,7 @@ def cmd_scale(args) -> int:
     started = time.perf_counter()
     built = synthetic_map(args.keyframes, args.points, seed=0)
     build_s = time.perf_counter() - started
+    load_ms = _load_cost(built)
     profile = load_profile("default")
     rng = np.random.default_rng(1)
     clusterer = Clusterer(built, max(args.num_prior))
@@ -205,12 +232,8 @@ def cmd_scale(args) -> int:
             )
     report = {
         "machine": machine_description(),
-        "map": {
-            "keyframes": built.num_keyframes,
-            "points": built.num_points,
-            "observations": built.num_observations,
-            "build_s": round(build_s, 2),
-        },
+        "map": {"keyframes": built.num_keyframes, "points": built.num_points, "observations": built.num_observations,
+                "build_s": round(build_s, 2), "load_ms": load_ms},
         "queries": args.queries,
         "runs": runs,
     }
