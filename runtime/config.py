@@ -359,7 +359,7 @@ def _read_yaml(path: Path) -> dict:
     if depth > _NoAliasLoader.max_depth:  # PyYAML's scanner is quadratic in flow nesting: refuse first
         raise ProfileError(f"{path}: not valid YAML (brackets nested deeper than {_NoAliasLoader.max_depth} levels)")
     try:
-        data = yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+        data = yaml.load(text, Loader=_NoAliasLoader)  # a SafeLoader subclass: safe
     except ProfileError as error:
         raise ProfileError(f"{path}: {error}") from None
     except yaml.YAMLError as error:

@@ -4,12 +4,23 @@ The camera side drops frames into an incoming folder (written under a temporary 
 dotfile, then renamed, so a half-written frame is never read). The service localizes each
 frame in arrival order and
 
-* appends one JSON line per frame to ``--out`` (flushed and fsync'ed: a power cut loses at
-  most the frame in flight),
+* appends one JSON line per frame to ``--out`` (flushed and fsync'ed) **before** the frame is
+  retired, so a power cut or a full disk never loses a frame: at worst the frame is localized
+  again (a torn last line is cut off when the service starts; a frame whose record is already
+  the last line is retired without a second one);
 * replaces ``--latest`` atomically (temp file + rename) with the newest result, for consumers
-  that only want the current pose,
-* moves the frame to ``--done`` (or deletes it with ``--delete``); an unreadable frame goes to
-  ``rejected/`` with the reason logged, and the service keeps running.
+  that only want the current pose;
+* moves the frame to ``--done`` (or deletes it with ``--delete``), copying when ``--done`` is
+  on another filesystem; an unreadable frame goes to ``rejected/`` with the reason logged.
+  I/O errors are retried, then logged: the service keeps running (a frame that cannot be
+  moved stays where it is and is not localized again; results that cannot be written keep
+  their frames in the folder until the disk takes them);
+* images are read from bytes (OpenCV never sees a path) and refused above
+  ``features.max_image_pixels`` from their header, before decoding.
+
+One instance per incoming folder and output: a second one refuses to start (file locks). A
+map and profile that cannot localize at all (e.g. retrieval descriptors that do not fit the
+model) are refused before READY.
 
 Under systemd (``Type=notify``) it reports READY once the map is loaded and the kernels are
 compiled, pings the watchdog every loop, and stops cleanly on SIGTERM after the frame in flight.

@@ -24,7 +24,6 @@ from hierloc.cli import main as hierloc_main
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_profile
 from hierloc.features import SiftExtractor, image_size_from_header, read_image
 from hierloc.geometry import Camera
-from hierloc.localizer import Result
 from hierloc.map import MANIFEST, Map, MapError, verify_map
 from hierloc.metrics import build_report
 from hierloc.service import Service, ServiceError, repair_torn_tail
@@ -71,7 +70,7 @@ def test_image_size_from_header_exact(ext):
 
 
 def _png_claiming(width: int, height: int) -> bytes:
-    ok, data = cv2.imencode(".png", texture())
+    _, data = cv2.imencode(".png", texture())
     data = bytearray(data.tobytes())
     ihdr = bytes(data[12:16]) + struct.pack(">II", width, height) + bytes(data[24:29])
     data[16:24] = struct.pack(">II", width, height)
@@ -311,7 +310,7 @@ def test_shifted_points_with_same_size_refused_at_load(saved, capsys):
 
 
 def test_manifest_edit_refused_and_map_info_reports_integrity(saved, capsys):
-    original, path = saved
+    _, path = saved
     assert hierloc_main(["map", "info", str(path)]) == 0
     assert json.loads(capsys.readouterr().out)["integrity"] == "sha256 checked"
     text = (path / MANIFEST).read_text()
