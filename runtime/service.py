@@ -20,7 +20,8 @@ frame in arrival order and
 
 One instance per incoming folder and output: a second one refuses to start (file locks). A
 map and profile that cannot localize at all (e.g. retrieval descriptors that do not fit the
-model) are refused before READY.
+model) are refused before READY: ``Localizer(...)`` raises, and READY is sent only by
+:meth:`Service.run`.
 
 Under systemd (``Type=notify``) it reports READY once the map is loaded and the kernels are
 compiled, pings the watchdog every loop, and stops cleanly on SIGTERM after the frame in flight.
@@ -83,7 +84,7 @@ def pending_frames(folder: Path) -> list[Path]:
 
 
 class ServiceError(ValueError):
-    """The service cannot start (another instance holds the output, the map does not fit)."""
+    """The service cannot start (another instance holds the incoming folder or the output)."""
 
 
 def repair_torn_tail(path: Path) -> dict | None:
@@ -139,10 +140,6 @@ class Service:
         self.io_errors = 0
         self.persist_failed = False
         self._stuck: set[str] = set()  # frames persisted but not retired (I/O error): not redone
-        prior_error = getattr(localizer, "_prior_error", "")
-        if prior_error and getattr(localizer, "prior_source", None) is None:
-            # Every frame would fail: refuse before READY rather than fill rejected/.
-            raise ServiceError(f"cannot localize with this map and profile: {prior_error}")
         profile = getattr(localizer, "profile", None)
         self.max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
         for folder in (self.watch, self.rejected, self.done, self.out.parent):

@@ -629,7 +629,8 @@ def test_serve_refuses_a_map_whose_retrieval_does_not_fit_before_ready(saved, tm
     code = hierloc_main(["serve", "--map", str(path), "--camera", CAMERA, "--watch", str(tmp_path / "in"),
                          "--out", str(tmp_path / "poses.jsonl"), "--prior", "retrieval", "--max-frames", "1"])
     assert code == 2
-    assert "cannot localize with this map and profile" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "prior 'retrieval' cannot run on this map" in err and "dimension 16" in err, err
     with pytest.raises(BlockingIOError):
         receiver.recv(100)  # no READY was sent
     receiver.close()
