@@ -3,6 +3,7 @@ name: default
 features:
   max_keypoints: 2000
   resize_max: 640
+  max_image_pixels: 16777216  # 16 MP: larger images are refused from their header, before decoding
 retrieval:
   model: default
   providers: [tensorrt, cuda, cpu]

@@ -390,9 +390,7 @@ def profile_path(name_or_path: str | os.PathLike, relative_to: Path | None = Non
         path = Path(text).expanduser()
         return path if path.is_absolute() or relative_to is None else relative_to / path
     if os.sep in text or "/" in text or text.startswith("."):
-        raise ProfileError(
-            f"profile {_short(text)}: name a shipped profile ({', '.join(_shipped_names())}) or a .yaml file"
-        )
+        raise ProfileError(f"profile {_short(text)}: name a shipped profile ({', '.join(_shipped_names())}) or a .yaml file")
     shipped = resources.files("hierloc.profiles") / f"{text}.yaml"
     if not shipped.is_file():
         raise ProfileError(f"no shipped profile named {_short(text)}; available: {_shipped_names()}")

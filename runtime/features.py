@@ -71,9 +71,7 @@ def image_size_from_header(data: bytes) -> tuple[int, int] | None:
         header = int.from_bytes(data[14:18], "little")
         if header == 12:
             return int.from_bytes(data[18:20], "little"), int.from_bytes(data[20:22], "little")
-        return abs(int.from_bytes(data[18:22], "little", signed=True)), abs(
-            int.from_bytes(data[22:26], "little", signed=True)
-        )
+        return abs(int.from_bytes(data[18:22], "little", signed=True)), abs(int.from_bytes(data[22:26], "little", signed=True))
     if data[:1] == b"P" and data[1:2] in b"1234567" and len(data) > 2:
         return _pnm_size(data)
     if data[:4] in (b"II*\x00", b"MM\x00*"):
@@ -176,9 +174,7 @@ def read_image(path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     if width <= 0 or height <= 0:
         raise ValueError(f"{path}: cannot read image (header says {width}x{height} pixels)")
     if width * height > max_pixels:
-        raise ValueError(
-            f"{path}: image is {width}x{height} pixels, more than features.max_image_pixels ({max_pixels})"
-        )
+        raise ValueError(f"{path}: image is {width}x{height} pixels, more than features.max_image_pixels ({max_pixels})")
     try:
         image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE)
     except cv2.error:

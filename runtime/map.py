@@ -392,8 +392,7 @@ class Map:
             metadata["global_descriptor"] = manifest["global_descriptor"]
         result = cls(names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path)
         result.validate(path)
-        if counts != {"keyframes": result.num_keyframes, "points": result.num_points,
-                      "observations": result.num_observations}:
+        if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:
             raise _fail(manifest_path, f"counts {_short(counts, 200)} do not match the arrays")
         result.integrity = "sha256 checked" if verify else "not checked (verify=False)"
         return result
@@ -443,8 +442,6 @@ def _check_csr(root: Path, prefix: str, indptr: np.ndarray, indices: np.ndarray,
         )
 
 
-
-
 def _mix64(values: np.ndarray) -> np.ndarray:
     """splitmix64's finaliser, element-wise (uint64, wrapping): a well-spread hash per value."""
     values = values ^ (values >> np.uint64(30))
@@ -454,8 +451,9 @@ def _mix64(values: np.ndarray) -> np.ndarray:
     return values ^ (values >> np.uint64(31))
 
 
-def _observation_hashes(rows: np.ndarray, indptr: np.ndarray, columns: np.ndarray, xy: np.ndarray,
-                        row_is_keyframe: bool, num_points: int) -> tuple[int, int]:
+def _observation_hashes(
+    rows: np.ndarray, indptr: np.ndarray, columns: np.ndarray, xy: np.ndarray, row_is_keyframe: bool, num_points: int
+) -> tuple[int, int]:
     """Order-free sums over one CSR direction: of hash(keyframe, point) and of hash(keyframe,
     point, keypoint). Equal multisets give equal sums; unequal ones differ but with
     probability 2^-64 (a check for inconsistent writers, not for forgers: those meet sha256)."""
@@ -476,10 +474,17 @@ def _check_csr_directions_agree(root: Path, arrays: dict) -> None:
     436 ms. A sort-based comparison (argsort) took 660 ms on a quiet machine, sha256 104 ms."""
     k_indptr, p_indptr = arrays["keyframe_obs_indptr"], arrays["point_obs_indptr"]
     num_keyframes, num_points = len(k_indptr) - 1, len(p_indptr) - 1
-    by_keyframe = _observation_hashes(np.arange(num_keyframes, dtype=np.int64), k_indptr,
-                                      np.asarray(arrays["keyframe_obs_point"]), arrays["keyframe_obs_xy"], True, num_points)
-    by_point = _observation_hashes(np.arange(num_points, dtype=np.int64), p_indptr,
-                                   np.asarray(arrays["point_obs_keyframe"]), arrays["point_obs_xy"], False, num_points)
+    by_keyframe = _observation_hashes(
+        np.arange(num_keyframes, dtype=np.int64),
+        k_indptr,
+        np.asarray(arrays["keyframe_obs_point"]),
+        arrays["keyframe_obs_xy"],
+        True,
+        num_points,
+    )
+    by_point = _observation_hashes(
+        np.arange(num_points, dtype=np.int64), p_indptr, np.asarray(arrays["point_obs_keyframe"]), arrays["point_obs_xy"], False, num_points
+    )
     if by_keyframe[0] != by_point[0]:
         raise _fail(root / "point_obs_keyframe.npy", "the point -> keyframe observations differ from the keyframe -> point ones")
     if by_keyframe[1] != by_point[1]:
@@ -562,8 +567,10 @@ def _check_manifest_shape(manifest: dict, where: Path) -> None:
         need(isinstance(camera.get("model"), str), f"cameras[{i}].model must be a string")
         need(is_int(camera.get("width")) and is_int(camera.get("height")), f"cameras[{i}] width and height must be integers")
         params = camera.get("params")
-        need(isinstance(params, list) and all(isinstance(p, (int, float)) and not isinstance(p, bool) for p in params),
-             f"cameras[{i}].params must be an array of numbers")
+        need(
+            isinstance(params, list) and all(isinstance(p, (int, float)) and not isinstance(p, bool) for p in params),
+            f"cameras[{i}].params must be an array of numbers",
+        )
     need(all(isinstance(n, str) for n in manifest["keyframes"]), "keyframe names must be strings")
     for key in ("keyframes", "points", "observations"):
         need(is_int(manifest["counts"].get(key)), f"counts.{key} must be an integer")
@@ -574,8 +581,10 @@ def _check_manifest_shape(manifest: dict, where: Path) -> None:
         # read (and reveal the existence and size of) files elsewhere.
         need(entry.get("file") == f"{name}.npy", f"arrays.{name}.file must be {name + '.npy'!r}, got {_short(entry.get('file'))}")
         need(is_int(entry.get("bytes")) and entry["bytes"] >= 0, f"arrays.{name}.bytes must be an integer")
-        need(isinstance(entry.get("shape"), list) and all(is_int(d) and d >= 0 for d in entry["shape"]),
-             f"arrays.{name}.shape must be an array of sizes")
+        need(
+            isinstance(entry.get("shape"), list) and all(is_int(d) and d >= 0 for d in entry["shape"]),
+            f"arrays.{name}.shape must be an array of sizes",
+        )
         need(isinstance(entry.get("dtype"), str), f"arrays.{name}.dtype must be a string")
         need(isinstance(entry.get("sha256"), str), f"arrays.{name}.sha256 must be a string")
 

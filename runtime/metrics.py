@@ -69,7 +69,8 @@ def build_report(records: list[dict], with_ground_truth: bool) -> dict:
         report["recall"] = recall
         report["precision"] = precision
         pairs = [
-            (r["position_error_m"], r["rotation_error_deg"]) for r in localized
+            (r["position_error_m"], r["rotation_error_deg"])
+            for r in localized
             if r.get("position_error_m") is not None and r.get("rotation_error_deg") is not None
         ]
         report["recall_pose"] = pose_recall(pairs, len(records))

@@ -78,9 +78,19 @@ def query_path(images_dir: Path, name: str) -> Path:
 def _failed_record(name: str, reason: str, truth) -> dict:
     """A query that never reached the localizer (bad image): failed, with the reason."""
     record = {
-        "name": name, "success": False, "world_from_camera": None, "camera_from_world": None,
-        "qvec": None, "tvec": None, "num_inliers": 0, "num_matches": 0, "num_keypoints": 0,
-        "places_found": 0, "places_tried": 0, "prior_frames": [], "timings_ms": {},
+        "name": name,
+        "success": False,
+        "world_from_camera": None,
+        "camera_from_world": None,
+        "qvec": None,
+        "tvec": None,
+        "num_inliers": 0,
+        "num_matches": 0,
+        "num_keypoints": 0,
+        "places_found": 0,
+        "places_tried": 0,
+        "prior_frames": [],
+        "timings_ms": {},
         "reason": f"bad input: {reason}",
     }
     if truth is not None:

@@ -123,8 +123,9 @@ class Service:
     io_tries = 3
     io_retry_s = 0.05
 
-    def __init__(self, localizer, camera, watch: Path, out: Path, latest: Path | None = None,
-                 done: Path | None = None, delete: bool = False):
+    def __init__(
+        self, localizer, camera, watch: Path, out: Path, latest: Path | None = None, done: Path | None = None, delete: bool = False
+    ):
         self.localizer = localizer
         self.camera = camera
         self.watch = Path(watch)
@@ -295,6 +296,7 @@ class Service:
         finally:
             _notify("STOPPING=1")
             self.close()
-        logger.info(f"stopped after {self.frames} frames ({self.localized} localized, {self.failed_frames} bad, "
-             f"{self.io_errors} I/O errors)")
+        logger.info(
+            f"stopped after {self.frames} frames ({self.localized} localized, {self.failed_frames} bad, {self.io_errors} I/O errors)"
+        )
         return 0

@@ -93,9 +93,10 @@ def test_huge_png_refused_from_its_header(tmp_path, monkeypatch):
         read_image(tmp_path / "bomb.png", max_pixels=100)
 
 
-@pytest.mark.parametrize("content, problem", [(None, "file not found"), (b"", "empty file"),
-                                               ("truncated", "truncated or not an image"),
-                                               (b"hello", "not a PNG, JPEG")])
+@pytest.mark.parametrize(
+    "content, problem",
+    [(None, "file not found"), (b"", "empty file"), ("truncated", "truncated or not an image"), (b"hello", "not a PNG, JPEG")],
+)
 def test_read_image_names_file_and_problem(tmp_path, content, problem):
     path = tmp_path / "frame.png"
     if content == "truncated":
@@ -131,8 +132,21 @@ def test_negative_focal_in_query_list_is_a_clear_error(saved, tmp_path, capsys):
     (tmp_path / "images").mkdir()
     write_png(tmp_path / "images" / "q.png")
     (tmp_path / "queries.txt").write_text("q.png PINHOLE 64 48 -50 50 32 24\n")
-    code = hierloc_main(["replay", "--map", str(path), "--images", str(tmp_path / "images"), "--prior", "all",
-                         "--queries", str(tmp_path / "queries.txt"), "--out", str(tmp_path / "p.jsonl")])
+    code = hierloc_main(
+        [
+            "replay",
+            "--map",
+            str(path),
+            "--images",
+            str(tmp_path / "images"),
+            "--prior",
+            "all",
+            "--queries",
+            str(tmp_path / "queries.txt"),
+            "--out",
+            str(tmp_path / "p.jsonl"),
+        ]
+    )
     assert code == 2
     err = capsys.readouterr().err
     assert "queries.txt:1" in err and "focal length must be > 0" in err
@@ -165,17 +179,20 @@ def _profile(tmp_path, text: str, name: str = "p.yaml"):
     return path
 
 
-@pytest.mark.parametrize("text, key", [
-    ("features:\n  max_keypoints: 1000000000000\n", "features.max_keypoints must be in"),
-    ("profiler:\n  window: 10000000000000\n", "profiler.window must be in"),
-    ("pose:\n  reprojection_error_px: .inf\n", "pose.reprojection_error_px: expected a finite number"),
-    ("pose:\n  iterations: 100000000000000000000\n", "pose.iterations must be in"),
-    ("matching:\n  epsilon: 1.0e+20\n", "matching.epsilon must be in"),
-    ("matching:\n  max_place_points: -1\n", "matching.max_place_points must be in"),
-    ("features:\n  resize_max: -5\n", "features.resize_max must be in"),
-    ("governor:\n  frame_budget_ms: .nan\n", "governor.frame_budget_ms: expected a finite number"),
-    ("features:\n  max_image_pixels: 0\n", "features.max_image_pixels must be in"),
-])
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("features:\n  max_keypoints: 1000000000000\n", "features.max_keypoints must be in"),
+        ("profiler:\n  window: 10000000000000\n", "profiler.window must be in"),
+        ("pose:\n  reprojection_error_px: .inf\n", "pose.reprojection_error_px: expected a finite number"),
+        ("pose:\n  iterations: 100000000000000000000\n", "pose.iterations must be in"),
+        ("matching:\n  epsilon: 1.0e+20\n", "matching.epsilon must be in"),
+        ("matching:\n  max_place_points: -1\n", "matching.max_place_points must be in"),
+        ("features:\n  resize_max: -5\n", "features.resize_max must be in"),
+        ("governor:\n  frame_budget_ms: .nan\n", "governor.frame_budget_ms: expected a finite number"),
+        ("features:\n  max_image_pixels: 0\n", "features.max_image_pixels must be in"),
+    ],
+)
 def test_profile_numbers_out_of_range_refused(tmp_path, text, key):
     path = _profile(tmp_path, text)
     with pytest.raises(ProfileError, match=rf"p\.yaml: {key}"):
@@ -206,8 +223,9 @@ def test_profile_base_cycles_refused(tmp_path, capsys):
     _profile(tmp_path, "base: a.yaml\n", "b.yaml")
     with pytest.raises(ProfileError, match=r"form a cycle \(.*a\.yaml -> .*b\.yaml -> .*a\.yaml\)"):
         load_profile(tmp_path / "a.yaml")
-    code = hierloc_main(["replay", "--map", "m", "--images", str(tmp_path), "--camera", CAMERA,
-                         "--profile", str(own), "--out", str(tmp_path / "o.jsonl")])
+    code = hierloc_main(
+        ["replay", "--map", "m", "--images", str(tmp_path), "--camera", CAMERA, "--profile", str(own), "--out", str(tmp_path / "o.jsonl")]
+    )
     assert code == 2 and "cycle" in capsys.readouterr().err
     chained = _profile(tmp_path, "base: fast\nmatching:\n  ratio: 0.7\n", "c.yaml")
     profile = load_profile(chained)  # a shipped base still works, and inherits
@@ -251,16 +269,19 @@ def test_yaml_alias_bomb_refused_fast_with_a_short_message(tmp_path):
 
 
 # --- the manifest: shapes and types before contents; array files inside the map -------------
-@pytest.mark.parametrize("mutate, problem", [
-    (lambda m: m.__setitem__("cameras", ["PINHOLE 64 48 1 1 1 1"]), r"cameras\[0\] must be an object"),
-    (lambda m: m.__setitem__("metadata", [1, 2]), "'metadata' must be an object"),
-    (lambda m: m["arrays"].__setitem__("points_xyz", "points_xyz.npy"), "arrays.points_xyz must be an object"),
-    (lambda m: m.__setitem__("keyframes", {"a": 1}), "'keyframes' must be a JSON array"),
-    (lambda m: m["counts"].__setitem__("points", "30"), "counts.points must be an integer"),
-    (lambda m: m["arrays"]["points_xyz"].__setitem__("bytes", [1]), "arrays.points_xyz.bytes must be an integer"),
-    (lambda m: m.__setitem__("global_descriptor", "x"), "'global_descriptor' must be an object or null"),
-    (lambda m: m.__setitem__("metadata", {"x": json.loads("[" * 50 + "]" * 50)}), "nested deeper than 32"),
-])
+@pytest.mark.parametrize(
+    "mutate, problem",
+    [
+        (lambda m: m.__setitem__("cameras", ["PINHOLE 64 48 1 1 1 1"]), r"cameras\[0\] must be an object"),
+        (lambda m: m.__setitem__("metadata", [1, 2]), "'metadata' must be an object"),
+        (lambda m: m["arrays"].__setitem__("points_xyz", "points_xyz.npy"), "arrays.points_xyz must be an object"),
+        (lambda m: m.__setitem__("keyframes", {"a": 1}), "'keyframes' must be a JSON array"),
+        (lambda m: m["counts"].__setitem__("points", "30"), "counts.points must be an integer"),
+        (lambda m: m["arrays"]["points_xyz"].__setitem__("bytes", [1]), "arrays.points_xyz.bytes must be an integer"),
+        (lambda m: m.__setitem__("global_descriptor", "x"), "'global_descriptor' must be an object or null"),
+        (lambda m: m.__setitem__("metadata", {"x": json.loads("[" * 50 + "]" * 50)}), "nested deeper than 32"),
+    ],
+)
 def test_manifest_of_wrong_json_types_refused(saved, mutate, problem):
     _, path = saved
     manifest = json.loads((path / MANIFEST).read_text())
@@ -327,9 +348,12 @@ def test_csr_directions_cross_checked(saved):
     # and every count per point stays the same, but the two directions now disagree.
     indptr = np.asarray(original.point_obs_indptr)
     a, b = int(indptr[0]), int(indptr[1])
-    other = next(i for i in range(b, len(keyframes)) if keyframes[i] != keyframes[a]
-                 and keyframes[a] not in keyframes[indptr[np.searchsorted(indptr, i, "right") - 1]:
-                                                   indptr[np.searchsorted(indptr, i, "right")]])
+    other = next(
+        i
+        for i in range(b, len(keyframes))
+        if keyframes[i] != keyframes[a]
+        and keyframes[a] not in keyframes[indptr[np.searchsorted(indptr, i, "right") - 1] : indptr[np.searchsorted(indptr, i, "right")]]
+    )
     keyframes[a], keyframes[other] = keyframes[other], keyframes[a]
     rewrite_array(path, "point_obs_keyframe", keyframes)
     with pytest.raises(MapError, match=r"point_obs_keyframe\.npy: the point -> keyframe observations differ"):
@@ -356,8 +380,7 @@ def test_save_refuses_a_directory_that_is_not_a_map(tmp_path, capsys):
         small_map().save(file)
     assert file.read_text() == "keep"
     # the CLI refuses before building (here the COLMAP model does not even exist)
-    code = hierloc_main(["map", "build", "--colmap", str(tmp_path / "none"), "--images", str(tmp_path),
-                         "--out", str(precious)])
+    code = hierloc_main(["map", "build", "--colmap", str(tmp_path / "none"), "--images", str(tmp_path), "--out", str(precious)])
     assert code == 2 and "not a hierloc map" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "photos"]
     empty = tmp_path / "empty"
@@ -408,24 +431,30 @@ def test_crash_at_each_save_step_loses_nothing(saved, monkeypatch, step):
     elif step == "json.dump":
         monkeypatch.setattr(map_module.json, "dump", crash)
     elif step.startswith("rename"):
+
         def rename(src, dst):
             calls["rename"] += 1
             if calls["rename"] == (1 if step == "rename old aside" else 2):
                 raise Crash(step)
             return real_rename(src, dst)
+
         monkeypatch.setattr(map_module.os, "rename", rename)
     elif step.startswith("fsync"):
+
         def fsync_dir(p):
             calls["fsync"] += 1
             if calls["fsync"] == (1 if step == "fsync temp" else 2):
                 raise Crash(step)
             return real_fsync_dir(p)
+
         monkeypatch.setattr(map_module, "_fsync_dir", fsync_dir)
     else:
+
         def rmtree(p, *a, **k):
             if ".old-" in str(p):
                 raise Crash(step)
             return real_rmtree(p, *a, **k)
+
         monkeypatch.setattr(map_module.shutil, "rmtree", rmtree)
     with pytest.raises(Crash):
         new.save(path)
@@ -448,8 +477,21 @@ def test_replay_records_bad_images_and_goes_on(saved, tmp_path, capsys):
     (images / "c_corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     write_png(os.path.join(os.fsencode(images), b"d_x\xff.png"))
     out, report = tmp_path / "poses.jsonl", tmp_path / "report.json"
-    args = ["replay", "--map", str(path), "--images", str(images), "--camera", CAMERA, "--prior", "all",
-            "--out", str(out), "--report", str(report)]
+    args = [
+        "replay",
+        "--map",
+        str(path),
+        "--images",
+        str(images),
+        "--camera",
+        CAMERA,
+        "--prior",
+        "all",
+        "--out",
+        str(out),
+        "--report",
+        str(report),
+    ]
     assert hierloc_main(args) == 0
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["name"][:2] for r in records] == ["a_", "b_", "c_", "d_"]
@@ -475,8 +517,24 @@ def test_replay_refuses_query_names_outside_images(saved, tmp_path):
         f"q.png {CAMERA}\n../outside.png {CAMERA}\n{tmp_path / 'outside.png'} {CAMERA}\nmissing.png {CAMERA}\n"
     )
     out = tmp_path / "poses.jsonl"
-    assert hierloc_main(["replay", "--map", str(path), "--images", str(images), "--prior", "all",
-                         "--queries", str(tmp_path / "queries.txt"), "--out", str(out)]) == 0
+    assert (
+        hierloc_main(
+            [
+                "replay",
+                "--map",
+                str(path),
+                "--images",
+                str(images),
+                "--prior",
+                "all",
+                "--queries",
+                str(tmp_path / "queries.txt"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert len(records) == 4 and [r["success"] for r in records[1:]] == [False] * 3
     assert "not a relative path inside --images" in records[1]["reason"]
@@ -626,8 +684,23 @@ def test_serve_refuses_a_map_whose_retrieval_does_not_fit_before_ready(saved, tm
     receiver.bind(address)
     receiver.setblocking(False)
     monkeypatch.setenv("NOTIFY_SOCKET", address)
-    code = hierloc_main(["serve", "--map", str(path), "--camera", CAMERA, "--watch", str(tmp_path / "in"),
-                         "--out", str(tmp_path / "poses.jsonl"), "--prior", "retrieval", "--max-frames", "1"])
+    code = hierloc_main(
+        [
+            "serve",
+            "--map",
+            str(path),
+            "--camera",
+            CAMERA,
+            "--watch",
+            str(tmp_path / "in"),
+            "--out",
+            str(tmp_path / "poses.jsonl"),
+            "--prior",
+            "retrieval",
+            "--max-frames",
+            "1",
+        ]
+    )
     assert code == 2
     err = capsys.readouterr().err
     assert "prior 'retrieval' cannot run on this map" in err and "dimension 16" in err, err

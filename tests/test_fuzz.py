@@ -24,8 +24,30 @@ from hierloc.map import MANIFEST, Map, MapError
 
 MAP_CASES = 300
 PROFILE_CASES = 300
-WEIRD_VALUES = [None, True, False, 0, -1, 1, 2**31, 2**63, -(2**63), 10**30, 0.5, -0.0, 1e308, "", "x",
-                "../../etc/passwd", "/etc/hostname", [], [1, "a"], {}, {"a": {"b": []}}, "NaN"]
+WEIRD_VALUES = [
+    None,
+    True,
+    False,
+    0,
+    -1,
+    1,
+    2**31,
+    2**63,
+    -(2**63),
+    10**30,
+    0.5,
+    -0.0,
+    1e308,
+    "",
+    "x",
+    "../../etc/passwd",
+    "/etc/hostname",
+    [],
+    [1, "a"],
+    {},
+    {"a": {"b": []}},
+    "NaN",
+]
 
 
 def _paths(value, prefix=()):
@@ -68,10 +90,10 @@ def _mutate_bytes(rng: random.Random, data: bytes) -> bytes:
             i = rng.randrange(len(data))
             data[i] ^= 1 << rng.randrange(8)
     elif action == 1:  # truncate
-        del data[rng.randrange(len(data) + 1):]
+        del data[rng.randrange(len(data) + 1) :]
     else:  # overwrite a run with random bytes
         start = rng.randrange(len(data) + 1)
-        data[start:start + rng.randint(1, 64)] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
+        data[start : start + rng.randint(1, 64)] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
     return bytes(data)
 
 
@@ -151,17 +173,20 @@ def test_fuzz_profile_loader(tmp_path):
             if sections:
                 section = tree[rng.choice(sections)]
                 section[rng.choice(sorted(section))] = rng.choice(
-                    [float("inf"), float("-inf"), float("nan"), 1e20, -1e20, 10**18, -5, 0, 0.0, 1e-300])
+                    [float("inf"), float("-inf"), float("nan"), 1e20, -1e20, 10**18, -5, 0, 0.0, 1e-300]
+                )
             data = yaml.safe_dump(tree).encode()
         else:  # hostile constructs
-            data = rng.choice([
-                b"a: &x [1, 2]\nb: *x\n",
-                b"base: " + rng.choice([b"/etc/passwd", b"p.yaml", b"../../x", b"default", b"nope", b"[1]"]) + b"\n",
-                b"!!python/object/apply:os.system ['true']\n",
-                b"features: " + b"[" * 5000 + b"]" * 5000 + b"\n",
-                b"\xff\xfe\x00garbage",
-                text.encode() + b"\nextra_section:\n  x: 1\n",
-            ])
+            data = rng.choice(
+                [
+                    b"a: &x [1, 2]\nb: *x\n",
+                    b"base: " + rng.choice([b"/etc/passwd", b"p.yaml", b"../../x", b"default", b"nope", b"[1]"]) + b"\n",
+                    b"!!python/object/apply:os.system ['true']\n",
+                    b"features: " + b"[" * 5000 + b"]" * 5000 + b"\n",
+                    b"\xff\xfe\x00garbage",
+                    text.encode() + b"\nextra_section:\n  x: 1\n",
+                ]
+            )
         path = tmp_path / "p.yaml"
         path.write_bytes(data)
         try:
