@@ -53,6 +53,9 @@ import numpy as np
 
 from .atomic import sha256_file
 from .geometry import Camera
+from .log import get_logger
+
+logger = get_logger("map")
 
 FORMAT = "hierloc-map"
 FORMAT_VERSION = 1
@@ -331,7 +334,7 @@ class Map:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike, verify: bool = True, mmap: bool = True) -> "Map":
+    def load(cls, path: str | os.PathLike, verify: bool = True, mmap: bool = True, strict: bool = False) -> "Map":
         """Load and validate a map, checking every file's sha256 (``verify=False`` skips it).
 
         The checksums are checked by default because a map with flipped bytes or shifted
@@ -340,6 +343,9 @@ class Map:
         arrays): sha256 104 ms, crc32 47 ms, reading alone 16 ms (files in the page cache, one
         x86 core with SHA extensions; ARMv8 has them too). sha256 needs no new format field and
         is not forgeable by accident, so it is what the loader checks.
+
+        A manifest saved before manifests carried ``manifest_sha256`` loads with a warning
+        (its array files are still checked); ``strict=True`` (``map verify``) refuses it.
         """
         path = Path(path)
         _recover_interrupted_save(path)
@@ -357,11 +363,16 @@ class Map:
                 f"format version {_short(manifest.get('format_version'))}, this hierloc reads version {FORMAT_VERSION}",
             )
         _check_manifest_shape(manifest, manifest_path)
-        if verify:
-            if MANIFEST_CHECKSUM not in manifest:
-                raise _fail(manifest_path, f"no {MANIFEST_CHECKSUM}: written by an older hierloc; rebuild the map")
-            if manifest[MANIFEST_CHECKSUM] != _manifest_checksum(manifest):
-                raise _fail(manifest_path, "checksum mismatch (the manifest was changed or corrupted)")
+        integrity = "sha256 checked" if verify else "not checked (verify=False)"
+        if verify and MANIFEST_CHECKSUM not in manifest:
+            # Saved before manifests carried their own checksum: the array files are still
+            # checked; said in the log and in `map info`, refused by `map verify`.
+            integrity = f"array files sha256 checked; manifest not checked (no {MANIFEST_CHECKSUM}: re-save the map)"
+            if strict:
+                raise _fail(manifest_path, f"no {MANIFEST_CHECKSUM} (saved by an older hierloc): re-save the map")
+            logger.warning(f"{manifest_path}: {integrity}")
+        elif verify and manifest[MANIFEST_CHECKSUM] != _manifest_checksum(manifest):
+            raise _fail(manifest_path, "checksum mismatch (the manifest was changed or corrupted)")
         try:
             cameras = [Camera.from_dict(c) for c in manifest["cameras"]]
         except (KeyError, TypeError, ValueError) as error:
@@ -394,7 +405,7 @@ class Map:
         result.validate(path)
         if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:
             raise _fail(manifest_path, f"counts {_short(counts, 200)} do not match the arrays")
-        result.integrity = "sha256 checked" if verify else "not checked (verify=False)"
+        result.integrity = integrity
         return result
 
     def summary(self) -> dict:
@@ -416,8 +427,8 @@ class Map:
 
 
 def verify_map(path: str | os.PathLike) -> Map:
-    """Full checks: everything :meth:`Map.load` checks plus every file's sha256."""
-    return Map.load(path, verify=True)
+    """Full checks: everything :meth:`Map.load` checks, and a manifest without its checksum fails."""
+    return Map.load(path, verify=True, strict=True)
 
 
 def _indptr(rows: np.ndarray, num_rows: int) -> np.ndarray:

@@ -341,6 +341,21 @@ def test_manifest_edit_refused_and_map_info_reports_integrity(saved, capsys):
     assert Map.load(path, verify=False).cameras[0].width == 641  # the unchecked path, for tools only
 
 
+def test_map_saved_before_manifest_checksums_loads_with_a_warning(saved, caplog, capsys):
+    original, path = saved
+    manifest = json.loads((path / MANIFEST).read_text())
+    del manifest["manifest_sha256"]
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    with caplog.at_level("WARNING", logger="hierloc"):
+        loaded = Map.load(path)
+    assert "manifest not checked" in loaded.integrity and "manifest not checked" in caplog.text
+    assert_same(original, loaded)
+    assert hierloc_main(["map", "verify", str(path)]) == 2
+    assert "no manifest_sha256 (saved by an older hierloc): re-save the map" in capsys.readouterr().err
+    loaded.save(path)  # re-saving adds it
+    assert verify_map(path).integrity == "sha256 checked"
+
+
 def test_csr_directions_cross_checked(saved):
     original, path = saved
     keyframes = np.array(original.point_obs_keyframe)
