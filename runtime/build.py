@@ -85,7 +85,7 @@ def extract_keyframes(images, extractor: SiftExtractor, with_freak: bool, progre
     bar = Progress(len(images), "SIFT", progress)
     results = []
     for name, path, camera, _ in images:
-        image = read_image(path)
+        image = read_image(path, extractor.config.max_image_pixels)
         if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
             raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but its camera says {camera.width}x{camera.height}")
         # Resized here, by the extractor's rule, so that FREAK sees the very image SIFT saw.

@@ -98,7 +98,7 @@ def import_colmap(
             mine = observations_of[k]
             if not len(mine):
                 continue
-            image = read_image(Path(images_dir) / row.name)
+            image = read_image(Path(images_dir) / row.name, profile.features.max_image_pixels)
             obs_freak[mine], obs_valid[mine] = compute_freak(freak_extractor, image, obs_xy[mine], row.sizes[obs_keypoint[mine]])
         first, has = best_freak_observation(obs_point, ranks, obs_valid)
         without_freak = int((~has).sum())

@@ -128,7 +128,7 @@ class Localizer:
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
         if isinstance(image, (str, os.PathLike)):
-            image = read_image(image)
+            image = read_image(image, self.profile.features.max_image_pixels)
         profiler = self.profiler
         profiler.begin_frame()
         num = self.num_prior_frames
