@@ -21,8 +21,9 @@ def cmd_map_verify(args) -> int:
     from .map import verify_map
 
     m = verify_map(args.map)
-    print(f"{args.map}: OK ({m.num_keyframes} keyframes, {m.num_points} points, {m.num_observations} observations; "
-          f"integrity: {m.integrity})")
+    print(
+        f"{args.map}: OK ({m.num_keyframes} keyframes, {m.num_points} points, {m.num_observations} observations; integrity: {m.integrity})"
+    )
     return 0
 
 

@@ -12,7 +12,14 @@ from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
 from hierloc.replay import read_done, replay
 
 REPORT_KEYS = {
-    "queries", "localized", "recall", "recall_pose", "precision", "median_position_error_m", "median_rotation_error_deg", "timing_ms",
+    "queries",
+    "localized",
+    "recall",
+    "recall_pose",
+    "precision",
+    "median_position_error_m",
+    "median_rotation_error_deg",
+    "timing_ms",
 }
 STAGES = {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
 
@@ -148,8 +155,16 @@ def herzjesu(dataset):
 def test_templering_oracle_within_5mm(templering, tmp_path):
     root, built = templering
     # The default profile: N=10 oracle prior frames, 4 px RANSAC threshold (22/24 measured).
-    report = replay(built, root / "images", tmp_path / "p.jsonl", queries=root / "queries_with_intrinsics.txt",
-                    gt=root / "queries_gt.txt", prior="oracle", profile=load_profile("default"), progress=False)
+    report = replay(
+        built,
+        root / "images",
+        tmp_path / "p.jsonl",
+        queries=root / "queries_with_intrinsics.txt",
+        gt=root / "queries_gt.txt",
+        prior="oracle",
+        profile=load_profile("default"),
+        progress=False,
+    )
     records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
     assert len(records) == 24
     within = sum(1 for r in records if r["success"] and r["position_error_m"] <= 0.005)

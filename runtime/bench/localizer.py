@@ -162,9 +162,11 @@ def _load_cost(built, repeats: int = 5) -> dict:
         files = sorted(path.glob("*.npy"))
         times: dict[str, list[float]] = {"unchecked": [], "checked": [], "sha256_only": []}
         for _ in range(repeats):
-            for name, step in (("unchecked", lambda: Map.load(path, verify=False)),
-                               ("checked", lambda: Map.load(path)),
-                               ("sha256_only", lambda: [sha256_file(f) for f in files])):
+            for name, step in (
+                ("unchecked", lambda: Map.load(path, verify=False)),
+                ("checked", lambda: Map.load(path)),
+                ("sha256_only", lambda: [sha256_file(f) for f in files]),
+            ):
                 t = time.perf_counter()
                 step()
                 times[name].append((time.perf_counter() - t) * 1e3)
@@ -232,8 +234,13 @@ def cmd_scale(args) -> int:
             )
     report = {
         "machine": machine_description(),
-        "map": {"keyframes": built.num_keyframes, "points": built.num_points, "observations": built.num_observations,
-                "build_s": round(build_s, 2), "load_ms": load_ms},
+        "map": {
+            "keyframes": built.num_keyframes,
+            "points": built.num_points,
+            "observations": built.num_observations,
+            "build_s": round(build_s, 2),
+            "load_ms": load_ms,
+        },
         "queries": args.queries,
         "runs": runs,
     }
