@@ -198,10 +198,14 @@ class Service:
                 raise
             # --done on another filesystem: copy under a dotfile name, fsync, rename, then unlink.
             temp = folder / f".{frame.name}.part"
-            shutil.copyfile(frame, temp)
-            with open(temp, "rb") as handle:
-                os.fsync(handle.fileno())
-            os.replace(temp, target)
+            try:
+                shutil.copyfile(frame, temp)
+                with open(temp, "rb") as handle:
+                    os.fsync(handle.fileno())
+                os.replace(temp, target)
+            except BaseException:
+                temp.unlink(missing_ok=True)  # a full --done disk leaves no partial copy behind
+                raise
             frame.unlink()
 
     def _retire(self, frame: Path, rejected: bool) -> None:

@@ -660,6 +660,26 @@ def test_service_moves_across_filesystems_and_survives_vanished_frames(tmp_path,
     assert sorted(p.name for p in watch.iterdir() if p.is_file() and not p.name.startswith(".")) == []
 
 
+def test_service_full_done_disk_across_filesystems_leaves_no_partial_copy(tmp_path, monkeypatch):
+    def replace(src, dst):
+        raise OSError(errno.EXDEV, "Invalid cross-device link")
+
+    def copyfile(src, dst):
+        with open(dst, "wb") as handle:
+            handle.write(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(service_module.os, "replace", replace)
+    monkeypatch.setattr(service_module.shutil, "copyfile", copyfile)
+    service, watch = _service(tmp_path, done=tmp_path / "other" / "done")
+    service.io_retry_s = 0.001
+    write_png(watch / "a.png")
+    service.run(poll_s=0.001, idle_exit_s=0.05)
+    assert [r["name"] for r in _lines(tmp_path / "poses.jsonl")] == ["a.png"]
+    assert (watch / "a.png").exists()  # kept: neither moved nor lost
+    assert os.listdir(tmp_path / "other" / "done") == []  # no ".a.png.part" left
+
+
 def test_service_unmovable_frame_is_not_redone(tmp_path, monkeypatch):
     def replace(src, dst):
         raise PermissionError(errno.EACCES, "Permission denied")
