@@ -35,10 +35,18 @@ def _num(default, low, high):
     return field(default=default, metadata={"range": (low, high)})
 
 
-def _short(value, limit: int = 60) -> str:
-    """repr() of a value from a file, cut short: an error names keys, never dumps a file."""
-    text = repr(value) if not isinstance(value, str) else repr(value[: limit + 1])
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+def _short(value, limit: int = 32) -> str:
+    """A value from a file as an error shows it: its repr() when short ('ten', 1e+20), else only
+    its type and size. An error names keys; it never dumps a file's contents."""
+    if isinstance(value, (str, bytes, list, dict)):
+        if len(value) > limit:
+            return (
+                f"a {type(value).__name__} of {len(value)} items" if not isinstance(value, str) else f"a string of {len(value)} characters"
+            )
+    elif isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**limit:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= limit else f"a {type(value).__name__} ({len(text)} characters)"
 
 
 def _cap(message: str) -> str:

@@ -619,7 +619,7 @@ def _refuse_to_replace(path: Path) -> None:
     if not os.path.lexists(path):
         return
     if path.is_symlink() or not path.is_dir():
-        raise _fail(path, "exists and is not a directory; refusing to replace it with a map")
+        raise _fail(path, "exists and is not a directory (a file or a symlink); refusing to replace it with a map")
     if _is_map_dir(path):
         return
     if any(path.iterdir()):

@@ -247,9 +247,9 @@ def test_profile_base_must_be_shipped_or_yaml_and_never_dumps_it(tmp_path):
         load_profile(_profile(tmp_path, "base: foreign.yaml\n", "q.yaml"))
     assert "SECRETVALUE" not in str(caught.value)
     foreign.write_text("features:\n  max_keypoints: " + "SECRETVALUE" * 1000 + "\n")
-    with pytest.raises(ProfileError, match="max_keypoints: expected an integer") as caught:
+    with pytest.raises(ProfileError, match="max_keypoints: expected an integer, got a string of 11000 characters") as caught:
         load_profile(foreign)
-    assert len(str(caught.value)) < 300
+    assert "SECRETVALUE" not in str(caught.value) and len(str(caught.value)) < 300
 
 
 def test_yaml_alias_bomb_refused_fast_with_a_short_message(tmp_path):
