@@ -70,7 +70,7 @@ def _kapture_records(path):
 def query_path(images_dir: Path, name: str) -> Path:
     """The query's file: a relative path inside ``images_dir`` (no ``..``, not absolute)."""
     parts = Path(name).parts
-    if not name or Path(name).is_absolute() or ".." in parts or name.startswith("~"):
+    if not name or Path(name).is_absolute() or ".." in parts or name.startswith("~") or "\0" in name:
         raise ValueError(f"query name {name!r}: not a relative path inside --images; refused")
     return images_dir / name
 

@@ -556,6 +556,11 @@ def test_replay_refuses_query_names_outside_images(saved, tmp_path):
     assert "not a relative path inside --images" in records[2]["reason"]
     assert records[1]["num_keypoints"] == 0 and records[2]["num_keypoints"] == 0  # never read
     assert "missing.png: cannot read image (file not found)" in records[3]["reason"]
+    from hierloc.replay import query_path
+
+    with pytest.raises(ValueError, match="not a relative path inside --images"):
+        query_path(images, "a\0b.png")
+    assert query_path(images, "sub/q.png") == images / "sub" / "q.png"
 
 
 # --- the service: durable, degrading, single instance, refusing a map that cannot work --------
