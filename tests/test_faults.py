@@ -26,6 +26,7 @@ from hierloc.features import SiftExtractor, image_size_from_header, read_image
 from hierloc.geometry import Camera
 from hierloc.map import MANIFEST, Map, MapError, verify_map
 from hierloc.metrics import build_report
+from hierloc.replay import query_path
 from hierloc.service import Service, ServiceError, repair_torn_tail
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
@@ -556,8 +557,6 @@ def test_replay_refuses_query_names_outside_images(saved, tmp_path):
     assert "not a relative path inside --images" in records[2]["reason"]
     assert records[1]["num_keypoints"] == 0 and records[2]["num_keypoints"] == 0  # never read
     assert "missing.png: cannot read image (file not found)" in records[3]["reason"]
-    from hierloc.replay import query_path
-
     with pytest.raises(ValueError, match="not a relative path inside --images"):
         query_path(images, "a\0b.png")
     assert query_path(images, "sub/q.png") == images / "sub" / "q.png"
