@@ -62,11 +62,17 @@ def test_read_image_non_utf8_name_does_not_crash(tmp_path):
     np.testing.assert_array_equal(image, texture())
 
 
-@pytest.mark.parametrize("ext", [".png", ".jpg", ".bmp", ".pgm", ".tif"])
+@pytest.mark.parametrize("ext", [".png", ".jpg", ".bmp", ".pgm", ".ppm", ".tif", ".webp"])
 def test_image_size_from_header_exact(ext):
-    ok, data = cv2.imencode(ext, texture(size=(37, 53)))
+    image = texture(size=(37, 53))
+    if ext == ".ppm":
+        image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    ok, data = cv2.imencode(ext, image)
     assert ok
     assert image_size_from_header(data.tobytes()) == (53, 37)
+    if ext == ".webp":  # lossless too
+        lossless = cv2.imencode(ext, image, [cv2.IMWRITE_WEBP_QUALITY, 101])[1].tobytes()
+        assert lossless[12:16] == b"VP8L" and image_size_from_header(lossless) == (53, 37)
     assert image_size_from_header(b"") is None and image_size_from_header(b"GIF89a....") is None
 
 
