@@ -1,9 +1,12 @@
-# The default profile: the paper's settings (N = 10 prior frames, epsilon = 3), 640 px queries.
+# The default profile: the paper's retrieval and places (N = 10 prior frames, epsilon = 3), 640 px
+# queries, with issue 8's matching and pose (measured against the hloc-style reference; the
+# paper's pipeline is the `paper` profile). Numbers: `hierloc-bench compare`, see the comments.
 name: default
 features:
   max_keypoints: 2000
   resize_max: 640
   max_image_pixels: 16777216  # 16 MP: larger images are refused from their header, before decoding
+  root_sift: true  # option 2, alone on the paper's pipeline: templering R@5mm 0.83 -> 0.92; the map records it
 retrieval:
   model: default
   providers: [tensorrt, cuda, cpu]
@@ -16,14 +19,19 @@ retrieval:
 matching:
   epsilon: 3.0
   ratio: 0.8
+  descriptors: medoid  # option 1: per-observation matching cost 2-5x the matching time for no recall here
+  rule: mutual  # option 5, alone: templering R@2/5/10mm 0.71/0.83/0.96 -> 0.75/0.92/1.0
   exact_points_per_check: 100  # exact BLAS search while the place has <= 100 x FLANN checks points (faster, measured)
 pose:
-  solver: p3p
-  reprojection_error_px: 4.0
+  solver: usac  # option 3: PROSAC-ordered USAC in rounds, capped (see hierloc.pose)
+  reprojection_error_px: 12.0  # hloc's; wins on templering with the annealed refinement below
+  refine_anneal_px: 0.75  # LM refits within 6, 3, 1.5, 0.75 px: templering R@2/5mm 0.79/0.92 (to 1.5 px), 0.92/0.96 (to 0.75)
+  round_iterations: 1000  # clock read every 1,000 iterations (~5 ms here): PnP p95 39 vs 67 ms at 250 (load 13)
+  max_time_ms: 20.0  # time cap of the PnP rounds (a hopeless place); a round on 300 matches is ~1.3 ms here
   min_inliers: 12
 localizer:
   prior: retrieval
-  stop_at_first_valid: true
+  place_loop: pooled  # option 4: one PnP over all places' matches; the acceptance test: accept_min_*
 governor:
   enabled: false
   frame_budget_ms: 451.0

@@ -310,7 +310,11 @@ def build_map(
         obs_point=obs_track,
         obs_xy=obs_xy,
         units=units,
-        metadata={"build": {"config": asdict(config), "features": asdict(features_config)}},
+        metadata={
+            "build": {"config": asdict(config), "features": asdict(features_config)},
+            "local_descriptor": {"kind": "rootsift" if features_config.root_sift else "sift"},
+        },
+        obs_descriptor=all_desc[obs_global] if config.observation_descriptors else None,
         points_freak=points_freak,
     )
     if retrieval:

@@ -61,7 +61,13 @@ def cmd_map_import_colmap(args) -> int:
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     built, stats = import_colmap(
-        args.sparse, args.database, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+        args.sparse,
+        args.database,
+        args.images,
+        load_profile(args.profile),
+        units=args.units,
+        retrieval=not args.no_retrieval,
+        database_descriptors=args.database_descriptors,
     )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -178,6 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--units", default="unknown", help="units of the reconstruction")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
+    p.add_argument(
+        "--database-descriptors",
+        default="sift",
+        choices=["sift", "rootsift"],
+        help="what database.db holds: sift (hierloc/OpenCV) or rootsift (COLMAP's own extractor, L1_ROOT)",
+    )
     p.set_defaults(func=cmd_map_import_colmap)
 
     p = map_verbs.add_parser("import-kapture", help="triangulate a map from a kapture dataset (rigs, trajectories)")

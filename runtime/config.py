@@ -106,8 +106,24 @@ class MatchingConfig:
     exact_points_per_check: int = _num(100, 0, 1_000_000)  # exact search when points <= this x FLANN checks (measured crossover)
     flann_trees: int = _num(4, 1, 64)  # randomized k-d trees of the approximate path (epsilon > 0)
     flann_checks_base: int = _num(256, 1, 1_000_000)  # approximate path: checks = base / (1 + epsilon)
+    # The dataclass defaults are the paper's pipeline (profiles/paper.yaml); profiles/default.yaml
+    # sets issue 8's measured winner. Numbers: `hierloc-bench compare`, 2 shared cores at load 5-16.
+    #
+    # What the query is matched against (issue 8, option 1): "medoid", one descriptor per 3D
+    # point; "observations", each prior keyframe's observations in turn (the map's
+    # keyframe_obs_descriptor; a track has one observation per keyframe, so the ratio test
+    # compares distinct points), the matches pooled. Measured: no gain and 2-5x the matching
+    # time (templering R@2mm 0.62 vs 0.71 on the paper's pipeline; kitti_b matching 212 vs 46 ms,
+    # same recall), so medoid stays the default.
+    descriptors: str = "medoid"
+    # Option 5: "ratio", Lowe's one-sided ratio test; "mutual", ratio test and the point's nearest
+    # query must be this query (exact search only: FLANN gives no point -> query neighbours).
+    # Measured alone on the paper's pipeline: templering R@2/5/10mm 0.75/0.92/1.0 vs 0.71/0.83/0.96.
+    rule: str = "ratio"
 
     def validate(self) -> None:
+        _check(self.descriptors in ("medoid", "observations"), f"descriptors must be medoid or observations, got {self.descriptors!r}")
+        _check(self.rule in ("ratio", "mutual"), f"rule must be ratio or mutual, got {self.rule!r}")
         _check(self.epsilon >= 0, "epsilon must be >= 0")
         _check(self.exact_points_per_check >= 0, "exact_points_per_check must be >= 0")
         _check(self.flann_trees > 0, "flann_trees must be > 0")
@@ -116,34 +132,76 @@ class MatchingConfig:
         _check(self.max_place_points > 0, "max_place_points must be > 0")
 
 
+POSE_SOLVERS = ("p3p", "magsac", "usac")
+
+
 @dataclass
 class PoseConfig:
-    solver: str = "p3p"  # p3p | magsac
-    # RANSAC threshold in working-resolution pixels (640 px): 4 px beat 8 px on templering
-    # (22 vs 17 of 24 queries within 5 mm), herzjesu and virtual_gallery (lower median errors).
+    # p3p: OpenCV P3P RANSAC (the paper; runs to its cap on a hard place: templering PnP p95
+    # 246 ms when every place is tried); magsac: solvePnPRansac's USAC_MAGSAC preset; usac:
+    # cv2.UsacParams with the PROSAC sampler over the matches sorted by ratio-test quality, MSAC
+    # score, LSQ polish (no inner LO: 8.9 vs 1.3 ms a round, same inliers), run in rounds under an
+    # iteration and a time cap (see hierloc.pose).
+    solver: str = "p3p"
+    # RANSAC threshold in working-resolution pixels (640 px). Without annealed refinement 4 px
+    # won on templering (object scale: usac R@2mm 0.75 at 4 px, 0.58 at 8, 0.54 at 12); with it
+    # (refine_anneal_px) 12 px wins there (0.79/0.92/1.0 vs 0.79/0.88/1.0 at 8) and is hloc's;
+    # herzjesu's median error is 3.3 mm at 8 px and 3.5 at 12, kitti_b and virtual_gallery are
+    # within 0.1 mm: 12 px in the default profile.
     reprojection_error_px: float = _num(4.0, 0.0, 100.0)
-    iterations: int = _num(10_000, 1, 1_000_000)
+    iterations: int = _num(10_000, 1, 1_000_000)  # cap over all rounds
     confidence: float = _num(0.9999, 0.0, 1.0)
     min_inliers: int = _num(12, 4, 100_000)
     refine: bool = True
+    # > 0: further LM fits on the inliers within T/2, T/4, ... down to this (a robust fit, as
+    # pycolmap's Cauchy-loss refinement): templering at 12 px R@2/5mm 0.58/0.75 without, 0.79/0.92
+    # down to 1.5 px, 0.92/0.96 down to 0.75 px (hloc-style reference: 0.83/0.96).
+    refine_anneal_px: float = _num(0.0, 0.0, 100.0)
+    round_iterations: int = _num(250, 1, 1_000_000)  # usac: iterations per round; the clock is read between rounds
+    max_time_ms: float = _num(0.0, 0.0, 1e6)  # usac: time cap of one place's PnP (0: none); the frame deadline also applies
 
     def validate(self) -> None:
-        _check(self.solver in ("p3p", "magsac"), f"solver must be p3p or magsac, got {self.solver!r}")
+        _check(self.solver in POSE_SOLVERS, f"solver must be one of {POSE_SOLVERS}, got {self.solver!r}")
         _check(self.reprojection_error_px > 0, "reprojection_error_px must be > 0")
         _check(self.iterations > 0, "iterations must be > 0")
+        _check(self.round_iterations > 0, "round_iterations must be > 0")
+        _check(self.refine_anneal_px >= 0, "refine_anneal_px must be >= 0 (0: off)")
+        _check(self.max_time_ms >= 0, "max_time_ms must be >= 0 (0: no cap)")
         _check(0 < self.confidence < 1, "confidence must be in (0, 1) (OpenCV asserts it)")
         _check(self.min_inliers >= 4, "min_inliers must be >= 4")
+
+
+PLACE_LOOPS = ("first", "best", "pooled")
 
 
 @dataclass
 class LocalizerConfig:
     prior: str = "retrieval"  # retrieval | oracle | all
-    stop_at_first_valid: bool = True  # the paper; False tries every place and keeps the best (hloc)
+    # Option 4. first: the first place whose pose passes the acceptance test ends the search (the
+    # paper); best: every place is tried, the accepted pose with the most inliers wins; pooled:
+    # the matches of all places go into one PnP (hloc's pose_from_cluster over all prior frames).
+    # Measured: same recall on every dataset (templering 1.8-2.1 places per query); PnP p95 on
+    # templering: best 246 ms (P3P on the wrong places), pooled 6.7, first 3.5 ms: pooled is
+    # the default (one PnP, bounded by the caps, and no wrong first place can win).
+    place_loop: str = "first"
+    stop_at_first_valid: bool | None = None  # deprecated alias: true = first, false = best
     max_places: int = _num(0, 0, 10_000)  # 0: no limit
+    # Acceptance test of a pose: at least accept_min_inliers inliers (pose.min_inliers applies
+    # too) and inliers / matches of at least accept_min_inlier_ratio.
+    accept_min_inliers: int = _num(12, 4, 100_000)
+    accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if self.stop_at_first_valid is not None:
+            self.place_loop = "first" if self.stop_at_first_valid else "best"
+            self.stop_at_first_valid = None
 
     def validate(self) -> None:
         _check(self.prior in ("retrieval", "oracle", "all"), f"prior must be retrieval, oracle or all, got {self.prior!r}")
+        _check(self.place_loop in PLACE_LOOPS, f"place_loop must be one of {PLACE_LOOPS}, got {self.place_loop!r}")
         _check(self.max_places >= 0, "max_places must be >= 0")
+        _check(self.accept_min_inliers >= 4, "accept_min_inliers must be >= 4")
+        _check(0 <= self.accept_min_inlier_ratio <= 1, "accept_min_inlier_ratio must be in [0, 1]")
 
 
 @dataclass
@@ -181,6 +239,9 @@ class BuildConfig:
     min_triangulation_angle_deg: float = _num(1.5, 0.0, 90.0)  # the widest pair of rays of a point
     refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
     freak: bool = True  # FREAK per point (points_freak), for the Direct+FREAK baseline
+    # Every observation's descriptor (keyframe_obs_descriptor, 128 bytes each) for
+    # matching.descriptors: observations (issue 8, option 1).
+    observation_descriptors: bool = True
 
     def validate(self) -> None:
         _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")

@@ -62,6 +62,8 @@ def _map_key(scene: dict, profile: Profile) -> dict:
     return {
         "scene": dict(scene),
         "features": to_dict(profile)["features"],
+        # what the map holds beyond the features (per-observation descriptors since issue 8)
+        "map": "observation-descriptors",
         "retrieval": {
             "model": profile.retrieval.model,
             "pca_dim": profile.retrieval.pca_dim,

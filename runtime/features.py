@@ -200,6 +200,7 @@ class SiftExtractor:
             sigma=1.6,
             descriptorType=cv2.CV_8U,
         )
+        self._root_buffer = np.empty((self.config.max_keypoints, 128), dtype=np.float32)
 
     def working_scale(self, width: int, height: int) -> float:
         longest = max(width, height)
@@ -243,17 +244,26 @@ class SiftExtractor:
             if descriptors.dtype != np.uint8:
                 descriptors = np.clip(descriptors, 0, 255).astype(np.uint8)
             if self.config.root_sift:
-                descriptors = root_sift(descriptors)
+                descriptors = root_sift(descriptors, self._root_buffer)
         working_camera = camera.scaled(scale_x, scale_y) if camera is not None else None
         return Features(xy, np.ascontiguousarray(descriptors), sizes, working_camera, scale_x)
 
 
-def root_sift(descriptors: np.ndarray) -> np.ndarray:
-    """RootSIFT (Arandjelovic & Zisserman 2012), requantised to uint8."""
-    d = descriptors.astype(np.float32)
+def root_sift(descriptors: np.ndarray, buffer: np.ndarray | None = None) -> np.ndarray:
+    """RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root, requantised to uint8
+    as x512 (COLMAP's L1_ROOT quantisation). ``buffer``: float32 scratch of at least N x 128, so
+    a frame allocates only the uint8 result."""
+    n = len(descriptors)
+    d = np.empty((n, descriptors.shape[1]), np.float32) if buffer is None or len(buffer) < n else buffer[:n]
+    d[...] = descriptors
     d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
-    d = np.sqrt(d)
-    return np.clip(np.round(d * 512.0), 0, 255).astype(np.uint8)
+    np.sqrt(d, out=d)
+    d *= 512.0
+    np.round(d, out=d)
+    np.clip(d, 0, 255, out=d)
+    out = np.empty((n, descriptors.shape[1]), np.uint8)
+    out[...] = d
+    return out
 
 
 # Feature settings a map's point descriptors depend on, checked when a map is loaded for

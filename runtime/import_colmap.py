@@ -14,7 +14,7 @@ import numpy as np
 
 from .build import json_stats, reprojection_errors, with_global_descriptors
 from .config import Profile, load_profile
-from .features import read_image
+from .features import read_image, root_sift
 from .formats.colmap import ColmapError, read_database, read_model
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
 from .map import Map
@@ -29,9 +29,18 @@ def import_colmap(
     units: str = "unknown",
     retrieval: bool = True,
     freak: bool = True,
+    database_descriptors: str = "sift",
 ) -> tuple[Map, dict]:
     """A map from a COLMAP reconstruction: its cameras, poses, 3D points and tracks; keypoints
-    and descriptors from ``database.db``. Keypoints stay at the model's camera resolution."""
+    and descriptors from ``database.db``. Keypoints stay at the model's camera resolution.
+
+    ``database_descriptors``: what the database holds, ``sift`` (hierloc's and OpenCV's SIFT) or
+    ``rootsift`` (COLMAP's own extractor normalises with L1_ROOT by default, x512 in uint8: the
+    quantisation of :func:`hierloc.features.root_sift`). SIFT is converted when the profile uses
+    RootSIFT; RootSIFT for a SIFT profile is refused (it cannot be undone). Every observation's
+    descriptor is kept (``keyframe_obs_descriptor``)."""
+    if database_descriptors not in ("sift", "rootsift"):
+        raise ValueError(f"import_colmap: database_descriptors must be sift or rootsift, got {database_descriptors!r}")
     started = time.perf_counter()
     profile = profile or load_profile("default")
     model = read_model(sparse_dir)
@@ -80,6 +89,14 @@ def import_colmap(
                     "(is this the database the model was reconstructed from?)"
                 )
     obs_desc = np.array([db_rows[k].descriptors[i] for k, i in zip(obs_keyframe, obs_keypoint)], dtype=np.uint8).reshape(-1, 128)
+    root = bool(profile.features.root_sift)
+    if database_descriptors == "rootsift" and not root:
+        raise ValueError(
+            f"{database}: holds RootSIFT descriptors but the profile {profile.name!r} matches plain SIFT "
+            "(features.root_sift: false); use a RootSIFT profile"
+        )
+    if root and database_descriptors == "sift":
+        obs_desc = root_sift(obs_desc)
     num_points = len(point_ids)
     ranks = medoid_ranks(obs_point, obs_desc, num_points)
     medoid = np.zeros(num_points, dtype=np.int64)
@@ -111,6 +128,7 @@ def import_colmap(
         medoid = medoid[survivors]
         descriptors = obs_desc[medoid]
         obs_point, obs_keyframe, obs_xy = remap[obs_point[obs_keep]], obs_keyframe[obs_keep], obs_xy[obs_keep]
+        obs_desc = obs_desc[obs_keep]
         num_points = len(survivors)
     else:
         descriptors = obs_desc[medoid]
@@ -126,7 +144,11 @@ def import_colmap(
         obs_point=obs_point,
         obs_xy=obs_xy,
         units=units,
-        metadata={"source": {"colmap_model": str(sparse_dir), "database": str(database)}},
+        metadata={
+            "source": {"colmap_model": str(sparse_dir), "database": str(database)},
+            "local_descriptor": {"kind": "rootsift" if root else "sift"},
+        },
+        obs_descriptor=obs_desc,
         points_freak=points_freak,
     )
     if retrieval:

@@ -2,10 +2,13 @@
 
 Pipeline per frame (Sarlin et al. 2018, Fig. 2): SIFT on the query at the working resolution ->
 N prior frames (retrieval, or given by the caller) -> covisibility clustering into places ->
-for each place, in order: 2D-3D ratio-test matching against the place's points, then
-P3P-RANSAC + refinement. The paper stops at the first place that gives a valid pose
-(``localizer.stop_at_first_valid: true``); hloc tries every place and keeps the pose with the
-most inliers (``false``).
+for each place, in order: 2D-3D matching against the place's points (``matching.rule``: ratio
+test, or ratio test + mutual check; ``matching.descriptors``: the points' medoid descriptors or
+every observation of the place's keyframes), then PnP in RANSAC + refinement (``pose.solver``).
+``localizer.place_loop``: ``first``, the paper: the first place whose pose passes the acceptance
+test (``localizer.accept_*``) ends the search; ``best``: every place, the most inliers wins;
+``pooled``: the matches of every place in one PnP (hloc's pose_from_cluster). A ``deadline``
+given to :meth:`Localizer.localize` stops the loop (and further PnP rounds) once passed.
 
 Five lines from a ROS node or a test harness::
 
@@ -23,16 +26,44 @@ there too, so the first frame costs what the others do.
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .clustering import Clusterer
+from .clustering import Clusterer, Place
 from .features import SiftExtractor, check_feature_settings, read_image, to_grayscale
 from .matching import Matcher
 from .pose import estimate_pose
 from .priors import make_prior_source
 from .profiler import Profiler
+
+
+def accepted(num_inliers: int, num_matches: int, config) -> bool:
+    """The acceptance test of a pose (``localizer.accept_*``): enough inliers, and enough of the
+    matches: a wrong place gives a pose that a few matches agree with by chance."""
+    if num_inliers < config.accept_min_inliers:
+        return False
+    return num_matches > 0 and num_inliers >= config.accept_min_inlier_ratio * num_matches
+
+
+def check_map_descriptors(map, profile) -> None:
+    """Refuse a map whose local descriptors do not fit the profile, saying how to fix it."""
+    where = map.path or "the map"
+    kind = map.local_descriptor_kind if hasattr(map, "local_descriptor_kind") else "sift"
+    wanted = "rootsift" if profile.features.root_sift else "sift"
+    if kind != wanted:
+        raise ValueError(
+            f"{where}: holds {kind} descriptors but the profile {profile.name!r} matches {wanted} "
+            f"(features.root_sift: {str(profile.features.root_sift).lower()}); rebuild the map with this "
+            "profile (`hierloc map build --profile ...`) or use a profile that fits the map"
+        )
+    if profile.matching.descriptors == "observations" and not map.has("keyframe_obs_descriptor"):
+        raise ValueError(
+            f"{where}: has no per-observation descriptors (keyframe_obs_descriptor; a map from an older "
+            "hierloc), which matching.descriptors: observations needs: rebuild it with `hierloc map build` "
+            "or `hierloc map import-colmap`, or use matching.descriptors: medoid"
+        )
 
 
 @dataclass
@@ -74,23 +105,31 @@ class Result:
 
 
 class Localizer:
-    def __init__(self, map, profile, prior_source=None, warm_up: bool = True):
+    def __init__(self, map, profile, prior_source=None, warm_up: bool = True, clock=time.perf_counter):
         """``prior_source``: an object with ``prior_frames(image_gray, num)`` (and optionally
         ``last_timings``); default: the profile's ``localizer.prior``.
 
         Raises ``ValueError`` naming the reason when the profile's prior cannot run on this map
         (``retrieval`` without the model or without keyframe descriptors in the map) and no
-        ``prior_source`` is given: refused here, not on every frame."""
+        ``prior_source`` is given: refused here, not on every frame. ``clock``: seconds, for
+        deadlines and the PnP time cap (tests inject one)."""
         self.map = map
         self.profile = profile
         self.extractor = SiftExtractor(profile.features)
         max_keypoints = int(profile.features.max_keypoints)
         self.clusterer = Clusterer(map, max(profile.retrieval.num_prior_frames * 2, 32))
-        self.matcher = Matcher(map, profile.matching, max_keypoints)
+        # the descriptor settings recorded at build time first (their message names both values)
+        check_feature_settings(map, profile.features)
+        check_map_descriptors(map, profile)
+        self.observation_matching = profile.matching.descriptors == "observations"
+        self.matcher = Matcher(map, profile.matching, max_keypoints, max_frames=max(profile.retrieval.num_prior_frames, 1))
+        self.clock = clock
         self.profiler = Profiler(profile.profiler.window)
-        self._points_2d = np.empty((max_keypoints, 2), dtype=np.float64)
-        self._points_3d = np.empty((max_keypoints, 3), dtype=np.float64)
+        # Pooled / per-observation matching can give a query keypoint several matches.
+        self._points_2d = np.empty((max_keypoints * self.matcher.max_frames, 2), dtype=np.float64)
+        self._points_3d = np.empty((max_keypoints * self.matcher.max_frames, 3), dtype=np.float64)
         self._points_xyz = map.points_xyz
+        self._quality = np.empty(max_keypoints * self.matcher.max_frames, dtype=np.float32)
         self.prior_source = prior_source
         if prior_source is None:
             try:
@@ -101,7 +140,6 @@ class Localizer:
                     "keyframe global descriptors (hierloc map build computes them with the profile's retrieval model), use prior 'all' or "
                     "'oracle', or pass prior_source"
                 ) from None
-        check_feature_settings(map, profile.features)
         self.governor = None
         if profile.governor.enabled:
             from .governor import Governor
@@ -111,6 +149,56 @@ class Localizer:
             self.clusterer.warm_up()
             self.matcher.warm_up()
 
+    def _match(self, features, frame_groups, point_groups) -> int:
+        """Match the query against one place (or several, pooled) into the 2D/3D buffers;
+        returns the number of matches (their ratio-test quality in ``self._quality``)."""
+        count = 0
+        capacity = len(self._points_2d)
+        for frames, points in zip(frame_groups, point_groups):
+            if self.observation_matching:
+                query_index, point_index, _, ratio = self.matcher.match_frames(features.descriptors, frames)
+            else:
+                query_index, point_index, distance = self.matcher(features.descriptors, points, self.epsilon)
+                # PROSAC's order: the ratio-test quality; a matcher without it (a baseline's
+                # FREAK matcher) gives its distances, smaller is better too.
+                ratio = getattr(self.matcher, "match_ratio", distance)[: len(query_index)]
+            n = min(len(query_index), capacity - count)
+            if n <= 0:
+                continue
+            end = count + n
+            np.take(features.keypoints, query_index[:n], axis=0, out=self._points_2d[count:end], mode="clip")
+            np.take(self._points_xyz, point_index[:n], axis=0, out=self._points_3d[count:end], mode="clip")
+            self._quality[count:end] = ratio[:n]
+            count = end
+        return count
+
+    def _pose(self, features, num_matches: int, label: str, deadline):
+        """(PoseEstimate passing the acceptance test, or None and why)."""
+        config = self.profile.pose
+        accept = self.profile.localizer
+        need = max(config.min_inliers, accept.accept_min_inliers, int(np.ceil(accept.accept_min_inlier_ratio * num_matches)))
+        if num_matches < need:
+            return None, f"{label}: {num_matches} matches (< {need})"
+        with self.profiler.stage("pnp"):
+            estimate = estimate_pose(
+                self._points_2d[:num_matches],
+                self._points_3d[:num_matches],
+                features.camera,
+                config,
+                quality=self._quality[:num_matches],
+                need=need,
+                deadline=deadline,
+                clock=self.clock,
+            )
+        if not estimate.success:
+            return None, f"{label}: {estimate.reason}"
+        if not accepted(estimate.num_inliers, num_matches, accept):
+            return None, (
+                f"{label}: pose rejected ({estimate.num_inliers} inliers of {num_matches} matches; "
+                f"acceptance needs {accept.accept_min_inliers} and a ratio of {accept.accept_min_inlier_ratio})"
+            )
+        return estimate, ""
+
     @property
     def num_prior_frames(self) -> int:
         return self.governor.num_prior_frames if self.governor else int(self.profile.retrieval.num_prior_frames)
@@ -119,11 +207,14 @@ class Localizer:
     def epsilon(self) -> float:
         return self.governor.epsilon if self.governor else float(self.profile.matching.epsilon)
 
-    def localize(self, image: np.ndarray, camera, prior_frames=None) -> Result:
+    def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None) -> Result:
         """Localize one image (grayscale or BGR array, or an image file; ``camera`` describes it).
 
         ``prior_frames`` given (e.g. the oracle prior computed by an evaluation harness) are
         used as they are; otherwise the profile's prior source supplies N of them.
+        ``deadline``: a value of ``self.clock`` (``time.perf_counter`` unless injected) after
+        which no further place is tried and no further PnP round starts (the frame-budget hook
+        for the governor); the place being tried when it passes still finishes.
         """
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
@@ -153,8 +244,8 @@ class Localizer:
         with profiler.stage("clustering"):
             places = self.clusterer(prior)
         max_places = self.profile.localizer.max_places or len(places)
-        config = self.profile.pose
-        stop_first = self.profile.localizer.stop_at_first_valid
+        places = places[:max_places]
+        loop = self.profile.localizer.place_loop
         best = None
         best_place = -1
         best_matches = 0
@@ -163,27 +254,34 @@ class Localizer:
         reason = "no place: the prior frames observe no 3D points" if not places else ""
         if len(features) == 0:
             places, reason = [], "no keypoints in the query image"
-        for place_index, place in enumerate(places[:max_places]):
-            tried += 1
+        if loop == "pooled" and places:
+            # One PnP over the matches of every place (hloc's pose_from_cluster over all prior frames).
+            tried = len(places)
             with profiler.stage("matching"):
-                query_index, point_index, _ = self.matcher(features.descriptors, place.point_indices, epsilon)
-                num_matches = len(query_index)
-                if num_matches >= config.min_inliers:
-                    np.take(features.keypoints, query_index, axis=0, out=self._points_2d[:num_matches], mode="clip")
-                    np.take(self._points_xyz, point_index, axis=0, out=self._points_3d[:num_matches], mode="clip")
-            if num_matches < config.min_inliers:
-                reason = f"place {place_index}: {num_matches} matches (< {config.min_inliers})"
-                continue
-            with profiler.stage("pnp"):
-                estimate = estimate_pose(self._points_2d[:num_matches], self._points_3d[:num_matches], features.camera, config)
-            if not estimate.success:
-                reason = f"place {place_index}: {estimate.reason}"
-                continue
-            if best is None or estimate.num_inliers > best.num_inliers:
-                best, best_place, best_matches = estimate, place_index, num_matches
-            if stop_first:
-                break
-        place_frames = places[best_place].prior_frames.copy() if best is not None else np.zeros(0, np.int32)
+                num_matches = self._match(features, [p.prior_frames for p in places], [p.point_indices for p in places])
+            estimate, reason = self._pose(features, num_matches, "pooled", deadline)
+            if estimate is not None:
+                best, best_place, best_matches = estimate, 0, num_matches
+            places_for_frames = [Place(np.concatenate([p.prior_frames for p in places]), np.zeros(0, np.int32))]
+        else:
+            places_for_frames = places
+            for place_index, place in enumerate(places):
+                if deadline is not None and tried and self.clock() >= deadline:
+                    reason = reason or "deadline passed"
+                    reason = f"{reason}; deadline passed after {tried} place(s)"
+                    break
+                tried += 1
+                with profiler.stage("matching"):
+                    num_matches = self._match(features, [place.prior_frames], [place.point_indices])
+                estimate, why = self._pose(features, num_matches, f"place {place_index}", deadline)
+                if estimate is None:
+                    reason = why
+                    continue
+                if best is None or estimate.num_inliers > best.num_inliers:
+                    best, best_place, best_matches = estimate, place_index, num_matches
+                if loop == "first":
+                    break
+        place_frames = places_for_frames[best_place].prior_frames.copy() if best is not None else np.zeros(0, np.int32)
         profiler.end_frame()
         if self.governor is not None:
             self.governor.update(profiler)

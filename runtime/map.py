@@ -29,7 +29,19 @@ pca_mean                        float32 D    optional: PCA fitted on the keyfram
 pca_components                  float32 Dxd  optional: projection to d dims (d <= D)
 keyframe_global_pca             float32 Kxd  optional: PCA'd, L2-normalised keyframe descriptors
 points_freak                    uint8 Px64   optional: binary FREAK descriptor per point
+keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every observation, in
+                                             keyframe_obs order (issue 8: matching against
+                                             the place's observations; ~128 bytes each,
+                                             memory-mapped: 230 MB at the paper's 1.8M)
 ==============================  ===========  ==========================================
+
+``manifest.local_descriptor`` says what the descriptors are: ``kind`` ``sift`` or ``rootsift``
+(RootSIFT, Arandjelovic & Zisserman 2012, requantised to uint8 as
+:func:`hierloc.features.root_sift` does), and ``observations`` (whether
+``keyframe_obs_descriptor`` is there). A map without the key (older hierloc) is plain SIFT.
+The localizer refuses a map whose descriptor kind differs from the profile's
+``features.root_sift`` and, with ``matching.descriptors: observations``, a map without
+per-observation descriptors (both with a message to rebuild the map).
 
 Saving is atomic: everything is written and fsync'ed into a sibling temp directory, which
 then replaces the map (the old one is moved aside first and removed last; a crash between
@@ -89,7 +101,9 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "pca_components": ("float32", ("D", "d")),
     "keyframe_global_pca": ("float32", ("K", "d")),
     "points_freak": ("uint8", ("P", 64)),
+    "keyframe_obs_descriptor": ("uint8", ("O", 128)),
 }
+LOCAL_DESCRIPTOR_KINDS = ("sift", "rootsift")
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 
 
@@ -128,9 +142,13 @@ class Map:
         obs_xy: np.ndarray,
         units: str = "metres",
         metadata: dict | None = None,
+        obs_descriptor: np.ndarray | None = None,
         **optional: np.ndarray,
     ) -> "Map":
-        """Build a map from a flat observation list (both CSR directions are derived here)."""
+        """Build a map from a flat observation list (both CSR directions are derived here).
+
+        ``obs_descriptor`` (uint8 Ox128, in the order of the list) becomes
+        ``keyframe_obs_descriptor``; ``metadata["local_descriptor"]["kind"]`` says sift or rootsift."""
         num_keyframes = len(keyframe_names)
         num_points = len(points_xyz)
         obs_keyframe = np.asarray(obs_keyframe, dtype=np.int64)
@@ -150,6 +168,10 @@ class Map:
             "point_obs_keyframe": obs_keyframe[by_point].astype(np.int32),
             "point_obs_xy": obs_xy[by_point],
         }
+        if obs_descriptor is not None:
+            arrays["keyframe_obs_descriptor"] = np.ascontiguousarray(
+                np.asarray(obs_descriptor, dtype=np.uint8).reshape(-1, 128)[by_keyframe]
+            )
         for name, value in optional.items():
             if value is not None:
                 arrays[name] = np.asarray(value, dtype=ALL_ARRAYS[name][0]) if name in ALL_ARRAYS else value
@@ -179,6 +201,11 @@ class Map:
 
     def has(self, name: str) -> bool:
         return name in self.arrays
+
+    @property
+    def local_descriptor_kind(self) -> str:
+        """``sift`` or ``rootsift``: what ``points_descriptor`` (and the observations') hold."""
+        return str((self.metadata.get("local_descriptor") or {}).get("kind", "sift"))
 
     def keyframe_index(self, name: str) -> int:
         index = self.__dict__.setdefault("_name_index", {n: i for i, n in enumerate(self.keyframe_names)})
@@ -251,6 +278,9 @@ class Map:
         _check_csr(root, "keyframe_obs", self.arrays["keyframe_obs_indptr"], self.arrays["keyframe_obs_point"], dims["P"])
         _check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
         _check_csr_directions_agree(root, self.arrays)
+        kind = self.local_descriptor_kind
+        if kind not in LOCAL_DESCRIPTOR_KINDS:
+            raise _fail(root / MANIFEST, f"local_descriptor kind {kind!r} is not one of {LOCAL_DESCRIPTOR_KINDS}")
         if len(set(self.keyframe_names)) != len(self.keyframe_names):
             raise _fail(root / MANIFEST, "keyframe names are not unique")
         rotations = self.arrays["keyframe_world_from_camera"][:, :3, :3]
@@ -271,12 +301,18 @@ class Map:
             },
             "units": self.units,
             "pose_convention": POSE_CONVENTION,
-            "local_descriptor": {"kind": "sift", "dim": 128, "dtype": "uint8", "selection": "medoid"},
+            "local_descriptor": {
+                "kind": self.local_descriptor_kind,
+                "dim": 128,
+                "dtype": "uint8",
+                "selection": "medoid",
+                "observations": "keyframe_obs_descriptor" in self.arrays,
+            },
             "global_descriptor": self.metadata.get("global_descriptor"),
             "binary_descriptor": ({"kind": "freak", "bytes": 64} if "points_freak" in self.arrays else None),
             "cameras": [camera.to_dict() for camera in self.cameras],
             "keyframes": self.keyframe_names,
-            "metadata": {k: v for k, v in self.metadata.items() if k != "global_descriptor"},
+            "metadata": {k: v for k, v in self.metadata.items() if k not in ("global_descriptor", "local_descriptor")},
         }
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -401,6 +437,8 @@ class Map:
         metadata = dict(manifest.get("metadata") or {})
         if manifest.get("global_descriptor") is not None:
             metadata["global_descriptor"] = manifest["global_descriptor"]
+        if isinstance(manifest.get("local_descriptor"), dict):
+            metadata["local_descriptor"] = {"kind": manifest["local_descriptor"].get("kind", "sift")}
         result = cls(names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path)
         result.validate(path)
         if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:

@@ -71,21 +71,44 @@ def _merge_top2(block_min1, block_arg1, block_min2, offset, best1, best2, index1
 
 
 @njit(cache=True, nogil=True)
-def _ratio_select(query_sqnorm, best1, best2, index1, ratio_sq, num_points, out_query, out_point, out_dist):
-    """Keep the matches passing the ratio test; returns how many were written."""
+def _ratio_select(query_sqnorm, best1, best2, index1, ratio_sq, num_points, column_min, mutual, out_query, out_point, out_dist, out_ratio):
+    """Keep the matches passing the ratio test (and, with ``mutual``, whose point has no closer
+    query: ``column_min`` holds each point's smallest squared distance to any query); returns
+    how many were written. ``out_ratio``: d1 / d2, the match quality PROSAC sorts by."""
     n = 0
     for i in range(best1.shape[0]):
         if index1[i] < 0:
             continue
         d1 = max(best1[i] + query_sqnorm[i], 0.0)
+        ratio = 0.0
         if num_points > 1:
             d2 = max(best2[i] + query_sqnorm[i], 0.0)
             if not d1 < ratio_sq * d2:
                 continue
+            ratio = np.sqrt(d1 / d2) if d2 > 0 else 0.0
+        if mutual and best1[i] + query_sqnorm[i] > column_min[index1[i]]:
+            continue
         out_query[n] = i
         out_point[n] = index1[i]
         out_dist[n] = np.sqrt(d1)
+        out_ratio[n] = ratio
         n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _dedupe_pairs(query, point, ratio, order, keep):
+    """``order`` sorts the matches by (query, point, ratio): keep the first of each pair."""
+    n = 0
+    last_q = -1
+    last_p = -1
+    for k in range(order.shape[0]):
+        i = order[k]
+        if query[i] != last_q or point[i] != last_p:
+            keep[n] = i
+            n += 1
+            last_q = query[i]
+            last_p = point[i]
     return n
 
 
@@ -102,7 +125,7 @@ def _sqnorm_u8(descriptors, out):
 class Matcher:
     """Ratio-test matcher for one map, with buffers sized from the profile."""
 
-    def __init__(self, map, matching_config, max_queries: int):
+    def __init__(self, map, matching_config, max_queries: int, max_frames: int = 32):
         self.config = matching_config
         self.descriptors = map.points_descriptor  # uint8 P x 128 (may be memory-mapped)
         self.max_queries = int(max_queries)
@@ -128,6 +151,30 @@ class Matcher:
         self._match_local = np.empty(self.max_queries, dtype=np.int32)  # index into the place
         self.match_point = np.empty(self.max_queries, dtype=np.int32)  # global point index
         self.match_distance = np.empty(self.max_queries, dtype=np.float32)
+        self.match_ratio = np.empty(self.max_queries, dtype=np.float32)
+        self._column_min = np.empty(capacity, dtype=np.float32)
+        self.mutual = getattr(matching_config, "rule", "ratio") == "mutual"
+        # Per-observation matching (matching.descriptors: observations): one block per prior
+        # keyframe, matches of all of them pooled, up to max_frames x max_queries.
+        arrays = getattr(map, "arrays", None) or {}
+        self.observation_descriptors = arrays.get("keyframe_obs_descriptor")
+        self._obs_indptr = arrays.get("keyframe_obs_indptr")
+        self._obs_point = arrays.get("keyframe_obs_point")
+        self.max_frames = int(max_frames)
+        pooled = self.max_queries * self.max_frames if self.observation_descriptors is not None else 0
+        self.pool_query = np.empty(pooled, dtype=np.int32)
+        self.pool_point = np.empty(pooled, dtype=np.int32)
+        self.pool_distance = np.empty(pooled, dtype=np.float32)
+        self.pool_ratio = np.empty(pooled, dtype=np.float32)
+        self._pool_keep = np.empty(pooled, dtype=np.int64)
+        if self.observation_descriptors is not None and len(self._obs_indptr) > 1:
+            widest = int(np.diff(self._obs_indptr).max())
+            if widest > capacity:
+                self._place_u8 = np.empty((widest, dim), dtype=np.uint8)
+                self._place_f32 = np.empty((widest, dim), dtype=np.float32)
+                self._place_sqnorm = np.empty(widest, dtype=np.float32)
+                self._column_min = np.empty(widest, dtype=np.float32)
+                self._gram = np.empty(self.max_queries * min(CHUNK, widest), dtype=np.float32)
         self.last_method = ""
         self.last_truncated = False
 
@@ -142,6 +189,8 @@ class Matcher:
         if len(self.descriptors):
             query = np.zeros((2, self.descriptors.shape[1]), dtype=np.uint8)
             self(query, np.arange(min(2, len(self.descriptors)), dtype=np.int32), 0.0)
+            if self.observation_descriptors is not None:
+                self.match_frames(query, np.zeros(1, dtype=np.int32))
 
     def __call__(self, query_descriptors: np.ndarray, point_indices: np.ndarray, epsilon: float | None = None):
         """Match; returns ``(query_index, point_index, distance)`` views of length = matches.
@@ -161,6 +210,7 @@ class Matcher:
         num_points = min(num_points, self.max_points)
         if num_queries == 0 or num_points == 0:
             self.last_method = "empty"
+            self.last_count = 0
             return self.match_query[:0], self.match_point[:0], self.match_distance[:0]
         points = point_indices[:num_points]
         place_u8 = self._place_u8[:num_points]
@@ -171,7 +221,7 @@ class Matcher:
         place_f32[...] = place_u8
         query_f32 = self._query_f32[:num_queries]
         query_f32[...] = query[:num_queries]
-        if epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN needs k=2 neighbours
+        if self.mutual or epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
             self.last_method = "exact"
             count = self._exact(query_f32, place_u8, place_f32, num_points)
         else:
@@ -179,7 +229,55 @@ class Matcher:
             count = self._flann(query_f32, place_f32, epsilon)
         # Back from place-local to global point indices.
         np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
+        self.last_count = count
         return self.match_query[:count], self.match_point[:count], self.match_distance[:count]
+
+    def match_frames(self, query_descriptors: np.ndarray, frames: np.ndarray):
+        """Per-observation matching: the query against each keyframe's observations in turn.
+
+        A track has at most one observation per keyframe, so within one keyframe the ratio test
+        compares distinct points (two observations of one point never cancel out); the matches
+        of all keyframes are pooled, a (query, point) pair once with its best ratio, so a query
+        keypoint may match several points (as in hloc's pose_from_cluster). Exact search only:
+        a keyframe holds a few thousand observations, below the measured FLANN crossover.
+        Returns ``(query_index, point_index, distance, ratio)`` views, overwritten by the next call.
+        """
+        if self.observation_descriptors is None:
+            raise ValueError(
+                "matching.descriptors: observations needs a map with keyframe_obs_descriptor "
+                "(built by an older hierloc: rebuild it with `hierloc map build`)"
+            )
+        query = query_descriptors
+        num_queries = min(len(query), self.max_queries)
+        self.last_truncated = len(query) > self.max_queries or len(frames) > self.max_frames
+        self.last_method = "observations"
+        total = 0
+        if num_queries:
+            query_f32 = self._query_f32[:num_queries]
+            query_f32[...] = query[:num_queries]
+            for frame in frames[: self.max_frames]:
+                start, stop = int(self._obs_indptr[frame]), int(self._obs_indptr[frame + 1])
+                num_obs = stop - start
+                if num_obs == 0:
+                    continue
+                place_u8 = self._place_u8[:num_obs]
+                place_u8[...] = self.observation_descriptors[start:stop]
+                place_f32 = self._place_f32[:num_obs]
+                place_f32[...] = place_u8
+                count = self._exact(query_f32, place_u8, place_f32, num_obs)
+                end = total + count
+                self.pool_query[total:end] = self.match_query[:count]
+                # observation index (local to the keyframe) -> global point index
+                np.take(self._obs_point[start:stop], self._match_local[:count], out=self.pool_point[total:end], mode="clip")
+                self.pool_distance[total:end] = self.match_distance[:count]
+                self.pool_ratio[total:end] = self.match_ratio[:count]
+                total = end
+        q, p, r = self.pool_query[:total], self.pool_point[:total], self.pool_ratio[:total]
+        order = np.lexsort((r, p, q))
+        n = _dedupe_pairs(q, p, r, order, self._pool_keep)
+        keep = self._pool_keep[:n]
+        self.last_count = n
+        return q[keep], p[keep], self.pool_distance[:total][keep], r[keep]
 
     def _exact(self, query_f32, place_u8, place_f32, num_points) -> int:
         num_queries = len(query_f32)
@@ -196,6 +294,10 @@ class Matcher:
         block_arg1 = self._block_arg1[:num_queries]
         block_min1 = self._block_min1[:num_queries]
         block_min2 = self._block_min2[:num_queries]
+        query_sqnorm = self._query_sqnorm[:num_queries]
+        np.einsum("ij,ij->i", query_f32, query_f32, out=query_sqnorm)
+        mutual = self.mutual
+        column_min = self._column_min[:num_points]
         for start in range(0, num_points, CHUNK):
             stop = min(start + CHUNK, num_points)
             width = stop - start
@@ -203,6 +305,9 @@ class Matcher:
             np.matmul(query_f32, place_f32[start:stop].T, out=gram)
             gram *= -2.0
             gram += sqnorm[start:stop]  # |p|^2 - 2 q.p: |q - p|^2 up to the per-query |q|^2
+            if mutual:  # the mutual check compares across queries: needs the whole distance
+                gram += query_sqnorm[:, None]
+                np.min(gram, axis=0, out=column_min[start:stop])
             np.argmin(gram, axis=1, out=block_arg1)
             flat = self._flat_index[:num_queries]
             np.multiply(rows, width, out=flat)
@@ -215,9 +320,10 @@ class Matcher:
             else:
                 block_min2.fill(np.inf)
             _merge_top2(block_min1, block_arg1, block_min2, start, best1, best2, index1)
-        query_sqnorm = self._query_sqnorm[:num_queries]
-        np.einsum("ij,ij->i", query_f32, query_f32, out=query_sqnorm)
         ratio_sq = np.float32(self.config.ratio) ** 2
+        if mutual:  # the block values already hold |q|^2
+            query_sqnorm = self._block_min2[:num_queries]
+            query_sqnorm.fill(0.0)
         return _ratio_select(
             query_sqnorm,
             best1,
@@ -225,9 +331,12 @@ class Matcher:
             index1,
             ratio_sq,
             num_points,
+            column_min,
+            mutual,
             self.match_query,
             self._match_local,
             self.match_distance,
+            self.match_ratio,
         )
 
     def _flann(self, query_f32, place_f32, epsilon) -> int:
@@ -252,9 +361,12 @@ class Matcher:
             index1,
             ratio_sq,
             len(place_f32),
+            self._column_min,
+            False,
             self.match_query,
             self._match_local,
             self.match_distance,
+            self.match_ratio,
         )
 
 

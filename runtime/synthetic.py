@@ -581,5 +581,6 @@ def synthetic_map(
         obs_keyframe=obs_keyframe,
         obs_point=obs_point,
         obs_xy=obs_xy,
-        metadata={"source": "hierloc.synthetic.synthetic_map", "seed": int(seed)},
+        # random SIFT-like descriptors of no particular kind: recorded as the default profile's
+        metadata={"source": "hierloc.synthetic.synthetic_map", "seed": int(seed), "local_descriptor": {"kind": "rootsift"}},
     )

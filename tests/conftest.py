@@ -113,6 +113,9 @@ def build_synthetic_map(num_map_frames=16, num_query_frames=4, seed=0):
         np.concatenate(obs_keyframe),
         np.concatenate(obs_point),
         np.concatenate(obs_xy),
+        # every observation carries its point's descriptor (the render has one per keypoint)
+        obs_descriptor=np.concatenate(descriptors)[np.concatenate(obs_point)],
+        metadata={"local_descriptor": {"kind": "rootsift" if extractor.config.root_sift else "sift"}},
     )
     queries = []
     for j in range(num_query_frames):

@@ -311,10 +311,19 @@ def import_colmap_args(sparse, database, images, out):
 def test_import_colmap_round_trip(dataset, colmap_copy, tmp_path, run_hierloc):
     original, sparse, database = colmap_copy
     out = tmp_path / "imported"
-    status, stdout, _ = run_hierloc(*import_colmap_args(sparse, database, dataset("templering") / "images", out), "--units", "metres")
+    status, stdout, _ = run_hierloc(
+        *import_colmap_args(sparse, database, dataset("templering") / "images", out),
+        "--units",
+        "metres",
+        # the database holds the map's own descriptors (RootSIFT with the default profile)
+        "--database-descriptors",
+        original.local_descriptor_kind,
+    )
     assert status == 0
     assert "median_reprojection_error_px" in stdout
     imported = Map.load(out, verify=True)
+    assert imported.local_descriptor_kind == original.local_descriptor_kind
+    assert imported.keyframe_obs_descriptor.shape == (imported.num_observations, 128)
     assert imported.keyframe_names == original.keyframe_names
     np.testing.assert_allclose(imported.keyframe_world_from_camera, original.keyframe_world_from_camera, atol=1e-12)
     # FREAK may drop a few border points; every kept point must be an original one, unchanged

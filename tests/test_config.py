@@ -9,7 +9,7 @@ def test_default_profile_has_paper_settings():
     assert profile.retrieval.num_prior_frames == 10
     assert profile.matching.epsilon == 3.0
     assert profile.pose.min_inliers == 12
-    assert profile.localizer.stop_at_first_valid is True
+    assert profile.localizer.place_loop in ("first", "best", "pooled")
 
 
 def test_shipped_profiles_load_and_inherit():
@@ -55,3 +55,41 @@ def test_empty_file_gives_defaults_and_replace_overrides(tmp_path):
     assert profile == Profile()
     changed = profile.replace(matching={"epsilon": 0.5})
     assert changed.matching.epsilon == 0.5 and profile.matching.epsilon == 3.0
+
+
+def test_paper_profile_is_the_pipeline_before_issue_8():
+    from hierloc.config import FeaturesConfig, LocalizerConfig, MatchingConfig, PoseConfig
+
+    paper = load_profile("paper")
+    assert paper.pose == PoseConfig() and paper.pose.solver == "p3p" and paper.pose.refine_anneal_px == 0.0
+    assert paper.matching == MatchingConfig()
+    assert paper.localizer == LocalizerConfig(prior="retrieval")
+    assert paper.features.root_sift is FeaturesConfig().root_sift is False
+    default = load_profile("default")
+    assert (default.features.root_sift, default.matching.rule, default.pose.solver, default.localizer.place_loop) == (
+        True,
+        "mutual",
+        "usac",
+        "pooled",
+    )
+
+
+def test_issue_8_options_are_validated():
+    from hierloc.config import ProfileError
+
+    profile = load_profile("default")
+    for section, key, value, message in [
+        ("matching", "descriptors", "kmedoids", "descriptors"),
+        ("matching", "rule", "both", "rule"),
+        ("pose", "solver", "lmeds", "solver"),
+        ("pose", "round_iterations", 0, "round_iterations"),
+        ("pose", "max_time_ms", -1.0, "max_time_ms"),
+        ("pose", "refine_anneal_px", -1.0, "refine_anneal_px"),
+        ("localizer", "place_loop", "all", "place_loop"),
+        ("localizer", "accept_min_inlier_ratio", 1.5, "accept_min_inlier_ratio"),
+        ("localizer", "accept_min_inliers", 3, "accept_min_inliers"),
+    ]:
+        with pytest.raises(ProfileError, match=message):
+            profile.replace(**{section: {key: value}})
+    # the old boolean still reads
+    assert profile.replace(localizer={"stop_at_first_valid": False}).localizer.place_loop == "best"

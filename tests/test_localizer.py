@@ -46,8 +46,8 @@ def test_localizes_synthetic_queries_with_oracle_prior(synthetic, profile):
 def test_all_prior_and_try_all_places(synthetic, profile):
     map, queries = synthetic
     image, camera, truth = queries[0]
-    first = Localizer(map, profile).localize(image, camera)
-    best = Localizer(map, profile.replace(localizer={"stop_at_first_valid": False})).localize(image, camera)
+    first = Localizer(map, profile.replace(localizer={"place_loop": "first"})).localize(image, camera)
+    best = Localizer(map, profile.replace(localizer={"place_loop": "best"})).localize(image, camera)
     assert first.success and best.success
     assert len(first.prior_frames) == map.num_keyframes
     assert best.places_tried == best.places_found >= first.places_tried
@@ -57,8 +57,8 @@ def test_all_prior_and_try_all_places(synthetic, profile):
     facing = int(oracle_prior_frames(map, truth, 1)[0])
     opposite = (facing + map.num_keyframes // 2) % map.num_keyframes
     prior = np.array([facing, opposite], np.int32)
-    first = Localizer(map, profile).localize(image, camera, prior_frames=prior)
-    best = Localizer(map, profile.replace(localizer={"stop_at_first_valid": False})).localize(image, camera, prior_frames=prior)
+    first = Localizer(map, profile.replace(localizer={"place_loop": "first"})).localize(image, camera, prior_frames=prior)
+    best = Localizer(map, profile.replace(localizer={"place_loop": "best"})).localize(image, camera, prior_frames=prior)
     assert first.places_found == best.places_found == 2
     # Places are ordered by size, so the facing frame's place may come second: the loop goes on
     # past a place that fails and stops at the one that localizes.
@@ -90,7 +90,10 @@ def test_steady_state_allocates_no_large_arrays(synthetic, profile, epsilon):
     map, queries = synthetic
     # 1,000 keypoints and a 4-frame prior keep 50 frames under tracemalloc quick; the 4 frames
     # still make an ~9k-point place (above 100 x 64 checks: epsilon 3 takes the FLANN path).
-    localizer = Localizer(map, profile.replace(matching={"epsilon": epsilon}, features={"max_keypoints": 1000}))
+    # The mutual check needs every point's nearest query: exact search only; FLANN's path is the
+    # one-sided ratio test's.
+    rule = "mutual" if epsilon == 0 else "ratio"
+    localizer = Localizer(map, profile.replace(matching={"epsilon": epsilon, "rule": rule}, features={"max_keypoints": 1000}))
     image, camera, truth = queries[0]
     gray = to_grayscale(image)
     prior = oracle_prior_frames(map, truth, 4)
@@ -157,7 +160,7 @@ def test_numba_cache_dir_choice(monkeypatch, tmp_path):
 def test_map_built_with_other_feature_settings_is_refused(synthetic, profile):
     map, _ = synthetic
     saved = map.metadata
-    map.metadata = {**saved, "build": {"features": {"root_sift": False}}}
+    map.metadata = {**saved, "build": {"features": {"root_sift": False}}, "local_descriptor": {"kind": "sift"}}
     try:
         with pytest.raises(ValueError) as error:
             Localizer(map, profile.replace(features={"root_sift": True}))
@@ -166,3 +169,77 @@ def test_map_built_with_other_feature_settings_is_refused(synthetic, profile):
         map.metadata = saved
     message = str(error.value)
     assert "features.root_sift = False" in message and "features.root_sift = True" in message
+
+
+# --- place loop, acceptance test, deadline (issue 8) ---------------------------------------------
+def test_acceptance_test_values():
+    from hierloc.config import LocalizerConfig
+    from hierloc.localizer import accepted
+
+    config = LocalizerConfig(accept_min_inliers=12, accept_min_inlier_ratio=0.25)
+    assert accepted(12, 48, config)  # exactly at both bounds
+    assert not accepted(11, 20, config)  # too few inliers
+    assert not accepted(12, 49, config)  # 12 / 49 < 0.25
+    assert not accepted(12, 0, config)
+    assert accepted(100, 100, LocalizerConfig(accept_min_inlier_ratio=1.0))
+
+
+def test_acceptance_ratio_rejects_a_pose_with_little_support(synthetic, profile):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    prior = oracle_prior_frames(map, truth, 5)
+    plain = Localizer(map, profile).localize(image, camera, prior_frames=prior)
+    assert plain.success
+    ratio = plain.num_inliers / plain.num_matches
+    strict = profile.replace(localizer={"accept_min_inlier_ratio": min(1.0, ratio * 1.5 + 0.01)})
+    result = Localizer(map, strict).localize(image, camera, prior_frames=prior)
+    assert not result.success
+    assert "matches (<" in result.reason or "rejected" in result.reason
+
+
+@pytest.mark.parametrize("loop", ["first", "best", "pooled"])
+def test_place_loops_localize(synthetic, profile, loop):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    facing = int(oracle_prior_frames(map, truth, 1)[0])
+    opposite = (facing + map.num_keyframes // 2) % map.num_keyframes
+    prior = np.array([facing, opposite], np.int32)
+    result = Localizer(map, profile.replace(localizer={"place_loop": loop})).localize(image, camera, prior_frames=prior)
+    assert result.success and result.places_found == 2
+    assert pose_error(result.world_from_camera, truth)[0] < 0.05
+    if loop == "pooled":  # one PnP over both places' matches
+        assert result.places_tried == 2 and sorted(result.place_frames.tolist()) == sorted(prior.tolist())
+    if loop == "best":
+        assert result.places_tried == 2
+
+
+def test_deadline_stops_the_place_loop(synthetic, profile):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    facing = int(oracle_prior_frames(map, truth, 1)[0])
+    opposite = (facing + map.num_keyframes // 2) % map.num_keyframes
+    prior = np.array([opposite, facing], np.int32)
+    now = [0.0]
+    best = profile.replace(localizer={"place_loop": "best"})
+    localizer = Localizer(map, best, clock=lambda: now[0])
+    result = localizer.localize(image, camera, prior_frames=prior, deadline=1.0)  # not reached
+    assert result.places_tried == 2
+    result = localizer.localize(image, camera, prior_frames=prior, deadline=-1.0)  # already passed
+    assert result.places_tried == 1
+    assert result.success or "deadline passed" in result.reason
+
+
+def test_map_descriptor_checks(synthetic, profile):
+    map, _ = synthetic
+    with pytest.raises(ValueError, match="rebuild"):
+        Localizer(map.with_arrays(), profile.replace(features={"root_sift": not profile.features.root_sift}))
+    from hierloc.map import Map
+
+    plain = Map(
+        map.keyframe_names,
+        map.cameras,
+        {k: v for k, v in map.arrays.items() if k != "keyframe_obs_descriptor"},
+        metadata=dict(map.metadata),
+    )
+    with pytest.raises(ValueError, match="keyframe_obs_descriptor.*rebuild"):
+        Localizer(plain, profile.replace(matching={"descriptors": "observations"}))

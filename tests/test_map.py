@@ -289,3 +289,75 @@ def test_in_memory_validation_names_the_problem():
         m.with_arrays(points_freak=np.zeros((3, 64), dtype=np.uint8))
     with pytest.raises(MapError, match="unknown map array"):
         m.with_arrays(colours=np.zeros((30, 3)))
+
+
+# --- per-observation descriptors and the descriptor kind (issue 8) --------------------------------
+def observation_map(kind: str = "rootsift") -> Map:
+    base = small_map(3, freak=False)
+    rng = np.random.default_rng(5)
+    descriptors = rng.integers(0, 256, (base.num_observations, 128), dtype=np.uint8)
+    built = base.with_arrays(keyframe_obs_descriptor=descriptors)
+    built.metadata["local_descriptor"] = {"kind": kind}
+    return built
+
+
+def test_observation_descriptors_round_trip(tmp_path):
+    built = observation_map()
+    path = built.save(tmp_path / "map")
+    loaded = Map.load(path)
+    np.testing.assert_array_equal(loaded.keyframe_obs_descriptor, built.keyframe_obs_descriptor)
+    assert loaded.local_descriptor_kind == "rootsift"
+    manifest = json.loads((path / MANIFEST).read_text())
+    assert manifest["local_descriptor"]["kind"] == "rootsift" and manifest["local_descriptor"]["observations"] is True
+    assert "local_descriptor" not in manifest["metadata"]
+
+
+def test_from_observations_orders_observation_descriptors_by_keyframe():
+    rng = np.random.default_rng(1)
+    camera = Camera("PINHOLE", 64, 48, (50.0, 50.0, 32.0, 24.0))
+    descriptors = rng.integers(0, 256, (4, 128), dtype=np.uint8)
+    built = Map.from_observations(
+        ["a", "b"],
+        [camera],
+        np.zeros(2, np.int32),
+        np.stack([np.eye(4)] * 2),
+        rng.normal(size=(2, 3)),
+        rng.integers(0, 256, (2, 128), dtype=np.uint8),
+        obs_keyframe=np.array([1, 0, 1, 0]),
+        obs_point=np.array([0, 0, 1, 1]),
+        obs_xy=np.zeros((4, 2)),
+        obs_descriptor=descriptors,
+    )
+    # keyframe-major: (kf 0, pt 0), (kf 0, pt 1), (kf 1, pt 0), (kf 1, pt 1) = inputs 1, 3, 0, 2
+    np.testing.assert_array_equal(built.keyframe_obs_descriptor, descriptors[[1, 3, 0, 2]])
+
+
+def test_old_map_without_observation_descriptors_loads_as_sift(saved):
+    original, path = saved
+    loaded = Map.load(path)
+    assert not loaded.has("keyframe_obs_descriptor") and loaded.local_descriptor_kind == "sift"
+    manifest = json.loads((path / MANIFEST).read_text())
+    del manifest["local_descriptor"]  # a manifest written before the key existed
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    assert Map.load(path).local_descriptor_kind == "sift"
+
+
+def test_refuses_observation_descriptors_of_wrong_shape_or_dtype(tmp_path):
+    built = observation_map()
+    path = built.save(tmp_path / "map")
+    descriptors = np.asarray(built.keyframe_obs_descriptor)
+    rewrite_array(path, "keyframe_obs_descriptor", descriptors[:-1])
+    with pytest.raises(MapError, match=rf"keyframe_obs_descriptor\.npy: shape is \({built.num_observations - 1}, 128\)"):
+        Map.load(path)
+    rewrite_array(path, "keyframe_obs_descriptor", descriptors.astype(np.int16))
+    with pytest.raises(MapError, match=r"keyframe_obs_descriptor\.npy: dtype is int16, expected uint8"):
+        Map.load(path)
+
+
+def test_refuses_unknown_descriptor_kind(tmp_path):
+    path = observation_map().save(tmp_path / "map")
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["local_descriptor"]["kind"] = "surf"
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(MapError, match=r"manifest\.json: local_descriptor kind 'surf'"):
+        Map.load(path)

@@ -113,3 +113,89 @@ def test_exact_limit_follows_epsilon():
     matcher = Matcher(FakeMap(np.zeros((10, 128), np.uint8)), MatchingConfig(max_place_points=10), max_queries=4)
     assert matcher.exact_limit(0.0) == 10
     assert matcher.exact_limit(9.0) == 2600 and matcher.exact_limit(3.0) == 6400 and matcher.exact_limit(0.5) == 17100
+
+
+# --- per-observation descriptors and the mutual check (issue 8) -----------------------------------
+def observation_map(rng, num_points=40):
+    """Two keyframes observing the same points; each observation has its own descriptor, the
+    second keyframe's far from the first's (another viewpoint)."""
+    from hierloc.geometry import Camera
+    from hierloc.map import Map
+
+    first = sift_like(rng, num_points)
+    second = sift_like(rng, num_points)
+    camera = Camera.from_string("PINHOLE 640 480 500 500 320 240")
+    poses = np.stack([np.eye(4), np.eye(4)])
+    poses[1, 0, 3] = 1.0
+    obs_keyframe = np.repeat([0, 1], num_points)
+    obs_point = np.tile(np.arange(num_points), 2)
+    built = Map.from_observations(
+        ["a.png", "b.png"],
+        [camera],
+        np.zeros(2, np.int32),
+        poses,
+        rng.normal(size=(num_points, 3)),
+        points_descriptor=first,  # the "medoid": the first keyframe's descriptor
+        obs_keyframe=obs_keyframe,
+        obs_point=obs_point,
+        obs_xy=rng.uniform(0, 400, (2 * num_points, 2)),
+        obs_descriptor=np.concatenate([first, second]),
+    )
+    return built, first, second
+
+
+def test_observations_match_the_view_the_medoid_misses():
+    rng = np.random.default_rng(7)
+    built, first, second = observation_map(rng)
+    # Queries: noisy copies of the second keyframe's view of points 0..19.
+    query = np.clip(second[:20].astype(int) + rng.integers(-8, 9, (20, 128)), 0, 255).astype(np.uint8)
+    medoid = Matcher(built, MatchingConfig(epsilon=0.0, descriptors="medoid"), 20)
+    q, p, _ = medoid(query, np.arange(built.num_points, dtype=np.int32))
+    assert np.sum(p == q) < 6  # against the first view's descriptors: mostly lost
+    matcher = Matcher(built, MatchingConfig(epsilon=0.0, descriptors="observations"), 20, max_frames=2)
+    q, p, d, ratio = matcher.match_frames(query, np.array([0, 1], dtype=np.int32))
+    assert len(q) >= 18
+    assert (p == q).all()  # point i from query i, global point indices
+    assert (ratio >= 0).all() and (ratio < 0.8).all()
+    assert q.dtype == np.int32 and p.dtype == np.int32 and d.shape == q.shape
+
+
+def test_observations_pool_a_pair_once_and_keep_its_best_ratio():
+    rng = np.random.default_rng(8)
+    built, first, _ = observation_map(rng)
+    # Make both keyframes' descriptors of point 0 near-identical: the query matches point 0 in
+    # both; the pair must come back once.
+    arrays = dict(built.arrays)
+    obs = np.array(arrays["keyframe_obs_descriptor"])
+    obs[built.num_points] = obs[0]
+    built = built.with_arrays(keyframe_obs_descriptor=obs)
+    matcher = Matcher(built, MatchingConfig(epsilon=0.0, descriptors="observations"), 5, max_frames=2)
+    q, p, _, _ = matcher.match_frames(first[:1], np.array([0, 1], dtype=np.int32))
+    assert list(zip(q.tolist(), p.tolist())) == [(0, 0)]
+
+
+def test_observations_empty_query_and_missing_array():
+    rng = np.random.default_rng(9)
+    built, _, _ = observation_map(rng)
+    matcher = Matcher(built, MatchingConfig(epsilon=0.0, descriptors="observations"), 5, max_frames=2)
+    q, p, d, r = matcher.match_frames(np.zeros((0, 128), np.uint8), np.array([0, 1], dtype=np.int32))
+    assert len(q) == len(p) == len(d) == len(r) == 0
+    plain = Matcher(FakeMap(sift_like(rng, 10)), MatchingConfig(), 5)
+    with pytest.raises(ValueError, match="rebuild"):
+        plain.match_frames(np.zeros((1, 128), np.uint8), np.array([0], dtype=np.int32))
+
+
+def test_mutual_check_keeps_only_the_nearest_query_of_a_point():
+    rng = np.random.default_rng(10)
+    points = sift_like(rng, 50)
+    near = np.clip(points[3].astype(int) + rng.integers(-3, 4, 128), 0, 255).astype(np.uint8)
+    far = np.clip(points[3].astype(int) + rng.integers(-12, 13, 128), 0, 255).astype(np.uint8)
+    query = np.stack([far, near])
+    ratio_only = Matcher(FakeMap(points), MatchingConfig(epsilon=0.0), 2)
+    q, p, _ = ratio_only(query, np.arange(50, dtype=np.int32))
+    assert sorted(q.tolist()) == [0, 1] and (p == 3).all()
+    mutual = Matcher(FakeMap(points), MatchingConfig(epsilon=0.0, rule="mutual"), 2)
+    q, p, d = mutual(query, np.arange(50, dtype=np.int32))
+    assert q.tolist() == [1] and p.tolist() == [3]
+    expected = np.linalg.norm(near.astype(float) - points[3].astype(float))
+    assert d[0] == pytest.approx(expected, rel=1e-5)

@@ -19,7 +19,7 @@ def scene(rng, num, outlier_ratio, camera=CAMERA):
     return world_from_camera, pixels, points_world, ~outliers
 
 
-@pytest.mark.parametrize("solver", ["p3p", "magsac"])
+@pytest.mark.parametrize("solver", ["p3p", "magsac", "usac"])
 def test_recovers_pose_with_outliers(solver):
     rng = np.random.default_rng(0)
     truth, pixels, points, inlier_mask = scene(rng, 300, 0.5)
@@ -70,3 +70,82 @@ def test_distortion_is_used():
     estimate = estimate_pose(pixels.reshape(-1, 2), points, camera, PoseConfig())
     dt, dr = pose_error(estimate.world_from_camera, truth)
     assert dt < 1e-4 and dr < 1e-3
+
+
+# --- usac: PROSAC order, iteration and time caps (issue 8) ----------------------------------------
+class FakeClock:
+    """Advances ``step`` seconds every time it is read."""
+
+    def __init__(self, step=0.001):
+        self.now, self.step, self.reads = 0.0, step, 0
+
+    def __call__(self):
+        self.reads += 1
+        self.now += self.step
+        return self.now
+
+
+def test_required_iterations_bound():
+    from hierloc.pose import required_iterations
+
+    # log(1 - 0.99) / log(1 - 0.5^3) = 34.5
+    assert required_iterations(0.5, 0.99) == pytest.approx(np.log(0.01) / np.log(1 - 0.125))
+    assert required_iterations(1.0, 0.99) == 1.0
+    assert required_iterations(0.0, 0.99) == np.inf
+
+
+def test_prosac_uses_the_quality_order():
+    # 90 % outliers and 30 iterations: sampled best-first, the true matches come first and the
+    # pose is found; with the order reversed the same budget finds nothing.
+    found_good = found_reversed = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        truth, pixels, points, inlier_mask = scene(rng, 400, 0.9)
+        quality = np.where(inlier_mask, 0.1, 0.9) + rng.random(400) * 0.01
+        config = PoseConfig(solver="usac", iterations=30, round_iterations=30)
+        good = estimate_pose(pixels, points, CAMERA, config, quality=quality)
+        reversed_ = estimate_pose(pixels, points, CAMERA, config, quality=1.0 - quality)
+        found_good += good.success
+        found_reversed += reversed_.success
+        if good.success:
+            # Inliers come back as indices into the caller's (unsorted) matches.
+            assert inlier_mask[good.inliers].mean() > 0.95
+            assert pose_error(good.world_from_camera, truth)[0] < 0.05
+    assert found_good == 6
+    assert found_reversed == 0
+
+
+def test_usac_iteration_cap_on_a_hopeless_place():
+    rng = np.random.default_rng(3)
+    _, pixels, points, _ = scene(rng, 200, 1.0)  # no true match at all
+    config = PoseConfig(solver="usac", iterations=500, round_iterations=100)
+    estimate = estimate_pose(pixels, points, CAMERA, config, clock=FakeClock(0.0))
+    assert not estimate.success
+    assert estimate.iterations == 500 and estimate.rounds == 5
+
+
+def test_usac_time_cap_and_deadline_with_an_injected_clock():
+    rng = np.random.default_rng(4)
+    _, pixels, points, _ = scene(rng, 200, 1.0)
+    config = PoseConfig(solver="usac", iterations=10_000, round_iterations=50, max_time_ms=2.5)
+    clock = FakeClock(0.001)  # 1 ms per read: the start, then once after every round
+    estimate = estimate_pose(pixels, points, CAMERA, config, clock=clock)
+    assert estimate.rounds == 3 and estimate.iterations == 150  # 1, 2, 3 ms: the third passes 2.5 ms
+    # A deadline already passed stops after the first round (a round always runs).
+    clock = FakeClock(0.001)
+    estimate = estimate_pose(pixels, points, CAMERA, replace_config(config, max_time_ms=0.0), clock=clock, deadline=0.0)
+    assert estimate.rounds == 1
+
+
+def test_usac_stops_when_confident():
+    rng = np.random.default_rng(5)
+    _, pixels, points, _ = scene(rng, 300, 0.3)
+    config = PoseConfig(solver="usac", iterations=10_000, round_iterations=100)
+    estimate = estimate_pose(pixels, points, CAMERA, config, clock=FakeClock(0.0))
+    assert estimate.success and estimate.rounds == 1  # 70 % inliers: ~24 iterations suffice
+
+
+def replace_config(config, **changes):
+    from dataclasses import replace
+
+    return replace(config, **changes)

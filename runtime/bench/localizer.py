@@ -35,9 +35,9 @@ def add_parsers(verbs) -> None:
     p.add_argument(
         "--loop",
         nargs="+",
-        default=["first"],
-        choices=["first", "all"],
-        help="first: stop at the first valid place (paper); all: try every place (hloc)",
+        default=["pooled"],
+        choices=["first", "best", "pooled"],
+        help="first: stop at the first accepted place (paper); best: try every place; pooled: one PnP over all places' matches (hloc)",
     )
     p.add_argument("--profile", default="default")
     p.add_argument("--repeats", type=int, default=1, help="passes over the queries per setting")
@@ -99,7 +99,7 @@ def cmd_localize(args) -> int:
                 setting = profile.replace(
                     matching={"epsilon": epsilon},
                     retrieval={"num_prior_frames": num} if args.prior != "all" else {},
-                    localizer={"stop_at_first_valid": loop == "first"},
+                    localizer={"place_loop": loop},
                 )
                 localizer = Localizer(built, setting)
                 timings, errors, localized, tried = [], [], 0, []

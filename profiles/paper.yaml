@@ -1,0 +1,21 @@
+# hierloc before issue 8, the paper's pipeline: one SIFT descriptor per 3D point (the medoid),
+# one-sided ratio test, P3P RANSAC at 4 px to its 10,000-iteration cap, the first valid place
+# ends the search. Kept to reproduce the paper's numbers and as `hierloc-bench compare`'s "before".
+base: default
+name: paper
+features:
+  root_sift: false
+matching:
+  descriptors: medoid
+  rule: ratio
+pose:
+  solver: p3p
+  reprojection_error_px: 4.0
+  iterations: 10000
+  refine_anneal_px: 0.0
+  max_time_ms: 0.0
+  round_iterations: 250
+localizer:
+  place_loop: first
+  accept_min_inliers: 12
+  accept_min_inlier_ratio: 0.0
