@@ -50,9 +50,10 @@ def accepted(num_inliers: int, num_matches: int, config) -> bool:
 def check_map_descriptors(map, profile) -> None:
     """Refuse a map whose local descriptors do not fit the profile, saying how to fix it."""
     where = map.path or "the map"
-    kind = map.local_descriptor_kind if hasattr(map, "local_descriptor_kind") else "sift"
+    # Maps saved by any hierloc record the kind (older ones: "sift"); unrecorded (None): unchecked.
+    kind = getattr(map, "local_descriptor_kind", None)
     wanted = "rootsift" if profile.features.root_sift else "sift"
-    if kind != wanted:
+    if kind is not None and kind != wanted:
         raise ValueError(
             f"{where}: holds {kind} descriptors but the profile {profile.name!r} matches {wanted} "
             f"(features.root_sift: {str(profile.features.root_sift).lower()}); rebuild the map with this "

@@ -38,7 +38,8 @@ keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every o
 ``manifest.local_descriptor`` says what the descriptors are: ``kind`` ``sift`` or ``rootsift``
 (RootSIFT, Arandjelovic & Zisserman 2012, requantised to uint8 as
 :func:`hierloc.features.root_sift` does), and ``observations`` (whether
-``keyframe_obs_descriptor`` is there). A map without the key (older hierloc) is plain SIFT.
+``keyframe_obs_descriptor`` is there). Maps saved before issue 8 say ``sift`` (they are) and
+have no per-observation descriptors; ``null`` (an in-memory map made without it) is unchecked.
 The localizer refuses a map whose descriptor kind differs from the profile's
 ``features.root_sift`` and, with ``matching.descriptors: observations``, a map without
 per-observation descriptors (both with a message to rebuild the map).
@@ -125,6 +126,9 @@ class Map:
     units: str = "metres"
     metadata: dict = field(default_factory=dict)
     path: Path | None = None
+    # sift | rootsift (manifest local_descriptor.kind); None: not recorded (an in-memory map made
+    # without it, e.g. a test's), which the localizer does not check
+    descriptor_kind: str | None = None
     integrity: str = "not checked (not loaded from disk)"
 
     # --- construction ---------------------------------------------------------------------
@@ -203,9 +207,10 @@ class Map:
         return name in self.arrays
 
     @property
-    def local_descriptor_kind(self) -> str:
-        """``sift`` or ``rootsift``: what ``points_descriptor`` (and the observations') hold."""
-        return str((self.metadata.get("local_descriptor") or {}).get("kind", "sift"))
+    def local_descriptor_kind(self) -> str | None:
+        """``sift`` or ``rootsift``: what ``points_descriptor`` (and the observations') hold;
+        ``None`` when not recorded. Builders may pass it as ``metadata["local_descriptor"]``."""
+        return self.descriptor_kind or (self.metadata.get("local_descriptor") or {}).get("kind")
 
     def keyframe_index(self, name: str) -> int:
         index = self.__dict__.setdefault("_name_index", {n: i for i, n in enumerate(self.keyframe_names)})
@@ -234,7 +239,7 @@ class Map:
             if name not in ALL_ARRAYS:
                 raise MapError(f"unknown map array {name!r}")
             merged[name] = np.ascontiguousarray(value, dtype=ALL_ARRAYS[name][0])
-        result = Map(self.keyframe_names, self.cameras, merged, self.units, dict(self.metadata), self.path)
+        result = Map(self.keyframe_names, self.cameras, merged, self.units, dict(self.metadata), self.path, self.descriptor_kind)
         result.validate(Path("<in memory>"))
         return result
 
@@ -279,7 +284,7 @@ class Map:
         _check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
         _check_csr_directions_agree(root, self.arrays)
         kind = self.local_descriptor_kind
-        if kind not in LOCAL_DESCRIPTOR_KINDS:
+        if kind is not None and kind not in LOCAL_DESCRIPTOR_KINDS:
             raise _fail(root / MANIFEST, f"local_descriptor kind {kind!r} is not one of {LOCAL_DESCRIPTOR_KINDS}")
         if len(set(self.keyframe_names)) != len(self.keyframe_names):
             raise _fail(root / MANIFEST, "keyframe names are not unique")
@@ -437,9 +442,10 @@ class Map:
         metadata = dict(manifest.get("metadata") or {})
         if manifest.get("global_descriptor") is not None:
             metadata["global_descriptor"] = manifest["global_descriptor"]
-        if isinstance(manifest.get("local_descriptor"), dict):
-            metadata["local_descriptor"] = {"kind": manifest["local_descriptor"].get("kind", "sift")}
-        result = cls(names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path)
+        kind = manifest["local_descriptor"].get("kind") if isinstance(manifest.get("local_descriptor"), dict) else None
+        result = cls(
+            names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path, descriptor_kind=kind
+        )
         result.validate(path)
         if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:
             raise _fail(manifest_path, f"counts {_short(counts, 200)} do not match the arrays")

@@ -243,3 +243,15 @@ def test_map_descriptor_checks(synthetic, profile):
     )
     with pytest.raises(ValueError, match="keyframe_obs_descriptor.*rebuild"):
         Localizer(plain, profile.replace(matching={"descriptors": "observations"}))
+
+
+def test_an_old_sift_map_is_refused_by_the_rootsift_default(synthetic, profile, tmp_path):
+    map, _ = synthetic
+    old = map.with_arrays()
+    old.descriptor_kind = "sift"  # what a map saved before issue 8 records
+    path = old.save(tmp_path / "old")
+    from hierloc.map import Map
+
+    with pytest.raises(ValueError, match="holds sift descriptors.*rebuild"):
+        Localizer(Map.load(path), profile.replace(features={"root_sift": True}))
+    Localizer(Map.load(path), profile.replace(features={"root_sift": False}, matching={"descriptors": "medoid"}))

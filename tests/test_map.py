@@ -306,7 +306,7 @@ def test_observation_descriptors_round_trip(tmp_path):
     path = built.save(tmp_path / "map")
     loaded = Map.load(path)
     np.testing.assert_array_equal(loaded.keyframe_obs_descriptor, built.keyframe_obs_descriptor)
-    assert loaded.local_descriptor_kind == "rootsift"
+    assert loaded.local_descriptor_kind == "rootsift" and "local_descriptor" not in loaded.metadata
     manifest = json.loads((path / MANIFEST).read_text())
     assert manifest["local_descriptor"]["kind"] == "rootsift" and manifest["local_descriptor"]["observations"] is True
     assert "local_descriptor" not in manifest["metadata"]
@@ -335,11 +335,14 @@ def test_from_observations_orders_observation_descriptors_by_keyframe():
 def test_old_map_without_observation_descriptors_loads_as_sift(saved):
     original, path = saved
     loaded = Map.load(path)
-    assert not loaded.has("keyframe_obs_descriptor") and loaded.local_descriptor_kind == "sift"
+    # made in memory without a kind: saved as null, loaded unchecked
+    assert not loaded.has("keyframe_obs_descriptor") and loaded.local_descriptor_kind is None
     manifest = json.loads((path / MANIFEST).read_text())
-    del manifest["local_descriptor"]  # a manifest written before the key existed
-    (path / MANIFEST).write_text(json.dumps(manifest))
-    assert Map.load(path).local_descriptor_kind == "sift"
+    manifest["local_descriptor"]["kind"] = "sift"  # what hierloc wrote before issue 8
+    del manifest["local_descriptor"]["observations"]
+    write_manifest(path, manifest)
+    loaded = Map.load(path)
+    assert loaded.local_descriptor_kind == "sift" and loaded.metadata == original.metadata
 
 
 def test_refuses_observation_descriptors_of_wrong_shape_or_dtype(tmp_path):
@@ -358,6 +361,6 @@ def test_refuses_unknown_descriptor_kind(tmp_path):
     path = observation_map().save(tmp_path / "map")
     manifest = json.loads((path / MANIFEST).read_text())
     manifest["local_descriptor"]["kind"] = "surf"
-    (path / MANIFEST).write_text(json.dumps(manifest))
+    write_manifest(path, manifest)
     with pytest.raises(MapError, match=r"manifest\.json: local_descriptor kind 'surf'"):
         Map.load(path)
