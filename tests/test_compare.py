@@ -101,7 +101,7 @@ def test_compare_cli_smoke(dataset, tmp_path, monkeypatch, capsys):
 
     monkeypatch.setenv("HIERLOC_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "compare.json"
-    methods = ["hloc", "paper", "default,localizer.place_loop=best"]
+    methods = ["hloc", "default", "default,localizer.place_loop=best"]  # one map: the default's
     status = main(
         [
             "compare",

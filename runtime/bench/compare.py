@@ -200,7 +200,7 @@ def compare_report(
     parsed = [parse_method(spec) for spec in methods]
     hierloc_methods = [m for m in parsed if not m.is_hloc]
     # The map that gives the retrieval prior (and the reference's map): the default profile's.
-    from ..config import load_profile
+    from ..config import load_profile, to_dict
 
     base_profile = load_profile("default")
     base_map = map_for(root, map_images, base_profile, retrieval=True)
@@ -209,7 +209,8 @@ def compare_report(
         raise ValueError(f"{root}: cached map keyframes differ from the dataset's")
     build_s = {}
     for m in hierloc_methods:
-        the_map = map_for(root, map_images, m.profile, retrieval=False)
+        same = all(to_dict(m.profile)[k] == to_dict(base_profile)[k] for k in ("features", "build"))
+        the_map = base_map if same else map_for(root, map_images, m.profile, retrieval=False)
         stats = (the_map.metadata.get("build") or {}).get("stats") or {}
         build_s[m.spec] = {
             "points": the_map.num_points,
