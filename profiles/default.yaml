@@ -10,7 +10,7 @@ features:
 retrieval:
   model: default
   providers: [tensorrt, cuda, cpu]
-  threads: 2
+  threads: 1  # one core for the network, one for SIFT beside it (localizer.concurrent; hierloc-bench concurrency)
   num_prior_frames: 10
   pca_dim: 512  # capped by the keyframe count and the model's descriptor dim (256 for the default)
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
@@ -32,6 +32,7 @@ pose:
 localizer:
   prior: retrieval
   place_loop: pooled  # option 4: one PnP over all places' matches; the acceptance test: accept_min_*
+  concurrent: true  # the network in a thread beside SIFT
 governor:
   enabled: false
   frame_budget_ms: 451.0

@@ -123,8 +123,10 @@ def cmd_replay(args) -> int:
         profile=args.profile,
         report_path=args.report,
         resume=args.resume,
+        budget_ms=args.budget,
     )
-    summary = {k: report[k] for k in ("queries", "localized", "recall", "median_position_error_m") if k in report}
+    keys = ("queries", "localized", "recall", "median_position_error_m", "budget_ms", "over_budget_fraction")
+    summary = {k: report[k] for k in keys if k in report}
     summary["total_ms_p50"] = report["timing_ms"]["total"]["p50"]
     print(json.dumps(summary))
     return 0
@@ -143,6 +145,10 @@ def cmd_serve(args) -> int:
     profile = load_profile(args.profile)
     if args.prior:
         profile = profile.replace(localizer={"prior": args.prior})
+    if args.budget is not None:
+        if not args.budget > 0:
+            raise ValueError(f"--budget must be > 0 ms, got {args.budget}")
+        profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(args.budget)})
     camera = Camera.from_string(args.camera)
     localizer = Localizer(Map.load(args.map), profile)
     service = Service(
@@ -229,6 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="poses.jsonl, one JSON line per query")
     p.add_argument("--report", default=None, help="report.json")
     p.add_argument("--resume", action="store_true", help="skip queries already in --out")
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="frame budget in ms: turns the governor on (default: the profile's governor)",
+    )
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
@@ -259,6 +272,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="frame budget in ms: turns the governor on (default: the profile's governor)",
+    )
     p.set_defaults(func=cmd_serve)
     return parser
 

@@ -63,8 +63,10 @@ class FeaturesConfig:
     # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
     max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
     root_sift: bool = False
+    threads: int = 0  # cv2.setNumThreads for SIFT; 0: 1 beside the network (concurrent), else OpenCV's default
 
     def validate(self) -> None:
+        _check(self.threads >= 0, "threads must be >= 0 (0: OpenCV's default)")
         _check(self.max_keypoints > 0, "max_keypoints must be > 0")
         _check(self.resize_max >= 64, "resize_max must be >= 64")
         _check(self.contrast_threshold > 0, "contrast_threshold must be > 0")
@@ -190,6 +192,7 @@ class LocalizerConfig:
     # too) and inliers / matches of at least accept_min_inlier_ratio.
     accept_min_inliers: int = _num(12, 4, 100_000)
     accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)
+    concurrent: bool = True  # run the retrieval network in a thread beside SIFT (both release the GIL)
 
     def __post_init__(self) -> None:
         if self.stop_at_first_valid is not None:
@@ -209,12 +212,139 @@ class GovernorConfig:
     enabled: bool = False
     frame_budget_ms: float = _num(451.0, 0.0, 600_000.0)  # the paper's total on a Jetson TX2
     recover_fraction: float = _num(0.8, 0.0, 1.0)  # climb back only if the richer setting is predicted under this share
-    min_frames: int = _num(8, 1, 100_000)  # frames at a setting before the governor decides again (median over them)
+    min_frames: int = _num(8, 1, 100_000)  # frames at a setting before the governor may climb to a richer one
+    target_fraction: float = 0.9  # a setting fits when its predicted (tail) cost is under this share
+    window: int = 32  # frames of measured/predicted ratios kept (per stage, and the frame's tail)
+    tail_quantile: float = 0.9  # predictions aim at this quantile of the frame time, not its median
+    deadline: bool = True  # within a frame: stop trying places that cannot fit, cap RANSAC by time left
+    device: str = ""  # profile (name or path) whose device model to use when this one has none
 
     def validate(self) -> None:
         _check(self.frame_budget_ms > 0, "frame_budget_ms must be > 0")
         _check(0 < self.recover_fraction <= 1, "recover_fraction must be in (0, 1]")
+        _check(0 < self.target_fraction <= 1, "target_fraction must be in (0, 1]")
+        _check(
+            self.recover_fraction <= self.target_fraction,
+            "recover_fraction must be <= target_fraction (hysteresis: climb only with margin)",
+        )
         _check(self.min_frames >= 1, "min_frames must be >= 1")
+        _check(self.window >= 1, "window must be >= 1")
+        _check(0.5 <= self.tail_quantile < 1, "tail_quantile must be in [0.5, 1)")
+
+
+@dataclass
+class GovernorSetting:
+    """One candidate setting of the governor (a rung), with what calibration measured for it."""
+
+    num_prior_frames: int = 10  # the paper's N
+    epsilon: float = 3.0  # the paper's ε
+    resize_max: int = 640  # query working resolution (longer side, px): what moves SIFT's cost
+    max_keypoints: int = 2000
+    max_places: int = 0  # places tried at most (0: all)
+    pose_iterations: int = 10_000  # RANSAC iteration cap
+    # Stream overlap: the network of frame k runs beside all of frame k (SIFT, matching, PnP) and
+    # frame k uses frame k-1's prior frames (the robot moved one frame since: measured in recall).
+    prior_overlap: bool = False
+    # measured at calibration (hierloc-bench calibrate), medians over the calibration frames
+    recall: float = 0.0  # the governor's order: the most accurate setting that fits wins
+    keypoints: float = 0.0
+    working_mpixels: float = 0.0
+    places_tried: float = 1.0
+    place_points: float = 0.0  # 3D points of a tried place
+    matches: float = 0.0  # 2D-3D matches of a tried place
+    pose_iterations_run: float = 0.0  # RANSAC iterations a PnP ran (early exits, time cap); 0: the cap
+    total_ms: float = 0.0  # measured total p50 (for reports; predictions come from the model)
+
+    def validate(self) -> None:
+        _check(self.num_prior_frames > 0, "num_prior_frames must be > 0")
+        _check(self.epsilon >= 0, "epsilon must be >= 0")
+        _check(self.resize_max >= 64, "resize_max must be >= 64")
+        _check(self.max_keypoints > 0, "max_keypoints must be > 0")
+        _check(self.max_places >= 0, "max_places must be >= 0")
+        _check(self.pose_iterations > 0, "pose_iterations must be > 0")
+        _check(0 <= self.recall <= 1, "recall must be in [0, 1]")
+        _check(
+            min(self.keypoints, self.working_mpixels, self.place_points, self.matches, self.total_ms, self.pose_iterations_run) >= 0,
+            "measured quantities must be >= 0",
+        )
+        _check(self.places_tried >= 0, "places_tried must be >= 0")
+
+    def knobs(self) -> tuple:
+        return (
+            self.num_prior_frames,
+            self.epsilon,
+            self.resize_max,
+            self.max_keypoints,
+            self.max_places,
+            self.pose_iterations,
+            self.prior_overlap,
+        )
+
+
+@dataclass
+class MatchingCost:
+    """Matching one place at one ε: ``base_ms + per_mpair_ms * keypoints * place_points / 1e6``."""
+
+    epsilon: float = 3.0
+    base_ms: float = 0.0
+    per_mpair_ms: float = 0.0
+
+    def validate(self) -> None:
+        _check(self.epsilon >= 0, "epsilon must be >= 0")
+        _check(self.base_ms >= 0 and self.per_mpair_ms >= 0, "matching costs must be >= 0")
+
+
+@dataclass
+class DeviceConfig:
+    """A cost model of this device, per stage (ms), fitted by ``hierloc-bench calibrate``.
+
+    * front (network beside SIFT when ``concurrent``, else after it):
+      ``sift = sift_base_ms + sift_per_mpixel_ms * working_mpixels + sift_per_kkeypoint_ms * keypoints / 1e3``,
+      ``network_ms + global_search_ms``;
+    * ``clustering_ms`` per frame;
+    * per place tried: matching (:class:`MatchingCost` of the nearest ε) and
+      ``pnp = pnp_base_ms + pnp_per_mmatch_iteration_ms * matches * iterations / 1e6``.
+    """
+
+    name: str = ""
+    source: str = ""  # how and where it was measured (or the reference it was copied from)
+    reference_only: bool = False  # a published table, not measured on this device
+    concurrent: bool = True
+    network_ms: float = 0.0
+    global_search_ms: float = 0.0
+    sift_base_ms: float = 0.0
+    sift_per_mpixel_ms: float = 0.0
+    sift_per_kkeypoint_ms: float = 0.0
+    clustering_ms: float = 0.0
+    matching: list[MatchingCost] = field(default_factory=list)
+    pnp_base_ms: float = 0.0
+    pnp_per_mmatch_iteration_ms: float = 0.0
+    settings: list[GovernorSetting] = field(default_factory=list)
+
+    def validate(self) -> None:
+        costs = (
+            self.network_ms,
+            self.global_search_ms,
+            self.sift_base_ms,
+            self.sift_per_mpixel_ms,
+            self.sift_per_kkeypoint_ms,
+            self.clustering_ms,
+            self.pnp_base_ms,
+            self.pnp_per_mmatch_iteration_ms,
+        )
+        _check(min(costs) >= 0, "stage costs must be >= 0")
+        for i, cost in enumerate(self.matching):
+            try:
+                cost.validate()
+            except ProfileError as error:
+                raise ProfileError(f"matching[{i}].{error}") from None
+        for i, setting in enumerate(self.settings):
+            try:
+                setting.validate()
+            except ProfileError as error:
+                raise ProfileError(f"settings[{i}].{error}") from None
+        knobs = [s.knobs() for s in self.settings]
+        _check(len(set(knobs)) == len(knobs), "settings: two settings have the same knobs")
 
 
 @dataclass
@@ -265,6 +395,7 @@ class Profile:
     governor: GovernorConfig = field(default_factory=GovernorConfig)
     profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
     build: BuildConfig = field(default_factory=BuildConfig)
+    device: DeviceConfig | None = None  # the device's cost model (hierloc-bench calibrate)
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
@@ -280,8 +411,8 @@ class Profile:
         """A copy with some keys overridden, e.g. ``profile.replace(matching={"epsilon": 0})``."""
         merged = to_dict(self)
         for section, values in sections.items():
-            if isinstance(values, dict):
-                merged.setdefault(section, {}).update(values)
+            if isinstance(values, dict) and isinstance(merged.get(section), dict):
+                merged[section].update(values)
             else:
                 merged[section] = values
         return from_dict(merged, "<override>")

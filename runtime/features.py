@@ -201,23 +201,31 @@ class SiftExtractor:
             descriptorType=cv2.CV_8U,
         )
         self._root_buffer = np.empty((self.config.max_keypoints, 128), dtype=np.float32)
+        self._nfeatures = int(self.config.max_keypoints)
 
-    def working_scale(self, width: int, height: int) -> float:
+    def working_scale(self, width: int, height: int, resize_max: int | None = None) -> float:
         longest = max(width, height)
-        return min(1.0, self.config.resize_max / longest)
+        return min(1.0, (resize_max or self.config.resize_max) / longest)
 
-    def resize_to_working(self, image: np.ndarray) -> np.ndarray:
+    def resize_to_working(self, image: np.ndarray, resize_max: int | None = None) -> np.ndarray:
         """The image at the working resolution (longer side at most ``resize_max``, INTER_AREA),
         or the image itself. The one resize rule: map building and the FREAK baseline call it
         so that FREAK sees the very image SIFT saw."""
         height, width = image.shape[:2]
-        scale = self.working_scale(width, height)
+        scale = self.working_scale(width, height, resize_max)
         if scale >= 1.0:
             return image
         size = (int(round(width * scale)), int(round(height * scale)))
         return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
-    def __call__(self, image: np.ndarray, camera: Camera | None = None) -> Features:
+    def __call__(
+        self, image: np.ndarray, camera: Camera | None = None, resize_max: int | None = None, max_keypoints: int | None = None
+    ) -> Features:
+        """``resize_max`` and ``max_keypoints`` override the config for this call (the governor's knobs)."""
+        max_keypoints = int(max_keypoints or self.config.max_keypoints)
+        if max_keypoints != self._nfeatures:
+            self._sift.setNFeatures(max_keypoints)
+            self._nfeatures = max_keypoints
         gray = to_grayscale(image)
         height, width = gray.shape
         if camera is not None and (camera.width, camera.height) != (width, height):
@@ -229,7 +237,7 @@ class SiftExtractor:
                     "the aspect ratios differ (wrong intrinsics for this image)"
                 )
             camera = camera.scaled(width / camera.width, height / camera.height)
-        gray = self.resize_to_working(gray)
+        gray = self.resize_to_working(gray, resize_max)
         scale_x, scale_y = gray.shape[1] / width, gray.shape[0] / height
         keypoints, descriptors = self._sift.detectAndCompute(gray, None)
         if descriptors is None or len(keypoints) == 0:
@@ -237,8 +245,8 @@ class SiftExtractor:
             descriptors = np.zeros((0, 128), dtype=np.uint8)
             sizes = np.zeros(0, dtype=np.float32)
         else:
-            keypoints = keypoints[: self.config.max_keypoints]
-            descriptors = descriptors[: self.config.max_keypoints]
+            keypoints = keypoints[:max_keypoints]
+            descriptors = descriptors[:max_keypoints]
             xy = opencv_to_pixel(np.array([k.pt for k in keypoints], dtype=np.float64))
             sizes = np.array([k.size for k in keypoints], dtype=np.float32)
             if descriptors.dtype != np.uint8:

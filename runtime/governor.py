@@ -1,96 +1,264 @@
-"""A frame-budget governor: adapts N (prior frames) and ε (matching approximation) to a budget.
+"""The frame-budget governor: picks, before each frame, the most accurate setting predicted to fit.
 
-The paper's trade-off table (Jetson TX2, Table 5) gives the frame time along each knob, the other
-at the default (N=10, ε=3):
+A *setting* is one rung of the device profile's ladder (``device.settings``, written by
+``hierloc-bench calibrate``): N prior frames, ε, the query working resolution, the keypoint
+budget, the places tried and the RANSAC iteration cap, with the recall and the frame quantities
+(keypoints, points per place, matches, places tried) measured for it on the calibration data.
 
-=====  ======  ======  ======
-N         5      10      20
-ms      278     451     521
-ε         9       3     0.5
-ms      206     451     910
-=====  ======  ======  ======
+Before each frame the governor predicts each stage's cost of every candidate from the device's
+cost model (:class:`hierloc.config.DeviceConfig`):
 
-Taking the two effects as independent factors, ``cost(N, ε) = 451 * fN(N) * fε(ε)`` ranks the
-nine settings from cheapest to richest; that ranking is the governor's ladder (:data:`LADDER`).
-The governor starts at the profile's setting (or the nearest rung), then after every frame:
+* front: SIFT (``base + per_mpixel * Mpx + per_kkeypoint * kkeypoints``) beside the network
+  (their max when the localizer runs them concurrently, else their sum; SIFT alone for a setting
+  with ``prior_overlap``, where the network runs beside the whole frame);
+* clustering; per place tried, matching (``base + per_mpair * keypoints * points / 1e6`` at the
+  nearest calibrated ε) and PnP (``base + per_mmatch_iteration * matches * iterations / 1e6``);
 
-* **degrades** one rung (to the next cheaper setting) when the median total time of the frames
-  since the last change is over ``frame_budget_ms``;
-* **recovers** one rung when that median, scaled by the paper's predicted cost ratio of the next
-  richer setting, stays under ``recover_fraction * frame_budget_ms`` (hysteresis: it only climbs
-  back when the richer setting is predicted to fit with margin);
-* decides only once ``min_frames`` frames have been seen at the current rung, so one slow frame
-  (a page fault, a first-frame warm-up) cannot move it.
+then multiplies each stage by the median of its recent measured/predicted ratios (the robot may
+be hot, busy or slower than when it was calibrated), and the frame by the ``tail_quantile`` of the
+recent frame ratios (so the *tail* of the frame time fits, not only its median). The chosen
+setting is the most accurate one (highest calibrated recall, then cheapest) predicted under
+``target_fraction * budget``. Hysteresis: it steps down at once when the current setting no longer
+fits; it climbs to a more accurate setting only after ``min_frames`` frames at the current one and
+only when the richer one is predicted under ``recover_fraction * budget`` (< ``target_fraction``),
+so a constant load never makes it flap.
+
+Within a frame (``governor.deadline``), the localizer asks :meth:`Governor.place_fits` before every
+place after the first (stop when the next cannot fit) and :meth:`Governor.pose_iterations` for the
+RANSAC cap that the time left allows.
+
+The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
 """
 
 from __future__ import annotations
 
+import logging
+import time
+from collections import deque
+
 import numpy as np
 
-TABLE_N = {5: 278.0, 10: 451.0, 20: 521.0}
-TABLE_EPSILON = {9.0: 206.0, 3.0: 451.0, 0.5: 910.0}
-REFERENCE_MS = 451.0
+from .config import DeviceConfig, GovernorSetting, Profile, ProfileError, load_profile
+
+log = logging.getLogger("hierloc")
+
+STAGES = ("front", "clustering", "matching", "pnp")
+MIN_POSE_ITERATIONS = 50  # fewer P3P samples than this rarely find a pose at 30 % inliers
+DEFAULT_DEVICE = "x86-2core"
+
+#: The paper's Jetson TX2 numbers (Sarlin et al. 2018, Tables 3 and 5): a labelled reference for
+#: reports, never used as this device's model.
+PAPER_TX2 = {
+    "stages_ms": {"network": 55, "global_search": 2, "sift": 77, "matching": 210, "pnp": 32, "total": 451},
+    "num_prior_frames_ms": {5: 278, 10: 451, 20: 521},
+    "epsilon_ms": {9.0: 206, 3.0: 451, 0.5: 910},
+    "epsilon_recall_0.1m": {9.0: 0.329, 3.0: 0.385, 0.5: 0.386},
+}
 
 
-def predicted_ms(num_prior_frames: int, epsilon: float) -> float:
-    return REFERENCE_MS * (TABLE_N[num_prior_frames] / REFERENCE_MS) * (TABLE_EPSILON[epsilon] / REFERENCE_MS)
+def load_device(profile: Profile) -> DeviceConfig:
+    """The profile's device model, else the one of ``governor.device``, else the shipped x86 one."""
+    if profile.device is not None:
+        return profile.device
+    name = profile.governor.device or DEFAULT_DEVICE
+    other = load_profile(name)
+    if other.device is None:
+        raise ProfileError(f"governor.device: profile {name!r} has no device section (run hierloc-bench calibrate)")
+    if not profile.governor.device:
+        log.warning(
+            "profile %r has no device cost model: using %r (%s); calibrate this device with hierloc-bench calibrate",
+            profile.name,
+            name,
+            other.device.source,
+        )
+    return other.device
 
 
-#: (N, ε) from the cheapest to the richest predicted setting.
-LADDER: tuple[tuple[int, float], ...] = tuple(sorted(((n, e) for n in TABLE_N for e in TABLE_EPSILON), key=lambda s: predicted_ms(*s)))
+class CostModel:
+    """Per-stage predictions of the device model (milliseconds, before online correction)."""
 
+    def __init__(self, device: DeviceConfig, with_network: bool = True, concurrent: bool = True):
+        self.device = device
+        self.with_network = with_network
+        self.concurrent = concurrent and device.concurrent
+        self._matching = sorted(device.matching, key=lambda c: c.epsilon)
 
-def nearest_rung(num_prior_frames: int, epsilon: float) -> int:
-    """The rung whose setting is closest to the given one (log scale on both knobs)."""
+    def sift_ms(self, working_mpixels: float, keypoints: float) -> float:
+        d = self.device
+        return d.sift_base_ms + d.sift_per_mpixel_ms * working_mpixels + d.sift_per_kkeypoint_ms * keypoints / 1e3
 
-    def distance(setting):
-        n, e = setting
-        return abs(np.log(n / max(num_prior_frames, 1))) + abs(np.log(e / max(epsilon, 1e-3)))
+    def prior_ms(self) -> float:
+        return self.device.network_ms + self.device.global_search_ms if self.with_network else 0.0
 
-    return int(min(range(len(LADDER)), key=lambda i: distance(LADDER[i])))
+    def front_ms(self, working_mpixels: float, keypoints: float) -> float:
+        sift, prior = self.sift_ms(working_mpixels, keypoints), self.prior_ms()
+        return max(sift, prior) if self.concurrent else sift + prior
+
+    def matching_place_ms(self, epsilon: float, keypoints: float, place_points: float) -> float:
+        if not self._matching:
+            return 0.0
+        cost = min(self._matching, key=lambda c: abs(np.log1p(c.epsilon) - np.log1p(epsilon)))
+        return cost.base_ms + cost.per_mpair_ms * keypoints * place_points / 1e6
+
+    def pnp_place_ms(self, matches: float, iterations: float) -> float:
+        d = self.device
+        return d.pnp_base_ms + d.pnp_per_mmatch_iteration_ms * matches * iterations / 1e6
+
+    def stages_ms(self, s: GovernorSetting) -> np.ndarray:
+        """Predicted ms of ``STAGES`` for one setting, from its calibrated frame quantities."""
+        front = self.sift_ms(s.working_mpixels, s.keypoints) if s.prior_overlap else self.front_ms(s.working_mpixels, s.keypoints)
+        return np.array(
+            [
+                front,
+                self.device.clustering_ms,
+                s.places_tried * self.matching_place_ms(s.epsilon, s.keypoints, s.place_points),
+                s.places_tried * self.pnp_place_ms(s.matches, s.pose_iterations_run or s.pose_iterations),
+            ]
+        )
 
 
 class Governor:
-    def __init__(self, profile):
+    def __init__(
+        self,
+        profile: Profile,
+        clock=time.perf_counter,
+        device: DeviceConfig | None = None,
+        with_network: bool = True,
+        concurrent: bool | None = None,
+    ):
         config = profile.governor
+        self.config = config
         self.budget_ms = float(config.frame_budget_ms)
-        self.recover_fraction = float(config.recover_fraction)
-        self.min_frames = int(config.min_frames)
-        self.rung = nearest_rung(int(profile.retrieval.num_prior_frames), float(profile.matching.epsilon))
-        self._frames_at_rung = 0
-        self._window = np.zeros(max(self.min_frames, 1), dtype=np.float64)
+        self.clock = clock
+        self.device = device or load_device(profile)
+        concurrent = profile.localizer.concurrent if concurrent is None else concurrent
+        self.model = CostModel(self.device, with_network, concurrent)
+        # The profile's limits: buffers are sized for features.max_keypoints, the map was built at
+        # features.resize_max; settings beyond them are not candidates.
+        limits = profile.features
+        settings = [s for s in self.device.settings if s.max_keypoints <= limits.max_keypoints and s.resize_max <= limits.resize_max]
+        if not settings:
+            raise ProfileError(
+                f"device {self.device.name!r}: no setting within the profile's limits "
+                f"(max_keypoints <= {limits.max_keypoints}, resize_max <= {limits.resize_max})"
+            )
+        base = [float(self.model.stages_ms(s).sum()) for s in settings]
+        order = sorted(range(len(settings)), key=lambda i: (-settings[i].recall, base[i]))
+        #: candidates, most accurate first
+        self.settings: list[GovernorSetting] = [settings[i] for i in order]
+        self._stage_model = np.array([self.model.stages_ms(s) for s in self.settings])  # settings x stages
+        self.index = self._start_index(profile)
+        self._ratios = [deque(maxlen=config.window) for _ in STAGES]
+        self._frame_ratios: deque = deque(maxlen=config.window)
+        self._frames_at_setting = 0
+        self._frame_start = 0.0
         self.changes = 0
+        self.last_decision = ""
 
-    @property
-    def num_prior_frames(self) -> int:
-        return LADDER[self.rung][0]
+    def _start_index(self, profile: Profile) -> int:
+        """The candidate nearest the profile's own (N, ε) at full resolution."""
+        n, e = profile.retrieval.num_prior_frames, profile.matching.epsilon
 
+        def distance(s):
+            return (
+                abs(np.log(s.num_prior_frames / n))
+                + abs(np.log1p(s.epsilon) - np.log1p(e))
+                + abs(np.log(s.resize_max / profile.features.resize_max))
+                - 1e-3 * s.recall
+            )
+
+        return int(min(range(len(self.settings)), key=lambda i: distance(self.settings[i])))
+
+    # --- predictions ---------------------------------------------------------------------
     @property
-    def epsilon(self) -> float:
-        return LADDER[self.rung][1]
+    def setting(self) -> GovernorSetting:
+        return self.settings[self.index]
+
+    def stage_ratios(self) -> np.ndarray:
+        return np.array([float(np.median(r)) if r else 1.0 for r in self._ratios])
+
+    def tail_factor(self) -> float:
+        if len(self._frame_ratios) < 4:
+            return 1.0
+        return float(np.clip(np.quantile(self._frame_ratios, self.config.tail_quantile), 0.5, 4.0))
+
+    def predicted_ms(self) -> np.ndarray:
+        """Predicted frame time (tail) of every candidate, in ``self.settings`` order."""
+        return (self._stage_model * self.stage_ratios()).sum(axis=1) * self.tail_factor()
+
+    # --- before a frame --------------------------------------------------------------------
+    def begin_frame(self) -> GovernorSetting:
+        """Choose the frame's setting (and start the in-frame clock)."""
+        self._decide()
+        self._frame_start = self.clock()
+        return self.setting
+
+    def _decide(self) -> None:
+        predicted = self.predicted_ms()
+        fit = np.flatnonzero(predicted <= self.config.target_fraction * self.budget_ms)
+        comfortable = np.flatnonzero(predicted <= self.config.recover_fraction * self.budget_ms)
+        decision = ""
+        if predicted[self.index] > self.config.target_fraction * self.budget_ms:
+            new = int(fit[0]) if len(fit) else int(np.argmin(predicted))
+            if new != self.index:
+                decision = "down" if predicted[new] < predicted[self.index] else "switch"
+        elif len(comfortable) and comfortable[0] < self.index and self._frames_at_setting >= self.config.min_frames:
+            new, decision = int(comfortable[0]), "up"
+        if decision:
+            self.index = new
+            self._frames_at_setting = 0
+            self.changes += 1
+        self.last_decision = decision
+
+    # --- within a frame --------------------------------------------------------------------
+    def elapsed_ms(self) -> float:
+        return (self.clock() - self._frame_start) * 1e3
+
+    def deadline(self) -> float:
+        """The frame's deadline as a value of ``clock`` (the localizer's and PnP's hook)."""
+        return self._frame_start + self.config.target_fraction * self.budget_ms / 1e3
+
+    def remaining_ms(self) -> float:
+        return self.config.target_fraction * self.budget_ms - self.elapsed_ms()
+
+    def place_fits(self, keypoints: int, place_points: int, epsilon: float, places_tried: int) -> bool:
+        """Whether one more place (matching plus the shortest useful RANSAC) fits in the time left.
+        The first place is always tried: skipping it is a certain failure."""
+        if not self.config.deadline or places_tried == 0:
+            return True
+        ratios = self.stage_ratios()
+        matches = self.setting.matches or keypoints * 0.1
+        cost = (
+            self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
+            + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
+        )
+        return cost <= self.remaining_ms()
+
+    def pose_iterations(self, matches: int, cap: int) -> int:
+        """The RANSAC iteration cap that the time left allows (at least ``MIN_POSE_ITERATIONS``)."""
+        if not self.config.deadline:
+            return int(cap)
+        ratio = self.stage_ratios()[3]
+        per_iteration = self.device.pnp_per_mmatch_iteration_ms * matches / 1e6 * ratio
+        if per_iteration <= 0:
+            return int(cap)
+        allowed = (self.remaining_ms() - self.device.pnp_base_ms * ratio) / per_iteration
+        return int(np.clip(allowed, MIN_POSE_ITERATIONS, cap))
+
+    # --- after a frame ---------------------------------------------------------------------
+    def observe(self, timings: dict[str, float]) -> None:
+        """Take the frame's measured stage times (ms, the profiler's names) into account."""
+        total = float(timings.get("total", 0.0))
+        back = [float(timings.get(k, 0.0)) for k in ("clustering", "matching", "pnp")]
+        measured = np.array([max(total - sum(back), 0.0), *back])
+        model = self._stage_model[self.index]
+        for ratios, m, p in zip(self._ratios, measured, model):
+            if p > 0.05:  # a stage the model gives ~0 ms carries no ratio
+                ratios.append(m / p)
+        predicted = float((model * self.stage_ratios()).sum())
+        if predicted > 0:
+            self._frame_ratios.append(total / predicted)
+        self._frames_at_setting += 1
 
     def update(self, profiler) -> None:
-        """Take the frame just recorded by ``profiler`` (its ``total``) into account."""
-        self.observe(profiler.current_ms("total"))
-
-    def observe(self, total_ms: float) -> str:
-        """Feed one frame's total time; returns "degrade", "recover" or "" (no change)."""
-        self._window[self._frames_at_rung % len(self._window)] = total_ms
-        self._frames_at_rung += 1
-        if self._frames_at_rung < self.min_frames:
-            return ""
-        median = float(np.median(self._window))
-        if median > self.budget_ms and self.rung > 0:
-            self._move(-1)
-            return "degrade"
-        if self.rung + 1 < len(LADDER):
-            richer = median * predicted_ms(*LADDER[self.rung + 1]) / predicted_ms(*LADDER[self.rung])
-            if richer < self.recover_fraction * self.budget_ms:
-                self._move(+1)
-                return "recover"
-        return ""
-
-    def _move(self, step: int) -> None:
-        self.rung += step
-        self._frames_at_rung = 0
-        self.changes += 1
+        self.observe(profiler.frame_ms())

@@ -25,13 +25,17 @@ there too, so the first frame costs what the others do.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from .clustering import Clusterer, Place
+from .config import GovernorSetting
 from .features import SiftExtractor, check_feature_settings, read_image, to_grayscale
 from .matching import Matcher
 from .pose import estimate_pose
@@ -84,6 +88,7 @@ class Result:
     num_keypoints: int = 0
     place: int = -1  # index of the place that gave the pose
     place_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    setting: dict = field(default_factory=dict)  # the knobs this frame ran with (see GovernorSetting)
 
     def to_dict(self) -> dict:
         """JSON-ready: poses as nested lists, arrays as lists of ints."""
@@ -101,6 +106,7 @@ class Result:
             "num_prior_frames": int(self.num_prior_frames),
             "epsilon": float(self.epsilon),
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings.items()},
+            "setting": dict(self.setting),
             "reason": self.reason,
         }
 
@@ -117,14 +123,30 @@ class Localizer:
         self.map = map
         self.profile = profile
         self.extractor = SiftExtractor(profile.features)
+        # SIFT's OpenCV threads (process-wide). 0 = auto: one thread when the network runs beside
+        # it (one core each on a 2-core robot: measured fastest, hierloc-bench concurrency), else
+        # OpenCV's default.
+        sift_threads = int(profile.features.threads)
+        if sift_threads == 0 and profile.localizer.concurrent and profile.localizer.prior == "retrieval":
+            sift_threads = 1
+        if sift_threads:
+            cv2.setNumThreads(sift_threads)
         max_keypoints = int(profile.features.max_keypoints)
-        self.clusterer = Clusterer(map, max(profile.retrieval.num_prior_frames * 2, 32))
+        self.clock = clock
+        self.governor = None
+        if profile.governor.enabled:
+            from .governor import Governor
+
+            self.governor = Governor(profile, clock=clock, with_network=profile.localizer.prior == "retrieval")
+        max_prior = max(
+            [profile.retrieval.num_prior_frames] + ([s.num_prior_frames for s in self.governor.settings] if self.governor else [])
+        )
+        self.clusterer = Clusterer(map, max(max_prior * 2, 32))
         # the descriptor settings recorded at build time first (their message names both values)
         check_feature_settings(map, profile.features)
         check_map_descriptors(map, profile)
         self.observation_matching = profile.matching.descriptors == "observations"
-        self.matcher = Matcher(map, profile.matching, max_keypoints, max_frames=max(profile.retrieval.num_prior_frames, 1))
-        self.clock = clock
+        self.matcher = Matcher(map, profile.matching, max_keypoints, max_frames=max(max_prior, 1))
         self.profiler = Profiler(profile.profiler.window)
         # Pooled / per-observation matching can give a query keypoint several matches.
         self._points_2d = np.empty((max_keypoints * self.matcher.max_frames, 2), dtype=np.float64)
@@ -141,11 +163,15 @@ class Localizer:
                     "keyframe global descriptors (hierloc map build computes them with the profile's retrieval model), use prior 'all' or "
                     "'oracle', or pass prior_source"
                 ) from None
-        self.governor = None
-        if profile.governor.enabled:
-            from .governor import Governor
-
-            self.governor = Governor(profile)
+        # One worker runs the retrieval network beside SIFT (ONNX Runtime and OpenCV release the GIL).
+        self._prior_worker = ThreadPoolExecutor(1, "hierloc-prior") if profile.localizer.concurrent else None
+        #: per-place records of the last frame when set to a list (hierloc-bench calibrate reads them):
+        #: (epsilon, keypoints, place points, matches, RANSAC iterations, matching ms, pnp ms)
+        self.place_log: list | None = None
+        self._epsilon = float(profile.matching.epsilon)
+        self._pose_iterations = 0
+        self._overlap_job = None  # prior_overlap: the network job of the previous frame
+        self._overlap_gray = None  # its own copy of the frame (the caller may reuse its buffer)
         if warm_up:
             self.clusterer.warm_up()
             self.matcher.warm_up()
@@ -159,7 +185,7 @@ class Localizer:
             if self.observation_matching:
                 query_index, point_index, _, ratio = self.matcher.match_frames(features.descriptors, frames)
             else:
-                query_index, point_index, distance = self.matcher(features.descriptors, points, self.epsilon)
+                query_index, point_index, distance = self.matcher(features.descriptors, points, self._epsilon)
                 # PROSAC's order: the ratio-test quality; a matcher without it (a baseline's
                 # FREAK matcher) gives its distances, smaller is better too.
                 ratio = getattr(self.matcher, "match_ratio", distance)[: len(query_index)]
@@ -173,9 +199,13 @@ class Localizer:
             count = end
         return count
 
-    def _pose(self, features, num_matches: int, label: str, deadline):
-        """(PoseEstimate passing the acceptance test, or None and why)."""
+    def _pose(self, features, num_matches: int, label: str, deadline, iterations: int | None = None):
+        """(PoseEstimate passing the acceptance test, or None and why). ``iterations``: the
+        frame's RANSAC cap (the governor's setting, or what the time left allows)."""
         config = self.profile.pose
+        if iterations is not None and iterations != config.iterations:
+            config = dataclasses.replace(config, iterations=int(iterations))
+        self._pose_iterations = 0  # RANSAC iterations granted by the last call (for place_log)
         accept = self.profile.localizer
         need = max(config.min_inliers, accept.accept_min_inliers, int(np.ceil(accept.accept_min_inlier_ratio * num_matches)))
         if num_matches < need:
@@ -191,6 +221,7 @@ class Localizer:
                 deadline=deadline,
                 clock=self.clock,
             )
+        self._pose_iterations = int(estimate.iterations or config.iterations)
         if not estimate.success:
             return None, f"{label}: {estimate.reason}"
         if not accepted(estimate.num_inliers, num_matches, accept):
@@ -200,22 +231,65 @@ class Localizer:
             )
         return estimate, ""
 
+    def default_setting(self) -> GovernorSetting:
+        """The profile's own knobs, as a setting (what runs without a governor)."""
+        p = self.profile
+        return GovernorSetting(
+            num_prior_frames=int(p.retrieval.num_prior_frames),
+            epsilon=float(p.matching.epsilon),
+            resize_max=int(p.features.resize_max),
+            max_keypoints=int(p.features.max_keypoints),
+            max_places=int(p.localizer.max_places),
+            pose_iterations=int(p.pose.iterations),
+        )
+
     @property
     def num_prior_frames(self) -> int:
-        return self.governor.num_prior_frames if self.governor else int(self.profile.retrieval.num_prior_frames)
+        return self.governor.setting.num_prior_frames if self.governor else int(self.profile.retrieval.num_prior_frames)
 
     @property
     def epsilon(self) -> float:
-        return self.governor.epsilon if self.governor else float(self.profile.matching.epsilon)
+        return self.governor.setting.epsilon if self.governor else float(self.profile.matching.epsilon)
 
-    def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None) -> Result:
+    def close(self) -> None:
+        if self._prior_worker is not None:
+            self._prior_worker.shutdown(wait=True)
+            self._prior_worker = None
+
+    def _prior(self, gray: np.ndarray, num: int) -> np.ndarray:
+        if self.prior_source is None:
+            raise ValueError(
+                "the oracle prior needs the ground truth: compute it with "
+                "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
+            )
+        return self.prior_source.prior_frames(gray, num)
+
+    def _submit_overlap(self, gray: np.ndarray, num: int):
+        # One buffer is enough: the previous job's result is always taken before the next is submitted.
+        if self._overlap_gray is None or self._overlap_gray.shape != gray.shape:
+            self._overlap_gray = np.empty_like(gray)
+        own = self._overlap_gray
+        np.copyto(own, gray)
+
+        def job():
+            frames = self._prior(own, num)
+            return frames, dict(getattr(self.prior_source, "last_timings", None) or {})
+
+        return self._prior_worker.submit(job)
+
+    def localize(
+        self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting: GovernorSetting | None = None
+    ) -> Result:
         """Localize one image (grayscale or BGR array, or an image file; ``camera`` describes it).
 
         ``prior_frames`` given (e.g. the oracle prior computed by an evaluation harness) are
         used as they are; otherwise the profile's prior source supplies N of them.
         ``deadline``: a value of ``self.clock`` (``time.perf_counter`` unless injected) after
         which no further place is tried and no further PnP round starts (the frame-budget hook
-        for the governor); the place being tried when it passes still finishes.
+        for the governor); the place being tried when it passes still finishes. With the
+        governor on, the deadline is its budget's, and a place predicted not to fit is not started.
+        ``setting`` forces the knobs (N, ε, resolution, keypoints, places, RANSAC cap, stream
+        overlap) for this frame; by default the governor chooses them, or the profile's are used.
         """
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
@@ -223,18 +297,37 @@ class Localizer:
             image = read_image(image, self.profile.features.max_image_pixels)
         profiler = self.profiler
         profiler.begin_frame()
-        num = self.num_prior_frames
-        epsilon = self.epsilon
+        governor = self.governor if setting is None else None
+        if setting is None:
+            setting = governor.begin_frame() if governor is not None else self.default_setting()
+        if governor is not None and deadline is None and governor.config.deadline:
+            deadline = governor.deadline()
+        num = int(setting.num_prior_frames)
+        epsilon = self._epsilon = float(setting.epsilon)
+        gray = to_grayscale(image)
+        pending = None
+        overlap = bool(setting.prior_overlap) and prior_frames is None and self._prior_worker is not None
+        first_overlap = overlap and self._overlap_job is None
+        if first_overlap:
+            overlap = False  # the first frame: its own network beside SIFT, kept for the next frame
+        if overlap:
+            # This frame takes the previous frame's prior; its own network job runs beside the
+            # whole frame and serves the next one.
+            previous, self._overlap_job = self._overlap_job, None
+        elif prior_frames is None and self._prior_worker is not None and self.prior_source is not None:
+            if self._overlap_job is not None and not first_overlap:  # stale, and it reads our buffer
+                self._overlap_job.result()
+                self._overlap_job = None
+            pending = self._prior_worker.submit(self._prior, gray, num)  # the network beside SIFT
         with profiler.stage("sift"):
-            gray = to_grayscale(image)
-            features = self.extractor(gray, camera)
-        if prior_frames is None:
-            if self.prior_source is None:
-                raise ValueError(
-                    "the oracle prior needs the ground truth: compute it with "
-                    "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
-                )
-            prior = self.prior_source.prior_frames(gray, num)
+            features = self.extractor(gray, camera, setting.resize_max, setting.max_keypoints)
+        if overlap:
+            prior, network_timings = previous.result()
+            self._overlap_job = self._submit_overlap(gray, num)
+            # the network ran beside the previous frame: only its global search is this frame's
+            profiler.add_ms("global_search", float(network_timings.get("global_search", 0.0)))
+        elif prior_frames is None:
+            prior = pending.result() if pending is not None else self._prior(gray, num)
             for stage in ("network", "global_search"):
                 value = (getattr(self.prior_source, "last_timings", None) or {}).get(stage)
                 if value is not None:
@@ -242,10 +335,16 @@ class Localizer:
         else:
             prior = prior_frames
         prior = np.asarray(prior, dtype=np.int32).reshape(-1)
+        if first_overlap:  # served to the next frame as if its network job had run beside this one
+            self._overlap_job = Future()
+            self._overlap_job.set_result((prior.copy(), {}))
         with profiler.stage("clustering"):
             places = self.clusterer(prior)
-        max_places = self.profile.localizer.max_places or len(places)
+        max_places = setting.max_places or self.profile.localizer.max_places or len(places)
         places = places[:max_places]
+        place_log = self.place_log
+        if place_log is not None:
+            place_log.clear()
         loop = self.profile.localizer.place_loop
         best = None
         best_place = -1
@@ -258,9 +357,25 @@ class Localizer:
         if loop == "pooled" and places:
             # One PnP over the matches of every place (hloc's pose_from_cluster over all prior frames).
             tried = len(places)
+            match_start = self.clock()
             with profiler.stage("matching"):
                 num_matches = self._match(features, [p.prior_frames for p in places], [p.point_indices for p in places])
-            estimate, reason = self._pose(features, num_matches, "pooled", deadline)
+            iterations = setting.pose_iterations if governor is None else governor.pose_iterations(num_matches, setting.pose_iterations)
+            pose_start = self.clock()
+            estimate, reason = self._pose(features, num_matches, "pooled", deadline, iterations)
+            if place_log is not None:
+                points = sum(p.num_points for p in places)
+                place_log.append(
+                    (
+                        epsilon,
+                        len(features),
+                        points,
+                        num_matches,
+                        self._pose_iterations,
+                        (pose_start - match_start) * 1e3,
+                        (self.clock() - pose_start) * 1e3,
+                    )
+                )
             if estimate is not None:
                 best, best_place, best_matches = estimate, 0, num_matches
             places_for_frames = [Place(np.concatenate([p.prior_frames for p in places]), np.zeros(0, np.int32))]
@@ -271,10 +386,30 @@ class Localizer:
                     reason = reason or "deadline passed"
                     reason = f"{reason}; deadline passed after {tried} place(s)"
                     break
+                if governor is not None and not governor.place_fits(len(features), place.num_points, epsilon, tried):
+                    reason = f"{reason or 'no valid pose'}; deadline: place {place_index} cannot fit in the budget"
+                    break
                 tried += 1
+                match_start = self.clock()
                 with profiler.stage("matching"):
                     num_matches = self._match(features, [place.prior_frames], [place.point_indices])
-                estimate, why = self._pose(features, num_matches, f"place {place_index}", deadline)
+                iterations = int(setting.pose_iterations)
+                if governor is not None:
+                    iterations = governor.pose_iterations(num_matches, iterations)  # the time left
+                pose_start = self.clock()
+                estimate, why = self._pose(features, num_matches, f"place {place_index}", deadline, iterations)
+                if place_log is not None:
+                    place_log.append(
+                        (
+                            epsilon,
+                            len(features),
+                            place.num_points,
+                            num_matches,
+                            self._pose_iterations,
+                            (pose_start - match_start) * 1e3,
+                            (self.clock() - pose_start) * 1e3,
+                        )
+                    )
                 if estimate is None:
                     reason = why
                     continue
@@ -284,9 +419,18 @@ class Localizer:
                     break
         place_frames = places_for_frames[best_place].prior_frames.copy() if best is not None else np.zeros(0, np.int32)
         profiler.end_frame()
-        if self.governor is not None:
-            self.governor.update(profiler)
         timings = profiler.frame_ms()
+        if governor is not None:
+            governor.observe(timings)
+        knobs = {
+            "num_prior_frames": num,
+            "epsilon": epsilon,
+            "resize_max": int(setting.resize_max),
+            "max_keypoints": int(setting.max_keypoints),
+            "max_places": int(setting.max_places),
+            "pose_iterations": int(setting.pose_iterations),
+            "prior_overlap": bool(setting.prior_overlap),
+        }
         found = best is not None
         return Result(
             success=found,
@@ -304,4 +448,5 @@ class Localizer:
             num_keypoints=len(features),
             place=best_place,
             place_frames=place_frames,
+            setting=knobs,
         )

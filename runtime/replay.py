@@ -15,8 +15,10 @@
 A line of poses.jsonl: ``name``, ``success``, ``world_from_camera`` and ``camera_from_world``
 (4x4 lists, null when not localized), ``qvec``/``tvec`` (camera_from_world, COLMAP order),
 ``num_inliers``, ``num_matches``, ``num_keypoints``, ``places_found``, ``places_tried``,
-``prior_frames``, ``num_prior_frames``, ``epsilon``, ``timings_ms``, ``reason``, and with ground
-truth ``position_error_m`` and ``rotation_error_deg``.
+``prior_frames``, ``num_prior_frames``, ``epsilon``, ``setting`` (the knobs the frame ran with),
+``timings_ms`` (``total`` included), ``reason``, and with ground truth ``position_error_m`` and
+``rotation_error_deg``. ``--budget MS`` turns the governor on with that frame budget; the report
+then has ``budget_ms``, ``over_budget_fraction`` and ``settings_over_time``.
 """
 
 from __future__ import annotations
@@ -128,6 +130,7 @@ def replay(
     resume: bool = False,
     progress: bool = True,
     localizer=None,
+    budget_ms: float | None = None,
 ) -> dict:
     """Localize every query, writing ``out_path`` (JSON lines) and ``report_path``; returns the report.
 
@@ -154,6 +157,10 @@ def replay(
         if prior not in PRIOR_SOURCES:
             raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
         profile = profile.replace(localizer={"prior": prior})
+    if budget_ms is not None:
+        if not budget_ms > 0:
+            raise ValueError(f"--budget must be > 0 ms, got {budget_ms}")
+        profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
     prior = profile.localizer.prior
     if isinstance(camera, str):
         camera = Camera.from_string(camera)
@@ -213,6 +220,22 @@ def replay(
             last_ms = result.timings["total"] if result is not None else 0.0
             bar.update(note=f"{len(records)}/{total} done, {localized} localized, last {last_ms:.0f} ms")
     report = build_report(records, with_ground_truth=gt is not None)
+    governor = localizer.profile.governor
+    report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
+
+
+def budget_report(records: list[dict], budget_ms: float | None) -> dict:
+    """``budget_ms``, ``over_budget_fraction`` and the settings over time (runs of frames)."""
+    runs: list[dict] = []
+    for index, record in enumerate(records):
+        setting = record.get("setting") or {}
+        if runs and runs[-1]["setting"] == setting:
+            runs[-1]["frames"] += 1
+        else:
+            runs.append({"first_frame": index, "frames": 1, "setting": setting})
+    totals = [float((r.get("timings_ms") or {}).get("total", 0.0)) for r in records]
+    over = sum(t > budget_ms for t in totals) / len(totals) if budget_ms and totals else None
+    return {"budget_ms": budget_ms, "over_budget_fraction": over, "settings_over_time": runs}

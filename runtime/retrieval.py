@@ -205,6 +205,9 @@ class GlobalDescriptorModel:
         options = ort.SessionOptions()
         options.intra_op_num_threads = int(self.config.threads)
         options.inter_op_num_threads = 1
+        # No busy-waiting between ops: spinning threads steal the core SIFT runs on beside the network
+        # (measured: 2 spinning threads made the concurrent front 1.5x slower on 2 cores).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         providers = select_providers(self.config)
         if any(not isinstance(p, str) and p[0] == "TensorrtExecutionProvider" for p in providers):

@@ -17,7 +17,10 @@ def test_shipped_profiles_load_and_inherit():
     assert fast.retrieval.num_prior_frames == 5 and fast.matching.epsilon == 9.0
     assert fast.pose.min_inliers == load_profile("default").pose.min_inliers
     jetson = load_profile("jetson-tx2")
-    assert jetson.governor.enabled and jetson.retrieval.providers[0] == "tensorrt"
+    # the paper's TX2 table is a reference, not a device model: no governor until calibrated
+    assert not jetson.governor.enabled and jetson.device is None and jetson.retrieval.providers[0] == "tensorrt"
+    x86 = load_profile("x86-2core")
+    assert x86.device is not None and x86.device.name == "x86-2core" and x86.matching == load_profile("default").matching
 
 
 def test_unknown_key_names_file_and_key(tmp_path):

@@ -1,84 +1,194 @@
+"""Governor v2: decisions on injected stage costs and an injected clock (no timing)."""
+
+import dataclasses
+
+import numpy as np
 import pytest
 
-from hierloc.config import load_profile
-from hierloc.governor import LADDER, Governor, nearest_rung, predicted_ms
+from hierloc.config import (
+    DeviceConfig,
+    GovernorSetting,
+    MatchingCost,
+    ProfileError,
+    load_profile,
+)
+from hierloc.governor import MIN_POSE_ITERATIONS, CostModel, Governor
 
 
-def governor(budget=451.0, min_frames=4, **profile_sections):
-    profile = load_profile("default").replace(
-        governor={"enabled": True, "frame_budget_ms": budget, "min_frames": min_frames}, **profile_sections
+def device():
+    """A made-up device: SIFT 5 + 100 ms/Mpx beside a 10 ms network; matching 1 + 2 ms per
+    million keypoint x point pairs; PnP 1 + 10 ms per million match x iterations."""
+    settings = [
+        GovernorSetting(
+            10, 3.0, 640, 2000, 0, 10000, recall=0.9, keypoints=2000, working_mpixels=0.3072, places_tried=1, place_points=5000, matches=300
+        ),
+        GovernorSetting(
+            5, 9.0, 480, 1000, 1, 1000, recall=0.8, keypoints=1000, working_mpixels=0.1728, places_tried=1, place_points=3000, matches=150
+        ),
+        GovernorSetting(
+            5, 9.0, 320, 1000, 1, 1000, recall=0.6, keypoints=800, working_mpixels=0.0768, places_tried=1, place_points=3000, matches=100
+        ),
+    ]
+    return DeviceConfig(
+        name="test",
+        source="unit test",
+        network_ms=10.0,
+        sift_base_ms=5.0,
+        sift_per_mpixel_ms=100.0,
+        clustering_ms=0.5,
+        matching=[MatchingCost(3.0, 1.0, 2.0), MatchingCost(9.0, 0.5, 2.5)],
+        pnp_base_ms=1.0,
+        pnp_per_mmatch_iteration_ms=10.0,
+        settings=settings,
     )
-    return Governor(profile)
 
 
-def test_ladder_follows_the_paper_table():
-    assert predicted_ms(10, 3.0) == 451.0
-    assert predicted_ms(5, 3.0) == pytest.approx(278.0) and predicted_ms(20, 3.0) == pytest.approx(521.0)
-    assert predicted_ms(10, 9.0) == pytest.approx(206.0) and predicted_ms(10, 0.5) == pytest.approx(910.0)
-    costs = [predicted_ms(*s) for s in LADDER]
-    assert costs == sorted(costs) and len(LADDER) == 9
-    assert LADDER[0] == (5, 9.0) and LADDER[-1] == (20, 0.5)
-    assert LADDER[nearest_rung(10, 3.0)] == (10, 3.0)
-    assert LADDER[nearest_rung(12, 2.5)] == (10, 3.0)
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
 
 
-def test_starts_at_profile_setting():
-    g = governor()
-    assert (g.num_prior_frames, g.epsilon) == (10, 3.0)
-    g = governor(retrieval={"num_prior_frames": 20}, matching={"epsilon": 0.5})
-    assert (g.num_prior_frames, g.epsilon) == (20, 0.5)
+def make(budget=100.0, min_frames=3, features=None, **governor):
+    sections = {
+        "governor": {"enabled": True, "frame_budget_ms": budget, "min_frames": min_frames, **governor},
+        "device": dataclasses.asdict(device()),
+    }
+    if features:
+        sections["features"] = features
+    profile = load_profile("default").replace(**sections)
+    clock = Clock()
+    return Governor(profile, clock=clock), clock
 
 
-def test_degrades_when_median_over_budget_and_waits_between_steps():
-    g = governor(budget=300.0, min_frames=4)
-    start = g.rung
-    assert [g.observe(400.0) for _ in range(3)] == ["", "", ""]  # not enough frames yet
-    assert g.observe(400.0) == "degrade"
-    assert g.rung == start - 1 and LADDER[g.rung] == (5, 3.0)
-    # The window restarts at the new rung: three more slow frames do nothing, the fourth steps.
-    assert [g.observe(400.0) for _ in range(3)] == ["", "", ""]
-    assert g.observe(400.0) == "degrade"
-    assert LADDER[g.rung] == (20, 9.0)
+def model_timings(g, factor=1.0):
+    """The stage times the model predicts for the current setting, times ``factor``."""
+    front, clustering, matching, pnp = g.model.stages_ms(g.setting) * factor
+    return {
+        "sift": front,
+        "network": 0.0,
+        "clustering": clustering,
+        "matching": matching,
+        "pnp": pnp,
+        "total": front + clustering + matching + pnp,
+    }
 
 
-def test_one_slow_frame_does_not_move_it():
-    g = governor(budget=451.0, min_frames=5)
-    start = g.rung
-    for t in [300, 2000, 300, 310, 320, 305, 2500, 300]:  # median well under, spikes ignored
-        g.observe(t)
-    # 300 ms at (10, 3): (20, 3) is predicted at 300 * 521 / 451 = 347 < 0.8 * 451: it climbs.
-    assert g.rung == start + 1
-    g = governor(budget=451.0, min_frames=5)
-    for t in [420, 2000, 430, 410, 425]:  # under budget, richer setting would not fit: stays
-        assert g.observe(t) == ""
-    assert g.rung == start
+def run(g, frames, factor):
+    used = []
+    for _ in range(frames):
+        used.append(g.begin_frame().resize_max)
+        g.observe(model_timings(g, factor))
+    return used
 
 
-def test_hysteresis_no_oscillation():
-    # Frame time proportional to the paper's prediction for the current setting, 10 % faster.
-    g = governor(budget=451.0, min_frames=3)
-    history = []
-    for _ in range(60):
-        g.observe(0.9 * predicted_ms(g.num_prior_frames, g.epsilon))
-        history.append(g.rung)
-    # (10, 3) fits (406 ms); (20, 3) would be 469 ms > budget: stays at (10, 3) forever.
-    assert set(history) == {nearest_rung(10, 3.0)}
-    assert g.changes == 0
+def test_cost_model_exact_values():
+    model = CostModel(device(), with_network=True, concurrent=True)
+    rich = device().settings[0]
+    # front = max(5 + 100 * 0.3072, 10) = 35.72; matching 1 + 2 * 2000 * 5000 / 1e6 = 21; pnp 1 + 10 * 3 = 31
+    np.testing.assert_allclose(model.stages_ms(rich), [35.72, 0.5, 21.0, 31.0])
+    sequential = CostModel(device(), with_network=True, concurrent=False)
+    assert sequential.front_ms(0.3072, 2000) == pytest.approx(45.72)
+    assert CostModel(device(), with_network=False).front_ms(0.3072, 2000) == pytest.approx(35.72)
+    # ε between calibrated values takes the nearest (on log(1 + ε))
+    assert model.matching_place_ms(8.0, 1000, 1000) == pytest.approx(0.5 + 2.5)
+    assert CostModel(dataclasses.replace(device(), matching=[])).matching_place_ms(3.0, 10, 10) == 0.0
 
 
-def test_saturates_at_both_ends():
-    g = governor(budget=50.0, min_frames=1)
-    for _ in range(20):
-        g.observe(1000.0)
-    assert g.rung == 0 and (g.num_prior_frames, g.epsilon) == (5, 9.0)
-    g = governor(budget=10_000.0, min_frames=1)
-    for _ in range(20):
-        g.observe(10.0)
-    assert g.rung == len(LADDER) - 1
+def test_most_accurate_setting_that_fits_and_stays_on_constant_load():
+    g, _ = make(budget=100.0)  # rich setting predicted 88 ms < 0.9 * 100
+    assert [s.recall for s in g.settings] == [0.9, 0.8, 0.6]  # most accurate first
+    used = run(g, 60, 1.0)
+    assert set(used) == {640} and g.changes == 0
 
 
-def test_config_validation():
-    from hierloc.config import ProfileError
+def test_steps_down_on_overrun():
+    g, _ = make(budget=100.0)
+    used = run(g, 30, 2.0)  # the device is twice as slow as calibrated: 176 ms at the rich setting
+    assert used[0] == 640 and used[-1] < 640
+    assert g.changes >= 1
+    # and it picked the most accurate setting that fits at twice the cost, not the cheapest
+    predicted = g.predicted_ms()
+    fitting = np.flatnonzero(predicted <= 0.9 * 100.0)
+    assert g.index == fitting[0]
 
+
+def test_steps_up_on_headroom_after_min_frames_only():
+    g, _ = make(budget=100.0, min_frames=5)
+    g.index = len(g.settings) - 1  # start at the cheapest
+    used = run(g, 12, 0.5)  # half the calibrated cost: the rich one (44 ms) fits under 0.8 * 100
+    assert used[:5] == [320] * 5  # no climb before min_frames frames at the setting
+    assert used[-1] == 640
+
+
+def test_no_flapping_between_recover_and_target():
+    # Budget where the rich setting is predicted between recover (0.8) and target (0.9) share:
+    # it neither climbs to it nor, once there, leaves it.
+    g, _ = make(budget=104.0, min_frames=2)  # 88 ms: 0.846 of the budget
+    assert run(g, 40, 1.0) == [640] * 40
+    g, _ = make(budget=104.0, min_frames=2)
+    g.index = 1
+    used = run(g, 40, 1.0)
+    assert set(used) == {480} and g.changes == 0
+
+
+def test_noisy_load_changes_rarely():
+    g, _ = make(budget=100.0, min_frames=4)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        g.begin_frame()
+        g.observe(model_timings(g, float(rng.uniform(0.9, 1.1))))
+    assert g.changes <= 4
+
+
+def test_respects_profile_limits_and_saturates():
+    g, _ = make(budget=100.0, features={"max_keypoints": 1000})
+    assert all(s.max_keypoints <= 1000 for s in g.settings) and len(g.settings) == 2
+    g, _ = make(budget=1.0)  # nothing fits: the cheapest, and never anything else
+    used = run(g, 20, 1.0)
+    assert used[-1] == 320 and set(used[1:]) == {320}
+    with pytest.raises(ProfileError, match="no setting within the profile's limits"):
+        make(features={"max_keypoints": 400})
+
+
+def test_in_frame_deadline_with_injected_clock():
+    g, clock = make(budget=100.0)
+    g.begin_frame()
+    assert g.place_fits(2000, 5000, 3.0, places_tried=0)  # the first place is always tried
+    assert g.place_fits(2000, 5000, 3.0, places_tried=1)  # 0 ms elapsed: 22 ms fits in 90
+    clock.now += 0.075  # 75 ms gone: 15 left, the next place needs 21 + 1.15
+    assert not g.place_fits(2000, 5000, 3.0, places_tried=1)
+    assert g.place_fits(2000, 100, 3.0, places_tried=1)  # a small place (1.4 + 1.15 ms) still fits
+    # RANSAC gets the time left: (15 - 1) ms / (10 * 300 / 1e6 ms per iteration) = 4,666
+    assert g.pose_iterations(300, 10000) == 4666
+    clock.now += 0.040  # over the target: the floor
+    assert g.pose_iterations(300, 10000) == MIN_POSE_ITERATIONS
+    g, clock = make(budget=100.0, deadline=False)
+    g.begin_frame()
+    clock.now += 10.0
+    assert g.place_fits(2000, 5000, 3.0, places_tried=3) and g.pose_iterations(300, 10000) == 10000
+
+
+def test_records_measured_ratios_per_stage():
+    g, _ = make(budget=1000.0)
+    g.begin_frame()
+    timings = model_timings(g, 1.0)
+    timings["matching"] *= 3.0
+    timings["total"] += 2.0 * g.model.stages_ms(g.setting)[2]
+    g.observe(timings)
+    np.testing.assert_allclose(g.stage_ratios(), [1.0, 1.0, 3.0, 1.0])
+
+
+def test_device_validation_names_the_key():
+    bad = dataclasses.asdict(device())
+    bad["settings"][1]["recall"] = 1.5
+    with pytest.raises(ProfileError, match=r"device\.settings\[1\]\.recall"):
+        load_profile("default").replace(device=bad)
+    bad = dataclasses.asdict(device())
+    bad["matching"][0]["per_mpair_ms"] = -1.0
+    with pytest.raises(ProfileError, match=r"device\.matching\[0\]"):
+        load_profile("default").replace(device=bad)
     with pytest.raises(ProfileError, match="recover_fraction"):
-        load_profile("default").replace(governor={"recover_fraction": 1.5})
+        load_profile("default").replace(governor={"recover_fraction": 0.95, "target_fraction": 0.9})

@@ -134,15 +134,49 @@ def test_profiler_accumulates(synthetic, profile):
     assert stats["total"]["p50"] >= stats["sift"]["p50"] > 0
 
 
-def test_governor_steps_down_on_slow_frames(synthetic, profile):
+def _governed(profile, budget_ms, **localizer):
+    import dataclasses
+
+    from test_governor import device
+
+    return profile.replace(
+        governor={"enabled": True, "frame_budget_ms": budget_ms, "min_frames": 1}, device=dataclasses.asdict(device()), localizer=localizer
+    )
+
+
+def test_governor_setting_is_used_and_recorded(synthetic, profile):
     map, queries = synthetic
-    governed = profile.replace(governor={"enabled": True, "frame_budget_ms": 0.001, "min_frames": 1})
-    localizer = Localizer(map, governed, warm_up=False)
-    blank = np.zeros((480, 640), np.uint8)  # cheap frames; every one is over a 1 us budget
-    used = [(r.num_prior_frames, r.epsilon) for r in (localizer.localize(blank, queries[0][1]) for _ in range(4))]
-    # prior "all": N is the map's keyframes; epsilon follows the ladder (10,3) -> (5,3) -> (20,9) -> (10,9)
-    assert [e for _, e in used] == [3.0, 3.0, 9.0, 9.0]
-    assert (localizer.num_prior_frames, localizer.epsilon) == (5, 9.0)
+    image, camera, _ = queries[0]
+    localizer = Localizer(map, _governed(profile, 1.0), warm_up=False)  # nothing fits: the cheapest
+    result = localizer.localize(image, camera)
+    assert result.setting == {
+        "num_prior_frames": 5,
+        "epsilon": 9.0,
+        "resize_max": 320,
+        "max_keypoints": 1000,
+        "max_places": 1,
+        "pose_iterations": 1000,
+        "prior_overlap": False,
+    }
+    assert result.to_dict()["setting"] == result.setting and "total" in result.to_dict()["timings_ms"]
+    assert result.epsilon == 9.0 and 0 < result.num_keypoints <= 1000
+    assert result.places_tried <= 1
+    free = Localizer(map, profile).localize(image, camera)
+    assert free.setting["resize_max"] == 640 and free.num_keypoints > result.num_keypoints
+
+
+def test_in_frame_deadline_stops_the_place_loop(synthetic, profile):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    facing = int(oracle_prior_frames(map, truth, 1)[0])
+    prior = np.array([facing, (facing + map.num_keyframes // 2) % map.num_keyframes], np.int32)
+    every = _governed(profile, 500.0, stop_at_first_valid=False)
+    open_loop = Localizer(map, every.replace(governor={"deadline": False})).localize(image, camera, prior_frames=prior)
+    assert open_loop.places_found == 2 and open_loop.places_tried == 2
+    ticks = iter(np.arange(0.0, 1000.0, 1.0))  # each look at the clock: one more second gone
+    localizer = Localizer(map, every, clock=lambda: float(next(ticks)))
+    result = localizer.localize(image, camera, prior_frames=prior)
+    assert result.places_found == 2 and result.places_tried == 1  # the second place could not fit
 
 
 def test_numba_cache_dir_choice(monkeypatch, tmp_path):
@@ -255,3 +289,33 @@ def test_an_old_sift_map_is_refused_by_the_rootsift_default(synthetic, profile, 
     with pytest.raises(ValueError, match="holds sift descriptors.*rebuild"):
         Localizer(Map.load(path), profile.replace(features={"root_sift": True}))
     Localizer(Map.load(path), profile.replace(features={"root_sift": False}, matching={"descriptors": "medoid"}))
+
+
+def test_prior_overlap_uses_the_previous_frames_prior(synthetic, profile):
+    from hierloc.config import GovernorSetting
+
+    map, queries = synthetic
+
+    class Source:  # the n-th network call returns keyframe n, and records the frame it saw
+        def __init__(self):
+            self.seen = []
+            self.last_timings = {"network": 1.0, "global_search": 0.5}
+
+        def prior_frames(self, gray, num):
+            self.seen.append(int(gray[::8, ::8].sum()))
+            return np.array([len(self.seen) - 1], np.int32)
+
+    source = Source()
+    localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}), prior_source=source)
+    overlap = GovernorSetting(prior_overlap=True)
+    images = [queries[i][0] for i in (0, 1, 2)]
+    results = [localizer.localize(image, queries[0][1], setting=overlap) for image in images]
+    # frame 0 runs its own network call (beside SIFT); frame k uses frame k-1's, and starts its own
+    assert [r.prior_frames.tolist() for r in results] == [[0], [0], [1]]
+    assert source.seen == [int(to_grayscale(i)[::8, ::8].sum()) for i in images]
+    assert results[1].timings["network"] == results[2].timings["network"] == 0.0
+    assert results[2].timings["global_search"] == 0.5  # the network ran beside the previous frame
+    assert results[0].timings["network"] == 1.0
+    # back to the plain setting: the leftover job is drained, the frame runs its own network call
+    plain = localizer.localize(images[0], queries[0][1], setting=GovernorSetting())
+    assert plain.prior_frames.tolist() == [3] and len(source.seen) == 4

@@ -20,6 +20,9 @@ REPORT_KEYS = {
     "median_position_error_m",
     "median_rotation_error_deg",
     "timing_ms",
+    "budget_ms",
+    "over_budget_fraction",
+    "settings_over_time",
 }
 STAGES = {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
 
@@ -100,7 +103,9 @@ def test_resume_after_a_torn_line_and_no_gt(dataset_dir, tmp_path):
     again = out.read_text().splitlines()
     assert again[:2] == lines[:2] and len(again) == 4
     assert [json.loads(line)["name"] for line in again] == [f"q{j}.png" for j in range(4)]
-    assert set(report) == {"queries", "localized", "timing_ms"}  # no GT: no accuracy keys
+    # no GT: no accuracy keys; no governor: budget_ms and over_budget_fraction are None
+    assert set(report) == {"queries", "localized", "timing_ms", "budget_ms", "over_budget_fraction", "settings_over_time"}
+    assert report["budget_ms"] is None and report["over_budget_fraction"] is None
     assert "position_error_m" not in json.loads(again[3])
 
 

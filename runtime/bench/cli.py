@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, compare, localizer, results, retrieval
+from . import baselines, budget, compare, localizer, results, retrieval
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,6 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     baselines.add_parsers(verbs)
     results.add_parsers(verbs)
     compare.add_parsers(verbs)
+    budget.add_parsers(verbs)
     return parser
 
 

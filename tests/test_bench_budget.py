@@ -1,0 +1,207 @@
+"""The device profile written by calibrate round-trips through the profile loader; calibrate,
+replay --budget and the budget report on a small real dataset (CLI smoke tests, no timing)."""
+
+import dataclasses
+import json
+
+import pytest
+
+from hierloc.bench import main as bench_main
+from hierloc.bench.budget import DEFAULT_GRID, _fit, write_device_profile
+from hierloc.cli import main as hierloc_main
+from hierloc.config import ProfileError, load_profile, to_dict
+
+
+def test_device_table_round_trips_through_the_loader(tmp_path):
+    from test_governor import device
+
+    table = device()
+    path = tmp_path / "board.yaml"
+    write_device_profile(path, table, "default", "board", "hierloc-bench calibrate ...")
+    loaded = load_profile(path)
+    assert loaded.name == "board" and loaded.device == table
+    assert to_dict(loaded)["device"] == dataclasses.asdict(table)
+    assert loaded.matching.epsilon == load_profile("default").matching.epsilon  # the base's keys kept
+    text = path.read_text().replace("recall: 0.8", "recall: 2.0")
+    path.write_text(text)
+    with pytest.raises(ProfileError, match=r"board\.yaml.*device\.settings\[1\]\.recall"):
+        load_profile(path)
+    path.write_text(text.replace("recall: 2.0", "recal: 0.8"))
+    with pytest.raises(ProfileError, match="unknown key"):
+        load_profile(path)
+
+
+def test_shipped_x86_profile_loads_with_a_governor_ladder():
+    from hierloc.governor import Governor
+
+    profile = load_profile("x86-2core")
+    assert profile.device is not None and not profile.device.reference_only
+    assert len(profile.device.settings) >= 5
+    governor = Governor(profile.replace(governor={"enabled": True, "frame_budget_ms": 100.0}))
+    recalls = [s.recall for s in governor.settings]
+    assert recalls == sorted(recalls, reverse=True)
+
+
+def test_fit_non_negative_exact_values():
+    import numpy as np
+
+    x = np.arange(20, dtype=float)
+    assert _fit([np.ones(20), x], 3.0 + 2.0 * x) == pytest.approx([3.0, 2.0])
+    # spikes (a busy machine) do not move a median fit
+    spiky = 3.0 + 2.0 * x
+    spiky[::7] += 500.0
+    assert _fit([np.ones(20), x], spiky) == pytest.approx([3.0, 2.0], abs=0.05)
+    # a negative slope is not a cost: the term is dropped and the rest refitted (the median)
+    assert _fit([np.ones(20), x], 10.0 - 0.1 * x) == pytest.approx([9.05, 0.0], abs=0.06)
+    assert _fit([np.ones(0)], np.zeros(0)) == [0.0]
+
+
+@pytest.fixture(scope="module")
+def templering(dataset, tmp_path_factory):
+    root = dataset("templering")
+    out = tmp_path_factory.mktemp("budget") / "map"
+    assert hierloc_main(["map", "build", "--colmap", str(root / "map"), "--images", str(root / "images"), "--out", str(out)]) == 0
+    return root, out
+
+
+def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
+    root, map_dir = templering
+    data = [
+        "--map",
+        str(map_dir),
+        "--images",
+        str(root / "images"),
+        "--queries",
+        str(root / "queries_with_intrinsics.txt"),
+        "--gt",
+        str(root / "queries_gt.txt"),
+    ]
+    profile_path = tmp_path / "profiles" / "here.yaml"
+    assert bench_main(["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(profile_path)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    profile = load_profile(profile_path)
+    assert profile.device.name == "here" and len(profile.device.settings) == len(DEFAULT_GRID)
+    assert report["device"] == to_dict(profile)["device"]
+    assert profile.device.network_ms > 0 and profile.device.sift_base_ms + profile.device.sift_per_mpixel_ms > 0
+    assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in profile.device.settings)
+
+    out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"
+    assert hierloc_main(["replay", *data, "--profile", str(profile_path), "--budget", "40", "--out", str(out), "--report", str(rep)]) == 0
+    report = json.loads(rep.read_text())
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert report["budget_ms"] == 40.0 and 0.0 <= report["over_budget_fraction"] <= 1.0
+    assert report["over_budget_fraction"] == sum(r["timings_ms"]["total"] > 40.0 for r in lines) / len(lines)
+    assert sum(run["frames"] for run in report["settings_over_time"]) == len(lines) == 24
+    knobs = {tuple(s.knobs()) for s in profile.device.settings}
+    for line in lines:
+        assert tuple(line["setting"].values()) in knobs and "total" in line["timings_ms"]
+
+
+def test_budget_flag_is_validated(templering, tmp_path, capsys):
+    root, map_dir = templering
+    status = hierloc_main(
+        [
+            "replay",
+            "--map",
+            str(map_dir),
+            "--images",
+            str(root / "images"),
+            "--queries",
+            str(root / "queries_with_intrinsics.txt"),
+            "--budget",
+            "-5",
+            "--out",
+            str(tmp_path / "p.jsonl"),
+        ]
+    )
+    assert status == 2 and "--budget must be > 0" in capsys.readouterr().err
+
+
+def test_serve_with_budget_records_settings(templering, tmp_path):
+    import shutil
+
+    root, map_dir = templering
+    first = (root / "queries_with_intrinsics.txt").read_text().split("\n")[0].split()
+    name, camera = first[0], " ".join(first[1:])
+    watch = tmp_path / "incoming"
+    watch.mkdir()
+    for i in range(3):
+        shutil.copy(root / "images" / name, watch / f"frame{i}.png")
+    out = tmp_path / "poses.jsonl"
+    status = hierloc_main(
+        [
+            "serve",
+            "--map",
+            str(map_dir),
+            "--camera",
+            camera,
+            "--watch",
+            str(watch),
+            "--out",
+            str(out),
+            "--budget",
+            "50",
+            "--profile",
+            "x86-2core",
+            "--max-frames",
+            "3",
+            "--idle-exit",
+            "1",
+        ]
+    )
+    assert status == 0
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    knobs = {tuple(s.knobs()) for s in load_profile("x86-2core").device.settings}
+    assert len(lines) == 3
+    for line in lines:
+        assert tuple(line["setting"].values()) in knobs and line["timings_ms"]["total"] > 0
+
+
+def test_budget_report_and_plot(templering, tmp_path, capsys):
+    root, map_dir = templering
+    out = tmp_path / "budget.json"
+    assert (
+        bench_main(
+            [
+                "budget",
+                "--map",
+                str(map_dir),
+                "--images",
+                str(root / "images"),
+                "--queries",
+                str(root / "queries_with_intrinsics.txt"),
+                "--gt",
+                str(root / "queries_gt.txt"),
+                "--threshold",
+                "0.002",
+                "--frames",
+                "22",
+                "--budgets",
+                "100000",
+                "1",
+                "--profile",
+                "x86-2core",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    report = json.loads(out.read_text())
+    runs = {r["run"]: r for r in report["runs"]}
+    assert set(runs) == {"unconstrained", "100000 ms", "1 ms"} and all(r["frames"] == 22 for r in runs.values())
+    assert runs["100000 ms"]["over_budget_fraction_after_warm_up"] == 0.0
+    assert runs["1 ms"]["over_budget_fraction_after_warm_up"] == 1.0  # nothing runs in 1 ms
+    assert runs["unconstrained"]["recall_kept"] == 1.0
+    # with no room, the governor runs the cheapest setting of the ladder
+    import ast
+
+    smallest = min(s.resize_max for s in load_profile("x86-2core").device.settings)
+    used = [ast.literal_eval(key) for key in runs["1 ms"]["settings_used"]]
+    assert used and all(knobs[2] == smallest for knobs in used)
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        assert "matplotlib is not installed" in report["plot"]
+    else:
+        assert (tmp_path / "budget.png").stat().st_size > 0
