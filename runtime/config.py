@@ -63,7 +63,7 @@ class FeaturesConfig:
     # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
     max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
     root_sift: bool = False
-    threads: int = 0  # cv2.setNumThreads for SIFT; 0: 1 beside the network (concurrent), else OpenCV's default
+    threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: 1 beside the network (concurrent), else OpenCV's default
 
     def validate(self) -> None:
         _check(self.threads >= 0, "threads must be >= 0 (0: OpenCV's default)")
@@ -213,9 +213,9 @@ class GovernorConfig:
     frame_budget_ms: float = _num(451.0, 0.0, 600_000.0)  # the paper's total on a Jetson TX2
     recover_fraction: float = _num(0.8, 0.0, 1.0)  # climb back only if the richer setting is predicted under this share
     min_frames: int = _num(8, 1, 100_000)  # frames at a setting before the governor may climb to a richer one
-    target_fraction: float = 0.9  # a setting fits when its predicted (tail) cost is under this share
-    window: int = 32  # frames of measured/predicted ratios kept (per stage, and the frame's tail)
-    tail_quantile: float = 0.9  # predictions aim at this quantile of the frame time, not its median
+    target_fraction: float = _num(0.9, 0.0, 1.0)  # a setting fits when its predicted (tail) cost is under this share
+    window: int = _num(32, 1, 100_000)  # frames of measured/predicted ratios kept (per stage, and the frame's tail)
+    tail_quantile: float = _num(0.9, 0.5, 1.0)  # predictions aim at this quantile of the frame time, not its median
     deadline: bool = True  # within a frame: stop trying places that cannot fit, cap RANSAC by time left
     device: str = ""  # profile (name or path) whose device model to use when this one has none
 

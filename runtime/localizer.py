@@ -320,7 +320,10 @@ class Localizer:
                 self._overlap_job = None
             pending = self._prior_worker.submit(self._prior, gray, num)  # the network beside SIFT
         with profiler.stage("sift"):
-            features = self.extractor(gray, camera, setting.resize_max, setting.max_keypoints)
+            if (setting.resize_max, setting.max_keypoints) == (self.profile.features.resize_max, self.profile.features.max_keypoints):
+                features = self.extractor(gray, camera)  # any extractor (a baseline's) takes (image, camera)
+            else:
+                features = self.extractor(gray, camera, resize_max=setting.resize_max, max_keypoints=setting.max_keypoints)
         if overlap:
             prior, network_timings = previous.result()
             self._overlap_job = self._submit_overlap(gray, num)
