@@ -16,6 +16,8 @@ What does not, and why:
   ``log.jsonl``) are appended to, never replaced: each line is written, flushed and fsync'ed,
   so a crash loses at most the line being written, and ``replay --resume`` reads the complete
   lines back. Replacing the whole file per line would cost O(lines) per frame.
+* ``hierloc serve``'s ``--latest`` file is replaced through here too; its drop-folder frames are
+  moved (rename, or copy + fsync + rename across filesystems), not rewritten.
 * ``numba_setup`` writes an empty probe file to test that a cache directory is writable.
 * Distillation's scratch cache (``cache/trunk.onnx``, re-exported every run, and
   ``cache/trunk_features.npy``, a memory map filled in place under a ``.partial`` name and
@@ -28,6 +30,7 @@ import hashlib
 import json
 import os
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
@@ -82,3 +85,21 @@ def sha256_file(path: str | os.PathLike, block_size: int = 1 << 22) -> str:
         for block in iter(lambda: handle.read(block_size), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def retry_io(what: str, step, logger, tries: int = 3, retry_s: float = 0.05) -> bool:
+    """Run an I/O step, retrying transient errors (with a growing pause); False, logged, when
+    it keeps failing or the file vanished (``FileNotFoundError`` is not transient)."""
+    for attempt in range(tries):
+        try:
+            step()
+            return True
+        except FileNotFoundError as error:
+            logger.warning(f"{what}: {error.strerror or error} (vanished)")
+            return False
+        except OSError as error:
+            if attempt + 1 == tries:
+                logger.warning(f"{what}: {error.strerror or error}; giving up after {tries} tries")
+                return False
+            time.sleep(retry_s * (attempt + 1))
+    return False

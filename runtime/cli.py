@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import sys
 
 from .log import add_log_arguments, run_command
@@ -133,36 +135,9 @@ def cmd_replay(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    import signal
-    from pathlib import Path
+    from .service import serve
 
-    from .config import load_profile
-    from .geometry import Camera
-    from .localizer import Localizer
-    from .map import Map
-    from .service import Service
-
-    profile = load_profile(args.profile)
-    if args.prior:
-        profile = profile.replace(localizer={"prior": args.prior})
-    if args.budget is not None:
-        if not args.budget > 0:
-            raise ValueError(f"--budget must be > 0 ms, got {args.budget}")
-        profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(args.budget)})
-    camera = Camera.from_string(args.camera)
-    localizer = Localizer(Map.load(args.map), profile)
-    service = Service(
-        localizer,
-        camera,
-        Path(args.watch),
-        Path(args.out),
-        Path(args.latest) if args.latest else None,
-        Path(args.done) if args.done else None,
-        args.delete,
-    )
-    signal.signal(signal.SIGTERM, service.stop)
-    signal.signal(signal.SIGINT, service.stop)
-    return service.run(args.poll, args.max_frames, args.idle_exit)
+    return serve(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -250,26 +225,53 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(p)
     p.set_defaults(func=cmd_evaluate)
 
-    p = verbs.add_parser("serve", help="the robot's service: localize frames dropped into a folder (systemd)")
+    p = verbs.add_parser("serve", help="the robot's service: localize a camera stream or dropped frames (systemd)")
     p.add_argument("--map", required=True)
     p.add_argument(
         "--camera",
-        required=True,
-        help='the intrinsics of every frame, COLMAP style: "MODEL W H PARAMS..." (e.g. "PINHOLE 640 480 fx fy cx cy")',
+        default=None,
+        help='the intrinsics of every frame, COLMAP style: "MODEL W H PARAMS..." (e.g. "PINHOLE 640 480 fx fy cx cy"); or --calibration',
     )
-    p.add_argument("--watch", required=True, help="incoming folder; write frames as dotfiles, then rename")
-    p.add_argument("--out", required=True, help="poses.jsonl, one line per frame (appended)")
-    p.add_argument("--latest", default=None, help="file replaced atomically with the newest result")
-    p.add_argument("--done", default=None, help="folder for processed frames (default: WATCH/done)")
-    p.add_argument("--delete", action="store_true", help="delete processed frames instead of moving them")
-    p.add_argument("--profile", default="default")
+    p.add_argument(
+        "--calibration", default=None, help="OpenCV YAML calibration (camera_matrix, distortion_coefficients, image_width, image_height)"
+    )
+    p.add_argument(
+        "--source",
+        default=None,
+        help="/dev/video0, v4l2:0, gst:PIPELINE, a video file, frames/%%06d.png, an image folder, or watch:DIR (the drop folder)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="Hz to play a video or image sequence at (default: the "
+        "video's rate, 10 for images; 0: each frame once the previous was taken)",
+    )
+    p.add_argument("--loop", action="store_true", help="play a video or image sequence again and again")
+    p.add_argument(
+        "--output", action="append", default=None, metavar="SPEC", help="jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout; repeatable"
+    )
+    p.add_argument("--allow-remote", action="store_true", help="let udp: send to a non-loopback address")
+    p.add_argument("--watch", default=None, help="drop folder (same as --source watch:DIR); write frames as dotfiles, then rename")
+    p.add_argument("--out", default=None, help="poses.jsonl (same as --output jsonl:PATH)")
+    p.add_argument("--latest", default=None, help="file replaced atomically with the newest record")
+    p.add_argument("--done", default=None, help="drop folder: where processed frames go (default: WATCH/done)")
+    p.add_argument("--delete", action="store_true", help="drop folder: delete processed frames instead")
+    p.add_argument("--profile", default="default", help="profile name or YAML path (read again on SIGHUP)")
     p.add_argument(
         "--prior",
         default=None,
         choices=["retrieval", "all"],
         help="prior frames: retrieval (the map needs keyframe descriptors) or all keyframes (default: the profile's localizer.prior)",
     )
-    p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty folder")
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="frame budget in ms: turns the governor on (default: the profile's governor)",
+    )
+    p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")
     p.add_argument(
@@ -287,5 +289,19 @@ def main(argv: list[str] | None = None) -> int:
     return run_command(build_parser(), argv)
 
 
+def console_main() -> None:
+    """The ``hierloc`` program. After ``serve`` (its outputs flushed, fsync'ed and closed) the
+    process ends without the interpreter's teardown: with numba, OpenCV and onnxruntime loaded
+    that takes 1-2 s (measured here under load), and systemd's SIGTERM should end it in 2 s."""
+    argv = sys.argv[1:]
+    code = main(argv)
+    if next((a for a in argv if not a.startswith("-")), None) == "serve":
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

@@ -582,7 +582,7 @@ def _shipped_names() -> list[str]:
 
 
 def profile_path(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> Path:
-    """A shipped profile by name (``default``, ``jetson-tx2``, ...) or a path to a ``.yaml`` file.
+    """A shipped profile by name (``default``, ``fast``, ...) or a path to a ``.yaml`` file.
 
     ``relative_to``: the folder a ``base:`` path is read from (the profile naming it)."""
     text = str(name_or_path)

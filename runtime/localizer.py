@@ -89,6 +89,11 @@ class Result:
     place: int = -1  # index of the place that gave the pose
     place_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     setting: dict = field(default_factory=dict)  # the knobs this frame ran with (see GovernorSetting)
+    # The pose's inlier matches (working-image pixels, map points) and the working camera they
+    # are in: what a consumer needs for the pose covariance (hierloc.covariance).
+    inlier_points_2d: np.ndarray | None = None
+    inlier_points_3d: np.ndarray | None = None
+    working_camera: object = None
 
     def to_dict(self) -> dict:
         """JSON-ready: poses as nested lists, arrays as lists of ints."""
@@ -381,6 +386,8 @@ class Localizer:
                 )
             if estimate is not None:
                 best, best_place, best_matches = estimate, 0, num_matches
+                # Copied now: the match buffers are reused by the next place (the pose covariance needs them).
+                best_points = (self._points_2d[estimate.inliers], self._points_3d[estimate.inliers])
             places_for_frames = [Place(np.concatenate([p.prior_frames for p in places]), np.zeros(0, np.int32))]
         else:
             places_for_frames = places
@@ -418,6 +425,8 @@ class Localizer:
                     continue
                 if best is None or estimate.num_inliers > best.num_inliers:
                     best, best_place, best_matches = estimate, place_index, num_matches
+                    # Copied now: the match buffers are reused by the next place (the pose covariance needs them).
+                    best_points = (self._points_2d[estimate.inliers], self._points_3d[estimate.inliers])
                 if loop == "first":
                     break
         place_frames = places_for_frames[best_place].prior_frames.copy() if best is not None else np.zeros(0, np.int32)
@@ -452,4 +461,7 @@ class Localizer:
             place=best_place,
             place_frames=place_frames,
             setting=knobs,
+            inlier_points_2d=best_points[0] if found else None,
+            inlier_points_3d=best_points[1] if found else None,
+            working_camera=features.camera if found else None,
         )

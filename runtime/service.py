@@ -1,306 +1,496 @@
 """``hierloc serve``: the long-running localization service for the robot (run by systemd).
 
-The camera side drops frames into an incoming folder (written under a temporary name or as a
-dotfile, then renamed, so a half-written frame is never read). The service localizes each
-frame in arrival order and
+Frames come from a :mod:`hierloc.sources` source: a camera or a played recording (the newest
+frame first: frames that arrive while one is localized are dropped and counted), or the drop
+folder (every frame, in arrival order). Each frame's result is one schema-1 pose record
+(:mod:`hierloc.formats.poses`) sent to every :mod:`hierloc.outputs` output; a drop-folder frame is
+retired (moved to ``done``, deleted, or moved to ``rejected``) only after the durable outputs
+wrote its record.
 
-* appends one JSON line per frame to ``--out`` (flushed and fsync'ed) **before** the frame is
-  retired, so a power cut or a full disk never loses a frame: at worst the frame is localized
-  again (a torn last line is cut off when the service starts; a frame whose record is already
-  the last line is retired without a second one);
-* replaces ``--latest`` atomically (temp file + rename) with the newest result, for consumers
-  that only want the current pose;
-* moves the frame to ``--done`` (or deletes it with ``--delete``), copying when ``--done`` is
-  on another filesystem; an unreadable frame goes to ``rejected/`` with the reason logged.
-  I/O errors are retried, then logged: the service keeps running (a frame that cannot be
-  moved stays where it is and is not localized again; results that cannot be written keep
-  their frames in the folder until the disk takes them);
-* images are read from bytes (OpenCV never sees a path) and refused above
-  ``features.max_image_pixels`` from their header, before decoding.
+Life cycle under systemd (``Type=notify``, datagrams to ``$NOTIFY_SOCKET``, no libsystemd):
 
-One instance per incoming folder and output: a second one refuses to start (file locks). A
-map and profile that cannot localize at all (e.g. retrieval descriptors that do not fit the
-model) are refused before READY: ``Localizer(...)`` raises, and READY is sent only by
-:meth:`Service.run`.
+* ``READY=1`` once the map, the model and the numba kernels are loaded and one warm-up frame has
+  run; ``EXTEND_TIMEOUT_USEC=`` while a TensorRT engine may be built on the first start;
+* ``WATCHDOG=1`` every loop, ``STATUS=`` (fps, localized share, dropped and bad frames, the
+  setting, the source's state) every second, ``STOPPING=1`` on the way out;
+* SIGTERM/SIGINT: the frame in flight is finished and written, then exit 0;
+* SIGHUP: the profile is read again (and the map, if the map directory was replaced); a profile
+  or map that fails to load is refused, the old one kept, and the reason logged.
 
-Under systemd (``Type=notify``) it reports READY once the map is loaded and the kernels are
-compiled, pings the watchdog every loop, and stops cleanly on SIGTERM after the frame in flight.
+A bad frame (unreadable, wrong size for the intrinsics, wrong depth or channels) is recorded as a
+failure with its reason, counted and logged; the service never stops on input.
+
+Durability (drop folder and ``jsonl:``): the output's torn last line is repaired on open; a
+record is written (fsync'ed) before its frame is retired, and a frame whose record is already
+the last line (stopped between the two) is retired without being localized again; I/O errors
+are retried, then degrade (the frame stays, the service waits and tries again) instead of
+ending the service; a lock on the folder and on each JSON-lines file makes a second instance
+refuse to start; a map and profile that cannot localize at all (e.g. retrieval descriptors
+that do not fit the model) are refused before READY: ``Localizer(...)`` raises, and READY is
+sent only by :meth:`Service.run`. Images are read from bytes (OpenCV never sees a path) and
+refused above ``features.max_image_pixels`` from their header, before decoding.
 """
 
 from __future__ import annotations
 
-import errno
 import fcntl
-import json
 import os
-import shutil
+import signal
 import socket
+import threading
 import time
+from collections import deque
 from pathlib import Path
 
-from .atomic import write_text_atomic
-from .features import DEFAULT_MAX_IMAGE_PIXELS, IMAGE_SUFFIXES, read_image
-from .log import get_logger
+import numpy as np
 
-logger = get_logger("service")
+from .covariance import pose_covariance, undistort
+from .features import DEFAULT_MAX_IMAGE_PIXELS
+from .formats.poses import encode, make_record
+from .log import get_logger
+from .outputs import JsonlOutput, LatestOutput, repair_torn_tail  # noqa: F401  (repair_torn_tail: API)
+from .sources import FolderSource, frame_problem, pending_frames  # noqa: F401  (pending_frames: API)
+
+log = get_logger("service")
 
 LOCK_NAME = ".hierloc-serve.lock"
-
-
-def _notify(message: str) -> None:
-    """sd_notify without libsystemd: one datagram to $NOTIFY_SOCKET, if systemd gave one."""
-    address = os.environ.get("NOTIFY_SOCKET")
-    if not address:
-        return
-    if address.startswith("@"):
-        address = "\0" + address[1:]
-    try:
-        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as sock:
-            sock.sendto(message.encode(), address)
-    except OSError:
-        pass
-
-
-def pending_frames(folder: Path) -> list[Path]:
-    """Frames waiting in ``folder``, oldest first; a frame that vanishes while listed is skipped."""
-    frames = []
-    try:
-        entries = list(os.scandir(folder))
-    except OSError as error:
-        logger.warning(f"{folder}: cannot list ({error.strerror or error})")
-        return []
-    for entry in entries:
-        name = entry.name
-        if name.startswith(".") or Path(name).suffix.lower() not in IMAGE_SUFFIXES:
-            continue
-        try:
-            if not entry.is_file():
-                continue
-            mtime = entry.stat().st_mtime_ns
-        except OSError:  # vanished between listing and stat
-            continue
-        frames.append((mtime, name, Path(entry.path)))
-    return [path for _, _, path in sorted(frames)]
+MAX_REASON_CHARS = 2000  # a failed frame's reason, as it goes into the record and the journal
 
 
 class ServiceError(ValueError):
     """The service cannot start (another instance holds the incoming folder or the output)."""
 
 
-def repair_torn_tail(path: Path) -> dict | None:
-    """Cut a torn last line (a power cut mid-append) off a JSON-lines file; return the last
-    complete record (None if there is none).
-
-    Results are written before frames are retired, so the frame of a torn record is still in
-    the incoming folder and is localized again: nothing is lost."""
-    if not path.exists():
-        return None
-    with open(path, "r+b") as handle:
-        size = handle.seek(0, os.SEEK_END)
-        end, tail = size, b""
-        while end > 0 and b"\n" not in tail:  # back to the last newline, 64 KiB at a time
-            start = max(0, end - (1 << 16))
-            handle.seek(start)
-            tail = handle.read(end - start) + tail
-            end = start
-        complete = end + tail.rfind(b"\n") + 1  # 0 when no line is complete
-        if complete != size:
-            handle.truncate(complete)
-            handle.flush()
-            os.fsync(handle.fileno())
-            logger.warning(f"{path}: cut a torn last line ({size - complete} bytes) left by an interrupted write")
-        tail = tail[: complete - end] if complete > end else b""
-    last = tail.rstrip(b"\n").rsplit(b"\n", 1)[-1]
+def take_lock(path: Path):
+    """An exclusive lock on ``path`` held while the returned handle is open (flock: released by
+    the kernel when the process dies, so a crash leaves no stale lock)."""
+    handle = open(path, "a+")
     try:
-        record = json.loads(last)
-    except (ValueError, UnicodeDecodeError):
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise ServiceError(f"{path}: another hierloc serve is running on this folder or output") from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"{os.getpid()}\n")
+    handle.flush()
+    return handle
+
+
+class Notifier:
+    """sd_notify without libsystemd: one datagram per message to $NOTIFY_SOCKET, if set."""
+
+    def __init__(self, address: str | None = None):
+        address = os.environ.get("NOTIFY_SOCKET") if address is None else address
+        if address and address.startswith("@"):
+            address = "\0" + address[1:]  # abstract namespace
+        self.address = address or None
+        self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) if self.address else None
+        self._lock = threading.Lock()
+
+    def __call__(self, message: str) -> None:
+        if self._socket is None:
+            return
+        with self._lock:
+            try:
+                self._socket.sendto(message.encode(), self.address)
+            except OSError:
+                pass  # systemd gone or not listening: nothing to tell
+
+    def close(self) -> None:
+        if self._socket is not None:
+            self._socket.close()
+
+
+class StartupExtender:
+    """While a long first start runs (a TensorRT engine build: minutes), ask systemd for more
+    time in ``step_s`` steps, up to ``max_s`` in all, so TimeoutStartSec= still ends a hung one."""
+
+    def __init__(self, notify, enabled: bool, step_s: float = 30.0, max_s: float = 1200.0):
+        self.notify, self.enabled, self.step_s, self.max_s = notify, enabled, step_s, max_s
+        self._done = threading.Event()
+        self._thread = None
+
+    def __enter__(self):
+        if self.enabled:
+            self._thread = threading.Thread(target=self._run, name="hierloc-extend", daemon=True)
+            self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        started = time.monotonic()
+        while not self._done.is_set() and time.monotonic() - started < self.max_s:
+            self.notify(f"EXTEND_TIMEOUT_USEC={int(2 * self.step_s * 1e6)}")
+            self._done.wait(self.step_s)
+
+    def __exit__(self, *exc):
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+
+def setting_of(localizer, result=None) -> dict:
+    """The knobs a frame ran with (what the governor may change, and the fixed ones)."""
+    profile = localizer.profile
+    governor = getattr(localizer, "governor", None)
+    result = result or {}
+    num = result.get("num_prior_frames", getattr(localizer, "num_prior_frames", profile.retrieval.num_prior_frames))
+    epsilon = result.get("epsilon", getattr(localizer, "epsilon", profile.matching.epsilon))
+    return {
+        "profile": profile.name,
+        "prior": profile.localizer.prior,
+        "num_prior_frames": int(num),
+        "epsilon": float(epsilon),
+        "max_keypoints": int(profile.features.max_keypoints),
+        "solver": profile.pose.solver,
+        "budget_ms": float(governor.budget_ms) if governor is not None else None,
+    }
+
+
+def covariance_of(result) -> np.ndarray | None:
+    points_2d = getattr(result, "inlier_points_2d", None)
+    camera = getattr(result, "working_camera", None)
+    if not result.success or points_2d is None or camera is None:
         return None
-    return record if isinstance(record, dict) else None
+    K = camera.K
+    return pose_covariance(result.world_from_camera, K, undistort(points_2d, K, camera.distortion), result.inlier_points_3d)
 
 
 class Service:
-    #: tries of an I/O step before the service degrades (leaves the frame, logs, backs off)
-    io_tries = 3
-    io_retry_s = 0.05
+    """The loop: a frame from the source -> localize -> a record to every output -> retire."""
+
+    #: the longest wait between tries while records cannot be written (disk full)
+    max_backoff_s = 5.0
 
     def __init__(
-        self, localizer, camera, watch: Path, out: Path, latest: Path | None = None, done: Path | None = None, delete: bool = False
+        self,
+        localizer,
+        camera,
+        watch: Path | None = None,
+        out: Path | None = None,
+        latest: Path | None = None,
+        done: Path | None = None,
+        delete: bool = False,
+        *,
+        source=None,
+        outputs=None,
+        notify=None,
+        reload=None,
+        poll_s: float = 0.02,
+        status_interval_s: float = 1.0,
     ):
+        """``source``/``outputs`` as built by :func:`serve`; or, as the first service had it,
+        ``watch`` (drop folder), ``out`` (JSON lines), ``latest``, ``done``, ``delete``.
+        ``reload``: called on SIGHUP, returns a new localizer or raises (the old one is kept)."""
         self.localizer = localizer
         self.camera = camera
-        self.watch = Path(watch)
-        self.out = Path(out)
-        self.latest = Path(latest) if latest else None
-        self.done = Path(done) if done else self.watch / "done"
-        self.delete = delete
-        self.rejected = self.watch / "rejected"
+        profile = getattr(localizer, "profile", None)
+        max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
+        self.source = source if source is not None else FolderSource(Path(watch), done, delete, poll_s, max_pixels)
+        self.outputs = list(outputs or [])
+        if out is not None:
+            self.outputs.append(JsonlOutput(out))
+        if latest is not None:
+            self.outputs.append(LatestOutput(latest))
+        # Durable outputs first: a record reaches the socket only once it is on disk.
+        self.outputs.sort(key=lambda o: not getattr(o, "durable", False))
+        self._locks = []
+        try:
+            if isinstance(self.source, FolderSource):
+                self._locks.append(take_lock(self.source.watch / LOCK_NAME))
+            for output in self.outputs:
+                if isinstance(output, JsonlOutput):
+                    self._locks.append(take_lock(output.lock_path))
+                    output.open()
+        except BaseException:
+            self.close()
+            raise
+        durable = [o for o in self.outputs if isinstance(o, JsonlOutput)]
+        self._last_record = durable[0].last_record if durable else None
+        self.persist_failed = False
+        self._io_retry_s = 0.05
+        self.notify = notify or Notifier()
+        self.reloader = reload
+        self.status_interval_s = status_interval_s
         self.stopping = False
+        self.reload_requested = False
         self.frames = 0
         self.localized = 0
-        self.failed_frames = 0
-        self.io_errors = 0
-        self.persist_failed = False
-        self._stuck: set[str] = set()  # frames persisted but not retired (I/O error): not redone
-        profile = getattr(localizer, "profile", None)
-        self.max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
-        for folder in (self.watch, self.rejected, self.done, self.out.parent):
-            folder.mkdir(parents=True, exist_ok=True)
-        self._locks = [self._lock(self.watch / LOCK_NAME), self._lock(self.out.with_name(f".{self.out.name}.lock"))]
-        self._last_record = repair_torn_tail(self.out)
-        self._out = open(self.out, "ab")
+        self.failed_frames = 0  # frames that never reached a pose estimate (bad input, errors)
+        self.dropped = 0
+        self.write_errors = 0
+        self._publish_times: deque[float] = deque(maxlen=64)
+        self._last_status = 0.0
 
-    def _lock(self, path: Path):
-        handle = open(path, "a+")
-        try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            raise ServiceError(f"{path}: another hierloc serve is running on this folder or output") from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        return handle
+    @property
+    def io_retry_s(self) -> float:
+        """The pause between tries of a failed write or move (grows with each try)."""
+        return self._io_retry_s
+
+    @io_retry_s.setter
+    def io_retry_s(self, value: float) -> None:
+        self._io_retry_s = value
+        for holder in [self.source, *self.outputs]:
+            if hasattr(holder, "retry_s"):
+                holder.retry_s = value
+
+    @property
+    def io_errors(self) -> int:
+        return self.write_errors + getattr(self.source, "io_errors", 0)
 
     def close(self) -> None:
-        if not self._out.closed:
-            self._out.close()
+        for output in self.outputs:
+            output.close()
         for handle in self._locks:
             handle.close()
         self._locks = []
 
+    # --- signals ----------------------------------------------------------------------------
     def stop(self, *_):
         self.stopping = True
 
-    def _try(self, what: str, step) -> bool:
-        """Run an I/O step, retrying transient errors; False (logged) if it keeps failing."""
-        for attempt in range(self.io_tries):
-            try:
-                step()
-                return True
-            except FileNotFoundError as error:
-                logger.warning(f"{what}: {error.strerror or error} (vanished)")
-                return False
-            except OSError as error:
-                if attempt + 1 == self.io_tries:
-                    self.io_errors += 1
-                    logger.warning(f"{what}: {error.strerror or error}; giving up after {self.io_tries} tries")
-                    return False
-                time.sleep(self.io_retry_s * (attempt + 1))
-        return False
+    def request_reload(self, *_):
+        self.reload_requested = True
 
-    def _move(self, frame: Path, folder: Path) -> None:
-        target = folder / frame.name
+    def install_signal_handlers(self) -> None:
+        signal.signal(signal.SIGTERM, self.stop)
+        signal.signal(signal.SIGINT, self.stop)
+        signal.signal(signal.SIGHUP, self.request_reload)
+
+    def _reload(self) -> None:
+        self.reload_requested = False
+        if self.reloader is None:
+            log.warning("SIGHUP: nothing to reload")
+            return
+        self.notify("RELOADING=1")
         try:
-            os.replace(frame, target)
-        except OSError as error:
-            if error.errno != errno.EXDEV:
-                raise
-            # --done on another filesystem: copy under a dotfile name, fsync, rename, then unlink.
-            temp = folder / f".{frame.name}.part"
-            try:
-                shutil.copyfile(frame, temp)
-                with open(temp, "rb") as handle:
-                    os.fsync(handle.fileno())
-                os.replace(temp, target)
-            except BaseException:
-                temp.unlink(missing_ok=True)  # a full --done disk leaves no partial copy behind
-                raise
-            frame.unlink()
-
-    def _retire(self, frame: Path, rejected: bool) -> None:
-        if rejected:
-            ok = self._try(f"{frame}: moving to {self.rejected}", lambda: self._move(frame, self.rejected))
-        elif self.delete:
-            ok = self._try(f"{frame}: deleting", lambda: frame.unlink(missing_ok=True))
+            localizer = self.reloader()
+        except Exception as error:  # a bad profile or map must not stop a running robot
+            log.error(f"reload refused, keeping profile {self.localizer.profile.name!r}: {error}")
         else:
-            ok = self._try(f"{frame}: moving to {self.done}", lambda: self._move(frame, self.done))
-        if not ok and os.path.lexists(frame):
-            self._stuck.add(frame.name)  # its result is written: do not localize it again
+            self.localizer = localizer
+            log.info(f"reloaded: profile {localizer.profile.name!r}, setting {setting_of(localizer)}")
+        self.notify("READY=1")
 
-    def _persist(self, line: bytes) -> bool:
-        """Append one record durably; a failed append is cut back so no line is torn."""
-        start = self._out.tell()
-
-        def append():
-            try:
-                self._out.write(line)
-                self._out.flush()
-                os.fsync(self._out.fileno())
-            except OSError:
-                try:
-                    self._out.seek(0, os.SEEK_END)
-                    self._out.truncate(start)
-                except OSError:
-                    pass
-                raise
-
-        return self._try(f"{self.out}: writing a result", append)
-
-    def process(self, frame: Path) -> dict | None:
-        """Localize one frame, write its record, then retire the frame. None: the record could
-        not be written, so the frame stays where it is and is tried again later."""
+    # --- one frame --------------------------------------------------------------------------
+    def process(self, frame, dropped: int = 0) -> dict | None:
+        """Localize one frame, write its record, then retire the frame. None: a drop-folder
+        frame whose record could not be written (it stays and is tried again later) or whose
+        record was already written."""
+        if isinstance(frame, (str, os.PathLike)):  # a drop-folder file, given by its path
+            frame = self.source.frame_of(Path(frame))
+            if frame is None:
+                return None
         last, self._last_record = self._last_record, None
-        if last is not None and last.get("name") == frame.name:
+        if frame.path is not None and last is not None and last.get("name") == frame.name:
             # Its record is the last line already (stopped between writing and retiring).
-            self._retire(frame, rejected=str(last.get("reason", "")).startswith("error:"))
+            reason = str(last.get("reason", ""))
+            self.source.retire(frame, ok=not reason.startswith(("error:", "bad frame:")))
             return None
-        record = {"name": frame.name, "time": time.time()}
-        rejected = False
-        try:
-            image = read_image(frame, self.max_pixels)
-            result = self.localizer.localize(image, self.camera)
-            record.update(result.to_dict())
-        except Exception as error:  # a bad frame must never stop the robot's localization
-            record.update({"success": False, "reason": f"error: {type(error).__name__}: {error}"[:2000]})
-            rejected = True
-            logger.warning(f"{frame}: {record['reason']}")
-        line = json.dumps(record)
-        if not self._persist((line + "\n").encode("ascii")):
-            self.persist_failed = True
-            return None
-        self.persist_failed = False
+        result = None
+        problem = frame.error or frame_problem(frame.image, self.camera)
+        reason = f"bad frame: {problem}"[:MAX_REASON_CHARS] if problem else ""
+        covariance = None
+        if not problem:
+            try:
+                localized = self.localizer.localize(frame.image, self.camera)
+                result = localized.to_dict()
+            except Exception as error:  # a bad frame must never stop the robot's localization
+                reason = f"error: {type(error).__name__}: {error}"[:MAX_REASON_CHARS]
+            else:
+                try:
+                    covariance = covariance_of(localized)
+                except (ValueError, np.linalg.LinAlgError) as error:  # the pose stands; its covariance is unknown
+                    log.warning(f"frame {frame.index}: no covariance ({error})")
+        if reason:
+            self.failed_frames += 1
+            # The first bad frames, then one in a hundred: a misconfigured camera must not flood the journal.
+            if self.failed_frames <= 10 or self.failed_frames % 100 == 0:
+                log.warning(f"frame {frame.index} ({frame.name}): {reason} ({self.failed_frames} bad so far)")
+        record = make_record(
+            frame.index,
+            frame.name,
+            frame.capture_time,
+            time.time(),
+            dropped,
+            result,
+            setting_of(self.localizer, result),
+            covariance,
+            reason,
+        )
+        data = encode(record)
+        persisted = True
+        for output in self.outputs:
+            if not persisted and frame.path is not None:
+                break  # the frame stays in the folder: its record goes out when it is written
+            try:
+                output.send(data)
+            except OSError as error:
+                self.write_errors += 1
+                persisted = persisted and not getattr(output, "durable", False)
+                log.error(f"output {output!r}: cannot write the record of {frame.name} ({error})")
+        self.persist_failed = not persisted
+        if not persisted:
+            if frame.path is not None:
+                return None
+        else:
+            self.source.retire(frame, ok=not reason)
         self.frames += 1
-        self.localized += bool(record.get("success"))
-        self.failed_frames += rejected
-        if self.latest is not None:
-            self._try(f"{self.latest}: replacing", lambda: write_text_atomic(self.latest, line + "\n"))
-        self._retire(frame, rejected=rejected)
+        self.dropped += dropped
+        self.localized += bool(record["success"])
+        self._publish_times.append(record["publish_time"])
         return record
 
+    # --- the loop ---------------------------------------------------------------------------
+    def status_line(self) -> str:
+        times = self._publish_times
+        fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
+        share = self.localized / self.frames if self.frames else 0.0
+        s = setting_of(self.localizer)
+        return (
+            f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized, {self.dropped} dropped, "
+            f"{self.failed_frames} bad; N={s['num_prior_frames']} eps={s['epsilon']:g} "
+            f"profile={s['profile']}; source: {self.source.status}"
+        )
+
+    def _maybe_status(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if force or now - self._last_status >= self.status_interval_s:
+            self._last_status = now
+            self.notify(f"STATUS={self.status_line()}")
+
     def run(self, poll_s: float = 0.02, max_frames: int = 0, idle_exit_s: float = 0.0) -> int:
-        _notify("READY=1")
-        logger.info(f"watching {self.watch}, writing {self.out}")
+        if isinstance(self.source, FolderSource):
+            self.source.poll_s = poll_s
+        self.source.start()
+        self.notify("READY=1")
+        self._maybe_status(force=True)
+        log.info(f"serving: source {self.source.status}, outputs {', '.join(map(repr, self.outputs)) or 'none'}")
         idle_since = time.monotonic()
         backoff = 0.0
         try:
             while not self.stopping:
-                _notify("WATCHDOG=1")
-                frames = [f for f in pending_frames(self.watch) if f.name not in self._stuck]
-                if not frames:
+                self.notify("WATCHDOG=1")
+                if self.reload_requested:
+                    self._reload()
+                frame, dropped = self.source.next_frame(timeout=0.1)
+                if frame is None:
+                    if self.source.ended:
+                        log.info("source ended")
+                        break
                     if idle_exit_s and time.monotonic() - idle_since > idle_exit_s:
                         break
-                    time.sleep(poll_s)
+                    self._maybe_status()
                     continue
                 idle_since = time.monotonic()
-                for frame in frames:
-                    if self.stopping:
-                        break
-                    self.process(frame)
-                    if self.persist_failed:
-                        # Results cannot be written (disk full?): keep the frames, wait, try again.
-                        backoff = min(max(backoff * 2, 0.1), 5.0)
-                        time.sleep(backoff)
-                        break
-                    backoff = 0.0
-                    if self.frames and self.frames % 100 == 0:
-                        _notify(f"STATUS={self.frames} frames, {self.localized} localized")
-                    if max_frames and self.frames >= max_frames:
-                        self.stopping = True
+                self.process(frame, dropped)
+                if self.persist_failed and frame.path is not None:
+                    # Records cannot be written (disk full?): keep the frames, wait, try again.
+                    backoff = min(max(backoff * 2, 0.1), self.max_backoff_s)
+                    self.source.forget_pending()
+                    self._maybe_status()
+                    time.sleep(backoff)
+                    continue
+                backoff = 0.0
+                self._maybe_status()
+                if max_frames and self.frames >= max_frames:
+                    break
         finally:
-            _notify("STOPPING=1")
+            self._maybe_status(force=True)
+            self.notify("STOPPING=1")
+            self.source.stop()
             self.close()
-        logger.info(
-            f"stopped after {self.frames} frames ({self.localized} localized, {self.failed_frames} bad, {self.io_errors} I/O errors)"
-        )
+            log.info(
+                f"stopped after {self.frames} frames ({self.localized} localized, {self.dropped} dropped, "
+                f"{self.failed_frames} bad, {self.io_errors} I/O errors)"
+            )
         return 0
+
+
+# --- the command -----------------------------------------------------------------------------------
+def _map_identity(path: Path) -> tuple:
+    """Changes when the map directory is replaced (Map.save renames a new directory in)."""
+    manifest = Path(path) / "manifest.json"
+    try:
+        stat = manifest.stat()
+    except OSError:
+        return ()
+    return (stat.st_ino, stat.st_mtime_ns, stat.st_size)
+
+
+def serve_profile(args):
+    """The profile with the command line's overrides (kept across SIGHUP reloads)."""
+    from .config import load_profile
+
+    profile = load_profile(args.profile)
+    if args.prior:
+        profile = profile.replace(localizer={"prior": args.prior})
+    budget = getattr(args, "budget", None)  # --budget MS (issue 9): the governor at that budget
+    if budget is not None:
+        if not budget > 0:
+            raise ValueError(f"--budget must be > 0 ms, got {budget}")
+        profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget)})
+    return profile
+
+
+def make_localizer(map, profile, camera):
+    """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network."""
+    from .localizer import Localizer
+
+    localizer = Localizer(map, profile)  # raises (before READY) when the map and profile cannot localize
+    localizer.localize(np.zeros((camera.height, camera.width), np.uint8), camera)
+    localizer.profiler.reset()
+    return localizer
+
+
+def _tensorrt_in_use(profile) -> bool:
+    import onnxruntime as ort
+
+    return (
+        profile.localizer.prior == "retrieval"
+        and "tensorrt" in profile.retrieval.providers
+        and "TensorrtExecutionProvider" in ort.get_available_providers()
+    )
+
+
+def serve(args) -> int:
+    """``hierloc serve`` (see the module doc)."""
+    from .map import Map
+    from .outputs import open_output
+    from .sources import camera_from_args, open_source
+
+    notify = Notifier()
+    camera = camera_from_args(args.camera, args.calibration)
+    specs = list(args.output or [])
+    if args.out:
+        specs.insert(0, f"jsonl:{args.out}")
+    if not specs:
+        raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout (repeatable)")
+    if bool(args.source) == bool(args.watch):
+        raise ValueError("give the frames once: --source SOURCE or --watch DIR")
+    source_spec = args.source or f"watch:{args.watch}"
+    profile = serve_profile(args)
+    source = open_source(source_spec, args.rate, args.loop, args.done, args.delete, args.poll, profile.features.max_image_pixels)
+    outputs = [open_output(spec, args.allow_remote) for spec in specs]
+    if args.latest:
+        outputs.append(LatestOutput(args.latest))
+
+    map_path = Path(args.map)
+    with StartupExtender(notify, _tensorrt_in_use(profile)):
+        loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
+        localizer = make_localizer(loaded["map"], profile, camera)
+
+    def reload():
+        new_profile = serve_profile(args)
+        identity = _map_identity(map_path)
+        map = loaded["map"]
+        if identity != loaded["identity"]:
+            log.info(f"the map at {map_path} changed: loading it again")
+            map = Map.load(map_path)
+        new = make_localizer(map, new_profile, camera)
+        loaded.update(identity=identity, map=map)
+        return new
+
+    service = Service(localizer, camera, source=source, outputs=outputs, notify=notify, reload=reload)
+    service.install_signal_handlers()
+    return service.run(args.poll, args.max_frames, args.idle_exit)

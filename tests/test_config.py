@@ -16,7 +16,7 @@ def test_shipped_profiles_load_and_inherit():
     fast = load_profile("fast")
     assert fast.retrieval.num_prior_frames == 5 and fast.matching.epsilon == 9.0
     assert fast.pose.min_inliers == load_profile("default").pose.min_inliers
-    jetson = load_profile("jetson-tx2")
+    jetson = load_profile("paper-tx2-reference")
     # the paper's TX2 table is a reference, not a device model: no governor until calibrated
     assert not jetson.governor.enabled and jetson.device is None and jetson.retrieval.providers[0] == "tensorrt"
     x86 = load_profile("x86-2core")

@@ -6,6 +6,7 @@ import os
 import cv2
 import numpy as np
 
+from hierloc.config import load_profile
 from hierloc.geometry import Camera
 from hierloc.service import Service, pending_frames
 
@@ -15,7 +16,15 @@ class _Result:
         self.success = success
 
     def to_dict(self):
-        return {"success": self.success, "reason": "" if self.success else "no valid pose"}
+        return {
+            "success": self.success,
+            "reason": "" if self.success else "no valid pose",
+            "world_from_camera": np.eye(4).tolist() if self.success else None,
+            "num_inliers": 20,
+            "num_prior_frames": 10,
+            "epsilon": 3.0,
+            "timings_ms": {"total": 1.0},
+        }
 
 
 class _Localizer:
@@ -23,6 +32,8 @@ class _Localizer:
 
     def __init__(self):
         self.seen = []
+        self.profile = load_profile("default")
+        self.num_prior_frames, self.epsilon = 10, 3.0
 
     def localize(self, image, camera):
         self.seen.append(image.shape)
@@ -42,7 +53,7 @@ def test_service_survives_bad_frames_and_writes_lines(tmp_path):
     _write(watch / "a.png", 200)
     (watch / "b.png").write_bytes(b"not an image")  # unreadable
     _write(watch / "c.png", 10)
-    _write(watch / "d.png", 200, size=(4, 4))  # the localizer raises
+    _write(watch / "d.png", 200, size=(4, 4))  # not the camera's aspect: a bad frame
     _write(watch / ".e.png", 200)  # still being written by the camera: not touched
     os.utime(watch / "b.png", ns=(1, 1))  # arrival order: b first
     localizer = _Localizer()
@@ -53,7 +64,9 @@ def test_service_survives_bad_frames_and_writes_lines(tmp_path):
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert [line["name"] for line in lines] == ["b.png", "a.png", "c.png", "d.png"]
     assert [line["success"] for line in lines] == [False, True, False, False]
-    assert "cannot read image" in lines[0]["reason"] and "frame too small" in lines[3]["reason"]
+    assert "cannot read image" in lines[0]["reason"] and "intrinsics are for 64x48" in lines[3]["reason"]
+    assert all(line["schema"] == 1 and line["frame"] == i for i, line in enumerate(lines))
+    assert lines[1]["quaternion_wxyz"] == [1.0, 0.0, 0.0, 0.0] and lines[2]["translation"] is None
     assert sorted(p.name for p in (watch / "rejected").iterdir()) == ["b.png", "d.png"]
     assert sorted(p.name for p in (watch / "done").iterdir()) == ["a.png", "c.png"]
     assert json.loads(latest.read_text())["name"] == "d.png"

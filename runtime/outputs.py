@@ -1,0 +1,240 @@
+"""Where the service's pose records go (``hierloc serve --output``, repeatable).
+
+* ``jsonl:PATH``: appended, flushed and fsync'ed per record (a power cut loses at most the record
+  in flight; a torn last line is repaired when the file is opened again);
+* ``unix:PATH``: one datagram per record to a ``SOCK_DGRAM`` socket bound at PATH by the consumer
+  (the ROS 2 bridge, ``deploy/ros2/hierloc_bridge.py``); never blocks: with no reader, or a full
+  socket buffer, the record is dropped for that output and counted;
+* ``udp:HOST:PORT``: one datagram per record; loopback only, unless ``--allow-remote``;
+* ``stdout``: one line per record (journald under systemd).
+
+Records are :mod:`hierloc.formats.poses` schema 1.
+"""
+
+from __future__ import annotations
+
+import errno
+import ipaddress
+import json
+import os
+import socket
+import sys
+from pathlib import Path
+
+from .atomic import retry_io, write_bytes_atomic
+from .log import get_logger
+
+log = get_logger("outputs")
+
+
+class OutputError(ValueError):
+    """An ``--output`` that cannot be used."""
+
+
+def repair_torn_tail(path: Path) -> dict | None:
+    """Cut a torn last line (a power cut mid-append) off a JSON-lines file; return the last
+    complete record (None if there is none).
+
+    Results are written before frames are retired, so the frame of a torn record is still in
+    the incoming folder and is localized again: nothing is lost."""
+    if not path.exists():
+        return None
+    with open(path, "r+b") as handle:
+        size = handle.seek(0, os.SEEK_END)
+        end, tail = size, b""
+        while end > 0 and b"\n" not in tail:  # back to the last newline, 64 KiB at a time
+            start = max(0, end - (1 << 16))
+            handle.seek(start)
+            tail = handle.read(end - start) + tail
+            end = start
+        complete = end + tail.rfind(b"\n") + 1  # 0 when no line is complete
+        if complete != size:
+            handle.truncate(complete)
+            handle.flush()
+            os.fsync(handle.fileno())
+            log.warning(f"{path}: cut a torn last line ({size - complete} bytes) left by an interrupted write")
+        tail = tail[: complete - end] if complete > end else b""
+    last = tail.rstrip(b"\n").rsplit(b"\n", 1)[-1]
+    try:
+        record = json.loads(last)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+class JsonlOutput:
+    """Durable: the service writes here first and retires a drop-folder frame only after."""
+
+    durable = True
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._handle = None
+        self.last_record = None
+        self.retry_s = 0.05  # pause between tries of a failed append (grows with each try)
+        self.sent = 0
+        self.lost = 0
+
+    @property
+    def lock_path(self) -> Path:
+        return self.path.with_name(f".{self.path.name}.lock")
+
+    def open(self) -> None:
+        """Repair the tail and open for appending (after the service took the lock)."""
+        if self._handle is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.last_record = repair_torn_tail(self.path)
+            self._handle = open(self.path, "ab")
+
+    def send(self, data: bytes) -> None:
+        """Append one record durably, retrying; a failed append is cut back so no line is torn.
+        Raises OSError when it keeps failing (disk full)."""
+        self.open()
+        start = self._handle.tell()
+
+        def append():
+            try:
+                self._handle.write(data)
+                self._handle.flush()
+                os.fsync(self._handle.fileno())
+            except OSError:
+                try:
+                    self._handle.seek(0, os.SEEK_END)
+                    self._handle.truncate(start)
+                except OSError:
+                    pass
+                raise
+
+        if not retry_io(f"{self.path}: writing a record", append, log, retry_s=self.retry_s):
+            self.lost += 1
+            raise OSError(errno.EIO, f"{self.path}: record not written")
+        self.sent += 1
+
+    def close(self) -> None:
+        if self._handle is not None and not self._handle.closed:
+            self._handle.close()
+
+    def __repr__(self) -> str:
+        return f"jsonl:{self.path}"
+
+
+class LatestOutput:
+    """``--latest``: a file replaced atomically with the newest record."""
+
+    durable = False
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.sent = 0
+        self.lost = 0
+
+    def send(self, data: bytes) -> None:
+        if retry_io(f"{self.path}: replacing", lambda: write_bytes_atomic(self.path, data), log):
+            self.sent += 1
+        else:
+            self.lost += 1
+
+    def close(self) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return f"latest:{self.path}"
+
+
+class _DatagramOutput:
+    durable = False
+
+    def __init__(self, family: int, address):
+        self.address = address
+        self._socket = socket.socket(family, socket.SOCK_DGRAM)
+        self._socket.setblocking(False)  # a slow or absent consumer never stalls localization
+        self.sent = 0
+        self.lost = 0
+        self._last_error = None
+
+    def send(self, data: bytes) -> None:
+        try:
+            self._socket.sendto(data, self.address)
+            self.sent += 1
+            self._last_error = None
+        except OSError as error:
+            self.lost += 1
+            # Log the first of a run of failures (no reader yet, buffer full), not every frame.
+            if error.errno != self._last_error:
+                log.warning(f"output {self!r}: record not delivered ({error.strerror}); counting until it recovers")
+                self._last_error = error.errno
+
+    def close(self) -> None:
+        self._socket.close()
+
+
+class UnixOutput(_DatagramOutput):
+    def __init__(self, path: str):
+        super().__init__(socket.AF_UNIX, path)
+
+    def __repr__(self) -> str:
+        return f"unix:{self.address}"
+
+
+class UdpOutput(_DatagramOutput):
+    def __init__(self, host: str, port: int, allow_remote: bool = False):
+        try:
+            infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        except socket.gaierror as error:
+            raise OutputError(f"udp:{host}:{port}: cannot resolve {host!r} ({error.strerror})") from None
+        family, _, _, _, address = infos[0]
+        if not ipaddress.ip_address(address[0]).is_loopback and not allow_remote:
+            raise OutputError(
+                f"udp:{host}:{port}: {address[0]} is not a loopback address; poses would leave this machine "
+                "unauthenticated: pass --allow-remote to send them anyway"
+            )
+        super().__init__(family, address)
+        self.host = host
+
+    def __repr__(self) -> str:
+        return f"udp:{self.host}:{self.address[1]}"
+
+
+class StdoutOutput:
+    durable = False
+
+    def __init__(self):
+        self.sent = 0
+        self.lost = 0
+
+    def send(self, data: bytes) -> None:
+        try:
+            sys.stdout.buffer.write(data)
+            sys.stdout.buffer.flush()
+            self.sent += 1
+        except BrokenPipeError:
+            self.lost += 1
+        except OSError as error:
+            if error.errno != errno.EPIPE:
+                raise
+            self.lost += 1
+
+    def close(self) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return "stdout"
+
+
+def open_output(spec: str, allow_remote: bool = False):
+    if spec == "stdout":
+        return StdoutOutput()
+    kind, _, rest = spec.partition(":")
+    if not rest:
+        raise OutputError(f"--output {spec!r}: expected jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout")
+    if kind == "jsonl":
+        return JsonlOutput(rest)
+    if kind == "unix":
+        return UnixOutput(rest)
+    if kind == "udp":
+        host, _, port = rest.rpartition(":")
+        host = host.strip("[]")  # udp:[::1]:5005
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise OutputError(f"--output {spec!r}: expected udp:HOST:PORT with a port in 1..65535")
+        return UdpOutput(host, int(port), allow_remote)
+    raise OutputError(f"--output {spec!r}: unknown kind {kind!r}; use jsonl:, unix:, udp: or stdout")
