@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil  # noqa: F401  (the drop folder copies with it, in hierloc.sources; tests patch it here)
 import signal
 import socket
 import threading
