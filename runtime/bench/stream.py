@@ -89,6 +89,9 @@ def soak_report(c: _Collector, meta: dict, warmup: int, latency_frames: int) -> 
             "max": round(c.rss[:n].max() / 2**20, 1),
             "warmup_frames": warmup,
             "every_250_frames": [round(v / 2**20, 1) for v in c.rss[:n:250]],
+            # Medians of 100-frame windows: robust to one frame's transient (RSS also falls back).
+            "median_first_100_after_warmup": round(float(np.median(c.rss[warmup : warmup + 100])) / 2**20, 1),
+            "median_last_100": round(float(np.median(c.rss[max(warmup, n - 100) : n])) / 2**20, 1),
         }
     if window >= 50:
         first, last = _p(total[:window], 95), _p(total[n - window :], 95)
