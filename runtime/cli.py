@@ -274,13 +274,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")
-    p.add_argument(
-        "--budget",
-        type=float,
-        default=None,
-        metavar="MS",
-        help="frame budget in ms: turns the governor on (default: the profile's governor)",
-    )
     p.set_defaults(func=cmd_serve)
     return parser
 

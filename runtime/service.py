@@ -131,21 +131,23 @@ class StartupExtender:
 
 
 def setting_of(localizer, result=None) -> dict:
-    """The knobs a frame ran with (what the governor may change, and the fixed ones)."""
+    """The knobs a frame ran with: the localizer's own record of them (``Result.setting``: N, ε,
+    resolution, keypoints, places, RANSAC cap, overlap), or, for a frame that never reached it,
+    the profile's; plus what does not change per frame (profile, prior, budget)."""
     profile = localizer.profile
     governor = getattr(localizer, "governor", None)
     result = result or {}
-    num = result.get("num_prior_frames", getattr(localizer, "num_prior_frames", profile.retrieval.num_prior_frames))
-    epsilon = result.get("epsilon", getattr(localizer, "epsilon", profile.matching.epsilon))
-    return {
-        "profile": profile.name,
-        "prior": profile.localizer.prior,
-        "num_prior_frames": int(num),
-        "epsilon": float(epsilon),
-        "max_keypoints": int(profile.features.max_keypoints),
-        "solver": profile.pose.solver,
-        "budget_ms": float(governor.budget_ms) if governor is not None else None,
-    }
+    knobs = result.get("setting")
+    if not isinstance(knobs, dict) or not knobs:
+        knobs = {
+            "num_prior_frames": int(getattr(localizer, "num_prior_frames", profile.retrieval.num_prior_frames)),
+            "epsilon": float(getattr(localizer, "epsilon", profile.matching.epsilon)),
+            "resize_max": int(profile.features.resize_max),
+            "max_keypoints": int(profile.features.max_keypoints),
+        }
+    budget = getattr(governor, "budget_ms", None) if governor is not None else None
+    context = {"profile": profile.name, "prior": profile.localizer.prior, "budget_ms": None if budget is None else float(budget)}
+    return dict(knobs), context
 
 
 def covariance_of(result) -> np.ndarray | None:
@@ -270,7 +272,7 @@ class Service:
             log.error(f"reload refused, keeping profile {self.localizer.profile.name!r}: {error}")
         else:
             self.localizer = localizer
-            log.info(f"reloaded: profile {localizer.profile.name!r}, setting {setting_of(localizer)}")
+            log.info(f"reloaded: profile {localizer.profile.name!r}, setting {setting_of(localizer)[0]}")
         self.notify("READY=1")
 
     # --- one frame --------------------------------------------------------------------------
@@ -308,16 +310,9 @@ class Service:
             # The first bad frames, then one in a hundred: a misconfigured camera must not flood the journal.
             if self.failed_frames <= 10 or self.failed_frames % 100 == 0:
                 log.warning(f"frame {frame.index} ({frame.name}): {reason} ({self.failed_frames} bad so far)")
+        setting, context = setting_of(self.localizer, result)
         record = make_record(
-            frame.index,
-            frame.name,
-            frame.capture_time,
-            time.time(),
-            dropped,
-            result,
-            setting_of(self.localizer, result),
-            covariance,
-            reason,
+            frame.index, frame.name, frame.capture_time, time.time(), dropped, result, setting, covariance, reason, context=context
         )
         data = encode(record)
         persisted = True
@@ -347,11 +342,11 @@ class Service:
         times = self._publish_times
         fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
         share = self.localized / self.frames if self.frames else 0.0
-        s = setting_of(self.localizer)
+        s, context = setting_of(self.localizer)
         return (
             f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized, {self.dropped} dropped, "
             f"{self.failed_frames} bad; N={s['num_prior_frames']} eps={s['epsilon']:g} "
-            f"profile={s['profile']}; source: {self.source.status}"
+            f"profile={context['profile']}; source: {self.source.status}"
         )
 
     def _maybe_status(self, force: bool = False) -> None:

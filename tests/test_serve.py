@@ -171,7 +171,7 @@ def test_serve_localizes_a_sequence_and_skips_bad_frames(scene, tmp_path):
         covariance = np.array(record["covariance"])
         assert covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(covariance) > 0)
         assert np.sqrt(covariance[0, 0]) < 0.01  # a position standard deviation below 1 cm
-        assert record["setting"]["prior"] == "all" and record["inliers"] >= 12
+        assert record["prior"] == "all" and record["inliers"] >= 12
         assert set(record["timings_ms"]) >= {"sift", "matching", "pnp", "total"}
     assert "bad frame" in served.stderr()
 
@@ -205,25 +205,25 @@ def test_serve_reloads_on_sighup_and_stops_on_sigterm(scene, tmp_path):
         tmp_path, tmp_path / "map", camera, _sequence(tmp_path / "seq", frames[:3]), "--rate", "4", "--loop", "--profile", str(profile)
     )
     try:
-        served.wait_for(lambda: any(r["setting"]["profile"] == "first" for r in served.records()), what="a record")
+        served.wait_for(lambda: any(r["profile"] == "first" for r in served.records()), what="a record")
         profile.write_text(f"base: default\nname: second\n{light}matching:\n  epsilon: 9.0\n")
         served.process.send_signal(signal.SIGHUP)
-        served.wait_for(lambda: any(r["setting"]["profile"] == "second" for r in served.records()), what="the reload")
-        assert [r["setting"]["epsilon"] for r in served.records() if r["setting"]["profile"] == "second"][0] == 9.0
+        served.wait_for(lambda: any(r["profile"] == "second" for r in served.records()), what="the reload")
+        assert [r["setting"]["epsilon"] for r in served.records() if r["profile"] == "second"][0] == 9.0
         profile.write_text("base: default\nname: broken\nmatching:\n  epsilon: -1\n")
         served.process.send_signal(signal.SIGHUP)
         served.wait_for(lambda: "reload refused" in served.stderr(), what="the refusal")
         assert "epsilon" in served.stderr().split("reload refused", 1)[1]
         count = len(served.records())
         served.wait_for(lambda: len(served.records()) >= count + 2, what="records after the refusal")
-        assert all(r["setting"]["profile"] == "second" for r in served.records()[count:])  # the old one kept
+        assert all(r["profile"] == "second" for r in served.records()[count:])  # the old one kept
         # A good profile again and the map directory replaced (as an operator swaps in a new map).
         profile.write_text(f"base: default\nname: third\n{light}")
         shutil.copytree(work / "map", tmp_path / "map.next")
         os.rename(tmp_path / "map", tmp_path / "map.previous")
         os.rename(tmp_path / "map.next", tmp_path / "map")
         served.process.send_signal(signal.SIGHUP)
-        served.wait_for(lambda: any(r["setting"]["profile"] == "third" for r in served.records()), what="the map reload")
+        served.wait_for(lambda: any(r["profile"] == "third" for r in served.records()), what="the map reload")
         assert "changed: loading it again" in served.stderr()
         assert served.process.poll() is None
         sent = time.monotonic()

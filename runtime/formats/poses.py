@@ -31,6 +31,9 @@ KEYS = (
     "covariance",
     "inliers",
     "setting",
+    "profile",
+    "prior",
+    "budget_ms",
     "timings_ms",
 )
 
@@ -45,9 +48,12 @@ def make_record(
     setting: dict,
     covariance: np.ndarray | None = None,
     reason: str = "",
+    context: dict | None = None,
 ) -> dict:
     """A schema-1 record from ``Result.to_dict()`` (or None for a frame that never reached the
-    localizer, with ``reason``). Poses keep full float precision; covariances 6 significant."""
+    localizer, with ``reason``). ``setting``: the frame's knobs (``Result.setting``); ``context``:
+    ``profile``, ``prior``, ``budget_ms``. Poses keep full float precision; covariances 6 digits."""
+    context = context or {}
     result = result or {}
     success = bool(result.get("success", False))
     world_from_camera = result.get("world_from_camera") if success else None
@@ -66,6 +72,9 @@ def make_record(
         "covariance": None,
         "inliers": int(result.get("num_inliers", 0)) if success else 0,
         "setting": setting,
+        "profile": context.get("profile"),
+        "prior": context.get("prior"),
+        "budget_ms": context.get("budget_ms"),
         "timings_ms": result.get("timings_ms", {}),
     }
     if world_from_camera is not None:
