@@ -53,23 +53,34 @@ def _cap(message: str) -> str:
     return message if len(message) <= MAX_MESSAGE_CHARS else message[: MAX_MESSAGE_CHARS - 20] + " ... (cut short)"
 
 
+FEATURE_KINDS = ("sift", "xfeat")
+
+
 @dataclass
 class FeaturesConfig:
+    kind: str = "sift"  # sift (OpenCV) | xfeat (ONNX, runs on the accelerator when there is one)
     max_keypoints: int = _num(2000, 1, 100_000)
     resize_max: int = _num(640, 64, 16384)  # longer image side the query is resized to (intrinsics follow)
-    contrast_threshold: float = _num(0.02, 1e-6, 1.0)
-    edge_threshold: float = _num(10.0, 1.0, 1000.0)
     # refuse images above this many pixels before decoding (a 30000x30000 PNG needs 2 GB); 16 MP
     # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
     max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
+    # sift only
+    contrast_threshold: float = _num(0.02, 1e-6, 1.0)
+    edge_threshold: float = _num(10.0, 1.0, 1000.0)
     root_sift: bool = False
     threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: 1 beside the network (concurrent), else OpenCV's default
+    # xfeat only: "default" = the shipped models/xfeat_WxH.onnx for the working size, or a path;
+    # the graph runs under the retrieval section's providers (one policy, one TensorRT cache)
+    xfeat_model: str = "default"
+    detection_threshold: float = _num(0.05, 1e-6, 0.999)  # the reference's; a keypoint score (softmax) in (0, 1)
 
     def validate(self) -> None:
+        _check(self.kind in FEATURE_KINDS, f"kind must be one of {', '.join(FEATURE_KINDS)}, got {self.kind!r}")
         _check(self.threads >= 0, "threads must be >= 0 (0: OpenCV's default)")
         _check(self.max_keypoints > 0, "max_keypoints must be > 0")
         _check(self.resize_max >= 64, "resize_max must be >= 64")
         _check(self.contrast_threshold > 0, "contrast_threshold must be > 0")
+        _check(0 < self.detection_threshold < 1, "detection_threshold must be in (0, 1)")
 
 
 @dataclass

@@ -186,6 +186,13 @@ def read_image(path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     return image
 
 
+def working_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    """The working image size for a scale from :meth:`SiftExtractor.working_scale` (< 1: resized)."""
+    if scale < 1.0:
+        return int(round(width * scale)), int(round(height * scale))
+    return width, height
+
+
 class SiftExtractor:
     """One SIFT detector, created once and reused for every image."""
 
@@ -215,8 +222,7 @@ class SiftExtractor:
         scale = self.working_scale(width, height, resize_max)
         if scale >= 1.0:
             return image
-        size = (int(round(width * scale)), int(round(height * scale)))
-        return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        return cv2.resize(image, working_size(width, height, scale), interpolation=cv2.INTER_AREA)
 
     def __call__(
         self, image: np.ndarray, camera: Camera | None = None, resize_max: int | None = None, max_keypoints: int | None = None

@@ -1,10 +1,8 @@
 """Global-descriptor retrieval: the N prior keyframes of a query (the first stage of the paper).
 
-The network (MobileNetVLAD, exported by ``hierloc-export``) runs in onnxruntime with the
-providers the profile asks for, in order, among those this onnxruntime build has (TensorRT >
-CUDA > CPU; ``onnxruntime-gpu`` replaces the ``onnxruntime`` module): a missing one is skipped
-with a warning and the CPU always remains as the fallback. Input and output live in buffers
-allocated once and bound with IOBinding.
+The network (MobileNetVLAD, exported by ``hierloc-export``) runs in onnxruntime under the provider
+policy shared with the local-feature network (:mod:`hierloc.inference`: TensorRT > CUDA > CPU,
+one engine cache). Input and output live in buffers allocated once and bound with IOBinding.
 
 A model is accepted only with hierloc's metadata (written by ``hierloc-export onnx``): input
 float32 1x1x480x640, output float32 1xD, ``hierloc.descriptor_dim`` = D. A map records the
@@ -20,7 +18,6 @@ all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~1
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -32,9 +29,7 @@ import numpy as np
 from .atomic import sha256_file
 from .config import Profile, RetrievalConfig
 from .features import read_image, to_grayscale
-from .log import get_logger
-
-logger = get_logger("retrieval")
+from .inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
 
 # "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own
 # fp16 engine from it) and to the static-int8 graph on CPU-only machines, where it is measured
@@ -43,23 +38,10 @@ DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
 DEFAULT_CPU_MODEL = "mobilenetvlad_w1_densevlad256_static_int8.onnx"
 METADATA_FORMAT = "hierloc-global-descriptor-1"
 INPUT_SHAPE = (1, 1, 480, 640)
-PROVIDER_NAMES = {
-    "tensorrt": "TensorrtExecutionProvider",
-    "cuda": "CUDAExecutionProvider",
-    "cpu": "CPUExecutionProvider",
-}
 
 
 class RetrievalError(ValueError):
     """A retrieval model or map does not fit (wrong shape, metadata or descriptor space)."""
-
-
-def _gpu_provider_available(config: RetrievalConfig | None) -> bool:
-    import onnxruntime as ort
-
-    available = set(ort.get_available_providers())
-    wanted = config.providers if config is not None else ["tensorrt", "cuda"]
-    return any(name != "cpu" and PROVIDER_NAMES[name] in available for name in wanted)
 
 
 def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Path:
@@ -68,7 +50,7 @@ def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Pat
     onnxruntime has, else int8 (fp32 if the int8 file is absent). Anything else is a path."""
     if model in ("default", "default-fp32", "default-int8"):
         shipped = Path(str(resources.files("hierloc.models")))
-        cpu_only = model == "default-int8" or (model == "default" and not _gpu_provider_available(config))
+        cpu_only = model == "default-int8" or (model == "default" and not gpu_provider_available(config))
         path = shipped / (DEFAULT_CPU_MODEL if cpu_only else DEFAULT_MODEL)
         if model == "default" and not path.is_file():
             path = shipped / DEFAULT_MODEL
@@ -79,60 +61,6 @@ def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Pat
     if not path.is_file():
         raise FileNotFoundError(f"{path}: retrieval model not found")
     return path
-
-
-_PROVIDER_MESSAGES_LOGGED: set[str] = set()
-
-
-def select_providers(config: RetrievalConfig, available: list[str] | None = None) -> list:
-    """onnxruntime providers (with options) for ``config.providers``, in order, among ``available``.
-
-    A requested provider this onnxruntime lacks is skipped with one log line; the CPU provider is
-    always last, so a session can always be made.
-    """
-    import onnxruntime as ort
-
-    available = list(ort.get_available_providers() if available is None else available)
-    chosen: list = []
-    missing = []
-    for name in config.providers:
-        provider = PROVIDER_NAMES[name]
-        if provider not in available:
-            missing.append(name)
-            continue
-        if name == "tensorrt":
-            cache = Path(config.tensorrt_cache_dir).expanduser()
-            chosen.append(
-                (
-                    provider,
-                    {
-                        "trt_fp16_enable": bool(config.tensorrt_fp16),
-                        "trt_engine_cache_enable": True,
-                        "trt_engine_cache_path": str(cache),
-                        "trt_max_workspace_size": int(config.tensorrt_workspace_mb) << 20,
-                    },
-                )
-            )
-        elif name == "cuda":
-            chosen.append((provider, {}))
-        else:
-            chosen.append(provider)
-    if missing:
-        message = (
-            f"retrieval: onnxruntime here has no {', '.join(missing)} provider "
-            f"(available: {', '.join(available)}); falling back to "
-            f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}"
-        )
-        # One log line per process, not a Python warning with a source line. A profile that lists
-        # cpu too (the default: tensorrt, cuda, cpu) asked for the best there is, so falling back
-        # on a CPU-only machine is expected (info); one that named GPU providers only asked for a
-        # GPU it does not get (warning).
-        if message not in _PROVIDER_MESSAGES_LOGGED:
-            _PROVIDER_MESSAGES_LOGGED.add(message)
-            logger.log(logging.INFO if "cpu" in config.providers else logging.WARNING, "%s", message)
-    if not any((p if isinstance(p, str) else p[0]) == "CPUExecutionProvider" for p in chosen):
-        chosen.append("CPUExecutionProvider")
-    return chosen
 
 
 @dataclass
@@ -202,20 +130,10 @@ class GlobalDescriptorModel:
 
         self.config = config or RetrievalConfig()
         self.path = resolve_model_path(model or self.config.model, self.config)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = int(self.config.threads)
-        options.inter_op_num_threads = 1
-        # No busy-waiting between ops: spinning threads steal the core SIFT runs on beside the network
-        # (measured: 2 spinning threads made the concurrent front 1.5x slower on 2 cores).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        providers = select_providers(self.config)
-        if any(not isinstance(p, str) and p[0] == "TensorrtExecutionProvider" for p in providers):
-            Path(self.config.tensorrt_cache_dir).expanduser().mkdir(parents=True, exist_ok=True)
         try:
-            self.session = ort.InferenceSession(str(self.path), options, providers=providers)
-        except Exception as error:  # onnxruntime raises its own exception types
-            raise RetrievalError(f"{self.path}: onnxruntime cannot load the model ({error})") from None
+            self.session = create_session(self.path, self.config, "retrieval")
+        except SessionError as error:
+            raise RetrievalError(str(error)) from None
         self.info = check_model(self.session, self.path)
         self.providers = self.session.get_providers()
         _, _, height, width = INPUT_SHAPE

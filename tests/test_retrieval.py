@@ -156,13 +156,13 @@ def test_refuses_a_model_of_another_dimension_or_space():
 def test_provider_selection_falls_back_to_cpu_with_one_log_line(monkeypatch):
     import logging
 
-    from hierloc import retrieval
+    from hierloc import inference
 
     records = []
     handler = logging.Handler()
     handler.emit = records.append
-    logger = logging.getLogger("hierloc.retrieval")
-    monkeypatch.setattr(retrieval, "_PROVIDER_MESSAGES_LOGGED", set())
+    logger = logging.getLogger("hierloc.inference")  # the provider policy shared with XFeat
+    monkeypatch.setattr(inference, "_PROVIDER_MESSAGES_LOGGED", set())
     monkeypatch.setattr(logger, "level", logging.INFO)
     logger.addHandler(handler)
     try:
