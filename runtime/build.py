@@ -2,9 +2,9 @@
 
 ``build_map(images, profile)`` runs, for keyframes ``(name, path, camera, world_from_camera)``:
 
-1. SIFT per keyframe (:class:`hierloc.features.SiftExtractor`, the profile's features settings,
-   at the profile's ``build.resize_max`` (:class:`hierloc.config.BuildConfig`) or else the query
-   resolution ``features.resize_max``); the map
+1. local features per keyframe (``features.kind``: SIFT, or XFeat via :mod:`hierloc.xfeat`; the
+   profile's features settings, at the profile's ``build.resize_max`` (:class:`hierloc.config.BuildConfig`)
+   or else the query resolution ``features.resize_max``); the map
    stores each keyframe's camera at that working resolution, so its keypoints and its camera
    share one pixel frame;
 2. pairs from the known poses: for each keyframe the ``num_pairs`` nearest camera centres among
@@ -42,11 +42,11 @@ import cv2
 import numpy as np
 
 from .config import BuildConfig, Profile, load_profile
-from .features import SiftExtractor, read_image
+from .features import make_extractor, read_image
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
 from .geometry import Camera, invert_pose
 from .log import Progress, get_logger
-from .map import Map
+from .map import Map, local_descriptor_info
 from .retrieval import add_global_descriptors
 from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks, reproject
 
@@ -80,9 +80,9 @@ class _KeyframeFeatures:
     freak_valid: np.ndarray | None  # bool N
 
 
-def extract_keyframes(images, extractor: SiftExtractor, with_freak: bool, progress: bool) -> list[_KeyframeFeatures]:
+def extract_keyframes(images, extractor, with_freak: bool, progress: bool) -> list[_KeyframeFeatures]:
     freak = create_freak() if with_freak else None
-    bar = Progress(len(images), "SIFT", progress)
+    bar = Progress(len(images), "features", progress)
     results = []
     for name, path, camera, _ in images:
         image = read_image(path, extractor.config.max_image_pixels)
@@ -188,11 +188,13 @@ def build_map(
     features_config = profile.features
     if config.resize_max is not None:
         features_config = replace(features_config, resize_max=int(config.resize_max))
-    extractor = SiftExtractor(features_config)
+    extractor = make_extractor(features_config, profile.retrieval)
     timings = {}
+    # FREAK (the Direct+FREAK baseline) describes SIFT keypoints; an XFeat map has none
+    with_freak = config.freak and features_config.kind == "sift"
 
     t0 = time.perf_counter()
-    keyframes = extract_keyframes(images, extractor, config.freak, progress)
+    keyframes = extract_keyframes(images, extractor, with_freak, progress)
     timings["features_s"] = time.perf_counter() - t0
 
     world_from_camera = np.stack([T for _, _, _, T in images])
@@ -232,7 +234,8 @@ def build_map(
     obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
     all_xy = np.concatenate([kf.keypoints for kf in keyframes]) if offsets[-1] else np.zeros((0, 2))
     all_pinhole_xy = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else all_xy
-    all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if offsets[-1] else np.zeros((0, 128), np.uint8)
+    dim = extractor.descriptor_dim
+    all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if offsets[-1] else np.zeros((0, dim), np.float32)
     obs_global = offsets[obs_image] + obs_keypoint
     obs_xy = all_xy[obs_global]
     points, keep, valid_track = filter_and_triangulate(
@@ -249,7 +252,7 @@ def build_map(
 
     points_freak = None
     without_freak = 0
-    if config.freak:
+    if with_freak:
         all_freak = np.concatenate([kf.freak for kf in keyframes])
         all_valid = np.concatenate([kf.freak_valid for kf in keyframes])
         first, has_freak = best_freak_observation(obs_track, ranks, all_valid[obs_global])
@@ -274,7 +277,7 @@ def build_map(
 
     medoid_obs = np.zeros(num_points, dtype=np.int64)
     medoid_obs[obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
-    points_descriptor = all_desc[obs_global[medoid_obs]] if num_points else np.zeros((0, 128), np.uint8)
+    points_descriptor = all_desc[obs_global[medoid_obs]] if num_points else np.zeros((0, dim), np.float32)
     errors, _ = reproject(points, obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K)
 
     cameras: list[Camera] = []
@@ -312,7 +315,11 @@ def build_map(
         units=units,
         metadata={
             "build": {"config": asdict(config), "features": asdict(features_config)},
-            "local_descriptor": {"kind": "rootsift" if features_config.root_sift else "sift"},
+            "local_descriptor": local_descriptor_info(
+                extractor.descriptor_kind,
+                extractor.descriptor_space(keyframes[0].camera.width, keyframes[0].camera.height) if keyframes else None,
+                asdict(features_config),
+            ),
         },
         obs_descriptor=all_desc[obs_global] if config.observation_descriptors else None,
         points_freak=points_freak,

@@ -81,6 +81,12 @@ class FeaturesConfig:
         _check(self.resize_max >= 64, "resize_max must be >= 64")
         _check(self.contrast_threshold > 0, "contrast_threshold must be > 0")
         _check(0 < self.detection_threshold < 1, "detection_threshold must be in (0, 1)")
+        # XFeat descriptors are not SIFT's: a RootSIFT setting inherited from a base profile
+        # (default has it) would be silently ignored, and the map records what really ran
+        _check(
+            not (self.kind == "xfeat" and self.root_sift),
+            "root_sift applies to SIFT only: set features.root_sift: false with kind: xfeat (as profiles/xfeat.yaml does)",
+        )
 
 
 @dataclass

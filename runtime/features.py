@@ -1,4 +1,5 @@
-"""Local features: SIFT (OpenCV) on a grayscale image at the profile's working resolution.
+"""Local features: SIFT (OpenCV) or XFeat (:mod:`hierloc.xfeat`) on a grayscale image at the
+profile's working resolution; :func:`make_extractor` picks by ``features.kind``.
 
 Used both when a map is built and for every query, so that both sides see the same detector.
 Keypoints are returned in hierloc pixels (see :mod:`hierloc.geometry`) of the *resized* image,
@@ -20,7 +21,7 @@ from .geometry import Camera, opencv_to_pixel
 @dataclass
 class Features:
     keypoints: np.ndarray  # float64 Nx2, hierloc pixels in the working image
-    descriptors: np.ndarray  # uint8 Nx128
+    descriptors: np.ndarray  # SIFT: uint8 Nx128; XFeat: float32 Nx64, unit length
     scales: np.ndarray  # float32 N, keypoint size in working pixels
     camera: Camera  # intrinsics of the working image
     scale: float  # working size / original size
@@ -193,8 +194,21 @@ def working_size(width: int, height: int, scale: float) -> tuple[int, int]:
     return width, height
 
 
+def make_extractor(features: FeaturesConfig, accelerator=None):
+    """The extractor of ``features.kind``; ``accelerator``: the :class:`hierloc.config.RetrievalConfig`
+    whose providers the XFeat network runs under (one policy for both networks)."""
+    if features.kind == "xfeat":
+        from .xfeat import XFeatExtractor
+
+        return XFeatExtractor(features, accelerator)
+    return SiftExtractor(features)
+
+
 class SiftExtractor:
     """One SIFT detector, created once and reused for every image."""
+
+    kind = "sift"
+    descriptor_dim = 128
 
     def __init__(self, config: FeaturesConfig | None = None):
         self.config = config or FeaturesConfig()
@@ -213,6 +227,19 @@ class SiftExtractor:
     def working_scale(self, width: int, height: int, resize_max: int | None = None) -> float:
         longest = max(width, height)
         return min(1.0, (resize_max or self.config.resize_max) / longest)
+
+    @property
+    def descriptor_kind(self) -> str:
+        """The map's ``local_descriptor.kind`` these descriptors match: sift or rootsift."""
+        return "rootsift" if self.config.root_sift else "sift"
+
+    def descriptor_space(self, width: int = 0, height: int = 0) -> str | None:
+        """What else a map's descriptors must come from to compare with these: nothing (the kind
+        says it; XFeat's: its weights)."""
+        return None
+
+    def warm_up(self, width: int, height: int) -> None:
+        """Nothing to prepare (the XFeat extractor creates its session here)."""
 
     def resize_to_working(self, image: np.ndarray, resize_max: int | None = None) -> np.ndarray:
         """The image at the working resolution (longer side at most ``resize_max``, INTER_AREA),
@@ -278,31 +305,3 @@ def root_sift(descriptors: np.ndarray, buffer: np.ndarray | None = None) -> np.n
     out = np.empty((n, descriptors.shape[1]), np.uint8)
     out[...] = d
     return out
-
-
-# Feature settings a map's point descriptors depend on, checked when a map is loaded for
-# localization (see check_feature_settings). Each setting, and why it is or is not checked:
-# - root_sift: checked. RootSIFT and SIFT descriptors live in different spaces; L2 distances and
-#   the ratio test between them mean nothing, so matching would silently degrade.
-# - resize_max: not checked. SIFT descriptors are scale-normalised, and a map may be built at
-#   another resolution on purpose (the profile's build.resize_max); only keypoint scales differ.
-# - max_keypoints, contrast_threshold, edge_threshold: not checked. They choose which keypoints
-#   are found, not how a keypoint is described.
-DESCRIPTOR_SETTINGS = ("root_sift",)
-
-
-def check_feature_settings(map, config: FeaturesConfig) -> None:
-    """Refuse (``ValueError`` naming both values) a profile whose descriptor settings differ from
-    those the map was built with (``metadata.build.features``; maps that do not record them, e.g.
-    synthetic ones, are not checked)."""
-    recorded = ((getattr(map, "metadata", None) or {}).get("build") or {}).get("features")
-    if not isinstance(recorded, dict):
-        return
-    where = f"map {map.path}" if getattr(map, "path", None) else "the map"
-    for name in DESCRIPTOR_SETTINGS:
-        if name in recorded and recorded[name] != getattr(config, name):
-            raise ValueError(
-                f"{where} was built with features.{name} = {recorded[name]!r} but the profile has "
-                f"features.{name} = {getattr(config, name)!r}: its point descriptors cannot be matched; "
-                "use a profile with the map's setting or rebuild the map with this profile"
-            )

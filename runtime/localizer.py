@@ -1,6 +1,6 @@
 """The localizer: one query image + prior frames -> a 6-DoF pose (or a reason it failed).
 
-Pipeline per frame (Sarlin et al. 2018, Fig. 2): SIFT on the query at the working resolution ->
+Pipeline per frame (Sarlin et al. 2018, Fig. 2): local features (SIFT or XFeat) on the query at the working resolution ->
 N prior frames (retrieval, or given by the caller) -> covisibility clustering into places ->
 for each place, in order: 2D-3D matching against the place's points (``matching.rule``: ratio
 test, or ratio test + mutual check; ``matching.descriptors``: the points' medoid descriptors or
@@ -36,7 +36,7 @@ import numpy as np
 
 from .clustering import Clusterer, Place
 from .config import GovernorSetting
-from .features import SiftExtractor, check_feature_settings, read_image, to_grayscale
+from .features import make_extractor, read_image, to_grayscale
 from .matching import Matcher
 from .pose import estimate_pose
 from .priors import make_prior_source
@@ -51,17 +51,73 @@ def accepted(num_inliers: int, num_matches: int, config) -> bool:
     return num_matches > 0 and num_inliers >= config.accept_min_inlier_ratio * num_matches
 
 
-def check_map_descriptors(map, profile) -> None:
-    """Refuse a map whose local descriptors do not fit the profile, saying how to fix it."""
-    where = map.path or "the map"
-    # Maps saved by any hierloc record the kind (older ones: "sift"); unrecorded (None): unchecked.
-    kind = getattr(map, "local_descriptor_kind", None)
-    wanted = "rootsift" if profile.features.root_sift else "sift"
+def profile_descriptor_kind(features) -> str:
+    """The map ``local_descriptor.kind`` a profile's ``features`` section matches."""
+    if features.kind == "xfeat":
+        return "xfeat"
+    return "rootsift" if features.root_sift else "sift"
+
+
+def _settings_of(kind: str) -> str:
+    if kind == "xfeat":
+        return "features.kind = 'xfeat'"
+    return f"features.kind = 'sift', features.root_sift = {kind == 'rootsift'!r}"
+
+
+def _shipped_profile_for(kind: str) -> str | None:
+    """The first shipped profile (``default`` first) whose features match a map of ``kind``."""
+    from .config import _shipped_names, load_profile
+
+    for name in sorted(_shipped_names(), key=lambda n: n != "default"):
+        try:
+            if profile_descriptor_kind(load_profile(name).features) == kind:
+                return name
+        except ValueError:
+            continue
+    return None
+
+
+# What the check compares, and why:
+# - kind (sift / rootsift / xfeat: features.kind and features.root_sift): checked. The three live
+#   in different spaces (XFeat's are not even of SIFT's dimension); L2 distances and the ratio test
+#   between them mean nothing, so matching would silently degrade.
+# - XFeat weights (local_descriptor.descriptor_space vs the graph's hierloc.descriptor_space):
+#   checked; another network's descriptors are another space.
+# - resize_max: not checked. Descriptors are scale-normalised (SIFT) or computed at the working
+#   size either way (XFeat), and a map may be built at another resolution on purpose
+#   (build.resize_max); only keypoint scales differ.
+# - max_keypoints, contrast_threshold, edge_threshold, detection_threshold: not checked. They
+#   choose which keypoints are found, not how a keypoint is described.
+def check_map_descriptors(map, profile, descriptor_space: str | None = None) -> None:
+    """Refuse (``ValueError``, naming both sides and a shipped profile that fits the map) a profile
+    whose local features cannot be matched against the map's descriptors.
+
+    The map's kind is its manifest's ``local_descriptor.kind`` (maps saved by any hierloc record
+    it; older ones say ``sift``), else what ``metadata.build.features`` records; neither (an
+    in-memory map made without them): unchecked. ``descriptor_space``: what the profile's XFeat
+    graph says its descriptors come from, when known."""
+    where = f"map {map.path}" if getattr(map, "path", None) else "the map"
+    local = map.local_descriptor
+    kind = local["kind"]
+    built = ((getattr(map, "metadata", None) or {}).get("build") or {}).get("features")
+    if kind is None and isinstance(built, dict) and ("kind" in built or "root_sift" in built):
+        kind = "xfeat" if built.get("kind") == "xfeat" else ("rootsift" if built.get("root_sift") else "sift")
+    wanted = profile_descriptor_kind(profile.features)
     if kind is not None and kind != wanted:
+        fits = _shipped_profile_for(kind)
+        use = f"--profile {fits}" if fits else f"a profile with {_settings_of(kind)}"
         raise ValueError(
-            f"{where}: holds {kind} descriptors but the profile {profile.name!r} matches {wanted} "
-            f"(features.root_sift: {str(profile.features.root_sift).lower()}); rebuild the map with this "
-            "profile (`hierloc map build --profile ...`) or use a profile that fits the map"
+            f"{where} holds {kind} descriptors ({local['dim']}-d {local['dtype']}; built with {_settings_of(kind)}) "
+            f"but the profile {profile.name!r} has {_settings_of(wanted)}: its point descriptors cannot be matched; "
+            f"localize with {use}, or rebuild the map with this profile (`hierloc map build --profile {profile.name}`)"
+        )
+    recorded = local.get("descriptor_space")
+    if kind == "xfeat" and descriptor_space and recorded and recorded != descriptor_space:
+        model = (local.get("settings") or {}).get("xfeat_model", "?")
+        raise ValueError(
+            f"{where} holds XFeat descriptors of {recorded} (features.xfeat_model: {model}) but the profile "
+            f"{profile.name!r}'s model ({profile.features.xfeat_model}) gives {descriptor_space}: use the map's "
+            f"model, or rebuild the map with this model (`hierloc map build --profile {profile.name}`)"
         )
     if profile.matching.descriptors == "observations" and not map.has("keyframe_obs_descriptor"):
         raise ValueError(
@@ -127,7 +183,7 @@ class Localizer:
         deadlines and the PnP time cap (tests inject one)."""
         self.map = map
         self.profile = profile
-        self.extractor = SiftExtractor(profile.features)
+        self.extractor = make_extractor(profile.features, profile.retrieval)
         # SIFT's OpenCV threads (process-wide). 0 = auto: one thread when the network runs beside
         # it (one core each on a 2-core robot: measured fastest, hierloc-bench concurrency), else
         # OpenCV's default.
@@ -147,9 +203,22 @@ class Localizer:
             [profile.retrieval.num_prior_frames] + ([s.num_prior_frames for s in self.governor.settings] if self.governor else [])
         )
         self.clusterer = Clusterer(map, max(max_prior * 2, 32))
-        # the descriptor settings recorded at build time first (their message names both values)
-        check_feature_settings(map, profile.features)
-        check_map_descriptors(map, profile)
+        space = None
+        if profile.features.kind == "xfeat" and map.cameras:
+            # the graph of the map's working size: creates its session now (not on the first frame)
+            try:
+                space = self.extractor.descriptor_space(map.cameras[0].width, map.cameras[0].height)
+            except FileNotFoundError:
+                space = None  # no graph for that size; a query of another size may still have one
+        check_map_descriptors(map, profile, space)
+        if profile.features.kind == "xfeat" and self.governor is not None:
+            sizes = sorted({int(s.resize_max) for s in self.governor.settings} - {int(profile.features.resize_max)})
+            if sizes:
+                raise ValueError(
+                    f"profile {profile.name!r}: governor settings change resize_max to {sizes}, but XFeat runs "
+                    f"fixed-size graphs (models/xfeat_WxH.onnx, {profile.features.resize_max} px wide): with "
+                    f"features.kind: xfeat keep every governor setting at resize_max {profile.features.resize_max}"
+                )
         self.observation_matching = profile.matching.descriptors == "observations"
         self.matcher = Matcher(map, profile.matching, max_keypoints, max_frames=max(max_prior, 1))
         self.profiler = Profiler(profile.profiler.window)
@@ -324,7 +393,7 @@ class Localizer:
                 self._overlap_job.result()
                 self._overlap_job = None
             pending = self._prior_worker.submit(self._prior, gray, num)  # the network beside SIFT
-        with profiler.stage("sift"):
+        with profiler.stage("features"):
             if (setting.resize_max, setting.max_keypoints) == (self.profile.features.resize_max, self.profile.features.max_keypoints):
                 features = self.extractor(gray, camera)  # any extractor (a baseline's) takes (image, camera)
             else:

@@ -15,8 +15,10 @@ keyframe_world_from_camera      float64 Kx4x4
 points_xyz                      float64 Px3  float64, not float32 + origin: a map in UTM or
                                              ECEF-like coordinates keeps millimetres, and the
                                              cost (24 bytes a point, 11 MB at 455k) is small
-points_descriptor               uint8 Px128  SIFT, the medoid of the point's observations
-                                             (the observed descriptor closest to all others)
+points_descriptor               see below    the local descriptor of the point: the medoid of
+                                             its observations' (the observed descriptor
+                                             closest to all others); SIFT: uint8 Px128,
+                                             XFeat: float16 Px64 (unit vectors)
 keyframe_obs_indptr             int64 K+1    CSR keyframe -> observations
 keyframe_obs_point              int32 O      point observed
 keyframe_obs_xy                 float32 Ox2  its keypoint in that keyframe (pixels)
@@ -35,14 +37,23 @@ keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every o
                                              memory-mapped: 230 MB at the paper's 1.8M)
 ==============================  ===========  ==========================================
 
-``manifest.local_descriptor`` says what the descriptors are: ``kind`` ``sift`` or ``rootsift``
-(RootSIFT, Arandjelovic & Zisserman 2012, requantised to uint8 as
-:func:`hierloc.features.root_sift` does), and ``observations`` (whether
-``keyframe_obs_descriptor`` is there). Maps saved before issue 8 say ``sift`` (they are) and
-have no per-observation descriptors; ``null`` (an in-memory map made without it) is unchecked.
-The localizer refuses a map whose descriptor kind differs from the profile's
-``features.root_sift`` and, with ``matching.descriptors: observations``, a map without
-per-observation descriptors (both with a message to rebuild the map).
+``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
+``kind`` ``sift``, ``rootsift`` (RootSIFT, Arandjelovic & Zisserman 2012, requantised to uint8 as
+:func:`hierloc.features.root_sift` does) or ``xfeat`` (XFeat, :mod:`hierloc.xfeat`); ``dim`` and
+``dtype`` (uint8 x 128 for SIFT and RootSIFT, float16 x 64 for XFeat: see :data:`LOCAL_DESCRIPTORS`;
+they hold for ``points_descriptor`` and ``keyframe_obs_descriptor`` alike), ``selection``
+(``medoid``), ``observations`` (whether ``keyframe_obs_descriptor`` is there),
+``descriptor_space`` (XFeat: the weights the descriptors come from, ``xfeat:<sha256 prefix>``;
+null for SIFT, whose kind says it all) and ``settings`` (the profile's ``features`` section the
+map was built with, or null). Maps saved before issue 8 say ``sift`` (they are) and have no
+per-observation descriptors; maps saved before issue 13 have no ``descriptor_space`` and
+``settings``; ``kind`` null (an in-memory map made without it) is unchecked and laid out as SIFT.
+:func:`hierloc.localizer.check_map_descriptors` refuses a profile whose features do not fit the
+map (another kind, SIFT vs RootSIFT, other XFeat weights; with ``matching.descriptors:
+observations``, a map without per-observation descriptors), naming the profile to use.
+float16 for XFeat: the descriptors are unit vectors with components within +-1, where float16
+keeps ~3 decimal digits (the L2 distances of the ratio test change by < 1e-3); half the size of
+float32, 128 bytes a point.
 
 Saving is atomic: everything is written and fsync'ed into a sibling temp directory, which
 then replaces the map (the old one is moved aside first and removed last; a crash between
@@ -82,13 +93,14 @@ POSE_CONVENTION = (
     "pixels: COLMAP convention, centre of the top-left pixel at (0.5, 0.5)"
 )
 
+LOCAL = "local"  # the dtype of the map's local descriptors (LOCAL_DESCRIPTORS)
 # name -> (dtype, shape); shape entries are counts ("K", "P", "O", "K+1", "P+1"), dims ("D", "d"),
 # or fixed integers.
 REQUIRED_ARRAYS: dict[str, tuple[str, tuple]] = {
     "keyframe_camera": ("int32", ("K",)),
     "keyframe_world_from_camera": ("float64", ("K", 4, 4)),
     "points_xyz": ("float64", ("P", 3)),
-    "points_descriptor": ("uint8", ("P", 128)),
+    "points_descriptor": (LOCAL, ("P", "F")),  # dtype and dim F: local_descriptor's kind
     "keyframe_obs_indptr": ("int64", ("K+1",)),
     "keyframe_obs_point": ("int32", ("O",)),
     "keyframe_obs_xy": ("float32", ("O", 2)),
@@ -102,10 +114,20 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "pca_components": ("float32", ("D", "d")),
     "keyframe_global_pca": ("float32", ("K", "d")),
     "points_freak": ("uint8", ("P", 64)),
-    "keyframe_obs_descriptor": ("uint8", ("O", 128)),
+    "keyframe_obs_descriptor": (LOCAL, ("O", "F")),
 }
-LOCAL_DESCRIPTOR_KINDS = ("sift", "rootsift")
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
+#: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
+LOCAL_DESCRIPTORS = {"sift": ("uint8", 128), "rootsift": ("uint8", 128), "xfeat": ("float16", 64)}
+LOCAL_DESCRIPTOR_KINDS = tuple(LOCAL_DESCRIPTORS)
+
+
+def local_descriptor_info(kind: str, descriptor_space: str | None = None, settings: dict | None = None) -> dict:
+    """``metadata["local_descriptor"]`` for a map builder: ``kind`` (sift, rootsift, xfeat), what
+    the descriptors come from (XFeat's weights) and the ``features`` settings built with."""
+    if kind not in LOCAL_DESCRIPTORS:
+        raise MapError(f"unknown local descriptor kind {kind!r}; known: {', '.join(LOCAL_DESCRIPTORS)}")
+    return {"kind": kind, "descriptor_space": descriptor_space, "settings": dict(settings) if settings is not None else None}
 
 
 class MapError(ValueError):
@@ -126,9 +148,9 @@ class Map:
     units: str = "metres"
     metadata: dict = field(default_factory=dict)
     path: Path | None = None
-    # sift | rootsift (manifest local_descriptor.kind); None: not recorded (an in-memory map made
-    # without it, e.g. a test's), which the localizer does not check
-    descriptor_kind: str | None = None
+    # the manifest's local_descriptor as loaded (None: not loaded; builders pass
+    # metadata["local_descriptor"]); read it through local_descriptor / local_descriptor_kind
+    descriptor_record: dict | None = None
     integrity: str = "not checked (not loaded from disk)"
 
     # --- construction ---------------------------------------------------------------------
@@ -151,8 +173,9 @@ class Map:
     ) -> "Map":
         """Build a map from a flat observation list (both CSR directions are derived here).
 
-        ``obs_descriptor`` (uint8 Ox128, in the order of the list) becomes
-        ``keyframe_obs_descriptor``; ``metadata["local_descriptor"]["kind"]`` says sift or rootsift."""
+        ``obs_descriptor`` (O rows like ``points_descriptor``, in the order of the list) becomes
+        ``keyframe_obs_descriptor``; ``metadata["local_descriptor"]`` (:func:`local_descriptor_info`)
+        says sift, rootsift or xfeat, which sets both arrays' dtype and dim."""
         num_keyframes = len(keyframe_names)
         num_points = len(points_xyz)
         obs_keyframe = np.asarray(obs_keyframe, dtype=np.int64)
@@ -160,11 +183,13 @@ class Map:
         obs_xy = np.asarray(obs_xy, dtype=np.float32).reshape(-1, 2)
         by_keyframe = np.lexsort((obs_point, obs_keyframe))
         by_point = np.lexsort((obs_keyframe, obs_point))
+        kind = ((metadata or {}).get("local_descriptor") or {}).get("kind")
+        dtype, dim = LOCAL_DESCRIPTORS.get(kind, LOCAL_DESCRIPTORS["sift"]) if isinstance(kind, str) else LOCAL_DESCRIPTORS["sift"]
         arrays = {
             "keyframe_camera": np.asarray(keyframe_camera, dtype=np.int32),
             "keyframe_world_from_camera": np.asarray(keyframe_world_from_camera, dtype=np.float64).reshape(-1, 4, 4),
             "points_xyz": np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3),
-            "points_descriptor": np.asarray(points_descriptor, dtype=np.uint8).reshape(-1, 128),
+            "points_descriptor": np.asarray(points_descriptor, dtype=dtype).reshape(-1, dim),
             "keyframe_obs_indptr": _indptr(obs_keyframe, num_keyframes),
             "keyframe_obs_point": obs_point[by_keyframe].astype(np.int32),
             "keyframe_obs_xy": obs_xy[by_keyframe],
@@ -174,7 +199,7 @@ class Map:
         }
         if obs_descriptor is not None:
             arrays["keyframe_obs_descriptor"] = np.ascontiguousarray(
-                np.asarray(obs_descriptor, dtype=np.uint8).reshape(-1, 128)[by_keyframe]
+                np.asarray(obs_descriptor, dtype=dtype).reshape(-1, dim)[by_keyframe]
             )
         for name, value in optional.items():
             if value is not None:
@@ -207,10 +232,29 @@ class Map:
         return name in self.arrays
 
     @property
+    def local_descriptor(self) -> dict:
+        """The ``local_descriptor`` record (see the module docstring): the one loaded from the
+        manifest, else the builder's ``metadata["local_descriptor"]``; ``dim`` and ``dtype`` follow
+        ``kind`` (unrecorded: SIFT's layout), ``observations`` the arrays."""
+        record = self.descriptor_record if self.descriptor_record is not None else self.metadata.get("local_descriptor")
+        record = record if isinstance(record, dict) else {}
+        kind = record.get("kind")
+        dtype, dim = LOCAL_DESCRIPTORS.get(kind, LOCAL_DESCRIPTORS["sift"]) if isinstance(kind, str) else LOCAL_DESCRIPTORS["sift"]
+        return {
+            "kind": kind,
+            "dim": dim,
+            "dtype": dtype,
+            "selection": "medoid",
+            "observations": "keyframe_obs_descriptor" in self.arrays,
+            "descriptor_space": record.get("descriptor_space"),
+            "settings": record.get("settings"),
+        }
+
+    @property
     def local_descriptor_kind(self) -> str | None:
-        """``sift`` or ``rootsift``: what ``points_descriptor`` (and the observations') hold;
-        ``None`` when not recorded. Builders may pass it as ``metadata["local_descriptor"]``."""
-        return self.descriptor_kind or (self.metadata.get("local_descriptor") or {}).get("kind")
+        """``sift``, ``rootsift`` or ``xfeat``: what ``points_descriptor`` (and the observations')
+        hold; ``None`` when not recorded."""
+        return self.local_descriptor["kind"]
 
     def keyframe_index(self, name: str) -> int:
         index = self.__dict__.setdefault("_name_index", {n: i for i, n in enumerate(self.keyframe_names)})
@@ -238,14 +282,15 @@ class Map:
         for name, value in arrays.items():
             if name not in ALL_ARRAYS:
                 raise MapError(f"unknown map array {name!r}")
-            merged[name] = np.ascontiguousarray(value, dtype=ALL_ARRAYS[name][0])
-        result = Map(self.keyframe_names, self.cameras, merged, self.units, dict(self.metadata), self.path, self.descriptor_kind)
+            dtype = ALL_ARRAYS[name][0]
+            merged[name] = np.ascontiguousarray(value, dtype=self.local_descriptor["dtype"] if dtype == LOCAL else dtype)
+        result = Map(self.keyframe_names, self.cameras, merged, self.units, dict(self.metadata), self.path, self.descriptor_record)
         result.validate(Path("<in memory>"))
         return result
 
     # --- validation -------------------------------------------------------------------------
     def _dims(self) -> dict[str, int]:
-        dims = {"K": self.num_keyframes, "P": self.num_points, "O": self.num_observations}
+        dims = {"K": self.num_keyframes, "P": self.num_points, "O": self.num_observations, "F": self.local_descriptor["dim"]}
         dims["K+1"] = dims["K"] + 1
         dims["P+1"] = dims["P"] + 1
         if "pca_components" in self.arrays:
@@ -256,17 +301,36 @@ class Map:
             dims["d"] = int(self.arrays["keyframe_global_pca"].shape[-1])
         return dims
 
+    def _check_local_descriptor(self, root: Path) -> dict:
+        """The recorded kind is one hierloc knows, and a recorded dim/dtype is that kind's."""
+        record = self.descriptor_record if self.descriptor_record is not None else self.metadata.get("local_descriptor")
+        record = record if isinstance(record, dict) else {}
+        kind = record.get("kind")
+        if kind is not None and kind not in LOCAL_DESCRIPTOR_KINDS:
+            raise _fail(root / MANIFEST, f"local_descriptor kind {_short(kind)} is not one of {LOCAL_DESCRIPTOR_KINDS}")
+        local = self.local_descriptor
+        for key in ("dim", "dtype"):
+            if key in record and record[key] != local[key]:
+                raise _fail(
+                    root / MANIFEST,
+                    f"local_descriptor {key} {_short(record[key])} is not that of {kind or 'sift'} descriptors ({local[key]!r})",
+                )
+        return local
+
     def validate(self, root: Path) -> None:
         """Check dtypes, shapes, index ranges, CSR structure and finite values."""
         root = Path(root)
         for name in REQUIRED_ARRAYS:
             if name not in self.arrays:
                 raise _fail(root / f"{name}.npy", "required array is missing")
+        local = self._check_local_descriptor(root)
         dims = self._dims()
         for name, array in self.arrays.items():
             if name not in ALL_ARRAYS:
                 raise _fail(root / f"{name}.npy", "unknown array name")
             dtype, shape = ALL_ARRAYS[name]
+            if dtype == LOCAL:
+                dtype = local["dtype"]
             where = root / f"{name}.npy"
             if array.dtype != np.dtype(dtype):
                 raise _fail(where, f"dtype is {array.dtype}, expected {dtype}")
@@ -283,9 +347,6 @@ class Map:
         _check_csr(root, "keyframe_obs", self.arrays["keyframe_obs_indptr"], self.arrays["keyframe_obs_point"], dims["P"])
         _check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
         _check_csr_directions_agree(root, self.arrays)
-        kind = self.local_descriptor_kind
-        if kind is not None and kind not in LOCAL_DESCRIPTOR_KINDS:
-            raise _fail(root / MANIFEST, f"local_descriptor kind {kind!r} is not one of {LOCAL_DESCRIPTOR_KINDS}")
         if len(set(self.keyframe_names)) != len(self.keyframe_names):
             raise _fail(root / MANIFEST, "keyframe names are not unique")
         rotations = self.arrays["keyframe_world_from_camera"][:, :3, :3]
@@ -306,13 +367,7 @@ class Map:
             },
             "units": self.units,
             "pose_convention": POSE_CONVENTION,
-            "local_descriptor": {
-                "kind": self.local_descriptor_kind,
-                "dim": 128,
-                "dtype": "uint8",
-                "selection": "medoid",
-                "observations": "keyframe_obs_descriptor" in self.arrays,
-            },
+            "local_descriptor": self.local_descriptor,
             "global_descriptor": self.metadata.get("global_descriptor"),
             "binary_descriptor": ({"kind": "freak", "bytes": 64} if "points_freak" in self.arrays else None),
             "cameras": [camera.to_dict() for camera in self.cameras],
@@ -442,9 +497,15 @@ class Map:
         metadata = dict(manifest.get("metadata") or {})
         if manifest.get("global_descriptor") is not None:
             metadata["global_descriptor"] = manifest["global_descriptor"]
-        kind = manifest["local_descriptor"].get("kind") if isinstance(manifest.get("local_descriptor"), dict) else None
+        record = manifest.get("local_descriptor")
         result = cls(
-            names, cameras, arrays, units=str(manifest.get("units", "unknown")), metadata=metadata, path=path, descriptor_kind=kind
+            names,
+            cameras,
+            arrays,
+            units=str(manifest.get("units", "unknown")),
+            metadata=metadata,
+            path=path,
+            descriptor_record=dict(record) if isinstance(record, dict) else None,
         )
         result.validate(path)
         if counts != {"keyframes": result.num_keyframes, "points": result.num_points, "observations": result.num_observations}:
@@ -614,6 +675,19 @@ def _check_manifest_shape(manifest: dict, where: Path) -> None:
         need(isinstance(manifest[key], kind), f"{key!r} must be a JSON {'array' if kind is list else 'object'}")
     need(isinstance(manifest.get("metadata", {}), (dict, type(None))), "'metadata' must be an object")
     need(isinstance(manifest.get("global_descriptor"), (dict, type(None))), "'global_descriptor' must be an object or null")
+    local = manifest.get("local_descriptor")
+    need(isinstance(local, (dict, type(None))), "'local_descriptor' must be an object or null")
+    if isinstance(local, dict):
+        for key, kinds, what in (
+            ("kind", (str, type(None)), "a string or null"),
+            ("dtype", (str,), "a string"),
+            ("selection", (str,), "a string"),
+            ("observations", (bool,), "true or false"),
+            ("descriptor_space", (str, type(None)), "a string or null"),
+            ("settings", (dict, type(None)), "an object or null"),
+        ):
+            need(key not in local or isinstance(local[key], kinds), f"local_descriptor.{key} must be {what}")
+        need("dim" not in local or is_int(local["dim"]), "local_descriptor.dim must be an integer")
     need(isinstance(manifest.get("units", ""), str), "'units' must be a string")
     if MANIFEST_CHECKSUM in manifest:
         need(isinstance(manifest[MANIFEST_CHECKSUM], str), f"{MANIFEST_CHECKSUM!r} must be a string")

@@ -1,7 +1,12 @@
-"""Local 2D-3D matching: query SIFT descriptors against the descriptors of one place's points.
+"""Local 2D-3D matching: query descriptors against the descriptors of one place's points.
 
 Nearest neighbour in L2 with Lowe's ratio test (``d1 < ratio * d2``), into buffers allocated once
-for ``matching.max_place_points`` points and ``features.max_keypoints`` queries.
+for ``matching.max_place_points`` points and ``features.max_keypoints`` queries. Any descriptor
+dimension and dtype: SIFT (uint8 x 128) or XFeat (unit vectors, float16 x 64 in the map, float32
+for the query); both are compared as float32 in L2 (for unit vectors, the ratio test on
+``sqrt(2 - 2 cos)``). The same holds for the mutual check (``matching.rule``) and for matching
+against every observation (``matching.descriptors: observations``): the map's
+``keyframe_obs_descriptor`` has the dtype and dim of its ``points_descriptor``.
 
 How the paper's approximation factor ε (``matching.epsilon``) maps to what runs
 -------------------------------------------------------------------------------------
@@ -127,13 +132,13 @@ class Matcher:
 
     def __init__(self, map, matching_config, max_queries: int, max_frames: int = 32):
         self.config = matching_config
-        self.descriptors = map.points_descriptor  # uint8 P x 128 (may be memory-mapped)
+        self.descriptors = map.points_descriptor  # SIFT uint8 P x 128, XFeat float16 P x 64 (may be memory-mapped)
         self.max_queries = int(max_queries)
         self.max_points = int(matching_config.max_place_points)
         self.exact_points_per_check = int(matching_config.exact_points_per_check)
         dim = self.descriptors.shape[1]
         capacity = max(1, min(self.max_points, len(self.descriptors)))
-        self._place_u8 = np.empty((capacity, dim), dtype=np.uint8)
+        self._place_stored = np.empty((capacity, dim), dtype=self.descriptors.dtype)  # the map's dtype (observations share it)
         self._place_f32 = np.empty((capacity, dim), dtype=np.float32)
         self._place_sqnorm = np.empty(capacity, dtype=np.float32)
         self._query_f32 = np.empty((self.max_queries, dim), dtype=np.float32)
@@ -170,7 +175,7 @@ class Matcher:
         if self.observation_descriptors is not None and len(self._obs_indptr) > 1:
             widest = int(np.diff(self._obs_indptr).max())
             if widest > capacity:
-                self._place_u8 = np.empty((widest, dim), dtype=np.uint8)
+                self._place_stored = np.empty((widest, dim), dtype=self.descriptors.dtype)
                 self._place_f32 = np.empty((widest, dim), dtype=np.float32)
                 self._place_sqnorm = np.empty(widest, dtype=np.float32)
                 self._column_min = np.empty(widest, dtype=np.float32)
@@ -187,7 +192,7 @@ class Matcher:
     def warm_up(self) -> None:
         """Compile (or load from cache) the numba kernels now, not on the first frame."""
         if len(self.descriptors):
-            query = np.zeros((2, self.descriptors.shape[1]), dtype=np.uint8)
+            query = np.zeros((2, self.descriptors.shape[1]), dtype=np.float32 if self.descriptors.dtype.kind == "f" else np.uint8)
             self(query, np.arange(min(2, len(self.descriptors)), dtype=np.int32), 0.0)
             if self.observation_descriptors is not None:
                 self.match_frames(query, np.zeros(1, dtype=np.int32))
@@ -213,17 +218,17 @@ class Matcher:
             self.last_count = 0
             return self.match_query[:0], self.match_point[:0], self.match_distance[:0]
         points = point_indices[:num_points]
-        place_u8 = self._place_u8[:num_points]
+        place_stored = self._place_stored[:num_points]
         # mode="clip": with the default "raise", numpy copies through a hidden temporary as large
         # as `out`; these indices come from the map's own CSR arrays and are in range.
-        np.take(self.descriptors, points, axis=0, out=place_u8, mode="clip")
+        np.take(self.descriptors, points, axis=0, out=place_stored, mode="clip")
         place_f32 = self._place_f32[:num_points]
-        place_f32[...] = place_u8
+        place_f32[...] = place_stored
         query_f32 = self._query_f32[:num_queries]
         query_f32[...] = query[:num_queries]
         if self.mutual or epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
             self.last_method = "exact"
-            count = self._exact(query_f32, place_u8, place_f32, num_points)
+            count = self._exact(query_f32, place_stored, place_f32, num_points)
         else:
             self.last_method = "flann"
             count = self._flann(query_f32, place_f32, epsilon)
@@ -248,6 +253,8 @@ class Matcher:
                 "(built by an older hierloc: rebuild it with `hierloc map build`)"
             )
         query = query_descriptors
+        if query.ndim != 2 or (len(query) and query.shape[1] != self.observation_descriptors.shape[1]):
+            raise ValueError(f"query descriptors must be N x {self.observation_descriptors.shape[1]}, got shape {query.shape}")
         num_queries = min(len(query), self.max_queries)
         self.last_truncated = len(query) > self.max_queries or len(frames) > self.max_frames
         self.last_method = "observations"
@@ -260,11 +267,11 @@ class Matcher:
                 num_obs = stop - start
                 if num_obs == 0:
                     continue
-                place_u8 = self._place_u8[:num_obs]
-                place_u8[...] = self.observation_descriptors[start:stop]
+                place_stored = self._place_stored[:num_obs]
+                place_stored[...] = self.observation_descriptors[start:stop]
                 place_f32 = self._place_f32[:num_obs]
-                place_f32[...] = place_u8
-                count = self._exact(query_f32, place_u8, place_f32, num_obs)
+                place_f32[...] = place_stored
+                count = self._exact(query_f32, place_stored, place_f32, num_obs)
                 end = total + count
                 self.pool_query[total:end] = self.match_query[:count]
                 # observation index (local to the keyframe) -> global point index
@@ -279,10 +286,13 @@ class Matcher:
         self.last_count = n
         return q[keep], p[keep], self.pool_distance[:total][keep], r[keep]
 
-    def _exact(self, query_f32, place_u8, place_f32, num_points) -> int:
+    def _exact(self, query_f32, place_stored, place_f32, num_points) -> int:
         num_queries = len(query_f32)
         sqnorm = self._place_sqnorm[:num_points]
-        _sqnorm_u8(place_u8, sqnorm)
+        if place_stored.dtype == np.uint8:
+            _sqnorm_u8(place_stored, sqnorm)
+        else:
+            np.einsum("ij,ij->i", place_f32, place_f32, out=sqnorm)
         best1 = self._best1[:num_queries]
         best2 = self._best2[:num_queries]
         index1 = self._index1[:num_queries]
@@ -374,7 +384,7 @@ def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0
     """One-shot matching of two descriptor sets (allocates): returns (query_idx, point_idx, dist)."""
     from types import SimpleNamespace
 
-    point_descriptors = np.asarray(point_descriptors, dtype=np.uint8)
+    point_descriptors = np.asarray(point_descriptors)
     fake_map = SimpleNamespace(points_descriptor=point_descriptors)
     config = SimpleNamespace(
         epsilon=epsilon,
@@ -385,5 +395,5 @@ def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0
         flann_checks_base=256,
     )
     matcher = Matcher(fake_map, config, max(len(query_descriptors), 1))
-    q, p, d = matcher(np.asarray(query_descriptors, dtype=np.uint8), np.arange(len(point_descriptors), dtype=np.int32))
+    q, p, d = matcher(np.asarray(query_descriptors), np.arange(len(point_descriptors), dtype=np.int32))
     return q.copy(), p.copy(), d.copy()

@@ -1,6 +1,6 @@
 """Per-stage wall time of the localizer, in a fixed-size ring buffer.
 
-Stages (milliseconds in reports): ``network`` and ``global_search`` (retrieval), ``sift``,
+Stages (milliseconds in reports): ``network`` and ``global_search`` (retrieval), ``features`` (local features: SIFT or XFeat),
 ``clustering``, ``matching`` and ``pnp`` (summed over the places tried), ``total``.
 Times are ``time.perf_counter_ns`` differences written into one preallocated int64 array of
 ``window x stages``; recording a frame allocates nothing. Statistics are computed on demand.
@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-STAGES = ("network", "global_search", "sift", "clustering", "matching", "pnp", "total")
+STAGES = ("network", "global_search", "features", "clustering", "matching", "pnp", "total")
 STAGE_INDEX = {name: i for i, name in enumerate(STAGES)}
 
 
@@ -27,7 +27,7 @@ def percentiles(values, qs=(50, 95), digits: int = 3, empty: float | None = None
 
 
 class Stage:
-    """``with profiler.stage("sift"): ...`` adds the block's wall time to that stage."""
+    """``with profiler.stage("features"): ...`` adds the block's wall time to that stage."""
 
     __slots__ = ("_profiler", "_index", "_start")
 
@@ -73,7 +73,7 @@ class Profiler:
         self._frames += 1
 
     def stage(self, stage: str) -> Stage:
-        """``with profiler.stage("sift"): ...`` adds the block's wall time to that stage."""
+        """``with profiler.stage("features"): ...`` adds the block's wall time to that stage."""
         return Stage(self, stage)
 
     def current_ms(self, stage: str) -> float:

@@ -338,6 +338,7 @@ class XFeatExtractor:
     created on first use or by :meth:`warm_up`."""
 
     kind = "xfeat"
+    descriptor_kind = "xfeat"  # the map's local_descriptor.kind
     descriptor_dim = DESCRIPTOR_DIM
 
     def __init__(self, config: FeaturesConfig | None = None, accelerator: RetrievalConfig | None = None):
@@ -345,8 +346,18 @@ class XFeatExtractor:
         self.accelerator = accelerator or RetrievalConfig()
         self._networks: dict[tuple[int, int], XFeatNetwork] = {}
 
-    def working_scale(self, width: int, height: int) -> float:
-        return min(1.0, self.config.resize_max / max(width, height))
+    def working_scale(self, width: int, height: int, resize_max: int | None = None) -> float:
+        return min(1.0, (resize_max or self.config.resize_max) / max(width, height))
+
+    def resize_to_working(self, image: np.ndarray, resize_max: int | None = None) -> np.ndarray:
+        """The image at the working resolution, by the same rule as SIFT's."""
+        from .features import working_size
+
+        height, width = image.shape[:2]
+        scale = self.working_scale(width, height, resize_max)
+        if scale >= 1.0:
+            return image
+        return cv2.resize(image, working_size(width, height, scale), interpolation=cv2.INTER_AREA)
 
     def network(self, width: int, height: int) -> XFeatNetwork:
         """The graph for a working image of ``width`` x ``height``."""
@@ -356,23 +367,29 @@ class XFeatExtractor:
             self._networks[size] = XFeatNetwork(path, size[0], size[1], self.config, self.accelerator)
         return self._networks[size]
 
-    def descriptor_space(self, width: int, height: int) -> str:
-        return self.network(width, height).metadata.get("hierloc.descriptor_space", "")
+    def descriptor_space(self, width: int, height: int) -> str | None:
+        """The weights the descriptors come from (``xfeat:<sha256 prefix>``, the graph's metadata)."""
+        return self.network(width, height).metadata.get("hierloc.descriptor_space") or None
 
     def warm_up(self, width: int, height: int) -> None:
         """Create the session and compile the kernels for frames of this (original) size."""
         self(np.zeros((height, width), np.uint8))
 
-    def __call__(self, image: np.ndarray, camera=None):
+    def __call__(self, image: np.ndarray, camera=None, resize_max: int | None = None, max_keypoints: int | None = None):
+        """``resize_max`` and ``max_keypoints`` override the config for this call (the governor's
+        knobs, as SIFT's): another working size needs its own graph (:func:`resolve_model_path`);
+        ``max_keypoints`` keeps the best ones, at most the config's (the buffers' size)."""
         from .features import Features, to_grayscale, working_size
 
         gray = to_grayscale(image)
         height, width = gray.shape
         if camera is not None and (camera.width, camera.height) != (width, height):
             camera = camera.scaled(width / camera.width, height / camera.height)
-        work_w, work_h = working_size(width, height, self.working_scale(width, height))
+        work_w, work_h = working_size(width, height, self.working_scale(width, height, resize_max))
         network = self.network(work_w, work_h)
         pixels, _, descriptors = network(gray)
+        if max_keypoints is not None:  # best first: the top ones
+            pixels, descriptors = pixels[: int(max_keypoints)], descriptors[: int(max_keypoints)]
         # pixel index -> hierloc pixel (+0.5) in the network input -> the working image
         keypoints = (pixels.astype(np.float64) + 0.5) * np.array([work_w / network.width, work_h / network.height])
         scale_x, scale_y = work_w / width, work_h / height

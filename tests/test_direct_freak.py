@@ -99,7 +99,7 @@ def test_localizes_templering_queries(templering, localizer):
             np.testing.assert_allclose(result.world_from_camera @ result.camera_from_world, np.eye(4), atol=1e-9)
             assert result.num_inliers >= 12 and result.num_matches >= result.num_inliers
             errors.append(pose_error(result.world_from_camera, gt[name])[0])
-        assert {"sift", "matching", "pnp", "total"} <= set(result.timings)
+        assert {"features", "matching", "pnp", "total"} <= set(result.timings)
         json.dumps(result.to_dict())
     errors = np.array(errors)
     assert len(queries) == 6

@@ -32,7 +32,7 @@ def test_localizes_synthetic_queries_with_oracle_prior(synthetic, profile):
         assert isinstance(result, Result)
         assert result.places_found >= 1 and result.places_tried >= 1
         np.testing.assert_array_equal(result.prior_frames, prior)
-        assert set(result.timings) == {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
+        assert set(result.timings) == {"network", "global_search", "features", "clustering", "matching", "pnp", "total"}
         if result.success:
             dt, dr = pose_error(result.world_from_camera, truth)
             assert dt < 0.05 and dr < 1.0, (dt, dr)
@@ -131,7 +131,7 @@ def test_profiler_accumulates(synthetic, profile):
         localizer.localize(image, camera, prior_frames=oracle_prior_frames(map, truth, 3))
     stats = localizer.profiler.stats()
     assert localizer.profiler.num_frames == len(queries)
-    assert stats["total"]["p50"] >= stats["sift"]["p50"] > 0
+    assert stats["total"]["p50"] >= stats["features"]["p50"] > 0
 
 
 def _governed(profile, budget_ms, **localizer):

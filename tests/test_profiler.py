@@ -7,14 +7,14 @@ from hierloc.profiler import STAGES, Profiler, percentiles
 
 
 def test_stage_keys():
-    assert STAGES == ("network", "global_search", "sift", "clustering", "matching", "pnp", "total")
+    assert STAGES == ("network", "global_search", "features", "clustering", "matching", "pnp", "total")
 
 
 def test_stats_on_fed_times_and_ring_wraps():
     profiler = Profiler(window=10)
     for frame in range(25):  # frames 15..24 remain in the ring
         profiler.begin_frame()
-        profiler.add("sift", (frame + 1) * 1_000_000)  # (frame + 1) ms
+        profiler.add("features", (frame + 1) * 1_000_000)  # (frame + 1) ms
         profiler.add("matching", 2_000_000)
         profiler.add("matching", 1_000_000)  # summed over places
         profiler.add_ms("network", 4.5)
@@ -22,15 +22,15 @@ def test_stats_on_fed_times_and_ring_wraps():
     assert profiler.num_frames == 10
     stats = profiler.stats()
     assert set(stats) == set(STAGES)
-    sift = np.arange(16, 26, dtype=float)
-    assert stats["sift"]["p50"] == pytest.approx(np.percentile(sift, 50))
-    assert stats["sift"]["p95"] == pytest.approx(np.percentile(sift, 95))
-    assert stats["sift"]["max"] == 25.0
+    features = np.arange(16, 26, dtype=float)
+    assert stats["features"]["p50"] == pytest.approx(np.percentile(features, 50))
+    assert stats["features"]["p95"] == pytest.approx(np.percentile(features, 95))
+    assert stats["features"]["max"] == 25.0
     assert stats["matching"]["p50"] == 3.0
     assert stats["network"]["max"] == 4.5
     assert stats["total"]["p50"] >= 0
-    np.testing.assert_allclose(profiler.recent_ms("sift", 3), [23, 24, 25])
-    assert profiler.frame_ms()["sift"] == 25.0
+    np.testing.assert_allclose(profiler.recent_ms("features", 3), [23, 24, 25])
+    assert profiler.frame_ms()["features"] == 25.0
 
 
 def test_empty_profiler():
@@ -46,7 +46,7 @@ def test_stage_context_manager_and_no_allocation_per_frame():
 
     def frame():
         profiler.begin_frame()
-        with profiler.stage("sift"):
+        with profiler.stage("features"):
             pass
         profiler.add("pnp", 10_000)
         profiler.end_frame()

@@ -24,7 +24,7 @@ REPORT_KEYS = {
     "over_budget_fraction",
     "settings_over_time",
 }
-STAGES = {"network", "global_search", "sift", "clustering", "matching", "pnp", "total"}
+STAGES = {"network", "global_search", "features", "clustering", "matching", "pnp", "total"}
 
 
 @pytest.fixture(scope="module")

@@ -180,7 +180,7 @@ class DirectFreakLocalizer:
         profiler = self.profiler
         profiler.begin_frame()
         config = self.profile.pose
-        with profiler.stage("sift"):
+        with profiler.stage("features"):
             gray = to_grayscale(image)
             # Resize first, exactly as the map builder does, so FREAK sees the image SIFT saw.
             gray = self.extractor.resize_to_working(gray)
