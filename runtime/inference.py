@@ -57,20 +57,27 @@ def select_providers(config: RetrievalConfig, available: list[str] | None = None
             missing.append(name)
             continue
         if name == "tensorrt":
-            chosen.append((provider, {
-                "trt_fp16_enable": bool(config.tensorrt_fp16),
-                "trt_engine_cache_enable": True,
-                "trt_engine_cache_path": str(tensorrt_cache_dir(config)),
-                "trt_max_workspace_size": int(config.tensorrt_workspace_mb) << 20,
-            }))
+            chosen.append(
+                (
+                    provider,
+                    {
+                        "trt_fp16_enable": bool(config.tensorrt_fp16),
+                        "trt_engine_cache_enable": True,
+                        "trt_engine_cache_path": str(tensorrt_cache_dir(config)),
+                        "trt_max_workspace_size": int(config.tensorrt_workspace_mb) << 20,
+                    },
+                )
+            )
         elif name == "cuda":
             chosen.append((provider, {}))
         else:
             chosen.append(provider)
     if missing:
-        message = (f"{what}: onnxruntime here has no {', '.join(missing)} provider "
-                   f"(available: {', '.join(available)}); falling back to "
-                   f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}")
+        message = (
+            f"{what}: onnxruntime here has no {', '.join(missing)} provider "
+            f"(available: {', '.join(available)}); falling back to "
+            f"{', '.join(p if isinstance(p, str) else p[0] for p in chosen) or 'CPUExecutionProvider'}"
+        )
         # Not a Python warning with a source line. A profile that lists cpu too (the default:
         # tensorrt, cuda, cpu) asked for the best there is, so falling back on a CPU-only machine
         # is expected (info); one that named GPU providers only asked for a GPU it lacks (warning).

@@ -78,6 +78,7 @@ def resolve_model_path(model: str, width: int, height: int) -> Path:
 
 # --- post-processing kernels (float32 throughout, as the reference) -----------------------------
 
+
 @njit(cache=True, nogil=True)
 def _heatmap(logits, heat):
     """Softmax over the 65 channels of each cell; channels 0..63 to pixel (8y + k // 8, 8x + k % 8)."""
@@ -269,8 +270,9 @@ class XFeatPostprocess:
         count = int(np.count_nonzero(scores[order[:count]] > 0))  # sorted: the positive ones lead
         order = order[:count].astype(np.int32)
         _normalise_dense(descriptors, self._dense)
-        _sample_bicubic(self._dense, self._xs, self._ys, order, count, self.width, self.height,
-                        self._descriptors, self._row, self._wx, self._wy)
+        _sample_bicubic(
+            self._dense, self._xs, self._ys, order, count, self.width, self.height, self._descriptors, self._row, self._wx, self._wy
+        )
         np.take(self._xs, order, out=self._keypoints[:count, 0])
         np.take(self._ys, order, out=self._keypoints[:count, 1])
         np.take(scores, order, out=self._top_scores[:count])
@@ -320,13 +322,17 @@ def check_model(session, path: Path, width: int, height: int) -> dict:
     """Refuse a graph that is not hierloc's XFeat export at this input size (error names the file)."""
     metadata = dict(session.get_modelmeta().custom_metadata_map)
     if metadata.get("hierloc.format") != METADATA_FORMAT or metadata.get("hierloc.kind") != "xfeat":
-        raise FeatureError(f"{path}: not a hierloc XFeat model (metadata hierloc.format {metadata.get('hierloc.format')!r}, "
-                           f"hierloc.kind {metadata.get('hierloc.kind')!r}); export it with hierloc-export xfeat")
+        raise FeatureError(
+            f"{path}: not a hierloc XFeat model (metadata hierloc.format {metadata.get('hierloc.format')!r}, "
+            f"hierloc.kind {metadata.get('hierloc.kind')!r}); export it with hierloc-export xfeat"
+        )
     inputs = session.get_inputs()
     if len(inputs) != 1 or tuple(inputs[0].shape) != (1, 1, height, width):
         shapes = [i.shape for i in inputs]
-        raise FeatureError(f"{path}: input is {shapes}, expected one static [1, 1, {height}, {width}] "
-                           f"(a {width}x{height} graph: hierloc-export xfeat --width {width} --height {height})")
+        raise FeatureError(
+            f"{path}: input is {shapes}, expected one static [1, 1, {height}, {width}] "
+            f"(a {width}x{height} graph: hierloc-export xfeat --width {width} --height {height})"
+        )
     names = {o.name for o in session.get_outputs()}
     if names != set(OUTPUT_NAMES):
         raise FeatureError(f"{path}: outputs {sorted(names)}, expected {sorted(OUTPUT_NAMES)}")

@@ -28,8 +28,7 @@ def reference():
 
 def test_postprocess_equals_the_torch_reference(reference):
     post = XFeatPostprocess(160, 128, int(reference["crop_top_k"]))
-    keypoints, scores, descriptors = post(reference["crop_descriptors"], reference["crop_keypoint_logits"],
-                                          reference["crop_reliability"])
+    keypoints, scores, descriptors = post(reference["crop_descriptors"], reference["crop_keypoint_logits"], reference["crop_reliability"])
     assert len(keypoints) == len(reference["crop_ref_keypoints"]) == 300  # top-k truncated
     np.testing.assert_array_equal(keypoints, reference["crop_ref_keypoints"])  # same pixels, same order
     np.testing.assert_allclose(scores, reference["crop_ref_scores"], atol=1e-6, rtol=0)
@@ -68,12 +67,12 @@ def test_shipped_graph_sizes_and_refusals(tmp_path):
     with pytest.raises(FeatureError, match="smaller than 32"):
         network_size(640, 20)
     not_xfeat = Path(__file__).parents[1] / "models" / "mobilenetvlad_w1_densevlad256.onnx"
-    extractor = XFeatExtractor(FeaturesConfig(kind="xfeat", xfeat_model=str(not_xfeat)),
-                               RetrievalConfig(providers=["cpu"]))
+    extractor = XFeatExtractor(FeaturesConfig(kind="xfeat", xfeat_model=str(not_xfeat)), RetrievalConfig(providers=["cpu"]))
     with pytest.raises(FeatureError, match="not a hierloc XFeat model"):
         extractor.network(640, 480)
-    wrong_size = XFeatExtractor(FeaturesConfig(kind="xfeat", xfeat_model=str(resolve_model_path("default", 640, 416))),
-                                RetrievalConfig(providers=["cpu"]))
+    wrong_size = XFeatExtractor(
+        FeaturesConfig(kind="xfeat", xfeat_model=str(resolve_model_path("default", 640, 416))), RetrievalConfig(providers=["cpu"])
+    )
     with pytest.raises(FeatureError, match=r"expected one static \[1, 1, 480, 640\]"):
         wrong_size.network(640, 480)
 
@@ -90,8 +89,9 @@ def test_profile_kind_is_validated(tmp_path):
 def test_shipped_graph_and_runtime_reproduce_the_reference_frame(reference, dataset):
     """The 640x480 ONNX graph + numba post-processing vs torch + the reference on a real frame."""
     image = read_image(dataset("templering") / "images" / "templeR0001.png")
-    extractor = XFeatExtractor(FeaturesConfig(kind="xfeat", max_keypoints=int(reference["frame_top_k"])),
-                               RetrievalConfig(providers=["cpu"]))
+    extractor = XFeatExtractor(
+        FeaturesConfig(kind="xfeat", max_keypoints=int(reference["frame_top_k"])), RetrievalConfig(providers=["cpu"])
+    )
     keypoints, scores, descriptors = extractor.network(640, 480)(image)
     expected = reference["frame_ref_keypoints"].astype(np.int32)
     # the graph differs from torch by < 1e-4 (models/README.md): the same keypoints, while the

@@ -22,9 +22,14 @@ def tiny_map(kind: str, descriptors: np.ndarray) -> Map:
     poses[1, 0, 3] = 1.0
     n = len(descriptors)
     return Map.from_observations(
-        ["a.png", "b.png"], [camera], np.zeros(2, np.int32), poses,
-        np.column_stack([np.arange(n), np.zeros(n), np.full(n, 5.0)]), descriptors,
-        obs_keyframe=np.repeat([0, 1], n), obs_point=np.tile(np.arange(n), 2),
+        ["a.png", "b.png"],
+        [camera],
+        np.zeros(2, np.int32),
+        poses,
+        np.column_stack([np.arange(n), np.zeros(n), np.full(n, 5.0)]),
+        descriptors,
+        obs_keyframe=np.repeat([0, 1], n),
+        obs_point=np.tile(np.arange(n), 2),
         obs_xy=np.full((2 * n, 2), 100.0),
         metadata={"local_descriptor": local_descriptor_info(kind, "sift" if kind == "sift" else "xfeat:test")},
     )
@@ -81,8 +86,24 @@ def test_matching_is_dimension_generic():
 def templering_xfeat(dataset, tmp_path_factory):
     root = dataset("templering")
     out = tmp_path_factory.mktemp("maps") / "templering_xfeat"
-    assert main(["map", "build", "--colmap", str(root / "map"), "--images", str(root / "images"),
-                 "--out", str(out), "--profile", "xfeat", "--no-retrieval"]) == 0
+    assert (
+        main(
+            [
+                "map",
+                "build",
+                "--colmap",
+                str(root / "map"),
+                "--images",
+                str(root / "images"),
+                "--out",
+                str(out),
+                "--profile",
+                "xfeat",
+                "--no-retrieval",
+            ]
+        )
+        == 0
+    )
     return root, out
 
 
@@ -96,8 +117,24 @@ def test_templering_xfeat_map_and_localization(templering_xfeat, capsys, tmp_pat
     assert m.num_points > 2500 and not m.has("points_freak")
     assert m.local_descriptor["descriptor_space"].startswith("xfeat:")
     # the SIFT profile refuses the map, through the CLI, with one clear line
-    assert main(["replay", "--map", str(path), "--images", str(root / "images"), "--queries",
-                 str(root / "queries_with_intrinsics.txt"), "--prior", "all", "--out", str(tmp_path / "p.jsonl")]) == 2
+    assert (
+        main(
+            [
+                "replay",
+                "--map",
+                str(path),
+                "--images",
+                str(root / "images"),
+                "--queries",
+                str(root / "queries_with_intrinsics.txt"),
+                "--prior",
+                "all",
+                "--out",
+                str(tmp_path / "p.jsonl"),
+            ]
+        )
+        == 2
+    )
     assert "features.kind is sift" in capsys.readouterr().err
     profile = load_profile("xfeat").replace(localizer={"prior": "oracle"})
     localizer = Localizer(m, profile)

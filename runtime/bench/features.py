@@ -47,8 +47,12 @@ def _map_for(kind: str, name: str, map_images, maps_dir: Path | None):
     if target is not None and (target / "manifest.json").is_file():
         built = Map.load(target)
         stats = (built.metadata.get("build") or {}).get("stats") or {}
-        return built, {"build_s": stats.get("build_time_s"), "features_s": stats.get("features_s"), "reused": True,
-                       "bytes": _dir_bytes(target)}
+        return built, {
+            "build_s": stats.get("build_time_s"),
+            "features_s": stats.get("features_s"),
+            "reused": True,
+            "bytes": _dir_bytes(target),
+        }
     started = time.perf_counter()
     built, stats = build_map(map_images, load_profile(KINDS[kind]), progress=False, retrieval=True)
     build_s = time.perf_counter() - started
@@ -79,8 +83,9 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     maps, map_info = {}, {}
     for kind in KINDS:
         maps[kind], map_info[kind] = _map_for(kind, root.name, map_images, maps_dir)
-        map_info[kind].update(points=maps[kind].num_points, observations=maps[kind].num_observations,
-                              descriptor=maps[kind].local_descriptor)
+        map_info[kind].update(
+            points=maps[kind].num_points, observations=maps[kind].num_observations, descriptor=maps[kind].local_descriptor
+        )
         logger.info("%s %s map: %s", root.name, kind, {k: v for k, v in map_info[kind].items() if k != "descriptor"})
     thresholds = default_thresholds(maps["sift"])
     images = {name: read_image(path) for name, path, _ in queries}
@@ -100,9 +105,18 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
                 prior = oracle_prior_frames(maps[key[0]], gt[name], num) if key[1] == "oracle" else None
                 result = localizer.localize(images[name], camera, prior_frames=prior)
                 error = pose_error(result.world_from_camera, gt[name]) if result.success else (None, None)
-                records[key].append({"name": name, "rep": rep, "success": result.success, "position_error_m": error[0],
-                                     "rotation_error_deg": error[1], "timings": result.timings,
-                                     "keypoints": result.num_keypoints, "inliers": result.num_inliers})
+                records[key].append(
+                    {
+                        "name": name,
+                        "rep": rep,
+                        "success": result.success,
+                        "position_error_m": error[0],
+                        "rotation_error_deg": error[1],
+                        "timings": result.timings,
+                        "keypoints": result.num_keypoints,
+                        "inliers": result.num_inliers,
+                    }
+                )
     methods = {}
     for key, rows in records.items():
         first = [r for r in rows if r["rep"] == 0]
@@ -113,8 +127,7 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
             "localized": int(sum(r["success"] for r in first)),
             "recall": recall,
             "median_position_error_m": float(np.median(errors)) if errors else None,
-            "median_rotation_error_deg": float(np.median([r["rotation_error_deg"] for r in first if r["success"]]))
-            if errors else None,
+            "median_rotation_error_deg": float(np.median([r["rotation_error_deg"] for r in first if r["success"]])) if errors else None,
             "median_keypoints": float(np.median([r["keypoints"] for r in rows])),
             "median_inliers": float(np.median([r["inliers"] for r in first if r["success"]])) if errors else None,
             "p50_ms": {s: round(float(np.median([r["timings"].get(s, 0.0) for r in rows])), 2) for s in stages},
@@ -125,8 +138,15 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
         for stage in ("features", "total"):
             per_frame = [x["timings"][stage] / s["timings"][stage] for s, x in zip(sift, xfeat) if s["timings"][stage] > 0]
             ratios[f"{prior}/{stage}"] = round(float(np.median(per_frame)), 3)
-    return {"dataset": str(root), "queries": len(queries), "repeats": repeats, "thresholds_m": list(thresholds),
-            "maps": map_info, "methods": methods, "xfeat_over_sift_median_per_frame": ratios}
+    return {
+        "dataset": str(root),
+        "queries": len(queries),
+        "repeats": repeats,
+        "thresholds_m": list(thresholds),
+        "maps": map_info,
+        "methods": methods,
+        "xfeat_over_sift_median_per_frame": ratios,
+    }
 
 
 def cmd_features(args) -> int:
