@@ -198,9 +198,7 @@ class Map:
             "point_obs_xy": obs_xy[by_point],
         }
         if obs_descriptor is not None:
-            arrays["keyframe_obs_descriptor"] = np.ascontiguousarray(
-                np.asarray(obs_descriptor, dtype=dtype).reshape(-1, dim)[by_keyframe]
-            )
+            arrays["keyframe_obs_descriptor"] = np.ascontiguousarray(np.asarray(obs_descriptor, dtype=dtype).reshape(-1, dim)[by_keyframe])
         for name, value in optional.items():
             if value is not None:
                 arrays[name] = np.asarray(value, dtype=ALL_ARRAYS[name][0]) if name in ALL_ARRAYS else value

@@ -37,7 +37,7 @@ def test_hloc_reference_on_templering(templering):
     within = 0
     for name, path, camera in queries[:6]:
         result = reference.localize(read_image(path), camera, oracle_prior_frames(built, gt[name], 10))
-        assert set(result.timings) >= {"sift", "matching", "pnp", "total"}
+        assert set(result.timings) >= {"features", "matching", "pnp", "total"}
         assert result.timings["network"] == 0.0  # no retrieval cost in the reference
         if result.success:
             assert result.num_inliers <= result.num_matches

@@ -128,7 +128,7 @@ def _record(name, error, success=True, inliers=0, found=1, tried=1, total=10.0):
         "num_inliers": inliers,
         "places_found": found,
         "places_tried": tried,
-        "timings_ms": {"total": total, "sift": total / 2},
+        "timings_ms": {"total": total, "features": total / 2},
     }
 
 

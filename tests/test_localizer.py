@@ -282,7 +282,7 @@ def test_map_descriptor_checks(synthetic, profile):
 def test_an_old_sift_map_is_refused_by_the_rootsift_default(synthetic, profile, tmp_path):
     map, _ = synthetic
     old = map.with_arrays()
-    old.descriptor_kind = "sift"  # what a map saved before issue 8 records
+    old.descriptor_record = {"kind": "sift"}  # what a map saved before issue 8 records
     path = old.save(tmp_path / "old")
     from hierloc.map import Map
 

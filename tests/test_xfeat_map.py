@@ -3,20 +3,23 @@ localization on real data."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+from test_map import write_manifest
 
 from hierloc.cli import main
 from hierloc.config import load_profile
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera, pose_error
-from hierloc.localizer import Localizer
-from hierloc.map import Map, MapError, check_map_features, local_descriptor_info
+from hierloc.localizer import Localizer, check_map_descriptors
+from hierloc.map import MANIFEST, Map, MapError, local_descriptor_info
 from hierloc.matching import match_descriptors
 from hierloc.priors import oracle_prior_frames
 
 
-def tiny_map(kind: str, descriptors: np.ndarray) -> Map:
+def tiny_map(kind: str, descriptors: np.ndarray, with_observations: bool = False) -> Map:
     camera = Camera.from_string("PINHOLE 640 480 500 500 320 240")
     poses = np.stack([np.eye(4), np.eye(4)])
     poses[1, 0, 3] = 1.0
@@ -31,7 +34,8 @@ def tiny_map(kind: str, descriptors: np.ndarray) -> Map:
         obs_keyframe=np.repeat([0, 1], n),
         obs_point=np.tile(np.arange(n), 2),
         obs_xy=np.full((2 * n, 2), 100.0),
-        metadata={"local_descriptor": local_descriptor_info(kind, "sift" if kind == "sift" else "xfeat:test")},
+        obs_descriptor=np.concatenate([descriptors, descriptors]) if with_observations else None,
+        metadata={"local_descriptor": local_descriptor_info(kind, None if kind != "xfeat" else "xfeat:test")},
     )
 
 
@@ -61,13 +65,81 @@ def test_profile_and_map_of_other_kinds_are_refused():
     xfeat_map = tiny_map("xfeat", unit_rows(rng, 5))
     sift_map = tiny_map("sift", rng.integers(0, 255, (5, 128)).astype(np.uint8))
     sift_profile, xfeat_profile = load_profile("default"), load_profile("xfeat")
-    with pytest.raises(MapError, match="local descriptors are xfeat .* features.kind is sift.*profiles/xfeat.yaml"):
+    refused = r"holds xfeat descriptors \(64-d float16.*profile 'default' has features.kind = 'sift'.*--profile xfeat"
+    with pytest.raises(ValueError, match=refused):
         Localizer(xfeat_map, sift_profile.replace(localizer={"prior": "oracle"}))
-    with pytest.raises(MapError, match="local descriptors are sift .* features.kind is xfeat"):
+    refused = r"holds sift descriptors \(128-d uint8.*profile 'xfeat' has features.kind = 'xfeat'.*--profile paper"
+    with pytest.raises(ValueError, match=refused):
         Localizer(sift_map, xfeat_profile.replace(localizer={"prior": "oracle"}))
-    with pytest.raises(MapError, match="rebuild the map with this model"):
-        check_map_features(xfeat_map, xfeat_profile.features, "xfeat:other")
-    check_map_features(xfeat_map, xfeat_profile.features, "xfeat:test")  # the same space passes
+    rootsift_map = tiny_map("rootsift", rng.integers(0, 255, (5, 128)).astype(np.uint8))
+    with pytest.raises(ValueError, match=r"holds rootsift descriptors.*profile 'xfeat'.*--profile default"):
+        Localizer(rootsift_map, xfeat_profile.replace(localizer={"prior": "oracle"}))
+    with pytest.raises(ValueError, match="rebuild the map with this model"):
+        check_map_descriptors(xfeat_map, xfeat_profile, "xfeat:other")
+    check_map_descriptors(xfeat_map, xfeat_profile, "xfeat:test")  # the same weights pass
+    check_map_descriptors(xfeat_map, xfeat_profile)  # the profile's weights unknown: the kind decides
+
+
+def test_xfeat_observation_descriptors_round_trip_and_match(tmp_path):
+    """Per-observation descriptors follow the map's kind (float16 x 64 for XFeat), and the
+    per-observation path with the mutual check matches them."""
+    from types import SimpleNamespace
+
+    from hierloc.matching import Matcher
+
+    rng = np.random.default_rng(3)
+    descriptors = unit_rows(rng, 6)
+    built = tiny_map("xfeat", descriptors, with_observations=True)
+    assert built.keyframe_obs_descriptor.dtype == np.float16 and built.keyframe_obs_descriptor.shape == (12, 64)
+    path = built.save(tmp_path / "m")
+    manifest = json.loads((path / MANIFEST).read_text())
+    record = manifest["local_descriptor"]
+    assert (record["kind"], record["dim"], record["dtype"], record["observations"]) == ("xfeat", 64, "float16", True)
+    assert record["descriptor_space"] == "xfeat:test"
+    loaded = Map.load(path)
+    np.testing.assert_array_equal(loaded.keyframe_obs_descriptor, built.keyframe_obs_descriptor)
+    config = SimpleNamespace(
+        epsilon=0.0, ratio=0.8, max_place_points=100, exact_points_per_check=100, flann_trees=4, flann_checks_base=256, rule="mutual"
+    )
+    matcher = Matcher(loaded, config, 8, max_frames=2)
+    queries = descriptors[[4, 1]] + 0.01 * unit_rows(rng, 2)
+    q, p, _, _ = matcher.match_frames(queries.astype(np.float32), np.array([0, 1], np.int32))
+    assert sorted(zip(q.tolist(), p.tolist())) == [(0, 4), (1, 1)]  # each pair once, pooled over both keyframes
+    q, p, _ = matcher(queries.astype(np.float32), np.arange(6, dtype=np.int32))
+    assert q.tolist() == [0, 1] and p.tolist() == [4, 1]
+    with pytest.raises(ValueError, match="N x 64"):
+        matcher.match_frames(np.zeros((2, 128), np.float32), np.array([0], np.int32))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"dim": 128}, r"local_descriptor dim 128 is not that of xfeat descriptors \(64\)"),
+        ({"dtype": "uint8"}, r"local_descriptor dtype 'uint8' is not that of xfeat"),
+        ({"kind": "surf"}, r"local_descriptor kind 'surf' is not one of"),
+        ({"kind": 7}, r"malformed manifest: local_descriptor.kind must be a string or null"),
+        ({"dim": "64"}, r"malformed manifest: local_descriptor.dim must be an integer"),
+        ({"settings": [1]}, r"malformed manifest: local_descriptor.settings must be an object or null"),
+        ({"observations": "yes"}, r"malformed manifest: local_descriptor.observations must be true or false"),
+    ],
+)
+def test_local_descriptor_record_is_checked_at_load(tmp_path, change, message):
+    path = tiny_map("xfeat", unit_rows(np.random.default_rng(4), 5)).save(tmp_path / "m")
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["local_descriptor"].update(change)
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=rf"manifest\.json: {message}"):
+        Map.load(path)
+
+
+def test_xfeat_profile_refuses_root_sift(tmp_path):
+    from hierloc.config import ProfileError
+
+    own = tmp_path / "p.yaml"
+    own.write_text("base: default\nfeatures:\n  kind: xfeat\n")  # the default's root_sift: true inherited
+    with pytest.raises(ProfileError, match="root_sift applies to SIFT only.*profiles/xfeat.yaml"):
+        load_profile(own)
+    assert not load_profile("xfeat").features.root_sift
 
 
 def test_matching_is_dimension_generic():
@@ -109,8 +181,9 @@ def templering_xfeat(dataset, tmp_path_factory):
 
 @pytest.mark.data
 def test_templering_xfeat_map_and_localization(templering_xfeat, capsys, tmp_path):
-    """Measured: 3,687 points; 24/24 queries localized with the oracle prior (N=10), 23 within
-    1 cm, median 2.6 mm (SIFT: 1.0 cm for 24, median 0.6 mm; XFeat keypoints are whole pixels)."""
+    """Measured (main's matching and pose: mutual check, USAC, pooled places): 3,687 points; 24/24
+    queries localized with the oracle prior (N=10), 24 within 1 cm, 21 within 5 mm, median 1.7 mm
+    (before issue 8's defaults: 23 within 1 cm, median 2.6 mm)."""
     root, path = templering_xfeat
     m = Map.load(path, verify=True)
     assert m.local_descriptor["kind"] == "xfeat" and m.points_descriptor.dtype == np.float16
@@ -135,7 +208,7 @@ def test_templering_xfeat_map_and_localization(templering_xfeat, capsys, tmp_pat
         )
         == 2
     )
-    assert "features.kind is sift" in capsys.readouterr().err
+    assert "holds xfeat descriptors" in (err := capsys.readouterr().err) and "--profile xfeat" in err
     profile = load_profile("xfeat").replace(localizer={"prior": "oracle"})
     localizer = Localizer(m, profile)
     gt = load_queries_gt(root / "queries_gt.txt")

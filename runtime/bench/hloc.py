@@ -15,7 +15,7 @@ without covisibility clustering):
 
 pycolmap is the optional extra ``[baselines]`` (x86 wheels only; the robot never needs it).
 Without it :func:`available` says why and the benchmarks skip the method with that reason.
-Timings: ``sift``, ``matching`` (2D-2D and lifting), ``pnp``, ``total``; no retrieval cost.
+Timings: ``features`` (its RootSIFT), ``matching`` (2D-2D and lifting), ``pnp``, ``total``; no retrieval cost.
 """
 
 from __future__ import annotations
@@ -105,6 +105,10 @@ class HlocReference:
 
         from ..features import root_sift
 
+        if map.local_descriptor_kind == "xfeat":
+            raise ValueError(
+                "the hloc-style reference matches RootSIFT: without keyframe images it needs a SIFT map, this one holds XFeat descriptors"
+            )
         if not map.has("keyframe_obs_descriptor"):
             raise ValueError("the hloc-style reference without keyframe images needs keyframe_obs_descriptor: rebuild the map")
         self.map = map
@@ -134,7 +138,7 @@ class HlocReference:
 
         profiler = self.profiler
         profiler.begin_frame()
-        with profiler.stage("sift"):
+        with profiler.stage("features"):
             features = self.extractor(to_grayscale(image), camera)
         prior = np.asarray(prior_frames, dtype=np.int32).reshape(-1)
         with profiler.stage("matching"):
