@@ -524,6 +524,7 @@ class Map:
             "cameras": [c.to_string() for c in self.cameras],
             "units": self.units,
             "optional_arrays": sorted(set(self.arrays) - set(REQUIRED_ARRAYS)),
+            "local_descriptor": {k: v for k, v in self.local_descriptor.items() if k != "settings"},
             "global_descriptor": self.metadata.get("global_descriptor"),
             "integrity": self.integrity,
         }

@@ -1,7 +1,7 @@
 """``hierloc-bench features``: SIFT vs XFeat local features, same frames, one run.
 
 ``hierloc-bench features DATASET... [--maps DIR] [--repeats R]``: per dataset, a map per kind
-(built with the ``default`` and ``xfeat`` profiles, or reused from ``--maps DIR/NAME_KIND``),
+(built with the ``default`` (RootSIFT) and ``xfeat`` profiles, or reused from ``--maps DIR/NAME_KIND``),
 its build time and size on disk; then every query through four localizers, SIFT and XFeat, each
 with the oracle and the retrieval prior, *interleaved frame by frame* (the order rotates per
 frame) so that load on the shared machine hits all alike. Reported per kind and prior: recall at
