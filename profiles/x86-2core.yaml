@@ -15,9 +15,9 @@ device:
   concurrent: true
   network_ms: 131.423
   global_search_ms: 0.242
-  sift_base_ms: 47.966401
-  sift_per_mpixel_ms: 384.074324
-  sift_per_kkeypoint_ms: 60.211726
+  features_base_ms: 47.966401
+  features_per_mpixel_ms: 384.074324
+  features_per_kkeypoint_ms: 60.211726
   clustering_ms: 0.287
   matching:
   - epsilon: 0.5

@@ -316,7 +316,7 @@ class DeviceConfig:
     """A cost model of this device, per stage (ms), fitted by ``hierloc-bench calibrate``.
 
     * front (network beside SIFT when ``concurrent``, else after it):
-      ``sift = sift_base_ms + sift_per_mpixel_ms * working_mpixels + sift_per_kkeypoint_ms * keypoints / 1e3``,
+      ``features = features_base_ms + features_per_mpixel_ms * working_mpixels + features_per_kkeypoint_ms * keypoints / 1e3``,
       ``network_ms + global_search_ms``;
     * ``clustering_ms`` per frame;
     * per place tried: matching (:class:`MatchingCost` of the nearest ε) and
@@ -329,9 +329,9 @@ class DeviceConfig:
     concurrent: bool = True
     network_ms: float = 0.0
     global_search_ms: float = 0.0
-    sift_base_ms: float = 0.0
-    sift_per_mpixel_ms: float = 0.0
-    sift_per_kkeypoint_ms: float = 0.0
+    features_base_ms: float = 0.0
+    features_per_mpixel_ms: float = 0.0
+    features_per_kkeypoint_ms: float = 0.0
     clustering_ms: float = 0.0
     matching: list[MatchingCost] = field(default_factory=list)
     pnp_base_ms: float = 0.0
@@ -342,9 +342,9 @@ class DeviceConfig:
         costs = (
             self.network_ms,
             self.global_search_ms,
-            self.sift_base_ms,
-            self.sift_per_mpixel_ms,
-            self.sift_per_kkeypoint_ms,
+            self.features_base_ms,
+            self.features_per_mpixel_ms,
+            self.features_per_kkeypoint_ms,
             self.clustering_ms,
             self.pnp_base_ms,
             self.pnp_per_mmatch_iteration_ms,

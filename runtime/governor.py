@@ -8,8 +8,9 @@ budget, the places tried and the RANSAC iteration cap, with the recall and the f
 Before each frame the governor predicts each stage's cost of every candidate from the device's
 cost model (:class:`hierloc.config.DeviceConfig`):
 
-* front: SIFT (``base + per_mpixel * Mpx + per_kkeypoint * kkeypoints``) beside the network
-  (their max when the localizer runs them concurrently, else their sum; SIFT alone for a setting
+* front: the ``features`` stage (``features_base_ms + features_per_mpixel_ms * Mpx +
+  features_per_kkeypoint_ms * kkeypoints``) beside the network
+  (their max when the localizer runs them concurrently, else their sum; features alone for a setting
   with ``prior_overlap``, where the network runs beside the whole frame);
 * clustering; per place tried, matching (``base + per_mpair * keypoints * points / 1e6`` at the
   nearest calibrated ε) and PnP (``base + per_mmatch_iteration * matches * iterations / 1e6``);
@@ -49,7 +50,7 @@ DEFAULT_DEVICE = "x86-2core"
 #: The paper's Jetson TX2 numbers (Sarlin et al. 2018, Tables 3 and 5): a labelled reference for
 #: reports, never used as this device's model.
 PAPER_TX2 = {
-    "stages_ms": {"network": 55, "global_search": 2, "sift": 77, "matching": 210, "pnp": 32, "total": 451},
+    "stages_ms": {"network": 55, "global_search": 2, "features": 77, "matching": 210, "pnp": 32, "total": 451},
     "num_prior_frames_ms": {5: 278, 10: 451, 20: 521},
     "epsilon_ms": {9.0: 206, 3.0: 451, 0.5: 910},
     "epsilon_recall_0.1m": {9.0: 0.329, 3.0: 0.385, 0.5: 0.386},
@@ -83,16 +84,16 @@ class CostModel:
         self.concurrent = concurrent and device.concurrent
         self._matching = sorted(device.matching, key=lambda c: c.epsilon)
 
-    def sift_ms(self, working_mpixels: float, keypoints: float) -> float:
+    def features_ms(self, working_mpixels: float, keypoints: float) -> float:
         d = self.device
-        return d.sift_base_ms + d.sift_per_mpixel_ms * working_mpixels + d.sift_per_kkeypoint_ms * keypoints / 1e3
+        return d.features_base_ms + d.features_per_mpixel_ms * working_mpixels + d.features_per_kkeypoint_ms * keypoints / 1e3
 
     def prior_ms(self) -> float:
         return self.device.network_ms + self.device.global_search_ms if self.with_network else 0.0
 
     def front_ms(self, working_mpixels: float, keypoints: float) -> float:
-        sift, prior = self.sift_ms(working_mpixels, keypoints), self.prior_ms()
-        return max(sift, prior) if self.concurrent else sift + prior
+        features, prior = self.features_ms(working_mpixels, keypoints), self.prior_ms()
+        return max(features, prior) if self.concurrent else features + prior
 
     def matching_place_ms(self, epsilon: float, keypoints: float, place_points: float) -> float:
         if not self._matching:
@@ -106,7 +107,7 @@ class CostModel:
 
     def stages_ms(self, s: GovernorSetting) -> np.ndarray:
         """Predicted ms of ``STAGES`` for one setting, from its calibrated frame quantities."""
-        front = self.sift_ms(s.working_mpixels, s.keypoints) if s.prior_overlap else self.front_ms(s.working_mpixels, s.keypoints)
+        front = self.features_ms(s.working_mpixels, s.keypoints) if s.prior_overlap else self.front_ms(s.working_mpixels, s.keypoints)
         return np.array(
             [
                 front,

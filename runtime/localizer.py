@@ -113,10 +113,11 @@ def check_map_descriptors(map, profile, descriptor_space: str | None = None) -> 
         )
     recorded = local.get("descriptor_space")
     if kind == "xfeat" and descriptor_space and recorded and recorded != descriptor_space:
-        model = (local.get("settings") or {}).get("xfeat_model", "?")
+        model = (local.get("settings") or {}).get("xfeat_model")
+        built_with = f" (built with features.xfeat_model: {model})" if model else ""
         raise ValueError(
-            f"{where} holds XFeat descriptors of {recorded} (features.xfeat_model: {model}) but the profile "
-            f"{profile.name!r}'s model ({profile.features.xfeat_model}) gives {descriptor_space}: use the map's "
+            f"{where} holds XFeat descriptors of {recorded}{built_with} but the profile {profile.name!r} "
+            f"(features.xfeat_model: {profile.features.xfeat_model}) gives {descriptor_space}: use the map's "
             f"model, or rebuild the map with this model (`hierloc map build --profile {profile.name}`)"
         )
     if profile.matching.descriptors == "observations" and not map.has("keyframe_obs_descriptor"):
@@ -203,14 +204,6 @@ class Localizer:
             [profile.retrieval.num_prior_frames] + ([s.num_prior_frames for s in self.governor.settings] if self.governor else [])
         )
         self.clusterer = Clusterer(map, max(max_prior * 2, 32))
-        space = None
-        if profile.features.kind == "xfeat" and map.cameras:
-            # the graph of the map's working size: creates its session now (not on the first frame)
-            try:
-                space = self.extractor.descriptor_space(map.cameras[0].width, map.cameras[0].height)
-            except FileNotFoundError:
-                space = None  # no graph for that size; a query of another size may still have one
-        check_map_descriptors(map, profile, space)
         if profile.features.kind == "xfeat" and self.governor is not None:
             sizes = sorted({int(s.resize_max) for s in self.governor.settings} - {int(profile.features.resize_max)})
             if sizes:
@@ -219,6 +212,14 @@ class Localizer:
                     f"fixed-size graphs (models/xfeat_WxH.onnx, {profile.features.resize_max} px wide): with "
                     f"features.kind: xfeat keep every governor setting at resize_max {profile.features.resize_max}"
                 )
+        space = None
+        if profile.features.kind == "xfeat" and map.cameras:
+            # the graph of the map's working size: creates its session now (not on the first frame)
+            try:
+                space = self.extractor.descriptor_space(map.cameras[0].width, map.cameras[0].height)
+            except FileNotFoundError:
+                space = None  # no graph for that size; a query of another size may still have one
+        check_map_descriptors(map, profile, space)
         self.observation_matching = profile.matching.descriptors == "observations"
         self.matcher = Matcher(map, profile.matching, max_keypoints, max_frames=max(max_prior, 1))
         self.profiler = Profiler(profile.profiler.window)

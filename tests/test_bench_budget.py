@@ -82,7 +82,7 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     profile = load_profile(profile_path)
     assert profile.device.name == "here" and len(profile.device.settings) == len(DEFAULT_GRID)
     assert report["device"] == to_dict(profile)["device"]
-    assert profile.device.network_ms > 0 and profile.device.sift_base_ms + profile.device.sift_per_mpixel_ms > 0
+    assert profile.device.network_ms > 0 and profile.device.features_base_ms + profile.device.features_per_mpixel_ms > 0
     assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in profile.device.settings)
 
     out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"

@@ -33,8 +33,8 @@ def device():
         name="test",
         source="unit test",
         network_ms=10.0,
-        sift_base_ms=5.0,
-        sift_per_mpixel_ms=100.0,
+        features_base_ms=5.0,
+        features_per_mpixel_ms=100.0,
         clustering_ms=0.5,
         matching=[MatchingCost(3.0, 1.0, 2.0), MatchingCost(9.0, 0.5, 2.5)],
         pnp_base_ms=1.0,
@@ -67,7 +67,7 @@ def model_timings(g, factor=1.0):
     """The stage times the model predicts for the current setting, times ``factor``."""
     front, clustering, matching, pnp = g.model.stages_ms(g.setting) * factor
     return {
-        "sift": front,
+        "features": front,
         "network": 0.0,
         "clustering": clustering,
         "matching": matching,

@@ -106,3 +106,8 @@ def test_shipped_graph_and_runtime_reproduce_the_reference_frame(reference, data
     np.testing.assert_allclose(np.sort(scores)[::-1], reference["frame_ref_scores"], atol=1e-4, rtol=0)
     features = extractor(image)
     np.testing.assert_allclose(features.keypoints[:5], keypoints[:5] + 0.5)  # hierloc pixels
+    # the governor's knob: fewer keypoints are the best ones of the same frame
+    fewer = extractor(image, max_keypoints=100)
+    assert len(fewer.keypoints) == 100
+    np.testing.assert_array_equal(fewer.keypoints, features.keypoints[:100])
+    np.testing.assert_array_equal(fewer.descriptors, features.descriptors[:100])

@@ -127,13 +127,13 @@ def _p(values, q=50) -> float | None:
 def run_concurrency(args) -> int:
     import cv2
 
-    from ..features import SiftExtractor
+    from ..features import make_extractor
     from ..retrieval import RetrievalPrior
 
     profile, built, queries, _, images = _load(args)
     names = [n for n, _ in queries][: args.frames or None]
     cameras = dict(queries)
-    sift = SiftExtractor(profile.features)
+    sift = make_extractor(profile.features, profile.retrieval)  # the profile's local features (SIFT by default)
     priors = {t: RetrievalPrior(built, profile.replace(retrieval={"threads": t})) for t in (1, 2)}
     from concurrent.futures import ThreadPoolExecutor
 
@@ -183,7 +183,7 @@ def run_concurrency(args) -> int:
         **_header(),
         "map": args.map,
         "frames": len(names) * 2,
-        "sequential_2_2": {"sift_ms_p50": round(seq_sift, 2), "network_ms_p50": round(seq_net, 2)},
+        "sequential_2_2": {"features_ms_p50": round(seq_sift, 2), "network_ms_p50": round(seq_net, 2)},
         "runs": rows,
     }
     return _emit(report, args.out)
@@ -280,7 +280,7 @@ def run_calibrate(args) -> int:
         print(f"calibrate: frame {f + 1}/{len(queries)} ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
 
     every = [r for rows in frames.values() for r in rows]
-    sift_ms = np.array([r[0]["sift"] for r in every])
+    features_ms = np.array([r[0]["features"] for r in every])
     device = DeviceConfig(
         name=name,
         source=(
@@ -292,8 +292,8 @@ def run_calibrate(args) -> int:
         global_search_ms=round(float(np.median([r[0]["global_search"] for r in every])), 3),
         clustering_ms=round(float(np.median([r[0]["clustering"] for r in every])), 3),
     )
-    a, b, c = _fit([np.ones(len(every)), np.array([r[2] for r in every]), np.array([r[1] for r in every]) / 1e3], sift_ms)
-    device.sift_base_ms, device.sift_per_mpixel_ms, device.sift_per_kkeypoint_ms = a, b, c
+    a, b, c = _fit([np.ones(len(every)), np.array([r[2] for r in every]), np.array([r[1] for r in every]) / 1e3], features_ms)
+    device.features_base_ms, device.features_per_mpixel_ms, device.features_per_kkeypoint_ms = a, b, c
     log = np.array(places, dtype=np.float64).reshape(-1, 7)
     for epsilon in sorted({s.epsilon for s in grid}):
         rows = log[log[:, 0] == epsilon]
