@@ -172,7 +172,7 @@ def test_serve_localizes_a_sequence_and_skips_bad_frames(scene, tmp_path):
         assert covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(covariance) > 0)
         assert np.sqrt(covariance[0, 0]) < 0.01  # a position standard deviation below 1 cm
         assert record["prior"] == "all" and record["inliers"] >= 12
-        assert set(record["timings_ms"]) >= {"sift", "matching", "pnp", "total"}
+        assert set(record["timings_ms"]) >= {"features", "matching", "pnp", "total"}
     assert "bad frame" in served.stderr()
 
 
