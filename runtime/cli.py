@@ -140,6 +140,17 @@ def cmd_serve(args) -> int:
     return serve(args)
 
 
+def _add_budget_argument(p) -> None:
+    """``--budget MS`` of replay and serve (issue 9): one definition, one meaning."""
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="frame budget in ms: turns the governor on (default: the profile's governor)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc", description=__doc__)
     add_log_arguments(parser)
@@ -210,13 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="poses.jsonl, one JSON line per query")
     p.add_argument("--report", default=None, help="report.json")
     p.add_argument("--resume", action="store_true", help="skip queries already in --out")
-    p.add_argument(
-        "--budget",
-        type=float,
-        default=None,
-        metavar="MS",
-        help="frame budget in ms: turns the governor on (default: the profile's governor)",
-    )
+    _add_budget_argument(p)
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
@@ -264,13 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["retrieval", "all"],
         help="prior frames: retrieval (the map needs keyframe descriptors) or all keyframes (default: the profile's localizer.prior)",
     )
-    p.add_argument(
-        "--budget",
-        type=float,
-        default=None,
-        metavar="MS",
-        help="frame budget in ms: turns the governor on (default: the profile's governor)",
-    )
+    _add_budget_argument(p)
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")

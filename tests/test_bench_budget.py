@@ -64,9 +64,9 @@ def templering(dataset, tmp_path_factory):
     return root, out
 
 
-def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
-    root, map_dir = templering
-    data = [
+def dataset_args(root, map_dir) -> list[str]:
+    """The map / images / queries / gt flags every verb here takes."""
+    return [
         "--map",
         str(map_dir),
         "--images",
@@ -76,6 +76,11 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
         "--gt",
         str(root / "queries_gt.txt"),
     ]
+
+
+def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
+    root, map_dir = templering
+    data = dataset_args(root, map_dir)
     profile_path = tmp_path / "profiles" / "here.yaml"
     assert bench_main(["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(profile_path)]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -164,14 +169,7 @@ def test_budget_report_and_plot(templering, tmp_path, capsys):
         bench_main(
             [
                 "budget",
-                "--map",
-                str(map_dir),
-                "--images",
-                str(root / "images"),
-                "--queries",
-                str(root / "queries_with_intrinsics.txt"),
-                "--gt",
-                str(root / "queries_gt.txt"),
+                *dataset_args(root, map_dir),
                 "--threshold",
                 "0.002",
                 "--frames",

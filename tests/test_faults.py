@@ -15,7 +15,7 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from test_map import assert_same, rewrite_array, small_map, write_manifest
+from conftest import assert_same, rewrite_array, small_map, write_manifest
 
 from hierloc import features as features_module
 from hierloc import map as map_module
@@ -42,14 +42,6 @@ def write_png(path, image=None) -> None:
     assert ok
     with open(path, "wb") as handle:  # bytes paths too: never hand a path to OpenCV
         handle.write(data.tobytes())
-
-
-@pytest.fixture
-def saved(tmp_path):
-    original = small_map()
-    path = tmp_path / "map"
-    original.save(path)
-    return original, path
 
 
 # --- images: non-UTF-8 names, huge headers, sizes from headers ---------------------------------

@@ -8,82 +8,11 @@ import os
 
 import numpy as np
 import pytest
+from conftest import assert_same, rewrite_array, small_map, write_manifest
 
 from hierloc import map as map_module
-from hierloc.geometry import Camera, pose_matrix
-from hierloc.map import MANIFEST, MANIFEST_CHECKSUM, Map, MapError, verify_map
-
-
-def small_map(seed: int = 0, num_points: int = 30, freak: bool = True) -> Map:
-    rng = np.random.default_rng(seed)
-    cameras = [Camera("PINHOLE", 640, 480, (500.0, 501.0, 320.5, 240.5)), Camera("SIMPLE_PINHOLE", 320, 240, (250.0, 160.0, 120.0))]
-    num_keyframes = 4
-    poses = np.stack([pose_matrix(np.eye(3), [0.1 * k, 0.0, 0.0]) for k in range(num_keyframes)])
-    obs_keyframe, obs_point = [], []
-    for p in range(num_points):
-        seen = rng.choice(num_keyframes, size=int(rng.integers(2, num_keyframes + 1)), replace=False)
-        obs_keyframe += list(seen)
-        obs_point += [p] * len(seen)
-    optional = {}
-    if freak:
-        optional["points_freak"] = rng.integers(0, 256, (num_points, 64), dtype=np.uint8)
-    optional["keyframe_global_descriptors"] = rng.standard_normal((num_keyframes, 16)).astype(np.float32)
-    optional["pca_mean"] = rng.standard_normal(16).astype(np.float32)
-    optional["pca_components"] = rng.standard_normal((16, 8)).astype(np.float32)
-    optional["keyframe_global_pca"] = rng.standard_normal((num_keyframes, 8)).astype(np.float32)
-    return Map.from_observations(
-        keyframe_names=[f"images/frame {k:03d}.png" for k in range(num_keyframes)],
-        cameras=cameras,
-        keyframe_camera=np.array([0, 0, 1, 0], dtype=np.int32),
-        keyframe_world_from_camera=poses,
-        points_xyz=rng.standard_normal((num_points, 3)) + [0, 0, 5],
-        points_descriptor=rng.integers(0, 256, (num_points, 128), dtype=np.uint8),
-        obs_keyframe=np.array(obs_keyframe),
-        obs_point=np.array(obs_point),
-        obs_xy=rng.uniform(0, 320, (len(obs_point), 2)),
-        units="metres",
-        metadata={"note": "test"},
-        **optional,
-    )
-
-
-def assert_same(a: Map, b: Map) -> None:
-    assert a.keyframe_names == b.keyframe_names
-    assert a.cameras == b.cameras
-    assert a.units == b.units
-    assert sorted(a.arrays) == sorted(b.arrays)
-    for name in a.arrays:
-        assert a.arrays[name].dtype == b.arrays[name].dtype, name
-        np.testing.assert_array_equal(np.asarray(a.arrays[name]), np.asarray(b.arrays[name]), err_msg=name)
-
-
-def rewrite_array(path, name: str, array: np.ndarray) -> None:
-    """Replace one array file and make the manifest agree, so only the content check can catch it."""
-    file = path / f"{name}.npy"
-    with open(file, "wb") as handle:
-        np.save(handle, array, allow_pickle=False)
-    manifest = json.loads((path / MANIFEST).read_text())
-    manifest["arrays"][name].update(
-        bytes=file.stat().st_size,
-        shape=list(array.shape),
-        dtype=str(array.dtype),
-        sha256=hashlib.sha256(file.read_bytes()).hexdigest(),
-    )
-    write_manifest(path, manifest)
-
-
-def write_manifest(path, manifest: dict) -> None:
-    """Write a changed manifest with its own checksum updated (as a careful forger would)."""
-    manifest[MANIFEST_CHECKSUM] = map_module._manifest_checksum(manifest)
-    (path / MANIFEST).write_text(json.dumps(manifest))
-
-
-@pytest.fixture
-def saved(tmp_path):
-    original = small_map()
-    path = tmp_path / "map"
-    original.save(path)
-    return original, path
+from hierloc.geometry import Camera
+from hierloc.map import MANIFEST, Map, MapError, verify_map
 
 
 def test_round_trip_exact(saved):

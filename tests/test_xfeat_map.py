@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from test_map import write_manifest
+from conftest import write_manifest
 
 from hierloc.cli import main
 from hierloc.config import load_profile
