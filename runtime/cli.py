@@ -103,12 +103,6 @@ def cmd_demo(args) -> int:
     return 0 if report["localization"]["localized"] > 0 else 1
 
 
-def cmd_evaluate(args) -> int:
-    from .bench.evaluate import cli_evaluate
-
-    return cli_evaluate(args)
-
-
 def cmd_replay(args) -> int:
     from .replay import replay
 
@@ -225,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
-    from .bench.evaluate import add_arguments
+    # evaluate lives with the benchmarks (runtime/bench/); only this verb imports it.
+    from .bench.evaluate import add_arguments, cmd_evaluate
 
     add_arguments(p)
     p.set_defaults(func=cmd_evaluate)

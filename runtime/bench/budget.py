@@ -58,7 +58,7 @@ def add_parsers(verbs) -> None:
     _data_args(p, gt=False)
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--out", default=None)
-    p.set_defaults(func=run_concurrency)
+    p.set_defaults(func=cmd_concurrency)
 
     p = verbs.add_parser("calibrate", help="measure the per-stage cost model and per-setting recall; write a device profile")
     _data_args(p, gt=False)
@@ -66,7 +66,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--name", default=None, help="profile and device name (default: the file's stem)")
     p.add_argument("--frames", type=int, default=60, help="queries used, evenly spaced (0: all)")
     p.add_argument("--report", default=None, help="also write the calibration report (JSON) here")
-    p.set_defaults(func=run_calibrate)
+    p.set_defaults(func=cmd_calibrate)
 
     p = verbs.add_parser("budget", help="the governor holding frame budgets: share over budget, recall kept")
     _data_args(p, gt=True)
@@ -76,7 +76,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--frames", type=int, default=0, help="frames (the query list cycled to reach it; 0: the list once)")
     p.add_argument("--plot", default=None, help="PNG path (default: beside --out, or budget.png)")
     p.add_argument("--out", default=None)
-    p.set_defaults(func=run_budget)
+    p.set_defaults(func=cmd_budget)
 
 
 def _data_args(p, gt: bool) -> None:
@@ -124,7 +124,7 @@ def _p(values, q=50) -> float | None:
 
 
 # --- concurrency ---------------------------------------------------------------------------
-def run_concurrency(args) -> int:
+def cmd_concurrency(args) -> int:
     import cv2
 
     from ..features import make_extractor
@@ -232,7 +232,7 @@ def _working_mpixels(camera, resize_max: int) -> float:
     return round(camera.width * scale) * round(camera.height * scale) / 1e6
 
 
-def run_calibrate(args) -> int:
+def cmd_calibrate(args) -> int:
     from ..config import DeviceConfig, MatchingCost
     from ..geometry import pose_error
     from ..localizer import Localizer
@@ -374,7 +374,7 @@ def write_device_profile(out: Path, device, base: str, name: str, command: str =
 
 def _place_quantities(grid, frames, log) -> None:
     """Median points per tried place and matches per place, per setting. The place log holds one
-    row per place tried, frame after frame in the order run_calibrate ran them: rebuild that order."""
+    row per place tried, frame after frame in the order cmd_calibrate ran them: rebuild that order."""
     order = []
     num_frames = len(next(iter(frames.values())))
     counters = [0] * len(grid)
@@ -403,7 +403,7 @@ def to_dict_device(device) -> dict:
 
 
 # --- budget --------------------------------------------------------------------------------
-def run_budget(args) -> int:
+def cmd_budget(args) -> int:
     from ..geometry import pose_error
     from ..localizer import Localizer
 

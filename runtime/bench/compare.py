@@ -67,7 +67,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--thresholds", type=float, nargs="+", default=None)
     p.add_argument("--max-queries", type=int, default=0, help="only the first N queries (0: all)")
     p.add_argument("--out", default=None)
-    p.set_defaults(func=run_compare)
+    p.set_defaults(func=cmd_compare)
 
 
 @dataclasses.dataclass
@@ -321,7 +321,7 @@ def compare_report(
     }
 
 
-def run_compare(args) -> int:
+def cmd_compare(args) -> int:
     report = compare_report(
         args.dataset, args.prior, args.methods, args.num_prior, args.foreign, args.thresholds, max_queries=args.max_queries
     )

@@ -260,7 +260,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-plots", action="store_true")
 
 
-def cli_evaluate(args) -> int:
+def cmd_evaluate(args) -> int:
     report = evaluate(
         args.map,
         args.images,
