@@ -1,15 +1,15 @@
-# Device profile written by hierloc-bench calibrate (hierloc-bench calibrate on /tmp/wt9/maps3/demo300 (40 queries x 15 settings), 2026-12-15, load average 10.6).
-# Regenerate: hierloc-bench calibrate --map /tmp/wt9/maps3/demo300 --images /tmp/wt9/demo300/images --queries /tmp/wt9/demo300/queries_with_intrinsics.txt --gt /tmp/wt9/demo300/queries_gt.txt --threshold 0.1 --frames 40 --out profiles/x86-2core.yaml
+# Device profile written by hierloc-bench calibrate (hierloc-bench calibrate on DEMO300_MAP (40 queries x 15 settings), 2026-12-15, load average 10.6).
+# Regenerate: hierloc-bench calibrate --map DEMO300_MAP --images DEMO300/images --queries DEMO300/queries_with_intrinsics.txt --gt DEMO300/queries_gt.txt --threshold 0.1 --frames 40 --out profiles/x86-2core.yaml
 # The calibration data: the synthetic demo scene at 60 map / 300 query frames, made with
-#   python -c "from hierloc.synthetic import generate_scene; generate_scene('/tmp/wt9/demo300', num_map_frames=60, num_query_frames=300)"
-#   hierloc map build --colmap /tmp/wt9/demo300/map --images /tmp/wt9/demo300/images --out /tmp/wt9/maps3/demo300
+#   python -c "from hierloc.synthetic import generate_scene; generate_scene('DEMO300', num_map_frames=60, num_query_frames=300)"
+#   hierloc map build --colmap DEMO300/map --images DEMO300/images --out DEMO300_MAP
 # Measured on a shared 2-core x86 machine under a heavy load (load average ~11): absolute times are
 # several times a quiet run of the same code; the governor corrects them online (measured/predicted per stage).
 base: default
 name: x86-2core
 device:
   name: x86-2core
-  source: hierloc-bench calibrate on /tmp/wt9/maps3/demo300 (40 queries x 15 settings),
+  source: hierloc-bench calibrate on DEMO300_MAP (40 queries x 15 settings),
     2026-12-15, load average 10.6
   reference_only: false
   concurrent: true
