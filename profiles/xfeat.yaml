@@ -12,3 +12,4 @@ features:
   resize_max: 640
   xfeat_model: default  # the shipped models/xfeat_WxH.onnx for the working size (640x480, 640x416, 640x352, 640x192)
   detection_threshold: 0.05
+  xfeat_subpixel: true  # refine keypoints to sub-pixel (3x3 centroid on the heatmap); the reference: integer pixels

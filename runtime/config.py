@@ -73,6 +73,7 @@ class FeaturesConfig:
     # the graph runs under the retrieval section's providers (one policy, one TensorRT cache)
     xfeat_model: str = "default"
     detection_threshold: float = _num(0.05, 1e-6, 0.999)  # the reference's; a keypoint score (softmax) in (0, 1)
+    xfeat_subpixel: bool = False  # refine keypoints on the heatmap (3x3 centroid, <= 0.5 px); off: the reference's
 
     def validate(self) -> None:
         _check(self.kind in FEATURE_KINDS, f"kind must be one of {', '.join(FEATURE_KINDS)}, got {self.kind!r}")

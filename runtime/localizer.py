@@ -86,8 +86,9 @@ def _shipped_profile_for(kind: str) -> str | None:
 # - resize_max: not checked. Descriptors are scale-normalised (SIFT) or computed at the working
 #   size either way (XFeat), and a map may be built at another resolution on purpose
 #   (build.resize_max); only keypoint scales differ.
-# - max_keypoints, contrast_threshold, edge_threshold, detection_threshold: not checked. They
-#   choose which keypoints are found, not how a keypoint is described.
+# - max_keypoints, contrast_threshold, edge_threshold, detection_threshold, xfeat_subpixel: not
+#   checked. They choose which keypoints are found and where (sub-pixel), not how a keypoint is
+#   described (the map records them in local_descriptor.settings).
 def check_map_descriptors(map, profile, descriptor_space: str | None = None) -> None:
     """Refuse (``ValueError``, naming both sides and a shipped profile that fits the map) a profile
     whose local features cannot be matched against the map's descriptors.

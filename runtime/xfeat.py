@@ -23,7 +23,12 @@ allocated once per graph size:
 5. the L2-normalised dense descriptors sampled bicubically (A = -0.75, zero padding, as
    ``grid_sample``) at the keypoints, then L2-normalised.
 
-Keypoint ``(x, y)`` is the pixel index in the network input; in hierloc pixels (centre of the
+With ``features.xfeat_subpixel`` (not the reference's), each kept keypoint is then refined to
+sub-pixel on the heatmap (the heatmap-weighted centroid of its 3x3 window, at most 0.5 px) and its
+descriptor sampled there: the reference's keypoints are integer pixels of the network input, a 2-pixel quantisation
+of kitti_b's frames (1241x376 -> 640x192).
+
+Keypoint ``(x, y)`` is the pixel index (or refined position) in the network input; in hierloc pixels (centre of the
 top-left pixel at (0.5, 0.5)) that is ``(x + 0.5, y + 0.5)``, scaled to the working image.
 """
 
@@ -165,6 +170,35 @@ def _scores(xs, ys, n, heat, reliability, out):
 
 
 @njit(cache=True, nogil=True)
+def _refine(heat, xs, ys, order, count, out_x, out_y):
+    """Sub-pixel positions of keypoints ``order[:count]``: the heatmap-weighted centroid of the
+    3x3 window (inside the image), clamped to +-0.5 px. A centroid rather than a per-axis parabola:
+    the parabola (on the heatmap or on its log) cost kitti_b 12-16 points of recall at 5 cm, the
+    centroid none (hierloc-bench features, 2026-12-15)."""
+    height, width = heat.shape
+    half = np.float32(0.5)
+    for i in range(count):
+        j = order[i]
+        x, y = xs[j], ys[j]
+        total = np.float32(0.0)
+        sx = np.float32(0.0)
+        sy = np.float32(0.0)
+        for yy in range(max(0, y - 1), min(height, y + 2)):
+            for xx in range(max(0, x - 1), min(width, x + 2)):
+                v = heat[yy, xx]
+                total += v
+                sx += v * np.float32(xx - x)
+                sy += v * np.float32(yy - y)
+        dx = np.float32(0.0)
+        dy = np.float32(0.0)
+        if total > 0:
+            dx = min(half, max(-half, sx / total))
+            dy = min(half, max(-half, sy / total))
+        out_x[i] = np.float32(x) + dx
+        out_y[i] = np.float32(y) + dy
+
+
+@njit(cache=True, nogil=True)
 def _normalise_dense(descriptors, out):
     """(C, h, w) -> (h, w, C), each cell's vector divided by max(norm, 1e-12) (F.normalize)."""
     c, h, w = descriptors.shape
@@ -232,9 +266,14 @@ class XFeatPostprocess:
     ``__call__(descriptors 64xhxw, keypoint_logits 65xhxw, reliability 1xhxw)`` returns views
     (valid until the next call): keypoint pixel indices int32 Nx2 (x, y) in the network input,
     scores float32 N (best first), descriptors float32 Nx64 (unit length).
+
+    ``subpixel``: after top-k, each keypoint moves to the heatmap-weighted centroid of its 3x3
+    window on the full-resolution heatmap (at most 0.5 px; :func:`_refine`) and its descriptor is sampled
+    there; keypoints are then float32 (same pixel units). Selection and scores are unchanged (the
+    reference's), and without it the output is exactly the reference's.
     """
 
-    def __init__(self, width: int, height: int, max_keypoints: int, threshold: float = 0.05):
+    def __init__(self, width: int, height: int, max_keypoints: int, threshold: float = 0.05, subpixel: bool = False):
         if width % CELL or height % CELL:
             raise ValueError(f"xfeat: the network input {width}x{height} is not a multiple of {CELL}")
         self.width, self.height = int(width), int(height)
@@ -255,6 +294,11 @@ class XFeatPostprocess:
         self._row = np.empty(DESCRIPTOR_DIM, np.float32)
         self._wx = np.empty(4, np.float32)
         self._wy = np.empty(4, np.float32)
+        self.subpixel = bool(subpixel)
+        self._refined = np.empty((self.max_keypoints, 2), np.float32)
+        self._refined_x = np.empty(self.max_keypoints, np.float32)
+        self._refined_y = np.empty(self.max_keypoints, np.float32)
+        self._identity = np.arange(self.max_keypoints, dtype=np.int32)
 
     def __call__(self, descriptors: np.ndarray, keypoint_logits: np.ndarray, reliability: np.ndarray):
         h, w = self.height // CELL, self.width // CELL
@@ -270,12 +314,21 @@ class XFeatPostprocess:
         count = int(np.count_nonzero(scores[order[:count]] > 0))  # sorted: the positive ones lead
         order = order[:count].astype(np.int32)
         _normalise_dense(descriptors, self._dense)
+        np.take(scores, order, out=self._top_scores[:count])
+        if self.subpixel:
+            _refine(self._heat, self._xs, self._ys, order, count, self._refined_x, self._refined_y)
+            _sample_bicubic(
+                self._dense, self._refined_x, self._refined_y, self._identity, count, self.width, self.height,
+                self._descriptors, self._row, self._wx, self._wy,
+            )  # fmt: skip
+            self._refined[:count, 0] = self._refined_x[:count]
+            self._refined[:count, 1] = self._refined_y[:count]
+            return self._refined[:count], self._top_scores[:count], self._descriptors[:count]
         _sample_bicubic(
             self._dense, self._xs, self._ys, order, count, self.width, self.height, self._descriptors, self._row, self._wx, self._wy
         )
         np.take(self._xs, order, out=self._keypoints[:count, 0])
         np.take(self._ys, order, out=self._keypoints[:count, 1])
-        np.take(scores, order, out=self._top_scores[:count])
         return self._keypoints[:count], self._top_scores[:count], self._descriptors[:count]
 
 
@@ -305,7 +358,7 @@ class XFeatNetwork:
         self._binding.bind_cpu_input(self.session.get_inputs()[0].name, self._input)
         for name, array in self._outputs.items():
             self._binding.bind_ortvalue_output(name, ort.OrtValue.ortvalue_from_numpy(array))
-        self.postprocess = XFeatPostprocess(width, height, features.max_keypoints, features.detection_threshold)
+        self.postprocess = XFeatPostprocess(width, height, features.max_keypoints, features.detection_threshold, features.xfeat_subpixel)
 
     def __call__(self, gray: np.ndarray):
         if gray.shape != (self.height, self.width):

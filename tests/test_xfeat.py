@@ -57,6 +57,74 @@ def test_postprocess_known_case_and_empty_input():
     np.testing.assert_allclose(descriptors[0], np.eye(64, dtype=np.float32)[3], atol=1e-6)
 
 
+def _bicubic_reference(dense, x, y, width, height):
+    """One descriptor as the reference samples it (grid_sample bicubic, A = -0.75, zero padding,
+    normalised by W-1, H-1 with align_corners=False), written out independently of the kernel."""
+
+    def weights(t):
+        a = -0.75
+        near = lambda d: ((a + 2) * d - (a + 3)) * d * d + 1  # noqa: E731
+        far = lambda d: ((a * d - 5 * a) * d + 8 * a) * d - 4 * a  # noqa: E731
+        return [far(t + 1), near(t), near(1 - t), far(2 - t)]
+
+    dense = dense / np.maximum(np.linalg.norm(dense, axis=0), 1e-12)  # F.normalize of the dense map first
+    c, h, w = dense.shape
+    ux = ((2 * x / (width - 1)) * w - 1) / 2
+    uy = ((2 * y / (height - 1)) * h - 1) / 2
+    x0, y0 = int(np.floor(ux)), int(np.floor(uy))
+    out = np.zeros(c)
+    for dy, wy in enumerate(weights(uy - y0)):
+        for dx, wx in enumerate(weights(ux - x0)):
+            yy, xx = y0 - 1 + dy, x0 - 1 + dx
+            if 0 <= yy < h and 0 <= xx < w:
+                out += wy * wx * dense[:, yy, xx]
+    return out / np.linalg.norm(out)
+
+
+def test_subpixel_refinement_known_peak_and_empty_input():
+    h, w = 4, 6
+    logits = np.full((65, h, w), -30.0, np.float32)
+    dense = np.zeros((64, h, w), np.float32)
+    dense[0] = np.arange(w, dtype=np.float32)[None, :] + 1.0  # varies along x: the sample shows where it was taken
+    dense[1] = 2.0
+    reliability = np.full((1, h, w), 0.5, np.float32)
+    post = XFeatPostprocess(w * 8, h * 8, max_keypoints=10, subpixel=True)
+    logits[64] = 20.0  # nothing passes the threshold
+    keypoints, scores, descriptors = post(dense, logits, reliability)
+    assert keypoints.shape == (0, 2) and keypoints.dtype == np.float32 and scores.shape == (0,) and descriptors.shape == (0, 64)
+    # a peak split 3:1 between pixels (25, 21) and (26, 21) of cell (row 2, col 3): the heatmap is
+    # 0.75 / 0.25 there and ~0 around (the rest of the cell at -30), so the 3x3 centroid is x = 25.25
+    logits[64] = -30.0
+    logits[8 * 5 + 1, 2, 3] = 10.0
+    logits[8 * 5 + 2, 2, 3] = 10.0 - np.log(3.0)
+    keypoints, scores, descriptors = post(dense, logits, reliability)
+    np.testing.assert_allclose(keypoints, [[25.25, 21.0]], atol=1e-5)
+    assert scores[0] == pytest.approx(0.75 * 0.5, rel=1e-5)  # scored at the integer peak, as the reference
+    np.testing.assert_allclose(descriptors[0], _bicubic_reference(dense, 25.25, 21.0, w * 8, h * 8), atol=1e-6)
+    plain_keypoints, plain_scores, plain_descriptors = XFeatPostprocess(w * 8, h * 8, max_keypoints=10)(dense, logits, reliability)
+    assert plain_keypoints.tolist() == [[25, 21]] and plain_scores[0] == scores[0]
+    np.testing.assert_allclose(plain_descriptors[0], _bicubic_reference(dense, 25.0, 21.0, w * 8, h * 8), atol=1e-6)
+    assert abs(plain_descriptors[0, 0] - descriptors[0, 0]) > 1e-4  # the descriptor moved with the keypoint
+    # three tied pixels on the top border, (8, 0), (9, 0), (9, 1) at 1/3 each (NMS keeps all three:
+    # none is exceeded), the rest ~0: windows clipped at y = 0, offsets beyond 0.5 clamped
+    logits[:] = -30.0
+    logits[64] = 20.0
+    logits[[0, 1, 9], 0, 1] = 40.0  # cell (row 0, col 1): pixel channels 0, 1, 8 + 1
+    keypoints, _, _ = post(dense, logits, reliability)
+    expected = [[8.5, 1 / 3], [9 - 1 / 3, 1 / 3], [9 - 1 / 3, 0.5]]  # (8, 0): dx = 2/3 -> 0.5; (9, 1): dy = -2/3 -> -0.5
+    np.testing.assert_allclose(sorted(keypoints.tolist(), key=lambda k: (k[1], k[0])), expected, atol=1e-5)
+
+
+def test_subpixel_keeps_the_reference_selection(reference):
+    """On the reference crop: the same keypoints (order, scores), each moved by at most 0.5 px."""
+    post = XFeatPostprocess(160, 128, int(reference["crop_top_k"]), subpixel=True)
+    keypoints, scores, descriptors = post(reference["crop_descriptors"], reference["crop_keypoint_logits"], reference["crop_reliability"])
+    np.testing.assert_allclose(scores, reference["crop_ref_scores"], atol=1e-6, rtol=0)
+    offsets = keypoints - reference["crop_ref_keypoints"]
+    assert np.abs(offsets).max() <= 0.5 and np.abs(offsets).mean() > 0.01
+    np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
+
+
 def test_shipped_graph_sizes_and_refusals(tmp_path):
     assert network_size(640, 427) == (640, 416)
     assert network_size(640, 194) == (640, 192)
