@@ -110,7 +110,8 @@ def cmd_xfeat(args) -> int:
     report = xfeat.export_xfeat(xfeat.load_xfeat(weights), args.out, width, height, xfeat.WEIGHTS_SHA256)
     print(json.dumps(report, indent=2))
     if not report["parity_ok"]:
-        print(f"hierloc-export: parity FAILED: max abs difference {report['max_abs_diff']:.2e}", file=sys.stderr)
+        difference = report["max_abs_diff"]
+        print(f"hierloc-export: parity FAILED: max abs difference {difference:.2e}; {args.out} was not written", file=sys.stderr)
         return 1
     return 0
 
@@ -179,11 +180,11 @@ def cmd_onnx(args) -> int:
     }
     _warn_if_packaged(out)
     report = export_onnx(model, out, args.name or out.stem, extra)
-    if args.int8:
+    if args.int8 and report["written"]:
         report["int8"] = quantize_int8(out, args.int8)
     print(json.dumps(report, indent=2))
     if not report["parity_ok"]:
-        logger.error("parity FAILED: max abs difference %.2e", report["max_abs_diff"])
+        logger.error("parity FAILED: max abs difference %.2e; %s was not written", report["max_abs_diff"], out)
         return 1
     return 0
 

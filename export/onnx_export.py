@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +52,27 @@ def _atomic_save(model: onnx.ModelProto, path: Path) -> None:
 
 def sha256(path: str | Path) -> str:
     return sha256_file(path)
+
+
+def save_if_parity(model: onnx.ModelProto, out: Path, check) -> dict:
+    """Write ``model`` to ``out`` only if ``check(candidate_path)`` reports ``parity_ok``.
+
+    The graph is saved beside ``out`` under a hidden candidate name and checked there, so a graph
+    that fails parity never replaces a good one (e.g. a shipped model in ``models/``); the
+    candidate is removed and the report says ``written: false``.
+    """
+    candidate = out.with_name(f".{out.name}.candidate")
+    _atomic_save(model, candidate)
+    try:
+        report = dict(check(candidate))
+        if report["parity_ok"]:
+            os.replace(candidate, out)
+    finally:
+        candidate.unlink(missing_ok=True)
+    report["written"] = bool(report["parity_ok"])
+    if report["written"]:
+        report.update({"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out)})
+    return report
 
 
 def weights_digest(model: onnx.ModelProto) -> str:
@@ -99,9 +121,8 @@ def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metad
     }
     _set_metadata(model, metadata)
     model.doc_string = f"hierloc retrieval network {name}: {PREPROCESSING}"
-    _atomic_save(model, out)
-    report = parity(module, out)
-    report.update({"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out), "descriptor_dim": dim, "opset": OPSET})
+    report = save_if_parity(model, out, lambda candidate: parity(module, candidate))
+    report.update({"descriptor_dim": dim, "opset": OPSET})
     return report
 
 

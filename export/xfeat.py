@@ -170,7 +170,7 @@ def export_xfeat(model: XFeatModel, out: str | Path, width: int, height: int, we
     return the parity report against torch (CPU onnxruntime, a noise and a real-looking image)."""
     import onnx
 
-    from .onnx_export import _atomic_save, _set_metadata, sha256
+    from .onnx_export import _set_metadata, save_if_parity
 
     if width % 32 or height % 32 or width <= 0 or height <= 0:
         raise ValueError(f"XFeat input {width}x{height}: width and height must be positive multiples of 32")
@@ -216,9 +216,8 @@ def export_xfeat(model: XFeatModel, out: str | Path, width: int, height: int, we
     }
     _set_metadata(graph, metadata)
     graph.doc_string = f"XFeat backbone and heads at {width}x{height}: {PREPROCESSING}"
-    _atomic_save(graph, out)
-    report = parity(model, out, width, height)
-    report.update({"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out), "opset": OPSET, "input": [1, 1, height, width]})
+    report = save_if_parity(graph, out, lambda candidate: parity(model, candidate, width, height))
+    report.update({"opset": OPSET, "input": [1, 1, height, width]})
     return report
 
 

@@ -75,6 +75,20 @@ def exported(tmp_path_factory):
     return model, out, report, int8
 
 
+def test_export_that_fails_parity_keeps_the_existing_model(exported, tmp_path, monkeypatch):
+    from hierloc_export import onnx_export
+
+    model, out, report, _ = exported
+    assert report["written"] and report["parity_ok"]
+    target = tmp_path / "student.onnx"
+    target.write_bytes(b"the good model")
+    monkeypatch.setattr(onnx_export, "PARITY_TOLERANCE", 0.0)  # nothing passes: the candidate must not land
+    failed = onnx_export.export_onnx(model, target, "student")
+    assert not failed["parity_ok"] and not failed["written"] and "path" not in failed
+    assert target.read_bytes() == b"the good model"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["student.onnx"]  # no candidate left behind
+
+
 def test_export_parity_checker_and_metadata(exported):
     model, out, report, _ = exported
     assert report["parity_ok"] and report["max_abs_diff"] < 1e-4
