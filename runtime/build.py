@@ -19,7 +19,9 @@
    per-observation checks (cheirality, ``max_reprojection_px``) that drop bad observations and
    re-triangulate, and a per-point triangulation-angle check;
 6. the point's SIFT descriptor: the medoid of its observations' descriptors (the one with the
-   smallest summed L2 distance to the others), as :mod:`hierloc.map` documents;
+   smallest summed L2 distance to the others), as :mod:`hierloc.map` documents; with
+   ``build.descriptor_scales`` (XFeat) also the medoid of its observations described on their
+   keyframes shrunk by each factor (``points_descriptor_scaled``: XFeat is single-scale);
 7. the point's FREAK descriptor (``points_freak``, for the Direct+FREAK baseline), computed at
    the SIFT keypoint of the medoid observation; FREAK cannot describe keypoints whose pattern
    leaves the image, so the next observation by medoid rank is used instead, and a point that
@@ -78,9 +80,10 @@ class _KeyframeFeatures:
     camera: Camera  # working-resolution camera
     freak: np.ndarray | None  # uint8 Nx64
     freak_valid: np.ndarray | None  # bool N
+    scaled: np.ndarray | None = None  # XFeat, build.descriptor_scales: float32 SxNx64
 
 
-def extract_keyframes(images, extractor, with_freak: bool, progress: bool) -> list[_KeyframeFeatures]:
+def extract_keyframes(images, extractor, with_freak: bool, progress: bool, scales=()) -> list[_KeyframeFeatures]:
     freak = create_freak() if with_freak else None
     bar = Progress(len(images), "features", progress)
     results = []
@@ -94,7 +97,8 @@ def extract_keyframes(images, extractor, with_freak: bool, progress: bool) -> li
         freak_descriptors = freak_valid = None
         if freak is not None:
             freak_descriptors, freak_valid = compute_freak(freak, working, features.keypoints, features.scales)
-        results.append(_KeyframeFeatures(features.keypoints, features.descriptors, features.camera, freak_descriptors, freak_valid))
+        scaled = extractor.describe_scaled(working, features.keypoints, scales) if scales else None
+        results.append(_KeyframeFeatures(features.keypoints, features.descriptors, features.camera, freak_descriptors, freak_valid, scaled))
         bar.update()
     return results
 
@@ -194,7 +198,10 @@ def build_map(
     with_freak = config.freak and features_config.kind == "sift"
 
     t0 = time.perf_counter()
-    keyframes = extract_keyframes(images, extractor, with_freak, progress)
+    scales = [float(v) for v in config.descriptor_scales]
+    if scales and features_config.kind != "xfeat":
+        raise ValueError("build.descriptor_scales applies to XFeat maps only (SIFT is scale-invariant already)")
+    keyframes = extract_keyframes(images, extractor, with_freak, progress, scales)
     timings["features_s"] = time.perf_counter() - t0
 
     world_from_camera = np.stack([T for _, _, _, T in images])
@@ -278,6 +285,15 @@ def build_map(
     medoid_obs = np.zeros(num_points, dtype=np.int64)
     medoid_obs[obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
     points_descriptor = all_desc[obs_global[medoid_obs]] if num_points else np.zeros((0, dim), np.float32)
+    points_descriptor_scaled = None
+    if scales:
+        # Per scale, the medoid of the observations' descriptors at that scale (step 6 per scale).
+        all_scaled = np.concatenate([kf.scaled for kf in keyframes], axis=1) if offsets[-1] else np.zeros((len(scales), 0, dim), np.float32)
+        points_descriptor_scaled = np.zeros((len(scales), num_points, dim), np.float32)
+        for index in range(len(scales)):
+            scaled_obs = all_scaled[index][obs_global]
+            scaled_ranks = medoid_ranks(obs_track, scaled_obs, num_points)
+            points_descriptor_scaled[index, obs_track[scaled_ranks == 0]] = scaled_obs[scaled_ranks == 0]
     errors, _ = reproject(points, obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K)
 
     cameras: list[Camera] = []
@@ -319,10 +335,12 @@ def build_map(
                 extractor.descriptor_kind,
                 extractor.descriptor_space(keyframes[0].camera.width, keyframes[0].camera.height) if keyframes else None,
                 asdict(features_config),
+                scales,
             ),
         },
         obs_descriptor=all_desc[obs_global] if config.observation_descriptors else None,
         points_freak=points_freak,
+        points_descriptor_scaled=points_descriptor_scaled,
     )
     if retrieval:
         built = with_global_descriptors(built, [path for _, path, _, _ in images], profile)

@@ -74,6 +74,10 @@ class FeaturesConfig:
     xfeat_model: str = "default"
     detection_threshold: float = _num(0.05, 1e-6, 0.999)  # the reference's; a keypoint score (softmax) in (0, 1)
     xfeat_subpixel: bool = False  # refine keypoints on the heatmap (3x3 centroid, <= 0.5 px); off: the reference's
+    # the network input over the working image (then the largest multiples of 32): XFeat's keypoints
+    # and descriptors are 8-pixel cells of its input, so a larger input sees finer structure; the
+    # reference's multi-scale XFeat* takes 80 % of its features at 1.3x. Keypoints stay in working pixels.
+    xfeat_input_scale: float = _num(1.0, 0.25, 4.0)
 
     def validate(self) -> None:
         _check(self.kind in FEATURE_KINDS, f"kind must be one of {', '.join(FEATURE_KINDS)}, got {self.kind!r}")
@@ -140,6 +144,12 @@ class MatchingConfig:
     # query must be this query (exact search only: FLANN gives no point -> query neighbours).
     # Measured alone on the paper's pipeline: templering R@2/5/10mm 0.75/0.92/1.0 vs 0.71/0.83/0.96.
     rule: str = "ratio"
+    # BLAS threads of the exact search (numpy's OpenBLAS, process-wide, via threadpoolctl); 0 = auto:
+    # 1 when the network runs beside the local features (localizer.concurrent with the retrieval
+    # prior), else the library's default. OpenBLAS's idle workers spin after each matmul: on 2 cores
+    # they took the cores of the next frame's network and features (templering, XFeat: network 28 ->
+    # 56 ms, features 34 -> 62 ms p50), while one thread made matching 15 % slower.
+    blas_threads: int = _num(0, 0, 1024)
 
     def validate(self) -> None:
         _check(self.descriptors in ("medoid", "observations"), f"descriptors must be medoid or observations, got {self.descriptors!r}")
@@ -390,9 +400,19 @@ class BuildConfig:
     # Every observation's descriptor (keyframe_obs_descriptor, 128 bytes each) for
     # matching.descriptors: observations (issue 8, option 1).
     observation_descriptors: bool = True
+    # XFeat only (issue 13): each point also described with its keyframes shrunk by these factors
+    # (points_descriptor_scaled), and the query matched against every scale. XFeat is single-scale:
+    # queries that saw virtual_gallery's walls at 0.64-0.77x their keyframes' scale failed with one
+    # scale; SIFT's scale space covers this by itself.
+    descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
 
     def validate(self) -> None:
         _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")
+        _check(len(self.descriptor_scales) <= 4, f"descriptor_scales: at most 4, got {len(self.descriptor_scales)}")
+        _check(
+            all(s < 1.0 for s in self.descriptor_scales) and len(set(self.descriptor_scales)) == len(self.descriptor_scales),
+            f"descriptor_scales must be distinct factors below 1 (1 is the map's own scale), got {self.descriptor_scales}",
+        )
         _check(self.num_pairs > 0, "num_pairs must be > 0")
         _check(0 < self.max_view_angle_deg <= 180, "max_view_angle_deg must be in (0, 180]")
         _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
@@ -424,6 +444,10 @@ class Profile:
                     value.validate()
                 except ProfileError as error:
                     raise ProfileError(f"{f.name}.{error}") from None
+        _check(
+            not (self.build.descriptor_scales and self.features.kind != "xfeat"),
+            "build.descriptor_scales applies to features.kind xfeat only (SIFT's scale space is scale-invariant already)",
+        )
 
     def replace(self, **sections: dict) -> "Profile":
         """A copy with some keys overridden, e.g. ``profile.replace(matching={"epsilon": 0})``."""
@@ -445,11 +469,14 @@ def _check_ranges(section) -> None:
     """Every numeric field is finite and inside its declared range (``_num``)."""
     for f in dataclasses.fields(section):
         value = getattr(section, f.name)
-        if "range" not in f.metadata or isinstance(value, bool) or not isinstance(value, (int, float)):
+        if "range" not in f.metadata:
             continue
         low, high = f.metadata["range"]
-        _check(math.isfinite(value), f"{f.name} must be finite, got {_short(value)}")
-        _check(low <= value <= high, f"{f.name} must be in [{low}, {high}], got {_short(value)}")
+        for item in value if isinstance(value, list) else [value]:  # a list's range holds for each item
+            if isinstance(item, bool) or not isinstance(item, (int, float)):
+                continue
+            _check(math.isfinite(item), f"{f.name} must be finite, got {_short(item)}")
+            _check(low <= item <= high, f"{f.name} must be in [{low}, {high}], got {_short(item)}")
 
 
 def to_dict(profile: Profile) -> dict:

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .clustering import Clusterer, Place
 from .config import GovernorSetting
@@ -86,6 +87,9 @@ def _shipped_profile_for(kind: str) -> str | None:
 # - resize_max: not checked. Descriptors are scale-normalised (SIFT) or computed at the working
 #   size either way (XFeat), and a map may be built at another resolution on purpose
 #   (build.resize_max); only keypoint scales differ.
+# - xfeat_input_scale and the map's descriptor_scales: not checked, as resize_max: they set the
+#   scale the network sees, not the descriptor space (queries that see the scene smaller than the
+#   keyframes did are what descriptor_scales are for).
 # - max_keypoints, contrast_threshold, edge_threshold, detection_threshold, xfeat_subpixel: not
 #   checked. They choose which keypoints are found and where (sub-pixel), not how a keypoint is
 #   described (the map records them in local_descriptor.settings).
@@ -194,6 +198,11 @@ class Localizer:
             sift_threads = 1
         if sift_threads:
             cv2.setNumThreads(sift_threads)
+        blas_threads = int(profile.matching.blas_threads)  # the same rule for matching's BLAS (config.py says why)
+        if blas_threads == 0 and profile.localizer.concurrent and profile.localizer.prior == "retrieval":
+            blas_threads = 1
+        if blas_threads:
+            threadpool_limits(blas_threads, user_api="blas")
         max_keypoints = int(profile.features.max_keypoints)
         self.clock = clock
         self.governor = None
@@ -264,7 +273,7 @@ class Localizer:
                 query_index, point_index, distance = self.matcher(features.descriptors, points, self._epsilon)
                 # PROSAC's order: the ratio-test quality; a matcher without it (a baseline's
                 # FREAK matcher) gives its distances, smaller is better too.
-                ratio = getattr(self.matcher, "match_ratio", distance)[: len(query_index)]
+                ratio = getattr(self.matcher, "last_ratio", distance)[: len(query_index)]
             n = min(len(query_index), capacity - count)
             if n <= 0:
                 continue

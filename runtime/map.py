@@ -35,6 +35,9 @@ keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every o
                                              keyframe_obs order (issue 8: matching against
                                              the place's observations; ~128 bytes each,
                                              memory-mapped: 230 MB at the paper's 1.8M)
+points_descriptor_scaled        see below    optional, XFeat: S x P x 64, the point's medoid
+                                             descriptor with its keyframes shrunk by each of
+                                             ``local_descriptor.scales`` (issue 13)
 ==============================  ===========  ==========================================
 
 ``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
@@ -44,8 +47,9 @@ keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every o
 they hold for ``points_descriptor`` and ``keyframe_obs_descriptor`` alike), ``selection``
 (``medoid``), ``observations`` (whether ``keyframe_obs_descriptor`` is there),
 ``descriptor_space`` (XFeat: the weights the descriptors come from, ``xfeat:<sha256 prefix>``;
-null for SIFT, whose kind says it all) and ``settings`` (the profile's ``features`` section the
-map was built with, or null). Maps saved before issue 8 say ``sift`` (they are) and have no
+null for SIFT, whose kind says it all), ``settings`` (the profile's ``features`` section the
+map was built with, or null) and ``scales`` (the factors of ``points_descriptor_scaled``, S of them
+in (0, 1); empty without it: ``build.descriptor_scales``). Maps saved before issue 8 say ``sift`` (they are) and have no
 per-observation descriptors; maps saved before issue 13 have no ``descriptor_space`` and
 ``settings``; ``kind`` null (an in-memory map made without it) is unchecked and laid out as SIFT.
 :func:`hierloc.localizer.check_map_descriptors` refuses a profile whose features do not fit the
@@ -115,6 +119,7 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "keyframe_global_pca": ("float32", ("K", "d")),
     "points_freak": ("uint8", ("P", 64)),
     "keyframe_obs_descriptor": (LOCAL, ("O", "F")),
+    "points_descriptor_scaled": (LOCAL, ("S", "P", "F")),
 }
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 #: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
@@ -122,12 +127,18 @@ LOCAL_DESCRIPTORS = {"sift": ("uint8", 128), "rootsift": ("uint8", 128), "xfeat"
 LOCAL_DESCRIPTOR_KINDS = tuple(LOCAL_DESCRIPTORS)
 
 
-def local_descriptor_info(kind: str, descriptor_space: str | None = None, settings: dict | None = None) -> dict:
+def local_descriptor_info(kind: str, descriptor_space: str | None = None, settings: dict | None = None, scales=()) -> dict:
     """``metadata["local_descriptor"]`` for a map builder: ``kind`` (sift, rootsift, xfeat), what
-    the descriptors come from (XFeat's weights) and the ``features`` settings built with."""
+    the descriptors come from (XFeat's weights), the ``features`` settings built with and the
+    ``scales`` of ``points_descriptor_scaled``."""
     if kind not in LOCAL_DESCRIPTORS:
         raise MapError(f"unknown local descriptor kind {kind!r}; known: {', '.join(LOCAL_DESCRIPTORS)}")
-    return {"kind": kind, "descriptor_space": descriptor_space, "settings": dict(settings) if settings is not None else None}
+    return {
+        "kind": kind,
+        "descriptor_space": descriptor_space,
+        "settings": dict(settings) if settings is not None else None,
+        "scales": [float(v) for v in scales],
+    }
 
 
 class MapError(ValueError):
@@ -201,7 +212,8 @@ class Map:
             arrays["keyframe_obs_descriptor"] = np.ascontiguousarray(np.asarray(obs_descriptor, dtype=dtype).reshape(-1, dim)[by_keyframe])
         for name, value in optional.items():
             if value is not None:
-                arrays[name] = np.asarray(value, dtype=ALL_ARRAYS[name][0]) if name in ALL_ARRAYS else value
+                stored = ALL_ARRAYS[name][0] if name in ALL_ARRAYS else None
+                arrays[name] = value if stored is None else np.ascontiguousarray(value, dtype=dtype if stored == LOCAL else stored)
         result = cls(list(keyframe_names), list(cameras), arrays, units=units, metadata=dict(metadata or {}))
         result.validate(Path("<in memory>"))
         return result
@@ -246,6 +258,7 @@ class Map:
             "observations": "keyframe_obs_descriptor" in self.arrays,
             "descriptor_space": record.get("descriptor_space"),
             "settings": record.get("settings"),
+            "scales": list(record.get("scales") or []),
         }
 
     @property
@@ -289,6 +302,7 @@ class Map:
     # --- validation -------------------------------------------------------------------------
     def _dims(self) -> dict[str, int]:
         dims = {"K": self.num_keyframes, "P": self.num_points, "O": self.num_observations, "F": self.local_descriptor["dim"]}
+        dims["S"] = len(self.local_descriptor["scales"])
         dims["K+1"] = dims["K"] + 1
         dims["P+1"] = dims["P"] + 1
         if "pca_components" in self.arrays:
@@ -313,6 +327,14 @@ class Map:
                     root / MANIFEST,
                     f"local_descriptor {key} {_short(record[key])} is not that of {kind or 'sift'} descriptors ({local[key]!r})",
                 )
+        scales = local["scales"]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v < 1.0 for v in scales):
+            raise _fail(root / MANIFEST, f"local_descriptor scales must be numbers in (0, 1), got {_short(scales)}")
+        if bool(scales) != ("points_descriptor_scaled" in self.arrays):
+            raise _fail(
+                root / "points_descriptor_scaled.npy",
+                f"local_descriptor scales {_short(scales)} but the array is {'there' if not scales else 'missing'}",
+            )
         return local
 
     def validate(self, root: Path) -> None:
@@ -684,6 +706,7 @@ def _check_manifest_shape(manifest: dict, where: Path) -> None:
             ("observations", (bool,), "true or false"),
             ("descriptor_space", (str, type(None)), "a string or null"),
             ("settings", (dict, type(None)), "an object or null"),
+            ("scales", (list,), "an array of numbers"),
         ):
             need(key not in local or isinstance(local[key], kinds), f"local_descriptor.{key} must be {what}")
         need("dim" not in local or is_int(local["dim"]), "local_descriptor.dim must be an integer")

@@ -166,7 +166,11 @@ class Matcher:
         self._obs_indptr = arrays.get("keyframe_obs_indptr")
         self._obs_point = arrays.get("keyframe_obs_point")
         self.max_frames = int(max_frames)
-        pooled = self.max_queries * self.max_frames if self.observation_descriptors is not None else 0
+        # A multi-scale XFeat map (points_descriptor_scaled): the query is matched against each
+        # scale's table in turn and the matches pooled, a (query, point) pair once with its best ratio.
+        scaled = arrays.get("points_descriptor_scaled")
+        self.tables = [self.descriptors] + ([] if scaled is None else list(scaled))
+        pooled = self.max_queries * max(self.max_frames if self.observation_descriptors is not None else 0, len(self.tables))
         self.pool_query = np.empty(pooled, dtype=np.int32)
         self.pool_point = np.empty(pooled, dtype=np.int32)
         self.pool_distance = np.empty(pooled, dtype=np.float32)
@@ -182,6 +186,7 @@ class Matcher:
                 self._gram = np.empty(self.max_queries * min(CHUNK, widest), dtype=np.float32)
         self.last_method = ""
         self.last_truncated = False
+        self.last_ratio = self.match_ratio[:0]  # the last call's d1/d2 per match (PROSAC's order)
 
     def exact_limit(self, epsilon: float) -> int:
         """Largest place matched exactly at this ε (exact search is the faster one up to it)."""
@@ -198,11 +203,40 @@ class Matcher:
                 self.match_frames(query, np.zeros(1, dtype=np.int32))
 
     def __call__(self, query_descriptors: np.ndarray, point_indices: np.ndarray, epsilon: float | None = None):
-        """Match; returns ``(query_index, point_index, distance)`` views of length = matches.
+        """Match; returns ``(query_index, point_index, distance)`` views of length = matches
+        (``last_ratio``: their d1/d2).
 
         ``point_indices`` are global map point indices (a place's points); the returned point
-        indices are global too. The views are overwritten by the next call.
+        indices are global too. The views are overwritten by the next call. With several scale
+        tables (a multi-scale XFeat map), each is matched in turn (the ratio test and mutual check
+        within one table, where each point appears once) and the matches pooled: a query keypoint
+        may match a point at one scale and another point at another, as in per-observation matching.
         """
+        if len(self.tables) == 1:
+            count = self._match_table(self.descriptors, query_descriptors, point_indices, epsilon)
+            self.last_ratio = self.match_ratio[:count]
+            return self.match_query[:count], self.match_point[:count], self.match_distance[:count]
+        total = 0
+        methods = []
+        for table in self.tables:
+            count = self._match_table(table, query_descriptors, point_indices, epsilon)
+            methods.append(self.last_method)
+            end = total + count
+            self.pool_query[total:end] = self.match_query[:count]
+            self.pool_point[total:end] = self.match_point[:count]
+            self.pool_distance[total:end] = self.match_distance[:count]
+            self.pool_ratio[total:end] = self.match_ratio[:count]
+            total = end
+        self.last_method = "+".join(methods)
+        q, p, r = self.pool_query[:total], self.pool_point[:total], self.pool_ratio[:total]
+        n = _dedupe_pairs(q, p, r, np.lexsort((r, p, q)), self._pool_keep)
+        keep = self._pool_keep[:n]
+        self.last_count = n
+        self.last_ratio = r[keep]
+        return q[keep], p[keep], self.pool_distance[:total][keep]
+
+    def _match_table(self, table, query_descriptors, point_indices, epsilon) -> int:
+        """One descriptor table (P rows) against the query into the match buffers; the count."""
         epsilon = self.config.epsilon if epsilon is None else float(epsilon)
         query = query_descriptors
         if query.ndim != 2 or (len(query) and query.shape[1] != self.descriptors.shape[1]):
@@ -216,12 +250,12 @@ class Matcher:
         if num_queries == 0 or num_points == 0:
             self.last_method = "empty"
             self.last_count = 0
-            return self.match_query[:0], self.match_point[:0], self.match_distance[:0]
+            return 0
         points = point_indices[:num_points]
         place_stored = self._place_stored[:num_points]
         # mode="clip": with the default "raise", numpy copies through a hidden temporary as large
         # as `out`; these indices come from the map's own CSR arrays and are in range.
-        np.take(self.descriptors, points, axis=0, out=place_stored, mode="clip")
+        np.take(table, points, axis=0, out=place_stored, mode="clip")
         place_f32 = self._place_f32[:num_points]
         place_f32[...] = place_stored
         query_f32 = self._query_f32[:num_queries]
@@ -235,7 +269,7 @@ class Matcher:
         # Back from place-local to global point indices.
         np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
         self.last_count = count
-        return self.match_query[:count], self.match_point[:count], self.match_distance[:count]
+        return count
 
     def match_frames(self, query_descriptors: np.ndarray, frames: np.ndarray):
         """Per-observation matching: the query against each keyframe's observations in turn.

@@ -319,3 +319,31 @@ def test_prior_overlap_uses_the_previous_frames_prior(synthetic, profile):
     # back to the plain setting: the leftover job is drained, the frame runs its own network call
     plain = localizer.localize(images[0], queries[0][1], setting=GovernorSetting())
     assert plain.prior_frames.tolist() == [3] and len(source.seen) == 4
+
+
+def test_blas_threads_follow_the_network_beside_the_features(synthetic, profile):
+    """matching.blas_threads 0 (auto): one BLAS thread when the network runs beside the local
+    features (OpenBLAS's spinning idle workers stole their cores), the library's default otherwise;
+    a number is applied as it is. Process-wide, like cv2.setNumThreads: restored afterwards."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    map, _ = synthetic
+    source = type("Source", (), {"prior_frames": lambda self, gray, num: np.zeros(1, np.int32), "last_timings": {}})()
+    original = threadpool_limits(limits=None)  # records the current limits, changes nothing
+    try:
+        if not blas_threads():
+            pytest.skip("numpy is not linked to a BLAS threadpoolctl knows")
+        threadpool_limits(2, user_api="blas")
+        Localizer(map, profile.replace(localizer={"prior": "oracle"}))
+        assert blas_threads() == {2}  # nothing runs beside: untouched
+        Localizer(map, profile.replace(localizer={"prior": "retrieval", "concurrent": False}), prior_source=source)
+        assert blas_threads() == {2}
+        Localizer(map, profile.replace(localizer={"prior": "retrieval", "concurrent": True}), prior_source=source)
+        assert blas_threads() == {1}
+        Localizer(map, profile.replace(localizer={"prior": "oracle"}, matching={"blas_threads": 2}))
+        assert blas_threads() == {2}
+    finally:
+        original.restore_original_limits()

@@ -128,7 +128,7 @@ def test_subpixel_keeps_the_reference_selection(reference):
 def test_shipped_graph_sizes_and_refusals(tmp_path):
     assert network_size(640, 427) == (640, 416)
     assert network_size(640, 194) == (640, 192)
-    for size in ((640, 480), (640, 416), (640, 352), (640, 192)):
+    for size in ((640, 480), (640, 416), (640, 352), (640, 192), (800, 576), (800, 512), (800, 448), (800, 224)):
         assert resolve_model_path("default", *size).is_file()
     with pytest.raises(FileNotFoundError, match="hierloc-export xfeat"):
         resolve_model_path("default", 320, 320)
@@ -179,3 +179,70 @@ def test_shipped_graph_and_runtime_reproduce_the_reference_frame(reference, data
     assert len(fewer.keypoints) == 100
     np.testing.assert_array_equal(fewer.keypoints, features.keypoints[:100])
     np.testing.assert_array_equal(fewer.descriptors, features.descriptors[:100])
+
+
+@pytest.mark.data
+def test_describe_at_a_smaller_scale_matches_a_view_from_further_away(dataset):
+    """``describe_scaled`` (build.descriptor_scales): at scale 1 it reproduces the detected
+    descriptors exactly; a 2x zoomed-in view described at 0.5 is closer to the original view's
+    descriptors at the same points than its own (measured: mean cosine 0.82 at 1, 0.92 at 0.5)."""
+    import cv2
+
+    from hierloc.features import to_grayscale
+
+    image = to_grayscale(read_image(dataset("templering") / "images" / "templeR0001.png"))
+    extractor = XFeatExtractor(FeaturesConfig(kind="xfeat"), RetrievalConfig(providers=["cpu"]))
+    features = extractor(image)
+    same = extractor.describe_scaled(image, features.keypoints, [1.0])
+    assert same.shape == (1, len(features), 64)
+    np.testing.assert_allclose(same[0], features.descriptors, atol=1e-6, rtol=0)
+    # the centre quarter at twice the size: a camera twice as close
+    zoomed = cv2.resize(image[120:360, 160:480], (640, 480), interpolation=cv2.INTER_LINEAR)
+    close = extractor(zoomed)
+    # a hierloc pixel x of the zoomed view is 160 + x / 2 of the original (both centre-at-0.5)
+    in_original = close.keypoints / 2.0 + np.array([160.0, 120.0])
+    far = extractor.network(640, 480).describe(image, in_original, 1.0)
+    shrunk = extractor.describe_scaled(zoomed, close.keypoints, [0.5])[0]
+    np.testing.assert_allclose(np.linalg.norm(shrunk, axis=1), 1.0, atol=1e-5)
+    own = float(np.mean(np.sum(far * close.descriptors, axis=1)))
+    at_half = float(np.mean(np.sum(far * shrunk, axis=1)))
+    assert at_half > own + 0.05, (own, at_half)
+    assert extractor.describe_scaled(image, np.zeros((0, 2)), [0.5, 0.7]).shape == (2, 0, 64)
+    with pytest.raises(ValueError, match=r"describe scale must be in \(0, 1\]"):
+        extractor.network(640, 480).describe(image, features.keypoints[:3], 1.5)
+
+
+def test_descriptor_scales_are_validated(tmp_path):
+    assert load_profile("xfeat").build.descriptor_scales == [0.7]
+    for body, message in (
+        ("base: default\nbuild:\n  descriptor_scales: [0.7]\n", "applies to features.kind xfeat only"),
+        ("base: xfeat\nbuild:\n  descriptor_scales: [1.0]\n", "distinct factors below 1"),
+        ("base: xfeat\nbuild:\n  descriptor_scales: [0.7, 0.7]\n", "distinct factors below 1"),
+        ("base: xfeat\nbuild:\n  descriptor_scales: [0.1]\n", r"descriptor_scales must be in \[0.25, 1.0\], got 0.1"),
+        ("base: xfeat\nbuild:\n  descriptor_scales: [0.3, 0.4, 0.5, 0.6, 0.8]\n", "at most 4"),
+        ("base: xfeat\nbuild:\n  descriptor_scales: 0.7\n", "expected a list"),
+    ):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(body)
+        with pytest.raises(ProfileError, match=message):
+            load_profile(bad)
+
+
+@pytest.mark.data
+def test_input_scale_picks_the_larger_graph_and_keeps_working_pixels(dataset):
+    """features.xfeat_input_scale 1.25: a 640x480 frame runs the 800x576 graph (x 1.25, y 1.2: the
+    multiples of 32), keypoints come back in the working image's pixels, where detections shared
+    with the 1.0 input agree without offset (measured: 46 % within 1 px, median offset 0.08 / 0.05 px)."""
+    image = read_image(dataset("templering") / "images" / "templeR0001.png")
+    plain = XFeatExtractor(FeaturesConfig(kind="xfeat", xfeat_subpixel=True), RetrievalConfig(providers=["cpu"]))(image)
+    extractor = XFeatExtractor(
+        FeaturesConfig(kind="xfeat", xfeat_subpixel=True, xfeat_input_scale=1.25), RetrievalConfig(providers=["cpu"])
+    )
+    larger = extractor(image)
+    assert set(extractor._networks) == {(800, 576)} and larger.scale == 1.0
+    assert (larger.keypoints >= 0).all() and (larger.keypoints <= [640, 480]).all()
+    distance = np.linalg.norm(plain.keypoints[:, None] - larger.keypoints[None], axis=2)
+    near = distance.min(axis=1) < 1.0
+    assert near.mean() > 0.35
+    offset = np.median(larger.keypoints[distance.argmin(axis=1)][near] - plain.keypoints[near], axis=0)
+    assert np.abs(offset).max() < 0.2, offset

@@ -19,7 +19,8 @@ from hierloc.matching import match_descriptors
 from hierloc.priors import oracle_prior_frames
 
 
-def tiny_map(kind: str, descriptors: np.ndarray, with_observations: bool = False) -> Map:
+def tiny_map(kind: str, descriptors: np.ndarray, with_observations: bool = False, scaled: dict | None = None) -> Map:
+    """Two keyframes seeing the same points; ``scaled``: {factor: P x 64} (points_descriptor_scaled)."""
     camera = Camera.from_string("PINHOLE 640 480 500 500 320 240")
     poses = np.stack([np.eye(4), np.eye(4)])
     poses[1, 0, 3] = 1.0
@@ -35,7 +36,8 @@ def tiny_map(kind: str, descriptors: np.ndarray, with_observations: bool = False
         obs_point=np.tile(np.arange(n), 2),
         obs_xy=np.full((2 * n, 2), 100.0),
         obs_descriptor=np.concatenate([descriptors, descriptors]) if with_observations else None,
-        metadata={"local_descriptor": local_descriptor_info(kind, None if kind != "xfeat" else "xfeat:test")},
+        metadata={"local_descriptor": local_descriptor_info(kind, None if kind != "xfeat" else "xfeat:test", scales=list(scaled or {}))},
+        points_descriptor_scaled=np.stack(list(scaled.values())) if scaled else None,
     )
 
 
@@ -111,6 +113,53 @@ def test_xfeat_observation_descriptors_round_trip_and_match(tmp_path):
         matcher.match_frames(np.zeros((2, 128), np.float32), np.array([0], np.int32))
 
 
+def test_multiscale_descriptors_round_trip_and_pooled_matching(tmp_path):
+    """points_descriptor_scaled: S x P x 64 float16, its factors in local_descriptor.scales; the
+    matcher matches the query against every scale and pools the matches, a pair once."""
+    from types import SimpleNamespace
+
+    from hierloc.matching import Matcher
+
+    rng = np.random.default_rng(5)
+    descriptors, far = unit_rows(rng, 6), unit_rows(rng, 6)
+    far[3] = descriptors[3]  # point 3 looks the same at both scales
+    built = tiny_map("xfeat", descriptors, scaled={0.7: far})
+    assert built.points_descriptor_scaled.dtype == np.float16 and built.points_descriptor_scaled.shape == (1, 6, 64)
+    path = built.save(tmp_path / "m")
+    assert json.loads((path / MANIFEST).read_text())["local_descriptor"]["scales"] == [0.7]
+    loaded = Map.load(path)
+    assert loaded.local_descriptor["scales"] == [0.7]
+    np.testing.assert_array_equal(loaded.points_descriptor_scaled[0], far.astype(np.float16))
+    config = SimpleNamespace(
+        epsilon=0.0, ratio=0.8, max_place_points=100, exact_points_per_check=100, flann_trees=4, flann_checks_base=256, rule="mutual"
+    )
+    # query 0 is point 2 up close, query 1 is point 5 from afar, query 2 is point 3 (both scales)
+    queries = (np.stack([descriptors[2], far[5], descriptors[3]]) + 0.01 * unit_rows(rng, 3)).astype(np.float32)
+    single = Matcher(tiny_map("xfeat", descriptors), config, 8)
+    q, p, _ = single(queries, np.arange(6, dtype=np.int32))
+    assert sorted(zip(q.tolist(), p.tolist())) == [(0, 2), (2, 3)]  # one scale: the far view finds nothing
+    pooled = Matcher(loaded, config, 8)
+    q, p, d = pooled(queries, np.arange(6, dtype=np.int32))
+    assert sorted(zip(q.tolist(), p.tolist())) == [(0, 2), (1, 5), (2, 3)]  # (2, 3) matched at both scales: once
+    assert len(pooled.last_ratio) == len(q) and (pooled.last_ratio < 0.8).all() and pooled.last_method == "exact+exact"
+    q, p, _ = pooled(queries[:0], np.arange(6, dtype=np.int32))
+    assert len(q) == len(p) == len(pooled.last_ratio) == 0
+    # the record and the array must agree
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["local_descriptor"]["scales"] = []
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=r"points_descriptor_scaled.npy: local_descriptor scales \[\] but the array is there"):
+        Map.load(path)
+    manifest["local_descriptor"]["scales"] = [0.7, 0.5]
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=r"points_descriptor_scaled.npy: shape is \(1, 6, 64\), expected \(2, 6, 64\)"):
+        Map.load(path)
+    manifest["local_descriptor"]["scales"] = [1.5]
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=r"local_descriptor scales must be numbers in \(0, 1\)"):
+        Map.load(path)
+
+
 @pytest.mark.parametrize(
     "change, message",
     [
@@ -181,14 +230,16 @@ def templering_xfeat(dataset, tmp_path_factory):
 
 @pytest.mark.data
 def test_templering_xfeat_map_and_localization(templering_xfeat, capsys, tmp_path):
-    """Measured (main's matching and pose: mutual check, USAC, pooled places): 3,687 points; 24/24
-    queries localized with the oracle prior (N=10), 24 within 1 cm, 21 within 5 mm, median 1.7 mm
-    (before issue 8's defaults: 23 within 1 cm, median 2.6 mm)."""
+    """Measured (profiles/xfeat.yaml: input 1.25x, 0.7x map scale, sub-pixel; mutual check, USAC,
+    pooled places): 4,357 points; 24/24 queries localized with the oracle prior (N=10), 23 within
+    1 cm and within 5 mm, median 0.92 mm (input 1.0x without the map scale: 24, 21, 1.7 mm)."""
     root, path = templering_xfeat
     m = Map.load(path, verify=True)
     assert m.local_descriptor["kind"] == "xfeat" and m.points_descriptor.dtype == np.float16
     assert m.num_points > 2500 and not m.has("points_freak")
     assert m.local_descriptor["descriptor_space"].startswith("xfeat:")
+    # profiles/xfeat.yaml describes every point at 0.7x too (build.descriptor_scales)
+    assert m.local_descriptor["scales"] == [0.7] and m.points_descriptor_scaled.shape == (1, m.num_points, 64)
     # the SIFT profile refuses the map, through the CLI, with one clear line
     assert (
         main(

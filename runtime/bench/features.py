@@ -6,8 +6,11 @@ its build time and size on disk; then every query through four localizers, SIFT 
 with the oracle and the retrieval prior, *interleaved frame by frame* (the order rotates per
 frame) so that load on the shared machine hits all alike. Reported per kind and prior: recall at
 the dataset's thresholds (:func:`hierloc.bench.baselines.default_thresholds`), median position
-and rotation errors, p50 of every profiler stage; and the per-frame ratio XFeat / SIFT of the
-``features`` stage and of the total (median over frames; both measured on the same frame).
+and rotation errors, p50 of every profiler stage; the precision of the correspondences themselves
+(``median_inlier_gt_reprojection_px``: the pose's inliers reprojected with the *ground-truth* pose,
+median per frame, then over frames: map-point and keypoint error together, free of the solver); and
+the per-frame ratio XFeat / SIFT of the ``features`` stage and of the total (median over frames;
+both measured on the same frame).
 """
 
 from __future__ import annotations
@@ -63,6 +66,23 @@ def _map_for(kind: str, name: str, map_images, maps_dir: Path | None):
     return built, info
 
 
+def inlier_gt_reprojection_px(result, world_from_camera) -> float | None:
+    """Median reprojection error (working pixels) of the result's inliers under the true pose."""
+    import cv2
+
+    from ..geometry import invert_pose
+
+    if not result.success or result.inlier_points_3d is None or not len(result.inlier_points_3d):
+        return None
+    camera_from_world = invert_pose(world_from_camera)
+    rvec, _ = cv2.Rodrigues(camera_from_world[:3, :3])
+    camera = result.working_camera
+    projected, _ = cv2.projectPoints(
+        np.asarray(result.inlier_points_3d, np.float64), rvec, camera_from_world[:3, 3], camera.K, camera.distortion
+    )
+    return float(np.median(np.linalg.norm(projected.reshape(-1, 2) - result.inlier_points_2d, axis=1)))
+
+
 def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     from ..config import load_profile
     from ..features import read_image
@@ -115,6 +135,7 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
                         "timings": result.timings,
                         "keypoints": result.num_keypoints,
                         "inliers": result.num_inliers,
+                        "gt_reprojection_px": inlier_gt_reprojection_px(result, gt[name]) if rep == 0 else None,
                     }
                 )
     methods = {}
@@ -130,6 +151,11 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
             "median_rotation_error_deg": float(np.median([r["rotation_error_deg"] for r in first if r["success"]])) if errors else None,
             "median_keypoints": float(np.median([r["keypoints"] for r in rows])),
             "median_inliers": float(np.median([r["inliers"] for r in first if r["success"]])) if errors else None,
+            "median_inlier_gt_reprojection_px": (
+                round(float(np.median([r["gt_reprojection_px"] for r in first if r["gt_reprojection_px"] is not None])), 3)
+                if errors
+                else None
+            ),
             "p50_ms": {s: round(float(np.median([r["timings"].get(s, 0.0) for r in rows])), 2) for s in stages},
         }
     ratios = {}
