@@ -176,6 +176,10 @@ class Matcher:
         self.pool_distance = np.empty(pooled, dtype=np.float32)
         self.pool_ratio = np.empty(pooled, dtype=np.float32)
         self._pool_keep = np.empty(pooled, dtype=np.int64)
+        self._kept_query = np.empty(pooled, dtype=np.int32)  # the deduplicated pool (_dedupe_pool)
+        self._kept_point = np.empty(pooled, dtype=np.int32)
+        self._kept_distance = np.empty(pooled, dtype=np.float32)
+        self._kept_ratio = np.empty(pooled, dtype=np.float32)
         if self.observation_descriptors is not None and len(self._obs_indptr) > 1:
             widest = int(np.diff(self._obs_indptr).max())
             if widest > capacity:
@@ -228,12 +232,8 @@ class Matcher:
             self.pool_ratio[total:end] = self.match_ratio[:count]
             total = end
         self.last_method = "+".join(methods)
-        q, p, r = self.pool_query[:total], self.pool_point[:total], self.pool_ratio[:total]
-        n = _dedupe_pairs(q, p, r, np.lexsort((r, p, q)), self._pool_keep)
-        keep = self._pool_keep[:n]
-        self.last_count = n
-        self.last_ratio = r[keep]
-        return q[keep], p[keep], self.pool_distance[:total][keep]
+        q, p, d, self.last_ratio = self._dedupe_pool(total)
+        return q, p, d
 
     def _match_table(self, table, query_descriptors, point_indices, epsilon) -> int:
         """One descriptor table (P rows) against the query into the match buffers; the count."""
@@ -313,12 +313,19 @@ class Matcher:
                 self.pool_distance[total:end] = self.match_distance[:count]
                 self.pool_ratio[total:end] = self.match_ratio[:count]
                 total = end
+        return self._dedupe_pool(total)
+
+    def _dedupe_pool(self, total: int):
+        """The first ``total`` pooled matches, each (query, point) pair once with its best ratio,
+        as views ``(query, point, distance, ratio)`` into buffers kept for the next call."""
         q, p, r = self.pool_query[:total], self.pool_point[:total], self.pool_ratio[:total]
-        order = np.lexsort((r, p, q))
-        n = _dedupe_pairs(q, p, r, order, self._pool_keep)
+        n = _dedupe_pairs(q, p, r, np.lexsort((r, p, q)), self._pool_keep)
         keep = self._pool_keep[:n]
         self.last_count = n
-        return q[keep], p[keep], self.pool_distance[:total][keep], r[keep]
+        out = (self._kept_query[:n], self._kept_point[:n], self._kept_distance[:n], self._kept_ratio[:n])
+        for source, target in zip((q, p, self.pool_distance[:total], r), out):
+            np.take(source, keep, out=target, mode="clip")
+        return out
 
     def _exact(self, query_f32, place_stored, place_f32, num_points) -> int:
         num_queries = len(query_f32)
