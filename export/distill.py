@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 
 from hierloc.atomic import write_atomic, write_json_atomic, write_npz_atomic
-from hierloc.features import IMAGE_SUFFIXES, read_image
+from hierloc.images import IMAGE_SUFFIXES, read_image
 
 from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features
 from .teacher import teacher_targets

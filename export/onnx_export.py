@@ -193,7 +193,7 @@ def quantize_static_int8(
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from hierloc.features import read_image
+    from hierloc.images import read_image
 
     from .distill import to_input
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hierloc.bench.densevlad import DenseVLAD, DenseVLADConfig, fit_densevlad
-from hierloc.features import read_image
+from hierloc.images import read_image
 
 
 def load_descriptor_file(path: str | Path) -> dict[str, np.ndarray]:

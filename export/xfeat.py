@@ -8,7 +8,7 @@ of it by ``hierloc-export xfeat`` (the wheel itself is never installed: it depen
 opencv-python-headless, which clashes with hierloc's opencv-contrib-python-headless).
 
 :func:`reference_detect` is the wheel's ``XFeat.detectAndCompute`` for one image, line for line,
-used to make the fixture the runtime's numpy post-processing (:mod:`hierloc.xfeat`) is tested on.
+used to make the fixture the runtime's numpy post-processing (:mod:`hierloc.features.xfeat`) is tested on.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 ``build_map(images, profile)`` runs, for keyframes ``(name, path, camera, world_from_camera)``:
 
-1. local features per keyframe (``features.kind``: SIFT, or XFeat via :mod:`hierloc.xfeat`; the
+1. local features per keyframe (``features.kind``: SIFT, or XFeat via :mod:`hierloc.features.xfeat`; the
    profile's features settings, at the profile's ``build.resize_max`` (:class:`hierloc.config.BuildConfig`)
    or else the query resolution ``features.resize_max``); the map
    stores each keyframe's camera at that working resolution, so its keypoints and its camera
@@ -44,9 +44,10 @@ import cv2
 import numpy as np
 
 from .config import BuildConfig, Profile, load_profile
-from .features import make_extractor, read_image
+from .features import make_extractor
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
 from .geometry import Camera, invert_pose
+from .images import read_image
 from .log import Progress, get_logger
 from .map import Map, local_descriptor_info
 from .retrieval import add_global_descriptors

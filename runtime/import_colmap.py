@@ -14,9 +14,10 @@ import numpy as np
 
 from .build import json_stats, reprojection_errors, with_global_descriptors
 from .config import Profile, load_profile
-from .features import read_image, root_sift
+from .features import root_sift
 from .formats.colmap import ColmapError, read_database, read_model
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
+from .images import read_image
 from .map import Map
 from .triangulation import medoid_ranks
 

@@ -1,7 +1,7 @@
 """ONNX Runtime sessions for hierloc's networks: one provider policy and one TensorRT engine cache.
 
 Both networks of the per-frame path, the retrieval student (:mod:`hierloc.retrieval`) and the
-XFeat local features (:mod:`hierloc.xfeat`), run through :func:`create_session` with the
+XFeat local features (:mod:`hierloc.features.xfeat`), run through :func:`create_session` with the
 ``retrieval`` section's provider settings (``providers``, ``threads``, ``tensorrt_*``): the
 providers asked for, in order, among those this onnxruntime build has (TensorRT > CUDA > CPU;
 ``onnxruntime-gpu`` replaces the ``onnxruntime`` module). A missing one is skipped with a warning

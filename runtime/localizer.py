@@ -37,7 +37,8 @@ from threadpoolctl import threadpool_limits
 
 from .clustering import Clusterer, Place
 from .config import GovernorSetting
-from .features import make_extractor, read_image, to_grayscale
+from .features import make_extractor
+from .images import read_image, to_grayscale
 from .matching import Matcher
 from .pose import estimate_pose
 from .priors import make_prior_source

@@ -42,7 +42,7 @@ points_descriptor_scaled        see below    optional, XFeat: S x P x 64, the po
 
 ``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
 ``kind`` ``sift``, ``rootsift`` (RootSIFT, Arandjelovic & Zisserman 2012, requantised to uint8 as
-:func:`hierloc.features.root_sift` does) or ``xfeat`` (XFeat, :mod:`hierloc.xfeat`); ``dim`` and
+:func:`hierloc.features.root_sift` does) or ``xfeat`` (XFeat, :mod:`hierloc.features.xfeat`); ``dim`` and
 ``dtype`` (uint8 x 128 for SIFT and RootSIFT, float16 x 64 for XFeat: see :data:`LOCAL_DESCRIPTORS`;
 they hold for ``points_descriptor`` and ``keyframe_obs_descriptor`` alike), ``selection``
 (``medoid``), ``observations`` (whether ``keyframe_obs_descriptor`` is there),

@@ -29,8 +29,8 @@ from pathlib import Path
 
 from .atomic import write_json_atomic
 from .config import Profile, load_profile
-from .features import IMAGE_SUFFIXES, read_image
 from .geometry import Camera, pose_error, pose_to_qt
+from .images import IMAGE_SUFFIXES, read_image
 from .log import Progress
 
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from .atomic import sha256_file
 from .config import Profile, RetrievalConfig
-from .features import read_image, to_grayscale
+from .images import read_image, to_grayscale
 from .inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
 
 # "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own

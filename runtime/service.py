@@ -46,8 +46,8 @@ from pathlib import Path
 import numpy as np
 
 from .covariance import pose_covariance, undistort
-from .features import DEFAULT_MAX_IMAGE_PIXELS
 from .formats.poses import encode, make_record
+from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
 from .outputs import JsonlOutput, LatestOutput, repair_torn_tail  # noqa: F401  (repair_torn_tail: API)
 from .sources import FolderSource, frame_problem, pending_frames  # noqa: F401  (pending_frames: API)

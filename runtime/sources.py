@@ -35,8 +35,9 @@ import cv2
 import numpy as np
 
 from .atomic import retry_io
-from .features import DEFAULT_MAX_IMAGE_PIXELS, IMAGE_SUFFIXES, read_image
+from .features.base import aspect_problem
 from .geometry import Camera
+from .images import DEFAULT_MAX_IMAGE_PIXELS, IMAGE_SUFFIXES, read_image
 from .log import get_logger
 
 log = get_logger("sources")
@@ -155,11 +156,8 @@ def frame_problem(image: np.ndarray, camera: Camera | None) -> str:
     if image.ndim == 3 and image.shape[2] not in (1, 3, 4) or image.ndim not in (2, 3):
         return f"wrong channels: shape {image.shape} (expected gray, BGR or BGRA)"
     height, width = image.shape[:2]
-    if camera is not None and (width, height) != (camera.width, camera.height):
-        # A frame resized from the calibrated size keeps working (the intrinsics are scaled);
-        # another aspect ratio means the intrinsics are not this camera's.
-        if abs(width / height - camera.width / camera.height) > 0.01 * camera.width / camera.height:
-            return f"frame is {width}x{height}, the intrinsics are for {camera.width}x{camera.height}"
+    if camera is not None:
+        return aspect_problem(camera, width, height) or ""
     return ""
 
 

@@ -28,7 +28,7 @@ def templering(dataset):
 
 def test_hloc_reference_on_templering(templering):
     pytest.importorskip("pycolmap", reason="pycolmap (the [baselines] extra, x86 only) is not installed")
-    from hierloc.features import read_image
+    from hierloc.images import read_image
 
     built, map_images, queries, gt = templering
     reference = hloc.HlocReference(built, [path for _, path, _, _ in map_images], load_profile("default"))
@@ -57,7 +57,7 @@ def test_hloc_reference_skips_without_pycolmap(monkeypatch, templering):
 def test_other_scenes_queries_do_not_localize(templering, dataset):
     """Precision: queries of herzjesu and kitti_b against the templering map, every keyframe as
     prior (the widest search, so the most chances of a wrong pose) stay <= 10 % localized."""
-    from hierloc.features import read_image
+    from hierloc.images import read_image
 
     built = templering[0]
     localizer = Localizer(built, load_profile("default").replace(localizer={"prior": "all"}))
@@ -71,7 +71,7 @@ def test_other_scenes_queries_do_not_localize(templering, dataset):
 
 
 def test_own_queries_still_localize_with_the_acceptance_test(templering):
-    from hierloc.features import read_image
+    from hierloc.images import read_image
 
     built, _, queries, gt = templering
     localizer = Localizer(built, load_profile("default").replace(localizer={"prior": "oracle"}))

@@ -19,8 +19,8 @@ from hierloc.bench.baselines import (
 from hierloc.bench.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.build import build_map
 from hierloc.config import load_profile
-from hierloc.features import read_image
 from hierloc.geometry import pose_error
+from hierloc.images import read_image
 from hierloc.map import Map
 
 # Map: the 7 templering map views templeR0002..0014; queries: the 6 odd views between them.

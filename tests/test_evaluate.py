@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 from hierloc.bench.baselines import load_benchmark_dataset
-from hierloc.bench.direct_freak import hamming_two_nearest
 from hierloc.bench.evaluate import OBJECT_THRESHOLDS_M, evaluate
-from hierloc.bench.freak_index import NO_NEIGHBOUR, FreakIndex, FreakIndexConfig
+from hierloc.bench.freak_index import NO_NEIGHBOUR, FreakIndex, FreakIndexConfig, hamming_two_nearest
 from hierloc.bench.methods import METHOD_IDS, METHODS, resolve_methods
 from hierloc.bench.report import markdown_table, summarize
 from hierloc.build import build_map

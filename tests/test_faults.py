@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 from conftest import assert_same, rewrite_array, small_map, write_manifest
 
-from hierloc import features as features_module
+from hierloc import images as images_module
 from hierloc import map as map_module
 from hierloc import service as service_module
 from hierloc.cli import main as hierloc_main
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_profile
-from hierloc.features import SiftExtractor, image_size_from_header, read_image
+from hierloc.features import SiftExtractor
 from hierloc.geometry import Camera
+from hierloc.images import image_size_from_header, read_image
 from hierloc.map import MANIFEST, Map, MapError, verify_map
 from hierloc.metrics import build_report
 from hierloc.replay import query_path
@@ -84,7 +85,7 @@ def test_huge_png_refused_from_its_header(tmp_path, monkeypatch):
     def never(*_):
         raise AssertionError("decoded an image the header already refused")
 
-    monkeypatch.setattr(features_module.cv2, "imdecode", never)
+    monkeypatch.setattr(images_module.cv2, "imdecode", never)
     with pytest.raises(ValueError, match=r"bomb\.png: image is 30000x30000 pixels, more than features\.max_image_pixels"):
         read_image(path)
     assert load_profile("default").features.max_image_pixels == 1 << 24
@@ -154,7 +155,7 @@ def test_negative_focal_in_query_list_is_a_clear_error(saved, tmp_path, capsys):
 def test_camera_with_another_aspect_refused():
     extractor = SiftExtractor()
     camera = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
-    with pytest.raises(ValueError, match="camera is 640x480 but the image is 480x480: the aspect ratios differ"):
+    with pytest.raises(ValueError, match="frame is 480x480, the intrinsics are for 640x480: the aspect ratios differ"):
         extractor(texture(size=(480, 480)), camera)
     assert extractor(texture(size=(240, 320)), camera).camera.width == 320  # same aspect: scaled
 

@@ -8,9 +8,10 @@ import pytest
 from hierloc.build import build_map, fundamental_from_poses, match_ratio_mutual, reprojection_errors, sampson_distance
 from hierloc.cli import main
 from hierloc.config import load_profile
-from hierloc.features import SiftExtractor, read_image
+from hierloc.features import SiftExtractor
 from hierloc.formats.kapture import KaptureError, read_kapture, resolve_kapture_dir
 from hierloc.geometry import invert_pose, pose_from_qt
+from hierloc.images import read_image
 from hierloc.map import Map
 
 # Measured: 2,162 points from the 12 mapping images (default profile); floor with margin.

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from hierloc.config import load_profile
-from hierloc.features import to_grayscale
 from hierloc.geometry import pose_error
+from hierloc.images import to_grayscale
 from hierloc.localizer import Localizer, Result
 from hierloc.priors import oracle_prior_frames
 

@@ -205,8 +205,8 @@ def test_other_scene_is_not_localized(herzjesu, dataset):
     """Precision: another scene's queries (fountain-P11 images, another facade) against the
     herzjesu map, with every keyframe as prior and with ten random keyframes: at most 10 % may
     come back localized. (The stairs sample, meant for this, has no colour images.)"""
-    from hierloc.features import read_image
     from hierloc.formats.colmap import read_model
+    from hierloc.images import read_image
     from hierloc.localizer import Localizer
 
     _, built = herzjesu

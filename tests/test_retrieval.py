@@ -287,7 +287,7 @@ def test_default_student_retrieves_map_images_themselves(dataset):
     assert built.keyframe_global_pca.shape == (6, 6)
     assert json.dumps(built.metadata["global_descriptor"])  # JSON-able for the manifest
     prior = RetrievalPrior(built, profile)
-    from hierloc.features import read_image
+    from hierloc.images import read_image
 
     for k in (0, 3):
         frames = prior.prior_frames(read_image(images[k]), 3)

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from hierloc.config import FeaturesConfig, ProfileError, RetrievalConfig, load_profile
-from hierloc.features import read_image
-from hierloc.xfeat import (
+from hierloc.features.xfeat import (
     FeatureError,
     XFeatExtractor,
     XFeatPostprocess,
     network_size,
     resolve_model_path,
 )
+from hierloc.images import read_image
 
 FIXTURE = Path(__file__).parent / "fixtures" / "xfeat_reference.npz"
 
@@ -188,7 +188,7 @@ def test_describe_at_a_smaller_scale_matches_a_view_from_further_away(dataset):
     descriptors at the same points than its own (measured: mean cosine 0.82 at 1, 0.92 at 0.5)."""
     import cv2
 
-    from hierloc.features import to_grayscale
+    from hierloc.images import to_grayscale
 
     image = to_grayscale(read_image(dataset("templering") / "images" / "templeR0001.png"))
     extractor = XFeatExtractor(FeaturesConfig(kind="xfeat"), RetrievalConfig(providers=["cpu"]))
@@ -246,3 +246,20 @@ def test_input_scale_picks_the_larger_graph_and_keeps_working_pixels(dataset):
     assert near.mean() > 0.35
     offset = np.median(larger.keypoints[distance.argmin(axis=1)][near] - plain.keypoints[near], axis=0)
     assert np.abs(offset).max() < 0.2, offset
+
+
+def test_both_extractors_share_the_aspect_rule():
+    """SIFT and XFeat (features/base.py) scale a camera to a uniformly resized frame and refuse a
+    frame of another aspect; XFeat used to rescale it anisotropically without a word."""
+    from hierloc.features import SiftExtractor
+    from hierloc.geometry import Camera
+
+    camera = Camera("PINHOLE", 1280, 960, (1000.0, 1000.0, 640.0, 480.0))
+    half = np.zeros((480, 640), np.uint8)  # a shipped XFeat graph size
+    square = np.zeros((640, 640), np.uint8)
+    for extractor in (SiftExtractor(FeaturesConfig()), XFeatExtractor(FeaturesConfig(kind="xfeat"), RetrievalConfig(providers=["cpu"]))):
+        features = extractor(half, camera)
+        assert (features.camera.width, features.camera.height) == (640, 480)
+        assert features.camera.params[0] == pytest.approx(500.0)
+        with pytest.raises(ValueError, match="frame is 640x640, the intrinsics are for 1280x960: the aspect ratios differ"):
+            extractor(square, camera)

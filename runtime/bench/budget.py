@@ -90,8 +90,8 @@ def _data_args(p, gt: bool) -> None:
 
 def _load(args):
     from ..config import load_profile
-    from ..features import read_image
     from ..formats.queries import load_dataset_queries, load_queries_gt
+    from ..images import read_image
     from ..map import Map
 
     profile = load_profile(args.profile)

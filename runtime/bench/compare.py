@@ -182,8 +182,8 @@ def compare_report(
 ) -> dict:
     import psutil
 
-    from ..features import read_image
     from ..geometry import pose_error
+    from ..images import read_image
     from ..localizer import Localizer
     from ..priors import make_prior_source, oracle_prior_frames
     from . import hloc

@@ -94,8 +94,8 @@ def evaluate(
     """
     from ..atomic import write_json_atomic, write_text_atomic
     from ..config import load_profile
-    from ..features import read_image
     from ..formats.tum import write_tum
+    from ..images import read_image
     from ..map import Map
     from ..replay import _record, read_done
     from .machine import machine_description

@@ -85,8 +85,8 @@ def inlier_gt_reprojection_px(result, world_from_camera) -> float | None:
 
 def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     from ..config import load_profile
-    from ..features import read_image
     from ..geometry import pose_error
+    from ..images import read_image
     from ..localizer import Localizer
     from ..metrics import accuracy
     from ..priors import oracle_prior_frames

@@ -22,7 +22,7 @@ returns with the same nearest point; ms per frame, both searches in the same run
 
 So at the shared datasets' sizes (2-7k points) the index costs what the scan does, and from
 ~15k points on it is 2-3x faster and grows far slower. ``kind: brute`` keeps the exact scan
-(:func:`hierloc.bench.direct_freak.hamming_two_nearest`).
+(:func:`hamming_two_nearest`).
 """
 
 from __future__ import annotations
@@ -32,8 +32,67 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..numba_setup import njit, numba
+
+# Through numba_setup, which must import numba first (it chooses numba's cache folder).
+prange = numba.prange
+
 FLANN_INDEX_LSH = 6
 NO_NEIGHBOUR = 1 << 30  # the distance reported when a query has no (second) candidate
+
+
+@njit(inline="always")
+def _popcount64(x):
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return (x * np.uint64(0x0101010101010101)) >> np.uint64(56)
+
+
+@njit(parallel=True, cache=True)
+def _hamming_two_nearest(queries, points, best_index, best_distance, second_distance):
+    """For each query row (uint64 words), the nearest point and the two smallest distances."""
+    num_queries, num_words = queries.shape
+    num_points = points.shape[0]
+    for i in prange(num_queries):
+        best = 1 << 30
+        second = 1 << 30
+        index = -1
+        for j in range(num_points):
+            distance = 0
+            for w in range(num_words):
+                distance += _popcount64(queries[i, w] ^ points[j, w])
+            if distance < second:
+                if distance < best:
+                    second = best
+                    best = distance
+                    index = j
+                else:
+                    second = distance
+        best_index[i] = index
+        best_distance[i] = best
+        second_distance[i] = second
+
+
+def hamming_two_nearest(query_descriptors: np.ndarray, point_descriptors: np.ndarray):
+    """Brute-force nearest two in Hamming distance: (index int64 Q, best int64 Q, second int64 Q).
+
+    Both inputs are uint8 rows of the same byte count, a multiple of 8. With a single point,
+    ``second`` is 2**30 (no second neighbour: every ratio test passes).
+    """
+    queries = np.ascontiguousarray(query_descriptors, dtype=np.uint8)
+    points = np.ascontiguousarray(point_descriptors, dtype=np.uint8)
+    if queries.ndim != 2 or points.ndim != 2 or queries.shape[1] != points.shape[1] or queries.shape[1] % 8:
+        raise ValueError(
+            f"binary descriptors must be two uint8 arrays of the same width (a multiple of 8 bytes), got {queries.shape} and {points.shape}"
+        )
+    num = len(queries)
+    index = np.full(num, -1, dtype=np.int64)
+    best = np.full(num, 1 << 30, dtype=np.int64)
+    second = np.full(num, 1 << 30, dtype=np.int64)
+    if num and len(points):
+        _hamming_two_nearest(queries.view(np.uint64), points.view(np.uint64), index, best, second)
+    return index, best, second
 
 
 @dataclass
@@ -60,7 +119,7 @@ class FreakIndexConfig:
 class FreakIndex:
     """``FreakIndex(point_descriptors, config).two_nearest(query_descriptors)``.
 
-    Returns ``(index, best, second)`` as :func:`~hierloc.bench.direct_freak.hamming_two_nearest`
+    Returns ``(index, best, second)`` as :func:`hamming_two_nearest`
     does: int64 arrays of length Q; ``index`` -1 and distances ``NO_NEIGHBOUR`` where the index
     found no candidate (``second`` is ``NO_NEIGHBOUR`` when it found only one).
     """
@@ -87,8 +146,6 @@ class FreakIndex:
         return len(self._points)
 
     def two_nearest(self, query_descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from .direct_freak import hamming_two_nearest
-
         queries = np.ascontiguousarray(query_descriptors, dtype=np.uint8)
         if queries.ndim != 2 or queries.shape[1] != self._points.shape[1]:
             raise ValueError(f"query descriptors must be Q x {self._points.shape[1]} uint8, got {queries.shape}")

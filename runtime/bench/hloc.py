@@ -24,8 +24,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..features import SiftExtractor, read_image, to_grayscale
+from ..features import SiftExtractor
 from ..geometry import invert_pose
+from ..images import read_image, to_grayscale
 from ..localizer import Result
 from ..profiler import Profiler
 

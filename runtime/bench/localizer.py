@@ -68,9 +68,9 @@ def _emit(report: dict, out: str | None) -> int:
 def cmd_localize(args) -> int:
     from ..build import build_map_from_colmap
     from ..config import load_profile
-    from ..features import read_image
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_error
+    from ..images import read_image
     from ..localizer import Localizer
     from ..map import Map
     from ..metrics import timing_summary

@@ -96,8 +96,9 @@ class FreakFeatures:
         self.freak = create_freak()
 
     def __call__(self, image, camera):
-        from ..features import Features, to_grayscale
+        from ..features import Features
         from ..freak import compute_freak
+        from ..images import to_grayscale
 
         original = to_grayscale(image)
         # Resize here, as the builder does, so FREAK sees the very image SIFT saw (the extractor
@@ -124,13 +125,13 @@ class FreakPlaceMatcher:
         self.ratio = float(ratio)
 
     def warm_up(self) -> None:
-        from .direct_freak import hamming_two_nearest
+        from .freak_index import hamming_two_nearest
 
         probe = np.zeros((2, self.points_freak.shape[1]), dtype=np.uint8)
         hamming_two_nearest(probe, probe)
 
     def __call__(self, query_descriptors, point_indices, epsilon=None):
-        from .direct_freak import hamming_two_nearest
+        from .freak_index import hamming_two_nearest
 
         points = np.asarray(point_indices, dtype=np.int64)
         nearest, best, second = hamming_two_nearest(query_descriptors, self.points_freak[points])

@@ -202,7 +202,7 @@ def _methods(args) -> dict:
 
 
 def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
-    from ..features import read_image
+    from ..images import read_image
 
     rows, times = [], []
     for path in paths:

@@ -129,7 +129,7 @@ def cmd_soak(args) -> int:
         profile = profile.replace(localizer={"prior": args.prior})
     localizer = make_localizer(Map.load(args.map), profile, camera)
     # Processing rate, measured now on this machine: the played rate follows it.
-    from ..features import read_image
+    from ..images import read_image
 
     times = []
     for path in (paths * 10)[: args.calibrate]:

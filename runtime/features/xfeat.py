@@ -43,9 +43,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .config import FeaturesConfig, RetrievalConfig
-from .inference import SessionError, create_session
-from .numba_setup import njit
+from ..config import FeaturesConfig, RetrievalConfig
+from ..images import to_grayscale
+from ..inference import SessionError, create_session
+from ..numba_setup import njit
+from .base import ExtractorBase, Features, camera_for, working_size
 
 METADATA_FORMAT = "hierloc-local-features-1"
 OUTPUT_NAMES = ("descriptors", "keypoint_logits", "reliability")
@@ -425,7 +427,7 @@ def check_model(session, path: Path, width: int, height: int) -> dict:
     return metadata
 
 
-class XFeatExtractor:
+class XFeatExtractor(ExtractorBase):
     """``extractor(image, camera) -> Features`` with XFeat; one graph (and session) per input size,
     created on first use or by :meth:`warm_up`."""
 
@@ -437,19 +439,6 @@ class XFeatExtractor:
         self.config = config or FeaturesConfig(kind="xfeat")
         self.accelerator = accelerator or RetrievalConfig()
         self._networks: dict[tuple[int, int], XFeatNetwork] = {}
-
-    def working_scale(self, width: int, height: int, resize_max: int | None = None) -> float:
-        return min(1.0, (resize_max or self.config.resize_max) / max(width, height))
-
-    def resize_to_working(self, image: np.ndarray, resize_max: int | None = None) -> np.ndarray:
-        """The image at the working resolution, by the same rule as SIFT's."""
-        from .features import working_size
-
-        height, width = image.shape[:2]
-        scale = self.working_scale(width, height, resize_max)
-        if scale >= 1.0:
-            return image
-        return cv2.resize(image, working_size(width, height, scale), interpolation=cv2.INTER_AREA)
 
     def network(self, width: int, height: int) -> XFeatNetwork:
         """The graph for a working image of ``width`` x ``height`` (times ``features.xfeat_input_scale``)."""
@@ -469,8 +458,6 @@ class XFeatExtractor:
         each of ``scales`` (:meth:`XFeatNetwork.describe`, on the working size's graph): XFeat is
         single-scale, so a map stores its points also as seen from further away
         (``build.descriptor_scales``)."""
-        from .features import to_grayscale
-
         gray = to_grayscale(image)
         network = self.network(gray.shape[1], gray.shape[0])
         if not len(scales):
@@ -485,12 +472,9 @@ class XFeatExtractor:
         """``resize_max`` and ``max_keypoints`` override the config for this call (the governor's
         knobs, as SIFT's): another working size needs its own graph (:func:`resolve_model_path`);
         ``max_keypoints`` keeps the best ones, at most the config's (the buffers' size)."""
-        from .features import Features, to_grayscale, working_size
-
         gray = to_grayscale(image)
         height, width = gray.shape
-        if camera is not None and (camera.width, camera.height) != (width, height):
-            camera = camera.scaled(width / camera.width, height / camera.height)
+        camera = camera_for(camera, width, height)  # the aspect rule SIFT applies, too
         work_w, work_h = working_size(width, height, self.working_scale(width, height, resize_max))
         network = self.network(work_w, work_h)
         pixels, _, descriptors = network(gray)

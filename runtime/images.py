@@ -1,33 +1,15 @@
-"""Local features: SIFT (OpenCV) or XFeat (:mod:`hierloc.xfeat`) on a grayscale image at the
-profile's working resolution; :func:`make_extractor` picks by ``features.kind``.
+"""Image files and arrays as hierloc reads them: the header check before decoding, grayscale.
 
-Used both when a map is built and for every query, so that both sides see the same detector.
-Keypoints are returned in hierloc pixels (see :mod:`hierloc.geometry`) of the *resized* image,
-with the camera scaled to match.
+Used by capture (:mod:`hierloc.sources`), replay, the service, retrieval and map building, none of
+which needs the local features for it.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
-from .config import FeaturesConfig
-from .geometry import Camera, opencv_to_pixel
-
-
-@dataclass
-class Features:
-    keypoints: np.ndarray  # float64 Nx2, hierloc pixels in the working image
-    descriptors: np.ndarray  # SIFT: uint8 Nx128; XFeat: float32 Nx64, unit length
-    scales: np.ndarray  # float32 N, keypoint size in working pixels
-    camera: Camera  # intrinsics of the working image
-    scale: float  # working size / original size
-
-    def __len__(self) -> int:
-        return len(self.keypoints)
 
 
 def to_grayscale(image: np.ndarray) -> np.ndarray:
@@ -185,123 +167,3 @@ def read_image(path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     if image.shape[0] * image.shape[1] > max_pixels:  # a header we misread: still never keep it
         raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]} pixels, more than {max_pixels}")
     return image
-
-
-def working_size(width: int, height: int, scale: float) -> tuple[int, int]:
-    """The working image size for a scale from :meth:`SiftExtractor.working_scale` (< 1: resized)."""
-    if scale < 1.0:
-        return int(round(width * scale)), int(round(height * scale))
-    return width, height
-
-
-def make_extractor(features: FeaturesConfig, accelerator=None):
-    """The extractor of ``features.kind``; ``accelerator``: the :class:`hierloc.config.RetrievalConfig`
-    whose providers the XFeat network runs under (one policy for both networks)."""
-    if features.kind == "xfeat":
-        from .xfeat import XFeatExtractor
-
-        return XFeatExtractor(features, accelerator)
-    return SiftExtractor(features)
-
-
-class SiftExtractor:
-    """One SIFT detector, created once and reused for every image."""
-
-    kind = "sift"
-    descriptor_dim = 128
-
-    def __init__(self, config: FeaturesConfig | None = None):
-        self.config = config or FeaturesConfig()
-        # descriptorType by keyword: positionally the 6th argument is enable_precise_upscale.
-        self._sift = cv2.SIFT_create(
-            nfeatures=self.config.max_keypoints,
-            nOctaveLayers=3,  # OpenCV's defaults; the descriptorType overload requires all of them
-            contrastThreshold=self.config.contrast_threshold,
-            edgeThreshold=self.config.edge_threshold,
-            sigma=1.6,
-            descriptorType=cv2.CV_8U,
-        )
-        self._root_buffer = np.empty((self.config.max_keypoints, 128), dtype=np.float32)
-        self._nfeatures = int(self.config.max_keypoints)
-
-    def working_scale(self, width: int, height: int, resize_max: int | None = None) -> float:
-        longest = max(width, height)
-        return min(1.0, (resize_max or self.config.resize_max) / longest)
-
-    @property
-    def descriptor_kind(self) -> str:
-        """The map's ``local_descriptor.kind`` these descriptors match: sift or rootsift."""
-        return "rootsift" if self.config.root_sift else "sift"
-
-    def descriptor_space(self, width: int = 0, height: int = 0) -> str | None:
-        """What else a map's descriptors must come from to compare with these: nothing (the kind
-        says it; XFeat's: its weights)."""
-        return None
-
-    def warm_up(self, width: int, height: int) -> None:
-        """Nothing to prepare (the XFeat extractor creates its session here)."""
-
-    def resize_to_working(self, image: np.ndarray, resize_max: int | None = None) -> np.ndarray:
-        """The image at the working resolution (longer side at most ``resize_max``, INTER_AREA),
-        or the image itself. The one resize rule: map building and the FREAK baseline call it
-        so that FREAK sees the very image SIFT saw."""
-        height, width = image.shape[:2]
-        scale = self.working_scale(width, height, resize_max)
-        if scale >= 1.0:
-            return image
-        return cv2.resize(image, working_size(width, height, scale), interpolation=cv2.INTER_AREA)
-
-    def __call__(
-        self, image: np.ndarray, camera: Camera | None = None, resize_max: int | None = None, max_keypoints: int | None = None
-    ) -> Features:
-        """``resize_max`` and ``max_keypoints`` override the config for this call (the governor's knobs)."""
-        max_keypoints = int(max_keypoints or self.config.max_keypoints)
-        if max_keypoints != self._nfeatures:
-            self._sift.setNFeatures(max_keypoints)
-            self._nfeatures = max_keypoints
-        gray = to_grayscale(image)
-        height, width = gray.shape
-        if camera is not None and (camera.width, camera.height) != (width, height):
-            # The camera may describe the original image while the frame arrives resized, but
-            # only uniformly: another aspect means intrinsics of another camera or a crop.
-            if abs(camera.width * height - camera.height * width) > 0.01 * camera.width * height:
-                raise ValueError(
-                    f"camera is {camera.width}x{camera.height} but the image is {width}x{height}: "
-                    "the aspect ratios differ (wrong intrinsics for this image)"
-                )
-            camera = camera.scaled(width / camera.width, height / camera.height)
-        gray = self.resize_to_working(gray, resize_max)
-        scale_x, scale_y = gray.shape[1] / width, gray.shape[0] / height
-        keypoints, descriptors = self._sift.detectAndCompute(gray, None)
-        if descriptors is None or len(keypoints) == 0:
-            xy = np.zeros((0, 2), dtype=np.float64)
-            descriptors = np.zeros((0, 128), dtype=np.uint8)
-            sizes = np.zeros(0, dtype=np.float32)
-        else:
-            keypoints = keypoints[:max_keypoints]
-            descriptors = descriptors[:max_keypoints]
-            xy = opencv_to_pixel(np.array([k.pt for k in keypoints], dtype=np.float64))
-            sizes = np.array([k.size for k in keypoints], dtype=np.float32)
-            if descriptors.dtype != np.uint8:
-                descriptors = np.clip(descriptors, 0, 255).astype(np.uint8)
-            if self.config.root_sift:
-                descriptors = root_sift(descriptors, self._root_buffer)
-        working_camera = camera.scaled(scale_x, scale_y) if camera is not None else None
-        return Features(xy, np.ascontiguousarray(descriptors), sizes, working_camera, scale_x)
-
-
-def root_sift(descriptors: np.ndarray, buffer: np.ndarray | None = None) -> np.ndarray:
-    """RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root, requantised to uint8
-    as x512 (COLMAP's L1_ROOT quantisation). ``buffer``: float32 scratch of at least N x 128, so
-    a frame allocates only the uint8 result."""
-    n = len(descriptors)
-    d = np.empty((n, descriptors.shape[1]), np.float32) if buffer is None or len(buffer) < n else buffer[:n]
-    d[...] = descriptors
-    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
-    np.sqrt(d, out=d)
-    d *= 512.0
-    np.round(d, out=d)
-    np.clip(d, 0, 255, out=d)
-    out = np.empty((n, descriptors.shape[1]), np.uint8)
-    out[...] = d
-    return out
