@@ -214,18 +214,12 @@ class LocalizerConfig:
     # templering: best 246 ms (P3P on the wrong places), pooled 6.7, first 3.5 ms: pooled is
     # the default (one PnP, bounded by the caps, and no wrong first place can win).
     place_loop: str = "first"
-    stop_at_first_valid: bool | None = None  # deprecated alias: true = first, false = best
     max_places: int = _num(0, 0, 10_000)  # 0: no limit
     # Acceptance test of a pose: at least accept_min_inliers inliers (pose.min_inliers applies
     # too) and inliers / matches of at least accept_min_inlier_ratio.
     accept_min_inliers: int = _num(12, 4, 100_000)
     accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)
-    concurrent: bool = True  # run the retrieval network in a thread beside SIFT (both release the GIL)
-
-    def __post_init__(self) -> None:
-        if self.stop_at_first_valid is not None:
-            self.place_loop = "first" if self.stop_at_first_valid else "best"
-            self.stop_at_first_valid = None
+    concurrent: bool = True  # run the retrieval network in a thread beside the local features (both release the GIL)
 
     def validate(self) -> None:
         _check(self.prior in ("retrieval", "oracle", "all"), f"prior must be retrieval, oracle or all, got {self.prior!r}")
@@ -326,7 +320,7 @@ class MatchingCost:
 class DeviceConfig:
     """A cost model of this device, per stage (ms), fitted by ``hierloc-bench calibrate``.
 
-    * front (network beside SIFT when ``concurrent``, else after it):
+    * front (network beside the local features when ``concurrent``, else after them):
       ``features = features_base_ms + features_per_mpixel_ms * working_mpixels + features_per_kkeypoint_ms * keypoints / 1e3``,
       ``network_ms + global_search_ms``;
     * ``clustering_ms`` per frame;

@@ -43,7 +43,7 @@ from .config import DeviceConfig, GovernorSetting, Profile, ProfileError, load_p
 
 log = logging.getLogger("hierloc")
 
-STAGES = ("front", "clustering", "matching", "pnp")
+COST_STAGES = ("front", "clustering", "matching", "pnp")  # the cost model's stages (front: network beside the features)
 MIN_POSE_ITERATIONS = 50  # fewer P3P samples than this rarely find a pose at 30 % inliers
 DEFAULT_DEVICE = "x86-2core"
 
@@ -106,7 +106,7 @@ class CostModel:
         return d.pnp_base_ms + d.pnp_per_mmatch_iteration_ms * matches * iterations / 1e6
 
     def stages_ms(self, s: GovernorSetting) -> np.ndarray:
-        """Predicted ms of ``STAGES`` for one setting, from its calibrated frame quantities."""
+        """Predicted ms of ``COST_STAGES`` for one setting, from its calibrated frame quantities."""
         front = self.features_ms(s.working_mpixels, s.keypoints) if s.prior_overlap else self.front_ms(s.working_mpixels, s.keypoints)
         return np.array(
             [
@@ -149,12 +149,11 @@ class Governor:
         self.settings: list[GovernorSetting] = [settings[i] for i in order]
         self._stage_model = np.array([self.model.stages_ms(s) for s in self.settings])  # settings x stages
         self.index = self._start_index(profile)
-        self._ratios = [deque(maxlen=config.window) for _ in STAGES]
+        self._ratios = [deque(maxlen=config.window) for _ in COST_STAGES]
         self._frame_ratios: deque = deque(maxlen=config.window)
         self._frames_at_setting = 0
         self._frame_start = 0.0
         self.changes = 0
-        self.last_decision = ""
 
     def _start_index(self, profile: Profile) -> int:
         """The candidate nearest the profile's own (N, ε) at full resolution."""
@@ -209,7 +208,6 @@ class Governor:
             self.index = new
             self._frames_at_setting = 0
             self.changes += 1
-        self.last_decision = decision
 
     # --- within a frame --------------------------------------------------------------------
     def elapsed_ms(self) -> float:
@@ -260,6 +258,3 @@ class Governor:
         if predicted > 0:
             self._frame_ratios.append(total / predicted)
         self._frames_at_setting += 1
-
-    def update(self, profiler) -> None:
-        self.observe(profiler.frame_ms())

@@ -267,12 +267,6 @@ class Map:
         hold; ``None`` when not recorded."""
         return self.local_descriptor["kind"]
 
-    def keyframe_index(self, name: str) -> int:
-        index = self.__dict__.setdefault("_name_index", {n: i for i, n in enumerate(self.keyframe_names)})
-        if name not in index:
-            raise KeyError(f"keyframe {name!r} is not in the map")
-        return index[name]
-
     def keyframe_camera_model(self, keyframe: int) -> Camera:
         return self.cameras[int(self.arrays["keyframe_camera"][keyframe])]
 

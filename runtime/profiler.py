@@ -76,9 +76,6 @@ class Profiler:
         """``with profiler.stage("features"): ...`` adds the block's wall time to that stage."""
         return Stage(self, stage)
 
-    def current_ms(self, stage: str) -> float:
-        return float(self._current[STAGE_INDEX[stage]]) / 1e6
-
     def frame_ms(self) -> dict[str, float]:
         """The frame just recorded (or in progress), in milliseconds per stage."""
         return {name: float(self._current[i]) / 1e6 for i, name in enumerate(STAGES)}

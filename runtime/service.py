@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import fcntl
 import os
-import shutil  # noqa: F401  (the drop folder copies with it, in hierloc.sources; tests patch it here)
 import signal
 import socket
 import threading
@@ -49,8 +48,8 @@ from .covariance import pose_covariance, undistort
 from .formats.poses import encode, make_record
 from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
-from .outputs import JsonlOutput, LatestOutput, repair_torn_tail  # noqa: F401  (repair_torn_tail: API)
-from .sources import FolderSource, frame_problem, pending_frames  # noqa: F401  (pending_frames: API)
+from .outputs import JsonlOutput, LatestOutput
+from .sources import FolderSource, frame_problem
 
 log = get_logger("service")
 
@@ -130,10 +129,10 @@ class StartupExtender:
             self._thread.join(timeout=1.0)
 
 
-def setting_of(localizer, result=None) -> dict:
+def setting_of(localizer, result=None) -> tuple[dict, dict]:
     """The knobs a frame ran with: the localizer's own record of them (``Result.setting``: N, ε,
     resolution, keypoints, places, RANSAC cap, overlap), or, for a frame that never reached it,
-    the profile's; plus what does not change per frame (profile, prior, budget)."""
+    the profile's; and, apart, what does not change per frame (profile, prior, budget)."""
     profile = localizer.profile
     governor = getattr(localizer, "governor", None)
     result = result or {}
@@ -271,7 +270,10 @@ class Service:
         except Exception as error:  # a bad profile or map must not stop a running robot
             log.error(f"reload refused, keeping profile {self.localizer.profile.name!r}: {error}")
         else:
-            self.localizer = localizer
+            old, self.localizer = self.localizer, localizer
+            close = getattr(old, "close", None)  # its prior worker thread and ONNX sessions
+            if callable(close):
+                close()
             log.info(f"reloaded: profile {localizer.profile.name!r}, setting {setting_of(localizer)[0]}")
         self.notify("READY=1")
 
@@ -429,7 +431,7 @@ def serve_profile(args):
     return profile
 
 
-def make_localizer(map, profile, camera):
+def warm_localizer(map, profile, camera):
     """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network."""
     from .localizer import Localizer
 
@@ -440,13 +442,12 @@ def make_localizer(map, profile, camera):
 
 
 def _tensorrt_in_use(profile) -> bool:
+    """Whether the first start may build TensorRT engines: the retrieval network's, or XFeat's
+    (both run under the same providers, hierloc.inference)."""
     import onnxruntime as ort
 
-    return (
-        profile.localizer.prior == "retrieval"
-        and "tensorrt" in profile.retrieval.providers
-        and "TensorrtExecutionProvider" in ort.get_available_providers()
-    )
+    networks = profile.localizer.prior == "retrieval" or profile.features.kind == "xfeat"
+    return networks and "tensorrt" in profile.retrieval.providers and "TensorrtExecutionProvider" in ort.get_available_providers()
 
 
 def serve(args) -> int:
@@ -474,7 +475,7 @@ def serve(args) -> int:
     map_path = Path(args.map)
     with StartupExtender(notify, _tensorrt_in_use(profile)):
         loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
-        localizer = make_localizer(loaded["map"], profile, camera)
+        localizer = warm_localizer(loaded["map"], profile, camera)
 
     def reload():
         new_profile = serve_profile(args)
@@ -483,7 +484,7 @@ def serve(args) -> int:
         if identity != loaded["identity"]:
             log.info(f"the map at {map_path} changed: loading it again")
             map = Map.load(map_path)
-        new = make_localizer(map, new_profile, camera)
+        new = warm_localizer(map, new_profile, camera)
         loaded.update(identity=identity, map=map)
         return new
 

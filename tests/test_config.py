@@ -94,5 +94,6 @@ def test_issue_8_options_are_validated():
     ]:
         with pytest.raises(ProfileError, match=message):
             profile.replace(**{section: {key: value}})
-    # the old boolean still reads
-    assert profile.replace(localizer={"stop_at_first_valid": False}).localizer.place_loop == "best"
+    # the deprecated boolean alias is gone: refused as any unknown key
+    with pytest.raises(ProfileError, match="stop_at_first_valid"):
+        profile.replace(localizer={"stop_at_first_valid": False})

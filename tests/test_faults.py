@@ -20,6 +20,7 @@ from conftest import assert_same, rewrite_array, small_map, write_manifest
 from hierloc import images as images_module
 from hierloc import map as map_module
 from hierloc import service as service_module
+from hierloc import sources as sources_module
 from hierloc.cli import main as hierloc_main
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_profile
 from hierloc.features import SiftExtractor
@@ -27,8 +28,9 @@ from hierloc.geometry import Camera
 from hierloc.images import image_size_from_header, read_image
 from hierloc.map import MANIFEST, Map, MapError, verify_map
 from hierloc.metrics import build_report
+from hierloc.outputs import repair_torn_tail
 from hierloc.replay import query_path
-from hierloc.service import Service, ServiceError, repair_torn_tail
+from hierloc.service import Service, ServiceError
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
 
@@ -673,7 +675,7 @@ def test_service_full_done_disk_across_filesystems_leaves_no_partial_copy(tmp_pa
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(service_module.os, "replace", replace)
-    monkeypatch.setattr(service_module.shutil, "copyfile", copyfile)
+    monkeypatch.setattr(sources_module.shutil, "copyfile", copyfile)
     service, watch = _service(tmp_path, done=tmp_path / "other" / "done")
     service.io_retry_s = 0.001
     write_png(watch / "a.png")

@@ -170,7 +170,7 @@ def test_in_frame_deadline_stops_the_place_loop(synthetic, profile):
     image, camera, truth = queries[0]
     facing = int(oracle_prior_frames(map, truth, 1)[0])
     prior = np.array([facing, (facing + map.num_keyframes // 2) % map.num_keyframes], np.int32)
-    every = _governed(profile, 500.0, stop_at_first_valid=False)
+    every = _governed(profile, 500.0, place_loop="best")
     open_loop = Localizer(map, every.replace(governor={"deadline": False})).localize(image, camera, prior_frames=prior)
     assert open_loop.places_found == 2 and open_loop.places_tried == 2
     ticks = iter(np.arange(0.0, 1000.0, 1.0))  # each look at the clock: one more second gone

@@ -8,7 +8,8 @@ import numpy as np
 
 from hierloc.config import load_profile
 from hierloc.geometry import Camera
-from hierloc.service import Service, pending_frames
+from hierloc.service import Service
+from hierloc.sources import pending_frames
 
 
 class _Result:
@@ -85,3 +86,31 @@ def test_service_max_frames_and_empty_folder(tmp_path):
     service.run(poll_s=0.001, max_frames=2)
     assert len((tmp_path / "out.jsonl").read_text().splitlines()) == 2
     assert len(pending_frames(watch)) == 1
+
+
+def test_reload_closes_the_old_localizer_and_a_refused_one_keeps_it(tmp_path):
+    """SIGHUP's reload: the replaced localizer is closed (its worker thread and sessions), and a
+    reload that fails keeps the running one open."""
+
+    class Closing(_Localizer):
+        closed = False
+
+        def close(self):
+            self.closed = True
+
+    watch = tmp_path / "incoming"
+    watch.mkdir()
+    first, second = Closing(), Closing()
+    replies = iter([second, ValueError("bad profile")])
+
+    def reload():
+        reply = next(replies)
+        if isinstance(reply, Exception):
+            raise reply
+        return reply
+
+    service = Service(first, Camera("PINHOLE", 64, 48, (50, 50, 32, 24)), watch, tmp_path / "p.jsonl", reload=reload)
+    service._reload()
+    assert service.localizer is second and first.closed and not second.closed
+    service._reload()
+    assert service.localizer is second and not second.closed

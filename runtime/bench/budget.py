@@ -54,7 +54,7 @@ RUNNING = 21  # frames of the unconstrained run whose median sets the default (r
 
 
 def add_parsers(verbs) -> None:
-    p = verbs.add_parser("concurrency", help="latency saved by running the network beside SIFT")
+    p = verbs.add_parser("concurrency", help="latency saved by running the network beside the local features")
     _data_args(p, gt=False)
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--out", default=None)

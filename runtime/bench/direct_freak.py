@@ -26,8 +26,8 @@ of covisibility filter, the same P3P-RANSAC as the other methods. Same family of
 2D-3D search with an index, then covisibility), not a port; its accuracy and cost differ with
 the projection and the quantizer, which we do not have (maplab trains them on its own data).
 
-Timings use the localizer's profiler keys: ``sift`` (SIFT *and* FREAK: both are the feature
-stage of this baseline), ``matching``, ``pnp`` and ``total``.
+Timings use the localizer's profiler keys: ``features`` (SIFT *and* FREAK: both are the
+feature stage of this baseline), ``matching``, ``pnp`` and ``total``.
 
 Brute-force Hamming search is a numba kernel, popcount over 64-bit words (LLVM turns the
 bit-trick into ``popcnt`` / ``vpopcntq``), queries spread over the cores. Measured here (2

@@ -161,12 +161,9 @@ def _make_direct_freak(map, profile):
 
 # --- the hloc-style reference (issue 8) ----------------------------------------------------------
 def _hloc_available(map) -> tuple[bool, str]:
-    try:
-        from . import hloc
-    except ImportError:
-        return False, "not available: the hloc-style reference (hierloc.bench.hloc, issue 8) is not in this build"
-    probe = getattr(hloc, "available", None)
-    return probe() if callable(probe) else (True, "")
+    from . import hloc
+
+    return hloc.available()
 
 
 def _make_hloc(map, profile):

@@ -117,7 +117,7 @@ def cmd_soak(args) -> int:
     from ..config import load_profile
     from ..formats.queries import load_dataset_queries
     from ..map import Map
-    from ..service import Notifier, Service, make_localizer
+    from ..service import Notifier, Service, warm_localizer
     from ..sources import ImageSequenceSource
 
     root = Path(args.dataset)
@@ -127,7 +127,7 @@ def cmd_soak(args) -> int:
     profile = load_profile(args.profile)
     if args.prior:
         profile = profile.replace(localizer={"prior": args.prior})
-    localizer = make_localizer(Map.load(args.map), profile, camera)
+    localizer = warm_localizer(Map.load(args.map), profile, camera)
     # Processing rate, measured now on this machine: the played rate follows it.
     from ..images import read_image
 
