@@ -219,7 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
-    # evaluate lives with the benchmarks (runtime/bench/); only this verb imports it.
+    # evaluate lives with the benchmarks (runtime/bench/): its arguments come from bench.evaluate and
+    # bench.methods alone (hierloc.bench imports no verb), so `hierloc serve` loads no benchmark.
     from .bench.evaluate import add_arguments, cmd_evaluate
 
     add_arguments(p)

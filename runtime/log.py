@@ -40,10 +40,27 @@ class _StderrHandler(logging.StreamHandler):
 
 
 def add_log_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--log-level``/``-v``/``-q`` on ``parser`` and on every verb below it, so that they may
+    stand before or after the verb (``hierloc -q replay ...`` and ``hierloc replay -q ...``)."""
+    _log_group(parser, None)
+
+
+def _log_group(parser: argparse.ArgumentParser, default) -> None:
+    # A verb's copies default to SUPPRESS: a value given before the verb is not reset by it.
     group = parser.add_mutually_exclusive_group()
-    group.add_argument("--log-level", choices=LEVELS, default=None, help="log level on stderr (default: info)")
-    group.add_argument("-v", "--verbose", action="store_true", help="same as --log-level debug")
-    group.add_argument("-q", "--quiet", action="store_true", help="same as --log-level warning")
+    flag = {} if default is None else {"default": default}
+    group.add_argument("--log-level", choices=LEVELS, help="log level on stderr (default: info)", **flag)
+    group.add_argument("-v", "--verbose", action="store_true", help="same as --log-level debug", **flag)
+    group.add_argument("-q", "--quiet", action="store_true", help="same as --log-level warning", **flag)
+
+
+def add_verb_log_arguments(parser: argparse.ArgumentParser) -> None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for verb in dict.fromkeys(action.choices.values()):  # aliases map to the same parser
+                if not any("--log-level" in a.option_strings for a in verb._actions):
+                    _log_group(verb, argparse.SUPPRESS)
+                add_verb_log_arguments(verb)
 
 
 def level_from_args(args: argparse.Namespace) -> int:
@@ -71,6 +88,7 @@ def setup_logging(level: int = logging.INFO) -> logging.Logger:
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, errors: tuple = (ValueError, OSError)) -> int:
     """The one ``main`` of hierloc's command lines: parse, set up logging, run ``args.func``.
     Expected failures (bad input files, bad profiles) end with one log line and status 2."""
+    add_verb_log_arguments(parser)
     args = parser.parse_args(argv)
     setup_logging(level_from_args(args))
     try:

@@ -45,3 +45,17 @@ def test_features_sift_vs_xfeat_on_virtual_gallery(dataset, tmp_path, capsys):
     # the maps were kept: a second run reuses them
     assert main(["features", str(dataset("virtual_gallery")), "--maps", str(maps)]) == 0
     assert json.loads(capsys.readouterr().out)["datasets"]["virtual_gallery"]["maps"]["sift"]["reused"] is True
+
+
+def test_the_robot_cli_loads_no_benchmark():
+    """`hierloc serve` builds the whole parser: it may define evaluate's arguments, but must not
+    import the benchmarks (hierloc.bench imported every verb module once)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, hierloc.cli; hierloc.cli.build_parser(); "
+        "print(' '.join(sorted(m for m in sys.modules if m.startswith('hierloc.bench.'))))"
+    )
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert set(loaded) <= {"hierloc.bench.evaluate", "hierloc.bench.methods"}, loaded

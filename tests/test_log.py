@@ -46,3 +46,26 @@ def test_quiet_hides_info_and_keeps_warnings(capsys):
         assert "a debug line" in capsys.readouterr().err
     finally:
         setup_logging(logging.INFO)
+
+
+@pytest.mark.parametrize(
+    "program, argv, level",
+    [
+        ("hierloc", ["-q", "map", "info", "m"], logging.WARNING),
+        ("hierloc", ["map", "info", "-q", "m"], logging.WARNING),
+        ("hierloc", ["replay", "--map", "m", "--images", "i", "--out", "o", "-v"], logging.DEBUG),
+        ("hierloc", ["map", "info", "m"], logging.INFO),
+        ("hierloc", ["-v", "map", "info", "m"], logging.DEBUG),  # a verb without the flag keeps the program's
+        ("hierloc-bench", ["scale", "-q"], logging.WARNING),
+        ("hierloc-bench", ["scale", "--log-level", "error"], logging.ERROR),
+    ],
+)
+def test_log_flags_after_the_verb(program, argv, level):
+    """The README says every verb takes -q / -v / --log-level: before or after the verb."""
+    from hierloc.bench.cli import build_parser as bench_parser
+    from hierloc.cli import build_parser
+    from hierloc.log import add_verb_log_arguments
+
+    parser = build_parser() if program == "hierloc" else bench_parser()
+    add_verb_log_arguments(parser)
+    assert level_from_args(parser.parse_args(argv)) == level
