@@ -263,20 +263,8 @@ def _initialise_head(model, config, head_inputs, targets, log, validation_inputs
 
 
 # --- training -----------------------------------------------------------------------------------
-def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(config.seed)
-    log_file = run_dir / "log.jsonl"
-
-    def record(**entry):
-        log(" ".join(f"{k} {v:.5f}" if isinstance(v, float) else f"{k} {v}" for k, v in entry.items()))
-        with open(log_file, "a") as handle:  # append-only: flushed and fsync'ed per line (see hierloc.atomic)
-            handle.write(json.dumps(entry) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-
-    images = collect_images(config.images, config.excluded_queries, config.images_per_folder)
+def _teacher_targets_cached(config: DistillConfig, images, run_dir: Path, log):
+    """The teacher's descriptor of every image, from ``targets.npz`` when a run computed them."""
     names = [relative for _, relative in images]
     targets_file = run_dir / "targets.npz"
     if targets_file.is_file():
@@ -287,19 +275,82 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
         if cached_names != names:
             raise ValueError(f"{targets_file}: computed for other images; use a new RUN directory")
         log(f"teacher: reusing {len(targets)} targets from {targets_file}")
-    else:
-        start = time.perf_counter()
-        targets, teacher_info = teacher_targets(config.teacher, images, run_dir, log)
-        write_npz_atomic(targets_file, names=np.array(names), descriptors=targets, teacher=np.array(json.dumps(teacher_info)))
-        log(f"teacher: {len(targets)} descriptors of dim {targets.shape[1]} in {time.perf_counter() - start:.0f} s")
+        return targets, teacher_info
+    start = time.perf_counter()
+    targets, teacher_info = teacher_targets(config.teacher, images, run_dir, log)
+    write_npz_atomic(targets_file, names=np.array(names), descriptors=targets, teacher=np.array(json.dumps(teacher_info)))
+    log(f"teacher: {len(targets)} descriptors of dim {targets.shape[1]} in {time.perf_counter() - start:.0f} s")
+    return targets, teacher_info
 
-    model = build_student(config, targets.shape[1])
+
+def _student(config: DistillConfig, dim: int, log):
+    """The student, its encoder from ImageNet weights when ``config.weights`` names them."""
+    model = build_student(config, dim)
     if config.weights:
         state = torch.load(config.weights, map_location="cpu", weights_only=True)
         log(
             f"encoder: {load_imagenet_features(model, state, config.slice_weights)} ImageNet tensors from {config.weights}"
             + (" (sliced to width %g)" % config.width if config.slice_weights and config.width != 1.0 else "")
         )
+    return model
+
+
+def _optimiser(model, config: DistillConfig):
+    encoder_params = [p for p in model.features.parameters() if p.requires_grad]
+    return torch.optim.AdamW(
+        [
+            {"params": encoder_params, "lr": config.encoder_lr},
+            {"params": list(model.netvlad.parameters()) + list(model.projection.parameters()), "lr": config.lr},
+        ],
+        weight_decay=config.weight_decay,
+    )
+
+
+def _recorder(log_file: Path, log):
+    """``record(**entry)``: one line to ``log`` and one JSON line to ``log_file`` per call."""
+
+    def record(**entry):
+        log(" ".join(f"{k} {v:.5f}" if isinstance(v, float) else f"{k} {v}" for k, v in entry.items()))
+        with open(log_file, "a") as handle:  # append-only: flushed and fsync'ed per line (see hierloc.atomic)
+            handle.write(json.dumps(entry) + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    return record
+
+
+def _set_learning_rate(optimiser, config: DistillConfig, epoch: int) -> None:
+    # closed-form cosine decay, so a resumed run (even with another --epochs) gets the right rate
+    factor = 0.5 * (1.0 + math.cos(math.pi * epoch / max(config.epochs, 1)))
+    for group, base in zip(optimiser.param_groups, (config.encoder_lr, config.lr)):
+        group["lr"] = base * factor
+
+
+def _train_epoch(optimiser, shuffled: np.ndarray, batch_size: int, batch) -> float:
+    """One pass over ``shuffled`` samples in sorted chunks; ``batch(chunk)`` -> (student out,
+    teacher targets). Returns the mean squared distance over the epoch."""
+    total, count = 0.0, 0
+    for begin in range(0, len(shuffled), batch_size):
+        chunk = np.sort(shuffled[begin : begin + batch_size])
+        out, target = batch(chunk)
+        loss = ((out - target) ** 2).sum(dim=1).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        total += loss.item() * len(chunk)
+        count += len(chunk)
+    return total / max(count, 1)
+
+
+def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    record = _recorder(run_dir / "log.jsonl", log)
+
+    images = collect_images(config.images, config.excluded_queries, config.images_per_folder)
+    targets, teacher_info = _teacher_targets_cached(config, images, run_dir, log)
+    model = _student(config, targets.shape[1], log)
     info = {
         "student": model.config.to_dict(),
         "distill": asdict(config),
@@ -336,14 +387,7 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
     training_samples = (training_images[:, None] * copies + np.arange(copies)[None]).reshape(-1)
     validation_samples = validation_images * copies  # clean copies only
 
-    encoder_params = [p for p in model.features.parameters() if p.requires_grad]
-    optimiser = torch.optim.AdamW(
-        [
-            {"params": encoder_params, "lr": config.encoder_lr},
-            {"params": list(model.netvlad.parameters()) + list(model.projection.parameters()), "lr": config.lr},
-        ],
-        weight_decay=config.weight_decay,
-    )
+    optimiser = _optimiser(model, config)
     checkpoint_file = run_dir / "checkpoint.pt"
     first_epoch = 0
     if checkpoint_file.is_file():
@@ -364,12 +408,6 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
             inputs(np.sort(validation_samples), rng),
             targets[np.sort(validation_images)],
         )
-
-    def set_learning_rate(epoch: int) -> None:
-        # closed-form cosine decay, so a resumed run (even with another --epochs) gets the right rate
-        factor = 0.5 * (1.0 + math.cos(math.pi * epoch / max(config.epochs, 1)))
-        for group, base in zip(optimiser.param_groups, (config.encoder_lr, config.lr)):
-            group["lr"] = base * factor
 
     def evaluate(samples: np.ndarray) -> float:
         if len(samples) == 0:
@@ -402,23 +440,17 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
         keep_if_best(-1, validation_loss)
     for epoch in range(first_epoch, config.epochs):
         start = time.perf_counter()
-        set_learning_rate(epoch)
+        _set_learning_rate(optimiser, config, epoch)
         model.train()
         model.features.eval()  # batch-norm statistics stay ImageNet's: batches are small and correlated
         epoch_rng = np.random.default_rng(config.seed + 1000 + epoch)
-        shuffled = epoch_rng.permutation(training_samples)
-        total, count = 0.0, 0
-        for begin in range(0, len(shuffled), config.batch_size):
-            chunk = np.sort(shuffled[begin : begin + config.batch_size])
-            out = forward(inputs(chunk, epoch_rng))
-            loss = ((out - torch.from_numpy(targets[chunk // copies])) ** 2).sum(dim=1).mean()
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            total += loss.item() * len(chunk)
-            count += len(chunk)
+
+        def batch(chunk, rng=epoch_rng):
+            return forward(inputs(chunk, rng)), torch.from_numpy(targets[chunk // copies])
+
+        train_loss = _train_epoch(optimiser, epoch_rng.permutation(training_samples), config.batch_size, batch)
         validation_loss = evaluate(validation_samples)
-        record(epoch=epoch, train_loss=total / max(count, 1), validation_loss=validation_loss, seconds=time.perf_counter() - start)
+        record(epoch=epoch, train_loss=train_loss, validation_loss=validation_loss, seconds=time.perf_counter() - start)
         keep_if_best(epoch, validation_loss)
         _atomic_torch_save({"model": model.state_dict(), "optimiser": optimiser.state_dict(), "epoch": epoch}, checkpoint_file)
     if not checkpoint_file.is_file():

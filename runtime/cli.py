@@ -149,7 +149,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc", description=__doc__)
     add_log_arguments(parser)
     verbs = parser.add_subparsers(dest="verb", required=True)
+    _add_map_verbs(verbs)
+    _add_run_verbs(verbs)
+    _add_serve_verb(verbs)
+    return parser
 
+
+def _add_map_verbs(verbs) -> None:
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
 
@@ -193,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("map")
     p.set_defaults(func=cmd_map_verify)
 
+
+def _add_run_verbs(verbs) -> None:
     p = verbs.add_parser("demo", help="build the built-in synthetic scene's map and localize its second trajectory")
     p.add_argument(
         "--cache",
@@ -226,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(p)
     p.set_defaults(func=cmd_evaluate)
 
+
+def _add_serve_verb(verbs) -> None:
     p = verbs.add_parser("serve", help="the robot's service: localize a camera stream or dropped frames (systemd)")
     p.add_argument("--map", required=True)
     p.add_argument(
@@ -270,7 +280,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")
     p.set_defaults(func=cmd_serve)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -254,9 +254,44 @@ class GovernorConfig:
         _check(0.5 <= self.tail_quantile < 1, "tail_quantile must be in [0.5, 1)")
 
 
+@dataclass(frozen=True)
+class Knobs:
+    """What one frame runs with: the paper's N and ε, the query's working resolution and keypoint
+    budget, places tried, the RANSAC cap, stream overlap. From the profile (:meth:`of_profile`),
+    the governor's rung (:meth:`GovernorSetting.to_knobs`) or the caller; ``Result.setting``."""
+
+    num_prior_frames: int = 10
+    epsilon: float = 3.0
+    resize_max: int = 640
+    max_keypoints: int = 2000
+    max_places: int = 0  # 0: all
+    pose_iterations: int = 10_000
+    prior_overlap: bool = False
+
+    @classmethod
+    def of_profile(cls, profile) -> Knobs:
+        """The profile's own knobs (what runs without a governor)."""
+        return cls(
+            num_prior_frames=int(profile.retrieval.num_prior_frames),
+            epsilon=float(profile.matching.epsilon),
+            resize_max=int(profile.features.resize_max),
+            max_keypoints=int(profile.features.max_keypoints),
+            max_places=int(profile.localizer.max_places),
+            pose_iterations=int(profile.pose.iterations),
+        )
+
+    def as_dict(self) -> dict:
+        return {name: getattr(self, name) for name in KNOB_FIELDS}
+
+
+#: The knobs' one order (reports, calibration tables, ``GovernorSetting.knobs``).
+KNOB_FIELDS = tuple(f.name for f in dataclasses.fields(Knobs))
+
+
 @dataclass
 class GovernorSetting:
-    """One candidate setting of the governor (a rung), with what calibration measured for it."""
+    """One candidate setting of the governor (a rung): its :class:`Knobs` (the first seven
+    fields, flat as the device profiles write them) and what calibration measured for it."""
 
     num_prior_frames: int = 10  # the paper's N
     epsilon: float = 3.0  # the paper's ε
@@ -291,16 +326,11 @@ class GovernorSetting:
         )
         _check(self.places_tried >= 0, "places_tried must be >= 0")
 
+    def to_knobs(self) -> Knobs:
+        return Knobs(**{name: getattr(self, name) for name in KNOB_FIELDS})
+
     def knobs(self) -> tuple:
-        return (
-            self.num_prior_frames,
-            self.epsilon,
-            self.resize_max,
-            self.max_keypoints,
-            self.max_places,
-            self.pose_iterations,
-            self.prior_overlap,
-        )
+        return tuple(getattr(self, name) for name in KNOB_FIELDS)
 
 
 @dataclass

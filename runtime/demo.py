@@ -109,7 +109,9 @@ def make_localizer(map, profile: Profile):
     """A localizer with the retrieval prior when it can run on this map, else the ``all`` prior.
     Returns (localizer, prior name, why retrieval is not used or "")."""
     from .localizer import Localizer
+    from .threads import configure_threads
 
+    configure_threads(profile.replace(localizer={"prior": "retrieval"}))
     try:
         return Localizer(map, profile.replace(localizer={"prior": "retrieval"})), "retrieval", ""
     except ValueError as error:  # no model, or a map without keyframe descriptors

@@ -143,6 +143,13 @@ class Governor:
                 f"device {self.device.name!r}: no setting within the profile's limits "
                 f"(max_keypoints <= {limits.max_keypoints}, resize_max <= {limits.resize_max})"
             )
+        sizes = sorted({int(s.resize_max) for s in settings} - {int(limits.resize_max)})
+        if limits.kind == "xfeat" and sizes:
+            raise ProfileError(
+                f"profile {profile.name!r}: governor settings change resize_max to {sizes}, but XFeat runs "
+                f"fixed-size graphs (models/xfeat_WxH.onnx, {limits.resize_max} px wide): with "
+                f"features.kind: xfeat keep every governor setting at resize_max {limits.resize_max}"
+            )
         base = [float(self.model.stages_ms(s).sum()) for s in settings]
         order = sorted(range(len(settings)), key=lambda i: (-settings[i].recall, base[i]))
         #: candidates, most accurate first
@@ -258,3 +265,52 @@ class Governor:
         if predicted > 0:
             self._frame_ratios.append(total / predicted)
         self._frames_at_setting += 1
+
+
+# --- the frame's budget, as the localizer sees it ----------------------------------------------
+class NoBudget:
+    """A frame's :class:`~hierloc.config.Knobs` and optional deadline (a ``clock()`` value),
+    with no governor: the profile's knobs, or the caller's. The localizer asks it before each
+    place after the first (:meth:`stop_before`) and for the RANSAC cap (:meth:`pose_iterations`),
+    and hands it the frame's timings (:meth:`observe`)."""
+
+    def __init__(self, knobs, deadline: float | None = None, clock=time.perf_counter):
+        self.knobs = knobs
+        self.deadline = deadline
+        self.clock = clock
+
+    def stop_before(self, index: int, points: int, tried: int, keypoints: int) -> str:
+        """Why place ``index`` (of ``points`` points) must not be started ("" when it may)."""
+        if self.deadline is not None and tried and self.clock() >= self.deadline:
+            return f"deadline passed after {tried} place(s)"
+        return ""
+
+    def pose_iterations(self, matches: int, cap: int) -> int:
+        return int(cap)
+
+    def observe(self, timings: dict[str, float]) -> None:
+        """Nothing learns from the frame."""
+
+
+class GovernedBudget(NoBudget):
+    """The governor's rung for this frame, its deadline (unless the caller gives one), and its
+    in-frame hooks: a place predicted not to fit is not started, RANSAC is capped by the time left."""
+
+    def __init__(self, governor: Governor, deadline: float | None = None):
+        knobs = governor.begin_frame().to_knobs()
+        if deadline is None and governor.config.deadline:
+            deadline = governor.deadline()
+        super().__init__(knobs, deadline, governor.clock)
+        self.governor = governor
+
+    def stop_before(self, index: int, points: int, tried: int, keypoints: int) -> str:
+        why = super().stop_before(index, points, tried, keypoints)
+        if not why and not self.governor.place_fits(keypoints, points, self.knobs.epsilon, tried):
+            why = f"deadline: place {index} cannot fit in the budget"
+        return why
+
+    def pose_iterations(self, matches: int, cap: int) -> int:
+        return self.governor.pose_iterations(matches, cap)
+
+    def observe(self, timings: dict[str, float]) -> None:
+        self.governor.observe(timings)

@@ -48,6 +48,8 @@ than a larger one, as in the paper.
 
 from __future__ import annotations
 
+from typing import NamedTuple, Protocol
+
 import cv2
 import numpy as np
 
@@ -125,6 +127,27 @@ def _sqnorm_u8(descriptors, out):
             v = float(descriptors[i, k])
             s += v * v
         out[i] = s
+
+
+class Matches(NamedTuple):
+    """2D-3D matches of a query against a place: views into the matcher's buffers, valid until
+    its next call."""
+
+    query: np.ndarray  # query keypoint index
+    point: np.ndarray  # global map point index
+    distance: np.ndarray
+    ratio: np.ndarray  # quality, smaller is better (d1/d2; PROSAC's order)
+
+    def __len__(self) -> int:  # the number of matches, not of fields
+        return len(self.query)
+
+
+class PlaceMatcher(Protocol):
+    """What the localizer matches a place with: :class:`Matcher`, or a baseline's (FREAK)."""
+
+    def match(self, query_descriptors: np.ndarray, place, epsilon: float) -> Matches: ...
+
+    def warm_up(self) -> None: ...
 
 
 class Matcher:
@@ -205,6 +228,14 @@ class Matcher:
             self(query, np.arange(min(2, len(self.descriptors)), dtype=np.int32), 0.0)
             if self.observation_descriptors is not None:
                 self.match_frames(query, np.zeros(1, dtype=np.int32))
+
+    def match(self, query_descriptors: np.ndarray, place, epsilon: float) -> Matches:
+        """:class:`PlaceMatcher`: the query against ``place`` (its points' descriptors, or with
+        ``matching.descriptors: observations`` every observation of its keyframes)."""
+        if self.config.descriptors == "observations":
+            return Matches(*self.match_frames(query_descriptors, place.prior_frames))
+        query, point, distance = self(query_descriptors, place.point_indices, epsilon)
+        return Matches(query, point, distance, self.last_ratio)
 
     def __call__(self, query_descriptors: np.ndarray, point_indices: np.ndarray, epsilon: float | None = None):
         """Match; returns ``(query_index, point_index, distance)`` views of length = matches

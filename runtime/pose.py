@@ -19,6 +19,8 @@ the two follow one convention, so OpenCV gets them as they are, with no 0.5 offs
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -211,3 +213,53 @@ def _finish(points_2d, points_3d, K, distortion, config, rvec, tvec, inliers) ->
     if not np.isfinite(camera_from_world).all():
         return _failure("non-finite pose")
     return PoseEstimate(True, camera_from_world, invert_pose(camera_from_world), len(inliers), inliers)
+
+
+def accepted(num_inliers: int, num_matches: int, config) -> bool:
+    """The acceptance test of a pose (``localizer.accept_*``): enough inliers, and enough of the
+    matches: a wrong place gives a pose that a few matches agree with by chance."""
+    if num_inliers < config.accept_min_inliers:
+        return False
+    return num_matches > 0 and num_inliers >= config.accept_min_inlier_ratio * num_matches
+
+
+class PoseStage:
+    """PnP on one place's (or the pooled) matches, then the acceptance test: ``solve`` gives the
+    accepted :class:`PoseEstimate` or None and why, and the RANSAC iterations it was granted."""
+
+    def __init__(self, pose_config, accept_config, profiler=None, clock=time.perf_counter):
+        self.config = pose_config
+        self.accept = accept_config
+        self.profiler = profiler
+        self.clock = clock
+
+    def need(self, num_matches: int) -> int:
+        """The inliers a pose of ``num_matches`` matches must have to be accepted."""
+        accept = self.accept
+        return max(self.config.min_inliers, accept.accept_min_inliers, int(np.ceil(accept.accept_min_inlier_ratio * num_matches)))
+
+    def solve(self, points_2d, points_3d, quality, camera, label: str, deadline=None, iterations: int | None = None):
+        """(estimate or None, why, RANSAC iterations granted). ``iterations``: the frame's RANSAC
+        cap (the knobs', or what the time left allows)."""
+        config = self.config
+        if iterations is not None and iterations != config.iterations:
+            config = dataclasses.replace(config, iterations=int(iterations))
+        num_matches = len(points_2d)
+        need = self.need(num_matches)
+        if num_matches < need:
+            return None, f"{label}: {num_matches} matches (< {need})", 0
+        with self.profiler.stage("pnp") if self.profiler is not None else contextlib.nullcontext():
+            estimate = estimate_pose(points_2d, points_3d, camera, config, quality=quality, need=need, deadline=deadline, clock=self.clock)
+        granted = int(estimate.iterations or config.iterations)
+        if not estimate.success:
+            return None, f"{label}: {estimate.reason}", granted
+        if not accepted(estimate.num_inliers, num_matches, self.accept):
+            return (
+                None,
+                (
+                    f"{label}: pose rejected ({estimate.num_inliers} inliers of {num_matches} matches; "
+                    f"acceptance needs {self.accept.accept_min_inliers} and a ratio of {self.accept.accept_min_inlier_ratio})"
+                ),
+                granted,
+            )
+        return estimate, "", granted

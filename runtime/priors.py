@@ -12,6 +12,8 @@ Every source returns int32 keyframe indices, best first.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+
 import numpy as np
 
 PRIOR_SOURCES = ("retrieval", "oracle", "all")
@@ -63,3 +65,87 @@ def make_prior_source(name: str, map, profile):
     if name == "oracle":
         return None
     raise ValueError(f"unknown prior source {name!r}; use one of {PRIOR_SOURCES}")
+
+
+class PriorStage:
+    """The prior frames of each frame, from ``source`` (``prior_frames(gray, num)``, optionally
+    ``last_timings``): in a worker thread beside the local features when ``concurrent`` (ONNX
+    Runtime and OpenCV release the GIL: one core each), else after them.
+
+    With the knobs' ``prior_overlap`` (a stream), frame k takes frame k-1's prior frames and its
+    own network job runs beside all of frame k, serving frame k+1; the first such frame runs its
+    own job beside its features and keeps the result for the next one.
+    ``start(gray, num, overlap, given)`` returns a job whose ``wait(profiler)`` gives the int32
+    prior frames and adds the network's timings to the profiler."""
+
+    def __init__(self, source, concurrent: bool):
+        self.source = source
+        self._worker = ThreadPoolExecutor(1, "hierloc-prior") if concurrent else None
+        self._overlap_job: Future | None = None  # the network job of the previous frame
+        self._overlap_gray = None  # its own copy of the frame: the caller may reuse its buffer
+
+    def _prior(self, gray: np.ndarray, num: int) -> np.ndarray:
+        if self.source is None:
+            raise ValueError(
+                "the oracle prior needs the ground truth: compute it with "
+                "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
+            )
+        return self.source.prior_frames(gray, num)
+
+    def _timings(self) -> dict:
+        return dict(getattr(self.source, "last_timings", None) or {})
+
+    def start(self, gray: np.ndarray, num: int, overlap: bool = False, given=None) -> _PriorJob:
+        if given is not None:
+            return _PriorJob(lambda: (given, {}))
+        if self._worker is None or self.source is None:
+            return _PriorJob(lambda: (self._prior(gray, num), self._timings()))
+        if overlap and self._overlap_job is not None:
+            previous, self._overlap_job = self._overlap_job, None
+
+            def overlapped():
+                prior, timings = previous.result()
+                self._overlap_job = self._submit_copy(gray, num)
+                # the network ran beside the previous frame: only its global search is this frame's
+                return prior, {"global_search": timings.get("global_search", 0.0)}
+
+            return _PriorJob(overlapped)
+        if self._overlap_job is not None:  # stale (the knobs changed), and it reads our buffer
+            self._overlap_job.result()
+            self._overlap_job = None
+        pending = self._worker.submit(self._prior, gray, num)
+
+        def beside():
+            prior = pending.result()
+            if overlap:  # the first overlapped frame: served to the next as if its job ran beside this one
+                self._overlap_job = Future()
+                self._overlap_job.set_result((np.asarray(prior, dtype=np.int32).copy(), {}))
+            return prior, self._timings()
+
+        return _PriorJob(beside)
+
+    def _submit_copy(self, gray: np.ndarray, num: int) -> Future:
+        # One buffer is enough: the previous job's result is always taken before the next is submitted.
+        if self._overlap_gray is None or self._overlap_gray.shape != gray.shape:
+            self._overlap_gray = np.empty_like(gray)
+        own = self._overlap_gray
+        np.copyto(own, gray)
+        return self._worker.submit(lambda: (self._prior(own, num), self._timings()))
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
+
+class _PriorJob:
+    def __init__(self, result):
+        self._result = result
+
+    def wait(self, profiler=None) -> np.ndarray:
+        prior, timings = self._result()
+        if profiler is not None:
+            for stage in ("network", "global_search"):
+                if timings.get(stage) is not None:
+                    profiler.add_ms(stage, float(timings[stage]))
+        return np.asarray(prior, dtype=np.int32).reshape(-1)

@@ -32,6 +32,7 @@ from .config import Profile, load_profile
 from .geometry import Camera, pose_error, pose_to_qt
 from .images import IMAGE_SUFFIXES, read_image
 from .log import Progress
+from .threads import configure_threads
 
 
 def list_images(images_dir: Path) -> list[str]:
@@ -185,6 +186,7 @@ def replay(
     if localizer is None:
         if not isinstance(map, Map):
             map = Map.load(map)
+        configure_threads(profile)
         localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)

@@ -33,11 +33,8 @@ refused above ``features.max_image_pixels`` from their header, before decoding.
 
 from __future__ import annotations
 
-import fcntl
 import os
 import signal
-import socket
-import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -50,83 +47,12 @@ from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
 from .outputs import JsonlOutput, LatestOutput
 from .sources import FolderSource, frame_problem
+from .systemd import Notifier, StartupExtender, take_lock
 
 log = get_logger("service")
 
 LOCK_NAME = ".hierloc-serve.lock"
 MAX_REASON_CHARS = 2000  # a failed frame's reason, as it goes into the record and the journal
-
-
-class ServiceError(ValueError):
-    """The service cannot start (another instance holds the incoming folder or the output)."""
-
-
-def take_lock(path: Path):
-    """An exclusive lock on ``path`` held while the returned handle is open (flock: released by
-    the kernel when the process dies, so a crash leaves no stale lock)."""
-    handle = open(path, "a+")
-    try:
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        handle.close()
-        raise ServiceError(f"{path}: another hierloc serve is running on this folder or output") from None
-    handle.seek(0)
-    handle.truncate()
-    handle.write(f"{os.getpid()}\n")
-    handle.flush()
-    return handle
-
-
-class Notifier:
-    """sd_notify without libsystemd: one datagram per message to $NOTIFY_SOCKET, if set."""
-
-    def __init__(self, address: str | None = None):
-        address = os.environ.get("NOTIFY_SOCKET") if address is None else address
-        if address and address.startswith("@"):
-            address = "\0" + address[1:]  # abstract namespace
-        self.address = address or None
-        self._socket = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) if self.address else None
-        self._lock = threading.Lock()
-
-    def __call__(self, message: str) -> None:
-        if self._socket is None:
-            return
-        with self._lock:
-            try:
-                self._socket.sendto(message.encode(), self.address)
-            except OSError:
-                pass  # systemd gone or not listening: nothing to tell
-
-    def close(self) -> None:
-        if self._socket is not None:
-            self._socket.close()
-
-
-class StartupExtender:
-    """While a long first start runs (a TensorRT engine build: minutes), ask systemd for more
-    time in ``step_s`` steps, up to ``max_s`` in all, so TimeoutStartSec= still ends a hung one."""
-
-    def __init__(self, notify, enabled: bool, step_s: float = 30.0, max_s: float = 1200.0):
-        self.notify, self.enabled, self.step_s, self.max_s = notify, enabled, step_s, max_s
-        self._done = threading.Event()
-        self._thread = None
-
-    def __enter__(self):
-        if self.enabled:
-            self._thread = threading.Thread(target=self._run, name="hierloc-extend", daemon=True)
-            self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        started = time.monotonic()
-        while not self._done.is_set() and time.monotonic() - started < self.max_s:
-            self.notify(f"EXTEND_TIMEOUT_USEC={int(2 * self.step_s * 1e6)}")
-            self._done.wait(self.step_s)
-
-    def __exit__(self, *exc):
-        self._done.set()
-        if self._thread is not None:
-            self._thread.join(timeout=1.0)
 
 
 def setting_of(localizer, result=None) -> tuple[dict, dict]:
@@ -434,7 +360,9 @@ def serve_profile(args):
 def warm_localizer(map, profile, camera):
     """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network."""
     from .localizer import Localizer
+    from .threads import configure_threads
 
+    configure_threads(profile)
     localizer = Localizer(map, profile)  # raises (before READY) when the map and profile cannot localize
     localizer.localize(np.zeros((camera.height, camera.width), np.uint8), camera)
     localizer.profiler.reset()

@@ -30,7 +30,8 @@ from hierloc.map import MANIFEST, Map, MapError, verify_map
 from hierloc.metrics import build_report
 from hierloc.outputs import repair_torn_tail
 from hierloc.replay import query_path
-from hierloc.service import Service, ServiceError
+from hierloc.service import Service
+from hierloc.systemd import ServiceError
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
 

@@ -206,18 +206,6 @@ def test_map_built_with_other_feature_settings_is_refused(synthetic, profile):
 
 
 # --- place loop, acceptance test, deadline (issue 8) ---------------------------------------------
-def test_acceptance_test_values():
-    from hierloc.config import LocalizerConfig
-    from hierloc.localizer import accepted
-
-    config = LocalizerConfig(accept_min_inliers=12, accept_min_inlier_ratio=0.25)
-    assert accepted(12, 48, config)  # exactly at both bounds
-    assert not accepted(11, 20, config)  # too few inliers
-    assert not accepted(12, 49, config)  # 12 / 49 < 0.25
-    assert not accepted(12, 0, config)
-    assert accepted(100, 100, LocalizerConfig(accept_min_inlier_ratio=1.0))
-
-
 def test_acceptance_ratio_rejects_a_pose_with_little_support(synthetic, profile):
     map, queries = synthetic
     image, camera, truth = queries[0]
@@ -321,29 +309,30 @@ def test_prior_overlap_uses_the_previous_frames_prior(synthetic, profile):
     assert plain.prior_frames.tolist() == [3] and len(source.seen) == 4
 
 
-def test_blas_threads_follow_the_network_beside_the_features(synthetic, profile):
+def test_blas_threads_follow_the_network_beside_the_features(profile):
     """matching.blas_threads 0 (auto): one BLAS thread when the network runs beside the local
     features (OpenBLAS's spinning idle workers stole their cores), the library's default otherwise;
-    a number is applied as it is. Process-wide, like cv2.setNumThreads: restored afterwards."""
+    a number is applied as it is. Process-wide, like cv2.setNumThreads: set by the program
+    (configure_threads), never by building a Localizer; restored afterwards."""
     from threadpoolctl import threadpool_info, threadpool_limits
+
+    from hierloc.threads import configure_threads
 
     def blas_threads():
         return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
 
-    map, _ = synthetic
-    source = type("Source", (), {"prior_frames": lambda self, gray, num: np.zeros(1, np.int32), "last_timings": {}})()
     original = threadpool_limits(limits=None)  # records the current limits, changes nothing
     try:
         if not blas_threads():
             pytest.skip("numpy is not linked to a BLAS threadpoolctl knows")
         threadpool_limits(2, user_api="blas")
-        Localizer(map, profile.replace(localizer={"prior": "oracle"}))
+        assert configure_threads(profile.replace(localizer={"prior": "oracle"}))["blas"] == 0
         assert blas_threads() == {2}  # nothing runs beside: untouched
-        Localizer(map, profile.replace(localizer={"prior": "retrieval", "concurrent": False}), prior_source=source)
+        configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": False}))
         assert blas_threads() == {2}
-        Localizer(map, profile.replace(localizer={"prior": "retrieval", "concurrent": True}), prior_source=source)
+        assert configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": True})) == {"opencv": 1, "blas": 1}
         assert blas_threads() == {1}
-        Localizer(map, profile.replace(localizer={"prior": "oracle"}, matching={"blas_threads": 2}))
+        configure_threads(profile.replace(localizer={"prior": "oracle"}, matching={"blas_threads": 2}))
         assert blas_threads() == {2}
     finally:
         original.restore_original_limits()

@@ -149,3 +149,15 @@ def replace_config(config, **changes):
     from dataclasses import replace
 
     return replace(config, **changes)
+
+
+def test_acceptance_test_values():
+    from hierloc.config import LocalizerConfig
+    from hierloc.pose import accepted
+
+    config = LocalizerConfig(accept_min_inliers=12, accept_min_inlier_ratio=0.25)
+    assert accepted(12, 48, config)  # exactly at both bounds
+    assert not accepted(11, 20, config)  # too few inliers
+    assert not accepted(12, 49, config)  # 12 / 49 < 0.25
+    assert not accepted(12, 0, config)
+    assert accepted(100, 100, LocalizerConfig(accept_min_inlier_ratio=1.0))

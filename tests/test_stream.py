@@ -16,7 +16,6 @@ from hierloc.covariance import pose_covariance, reprojection_jacobian
 from hierloc.formats.poses import KEYS, encode, make_record
 from hierloc.geometry import Camera, pose_matrix, qvec_to_rotmat
 from hierloc.outputs import JsonlOutput, OutputError, UdpOutput, UnixOutput, open_output, repair_torn_tail
-from hierloc.service import Notifier, StartupExtender
 from hierloc.sources import (
     CameraSource,
     Frame,
@@ -29,6 +28,7 @@ from hierloc.sources import (
     load_calibration,
     open_source,
 )
+from hierloc.systemd import Notifier, StartupExtender
 
 
 def _images(folder, count, size=(24, 32)):

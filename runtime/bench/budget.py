@@ -28,6 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import GovernorSetting
+from ..places import Trial
+from ..threads import configure_threads
 
 #: The calibration grid: (N, ε, resize_max, max_keypoints, max_places, pose_iterations[, prior_overlap]).
 #: The paper's Table 5 rows (N and ε at 640 px), each other knob alone, and cheap combinations.
@@ -51,6 +53,10 @@ DEFAULT_GRID = (
 )
 WARM_UP_FRAMES = 20
 RUNNING = 21  # frames of the unconstrained run whose median sets the default (relative) budgets
+
+
+#: column of each Trial field in the calibration log
+TRIAL = {name: i for i, name in enumerate(Trial._fields)}
 
 
 def add_parsers(verbs) -> None:
@@ -95,6 +101,7 @@ def _load(args):
     from ..map import Map
 
     profile = load_profile(args.profile)
+    configure_threads(profile)
     built = Map.load(args.map)
     queries = load_dataset_queries(args.queries)
     gt = load_queries_gt(args.gt) if getattr(args, "gt", None) else None
@@ -251,9 +258,8 @@ def cmd_calibrate(args) -> int:
     with_network = localizer.prior_source is not None and profile.localizer.prior == "retrieval"
     if not with_network:
         raise ValueError("calibrate needs the retrieval prior (a map with keyframe descriptors and a model)")
-    localizer.place_log = []
     frames = {i: [] for i in range(len(grid))}  # per setting: (timings, keypoints, mpix, tried, error)
-    places = []  # (epsilon, keypoints, place_points, matches, iterations, match_ms, pnp_ms)
+    places = []  # hierloc.places.Trial of every frame: (epsilon, keypoints, points, matches, iterations, match_ms, pnp_ms)
     # One untimed frame per setting first (first-call costs: SIFT pyramid buffers, FLANN).
     for s in grid:
         localizer.localize(images[queries[0][0]], queries[0][1], setting=s)
@@ -274,9 +280,9 @@ def cmd_calibrate(args) -> int:
             elif result.success and gt is None:
                 error = 0.0
             frames[i].append(
-                (result.timings, result.num_keypoints, _working_mpixels(camera, s.resize_max), len(localizer.place_log), error)
+                (result.timings, result.num_keypoints, _working_mpixels(camera, s.resize_max), len(result.trials), error)
             )  # PnP attempts (a pooled loop: one)
-            places.extend(localizer.place_log)
+            places.extend(result.trials)
         print(f"calibrate: frame {f + 1}/{len(queries)} ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
 
     every = [r for rows in frames.values() for r in rows]
@@ -294,13 +300,15 @@ def cmd_calibrate(args) -> int:
     )
     a, b, c = _fit([np.ones(len(every)), np.array([r[2] for r in every]), np.array([r[1] for r in every]) / 1e3], features_ms)
     device.features_base_ms, device.features_per_mpixel_ms, device.features_per_kkeypoint_ms = a, b, c
-    log = np.array(places, dtype=np.float64).reshape(-1, 7)
+    log = np.array(places, dtype=np.float64).reshape(-1, len(Trial._fields))
     for epsilon in sorted({s.epsilon for s in grid}):
-        rows = log[log[:, 0] == epsilon]
-        base, slope = _fit([np.ones(len(rows)), rows[:, 1] * rows[:, 2] / 1e6], rows[:, 5])
+        rows = log[log[:, TRIAL["epsilon"]] == epsilon]
+        base, slope = _fit([np.ones(len(rows)), rows[:, TRIAL["keypoints"]] * rows[:, TRIAL["points"]] / 1e6], rows[:, TRIAL["match_ms"]])
         device.matching.append(MatchingCost(epsilon=epsilon, base_ms=base, per_mpair_ms=slope))
-    posed = log[log[:, 4] > 0]
-    device.pnp_base_ms, device.pnp_per_mmatch_iteration_ms = _fit([np.ones(len(posed)), posed[:, 3] * posed[:, 4] / 1e6], posed[:, 6])
+    posed = log[log[:, TRIAL["iterations"]] > 0]
+    device.pnp_base_ms, device.pnp_per_mmatch_iteration_ms = _fit(
+        [np.ones(len(posed)), posed[:, TRIAL["matches"]] * posed[:, TRIAL["iterations"]] / 1e6], posed[:, TRIAL["pnp_ms"]]
+    )
     threshold = float(args.threshold)
     per_setting = []
     for i, s in enumerate(grid):
@@ -314,12 +322,7 @@ def cmd_calibrate(args) -> int:
         s.total_ms = round(float(np.median([r[0]["total"] for r in rows])), 3)
         per_setting.append(
             {
-                "knobs": dict(
-                    zip(
-                        ("num_prior_frames", "epsilon", "resize_max", "max_keypoints", "max_places", "pose_iterations", "prior_overlap"),
-                        s.knobs(),
-                    )
-                ),
+                "knobs": s.to_knobs().as_dict(),
                 "recall": s.recall,
                 "localized": sum(r[4] is not None for r in rows),
                 "median_error": _p(errors),
@@ -389,11 +392,11 @@ def _place_quantities(grid, frames, log) -> None:
         rows_of[i].extend(range(position, position + int(tried)))
         position += int(tried)
     for i, s in enumerate(grid):
-        rows = log[rows_of[i]] if rows_of[i] and position == len(log) else np.zeros((0, 7))
-        s.place_points = round(float(np.median(rows[:, 2])), 1) if len(rows) else 0.0
-        s.matches = round(float(np.median(rows[:, 3])), 1) if len(rows) else 0.0
-        posed = rows[rows[:, 4] > 0] if len(rows) else rows
-        s.pose_iterations_run = round(float(np.median(posed[:, 4])), 1) if len(posed) else 0.0
+        rows = log[rows_of[i]] if rows_of[i] and position == len(log) else np.zeros((0, len(Trial._fields)))
+        s.place_points = round(float(np.median(rows[:, TRIAL["points"]])), 1) if len(rows) else 0.0
+        s.matches = round(float(np.median(rows[:, TRIAL["matches"]])), 1) if len(rows) else 0.0
+        posed = rows[rows[:, TRIAL["iterations"]] > 0] if len(rows) else rows
+        s.pose_iterations_run = round(float(np.median(posed[:, TRIAL["iterations"]])), 1) if len(posed) else 0.0
 
 
 def to_dict_device(device) -> dict:

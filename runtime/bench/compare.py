@@ -32,6 +32,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from ..threads import configure_threads
+
 #: Issue 8's comparison: the reference, hierloc before (``paper``) and after (``default``), and
 #: each option changed alone on top of ``paper``.
 DEFAULT_METHODS = (
@@ -170,45 +172,22 @@ def _summary(records: list[dict], thresholds, retrieval_ms: list[float] | None) 
     }
 
 
-def compare_report(
-    dataset: str,
-    priors=("retrieval", "oracle"),
-    methods=DEFAULT_METHODS,
-    num_prior: int = 10,
-    foreign=(),
-    thresholds=None,
-    progress: bool = True,
-    max_queries: int = 0,
-) -> dict:
-    import psutil
-
-    from ..geometry import pose_error
-    from ..images import read_image
+def _prepare(root, map_images, parsed, base_profile, base_map) -> dict:
+    """Each method's map (the base map when its features and build match) and runner; a method
+    that cannot run gets ``skipped``. Returns the maps' sizes per method."""
+    from ..config import to_dict
     from ..localizer import Localizer
-    from ..priors import make_prior_source, oracle_prior_frames
     from . import hloc
-    from .baselines import default_thresholds, load_benchmark_dataset
-    from .machine import machine_description
 
-    root = dataset_dir(dataset)
-    map_images, queries, gt = load_benchmark_dataset(root)
-    queries = [q for q in queries if q[0] in gt]
-    if not queries:
-        raise ValueError(f"{root}: no query with ground truth")
-    if max_queries > 0:
-        queries = queries[:max_queries]
-    parsed = [parse_method(spec) for spec in methods]
-    hierloc_methods = [m for m in parsed if not m.is_hloc]
-    # The map that gives the retrieval prior (and the reference's map): the default profile's.
-    from ..config import load_profile, to_dict
-
-    base_profile = load_profile("default")
-    base_map = map_for(root, map_images, base_profile, retrieval=True)
-    names = [name for name, _, _, _ in map_images]
-    if base_map.keyframe_names != names:
-        raise ValueError(f"{root}: cached map keyframes differ from the dataset's")
     build_s = {}
-    for m in hierloc_methods:
+    for m in parsed:
+        if m.is_hloc:
+            ok, why = hloc.available()
+            if ok:
+                m.runner = hloc.HlocReference(base_map, [path for _, path, _, _ in map_images], base_profile)
+            else:
+                m.skipped = why
+            continue
         same = all(to_dict(m.profile)[k] == to_dict(base_profile)[k] for k in ("features", "build"))
         the_map = base_map if same else map_for(root, map_images, m.profile, retrieval=False)
         stats = (the_map.metadata.get("build") or {}).get("stats") or {}
@@ -221,88 +200,122 @@ def compare_report(
             m.runner = Localizer(the_map, m.profile.replace(localizer={"prior": "oracle"}), prior_source=None)
         except ValueError as error:
             m.skipped = str(error)
-    for m in parsed:
-        if m.is_hloc:
-            ok, why = hloc.available()
-            if ok:
-                m.runner = hloc.HlocReference(base_map, [path for _, path, _, _ in map_images], base_profile)
-            else:
-                m.skipped = why
-    retrieval = None
-    if "retrieval" in priors:
-        try:
-            retrieval = make_prior_source("retrieval", base_map, base_profile)
-        except (ValueError, OSError) as error:
-            retrieval = None
-            retrieval_error = str(error)
-    thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(base_map)
-    images = {name: read_image(path) for name, path, _ in queries}
+    return build_s
+
+
+def _run_prior(prior_name, queries, images, parsed, frames_of, gt, thresholds, progress, load) -> dict:
+    """Every active method on every query with one prior's frames (``frames_of(name, image)`` ->
+    (frames, retrieval ms)), interleaved: the method order rotates by one per query."""
+    import psutil
+
+    from ..geometry import pose_error
+
     active = [m for m in parsed if not m.skipped]
-    load = []
-    results = {}
-    for prior_name in priors:
-        if prior_name == "retrieval" and retrieval is None:
-            results[prior_name] = {"skipped": retrieval_error}
+    records = {m.spec: [] for m in active}
+    retrieval_ms = []
+    for qi, (name, _, camera) in enumerate(queries):
+        load.append(psutil.getloadavg()[0])
+        frames, ms = frames_of(name, images[name])
+        retrieval_ms.append(ms)
+        for m in active[qi % len(active) :] + active[: qi % len(active)]:
+            result = m.runner.localize(images[name], camera, prior_frames=frames)
+            record = {"name": name, **result.to_dict()}
+            if result.success:
+                record["position_error_m"], record["rotation_error_deg"] = pose_error(result.world_from_camera, gt[name])
+            records[m.spec].append(record)
+    rows = {}
+    for m in parsed:
+        if m.skipped:
+            rows[m.spec] = {"skipped": m.skipped}
             continue
-        records = {m.spec: [] for m in active}
-        retrieval_ms = []
-        for qi, (name, _, camera) in enumerate(queries):
-            load.append(psutil.getloadavg()[0])
-            image = images[name]
-            if prior_name == "retrieval":
-                frames = retrieval.prior_frames(image, num_prior)
-                timings = retrieval.last_timings
-                retrieval_ms.append(float(timings.get("network", 0.0)) + float(timings.get("global_search", 0.0)))
-            else:
-                frames = oracle_prior_frames(base_map, gt[name], num_prior)
-                retrieval_ms.append(0.0)
-            order = active[qi % len(active) :] + active[: qi % len(active)]
-            for m in order:
-                result = m.runner.localize(image, camera, prior_frames=frames)
-                record = {"name": name, **result.to_dict()}
-                if result.success:
-                    record["position_error_m"], record["rotation_error_deg"] = pose_error(result.world_from_camera, gt[name])
-                records[m.spec].append(record)
-        rows = {}
-        for m in parsed:
-            if m.skipped:
-                rows[m.spec] = {"skipped": m.skipped}
-                continue
-            rows[m.spec] = _summary(records[m.spec], thresholds, None if m.is_hloc else retrieval_ms)
-            if progress:
-                row = rows[m.spec]
-                print(
-                    json.dumps(
-                        {
-                            "prior": prior_name,
-                            "method": m.spec,
-                            "localized": row["localized"],
-                            "recall": row["recall"],
-                            "total_p50": row["timing_ms"]["total"]["p50"],
-                            "pnp_p95": row["timing_ms"]["pnp"]["p95"],
-                        }
-                    ),
-                    file=sys.stderr,
-                )
-        results[prior_name] = {"retrieval_ms_p50": float(np.median(retrieval_ms)), "methods": rows}
-    foreign_rows = {}
+        row = rows[m.spec] = _summary(records[m.spec], thresholds, None if m.is_hloc else retrieval_ms)
+        if progress:
+            brief = {"prior": prior_name, "method": m.spec, "localized": row["localized"], "recall": row["recall"]}
+            brief.update(total_p50=row["timing_ms"]["total"]["p50"], pnp_p95=row["timing_ms"]["pnp"]["p95"])
+            print(json.dumps(brief), file=sys.stderr)
+    return {"retrieval_ms_p50": float(np.median(retrieval_ms)), "methods": rows}
+
+
+def _foreign_share(foreign, active, retrieval, base_map, num_prior) -> dict:
+    """Localized share of other datasets' queries (which should not localize against this map)."""
+    from ..images import read_image
+    from .baselines import load_benchmark_dataset
+
+    rows = {}
     for other in foreign:
         other_root = dataset_dir(other)
         _, other_queries, _ = load_benchmark_dataset(other_root)
         counts = {m.spec: 0 for m in active}
         for name, path, camera in other_queries:
             image = read_image(path)
-            frames = (
-                retrieval.prior_frames(image, num_prior)
-                if retrieval is not None
-                else np.arange(min(num_prior, base_map.num_keyframes), dtype=np.int32)
-            )
+            if retrieval is not None:
+                frames = retrieval.prior_frames(image, num_prior)
+            else:
+                frames = np.arange(min(num_prior, base_map.num_keyframes), dtype=np.int32)
             for m in active:
                 counts[m.spec] += bool(m.runner.localize(image, camera, prior_frames=frames).success)
-        foreign_rows[str(other_root)] = {
+        rows[str(other_root)] = {
             "queries": len(other_queries),
             "localized_share": {k: v / max(len(other_queries), 1) for k, v in counts.items()},
         }
+    return rows
+
+
+def compare_report(
+    dataset: str,
+    priors=("retrieval", "oracle"),
+    methods=DEFAULT_METHODS,
+    num_prior: int = 10,
+    foreign=(),
+    thresholds=None,
+    progress: bool = True,
+    max_queries: int = 0,
+) -> dict:
+    from ..config import load_profile
+    from ..images import read_image
+    from ..priors import make_prior_source, oracle_prior_frames
+    from .baselines import default_thresholds, load_benchmark_dataset
+    from .machine import machine_description
+
+    root = dataset_dir(dataset)
+    map_images, queries, gt = load_benchmark_dataset(root)
+    queries = [q for q in queries if q[0] in gt]
+    if not queries:
+        raise ValueError(f"{root}: no query with ground truth")
+    if max_queries > 0:
+        queries = queries[:max_queries]
+    parsed = [parse_method(spec) for spec in methods]
+    # The map that gives the retrieval prior (and the reference's map): the default profile's.
+    base_profile = load_profile("default")
+    configure_threads(base_profile)
+    base_map = map_for(root, map_images, base_profile, retrieval=True)
+    if base_map.keyframe_names != [name for name, _, _, _ in map_images]:
+        raise ValueError(f"{root}: cached map keyframes differ from the dataset's")
+    build_s = _prepare(root, map_images, parsed, base_profile, base_map)
+    retrieval, retrieval_error = None, ""
+    if "retrieval" in priors:
+        try:
+            retrieval = make_prior_source("retrieval", base_map, base_profile)
+        except (ValueError, OSError) as error:
+            retrieval_error = str(error)
+
+    def retrieved(name, image):
+        frames = retrieval.prior_frames(image, num_prior)
+        return frames, float(retrieval.last_timings.get("network", 0.0)) + float(retrieval.last_timings.get("global_search", 0.0))
+
+    def oracle(name, image):
+        return oracle_prior_frames(base_map, gt[name], num_prior), 0.0
+
+    thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(base_map)
+    images = {name: read_image(path) for name, path, _ in queries}
+    load, results = [], {}
+    for prior_name in priors:
+        if prior_name == "retrieval" and retrieval is None:
+            results[prior_name] = {"skipped": retrieval_error}
+            continue
+        frames_of = retrieved if prior_name == "retrieval" else oracle
+        results[prior_name] = _run_prior(prior_name, queries, images, parsed, frames_of, gt, thresholds, progress, load)
+    active = [m for m in parsed if not m.skipped]
     return {
         "machine": machine_description(),
         "load_average_1min": {
@@ -316,7 +329,7 @@ def compare_report(
         "maps": build_s,
         "hloc_lifted_fraction": next((m.runner.lifted_fraction for m in active if m.is_hloc), None),
         "priors": results,
-        "foreign": foreign_rows,
+        "foreign": _foreign_share(foreign, active, retrieval, base_map, num_prior),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
 

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..log import Progress, get_logger
+from ..threads import configure_threads
 
 log = get_logger("evaluate")
 
@@ -73,59 +74,11 @@ def _load_average() -> list[float] | None:
         return None
 
 
-def evaluate(
-    map,
-    images_dir,
-    queries,
-    gt,
-    out_dir,
-    methods=("all",),
-    thresholds=None,
-    profile="default",
-    resume: bool = False,
-    progress: bool = True,
-    plots: bool = True,
-    name: str = "",
-) -> dict:
-    """Run the methods, write everything under ``out_dir``; returns the report (``report.json``).
+def _make_methods(ids, map, profile, explicit: bool):
+    """(localizers by method id, skipped: id -> why). A method that cannot run is in the report
+    with the reason (a warning when it was asked for by name)."""
+    from .methods import METHODS
 
-    ``map``: a :class:`hierloc.map.Map` or its path; ``queries``/``gt``: paths (see
-    :func:`load_queries`) or ``[(name, Camera)]`` / ``{name: world_from_camera}``.
-    """
-    from ..atomic import write_json_atomic, write_text_atomic
-    from ..config import load_profile
-    from ..formats.tum import write_tum
-    from ..images import read_image
-    from ..map import Map
-    from ..replay import _record, read_done
-    from .machine import machine_description
-    from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
-    from .report import markdown_report, summarize
-
-    images_dir = Path(images_dir)
-    out_dir = Path(out_dir)
-    if not images_dir.is_dir():
-        raise ValueError(f"{images_dir}: image folder not found")
-    if isinstance(profile, (str, os.PathLike)):
-        profile = load_profile(profile)
-    if not isinstance(map, Map):
-        map = Map.load(map)
-    queries, gt = load_queries(queries, gt)
-    without_truth = [n for n, _ in queries if n not in gt]
-    if without_truth:
-        raise ValueError(
-            f"{len(without_truth)} queries have no ground truth (first: {without_truth[0]!r}); evaluate needs it for every query"
-        )
-    if not queries:
-        raise ValueError("no queries to evaluate")
-    thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(map)
-    if any(t <= 0 for t in thresholds):
-        raise ValueError(f"thresholds must be > 0 metres, got {list(thresholds)}")
-    ids = resolve_methods(methods)
-    explicit = "all" not in list(methods)
-    load_start = _load_average()
-
-    # Which methods run: the others are in the report with the reason (a warning when asked by name).
     localizers, skipped = {}, {}
     for method_id in ids:
         method = METHODS[method_id]
@@ -139,9 +92,16 @@ def evaluate(
         except (ValueError, OSError) as error:  # e.g. the retrieval model is missing
             skipped[method_id] = str(error)
             log.warning("%s skipped: %s", method_id, error)
+    return localizers, skipped
 
-    records = {}
-    handles = {}
+
+def _run_interleaved(localizers, queries, gt, images_dir: Path, out_dir: Path, resume: bool, progress: bool) -> dict:
+    """Every method on every query, frame by frame; each record fsync'ed to
+    ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones)."""
+    from ..images import read_image
+    from ..replay import _record, read_done
+
+    records, handles = {}, {}
     out_dir.mkdir(parents=True, exist_ok=True)
     index_of = {n: i for i, (n, _) in enumerate(queries)}
     try:
@@ -171,6 +131,13 @@ def evaluate(
     finally:
         for handle in handles.values():
             handle.close()
+    return records
+
+
+def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dict:
+    """Per method: the report's summary and failures, and its ``trajectory.tum``."""
+    from ..formats.tum import write_tum
+    from .report import summarize
 
     results = {}
     for method_id in ids:
@@ -185,6 +152,62 @@ def evaluate(
             [(r["timestamp"], np.array(r["world_from_camera"])) for r in rows if r["success"]],
             comment=f"hierloc evaluate, method {method_id}; timestamp = index of the query in the query list",
         )
+    return results
+
+
+def evaluate(
+    map,
+    images_dir,
+    queries,
+    gt,
+    out_dir,
+    methods=("all",),
+    thresholds=None,
+    profile="default",
+    resume: bool = False,
+    progress: bool = True,
+    plots: bool = True,
+    name: str = "",
+) -> dict:
+    """Run the methods, write everything under ``out_dir``; returns the report (``report.json``).
+
+    ``map``: a :class:`hierloc.map.Map` or its path; ``queries``/``gt``: paths (see
+    :func:`load_queries`) or ``[(name, Camera)]`` / ``{name: world_from_camera}``.
+    """
+    from ..atomic import write_json_atomic, write_text_atomic
+    from ..config import load_profile
+    from ..map import Map
+    from .machine import machine_description
+    from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
+    from .report import markdown_report
+
+    images_dir = Path(images_dir)
+    out_dir = Path(out_dir)
+    if not images_dir.is_dir():
+        raise ValueError(f"{images_dir}: image folder not found")
+    if isinstance(profile, (str, os.PathLike)):
+        profile = load_profile(profile)
+    configure_threads(profile)  # the base profile's policy, for every method
+    if not isinstance(map, Map):
+        map = Map.load(map)
+    queries, gt = load_queries(queries, gt)
+    without_truth = [n for n, _ in queries if n not in gt]
+    if without_truth:
+        raise ValueError(
+            f"{len(without_truth)} queries have no ground truth (first: {without_truth[0]!r}); evaluate needs it for every query"
+        )
+    if not queries:
+        raise ValueError("no queries to evaluate")
+    thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(map)
+    if any(t <= 0 for t in thresholds):
+        raise ValueError(f"thresholds must be > 0 metres, got {list(thresholds)}")
+    ids = resolve_methods(methods)
+    explicit = "all" not in list(methods)
+    load_start = _load_average()
+
+    localizers, skipped = _make_methods(ids, map, profile, explicit)
+    records = _run_interleaved(localizers, queries, gt, images_dir, out_dir, resume, progress)
+    results = _summaries(ids, skipped, records, queries, thresholds, out_dir)
     report = {
         "name": name,
         "machine": machine_description(),

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..log import get_logger
+from ..threads import configure_threads
 
 logger = get_logger("bench")
 KINDS = {"sift": "default", "xfeat": "xfeat"}
@@ -110,6 +111,7 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     thresholds = default_thresholds(maps["sift"])
     images = {name: read_image(path) for name, path, _ in queries}
     localizers = {}
+    configure_threads(load_profile(KINDS["sift"]))
     for kind, profile_name in KINDS.items():
         profile = load_profile(profile_name)
         num = int(profile.retrieval.num_prior_frames)

@@ -21,6 +21,7 @@ import numpy as np
 
 from ..log import get_logger
 from ..profiler import percentiles
+from ..threads import configure_threads
 
 logger = get_logger("bench")
 
@@ -101,6 +102,7 @@ def cmd_localize(args) -> int:
                     retrieval={"num_prior_frames": num} if args.prior != "all" else {},
                     localizer={"place_loop": loop},
                 )
+                configure_threads(setting)
                 localizer = Localizer(built, setting)
                 timings, errors, localized, tried = [], [], 0, []
                 for _ in range(args.repeats):

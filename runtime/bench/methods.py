@@ -95,7 +95,10 @@ class FreakFeatures:
         self.sift = SiftExtractor(features_config)
         self.freak = create_freak()
 
-    def __call__(self, image, camera):
+    kind = "freak"
+    descriptor_dim = 64  # bytes: 512 bits
+
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
         from ..features import Features
         from ..freak import compute_freak
         from ..images import to_grayscale
@@ -103,8 +106,8 @@ class FreakFeatures:
         original = to_grayscale(image)
         # Resize here, as the builder does, so FREAK sees the very image SIFT saw (the extractor
         # scales the camera to the image it is given).
-        gray = self.sift.resize_to_working(original)
-        features = self.sift(gray, camera)
+        gray = self.sift.resize_to_working(original, resize_max)
+        features = self.sift(gray, camera, max_keypoints=max_keypoints)
         descriptors, valid = compute_freak(self.freak, gray, features.keypoints, features.scales)
         keep = np.flatnonzero(valid)
         return Features(
@@ -130,25 +133,30 @@ class FreakPlaceMatcher:
         probe = np.zeros((2, self.points_freak.shape[1]), dtype=np.uint8)
         hamming_two_nearest(probe, probe)
 
-    def __call__(self, query_descriptors, point_indices, epsilon=None):
+    def match(self, query_descriptors, place, epsilon=None):
+        """:class:`hierloc.matching.PlaceMatcher`; the quality (PROSAC's order) is the Hamming
+        distance: smaller is better, as the ratio it stands for."""
+        from ..matching import Matches
         from .freak_index import hamming_two_nearest
 
-        points = np.asarray(point_indices, dtype=np.int64)
+        points = np.asarray(place.point_indices, dtype=np.int64)
         nearest, best, second = hamming_two_nearest(query_descriptors, self.points_freak[points])
         keep = np.flatnonzero((nearest >= 0) & (best < self.ratio * second))
-        return keep, points[nearest[keep]], best[keep].astype(np.float32)
+        distance = best[keep].astype(np.float32)
+        return Matches(keep, points[nearest[keep]], distance, distance)
 
 
 def _make_mnv_freak(map, profile):
     from ..localizer import Localizer
     from .direct_freak import DirectFreakConfig
 
-    localizer = Localizer(map, profile.replace(localizer={"prior": "retrieval"}), warm_up=False)
     # The localizer's loop (prior, places, matching, PnP) with FREAK in place of SIFT.
-    localizer.extractor = FreakFeatures(profile.features)
-    localizer.matcher = FreakPlaceMatcher(map, DirectFreakConfig().ratio)
-    localizer.clusterer.warm_up()
-    localizer.matcher.warm_up()
+    localizer = Localizer(
+        map,
+        profile.replace(localizer={"prior": "retrieval"}),
+        extractor=FreakFeatures(profile.features),
+        matcher=FreakPlaceMatcher(map, DirectFreakConfig().ratio),
+    )
     return lambda image, camera, truth: localizer.localize(image, camera)
 
 

@@ -117,8 +117,9 @@ def cmd_soak(args) -> int:
     from ..config import load_profile
     from ..formats.queries import load_dataset_queries
     from ..map import Map
-    from ..service import Notifier, Service, warm_localizer
+    from ..service import Service, warm_localizer
     from ..sources import ImageSequenceSource
+    from ..systemd import Notifier
 
     root = Path(args.dataset)
     queries = load_dataset_queries(root)
