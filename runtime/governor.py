@@ -267,6 +267,15 @@ class Governor:
         self._frames_at_setting += 1
 
 
+def budget_profile(profile: Profile, budget_ms: float | None) -> Profile:
+    """``--budget MS`` of replay and serve: the governor on at that budget (``None``: as it is)."""
+    if budget_ms is None:
+        return profile
+    if not budget_ms > 0:
+        raise ValueError(f"--budget must be > 0 ms, got {budget_ms}")
+    return profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
+
+
 # --- the frame's budget, as the localizer sees it ----------------------------------------------
 class NoBudget:
     """A frame's :class:`~hierloc.config.Knobs` and optional deadline (a ``clock()`` value),

@@ -12,26 +12,29 @@
   loses nothing written; ``--resume`` skips the queries already there;
 * report.json (written atomically): see :func:`hierloc.metrics.build_report`.
 
-A line of poses.jsonl: ``name``, ``success``, ``world_from_camera`` and ``camera_from_world``
-(4x4 lists, null when not localized), ``qvec``/``tvec`` (camera_from_world, COLMAP order),
-``num_inliers``, ``num_matches``, ``num_keypoints``, ``places_found``, ``places_tried``,
-``prior_frames``, ``num_prior_frames``, ``epsilon``, ``setting`` (the knobs the frame ran with),
-``timings_ms`` (``total`` included), ``reason``, and with ground truth ``position_error_m`` and
-``rotation_error_deg``. ``--budget MS`` turns the governor on with that frame budget; the report
-then has ``budget_ms``, ``over_budget_fraction`` and ``settings_over_time``.
+A line of poses.jsonl is the service's schema-1 record (:mod:`hierloc.records`; README "Pose
+records": ``frame`` is the query's index in the query list, ``world_from_camera``, ``covariance``,
+``setting``, ``timings_ms``, the localizer's diagnosis, ...) plus ``truth`` (world_from_camera, null
+without ground truth), ``position_error_m`` and ``rotation_error_deg``. ``--budget MS`` turns the
+governor on with that frame budget; the report then has ``budget_ms``, ``over_budget_fraction``
+and ``settings_over_time``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 from .atomic import write_json_atomic
 from .config import Profile, load_profile
-from .geometry import Camera, pose_error, pose_to_qt
+from .geometry import Camera
+from .governor import budget_profile
 from .images import IMAGE_SUFFIXES, read_image
 from .log import Progress
+from .outputs import repair_torn_tail
+from .records import frame_record, with_truth
 from .threads import configure_threads
 
 
@@ -45,13 +48,9 @@ def read_done(out_path: Path) -> list[dict]:
     """The records already in a poses.jsonl; a torn last line (a crash mid-write) is cut off."""
     if not out_path.exists():
         return []
-    data = out_path.read_bytes()
-    complete = data[: data.rfind(b"\n") + 1]
-    if len(complete) != len(data):
-        with open(out_path, "r+b") as handle:
-            handle.truncate(len(complete))
+    repair_torn_tail(out_path)  # the service's repairer: cut, fsync'ed, logged
     records = []
-    for number, line in enumerate(complete.decode("utf-8").splitlines(), 1):
+    for number, line in enumerate(out_path.read_bytes().decode("utf-8").splitlines(), 1):
         if not line.strip():
             continue
         try:
@@ -76,46 +75,6 @@ def query_path(images_dir: Path, name: str) -> Path:
     if not name or Path(name).is_absolute() or ".." in parts or name.startswith("~") or "\0" in name:
         raise ValueError(f"query name {name!r}: not a relative path inside --images; refused")
     return images_dir / name
-
-
-def _failed_record(name: str, reason: str, truth) -> dict:
-    """A query that never reached the localizer (bad image): failed, with the reason."""
-    record = {
-        "name": name,
-        "success": False,
-        "world_from_camera": None,
-        "camera_from_world": None,
-        "qvec": None,
-        "tvec": None,
-        "num_inliers": 0,
-        "num_matches": 0,
-        "num_keypoints": 0,
-        "places_found": 0,
-        "places_tried": 0,
-        "prior_frames": [],
-        "timings_ms": {},
-        "reason": f"bad input: {reason}",
-    }
-    if truth is not None:
-        record["position_error_m"] = record["rotation_error_deg"] = None
-    return record
-
-
-def _record(name: str, result, truth) -> dict:
-    record = {"name": name, **result.to_dict()}
-    if result.success:
-        qvec, tvec = pose_to_qt(result.camera_from_world)
-        record["qvec"] = [float(v) for v in qvec]
-        record["tvec"] = [float(v) for v in tvec]
-    else:
-        record["qvec"] = record["tvec"] = None
-    if truth is not None:
-        if result.success:
-            dt, dr = pose_error(result.world_from_camera, truth)
-            record["position_error_m"], record["rotation_error_deg"] = dt, dr
-        else:
-            record["position_error_m"] = record["rotation_error_deg"] = None
-    return record
 
 
 def replay(
@@ -158,10 +117,7 @@ def replay(
         if prior not in PRIOR_SOURCES:
             raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
         profile = profile.replace(localizer={"prior": prior})
-    if budget_ms is not None:
-        if not budget_ms > 0:
-            raise ValueError(f"--budget must be > 0 ms, got {budget_ms}")
-        profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
+    profile = budget_profile(profile, budget_ms)
     prior = profile.localizer.prior
     if isinstance(camera, str):
         camera = Camera.from_string(camera)
@@ -194,26 +150,29 @@ def replay(
     out_path.parent.mkdir(parents=True, exist_ok=True)
     records = read_done(out_path) if resume else []
     done = {r["name"] for r in records}
-    todo = [(name, cam) for name, cam in queries if name not in done]
+    todo = [(index, name, cam) for index, (name, cam) in enumerate(queries) if name not in done]
     localized = sum(1 for r in records if r.get("success"))
     total = len(records) + len(todo)
     bar = Progress(len(todo), "replay", progress)
     with open(out_path, "a" if resume else "w") as handle:
-        for name, query_camera in todo:
+        for index, name, query_camera in todo:
             truth = gt.get(name) if gt is not None else None
             prior_frames = None
             if prior == "oracle":
                 if truth is None:
                     raise ValueError(f"oracle prior: no ground truth for query {name!r}")
                 prior_frames = oracle_prior_frames(map, truth, num_prior)
+            started = time.time()
             try:
                 image = read_image(query_path(images_dir, name), localizer.profile.features.max_image_pixels)
                 result = localizer.localize(image, query_camera, prior_frames=prior_frames)
             except ValueError as error:  # a missing, empty, corrupt or oversized image; wrong intrinsics
-                record = _failed_record(name, str(error), truth)
+                record = frame_record(localizer, index, name, started, reason=f"bad input: {error}")
                 result = None
             else:
-                record = _record(name, result, truth)
+                record = frame_record(localizer, index, name, started, result)
+            if gt is not None:  # a run without ground truth has no accuracy keys
+                with_truth(record, truth)
             handle.write(json.dumps(record) + "\n")
             handle.flush()
             os.fsync(handle.fileno())

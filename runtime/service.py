@@ -41,11 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .covariance import pose_covariance, undistort
 from .formats.poses import encode, make_record
 from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
 from .outputs import JsonlOutput, LatestOutput
+from .records import covariance_of, setting_of
 from .sources import FolderSource, frame_problem
 from .systemd import Notifier, StartupExtender, take_lock
 
@@ -53,35 +53,6 @@ log = get_logger("service")
 
 LOCK_NAME = ".hierloc-serve.lock"
 MAX_REASON_CHARS = 2000  # a failed frame's reason, as it goes into the record and the journal
-
-
-def setting_of(localizer, result=None) -> tuple[dict, dict]:
-    """The knobs a frame ran with: the localizer's own record of them (``Result.setting``: N, ε,
-    resolution, keypoints, places, RANSAC cap, overlap), or, for a frame that never reached it,
-    the profile's; and, apart, what does not change per frame (profile, prior, budget)."""
-    profile = localizer.profile
-    governor = getattr(localizer, "governor", None)
-    result = result or {}
-    knobs = result.get("setting")
-    if not isinstance(knobs, dict) or not knobs:
-        knobs = {
-            "num_prior_frames": int(getattr(localizer, "num_prior_frames", profile.retrieval.num_prior_frames)),
-            "epsilon": float(getattr(localizer, "epsilon", profile.matching.epsilon)),
-            "resize_max": int(profile.features.resize_max),
-            "max_keypoints": int(profile.features.max_keypoints),
-        }
-    budget = getattr(governor, "budget_ms", None) if governor is not None else None
-    context = {"profile": profile.name, "prior": profile.localizer.prior, "budget_ms": None if budget is None else float(budget)}
-    return dict(knobs), context
-
-
-def covariance_of(result) -> np.ndarray | None:
-    points_2d = getattr(result, "inlier_points_2d", None)
-    camera = getattr(result, "working_camera", None)
-    if not result.success or points_2d is None or camera is None:
-        return None
-    K = camera.K
-    return pose_covariance(result.world_from_camera, K, undistort(points_2d, K, camera.distortion), result.inlier_points_3d)
 
 
 class Service:
@@ -349,12 +320,9 @@ def serve_profile(args):
     profile = load_profile(args.profile)
     if args.prior:
         profile = profile.replace(localizer={"prior": args.prior})
-    budget = getattr(args, "budget", None)  # --budget MS (issue 9): the governor at that budget
-    if budget is not None:
-        if not budget > 0:
-            raise ValueError(f"--budget must be > 0 ms, got {budget}")
-        profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget)})
-    return profile
+    from .governor import budget_profile
+
+    return budget_profile(profile, getattr(args, "budget", None))
 
 
 def warm_localizer(map, profile, camera):

@@ -61,7 +61,7 @@ def test_every_method_returns_poses(small, tmp_path):
         tum = read_tum(tmp_path / method / "trajectory.tum")
         assert len(tum) == len(localized) == row["localized"]
         for (timestamp, pose), record in zip(tum, localized):
-            assert timestamp == record["timestamp"]
+            assert timestamp == record["frame"] and record["schema"] == 1
             np.testing.assert_allclose(pose, record["world_from_camera"], atol=1e-9)
     assert report["methods"]["direct_freak"]["timing_ms"]["network"]["p50"] == 0.0
     assert report["methods"]["mnv_sift"]["timing_ms"]["network"]["p50"] > 0.0

@@ -557,7 +557,8 @@ def test_replay_refuses_query_names_outside_images(saved, tmp_path):
     assert len(records) == 4 and [r["success"] for r in records[1:]] == [False] * 3
     assert "not a relative path inside --images" in records[1]["reason"]
     assert "not a relative path inside --images" in records[2]["reason"]
-    assert records[1]["num_keypoints"] == 0 and records[2]["num_keypoints"] == 0  # never read
+    # never read: no localizer diagnosis (schema 1: present when the frame reached the localizer)
+    assert "num_keypoints" not in records[1] and "num_keypoints" not in records[2]
     assert "missing.png: cannot read image (file not found)" in records[3]["reason"]
     with pytest.raises(ValueError, match="not a relative path inside --images"):
         query_path(images, "a\0b.png")

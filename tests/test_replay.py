@@ -84,9 +84,15 @@ def test_replay_writes_lines_and_report(dataset_dir, tmp_path):
     assert report["recall"]["0.1m"] == sum(e <= 0.1 for e in errors) / 4
     assert report["median_position_error_m"] == pytest.approx(np.median(errors))
     assert report["median_position_error_m"] < 0.05
+    # the service's schema-1 record, plus the truth
+    from hierloc.formats.poses import KEYS
+
     good = next(r for r in records if r["success"])
-    assert np.allclose(np.array(good["world_from_camera"]) @ np.array(good["camera_from_world"]), np.eye(4))
-    assert len(good["qvec"]) == 4 and good["num_prior_frames"] == 10
+    assert set(KEYS) <= set(good) and good["schema"] == 1 and [r["frame"] for r in records] == [0, 1, 2, 3]
+    assert len(good["quaternion_wxyz"]) == 4 and good["setting"]["num_prior_frames"] == 10 and good["inliers"] > 0
+    np.testing.assert_allclose(good["translation"], np.array(good["world_from_camera"])[:3, 3])
+    assert good["covariance"] is not None and len(good["covariance"]) == 6
+    assert np.array(good["truth"]).shape == (4, 4) and good["position_error_m"] < 0.05
 
 
 def test_resume_after_a_torn_line_and_no_gt(dataset_dir, tmp_path):

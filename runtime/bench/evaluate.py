@@ -26,7 +26,9 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -95,13 +97,17 @@ def _make_methods(ids, map, profile, explicit: bool):
     return localizers, skipped
 
 
-def _run_interleaved(localizers, queries, gt, images_dir: Path, out_dir: Path, resume: bool, progress: bool) -> dict:
+def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir: Path, resume: bool, progress: bool) -> dict:
     """Every method on every query, frame by frame; each record fsync'ed to
     ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones)."""
     from ..images import read_image
-    from ..replay import _record, read_done
+    from ..records import frame_record, with_truth
+    from ..replay import read_done
+    from .methods import METHODS
 
     records, handles = {}, {}
+    # What each method's records name as their profile and prior (schema-1 context).
+    owners = {m: SimpleNamespace(profile=profile.replace(localizer={"prior": METHODS[m].prior})) for m in localizers}
     out_dir.mkdir(parents=True, exist_ok=True)
     index_of = {n: i for i, (n, _) in enumerate(queries)}
     try:
@@ -120,8 +126,9 @@ def _run_interleaved(localizers, queries, gt, images_dir: Path, out_dir: Path, r
             image = read_image(images_dir / name_)
             truth = gt[name_]
             for method_id in pending:
+                started = time.time()
                 result = localizers[method_id](image, camera, truth)
-                record = {"timestamp": index_of[name_], **_record(name_, result, truth)}
+                record = with_truth(frame_record(owners[method_id], index_of[name_], name_, started, result), truth)
                 handle = handles[method_id]
                 handle.write(json.dumps(record) + "\n")
                 handle.flush()
@@ -149,7 +156,7 @@ def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dic
         results[method_id]["failures"] = {r["name"]: r["reason"] for r in rows if not r["success"]}
         write_tum(
             out_dir / method_id / "trajectory.tum",
-            [(r["timestamp"], np.array(r["world_from_camera"])) for r in rows if r["success"]],
+            [(r["frame"], np.array(r["world_from_camera"])) for r in rows if r["success"]],
             comment=f"hierloc evaluate, method {method_id}; timestamp = index of the query in the query list",
         )
     return results
@@ -206,7 +213,7 @@ def evaluate(
     load_start = _load_average()
 
     localizers, skipped = _make_methods(ids, map, profile, explicit)
-    records = _run_interleaved(localizers, queries, gt, images_dir, out_dir, resume, progress)
+    records = _run_interleaved(localizers, profile, queries, gt, images_dir, out_dir, resume, progress)
     results = _summaries(ids, skipped, records, queries, thresholds, out_dir)
     report = {
         "name": name,

@@ -36,6 +36,7 @@ class Method:
     title: str
     available: Callable  # (map) -> (bool, reason)
     make: Callable  # (map, profile) -> localize(image, camera, truth) -> Result
+    prior: str = "retrieval"  # where its prior frames come from (the records' ``prior``)
 
     @property
     def paper_recall(self) -> float | None:
@@ -184,11 +185,11 @@ def _make_hloc(map, profile):
 METHODS: dict[str, Method] = {
     m.id: m
     for m in (
-        Method("direct_freak", "Direct+FREAK", _needs_freak, _make_direct_freak),
+        Method("direct_freak", "Direct+FREAK", _needs_freak, _make_direct_freak, "all"),
         Method("mnv_freak", "MNV+FREAK", _retrieval_and_freak, _make_mnv_freak),
         Method("mnv_sift", "MNV+SIFT (hierloc)", _retrieval, _make_hierarchical("retrieval")),
-        Method("perfect_sift", "Perfect+SIFT", _always, _make_hierarchical("oracle")),
-        Method("direct_sift", "Direct+SIFT (all keyframes)", _always, _make_hierarchical("all")),
+        Method("perfect_sift", "Perfect+SIFT", _always, _make_hierarchical("oracle"), "oracle"),
+        Method("direct_sift", "Direct+SIFT (all keyframes)", _always, _make_hierarchical("all"), "all"),
         Method("hloc", "hloc-style (pycolmap)", _hloc_available, _make_hloc),
     )
 }

@@ -44,7 +44,7 @@ def summarize(records: list[dict], thresholds) -> dict:
         "precision": precision,
         "median_position_error_m": _median(position),
         "median_rotation_error_deg": _median(rotation),
-        "inlier_matches": _mean([r["num_inliers"] for r in localized]),
+        "inlier_matches": _mean([r["inliers"] for r in localized]),
         "places_retrieved": _mean([r["places_found"] for r in records]),
         "places_evaluated_until_success": _mean([r["places_tried"] for r in localized]),
         "timing_ms": timing,
