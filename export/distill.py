@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from hierloc.atomic import write_atomic, write_json_atomic, write_npz_atomic
 from hierloc.images import IMAGE_SUFFIXES, read_image
 
+from .onnx_export import export_graph
 from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features
 from .teacher import teacher_targets
 
@@ -183,15 +184,7 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
     cache_dir.mkdir(parents=True, exist_ok=True)
     trunk_file = cache_dir / "trunk.onnx"
     dummy = torch.zeros(1, 1, INPUT_HEIGHT, INPUT_WIDTH)
-    torch.onnx.export(
-        _Trunk(model, config.trainable_from).eval(),
-        (dummy,),
-        str(trunk_file),
-        opset_version=17,
-        dynamo=False,
-        input_names=["image"],
-        output_names=["features"],
-    )
+    export_graph(_Trunk(model, config.trainable_from).eval(), (dummy,), trunk_file, ["image"], ["features"])
     options = ort.SessionOptions()
     options.intra_op_num_threads = int(os.environ.get("HIERLOC_THREADS", "2"))
     session = ort.InferenceSession(str(trunk_file), options, providers=["CPUExecutionProvider"])

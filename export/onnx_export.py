@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,25 @@ from hierloc.atomic import sha256_file, write_bytes_atomic
 from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING
 
 OPSET = 17  # the legacy exporter's highest; TensorRT 8.5+ (JetPack 5) parses it
+
+
+def export_graph(module, args: tuple, path, input_names, output_names, **kwargs) -> None:
+    """``torch.onnx.export`` with the legacy TorchScript exporter at opset 17, pinned on purpose.
+
+    torch (2.9+) deprecates it for the torch.export-based (dynamo) exporter, which cannot write
+    below opset 18 (measured here, torch 2.13). Opset 17 is what the robots' stacks parse: TensorRT
+    8.5 on JetPack 5 (whose onnxruntime-gpu stops at 1.18) and XFeat's instance norm exports at 17.
+    Every graph is checked for parity against torch after export (a failed check writes nothing),
+    so moving to the dynamo exporter is a change of this one function once JetPack 5 is dropped.
+    torch's deprecation warnings for it are silenced here, and only here."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx.*")
+        warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export.*", category=DeprecationWarning)
+        torch.onnx.export(
+            module, args, str(path), opset_version=OPSET, dynamo=False, input_names=input_names, output_names=output_names, **kwargs
+        )
+
+
 INPUT_NAME = "image"
 OUTPUT_NAME = "descriptor"
 METADATA_FORMAT = "hierloc-global-descriptor-1"
@@ -92,16 +112,7 @@ def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metad
         dim = int(module(dummy).shape[1])
     temp = out.with_name(f".{out.name}.export")
     out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(
-        module,
-        (dummy,),
-        str(temp),
-        opset_version=OPSET,
-        dynamo=False,
-        input_names=[INPUT_NAME],
-        output_names=[OUTPUT_NAME],
-        do_constant_folding=True,
-    )
+    export_graph(module, (dummy,), temp, [INPUT_NAME], [OUTPUT_NAME], do_constant_folding=True)
     model = onnx.load(str(temp))
     temp.unlink()
     onnx.checker.check_model(model, full_check=True)
