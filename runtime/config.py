@@ -202,6 +202,7 @@ class PoseConfig:
 
 
 PLACE_LOOPS = ("first", "best", "pooled")
+FALLBACKS = ("none", "direct")
 
 
 @dataclass
@@ -220,9 +221,17 @@ class LocalizerConfig:
     accept_min_inliers: int = _num(12, 4, 100_000)
     accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)
     concurrent: bool = True  # run the retrieval network in a thread beside the local features (both release the GIL)
+    # Direct matching as a rung (issue 18): "direct" matches the query against every map point when
+    # every place failed, if the frame's budget predicts it fits (the governor's cost model; without
+    # a governor, while the deadline has not passed); "none": the paper's hierarchy alone.
+    fallback: str = "none"
+    # Direct first, no prior and no places, when the map has at most this many points (0: never):
+    # a small map is matched whole faster than it is searched place by place.
+    direct_max_points: int = _num(0, 0, 100_000_000)
 
     def validate(self) -> None:
         _check(self.prior in ("retrieval", "oracle", "all"), f"prior must be retrieval, oracle or all, got {self.prior!r}")
+        _check(self.fallback in FALLBACKS, f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         _check(self.place_loop in PLACE_LOOPS, f"place_loop must be one of {PLACE_LOOPS}, got {self.place_loop!r}")
         _check(self.max_places >= 0, "max_places must be >= 0")
         _check(self.accept_min_inliers >= 4, "accept_min_inliers must be >= 4")
@@ -471,6 +480,12 @@ class Profile:
         _check(
             not (self.build.descriptor_scales and self.features.kind != "xfeat"),
             "build.descriptor_scales applies to features.kind xfeat only (SIFT's scale space is scale-invariant already)",
+        )
+        direct = self.localizer.fallback == "direct" or self.localizer.direct_max_points > 0
+        _check(
+            not (direct and self.matching.descriptors == "observations"),
+            "localizer.fallback: direct and direct_max_points match the points' medoid descriptors: "
+            "use matching.descriptors: medoid (observations would match every keyframe's observations)",
         )
 
     def replace(self, **sections: dict) -> "Profile":

@@ -297,6 +297,11 @@ class NoBudget:
     def pose_iterations(self, matches: int, cap: int) -> int:
         return int(cap)
 
+    def direct_fits(self, points: int, keypoints: int) -> bool:
+        """Whether matching the whole map (``points``) may start: without a cost model, while the
+        deadline has not passed."""
+        return self.deadline is None or self.clock() < self.deadline
+
     def observe(self, timings: dict[str, float]) -> None:
         """Nothing learns from the frame."""
 
@@ -320,6 +325,10 @@ class GovernedBudget(NoBudget):
 
     def pose_iterations(self, matches: int, cap: int) -> int:
         return self.governor.pose_iterations(matches, cap)
+
+    def direct_fits(self, points: int, keypoints: int) -> bool:
+        """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
+        return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
 
     def observe(self, timings: dict[str, float]) -> None:
         self.governor.observe(timings)

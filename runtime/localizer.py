@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .clustering import Clusterer
+from .clustering import Clusterer, Place
 from .compat import check_map_descriptors
 from .config import GovernorSetting, Knobs
 from .features import Extractor, make_extractor
@@ -63,6 +63,7 @@ class Result:
     place_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     setting: dict = field(default_factory=dict)  # the knobs this frame ran with (hierloc.config.Knobs)
     trials: list = field(default_factory=list)  # hierloc.places.Trial per matching + PnP attempt
+    path: str = ""  # what gave the pose: "places" (the hierarchy) or "direct" (every map point); "" on failure
     # The pose's inlier matches (working-image pixels, map points) and the working camera they
     # are in: what a consumer needs for the pose covariance (hierloc.covariance).
     inlier_points_2d: np.ndarray | None = None
@@ -86,6 +87,7 @@ class Result:
             "epsilon": float(self.epsilon),
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings.items()},
             "setting": dict(self.setting),
+            "path": self.path,
             "reason": self.reason,
         }
 
@@ -130,7 +132,12 @@ class Localizer:
         # Pooled / per-observation matching can give a query keypoint several matches.
         correspondences = Correspondences(map.points_xyz, max_keypoints * max(max_prior, 1))
         pose = PoseStage(profile.pose, profile.localizer, self.profiler, clock)
-        self.search = PlaceSearch(self.matcher, pose, correspondences, profile.localizer.place_loop, self.profiler)
+        direct = profile.localizer.fallback == "direct" or 0 < map.num_points <= profile.localizer.direct_max_points
+        whole_map = Place(np.arange(map.num_keyframes, dtype=np.int32), np.arange(map.num_points, dtype=np.int32)) if direct else None
+        #: direct first: the map is small enough to be matched whole (localizer.direct_max_points)
+        self.direct_first = direct and map.num_points <= profile.localizer.direct_max_points
+        loop, fallback = profile.localizer.place_loop, profile.localizer.fallback == "direct"
+        self.search = PlaceSearch(self.matcher, pose, correspondences, loop, self.profiler, whole_map, fallback)
         self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent)
         if warm_up:
             self.clusterer.warm_up()
@@ -201,7 +208,8 @@ class Localizer:
         budget = self.budget(setting, deadline)
         knobs = budget.knobs
         gray = to_grayscale(image)
-        job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=prior_frames)
+        given = np.zeros(0, np.int32) if self.direct_first else prior_frames  # direct first: no network
+        job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
         prior = job.wait(self.profiler)
@@ -210,7 +218,10 @@ class Localizer:
         places = places[: knobs.max_places or self.profile.localizer.max_places or len(places)]
         if len(features) == 0:
             places = []
-        outcome = self.search.run(features, places, budget)
+        if self.direct_first and len(features):
+            outcome = self.search.run_direct(features, budget)
+        else:
+            outcome = self.search.run(features, places, budget)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
         self.profiler.end_frame()
@@ -239,6 +250,7 @@ class Localizer:
             place_frames=outcome.place_frames,
             setting=knobs.as_dict(),
             trials=outcome.trials,
+            path=outcome.path,
             inlier_points_2d=outcome.inliers_2d,
             inlier_points_3d=outcome.inliers_3d,
             working_camera=features.camera if found else None,

@@ -83,18 +83,46 @@ class SearchOutcome:
     trials: list = field(default_factory=list)
     inliers_2d: np.ndarray | None = None
     inliers_3d: np.ndarray | None = None
+    path: str = ""  # what gave the pose: "places", "direct" (every map point); "" without a pose
 
 
 class PlaceSearch:
     """``search.run(features, places, budget) -> SearchOutcome``: matching (``matcher``, a
     :class:`hierloc.matching.PlaceMatcher`) and the pose stage (:class:`hierloc.pose.PoseStage`)."""
 
-    def __init__(self, matcher, pose_stage, correspondences: Correspondences, loop: str, profiler):
+    def __init__(
+        self,
+        matcher,
+        pose_stage,
+        correspondences: Correspondences,
+        loop: str,
+        profiler,
+        direct: Place | None = None,
+        fallback: bool = False,
+    ):
+        """``direct``: the whole map as one place (every keyframe and point) for :meth:`run_direct`;
+        ``fallback``: :meth:`run` tries it when every place failed and the budget predicts it fits."""
         self.matcher = matcher
         self.pose = pose_stage
         self.correspondences = correspondences
         self.loop = loop
         self.profiler = profiler
+        self.direct = direct
+        self.fallback = fallback and direct is not None
+
+    def run_direct(self, features, budget, outcome: SearchOutcome | None = None) -> SearchOutcome:
+        """Match every map point (:attr:`direct`) in one PnP; ``outcome``: the places' failed search."""
+        outcome = outcome or SearchOutcome()
+        outcome.tried += 1
+        estimate, why, num_matches = self._try(features, [self.direct], "direct", budget, outcome)
+        outcome.num_matches = num_matches
+        if estimate is None:
+            outcome.reason = f"{outcome.reason}; {why}" if outcome.reason else why
+            return outcome
+        outcome.estimate, outcome.place, outcome.place_frames, outcome.path = estimate, -1, self.direct.prior_frames, "direct"
+        outcome.inliers_2d, outcome.inliers_3d = self.correspondences.inliers(estimate)
+        outcome.reason = ""
+        return outcome
 
     def groups(self, places: list[Place]) -> list[list[Place]]:
         return [places] if self.loop == "pooled" and places else [[place] for place in places]
@@ -122,7 +150,11 @@ class PlaceSearch:
             if self.loop == "first":
                 break
         if outcome.estimate is not None:
-            outcome.num_matches, outcome.reason = best_matches, ""
+            outcome.num_matches, outcome.reason, outcome.path = best_matches, "", "places"
+        elif self.fallback and len(features):
+            if budget.direct_fits(self.direct.num_points, len(features)):
+                return self.run_direct(features, budget, outcome)
+            outcome.reason = f"{outcome.reason or 'no valid pose'}; direct fallback: matching every point cannot fit in the budget"
         return outcome
 
     def _try(self, features, group: list[Place], label: str, budget, outcome: SearchOutcome):

@@ -336,3 +336,51 @@ def test_blas_threads_follow_the_network_beside_the_features(profile):
         assert blas_threads() == {2}
     finally:
         original.restore_original_limits()
+
+
+def test_direct_matching_is_a_rung_taken_only_when_it_fits(synthetic, profile):
+    """localizer.fallback: direct matches every map point once every place failed (records say
+    which path gave the pose), only when the budget predicts it fits; direct_max_points goes there
+    first, with no prior and no places."""
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    facing = int(oracle_prior_frames(map, truth, 1)[0])
+    wrong = np.array([(facing + map.num_keyframes // 2) % map.num_keyframes], np.int32)  # sees none of it
+    plain = Localizer(map, profile).localize(image, camera, prior_frames=wrong)
+    assert not plain.success and plain.path == "" and plain.places_tried == 1
+    direct = Localizer(map, profile.replace(localizer={"fallback": "direct"})).localize(image, camera, prior_frames=wrong)
+    assert direct.success and direct.path == "direct" and direct.place == -1 and direct.places_tried == 2
+    assert pose_error(direct.world_from_camera, truth)[0] < 0.05
+    assert [t.points for t in direct.trials][1] == map.num_points and direct.to_dict()["path"] == "direct"
+    good = Localizer(map, profile.replace(localizer={"fallback": "direct"})).localize(
+        image, camera, prior_frames=np.array([facing], np.int32)
+    )
+    assert good.success and good.path == "places" and len(good.trials) == 1  # a place gave it: no fallback
+    # the governor's cost model decides (a frozen clock: only the prediction can say no)
+    fits = Localizer(map, _governed(profile, 500.0, fallback="direct"), clock=lambda: 0.0).localize(image, camera, prior_frames=wrong)
+    assert fits.success and fits.path == "direct"
+    tight = Localizer(map, _governed(profile, 10.0, fallback="direct"), clock=lambda: 0.0).localize(image, camera, prior_frames=wrong)
+    assert not tight.success and "direct fallback: matching every point cannot fit in the budget" in tight.reason
+    assert len(tight.trials) == 1
+    # a small map is matched whole at once: no network, no places
+    first = Localizer(map, profile.replace(localizer={"prior": "retrieval", "direct_max_points": map.num_points}), prior_source=_Never())
+    result = first.localize(image, camera)
+    assert result.success and result.path == "direct" and result.places_found == 0 and len(result.prior_frames) == 0
+
+
+class _Never:
+    """A prior source that must not be asked (direct first)."""
+
+    last_timings: dict = {}
+
+    def prior_frames(self, gray, num):
+        raise AssertionError("the prior was asked for although the map is matched whole")
+
+
+def test_direct_rung_needs_medoid_descriptors(profile):
+    from hierloc.config import ProfileError
+
+    with pytest.raises(ProfileError, match="fallback: direct and direct_max_points match the points' medoid descriptors"):
+        profile.replace(localizer={"fallback": "direct"}, matching={"descriptors": "observations"})
+    with pytest.raises(ProfileError, match="fallback must be one of"):
+        profile.replace(localizer={"fallback": "always"})
