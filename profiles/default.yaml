@@ -1,6 +1,7 @@
 # The default profile: the paper's retrieval and places (N = 10 prior frames, epsilon = 3), 640 px
 # queries, with issue 8's matching and pose (measured against the hloc-style reference; the
-# paper's pipeline is the `paper` profile). Numbers: `hierloc-bench compare`, see the comments.
+# paper's pipeline is the `paper` profile). The dataclass defaults (hierloc.config.Profile()) are
+# this file, so a profile without `base:` runs what this one does (a test keeps them equal).
 name: default
 features:
   max_keypoints: 2000

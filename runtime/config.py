@@ -15,6 +15,7 @@ import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Literal
 
 import yaml
 
@@ -30,9 +31,11 @@ MAX_MESSAGE_CHARS = 600
 MAX_BASE_DEPTH = 8
 
 
-def _num(default, low, high):
-    """A numeric field with its valid range [low, high] (finite: every number has one)."""
-    return field(default=default, metadata={"range": (low, high)})
+def _num(default, low, high, *, above: bool = False, below: bool = False):
+    """A numeric field with its valid range [low, high] (finite: every number has one); ``above`` /
+    ``below``: the bound itself is excluded ((low, high] / [low, high)). The range is the field's
+    only check: ``validate`` methods keep the rules between fields."""
+    return field(default=default, metadata={"range": (low, high), "open": (above, below)})
 
 
 def _short(value, limit: int = 32) -> str:
@@ -53,12 +56,13 @@ def _cap(message: str) -> str:
     return message if len(message) <= MAX_MESSAGE_CHARS else message[: MAX_MESSAGE_CHARS - 20] + " ... (cut short)"
 
 
-FEATURE_KINDS = ("sift", "xfeat")
+FeatureKind = Literal["sift", "xfeat"]
+PriorSource = Literal["retrieval", "oracle", "all"]
 
 
 @dataclass
 class FeaturesConfig:
-    kind: str = "sift"  # sift (OpenCV) | xfeat (ONNX, runs on the accelerator when there is one)
+    kind: FeatureKind = "sift"  # sift (OpenCV) | xfeat (ONNX, runs on the accelerator when there is one)
     max_keypoints: int = _num(2000, 1, 100_000)
     resize_max: int = _num(640, 64, 16384)  # longer image side the query is resized to (intrinsics follow)
     # refuse images above this many pixels before decoding (a 30000x30000 PNG needs 2 GB); 16 MP
@@ -67,12 +71,12 @@ class FeaturesConfig:
     # sift only
     contrast_threshold: float = _num(0.02, 1e-6, 1.0)
     edge_threshold: float = _num(10.0, 1.0, 1000.0)
-    root_sift: bool = False
+    root_sift: bool = True  # RootSIFT (issue 8, option 2: templering R@5mm 0.83 -> 0.92); the map records it
     threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: 1 beside the network (concurrent), else OpenCV's default
     # xfeat only: "default" = the shipped models/xfeat_WxH.onnx for the working size, or a path;
     # the graph runs under the retrieval section's providers (one policy, one TensorRT cache)
     xfeat_model: str = "default"
-    detection_threshold: float = _num(0.05, 1e-6, 0.999)  # the reference's; a keypoint score (softmax) in (0, 1)
+    detection_threshold: float = _num(0.05, 0.0, 1.0, above=True, below=True)  # the reference's; a keypoint score (softmax)
     xfeat_subpixel: bool = False  # refine keypoints on the heatmap (3x3 centroid, <= 0.5 px); off: the reference's
     # the network input over the working image (then the largest multiples of 32): XFeat's keypoints
     # and descriptors are 8-pixel cells of its input, so a larger input sees finer structure; the
@@ -80,12 +84,6 @@ class FeaturesConfig:
     xfeat_input_scale: float = _num(1.0, 0.25, 4.0)
 
     def validate(self) -> None:
-        _check(self.kind in FEATURE_KINDS, f"kind must be one of {', '.join(FEATURE_KINDS)}, got {self.kind!r}")
-        _check(self.threads >= 0, "threads must be >= 0 (0: OpenCV's default)")
-        _check(self.max_keypoints > 0, "max_keypoints must be > 0")
-        _check(self.resize_max >= 64, "resize_max must be >= 64")
-        _check(self.contrast_threshold > 0, "contrast_threshold must be > 0")
-        _check(0 < self.detection_threshold < 1, "detection_threshold must be in (0, 1)")
         # XFeat descriptors are not SIFT's: a RootSIFT setting inherited from a base profile
         # (default has it) would be silently ignored, and the map records what really ran
         _check(
@@ -97,8 +95,8 @@ class FeaturesConfig:
 @dataclass
 class RetrievalConfig:
     model: str = "default"  # path to an .onnx, or "default": the student shipped in models/
-    providers: list[str] = field(default_factory=lambda: ["tensorrt", "cuda", "cpu"])
-    threads: int = _num(2, 0, 256)
+    providers: list[Literal["tensorrt", "cuda", "cpu"]] = field(default_factory=lambda: ["tensorrt", "cuda", "cpu"])
+    threads: int = _num(1, 0, 256)  # one core for the network, one for the local features beside it (0: onnxruntime's default)
     num_prior_frames: int = _num(10, 1, 1000)  # the paper's N
     pca_dim: int = _num(512, 1, 65536)
     tensorrt_fp16: bool = True
@@ -111,27 +109,19 @@ class RetrievalConfig:
     shortlist: int = _num(1000, 1, 1_000_000)
 
     def validate(self) -> None:
-        _check(self.num_prior_frames > 0, "num_prior_frames must be > 0")
-        _check(self.exhaustive_max_keyframes >= 0, "exhaustive_max_keyframes must be >= 0")
-        _check(self.coarse_dim > 0, "coarse_dim must be > 0")
-        _check(self.shortlist > 0, "shortlist must be > 0")
-        _check(self.pca_dim > 0, "pca_dim must be > 0")
-        _check(self.threads >= 0, "threads must be >= 0 (0: onnxruntime's default)")
-        unknown = set(self.providers) - {"tensorrt", "cuda", "cpu"}
-        _check(not unknown, f"providers: unknown {sorted(unknown)}; use tensorrt, cuda, cpu")
         _check(len(self.providers) > 0, "providers must name at least one")
 
 
 @dataclass
 class MatchingConfig:
     epsilon: float = _num(3.0, 0.0, 100.0)  # the paper's approximation factor; 0 = exact nearest neighbours
-    ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio test on descriptor distances
+    ratio: float = _num(0.8, 0.0, 1.0, above=True)  # Lowe's ratio test on descriptor distances
     max_place_points: int = _num(100_000, 1, 10_000_000)  # buffers are sized for this; larger places are truncated
     exact_points_per_check: int = _num(100, 0, 1_000_000)  # exact search when points <= this x FLANN checks (measured crossover)
     flann_trees: int = _num(4, 1, 64)  # randomized k-d trees of the approximate path (epsilon > 0)
     flann_checks_base: int = _num(256, 1, 1_000_000)  # approximate path: checks = base / (1 + epsilon)
-    # The dataclass defaults are the paper's pipeline (profiles/paper.yaml); profiles/default.yaml
-    # sets issue 8's measured winner. Numbers: `hierloc-bench compare`, 2 shared cores at load 5-16.
+    # The dataclass defaults are profiles/default.yaml's, issue 8's measured winners; the paper's
+    # pipeline is profiles/paper.yaml. Numbers: `hierloc-bench compare`, 2 shared cores at load 5-16.
     #
     # What the query is matched against (issue 8, option 1): "medoid", one descriptor per 3D
     # point; "observations", each prior keyframe's observations in turn (the map's
@@ -139,11 +129,11 @@ class MatchingConfig:
     # compares distinct points), the matches pooled. Measured: no gain and 2-5x the matching
     # time (templering R@2mm 0.62 vs 0.71 on the paper's pipeline; kitti_b matching 212 vs 46 ms,
     # same recall), so medoid stays the default.
-    descriptors: str = "medoid"
+    descriptors: Literal["medoid", "observations"] = "medoid"
     # Option 5: "ratio", Lowe's one-sided ratio test; "mutual", ratio test and the point's nearest
     # query must be this query (exact search only: FLANN gives no point -> query neighbours).
     # Measured alone on the paper's pipeline: templering R@2/5/10mm 0.75/0.92/1.0 vs 0.71/0.83/0.96.
-    rule: str = "ratio"
+    rule: Literal["ratio", "mutual"] = "mutual"
     # BLAS threads of the exact search (numpy's OpenBLAS, process-wide, via threadpoolctl); 0 = auto:
     # 1 when the network runs beside the local features (localizer.concurrent with the retrieval
     # prior), else the library's default. OpenBLAS's idle workers spin after each matmul: on 2 cores
@@ -152,17 +142,7 @@ class MatchingConfig:
     blas_threads: int = _num(0, 0, 1024)
 
     def validate(self) -> None:
-        _check(self.descriptors in ("medoid", "observations"), f"descriptors must be medoid or observations, got {self.descriptors!r}")
-        _check(self.rule in ("ratio", "mutual"), f"rule must be ratio or mutual, got {self.rule!r}")
-        _check(self.epsilon >= 0, "epsilon must be >= 0")
-        _check(self.exact_points_per_check >= 0, "exact_points_per_check must be >= 0")
-        _check(self.flann_trees > 0, "flann_trees must be > 0")
-        _check(self.flann_checks_base > 0, "flann_checks_base must be > 0")
-        _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
-        _check(self.max_place_points > 0, "max_place_points must be > 0")
-
-
-POSE_SOLVERS = ("p3p", "magsac", "usac")
+        """Each field's range is its check (``_num``)."""
 
 
 @dataclass
@@ -172,49 +152,40 @@ class PoseConfig:
     # cv2.UsacParams with the PROSAC sampler over the matches sorted by ratio-test quality, MSAC
     # score, LSQ polish (no inner LO: 8.9 vs 1.3 ms a round, same inliers), run in rounds under an
     # iteration and a time cap (see hierloc.pose).
-    solver: str = "p3p"
+    solver: Literal["p3p", "magsac", "usac"] = "usac"
     # RANSAC threshold in working-resolution pixels (640 px). Without annealed refinement 4 px
     # won on templering (object scale: usac R@2mm 0.75 at 4 px, 0.58 at 8, 0.54 at 12); with it
     # (refine_anneal_px) 12 px wins there (0.79/0.92/1.0 vs 0.79/0.88/1.0 at 8) and is hloc's;
     # herzjesu's median error is 3.3 mm at 8 px and 3.5 at 12, kitti_b and virtual_gallery are
     # within 0.1 mm: 12 px in the default profile.
-    reprojection_error_px: float = _num(4.0, 0.0, 100.0)
+    reprojection_error_px: float = _num(12.0, 0.0, 100.0, above=True)
     iterations: int = _num(10_000, 1, 1_000_000)  # cap over all rounds
-    confidence: float = _num(0.9999, 0.0, 1.0)
+    confidence: float = _num(0.9999, 0.0, 1.0, above=True, below=True)  # OpenCV asserts 0 < confidence < 1
     min_inliers: int = _num(12, 4, 100_000)
     refine: bool = True
     # > 0: further LM fits on the inliers within T/2, T/4, ... down to this (a robust fit, as
     # pycolmap's Cauchy-loss refinement): templering at 12 px R@2/5mm 0.58/0.75 without, 0.79/0.92
     # down to 1.5 px, 0.92/0.96 down to 0.75 px (hloc-style reference: 0.83/0.96).
-    refine_anneal_px: float = _num(0.0, 0.0, 100.0)
-    round_iterations: int = _num(250, 1, 1_000_000)  # usac: iterations per round; the clock is read between rounds
-    max_time_ms: float = _num(0.0, 0.0, 1e6)  # usac: time cap of one place's PnP (0: none); the frame deadline also applies
+    refine_anneal_px: float = _num(0.75, 0.0, 100.0)  # 0: off
+    # usac: iterations per round; the clock is read between rounds (~5 ms here: PnP p95 39 vs 67 ms at 250, load 13)
+    round_iterations: int = _num(1000, 1, 1_000_000)
+    # usac: time cap of one place's PnP (0: none; a round on 300 matches is ~1.3 ms here); the frame deadline also applies
+    max_time_ms: float = _num(20.0, 0.0, 1e6)
 
     def validate(self) -> None:
-        _check(self.solver in POSE_SOLVERS, f"solver must be one of {POSE_SOLVERS}, got {self.solver!r}")
-        _check(self.reprojection_error_px > 0, "reprojection_error_px must be > 0")
-        _check(self.iterations > 0, "iterations must be > 0")
-        _check(self.round_iterations > 0, "round_iterations must be > 0")
-        _check(self.refine_anneal_px >= 0, "refine_anneal_px must be >= 0 (0: off)")
-        _check(self.max_time_ms >= 0, "max_time_ms must be >= 0 (0: no cap)")
-        _check(0 < self.confidence < 1, "confidence must be in (0, 1) (OpenCV asserts it)")
-        _check(self.min_inliers >= 4, "min_inliers must be >= 4")
-
-
-PLACE_LOOPS = ("first", "best", "pooled")
-FALLBACKS = ("none", "direct")
+        """Each field's range is its check (``_num``)."""
 
 
 @dataclass
 class LocalizerConfig:
-    prior: str = "retrieval"  # retrieval | oracle | all
+    prior: PriorSource = "retrieval"
     # Option 4. first: the first place whose pose passes the acceptance test ends the search (the
     # paper); best: every place is tried, the accepted pose with the most inliers wins; pooled:
     # the matches of all places go into one PnP (hloc's pose_from_cluster over all prior frames).
     # Measured: same recall on every dataset (templering 1.8-2.1 places per query); PnP p95 on
     # templering: best 246 ms (P3P on the wrong places), pooled 6.7, first 3.5 ms: pooled is
     # the default (one PnP, bounded by the caps, and no wrong first place can win).
-    place_loop: str = "first"
+    place_loop: Literal["first", "best", "pooled"] = "pooled"
     max_places: int = _num(0, 0, 10_000)  # 0: no limit
     # Acceptance test of a pose: at least accept_min_inliers inliers (pose.min_inliers applies
     # too) and inliers / matches of at least accept_min_inlier_ratio.
@@ -224,43 +195,32 @@ class LocalizerConfig:
     # Direct matching as a rung (issue 18): "direct" matches the query against every map point when
     # every place failed, if the frame's budget predicts it fits (the governor's cost model; without
     # a governor, while the deadline has not passed); "none": the paper's hierarchy alone.
-    fallback: str = "none"
+    fallback: Literal["none", "direct"] = "none"
     # Direct first, no prior and no places, when the map has at most this many points (0: never):
     # a small map is matched whole faster than it is searched place by place.
     direct_max_points: int = _num(0, 0, 100_000_000)
 
     def validate(self) -> None:
-        _check(self.prior in ("retrieval", "oracle", "all"), f"prior must be retrieval, oracle or all, got {self.prior!r}")
-        _check(self.fallback in FALLBACKS, f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
-        _check(self.place_loop in PLACE_LOOPS, f"place_loop must be one of {PLACE_LOOPS}, got {self.place_loop!r}")
-        _check(self.max_places >= 0, "max_places must be >= 0")
-        _check(self.accept_min_inliers >= 4, "accept_min_inliers must be >= 4")
-        _check(0 <= self.accept_min_inlier_ratio <= 1, "accept_min_inlier_ratio must be in [0, 1]")
+        """Each field's range or choices are its check."""
 
 
 @dataclass
 class GovernorConfig:
     enabled: bool = False
-    frame_budget_ms: float = _num(451.0, 0.0, 600_000.0)  # the paper's total on a Jetson TX2
-    recover_fraction: float = _num(0.8, 0.0, 1.0)  # climb back only if the richer setting is predicted under this share
+    frame_budget_ms: float = _num(451.0, 0.0, 600_000.0, above=True)  # the paper's total on a Jetson TX2
+    recover_fraction: float = _num(0.8, 0.0, 1.0, above=True)  # climb back only if the richer setting is predicted under this share
     min_frames: int = _num(8, 1, 100_000)  # frames at a setting before the governor may climb to a richer one
-    target_fraction: float = _num(0.9, 0.0, 1.0)  # a setting fits when its predicted (tail) cost is under this share
+    target_fraction: float = _num(0.9, 0.0, 1.0, above=True)  # a setting fits when its predicted (tail) cost is under this share
     window: int = _num(32, 1, 100_000)  # frames of measured/predicted ratios kept (per stage, and the frame's tail)
-    tail_quantile: float = _num(0.9, 0.5, 1.0)  # predictions aim at this quantile of the frame time, not its median
+    tail_quantile: float = _num(0.9, 0.5, 1.0, below=True)  # predictions aim at this quantile of the frame time, not its median
     deadline: bool = True  # within a frame: stop trying places that cannot fit, cap RANSAC by time left
     device: str = ""  # profile (name or path) whose device model to use when this one has none
 
     def validate(self) -> None:
-        _check(self.frame_budget_ms > 0, "frame_budget_ms must be > 0")
-        _check(0 < self.recover_fraction <= 1, "recover_fraction must be in (0, 1]")
-        _check(0 < self.target_fraction <= 1, "target_fraction must be in (0, 1]")
         _check(
             self.recover_fraction <= self.target_fraction,
             "recover_fraction must be <= target_fraction (hysteresis: climb only with margin)",
         )
-        _check(self.min_frames >= 1, "min_frames must be >= 1")
-        _check(self.window >= 1, "window must be >= 1")
-        _check(0.5 <= self.tail_quantile < 1, "tail_quantile must be in [0.5, 1)")
 
 
 @dataclass(frozen=True)
@@ -413,7 +373,7 @@ class ProfilerConfig:
     window: int = _num(512, 1, 1_000_000)  # frames kept in the ring buffer
 
     def validate(self) -> None:
-        _check(self.window > 0, "window must be > 0")
+        """Each field's range is its check."""
 
 
 @dataclass
@@ -474,19 +434,12 @@ class Profile:
             if dataclasses.is_dataclass(value):
                 try:
                     _check_ranges(value)
+                    _check_choices(value)
                     value.validate()
                 except ProfileError as error:
                     raise ProfileError(f"{f.name}.{error}") from None
-        _check(
-            not (self.build.descriptor_scales and self.features.kind != "xfeat"),
-            "build.descriptor_scales applies to features.kind xfeat only (SIFT's scale space is scale-invariant already)",
-        )
-        direct = self.localizer.fallback == "direct" or self.localizer.direct_max_points > 0
-        _check(
-            not (direct and self.matching.descriptors == "observations"),
-            "localizer.fallback: direct and direct_max_points match the points' medoid descriptors: "
-            "use matching.descriptors: medoid (observations would match every keyframe's observations)",
-        )
+        for rule in PROFILE_RULES:
+            _check(rule.holds(self), rule.message)
 
     def replace(self, **sections: dict) -> "Profile":
         """A copy with some keys overridden, e.g. ``profile.replace(matching={"epsilon": 0})``."""
@@ -497,6 +450,32 @@ class Profile:
             else:
                 merged[section] = values
         return from_dict(merged, "<override>")
+
+
+@dataclass(frozen=True)
+class ProfileRule:
+    """A rule between sections, checked by :meth:`Profile.validate` (named, so each is written once)."""
+
+    name: str
+    holds: typing.Callable[[Profile], bool]
+    message: str
+
+
+PROFILE_RULES = (
+    ProfileRule(
+        "descriptor scales are XFeat's",
+        lambda p: not (p.build.descriptor_scales and p.features.kind != "xfeat"),
+        "build.descriptor_scales applies to features.kind xfeat only (SIFT's scale space is scale-invariant already)",
+    ),
+    ProfileRule(
+        "the direct rung matches medoids",
+        lambda p: (
+            not ((p.localizer.fallback == "direct" or p.localizer.direct_max_points > 0) and p.matching.descriptors == "observations")
+        ),
+        "localizer.fallback: direct and direct_max_points match the points' medoid descriptors: "
+        "use matching.descriptors: medoid (observations would match every keyframe's observations)",
+    ),
+)
 
 
 def _check(condition: bool, message: str) -> None:
@@ -511,11 +490,35 @@ def _check_ranges(section) -> None:
         if "range" not in f.metadata:
             continue
         low, high = f.metadata["range"]
+        above, below = f.metadata.get("open", (False, False))
+        interval = f"{'(' if above else '['}{low}, {high}{')' if below else ']'}"
         for item in value if isinstance(value, list) else [value]:  # a list's range holds for each item
             if isinstance(item, bool) or not isinstance(item, (int, float)):
                 continue
             _check(math.isfinite(item), f"{f.name} must be finite, got {_short(item)}")
-            _check(low <= item <= high, f"{f.name} must be in [{low}, {high}], got {_short(item)}")
+            inside = (low < item if above else low <= item) and (item < high if below else item <= high)
+            _check(inside, f"{f.name} must be in {interval}, got {_short(item)}")
+
+
+def _check_choices(section) -> None:
+    """Every ``Literal`` field (or list of them) holds one of its choices (a section made in code
+    is not coerced from YAML, so this runs at validation too)."""
+    hints = typing.get_type_hints(type(section))
+    for f in dataclasses.fields(section):
+        annotation = hints[f.name]
+        value = getattr(section, f.name)
+        if typing.get_origin(annotation) is list:
+            (annotation,) = typing.get_args(annotation)
+            values = value
+        else:
+            values = [value]
+        if typing.get_origin(annotation) is Literal:
+            for item in values:
+                _check(item in typing.get_args(annotation), _choice_message(f.name, item, annotation))
+
+
+def _choice_message(name: str, value, annotation) -> str:
+    return f"{name} must be one of {', '.join(map(str, typing.get_args(annotation)))}, got {_short(value)}"
 
 
 def to_dict(profile: Profile) -> dict:
@@ -557,6 +560,10 @@ def _coerce(value, annotation, where: str):
     if annotation is str:
         if not isinstance(value, str):
             raise ProfileError(f"{where}: expected a string, got {_short(value)}")
+        return value
+    if origin is Literal:
+        if not isinstance(value, str) or value not in typing.get_args(annotation):
+            raise ProfileError(f"{where}: must be one of {', '.join(map(str, typing.get_args(annotation)))}, got {_short(value)}")
         return value
     return value
 

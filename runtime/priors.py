@@ -12,11 +12,14 @@ Every source returns int32 keyframe indices, best first.
 
 from __future__ import annotations
 
+import typing
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
-PRIOR_SOURCES = ("retrieval", "oracle", "all")
+from .config import PriorSource
+
+PRIOR_SOURCES = typing.get_args(PriorSource)
 
 
 def all_prior_frames(map) -> np.ndarray:

@@ -3,13 +3,15 @@ import pytest
 from hierloc.config import Profile, ProfileError, load_profile
 
 
-def test_default_profile_has_paper_settings():
+def test_default_profile_is_the_dataclass_defaults_with_the_papers_n_and_epsilon():
+    """Profile() is profiles/default.yaml (a YAML without base: gets what `default` runs), and
+    both keep the paper's N and ε."""
     profile = load_profile("default")
-    assert isinstance(profile, Profile)
+    assert isinstance(profile, Profile) and profile == Profile()
     assert profile.retrieval.num_prior_frames == 10
     assert profile.matching.epsilon == 3.0
     assert profile.pose.min_inliers == 12
-    assert profile.localizer.place_loop in ("first", "best", "pooled")
+    assert profile.localizer.place_loop == "pooled" and profile.pose.solver == "usac"
 
 
 def test_shipped_profiles_load_and_inherit():
@@ -64,10 +66,11 @@ def test_paper_profile_is_the_pipeline_before_issue_8():
     from hierloc.config import FeaturesConfig, LocalizerConfig, MatchingConfig, PoseConfig
 
     paper = load_profile("paper")
-    assert paper.pose == PoseConfig() and paper.pose.solver == "p3p" and paper.pose.refine_anneal_px == 0.0
-    assert paper.matching == MatchingConfig()
-    assert paper.localizer == LocalizerConfig(prior="retrieval")
-    assert paper.features.root_sift is FeaturesConfig().root_sift is False
+    pose = PoseConfig(solver="p3p", reprojection_error_px=4.0, refine_anneal_px=0.0, max_time_ms=0.0, round_iterations=250)
+    assert paper.pose == pose
+    assert paper.matching == MatchingConfig(rule="ratio")
+    assert paper.localizer == LocalizerConfig(place_loop="first")
+    assert paper.features.root_sift is False and FeaturesConfig().root_sift is True
     default = load_profile("default")
     assert (default.features.root_sift, default.matching.rule, default.pose.solver, default.localizer.place_loop) == (
         True,
@@ -91,9 +94,28 @@ def test_issue_8_options_are_validated():
         ("localizer", "place_loop", "all", "place_loop"),
         ("localizer", "accept_min_inlier_ratio", 1.5, "accept_min_inlier_ratio"),
         ("localizer", "accept_min_inliers", 3, "accept_min_inliers"),
+        ("pose", "confidence", 1.0, r"confidence must be in \(0.0, 1.0\)"),  # open bounds (OpenCV asserts them)
+        ("retrieval", "providers", ["tpu"], "providers.0.: must be one of tensorrt, cuda, cpu"),
+        ("features", "kind", "orb", "must be one of sift, xfeat"),
     ]:
         with pytest.raises(ProfileError, match=message):
             profile.replace(**{section: {key: value}})
     # the deprecated boolean alias is gone: refused as any unknown key
     with pytest.raises(ProfileError, match="stop_at_first_valid"):
         profile.replace(localizer={"stop_at_first_valid": False})
+
+
+def test_choices_and_rules_are_checked_for_sections_made_in_code():
+    """A section built in code (not coerced from YAML) is checked at validation too: Literal
+    choices, open ranges, and the named rules between sections (each written once)."""
+    import dataclasses
+
+    from hierloc.config import PROFILE_RULES, MatchingConfig
+
+    profile = load_profile("default")
+    wrong = dataclasses.replace(profile, matching=MatchingConfig(rule="both"))
+    with pytest.raises(ProfileError, match="rule must be one of ratio, mutual"):
+        wrong.validate()
+    assert {rule.name for rule in PROFILE_RULES} >= {"descriptor scales are XFeat's", "the direct rung matches medoids"}
+    with pytest.raises(ProfileError, match="descriptor_scales applies to features.kind xfeat only"):
+        profile.replace(build={"descriptor_scales": [0.5]})

@@ -36,7 +36,7 @@ def test_exact_equals_brute_force(num_points):
     true = rng.integers(0, num_points, 150)
     noisy = np.clip(points[true].astype(int) + rng.integers(-12, 13, (150, 128)), 0, 255).astype(np.uint8)
     query = np.concatenate([noisy, sift_like(rng, 100)])
-    config = MatchingConfig(epsilon=0.0, ratio=0.8, max_place_points=num_points)
+    config = MatchingConfig(epsilon=0.0, ratio=0.8, max_place_points=num_points, rule="ratio")
     matcher = Matcher(FakeMap(points), config, max_queries=len(query))
     # A place is an arbitrary subset of the map in arbitrary order: map indices must come back.
     order = rng.permutation(num_points).astype(np.int32)
@@ -56,7 +56,7 @@ def test_exact_across_chunks_and_epsilon_zero_above_threshold():
     rng = np.random.default_rng(3)
     points = sift_like(rng, 9000)  # > CHUNK: several BLAS blocks
     query = np.concatenate([points[:80], sift_like(rng, 40)])
-    config = MatchingConfig(epsilon=0.0, max_place_points=9000, exact_points_per_check=0)
+    config = MatchingConfig(epsilon=0.0, max_place_points=9000, exact_points_per_check=0, rule="ratio")
     matcher = Matcher(FakeMap(points), config, max_queries=200)
     q, p, d = matcher(query, np.arange(9000, dtype=np.int32))
     eq, ep, ed = brute_force(query, points, config.ratio)
@@ -71,7 +71,7 @@ def test_approximate_path_finds_most_true_neighbours():
     points = sift_like(rng, 20000)
     true = rng.integers(0, 20000, 300)
     query = np.clip(points[true].astype(int) + rng.integers(-6, 7, (300, 128)), 0, 255).astype(np.uint8)
-    config = MatchingConfig(epsilon=3.0, max_place_points=20000)  # 20k > 100 x 64 checks: FLANN
+    config = MatchingConfig(epsilon=3.0, max_place_points=20000, rule="ratio")  # 20k > 100 x 64 checks: FLANN
     matcher = Matcher(FakeMap(points), config, max_queries=300)
     q, p, _ = matcher(query, np.arange(20000, dtype=np.int32))
     assert matcher.last_method == "flann"
@@ -191,7 +191,7 @@ def test_mutual_check_keeps_only_the_nearest_query_of_a_point():
     near = np.clip(points[3].astype(int) + rng.integers(-3, 4, 128), 0, 255).astype(np.uint8)
     far = np.clip(points[3].astype(int) + rng.integers(-12, 13, 128), 0, 255).astype(np.uint8)
     query = np.stack([far, near])
-    ratio_only = Matcher(FakeMap(points), MatchingConfig(epsilon=0.0), 2)
+    ratio_only = Matcher(FakeMap(points), MatchingConfig(epsilon=0.0, rule="ratio"), 2)
     q, p, _ = ratio_only(query, np.arange(50, dtype=np.int32))
     assert sorted(q.tolist()) == [0, 1] and (p == 3).all()
     mutual = Matcher(FakeMap(points), MatchingConfig(epsilon=0.0, rule="mutual"), 2)
