@@ -57,6 +57,12 @@ CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) sta
 FLANN_INDEX_KDTREE = 1
 
 
+def _gram_size(max_queries: int, points: int, mutual: bool) -> int:
+    """Floats of the product buffer: Q x CHUNK point blocks (exact path) and, for the mutual check
+    after FLANN, (forward matches <= Q) x Q."""
+    return max_queries * max(min(CHUNK, points), max_queries if mutual else 0)
+
+
 def flann_checks(epsilon: float, base: int) -> int:
     """FLANN ``checks`` for the approximate path (see the module docstring)."""
     return int(np.clip(round(base / (1.0 + epsilon)), 16, 1024))
@@ -102,6 +108,22 @@ def _ratio_select(query_sqnorm, best1, best2, index1, ratio_sq, num_points, colu
 
 
 @njit(cache=True, nogil=True)
+def _keep_mutual(gram, row_min, count, out_query, out_point, out_dist, out_ratio):
+    """Compact the first ``count`` matches to those whose query is its point's nearest query:
+    row ``r`` of ``gram`` holds match r's point against every query (up to a per-row constant,
+    which leaves the row's argmin unchanged); ties pass, as in the exact path."""
+    n = 0
+    for r in range(count):
+        if gram[r, out_query[r]] <= row_min[r]:
+            out_query[n] = out_query[r]
+            out_point[n] = out_point[r]
+            out_dist[n] = out_dist[r]
+            out_ratio[n] = out_ratio[r]
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
 def _dedupe_pairs(query, point, ratio, order, keep):
     """``order`` sorts the matches by (query, point, ratio): keep the first of each pair."""
     n = 0
@@ -141,9 +163,13 @@ class Matcher:
         self._place_stored = np.empty((capacity, dim), dtype=self.descriptors.dtype)  # the map's dtype (observations share it)
         self._place_f32 = np.empty((capacity, dim), dtype=np.float32)
         self._place_sqnorm = np.empty(capacity, dtype=np.float32)
+        self.mutual = getattr(matching_config, "rule", "ratio") == "mutual"
         self._query_f32 = np.empty((self.max_queries, dim), dtype=np.float32)
         self._query_sqnorm = np.empty(self.max_queries, dtype=np.float32)
-        self._gram = np.empty(self.max_queries * min(CHUNK, capacity), dtype=np.float32)
+        self._gram = np.empty(_gram_size(self.max_queries, capacity, self.mutual), dtype=np.float32)
+        # The mutual check after FLANN: the forward matches' points (<= Q rows) against every query.
+        self._candidate_f32 = np.empty((self.max_queries, dim), dtype=np.float32)
+        self._row_min = np.empty(self.max_queries, dtype=np.float32)
         self._row_offset = np.arange(self.max_queries, dtype=np.int64)
         self._flat_index = np.empty(self.max_queries, dtype=np.int64)
         self._block_arg1 = np.empty(self.max_queries, dtype=np.int64)
@@ -158,7 +184,6 @@ class Matcher:
         self.match_distance = np.empty(self.max_queries, dtype=np.float32)
         self.match_ratio = np.empty(self.max_queries, dtype=np.float32)
         self._column_min = np.empty(capacity, dtype=np.float32)
-        self.mutual = getattr(matching_config, "rule", "ratio") == "mutual"
         # Per-observation matching (matching.descriptors: observations): one block per prior
         # keyframe, matches of all of them pooled, up to max_frames x max_queries.
         arrays = getattr(map, "arrays", None) or {}
@@ -187,7 +212,7 @@ class Matcher:
                 self._place_f32 = np.empty((widest, dim), dtype=np.float32)
                 self._place_sqnorm = np.empty(widest, dtype=np.float32)
                 self._column_min = np.empty(widest, dtype=np.float32)
-                self._gram = np.empty(self.max_queries * min(CHUNK, widest), dtype=np.float32)
+                self._gram = np.empty(_gram_size(self.max_queries, widest, self.mutual), dtype=np.float32)
         self.last_method = ""
         self.last_truncated = False
         self.last_ratio = self.match_ratio[:0]  # the last call's d1/d2 per match (PROSAC's order)
@@ -260,12 +285,15 @@ class Matcher:
         place_f32[...] = place_stored
         query_f32 = self._query_f32[:num_queries]
         query_f32[...] = query[:num_queries]
-        if self.mutual or epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
+        if epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
             self.last_method = "exact"
             count = self._exact(query_f32, place_stored, place_f32, num_points)
         else:
             self.last_method = "flann"
             count = self._flann(query_f32, place_f32, epsilon)
+            if self.mutual:
+                self.last_method = "flann+reverse"
+                count = self._reverse_check(query_f32, place_f32, count)
         # Back from place-local to global point indices.
         np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
         self.last_count = count
@@ -419,6 +447,25 @@ class Matcher:
             self.match_distance,
             self.match_ratio,
         )
+
+    def _reverse_check(self, query_f32, place_f32, count) -> int:
+        """The mutual check after the approximate forward search: each match's point against every
+        query, exactly (BLAS), so only the forward search is approximate. The exact path's reverse
+        pass costs a full Q x P product; this one is (matches <= Q) x Q, independent of the place."""
+        if count == 0:
+            return 0
+        num_queries = len(query_f32)
+        candidates = self._candidate_f32[:count]
+        np.take(place_f32, self._match_local[:count], axis=0, out=candidates, mode="clip")
+        gram = self._gram[: count * num_queries].reshape(count, num_queries)
+        np.matmul(candidates, query_f32.T, out=gram)
+        gram *= -2.0
+        query_sqnorm = self._query_sqnorm[:num_queries]  # zeroed by _flann: recompute
+        np.einsum("ij,ij->i", query_f32, query_f32, out=query_sqnorm)
+        gram += query_sqnorm  # |q|^2 - 2 q.p: |q - p|^2 up to the row's |p|^2
+        row_min = self._row_min[:count]
+        np.min(gram, axis=1, out=row_min)
+        return _keep_mutual(gram, row_min, count, self.match_query, self._match_local, self.match_distance, self.match_ratio)
 
 
 def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0.0, exact_points_per_check=100):

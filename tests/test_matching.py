@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -199,3 +201,51 @@ def test_mutual_check_keeps_only_the_nearest_query_of_a_point():
     assert q.tolist() == [1] and p.tolist() == [3]
     expected = np.linalg.norm(near.astype(float) - points[3].astype(float))
     assert d[0] == pytest.approx(expected, rel=1e-5)
+
+
+def test_mutual_check_after_flann_keeps_the_nearest_query_only():
+    """Approximate forward search, exact reverse check: every point has an exact copy among the
+    queries (a k-d tree always finds a copy: it lies in the leaf the query descends to), so a
+    noisy second query of a point fails the mutual check whatever FLANN returns for it."""
+    rng = np.random.default_rng(11)
+    points = sift_like(rng, 300)
+    noisy = np.clip(points[:50].astype(int) + rng.integers(-4, 5, (50, 128)), 0, 255).astype(np.uint8)
+    query = np.concatenate([points, noisy])
+    # exact_points_per_check 0: FLANN above 2 points, so a small place exercises it.
+    config = MatchingConfig(epsilon=3.0, max_place_points=300, exact_points_per_check=0)
+    ratio_only = Matcher(FakeMap(points), config, len(query))
+    q, p, _ = ratio_only(query, np.arange(300, dtype=np.int32))
+    assert ratio_only.last_method == "flann"
+    assert (q >= 300).sum() > 25  # the noisy copies pass the ratio test alone
+    mutual = Matcher(FakeMap(points), replace(config, rule="mutual"), len(query))
+    order = rng.permutation(300).astype(np.int32)  # global point indices must come back
+    q, p, d = mutual(query, order)
+    assert mutual.last_method == "flann+reverse"
+    np.testing.assert_array_equal(q, np.arange(300))
+    np.testing.assert_array_equal(p, np.arange(300))
+    np.testing.assert_array_equal(d, 0.0)
+    assert len(mutual.last_ratio) == 300 and (mutual.last_ratio == 0).all()
+    # no forward match at all: the reverse check sees an empty set
+    q, p, d = mutual(sift_like(rng, 3) // 255, order)
+    assert q.shape == p.shape == d.shape and len(q) <= 3
+
+
+def test_mutual_flann_matches_most_true_neighbours_on_a_large_place():
+    rng = np.random.default_rng(12)
+    points = sift_like(rng, 20000)
+    true = rng.choice(20000, 300, replace=False)
+    query = np.concatenate(
+        [np.clip(points[true].astype(int) + rng.integers(-6, 7, (300, 128)), 0, 255).astype(np.uint8), sift_like(rng, 200)]
+    )
+    config = MatchingConfig(epsilon=3.0, max_place_points=20000, rule="mutual")
+    matcher = Matcher(FakeMap(points), config, max_queries=len(query))
+    q, p, _ = matcher(query, np.arange(20000, dtype=np.int32))
+    assert matcher.last_method == "flann+reverse"
+    planted = q < 300
+    assert planted.sum() > 250 and np.mean(p[planted] == true[q[planted]]) > 0.95
+    exact = Matcher(FakeMap(points), replace(config, epsilon=0.0), max_queries=len(query))
+    eq, ep, _ = exact(query, np.arange(20000, dtype=np.int32))
+    assert exact.last_method == "exact"
+    # every approximate mutual match that the exact search also has is the same pair
+    agree = set(zip(q.tolist(), p.tolist())) & set(zip(eq.tolist(), ep.tolist()))
+    assert len(agree) > 0.9 * len(eq)
