@@ -51,6 +51,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .config import MatchingConfig
 from .numba_setup import njit
 
 CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) stays in memory
@@ -274,7 +275,6 @@ class Matcher:
         num_points = min(num_points, self.max_points)
         if num_queries == 0 or num_points == 0:
             self.last_method = "empty"
-            self.last_count = 0
             return 0
         points = point_indices[:num_points]
         place_stored = self._place_stored[:num_points]
@@ -296,7 +296,6 @@ class Matcher:
                 count = self._reverse_check(query_f32, place_f32, count)
         # Back from place-local to global point indices.
         np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
-        self.last_count = count
         return count
 
     def match_frames(self, query_descriptors: np.ndarray, frames: np.ndarray):
@@ -349,7 +348,6 @@ class Matcher:
         q, p, r = self.pool_query[:total], self.pool_point[:total], self.pool_ratio[:total]
         n = _dedupe_pairs(q, p, r, np.lexsort((r, p, q)), self._pool_keep)
         keep = self._pool_keep[:n]
-        self.last_count = n
         out = (self._kept_query[:n], self._kept_point[:n], self._kept_distance[:n], self._kept_ratio[:n])
         for source, target in zip((q, p, self.pool_distance[:total], r), out):
             np.take(source, keep, out=target, mode="clip")
@@ -474,13 +472,8 @@ def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0
 
     point_descriptors = np.asarray(point_descriptors)
     fake_map = SimpleNamespace(points_descriptor=point_descriptors)
-    config = SimpleNamespace(
-        epsilon=epsilon,
-        ratio=ratio,
-        max_place_points=max(len(point_descriptors), 1),
-        exact_points_per_check=exact_points_per_check,
-        flann_trees=4,
-        flann_checks_base=256,
+    config = MatchingConfig(
+        epsilon=epsilon, ratio=ratio, max_place_points=max(len(point_descriptors), 1), exact_points_per_check=exact_points_per_check
     )
     matcher = Matcher(fake_map, config, max(len(query_descriptors), 1))
     q, p, d = matcher(np.asarray(query_descriptors), np.arange(len(point_descriptors), dtype=np.int32))

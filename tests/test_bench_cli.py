@@ -45,3 +45,38 @@ def test_features_sift_vs_xfeat_on_virtual_gallery(dataset, tmp_path, capsys):
     # the maps were kept: a second run reuses them
     assert main(["features", str(dataset("virtual_gallery")), "--maps", str(maps)]) == 0
     assert json.loads(capsys.readouterr().out)["datasets"]["virtual_gallery"]["maps"]["sift"]["reused"] is True
+
+
+def test_scale_times_places_and_direct_matching_tiny(capsys):
+    """``hierloc-bench scale`` on a tiny map: every (set, rule, epsilon) timed, the approximate
+    paths taken where asked (exact_points_per_check 0), the crossover and the place/direct ratios."""
+    args = ["scale", "--keyframes", "40", "--points", "4000", "--num-prior", "5", "--place-points", "300", "1000"]
+    args += ["--direct-points", "2000", "4000", "--epsilon", "0", "9", "--queries", "200", "--frames", "2", "--direct-frames", "1"]
+    args += ["--load-repeats", "0", "--exact-points-per-check", "0", "--budget-ms", "0.000001"]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert "load_average_before" in report["machine"] and report["map"]["points"] == 4000
+    runs = {(r["set"], r["points"], r["rule"], r["epsilon"]): r for r in report["runs"]}
+    assert len(runs) == 4 * 2 * 2
+    assert runs[("place", 1000, "mutual", 9.0)]["method"] == ["flann+reverse"]
+    assert runs[("place", 1000, "ratio", 9.0)]["method"] == ["flann"]
+    assert runs[("direct", 4000, "ratio", 0.0)]["method"] == ["exact"] and runs[("direct", 4000, "ratio", 0.0)]["frames"] == 1
+    assert runs[("place", 300, "ratio", 0.0)]["frames"] == 2 and runs[("place", 300, "ratio", 0.0)]["exact_agreement"] is None
+    assert 0.0 <= runs[("place", 300, "mutual", 9.0)]["exact_agreement"] <= 1.0
+    # a budget nothing fits: the smallest direct map is already over it
+    crossover = report["summary"]["crossover"]
+    assert len(crossover) == 4 and all(c["first_over_points"] == 2000 and c["last_within_points"] is None for c in crossover)
+    ratios = report["summary"]["place_over_direct"]
+    assert len(ratios) == 8 and all(r["direct_points"] == 4000 and r["ratio"] > 0 for r in ratios)
+
+
+def test_scale_crossover_interpolates_between_the_bracketing_sizes():
+    from hierloc.bench.localizer import _crossover
+
+    assert _crossover([10, 50, 100], [20.0, 80.0, 180.0], 100.0) == {
+        "first_over_points": 100,
+        "last_within_points": 50,
+        "interpolated_points": 60,
+    }
+    assert _crossover([10, 50], [20.0, 80.0], 100.0) == {"first_over_points": None, "last_within_points": 50, "interpolated_points": None}
+    assert _crossover([], [], 100.0)["last_within_points"] is None

@@ -44,13 +44,25 @@ def add_parsers(verbs) -> None:
     p.add_argument("--out", default=None, help="also write the JSON here")
     p.set_defaults(func=cmd_localize)
 
-    p = verbs.add_parser("scale", help="clustering + matching on a synthetic map of the paper's size")
+    p = verbs.add_parser("scale", help="clustering + matching (hierarchy's places vs direct) on a synthetic map of the paper's size")
     p.add_argument("--keyframes", type=int, default=1400)
     p.add_argument("--points", type=int, default=455_000)
-    p.add_argument("--num-prior", type=int, nargs="+", default=[5, 10, 20])
+    p.add_argument("--num-prior", type=int, nargs="+", default=[5, 10, 20], help="N of the clustering timings")
+    p.add_argument("--place-points", type=int, nargs="+", default=[5000, 20_000, 40_000], help="the hierarchy's place sizes matched")
+    p.add_argument(
+        "--direct-points", type=int, nargs="+", default=[10_000, 50_000, 100_000, 455_000], help="map sizes of direct matching (all points)"
+    )
     p.add_argument("--epsilon", type=float, nargs="+", default=[0.0, 0.5, 3.0, 9.0])
+    p.add_argument("--rule", nargs="+", default=["ratio", "mutual"], choices=["ratio", "mutual"])
+    p.add_argument("--profile", default="default", help="the matcher's settings (matching.*), rule and place size aside")
+    p.add_argument(
+        "--exact-points-per-check", type=int, default=None, help="override matching.exact_points_per_check (0: FLANN whenever epsilon > 0)"
+    )
     p.add_argument("--queries", type=int, default=2000, help="query descriptors per frame")
-    p.add_argument("--frames", type=int, default=10, help="prior sets timed per setting")
+    p.add_argument("--frames", type=int, default=10, help="frames timed per place setting")
+    p.add_argument("--direct-frames", type=int, default=3, help="frames timed per direct setting (455k points: seconds each)")
+    p.add_argument("--budget-ms", type=float, default=100.0, help="the frame budget of the crossover")
+    p.add_argument("--load-repeats", type=int, default=5, help="Map.load timings (0: skip)")
     p.add_argument("--out", default=None)
     p.set_defaults(func=cmd_scale)
 
@@ -174,66 +186,154 @@ def _load_cost(built, repeats: int = 5) -> dict:
     return {name: round(float(np.median(v)), 1) for name, v in times.items()} | {"map_mb": round(total / 1e6, 1)}
 
 
+def _place_of_size(built, start: int, size: int) -> np.ndarray:
+    """The first ``size`` distinct points seen by keyframes start, start+1, ... (a place as
+    covisibility clustering of a long prior run returns it: ordered by first observer)."""
+    indptr, obs_point = built.arrays["keyframe_obs_indptr"], built.arrays["keyframe_obs_point"]
+    seen = np.zeros(built.num_points, dtype=bool)
+    parts, total = [], 0
+    for keyframe in range(start, built.num_keyframes):
+        points = np.asarray(obs_point[indptr[keyframe] : indptr[keyframe + 1]])
+        points = points[~seen[points]]
+        seen[points] = True
+        parts.append(points)
+        total += len(points)
+        if total >= size:
+            break
+    return np.concatenate(parts)[:size].astype(np.int32)
+
+
+def _crossover(sizes: list[int], times_ms: list[float], budget_ms: float) -> dict:
+    """The measured map sizes bracketing ``budget_ms`` and the size interpolated linearly between them."""
+    over = [i for i, t in enumerate(times_ms) if t > budget_ms]
+    if not over:
+        return {"first_over_points": None, "last_within_points": sizes[-1] if sizes else None, "interpolated_points": None}
+    i = over[0]
+    if i == 0:
+        return {"first_over_points": sizes[0], "last_within_points": None, "interpolated_points": None}
+    (s0, t0), (s1, t1) = (sizes[i - 1], times_ms[i - 1]), (sizes[i], times_ms[i])
+    return {
+        "first_over_points": s1,
+        "last_within_points": s0,
+        "interpolated_points": int(round(s0 + (budget_ms - t0) * (s1 - s0) / (t1 - t0))),
+    }
+
+
 def cmd_scale(args) -> int:
+    import dataclasses
+    import os
+
     from ..clustering import Clusterer
     from ..config import load_profile
     from ..matching import Matcher
     from ..synthetic import random_sift_descriptors, synthetic_map
     from .machine import machine_description
 
+    load_before = os.getloadavg()
     started = time.perf_counter()
     built = synthetic_map(args.keyframes, args.points, seed=0)
     build_s = time.perf_counter() - started
-    load_ms = _load_cost(built)
-    profile = load_profile("default")
+    load_ms = _load_cost(built, args.load_repeats) if args.load_repeats else None
     rng = np.random.default_rng(1)
+
+    # Clustering at the paper's N: what places today's priors give (their size is why the
+    # matching section below sets place sizes itself).
     clusterer = Clusterer(built, max(args.num_prior))
     clusterer.warm_up()
-    matcher = Matcher(built, profile.matching, args.queries)
-    matcher.warm_up()
-    runs = []
+    clustering = []
     for num in args.num_prior:
         starts = rng.integers(0, built.num_keyframes - num, args.frames)
-        priors = [np.arange(s, s + num, dtype=np.int32) for s in starts]
         cluster_ms, sizes = [], []
-        for prior in priors:
+        for s in starts:
+            prior = np.arange(s, s + num, dtype=np.int32)
             t = time.perf_counter_ns()
             places = clusterer(prior)
             cluster_ms.append((time.perf_counter_ns() - t) / 1e6)
             sizes.append((len(places), places[0].num_points if places else 0))
-        largest = [clusterer(prior)[0].point_indices.copy() for prior in priors[:3]]
-        for epsilon in args.epsilon:
-            match_ms, counts, methods = [], [], set()
-            for points in largest:
-                # Queries: noisy copies of 500 of the place's points + unrelated descriptors.
-                true = rng.choice(points, min(500, len(points)), replace=False)
-                noisy = np.clip(built.points_descriptor[true].astype(np.int16) + rng.integers(-10, 11, (len(true), 128)), 0, 255).astype(
-                    np.uint8
-                )
-                query = np.concatenate([noisy, random_sift_descriptors(rng, args.queries - len(true))])
-                matcher(query, points, epsilon)
-                t = time.perf_counter_ns()
-                q, p, _ = matcher(query, points, epsilon)
-                match_ms.append((time.perf_counter_ns() - t) / 1e6)
-                methods.add(matcher.last_method)
-                counts.append(float(np.mean(p[q < len(true)] == true[q[q < len(true)]])) if len(q) else 0.0)
-            runs.append(
-                {
-                    "num_prior_frames": num,
-                    "epsilon": epsilon,
-                    "clustering_ms": percentiles(cluster_ms),
-                    "places": percentiles([s[0] for s in sizes]),
-                    "largest_place_points": percentiles([s[1] for s in sizes]),
-                    "matching_ms": percentiles(match_ms),
-                    "matching_method": sorted(methods),
-                    "true_match_rate": round(float(np.mean(counts)), 4),
-                }
-            )
-            logger.info(
-                json.dumps({k: runs[-1][k] for k in ("num_prior_frames", "epsilon")} | {"match_p50": runs[-1]["matching_ms"]["p50"]})
-            )
+        clustering.append(
+            {
+                "num_prior_frames": num,
+                "clustering_ms": percentiles(cluster_ms),
+                "places": percentiles([s[0] for s in sizes]),
+                "largest_place_points": percentiles([s[1] for s in sizes]),
+            }
+        )
+
+    # Matching: the hierarchy's place (--place-points) and direct matching against the whole map
+    # (--direct-points, a map of that many points: the place's points plus random others), both
+    # with the profile's matcher (one per rule, buffers for the largest set), every setting
+    # interleaved within each frame so that a change of load hits them alike.
+    profile = load_profile(args.profile)
+    sets = [("place", n) for n in args.place_points] + [("direct", n) for n in args.direct_points]
+    largest = min(max(n for _, n in sets), built.num_points)
+    matchers = {}
+    for rule in args.rule:
+        config = dataclasses.replace(profile.matching, rule=rule, max_place_points=largest)
+        if args.exact_points_per_check is not None:
+            config = dataclasses.replace(config, exact_points_per_check=args.exact_points_per_check)
+        matchers[rule] = Matcher(built, config, args.queries)
+        matchers[rule].warm_up()
+    times = {(kind, n, rule, e): [] for kind, n in sets for rule in args.rule for e in args.epsilon}
+    true_rate = {key: [] for key in times}
+    agreement = {key: [] for key in times}
+    methods = {key: set() for key in times}
+    sizes_seen = {key: [] for key in times}
+    for frame in range(args.frames):
+        for kind, wanted in sets:
+            if kind == "direct" and frame >= args.direct_frames:
+                continue
+            size = min(wanted, built.num_points)
+            # direct matching: the planted matches come from a place of the smallest size
+            place = _place_of_size(built, int(rng.integers(0, built.num_keyframes)), size if kind == "place" else min(args.place_points))
+            # Queries: noisy copies of 500 of the place's points + unrelated descriptors.
+            true = rng.choice(place, min(500, len(place), args.queries), replace=False)
+            noisy = built.points_descriptor[true].astype(np.int16) + rng.integers(-10, 11, (len(true), 128))
+            query = np.concatenate([np.clip(noisy, 0, 255).astype(np.uint8), random_sift_descriptors(rng, args.queries - len(true))])
+            if kind == "place":
+                points = place[:size]
+            else:
+                others = rng.choice(built.num_points, min(size + len(place), built.num_points), replace=False)
+                others = others[~np.isin(others, true)][: size - len(true)]
+                points = np.concatenate([true, others]).astype(np.int32)
+            for rule, matcher in matchers.items():
+                exact = None
+                for epsilon in sorted(args.epsilon):  # 0 first: the reference of the agreement
+                    key = (kind, wanted, rule, epsilon)
+                    t = time.perf_counter_ns()
+                    q, p, _ = matcher(query, points, epsilon)
+                    times[key].append((time.perf_counter_ns() - t) / 1e6)
+                    methods[key].add(matcher.last_method)
+                    sizes_seen[key].append(len(points))
+                    planted = q < len(true)
+                    true_rate[key].append(float(np.sum(p[planted] == true[q[planted]])) / len(true))
+                    pairs = set(zip(q.tolist(), p.tolist()))
+                    if epsilon == 0.0:
+                        exact = pairs
+                    elif exact is not None:
+                        agreement[key].append(len(pairs & exact) / max(len(exact), 1))
+    runs = []
+    for key, values in times.items():
+        if not values:
+            continue
+        kind, size, rule, epsilon = key
+        runs.append(
+            {
+                "set": kind,
+                "points": int(np.median(sizes_seen[key])),
+                "rule": rule,
+                "epsilon": epsilon,
+                "frames": len(values),
+                "matching_ms": percentiles(values),
+                "method": sorted(methods[key]),
+                # planted noisy copies returned with their own point, over all planted queries
+                "true_match_rate": round(float(np.mean(true_rate[key])), 4),
+                # share of the exact (epsilon 0) matches of the same rule and frame returned identically
+                "exact_agreement": round(float(np.mean(agreement[key])), 4) if agreement[key] else None,
+            }
+        )
+    summary = _scale_summary(runs, args)
     report = {
-        "machine": machine_description(),
+        "machine": machine_description() | {"load_average_before": [round(v, 2) for v in load_before]},
         "map": {
             "keyframes": built.num_keyframes,
             "points": built.num_points,
@@ -241,7 +341,43 @@ def cmd_scale(args) -> int:
             "build_s": round(build_s, 2),
             "load_ms": load_ms,
         },
+        "profile": profile.name,
+        "exact_points_per_check": matchers[args.rule[0]].exact_points_per_check,
         "queries": args.queries,
+        "clustering": clustering,
         "runs": runs,
+        "summary": summary,
     }
+    report["machine"]["load_average_after"] = [round(v, 2) for v in os.getloadavg()]
     return _emit(report, args.out)
+
+
+def _scale_summary(runs: list[dict], args) -> dict:
+    """Per rule and epsilon: direct matching's crossover of the frame budget (--budget-ms) and the
+    hierarchy's place matching over direct matching at the largest map (medians of p50s)."""
+    out = {"budget_ms": args.budget_ms, "crossover": [], "place_over_direct": []}
+    for rule in args.rule:
+        for epsilon in sorted(args.epsilon):
+            direct = sorted(
+                (r["points"], r["matching_ms"]["p50"])
+                for r in runs
+                if r["set"] == "direct" and r["rule"] == rule and r["epsilon"] == epsilon
+            )
+            if direct:
+                crossing = _crossover([d[0] for d in direct], [d[1] for d in direct], args.budget_ms)
+                out["crossover"].append({"rule": rule, "epsilon": epsilon} | crossing)
+            if not direct:
+                continue
+            largest, largest_ms = direct[-1]
+            for r in runs:
+                if r["set"] == "place" and r["rule"] == rule and r["epsilon"] == epsilon:
+                    out["place_over_direct"].append(
+                        {
+                            "rule": rule,
+                            "epsilon": epsilon,
+                            "place_points": r["points"],
+                            "direct_points": largest,
+                            "ratio": round(r["matching_ms"]["p50"] / largest_ms, 4) if largest_ms else None,
+                        }
+                    )
+    return out
