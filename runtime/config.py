@@ -141,7 +141,8 @@ class MatchingConfig:
     # same recall), so medoid stays the default.
     descriptors: str = "medoid"
     # Option 5: "ratio", Lowe's one-sided ratio test; "mutual", ratio test and the point's nearest
-    # query must be this query (exact search only: FLANN gives no point -> query neighbours).
+    # query must be this query. With FLANN (epsilon > 0 above the exact limit) the forward search is
+    # approximate and the reverse check exact but restricted to the forward matches' points (hierloc.matching).
     # Measured alone on the paper's pipeline: templering R@2/5/10mm 0.75/0.92/1.0 vs 0.71/0.83/0.96.
     rule: str = "ratio"
     # BLAS threads of the exact search (numpy's OpenBLAS, process-wide, via threadpoolctl); 0 = auto:

@@ -249,3 +249,26 @@ def test_mutual_flann_matches_most_true_neighbours_on_a_large_place():
     # every approximate mutual match that the exact search also has is the same pair
     agree = set(zip(q.tolist(), p.tolist())) & set(zip(eq.tolist(), ep.tolist()))
     assert len(agree) > 0.9 * len(eq)
+
+
+def test_mutual_flann_path_allocates_no_place_sized_arrays():
+    """The reverse check runs in the preallocated buffers: what a call allocates is OpenCV's (the
+    trees, not traced; the Q x 2 outputs, 16 bytes a query), not a Q x matches product."""
+    import tracemalloc
+
+    rng = np.random.default_rng(13)
+    points = sift_like(rng, 5000)
+    query = np.concatenate([points[:400], sift_like(rng, 600)])
+    matcher = Matcher(FakeMap(points), MatchingConfig(epsilon=9.0, rule="mutual", max_place_points=5000, exact_points_per_check=0), 1000)
+    indices = np.arange(5000, dtype=np.int32)
+    matcher(query, indices)
+    tracemalloc.start()
+    peaks = []
+    for _ in range(3):
+        tracemalloc.reset_peak()
+        start, _ = tracemalloc.get_traced_memory()
+        q, _, _ = matcher(query, indices)
+        peaks.append(tracemalloc.get_traced_memory()[1] - start)
+    tracemalloc.stop()
+    assert matcher.last_method == "flann+reverse" and len(q) >= 390
+    assert max(peaks) < 100_000, peaks  # the product alone would be 1000 x 400 x 4 = 1.6 MB

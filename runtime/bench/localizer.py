@@ -3,10 +3,14 @@
 * ``localize``: a dataset folder (the layout of ``../shared/data``) or a map + query list;
   every query for each (N, ε, place loop) setting of the sweep; per-stage p50/p95, localized
   count and median errors. The map is built once (``--map`` reuses one).
-* ``scale``: clustering and matching alone on a synthetic map of the paper's size (1,400
-  keyframes, 455k points), and the cost of loading it with and without the integrity checks
-  (``map.load_ms``): prior frames are N consecutive keyframes (what retrieval returns near
-  one place), the queries 2,000 random SIFT-like descriptors, every ε of the sweep.
+* ``scale``: on a synthetic map of the paper's size (1,400 keyframes, 455k points): clustering
+  at N prior keyframes (N consecutive keyframes, what retrieval returns near one place), the
+  cost of loading the map with and without the integrity checks (``map.load_ms``), and matching
+  (2,000 SIFT-like queries, 500 of them noisy copies of place points) against the hierarchy's
+  places of set sizes (``--place-points``: the first P points of consecutive keyframes) and,
+  with the same matcher, against whole maps of several sizes (``--direct-points``: direct
+  matching), for every rule and ε, all interleaved within each frame; the summary gives the map
+  size where direct matching crosses the frame budget and place/direct time ratios.
 
 Both print one JSON document with the machine description first.
 """
@@ -57,6 +61,13 @@ def add_parsers(verbs) -> None:
     p.add_argument("--profile", default="default", help="the matcher's settings (matching.*), rule and place size aside")
     p.add_argument(
         "--exact-points-per-check", type=int, default=None, help="override matching.exact_points_per_check (0: FLANN whenever epsilon > 0)"
+    )
+    p.add_argument("--flann-trees", type=int, default=None, help="override matching.flann_trees")
+    p.add_argument(
+        "--blas-threads",
+        type=int,
+        default=1,
+        help="BLAS threads of the exact search (1: as the default profile's localizer runs it beside the network; 0: the library's)",
     )
     p.add_argument("--queries", type=int, default=2000, help="query descriptors per frame")
     p.add_argument("--frames", type=int, default=10, help="frames timed per place setting")
@@ -264,6 +275,10 @@ def cmd_scale(args) -> int:
     # with the profile's matcher (one per rule, buffers for the largest set), every setting
     # interleaved within each frame so that a change of load hits them alike.
     profile = load_profile(args.profile)
+    if args.blas_threads:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(args.blas_threads, user_api="blas")
     sets = [("place", n) for n in args.place_points] + [("direct", n) for n in args.direct_points]
     largest = min(max(n for _, n in sets), built.num_points)
     matchers = {}
@@ -271,6 +286,8 @@ def cmd_scale(args) -> int:
         config = dataclasses.replace(profile.matching, rule=rule, max_place_points=largest)
         if args.exact_points_per_check is not None:
             config = dataclasses.replace(config, exact_points_per_check=args.exact_points_per_check)
+        if args.flann_trees is not None:
+            config = dataclasses.replace(config, flann_trees=args.flann_trees)
         matchers[rule] = Matcher(built, config, args.queries)
         matchers[rule].warm_up()
     times = {(kind, n, rule, e): [] for kind, n in sets for rule in args.rule for e in args.epsilon}
@@ -343,7 +360,9 @@ def cmd_scale(args) -> int:
         },
         "profile": profile.name,
         "exact_points_per_check": matchers[args.rule[0]].exact_points_per_check,
+        "flann_trees": matchers[args.rule[0]].config.flann_trees,
         "queries": args.queries,
+        "blas_threads": args.blas_threads,
         "clustering": clustering,
         "runs": runs,
         "summary": summary,
