@@ -26,13 +26,24 @@ against 15 / 85 / 534 ms exact; 4 randomized trees with 64 checks: 33 / 43 / 91 
   leaves and FLANN's own ``eps = ε``. FLANN applies ``eps`` to *squared* distances: a branch is
   skipped when ``(1 + ε) * mindist² > worst²``, i.e. a distance factor of ``sqrt(1 + ε)``. With
   the defaults (base 256): ε=0.5 -> 171 checks, ε=3 -> 64, ε=9 -> 26.
+* **the mutual check** (``matching.rule: mutual``) on the approximate path: the forward search
+  (query -> nearest point, ratio test) is FLANN's; the reverse check, "is this query the point's
+  nearest query", is exact but computed only for the forward matches' points (at most Q rows:
+  a (matches x Q) BLAS product, ~Q x Q x dim, whatever the place's size), where the exact path's
+  reverse pass needs every point against every query. So only the forward search is approximate.
 
 Larger ε is therefore faster and less exact, ε=0 is exact, as in the paper; only the
-approximate path allocates (inside OpenCV: the tree and its small Qx2 outputs).
+approximate path allocates (inside OpenCV: the trees and their small Qx2 outputs).
 
-Measured (2 shared cores, busy machine, so +-30 %; 2,000 SIFT queries of a herzjesu query image
-against SIFT of the herzjesu map images; FLANN time includes building the trees; "agree" is the
-share of exact ratio-test matches the approximate search returns identically)::
+Where the time goes on the approximate path: building the trees on the place's points (every
+frame: places change) does not depend on ε, searching does. With 4 trees the build dominates
+at 20k-40k points and ε=9 is barely cheaper than ε=0.5; with 1 tree ε=9 costs ~0.6x ε=0.5
+(README "Matching and ε" has the numbers, ``hierloc-bench scale`` measures them).
+
+Measured earlier (ratio test only, 4 trees; 2 shared cores, busy machine, so +-30 %; 2,000 SIFT
+queries of a herzjesu query image against SIFT of the herzjesu map images; FLANN time includes
+building the trees; "agree" is the share of exact ratio-test matches the approximate search
+returns identically)::
 
     points   exact    ε=0.5 (171 checks)   ε=3 (64)          ε=9 (26)
     2,000    26 ms     83 ms, agree 1.00    37 ms, 0.99       22 ms, 0.98

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from hierloc.bench import main
@@ -80,3 +81,17 @@ def test_scale_crossover_interpolates_between_the_bracketing_sizes():
     }
     assert _crossover([10, 50], [20.0, 80.0], 100.0) == {"first_over_points": None, "last_within_points": 50, "interpolated_points": None}
     assert _crossover([], [], 100.0)["last_within_points"] is None
+
+
+def test_scale_place_of_size_is_distinct_points_of_consecutive_keyframes():
+    from hierloc.bench.localizer import _place_of_size
+    from hierloc.synthetic import synthetic_map
+
+    built = synthetic_map(30, 3000, seed=2)
+    first = built.keyframe_points(5)
+    place = _place_of_size(built, 5, len(first) + 10)
+    assert place.dtype == np.int32 and len(place) == len(np.unique(place)) == len(first) + 10
+    assert set(place[: len(first)].tolist()) == set(first.tolist())  # the start keyframe's points first
+    # from the last keyframe: the run goes on backwards and still reaches the size
+    assert len(_place_of_size(built, 29, 2000)) == 2000
+    assert len(_place_of_size(built, 0, 10**6)) == built.num_points  # a size above the map: every point once

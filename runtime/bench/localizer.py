@@ -54,7 +54,11 @@ def add_parsers(verbs) -> None:
     p.add_argument("--num-prior", type=int, nargs="+", default=[5, 10, 20], help="N of the clustering timings")
     p.add_argument("--place-points", type=int, nargs="+", default=[5000, 20_000, 40_000], help="the hierarchy's place sizes matched")
     p.add_argument(
-        "--direct-points", type=int, nargs="+", default=[10_000, 50_000, 100_000, 455_000], help="map sizes of direct matching (all points)"
+        "--direct-points",
+        type=int,
+        nargs="*",
+        default=[2_000, 5_000, 10_000, 50_000, 100_000, 455_000],
+        help="map sizes of direct matching (all points); none: places only",
     )
     p.add_argument("--epsilon", type=float, nargs="+", default=[0.0, 0.5, 3.0, 9.0])
     p.add_argument("--rule", nargs="+", default=["ratio", "mutual"], choices=["ratio", "mutual"])
@@ -198,12 +202,13 @@ def _load_cost(built, repeats: int = 5) -> dict:
 
 
 def _place_of_size(built, start: int, size: int) -> np.ndarray:
-    """The first ``size`` distinct points seen by keyframes start, start+1, ... (a place as
-    covisibility clustering of a long prior run returns it: ordered by first observer)."""
+    """The first ``size`` distinct points seen by keyframes start, start+1, ... (then start-1,
+    start-2, ... at the end of the trajectory): a place as covisibility clustering of a long prior
+    run returns it, ordered by first observer."""
     indptr, obs_point = built.arrays["keyframe_obs_indptr"], built.arrays["keyframe_obs_point"]
     seen = np.zeros(built.num_points, dtype=bool)
     parts, total = [], 0
-    for keyframe in range(start, built.num_keyframes):
+    for keyframe in list(range(start, built.num_keyframes)) + list(range(start - 1, -1, -1)):
         points = np.asarray(obs_point[indptr[keyframe] : indptr[keyframe + 1]])
         points = points[~seen[points]]
         seen[points] = True
