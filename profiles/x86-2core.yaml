@@ -5,6 +5,10 @@
 #   hierloc map build --colmap DEMO300/map --images DEMO300/images --out DEMO300_MAP
 # Measured on a shared 2-core x86 machine under a heavy load (load average ~11): absolute times are
 # several times a quiet run of the same code; the governor corrects them online (measured/predicted per stage).
+# Stale since the mutual check runs on FLANN (2026-12-16, branch eps): this calibration ran every
+# epsilon on the exact path (the default rule: mutual), so the three device.matching entries and the
+# epsilon 0.5 / 3 / 9 settings differ only by noise. Now places above 2,600 points (epsilon 9) and
+# 6,400 (epsilon 3) run FLANN + the exact reverse check: re-run the calibration above before trusting them.
 base: default
 name: x86-2core
 device:
