@@ -240,6 +240,9 @@ class Matcher:
         if len(self.descriptors):
             query = np.zeros((2, self.descriptors.shape[1]), dtype=np.float32 if self.descriptors.dtype.kind == "f" else np.uint8)
             self(query, np.arange(min(2, len(self.descriptors)), dtype=np.int32), 0.0)
+            if self.mutual and self.max_queries:  # the FLANN path's reverse check (its kernel, on nothing)
+                gram = self._gram[:1].reshape(1, 1)
+                _keep_mutual(gram, self._row_min[:1], 0, self.match_query, self._match_local, self.match_distance, self.match_ratio)
             if self.observation_descriptors is not None:
                 self.match_frames(query, np.zeros(1, dtype=np.int32))
 
