@@ -26,13 +26,24 @@ against 15 / 85 / 534 ms exact; 4 randomized trees with 64 checks: 33 / 43 / 91 
   leaves and FLANN's own ``eps = ε``. FLANN applies ``eps`` to *squared* distances: a branch is
   skipped when ``(1 + ε) * mindist² > worst²``, i.e. a distance factor of ``sqrt(1 + ε)``. With
   the defaults (base 256): ε=0.5 -> 171 checks, ε=3 -> 64, ε=9 -> 26.
+* **the mutual check** (``matching.rule: mutual``) on the approximate path: the forward search
+  (query -> nearest point, ratio test) is FLANN's; the reverse check, "is this query the point's
+  nearest query", is exact but computed only for the forward matches' points (at most Q rows:
+  a (matches x Q) BLAS product, ~Q x Q x dim, whatever the place's size), where the exact path's
+  reverse pass needs every point against every query. So only the forward search is approximate.
 
 Larger ε is therefore faster and less exact, ε=0 is exact, as in the paper; only the
-approximate path allocates (inside OpenCV: the tree and its small Qx2 outputs).
+approximate path allocates (inside OpenCV: the trees and their small Qx2 outputs).
 
-Measured (2 shared cores, busy machine, so +-30 %; 2,000 SIFT queries of a herzjesu query image
-against SIFT of the herzjesu map images; FLANN time includes building the trees; "agree" is the
-share of exact ratio-test matches the approximate search returns identically)::
+Where the time goes on the approximate path: building the trees on the place's points (every
+frame: places change) does not depend on ε, searching does. With 4 trees the build dominates
+at 20k-40k points and ε=9 is barely cheaper than ε=0.5; with 1 tree ε=9 costs ~0.6x ε=0.5
+(README "Matching and ε" has the numbers, ``hierloc-bench scale`` measures them).
+
+Measured earlier (ratio test only, 4 trees; 2 shared cores, busy machine, so +-30 %; 2,000 SIFT
+queries of a herzjesu query image against SIFT of the herzjesu map images; FLANN time includes
+building the trees; "agree" is the share of exact ratio-test matches the approximate search
+returns identically)::
 
     points   exact    ε=0.5 (171 checks)   ε=3 (64)          ε=9 (26)
     2,000    26 ms     83 ms, agree 1.00    37 ms, 0.99       22 ms, 0.98
@@ -53,10 +64,17 @@ from typing import NamedTuple, Protocol
 import cv2
 import numpy as np
 
+from .config import MatchingConfig
 from .numba_setup import njit
 
 CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) stays in memory
 FLANN_INDEX_KDTREE = 1
+
+
+def _gram_size(max_queries: int, points: int, mutual: bool) -> int:
+    """Floats of the product buffer: Q x CHUNK point blocks (exact path) and, for the mutual check
+    after FLANN, (forward matches <= Q) x Q."""
+    return max_queries * max(min(CHUNK, points), max_queries if mutual else 0)
 
 
 def flann_checks(epsilon: float, base: int) -> int:
@@ -100,6 +118,22 @@ def _ratio_select(query_sqnorm, best1, best2, index1, ratio_sq, num_points, colu
         out_dist[n] = np.sqrt(d1)
         out_ratio[n] = ratio
         n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _keep_mutual(gram, row_min, count, out_query, out_point, out_dist, out_ratio):
+    """Compact the first ``count`` matches to those whose query is its point's nearest query:
+    row ``r`` of ``gram`` holds match r's point against every query (up to a per-row constant,
+    which leaves the row's argmin unchanged); ties pass, as in the exact path."""
+    n = 0
+    for r in range(count):
+        if gram[r, out_query[r]] <= row_min[r]:
+            out_query[n] = out_query[r]
+            out_point[n] = out_point[r]
+            out_dist[n] = out_dist[r]
+            out_ratio[n] = out_ratio[r]
+            n += 1
     return n
 
 
@@ -164,9 +198,13 @@ class Matcher:
         self._place_stored = np.empty((capacity, dim), dtype=self.descriptors.dtype)  # the map's dtype (observations share it)
         self._place_f32 = np.empty((capacity, dim), dtype=np.float32)
         self._place_sqnorm = np.empty(capacity, dtype=np.float32)
+        self.mutual = getattr(matching_config, "rule", "ratio") == "mutual"
         self._query_f32 = np.empty((self.max_queries, dim), dtype=np.float32)
         self._query_sqnorm = np.empty(self.max_queries, dtype=np.float32)
-        self._gram = np.empty(self.max_queries * min(CHUNK, capacity), dtype=np.float32)
+        self._gram = np.empty(_gram_size(self.max_queries, capacity, self.mutual), dtype=np.float32)
+        # The mutual check after FLANN: the forward matches' points (<= Q rows) against every query.
+        self._candidate_f32 = np.empty((self.max_queries, dim), dtype=np.float32)
+        self._row_min = np.empty(self.max_queries, dtype=np.float32)
         self._row_offset = np.arange(self.max_queries, dtype=np.int64)
         self._flat_index = np.empty(self.max_queries, dtype=np.int64)
         self._block_arg1 = np.empty(self.max_queries, dtype=np.int64)
@@ -181,7 +219,6 @@ class Matcher:
         self.match_distance = np.empty(self.max_queries, dtype=np.float32)
         self.match_ratio = np.empty(self.max_queries, dtype=np.float32)
         self._column_min = np.empty(capacity, dtype=np.float32)
-        self.mutual = getattr(matching_config, "rule", "ratio") == "mutual"
         # Per-observation matching (matching.descriptors: observations): one block per prior
         # keyframe, matches of all of them pooled, up to max_frames x max_queries.
         arrays = getattr(map, "arrays", None) or {}
@@ -210,7 +247,7 @@ class Matcher:
                 self._place_f32 = np.empty((widest, dim), dtype=np.float32)
                 self._place_sqnorm = np.empty(widest, dtype=np.float32)
                 self._column_min = np.empty(widest, dtype=np.float32)
-                self._gram = np.empty(self.max_queries * min(CHUNK, widest), dtype=np.float32)
+                self._gram = np.empty(_gram_size(self.max_queries, widest, self.mutual), dtype=np.float32)
         self.last_method = ""
         self.last_truncated = False
         self.last_ratio = self.match_ratio[:0]  # the last call's d1/d2 per match (PROSAC's order)
@@ -226,6 +263,9 @@ class Matcher:
         if len(self.descriptors):
             query = np.zeros((2, self.descriptors.shape[1]), dtype=np.float32 if self.descriptors.dtype.kind == "f" else np.uint8)
             self(query, np.arange(min(2, len(self.descriptors)), dtype=np.int32), 0.0)
+            if self.mutual and self.max_queries:  # the FLANN path's reverse check (its kernel, on nothing)
+                gram = self._gram[:1].reshape(1, 1)
+                _keep_mutual(gram, self._row_min[:1], 0, self.match_query, self._match_local, self.match_distance, self.match_ratio)
             if self.observation_descriptors is not None:
                 self.match_frames(query, np.zeros(1, dtype=np.int32))
 
@@ -280,7 +320,6 @@ class Matcher:
         num_points = min(num_points, self.max_points)
         if num_queries == 0 or num_points == 0:
             self.last_method = "empty"
-            self.last_count = 0
             return 0
         points = point_indices[:num_points]
         place_stored = self._place_stored[:num_points]
@@ -291,15 +330,17 @@ class Matcher:
         place_f32[...] = place_stored
         query_f32 = self._query_f32[:num_queries]
         query_f32[...] = query[:num_queries]
-        if self.mutual or epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
+        if epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
             self.last_method = "exact"
             count = self._exact(query_f32, place_stored, place_f32, num_points)
         else:
             self.last_method = "flann"
             count = self._flann(query_f32, place_f32, epsilon)
+            if self.mutual:
+                self.last_method = "flann+reverse"
+                count = self._reverse_check(query_f32, place_f32, count)
         # Back from place-local to global point indices.
         np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
-        self.last_count = count
         return count
 
     def match_frames(self, query_descriptors: np.ndarray, frames: np.ndarray):
@@ -352,7 +393,6 @@ class Matcher:
         q, p, r = self.pool_query[:total], self.pool_point[:total], self.pool_ratio[:total]
         n = _dedupe_pairs(q, p, r, np.lexsort((r, p, q)), self._pool_keep)
         keep = self._pool_keep[:n]
-        self.last_count = n
         out = (self._kept_query[:n], self._kept_point[:n], self._kept_distance[:n], self._kept_ratio[:n])
         for source, target in zip((q, p, self.pool_distance[:total], r), out):
             np.take(source, keep, out=target, mode="clip")
@@ -451,6 +491,25 @@ class Matcher:
             self.match_ratio,
         )
 
+    def _reverse_check(self, query_f32, place_f32, count) -> int:
+        """The mutual check after the approximate forward search: each match's point against every
+        query, exactly (BLAS), so only the forward search is approximate. The exact path's reverse
+        pass costs a full Q x P product; this one is (matches <= Q) x Q, independent of the place."""
+        if count == 0:
+            return 0
+        num_queries = len(query_f32)
+        candidates = self._candidate_f32[:count]
+        np.take(place_f32, self._match_local[:count], axis=0, out=candidates, mode="clip")
+        gram = self._gram[: count * num_queries].reshape(count, num_queries)
+        np.matmul(candidates, query_f32.T, out=gram)
+        gram *= -2.0
+        query_sqnorm = self._query_sqnorm[:num_queries]  # zeroed by _flann: recompute
+        np.einsum("ij,ij->i", query_f32, query_f32, out=query_sqnorm)
+        gram += query_sqnorm  # |q|^2 - 2 q.p: |q - p|^2 up to the row's |p|^2
+        row_min = self._row_min[:count]
+        np.min(gram, axis=1, out=row_min)
+        return _keep_mutual(gram, row_min, count, self.match_query, self._match_local, self.match_distance, self.match_ratio)
+
 
 def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0.0, exact_points_per_check=100):
     """One-shot matching of two descriptor sets (allocates): returns (query_idx, point_idx, dist)."""
@@ -458,13 +517,8 @@ def match_descriptors(query_descriptors, point_descriptors, ratio=0.8, epsilon=0
 
     point_descriptors = np.asarray(point_descriptors)
     fake_map = SimpleNamespace(points_descriptor=point_descriptors)
-    config = SimpleNamespace(
-        epsilon=epsilon,
-        ratio=ratio,
-        max_place_points=max(len(point_descriptors), 1),
-        exact_points_per_check=exact_points_per_check,
-        flann_trees=4,
-        flann_checks_base=256,
+    config = MatchingConfig(
+        epsilon=epsilon, ratio=ratio, max_place_points=max(len(point_descriptors), 1), exact_points_per_check=exact_points_per_check
     )
     matcher = Matcher(fake_map, config, max(len(query_descriptors), 1))
     q, p, d = matcher(np.asarray(query_descriptors), np.arange(len(point_descriptors), dtype=np.int32))

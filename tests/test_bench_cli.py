@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from hierloc.bench import main
@@ -59,3 +60,52 @@ def test_the_robot_cli_loads_no_benchmark():
     )
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert set(loaded) <= {"hierloc.bench.evaluate", "hierloc.bench.methods"}, loaded
+
+
+def test_scale_times_places_and_direct_matching_tiny(capsys):
+    """``hierloc-bench scale`` on a tiny map: every (set, rule, epsilon) timed, the approximate
+    paths taken where asked (exact_points_per_check 0), the crossover and the place/direct ratios."""
+    args = ["scale", "--keyframes", "40", "--points", "4000", "--num-prior", "5", "--place-points", "300", "1000"]
+    args += ["--direct-points", "2000", "4000", "--epsilon", "0", "9", "--queries", "200", "--frames", "2", "--direct-frames", "1"]
+    args += ["--load-repeats", "0", "--exact-points-per-check", "0", "--budget-ms", "0.000001"]
+    assert main(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert "load_average_before" in report["machine"] and report["map"]["points"] == 4000
+    runs = {(r["set"], r["points"], r["rule"], r["epsilon"]): r for r in report["runs"]}
+    assert len(runs) == 4 * 2 * 2
+    assert runs[("place", 1000, "mutual", 9.0)]["method"] == ["flann+reverse"]
+    assert runs[("place", 1000, "ratio", 9.0)]["method"] == ["flann"]
+    assert runs[("direct", 4000, "ratio", 0.0)]["method"] == ["exact"] and runs[("direct", 4000, "ratio", 0.0)]["frames"] == 1
+    assert runs[("place", 300, "ratio", 0.0)]["frames"] == 2 and runs[("place", 300, "ratio", 0.0)]["exact_agreement"] is None
+    assert 0.0 <= runs[("place", 300, "mutual", 9.0)]["exact_agreement"] <= 1.0
+    # a budget nothing fits: the smallest direct map is already over it
+    crossover = report["summary"]["crossover"]
+    assert len(crossover) == 4 and all(c["first_over_points"] == 2000 and c["last_within_points"] is None for c in crossover)
+    ratios = report["summary"]["place_over_direct"]
+    assert len(ratios) == 8 and all(r["direct_points"] == 4000 and r["ratio"] > 0 for r in ratios)
+
+
+def test_scale_crossover_interpolates_between_the_bracketing_sizes():
+    from hierloc.bench.localizer import _crossover
+
+    assert _crossover([10, 50, 100], [20.0, 80.0, 180.0], 100.0) == {
+        "first_over_points": 100,
+        "last_within_points": 50,
+        "interpolated_points": 60,
+    }
+    assert _crossover([10, 50], [20.0, 80.0], 100.0) == {"first_over_points": None, "last_within_points": 50, "interpolated_points": None}
+    assert _crossover([], [], 100.0)["last_within_points"] is None
+
+
+def test_scale_place_of_size_is_distinct_points_of_consecutive_keyframes():
+    from hierloc.bench.localizer import _place_of_size
+    from hierloc.synthetic import synthetic_map
+
+    built = synthetic_map(30, 3000, seed=2)
+    first = built.keyframe_points(5)
+    place = _place_of_size(built, 5, len(first) + 10)
+    assert place.dtype == np.int32 and len(place) == len(np.unique(place)) == len(first) + 10
+    assert set(place[: len(first)].tolist()) == set(first.tolist())  # the start keyframe's points first
+    # from the last keyframe: the run goes on backwards and still reaches the size
+    assert len(_place_of_size(built, 29, 2000)) == 2000
+    assert len(_place_of_size(built, 0, 10**6)) == built.num_points  # a size above the map: every point once
