@@ -11,6 +11,30 @@ frames), never O(points in the map). All buffers are allocated once per :class:`
 
 Places are sorted by number of prior frames, then number of points (both descending), then
 by the rank of their best prior frame (so equal places keep the retrieval order).
+
+That is the paper's policy (``localizer.places: paper``). Issue 18 measured its weakness on
+densely sampled maps: the N nearest keyframes are near-duplicates that see a small part of what
+the query sees, so a place is too small (Perfect+SIFT below Direct+SIFT). ``localizer.places:
+grown`` (:class:`GrownClusterer`) measures places in what they cover:
+
+1. *diverse prior frames* (:meth:`GrownClusterer.select_prior`): of the retrieved candidates
+   (``localizer.prior_candidates``, best first) a frame whose points are mostly already seen by
+   the frames kept before it (fewer than ``prior_min_new_points`` of its observations new) is
+   skipped for the next candidate, until N are kept (skipped ones fill up if candidates run out);
+2. the paper's clustering of those N frames into places (the seeds);
+3. *growth*: each place, in rank order, takes the keyframe that observes most of the place's
+   points (at least ``place_min_shared``), then the next, through the covisibility graph
+   (``point_obs_*``), while it holds fewer than ``place_max_keyframes`` keyframes and the frame's
+   new points keep it within ``place_points`` points (the first frame that would overflow ends
+   the growth: the budget is a hard cap, retrieved frames excepted, which are never dropped).
+
+Places stay disjoint, in keyframes and in points, as the paper's connected components are: every
+retrieved frame and its points are claimed by its place before any place grows, and a grown
+keyframe (and each of its points not yet in a place) belongs to the first place that reaches it.
+The pooled loop concatenates the matches of all places, so disjoint places give it each point
+once (no duplicate correspondences in PnP, no point matched twice); merging places that grow
+into each other would instead change the per-place loops' hypotheses (``first``/``best``) and
+lose the retrieval's ranking of them.
 """
 
 from __future__ import annotations
@@ -19,13 +43,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .config import PLACE_POLICIES
 from .numba_setup import njit
 
 
 @dataclass
 class Place:
-    prior_frames: np.ndarray  # int32 keyframe indices, in the order they were given
+    prior_frames: np.ndarray  # int32 keyframe indices: the retrieved ones in the order given, then the grown ones in the order added
     point_indices: np.ndarray  # int32 3D point indices observed by those frames (each once)
+    num_retrieved: int | None = None  # how many of prior_frames were retrieved (None: all of them)
+
+    @property
+    def num_grown(self) -> int:
+        return 0 if self.num_retrieved is None else self.num_frames - self.num_retrieved
 
     @property
     def num_frames(self) -> int:
@@ -154,13 +184,24 @@ class Clusterer:
         """Run the kernel once so that numba compiles (or loads its cache) at start-up."""
         self(np.zeros(min(1, self.num_keyframes), dtype=np.int32))
 
-    def __call__(self, prior_frames) -> list[Place]:
+    def num_candidates(self, num: int) -> int:
+        """How many prior frames to ask the prior source for, to keep ``num`` (the paper: ``num``)."""
+        return int(num)
+
+    def select_prior(self, candidates, num: int) -> np.ndarray:
+        """The prior frames kept of ``candidates`` (the paper: all of them)."""
+        return candidates
+
+    def _cluster(self, prior_frames):
+        """The paper's clustering into the buffers: ``(n, num_places, frame_start, ranking)`` or None
+        for no prior frame; place ``ranking[r]`` has frames ``_frames_by_place[frame_start[label]:...]``
+        and points ``_sorted_points[_point_start[label]:...]``."""
         prior = np.asarray(prior_frames)
         if prior.ndim != 1:
             raise ValueError(f"prior_frames must be a 1-D array of keyframe indices, got shape {prior.shape}")
         n = len(prior)
         if n == 0:
-            return []
+            return None
         if prior.dtype.kind not in "iu":
             raise ValueError(f"prior_frames must be integer keyframe indices, got dtype {prior.dtype}")
         if prior.min() < 0 or prior.max() >= self.num_keyframes:
@@ -199,12 +240,299 @@ class Clusterer:
         np.cumsum(self._frame_count[:num_places], out=frame_start[1:])
         # Descending frames, then points, then ascending best rank: lexsort's last key is primary.
         ranking = np.lexsort((self._first_frame[:num_places], -self._point_count[:num_places], -self._frame_count[:num_places]))
+        return n, num_places, frame_start, ranking
+
+    def __call__(self, prior_frames) -> list[Place]:
+        clustered = self._cluster(prior_frames)
+        if clustered is None:
+            return []
+        _, _, frame_start, ranking = clustered
         places = []
         for label in ranking:
             frames = self._frames_by_place[frame_start[label] : frame_start[label + 1]]
             points = self._sorted_points[self._point_start[label] : self._point_start[label + 1]]
-            places.append(Place(frames, points))
+            places.append(Place(frames, points, len(frames)))
         return places
+
+
+@njit(cache=True, nogil=True)
+def _select_kernel(
+    indptr,  # int64 K+1
+    obs_point,  # int32 O
+    candidates,  # int32 M, best first, no duplicates
+    num,  # frames to keep
+    min_new,  # share of a frame's observations that must be new to the frames kept before it
+    seen,  # uint8 P, all 0 on entry and on exit
+    touched,  # int32 P scratch
+    deferred,  # int32 M scratch
+    selected,  # int32 M out
+):
+    kept = 0
+    num_deferred = 0
+    num_touched = 0
+    for c in range(candidates.shape[0]):
+        if kept == num:
+            break
+        frame = candidates[c]
+        total = indptr[frame + 1] - indptr[frame]
+        new = 0
+        for o in range(indptr[frame], indptr[frame + 1]):
+            if seen[obs_point[o]] == 0:
+                new += 1
+        if kept > 0 and (total == 0 or new < min_new * total):
+            deferred[num_deferred] = frame
+            num_deferred += 1
+            continue
+        for o in range(indptr[frame], indptr[frame + 1]):
+            point = obs_point[o]
+            if seen[point] == 0:
+                seen[point] = 1
+                touched[num_touched] = point
+                num_touched += 1
+        selected[kept] = frame
+        kept += 1
+    # Too few diverse candidates: the skipped ones, best first, rather than fewer than N frames.
+    for d in range(num_deferred):
+        if kept == num:
+            break
+        selected[kept] = deferred[d]
+        kept += 1
+    for t in range(num_touched):
+        seen[touched[t]] = 0
+    return kept
+
+
+@njit(cache=True, nogil=True)
+def _grow_kernel(
+    indptr,  # int64 K+1: keyframe -> observations
+    obs_point,  # int32 O
+    point_indptr,  # int64 P+1: point -> observations
+    point_obs_keyframe,  # int32 O
+    ranking,  # int64 R: seed labels, best place first
+    seed_frame_start,  # int64 R+1 (by label)
+    seed_frames,  # int32: seed frames grouped by label
+    seed_point_start,  # int64 R+1 (by label)
+    seed_points,  # int32: seed points grouped by label
+    max_points,  # place_points
+    max_frames,  # place_max_keyframes
+    min_shared,  # place_min_shared
+    frame_owner,  # int32 K, all -1 on entry and on exit
+    point_owner,  # int32 P, all -1 on entry and on exit
+    score,  # int32 K, all 0 on entry and on exit: the current place's points each keyframe observes
+    candidates,  # int32 K scratch: keyframes with a score, in first-touched order
+    out_frames,  # int32 K out: the places' frames, place after place
+    out_points,  # int32 P out
+    frame_start,  # int64 R+1 out (by rank)
+    point_start,  # int64 R+1 out (by rank)
+):
+    num_places = ranking.shape[0]
+    # Every retrieved frame and its points belong to their place before any place grows: growth
+    # never takes another place's retrieved evidence.
+    for r in range(num_places):
+        label = ranking[r]
+        for i in range(seed_frame_start[label], seed_frame_start[label + 1]):
+            frame_owner[seed_frames[i]] = r
+        for i in range(seed_point_start[label], seed_point_start[label + 1]):
+            point_owner[seed_points[i]] = r
+    num_frames_out = 0
+    num_points_out = 0
+    for r in range(num_places):
+        label = ranking[r]
+        frame_start[r] = num_frames_out
+        point_start[r] = num_points_out
+        for i in range(seed_frame_start[label], seed_frame_start[label + 1]):
+            out_frames[num_frames_out] = seed_frames[i]
+            num_frames_out += 1
+        num_candidates = 0
+        for i in range(seed_point_start[label], seed_point_start[label + 1]):
+            point = seed_points[i]
+            out_points[num_points_out] = point
+            num_points_out += 1
+            for o in range(point_indptr[point], point_indptr[point + 1]):
+                keyframe = point_obs_keyframe[o]
+                if frame_owner[keyframe] < 0:
+                    if score[keyframe] == 0:
+                        candidates[num_candidates] = keyframe
+                        num_candidates += 1
+                    score[keyframe] += 1
+        frames = num_frames_out - frame_start[r]
+        points = num_points_out - point_start[r]
+        while frames < max_frames and points < max_points:
+            best = -1
+            best_score = 0
+            for c in range(num_candidates):
+                keyframe = candidates[c]
+                if frame_owner[keyframe] < 0 and score[keyframe] > best_score:
+                    best = keyframe
+                    best_score = score[keyframe]
+            if best < 0 or best_score < min_shared:
+                break
+            new = 0
+            for o in range(indptr[best], indptr[best + 1]):
+                if point_owner[obs_point[o]] < 0:
+                    new += 1
+            if points + new > max_points:
+                break
+            frame_owner[best] = r
+            out_frames[num_frames_out] = best
+            num_frames_out += 1
+            frames += 1
+            for o in range(indptr[best], indptr[best + 1]):
+                point = obs_point[o]
+                if point_owner[point] >= 0:
+                    continue
+                point_owner[point] = r
+                out_points[num_points_out] = point
+                num_points_out += 1
+                points += 1
+                for q in range(point_indptr[point], point_indptr[point + 1]):
+                    keyframe = point_obs_keyframe[q]
+                    if frame_owner[keyframe] < 0:
+                        if score[keyframe] == 0:
+                            candidates[num_candidates] = keyframe
+                            num_candidates += 1
+                        score[keyframe] += 1
+        for c in range(num_candidates):
+            score[candidates[c]] = 0
+    frame_start[num_places] = num_frames_out
+    point_start[num_places] = num_points_out
+    # Leave the tables clean for the next call.
+    for i in range(num_frames_out):
+        frame_owner[out_frames[i]] = -1
+    for i in range(num_points_out):
+        point_owner[out_points[i]] = -1
+    return num_frames_out, num_points_out
+
+
+class GrownClusterer(Clusterer):
+    """``localizer.places: grown`` (the module doc): diverse prior frames, the paper's places as
+    seeds, each grown through the covisibility graph to ``place_points`` points. Buffers are
+    sized once for ``map``; the :class:`Place` arrays are views valid until the next call.
+
+    :meth:`select_prior` has buffers of its own: the localizer may run it in the prior worker
+    while the main thread clusters the previous frame."""
+
+    def __init__(
+        self,
+        map,
+        max_prior_frames: int | None = None,
+        place_points: int = 8000,
+        place_max_keyframes: int = 40,
+        place_min_shared: int = 20,
+        prior_candidates: int = 0,
+        prior_min_new_points: float = 0.0,
+    ):
+        super().__init__(map, max_prior_frames)
+        self.place_points = int(place_points)
+        self.place_max_keyframes = int(place_max_keyframes)
+        self.place_min_shared = int(place_min_shared)
+        self.prior_candidates = int(prior_candidates)
+        self.prior_min_new_points = float(prior_min_new_points)
+        self.point_indptr = np.ascontiguousarray(map.point_obs_indptr, dtype=np.int64)
+        self.point_obs_keyframe = np.ascontiguousarray(map.point_obs_keyframe, dtype=np.int32)
+        num_points = int(map.num_points)
+        k = self.num_keyframes
+        self._frame_owner = np.full(k, -1, dtype=np.int32)
+        self._grow_point_owner = np.full(num_points, -1, dtype=np.int32)
+        self._score = np.zeros(k, dtype=np.int32)
+        self._candidates = np.empty(k, dtype=np.int32)
+        self._out_frames = np.empty(k, dtype=np.int32)
+        self._out_points = np.empty(num_points, dtype=np.int32)
+        self._out_frame_start = np.empty(k + 1, dtype=np.int64)
+        self._out_point_start = np.empty(k + 1, dtype=np.int64)
+        self._seen = np.zeros(num_points, dtype=np.uint8)
+        self._seen_touched = np.empty(num_points, dtype=np.int32)
+        self._select_deferred = np.empty(k, dtype=np.int32)
+        self._selected = np.empty(k, dtype=np.int32)
+
+    def warm_up(self) -> None:
+        super().warm_up()
+        if self.num_keyframes:
+            self.select_prior(np.zeros(1, dtype=np.int32), 1)
+
+    def num_candidates(self, num: int) -> int:
+        return max(int(num), self.prior_candidates)
+
+    def select_prior(self, candidates, num: int) -> np.ndarray:
+        """``num`` frames of ``candidates`` (best first), each adding at least
+        ``prior_min_new_points`` of its observations as new points to the frames kept before it
+        (the first always kept); skipped ones fill up, best first, if too few qualify. A copy."""
+        frames = np.asarray(candidates).reshape(-1)
+        num = int(num)
+        if len(frames) == 0 or num <= 0:
+            return np.zeros(0, dtype=np.int32)
+        if frames.dtype.kind not in "iu" or frames.min() < 0 or frames.max() >= self.num_keyframes:
+            raise ValueError(f"candidates: integer keyframe indices in 0..{self.num_keyframes - 1} expected")
+        if self.prior_min_new_points <= 0 or len(frames) <= num:
+            return frames[:num].astype(np.int32)
+        _, first = np.unique(frames, return_index=True)
+        frames = frames[np.sort(first)].astype(np.int32)
+        kept = _select_kernel(
+            self.indptr,
+            self.obs_point,
+            frames,
+            num,
+            self.prior_min_new_points,
+            self._seen,
+            self._seen_touched,
+            self._select_deferred,
+            self._selected,
+        )
+        return self._selected[:kept].copy()
+
+    def __call__(self, prior_frames) -> list[Place]:
+        clustered = self._cluster(prior_frames)
+        if clustered is None:
+            return []
+        _, num_places, seed_frame_start, ranking = clustered
+        _grow_kernel(
+            self.indptr,
+            self.obs_point,
+            self.point_indptr,
+            self.point_obs_keyframe,
+            ranking,
+            seed_frame_start,
+            self._frames_by_place,
+            self._point_start,
+            self._sorted_points,
+            self.place_points,
+            self.place_max_keyframes,
+            self.place_min_shared,
+            self._frame_owner,
+            self._grow_point_owner,
+            self._score,
+            self._candidates,
+            self._out_frames,
+            self._out_points,
+            self._out_frame_start,
+            self._out_point_start,
+        )
+        places = []
+        for r, label in enumerate(ranking):
+            frames = self._out_frames[self._out_frame_start[r] : self._out_frame_start[r + 1]]
+            points = self._out_points[self._out_point_start[r] : self._out_point_start[r + 1]]
+            places.append(Place(frames, points, int(seed_frame_start[label + 1] - seed_frame_start[label])))
+        return places
+
+
+def make_clusterer(map, localizer_config, max_prior_frames: int | None = None) -> Clusterer:
+    """The clusterer of ``localizer_config.places``: ``paper`` (:class:`Clusterer`) or ``grown``
+    (:class:`GrownClusterer`, with the ``place_*`` and ``prior_*`` budgets)."""
+    policy = getattr(localizer_config, "places", "paper")
+    if policy == "paper":
+        return Clusterer(map, max_prior_frames)
+    if policy == "grown":
+        c = localizer_config
+        return GrownClusterer(
+            map,
+            max_prior_frames,
+            place_points=c.place_points,
+            place_max_keyframes=c.place_max_keyframes,
+            place_min_shared=c.place_min_shared,
+            prior_candidates=c.prior_candidates,
+            prior_min_new_points=c.prior_min_new_points,
+        )
+    raise ValueError(f"localizer.places must be one of {PLACE_POLICIES}, got {policy!r}")
 
 
 def cluster_places(map, prior_frames) -> list[Place]:
@@ -214,4 +542,4 @@ def cluster_places(map, prior_frames) -> list[Place]:
     owns. The localizer keeps a :class:`Clusterer` instead.
     """
     places = Clusterer(map, max(len(np.atleast_1d(prior_frames)), 1))(prior_frames)
-    return [Place(p.prior_frames.copy(), p.point_indices.copy()) for p in places]
+    return [Place(p.prior_frames.copy(), p.point_indices.copy(), p.num_retrieved) for p in places]

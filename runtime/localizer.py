@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from .clustering import Clusterer, Place
+from .clustering import Place, make_clusterer
 from .config import GovernorSetting
 from .features import make_extractor, read_image, to_grayscale
 from .matching import Matcher
@@ -151,6 +151,7 @@ class Result:
     place: int = -1  # index of the place that gave the pose
     place_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     setting: dict = field(default_factory=dict)  # the knobs this frame ran with (see GovernorSetting)
+    place_points: list = field(default_factory=list)  # points of each place tried, in the order tried (issue 18)
     # The pose's inlier matches (working-image pixels, map points) and the working camera they
     # are in: what a consumer needs for the pose covariance (hierloc.covariance).
     inlier_points_2d: np.ndarray | None = None
@@ -174,6 +175,7 @@ class Result:
             "epsilon": float(self.epsilon),
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings.items()},
             "setting": dict(self.setting),
+            "place_points": [int(n) for n in self.place_points],
             "reason": self.reason,
         }
 
@@ -213,7 +215,7 @@ class Localizer:
         max_prior = max(
             [profile.retrieval.num_prior_frames] + ([s.num_prior_frames for s in self.governor.settings] if self.governor else [])
         )
-        self.clusterer = Clusterer(map, max(max_prior * 2, 32))
+        self.clusterer = make_clusterer(map, profile.localizer, max(max_prior * 2, 32))
         if profile.features.kind == "xfeat" and self.governor is not None:
             sizes = sorted({int(s.resize_max) for s in self.governor.settings} - {int(profile.features.resize_max)})
             if sizes:
@@ -347,7 +349,10 @@ class Localizer:
                 "the oracle prior needs the ground truth: compute it with "
                 "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
             )
-        return self.prior_source.prior_frames(gray, num)
+        if self.profile.localizer.prior != "retrieval":
+            return self.prior_source.prior_frames(gray, num)
+        # Issue 18: more candidates than N when the clusterer picks N diverse ones (localizer.prior_candidates).
+        return self.clusterer.select_prior(self.prior_source.prior_frames(gray, self.clusterer.num_candidates(num)), num)
 
     def _submit_overlap(self, gray: np.ndarray, num: int):
         # One buffer is enough: the previous job's result is always taken before the next is submitted.
@@ -541,6 +546,7 @@ class Localizer:
             place=best_place,
             place_frames=place_frames,
             setting=knobs,
+            place_points=[p.num_points for p in places[:tried]],
             inlier_points_2d=best_points[0] if found else None,
             inlier_points_3d=best_points[1] if found else None,
             working_camera=features.camera if found else None,

@@ -75,8 +75,12 @@ def _make_hierarchical(prior: str):
         if prior != "oracle":
             return lambda image, camera, truth: localizer.localize(image, camera)
 
+        clusterer = localizer.clusterer
+
         def localize(image, camera, truth):
-            return localizer.localize(image, camera, prior_frames=oracle_prior_frames(map, truth, num))
+            # The oracle ranks the candidates; the clusterer keeps N of them as it does the retrieved ones (issue 18).
+            candidates = oracle_prior_frames(map, truth, clusterer.num_candidates(num))
+            return localizer.localize(image, camera, prior_frames=clusterer.select_prior(candidates, num))
 
         return localize
 
