@@ -26,7 +26,10 @@ grown`` (:class:`GrownClusterer`) measures places in what they cover:
    points (at least ``place_min_shared``), then the next, through the covisibility graph
    (``point_obs_*``), while it holds fewer than ``place_max_keyframes`` keyframes and the frame's
    new points keep it within ``place_points`` points (the first frame that would overflow ends
-   the growth: the budget is a hard cap, retrieved frames excepted, which are never dropped).
+   the growth: the budget is a hard cap, retrieved frames excepted, which are never dropped);
+   a keyframe that would add fewer than ``place_min_new_points`` of its observations as new
+   points is skipped for the next one (it does not spend the keyframe budget on what the place
+   already holds).
 
 Places stay disjoint, in keyframes and in points, as the paper's connected components are: every
 retrieved frame and its points are claimed by its place before any place grows, and a grown
@@ -302,6 +305,9 @@ def _select_kernel(
     return kept
 
 
+_SKIPPED = -(1 << 30)  # a score no point count brings back above 0
+
+
 @njit(cache=True, nogil=True)
 def _grow_kernel(
     indptr,  # int64 K+1: keyframe -> observations
@@ -316,6 +322,7 @@ def _grow_kernel(
     max_points,  # place_points
     max_frames,  # place_max_keyframes
     min_shared,  # place_min_shared
+    min_new,  # place_min_new_points: share of a keyframe's observations that must be new to the place
     frame_owner,  # int32 K, all -1 on entry and on exit
     point_owner,  # int32 P, all -1 on entry and on exit
     score,  # int32 K, all 0 on entry and on exit: the current place's points each keyframe observes
@@ -371,6 +378,11 @@ def _grow_kernel(
             for o in range(indptr[best], indptr[best + 1]):
                 if point_owner[obs_point[o]] < 0:
                     new += 1
+            if new < min_new * (indptr[best + 1] - indptr[best]):
+                # A near-duplicate of the place: it would spend the keyframe budget on points the
+                # place has. Out of this place's growth (a later place may still take it).
+                score[best] = _SKIPPED
+                continue
             if points + new > max_points:
                 break
             frame_owner[best] = r
@@ -419,6 +431,7 @@ class GrownClusterer(Clusterer):
         place_points: int = 8000,
         place_max_keyframes: int = 40,
         place_min_shared: int = 20,
+        place_min_new_points: float = 0.0,
         prior_candidates: int = 0,
         prior_min_new_points: float = 0.0,
     ):
@@ -426,6 +439,7 @@ class GrownClusterer(Clusterer):
         self.place_points = int(place_points)
         self.place_max_keyframes = int(place_max_keyframes)
         self.place_min_shared = int(place_min_shared)
+        self.place_min_new_points = float(place_min_new_points)
         self.prior_candidates = int(prior_candidates)
         self.prior_min_new_points = float(prior_min_new_points)
         self.point_indptr = np.ascontiguousarray(map.point_obs_indptr, dtype=np.int64)
@@ -498,6 +512,7 @@ class GrownClusterer(Clusterer):
             self.place_points,
             self.place_max_keyframes,
             self.place_min_shared,
+            self.place_min_new_points,
             self._frame_owner,
             self._grow_point_owner,
             self._score,
@@ -529,6 +544,7 @@ def make_clusterer(map, localizer_config, max_prior_frames: int | None = None) -
             place_points=c.place_points,
             place_max_keyframes=c.place_max_keyframes,
             place_min_shared=c.place_min_shared,
+            place_min_new_points=c.place_min_new_points,
             prior_candidates=c.prior_candidates,
             prior_min_new_points=c.prior_min_new_points,
         )

@@ -182,6 +182,18 @@ def test_grown_point_and_keyframe_budgets():
     assert place.prior_frames.tolist() == [0, 1] and place.num_points == 14
 
 
+def test_grown_skips_near_duplicate_keyframes():
+    map = chain_map(GRAPH)
+    # kf4 adds 0 of its 9 points to kf0's place: skipped for kf1 (4 new of 10), then kf3 (4 of 8).
+    place = grown(map, place_min_new_points=0.3)(np.array([0]))[0]
+    assert place.prior_frames.tolist() == [0, 1, 3]
+    # The keyframe budget goes to coverage: 2 keyframes hold 14 points, not kf4's 10.
+    place = grown(map, place_min_new_points=0.3, place_max_keyframes=2)(np.array([0]))[0]
+    assert place.prior_frames.tolist() == [0, 1] and place.num_points == 14
+    # At 0.6 kf1 (0.4 new) is skipped too, and nothing else reaches the place.
+    assert grown(map, place_min_new_points=0.6)(np.array([0]))[0].prior_frames.tolist() == [0]
+
+
 def test_grown_places_stay_disjoint_and_ranked():
     map = chain_map(GRAPH)
     # Two places: kf0 + kf1 (retrieved together, ranked first: 2 frames) and kf5.

@@ -347,3 +347,39 @@ def test_blas_threads_follow_the_network_beside_the_features(synthetic, profile)
         assert blas_threads() == {2}
     finally:
         original.restore_original_limits()
+
+
+@pytest.mark.parametrize("loop", ["first", "pooled"])
+def test_grown_places_localize_and_report_their_points(synthetic, profile, loop):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    prior = oracle_prior_frames(map, truth, 1)
+    paper = Localizer(map, profile.replace(localizer={"place_loop": loop})).localize(image, camera, prior_frames=prior)
+    assert paper.place_points == [len(map.keyframe_points(int(prior[0])))]
+    grown_profile = profile.replace(localizer={"place_loop": loop, "places": "grown", "place_min_shared": 3, "place_max_keyframes": 4})
+    grown = Localizer(map, grown_profile).localize(image, camera, prior_frames=prior)
+    assert grown.success and pose_error(grown.world_from_camera, truth)[0] < 0.05
+    assert grown.place_points[0] > paper.place_points[0]
+    assert grown.to_dict()["place_points"] == grown.place_points
+    assert grown.place_frames[0] == prior[0] and 1 < len(grown.place_frames) <= 4
+    np.testing.assert_array_equal(grown.prior_frames, prior)
+
+
+def test_diverse_prior_asks_the_source_for_candidates(synthetic, profile):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+
+    class Source:
+        asked = []
+
+        def prior_frames(self, gray, num):
+            self.asked.append(num)
+            return oracle_prior_frames(map, truth, num)
+
+    source = Source()
+    config = {"prior": "retrieval", "places": "grown", "prior_candidates": 12, "prior_min_new_points": 0.2, "concurrent": False}
+    localizer = Localizer(map, profile.replace(localizer=config, retrieval={"num_prior_frames": 3}), prior_source=source)
+    result = localizer.localize(image, camera)
+    assert source.asked == [12]
+    assert result.success and len(result.prior_frames) == 3 and result.prior_frames[0] == oracle_prior_frames(map, truth, 1)[0]
+    assert set(result.prior_frames.tolist()) <= set(oracle_prior_frames(map, truth, 12).tolist())

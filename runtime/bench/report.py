@@ -10,6 +10,8 @@ Per method (``report.json`` ``"methods": {id: ...}``; threshold keys as replay's
 * the paper's Table 2 statistics: ``inlier_matches`` (mean inliers of the localized queries),
   ``places_retrieved`` (mean places found per query), ``places_evaluated_until_success`` (mean
   places tried by the localized queries);
+* ``place_points_p50``: the median over queries of the points matched (the places tried, summed;
+  issue 18), and ``first_place_points_p50``: the median size of the first place tried;
 * ``timing_ms``: p50 / p95 per profiler stage over all queries (failed ones cost time too);
   ``total_ms_p50``.
 """
@@ -47,6 +49,8 @@ def summarize(records: list[dict], thresholds) -> dict:
         "inlier_matches": _mean([r["num_inliers"] for r in localized]),
         "places_retrieved": _mean([r["places_found"] for r in records]),
         "places_evaluated_until_success": _mean([r["places_tried"] for r in localized]),
+        "place_points_p50": _median([sum(r["place_points"]) for r in records if r.get("place_points")]),
+        "first_place_points_p50": _median([r["place_points"][0] for r in records if r.get("place_points")]),
         "timing_ms": timing,
         "total_ms_p50": timing["total"]["p50"],
     }
@@ -104,6 +108,11 @@ def markdown_table(report: dict) -> str:
         row("inlier matches (mean, localized)", lambda r, m: _number(r["inlier_matches"]))
         row("places retrieved (mean)", lambda r, m: _number(r["places_retrieved"], 2))
         row("places evaluated until success (mean)", lambda r, m: _number(r["places_evaluated_until_success"], 2))
+        if any(methods[m].get("place_points_p50") is not None for m in ran):
+            row(
+                "points matched (p50; first place)",
+                lambda r, m: f"{_number(r.get('place_points_p50'), 0)}; {_number(r.get('first_place_points_p50'), 0)}",
+            )
         for stage in STAGES:
             if any(methods[m]["timing_ms"][stage]["p95"] > 0 for m in ran):
                 row(f"{stage} p50 / p95 ms", lambda r, m, s=stage: f"{r['timing_ms'][s]['p50']:.1f} / {r['timing_ms'][s]['p95']:.1f}")
