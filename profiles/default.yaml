@@ -33,6 +33,16 @@ localizer:
   prior: retrieval
   place_loop: pooled  # option 4: one PnP over all places' matches; the acceptance test: accept_min_*
   concurrent: true  # the network in a thread beside SIFT
+  # Issue 18: places grown through the covisibility graph (the paper's policy: places: paper).
+  # tum_rpy (358 keyframes, 2,327 points, 120 queries), Recall @ 10 cm, paper -> grown (80 keyframes):
+  # MNV+SIFT 94.2 -> 95.8 %, Perfect+SIFT 90.8 -> 95.8 %, Direct+SIFT 97.5 %; points matched p50
+  # 197 -> 2,057. At 40 keyframes: 95.0 / 95.0 % at 1,469 points.
+  places: grown
+  place_points: 4000  # kitti07 (7,647 points): 100 % at 4,000 as at the paper's ~1,400 and at the whole map
+  place_max_keyframes: 80
+  place_min_shared: 3  # tum_rpy's blurred keyframes hold 2-8 points: k = 20 never grows from them
+  place_min_new_points: 0.3  # near-duplicates skipped: Perfect+SIFT 93.3 -> 95.0 % (k = 3, 40 keyframes)
+  prior_candidates: 0  # diverse prior frames (30 candidates, prior_min_new_points 0.3): MNV 95.8, Perfect 94.2 %: no gain
 governor:
   enabled: false
   frame_budget_ms: 451.0

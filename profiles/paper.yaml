@@ -17,5 +17,6 @@ pose:
   round_iterations: 250
 localizer:
   place_loop: first
+  places: paper  # the connected components of the N prior frames (issue 18's grown places are the default's)
   accept_min_inliers: 12
   accept_min_inlier_ratio: 0.0

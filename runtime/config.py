@@ -225,10 +225,10 @@ class LocalizerConfig:
     # Issue 18, places measured in what they cover (hierloc.clustering says how). paper: the
     # connected components of the prior frames; grown: those grown through the covisibility graph.
     places: str = "paper"
-    place_points: int = _num(8000, 1, 10_000_000)  # grown: a place stops growing before it would exceed this many points
-    place_max_keyframes: int = _num(40, 1, 1_000_000)  # grown: ... or when it holds this many keyframes
-    place_min_shared: int = _num(20, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
-    place_min_new_points: float = _num(0.0, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
+    place_points: int = _num(4000, 1, 10_000_000)  # grown: a place stops growing before it would exceed this many points
+    place_max_keyframes: int = _num(80, 1, 1_000_000)  # grown: ... or when it holds this many keyframes
+    place_min_shared: int = _num(3, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
+    place_min_new_points: float = _num(0.3, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
     prior_candidates: int = _num(0, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)
     prior_min_new_points: float = _num(0.0, 0.0, 1.0)  # grown: a candidate with fewer new observations than this share is skipped
 

@@ -151,7 +151,8 @@ GRAPH = [
 
 
 def grown(map, **kwargs):
-    return GrownClusterer(map, 8, **{"place_points": 1000, "place_max_keyframes": 100, "place_min_shared": 3, **kwargs})
+    settings = {"place_points": 1000, "place_max_keyframes": 100, "place_min_shared": 3, "place_min_new_points": 0.0}
+    return GrownClusterer(map, 8, **{**settings, **kwargs})
 
 
 def test_grown_exact_keyframes_ranked_by_shared_points():
@@ -245,7 +246,7 @@ def test_make_clusterer_policies():
     paper = make_clusterer(map, LocalizerConfig(), 8)
     assert type(paper) is Clusterer and paper.num_candidates(10) == 10
     assert [p.prior_frames.tolist() for p in paper(np.array([0, 4]))] == [[0, 4]]
-    config = LocalizerConfig(places="grown", place_min_shared=3, prior_candidates=30, prior_min_new_points=0.25)
+    config = LocalizerConfig(places="grown", place_min_shared=3, place_min_new_points=0.0, prior_candidates=30, prior_min_new_points=0.25)
     clusterer = make_clusterer(map, config, 8)
     assert isinstance(clusterer, GrownClusterer) and clusterer.num_candidates(10) == 30
     assert clusterer(np.array([0]))[0].prior_frames.tolist() == [0, 4, 1, 3]

@@ -45,6 +45,9 @@ def test_localizes_synthetic_queries_with_oracle_prior(synthetic, profile):
 
 def test_all_prior_and_try_all_places(synthetic, profile):
     map, queries = synthetic
+    # The loops over the paper's places (connected components of the prior frames): grown places
+    # would take in the frames between the two below (test_grown_places_localize_...).
+    profile = profile.replace(localizer={"places": "paper"})
     image, camera, truth = queries[0]
     first = Localizer(map, profile.replace(localizer={"place_loop": "first"})).localize(image, camera)
     best = Localizer(map, profile.replace(localizer={"place_loop": "best"})).localize(image, camera)
@@ -234,6 +237,7 @@ def test_acceptance_ratio_rejects_a_pose_with_little_support(synthetic, profile)
 @pytest.mark.parametrize("loop", ["first", "best", "pooled"])
 def test_place_loops_localize(synthetic, profile, loop):
     map, queries = synthetic
+    profile = profile.replace(localizer={"places": "paper"})  # as test_all_prior_and_try_all_places
     image, camera, truth = queries[0]
     facing = int(oracle_prior_frames(map, truth, 1)[0])
     opposite = (facing + map.num_keyframes // 2) % map.num_keyframes
@@ -354,7 +358,7 @@ def test_grown_places_localize_and_report_their_points(synthetic, profile, loop)
     map, queries = synthetic
     image, camera, truth = queries[0]
     prior = oracle_prior_frames(map, truth, 1)
-    paper = Localizer(map, profile.replace(localizer={"place_loop": loop})).localize(image, camera, prior_frames=prior)
+    paper = Localizer(map, profile.replace(localizer={"place_loop": loop, "places": "paper"})).localize(image, camera, prior_frames=prior)
     assert paper.place_points == [len(map.keyframe_points(int(prior[0])))]
     grown_profile = profile.replace(localizer={"place_loop": loop, "places": "grown", "place_min_shared": 3, "place_max_keyframes": 4})
     grown = Localizer(map, grown_profile).localize(image, camera, prior_frames=prior)
