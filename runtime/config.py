@@ -58,6 +58,8 @@ def _cap(message: str) -> str:
 
 FeatureKind = Literal["sift", "xfeat"]
 PriorSource = Literal["retrieval", "oracle", "all"]
+PlacePolicy = Literal["paper", "grown"]  # localizer.places: hierloc.clustering.make_clusterer
+PLACE_POLICIES = typing.get_args(PlacePolicy)
 
 
 @dataclass
@@ -200,6 +202,15 @@ class LocalizerConfig:
     # Direct first, no prior and no places, when the map has at most this many points (0: never):
     # a small map is matched whole faster than it is searched place by place.
     direct_max_points: int = _num(0, 0, 100_000_000)
+    # Issue 18, places measured in what they cover (hierloc.clustering says how). paper: the
+    # connected components of the prior frames; grown: those grown through the covisibility graph.
+    places: PlacePolicy = "grown"
+    place_points: int = _num(4000, 1, 10_000_000)  # grown: a place stops growing before it would exceed this many points
+    place_max_keyframes: int = _num(80, 1, 1_000_000)  # grown: ... or when it holds this many keyframes
+    place_min_shared: int = _num(3, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
+    place_min_new_points: float = _num(0.3, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
+    prior_candidates: int = _num(0, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)
+    prior_min_new_points: float = _num(0.0, 0.0, 1.0)  # grown: a candidate with fewer new observations than this share is skipped
 
     def validate(self) -> None:
         """Each field's range or choices are its check."""

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .clustering import Clusterer, Place
+from .clustering import Place, make_clusterer
 from .compat import check_map_descriptors
 from .config import GovernorSetting, Knobs
 from .features import Extractor, make_extractor
@@ -63,6 +63,7 @@ class Result:
     place_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     setting: dict = field(default_factory=dict)  # the knobs this frame ran with (hierloc.config.Knobs)
     trials: list = field(default_factory=list)  # hierloc.places.Trial per matching + PnP attempt
+    place_points: list = field(default_factory=list)  # points of each place tried, in the order tried (issue 18)
     path: str = ""  # what gave the pose: "places" (the hierarchy) or "direct" (every map point); "" on failure
     # The pose's inlier matches (working-image pixels, map points) and the working camera they
     # are in: what a consumer needs for the pose covariance (hierloc.covariance).
@@ -88,6 +89,7 @@ class Result:
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings.items()},
             "setting": dict(self.setting),
             "path": self.path,
+            "place_points": [int(n) for n in self.place_points],
             "reason": self.reason,
         }
 
@@ -125,7 +127,7 @@ class Localizer:
         self.extractor = extractor or make_extractor(profile.features, profile.retrieval)
         if extractor is None:
             check_map_descriptors(map, profile, self._descriptor_space())
-        self.clusterer = Clusterer(map, max(max_prior * 2, 32))
+        self.clusterer = make_clusterer(map, profile.localizer, max(max_prior * 2, 32))
         max_keypoints = int(profile.features.max_keypoints)
         self.matcher = matcher or Matcher(map, profile.matching, max_keypoints, max_frames=max(max_prior, 1))
         self.profiler = Profiler(profile.profiler.window)
@@ -138,7 +140,9 @@ class Localizer:
         self.direct_first = direct and map.num_points <= profile.localizer.direct_max_points
         loop, fallback = profile.localizer.place_loop, profile.localizer.fallback == "direct"
         self.search = PlaceSearch(self.matcher, pose, correspondences, loop, self.profiler, whole_map, fallback)
-        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent)
+        # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
+        select = self.clusterer if profile.localizer.prior == "retrieval" else None
+        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select)
         if warm_up:
             self.clusterer.warm_up()
             self.matcher.warm_up()
@@ -251,6 +255,7 @@ class Localizer:
             setting=knobs.as_dict(),
             trials=outcome.trials,
             path=outcome.path,
+            place_points=[p.num_points for p in places[: outcome.tried]],
             inlier_points_2d=outcome.inliers_2d,
             inlier_points_3d=outcome.inliers_3d,
             working_camera=features.camera if found else None,

@@ -81,8 +81,12 @@ class PriorStage:
     ``start(gray, num, overlap, given)`` returns a job whose ``wait(profiler)`` gives the int32
     prior frames and adds the network's timings to the profiler."""
 
-    def __init__(self, source, concurrent: bool):
+    def __init__(self, source, concurrent: bool, select=None):
+        """``select``: asks the source for ``select.num_candidates(N)`` frames and keeps
+        ``select.select_prior(candidates, N)`` (:class:`hierloc.clustering.GrownClusterer`'s diverse
+        prior frames); None: the source's N."""
         self.source = source
+        self.select = select
         self._worker = ThreadPoolExecutor(1, "hierloc-prior") if concurrent else None
         self._overlap_job: Future | None = None  # the network job of the previous frame
         self._overlap_gray = None  # its own copy of the frame: the caller may reuse its buffer
@@ -93,7 +97,9 @@ class PriorStage:
                 "the oracle prior needs the ground truth: compute it with "
                 "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
             )
-        return self.source.prior_frames(gray, num)
+        if self.select is None:
+            return self.source.prior_frames(gray, num)
+        return self.select.select_prior(self.source.prior_frames(gray, self.select.num_candidates(num)), num)
 
     def _timings(self) -> dict:
         return dict(getattr(self.source, "last_timings", None) or {})

@@ -45,6 +45,9 @@ def test_localizes_synthetic_queries_with_oracle_prior(synthetic, profile):
 
 def test_all_prior_and_try_all_places(synthetic, profile):
     map, queries = synthetic
+    # The loops over the paper's places (connected components of the prior frames): grown places
+    # would take in the frames between the two below (test_grown_places_localize_...).
+    profile = profile.replace(localizer={"places": "paper"})
     image, camera, truth = queries[0]
     first = Localizer(map, profile.replace(localizer={"place_loop": "first"})).localize(image, camera)
     best = Localizer(map, profile.replace(localizer={"place_loop": "best"})).localize(image, camera)
@@ -222,6 +225,7 @@ def test_acceptance_ratio_rejects_a_pose_with_little_support(synthetic, profile)
 @pytest.mark.parametrize("loop", ["first", "best", "pooled"])
 def test_place_loops_localize(synthetic, profile, loop):
     map, queries = synthetic
+    profile = profile.replace(localizer={"places": "paper"})  # as test_all_prior_and_try_all_places
     image, camera, truth = queries[0]
     facing = int(oracle_prior_frames(map, truth, 1)[0])
     opposite = (facing + map.num_keyframes // 2) % map.num_keyframes
@@ -344,6 +348,7 @@ def test_direct_matching_is_a_rung_taken_only_when_it_fits(synthetic, profile):
     first, with no prior and no places."""
     map, queries = synthetic
     image, camera, truth = queries[0]
+    profile = profile.replace(localizer={"places": "paper"})  # a grown place would reach the right keyframes
     facing = int(oracle_prior_frames(map, truth, 1)[0])
     wrong = np.array([(facing + map.num_keyframes // 2) % map.num_keyframes], np.int32)  # sees none of it
     plain = Localizer(map, profile).localize(image, camera, prior_frames=wrong)
@@ -382,5 +387,41 @@ def test_direct_rung_needs_medoid_descriptors(profile):
 
     with pytest.raises(ProfileError, match="fallback: direct and direct_max_points match the points' medoid descriptors"):
         profile.replace(localizer={"fallback": "direct"}, matching={"descriptors": "observations"})
-    with pytest.raises(ProfileError, match="fallback must be one of"):
+    with pytest.raises(ProfileError, match="fallback: must be one of none, direct"):
         profile.replace(localizer={"fallback": "always"})
+
+
+@pytest.mark.parametrize("loop", ["first", "pooled"])
+def test_grown_places_localize_and_report_their_points(synthetic, profile, loop):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    prior = oracle_prior_frames(map, truth, 1)
+    paper = Localizer(map, profile.replace(localizer={"place_loop": loop, "places": "paper"})).localize(image, camera, prior_frames=prior)
+    assert paper.place_points == [len(map.keyframe_points(int(prior[0])))]
+    grown_profile = profile.replace(localizer={"place_loop": loop, "places": "grown", "place_min_shared": 3, "place_max_keyframes": 4})
+    grown = Localizer(map, grown_profile).localize(image, camera, prior_frames=prior)
+    assert grown.success and pose_error(grown.world_from_camera, truth)[0] < 0.05
+    assert grown.place_points[0] > paper.place_points[0]
+    assert grown.to_dict()["place_points"] == grown.place_points
+    assert grown.place_frames[0] == prior[0] and 1 < len(grown.place_frames) <= 4
+    np.testing.assert_array_equal(grown.prior_frames, prior)
+
+
+def test_diverse_prior_asks_the_source_for_candidates(synthetic, profile):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+
+    class Source:
+        asked = []
+
+        def prior_frames(self, gray, num):
+            self.asked.append(num)
+            return oracle_prior_frames(map, truth, num)
+
+    source = Source()
+    config = {"prior": "retrieval", "places": "grown", "prior_candidates": 12, "prior_min_new_points": 0.2, "concurrent": False}
+    localizer = Localizer(map, profile.replace(localizer=config, retrieval={"num_prior_frames": 3}), prior_source=source)
+    result = localizer.localize(image, camera)
+    assert source.asked == [12]
+    assert result.success and len(result.prior_frames) == 3 and result.prior_frames[0] == oracle_prior_frames(map, truth, 1)[0]
+    assert set(result.prior_frames.tolist()) <= set(oracle_prior_frames(map, truth, 12).tolist())
