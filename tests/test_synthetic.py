@@ -266,3 +266,116 @@ def test_synthetic_map_seeded_empty_and_bad_input():
         synthetic_map(1, 10)
     with pytest.raises(ValueError, match="observations_per_point"):
         synthetic_map(10, 10, observations_per_point=1)
+
+
+# --- the long robot recording -------------------------------------------------------------------
+# 30 keyframes 0.2 m apart: 6 m of path, through the first corner (4 m from the start).
+LONG_TINY = dict(num_keyframes=30, spacing=0.2, num_queries=5, width=160, height=120, seed=1)
+
+
+@pytest.fixture(scope="module")
+def long_tiny(tmp_path_factory):
+    return synthetic.generate_long_sequence(tmp_path_factory.mktemp("long") / "sequence", **LONG_TINY)
+
+
+def _centres_and_forward(camera_from_world):
+    world_from_camera = np.array([invert_pose(T) for T in camera_from_world])
+    return world_from_camera[:, :3, 3], world_from_camera[:, :3, 2]
+
+
+def test_long_sequence_layout(long_tiny):
+    for relative in ("map/cameras.txt", "map/images.txt", "map/points3D.txt", "queries_with_intrinsics.txt", "queries_gt.txt", "README.md"):
+        assert (long_tiny / relative).is_file(), relative
+    model = read_model(long_tiny / "map")
+    assert len(model.images) == 30 and len(model.points3D) == 0
+    assert model.cameras[1].params[0] == pytest.approx(synthetic.MAP_CAMERA[0] / 4)
+    queries = load_dataset_queries(long_tiny)
+    assert [name for name, _ in queries] == [f"query_{j:04d}.png" for j in range(5)]
+    assert queries[0][1].params[0] == pytest.approx(synthetic.QUERY_CAMERA[0] / 4)  # another camera
+    assert sorted(load_queries_gt(long_tiny / "queries_gt.txt")) == [name for name, _ in queries]
+    images = sorted(p.name for p in (long_tiny / "images").iterdir())
+    assert len(images) == 35
+    for name in ("map_0000.png", "map_0029.png", "query_0004.png"):
+        image = cv2.imread(str(long_tiny / "images" / name))
+        assert image.shape == (120, 160, 3) and image.std() > 20
+    # The second pass is lit differently: dimmer than the map pass.
+    map_mean = np.mean([cv2.imread(str(long_tiny / "images" / f"map_{k:04d}.png")).mean() for k in range(0, 30, 6)])
+    query_mean = np.mean([cv2.imread(str(long_tiny / "images" / f"query_{j:04d}.png")).mean() for j in range(5)])
+    assert query_mean < 0.85 * map_mean
+    assert synthetic.read_scene_parameters(long_tiny) == synthetic.long_sequence_parameters(**LONG_TINY)
+    assert [p.name for p in long_tiny.parent.iterdir()] == ["sequence"]  # no temp folders left
+
+
+def test_long_sequence_map_pass_is_a_dense_smooth_drive(long_tiny):
+    model = read_model(long_tiny / "map")
+    poses = np.array([image.camera_from_world for _, image in sorted(model.images.items())])
+    centres, forward = _centres_and_forward(poses)
+    steps = np.diff(centres, axis=0)
+    # Frames are `spacing` apart along the driven path (chords of the corner: a hair shorter).
+    np.testing.assert_allclose(np.linalg.norm(steps, axis=1), LONG_TINY["spacing"], rtol=2e-3)
+    # Looking forward: the optical axis within a few degrees of the direction of travel, level.
+    along = np.einsum("ij,ij->i", forward[:-1, :2] / np.linalg.norm(forward[:-1, :2], axis=1, keepdims=True), steps[:, :2])
+    assert np.all(along / np.linalg.norm(steps[:, :2], axis=1) > np.cos(np.radians(3)))
+    assert np.all(np.abs(np.degrees(np.arcsin(forward[:, 2]))) < 3)
+    np.testing.assert_allclose(centres[:, 2], synthetic.MAP_HEIGHT, atol=0.006)
+    # Yaw turns smoothly: at most the step over the tightest radius (the corner, less the weave),
+    # and the path does turn the first corner left.
+    yaw = np.unwrap(np.arctan2(forward[:, 1], forward[:, 0]))
+    _, amplitude, wavelength = synthetic.MAP_WEAVE
+    curvature = 1 / (synthetic.CORRIDOR_RADIUS - amplitude) + amplitude * (2 * np.pi / wavelength) ** 2
+    assert np.max(np.abs(np.diff(yaw))) <= 1.05 * LONG_TINY["spacing"] * curvature
+    assert np.degrees(yaw[-1] - yaw[0]) > 30
+    # Inside the corridor, between the block and the hall's walls.
+    x, y = np.abs(centres[:, 0]), np.abs(centres[:, 1])
+    assert np.all((x < synthetic.HALL_X - 1) & (y < synthetic.HALL_Y - 1) & ((x > synthetic.BLOCK_X + 1) | (y > synthetic.BLOCK_Y + 1)))
+
+
+def test_long_sequence_query_pass_is_another_pass_over_the_same_ground(long_tiny):
+    model = read_model(long_tiny / "map")
+    map_centres, _ = _centres_and_forward([image.camera_from_world for image in model.images.values()])
+    gt = load_queries_gt(long_tiny / "queries_gt.txt")  # world_from_camera
+    query_centres = np.array([T[:3, 3] for T in gt.values()])
+    distance = np.linalg.norm(query_centres[:, None] - map_centres[None], axis=2).min(axis=1)
+    # Not the map's frames (another height and path), but near them: every query has map frames to find.
+    assert np.all(distance > 0.08) and np.all(distance < 1.0)
+    np.testing.assert_allclose(query_centres[:, 2], synthetic.QUERY_HEIGHT, atol=0.051)
+
+
+def test_long_sequence_deterministic_for_a_seed(tmp_path):
+    small = dict(num_keyframes=40, spacing=0.1, num_queries=6, seed=5)
+    first = synthetic.long_sequence_poses(**small)
+    again = synthetic.long_sequence_poses(**small)
+    other = synthetic.long_sequence_poses(**{**small, "seed": 6})
+    for a, b, c in zip(first, again, other):
+        assert np.array_equal(a, b) and not np.array_equal(a, c)
+    # The images too: the same bytes for the same seed and size.
+    tiny = dict(num_keyframes=3, spacing=0.1, num_queries=1, width=64, height=48, seed=5)
+    one = synthetic.generate_long_sequence(tmp_path / "one", **tiny)
+    two = synthetic.generate_long_sequence(tmp_path / "two", **tiny)
+    for name in ("map_0002.png", "query_0000.png"):
+        assert (one / "images" / name).read_bytes() == (two / "images" / name).read_bytes()
+    assert (one / "queries_gt.txt").read_text() == (two / "queries_gt.txt").read_text()
+
+
+def test_long_sequence_cached_by_parameters_and_cli(tmp_path, monkeypatch, capsys):
+    import json
+
+    from hierloc.bench.cli import main
+
+    monkeypatch.setenv("HIERLOC_CACHE", str(tmp_path / "cache"))
+    argv = ["synthetic", "--keyframes", "3", "--spacing", "0.1", "--queries", "1", "--width", "64", "--height", "48"]
+    assert main(argv) == 0
+    made = json.loads(capsys.readouterr().out)
+    assert made["generated"] and made["dataset"] == str(tmp_path / "cache" / "synthetic" / "long-3kf-0.1m-1q-64x48-seed0")
+    assert len(list((tmp_path / "cache" / "synthetic" / "long-3kf-0.1m-1q-64x48-seed0" / "images").iterdir())) == 4
+    assert main(argv) == 0  # the same parameters: kept, not rendered again
+    assert not json.loads(capsys.readouterr().out)["generated"]
+    out = tmp_path / "elsewhere"
+    assert main(["synthetic", str(out), *argv[1:], "--seed", "2"]) == 0
+    path, _, generated = synthetic.ensure_long_sequence(out, num_keyframes=3, spacing=0.1, num_queries=1, width=64, height=48, seed=2)
+    assert not generated and synthetic.read_scene_parameters(path)["seed"] == 2
+
+
+def test_long_sequence_refuses_bad_sizes():
+    with pytest.raises(ValueError, match="at least 2 keyframes"):
+        synthetic.build_long_scene(num_keyframes=1, num_queries=1, width=64, height=48)

@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, budget, compare, features, localizer, results, retrieval, stream
+from . import baselines, budget, compare, features, localizer, results, retrieval, sequence, stream
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_parsers(verbs)
     stream.add_parsers(verbs)
     features.add_parsers(verbs)
+    sequence.add_parsers(verbs)
     return parser
 
 

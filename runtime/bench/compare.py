@@ -61,7 +61,10 @@ DEFAULT_METHODS = (
 
 def add_parsers(verbs) -> None:
     p = verbs.add_parser("compare", help="hierloc settings vs the hloc-style reference, same prior frames, interleaved")
-    p.add_argument("dataset", help="dataset folder (layout of ../shared/data, or kapture), or 'demo' (the synthetic room)")
+    p.add_argument(
+        "dataset",
+        help="dataset folder (layout of ../shared/data, or kapture), or 'demo' (the synthetic room), or 'synthetic_long'",
+    )
     p.add_argument("--prior", nargs="+", default=["retrieval", "oracle"], choices=["retrieval", "oracle"])
     p.add_argument("--methods", nargs="+", default=list(DEFAULT_METHODS), help="method specs (see the module doc)")
     p.add_argument("--num-prior", type=int, default=10)
@@ -109,6 +112,10 @@ def cache_root() -> Path:
 
 
 def dataset_dir(name: str) -> Path:
+    if name == "synthetic_long":
+        from .sequence import long_sequence
+
+        return long_sequence()[0]
     if name != "demo":
         return Path(name)
     from ..demo import DEMO_SCENE, default_cache_dir, prepare_scene

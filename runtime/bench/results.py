@@ -1,8 +1,10 @@
 """``hierloc-bench results --out docs/``: regenerate ``docs/RESULTS.md`` and its plots.
 
 For each dataset of ``../shared/data`` with queries (herzjesu, templering, kitti_b,
-virtual_gallery): build the map from the known poses (``--reuse-maps`` takes the one built last
-time from the cache), run ``hierloc evaluate`` with every method that can run here
+virtual_gallery, and the two larger maps kitti07 and tum_rpy), and for ``synthetic_long`` when it
+is named in ``--datasets`` (the long synthetic recording of ``hierloc-bench synthetic``, rendered
+into the cache the first time): build the map from the known poses (``--reuse-maps`` takes the one
+built last time from the cache), run ``hierloc evaluate`` with every method that can run here
 (:func:`hierloc.bench.baselines.baselines_report`), and write one page: the machine, the table of
 each dataset, its ``cdf.png`` and ``topview.png`` (under ``OUT/results/<dataset>/``), and where
 the ordering of the methods agrees with the paper's Table 4. The evaluation's own files (poses,
@@ -20,7 +22,9 @@ from ..log import get_logger
 
 log = get_logger("bench")
 
-DATASETS = ("herzjesu", "templering", "kitti_b", "virtual_gallery")
+DATASETS = ("herzjesu", "templering", "kitti_b", "virtual_gallery", "kitti07", "tum_rpy")
+#: Datasets hierloc renders itself into the cache (not in ../shared/data): see :func:`dataset_root`.
+GENERATED = ("synthetic_long",)
 PAPER_ORDER = ("mnv_freak", "direct_freak", "mnv_sift", "perfect_sift")  # Table 4 at 0.1 m, worst first
 COMMAND = "hierloc-bench results --out docs/"
 
@@ -29,7 +33,7 @@ def add_parsers(verbs) -> None:
     p = verbs.add_parser("results", help="regenerate docs/RESULTS.md: evaluate every method on the shared datasets")
     p.add_argument("--out", required=True, help="docs folder: RESULTS.md and results/<dataset>/*.png are written there")
     p.add_argument("--data", default=None, help="the shared data folder (default: $HIERLOC_DATA or ../shared/data)")
-    p.add_argument("--datasets", nargs="+", default=list(DATASETS))
+    p.add_argument("--datasets", nargs="+", default=list(DATASETS), help=f"default: %(default)s; also {', '.join(GENERATED)}")
     p.add_argument("--profile", default="default")
     p.add_argument("--reuse-maps", action="store_true", help="use the maps built by the last run (from the cache)")
     p.set_defaults(func=cmd_results)
@@ -93,16 +97,20 @@ WHY = """\
 
 The paper's numbers (Table 4: Direct+FREAK 20.1 %, MNV+FREAK 13.9 %, MNV+SIFT 38.5 %,
 Perfect+SIFT 39.3 % at 0.1 m) come from one large, hard dataset (its own robot sequences, 1,400
-keyframes, 455k points, seasonal and lighting change). The shared datasets here are small
-(12-26 keyframes, 2-7k points) with queries taken between the map's views under the same light.
-That changes what separates the methods:
+keyframes, 455k points, seasonal and lighting change). Four of the shared datasets here are small
+(12-26 keyframes, 2-7k points) with queries taken between the map's views under the same light;
+kitti07 (80 keyframes) and tum_rpy (358) are larger, and `synthetic_long` (`hierloc-bench synthetic`:
+1,000 keyframes 7.5 cm apart along two laps of a corridor, queries from a second pass under other
+light) reaches the paper's scale of keyframes. That changes what separates the methods:
 
-- **The prior is nearly the whole map.** N = 10 of 12-26 keyframes: retrieval (MNV), the oracle
+- **On the small maps the prior is nearly the whole map.** N = 10 of 12-26 keyframes: retrieval (MNV), the oracle
   (Perfect) and every keyframe (Direct+SIFT) give almost the same places, so MNV+SIFT, Perfect+SIFT
   and Direct+SIFT land within a query or two of each other. The paper's gap between retrieval and
   the oracle (38.5 vs 39.3 %) is as small, for a different reason (good retrieval); the gap
   between MNV and *direct* matching, which on a large map comes from ambiguity among 455k points,
-  cannot show on 5k points.
+  cannot show on 5k points. On a densely recorded map the opposite shows: the 10 nearest keyframes
+  are near-duplicates a few centimetres apart, so the prior covers less of the scene than the
+  query sees, and matching the whole map can win (read kitti07, tum_rpy and synthetic_long for it).
 - **Recall saturates.** Where every method localizes every query within the middle threshold,
   the ordering there is all ties; the median errors and the tightest threshold still separate
   the methods, and that is where to read them.
@@ -168,6 +176,21 @@ def results_page(reports: dict, out_dir: Path) -> str:
     return "\n".join(lines)
 
 
+def dataset_root(data: Path, name: str) -> Path:
+    """The folder of dataset ``name``: generated into the cache for the synthetic ones, else under ``data``."""
+    if name in GENERATED:
+        from .sequence import long_sequence
+
+        root, seconds, generated = long_sequence()
+        if generated:
+            log.info("results: %s generated in %.0f s", name, seconds)
+        return root
+    root = data / name
+    if not root.is_dir():
+        raise ValueError(f"{root}: dataset not found (give --data, or set HIERLOC_DATA)")
+    return root
+
+
 def cmd_results(args) -> int:
     from ..atomic import write_text_atomic
     from .baselines import baselines_report
@@ -176,9 +199,7 @@ def cmd_results(args) -> int:
     data = _data(args.data)
     reports = {}
     for name in args.datasets:
-        root = data / name
-        if not root.is_dir():
-            raise ValueError(f"{root}: dataset not found (give --data, or set HIERLOC_DATA)")
+        root = dataset_root(data, name)
         cache = _cache() / name
         map_dir = cache / "map"
         reuse = args.reuse_maps and (map_dir / "manifest.json").is_file()
