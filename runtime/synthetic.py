@@ -13,6 +13,12 @@ shifts of OpenCV's pixel indices made explicit, and a per-pixel depth test picks
 A 3D point on a plane therefore projects (with ``K`` and the written pose) onto the pixel where its
 texture content appears, to OpenCV's interpolation precision (1/32 pixel).
 
+:func:`generate_long_sequence` renders, in the same layout, a robot's dense recording at the scale
+the shared datasets do not reach: a ring corridor (a hall around a central block, the same textured
+planes), a map pass of 1,000 forward-looking frames 7.5 cm apart over two laps, and a second pass
+for queries (another path, camera, height and lighting); :func:`ensure_long_sequence` keeps one
+made with the same parameters (scene.json), as the demo's cache does.
+
 :func:`synthetic_map` builds a map of any size directly (no rendering): keyframes along a
 trajectory, each point seen by a few consecutive keyframes, random SIFT-like descriptors.
 """
@@ -23,6 +29,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -700,8 +707,6 @@ def generate_long_sequence(
 def ensure_long_sequence(out_dir: str | os.PathLike, rebuild: bool = False, **parameters) -> tuple[Path, float, bool]:
     """The long sequence in ``out_dir``, generated unless the one there was made with the same
     parameters (LONG_SEQUENCE's, updated by ``parameters``) -> (path, seconds spent, generated now)."""
-    import time
-
     wanted = {**LONG_SEQUENCE, **parameters}
     out_dir = Path(out_dir)
     if not rebuild and read_scene_parameters(out_dir) == long_sequence_parameters(**wanted):
