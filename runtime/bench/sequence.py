@@ -11,6 +11,10 @@ corridor, ~2 laps of 1,000 frames 7.5 cm apart, and a second pass for queries) i
 as they take a real set. Without OUT it goes to the cache (``$HIERLOC_CACHE/synthetic/<name>``),
 where ``hierloc-bench results --datasets synthetic_long`` and ``compare synthetic_long`` find it.
 A folder made with the same parameters is kept, not rendered again. Prints a JSON summary.
+
+Measured on the shared 2-core machine (load 7-11): one view renders in ~0.5 s at 640x480 and
+~0.13 s at 320x240; the whole 320x240 sequence (1,150 views) took 253 s to generate, and its
+map (1,000 keyframes, 23k points) 713 s to build with ``hierloc-bench baselines``.
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ def add_parsers(verbs) -> None:
     p.add_argument("--keyframes", type=int, default=LONG_SEQUENCE["num_keyframes"], help="map frames (default: %(default)s)")
     p.add_argument("--spacing", type=float, default=LONG_SEQUENCE["spacing"], help="metres between map frames (default: %(default)s)")
     p.add_argument("--queries", type=int, default=LONG_SEQUENCE["num_queries"], help="query frames (default: %(default)s)")
-    p.add_argument("--width", type=int, default=LONG_SEQUENCE["width"])
+    p.add_argument(
+        "--width", type=int, default=LONG_SEQUENCE["width"], help="image size (default: %(default)s x 480; 320 x 240 renders ~4x faster)"
+    )
     p.add_argument("--height", type=int, default=LONG_SEQUENCE["height"])
     p.add_argument("--seed", type=int, default=LONG_SEQUENCE["seed"])
     p.add_argument("--rebuild", action="store_true", help="render again even if OUT holds the same sequence")
