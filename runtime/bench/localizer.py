@@ -237,25 +237,11 @@ def _crossover(sizes: list[int], times_ms: list[float], budget_ms: float) -> dic
     }
 
 
-def cmd_scale(args) -> int:
-    import dataclasses
-    import os
-
+def _scale_clustering(built, args, rng) -> list[dict]:
+    """Clustering at the paper's N: what places today's priors give (their size is why the
+    matching part of ``scale`` sets place sizes itself)."""
     from ..clustering import Clusterer
-    from ..config import load_profile
-    from ..matching import Matcher
-    from ..synthetic import random_sift_descriptors, synthetic_map
-    from .machine import machine_description
 
-    load_before = os.getloadavg()
-    started = time.perf_counter()
-    built = synthetic_map(args.keyframes, args.points, seed=0)
-    build_s = time.perf_counter() - started
-    load_ms = _load_cost(built, args.load_repeats) if args.load_repeats else None
-    rng = np.random.default_rng(1)
-
-    # Clustering at the paper's N: what places today's priors give (their size is why the
-    # matching section below sets place sizes itself).
     clusterer = Clusterer(built, max(args.num_prior))
     clusterer.warm_up()
     clustering = []
@@ -276,17 +262,15 @@ def cmd_scale(args) -> int:
                 "largest_place_points": percentiles([s[1] for s in sizes]),
             }
         )
+    return clustering
 
-    # Matching: the hierarchy's place (--place-points) and direct matching against the whole map
-    # (--direct-points, a map of that many points: the place's points plus random others), both
-    # with the profile's matcher (one per rule, buffers for the largest set), every setting
-    # interleaved within each frame so that a change of load hits them alike.
-    profile = load_profile(args.profile)
-    if args.blas_threads:
-        from threadpoolctl import threadpool_limits
 
-        threadpool_limits(args.blas_threads, user_api="blas")
-    sets = [("place", n) for n in args.place_points] + [("direct", n) for n in args.direct_points]
+def _scale_matchers(built, profile, args, sets) -> dict:
+    """One matcher per rule, buffers for the largest set, the overrides of the command line."""
+    import dataclasses
+
+    from ..matching import Matcher
+
     largest = min(max(n for _, n in sets), built.num_points)
     matchers = {}
     for rule in args.rule:
@@ -297,6 +281,13 @@ def cmd_scale(args) -> int:
             config = dataclasses.replace(config, flann_trees=args.flann_trees)
         matchers[rule] = Matcher(built, config, args.queries)
         matchers[rule].warm_up()
+    return matchers
+
+
+def _scale_matching(built, args, rng, sets, matchers):
+    """Every (set, rule, epsilon) timed on the same queries, interleaved within each frame."""
+    from ..synthetic import random_sift_descriptors
+
     times = {(kind, n, rule, e): [] for kind, n in sets for rule in args.rule for e in args.epsilon}
     true_rate = {key: [] for key in times}
     agreement = {key: [] for key in times}
@@ -335,6 +326,37 @@ def cmd_scale(args) -> int:
                         exact = pairs
                     elif exact is not None:
                         agreement[key].append(len(pairs & exact) / max(len(exact), 1))
+    return times, true_rate, agreement, methods, sizes_seen
+
+
+def cmd_scale(args) -> int:
+    import os
+
+    from ..config import load_profile
+    from ..synthetic import synthetic_map
+    from .machine import machine_description
+
+    load_before = os.getloadavg()
+    started = time.perf_counter()
+    built = synthetic_map(args.keyframes, args.points, seed=0)
+    build_s = time.perf_counter() - started
+    load_ms = _load_cost(built, args.load_repeats) if args.load_repeats else None
+    rng = np.random.default_rng(1)
+
+    clustering = _scale_clustering(built, args, rng)
+
+    # Matching: the hierarchy's place (--place-points) and direct matching against the whole map
+    # (--direct-points, a map of that many points: the place's points plus random others), both
+    # with the profile's matcher (one per rule, buffers for the largest set), every setting
+    # interleaved within each frame so that a change of load hits them alike.
+    profile = load_profile(args.profile)
+    if args.blas_threads:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(args.blas_threads, user_api="blas")
+    sets = [("place", n) for n in args.place_points] + [("direct", n) for n in args.direct_points]
+    matchers = _scale_matchers(built, profile, args, sets)
+    times, true_rate, agreement, methods, sizes_seen = _scale_matching(built, args, rng, sets, matchers)
     runs = []
     for key, values in times.items():
         if not values:
