@@ -308,6 +308,20 @@ def _select_kernel(
 _SKIPPED = -(1 << 30)  # a score no point count brings back above 0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _score_keyframes_of(point, point_indptr, point_obs_keyframe, frame_owner, score, candidates, num_candidates):
+    """A point joined the place: each unclaimed keyframe observing it scores one more shared point
+    (first-touched keyframes listed in ``candidates``). Returns the new candidate count."""
+    for o in range(point_indptr[point], point_indptr[point + 1]):
+        keyframe = point_obs_keyframe[o]
+        if frame_owner[keyframe] < 0:
+            if score[keyframe] == 0:
+                candidates[num_candidates] = keyframe
+                num_candidates += 1
+            score[keyframe] += 1
+    return num_candidates
+
+
 @njit(cache=True, nogil=True)
 def _grow_kernel(
     indptr,  # int64 K+1: keyframe -> observations
@@ -355,13 +369,7 @@ def _grow_kernel(
             point = seed_points[i]
             out_points[num_points_out] = point
             num_points_out += 1
-            for o in range(point_indptr[point], point_indptr[point + 1]):
-                keyframe = point_obs_keyframe[o]
-                if frame_owner[keyframe] < 0:
-                    if score[keyframe] == 0:
-                        candidates[num_candidates] = keyframe
-                        num_candidates += 1
-                    score[keyframe] += 1
+            num_candidates = _score_keyframes_of(point, point_indptr, point_obs_keyframe, frame_owner, score, candidates, num_candidates)
         frames = num_frames_out - frame_start[r]
         points = num_points_out - point_start[r]
         while frames < max_frames and points < max_points:
@@ -397,13 +405,9 @@ def _grow_kernel(
                 out_points[num_points_out] = point
                 num_points_out += 1
                 points += 1
-                for q in range(point_indptr[point], point_indptr[point + 1]):
-                    keyframe = point_obs_keyframe[q]
-                    if frame_owner[keyframe] < 0:
-                        if score[keyframe] == 0:
-                            candidates[num_candidates] = keyframe
-                            num_candidates += 1
-                        score[keyframe] += 1
+                num_candidates = _score_keyframes_of(
+                    point, point_indptr, point_obs_keyframe, frame_owner, score, candidates, num_candidates
+                )
         for c in range(num_candidates):
             score[candidates[c]] = 0
     frame_start[num_places] = num_frames_out

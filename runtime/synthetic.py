@@ -285,13 +285,20 @@ def build_scene(num_map_frames: int = 30, num_query_frames: int = 20, width: int
     planes = _room_planes(rng)
     map_poses, query_poses = _trajectories(rng, num_map_frames, num_query_frames)
     map_lighting, query_lighting = _lightings(rng, num_map_frames, num_query_frames, seed)
+    return _scene(planes, map_camera, query_camera, map_poses, query_poses, map_lighting, query_lighting, seed)
+
+
+def _scene(planes, map_camera, query_camera, map_poses, query_poses, map_lighting, query_lighting, seed) -> Scene:
+    """A :class:`Scene` with its image names (``map_0000.png``, ..., wider past 10,000 frames)."""
+    num_map, num_query = len(map_poses), len(query_poses)
+    digits = max(4, len(str(max(num_map, num_query) - 1)))
     return Scene(
         planes=planes,
         map_camera=map_camera,
         query_camera=query_camera,
-        map_names=[f"map_{k:04d}.png" for k in range(num_map_frames)],
+        map_names=[f"map_{k:0{digits}d}.png" for k in range(num_map)],
         map_camera_from_world=map_poses,
-        query_names=[f"query_{j:04d}.png" for j in range(num_query_frames)],
+        query_names=[f"query_{j:0{digits}d}.png" for j in range(num_query)],
         query_camera_from_world=query_poses,
         map_lighting=map_lighting,
         query_lighting=query_lighting,
@@ -648,19 +655,7 @@ def build_long_scene(
     planes = _corridor_planes(rng, TEXTURE_PIXELS_PER_METRE * width / 640.0)
     map_poses, query_poses = long_sequence_poses(num_keyframes, spacing, num_queries, seed)
     map_lighting, query_lighting = _lightings(rng, num_keyframes, num_queries, seed)
-    digits = max(4, len(str(max(num_keyframes, num_queries) - 1)))
-    return Scene(
-        planes=planes,
-        map_camera=map_camera,
-        query_camera=query_camera,
-        map_names=[f"map_{k:0{digits}d}.png" for k in range(num_keyframes)],
-        map_camera_from_world=map_poses,
-        query_names=[f"query_{j:0{digits}d}.png" for j in range(num_queries)],
-        query_camera_from_world=query_poses,
-        map_lighting=map_lighting,
-        query_lighting=query_lighting,
-        seed=seed,
-    )
+    return _scene(planes, map_camera, query_camera, map_poses, query_poses, map_lighting, query_lighting, seed)
 
 
 def long_sequence_parameters(num_keyframes, spacing, num_queries, width, height, seed) -> dict:
