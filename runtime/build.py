@@ -126,6 +126,80 @@ def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_d
     return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
 
 
+def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int = 5) -> np.ndarray:
+    """Per keyframe j, the fraction of keyframe i's field of view that j sees, for points far
+    away (rays rotated into j, translation ignored): a scale-free overlap from poses alone."""
+    camera = cameras[i]
+    u = (np.arange(grid) + 0.5) / grid * camera.width
+    v = (np.arange(grid) + 0.5) / grid * camera.height
+    pixels = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
+    rays = np.column_stack([pixels, np.ones(len(pixels))]) @ np.linalg.inv(camera.K).T
+    world_rays = rays @ world_from_camera[i, :3, :3].T
+    K = np.stack([c.K for c in cameras])
+    size = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
+    in_j = np.einsum("jab,rb->jra", np.transpose(world_from_camera[:, :3, :3], (0, 2, 1)), world_rays)  # j x rays x 3
+    uvw = np.einsum("jab,jrb->jra", K, in_j)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :, :2] / uvw[:, :, 2:3]
+    inside = (in_j[:, :, 2] > 0) & (uv >= 0).all(axis=2) & (uv <= size[:, None, :]).all(axis=2)
+    return inside.mean(axis=1)
+
+
+def keyframe_depths(matches: list, keyframes: list, camera_from_world: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Per keyframe, the scene depth seen by its verified matches: 1 / the median inverse depth of
+    their two-view midpoints (inverse depth: its noise is symmetric at small baselines, where a
+    depth's is not); NaN for a keyframe without matches."""
+    inverse = [[] for _ in keyframes]
+    for i, j, m, _ in matches:
+        rays = []
+        for k, column in ((i, 0), (j, 1)):
+            xy = undistort_keypoints(keyframes[k].keypoints[m[:, column]], keyframes[k].camera)
+            local = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(keyframes[k].camera.K).T
+            rays.append(local @ camera_from_world[k, :3, :3])  # world directions, camera z = 1
+        a, b = rays
+        baseline = centres[j] - centres[i]
+        # closest points of the rays c_i + s a and c_j + t b: s is the depth along i's axis (a_z = 1)
+        aa, bb, ab = (a * a).sum(1), (b * b).sum(1), (a * b).sum(1)
+        ad, bd = a @ baseline, b @ baseline
+        denominator = aa * bb - ab * ab
+        s_inverse = denominator / np.where(np.abs(ad * bb - ab * bd) > 1e-300, ad * bb - ab * bd, np.nan)
+        t_inverse = denominator / np.where(np.abs(ab * ad - aa * bd) > 1e-300, ab * ad - aa * bd, np.nan)
+        inverse[i].append(s_inverse[np.isfinite(s_inverse)])
+        inverse[j].append(t_inverse[np.isfinite(t_inverse)])
+    depths = np.full(len(keyframes), np.nan)
+    for k, values in enumerate(inverse):
+        values = np.concatenate(values) if values else np.zeros(0)
+        if len(values):
+            median = float(np.median(values))
+            depths[k] = 1.0 / median if median > 0 else np.nan
+    return depths
+
+
+def select_wide_pairs(world_from_camera, cameras, depths, pairs, num_wide_pairs: int, angle_deg: float, min_overlap: float):
+    """Pairs for triangulation angle, added to ``pairs``: for each keyframe the ``num_wide_pairs``
+    keyframes whose views overlap (:func:`view_overlap` >= ``min_overlap``) and whose baseline,
+    at the two keyframes' scene depth, is closest to a triangulation angle of ``angle_deg``.
+    Nearest centres alone give a camera turning in place baselines of millimetres: tracks whose
+    rays are all below the angle threshold."""
+    existing = {tuple(p) for p in pairs}
+    num = len(world_from_camera)
+    known = np.isfinite(depths)
+    if num < 2 or num_wide_pairs <= 0 or not known.any():
+        return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    depths = np.where(known, depths, np.median(depths[known]))
+    centres = world_from_camera[:, :3, 3]
+    target = np.radians(angle_deg)
+    for i in range(num):
+        baseline = np.linalg.norm(centres - centres[i], axis=1)
+        angle = 2.0 * np.arctan2(0.5 * baseline, 0.5 * (depths + depths[i]))
+        allowed = (view_overlap(world_from_camera, cameras, i) >= min_overlap) & (baseline > 0)
+        allowed[i] = False
+        candidates = np.flatnonzero(allowed)
+        chosen = candidates[np.argsort(np.abs(angle[candidates] - target), kind="stable")[:num_wide_pairs]]
+        existing.update((min(i, int(j)), max(i, int(j))) for j in chosen)
+    return np.array(sorted(existing), dtype=np.int64).reshape(-1, 2)
+
+
 def match_ratio_mutual(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float, return_distance: bool = False):
     """Mutual nearest neighbours passing Lowe's ratio test: int64 Mx2 (index in a, index in b),
     and with ``return_distance`` their L2 descriptor distances."""
@@ -245,7 +319,7 @@ def build_map(
     all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if offsets[-1] else np.zeros((0, dim), np.float32)
     obs_global = offsets[obs_image] + obs_keypoint
     obs_xy = all_xy[obs_global]
-    points, keep, valid_track = filter_and_triangulate(
+    obs_track, points, keep, valid_track = filter_and_triangulate(
         obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K, centres, config
     )
     timings["triangulation_s"] = time.perf_counter() - t0

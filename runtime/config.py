@@ -391,11 +391,22 @@ class BuildConfig:
     resize_max: int | None = _num(None, 64, 16384)  # longer side for map features; None: the profile's (query) size
     num_pairs: int = _num(5, 1, 1000)  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
     max_view_angle_deg: float = _num(60.0, 0.0, 180.0)  # optical axes further apart than this do not overlap
+    # Pairs for triangulation angle (issue 18): per keyframe, this many more partners whose views
+    # overlap and whose baseline at the scene depth (from the nearest pairs' matches) comes closest
+    # to wide_pair_angle_deg; 0: nearest centres only (the old rule).
+    num_wide_pairs: int = _num(5, 0, 1000)
+    wide_pair_angle_deg: float = _num(4.0, 0.0, 90.0)
+    min_view_overlap: float = _num(0.5, 0.0, 1.0)  # fraction of a keyframe's view the partner sees (far points)
     ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio (on L2 distances)
     epipolar_px: float = _num(2.0, 0.0, 100.0)  # Sampson distance to the known epipolar geometry
     max_reprojection_px: float = _num(2.0, 0.0, 100.0)  # per observation, at the working resolution
     min_triangulation_angle_deg: float = _num(1.5, 0.0, 90.0)  # the widest pair of rays of a point
     refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
+    # Robust initialisation (issue 18): each track's point from the two-view sample with the most
+    # inliers, its leftovers tried as further points up to this many per track; 0: a DLT over
+    # every observation of the track, then per-observation drops (the old rule).
+    max_points_per_track: int = _num(3, 0, 100)
+    triangulation_samples: int = _num(100, 1, 100000)  # two-view samples tried per point (all pairs below this)
     freak: bool = True  # FREAK per point (points_freak), for the Direct+FREAK baseline
     # Every observation's descriptor (keyframe_obs_descriptor, 128 bytes each) for
     # matching.descriptors: observations (issue 8, option 1).

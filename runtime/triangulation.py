@@ -195,8 +195,12 @@ def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, c
 
     ``config``: a :class:`hierloc.config.BuildConfig` (refine_iterations, max_reprojection_px,
     min_triangulation_angle_deg)."""
-    num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
     keep = np.ones(len(obs_track), dtype=bool)
+    if config.max_points_per_track > 0:
+        split = split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config)
+        keep = split >= 0
+        obs_track = np.where(keep, split, 0)
+    num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
     points = np.zeros((num_tracks, 3))
     for _ in range(4):
         points = triangulate_tracks(
@@ -213,4 +217,133 @@ def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, c
     valid_track = np.isfinite(points).all(axis=1) & (np.bincount(obs_track[keep], minlength=num_tracks) >= 2)
     valid_track &= angles >= config.min_triangulation_angle_deg
     keep &= valid_track[obs_track]
-    return points, keep, valid_track
+    return obs_track, points, keep, valid_track
+
+
+# --- robust initialisation: one or more points per track -----------------------------------------
+@njit(cache=True)
+def _two_view_point(Pa, xa, Pb, xb):
+    """Linear triangulation of one normalized correspondence: the least-squares X of the four
+    DLT rows, by the 3x3 normal equations and Cramer's rule (numba's SVD needs scipy's LAPACK)."""
+    A = np.empty((4, 4))
+    for c in range(4):
+        A[0, c] = xa[0] * Pa[2, c] - Pa[0, c]
+        A[1, c] = xa[1] * Pa[2, c] - Pa[1, c]
+        A[2, c] = xb[0] * Pb[2, c] - Pb[0, c]
+        A[3, c] = xb[1] * Pb[2, c] - Pb[1, c]
+    M = np.zeros((3, 3))
+    r = np.zeros(3)
+    for i in range(3):
+        for k in range(4):
+            r[i] -= A[k, i] * A[k, 3]
+            for j in range(3):
+                M[i, j] += A[k, i] * A[k, j]
+    out = np.empty(3)
+    det = M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0]) + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])
+    if not abs(det) > 1e-300:
+        out[:] = np.nan
+        return out
+    for c in range(3):
+        Mc = M.copy()
+        Mc[:, c] = r
+        out[c] = (
+            Mc[0, 0] * (Mc[1, 1] * Mc[2, 2] - Mc[1, 2] * Mc[2, 1])
+            - Mc[0, 1] * (Mc[1, 0] * Mc[2, 2] - Mc[1, 2] * Mc[2, 0])
+            + Mc[0, 2] * (Mc[1, 0] * Mc[2, 1] - Mc[1, 1] * Mc[2, 0])
+        ) / det
+    return out
+
+
+@njit(cache=True)
+def _pixel_error(KP, X, xy):
+    """(pixel reprojection error, depth) of X under the pixel projection matrix KP (3x4)."""
+    u = KP[0, 0] * X[0] + KP[0, 1] * X[1] + KP[0, 2] * X[2] + KP[0, 3]
+    v = KP[1, 0] * X[0] + KP[1, 1] * X[1] + KP[1, 2] * X[2] + KP[1, 3]
+    w = KP[2, 0] * X[0] + KP[2, 1] * X[1] + KP[2, 2] * X[2] + KP[2, 3]
+    if not w > 1e-12:
+        return np.inf, w
+    return np.hypot(u / w - xy[0], v / w - xy[1]), w
+
+
+@njit(cache=True)
+def _split_tracks(starts, counts, P, KP, normalized, xy, centres_obs, max_error, min_cos, max_points, max_samples):
+    """Per track (observations ``starts[t]:starts[t]+counts[t]``, sorted by track), the point of
+    the two-view sample with the most inliers (reprojection error <= max_error, in front of the
+    camera), the sample's rays at least the minimum angle apart; the observations it leaves out
+    are tried again as further points, up to ``max_points`` per track. Returns a label per
+    observation: the point within its track (0, 1, ...) or -1."""
+    label = np.full(len(xy), -1, dtype=np.int64)
+    for t in range(len(starts)):
+        s, L = starts[t], counts[t]
+        active = np.ones(L, dtype=np.bool_)
+        for point in range(max_points):
+            idx = np.flatnonzero(active)
+            n = len(idx)
+            if n < 2:
+                break
+            total = n * (n - 1) // 2
+            step = 1 if total <= max_samples else total // max_samples + 1
+            best_count, best_cost = 1, np.inf
+            best = np.empty(3)
+            # every pair when there are few, else an even stride through them: deterministic
+            q = -1
+            for a in range(n - 1):
+                for b in range(a + 1, n):
+                    q += 1
+                    if q % step:
+                        continue
+                    oa, ob = s + idx[a], s + idx[b]
+                    X = _two_view_point(P[oa], normalized[oa], P[ob], normalized[ob])
+                    if not np.isfinite(X[0]):
+                        continue
+                    ra = X - centres_obs[oa]
+                    rb = X - centres_obs[ob]
+                    aa = ra[0] * ra[0] + ra[1] * ra[1] + ra[2] * ra[2]
+                    bb = rb[0] * rb[0] + rb[1] * rb[1] + rb[2] * rb[2]
+                    cos = (ra[0] * rb[0] + ra[1] * rb[1] + ra[2] * rb[2]) / max(np.sqrt(aa * bb), 1e-300)
+                    if cos > min_cos:
+                        continue
+                    count, cost = 0, 0.0
+                    for k in range(n):
+                        e, depth = _pixel_error(KP[s + idx[k]], X, xy[s + idx[k]])
+                        if depth > 0 and e <= max_error:
+                            count += 1
+                            cost += e
+                    if count > best_count or (count == best_count and count >= 2 and cost < best_cost):
+                        best_count, best_cost = count, cost
+                        best[:] = X
+            if best_count < 2:
+                break
+            for k in range(n):
+                e, depth = _pixel_error(KP[s + idx[k]], best, xy[s + idx[k]])
+                if depth > 0 and e <= max_error:
+                    label[s + idx[k]] = point
+                    active[idx[k]] = False
+    return label
+
+
+def split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config) -> np.ndarray:
+    """New track per observation (-1: in no point) after the robust two-view initialisation of
+    :func:`_split_tracks`: a track whose observations agree on two points becomes two tracks."""
+    num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
+    if not num_tracks:
+        return obs_track.copy()
+    order = np.argsort(obs_track, kind="stable")
+    counts = np.bincount(obs_track, minlength=num_tracks)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    image = obs_image[order]
+    P = np.ascontiguousarray(camera_from_world[image, :3, :])
+    KP = np.einsum("oij,ojk->oik", K[image], P)
+    normalized = np.einsum("oij,oj->oi", np.linalg.inv(K)[image], np.column_stack([obs_xy[order], np.ones(len(order))]))[:, :2]
+    min_cos = np.cos(np.radians(config.min_triangulation_angle_deg))
+    label = _split_tracks(
+        starts, counts.astype(np.int64), P, KP, np.ascontiguousarray(normalized), np.ascontiguousarray(obs_xy[order]),
+        np.ascontiguousarray(centres[image]), float(config.max_reprojection_px), float(min_cos), int(config.max_points_per_track), int(config.triangulation_samples),
+    )
+    sub = np.full(len(obs_track), -1, dtype=np.int64)
+    sub[order] = label
+    kept = sub >= 0
+    new = np.full(len(obs_track), -1, dtype=np.int64)
+    key = obs_track[kept] * (int(config.max_points_per_track) + 1) + sub[kept]
+    _, new[kept] = np.unique(key, return_inverse=True)
+    return new
