@@ -46,31 +46,21 @@ import numpy as np
 from .config import BuildConfig, Profile, load_profile
 from .features import make_extractor, read_image
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
-from .geometry import Camera, invert_pose
+from .geometry import Camera, invert_pose, undistort_points
 from .log import Progress, get_logger
 from .map import Map, local_descriptor_info
 from .retrieval import add_global_descriptors
-from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks, reproject
+from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks
 
 logger = get_logger("build")
 
 
 # --- features ------------------------------------------------------------------------------------
 def undistort_keypoints(xy: np.ndarray, camera: Camera) -> np.ndarray:
-    """Pixels of ``camera`` -> the pixels its pinhole part (``camera.K``) would see.
-
-    Identity for pinhole models. The geometry of map building (epipolar checks, triangulation)
-    runs on these; the map stores the measured keypoints with the distorted camera.
-    """
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    distortion = camera.distortion
-    if not distortion.any() or not len(xy):
-        return xy
-    # cx, cy are in hierloc pixels and so are the keypoints: the offset cancels out. Iterate to
-    # convergence: the default 5 fixed iterations leave errors in the corners.
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    undistorted = cv2.undistortPoints(xy.reshape(-1, 1, 2), camera.K, distortion, R=None, P=camera.K, criteria=criteria)
-    return undistorted.reshape(-1, 2)
+    """Pixels of ``camera`` -> the pixels its pinhole part (``camera.K``) would see
+    (:func:`hierloc.geometry.undistort_points`). The geometry of map building (epipolar checks,
+    triangulation) runs on these; the map stores the measured keypoints with the distorted camera."""
+    return undistort_points(xy, camera.K, camera.distortion)
 
 
 @dataclass
@@ -247,6 +237,148 @@ def sampson_distance(F: np.ndarray, xy_a: np.ndarray, xy_b: np.ndarray) -> np.nd
     return np.sqrt(numerator / np.maximum(denominator, 1e-300))
 
 
+# --- the stages of build_map --------------------------------------------------------------------
+@dataclass
+class _Geometry:
+    """Known poses, shifted to the cameras' centroid: keeps the DLT well conditioned for maps in
+    large coordinates (UTM). Points are shifted back (``+ origin``) before they are stored."""
+
+    world_from_camera: np.ndarray  # Kx4x4, as given
+    origin: np.ndarray
+    camera_from_world: np.ndarray  # Kx4x4, shifted world
+    K: np.ndarray  # Kx3x3, working resolution
+    centres: np.ndarray  # Kx3, shifted world
+
+    @classmethod
+    def of(cls, world_from_camera: np.ndarray, keyframes: list) -> "_Geometry":
+        origin = world_from_camera[:, :3, 3].mean(axis=0)
+        shifted = world_from_camera.copy()
+        shifted[:, :3, 3] -= origin
+        camera_from_world = np.stack([invert_pose(T) for T in shifted])
+        return cls(world_from_camera, origin, camera_from_world, np.stack([kf.camera.K for kf in keyframes]), shifted[:, :3, 3])
+
+
+def match_pairs(keyframes, geometry: _Geometry, pairs, config: BuildConfig, progress: bool, stats: dict) -> list:
+    """Ratio + mutual matches of each pair, kept under the Sampson distance ``epipolar_px`` to the
+    known relative pose: ``[(i, j, Mx2 keypoint indices, descriptor distances)]``."""
+    bar = Progress(len(pairs), "matching", progress)
+    matches = []
+    for i, j in pairs:
+        m, descriptor_distance = match_ratio_mutual(keyframes[i].descriptors, keyframes[j].descriptors, config.ratio, return_distance=True)
+        stats["ratio_matches"] += len(m)
+        if len(m):
+            F = fundamental_from_poses(geometry.camera_from_world[i], geometry.K[i], geometry.camera_from_world[j], geometry.K[j])
+            epipolar = sampson_distance(
+                F,
+                undistort_keypoints(keyframes[i].keypoints[m[:, 0]], keyframes[i].camera),
+                undistort_keypoints(keyframes[j].keypoints[m[:, 1]], keyframes[j].camera),
+            )
+            verified = epipolar <= config.epipolar_px
+            m, descriptor_distance = m[verified], descriptor_distance[verified]
+        stats["verified_matches"] += len(m)
+        if len(m):
+            matches.append((int(i), int(j), m, descriptor_distance))
+        bar.update()
+    return matches
+
+
+def pairs_and_matches(keyframes, geometry: _Geometry, config: BuildConfig, progress: bool, stats: dict) -> list:
+    """Stages 2-3: the nearest pairs matched first; their matches give each keyframe's scene depth,
+    which picks the wide pairs (:func:`select_wide_pairs`), matched next."""
+    pairs = select_pairs(geometry.world_from_camera, config.num_pairs, config.max_view_angle_deg)
+    stats.update(pairs_nearest=int(len(pairs)), ratio_matches=0, verified_matches=0)
+    matches = match_pairs(keyframes, geometry, pairs, config, progress, stats)
+    wide = np.zeros((0, 2), dtype=np.int64)
+    if config.num_wide_pairs > 0 and matches:
+        depths = keyframe_depths(matches, keyframes, geometry.camera_from_world, geometry.centres)
+        cameras = [kf.camera for kf in keyframes]
+        every = select_wide_pairs(
+            geometry.world_from_camera, cameras, depths, pairs, config.num_wide_pairs, config.wide_pair_angle_deg, config.min_view_overlap
+        )
+        nearest = {tuple(p) for p in pairs.tolist()}
+        wide = np.array([p for p in every.tolist() if tuple(p) not in nearest], dtype=np.int64).reshape(-1, 2)
+        matches += match_pairs(keyframes, geometry, wide, config, progress, stats)
+    stats["pairs_wide"] = int(len(wide))
+    stats["pairs"] = stats["pairs_nearest"] + stats["pairs_wide"]
+    return matches
+
+
+@dataclass
+class _Observations:
+    """The map's points and their observations (track ids 0..P-1)."""
+
+    points: np.ndarray  # Px3, shifted world
+    obs_track: np.ndarray
+    obs_image: np.ndarray
+    obs_global: np.ndarray  # index into the keyframes' concatenated keypoints
+
+    def subset(self, has_point: np.ndarray) -> np.ndarray:
+        """Keep the points where ``has_point``, renumbered; returns the kept-observation mask."""
+        obs_keep, self.obs_track = renumber_points(has_point, self.obs_track)
+        self.obs_image, self.obs_global = self.obs_image[obs_keep], self.obs_global[obs_keep]
+        self.points = self.points[has_point]
+        return obs_keep
+
+
+def tracks_and_points(keyframes, geometry: _Geometry, matches: list, config: BuildConfig, stats: dict) -> _Observations:
+    """Stages 4-5: tracks from the verified matches, triangulated and filtered."""
+    offsets = np.concatenate([[0], np.cumsum([len(kf.keypoints) for kf in keyframes])]).astype(np.int64)
+    obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
+    stats.update(matches_refused_conflict=int(conflicts), tracks=int(obs_track.max()) + 1 if len(obs_track) else 0)
+    stats["track_observations"] = int(len(obs_track))
+    all_pinhole_xy = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else np.zeros((0, 2))
+    obs_global = offsets[obs_image] + obs_keypoint
+    obs_track, points, keep, valid_track, counts = filter_and_triangulate(
+        obs_track, obs_image, all_pinhole_xy[obs_global], geometry.camera_from_world, geometry.K, geometry.centres, config
+    )
+    stats.update(counts)
+    observations = _Observations(points, obs_track[keep], obs_image[keep], obs_global[keep])
+    observations.obs_track = np.cumsum(valid_track)[observations.obs_track] - 1
+    observations.points = points[valid_track]
+    return observations
+
+
+def point_descriptors(keyframes, observations: _Observations, with_freak: bool, scales: list, dim: int, stats: dict) -> dict:
+    """Stages 6-7: per point the medoid descriptor (and per scale), FREAK at the best-ranked
+    observation FREAK can describe; points without one are dropped here (``points_without_freak``)."""
+    all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if keyframes else np.zeros((0, dim), np.float32)
+    ranks = medoid_ranks(observations.obs_track, all_desc[observations.obs_global], len(observations.points))
+    out = {"points_freak": None, "points_descriptor_scaled": None}
+    stats["points_without_freak"] = 0
+    if with_freak:
+        obs_freak = np.concatenate([kf.freak for kf in keyframes])[observations.obs_global]
+        obs_valid = np.concatenate([kf.freak_valid for kf in keyframes])[observations.obs_global]
+        out["points_freak"], has, obs_keep = points_freak(observations.obs_track, ranks, obs_valid, obs_freak)
+        stats["points_without_freak"] = int((~has).sum())
+        observations.subset(has)
+        ranks = ranks[obs_keep]
+    num_points = len(observations.points)
+    medoid = np.zeros(num_points, dtype=np.int64)
+    medoid[observations.obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
+    out["points_descriptor"] = all_desc[observations.obs_global[medoid]] if num_points else np.zeros((0, dim), np.float32)
+    out["obs_descriptor"] = all_desc[observations.obs_global]
+    if scales:
+        # Per scale, the medoid of the observations' descriptors at that scale (step 6 per scale).
+        all_scaled = np.concatenate([kf.scaled for kf in keyframes], axis=1)
+        out["points_descriptor_scaled"] = np.zeros((len(scales), num_points, dim), np.float32)
+        for index in range(len(scales)):
+            scaled_obs = all_scaled[index][observations.obs_global]
+            scaled_ranks = medoid_ranks(observations.obs_track, scaled_obs, num_points)
+            out["points_descriptor_scaled"][index, observations.obs_track[scaled_ranks == 0]] = scaled_obs[scaled_ranks == 0]
+    return out
+
+
+def working_cameras(keyframes) -> tuple[list[Camera], np.ndarray]:
+    """The distinct working cameras and each keyframe's index into them."""
+    cameras: list[Camera] = []
+    keyframe_camera = []
+    for kf in keyframes:
+        if kf.camera not in cameras:
+            cameras.append(kf.camera)
+        keyframe_camera.append(cameras.index(kf.camera))
+    return cameras, np.array(keyframe_camera, dtype=np.int32)
+
+
 # --- the entry function --------------------------------------------------------------------------
 def build_map(
     images,
@@ -256,7 +388,9 @@ def build_map(
     retrieval: bool = True,
     config: BuildConfig | None = None,
 ) -> tuple[Map, dict]:
-    """Triangulate a map from ``[(name, image path, Camera, world_from_camera)]`` -> (Map, stats)."""
+    """Triangulate a map from ``[(name, image path, Camera, world_from_camera)]`` -> (Map, stats).
+
+    The stats count what each stage kept and each rule dropped (also in ``metadata.build.stats``)."""
     started = time.perf_counter()
     profile = profile or load_profile("default")
     config = config or profile.build
@@ -267,160 +401,106 @@ def build_map(
     if config.resize_max is not None:
         features_config = replace(features_config, resize_max=int(config.resize_max))
     extractor = make_extractor(features_config, profile.retrieval)
-    timings = {}
     # FREAK (the Direct+FREAK baseline) describes SIFT keypoints; an XFeat map has none
     with_freak = config.freak and features_config.kind == "sift"
-
-    t0 = time.perf_counter()
     scales = [float(v) for v in config.descriptor_scales]
     if scales and features_config.kind != "xfeat":
         raise ValueError("build.descriptor_scales applies to XFeat maps only (SIFT is scale-invariant already)")
-    keyframes = extract_keyframes(images, extractor, with_freak, progress, scales)
-    timings["features_s"] = time.perf_counter() - t0
+    stats: dict = {"keyframes": len(images)}
+    timer = _StageTimer(stats)
 
-    world_from_camera = np.stack([T for _, _, _, T in images])
-    # Shift the world to the cameras' centroid: keeps the DLT well conditioned for maps in
-    # large coordinates (UTM). Points are shifted back before they are stored.
-    origin = world_from_camera[:, :3, 3].mean(axis=0)
-    shifted = world_from_camera.copy()
-    shifted[:, :3, 3] -= origin
-    camera_from_world = np.stack([invert_pose(T) for T in shifted])
-    K = np.stack([kf.camera.K for kf in keyframes])
-    centres = shifted[:, :3, 3]
-
-    t0 = time.perf_counter()
-    pairs = select_pairs(world_from_camera, config.num_pairs, config.max_view_angle_deg)
-    bar = Progress(len(pairs), "matching", progress)
-    matches = []
-    raw_matches = 0
-    for i, j in pairs:
-        m, descriptor_distance = match_ratio_mutual(keyframes[i].descriptors, keyframes[j].descriptors, config.ratio, return_distance=True)
-        raw_matches += len(m)
-        if len(m):
-            F = fundamental_from_poses(camera_from_world[i], K[i], camera_from_world[j], K[j])
-            epipolar = sampson_distance(
-                F,
-                undistort_keypoints(keyframes[i].keypoints[m[:, 0]], keyframes[i].camera),
-                undistort_keypoints(keyframes[j].keypoints[m[:, 1]], keyframes[j].camera),
-            )
-            verified = epipolar <= config.epipolar_px
-            m, descriptor_distance = m[verified], descriptor_distance[verified]
-        if len(m):
-            matches.append((int(i), int(j), m, descriptor_distance))
-        bar.update()
-    timings["matching_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    offsets = np.concatenate([[0], np.cumsum([len(kf.keypoints) for kf in keyframes])]).astype(np.int64)
-    obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
-    all_xy = np.concatenate([kf.keypoints for kf in keyframes]) if offsets[-1] else np.zeros((0, 2))
-    all_pinhole_xy = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else all_xy
-    dim = extractor.descriptor_dim
-    all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if offsets[-1] else np.zeros((0, dim), np.float32)
-    obs_global = offsets[obs_image] + obs_keypoint
-    obs_xy = all_xy[obs_global]
-    obs_track, points, keep, valid_track = filter_and_triangulate(
-        obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K, centres, config
-    )
-    timings["triangulation_s"] = time.perf_counter() - t0
-
-    # Renumber surviving tracks 0..P-1 and keep only their surviving observations.
-    new_index = np.cumsum(valid_track) - 1
-    obs_track, obs_image, obs_global, obs_xy = (new_index[obs_track[keep]], obs_image[keep], obs_global[keep], obs_xy[keep])
-    points = points[valid_track]
-    num_points = len(points)
-    ranks = medoid_ranks(obs_track, all_desc[obs_global], num_points)
-
-    points_freak = None
-    without_freak = 0
-    if with_freak:
-        all_freak = np.concatenate([kf.freak for kf in keyframes])
-        all_valid = np.concatenate([kf.freak_valid for kf in keyframes])
-        first, has_freak = best_freak_observation(obs_track, ranks, all_valid[obs_global])
-        without_freak = int((~has_freak).sum())
-        if without_freak:
-            survivors = np.flatnonzero(has_freak)
-            remap = -np.ones(num_points, dtype=np.int64)
-            remap[survivors] = np.arange(len(survivors))
-            obs_keep = has_freak[obs_track]
-            obs_track, obs_image, obs_global, obs_xy, ranks = (
-                remap[obs_track[obs_keep]],
-                obs_image[obs_keep],
-                obs_global[obs_keep],
-                obs_xy[obs_keep],
-                ranks[obs_keep],
-            )
-            points = points[survivors]
-            first = first[has_freak]
-            first = np.searchsorted(np.flatnonzero(obs_keep), first)
-            num_points = len(points)
-        points_freak = all_freak[obs_global[first]] if num_points else np.zeros((0, FREAK_BYTES), np.uint8)
-
-    medoid_obs = np.zeros(num_points, dtype=np.int64)
-    medoid_obs[obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
-    points_descriptor = all_desc[obs_global[medoid_obs]] if num_points else np.zeros((0, dim), np.float32)
-    points_descriptor_scaled = None
-    if scales:
-        # Per scale, the medoid of the observations' descriptors at that scale (step 6 per scale).
-        all_scaled = np.concatenate([kf.scaled for kf in keyframes], axis=1) if offsets[-1] else np.zeros((len(scales), 0, dim), np.float32)
-        points_descriptor_scaled = np.zeros((len(scales), num_points, dim), np.float32)
-        for index in range(len(scales)):
-            scaled_obs = all_scaled[index][obs_global]
-            scaled_ranks = medoid_ranks(obs_track, scaled_obs, num_points)
-            points_descriptor_scaled[index, obs_track[scaled_ranks == 0]] = scaled_obs[scaled_ranks == 0]
-    errors, _ = reproject(points, obs_track, obs_image, all_pinhole_xy[obs_global], camera_from_world, K)
-
-    cameras: list[Camera] = []
-    keyframe_camera = []
-    for kf in keyframes:
-        if kf.camera not in cameras:
-            cameras.append(kf.camera)
-        keyframe_camera.append(cameras.index(kf.camera))
-
-    track_lengths = np.bincount(obs_track, minlength=num_points) if num_points else np.zeros(0)
-    stats = {
-        "keyframes": len(images),
-        "pairs": int(len(pairs)),
-        "ratio_matches": int(raw_matches),
-        "verified_matches": int(sum(len(m[2]) for m in matches)),
-        "matches_refused_conflict": int(conflicts),
-        "points": int(num_points),
-        "observations": int(len(obs_track)),
-        "mean_track_length": float(track_lengths.mean()) if num_points else 0.0,
-        "median_reprojection_error_px": float(np.median(errors)) if len(errors) else float("nan"),
-        "points_without_freak": without_freak,
-        "working_cameras": [c.to_string() for c in cameras],
-        **{k: round(v, 3) for k, v in timings.items()},
-    }
+    with timer("features_s"):
+        keyframes = extract_keyframes(images, extractor, with_freak, progress, scales)
+    geometry = _Geometry.of(np.stack([T for _, _, _, T in images]), keyframes)
+    with timer("matching_s"):
+        matches = pairs_and_matches(keyframes, geometry, config, progress, stats)
+    with timer("triangulation_s"):
+        observations = tracks_and_points(keyframes, geometry, matches, config, stats)
+    descriptors = point_descriptors(keyframes, observations, with_freak, scales, extractor.descriptor_dim, stats)
+    cameras, keyframe_camera = working_cameras(keyframes)
     built = Map.from_observations(
         keyframe_names=[name for name, _, _, _ in images],
         cameras=cameras,
-        keyframe_camera=np.array(keyframe_camera, dtype=np.int32),
-        keyframe_world_from_camera=world_from_camera,
-        points_xyz=points + origin,
-        points_descriptor=points_descriptor,
-        obs_keyframe=obs_image,
-        obs_point=obs_track,
-        obs_xy=obs_xy,
+        keyframe_camera=keyframe_camera,
+        keyframe_world_from_camera=geometry.world_from_camera,
+        points_xyz=observations.points + geometry.origin,
+        points_descriptor=descriptors["points_descriptor"],
+        obs_keyframe=observations.obs_image,
+        obs_point=observations.obs_track,
+        obs_xy=np.concatenate([kf.keypoints for kf in keyframes])[observations.obs_global],
         units=units,
         metadata={
             "build": {"config": asdict(config), "features": asdict(features_config)},
             "local_descriptor": local_descriptor_info(
                 extractor.descriptor_kind,
-                extractor.descriptor_space(keyframes[0].camera.width, keyframes[0].camera.height) if keyframes else None,
+                extractor.descriptor_space(keyframes[0].camera.width, keyframes[0].camera.height),
                 asdict(features_config),
                 scales,
             ),
         },
-        obs_descriptor=all_desc[obs_global] if config.observation_descriptors else None,
-        points_freak=points_freak,
-        points_descriptor_scaled=points_descriptor_scaled,
+        obs_descriptor=descriptors["obs_descriptor"] if config.observation_descriptors else None,
+        points_freak=descriptors["points_freak"],
+        points_descriptor_scaled=descriptors["points_descriptor_scaled"],
     )
+    stats.update(map_stats(built), working_cameras=[c.to_string() for c in cameras])
     if retrieval:
         built = with_global_descriptors(built, [path for _, path, _, _ in images], profile)
+    return built, finish_stats(built, stats, started)
+
+
+class _StageTimer:
+    """``with timer("features_s"):`` stores the block's seconds (3 decimals) in ``stats``."""
+
+    def __init__(self, stats: dict):
+        self.stats = stats
+
+    def __call__(self, key: str):
+        self.key = key
+        return self
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *_):
+        self.stats[self.key] = round(time.perf_counter() - self.t0, 3)
+
+
+# --- helpers shared with hierloc.import_colmap ---------------------------------------------------
+def renumber_points(has_point: np.ndarray, obs_point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the points where ``has_point`` is False: (mask of the observations kept, their point
+    ids renumbered 0..P'-1 in the old order)."""
+    obs_keep = has_point[obs_point]
+    return obs_keep, (np.cumsum(has_point) - 1)[obs_point[obs_keep]]
+
+
+def points_freak(obs_point, ranks, obs_valid, obs_freak) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's FREAK at its best-ranked describable observation (step 7) -> (FREAK of the
+    points that have one, has per point, mask of the observations of those points)."""
+    first, has = best_freak_observation(obs_point, ranks, obs_valid)
+    descriptors = obs_freak[first[has]] if len(first) else np.zeros((0, FREAK_BYTES), np.uint8)
+    return descriptors.reshape(-1, FREAK_BYTES), has, has[obs_point]
+
+
+def map_stats(built: Map) -> dict:
+    """Size and precision of a built or imported map: points, observations, track length and
+    the reprojection error of every observation (:func:`reprojection_errors`)."""
+    errors = reprojection_errors(built)
+    tracks = built.track_lengths()
+    return {
+        "points": built.num_points,
+        "observations": built.num_observations,
+        "points_per_keyframe": round(built.num_points / max(built.num_keyframes, 1), 3),
+        "mean_track_length": float(tracks.mean()) if len(tracks) else 0.0,
+        "median_reprojection_error_px": float(np.median(errors)) if len(errors) else float("nan"),
+        "mean_reprojection_error_px": float(np.mean(errors)) if len(errors) else float("nan"),
+    }
+
+
+def finish_stats(built: Map, stats: dict, started: float) -> dict:
+    """Adds the total time and stores the stats (less the camera strings) in ``metadata.build``."""
     stats["build_time_s"] = round(time.perf_counter() - started, 3)
-    built.metadata["build"]["stats"] = json_stats({k: v for k, v in stats.items() if k != "working_cameras"})
-    return built, stats
+    built.metadata.setdefault("build", {})["stats"] = json_stats({k: v for k, v in stats.items() if k != "working_cameras"})
+    return stats
 
 
 def json_stats(stats: dict) -> dict:

@@ -14,8 +14,9 @@ distorted camera, undistort the 2D points first (``undistort`` below).
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from .geometry import undistort_points
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -75,9 +76,5 @@ def pose_covariance(world_from_camera: np.ndarray, K: np.ndarray, points_2d: np.
 
 
 def undistort(points_2d: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.ndarray:
-    """Pixels of a distorted camera -> the pinhole pixels of the same K (hierloc convention kept:
-    the 0.5 pixel offset is a translation and undistortion is applied about the same K)."""
-    if not np.any(distortion):
-        return np.asarray(points_2d, dtype=np.float64)
-    points = np.asarray(points_2d, dtype=np.float64).reshape(-1, 1, 2)
-    return cv2.undistortPoints(points, K, distortion, P=K).reshape(-1, 2)
+    """Pixels of a distorted camera -> the pinhole pixels of the same K: :func:`hierloc.geometry.undistort_points`."""
+    return undistort_points(points_2d, K, distortion)

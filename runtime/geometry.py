@@ -198,3 +198,21 @@ def pose_error(world_from_camera_estimate: np.ndarray, world_from_camera_truth: 
     dR = world_from_camera_estimate[:3, :3].T @ world_from_camera_truth[:3, :3]
     cos = np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)
     return dt, float(np.degrees(np.arccos(cos)))
+
+
+def undistort_points(points_xy: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    """Pixels of a camera with OpenCV ``distortion`` -> the pixels its pinhole part ``K`` would
+    see (Nx2 float64; a copy of the input when there is no distortion).
+
+    The one undistortion rule of hierloc (map building, the pose covariance). cx, cy are in
+    hierloc pixels and so are the points: the 0.5 offset is a translation that cancels out.
+    Iterated to convergence: OpenCV's default 5 fixed iterations leave errors in the corners.
+    """
+    import cv2
+
+    points = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    if not np.any(distortion) or not len(points):
+        return points.copy()
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    undistorted = cv2.undistortPoints(points.reshape(-1, 1, 2), K, np.asarray(distortion, np.float64), R=None, P=K, criteria=criteria)
+    return undistorted.reshape(-1, 2)

@@ -191,17 +191,25 @@ def medoid_ranks(obs_track: np.ndarray, descriptors: np.ndarray, num_tracks: int
 
 
 def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config):
-    """Triangulate, drop bad observations, re-triangulate until stable, then the angle filter.
+    """Robust initialisation (:func:`split_tracks`), triangulation, drop bad observations and
+    re-triangulate until stable, then the angle filter on the whole track (its widest pair of rays).
 
-    ``config``: a :class:`hierloc.config.BuildConfig` (refine_iterations, max_reprojection_px,
-    min_triangulation_angle_deg)."""
+    ``config``: a :class:`hierloc.config.BuildConfig` (max_points_per_track, triangulation_samples,
+    refine_iterations, max_reprojection_px, min_triangulation_angle_deg). Returns (track per
+    observation, points, observation kept, track valid, counts of what each rule dropped)."""
     keep = np.ones(len(obs_track), dtype=bool)
+    counts = {}
     if config.max_points_per_track > 0:
+        tracks_in = int(obs_track.max()) + 1 if len(obs_track) else 0
         split = split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config)
         keep = split >= 0
+        counts["observations_without_point"] = int((~keep).sum())
+        counts["tracks_without_point"] = tracks_in - len(np.unique(obs_track[keep]))
+        counts["points_from_splits"] = int(split.max()) + 1 - (tracks_in - counts["tracks_without_point"]) if keep.any() else 0
         obs_track = np.where(keep, split, 0)
-    num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
+    num_tracks = int(obs_track[keep].max()) + 1 if keep.any() else 0
     points = np.zeros((num_tracks, 3))
+    initial = keep.copy()
     for _ in range(4):
         points = triangulate_tracks(
             obs_track[keep], obs_image[keep], obs_xy[keep], camera_from_world, K, num_tracks, config.refine_iterations
@@ -213,11 +221,15 @@ def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, c
         if (good == keep).all():
             break
         keep = good
+    counts["observations_dropped_reprojection"] = int((initial & ~keep).sum())
     angles = max_triangulation_angle(points, obs_track[keep], obs_image[keep], centres, num_tracks)
     valid_track = np.isfinite(points).all(axis=1) & (np.bincount(obs_track[keep], minlength=num_tracks) >= 2)
-    valid_track &= angles >= config.min_triangulation_angle_deg
+    counts["points_dropped_reprojection"] = int(num_tracks - valid_track.sum())
+    wide = angles >= config.min_triangulation_angle_deg
+    counts["points_dropped_angle"] = int((valid_track & ~wide).sum())
+    valid_track &= wide
     keep &= valid_track[obs_track]
-    return obs_track, points, keep, valid_track
+    return obs_track, points, keep, valid_track, counts
 
 
 # --- robust initialisation: one or more points per track -----------------------------------------
@@ -239,19 +251,24 @@ def _two_view_point(Pa, xa, Pb, xb):
             for j in range(3):
                 M[i, j] += A[k, i] * A[k, j]
     out = np.empty(3)
-    det = M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]) - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0]) + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])
+    det = _det3(M)
     if not abs(det) > 1e-300:
         out[:] = np.nan
         return out
     for c in range(3):
         Mc = M.copy()
         Mc[:, c] = r
-        out[c] = (
-            Mc[0, 0] * (Mc[1, 1] * Mc[2, 2] - Mc[1, 2] * Mc[2, 1])
-            - Mc[0, 1] * (Mc[1, 0] * Mc[2, 2] - Mc[1, 2] * Mc[2, 0])
-            + Mc[0, 2] * (Mc[1, 0] * Mc[2, 1] - Mc[1, 1] * Mc[2, 0])
-        ) / det
+        out[c] = _det3(Mc) / det
     return out
+
+
+@njit(cache=True)
+def _det3(M):
+    return (
+        M[0, 0] * (M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1])
+        - M[0, 1] * (M[1, 0] * M[2, 2] - M[1, 2] * M[2, 0])
+        + M[0, 2] * (M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0])
+    )
 
 
 @njit(cache=True)
@@ -337,8 +354,17 @@ def split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, co
     normalized = np.einsum("oij,oj->oi", np.linalg.inv(K)[image], np.column_stack([obs_xy[order], np.ones(len(order))]))[:, :2]
     min_cos = np.cos(np.radians(config.min_triangulation_angle_deg))
     label = _split_tracks(
-        starts, counts.astype(np.int64), P, KP, np.ascontiguousarray(normalized), np.ascontiguousarray(obs_xy[order]),
-        np.ascontiguousarray(centres[image]), float(config.max_reprojection_px), float(min_cos), int(config.max_points_per_track), int(config.triangulation_samples),
+        starts,
+        counts.astype(np.int64),
+        P,
+        KP,
+        np.ascontiguousarray(normalized),
+        np.ascontiguousarray(obs_xy[order]),
+        np.ascontiguousarray(centres[image]),
+        float(config.max_reprojection_px),
+        float(min_cos),
+        int(config.max_points_per_track),
+        int(config.triangulation_samples),
     )
     sub = np.full(len(obs_track), -1, dtype=np.int64)
     sub[order] = label
