@@ -201,15 +201,17 @@ def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, c
     counts = {}
     if config.max_points_per_track > 0:
         tracks_in = int(obs_track.max()) + 1 if len(obs_track) else 0
-        split = split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config)
+        split, narrow = split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config)
         keep = split >= 0
         counts["observations_without_point"] = int((~keep).sum())
         counts["tracks_without_point"] = tracks_in - len(np.unique(obs_track[keep]))
+        counts["tracks_too_narrow"] = int(narrow.sum())  # of those: no two rays min_triangulation_angle_deg apart
         counts["points_from_splits"] = int(split.max()) + 1 - (tracks_in - counts["tracks_without_point"]) if keep.any() else 0
         obs_track = np.where(keep, split, 0)
-    num_tracks = int(obs_track[keep].max()) + 1 if keep.any() else 0
+    num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
     points = np.zeros((num_tracks, 3))
     initial = keep.copy()
+    present = np.bincount(obs_track[keep], minlength=num_tracks) > 0  # not the filler track 0 of dropped observations
     for _ in range(4):
         points = triangulate_tracks(
             obs_track[keep], obs_image[keep], obs_xy[keep], camera_from_world, K, num_tracks, config.refine_iterations
@@ -224,7 +226,7 @@ def filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, K, c
     counts["observations_dropped_reprojection"] = int((initial & ~keep).sum())
     angles = max_triangulation_angle(points, obs_track[keep], obs_image[keep], centres, num_tracks)
     valid_track = np.isfinite(points).all(axis=1) & (np.bincount(obs_track[keep], minlength=num_tracks) >= 2)
-    counts["points_dropped_reprojection"] = int(num_tracks - valid_track.sum())
+    counts["points_dropped_reprojection"] = int((present & ~valid_track).sum())
     wide = angles >= config.min_triangulation_angle_deg
     counts["points_dropped_angle"] = int((valid_track & ~wide).sum())
     valid_track &= wide
@@ -288,8 +290,10 @@ def _split_tracks(starts, counts, P, KP, normalized, xy, centres_obs, max_error,
     the two-view sample with the most inliers (reprojection error <= max_error, in front of the
     camera), the sample's rays at least the minimum angle apart; the observations it leaves out
     are tried again as further points, up to ``max_points`` per track. Returns a label per
-    observation: the point within its track (0, 1, ...) or -1."""
+    observation: the point within its track (0, 1, ...) or -1, and per track whether no two of
+    its rays were the minimum angle apart (the angle rule, not the inlier rule, left it out)."""
     label = np.full(len(xy), -1, dtype=np.int64)
+    narrow = np.ones(len(starts), dtype=np.bool_)
     for t in range(len(starts)):
         s, L = starts[t], counts[t]
         active = np.ones(L, dtype=np.bool_)
@@ -320,6 +324,7 @@ def _split_tracks(starts, counts, P, KP, normalized, xy, centres_obs, max_error,
                     cos = (ra[0] * rb[0] + ra[1] * rb[1] + ra[2] * rb[2]) / max(np.sqrt(aa * bb), 1e-300)
                     if cos > min_cos:
                         continue
+                    narrow[t] = False
                     count, cost = 0, 0.0
                     for k in range(n):
                         e, depth = _pixel_error(KP[s + idx[k]], X, xy[s + idx[k]])
@@ -336,15 +341,16 @@ def _split_tracks(starts, counts, P, KP, normalized, xy, centres_obs, max_error,
                 if depth > 0 and e <= max_error:
                     label[s + idx[k]] = point
                     active[idx[k]] = False
-    return label
+    return label, narrow
 
 
-def split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config) -> np.ndarray:
+def split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, config) -> tuple[np.ndarray, np.ndarray]:
     """New track per observation (-1: in no point) after the robust two-view initialisation of
-    :func:`_split_tracks`: a track whose observations agree on two points becomes two tracks."""
+    :func:`_split_tracks` (a track whose observations agree on two points becomes two tracks),
+    and per old track whether its rays were all too close in angle to triangulate."""
     num_tracks = int(obs_track.max()) + 1 if len(obs_track) else 0
     if not num_tracks:
-        return obs_track.copy()
+        return obs_track.copy(), np.zeros(0, dtype=bool)
     order = np.argsort(obs_track, kind="stable")
     counts = np.bincount(obs_track, minlength=num_tracks)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
@@ -353,7 +359,7 @@ def split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, co
     KP = np.einsum("oij,ojk->oik", K[image], P)
     normalized = np.einsum("oij,oj->oi", np.linalg.inv(K)[image], np.column_stack([obs_xy[order], np.ones(len(order))]))[:, :2]
     min_cos = np.cos(np.radians(config.min_triangulation_angle_deg))
-    label = _split_tracks(
+    label, narrow = _split_tracks(
         starts,
         counts.astype(np.int64),
         P,
@@ -372,4 +378,4 @@ def split_tracks(obs_track, obs_image, obs_xy, camera_from_world, K, centres, co
     new = np.full(len(obs_track), -1, dtype=np.int64)
     key = obs_track[kept] * (int(config.max_points_per_track) + 1) + sub[kept]
     _, new[kept] = np.unique(key, return_inverse=True)
-    return new
+    return new, narrow

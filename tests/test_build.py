@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -9,18 +11,21 @@ from hierloc.build import (
     build_map,
     build_map_from_colmap,
     fundamental_from_poses,
+    keyframe_depths,
     match_ratio_mutual,
     reprojection_errors,
     sampson_distance,
     select_pairs,
+    select_wide_pairs,
     undistort_keypoints,
+    view_overlap,
 )
 from hierloc.cli import main
 from hierloc.config import BuildConfig, load_profile
 from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
 from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
 from hierloc.map import Map
-from hierloc.triangulation import build_tracks, medoid_ranks, triangulate_tracks
+from hierloc.triangulation import build_tracks, filter_and_triangulate, medoid_ranks, triangulate_tracks
 
 # Floors measured on this machine (default profile and BuildConfig, 640 px features), with
 # ~30 % margin: templering 4,342 points, herzjesu 7,104 points.
@@ -137,6 +142,80 @@ def test_pair_selection_uses_centres_and_directions():
     assert len(far) == 36
     # two cameras at the same centre (a rotating rig) cannot triangulate
     assert len(select_pairs(np.stack([np.eye(4), np.eye(4)]), 5, 60)) == 0
+
+
+def test_split_tracks_makes_one_point_per_consistent_subset():
+    """A track that chained two different points (and one stray keypoint) becomes two points;
+    the old rule (one DLT over the whole track) fitted neither and kept nothing."""
+    poses = np.stack([look_at(np.array([x, 0.0, -4.0]), [0, 0, 0]) for x in np.linspace(-1.5, 1.5, 7)])
+    camera_from_world = np.stack([invert_pose(T) for T in poses])
+    Ks = np.stack([K] * 7)
+    first, second = np.array([[0.3, -0.2, 0.1]]), np.array([[-0.5, 0.4, 0.6]])
+    obs_xy = [project(camera_from_world[k], K, first)[0][0] for k in range(3)]
+    obs_xy += [project(camera_from_world[k], K, second)[0][0] for k in range(3, 6)]
+    obs_xy.append(project(camera_from_world[6], K, first)[0][0] + [40.0, -25.0])  # a stray keypoint
+    obs_track, obs_image, obs_xy = np.zeros(7, dtype=np.int64), np.arange(7), np.array(obs_xy)
+    config = BuildConfig()
+    centres = poses[:, :3, 3]
+    track, points, keep, valid, counts = filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, Ks, centres, config)
+    assert valid.sum() == 2 and counts["points_from_splits"] == 1 and counts["observations_without_point"] == 1
+    assert not keep[6] and len(set(track[:3])) == 1 and len(set(track[3:6])) == 1 and track[0] != track[3]
+    np.testing.assert_allclose(points[track[0]], first[0], atol=1e-6)
+    np.testing.assert_allclose(points[track[3]], second[0], atol=1e-6)
+    legacy = replace(config, max_points_per_track=0)
+    _, _, _, legacy_valid, _ = filter_and_triangulate(obs_track, obs_image, obs_xy, camera_from_world, Ks, centres, legacy)
+    assert legacy_valid.sum() == 0
+    # rays all closer than the angle threshold: counted as too narrow, no point
+    close = np.stack([look_at(np.array([x, 0.0, -4.0]), [0, 0, 0]) for x in (0.0, 0.01, 0.02)])
+    close_cfw = np.stack([invert_pose(T) for T in close])
+    xy = np.array([project(close_cfw[k], K, first)[0][0] for k in range(3)])
+    track_of = np.zeros(3, np.int64)
+    _, _, _, narrow_valid, narrow = filter_and_triangulate(track_of, np.arange(3), xy, close_cfw, Ks[:3], close[:, :3, 3], config)
+    assert narrow_valid.sum() == 0 and narrow["tracks_too_narrow"] == 1
+
+
+def turning_in_place(num: int = 36) -> np.ndarray:
+    """A camera turning a full circle about the vertical while drifting ~2 cm: the world_from_camera of each frame."""
+    poses = []
+    for k, angle in enumerate(np.radians(np.arange(num) * 360.0 / num)):
+        centre = np.array([0.02 * np.cos(2 * angle), 0.0, 0.02 * np.sin(3 * angle)]) + [0.0005 * k, 0.0, 0.0]
+        poses.append(look_at(centre, centre + [np.sin(angle), 0.0, np.cos(angle)]))
+    return np.stack(poses)
+
+
+def test_wide_pairs_give_a_camera_turning_in_place_an_angle():
+    poses = turning_in_place()
+    camera = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    cameras = [camera] * len(poses)
+    assert view_overlap(poses, cameras, 0)[0] == 1.0
+    overlap = view_overlap(poses, cameras, 0)
+    assert overlap[9] == 0.0 and 0.5 < overlap[1] < 1.0  # 90 degrees apart: nothing in common; 10 degrees: most
+    nearest = select_pairs(poses, 3, 60.0)
+    depths = np.full(len(poses), 0.5)  # a room half a metre away
+    pairs = select_wide_pairs(poses, cameras, depths, nearest, 3, 4.0, 0.5)
+    added = sorted({tuple(p) for p in pairs.tolist()} - {tuple(p) for p in nearest.tolist()})
+    assert len(added) > 0 and {tuple(p) for p in nearest.tolist()} <= {tuple(p) for p in pairs.tolist()}
+    centres = poses[:, :3, 3]
+    for i, j in added:
+        assert view_overlap(poses, cameras, i)[j] >= 0.5
+    widest = lambda ps: max(np.linalg.norm(centres[i] - centres[j]) for i, j in ps)  # noqa: E731
+    assert widest(pairs) > widest(nearest)
+    # no depth known (no matches): nothing added
+    assert len(select_wide_pairs(poses, cameras, np.full(len(poses), np.nan), nearest, 3, 4.0, 0.5)) == len(nearest)
+
+
+def test_keyframe_depths_from_matches():
+    from hierloc.build import _KeyframeFeatures
+
+    poses = np.stack([look_at(np.array([x, 0.0, -4.0]), [0, 0, -1.0]) for x in (0.0, 0.05)])
+    camera_from_world = np.stack([invert_pose(T) for T in poses])
+    camera = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.5, 240.5))
+    points = np.random.default_rng(5).uniform([-0.4, -0.3, -1.2], [0.4, 0.3, -0.8], (60, 3))  # 2.8-3.2 m in front
+    keyframes = [_KeyframeFeatures(project(c, K, points)[0], np.zeros((60, 128), np.uint8), camera, None, None) for c in camera_from_world]
+    matches = [(0, 1, np.stack([np.arange(60), np.arange(60)], axis=1), np.zeros(60))]
+    depths = keyframe_depths(matches, keyframes, camera_from_world, poses[:, :3, 3])
+    expected = [1.0 / np.median(1.0 / project(c, K, points)[1]) for c in camera_from_world]
+    np.testing.assert_allclose(depths, expected, rtol=1e-6)
 
 
 def test_medoid_is_the_most_central_descriptor():
@@ -362,3 +441,45 @@ def test_import_colmap_refuses_a_database_from_another_model(colmap_copy, tmp_pa
     status, _, err = run_hierloc(*import_colmap_args(sparse, database, tmp_path, tmp_path / "out"))
     assert status == 2
     assert "the keypoints of templeR0004.png differ from the POINTS2D" in err
+
+
+@pytest.mark.slow
+def test_density_fix_on_real_data(dataset):
+    """Issue 18: on 60 frames of tum_rpy (a hand-held camera turning in place) the robust
+    per-track initialisation and the wide pairs keep far more points than the old rules (nearest
+    centres, one DLT per track, per-observation drops) at no worse a reprojection error.
+    Measured here: 649 -> 3,668 points, mean error 0.914 -> 0.883 px."""
+    from hierloc.build import _Geometry, extract_keyframes, pairs_and_matches, tracks_and_points
+    from hierloc.features import make_extractor
+    from hierloc.formats.colmap import read_model
+    from hierloc.triangulation import reproject
+
+    root = dataset("tum_rpy")
+    model = read_model(root / "map")
+    first = [im for _, im in sorted(model.images.items())][:60]
+    images = [(im.name, root / "images" / im.name, model.cameras[im.camera_id], im.world_from_camera) for im in first]
+    profile = load_profile("default")
+    keyframes = extract_keyframes(images, make_extractor(profile.features, profile.retrieval), False, False)
+    geometry = _Geometry.of(np.stack([T for *_, T in images]), keyframes)
+    pinhole = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes])
+    result = {}
+    for name, config in (("old", replace(profile.build, num_wide_pairs=0, max_points_per_track=0)), ("new", profile.build)):
+        stats = {}
+        observations = tracks_and_points(keyframes, geometry, pairs_and_matches(keyframes, geometry, config, False, stats), config, stats)
+        errors, depth = reproject(
+            observations.points,
+            observations.obs_track,
+            observations.obs_image,
+            pinhole[observations.obs_global],
+            geometry.camera_from_world,
+            geometry.K,
+        )
+        assert (depth > 0).all() and errors.max() <= config.max_reprojection_px
+        # every track is accounted for: points = tracks - without a point + splits - each filter
+        dropped = stats.get("tracks_without_point", 0) + stats["points_dropped_reprojection"] + stats["points_dropped_angle"]
+        assert len(observations.points) == stats["tracks"] - dropped + stats.get("points_from_splits", 0)
+        result[name] = (len(observations.points), errors.mean(), stats)
+    (old_points, old_error, old_stats), (new_points, new_error, new_stats) = result["old"], result["new"]
+    assert new_points >= 3 * old_points
+    assert new_error <= old_error
+    assert new_stats["pairs_wide"] > 0 and new_stats["pairs_nearest"] == old_stats["pairs_nearest"]
