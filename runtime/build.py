@@ -8,16 +8,25 @@
    stores each keyframe's camera at that working resolution, so its keypoints and its camera
    share one pixel frame;
 2. pairs from the known poses: for each keyframe the ``num_pairs`` nearest camera centres among
-   those whose optical axes are within ``max_view_angle_deg``;
+   those whose optical axes are within ``max_view_angle_deg``; then, from those pairs' matches,
+   each keyframe's scene depth, and ``num_wide_pairs`` more partners whose views overlap
+   (``min_view_overlap``) with the baseline closest to ``wide_pair_angle_deg`` at that depth: a
+   camera turning in place has nearest centres millimetres apart (issue 18: on tum_rpy 46k of 49k
+   tracks died in the angle filter);
 3. mutual nearest neighbours with Lowe's ratio test, kept when their Sampson distance to the
    epipolar geometry of the known relative pose is under ``epipolar_px``;
 4. tracks: union-find over the verified matches, best descriptor distance first; a match that
    would put two keypoints of one image into one track is refused (that edge only, not the
    track: measured on herzjesu, dropping whole conflicting tracks lost 10 % of the matched
    keypoints);
-5. multi-view DLT triangulation, a few Gauss-Newton steps on the reprojection error, then
-   per-observation checks (cheirality, ``max_reprojection_px``) that drop bad observations and
-   re-triangulate, and a per-point triangulation-angle check;
+5. per track, the two-view sample (rays at least ``min_triangulation_angle_deg`` apart) with the
+   most inliers starts a point, and the observations it leaves out are tried again as further
+   points (``max_points_per_track``: a track that chained two points splits instead of dying);
+   then multi-view DLT, a few Gauss-Newton steps on the reprojection error, per-observation
+   checks (cheirality, ``max_reprojection_px``) that drop bad observations and re-triangulate,
+   and the triangulation-angle check on the whole track. The stats count what each rule dropped
+   (``matches_refused_conflict``, ``tracks_without_point`` / ``tracks_too_narrow``,
+   ``points_from_splits``, ``observations_dropped_reprojection``, ``points_dropped_angle``, ...);
 6. the point's SIFT descriptor: the medoid of its observations' descriptors (the one with the
    smallest summed L2 distance to the others), as :mod:`hierloc.map` documents; with
    ``build.descriptor_scales`` (XFeat) also the medoid of its observations described on their

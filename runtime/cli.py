@@ -15,7 +15,10 @@ from .log import add_log_arguments, run_command
 def cmd_map_info(args) -> int:
     from .map import Map
 
-    print(json.dumps(Map.load(args.map).summary(), indent=2))  # loading checks every file's sha256
+    m = Map.load(args.map)  # loading checks every file's sha256
+    # what each build stage kept and each rule dropped (hierloc.build), where the map has them
+    build_stats = (m.metadata.get("build") or {}).get("stats")
+    print(json.dumps({**m.summary(), **({"build_stats": build_stats} if build_stats else {})}, indent=2))
     return 0
 
 
