@@ -124,7 +124,7 @@ def _record(name, error, success=True, inliers=0, found=1, tried=1, total=10.0):
         "success": success,
         "position_error_m": error if success else None,
         "rotation_error_deg": (error * 10 if success else None),
-        "num_inliers": inliers,
+        "inliers": inliers,  # schema 1 (hierloc.records)
         "places_found": found,
         "places_tried": tried,
         "timings_ms": {"total": total, "features": total / 2},
@@ -318,3 +318,17 @@ def test_cli_evaluate(small, tmp_path, capsys):
     assert summary["direct_sift"]["recall"].keys() == {"0.01m"}
     assert main([*args[:-2], "0", "--no-plots"]) == 2  # a bad threshold: one line, no traceback
     assert "thresholds must be > 0" in capsys.readouterr().err
+
+
+def test_records_carry_the_place_sizes_the_report_reads():
+    """Schema-1 records keep the localizer's place sizes (``place_points``), which the evaluation
+    report's place_points_p50 reads."""
+    from hierloc.bench.report import summarize
+    from hierloc.formats.poses import make_record
+
+    result = {"success": True, "world_from_camera": np.eye(4).tolist(), "num_inliers": 40, "place_points": [300, 120], "timings_ms": {}}
+    record = make_record(0, "a", 1.0, 2.0, 0, result, {})
+    assert record["place_points"] == [300, 120] and record["inliers"] == 40
+    record.update(position_error_m=0.01, rotation_error_deg=0.1, places_found=2, places_tried=2)
+    row = summarize([record], (0.05,))
+    assert row["place_points_p50"] == 420 and row["first_place_points_p50"] == 300

@@ -84,7 +84,7 @@ def make_record(
         if covariance is not None:
             record["covariance"] = [[float(f"{v:.6g}") for v in row] for row in np.asarray(covariance)]
     # The localizer's other fields (matches, places, prior frames) follow, for diagnosis.
-    for key in ("num_matches", "num_keypoints", "places_found", "places_tried", "place", "prior_frames", "path"):
+    for key in ("num_matches", "num_keypoints", "places_found", "places_tried", "place", "prior_frames", "path", "place_points"):
         if key in result:
             record[key] = result[key]
     return record
