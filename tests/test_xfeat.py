@@ -149,7 +149,7 @@ def test_profile_kind_is_validated(tmp_path):
     assert load_profile("xfeat").features.kind == "xfeat"
     bad = tmp_path / "bad.yaml"
     bad.write_text("base: default\nfeatures:\n  kind: orb\n")
-    with pytest.raises(ProfileError, match="features.kind must be one of sift, xfeat"):
+    with pytest.raises(ProfileError, match="features.kind: must be one of sift, xfeat"):
         load_profile(bad)
 
 
