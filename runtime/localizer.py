@@ -151,9 +151,11 @@ class Localizer:
         """XFeat: the weights of the map camera's graph, creating its session now (not on the first frame)."""
         if self.profile.features.kind != "xfeat" or not self.map.cameras:
             return None
+        from .features.xfeat import MissingGraphError
+
         try:
             return self.extractor.descriptor_space(self.map.cameras[0].width, self.map.cameras[0].height)
-        except FileNotFoundError:
+        except MissingGraphError:
             return None  # no graph for that size; a query of another size may still have one
 
     def _profile_prior_source(self):

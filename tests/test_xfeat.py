@@ -138,6 +138,13 @@ def test_shipped_graph_sizes_and_refusals(tmp_path):
     extractor = XFeatExtractor(FeaturesConfig(kind="xfeat", xfeat_model=str(not_xfeat)), RetrievalConfig(providers=["cpu"]))
     with pytest.raises(FeatureError, match="not a hierloc XFeat model"):
         extractor.network(640, 480)
+    # a frame whose working size has no graph is a ValueError (replay and serve record it, and go on)
+    from hierloc.features.xfeat import MissingGraphError
+
+    shipped = XFeatExtractor(FeaturesConfig(kind="xfeat", root_sift=False), RetrievalConfig(providers=["cpu"]))
+    with pytest.raises(MissingGraphError, match="no shipped XFeat graph for a 320x320 input") as caught:
+        shipped(np.zeros((320, 320), np.uint8))
+    assert isinstance(caught.value, ValueError)
     wrong_size = XFeatExtractor(
         FeaturesConfig(kind="xfeat", xfeat_model=str(resolve_model_path("default", 640, 416))), RetrievalConfig(providers=["cpu"])
     )

@@ -60,6 +60,11 @@ class FeatureError(ValueError):
     """A local-feature model does not fit (missing, wrong metadata or shape)."""
 
 
+class MissingGraphError(FeatureError):
+    """No XFeat graph for a frame's working size: a bad frame (replay and the service record it
+    and go on), not a crash (a ``FileNotFoundError`` ended a replay)."""
+
+
 def network_size(width: int, height: int) -> tuple[int, int]:
     """The graph input size for a working image: the largest multiples of 32 within it."""
     size = (width // 32 * 32, height // 32 * 32)
@@ -445,7 +450,10 @@ class XFeatExtractor(ExtractorBase):
         scale = float(self.config.xfeat_input_scale)
         size = network_size(int(round(width * scale)), int(round(height * scale)))
         if size not in self._networks:
-            path = resolve_model_path(self.config.xfeat_model, *size)
+            try:
+                path = resolve_model_path(self.config.xfeat_model, *size)
+            except FileNotFoundError as error:
+                raise MissingGraphError(str(error)) from None
             self._networks[size] = XFeatNetwork(path, size[0], size[1], self.config, self.accelerator)
         return self._networks[size]
 
