@@ -22,7 +22,10 @@ matching:
   ratio: 0.8
   descriptors: medoid  # option 1: per-observation matching cost 2-5x the matching time for no recall here
   rule: mutual  # option 5, alone: templering R@2/5/10mm 0.71/0.83/0.96 -> 0.75/0.92/1.0
-  exact_points_per_check: 100  # exact BLAS search while the place has <= 100 x FLANN checks points (faster, measured)
+  # exact BLAS search while the place has <= 250 x FLANN checks points (16,000 at epsilon 3): with the mutual check
+  # the approximate path (trees built per frame + the reverse check) was slower than exact up to ~10k points on real
+  # RootSIFT (5k: 170 vs 114 ms; 20k: 365 vs 470 ms, 4 trees, README "Matching and epsilon"); the ratio test's crossover is 100
+  exact_points_per_check: 250
 pose:
   solver: usac  # option 3: PROSAC-ordered USAC in rounds, capped (see hierloc.pose)
   reprojection_error_px: 12.0  # hloc's; wins on templering with the annealed refinement below

@@ -8,6 +8,7 @@ features:
 matching:
   descriptors: medoid
   rule: ratio
+  exact_points_per_check: 100  # the ratio test's measured crossover (the mutual check's is higher: default.yaml)
 pose:
   solver: p3p
   reprojection_error_px: 4.0

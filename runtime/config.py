@@ -119,7 +119,7 @@ class MatchingConfig:
     epsilon: float = _num(3.0, 0.0, 100.0)  # the paper's approximation factor; 0 = exact nearest neighbours
     ratio: float = _num(0.8, 0.0, 1.0, above=True)  # Lowe's ratio test on descriptor distances
     max_place_points: int = _num(100_000, 1, 10_000_000)  # buffers are sized for this; larger places are truncated
-    exact_points_per_check: int = _num(100, 0, 1_000_000)  # exact search when points <= this x FLANN checks (measured crossover)
+    exact_points_per_check: int = _num(250, 0, 1_000_000)  # exact search when points <= this x FLANN checks (default.yaml)
     flann_trees: int = _num(4, 1, 64)  # randomized k-d trees of the approximate path (epsilon > 0)
     flann_checks_base: int = _num(256, 1, 1_000_000)  # approximate path: checks = base / (1 + epsilon)
     # The dataclass defaults are profiles/default.yaml's, issue 8's measured winners; the paper's

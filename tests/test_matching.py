@@ -112,9 +112,12 @@ def test_one_shot_helper():
 
 
 def test_exact_limit_follows_epsilon():
-    matcher = Matcher(FakeMap(np.zeros((10, 128), np.uint8)), MatchingConfig(max_place_points=10), max_queries=4)
+    config = MatchingConfig(max_place_points=10, exact_points_per_check=100)  # the ratio test's (paper)
+    matcher = Matcher(FakeMap(np.zeros((10, 128), np.uint8)), config, max_queries=4)
     assert matcher.exact_limit(0.0) == 10
     assert matcher.exact_limit(9.0) == 2600 and matcher.exact_limit(3.0) == 6400 and matcher.exact_limit(0.5) == 17100
+    mutual = Matcher(FakeMap(np.zeros((10, 128), np.uint8)), MatchingConfig(max_place_points=10), max_queries=4)  # default: 250
+    assert mutual.exact_limit(9.0) == 6500 and mutual.exact_limit(3.0) == 16000 and mutual.exact_limit(0.5) == 42750
 
 
 # --- per-observation descriptors and the mutual check (issue 8) -----------------------------------
