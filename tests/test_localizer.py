@@ -92,11 +92,11 @@ def test_failure_is_a_result(synthetic, profile):
 def test_steady_state_allocates_no_large_arrays(synthetic, profile, epsilon):
     map, queries = synthetic
     # 1,000 keypoints and a 4-frame prior keep 50 frames under tracemalloc quick; the 4 frames
-    # still make an ~9k-point place (above 100 x 64 checks: epsilon 3 takes the FLANN path).
-    # The mutual check needs every point's nearest query: exact search only; FLANN's path is the
-    # one-sided ratio test's.
+    # still make an ~9k-point place (above 100 x 64 checks, the ratio test's crossover: epsilon 3
+    # takes the FLANN path). The mutual check's FLANN path has its own test (test_matching.py).
     rule = "mutual" if epsilon == 0 else "ratio"
-    localizer = Localizer(map, profile.replace(matching={"epsilon": epsilon, "rule": rule}, features={"max_keypoints": 1000}))
+    matching = {"epsilon": epsilon, "rule": rule, "exact_points_per_check": 100}
+    localizer = Localizer(map, profile.replace(matching=matching, features={"max_keypoints": 1000}))
     image, camera, truth = queries[0]
     gray = to_grayscale(image)
     prior = oracle_prior_frames(map, truth, 4)
