@@ -1,25 +1,16 @@
-"""Shared fixtures and helpers (tests import nothing from each other; helpers live here).
+"""Shared fixtures (helpers that are not fixtures live in helpers.py; tests import nothing from each other).
 
 Real data lives in ../shared/data (or $HIERLOC_DATA); tests that need it
 skip with the reason when it is absent, and fail instead when HIERLOC_REQUIRE_DATA=1 (CI)."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from pathlib import Path
 
-import numpy as np
 import pytest
+from helpers import REPO, build_synthetic_map, small_map
 
-from hierloc import map as map_module
-from hierloc.config import load_profile
-from hierloc.features import SiftExtractor
-from hierloc.geometry import Camera, invert_pose, pose_matrix
-from hierloc.map import MANIFEST, MANIFEST_CHECKSUM, Map
-
-REPO = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("HIERLOC_DATA", REPO.parent / "shared" / "data"))
 
 
@@ -58,75 +49,6 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.data)
 
 
-def build_synthetic_map(num_map_frames=16, num_query_frames=4, seed=0):
-    """Map from rendered views with known depth: each SIFT keypoint back-projected through the
-    depth buffer is a 3D point; it is also observed in the next keyframe where it projects
-    visibly (so neighbouring keyframes share points and clustering has work to do).
-    Returns (map, [(query image, camera, world_from_camera)])."""
-    from hierloc.synthetic import build_scene, render_view
-
-    scene = build_scene(num_map_frames, num_query_frames, seed=seed)
-    camera = scene.map_camera
-    extractor = SiftExtractor(load_profile("default").features)
-    K = camera.K
-    depths, xyz, descriptors, obs_keyframe, obs_point, obs_xy = [], [], [], [], [], []
-    camera_from_world = scene.map_camera_from_world
-    for k in range(num_map_frames):
-        image, depth, _ = render_view(scene, camera, camera_from_world[k], scene.map_lighting[k])
-        depths.append(depth)
-        features = extractor(image, camera)
-        u, v = features.keypoints[:, 0], features.keypoints[:, 1]
-        col = np.clip(u.astype(int), 1, camera.width - 2)
-        row = np.clip(v.astype(int), 1, camera.height - 2)
-        z = depth[row, col]
-        patch = np.stack([depth[row + dr, col + dc] for dr in (-1, 0, 1) for dc in (-1, 0, 1)])
-        smooth = np.isfinite(z) & (np.ptp(patch, axis=0) < 0.02 * z)  # no depth edge under it
-        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
-        points_camera = rays[smooth] * z[smooth, None]
-        world_from_camera = invert_pose(camera_from_world[k])
-        points_world = points_camera @ world_from_camera[:3, :3].T + world_from_camera[:3, 3]
-        first = sum(len(p) for p in xyz)
-        xyz.append(points_world)
-        descriptors.append(features.descriptors[smooth])
-        obs_keyframe.append(np.full(len(points_world), k))
-        obs_point.append(first + np.arange(len(points_world)))
-        obs_xy.append(features.keypoints[smooth])
-    xyz_all = np.concatenate(xyz)
-    # Second observation in the next keyframe, where the point is visible there (depth test).
-    for k in range(num_map_frames):
-        nxt = (k + 1) % num_map_frames
-        first = int(np.concatenate(obs_point[:k]).size) if k else 0
-        ids = first + np.arange(len(xyz[k]))
-        pc = xyz[k] @ camera_from_world[nxt][:3, :3].T + camera_from_world[nxt][:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = pc[:, :2] / pc[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        inside = (pc[:, 2] > 0.1) & (uv[:, 0] >= 1) & (uv[:, 0] < camera.width - 1) & (uv[:, 1] >= 1) & (uv[:, 1] < camera.height - 1)
-        uv_in, ids_in, z_in = uv[inside], ids[inside], pc[inside, 2]
-        visible = np.abs(depths[nxt][uv_in[:, 1].astype(int), uv_in[:, 0].astype(int)] - z_in) < 0.01 * z_in
-        obs_keyframe.append(np.full(visible.sum(), nxt))
-        obs_point.append(ids_in[visible])
-        obs_xy.append(uv_in[visible])
-    map = Map.from_observations(
-        scene.map_names,
-        [camera],
-        np.zeros(num_map_frames, np.int32),
-        np.array([invert_pose(T) for T in camera_from_world]),
-        xyz_all,
-        np.concatenate(descriptors),
-        np.concatenate(obs_keyframe),
-        np.concatenate(obs_point),
-        np.concatenate(obs_xy),
-        # every observation carries its point's descriptor (the render has one per keypoint)
-        obs_descriptor=np.concatenate(descriptors)[np.concatenate(obs_point)],
-        metadata={"local_descriptor": {"kind": "rootsift" if extractor.config.root_sift else "sift"}},
-    )
-    queries = []
-    for j in range(num_query_frames):
-        image, _, _ = render_view(scene, scene.query_camera, scene.query_camera_from_world[j], scene.query_lighting[j])
-        queries.append((image, scene.query_camera, invert_pose(scene.query_camera_from_world[j])))
-    return map, queries
-
-
 @pytest.fixture(scope="session", name="build_synthetic_map")
 def build_synthetic_map_fixture():
     """:func:`build_synthetic_map`, for tests and module fixtures."""
@@ -149,70 +71,6 @@ def run_hierloc(capsys):
 
 
 # --- small synthetic maps (test_map, test_faults, test_fuzz, test_xfeat_map) ---------------------------
-def small_map(seed: int = 0, num_points: int = 30, freak: bool = True) -> Map:
-    rng = np.random.default_rng(seed)
-    cameras = [Camera("PINHOLE", 640, 480, (500.0, 501.0, 320.5, 240.5)), Camera("SIMPLE_PINHOLE", 320, 240, (250.0, 160.0, 120.0))]
-    num_keyframes = 4
-    poses = np.stack([pose_matrix(np.eye(3), [0.1 * k, 0.0, 0.0]) for k in range(num_keyframes)])
-    obs_keyframe, obs_point = [], []
-    for p in range(num_points):
-        seen = rng.choice(num_keyframes, size=int(rng.integers(2, num_keyframes + 1)), replace=False)
-        obs_keyframe += list(seen)
-        obs_point += [p] * len(seen)
-    optional = {}
-    if freak:
-        optional["points_freak"] = rng.integers(0, 256, (num_points, 64), dtype=np.uint8)
-    optional["keyframe_global_descriptors"] = rng.standard_normal((num_keyframes, 16)).astype(np.float32)
-    optional["pca_mean"] = rng.standard_normal(16).astype(np.float32)
-    optional["pca_components"] = rng.standard_normal((16, 8)).astype(np.float32)
-    optional["keyframe_global_pca"] = rng.standard_normal((num_keyframes, 8)).astype(np.float32)
-    return Map.from_observations(
-        keyframe_names=[f"images/frame {k:03d}.png" for k in range(num_keyframes)],
-        cameras=cameras,
-        keyframe_camera=np.array([0, 0, 1, 0], dtype=np.int32),
-        keyframe_world_from_camera=poses,
-        points_xyz=rng.standard_normal((num_points, 3)) + [0, 0, 5],
-        points_descriptor=rng.integers(0, 256, (num_points, 128), dtype=np.uint8),
-        obs_keyframe=np.array(obs_keyframe),
-        obs_point=np.array(obs_point),
-        obs_xy=rng.uniform(0, 320, (len(obs_point), 2)),
-        units="metres",
-        metadata={"note": "test"},
-        **optional,
-    )
-
-
-def assert_same(a: Map, b: Map) -> None:
-    assert a.keyframe_names == b.keyframe_names
-    assert a.cameras == b.cameras
-    assert a.units == b.units
-    assert sorted(a.arrays) == sorted(b.arrays)
-    for name in a.arrays:
-        assert a.arrays[name].dtype == b.arrays[name].dtype, name
-        np.testing.assert_array_equal(np.asarray(a.arrays[name]), np.asarray(b.arrays[name]), err_msg=name)
-
-
-def rewrite_array(path, name: str, array: np.ndarray) -> None:
-    """Replace one array file and make the manifest agree, so only the content check can catch it."""
-    file = path / f"{name}.npy"
-    with open(file, "wb") as handle:
-        np.save(handle, array, allow_pickle=False)
-    manifest = json.loads((path / MANIFEST).read_text())
-    manifest["arrays"][name].update(
-        bytes=file.stat().st_size,
-        shape=list(array.shape),
-        dtype=str(array.dtype),
-        sha256=hashlib.sha256(file.read_bytes()).hexdigest(),
-    )
-    write_manifest(path, manifest)
-
-
-def write_manifest(path, manifest: dict) -> None:
-    """Write a changed manifest with its own checksum updated (as a careful forger would)."""
-    manifest[MANIFEST_CHECKSUM] = map_module._manifest_checksum(manifest)
-    (path / MANIFEST).write_text(json.dumps(manifest))
-
-
 @pytest.fixture
 def saved(tmp_path):
     original = small_map()

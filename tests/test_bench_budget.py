@@ -13,7 +13,7 @@ from hierloc.config import ProfileError, load_profile, to_dict
 
 
 def test_device_table_round_trips_through_the_loader(tmp_path):
-    from test_governor import device
+    from helpers import device
 
     table = device()
     path = tmp_path / "board.yaml"

@@ -15,7 +15,7 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from conftest import assert_same, rewrite_array, small_map, write_manifest
+from helpers import assert_same, rewrite_array, small_map, write_manifest
 
 from hierloc import images as images_module
 from hierloc import map as map_module

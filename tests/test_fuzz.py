@@ -16,7 +16,7 @@ from importlib import resources
 import numpy as np
 import pytest
 import yaml
-from conftest import assert_same, small_map
+from helpers import assert_same, small_map
 
 from hierloc import map as map_module
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_profile

@@ -4,43 +4,13 @@ import dataclasses
 
 import numpy as np
 import pytest
+from helpers import device
 
 from hierloc.config import (
-    DeviceConfig,
-    GovernorSetting,
-    MatchingCost,
     ProfileError,
     load_profile,
 )
 from hierloc.governor import MIN_POSE_ITERATIONS, CostModel, Governor
-
-
-def device():
-    """A made-up device: SIFT 5 + 100 ms/Mpx beside a 10 ms network; matching 1 + 2 ms per
-    million keypoint x point pairs; PnP 1 + 10 ms per million match x iterations."""
-    settings = [
-        GovernorSetting(
-            10, 3.0, 640, 2000, 0, 10000, recall=0.9, keypoints=2000, working_mpixels=0.3072, places_tried=1, place_points=5000, matches=300
-        ),
-        GovernorSetting(
-            5, 9.0, 480, 1000, 1, 1000, recall=0.8, keypoints=1000, working_mpixels=0.1728, places_tried=1, place_points=3000, matches=150
-        ),
-        GovernorSetting(
-            5, 9.0, 320, 1000, 1, 1000, recall=0.6, keypoints=800, working_mpixels=0.0768, places_tried=1, place_points=3000, matches=100
-        ),
-    ]
-    return DeviceConfig(
-        name="test",
-        source="unit test",
-        network_ms=10.0,
-        features_base_ms=5.0,
-        features_per_mpixel_ms=100.0,
-        clustering_ms=0.5,
-        matching=[MatchingCost(3.0, 1.0, 2.0), MatchingCost(9.0, 0.5, 2.5)],
-        pnp_base_ms=1.0,
-        pnp_per_mmatch_iteration_ms=10.0,
-        settings=settings,
-    )
 
 
 class Clock:

@@ -140,7 +140,7 @@ def test_profiler_accumulates(synthetic, profile):
 def _governed(profile, budget_ms, **localizer):
     import dataclasses
 
-    from test_governor import device
+    from helpers import device
 
     return profile.replace(
         governor={"enabled": True, "frame_budget_ms": budget_ms, "min_frames": 1}, device=dataclasses.asdict(device()), localizer=localizer

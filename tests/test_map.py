@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import assert_same, rewrite_array, small_map, write_manifest
+from helpers import assert_same, rewrite_array, small_map, write_manifest
 
 from hierloc import map as map_module
 from hierloc.geometry import Camera

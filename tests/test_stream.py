@@ -10,7 +10,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from conftest import REPO
+from helpers import REPO
 
 from hierloc.covariance import pose_covariance, reprojection_jacobian
 from hierloc.formats.poses import KEYS, encode, make_record

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import write_manifest
+from helpers import write_manifest
 
 from hierloc.cli import main
 from hierloc.config import load_profile
