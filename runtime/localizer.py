@@ -134,12 +134,14 @@ class Localizer:
         # Pooled / per-observation matching can give a query keypoint several matches.
         correspondences = Correspondences(map.points_xyz, max_keypoints * max(max_prior, 1))
         pose = PoseStage(profile.pose, profile.localizer, self.profiler, clock)
-        direct = profile.localizer.fallback == "direct" or 0 < map.num_points <= profile.localizer.direct_max_points
-        whole_map = Place(np.arange(map.num_keyframes, dtype=np.int32), np.arange(map.num_points, dtype=np.int32)) if direct else None
         #: direct first: the map is small enough to be matched whole (localizer.direct_max_points)
-        self.direct_first = direct and map.num_points <= profile.localizer.direct_max_points
-        loop, fallback = profile.localizer.place_loop, profile.localizer.fallback == "direct"
-        self.search = PlaceSearch(self.matcher, pose, correspondences, loop, self.profiler, whole_map, fallback)
+        self.direct_first = 0 < map.num_points <= profile.localizer.direct_max_points
+        fallback = profile.localizer.fallback == "direct"
+        whole_map = None
+        if self.direct_first or fallback:
+            whole_map = Place(np.arange(map.num_keyframes, dtype=np.int32), np.arange(map.num_points, dtype=np.int32))
+        self.search = PlaceSearch(self.matcher, pose, correspondences, profile.localizer.place_loop, self.profiler, whole_map, fallback)
+        self._no_prior = np.zeros(0, np.int32)  # direct first: no prior frames, no network
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
         select = self.clusterer if profile.localizer.prior == "retrieval" else None
         self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select)
@@ -214,7 +216,7 @@ class Localizer:
         budget = self.budget(setting, deadline)
         knobs = budget.knobs
         gray = to_grayscale(image)
-        given = np.zeros(0, np.int32) if self.direct_first else prior_frames  # direct first: no network
+        given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
