@@ -230,12 +230,17 @@ def _add_run_verbs(verbs) -> None:
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
-    # evaluate lives with the benchmarks (runtime/bench/): its arguments come from bench.evaluate and
-    # bench.methods alone (hierloc.bench imports no verb), so `hierloc serve` loads no benchmark.
-    from .bench.evaluate import add_arguments, cmd_evaluate
+    # evaluate lives apart from the per-frame path (runtime/eval/): its arguments come from
+    # eval.evaluate and eval.methods alone (their imports are lazy), so `hierloc serve` loads no method.
+    from .eval.evaluate import add_arguments, cmd_evaluate
 
     add_arguments(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = verbs.add_parser("calibrate", help="measure this device's per-stage costs and per-setting recall; write a device profile")
+    from .calibrate import add_arguments as add_calibrate_arguments
+
+    add_calibrate_arguments(p)
 
 
 def _add_serve_verb(verbs) -> None:

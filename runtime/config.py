@@ -283,7 +283,7 @@ class GovernorSetting:
     # Stream overlap: the network of frame k runs beside all of frame k (SIFT, matching, PnP) and
     # frame k uses frame k-1's prior frames (the robot moved one frame since: measured in recall).
     prior_overlap: bool = False
-    # measured at calibration (hierloc-bench calibrate), medians over the calibration frames
+    # measured at calibration (hierloc calibrate), medians over the calibration frames
     recall: float = 0.0  # the governor's order: the most accurate setting that fits wins
     keypoints: float = 0.0
     working_mpixels: float = 0.0
@@ -329,7 +329,7 @@ class MatchingCost:
 
 @dataclass
 class DeviceConfig:
-    """A cost model of this device, per stage (ms), fitted by ``hierloc-bench calibrate``.
+    """A cost model of this device, per stage (ms), fitted by ``hierloc calibrate``.
 
     * front (network beside the local features when ``concurrent``, else after them):
       ``features = features_base_ms + features_per_mpixel_ms * working_mpixels + features_per_kkeypoint_ms * keypoints / 1e3``,
@@ -449,7 +449,7 @@ class Profile:
     governor: GovernorConfig = field(default_factory=GovernorConfig)
     profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
     build: BuildConfig = field(default_factory=BuildConfig)
-    device: DeviceConfig | None = None  # the device's cost model (hierloc-bench calibrate)
+    device: DeviceConfig | None = None  # the device's cost model (hierloc calibrate)
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):

@@ -1,7 +1,7 @@
 """The frame-budget governor: picks, before each frame, the most accurate setting predicted to fit.
 
 A *setting* is one rung of the device profile's ladder (``device.settings``, written by
-``hierloc-bench calibrate``): N prior frames, ε, the query working resolution, the keypoint
+``hierloc calibrate``): N prior frames, ε, the query working resolution, the keypoint
 budget, the places tried and the RANSAC iteration cap, with the recall and the frame quantities
 (keypoints, points per place, matches, places tried) measured for it on the calibration data.
 
@@ -64,10 +64,10 @@ def load_device(profile: Profile) -> DeviceConfig:
     name = profile.governor.device or DEFAULT_DEVICE
     other = load_profile(name)
     if other.device is None:
-        raise ProfileError(f"governor.device: profile {name!r} has no device section (run hierloc-bench calibrate)")
+        raise ProfileError(f"governor.device: profile {name!r} has no device section (run hierloc calibrate)")
     if not profile.governor.device:
         log.warning(
-            "profile %r has no device cost model: using %r (%s); calibrate this device with hierloc-bench calibrate",
+            "profile %r has no device cost model: using %r (%s); calibrate this device with hierloc calibrate",
             profile.name,
             name,
             other.device.source,

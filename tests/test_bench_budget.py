@@ -7,7 +7,7 @@ import json
 import pytest
 
 from hierloc.bench import main as bench_main
-from hierloc.bench.budget import DEFAULT_GRID, _fit, write_device_profile
+from hierloc.calibrate import DEFAULT_GRID, _fit, write_device_profile
 from hierloc.cli import main as hierloc_main
 from hierloc.config import ProfileError, load_profile, to_dict
 
@@ -17,7 +17,7 @@ def test_device_table_round_trips_through_the_loader(tmp_path):
 
     table = device()
     path = tmp_path / "board.yaml"
-    write_device_profile(path, table, "default", "board", "hierloc-bench calibrate ...")
+    write_device_profile(path, table, "default", "board", "hierloc calibrate ...")
     loaded = load_profile(path)
     assert loaded.name == "board" and loaded.device == table
     assert to_dict(loaded)["device"] == dataclasses.asdict(table)
@@ -87,7 +87,10 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     profile = load_profile(profile_path)
     assert profile.device.name == "here" and len(profile.device.settings) == len(DEFAULT_GRID)
     assert report["device"] == to_dict(profile)["device"]
-    assert profile.device.network_ms > 0 and profile.device.features_base_ms + profile.device.features_per_mpixel_ms > 0
+    # the fit may put the features' cost on any of its terms (two frames, a busy machine): the
+    # model's cost of a 640x480 frame with 1,000 keypoints must be positive
+    d = profile.device
+    assert d.network_ms > 0 and d.features_base_ms + 0.3072 * d.features_per_mpixel_ms + d.features_per_kkeypoint_ms > 0
     assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in profile.device.settings)
 
     out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"

@@ -49,17 +49,17 @@ def test_features_sift_vs_xfeat_on_virtual_gallery(dataset, tmp_path, capsys):
 
 
 def test_the_robot_cli_loads_no_benchmark():
-    """`hierloc serve` builds the whole parser: it may define evaluate's arguments, but must not
-    import the benchmarks (hierloc.bench imported every verb module once)."""
+    """`hierloc serve` builds the whole parser: it may define evaluate's arguments (hierloc.eval's
+    evaluate and methods, whose imports are lazy), but must not import the benchmarks."""
     import subprocess
     import sys
 
     code = (
         "import sys, hierloc.cli; hierloc.cli.build_parser(); "
-        "print(' '.join(sorted(m for m in sys.modules if m.startswith('hierloc.bench.'))))"
+        "print(' '.join(sorted(m for m in sys.modules if m.startswith(('hierloc.bench', 'hierloc.eval.')))))"
     )
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    assert set(loaded) <= {"hierloc.bench.evaluate", "hierloc.bench.methods"}, loaded
+    assert set(loaded) <= {"hierloc.eval.evaluate", "hierloc.eval.methods"}, loaded
 
 
 def test_scale_times_places_and_direct_matching_tiny(capsys):

@@ -5,10 +5,10 @@ import sys
 import numpy as np
 import pytest
 
-from hierloc.bench import hloc
-from hierloc.bench.baselines import load_benchmark_dataset
 from hierloc.bench.compare import parse_method
 from hierloc.config import ProfileError, load_profile
+from hierloc.eval import hloc
+from hierloc.formats.dataset import load_dataset
 from hierloc.geometry import pose_error
 from hierloc.localizer import Localizer
 from hierloc.priors import oracle_prior_frames
@@ -21,7 +21,7 @@ def templering(dataset):
     from hierloc.build import build_map
 
     root = dataset("templering")
-    map_images, queries, gt = load_benchmark_dataset(root)
+    map_images, queries, gt = load_dataset(root)
     built, _ = build_map(map_images, load_profile("default"), progress=False, retrieval=False)
     return built, map_images, queries, gt
 
@@ -63,7 +63,7 @@ def test_other_scenes_queries_do_not_localize(templering, dataset):
     localizer = Localizer(built, load_profile("default").replace(localizer={"prior": "all"}))
     foreign = []
     for name in ("herzjesu", "kitti_b"):
-        _, queries, _ = load_benchmark_dataset(dataset(name))
+        _, queries, _ = load_dataset(dataset(name))
         foreign += queries[:8]
     localized = sum(localizer.localize(read_image(path), camera).success for _, path, camera in foreign)
     assert len(foreign) == 16

@@ -1,4 +1,4 @@
-"""Direct+FREAK baseline (hierloc.bench.direct_freak) and the ``hierloc-bench baselines`` pieces."""
+"""Direct+FREAK baseline (hierloc.eval.direct_freak) and the ``hierloc-bench baselines`` pieces."""
 
 from __future__ import annotations
 
@@ -13,12 +13,12 @@ from hierloc.bench.baselines import (
     OBJECT_THRESHOLDS_M,
     add_parsers,
     baselines_report,
-    default_thresholds,
-    load_benchmark_dataset,
 )
-from hierloc.bench.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.build import build_map
 from hierloc.config import load_profile
+from hierloc.eval.direct_freak import DirectFreakLocalizer, hamming_two_nearest
+from hierloc.eval.evaluate import default_thresholds
+from hierloc.formats.dataset import load_dataset
 from hierloc.geometry import pose_error
 from hierloc.images import read_image
 from hierloc.map import Map
@@ -35,7 +35,7 @@ def _view(name: str) -> int:
 
 @pytest.fixture(scope="module")
 def templering(dataset):
-    map_images, queries, gt = load_benchmark_dataset(dataset("templering"))
+    map_images, queries, gt = load_dataset(dataset("templering"))
     subset = [image for image in map_images if _view(image[0]) in MAP_VIEWS]
     built, _ = build_map(subset, load_profile("default"), progress=False, retrieval=False)
     queries = [q for q in queries if _view(q[0]) in QUERY_VIEWS]
@@ -140,7 +140,7 @@ def test_bench_is_a_front_of_evaluate(templering, dataset, tmp_path):
 
 
 def test_kapture_dataset_and_parser(dataset):
-    map_images, queries, gt = load_benchmark_dataset(dataset("virtual_gallery"))
+    map_images, queries, gt = load_dataset(dataset("virtual_gallery"))
     assert len(map_images) == 12 and len(queries) == 4 and set(gt) == {q[0] for q in queries}
     assert all(T.shape == (4, 4) for _, _, _, T in map_images)
     parser = argparse.ArgumentParser()
@@ -148,4 +148,4 @@ def test_kapture_dataset_and_parser(dataset):
     args = parser.parse_args(["baselines", "x", "--thresholds", "0.1", "0.2"])
     assert args.methods == ["all"] and args.thresholds == [0.1, 0.2] and args.map is None
     with pytest.raises(ValueError, match="not a dataset folder"):
-        load_benchmark_dataset(dataset("nordland"))
+        load_dataset(dataset("nordland"))

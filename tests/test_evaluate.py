@@ -1,4 +1,4 @@
-"""hierloc evaluate (hierloc.bench.evaluate and its methods, report, plots), the FREAK index, TUM."""
+"""hierloc evaluate (hierloc.eval.evaluate and its methods, report, plots), the FREAK index, TUM."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ import json
 import numpy as np
 import pytest
 
-from hierloc.bench.baselines import load_benchmark_dataset
-from hierloc.bench.evaluate import OBJECT_THRESHOLDS_M, evaluate
-from hierloc.bench.freak_index import NO_NEIGHBOUR, FreakIndex, FreakIndexConfig, hamming_two_nearest
-from hierloc.bench.methods import METHOD_IDS, METHODS, resolve_methods
-from hierloc.bench.report import markdown_table, summarize
 from hierloc.build import build_map
 from hierloc.config import load_profile
+from hierloc.eval.evaluate import OBJECT_THRESHOLDS_M, evaluate
+from hierloc.eval.freak_index import NO_NEIGHBOUR, FreakIndex, FreakIndexConfig, hamming_two_nearest
+from hierloc.eval.methods import METHOD_IDS, METHODS, resolve_methods
+from hierloc.eval.report import markdown_table, summarize
+from hierloc.formats.dataset import load_dataset
 from hierloc.formats.tum import read_tum, write_tum
 from hierloc.geometry import pose_from_qt
 from hierloc.map import Map
@@ -32,7 +32,7 @@ def _view(name: str) -> int:
 def small(dataset, tmp_path_factory):
     """A map with FREAK and keyframe global descriptors, its query list and ground truth."""
     root = dataset("templering")
-    map_images, queries, gt = load_benchmark_dataset(root)
+    map_images, queries, gt = load_dataset(root)
     built, _ = build_map([i for i in map_images if _view(i[0]) in MAP_VIEWS], load_profile("default"), progress=False, retrieval=True)
     queries = [(name, camera) for name, _, camera in queries if _view(name) in QUERY_VIEWS]
     return built, root / "images", queries, gt
@@ -323,7 +323,7 @@ def test_cli_evaluate(small, tmp_path, capsys):
 def test_records_carry_the_place_sizes_the_report_reads():
     """Schema-1 records keep the localizer's place sizes (``place_points``), which the evaluation
     report's place_points_p50 reads."""
-    from hierloc.bench.report import summarize
+    from hierloc.eval.report import summarize
     from hierloc.formats.poses import make_record
 
     result = {"success": True, "world_from_camera": np.eye(4).tolist(), "num_inliers": 40, "place_points": [300, 120], "timings_ms": {}}

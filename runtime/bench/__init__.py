@@ -2,7 +2,7 @@
 
 Nothing on the robot's per-frame path imports this package; it imports the stages, never the
 other way round. The entry point is ``hierloc.bench:main``. The verbs are imported by
-:func:`main`, not here: ``hierloc evaluate`` imports ``hierloc.bench.evaluate`` alone.
+:func:`main`, not here: ``hierloc evaluate`` imports ``hierloc.eval.evaluate`` alone.
 """
 
 

@@ -3,13 +3,13 @@
 ``hierloc-bench baselines DIR [--map MAP] [--methods ID ...|all] [--thresholds M ...]
 [--out report.json] [--work DIR]``
 
-A thin front of ``hierloc evaluate`` (:mod:`hierloc.bench.evaluate`): it reads a dataset folder
+A thin front of ``hierloc evaluate`` (:mod:`hierloc.eval.evaluate`): it reads a dataset folder
 of ``../shared/data`` (the COLMAP layout: ``map/``, ``images/``, ``queries_with_intrinsics.txt``,
 ``queries_gt.txt``; or a kapture one: ``mapping/`` and ``query/``), builds the map from the known
 poses when ``--map`` is not given (``--save-map`` keeps it), and runs :func:`evaluate` on every
 query with ground truth. The methods and their one implementation each are in
-:mod:`hierloc.bench.methods`; the report (recall and precision at the thresholds, median
-errors, Table 2 statistics, p50 / p95 per stage) in :mod:`hierloc.bench.report`. Prints the
+:mod:`hierloc.eval.methods`; the report (recall and precision at the thresholds, median
+errors, Table 2 statistics, p50 / p95 per stage) in :mod:`hierloc.eval.report`. Prints the
 JSON report, the machine first; the per-query poses, trajectories and plots go to ``--work``.
 """
 
@@ -20,14 +20,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from .evaluate import (
+from ..eval.evaluate import (
     METRIC_THRESHOLDS_M,
     OBJECT_SCALE_M,
     OBJECT_THRESHOLDS_M,
     default_thresholds,
     evaluate,
 )
-from .methods import METHOD_IDS
+from ..eval.methods import METHOD_IDS
+from ..formats.dataset import dataset_queries
 
 __all__ = [
     "METHOD_IDS",
@@ -37,7 +38,6 @@ __all__ = [
     "add_parsers",
     "baselines_report",
     "default_thresholds",
-    "load_benchmark_dataset",
 ]
 
 
@@ -61,48 +61,6 @@ def add_parsers(verbs) -> None:
 
 
 # --- the dataset ---------------------------------------------------------------------------------
-def load_benchmark_dataset(root) -> tuple[list, list, dict]:
-    """``(map_images, queries, gt)`` of a dataset folder.
-
-    ``map_images``: ``[(name, path, Camera, world_from_camera)]`` for ``build.build_map``;
-    ``queries``: ``[(name, image path, Camera)]``; ``gt``: ``{name: world_from_camera}``.
-    """
-    from ..formats.colmap import read_model
-    from ..formats.queries import load_dataset_queries, load_queries_gt
-
-    root = Path(root)
-    if (root / "mapping" / "sensors").is_dir():
-        from ..formats.kapture import read_kapture
-
-        map_images = [tuple(image) for image in read_kapture(root / "mapping")]
-        records = read_kapture(root / "query", require_poses=False) if (root / "query" / "sensors").is_dir() else []
-        queries = [(r.name, r.path, r.camera) for r in records]
-        gt = {r.name: r.world_from_camera for r in records}
-        return map_images, queries, gt
-    if not (root / "map").is_dir():
-        raise ValueError(f"{root}: not a dataset folder (no map/ COLMAP model and no kapture mapping/)")
-    model = read_model(root / "map")
-    images_dir = root / "images"
-    map_images = [
-        (image.name, images_dir / image.name, model.cameras[image.camera_id], image.world_from_camera)
-        for _, image in sorted(model.images.items())
-    ]
-    queries = [(name, images_dir / name, camera) for name, camera in load_dataset_queries(root)]
-    gt = load_queries_gt(root / "queries_gt.txt") if (root / "queries_gt.txt").is_file() else {}
-    return map_images, queries, gt
-
-
-def dataset_queries(root) -> tuple[list, Path, list, dict]:
-    """``(map_images, images_dir, [(name, Camera)], gt)`` of the queries that have ground truth."""
-    map_images, queries, gt = load_benchmark_dataset(root)
-    queries = [q for q in queries if q[0] in gt]
-    if not queries:
-        raise ValueError(f"{root}: no query with ground truth")
-    name, path, _ = queries[0]
-    images_dir = Path(str(path)[: -len(name)]) if str(path).endswith(name) else Path(path).parent
-    return map_images, images_dir, [(n, c) for n, _, c in queries], gt
-
-
 def dataset_map(root, map_images, profile, map=None, save_map=None, progress: bool = True):
     """``(Map, source, build seconds)``: ``map`` (a Map or a path) or one built from the known poses."""
     from ..build import build_map
@@ -123,7 +81,7 @@ def dataset_map(root, map_images, profile, map=None, save_map=None, progress: bo
 def baselines_report(
     dataset, map=None, profile="default", methods=("all",), thresholds=None, save_map=None, progress: bool = True, work=None
 ) -> dict:
-    """The report of :func:`hierloc.bench.evaluate.evaluate` on a dataset folder, with the map's origin."""
+    """The report of :func:`hierloc.eval.evaluate.evaluate` on a dataset folder, with the map's origin."""
     from ..config import load_profile
 
     root = Path(dataset)

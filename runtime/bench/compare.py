@@ -8,7 +8,7 @@ Every method sees the same queries and, per query and prior, the **same prior fr
 oracle: the keyframes nearest the ground-truth pose). Methods run interleaved, query by query,
 in an order rotated per query, so a noisy shared CPU affects them alike.
 
-A method SPEC is ``hloc`` (:mod:`hierloc.bench.hloc`, skipped with the reason when pycolmap is
+A method SPEC is ``hloc`` (:mod:`hierloc.eval.hloc`, skipped with the reason when pycolmap is
 missing) or ``PROFILE[,section.key=value...]``: a shipped profile or YAML file with overrides,
 e.g. ``paper,pose.solver=usac,pose.reprojection_error_px=12``; ``build.num_pairs=10,
 build.max_view_angle_deg=30`` is hloc's pairing. The map a method needs (its ``features`` and
@@ -183,8 +183,8 @@ def _prepare(root, map_images, parsed, base_profile, base_map) -> dict:
     """Each method's map (the base map when its features and build match) and runner; a method
     that cannot run gets ``skipped``. Returns the maps' sizes per method."""
     from ..config import to_dict
+    from ..eval import hloc
     from ..localizer import Localizer
-    from . import hloc
 
     build_s = {}
     for m in parsed:
@@ -245,13 +245,13 @@ def _run_prior(prior_name, queries, images, parsed, frames_of, gt, thresholds, p
 
 def _foreign_share(foreign, active, retrieval, base_map, num_prior) -> dict:
     """Localized share of other datasets' queries (which should not localize against this map)."""
+    from ..formats.dataset import load_dataset
     from ..images import read_image
-    from .baselines import load_benchmark_dataset
 
     rows = {}
     for other in foreign:
         other_root = dataset_dir(other)
-        _, other_queries, _ = load_benchmark_dataset(other_root)
+        _, other_queries, _ = load_dataset(other_root)
         counts = {m.spec: 0 for m in active}
         for name, path, camera in other_queries:
             image = read_image(path)
@@ -279,13 +279,14 @@ def compare_report(
     max_queries: int = 0,
 ) -> dict:
     from ..config import load_profile
+    from ..eval.evaluate import default_thresholds
+    from ..eval.machine import machine_description
+    from ..formats.dataset import load_dataset
     from ..images import read_image
     from ..priors import make_prior_source, oracle_prior_frames
-    from .baselines import default_thresholds, load_benchmark_dataset
-    from .machine import machine_description
 
     root = dataset_dir(dataset)
-    map_images, queries, gt = load_benchmark_dataset(root)
+    map_images, queries, gt = load_dataset(root)
     queries = [q for q in queries if q[0] in gt]
     if not queries:
         raise ValueError(f"{root}: no query with ground truth")

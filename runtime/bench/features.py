@@ -86,18 +86,19 @@ def inlier_gt_reprojection_px(result, world_from_camera) -> float | None:
 
 def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     from ..config import load_profile
+    from ..eval.evaluate import default_thresholds
+    from ..formats.dataset import load_dataset
     from ..geometry import pose_error
     from ..images import read_image
     from ..localizer import Localizer
     from ..metrics import accuracy
     from ..priors import oracle_prior_frames
-    from .baselines import default_thresholds, load_benchmark_dataset
 
     root = Path(dataset)
     maps_dir = Path(maps_dir) if maps_dir else None
     if maps_dir:
         maps_dir.mkdir(parents=True, exist_ok=True)
-    map_images, queries, gt = load_benchmark_dataset(root)
+    map_images, queries, gt = load_dataset(root)
     queries = [q for q in queries if q[0] in gt]
     if not queries:
         raise ValueError(f"{root}: no query with ground truth")
@@ -178,7 +179,7 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
 
 
 def cmd_features(args) -> int:
-    from .machine import machine_description
+    from ..eval.machine import machine_description
 
     report = {"machine": machine_description(), "datasets": {}}
     for dataset in args.datasets:

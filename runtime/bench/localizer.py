@@ -96,6 +96,7 @@ def _emit(report: dict, out: str | None) -> int:
 def cmd_localize(args) -> int:
     from ..build import build_map_from_colmap
     from ..config import load_profile
+    from ..eval.machine import machine_description
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_error
     from ..images import read_image
@@ -103,7 +104,6 @@ def cmd_localize(args) -> int:
     from ..map import Map
     from ..metrics import timing_summary
     from ..priors import oracle_prior_frames
-    from .machine import machine_description
 
     root = Path(args.dataset)
     profile = load_profile(args.profile).replace(localizer={"prior": args.prior})
@@ -333,8 +333,8 @@ def cmd_scale(args) -> int:
     import os
 
     from ..config import load_profile
+    from ..eval.machine import machine_description
     from ..synthetic import synthetic_map
-    from .machine import machine_description
 
     load_before = os.getloadavg()
     started = time.perf_counter()

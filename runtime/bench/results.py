@@ -54,8 +54,8 @@ def _data(data) -> Path:
 
 def ordering_notes(report: dict) -> list[str]:
     """Where the measured recall order of the paper's four methods agrees with Table 4's, pair by pair."""
+    from ..eval.report import format_threshold
     from ..metrics import threshold_key
-    from .report import format_threshold
 
     thresholds = report["thresholds_m"]
     middle = thresholds[len(thresholds) // 2]
@@ -78,7 +78,7 @@ def ordering_notes(report: dict) -> list[str]:
     lines = [f"measured at {format_threshold(middle)}: {order}"]
     errors = {m: methods[m]["median_position_error_m"] for m in ran if methods[m]["median_position_error_m"] is not None}
     if errors:
-        from .report import format_length
+        from ..eval.report import format_length
 
         lines.append(
             "median position error, best first: "
@@ -118,7 +118,7 @@ light) reaches the paper's scale of keyframes. That changes what separates the m
   fewer inliers per query (the "inlier matches" row) and larger median errors for both FREAK
   methods, and at the tightest thresholds as lower recall. The paper's FREAK numbers also
   reflect maplab's learned projection and multi-index, which we do not have (see
-  `runtime/bench/direct_freak.py`).
+  `runtime/eval/direct_freak.py`).
 - **Direct+FREAK vs MNV+FREAK.** The paper has Direct+FREAK above MNV+FREAK: direct matching sees
   every point, the prior restricts FREAK to the retrieved places. On these small maps the prior
   restricts little, and the covisibility filter of Direct+FREAK and the place loop of MNV+FREAK
@@ -130,7 +130,7 @@ light) reaches the paper's scale of keyframes. That changes what separates the m
 
 
 def results_page(reports: dict, out_dir: Path) -> str:
-    from .report import format_threshold, markdown_table
+    from ..eval.report import format_threshold, markdown_table
 
     any_report = next(iter(reports.values()))
     machine = any_report["machine"]

@@ -261,7 +261,7 @@ def search_timing(dim: int, config) -> dict:
 
 def cmd_retrieval(args) -> int:
     from ..config import RetrievalConfig
-    from .machine import machine_description
+    from ..eval.machine import machine_description
 
     cv2.setNumThreads(args.threads)
     folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]

@@ -25,7 +25,7 @@ import numpy as np
 import psutil
 
 from ..atomic import write_json_atomic
-from .machine import machine_description
+from ..eval.machine import machine_description
 
 
 class _Collector:

@@ -9,7 +9,7 @@ Pipeline per frame:
 2. FREAK at those keypoints with :func:`hierloc.freak.compute_freak`, the function that made the
    map's ``points_freak``, on the same working image; keypoints whose pattern leaves the image
    get no descriptor and are not matched;
-3. the two nearest map points in Hamming distance through :class:`hierloc.bench.freak_index.FreakIndex`
+3. the two nearest map points in Hamming distance through :class:`hierloc.eval.freak_index.FreakIndex`
    (FLANN LSH; it does not scan every point per query feature), and Lowe's ratio test on them;
 4. covisibility filtering, as maplab does after its descriptor search: every match votes for the
    keyframes that observe its point; the ``max_voted_keyframes`` most-voted keyframes are grouped

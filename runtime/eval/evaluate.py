@@ -3,7 +3,7 @@
 ``hierloc evaluate --map MAP --images DIR --queries LIST --gt GT --methods all --out DIR
 [--thresholds M ...] [--profile P] [--resume]``
 
-* methods: :mod:`hierloc.bench.methods` (``direct_freak``, ``mnv_freak``, ``mnv_sift``,
+* methods: :mod:`hierloc.eval.methods` (``direct_freak``, ``mnv_freak``, ``mnv_sift``,
   ``perfect_sift``, ``direct_sift``, ``hloc``); ``all`` is every one that can run here, the
   others are listed in the report with the reason;
 * queries and ground truth as :mod:`hierloc.replay` reads them (``queries_with_intrinsics.txt`` +
@@ -13,8 +13,8 @@
 * written under ``--out``: ``<method>/poses.jsonl`` (replay's records, one line per query,
   flushed as it is done; ``timestamp`` is the query's index in the list) and
   ``<method>/trajectory.tum`` (``timestamp tx ty tz qx qy qz qw``, world_from_camera, localized
-  queries only), ``report.json`` and ``report.md`` (:mod:`hierloc.bench.report`), ``cdf.png`` and
-  ``topview.png`` (:mod:`hierloc.bench.plots`; with the extra ``[plot]``);
+  queries only), ``report.json`` and ``report.md`` (:mod:`hierloc.eval.report`), ``cdf.png`` and
+  ``topview.png`` (:mod:`hierloc.eval.plots`; with the extra ``[plot]``);
 * ``--resume`` keeps the records already in each ``poses.jsonl`` and runs the rest.
 
 Thresholds default by scene scale: 5 / 10 / 25 cm,

@@ -7,7 +7,7 @@ truth ``world_from_camera``, used by the oracle prior only).
 
 ========================  ==============================================================
 ``direct_freak``          query FREAK against every map point through an LSH index,
-                          covisibility filtering, PnP (:mod:`hierloc.bench.direct_freak`)
+                          covisibility filtering, PnP (:mod:`hierloc.eval.direct_freak`)
 ``mnv_freak``             retrieval prior (MobileNetVLAD), places, FREAK matching against
                           the place's ``points_freak`` (Hamming, ratio test), PnP
 ``mnv_sift``              hierloc's default: retrieval prior, places, SIFT, PnP
@@ -15,7 +15,7 @@ truth ``world_from_camera``, used by the oracle prior only).
 ``direct_sift``           every keyframe as prior frames: the brute-force reference
 ``hloc``                  the hloc-style reference (issue 8: same prior frames, 2D-2D matching
                           lifted to 3D, pycolmap's pose); looked up as
-                          ``hierloc.bench.hloc.HlocLocalizer`` and skipped while it is absent
+                          ``hierloc.eval.hloc.HlocLocalizer`` and skipped while it is absent
 ========================  ==============================================================
 """
 
