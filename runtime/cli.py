@@ -32,6 +32,16 @@ def cmd_map_verify(args) -> int:
     return 0
 
 
+def cmd_map_upgrade(args) -> int:
+    from .map import FORMAT_VERSION, Map
+
+    m = Map.load(args.map, mmap=False)  # every file checked as written; an older manifest upgraded (map.upgrade_v1)
+    was = m.integrity
+    m.save(args.map)  # atomic: the old map stays until the new one is complete
+    print(f"{args.map}: written as format version {FORMAT_VERSION} (was: {was})")
+    return 0
+
+
 def _print_build_stats(stats: dict, out) -> None:
     """A built map's summary: the command's output (stdout)."""
     print(f"map written to {out}")
@@ -201,6 +211,10 @@ def _add_map_verbs(verbs) -> None:
     p = map_verbs.add_parser("verify", help="run the full checks (shapes, ranges, checksums) on a map")
     p.add_argument("map")
     p.set_defaults(func=cmd_map_verify)
+
+    p = map_verbs.add_parser("upgrade", help="re-save a map saved by an older hierloc in this hierloc's format version")
+    p.add_argument("map")
+    p.set_defaults(func=cmd_map_upgrade)
 
 
 def _add_run_verbs(verbs) -> None:

@@ -53,18 +53,14 @@ def check_map_descriptors(map, profile, descriptor_space: str | None = None) -> 
     """Refuse (``ValueError``, naming both sides and a shipped profile that fits the map) a profile
     whose local features cannot be matched against the map's descriptors.
 
-    The map's kind is its manifest's ``local_descriptor.kind`` (maps saved by any hierloc record
-    it; older ones say ``sift``), else what ``metadata.build.features`` records; neither (an
-    in-memory map made without them): unchecked. ``descriptor_space``: what the profile's XFeat
-    graph says its descriptors come from, when known."""
+    The map's kind is its ``local_descriptor.kind`` (always recorded since map format version 2;
+    :func:`hierloc.map.upgrade_v1` says what an older map holds). ``descriptor_space``: what the
+    profile's XFeat graph says its descriptors come from, when known."""
     where = f"map {map.path}" if getattr(map, "path", None) else "the map"
     local = map.local_descriptor
     kind = local["kind"]
-    built = ((getattr(map, "metadata", None) or {}).get("build") or {}).get("features")
-    if kind is None and isinstance(built, dict) and ("kind" in built or "root_sift" in built):
-        kind = "xfeat" if built.get("kind") == "xfeat" else ("rootsift" if built.get("root_sift") else "sift")
     wanted = profile_descriptor_kind(profile.features)
-    if kind is not None and kind != wanted:
+    if kind != wanted:
         fits = _shipped_profile_for(kind)
         use = f"--profile {fits}" if fits else f"a profile with {_settings_of(kind)}"
         raise ValueError(

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hierloc import map as map_module
 from hierloc.config import DeviceConfig, GovernorSetting, MatchingCost, load_profile
 from hierloc.features import SiftExtractor
 from hierloc.geometry import Camera, invert_pose, pose_matrix
 from hierloc.map import MANIFEST, MANIFEST_CHECKSUM, Map
+from hierloc.map import schema as map_schema
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -116,6 +116,7 @@ def small_map(seed: int = 0, num_points: int = 30, freak: bool = True) -> Map:
         obs_xy=rng.uniform(0, 320, (len(obs_point), 2)),
         units="metres",
         metadata={"note": "test"},
+        descriptor="rootsift",  # random bytes, matched by the default profile's RootSIFT
         **optional,
     )
 
@@ -147,7 +148,7 @@ def rewrite_array(path, name: str, array: np.ndarray) -> None:
 
 def write_manifest(path, manifest: dict) -> None:
     """Write a changed manifest with its own checksum updated (as a careful forger would)."""
-    manifest[MANIFEST_CHECKSUM] = map_module._manifest_checksum(manifest)
+    manifest[MANIFEST_CHECKSUM] = map_schema.manifest_checksum(manifest)
     (path / MANIFEST).write_text(json.dumps(manifest))
 
 

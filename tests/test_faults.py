@@ -18,7 +18,6 @@ import pytest
 from helpers import assert_same, rewrite_array, small_map, write_manifest
 
 from hierloc import images as images_module
-from hierloc import map as map_module
 from hierloc import service as service_module
 from hierloc import sources as sources_module
 from hierloc.cli import main as hierloc_main
@@ -27,6 +26,7 @@ from hierloc.features import SiftExtractor
 from hierloc.geometry import Camera
 from hierloc.images import image_size_from_header, read_image
 from hierloc.map import MANIFEST, Map, MapError, verify_map
+from hierloc.map import store as map_store
 from hierloc.metrics import build_report
 from hierloc.outputs import repair_torn_tail
 from hierloc.replay import query_path
@@ -424,7 +424,7 @@ def test_newest_old_map_is_restored_and_leftovers_cleaned(tmp_path):
     small_map(seed=3).save(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]  # leftovers removed
     assert_same(small_map(seed=3), Map.load(path))
-    later = map_module._next_stamp(path)
+    later = map_store.next_stamp(path)
     assert later > _stamp(3000) and later.endswith(f"-{os.getpid()}")
 
 
@@ -442,12 +442,12 @@ def test_crash_at_each_save_step_loses_nothing(saved, monkeypatch, step):
     def crash(*_, **__):
         raise Crash(step)
 
-    real_rename, real_fsync_dir, real_rmtree = os.rename, map_module._fsync_dir, shutil.rmtree
+    real_rename, real_fsync_dir, real_rmtree = os.rename, map_store.fsync_dir, shutil.rmtree
     calls = {"rename": 0, "fsync": 0}
     if step == "np.save":
-        monkeypatch.setattr(map_module.np, "save", crash)
+        monkeypatch.setattr(map_store.np, "save", crash)
     elif step == "json.dump":
-        monkeypatch.setattr(map_module.json, "dump", crash)
+        monkeypatch.setattr(map_store.json, "dump", crash)
     elif step.startswith("rename"):
 
         def rename(src, dst):
@@ -456,7 +456,7 @@ def test_crash_at_each_save_step_loses_nothing(saved, monkeypatch, step):
                 raise Crash(step)
             return real_rename(src, dst)
 
-        monkeypatch.setattr(map_module.os, "rename", rename)
+        monkeypatch.setattr(map_store.os, "rename", rename)
     elif step.startswith("fsync"):
 
         def fsync_dir(p):
@@ -465,7 +465,7 @@ def test_crash_at_each_save_step_loses_nothing(saved, monkeypatch, step):
                 raise Crash(step)
             return real_fsync_dir(p)
 
-        monkeypatch.setattr(map_module, "_fsync_dir", fsync_dir)
+        monkeypatch.setattr(map_store, "fsync_dir", fsync_dir)
     else:
 
         def rmtree(p, *a, **k):
@@ -473,7 +473,7 @@ def test_crash_at_each_save_step_loses_nothing(saved, monkeypatch, step):
                 raise Crash(step)
             return real_rmtree(p, *a, **k)
 
-        monkeypatch.setattr(map_module.shutil, "rmtree", rmtree)
+        monkeypatch.setattr(map_store.shutil, "rmtree", rmtree)
     with pytest.raises(Crash):
         new.save(path)
     monkeypatch.undo()

@@ -18,9 +18,9 @@ import pytest
 import yaml
 from helpers import assert_same, small_map
 
-from hierloc import map as map_module
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_profile
 from hierloc.map import MANIFEST, Map, MapError
+from hierloc.map import schema as map_schema
 
 MAP_CASES = 300
 PROFILE_CASES = 300
@@ -121,7 +121,7 @@ def test_fuzz_map_loader(pristine, tmp_path):
             if isinstance(manifest, dict) and rng.random() < 0.5:
                 # A forger who also fixes the manifest's checksum: only the shape and content
                 # checks stand between this and the localizer.
-                manifest[map_module.MANIFEST_CHECKSUM] = map_module._manifest_checksum(manifest)
+                manifest[map_schema.MANIFEST_CHECKSUM] = map_schema.manifest_checksum(manifest)
                 forged = True
             (target / MANIFEST).write_text(json.dumps(manifest))
         else:  # raw: flip, truncate or overwrite bytes of one file

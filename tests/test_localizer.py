@@ -4,11 +4,13 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from helpers import write_manifest
 
 from hierloc.config import load_profile
 from hierloc.geometry import pose_error
 from hierloc.images import to_grayscale
 from hierloc.localizer import Localizer, Result
+from hierloc.map import LocalDescriptor
 from hierloc.priors import oracle_prior_frames
 
 
@@ -196,14 +198,11 @@ def test_numba_cache_dir_choice(monkeypatch, tmp_path):
 
 def test_map_built_with_other_feature_settings_is_refused(synthetic, profile):
     map, _ = synthetic
-    saved = map.metadata
-    map.metadata = {**saved, "build": {"features": {"root_sift": False}}, "local_descriptor": {"kind": "sift"}}
-    try:
-        with pytest.raises(ValueError) as error:
-            Localizer(map, profile.replace(features={"root_sift": True}))
-        Localizer(map, profile.replace(features={"root_sift": False}))  # the map's own setting is accepted
-    finally:
-        map.metadata = saved
+    sift = map.with_arrays()
+    sift.descriptor = LocalDescriptor("sift")
+    with pytest.raises(ValueError) as error:
+        Localizer(sift, profile.replace(features={"root_sift": True}))
+    Localizer(sift, profile.replace(features={"root_sift": False}))  # the map's own setting is accepted
     message = str(error.value)
     assert "features.root_sift = False" in message and "features.root_sift = True" in message
 
@@ -266,6 +265,7 @@ def test_map_descriptor_checks(synthetic, profile):
         map.cameras,
         {k: v for k, v in map.arrays.items() if k != "keyframe_obs_descriptor"},
         metadata=dict(map.metadata),
+        descriptor=map.descriptor,
     )
     with pytest.raises(ValueError, match="keyframe_obs_descriptor.*rebuild"):
         Localizer(plain, profile.replace(matching={"descriptors": "observations"}))
@@ -273,10 +273,14 @@ def test_map_descriptor_checks(synthetic, profile):
 
 def test_an_old_sift_map_is_refused_by_the_rootsift_default(synthetic, profile, tmp_path):
     map, _ = synthetic
-    old = map.with_arrays()
-    old.descriptor_record = {"kind": "sift"}  # what a map saved before issue 8 records
-    path = old.save(tmp_path / "old")
-    from hierloc.map import Map
+    import json
+
+    from hierloc.map import MANIFEST, Map
+
+    path = map.with_arrays().save(tmp_path / "old")
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest.update(format_version=1, local_descriptor={"kind": "sift"})  # what a map saved before issue 8 records
+    write_manifest(path, manifest)
 
     with pytest.raises(ValueError, match="holds sift descriptors.*rebuild"):
         Localizer(Map.load(path), profile.replace(features={"root_sift": True}))

@@ -5,14 +5,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 from helpers import assert_same, rewrite_array, small_map, write_manifest
 
-from hierloc import map as map_module
+from hierloc.cli import main as hierloc_main
 from hierloc.geometry import Camera
-from hierloc.map import MANIFEST, Map, MapError, verify_map
+from hierloc.map import MANIFEST, LocalDescriptor, Map, MapError, upgrade_v1, verify_map
+from hierloc.map import store as map_store
 
 
 def test_round_trip_exact(saved):
@@ -74,7 +76,7 @@ def test_crash_mid_save_keeps_old_map(saved, monkeypatch):
             raise OSError("disk full (simulated)")
         return real_save(*args, **kwargs)
 
-    monkeypatch.setattr(map_module.np, "save", failing_save)
+    monkeypatch.setattr(map_store.np, "save", failing_save)
     with pytest.raises(OSError, match="simulated"):
         small_map(seed=2).save(path)
     monkeypatch.undo()
@@ -94,7 +96,7 @@ def test_crash_between_renames_is_recovered(saved, monkeypatch):
             raise OSError("power cut (simulated)")
         return real_rename(src, dst)
 
-    monkeypatch.setattr(map_module.os, "rename", failing_rename)
+    monkeypatch.setattr(map_store.os, "rename", failing_rename)
     with pytest.raises(OSError, match="simulated"):
         small_map(seed=3).save(path)
     monkeypatch.undo()
@@ -194,9 +196,9 @@ def test_refuses_missing_array_file(saved):
 def test_refuses_bad_format_version(saved):
     _, path = saved
     manifest = json.loads((path / MANIFEST).read_text())
-    manifest["format_version"] = 2
+    manifest["format_version"] = 3
     (path / MANIFEST).write_text(json.dumps(manifest))
-    with pytest.raises(MapError, match=r"manifest\.json: format version 2, this hierloc reads version 1"):
+    with pytest.raises(MapError, match=r"manifest\.json: format version 3, this hierloc reads versions 1, 2"):
         Map.load(path)
 
 
@@ -226,7 +228,7 @@ def observation_map(kind: str = "rootsift") -> Map:
     rng = np.random.default_rng(5)
     descriptors = rng.integers(0, 256, (base.num_observations, 128), dtype=np.uint8)
     built = base.with_arrays(keyframe_obs_descriptor=descriptors)
-    built.metadata["local_descriptor"] = {"kind": kind}
+    built.descriptor = LocalDescriptor(kind)
     return built
 
 
@@ -261,17 +263,85 @@ def test_from_observations_orders_observation_descriptors_by_keyframe():
     np.testing.assert_array_equal(built.keyframe_obs_descriptor, descriptors[[1, 3, 0, 2]])
 
 
-def test_old_map_without_observation_descriptors_loads_as_sift(saved):
-    original, path = saved
-    loaded = Map.load(path)
-    # made in memory without a kind: saved as null, loaded unchecked
-    assert not loaded.has("keyframe_obs_descriptor") and loaded.local_descriptor_kind is None
+def as_version_1(path, local_descriptor="drop", build_features=None) -> dict:
+    """Rewrite a saved map's manifest as hierloc wrote version 1: the local_descriptor record
+    left out ("drop") or as given, optionally metadata.build.features."""
     manifest = json.loads((path / MANIFEST).read_text())
-    manifest["local_descriptor"]["kind"] = "sift"  # what hierloc wrote before issue 8
-    del manifest["local_descriptor"]["observations"]
+    manifest["format_version"] = 1
+    if local_descriptor == "drop":
+        del manifest["local_descriptor"]
+    else:
+        manifest["local_descriptor"] = local_descriptor
+    if build_features is not None:
+        manifest["metadata"]["build"] = {"features": build_features}
     write_manifest(path, manifest)
+    return manifest
+
+
+def test_a_map_in_memory_without_a_kind_is_sift_and_says_so(saved, tmp_path):
+    original, _ = saved
+    plain = Map(original.keyframe_names, original.cameras, dict(original.arrays))
+    path = plain.save(tmp_path / "plain")
+    assert original.local_descriptor_kind == "rootsift" and Map.load(path).local_descriptor_kind == "sift"
+    manifest = json.loads((path / MANIFEST).read_text())
+    assert manifest["format_version"] == 2 and manifest["local_descriptor"]["kind"] == "sift"
+    assert set(manifest["local_descriptor"]) == {
+        "kind",
+        "dim",
+        "dtype",
+        "selection",
+        "observations",
+        "descriptor_space",
+        "settings",
+        "scales",
+    }
+
+
+@pytest.mark.parametrize(
+    "record, build_features, kind",
+    [
+        ("drop", None, "sift"),  # saved before issue 8: no record
+        ({"kind": None, "dtype": "uint8", "dim": 128}, None, "sift"),  # an in-memory map without a kind
+        ({"kind": None}, {"root_sift": True}, "rootsift"),  # the build recorded its features
+        ({"kind": "sift", "selection": "medoid"}, None, "sift"),  # before issue 13: no descriptor_space, settings, scales
+    ],
+)
+def test_version_1_maps_load_upgraded(saved, record, build_features, kind):
+    original, path = saved
+    as_version_1(path, record, build_features)
     loaded = Map.load(path)
-    assert loaded.local_descriptor_kind == "sift" and loaded.metadata == original.metadata
+    assert loaded.local_descriptor_kind == kind and loaded.descriptor.scales == () and loaded.descriptor.descriptor_space is None
+    assert "format version 1, upgraded in memory" in loaded.integrity
+    np.testing.assert_array_equal(loaded.points_xyz, original.points_xyz)
+    # what `hierloc map upgrade` does: the same map, written as version 2
+    assert hierloc_main(["map", "upgrade", str(path)]) == 0
+    manifest = json.loads((path / MANIFEST).read_text())
+    assert manifest["format_version"] == 2 and manifest["local_descriptor"]["kind"] == kind
+    again = Map.load(path, strict=True)
+    assert again.integrity == "sha256 checked" and again.local_descriptor_kind == kind
+
+
+def test_upgrade_v1_does_not_change_its_input_and_keeps_a_wrong_dim_for_the_check():
+    v1 = {"format_version": 1, "local_descriptor": {"kind": "xfeat", "dim": 128}, "arrays": {}}
+    v2 = upgrade_v1(v1)
+    assert v1["format_version"] == 1 and v1["local_descriptor"] == {"kind": "xfeat", "dim": 128}
+    assert v2["format_version"] == 2 and v2["local_descriptor"]["dim"] == 128  # refused by the load's check
+    with pytest.raises(MapError, match=r"local_descriptor dim 128 is not that of xfeat descriptors \(64\)"):
+        LocalDescriptor.from_manifest(v2["local_descriptor"], Path("m/manifest.json"))
+
+
+def test_version_2_refuses_a_record_without_a_kind_or_a_field(saved):
+    _, path = saved
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["local_descriptor"]["kind"] = None
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=r"manifest\.json: local_descriptor kind None is not one of"):
+        Map.load(path)
+    del manifest["local_descriptor"]["scales"]
+    manifest["local_descriptor"]["kind"] = "sift"
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=r"local_descriptor lacks scales"):
+        Map.load(path)
 
 
 def test_refuses_observation_descriptors_of_wrong_shape_or_dtype(tmp_path):

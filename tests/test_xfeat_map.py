@@ -57,7 +57,7 @@ def test_xfeat_map_format_round_trip_and_checks(tmp_path):
     np.testing.assert_array_equal(loaded.points_descriptor, descriptors.astype(np.float16))
     # a manifest that claims XFeat over SIFT-shaped descriptors is refused, naming the file
     sift = tiny_map("sift", rng.integers(0, 255, (5, 128)).astype(np.uint8))
-    sift.metadata["local_descriptor"] = local_descriptor_info("xfeat", "x")
+    sift.descriptor = local_descriptor_info("xfeat", "x")
     with pytest.raises(MapError, match="points_descriptor.npy: dtype is uint8, expected float16"):
         sift.validate(tmp_path / "bad")
 
