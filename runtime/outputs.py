@@ -20,6 +20,7 @@ import os
 import socket
 import sys
 from pathlib import Path
+from typing import Protocol
 
 from .atomic import retry_io, write_bytes_atomic
 from .log import get_logger
@@ -60,6 +61,41 @@ def repair_torn_tail(path: Path) -> dict | None:
     except (ValueError, UnicodeDecodeError):
         return None
     return record if isinstance(record, dict) else None
+
+
+class Output(Protocol):
+    """What :class:`hierloc.service.Service` asks of an output. ``durable``: the record is on
+    disk once ``send`` returns (the service writes durable outputs first and retires a drop-folder
+    frame only after them); ``lock_path``: a file the service locks (one writer per file; None:
+    nothing to lock); ``last_record``: a durable output's last record when opened (None
+    otherwise), so a frame whose record is already written is not localized again; ``send``
+    raises OSError when the record could not be written; ``sent``/``lost`` count records."""
+
+    durable: bool
+    lock_path: Path | None
+    last_record: dict | None
+    sent: int
+    lost: int
+
+    def open(self) -> None: ...
+
+    def send(self, data: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class VolatileOutput:
+    """The defaults of an output that keeps nothing: not durable, no lock, no last record."""
+
+    durable = False
+    lock_path = None
+    last_record = None
+
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 class JsonlOutput:
@@ -118,10 +154,8 @@ class JsonlOutput:
         return f"jsonl:{self.path}"
 
 
-class LatestOutput:
+class LatestOutput(VolatileOutput):
     """``--latest``: a file replaced atomically with the newest record."""
-
-    durable = False
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -134,16 +168,11 @@ class LatestOutput:
         else:
             self.lost += 1
 
-    def close(self) -> None:
-        pass
-
     def __repr__(self) -> str:
         return f"latest:{self.path}"
 
 
-class _DatagramOutput:
-    durable = False
-
+class _DatagramOutput(VolatileOutput):
     def __init__(self, family: int, address):
         self.address = address
         self._socket = socket.socket(family, socket.SOCK_DGRAM)
@@ -195,9 +224,7 @@ class UdpOutput(_DatagramOutput):
         return f"udp:{self.host}:{self.address[1]}"
 
 
-class StdoutOutput:
-    durable = False
-
+class StdoutOutput(VolatileOutput):
     def __init__(self):
         self.sent = 0
         self.lost = 0
@@ -213,9 +240,6 @@ class StdoutOutput:
             if error.errno != errno.EPIPE:
                 raise
             self.lost += 1
-
-    def close(self) -> None:
-        pass
 
     def __repr__(self) -> str:
         return "stdout"

@@ -42,16 +42,14 @@ from pathlib import Path
 import numpy as np
 
 from .formats.poses import encode, make_record
-from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
-from .outputs import JsonlOutput, LatestOutput
+from .outputs import LatestOutput, Output
 from .records import covariance_of, setting_of
-from .sources import FolderSource, frame_problem
+from .sources import Source, frame_problem
 from .systemd import Notifier, StartupExtender, take_lock
 
 log = get_logger("service")
 
-LOCK_NAME = ".hierloc-serve.lock"
 MAX_REASON_CHARS = 2000  # a failed frame's reason, as it goes into the record and the journal
 
 
@@ -65,46 +63,34 @@ class Service:
         self,
         localizer,
         camera,
-        watch: Path | None = None,
-        out: Path | None = None,
-        latest: Path | None = None,
-        done: Path | None = None,
-        delete: bool = False,
+        source: Source,
+        outputs: list[Output],
         *,
-        source=None,
-        outputs=None,
         notify=None,
         reload=None,
-        poll_s: float = 0.02,
         status_interval_s: float = 1.0,
     ):
-        """``source``/``outputs`` as built by :func:`serve`; or, as the first service had it,
-        ``watch`` (drop folder), ``out`` (JSON lines), ``latest``, ``done``, ``delete``.
-        ``reload``: called on SIGHUP, returns a new localizer or raises (the old one is kept)."""
+        """``source``: where frames come from (:func:`hierloc.sources.open_source`); ``outputs``:
+        where records go (:func:`hierloc.outputs.open_output`), durable ones written first.
+        ``reload``: called on SIGHUP, returns a new localizer or raises (the old one is kept).
+        Takes the source's and the outputs' locks (a second instance refuses to start) and opens
+        the outputs; :meth:`close` (run by :meth:`run` on the way out) gives them back."""
         self.localizer = localizer
         self.camera = camera
-        profile = getattr(localizer, "profile", None)
-        max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
-        self.source = source if source is not None else FolderSource(Path(watch), done, delete, poll_s, max_pixels)
-        self.outputs = list(outputs or [])
-        if out is not None:
-            self.outputs.append(JsonlOutput(out))
-        if latest is not None:
-            self.outputs.append(LatestOutput(latest))
+        self.source = source
         # Durable outputs first: a record reaches the socket only once it is on disk.
-        self.outputs.sort(key=lambda o: not getattr(o, "durable", False))
+        self.outputs = sorted(outputs, key=lambda o: not o.durable)
         self._locks = []
         try:
-            if isinstance(self.source, FolderSource):
-                self._locks.append(take_lock(self.source.watch / LOCK_NAME))
+            for holder in [source, *self.outputs]:
+                if holder.lock_path is not None:
+                    self._locks.append(take_lock(holder.lock_path))
             for output in self.outputs:
-                if isinstance(output, JsonlOutput):
-                    self._locks.append(take_lock(output.lock_path))
-                    output.open()
+                output.open()
         except BaseException:
             self.close()
             raise
-        durable = [o for o in self.outputs if isinstance(o, JsonlOutput)]
+        durable = [o for o in self.outputs if o.durable]
         self._last_record = durable[0].last_record if durable else None
         self.persist_failed = False
         self._io_retry_s = 0.05
@@ -135,7 +121,7 @@ class Service:
 
     @property
     def io_errors(self) -> int:
-        return self.write_errors + getattr(self.source, "io_errors", 0)
+        return self.write_errors + self.source.io_errors
 
     def close(self) -> None:
         for output in self.outputs:
@@ -222,7 +208,7 @@ class Service:
                 output.send(data)
             except OSError as error:
                 self.write_errors += 1
-                persisted = persisted and not getattr(output, "durable", False)
+                persisted = persisted and not output.durable
                 log.error(f"output {output!r}: cannot write the record of {frame.name} ({error})")
         self.persist_failed = not persisted
         if not persisted:
@@ -254,9 +240,7 @@ class Service:
             self._last_status = now
             self.notify(f"STATUS={self.status_line()}")
 
-    def run(self, poll_s: float = 0.02, max_frames: int = 0, idle_exit_s: float = 0.0) -> int:
-        if isinstance(self.source, FolderSource):
-            self.source.poll_s = poll_s
+    def run(self, max_frames: int = 0, idle_exit_s: float = 0.0) -> int:
         self.source.start()
         self.notify("READY=1")
         self._maybe_status(force=True)
@@ -386,4 +370,4 @@ def serve(args) -> int:
 
     service = Service(localizer, camera, source=source, outputs=outputs, notify=notify, reload=reload)
     service.install_signal_handlers()
-    return service.run(args.poll, args.max_frames, args.idle_exit)
+    return service.run(args.max_frames, args.idle_exit)

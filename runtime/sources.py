@@ -30,6 +30,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -208,10 +209,39 @@ class LatestFrame:
 
 
 # --- streams: a capture thread into the slot -----------------------------------------------------
+class Source(Protocol):
+    """What :class:`hierloc.service.Service` asks of a frame source (cameras, played recordings,
+    the drop folder; a test's fake). ``lock_path``: a file the service locks so that a second
+    instance on the same source refuses to start (None: nothing to share); ``io_errors``: failed
+    moves of retired frames; ``status``: one line for systemd's STATUS."""
+
+    status: str
+    lock_path: Path | None
+    io_errors: int
+
+    @property
+    def ended(self) -> bool: ...
+
+    def start(self) -> "Source": ...
+
+    def next_frame(self, timeout: float) -> tuple[Frame | None, int]:
+        """The next frame and the frames dropped before it; ``(None, 0)`` after ``timeout`` s."""
+
+    def retire(self, frame: Frame, ok: bool) -> None:
+        """The frame's record was written: let it go (a drop-folder file is moved or deleted)."""
+
+    def forget_pending(self) -> None:
+        """Records cannot be written: offer the frames not retired again later."""
+
+    def stop(self) -> None: ...
+
+
 class StreamSource:
     """Base of the camera and file streams: a daemon thread runs ``_capture`` into the slot."""
 
     finite = False
+    lock_path = None  # a stream is nobody else's
+    io_errors = 0
 
     def __init__(self):
         self.slot = LatestFrame()
@@ -251,6 +281,9 @@ class StreamSource:
 
     def retire(self, frame: Frame, ok: bool) -> None:
         """Streams keep nothing to retire."""
+
+    def forget_pending(self) -> None:
+        """Streams keep nothing pending."""
 
     def stop(self) -> None:
         self._stop.set()
@@ -455,6 +488,11 @@ class FolderSource:
         self.retry_s = 0.05  # pause between tries of a failed move (grows with each try)
         self._pending: list[Path] = []
         self._stuck: set[str] = set()  # frames persisted but not retired (I/O error): not redone
+
+    @property
+    def lock_path(self) -> Path:
+        """One service per drop folder: two would localize and retire the same frames."""
+        return self.watch / ".hierloc-serve.lock"
 
     def start(self) -> "FolderSource":
         return self

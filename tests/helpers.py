@@ -186,3 +186,17 @@ class Clock:
 
     def __call__(self):
         return self.now
+
+
+def drop_folder_service(localizer, camera, watch, out=None, latest=None, done=None, delete=False, poll_s=0.001, **kwargs):
+    """A :class:`hierloc.service.Service` on a drop folder with a JSON-lines log and/or a latest
+    file: the sources and outputs ``hierloc serve --watch DIR --out F --latest L`` builds."""
+    from hierloc.outputs import JsonlOutput, LatestOutput
+    from hierloc.service import Service
+    from hierloc.sources import FolderSource
+
+    profile = getattr(localizer, "profile", None)
+    limit = {"max_pixels": profile.features.max_image_pixels} if profile is not None else {}
+    source = FolderSource(Path(watch), done, delete, poll_s, **limit)
+    outputs = ([JsonlOutput(out)] if out is not None else []) + ([LatestOutput(latest)] if latest is not None else [])
+    return Service(localizer, camera, source, outputs, **kwargs)

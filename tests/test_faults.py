@@ -15,7 +15,7 @@ import zlib
 import cv2
 import numpy as np
 import pytest
-from helpers import assert_same, rewrite_array, small_map, write_manifest
+from helpers import assert_same, drop_folder_service, rewrite_array, small_map, write_manifest
 
 from hierloc import images as images_module
 from hierloc import service as service_module
@@ -30,7 +30,6 @@ from hierloc.map import store as map_store
 from hierloc.metrics import build_report
 from hierloc.outputs import repair_torn_tail
 from hierloc.replay import query_path
-from hierloc.service import Service
 from hierloc.systemd import ServiceError
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
@@ -590,7 +589,7 @@ class _Localizer:
 def _service(tmp_path, localizer=None, **kwargs):
     watch = tmp_path / "in"
     watch.mkdir(exist_ok=True)
-    return Service(localizer or _Localizer(), None, watch, tmp_path / "poses.jsonl", **kwargs), watch
+    return drop_folder_service(localizer or _Localizer(), None, watch, tmp_path / "poses.jsonl", **kwargs), watch
 
 
 def _lines(path):
@@ -600,7 +599,7 @@ def _lines(path):
 def test_service_non_utf8_frame_is_processed(tmp_path):
     service, watch = _service(tmp_path)
     write_png(os.path.join(os.fsencode(watch), b"x\xff.png"))
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["success"] for r in _lines(tmp_path / "poses.jsonl")] == [True]
     assert os.listdir(os.fsencode(watch / "done")) == [b"x\xff.png"]
 
@@ -613,7 +612,7 @@ def test_service_repairs_a_torn_tail(tmp_path):
     out.write_text('{"name": "torn.png", "succ')  # no complete line at all
     service, watch = _service(tmp_path)
     write_png(watch / "torn.png")  # its record was torn: it was never retired, so it is redone
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["name"] for r in _lines(out)] == ["torn.png"]
 
 
@@ -634,7 +633,7 @@ def test_service_persists_before_retiring_and_waits_out_a_full_disk(tmp_path, mo
     assert (watch / "a.png").exists()  # not retired: its result is not on disk
     assert (tmp_path / "poses.jsonl").read_bytes() == b""  # the failed append was cut back
     state["full"] = False
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["name"] for r in _lines(tmp_path / "poses.jsonl")] == ["a.png"]
     assert (watch / "done" / "a.png").exists() and service.io_errors == 1
 
@@ -660,7 +659,7 @@ def test_service_moves_across_filesystems_and_survives_vanished_frames(tmp_path,
     for i, name in enumerate(["a.png", "b.png", "c.png"]):
         write_png(watch / name)
         os.utime(watch / name, ns=(i + 1, i + 1))
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["name"] for r in _lines(tmp_path / "poses.jsonl")] == ["a.png", "b.png", "c.png"]
     assert sorted(os.listdir(tmp_path / "elsewhere" / "done")) == ["a.png", "c.png"]
     assert read_image(tmp_path / "elsewhere" / "done" / "a.png").shape == (48, 64)
@@ -681,7 +680,7 @@ def test_service_full_done_disk_across_filesystems_leaves_no_partial_copy(tmp_pa
     service, watch = _service(tmp_path, done=tmp_path / "other" / "done")
     service.io_retry_s = 0.001
     write_png(watch / "a.png")
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["name"] for r in _lines(tmp_path / "poses.jsonl")] == ["a.png"]
     assert (watch / "a.png").exists()  # kept: neither moved nor lost
     assert os.listdir(tmp_path / "other" / "done") == []  # no ".a.png.part" left
@@ -695,7 +694,7 @@ def test_service_unmovable_frame_is_not_redone(tmp_path, monkeypatch):
     service, watch = _service(tmp_path)
     service.io_retry_s = 0.001
     write_png(watch / "a.png")
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["name"] for r in _lines(tmp_path / "poses.jsonl")] == ["a.png"]  # once, not in a loop
     assert (watch / "a.png").exists() and service.io_errors == 1
 
@@ -705,18 +704,18 @@ def test_service_restart_between_write_and_retire_adds_no_duplicate(tmp_path):
     out.write_text('{"name": "a.png", "success": true}\n')
     service, watch = _service(tmp_path)
     write_png(watch / "a.png")
-    service.run(poll_s=0.001, idle_exit_s=0.05)
+    service.run(idle_exit_s=0.05)
     assert [r["name"] for r in _lines(out)] == ["a.png"] and (watch / "done" / "a.png").exists()
 
 
 def test_second_service_instance_refuses_to_start(tmp_path):
     first, watch = _service(tmp_path)
     with pytest.raises(ServiceError, match="another hierloc serve is running"):
-        Service(_Localizer(), None, watch, tmp_path / "other.jsonl")
+        drop_folder_service(_Localizer(), None, watch, tmp_path / "other.jsonl")
     with pytest.raises(ServiceError, match="another hierloc serve is running"):
-        Service(_Localizer(), None, tmp_path / "in2", tmp_path / "poses.jsonl")
+        drop_folder_service(_Localizer(), None, tmp_path / "in2", tmp_path / "poses.jsonl")
     first.close()
-    Service(_Localizer(), None, watch, tmp_path / "poses.jsonl").close()  # free again
+    drop_folder_service(_Localizer(), None, watch, tmp_path / "poses.jsonl").close()  # free again
 
 
 def test_serve_refuses_a_map_whose_retrieval_does_not_fit_before_ready(saved, tmp_path, monkeypatch, capsys):

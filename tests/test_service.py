@@ -5,10 +5,10 @@ import os
 
 import cv2
 import numpy as np
+from helpers import drop_folder_service
 
 from hierloc.config import load_profile
 from hierloc.geometry import Camera
-from hierloc.service import Service
 from hierloc.sources import pending_frames
 
 
@@ -60,8 +60,8 @@ def test_service_survives_bad_frames_and_writes_lines(tmp_path):
     localizer = _Localizer()
     out = tmp_path / "poses.jsonl"
     latest = tmp_path / "latest.json"
-    service = Service(localizer, Camera("PINHOLE", 64, 48, (50, 50, 32, 24)), watch, out, latest)
-    assert service.run(poll_s=0.001, idle_exit_s=0.05) == 0
+    service = drop_folder_service(localizer, Camera("PINHOLE", 64, 48, (50, 50, 32, 24)), watch, out, latest)
+    assert service.run(idle_exit_s=0.05) == 0
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert [line["name"] for line in lines] == ["b.png", "a.png", "c.png", "d.png"]
     assert [line["success"] for line in lines] == [False, True, False, False]
@@ -77,13 +77,13 @@ def test_service_survives_bad_frames_and_writes_lines(tmp_path):
 
 def test_service_max_frames_and_empty_folder(tmp_path):
     watch = tmp_path / "in"
-    service = Service(_Localizer(), None, watch, tmp_path / "out.jsonl", delete=True)
-    assert service.run(poll_s=0.001, idle_exit_s=0.01) == 0  # empty: exits when idle
+    service = drop_folder_service(_Localizer(), None, watch, tmp_path / "out.jsonl", delete=True)
+    assert service.run(idle_exit_s=0.01) == 0  # empty: exits when idle
     assert (tmp_path / "out.jsonl").read_text() == ""
     for i in range(3):
         _write(watch / f"{i}.png", 200)
-    service = Service(_Localizer(), None, watch, tmp_path / "out.jsonl", delete=True)
-    service.run(poll_s=0.001, max_frames=2)
+    service = drop_folder_service(_Localizer(), None, watch, tmp_path / "out.jsonl", delete=True)
+    service.run(max_frames=2)
     assert len((tmp_path / "out.jsonl").read_text().splitlines()) == 2
     assert len(pending_frames(watch)) == 1
 
@@ -109,7 +109,7 @@ def test_reload_closes_the_old_localizer_and_a_refused_one_keeps_it(tmp_path):
             raise reply
         return reply
 
-    service = Service(first, Camera("PINHOLE", 64, 48, (50, 50, 32, 24)), watch, tmp_path / "p.jsonl", reload=reload)
+    service = drop_folder_service(first, Camera("PINHOLE", 64, 48, (50, 50, 32, 24)), watch, tmp_path / "p.jsonl", reload=reload)
     service._reload()
     assert service.localizer is second and first.closed and not second.closed
     service._reload()

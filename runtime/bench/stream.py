@@ -26,12 +26,11 @@ import psutil
 
 from ..atomic import write_json_atomic
 from ..eval.machine import machine_description
+from ..outputs import VolatileOutput
 
 
-class _Collector:
+class _Collector(VolatileOutput):
     """An output that keeps the numbers of each record in preallocated arrays."""
-
-    durable = False
 
     def __init__(self, frames: int):
         self.capture = np.zeros(frames)
