@@ -38,6 +38,20 @@ def dataset():
     return get
 
 
+@pytest.fixture(scope="session")
+def templering_map(dataset, tmp_path_factory) -> Path:
+    """templering's whole map, built once per session by ``hierloc map build`` (default profile,
+    no retrieval descriptors), at ``<session tmp>/templering/map``. Shared: a test that changes a
+    map copies this one first."""
+    from hierloc.cli import main as hierloc_main
+
+    root = dataset("templering")
+    out = tmp_path_factory.mktemp("templering") / "map"
+    args = ["-q", "map", "build", "--colmap", str(root / "map"), "--images", str(root / "images"), "--out", str(out), "--no-retrieval"]
+    assert hierloc_main(args) == 0
+    return out
+
+
 # Tests that use these fixtures need ../shared/data: they get the ``data`` marker at collection,
 # so that ``-m "not data"`` deselects them (a marker added inside a fixture comes too late).
 DATA_FIXTURES = {"data_dir", "dataset"}

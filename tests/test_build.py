@@ -291,15 +291,6 @@ def test_synthetic_room_points_lie_on_its_planes(tmp_path):
 
 # --- real data -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def templering_map(dataset, tmp_path_factory):
-    root = dataset("templering")
-    out = tmp_path_factory.mktemp("maps") / "templering"
-    status = main(["map", "build", "--colmap", str(root / "map"), "--images", str(root / "images"), "--out", str(out), "--no-retrieval"])
-    assert status == 0
-    return out
-
-
-@pytest.fixture(scope="module")
 def herzjesu_build(dataset):
     root = dataset("herzjesu")
     return build_map_from_colmap(root / "map", root / "images", load_profile("default"), retrieval=False, progress=False)

@@ -17,13 +17,11 @@ pytestmark = pytest.mark.data
 
 
 @pytest.fixture(scope="module")
-def templering(dataset):
-    from hierloc.build import build_map
+def templering(dataset, templering_map):
+    from hierloc.map import Map
 
-    root = dataset("templering")
-    map_images, queries, gt = load_dataset(root)
-    built, _ = build_map(map_images, load_profile("default"), progress=False, retrieval=False)
-    return built, map_images, queries, gt
+    map_images, queries, gt = load_dataset(dataset("templering"))
+    return Map.load(templering_map), map_images, queries, gt
 
 
 def test_hloc_reference_on_templering(templering):

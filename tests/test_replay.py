@@ -152,8 +152,10 @@ def _build(dataset, name):
 
 
 @pytest.fixture(scope="module")
-def templering(dataset):
-    return _build(dataset, "templering")
+def templering(dataset, templering_map):
+    from hierloc.map import Map
+
+    return dataset("templering"), Map.load(templering_map)
 
 
 @pytest.fixture(scope="module")

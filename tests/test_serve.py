@@ -23,25 +23,10 @@ pytestmark = pytest.mark.data
 
 
 @pytest.fixture(scope="module")
-def scene(dataset, tmp_path_factory):
+def scene(dataset, templering_map):
     """templering's map (no retrieval: serve runs with --prior all) and its query frames."""
     root = dataset("templering")
-    work = tmp_path_factory.mktemp("serve")
-    status = hierloc_main(
-        [
-            "-q",
-            "map",
-            "build",
-            "--colmap",
-            str(root / "map"),
-            "--images",
-            str(root / "images"),
-            "--out",
-            str(work / "map"),
-            "--no-retrieval",
-        ]
-    )
-    assert status == 0
+    work = templering_map.parent  # work / "map": shared with the session, copied where a test replaces it
     queries = load_dataset_queries(root)
     return root, work, queries[0][1], [root / "images" / name for name, _ in queries]
 
