@@ -1,11 +1,11 @@
 """``hierloc calibrate``: the per-stage cost model and per-setting recall of this device, written
-as the ``device`` section of a profile (``--out profiles/NAME.yaml``) that the governor reads.
+as a device cost model file (``--out devices/NAME.yaml``) that the governor reads (``--device``).
 
 An operator's tool, run once per board (not a benchmark, not on the per-frame path): every query
 under every setting of a grid, interleaved (each frame runs all settings, in a rotating order);
 per-stage costs fitted as functions of the knobs (SIFT vs working pixels and keypoints, matching
 vs keypoints x place points per ε, PnP vs matches x RANSAC iterations) and the recall of each
-setting; the profile is checked by loading it back. ``hierloc-bench calibrate`` is the same verb.
+setting; the file is checked by loading it back. ``hierloc-bench calibrate`` is the same verb.
 The data arguments and report helpers here are shared with ``hierloc-bench concurrency|budget``.
 """
 
@@ -51,8 +51,8 @@ TRIAL = {name: i for i, name in enumerate(Trial._fields)}
 
 def add_arguments(p) -> None:
     data_arguments(p, gt=False)
-    p.add_argument("--out", required=True, help="profile YAML to write (e.g. profiles/x86-2core.yaml)")
-    p.add_argument("--name", default=None, help="profile and device name (default: the file's stem)")
+    p.add_argument("--out", required=True, help="device cost model YAML to write (e.g. devices/BOARD.yaml; use it with --device)")
+    p.add_argument("--name", default=None, help="device name (default: the file's stem)")
     p.add_argument("--frames", type=int, default=60, help="queries used, evenly spaced (0: all)")
     p.add_argument("--report", default=None, help="also write the calibration report (JSON) here")
     p.set_defaults(func=cmd_calibrate)
@@ -250,34 +250,32 @@ def cmd_calibrate(args) -> int:
 
         entry["model_total_ms"] = round(float(CostModel(device, True, device.concurrent).stages_ms(s).sum()), 3)
         entry["measured_total_ms_p50"] = s.total_ms
-    base = args.profile if os.sep not in args.profile else str(Path(args.profile).resolve())
     command = (
         f"hierloc calibrate --map {args.map} --images {args.images} --queries {args.queries}"
         f"{' --gt ' + args.gt if args.gt else ''} --threshold {threshold} --frames {args.frames} --out {args.out}"
     )
-    write_device_profile(out, device, base, name, command)
+    write_device_file(out, device, command)
     return emit_report(report, args.report)
 
 
-def write_device_profile(out: Path, device, base: str, name: str, command: str = "") -> None:
-    """Write ``device`` as a profile (``base:`` + ``device:``), atomically, and check that it loads
-    back through the profile loader to the same table."""
+def write_device_file(out: Path, device, command: str = "") -> None:
+    """Write ``device`` as a device cost model file (its fields at the top level), atomically,
+    and check that it loads back through :func:`hierloc.config.load_device` to the same table."""
     import yaml
 
     from .atomic import write_text_atomic
-    from .config import load_profile, to_dict
+    from .config import load_device
 
     out = Path(out)
-    document = {"base": base, "name": name, "device": to_dict_device(device)}
     text = (
-        f"# Device profile written by hierloc calibrate ({device.source}).\n"
+        f"# Device cost model written by hierloc calibrate ({device.source}).\n"
         + (f"# Regenerate: {command}\n" if command else "")
-        + yaml.safe_dump(document, sort_keys=False)
+        + "# Use it with --budget MS --device THIS_FILE (or governor.device: THIS_FILE in a profile).\n"
+        + yaml.safe_dump(to_dict_device(device), sort_keys=False)
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out, text)
-    loaded = load_profile(out)
-    if to_dict(loaded)["device"] != to_dict_device(device):
+    if to_dict_device(load_device(out)) != to_dict_device(device):
         raise ValueError(f"{out}: the written device table does not load back unchanged")
 
 

@@ -133,6 +133,7 @@ def cmd_replay(args) -> int:
         report_path=args.report,
         resume=args.resume,
         budget_ms=args.budget,
+        device=args.device,
     )
     keys = ("queries", "localized", "recall", "median_position_error_m", "budget_ms", "over_budget_fraction")
     summary = {k: report[k] for k in keys if k in report}
@@ -155,6 +156,12 @@ def _add_budget_argument(p) -> None:
         default=None,
         metavar="MS",
         help="frame budget in ms: turns the governor on (default: the profile's governor)",
+    )
+    p.add_argument(
+        "--device",
+        default=None,
+        help="the device cost model the budget is planned with: a .yaml from hierloc calibrate, or a shipped name "
+        "(x86-2core) (default: the profile's governor.device)",
     )
 
 

@@ -226,7 +226,7 @@ class GovernorConfig:
     window: int = _num(32, 1, 100_000)  # frames of measured/predicted ratios kept (per stage, and the frame's tail)
     tail_quantile: float = _num(0.9, 0.5, 1.0, below=True)  # predictions aim at this quantile of the frame time, not its median
     deadline: bool = True  # within a frame: stop trying places that cannot fit, cap RANSAC by time left
-    device: str = ""  # profile (name or path) whose device model to use when this one has none
+    device: str = ""  # the device cost model: a shipped one by name (profiles/devices/NAME.yaml) or a .yaml path
 
     def validate(self) -> None:
         _check(
@@ -449,7 +449,9 @@ class Profile:
     governor: GovernorConfig = field(default_factory=GovernorConfig)
     profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
     build: BuildConfig = field(default_factory=BuildConfig)
-    device: DeviceConfig | None = None  # the device's cost model (hierloc calibrate)
+    # The device's cost model, given in memory (tests, benchmarks); from files it is a device file of
+    # its own, named by governor.device (load_device), never a profile section.
+    device: DeviceConfig | None = None
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
@@ -607,6 +609,12 @@ def from_dict(data: dict, source: str = "<dict>") -> Profile:
         if not isinstance(data, dict):
             raise ProfileError(f"a profile must be a mapping of sections, got {type(data).__name__}")
         data = {k: v for k, v in data.items() if k != "base"}
+        if data.get("device") is not None and source.endswith((".yaml", ".yml")):
+            raise ProfileError(
+                "device: a device cost model is a file of its own (devices/NAME.yaml, as hierloc calibrate "
+                "writes it), not a profile section: move the section's contents into such a file and set "
+                "governor.device: PATH (or pass --device PATH)"
+            )
         profile = _build(Profile, data, "")
         profile.validate()
     except ProfileError as error:
@@ -713,6 +721,41 @@ def profile_path(name_or_path: str | os.PathLike, relative_to: Path | None = Non
 
 def load_profile(name_or_path: str | os.PathLike = "default") -> Profile:
     return _load(profile_path(name_or_path), [])
+
+
+def _shipped_devices() -> list[str]:
+    folder = resources.files("hierloc.profiles") / "devices"
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml")) if folder.is_dir() else []
+
+
+def device_path(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> Path:
+    """A shipped device cost model by name (``x86-2core``: ``profiles/devices/NAME.yaml``) or a ``.yaml`` path."""
+    text = str(name_or_path)
+    if text.endswith((".yaml", ".yml")):
+        path = Path(text).expanduser()
+        return path if path.is_absolute() or relative_to is None else relative_to / path
+    shipped = resources.files("hierloc.profiles") / "devices" / f"{text}.yaml"
+    if os.sep in text or "/" in text or text.startswith(".") or not shipped.is_file():
+        raise ProfileError(f"device {_short(text)}: name a shipped device ({', '.join(_shipped_devices())}) or a .yaml file")
+    return Path(str(shipped))
+
+
+def load_device(name_or_path: str | os.PathLike, relative_to: Path | None = None) -> DeviceConfig:
+    """A device cost model file (what ``hierloc calibrate`` writes): the :class:`DeviceConfig`
+    fields at the top level, validated; a profile given instead is refused by name."""
+    path = device_path(name_or_path, relative_to)
+    data = _read_yaml(path)
+    device_keys = {f.name for f in dataclasses.fields(DeviceConfig)}  # name and matching are both
+    sections = sorted(set(data) & ({f.name for f in dataclasses.fields(Profile)} | {"base"}) - device_keys)
+    if sections:
+        raise ProfileError(f"{path}: a profile (sections {', '.join(sections)}), not a device cost model (hierloc calibrate writes those)")
+    try:
+        device = _build(DeviceConfig, data, "")
+        _check_ranges(device)
+        device.validate()
+    except ProfileError as error:
+        raise ProfileError(_cap(f"{path}: {error}")) from None
+    return device
 
 
 def _load(path: Path, chain: list[Path]) -> Profile:

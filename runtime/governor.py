@@ -34,18 +34,19 @@ The clock is injectable (``clock=``, seconds, monotonic), so decisions are teste
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 
 import numpy as np
 
-from .config import DeviceConfig, GovernorSetting, Profile, ProfileError, load_profile
+from .config import DeviceConfig, GovernorSetting, Profile, ProfileError
+from .config import load_device as config_load_device
 
 log = logging.getLogger("hierloc")
 
 COST_STAGES = ("front", "clustering", "matching", "pnp")  # the cost model's stages (front: network beside the features)
 MIN_POSE_ITERATIONS = 50  # fewer P3P samples than this rarely find a pose at 30 % inliers
-DEFAULT_DEVICE = "x86-2core"
 
 #: The paper's Jetson TX2 numbers (Sarlin et al. 2018, Tables 3 and 5): a labelled reference for
 #: reports, never used as this device's model.
@@ -58,21 +59,18 @@ PAPER_TX2 = {
 
 
 def load_device(profile: Profile) -> DeviceConfig:
-    """The profile's device model, else the one of ``governor.device``, else the shipped x86 one."""
+    """The device cost model the governor plans with: the profile's in memory (tests,
+    benchmarks), else the device file ``governor.device`` names. None is refused: a governor
+    planning with another machine's costs would miss every budget without saying why."""
     if profile.device is not None:
         return profile.device
-    name = profile.governor.device or DEFAULT_DEVICE
-    other = load_profile(name)
-    if other.device is None:
-        raise ProfileError(f"governor.device: profile {name!r} has no device section (run hierloc calibrate)")
     if not profile.governor.device:
-        log.warning(
-            "profile %r has no device cost model: using %r (%s); calibrate this device with hierloc calibrate",
-            profile.name,
-            name,
-            other.device.source,
+        raise ProfileError(
+            f"profile {profile.name!r}: a frame budget needs this device's cost model (governor.device): measure it with "
+            "`hierloc calibrate --map M --images DIR --queries LIST --out devices/BOARD.yaml` and pass --device "
+            "devices/BOARD.yaml (on a 2-core x86 like the one it was measured on: --device x86-2core)"
         )
-    return other.device
+    return config_load_device(profile.governor.device)
 
 
 class CostModel:
@@ -267,13 +265,20 @@ class Governor:
         self._frames_at_setting += 1
 
 
-def budget_profile(profile: Profile, budget_ms: float | None) -> Profile:
-    """``--budget MS`` of replay and serve: the governor on at that budget (``None``: as it is)."""
+def budget_profile(profile: Profile, budget_ms: float | None, device: str | None = None) -> Profile:
+    """``--budget MS [--device D]`` of replay and serve: the governor on at that budget with that
+    device cost model (``None``: as the profile has it). The device file is read here, so a bad
+    one is refused before any work."""
+    if device:
+        config_load_device(device)
+        profile = profile.replace(governor={"device": str(device)})
     if budget_ms is None:
         return profile
-    if not budget_ms > 0:
+    if not math.isfinite(budget_ms) or not budget_ms > 0:
         raise ValueError(f"--budget must be > 0 ms, got {budget_ms}")
-    return profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
+    profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
+    load_device(profile)  # refused now, not at the first frame
+    return profile
 
 
 # --- the frame's budget, as the localizer sees it ----------------------------------------------

@@ -91,6 +91,7 @@ def replay(
     progress: bool = True,
     localizer=None,
     budget_ms: float | None = None,
+    device: str | None = None,
 ) -> dict:
     """Localize every query, writing ``out_path`` (JSON lines) and ``report_path``; returns the report.
 
@@ -117,7 +118,7 @@ def replay(
         if prior not in PRIOR_SOURCES:
             raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
         profile = profile.replace(localizer={"prior": prior})
-    profile = budget_profile(profile, budget_ms)
+    profile = budget_profile(profile, budget_ms, device)
     prior = profile.localizer.prior
     if isinstance(camera, str):
         camera = Camera.from_string(camera)

@@ -306,7 +306,7 @@ def serve_profile(args):
         profile = profile.replace(localizer={"prior": args.prior})
     from .governor import budget_profile
 
-    return budget_profile(profile, getattr(args, "budget", None))
+    return budget_profile(profile, getattr(args, "budget", None), getattr(args, "device", None))
 
 
 def warm_localizer(map, profile, camera):

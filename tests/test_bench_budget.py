@@ -7,9 +7,9 @@ import json
 import pytest
 
 from hierloc.bench import main as bench_main
-from hierloc.calibrate import DEFAULT_GRID, _fit, write_device_profile
+from hierloc.calibrate import DEFAULT_GRID, _fit, write_device_file
 from hierloc.cli import main as hierloc_main
-from hierloc.config import ProfileError, load_profile, to_dict
+from hierloc.config import ProfileError, load_device, load_profile
 
 
 def test_device_table_round_trips_through_the_loader(tmp_path):
@@ -17,26 +17,25 @@ def test_device_table_round_trips_through_the_loader(tmp_path):
 
     table = device()
     path = tmp_path / "board.yaml"
-    write_device_profile(path, table, "default", "board", "hierloc calibrate ...")
-    loaded = load_profile(path)
-    assert loaded.name == "board" and loaded.device == table
-    assert to_dict(loaded)["device"] == dataclasses.asdict(table)
-    assert loaded.matching.epsilon == load_profile("default").matching.epsilon  # the base's keys kept
+    write_device_file(path, table, "hierloc calibrate ...")
+    loaded = load_device(path)
+    assert loaded == table and dataclasses.asdict(loaded) == dataclasses.asdict(table)
+    assert "--device THIS_FILE" in path.read_text()
     text = path.read_text().replace("recall: 0.8", "recall: 2.0")
     path.write_text(text)
-    with pytest.raises(ProfileError, match=r"board\.yaml.*device\.settings\[1\]\.recall"):
-        load_profile(path)
+    with pytest.raises(ProfileError, match=r"board\.yaml: settings\[1\]\.recall"):
+        load_device(path)
     path.write_text(text.replace("recall: 2.0", "recal: 0.8"))
     with pytest.raises(ProfileError, match="unknown key"):
-        load_profile(path)
+        load_device(path)
 
 
 def test_shipped_x86_profile_loads_with_a_governor_ladder():
     from hierloc.governor import Governor
 
     profile = load_profile("x86-2core")
-    assert profile.device is not None and not profile.device.reference_only
-    assert len(profile.device.settings) >= 5
+    device = load_device(profile.governor.device)
+    assert not device.reference_only and len(device.settings) >= 5
     governor = Governor(profile.replace(governor={"enabled": True, "frame_budget_ms": 100.0}))
     recalls = [s.recall for s in governor.settings]
     assert recalls == sorted(recalls, reverse=True)
@@ -81,26 +80,26 @@ def dataset_args(root, map_dir) -> list[str]:
 def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     root, map_dir = templering
     data = dataset_args(root, map_dir)
-    profile_path = tmp_path / "profiles" / "here.yaml"
-    assert bench_main(["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(profile_path)]) == 0
+    device_path = tmp_path / "devices" / "here.yaml"
+    assert hierloc_main(["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(device_path)]) == 0
     report = json.loads(capsys.readouterr().out)
-    profile = load_profile(profile_path)
-    assert profile.device.name == "here" and len(profile.device.settings) == len(DEFAULT_GRID)
-    assert report["device"] == to_dict(profile)["device"]
+    d = load_device(device_path)
+    assert d.name == "here" and len(d.settings) == len(DEFAULT_GRID)
+    assert report["device"] == dataclasses.asdict(d)
     # the fit may put the features' cost on any of its terms (two frames, a busy machine): the
     # model's cost of a 640x480 frame with 1,000 keypoints must be positive
-    d = profile.device
     assert d.network_ms > 0 and d.features_base_ms + 0.3072 * d.features_per_mpixel_ms + d.features_per_kkeypoint_ms > 0
-    assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in profile.device.settings)
+    assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in d.settings)
 
     out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"
-    assert hierloc_main(["replay", *data, "--profile", str(profile_path), "--budget", "40", "--out", str(out), "--report", str(rep)]) == 0
+    args = ["replay", *data, "--budget", "40", "--device", str(device_path), "--out", str(out), "--report", str(rep)]
+    assert hierloc_main(args) == 0
     report = json.loads(rep.read_text())
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert report["budget_ms"] == 40.0 and 0.0 <= report["over_budget_fraction"] <= 1.0
     assert report["over_budget_fraction"] == sum(r["timings_ms"]["total"] > 40.0 for r in lines) / len(lines)
     assert sum(run["frames"] for run in report["settings_over_time"]) == len(lines) == 24
-    knobs = {tuple(s.knobs()) for s in profile.device.settings}
+    knobs = {tuple(s.knobs()) for s in d.settings}
     for line in lines:
         assert tuple(line["setting"].values()) in knobs and "total" in line["timings_ms"]
 
@@ -159,7 +158,7 @@ def test_serve_with_budget_records_settings(templering, tmp_path):
     )
     assert status == 0
     lines = [json.loads(line) for line in out.read_text().splitlines()]
-    knobs = {tuple(s.knobs()) for s in load_profile("x86-2core").device.settings}
+    knobs = {tuple(s.knobs()) for s in load_device("x86-2core").settings}
     assert len(lines) == 3
     for line in lines:
         assert tuple(line["setting"].values()) in knobs and line["timings_ms"]["total"] > 0
@@ -197,7 +196,7 @@ def test_budget_report_and_plot(templering, tmp_path, capsys):
     # with no room, the governor runs the cheapest setting of the ladder
     import ast
 
-    smallest = min(s.resize_max for s in load_profile("x86-2core").device.settings)
+    smallest = min(s.resize_max for s in load_device("x86-2core").settings)
     used = [ast.literal_eval(key) for key in runs["1 ms"]["settings_used"]]
     assert used and all(knobs[2] == smallest for knobs in used)
     try:

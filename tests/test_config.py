@@ -1,6 +1,6 @@
 import pytest
 
-from hierloc.config import Profile, ProfileError, load_profile
+from hierloc.config import Profile, ProfileError, load_device, load_profile
 
 
 def test_default_profile_is_the_dataclass_defaults_with_the_papers_n_and_epsilon():
@@ -22,7 +22,8 @@ def test_shipped_profiles_load_and_inherit():
     # the paper's TX2 table is a reference, not a device model: no governor until calibrated
     assert not jetson.governor.enabled and jetson.device is None and jetson.retrieval.providers[0] == "tensorrt"
     x86 = load_profile("x86-2core")
-    assert x86.device is not None and x86.device.name == "x86-2core" and x86.matching == load_profile("default").matching
+    assert x86.device is None and x86.governor.device == "x86-2core" and x86.matching == load_profile("default").matching
+    assert load_device(x86.governor.device).name == "x86-2core"  # the device table: a file of its own
 
 
 def test_unknown_key_names_file_and_key(tmp_path):
@@ -119,3 +120,38 @@ def test_choices_and_rules_are_checked_for_sections_made_in_code():
     assert {rule.name for rule in PROFILE_RULES} >= {"descriptor scales are XFeat's", "the direct rung matches medoids"}
     with pytest.raises(ProfileError, match="descriptor_scales applies to features.kind xfeat only"):
         profile.replace(build={"descriptor_scales": [0.5]})
+
+
+# --- device cost models: files of their own (profiles/devices/*.yaml) ---------------------------
+def test_a_profile_with_a_device_section_is_refused_with_the_way_out(tmp_path):
+    path = tmp_path / "board.yaml"
+    path.write_text("base: default\ndevice:\n  name: board\n  network_ms: 10\n")
+    with pytest.raises(ProfileError, match=r"board\.yaml: device: a device cost model is a file of its own.*governor\.device"):
+        load_profile(path)
+
+
+def test_load_device_refuses_a_profile_an_unknown_name_and_bad_values(tmp_path):
+    with pytest.raises(ProfileError, match=r"device 'nope': name a shipped device \(x86-2core\) or a \.yaml file"):
+        load_device("nope")
+    profile = tmp_path / "p.yaml"
+    profile.write_text("base: default\nfeatures:\n  max_keypoints: 1000\n")
+    with pytest.raises(ProfileError, match=r"p\.yaml: a profile \(sections base, features\), not a device cost model"):
+        load_device(profile)
+    bad = tmp_path / "d.yaml"
+    bad.write_text("name: d\nnetwork_ms: -1\n")
+    with pytest.raises(ProfileError, match=r"d\.yaml: stage costs must be >= 0"):
+        load_device(bad)
+    bad.write_text("name: d\nnetwork_msec: 1\n")
+    with pytest.raises(ProfileError, match=r"d\.yaml: top level: unknown key"):
+        load_device(bad)
+
+
+def test_a_budget_without_a_device_is_refused_not_planned_with_another_machines_costs():
+    from hierloc.governor import budget_profile
+
+    with pytest.raises(ProfileError, match=r"profile 'default': a frame budget needs this device's cost model.*hierloc calibrate"):
+        budget_profile(load_profile("default"), 40.0)
+    planned = budget_profile(load_profile("default"), 40.0, "x86-2core")
+    assert planned.governor.enabled and planned.governor.device == "x86-2core" and planned.governor.frame_budget_ms == 40.0
+    with pytest.raises(ProfileError, match="name a shipped device"):
+        budget_profile(load_profile("default"), 40.0, "elsewhere")

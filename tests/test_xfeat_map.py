@@ -278,8 +278,10 @@ def test_templering_xfeat_map_and_localization(templering_xfeat, capsys, tmp_pat
 def test_governor_resolutions_are_refused_with_xfeat():
     """XFeat runs fixed-size graphs: a governor that changes resize_max is refused when the
     localizer is made, not on the frame that needs a missing graph."""
+    from hierloc.config import load_device
+
     profile = load_profile("x86-2core")
-    assert {s.resize_max for s in profile.device.settings} - {profile.features.resize_max}  # the ladder moves it
+    assert {s.resize_max for s in load_device("x86-2core").settings} - {profile.features.resize_max}  # the ladder moves it
     xfeat = profile.replace(features={"kind": "xfeat", "root_sift": False}, governor={"enabled": True}, localizer={"prior": "oracle"})
     xfeat_map = tiny_map("xfeat", unit_rows(np.random.default_rng(5), 5))
     with pytest.raises(ValueError, match="XFeat runs fixed-size graphs.*keep every governor setting at resize_max 640"):
