@@ -110,7 +110,7 @@ def test_localizes_templering_queries(templering, localizer):
 def test_map_without_freak_is_refused(templering):
     built = templering[0]
     arrays = {k: v for k, v in built.arrays.items() if k != "points_freak"}
-    without = Map(built.keyframe_names, built.cameras, arrays, built.units, dict(built.metadata))
+    without = Map(built.keyframe_names, built.cameras, arrays, built.units, dict(built.metadata), descriptor=built.descriptor)
     with pytest.raises(ValueError, match="points_freak"):
         DirectFreakLocalizer(without, load_profile("default"))
 

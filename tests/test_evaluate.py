@@ -97,7 +97,7 @@ def test_method_registry():
 def test_unavailable_methods_are_skipped_with_the_reason(small, tmp_path):
     built = small[0]
     arrays = {k: v for k, v in built.arrays.items() if k not in ("points_freak", "keyframe_global_pca")}
-    bare = Map(built.keyframe_names, built.cameras, arrays, built.units, dict(built.metadata))
+    bare = Map(built.keyframe_names, built.cameras, arrays, built.units, dict(built.metadata), descriptor=built.descriptor)
     assert "points_freak" in METHODS["direct_freak"].available(bare)[1]
     assert not METHODS["mnv_sift"].available(bare)[0]
     report = evaluate(
