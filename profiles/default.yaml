@@ -1,13 +1,14 @@
-# The default profile: the paper's retrieval and places (N = 10 prior frames, epsilon = 3), 640 px
-# queries, with issue 8's matching and pose (measured against the hloc-style reference; the
-# paper's pipeline is the `paper` profile). The dataclass defaults (hierloc.config.Profile()) are
-# this file, so a profile without `base:` runs what this one does (a test keeps them equal).
+# The default profile: the paper's retrieval (N = 10 prior frames, epsilon = 3), 640 px queries,
+# with the matching, pose and places measured best against the hloc-style reference (the paper's
+# pipeline is the `paper` profile). The dataclass defaults (hierloc.config.Profile()) are this
+# file, so a profile without `base:` runs what this one does (a test keeps them equal). Why each
+# value: docs/DECISIONS.md, by field.
 name: default
 features:
   max_keypoints: 2000
   resize_max: 640
   max_image_pixels: 16777216  # 16 MP: larger images are refused from their header, before decoding
-  root_sift: true  # option 2, alone on the paper's pipeline: templering R@5mm 0.83 -> 0.92; the map records it
+  root_sift: true  # the map records it (docs/DECISIONS.md: features.root_sift)
 retrieval:
   model: default
   providers: [tensorrt, cuda, cpu]
@@ -20,33 +21,26 @@ retrieval:
 matching:
   epsilon: 3.0
   ratio: 0.8
-  descriptors: medoid  # option 1: per-observation matching cost 2-5x the matching time for no recall here
-  rule: mutual  # option 5, alone: templering R@2/5/10mm 0.71/0.83/0.96 -> 0.75/0.92/1.0
-  # exact BLAS search while the place has <= 250 x FLANN checks points (16,000 at epsilon 3): with the mutual check
-  # the approximate path (trees built per frame + the reverse check) was slower than exact up to ~10k points on real
-  # RootSIFT (5k: 170 vs 114 ms; 20k: 365 vs 470 ms, 4 trees, README "Matching and epsilon"); the ratio test's crossover is 100
-  exact_points_per_check: 250
+  descriptors: medoid
+  rule: mutual
+  exact_points_per_check: 250  # exact search up to 250 x FLANN checks points (16,000 at epsilon 3)
 pose:
-  solver: usac  # option 3: PROSAC-ordered USAC in rounds, capped (see hierloc.pose)
-  reprojection_error_px: 12.0  # hloc's; wins on templering with the annealed refinement below
-  refine_anneal_px: 0.75  # LM refits within 6, 3, 1.5, 0.75 px: templering R@2/5mm 0.79/0.92 (to 1.5 px), 0.92/0.96 (to 0.75)
-  round_iterations: 1000  # clock read every 1,000 iterations (~5 ms here): PnP p95 39 vs 67 ms at 250 (load 13)
-  max_time_ms: 20.0  # time cap of the PnP rounds (a hopeless place); a round on 300 matches is ~1.3 ms here
+  solver: usac
+  reprojection_error_px: 12.0
+  refine_anneal_px: 0.75
+  round_iterations: 1000
+  max_time_ms: 20.0
   min_inliers: 12
 localizer:
   prior: retrieval
-  place_loop: pooled  # option 4: one PnP over all places' matches; the acceptance test: accept_min_*
+  place_loop: pooled
   concurrent: true  # the network in a thread beside SIFT
-  # Issue 18: places grown through the covisibility graph (the paper's policy: places: paper).
-  # tum_rpy (358 keyframes, 2,327 points, 120 queries), Recall @ 10 cm, paper -> grown (80 keyframes):
-  # MNV+SIFT 94.2 -> 95.8 %, Perfect+SIFT 90.8 -> 95.8 %, Direct+SIFT 97.5 %; points matched p50
-  # 197 -> 2,057. At 40 keyframes: 95.0 / 95.0 % at 1,469 points.
-  places: grown
-  place_points: 4000  # kitti07 (7,647 points): 100 % at 4,000 as at the paper's ~1,400 and at the whole map
+  places: grown  # the paper's policy: places: paper
+  place_points: 4000
   place_max_keyframes: 80
-  place_min_shared: 3  # tum_rpy's blurred keyframes hold 2-8 points: k = 20 never grows from them
-  place_min_new_points: 0.3  # near-duplicates skipped: Perfect+SIFT 93.3 -> 95.0 % (k = 3, 40 keyframes)
-  prior_candidates: 0  # diverse prior frames (30 candidates, prior_min_new_points 0.3): MNV 95.8, Perfect 94.2 %: no gain
+  place_min_shared: 3
+  place_min_new_points: 0.3
+  prior_candidates: 0
 governor:
   enabled: false
   frame_budget_ms: 451.0

@@ -122,27 +122,10 @@ class MatchingConfig:
     exact_points_per_check: int = _num(250, 0, 1_000_000)  # exact search when points <= this x FLANN checks (default.yaml)
     flann_trees: int = _num(4, 1, 64)  # randomized k-d trees of the approximate path (epsilon > 0)
     flann_checks_base: int = _num(256, 1, 1_000_000)  # approximate path: checks = base / (1 + epsilon)
-    # The dataclass defaults are profiles/default.yaml's, issue 8's measured winners; the paper's
-    # pipeline is profiles/paper.yaml. Numbers: `hierloc-bench compare`, 2 shared cores at load 5-16.
-    #
-    # What the query is matched against (issue 8, option 1): "medoid", one descriptor per 3D
-    # point; "observations", each prior keyframe's observations in turn (the map's
-    # keyframe_obs_descriptor; a track has one observation per keyframe, so the ratio test
-    # compares distinct points), the matches pooled. Measured: no gain and 2-5x the matching
-    # time (templering R@2mm 0.62 vs 0.71 on the paper's pipeline; kitti_b matching 212 vs 46 ms,
-    # same recall), so medoid stays the default.
-    descriptors: Literal["medoid", "observations"] = "medoid"
-    # Option 5: "ratio", Lowe's one-sided ratio test; "mutual", ratio test and the point's nearest
-    # query must be this query. With FLANN (epsilon > 0 above the exact limit) the forward search is
-    # approximate and the reverse check exact but restricted to the forward matches' points (hierloc.matching).
-    # Measured alone on the paper's pipeline: templering R@2/5/10mm 0.75/0.92/1.0 vs 0.71/0.83/0.96.
-    rule: Literal["ratio", "mutual"] = "mutual"
-    # BLAS threads of the exact search (numpy's OpenBLAS, process-wide, via threadpoolctl); 0 = auto:
-    # 1 when the network runs beside the local features (localizer.concurrent with the retrieval
-    # prior), else the library's default. OpenBLAS's idle workers spin after each matmul: on 2 cores
-    # they took the cores of the next frame's network and features (templering, XFeat: network 28 ->
-    # 56 ms, features 34 -> 62 ms p50), while one thread made matching 15 % slower.
-    blas_threads: int = _num(0, 0, 1024)
+    # Why each default is what it is (measured): docs/DECISIONS.md, by field.
+    descriptors: Literal["medoid", "observations"] = "medoid"  # one descriptor per 3D point, or each prior keyframe's observations
+    rule: Literal["ratio", "mutual"] = "mutual"  # Lowe's ratio test, or it and the point's nearest query must be this one
+    blas_threads: int = _num(0, 0, 1024)  # threads of the exact search's BLAS; 0: 1 beside the network, else the library's
 
     def validate(self) -> None:
         """Each field's range is its check (``_num``)."""
@@ -150,30 +133,16 @@ class MatchingConfig:
 
 @dataclass
 class PoseConfig:
-    # p3p: OpenCV P3P RANSAC (the paper; runs to its cap on a hard place: templering PnP p95
-    # 246 ms when every place is tried); magsac: solvePnPRansac's USAC_MAGSAC preset; usac:
-    # cv2.UsacParams with the PROSAC sampler over the matches sorted by ratio-test quality, MSAC
-    # score, LSQ polish (no inner LO: 8.9 vs 1.3 ms a round, same inliers), run in rounds under an
-    # iteration and a time cap (see hierloc.pose).
-    solver: Literal["p3p", "magsac", "usac"] = "usac"
-    # RANSAC threshold in working-resolution pixels (640 px). Without annealed refinement 4 px
-    # won on templering (object scale: usac R@2mm 0.75 at 4 px, 0.58 at 8, 0.54 at 12); with it
-    # (refine_anneal_px) 12 px wins there (0.79/0.92/1.0 vs 0.79/0.88/1.0 at 8) and is hloc's;
-    # herzjesu's median error is 3.3 mm at 8 px and 3.5 at 12, kitti_b and virtual_gallery are
-    # within 0.1 mm: 12 px in the default profile.
-    reprojection_error_px: float = _num(12.0, 0.0, 100.0, above=True)
+    # Why each default is what it is (measured): docs/DECISIONS.md, by field.
+    solver: Literal["p3p", "magsac", "usac"] = "usac"  # P3P RANSAC (the paper), USAC_MAGSAC, or PROSAC-ordered USAC in rounds
+    reprojection_error_px: float = _num(12.0, 0.0, 100.0, above=True)  # RANSAC threshold, working-resolution pixels
     iterations: int = _num(10_000, 1, 1_000_000)  # cap over all rounds
     confidence: float = _num(0.9999, 0.0, 1.0, above=True, below=True)  # OpenCV asserts 0 < confidence < 1
     min_inliers: int = _num(12, 4, 100_000)
     refine: bool = True
-    # > 0: further LM fits on the inliers within T/2, T/4, ... down to this (a robust fit, as
-    # pycolmap's Cauchy-loss refinement): templering at 12 px R@2/5mm 0.58/0.75 without, 0.79/0.92
-    # down to 1.5 px, 0.92/0.96 down to 0.75 px (hloc-style reference: 0.83/0.96).
-    refine_anneal_px: float = _num(0.75, 0.0, 100.0)  # 0: off
-    # usac: iterations per round; the clock is read between rounds (~5 ms here: PnP p95 39 vs 67 ms at 250, load 13)
-    round_iterations: int = _num(1000, 1, 1_000_000)
-    # usac: time cap of one place's PnP (0: none; a round on 300 matches is ~1.3 ms here); the frame deadline also applies
-    max_time_ms: float = _num(20.0, 0.0, 1e6)
+    refine_anneal_px: float = _num(0.75, 0.0, 100.0)  # further LM fits on the inliers within T/2, T/4, ... down to this; 0: off
+    round_iterations: int = _num(1000, 1, 1_000_000)  # usac: iterations per round (the clock is read between rounds)
+    max_time_ms: float = _num(20.0, 0.0, 1e6)  # usac: time cap of one place's PnP (0: none); the frame deadline also applies
 
     def validate(self) -> None:
         """Each field's range is its check (``_num``)."""
@@ -182,29 +151,15 @@ class PoseConfig:
 @dataclass
 class LocalizerConfig:
     prior: PriorSource = "retrieval"
-    # Option 4. first: the first place whose pose passes the acceptance test ends the search (the
-    # paper); best: every place is tried, the accepted pose with the most inliers wins; pooled:
-    # the matches of all places go into one PnP (hloc's pose_from_cluster over all prior frames).
-    # Measured: same recall on every dataset (templering 1.8-2.1 places per query); PnP p95 on
-    # templering: best 246 ms (P3P on the wrong places), pooled 6.7, first 3.5 ms: pooled is
-    # the default (one PnP, bounded by the caps, and no wrong first place can win).
-    place_loop: Literal["first", "best", "pooled"] = "pooled"
+    # Why each default is what it is (measured): docs/DECISIONS.md, by field.
+    place_loop: Literal["first", "best", "pooled"] = "pooled"  # first valid place (the paper), best of all, or one PnP over all
     max_places: int = _num(0, 0, 10_000)  # 0: no limit
-    # Acceptance test of a pose: at least accept_min_inliers inliers (pose.min_inliers applies
-    # too) and inliers / matches of at least accept_min_inlier_ratio.
-    accept_min_inliers: int = _num(12, 4, 100_000)
-    accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)
+    accept_min_inliers: int = _num(12, 4, 100_000)  # a pose is accepted with this many inliers (and pose.min_inliers)
+    accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)  # ... and inliers / matches of at least this
     concurrent: bool = True  # run the retrieval network in a thread beside the local features (both release the GIL)
-    # Direct matching as a rung (issue 18): "direct" matches the query against every map point when
-    # every place failed, if the frame's budget predicts it fits (the governor's cost model; without
-    # a governor, while the deadline has not passed); "none": the paper's hierarchy alone.
-    fallback: Literal["none", "direct"] = "none"
-    # Direct first, no prior and no places, when the map has at most this many points (0: never):
-    # a small map is matched whole faster than it is searched place by place.
-    direct_max_points: int = _num(0, 0, 100_000_000)
-    # Issue 18, places measured in what they cover (hierloc.clustering says how). paper: the
-    # connected components of the prior frames; grown: those grown through the covisibility graph.
-    places: PlacePolicy = "grown"
+    fallback: Literal["none", "direct"] = "none"  # direct: every map point when every place failed, if the budget fits it
+    direct_max_points: int = _num(0, 0, 100_000_000)  # direct first (no prior, no places) on maps of at most this many points
+    places: PlacePolicy = "grown"  # paper: the prior frames' connected components; grown: grown through the covisibility graph
     place_points: int = _num(4000, 1, 10_000_000)  # grown: a place stops growing before it would exceed this many points
     place_max_keyframes: int = _num(80, 1, 1_000_000)  # grown: ... or when it holds this many keyframes
     place_min_shared: int = _num(3, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
@@ -396,30 +351,19 @@ class BuildConfig:
     resize_max: int | None = _num(None, 64, 16384)  # longer side for map features; None: the profile's (query) size
     num_pairs: int = _num(5, 1, 1000)  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
     max_view_angle_deg: float = _num(60.0, 0.0, 180.0)  # optical axes further apart than this do not overlap
-    # Pairs for triangulation angle (issue 18): per keyframe, this many more partners whose views
-    # overlap and whose baseline at the scene depth (from the nearest pairs' matches) comes closest
-    # to wide_pair_angle_deg; 0: nearest centres only (the old rule).
-    num_wide_pairs: int = _num(5, 0, 1000)
-    wide_pair_angle_deg: float = _num(4.0, 0.0, 90.0)
+    num_wide_pairs: int = _num(5, 0, 1000)  # more partners per keyframe chosen for triangulation angle (docs/DECISIONS.md)
+    wide_pair_angle_deg: float = _num(4.0, 0.0, 90.0)  # ... the angle their baseline should make at the scene depth
     min_view_overlap: float = _num(0.5, 0.0, 1.0)  # fraction of a keyframe's view the partner sees (far points)
     ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio (on L2 distances)
     epipolar_px: float = _num(2.0, 0.0, 100.0)  # Sampson distance to the known epipolar geometry
     max_reprojection_px: float = _num(2.0, 0.0, 100.0)  # per observation, at the working resolution
     min_triangulation_angle_deg: float = _num(1.5, 0.0, 90.0)  # the widest pair of rays of a point
     refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
-    # Robust initialisation (issue 18): each track's point from the two-view sample with the most
-    # inliers, its leftovers tried as further points up to this many per track; 0: a DLT over
-    # every observation of the track, then per-observation drops (the old rule).
-    max_points_per_track: int = _num(3, 0, 100)
+    max_points_per_track: int = _num(3, 0, 100)  # points per track from its best two-view samples; 0: one DLT over all
     triangulation_samples: int = _num(100, 1, 100000)  # two-view samples tried per point (all pairs below this)
     freak: bool = True  # FREAK per point (points_freak), for the Direct+FREAK baseline
-    # Every observation's descriptor (keyframe_obs_descriptor, 128 bytes each) for
-    # matching.descriptors: observations (issue 8, option 1).
-    observation_descriptors: bool = True
-    # XFeat only (issue 13): each point also described with its keyframes shrunk by these factors
-    # (points_descriptor_scaled), and the query matched against every scale. XFeat is single-scale:
-    # queries that saw virtual_gallery's walls at 0.64-0.77x their keyframes' scale failed with one
-    # scale; SIFT's scale space covers this by itself.
+    observation_descriptors: bool = True  # every observation's descriptor (keyframe_obs_descriptor), for matching.descriptors: observations
+    # XFeat only: each point also described with its keyframes shrunk by these factors (docs/DECISIONS.md)
     descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
 
     def validate(self) -> None:
