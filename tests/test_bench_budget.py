@@ -104,24 +104,12 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
         assert tuple(line["setting"].values()) in knobs and "total" in line["timings_ms"]
 
 
-def test_budget_flag_is_validated(templering, tmp_path, capsys):
-    root, map_dir = templering
-    status = hierloc_main(
-        [
-            "replay",
-            "--map",
-            str(map_dir),
-            "--images",
-            str(root / "images"),
-            "--queries",
-            str(root / "queries_with_intrinsics.txt"),
-            "--budget",
-            "-5",
-            "--out",
-            str(tmp_path / "p.jsonl"),
-        ]
-    )
-    assert status == 2 and "--budget must be > 0" in capsys.readouterr().err
+@pytest.mark.parametrize("value", ["-5", "0", "nan", "inf"])
+def test_budget_flag_is_validated_before_any_work(tmp_path, capsys, value):
+    """Checked before the map is read: no map needed (the one named does not exist)."""
+    args = ["replay", "--map", str(tmp_path / "no-map"), "--images", str(tmp_path), "--camera", "PINHOLE 64 48 50 50 32 24"]
+    assert hierloc_main([*args, "--budget", value, "--out", str(tmp_path / "p.jsonl")]) == 2
+    assert "--budget must be > 0" in capsys.readouterr().err
 
 
 def test_serve_with_budget_records_settings(templering, tmp_path):

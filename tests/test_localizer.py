@@ -251,7 +251,13 @@ def test_deadline_stops_the_place_loop(synthetic, profile):
     assert result.places_tried == 2
     result = localizer.localize(image, camera, prior_frames=prior, deadline=-1.0)  # already passed
     assert result.places_tried == 1
-    assert result.success or "deadline passed" in result.reason
+    # the same as trying only the first place: its pose, or its failure and why the search stopped
+    single = Localizer(map, best.replace(localizer={"max_places": 1}), clock=lambda: now[0]).localize(image, camera, prior_frames=prior)
+    assert single.places_tried == 1 and result.success == single.success
+    if single.success:
+        np.testing.assert_allclose(result.world_from_camera, single.world_from_camera)
+    else:
+        assert "deadline passed after 1 place(s)" in result.reason
 
 
 def test_map_descriptor_checks(synthetic, profile):
