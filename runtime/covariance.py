@@ -9,14 +9,12 @@ variance per coordinate, the covariance is ``sigma^2 (J^T J)^-1``.
 The order ``(x, y, z, rotation about X, rotation about Y, rotation about Z)`` and the world-fixed
 axes are those of ROS ``geometry_msgs/PoseWithCovariance`` in the ``map`` frame, so the matrix
 goes into the message as it is. Units: map units and radians. Pixels are pinhole pixels: with a
-distorted camera, undistort the 2D points first (``undistort`` below).
+distorted camera, undistort the 2D points first (:func:`hierloc.geometry.undistort_points`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-from .geometry import undistort_points
 
 
 def skew_batch(v: np.ndarray) -> np.ndarray:
@@ -69,8 +67,3 @@ def pose_covariance(world_from_camera: np.ndarray, K: np.ndarray, points_2d: np.
         return None
     covariance = sigma2 * np.linalg.inv(information)
     return 0.5 * (covariance + covariance.T)
-
-
-def undistort(points_2d: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.ndarray:
-    """Pixels of a distorted camera -> the pinhole pixels of the same K: :func:`hierloc.geometry.undistort_points`."""
-    return undistort_points(points_2d, K, distortion)

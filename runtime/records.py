@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from .covariance import pose_covariance, undistort
+from .covariance import pose_covariance
 from .formats.poses import make_record
-from .geometry import pose_error
+from .geometry import pose_error, undistort_points
 from .log import get_logger
 
 log = get_logger("records")
@@ -43,7 +43,7 @@ def covariance_of(result) -> np.ndarray | None:
     if not result.success or points_2d is None or camera is None:
         return None
     K = camera.K
-    return pose_covariance(result.world_from_camera, K, undistort(points_2d, K, camera.distortion), result.inlier_points_3d)
+    return pose_covariance(result.world_from_camera, K, undistort_points(points_2d, K, camera.distortion), result.inlier_points_3d)
 
 
 def frame_record(localizer, frame_index: int, name: str, capture_time: float, result=None, reason: str = "", dropped: int = 0) -> dict:

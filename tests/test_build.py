@@ -81,19 +81,19 @@ def test_undistort_keypoints_inverts_opencv_distortion():
 
 
 def test_one_undistortion_rule_for_build_and_covariance():
-    """build.undistort_keypoints and covariance.undistort are geometry.undistort_points: converged in the corners."""
+    """build.undistort_keypoints is geometry.undistort_points (the one rule, which the pose
+    covariance uses too): converged in the corners."""
     import cv2
 
-    from hierloc.covariance import undistort
     from hierloc.geometry import undistort_points
 
     camera = Camera("OPENCV", 640, 480, (500.0, 498.0, 320.5, 240.5, -0.3, 0.1, 0.001, -0.0005))
     corners = np.array([[-0.62, -0.46, 1.0], [0.62, 0.46, 1.0], [0.6, -0.45, 1.0]])  # the image's corners
     distorted, _ = cv2.projectPoints(corners, np.zeros(3), np.zeros(3), camera.K, camera.distortion)
     pinhole, _ = project(np.eye(4), camera.K, corners)
-    for result in (undistort(distorted[:, 0], camera.K, camera.distortion), undistort_keypoints(distorted[:, 0], camera)):
-        np.testing.assert_allclose(result, undistort_points(distorted[:, 0], camera.K, camera.distortion))
-        np.testing.assert_allclose(result, pinhole, atol=1e-6)
+    result = undistort_keypoints(distorted[:, 0], camera)
+    np.testing.assert_allclose(result, undistort_points(distorted[:, 0], camera.K, camera.distortion))
+    np.testing.assert_allclose(result, pinhole, atol=1e-6)
 
 
 def test_epipolar_distance_of_known_pose():
