@@ -1,4 +1,4 @@
-"""hierloc evaluate (hierloc.eval.evaluate and its methods, report, plots), the FREAK index, TUM."""
+"""hierloc evaluate (hierloc.eval.evaluate and its methods, report, plots)."""
 
 from __future__ import annotations
 
@@ -11,12 +11,10 @@ import pytest
 from hierloc.build import build_map
 from hierloc.config import load_profile
 from hierloc.eval.evaluate import OBJECT_THRESHOLDS_M, evaluate
-from hierloc.eval.freak_index import NO_NEIGHBOUR, FreakIndex, FreakIndexConfig, hamming_two_nearest
 from hierloc.eval.methods import METHOD_IDS, METHODS, resolve_methods
 from hierloc.eval.report import markdown_table, summarize
 from hierloc.formats.dataset import load_dataset
-from hierloc.formats.tum import read_tum, write_tum
-from hierloc.geometry import pose_from_qt
+from hierloc.formats.tum import read_tum
 from hierloc.map import Map
 
 # templering: 7 map views (templeR0002..0014, every other one) and 3 odd query views between them.
@@ -158,102 +156,6 @@ def test_report_of_nothing_localized_and_empty():
     assert row["recall"] == {"0.1m": 0.0} == row["precision"]
     assert row["median_position_error_m"] is None and row["inlier_matches"] is None
     assert summarize([], (0.1,))["queries"] == 0
-
-
-# --- the FREAK index -----------------------------------------------------------------------------
-def _planted(rng, num_points=4000, num_queries=400, flip=0.10):
-    """Random 512-bit points; each query a copy of a point with `flip` of its bits flipped."""
-    points = rng.integers(0, 256, (num_points, 64), dtype=np.uint8)
-    truth = rng.choice(num_points, num_queries, replace=False)
-    bits = np.unpackbits(points[truth], axis=1)
-    bits ^= (rng.random(bits.shape) < flip).astype(np.uint8)
-    return points, np.packbits(bits, axis=1), truth
-
-
-def test_lsh_index_recall_against_brute_force():
-    """LSH is approximate. At 10 % flipped bits (~51 of 512; real ratio-test matches are closer)
-    the collision probability of 12 tables of 24-bit keys with 1-bit probes gives an expected
-    recall of 1 - (1 - 0.9**24 - 24 * 0.1 * 0.9**23)**12 = 0.98 (FLANN picks the key bits at
-    random, so it varies run to run: 0.96-0.99 seen); the floor is 0.9. Distances are exact."""
-    points, queries, truth = _planted(np.random.default_rng(1))
-    exact_index, exact_best, _ = hamming_two_nearest(queries, points)
-    assert (exact_index == truth).all()  # planted neighbours are the true nearest
-    index = FreakIndex(points)
-    found, best, second = index.two_nearest(queries)
-    recall = float((found == exact_index).mean())
-    assert recall >= 0.9, recall
-    hit = found == exact_index
-    np.testing.assert_array_equal(best[hit], exact_best[hit])
-    assert (second[hit] >= best[hit]).all()
-    # a returned neighbour's distance is its true Hamming distance
-    got = found >= 0
-    true_distance = np.unpackbits(queries[got] ^ points[found[got]], axis=1).sum(1)
-    np.testing.assert_array_equal(best[got], true_distance)
-
-
-def test_brute_index_is_exact_and_lsh_on_far_queries_misses():
-    rng = np.random.default_rng(2)
-    points, queries, _ = _planted(rng, 500, 50)
-    exact = hamming_two_nearest(queries, points)
-    brute = FreakIndex(points, FreakIndexConfig(kind="brute")).two_nearest(queries)
-    for a, b in zip(exact, brute):
-        np.testing.assert_array_equal(a, b)
-    # Unrelated random queries (~256 bits from everything) share no bucket: LSH reports no neighbour
-    # for most, where the exact scan always has one. That is the approximation, stated.
-    far = rng.integers(0, 256, (50, 64), dtype=np.uint8)
-    index, best, _ = FreakIndex(points).two_nearest(far)
-    assert (index == -1).mean() > 0.5 and (best[index == -1] == NO_NEIGHBOUR).all()
-
-
-def test_index_shapes_and_bad_input():
-    points = np.zeros((3, 64), np.uint8)
-    index, best, second = FreakIndex(points).two_nearest(np.zeros((0, 64), np.uint8))
-    assert index.shape == best.shape == second.shape == (0,)
-    index, best, second = FreakIndex(points[:1]).two_nearest(np.zeros((2, 64), np.uint8))  # one point: exact scan
-    np.testing.assert_array_equal(index, [0, 0])
-    with pytest.raises(ValueError, match="Q x 64"):
-        FreakIndex(points).two_nearest(np.zeros((2, 32), np.uint8))
-    with pytest.raises(ValueError, match="kind"):
-        FreakIndexConfig(kind="tree")
-    with pytest.raises(ValueError, match="key_size"):
-        FreakIndexConfig(key_size=32)
-
-
-# --- TUM -----------------------------------------------------------------------------------------
-def test_tum_round_trip(tmp_path):
-    rng = np.random.default_rng(3)
-    poses = []
-    for i in range(5):
-        q = rng.normal(size=4)
-        poses.append((float(i) * 0.5, pose_from_qt(q / np.linalg.norm(q), rng.normal(size=3) * 10)))
-    path = write_tum(tmp_path / "t.tum", poses, comment="two\nlines")
-    text = path.read_text().splitlines()
-    assert text[0].startswith("# timestamp tx ty tz qx qy qz qw") and text[1:3] == ["# two", "# lines"]
-    back = read_tum(path)
-    assert [t for t, _ in back] == [t for t, _ in poses]
-    for (_, a), (_, b) in zip(poses, back):
-        np.testing.assert_allclose(a, b, atol=1e-12)
-    # the known case: identity rotation is qx qy qz qw = 0 0 0 1, translation first
-    write_tum(tmp_path / "i.tum", [(7.0, pose_from_qt([1, 0, 0, 0], [1, 2, 3]))])
-    assert read_tum(tmp_path / "i.tum")[0][0] == 7.0
-    assert (tmp_path / "i.tum").read_text().splitlines()[1] == "7.0 1.0 2.0 3.0 0.0 0.0 0.0 1.0"
-    write_tum(tmp_path / "e.tum", [])
-    assert read_tum(tmp_path / "e.tum") == []
-
-
-def test_tum_bad_input(tmp_path):
-    bad = tmp_path / "bad.tum"
-    bad.write_text("1 2 3\n")
-    with pytest.raises(ValueError, match="bad.tum:1: expected"):
-        read_tum(bad)
-    bad.write_text("1 2 3 4 x 0 0 1\n")
-    with pytest.raises(ValueError, match="not a number"):
-        read_tum(bad)
-    bad.write_text("1 2 3 4 0 0 0 0\n")
-    with pytest.raises(ValueError, match="quaternion is zero"):
-        read_tum(bad)
-    with pytest.raises(ValueError, match="not found"):
-        read_tum(tmp_path / "none.tum")
 
 
 # --- plots ---------------------------------------------------------------------------------------

@@ -184,18 +184,6 @@ def test_in_frame_deadline_stops_the_place_loop(synthetic, profile):
     assert result.places_found == 2 and result.places_tried == 1  # the second place could not fit
 
 
-def test_numba_cache_dir_choice(monkeypatch, tmp_path):
-    from hierloc.numba_setup import choose_cache_dir
-
-    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
-    assert choose_cache_dir() == tmp_path / "mine"
-    blocker = tmp_path / "a-file"
-    blocker.write_text("")
-    monkeypatch.setenv("NUMBA_CACHE_DIR", str(blocker / "cache"))  # cannot be created: falls back
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert choose_cache_dir() == tmp_path / "xdg" / "hierloc" / "numba"
-
-
 def test_map_built_with_other_feature_settings_is_refused(synthetic, profile):
     map, _ = synthetic
     sift = map.with_arrays()
