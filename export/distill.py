@@ -38,7 +38,7 @@ from hierloc.atomic import write_atomic, write_json_atomic, write_npz_atomic
 from hierloc.images import IMAGE_SUFFIXES, read_image
 
 from .onnx_export import export_graph
-from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features
+from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features, to_input
 from .teacher import teacher_targets
 
 
@@ -100,12 +100,6 @@ def collect_images(folders: list[str], excluded_datasets: list[str] = (), per_fo
     if not images:
         raise ValueError(f"no images found under {folders}")
     return images
-
-
-def to_input(gray: np.ndarray) -> np.ndarray:
-    """The student's preprocessing (see :data:`student.PREPROCESSING`): 480x640 float32 [0, 255]."""
-    interpolation = cv2.INTER_AREA if gray.shape[1] > INPUT_WIDTH else cv2.INTER_LINEAR
-    return cv2.resize(gray, (INPUT_WIDTH, INPUT_HEIGHT), interpolation=interpolation).astype(np.float32)
 
 
 def augment(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -20,7 +20,7 @@ import torch
 
 from hierloc.atomic import sha256_file, write_bytes_atomic
 
-from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING
+from .student import INPUT_HEIGHT, INPUT_WIDTH, PREPROCESSING, to_input
 
 OPSET = 17  # the legacy exporter's highest; TensorRT 8.5+ (JetPack 5) parses it
 
@@ -205,8 +205,6 @@ def quantize_static_int8(
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     from hierloc.images import read_image
-
-    from .distill import to_input
 
     fp32_path, out = Path(fp32_path), Path(out)
     if not calibration_images:

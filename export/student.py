@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -205,3 +207,9 @@ class ImageNetMaxPool(nn.Module):
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         pooled = torch.amax(self.features(self.normalise_input(image)), dim=(2, 3))
         return F.normalize(pooled, dim=1)
+
+
+def to_input(gray: np.ndarray) -> np.ndarray:
+    """The student's preprocessing (see :data:`PREPROCESSING`): 480x640 float32 [0, 255]."""
+    interpolation = cv2.INTER_AREA if gray.shape[1] > INPUT_WIDTH else cv2.INTER_LINEAR
+    return cv2.resize(gray, (INPUT_WIDTH, INPUT_HEIGHT), interpolation=interpolation).astype(np.float32)
