@@ -51,9 +51,16 @@ def cmd_map_build(args) -> int:
     from .map import check_can_save
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
-    built, stats = build_map_from_colmap(
-        args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
-    )
+    if args.bag or args.trajectory:  # a recording (issue 20): keyframes chosen from the stream
+        from .recording import build_from_args
+
+        built, stats = build_from_args(args, load_profile(args.profile))
+    elif not args.colmap or not args.images:
+        raise ValueError("give --colmap MODEL --images DIR, --bag BAG --image-topic T --poses ..., or --images DIR --trajectory FILE")
+    else:
+        built, stats = build_map_from_colmap(
+            args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+        )
     built.save(args.out)
     _print_build_stats(stats, args.out)
     return 0
@@ -109,6 +116,12 @@ def cmd_demo(args) -> int:
 def cmd_replay(args) -> int:
     from .replay import replay
 
+    if args.bag:  # a recording (issue 20)
+        from .recording import replay_from_args
+
+        return _print_replay_summary(replay_from_args(args))
+    if not args.images:
+        raise ValueError("give --images DIR (with --queries or --camera), or --bag BAG --image-topic T")
     if args.camera is not None and args.queries is not None:
         raise ValueError("give --queries (a camera per query) or --camera (one for every image), not both")
     report = replay(
@@ -124,6 +137,10 @@ def cmd_replay(args) -> int:
         resume=args.resume,
         budget_ms=args.budget,
     )
+    return _print_replay_summary(report)
+
+
+def _print_replay_summary(report: dict) -> int:
     keys = ("queries", "localized", "recall", "median_position_error_m", "budget_ms", "over_budget_fraction")
     summary = {k: report[k] for k in keys if k in report}
     summary["total_ms_p50"] = report["timing_ms"]["total"]["p50"]
@@ -162,13 +179,18 @@ def _add_map_verbs(verbs) -> None:
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
 
-    p = map_verbs.add_parser("build", help="triangulate a map from images with known poses (COLMAP model)")
-    p.add_argument("--colmap", required=True, help="COLMAP model folder (text or binary) with the keyframe poses")
-    p.add_argument("--images", required=True, help="folder the model's image names are relative to")
+    p = map_verbs.add_parser("build", help="triangulate a map from images with known poses (COLMAP model, bag, trajectory)")
+    p.add_argument("--colmap", default=None, help="COLMAP model folder (text or binary) with the keyframe poses")
+    p.add_argument("--images", default=None, help="folder the model's image names (or the trajectory's images) are in")
+    p.add_argument("--camera", default=None, help='bag or trajectory: "PINHOLE W H fx fy cx cy" for every image')
     p.add_argument("--out", required=True, help="map directory to write")
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
     p.add_argument("--units", default="metres", help="units of the poses (default: metres)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
+    from .recording import add_bag_arguments, add_trajectory_arguments
+
+    add_bag_arguments(p, poses=True)
+    add_trajectory_arguments(p)
     p.set_defaults(func=cmd_map_build)
 
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")
@@ -217,16 +239,26 @@ def _add_run_verbs(verbs) -> None:
 
     p = verbs.add_parser("replay", help="localize recorded images against a map, writing poses and a report")
     p.add_argument("--map", required=True)
-    p.add_argument("--images", required=True, help="image folder")
+    p.add_argument("--images", default=None, help="image folder")
     p.add_argument("--queries", default=None, help="queries_with_intrinsics.txt (name MODEL W H params...)")
     p.add_argument("--camera", default=None, help='one camera for every image: "PINHOLE W H fx fy cx cy"')
-    p.add_argument("--gt", default=None, help="queries_gt.txt (name qw qx qy qz tx ty tz, camera_from_world)")
+    p.add_argument(
+        "--gt",
+        default=None,
+        help="queries_gt.txt (name qw qx qy qz tx ty tz, camera_from_world); with --bag: tf:PARENT:CHILD or topic:/odom",
+    )
     p.add_argument("--prior", default=None, choices=["retrieval", "oracle", "all"], help="prior frame source")
     p.add_argument("--profile", default="default")
     p.add_argument("--out", required=True, help="poses.jsonl, one JSON line per query")
     p.add_argument("--report", default=None, help="report.json")
     p.add_argument("--resume", action="store_true", help="skip queries already in --out")
     _add_budget_argument(p)
+    from .recording import add_bag_arguments
+
+    add_bag_arguments(p, poses=False)
+    p.add_argument("--calibration", default=None, help="with --bag: OpenCV YAML calibration instead of the camera_info topic")
+    p.add_argument("--out-bag", default=None, help="with --bag: write the poses into a new bag (.bag: ROS 1; else a ROS 2 folder, MCAP)")
+    p.add_argument("--out-bag-tf", action="store_true", help="with --out-bag: also /tf, FRAME -> hierloc/camera_optical")
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")
@@ -252,7 +284,8 @@ def _add_serve_verb(verbs) -> None:
     p.add_argument(
         "--source",
         default=None,
-        help="/dev/video0, v4l2:0, gst:PIPELINE, a video file, frames/%%06d.png, an image folder, or watch:DIR (the drop folder)",
+        help="/dev/video0, v4l2:0, gst:PIPELINE, a video file, frames/%%06d.png, an image folder, watch:DIR (the drop folder), "
+        "or bag:PATH?topic=/camera/image_raw (a ROS bag played at its recorded rate, or --rate)",
     )
     p.add_argument(
         "--rate",

@@ -421,6 +421,12 @@ class BuildConfig:
     # queries that saw virtual_gallery's walls at 0.64-0.77x their keyframes' scale failed with one
     # scale; SIFT's scale space covers this by itself.
     descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
+    # Keyframes chosen from a stream (a bag, an image folder with a trajectory; issue 20, hierloc.keyframes):
+    # a frame becomes a keyframe when it moved this far (map units) or turned this much (degrees) from the
+    # last keyframe, or when the last keyframe is older than keyframe_max_gap_s (0: no time rule).
+    keyframe_min_translation: float = _num(0.1, 0.0, 1e6)
+    keyframe_min_rotation_deg: float = _num(5.0, 0.0, 180.0)
+    keyframe_max_gap_s: float = _num(0.0, 0.0, 1e6)
 
     def validate(self) -> None:
         _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")

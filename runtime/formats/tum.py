@@ -34,6 +34,11 @@ def write_tum(path: str | os.PathLike, poses, comment: str = "") -> Path:
 
 def read_tum(path: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
     """``[(timestamp, world_from_camera)]``; an error names the file and line."""
+    return [(ts, T) for _, ts, T in read_tum_lines(path)]
+
+
+def read_tum_lines(path: str | os.PathLike) -> list[tuple[int, float, np.ndarray]]:
+    """``[(line number, timestamp, world_from_camera)]``; an error names the file and line."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: TUM trajectory not found")
@@ -52,5 +57,5 @@ def read_tum(path: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
         q = np.array([qw, qx, qy, qz])
         if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9 or not np.isfinite([ts, tx, ty, tz]).all():
             raise ValueError(f"{path}:{number}: pose is not finite or the quaternion is zero")
-        poses.append((ts, pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), np.array([tx, ty, tz]))))
+        poses.append((number, ts, pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), np.array([tx, ty, tz]))))
     return poses
