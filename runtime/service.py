@@ -213,6 +213,8 @@ class Service:
         record = make_record(
             frame.index, frame.name, frame.capture_time, time.time(), dropped, result, setting, covariance, reason, context=context
         )
+        if getattr(frame, "stamp", None) is not None:  # a recording's header stamp (issue 20)
+            record["stamp"] = frame.stamp
         data = encode(record)
         persisted = True
         for output in self.outputs:
@@ -353,7 +355,8 @@ def serve(args) -> int:
     from .sources import camera_from_args, open_source
 
     notify = Notifier()
-    camera = camera_from_args(args.camera, args.calibration)
+    from_bag = (args.source or "").startswith("bag:") and not (args.camera or args.calibration)
+    camera = None if from_bag else camera_from_args(args.camera, args.calibration)  # a bag has its camera_info
     specs = list(args.output or [])
     if args.out:
         specs.insert(0, f"jsonl:{args.out}")
@@ -363,7 +366,8 @@ def serve(args) -> int:
         raise ValueError("give the frames once: --source SOURCE or --watch DIR")
     source_spec = args.source or f"watch:{args.watch}"
     profile = serve_profile(args)
-    source = open_source(source_spec, args.rate, args.loop, args.done, args.delete, args.poll, profile.features.max_image_pixels)
+    source = open_source(source_spec, args.rate, args.loop, args.done, args.delete, args.poll, profile.features.max_image_pixels, camera)
+    camera = camera or source.camera
     outputs = [open_output(spec, args.allow_remote) for spec in specs]
     if args.latest:
         outputs.append(LatestOutput(args.latest))

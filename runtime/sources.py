@@ -7,6 +7,8 @@ Sources, by the ``--source`` text:
   ``cv2.VideoCapture``. A camera that stops delivering is reopened with backoff.
 * a video file (``run.mp4``), an image sequence (``frames/%06d.png``) or a folder of images (name
   order): played at ``--rate`` Hz as a camera would deliver them; finite unless ``--loop``.
+* ``bag:PATH?topic=/camera/image_raw``: a ROS bag played at its recorded rate or ``--rate``
+  (:mod:`hierloc.bag_source`; the ``[ros]`` extra).
 * ``watch:DIR`` (or ``--watch DIR``): the drop folder. Every frame, in arrival order; the camera
   side writes a dotfile or a temporary name and renames it, so a half-written frame is never read.
 
@@ -57,6 +59,7 @@ class Frame:
     image: np.ndarray | None  # None when the frame could not be read (``error`` says why)
     error: str = ""
     path: Path | None = None  # drop-folder frames: the file to retire once its result is written
+    stamp: float | None = None  # a recording's header stamp (seconds), for the record's ``stamp``
 
 
 # --- intrinsics ----------------------------------------------------------------------------------
@@ -560,8 +563,14 @@ def open_source(
     delete: bool = False,
     poll_s: float = 0.02,
     max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,
+    camera: Camera | None = None,
 ):
-    """The source a ``--source`` text names (see the module doc)."""
+    """The source a ``--source`` text names (see the module doc); ``camera``: a bag's intrinsics
+    instead of its camera_info topic."""
+    if spec.startswith("bag:"):  # a ROS bag (issue 20): hierloc.bag_source
+        from .bag_source import BagSource
+
+        return BagSource(spec, rate, loop, camera, max_pixels)
     if spec.startswith("watch:"):
         return FolderSource(Path(spec[6:]), Path(done) if done else None, delete, poll_s, max_pixels)
     if spec.startswith(("gst:", "v4l2:")) or spec.startswith("/dev/video"):

@@ -638,3 +638,45 @@ def test_pose_bag_reads_back_in_ros2(tmp_path, storage):
     assert messages[1].data.pose.covariance[0] == -1.0  # unknown
     with pytest.raises(BagError, match="exists already"):
         PoseBagWriter(tmp_path / "out")
+
+
+# --- serve from a bag ----------------------------------------------------------------------------
+def test_bag_source_plays_at_the_recorded_rate(tmp_path):
+    """``bag:PATH?topic=T``: every frame with its stamp and the camera_info's camera; at the recorded
+    rate the frames come no faster than their stamps' spacing (0.15 s here)."""
+    import time
+
+    from hierloc.sources import SourceError, open_source
+
+    path = bag_path(tmp_path, "mcap")
+    writer = BagWriter(path, "mcap")
+    writer.camera_info(INFO, 0, 32, 24, [[20, 0, 15.5], [0, 20, 11.5], [0, 0, 1]])
+    for i in range(4):
+        writer.image(TOPIC, 50 * S + i * 150_000_000, np.full((24, 32), i, np.uint8))
+    writer.close()
+    source = open_source(f"bag:{path}?topic={TOPIC}")
+    assert source.camera.params == (20.0, 20.0, 16.0, 12.0)
+    started = time.monotonic()
+    source.start()
+    frames = []
+    while not source.ended:
+        frame, _ = source.next_frame(timeout=0.05)
+        if frame is not None:
+            frames.append(frame)
+    source.stop()
+    assert time.monotonic() - started >= 0.45 * 0.95
+    assert [f.stamp for f in frames] == pytest.approx([50.0, 50.15, 50.3, 50.45])
+    assert [int(f.image[0, 0]) for f in frames] == [0, 1, 2, 3]
+    with pytest.raises(SourceError, match="expected bag:PATH\\?topic="):
+        open_source(f"bag:{path}")
+
+
+def test_serve_from_a_bag_stamps_every_record(tmp_path, small_bag, kitti_map, run_hierloc):
+    out = tmp_path / "poses.jsonl"
+    status, _, stderr = run_hierloc(
+        "serve", "--map", kitti_map, "--prior", "all", "--source", f"bag:{small_bag}?topic={TOPIC}", "--rate", "0", "--out", out
+    )
+    assert status == 0, stderr
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["stamp"] for r in records] == pytest.approx([100.0, 100.5, 101.0])
+    assert sum(r["success"] for r in records) >= 2
