@@ -54,12 +54,12 @@ class BagSource(StreamSource):
         tick = 0
         start = time.monotonic()
         while not self._stop.is_set():
-            count, first = 0, None
-            loop_start = time.monotonic()
+            count, first, loop_start = 0, None, 0.0
             for frame in self.frames:
                 count += 1
-                if self.rate is None:  # the recorded spacing of the header stamps
-                    first = frame.stamp_ns if first is None else first
+                if self.rate is None:  # the recorded spacing of the header stamps, from the first frame's arrival
+                    if first is None:
+                        first, loop_start = frame.stamp_ns, time.monotonic()
                     due = loop_start + (frame.stamp_ns - first) / 1e9
                 elif self.rate > 0:
                     due = start + tick / self.rate

@@ -18,7 +18,12 @@ def cmd_map_info(args) -> int:
     m = Map.load(args.map)  # loading checks every file's sha256
     # what each build stage kept and each rule dropped (hierloc.build), where the map has them
     build_stats = (m.metadata.get("build") or {}).get("stats")
-    print(json.dumps({**m.summary(), **({"build_stats": build_stats} if build_stats else {})}, indent=2))
+    summary = m.summary()
+    selection = m.metadata.get("keyframe_selection")
+    if isinstance(selection, dict):  # a recording's map (issue 20); each frame's decision stays in the manifest
+        summary["source"] = m.metadata.get("source")
+        summary["keyframe_selection"] = {k: v for k, v in selection.items() if not isinstance(v, list)}
+    print(json.dumps({**summary, **({"build_stats": build_stats} if build_stats else {})}, indent=2))
     return 0
 
 

@@ -187,113 +187,12 @@ class Clock:
         return self.now
 
 
-# --- ROS bags (issue 20): written with rosbags' writers, ROS 1 and ROS 2 (SQLite, MCAP) ------------
-class BagWriter:
-    """A small bag for a test: ``kind`` is ``ros1`` (PATH.bag), ``sqlite3`` or ``mcap`` (a ROS 2
-    folder). Messages are built from the typestore of the bag's ROS version; stamps in ns."""
+# --- ROS bags (issue 20) -------------------------------------------------------------------------
+def BagWriter(path, kind: str):
+    """A small bag for a test (:class:`hierloc.formats.bagwriter.BagWriter`: rosbags' writers)."""
+    from hierloc.formats.bagwriter import BagWriter as Writer
 
-    def __init__(self, path, kind: str):
-        from rosbags.typesys import Stores, get_typestore
-
-        from hierloc.formats.rosbag import ros1_typestore
-
-        self.kind, self.path = kind, Path(path)
-        self.store = ros1_typestore() if kind == "ros1" else get_typestore(Stores.ROS2_HUMBLE)
-        self.types = self.store.types
-        if kind == "ros1":
-            from rosbags.rosbag1 import Writer
-
-            self.writer = Writer(self.path)
-        else:
-            from rosbags.rosbag2 import StoragePlugin, Writer
-
-            plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
-            self.writer = Writer(self.path, version=9, storage_plugin=plugin)
-        self.writer.open()
-        self.connections = {}
-
-    def _write(self, topic: str, msgtype: str, stamp: int, message) -> None:
-        if topic not in self.connections:
-            self.connections[topic] = self.writer.add_connection(topic, msgtype, typestore=self.store)
-        raw = self.store.serialize_ros1(message, msgtype) if self.kind == "ros1" else self.store.serialize_cdr(message, msgtype)
-        self.writer.write(self.connections[topic], int(stamp), raw)
-
-    def header(self, stamp: int, frame_id: str = ""):
-        time = self.types["builtin_interfaces/msg/Time"](sec=int(stamp // 10**9), nanosec=int(stamp % 10**9))
-        if self.kind == "ros1":
-            return self.types["std_msgs/msg/Header"](seq=0, stamp=time, frame_id=frame_id)
-        return self.types["std_msgs/msg/Header"](stamp=time, frame_id=frame_id)
-
-    def image(self, topic: str, stamp: int, pixels: np.ndarray, encoding: str = "mono8", frame_id: str = "camera_optical", log_time=None):
-        pixels = np.ascontiguousarray(pixels)
-        height, width = pixels.shape[:2]
-        step = pixels.strides[0]
-        message = self.types["sensor_msgs/msg/Image"](
-            header=self.header(stamp, frame_id),
-            height=height,
-            width=width,
-            encoding=encoding,
-            is_bigendian=0,
-            step=step,
-            data=pixels.view(np.uint8).reshape(-1),
-        )
-        self._write(topic, "sensor_msgs/msg/Image", stamp if log_time is None else log_time, message)
-
-    def compressed(self, topic: str, stamp: int, data: bytes, fmt: str = "jpeg", frame_id: str = "camera_optical"):
-        message = self.types["sensor_msgs/msg/CompressedImage"](
-            header=self.header(stamp, frame_id), format=fmt, data=np.frombuffer(data, dtype=np.uint8)
-        )
-        self._write(topic, "sensor_msgs/msg/CompressedImage", stamp, message)
-
-    def camera_info(self, topic: str, stamp: int, width: int, height: int, K, D=(), model: str = "plumb_bob", P=None):
-        K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        P = np.column_stack([K, np.zeros(3)]) if P is None else np.asarray(P, dtype=np.float64).reshape(3, 4)
-        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-        fields = dict(
-            header=self.header(stamp, "camera_optical"),
-            height=height,
-            width=width,
-            distortion_model=model,
-            binning_x=0,
-            binning_y=0,
-            roi=roi,
-        )
-        names = ("D", "K", "R", "P") if self.kind == "ros1" else ("d", "k", "r", "p")
-        values = (np.asarray(D, dtype=np.float64), K.reshape(-1), np.eye(3).reshape(-1), P.reshape(-1))
-        fields.update(dict(zip(names, values)))
-        self._write(topic, "sensor_msgs/msg/CameraInfo", stamp, self.types["sensor_msgs/msg/CameraInfo"](**fields))
-
-    def _transform(self, stamp: int, parent: str, child: str, T: np.ndarray):
-        from hierloc.geometry import rotmat_to_qvec
-
-        w, x, y, z = rotmat_to_qvec(T[:3, :3])
-        t = T[:3, 3]
-        transform = self.types["geometry_msgs/msg/Transform"](
-            translation=self.types["geometry_msgs/msg/Vector3"](x=float(t[0]), y=float(t[1]), z=float(t[2])),
-            rotation=self.types["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w)),
-        )
-        return self.types["geometry_msgs/msg/TransformStamped"](
-            header=self.header(stamp, parent), child_frame_id=child, transform=transform
-        )
-
-    def tf(self, stamp: int, parent: str, child: str, T: np.ndarray, static: bool = False):
-        message = self.types["tf2_msgs/msg/TFMessage"](transforms=[self._transform(stamp, parent, child, T)])
-        self._write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage", stamp, message)
-
-    def pose_stamped(self, topic: str, stamp: int, frame: str, T: np.ndarray):
-        from hierloc.geometry import rotmat_to_qvec
-
-        w, x, y, z = rotmat_to_qvec(T[:3, :3])
-        pose = self.types["geometry_msgs/msg/Pose"](
-            position=self.types["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-            orientation=self.types["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w)),
-        )
-        message = self.types["geometry_msgs/msg/PoseStamped"](header=self.header(stamp, frame), pose=pose)
-        self._write(topic, "geometry_msgs/msg/PoseStamped", stamp, message)
-
-    def close(self) -> Path:
-        self.writer.close()
-        return self.path
+    return Writer(path, kind)
 
 
 def colmap_dataset_frames(dataset: Path, names=None) -> list:

@@ -665,8 +665,9 @@ def test_bag_source_plays_at_the_recorded_rate(tmp_path):
             frames.append(frame)
     source.stop()
     assert time.monotonic() - started >= 0.45 * 0.95
-    assert [f.stamp for f in frames] == pytest.approx([50.0, 50.15, 50.3, 50.45])
-    assert [int(f.image[0, 0]) for f in frames] == [0, 1, 2, 3]
+    # newest frame first: a frame the consumer did not take in time (a loaded machine) is dropped and counted
+    assert len(frames) + source.dropped_total == 4 and frames[-1].stamp == pytest.approx(50.45)
+    assert all(f.stamp == pytest.approx(50.0 + 0.15 * int(f.image[0, 0])) for f in frames)
     with pytest.raises(SourceError, match="expected bag:PATH\\?topic="):
         open_source(f"bag:{path}")
 

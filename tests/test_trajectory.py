@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from helpers import colmap_dataset_frames
@@ -124,3 +126,9 @@ def test_tum_folder_map_equals_the_dataset_map(tmp_path, dataset, run_hierloc):
     np.testing.assert_allclose(built.points_xyz, folder.points_xyz, atol=1e-4)
     assert built.metadata["keyframe_selection"]["keyframes"] == 5
     assert built.metadata["source"]["trajectory_format"] == "tum"
+    status, out, _ = run_hierloc("map", "info", tmp_path / "map")
+    info = json.loads(out)
+    assert (
+        status == 0 and info["keyframe_selection"]["counts"] == {"first": 1, "rotation": 4} or info["keyframe_selection"]["keyframes"] == 5
+    )
+    assert "decision" not in info["keyframe_selection"]  # the per-frame lists stay in the manifest

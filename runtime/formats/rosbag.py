@@ -165,9 +165,9 @@ class Bag:
         if self._scan is not None:
             for topic, msgtype, stamp, raw in self._scan.messages(wanted):
                 yield Message(topic, msgtype, stamp, self._deserialize(raw, msgtype))
-            self.truncated = self._scan.stopped
-            if self.truncated:
-                log.warning(f"{self.path}: {self.truncated}")
+            if self._scan.stopped and self._scan.stopped != self.truncated:
+                log.warning(f"{self.path}: {self._scan.stopped}")
+            self.truncated = self._scan.stopped or self.truncated
             return
         with self._reader() as reader:
             connections = [c for c in reader.connections if c.topic in wanted]
