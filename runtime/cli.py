@@ -264,6 +264,9 @@ def _add_run_verbs(verbs) -> None:
     p.add_argument("--calibration", default=None, help="with --bag: OpenCV YAML calibration instead of the camera_info topic")
     p.add_argument("--out-bag", default=None, help="with --bag: write the poses into a new bag (.bag: ROS 1; else a ROS 2 folder, MCAP)")
     p.add_argument("--out-bag-tf", action="store_true", help="with --out-bag: also /tf, FRAME -> hierloc/camera_optical")
+    p.add_argument(
+        "--out-tum", default=None, help="with --bag: the localized poses as a TUM trajectory (trajectory.tum) at the image stamps"
+    )
     p.set_defaults(func=cmd_replay)
 
     p = verbs.add_parser("evaluate", help="every localization method on one map and query set: report, trajectories, plots")

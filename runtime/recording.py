@@ -179,12 +179,14 @@ def replay_bag(
     budget_ms: float | None = None,
     out_bag=None,
     out_bag_tf: bool = False,
+    out_tum=None,
     progress: bool = True,
     localizer=None,
 ) -> dict:
     """Localize every image of ``image_topic``; ``gt``: the bag's poses (``tf:PARENT:CHILD`` or
     ``topic:/odom`` with ``extrinsics``) as ground truth. Returns the report (also written to
-    ``report_path``); ``out_bag``: the poses as ``geometry_msgs/PoseWithCovarianceStamped``."""
+    ``report_path``); ``out_bag``: the poses as ``geometry_msgs/PoseWithCovarianceStamped``;
+    ``out_tum``: the localized poses as a TUM trajectory (``trajectory.tum``) at the image stamps."""
     from .formats.posebag import PoseBagWriter
     from .formats.rosbag import Bag, BagFrames, PoseSource, PoseSpec
     from .localizer import Localizer
@@ -269,6 +271,11 @@ def replay_bag(
         report["source"]["truncated"] = bag.truncated
     if writer is not None:
         report["source"]["out_bag"] = str(out_bag)
+    if out_tum is not None:  # the localized poses at the images' stamps, as evo reads them
+        from .formats.tum import write_tum
+
+        localized_poses = [(r["stamp"], np.asarray(r["world_from_camera"])) for r in records if r["success"]]
+        write_tum(out_tum, localized_poses, comment=f"hierloc replay of {bag.path} {image_topic}; stamps: image header stamps")
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
@@ -380,4 +387,5 @@ def replay_from_args(args) -> dict:
         budget_ms=args.budget,
         out_bag=args.out_bag,
         out_bag_tf=args.out_bag_tf,
+        out_tum=args.out_tum,
     )

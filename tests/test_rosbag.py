@@ -182,7 +182,14 @@ def test_pixel_centre_convention_without_distortion():
     assert undistorter.camera.params == (500.0, 500.0, 320.0, 240.0)
 
 
-@pytest.mark.parametrize("model, D", [("plumb_bob", [-0.25, 0.08, 0.001, -0.0015, 0.0]), ("equidistant", [-0.02, 0.01, -0.004, 0.001])])
+@pytest.mark.parametrize(
+    "model, D",
+    [
+        ("plumb_bob", [-0.25, 0.08, 0.001, -0.0015, 0.0]),
+        ("rational_polynomial", [-0.2, 0.05, 0.001, -0.001, 0.0, 0.02, -0.01, 0.003]),
+        ("equidistant", [-0.02, 0.01, -0.004, 0.001]),
+    ],
+)
 def test_undistortion_puts_points_where_the_pinhole_camera_projects(model, D):
     """Blobs drawn where the distorted camera (ROS K, D; OpenCV pixels) sees 3D points land, after
     undistortion, where hierloc's camera (P, +0.5) projects the same points: within 0.1 px."""
@@ -213,6 +220,29 @@ def test_undistortion_puts_points_where_the_pinhole_camera_projects(model, D):
     distances = np.linalg.norm(found[:, None] - expected[None], axis=2)
     assert len(found) >= 0.8 * len(expected)
     assert np.median(distances.min(axis=1)) < 0.1
+
+
+@pytest.mark.parametrize("kind", ["ros1", "mcap"])
+def test_bag_with_distortion_is_undistorted_once(tmp_path, kind):
+    """camera_info with plumb_bob distortion (ROS 1 names its arrays D, K, R, P; ROS 2 d, k, r, p):
+    the frames come undistorted into P's camera (+0.5), the maps computed once for all frames."""
+    K = np.array([[60.0, 0, 39.5], [0, 60.0, 29.5], [0, 0, 1]])
+    D = [-0.2, 0.05, 0.0, 0.0, 0.0]
+    P = np.column_stack([K * [[0.9], [0.9], [1]], np.zeros(3)])
+    path = bag_path(tmp_path, kind)
+    writer = BagWriter(path, kind)
+    rng = np.random.default_rng(2)
+    images = [rng.integers(0, 256, (60, 80), dtype=np.uint8) for _ in range(3)]
+    for i, image in enumerate(images):
+        writer.camera_info(INFO, i * S, 80, 60, K, D, "plumb_bob", P)
+        writer.image(TOPIC, i * S, image)
+    writer.close()
+    stream = BagFrames(path, TOPIC)
+    assert len(stream.undistorters) == 1  # one camera, one pair of maps
+    assert stream.camera.params == pytest.approx((54.0, 54.0, 0.9 * 39.5 + 0.5, 0.9 * 29.5 + 0.5))
+    maps = cv2.initUndistortRectifyMap(K, np.array(D), None, P[:, :3], (80, 60), cv2.CV_16SC2)
+    for frame, image in zip(stream, images):
+        np.testing.assert_array_equal(frame.image, cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR))
 
 
 def test_camera_info_refused_with_the_reason():
@@ -566,6 +596,7 @@ def test_replay_from_a_bag_and_write_back(tmp_path, kitti_frames, kitti_map, run
     status, stdout, stderr = run_hierloc(
         "replay", "--map", kitti_map, "--bag", path, "--image-topic", TOPIC, "--gt", "tf:map:camera_optical", "--prior", "all",
         "--out", tmp_path / "poses.jsonl", "--report", tmp_path / "report.json", "--out-bag", out_bag, "--out-bag-tf",
+        "--out-tum", tmp_path / "trajectory.tum",
     )  # fmt: skip
     assert status == 0, stderr
     records = [json.loads(line) for line in (tmp_path / "poses.jsonl").read_text().splitlines()]
@@ -599,6 +630,10 @@ def test_replay_from_a_bag_and_write_back(tmp_path, kitti_frames, kitti_map, run
         np.testing.assert_allclose(np.abs([q.w, q.x, q.y, q.z]), np.abs(record["quaternion_wxyz"]), atol=1e-9)
     tf = [m.data.transforms[0].child_frame_id for m in back.messages(["/tf"])]
     assert tf == ["hierloc/camera_optical"] * len(localized)
+    from hierloc.formats.tum import read_tum
+
+    tum = read_tum(tmp_path / "trajectory.tum")
+    assert [t for t, _ in tum] == pytest.approx([r["stamp"] for r in localized])
 
 
 def test_cli_errors_are_one_line(tmp_path, small_bag, kitti_map, run_hierloc):
