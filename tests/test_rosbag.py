@@ -438,7 +438,8 @@ def test_truncated_bag_is_read_up_to_where_it_stops(tmp_path, kind):
     if kind == "sqlite3":
         assert len(got) == 40 and "no metadata.yaml" in bag.truncated
     else:
-        assert len(got) < 40 and "stops at byte" in bag.truncated and f"read {len(got)} messages" in bag.truncated
+        assert len(got) < 40 and "stops in the record at byte" in bag.truncated
+        assert f"read {len(got) + 1} messages" in bag.truncated and f"the last at {got[-1].stamp:.3f} s" in bag.truncated  # + camera_info
 
 
 def test_not_a_bag(tmp_path):

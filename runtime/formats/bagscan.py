@@ -87,15 +87,15 @@ class BagScan:
             if handle.read(len(_ROS1_MAGIC)) != _ROS1_MAGIC:
                 raise BagError(f"{self.path}: not a ROS 1 bag (format 2.0)")
             offset = len(_ROS1_MAGIC)
-            while offset < size:
+            cut = False
+            while offset < size and not cut:
                 try:
                     header, data, offset = _ros1_record(handle, offset, size)
-                except _Cut as cut:
-                    if not cut.args or cut.args[0].get("compression", b"none") != b"none":
+                except _Cut as error:
+                    if not error.args or error.args[0].get("compression", b"none") != b"none":
                         break
                     # An uncompressed chunk cut short (or still being written): its complete records count.
-                    header, data = cut.args
-                    offset = size
+                    (header, data), cut = error.args, True
                 op = header.get("op", b"\x00")[0]
                 if op == 0x05:  # chunk
                     compression = header.get("compression", b"none").decode()
@@ -104,8 +104,6 @@ class BagScan:
                     except Exception:  # a chunk being written or cut: its data is incomplete
                         break
                     inner = list(_ros1_chunk_records(records))
-                    if offset == size and len(data) < struct.unpack("<I", header.get("size", b"\0\0\0\0"))[0]:
-                        offset = size - 1  # reached the end inside the chunk: say where it stopped
                 else:
                     inner = [(header, data)]
                 for record_header, record_data in inner:
@@ -131,7 +129,7 @@ class BagScan:
         if offset < size:
             when = f", the last at {last / 1e9:.3f} s" if last is not None else ""
             self.stopped = (
-                f"the bag stops at byte {offset} of {size} (cut short or still being written): "
+                f"the bag stops in the record at byte {offset} of {size} (cut short or still being written): "
                 f"read {count} messages of the topics asked for{when}"
             )
         elif self.kind == "ros1" or self._mcap_files():

@@ -610,6 +610,7 @@ class BagFrame:
     world_from_camera: np.ndarray | None = None  # None: no pose asked for, or none at the stamp (``problem``)
     problem: str = ""
     message: Message | None = None  # a lazy frame's message, until :meth:`BagFrames.decode`
+    undistorter: Undistorter | None = None  # its camera_info's (None with a fixed --camera)
 
     @property
     def stamp(self) -> float:
@@ -647,7 +648,7 @@ class BagFrames:
         self.max_pixels = max_pixels
         self.fixed_camera = camera
         self.camera_info_topic = None
-        self.undistorters: list[tuple[int, Undistorter]] = []  # (from stamp, undistorter), one per distinct camera_info
+        self.undistorters: list[tuple[int, Undistorter]] = []  # (first stamp, undistorter), one per distinct camera_info seen
         if camera is None:
             topic = camera_info_topic or default_camera_info_topic(image_topic)
             if topic not in self.bag.topics:
@@ -664,38 +665,45 @@ class BagFrames:
         self.poses = PoseSource(self.bag, poses, max_pose_gap, extrinsics) if poses is not None else None
         self.stats = {"images": 0, "frames": 0, "skipped_no_pose": 0, "skipped_bad_image": 0}
 
-    def _read_camera_info(self) -> None:
-        seen = {}
-        where = f"{self.bag.path}: {self.camera_info_topic}"
-        for message in self.bag.messages([self.camera_info_topic]):
-            info = message.data
-            key = (int(info.width), int(info.height), str(info.distortion_model), *(m.tobytes() for m in info_matrices(info)))
-            if key in seen:
-                continue
-            seen[key] = undistorter_from_camera_info(info, where)
-            self.undistorters.append((stamp_ns(info.header), seen[key]))
+    def _undistorter(self, info) -> Undistorter:
+        """The undistortion of a camera_info message, made once per distinct camera."""
+        key = (int(info.width), int(info.height), str(info.distortion_model), *(m.tobytes() for m in info_matrices(info)))
+        if key not in self._by_camera_info:
+            self._by_camera_info[key] = undistorter_from_camera_info(info, f"{self.bag.path}: {self.camera_info_topic}")
+            self.undistorters.append((stamp_ns(info.header), self._by_camera_info[key]))
             if len(self.undistorters) > 1:
-                log.warning(f"{where}: the intrinsics change at {stamp_ns(info.header) / 1e9:.3f} s; each image takes the latest before it")
-        if not self.undistorters:
-            raise BagError(f"{where}: the topic has no message: give --camera or --calibration")
-        self.undistorters.sort(key=lambda item: item[0])
+                log.warning(
+                    f"{self.bag.path}: {self.camera_info_topic}: the intrinsics change at {stamp_ns(info.header) / 1e9:.3f} s; "
+                    "each image takes the latest camera_info before it"
+                )
+        return self._by_camera_info[key]
 
-    def undistorter_at(self, stamp: int) -> Undistorter:
-        chosen = self.undistorters[0][1]
-        for start, undistorter in self.undistorters:
-            if start <= stamp:
-                chosen = undistorter
-        return chosen
+    def _read_camera_info(self) -> None:
+        """The first camera_info (the frames' camera before any image): the rest come with the images."""
+        self._by_camera_info: dict = {}
+        for message in self.bag.messages([self.camera_info_topic]):
+            self._first = self._undistorter(message.data)
+            break
+        else:
+            raise BagError(f"{self.bag.path}: {self.camera_info_topic}: the topic has no message: give --camera or --calibration")
 
     @property
     def camera(self) -> Camera:
         """The frames' camera (the first camera_info's when it changes)."""
-        return self.fixed_camera if self.fixed_camera is not None else self.undistorters[0][1].camera
+        return self.fixed_camera if self.fixed_camera is not None else self._first.camera
 
     def __iter__(self):
+        """One pass over the image topic and its camera_info, in log order: each image takes the
+        latest camera_info received before it (the first one for images before any)."""
         previous = None
         self.stats = {"images": 0, "frames": 0, "skipped_no_pose": 0, "skipped_bad_image": 0}
-        for index, message in enumerate(self.bag.messages([self.image_topic])):
+        current = self._first if self.fixed_camera is None else None
+        topics = [self.image_topic] + ([self.camera_info_topic] if self.camera_info_topic else [])
+        index = 0
+        for message in self.bag.messages(topics):
+            if message.topic != self.image_topic:
+                current = self._undistorter(message.data)
+                continue
             stamp = stamp_ns(message.data.header)
             if previous is not None and stamp < previous:
                 raise BagError(
@@ -704,17 +712,18 @@ class BagFrames:
                 )
             previous = stamp
             self.stats["images"] += 1
-            yield self._frame(index, stamp, message)
+            yield self._frame(index, stamp, message, current)
+            index += 1
 
-    def _frame(self, index: int, stamp: int, message: Message) -> BagFrame:
+    def _frame(self, index: int, stamp: int, message: Message, undistorter: Undistorter | None) -> BagFrame:
         world_from_camera = None
         if self.poses is not None:
             world_from_camera, why = self.poses.world_from_camera(stamp)
             if world_from_camera is None:
                 self.stats["skipped_no_pose"] += 1
                 return BagFrame(index, stamp, None, None, None, f"no pose: {why}")
-        camera = self.fixed_camera if self.fixed_camera is not None else self.undistorter_at(stamp).camera
-        frame = BagFrame(index, stamp, None, camera, world_from_camera, message=message)
+        camera = self.fixed_camera if undistorter is None else undistorter.camera
+        frame = BagFrame(index, stamp, None, camera, world_from_camera, message=message, undistorter=undistorter)
         return frame if self.lazy else self.decode(frame)
 
     def decode(self, frame: BagFrame) -> BagFrame:
@@ -733,7 +742,7 @@ class BagFrames:
                         f"{self.bag.path}: {self.image_topic}: message {frame.index} is {size[0]}x{size[1]} "
                         f"but {self.camera_info_topic} says {camera.width}x{camera.height}"
                     )
-                gray = self.undistorter_at(frame.stamp_ns)(gray)
+                gray = frame.undistorter(gray)
             elif size != (frame.camera.width, frame.camera.height):
                 problem = f"image is {size[0]}x{size[1]} but the camera says {frame.camera.width}x{frame.camera.height}"
         except BagError:
