@@ -37,6 +37,11 @@ def add_parsers(verbs) -> None:
     p.add_argument("--prior", default="retrieval", choices=["retrieval", "all"])
     p.add_argument("--profile", default="default")
     p.add_argument("--soak-messages", type=int, default=10_000, help="images in the memory bag (0: skip)")
+    p.add_argument(
+        "--steps",
+        default="maps,replay,reading,memory",
+        help="comma-separated: maps, replay, reading, memory (replay and reading need maps' in --work)",
+    )
     p.add_argument("--work", default=None, help="folder for the bags and maps (default: a temporary one)")
     p.add_argument("--out", default=None, help="also write the report here")
     p.set_defaults(func=cmd_recording)
@@ -94,16 +99,21 @@ def cmd_recording(args) -> int:
         "images": "CompressedImage (the files' bytes)" if args.compressed else "raw mono8",
     }
     try:
-        map_bag = work / ("map.bag" if args.map_kind == "ros1" else "map_bag")
-        query_bag = work / ("queries.bag" if args.replay_kind == "ros1" else "queries_bag")
+        suffix = "_compressed" if args.compressed else ""
+        map_bag = work / (f"map{suffix}.bag" if args.map_kind == "ros1" else f"map{suffix}_bag")
+        query_bag = work / (f"queries{suffix}.bag" if args.replay_kind == "ros1" else f"queries{suffix}_bag")
+        steps = set(args.steps.split(","))
         for path, frames, kind in ((map_bag, map_frames, args.map_kind), (query_bag, query_frames, args.replay_kind)):
             if not path.exists():
                 write_drive(path, kind, frames, body_from_camera, compressed=args.compressed, topic=topic)
         report["bags"] = {"map": f"{args.map_kind}, {len(map_frames)} images", "queries": f"{args.replay_kind}, {len(query_frames)} images"}
-        report["maps"] = _maps(args, dataset, map_bag, image_topic, work)
-        report["replay"] = _replays(args, dataset, query_bag, image_topic, work)
-        report["reading"] = _reading_cost(args, query_bag, image_topic, query_frames, work)
-        if args.soak_messages > 0:
+        if "maps" in steps:
+            report["maps"] = _maps(args, dataset, map_bag, image_topic, work)
+        if "replay" in steps:
+            report["replay"] = _replays(args, dataset, query_bag, image_topic, work)
+        if "reading" in steps:
+            report["reading"] = _reading_cost(args, query_bag, image_topic, query_frames, work)
+        if "memory" in steps and args.soak_messages > 0:
             report["memory"] = _memory(work, args.soak_messages, map_frames[0])
     finally:
         if work_holder is not None:
