@@ -344,15 +344,19 @@ def test_images_without_pose_are_skipped_and_counted(tmp_path, kitti_frames):
     assert stream.stats["skipped_no_pose"] == 1 and stream.stats["frames"] == 1
 
 
-def test_pose_topic_with_extrinsics(tmp_path, kitti_frames):
+@pytest.mark.parametrize("kind, message", [("sqlite3", "PoseStamped"), ("ros1", "Odometry")])
+def test_pose_topic_with_extrinsics(tmp_path, kitti_frames, kind, message):
     root, frames = kitti_frames
-    path = bag_path(tmp_path, "sqlite3")
-    writer = BagWriter(path, "sqlite3")
+    path = bag_path(tmp_path, kind)
+    writer = BagWriter(path, kind)
     camera = frames[0][2]
     writer.camera_info(INFO, 0, camera.width, camera.height, ros_K(camera))
     for i, (name, T, _) in enumerate(frames[:2]):
         writer.image(TOPIC, i * S, read_image(root / "images" / name))
-        writer.pose_stamped("/pose", i * S, "map", body_and_extrinsic(T, BODY_FROM_CAMERA))
+        if message == "Odometry":
+            writer.odometry("/pose", i * S, "odom", "base_link", body_and_extrinsic(T, BODY_FROM_CAMERA))
+        else:
+            writer.pose_stamped("/pose", i * S, "map", body_and_extrinsic(T, BODY_FROM_CAMERA))
     writer.close()
     extrinsics = " ".join(map(str, [*BODY_FROM_CAMERA[:3, 3], *np.roll(rotmat_to_qvec(BODY_FROM_CAMERA[:3, :3]), -1)]))
     got = list(BagFrames(path, TOPIC, poses="topic:/pose", extrinsics=parse_extrinsics(extrinsics)))

@@ -110,6 +110,24 @@ class BagWriter:
         message = self.types["geometry_msgs/msg/PoseStamped"](header=self.header(stamp, frame), pose=pose)
         self._write(topic, "geometry_msgs/msg/PoseStamped", stamp, message)
 
+    def odometry(self, topic: str, stamp: int, frame: str, child: str, T: np.ndarray):
+        w, x, y, z = rotmat_to_qvec(T[:3, :3])
+        types = self.types
+        pose = types["geometry_msgs/msg/Pose"](
+            position=types["geometry_msgs/msg/Point"](x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+            orientation=types["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w)),
+        )
+        zero = types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
+        message = types["nav_msgs/msg/Odometry"](
+            header=self.header(stamp, frame),
+            child_frame_id=child,
+            pose=types["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+            twist=types["geometry_msgs/msg/TwistWithCovariance"](
+                twist=types["geometry_msgs/msg/Twist"](linear=zero, angular=zero), covariance=np.zeros(36)
+            ),
+        )
+        self._write(topic, "nav_msgs/msg/Odometry", stamp, message)
+
     def close(self) -> Path:
         self.writer.close()
         return self.path
