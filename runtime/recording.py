@@ -333,6 +333,8 @@ def build_from_args(args, profile: Profile):
         raise ValueError("--colmap builds from a COLMAP model: give it without --bag / --trajectory")
     retrieval = not args.no_retrieval
     if args.bag:
+        if args.images or args.trajectory_format or args.image_list:
+            raise ValueError("--bag reads its images from the bag: give it without --images, --trajectory-format or --image-list")
         if not args.image_topic or not args.poses:
             raise ValueError("--bag needs --image-topic TOPIC and --poses tf:PARENT:CHILD (or topic:/odom)")
         return build_map_from_bag(
@@ -349,6 +351,8 @@ def build_from_args(args, profile: Profile):
         )
     if not args.images or not args.trajectory_format:
         raise ValueError("--trajectory needs --images DIR and --trajectory-format tum|kitti")
+    if args.image_topic or args.poses or args.camera_info_topic:
+        raise ValueError("--image-topic, --poses and --camera-info-topic are for --bag")
     camera = _camera_arg(args, required=True)
     return build_map_from_trajectory(
         args.images,
