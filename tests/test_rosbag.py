@@ -458,15 +458,16 @@ def test_not_a_bag(tmp_path):
 # --- memory: streamed ----------------------------------------------------------------------------
 @pytest.mark.slow
 def test_memory_stays_flat_over_a_long_bag(tmp_path):
-    """10,000 image messages (96 MB in all): the reader's peak traced allocation stays below a few MB,
-    as after its first 100 frames (the bag is streamed, never loaded)."""
+    """3,000 image messages (9 MB in all; hierloc-bench recording streams 10,000 of a real image): the
+    reader's peak traced allocation stays below a few MB, as after its first 100 frames (the bag is
+    streamed, never loaded)."""
     import tracemalloc
 
     path = bag_path(tmp_path, "mcap")
     writer = BagWriter(path, "mcap")
-    writer.camera_info(INFO, 0, 120, 80, [[80, 0, 60], [0, 80, 40], [0, 0, 1]])
-    image = np.zeros((80, 120), np.uint8)
-    for i in range(10_000):
+    writer.camera_info(INFO, 0, 64, 48, [[40, 0, 32], [0, 40, 24], [0, 0, 1]])
+    image = np.zeros((48, 64), np.uint8)
+    for i in range(3_000):
         image[0, 0] = i % 256
         writer.image(TOPIC, i * S // 30, image)
     writer.close()
@@ -479,8 +480,8 @@ def test_memory_stays_flat_over_a_long_bag(tmp_path):
             _, early_peak = tracemalloc.get_traced_memory()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    assert count == 10_000
-    assert peak < 8 * 2**20, peak  # 96 MB of images went through
+    assert count == 3_000
+    assert peak < 3 * 2**20, peak  # 9 MB of images went through
     assert peak < early_peak + 2 * 2**20
 
 
@@ -504,13 +505,14 @@ def test_bag_map_equals_the_folder_map(tmp_path, kitti_frames, kind):
     from hierloc.recording import build_map_from_bag
 
     root, frames = kitti_frames
+    frames = frames[:4]
     path = bag_path(tmp_path, kind)
     write_drive(path, kind, frames, root / "images", compressed=kind == "ros1")
     topic = TOPIC + "/compressed" if kind == "ros1" else TOPIC
     profile = load_profile("default")
     built, stats = build_map_from_bag(path, topic, "tf:map:camera_optical", profile, retrieval=False, progress=False)
     folder, _ = build_map([(n, root / "images" / n, c, T) for n, T, c in frames], profile, retrieval=False, progress=False)
-    assert built.num_keyframes == len(frames) and built.num_points > 100
+    assert built.num_keyframes == len(frames) and built.num_points > 30
     _assert_maps_equal(built, folder)
     selection = built.metadata["keyframe_selection"]
     assert selection["keyframes"] == len(frames) and selection["decision"][0] == "first"

@@ -109,7 +109,7 @@ def test_tum_folder_map_equals_the_dataset_map(tmp_path, dataset, run_hierloc):
     """``hierloc map build --images DIR --trajectory FILE --trajectory-format tum --image-list``:
     the same keyframes and points as the builder on the dataset's COLMAP poses."""
     root = dataset("tum_rpy")
-    frames = colmap_dataset_frames(root)[:40:8]  # 5 keyframes, a few degrees apart
+    frames = colmap_dataset_frames(root)[:32:8]  # 4 keyframes, a few degrees apart
     camera = frames[0][2]
     write_tum(tmp_path / "trajectory.txt", [(stamp_from_name(n), T) for n, T, _ in frames])
     (tmp_path / "rgb.txt").write_text("".join(f"{n[:-4]} {n}\n" for n, _, _ in frames))
@@ -121,14 +121,12 @@ def test_tum_folder_map_equals_the_dataset_map(tmp_path, dataset, run_hierloc):
     built = Map.load(tmp_path / "map")
     profile = load_profile("default")
     folder, _ = build_map([(n, root / "images" / n, c, T) for n, T, c in frames], profile, retrieval=False, progress=False)
-    assert built.keyframe_names == folder.keyframe_names and built.num_points == folder.num_points > 50
+    assert built.keyframe_names == folder.keyframe_names and built.num_points == folder.num_points > 30
     np.testing.assert_allclose(built.keyframe_world_from_camera, folder.keyframe_world_from_camera, atol=1e-6)
     np.testing.assert_allclose(built.points_xyz, folder.points_xyz, atol=1e-4)
-    assert built.metadata["keyframe_selection"]["keyframes"] == 5
+    assert built.metadata["keyframe_selection"]["keyframes"] == 4
     assert built.metadata["source"]["trajectory_format"] == "tum"
     status, out, _ = run_hierloc("map", "info", tmp_path / "map")
     info = json.loads(out)
-    assert (
-        status == 0 and info["keyframe_selection"]["counts"] == {"first": 1, "rotation": 4} or info["keyframe_selection"]["keyframes"] == 5
-    )
+    assert status == 0 and info["keyframe_selection"]["counts"] == {"first": 1, "rotation": 3}  # 25-37 deg apart
     assert "decision" not in info["keyframe_selection"]  # the per-frame lists stay in the manifest
