@@ -425,8 +425,10 @@ def test_truncated_bag_is_read_up_to_where_it_stops(tmp_path, kind):
     for i in range(40):
         writer.image(TOPIC, i * S // 10, np.full((24, 32), i, np.uint8))
     writer.close()
-    if kind == "ros1":
+    if kind == "ros1":  # rosbag record's name while it writes
         data = path.read_bytes()
+        path.unlink()
+        path = path.with_name(path.name + ".active")
         path.write_bytes(data[: len(data) * 2 // 3])
     elif kind == "mcap":
         file = next(path.glob("*.mcap"))
