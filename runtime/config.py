@@ -365,6 +365,12 @@ class BuildConfig:
     observation_descriptors: bool = True  # every observation's descriptor (keyframe_obs_descriptor), for matching.descriptors: observations
     # XFeat only: each point also described with its keyframes shrunk by these factors (docs/DECISIONS.md)
     descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
+    # Keyframes chosen from a stream (a bag, an image folder with a trajectory; issue 20, hierloc.keyframes):
+    # a frame becomes a keyframe when it moved this far (map units) or turned this much (degrees) from the
+    # last keyframe, or when the last keyframe is older than keyframe_max_gap_s (0: no time rule).
+    keyframe_min_translation: float = _num(0.1, 0.0, 1e6)
+    keyframe_min_rotation_deg: float = _num(5.0, 0.0, 180.0)
+    keyframe_max_gap_s: float = _num(0.0, 0.0, 1e6)
 
     def validate(self) -> None:
         _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")

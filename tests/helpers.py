@@ -200,3 +200,20 @@ def drop_folder_service(localizer, camera, watch, out=None, latest=None, done=No
     source = FolderSource(Path(watch), done, delete, poll_s, **limit)
     outputs = ([JsonlOutput(out)] if out is not None else []) + ([LatestOutput(latest)] if latest is not None else [])
     return Service(localizer, camera, source, outputs, **kwargs)
+
+
+# --- ROS bags (issue 20) -------------------------------------------------------------------------
+def BagWriter(path, kind: str):
+    """A small bag for a test (:class:`hierloc.formats.bagwriter.BagWriter`: rosbags' writers)."""
+    from hierloc.formats.bagwriter import BagWriter as Writer
+
+    return Writer(path, kind)
+
+
+def colmap_dataset_frames(dataset: Path, names=None) -> list:
+    """``[(name, world_from_camera, Camera)]`` of a dataset folder's map images (its COLMAP model)."""
+    from hierloc.formats.colmap import read_model
+
+    model = read_model(dataset / "map")
+    frames = [(im.name, im.world_from_camera, model.cameras[im.camera_id]) for _, im in sorted(model.images.items())]
+    return [f for f in frames if names is None or f[0] in names]
