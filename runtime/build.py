@@ -553,11 +553,13 @@ def reprojection_errors(built: Map) -> np.ndarray:
 def build_map_from_colmap(model_dir, images_dir, profile: Profile | None = None, **kwargs) -> tuple[Map, dict]:
     """``build_map`` on the registered images of a COLMAP model (its points3D are ignored)."""
     from .formats.colmap import read_model
+    from .inputs import inside_folder
 
     model = read_model(model_dir)
     images_dir = Path(images_dir)
+    # image names stay inside --images (no ../, not absolute), as replay's query names (issue 23)
     images = [
-        (image.name, images_dir / image.name, model.cameras[image.camera_id], image.world_from_camera)
+        (image.name, inside_folder(images_dir, image.name, "--images"), model.cameras[image.camera_id], image.world_from_camera)
         for _, image in sorted(model.images.items())
     ]
     return build_map(images, profile, **kwargs)

@@ -62,6 +62,11 @@ class Camera:
         if not all(f > 0 for f in focal):
             # A negative focal length mirrors the image: PnP then "succeeds" rotated by 180 degrees.
             raise ValueError(f"camera focal length must be > 0, got {self.model} {self.params}")
+        names = dict(zip(CAMERA_MODELS[self.model], self.params))
+        if not (0 < names["cx"] < self.width and 0 < names["cy"] < self.height):
+            # A principal point outside the image is a typo (or another camera's intrinsics): PnP
+            # still "succeeds", metres and degrees off (issue 23).
+            raise ValueError(f"principal point ({names['cx']}, {names['cy']}) outside the {self.width}x{self.height} image")
         object.__setattr__(self, "params", tuple(float(p) for p in self.params))
 
     @classmethod

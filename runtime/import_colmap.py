@@ -51,6 +51,10 @@ def import_colmap(
     started = time.perf_counter()
     profile = profile or load_profile("default")
     model = read_model(sparse_dir)
+    from .inputs import inside_folder
+
+    for image in model.images.values() if images_dir is not None else ():  # names stay inside --images (issue 23)
+        inside_folder(Path(images_dir), image.name, "--images")
     _, db_images = read_database(database)
     image_ids = sorted(model.images)
     db_rows = _database_rows(model, image_ids, db_images, database, sparse_dir)

@@ -36,7 +36,8 @@ from .compat import check_map_descriptors
 from .config import GovernorSetting, Knobs
 from .features import Extractor, make_extractor
 from .governor import GovernedBudget, Governor, NoBudget
-from .images import read_image, to_grayscale
+from .images import read_image
+from .inputs import check_camera, query_image
 from .matching import Matcher, PlaceMatcher
 from .places import Correspondences, PlaceSearch
 from .pose import PoseStage
@@ -142,6 +143,7 @@ class Localizer:
             whole_map = Place(np.arange(map.num_keyframes, dtype=np.int32), np.arange(map.num_points, dtype=np.int32))
         self.search = PlaceSearch(self.matcher, pose, correspondences, profile.localizer.place_loop, self.profiler, whole_map, fallback)
         self._no_prior = np.zeros(0, np.int32)  # direct first: no prior frames, no network
+        self._checked_camera = None  # the last camera that passed hierloc.inputs.check_camera
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
         select = self.clusterer if profile.localizer.prior == "retrieval" else None
         self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select)
@@ -210,12 +212,15 @@ class Localizer:
         """
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
+        if camera is not self._checked_camera:  # the one camera check of every path (issue 23)
+            self._checked_camera = check_camera(camera, "localize(camera=...)")
         if isinstance(image, (str, os.PathLike)):
             image = read_image(image, self.profile.features.max_image_pixels)
+        # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
+        gray = query_image(image, self.profile.features.max_image_pixels)
         self.profiler.begin_frame()
         budget = self.budget(setting, deadline)
         knobs = budget.knobs
-        gray = to_grayscale(image)
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         with self.profiler.stage("features"):

@@ -88,7 +88,10 @@ def setup_logging(level: int = logging.INFO) -> logging.Logger:
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, errors: tuple = (ValueError, OSError)) -> int:
     """The one ``main`` of hierloc's command lines: parse, set up logging, run ``args.func``.
     Expected failures (bad input files, bad profiles) end with one log line and status 2."""
+    from .inputs import finite_arguments
+
     add_verb_log_arguments(parser)
+    finite_arguments(parser)  # every float argument of every verb refuses nan and inf (issue 23)
     args = parser.parse_args(argv)
     setup_logging(level_from_args(args))
     try:

@@ -755,6 +755,12 @@ def _refuse_to_replace(path: Path) -> None:
     if path.is_symlink() or not path.is_dir():
         raise _fail(path, "exists and is not a directory (a file or a symlink); refusing to replace it with a map")
     if _is_map_dir(path):
+        from .inputs import foreign_map_entries
+
+        foreign = foreign_map_entries(path)  # a map's directory holding other things: never deleted (issue 23)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+            raise _fail(path, f"holds files that are not the map's ({shown}); refusing to replace it: move them out first")
         return
     if any(path.iterdir()):
         raise _fail(path, "exists and is not a hierloc map (no manifest.json); refusing to replace it")

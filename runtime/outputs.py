@@ -8,6 +8,12 @@
 * ``udp:HOST:PORT``: one datagram per record; loopback only, unless ``--allow-remote``;
 * ``stdout``: one line per record (journald under systemd).
 
+Every output is checked when it is opened (:func:`open_output`: the socket path's length and
+folder, a writable file, an open standard output), so a spec that cannot work is refused at
+start, not dropped record by record. An output that breaks while serving (standard output closed)
+sets ``broken``: the service reports it, drops it and goes on with the others. Every record an
+output did not deliver is counted in ``lost``.
+
 Records are :mod:`hierloc.formats.poses` schema 1.
 """
 
@@ -21,6 +27,7 @@ import socket
 import sys
 from pathlib import Path
 
+from . import inputs
 from .atomic import retry_io, write_bytes_atomic
 from .log import get_logger
 
@@ -74,6 +81,7 @@ class JsonlOutput:
         self.retry_s = 0.05  # pause between tries of a failed append (grows with each try)
         self.sent = 0
         self.lost = 0
+        self.broken = ""
 
     @property
     def lock_path(self) -> Path:
@@ -127,6 +135,7 @@ class LatestOutput:
         self.path = Path(path)
         self.sent = 0
         self.lost = 0
+        self.broken = ""
 
     def send(self, data: bytes) -> None:
         if retry_io(f"{self.path}: replacing", lambda: write_bytes_atomic(self.path, data), log):
@@ -150,19 +159,23 @@ class _DatagramOutput:
         self._socket.setblocking(False)  # a slow or absent consumer never stalls localization
         self.sent = 0
         self.lost = 0
+        self.broken = ""
         self._last_error = None
+        self._failing = False
 
     def send(self, data: bytes) -> None:
         try:
             self._socket.sendto(data, self.address)
             self.sent += 1
-            self._last_error = None
+            self._failing = False
         except OSError as error:
             self.lost += 1
-            # Log the first of a run of failures (no reader yet, buffer full), not every frame.
-            if error.errno != self._last_error:
-                log.warning(f"output {self!r}: record not delivered ({error.strerror}); counting until it recovers")
-                self._last_error = error.errno
+            # Log the first of a run of failures (no reader yet, buffer full), not every frame;
+            # an error without an errno ("AF_UNIX path too long") is logged too.
+            if not self._failing or error.errno != self._last_error:
+                log.warning(f"output {self!r}: record not delivered ({error.strerror or error}); counting until it recovers")
+            self._failing = True
+            self._last_error = error.errno
 
     def close(self) -> None:
         self._socket.close()
@@ -170,6 +183,9 @@ class _DatagramOutput:
 
 class UnixOutput(_DatagramOutput):
     def __init__(self, path: str):
+        problem = inputs.unix_socket_problem(path)
+        if problem:
+            raise OutputError(f"unix:{path}: {problem}")
         super().__init__(socket.AF_UNIX, path)
 
     def __repr__(self) -> str:
@@ -195,24 +211,46 @@ class UdpOutput(_DatagramOutput):
         return f"udp:{self.host}:{self.address[1]}"
 
 
+def stdout_problem() -> str:
+    """Why standard output cannot take records ("" when it can): closed (``>&-``), or not a file."""
+    stream = sys.stdout
+    if stream is None or getattr(stream, "closed", False) or not hasattr(stream, "buffer"):
+        return "standard output is closed"  # Python sets sys.stdout to None when started with fd 1 closed
+    try:
+        descriptor = stream.fileno()
+    except (OSError, ValueError):
+        return ""  # not a file descriptor (an in-memory stream): writable all the same
+    try:
+        os.fstat(descriptor)
+    except OSError:
+        return "standard output is closed"
+    return ""
+
+
 class StdoutOutput:
     durable = False
 
     def __init__(self):
         self.sent = 0
         self.lost = 0
+        self.broken = ""
 
     def send(self, data: bytes) -> None:
+        if self.broken:
+            self.lost += 1
+            return
         try:
             sys.stdout.buffer.write(data)
             sys.stdout.buffer.flush()
             self.sent += 1
         except BrokenPipeError:
+            self.lost += 1  # no reader now (a pipe's consumer restarting): counted, kept
+        except (OSError, ValueError, AttributeError) as error:
             self.lost += 1
-        except OSError as error:
-            if error.errno != errno.EPIPE:
-                raise
-            self.lost += 1
+            if isinstance(error, OSError) and error.errno == errno.EPIPE:
+                return
+            # Closed under us (EBADF, a closed file object): it will not come back.
+            self.broken = stdout_problem() or f"cannot write ({getattr(error, 'strerror', None) or error})"
 
     def close(self) -> None:
         pass
@@ -223,11 +261,17 @@ class StdoutOutput:
 
 def open_output(spec: str, allow_remote: bool = False):
     if spec == "stdout":
+        problem = stdout_problem()
+        if problem:
+            raise OutputError(f"--output stdout: {problem}; give another output (jsonl:PATH, unix:PATH, udp:HOST:PORT)")
         return StdoutOutput()
     kind, _, rest = spec.partition(":")
     if not rest:
         raise OutputError(f"--output {spec!r}: expected jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout")
     if kind == "jsonl":
+        problem = inputs.writable_file_problem(Path(rest))
+        if problem:
+            raise OutputError(f"--output {spec!r}: {rest} {problem}")
         return JsonlOutput(rest)
     if kind == "unix":
         return UnixOutput(rest)

@@ -44,21 +44,28 @@ def list_images(images_dir: Path) -> list[str]:
     return sorted(names)
 
 
-def read_done(out_path: Path) -> list[dict]:
-    """The records already in a poses.jsonl; a torn last line (a crash mid-write) is cut off."""
+def read_done(out_path: Path, truth: bool = False, required: tuple[str, ...] = ()) -> list[dict]:
+    """The records already in a poses.jsonl; a torn last line (a crash mid-write) is cut off.
+    Each must be a pose record (:func:`hierloc.inputs.record_problem`; ``truth``: with its errors
+    when localized; ``required``: numeric keys it must have) and each name appear once: anything else is refused, naming the line."""
+    from .inputs import UniqueKeys, read_text, record_problem
+
     if not out_path.exists():
         return []
     repair_torn_tail(out_path)  # the service's repairer: cut, fsync'ed, logged
     records = []
-    for number, line in enumerate(out_path.read_bytes().decode("utf-8").splitlines(), 1):
+    names = UniqueKeys("query name")
+    for number, line in enumerate(read_text(out_path, "pose record file").splitlines(), 1):
         if not line.strip():
             continue
         try:
             record = json.loads(line)
         except json.JSONDecodeError as error:
             raise ValueError(f"{out_path}:{number}: not a JSON line ({error}); remove it or run without --resume") from None
-        if not isinstance(record, dict) or "name" not in record:
-            raise ValueError(f"{out_path}:{number}: not a hierloc pose record")
+        problem = record_problem(record, truth, required)
+        if problem:
+            raise ValueError(f"{out_path}:{number}: not a hierloc pose record ({problem}); remove it or run without --resume")
+        names.add(record["name"], f"{out_path}:{number}")
         records.append(record)
     return records
 
@@ -71,10 +78,12 @@ def _kapture_records(path):
 
 def query_path(images_dir: Path, name: str) -> Path:
     """The query's file: a relative path inside ``images_dir`` (no ``..``, not absolute)."""
-    parts = Path(name).parts
-    if not name or Path(name).is_absolute() or ".." in parts or name.startswith("~") or "\0" in name:
-        raise ValueError(f"query name {name!r}: not a relative path inside --images; refused")
-    return images_dir / name
+    from .inputs import inside_folder
+
+    try:
+        return inside_folder(images_dir, name, "--images")
+    except ValueError:
+        raise ValueError(f"query name {name!r}: not a relative path inside --images; refused") from None
 
 
 def replay(
@@ -109,6 +118,7 @@ def replay(
 
     images_dir = Path(images_dir)
     out_path = Path(out_path)
+    queries_arg, gt_arg = queries, gt
     if not images_dir.is_dir():
         raise ValueError(f"{images_dir}: image folder not found")
     if isinstance(profile, (str, os.PathLike)):
@@ -137,8 +147,11 @@ def replay(
             gt = {r.name: r.world_from_camera for r in _kapture_records(gt)}
         else:
             gt = load_queries_gt(gt)
+    if not queries:
+        raise ValueError(f"{images_dir if camera is not None else 'the query list'}: no queries; nothing to localize")
     if prior == "oracle" and gt is None:
         raise ValueError("the oracle prior needs ground truth (--gt queries_gt.txt)")
+    check_replay_outputs(out_path, report_path, map, images_dir, [p for p in (queries_arg, gt_arg) if isinstance(p, (str, os.PathLike))])
     if localizer is None:
         if not isinstance(map, Map):
             map = Map.load(map)
@@ -186,6 +199,17 @@ def replay(
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
+
+
+def check_replay_outputs(out_path: Path, report_path, map, images_dir: Path, read: list) -> None:
+    """``--out`` and ``--report``: two files, neither an input nor inside a hierloc map (:func:`hierloc.inputs.check_outputs`)."""
+    from .inputs import check_outputs
+
+    inputs = [("--images", images_dir)] + [("an input", Path(p)) for p in read]
+    if isinstance(map, (str, os.PathLike)):
+        inputs.append(("--map", Path(map)))
+    outputs = [("--out", out_path)] + ([("--report", Path(report_path))] if report_path is not None else [])
+    check_outputs(outputs, inputs)
 
 
 def budget_report(records: list[dict], budget_ms: float | None) -> dict:

@@ -118,6 +118,7 @@ class Service:
         self.failed_frames = 0  # frames that never reached a pose estimate (bad input, errors)
         self.dropped = 0
         self.write_errors = 0
+        self.dropped_outputs = []  # outputs that broke while serving (standard output closed)
         self._publish_times: deque[float] = deque(maxlen=64)
         self._last_status = 0.0
 
@@ -136,6 +137,11 @@ class Service:
     @property
     def io_errors(self) -> int:
         return self.write_errors + getattr(self.source, "io_errors", 0)
+
+    @property
+    def undelivered(self) -> int:
+        """Records some output did not deliver (no reader on a socket, a broken output), all outputs together."""
+        return sum(int(getattr(o, "lost", 0)) for o in [*self.outputs, *self.dropped_outputs])
 
     def close(self) -> None:
         for output in self.outputs:
@@ -190,7 +196,9 @@ class Service:
             self.source.retire(frame, ok=not reason.startswith(("error:", "bad frame:")))
             return None
         result = None
-        problem = frame.error or frame_problem(frame.image, self.camera)
+        profile = getattr(self.localizer, "profile", None)  # its max_image_pixels may change on SIGHUP
+        max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
+        problem = frame.error or frame_problem(frame.image, self.camera, max_pixels)
         reason = f"bad frame: {problem}"[:MAX_REASON_CHARS] if problem else ""
         covariance = None
         if not problem:
@@ -215,7 +223,7 @@ class Service:
         )
         data = encode(record)
         persisted = True
-        for output in self.outputs:
+        for output in list(self.outputs):
             if not persisted and frame.path is not None:
                 break  # the frame stays in the folder: its record goes out when it is written
             try:
@@ -224,6 +232,10 @@ class Service:
                 self.write_errors += 1
                 persisted = persisted and not getattr(output, "durable", False)
                 log.error(f"output {output!r}: cannot write the record of {frame.name} ({error})")
+            if getattr(output, "broken", ""):  # it will not come back: reported once, dropped; the others go on
+                self.outputs.remove(output)
+                self.dropped_outputs.append(output)
+                log.error(f"output {output!r} dropped: {output.broken}; the other outputs go on")
         self.persist_failed = not persisted
         if not persisted:
             if frame.path is not None:
@@ -297,7 +309,7 @@ class Service:
             self.close()
             log.info(
                 f"stopped after {self.frames} frames ({self.localized} localized, {self.dropped} dropped, "
-                f"{self.failed_frames} bad, {self.io_errors} I/O errors)"
+                f"{self.failed_frames} bad, {self.io_errors} I/O errors, {self.undelivered} records not delivered)"
             )
         return 0
 
@@ -348,6 +360,44 @@ def _tensorrt_in_use(profile) -> bool:
 
 def serve(args) -> int:
     """``hierloc serve`` (see the module doc)."""
+    # A SIGHUP while the map and model load (seconds) would end the process (its default action):
+    # it is remembered, and the profile is read again once serving starts (issue 23).
+    hangups: list[int] = []
+    previous = signal.signal(signal.SIGHUP, lambda *_: hangups.append(1))
+    try:
+        service = _start_service(args)
+    except BaseException:
+        signal.signal(signal.SIGHUP, previous)
+        raise
+    service.install_signal_handlers()
+    service.reload_requested = service.reload_requested or bool(hangups)
+    return service.run(args.poll, args.max_frames, args.idle_exit)
+
+
+def check_serve_arguments(args, specs: list[str]) -> None:
+    """Every number in range and every output usable, before anything loads (:mod:`hierloc.inputs`)."""
+    from .inputs import check_number, check_outputs, writable_file_problem
+
+    check_number(args.poll, "--poll", 0, strict=True)
+    check_number(args.idle_exit, "--idle-exit", 0)
+    check_number(args.max_frames, "--max-frames", 0)
+    if args.rate is not None:
+        check_number(args.rate, "--rate", 0)
+    if getattr(args, "budget", None) is not None:
+        check_number(args.budget, "--budget", 0, strict=True)
+    files = [(f"--output {spec}", Path(spec.partition(":")[2])) for spec in specs if spec.partition(":")[0] in ("jsonl", "unix")]
+    if args.latest:
+        problem = writable_file_problem(Path(args.latest))
+        if problem:
+            raise ValueError(f"--latest {args.latest}: {problem}")
+        files.append(("--latest", Path(args.latest)))
+    read = [("--map", Path(args.map))] + [
+        (f"--{k}", Path(getattr(args, k))) for k in ("calibration", "watch", "done") if getattr(args, k, None)
+    ]
+    check_outputs(files, read, replaced=("--latest",))
+
+
+def _start_service(args) -> Service:
     from .map import Map
     from .outputs import open_output
     from .sources import camera_from_args, open_source
@@ -361,6 +411,7 @@ def serve(args) -> int:
         raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout (repeatable)")
     if bool(args.source) == bool(args.watch):
         raise ValueError("give the frames once: --source SOURCE or --watch DIR")
+    check_serve_arguments(args, specs)
     source_spec = args.source or f"watch:{args.watch}"
     profile = serve_profile(args)
     source = open_source(source_spec, args.rate, args.loop, args.done, args.delete, args.poll, profile.features.max_image_pixels)
@@ -384,6 +435,4 @@ def serve(args) -> int:
         loaded.update(identity=identity, map=map)
         return new
 
-    service = Service(localizer, camera, source=source, outputs=outputs, notify=notify, reload=reload)
-    service.install_signal_handlers()
-    return service.run(args.poll, args.max_frames, args.idle_exit)
+    return Service(localizer, camera, source=source, outputs=outputs, notify=notify, reload=reload)

@@ -34,8 +34,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import inputs
 from .atomic import retry_io
-from .features.base import aspect_problem
 from .geometry import Camera
 from .images import DEFAULT_MAX_IMAGE_PIXELS, IMAGE_SUFFIXES, read_image
 from .log import get_logger
@@ -61,77 +61,16 @@ class Frame:
 
 # --- intrinsics ----------------------------------------------------------------------------------
 def load_calibration(path: str | os.PathLike) -> Camera:
-    """A camera from OpenCV's YAML calibration (``camera_matrix``, ``distortion_coefficients``,
-    ``image_width``, ``image_height``: what ``cv2.calibrateCamera`` tutorials and ROS'
-    camera_calibration write). Distortion k1 k2 p1 p2 (k3 must be 0: hierloc's OPENCV model)."""
-    path = Path(path)
-    if not path.is_file():
-        raise SourceError(f"{path}: calibration file not found")
-    text = path.read_text(errors="replace")
-    try:
-        storage = cv2.FileStorage(
-            text if text.lstrip().startswith("%YAML") else "%YAML:1.0\n" + text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
-        )
-    except cv2.error as error:
-        raise SourceError(f"{path}: not an OpenCV YAML calibration ({str(error).strip().splitlines()[-1]})") from None
-    try:
+    """A camera from an OpenCV or ROS YAML calibration (:mod:`hierloc.calibration`: size-capped,
+    parsed safely, the distortion model read; fisheye and other models refused by name)."""
+    from .calibration import read_calibration
 
-        def matrix(key):
-            node = storage.getNode(key)
-            if node.empty():
-                raise SourceError(f"{path}: missing {key}")
-            if node.isMap() and not node.getNode("data").empty():
-                if node.getNode("rows").empty():  # ROS layout: rows, cols, data
-                    raise SourceError(f"{path}: {key} has no rows")
-                rows, cols = int(node.getNode("rows").real()), int(node.getNode("cols").real())
-                data = node.getNode("data")
-                values = np.array([data.at(i).real() for i in range(data.size())], dtype=np.float64)
-                if values.size != rows * cols:
-                    raise SourceError(f"{path}: {key} has {values.size} values for {rows}x{cols}")
-                return values.reshape(rows, cols)
-            mat = node.mat()
-            if mat is None:
-                raise SourceError(f"{path}: {key} is not a matrix")
-            return np.asarray(mat, dtype=np.float64)
-
-        def integer(key):
-            node = storage.getNode(key)
-            if node.empty() or not node.isInt():
-                raise SourceError(f"{path}: missing or non-integer {key}")
-            return int(node.real())
-
-        K = matrix("camera_matrix")
-        width, height = integer("image_width"), integer("image_height")
-        distortion_node = storage.getNode("distortion_coefficients")
-        distortion = matrix("distortion_coefficients").reshape(-1) if not distortion_node.empty() else np.zeros(4)
-    finally:
-        storage.release()
-    if K.shape != (3, 3) or abs(K[0, 1]) > 1e-9 or np.any(K[2] != [0, 0, 1]):
-        raise SourceError(f"{path}: camera_matrix must be 3x3 [[fx 0 cx] [0 fy cy] [0 0 1]], got {K.tolist()}")
-    if distortion.size not in (4, 5, 8, 12, 14) or np.any(distortion[4:] != 0):
-        raise SourceError(
-            f"{path}: distortion_coefficients: hierloc supports k1 k2 p1 p2 (k3 and higher must be 0), got {distortion.tolist()}"
-        )
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    # OpenCV's principal point puts the top-left pixel's centre at (0, 0); hierloc's at (0.5, 0.5).
-    params = (float(fx), float(fy), float(cx) + 0.5, float(cy) + 0.5)
-    try:
-        if np.any(distortion[:4] != 0):
-            camera = Camera("OPENCV", width, height, params + tuple(float(d) for d in distortion[:4]))
-        else:
-            camera = Camera("PINHOLE", width, height, params)
-    except ValueError as error:
-        raise SourceError(f"{path}: {error}") from None
-    check_camera(camera, str(path))
-    return camera
+    return read_calibration(path, SourceError)
 
 
 def check_camera(camera: Camera, where: str) -> None:
-    K = camera.K
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise SourceError(f"{where}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not (0 < K[0, 2] < camera.width and 0 < K[1, 2] < camera.height):
-        raise SourceError(f"{where}: principal point ({K[0, 2]}, {K[1, 2]}) outside the {camera.width}x{camera.height} image")
+    """:func:`hierloc.inputs.check_camera`, raising :class:`SourceError`."""
+    inputs.check_camera(camera, where, SourceError)
 
 
 def camera_from_args(camera: str | None, calibration: str | None) -> Camera:
@@ -147,18 +86,9 @@ def camera_from_args(camera: str | None, calibration: str | None) -> Camera:
     return result
 
 
-def frame_problem(image: np.ndarray, camera: Camera | None) -> str:
-    """Why a frame cannot be localized with these intrinsics ("" when it can)."""
-    if not isinstance(image, np.ndarray) or image.size == 0:
-        return "empty frame"
-    if image.dtype != np.uint8:
-        return f"wrong depth: {image.dtype} (expected 8-bit)"
-    if image.ndim == 3 and image.shape[2] not in (1, 3, 4) or image.ndim not in (2, 3):
-        return f"wrong channels: shape {image.shape} (expected gray, BGR or BGRA)"
-    height, width = image.shape[:2]
-    if camera is not None:
-        return aspect_problem(camera, width, height) or ""
-    return ""
+def frame_problem(image: np.ndarray, camera: Camera | None, max_pixels: int | None = None) -> str:
+    """Why a frame cannot be localized with these intrinsics ("" when it can): :func:`hierloc.inputs.frame_problem`."""
+    return inputs.frame_problem(image, camera, max_pixels)
 
 
 # --- the one-slot buffer -------------------------------------------------------------------------
@@ -219,6 +149,7 @@ class StreamSource:
         self._thread: threading.Thread | None = None
         self.status = "starting"
         self.delivered = 0
+        self.max_pixels = DEFAULT_MAX_IMAGE_PIXELS  # features.max_image_pixels: checked on every frame
 
     def start(self) -> "StreamSource":
         self._thread = threading.Thread(target=self._run, name="hierloc-capture", daemon=True)
@@ -236,6 +167,12 @@ class StreamSource:
 
     def _deliver(self, frame: Frame) -> None:
         self.delivered += 1
+        if frame.image is not None:
+            # Every frame's size is checked before any work: a 20 MP frame never reaches the slot (issue 23).
+            height, width = np.shape(frame.image)[:2] if np.ndim(frame.image) >= 2 else (0, 0)
+            problem = inputs.size_problem(width, height, self.max_pixels)
+            if problem:
+                frame = Frame(frame.index, frame.name, frame.capture_time, None, problem, frame.path)
         self.slot.put(frame)
 
     def next_frame(self, timeout: float) -> tuple[Frame | None, int]:
@@ -279,8 +216,11 @@ def _open_capture(spec: str):
 class CameraSource(StreamSource):
     """A live camera. Reopened with backoff (0.5 s doubling to 8 s) when it stops delivering."""
 
-    def __init__(self, spec: str, open_capture=_open_capture, backoff_s: tuple[float, float] = (0.5, 8.0)):
+    def __init__(
+        self, spec: str, open_capture=_open_capture, backoff_s: tuple[float, float] = (0.5, 8.0), max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+    ):
         super().__init__()
+        self.max_pixels = max_pixels
         self.spec = spec
         self._open = open_capture
         self.backoff_s = backoff_s
@@ -377,17 +317,24 @@ class ImageSequenceSource(PlayedSource):
 
 
 class VideoFileSource(PlayedSource):
-    def __init__(self, path: Path, rate: float | None, loop: bool = False, open_capture=_open_capture):
+    def __init__(
+        self, path: Path, rate: float | None, loop: bool = False, open_capture=_open_capture, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+    ):
         self.path = path
         self._open = open_capture
         probe = open_capture(str(path))
         if not probe.isOpened():
             raise SourceError(f"{path}: cannot open the video (not a video, or no decoder)")
         fps = probe.get(cv2.CAP_PROP_FPS)
+        width, height = probe.get(cv2.CAP_PROP_FRAME_WIDTH), probe.get(cv2.CAP_PROP_FRAME_HEIGHT)
         probe.release()
+        size = inputs.size_problem(int(width or 0), int(height or 0), max_pixels)
+        if size:  # refused before a frame is decoded (every frame is checked too: a stream may change size)
+            raise SourceError(f"{path}: {size.replace('frame is', 'the video is')}")
         if rate is None:
             rate = fps if fps and np.isfinite(fps) and fps > 0 else 30.0
         super().__init__(rate, loop)
+        self.max_pixels = max_pixels
         self.status = f"playing {path.name} at {rate:g} Hz"
 
     def _items(self):
@@ -573,7 +520,7 @@ def open_source(
                 f"{spec}: this OpenCV ({cv2.__version__}) was built without {backend[1]} (the pip wheels have no "
                 "GStreamer): use a V4L2 device, or an OpenCV built with it (deploy/README.md)"
             )
-        return CameraSource(spec)
+        return CameraSource(spec, max_pixels=max_pixels)
     path = Path(spec)
     if "%" in path.name:
         return ImageSequenceSource(_sequence_paths(spec), 10.0 if rate is None else rate, loop, max_pixels)
@@ -583,7 +530,7 @@ def open_source(
             raise SourceError(f"{path}: no images in this folder ({', '.join(sorted(IMAGE_SUFFIXES))})")
         return ImageSequenceSource(images, 10.0 if rate is None else rate, loop, max_pixels)
     if path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES:
-        return VideoFileSource(path, rate, loop)
+        return VideoFileSource(path, rate, loop, max_pixels=max_pixels)
     if path.is_file():
         raise SourceError(f"{path}: not a video ({', '.join(sorted(VIDEO_SUFFIXES))}); for images give a folder or a %06d pattern")
     raise SourceError(

@@ -101,6 +101,7 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
     """Every method on every query, frame by frame; each record fsync'ed to
     ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones)."""
     from ..images import read_image
+    from ..inputs import inside_folder
     from ..records import frame_record, with_truth
     from ..replay import read_done
     from .methods import METHODS
@@ -114,7 +115,9 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
         for method_id in localizers:
             path = out_dir / method_id / "poses.jsonl"
             path.parent.mkdir(parents=True, exist_ok=True)
-            kept = [r for r in read_done(path) if r["name"] in index_of] if resume else []
+            # each resumed record checked (schema 1, its pose and errors), naming the line (issue 23)
+            done = read_done(path, truth=True, required=("inliers", "places_found", "places_tried")) if resume else []
+            kept = [r for r in done if r["name"] in index_of]
             records[method_id] = {r["name"]: r for r in kept}
             handles[method_id] = open(path, "a" if resume else "w")
         todo = sum(1 for m in localizers for n, _ in queries if n not in records[m])
@@ -123,7 +126,7 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
             pending = [m for m in localizers if name_ not in records[m]]
             if not pending:
                 continue
-            image = read_image(images_dir / name_)
+            image = read_image(inside_folder(images_dir, name_, "--images"), profile.features.max_image_pixels)
             truth = gt[name_]
             for method_id in pending:
                 started = time.time()
@@ -183,6 +186,7 @@ def evaluate(
     """
     from ..atomic import write_json_atomic, write_text_atomic
     from ..config import load_profile
+    from ..inputs import check_number, check_outputs
     from ..map import Map
     from .machine import machine_description
     from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
@@ -192,6 +196,13 @@ def evaluate(
     out_dir = Path(out_dir)
     if not images_dir.is_dir():
         raise ValueError(f"{images_dir}: image folder not found")
+    # --out is never inside a map (the next map build there would delete it), nor an input
+    read = [("--images", images_dir)] + [
+        (k, Path(v)) for k, v in (("--map", map), ("--queries", queries), ("--gt", gt)) if isinstance(v, (str, os.PathLike))
+    ]
+    check_outputs([("--out", out_dir)], read)
+    for threshold in thresholds or ():
+        check_number(threshold, "--thresholds", 0, strict=True)
     if isinstance(profile, (str, os.PathLike)):
         profile = load_profile(profile)
     configure_threads(profile)  # the base profile's policy, for every method
@@ -205,9 +216,7 @@ def evaluate(
         )
     if not queries:
         raise ValueError("no queries to evaluate")
-    thresholds = tuple(float(t) for t in thresholds) if thresholds else default_thresholds(map)
-    if any(t <= 0 for t in thresholds):
-        raise ValueError(f"thresholds must be > 0 metres, got {list(thresholds)}")
+    thresholds = tuple(check_number(t, "--thresholds", 0, strict=True) for t in thresholds) if thresholds else default_thresholds(map)
     ids = resolve_methods(methods)
     explicit = "all" not in list(methods)
     load_start = _load_average()

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
+from ..inputs import UniqueKeys, read_text, text_lines
 
 
 class ColmapError(ValueError):
@@ -93,19 +94,16 @@ def _camera(model: str, width: int, height: int, params, where: str) -> Camera:
 
 
 # --- text --------------------------------------------------------------------------------------
-def data_lines(path: Path):
-    """(line number, stripped text) of non-comment, non-empty lines."""
-    with open(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            line = line.strip()
-            if line and not line.startswith("#"):
-                yield number, line
+def data_lines(path: Path, what: str = "COLMAP text file"):
+    """(line number, stripped text) of non-comment, non-empty lines (size-capped, UTF-8, not binary)."""
+    yield from text_lines(path, what, ColmapError)
 
 
 def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
     path = Path(path)
     cameras = {}
-    for number, line in data_lines(path):
+    ids = UniqueKeys("CAMERA_ID", ColmapError)
+    for number, line in data_lines(path, "COLMAP cameras.txt"):
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 4:
@@ -115,6 +113,7 @@ def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
             params = [float(v) for v in fields[4:]]
         except ValueError:
             raise ColmapError(f"{where}: not a number in {line!r}") from None
+        ids.add(camera_id, where)
         cameras[camera_id] = _camera(fields[1], width, height, params, where)
     return cameras
 
@@ -122,8 +121,8 @@ def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
 def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
     path = Path(path)
     images = {}
-    with open(path) as handle:
-        lines = handle.readlines()
+    lines = read_text(path, "COLMAP images.txt", error=ColmapError).splitlines()
+    ids, names = UniqueKeys("IMAGE_ID", ColmapError), UniqueKeys("image NAME", ColmapError)
     number = 0
     while number < len(lines):
         line = lines[number].strip()
@@ -145,6 +144,8 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
             raise ColmapError(f"{where}: pose is not finite or the quaternion is zero")
         # Image names may contain spaces: everything after CAMERA_ID.
         name = line.split(None, 9)[9]
+        ids.add(image_id, where)
+        names.add(name, where)
         # The POINTS2D line follows unconditionally (it is empty when the image has none), as
         # COLMAP's own reader does.
         points_line = lines[number].strip() if number < len(lines) else ""
@@ -163,7 +164,8 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
 def read_points3D_text(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
     path = Path(path)
     points = {}
-    for number, line in data_lines(path):
+    ids = UniqueKeys("POINT3D_ID", ColmapError)
+    for number, line in data_lines(path, "COLMAP points3D.txt"):
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 8 or (len(fields) - 8) % 2:
@@ -178,6 +180,7 @@ def read_points3D_text(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
             raise ColmapError(f"{where}: not a number in {line[:80]!r}") from None
         if not np.isfinite(xyz).all():
             raise ColmapError(f"{where}: non-finite coordinates")
+        ids.add(point_id, where)
         points[point_id] = ColmapPoint3D(point_id, xyz, rgb, error, track[:, 0].copy(), track[:, 1].copy())
     return points
 
@@ -256,9 +259,11 @@ class _Reader:
 def read_cameras_binary(path: str | os.PathLike) -> dict[int, Camera]:
     reader = _Reader(Path(path))
     cameras = {}
+    ids = UniqueKeys("camera id", ColmapError)
     (count,) = reader.read("Q")
     for index in range(count):
         camera_id, model_id, width, height = reader.read("iiQQ")
+        ids.add(camera_id, f"{path}: record {index}")
         if model_id not in COLMAP_MODELS:
             raise ColmapError(f"{path}: camera {camera_id} (record {index}) has unknown model id {model_id}")
         model, num_params = COLMAP_MODELS[model_id]
@@ -271,10 +276,13 @@ def read_cameras_binary(path: str | os.PathLike) -> dict[int, Camera]:
 def read_images_binary(path: str | os.PathLike) -> dict[int, ColmapImage]:
     reader = _Reader(Path(path))
     images = {}
+    ids, names = UniqueKeys("image id", ColmapError), UniqueKeys("image name", ColmapError)
     (count,) = reader.read("Q")
-    for _ in range(count):
+    for index in range(count):
         image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = reader.read("idddddddi")
         name = reader.string()
+        ids.add(image_id, f"{path}: record {index}")
+        names.add(name, f"{path}: record {index}")
         (num_points,) = reader.read("Q")
         table = reader.array([("x", "<f8"), ("y", "<f8"), ("id", "<i8")], num_points)
         qvec = np.array([qw, qx, qy, qz])
@@ -289,9 +297,11 @@ def read_images_binary(path: str | os.PathLike) -> dict[int, ColmapImage]:
 def read_points3D_binary(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
     reader = _Reader(Path(path))
     points = {}
+    ids = UniqueKeys("point id", ColmapError)
     (count,) = reader.read("Q")
-    for _ in range(count):
+    for index in range(count):
         point_id, x, y, z, r, g, b, error, track_length = reader.read("QdddBBBdQ")
+        ids.add(point_id, f"{path}: record {index}")
         track = reader.array("<i4", 2 * track_length).reshape(-1, 2).astype(np.int64)
         xyz = np.array([x, y, z])
         if not np.isfinite(xyz).all():

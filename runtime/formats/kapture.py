@@ -22,6 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
+from ..inputs import UniqueKeys, inside_folder, text_lines
 
 
 class KaptureError(ValueError):
@@ -41,15 +42,11 @@ def _rows(path: Path, min_fields: int):
     """(line number, fields) of a kapture CSV file, comments skipped, fields stripped."""
     if not path.is_file():
         raise KaptureError(f"{path}: missing")
-    with open(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            fields = [f.strip() for f in line.split(",")]
-            if len(fields) < min_fields:
-                raise KaptureError(f"{path}:{number}: expected at least {min_fields} comma-separated fields, got {len(fields)}")
-            yield number, fields
+    for number, line in text_lines(path, "kapture file", KaptureError):
+        fields = [f.strip() for f in line.split(",")]
+        if len(fields) < min_fields:
+            raise KaptureError(f"{path}:{number}: expected at least {min_fields} comma-separated fields, got {len(fields)}")
+        yield number, fields
 
 
 def _pose(fields: list[str], where: str) -> np.ndarray:
@@ -65,8 +62,10 @@ def _pose(fields: list[str], where: str) -> np.ndarray:
 def read_sensors(path: Path) -> dict[str, Camera]:
     """Cameras of ``sensors.txt`` by sensor id (other sensor types, e.g. depth, are skipped)."""
     cameras = {}
+    ids = UniqueKeys("sensor id", KaptureError)
     for number, fields in _rows(path, 3):
         sensor_id, sensor_type = fields[0], fields[2]
+        ids.add(sensor_id, f"{path}:{number}")
         if sensor_type != "camera":
             continue
         where = f"{path}:{number}"
@@ -87,7 +86,9 @@ def read_rigs(path: Path) -> dict[str, dict[str, np.ndarray]]:
     rigs: dict[str, dict[str, np.ndarray]] = {}
     if not path.is_file():
         return rigs
+    members = UniqueKeys("rig member (rig id, sensor id)", KaptureError)
     for number, fields in _rows(path, 9):
+        members.add((fields[0], fields[1]), f"{path}:{number}")
         rigs.setdefault(fields[0], {})[fields[1]] = _pose(fields[2:9], f"{path}:{number}")
     return rigs
 
@@ -95,11 +96,13 @@ def read_rigs(path: Path) -> dict[str, dict[str, np.ndarray]]:
 def read_trajectories(path: Path) -> dict[tuple[int, str], np.ndarray]:
     """``{(timestamp, device_id): device_from_world}``."""
     poses = {}
+    keys = UniqueKeys("pose (timestamp, device id)", KaptureError)
     for number, fields in _rows(path, 9):
         try:
             timestamp = int(fields[0])
         except ValueError:
             raise KaptureError(f"{path}:{number}: timestamp {fields[0]!r} is not an integer") from None
+        keys.add((timestamp, fields[1]), f"{path}:{number}")
         poses[(timestamp, fields[1])] = _pose(fields[2:9], f"{path}:{number}")
     return poses
 
@@ -122,6 +125,7 @@ def read_kapture(kapture_dir: str | os.PathLike, require_poses: bool = True) -> 
     camera_rig = {sensor: (rig, pose) for rig, members in rigs.items() for sensor, pose in members.items()}
     records_file = sensors_dir / "records_camera.txt"
     images = []
+    records, names = UniqueKeys("record (timestamp, sensor id)", KaptureError), UniqueKeys("image path", KaptureError)
     for number, fields in _rows(records_file, 3):
         where = f"{records_file}:{number}"
         try:
@@ -129,6 +133,12 @@ def read_kapture(kapture_dir: str | os.PathLike, require_poses: bool = True) -> 
         except ValueError:
             raise KaptureError(f"{where}: timestamp {fields[0]!r} is not an integer") from None
         sensor_id, image_name = fields[1], fields[2]
+        records.add((timestamp, sensor_id), where)
+        names.add(image_name, where)
+        try:
+            image_path = inside_folder(sensors_dir / "records_data", image_name, "records_data")
+        except ValueError as error:
+            raise KaptureError(f"{where}: {error}") from None
         if sensor_id not in cameras:
             raise KaptureError(f"{where}: sensor {sensor_id!r} is not a camera in {sensors_dir / 'sensors.txt'}")
         camera_from_world = None
@@ -141,11 +151,7 @@ def read_kapture(kapture_dir: str | os.PathLike, require_poses: bool = True) -> 
             if require_poses:
                 raise KaptureError(f"{where}: no pose for camera {sensor_id!r} at timestamp {timestamp} in trajectories.txt")
             continue
-        images.append(
-            KaptureImage(image_name, sensors_dir / "records_data" / image_name, cameras[sensor_id], invert_pose(camera_from_world))
-        )
-    if len({image.name for image in images}) != len(images):
-        raise KaptureError(f"{records_file}: an image path appears twice")
+        images.append(KaptureImage(image_name, image_path, cameras[sensor_id], invert_pose(camera_from_world)))
     return images
 
 

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import Camera, invert_pose, pose_from_qt, rotmat_to_qvec
-from .colmap import ColmapError, data_lines
+from ..inputs import UniqueKeys, text_lines
+from .colmap import ColmapError
 
 
 def load_dataset_queries(dataset_dir: str | os.PathLike) -> list[tuple[str, Camera]]:
@@ -26,7 +27,8 @@ def load_dataset_queries(dataset_dir: str | os.PathLike) -> list[tuple[str, Came
     if not path.is_file():
         raise ColmapError(f"{path}: query list not found")
     queries = []
-    for number, line in data_lines(path):
+    names = UniqueKeys("query name", ColmapError)
+    for number, line in text_lines(path, "query list", ColmapError):
         fields = line.split()
         if len(fields) < 4:
             raise ColmapError(f"{path}:{number}: expected 'NAME MODEL WIDTH HEIGHT PARAMS...', got {line!r}")
@@ -34,6 +36,7 @@ def load_dataset_queries(dataset_dir: str | os.PathLike) -> list[tuple[str, Came
             camera = Camera.from_string(" ".join(fields[1:]))
         except ValueError as error:
             raise ColmapError(f"{path}:{number}: {error}") from None
+        names.add(fields[0], f"{path}:{number}")
         queries.append((fields[0], camera))
     return queries
 
@@ -46,7 +49,8 @@ def load_queries_gt(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise ColmapError(f"{path}: ground-truth file not found")
     poses = {}
-    for number, line in data_lines(path):
+    names = UniqueKeys("query name", ColmapError)
+    for number, line in text_lines(path, "ground-truth file", ColmapError):
         fields = line.split()
         if len(fields) != 8:
             raise ColmapError(f"{path}:{number}: expected 'NAME QW QX QY QZ TX TY TZ', got {len(fields)} fields")
@@ -56,6 +60,7 @@ def load_queries_gt(path: str | os.PathLike) -> dict[str, np.ndarray]:
             raise ColmapError(f"{path}:{number}: not a number in {line!r}") from None
         if not np.isfinite(values).all() or np.linalg.norm(values[:4]) < 1e-9:
             raise ColmapError(f"{path}:{number}: pose is not finite or the quaternion is zero")
+        names.add(fields[0], f"{path}:{number}")
         poses[fields[0]] = invert_pose(pose_from_qt(values[:4], values[4:]))
     return poses
 

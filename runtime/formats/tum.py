@@ -14,6 +14,7 @@ import numpy as np
 
 from ..atomic import write_text_atomic
 from ..geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
+from ..inputs import UniqueKeys, read_text
 
 HEADER = "# timestamp tx ty tz qx qy qz qw  (world_from_camera)"
 
@@ -38,7 +39,8 @@ def read_tum(path: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
     if not path.is_file():
         raise ValueError(f"{path}: TUM trajectory not found")
     poses = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    stamps = UniqueKeys("timestamp")
+    for number, line in enumerate(read_text(path, "TUM trajectory").splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -52,5 +54,6 @@ def read_tum(path: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
         q = np.array([qw, qx, qy, qz])
         if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9 or not np.isfinite([ts, tx, ty, tz]).all():
             raise ValueError(f"{path}:{number}: pose is not finite or the quaternion is zero")
+        stamps.add(ts, f"{path}:{number}")
         poses.append((ts, pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), np.array([tx, ty, tz]))))
     return poses
