@@ -154,8 +154,9 @@ def read_calibration(path: str | os.PathLike, error=ValueError) -> Camera:
     model = model.strip().lower()
     fisheye_flag = data.get("fisheye_model")
     if model in FISHEYE or (fisheye_flag not in (None, 0, False)):
+        named = f"fisheye_model: {fisheye_flag}" if fisheye_flag not in (None, 0, False) else f"distortion_model {model!r}"
         raise error(
-            f"{where}: distortion_model {model or 'fisheye_model: ' + str(fisheye_flag)!r} is a fisheye model, which hierloc "
+            f"{where}: {named} is a fisheye model, which hierloc "
             "does not implement (reading it as plumb_bob would give wrong intrinsics): undistort the frames first "
             "(cv2.fisheye.initUndistortRectifyMap) and give the undistorted camera"
         )

@@ -297,8 +297,12 @@ def console_main() -> None:
     code = main(argv)
     if next((a for a in argv if not a.startswith("-")), None) == "serve":
         logging.shutdown()
-        sys.stdout.flush()
-        sys.stderr.flush()
+        for stream in (sys.stdout, sys.stderr):  # None when the program was started with it closed (>&-)
+            try:
+                if stream is not None:
+                    stream.flush()
+            except (OSError, ValueError):
+                pass
         os._exit(code)
     sys.exit(code)
 

@@ -210,9 +210,9 @@ def check_number(value, name: str, minimum: float | None = None, maximum: float 
     try:
         number = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
     if isinstance(value, bool) or not math.isfinite(number):
-        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
     if minimum is not None and (number <= minimum if strict else number < minimum):
         raise ValueError(f"{name} must be {'>' if strict else '>='} {minimum:g}, got {value!r}")
     if maximum is not None and number > maximum:
