@@ -50,7 +50,7 @@ class Camera:
 
     def __post_init__(self) -> None:
         if self.model not in CAMERA_MODELS:
-            raise ValueError(f"unsupported camera model {self.model!r}; supported: {sorted(CAMERA_MODELS)}")
+            raise ValueError(f"unsupported camera model {str(self.model)[:40]!r}; supported: {sorted(CAMERA_MODELS)}")
         expected = len(CAMERA_MODELS[self.model])
         if len(self.params) != expected:
             raise ValueError(f"camera model {self.model} takes {expected} parameters, got {len(self.params)}")
@@ -74,11 +74,11 @@ class Camera:
         """Parse ``"PINHOLE W H fx fy cx cy"`` (hloc's query list and COLMAP's cameras.txt)."""
         fields = text.split()
         if len(fields) < 3:
-            raise ValueError(f"camera string {text!r}: expected 'MODEL W H PARAMS...'")
+            raise ValueError(f"camera string {text[:120]!r}: expected 'MODEL W H PARAMS...'")
         try:
             return cls(fields[0], int(fields[1]), int(fields[2]), tuple(float(v) for v in fields[3:]))
         except ValueError as error:
-            raise ValueError(f"camera string {text!r}: {error}") from None
+            raise ValueError(f"camera string {text[:120]!r}: {error}") from None
 
     def to_string(self) -> str:
         return " ".join([self.model, str(self.width), str(self.height)] + [repr(p) for p in self.params])
@@ -124,7 +124,9 @@ def opencv_to_pixel(points_xy: np.ndarray) -> np.ndarray:
 
 
 def qvec_to_rotmat(qvec) -> np.ndarray:
-    w, x, y, z = np.asarray(qvec, dtype=np.float64) / np.linalg.norm(qvec)
+    q = np.asarray(qvec, dtype=np.float64)
+    q = q / np.abs(q).max()  # first to the unit box: the norm of a quaternion with a 1e300 in it must not overflow
+    w, x, y, z = q / np.linalg.norm(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

@@ -42,6 +42,12 @@ MAX_UNIX_PATH_BYTES = 107
 
 
 # --- text files ------------------------------------------------------------------------------------
+def quote(value, limit: int = 100) -> str:
+    """``repr(value)``, cut to ``limit`` characters: a message quoting a hostile file stays short."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 4] + " ..."
+
+
 def read_text(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_FILE_BYTES, error=ValueError) -> str:
     """The UTF-8 text of ``path`` (a byte-order mark dropped); ``error(message)`` naming the file
     when it is missing, a folder, larger than ``max_bytes`` (checked before reading), binary, or
@@ -91,7 +97,7 @@ class UniqueKeys:
     def add(self, key, where: str) -> None:
         if key in self._first:
             first = self._first[key]
-            raise self.error(f"{where}: duplicate {self.what} {key!r} (first at {first}); refused: the second must not silently win")
+            raise self.error(f"{where}: duplicate {self.what} {quote(key)} (first at {first}); refused: the second must not silently win")
         self._first[key] = where
 
     def __contains__(self, key) -> bool:
@@ -103,7 +109,7 @@ def inside_folder(folder: Path, name: str, what: str = "the image folder") -> Pa
     absolute, no ``~``, no NUL): image names in query lists, COLMAP models and kapture records."""
     parts = Path(name).parts
     if not name or Path(name).is_absolute() or ".." in parts or name.startswith("~") or "\0" in name:
-        raise ValueError(f"image name {name!r}: not a relative path inside {what}; refused")
+        raise ValueError(f"image name {quote(name)}: not a relative path inside {what}; refused")
     return Path(folder) / name
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
-from ..inputs import UniqueKeys, read_text, text_lines
+from ..inputs import UniqueKeys, quote, read_text, text_lines
 
 
 class ColmapError(ValueError):
@@ -94,6 +94,14 @@ def _camera(model: str, width: int, height: int, params, where: str) -> Camera:
 
 
 # --- text --------------------------------------------------------------------------------------
+def _check_ids(where: str, **ids: int) -> None:
+    """COLMAP's ids are unsigned 32-bit (cameras, images) or 64-bit (points; as int64 here)."""
+    for name, value in ids.items():
+        limit = 2**63 if name == "POINT3D_ID" else 2**32
+        if not 0 <= value < limit:
+            raise ColmapError(f"{where}: {name} {value} is out of range (0..{limit - 1})")
+
+
 def data_lines(path: Path, what: str = "COLMAP text file"):
     """(line number, stripped text) of non-comment, non-empty lines (size-capped, UTF-8, not binary)."""
     yield from text_lines(path, what, ColmapError)
@@ -107,12 +115,13 @@ def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 4:
-            raise ColmapError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {line!r}")
+            raise ColmapError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {quote(line)}")
         try:
             camera_id, width, height = int(fields[0]), int(fields[2]), int(fields[3])
             params = [float(v) for v in fields[4:]]
         except ValueError:
-            raise ColmapError(f"{where}: not a number in {line!r}") from None
+            raise ColmapError(f"{where}: not a number in {quote(line)}") from None
+        _check_ids(where, CAMERA_ID=camera_id)
         ids.add(camera_id, where)
         cameras[camera_id] = _camera(fields[1], width, height, params, where)
     return cameras
@@ -132,18 +141,19 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
         where = f"{path}:{number}"
         fields = line.split()
         if len(fields) < 10:
-            raise ColmapError(f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {line!r}")
+            raise ColmapError(f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {quote(line)}")
         try:
             image_id = int(fields[0])
             qvec = np.array([float(v) for v in fields[1:5]])
             tvec = np.array([float(v) for v in fields[5:8]])
             camera_id = int(fields[8])
         except ValueError:
-            raise ColmapError(f"{where}: not a number in {line!r}") from None
-        if not (np.isfinite(qvec).all() and np.isfinite(tvec).all()) or np.linalg.norm(qvec) < 1e-9:
+            raise ColmapError(f"{where}: not a number in {quote(line)}") from None
+        if not (np.isfinite(qvec).all() and np.isfinite(tvec).all()) or np.abs(qvec).max() < 1e-9:
             raise ColmapError(f"{where}: pose is not finite or the quaternion is zero")
         # Image names may contain spaces: everything after CAMERA_ID.
         name = line.split(None, 9)[9]
+        _check_ids(where, IMAGE_ID=image_id, CAMERA_ID=camera_id)
         ids.add(image_id, where)
         names.add(name, where)
         # The POINTS2D line follows unconditionally (it is empty when the image has none), as
@@ -157,6 +167,9 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
             table = np.array(values, dtype=np.float64).reshape(-1, 3)
         except ValueError:
             raise ColmapError(f"{path}:{number}: not a number in the POINTS2D line") from None
+        ids_2d = table[:, 2]
+        if not np.isfinite(table).all() or np.any(ids_2d != np.round(ids_2d)) or np.any(ids_2d < -1) or np.any(ids_2d >= 2**63):
+            raise ColmapError(f"{path}:{number}: POINTS2D must be finite X Y and integer POINT3D_IDs (-1: none)")
         images[image_id] = ColmapImage(image_id, qvec, tvec, camera_id, name, table[:, :2].copy(), table[:, 2].astype(np.int64))
     return images
 
@@ -173,11 +186,17 @@ def read_points3D_text(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
         try:
             point_id = int(fields[0])
             xyz = np.array([float(v) for v in fields[1:4]])
-            rgb = np.array([int(v) for v in fields[4:7]], dtype=np.uint8)
+            rgb = [int(v) for v in fields[4:7]]
             error = float(fields[7])
             track = np.array([int(v) for v in fields[8:]], dtype=np.int64).reshape(-1, 2)
-        except ValueError:
-            raise ColmapError(f"{where}: not a number in {line[:80]!r}") from None
+        except (ValueError, OverflowError):
+            raise ColmapError(f"{where}: not a number (or out of range) in {quote(line)}") from None
+        _check_ids(where, POINT3D_ID=point_id)
+        if len(track) and not (track[:, 0].min() >= 0 and track[:, 0].max() < 2**32 and track[:, 1].min() >= 0):
+            raise ColmapError(f"{where}: TRACK IMAGE_IDs and POINT2D_IDXs must be >= 0 (image ids < 2^32)")
+        if not all(0 <= c <= 255 for c in rgb):
+            raise ColmapError(f"{where}: R G B must be in 0..255, got {rgb}")
+        rgb = np.array(rgb, dtype=np.uint8)
         if not np.isfinite(xyz).all():
             raise ColmapError(f"{where}: non-finite coordinates")
         ids.add(point_id, where)
@@ -286,7 +305,7 @@ def read_images_binary(path: str | os.PathLike) -> dict[int, ColmapImage]:
         (num_points,) = reader.read("Q")
         table = reader.array([("x", "<f8"), ("y", "<f8"), ("id", "<i8")], num_points)
         qvec = np.array([qw, qx, qy, qz])
-        if not np.isfinite([qw, qx, qy, qz, tx, ty, tz]).all() or np.linalg.norm(qvec) < 1e-9:
+        if not np.isfinite([qw, qx, qy, qz, tx, ty, tz]).all() or np.abs(qvec).max() < 1e-9:
             raise ColmapError(f"{path}: image {image_id} ({name}): pose is not finite or the quaternion is zero")
         xys = np.stack([table["x"], table["y"]], axis=1).astype(np.float64)
         images[image_id] = ColmapImage(image_id, qvec, np.array([tx, ty, tz]), camera_id, name, xys, table["id"].astype(np.int64))

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
-from ..inputs import UniqueKeys, inside_folder, text_lines
+from ..inputs import UniqueKeys, inside_folder, quote, text_lines
 
 
 class KaptureError(ValueError):
@@ -53,9 +53,9 @@ def _pose(fields: list[str], where: str) -> np.ndarray:
     try:
         values = np.array([float(v) for v in fields], dtype=np.float64)
     except ValueError:
-        raise KaptureError(f"{where}: pose 'qw, qx, qy, qz, tx, ty, tz' is not numeric: {fields}") from None
-    if len(values) != 7 or not np.isfinite(values).all() or np.linalg.norm(values[:4]) < 1e-9:
-        raise KaptureError(f"{where}: pose must be 7 finite numbers with a non-zero quaternion, got {fields}")
+        raise KaptureError(f"{where}: pose 'qw, qx, qy, qz, tx, ty, tz' is not numeric: {quote(fields)}") from None
+    if len(values) != 7 or not np.isfinite(values).all() or np.abs(values[:4]).max() < 1e-9:
+        raise KaptureError(f"{where}: pose must be 7 finite numbers with a non-zero quaternion, got {quote(fields)}")
     return pose_from_qt(values[:4], values[4:])
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import Camera, invert_pose, pose_from_qt, rotmat_to_qvec
-from ..inputs import UniqueKeys, text_lines
+from ..inputs import UniqueKeys, quote, text_lines
 from .colmap import ColmapError
 
 
@@ -31,7 +31,7 @@ def load_dataset_queries(dataset_dir: str | os.PathLike) -> list[tuple[str, Came
     for number, line in text_lines(path, "query list", ColmapError):
         fields = line.split()
         if len(fields) < 4:
-            raise ColmapError(f"{path}:{number}: expected 'NAME MODEL WIDTH HEIGHT PARAMS...', got {line!r}")
+            raise ColmapError(f"{path}:{number}: expected 'NAME MODEL WIDTH HEIGHT PARAMS...', got {quote(line)}")
         try:
             camera = Camera.from_string(" ".join(fields[1:]))
         except ValueError as error:
@@ -57,8 +57,8 @@ def load_queries_gt(path: str | os.PathLike) -> dict[str, np.ndarray]:
         try:
             values = np.array([float(v) for v in fields[1:]])
         except ValueError:
-            raise ColmapError(f"{path}:{number}: not a number in {line!r}") from None
-        if not np.isfinite(values).all() or np.linalg.norm(values[:4]) < 1e-9:
+            raise ColmapError(f"{path}:{number}: not a number in {quote(line)}") from None
+        if not np.isfinite(values).all() or np.abs(values[:4]).max() < 1e-9:
             raise ColmapError(f"{path}:{number}: pose is not finite or the quaternion is zero")
         names.add(fields[0], f"{path}:{number}")
         poses[fields[0]] = invert_pose(pose_from_qt(values[:4], values[4:]))

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..atomic import write_text_atomic
 from ..geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
-from ..inputs import UniqueKeys, read_text
+from ..inputs import UniqueKeys, quote, read_text
 
 HEADER = "# timestamp tx ty tz qx qy qz qw  (world_from_camera)"
 
@@ -50,10 +50,10 @@ def read_tum(path: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
         try:
             ts, tx, ty, tz, qx, qy, qz, qw = (float(v) for v in fields)
         except ValueError:
-            raise ValueError(f"{path}:{number}: not a number in {line!r}") from None
+            raise ValueError(f"{path}:{number}: not a number in {quote(line)}") from None
         q = np.array([qw, qx, qy, qz])
-        if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9 or not np.isfinite([ts, tx, ty, tz]).all():
+        if not np.isfinite(q).all() or np.abs(q).max() < 1e-9 or not np.isfinite([ts, tx, ty, tz]).all():
             raise ValueError(f"{path}:{number}: pose is not finite or the quaternion is zero")
         stamps.add(ts, f"{path}:{number}")
-        poses.append((ts, pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), np.array([tx, ty, tz]))))
+        poses.append((ts, pose_matrix(qvec_to_rotmat(q), np.array([tx, ty, tz]))))
     return poses
