@@ -352,8 +352,8 @@ def record_problem(record, truth: bool = False, required: tuple[str, ...] = ()) 
         return "success is not true or false"
     if not isinstance(record.get("frame"), int) or isinstance(record.get("frame"), bool) or record["frame"] < 0:
         return "frame is not an index"
-    if not isinstance(record.get("reason", ""), str):
-        return "reason is not text"
+    if not isinstance(record.get("reason"), str):
+        return "reason is missing or not text"
     timings = record.get("timings_ms", {})
     if not isinstance(timings, dict) or not all(_is_number(v) for v in timings.values()):
         return "timings_ms is not a mapping of numbers"

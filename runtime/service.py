@@ -93,6 +93,11 @@ class Service:
             self.outputs.append(LatestOutput(latest))
         # Durable outputs first: a record reaches the socket only once it is on disk.
         self.outputs.sort(key=lambda o: not getattr(o, "durable", False))
+        # Two outputs on one file lose records (a --latest replacing the log): refused here too (issue 23).
+        from .inputs import check_outputs
+
+        files = [(repr(o), o.path) for o in self.outputs if isinstance(getattr(o, "path", None), Path)]
+        check_outputs(files, replaced=tuple(repr(o) for o in self.outputs if isinstance(o, LatestOutput)))
         self._locks = []
         try:
             if isinstance(self.source, FolderSource):

@@ -86,6 +86,11 @@ def test_item1_same_file_outputs_and_foreign_latest_refused(tmp_path, capsys):
     assert log.read_text().count("\n") == 2  # nothing was touched
     (tmp_path / "latest.json").write_text(json.dumps({"schema": 1, "frame": 3, "name": "x"}))
     inputs.check_outputs([("--latest", tmp_path / "latest.json")], replaced=("--latest",))  # ours: replaced
+    watch = tmp_path / "in"
+    watch.mkdir()
+    with pytest.raises(ValueError, match="the same file as jsonl:"):  # the Python API of the service too
+        Service(_Localizer(), None, watch, tmp_path / "p.jsonl", latest=tmp_path / "p.jsonl")
+    assert not (tmp_path / "p.jsonl").exists()
 
 
 def test_item1_replay_outputs_must_not_be_inputs_or_each_other(saved, tmp_path, capsys):
