@@ -48,11 +48,8 @@ def quote(value, limit: int = 100) -> str:
     return text if len(text) <= limit else text[: limit - 4] + " ..."
 
 
-def read_text(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_FILE_BYTES, error=ValueError) -> str:
-    """The UTF-8 text of ``path`` (a byte-order mark dropped); ``error(message)`` naming the file
-    when it is missing, a folder, larger than ``max_bytes`` (checked before reading), binary, or
-    not UTF-8."""
-    path = Path(path)
+def _check_text_file(path: Path, what: str, max_bytes: int, error) -> None:
+    """The checks before reading: exists, a file, not over ``max_bytes``, not binary."""
     try:
         size = os.stat(path).st_size
         if path.is_dir():
@@ -60,27 +57,58 @@ def read_text(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_FILE
         if size > max_bytes:
             raise error(f"{path}: {size} bytes, larger than a {what} may be ({max_bytes}); refused before reading")
         with open(path, "rb") as handle:
-            raw = handle.read(max_bytes + 1)  # the file may have grown since the stat
+            head = handle.read(65536)
     except FileNotFoundError:
         raise error(f"{path}: {what} not found") from None
     except OSError as problem:
         raise error(f"{path}: cannot read the {what} ({problem.strerror or type(problem).__name__})") from None
+    if b"\0" in head:
+        kind = " (a PNG image)" if head.startswith(b"\x89PNG") else " (a JPEG image)" if head.startswith(b"\xff\xd8") else ""
+        raise error(f"{path}: a binary file{kind}, not a {what}")
+
+
+def read_text(path: str | os.PathLike, what: str, max_bytes: int = MAX_TEXT_FILE_BYTES, error=ValueError) -> str:
+    """The UTF-8 text of ``path`` (a byte-order mark dropped); ``error(message)`` naming the file
+    when it is missing, a folder, larger than ``max_bytes`` (checked before reading), binary, or
+    not UTF-8."""
+    path = Path(path)
+    _check_text_file(path, what, max_bytes, error)
+    try:
+        with open(path, "rb") as handle:
+            raw = handle.read(max_bytes + 1)  # the file may have grown since the stat
+    except OSError as problem:
+        raise error(f"{path}: cannot read the {what} ({problem.strerror or type(problem).__name__})") from None
     if len(raw) > max_bytes:
         raise error(f"{path}: larger than a {what} may be ({max_bytes} bytes)")
-    if raw.startswith(b"\xef\xbb\xbf"):
-        raw = raw[3:]
-    if b"\0" in raw[:65536]:
-        kind = " (a PNG image)" if raw.startswith(b"\x89PNG") else " (a JPEG image)" if raw.startswith(b"\xff\xd8") else ""
-        raise error(f"{path}: a binary file{kind}, not a {what}")
+    if b"\0" in raw:
+        raise error(f"{path}: a binary file, not a {what}")
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8-sig")
     except UnicodeDecodeError as problem:
         raise error(f"{path}: not UTF-8 text (byte {problem.start}), not a {what}") from None
 
 
+def numbered_lines(path: str | os.PathLike, what: str, error=ValueError, max_bytes: int = MAX_TEXT_FILE_BYTES):
+    """(line number, line without its end) of every line of a capped, non-binary UTF-8 text file,
+    read as it goes (a large COLMAP model is not held twice); a byte-order mark is dropped."""
+    path = Path(path)
+    _check_text_file(path, what, max_bytes, error)
+    number = 0
+    try:
+        with open(path, encoding="utf-8-sig", errors="strict") as handle:
+            for number, line in enumerate(handle, start=1):
+                if "\0" in line:
+                    raise error(f"{path}:{number}: a NUL byte: a binary file, not a {what}")
+                yield number, line.rstrip("\r\n")
+    except UnicodeDecodeError:
+        raise error(f"{path}:{number + 1}: not UTF-8 text, not a {what}") from None
+    except OSError as problem:
+        raise error(f"{path}: cannot read the {what} ({problem.strerror or type(problem).__name__})") from None
+
+
 def text_lines(path: str | os.PathLike, what: str, error=ValueError):
     """(line number, stripped text) of the non-empty, non-comment lines of a capped text file."""
-    for number, line in enumerate(read_text(path, what, error=error).splitlines(), start=1):
+    for number, line in numbered_lines(path, what, error):
         line = line.strip()
         if line and not line.startswith("#"):
             yield number, line

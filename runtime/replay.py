@@ -48,14 +48,14 @@ def read_done(out_path: Path, truth: bool = False, required: tuple[str, ...] = (
     """The records already in a poses.jsonl; a torn last line (a crash mid-write) is cut off.
     Each must be a pose record (:func:`hierloc.inputs.record_problem`; ``truth``: with its errors
     when localized; ``required``: numeric keys it must have) and each name appear once: anything else is refused, naming the line."""
-    from .inputs import UniqueKeys, read_text, record_problem
+    from .inputs import UniqueKeys, numbered_lines, record_problem
 
     if not out_path.exists():
         return []
     repair_torn_tail(out_path)  # the service's repairer: cut, fsync'ed, logged
     records = []
     names = UniqueKeys("query name")
-    for number, line in enumerate(read_text(out_path, "pose record file").splitlines(), 1):
+    for number, line in numbered_lines(out_path, "pose record file"):
         if not line.strip():
             continue
         try:

@@ -15,7 +15,8 @@ Life cycle under systemd (``Type=notify``, datagrams to ``$NOTIFY_SOCKET``, no l
   setting, the source's state) every second, ``STOPPING=1`` on the way out;
 * SIGTERM/SIGINT: the frame in flight is finished and written, then exit 0;
 * SIGHUP: the profile is read again (and the map, if the map directory was replaced); a profile
-  or map that fails to load is refused, the old one kept, and the reason logged.
+  or map that fails to load is refused, the old one kept, and the reason logged. A SIGHUP during
+  start-up (loading, warm-up) is kept and handled once serving starts, instead of ending the process.
 
 A bad frame (unreadable, wrong size for the intrinsics, wrong depth or channels) is recorded as a
 failure with its reason, counted and logged; the service never stops on input.
@@ -396,9 +397,12 @@ def check_serve_arguments(args, specs: list[str]) -> None:
         if problem:
             raise ValueError(f"--latest {args.latest}: {problem}")
         files.append(("--latest", Path(args.latest)))
-    read = [("--map", Path(args.map))] + [
-        (f"--{k}", Path(getattr(args, k))) for k in ("calibration", "watch", "done") if getattr(args, k, None)
-    ]
+    source = getattr(args, "source", None)
+    read = (
+        [("--map", Path(args.map))]
+        + ([("--source", Path(source))] if source and os.path.exists(source) else [])
+        + [(f"--{k}", Path(getattr(args, k))) for k in ("calibration", "watch", "done") if getattr(args, k, None)]
+    )
     check_outputs(files, read, replaced=("--latest",))
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
-from ..inputs import UniqueKeys, quote, read_text, text_lines
+from ..inputs import UniqueKeys, numbered_lines, quote, text_lines
 
 
 class ColmapError(ValueError):
@@ -130,7 +130,7 @@ def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
 def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
     path = Path(path)
     images = {}
-    lines = read_text(path, "COLMAP images.txt", error=ColmapError).splitlines()
+    lines = [line for _, line in numbered_lines(path, "COLMAP images.txt", ColmapError)]
     ids, names = UniqueKeys("IMAGE_ID", ColmapError), UniqueKeys("image NAME", ColmapError)
     number = 0
     while number < len(lines):
@@ -480,7 +480,10 @@ def read_database(path: str | os.PathLike) -> tuple[dict[int, Camera], dict[str,
             for image_id, rows, cols, data in connection.execute("SELECT image_id, rows, cols, data FROM descriptors")
         }
         images = {}
+        ids, names = UniqueKeys("image_id", ColmapError), UniqueKeys("image name", ColmapError)
         for image_id, name, camera_id in connection.execute("SELECT image_id, name, camera_id FROM images"):
+            ids.add(image_id, f"{path}: table images")
+            names.add(name, f"{path}: table images, image {image_id}")
             kp = keypoints.get(image_id, np.zeros((0, 2), dtype=np.float32))
             desc = descriptors.get(image_id, np.zeros((0, 128), dtype=np.uint8))
             if len(kp) != len(desc):

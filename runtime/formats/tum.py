@@ -14,7 +14,7 @@ import numpy as np
 
 from ..atomic import write_text_atomic
 from ..geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
-from ..inputs import UniqueKeys, quote, read_text
+from ..inputs import UniqueKeys, numbered_lines, quote
 
 HEADER = "# timestamp tx ty tz qx qy qz qw  (world_from_camera)"
 
@@ -40,7 +40,7 @@ def read_tum(path: str | os.PathLike) -> list[tuple[float, np.ndarray]]:
         raise ValueError(f"{path}: TUM trajectory not found")
     poses = []
     stamps = UniqueKeys("timestamp")
-    for number, line in enumerate(read_text(path, "TUM trajectory").splitlines(), 1):
+    for number, line in numbered_lines(path, "TUM trajectory"):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
