@@ -9,7 +9,7 @@ Two layouts, one reader:
   ``data``) and ``distortion_model`` (``plumb_bob``, ``rational_polynomial``, ``equidistant``).
 
 The file is read as text and parsed with PyYAML's safe loader (no anchors or aliases, nested at
-most 32 levels; the OpenCV ``!!opencv-matrix`` tag is dropped first: its mapping is plain YAML):
+most 32 levels; OpenCV's ``!!opencv-matrix`` tags are dropped first: their mappings are plain YAML):
 ``cv2.FileStorage`` never sees it (it raised ``SystemError`` on deep nesting and ``cv2.error`` on
 wrong types). The size is capped before reading (:data:`hierloc.inputs.MAX_CALIBRATION_BYTES`), a
 byte-order mark is dropped, a binary file (an image) or an XML file is refused by name.
@@ -74,7 +74,7 @@ def _parse(text: str, where: str, error) -> dict:
     lines = text.splitlines()
     if lines and lines[0].startswith("%YAML"):
         lines = lines[1:]  # OpenCV's "%YAML:1.0" is not a directive PyYAML reads
-    text = re.sub(r"!!opencv-matrix\b", "", "\n".join(lines))
+    text = re.sub(r"!!opencv-[\w-]+", "", "\n".join(lines))  # !!opencv-matrix, !!opencv-nd-matrix: plain mappings
     if _flow_depth(text) > MAX_DEPTH:  # PyYAML's scanner is slow on deep flow nesting: refuse first
         raise error(f"{where}: not a calibration (brackets nested deeper than {MAX_DEPTH} levels)")
     try:

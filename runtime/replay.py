@@ -130,7 +130,10 @@ def replay(
     profile = budget_profile(profile, budget_ms)
     prior = profile.localizer.prior
     if isinstance(camera, str):
-        camera = Camera.from_string(camera)
+        try:
+            camera = Camera.from_string(camera)
+        except ValueError as error:
+            raise ValueError(f"--camera: {error}") from None
     if queries is None:
         if camera is None:
             raise ValueError("give a query list (queries_with_intrinsics.txt) or one --camera for every image")

@@ -398,6 +398,7 @@ def check_serve_arguments(args, specs: list[str]) -> None:
             raise ValueError(f"--latest {args.latest}: {problem}")
         files.append(("--latest", Path(args.latest)))
     source = getattr(args, "source", None)
+    source = source[6:] if source and source.startswith("watch:") else source
     read = (
         [("--map", Path(args.map))]
         + ([("--source", Path(source))] if source and os.path.exists(source) else [])

@@ -379,7 +379,7 @@ def _opencv_calibration(path, K=((525.0, 0, 319.5), (0, 526.0, 239.5), (0, 0, 1)
         (b"camera_matrix: [500, 0, 320, 0, 500, 240, 0, 0, 1]\nimage_width: 640\n", "missing image_height"),
         (b"camera_matrix: [500, 0, 9000, 0, 500, 240, 0, 0, 1]\nimage_width: 640\nimage_height: 480\n", "principal point"),
         (b"<?xml version='1.0'?>\n<opencv_storage>\n</opencv_storage>\n", "an XML file"),
-        (b"%YAML:1.0\ncamera_matrix: !!opencv-nd-matrix {}\n", "not a YAML calibration"),
+        (b"%YAML:1.0\ncamera_matrix: !!python/object/apply:os.system ['true']\n", "not a YAML calibration"),
     ],
 )
 def test_item7_calibration_files_that_are_not_calibrations_are_refused_cleanly(tmp_path, content, problem):
@@ -405,6 +405,10 @@ def test_item7_calibration_size_capped_before_reading_and_good_layouts_read(tmp_
         "distortion_coefficients: [0.1, -0.2, 0.001, 0.002]\n"
     )
     assert load_calibration(tmp_path / "flat.yaml") == expected  # plain lists are unambiguous
+    # OpenCV's calibration sample writes more than the intrinsics: read past it
+    text = (tmp_path / "cv.yaml").read_text() + 'fisheye_model: 0\nimage_points: !!opencv-nd-matrix\n  sizes: [2, 1]\n  dt: "2f"\n'
+    (tmp_path / "sample.yaml").write_text(text + "  data: [1., 2., 3., 4.]\navg_reprojection_error: 0.3\n")
+    assert load_calibration(tmp_path / "sample.yaml") == expected
 
 
 # --- 8. every frame's size checked before work ------------------------------------------------------
