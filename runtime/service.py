@@ -262,7 +262,7 @@ class Service:
         s, context = setting_of(self.localizer)
         return (
             f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized, {self.dropped} dropped, "
-            f"{self.failed_frames} bad; N={s['num_prior_frames']} eps={s['epsilon']:g} "
+            f"{self.failed_frames} bad, {self.undelivered} undelivered; N={s['num_prior_frames']} eps={s['epsilon']:g} "
             f"profile={context['profile']}; source: {self.source.status}"
         )
 

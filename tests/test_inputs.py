@@ -255,7 +255,7 @@ def test_item5_unix_output_checked_at_start_and_failed_sends_counted(tmp_path, c
         for _ in range(3):
             frame, _ = service.source.next_frame(0)
             service.process(frame)
-    assert output.lost == 3 and service.undelivered == 3
+    assert output.lost == 3 and service.undelivered == 3 and "3 undelivered" in service.status_line()
     assert sum("record not delivered" in r.getMessage() for r in caplog.records) == 1  # the first of a run
     consumer = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     consumer.bind(str(tmp_path / "pose.sock"))
