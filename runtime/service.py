@@ -398,12 +398,16 @@ def check_serve_arguments(args, specs: list[str]) -> None:
             raise ValueError(f"--latest {args.latest}: {problem}")
         files.append(("--latest", Path(args.latest)))
     source = getattr(args, "source", None)
-    source = source[6:] if source and source.startswith("watch:") else source
+    watch = getattr(args, "watch", None) or (source[6:] if source and source.startswith("watch:") else None)
     read = (
         [("--map", Path(args.map))]
-        + ([("--source", Path(source))] if source and os.path.exists(source) else [])
-        + [(f"--{k}", Path(getattr(args, k))) for k in ("calibration", "watch", "done") if getattr(args, k, None)]
+        + ([("--source", Path(source))] if source and not watch and os.path.exists(source) else [])
+        + ([("--calibration", Path(args.calibration))] if getattr(args, "calibration", None) else [])
+        + ([("--watch", Path(watch))] if watch else [])
     )
+    if watch:  # the drop folder's own outputs: --done (a --done that is the folder itself would redo every frame forever)
+        files.append(("--done", Path(args.done) if getattr(args, "done", None) else Path(watch) / "done"))
+        files.append(("the rejected folder", Path(watch) / "rejected"))
     check_outputs(files, read, replaced=("--latest",))
 
 

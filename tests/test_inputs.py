@@ -81,6 +81,10 @@ def test_item1_same_file_outputs_and_foreign_latest_refused(tmp_path, capsys):
         assert "the same file" in capsys.readouterr().err
     assert _serve(tmp_path, "--out", str(log), "--output", f"jsonl:{tmp_path / 'p' / 'link.jsonl'}") == 2
     assert "the same file" in capsys.readouterr().err
+    watch = ["--map", str(tmp_path / "map"), "--camera", CAMERA, "--watch", str(tmp_path / "in"), "--out", str(tmp_path / "w.jsonl")]
+    assert hierloc_main(["serve", *watch, "--done", str(tmp_path / "in")]) == 2  # every frame redone forever
+    err = capsys.readouterr().err
+    assert "--done" in err and "the same file as --watch" in err
     assert _serve(tmp_path, "--out", str(tmp_path / "new.jsonl"), "--latest", str(log)) == 2  # a log of many records
     assert "is not a hierloc pose record; refusing to replace it" in capsys.readouterr().err
     assert log.read_text().count("\n") == 2  # nothing was touched
