@@ -15,7 +15,8 @@ Life cycle under systemd (``Type=notify``, datagrams to ``$NOTIFY_SOCKET``, no l
   setting, the source's state) every second, ``STOPPING=1`` on the way out;
 * SIGTERM/SIGINT: the frame in flight is finished and written, then exit 0;
 * SIGHUP: the profile is read again (and the map, if the map directory was replaced); a profile
-  or map that fails to load is refused, the old one kept, and the reason logged.
+  or map that fails to load is refused, the old one kept, and the reason logged. A SIGHUP during
+  start-up (loading, warm-up) is kept and handled once serving starts, instead of ending the process.
 
 A bad frame (unreadable, wrong size for the intrinsics, wrong depth or channels) is recorded as a
 failure with its reason, counted and logged; the service never stops on input.
@@ -42,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from .formats.poses import encode, make_record
+from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
 from .outputs import LatestOutput, Output
 from .records import covariance_of, setting_of
@@ -80,6 +82,11 @@ class Service:
         self.source = source
         # Durable outputs first: a record reaches the socket only once it is on disk.
         self.outputs = sorted(outputs, key=lambda o: not o.durable)
+        # Two outputs on one file lose records (a --latest replacing the log): refused here too (issue 23).
+        from .inputs import check_outputs
+
+        files = [(repr(o), o.path) for o in self.outputs if o.path is not None]
+        check_outputs(files, replaced=tuple(repr(o) for o in self.outputs if o.replaces))
         self._locks = []
         try:
             for holder in [source, *self.outputs]:
@@ -104,6 +111,7 @@ class Service:
         self.failed_frames = 0  # frames that never reached a pose estimate (bad input, errors)
         self.dropped = 0
         self.write_errors = 0
+        self.dropped_outputs = []  # outputs that broke while serving (standard output closed)
         self._publish_times: deque[float] = deque(maxlen=64)
         self._last_status = 0.0
 
@@ -122,6 +130,11 @@ class Service:
     @property
     def io_errors(self) -> int:
         return self.write_errors + self.source.io_errors
+
+    @property
+    def undelivered(self) -> int:
+        """Records some output did not deliver (no reader on a socket, a broken output), all outputs together."""
+        return sum(o.lost for o in [*self.outputs, *self.dropped_outputs])
 
     def close(self) -> None:
         for output in self.outputs:
@@ -176,7 +189,9 @@ class Service:
             self.source.retire(frame, ok=not reason.startswith(("error:", "bad frame:")))
             return None
         result = None
-        problem = frame.error or frame_problem(frame.image, self.camera)
+        profile = getattr(self.localizer, "profile", None)  # its max_image_pixels may change on SIGHUP
+        max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
+        problem = frame.error or frame_problem(frame.image, self.camera, max_pixels)
         reason = f"bad frame: {problem}"[:MAX_REASON_CHARS] if problem else ""
         covariance = None
         if not problem:
@@ -199,11 +214,11 @@ class Service:
         record = make_record(
             frame.index, frame.name, frame.capture_time, time.time(), dropped, result, setting, covariance, reason, context=context
         )
-        if getattr(frame, "stamp", None) is not None:  # a recording's header stamp (issue 20)
+        if frame.stamp is not None:  # a recording's header stamp (issue 20)
             record["stamp"] = frame.stamp
         data = encode(record)
         persisted = True
-        for output in self.outputs:
+        for output in list(self.outputs):
             if not persisted and frame.path is not None:
                 break  # the frame stays in the folder: its record goes out when it is written
             try:
@@ -212,6 +227,10 @@ class Service:
                 self.write_errors += 1
                 persisted = persisted and not output.durable
                 log.error(f"output {output!r}: cannot write the record of {frame.name} ({error})")
+            if output.broken:  # it will not come back: reported once, dropped; the others go on
+                self.outputs.remove(output)
+                self.dropped_outputs.append(output)
+                log.error(f"output {output!r} dropped: {output.broken}; the other outputs go on")
         self.persist_failed = not persisted
         if not persisted:
             if frame.path is not None:
@@ -232,7 +251,7 @@ class Service:
         s, context = setting_of(self.localizer)
         return (
             f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized, {self.dropped} dropped, "
-            f"{self.failed_frames} bad; N={s['num_prior_frames']} eps={s['epsilon']:g} "
+            f"{self.failed_frames} bad, {self.undelivered} undelivered; N={s['num_prior_frames']} eps={s['epsilon']:g} "
             f"profile={context['profile']}; source: {self.source.status}"
         )
 
@@ -283,7 +302,7 @@ class Service:
             self.close()
             log.info(
                 f"stopped after {self.frames} frames ({self.localized} localized, {self.dropped} dropped, "
-                f"{self.failed_frames} bad, {self.io_errors} I/O errors)"
+                f"{self.failed_frames} bad, {self.io_errors} I/O errors, {self.undelivered} records not delivered)"
             )
         return 0
 
@@ -334,6 +353,52 @@ def _tensorrt_in_use(profile) -> bool:
 
 def serve(args) -> int:
     """``hierloc serve`` (see the module doc)."""
+    # A SIGHUP while the map and model load (seconds) would end the process (its default action):
+    # it is remembered, and the profile is read again once serving starts (issue 23).
+    hangups: list[int] = []
+    previous = signal.signal(signal.SIGHUP, lambda *_: hangups.append(1))
+    try:
+        service = _start_service(args)
+    except BaseException:
+        signal.signal(signal.SIGHUP, previous)
+        raise
+    service.install_signal_handlers()
+    service.reload_requested = service.reload_requested or bool(hangups)
+    return service.run(args.max_frames, args.idle_exit)
+
+
+def check_serve_arguments(args, specs: list[str]) -> None:
+    """Every number in range and every output usable, before anything loads (:mod:`hierloc.inputs`)."""
+    from .inputs import check_number, check_outputs, writable_file_problem
+
+    check_number(args.poll, "--poll", 0, strict=True)
+    check_number(args.idle_exit, "--idle-exit", 0)
+    check_number(args.max_frames, "--max-frames", 0)
+    if args.rate is not None:
+        check_number(args.rate, "--rate", 0)
+    if getattr(args, "budget", None) is not None:
+        check_number(args.budget, "--budget", 0, strict=True)
+    files = [(f"--output {spec}", Path(spec.partition(":")[2])) for spec in specs if spec.partition(":")[0] in ("jsonl", "unix")]
+    if args.latest:
+        problem = writable_file_problem(Path(args.latest))
+        if problem:
+            raise ValueError(f"--latest {args.latest}: {problem}")
+        files.append(("--latest", Path(args.latest)))
+    source = getattr(args, "source", None)
+    watch = getattr(args, "watch", None) or (source[6:] if source and source.startswith("watch:") else None)
+    read = (
+        [("--map", Path(args.map))]
+        + ([("--source", Path(source))] if source and not watch and os.path.exists(source) else [])
+        + ([("--calibration", Path(args.calibration))] if getattr(args, "calibration", None) else [])
+        + ([("--watch", Path(watch))] if watch else [])
+    )
+    if watch:  # the drop folder's own outputs: --done (a --done that is the folder itself would redo every frame forever)
+        files.append(("--done", Path(args.done) if getattr(args, "done", None) else Path(watch) / "done"))
+        files.append(("the rejected folder", Path(watch) / "rejected"))
+    check_outputs(files, read, replaced=("--latest",))
+
+
+def _start_service(args) -> Service:
     from .map import Map
     from .outputs import open_output
     from .sources import camera_from_args, open_source
@@ -348,6 +413,7 @@ def serve(args) -> int:
         raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout (repeatable)")
     if bool(args.source) == bool(args.watch):
         raise ValueError("give the frames once: --source SOURCE or --watch DIR")
+    check_serve_arguments(args, specs)
     source_spec = args.source or f"watch:{args.watch}"
     profile = serve_profile(args)
     source = open_source(source_spec, args.rate, args.loop, args.done, args.delete, args.poll, profile.features.max_image_pixels, camera)
@@ -372,6 +438,4 @@ def serve(args) -> int:
         loaded.update(identity=identity, map=map)
         return new
 
-    service = Service(localizer, camera, source=source, outputs=outputs, notify=notify, reload=reload)
-    service.install_signal_handlers()
-    return service.run(args.max_frames, args.idle_exit)
+    return Service(localizer, camera, source, outputs, notify=notify, reload=reload)

@@ -26,7 +26,7 @@ from hierloc.map import Map
 def test_tum_refuses_duplicates_and_stamps_going_backwards(tmp_path):
     path = tmp_path / "t.txt"
     path.write_text("# stamp tx ty tz qx qy qz qw\n1.0 0 0 0 0 0 0 1\n2.0 1 0 0 0 0 0 1\n2.0 2 0 0 0 0 0 1\n")
-    with pytest.raises(ValueError, match=r"t.txt:4: stamp 2.0 repeats the previous line's"):
+    with pytest.raises(ValueError, match=r"t.txt:4: duplicate timestamp 2.0 \(first at .*t.txt:3\)"):
         read_tum_trajectory(path)
     path.write_text("1.0 0 0 0 0 0 0 1\n3.0 1 0 0 0 0 0 1\n2.0 2 0 0 0 0 0 1\n")
     with pytest.raises(ValueError, match=r"t.txt:3: stamp 2.0 is before the previous line's 3.0 \(stamps going backwards\)"):

@@ -65,11 +65,11 @@ def _recall(report: dict) -> dict:
 
 
 def cmd_recording(args) -> int:
+    from ..eval.machine import machine_description
     from ..formats.bagwriter import write_drive
     from ..formats.colmap import read_model
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_matrix, qvec_to_rotmat
-    from ..eval.machine import machine_description
 
     dataset = Path(args.dataset)
     model = read_model(dataset / "map")

@@ -18,7 +18,10 @@ import sqlite3
 import struct
 from pathlib import Path
 
-from .rosbag import BagError
+
+class BagError(ValueError):
+    """A bag, topic, frame or pose specification that cannot be used (one line, no traceback)."""
+
 
 _ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _MCAP_MAGIC = b"\x89MCAP0\r\n"

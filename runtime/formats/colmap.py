@@ -22,6 +22,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
+from ..inputs import UniqueKeys, numbered_lines, quote, text_lines
 
 
 class ColmapError(ValueError):
@@ -93,28 +94,35 @@ def _camera(model: str, width: int, height: int, params, where: str) -> Camera:
 
 
 # --- text --------------------------------------------------------------------------------------
-def data_lines(path: Path):
-    """(line number, stripped text) of non-comment, non-empty lines."""
-    with open(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            line = line.strip()
-            if line and not line.startswith("#"):
-                yield number, line
+def _check_ids(where: str, **ids: int) -> None:
+    """COLMAP's ids are unsigned 32-bit (cameras, images) or 64-bit (points; as int64 here)."""
+    for name, value in ids.items():
+        limit = 2**63 if name == "POINT3D_ID" else 2**32
+        if not 0 <= value < limit:
+            raise ColmapError(f"{where}: {name} {value} is out of range (0..{limit - 1})")
+
+
+def data_lines(path: Path, what: str = "COLMAP text file"):
+    """(line number, stripped text) of non-comment, non-empty lines (size-capped, UTF-8, not binary)."""
+    yield from text_lines(path, what, ColmapError)
 
 
 def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
     path = Path(path)
     cameras = {}
-    for number, line in data_lines(path):
+    ids = UniqueKeys("CAMERA_ID", ColmapError)
+    for number, line in data_lines(path, "COLMAP cameras.txt"):
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 4:
-            raise ColmapError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {line!r}")
+            raise ColmapError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {quote(line)}")
         try:
             camera_id, width, height = int(fields[0]), int(fields[2]), int(fields[3])
             params = [float(v) for v in fields[4:]]
         except ValueError:
-            raise ColmapError(f"{where}: not a number in {line!r}") from None
+            raise ColmapError(f"{where}: not a number in {quote(line)}") from None
+        _check_ids(where, CAMERA_ID=camera_id)
+        ids.add(camera_id, where)
         cameras[camera_id] = _camera(fields[1], width, height, params, where)
     return cameras
 
@@ -122,8 +130,8 @@ def read_cameras_text(path: str | os.PathLike) -> dict[int, Camera]:
 def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
     path = Path(path)
     images = {}
-    with open(path) as handle:
-        lines = handle.readlines()
+    lines = [line for _, line in numbered_lines(path, "COLMAP images.txt", ColmapError)]
+    ids, names = UniqueKeys("IMAGE_ID", ColmapError), UniqueKeys("image NAME", ColmapError)
     number = 0
     while number < len(lines):
         line = lines[number].strip()
@@ -133,18 +141,21 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
         where = f"{path}:{number}"
         fields = line.split()
         if len(fields) < 10:
-            raise ColmapError(f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {line!r}")
+            raise ColmapError(f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {quote(line)}")
         try:
             image_id = int(fields[0])
             qvec = np.array([float(v) for v in fields[1:5]])
             tvec = np.array([float(v) for v in fields[5:8]])
             camera_id = int(fields[8])
         except ValueError:
-            raise ColmapError(f"{where}: not a number in {line!r}") from None
-        if not (np.isfinite(qvec).all() and np.isfinite(tvec).all()) or np.linalg.norm(qvec) < 1e-9:
+            raise ColmapError(f"{where}: not a number in {quote(line)}") from None
+        if not (np.isfinite(qvec).all() and np.isfinite(tvec).all()) or np.abs(qvec).max() < 1e-9:
             raise ColmapError(f"{where}: pose is not finite or the quaternion is zero")
         # Image names may contain spaces: everything after CAMERA_ID.
         name = line.split(None, 9)[9]
+        _check_ids(where, IMAGE_ID=image_id, CAMERA_ID=camera_id)
+        ids.add(image_id, where)
+        names.add(name, where)
         # The POINTS2D line follows unconditionally (it is empty when the image has none), as
         # COLMAP's own reader does.
         points_line = lines[number].strip() if number < len(lines) else ""
@@ -156,6 +167,9 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
             table = np.array(values, dtype=np.float64).reshape(-1, 3)
         except ValueError:
             raise ColmapError(f"{path}:{number}: not a number in the POINTS2D line") from None
+        ids_2d = table[:, 2]
+        if not np.isfinite(table).all() or np.any(ids_2d != np.round(ids_2d)) or np.any(ids_2d < -1) or np.any(ids_2d >= 2**63):
+            raise ColmapError(f"{path}:{number}: POINTS2D must be finite X Y and integer POINT3D_IDs (-1: none)")
         images[image_id] = ColmapImage(image_id, qvec, tvec, camera_id, name, table[:, :2].copy(), table[:, 2].astype(np.int64))
     return images
 
@@ -163,7 +177,8 @@ def read_images_text(path: str | os.PathLike) -> dict[int, ColmapImage]:
 def read_points3D_text(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
     path = Path(path)
     points = {}
-    for number, line in data_lines(path):
+    ids = UniqueKeys("POINT3D_ID", ColmapError)
+    for number, line in data_lines(path, "COLMAP points3D.txt"):
         fields = line.split()
         where = f"{path}:{number}"
         if len(fields) < 8 or (len(fields) - 8) % 2:
@@ -171,13 +186,20 @@ def read_points3D_text(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
         try:
             point_id = int(fields[0])
             xyz = np.array([float(v) for v in fields[1:4]])
-            rgb = np.array([int(v) for v in fields[4:7]], dtype=np.uint8)
+            rgb = [int(v) for v in fields[4:7]]
             error = float(fields[7])
             track = np.array([int(v) for v in fields[8:]], dtype=np.int64).reshape(-1, 2)
-        except ValueError:
-            raise ColmapError(f"{where}: not a number in {line[:80]!r}") from None
+        except (ValueError, OverflowError):
+            raise ColmapError(f"{where}: not a number (or out of range) in {quote(line)}") from None
+        _check_ids(where, POINT3D_ID=point_id)
+        if len(track) and not (track[:, 0].min() >= 0 and track[:, 0].max() < 2**32 and track[:, 1].min() >= 0):
+            raise ColmapError(f"{where}: TRACK IMAGE_IDs and POINT2D_IDXs must be >= 0 (image ids < 2^32)")
+        if not all(0 <= c <= 255 for c in rgb):
+            raise ColmapError(f"{where}: R G B must be in 0..255, got {rgb}")
+        rgb = np.array(rgb, dtype=np.uint8)
         if not np.isfinite(xyz).all():
             raise ColmapError(f"{where}: non-finite coordinates")
+        ids.add(point_id, where)
         points[point_id] = ColmapPoint3D(point_id, xyz, rgb, error, track[:, 0].copy(), track[:, 1].copy())
     return points
 
@@ -256,9 +278,11 @@ class _Reader:
 def read_cameras_binary(path: str | os.PathLike) -> dict[int, Camera]:
     reader = _Reader(Path(path))
     cameras = {}
+    ids = UniqueKeys("camera id", ColmapError)
     (count,) = reader.read("Q")
     for index in range(count):
         camera_id, model_id, width, height = reader.read("iiQQ")
+        ids.add(camera_id, f"{path}: record {index}")
         if model_id not in COLMAP_MODELS:
             raise ColmapError(f"{path}: camera {camera_id} (record {index}) has unknown model id {model_id}")
         model, num_params = COLMAP_MODELS[model_id]
@@ -271,14 +295,17 @@ def read_cameras_binary(path: str | os.PathLike) -> dict[int, Camera]:
 def read_images_binary(path: str | os.PathLike) -> dict[int, ColmapImage]:
     reader = _Reader(Path(path))
     images = {}
+    ids, names = UniqueKeys("image id", ColmapError), UniqueKeys("image name", ColmapError)
     (count,) = reader.read("Q")
-    for _ in range(count):
+    for index in range(count):
         image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = reader.read("idddddddi")
         name = reader.string()
+        ids.add(image_id, f"{path}: record {index}")
+        names.add(name, f"{path}: record {index}")
         (num_points,) = reader.read("Q")
         table = reader.array([("x", "<f8"), ("y", "<f8"), ("id", "<i8")], num_points)
         qvec = np.array([qw, qx, qy, qz])
-        if not np.isfinite([qw, qx, qy, qz, tx, ty, tz]).all() or np.linalg.norm(qvec) < 1e-9:
+        if not np.isfinite([qw, qx, qy, qz, tx, ty, tz]).all() or np.abs(qvec).max() < 1e-9:
             raise ColmapError(f"{path}: image {image_id} ({name}): pose is not finite or the quaternion is zero")
         xys = np.stack([table["x"], table["y"]], axis=1).astype(np.float64)
         images[image_id] = ColmapImage(image_id, qvec, np.array([tx, ty, tz]), camera_id, name, xys, table["id"].astype(np.int64))
@@ -289,9 +316,11 @@ def read_images_binary(path: str | os.PathLike) -> dict[int, ColmapImage]:
 def read_points3D_binary(path: str | os.PathLike) -> dict[int, ColmapPoint3D]:
     reader = _Reader(Path(path))
     points = {}
+    ids = UniqueKeys("point id", ColmapError)
     (count,) = reader.read("Q")
-    for _ in range(count):
+    for index in range(count):
         point_id, x, y, z, r, g, b, error, track_length = reader.read("QdddBBBdQ")
+        ids.add(point_id, f"{path}: record {index}")
         track = reader.array("<i4", 2 * track_length).reshape(-1, 2).astype(np.int64)
         xyz = np.array([x, y, z])
         if not np.isfinite(xyz).all():
@@ -451,7 +480,10 @@ def read_database(path: str | os.PathLike) -> tuple[dict[int, Camera], dict[str,
             for image_id, rows, cols, data in connection.execute("SELECT image_id, rows, cols, data FROM descriptors")
         }
         images = {}
+        ids, names = UniqueKeys("image_id", ColmapError), UniqueKeys("image name", ColmapError)
         for image_id, name, camera_id in connection.execute("SELECT image_id, name, camera_id FROM images"):
+            ids.add(image_id, f"{path}: table images")
+            names.add(name, f"{path}: table images, image {image_id}")
             kp = keypoints.get(image_id, np.zeros((0, 2), dtype=np.float32))
             desc = descriptors.get(image_id, np.zeros((0, 128), dtype=np.uint8))
             if len(kp) != len(desc):

@@ -39,6 +39,7 @@ import numpy as np
 from ..geometry import Camera, pose_matrix, qvec_to_rotmat
 from ..images import DEFAULT_MAX_IMAGE_PIXELS, image_size_from_header
 from ..log import get_logger
+from .bagscan import BagError
 
 log = get_logger("rosbag")
 
@@ -47,10 +48,6 @@ CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 TF_TYPE = "tf2_msgs/msg/TFMessage"
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped")
 DEFAULT_MAX_POSE_GAP_S = 0.2
-
-
-class BagError(ValueError):
-    """A bag, topic, frame or pose specification that cannot be used (one line, no traceback)."""
 
 
 def require_rosbags():

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..atomic import write_text_atomic
 from ..geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
+from ..inputs import UniqueKeys, numbered_lines, quote
 
 HEADER = "# timestamp tx ty tz qx qy qz qw  (world_from_camera)"
 
@@ -43,7 +44,8 @@ def read_tum_lines(path: str | os.PathLike) -> list[tuple[int, float, np.ndarray
     if not path.is_file():
         raise ValueError(f"{path}: TUM trajectory not found")
     poses = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    stamps = UniqueKeys("timestamp")
+    for number, line in numbered_lines(path, "TUM trajectory"):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -53,9 +55,10 @@ def read_tum_lines(path: str | os.PathLike) -> list[tuple[int, float, np.ndarray
         try:
             ts, tx, ty, tz, qx, qy, qz, qw = (float(v) for v in fields)
         except ValueError:
-            raise ValueError(f"{path}:{number}: not a number in {line!r}") from None
+            raise ValueError(f"{path}:{number}: not a number in {quote(line)}") from None
         q = np.array([qw, qx, qy, qz])
-        if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9 or not np.isfinite([ts, tx, ty, tz]).all():
+        if not np.isfinite(q).all() or np.abs(q).max() < 1e-9 or not np.isfinite([ts, tx, ty, tz]).all():
             raise ValueError(f"{path}:{number}: pose is not finite or the quaternion is zero")
-        poses.append((number, ts, pose_matrix(qvec_to_rotmat(q / np.linalg.norm(q)), np.array([tx, ty, tz]))))
+        stamps.add(ts, f"{path}:{number}")
+        poses.append((number, ts, pose_matrix(qvec_to_rotmat(q), np.array([tx, ty, tz]))))
     return poses

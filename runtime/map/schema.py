@@ -411,3 +411,12 @@ def check_csr_directions_agree(root: Path, arrays: dict) -> None:
         raise fail(root / "point_obs_keyframe.npy", "the point -> keyframe observations differ from the keyframe -> point ones")
     if by_keyframe[1] != by_point[1]:
         raise fail(root / "point_obs_xy.npy", "keypoints differ from keyframe_obs_xy for the same observations")
+
+
+def is_map_dir(path: Path) -> bool:
+    try:
+        with open(path / MANIFEST, "rb") as handle:
+            head = handle.read(4096)
+    except OSError:
+        return False
+    return f'"format": "{FORMAT}"'.encode() in head or f'"format":"{FORMAT}"'.encode() in head

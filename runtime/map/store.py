@@ -26,8 +26,10 @@ from .schema import (
     MANIFEST,
     MANIFEST_CHECKSUM,
     READABLE_VERSIONS,
+    MapError,
     check_manifest_shape,
     fail,
+    is_map_dir,
     manifest_checksum,
     read_manifest,
     short,
@@ -166,13 +168,17 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def is_map_dir(path: Path) -> bool:
+def foreign_map_entries(folder: Path) -> list[str]:
+    """What a hierloc map directory holds besides its own files (``manifest.json`` and the
+    arrays it lists): results, notes, anything a save over it would delete (issue 23)."""
     try:
-        with open(path / MANIFEST, "rb") as handle:
-            head = handle.read(4096)
-    except OSError:
-        return False
-    return f'"format": "{FORMAT}"'.encode() in head or f'"format":"{FORMAT}"'.encode() in head
+        manifest = read_manifest(Path(folder) / MANIFEST)
+        arrays = manifest.get("arrays", {})
+        own = {MANIFEST} | {str(a.get("file")) for a in arrays.values() if isinstance(a, dict)} if isinstance(arrays, dict) else {MANIFEST}
+    except (MapError, OSError, AttributeError):
+        # an unreadable manifest: only .npy files count as the map's
+        return sorted(e.name for e in os.scandir(folder) if e.name != MANIFEST and not e.name.endswith(".npy"))
+    return sorted(e.name for e in os.scandir(folder) if e.name not in own)
 
 
 def check_can_save(path: str | os.PathLike) -> None:
@@ -187,6 +193,10 @@ def refuse_to_replace(path: Path) -> None:
     if path.is_symlink() or not path.is_dir():
         raise fail(path, "exists and is not a directory (a file or a symlink); refusing to replace it with a map")
     if is_map_dir(path):
+        foreign = foreign_map_entries(path)  # a map's directory holding other things: never deleted (issue 23)
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+            raise fail(path, f"holds files that are not the map's ({shown}); refusing to replace it: move them out first")
         return
     if any(path.iterdir()):
         raise fail(path, "exists and is not a hierloc map (no manifest.json); refusing to replace it")
