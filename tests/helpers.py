@@ -217,3 +217,25 @@ def colmap_dataset_frames(dataset: Path, names=None) -> list:
     model = read_model(dataset / "map")
     frames = [(im.name, im.world_from_camera, model.cameras[im.camera_id]) for _, im in sorted(model.images.items())]
     return [f for f in frames if names is None or f[0] in names]
+
+
+# --- small images and cameras of the fault tests -------------------------------------------------
+CAMERA = "PINHOLE 64 48 50 50 32 24"  # the camera of texture()'s images
+
+
+def texture(seed=0, size=(48, 64)) -> np.ndarray:
+    """A blurred random image (SIFT finds keypoints on it)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.integers(0, 256, size, dtype=np.uint8), (3, 3), 0)
+
+
+def write_png(path, image=None) -> None:
+    """``image`` (default: :func:`texture`) as a PNG at ``path`` (a bytes path too: OpenCV never sees a path)."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", texture() if image is None else image)
+    assert ok
+    with open(path, "wb") as handle:
+        handle.write(data.tobytes())

@@ -1,6 +1,11 @@
-import pytest
+import time
 
-from hierloc.config import Profile, ProfileError, load_device, load_profile
+import numpy as np
+import pytest
+from helpers import CAMERA
+
+from hierloc.cli import main as hierloc_main
+from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_device, load_profile
 
 
 def test_default_profile_is_the_dataclass_defaults_with_the_papers_n_and_epsilon():
@@ -155,3 +160,99 @@ def test_a_budget_without_a_device_is_refused_not_planned_with_another_machines_
     assert planned.governor.enabled and planned.governor.device == "x86-2core" and planned.governor.frame_budget_ms == 40.0
     with pytest.raises(ProfileError, match="name a shipped device"):
         budget_profile(load_profile("default"), 40.0, "elsewhere")
+
+
+# --- profiles: ranges, finite, base, cycles, aliases, foreign contents, message size ---------
+def _profile(tmp_path, text: str, name: str = "p.yaml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("features:\n  max_keypoints: 1000000000000\n", "features.max_keypoints must be in"),
+        ("profiler:\n  window: 10000000000000\n", "profiler.window must be in"),
+        ("pose:\n  reprojection_error_px: .inf\n", "pose.reprojection_error_px: expected a finite number"),
+        ("pose:\n  iterations: 100000000000000000000\n", "pose.iterations must be in"),
+        ("matching:\n  epsilon: 1.0e+20\n", "matching.epsilon must be in"),
+        ("matching:\n  max_place_points: -1\n", "matching.max_place_points must be in"),
+        ("features:\n  resize_max: -5\n", "features.resize_max must be in"),
+        ("governor:\n  frame_budget_ms: .nan\n", "governor.frame_budget_ms: expected a finite number"),
+        ("features:\n  max_image_pixels: 0\n", "features.max_image_pixels must be in"),
+    ],
+)
+def test_profile_numbers_out_of_range_refused(tmp_path, text, key):
+    path = _profile(tmp_path, text)
+    with pytest.raises(ProfileError, match=rf"p\.yaml: {key}"):
+        load_profile(path)
+
+
+def test_every_numeric_profile_field_has_a_range():
+    import dataclasses
+
+    for section in dataclasses.fields(Profile):
+        cls = section.default_factory if section.default_factory is not dataclasses.MISSING else None
+        if cls is None or not dataclasses.is_dataclass(cls):
+            continue
+        for f in dataclasses.fields(cls):
+            value = getattr(cls(), f.name)
+            numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if numeric or "int" in str(f.type) or "float" in str(f.type):
+                assert "range" in f.metadata, f"{section.name}.{f.name} has no range"
+                low, high = f.metadata["range"]
+                assert np.isfinite(low) and np.isfinite(high)
+
+
+def test_profile_base_cycles_refused(tmp_path, capsys):
+    own = _profile(tmp_path, "base: p.yaml\n")
+    with pytest.raises(ProfileError, match=r"p\.yaml: base profiles form a cycle"):
+        load_profile(own)
+    _profile(tmp_path, "base: b.yaml\nmatching:\n  epsilon: 1.0\n", "a.yaml")
+    _profile(tmp_path, "base: a.yaml\n", "b.yaml")
+    with pytest.raises(ProfileError, match=r"form a cycle \(.*a\.yaml -> .*b\.yaml -> .*a\.yaml\)"):
+        load_profile(tmp_path / "a.yaml")
+    code = hierloc_main(
+        ["replay", "--map", "m", "--images", str(tmp_path), "--camera", CAMERA, "--profile", str(own), "--out", str(tmp_path / "o.jsonl")]
+    )
+    assert code == 2 and "cycle" in capsys.readouterr().err
+    chained = _profile(tmp_path, "base: fast\nmatching:\n  ratio: 0.7\n", "c.yaml")
+    profile = load_profile(chained)  # a shipped base still works, and inherits
+    assert profile.matching.ratio == 0.7 and profile.matching.epsilon == 9.0
+
+
+def test_profile_base_must_be_shipped_or_yaml_and_never_dumps_it(tmp_path):
+    secret = tmp_path / "shadow"
+    secret.write_text("root:$6$SECRETHASH:19000:0:99999:7:::\nSECRETUSER: 1\n")
+    path = _profile(tmp_path, f"base: {secret}\n")
+    with pytest.raises(ProfileError, match="name a shipped profile") as caught:
+        load_profile(path)
+    assert "SECRET" not in str(caught.value)
+    with pytest.raises(ProfileError, match="name a shipped profile"):
+        load_profile(str(secret))  # --profile itself: a shipped name or a .yaml file
+    foreign = tmp_path / "foreign.yaml"
+    foreign.write_text("password: " + "SECRETVALUE" * 100 + "\n")
+    with pytest.raises(ProfileError, match=r"unknown key\(s\) 'password'") as caught:
+        load_profile(_profile(tmp_path, "base: foreign.yaml\n", "q.yaml"))
+    assert "SECRETVALUE" not in str(caught.value)
+    foreign.write_text("features:\n  max_keypoints: " + "SECRETVALUE" * 1000 + "\n")
+    with pytest.raises(ProfileError, match="max_keypoints: expected an integer, got a string of 11000 characters") as caught:
+        load_profile(foreign)
+    assert "SECRETVALUE" not in str(caught.value) and len(str(caught.value)) < 300
+
+
+def test_yaml_alias_bomb_refused_fast_with_a_short_message(tmp_path):
+    lines = ['a: &a ["lol","lol","lol","lol","lol","lol","lol","lol","lol"]']
+    for i in range(1, 9):
+        lines.append(f"{chr(97 + i)}: &{chr(97 + i)} [{','.join(['*' + chr(96 + i)] * 9)}]")
+    path = _profile(tmp_path, "\n".join(lines) + "\n")
+    started = time.perf_counter()
+    with pytest.raises(ProfileError, match=r"p\.yaml: line 1: YAML anchors and aliases") as caught:
+        load_profile(path)
+    assert time.perf_counter() - started < 5.0  # expanded, this would take tens of seconds
+    assert len(str(caught.value)) <= MAX_MESSAGE_CHARS
+    huge = _profile(tmp_path, "matching:\n  " + "\n  ".join(f"k{i}: {i}" for i in range(2000)) + "\n", "huge.yaml")
+    with pytest.raises(ProfileError) as caught:
+        load_profile(huge)
+    assert len(str(caught.value)) <= MAX_MESSAGE_CHARS and "and 1995 more" in str(caught.value)

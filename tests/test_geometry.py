@@ -1,6 +1,11 @@
+import json
+
 import numpy as np
 import pytest
+from helpers import texture, write_manifest, write_png
 
+from hierloc.cli import main as hierloc_main
+from hierloc.features import SiftExtractor
 from hierloc.geometry import (
     Camera,
     invert_pose,
@@ -11,6 +16,8 @@ from hierloc.geometry import (
     qvec_to_rotmat,
     rotmat_to_qvec,
 )
+from hierloc.map import MANIFEST, Map, MapError
+from hierloc.metrics import build_report
 
 
 def test_quaternion_known_value_and_round_trip():
@@ -52,3 +59,68 @@ def test_camera_scaling_and_parsing():
         Camera("PINHOLE", 640, 480, (1.0, 2.0))
     with pytest.raises(ValueError, match="unsupported camera model"):
         Camera.from_string("FISHEYE 640 480 1 2 3 4")
+
+
+# --- cameras: negative focal, aspect mismatch; recall on the full pose -------------------------
+def test_negative_or_zero_focal_refused():
+    for params in ((-500.0, 500.0, 320.0, 240.0), (500.0, 0.0, 320.0, 240.0)):
+        with pytest.raises(ValueError, match="focal length must be > 0"):
+            Camera("PINHOLE", 640, 480, params)
+    with pytest.raises(ValueError, match="focal length must be > 0"):
+        Camera.from_string("SIMPLE_RADIAL 640 480 -500 320 240 0.1")
+    with pytest.raises(ValueError, match="camera size"):
+        Camera("PINHOLE", 10**9, 480, (500.0, 500.0, 320.0, 240.0))
+
+
+def test_negative_focal_in_manifest_refused(saved):
+    _, path = saved
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["cameras"][0]["params"][0] = -500.0
+    write_manifest(path, manifest)
+    with pytest.raises(MapError, match=r"manifest\.json: bad camera.*focal length must be > 0"):
+        Map.load(path)
+
+
+def test_negative_focal_in_query_list_is_a_clear_error(saved, tmp_path, capsys):
+    _, path = saved
+    (tmp_path / "images").mkdir()
+    write_png(tmp_path / "images" / "q.png")
+    (tmp_path / "queries.txt").write_text("q.png PINHOLE 64 48 -50 50 32 24\n")
+    code = hierloc_main(
+        [
+            "replay",
+            "--map",
+            str(path),
+            "--images",
+            str(tmp_path / "images"),
+            "--prior",
+            "all",
+            "--queries",
+            str(tmp_path / "queries.txt"),
+            "--out",
+            str(tmp_path / "p.jsonl"),
+        ]
+    )
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "queries.txt:1" in err and "focal length must be > 0" in err
+
+
+def test_camera_with_another_aspect_refused():
+    extractor = SiftExtractor()
+    camera = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    with pytest.raises(ValueError, match="frame is 480x480, the intrinsics are for 640x480: the aspect ratios differ"):
+        extractor(texture(size=(480, 480)), camera)
+    assert extractor(texture(size=(240, 320)), camera).camera.width == 320  # same aspect: scaled
+
+
+def test_report_recall_on_position_and_rotation():
+    records = [
+        {"name": "good", "success": True, "position_error_m": 0.004, "rotation_error_deg": 0.3},
+        {"name": "flipped", "success": True, "position_error_m": 0.004, "rotation_error_deg": 179.0},
+        {"name": "lost", "success": False, "position_error_m": None, "rotation_error_deg": None},
+    ]
+    report = build_report(records, with_ground_truth=True)
+    assert report["recall"]["0.01m"] == pytest.approx(2 / 3)  # the paper's: position only
+    assert report["recall_pose"]["0.01m,1.0deg"] == pytest.approx(1 / 3)
+    assert report["recall_pose"]["1.0m,10.0deg"] == pytest.approx(1 / 3)

@@ -1,15 +1,20 @@
 """Replay (JSON lines, resume, report) on the synthetic room, and the localizer on real data."""
 
 import json
+import os
 
 import cv2
 import numpy as np
 import pytest
+from helpers import CAMERA, write_png
 
+from hierloc.cli import main as hierloc_main
 from hierloc.config import load_profile
 from hierloc.geometry import invert_pose, pose_to_qt
+from hierloc.images import read_image
+from hierloc.map import Map
 from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
-from hierloc.replay import read_done, replay
+from hierloc.replay import query_path, read_done, replay
 
 REPORT_KEYS = {
     "queries",
@@ -153,7 +158,6 @@ def _build(dataset, name):
 
 @pytest.fixture(scope="module")
 def templering(dataset, templering_map):
-    from hierloc.map import Map
 
     return dataset("templering"), Map.load(templering_map)
 
@@ -214,7 +218,6 @@ def test_other_scene_is_not_localized(herzjesu, dataset):
     herzjesu map, with every keyframe as prior and with ten random keyframes: at most 10 % may
     come back localized. (The stairs sample, meant for this, has no colour images.)"""
     from hierloc.formats.colmap import read_model
-    from hierloc.images import read_image
     from hierloc.localizer import Localizer
 
     _, built = herzjesu
@@ -253,3 +256,83 @@ def test_virtual_gallery_kapture_queries(dataset, tmp_path):
     )
     assert report["queries"] == 4
     assert report["recall"]["0.05m"] == 1.0, report
+
+
+# --- replay: bad queries are recorded and the run goes on; names stay inside --images -------
+def test_replay_records_bad_images_and_goes_on(saved, tmp_path, capsys):
+    _, path = saved
+    images = tmp_path / "images"
+    images.mkdir()
+    write_png(images / "a_good.png")
+    (images / "b_empty.png").write_bytes(b"")
+    (images / "c_corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    write_png(os.path.join(os.fsencode(images), b"d_x\xff.png"))
+    out, report = tmp_path / "poses.jsonl", tmp_path / "report.json"
+    args = [
+        "replay",
+        "--map",
+        str(path),
+        "--images",
+        str(images),
+        "--camera",
+        CAMERA,
+        "--prior",
+        "all",
+        "--out",
+        str(out),
+        "--report",
+        str(report),
+    ]
+    assert hierloc_main(args) == 0
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["name"][:2] for r in records] == ["a_", "b_", "c_", "d_"]
+    reasons = {r["name"][:2]: r["reason"] for r in records}
+    assert "b_empty.png: cannot read image (empty file)" in reasons["b_"]
+    assert "c_corrupt.png: cannot read image" in reasons["c_"]
+    assert not reasons["d_"].startswith("bad input")  # the non-UTF-8 name was read and localized
+    assert records[3]["num_keypoints"] > 0
+    assert json.loads(report.read_text())["queries"] == 4 and not records[1]["success"]
+    (images / "b_empty.png").unlink()
+    write_png(images / "e_new.png")
+    assert hierloc_main([*args, "--resume"]) == 0  # resume goes past the bad ones too
+    assert len(out.read_text().splitlines()) == 5
+
+
+def test_replay_refuses_query_names_outside_images(saved, tmp_path):
+    _, path = saved
+    images = tmp_path / "images"
+    images.mkdir()
+    write_png(images / "q.png")
+    write_png(tmp_path / "outside.png")
+    (tmp_path / "queries.txt").write_text(
+        f"q.png {CAMERA}\n../outside.png {CAMERA}\n{tmp_path / 'outside.png'} {CAMERA}\nmissing.png {CAMERA}\n"
+    )
+    out = tmp_path / "poses.jsonl"
+    assert (
+        hierloc_main(
+            [
+                "replay",
+                "--map",
+                str(path),
+                "--images",
+                str(images),
+                "--prior",
+                "all",
+                "--queries",
+                str(tmp_path / "queries.txt"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(records) == 4 and [r["success"] for r in records[1:]] == [False] * 3
+    assert "not a relative path inside --images" in records[1]["reason"]
+    assert "not a relative path inside --images" in records[2]["reason"]
+    # never read: no localizer diagnosis (schema 1: present when the frame reached the localizer)
+    assert "num_keypoints" not in records[1] and "num_keypoints" not in records[2]
+    assert "missing.png: cannot read image (file not found)" in records[3]["reason"]
+    with pytest.raises(ValueError, match="not a relative path inside --images"):
+        query_path(images, "a\0b.png")
+    assert query_path(images, "sub/q.png") == images / "sub" / "q.png"
