@@ -84,7 +84,7 @@ def run_hierloc(capsys):
     return run
 
 
-# --- small synthetic maps (test_map, test_faults, test_fuzz, test_xfeat_map) ---------------------------
+# --- small synthetic maps (test_map, test_map_store, test_fuzz, test_xfeat_map) ----------------------
 @pytest.fixture
 def saved(tmp_path):
     original = small_map()
