@@ -29,42 +29,13 @@ import os
 import re
 
 import numpy as np
-import yaml
 
 from .geometry import Camera
 from .inputs import MAX_CALIBRATION_BYTES, check_camera, read_text
+from .safe_yaml import YamlRefused, load_yaml
 
 PLUMB_BOB = ("plumb_bob", "radtan", "radial-tangential", "opencv", "pinhole", "none", "")
 FISHEYE = ("equidistant", "fisheye", "kannala_brandt", "kannala-brandt", "opencv_fisheye", "kb4")
-MAX_DEPTH = 32
-
-
-class _CalibrationLoader(yaml.SafeLoader):
-    """safe_load without anchors and aliases (a bomb expands a few KB into GB) and at most
-    ``MAX_DEPTH`` levels deep (PyYAML recurses per level)."""
-
-    def compose_node(self, parent, index):
-        if self.check_event(yaml.AliasEvent) or getattr(self.peek_event(), "anchor", None):
-            mark = self.peek_event().start_mark
-            raise yaml.YAMLError(f"line {mark.line + 1}: YAML anchors and aliases are not allowed in a calibration")
-        self._depth = getattr(self, "_depth", 0) + 1
-        try:
-            if self._depth > MAX_DEPTH:
-                raise yaml.YAMLError(f"nested deeper than {MAX_DEPTH} levels")
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
-
-
-def _flow_depth(text: str) -> int:
-    depth = deepest = 0
-    for char in text:
-        if char in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        elif char in "]}":
-            depth = max(0, depth - 1)
-    return deepest
 
 
 def _parse(text: str, where: str, error) -> dict:
@@ -75,17 +46,10 @@ def _parse(text: str, where: str, error) -> dict:
     if lines and lines[0].startswith("%YAML"):
         lines = lines[1:]  # OpenCV's "%YAML:1.0" is not a directive PyYAML reads
     text = re.sub(r"!!opencv-[\w-]+", "", "\n".join(lines))  # !!opencv-matrix, !!opencv-nd-matrix: plain mappings
-    if _flow_depth(text) > MAX_DEPTH:  # PyYAML's scanner is slow on deep flow nesting: refuse first
-        raise error(f"{where}: not a calibration (brackets nested deeper than {MAX_DEPTH} levels)")
     try:
-        data = yaml.load(text, Loader=_CalibrationLoader)  # a SafeLoader subclass: safe
-    except yaml.YAMLError as problem:
-        mark = getattr(problem, "problem_mark", None)
-        at = f"line {mark.line + 1}: " if mark is not None else ""
-        detail = getattr(problem, "problem", None) or str(problem) or type(problem).__name__
-        raise error(f"{where}: not a YAML calibration ({at}{detail[:200]})") from None
-    except (RecursionError, MemoryError):
-        raise error(f"{where}: not a YAML calibration (nested too deeply)") from None
+        data = load_yaml(text)
+    except YamlRefused as problem:
+        raise error(f"{where}: not a YAML calibration ({problem})") from None
     if not isinstance(data, dict):
         raise error(f"{where}: not a calibration (expected a mapping with camera_matrix, got {type(data).__name__})")
     return data

@@ -17,7 +17,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-import yaml
+from .safe_yaml import YamlRefused, load_yaml
 
 
 class ProfileError(ValueError):
@@ -572,45 +572,6 @@ def from_dict(data: dict, source: str = "<dict>") -> Profile:
     return profile
 
 
-class _NoAliasLoader(yaml.SafeLoader):
-    """safe_load without anchors and aliases: an alias bomb expands a few KB into GB."""
-
-    max_depth = 32
-
-    def compose_node(self, parent, index):
-        if self.check_event(yaml.AliasEvent) or getattr(self.peek_event(), "anchor", None):
-            mark = self.peek_event().start_mark
-            raise ProfileError(f"line {mark.line + 1}: YAML anchors and aliases (&, *) are not allowed in a profile")
-        self._depth = getattr(self, "_depth", 0) + 1
-        try:
-            if self._depth > self.max_depth:
-                mark = self.peek_event().start_mark
-                raise ProfileError(f"line {mark.line + 1}: nested deeper than {self.max_depth} levels")
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
-
-
-def _flow_depth(text: str) -> int:
-    """Deepest nesting of [ ] and { } outside quotes and comments (a cheap pre-check)."""
-    depth = deepest = 0
-    for line in text.splitlines():
-        quote = ""
-        for char in line:
-            if quote:
-                quote = "" if char == quote else quote
-            elif char in "'\"":
-                quote = char
-            elif char == "#":
-                break
-            elif char in "[{":
-                depth += 1
-                deepest = max(deepest, depth)
-            elif char in "]}":
-                depth = max(0, depth - 1)
-    return deepest
-
-
 def _read_yaml(path: Path) -> dict:
     try:
         with open(path, "rb") as handle:
@@ -627,21 +588,10 @@ def _read_yaml(path: Path) -> dict:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as error:
         raise ProfileError(f"{path}: not UTF-8 text (byte {error.start})") from None
-    depth = _flow_depth(text)
-    if depth > _NoAliasLoader.max_depth:  # PyYAML's scanner is quadratic in flow nesting: refuse first
-        raise ProfileError(f"{path}: not valid YAML (brackets nested deeper than {_NoAliasLoader.max_depth} levels)")
     try:
-        data = yaml.load(text, Loader=_NoAliasLoader)  # a SafeLoader subclass: safe
-    except ProfileError as error:
-        raise ProfileError(f"{path}: {error}") from None
-    except yaml.YAMLError as error:
-        # The problem and its line only: PyYAML's message quotes the file's text.
-        mark = getattr(error, "problem_mark", None)
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
-        problem = getattr(error, "problem", None) or type(error).__name__
-        raise ProfileError(_cap(f"{path}: not valid YAML ({where}{problem})")) from None
-    except (RecursionError, MemoryError):
-        raise ProfileError(f"{path}: not valid YAML (nested too deeply)") from None
+        data = load_yaml(text)
+    except YamlRefused as error:
+        raise ProfileError(_cap(f"{path}: not valid YAML ({error})")) from None
     if data is None:
         return {}
     if not isinstance(data, dict):

@@ -28,7 +28,6 @@ import numpy as np
 from .atomic import write_json_atomic
 from .config import Profile, load_profile
 from .geometry import Camera
-from .governor import budget_profile
 from .images import read_image
 from .keyframes import KeyframeSelector
 from .log import Progress, get_logger
@@ -177,6 +176,7 @@ def replay_bag(
     profile: Profile | str = "default",
     report_path=None,
     budget_ms: float | None = None,
+    device: str | None = None,
     out_bag=None,
     out_bag_tf: bool = False,
     out_tum=None,
@@ -192,16 +192,10 @@ def replay_bag(
     from .localizer import Localizer
     from .map import Map
     from .metrics import build_report
-    from .priors import PRIOR_SOURCES, oracle_prior_frames
-    from .replay import budget_report
+    from .priors import oracle_prior_frames
+    from .replay import budget_report, replay_profile
 
-    if isinstance(profile, (str, os.PathLike)):
-        profile = load_profile(profile)
-    if prior is not None:
-        if prior not in PRIOR_SOURCES:
-            raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
-        profile = profile.replace(localizer={"prior": prior})
-    profile = budget_profile(profile, budget_ms)
+    profile = replay_profile(profile, prior, budget_ms, device)
     prior = profile.localizer.prior
     bag = Bag(bag)
     stream = BagFrames(bag, image_topic, camera_info_topic, camera, None, max_pose_gap, None, profile.features.max_image_pixels)
@@ -389,6 +383,7 @@ def replay_from_args(args) -> dict:
         profile=args.profile,
         report_path=args.report,
         budget_ms=args.budget,
+        device=args.device,
         out_bag=args.out_bag,
         out_bag_tf=args.out_bag_tf,
         out_tum=args.out_tum,

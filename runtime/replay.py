@@ -86,6 +86,20 @@ def query_path(images_dir: Path, name: str) -> Path:
         raise ValueError(f"query name {name!r}: not a relative path inside --images; refused") from None
 
 
+def replay_profile(profile: Profile | str, prior: str | None, budget_ms: float | None, device: str | None = None) -> Profile:
+    """A replay's profile (a name, a path or a Profile) with its command line's prior source and
+    frame budget (``--prior``, ``--budget``, ``--device``): one rule for every replay's input."""
+    from .priors import PRIOR_SOURCES
+
+    if isinstance(profile, (str, os.PathLike)):
+        profile = load_profile(profile)
+    if prior is not None:
+        if prior not in PRIOR_SOURCES:
+            raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
+        profile = profile.replace(localizer={"prior": prior})
+    return budget_profile(profile, budget_ms, device)
+
+
 def replay(
     map,
     images_dir,
@@ -115,20 +129,14 @@ def replay(
     from .localizer import Localizer
     from .map import Map
     from .metrics import build_report
-    from .priors import PRIOR_SOURCES, oracle_prior_frames
+    from .priors import oracle_prior_frames
 
     images_dir = Path(images_dir)
     out_path = Path(out_path)
     queries_arg, gt_arg = queries, gt
     if not images_dir.is_dir():
         raise ValueError(f"{images_dir}: image folder not found")
-    if isinstance(profile, (str, os.PathLike)):
-        profile = load_profile(profile)
-    if prior is not None:
-        if prior not in PRIOR_SOURCES:
-            raise ValueError(f"unknown prior {prior!r}; use one of {PRIOR_SOURCES}")
-        profile = profile.replace(localizer={"prior": prior})
-    profile = budget_profile(profile, budget_ms, device)
+    profile = replay_profile(profile, prior, budget_ms, device)
     prior = profile.localizer.prior
     if isinstance(camera, str):
         try:

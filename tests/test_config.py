@@ -248,7 +248,7 @@ def test_yaml_alias_bomb_refused_fast_with_a_short_message(tmp_path):
         lines.append(f"{chr(97 + i)}: &{chr(97 + i)} [{','.join(['*' + chr(96 + i)] * 9)}]")
     path = _profile(tmp_path, "\n".join(lines) + "\n")
     started = time.perf_counter()
-    with pytest.raises(ProfileError, match=r"p\.yaml: line 1: YAML anchors and aliases") as caught:
+    with pytest.raises(ProfileError, match=r"p\.yaml: not valid YAML \(line 1: YAML anchors and aliases") as caught:
         load_profile(path)
     assert time.perf_counter() - started < 5.0  # expanded, this would take tens of seconds
     assert len(str(caught.value)) <= MAX_MESSAGE_CHARS
