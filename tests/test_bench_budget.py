@@ -104,12 +104,18 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
         assert tuple(line["setting"].values()) in knobs and "total" in line["timings_ms"]
 
 
-@pytest.mark.parametrize("value", ["-5", "0", "nan", "inf"])
-def test_budget_flag_is_validated_before_any_work(tmp_path, capsys, value):
+@pytest.mark.parametrize(
+    "value, message",
+    [("-5", "--budget must be > 0"), ("0", "--budget must be > 0"), ("nan", "invalid finite number"), ("inf", "invalid finite number")],
+)
+def test_budget_flag_is_validated_before_any_work(tmp_path, capsys, value, message):
     """Checked before the map is read: no map needed (the one named does not exist)."""
     args = ["replay", "--map", str(tmp_path / "no-map"), "--images", str(tmp_path), "--camera", "PINHOLE 64 48 50 50 32 24"]
-    assert hierloc_main([*args, "--budget", value, "--out", str(tmp_path / "p.jsonl")]) == 2
-    assert "--budget must be > 0" in capsys.readouterr().err
+    try:
+        status = hierloc_main([*args, "--budget", value, "--out", str(tmp_path / "p.jsonl")])
+    except SystemExit as stop:  # argparse's refusal of a number that is not finite
+        status = stop.code
+    assert status == 2 and message in capsys.readouterr().err
 
 
 def test_serve_with_budget_records_settings(templering, tmp_path):
