@@ -16,6 +16,10 @@ def cmd_map_info(args) -> int:
     from .map import Map
 
     m = Map.load(args.map)  # loading checks every file's sha256
+    from .sfm import info_lines  # an SfM map: unscaled units, images that did not register
+
+    for line in info_lines(m):
+        logging.getLogger("hierloc").warning("%s", line)
     # what each build stage kept and each rule dropped (hierloc.build), where the map has them
     build_stats = (m.metadata.get("build") or {}).get("stats")
     print(json.dumps({**m.summary(), **({"build_stats": build_stats} if build_stats else {})}, indent=2))
@@ -50,9 +54,15 @@ def cmd_map_build(args) -> int:
     from .config import load_profile
     from .map import check_can_save
 
+    if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
+        from .sfm import cmd_build_sfm
+
+        return cmd_build_sfm(args)
+    if not args.colmap:
+        raise ValueError("map build: give --colmap MODEL (known poses), or --sfm to reconstruct them from --images")
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     built, stats = build_map_from_colmap(
-        args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+        args.colmap, args.images, load_profile(args.profile), units=args.units or "metres", retrieval=not args.no_retrieval
     )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -162,13 +172,16 @@ def _add_map_verbs(verbs) -> None:
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
 
-    p = map_verbs.add_parser("build", help="triangulate a map from images with known poses (COLMAP model)")
-    p.add_argument("--colmap", required=True, help="COLMAP model folder (text or binary) with the keyframe poses")
+    p = map_verbs.add_parser("build", help="triangulate a map from images with known poses (COLMAP model), or from images alone (--sfm)")
+    p.add_argument("--colmap", default=None, help="COLMAP model folder (text or binary) with the keyframe poses")
     p.add_argument("--images", required=True, help="folder the model's image names are relative to")
     p.add_argument("--out", required=True, help="map directory to write")
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
-    p.add_argument("--units", default="metres", help="units of the poses (default: metres)")
+    p.add_argument("--units", default=None, help="units of the poses (default: metres; --sfm: arbitrary unless --align)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
+    from .sfm import add_arguments as add_sfm_arguments  # light: pycolmap is imported when --sfm runs
+
+    add_sfm_arguments(p)
     p.set_defaults(func=cmd_map_build)
 
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")

@@ -33,6 +33,8 @@ def import_colmap(
     retrieval: bool = True,
     freak: bool = True,
     database_descriptors: str = "sift",
+    features: dict | None = None,
+    local_descriptor: dict | None = None,
 ) -> tuple[Map, dict]:
     """A map from a COLMAP reconstruction: its cameras, poses, 3D points and tracks; keypoints
     and descriptors from ``database.db``. Keypoints stay at the model's camera resolution.
@@ -41,7 +43,12 @@ def import_colmap(
     ``rootsift`` (COLMAP's own extractor normalises with L1_ROOT by default, x512 in uint8: the
     quantisation of :func:`hierloc.features.root_sift`). SIFT is converted when the profile uses
     RootSIFT; RootSIFT for a SIFT profile is refused (it cannot be undone). Every observation's
-    descriptor is kept (``keyframe_obs_descriptor``)."""
+    descriptor is kept (``keyframe_obs_descriptor``).
+
+    ``features`` (name -> :class:`~hierloc.formats.colmap.DatabaseImage`) replaces what ``database``
+    holds: the keypoints the model was reconstructed from with descriptors already in the profile's
+    kind (:mod:`hierloc.sfm` passes its own, XFeat's float descriptors included, which COLMAP's
+    database cannot hold), and ``local_descriptor`` the map's record of them."""
     if database_descriptors not in ("sift", "rootsift"):
         raise ValueError(f"import_colmap: database_descriptors must be sift or rootsift, got {database_descriptors!r}")
     if freak and images_dir is None:
@@ -51,12 +58,16 @@ def import_colmap(
     started = time.perf_counter()
     profile = profile or load_profile("default")
     model = read_model(sparse_dir)
-    _, db_images = read_database(database)
+    db_images = features if features is not None else read_database(database)[1]
     image_ids = sorted(model.images)
     db_rows = _database_rows(model, image_ids, db_images, database, sparse_dir)
     obs = _model_observations(model, image_ids, db_rows, database, sparse_dir)
     root = bool(profile.features.root_sift)
-    obs_desc = _observation_descriptors(obs, db_rows, root, database_descriptors, database, profile.name)
+    if features is not None:  # already the profile's kind (SIFT, RootSIFT or XFeat)
+        dim = db_rows[0].descriptors.shape[1] if db_rows else 128
+        obs_desc = np.array([db_rows[k].descriptors[i] for k, i in zip(obs.keyframe, obs.keypoint)]).reshape(-1, dim)
+    else:
+        obs_desc = _observation_descriptors(obs, db_rows, root, database_descriptors, database, profile.name)
     point_ids = sorted(model.points3D)
     points_xyz = np.array([model.points3D[i].xyz for i in point_ids]).reshape(-1, 3)
     ranks = medoid_ranks(obs.point, obs_desc, len(point_ids))
@@ -78,14 +89,14 @@ def import_colmap(
         keyframe_camera=np.array([camera_ids.index(model.images[i].camera_id) for i in image_ids], dtype=np.int32),
         keyframe_world_from_camera=np.stack([model.images[i].world_from_camera for i in image_ids]) if image_ids else np.zeros((0, 4, 4)),
         points_xyz=points_xyz,
-        points_descriptor=obs_desc[medoid].reshape(-1, 128),
+        points_descriptor=obs_desc[medoid].reshape(-1, obs_desc.shape[1]),
         obs_keyframe=obs.keyframe,
         obs_point=obs.point,
         obs_xy=obs.xy,
         units=units,
         metadata={
             "source": {"colmap_model": str(sparse_dir), "database": str(database)},
-            "local_descriptor": {"kind": "rootsift" if root else "sift"},
+            "local_descriptor": local_descriptor or {"kind": "rootsift" if root else "sift"},
         },
         obs_descriptor=obs_desc,
         points_freak=points_freak,

@@ -1,0 +1,881 @@
+"""``hierloc map build --images DIR --sfm``: a map from images alone, by structure from motion
+(issue 21), on pycolmap (COLMAP's incremental mapper; the ``[sfm]`` extra, x86_64 only: map
+building is offline and the robot never imports this module's engine).
+
+The stages (:func:`build_sfm_maps`), each timed in the report:
+
+1. images: every image file under ``DIR`` (or the names of ``--image-list``), at most
+   ``--max-images`` of them evenly spaced in name order; an unreadable one is skipped and listed;
+2. features: the profile's own extractor (RootSIFT by default, XFeat with ``--profile xfeat``:
+   the map must be matched by the features the robot computes) at the profile's working
+   resolution, keypoints scaled back to the image's pixels; written into a COLMAP database
+   (``WORK/database.db``) through pycolmap's API (cameras and images by ``pycolmap.import_images``,
+   then keypoints and, for SIFT, descriptors) and kept in ``WORK/features/`` for ``--resume``;
+3. pairs: every pair up to ``--exhaustive-max`` images; above, each image's ``--retrieval-pairs``
+   nearest by the retrieval student's global descriptors (hloc's ``pairs_from_retrieval``), plus
+   ``--sequential K`` neighbours in name order;
+4. matching: hierloc's matcher (mutual nearest neighbours with the ratio test,
+   :func:`hierloc.build.match_ratio_mutual`, ``build.ratio``), written into the database;
+5. verification and mapping by pycolmap (``verify_matches``, ``incremental_mapping``); known
+   intrinsics (``--camera``, ``--calibration``) are held fixed, unknown ones refined (one shared
+   camera, or one per image with ``--camera-per-image``);
+6. optionally ``--align FILE``: a robust similarity from the model's camera centres to known
+   positions (:func:`align_similarity`), applied to the reconstruction; recorded in the manifest;
+7. the hierloc map: the reconstruction written as a COLMAP model and converted by
+   :func:`hierloc.import_colmap.import_colmap` (one path for every COLMAP model), with the
+   in-memory features.
+
+The largest model becomes the map; the others are listed by image name (``--all-models`` writes
+each as its own map). Without ``--align`` the map's units are ``arbitrary``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .log import Progress, get_logger
+
+logger = get_logger("sfm")
+
+SFM_EXTRA = "structure from motion needs pycolmap, the [sfm] extra: pip install 'hierloc[sfm]' (x86_64 only)"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pnm")
+MIN_IMAGES = 3
+# COLMAP's default RANSAC cap is 10,000 trials per model (E, F, H). Pairs that do not overlap keep
+# ~1 % of hierloc's 2,000 keypoints as chance mutual-ratio matches (templering: 147 of 253 pairs,
+# median 23 matches), above COLMAP's 15-match floor, and each ran to the cap: verification took
+# 18.8-23 s; at 2,000 trials 7.1 s with 18,563 instead of 18,609 inlier matches (load 2.5).
+VERIFY_MAX_TRIALS = 2000
+
+
+class SfmError(ValueError):
+    """Structure from motion cannot run or gave no usable model (the message says why)."""
+
+
+def import_pycolmap():
+    try:
+        import pycolmap
+    except ImportError:
+        raise SfmError(SFM_EXTRA) from None
+    return pycolmap
+
+
+@dataclass
+class SfmOptions:
+    """What ``hierloc map build --sfm`` takes besides the images, the profile and ``--out``."""
+
+    camera: object = None  # a hierloc Camera: known intrinsics of every image (held fixed); None: unknown, refined
+    camera_per_image: bool = False  # unknown intrinsics, one camera per image (mixed cameras)
+    sequential: int = 0  # pairs with the K next images in name order
+    retrieval_pairs: int = 20  # above exhaustive_max: each image's nearest by global descriptor
+    exhaustive_max: int = 40  # every pair up to this many images
+    max_images: int | None = None
+    image_list: str | None = None
+    resume: bool = False
+    align: str | None = None
+    align_max_error: float | None = None  # inlier threshold of the alignment, target units; None: 5 % of the spread
+    all_models: bool = False
+    work_dir: str | None = None
+    units: str | None = None  # of the aligned map (default metres); unaligned maps are "arbitrary"
+    retrieval: bool = True  # keyframe global descriptors in the map
+    seed: int = 0
+    progress: bool = True
+
+
+@dataclass
+class _ImageFeatures:
+    name: str
+    width: int
+    height: int
+    keypoints: np.ndarray  # float64 Nx2, pixels of the image (COLMAP's convention = hierloc's)
+    descriptors: np.ndarray  # the profile's kind
+    sigmas: np.ndarray  # float64 N, COLMAP's keypoint scale (half OpenCV's size) in image pixels
+
+
+@dataclass
+class SfmModel:
+    """One map made by :func:`build_sfm_maps` with its report."""
+
+    map: object
+    stats: dict
+    report: dict = field(default_factory=dict)
+
+
+# --- stage 1: images -------------------------------------------------------------------------------
+def list_images(images_dir, image_list=None, max_images: int | None = None) -> list[str]:
+    """The image names (relative, '/'-separated) to reconstruct, in name order."""
+    root = Path(images_dir)
+    if not root.is_dir():
+        raise SfmError(f"--images {root}: not a directory")
+    if image_list:
+        path = Path(image_list)
+        if not path.is_file():
+            raise SfmError(f"--image-list {path}: file not found")
+        names = [line.strip() for line in path.read_text(encoding="utf-8", errors="replace").splitlines()]
+        names = [n for n in names if n and not n.startswith("#")]
+        missing = [n for n in names if not (root / n).is_file()]
+        if missing:
+            raise SfmError(f"--image-list {path}: {len(missing)} names are not files under {root} (first: {missing[0]!r})")
+        names = sorted(dict.fromkeys(names))
+    else:
+        names = sorted(
+            p.relative_to(root).as_posix()
+            for p in root.rglob("*")
+            if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not any(part.startswith(".") for part in p.relative_to(root).parts)
+        )
+    if max_images is not None:
+        if max_images < MIN_IMAGES:
+            raise SfmError(f"--max-images {max_images}: structure from motion needs at least {MIN_IMAGES} images")
+        if len(names) > max_images:
+            keep = np.unique(np.round(np.linspace(0, len(names) - 1, max_images)).astype(int))
+            logger.info("--max-images %d: %d of %d images, evenly spaced in name order", max_images, len(keep), len(names))
+            names = [names[i] for i in keep]
+    if len(names) < MIN_IMAGES:
+        raise SfmError(f"--images {root}: {len(names)} image(s); structure from motion needs at least {MIN_IMAGES}")
+    return names
+
+
+# --- stage 2: features ---------------------------------------------------------------------------
+def _extractor(profile):
+    from .features import make_extractor
+
+    features = profile.features
+    if profile.build.resize_max is not None:  # map features at build.resize_max, as hierloc.build
+        features = replace(features, resize_max=int(profile.build.resize_max))
+    return make_extractor(features, profile.retrieval), features
+
+
+def extract_features(root: Path, name: str, extractor, max_pixels: int) -> _ImageFeatures:
+    """The profile's local features of one image, keypoints in the image's own pixels."""
+    from .images import read_image
+
+    image = read_image(root / name, max_pixels)
+    height, width = image.shape
+    working = extractor.resize_to_working(image)
+    features = extractor(working, None)
+    scale_x, scale_y = working.shape[1] / width, working.shape[0] / height
+    # hierloc's pixels have the image's edges at 0 and W: a resize scales them by the size ratio
+    keypoints = features.keypoints / np.array([scale_x, scale_y])
+    sigmas = 0.5 * np.asarray(features.scales, np.float64) / scale_x
+    return _ImageFeatures(name, width, height, keypoints, np.ascontiguousarray(features.descriptors), sigmas)
+
+
+def _features_path(work: Path, index: int) -> Path:
+    return work / "features" / f"{index:06d}.npz"
+
+
+def _save_features(work: Path, index: int, f: _ImageFeatures) -> None:
+    from .atomic import write_npz_atomic
+
+    write_npz_atomic(
+        _features_path(work, index),
+        name=np.array(f.name),
+        size=np.array([f.width, f.height]),
+        keypoints=f.keypoints,
+        descriptors=f.descriptors,
+        sigmas=f.sigmas,
+    )
+
+
+def _load_features(work: Path, index: int, name: str) -> _ImageFeatures | None:
+    path = _features_path(work, index)
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        if str(data["name"]) != name:
+            return None
+        width, height = (int(v) for v in data["size"])
+        return _ImageFeatures(name, width, height, data["keypoints"], data["descriptors"], data["sigmas"])
+
+
+# --- stage 3: pairs ------------------------------------------------------------------------------
+def select_pairs(num: int, options: SfmOptions, global_descriptors: np.ndarray | None = None) -> np.ndarray:
+    """Image pairs (i < j): all up to ``exhaustive_max`` images; above, each image's
+    ``retrieval_pairs`` nearest by global descriptor (cosine), and ``sequential`` neighbours."""
+    pairs: set[tuple[int, int]] = set()
+    if num <= options.exhaustive_max or global_descriptors is None:
+        pairs.update((i, j) for i in range(num) for j in range(i + 1, num))
+    else:
+        unit = global_descriptors / np.maximum(np.linalg.norm(global_descriptors, axis=1, keepdims=True), 1e-12)
+        similarity = unit @ unit.T
+        np.fill_diagonal(similarity, -np.inf)
+        k = min(options.retrieval_pairs, num - 1)
+        nearest = np.argsort(-similarity, axis=1, kind="stable")[:, :k]
+        pairs.update((min(i, int(j)), max(i, int(j))) for i in range(num) for j in nearest[i])
+    for i in range(num):
+        pairs.update((i, j) for j in range(i + 1, min(num, i + 1 + options.sequential)))
+    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+
+
+def global_descriptors(root: Path, names: list[str], profile) -> np.ndarray | None:
+    """The retrieval student's raw descriptor of every image; None without the model (then every
+    pair is matched, with a warning)."""
+    from .images import read_image
+    from .retrieval import GlobalDescriptorModel
+
+    try:
+        model = GlobalDescriptorModel(profile.retrieval)
+    except FileNotFoundError as error:
+        logger.warning("no retrieval model (%s): every pair of the %d images is matched", error, len(names))
+        return None
+    out = np.empty((len(names), model.dim), np.float32)
+    for i, name in enumerate(names):
+        out[i] = model(read_image(root / name, profile.features.max_image_pixels))
+    return out
+
+
+# --- stage 6: alignment --------------------------------------------------------------------------
+def read_positions(path, names: list[str]) -> dict[str, np.ndarray]:
+    """Known camera centres by image name, from ``--align``: a COLMAP model folder, a TUM
+    trajectory (``.tum``, or 8 numeric columns; matched to images whose name is a timestamp), or
+    a text/CSV file of ``name x y z`` (commas or spaces; ``#`` comments; a header line is skipped)."""
+    path = Path(path)
+    if path.is_dir():
+        from .formats.colmap import read_model
+
+        model = read_model(path)
+        return {image.name: image.world_from_camera[:3, 3] for image in model.images.values()}
+    if not path.is_file():
+        raise SfmError(f"--align {path}: no such file or COLMAP model folder")
+    lines = [(n, line.strip()) for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1)]
+    lines = [(n, line) for n, line in lines if line and not line.startswith("#")]
+    if not lines:
+        raise SfmError(f"--align {path}: no positions in the file")
+    first = lines[0][1].replace(",", " ").split()
+    if path.suffix.lower() == ".tum" or (len(first) == 8 and all(_is_number(v) for v in first)):
+        return _tum_positions(path, names)
+    positions = {}
+    for index, (number, line) in enumerate(lines):
+        fields = line.replace(",", " ").split()
+        if len(fields) != 4 or not all(_is_number(v) for v in fields[1:]):
+            if index == 0:
+                continue  # a header ("name,x,y,z")
+            raise SfmError(f"--align {path}:{number}: expected 'name x y z', got {line[:80]!r}")
+        xyz = np.array([float(v) for v in fields[1:]])
+        if not np.isfinite(xyz).all():
+            raise SfmError(f"--align {path}:{number}: position is not finite")
+        positions[fields[0]] = xyz
+    return positions
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _tum_positions(path: Path, names: list[str]) -> dict[str, np.ndarray]:
+    """A TUM trajectory's centres matched to images named by their timestamp (TUM's own
+    ``1305031102.175304.png``), each to the nearest pose within half the trajectory's median step."""
+    from .formats.tum import read_tum
+
+    try:
+        poses = read_tum(path)
+    except ValueError as error:
+        raise SfmError(f"--align {error}") from None
+    stamps = np.array([t for t, _ in poses])
+    order = np.argsort(stamps)
+    stamps = stamps[order]
+    centres = np.array([poses[i][1][:3, 3] for i in order])
+    tolerance = 0.5 * float(np.median(np.diff(stamps))) if len(stamps) > 1 else 1e-3
+    positions = {}
+    for name in names:
+        stem = Path(name).stem
+        if not _is_number(stem):
+            continue
+        t = float(stem)
+        i = int(np.clip(np.searchsorted(stamps, t), 1, max(len(stamps) - 1, 1)))
+        best = min((j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - t))
+        if abs(stamps[best] - t) <= tolerance:
+            positions[name] = centres[best]
+    if not positions:
+        raise SfmError(f"--align {path}: no image name is a timestamp of the trajectory (TUM: images named by their timestamp)")
+    return positions
+
+
+def umeyama(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The least-squares similarity ``target ~ s R source + t`` (Umeyama 1991): (s, R, t)."""
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    a, b = source - mu_s, target - mu_t
+    covariance = b.T @ a / len(source)
+    U, D, Vt = np.linalg.svd(covariance)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    variance = (a * a).sum() / len(source)
+    scale = float(np.trace(np.diag(D) @ S) / variance) if variance > 0 else 1.0
+    return scale, R, mu_t - scale * R @ mu_s
+
+
+def align_similarity(source: np.ndarray, target: np.ndarray, max_error: float | None = None, seed: int = 0, trials: int = 2000) -> dict:
+    """A similarity from ``source`` (SfM centres) to ``target`` (known ones) robust to outliers:
+    RANSAC on 3-point samples (Umeyama), inliers within ``max_error`` (target units; default 5 %
+    of the target's median distance to its median), then Umeyama on the inliers, iterated while
+    the inlier set grows. Returns scale, rotation, translation, the 4x4 ``target_from_sfm`` (s R | t),
+    per-point residuals and the inlier mask."""
+    source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    num = len(source)
+    if num < 3:
+        raise SfmError(f"--align: {num} image(s) with a known position; a similarity needs at least 3")
+    spread = float(np.median(np.linalg.norm(target - np.median(target, axis=0), axis=1)))
+    threshold = float(max_error) if max_error is not None else 0.05 * spread
+    if not threshold > 0:
+        raise SfmError("--align: the known positions are all the same point (no scale to align to)")
+
+    def residuals(s, R, t):
+        return np.linalg.norm(source @ R.T * s + t - target, axis=1)
+
+    rng = np.random.default_rng(seed)
+    best = np.ones(num, bool)
+    best_count = -1
+    for _ in range(trials if num > 3 else 1):
+        sample = rng.choice(num, 3, replace=False)
+        if np.linalg.matrix_rank(source[sample] - source[sample].mean(axis=0), tol=1e-9) < 2:
+            continue  # collinear: no rotation
+        inliers = residuals(*umeyama(source[sample], target[sample])) <= threshold
+        if inliers.sum() > best_count:
+            best, best_count = inliers, int(inliers.sum())
+    if best.sum() < 3:
+        best = np.ones(num, bool)  # nothing agrees within the threshold: all, and the residuals say so
+    for _ in range(10):
+        s, R, t = umeyama(source[best], target[best])
+        refreshed = residuals(s, R, t) <= threshold
+        if refreshed.sum() < 3 or (refreshed == best).all():
+            break
+        best = refreshed
+    s, R, t = umeyama(source[best], target[best])
+    error = residuals(s, R, t)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = s * R, t
+    return {"scale": s, "rotation": R, "translation": t, "target_from_sfm": T, "residuals": error, "inliers": best, "threshold": threshold}
+
+
+# --- the pipeline --------------------------------------------------------------------------------
+class _Timer:
+    def __init__(self, stages: dict):
+        self.stages = stages
+
+    def __call__(self, key: str):
+        self.key = key
+        return self
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *_):
+        self.stages[self.key] = round(self.stages.get(self.key, 0.0) + time.perf_counter() - self.t0, 3)
+
+
+def _state(work: Path) -> dict:
+    path = work / "state.json"
+    try:
+        return json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _set_state(work: Path, **values) -> None:
+    from .atomic import write_json_atomic
+
+    write_json_atomic(work / "state.json", {**_state(work), **values})
+
+
+def default_work_dir(out) -> Path:
+    out = Path(out)
+    return out.parent / f"{out.name}.sfm"
+
+
+def build_sfm_maps(images_dir, profile=None, options: SfmOptions | None = None, out=None) -> list[SfmModel]:
+    """Structure from motion on the images of ``images_dir`` -> hierloc maps, the largest model
+    first (only it, unless ``options.all_models``). ``out`` names the default work folder
+    (``OUT.sfm``: the COLMAP database, the features and the models, kept for ``--resume``)."""
+    from .config import load_profile
+
+    started = time.perf_counter()
+    options = options or SfmOptions()
+    profile = profile or load_profile("default")
+    pycolmap = import_pycolmap()
+    # COLMAP logs every step through glog on stderr: errors only, unless hierloc logs debug
+    pycolmap.logging.minloglevel = 0 if logger.isEnabledFor(logging.DEBUG) else 2
+    root = Path(images_dir)
+    if options.work_dir is None and out is None:
+        raise SfmError("build_sfm_maps: give options.work_dir or out")
+    work = Path(options.work_dir) if options.work_dir else default_work_dir(out)
+    if options.camera is not None and options.camera_per_image:
+        raise SfmError("--camera-per-image is for unknown intrinsics; --camera/--calibration give one known camera")
+    names = list_images(root, options.image_list, options.max_images)
+    stages: dict = {}
+    timer = _Timer(stages)
+    signature = {"images": names, "profile": profile.name, "camera": options.camera.to_string() if options.camera else None}
+    signature["camera_per_image"] = bool(options.camera_per_image)
+    if options.resume:
+        previous = _state(work).get("signature")
+        if previous is None:
+            logger.warning("--resume: nothing to resume in %s; starting afresh", work)
+        elif previous != signature:
+            raise SfmError(f"--resume: {work} was made from other images, profile or camera; run without --resume (it starts afresh)")
+    fresh = not (options.resume and _state(work).get("signature") == signature)
+    if fresh and work.exists():
+        for leftover in ("database.db", "features", "sparse", "models", "state.json", "pairs.txt"):
+            target = work / leftover
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+    work.mkdir(parents=True, exist_ok=True)
+    if fresh:
+        _set_state(work, signature=signature)
+    database = work / "database.db"
+
+    # features (and the readable images)
+    extractor, features_config = _extractor(profile)
+    features: list[_ImageFeatures] = []
+    unreadable: list[dict] = []
+    bar = Progress(len(names), "features", options.progress, logger=logger)
+    with timer("features_s"):
+        for index, name in enumerate(names):
+            found = _load_features(work, index, name) if not fresh else None
+            if found is None:
+                try:
+                    found = extract_features(root, name, extractor, features_config.max_image_pixels)
+                except ValueError as error:  # unreadable, empty, corrupt, oversized: skipped and listed
+                    logger.warning("skipped: %s", error)
+                    unreadable.append({"name": name, "reason": str(error)})
+                    bar.update()
+                    continue
+                _save_features(work, index, found)
+            features.append(found)
+            bar.update()
+    if len(features) < MIN_IMAGES:
+        raise SfmError(
+            f"--images {root}: {len(features)} readable image(s) of {len(names)}; structure from motion needs at least {MIN_IMAGES}"
+            + (f" (unreadable: {', '.join(u['name'] for u in unreadable[:5])})" if unreadable else "")
+        )
+    sizes = {(f.width, f.height) for f in features}
+    if options.camera is None and not options.camera_per_image and len(sizes) > 1:
+        raise SfmError(
+            f"--images {root}: the images have {len(sizes)} sizes ({sorted(sizes)[:3]}): one camera cannot fit all: --camera-per-image"
+        )
+    camera = _camera_for_images(options.camera, sizes) if options.camera is not None else None
+
+    with timer("database_s"):
+        image_ids = _write_database(pycolmap, database, root, features, camera, options, fresh)
+
+    # pairs and matching
+    with timer("pairs_s"):
+        descriptors = None
+        if len(features) > options.exhaustive_max:
+            descriptors = global_descriptors(root, [f.name for f in features], profile)
+        pairs = select_pairs(len(features), options, descriptors)
+    from .build import match_ratio_mutual
+
+    db = pycolmap.Database.open(str(database))
+    bar = Progress(len(pairs), "matching", options.progress, logger=logger)
+    num_matches = 0
+    with timer("matching_s"):
+        try:
+            for i, j in pairs:
+                id_i, id_j = image_ids[features[i].name], image_ids[features[j].name]
+                if not fresh and db.exists_matches(id_i, id_j):
+                    bar.update()
+                    continue
+                m = match_ratio_mutual(features[i].descriptors, features[j].descriptors, profile.build.ratio)
+                db.write_matches(id_i, id_j, m.astype(np.uint32))
+                num_matches += len(m)
+                bar.update()
+        finally:
+            db.close()
+    pairs_file = work / "pairs.txt"
+    pairs_file.write_text("".join(f"{features[i].name} {features[j].name}\n" for i, j in pairs))
+
+    with timer("verification_s"):
+        if fresh or not _state(work).get("verified"):
+            db = pycolmap.Database.open(str(database))
+            db.clear_two_view_geometries()
+            db.close()
+            verify = pycolmap.TwoViewGeometryOptions()
+            verify.ransac.max_num_trials = VERIFY_MAX_TRIALS
+            verify.ransac.random_seed = options.seed
+            pycolmap.verify_matches(str(database), str(pairs_file), verify)
+            _set_state(work, verified=True)
+        db = pycolmap.Database.open(str(database))
+        verified_pairs = int(db.num_verified_image_pairs())
+        inlier_matches = int(db.num_inlier_matches())
+        db.close()
+
+    with timer("mapping_s"):
+        reconstructions = _map(pycolmap, database, root, work, camera is not None, options, fresh, len(features))
+    reconstructions = sorted(reconstructions, key=lambda r: -r.num_reg_images())
+    if not reconstructions or reconstructions[0].num_reg_images() == 0:
+        raise SfmError(
+            f"--images {root}: nothing registered: the mapper found no model in {len(features)} images "
+            f"({len(pairs)} pairs matched, {verified_pairs} verified): do the images overlap?"
+        )
+
+    readable = [f.name for f in features]
+    by_name = {f.name: f for f in features}
+    models_images = [sorted(r.images[i].name for i in r.reg_image_ids()) for r in reconstructions]
+    if len(reconstructions) > 1:
+        logger.warning(
+            "the mapper made %d models (%s images); %s",
+            len(reconstructions),
+            " + ".join(str(len(m)) for m in models_images),
+            "each is written (--all-models)" if options.all_models else "the largest is kept (--all-models writes each)",
+        )
+    base_report = {
+        "images": len(names),
+        "readable": len(features),
+        "unreadable": unreadable,
+        "pairs": int(len(pairs)),
+        "pairs_verified": verified_pairs,
+        "matches": num_matches,
+        "inlier_matches": inlier_matches,
+        "camera": "known (fixed)" if camera is not None else ("unknown, one per image" if options.camera_per_image else "unknown, shared"),
+        "features": {"kind": getattr(extractor, "descriptor_kind", features_config.kind), "resize_max": int(features_config.resize_max)},
+        "work_dir": str(work),
+        "pycolmap": pycolmap.__version__,
+    }
+    results = []
+    chosen = range(len(reconstructions)) if options.all_models else range(1)
+    for index in chosen:
+        reconstruction = reconstructions[index]
+        t0 = time.perf_counter()
+        report = dict(base_report)
+        report.update(_model_report(reconstruction, readable, models_images, index))
+        report["stage_s"] = dict(stages)
+        alignment = None
+        if options.align:
+            alignment = _align(pycolmap, reconstruction, options)
+            report["alignment"] = alignment
+        units = (options.units or "metres") if alignment else "arbitrary"
+        model_dir = work / "models" / str(index)
+        if model_dir.exists():
+            shutil.rmtree(model_dir)
+        model_dir.mkdir(parents=True)
+        reconstruction.write_text(str(model_dir))
+        built, stats = _import(model_dir, database, root, profile, extractor, features_config, by_name, reconstruction, units, options)
+        report["stage_s"]["alignment_and_import_s"] = round(time.perf_counter() - t0, 3)
+        report["build_time_s"] = round(time.perf_counter() - started, 3)
+        built.metadata["sfm"] = _jsonable(report)
+        stats.update(
+            registered=report["registered"],
+            total_images=report["images"],
+            sfm_points=report["sfm_points"],
+            sfm_mean_reprojection_error_px=report["sfm_mean_reprojection_error_px"],
+        )
+        results.append(SfmModel(built, stats, report))
+    return results
+
+
+def _camera_for_images(camera, sizes):
+    """The known camera at the images' size (scaled when only the resolution differs)."""
+    from .features import camera_for
+
+    (width, height), *others = sorted(sizes)
+    if others:
+        raise SfmError(f"--camera: one camera for images of {len(sizes)} sizes ({sorted(sizes)[:3]}): give images of one size")
+    try:
+        return camera_for(camera, width, height)
+    except ValueError as error:
+        raise SfmError(f"--camera {camera.to_string()}: {error}") from None
+
+
+def _write_database(pycolmap, database: Path, root: Path, features: list, camera, options: SfmOptions, fresh: bool) -> dict:
+    """Cameras and images by ``pycolmap.import_images``, then each image's keypoints (x, y, scale,
+    orientation 0) and, for SIFT, its descriptors: name -> image id."""
+    if fresh or not database.is_file():
+        if database.exists():
+            database.unlink()
+        pycolmap.Database.open(str(database)).close()
+        reader = pycolmap.ImageReaderOptions()
+        if camera is not None:
+            reader.camera_model = camera.model
+            reader.camera_params = ",".join(repr(float(p)) for p in camera.params)
+        mode = pycolmap.CameraMode.PER_IMAGE if options.camera_per_image else pycolmap.CameraMode.SINGLE
+        pycolmap.import_images(str(database), str(root), mode, image_names=[f.name for f in features], options=reader)
+    db = pycolmap.Database.open(str(database))
+    try:
+        image_ids = {image.name: int(image.image_id) for image in db.read_all_images()}
+        missing = [f.name for f in features if f.name not in image_ids]
+        if missing:
+            raise SfmError(f"{database}: lacks {len(missing)} of the images (first: {missing[0]}); run without --resume")
+        for f in features:
+            image_id = image_ids[f.name]
+            if db.exists_keypoints(image_id) and not fresh:
+                continue
+            keypoints = np.column_stack([f.keypoints, f.sigmas, np.zeros(len(f.keypoints))]).astype(np.float32)
+            db.write_keypoints(image_id, keypoints)
+            if f.descriptors.dtype == np.uint8 and f.descriptors.shape[1] == 128:  # SIFT; XFeat's floats stay in WORK/features
+                db.write_descriptors(image_id, pycolmap.FeatureDescriptors(pycolmap.FeatureExtractorType.SIFT, f.descriptors))
+    finally:
+        db.close()
+    return image_ids
+
+
+def _map(pycolmap, database: Path, root: Path, work: Path, known_camera: bool, options: SfmOptions, fresh: bool, num_images: int) -> list:
+    sparse = work / "sparse"
+    if not fresh and _state(work).get("mapped") and sparse.is_dir():
+        found = [pycolmap.Reconstruction(str(d)) for d in sorted(sparse.iterdir()) if d.is_dir()]
+        if found:
+            logger.info("--resume: %d model(s) from %s", len(found), sparse)
+            return found
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    sparse.mkdir(parents=True)
+    mapper = pycolmap.IncrementalPipelineOptions()
+    mapper.min_model_size = MIN_IMAGES
+    mapper.random_seed = options.seed
+    if known_camera:  # known intrinsics stay as given
+        mapper.ba_refine_focal_length = False
+        mapper.ba_refine_principal_point = False
+        mapper.ba_refine_extra_params = False
+        mapper.mapper.abs_pose_refine_focal_length = False
+        mapper.mapper.abs_pose_refine_extra_params = False
+    registered = [0]
+
+    def next_image():
+        registered[0] += 1
+        if options.progress and (registered[0] % max(1, num_images // 10) == 0):
+            logger.info("mapping: %d images registered", registered[0])
+
+    found = pycolmap.incremental_mapping(str(database), str(root), str(sparse), mapper, next_image_callback=next_image)
+    _set_state(work, mapped=True)
+    return list(found.values())
+
+
+def _model_report(reconstruction, readable: list[str], models_images: list, index: int) -> dict:
+    mine = set(models_images[index])
+    tracks = [p.track.length() for p in reconstruction.points3D.values()]
+    return {
+        "model": index,
+        "models": len(models_images),
+        "registered": len(mine),
+        "unregistered": [n for n in readable if n not in mine],
+        "other_models": [{"model": k, "images": names} for k, names in enumerate(models_images) if k != index],
+        "sfm_points": int(reconstruction.num_points3D()),
+        "sfm_mean_track_length": float(np.mean(tracks)) if tracks else 0.0,
+        "sfm_mean_reprojection_error_px": float(reconstruction.compute_mean_reprojection_error()),
+        "cameras": [str(c.model.name if hasattr(c.model, "name") else c.model) for c in reconstruction.cameras.values()],
+    }
+
+
+def _align(pycolmap, reconstruction, options: SfmOptions) -> dict:
+    """Aligns ``reconstruction`` in place to ``--align``'s positions; the record for the manifest."""
+    names = {image_id: reconstruction.images[image_id].name for image_id in reconstruction.reg_image_ids()}
+    known = read_positions(options.align, list(names.values()))
+    by_base = {Path(k).name: v for k, v in known.items()}
+    source, target, matched = [], [], []
+    for image_id, name in names.items():
+        position = known.get(name)
+        if position is None:
+            position = by_base.get(Path(name).name)
+        if position is None:
+            continue
+        image = reconstruction.images[image_id]
+        source.append(np.asarray(image.projection_center(), np.float64))
+        target.append(position)
+        matched.append(name)
+    if len(matched) < 3:
+        raise SfmError(f"--align {options.align}: {len(matched)} registered image(s) have a known position; a similarity needs at least 3")
+    fit = align_similarity(np.array(source), np.array(target), options.align_max_error, options.seed)
+    quaternion_xyzw = _rotation_to_xyzw(fit["rotation"])
+    sim = pycolmap.Sim3d(fit["scale"], pycolmap.Rotation3d(quaternion_xyzw), fit["translation"])
+    reconstruction.transform(sim)
+    residuals, inliers = fit["residuals"], fit["inliers"]
+    return {
+        "source": str(options.align),
+        "matched": len(matched),
+        "inliers": int(inliers.sum()),
+        "outliers": [n for n, ok in zip(matched, inliers) if not ok],
+        "threshold": fit["threshold"],
+        "scale": fit["scale"],
+        "target_from_sfm": fit["target_from_sfm"].tolist(),
+        "residual_median": float(np.median(residuals[inliers])),
+        "residual_mean": float(np.mean(residuals[inliers])),
+        "residual_max": float(np.max(residuals[inliers])),
+        "residual_median_all": float(np.median(residuals)),
+    }
+
+
+def _rotation_to_xyzw(R: np.ndarray) -> np.ndarray:
+    from .geometry import rotmat_to_qvec
+
+    w, x, y, z = rotmat_to_qvec(R)
+    return np.array([x, y, z, w])
+
+
+def _import(model_dir, database, root, profile, extractor, features_config, by_name, reconstruction, units, options):
+    from dataclasses import asdict
+
+    from .formats.colmap import DatabaseImage
+    from .import_colmap import import_colmap
+    from .map import local_descriptor_info
+
+    rows = {}
+    for image_id in reconstruction.reg_image_ids():
+        image = reconstruction.images[image_id]
+        f = by_name[image.name]
+        rows[image.name] = DatabaseImage(int(image_id), image.name, int(image.camera_id), f.keypoints, f.descriptors, f.sigmas)
+    from .features import working_size
+
+    first = next(iter(by_name.values()))
+    working = working_size(first.width, first.height, extractor.working_scale(first.width, first.height))
+    local = local_descriptor_info(extractor.descriptor_kind, extractor.descriptor_space(*working), asdict(features_config))
+    freak = bool(profile.build.freak) and features_config.kind == "sift"  # FREAK describes SIFT keypoints (hierloc.build)
+    built, stats = import_colmap(
+        model_dir, database, root, profile, units=units, retrieval=options.retrieval, freak=freak, features=rows, local_descriptor=local
+    )
+    built.metadata["source"] = {"sfm_images": str(root), "colmap_model": str(model_dir), "database": str(database)}
+    built.metadata.setdefault("build", {})["features"] = asdict(features_config)
+    return built, stats
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    return value
+
+
+# --- the command line ----------------------------------------------------------------------------
+def add_arguments(p) -> None:
+    """``hierloc map build``'s SfM options (the verb's hook in :mod:`hierloc.cli`)."""
+    g = p.add_argument_group("structure from motion (--sfm: no poses; extra [sfm], pycolmap)")
+    g.add_argument("--sfm", action="store_true", help="reconstruct the poses from --images alone (pycolmap's incremental mapper)")
+    g.add_argument("--camera", default=None, help='known intrinsics of every image, held fixed: "PINHOLE W H fx fy cx cy"')
+    g.add_argument("--calibration", default=None, help="known intrinsics from an OpenCV YAML calibration, held fixed")
+    g.add_argument("--single-camera", action="store_true", help="unknown intrinsics shared by every image, refined (the default)")
+    g.add_argument("--camera-per-image", action="store_true", help="unknown intrinsics, one camera per image (mixed cameras)")
+    g.add_argument("--sequential", type=int, default=0, metavar="K", help="also match each image with the K next in name order")
+    g.add_argument(
+        "--retrieval-pairs",
+        type=int,
+        default=20,
+        metavar="K",
+        help="above --exhaustive-max: pairs with each image's K nearest by global descriptor",
+    )
+    g.add_argument("--exhaustive-max", type=int, default=40, metavar="N", help="match every pair up to N images (default 40)")
+    g.add_argument("--max-images", type=int, default=None, metavar="N", help="at most N images, evenly spaced in name order")
+    g.add_argument("--image-list", default=None, help="a file of image names (relative to --images), one per line")
+    g.add_argument("--resume", action="store_true", help="continue from the kept database (WORK: OUT.sfm, or --work)")
+    g.add_argument("--work", default=None, help="working folder for the COLMAP database, features and models (default: OUT.sfm)")
+    g.add_argument("--align", default=None, help="known positions: a TUM trajectory, a COLMAP model folder, or a csv of 'name x y z'")
+    g.add_argument(
+        "--align-max-error",
+        type=float,
+        default=None,
+        help="alignment inlier threshold in the positions' units (default: 5%% of their spread)",
+    )
+    g.add_argument("--all-models", action="store_true", help="write every model the mapper makes (OUT, OUT-1, ...), not only the largest")
+
+
+def _check_arguments(args) -> None:
+    numbers = {
+        "--sequential": (args.sequential, 0),
+        "--retrieval-pairs": (args.retrieval_pairs, 1),
+        "--exhaustive-max": (args.exhaustive_max, 2),
+    }
+    for flag, (value, least) in numbers.items():
+        if value < least:
+            raise SfmError(f"{flag} {value}: must be >= {least}")
+    if args.colmap:
+        raise SfmError("--sfm reconstructs the poses: give --images, not --colmap")
+    if args.single_camera and (args.camera or args.calibration or args.camera_per_image):
+        raise SfmError("--single-camera (unknown, shared intrinsics) excludes --camera, --calibration and --camera-per-image")
+    if args.camera and args.calibration:
+        raise SfmError("give the known intrinsics once: --camera or --calibration")
+    if args.align_max_error is not None and not args.align_max_error > 0:
+        raise SfmError(f"--align-max-error {args.align_max_error}: must be > 0")
+
+
+def model_out_path(out, index: int) -> Path:
+    """Where model ``index`` of ``--all-models`` goes: OUT for the largest, then OUT-1, OUT-2, ..."""
+    out = Path(out)
+    return out if index == 0 else out.parent / f"{out.name}-{index}"
+
+
+def cmd_build_sfm(args) -> int:
+    from .config import load_profile
+    from .map import check_can_save
+    from .sources import camera_from_args
+
+    _check_arguments(args)
+    import_pycolmap()  # before any work: the message names the extra
+    camera = camera_from_args(args.camera, args.calibration) if (args.camera or args.calibration) else None
+    check_can_save(args.out)
+    options = SfmOptions(
+        camera=camera,
+        camera_per_image=args.camera_per_image,
+        sequential=args.sequential,
+        retrieval_pairs=args.retrieval_pairs,
+        exhaustive_max=args.exhaustive_max,
+        max_images=args.max_images,
+        image_list=args.image_list,
+        resume=args.resume,
+        align=args.align,
+        align_max_error=args.align_max_error,
+        all_models=args.all_models,
+        work_dir=args.work,
+        units=args.units,
+        retrieval=not args.no_retrieval,
+    )
+    models = build_sfm_maps(args.images, load_profile(args.profile), options, out=args.out)
+    for index, model in enumerate(models):
+        path = model_out_path(args.out, index)
+        check_can_save(path)
+        model.map.save(path)
+        print_report(model.report, path)
+    return 0
+
+
+def print_report(report: dict, path) -> None:
+    """The build's summary on stdout (also in the manifest's ``metadata.sfm``)."""
+    print(f"map written to {path}")
+    print(f"  registered: {report['registered']}/{report['images']} images (model {report['model'] + 1} of {report['models']})")
+    if report["unregistered"]:
+        print(f"  unregistered: {', '.join(report['unregistered'])}")
+    if report["unreadable"]:
+        print(f"  unreadable (skipped): {', '.join(u['name'] for u in report['unreadable'])}")
+    print(f"  points: {report['sfm_points']}, mean track length {report['sfm_mean_track_length']:.2f}")
+    print(f"  mean reprojection error: {report['sfm_mean_reprojection_error_px']:.3f} px")
+    for other in report["other_models"]:
+        print(f"  model {other['model'] + 1} (not this map): {len(other['images'])} images: {', '.join(other['images'][:20])}")
+    alignment = report.get("alignment")
+    if alignment:
+        print(
+            f"  aligned to {alignment['source']}: {alignment['inliers']}/{alignment['matched']} inliers, scale {alignment['scale']:.6g}, "
+            f"residual median {alignment['residual_median']:.4g} (max {alignment['residual_max']:.4g})"
+        )
+    else:
+        print("  units: arbitrary (no --align): distances in this map are unscaled")
+    print("  time: " + ", ".join(f"{k} {v:.1f}" for k, v in report["stage_s"].items()) + f", total {report['build_time_s']:.1f} s")
+
+
+def info_lines(m) -> list[str]:
+    """What ``hierloc map info`` adds for an SfM map (warnings on stderr)."""
+    lines = []
+    if m.units == "arbitrary":
+        lines.append("units are arbitrary (an SfM map built without --align): distances are unscaled")
+    sfm = m.metadata.get("sfm") or {}
+    if sfm.get("unregistered"):
+        lines.append(f"{len(sfm['unregistered'])} image(s) did not register (no map there): {', '.join(sfm['unregistered'])}")
+    return lines
+
+
+__all__ = ["SfmError", "SfmOptions", "align_similarity", "build_sfm_maps", "list_images", "read_positions", "select_pairs", "umeyama"]
