@@ -74,7 +74,13 @@ class SfmOptions:
     camera_per_image: bool = False  # unknown intrinsics, one camera per image (mixed cameras)
     sequential: int = 0  # pairs with the K next images in name order
     retrieval_pairs: int = 20  # above exhaustive_max: each image's nearest by global descriptor
-    exhaustive_max: int = 40  # every pair up to this many images
+    # every pair up to this many images: N (N - 1) / 2 pairs, fewer than retrieval's <= K N while N <= 2 K + 1 (41)
+    exhaustive_max: int = 41
+    # A pair with fewer matches is not verified. Pairs that do not overlap keep ~1 % of 2,000
+    # keypoints as chance mutual-ratio matches (templering: median 23, 90 % below 29) and RANSAC
+    # runs to its cap on each; the pairs of 24-36 matches that verified held 15-19 inliers (at
+    # COLMAP's floor of 15), and COLMAP's own matcher gave 18 of its 253 pairs >= 15 matches unverified.
+    min_pair_matches: int = 30
     max_images: int | None = None
     image_list: str | None = None
     resume: bool = False
@@ -480,7 +486,7 @@ def build_sfm_maps(images_dir, profile=None, options: SfmOptions | None = None, 
 
     db = pycolmap.Database.open(str(database))
     bar = Progress(len(pairs), "matching", options.progress, logger=logger)
-    num_matches = 0
+    num_matches = weak_pairs = 0
     with timer("matching_s"):
         try:
             for i, j in pairs:
@@ -489,6 +495,9 @@ def build_sfm_maps(images_dir, profile=None, options: SfmOptions | None = None, 
                     bar.update()
                     continue
                 m = match_ratio_mutual(features[i].descriptors, features[j].descriptors, profile.build.ratio)
+                if len(m) < options.min_pair_matches:  # chance matches: stored empty, so that RANSAC never runs on them
+                    m = m[:0]
+                    weak_pairs += 1
                 db.write_matches(id_i, id_j, m.astype(np.uint32))
                 num_matches += len(m)
                 bar.update()
@@ -538,6 +547,7 @@ def build_sfm_maps(images_dir, profile=None, options: SfmOptions | None = None, 
         "pairs": int(len(pairs)),
         "pairs_verified": verified_pairs,
         "matches": num_matches,
+        "pairs_below_min_matches": weak_pairs,
         "inlier_matches": inlier_matches,
         "camera": "known (fixed)" if camera is not None else ("unknown, one per image" if options.camera_per_image else "unknown, shared"),
         "features": {"kind": getattr(extractor, "descriptor_kind", features_config.kind), "resize_max": int(features_config.resize_max)},
@@ -770,7 +780,14 @@ def add_arguments(p) -> None:
         metavar="K",
         help="above --exhaustive-max: pairs with each image's K nearest by global descriptor",
     )
-    g.add_argument("--exhaustive-max", type=int, default=40, metavar="N", help="match every pair up to N images (default 40)")
+    g.add_argument(
+        "--exhaustive-max",
+        type=int,
+        default=41,
+        metavar="N",
+        help="match every pair up to N images (default 41: fewer pairs than 20 retrieval pairs each)",
+    )
+    g.add_argument("--min-pair-matches", type=int, default=30, metavar="M", help="pairs with fewer matches are not verified (default 30)")
     g.add_argument("--max-images", type=int, default=None, metavar="N", help="at most N images, evenly spaced in name order")
     g.add_argument("--image-list", default=None, help="a file of image names (relative to --images), one per line")
     g.add_argument("--resume", action="store_true", help="continue from the kept database (WORK: OUT.sfm, or --work)")
@@ -790,6 +807,7 @@ def _check_arguments(args) -> None:
         "--sequential": (args.sequential, 0),
         "--retrieval-pairs": (args.retrieval_pairs, 1),
         "--exhaustive-max": (args.exhaustive_max, 2),
+        "--min-pair-matches": (args.min_pair_matches, 0),
     }
     for flag, (value, least) in numbers.items():
         if value < least:
@@ -825,6 +843,7 @@ def cmd_build_sfm(args) -> int:
         sequential=args.sequential,
         retrieval_pairs=args.retrieval_pairs,
         exhaustive_max=args.exhaustive_max,
+        min_pair_matches=args.min_pair_matches,
         max_images=args.max_images,
         image_list=args.image_list,
         resume=args.resume,

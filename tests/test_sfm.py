@@ -1,13 +1,15 @@
-"""Structure from motion (issue 21): ``hierloc map build --images DIR --sfm`` on templering's map
+"""Structure from motion (issue 21): ``hierloc map build --images DIR --sfm`` on herzjesu's map
 images without their poses, aligned afterwards to the known ones; the error cases.
 
-One SfM map is built per session (10 neighbouring views of the ring, ~15 s here), and one
-known-pose map of the same images to compare the queries with."""
+One SfM map is built per session (herzjesu's first 10 map images: 10 neighbouring views of
+templering's ring split into two models, so the facade it is; 12-21 s here), and one known-pose
+map of the same images to compare the queries with."""
 
 from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -25,33 +27,35 @@ except ImportError:
 
 needs_pycolmap = pytest.mark.skipif(not HAVE_PYCOLMAP, reason="pycolmap (the [sfm] extra, x86_64 only) is not installed")
 
-CAMERA = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"  # templering's, as its map/cameras.txt
-MAP_IMAGES = [f"templeR{n:04d}.png" for n in range(2, 21, 2)]  # 10 neighbouring views of the ring
-QUERIES = ["templeR0005.png", "templeR0009.png", "templeR0013.png", "templeR0017.png"]
+CAMERA = "PINHOLE 1024 683 919.826667 921.836562 507.063333 335.93395"  # herzjesu's, as its map/cameras.txt
+MAP_IMAGES = [f"P25/{n:04d}.jpg" for n in range(10)]
+QUERIES = ["P8/0000.jpg", "P8/0002.jpg", "P8/0004.jpg", "P8/0006.jpg"]
+BROKEN = "P25/0010.jpg"
 
 
 @pytest.fixture(scope="session")
 def sfm_images(dataset, tmp_path_factory) -> Path:
-    """A folder of links to 10 templering map images, and one corrupt file (skipped and listed)."""
-    root = dataset("templering")
+    """A folder of links to 10 herzjesu map images, and one corrupt file (skipped and listed)."""
+    root = dataset("herzjesu")
     folder = tmp_path_factory.mktemp("sfm_images")
+    (folder / "P25").mkdir()
     for name in MAP_IMAGES:
         (folder / name).symlink_to((root / "images" / name).resolve())
-    (folder / "templeR0021.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"not an image" * 10)
+    (folder / BROKEN).write_bytes(b"\xff\xd8\xff\xe0" + b"not an image" * 10)
     return folder
 
 
 @pytest.fixture(scope="session")
 def sfm_build(dataset, sfm_images, tmp_path_factory):
-    """The SfM map of :func:`sfm_images`, aligned to templering's known poses; saved."""
+    """The SfM map of :func:`sfm_images`, aligned to herzjesu's known poses; saved."""
     if not HAVE_PYCOLMAP:
         pytest.skip("pycolmap (the [sfm] extra, x86_64 only) is not installed")
     from hierloc.config import load_profile
     from hierloc.geometry import Camera
     from hierloc.sfm import build_sfm_maps
 
-    out = tmp_path_factory.mktemp("sfm_map") / "templering"
-    options = SfmOptions(camera=Camera.from_string(CAMERA), align=str(dataset("templering") / "map"), progress=False)
+    out = tmp_path_factory.mktemp("sfm_map") / "herzjesu"
+    options = SfmOptions(camera=Camera.from_string(CAMERA), align=str(dataset("herzjesu") / "map"), progress=False)
     (model,) = build_sfm_maps(sfm_images, load_profile("default"), options, out=out)
     model.map.save(out)
     return out, model
@@ -61,17 +65,20 @@ def sfm_build(dataset, sfm_images, tmp_path_factory):
 def known_map(dataset):
     """The known-pose map of the same 10 images (hierloc.build)."""
     from hierloc.build import build_map
+    from hierloc.config import load_profile
     from hierloc.formats.colmap import read_model
 
-    root = dataset("templering")
+    root = dataset("herzjesu")
     model = read_model(root / "map")
     images = [(i.name, root / "images" / i.name, model.cameras[i.camera_id], i.world_from_camera) for i in model.images.values()]
-    built, _ = build_map([im for im in images if im[0] in MAP_IMAGES], progress=False)
+    # no keyframe descriptors and no FREAK: the queries are matched against every keyframe (prior "all")
+    config = replace(load_profile("default").build, freak=False)
+    built, _ = build_map([im for im in images if im[0] in MAP_IMAGES], progress=False, retrieval=False, config=config)
     return built
 
 
 def _known_centres(dataset) -> dict:
-    return read_positions(dataset("templering") / "map", [])
+    return read_positions(dataset("herzjesu") / "map", [])
 
 
 # --- the SfM map ---------------------------------------------------------------------------------
@@ -83,7 +90,7 @@ def test_sfm_registers_the_images_and_lists_the_unreadable_one(sfm_build):
     out, model = sfm_build
     report = Map.load(out).metadata["sfm"]
     assert report["images"] == 11 and report["readable"] == 10
-    assert [u["name"] for u in report["unreadable"]] == ["templeR0021.png"]
+    assert [u["name"] for u in report["unreadable"]] == [BROKEN]
     assert report["registered"] == 10 and report["unregistered"] == [], report
     assert report["sfm_points"] > 500 and report["sfm_mean_track_length"] > 2.5
     assert 0 < report["sfm_mean_reprojection_error_px"] < 1.0
@@ -104,9 +111,8 @@ def test_aligned_keyframe_centres_agree_with_the_known_poses(sfm_build, dataset)
     assert np.asarray(alignment["target_from_sfm"]).shape == (4, 4) and alignment["scale"] > 0
     known = _known_centres(dataset)
     errors = [np.linalg.norm(built.keyframe_world_from_camera[k, :3, 3] - known[n]) for k, n in enumerate(built.keyframe_names)]
-    # measured here: 1.5-2.1 mm median (pycolmap's own pipeline on the 23 images: 1.9 mm); the
-    # cameras stand ~0.5 m from the object
-    assert np.median(errors) < 0.006, errors
+    # measured here: 6.0 mm median, 11 mm at most (the cameras stand ~10 m from the facade)
+    assert np.median(errors) < 0.02, errors
     assert abs(np.median(errors) - alignment["residual_median"]) < 1e-6 + 0.5 * alignment["residual_median"]
 
 
@@ -120,10 +126,10 @@ def test_queries_localize_against_the_sfm_map_as_against_the_known_pose_map(sfm_
     from hierloc.localizer import Localizer
     from hierloc.map import Map
 
-    root = dataset("templering")
+    root = dataset("herzjesu")
     cameras = dict(load_dataset_queries(root))
     truth = load_queries_gt(root / "queries_gt.txt")
-    profile = load_profile("default")
+    profile = load_profile("default").replace(localizer={"prior": "all"})  # 10 keyframes: every one
     errors = {}
     for label, built in (("sfm", Map.load(sfm_build[0])), ("known", known_map)):
         localizer = Localizer(built, profile)
@@ -133,9 +139,9 @@ def test_queries_localize_against_the_sfm_map_as_against_the_known_pose_map(sfm_
             errors[label].append(pose_error(result.world_from_camera, truth[name])[0] if result.success else np.inf)
     sfm, known = np.array(errors["sfm"]), np.array(errors["known"])
     assert np.isfinite(sfm).all(), errors
-    # templering's 1 cm threshold (docs/RESULTS.md: 2 mm / 5 mm / 1 cm): the SfM map's frame is
-    # off the known one by its alignment residual (~2 mm), so the tighter ones are not comparable
-    assert (sfm <= 0.01).sum() >= (known <= 0.01).sum() - 1, errors
+    # herzjesu's tightest threshold (docs/RESULTS.md: 5 / 10 / 25 cm); measured: all within 1 cm
+    assert (sfm <= 0.05).sum() >= (known <= 0.05).sum(), errors
+    assert np.median(sfm) < 0.03, errors
 
 
 @needs_pycolmap
@@ -150,7 +156,7 @@ def test_resume_without_align_reuses_the_database_and_says_units_are_arbitrary(s
     args = ["map", "build", "--sfm", "--images", sfm_images, "--camera", CAMERA, "--out", target, "--work", work, "--resume"]
     status, stdout, _ = run_hierloc(*args, "--no-retrieval")
     assert status == 0, stdout
-    assert "registered: 10/11" in stdout and "unreadable (skipped): templeR0021.png" in stdout
+    assert "registered: 10/11" in stdout and f"unreadable (skipped): {BROKEN}" in stdout
     assert "units: arbitrary" in stdout
     built = Map.load(target)
     assert built.units == "arbitrary" and "alignment" not in built.metadata["sfm"]
@@ -167,10 +173,40 @@ def test_resume_refuses_a_work_folder_of_other_images(sfm_build, dataset, tmp_pa
     from hierloc.sfm import default_work_dir
 
     out, _ = sfm_build
-    args = ["map", "build", "--sfm", "--images", dataset("templering") / "images", "--max-images", "5", "--out", tmp_path / "m"]
+    args = ["map", "build", "--sfm", "--images", dataset("herzjesu") / "images", "--max-images", "5", "--out", tmp_path / "m"]
     status, _, err = run_hierloc(*args, "--work", default_work_dir(out), "--resume")
     assert status == 2
     assert "--resume" in err and "other images" in err
+
+
+@needs_pycolmap
+@pytest.mark.slow
+def test_several_models_the_largest_first_and_all_models_writes_each(dataset, tmp_path, run_hierloc):
+    """8 views of templering's ring (every other one from templeR0006 to templeR0020) fall into two
+    models here (a weak link between templeR0012 and templeR0014)."""
+    from hierloc.map import Map
+
+    folder = tmp_path / "ring"
+    folder.mkdir()
+    names = [f"templeR{n:04d}.png" for n in range(6, 21, 2)]
+    for name in names:
+        (folder / name).symlink_to((dataset("templering") / "images" / name).resolve())
+    templering = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"
+    out = tmp_path / "ring_map"
+    args = ["map", "build", "--sfm", "--images", folder, "--camera", templering, "--out", out, "--no-retrieval", "--all-models"]
+    status, stdout, err = run_hierloc(*args)
+    assert status == 0, err
+    first = Map.load(out).metadata["sfm"]
+    assert first["models"] >= 2, first
+    assert "(not this map)" in stdout and "the mapper made" in err
+    written = [Map.load(out if k == 0 else tmp_path / f"ring_map-{k}").metadata["sfm"] for k in range(first["models"])]
+    sizes = [report["registered"] for report in written]
+    assert sizes == sorted(sizes, reverse=True) and sum(sizes) <= len(names)
+    # each map names the other models' images (COLMAP's models may share a few images)
+    for report in written:
+        assert len(report["other_models"]) == first["models"] - 1
+        assert all(other["images"] for other in report["other_models"])
+        assert len(report["unregistered"]) == len(names) - report["registered"]
 
 
 # --- error cases ---------------------------------------------------------------------------------
@@ -178,7 +214,7 @@ def test_too_few_images_is_refused(dataset, tmp_path, run_hierloc):
     folder = tmp_path / "two"
     folder.mkdir()
     for name in MAP_IMAGES[:2]:
-        (folder / name).symlink_to((dataset("templering") / "images" / name).resolve())
+        (folder / Path(name).name).symlink_to((dataset("herzjesu") / "images" / name).resolve())
     with pytest.raises(SfmError, match="2 image.*at least 3"):
         list_images(folder)
     status, _, err = run_hierloc("map", "build", "--sfm", "--images", folder, "--out", tmp_path / "m")
