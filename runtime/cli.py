@@ -16,13 +16,14 @@ def cmd_map_info(args) -> int:
     from .map import Map
 
     m = Map.load(args.map)  # loading checks every file's sha256
-    from .sfm import info_lines  # an SfM map: unscaled units, images that did not register
+    from .sfm import info_lines, info_summary  # an SfM map: unscaled units, images that did not register
 
     for line in info_lines(m):
         logging.getLogger("hierloc").warning("%s", line)
     # what each build stage kept and each rule dropped (hierloc.build), where the map has them
     build_stats = (m.metadata.get("build") or {}).get("stats")
-    print(json.dumps({**m.summary(), **({"build_stats": build_stats} if build_stats else {})}, indent=2))
+    sfm = info_summary(m)
+    print(json.dumps({**m.summary(), **({"build_stats": build_stats} if build_stats else {}), **({"sfm": sfm} if sfm else {})}, indent=2))
     return 0
 
 

@@ -343,13 +343,19 @@ def align_similarity(source: np.ndarray, target: np.ndarray, max_error: float | 
     rng = np.random.default_rng(seed)
     best = np.ones(num, bool)
     best_count = -1
-    for _ in range(trials if num > 3 else 1):
+    needed = trials if num > 3 else 1
+    trial = 0
+    while trial < min(needed, trials):
+        trial += 1
         sample = rng.choice(num, 3, replace=False)
         if np.linalg.matrix_rank(source[sample] - source[sample].mean(axis=0), tol=1e-9) < 2:
             continue  # collinear: no rotation
         inliers = residuals(*umeyama(source[sample], target[sample])) <= threshold
         if inliers.sum() > best_count:
             best, best_count = inliers, int(inliers.sum())
+            # RANSAC's adaptive stop: enough samples to draw an all-inlier one with 99.9 % confidence
+            all_inliers = (best_count / num) ** 3
+            needed = 1 if all_inliers >= 1 else int(np.ceil(np.log(1e-3) / np.log1p(-min(all_inliers, 1 - 1e-12))))
     if best.sum() < 3:
         best = np.ones(num, bool)  # nothing agrees within the threshold: all, and the residuals say so
     for _ in range(10):
@@ -517,8 +523,9 @@ def build_sfm_maps(images_dir, profile=None, options: SfmOptions | None = None, 
             pycolmap.verify_matches(str(database), str(pairs_file), verify)
             _set_state(work, verified=True)
         db = pycolmap.Database.open(str(database))
-        verified_pairs = int(db.num_verified_image_pairs())
-        inlier_matches = int(db.num_inlier_matches())
+        _, inlier_counts = db.read_two_view_geometry_num_inliers()
+        verified_pairs = int(sum(1 for n in inlier_counts if n > 0))  # pairs with a geometry (COLMAP stores failures too)
+        inlier_matches = int(sum(inlier_counts))
         db.close()
 
     with timer("mapping_s"):
@@ -884,6 +891,21 @@ def print_report(report: dict, path) -> None:
     else:
         print("  units: arbitrary (no --align): distances in this map are unscaled")
     print("  time: " + ", ".join(f"{k} {v:.1f}" for k, v in report["stage_s"].items()) + f", total {report['build_time_s']:.1f} s")
+
+
+def info_summary(m) -> dict | None:
+    """The SfM record ``hierloc map info`` prints (``metadata.sfm``, less the stage times), or None."""
+    sfm = m.metadata.get("sfm")
+    if not isinstance(sfm, dict):
+        return None
+    keys = ("registered", "images", "unregistered", "models", "sfm_points", "sfm_mean_track_length", "sfm_mean_reprojection_error_px")
+    summary = {k: sfm[k] for k in keys if k in sfm}
+    summary["unreadable"] = [u.get("name") for u in sfm.get("unreadable") or []]
+    summary["other_models"] = [len(o.get("images") or []) for o in sfm.get("other_models") or []]
+    alignment = sfm.get("alignment")
+    if alignment:
+        summary["alignment"] = {k: alignment.get(k) for k in ("source", "matched", "inliers", "scale", "residual_median", "residual_max")}
+    return summary
 
 
 def info_lines(m) -> list[str]:

@@ -164,7 +164,9 @@ def test_resume_without_align_reuses_the_database_and_says_units_are_arbitrary(s
     # resumed: features from WORK/features, matches from the database, models from WORK/sparse
     assert stages["verification_s"] < 1.0 and stages["mapping_s"] < 1.0, stages
     status, stdout, err = run_hierloc("map", "info", target)
-    assert status == 0 and json.loads(stdout)["units"] == "arbitrary"
+    info = json.loads(stdout)
+    assert status == 0 and info["units"] == "arbitrary"
+    assert info["sfm"]["registered"] == 10 and info["sfm"]["unreadable"] == [BROKEN] and info["sfm"]["unregistered"] == []
     assert "distances are unscaled" in err
 
 
@@ -207,6 +209,9 @@ def test_several_models_the_largest_first_and_all_models_writes_each(dataset, tm
         assert len(report["other_models"]) == first["models"] - 1
         assert all(other["images"] for other in report["other_models"])
         assert len(report["unregistered"]) == len(names) - report["registered"]
+    status, stdout, err = run_hierloc("map", "info", out)
+    assert status == 0 and json.loads(stdout)["sfm"]["unregistered"] == first["unregistered"]
+    assert "did not register" in err and first["unregistered"][0] in err
 
 
 # --- error cases ---------------------------------------------------------------------------------
