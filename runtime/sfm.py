@@ -651,6 +651,10 @@ def _map(pycolmap, database: Path, root: Path, work: Path, known_camera: bool, o
     mapper = pycolmap.IncrementalPipelineOptions()
     mapper.min_model_size = MIN_IMAGES
     mapper.random_seed = options.seed
+    # Pairs of 15-30 inliers (COLMAP's default floor is 15) slowed the mapper 2.4x: on templering's
+    # 23 images it took 60-65 s on hierloc's matches against 31.5 s on pycolmap's own (load 11-12),
+    # and 25 s with this floor, all 23 registered either way (3,144 points instead of 3,216).
+    mapper.min_num_matches = max(15, options.min_pair_matches)
     if known_camera:  # known intrinsics stay as given
         mapper.ba_refine_focal_length = False
         mapper.ba_refine_principal_point = False
@@ -794,7 +798,13 @@ def add_arguments(p) -> None:
         metavar="N",
         help="match every pair up to N images (default 41: fewer pairs than 20 retrieval pairs each)",
     )
-    g.add_argument("--min-pair-matches", type=int, default=30, metavar="M", help="pairs with fewer matches are not verified (default 30)")
+    g.add_argument(
+        "--min-pair-matches",
+        type=int,
+        default=30,
+        metavar="M",
+        help="pairs with fewer matches are not verified, nor pairs with fewer inliers mapped (default 30)",
+    )
     g.add_argument("--max-images", type=int, default=None, metavar="N", help="at most N images, evenly spaced in name order")
     g.add_argument("--image-list", default=None, help="a file of image names (relative to --images), one per line")
     g.add_argument("--resume", action="store_true", help="continue from the kept database (WORK: OUT.sfm, or --work)")
