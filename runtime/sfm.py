@@ -655,6 +655,12 @@ def _map(pycolmap, database: Path, root: Path, work: Path, known_camera: bool, o
     # 23 images it took 60-65 s on hierloc's matches against 31.5 s on pycolmap's own (load 11-12),
     # and 25 s with this floor, all 23 registered either way (3,144 points instead of 3,216).
     mapper.min_num_matches = max(15, options.min_pair_matches)
+    # COLMAP's registration thresholds (30 PnP inliers, 100 for the first pair) suit its ~8,000
+    # SIFT features an image; hierloc's maps have 2,000 keypoints. sacre_coeur (10 Flickr photos,
+    # unknown intrinsics) registered 3 + 3 images in two models with them, 10 with 15 and 50 (and
+    # 10 with COLMAP's defaults and the pair floor of 15, but templering then mapped 3x slower).
+    mapper.mapper.abs_pose_min_num_inliers = 15
+    mapper.mapper.init_min_num_inliers = 50
     if known_camera:  # known intrinsics stay as given
         mapper.ba_refine_focal_length = False
         mapper.ba_refine_principal_point = False
