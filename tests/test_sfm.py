@@ -223,7 +223,7 @@ def test_too_few_images_is_refused(dataset, tmp_path, run_hierloc):
     with pytest.raises(SfmError, match="2 image.*at least 3"):
         list_images(folder)
     status, _, err = run_hierloc("map", "build", "--sfm", "--images", folder, "--out", tmp_path / "m")
-    assert status == 2 and "at least 3" in err
+    assert status == 2 and ("at least 3" in err if HAVE_PYCOLMAP else "[sfm]" in err)
     assert not (tmp_path / "m").exists()
 
 
