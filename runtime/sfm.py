@@ -571,8 +571,14 @@ def build_sfm_maps(images_dir, profile=None, options: SfmOptions | None = None, 
         report["stage_s"] = dict(stages)
         alignment = None
         if options.align:
-            alignment = _align(pycolmap, reconstruction, options)
-            report["alignment"] = alignment
+            try:
+                alignment = _align(pycolmap, reconstruction, options)
+                report["alignment"] = alignment
+            except SfmError as error:
+                if index == 0:
+                    raise
+                # --all-models: a small model without 3 known positions is written unaligned
+                logger.warning("model %d not aligned (units arbitrary): %s", index + 1, error)
         units = (options.units or "metres") if alignment else "arbitrary"
         model_dir = work / "models" / str(index)
         if model_dir.exists():
