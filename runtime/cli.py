@@ -16,6 +16,10 @@ def cmd_map_info(args) -> int:
     from .map import Map
 
     m = Map.load(args.map)  # loading checks every file's sha256
+    from .sfm import info_lines, info_summary  # an SfM map: unscaled units, images that did not register
+
+    for line in info_lines(m):
+        logging.getLogger("hierloc").warning("%s", line)
     # what each build stage kept and each rule dropped (hierloc.build), where the map has them
     build_stats = (m.metadata.get("build") or {}).get("stats")
     summary = m.summary()
@@ -23,7 +27,8 @@ def cmd_map_info(args) -> int:
     if isinstance(selection, dict):  # a recording's map (issue 20); each frame's decision stays in the manifest
         summary["source"] = m.metadata.get("source")
         summary["keyframe_selection"] = {k: v for k, v in selection.items() if not isinstance(v, list)}
-    print(json.dumps({**summary, **({"build_stats": build_stats} if build_stats else {})}, indent=2))
+    sfm = info_summary(m)  # an SfM map (issue 21): registered images, alignment
+    print(json.dumps({**summary, **({"build_stats": build_stats} if build_stats else {}), **({"sfm": sfm} if sfm else {})}, indent=2))
     return 0
 
 
@@ -65,16 +70,23 @@ def cmd_map_build(args) -> int:
     from .config import load_profile
     from .map import check_can_save
 
+    if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
+        from .sfm import cmd_build_sfm
+
+        return cmd_build_sfm(args)
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     if args.bag or args.trajectory:  # a recording (issue 20): keyframes chosen from the stream
         from .recording import build_from_args
 
         built, stats = build_from_args(args, load_profile(args.profile))
     elif not args.colmap or not args.images:
-        raise ValueError("give --colmap MODEL --images DIR, --bag BAG --image-topic T --poses ..., or --images DIR --trajectory FILE")
+        raise ValueError(
+            "map build: give --colmap MODEL --images DIR (known poses), --bag BAG --image-topic T --poses ..., "
+            "--images DIR --trajectory FILE, or --images DIR --sfm (no poses: structure from motion)"
+        )
     else:
         built, stats = build_map_from_colmap(
-            args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+            args.colmap, args.images, load_profile(args.profile), units=args.units or "metres", retrieval=not args.no_retrieval
         )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -201,18 +213,28 @@ def _add_map_verbs(verbs) -> None:
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
 
-    p = map_verbs.add_parser("build", help="triangulate a map from images with known poses (COLMAP model, bag, trajectory)")
+    p = map_verbs.add_parser(
+        "build", help="triangulate a map from images with known poses (COLMAP model, bag, trajectory), or from images alone (--sfm)"
+    )
     p.add_argument("--colmap", default=None, help="COLMAP model folder (text or binary) with the keyframe poses")
-    p.add_argument("--images", default=None, help="folder the model's image names (or the trajectory's images) are in")
-    p.add_argument("--camera", default=None, help='bag or trajectory: "PINHOLE W H fx fy cx cy" for every image')
+    p.add_argument("--images", default=None, help="folder the model's image names (or the trajectory's, or --sfm's images) are in")
+    p.add_argument("--camera", default=None, help='"PINHOLE W H fx fy cx cy" for every image (bag, trajectory; --sfm: held fixed)')
+    p.add_argument("--calibration", default=None, help="OpenCV or ROS YAML calibration instead of --camera")
+    p.add_argument(
+        "--image-list",
+        default=None,
+        help="the images to use: TUM rgb.txt-style 'stamp name' lines (--trajectory, when names carry no stamp) or a name per line (--sfm)",
+    )
     p.add_argument("--out", required=True, help="map directory to write")
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
-    p.add_argument("--units", default="metres", help="units of the poses (default: metres)")
+    p.add_argument("--units", default=None, help="units of the poses (default: metres; --sfm: arbitrary unless --align)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
     from .recording import add_bag_arguments, add_trajectory_arguments
+    from .sfm import add_arguments as add_sfm_arguments  # light: pycolmap is imported when --sfm runs
 
     add_bag_arguments(p, poses=True)
     add_trajectory_arguments(p)
+    add_sfm_arguments(p)
     p.set_defaults(func=cmd_map_build)
 
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")

@@ -303,8 +303,6 @@ def add_bag_arguments(p, poses: bool) -> None:
 def add_trajectory_arguments(p) -> None:
     p.add_argument("--trajectory", default=None, help="with --images: the poses, a TUM or KITTI trajectory (world_from_camera)")
     p.add_argument("--trajectory-format", default=None, choices=["tum", "kitti"])
-    p.add_argument("--image-list", default=None, help="TUM rgb.txt-style list (stamp file) when the names carry no stamp")
-    p.add_argument("--calibration", default=None, help="OpenCV YAML calibration (instead of --camera)")
 
 
 def _camera_arg(args, required: bool) -> Camera | None:
