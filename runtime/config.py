@@ -235,6 +235,33 @@ class GovernorConfig:
         )
 
 
+@dataclass
+class StreamConfig:
+    """Issue 19, a camera stream (:mod:`hierloc.tracking`): track while it is safe, relocalize with
+    the hierarchy when it is not. Speeds are metres and degrees per second of capture time."""
+
+    enabled: bool = True  # serve tracks cameras and played sequences (the drop folder stays per-frame: serve --stream)
+    retrieval_every: int = _num(10, 0, 1_000_000)  # the network runs as a background check every this many frames (0: never)
+    retrieval_every_s: float = _num(0.0, 0.0, 86_400.0)  # ... or once this many seconds passed since it last ran (0: off)
+    covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
+    nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
+    search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
+    min_inliers: int = _num(30, 4, 100_000)  # fewer guided inliers: the full place search; fewer in the end: retrieval next frame
+    confirm: int = _num(3, 1, 100)  # successive agreeing poses that confirm a relocalization
+    max_inconsistent: int = _num(3, 1, 100_000)  # frames without a consistent pose before the tracker drops its state
+    max_speed: float = _num(20.0, 0.0, 1_000.0, above=True)  # m/s from the last consistent pose
+    max_angular_speed: float = _num(180.0, 0.0, 100_000.0, above=True)  # deg/s off the motion model's predicted rotation
+    max_deviation_m: float = _num(0.15, 0.0, 1_000.0)  # distance from the constant-velocity prediction (pose noise) ...
+    max_acceleration: float = _num(5.0, 0.0, 1_000.0)  # ... + max_acceleration * dt^2 / 2 (m/s^2)
+    frame_interval_s: float = _num(0.2, 0.0, 3_600.0, above=True)  # seconds between frames that carry no stamp
+    # OpenCV threads (SIFT) on a tracked frame, where no network runs beside the features (0: as
+    # the process set them, hierloc.threads: one when the network has the other core)
+    tracking_threads: int = _num(2, 0, 1024)
+
+    def validate(self) -> None:
+        """Each field's range is its check."""
+
+
 @dataclass(frozen=True)
 class Knobs:
     """What one frame runs with: the paper's N and ε, the query's working resolution and keypoint
@@ -447,6 +474,7 @@ class Profile:
     pose: PoseConfig = field(default_factory=PoseConfig)
     localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
     governor: GovernorConfig = field(default_factory=GovernorConfig)
+    stream: StreamConfig = field(default_factory=StreamConfig)
     profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
     build: BuildConfig = field(default_factory=BuildConfig)
     device: DeviceConfig | None = None  # the device's cost model (hierloc-bench calibrate)

@@ -69,7 +69,14 @@ class Result:
     # are in: what a consumer needs for the pose covariance (hierloc.covariance).
     inlier_points_2d: np.ndarray | None = None
     inlier_points_3d: np.ndarray | None = None
+    inlier_point_ids: np.ndarray | None = None  # their map point ids (the tracker's covisibility prior)
     working_camera: object = None
+    # A stream's state (issue 19, hierloc.tracking); a single frame has none of it: prior_used
+    # "" (the record says the profile's prior), tracking_state and consistent None (not judged).
+    prior_used: str = ""  # tracking, retrieval, oracle, all
+    tracking_state: str | None = None  # tracking, relocalizing, lost
+    consistent: bool | None = None
+    predicted_from: str = "none"  # motion, odometry, none
 
     def to_dict(self) -> dict:
         """JSON-ready: poses as nested lists, arrays as lists of ints."""
@@ -91,6 +98,10 @@ class Result:
             "path": self.path,
             "place_points": [int(n) for n in self.place_points],
             "reason": self.reason,
+            "prior_used": self.prior_used,
+            "tracking_state": self.tracking_state,
+            "consistent": self.consistent,
+            "predicted_from": self.predicted_from,
         }
 
 
@@ -196,7 +207,7 @@ class Localizer:
             return GovernedBudget(self.governor, deadline)
         return NoBudget(self.knobs, deadline, self.clock)
 
-    def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting=None) -> Result:
+    def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting=None, guide=None) -> Result:
         """Localize one image (grayscale or BGR array, or an image file; ``camera`` describes it).
 
         ``prior_frames`` given (e.g. the oracle prior computed by an evaluation harness) are
@@ -207,6 +218,9 @@ class Localizer:
         governor on, the deadline is its budget's, and a place predicted not to fit is not started.
         ``setting`` (:class:`~hierloc.config.Knobs` or a governor rung) forces the knobs for this
         frame; by default the governor chooses them, or the profile's are used.
+        ``guide`` (a stream's tracker, :mod:`hierloc.tracking`): ``guide(features, places, budget)``
+        searches the places first (guided matching with a predicted pose) and returns a
+        :class:`~hierloc.places.SearchOutcome` with a pose, or None for the full search.
         """
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
@@ -226,9 +240,12 @@ class Localizer:
         places = places[: knobs.max_places or self.profile.localizer.max_places or len(places)]
         if len(features) == 0:
             places = []
-        if self.direct_first and len(features):
+        outcome = None
+        if guide is not None and len(features):  # a direct-first map is tracked in the whole map
+            outcome = guide(features, places or ([self.search.direct] if self.direct_first else []), budget)
+        if outcome is None and self.direct_first and len(features):
             outcome = self.search.run_direct(features, budget)
-        else:
+        elif outcome is None:
             outcome = self.search.run(features, places, budget)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
@@ -262,5 +279,6 @@ class Localizer:
             place_points=[p.num_points for p in places[: outcome.tried]],
             inlier_points_2d=outcome.inliers_2d,
             inlier_points_3d=outcome.inliers_3d,
+            inlier_point_ids=outcome.inlier_ids,
             working_camera=features.camera if found else None,
         )

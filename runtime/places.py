@@ -45,6 +45,7 @@ class Correspondences:
         self.points_2d = np.empty((capacity, 2), dtype=np.float64)
         self.points_3d = np.empty((capacity, 3), dtype=np.float64)
         self.quality = np.empty(capacity, dtype=np.float32)
+        self.point_ids = np.empty(capacity, dtype=np.int64)  # the map point of each match (the tracker's covisibility)
         self.count = 0
 
     def clear(self) -> None:
@@ -60,6 +61,7 @@ class Correspondences:
         np.take(keypoints, matches.query[:n], axis=0, out=self.points_2d[start:end], mode="clip")
         np.take(self._xyz, matches.point[:n], axis=0, out=self.points_3d[start:end], mode="clip")
         self.quality[start:end] = matches.ratio[:n]
+        self.point_ids[start:end] = matches.point[:n]
         self.count = end
 
     def view(self):
@@ -68,8 +70,8 @@ class Correspondences:
 
     def inliers(self, estimate):
         """Copies of the inlier matches (the buffers are reused by the next place; the pose
-        covariance needs them)."""
-        return self.points_2d[estimate.inliers], self.points_3d[estimate.inliers]
+        covariance needs them): pixels, points, map point ids."""
+        return self.points_2d[estimate.inliers], self.points_3d[estimate.inliers], self.point_ids[estimate.inliers]
 
 
 @dataclass
@@ -83,7 +85,8 @@ class SearchOutcome:
     trials: list = field(default_factory=list)
     inliers_2d: np.ndarray | None = None
     inliers_3d: np.ndarray | None = None
-    path: str = ""  # what gave the pose: "places", "direct" (every map point); "" without a pose
+    inlier_ids: np.ndarray | None = None  # map point ids of the inliers
+    path: str = ""  # what gave the pose: "places", "direct" (every map point), "guided" (hierloc.tracking); "" without a pose
 
 
 class PlaceSearch:
@@ -120,7 +123,7 @@ class PlaceSearch:
             outcome.reason = f"{outcome.reason}; {why}" if outcome.reason else why
             return outcome
         outcome.estimate, outcome.place, outcome.place_frames, outcome.path = estimate, -1, self.direct.prior_frames, "direct"
-        outcome.inliers_2d, outcome.inliers_3d = self.correspondences.inliers(estimate)
+        outcome.inliers_2d, outcome.inliers_3d, outcome.inlier_ids = self.correspondences.inliers(estimate)
         outcome.reason = ""
         return outcome
 
@@ -145,7 +148,7 @@ class PlaceSearch:
             if outcome.estimate is None or estimate.num_inliers > outcome.estimate.num_inliers:
                 frames = np.concatenate([p.prior_frames for p in group]) if pooled else group[0].prior_frames.copy()
                 outcome.estimate, outcome.place, outcome.place_frames = estimate, -1 if pooled else index, frames
-                outcome.inliers_2d, outcome.inliers_3d = self.correspondences.inliers(estimate)
+                outcome.inliers_2d, outcome.inliers_3d, outcome.inlier_ids = self.correspondences.inliers(estimate)
                 best_matches = num_matches
             if self.loop == "first":
                 break

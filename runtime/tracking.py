@@ -1,0 +1,353 @@
+"""A camera stream (issue 19): track while it is safe, relocalize with the hierarchy when it is
+not, and say which.
+
+:class:`Tracker` wraps a :class:`~hierloc.localizer.Localizer` and keeps the stream's state
+between frames. Per frame:
+
+1. **Prior.** With a confirmed pose to track from, the prior frames are the keyframes that
+   observe the most of the last pose's inlier points (the map's covisibility,
+   ``stream.covisible_frames``) plus the keyframes nearest to the predicted pose in position and
+   viewing direction (``stream.nearest_frames``); the network does not run (``prior_used:
+   tracking``). The profile's prior (retrieval: the paper's hierarchy) runs instead (a) when there
+   is no confirmed pose, after a failure or a frame with fewer than ``stream.min_inliers``
+   inliers, (b) every ``stream.retrieval_every`` frames (or ``retrieval_every_s`` seconds) as a
+   background check, and (c) on the frame after a check whose prior frames share none with the
+   tracked ones (the check disagrees).
+2. **Motion model and guided matching.** A constant-velocity prediction from the last two
+   consistent poses (:class:`MotionModel`) gives the frame's pose; the tracked places' points are
+   projected with it and each keypoint is matched only within ``stream.search_radius_px``
+   (:mod:`hierloc.guided`). Fewer than ``stream.min_inliers`` inliers: the full place search on
+   the same places; no pose at all: the hierarchy on the same frame (its time is the frame's).
+3. **Consistency.** A pose is ``consistent`` when it agrees with the motion model
+   (:func:`agrees`): reached from the last consistent pose at no more than ``stream.max_speed``,
+   within ``max_deviation_m + max_acceleration * dt^2 / 2`` of the constant-velocity prediction
+   once a velocity is known, and within ``max_angular_speed * dt`` of the predicted rotation. A
+   pose that does not starts (or extends) a chain of relocalized poses; ``stream.confirm``
+   successive poses of a chain that agree with each other confirm it (the chain becomes the
+   motion model). Unconfirmed poses are published with ``consistent: false`` and nothing is
+   tracked from them. ``stream.max_inconsistent`` frames in a row without a consistent pose drop
+   the motion model (a kidnapped camera): only a confirmed chain starts tracking again.
+
+Every result carries ``prior_used`` (``tracking``, or the profile's prior), ``tracking_state``
+(after the frame: ``tracking`` with a consistent pose, ``relocalizing`` while a motion model or a
+chain is held, ``lost`` with neither), ``consistent`` and ``predicted_from`` (``motion`` or
+``none``). Stamps are capture times in seconds (:func:`stream_stamp` for recordings).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import deque
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .clustering import Place
+from .guided import GuidedMatcher
+from .log import get_logger
+from .places import PlaceSearch
+from .priors import oracle_prior_frames
+
+log = get_logger("tracking")
+
+#: rotation noise a consistent pose may have beyond ``max_angular_speed * dt`` (degrees)
+ROTATION_SLACK_DEG = 2.0
+#: the smallest time step the motion model divides by (seconds): two frames with one stamp
+MIN_DT_S = 1e-3
+TRACKING_STATES = ("tracking", "relocalizing", "lost")
+PREDICTED_FROM = ("motion", "odometry", "none")
+
+_STAMP = re.compile(r"^\d+\.\d+$")
+
+
+def stream_stamp(name: str, index: int, interval_s: float) -> float:
+    """A recorded frame's capture time: its name's stem when that is a decimal number of seconds
+    (TUM's ``1305031229.564425.jpg``), else ``index * interval_s`` (KITTI's ``000001.png`` is a
+    frame number, not a time)."""
+    stem = str(name).rsplit("/", 1)[-1]
+    stem = stem.rsplit(".", 1)[0] if "." in stem else stem
+    if _STAMP.match(stem):
+        return float(stem)
+    return float(index) * float(interval_s)
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    cos = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return math.degrees(math.acos(min(max(cos, -1.0), 1.0)))
+
+
+@dataclass(frozen=True)
+class StampedPose:
+    stamp: float
+    world_from_camera: np.ndarray
+
+
+def predict(history, stamp: float) -> np.ndarray:
+    """The constant-velocity pose at ``stamp`` from the last one or two poses of ``history``
+    (oldest first): the position moves on at the last velocity, the rotation turns on at the
+    last angular velocity (about the camera's own axes); one pose: it stays."""
+    last = history[-1]
+    if len(history) < 2:
+        return last.world_from_camera.copy()
+    before = history[-2]
+    span = max(last.stamp - before.stamp, MIN_DT_S)
+    s = (stamp - last.stamp) / span
+    T0, T1 = before.world_from_camera, last.world_from_camera
+    predicted = np.eye(4)
+    predicted[:3, 3] = T1[:3, 3] + s * (T1[:3, 3] - T0[:3, 3])
+    turn, _ = cv2.Rodrigues(T0[:3, :3].T @ T1[:3, :3])
+    step, _ = cv2.Rodrigues(turn * s)
+    predicted[:3, :3] = T1[:3, :3] @ step
+    return predicted
+
+
+def agrees(world_from_camera: np.ndarray, stamp: float, history, config) -> tuple[bool, str]:
+    """Whether a pose at ``stamp`` agrees with the motion model of ``history`` (the last one or
+    two poses, oldest first), and why not. ``config``: the profile's ``stream`` section."""
+    if not history:
+        return False, "no motion model"
+    last = history[-1]
+    dt = max(stamp - last.stamp, MIN_DT_S)
+    position = world_from_camera[:3, 3]
+    moved = float(np.linalg.norm(position - last.world_from_camera[:3, 3]))
+    if moved > config.max_speed * dt:
+        return False, f"moved {moved:.2f} m in {dt:.3f} s (> stream.max_speed {config.max_speed:g} m/s)"
+    predicted = predict(history, stamp)
+    turned = rotation_angle_deg(predicted[:3, :3], world_from_camera[:3, :3])
+    allowed = config.max_angular_speed * dt + ROTATION_SLACK_DEG
+    if turned > allowed:
+        return False, f"{turned:.1f} deg off the predicted rotation (> {allowed:.1f}: stream.max_angular_speed)"
+    if len(history) >= 2:
+        off = float(np.linalg.norm(position - predicted[:3, 3]))
+        tolerance = config.max_deviation_m + 0.5 * config.max_acceleration * dt * dt
+        if off > tolerance:
+            return False, f"{off:.2f} m off the predicted position (> {tolerance:.2f} m: stream.max_deviation_m, max_acceleration)"
+    return True, ""
+
+
+class MotionModel:
+    """The last two consistent poses: the constant-velocity prediction and the consistency test."""
+
+    def __init__(self):
+        self.history: deque[StampedPose] = deque(maxlen=2)
+
+    def __bool__(self) -> bool:
+        return bool(self.history)
+
+    def clear(self) -> None:
+        self.history.clear()
+
+    def add(self, pose: StampedPose) -> None:
+        self.history.append(pose)
+
+    def predict(self, stamp: float) -> np.ndarray | None:
+        return predict(self.history, stamp) if self.history else None
+
+    def agrees(self, world_from_camera, stamp: float, config) -> tuple[bool, str]:
+        return agrees(world_from_camera, stamp, self.history, config)
+
+
+def covisible_frames(map, point_ids: np.ndarray, num: int) -> np.ndarray:
+    """The ``num`` keyframes that observe the most of ``point_ids`` (most first; ties by index)."""
+    point_ids = np.asarray(point_ids, dtype=np.int64)
+    if num <= 0 or len(point_ids) == 0:
+        return np.zeros(0, np.int32)
+    indptr = np.asarray(map.arrays["point_obs_indptr"])
+    observers = np.asarray(map.arrays["point_obs_keyframe"])
+    starts, ends = indptr[point_ids], indptr[point_ids + 1]
+    lengths = ends - starts
+    # the observations of every point, gathered without a Python loop
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    keyframes = observers[np.arange(int(lengths.sum())) + offsets]
+    counts = np.bincount(keyframes, minlength=map.num_keyframes)
+    seen = np.flatnonzero(counts)
+    order = seen[np.lexsort((seen, -counts[seen]))]
+    return order[:num].astype(np.int32)
+
+
+def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covisible: int, num_nearest: int) -> np.ndarray:
+    """Prior frames of a tracked frame: the covisible keyframes of the last pose's inliers, then
+    the keyframes nearest to the predicted pose that are not among them (int32, best first)."""
+    covisible = covisible_frames(map, point_ids, num_covisible)
+    if num_nearest <= 0 or predicted_world_from_camera is None:
+        return covisible
+    nearest = oracle_prior_frames(map, predicted_world_from_camera, num_nearest + len(covisible))
+    extra = nearest[~np.isin(nearest, covisible)][:num_nearest]
+    return np.concatenate([covisible, extra]).astype(np.int32)
+
+
+class Tracker:
+    """``Tracker(localizer).localize(image, camera, stamp=...)``: one camera's frames in order.
+
+    Everything else (``profile``, ``map``, ``governor``, ``profiler``, ``close``, ...) is the
+    localizer's. ``reset()`` forgets the stream (a new sequence, a reloaded map)."""
+
+    tracks = True
+
+    def __init__(self, localizer, config=None):
+        self.localizer = localizer
+        self.config = config or localizer.profile.stream
+        profile = localizer.profile
+        max_points = max(int(localizer.map.num_points), 1)
+        self.guided = GuidedMatcher(
+            localizer.map, profile.matching, self.config.search_radius_px, profile.features.max_keypoints, max_points
+        )
+        search = localizer.search
+        self.guided_search = PlaceSearch(self.guided, search.pose, search.correspondences, "pooled", localizer.profiler)
+        self.guided.warm_up()
+        self.frames = 0
+        self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
+        self.reset()
+
+    def __getattr__(self, name):
+        # only for what Tracker does not define itself (localizer is set first in __init__)
+        if name == "localizer":
+            raise AttributeError(name)
+        return getattr(self.localizer, name)
+
+    def reset(self) -> None:
+        self.motion = MotionModel()
+        self.chain: list[StampedPose] = []  # relocalized poses not confirmed yet, oldest first
+        self.inlier_ids: np.ndarray | None = None  # of the last consistent pose
+        self.without_consistent = 0  # frames since the last consistent pose
+        self.since_retrieval = 0  # frames since the network last ran
+        self.retrieval_stamp: float | None = None
+        self.retrieval_next = True  # (a) and (c): the next frame runs the hierarchy
+        self.last_stamp: float | None = None
+
+    @property
+    def tracking_share(self) -> float:
+        return self.tracked_frames / self.frames if self.frames else 0.0
+
+    # --- one frame ------------------------------------------------------------------------------
+    def localize(self, image, camera, prior_frames=None, deadline=None, setting=None, stamp: float | None = None):
+        """The frame's :class:`~hierloc.localizer.Result` with the stream's fields set.
+        ``stamp``: capture time (s); None: the last one + ``stream.frame_interval_s``.
+        ``prior_frames``: for a relocalization with a caller's prior (the oracle)."""
+        config = self.config
+        if stamp is None:
+            stamp = 0.0 if self.last_stamp is None else self.last_stamp + config.frame_interval_s
+        stamp = float(stamp)
+        if self.last_stamp is not None and stamp < self.last_stamp:
+            log.info("stamps went back (%.3f -> %.3f s): a new stream", self.last_stamp, stamp)
+            self.reset()
+        self.last_stamp = stamp
+        predicted = self.motion.predict(stamp) if self.motion else None
+        check_due = self._check_due(stamp)
+        trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
+        tracked_frames = None
+        if trackable:
+            tracked_frames = tracking_prior_frames(
+                self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames
+            )
+        if trackable and not self.retrieval_next and not check_due:
+            threads = int(config.tracking_threads)
+            previous = cv2.getNumThreads()
+            if threads:  # the network's core is free on this frame
+                cv2.setNumThreads(threads)
+            try:
+                result = self.localizer.localize(
+                    image, camera, tracked_frames, deadline, setting, guide=self._guide(predicted, tracked_frames)
+                )
+            finally:
+                if threads:
+                    cv2.setNumThreads(previous)
+            result.prior_used = "tracking"
+            if not result.success:
+                # the tracked places hold no pose: the hierarchy on this very frame
+                failed = result
+                result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
+                result.timings = {k: failed.timings.get(k, 0.0) + v for k, v in result.timings.items()}
+                result.reason = result.reason and f"{result.reason} (tracking: {failed.reason})"
+            else:
+                self.tracked_frames += 1
+        else:
+            result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
+            if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
+                self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
+        self.frames += 1
+        result.predicted_from = "motion" if predicted is not None else "none"
+        self._judge(result, stamp)
+        return result
+
+    def _check_due(self, stamp: float) -> bool:
+        config = self.config
+        if config.retrieval_every and self.since_retrieval + 1 >= config.retrieval_every:
+            return True
+        return bool(
+            config.retrieval_every_s and self.retrieval_stamp is not None and stamp - self.retrieval_stamp >= config.retrieval_every_s
+        )
+
+    def _relocalize(self, image, camera, prior_frames, deadline, setting, stamp):
+        result = self.localizer.localize(image, camera, prior_frames, deadline, setting)
+        result.prior_used = self.localizer.profile.localizer.prior
+        self.since_retrieval = 0
+        self.retrieval_stamp = stamp
+        self.retrieval_next = False
+        return result
+
+    def _guide(self, predicted_world_from_camera, frames):
+        camera_from_world = np.linalg.inv(predicted_world_from_camera)
+        min_inliers = self.config.min_inliers
+
+        def guide(features, places, budget):
+            if not places:
+                return None
+            points = places[0].point_indices if len(places) == 1 else np.unique(np.concatenate([p.point_indices for p in places]))
+            self.guided.prepare(features, camera_from_world)
+            outcome = self.guided_search.run(features, [Place(np.asarray(frames, np.int32), points)], budget)
+            if outcome.estimate is None or outcome.estimate.num_inliers < min_inliers:
+                return None  # too few: the full place search
+            outcome.path = "guided"
+            return outcome
+
+        return guide
+
+    def _judge(self, result, stamp: float) -> None:
+        """Consistency, confirmation, and the state the next frame starts from."""
+        config = self.config
+        if result.prior_used == "tracking":
+            self.since_retrieval += 1
+        consistent = False
+        if result.success:
+            pose = StampedPose(stamp, np.asarray(result.world_from_camera, dtype=np.float64))
+            keep = self.motion and self.without_consistent < config.max_inconsistent
+            if keep:
+                consistent, why = self.motion.agrees(pose.world_from_camera, stamp, config)
+                if not consistent:
+                    log.debug("frame at %.3f s: %s", stamp, why)
+            if consistent:
+                self.chain = []
+                self.motion.add(pose)
+            else:
+                if self.chain and agrees(pose.world_from_camera, stamp, self.chain[-2:], config)[0]:
+                    self.chain.append(pose)
+                else:
+                    self.chain = [pose]
+                if len(self.chain) >= config.confirm:
+                    consistent = True
+                    self.motion.clear()
+                    for confirmed in self.chain[-2:]:
+                        self.motion.add(confirmed)
+                    self.chain = []
+        if consistent:
+            self.without_consistent = 0
+            self.inlier_ids = None if result.inlier_point_ids is None else np.asarray(result.inlier_point_ids).copy()
+            if result.num_inliers < config.min_inliers:
+                self.retrieval_next = True  # (a) a low-inlier frame
+        else:
+            self.without_consistent += 1
+            self.retrieval_next = True  # (a) a failure, or a pose nothing may be tracked from
+            if self.without_consistent >= config.max_inconsistent and self.motion:
+                log.info("no consistent pose for %d frames: dropping the motion model (kidnapped?)", self.without_consistent)
+                self.motion.clear()
+                self.inlier_ids = None
+        result.consistent = bool(consistent) if result.success else False
+        if consistent:
+            result.tracking_state = "tracking"
+        elif self.motion or self.chain:
+            result.tracking_state = "relocalizing"
+        else:
+            result.tracking_state = "lost"
