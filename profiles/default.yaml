@@ -51,3 +51,17 @@ governor:
   enabled: false
   frame_budget_ms: 451.0
   recover_fraction: 0.8  # climb back to a richer (N, epsilon) only when predicted under 80 % of the budget
+# Issue 19, a camera stream (hierloc.tracking): track from the last confirmed pose (no network),
+# the hierarchy after a failure, a low-inlier frame and every retrieval_every frames; a pose is
+# published consistent only when it agrees with the motion model or confirms a relocalization.
+stream:
+  enabled: true  # serve: cameras and played sequences (the drop folder: serve --stream)
+  retrieval_every: 10
+  search_radius_px: 24.0  # guided matching window at the working resolution
+  min_inliers: 30
+  confirm: 3
+  max_inconsistent: 3
+  max_speed: 20.0  # m/s: a car; tum_rpy's hand-held camera moves < 0.2 m/s, kitti07 < 8.5 m/s
+  max_angular_speed: 180.0  # deg/s off the constant-rate rotation: tum_rpy's hand-held turns reach 127 deg/s off it at 5 Hz
+  max_deviation_m: 0.15  # + max_acceleration dt^2/2 off the constant-velocity position: kitti07 0.12 m at 5 Hz, tum_rpy 0.04
+  max_acceleration: 5.0

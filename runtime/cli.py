@@ -123,8 +123,9 @@ def cmd_replay(args) -> int:
         report_path=args.report,
         resume=args.resume,
         budget_ms=args.budget,
+        stream=args.stream,
     )
-    keys = ("queries", "localized", "recall", "median_position_error_m", "budget_ms", "over_budget_fraction")
+    keys = ("queries", "localized", "recall", "median_position_error_m", "budget_ms", "over_budget_fraction", "stream")
     summary = {k: report[k] for k in keys if k in report}
     summary["total_ms_p50"] = report["timing_ms"]["total"]["p50"]
     print(json.dumps(summary))
@@ -226,6 +227,12 @@ def _add_run_verbs(verbs) -> None:
     p.add_argument("--out", required=True, help="poses.jsonl, one JSON line per query")
     p.add_argument("--report", default=None, help="report.json")
     p.add_argument("--resume", action="store_true", help="skip queries already in --out")
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help="the queries, in the order given, are one camera's stream: track them (hierloc.tracking; "
+        "stamps from names that are decimal seconds, else stream.frame_interval_s apart)",
+    )
     _add_budget_argument(p)
     p.set_defaults(func=cmd_replay)
 
@@ -279,6 +286,13 @@ def _add_serve_verb(verbs) -> None:
         help="prior frames: retrieval (the map needs keyframe descriptors) or all keyframes (default: the profile's localizer.prior)",
     )
     _add_budget_argument(p)
+    p.add_argument(
+        "--stream",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="track the frames as one camera's stream (hierloc.tracking); default: on for cameras and played "
+        "sequences when the profile's stream.enabled, off for the drop folder",
+    )
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")

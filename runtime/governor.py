@@ -28,6 +28,13 @@ Within a frame (``governor.deadline``), the localizer asks :meth:`Governor.place
 place after the first (stop when the next cannot fit) and :meth:`Governor.pose_iterations` for the
 RANSAC cap that the time left allows.
 
+A stream's tracked frame (:mod:`hierloc.tracking`, ``begin_frame(tracking=True)``) has its own
+cost model and its own measured ratios: no network (its prior frames are given), and guided
+matching, which compares a keypoint with the place's points in its search window only
+(``points * pi * stream.search_radius_px^2 / working pixels``, at the calibrated matching cost;
+the measured ratios then correct that for the kernel). So the governor may afford a richer
+setting on tracked frames than on the frames that run the network.
+
 The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
 """
 
@@ -105,6 +112,20 @@ class CostModel:
         d = self.device
         return d.pnp_base_ms + d.pnp_per_mmatch_iteration_ms * matches * iterations / 1e6
 
+    def tracking_stages_ms(self, s: GovernorSetting, search_radius_px: float) -> np.ndarray:
+        """``COST_STAGES`` of a tracked frame: the features alone, guided matching over the points
+        in each keypoint's window (one pooled place), PnP."""
+        share = min(1.0, np.pi * search_radius_px**2 / max(s.working_mpixels * 1e6, 1.0))
+        points = s.places_tried * s.place_points * share
+        return np.array(
+            [
+                self.features_ms(s.working_mpixels, s.keypoints),
+                self.device.clustering_ms,
+                self.matching_place_ms(s.epsilon, s.keypoints, points),
+                self.pnp_place_ms(s.matches, s.pose_iterations_run or s.pose_iterations),
+            ]
+        )
+
     def stages_ms(self, s: GovernorSetting) -> np.ndarray:
         """Predicted ms of ``COST_STAGES`` for one setting, from its calibrated frame quantities."""
         front = self.features_ms(s.working_mpixels, s.keypoints) if s.prior_overlap else self.front_ms(s.working_mpixels, s.keypoints)
@@ -158,6 +179,14 @@ class Governor:
         self.index = self._start_index(profile)
         self._ratios = [deque(maxlen=config.window) for _ in COST_STAGES]
         self._frame_ratios: deque = deque(maxlen=config.window)
+        # A tracked frame's model and ratios (the path changes per frame: begin_frame swaps them in).
+        radius = float(profile.stream.search_radius_px)
+        tracking_model = np.array([self.model.tracking_stages_ms(s, radius) for s in self.settings])
+        self._paths = {
+            False: (self._stage_model, self._ratios, self._frame_ratios),
+            True: (tracking_model, [deque(maxlen=config.window) for _ in COST_STAGES], deque(maxlen=config.window)),
+        }
+        self.tracking = False
         self._frames_at_setting = 0
         self._frame_start = 0.0
         self.changes = 0
@@ -194,8 +223,11 @@ class Governor:
         return (self._stage_model * self.stage_ratios()).sum(axis=1) * self.tail_factor()
 
     # --- before a frame --------------------------------------------------------------------
-    def begin_frame(self) -> GovernorSetting:
-        """Choose the frame's setting (and start the in-frame clock)."""
+    def begin_frame(self, tracking: bool = False) -> GovernorSetting:
+        """Choose the frame's setting (and start the in-frame clock); ``tracking``: a stream's
+        tracked frame, predicted and measured with the tracking path's model."""
+        self.tracking = bool(tracking)
+        self._stage_model, self._ratios, self._frame_ratios = self._paths[self.tracking]
         self._decide()
         self._frame_start = self.clock()
         return self.setting
@@ -310,8 +342,8 @@ class GovernedBudget(NoBudget):
     """The governor's rung for this frame, its deadline (unless the caller gives one), and its
     in-frame hooks: a place predicted not to fit is not started, RANSAC is capped by the time left."""
 
-    def __init__(self, governor: Governor, deadline: float | None = None):
-        knobs = governor.begin_frame().to_knobs()
+    def __init__(self, governor: Governor, deadline: float | None = None, tracking: bool = False):
+        knobs = governor.begin_frame(tracking).to_knobs()
         if deadline is None and governor.config.deadline:
             deadline = governor.deadline()
         super().__init__(knobs, deadline, governor.clock)

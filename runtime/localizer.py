@@ -197,14 +197,15 @@ class Localizer:
         """Stop the prior worker thread (a replaced localizer: SIGHUP's reload)."""
         self.prior.close()
 
-    def budget(self, setting=None, deadline: float | None = None):
+    def budget(self, setting=None, deadline: float | None = None, tracking: bool = False):
         """The frame's :class:`~hierloc.governor.NoBudget` or :class:`~hierloc.governor.GovernedBudget`:
-        a forced ``setting`` (knobs or a governor rung) runs as given, with no governor."""
+        a forced ``setting`` (knobs or a governor rung) runs as given, with no governor; ``tracking``:
+        a stream's tracked frame (the governor's tracking cost model)."""
         if setting is not None:
             knobs = setting.to_knobs() if isinstance(setting, GovernorSetting) else setting
             return NoBudget(knobs, deadline, self.clock)
         if self.governor is not None:
-            return GovernedBudget(self.governor, deadline)
+            return GovernedBudget(self.governor, deadline, tracking)
         return NoBudget(self.knobs, deadline, self.clock)
 
     def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting=None, guide=None) -> Result:
@@ -227,7 +228,7 @@ class Localizer:
         if isinstance(image, (str, os.PathLike)):
             image = read_image(image, self.profile.features.max_image_pixels)
         self.profiler.begin_frame()
-        budget = self.budget(setting, deadline)
+        budget = self.budget(setting, deadline, tracking=guide is not None)
         knobs = budget.knobs
         gray = to_grayscale(image)
         given = self._no_prior if self.direct_first else prior_frames

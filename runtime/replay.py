@@ -91,6 +91,7 @@ def replay(
     progress: bool = True,
     localizer=None,
     budget_ms: float | None = None,
+    stream: bool = False,
 ) -> dict:
     """Localize every query, writing ``out_path`` (JSON lines) and ``report_path``; returns the report.
 
@@ -100,6 +101,9 @@ def replay(
     world_from_camera}``. ``prior``: ``retrieval``, ``oracle`` (needs ``gt``) or ``all``;
     ``None``: the profile's. ``localizer``: reuse an existing :class:`hierloc.localizer.Localizer`
     (its map and profile win). The report is also returned when ``report_path`` is ``None``.
+    ``stream``: the queries in the order given are one camera's stream, tracked
+    (:class:`hierloc.tracking.Tracker`; stamps: :func:`hierloc.tracking.stream_stamp`); the report
+    gains ``stream`` (:func:`hierloc.tracking.stream_summary`).
     """
     from .formats.queries import load_dataset_queries, load_queries_gt
     from .localizer import Localizer
@@ -146,6 +150,21 @@ def replay(
         localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)
+    if stream and not getattr(localizer, "tracks", False):
+        from .tracking import Tracker
+
+        localizer = Tracker(localizer)
+    if stream:
+        from .tracking import stream_stamp
+
+        interval = float(localizer.profile.stream.frame_interval_s)
+
+        def localize(image, camera, prior_frames=None, index=0, name=""):
+            return localizer.localize(image, camera, prior_frames=prior_frames, stamp=stream_stamp(name, index, interval))
+    else:
+
+        def localize(image, camera, prior_frames=None, index=0, name=""):
+            return localizer.localize(image, camera, prior_frames=prior_frames)
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
     records = read_done(out_path) if resume else []
@@ -165,7 +184,7 @@ def replay(
             started = time.time()
             try:
                 image = read_image(query_path(images_dir, name), localizer.profile.features.max_image_pixels)
-                result = localizer.localize(image, query_camera, prior_frames=prior_frames)
+                result = localize(image, query_camera, prior_frames, index, name)
             except ValueError as error:  # a missing, empty, corrupt or oversized image; wrong intrinsics
                 record = frame_record(localizer, index, name, started, reason=f"bad input: {error}")
                 result = None
@@ -183,6 +202,10 @@ def replay(
     report = build_report(records, with_ground_truth=gt is not None)
     governor = localizer.profile.governor
     report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))
+    if stream:
+        from .tracking import stream_summary
+
+        report["stream"] = stream_summary(records)
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report

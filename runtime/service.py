@@ -195,7 +195,10 @@ class Service:
         covariance = None
         if not problem:
             try:
-                localized = self.localizer.localize(frame.image, self.camera)
+                if getattr(self.localizer, "tracks", False):  # a stream's tracker: the frames' capture times
+                    localized = self.localizer.localize(frame.image, self.camera, stamp=frame.capture_time)
+                else:
+                    localized = self.localizer.localize(frame.image, self.camera)
                 result = localized.to_dict()
             except Exception as error:  # a bad frame must never stop the robot's localization
                 reason = f"error: {type(error).__name__}: {error}"[:MAX_REASON_CHARS]
@@ -242,8 +245,9 @@ class Service:
         fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
         share = self.localized / self.frames if self.frames else 0.0
         s, context = setting_of(self.localizer)
+        tracking = f", {self.localizer.tracking_share:.0%} tracked" if getattr(self.localizer, "tracks", False) else ""
         return (
-            f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized, {self.dropped} dropped, "
+            f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized{tracking}, {self.dropped} dropped, "
             f"{self.failed_frames} bad; N={s['num_prior_frames']} eps={s['epsilon']:g} "
             f"profile={context['profile']}; source: {self.source.status}"
         )
@@ -325,8 +329,9 @@ def serve_profile(args):
     return budget_profile(profile, getattr(args, "budget", None))
 
 
-def warm_localizer(map, profile, camera):
-    """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network."""
+def warm_localizer(map, profile, camera, stream: bool = False):
+    """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network;
+    ``stream``: wrapped in a :class:`~hierloc.tracking.Tracker` (its kernels compiled too)."""
     from .localizer import Localizer
     from .threads import configure_threads
 
@@ -334,7 +339,19 @@ def warm_localizer(map, profile, camera):
     localizer = Localizer(map, profile)  # raises (before READY) when the map and profile cannot localize
     localizer.localize(np.zeros((camera.height, camera.width), np.uint8), camera)
     localizer.profiler.reset()
+    if stream:
+        from .tracking import Tracker
+
+        return Tracker(localizer)
     return localizer
+
+
+def tracks_source(args, profile, source) -> bool:
+    """``--stream`` / ``--no-stream``, else the profile's ``stream.enabled`` for a camera or a
+    played sequence; the drop folder's frames stay independent unless asked."""
+    if getattr(args, "stream", None) is not None:
+        return bool(args.stream)
+    return bool(profile.stream.enabled) and not isinstance(source, FolderSource)
 
 
 def _tensorrt_in_use(profile) -> bool:
@@ -371,7 +388,9 @@ def serve(args) -> int:
     map_path = Path(args.map)
     with StartupExtender(notify, _tensorrt_in_use(profile)):
         loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
-        localizer = warm_localizer(loaded["map"], profile, camera)
+        localizer = warm_localizer(loaded["map"], profile, camera, tracks_source(args, profile, source))
+    if getattr(localizer, "tracks", False):
+        log.info("tracking the stream (stream.enabled; --no-stream localizes every frame on its own)")
 
     def reload():
         new_profile = serve_profile(args)
@@ -380,7 +399,7 @@ def serve(args) -> int:
         if identity != loaded["identity"]:
             log.info(f"the map at {map_path} changed: loading it again")
             map = Map.load(map_path)
-        new = warm_localizer(map, new_profile, camera)
+        new = warm_localizer(map, new_profile, camera, tracks_source(args, new_profile, source))
         loaded.update(identity=identity, map=map)
         return new
 

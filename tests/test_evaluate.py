@@ -86,7 +86,7 @@ def test_resume_runs_only_what_is_missing(small, tmp_path):
 
 
 def test_method_registry():
-    assert METHOD_IDS == ("direct_freak", "mnv_freak", "mnv_sift", "perfect_sift", "direct_sift", "hloc")
+    assert METHOD_IDS == ("direct_freak", "mnv_freak", "mnv_sift", "perfect_sift", "direct_sift", "mnv_sift_stream", "hloc")
     assert resolve_methods(["all"]) == list(METHOD_IDS)
     assert resolve_methods(["mnv_sift", "mnv_sift", "hloc"]) == ["mnv_sift", "hloc"]
     with pytest.raises(ValueError, match="unknown method"):

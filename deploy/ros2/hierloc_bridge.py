@@ -44,7 +44,9 @@ def stamp_of(seconds: float) -> tuple[int, int]:
 
 def record_to_message_fields(record: dict, frame_id: str = "map") -> dict | None:
     """A hierloc schema-1 record -> the fields of a PoseWithCovarianceStamped, or None when the
-    record carries no pose (a failed frame). Raises ValueError on a record of another schema.
+    record carries no pose (a failed frame) or a pose a stream has not confirmed (``consistent:
+    false``: a relocalization not confirmed yet, or off the motion model; ``null``, a frame
+    localized on its own, is published). Raises ValueError on a record of another schema.
 
     ROS orders a quaternion (x, y, z, w); hierloc (w, x, y, z). The covariance is row-major,
     36 floats, (x, y, z, rotation about X, about Y, about Z) in the header frame: hierloc's order
@@ -54,6 +56,8 @@ def record_to_message_fields(record: dict, frame_id: str = "map") -> dict | None
     if not isinstance(record, dict) or record.get("schema") != SCHEMA:
         raise ValueError(f"not a hierloc schema-{SCHEMA} record (schema {record.get('schema') if isinstance(record, dict) else None!r})")
     if not record.get("success") or record.get("quaternion_wxyz") is None or record.get("translation") is None:
+        return None
+    if record.get("consistent") is False:
         return None
     w, x, y, z = (float(v) for v in record["quaternion_wxyz"])
     norm = math.sqrt(w * w + x * x + y * y + z * z)

@@ -4,7 +4,8 @@
 [--thresholds M ...] [--profile P] [--resume]``
 
 * methods: :mod:`hierloc.bench.methods` (``direct_freak``, ``mnv_freak``, ``mnv_sift``,
-  ``perfect_sift``, ``direct_sift``, ``hloc``); ``all`` is every one that can run here, the
+  ``perfect_sift``, ``direct_sift``, ``mnv_sift_stream`` (the queries in the list's order as one
+  tracked stream: run it on a sequence's queries), ``hloc``); ``all`` is every one that can run here, the
   others are listed in the report with the reason;
 * queries and ground truth as :mod:`hierloc.replay` reads them (``queries_with_intrinsics.txt`` +
   ``queries_gt.txt``, or a kapture ``query/`` folder for both);
@@ -103,6 +104,7 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
     from ..images import read_image
     from ..records import frame_record, with_truth
     from ..replay import read_done
+    from ..tracking import stream_stamp
     from .methods import METHODS
 
     records, handles = {}, {}
@@ -127,7 +129,11 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
             truth = gt[name_]
             for method_id in pending:
                 started = time.time()
-                result = localizers[method_id](image, camera, truth)
+                if METHODS[method_id].stream:  # one camera's stream: the query's capture time
+                    stamp = stream_stamp(name_, index_of[name_], profile.stream.frame_interval_s)
+                    result = localizers[method_id](image, camera, truth, stamp=stamp)
+                else:
+                    result = localizers[method_id](image, camera, truth)
                 record = with_truth(frame_record(owners[method_id], index_of[name_], name_, started, result), truth)
                 handle = handles[method_id]
                 handle.write(json.dumps(record) + "\n")
@@ -144,6 +150,7 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
 def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dict:
     """Per method: the report's summary and failures, and its ``trajectory.tum``."""
     from ..formats.tum import write_tum
+    from ..tracking import stream_summary
     from .report import summarize
 
     results = {}
@@ -154,6 +161,8 @@ def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dic
         rows = [records[method_id][n] for n, _ in queries]
         results[method_id] = summarize(rows, thresholds)
         results[method_id]["failures"] = {r["name"]: r["reason"] for r in rows if not r["success"]}
+        if any(r.get("tracking_state") for r in rows):  # a tracked stream
+            results[method_id]["stream"] = stream_summary(rows)
         write_tum(
             out_dir / method_id / "trajectory.tum",
             [(r["frame"], np.array(r["world_from_camera"])) for r in rows if r["success"]],

@@ -13,6 +13,9 @@ truth ``world_from_camera``, used by the oracle prior only).
 ``mnv_sift``              hierloc's default: retrieval prior, places, SIFT, PnP
 ``perfect_sift``          the oracle prior (N keyframes nearest the ground truth): upper bound
 ``direct_sift``           every keyframe as prior frames: the brute-force reference
+``mnv_sift_stream``       ``mnv_sift`` with the queries, in the list's order, as one camera's
+                          stream (:class:`hierloc.tracking.Tracker`: tracking prior, guided
+                          matching, consistency); ``localize`` takes the query's ``stamp``
 ``hloc``                  the hloc-style reference (issue 8: same prior frames, 2D-2D matching
                           lifted to 3D, pycolmap's pose); looked up as
                           ``hierloc.bench.hloc.HlocLocalizer`` and skipped while it is absent
@@ -37,6 +40,7 @@ class Method:
     available: Callable  # (map) -> (bool, reason)
     make: Callable  # (map, profile) -> localize(image, camera, truth) -> Result
     prior: str = "retrieval"  # where its prior frames come from (the records' ``prior``)
+    stream: bool = False  # the queries are one stream, in order: ``localize(..., stamp=seconds)``
 
     @property
     def paper_recall(self) -> float | None:
@@ -86,6 +90,14 @@ def _make_hierarchical(prior: str):
         return localize
 
     return make
+
+
+def _make_stream(map, profile):
+    from ..localizer import Localizer
+    from ..tracking import Tracker
+
+    tracker = Tracker(Localizer(map, profile.replace(localizer={"prior": "retrieval"})))
+    return lambda image, camera, truth, stamp=None: tracker.localize(image, camera, stamp=stamp)
 
 
 # --- MNV+FREAK: the same loop, FREAK features and a Hamming matcher ------------------------------
@@ -194,6 +206,7 @@ METHODS: dict[str, Method] = {
         Method("mnv_sift", "MNV+SIFT (hierloc)", _retrieval, _make_hierarchical("retrieval")),
         Method("perfect_sift", "Perfect+SIFT", _always, _make_hierarchical("oracle"), "oracle"),
         Method("direct_sift", "Direct+SIFT (all keyframes)", _always, _make_hierarchical("all"), "all"),
+        Method("mnv_sift_stream", "MNV+SIFT, tracked stream", _retrieval, _make_stream, stream=True),
         Method("hloc", "hloc-style (pycolmap)", _hloc_available, _make_hloc),
     )
 }

@@ -35,6 +35,10 @@ KEYS = (
     "prior",
     "budget_ms",
     "timings_ms",
+    "prior_used",
+    "tracking_state",
+    "consistent",
+    "predicted_from",
 )
 
 
@@ -76,6 +80,11 @@ def make_record(
         "prior": context.get("prior"),
         "budget_ms": context.get("budget_ms"),
         "timings_ms": result.get("timings_ms", {}),
+        # A stream's state (hierloc.tracking); a single frame: the profile's prior, not judged.
+        "prior_used": result.get("prior_used") or context.get("prior"),
+        "tracking_state": result.get("tracking_state"),
+        "consistent": result.get("consistent"),
+        "predicted_from": result.get("predicted_from") or "none",
     }
     if world_from_camera is not None:
         T = np.asarray(world_from_camera, dtype=np.float64)

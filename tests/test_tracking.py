@@ -1,0 +1,349 @@
+"""Issue 19, a camera stream: the tracker's decisions one by one (prior from covisibility, guided
+search window, consistency rule, confirmation, drop after a jump, retrieval fallback) with
+injected poses and stamps, then end to end on shared sequences."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from helpers import REPO, device
+
+from hierloc.config import load_profile
+from hierloc.features import Features
+from hierloc.formats.poses import KEYS, encode, make_record
+from hierloc.geometry import Camera, invert_pose, pose_matrix
+from hierloc.governor import Governor
+from hierloc.guided import GuidedMatcher, project_points
+from hierloc.localizer import Result
+from hierloc.map import Map
+from hierloc.tracking import (
+    MotionModel,
+    StampedPose,
+    Tracker,
+    agrees,
+    covisible_frames,
+    predict,
+    stream_stamp,
+    stream_summary,
+    tracking_prior_frames,
+)
+
+CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+
+
+def _rotation_z(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def _pose(x: float, y: float = 0.0, z: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
+    """world_from_camera: the camera at (x, y, z) looking along +z, turned about its optical axis."""
+    return pose_matrix(_rotation_z(yaw_deg), [x, y, z])
+
+
+def _line_map(num_keyframes: int = 6, points_per_keyframe: int = 20, seed: int = 0) -> Map:
+    """Keyframes 1 m apart along x, looking along +z at a wall of points 5 m away; keyframe k
+    observes its own points and those of keyframe k+1 (so covisibility is known exactly)."""
+    rng = np.random.default_rng(seed)
+    xyz, obs_keyframe, obs_point = [], [], []
+    for k in range(num_keyframes):
+        for _ in range(points_per_keyframe):
+            p = len(xyz)
+            xyz.append([k + rng.uniform(-0.5, 0.5), rng.uniform(-1.0, 1.0), 5.0])
+            for seen in {k, min(k + 1, num_keyframes - 1)}:
+                obs_keyframe.append(seen)
+                obs_point.append(p)
+    xyz = np.array(xyz)
+    return Map.from_observations(
+        [f"kf{k}.png" for k in range(num_keyframes)],
+        [CAMERA],
+        np.zeros(num_keyframes, np.int32),
+        np.stack([_pose(float(k)) for k in range(num_keyframes)]),
+        xyz,
+        rng.integers(0, 256, (len(xyz), 128), dtype=np.uint8),
+        np.array(obs_keyframe),
+        np.array(obs_point),
+        rng.uniform(0, 480, (len(obs_point), 2)),
+    )
+
+
+# --- the tracking prior ------------------------------------------------------------------------
+def test_prior_frames_are_the_covisible_keyframes_then_the_nearest_to_the_prediction():
+    map = _line_map()
+    # points 40..59 belong to keyframe 2, seen by keyframes 2 and 3; one point of keyframe 4 (seen by 4, 5)
+    inliers = np.concatenate([np.arange(40, 60), [80]])
+    covisible = covisible_frames(map, inliers, 3)
+    assert list(covisible[:2]) == [2, 3] and covisible[2] in (4, 5)
+    assert list(covisible_frames(map, inliers, 2)) == [2, 3]
+    assert len(covisible_frames(map, np.zeros(0, np.int64), 3)) == 0
+    # the prediction is at keyframe 0: the nearest keyframes not among the covisible ones follow
+    frames = tracking_prior_frames(map, np.arange(40, 60), _pose(0.1), 2, 2)
+    assert list(frames) == [2, 3, 0, 1]
+    assert frames.dtype == np.int32
+
+
+# --- guided matching ----------------------------------------------------------------------------
+def _wall(num: int = 40, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    xyz = np.column_stack([rng.uniform(-2, 2, num), rng.uniform(-1.5, 1.5, num), np.full(num, 5.0)])
+    descriptors = rng.integers(0, 256, (num, 128), dtype=np.uint8)
+    return SimpleNamespace(points_xyz=xyz, points_descriptor=descriptors), xyz, descriptors
+
+
+def _features(keypoints, descriptors):
+    return Features(np.asarray(keypoints, np.float64), np.asarray(descriptors), np.ones(len(keypoints), np.float32), CAMERA, 1.0)
+
+
+def test_guided_matching_compares_a_keypoint_only_with_points_in_its_window():
+    fake_map, xyz, descriptors = _wall()
+    profile = load_profile("default")
+    camera_from_world = np.eye(4)
+    uv, kept = project_points(xyz, camera_from_world, CAMERA, 0.0)
+    assert len(kept) == len(xyz)  # all in front, inside the image
+    matcher = GuidedMatcher(fake_map, profile.matching, 10.0, 100, len(xyz))
+    place = SimpleNamespace(point_indices=np.arange(len(xyz)))
+    # keypoints 6 px from their point's predicted pixel (inside the window) carry its descriptor;
+    # the last keypoint carries point 0's descriptor but lies 40 px from it (outside)
+    keypoints = np.vstack([uv[1:11] + [6.0, 0.0], uv[0] + [40.0, 0.0]])
+    query = np.vstack([descriptors[1:11], descriptors[0]])
+    matcher.prepare(_features(keypoints, query), camera_from_world)
+    matches = matcher.match(query, place)
+    found = dict(zip(matches.query.tolist(), matches.point.tolist()))
+    for i in range(10):
+        assert found.get(i) == i + 1
+    assert 10 not in found or found[10] != 0  # its twin is out of the window
+    assert matcher.last_candidates == len(xyz)
+    # a wrong prediction (the camera 1 m to the side) moves every window away: few or no matches
+    shifted = invert_pose(_pose(1.0))
+    matcher.prepare(_features(keypoints, query), shifted)
+    assert sum(1 for q, p in zip(*matcher.match(query, place)[:2]) if q < 10 and p == q + 1) == 0
+
+
+def test_guided_matching_keeps_the_ratio_test_and_the_mutual_check_in_the_window():
+    fake_map, xyz, descriptors = _wall(num=2)
+    xyz[:] = [[0.0, 0.0, 5.0], [0.01, 0.0, 5.0]]  # two points 1 px apart: both in one window
+    profile = load_profile("default")
+    descriptors[0] = np.minimum(descriptors[0], 250)
+    descriptors[1] = descriptors[0]
+    descriptors[1, :4] += 2  # a near twin ...
+    query = descriptors[:1].copy()
+    query[0, :4] += 1  # ... and a keypoint halfway between: the ratio test must refuse it
+    matcher = GuidedMatcher(fake_map, profile.matching, 10.0, 10, 2)
+    place = SimpleNamespace(point_indices=np.arange(2))
+    uv, _ = project_points(xyz, np.eye(4), CAMERA, 0.0)
+    matcher.prepare(_features(uv[:1], query), np.eye(4))
+    assert len(matcher.match(query, place)) == 0
+    query[0, :4] -= 1  # on point 0 itself: a clear match
+    assert matcher.match(query, place).point.tolist() == [0]
+    # mutual: two keypoints want point 0; only the nearer in descriptor space keeps it
+    fake_map, xyz, descriptors = _wall(num=1)
+    xyz[:] = [[0.0, 0.0, 5.0]]
+    matcher = GuidedMatcher(fake_map, profile.matching, 10.0, 10, 1)
+    close = descriptors[0].copy()
+    close[0] ^= 1
+    far = descriptors[0].copy()
+    far[:64] ^= 0xFF
+    uv, _ = project_points(xyz, np.eye(4), CAMERA, 0.0)
+    matcher.prepare(_features(np.vstack([uv, uv + 2.0]), np.vstack([far, close])), np.eye(4))
+    matches = matcher.match(np.vstack([far, close]), SimpleNamespace(point_indices=np.arange(1)))
+    assert matches.query.tolist() == [1] and matches.point.tolist() == [0]
+
+
+# --- the motion model and the consistency rule --------------------------------------------------
+def test_constant_velocity_prediction():
+    history = [StampedPose(0.0, _pose(0.0, yaw_deg=0.0)), StampedPose(0.1, _pose(0.2, yaw_deg=3.0))]
+    predicted = predict(history, 0.2)
+    np.testing.assert_allclose(predicted[:3, 3], [0.4, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(predicted[:3, :3], _rotation_z(6.0), atol=1e-9)
+    np.testing.assert_allclose(predict(history[:1], 5.0), history[0].world_from_camera)
+    model = MotionModel()
+    assert not model and model.predict(1.0) is None
+    model.add(history[0])
+    assert model and model.agrees(_pose(0.05), 0.1, load_profile("default").stream)[0]
+
+
+def test_consistency_rule():
+    config = load_profile("default").stream.__class__(max_speed=2.0, max_angular_speed=90.0, max_deviation_m=0.1, max_acceleration=0.0)
+    one = [StampedPose(0.0, _pose(0.0))]
+    assert agrees(_pose(0.15), 0.1, one, config)[0]  # 1.5 m/s
+    ok, why = agrees(_pose(0.5), 0.1, one, config)  # 5 m/s
+    assert not ok and "max_speed" in why
+    ok, why = agrees(_pose(0.0, yaw_deg=20.0), 0.1, one, config)  # 200 deg/s
+    assert not ok and "rotation" in why
+    # with a velocity known, the position must stay near the constant-velocity prediction
+    two = [StampedPose(0.0, _pose(0.0)), StampedPose(0.1, _pose(0.1))]
+    assert agrees(_pose(0.25), 0.2, two, config)[0]  # predicted 0.2, 0.05 off
+    ok, why = agrees(_pose(0.05), 0.2, two, config)  # turned back: 0.15 m off the prediction
+    assert not ok and "predicted position" in why
+    assert not agrees(_pose(0.0), 0.0, [], config)[0]
+
+
+def test_stamps_from_names():
+    assert stream_stamp("1305031229.564425.jpg", 7, 0.2) == pytest.approx(1305031229.564425)
+    assert stream_stamp("rgb/1305031229.5.png", 7, 0.2) == pytest.approx(1305031229.5)
+    assert stream_stamp("000001.png", 3, 0.2) == pytest.approx(0.6)  # a frame number, not a time
+    assert stream_stamp("frame", 2, 0.1) == pytest.approx(0.2)
+
+
+# --- the tracker's decisions, with a scripted localizer -----------------------------------------
+class ScriptedLocalizer:
+    """What Tracker needs of a Localizer; ``localize(frame_index, ...)`` answers from a script:
+    ``poses[i]`` (world_from_camera or None), ``tracked_fails``: frames where the tracking prior
+    finds no pose, ``inliers``: per frame."""
+
+    def __init__(self, poses, tracked_fails=(), inliers=None, retrieved=(0, 1)):
+        self.map = _line_map()
+        self.profile = load_profile("default")
+        self.search = SimpleNamespace(pose=None, correspondences=None)
+        self.profiler = None
+        self.governor = None
+        self.poses = poses
+        self.tracked_fails = set(tracked_fails)
+        self.inliers = inliers or {}
+        self.retrieved = np.asarray(retrieved, np.int32)
+        self.calls = []  # (frame, "tracking" | "retrieval")
+
+    def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
+        path = "tracking" if guide is not None else "retrieval"
+        self.calls.append((frame, path))
+        pose = self.poses[frame]
+        success = pose is not None and not (path == "tracking" and frame in self.tracked_fails)
+        timings = {"network": 0.0 if guide else 50.0, "features": 30.0, "matching": 5.0, "pnp": 1.0, "total": 90.0 if not guide else 40.0}
+        return Result(
+            success=success,
+            world_from_camera=pose if success else None,
+            camera_from_world=invert_pose(pose) if success else None,
+            num_inliers=self.inliers.get(frame, 100) if success else 0,
+            num_matches=200,
+            places_found=1,
+            places_tried=1,
+            prior_frames=np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32),
+            timings=timings,
+            num_prior_frames=2,
+            epsilon=3.0,
+            reason="" if success else "no valid pose",
+            inlier_point_ids=np.arange(20, 40) if success else None,
+        )
+
+
+def _run(tracker, count, dt=0.1, start=0):
+    return [tracker.localize(i, CAMERA, stamp=i * dt) for i in range(start, start + count)]
+
+
+def _smooth(count, speed=1.0, dt=0.1):
+    return [_pose(speed * i * dt) for i in range(count)]
+
+
+def _config(**values):
+    return load_profile("default").replace(stream=values).stream
+
+
+def test_a_relocalization_is_confirmed_by_successive_agreeing_poses_and_then_tracked():
+    localizer = ScriptedLocalizer(_smooth(8))
+    tracker = Tracker(localizer, _config(confirm=3, retrieval_every=0))
+    results = _run(tracker, 8)
+    assert [r.consistent for r in results] == [False, False, True, True, True, True, True, True]
+    assert [r.tracking_state for r in results[:3]] == ["relocalizing", "relocalizing", "tracking"]
+    assert [r.prior_used for r in results] == ["retrieval"] * 3 + ["tracking"] * 5  # no tracking from unconfirmed poses
+    assert [r.predicted_from for r in results[:2]] == ["none", "none"] and results[3].predicted_from == "motion"
+    assert tracker.tracking_share == pytest.approx(5 / 8)
+    tracker = Tracker(ScriptedLocalizer(_smooth(3)), _config(confirm=1, retrieval_every=0))
+    assert _run(tracker, 1)[0].consistent is True  # confirm 1: a pose stands alone
+
+
+def test_a_jump_is_not_published_consistent_and_the_tracker_relocalizes():
+    poses = _smooth(6) + [_pose(30.0 + 0.1 * i) for i in range(6)]  # kidnapped after frame 5
+    localizer = ScriptedLocalizer(poses)
+    tracker = Tracker(localizer, _config(confirm=3, max_inconsistent=3, retrieval_every=0))
+    results = _run(tracker, 12)
+    jump = results[6:]
+    assert [r.consistent for r in jump] == [False, False, True, True, True, True]
+    assert jump[0].prior_used == "tracking"  # the jump frame was tracked (and judged inconsistent) ...
+    assert [r.prior_used for r in jump[1:3]] == ["retrieval", "retrieval"]  # ... then the hierarchy until confirmed
+    assert jump[3].prior_used == "tracking"
+    assert all(r.tracking_state == "relocalizing" for r in jump[:2])
+
+
+def test_the_motion_model_is_dropped_after_inconsistent_frames():
+    # frames 3.. are failures: after max_inconsistent of them the motion model is gone (lost)
+    poses = _smooth(3) + [None] * 4 + [_pose(50.0), _pose(50.1)]
+    tracker = Tracker(ScriptedLocalizer(poses), _config(confirm=2, max_inconsistent=3, retrieval_every=0))
+    results = _run(tracker, 9)
+    assert [r.tracking_state for r in results[3:7]] == ["relocalizing", "relocalizing", "lost", "lost"]
+    # a pose far from the old track after the drop: a fresh relocalization, confirmed by the next
+    assert results[7].consistent is False and results[8].consistent is True
+
+
+def test_a_failed_tracked_frame_is_relocalized_on_the_same_frame():
+    localizer = ScriptedLocalizer(_smooth(6), tracked_fails={4})
+    tracker = Tracker(localizer, _config(confirm=1, retrieval_every=0))
+    results = _run(tracker, 6)
+    assert results[4].success and results[4].prior_used == "retrieval"
+    assert (4, "tracking") in localizer.calls and (4, "retrieval") in localizer.calls
+    assert results[4].timings["total"] == pytest.approx(40.0 + 90.0)  # both tries are the frame's time
+    # the relocalized pose agrees with the motion model: the next frame tracks from it
+    assert results[4].consistent is True and results[5].prior_used == "tracking"
+
+
+def test_retrieval_runs_every_n_frames_after_low_inliers_and_when_the_check_disagrees():
+    localizer = ScriptedLocalizer(_smooth(12), inliers={3: 10})
+    tracker = Tracker(localizer, _config(confirm=1, retrieval_every=4, min_inliers=30))
+    results = _run(tracker, 12)
+    used = [r.prior_used for r in results]
+    # 0: no state; 3 tracked with 10 inliers -> 4 retrieval; checks every 4th frame after
+    assert (
+        used
+        == ["retrieval", "tracking", "tracking", "tracking", "retrieval", "tracking", "tracking", "tracking", "retrieval"]
+        + ["tracking"] * 3
+    )
+    # (c): the check's prior frames share none with the tracked ones: the next frame looks again
+    localizer = ScriptedLocalizer(_smooth(8), retrieved=(5,))
+    tracker = Tracker(localizer, _config(confirm=1, retrieval_every=3, nearest_frames=0, covisible_frames=2))
+    used = [r.prior_used for r in _run(tracker, 8)]
+    assert used[:5] == ["retrieval", "tracking", "tracking", "retrieval", "retrieval"]
+
+
+def test_stamps_that_go_back_start_a_new_stream():
+    tracker = Tracker(ScriptedLocalizer(_smooth(6)), _config(confirm=1, retrieval_every=0))
+    _run(tracker, 3)
+    assert tracker.localize(3, CAMERA, stamp=0.0).prior_used == "retrieval"
+
+
+# --- records, the bridge, the governor ----------------------------------------------------------
+def test_records_carry_the_stream_state_and_the_bridge_skips_unconfirmed_poses():
+    tracker = Tracker(ScriptedLocalizer(_smooth(4)), _config(confirm=2, retrieval_every=0))
+    results = _run(tracker, 3)
+    records = [json.loads(encode(make_record(i, f"{i}", i * 0.1, 1.0, 0, r.to_dict(), {}))) for i, r in enumerate(results)]
+    for record in records:
+        assert set(KEYS) <= set(record)
+    assert [r["consistent"] for r in records] == [False, True, True]
+    assert [r["prior_used"] for r in records] == ["retrieval", "retrieval", "tracking"]
+    assert records[2]["tracking_state"] == "tracking" and records[2]["predicted_from"] == "motion"
+    single = make_record(0, "x", 0.0, 0.0, 0, {"success": False}, {}, context={"prior": "retrieval"})
+    assert single["consistent"] is None and single["tracking_state"] is None and single["prior_used"] == "retrieval"
+    spec = importlib.util.spec_from_file_location("hierloc_bridge", REPO / "deploy" / "ros2" / "hierloc_bridge.py")
+    bridge = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bridge)
+    assert bridge.record_to_message_fields(records[0]) is None  # unconfirmed: not a pose
+    assert bridge.record_to_message_fields(records[1]) is not None
+    assert bridge.record_to_message_fields(dict(records[1], consistent=None)) is not None  # a single frame
+    summary = stream_summary(records)
+    assert summary["tracking_share"] == pytest.approx(1 / 3, abs=1e-4) and summary["unconfirmed_poses"] == 1
+
+
+def test_the_governor_predicts_the_tracking_path_without_the_network():
+    profile = load_profile("default").replace(governor={"enabled": True})
+    governor = Governor(profile, device=device(), with_network=True)
+    hierarchy = governor.predicted_ms().copy()
+    governor.begin_frame(tracking=True)
+    assert governor.tracking
+    tracked = governor.predicted_ms()
+    assert (tracked < hierarchy).all()
+    # the tracked frames' measurements correct the tracking model only
+    governor.observe({"features": 400.0, "matching": 1.0, "pnp": 1.0, "total": 402.0})
+    governor.begin_frame(tracking=False)
+    np.testing.assert_allclose(governor.predicted_ms(), hierarchy)
