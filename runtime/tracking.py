@@ -296,8 +296,18 @@ class Tracker:
             if not places:
                 return None
             points = places[0].point_indices if len(places) == 1 else np.unique(np.concatenate([p.point_indices for p in places]))
+            place = Place(np.asarray(frames, np.int32), points)
             self.guided.prepare(features, camera_from_world)
-            outcome = self.guided_search.run(features, [Place(np.asarray(frames, np.int32), points)], budget)
+            outcome = self.guided_search.run(features, [place], budget)
+            if outcome.estimate is not None:
+                # Again with the pose just found (ORB-SLAM's "track local map"): the windows now sit
+                # where the points are, so the keypoints the prediction's error pushed out come back.
+                self.guided.prepare(features, outcome.estimate.camera_from_world)
+                again = self.guided_search.run(features, [place], budget)
+                if again.estimate is not None and again.estimate.num_inliers >= outcome.estimate.num_inliers:
+                    again.trials = outcome.trials + again.trials
+                    again.tried += outcome.tried
+                    outcome = again
             if outcome.estimate is None or outcome.estimate.num_inliers < min_inliers:
                 return None  # too few: the full place search
             outcome.path = "guided"

@@ -347,3 +347,90 @@ def test_the_governor_predicts_the_tracking_path_without_the_network():
     governor.observe({"features": 400.0, "matching": 1.0, "pnp": 1.0, "total": 402.0})
     governor.begin_frame(tracking=False)
     np.testing.assert_allclose(governor.predicted_ms(), hierarchy)
+
+
+# --- end to end on shared sequences ---------------------------------------------------------------
+def _sequence(dataset, name: str, map_images):
+    """A small map (retrieval descriptors included) of ``map_images`` of the dataset, and its
+    queries between the first and last map image, in name order (= time order here)."""
+    from hierloc.bench.baselines import load_benchmark_dataset
+    from hierloc.build import build_map
+
+    root = dataset(name)
+    images, queries, gt = load_benchmark_dataset(root)
+    chosen = map_images(images)
+    built, _ = build_map(chosen, load_profile("default"), progress=False, retrieval=True)
+    first, last = chosen[0][0], chosen[-1][0]
+    inside = sorted((n, c) for n, _, c in queries if first < n < last)
+    return built, root / "images", inside, gt
+
+
+@pytest.fixture(scope="module")
+def kitti(dataset):
+    """kitti07: 12 keyframes (frames 0-22, even) and the 11 odd frames between them."""
+    return _sequence(dataset, "kitti07", lambda images: images[:12])
+
+
+@pytest.fixture(scope="module")
+def tum(dataset):
+    """tum_rpy: 12 keyframes every 8th frame (~3.2 s) and the ~16 queries between them."""
+    return _sequence(dataset, "tum_rpy", lambda images: images[:48:4])
+
+
+def _records(built, images, queries, gt, tmp_path, stream: bool, label: str):
+    from hierloc.replay import replay
+
+    out = tmp_path / f"{label}.jsonl"
+    report = replay(built, images, out, queries=queries, gt=gt, progress=False, stream=stream)
+    return report, [json.loads(line) for line in out.read_text().splitlines()]
+
+
+def _check_stream(per_frame, stream, threshold_m):
+    def recall(records):
+        return sum(1 for r in records if r["success"] and r["position_error_m"] <= threshold_m) / len(records)
+
+    assert recall(stream) >= recall(per_frame)
+    assert all(r["consistent"] is None and r["tracking_state"] is None for r in per_frame)
+    assert all(r["prior_used"] == "retrieval" for r in per_frame)
+    # no pose more than 0.5 m off is marked consistent; unconfirmed ones are marked so
+    assert not [r["name"] for r in stream if r["consistent"] and r["position_error_m"] > 0.5]
+    tracked = [r for r in stream if r["prior_used"] == "tracking"]
+    assert tracked and all(r["timings_ms"].get("network", 0.0) == 0.0 for r in tracked)
+    assert all(r["tracking_state"] in ("tracking", "relocalizing", "lost") for r in stream)
+
+
+@pytest.mark.slow
+def test_kitti07_in_order_and_spliced_with_a_jump(kitti, tmp_path, run_hierloc):
+    built, images, queries, gt = kitti
+    assert len(queries) >= 10
+    per_frame_report, per_frame = _records(built, images, queries, gt, tmp_path, False, "frames")
+    stream_report, stream = _records(built, images, queries, gt, tmp_path, True, "stream")
+    _check_stream(per_frame, stream, 0.25)
+    assert stream_report["stream"]["tracking_share"] >= 0.5
+    assert [r["consistent"] for r in stream[:3]] == [False, False, True]  # stream.confirm 3
+    # spliced: frames 1-9, then 17-21 (~6.5 m on, 0.2 s later): a correct pose within 3 frames,
+    # none of the wrong ones consistent, and tracking again once confirmed
+    spliced = queries[:5] + queries[8:]
+    _, records = _records(built, images, spliced, gt, tmp_path, True, "spliced")
+    after = records[5:]
+    assert any(r["success"] and r["position_error_m"] < 0.25 for r in after[:3])
+    assert not [r for r in records if r["consistent"] and r["position_error_m"] > 0.5]
+    assert after[0]["consistent"] is False
+    # the command line: replay --stream writes the same kind of records and the stream summary
+    built.save(tmp_path / "map")
+    listing = tmp_path / "queries.txt"
+    listing.write_text("".join(f"{n} {c.to_string()}\n" for n, c in queries[:4]))
+    status, out, err = run_hierloc(
+        "replay", "--map", tmp_path / "map", "--images", images, "--queries", listing, "--out", tmp_path / "cli.jsonl", "--stream"
+    )
+    assert status == 0, err
+    assert json.loads(out)["stream"]["frames"] == 4
+
+
+@pytest.mark.slow
+def test_tum_rpy_in_time_order(tum, tmp_path):
+    built, images, queries, gt = tum
+    assert len(queries) >= 10
+    _, per_frame = _records(built, images, queries, gt, tmp_path, False, "frames")
+    _, stream = _records(built, images, queries, gt, tmp_path, True, "stream")
+    _check_stream(per_frame, stream, 0.05)
