@@ -434,3 +434,56 @@ def test_tum_rpy_in_time_order(tum, tmp_path):
     _, per_frame = _records(built, images, queries, gt, tmp_path, False, "frames")
     _, stream = _records(built, images, queries, gt, tmp_path, True, "stream")
     _check_stream(per_frame, stream, 0.05)
+
+
+# --- where it runs ----------------------------------------------------------------------------------
+def test_spliced_order_jumps_ahead_and_keeps_the_original_positions():
+    from hierloc.bench.tracking import spliced_order
+
+    order = spliced_order(10, 3, 2)
+    assert [q for q, _ in order] == [0, 1, 2, 5, 6, 7, 0, 1, 2, 5]
+    assert [p for _, p in order] == list(range(10))
+
+
+def test_serve_tracks_played_sequences_and_cameras_not_the_drop_folder(tmp_path):
+    import cv2
+
+    from hierloc.service import Service, tracks_source
+    from hierloc.sources import FolderSource, ImageSequenceSource
+
+    profile = load_profile("default")
+    watch = tmp_path / "incoming"
+    watch.mkdir()
+    folder = FolderSource(watch, None, False, 0.02, 1 << 24)
+    played = ImageSequenceSource([], 10.0)
+    no_flag = SimpleNamespace(stream=None)
+    assert tracks_source(no_flag, profile, played) and not tracks_source(no_flag, profile, folder)
+    assert tracks_source(SimpleNamespace(stream=True), profile, folder)
+    assert not tracks_source(SimpleNamespace(stream=False), profile, played)
+    assert not tracks_source(no_flag, profile.replace(stream={"enabled": False}), played)
+
+    class StampedTracker:
+        tracks = True
+        tracking_share = 0.5
+
+        def __init__(self):
+            self.profile = profile
+            self.num_prior_frames, self.epsilon = 10, 3.0
+            self.stamps = []
+
+        def localize(self, image, camera, stamp=None):
+            self.stamps.append(stamp)
+            result = ScriptedLocalizer([_pose(0.0)]).localize(0, camera)
+            result.prior_used, result.tracking_state, result.consistent = "tracking", "tracking", True
+            return result
+
+    cv2.imwrite(str(watch / "a.png"), np.full((48, 64), 200, np.uint8))
+    tracker = StampedTracker()
+    service = Service(tracker, Camera("PINHOLE", 64, 48, (50, 50, 32, 24)), watch, tmp_path / "poses.jsonl")
+    try:
+        record = service.process(watch / "a.png")
+        assert tracker.stamps and tracker.stamps[0] == pytest.approx(record["capture_time"], abs=1e-3)
+        assert record["prior_used"] == "tracking" and record["consistent"] is True
+        assert "50% tracked" in service.status_line()
+    finally:
+        service.close()
