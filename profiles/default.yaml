@@ -59,6 +59,7 @@ stream:
   retrieval_every: 10
   search_radius_px: 24.0  # guided matching window at the working resolution
   min_inliers: 30
+  refine_below_inliers: 100  # a second guided pass from the pose found: tum_rpy 35 -> 93 inliers on a frame whose prediction was 5 deg off
   confirm: 3
   max_inconsistent: 3
   max_speed: 20.0  # m/s: a car; tum_rpy's hand-held camera moves < 0.2 m/s, kitti07 < 8.5 m/s

@@ -293,6 +293,12 @@ def _add_serve_verb(verbs) -> None:
         help="track the frames as one camera's stream (hierloc.tracking); default: on for cameras and played "
         "sequences when the profile's stream.enabled, off for the drop folder",
     )
+    p.add_argument(
+        "--odometry",
+        default=None,
+        metavar="unix:PATH",
+        help="the robot's odometry as the stream's motion prediction: a datagram socket hierloc binds (schema: hierloc.odometry)",
+    )
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")

@@ -68,6 +68,9 @@ def guided_match_kernel(
     cell_start,
     order,
     point_best,
+    best1,
+    best2,
+    index1,
     out_query,
     out_point,
     out_distance,
@@ -75,16 +78,19 @@ def guided_match_kernel(
 ):
     """Match each keypoint to the points projected within ``radius`` of it (``uv[j]`` is the pixel
     of map point ``point_ids[j]``, whose descriptor is ``point_descriptors[point_ids[j]]``).
-    Returns the number of matches written to ``out_*`` (``out_point``: map point ids)."""
+    ``best1``, ``best2``, ``index1``: per-keypoint work buffers (at least the keypoints), and
+    ``point_best`` per projected point. Returns the number of matches written to ``out_*``
+    (``out_point``: map point ids)."""
     num_queries = keypoints.shape[0]
     num_points = uv.shape[0]
     dim = query_descriptors.shape[1]
     radius_sq = radius * radius
     for j in range(num_points):
         point_best[j] = np.inf
-    best1 = np.full(num_queries, np.inf)
-    best2 = np.full(num_queries, np.inf)
-    index1 = np.full(num_queries, -1, np.int64)
+    for i in range(num_queries):
+        best1[i] = np.inf
+        best2[i] = np.inf
+        index1[i] = -1
     for i in range(num_queries):
         x = keypoints[i, 0]
         y = keypoints[i, 1]
@@ -174,6 +180,9 @@ class GuidedMatcher:
         self.match_point = np.empty(capacity, np.int64)
         self.match_distance = np.empty(capacity, np.float32)
         self.match_ratio = np.empty(capacity, np.float32)
+        self._best1 = np.empty(capacity, np.float64)
+        self._best2 = np.empty(capacity, np.float64)
+        self._index1 = np.empty(capacity, np.int64)
         self._point_best = np.empty(max(int(max_points), 1), np.float64)
         self._order = np.empty(max(int(max_points), 1), np.int64)
         self._cells = np.zeros(1, np.int64)
@@ -244,6 +253,9 @@ class GuidedMatcher:
                 self._cells,
                 self._order,
                 self._point_best,
+                self._best1,
+                self._best2,
+                self._index1,
                 self.match_query,
                 self.match_point,
                 self.match_distance,

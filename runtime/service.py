@@ -329,9 +329,10 @@ def serve_profile(args):
     return budget_profile(profile, getattr(args, "budget", None))
 
 
-def warm_localizer(map, profile, camera, stream: bool = False):
+def warm_localizer(map, profile, camera, stream: bool = False, odometry=None):
     """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network;
-    ``stream``: wrapped in a :class:`~hierloc.tracking.Tracker` (its kernels compiled too)."""
+    ``stream``: wrapped in a :class:`~hierloc.tracking.Tracker` (its kernels compiled too),
+    predicting from ``odometry`` (:mod:`hierloc.odometry`) where it has measurements."""
     from .localizer import Localizer
     from .threads import configure_threads
 
@@ -342,7 +343,7 @@ def warm_localizer(map, profile, camera, stream: bool = False):
     if stream:
         from .tracking import Tracker
 
-        return Tracker(localizer)
+        return Tracker(localizer, odometry=odometry)
     return localizer
 
 
@@ -386,11 +387,28 @@ def serve(args) -> int:
         outputs.append(LatestOutput(args.latest))
 
     map_path = Path(args.map)
-    with StartupExtender(notify, _tensorrt_in_use(profile)):
-        loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
-        localizer = warm_localizer(loaded["map"], profile, camera, tracks_source(args, profile, source))
-    if getattr(localizer, "tracks", False):
-        log.info("tracking the stream (stream.enabled; --no-stream localizes every frame on its own)")
+    odometry = None
+    if getattr(args, "odometry", None):
+        if not tracks_source(args, profile, source):
+            raise ValueError("--odometry predicts a tracked stream's poses: not with --no-stream, stream.enabled false or the drop folder")
+        from .odometry import open_odometry
+
+        odometry = open_odometry(args.odometry)
+    try:
+        with StartupExtender(notify, _tensorrt_in_use(profile)):
+            loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
+            localizer = warm_localizer(loaded["map"], profile, camera, tracks_source(args, profile, source), odometry)
+        if getattr(localizer, "tracks", False):
+            log.info("tracking the stream (stream.enabled; --no-stream localizes every frame on its own)")
+        return _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry)
+    finally:
+        if odometry is not None:
+            odometry.close()
+
+
+def _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry) -> int:
+    """The service loop of :func:`serve`, with its SIGHUP reload (the odometry input is kept)."""
+    from .map import Map
 
     def reload():
         new_profile = serve_profile(args)
@@ -399,7 +417,7 @@ def serve(args) -> int:
         if identity != loaded["identity"]:
             log.info(f"the map at {map_path} changed: loading it again")
             map = Map.load(map_path)
-        new = warm_localizer(map, new_profile, camera, tracks_source(args, new_profile, source))
+        new = warm_localizer(map, new_profile, camera, tracks_source(args, new_profile, source), odometry)
         loaded.update(identity=identity, map=map)
         return new
 

@@ -16,7 +16,8 @@ between frames. Per frame:
 2. **Motion model and guided matching.** A constant-velocity prediction from the last two
    consistent poses (:class:`MotionModel`) gives the frame's pose; the tracked places' points are
    projected with it and each keypoint is matched only within ``stream.search_radius_px``
-   (:mod:`hierloc.guided`). Fewer than ``stream.min_inliers`` inliers: the full place search on
+   (:mod:`hierloc.guided`), and once more with the pose found when that had fewer than
+   ``stream.refine_below_inliers`` inliers. Fewer than ``stream.min_inliers`` inliers: the full place search on
    the same places; no pose at all: the hierarchy on the same frame (its time is the frame's).
 3. **Consistency.** A pose is ``consistent`` when it agrees with the motion model
    (:func:`agrees`): reached from the last consistent pose at no more than ``stream.max_speed``,
@@ -30,8 +31,10 @@ between frames. Per frame:
 
 Every result carries ``prior_used`` (``tracking``, or the profile's prior), ``tracking_state``
 (after the frame: ``tracking`` with a consistent pose, ``relocalizing`` while a motion model or a
-chain is held, ``lost`` with neither), ``consistent`` and ``predicted_from`` (``motion`` or
-``none``). Stamps are capture times in seconds (:func:`stream_stamp` for recordings).
+chain is held, ``lost`` with neither), ``consistent`` and ``predicted_from`` (``odometry`` where
+an odometry input (:mod:`hierloc.odometry`) covers the frame's stamp: the last consistent pose
+moved by the measured motion, held to the same tolerances; else ``motion``; ``none`` without a
+motion model). Stamps are capture times in seconds (:func:`stream_stamp` for recordings).
 """
 
 from __future__ import annotations
@@ -103,9 +106,11 @@ def predict(history, stamp: float) -> np.ndarray:
     return predicted
 
 
-def agrees(world_from_camera: np.ndarray, stamp: float, history, config) -> tuple[bool, str]:
+def agrees(world_from_camera: np.ndarray, stamp: float, history, config, predicted: np.ndarray | None = None) -> tuple[bool, str]:
     """Whether a pose at ``stamp`` agrees with the motion model of ``history`` (the last one or
-    two poses, oldest first), and why not. ``config``: the profile's ``stream`` section."""
+    two poses, oldest first), and why not. ``config``: the profile's ``stream`` section.
+    ``predicted``: the pose odometry predicts (else the constant-velocity one), held to the
+    position tolerance as a known velocity is."""
     if not history:
         return False, "no motion model"
     last = history[-1]
@@ -114,12 +119,13 @@ def agrees(world_from_camera: np.ndarray, stamp: float, history, config) -> tupl
     moved = float(np.linalg.norm(position - last.world_from_camera[:3, 3]))
     if moved > config.max_speed * dt:
         return False, f"moved {moved:.2f} m in {dt:.3f} s (> stream.max_speed {config.max_speed:g} m/s)"
-    predicted = predict(history, stamp)
+    measured_motion = predicted is not None
+    predicted = predict(history, stamp) if predicted is None else predicted
     turned = rotation_angle_deg(predicted[:3, :3], world_from_camera[:3, :3])
     allowed = config.max_angular_speed * dt + ROTATION_SLACK_DEG
     if turned > allowed:
         return False, f"{turned:.1f} deg off the predicted rotation (> {allowed:.1f}: stream.max_angular_speed)"
-    if len(history) >= 2:
+    if len(history) >= 2 or measured_motion:
         off = float(np.linalg.norm(position - predicted[:3, 3]))
         tolerance = config.max_deviation_m + 0.5 * config.max_acceleration * dt * dt
         if off > tolerance:
@@ -145,8 +151,8 @@ class MotionModel:
     def predict(self, stamp: float) -> np.ndarray | None:
         return predict(self.history, stamp) if self.history else None
 
-    def agrees(self, world_from_camera, stamp: float, config) -> tuple[bool, str]:
-        return agrees(world_from_camera, stamp, self.history, config)
+    def agrees(self, world_from_camera, stamp: float, config, predicted=None) -> tuple[bool, str]:
+        return agrees(world_from_camera, stamp, self.history, config, predicted)
 
 
 def covisible_frames(map, point_ids: np.ndarray, num: int) -> np.ndarray:
@@ -186,9 +192,12 @@ class Tracker:
 
     tracks = True
 
-    def __init__(self, localizer, config=None):
+    def __init__(self, localizer, config=None, odometry=None):
+        """``odometry``: an :class:`~hierloc.odometry.OdometryTrack` (``relative(t0, t1)``), the
+        prediction where it covers the frame's stamp."""
         self.localizer = localizer
         self.config = config or localizer.profile.stream
+        self.odometry = odometry
         profile = localizer.profile
         max_points = max(int(localizer.map.num_points), 1)
         self.guided = GuidedMatcher(
@@ -234,7 +243,7 @@ class Tracker:
             log.info("stamps went back (%.3f -> %.3f s): a new stream", self.last_stamp, stamp)
             self.reset()
         self.last_stamp = stamp
-        predicted = self.motion.predict(stamp) if self.motion else None
+        predicted, predicted_from = self._predict(stamp)
         check_due = self._check_due(stamp)
         trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
         tracked_frames = None
@@ -268,9 +277,24 @@ class Tracker:
             if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
                 self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
         self.frames += 1
-        result.predicted_from = "motion" if predicted is not None else "none"
-        self._judge(result, stamp)
+        result.predicted_from = predicted_from
+        self._judge(result, stamp, predicted if predicted_from == "odometry" else None)
         return result
+
+    def _odometry_prediction(self, last: StampedPose, stamp: float):
+        if self.odometry is None:
+            return None
+        motion = self.odometry.relative(last.stamp, stamp)
+        return None if motion is None else last.world_from_camera @ motion
+
+    def _predict(self, stamp: float):
+        """(predicted world_from_camera or None, what predicted it)."""
+        if not self.motion:
+            return None, "none"
+        measured = self._odometry_prediction(self.motion.history[-1], stamp)
+        if measured is not None:
+            return measured, "odometry"
+        return self.motion.predict(stamp), "motion"
 
     def _check_due(self, stamp: float) -> bool:
         config = self.config
@@ -291,6 +315,7 @@ class Tracker:
     def _guide(self, predicted_world_from_camera, frames):
         camera_from_world = np.linalg.inv(predicted_world_from_camera)
         min_inliers = self.config.min_inliers
+        refine_below = self.config.refine_below_inliers
 
         def guide(features, places, budget):
             if not places:
@@ -299,7 +324,7 @@ class Tracker:
             place = Place(np.asarray(frames, np.int32), points)
             self.guided.prepare(features, camera_from_world)
             outcome = self.guided_search.run(features, [place], budget)
-            if outcome.estimate is not None:
+            if outcome.estimate is not None and outcome.estimate.num_inliers < refine_below:
                 # Again with the pose just found (ORB-SLAM's "track local map"): the windows now sit
                 # where the points are, so the keypoints the prediction's error pushed out come back.
                 self.guided.prepare(features, outcome.estimate.camera_from_world)
@@ -315,7 +340,7 @@ class Tracker:
 
         return guide
 
-    def _judge(self, result, stamp: float) -> None:
+    def _judge(self, result, stamp: float, measured=None) -> None:
         """Consistency, confirmation, and the state the next frame starts from."""
         config = self.config
         if result.prior_used == "tracking":
@@ -325,14 +350,15 @@ class Tracker:
             pose = StampedPose(stamp, np.asarray(result.world_from_camera, dtype=np.float64))
             keep = self.motion and self.without_consistent < config.max_inconsistent
             if keep:
-                consistent, why = self.motion.agrees(pose.world_from_camera, stamp, config)
+                consistent, why = self.motion.agrees(pose.world_from_camera, stamp, config, measured)
                 if not consistent:
                     log.debug("frame at %.3f s: %s", stamp, why)
             if consistent:
                 self.chain = []
                 self.motion.add(pose)
             else:
-                if self.chain and agrees(pose.world_from_camera, stamp, self.chain[-2:], config)[0]:
+                chained = self._odometry_prediction(self.chain[-1], stamp) if self.chain else None
+                if self.chain and agrees(pose.world_from_camera, stamp, self.chain[-2:], config, chained)[0]:
                     self.chain.append(pose)
                 else:
                     self.chain = [pose]

@@ -487,3 +487,70 @@ def test_serve_tracks_played_sequences_and_cameras_not_the_drop_folder(tmp_path)
         assert "50% tracked" in service.status_line()
     finally:
         service.close()
+
+
+# --- odometry input (item 6) ----------------------------------------------------------------------
+def _measurement(stamp, dx=0.0, yaw_deg=0.0, **extra):
+    from hierloc.geometry import rotmat_to_qvec
+
+    message = {"schema": "hierloc-odometry", "version": 1, "stamp": stamp, "translation": [dx, 0.0, 0.0]}
+    message["quaternion_wxyz"] = rotmat_to_qvec(_rotation_z(yaw_deg)).tolist()
+    message.update(extra)
+    return json.dumps(message).encode()
+
+
+def test_odometry_track_interpolates_the_motion_between_stamps():
+    from hierloc.odometry import OdometryError, OdometryTrack, parse_measurement
+
+    track = OdometryTrack()
+    for i in range(4):
+        track.add(*parse_measurement(_measurement(i * 0.1, dx=0.5 if i else 0.0)))  # 5 m/s along x
+    np.testing.assert_allclose(track.relative(0.0, 0.3)[:3, 3], [1.5, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(track.relative(0.05, 0.25)[:3, 3], [1.0, 0.0, 0.0], atol=1e-9)
+    assert track.relative(-1.0, 0.2) is None and track.relative(0.0, 1.0) is None  # outside what was received
+    with pytest.raises(OdometryError, match="not after"):
+        track.add(0.2, np.eye(4))
+    for bad, why in (
+        (b"{", "JSON"),
+        (json.dumps({"schema": "other"}).encode(), "hierloc-odometry"),
+        (_measurement(1.0, quaternion_wxyz=[0, 0, 0, 0]), "non-zero"),
+        (_measurement(1.0, translation=[1.0, 2.0]), "3 numbers"),
+        (_measurement(float("nan")), "finite"),
+    ):
+        with pytest.raises(OdometryError, match=why):
+            parse_measurement(bad)
+
+
+def test_odometry_datagrams_predict_the_stream(tmp_path):
+    import socket
+    import time
+
+    from hierloc.odometry import OdometryError, open_odometry
+
+    with pytest.raises(OdometryError, match="unix:PATH"):
+        open_odometry("tcp:1234")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OdometryError, match="not a socket"):
+        open_odometry(f"unix:{tmp_path / 'file'}")
+    odometry = open_odometry(f"unix:{tmp_path / 'odom.sock'}")
+    try:
+        sender = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        # the camera moves 1 m per 0.1 s but stood still before: constant velocity would say 0
+        for i, dx in enumerate([0.0, 0.0, 0.0, 1.0, 1.0]):
+            sender.sendto(_measurement(i * 0.1, dx=dx), str(tmp_path / "odom.sock"))
+        sender.sendto(b"garbage", str(tmp_path / "odom.sock"))
+        sender.close()
+        deadline = time.monotonic() + 5.0
+        while (odometry.received < 5 or odometry.rejected < 1) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert odometry.received == 5 and odometry.rejected == 1
+        poses = [_pose(0.0), _pose(0.0), _pose(0.0), _pose(1.0), _pose(2.0)]
+        tracker = Tracker(ScriptedLocalizer(poses), _config(confirm=2, retrieval_every=0, max_deviation_m=0.1), odometry=odometry)
+        results = _run(tracker, 5)
+        assert [r.predicted_from for r in results] == ["none", "none", "odometry", "odometry", "odometry"]
+        assert results[3].consistent and results[4].consistent  # the jump in speed is what odometry measured
+        plain = Tracker(ScriptedLocalizer(poses), _config(confirm=2, retrieval_every=0, max_deviation_m=0.1))
+        assert _run(plain, 5)[3].consistent is False  # without odometry: 1 m off the constant velocity
+    finally:
+        odometry.close()
+    assert not (tmp_path / "odom.sock").exists()
