@@ -58,6 +58,7 @@ stream:
   enabled: true  # serve: cameras and played sequences (the drop folder: serve --stream)
   retrieval_every: 10
   search_radius_px: 24.0  # guided matching window at the working resolution
+  ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 %
   min_inliers: 30
   refine_below_inliers: 100  # a second guided pass from the pose found: tum_rpy 35 -> 93 inliers on a frame whose prediction was 5 deg off
   confirm: 3

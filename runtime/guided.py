@@ -5,11 +5,13 @@ place.
 The place's points are projected with the predicted ``camera_from_world`` into the working image
 (points behind the camera or farther than the radius outside the image are dropped), bucketed
 into a grid of radius-sized cells (a counting sort), and each keypoint scans the 3 x 3 cells around
-it. The rules are the matcher's (:mod:`hierloc.matching`): nearest neighbour in L2, Lowe's ratio
-test ``d1 < ratio * d2`` among the candidates in the window, and with ``matching.rule: mutual`` the
-point's nearest keypoint (among the keypoints whose window holds it) must be that keypoint. A
-keypoint with one candidate in its window has no second neighbour: it passes the ratio test, and
-its PROSAC quality is set to ``ratio`` (ranked behind the clear matches). The point descriptors
+it. The rules are the matcher's (:mod:`hierloc.matching`): nearest neighbour in L2 among the points
+in the window, Lowe's ratio test ``d1 < ratio * d2`` against every point scanned
+(``wide_ratio``, ``stream.ratio_neighbourhood``: the window alone holds few competitors, so a
+wrong point near the prediction would pass) or the window's only, and with ``matching.rule:
+mutual`` the point's nearest keypoint (among the keypoints whose window holds it) must be that
+keypoint. A keypoint with no second neighbour passes the ratio test, and its PROSAC quality is
+set to ``ratio`` (ranked behind the clear matches). The point descriptors
 are the medoids (``points_descriptor``), whatever ``matching.descriptors`` says.
 
 Buffers are allocated once for ``features.max_keypoints`` keypoints and ``max_points`` points;
@@ -63,6 +65,7 @@ def guided_match_kernel(
     radius,
     ratio,
     mutual,
+    wide_ratio,
     grid_w,
     grid_h,
     cell_start,
@@ -103,20 +106,22 @@ def guided_match_kernel(
                     j = order[k]
                     du = uv[j, 0] - x
                     dv = uv[j, 1] - y
-                    if du * du + dv * dv > radius_sq:
+                    inside = du * du + dv * dv <= radius_sq
+                    if not inside and not wide_ratio:
                         continue
                     p = point_ids[j]
                     d = 0.0
                     for f in range(dim):
                         e = np.float32(query_descriptors[i, f]) - np.float32(point_descriptors[p, f])
                         d += e * e
+                    # top two over every point scanned; the nearest must lie in the window
                     if d < best1[i]:
                         best2[i] = best1[i]
                         best1[i] = d
-                        index1[i] = j
+                        index1[i] = j if inside else -1
                     elif d < best2[i]:
                         best2[i] = d
-                    if d < point_best[j]:
+                    if inside and d < point_best[j]:
                         point_best[j] = d
     ratio_sq = ratio * ratio
     count = 0
@@ -167,7 +172,7 @@ class GuidedMatcher:
     compared with the points in its window). ``last_ms``: the last match's time (projection
     included); ``last_candidates``: the points projected into the image."""
 
-    def __init__(self, map, matching_config, search_radius_px: float, max_keypoints: int, max_points: int):
+    def __init__(self, map, matching_config, search_radius_px: float, max_keypoints: int, max_points: int, wide_ratio: bool = False):
         self.points_xyz = np.asarray(map.points_xyz, dtype=np.float64)
         descriptors = np.asarray(map.points_descriptor)
         # numba has no float16 arithmetic: XFeat's half-precision medoids are widened once
@@ -175,6 +180,7 @@ class GuidedMatcher:
         self.config = matching_config
         self.radius = float(search_radius_px)
         self.mutual = matching_config.rule == "mutual"
+        self.wide_ratio = bool(wide_ratio)
         capacity = max(int(max_keypoints), 1)
         self.match_query = np.empty(capacity, np.int64)
         self.match_point = np.empty(capacity, np.int64)
@@ -248,6 +254,7 @@ class GuidedMatcher:
                 self.radius,
                 float(self.config.ratio),
                 self.mutual,
+                self.wide_ratio,
                 grid_w,
                 grid_h,
                 self._cells,

@@ -51,7 +51,6 @@ from .clustering import Place
 from .guided import GuidedMatcher
 from .log import get_logger
 from .places import PlaceSearch
-from .priors import oracle_prior_frames
 
 log = get_logger("tracking")
 
@@ -173,13 +172,33 @@ def covisible_frames(map, point_ids: np.ndarray, num: int) -> np.ndarray:
     return order[:num].astype(np.int32)
 
 
+#: how a keyframe's viewing direction weighs against its position in :func:`nearest_keyframes`:
+#: a radian of optical-axis angle counts as this many metres (a camera turning in place, TUM's
+#: rpy, is ranked by direction; one driving along a road, KITTI, by position)
+METRES_PER_RADIAN = 1.0
+
+
+def nearest_keyframes(map, world_from_camera: np.ndarray, num: int, metres_per_radian: float = METRES_PER_RADIAN) -> np.ndarray:
+    """The ``num`` keyframes nearest to a pose: camera centre distance plus the optical axes'
+    angle (``metres_per_radian``), nearest first."""
+    poses = np.asarray(map.keyframe_world_from_camera)
+    if len(poses) == 0 or num <= 0:
+        return np.zeros(0, np.int32)
+    distance = np.linalg.norm(poses[:, :3, 3] - world_from_camera[:3, 3], axis=1)
+    angle = np.arccos(np.clip(poses[:, :3, 2] @ world_from_camera[:3, 2], -1.0, 1.0))
+    score = distance + metres_per_radian * angle
+    count = min(int(num), len(score))
+    best = np.argpartition(score, count - 1)[:count]
+    return best[np.argsort(score[best], kind="stable")].astype(np.int32)
+
+
 def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covisible: int, num_nearest: int) -> np.ndarray:
     """Prior frames of a tracked frame: the covisible keyframes of the last pose's inliers, then
     the keyframes nearest to the predicted pose that are not among them (int32, best first)."""
     covisible = covisible_frames(map, point_ids, num_covisible)
     if num_nearest <= 0 or predicted_world_from_camera is None:
         return covisible
-    nearest = oracle_prior_frames(map, predicted_world_from_camera, num_nearest + len(covisible))
+    nearest = nearest_keyframes(map, predicted_world_from_camera, num_nearest + len(covisible))
     extra = nearest[~np.isin(nearest, covisible)][:num_nearest]
     return np.concatenate([covisible, extra]).astype(np.int32)
 
@@ -201,7 +220,12 @@ class Tracker:
         profile = localizer.profile
         max_points = max(int(localizer.map.num_points), 1)
         self.guided = GuidedMatcher(
-            localizer.map, profile.matching, self.config.search_radius_px, profile.features.max_keypoints, max_points
+            localizer.map,
+            profile.matching,
+            self.config.search_radius_px,
+            profile.features.max_keypoints,
+            max_points,
+            self.config.ratio_neighbourhood,
         )
         search = localizer.search
         self.guided_search = PlaceSearch(self.guided, search.pose, search.correspondences, "pooled", localizer.profiler)

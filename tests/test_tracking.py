@@ -86,6 +86,19 @@ def test_prior_frames_are_the_covisible_keyframes_then_the_nearest_to_the_predic
     assert frames.dtype == np.int32
 
 
+def test_nearest_keyframes_weigh_the_viewing_direction_against_the_position():
+    from hierloc.tracking import nearest_keyframes
+
+    turned = pose_matrix(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), [0.0, 0.0, 0.0])  # looks along +x
+    poses = np.stack([turned, _pose(0.0), _pose(0.5), _pose(3.0)])
+    fake = SimpleNamespace(keyframe_world_from_camera=poses)
+    # at the first keyframe's position, looking along +z: the +z keyframes 0 and 0.5 m away beat
+    # the one in place that looks 90 degrees away (1.57 m at a metre per radian)
+    assert nearest_keyframes(fake, _pose(0.0), 3).tolist() == [1, 2, 0]
+    assert nearest_keyframes(fake, _pose(0.0), 3, metres_per_radian=0.1).tolist() == [1, 0, 2]
+    assert len(nearest_keyframes(fake, _pose(0.0), 0)) == 0
+
+
 # --- guided matching ----------------------------------------------------------------------------
 def _wall(num: int = 40, seed: int = 1):
     rng = np.random.default_rng(seed)
@@ -139,6 +152,17 @@ def test_guided_matching_keeps_the_ratio_test_and_the_mutual_check_in_the_window
     assert len(matcher.match(query, place)) == 0
     query[0, :4] -= 1  # on point 0 itself: a clear match
     assert matcher.match(query, place).point.tolist() == [0]
+    # a twin just outside the window, within the 3 x 3 cells scanned: the wide ratio test refuses
+    xyz[:] = [[0.0, 0.0, 5.0], [0.13, 0.0, 5.0]]  # 13 px apart, window 10 px
+    descriptors[1] = descriptors[0]
+    descriptors[1, :4] += 2
+    query = descriptors[:1].copy()
+    query[0, :4] += 1  # as near to the twin as to point 0
+    for wide, expected in ((False, [0]), (True, [])):
+        matcher = GuidedMatcher(fake_map, profile.matching, 10.0, 10, 2, wide_ratio=wide)
+        uv, _ = project_points(xyz, np.eye(4), CAMERA, 0.0)
+        matcher.prepare(_features(uv[:1], query), np.eye(4))
+        assert matcher.match(query, place).point.tolist() == expected
     # mutual: two keypoints want point 0; only the nearer in descriptor space keeps it
     fake_map, xyz, descriptors = _wall(num=1)
     xyz[:] = [[0.0, 0.0, 5.0]]

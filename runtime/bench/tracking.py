@@ -68,7 +68,10 @@ def spliced_order(count: int, segment: int, jump: int) -> list[tuple[int, int]]:
     return [(q, position) for position, q in enumerate(order[:count])]
 
 
-def tracking_report(dataset, map_path=None, profile="default", queries_limit: int = 0, segment: int = 20, jump: int = 30, progress=True):
+def tracking_report(
+    dataset, map_path=None, profile="default", queries_limit: int = 0, segment: int = 20, jump: int = 30, progress=True, records_dir=None
+):
+    """The report (module doc); ``records_dir``: each run's schema-1 records as ``<run>.jsonl`` there."""
     from ..config import load_profile
     from ..images import read_image
     from ..localizer import Localizer
@@ -120,7 +123,7 @@ def tracking_report(dataset, map_path=None, profile="default", queries_limit: in
         bar.update(1, name)
     correct_m = max(thresholds)
     jumps = []
-    for start in range(segment, len(spliced), segment):
+    for start in range(segment, len(spliced), segment or len(spliced) + 1):
         after = spliced[start : start + segment]
         correct = next((i for i, r in enumerate(after) if r["success"] and r["position_error_m"] <= correct_m), None)
         confirmed = next((i for i, r in enumerate(after) if r["consistent"] is True), None)
@@ -132,6 +135,12 @@ def tracking_report(dataset, map_path=None, profile="default", queries_limit: in
             }
         )
     to_correct = [j["frames_to_correct"] for j in jumps if j["frames_to_correct"] is not None]
+    if records_dir is not None:
+        from ..atomic import write_text_atomic
+
+        Path(records_dir).mkdir(parents=True, exist_ok=True)
+        for run, rows in (*records.items(), ("spliced", spliced)):
+            write_text_atomic(Path(records_dir) / f"{run}.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
     return {
         "benchmark": "tracking",
         "dataset": root.name,
@@ -172,6 +181,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--segment", type=int, default=20, help="spliced: queries per segment (0: no spliced run)")
     p.add_argument("--jump", type=int, default=30, help="spliced: queries skipped between segments")
     p.add_argument("--out", default=None, help="write the JSON report here too")
+    p.add_argument("--records", default=None, metavar="DIR", help="write each run's records (per_frame, stream, spliced .jsonl) here")
     p.set_defaults(func=cmd_tracking)
 
 
@@ -180,7 +190,7 @@ def cmd_tracking(args) -> int:
 
     if args.segment < 0 or args.jump < 0 or args.queries < 0:
         raise ValueError("--segment, --jump and --queries must be >= 0")
-    report = tracking_report(args.dataset, args.map, args.profile, args.queries, args.segment, args.jump)
+    report = tracking_report(args.dataset, args.map, args.profile, args.queries, args.segment, args.jump, records_dir=args.records)
     if args.out:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))
