@@ -58,9 +58,11 @@ stream:
   enabled: true  # serve: cameras and played sequences (the drop folder: serve --stream)
   retrieval_every: 10
   search_radius_px: 24.0  # guided matching window at the working resolution
-  ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 %
-  min_inliers: 30
-  refine_below_inliers: 100  # a second guided pass from the pose found: tum_rpy 35 -> 93 inliers on a frame whose prediction was 5 deg off
+  ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 % (min_inliers 100)
+  # tum_rpy's 120 queries in order, R@5cm of the stream (per-frame: 100 %): min_inliers 30 and a second pass below
+  # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %
+  min_inliers: 100  # guided poses with fewer inliers were the inaccurate ones (0.37 m off with 36, where per-frame had 690)
+  refine_below_inliers: 300  # a second guided pass from the pose found below this many inliers
   confirm: 3
   max_inconsistent: 3
   max_speed: 20.0  # m/s: a car; tum_rpy's hand-held camera moves < 0.2 m/s, kitti07 < 8.5 m/s

@@ -247,10 +247,10 @@ class StreamConfig:
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
-    # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries)
+    # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
     ratio_neighbourhood: bool = True
-    min_inliers: int = _num(30, 4, 100_000)  # fewer guided inliers: the full place search; fewer in the end: retrieval next frame
-    refine_below_inliers: int = _num(100, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
+    min_inliers: int = _num(100, 4, 100_000)  # fewer guided inliers: the full place search; fewer in the end: retrieval next frame
+    refine_below_inliers: int = _num(300, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
     confirm: int = _num(3, 1, 100)  # successive agreeing poses that confirm a relocalization
     max_inconsistent: int = _num(3, 1, 100_000)  # frames without a consistent pose before the tracker drops its state
     max_speed: float = _num(20.0, 0.0, 1_000.0, above=True)  # m/s from the last consistent pose
