@@ -150,13 +150,11 @@ def replay(
         localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)
-    if stream and not getattr(localizer, "tracks", False):
-        from .tracking import Tracker
-
-        localizer = Tracker(localizer)
     if stream:
-        from .tracking import stream_stamp
+        from .tracking import Tracker, stream_stamp
 
+        if not getattr(localizer, "tracks", False):
+            localizer = Tracker(localizer)
         interval = float(localizer.profile.stream.frame_interval_s)
 
         def localize(image, camera, prior_frames=None, index=0, name=""):

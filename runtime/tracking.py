@@ -18,7 +18,8 @@ between frames. Per frame:
    projected with it and each keypoint is matched only within ``stream.search_radius_px``
    (:mod:`hierloc.guided`), and once more with the pose found when that had fewer than
    ``stream.refine_below_inliers`` inliers. Fewer than ``stream.min_inliers`` inliers: the full place search on
-   the same places; no pose at all: the hierarchy on the same frame (its time is the frame's).
+   the same places; no pose at all, or one off the motion model: the hierarchy on the same frame
+   (its time is the frame's).
 3. **Consistency.** A pose is ``consistent`` when it agrees with the motion model
    (:func:`agrees`): reached from the last consistent pose at no more than ``stream.max_speed``,
    within ``max_deviation_m + max_acceleration * dt^2 / 2`` of the constant-velocity prediction
@@ -288,12 +289,17 @@ class Tracker:
                 if threads:
                     cv2.setNumThreads(previous)
             result.prior_used = "tracking"
-            if not result.success:
-                # the tracked places hold no pose: the hierarchy on this very frame
-                failed = result
+            measured = predicted if predicted_from == "odometry" else None
+            if not result.success or not self.motion.agrees(result.world_from_camera, stamp, config, measured)[0]:
+                # the tracked places hold no pose, or one off the motion model (a jump?): the
+                # hierarchy on this very frame
+                tracked = result
                 result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
-                result.timings = {k: failed.timings.get(k, 0.0) + v for k, v in result.timings.items()}
-                result.reason = result.reason and f"{result.reason} (tracking: {failed.reason})"
+                timings = {k: tracked.timings.get(k, 0.0) + v for k, v in result.timings.items()}
+                if not result.success and tracked.success:  # the tracked pose, judged (inconsistent) below
+                    result, self.tracked_frames = tracked, self.tracked_frames + 1
+                result.timings = timings
+                result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason})"
             else:
                 self.tracked_frames += 1
         else:

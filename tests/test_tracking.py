@@ -286,8 +286,9 @@ def test_a_jump_is_not_published_consistent_and_the_tracker_relocalizes():
     results = _run(tracker, 12)
     jump = results[6:]
     assert [r.consistent for r in jump] == [False, False, True, True, True, True]
-    assert jump[0].prior_used == "tracking"  # the jump frame was tracked (and judged inconsistent) ...
-    assert [r.prior_used for r in jump[1:3]] == ["retrieval", "retrieval"]  # ... then the hierarchy until confirmed
+    # the jump frame's tracked pose is off the motion model: the hierarchy runs on that frame ...
+    assert (6, "tracking") in localizer.calls and (6, "retrieval") in localizer.calls and jump[0].prior_used == "retrieval"
+    assert [r.prior_used for r in jump[1:3]] == ["retrieval", "retrieval"]  # ... and after it, until confirmed
     assert jump[3].prior_used == "tracking"
     assert all(r.tracking_state == "relocalizing" for r in jump[:2])
 
