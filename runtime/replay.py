@@ -100,44 +100,12 @@ def replay_profile(profile: Profile | str, prior: str | None, budget_ms: float |
     return budget_profile(profile, budget_ms, device)
 
 
-def replay(
-    map,
-    images_dir,
-    out_path,
-    queries=None,
-    camera: Camera | str | None = None,
-    gt=None,
-    prior: str | None = None,
-    profile: Profile | str = "default",
-    report_path=None,
-    resume: bool = False,
-    progress: bool = True,
-    localizer=None,
-    budget_ms: float | None = None,
-    device: str | None = None,
-) -> dict:
-    """Localize every query, writing ``out_path`` (JSON lines) and ``report_path``; returns the report.
-
-    ``map``: a :class:`hierloc.map.Map` or its path. ``queries``: a ``queries_with_intrinsics.txt``
-    path or a list of ``(name, Camera)``; ``None`` with ``camera`` given: every image in
-    ``images_dir`` with that camera. ``gt``: a ``queries_gt.txt`` path or ``{name:
-    world_from_camera}``. ``prior``: ``retrieval``, ``oracle`` (needs ``gt``) or ``all``;
-    ``None``: the profile's. ``localizer``: reuse an existing :class:`hierloc.localizer.Localizer`
-    (its map and profile win). The report is also returned when ``report_path`` is ``None``.
-    """
+def replay_inputs(images_dir: Path, queries, camera, gt) -> tuple[list, dict | None]:
+    """``([(name, Camera)], {name: world_from_camera} or None)`` of a replay: a query list (hloc's,
+    or a kapture folder), or every image of ``images_dir`` with one ``camera``; the ground truth
+    likewise (a ``queries_gt.txt`` path, a kapture folder or a dict)."""
     from .formats.queries import load_dataset_queries, load_queries_gt
-    from .localizer import Localizer
-    from .map import Map
-    from .metrics import build_report
-    from .priors import oracle_prior_frames
 
-    images_dir = Path(images_dir)
-    out_path = Path(out_path)
-    queries_arg, gt_arg = queries, gt
-    if not images_dir.is_dir():
-        raise ValueError(f"{images_dir}: image folder not found")
-    profile = replay_profile(profile, prior, budget_ms, device)
-    prior = profile.localizer.prior
     if isinstance(camera, str):
         try:
             camera = Camera.from_string(camera)
@@ -161,6 +129,51 @@ def replay(
             gt = load_queries_gt(gt)
     if not queries:
         raise ValueError(f"{images_dir if camera is not None else 'the query list'}: no queries; nothing to localize")
+    return queries, gt
+
+
+def replay(
+    map,
+    images_dir,
+    out_path,
+    queries=None,
+    camera: Camera | str | None = None,
+    gt=None,
+    prior: str | None = None,
+    profile: Profile | str = "default",
+    report_path=None,
+    resume: bool = False,
+    progress: bool = True,
+    localizer=None,
+    budget_ms: float | None = None,
+    device: str | None = None,
+    stream: bool = False,
+) -> dict:
+    """Localize every query, writing ``out_path`` (JSON lines) and ``report_path``; returns the report.
+
+    ``map``: a :class:`hierloc.map.Map` or its path. ``queries``: a ``queries_with_intrinsics.txt``
+    path or a list of ``(name, Camera)``; ``None`` with ``camera`` given: every image in
+    ``images_dir`` with that camera. ``gt``: a ``queries_gt.txt`` path or ``{name:
+    world_from_camera}``. ``prior``: ``retrieval``, ``oracle`` (needs ``gt``) or ``all``;
+    ``None``: the profile's. ``localizer``: reuse an existing :class:`hierloc.localizer.Localizer`
+    (its map and profile win). The report is also returned when ``report_path`` is ``None``.
+    ``stream``: the queries in the order given are one camera's stream, tracked
+    (:class:`hierloc.tracking.Tracker`; stamps: :func:`hierloc.tracking.stream_stamp`); the report
+    gains ``stream`` (:func:`hierloc.tracking.stream_summary`).
+    """
+    from .localizer import Localizer
+    from .map import Map
+    from .metrics import build_report
+    from .priors import oracle_prior_frames
+
+    images_dir = Path(images_dir)
+    out_path = Path(out_path)
+    queries_arg, gt_arg = queries, gt
+    if not images_dir.is_dir():
+        raise ValueError(f"{images_dir}: image folder not found")
+    profile = replay_profile(profile, prior, budget_ms, device)
+    prior = profile.localizer.prior
+    queries, gt = replay_inputs(images_dir, queries, camera, gt)
     if prior == "oracle" and gt is None:
         raise ValueError("the oracle prior needs ground truth (--gt queries_gt.txt)")
     check_replay_outputs(out_path, report_path, map, images_dir, [p for p in (queries_arg, gt_arg) if isinstance(p, (str, os.PathLike))])
@@ -171,6 +184,19 @@ def replay(
         localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)
+    if stream:
+        from .tracking import Tracker, stream_stamp
+
+        if not getattr(localizer, "tracks", False):
+            localizer = Tracker(localizer)
+        interval = float(localizer.profile.stream.frame_interval_s)
+
+        def localize(image, camera, prior_frames=None, index=0, name=""):
+            return localizer.localize(image, camera, prior_frames=prior_frames, stamp=stream_stamp(name, index, interval))
+    else:
+
+        def localize(image, camera, prior_frames=None, index=0, name=""):
+            return localizer.localize(image, camera, prior_frames=prior_frames)
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
     records = read_done(out_path) if resume else []
@@ -190,7 +216,7 @@ def replay(
             started = time.time()
             try:
                 image = read_image(query_path(images_dir, name), localizer.profile.features.max_image_pixels)
-                result = localizer.localize(image, query_camera, prior_frames=prior_frames)
+                result = localize(image, query_camera, prior_frames, index, name)
             except ValueError as error:  # a missing, empty, corrupt or oversized image; wrong intrinsics
                 record = frame_record(localizer, index, name, started, reason=f"bad input: {error}")
                 result = None
@@ -208,6 +234,10 @@ def replay(
     report = build_report(records, with_ground_truth=gt is not None)
     governor = localizer.profile.governor
     report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))
+    if stream:
+        from .tracking import stream_summary
+
+        report["stream"] = stream_summary(records)
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report

@@ -196,7 +196,10 @@ class Service:
         covariance = None
         if not problem:
             try:
-                localized = self.localizer.localize(frame.image, self.camera)
+                if getattr(self.localizer, "tracks", False):  # a stream's tracker: the frames' capture times
+                    localized = self.localizer.localize(frame.image, self.camera, stamp=frame.capture_time)
+                else:
+                    localized = self.localizer.localize(frame.image, self.camera)
                 result = localized.to_dict()
             except Exception as error:  # a bad frame must never stop the robot's localization
                 reason = f"error: {type(error).__name__}: {error}"[:MAX_REASON_CHARS]
@@ -249,8 +252,9 @@ class Service:
         fps = (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
         share = self.localized / self.frames if self.frames else 0.0
         s, context = setting_of(self.localizer)
+        tracking = f", {self.localizer.tracking_share:.0%} tracked" if getattr(self.localizer, "tracks", False) else ""
         return (
-            f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized, {self.dropped} dropped, "
+            f"{fps:.1f} fps, {self.frames} frames, {share:.0%} localized{tracking}, {self.dropped} dropped, "
             f"{self.failed_frames} bad, {self.undelivered} undelivered; N={s['num_prior_frames']} eps={s['epsilon']:g} "
             f"profile={context['profile']}; source: {self.source.status}"
         )
@@ -330,8 +334,10 @@ def serve_profile(args):
     return budget_profile(profile, getattr(args, "budget", None), getattr(args, "device", None))
 
 
-def warm_localizer(map, profile, camera):
-    """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network."""
+def warm_localizer(map, profile, camera, stream: bool = False, odometry=None):
+    """A localizer, warm: numba kernels compiled or loaded, one blank frame through the network;
+    ``stream``: wrapped in a :class:`~hierloc.tracking.Tracker` (its kernels compiled too),
+    predicting from ``odometry`` (:mod:`hierloc.odometry`) where it has measurements."""
     from .localizer import Localizer
     from .threads import configure_threads
 
@@ -339,7 +345,19 @@ def warm_localizer(map, profile, camera):
     localizer = Localizer(map, profile)  # raises (before READY) when the map and profile cannot localize
     localizer.localize(np.zeros((camera.height, camera.width), np.uint8), camera)
     localizer.profiler.reset()
+    if stream:
+        from .tracking import Tracker
+
+        return Tracker(localizer, odometry=odometry)
     return localizer
+
+
+def tracks_source(args, profile, source) -> bool:
+    """``--stream`` / ``--no-stream``, else the profile's ``stream.enabled`` for a camera or a
+    played sequence; the drop folder's frames stay independent unless asked."""
+    if getattr(args, "stream", None) is not None:
+        return bool(args.stream)
+    return bool(profile.stream.enabled) and source.sequential
 
 
 def _tensorrt_in_use(profile) -> bool:
@@ -423,9 +441,28 @@ def _start_service(args) -> Service:
         outputs.append(LatestOutput(args.latest))
 
     map_path = Path(args.map)
-    with StartupExtender(notify, _tensorrt_in_use(profile)):
-        loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
-        localizer = warm_localizer(loaded["map"], profile, camera)
+    odometry = None
+    if getattr(args, "odometry", None):
+        if not tracks_source(args, profile, source):
+            raise ValueError("--odometry predicts a tracked stream's poses: not with --no-stream, stream.enabled false or the drop folder")
+        from .odometry import open_odometry
+
+        odometry = open_odometry(args.odometry)
+    try:
+        with StartupExtender(notify, _tensorrt_in_use(profile)):
+            loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
+            localizer = warm_localizer(loaded["map"], profile, camera, tracks_source(args, profile, source), odometry)
+        if getattr(localizer, "tracks", False):
+            log.info("tracking the stream (stream.enabled; --no-stream localizes every frame on its own)")
+        return _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry)
+    finally:
+        if odometry is not None:
+            odometry.close()
+
+
+def _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry) -> int:
+    """The service loop of :func:`serve`, with its SIGHUP reload (the odometry input is kept)."""
+    from .map import Map
 
     def reload():
         new_profile = serve_profile(args)
@@ -434,7 +471,7 @@ def _start_service(args) -> Service:
         if identity != loaded["identity"]:
             log.info(f"the map at {map_path} changed: loading it again")
             map = Map.load(map_path)
-        new = warm_localizer(map, new_profile, camera)
+        new = warm_localizer(map, new_profile, camera, tracks_source(args, new_profile, source), odometry)
         loaded.update(identity=identity, map=map)
         return new
 

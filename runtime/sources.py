@@ -152,6 +152,7 @@ class Source(Protocol):
     status: str
     lock_path: Path | None
     io_errors: int
+    sequential: bool  # one camera's frames in time order (a tracker may follow them); False: unrelated frames
 
     @property
     def ended(self) -> bool: ...
@@ -176,6 +177,7 @@ class StreamSource:
     finite = False
     lock_path = None  # a stream is nobody else's
     io_errors = 0
+    sequential = True  # a camera's or a recording's frames, in time order
 
     def __init__(self):
         self.slot = LatestFrame()
@@ -495,6 +497,7 @@ class FolderSource:
     frame is left where it is (and not localized again) with the reason logged."""
 
     finite = False
+    sequential = False  # dropped frames: each its own photo unless --stream says otherwise
 
     def __init__(
         self, watch: Path, done: Path | None = None, delete: bool = False, poll_s: float = 0.02, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS

@@ -298,6 +298,7 @@ class _Frames:
     dropped_total = 0
     lock_path = None
     io_errors = 0
+    sequential = True
 
     def __init__(self, images):
         self.images = list(images)

@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, budget, compare, features, localizer, recording, results, retrieval, sequence, sfm, stream
+from . import baselines, budget, compare, features, localizer, recording, results, retrieval, sequence, sfm, stream, tracking
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     sequence.add_parsers(verbs)
     recording.add_parsers(verbs)
     sfm.add_parsers(verbs)
+    tracking.add_parsers(verbs)
     return parser
 
 
