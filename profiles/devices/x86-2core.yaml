@@ -1,70 +1,41 @@
-# Device cost model written by hierloc-bench calibrate (hierloc-bench calibrate on DEMO300_MAP (40 queries x 15 settings), 2026-12-15, load average 10.6).
-# Regenerate: hierloc-bench calibrate --map DEMO300_MAP --images DEMO300/images --queries DEMO300/queries_with_intrinsics.txt --gt DEMO300/queries_gt.txt --threshold 0.1 --frames 40 --out profiles/devices/x86-2core.yaml
-# The calibration data: the synthetic demo scene at 60 map / 300 query frames, made with
+# Device cost model written by hierloc calibrate (hierloc calibrate on DEMO300_MAP (40 queries x 15 settings), 2026-12-17, load average 4.7).
+# Regenerate: hierloc calibrate --map DEMO300_MAP --images DEMO300/images --queries DEMO300/queries_with_intrinsics.txt --gt DEMO300/queries_gt.txt --threshold 0.1 --frames 40 --out profiles/devices/x86-2core.yaml --name x86-2core
+# The calibration data: the synthetic demo scene at 60 map / 300 query frames (60 keyframes, 17,372 points), made with
 #   python -c "from hierloc.synthetic import generate_scene; generate_scene('DEMO300', num_map_frames=60, num_query_frames=300)"
 #   hierloc map build --colmap DEMO300/map --images DEMO300/images --out DEMO300_MAP
-# Measured on a shared 2-core x86 machine under a heavy load (load average ~11): absolute times are
-# several times a quiet run of the same code; the governor corrects them online (measured/predicted per stage).
-# Stale since the mutual check runs on FLANN (2026-12-16, branch eps): this calibration ran every
-# epsilon on the exact path (the default rule: mutual), so the three device.matching entries and the
-# epsilon 0.5 / 3 / 9 settings differ only by noise. Now places above 2,600 points (epsilon 9) and
-# 6,400 (epsilon 3) run FLANN + the exact reverse check: re-run the calibration above before trusting them.
-# (Moved here from profiles/x86-2core.yaml on 2026-12-17 when device tables became files of their own; the table is unchanged.)
+# Measured on the shared 2-core x86 development machine at a 1-minute load of 4.7-6.3 (other jobs beside it):
+# absolute times are ~2x a quiet run's; the governor corrects them online (measured/predicted per stage).
+# Re-measured with the current code (grown places, the mutual check on FLANN above the exact limit). The three
+# matching entries are equal within noise (19.8 / 21.3 / 20.3 ms per million keypoint x point pairs at epsilon
+# 0.5 / 3 / 9) and so are the epsilon rungs' recalls (0.925): on this scene the places hold at most
+# localizer.place_points = 4,000 points, where exact search (matching.exact_points_per_check) runs for epsilon
+# 0.5 and 3 and FLANN for epsilon 9 costs the same. The rungs that move this device's cost are resize_max,
+# max_keypoints, max_places and the stream overlap (README, "Matching and epsilon": where epsilon pays).
 name: x86-2core
-source: hierloc-bench calibrate on DEMO300_MAP (40 queries x 15 settings), 2026-12-15,
-  load average 10.6
+source: hierloc calibrate on DEMO300_MAP (40 queries x 15 settings), 2026-12-17, load
+  average 4.7
 reference_only: false
 concurrent: true
-network_ms: 131.423
-global_search_ms: 0.242
-features_base_ms: 47.966401
-features_per_mpixel_ms: 384.074324
-features_per_kkeypoint_ms: 60.211726
-clustering_ms: 0.287
+network_ms: 252.396
+global_search_ms: 0.189
+features_base_ms: 0.0
+features_per_mpixel_ms: 361.563658
+features_per_kkeypoint_ms: 161.294374
+clustering_ms: 0.828
 matching:
 - epsilon: 0.5
-  base_ms: 5.769119
-  per_mpair_ms: 12.535901
+  base_ms: 0.0
+  per_mpair_ms: 19.795402
 - epsilon: 3.0
-  base_ms: 22.305827
-  per_mpair_ms: 10.967026
+  base_ms: 0.0
+  per_mpair_ms: 21.261516
 - epsilon: 9.0
-  base_ms: 16.147388
-  per_mpair_ms: 11.208648
-pnp_base_ms: 7.302854
-pnp_per_mmatch_iteration_ms: 37.837297
+  base_ms: 4.28564
+  per_mpair_ms: 20.318302
+pnp_base_ms: 5.037414
+pnp_per_mmatch_iteration_ms: 9.069748
 settings:
 - num_prior_frames: 10
-  epsilon: 3.0
-  resize_max: 640
-  max_keypoints: 2000
-  max_places: 0
-  pose_iterations: 10000
-  prior_overlap: false
-  recall: 0.875
-  keypoints: 1504.5
-  working_mpixels: 0.3072
-  places_tried: 1.0
-  place_points: 5457.5
-  matches: 753.0
-  pose_iterations_run: 250.0
-  total_ms: 462.289
-- num_prior_frames: 5
-  epsilon: 3.0
-  resize_max: 640
-  max_keypoints: 2000
-  max_places: 0
-  pose_iterations: 10000
-  prior_overlap: false
-  recall: 0.825
-  keypoints: 1504.5
-  working_mpixels: 0.3072
-  places_tried: 1.0
-  place_points: 3550.0
-  matches: 703.5
-  pose_iterations_run: 250.0
-  total_ms: 336.308
-- num_prior_frames: 20
   epsilon: 3.0
   resize_max: 640
   max_keypoints: 2000
@@ -75,10 +46,40 @@ settings:
   keypoints: 1504.5
   working_mpixels: 0.3072
   places_tried: 1.0
-  place_points: 9177.0
-  matches: 806.0
-  pose_iterations_run: 250.0
-  total_ms: 440.852
+  place_points: 7750.0
+  matches: 751.0
+  pose_iterations_run: 1000.0
+  total_ms: 688.855
+- num_prior_frames: 5
+  epsilon: 3.0
+  resize_max: 640
+  max_keypoints: 2000
+  max_places: 0
+  pose_iterations: 10000
+  prior_overlap: false
+  recall: 0.85
+  keypoints: 1504.5
+  working_mpixels: 0.3072
+  places_tried: 1.0
+  place_points: 7117.5
+  matches: 685.5
+  pose_iterations_run: 1000.0
+  total_ms: 510.291
+- num_prior_frames: 20
+  epsilon: 3.0
+  resize_max: 640
+  max_keypoints: 2000
+  max_places: 0
+  pose_iterations: 10000
+  prior_overlap: false
+  recall: 0.95
+  keypoints: 1504.5
+  working_mpixels: 0.3072
+  places_tried: 1.0
+  place_points: 10665.5
+  matches: 809.5
+  pose_iterations_run: 1000.0
+  total_ms: 563.834
 - num_prior_frames: 10
   epsilon: 0.5
   resize_max: 640
@@ -86,14 +87,14 @@ settings:
   max_places: 0
   pose_iterations: 10000
   prior_overlap: false
-  recall: 0.875
+  recall: 0.925
   keypoints: 1504.5
   working_mpixels: 0.3072
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 753.0
-  pose_iterations_run: 250.0
-  total_ms: 361.828
+  place_points: 7750.0
+  matches: 751.0
+  pose_iterations_run: 1000.0
+  total_ms: 467.351
 - num_prior_frames: 10
   epsilon: 9.0
   resize_max: 640
@@ -101,14 +102,14 @@ settings:
   max_places: 0
   pose_iterations: 10000
   prior_overlap: false
-  recall: 0.875
+  recall: 0.925
   keypoints: 1504.5
   working_mpixels: 0.3072
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 753.0
-  pose_iterations_run: 250.0
-  total_ms: 373.913
+  place_points: 7750.0
+  matches: 751.0
+  pose_iterations_run: 1000.0
+  total_ms: 486.847
 - num_prior_frames: 10
   epsilon: 3.0
   resize_max: 640
@@ -116,14 +117,14 @@ settings:
   max_places: 0
   pose_iterations: 10000
   prior_overlap: false
-  recall: 0.875
+  recall: 0.925
   keypoints: 1000.0
   working_mpixels: 0.3072
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 579.0
-  pose_iterations_run: 250.0
-  total_ms: 333.029
+  place_points: 7750.0
+  matches: 580.0
+  pose_iterations_run: 1000.0
+  total_ms: 404.995
 - num_prior_frames: 10
   epsilon: 3.0
   resize_max: 480
@@ -131,14 +132,14 @@ settings:
   max_places: 0
   pose_iterations: 10000
   prior_overlap: false
-  recall: 0.875
+  recall: 0.925
   keypoints: 1162.0
   working_mpixels: 0.1728
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 657.5
-  pose_iterations_run: 250.0
-  total_ms: 297.393
+  place_points: 7750.0
+  matches: 643.0
+  pose_iterations_run: 1000.0
+  total_ms: 372.961
 - num_prior_frames: 10
   epsilon: 3.0
   resize_max: 320
@@ -146,14 +147,14 @@ settings:
   max_places: 0
   pose_iterations: 10000
   prior_overlap: false
-  recall: 0.875
+  recall: 0.925
   keypoints: 690.0
   working_mpixels: 0.0768
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 423.5
-  pose_iterations_run: 250.0
-  total_ms: 239.615
+  place_points: 7750.0
+  matches: 449.0
+  pose_iterations_run: 1000.0
+  total_ms: 291.588
 - num_prior_frames: 10
   epsilon: 3.0
   resize_max: 640
@@ -161,14 +162,14 @@ settings:
   max_places: 1
   pose_iterations: 10000
   prior_overlap: false
-  recall: 0.65
+  recall: 0.7
   keypoints: 1504.5
   working_mpixels: 0.3072
   places_tried: 1.0
-  place_points: 3662.0
-  matches: 532.5
-  pose_iterations_run: 250.0
-  total_ms: 345.296
+  place_points: 3937.0
+  matches: 527.0
+  pose_iterations_run: 1000.0
+  total_ms: 433.377
 - num_prior_frames: 10
   epsilon: 3.0
   resize_max: 640
@@ -176,14 +177,14 @@ settings:
   max_places: 0
   pose_iterations: 1000
   prior_overlap: false
-  recall: 0.875
+  recall: 0.925
   keypoints: 1504.5
   working_mpixels: 0.3072
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 753.0
-  pose_iterations_run: 250.0
-  total_ms: 385.785
+  place_points: 7750.0
+  matches: 751.0
+  pose_iterations_run: 1000.0
+  total_ms: 557.913
 - num_prior_frames: 5
   epsilon: 9.0
   resize_max: 480
@@ -191,14 +192,14 @@ settings:
   max_places: 1
   pose_iterations: 1000
   prior_overlap: false
-  recall: 0.6
+  recall: 0.625
   keypoints: 1000.0
   working_mpixels: 0.1728
   places_tried: 1.0
-  place_points: 2555.0
-  matches: 484.5
-  pose_iterations_run: 250.0
-  total_ms: 239.289
+  place_points: 3819.0
+  matches: 482.5
+  pose_iterations_run: 1000.0
+  total_ms: 323.018
 - num_prior_frames: 5
   epsilon: 9.0
   resize_max: 320
@@ -206,14 +207,14 @@ settings:
   max_places: 1
   pose_iterations: 1000
   prior_overlap: false
-  recall: 0.6
+  recall: 0.625
   keypoints: 690.0
   working_mpixels: 0.0768
   places_tried: 1.0
-  place_points: 2555.0
-  matches: 349.0
-  pose_iterations_run: 250.0
-  total_ms: 195.319
+  place_points: 3819.0
+  matches: 326.0
+  pose_iterations_run: 1000.0
+  total_ms: 296.03
 - num_prior_frames: 5
   epsilon: 9.0
   resize_max: 240
@@ -225,10 +226,10 @@ settings:
   keypoints: 477.5
   working_mpixels: 0.0432
   places_tried: 1.0
-  place_points: 2555.0
-  matches: 248.5
-  pose_iterations_run: 250.0
-  total_ms: 162.372
+  place_points: 3819.0
+  matches: 245.5
+  pose_iterations_run: 500.0
+  total_ms: 234.093
 - num_prior_frames: 10
   epsilon: 3.0
   resize_max: 320
@@ -236,14 +237,14 @@ settings:
   max_places: 0
   pose_iterations: 10000
   prior_overlap: true
-  recall: 0.875
+  recall: 0.925
   keypoints: 690.0
   working_mpixels: 0.0768
   places_tried: 1.0
-  place_points: 5457.5
-  matches: 430.5
-  pose_iterations_run: 250.0
-  total_ms: 229.572
+  place_points: 7750.0
+  matches: 449.0
+  pose_iterations_run: 1000.0
+  total_ms: 290.811
 - num_prior_frames: 5
   epsilon: 9.0
   resize_max: 240
@@ -251,11 +252,11 @@ settings:
   max_places: 1
   pose_iterations: 500
   prior_overlap: true
-  recall: 0.6
+  recall: 0.625
   keypoints: 477.5
   working_mpixels: 0.0432
   places_tried: 1.0
-  place_points: 2555.0
-  matches: 219.5
-  pose_iterations_run: 250.0
-  total_ms: 160.822
+  place_points: 3819.0
+  matches: 244.5
+  pose_iterations_run: 500.0
+  total_ms: 206.613
