@@ -125,6 +125,39 @@ def build_map_from_bag(
     return built, stats
 
 
+def write_bag_images(bag, image_topic: str, folder, every_s: float, camera_info_topic=None, camera=None, max_pixels=None) -> tuple:
+    """The images of a bag without poses for structure from motion (``map build --bag ... --sfm``):
+    one frame every ``every_s`` seconds of header stamps (a 30 Hz topic must not become 30 images
+    a second), decoded and undistorted, written losslessly into ``folder`` as ``<stamp>.png``.
+    Returns ``(names, camera, source)``: the undistorted camera every image has (held fixed by the
+    mapper) and what was read."""
+    from .formats.rosbag import Bag, BagFrames
+    from .images import DEFAULT_MAX_IMAGE_PIXELS
+
+    bag = Bag(bag)
+    stream = BagFrames(bag, image_topic, camera_info_topic, camera, None, max_pixels=max_pixels or DEFAULT_MAX_IMAGE_PIXELS, lazy=True)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    names, last, seen = [], None, 0
+    for frame in stream:
+        seen += 1
+        if last is not None and frame.stamp - last < every_s:
+            continue
+        frame = stream.decode(frame)
+        if frame.image is None:
+            log.warning(f"{bag.path}: frame {frame.index} skipped ({frame.problem})")
+            continue
+        name = f"{frame.stamp_ns // 1_000_000:013d}.png"  # millisecond stamps: name order is time order
+        path = folder / name
+        if not cv2.imwrite(str(path), frame.image):
+            raise OSError(f"{path}: cannot write an image")
+        names.append(name)
+        last = frame.stamp
+    source = {"bag": str(bag.path), "image_topic": image_topic, "camera_info_topic": stream.camera_info_topic}
+    source.update(frames=seen, images=len(names), every_s=float(every_s), truncated=bag.truncated or None)
+    return names, stream.camera, source
+
+
 def build_map_from_trajectory(
     images_dir,
     trajectory,

@@ -839,6 +839,9 @@ def add_arguments(p) -> None:
     """``hierloc map build``'s SfM options (the verb's hook in :mod:`hierloc.cli`)."""
     g = p.add_argument_group("structure from motion (--sfm: no poses; extra [sfm], pycolmap)")
     g.add_argument("--sfm", action="store_true", help="reconstruct the poses from --images alone (pycolmap's incremental mapper)")
+    g.add_argument(
+        "--sfm-every", type=float, default=0.5, metavar="S", help="--bag ... --sfm: one image every S seconds of the topic (default 0.5)"
+    )
     g.add_argument("--single-camera", action="store_true", help="unknown intrinsics shared by every image, refined (the default)")
     g.add_argument("--camera-per-image", action="store_true", help="unknown intrinsics, one camera per image (mixed cameras)")
     g.add_argument("--sequential", type=int, default=0, metavar="K", help="also match each image with the K next in name order")
@@ -892,6 +895,8 @@ def _check_arguments(args) -> None:
         raise SfmError("--single-camera (unknown, shared intrinsics) excludes --camera, --calibration and --camera-per-image")
     if args.camera and args.calibration:
         raise SfmError("give the known intrinsics once: --camera or --calibration")
+    if not args.sfm_every > 0:
+        raise SfmError(f"--sfm-every {args.sfm_every}: must be > 0 seconds")
     if args.align_max_error is not None and not args.align_max_error > 0:
         raise SfmError(f"--align-max-error {args.align_max_error}: must be > 0")
 
@@ -911,6 +916,19 @@ def cmd_build_sfm(args) -> int:
     import_pycolmap()  # before any work: the message names the extra
     camera = camera_from_args(args.camera, args.calibration) if (args.camera or args.calibration) else None
     check_can_save(args.out)
+    images, bag_source = args.images, None
+    if args.bag:  # a bag without poses (issue 21 item 5): its images, one every --sfm-every seconds
+        from .recording import write_bag_images
+
+        if not args.image_topic or args.images or args.poses:
+            raise SfmError("--bag ... --sfm: give --image-topic, and neither --images nor --poses (the poses are what SfM finds)")
+        images = Path(args.work or default_work_dir(args.out)) / "images"
+        profile = load_profile(args.profile)
+        _, camera, bag_source = write_bag_images(
+            args.bag, args.image_topic, images, args.sfm_every, args.camera_info_topic, camera, profile.features.max_image_pixels
+        )
+    elif not args.images:
+        raise SfmError("--sfm: give --images DIR (or --bag BAG --image-topic T)")
     options = SfmOptions(
         camera=camera,
         camera_per_image=args.camera_per_image,
@@ -928,10 +946,12 @@ def cmd_build_sfm(args) -> int:
         units=args.units,
         retrieval=not args.no_retrieval,
     )
-    models = build_sfm_maps(args.images, load_profile(args.profile), options, out=args.out)
+    models = build_sfm_maps(images, load_profile(args.profile), options, out=args.out)
     for index, model in enumerate(models):
         path = model_out_path(args.out, index)
         check_can_save(path)
+        if bag_source is not None:
+            model.map.metadata["source"] = bag_source
         model.map.save(path)
         print_report(model.report, path)
     return 0

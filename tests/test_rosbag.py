@@ -725,3 +725,42 @@ def test_serve_from_a_bag_stamps_every_record(tmp_path, small_bag, kitti_map, ru
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["stamp"] for r in records] == pytest.approx([100.0, 100.5, 101.0])
     assert sum(r["success"] for r in records) >= 2
+
+
+# --- a bag without poses, for structure from motion (issue 21 item 5) ---------------------------
+def _sfm_bag(tmp_path, dataset, count=6, period=S // 10):
+    """A ROS 1 bag of ``count`` templering frames ``period`` ns apart, with their camera_info."""
+    root = dataset("templering")
+    frames = colmap_dataset_frames(root)[:count]
+    path = bag_path(tmp_path, "ros1", "walk")
+    writer = BagWriter(path, "ros1")
+    for i, (name, _, camera) in enumerate(frames):
+        stamp = 100 * S + i * period
+        writer.camera_info(INFO, stamp, camera.width, camera.height, ros_K(camera))
+        writer.image(TOPIC, stamp, read_image(root / "images" / name), "mono8")
+    writer.close()
+    return path, root, frames
+
+
+def test_bag_images_for_sfm_one_every_interval_with_the_bag_camera(tmp_path, dataset):
+    from hierloc.recording import write_bag_images
+
+    path, root, frames = _sfm_bag(tmp_path, dataset)
+    names, camera, source = write_bag_images(path, TOPIC, tmp_path / "images", 0.25)
+    # frames at 0.0, 0.1, ..., 0.5 s: one every 0.25 s of stamps takes 0.0, 0.3 (0.1 and 0.2 are too close), 0.6 -> 0, 3
+    assert names == ["0000000100000.png", "0000000100300.png"] and sorted(names) == names
+    assert source["frames"] == 6 and source["images"] == 2 and source["every_s"] == 0.25
+    np.testing.assert_allclose(camera.params, frames[0][2].params)  # the camera_info's K, back in hierloc pixels
+    for name, (frame_name, _, _) in zip(names, [frames[0], frames[3]]):
+        np.testing.assert_array_equal(read_image(tmp_path / "images" / name), read_image(root / "images" / frame_name))
+
+
+def test_bag_sfm_arguments_refused_before_any_work(tmp_path, dataset, run_hierloc):
+    pytest.importorskip("pycolmap")
+    path, _, _ = _sfm_bag(tmp_path, dataset, count=2)
+    status, _, err = run_hierloc("map", "build", "--bag", str(path), "--sfm", "--out", str(tmp_path / "m"))
+    assert status == 2 and "--bag ... --sfm: give --image-topic" in err
+    status, _, err = run_hierloc(
+        "map", "build", "--bag", str(path), "--image-topic", TOPIC, "--sfm", "--sfm-every", "0", "--out", str(tmp_path / "m")
+    )
+    assert status == 2 and "--sfm-every 0" in err and not (tmp_path / "m").exists()

@@ -322,3 +322,36 @@ def test_positions_from_csv_tum_and_colmap(tmp_path, dataset):
     with pytest.raises(SfmError, match="bad.csv:2"):
         read_positions(bad, [])
     assert len(read_positions(dataset("templering") / "map", [])) == 23
+
+
+@pytest.mark.slow
+def test_a_bag_without_poses_becomes_an_sfm_map(dataset, tmp_path, run_hierloc):
+    """``map build --bag B --image-topic T --sfm`` (item 5): the bag's images, one every
+    ``--sfm-every`` seconds, with the bag's camera held fixed; 8 herzjesu views 0.5 s apart."""
+    if not HAVE_PYCOLMAP:
+        pytest.skip("pycolmap (the [sfm] extra, x86_64 only) is not installed")
+    pytest.importorskip("rosbags")
+    from helpers import BagWriter
+
+    from hierloc.geometry import Camera
+    from hierloc.images import read_image
+    from hierloc.map import Map
+
+    camera, root = Camera.from_string(CAMERA), dataset("herzjesu")
+    K = camera.K.copy()
+    K[:2, 2] -= 0.5  # ROS: the top-left pixel's centre at 0
+    writer = BagWriter(tmp_path / "walk.bag", "ros1")
+    for i, name in enumerate(MAP_IMAGES[:8]):
+        stamp = 10**11 + i * 5 * 10**8
+        writer.camera_info("/cam/camera_info", stamp, camera.width, camera.height, K)
+        writer.image("/cam/image_raw", stamp, read_image(root / "images" / name), "mono8")
+    writer.close()
+    out = tmp_path / "walk"
+    status, stdout, err = run_hierloc(
+        "map", "build", "--bag", str(tmp_path / "walk.bag"), "--image-topic", "/cam/image_raw", "--sfm", "--out", str(out)
+    )
+    assert status == 0, err
+    built = Map.load(out)
+    assert built.metadata["sfm"]["registered"] >= 7 and built.metadata["sfm"]["images"] == 8
+    assert built.metadata["source"]["bag"].endswith("walk.bag") and built.units == "arbitrary"
+    assert built.metadata["sfm"]["camera"] == "known (fixed)"
