@@ -67,7 +67,6 @@ def _print_build_stats(stats: dict, out) -> None:
 
 def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
-    from .config import load_profile
     from .map import check_can_save
 
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
@@ -78,7 +77,7 @@ def cmd_map_build(args) -> int:
     if args.bag or args.trajectory:  # a recording (issue 20): keyframes chosen from the stream
         from .recording import build_from_args
 
-        built, stats = build_from_args(args, load_profile(args.profile))
+        built, stats = build_from_args(args, _build_profile(args))
     elif not args.colmap or not args.images:
         raise ValueError(
             "map build: give --colmap MODEL --images DIR (known poses), --bag BAG --image-topic T --poses ..., "
@@ -86,15 +85,23 @@ def cmd_map_build(args) -> int:
         )
     else:
         built, stats = build_map_from_colmap(
-            args.colmap, args.images, load_profile(args.profile), units=args.units or "metres", retrieval=not args.no_retrieval
+            args.colmap, args.images, _build_profile(args), units=args.units or "metres", retrieval=not args.no_retrieval
         )
     built.save(args.out)
     _print_build_stats(stats, args.out)
     return 0
 
 
-def cmd_map_import_colmap(args) -> int:
+def _build_profile(args):
+    """``--profile`` with ``--freak``: the paper's Direct+FREAK baseline needs FREAK per point, which
+    drops the points FREAK cannot describe: an evaluation map's option, never a production map's."""
     from .config import load_profile
+
+    profile = load_profile(args.profile)
+    return profile.replace(build={"freak": True}) if getattr(args, "freak", False) else profile
+
+
+def cmd_map_import_colmap(args) -> int:
     from .import_colmap import import_colmap
     from .map import check_can_save
 
@@ -103,7 +110,7 @@ def cmd_map_import_colmap(args) -> int:
         args.sparse,
         args.database,
         args.images,
-        load_profile(args.profile),
+        _build_profile(args),
         units=args.units,
         retrieval=not args.no_retrieval,
         database_descriptors=args.database_descriptors,
@@ -230,6 +237,12 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
     p.add_argument("--units", default=None, help="units of the poses (default: metres; --sfm: arbitrary unless --align)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
+    p.add_argument(
+        "--freak",
+        action="store_true",
+        help="also describe every point with FREAK for hierloc evaluate's Direct+FREAK baseline (an evaluation map: "
+        "points FREAK cannot describe are dropped)",
+    )
     from .recording import add_bag_arguments, add_trajectory_arguments
     from .sfm import add_arguments as add_sfm_arguments  # light: pycolmap is imported when --sfm runs
 
@@ -246,6 +259,12 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--units", default="unknown", help="units of the reconstruction")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
+    p.add_argument(
+        "--freak",
+        action="store_true",
+        help="also describe every point with FREAK for hierloc evaluate's Direct+FREAK baseline (an evaluation map: "
+        "points FREAK cannot describe are dropped)",
+    )
     p.add_argument(
         "--database-descriptors",
         default="sift",

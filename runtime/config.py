@@ -392,7 +392,7 @@ class BuildConfig:
     refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
     max_points_per_track: int = _num(3, 0, 100)  # points per track from its best two-view samples; 0: one DLT over all
     triangulation_samples: int = _num(100, 1, 100000)  # two-view samples tried per point (all pairs below this)
-    freak: bool = True  # FREAK per point (points_freak), for the Direct+FREAK baseline
+    freak: bool = False  # FREAK per point (points_freak): evaluation maps of the Direct+FREAK baseline only (map build --freak)
     observation_descriptors: bool = True  # every observation's descriptor (keyframe_obs_descriptor), for matching.descriptors: observations
     # XFeat only: each point also described with its keyframes shrunk by these factors (docs/DECISIONS.md)
     descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})

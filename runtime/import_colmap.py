@@ -31,7 +31,7 @@ def import_colmap(
     profile: Profile | None = None,
     units: str = "unknown",
     retrieval: bool = True,
-    freak: bool = True,
+    freak: bool | None = None,
     database_descriptors: str = "sift",
     features: dict | None = None,
     local_descriptor: dict | None = None,
@@ -51,12 +51,14 @@ def import_colmap(
     database cannot hold), and ``local_descriptor`` the map's record of them."""
     if database_descriptors not in ("sift", "rootsift"):
         raise ValueError(f"import_colmap: database_descriptors must be sift or rootsift, got {database_descriptors!r}")
+    profile = profile or load_profile("default")
+    if freak is None:  # the profile's build.freak: off for production maps (issue 17)
+        freak = bool(profile.build.freak) and profile.features.kind == "sift"
     if freak and images_dir is None:
         raise ValueError("import_colmap: FREAK descriptors need the images (images_dir), or pass freak=False")
     if retrieval and images_dir is None:
         raise ValueError("import_colmap: global descriptors need the images (images_dir), or pass retrieval=False")
     started = time.perf_counter()
-    profile = profile or load_profile("default")
     model = read_model(sparse_dir)
     from .inputs import inside_folder
 

@@ -254,7 +254,7 @@ def test_single_keyframe_gives_an_empty_map(tmp_path):
     assert (m.num_keyframes, m.num_points, stats["pairs"]) == (1, 0, 0)
     m.save(tmp_path / "map")
     loaded = Map.load(tmp_path / "map", verify=True)
-    assert loaded.num_points == 0 and loaded.points_freak.shape == (0, 64)
+    assert loaded.num_points == 0 and not loaded.has("points_freak")  # production maps carry no FREAK (build.freak)
     assert loaded.metadata["build"]["stats"]["median_reprojection_error_px"] is None
 
 
@@ -293,7 +293,10 @@ def test_synthetic_room_points_lie_on_its_planes(tmp_path):
 @pytest.fixture(scope="module")
 def herzjesu_build(dataset):
     root = dataset("herzjesu")
-    return build_map_from_colmap(root / "map", root / "images", load_profile("default"), retrieval=False, progress=False)
+    # an evaluation map (FREAK per point, build.freak): the production default has none
+    return build_map_from_colmap(
+        root / "map", root / "images", load_profile("default").replace(build={"freak": True}), retrieval=False, progress=False
+    )
 
 
 def check_built_map(m: Map, min_points: int) -> None:
@@ -302,7 +305,7 @@ def check_built_map(m: Map, min_points: int) -> None:
     assert np.median(errors) < 1.0
     assert errors.max() <= BuildConfig().max_reprojection_px + 1e-3
     assert m.track_lengths().min() >= 2
-    assert m.points_freak.shape == (m.num_points, 64)
+    assert not m.has("points_freak") or m.points_freak.shape == (m.num_points, 64)
     # every observation in front of its keyframe
     for k in range(m.num_keyframes):
         points = np.asarray(m.points_xyz)[m.keyframe_points(k)]
@@ -313,6 +316,8 @@ def check_built_map(m: Map, min_points: int) -> None:
 def test_templering_build(templering_map, capsys):
     m = Map.load(templering_map)
     check_built_map(m, TEMPLERING_MIN_POINTS)
+    # a production map: no FREAK, so no point was dropped for the Direct+FREAK baseline (issue 17)
+    assert not m.has("points_freak") and m.metadata["build"]["stats"]["points_without_freak"] == 0
     assert m.cameras[0].width == 640  # 640x480 images need no resize
     stats = m.metadata["build"]["stats"]
     assert stats["points"] == m.num_points
@@ -324,6 +329,7 @@ def test_templering_build(templering_map, capsys):
 def test_herzjesu_build(herzjesu_build, tmp_path):
     m, stats = herzjesu_build
     check_built_map(m, HERZJESU_MIN_POINTS)
+    assert m.points_freak.shape == (m.num_points, 64)  # the evaluation map: FREAK for every point kept
     assert stats["median_reprojection_error_px"] < 1.0
     assert stats["mean_track_length"] > 2.5
     # 1024x683 images, features at the query size: the stored camera is the 640-wide one
@@ -425,7 +431,7 @@ def test_import_colmap_round_trip(dataset, colmap_copy, tmp_path, run_hierloc):
     np.testing.assert_array_equal(imported.track_lengths(), original.track_lengths()[source])
     for p in range(0, imported.num_points, 97):
         np.testing.assert_array_equal(np.sort(imported.point_keyframes(p)), np.sort(original.point_keyframes(source[p])))
-    assert imported.points_freak.shape == (imported.num_points, 64)
+    assert not imported.has("points_freak")  # --freak not given: a production map
     errors = reprojection_errors(imported)
     assert np.median(errors) < 1.0
 

@@ -37,7 +37,7 @@ def _view(name: str) -> int:
 def templering(dataset):
     map_images, queries, gt = load_dataset(dataset("templering"))
     subset = [image for image in map_images if _view(image[0]) in MAP_VIEWS]
-    built, _ = build_map(subset, load_profile("default"), progress=False, retrieval=False)
+    built, _ = build_map(subset, load_profile("default").replace(build={"freak": True}), progress=False, retrieval=False)
     queries = [q for q in queries if _view(q[0]) in QUERY_VIEWS]
     images = {name: read_image(path) for name, path, _ in queries}
     return built, queries, images, gt

@@ -31,7 +31,8 @@ def small(dataset, tmp_path_factory):
     """A map with FREAK and keyframe global descriptors, its query list and ground truth."""
     root = dataset("templering")
     map_images, queries, gt = load_dataset(root)
-    built, _ = build_map([i for i in map_images if _view(i[0]) in MAP_VIEWS], load_profile("default"), progress=False, retrieval=True)
+    evaluation = load_profile("default").replace(build={"freak": True})  # FREAK for the Direct+FREAK baseline
+    built, _ = build_map([i for i in map_images if _view(i[0]) in MAP_VIEWS], evaluation, progress=False, retrieval=True)
     queries = [(name, camera) for name, _, camera in queries if _view(name) in QUERY_VIEWS]
     return built, root / "images", queries, gt
 

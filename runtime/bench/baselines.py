@@ -69,7 +69,8 @@ def dataset_map(root, map_images, profile, map=None, save_map=None, progress: bo
     started = time.perf_counter()
     source = str(map) if isinstance(map, (str, Path)) else ("given" if map is not None else "built")
     if map is None:
-        map, _ = build_map(map_images, profile, progress=progress, retrieval=True)
+        # FREAK per point for the Direct+FREAK baseline: an evaluation map (build.freak is off by default)
+        map, _ = build_map(map_images, profile.replace(build={"freak": True}), progress=progress, retrieval=True)
         if save_map:
             map.save(save_map)
     elif not isinstance(map, Map):

@@ -53,7 +53,7 @@ def _always(map) -> tuple[bool, str]:
 
 def _needs_freak(map) -> tuple[bool, str]:
     if not map.has("points_freak"):
-        return False, "the map has no points_freak (build it with FREAK: hierloc map build does by default)"
+        return False, "the map has no points_freak (build an evaluation map with FREAK: hierloc map build --freak)"
     return True, ""
 
 
