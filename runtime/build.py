@@ -45,6 +45,8 @@ instead; the ``hierloc map`` verbs are in :mod:`hierloc.cli`.
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -53,13 +55,14 @@ import cv2
 import numpy as np
 
 from .config import BuildConfig, Profile, load_profile
+from .executors import FAULT_ENV, Executor, call_task, make_executor, peak_rss_mb
 from .features import make_extractor
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
 from .geometry import Camera, invert_pose, undistort_points
 from .images import read_image
 from .log import Progress, get_logger
 from .map import Map, local_descriptor_info
-from .retrieval import add_global_descriptors
+from .retrieval import GlobalDescriptorModel, add_global_descriptors, with_global_descriptor_arrays
 from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks
 
 logger = get_logger("build")
@@ -129,14 +132,18 @@ def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_d
 def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int = 5) -> np.ndarray:
     """Per keyframe j, the fraction of keyframe i's field of view that j sees, for points far
     away (rays rotated into j, translation ignored): a scale-free overlap from poses alone."""
-    camera = cameras[i]
-    u = (np.arange(grid) + 0.5) / grid * camera.width
-    v = (np.arange(grid) + 0.5) / grid * camera.height
-    pixels = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
-    rays = np.column_stack([pixels, np.ones(len(pixels))]) @ np.linalg.inv(camera.K).T
-    world_rays = rays @ world_from_camera[i, :3, :3].T
     K = np.stack([c.K for c in cameras])
     size = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
+    return view_overlap_arrays(world_from_camera, K, size, i, grid)
+
+
+def view_overlap_arrays(world_from_camera: np.ndarray, K: np.ndarray, size: np.ndarray, i: int, grid: int = 5) -> np.ndarray:
+    """:func:`view_overlap` with the cameras as arrays: ``K`` (Kx3x3), ``size`` (Kx2: width, height)."""
+    u = (np.arange(grid) + 0.5) / grid * size[i, 0]
+    v = (np.arange(grid) + 0.5) / grid * size[i, 1]
+    pixels = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
+    rays = np.column_stack([pixels, np.ones(len(pixels))]) @ np.linalg.inv(K[i]).T
+    world_rays = rays @ world_from_camera[i, :3, :3].T
     in_j = np.einsum("jab,rb->jra", np.transpose(world_from_camera[:, :3, :3], (0, 2, 1)), world_rays)  # j x rays x 3
     uvw = np.einsum("jab,jrb->jra", K, in_j)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -397,10 +404,21 @@ def build_map(
     progress: bool = True,
     retrieval: bool = True,
     config: BuildConfig | None = None,
+    workers: int | None = 1,
+    executor: str | Executor = "local",
+    work_dir=None,
+    ray_address: str | None = None,
 ) -> tuple[Map, dict]:
     """Triangulate a map from ``[(name, image path, Camera, world_from_camera)]`` -> (Map, stats).
 
+    The stages run as tasks (:mod:`hierloc.build_graph`) on ``executor``: ``"local"`` with
+    ``workers`` processes (1: in this process; None: every core), ``"ray"`` (``ray_address``:
+    None starts a local Ray, ``"auto"`` joins a running one), or an :class:`hierloc.executors.Executor`.
+    The map is the same on any of them. ``work_dir`` keeps every finished task's result: a build
+    started again with it redoes only what is missing (a temporary folder otherwise).
     The stats count what each stage kept and each rule dropped (also in ``metadata.build.stats``)."""
+    from .build_graph import run_graph
+
     started = time.perf_counter()
     profile = profile or load_profile("default")
     config = config or profile.build
@@ -416,46 +434,115 @@ def build_map(
     scales = [float(v) for v in config.descriptor_scales]
     if scales and features_config.kind != "xfeat":
         raise ValueError("build.descriptor_scales applies to XFeat maps only (SIFT is scale-invariant already)")
+    model_info = _retrieval_model_info(profile) if retrieval else None
     stats: dict = {"keyframes": len(images)}
-    timer = _StageTimer(stats)
+    own_executor = not isinstance(executor, Executor)
+    runner = make_executor(executor, workers, ray_address, progress=progress) if own_executor else executor
+    stats.update(runner.describe())
+    try:
+        with tempfile.TemporaryDirectory(prefix="hierloc-build-") as temporary:
+            work = Path(work_dir) if work_dir is not None else Path(temporary)
+            graph = run_graph(
+                images, features_config, profile.retrieval, config, with_freak, scales, model_info is not None, runner, work, stats
+            )
+            t0 = time.perf_counter()
+            built = call_task(
+                "assembly",
+                _assemble,
+                (images, graph, extractor, features_config, config, with_freak, scales, units, stats),
+                os.environ.get(FAULT_ENV),
+            )
+    finally:
+        if own_executor:
+            runner.close()
+    if model_info is not None:
+        built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval.pca_dim)
+    stats["assembly_s"] = round(time.perf_counter() - t0, 3)
+    stats.update(runner.report(), driver_peak_rss_mb=round(peak_rss_mb(), 1))
+    return built, finish_stats(built, stats, started)
 
-    with timer("features_s"):
-        keyframes = extract_keyframes(images, extractor, with_freak, progress, scales)
-    geometry = _Geometry.of(np.stack([T for _, _, _, T in images]), keyframes)
-    with timer("matching_s"):
-        matches = pairs_and_matches(keyframes, geometry, config, progress, stats)
-    with timer("triangulation_s"):
-        observations = tracks_and_points(keyframes, geometry, matches, config, stats)
-    descriptors = point_descriptors(keyframes, observations, with_freak, scales, extractor.descriptor_dim, stats)
-    cameras, keyframe_camera = working_cameras(keyframes)
+
+def _retrieval_model_info(profile: Profile):
+    """The retrieval model's info, or None (a warning) when there is no model: the map is still
+    usable with prior ``all``."""
+    try:
+        return GlobalDescriptorModel(profile.retrieval).info
+    except FileNotFoundError as error:
+        logger.warning("no keyframe global descriptors (%s); the map is saved without them", error)
+        return None
+
+
+def _assemble(
+    images, graph, extractor, features_config, config: BuildConfig, with_freak: bool, scales: list, units: str, stats: dict
+) -> Map:
+    """Stage 6: per point the medoid descriptor (and per scale), FREAK at the best-ranked
+    observation FREAK can describe (points without one dropped: ``points_without_freak``), the map."""
+    from .build_graph import feature_dtype, gather_observations
+
+    obs = graph.observations
+    names = ("descriptors", "keypoints") + (("freak", "freak_valid") if with_freak else ()) + (("scaled",) if scales else ())
+    gathered = gather_observations(graph.feature_files, obs["obs_image"], obs["obs_keypoint"], names)
+    for name in names:  # no observations: empty arrays of the files' dtypes
+        if name not in gathered:
+            dtype, shape = feature_dtype(graph.feature_files, name)
+            gathered[name] = np.zeros((shape[0], 0, *shape[2:]) if name == "scaled" else (0, *shape[1:]), dtype=dtype)
+    obs_track, obs_image, points = obs["obs_track"], obs["obs_image"], obs["points"]
+    obs_desc, obs_xy = gathered["descriptors"], gathered["keypoints"]
+    obs_scaled = gathered.get("scaled")
+    ranks = medoid_ranks(obs_track, obs_desc, len(points))
+    freak_descriptors = None
+    stats["points_without_freak"] = 0
+    if with_freak:
+        freak_descriptors, has, obs_keep = points_freak(obs_track, ranks, gathered["freak_valid"], gathered["freak"])
+        stats["points_without_freak"] = int((~has).sum())
+        _, obs_track = renumber_points(has, obs_track)
+        obs_image, obs_xy, obs_desc, ranks, points = obs_image[obs_keep], obs_xy[obs_keep], obs_desc[obs_keep], ranks[obs_keep], points[has]
+    num_points = len(points)
+    dim = extractor.descriptor_dim
+    medoid = np.zeros(num_points, dtype=np.int64)
+    medoid[obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
+    points_descriptor = obs_desc[medoid] if num_points else np.zeros((0, dim), obs_desc.dtype)
+    scaled = None
+    if scales:
+        if with_freak:
+            obs_scaled = obs_scaled[:, obs_keep]
+        # Per scale, the medoid of the observations' descriptors at that scale.
+        scaled = np.zeros((len(scales), num_points, dim), np.float32)
+        for index in range(len(scales)):
+            scaled_ranks = medoid_ranks(obs_track, obs_scaled[index], num_points)
+            scaled[index, obs_track[scaled_ranks == 0]] = obs_scaled[index][scaled_ranks == 0]
+    cameras, keyframe_camera = working_cameras([_Working(c) for c in graph.cameras_working])
     built = Map.from_observations(
         keyframe_names=[name for name, _, _, _ in images],
         cameras=cameras,
         keyframe_camera=keyframe_camera,
-        keyframe_world_from_camera=geometry.world_from_camera,
-        points_xyz=observations.points + geometry.origin,
-        points_descriptor=descriptors["points_descriptor"],
-        obs_keyframe=observations.obs_image,
-        obs_point=observations.obs_track,
-        obs_xy=np.concatenate([kf.keypoints for kf in keyframes])[observations.obs_global],
+        keyframe_world_from_camera=np.stack([T for _, _, _, T in images]),
+        points_xyz=points + graph.origin,
+        points_descriptor=points_descriptor,
+        obs_keyframe=obs_image,
+        obs_point=obs_track,
+        obs_xy=obs_xy,
         units=units,
         metadata={
             "build": {"config": asdict(config), "features": asdict(features_config)},
             "local_descriptor": local_descriptor_info(
                 extractor.descriptor_kind,
-                extractor.descriptor_space(keyframes[0].camera.width, keyframes[0].camera.height),
+                extractor.descriptor_space(graph.cameras_working[0].width, graph.cameras_working[0].height),
                 asdict(features_config),
                 scales,
             ),
         },
-        obs_descriptor=descriptors["obs_descriptor"] if config.observation_descriptors else None,
-        points_freak=descriptors["points_freak"],
-        points_descriptor_scaled=descriptors["points_descriptor_scaled"],
+        obs_descriptor=obs_desc if config.observation_descriptors else None,
+        points_freak=freak_descriptors,
+        points_descriptor_scaled=scaled,
     )
     stats.update(map_stats(built), working_cameras=[c.to_string() for c in cameras])
-    if retrieval:
-        built = with_global_descriptors(built, [path for _, path, _, _ in images], profile)
-    return built, finish_stats(built, stats, started)
+    return built
+
+
+@dataclass
+class _Working:
+    camera: Camera
 
 
 class _StageTimer:

@@ -48,11 +48,18 @@ def _print_build_stats(stats: dict, out) -> None:
 def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
     from .config import load_profile
+    from .executors import executor_options
     from .map import check_can_save
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     built, stats = build_map_from_colmap(
-        args.colmap, args.images, load_profile(args.profile), units=args.units, retrieval=not args.no_retrieval
+        args.colmap,
+        args.images,
+        load_profile(args.profile),
+        units=args.units,
+        retrieval=not args.no_retrieval,
+        work_dir=args.work,
+        **executor_options(args),
     )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -61,6 +68,7 @@ def cmd_map_build(args) -> int:
 
 def cmd_map_import_colmap(args) -> int:
     from .config import load_profile
+    from .executors import executor_options
     from .import_colmap import import_colmap
     from .map import check_can_save
 
@@ -73,6 +81,7 @@ def cmd_map_import_colmap(args) -> int:
         units=args.units,
         retrieval=not args.no_retrieval,
         database_descriptors=args.database_descriptors,
+        **executor_options(args),
     )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -82,13 +91,16 @@ def cmd_map_import_colmap(args) -> int:
 def cmd_map_import_kapture(args) -> int:
     from .build import build_map
     from .config import load_profile
+    from .executors import executor_options
     from .formats.kapture import read_kapture, resolve_kapture_dir
     from .map import check_can_save
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     folder = resolve_kapture_dir(args.kapture, "mapping")
     images = read_kapture(folder)
-    built, stats = build_map(images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval)
+    built, stats = build_map(
+        images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval, work_dir=args.work, **executor_options(args)
+    )
     built.metadata["source"] = {"kapture": str(folder)}
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -159,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_map_verbs(verbs) -> None:
+    from .executors import add_executor_arguments
+
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
 
@@ -169,6 +183,7 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
     p.add_argument("--units", default="metres", help="units of the poses (default: metres)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
+    add_executor_arguments(p)
     p.set_defaults(func=cmd_map_build)
 
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")
@@ -185,6 +200,7 @@ def _add_map_verbs(verbs) -> None:
         choices=["sift", "rootsift"],
         help="what database.db holds: sift (hierloc/OpenCV) or rootsift (COLMAP's own extractor, L1_ROOT)",
     )
+    add_executor_arguments(p, work=False)
     p.set_defaults(func=cmd_map_import_colmap)
 
     p = map_verbs.add_parser("import-kapture", help="triangulate a map from a kapture dataset (rigs, trajectories)")
@@ -192,6 +208,7 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--out", required=True, help="map directory to write")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
+    add_executor_arguments(p)
     p.set_defaults(func=cmd_map_import_kapture)
 
     p = map_verbs.add_parser("info", help="print a map's summary")

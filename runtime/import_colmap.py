@@ -8,19 +8,21 @@ descriptor is computed from the images (as :mod:`hierloc.build` does).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from .build import finish_stats, map_stats, renumber_points, with_global_descriptors
+from .build import _retrieval_model_info, finish_stats, map_stats, renumber_points
 from .build import points_freak as shared_points_freak
 from .config import Profile, load_profile
+from .executors import Task, make_executor
 from .features import root_sift
 from .formats.colmap import ColmapError, read_database, read_model
 from .freak import FREAK_BYTES, compute_freak, create_freak
 from .images import read_image
 from .map import Map
+from .retrieval import with_global_descriptor_arrays
 from .triangulation import medoid_ranks
 
 
@@ -33,6 +35,9 @@ def import_colmap(
     retrieval: bool = True,
     freak: bool = True,
     database_descriptors: str = "sift",
+    workers: int | None = 1,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> tuple[Map, dict]:
     """A map from a COLMAP reconstruction: its cameras, poses, 3D points and tracks; keypoints
     and descriptors from ``database.db``. Keypoints stay at the model's camera resolution.
@@ -41,7 +46,8 @@ def import_colmap(
     ``rootsift`` (COLMAP's own extractor normalises with L1_ROOT by default, x512 in uint8: the
     quantisation of :func:`hierloc.features.root_sift`). SIFT is converted when the profile uses
     RootSIFT; RootSIFT for a SIFT profile is refused (it cannot be undone). Every observation's
-    descriptor is kept (``keyframe_obs_descriptor``)."""
+    descriptor is kept (``keyframe_obs_descriptor``). The per-image work (FREAK, global descriptors)
+    runs as tasks on ``executor`` with ``workers`` (:mod:`hierloc.executors`, as ``build_map``)."""
     if database_descriptors not in ("sift", "rootsift"):
         raise ValueError(f"import_colmap: database_descriptors must be sift or rootsift, got {database_descriptors!r}")
     if freak and images_dir is None:
@@ -62,8 +68,10 @@ def import_colmap(
     ranks = medoid_ranks(obs.point, obs_desc, len(point_ids))
     points_freak = None
     without_freak = 0
+    model_info = _retrieval_model_info(profile) if retrieval else None
+    per_image = _per_image(obs, db_rows, images_dir, profile, freak, model_info is not None, make_executor(executor, workers, ray_address))
     if freak:
-        obs_freak, obs_valid = _observation_freak(obs, db_rows, Path(images_dir), profile.features.max_image_pixels)
+        obs_freak, obs_valid = _observation_freak(obs, db_rows, per_image)
         points_freak, has, obs_keep = shared_points_freak(obs.point, ranks, obs_valid, obs_freak)
         without_freak = int((~has).sum())
         _, obs.point = renumber_points(has, obs.point)
@@ -90,8 +98,9 @@ def import_colmap(
         obs_descriptor=obs_desc,
         points_freak=points_freak,
     )
-    if retrieval:
-        built = with_global_descriptors(built, [Path(images_dir) / name for name in built.keyframe_names], profile)
+    if model_info is not None:
+        descriptors = np.stack([result["global_descriptor"] for result in per_image]).astype(np.float32)
+        built = with_global_descriptor_arrays(built, descriptors, model_info, profile.retrieval.pca_dim)
     stats = {"keyframes": built.num_keyframes, **map_stats(built), "points_without_freak": without_freak}
     return built, finish_stats(built, stats, started)
 
@@ -165,14 +174,45 @@ def _observation_descriptors(obs: _ModelObservations, db_rows, root: bool, datab
     return root_sift(obs_desc) if root and database_descriptors == "sift" else obs_desc
 
 
-def _observation_freak(obs: _ModelObservations, db_rows, images_dir: Path, max_image_pixels) -> tuple[np.ndarray, np.ndarray]:
+def _observation_freak(obs: _ModelObservations, db_rows, per_image: list) -> tuple[np.ndarray, np.ndarray]:
     """FREAK at every observation's keypoint, computed on its image: (descriptors, valid)."""
-    extractor = create_freak()
     obs_freak = np.zeros((len(obs.point), FREAK_BYTES), dtype=np.uint8)
     obs_valid = np.zeros(len(obs.point), dtype=bool)
-    for k, row in enumerate(db_rows):
+    for k in range(len(db_rows)):
         mine = obs.of_keyframe[k]
         if len(mine):
-            image = read_image(images_dir / row.name, max_image_pixels)
-            obs_freak[mine], obs_valid[mine] = compute_freak(extractor, image, obs.xy[mine], row.sizes[obs.keypoint[mine]])
+            obs_freak[mine], obs_valid[mine] = per_image[k]["freak"], per_image[k]["freak_valid"]
     return obs_freak, obs_valid
+
+
+def _per_image(obs: _ModelObservations, db_rows, images_dir, profile: Profile, freak: bool, retrieval: bool, executor) -> list:
+    """Per keyframe, the work on its image as a task (:mod:`hierloc.executors`): FREAK at its
+    observations' keypoints, its global descriptor."""
+    if not (freak or retrieval):
+        return [{} for _ in db_rows]
+    accelerator = replace(profile.retrieval, threads=1) if retrieval else None
+    tasks = []
+    for k, row in enumerate(db_rows):
+        mine = obs.of_keyframe[k]
+        xy, sizes = (obs.xy[mine], row.sizes[obs.keypoint[mine]]) if freak and len(mine) else (None, None)
+        path = str(Path(images_dir) / row.name)
+        tasks.append(Task(f"image:{row.name}", colmap_image_task, (path, xy, sizes, profile.features.max_image_pixels, accelerator)))
+    with executor:
+        return executor.run("images", tasks)
+
+
+def colmap_image_task(path: str, xy, sizes, max_image_pixels: int, accelerator) -> dict:
+    """One keyframe's image: FREAK at ``xy`` (None: none), the global descriptor (``accelerator``:
+    the retrieval settings; None: none)."""
+    from .build_graph import _cached
+
+    out = {}
+    if xy is not None:
+        image = read_image(Path(path), max_image_pixels)
+        out["freak"], out["freak_valid"] = compute_freak(_cached("freak", None, create_freak), image, xy, sizes)
+    if accelerator is not None:
+        from .retrieval import GlobalDescriptorModel
+
+        model = _cached("retrieval", accelerator, lambda: GlobalDescriptorModel(accelerator))
+        out["global_descriptor"] = np.array(model(read_image(Path(path))), dtype=np.float32)
+    return out

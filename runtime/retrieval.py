@@ -190,14 +190,22 @@ def add_global_descriptors(map, image_paths: list, profile: Profile, model: Glob
     descriptors = np.empty((len(image_paths), model.dim), np.float32)
     for i, path in enumerate(image_paths):
         descriptors[i] = model(read_image(path))
-    mean, components = fit_pca(descriptors, profile.retrieval.pca_dim)
+    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval.pca_dim)
+
+
+def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, pca_dim: int):
+    """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA and
+    ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once the descriptors exist)."""
+    if len(descriptors) != map.num_keyframes:
+        raise ValueError(f"with_global_descriptor_arrays: {len(descriptors)} descriptors for {map.num_keyframes} keyframes")
+    mean, components = fit_pca(descriptors, pca_dim)
     result = map.with_arrays(
         keyframe_global_descriptors=descriptors,
         pca_mean=mean,
         pca_components=components,
         keyframe_global_pca=project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32),
     )
-    result.metadata["global_descriptor"] = model.info.map_metadata(components.shape[1])
+    result.metadata["global_descriptor"] = info.map_metadata(components.shape[1])
     return result
 
 
