@@ -405,18 +405,22 @@ def _ray_call(name, fn, args, fault_spec):
 
 def make_executor(executor: str = "local", workers: int | None = None, address: str | None = None, retries: int = 2, progress: bool = True):
     """The executor for ``--executor``/``--workers``/``--ray-address`` (``workers`` None: every core)."""
-    if executor not in EXECUTORS:
-        raise ValueError(f"--executor: must be one of {', '.join(EXECUTORS)}, got {executor!r}")
-    if workers is not None and int(workers) < 1:
-        raise ValueError(f"--workers: must be >= 1, got {workers}")
-    if address and executor != "ray":
-        raise ValueError("--ray-address needs --executor ray")
+    check_options(executor, workers, address)
     workers = default_workers() if workers is None else int(workers)
     if executor == "ray":
         return RayExecutor(workers, address, retries, progress)
     if workers == 1:
         return SerialExecutor(1, retries, progress)
     return PoolExecutor(workers, retries, progress)
+
+
+def check_options(executor: str, workers: int | None, address: str | None) -> None:
+    if executor not in EXECUTORS:
+        raise ValueError(f"--executor: must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if workers is not None and int(workers) < 1:
+        raise ValueError(f"--workers: must be >= 1, got {workers}")
+    if address and executor != "ray":
+        raise ValueError("--ray-address needs --executor ray")
 
 
 def add_executor_arguments(parser, work: bool = True) -> None:
@@ -435,5 +439,7 @@ def add_executor_arguments(parser, work: bool = True) -> None:
 
 
 def executor_options(args) -> dict:
-    """The keyword arguments of ``build_map`` / ``import_colmap`` from those options."""
+    """The keyword arguments of ``build_map`` / ``import_colmap`` from those options (checked
+    before any input is read)."""
+    check_options(args.executor, args.workers, args.ray_address)
     return {"workers": args.workers, "executor": args.executor, "ray_address": args.ray_address}
