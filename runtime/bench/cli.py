@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, budget, compare, features, localizer, results, retrieval, sequence, stream
+from . import baselines, budget, build_scale, compare, features, localizer, results, retrieval, sequence, stream
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_parsers(verbs)
     features.add_parsers(verbs)
     sequence.add_parsers(verbs)
+    build_scale.add_parsers(verbs)
     return parser
 
 
