@@ -38,6 +38,11 @@
 8. keyframe global descriptors via ``hierloc.retrieval.add_global_descriptors`` when that
    module and its model are available (a warning, and a map without them, otherwise).
 
+``build_map`` runs these steps as the tasks of :mod:`hierloc.build_graph` (per image, per pair,
+per chunk of tracks) on an executor of :mod:`hierloc.executors` (in-process, a process pool, Ray),
+with results in a work directory that makes a build resumable; the map is the same on any of them.
+The in-memory functions here (``extract_keyframes``, ``pairs_and_matches``, ``tracks_and_points``,
+``point_descriptors``) do the same steps in one process; the tests compare against them.
 Tracks and triangulation (4-5) live in :mod:`hierloc.triangulation`, FREAK (7) in
 :mod:`hierloc.freak`; :mod:`hierloc.import_colmap` converts an existing COLMAP reconstruction
 instead; the ``hierloc map`` verbs are in :mod:`hierloc.cli`.
@@ -436,6 +441,8 @@ def build_map(
         raise ValueError("build.descriptor_scales applies to XFeat maps only (SIFT is scale-invariant already)")
     model_info = _retrieval_model_info(profile) if retrieval else None
     stats: dict = {"keyframes": len(images)}
+    if ray_address and work_dir is None:
+        logger.warning("--ray-address without --work: tasks on other machines cannot read this machine's temporary folder")
     own_executor = not isinstance(executor, Executor)
     runner = make_executor(executor, workers, ray_address, progress=progress) if own_executor else executor
     stats.update(runner.describe())
