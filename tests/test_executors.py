@@ -177,3 +177,33 @@ def test_killed_build_resumes_from_its_work_dir(dataset, few_images, reference, 
     assert hashes == reference[0]
     stats = json.loads((tmp_path / "map" / "manifest.json").read_text())["metadata"]["build"]["stats"]
     assert stats["tasks_features_reused"] == NUM_IMAGES and stats["tasks_match_reused"] == 0
+
+
+def test_task_graph_gives_the_in_memory_build(few_images, monkeypatch):
+    """The graph (triangulation in chunks of 100 tracks here) against the one-process functions of
+    hierloc.build: the same points, descriptors and FREAK, bit for bit."""
+    import numpy as np
+
+    import hierloc.build_graph
+    from hierloc.build import _Geometry, extract_keyframes, pairs_and_matches, point_descriptors, tracks_and_points
+    from hierloc.config import load_profile
+    from hierloc.features import make_extractor
+
+    monkeypatch.setattr(hierloc.build_graph, "TRACKS_PER_CHUNK", 100)
+    built, stats = build_map(few_images, progress=False, workers=1, retrieval=False)
+    assert stats["tasks_triangulate"] > 5
+    profile = load_profile("default")
+    extractor = make_extractor(profile.features, profile.retrieval)
+    keyframes = extract_keyframes(few_images, extractor, True, False)
+    geometry = _Geometry.of(np.stack([T for *_, T in few_images]), keyframes)
+    memory_stats: dict = {}
+    observations = tracks_and_points(
+        keyframes, geometry, pairs_and_matches(keyframes, geometry, profile.build, False, memory_stats), profile.build, memory_stats
+    )
+    descriptors = point_descriptors(keyframes, observations, True, [], extractor.descriptor_dim, memory_stats)
+    np.testing.assert_array_equal(built.points_xyz, observations.points + geometry.origin)
+    np.testing.assert_array_equal(built.points_descriptor, descriptors["points_descriptor"])
+    np.testing.assert_array_equal(built.points_freak, descriptors["points_freak"])
+    assert built.num_observations == len(observations.obs_track)
+    for key in ("pairs", "verified_matches", "tracks", "points_from_splits", "points_dropped_angle", "points_without_freak"):
+        assert stats[key] == memory_stats[key], key
