@@ -36,7 +36,8 @@ changed setting or image gets new results beside the old. Every file is written 
   ``Camera.to_string``), optional ``freak`` uint8 Nx64 + ``freak_valid`` bool N, ``scaled`` float32
   SxNxD, ``global_descriptor`` float32 D;
 * ``matches/KEY.npz``: ``matches`` int64 Mx2 (keypoint indices in A, B), ``distances`` float32 M,
-  ``ratio_matches`` (before the epipolar check), ``inverse_depth_a`` / ``_b`` float64;
+  ``ratio_matches`` (before the epipolar check), ``verified_matches`` (M), ``inverse_depth_a`` / ``_b``
+  float64 (of the verified matches' two-view midpoints, finite ones);
 * ``wide/KEY.npy``: int64 Wx2 pairs of a block of keyframes;
 * ``tracks/KEY/``: ``obs_track``, ``obs_image``, ``obs_keypoint`` (int64 O), ``obs_xy`` (float64 Ox2,
   undistorted), ``order`` (observations in track order), ``starts`` (T+1), ``geometry.npz``
@@ -68,6 +69,7 @@ logger = get_logger("build")
 
 TRACKS_PER_CHUNK = 5000  # tracks per triangulation task; fixed, so the chunks are the same on any executor
 KEYFRAMES_PER_BLOCK = 256  # keyframes per wide-pair task
+MATCH_COUNTS = ("ratio_matches", "verified_matches")
 
 
 # --- keys and files ------------------------------------------------------------------------------
@@ -193,6 +195,7 @@ def match_task(out: str, file_a: str, file_b: str, pose: np.ndarray, ratio: floa
         matches=m.astype(np.int64),
         distances=np.asarray(distance),
         ratio_matches=np.int64(ratio_matches),
+        verified_matches=np.int64(len(m)),
         inverse_depth_a=depth_a,
         inverse_depth_b=depth_b,
     )
@@ -349,15 +352,15 @@ def run_graph(
     match_files = _match(executor, stages, work, nearest, names, feature_files, geometry, config)
     stats.update(pairs_nearest=int(len(nearest)))
     wide = np.zeros((0, 2), dtype=np.int64)
-    summaries = [_load_some(f, ("ratio_matches", "matches")) for f in match_files]
-    if config.num_wide_pairs > 0 and any(len(s["matches"]) for s in summaries):
+    summaries = [_load_some(f, MATCH_COUNTS) for f in match_files]  # the counts only: the matches stay on disk
+    if config.num_wide_pairs > 0 and any(int(s["verified_matches"]) for s in summaries):
         depths = _keyframe_depths(nearest, match_files, len(images))
         wide = _wide_pairs(executor, stages, work, geometry, cameras, depths, nearest, config)
         wide_files = _match(executor, stages, work, wide, names, feature_files, geometry, config)
         match_files += wide_files
-        summaries += [_load_some(f, ("ratio_matches", "matches")) for f in wide_files]
+        summaries += [_load_some(f, MATCH_COUNTS) for f in wide_files]
     stats["ratio_matches"] = int(sum(int(s["ratio_matches"]) for s in summaries))
-    stats["verified_matches"] = int(sum(len(s["matches"]) for s in summaries))
+    stats["verified_matches"] = int(sum(int(s["verified_matches"]) for s in summaries))
     stats["pairs_wide"] = int(len(wide))
     stats["pairs"] = stats["pairs_nearest"] + stats["pairs_wide"]
     stats["matching_s"] = round(time.perf_counter() - t0, 3)
