@@ -341,8 +341,11 @@ def run_graph(
     t0 = time.perf_counter()
     _run_missing(executor, stages, "features", tasks, feature_files)
     stats["features_s"] = round(time.perf_counter() - t0, 3)
-    cameras = [Camera.from_string(str(_load_some(f, ("camera",))["camera"])) for f in feature_files]
-    counts = [int(np.load(f, allow_pickle=False)["keypoints"].shape[0]) for f in feature_files]
+    cameras, counts = [], []
+    for f in feature_files:
+        data = _load_some(f, ("camera", "keypoints"))
+        cameras.append(Camera.from_string(str(data["camera"])))
+        counts.append(len(data["keypoints"]))
 
     # 2-3. pairs and matching
     t0 = time.perf_counter()
