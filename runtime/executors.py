@@ -273,6 +273,14 @@ def _pool_context():
     return multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
 
 
+# Also what a script without ``if __name__ == "__main__":`` gets: each worker imports the script
+# and starts a build of its own, which multiprocessing refuses.
+_BROKEN_POOL = (
+    "the process pool broke: a worker was killed or ran out of memory; a script that builds with "
+    "workers > 1 needs its code under if __name__ == '__main__':"
+)
+
+
 class PoolExecutor(Executor):
     """A local ``ProcessPoolExecutor`` (forkserver/spawn) of ``workers`` single-threaded processes."""
 
@@ -320,7 +328,7 @@ class PoolExecutor(Executor):
                     yield index, ("ok", future.result())
                 elif isinstance(error, BrokenProcessPool):
                     broken = True
-                    yield index, ("died", "the process pool broke: a worker was killed or ran out of memory")
+                    yield index, ("died", _BROKEN_POOL)
                 else:
                     yield index, ("error", error)
             if broken and not running:
