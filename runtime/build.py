@@ -35,8 +35,9 @@
    the SIFT keypoint of the medoid observation; FREAK cannot describe keypoints whose pattern
    leaves the image, so the next observation by medoid rank is used instead, and a point that
    no observation can describe is dropped (counted in the stats as ``points_without_freak``);
-8. keyframe global descriptors via ``hierloc.retrieval.add_global_descriptors`` when that
-   module and its model are available (a warning, and a map without them, otherwise).
+8. keyframe global descriptors, computed by the features task of each image, with their PCA
+   (``hierloc.retrieval.with_global_descriptor_arrays``) when the retrieval model is available
+   (a warning, and a map without them, otherwise).
 
 ``build_map`` runs these steps as the tasks of :mod:`hierloc.build_graph` (per image, per pair,
 per chunk of tracks) on an executor of :mod:`hierloc.executors` (in-process, a process pool, Ray),
