@@ -29,7 +29,9 @@ task's result, named by the sha256 of the task's inputs (the image's path, size 
 camera, the settings; the exact poses and matrices of a pair; the match files of the tracks), so
 a build started again with the same directory redoes only the tasks whose result is missing, and a
 changed setting or image gets new results beside the old. Every file is written atomically
-(:mod:`hierloc.atomic`), ``.npz`` without pickles (``allow_pickle=False``) or ``.npy``:
+(:mod:`hierloc.atomic`; the many per-task ``.npz`` without an fsync each, so a result that a power
+cut left empty is found incomplete and redone), ``.npz`` without pickles (``allow_pickle=False``)
+or ``.npy``:
 
 * ``features/KEY.npz``: ``keypoints`` float64 Nx2 (hierloc pixels of the working image),
   ``descriptors`` (uint8 Nx128 SIFT / float32 Nx64 XFeat), ``camera`` (the working camera,
@@ -54,12 +56,13 @@ import json
 import os
 import shutil
 import time
+import zipfile
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_json_atomic, write_npy_atomic, write_npz_atomic
+from .atomic import write_atomic, write_json_atomic, write_npy_atomic, write_npz_atomic
 from .config import BuildConfig, FeaturesConfig, RetrievalConfig
 from .executors import Executor, Task
 from .geometry import Camera
@@ -85,6 +88,17 @@ def task_key(*parts) -> str:
             digest.update(json.dumps(part, sort_keys=True, default=str).encode())
         digest.update(b"\0")
     return digest.hexdigest()[:24]
+
+
+def write_result(path, **arrays: np.ndarray) -> None:
+    """A task's ``.npz`` result: atomic, without an fsync per file (:func:`hierloc.atomic.write_atomic`);
+    :func:`result_complete` finds one a power cut left empty."""
+    write_atomic(path, lambda handle: np.savez(handle, **arrays), fsync=False)
+
+
+def result_complete(path: Path) -> bool:
+    """A finished result: a whole ``.npz`` (its zip directory, at the end, is readable)."""
+    return path.is_file() and zipfile.is_zipfile(path)
 
 
 def _load(path) -> dict:
@@ -144,7 +158,7 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
 
         model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
-    write_npz_atomic(out, **arrays)
+    write_result(out, **arrays)
 
 
 # --- stage 2: matching ---------------------------------------------------------------------------
@@ -190,7 +204,7 @@ def match_task(out: str, file_a: str, file_b: str, pose: np.ndarray, ratio: floa
     depth_a, depth_b = pair_inverse_depths(
         a["keypoints"][m[:, 0]], camera_a, b["keypoints"][m[:, 1]], camera_b, camera_from_world_a, camera_from_world_b, centre_a, centre_b
     )
-    write_npz_atomic(
+    write_result(
         out,
         matches=m.astype(np.int64),
         distances=np.asarray(distance),
@@ -281,7 +295,7 @@ def triangulate_task(out: str, tracks_dir: str, start: int, end: int, config: Bu
     split, points, keep, valid, counts = filter_and_triangulate(
         obs_track, obs_image, obs_xy, g["camera_from_world"], g["K"], g["centres"], config
     )
-    write_npz_atomic(out, split=split, keep=keep, points=points, valid=valid, counts=np.array(json.dumps(counts)))
+    write_result(out, split=split, keep=keep, points=points, valid=valid, counts=np.array(json.dumps(counts)))
 
 
 # --- the driver ----------------------------------------------------------------------------------
@@ -297,8 +311,8 @@ class _Stages:
 
 
 def _run_missing(executor: Executor, stages: _Stages, stage: str, tasks: list[Task], outputs: list[Path]) -> list:
-    """Runs the tasks whose output is missing; returns their results (None for reused ones)."""
-    missing = [index for index, out in enumerate(outputs) if not out.exists()]
+    """Runs the tasks whose output is missing or incomplete; returns their results (None for reused ones)."""
+    missing = [index for index, out in enumerate(outputs) if not (result_complete(out) if out.suffix == ".npz" else out.is_file())]
     stages.record(stage, len(missing), len(tasks) - len(missing))
     results = [None] * len(tasks)
     for index, value in zip(missing, executor.run(stage, [tasks[i] for i in missing])):

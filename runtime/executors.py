@@ -141,10 +141,11 @@ def peak_rss_mb() -> float:
 
 
 def _measured_call(name: str, fn: Callable, args: tuple, fault_spec: str | None = None) -> tuple:
-    """``call_task`` -> (result, seconds, the worker's peak RSS in MB): what the stats report."""
-    started = time.perf_counter()
+    """``call_task`` -> (result, (seconds, CPU seconds), the worker's peak RSS in MB): what the
+    stats report. CPU seconds do not count the time a loaded machine kept the task waiting."""
+    started, cpu = time.perf_counter(), time.process_time()
     value = call_task(name, fn, args, fault_spec)
-    return value, time.perf_counter() - started, peak_rss_mb()
+    return value, (time.perf_counter() - started, time.process_time() - cpu), peak_rss_mb()
 
 
 @dataclass
@@ -195,6 +196,7 @@ class Executor:
         self.progress = progress
         self.retried: list[str] = []  # "NAME (why)" per retry, for the build's stats
         self.task_seconds: dict[str, float] = {}  # per stage label, the tasks' own seconds summed
+        self.task_cpu_seconds: dict[str, float] = {}  # and their CPU seconds
         self.worker_peak_rss_mb = 0.0
 
     def describe(self) -> dict:
@@ -204,6 +206,7 @@ class Executor:
         """What the build's stats record of the run: the tasks' own seconds per stage, the workers'
         peak memory, the retries."""
         out = {f"task_seconds_{label}": round(seconds, 3) for label, seconds in self.task_seconds.items()}
+        out.update({f"task_cpu_seconds_{label}": round(seconds, 3) for label, seconds in self.task_cpu_seconds.items()})
         out["worker_peak_rss_mb"] = round(self.worker_peak_rss_mb, 1)
         if self.retried:
             out["tasks_retried"] = list(self.retried)
@@ -221,8 +224,9 @@ class Executor:
             for index, outcome in self._submit(tasks, pending):
                 kind, value = outcome
                 if kind == "ok":
-                    results[index], seconds, rss = value
+                    results[index], (seconds, cpu), rss = value
                     self.task_seconds[label] = self.task_seconds.get(label, 0.0) + seconds
+                    self.task_cpu_seconds[label] = self.task_cpu_seconds.get(label, 0.0) + cpu
                     self.worker_peak_rss_mb = max(self.worker_peak_rss_mb, rss)
                     bar.update()
                     continue

@@ -151,6 +151,11 @@ def test_resume_after_a_failure_at_each_stage(few_images, reference, stage, tmp_
             assert stats[f"tasks_{before}_reused"] == stats[f"tasks_{before}"] > 0, before
     if stage == "features":  # every image but the failing one (the others ran before its retries ran out)
         assert stats["tasks_features_reused"] == NUM_IMAGES - 1
+        # a result a power cut left empty (written without an fsync) is redone, not read
+        sorted((work / "features").glob("*.npz"))[0].write_bytes(b"")
+        built, stats = build_map(few_images, progress=False, workers=1, work_dir=work, retrieval=False)
+        assert stats["tasks_features_reused"] == NUM_IMAGES - 1 and stats["tasks_match_reused"] == stats["tasks_match"]
+        assert array_hashes(built, tmp_path / "again") == reference[0]
     elif stage != "assembly":  # the failing stage is redone whole (its first task failed)
         assert stats[f"tasks_{stage}_reused"] == 0
 

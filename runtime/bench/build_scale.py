@@ -132,14 +132,15 @@ def run_build(folder: Path, executor: str, workers: int, profile: str, retrieval
         finished = subprocess.run(command, capture_output=True, text=True)
         wall = time.perf_counter() - started
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
-        # CPU seconds of the build's process tree (the driver and the pool's workers, which the
-        # forkserver waits for; Ray's own daemons are not all counted): the work, less the load
+        # CPU seconds of the processes the build waited for: the whole work with --workers 1, the
+        # driver alone otherwise (a forkserver's and Ray's workers are not its children); the
+        # tasks' own CPU seconds are task_cpu_seconds_* on any executor
         cpu = (after.ru_utime - usage.ru_utime) + (after.ru_stime - usage.ru_stime)
         if finished.returncode != 0:
             raise RuntimeError(f"build-scale: {' '.join(command)} failed ({finished.returncode}): {finished.stderr[-2000:]}")
         manifest = json.loads((out / "manifest.json").read_text())
     stats = manifest["metadata"]["build"]["stats"]
-    keep = [k for k in stats if k in STAGE_KEYS or k.startswith(("tasks_", "task_seconds_")) or k.endswith("_rss_mb")]
+    keep = [k for k in stats if k in STAGE_KEYS or k.startswith(("tasks_", "task_seconds_", "task_cpu_seconds_")) or k.endswith("_rss_mb")]
     return {
         "executor": executor,
         "workers": workers,
@@ -154,13 +155,19 @@ def run_build(folder: Path, executor: str, workers: int, profile: str, retrieval
     }
 
 
+def _task_cpu(run: dict) -> float:
+    return sum(v for k, v in run.items() if k.startswith("task_cpu_seconds_"))
+
+
 def estimate(run: dict, num: int, target: int, nodes: int, cores: int, smaller: tuple | None = None) -> dict:
     """A ``target``-image build on ``nodes`` x ``cores`` from one run's per-task seconds: the task
     stages spread over every core, the serial parts (tracks, assembly) linear in N from the slope
     between ``smaller`` (run, N) and ``run`` (their fixed part, numba's compile-cache load, left
     out), or per image from ``run`` alone. An estimate: it leaves out data transfer, stragglers and
     a cluster's start-up."""
-    parallel = sum(run.get(f"task_seconds_{stage}", 0.0) for stage in PARALLEL_STAGES)
+    # CPU seconds where measured (a loaded machine inflates a task's wall seconds), else wall
+    kind = "task_cpu_seconds_" if any(k.startswith("task_cpu_seconds_") for k in run) else "task_seconds_"
+    parallel = sum(run.get(f"{kind}{stage}", 0.0) for stage in PARALLEL_STAGES)
     serial = run.get("tracks_s", 0.0) + run.get("assembly_s", 0.0)
     per_image = serial / num
     if smaller is not None and smaller[1] < num:
@@ -196,7 +203,9 @@ def summarise(results: dict, runs: list, counts: list) -> dict:
                 "wall_s_median": float(np.median([r["wall_s"] for r in rows])),
                 "ms_per_image": round(per_image, 1),
                 "ms_per_image_vs_smallest_n": round(per_image / first_per_image[name], 3),
-                "cpu_ms_per_image": round(float(np.median([r["cpu_s"] for r in rows])) / num * 1000, 1),
+                "driver_cpu_ms_per_image": round(float(np.median([r["cpu_s"] for r in rows])) / num * 1000, 1),
+                # the tasks' CPU per image: the work, whatever the load kept it waiting
+                "task_cpu_ms_per_image": round(float(np.median([_task_cpu(r) for r in rows])) / num * 1000, 1),
                 "driver_peak_rss_mb": max(r.get("driver_peak_rss_mb", 0) for r in rows),
                 "worker_peak_rss_mb": max(r.get("worker_peak_rss_mb", 0) for r in rows),
             }
