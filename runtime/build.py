@@ -113,7 +113,7 @@ def extract_keyframes(images, extractor, with_freak: bool, progress: bool, scale
 
 
 # --- pairs and matching --------------------------------------------------------------------------
-def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_deg: float) -> np.ndarray:
+def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_deg: float, block: int = 256) -> np.ndarray:
     """Unique pairs (i < j): each keyframe's ``num_pairs`` nearest centres with overlapping views."""
     centres = world_from_camera[:, :3, 3]
     directions = world_from_camera[:, :3, 2]
@@ -124,15 +124,26 @@ def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_d
     # Cameras at the same centre (a rotating rig) have no baseline to triangulate with.
     extent = max(float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0))), 1e-12)
     k = min(num_pairs, num - 1)
-    pairs = set()
-    for i in range(num):  # row by row: memory stays O(K) for maps of many keyframes
-        distance = np.linalg.norm(centres - centres[i], axis=1)
-        allowed = (directions @ directions[i] >= min_cos) & (distance > 1e-9 * extent)
-        allowed[i] = False
-        candidates = np.flatnonzero(allowed)
-        nearest = candidates[np.argsort(distance[candidates], kind="stable")[:k]]
-        pairs.update((min(i, int(j)), max(i, int(j))) for j in nearest)
-    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+    chosen = []
+    for start in range(0, num, block):  # a block of rows at a time: memory stays O(block x K)
+        rows = np.arange(start, min(num, start + block))
+        distance = np.linalg.norm(centres[None, :, :] - centres[rows, None, :], axis=2)
+        allowed = (directions[rows] @ directions.T >= min_cos) & (distance > 1e-9 * extent)
+        allowed[np.arange(len(rows)), rows] = False
+        masked = np.where(allowed, distance, np.inf)
+        for r, i in enumerate(rows):
+            count = min(k, int(allowed[r].sum()))
+            if count == 0:
+                continue
+            # the count-th smallest distance, then every candidate up to it (ties too) sorted
+            # stably: the first k of a stable argsort of all candidates, in O(K) instead of O(K log K)
+            kth = np.partition(masked[r], count - 1)[count - 1]
+            near = np.flatnonzero(masked[r] <= kth)
+            nearest = near[np.argsort(masked[r][near], kind="stable")[:count]]
+            chosen.append(np.stack([np.minimum(i, nearest), np.maximum(i, nearest)], axis=1))
+    if not chosen:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.unique(np.concatenate(chosen), axis=0).astype(np.int64).reshape(-1, 2)
 
 
 def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int = 5) -> np.ndarray:
@@ -143,18 +154,20 @@ def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int
     return view_overlap_arrays(world_from_camera, K, size, i, grid)
 
 
-def view_overlap_arrays(world_from_camera: np.ndarray, K: np.ndarray, size: np.ndarray, i: int, grid: int = 5) -> np.ndarray:
-    """:func:`view_overlap` with the cameras as arrays: ``K`` (Kx3x3), ``size`` (Kx2: width, height)."""
+def view_overlap_arrays(world_from_camera: np.ndarray, K: np.ndarray, size: np.ndarray, i: int, grid: int = 5, js=None) -> np.ndarray:
+    """:func:`view_overlap` with the cameras as arrays: ``K`` (Kx3x3), ``size`` (Kx2: width, height);
+    ``js``: only for these keyframes (the same numbers, in their order)."""
+    js = slice(None) if js is None else np.asarray(js)
     u = (np.arange(grid) + 0.5) / grid * size[i, 0]
     v = (np.arange(grid) + 0.5) / grid * size[i, 1]
     pixels = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
     rays = np.column_stack([pixels, np.ones(len(pixels))]) @ np.linalg.inv(K[i]).T
     world_rays = rays @ world_from_camera[i, :3, :3].T
-    in_j = np.einsum("jab,rb->jra", np.transpose(world_from_camera[:, :3, :3], (0, 2, 1)), world_rays)  # j x rays x 3
-    uvw = np.einsum("jab,jrb->jra", K, in_j)
+    in_j = np.einsum("jab,rb->jra", np.transpose(world_from_camera[js, :3, :3], (0, 2, 1)), world_rays)  # j x rays x 3
+    uvw = np.einsum("jab,jrb->jra", K[js], in_j)
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = uvw[:, :, :2] / uvw[:, :, 2:3]
-    inside = (in_j[:, :, 2] > 0) & (uv >= 0).all(axis=2) & (uv <= size[:, None, :]).all(axis=2)
+    inside = (in_j[:, :, 2] > 0) & (uv >= 0).all(axis=2) & (uv <= size[js][:, None, :]).all(axis=2)
     return inside.mean(axis=1)
 
 
@@ -200,17 +213,33 @@ def select_wide_pairs(world_from_camera, cameras, depths, pairs, num_wide_pairs:
     if num < 2 or num_wide_pairs <= 0 or not known.any():
         return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     depths = np.where(known, depths, np.median(depths[known]))
-    centres = world_from_camera[:, :3, 3]
-    target = np.radians(angle_deg)
+    K = np.stack([c.K for c in cameras])
+    size = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
     for i in range(num):
-        baseline = np.linalg.norm(centres - centres[i], axis=1)
-        angle = 2.0 * np.arctan2(0.5 * baseline, 0.5 * (depths + depths[i]))
-        allowed = (view_overlap(world_from_camera, cameras, i) >= min_overlap) & (baseline > 0)
-        allowed[i] = False
-        candidates = np.flatnonzero(allowed)
-        chosen = candidates[np.argsort(np.abs(angle[candidates] - target), kind="stable")[:num_wide_pairs]]
+        chosen = wide_partners(world_from_camera, K, size, depths, i, num_wide_pairs, angle_deg, min_overlap)
         existing.update((min(i, int(j)), max(i, int(j))) for j in chosen)
     return np.array(sorted(existing), dtype=np.int64).reshape(-1, 2)
+
+
+def wide_partners(world_from_camera, K, size, depths, i: int, num_wide_pairs: int, angle_deg: float, min_overlap: float, batch: int = 64):
+    """Keyframe i's wide partners (:func:`select_wide_pairs`): every keyframe in order of how close
+    its triangulation angle comes to ``angle_deg`` (stable), the first ``num_wide_pairs`` whose
+    views overlap. The overlap is computed a batch at a time until they are found: O(K log K) per
+    keyframe instead of the overlap with all K (measured 6.6 ms instead of 492 ms at K = 10,000)."""
+    centres = world_from_camera[:, :3, 3]
+    baseline = np.linalg.norm(centres - centres[i], axis=1)
+    angle = 2.0 * np.arctan2(0.5 * baseline, 0.5 * (depths + depths[i]))
+    possible = baseline > 0
+    possible[i] = False
+    candidates = np.flatnonzero(possible)
+    order = candidates[np.argsort(np.abs(angle[candidates] - np.radians(angle_deg)), kind="stable")]
+    chosen: list = []
+    for start in range(0, len(order), batch):
+        js = order[start : start + batch]
+        chosen.extend(js[view_overlap_arrays(world_from_camera, K, size, i, js=js) >= min_overlap].tolist())
+        if len(chosen) >= num_wide_pairs:
+            break
+    return np.array(chosen[:num_wide_pairs], dtype=np.int64)
 
 
 def match_ratio_mutual(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float, return_distance: bool = False):

@@ -219,20 +219,12 @@ def match_task(out: str, file_a: str, file_b: str, pose: np.ndarray, ratio: floa
 # --- stage 3: wide pairs -------------------------------------------------------------------------
 def wide_pairs_task(out: str, geometry_file: str, start: int, end: int, num_wide_pairs: int, angle_deg: float, min_overlap: float) -> None:
     """Stage 3 for keyframes ``start..end``: :func:`hierloc.build.select_wide_pairs`' choice for each."""
-    from .build import view_overlap_arrays
+    from .build import wide_partners
 
     g = _load(geometry_file)
-    world_from_camera, depths, K, size = g["world_from_camera"], g["depths"], g["K"], g["size"]
-    centres = world_from_camera[:, :3, 3]
-    target = np.radians(angle_deg)
     pairs = []
     for i in range(start, end):
-        baseline = np.linalg.norm(centres - centres[i], axis=1)
-        angle = 2.0 * np.arctan2(0.5 * baseline, 0.5 * (depths + depths[i]))
-        allowed = (view_overlap_arrays(world_from_camera, K, size, i) >= min_overlap) & (baseline > 0)
-        allowed[i] = False
-        candidates = np.flatnonzero(allowed)
-        chosen = candidates[np.argsort(np.abs(angle[candidates] - target), kind="stable")[:num_wide_pairs]]
+        chosen = wide_partners(g["world_from_camera"], g["K"], g["size"], g["depths"], i, num_wide_pairs, angle_deg, min_overlap)
         pairs.extend((min(i, int(j)), max(i, int(j))) for j in chosen)
     write_npy_atomic(out, np.array(pairs, dtype=np.int64).reshape(-1, 2))
 

@@ -499,3 +499,48 @@ def test_density_fix_on_real_data(dataset):
     assert new_points >= 3 * old_points
     assert new_error <= old_error
     assert new_stats["pairs_wide"] > 0 and new_stats["pairs_nearest"] == old_stats["pairs_nearest"]
+
+
+def test_fast_pair_selection_equals_the_plain_rules():
+    """select_pairs (blocked, partition) and wide_partners (overlap a batch at a time) against the
+    plain rules they replace (every candidate sorted stably), on random and gridded poses (ties)."""
+    import cv2
+
+    from hierloc.build import view_overlap_arrays, wide_partners
+
+    def plain_pairs(T, k, angle):
+        centres, directions = T[:, :3, 3], T[:, :3, 2]
+        extent = max(float(np.linalg.norm(centres.max(0) - centres.min(0))), 1e-12)
+        pairs = set()
+        for i in range(len(T)):
+            distance = np.linalg.norm(centres - centres[i], axis=1)
+            allowed = (directions @ directions[i] >= np.cos(np.radians(angle))) & (distance > 1e-9 * extent)
+            allowed[i] = False
+            c = np.flatnonzero(allowed)
+            pairs.update((min(i, int(j)), max(i, int(j))) for j in c[np.argsort(distance[c], kind="stable")[: min(k, len(T) - 1)]])
+        return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+
+    def plain_wide(T, K, size, depths, i, k, angle, overlap):
+        baseline = np.linalg.norm(T[:, :3, 3] - T[i, :3, 3], axis=1)
+        rays_angle = 2.0 * np.arctan2(0.5 * baseline, 0.5 * (depths + depths[i]))
+        allowed = (view_overlap_arrays(T, K, size, i) >= overlap) & (baseline > 0)
+        allowed[i] = False
+        c = np.flatnonzero(allowed)
+        return c[np.argsort(np.abs(rays_angle[c] - np.radians(angle)), kind="stable")[:k]]
+
+    rng = np.random.default_rng(3)
+    for trial in range(8):
+        n = int(rng.integers(2, 150))
+        T = np.tile(np.eye(4), (n, 1, 1))
+        for j in range(n):
+            T[j, :3, :3] = cv2.Rodrigues(rng.normal(scale=0.4, size=3))[0]
+        T[:, :3, 3] = rng.integers(0, 4, (n, 3)) if trial % 2 else rng.normal(size=(n, 3))
+        for k, angle in ((5, 60.0), (1, 30.0), (20, 180.0)):
+            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16), plain_pairs(T, k, angle))
+        K = np.tile(np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]]), (n, 1, 1))
+        size = np.tile([320.0, 240.0], (n, 1))
+        depths = rng.uniform(1, 5, n)
+        for i in range(0, n, max(1, n // 6)):
+            for k, angle, overlap in ((5, 4.0, 0.5), (30, 10.0, 0.0)):
+                expected = plain_wide(T, K, size, depths, i, k, angle, overlap)
+                np.testing.assert_array_equal(wide_partners(T, K, size, depths, i, k, angle, overlap, batch=8), expected)
