@@ -35,9 +35,15 @@
    the SIFT keypoint of the medoid observation; FREAK cannot describe keypoints whose pattern
    leaves the image, so the next observation by medoid rank is used instead, and a point that
    no observation can describe is dropped (counted in the stats as ``points_without_freak``);
-8. keyframe global descriptors via ``hierloc.retrieval.add_global_descriptors`` when that
-   module and its model are available (a warning, and a map without them, otherwise).
+8. keyframe global descriptors, computed by the features task of each image, with their PCA
+   (``hierloc.retrieval.with_global_descriptor_arrays``) when the retrieval model is available
+   (a warning, and a map without them, otherwise).
 
+``build_map`` runs these steps as the tasks of :mod:`hierloc.build_graph` (per image, per pair,
+per chunk of tracks) on an executor of :mod:`hierloc.executors` (in-process, a process pool, Ray),
+with results in a work directory that makes a build resumable; the map is the same on any of them.
+The in-memory functions here (``extract_keyframes``, ``pairs_and_matches``, ``tracks_and_points``,
+``point_descriptors``) do the same steps in one process; the tests compare against them.
 Tracks and triangulation (4-5) live in :mod:`hierloc.triangulation`, FREAK (7) in
 :mod:`hierloc.freak`; :mod:`hierloc.import_colmap` converts an existing COLMAP reconstruction
 instead; the ``hierloc map`` verbs are in :mod:`hierloc.cli`.
@@ -45,6 +51,8 @@ instead; the ``hierloc map`` verbs are in :mod:`hierloc.cli`.
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -53,26 +61,30 @@ import cv2
 import numpy as np
 
 from .config import BuildConfig, Profile, load_profile
+from .executors import FAULT_ENV, Executor, call_task, make_executor, peak_rss_mb
 from .features import make_extractor
 from .freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
-from .geometry import Camera, invert_pose, undistort_points
+from .geometry import Camera, invert_pose
 from .images import read_image
 from .log import Progress, get_logger
 from .map import Map, local_descriptor_info
-from .retrieval import add_global_descriptors
+from .pairs import (
+    Geometry,
+    fundamental_from_poses,
+    keyframe_depths,
+    match_ratio_mutual,
+    sampson_distance,
+    select_pairs,
+    select_wide_pairs,
+    undistort_keypoints,
+)
+from .retrieval import GlobalDescriptorModel, add_global_descriptors, with_global_descriptor_arrays
 from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks
 
 logger = get_logger("build")
 
 
 # --- features ------------------------------------------------------------------------------------
-def undistort_keypoints(xy: np.ndarray, camera: Camera) -> np.ndarray:
-    """Pixels of ``camera`` -> the pixels its pinhole part (``camera.K``) would see
-    (:func:`hierloc.geometry.undistort_points`). The geometry of map building (epipolar checks,
-    triangulation) runs on these; the map stores the measured keypoints with the distorted camera."""
-    return undistort_points(xy, camera.K, camera.distortion)
-
-
 @dataclass
 class _KeyframeFeatures:
     keypoints: np.ndarray  # float64 Nx2, hierloc pixels of the working image
@@ -103,172 +115,8 @@ def extract_keyframes(images, extractor, with_freak: bool, progress: bool, scale
     return results
 
 
-# --- pairs and matching --------------------------------------------------------------------------
-def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_deg: float) -> np.ndarray:
-    """Unique pairs (i < j): each keyframe's ``num_pairs`` nearest centres with overlapping views."""
-    centres = world_from_camera[:, :3, 3]
-    directions = world_from_camera[:, :3, 2]
-    num = len(centres)
-    if num < 2:
-        return np.zeros((0, 2), dtype=np.int64)
-    min_cos = np.cos(np.radians(max_view_angle_deg))
-    # Cameras at the same centre (a rotating rig) have no baseline to triangulate with.
-    extent = max(float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0))), 1e-12)
-    k = min(num_pairs, num - 1)
-    pairs = set()
-    for i in range(num):  # row by row: memory stays O(K) for maps of many keyframes
-        distance = np.linalg.norm(centres - centres[i], axis=1)
-        allowed = (directions @ directions[i] >= min_cos) & (distance > 1e-9 * extent)
-        allowed[i] = False
-        candidates = np.flatnonzero(allowed)
-        nearest = candidates[np.argsort(distance[candidates], kind="stable")[:k]]
-        pairs.update((min(i, int(j)), max(i, int(j))) for j in nearest)
-    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
-
-
-def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int = 5) -> np.ndarray:
-    """Per keyframe j, the fraction of keyframe i's field of view that j sees, for points far
-    away (rays rotated into j, translation ignored): a scale-free overlap from poses alone."""
-    camera = cameras[i]
-    u = (np.arange(grid) + 0.5) / grid * camera.width
-    v = (np.arange(grid) + 0.5) / grid * camera.height
-    pixels = np.stack(np.meshgrid(u, v), axis=-1).reshape(-1, 2)
-    rays = np.column_stack([pixels, np.ones(len(pixels))]) @ np.linalg.inv(camera.K).T
-    world_rays = rays @ world_from_camera[i, :3, :3].T
-    K = np.stack([c.K for c in cameras])
-    size = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
-    in_j = np.einsum("jab,rb->jra", np.transpose(world_from_camera[:, :3, :3], (0, 2, 1)), world_rays)  # j x rays x 3
-    uvw = np.einsum("jab,jrb->jra", K, in_j)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uvw[:, :, :2] / uvw[:, :, 2:3]
-    inside = (in_j[:, :, 2] > 0) & (uv >= 0).all(axis=2) & (uv <= size[:, None, :]).all(axis=2)
-    return inside.mean(axis=1)
-
-
-def keyframe_depths(matches: list, keyframes: list, camera_from_world: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Per keyframe, the scene depth seen by its verified matches: 1 / the median inverse depth of
-    their two-view midpoints (inverse depth: its noise is symmetric at small baselines, where a
-    depth's is not); NaN for a keyframe without matches."""
-    inverse = [[] for _ in keyframes]
-    for i, j, m, _ in matches:
-        rays = []
-        for k, column in ((i, 0), (j, 1)):
-            xy = undistort_keypoints(keyframes[k].keypoints[m[:, column]], keyframes[k].camera)
-            local = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(keyframes[k].camera.K).T
-            rays.append(local @ camera_from_world[k, :3, :3])  # world directions, camera z = 1
-        a, b = rays
-        baseline = centres[j] - centres[i]
-        # closest points of the rays c_i + s a and c_j + t b: s is the depth along i's axis (a_z = 1)
-        aa, bb, ab = (a * a).sum(1), (b * b).sum(1), (a * b).sum(1)
-        ad, bd = a @ baseline, b @ baseline
-        denominator = aa * bb - ab * ab
-        s_inverse = denominator / np.where(np.abs(ad * bb - ab * bd) > 1e-300, ad * bb - ab * bd, np.nan)
-        t_inverse = denominator / np.where(np.abs(ab * ad - aa * bd) > 1e-300, ab * ad - aa * bd, np.nan)
-        inverse[i].append(s_inverse[np.isfinite(s_inverse)])
-        inverse[j].append(t_inverse[np.isfinite(t_inverse)])
-    depths = np.full(len(keyframes), np.nan)
-    for k, values in enumerate(inverse):
-        values = np.concatenate(values) if values else np.zeros(0)
-        if len(values):
-            median = float(np.median(values))
-            depths[k] = 1.0 / median if median > 0 else np.nan
-    return depths
-
-
-def select_wide_pairs(world_from_camera, cameras, depths, pairs, num_wide_pairs: int, angle_deg: float, min_overlap: float):
-    """Pairs for triangulation angle, added to ``pairs``: for each keyframe the ``num_wide_pairs``
-    keyframes whose views overlap (:func:`view_overlap` >= ``min_overlap``) and whose baseline,
-    at the two keyframes' scene depth, is closest to a triangulation angle of ``angle_deg``.
-    Nearest centres alone give a camera turning in place baselines of millimetres: tracks whose
-    rays are all below the angle threshold."""
-    existing = {tuple(p) for p in pairs}
-    num = len(world_from_camera)
-    known = np.isfinite(depths)
-    if num < 2 or num_wide_pairs <= 0 or not known.any():
-        return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    depths = np.where(known, depths, np.median(depths[known]))
-    centres = world_from_camera[:, :3, 3]
-    target = np.radians(angle_deg)
-    for i in range(num):
-        baseline = np.linalg.norm(centres - centres[i], axis=1)
-        angle = 2.0 * np.arctan2(0.5 * baseline, 0.5 * (depths + depths[i]))
-        allowed = (view_overlap(world_from_camera, cameras, i) >= min_overlap) & (baseline > 0)
-        allowed[i] = False
-        candidates = np.flatnonzero(allowed)
-        chosen = candidates[np.argsort(np.abs(angle[candidates] - target), kind="stable")[:num_wide_pairs]]
-        existing.update((min(i, int(j)), max(i, int(j))) for j in chosen)
-    return np.array(sorted(existing), dtype=np.int64).reshape(-1, 2)
-
-
-def match_ratio_mutual(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float, return_distance: bool = False):
-    """Mutual nearest neighbours passing Lowe's ratio test: int64 Mx2 (index in a, index in b),
-    and with ``return_distance`` their L2 descriptor distances."""
-    if len(desc_a) == 0 or len(desc_b) < 2:
-        empty = np.zeros((0, 2), dtype=np.int64)
-        return (empty, np.zeros(0)) if return_distance else empty
-    a = desc_a.astype(np.float32)
-    b = desc_b.astype(np.float32)
-    # Squared distances built in place (temporaries of 2k x 2k cost more than the matmul).
-    d2 = a @ b.T
-    d2 *= -2.0
-    d2 += (a * a).sum(1)[:, None]
-    d2 += (b * b).sum(1)[None]
-    np.maximum(d2, 0.0, out=d2)
-    rows = np.arange(len(a))
-    # argmin, then the min with the best masked: 5x faster than argpartition on 2k x 2k.
-    nearest = np.argmin(d2, axis=1)
-    best = d2[rows, nearest].copy()
-    column_min = d2.min(axis=0)  # min along axis 0 is fast; argmin along it is not
-    d2[rows, nearest] = np.inf
-    second = d2.min(axis=1)
-    keep = best < (ratio * ratio) * second  # ratio on distances = ratio^2 on squared distances
-    mutual = best <= column_min[nearest]
-    index = np.flatnonzero(keep & mutual)
-    pairs = np.stack([index, nearest[index]], axis=1).astype(np.int64)
-    return (pairs, np.sqrt(best[index])) if return_distance else pairs
-
-
-def fundamental_from_poses(camera_from_world_a, K_a, camera_from_world_b, K_b) -> np.ndarray:
-    """F with ``x_b^T F x_a = 0`` for pixels (hierloc convention) of the same point."""
-    b_from_a = camera_from_world_b @ invert_pose(camera_from_world_a)
-    R, t = b_from_a[:3, :3], b_from_a[:3, 3]
-    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-    return np.linalg.inv(K_b).T @ (tx @ R) @ np.linalg.inv(K_a)
-
-
-def sampson_distance(F: np.ndarray, xy_a: np.ndarray, xy_b: np.ndarray) -> np.ndarray:
-    """First-order geometric distance (pixels) of correspondences to the epipolar geometry."""
-    ha = np.column_stack([xy_a, np.ones(len(xy_a))])
-    hb = np.column_stack([xy_b, np.ones(len(xy_b))])
-    Fa = ha @ F.T
-    Fb = hb @ F
-    numerator = np.einsum("ij,ij->i", hb, Fa) ** 2
-    denominator = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Fb[:, 0] ** 2 + Fb[:, 1] ** 2
-    return np.sqrt(numerator / np.maximum(denominator, 1e-300))
-
-
 # --- the stages of build_map --------------------------------------------------------------------
-@dataclass
-class _Geometry:
-    """Known poses, shifted to the cameras' centroid: keeps the DLT well conditioned for maps in
-    large coordinates (UTM). Points are shifted back (``+ origin``) before they are stored."""
-
-    world_from_camera: np.ndarray  # Kx4x4, as given
-    origin: np.ndarray
-    camera_from_world: np.ndarray  # Kx4x4, shifted world
-    K: np.ndarray  # Kx3x3, working resolution
-    centres: np.ndarray  # Kx3, shifted world
-
-    @classmethod
-    def of(cls, world_from_camera: np.ndarray, keyframes: list) -> "_Geometry":
-        origin = world_from_camera[:, :3, 3].mean(axis=0)
-        shifted = world_from_camera.copy()
-        shifted[:, :3, 3] -= origin
-        camera_from_world = np.stack([invert_pose(T) for T in shifted])
-        return cls(world_from_camera, origin, camera_from_world, np.stack([kf.camera.K for kf in keyframes]), shifted[:, :3, 3])
-
-
-def match_pairs(keyframes, geometry: _Geometry, pairs, config: BuildConfig, progress: bool, stats: dict) -> list:
+def match_pairs(keyframes, geometry: Geometry, pairs, config: BuildConfig, progress: bool, stats: dict) -> list:
     """Ratio + mutual matches of each pair, kept under the Sampson distance ``epipolar_px`` to the
     known relative pose: ``[(i, j, Mx2 keypoint indices, descriptor distances)]``."""
     bar = Progress(len(pairs), "matching", progress)
@@ -292,7 +140,7 @@ def match_pairs(keyframes, geometry: _Geometry, pairs, config: BuildConfig, prog
     return matches
 
 
-def pairs_and_matches(keyframes, geometry: _Geometry, config: BuildConfig, progress: bool, stats: dict) -> list:
+def pairs_and_matches(keyframes, geometry: Geometry, config: BuildConfig, progress: bool, stats: dict) -> list:
     """Stages 2-3: the nearest pairs matched first; their matches give each keyframe's scene depth,
     which picks the wide pairs (:func:`select_wide_pairs`), matched next."""
     pairs = select_pairs(geometry.world_from_camera, config.num_pairs, config.max_view_angle_deg)
@@ -330,7 +178,7 @@ class _Observations:
         return obs_keep
 
 
-def tracks_and_points(keyframes, geometry: _Geometry, matches: list, config: BuildConfig, stats: dict) -> _Observations:
+def tracks_and_points(keyframes, geometry: Geometry, matches: list, config: BuildConfig, stats: dict) -> _Observations:
     """Stages 4-5: tracks from the verified matches, triangulated and filtered."""
     offsets = np.concatenate([[0], np.cumsum([len(kf.keypoints) for kf in keyframes])]).astype(np.int64)
     obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
@@ -397,10 +245,21 @@ def build_map(
     progress: bool = True,
     retrieval: bool = True,
     config: BuildConfig | None = None,
+    workers: int | None = 1,
+    executor: str | Executor = "local",
+    work_dir=None,
+    ray_address: str | None = None,
 ) -> tuple[Map, dict]:
     """Triangulate a map from ``[(name, image path, Camera, world_from_camera)]`` -> (Map, stats).
 
+    The stages run as tasks (:mod:`hierloc.build_graph`) on ``executor``: ``"local"`` with
+    ``workers`` processes (1: in this process; None: every core), ``"ray"`` (``ray_address``:
+    None starts a local Ray, ``"auto"`` joins a running one), or an :class:`hierloc.executors.Executor`.
+    The map is the same on any of them. ``work_dir`` keeps every finished task's result: a build
+    started again with it redoes only what is missing (a temporary folder otherwise).
     The stats count what each stage kept and each rule dropped (also in ``metadata.build.stats``)."""
+    from .build_graph import run_graph
+
     started = time.perf_counter()
     profile = profile or load_profile("default")
     config = config or profile.build
@@ -416,46 +275,117 @@ def build_map(
     scales = [float(v) for v in config.descriptor_scales]
     if scales and features_config.kind != "xfeat":
         raise ValueError("build.descriptor_scales applies to XFeat maps only (SIFT is scale-invariant already)")
+    model_info = _retrieval_model_info(profile) if retrieval else None
     stats: dict = {"keyframes": len(images)}
-    timer = _StageTimer(stats)
+    if ray_address and work_dir is None:
+        logger.warning("--ray-address without --work: tasks on other machines cannot read this machine's temporary folder")
+    own_executor = not isinstance(executor, Executor)
+    runner = make_executor(executor, workers, ray_address, progress=progress) if own_executor else executor
+    stats.update(runner.describe())
+    try:
+        with tempfile.TemporaryDirectory(prefix="hierloc-build-") as temporary:
+            work = Path(work_dir) if work_dir is not None else Path(temporary)
+            graph = run_graph(
+                images, features_config, profile.retrieval, config, with_freak, scales, model_info is not None, runner, work, stats
+            )
+            t0 = time.perf_counter()
+            built = call_task(
+                "assembly",
+                _assemble,
+                (images, graph, extractor, features_config, config, with_freak, scales, units, stats),
+                os.environ.get(FAULT_ENV),
+            )
+    finally:
+        if own_executor:
+            runner.close()
+    if model_info is not None:
+        built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval.pca_dim)
+    stats["assembly_s"] = round(time.perf_counter() - t0, 3)
+    stats.update(runner.report(), driver_peak_rss_mb=round(peak_rss_mb(), 1))
+    return built, finish_stats(built, stats, started)
 
-    with timer("features_s"):
-        keyframes = extract_keyframes(images, extractor, with_freak, progress, scales)
-    geometry = _Geometry.of(np.stack([T for _, _, _, T in images]), keyframes)
-    with timer("matching_s"):
-        matches = pairs_and_matches(keyframes, geometry, config, progress, stats)
-    with timer("triangulation_s"):
-        observations = tracks_and_points(keyframes, geometry, matches, config, stats)
-    descriptors = point_descriptors(keyframes, observations, with_freak, scales, extractor.descriptor_dim, stats)
-    cameras, keyframe_camera = working_cameras(keyframes)
+
+def _retrieval_model_info(profile: Profile):
+    """The retrieval model's info, or None (a warning) when there is no model: the map is still
+    usable with prior ``all``."""
+    try:
+        return GlobalDescriptorModel(profile.retrieval).info
+    except FileNotFoundError as error:
+        logger.warning("no keyframe global descriptors (%s); the map is saved without them", error)
+        return None
+
+
+def _assemble(
+    images, graph, extractor, features_config, config: BuildConfig, with_freak: bool, scales: list, units: str, stats: dict
+) -> Map:
+    """Stage 6: per point the medoid descriptor (and per scale), FREAK at the best-ranked
+    observation FREAK can describe (points without one dropped: ``points_without_freak``), the map."""
+    from .build_graph import feature_dtype, gather_observations
+
+    obs = graph.observations
+    names = ("descriptors", "keypoints") + (("freak", "freak_valid") if with_freak else ()) + (("scaled",) if scales else ())
+    gathered = gather_observations(graph.feature_files, obs["obs_image"], obs["obs_keypoint"], names)
+    for name in names:  # no observations: empty arrays of the files' dtypes
+        if name not in gathered:
+            dtype, shape = feature_dtype(graph.feature_files, name)
+            gathered[name] = np.zeros((shape[0], 0, *shape[2:]) if name == "scaled" else (0, *shape[1:]), dtype=dtype)
+    obs_track, obs_image, points = obs["obs_track"], obs["obs_image"], obs["points"]
+    obs_desc, obs_xy = gathered["descriptors"], gathered["keypoints"]
+    obs_scaled = gathered.get("scaled")
+    ranks = medoid_ranks(obs_track, obs_desc, len(points))
+    freak_descriptors = None
+    stats["points_without_freak"] = 0
+    if with_freak:
+        freak_descriptors, has, obs_keep = points_freak(obs_track, ranks, gathered["freak_valid"], gathered["freak"])
+        stats["points_without_freak"] = int((~has).sum())
+        _, obs_track = renumber_points(has, obs_track)
+        obs_image, obs_xy, obs_desc, ranks, points = obs_image[obs_keep], obs_xy[obs_keep], obs_desc[obs_keep], ranks[obs_keep], points[has]
+    num_points = len(points)
+    dim = extractor.descriptor_dim
+    medoid = np.zeros(num_points, dtype=np.int64)
+    medoid[obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
+    points_descriptor = obs_desc[medoid] if num_points else np.zeros((0, dim), obs_desc.dtype)
+    scaled = None
+    if scales:
+        if with_freak:
+            obs_scaled = obs_scaled[:, obs_keep]
+        # Per scale, the medoid of the observations' descriptors at that scale.
+        scaled = np.zeros((len(scales), num_points, dim), np.float32)
+        for index in range(len(scales)):
+            scaled_ranks = medoid_ranks(obs_track, obs_scaled[index], num_points)
+            scaled[index, obs_track[scaled_ranks == 0]] = obs_scaled[index][scaled_ranks == 0]
+    cameras, keyframe_camera = working_cameras([_Working(c) for c in graph.cameras_working])
     built = Map.from_observations(
         keyframe_names=[name for name, _, _, _ in images],
         cameras=cameras,
         keyframe_camera=keyframe_camera,
-        keyframe_world_from_camera=geometry.world_from_camera,
-        points_xyz=observations.points + geometry.origin,
-        points_descriptor=descriptors["points_descriptor"],
-        obs_keyframe=observations.obs_image,
-        obs_point=observations.obs_track,
-        obs_xy=np.concatenate([kf.keypoints for kf in keyframes])[observations.obs_global],
+        keyframe_world_from_camera=np.stack([T for _, _, _, T in images]),
+        points_xyz=points + graph.origin,
+        points_descriptor=points_descriptor,
+        obs_keyframe=obs_image,
+        obs_point=obs_track,
+        obs_xy=obs_xy,
         units=units,
         metadata={
             "build": {"config": asdict(config), "features": asdict(features_config)},
             "local_descriptor": local_descriptor_info(
                 extractor.descriptor_kind,
-                extractor.descriptor_space(keyframes[0].camera.width, keyframes[0].camera.height),
+                extractor.descriptor_space(graph.cameras_working[0].width, graph.cameras_working[0].height),
                 asdict(features_config),
                 scales,
             ),
         },
-        obs_descriptor=descriptors["obs_descriptor"] if config.observation_descriptors else None,
-        points_freak=descriptors["points_freak"],
-        points_descriptor_scaled=descriptors["points_descriptor_scaled"],
+        obs_descriptor=obs_desc if config.observation_descriptors else None,
+        points_freak=freak_descriptors,
+        points_descriptor_scaled=scaled,
     )
     stats.update(map_stats(built), working_cameras=[c.to_string() for c in cameras])
-    if retrieval:
-        built = with_global_descriptors(built, [path for _, path, _, _ in images], profile)
-    return built, finish_stats(built, stats, started)
+    return built
+
+
+@dataclass
+class _Working:
+    camera: Camera
 
 
 class _StageTimer:

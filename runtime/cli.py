@@ -67,6 +67,7 @@ def _print_build_stats(stats: dict, out) -> None:
 
 def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
+    from .executors import executor_options
     from .map import check_can_save
 
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
@@ -85,7 +86,13 @@ def cmd_map_build(args) -> int:
         )
     else:
         built, stats = build_map_from_colmap(
-            args.colmap, args.images, _build_profile(args), units=args.units or "metres", retrieval=not args.no_retrieval
+            args.colmap,
+            args.images,
+            _build_profile(args),
+            units=args.units or "metres",
+            retrieval=not args.no_retrieval,
+            work_dir=args.work,
+            **executor_options(args),
         )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -102,6 +109,7 @@ def _build_profile(args):
 
 
 def cmd_map_import_colmap(args) -> int:
+    from .executors import executor_options
     from .import_colmap import import_colmap
     from .map import check_can_save
 
@@ -114,6 +122,7 @@ def cmd_map_import_colmap(args) -> int:
         units=args.units,
         retrieval=not args.no_retrieval,
         database_descriptors=args.database_descriptors,
+        **executor_options(args),
     )
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -123,13 +132,16 @@ def cmd_map_import_colmap(args) -> int:
 def cmd_map_import_kapture(args) -> int:
     from .build import build_map
     from .config import load_profile
+    from .executors import executor_options
     from .formats.kapture import read_kapture, resolve_kapture_dir
     from .map import check_can_save
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     folder = resolve_kapture_dir(args.kapture, "mapping")
     images = read_kapture(folder)
-    built, stats = build_map(images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval)
+    built, stats = build_map(
+        images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval, work_dir=args.work, **executor_options(args)
+    )
     built.metadata["source"] = {"kapture": str(folder)}
     built.save(args.out)
     _print_build_stats(stats, args.out)
@@ -218,6 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_map_verbs(verbs) -> None:
+    from .executors import add_executor_arguments
+
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
 
@@ -249,6 +263,13 @@ def _add_map_verbs(verbs) -> None:
     add_bag_arguments(p, poses=True)
     add_trajectory_arguments(p)
     add_sfm_arguments(p)
+    add_executor_arguments(p, work=False)
+    p.add_argument(
+        "--work",
+        default=None,
+        help="the build's work folder, kept: each finished task's result (a build started again with it redoes only what "
+        "is missing); --sfm: the COLMAP database, features and models (default OUT.sfm, for --resume)",
+    )
     p.set_defaults(func=cmd_map_build)
 
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")
@@ -271,6 +292,7 @@ def _add_map_verbs(verbs) -> None:
         choices=["sift", "rootsift"],
         help="what database.db holds: sift (hierloc/OpenCV) or rootsift (COLMAP's own extractor, L1_ROOT)",
     )
+    add_executor_arguments(p, work=False)
     p.set_defaults(func=cmd_map_import_colmap)
 
     p = map_verbs.add_parser("import-kapture", help="triangulate a map from a kapture dataset (rigs, trajectories)")
@@ -278,6 +300,7 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--out", required=True, help="map directory to write")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
+    add_executor_arguments(p)
     p.set_defaults(func=cmd_map_import_kapture)
 
     p = map_verbs.add_parser("info", help="print a map's summary")

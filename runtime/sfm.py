@@ -562,7 +562,7 @@ def _match_and_verify(pycolmap, database, root, work, features, image_ids, profi
         if len(features) > options.exhaustive_max:
             descriptors = global_descriptors(root, [f.name for f in features], profile)
         pairs = select_pairs(len(features), options, descriptors)
-    from .build import match_ratio_mutual
+    from .pairs import match_ratio_mutual
 
     db = pycolmap.Database.open(str(database))
     bar = Progress(len(pairs), "matching", options.progress, logger=logger)
@@ -868,7 +868,6 @@ def add_arguments(p) -> None:
     )
     g.add_argument("--max-images", type=int, default=None, metavar="N", help="at most N images, evenly spaced in name order")
     g.add_argument("--resume", action="store_true", help="continue from the kept database (WORK: OUT.sfm, or --work)")
-    g.add_argument("--work", default=None, help="working folder for the COLMAP database, features and models (default: OUT.sfm)")
     g.add_argument("--align", default=None, help="known positions: a TUM trajectory, a COLMAP model folder, or a csv of 'name x y z'")
     g.add_argument(
         "--align-max-error",

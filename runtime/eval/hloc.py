@@ -135,7 +135,7 @@ class HlocReference:
     def localize(self, image, camera, prior_frames) -> Result:
         import pycolmap
 
-        from ..build import match_ratio_mutual
+        from ..pairs import match_ratio_mutual
 
         profiler = self.profiler
         profiler.begin_frame()
