@@ -371,7 +371,7 @@ def build_from_args(args, profile: Profile):
             _camera_arg(args, required=False),
             args.max_pose_gap,
             parse_extrinsics(args.extrinsics),
-            units=args.units,
+            units=args.units or "metres",
             retrieval=retrieval,
         )
     if not args.images or not args.trajectory_format:
@@ -387,7 +387,7 @@ def build_from_args(args, profile: Profile):
         profile,
         args.image_list,
         args.max_pose_gap,
-        units=args.units,
+        units=args.units or "metres",
         retrieval=retrieval,
     )
 

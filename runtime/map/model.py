@@ -220,6 +220,8 @@ class Map:
         check_csr(root, "keyframe_obs", self.arrays["keyframe_obs_indptr"], self.arrays["keyframe_obs_point"], dims["P"])
         check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
         check_csr_directions_agree(root, self.arrays)
+        if not isinstance(self.units, str) or not self.units:
+            raise fail(root / MANIFEST, f"units must be a name (metres, arbitrary, ...), got {short(self.units)}")
         if len(set(self.keyframe_names)) != len(self.keyframe_names):
             raise fail(root / MANIFEST, "keyframe names are not unique")
         rotations = self.arrays["keyframe_world_from_camera"][:, :3, :3]
