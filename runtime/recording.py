@@ -37,7 +37,7 @@ from .threads import configure_threads
 log = get_logger("recording")
 
 
-def _select_and_build(frames, profile: Profile, decode, source: dict, units: str, retrieval: bool, progress: bool):
+def _select_and_build(frames, profile: Profile, decode, source: dict, units: str, retrieval: bool, progress: bool, build_options=None):
     """``frames``: (index, name, stamp, world_from_camera or None, camera, problem) in stream order;
     ``decode(frame, folder)`` -> the keyframe's image path (or raises ValueError: a bad image)."""
     from .build import build_map
@@ -65,7 +65,8 @@ def _select_and_build(frames, profile: Profile, decode, source: dict, units: str
                 f"{len(keyframes)} keyframe(s) from {len(selector.decisions)} frames ({counts}): a map needs at least 2 "
                 "(lower build.keyframe_min_translation / keyframe_min_rotation_deg, or check the poses)"
             )
-        built, stats = build_map(keyframes, profile, units=units, progress=progress, retrieval=retrieval)
+        # build_options: build_map's executor (workers, executor, ray_address) and work_dir
+        built, stats = build_map(keyframes, profile, units=units, progress=progress, retrieval=retrieval, **(build_options or {}))
     built.metadata["source"] = source
     built.metadata["keyframe_selection"] = selector.record()
     stats.update(frames=len(selector.decisions), frames_not_taken=len(selector.decisions) - len(keyframes))
@@ -84,6 +85,7 @@ def build_map_from_bag(
     units: str = "metres",
     retrieval: bool = True,
     progress: bool = True,
+    build_options: dict | None = None,
 ):
     """A map from a bag's image topic with poses from ``poses`` (``tf:PARENT:CHILD`` or ``topic:/odom``)."""
     from .formats.rosbag import Bag, BagFrames
@@ -118,7 +120,7 @@ def build_map_from_bag(
     }
     if stream.undistorters:
         source["camera_info"] = stream.undistorters[0][1].source
-    built, stats = _select_and_build(frames(), profile, decode, source, units, retrieval, progress)
+    built, stats = _select_and_build(frames(), profile, decode, source, units, retrieval, progress, build_options)
     if bag.truncated:
         built.metadata["source"]["truncated"] = bag.truncated
     stats.update({f"bag_{k}": v for k, v in stream.stats.items()})
@@ -169,6 +171,7 @@ def build_map_from_trajectory(
     units: str = "metres",
     retrieval: bool = True,
     progress: bool = True,
+    build_options: dict | None = None,
 ):
     """A map from an image folder and its TUM or KITTI trajectory (:mod:`hierloc.formats.trajectory`)."""
     from .formats.trajectory import trajectory_frames
@@ -191,7 +194,7 @@ def build_map_from_trajectory(
     source = {"images": str(images_dir), "trajectory": str(trajectory), "trajectory_format": fmt, "camera": camera.to_string()}
     if image_list is not None:
         source["image_list"] = str(image_list)
-    return _select_and_build(frames(), profile, decode, source, units, retrieval, progress)
+    return _select_and_build(frames(), profile, decode, source, units, retrieval, progress, build_options)
 
 
 # --- replay --------------------------------------------------------------------------------------
@@ -357,6 +360,9 @@ def build_from_args(args, profile: Profile):
     if args.colmap:
         raise ValueError("--colmap builds from a COLMAP model: give it without --bag / --trajectory")
     retrieval = not args.no_retrieval
+    from .executors import executor_options
+
+    build_options = {"work_dir": args.work, **executor_options(args)}
     if args.bag:
         if args.images or args.trajectory_format or args.image_list:
             raise ValueError("--bag reads its images from the bag: give it without --images, --trajectory-format or --image-list")
@@ -373,6 +379,7 @@ def build_from_args(args, profile: Profile):
             parse_extrinsics(args.extrinsics),
             units=args.units or "metres",
             retrieval=retrieval,
+            build_options=build_options,
         )
     if not args.images or not args.trajectory_format:
         raise ValueError("--trajectory needs --images DIR and --trajectory-format tum|kitti")
@@ -389,6 +396,7 @@ def build_from_args(args, profile: Profile):
         args.max_pose_gap,
         units=args.units or "metres",
         retrieval=retrieval,
+        build_options=build_options,
     )
 
 
