@@ -388,23 +388,6 @@ class _Working:
     camera: Camera
 
 
-class _StageTimer:
-    """``with timer("features_s"):`` stores the block's seconds (3 decimals) in ``stats``."""
-
-    def __init__(self, stats: dict):
-        self.stats = stats
-
-    def __call__(self, key: str):
-        self.key = key
-        return self
-
-    def __enter__(self):
-        self.t0 = time.perf_counter()
-
-    def __exit__(self, *_):
-        self.stats[self.key] = round(time.perf_counter() - self.t0, 3)
-
-
 # --- helpers shared with hierloc.import_colmap ---------------------------------------------------
 def renumber_points(has_point: np.ndarray, obs_point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Drop the points where ``has_point`` is False: (mask of the observations kept, their point

@@ -441,13 +441,9 @@ def _keyframe_depths(pairs, match_files, num_keyframes) -> np.ndarray:
         if len(data["matches"]):
             inverse[i].append(data["inverse_depth_a"])
             inverse[j].append(data["inverse_depth_b"])
-    depths = np.full(num_keyframes, np.nan)
-    for k, values in enumerate(inverse):
-        values = np.concatenate(values) if values else np.zeros(0)
-        if len(values):
-            median = float(np.median(values))
-            depths[k] = 1.0 / median if median > 0 else np.nan
-    return depths
+    from .pairs import median_depths
+
+    return median_depths(inverse)
 
 
 def _wide_pairs(executor, stages, work: Path, geometry, cameras, depths, nearest, config) -> np.ndarray:

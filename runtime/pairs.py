@@ -105,7 +105,13 @@ def keyframe_depths(matches: list, keyframes: list, camera_from_world: np.ndarra
         t_inverse = denominator / np.where(np.abs(ab * ad - aa * bd) > 1e-300, ab * ad - aa * bd, np.nan)
         inverse[i].append(s_inverse[np.isfinite(s_inverse)])
         inverse[j].append(t_inverse[np.isfinite(t_inverse)])
-    depths = np.full(len(keyframes), np.nan)
+    return median_depths(inverse)
+
+
+def median_depths(inverse: list[list[np.ndarray]]) -> np.ndarray:
+    """Per keyframe, the scene depth at which its baselines are judged: 1 / the median of its
+    matches' inverse depths (NaN without matches or with a median behind the camera)."""
+    depths = np.full(len(inverse), np.nan)
     for k, values in enumerate(inverse):
         values = np.concatenate(values) if values else np.zeros(0)
         if len(values):
