@@ -239,3 +239,19 @@ def write_png(path, image=None) -> None:
     assert ok
     with open(path, "wb") as handle:
         handle.write(data.tobytes())
+
+
+def mutate_bytes(rng, data: bytes) -> bytes:
+    """A seeded fuzz mutation of ``data`` (``rng``: a ``random.Random``): bits flipped, truncated, or a run overwritten."""
+    data = bytearray(data)
+    action = rng.randrange(3)
+    if action == 0 and data:  # flip 1-8 bits
+        for _ in range(rng.randint(1, 8)):
+            i = rng.randrange(len(data))
+            data[i] ^= 1 << rng.randrange(8)
+    elif action == 1:  # truncate
+        del data[rng.randrange(len(data) + 1) :]
+    else:  # overwrite a run with random bytes
+        start = rng.randrange(len(data) + 1)
+        data[start : start + rng.randint(1, 64)] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
+    return bytes(data)

@@ -16,7 +16,7 @@ from importlib import resources
 import numpy as np
 import pytest
 import yaml
-from helpers import assert_same, small_map
+from helpers import assert_same, mutate_bytes, small_map
 
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_profile
 from hierloc.map import MANIFEST, Map, MapError
@@ -82,21 +82,6 @@ def _mutate_tree(rng: random.Random, tree):
     return tree
 
 
-def _mutate_bytes(rng: random.Random, data: bytes) -> bytes:
-    data = bytearray(data)
-    action = rng.randrange(3)
-    if action == 0 and data:  # flip 1-8 bits
-        for _ in range(rng.randint(1, 8)):
-            i = rng.randrange(len(data))
-            data[i] ^= 1 << rng.randrange(8)
-    elif action == 1:  # truncate
-        del data[rng.randrange(len(data) + 1) :]
-    else:  # overwrite a run with random bytes
-        start = rng.randrange(len(data) + 1)
-        data[start : start + rng.randint(1, 64)] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
-    return bytes(data)
-
-
 @pytest.fixture(scope="module")
 def pristine(tmp_path_factory):
     root = tmp_path_factory.mktemp("fuzz")
@@ -126,7 +111,7 @@ def test_fuzz_map_loader(pristine, tmp_path):
             (target / MANIFEST).write_text(json.dumps(manifest))
         else:  # raw: flip, truncate or overwrite bytes of one file
             name = files[rng.randrange(len(files))]
-            (target / name).write_bytes(_mutate_bytes(rng, (target / name).read_bytes()))
+            (target / name).write_bytes(mutate_bytes(rng, (target / name).read_bytes()))
         try:
             loaded = Map.load(target)
         except MapError as error:
@@ -163,7 +148,7 @@ def test_fuzz_profile_loader(tmp_path):
         text = texts[names[rng.randrange(len(names))]]
         kind = rng.randrange(4)
         if kind == 0:
-            data = _mutate_bytes(rng, text.encode())
+            data = mutate_bytes(rng, text.encode())
         elif kind == 1:  # structured: a weird value (or a deep nest) at a random key
             tree = yaml.safe_load(text)
             data = yaml.safe_dump(_mutate_tree(rng, tree)).encode()

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from helpers import small_map
+from helpers import mutate_bytes, small_map
 
 from hierloc import inputs
 from hierloc.formats.colmap import ColmapError, ColmapImage, ColmapModel, ColmapPoint3D, read_model, write_model
@@ -65,21 +65,6 @@ TOKENS = [
 ]
 
 
-def _mutate_bytes(rng: random.Random, data: bytes) -> bytes:
-    data = bytearray(data)
-    action = rng.randrange(3)
-    if action == 0 and data:  # flip 1-8 bits
-        for _ in range(rng.randint(1, 8)):
-            i = rng.randrange(len(data))
-            data[i] ^= 1 << rng.randrange(8)
-    elif action == 1:  # truncate
-        del data[rng.randrange(len(data) + 1) :]
-    else:  # overwrite a run with random bytes
-        start = rng.randrange(len(data) + 1)
-        data[start : start + rng.randint(1, 64)] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
-    return bytes(data)
-
-
 def _mutate_lines(rng: random.Random, text: str) -> str:
     """A line-level change: a token swapped for a hostile one, a line repeated, dropped or swapped."""
     lines = text.splitlines() or [""]
@@ -105,7 +90,7 @@ def _mutate(rng: random.Random, text: str) -> bytes:
     if kind < 0.55:
         return _mutate_lines(rng, text).encode()
     if kind < 0.85:
-        return _mutate_bytes(rng, text.encode())
+        return mutate_bytes(rng, text.encode())
     return rng.choice([b"\xef\xbb\xbf" + text.encode(), b"\x89PNG\r\n\x1a\n" + bytes(40), b"", b"[" * 3000, text.encode() * 3])
 
 
