@@ -3,7 +3,7 @@
 # board: a TX2 runs JetPack 4 (Python 3.6) and cannot run hierloc (Python >= 3.10); see
 # deploy/README.md's support matrix. The governor stays off: the paper's timings are not a cost
 # model of any board hierloc runs on. For a robot, start from deploy/robot.yaml and calibrate on
-# the board (hierloc calibrate ... --out profiles/<board>.yaml), then run with --budget MS.
+# the board (hierloc calibrate ... --out devices/BOARD.yaml), then run with --budget MS --device devices/BOARD.yaml.
 base: default
 name: paper-tx2-reference
 retrieval:

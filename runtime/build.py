@@ -31,7 +31,8 @@
    smallest summed L2 distance to the others), as :mod:`hierloc.map` documents; with
    ``build.descriptor_scales`` (XFeat) also the medoid of its observations described on their
    keyframes shrunk by each factor (``points_descriptor_scaled``: XFeat is single-scale);
-7. the point's FREAK descriptor (``points_freak``, for the Direct+FREAK baseline), computed at
+7. only with ``build.freak`` (an evaluation map's option, off by default): the point's FREAK
+   descriptor (``points_freak``, for the Direct+FREAK baseline), computed at
    the SIFT keypoint of the medoid observation; FREAK cannot describe keypoints whose pattern
    leaves the image, so the next observation by medoid rank is used instead, and a point that
    no observation can describe is dropped (counted in the stats as ``points_without_freak``);
@@ -78,7 +79,7 @@ from .pairs import (
     select_wide_pairs,
     undistort_keypoints,
 )
-from .retrieval import GlobalDescriptorModel, add_global_descriptors, with_global_descriptor_arrays
+from .retrieval import GlobalDescriptorModel, with_global_descriptor_arrays
 from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks
 
 logger = get_logger("build")
@@ -429,14 +430,6 @@ def finish_stats(built: Map, stats: dict, started: float) -> dict:
 def json_stats(stats: dict) -> dict:
     # NaN (no observations) is not JSON: the manifest stores null instead.
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in stats.items()}
-
-
-def with_global_descriptors(built: Map, image_paths: list[Path], profile: Profile) -> Map:
-    try:
-        return add_global_descriptors(built, image_paths, profile)
-    except FileNotFoundError as error:  # no retrieval model: the map is still usable with prior "all"
-        logger.warning("no keyframe global descriptors (%s); the map is saved without them", error)
-        return built
 
 
 def reprojection_errors(built: Map) -> np.ndarray:

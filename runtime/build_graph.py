@@ -7,10 +7,10 @@ Stages (tasks in brackets; a task's name says what it works on):
 1. ``features`` [one per image, ``features:NAME``]: local features at the working resolution,
    FREAK, XFeat's scaled descriptors and the global descriptor; the task reads the image itself;
 2. ``match`` [one per pair, ``match:NAME_A|NAME_B``]: the nearest pairs (kNN by camera centre among
-   overlapping view directions, :func:`hierloc.build.select_pairs`), ratio + mutual matching and the
+   overlapping view directions, :func:`hierloc.pairs.select_pairs`), ratio + mutual matching and the
    epipolar check; each nearest pair also gives its matches' inverse depths;
 3. ``wide-pairs`` [per block of keyframes]: each keyframe's scene depth (the median over its
-   pairs) picks the wide pairs (:func:`hierloc.build.select_wide_pairs`), which ``match`` then matches;
+   pairs) picks the wide pairs (:func:`hierloc.pairs.select_wide_pairs`), which ``match`` then matches;
 4. ``tracks`` [one task]: union-find over every verified match (serial: it is cheap, see
    ``tracks_s`` in the stats); the observations' undistorted keypoints, in track order;
 5. ``triangulate`` [per chunk of ``TRACKS_PER_CHUNK`` tracks]: :func:`hierloc.triangulation.filter_and_triangulate`
@@ -25,7 +25,7 @@ task order: the map is the same, array for array (every sha256 in the manifest),
 and any number of workers.
 
 The work directory (``work_dir``, ``--work DIR``; a temporary one otherwise) holds each finished
-task's result, named by the sha256 of the task's inputs (the image's path, size and mtime, the
+task's result, named by the sha256 of the task's inputs (the image's bytes, not its path or time: the
 camera, the settings; the exact poses and matrices of a pair; the match files of the tracks), so
 a build started again with the same directory redoes only the tasks whose result is missing, and a
 changed setting or image gets new results beside the old. Every file is written atomically
@@ -53,7 +53,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 import time
 import zipfile
@@ -62,7 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_atomic, write_json_atomic, write_npy_atomic, write_npz_atomic
+from .atomic import sha256_file, write_atomic, write_json_atomic, write_npy_atomic, write_npz_atomic
 from .config import BuildConfig, FeaturesConfig, RetrievalConfig
 from .executors import Executor, Task
 from .geometry import Camera
@@ -164,7 +163,7 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
 # --- stage 2: matching ---------------------------------------------------------------------------
 def pair_inverse_depths(xy_a, camera_a: Camera, xy_b, camera_b: Camera, camera_from_world_a, camera_from_world_b, centre_a, centre_b):
     """The inverse depths (along each camera's axis) of the two-view midpoints of matched keypoints
-    (:func:`hierloc.build.keyframe_depths`, for one pair); non-finite ones left out."""
+    (:func:`hierloc.pairs.keyframe_depths`, for one pair); non-finite ones left out."""
     from .pairs import undistort_keypoints
 
     rays = []
@@ -218,7 +217,7 @@ def match_task(out: str, file_a: str, file_b: str, pose: np.ndarray, ratio: floa
 
 # --- stage 3: wide pairs -------------------------------------------------------------------------
 def wide_pairs_task(out: str, geometry_file: str, start: int, end: int, num_wide_pairs: int, angle_deg: float, min_overlap: float) -> None:
-    """Stage 3 for keyframes ``start..end``: :func:`hierloc.build.select_wide_pairs`' choice for each."""
+    """Stage 3 for keyframes ``start..end``: :func:`hierloc.pairs.select_wide_pairs`' choice for each."""
     from .pairs import wide_partners
 
     g = _load(geometry_file)
@@ -337,8 +336,9 @@ def run_graph(
     spec_key = asdict(spec)
     for name, path, camera, _ in images:
         try:
-            st = os.stat(path)
-            identity = [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
+            # Keyed by the image's content, not its path or time: a recording's keyframes written
+            # again by a second run (or read from another node's mount) are the same task.
+            identity = [sha256_file(path)]
         except OSError as error:
             raise ValueError(f"{path}: cannot read image of keyframe {name} ({error.strerror or error})") from None
         out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), spec_key)}.npz"
@@ -403,7 +403,7 @@ def run_graph(
 
 
 class _CameraHolder:
-    """The ``.camera`` that :class:`hierloc.build.Geometry` reads from a keyframe."""
+    """The ``.camera`` that :class:`hierloc.pairs.Geometry` reads from a keyframe."""
 
     def __init__(self, camera: Camera):
         self.camera = camera

@@ -69,11 +69,13 @@ def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
     from .executors import executor_options
     from .map import check_can_save
+    from .options import map_build_mode, refuse_unread
 
+    refuse_unread(args, "map build", map_build_mode(args))
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
         from .sfm import cmd_build_sfm
 
-        return cmd_build_sfm(args)
+        return cmd_build_sfm(args, _build_profile(args))
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     if args.bag or args.trajectory:  # a recording (issue 20): keyframes chosen from the stream
         from .recording import build_from_args
@@ -160,22 +162,29 @@ def cmd_demo(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    from .options import refuse_unread
     from .replay import replay
 
+    refuse_unread(args, "replay", "--bag" if args.bag else "--images")
     if args.bag:  # a recording (issue 20)
         from .recording import replay_from_args
 
         return _print_replay_summary(replay_from_args(args))
     if not args.images:
-        raise ValueError("give --images DIR (with --queries or --camera), or --bag BAG --image-topic T")
-    if args.camera is not None and args.queries is not None:
-        raise ValueError("give --queries (a camera per query) or --camera (one for every image), not both")
+        raise ValueError("give --images DIR (with --queries, --camera or --calibration), or --bag BAG --image-topic T")
+    if (args.camera is not None or args.calibration is not None) and args.queries is not None:
+        raise ValueError("give --queries (a camera per query) or --camera / --calibration (one for every image), not both")
+    camera = args.camera
+    if args.calibration is not None:
+        from .sources import camera_from_args
+
+        camera = camera_from_args(args.camera, args.calibration)
     report = replay(
         args.map,
         args.images,
         args.out,
         queries=args.queries,
-        camera=args.camera,
+        camera=camera,
         gt=args.gt,
         prior=args.prior,
         profile=args.profile,
@@ -226,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_map_verbs(verbs)
     _add_run_verbs(verbs)
     _add_serve_verb(verbs)
+    from .options import record_defaults
+
+    record_defaults(parser)  # every option's default, so that a mode refuses the options it does not read
     return parser
 
 
@@ -353,7 +365,11 @@ def _add_run_verbs(verbs) -> None:
     from .recording import add_bag_arguments
 
     add_bag_arguments(p, poses=False)
-    p.add_argument("--calibration", default=None, help="with --bag: OpenCV YAML calibration instead of the camera_info topic")
+    p.add_argument(
+        "--calibration",
+        default=None,
+        help="OpenCV or ROS YAML calibration: one camera for every image (with --bag: instead of camera_info)",
+    )
     p.add_argument("--out-bag", default=None, help="with --bag: write the poses into a new bag (.bag: ROS 1; else a ROS 2 folder, MCAP)")
     p.add_argument("--out-bag-tf", action="store_true", help="with --out-bag: also /tf, FRAME -> hierloc/camera_optical")
     p.add_argument(

@@ -65,7 +65,7 @@ PAPER_TX2 = {
 }
 
 
-def load_device(profile: Profile) -> DeviceConfig:
+def device_model(profile: Profile) -> DeviceConfig:
     """The device cost model the governor plans with: the profile's in memory (tests,
     benchmarks), else the device file ``governor.device`` names. None is refused: a governor
     planning with another machine's costs would miss every budget without saying why."""
@@ -77,7 +77,13 @@ def load_device(profile: Profile) -> DeviceConfig:
             "`hierloc calibrate --map M --images DIR --queries LIST --out devices/BOARD.yaml` and pass --device "
             "devices/BOARD.yaml (on a 2-core x86 like the one it was measured on: --device x86-2core)"
         )
-    return config_load_device(profile.governor.device)
+    device = config_load_device(profile.governor.device)
+    if device.reference_only:  # e.g. the paper's TX2 table: its board cannot run hierloc
+        raise ProfileError(
+            f"device {device.name!r} ({profile.governor.device}) is a published reference table, not measured on a device "
+            "hierloc runs on: calibrate this one (`hierloc calibrate ... --out devices/BOARD.yaml`) and pass --device"
+        )
+    return device
 
 
 class CostModel:
@@ -150,7 +156,7 @@ class Governor:
         self.config = config
         self.budget_ms = float(config.frame_budget_ms)
         self.clock = clock
-        self.device = device or load_device(profile)
+        self.device = device or device_model(profile)
         concurrent = profile.localizer.concurrent if concurrent is None else concurrent
         self.model = CostModel(self.device, with_network, concurrent)
         # The profile's limits: buffers are sized for features.max_keypoints, the map was built at
@@ -309,7 +315,7 @@ def budget_profile(profile: Profile, budget_ms: float | None, device: str | None
     if not math.isfinite(budget_ms) or not budget_ms > 0:
         raise ValueError(f"--budget must be > 0 ms, got {budget_ms}")
     profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
-    load_device(profile)  # refused now, not at the first frame
+    device_model(profile)  # refused now, not at the first frame
     return profile
 
 

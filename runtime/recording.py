@@ -16,6 +16,7 @@ trajectory.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -25,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import write_json_atomic
+from .atomic import write_bytes_atomic, write_json_atomic
 from .config import Profile, load_profile
 from .geometry import Camera
 from .images import read_image
@@ -43,7 +44,10 @@ def _select_and_build(frames, profile: Profile, decode, source: dict, units: str
     from .build import build_map
 
     selector = KeyframeSelector.from_config(profile.build)
-    with tempfile.TemporaryDirectory(prefix="hierloc-keyframes-") as folder:
+    work_dir = (build_options or {}).get("work_dir")
+    # With a work folder the keyframe images live in it, so that a second run finds the same
+    # images (tasks are keyed by their content) and every node of a Ray cluster can read them.
+    with _keyframe_folder(work_dir) as folder:
         keyframes = []
         for frame in frames:
             index, name, stamp, T, camera, problem = frame[:6]
@@ -71,6 +75,21 @@ def _select_and_build(frames, profile: Profile, decode, source: dict, units: str
     built.metadata["keyframe_selection"] = selector.record()
     stats.update(frames=len(selector.decisions), frames_not_taken=len(selector.decisions) - len(keyframes))
     return built, stats
+
+
+@contextlib.contextmanager
+def _keyframe_folder(work_dir):
+    """WORK/keyframes (kept) with a work folder, else a temporary folder (removed)."""
+    if work_dir is None:
+        with tempfile.TemporaryDirectory(prefix="hierloc-keyframes-") as folder:
+            yield folder
+        return
+    folder = Path(work_dir) / "keyframes"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ValueError(f"--work {work_dir}: cannot make {folder} ({error.strerror or error})") from None
+    yield str(folder)
 
 
 def build_map_from_bag(
@@ -105,8 +124,10 @@ def build_map_from_bag(
         if frame.image is None:
             raise ValueError(frame.problem)
         path = folder / frame.name
-        if not cv2.imwrite(str(path), frame.image):  # PNG: lossless, the builder reads these very pixels
-            raise OSError(f"{path}: cannot write a keyframe image")
+        ok, data = cv2.imencode(".png", frame.image)  # PNG: lossless, the builder reads these very pixels
+        if not ok:
+            raise OSError(f"{path}: cannot encode a keyframe image")
+        write_bytes_atomic(path, data.tobytes())  # a killed run leaves no torn image in the work folder
         return path
 
     source = {
@@ -218,8 +239,11 @@ def replay_bag(
     out_tum=None,
     progress: bool = True,
     localizer=None,
+    stream: bool = False,
 ) -> dict:
-    """Localize every image of ``image_topic``; ``gt``: the bag's poses (``tf:PARENT:CHILD`` or
+    """Localize every image of ``image_topic``; ``stream``: the images are one camera's stream,
+    tracked (:class:`hierloc.tracking.Tracker`) at their header stamps, and the report gains
+    ``stream`` (:func:`hierloc.tracking.stream_summary`); ``gt``: the bag's poses (``tf:PARENT:CHILD`` or
     ``topic:/odom`` with ``extrinsics``) as ground truth. Returns the report (also written to
     ``report_path``); ``out_bag``: the poses as ``geometry_msgs/PoseWithCovarianceStamped``;
     ``out_tum``: the localized poses as a TUM trajectory (``trajectory.tum``) at the image stamps."""
@@ -245,6 +269,10 @@ def replay_bag(
         localizer = Localizer(map, profile)
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)
+    if stream and not getattr(localizer, "tracks", False):
+        from .tracking import Tracker
+
+        localizer = Tracker(localizer)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     writer = (
@@ -269,9 +297,12 @@ def replay_bag(
                     )
                 else:
                     prior_frames = oracle_prior_frames(map, truth, num_prior) if prior == "oracle" else None
-                    result = localizer.localize(frame.image, frame.camera, prior_frames=prior_frames)
+                    if stream:  # the header stamp is the stream's clock
+                        result = localizer.localize(frame.image, frame.camera, prior_frames=prior_frames, stamp=frame.stamp)
+                    else:
+                        result = localizer.localize(frame.image, frame.camera, prior_frames=prior_frames)
                     record = frame_record(localizer, frame.index, frame.name, started, result)
-                record["stamp"] = frame.stamp
+                record["stamp"] = frame.stamp  # the header stamp, on failed frames too
                 if truth_source is not None:
                     with_truth(record, truth)
                 handle.write(json.dumps(record) + "\n")
@@ -299,6 +330,10 @@ def replay_bag(
         report["source"]["without_truth"] = sum(r.get("truth") is None for r in records)
     if bag.truncated:
         report["source"]["truncated"] = bag.truncated
+    if stream:
+        from .tracking import stream_summary
+
+        report["stream"] = stream_summary(records)
     if writer is not None:
         report["source"]["out_bag"] = str(out_bag)
     if out_tum is not None:  # the localized poses at the images' stamps, as evo reads them
@@ -426,4 +461,5 @@ def replay_from_args(args) -> dict:
         out_bag=args.out_bag,
         out_bag_tf=args.out_bag_tf,
         out_tum=args.out_tum,
+        stream=bool(args.stream),
     )

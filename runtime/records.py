@@ -46,9 +46,12 @@ def covariance_of(result) -> np.ndarray | None:
     return pose_covariance(result.world_from_camera, K, undistort_points(points_2d, K, camera.distortion), result.inlier_points_3d)
 
 
-def frame_record(localizer, frame_index: int, name: str, capture_time: float, result=None, reason: str = "", dropped: int = 0) -> dict:
-    """The schema-1 record of one frame: ``result`` (a Result, or None for a frame that never
-    reached the localizer, with ``reason``), its knobs, context and covariance."""
+def frame_record(
+    localizer, frame_index: int, name: str, capture_time: float, result=None, reason: str = "", dropped: int = 0, stamp=None
+) -> dict:
+    """The schema-1 record of one frame, as serve, replay, bag replay and evaluate write it:
+    ``result`` (a Result, or None for a frame that never reached the localizer, with ``reason``),
+    its knobs, context and covariance; ``stamp``: a recording's header stamp (seconds), if any."""
     covariance = None
     if result is not None:
         try:
@@ -57,7 +60,10 @@ def frame_record(localizer, frame_index: int, name: str, capture_time: float, re
             log.warning(f"frame {frame_index}: no covariance ({error})")
     data = result.to_dict() if result is not None else None
     setting, context = setting_of(localizer, data)
-    return make_record(frame_index, name, capture_time, time.time(), dropped, data, setting, covariance, reason, context=context)
+    record = make_record(frame_index, name, capture_time, time.time(), dropped, data, setting, covariance, reason, context=context)
+    if stamp is not None:
+        record["stamp"] = float(stamp)
+    return record
 
 
 def with_truth(record: dict, truth: np.ndarray | None) -> dict:

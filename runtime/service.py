@@ -42,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .formats.poses import encode, make_record
+from .formats.poses import encode
 from .images import DEFAULT_MAX_IMAGE_PIXELS
 from .log import get_logger
 from .outputs import LatestOutput, Output
-from .records import covariance_of, setting_of
+from .records import frame_record, setting_of
 from .sources import Source, frame_problem
 from .systemd import Notifier, StartupExtender, take_lock
 
@@ -71,15 +71,18 @@ class Service:
         notify=None,
         reload=None,
         status_interval_s: float = 1.0,
+        inputs: tuple = (),
     ):
         """``source``: where frames come from (:func:`hierloc.sources.open_source`); ``outputs``:
         where records go (:func:`hierloc.outputs.open_output`), durable ones written first.
         ``reload``: called on SIGHUP, returns a new localizer or raises (the old one is kept).
+        ``inputs``: other inputs the loop reads from (the odometry socket), closed with it.
         Takes the source's and the outputs' locks (a second instance refuses to start) and opens
         the outputs; :meth:`close` (run by :meth:`run` on the way out) gives them back."""
         self.localizer = localizer
         self.camera = camera
         self.source = source
+        self.inputs = list(inputs)
         # Durable outputs first: a record reaches the socket only once it is on disk.
         self.outputs = sorted(outputs, key=lambda o: not o.durable)
         # Two outputs on one file lose records (a --latest replacing the log): refused here too (issue 23).
@@ -142,6 +145,9 @@ class Service:
         for handle in self._locks:
             handle.close()
         self._locks = []
+        for held in self.inputs:
+            held.close()
+        self.inputs = []
 
     # --- signals ----------------------------------------------------------------------------
     def stop(self, *_):
@@ -188,37 +194,30 @@ class Service:
             reason = str(last.get("reason", ""))
             self.source.retire(frame, ok=not reason.startswith(("error:", "bad frame:")))
             return None
-        result = None
+        localized = None
         profile = getattr(self.localizer, "profile", None)  # its max_image_pixels may change on SIGHUP
         max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
         problem = frame.error or frame_problem(frame.image, self.camera, max_pixels)
         reason = f"bad frame: {problem}"[:MAX_REASON_CHARS] if problem else ""
-        covariance = None
         if not problem:
             try:
                 if getattr(self.localizer, "tracks", False):  # a stream's tracker: the frames' capture times
                     localized = self.localizer.localize(frame.image, self.camera, stamp=frame.capture_time)
                 else:
                     localized = self.localizer.localize(frame.image, self.camera)
-                result = localized.to_dict()
             except Exception as error:  # a bad frame must never stop the robot's localization
                 reason = f"error: {type(error).__name__}: {error}"[:MAX_REASON_CHARS]
-            else:
-                try:
-                    covariance = covariance_of(localized)
-                except (ValueError, np.linalg.LinAlgError) as error:  # the pose stands; its covariance is unknown
-                    log.warning(f"frame {frame.index}: no covariance ({error})")
         if reason:
             self.failed_frames += 1
             # The first bad frames, then one in a hundred: a misconfigured camera must not flood the journal.
             if self.failed_frames <= 10 or self.failed_frames % 100 == 0:
                 log.warning(f"frame {frame.index} ({frame.name}): {reason} ({self.failed_frames} bad so far)")
-        setting, context = setting_of(self.localizer, result)
-        record = make_record(
-            frame.index, frame.name, frame.capture_time, time.time(), dropped, result, setting, covariance, reason, context=context
-        )
-        if frame.stamp is not None:  # a recording's header stamp (issue 20)
-            record["stamp"] = frame.stamp
+        # the one record of every program (hierloc.records), with a recording's header stamp (issue 20)
+        try:
+            record = frame_record(self.localizer, frame.index, frame.name, frame.capture_time, localized, reason, dropped, frame.stamp)
+        except Exception as error:  # a result that cannot be recorded is the frame's failure, not the service's
+            reason = f"error: {type(error).__name__}: {error}"[:MAX_REASON_CHARS]
+            record = frame_record(self.localizer, frame.index, frame.name, frame.capture_time, None, reason, dropped, frame.stamp)
         data = encode(record)
         persisted = True
         for output in list(self.outputs):
@@ -396,6 +395,8 @@ def check_serve_arguments(args, specs: list[str]) -> None:
         check_number(args.rate, "--rate", 0)
     if getattr(args, "budget", None) is not None:
         check_number(args.budget, "--budget", 0, strict=True)
+    if getattr(args, "allow_remote", False) and not any(spec.startswith("udp:") for spec in specs):
+        raise ValueError("--allow-remote lets a udp: output send off this machine: give it with --output udp:HOST:PORT")
     files = [(f"--output {spec}", Path(spec.partition(":")[2])) for spec in specs if spec.partition(":")[0] in ("jsonl", "unix")]
     if args.latest:
         problem = writable_file_problem(Path(args.latest))
@@ -418,9 +419,11 @@ def check_serve_arguments(args, specs: list[str]) -> None:
 
 def _start_service(args) -> Service:
     from .map import Map
+    from .options import refuse_unread, serve_mode
     from .outputs import open_output
     from .sources import camera_from_args, open_source
 
+    refuse_unread(args, "serve", serve_mode(args))
     notify = Notifier()
     from_bag = (args.source or "").startswith("bag:") and not (args.camera or args.calibration)
     camera = None if from_bag else camera_from_args(args.camera, args.calibration)  # a bag has its camera_info
@@ -454,14 +457,17 @@ def _start_service(args) -> Service:
             localizer = warm_localizer(loaded["map"], profile, camera, tracks_source(args, profile, source), odometry)
         if getattr(localizer, "tracks", False):
             log.info("tracking the stream (stream.enabled; --no-stream localizes every frame on its own)")
-        return _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry)
-    finally:
+        # The service owns the odometry socket from here and closes it when its loop ends: closing it
+        # on the way out of this function lost every datagram (a merge regression, issue 27).
+        return _service(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry)
+    except BaseException:
         if odometry is not None:
             odometry.close()
+        raise
 
 
-def _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry) -> int:
-    """The service loop of :func:`serve`, with its SIGHUP reload (the odometry input is kept)."""
+def _service(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry) -> Service:
+    """The :class:`Service` of :func:`serve`, with its SIGHUP reload (the odometry input is kept)."""
     from .map import Map
 
     def reload():
@@ -475,4 +481,4 @@ def _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, o
         loaded.update(identity=identity, map=map)
         return new
 
-    return Service(localizer, camera, source, outputs, notify=notify, reload=reload)
+    return Service(localizer, camera, source, outputs, notify=notify, reload=reload, inputs=(odometry,) if odometry else ())

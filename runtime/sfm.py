@@ -15,7 +15,7 @@ The stages (:func:`build_sfm_maps`), each timed in the report:
    nearest by the retrieval student's global descriptors (hloc's ``pairs_from_retrieval``), plus
    ``--sequential K`` neighbours in name order;
 4. matching: hierloc's matcher (mutual nearest neighbours with the ratio test,
-   :func:`hierloc.build.match_ratio_mutual`, ``build.ratio``), written into the database;
+   :func:`hierloc.pairs.match_ratio_mutual`, ``build.ratio``), written into the database;
 5. verification and mapping by pycolmap (``verify_matches``, ``incremental_mapping``); known
    intrinsics (``--camera``, ``--calibration``) are held fixed, unknown ones refined (one shared
    camera, or one per image with ``--camera-per-image``);
@@ -115,14 +115,6 @@ class SfmModel:
 
 
 # --- stage 1: images -------------------------------------------------------------------------------
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
-
-
 def list_images(images_dir, image_list=None, max_images: int | None = None) -> list[str]:
     """The image names (relative, '/'-separated) to reconstruct, in name order."""
     root = Path(images_dir)
@@ -898,6 +890,13 @@ def _check_arguments(args) -> None:
         raise SfmError(f"--sfm-every {args.sfm_every}: must be > 0 seconds")
     if args.align_max_error is not None and not args.align_max_error > 0:
         raise SfmError(f"--align-max-error {args.align_max_error}: must be > 0")
+    # The reconstruction runs in this process (pycolmap's matcher and mapper use every core themselves):
+    # the executor flags of the known-pose builds would be accepted and ignored, so they are refused.
+    given = [flag for flag, value in (("--workers", args.workers), ("--ray-address", args.ray_address)) if value is not None]
+    if args.executor != "local":
+        given.append(f"--executor {args.executor}")
+    if given:
+        raise SfmError(f"--sfm runs in this process (pycolmap uses every core itself): {', '.join(given)} not with --sfm")
 
 
 def model_out_path(out, index: int) -> Path:
@@ -906,8 +905,8 @@ def model_out_path(out, index: int) -> Path:
     return out if index == 0 else out.parent / f"{out.name}-{index}"
 
 
-def cmd_build_sfm(args) -> int:
-    from .config import load_profile
+def cmd_build_sfm(args, profile) -> int:
+    """``hierloc map build --sfm``; ``profile``: the build's (``--profile`` with ``--freak``)."""
     from .map import check_can_save
     from .sources import camera_from_args
 
@@ -922,7 +921,6 @@ def cmd_build_sfm(args) -> int:
         if not args.image_topic or args.images or args.poses:
             raise SfmError("--bag ... --sfm: give --image-topic, and neither --images nor --poses (the poses are what SfM finds)")
         images = Path(args.work or default_work_dir(args.out)) / "images"
-        profile = load_profile(args.profile)
         _, camera, bag_source = write_bag_images(
             args.bag, args.image_topic, images, args.sfm_every, args.camera_info_topic, camera, profile.features.max_image_pixels
         )
@@ -945,7 +943,7 @@ def cmd_build_sfm(args) -> int:
         units=args.units,
         retrieval=not args.no_retrieval,
     )
-    models = build_sfm_maps(images, load_profile(args.profile), options, out=args.out)
+    models = build_sfm_maps(images, profile, options, out=args.out)
     for index, model in enumerate(models):
         path = model_out_path(args.out, index)
         check_can_save(path)

@@ -30,7 +30,7 @@ import re
 import shutil
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
 from urllib.parse import parse_qs
@@ -208,7 +208,7 @@ class StreamSource:
             height, width = np.shape(frame.image)[:2] if np.ndim(frame.image) >= 2 else (0, 0)
             problem = inputs.size_problem(width, height, self.max_pixels)
             if problem:
-                frame = Frame(frame.index, frame.name, frame.capture_time, None, problem, frame.path)
+                frame = replace(frame, image=None, error=problem)  # keeps the recording's stamp
         self.slot.put(frame)
 
     def next_frame(self, timeout: float) -> tuple[Frame | None, int]:

@@ -81,10 +81,11 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     root, map_dir = templering
     data = dataset_args(root, map_dir)
     device_path = tmp_path / "devices" / "here.yaml"
-    assert hierloc_main(["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(device_path)]) == 0
+    argv = ["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(device_path), "--name", "x86-test"]
+    assert hierloc_main(argv) == 0
     report = json.loads(capsys.readouterr().out)
     d = load_device(device_path)
-    assert d.name == "here" and len(d.settings) == len(DEFAULT_GRID)
+    assert d.name == "x86-test" and len(d.settings) == len(DEFAULT_GRID)  # default: the file's stem
     assert report["device"] == dataclasses.asdict(d)
     # the fit may put the features' cost on any of its terms (two frames, a busy machine): the
     # model's cost of a 640x480 frame with 1,000 keypoints must be positive

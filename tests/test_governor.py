@@ -162,3 +162,20 @@ def test_device_validation_names_the_key():
         load_profile("default").replace(device=bad)
     with pytest.raises(ProfileError, match="recover_fraction"):
         load_profile("default").replace(governor={"recover_fraction": 0.95, "target_fraction": 0.9})
+
+
+def test_a_reference_only_device_table_cannot_plan_a_budget(tmp_path):
+    """``reference_only`` (a published table such as the paper's TX2) is refused for a frame budget:
+    it was read and ignored before (issue 27 item 7)."""
+    from importlib.resources import files
+
+    from hierloc.config import ProfileError, load_profile
+    from hierloc.governor import budget_profile
+
+    measured = (files("hierloc.profiles") / "devices" / "x86-2core.yaml").read_text()
+    assert "reference_only: false" in measured
+    reference = tmp_path / "tx2.yaml"
+    reference.write_text(measured.replace("reference_only: false", "reference_only: true"))
+    assert budget_profile(load_profile("default"), 100.0, "x86-2core").governor.enabled  # a measured table plans
+    with pytest.raises(ProfileError, match=r"tx2.yaml\) is a published reference table"):
+        budget_profile(load_profile("default"), 100.0, str(reference))

@@ -509,8 +509,22 @@ def test_item10_resumed_records_checked_and_nan_arguments_refused(tmp_path, caps
         with pytest.raises(SystemExit) as exit_:
             hierloc_main(argv)
         assert exit_.value.code == 2 and "invalid finite number value" in capsys.readouterr().err
-    assert _serve(tmp_path, "--out", str(tmp_path / "o.jsonl"), "--poll", "0") == 2
+    (tmp_path / "drop").mkdir()
+    argv = [
+        "serve",
+        "--map",
+        str(tmp_path / "map"),
+        "--camera",
+        CAMERA,
+        "--watch",
+        str(tmp_path / "drop"),
+        "--out",
+        str(tmp_path / "o.jsonl"),
+    ]
+    assert hierloc_main([*argv, "--poll", "0"]) == 2  # the drop folder's polling interval
     assert "--poll must be > 0" in capsys.readouterr().err
+    assert _serve(tmp_path, "--out", str(tmp_path / "o.jsonl"), "--poll", "0.5") == 2  # a played folder is not polled
+    assert "serve from a played recording: --poll does nothing here; refused" in capsys.readouterr().err
     assert _serve(tmp_path, "--out", str(tmp_path / "o.jsonl"), "--max-frames", "-1") == 2
     assert "--max-frames must be >= 0" in capsys.readouterr().err
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -764,3 +765,44 @@ def test_bag_sfm_arguments_refused_before_any_work(tmp_path, dataset, run_hierlo
         "map", "build", "--bag", str(path), "--image-topic", TOPIC, "--sfm", "--sfm-every", "0", "--out", str(tmp_path / "m")
     )
     assert status == 2 and "--sfm-every 0" in err and not (tmp_path / "m").exists()
+
+
+def test_replay_from_a_bag_as_a_stream_is_tracked(tmp_path, kitti_frames, kitti_map, run_hierloc):
+    """``replay --bag --stream`` tracks the images at their header stamps (a merge had dropped
+    ``--stream`` for bags: every frame alone, issue 27); ``--camera-info-topic`` names the topic read."""
+    root, _ = kitti_frames
+    path = bag_path(tmp_path, "ros1", "queries")
+    write_drive(path, "ros1", _query_frames(root, 5), root / "images")
+    base = ["replay", "--map", kitti_map, "--bag", path, "--image-topic", TOPIC, "--prior", "all", "--out", tmp_path / "p.jsonl"]
+    status, _, err = run_hierloc(*base, "--camera-info-topic", "/elsewhere/camera_info")
+    assert status == 2 and "/elsewhere/camera_info" in err and "Traceback" not in err
+    status, _, err = run_hierloc(*base, "--camera-info-topic", INFO, "--stream", "--report", tmp_path / "r.json")
+    assert status == 0, err
+    records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert len(records) == 5 and all(r["tracking_state"] in ("tracking", "relocalizing", "lost") for r in records)
+    assert json.loads((tmp_path / "r.json").read_text())["stream"]["frames"] == 5
+
+
+def test_bag_build_with_a_work_folder_resumes_every_task(tmp_path, kitti_frames, run_hierloc):
+    """``map build --bag ... --work W`` twice (issue 27 item 6): the keyframe images live in W and
+    tasks are keyed by the images' bytes, so the second run reuses every features and match task."""
+    root, frames = kitti_frames
+    path = bag_path(tmp_path, "ros2")
+    write_drive(path, "ros2", frames[:4], root / "images")
+    argv = ["map", "build", "--bag", path, "--image-topic", TOPIC, "--poses", "tf:map:camera_optical", "--no-retrieval"]
+    argv += ["--work", tmp_path / "work", "--workers", "1"]
+    stats = []
+    for out in ("m1", "m2"):
+        status, stdout, err = run_hierloc(*argv, "--out", tmp_path / out)
+        assert status == 0, err
+        stats.append(dict(re.findall(r"(tasks_\w+)=(\d+)", stdout)))
+    assert len(list((tmp_path / "work" / "keyframes").glob("*.png"))) == 4  # in the work folder, not a temporary one
+    first, second = stats
+    assert int(first["tasks_features"]) == 4 and first["tasks_features_reused"] == "0"
+    assert second["tasks_features_reused"] == second["tasks_features"] == "4"
+    assert int(second["tasks_match"]) > 0 and second["tasks_match_reused"] == second["tasks_match"]
+    from helpers import assert_same
+
+    from hierloc.map import Map
+
+    assert_same(Map.load(tmp_path / "m1"), Map.load(tmp_path / "m2"))

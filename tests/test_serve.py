@@ -236,3 +236,48 @@ def test_serve_refuses_bad_arguments(scene, tmp_path, capsys):
     ]:
         assert hierloc_main(base + extra) == 2
         assert message in capsys.readouterr().err
+
+
+def test_serve_reads_odometry_while_serving(scene, tmp_path):
+    """``serve --odometry``: the socket stays bound while the loop runs (a merge had closed it before
+    the loop: every datagram lost, issue 27), the stream predicts from it, and it goes with the service."""
+    from hierloc.cli import build_parser
+    from hierloc.service import _start_service
+
+    root, work, camera, frames = scene
+    socket_path, out = tmp_path / "odom.sock", tmp_path / "poses.jsonl"
+    argv = ["serve", "--map", str(work / "map"), "--prior", "all", "--camera", camera.to_string(), "--rate", "0", "--stream"]
+    argv += ["--source", str(_sequence(tmp_path / "seq", frames[:8])), "--out", str(out), "--odometry", f"unix:{socket_path}"]
+    service = _start_service(build_parser().parse_args(argv))
+    sender = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    done = threading.Event()
+
+    def send():  # the robot's odometry: standing still, 100 Hz, stamped on the frames' clock
+        ahead = -10.0  # the first measurement starts the chain before any frame; later ones cover each
+        while not done.is_set():  # frame's stamp even when a loaded machine delays this thread
+            message = {"schema": "hierloc-odometry", "version": 1, "stamp": time.time() + ahead, "translation": [0.0, 0.0, 0.0]}
+            ahead = 1.0
+            message["quaternion_wxyz"] = [1.0, 0.0, 0.0, 0.0]
+            try:
+                sender.sendto(json.dumps(message).encode(), str(socket_path))
+            except OSError:
+                pass  # the service has gone (after its loop)
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=send, daemon=True)
+    try:
+        odometry = service.inputs[0]
+        thread.start()
+        deadline = time.monotonic() + 10
+        while odometry.received < 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert odometry.received >= 3 and socket_path.exists()  # bound and read after start-up
+        assert service.run(max_frames=8) == 0
+    finally:
+        done.set()
+        thread.join()
+        sender.close()
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(records) == 8 and all(r["tracking_state"] is not None for r in records)
+    assert "odometry" in [r["predicted_from"] for r in records]  # a prediction came from the datagrams
+    assert not socket_path.exists() and service.inputs == []  # closed and unlinked with the service

@@ -105,9 +105,9 @@ def _recall(map_path: Path, dataset: Path, out: Path, thresholds) -> dict:
 def benchmark_dataset(dataset: Path, out: Path, profile_name: str = "default", max_images: int | None = None) -> dict:
     from ..build import build_map_from_colmap
     from ..config import load_profile
+    from ..eval.evaluate import default_thresholds
     from ..eval.machine import machine_description
     from ..sfm import SfmOptions, build_sfm_maps
-    from .evaluate import default_thresholds
 
     dataset = Path(dataset)
     out = Path(out) / dataset.name

@@ -38,8 +38,8 @@ def _load() -> list[float]:
 
 
 def _mode_summary(records: list[dict], thresholds) -> dict:
+    from ..eval.report import summarize
     from ..tracking import stream_summary
-    from .report import summarize
 
     summary = summarize(records, thresholds)
     stream = stream_summary(records)
@@ -73,6 +73,7 @@ def tracking_report(
 ):
     """The report (module doc); ``records_dir``: each run's schema-1 records as ``<run>.jsonl`` there."""
     from ..config import load_profile
+    from ..eval.evaluate import default_thresholds
     from ..eval.machine import machine_description
     from ..images import read_image
     from ..localizer import Localizer
@@ -80,7 +81,6 @@ def tracking_report(
     from ..threads import configure_threads
     from ..tracking import Tracker, stream_stamp
     from .baselines import dataset_map, dataset_queries
-    from .evaluate import default_thresholds
 
     root = Path(dataset)
     profile = load_profile(profile) if isinstance(profile, (str, os.PathLike)) else profile

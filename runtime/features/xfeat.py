@@ -112,8 +112,8 @@ def _heatmap(logits, heat):
 
 @njit(cache=True, nogil=True)
 def _nms(heat, threshold, out_x, out_y):
-    """Pixels above ``threshold`` that no pixel of their 5x5 window exceeds, in row-major order;
-    stops when the buffers are full."""
+    """Pixels above ``threshold`` that no pixel of their window (``NMS_RADIUS`` each side: 5x5)
+    exceeds, in row-major order; stops when the buffers are full."""
     height, width = heat.shape
     capacity = out_x.shape[0]
     n = 0
@@ -123,8 +123,8 @@ def _nms(heat, threshold, out_x, out_y):
             if not v > threshold:
                 continue
             peak = True
-            for yy in range(max(0, y - 2), min(height, y + 3)):
-                for xx in range(max(0, x - 2), min(width, x + 3)):
+            for yy in range(max(0, y - NMS_RADIUS), min(height, y + NMS_RADIUS + 1)):
+                for xx in range(max(0, x - NMS_RADIUS), min(width, x + NMS_RADIUS + 1)):
                     if heat[yy, xx] > v:
                         peak = False
                         break

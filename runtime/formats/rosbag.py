@@ -75,8 +75,8 @@ def ros1_typestore():
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
-    if "tf2_msgs/msg/TFMessage" not in store.types:
-        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms\n", "tf2_msgs/msg/TFMessage"))
+    if TF_TYPE not in store.types:
+        store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms\n", TF_TYPE))
     return store
 
 
@@ -141,9 +141,6 @@ class Bag:
     def topics(self) -> dict[str, str]:
         """topic -> message type (``sensor_msgs/msg/Image``), ROS 1 and ROS 2 alike."""
         return dict(self._topics)
-
-    def image_topics(self) -> list[str]:
-        return sorted(t for t, kind in self._topics.items() if kind in IMAGE_TYPES)
 
     def require_topic(self, topic: str, types: tuple[str, ...], what: str) -> str:
         """The topic's type, or an error listing the topics of that kind that the bag has."""
