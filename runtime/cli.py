@@ -52,6 +52,14 @@ def cmd_map_upgrade(args) -> int:
     return 0
 
 
+def cmd_map_view(args) -> int:
+    from .view import write_map_view
+
+    shown = write_map_view(args.map, args.out, args.poses or (), args.truth, args.max_points, args.color_by)
+    print(json.dumps(shown, indent=2))
+    return 0
+
+
 def _print_build_stats(stats: dict, out) -> None:
     """A built map's summary: the command's output (stdout)."""
     print(f"map written to {out}")
@@ -310,6 +318,15 @@ def _add_map_verbs(verbs) -> None:
     p = map_verbs.add_parser("verify", help="run the full checks (shapes, ranges, checksums) on a map")
     p.add_argument("map")
     p.set_defaults(func=cmd_map_verify)
+
+    p = map_verbs.add_parser("view", help="one self-contained HTML file: the map's points, keyframes and pose records in 3D (extra [plot])")
+    p.add_argument("map")
+    p.add_argument("--poses", action="append", metavar="RECORDS.jsonl", help="pose records (serve, replay, evaluate) to draw; repeatable")
+    p.add_argument("--truth", default=None, help="queries_gt.txt: the truth of records that carry none (colours them by error)")
+    p.add_argument("--max-points", type=int, default=50_000, help="points drawn at most, an even subsample (default 50000)")
+    p.add_argument("--color-by", default="track-length", choices=["track-length", "height"], help="what colours the points")
+    p.add_argument("--out", required=True, help="VIEW.html to write")
+    p.set_defaults(func=cmd_map_view)
 
     p = map_verbs.add_parser("upgrade", help="re-save a map saved by an older hierloc in this hierloc's format version")
     p.add_argument("map")
