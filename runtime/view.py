@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import invert_pose, pose_error
+from .geometry import pose_error
 from .log import get_logger
 
 log = get_logger("view")
