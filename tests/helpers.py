@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import re
+import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -255,3 +259,64 @@ def mutate_bytes(rng, data: bytes) -> bytes:
         start = rng.randrange(len(data) + 1)
         data[start : start + rng.randint(1, 64)] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 64)))
     return bytes(data)
+
+
+# --- a real headless browser (issue 30: the map view, report.html) -------------------------------------
+def require_chromium() -> str:
+    """Debian's chromium, or skip with the reason (fail under ``HIERLOC_REQUIRE_BROWSER=1``, as CI sets)."""
+    import pytest
+
+    from hierloc.bench.view import find_chromium
+
+    chromium = find_chromium()
+    if chromium is None:
+        reason = "chromium not found (apt-get install chromium) for the browser test"
+        if os.environ.get("HIERLOC_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"HIERLOC_REQUIRE_BROWSER=1 but {reason}")
+        pytest.skip(reason)
+    return chromium
+
+
+def screenshot(html: Path, png: Path, size=(1200, 800)) -> str:
+    """Draw ``html`` in headless chromium into ``png``; return the browser's log (the page's console).
+    ``HIERLOC_SCREENSHOTS=DIR`` keeps a copy there (the README's images in docs/images/ are made so)."""
+    from hierloc.bench.view import chromium_command
+
+    chromium = require_chromium()
+    profile = png.with_suffix(".profile")
+    command = chromium_command(
+        chromium,
+        f"--user-data-dir={profile}",
+        f"--window-size={size[0]},{size[1]}",
+        "--virtual-time-budget=20000",  # virtual time: the page's timers run to completion before the shot
+        "--enable-logging=stderr",
+        "--v=0",
+        "--hide-scrollbars",
+        f"--screenshot={png}",
+        html.resolve().as_uri(),
+    )
+    done = subprocess.run(command, capture_output=True, text=True, timeout=180)
+    assert png.exists(), f"no screenshot (chromium exit {done.returncode}): {done.stderr[-500:]}"
+    keep = os.environ.get("HIERLOC_SCREENSHOTS")
+    if keep:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+        shutil.copy(png, Path(keep) / png.name)
+    return done.stderr
+
+
+def plot_area_drawn(png: Path) -> float:
+    """Share of the plot area (the middle of the page) that is neither background nor white."""
+    import cv2
+
+    image = cv2.imread(str(png))
+    h, w = image.shape[:2]
+    middle = image[h // 5 : 4 * h // 5, w // 5 : 4 * w // 5].astype(int)
+    background = np.array([246, 236, 229])  # plotly's scene background #E5ECF6, BGR
+    far = (np.abs(middle - background).sum(axis=2) > 40) & (middle.sum(axis=2) < 3 * 245)
+    return float(far.mean())
+
+
+def external_urls(html: str) -> list[str]:
+    """http(s) URLs that a script, link, img or iframe tag would load."""
+    tags = re.findall(r"<(?:script|link|img|iframe)\b[^>]*>", html, flags=re.IGNORECASE)
+    return [url for tag in tags for url in re.findall(r"(?:src|href)\s*=\s*[\"']?(https?://[^\"'\s>]+)", tag, flags=re.IGNORECASE)]

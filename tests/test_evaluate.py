@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import builtins
 import json
+import re
 
 import numpy as np
 import pytest
@@ -169,6 +170,39 @@ def test_plots_are_written(small, tmp_path):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
         assert report["plots"][name].endswith(f"{name}.png")
     assert "![cdf](cdf.png)" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_report_html_is_one_page_with_table_plots_and_3d_view(small, tmp_path):
+    """report.html (issue 30): the table, both plots inlined and the 3D view of every method's poses;
+    it loads nothing from outside and a real headless browser draws it."""
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("plotly")
+    from helpers import external_urls, plot_area_drawn, screenshot
+
+    built, images, queries, gt = small
+    evaluate(built, images, queries, gt, tmp_path, methods=["direct_sift", "perfect_sift"], progress=False, name="templering")
+    page = (tmp_path / "report.html").read_text()
+    assert external_urls(page) == []
+    assert "<td>Recall @ 5 mm</td>" in page and "<th>Direct+SIFT (all keyframes)</th>" in page
+    assert (
+        page.count("<img alt=")
+        == 2
+        == page.count('<img alt="cdf" src="data:image/png;base64,') + page.count('<img alt="topview" src="data:image/png;base64,')
+    )
+    # points, keyframes, then per method its poses (every query localized: no crosses), the truth
+    names = re.findall(r'"name":"([^"]*)"', page)
+    shown = f"{built.num_points:,}"
+    assert names == [
+        f"points ({shown} of {shown})",
+        f"keyframes ({built.num_keyframes})",
+        "Direct+SIFT (all keyframes): 3 of 3 localized",
+        "Perfect+SIFT: 3 of 3 localized",
+        "truth (3)",
+    ]
+    log = screenshot(tmp_path / "report.html", tmp_path / "report_html.png", size=(1200, 1600))
+    assert "Uncaught" not in log, log[-500:]
+    assert plot_area_drawn(tmp_path / "report_html.png") > 0.01
 
 
 def test_plots_skipped_with_the_message_without_matplotlib(small, tmp_path, monkeypatch, caplog):

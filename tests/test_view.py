@@ -1,82 +1,26 @@
 """hierloc map view (issue 30): one self-contained HTML file, drawn by a real headless browser.
 
-The browser tests need Debian's chromium (``apt-get install chromium``): without it they skip with
-the reason, unless ``HIERLOC_REQUIRE_BROWSER=1`` (CI), where they fail. ``HIERLOC_SCREENSHOTS=DIR``
-keeps their screenshots there (the README's images in docs/images/ are made so)."""
+The browser test needs Debian's chromium (``apt-get install chromium``; helpers.screenshot)."""
 
 from __future__ import annotations
 
 import json
-import os
 import re
-import shutil
-import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("plotly")
 
-from hierloc.bench.view import chromium_command, find_chromium, synthetic_map, synthetic_records  # noqa: E402
+from helpers import external_urls, plot_area_drawn, screenshot  # noqa: E402
+
+from hierloc.bench.view import synthetic_map, synthetic_records  # noqa: E402
 from hierloc.formats.poses import encode  # noqa: E402
 from hierloc.view import PLOT_ID, map_figure, write_map_view  # noqa: E402
 
 #: The page reports its traces on the console once drawn (read from chromium's log).
 TRACES_SCRIPT = f"console.log('hierloc-traces ' + document.getElementById('{PLOT_ID}').data.length);"
-
-
-def require_chromium() -> str:
-    chromium = find_chromium()
-    if chromium is None:
-        reason = "chromium not found (apt-get install chromium) for the browser test"
-        if os.environ.get("HIERLOC_REQUIRE_BROWSER") == "1":
-            pytest.fail(f"HIERLOC_REQUIRE_BROWSER=1 but {reason}")
-        pytest.skip(reason)
-    return chromium
-
-
-def screenshot(html: Path, png: Path, size=(1200, 800)) -> str:
-    """Draw ``html`` in headless chromium into ``png``; return the browser's log (the page's console)."""
-    chromium = require_chromium()
-    profile = png.with_suffix(".profile")
-    command = chromium_command(
-        chromium,
-        f"--user-data-dir={profile}",
-        f"--window-size={size[0]},{size[1]}",
-        "--virtual-time-budget=20000",  # virtual time: the page's timers run to completion before the shot
-        "--enable-logging=stderr",
-        "--v=0",
-        "--hide-scrollbars",
-        f"--screenshot={png}",
-        html.resolve().as_uri(),
-    )
-    done = subprocess.run(command, capture_output=True, text=True, timeout=180)
-    assert png.exists(), f"no screenshot (chromium exit {done.returncode}): {done.stderr[-500:]}"
-    keep = os.environ.get("HIERLOC_SCREENSHOTS")
-    if keep:
-        Path(keep).mkdir(parents=True, exist_ok=True)
-        shutil.copy(png, Path(keep) / png.name)
-    return done.stderr
-
-
-def plot_area_drawn(png: Path) -> float:
-    """Share of the plot area (the middle of the page) that is neither background nor white."""
-    import cv2
-
-    image = cv2.imread(str(png))
-    h, w = image.shape[:2]
-    middle = image[h // 5 : 4 * h // 5, w // 5 : 4 * w // 5].astype(int)
-    background = np.array([246, 236, 229])  # plotly's scene background #E5ECF6, BGR
-    far = (np.abs(middle - background).sum(axis=2) > 40) & (middle.sum(axis=2) < 3 * 245)
-    return float(far.mean())
-
-
-def external_urls(html: str) -> list[str]:
-    """http(s) URLs that a script, link, img or iframe tag would load."""
-    tags = re.findall(r"<(?:script|link|img|iframe)\b[^>]*>", html, flags=re.IGNORECASE)
-    return [url for tag in tags for url in re.findall(r"(?:src|href)\s*=\s*[\"']?(https?://[^\"'\s>]+)", tag, flags=re.IGNORECASE)]
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,8 @@
 * written under ``--out``: ``<method>/poses.jsonl`` (replay's records, one line per query,
   flushed as it is done; ``timestamp`` is the query's index in the list) and
   ``<method>/trajectory.tum`` (``timestamp tx ty tz qx qy qz qw``, world_from_camera, localized
-  queries only), ``report.json`` and ``report.md`` (:mod:`hierloc.eval.report`), ``cdf.png`` and
+  queries only), ``report.json``, ``report.md`` and ``report.html`` (the table, the plots and the 3D view
+  of every method's poses in one self-contained page; :mod:`hierloc.eval.report`), ``cdf.png`` and
   ``topview.png`` (:mod:`hierloc.eval.plots`; with the extra ``[plot]``);
 * ``--resume`` keeps the records already in each ``poses.jsonl`` and runs the rest.
 
@@ -199,7 +200,7 @@ def evaluate(
     from ..map import Map
     from .machine import machine_description
     from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
-    from .report import markdown_report
+    from .report import html_report, markdown_report
 
     images_dir = Path(images_dir)
     out_dir = Path(out_dir)
@@ -252,6 +253,14 @@ def evaluate(
     report["plots"] = written
     write_json_atomic(out_dir / "report.json", report)
     write_text_atomic(out_dir / "report.md", markdown_report(report, {k: Path(v).name for k, v in written.items() if v}))
+    view = ""
+    if plots:  # report.html: the table, the plots and the 3D view in one self-contained page (issue 30)
+        from .plots import poses_view
+
+        view, why = poses_view(map, {m: records[m] for m in report["methods"] if "skipped" not in report["methods"][m]}, report["titles"])
+        if why:
+            log.warning("report.html without its 3D view: %s", why)
+    write_text_atomic(out_dir / "report.html", html_report(report, written, view))
     return report
 
 

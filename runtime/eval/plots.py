@@ -7,6 +7,9 @@
   coloured by position error, failures as red crosses.
 
 Without matplotlib :func:`plots_available` says how to get it and nothing is drawn.
+
+:func:`poses_view`: report.html's 3D view (plotly, the same extra): the map and every method's
+poses, coloured by position error (:mod:`hierloc.view`).
 """
 
 from __future__ import annotations
@@ -127,3 +130,14 @@ def plot_topview(map, queries: list[dict], path, threshold_m: float | None = Non
         return _save(fig, Path(path))
     finally:
         plt.close(fig)
+
+
+def poses_view(map, records: dict, titles: dict) -> tuple[str, str]:
+    """(report.html's 3D view as an HTML ``<div>`` with plotly.js inlined, "") or ("", why not)."""
+    from ..view import figure_html, map_figure, plotly_problem
+
+    problem = plotly_problem()
+    if problem:
+        return "", problem
+    sets = {titles.get(m, m): list(by_name.values()) for m, by_name in records.items() if by_name}
+    return figure_html(map_figure(map, sets, title="the map and every method's poses"), full_html=False), ""

@@ -18,6 +18,11 @@ Per method (``report.json`` ``"methods": {id: ...}``; threshold keys as replay's
 
 from __future__ import annotations
 
+import base64
+import html
+import re
+from pathlib import Path
+
 import numpy as np
 
 from ..metrics import accuracy, threshold_key, timing_summary
@@ -150,3 +155,69 @@ def markdown_report(report: dict, plots: dict | None = None) -> str:
         if path:
             lines += [f"![{name}]({path})", ""]
     return "\n".join(lines)
+
+
+# --- report.html ---------------------------------------------------------------------------------
+PAGE_STYLE = (
+    "body{font-family:sans-serif;margin:1.5em;max-width:1400px}table{border-collapse:collapse}"
+    "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child{text-align:left}"
+    "img{max-width:48%;margin:4px}code{background:#f3f3f3}"
+)
+
+
+def _inline(text: str) -> str:
+    """Escaped text with Markdown's `code` as <code>."""
+    return re.sub(r"`([^`]*)`", r"<code>\1</code>", html.escape(text))
+
+
+def _image(path: Path, name: str) -> str:
+    """A PNG inlined as a data URI: the page stays one file that loads nothing."""
+    data = base64.b64encode(Path(path).read_bytes()).decode()
+    return f'<img alt="{html.escape(name)}" src="data:image/png;base64,{data}">'
+
+
+def html_report(report: dict, plots: dict | None = None, view: str = "") -> str:
+    """report.html: report.md's text and table, its plots (``{name: path}``, inlined) and ``view``
+    (the 3D view of every method's poses, :func:`hierloc.eval.plots.poses_view`; "" for none),
+    in one self-contained page."""
+    body, table, items = [], [], []
+
+    def flush():
+        if items:
+            body.append("<ul>" + "".join(f"<li>{i}</li>" for i in items) + "</ul>")
+            items.clear()
+        if table:
+            head, rows = table[0], [r for r in table[1:] if not set("".join(r)) <= set("-")]
+            body.append(
+                "<table><tr>"
+                + "".join(f"<th>{_inline(c)}</th>" for c in head)
+                + "</tr>"
+                + "".join("<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>" for r in rows)
+                + "</table>"
+            )
+            table.clear()
+
+    for line in markdown_report(report).splitlines():
+        if line.startswith("|"):
+            table.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+            continue
+        if line.startswith("- "):
+            items.append(_inline(line[2:]))
+            continue
+        flush()
+        if line.startswith("# "):
+            body.append(f"<h1>{_inline(line[2:])}</h1>")
+        elif line.strip():
+            body.append(f"<p>{_inline(line)}</p>")
+    flush()
+    shown = [_image(path, name) for name, path in (plots or {}).items() if path and Path(path).is_file()]
+    if shown:
+        body.append("<h2>Plots</h2>" + "".join(shown))
+    if view:
+        body.append("<h2>Every method's poses in 3D</h2>" + view)
+    title = html.escape(f"hierloc evaluate: {report.get('name') or ''}")
+    return (
+        f'<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>{title}</title><style>{PAGE_STYLE}</style></head><body>\n'
+        + "\n".join(body)
+        + "\n</body></html>\n"
+    )
