@@ -418,9 +418,13 @@ def _add_serve_verb(verbs) -> None:
     )
     p.add_argument("--loop", action="store_true", help="play a video or image sequence again and again")
     p.add_argument(
-        "--output", action="append", default=None, metavar="SPEC", help="jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout; repeatable"
+        "--output",
+        action="append",
+        default=None,
+        metavar="SPEC",
+        help="jsonl:PATH, unix:PATH, udp:HOST:PORT, foxglove:[HOST:]PORT (the live view, extra [live]) or stdout; repeatable",
     )
-    p.add_argument("--allow-remote", action="store_true", help="let udp: send to a non-loopback address")
+    p.add_argument("--allow-remote", action="store_true", help="let udp: send to, and foxglove: serve on, a non-loopback address")
     p.add_argument("--watch", default=None, help="drop folder (same as --source watch:DIR); write frames as dotfiles, then rename")
     p.add_argument("--out", default=None, help="poses.jsonl (same as --output jsonl:PATH)")
     p.add_argument("--latest", default=None, help="file replaced atomically with the newest record")

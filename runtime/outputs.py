@@ -6,7 +6,10 @@
   (the ROS 2 bridge, ``deploy/ros2/hierloc_bridge.py``); never blocks: with no reader, or a full
   socket buffer, the record is dropped for that output and counted;
 * ``udp:HOST:PORT``: one datagram per record; loopback only, unless ``--allow-remote``;
-* ``stdout``: one line per record (journald under systemd).
+* ``stdout``: one line per record (journald under systemd);
+* ``foxglove:[HOST:]PORT``: the live view (:mod:`hierloc.live`, the extra ``[live]``): a Foxglove
+  WebSocket server on HOST (default 127.0.0.1; loopback only, unless ``--allow-remote``, as udp:)
+  publishing the pose, the trajectory, the frame with its matched keypoints and the place's points.
 
 Every output is checked when it is opened (:func:`open_output`: the socket path's length and
 folder, a writable file, an open standard output), so a spec that cannot work is refused at
@@ -295,6 +298,60 @@ class StdoutOutput(VolatileOutput):
         return "stdout"
 
 
+class FoxgloveOutput(VolatileOutput):
+    """``foxglove:[HOST:]PORT``: the live view. ``send`` counts; :meth:`observe` (the service calls it
+    after the records went out) hands the frame to :class:`hierloc.live.LiveView`, off the frame's
+    path. ``sent``: records offered while a viewer was subscribed; ``lost``: frames the view dropped
+    because its worker was still busy (a slow viewer); without a viewer nothing is done or counted."""
+
+    def __init__(self, host: str, port: int, allow_remote: bool = False):
+        from .live import foxglove_problem
+
+        problem = foxglove_problem()
+        if problem:
+            raise OutputError(f"foxglove:{host}:{port}: {problem}")
+        try:
+            infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except socket.gaierror as error:
+            raise OutputError(f"foxglove:{host}:{port}: cannot resolve {host!r} ({error.strerror})") from None
+        address = infos[0][4][0]
+        if not ipaddress.ip_address(address).is_loopback and not allow_remote:
+            raise OutputError(
+                f"foxglove:{host}:{port}: {address} is not a loopback address; the camera's images would be served "
+                "unauthenticated to the network: pass --allow-remote to serve them anyway"
+            )
+        from .live import LiveView
+
+        self.view = LiveView(address, port)
+        self.host = host
+        self.sent = 0
+        self.lost = 0
+        self.broken = ""
+
+    def open(self) -> None:
+        if self.view._server is None:
+            try:
+                self.view.start()
+            except Exception as error:  # the SDK's bind error (port in use)
+                raise OutputError(f"foxglove:{self.host}:{self.view.port}: cannot serve ({error})") from None
+
+    def send(self, data: bytes) -> None:
+        pass  # the record goes out with its frame in observe()
+
+    def observe(self, image, result, record: dict, localizer=None) -> None:
+        before = self.view.dropped
+        map = getattr(localizer, "map", None) or getattr(getattr(localizer, "localizer", None), "map", None)  # a Tracker wraps one
+        if self.view.offer(image, result, record, map):
+            self.sent += 1
+            self.lost += self.view.dropped - before
+
+    def close(self) -> None:
+        self.view.stop()
+
+    def __repr__(self) -> str:
+        return f"foxglove:{self.host}:{self.view.port}"
+
+
 def open_output(spec: str, allow_remote: bool = False):
     if spec == "stdout":
         problem = stdout_problem()
@@ -303,7 +360,7 @@ def open_output(spec: str, allow_remote: bool = False):
         return StdoutOutput()
     kind, _, rest = spec.partition(":")
     if not rest:
-        raise OutputError(f"--output {spec!r}: expected jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout")
+        raise OutputError(f"--output {spec!r}: expected jsonl:PATH, unix:PATH, udp:HOST:PORT, foxglove:[HOST:]PORT or stdout")
     if kind == "jsonl":
         problem = inputs.writable_file_problem(Path(rest))
         if problem:
@@ -317,4 +374,10 @@ def open_output(spec: str, allow_remote: bool = False):
         if not host or not port.isdigit() or not 0 < int(port) < 65536:
             raise OutputError(f"--output {spec!r}: expected udp:HOST:PORT with a port in 1..65535")
         return UdpOutput(host, int(port), allow_remote)
-    raise OutputError(f"--output {spec!r}: unknown kind {kind!r}; use jsonl:, unix:, udp: or stdout")
+    if kind == "foxglove":
+        host, _, port = rest.rpartition(":")
+        host = host.strip("[]") or "127.0.0.1"
+        if not port.isdigit() or not 0 <= int(port) < 65536:
+            raise OutputError(f"--output {spec!r}: expected foxglove:PORT or foxglove:HOST:PORT with a port in 0..65535 (0: any free port)")
+        return FoxgloveOutput(host, int(port), allow_remote)
+    raise OutputError(f"--output {spec!r}: unknown kind {kind!r}; use jsonl:, unix:, udp:, foxglove: or stdout")

@@ -188,7 +188,7 @@ class Service:
             reason = str(last.get("reason", ""))
             self.source.retire(frame, ok=not reason.startswith(("error:", "bad frame:")))
             return None
-        result = None
+        result = localized = None
         profile = getattr(self.localizer, "profile", None)  # its max_image_pixels may change on SIGHUP
         max_pixels = profile.features.max_image_pixels if profile is not None else DEFAULT_MAX_IMAGE_PIXELS
         problem = frame.error or frame_problem(frame.image, self.camera, max_pixels)
@@ -234,6 +234,10 @@ class Service:
                 self.outputs.remove(output)
                 self.dropped_outputs.append(output)
                 log.error(f"output {output!r} dropped: {output.broken}; the other outputs go on")
+        for output in self.outputs:  # the live view (outputs.FoxgloveOutput): the frame and its matches, off this path
+            observe = getattr(output, "observe", None)
+            if observe is not None:
+                observe(frame.image, localized if result is not None else None, record, self.localizer)
         self.persist_failed = not persisted
         if not persisted:
             if frame.path is not None:
