@@ -17,6 +17,7 @@ from . import (
     build_scale,
     compare,
     features,
+    live,
     localizer,
     recording,
     results,
@@ -47,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     tracking.add_parsers(verbs)
     build_scale.add_parsers(verbs)
     view.add_parsers(verbs)
+    live.add_parsers(verbs)
     return parser
 
 
