@@ -432,7 +432,7 @@ def _start_service(args) -> Service:
     if args.out:
         specs.insert(0, f"jsonl:{args.out}")
     if not specs:
-        raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout (repeatable)")
+        raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT, foxglove:[HOST:]PORT or stdout (repeatable)")
     if bool(args.source) == bool(args.watch):
         raise ValueError("give the frames once: --source SOURCE or --watch DIR")
     check_serve_arguments(args, specs)

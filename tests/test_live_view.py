@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import struct
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -141,6 +143,18 @@ def test_a_client_receives_the_pose_of_the_record(scene, tmp_path):
     assert len(got["/hierloc/place_points"][-1].data) >= 12 * record["inliers"]
     assert len(got["/hierloc/trajectory"][-1].poses) == len(got["/hierloc/pose"])
     image = got["/hierloc/image"][-1]
+    keep = os.environ.get("HIERLOC_SCREENSHOTS")  # the README's picture of what a viewer receives
+    if keep:
+        import cv2
+
+        frame = got["/hierloc/image"][shown.index(record)]  # one image per frame, in record order: the pose's frame
+        drawn = cv2.cvtColor(np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width), cv2.COLOR_GRAY2BGR)
+        for point in got["/hierloc/keypoints"][-1].points[0].points:
+            cv2.circle(drawn, (int(point.x), int(point.y)), 3, (40, 220, 40), -1)
+        text = f"/hierloc/image + /hierloc/keypoints: {record['inliers']} inliers, frame {record['frame']}"
+        cv2.putText(drawn, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1)
+        Path(keep).mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(Path(keep) / "live_view.png"), drawn)
     assert (image.width, image.height, image.encoding) == (camera.width, camera.height, "mono8") and len(
         image.data
     ) == camera.width * camera.height
