@@ -237,7 +237,7 @@ class Service:
         for output in self.outputs:  # the live view (outputs.FoxgloveOutput): the frame and its matches, off this path
             observe = getattr(output, "observe", None)
             if observe is not None:
-                observe(frame.image, localized if result is not None else None, record, self.localizer)
+                observe(frame.image, localized, record, self.localizer)
         self.persist_failed = not persisted
         if not persisted:
             if frame.path is not None:
