@@ -1,7 +1,8 @@
 """``hierloc-bench live``: what the live view (``serve --output foxglove:PORT``) costs per frame.
 
-The service's loop (:class:`hierloc.service.Service`, a jsonl output) localizes a dataset's query
-frames three ways, in rounds (A B C A B C ...) so that all three see the same machine load:
+Three services (:class:`hierloc.service.Service`, each with a jsonl output, one localizer) process
+each of a dataset's query frames in turn, the order rotating per frame, so that all three see the
+same frames under the same machine load:
 
 * A: without the foxglove output;
 * B: with it, no viewer connected (the goal: 0 % dearer than A);
@@ -9,7 +10,7 @@ frames three ways, in rounds (A B C A B C ...) so that all three see the same ma
   Foxglove protocol; goal: <= 2 % of A's p50).
 
 Reported: p50/p95 of ``Service.process`` per frame (localization, record, outputs) for each, the
-differences to A, the time of the view's one call on the frame's path (``observe``), the worker's
+differences to A (machine noise included: the whole frame), the time of the view's one call on the frame's path (``observe``), the worker's
 time per published frame, and frames published / dropped. Needs the ``[live]`` extra and
 ``websockets`` (the ``[dev]`` extra) for the viewer.
 """
@@ -82,16 +83,39 @@ def _wait_for(condition, timeout_s: float) -> bool:
     return condition()
 
 
+def _services(localizer, camera, paths, work: Path):
+    """The three cases' services (one localizer), the foxglove outputs, and the viewer process."""
+    from ..outputs import JsonlOutput, open_output
+    from ..service import Service
+    from ..sources import ImageSequenceSource
+    from ..systemd import Notifier
+
+    services, lives = {}, {}
+    for case in CASES:
+        outputs = [JsonlOutput(work / f"{case}.jsonl")]
+        if case != "A_no_output":
+            lives[case] = open_output("foxglove:0")
+            outputs.append(lives[case])
+        services[case] = Service(localizer, camera, ImageSequenceSource(paths, 0.0), outputs, notify=Notifier(""), status_interval_s=3600)
+    viewer = subprocess.Popen([sys.executable, "-c", VIEWER, str(lives["C_viewer"].view.port)], stdout=subprocess.DEVNULL)
+    if not _wait_for(lambda: lives["C_viewer"].view.viewers >= 7, 30):
+        viewer.kill()
+        raise RuntimeError("the viewer did not subscribe within 30 s")
+    return services, lives, viewer
+
+
+CASES = ("A_no_output", "B_no_viewer", "C_viewer")
+
+
 def cmd_live(args) -> int:
     from ..config import load_profile
     from ..eval.machine import machine_description
     from ..formats.queries import load_dataset_queries
+    from ..images import read_image
     from ..live import foxglove_problem
     from ..map import Map
-    from ..outputs import JsonlOutput, open_output
-    from ..service import Service, warm_localizer
-    from ..sources import ImageSequenceSource
-    from ..systemd import Notifier
+    from ..service import warm_localizer
+    from ..sources import Frame
 
     problem = foxglove_problem()
     if problem:
@@ -105,63 +129,57 @@ def cmd_live(args) -> int:
     root = Path(args.dataset)
     queries = load_dataset_queries(root)
     camera = queries[0][1]
-    paths = [root / "images" / name for name, c in queries if c == camera][: args.frames]
+    paths = [root / "images" / name for name, c in queries if c == camera]
     profile = load_profile(args.profile)
     if args.prior:
         profile = profile.replace(localizer={"prior": args.prior})
-    localizer = warm_localizer(Map.load(args.map), profile, camera)
+    localizer = warm_localizer(Map.load(args.map), profile, camera)  # frame by frame: the three cases see the same frames
     load_start = [round(v, 2) for v in os.getloadavg()]
-    timings = {"A_no_output": [], "B_no_viewer": [], "C_viewer": []}
-    observe = {"B_no_viewer": [], "C_viewer": []}
-    published = dropped = 0
-    publish_ms = []
+    frame_ms = {case: [] for case in CASES}
     with tempfile.TemporaryDirectory() as work:
-        for round_ in range(args.rounds):
-            for case in timings:
-                jsonl = JsonlOutput(Path(work) / f"{case}-{round_}.jsonl")
-                live = open_output("foxglove:0") if case != "A_no_output" else None
-                outputs = [jsonl] + ([live] if live else [])
-                service = Service(localizer, camera, ImageSequenceSource(paths, 0.0), outputs, notify=Notifier(""), status_interval_s=3600)
-                timed = _Timed(service, live)
-                viewer = None
-                if case == "C_viewer":
-                    viewer = subprocess.Popen([sys.executable, "-c", VIEWER, str(live.view.port)], stdout=subprocess.DEVNULL)
-                    if not _wait_for(lambda: live.view.viewers >= 7, 30):
-                        viewer.kill()
-                        raise RuntimeError("the viewer did not subscribe within 30 s")
-                    publish = live.view.publish
+        services, lives, viewer = _services(localizer, camera, paths, Path(work))
+        timed = {case: _Timed(services[case], lives.get(case)) for case in CASES}
+        publish_ms = []
+        publish = lives["C_viewer"].view.publish
 
-                    def timed_publish(*a, publish=publish):
-                        start = time.perf_counter()
-                        publish(*a)
-                        publish_ms.append((time.perf_counter() - start) * 1000)
+        def timed_publish(*a):
+            start = time.perf_counter()
+            publish(*a)
+            publish_ms.append((time.perf_counter() - start) * 1000)
 
-                    live.view.publish = timed_publish
-                service.run(max_frames=len(paths))
-                if viewer is not None:
-                    published += live.view.published
-                    dropped += live.view.dropped
-                    viewer.kill()
-                    viewer.wait()
-                timings[case] += timed.frame_ms[args.warmup if round_ == 0 else 0 :]
-                if live is not None:
-                    observe[case] += timed.observe_ms
-    base = float(np.median(timings["A_no_output"]))
+        lives["C_viewer"].view.publish = timed_publish
+        try:
+            for index in range(args.warmup + args.frames):
+                path = paths[index % len(paths)]
+                image = read_image(path)
+                order = CASES[index % 3 :] + CASES[: index % 3]  # each case first, second and third in turn
+                for case in order:
+                    services[case].process(Frame(index, path.name, time.time(), image))
+                    if index < args.warmup:
+                        timed[case].frame_ms.pop()
+                    else:
+                        frame_ms[case].append(timed[case].frame_ms[-1])
+                time.sleep(0.002)  # the worker's turn, as between a camera's frames
+        finally:
+            viewer.kill()
+            viewer.wait()
+            for service in services.values():
+                service.close()
+    base = float(np.median(frame_ms["A_no_output"]))
+    view = lives["C_viewer"].view
     report = {
         "benchmark": "live",
         "machine": machine_description(),
         "dataset": str(root),
         "map": str(args.map),
         "profile": profile.name,
-        "frames_per_case": len(paths),
-        "rounds": args.rounds,
-        "frame_ms": {case: {"p50": _p(v, 50), "p95": _p(v, 95), "frames": len(v)} for case, v in timings.items()},
-        "frame_p50_vs_A_percent": {
-            case: round(100 * (float(np.median(v)) - base) / base, 2) for case, v in timings.items() if case != "A_no_output"
-        },
-        "observe_ms": {case: {"p50": _p(v, 50), "p95": _p(v, 95)} for case, v in observe.items()},
+        "frames": args.frames,
+        "frame_ms": {case: {"p50": _p(v, 50), "p95": _p(v, 95)} for case, v in frame_ms.items()},
+        "frame_p50_vs_A_percent": {c: round(100 * (float(np.median(frame_ms[c])) - base) / base, 2) for c in CASES[1:]},
+        "observe_ms": {case: {"p50": _p(timed[case].observe_ms, 50), "p95": _p(timed[case].observe_ms, 95)} for case in CASES[1:]},
+        "observe_share_of_A_p50_percent": {c: round(100 * float(np.median(timed[c].observe_ms)) / base, 4) for c in CASES[1:]},
         "worker_publish_ms": {"p50": _p(publish_ms, 50), "p95": _p(publish_ms, 95)},
-        "viewer_frames": {"published": published, "dropped": dropped},
+        "viewer_frames": {"published": view.published, "dropped": view.dropped},
         "load_average_start": load_start,
         "load_average_end": [round(v, 2) for v in os.getloadavg()],
     }
@@ -175,7 +193,6 @@ def add_parsers(verbs) -> None:
     p.add_argument("--map", required=True, help="a hierloc map of that dataset")
     p.add_argument("--profile", default="default")
     p.add_argument("--prior", default=None, choices=["retrieval", "all"])
-    p.add_argument("--frames", type=int, default=30, help="query frames per case and round (default 30)")
-    p.add_argument("--rounds", type=int, default=2, help="rounds of the three cases (default 2)")
-    p.add_argument("--warmup", type=int, default=3, help="frames of the first round not counted")
+    p.add_argument("--frames", type=int, default=40, help="frames timed, each through all three cases (default 40; the queries repeat)")
+    p.add_argument("--warmup", type=int, default=3, help="frames run first, not counted")
     p.set_defaults(func=cmd_live)
