@@ -321,7 +321,13 @@ def _add_map_verbs(verbs) -> None:
 
     p = map_verbs.add_parser("view", help="one self-contained HTML file: the map's points, keyframes and pose records in 3D (extra [plot])")
     p.add_argument("map")
-    p.add_argument("--poses", action="append", metavar="RECORDS.jsonl", help="pose records (serve, replay, evaluate) to draw; repeatable")
+    p.add_argument(
+        "--poses",
+        action="extend",
+        nargs="+",
+        metavar="RECORDS.jsonl",
+        help="pose records (serve, replay, evaluate) to draw, one trajectory per file",
+    )
     p.add_argument("--truth", default=None, help="queries_gt.txt: the truth of records that carry none (colours them by error)")
     p.add_argument("--max-points", type=int, default=50_000, help="points drawn at most, an even subsample (default 50000)")
     p.add_argument("--color-by", default="track-length", choices=["track-length", "height"], help="what colours the points")

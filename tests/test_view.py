@@ -49,6 +49,10 @@ def test_map_view_is_one_file_that_loads_nothing(small_view, tmp_path, run_hierl
     # points, keyframes, the poses, the not-localized ones (1 in 10 fail and have truth), the truth
     assert shown["traces"] == 5
     assert shown["pose_files"] == {"poses.jsonl": len(records)}
+    copy = tmp_path / "again.jsonl"
+    copy.write_bytes(poses.read_bytes())
+    status, stdout, _ = run_hierloc("map", "view", map_path, "--poses", poses, copy, "--out", out)
+    assert status == 0 and json.loads(stdout)["traces"] == 2 + 2 * 2 + 1  # one trajectory per file, one truth
 
 
 def test_figure_content_follows_the_flags(small_view):
