@@ -178,8 +178,9 @@ def test_report_html_is_one_page_with_table_plots_and_3d_view(small, tmp_path):
     it loads nothing from outside and a real headless browser draws it."""
     pytest.importorskip("matplotlib")
     pytest.importorskip("plotly")
-    from helpers import external_urls, plot_area_drawn, screenshot
+    from helpers import external_urls, plot_area_drawn, require_chromium, screenshot
 
+    require_chromium()  # before the evaluation: skip (or fail) at once
     built, images, queries, gt = small
     evaluate(built, images, queries, gt, tmp_path, methods=["direct_sift", "perfect_sift"], progress=False, name="templering")
     page = (tmp_path / "report.html").read_text()

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("plotly")
 
-from helpers import external_urls, plot_area_drawn, screenshot  # noqa: E402
+from helpers import external_urls, plot_area_drawn, require_chromium, screenshot  # noqa: E402
 
 from hierloc.bench.view import synthetic_map, synthetic_records  # noqa: E402
 from hierloc.formats.poses import encode  # noqa: E402
@@ -108,6 +108,7 @@ def test_bad_input_is_one_line(small_view, tmp_path, run_hierloc, monkeypatch):
 def test_map_view_renders_in_a_browser(templering_map, dataset, tmp_path, run_hierloc):
     """A real map and a real replay, drawn by chromium: the plot area is not blank and the page has
     the traces the figure was written with."""
+    require_chromium()  # before the replay: skip (or fail) at once
     root = dataset("templering")
     poses = tmp_path / "poses.jsonl"
     status, _, _ = run_hierloc(
