@@ -316,6 +316,15 @@ def plot_area_drawn(png: Path) -> float:
     return float(far.mean())
 
 
+def scene_share(png: Path) -> float:
+    """Share of the page in plotly's 3D scene background (#E5ECF6, WebGL's clear colour): 0 when no
+    3D scene was drawn (a blank page, a failed WebGL context, a page of tables and PNGs only)."""
+    import cv2
+
+    image = cv2.imread(str(png)).astype(int)
+    return float((np.abs(image - np.array([246, 236, 229])).sum(axis=2) < 12).mean())
+
+
 def external_urls(html: str) -> list[str]:
     """http(s) URLs that a script, link, img or iframe tag would load."""
     tags = re.findall(r"<(?:script|link|img|iframe)\b[^>]*>", html, flags=re.IGNORECASE)

@@ -172,17 +172,15 @@ def test_plots_are_written(small, tmp_path):
     assert "![cdf](cdf.png)" in (tmp_path / "report.md").read_text()
 
 
-@pytest.mark.slow
 def test_report_html_is_one_page_with_table_plots_and_3d_view(small, tmp_path):
-    """report.html (issue 30): the table, both plots inlined and the 3D view of every method's poses;
-    it loads nothing from outside and a real headless browser draws it."""
+    """report.html (issue 30): the table, both plots inlined and the 3D view of every method's
+    poses, loading nothing from outside."""
     pytest.importorskip("matplotlib")
     pytest.importorskip("plotly")
-    from helpers import external_urls, plot_area_drawn, require_chromium, screenshot
+    from helpers import external_urls
 
-    require_chromium()  # before the evaluation: skip (or fail) at once
     built, images, queries, gt = small
-    evaluate(built, images, queries, gt, tmp_path, methods=["direct_sift", "perfect_sift"], progress=False, name="templering")
+    evaluate(built, images, queries[:2], gt, tmp_path, methods=["direct_sift", "perfect_sift"], progress=False, name="templering")
     page = (tmp_path / "report.html").read_text()
     assert external_urls(page) == []
     assert "<td>Recall @ 5 mm</td>" in page and "<th>Direct+SIFT (all keyframes)</th>" in page
@@ -197,13 +195,25 @@ def test_report_html_is_one_page_with_table_plots_and_3d_view(small, tmp_path):
     assert names == [
         f"points ({shown} of {shown})",
         f"keyframes ({built.num_keyframes})",
-        "Direct+SIFT (all keyframes): 3 of 3 localized",
-        "Perfect+SIFT: 3 of 3 localized",
-        "truth (3)",
+        "Direct+SIFT (all keyframes): 2 of 2 localized",
+        "Perfect+SIFT: 2 of 2 localized",
+        "truth (2)",
     ]
+
+
+@pytest.mark.slow
+def test_report_html_renders_in_a_browser(small, tmp_path):
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("plotly")
+    from helpers import plot_area_drawn, require_chromium, scene_share, screenshot
+
+    require_chromium()  # before the evaluation: skip (or fail) at once
+    built, images, queries, gt = small
+    evaluate(built, images, queries, gt, tmp_path, methods=["direct_sift", "perfect_sift"], progress=False, name="templering")
     log = screenshot(tmp_path / "report.html", tmp_path / "report_html.png", size=(1200, 1600))
     assert "Uncaught" not in log, log[-500:]
     assert plot_area_drawn(tmp_path / "report_html.png") > 0.01
+    assert scene_share(tmp_path / "report_html.png") > 0.03  # the 3D view (the plots are PNGs on white)
 
 
 def test_plots_skipped_with_the_message_without_matplotlib(small, tmp_path, monkeypatch, caplog):

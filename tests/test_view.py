@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("plotly")
 
-from helpers import external_urls, plot_area_drawn, require_chromium, screenshot  # noqa: E402
+from helpers import external_urls, plot_area_drawn, require_chromium, scene_share, screenshot  # noqa: E402
 
 from hierloc.bench.view import synthetic_map, synthetic_records  # noqa: E402
 from hierloc.formats.poses import encode  # noqa: E402
@@ -122,4 +122,5 @@ def test_map_view_renders_in_a_browser(templering_map, dataset, tmp_path, run_hi
     traces = re.search(r"hierloc-traces (\d+)", log)
     assert traces, f"the page never reported its traces: {log[-500:]}"
     assert int(traces.group(1)) == shown["traces"]
-    assert plot_area_drawn(tmp_path / "map_view.png") > 0.005
+    assert plot_area_drawn(tmp_path / "map_view.png") > 0.005  # points, frusta, poses on the scene
+    assert scene_share(tmp_path / "map_view.png") > 0.05  # the 3D scene itself
