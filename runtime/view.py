@@ -21,6 +21,7 @@ Arrays go in as float32, which plotly writes base64-encoded: a 40k-point map sta
 
 from __future__ import annotations
 
+import html
 import json
 import os
 from pathlib import Path
@@ -144,13 +145,13 @@ def _hover(record: dict) -> str:
         return "n/a" if value is None else f"{value:.{digits}f} {unit}"
 
     lines = [
-        f"<b>{record['name']}</b> (frame {record['frame']})",
+        f"<b>{html.escape(str(record['name']))}</b> (frame {record['frame']})",
         f"position error {number('position_error_m', 'm', 3)}, rotation {number('rotation_error_deg', 'deg', 2)}",
-        f"inliers {record.get('inliers', 0)}, path {record.get('path') or 'n/a'}",
-        f"tracking {record.get('tracking_state') or 'n/a'}, prior {record.get('prior_used') or 'n/a'}",
+        f"inliers {record.get('inliers', 0)}, path {html.escape(str(record.get('path') or 'n/a'))}",
+        f"tracking {html.escape(str(record.get('tracking_state') or 'n/a'))}, prior {html.escape(str(record.get('prior_used') or 'n/a'))}",
     ]
     if not record["success"]:
-        lines.append(f"not localized: {record.get('reason', '')}")
+        lines.append(f"not localized: {html.escape(str(record.get('reason', '')))}")
     return "<br>".join(lines)
 
 
@@ -158,7 +159,14 @@ def _f32(values) -> np.ndarray:
     return np.asarray(values, dtype=np.float32)
 
 
-def _map_traces(go, map, max_points: int, color_by: str) -> list:
+def _coordinates(xyz: np.ndarray, origin: np.ndarray) -> dict:
+    """x, y, z for plotly as float32 (base64 in the file) relative to ``origin``: a map in UTM
+    coordinates keeps its centimetres (float32 of 5e6 m would keep half metres)."""
+    relative = np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - origin
+    return {"x": _f32(relative[:, 0]), "y": _f32(relative[:, 1]), "z": _f32(relative[:, 2])}
+
+
+def _map_traces(go, map, max_points: int, color_by: str, origin: np.ndarray) -> list:
     xyz = np.asarray(map.arrays["points_xyz"])
     keep = subsample(len(xyz), max_points)
     poses = np.asarray(map.arrays["keyframe_world_from_camera"])
@@ -174,9 +182,7 @@ def _map_traces(go, map, max_points: int, color_by: str) -> list:
         low, high = 2, max(3.0, float(np.percentile(values, 98)))
     points = go.Scatter3d(
         name=f"points ({len(keep):,} of {len(xyz):,})",
-        x=_f32(xyz[keep, 0]),
-        y=_f32(xyz[keep, 1]),
-        z=_f32(xyz[keep, 2]),
+        **_coordinates(xyz[keep], origin),
         mode="markers",
         marker=dict(
             size=1.5,
@@ -193,9 +199,7 @@ def _map_traces(go, map, max_points: int, color_by: str) -> list:
     names = np.repeat(np.asarray(map.keyframe_names, dtype=object), 16)
     keyframes = go.Scatter3d(
         name=f"keyframes ({map.num_keyframes})",
-        x=_f32(lines[:, 0]),
-        y=_f32(lines[:, 1]),
-        z=_f32(lines[:, 2]),
+        **_coordinates(lines, origin),
         mode="lines",
         line=dict(color="rgba(60,60,200,0.6)", width=2),
         text=names.tolist(),
@@ -204,7 +208,7 @@ def _map_traces(go, map, max_points: int, color_by: str) -> list:
     return [points, keyframes]
 
 
-def _pose_traces(go, label: str, records: list[dict], error_range: tuple[float, float], first: bool) -> list:
+def _pose_traces(go, label: str, records: list[dict], error_range: tuple[float, float], first: bool, origin: np.ndarray) -> list:
     localized = [r for r in records if r["success"]]
     xyz = np.array([np.asarray(r["world_from_camera"])[:3, 3] for r in localized]).reshape(-1, 3)
     errors = [r.get("position_error_m") for r in localized]
@@ -222,9 +226,7 @@ def _pose_traces(go, label: str, records: list[dict], error_range: tuple[float, 
     traces = [
         go.Scatter3d(
             name=f"{label}: {len(localized)} of {len(records)} localized",
-            x=_f32(xyz[:, 0]),
-            y=_f32(xyz[:, 1]),
-            z=_f32(xyz[:, 2]),
+            **_coordinates(xyz, origin),
             mode="lines+markers",
             line=dict(color="rgba(40,40,40,0.5)", width=2),
             marker=marker,
@@ -238,9 +240,7 @@ def _pose_traces(go, label: str, records: list[dict], error_range: tuple[float, 
         traces.append(
             go.Scatter3d(
                 name=f"{label}: {len(missed)} not localized (at their truth)",
-                x=_f32(at[:, 0]),
-                y=_f32(at[:, 1]),
-                z=_f32(at[:, 2]),
+                **_coordinates(at, origin),
                 mode="markers",
                 marker=dict(size=4, color="red", symbol="x"),
                 text=[_hover(r) for r in missed],
@@ -262,13 +262,16 @@ def map_figure(
     go = _go()
     if color_by not in COLOR_BY:
         raise ValueError(f"--color-by {color_by!r}: use one of {', '.join(COLOR_BY)}")
-    traces = _map_traces(go, map, max_points, color_by)
+    centres = np.asarray(map.arrays["keyframe_world_from_camera"])[:, :3, 3]
+    middle = centres.mean(axis=0) if len(centres) else np.zeros(3)
+    origin = np.where(np.abs(middle) > 1e3, np.round(middle), 0.0)  # far from 0 (UTM): drawn relative to it
+    traces = _map_traces(go, map, max_points, color_by, origin)
     pose_sets = pose_sets or {}
     errors = [r["position_error_m"] for rs in pose_sets.values() for r in rs if r.get("position_error_m") is not None]
     error_range = (0.0, float(np.percentile(errors, 90)) if errors else 1.0)
     truths: dict[str, np.ndarray] = {}
     for index, (label, records) in enumerate(pose_sets.items()):
-        traces += _pose_traces(go, label, records, error_range, first=index == 0)
+        traces += _pose_traces(go, label, records, error_range, first=index == 0, origin=origin)
         for r in records:
             if r.get("truth") is not None:
                 truths.setdefault(r["name"], np.asarray(r["truth"])[:3, 3])
@@ -277,9 +280,7 @@ def map_figure(
         traces.append(
             go.Scatter3d(
                 name=f"truth ({len(at)})",
-                x=_f32(at[:, 0]),
-                y=_f32(at[:, 1]),
-                z=_f32(at[:, 2]),
+                **_coordinates(at, origin),
                 mode="lines",
                 line=dict(color="rgba(0,150,0,0.5)", width=3, dash="dash"),
                 hoverinfo="skip",
@@ -288,7 +289,7 @@ def map_figure(
     figure = go.Figure(traces)
     figure.update_layout(
         title=title,
-        scene=dict(aspectmode="data", xaxis_title="x", yaxis_title="y", zaxis_title="z"),
+        scene=dict(aspectmode="data", **{f"{a}axis_title": f"{a} - {o:.0f}" if o else a for a, o in zip("xyz", origin)}),
         legend=dict(x=0.0, y=1.0, bgcolor="rgba(255,255,255,0.7)"),
         margin=dict(l=0, r=0, t=40 if title else 10, b=0),
     )

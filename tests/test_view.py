@@ -73,6 +73,16 @@ def test_figure_content_follows_the_flags(small_view):
     assert len(map_figure(m, {"a": records, "b": records}).data) == 2 + 2 * 2 + 1
 
 
+def test_a_map_far_from_the_origin_keeps_its_centimetres():
+    """float32 coordinates (compact in the file) are drawn relative to a rounded origin, named on the axes."""
+    offset = np.array([500_000.0, 5_000_000.0, 0.0])  # UTM-like
+    far = synthetic_map(10, 200, offset=offset)
+    near = synthetic_map(10, 200)
+    drawn = map_figure(far, {}).data[0]
+    np.testing.assert_allclose(np.asarray(drawn.x, dtype=float), np.asarray(map_figure(near, {}).data[0].x, dtype=float), atol=1e-3)
+    assert map_figure(far, {}).layout.scene.yaxis.title.text == "y - 5000000"
+
+
 def test_truth_file_colours_records_without_truth(small_view, tmp_path):
     from hierloc.formats.queries import write_queries_gt
     from hierloc.geometry import invert_pose

@@ -85,8 +85,9 @@ def floor_page(path: Path) -> Path:
     return path
 
 
-def synthetic_map(num_keyframes: int, num_points: int, seed: int = 0):
-    """A map of the given size for timing: keyframes on a ring looking inwards, random points."""
+def synthetic_map(num_keyframes: int, num_points: int, seed: int = 0, offset=(0.0, 0.0, 0.0)):
+    """A map of the given size for timing: keyframes on a ring looking inwards, random points,
+    around ``offset`` (a UTM-like origin)."""
     from ..geometry import Camera, pose_matrix
     from ..map import Map
 
@@ -96,6 +97,7 @@ def synthetic_map(num_keyframes: int, num_points: int, seed: int = 0):
     for a in angles:
         centre = np.array([10 * np.cos(a), 10 * np.sin(a), 0.0])
         z = -centre / np.linalg.norm(centre)
+        centre = centre + offset
         y = np.array([0.0, 0.0, -1.0])
         x = np.cross(y, z)
         poses.append(pose_matrix(np.stack([x, y, z], 1), centre))
@@ -107,7 +109,7 @@ def synthetic_map(num_keyframes: int, num_points: int, seed: int = 0):
         cameras=[Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))],
         keyframe_camera=np.zeros(num_keyframes, dtype=np.int32),
         keyframe_world_from_camera=np.stack(poses),
-        points_xyz=rng.normal(0, 3, (num_points, 3)),
+        points_xyz=rng.normal(0, 3, (num_points, 3)) + offset,
         points_descriptor=rng.integers(0, 256, (num_points, 128), dtype=np.uint8),
         obs_keyframe=obs_keyframe,
         obs_point=obs_point,
