@@ -80,9 +80,15 @@ def _pose(fm, world_from_camera: np.ndarray, quaternion_wxyz) -> object:
 
 
 def _cloud(fm, stamp, xyz: np.ndarray) -> object:
-    data = np.ascontiguousarray(xyz, dtype=np.float32)
+    """float32 points relative to the cloud's pose (a rounded origin when far from 0: UTM keeps its
+    centimetres), in frame ``map``."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    middle = xyz.mean(axis=0) if len(xyz) else np.zeros(3)
+    origin = np.where(np.abs(middle) > 1e3, np.round(middle), 0.0)
+    data = np.ascontiguousarray(xyz - origin, dtype=np.float32)
     fields = [fm.PackedElementField(name=n, offset=4 * i, type=fm.PackedElementFieldNumericType.Float32) for i, n in enumerate("xyz")]
-    return fm.PointCloud(timestamp=stamp, frame_id="map", pose=None, point_stride=12, fields=fields, data=data.tobytes())
+    pose = fm.Pose(position=fm.Vector3(x=float(origin[0]), y=float(origin[1]), z=float(origin[2])), orientation=fm.Quaternion(w=1.0))
+    return fm.PointCloud(timestamp=stamp, frame_id="map", pose=pose, point_stride=12, fields=fields, data=data.tobytes())
 
 
 class LiveView:
