@@ -233,6 +233,10 @@ class Service:
                 self.outputs.remove(output)
                 self.dropped_outputs.append(output)
                 log.error(f"output {output!r} dropped: {output.broken}; the other outputs go on")
+        for output in self.outputs:  # the live view (outputs.FoxgloveOutput): the frame and its matches, off this path
+            observe = getattr(output, "observe", None)
+            if observe is not None:
+                observe(frame.image, localized, record, self.localizer)
         self.persist_failed = not persisted
         if not persisted:
             if frame.path is not None:
@@ -431,7 +435,7 @@ def _start_service(args) -> Service:
     if args.out:
         specs.insert(0, f"jsonl:{args.out}")
     if not specs:
-        raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout (repeatable)")
+        raise ValueError("no output: give --output jsonl:PATH, unix:PATH, udp:HOST:PORT, foxglove:[HOST:]PORT or stdout (repeatable)")
     if bool(args.source) == bool(args.watch):
         raise ValueError("give the frames once: --source SOURCE or --watch DIR")
     check_serve_arguments(args, specs)
