@@ -11,7 +11,22 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, budget, build_scale, compare, features, localizer, recording, results, retrieval, sequence, sfm, stream, tracking
+from . import (
+    baselines,
+    budget,
+    build_scale,
+    compare,
+    features,
+    latency,
+    localizer,
+    recording,
+    results,
+    retrieval,
+    sequence,
+    sfm,
+    stream,
+    tracking,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     verbs = parser.add_subparsers(dest="verb", required=True)
     retrieval.add_parsers(verbs)
     localizer.add_parsers(verbs)
+    latency.add_parsers(verbs)
     baselines.add_parsers(verbs)
     results.add_parsers(verbs)
     compare.add_parsers(verbs)

@@ -37,9 +37,9 @@ def _load() -> list[float]:
     return [round(v, 2) for v in os.getloadavg()]
 
 
-def _mode_summary(records: list[dict], thresholds) -> dict:
+def mode_summary(records: list[dict], thresholds) -> dict:
+    from ..eval.report import summarize
     from ..tracking import stream_summary
-    from .report import summarize
 
     summary = summarize(records, thresholds)
     stream = stream_summary(records)
@@ -73,6 +73,7 @@ def tracking_report(
 ):
     """The report (module doc); ``records_dir``: each run's schema-1 records as ``<run>.jsonl`` there."""
     from ..config import load_profile
+    from ..eval.evaluate import default_thresholds
     from ..eval.machine import machine_description
     from ..images import read_image
     from ..localizer import Localizer
@@ -80,7 +81,6 @@ def tracking_report(
     from ..threads import configure_threads
     from ..tracking import Tracker, stream_stamp
     from .baselines import dataset_map, dataset_queries
-    from .evaluate import default_thresholds
 
     root = Path(dataset)
     profile = load_profile(profile) if isinstance(profile, (str, os.PathLike)) else profile
@@ -150,7 +150,7 @@ def tracking_report(
         "profile": profile.name,
         "thresholds_m": list(thresholds),
         "queries": len(queries),
-        "in_order": {mode: _mode_summary(rows, thresholds) for mode, rows in records.items()},
+        "in_order": {mode: mode_summary(rows, thresholds) for mode, rows in records.items()},
         "total_p50_ratio": _ratio(records),
         "spliced": {
             "segment": segment,
@@ -159,7 +159,7 @@ def tracking_report(
             "jumps": jumps,
             "frames_to_correct_max": max(to_correct) if to_correct else None,
             "jumps_never_correct": sum(1 for j in jumps if j["frames_to_correct"] is None),
-            "summary": _mode_summary(spliced, thresholds) if spliced else None,
+            "summary": mode_summary(spliced, thresholds) if spliced else None,
             "wrong_consistent": [r["name"] for r in spliced if r["consistent"] and (r.get("position_error_m") or 0.0) > 0.5],
         },
     }
