@@ -68,6 +68,7 @@ from .geometry import Camera, invert_pose
 from .images import read_image
 from .log import Progress, get_logger
 from .map import Map, local_descriptor_info
+from .match_index import build_match_words
 from .pairs import (
     Geometry,
     fundamental_from_poses,
@@ -300,6 +301,11 @@ def build_map(
             runner.close()
     if model_info is not None:
         built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval.pca_dim)
+    if config.match_words and built.num_points:
+        t_words = time.perf_counter()
+        words, points_word = build_match_words(built.points_descriptor, config.match_words)
+        built = built.with_arrays(match_words=words, points_word=points_word)
+        stats.update(match_words=len(words), match_words_s=round(time.perf_counter() - t_words, 3))
     stats["assembly_s"] = round(time.perf_counter() - t0, 3)
     stats.update(runner.report(), driver_peak_rss_mb=round(peak_rss_mb(), 1))
     return built, finish_stats(built, stats, started)

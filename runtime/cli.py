@@ -52,6 +52,19 @@ def cmd_map_upgrade(args) -> int:
     return 0
 
 
+def cmd_map_index(args) -> int:
+    from .map import Map
+    from .match_index import build_match_words
+
+    if args.words < 1:
+        raise ValueError(f"--words must be >= 1, got {args.words}")
+    m = Map.load(args.map, mmap=False)
+    words, points_word = build_match_words(m.points_descriptor, args.words)
+    m.with_arrays(match_words=words, points_word=points_word).save(args.map)  # atomic, checked like every map array
+    print(f"{args.map}: matching vocabulary of {len(words)} words over {m.num_points} points written")
+    return 0
+
+
 def _print_build_stats(stats: dict, out) -> None:
     """A built map's summary: the command's output (stdout)."""
     print(f"map written to {out}")
@@ -314,6 +327,11 @@ def _add_map_verbs(verbs) -> None:
     p = map_verbs.add_parser("upgrade", help="re-save a map saved by an older hierloc in this hierloc's format version")
     p.add_argument("map")
     p.set_defaults(func=cmd_map_upgrade)
+
+    p = map_verbs.add_parser("index", help="add (or replace) the matching vocabulary of a map (hierloc.match_index; map build adds it)")
+    p.add_argument("map")
+    p.add_argument("--words", type=int, default=256, help="vocabulary size (default: %(default)s; capped at points / 4)")
+    p.set_defaults(func=cmd_map_index)
 
 
 def _add_run_verbs(verbs) -> None:

@@ -126,6 +126,11 @@ class MatchingConfig:
     descriptors: Literal["medoid", "observations"] = "medoid"  # one descriptor per 3D point, or each prior keyframe's observations
     rule: Literal["ratio", "mutual"] = "mutual"  # Lowe's ratio test, or it and the point's nearest query must be this one
     blas_threads: int = _num(0, 0, 1024)  # threads of the exact search's BLAS; 0: 1 beside the network, else the library's
+    # The map's vocabulary (match_words, points_word; hierloc.match_index), used when epsilon > 0:
+    # each keypoint compared with the points of its index_words nearest words (0: never; exact search);
+    # places with fewer than index_min_points points are matched exactly.
+    index_words: int = _num(4, 0, 64)
+    index_min_points: int = _num(1000, 0, 10_000_000)
 
     def validate(self) -> None:
         """Each field's range is its check (``_num``)."""
@@ -394,6 +399,7 @@ class BuildConfig:
     triangulation_samples: int = _num(100, 1, 100000)  # two-view samples tried per point (all pairs below this)
     freak: bool = False  # FREAK per point (points_freak): evaluation maps of the Direct+FREAK baseline only (map build --freak)
     observation_descriptors: bool = True  # every observation's descriptor (keyframe_obs_descriptor), for matching.descriptors: observations
+    match_words: int = _num(256, 0, 65536)  # the matching vocabulary's words (hierloc.match_index); 0: none (exact matching)
     # XFeat only: each point also described with its keyframes shrunk by these factors (docs/DECISIONS.md)
     descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
     # Keyframes chosen from a stream (a bag, an image folder with a trajectory; issue 20, hierloc.keyframes):

@@ -65,6 +65,7 @@ import cv2
 import numpy as np
 
 from .config import MatchingConfig
+from .match_index import WordIndex, _word_search
 from .numba_setup import njit
 
 CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) stays in memory
@@ -248,6 +249,15 @@ class Matcher:
                 self._place_sqnorm = np.empty(widest, dtype=np.float32)
                 self._column_min = np.empty(widest, dtype=np.float32)
                 self._gram = np.empty(_gram_size(self.max_queries, widest, self.mutual), dtype=np.float32)
+        # The map's vocabulary (hierloc.match_index): places of index_min_points or more are matched
+        # through its inverted lists when epsilon > 0; a map without it matches exactly.
+        self.index = None
+        words, points_word = arrays.get("match_words"), arrays.get("points_word")
+        self.index_min_points = int(getattr(matching_config, "index_min_points", 0))
+        words_per_query = int(getattr(matching_config, "index_words", 0))
+        if words is not None and points_word is not None and len(words) and words_per_query > 0 and len(self.tables) == 1:
+            self.index = WordIndex(words, points_word, words_per_query, self.max_queries, len(self._place_stored))
+        self._sorted_points = np.empty(len(self._place_stored), dtype=np.int32)
         self.last_method = ""
         self.last_truncated = False
         self.last_ratio = self.match_ratio[:0]  # the last call's d1/d2 per match (PROSAC's order)
@@ -268,6 +278,8 @@ class Matcher:
                 _keep_mutual(gram, self._row_min[:1], 0, self.match_query, self._match_local, self.match_distance, self.match_ratio)
             if self.observation_descriptors is not None:
                 self.match_frames(query, np.zeros(1, dtype=np.int32))
+            if self.index is not None:
+                self.index.warm_up(self.descriptors.shape[1])
 
     def match(self, query_descriptors: np.ndarray, place, epsilon: float) -> Matches:
         """:class:`PlaceMatcher`: the query against ``place`` (its points' descriptors, or with
@@ -322,13 +334,19 @@ class Matcher:
             self.last_method = "empty"
             return 0
         points = point_indices[:num_points]
+        query_f32 = self._query_f32[:num_queries]
+        if self.index is not None and epsilon != 0.0 and num_points >= max(self.index_min_points, 2) and table is self.descriptors:
+            self.last_method = "index"
+            query_f32[...] = query[:num_queries]
+            count, points = self._indexed(query_f32, table, points)
+            np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
+            return count
         place_stored = self._place_stored[:num_points]
         # mode="clip": with the default "raise", numpy copies through a hidden temporary as large
         # as `out`; these indices come from the map's own CSR arrays and are in range.
         np.take(table, points, axis=0, out=place_stored, mode="clip")
         place_f32 = self._place_f32[:num_points]
         place_f32[...] = place_stored
-        query_f32 = self._query_f32[:num_queries]
         query_f32[...] = query[:num_queries]
         if epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
             self.last_method = "exact"
@@ -397,6 +415,41 @@ class Matcher:
         for source, target in zip((q, p, self.pool_distance[:total], r), out):
             np.take(source, keep, out=target, mode="clip")
         return out
+
+    def _indexed(self, query_f32, table, points):
+        """The place through the map's vocabulary (:mod:`hierloc.match_index`): its points sorted by
+        word, each query compared with its words' points. Returns (count, the sorted global point
+        indices that the place-local match indices refer to)."""
+        num_points, num_queries = len(points), len(query_f32)
+        order, word_start = self.index.sort_place(points)
+        sorted_points = self._sorted_points[:num_points]
+        np.take(points, order, out=sorted_points, mode="clip")
+        place_stored = self._place_stored[:num_points]
+        np.take(table, sorted_points, axis=0, out=place_stored, mode="clip")
+        place_f32 = self._place_f32[:num_points]
+        place_f32[...] = place_stored
+        query_words = self.index.assign(query_f32)
+        best1, best2, index1 = self._best1[:num_queries], self._best2[:num_queries], self._index1[:num_queries]
+        column_min = self._column_min[:num_points]
+        _word_search(query_f32, query_words, place_f32, word_start, best1, best2, index1, column_min)
+        zeros = self._query_sqnorm[:num_queries]  # the kernel's distances are whole: no |q|^2 to add
+        zeros.fill(0.0)
+        ratio_sq = np.float32(self.config.ratio) ** 2
+        count = _ratio_select(
+            zeros,
+            best1,
+            best2,
+            index1,
+            ratio_sq,
+            num_points,
+            column_min,
+            self.mutual,
+            self.match_query,
+            self._match_local,
+            self.match_distance,
+            self.match_ratio,
+        )
+        return count, sorted_points
 
     def _exact(self, query_f32, place_stored, place_f32, num_points) -> int:
         num_queries = len(query_f32)

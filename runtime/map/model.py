@@ -180,7 +180,24 @@ class Map:
             dims["D"] = int(self.arrays["keyframe_global_descriptors"].shape[-1])
         if "d" not in dims and "keyframe_global_pca" in self.arrays:
             dims["d"] = int(self.arrays["keyframe_global_pca"].shape[-1])
+        if "match_words" in self.arrays:
+            dims["W"] = int(self.arrays["match_words"].shape[0])
         return dims
+
+    def _check_words(self, root: Path) -> None:
+        """The matching vocabulary comes whole (words and each point's word), each word in range."""
+        has_words, has_points = "match_words" in self.arrays, "points_word" in self.arrays
+        if has_words != has_points:
+            missing = "points_word" if has_words else "match_words"
+            raise fail(root / f"{missing}.npy", "the matching vocabulary needs both match_words and points_word; this one is missing")
+        if has_words:
+            words = np.asarray(self.arrays["points_word"])
+            count = int(self.arrays["match_words"].shape[0])
+            if len(words) and (words.min() < 0 or words.max() >= count):
+                raise fail(
+                    root / "points_word.npy",
+                    f"word index out of range: values span {int(words.min())}..{int(words.max())}, valid 0..{count - 1}",
+                )
 
     def _check_scaled(self, root: Path) -> None:
         scales = self.descriptor.scales
@@ -217,6 +234,7 @@ class Map:
             self.arrays["keyframe_camera"].min() < 0 or self.arrays["keyframe_camera"].max() >= len(self.cameras)
         ):
             raise fail(root / "keyframe_camera.npy", f"camera index outside 0..{len(self.cameras) - 1}")
+        self._check_words(root)
         check_csr(root, "keyframe_obs", self.arrays["keyframe_obs_indptr"], self.arrays["keyframe_obs_point"], dims["P"])
         check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
         check_csr_directions_agree(root, self.arrays)

@@ -38,6 +38,10 @@ keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every o
 points_descriptor_scaled        see below    optional, XFeat: S x P x 64, the point's medoid
                                              descriptor with its keyframes shrunk by each of
                                              ``local_descriptor.scales`` (issue 13)
+match_words                     float32 WxF  optional, with points_word: the matching
+                                             vocabulary's W words (k-means centres of the
+                                             points' descriptors; hierloc.match_index)
+points_word                     int32 P      optional: each point's nearest word (0..W-1)
 ==============================  ===========  ==========================================
 
 ``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
@@ -118,6 +122,8 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "points_freak": ("uint8", ("P", 64)),
     "keyframe_obs_descriptor": (LOCAL, ("O", "F")),
     "points_descriptor_scaled": (LOCAL, ("S", "P", "F")),
+    "match_words": ("float32", ("W", "F")),
+    "points_word": ("int32", ("P",)),
 }
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 #: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
