@@ -129,7 +129,7 @@ class MatchingConfig:
     # The map's vocabulary (match_words, points_word; hierloc.match_index), used when epsilon > 0:
     # each keypoint compared with the points of its index_words nearest words (0: never; exact search);
     # places with fewer than index_min_points points are matched exactly.
-    index_words: int = _num(4, 0, 64)
+    index_words: int = _num(8, 0, 64)
     index_min_points: int = _num(1000, 0, 10_000_000)
 
     def validate(self) -> None:
