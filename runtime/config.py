@@ -218,8 +218,8 @@ class StreamConfig:
     max_deviation_m: float = _num(0.15, 0.0, 1_000.0)  # distance from the constant-velocity prediction (pose noise) ...
     max_acceleration: float = _num(5.0, 0.0, 1_000.0)  # ... + max_acceleration * dt^2 / 2 (m/s^2)
     frame_interval_s: float = _num(0.2, 0.0, 3_600.0, above=True)  # seconds between frames that carry no stamp
-    # OpenCV threads (SIFT) on a tracked frame, where no network runs beside the features (0: as
-    # the process set them, hierloc.threads: one when the network has the other core)
+    # OpenCV threads (SIFT) of a process that tracks a stream, set once (hierloc.threads): most of its
+    # frames run no network beside the features (0: the per-frame policy, one beside the network)
     tracking_threads: int = _num(2, 0, 1024)
 
     def validate(self) -> None:

@@ -106,6 +106,18 @@ class Result:
         }
 
 
+@dataclass
+class Front:
+    """One frame's work before the place search (:meth:`Localizer.front`): the tracker's guided pass
+    and a relocalization of the same frame share it (features extracted once)."""
+
+    gray: np.ndarray
+    features: object  # hierloc.features.Features
+    budget: object  # the frame's NoBudget / GovernedBudget
+    prior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    places: list = field(default_factory=list)
+
+
 class Localizer:
     def __init__(
         self,
@@ -224,7 +236,16 @@ class Localizer:
         ``guide`` (a stream's tracker, :mod:`hierloc.tracking`): ``guide(features, places, budget)``
         searches the places first (guided matching with a predicted pose) and returns a
         :class:`~hierloc.places.SearchOutcome` with a pose, or None for the full search.
+
+        The same as :meth:`front`, :meth:`search_places` and :meth:`finish`: a caller that may search one
+        frame twice (the tracker: guided, then relocalized) composes those and extracts once.
         """
+        front = self.front(image, camera, prior_frames, deadline, setting, tracking=guide is not None)
+        return self.finish(front, self.search_places(front, guide))
+
+    def front(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False) -> Front:
+        """A frame's work before the place search (checks, budget, local features, prior frames
+        beside them, places), done once: the profiler's frame is open until :meth:`finish`."""
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
         if camera is not self._checked_camera:  # the one camera check of every path (issue 23)
@@ -234,18 +255,35 @@ class Localizer:
         # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
         gray = query_image(image, self.profile.features.max_image_pixels)
         self.profiler.begin_frame()
-        budget = self.budget(setting, deadline, tracking=guide is not None)
+        budget = self.budget(setting, deadline, tracking=tracking)
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
-        prior = job.wait(self.profiler)
+        return self._with_prior(Front(gray, features, budget), job.wait(self.profiler))
+
+    def reprior(self, front: Front, prior_frames=None) -> Front:
+        """The same frame (its features and budget, the profiler's frame still open) with the
+        profile's prior instead (the network now, on this frame) or ``prior_frames``: a tracked
+        frame that failed, relocalized without extracting again."""
+        given = self._no_prior if self.direct_first else prior_frames
+        job = self.prior.start(front.gray, front.budget.knobs.num_prior_frames, False, given=given)
+        return self._with_prior(Front(front.gray, front.features, front.budget), job.wait(self.profiler))
+
+    def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
         with self.profiler.stage("clustering"):
             places = self.clusterer(prior)
-        places = places[: knobs.max_places or self.profile.localizer.max_places or len(places)]
-        if len(features) == 0:
-            places = []
+        front.prior = prior
+        front.places = places[: front.budget.knobs.max_places or self.profile.localizer.max_places or len(places)]
+        if len(front.features) == 0:
+            front.places = []
+        return front
+
+    def search_places(self, front: Front, guide=None):
+        """The place search of a :class:`Front` (``guide`` first, as in :meth:`localize`): a
+        :class:`~hierloc.places.SearchOutcome`; the profiler's frame stays open."""
+        features, places, budget = front.features, front.places, front.budget
         outcome = None
         if guide is not None and len(features):  # a direct-first map is tracked in the whole map
             outcome = guide(features, places or ([self.search.direct] if self.direct_first else []), budget)
@@ -255,10 +293,15 @@ class Localizer:
             outcome = self.search.run(features, places, budget)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
+        return outcome
+
+    def finish(self, front: Front, outcome) -> Result:
+        """Close the profiler's frame (its timings: everything since :meth:`front`), tell the
+        budget, and make the :class:`Result` of ``outcome`` on ``front``."""
         self.profiler.end_frame()
         timings = self.profiler.frame_ms()
-        budget.observe(timings)
-        return self._result(outcome, prior, places, features, knobs, timings)
+        front.budget.observe(timings)
+        return self._result(outcome, front.prior, front.places, front.features, front.budget.knobs, timings)
 
     def _result(self, outcome, prior, places, features, knobs: Knobs, timings) -> Result:
         estimate = outcome.estimate

@@ -180,7 +180,7 @@ def replay(
     if localizer is None:
         if not isinstance(map, Map):
             map = Map.load(map)
-        configure_threads(profile)
+        configure_threads(profile, stream=stream)
         localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
     map = localizer.map
     num_prior = int(localizer.profile.retrieval.num_prior_frames)

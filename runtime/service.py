@@ -341,7 +341,7 @@ def warm_localizer(map, profile, camera, stream: bool = False, odometry=None):
     from .localizer import Localizer
     from .threads import configure_threads
 
-    configure_threads(profile)
+    configure_threads(profile, stream=stream)
     localizer = Localizer(map, profile)  # raises (before READY) when the map and profile cannot localize
     localizer.localize(np.zeros((camera.height, camera.width), np.uint8), camera)
     localizer.profiler.reset()

@@ -277,33 +277,9 @@ class Tracker:
                 self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames
             )
         if trackable and not self.retrieval_next and not check_due:
-            threads = int(config.tracking_threads)
-            previous = cv2.getNumThreads()
-            if threads:  # the network's core is free on this frame
-                cv2.setNumThreads(threads)
-            try:
-                result = self.localizer.localize(
-                    image, camera, tracked_frames, deadline, setting, guide=self._guide(predicted, tracked_frames)
-                )
-            finally:
-                if threads:
-                    cv2.setNumThreads(previous)
-            result.prior_used = "tracking"
-            measured = predicted if predicted_from == "odometry" else None
-            if not result.success or not self.motion.agrees(result.world_from_camera, stamp, config, measured)[0]:
-                # the tracked places hold no pose, or one off the motion model (a jump?): the
-                # hierarchy on this very frame
-                tracked = result
-                result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
-                timings = {k: tracked.timings.get(k, 0.0) + v for k, v in result.timings.items()}
-                if not result.success and tracked.success:  # the tracked pose, judged (inconsistent) below
-                    result, self.tracked_frames = tracked, self.tracked_frames + 1
-                result.timings = timings
-                result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason})"
-            else:
-                self.tracked_frames += 1
+            result = self._track(image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames)
         else:
-            result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
+            result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
             if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
                 self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
         self.frames += 1
@@ -334,13 +310,43 @@ class Tracker:
             config.retrieval_every_s and self.retrieval_stamp is not None and stamp - self.retrieval_stamp >= config.retrieval_every_s
         )
 
-    def _relocalize(self, image, camera, prior_frames, deadline, setting, stamp):
-        result = self.localizer.localize(image, camera, prior_frames, deadline, setting)
-        result.prior_used = self.localizer.profile.localizer.prior
+    def _track(self, image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames):
+        """A tracked frame: guided matching in the tracked places; with no pose, or one off the motion
+        model (a jump?), the hierarchy on this very frame, with the features already extracted (its
+        time is the frame's: one profiler frame from the features to the pose)."""
+        localizer, config = self.localizer, self.config
+        front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True)
+        tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
+        measured = predicted if predicted_from == "odometry" else None
+        if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
+            self.tracked_frames += 1
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            return result
+        again = localizer.reprior(front, prior_frames)
+        outcome = localizer.search_places(again)
+        if outcome.estimate is None and tracked.estimate is not None:  # the tracked pose, judged (inconsistent) below
+            self.tracked_frames += 1
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            self._retrieved(stamp)  # the network ran on this frame
+        else:
+            result = self._relocalize(again, stamp, outcome)
+        result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
+        return result
+
+    def _relocalize(self, front, stamp, outcome=None):
+        """The profile's prior (the hierarchy) on a frame's :class:`~hierloc.localizer.Front`."""
+        localizer = self.localizer
+        result = localizer.finish(front, localizer.search_places(front) if outcome is None else outcome)
+        result.prior_used = localizer.profile.localizer.prior
+        self._retrieved(stamp)
+        return result
+
+    def _retrieved(self, stamp: float) -> None:
         self.since_retrieval = 0
         self.retrieval_stamp = stamp
         self.retrieval_next = False
-        return result
 
     def _guide(self, predicted_world_from_camera, frames):
         camera_from_world = np.linalg.inv(predicted_world_from_camera)

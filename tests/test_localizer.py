@@ -423,3 +423,38 @@ def test_diverse_prior_asks_the_source_for_candidates(synthetic, profile):
     assert source.asked == [12]
     assert result.success and len(result.prior_frames) == 3 and result.prior_frames[0] == oracle_prior_frames(map, truth, 1)[0]
     assert set(result.prior_frames.tolist()) <= set(oracle_prior_frames(map, truth, 12).tolist())
+
+
+def test_a_frame_searched_twice_extracts_its_features_once(synthetic, profile):
+    """front -> search with a wrong prior -> reprior (the same features) -> search -> finish: one
+    extraction, one profiler frame holding both searches (issue 31: a relocalized frame)."""
+    map, queries = synthetic
+    localizer = Localizer(map, profile)
+    calls = []
+    extract = localizer.extractor
+
+    class Counting:
+        def __getattr__(self, name):
+            return getattr(extract, name)
+
+        def __call__(self, *args, **kwargs):
+            calls.append(1)
+            return extract(*args, **kwargs)
+
+    localizer.extractor = Counting()
+    image, camera, truth = queries[0]
+    right = oracle_prior_frames(map, truth, 5)
+    wrong = np.setdiff1d(np.arange(map.num_keyframes, dtype=np.int32), oracle_prior_frames(map, truth, map.num_keyframes // 2))[:2]
+    frames_before = localizer.profiler.num_frames
+    front = localizer.front(image, camera, wrong)
+    first = localizer.search_places(front)
+    again = localizer.reprior(front, right)
+    assert again.features is front.features and len(calls) == 1
+    np.testing.assert_array_equal(again.prior, right)
+    result = localizer.finish(again, localizer.search_places(again))
+    assert len(calls) == 1 and localizer.profiler.num_frames == frames_before + 1
+    assert result.success and (first.estimate is None or first.estimate.num_inliers < result.num_inliers)
+    assert result.timings["matching"] > 0 and result.timings["total"] >= result.timings["features"]
+    # localize() is the same composition
+    plain = localizer.localize(image, camera, prior_frames=right)
+    assert len(calls) == 2 and plain.success and abs(plain.num_inliers - result.num_inliers) <= 0.1 * plain.num_inliers

@@ -215,9 +215,10 @@ def test_stamps_from_names():
 
 # --- the tracker's decisions, with a scripted localizer -----------------------------------------
 class ScriptedLocalizer:
-    """What Tracker needs of a Localizer; ``localize(frame_index, ...)`` answers from a script:
-    ``poses[i]`` (world_from_camera or None), ``tracked_fails``: frames where the tracking prior
-    finds no pose, ``inliers``: per frame."""
+    """What Tracker needs of a Localizer (``front``, ``reprior``, ``search_places``, ``finish``),
+    answering from a script: ``poses[i]`` (world_from_camera or None), ``tracked_fails``: frames
+    where the tracking prior finds no pose, ``inliers``: per frame. ``calls``: (frame, "tracking" |
+    "retrieval") per place search; ``extracted``: frames whose features were extracted, once each."""
 
     def __init__(self, poses, tracked_fails=(), inliers=None, retrieved=(0, 1)):
         self.map = _line_map()
@@ -230,28 +231,59 @@ class ScriptedLocalizer:
         self.inliers = inliers or {}
         self.retrieved = np.asarray(retrieved, np.int32)
         self.calls = []  # (frame, "tracking" | "retrieval")
+        self.extracted = []
+        self._timings = {}
 
-    def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
+    def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False):
+        self.extracted.append(frame)
+        self._timings = {"network": 0.0, "features": 30.0, "matching": 0.0, "pnp": 0.0, "total": 30.0}
+        return self._front(frame, prior_frames, network=prior_frames is None)
+
+    def reprior(self, front, prior_frames=None):
+        return self._front(front.frame, prior_frames, network=prior_frames is None)
+
+    def _front(self, frame, prior_frames, network: bool):
+        if network:
+            self._timings["network"] += 50.0
+            self._timings["total"] += 50.0
+        prior = np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32)
+        return SimpleNamespace(frame=frame, prior=prior)
+
+    def search_places(self, front, guide=None):
         path = "tracking" if guide is not None else "retrieval"
+        frame = front.frame
         self.calls.append((frame, path))
+        for stage, ms in (("matching", 5.0), ("pnp", 1.0), ("total", 10.0)):
+            self._timings[stage] += ms
         pose = self.poses[frame]
         success = pose is not None and not (path == "tracking" and frame in self.tracked_fails)
-        timings = {"network": 0.0 if guide else 50.0, "features": 30.0, "matching": 5.0, "pnp": 1.0, "total": 90.0 if not guide else 40.0}
+        if not success:
+            return SimpleNamespace(estimate=None, reason="no valid pose")
+        inliers = self.inliers.get(frame, 100)
+        return SimpleNamespace(estimate=SimpleNamespace(world_from_camera=pose, num_inliers=inliers), reason="")
+
+    def finish(self, front, outcome):
+        success = outcome.estimate is not None
+        pose = outcome.estimate.world_from_camera if success else None
         return Result(
             success=success,
-            world_from_camera=pose if success else None,
+            world_from_camera=pose,
             camera_from_world=invert_pose(pose) if success else None,
-            num_inliers=self.inliers.get(frame, 100) if success else 0,
+            num_inliers=outcome.estimate.num_inliers if success else 0,
             num_matches=200,
             places_found=1,
             places_tried=1,
-            prior_frames=np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32),
-            timings=timings,
+            prior_frames=front.prior,
+            timings=dict(self._timings),
             num_prior_frames=2,
             epsilon=3.0,
-            reason="" if success else "no valid pose",
+            reason=outcome.reason,
             inlier_point_ids=np.arange(20, 40) if success else None,
         )
+
+    def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
+        front = self.front(frame, camera, prior_frames, deadline, setting, tracking=guide is not None)
+        return self.finish(front, self.search_places(front, guide))
 
 
 def _run(tracker, count, dt=0.1, start=0):
@@ -309,7 +341,11 @@ def test_a_failed_tracked_frame_is_relocalized_on_the_same_frame():
     results = _run(tracker, 6)
     assert results[4].success and results[4].prior_used == "retrieval"
     assert (4, "tracking") in localizer.calls and (4, "retrieval") in localizer.calls
-    assert results[4].timings["total"] == pytest.approx(40.0 + 90.0)  # both tries are the frame's time
+    assert localizer.extracted.count(4) == 1  # relocalized with the features already extracted
+    assert localizer.extracted == list(range(6))  # one extraction a frame
+    # both tries are the frame's time: features once, the network once, two place searches
+    assert results[4].timings["total"] == pytest.approx(30.0 + 10.0 + 50.0 + 10.0)
+    assert results[4].timings["features"] == pytest.approx(30.0) and results[4].timings["network"] == pytest.approx(50.0)
     # the relocalized pose agrees with the motion model: the next frame tracks from it
     assert results[4].consistent is True and results[5].prior_used == "tracking"
 

@@ -4,13 +4,14 @@ In one process, on the dataset's queries in time order:
 
 * **a plain SIFT reference**: OpenCV SIFT, 2,000 features, 2 threads, OpenCV's defaults, on the
   same frames at the working resolution (``features.resize_max``), nothing else; timed before the
-  runs, after them, and interleaved with them frame by frame (the ratios use the interleaved p50:
-  the same load), and once more interleaved with the profile's ``features.contrast_threshold``
-  (the pipeline's keypoint count: OpenCV's default 0.04 finds far fewer on indoor frames);
+  runs, after them, interleaved with each run, and once with the profile's
+  ``features.contrast_threshold`` (the pipeline's keypoint count: OpenCV's default 0.04 finds far
+  fewer on indoor frames);
 * **per frame**: each query localized by a :class:`~hierloc.localizer.Localizer` with the profile's
-  prior (the network on every frame); **stream**: the same frames through a
-  :class:`~hierloc.tracking.Tracker` (tracked frames skip the network), the two interleaved frame
-  by frame so that both see the same machine load;
+  prior (the network on every frame); then **stream**: the same frames through a
+  :class:`~hierloc.tracking.Tracker` (tracked frames skip the network); each run with the thread
+  policy its program sets once (:func:`hierloc.threads.configure_threads`), the plain SIFT timed
+  frame by frame beside it (its ratios use that p50: the same load);
 * per run: p50/p95 of every profiler stage (over the frames where it ran, with that share) and of
   the total, the stream's split into tracked and relocalized frames, the matching trials (2D-3D
   matching per place: ms, points, ms per 1,000 points), recall at the dataset's thresholds;
@@ -211,39 +212,42 @@ def latency_report(dataset, map_path=None, profile="default", queries_limit: int
     sgemm = sgemm_gflops()
     resize_max = int(profile.features.resize_max)
     sift_before = sift_reference(images, resize_max)
-    threads = configure_threads(profile)
-    per_frame = Localizer(map, profile)
-    tracker = Tracker(Localizer(map, profile))
     interval = float(profile.stream.frame_interval_s)
-    records = {"per_frame": [], "stream": []}
-    results = {"per_frame": [], "stream": []}
-    interleaved = SiftReference(resize_max)  # beside the runs, frame by frame: the same load
-    profile_sift = SiftReference(resize_max, profile.features.contrast_threshold)  # the pipeline's keypoint count
-    bar = Progress(len(queries), "latency", enabled=progress, logger=log)
-    for index, ((name, camera), image) in enumerate(zip(queries, images)):
-        interleaved(image)
-        profile_sift(image)
-        for mode in ("per_frame", "stream"):
+    records, results, sift, threads = {}, {}, {}, {}
+    for mode in ("per_frame", "stream"):
+        # each run with the thread policy its program sets once (hierloc.threads), never per frame
+        threads[mode] = configure_threads(profile, stream=mode == "stream")
+        localizer = Localizer(map, profile)
+        runner = Tracker(localizer) if mode == "stream" else localizer
+        interleaved = SiftReference(resize_max)  # beside the run, frame by frame: the same load
+        records[mode], results[mode] = [], []
+        bar = Progress(len(queries), f"latency {mode}", enabled=progress, logger=log)
+        for index, ((name, camera), image) in enumerate(zip(queries, images)):
+            interleaved(image)
             started = time.time()
             if mode == "stream":
-                result = tracker.localize(image, camera, stamp=stream_stamp(name, index, interval))
+                result = runner.localize(image, camera, stamp=stream_stamp(name, index, interval))
             else:
-                result = per_frame.localize(image, camera)
-            records[mode].append(with_truth(frame_record(per_frame, index, name, started, result), gt[name]))
+                result = runner.localize(image, camera)
+            records[mode].append(with_truth(frame_record(localizer, index, name, started, result), gt[name]))
             results[mode].append(result)
-        bar.update(1, name)
-    per_frame.close()
-    tracker.close()
+            bar.update(1, name)
+        localizer.close()
+        sift[mode] = interleaved.summary()
+    # the pipeline's keypoint count (OpenCV's default contrast finds far fewer on indoor frames)
+    profile_sift = sift_reference(images, resize_max, profile.features.contrast_threshold)
     sift_after = sift_reference(images, resize_max)
-    sift_p50 = float(interleaved.summary()["p50_ms"])
     if records_dir is not None:
         from ..atomic import write_text_atomic
 
         Path(records_dir).mkdir(parents=True, exist_ok=True)
         for run, rows in records.items():
             write_text_atomic(Path(records_dir) / f"{run}.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
-    runs = {mode: _run_summary(records[mode], results[mode], thresholds, sift_p50) for mode in records}
-    runs["stream"]["frames_by_kind"] = _split(records["stream"], results["stream"], thresholds, sift_p50)
+    runs = {mode: _run_summary(records[mode], results[mode], thresholds, sift[mode]["p50_ms"]) for mode in records}
+    for mode in runs:
+        runs[mode]["sift_interleaved"] = sift[mode]
+        runs[mode]["threads"] = threads[mode]
+    runs["stream"]["frames_by_kind"] = _split(records["stream"], results["stream"], thresholds, sift["stream"]["p50_ms"])
     return {
         "benchmark": "latency",
         "dataset": root.name,
@@ -251,17 +255,14 @@ def latency_report(dataset, map_path=None, profile="default", queries_limit: int
         "load_average": {"start": load_start, "end": _load()},
         "map": {"source": source, "build_s": build_s, "keyframes": map.num_keyframes, "points": map.num_points},
         "profile": profile.name,
-        "threads": threads,
         "thresholds_m": list(thresholds),
         "queries": len(queries),
         "sgemm_one_thread": sgemm,
-        # the ratios divide by the interleaved plain SIFT's p50 (timed under the runs' load)
+        # each run's ratios divide by the plain SIFT interleaved with it (runs.*.sift_interleaved: the same load)
         "sift_reference": {
             "before": sift_before,
             "after": sift_after,
-            "interleaved": interleaved.summary(),
-            "interleaved_profile_contrast": {"contrast_threshold": profile.features.contrast_threshold, **profile_sift.summary()},
-            "p50_ms": round(sift_p50, 2),
+            "profile_contrast": {"contrast_threshold": profile.features.contrast_threshold, **profile_sift},
         },
         "runs": runs,
         "goals": {
