@@ -203,6 +203,9 @@ class StreamConfig:
     enabled: bool = True  # serve tracks cameras and played sequences (the drop folder stays per-frame: serve --stream)
     retrieval_every: int = _num(10, 0, 1_000_000)  # the network runs as a background check every this many frames (0: never)
     retrieval_every_s: float = _num(0.0, 0.0, 86_400.0)  # ... or once this many seconds passed since it last ran (0: off)
+    # the check on a tracked frame runs in a worker thread, its verdict taken when ready (true), or
+    # the frame runs the hierarchy itself (false: the network on the frame's critical path)
+    background_check: bool = True
     covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel

@@ -42,7 +42,9 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -204,6 +206,71 @@ def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covis
     return np.concatenate([covisible, extra]).astype(np.int32)
 
 
+@dataclass
+class CheckVerdict:
+    """A background retrieval check, judged: the frame it ran on (the tracker's frame count and
+    stream generation), its retrieved frames, whether they share any with that frame's tracked
+    prior frames, and the network's time (ms, off the frame's critical path)."""
+
+    frame: int
+    generation: int
+    retrieved: np.ndarray
+    agrees: bool
+    network_ms: float
+
+
+class BackgroundCheck:
+    """The periodic retrieval check of a tracked frame (step 1 (b)) in a worker thread: the network
+    runs beside the frame (ONNX Runtime releases the GIL) and its verdict is taken when ready, by a
+    later frame, never blocking one. One job at a time, on its own copy of the frame: the prior
+    source keeps buffers, so the tracker waits for a pending job before it runs the network itself."""
+
+    def __init__(self, source, num: int):
+        self.source = source
+        self.num = int(num)
+        self._worker = ThreadPoolExecutor(1, "hierloc-check")
+        self._job: tuple[Future, int, int, np.ndarray] | None = None
+        self._gray: np.ndarray | None = None
+
+    @property
+    def pending(self) -> bool:
+        return self._job is not None
+
+    def start(self, gray: np.ndarray, frame: int, generation: int, tracked_frames: np.ndarray) -> bool:
+        """Start a check of ``gray`` (copied) unless one is pending; whether it started."""
+        if self._job is not None:
+            return False
+        if self._gray is None or self._gray.shape != gray.shape:
+            self._gray = np.empty_like(gray)
+        np.copyto(self._gray, gray)
+        own = self._gray
+
+        def run():
+            started = time.perf_counter()
+            frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
+            return frames, (time.perf_counter() - started) * 1e3
+
+        self._job = (self._worker.submit(run), frame, generation, np.asarray(tracked_frames, np.int32).copy())
+        return True
+
+    def take(self, wait: bool = False) -> CheckVerdict | None:
+        """The pending check's verdict once it is done (``wait``: block until it is), else None.
+        A check that failed (the source raised) is logged and dropped."""
+        if self._job is None or not (wait or self._job[0].done()):
+            return None
+        future, frame, generation, tracked = self._job
+        self._job = None
+        try:
+            retrieved, network_ms = future.result()
+        except Exception as error:  # a failed check must not stop the stream: the next one runs later
+            log.warning("background retrieval check of frame %d failed: %s", frame, error)
+            return None
+        return CheckVerdict(frame, generation, retrieved, bool(np.isin(retrieved, tracked).any()), network_ms)
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=True)
+
+
 class Tracker:
     """``Tracker(localizer).localize(image, camera, stamp=...)``: one camera's frames in order.
 
@@ -233,6 +300,11 @@ class Tracker:
         self.guided.warm_up()
         self.frames = 0
         self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
+        self.generation = 0  # counts resets: a check started before one judges nothing after it
+        self.last_check: CheckVerdict | None = None
+        source = getattr(localizer, "prior_source", None)
+        background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
+        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames) if background else None
         self.reset()
 
     def __getattr__(self, name):
@@ -241,7 +313,14 @@ class Tracker:
             raise AttributeError(name)
         return getattr(self.localizer, name)
 
+    def close(self) -> None:
+        """Stop the background check's worker and the localizer's."""
+        if self.check is not None:
+            self.check.close()
+        self.localizer.close()
+
     def reset(self) -> None:
+        self.generation = getattr(self, "generation", 0) + 1
         self.motion = MotionModel()
         self.chain: list[StampedPose] = []  # relocalized poses not confirmed yet, oldest first
         self.inlier_ids: np.ndarray | None = None  # of the last consistent pose
@@ -276,9 +355,14 @@ class Tracker:
             tracked_frames = tracking_prior_frames(
                 self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames
             )
-        if trackable and not self.retrieval_next and not check_due:
-            result = self._track(image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames)
+        self._take_check(wait=False)  # a check that finished since the last frame
+        background = check_due and self.check is not None and prior_frames is None
+        if trackable and not self.retrieval_next and (background or not check_due):
+            result = self._track(
+                image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, background
+            )
         else:
+            self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
             result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
             if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
                 self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
@@ -310,12 +394,16 @@ class Tracker:
             config.retrieval_every_s and self.retrieval_stamp is not None and stamp - self.retrieval_stamp >= config.retrieval_every_s
         )
 
-    def _track(self, image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames):
+    def _track(self, image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, check=False):
         """A tracked frame: guided matching in the tracked places; with no pose, or one off the motion
         model (a jump?), the hierarchy on this very frame, with the features already extracted (its
-        time is the frame's: one profiler frame from the features to the pose)."""
+        time is the frame's: one profiler frame from the features to the pose). ``check``: the
+        periodic retrieval check starts in the background on this frame."""
         localizer, config = self.localizer, self.config
         front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True)
+        if check and self.check.start(front.gray, self.frames, self.generation, tracked_frames):
+            # -1: this frame's judgement counts it as the first frame since the network ran
+            self.since_retrieval, self.retrieval_stamp = -1, stamp
         tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
         measured = predicted if predicted_from == "odometry" else None
         if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
@@ -323,6 +411,7 @@ class Tracker:
             result = localizer.finish(front, tracked)
             result.prior_used = "tracking"
             return result
+        self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
         again = localizer.reprior(front, prior_frames)
         outcome = localizer.search_places(again)
         if outcome.estimate is None and tracked.estimate is not None:  # the tracked pose, judged (inconsistent) below
@@ -342,6 +431,18 @@ class Tracker:
         result.prior_used = localizer.profile.localizer.prior
         self._retrieved(stamp)
         return result
+
+    def _take_check(self, wait: bool) -> None:
+        """Judge a finished background check: its retrieved frames share none with the tracked prior
+        frames of the frame it ran on, so the next frame runs the hierarchy (step 1 (c)). A check
+        started before a reset (another stream) is dropped unjudged."""
+        verdict = None if self.check is None else self.check.take(wait)
+        if verdict is None or verdict.generation != self.generation:
+            return
+        self.last_check = verdict
+        if not verdict.agrees:
+            log.debug("background check of frame %d: retrieved frames share none with the tracked ones", verdict.frame)
+            self.retrieval_next = True
 
     def _retrieved(self, stamp: float) -> None:
         self.since_retrieval = 0

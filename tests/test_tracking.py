@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -247,7 +248,7 @@ class ScriptedLocalizer:
             self._timings["network"] += 50.0
             self._timings["total"] += 50.0
         prior = np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32)
-        return SimpleNamespace(frame=frame, prior=prior)
+        return SimpleNamespace(frame=frame, prior=prior, gray=np.full((4, 4), frame, np.uint8))
 
     def search_places(self, front, guide=None):
         path = "tracking" if guide is not None else "retrieval"
@@ -281,9 +282,83 @@ class ScriptedLocalizer:
             inlier_point_ids=np.arange(20, 40) if success else None,
         )
 
+    def close(self):
+        pass
+
     def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
         front = self.front(frame, camera, prior_frames, deadline, setting, tracking=guide is not None)
         return self.finish(front, self.search_places(front, guide))
+
+
+class GatedSource:
+    """A retrieval prior source whose network finishes only when the test says so (``release``):
+    ``seen`` holds the first pixel of every frame it was given (ScriptedLocalizer's gray is the frame number)."""
+
+    def __init__(self, answer):
+        self.answer = np.asarray(answer, np.int32)
+        self.gate = threading.Event()
+        self.seen = []
+
+    def prior_frames(self, gray, num):
+        self.seen.append(int(gray[0, 0]))
+        assert self.gate.wait(10.0)
+        return self.answer
+
+
+def _background(answer, **config):
+    localizer = ScriptedLocalizer(_smooth(12))
+    localizer.prior_source = GatedSource(answer)
+    return localizer, Tracker(localizer, _config(confirm=1, retrieval_every=3, **config))
+
+
+def test_a_background_check_never_delays_the_tracked_frame_and_a_late_verdict_is_the_next_frames():
+    # the check disagrees (frame 5 is not among the tracked ones, 1 and 2): relocalize, but only once it is known
+    localizer, tracker = _background([5], nearest_frames=0, covisible_frames=2)
+    results = _run(tracker, 3)  # 0: hierarchy; 1, 2 tracked; 3 is due
+    results += [tracker.localize(3, CAMERA, stamp=0.3)]
+    assert results[3].prior_used == "tracking" and tracker.check.pending  # tracked while the network runs
+    assert localizer.prior_source.seen == [3]  # the check ran on frame 3's own image
+    results += [tracker.localize(4, CAMERA, stamp=0.4)]  # not ready yet: frame 4 is tracked as usual
+    assert results[4].prior_used == "tracking" and tracker.check.pending
+    localizer.prior_source.gate.set()
+    tracker.check._job[0].result(10.0)  # the verdict arrives during frame 4
+    results += [tracker.localize(5, CAMERA, stamp=0.5)]
+    assert results[5].prior_used == "retrieval"  # ... and is used for the next frame
+    assert tracker.last_check.frame == 3 and not tracker.last_check.agrees
+    assert [c for c in localizer.calls if c[1] == "retrieval"] == [(0, "retrieval"), (5, "retrieval")]
+    assert localizer.extracted == list(range(6))
+    tracker.close()
+
+
+def test_an_agreeing_check_keeps_tracking_and_a_check_from_before_a_reset_is_dropped():
+    localizer, tracker = _background([2, 4], nearest_frames=0, covisible_frames=2)  # shares frame 2 with the tracked ones
+    localizer.prior_source.gate.set()
+    results = []
+    for i in range(9):  # real frames take longer than a check's thread needs to be scheduled: let it
+        results.append(tracker.localize(i, CAMERA, stamp=0.1 * i))
+        if tracker.check.pending:
+            tracker.check._job[0].result(10.0)
+    assert [r.prior_used for r in results] == ["retrieval"] + ["tracking"] * 8  # checks at 3 and 6 agreed
+    assert localizer.prior_source.seen == [3, 6] and tracker.last_check.agrees
+    # a check pending when the stream restarts (stamps go back) judges nothing in the new stream
+    localizer, tracker = _background([5], nearest_frames=0, covisible_frames=2)
+    _run(tracker, 4)
+    assert tracker.check.pending
+    localizer.prior_source.gate.set()
+    restarted = tracker.localize(0, CAMERA, stamp=0.0)  # a new stream: the hierarchy anyway (after the pending job)
+    assert restarted.prior_used == "retrieval" and not tracker.check.pending
+    assert tracker.last_check is None  # the old stream's check was dropped, not judged
+    after = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(1, 3)]
+    assert [r.prior_used for r in after] == ["tracking", "tracking"]  # the old stream's disagreement is not this one's
+    tracker.close()
+
+
+def test_without_background_checks_the_check_frame_runs_the_hierarchy():
+    localizer, tracker = _background([5], background_check=False)
+    localizer.prior_source.gate.set()
+    results = _run(tracker, 4)
+    assert [r.prior_used for r in results] == ["retrieval", "tracking", "tracking", "retrieval"]
+    assert tracker.check is None and localizer.prior_source.seen == []
 
 
 def _run(tracker, count, dt=0.1, start=0):

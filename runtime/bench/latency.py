@@ -232,7 +232,7 @@ def latency_report(dataset, map_path=None, profile="default", queries_limit: int
             records[mode].append(with_truth(frame_record(localizer, index, name, started, result), gt[name]))
             results[mode].append(result)
             bar.update(1, name)
-        localizer.close()
+        runner.close()
         sift[mode] = interleaved.summary()
     # the pipeline's keypoint count (OpenCV's default contrast finds far fewer on indoor frames)
     profile_sift = sift_reference(images, resize_max, profile.features.contrast_threshold)
