@@ -15,7 +15,9 @@ set to ``ratio`` (ranked behind the clear matches). The point descriptors
 are the medoids (``points_descriptor``), whatever ``matching.descriptors`` says.
 
 Buffers are allocated once for ``features.max_keypoints`` keypoints and ``max_points`` points;
-the kernel is numba (``cache=True``), compiled in :meth:`GuidedMatcher.warm_up`.
+the kernels are numba (``cache=True``), compiled in :meth:`GuidedMatcher.warm_up`. The projected
+points are copied in cell order with float32 descriptors, so each cell is a run of contiguous
+rows and the distance loop vectorizes (issue 31: 45 ms p50 as a scalar loop over scattered rows).
 """
 
 from __future__ import annotations
@@ -56,12 +58,27 @@ def _bucket(uv, cell, grid_w, grid_h, cell_start, order):
 
 
 @njit(cache=True, nogil=True)
+def _gather_sorted(order, uv, point_ids, point_descriptors, sorted_uv, sorted_ids, sorted_descriptors):
+    """The projected points in cell order, their descriptors as contiguous float32 rows: the kernel
+    then reads each cell's points from consecutive memory (the map's rows are scattered)."""
+    dim = sorted_descriptors.shape[1]
+    for k in range(order.shape[0]):
+        j = order[k]
+        sorted_uv[k, 0] = uv[j, 0]
+        sorted_uv[k, 1] = uv[j, 1]
+        p = point_ids[j]
+        sorted_ids[k] = p
+        for f in range(dim):
+            sorted_descriptors[k, f] = np.float32(point_descriptors[p, f])
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def guided_match_kernel(
     keypoints,
-    query_descriptors,
+    query,
     uv,
     point_ids,
-    point_descriptors,
+    descriptors,
     radius,
     ratio,
     mutual,
@@ -69,7 +86,6 @@ def guided_match_kernel(
     grid_w,
     grid_h,
     cell_start,
-    order,
     point_best,
     best1,
     best2,
@@ -79,62 +95,64 @@ def guided_match_kernel(
     out_distance,
     out_ratio,
 ):
-    """Match each keypoint to the points projected within ``radius`` of it (``uv[j]`` is the pixel
-    of map point ``point_ids[j]``, whose descriptor is ``point_descriptors[point_ids[j]]``).
-    ``best1``, ``best2``, ``index1``: per-keypoint work buffers (at least the keypoints), and
-    ``point_best`` per projected point. Returns the number of matches written to ``out_*``
-    (``out_point``: map point ids)."""
+    """Match each keypoint to the points projected within ``radius`` of it. The points come in
+    cell order (:func:`_bucket`, :func:`_gather_sorted`): ``uv[k]`` is the pixel of map point
+    ``point_ids[k]``, ``descriptors[k]`` its float32 descriptor, cell ``c`` holds rows
+    ``cell_start[c]:cell_start[c + 1]``; ``query``: the keypoints' float32 descriptors. Squared
+    distances in float32 over contiguous rows (vectorized: ``fastmath``). ``best1``, ``best2``,
+    ``index1``: per-keypoint work buffers, ``point_best`` per projected point. Returns the number of
+    matches written to ``out_*`` (``out_point``: map point ids)."""
     num_queries = keypoints.shape[0]
     num_points = uv.shape[0]
-    dim = query_descriptors.shape[1]
+    dim = query.shape[1]
     radius_sq = radius * radius
-    for j in range(num_points):
-        point_best[j] = np.inf
-    for i in range(num_queries):
-        best1[i] = np.inf
-        best2[i] = np.inf
-        index1[i] = -1
+    for k in range(num_points):
+        point_best[k] = np.inf
     for i in range(num_queries):
         x = keypoints[i, 0]
         y = keypoints[i, 1]
         cx = int(x // radius)
         cy = int(y // radius)
+        b1 = np.float32(np.inf)
+        b2 = np.float32(np.inf)
+        arg = -1
         for gy in range(max(cy - 1, 0), min(cy + 2, grid_h)):
             for gx in range(max(cx - 1, 0), min(cx + 2, grid_w)):
                 c = gy * grid_w + gx
                 for k in range(cell_start[c], cell_start[c + 1]):
-                    j = order[k]
-                    du = uv[j, 0] - x
-                    dv = uv[j, 1] - y
+                    du = uv[k, 0] - x
+                    dv = uv[k, 1] - y
                     inside = du * du + dv * dv <= radius_sq
                     if not inside and not wide_ratio:
                         continue
-                    p = point_ids[j]
-                    d = 0.0
+                    d = np.float32(0.0)
                     for f in range(dim):
-                        e = np.float32(query_descriptors[i, f]) - np.float32(point_descriptors[p, f])
+                        e = query[i, f] - descriptors[k, f]
                         d += e * e
                     # top two over every point scanned; the nearest must lie in the window
-                    if d < best1[i]:
-                        best2[i] = best1[i]
-                        best1[i] = d
-                        index1[i] = j if inside else -1
-                    elif d < best2[i]:
-                        best2[i] = d
-                    if inside and d < point_best[j]:
-                        point_best[j] = d
+                    if d < b1:
+                        b2 = b1
+                        b1 = d
+                        arg = k if inside else -1
+                    elif d < b2:
+                        b2 = d
+                    if inside and d < point_best[k]:
+                        point_best[k] = d
+        best1[i] = b1
+        best2[i] = b2
+        index1[i] = arg
     ratio_sq = ratio * ratio
     count = 0
     for i in range(num_queries):
-        j = index1[i]
-        if j < 0:
+        k = index1[i]
+        if k < 0:
             continue
         if not best1[i] < ratio_sq * best2[i]:
             continue
-        if mutual and best1[i] > point_best[j]:
+        if mutual and best1[i] > point_best[k]:
             continue
         out_query[count] = i
-        out_point[count] = point_ids[j]
+        out_point[count] = point_ids[k]
         distance = np.sqrt(best1[i])
         out_distance[count] = distance
         if np.isfinite(best2[i]) and best2[i] > 0:
@@ -186,11 +204,17 @@ class GuidedMatcher:
         self.match_point = np.empty(capacity, np.int64)
         self.match_distance = np.empty(capacity, np.float32)
         self.match_ratio = np.empty(capacity, np.float32)
-        self._best1 = np.empty(capacity, np.float64)
-        self._best2 = np.empty(capacity, np.float64)
+        self._best1 = np.empty(capacity, np.float32)
+        self._best2 = np.empty(capacity, np.float32)
         self._index1 = np.empty(capacity, np.int64)
-        self._point_best = np.empty(max(int(max_points), 1), np.float64)
-        self._order = np.empty(max(int(max_points), 1), np.int64)
+        dim = self.points_descriptor.shape[1] if self.points_descriptor.ndim == 2 else 128
+        self._query = np.empty((capacity, dim), np.float32)
+        points = max(int(max_points), 1)
+        self._point_best = np.empty(points, np.float32)
+        self._order = np.empty(points, np.int64)
+        self._sorted_uv = np.empty((points, 2), np.float64)
+        self._sorted_ids = np.empty(points, np.int64)
+        self._sorted_descriptors = np.empty((points, dim), np.float32)
         self._cells = np.zeros(1, np.int64)
         self._features = None
         self._camera_from_world = None
@@ -243,14 +267,19 @@ class GuidedMatcher:
         shift = self.radius
         uv_shifted = uv + shift
         keypoints_shifted = keypoints[: len(self.match_query)] + shift
+        count = len(uv)
         _bucket(uv_shifted, self.radius, grid_w, grid_h, self._cells, self._order)
+        sorted_uv, sorted_ids, descriptors = self._sorted_uv[:count], self._sorted_ids[:count], self._sorted_descriptors[:count]
+        _gather_sorted(self._order[:count], uv_shifted, point_ids, self.points_descriptor, sorted_uv, sorted_ids, descriptors)
+        query = self._query[: len(keypoints_shifted)]
+        query[...] = query_descriptors[: len(keypoints_shifted)]
         return int(
             guided_match_kernel(
                 keypoints_shifted,
-                query_descriptors[: len(keypoints_shifted)],
-                uv_shifted,
-                point_ids,
-                self.points_descriptor,
+                query,
+                sorted_uv,
+                sorted_ids,
+                descriptors,
                 self.radius,
                 float(self.config.ratio),
                 self.mutual,
@@ -258,7 +287,6 @@ class GuidedMatcher:
                 grid_w,
                 grid_h,
                 self._cells,
-                self._order,
                 self._point_best,
                 self._best1,
                 self._best2,
