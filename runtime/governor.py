@@ -24,6 +24,11 @@ fits; it climbs to a more accurate setting only after ``min_frames`` frames at t
 only when the richer one is predicted under ``recover_fraction * budget`` (< ``target_fraction``),
 so a constant load never makes it flap.
 
+A network slower than the budget fits no setting that waits for it: every setting then has a
+twin with the prior overlap (the previous frame's prior frames, the network beside the whole frame,
+:class:`hierloc.priors.PriorStage`), chosen only when no setting with the frame's own network fits
+(``allow_overlap``; a stream's tracker turns them off).
+
 Within a frame (``governor.deadline``), the localizer asks :meth:`Governor.place_fits` before every
 place after the first (stop when the next cannot fit) and :meth:`Governor.pose_iterations` for the
 RANSAC cap that the time left allows.
@@ -40,6 +45,7 @@ The clock is injectable (``clock=``, seconds, monotonic), so decisions are teste
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -171,8 +177,19 @@ class Governor:
             )
         base = [float(self.model.stages_ms(s).sum()) for s in settings]
         order = sorted(range(len(settings)), key=lambda i: (-settings[i].recall, base[i]))
-        #: candidates, most accurate first
+        #: candidates, most accurate first; then each one's prior-overlap twin (below)
         self.settings: list[GovernorSetting] = [settings[i] for i in order]
+        # A network slower than the budget fits no setting that waits for it: each setting without
+        # the prior overlap gets a twin with it (frame k uses frame k-1's prior frames; the network
+        # runs beside the whole frame), taken only when no setting with the frame's own network fits.
+        self.num_regular = len(self.settings)
+        if with_network and self.model.concurrent:
+            known = {s.knobs() for s in self.settings if s.prior_overlap}
+            twins = [dataclasses.replace(s, prior_overlap=True) for s in self.settings if not s.prior_overlap]
+            self.settings += [t for t in twins if t.knobs() not in known]
+        #: whether the overlap twins may be chosen (a stream's tracker turns them off: its tracked
+        #: frames skip the network, so the previous frame's prior would be several frames old)
+        self.allow_overlap = True
         self._stage_model = np.array([self.model.stages_ms(s) for s in self.settings])  # settings x stages
         self.index = self._start_index(profile)
         self._ratios = [deque(maxlen=config.window) for _ in COST_STAGES]
@@ -232,6 +249,8 @@ class Governor:
 
     def _decide(self) -> None:
         predicted = self.predicted_ms()
+        if not self.allow_overlap:
+            predicted[self.num_regular :] = np.inf
         fit = np.flatnonzero(predicted <= self.config.target_fraction * self.budget_ms)
         comfortable = np.flatnonzero(predicted <= self.config.recover_fraction * self.budget_ms)
         decision = ""

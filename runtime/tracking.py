@@ -305,6 +305,9 @@ class Tracker:
         source = getattr(localizer, "prior_source", None)
         background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
         self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames) if background else None
+        governor = getattr(localizer, "governor", None)
+        if governor is not None:  # the prior overlap would hand a relocalization a stale prior
+            governor.allow_overlap = False
         self.reset()
 
     def __getattr__(self, name):

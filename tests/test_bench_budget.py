@@ -37,7 +37,7 @@ def test_shipped_x86_profile_loads_with_a_governor_ladder():
     device = load_device(profile.governor.device)
     assert not device.reference_only and len(device.settings) >= 5
     governor = Governor(profile.replace(governor={"enabled": True, "frame_budget_ms": 100.0}))
-    recalls = [s.recall for s in governor.settings]
+    recalls = [s.recall for s in governor.settings[: governor.num_regular]]  # then the overlap twins, in the same order
     assert recalls == sorted(recalls, reverse=True)
 
 

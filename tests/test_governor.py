@@ -69,7 +69,8 @@ def test_cost_model_exact_values():
 
 def test_most_accurate_setting_that_fits_and_stays_on_constant_load():
     g, _ = make(budget=100.0)  # rich setting predicted 88 ms < 0.9 * 100
-    assert [s.recall for s in g.settings] == [0.9, 0.8, 0.6]  # most accurate first
+    assert [s.recall for s in g.settings] == [0.9, 0.8, 0.6] * 2  # most accurate first, then the overlap twins
+    assert [s.prior_overlap for s in g.settings] == [False] * 3 + [True] * 3
     used = run(g, 60, 1.0)
     assert set(used) == {640} and g.changes == 0
 
@@ -115,7 +116,7 @@ def test_noisy_load_changes_rarely():
 
 def test_respects_profile_limits_and_saturates():
     g, _ = make(budget=100.0, features={"max_keypoints": 1000})
-    assert all(s.max_keypoints <= 1000 for s in g.settings) and len(g.settings) == 2
+    assert all(s.max_keypoints <= 1000 for s in g.settings) and g.num_regular == 2 and len(g.settings) == 4
     g, _ = make(budget=1.0)  # nothing fits: the cheapest, and never anything else
     used = run(g, 20, 1.0)
     assert used[-1] == 320 and set(used[1:]) == {320}
@@ -162,3 +163,42 @@ def test_device_validation_names_the_key():
         load_profile("default").replace(device=bad)
     with pytest.raises(ProfileError, match="recover_fraction"):
         load_profile("default").replace(governor={"recover_fraction": 0.95, "target_fraction": 0.9})
+
+
+def _slow_network_timings(g, network_ms):
+    """What a frame costs on the fake device with a network of ``network_ms``: beside the features
+    it bounds the front, unless the setting uses the previous frame's prior (the overlap)."""
+    timings = model_timings(g)
+    features = timings["features"]
+    front = features if g.setting.prior_overlap else max(features, network_ms)
+    timings["features"], timings["network"] = features, 0.0 if g.setting.prior_overlap else network_ms
+    timings["total"] += front - features
+    return timings
+
+
+def test_a_network_slower_than_the_budget_leaves_the_budget_feasible():
+    """The network (300 ms) alone overruns the 100 ms budget: the governor takes the richest setting
+    whose prior is the previous frame's (the network beside the whole frame), and the frames stay
+    inside the budget (a fake clock: frame time = the device's stage costs)."""
+    slow = dataclasses.replace(device(), network_ms=300.0)
+    profile = load_profile("default").replace(
+        governor={"enabled": True, "frame_budget_ms": 100.0, "min_frames": 3}, device=dataclasses.asdict(slow)
+    )
+    clock = Clock()
+    g = Governor(profile, clock=clock)
+    inside = 0
+    for _ in range(40):
+        setting = g.begin_frame()
+        timings = _slow_network_timings(g, 300.0)
+        clock.now += timings["total"] / 1e3
+        inside += timings["total"] <= g.budget_ms
+        g.observe(timings)
+        assert setting.prior_overlap
+    assert inside / 40 >= 0.95 and g.setting.recall == 0.9  # the richest one fits without the network in the way
+    # a network that fits: the frame's own prior, as before
+    fast, _ = make(budget=100.0)
+    assert not fast.begin_frame().prior_overlap
+    # a tracker's governor never takes the twins (a tracked stream's prior would be stale): infeasible, the cheapest
+    g = Governor(profile, clock=Clock())
+    g.allow_overlap = False
+    assert not g.begin_frame().prior_overlap and g.setting.resize_max == 320
