@@ -289,6 +289,20 @@ class Governor:
         )
         return cost <= self.remaining_ms()
 
+    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float) -> bool:
+        """Whether the network and one more place search (matching plus the shortest useful RANSAC)
+        fit in the time left: a tracked frame whose places failed relocalizes only then."""
+        if not self.config.deadline:
+            return True
+        ratios = self.stage_ratios()
+        matches = self.setting.matches or keypoints * 0.1
+        cost = (
+            self.model.prior_ms() * ratios[0]
+            + self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
+            + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
+        )
+        return cost <= self.remaining_ms()
+
     def pose_iterations(self, matches: int, cap: int) -> int:
         """The RANSAC iteration cap that the time left allows (at least ``MIN_POSE_ITERATIONS``)."""
         if not self.config.deadline:
@@ -358,6 +372,11 @@ class NoBudget:
         deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
+    def relocalization_fits(self, points: int, keypoints: int) -> bool:
+        """Whether a failed tracked frame may run the hierarchy too (the network, a place search
+        of about ``points``): without a cost model, while the deadline has not passed."""
+        return self.deadline is None or self.clock() < self.deadline
+
     def observe(self, timings: dict[str, float]) -> None:
         """Nothing learns from the frame."""
 
@@ -385,6 +404,10 @@ class GovernedBudget(NoBudget):
     def direct_fits(self, points: int, keypoints: int) -> bool:
         """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
         return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
+
+    def relocalization_fits(self, points: int, keypoints: int) -> bool:
+        """The cost model's say: the network and one more place search fit the time left."""
+        return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(keypoints, points, self.knobs.epsilon)
 
     def observe(self, timings: dict[str, float]) -> None:
         self.governor.observe(timings)

@@ -414,6 +414,16 @@ class Tracker:
             result = localizer.finish(front, tracked)
             result.prior_used = "tracking"
             return result
+        # The worst frame, bounded: guided passes and one full search of the tracked places have run;
+        # the hierarchy (the network and another place search) only when the budget predicts it fits.
+        points = max((p.num_points for p in front.places), default=0)
+        if not front.budget.relocalization_fits(points, len(front.features)):
+            self.retrieval_next = True  # the next frame relocalizes
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            self.tracked_frames += tracked.estimate is not None
+            result.reason = result.reason and f"{result.reason} (no relocalization: it cannot fit in the budget)"
+            return result
         self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
         again = localizer.reprior(front, prior_frames)
         outcome = localizer.search_places(again)

@@ -202,3 +202,13 @@ def test_a_network_slower_than_the_budget_leaves_the_budget_feasible():
     g = Governor(profile, clock=Clock())
     g.allow_overlap = False
     assert not g.begin_frame().prior_overlap and g.setting.resize_max == 320
+
+
+def test_a_relocalization_after_a_failed_tracked_pass_needs_the_network_and_a_place_to_fit():
+    g, clock = make(budget=100.0)
+    g.begin_frame()
+    # network 10 + matching 1 + 2 * 2000 * 5000 / 1e6 + PnP 1 + 10 * 300 * 50 / 1e6: 32.15 ms of the 90 left
+    assert g.relocalization_fits(2000, 5000, 3.0)
+    clock.now += 0.060  # 30 ms left
+    assert not g.relocalization_fits(2000, 5000, 3.0)
+    assert g.relocalization_fits(2000, 1000, 3.0)  # 10 + 5 + 1.15

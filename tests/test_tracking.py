@@ -234,6 +234,7 @@ class ScriptedLocalizer:
         self.calls = []  # (frame, "tracking" | "retrieval")
         self.extracted = []
         self._timings = {}
+        self.relocalization_fits = True  # what the frame's budget says of the hierarchy after a failed tracked pass
 
     def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False):
         self.extracted.append(frame)
@@ -248,7 +249,8 @@ class ScriptedLocalizer:
             self._timings["network"] += 50.0
             self._timings["total"] += 50.0
         prior = np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32)
-        return SimpleNamespace(frame=frame, prior=prior, gray=np.full((4, 4), frame, np.uint8))
+        budget = SimpleNamespace(relocalization_fits=lambda points, keypoints: self.relocalization_fits)
+        return SimpleNamespace(frame=frame, prior=prior, gray=np.full((4, 4), frame, np.uint8), budget=budget, places=[], features=[])
 
     def search_places(self, front, guide=None):
         path = "tracking" if guide is not None else "retrieval"
@@ -423,6 +425,16 @@ def test_a_failed_tracked_frame_is_relocalized_on_the_same_frame():
     assert results[4].timings["features"] == pytest.approx(30.0) and results[4].timings["network"] == pytest.approx(50.0)
     # the relocalized pose agrees with the motion model: the next frame tracks from it
     assert results[4].consistent is True and results[5].prior_used == "tracking"
+
+
+def test_a_failed_tracked_frame_relocalizes_only_when_the_budget_predicts_it_fits():
+    localizer = ScriptedLocalizer(_smooth(6), tracked_fails={4})
+    localizer.relocalization_fits = False
+    tracker = Tracker(localizer, _config(confirm=1, retrieval_every=0))
+    results = _run(tracker, 6)
+    assert (4, "retrieval") not in localizer.calls and not results[4].success  # one search of the tracked places
+    assert "cannot fit in the budget" in results[4].reason and results[4].timings["network"] == 0.0
+    assert results[5].prior_used == "retrieval"  # the next frame runs the hierarchy
 
 
 def test_retrieval_runs_every_n_frames_after_low_inliers_and_when_the_check_disagrees():
