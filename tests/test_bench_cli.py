@@ -109,3 +109,23 @@ def test_scale_place_of_size_is_distinct_points_of_consecutive_keyframes():
     # from the last keyframe: the run goes on backwards and still reaches the size
     assert len(_place_of_size(built, 29, 2000)) == 2000
     assert len(_place_of_size(built, 0, 10**6)) == built.num_points  # a size above the map: every point once
+
+
+@pytest.mark.slow
+def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, capsys):
+    out = tmp_path / "latency.json"
+    status = main(["latency", str(dataset("templering")), "--queries", "4", "--out", str(out)])
+    captured = capsys.readouterr()
+    assert status == 0, captured.err
+    report = json.loads(out.read_text())
+    assert report["queries"] == 4 and report["sgemm_one_thread"]["gflops"] > 0
+    assert report["sift_reference"]["before"]["frames"] == 4 and report["sift_reference"]["after"]["p50_ms"] > 0
+    for mode in ("per_frame", "stream"):
+        run = report["runs"][mode]
+        assert run["sift_interleaved"]["frames"] == 4
+        assert run["timing_ms"]["features"]["share"] == 1.0 and run["timing_ms"]["total"]["p50"] > 0
+        sift = run["sift_interleaved"]["p50_ms"]
+        assert run["over_sift_p50"]["p50"] == pytest.approx(run["timing_ms"]["total"]["p50"] / sift, abs=2e-3)
+    assert report["runs"]["per_frame"]["threads"]["opencv"] == 1  # the network beside the features
+    assert report["runs"]["stream"]["threads"]["opencv"] == 2  # stream.tracking_threads, once
+    assert main(["latency", str(dataset("templering")), "--queries", "-1"]) != 0
