@@ -143,3 +143,20 @@ def test_map_checks_the_vocabulary_at_load(tmp_path):
         m.with_arrays(match_words=words)
     with pytest.raises(MapError, match="points_word.npy: shape"):
         m.with_arrays(match_words=words, points_word=points_word[:-1])
+
+
+def test_map_build_stores_the_vocabulary_and_map_index_replaces_it(templering_map, tmp_path, run_hierloc):
+    import shutil
+
+    from hierloc.map import Map
+
+    built = Map.load(templering_map)
+    assert len(built.arrays["match_words"]) == min(256, built.num_points // 4)  # build.match_words, capped
+    copy = tmp_path / "map"
+    shutil.copytree(templering_map, copy)
+    status, out, err = run_hierloc("map", "index", copy, "--words", "8")
+    assert status == 0, err
+    indexed = Map.load(copy)
+    assert indexed.arrays["match_words"].shape == (8, 128) and indexed.arrays["points_word"].max() < 8
+    status, _, err = run_hierloc("map", "index", copy, "--words", "0")
+    assert status != 0 and "--words must be >= 1" in err
