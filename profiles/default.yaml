@@ -24,6 +24,8 @@ matching:
   descriptors: medoid
   rule: mutual
   exact_points_per_check: 250  # exact search up to 250 x FLANN checks points (16,000 at epsilon 3)
+  index_words: 8  # places of index_min_points or more through the map's vocabulary (issue 31), 8 nearest words a keypoint
+  index_min_points: 1000
 pose:
   solver: usac
   reprojection_error_px: 12.0
@@ -51,6 +53,7 @@ governor:
 stream:
   enabled: true  # serve: cameras and played sequences (the drop folder: serve --stream)
   retrieval_every: 10
+  background_check: true  # the periodic check runs beside the tracked frame, its verdict the next ready frame's (issue 31)
   search_radius_px: 24.0  # guided matching window at the working resolution
   ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 % (min_inliers 100)
   # tum_rpy's 120 queries in order, R@5cm of the stream (per-frame: 100 %): min_inliers 30 and a second pass below

@@ -9,6 +9,7 @@ matching:
   descriptors: medoid
   rule: ratio
   exact_points_per_check: 100  # the ratio test's measured crossover (the mutual check's is higher: default.yaml)
+  index_words: 0  # no matching vocabulary (issue 31): exact search and FLANN, as the paper's epsilon means
 pose:
   solver: p3p
   reprojection_error_px: 4.0
