@@ -74,7 +74,7 @@ def test_paper_profile_is_the_pipeline_before_issue_8():
     paper = load_profile("paper")
     pose = PoseConfig(solver="p3p", reprojection_error_px=4.0, refine_anneal_px=0.0, max_time_ms=0.0, round_iterations=250)
     assert paper.pose == pose
-    assert paper.matching == MatchingConfig(rule="ratio", exact_points_per_check=100)
+    assert paper.matching == MatchingConfig(rule="ratio", exact_points_per_check=100, index_words=0)  # no vocabulary (issue 31)
     assert paper.localizer == LocalizerConfig(place_loop="first", places="paper")
     assert paper.features.root_sift is False and FeaturesConfig().root_sift is True
     default = load_profile("default")
