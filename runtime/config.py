@@ -126,6 +126,11 @@ class MatchingConfig:
     descriptors: Literal["medoid", "observations"] = "medoid"  # one descriptor per 3D point, or each prior keyframe's observations
     rule: Literal["ratio", "mutual"] = "mutual"  # Lowe's ratio test, or it and the point's nearest query must be this one
     blas_threads: int = _num(0, 0, 1024)  # threads of the exact search's BLAS; 0: 1 beside the network, else the library's
+    # The map's vocabulary (match_words, points_word; hierloc.match_index), used when epsilon > 0:
+    # each keypoint compared with the points of its index_words nearest words (0: never; exact search);
+    # places with fewer than index_min_points points are matched exactly.
+    index_words: int = _num(8, 0, 64)
+    index_min_points: int = _num(1000, 0, 10_000_000)
 
     def validate(self) -> None:
         """Each field's range is its check (``_num``)."""
@@ -198,6 +203,9 @@ class StreamConfig:
     enabled: bool = True  # serve tracks cameras and played sequences (the drop folder stays per-frame: serve --stream)
     retrieval_every: int = _num(10, 0, 1_000_000)  # the network runs as a background check every this many frames (0: never)
     retrieval_every_s: float = _num(0.0, 0.0, 86_400.0)  # ... or once this many seconds passed since it last ran (0: off)
+    # the check on a tracked frame runs in a worker thread, its verdict taken when ready (true), or
+    # the frame runs the hierarchy itself (false: the network on the frame's critical path)
+    background_check: bool = True
     covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
@@ -213,8 +221,8 @@ class StreamConfig:
     max_deviation_m: float = _num(0.15, 0.0, 1_000.0)  # distance from the constant-velocity prediction (pose noise) ...
     max_acceleration: float = _num(5.0, 0.0, 1_000.0)  # ... + max_acceleration * dt^2 / 2 (m/s^2)
     frame_interval_s: float = _num(0.2, 0.0, 3_600.0, above=True)  # seconds between frames that carry no stamp
-    # OpenCV threads (SIFT) on a tracked frame, where no network runs beside the features (0: as
-    # the process set them, hierloc.threads: one when the network has the other core)
+    # OpenCV threads (SIFT) of a process that tracks a stream, set once (hierloc.threads): most of its
+    # frames run no network beside the features (0: the per-frame policy, one beside the network)
     tracking_threads: int = _num(2, 0, 1024)
 
     def validate(self) -> None:
@@ -394,6 +402,7 @@ class BuildConfig:
     triangulation_samples: int = _num(100, 1, 100000)  # two-view samples tried per point (all pairs below this)
     freak: bool = False  # FREAK per point (points_freak): evaluation maps of the Direct+FREAK baseline only (map build --freak)
     observation_descriptors: bool = True  # every observation's descriptor (keyframe_obs_descriptor), for matching.descriptors: observations
+    match_words: int = _num(256, 0, 65536)  # the matching vocabulary's words (hierloc.match_index); 0: none (exact matching)
     # XFeat only: each point also described with its keyframes shrunk by these factors (docs/DECISIONS.md)
     descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
     # Keyframes chosen from a stream (a bag, an image folder with a trajectory; issue 20, hierloc.keyframes):

@@ -42,7 +42,9 @@ from __future__ import annotations
 
 import math
 import re
+import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -204,6 +206,71 @@ def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covis
     return np.concatenate([covisible, extra]).astype(np.int32)
 
 
+@dataclass
+class CheckVerdict:
+    """A background retrieval check, judged: the frame it ran on (the tracker's frame count and
+    stream generation), its retrieved frames, whether they share any with that frame's tracked
+    prior frames, and the network's time (ms, off the frame's critical path)."""
+
+    frame: int
+    generation: int
+    retrieved: np.ndarray
+    agrees: bool
+    network_ms: float
+
+
+class BackgroundCheck:
+    """The periodic retrieval check of a tracked frame (step 1 (b)) in a worker thread: the network
+    runs beside the frame (ONNX Runtime releases the GIL) and its verdict is taken when ready, by a
+    later frame, never blocking one. One job at a time, on its own copy of the frame: the prior
+    source keeps buffers, so the tracker waits for a pending job before it runs the network itself."""
+
+    def __init__(self, source, num: int):
+        self.source = source
+        self.num = int(num)
+        self._worker = ThreadPoolExecutor(1, "hierloc-check")
+        self._job: tuple[Future, int, int, np.ndarray] | None = None
+        self._gray: np.ndarray | None = None
+
+    @property
+    def pending(self) -> bool:
+        return self._job is not None
+
+    def start(self, gray: np.ndarray, frame: int, generation: int, tracked_frames: np.ndarray) -> bool:
+        """Start a check of ``gray`` (copied) unless one is pending; whether it started."""
+        if self._job is not None:
+            return False
+        if self._gray is None or self._gray.shape != gray.shape:
+            self._gray = np.empty_like(gray)
+        np.copyto(self._gray, gray)
+        own = self._gray
+
+        def run():
+            started = time.perf_counter()
+            frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
+            return frames, (time.perf_counter() - started) * 1e3
+
+        self._job = (self._worker.submit(run), frame, generation, np.asarray(tracked_frames, np.int32).copy())
+        return True
+
+    def take(self, wait: bool = False) -> CheckVerdict | None:
+        """The pending check's verdict once it is done (``wait``: block until it is), else None.
+        A check that failed (the source raised) is logged and dropped."""
+        if self._job is None or not (wait or self._job[0].done()):
+            return None
+        future, frame, generation, tracked = self._job
+        self._job = None
+        try:
+            retrieved, network_ms = future.result()
+        except Exception as error:  # a failed check must not stop the stream: the next one runs later
+            log.warning("background retrieval check of frame %d failed: %s", frame, error)
+            return None
+        return CheckVerdict(frame, generation, retrieved, bool(np.isin(retrieved, tracked).any()), network_ms)
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=True)
+
+
 class Tracker:
     """``Tracker(localizer).localize(image, camera, stamp=...)``: one camera's frames in order.
 
@@ -233,6 +300,14 @@ class Tracker:
         self.guided.warm_up()
         self.frames = 0
         self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
+        self.generation = 0  # counts resets: a check started before one judges nothing after it
+        self.last_check: CheckVerdict | None = None
+        source = getattr(localizer, "prior_source", None)
+        background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
+        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames) if background else None
+        governor = getattr(localizer, "governor", None)
+        if governor is not None:  # the prior overlap would hand a relocalization a stale prior
+            governor.allow_overlap = False
         self.reset()
 
     def __getattr__(self, name):
@@ -241,7 +316,14 @@ class Tracker:
             raise AttributeError(name)
         return getattr(self.localizer, name)
 
+    def close(self) -> None:
+        """Stop the background check's worker and the localizer's."""
+        if self.check is not None:
+            self.check.close()
+        self.localizer.close()
+
     def reset(self) -> None:
+        self.generation = getattr(self, "generation", 0) + 1
         self.motion = MotionModel()
         self.chain: list[StampedPose] = []  # relocalized poses not confirmed yet, oldest first
         self.inlier_ids: np.ndarray | None = None  # of the last consistent pose
@@ -276,34 +358,15 @@ class Tracker:
             tracked_frames = tracking_prior_frames(
                 self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames
             )
-        if trackable and not self.retrieval_next and not check_due:
-            threads = int(config.tracking_threads)
-            previous = cv2.getNumThreads()
-            if threads:  # the network's core is free on this frame
-                cv2.setNumThreads(threads)
-            try:
-                result = self.localizer.localize(
-                    image, camera, tracked_frames, deadline, setting, guide=self._guide(predicted, tracked_frames)
-                )
-            finally:
-                if threads:
-                    cv2.setNumThreads(previous)
-            result.prior_used = "tracking"
-            measured = predicted if predicted_from == "odometry" else None
-            if not result.success or not self.motion.agrees(result.world_from_camera, stamp, config, measured)[0]:
-                # the tracked places hold no pose, or one off the motion model (a jump?): the
-                # hierarchy on this very frame
-                tracked = result
-                result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
-                timings = {k: tracked.timings.get(k, 0.0) + v for k, v in result.timings.items()}
-                if not result.success and tracked.success:  # the tracked pose, judged (inconsistent) below
-                    result, self.tracked_frames = tracked, self.tracked_frames + 1
-                result.timings = timings
-                result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason})"
-            else:
-                self.tracked_frames += 1
+        self._take_check(wait=False)  # a check that finished since the last frame
+        background = check_due and self.check is not None and prior_frames is None
+        if trackable and not self.retrieval_next and (background or not check_due):
+            result = self._track(
+                image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, background
+            )
         else:
-            result = self._relocalize(image, camera, prior_frames, deadline, setting, stamp)
+            self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
+            result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
             if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
                 self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
         self.frames += 1
@@ -334,13 +397,70 @@ class Tracker:
             config.retrieval_every_s and self.retrieval_stamp is not None and stamp - self.retrieval_stamp >= config.retrieval_every_s
         )
 
-    def _relocalize(self, image, camera, prior_frames, deadline, setting, stamp):
-        result = self.localizer.localize(image, camera, prior_frames, deadline, setting)
-        result.prior_used = self.localizer.profile.localizer.prior
+    def _track(self, image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, check=False):
+        """A tracked frame: guided matching in the tracked places; with no pose, or one off the motion
+        model (a jump?), the hierarchy on this very frame, with the features already extracted (its
+        time is the frame's: one profiler frame from the features to the pose). ``check``: the
+        periodic retrieval check starts in the background on this frame."""
+        localizer, config = self.localizer, self.config
+        front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True)
+        if check and self.check.start(front.gray, self.frames, self.generation, tracked_frames):
+            # -1: this frame's judgement counts it as the first frame since the network ran
+            self.since_retrieval, self.retrieval_stamp = -1, stamp
+        tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
+        measured = predicted if predicted_from == "odometry" else None
+        if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
+            self.tracked_frames += 1
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            return result
+        # The worst frame, bounded: guided passes and one full search of the tracked places have run;
+        # the hierarchy (the network and another place search) only when the budget predicts it fits.
+        points = max((p.num_points for p in front.places), default=0)
+        if not front.budget.relocalization_fits(points, len(front.features)):
+            self.retrieval_next = True  # the next frame relocalizes
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            self.tracked_frames += tracked.estimate is not None
+            result.reason = result.reason and f"{result.reason} (no relocalization: it cannot fit in the budget)"
+            return result
+        self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
+        again = localizer.reprior(front, prior_frames)
+        outcome = localizer.search_places(again)
+        if outcome.estimate is None and tracked.estimate is not None:  # the tracked pose, judged (inconsistent) below
+            self.tracked_frames += 1
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            self._retrieved(stamp)  # the network ran on this frame
+        else:
+            result = self._relocalize(again, stamp, outcome)
+        result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
+        return result
+
+    def _relocalize(self, front, stamp, outcome=None):
+        """The profile's prior (the hierarchy) on a frame's :class:`~hierloc.localizer.Front`."""
+        localizer = self.localizer
+        result = localizer.finish(front, localizer.search_places(front) if outcome is None else outcome)
+        result.prior_used = localizer.profile.localizer.prior
+        self._retrieved(stamp)
+        return result
+
+    def _take_check(self, wait: bool) -> None:
+        """Judge a finished background check: its retrieved frames share none with the tracked prior
+        frames of the frame it ran on, so the next frame runs the hierarchy (step 1 (c)). A check
+        started before a reset (another stream) is dropped unjudged."""
+        verdict = None if self.check is None else self.check.take(wait)
+        if verdict is None or verdict.generation != self.generation:
+            return
+        self.last_check = verdict
+        if not verdict.agrees:
+            log.debug("background check of frame %d: retrieved frames share none with the tracked ones", verdict.frame)
+            self.retrieval_next = True
+
+    def _retrieved(self, stamp: float) -> None:
         self.since_retrieval = 0
         self.retrieval_stamp = stamp
         self.retrieval_next = False
-        return result
 
     def _guide(self, predicted_world_from_camera, frames):
         camera_from_world = np.linalg.inv(predicted_world_from_camera)

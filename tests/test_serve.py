@@ -246,7 +246,15 @@ def test_serve_reads_odometry_while_serving(scene, tmp_path):
 
     root, work, camera, frames = scene
     socket_path, out = tmp_path / "odom.sock", tmp_path / "poses.jsonl"
+    # every pose agrees with the motion model, whatever the machine's timing (the frames' stamps are
+    # their capture times): the prediction after the first pose then comes from the odometry
+    profile = tmp_path / "lenient.yaml"
+    profile.write_text(
+        "base: default\nname: lenient\nstream:\n  confirm: 1\n  max_deviation_m: 100.0\n  max_acceleration: 1000.0\n"
+        "  max_speed: 1000.0\n  max_angular_speed: 100000.0\n"
+    )
     argv = ["serve", "--map", str(work / "map"), "--prior", "all", "--camera", camera.to_string(), "--rate", "0", "--stream"]
+    argv += ["--profile", str(profile)]
     argv += ["--source", str(_sequence(tmp_path / "seq", frames[:8])), "--out", str(out), "--odometry", f"unix:{socket_path}"]
     service = _start_service(build_parser().parse_args(argv))
     sender = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -215,9 +216,10 @@ def test_stamps_from_names():
 
 # --- the tracker's decisions, with a scripted localizer -----------------------------------------
 class ScriptedLocalizer:
-    """What Tracker needs of a Localizer; ``localize(frame_index, ...)`` answers from a script:
-    ``poses[i]`` (world_from_camera or None), ``tracked_fails``: frames where the tracking prior
-    finds no pose, ``inliers``: per frame."""
+    """What Tracker needs of a Localizer (``front``, ``reprior``, ``search_places``, ``finish``),
+    answering from a script: ``poses[i]`` (world_from_camera or None), ``tracked_fails``: frames
+    where the tracking prior finds no pose, ``inliers``: per frame. ``calls``: (frame, "tracking" |
+    "retrieval") per place search; ``extracted``: frames whose features were extracted, once each."""
 
     def __init__(self, poses, tracked_fails=(), inliers=None, retrieved=(0, 1)):
         self.map = _line_map()
@@ -230,28 +232,135 @@ class ScriptedLocalizer:
         self.inliers = inliers or {}
         self.retrieved = np.asarray(retrieved, np.int32)
         self.calls = []  # (frame, "tracking" | "retrieval")
+        self.extracted = []
+        self._timings = {}
+        self.relocalization_fits = True  # what the frame's budget says of the hierarchy after a failed tracked pass
 
-    def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
+    def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False):
+        self.extracted.append(frame)
+        self._timings = {"network": 0.0, "features": 30.0, "matching": 0.0, "pnp": 0.0, "total": 30.0}
+        return self._front(frame, prior_frames, network=prior_frames is None)
+
+    def reprior(self, front, prior_frames=None):
+        return self._front(front.frame, prior_frames, network=prior_frames is None)
+
+    def _front(self, frame, prior_frames, network: bool):
+        if network:
+            self._timings["network"] += 50.0
+            self._timings["total"] += 50.0
+        prior = np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32)
+        budget = SimpleNamespace(relocalization_fits=lambda points, keypoints: self.relocalization_fits)
+        return SimpleNamespace(frame=frame, prior=prior, gray=np.full((4, 4), frame, np.uint8), budget=budget, places=[], features=[])
+
+    def search_places(self, front, guide=None):
         path = "tracking" if guide is not None else "retrieval"
+        frame = front.frame
         self.calls.append((frame, path))
+        for stage, ms in (("matching", 5.0), ("pnp", 1.0), ("total", 10.0)):
+            self._timings[stage] += ms
         pose = self.poses[frame]
         success = pose is not None and not (path == "tracking" and frame in self.tracked_fails)
-        timings = {"network": 0.0 if guide else 50.0, "features": 30.0, "matching": 5.0, "pnp": 1.0, "total": 90.0 if not guide else 40.0}
+        if not success:
+            return SimpleNamespace(estimate=None, reason="no valid pose")
+        inliers = self.inliers.get(frame, 100)
+        return SimpleNamespace(estimate=SimpleNamespace(world_from_camera=pose, num_inliers=inliers), reason="")
+
+    def finish(self, front, outcome):
+        success = outcome.estimate is not None
+        pose = outcome.estimate.world_from_camera if success else None
         return Result(
             success=success,
-            world_from_camera=pose if success else None,
+            world_from_camera=pose,
             camera_from_world=invert_pose(pose) if success else None,
-            num_inliers=self.inliers.get(frame, 100) if success else 0,
+            num_inliers=outcome.estimate.num_inliers if success else 0,
             num_matches=200,
             places_found=1,
             places_tried=1,
-            prior_frames=np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32),
-            timings=timings,
+            prior_frames=front.prior,
+            timings=dict(self._timings),
             num_prior_frames=2,
             epsilon=3.0,
-            reason="" if success else "no valid pose",
+            reason=outcome.reason,
             inlier_point_ids=np.arange(20, 40) if success else None,
         )
+
+    def close(self):
+        pass
+
+    def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
+        front = self.front(frame, camera, prior_frames, deadline, setting, tracking=guide is not None)
+        return self.finish(front, self.search_places(front, guide))
+
+
+class GatedSource:
+    """A retrieval prior source whose network finishes only when the test says so (``release``):
+    ``seen`` holds the first pixel of every frame it was given (ScriptedLocalizer's gray is the frame number)."""
+
+    def __init__(self, answer):
+        self.answer = np.asarray(answer, np.int32)
+        self.gate = threading.Event()
+        self.seen = []
+
+    def prior_frames(self, gray, num):
+        self.seen.append(int(gray[0, 0]))
+        assert self.gate.wait(10.0)
+        return self.answer
+
+
+def _background(answer, **config):
+    localizer = ScriptedLocalizer(_smooth(12))
+    localizer.prior_source = GatedSource(answer)
+    return localizer, Tracker(localizer, _config(confirm=1, retrieval_every=3, **config))
+
+
+def test_a_background_check_never_delays_the_tracked_frame_and_a_late_verdict_is_the_next_frames():
+    # the check disagrees (frame 5 is not among the tracked ones, 1 and 2): relocalize, but only once it is known
+    localizer, tracker = _background([5], nearest_frames=0, covisible_frames=2)
+    results = _run(tracker, 3)  # 0: hierarchy; 1, 2 tracked; 3 is due
+    results += [tracker.localize(3, CAMERA, stamp=0.3)]
+    assert results[3].prior_used == "tracking" and tracker.check.pending  # tracked while the network runs
+    assert localizer.prior_source.seen == [3]  # the check ran on frame 3's own image
+    results += [tracker.localize(4, CAMERA, stamp=0.4)]  # not ready yet: frame 4 is tracked as usual
+    assert results[4].prior_used == "tracking" and tracker.check.pending
+    localizer.prior_source.gate.set()
+    tracker.check._job[0].result(10.0)  # the verdict arrives during frame 4
+    results += [tracker.localize(5, CAMERA, stamp=0.5)]
+    assert results[5].prior_used == "retrieval"  # ... and is used for the next frame
+    assert tracker.last_check.frame == 3 and not tracker.last_check.agrees
+    assert [c for c in localizer.calls if c[1] == "retrieval"] == [(0, "retrieval"), (5, "retrieval")]
+    assert localizer.extracted == list(range(6))
+    tracker.close()
+
+
+def test_an_agreeing_check_keeps_tracking_and_a_check_from_before_a_reset_is_dropped():
+    localizer, tracker = _background([2, 4], nearest_frames=0, covisible_frames=2)  # shares frame 2 with the tracked ones
+    localizer.prior_source.gate.set()
+    results = []
+    for i in range(9):  # real frames take longer than a check's thread needs to be scheduled: let it
+        results.append(tracker.localize(i, CAMERA, stamp=0.1 * i))
+        if tracker.check.pending:
+            tracker.check._job[0].result(10.0)
+    assert [r.prior_used for r in results] == ["retrieval"] + ["tracking"] * 8  # checks at 3 and 6 agreed
+    assert localizer.prior_source.seen == [3, 6] and tracker.last_check.agrees
+    # a check pending when the stream restarts (stamps go back) judges nothing in the new stream
+    localizer, tracker = _background([5], nearest_frames=0, covisible_frames=2)
+    _run(tracker, 4)
+    assert tracker.check.pending
+    localizer.prior_source.gate.set()
+    restarted = tracker.localize(0, CAMERA, stamp=0.0)  # a new stream: the hierarchy anyway (after the pending job)
+    assert restarted.prior_used == "retrieval" and not tracker.check.pending
+    assert tracker.last_check is None  # the old stream's check was dropped, not judged
+    after = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(1, 3)]
+    assert [r.prior_used for r in after] == ["tracking", "tracking"]  # the old stream's disagreement is not this one's
+    tracker.close()
+
+
+def test_without_background_checks_the_check_frame_runs_the_hierarchy():
+    localizer, tracker = _background([5], background_check=False)
+    localizer.prior_source.gate.set()
+    results = _run(tracker, 4)
+    assert [r.prior_used for r in results] == ["retrieval", "tracking", "tracking", "retrieval"]
+    assert tracker.check is None and localizer.prior_source.seen == []
 
 
 def _run(tracker, count, dt=0.1, start=0):
@@ -309,9 +418,23 @@ def test_a_failed_tracked_frame_is_relocalized_on_the_same_frame():
     results = _run(tracker, 6)
     assert results[4].success and results[4].prior_used == "retrieval"
     assert (4, "tracking") in localizer.calls and (4, "retrieval") in localizer.calls
-    assert results[4].timings["total"] == pytest.approx(40.0 + 90.0)  # both tries are the frame's time
+    assert localizer.extracted.count(4) == 1  # relocalized with the features already extracted
+    assert localizer.extracted == list(range(6))  # one extraction a frame
+    # both tries are the frame's time: features once, the network once, two place searches
+    assert results[4].timings["total"] == pytest.approx(30.0 + 10.0 + 50.0 + 10.0)
+    assert results[4].timings["features"] == pytest.approx(30.0) and results[4].timings["network"] == pytest.approx(50.0)
     # the relocalized pose agrees with the motion model: the next frame tracks from it
     assert results[4].consistent is True and results[5].prior_used == "tracking"
+
+
+def test_a_failed_tracked_frame_relocalizes_only_when_the_budget_predicts_it_fits():
+    localizer = ScriptedLocalizer(_smooth(6), tracked_fails={4})
+    localizer.relocalization_fits = False
+    tracker = Tracker(localizer, _config(confirm=1, retrieval_every=0))
+    results = _run(tracker, 6)
+    assert (4, "retrieval") not in localizer.calls and not results[4].success  # one search of the tracked places
+    assert "cannot fit in the budget" in results[4].reason and results[4].timings["network"] == 0.0
+    assert results[5].prior_used == "retrieval"  # the next frame runs the hierarchy
 
 
 def test_retrieval_runs_every_n_frames_after_low_inliers_and_when_the_check_disagrees():

@@ -17,6 +17,7 @@ from . import (
     build_scale,
     compare,
     features,
+    latency,
     live,
     localizer,
     recording,
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     verbs = parser.add_subparsers(dest="verb", required=True)
     retrieval.add_parsers(verbs)
     localizer.add_parsers(verbs)
+    latency.add_parsers(verbs)
     baselines.add_parsers(verbs)
     results.add_parsers(verbs)
     compare.add_parsers(verbs)
