@@ -94,8 +94,9 @@ def tensorrt_cache_dir(config: RetrievalConfig) -> Path:
     return Path(config.tensorrt_cache_dir).expanduser()
 
 
-def create_session(path: Path, config: RetrievalConfig, what: str):
-    """An onnxruntime session for ``path`` under the shared provider policy (error names the file)."""
+def create_session(path: Path, config: RetrievalConfig, what: str, graph: bytes | None = None):
+    """An onnxruntime session for ``path`` under the shared provider policy (error names the file);
+    ``graph``: the model's bytes, read from ``path`` already (a map's own retrieval graph)."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -109,6 +110,6 @@ def create_session(path: Path, config: RetrievalConfig, what: str):
     if any(not isinstance(p, str) and p[0] == "TensorrtExecutionProvider" for p in providers):
         tensorrt_cache_dir(config).mkdir(parents=True, exist_ok=True)
     try:
-        return ort.InferenceSession(str(path), options, providers=providers)
+        return ort.InferenceSession(graph if graph is not None else str(path), options, providers=providers)
     except Exception as error:  # onnxruntime raises its own exception types
         raise SessionError(f"{path}: onnxruntime cannot load the model ({error})") from None

@@ -10,6 +10,11 @@ descriptor space its keyframe descriptors came from (``map.metadata["global_desc
 a model of another space (another network or training) is refused, since its descriptors
 cannot be compared with the map's.
 
+A map may carry its own network (issue 32): ``retrieval_graph_onnx``, the student's graph with a
+head trained on the map's covisibility (``hierloc-export train-retrieval``), from which its keyframe
+descriptors were computed. :class:`RetrievalPrior` then runs that graph (:func:`map_retrieval_model`)
+and the shipped student is the fallback for a map without one; ``descriptor_source`` says which.
+
 Global search: inner product of the PCA'd, L2-normalised query with every keyframe's,
 top-N. Up to ``exhaustive_max_keyframes`` it is exact; above, the first ``coarse_dim`` PCA
 dimensions (those of highest variance) shortlist ``shortlist`` keyframes that are re-ranked on
@@ -18,6 +23,8 @@ all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~1
 
 from __future__ import annotations
 
+import hashlib
+import threading
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -37,6 +44,7 @@ from .inference import PROVIDER_NAMES, SessionError, create_session, gpu_provide
 DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
 DEFAULT_CPU_MODEL = "mobilenetvlad_w1_densevlad256_static_int8.onnx"
 METADATA_FORMAT = "hierloc-global-descriptor-1"
+MAP_GRAPH = "retrieval_graph_onnx"  # the map array holding its own retrieval graph
 INPUT_SHAPE = (1, 1, 480, 640)
 
 
@@ -86,8 +94,9 @@ class ModelInfo:
         }
 
 
-def check_model(session, path: Path) -> ModelInfo:
-    """Refuse a model whose input, output or metadata is not hierloc's (error names the file)."""
+def check_model(session, path: Path, sha256: str | None = None) -> ModelInfo:
+    """Refuse a model whose input, output or metadata is not hierloc's (error names the file);
+    ``sha256``: of the graph's bytes, when they do not come from ``path`` as a file."""
     metadata = dict(session.get_modelmeta().custom_metadata_map)
     if metadata.get("hierloc.format") != METADATA_FORMAT:
         raise RetrievalError(
@@ -113,7 +122,7 @@ def check_model(session, path: Path) -> ModelInfo:
     return ModelInfo(
         path=path,
         name=metadata.get("hierloc.name", path.stem),
-        sha256=sha256_file(path),
+        sha256=sha256 or sha256_file(path),
         dim=dim,
         descriptor_space=metadata.get("hierloc.descriptor_space", ""),
         input_name=inputs[0].name,
@@ -123,18 +132,24 @@ def check_model(session, path: Path) -> ModelInfo:
 
 
 class GlobalDescriptorModel:
-    """The retrieval network in onnxruntime: ``model(image_gray) -> float32 D`` (a view)."""
+    """The retrieval network in onnxruntime: ``model(image_gray) -> float32 D`` (a view).
 
-    def __init__(self, config: RetrievalConfig | None = None, model: str | None = None):
+    ``graph``: the model's bytes (a map's own graph), ``model`` then names where they come from.
+    One call at a time (its buffers are its own): :class:`RetrievalPrior` serialises callers."""
+
+    def __init__(self, config: RetrievalConfig | None = None, model: str | None = None, graph: bytes | None = None):
         import onnxruntime as ort
 
         self.config = config or RetrievalConfig()
-        self.path = resolve_model_path(model or self.config.model, self.config)
+        if graph is not None:
+            self.path = Path(model or "<retrieval graph>")
+        else:
+            self.path = resolve_model_path(model or self.config.model, self.config)
         try:
-            self.session = create_session(self.path, self.config, "retrieval")
+            self.session = create_session(self.path, self.config, "retrieval", graph=graph)
         except SessionError as error:
             raise RetrievalError(str(error)) from None
-        self.info = check_model(self.session, self.path)
+        self.info = check_model(self.session, self.path, hashlib.sha256(graph).hexdigest() if graph is not None else None)
         self.providers = self.session.get_providers()
         _, _, height, width = INPUT_SHAPE
         self._resized = np.empty((height, width), np.uint8)
@@ -159,6 +174,28 @@ class GlobalDescriptorModel:
         np.copyto(self._input[0, 0], self._resized)
         self.session.run_with_iobinding(self._binding)
         return self._output[0]
+
+
+def map_retrieval_model(map, config: RetrievalConfig | None = None) -> GlobalDescriptorModel:
+    """The map's own retrieval network (its ``retrieval_graph_onnx``), checked as any model and
+    against the graph the map's descriptors record (``global_descriptor.sha256``)."""
+    where = Path(getattr(map, "path", None) or "<map>") / f"{MAP_GRAPH}.npy"
+    model = GlobalDescriptorModel(config, model=str(where), graph=np.asarray(map.arrays[MAP_GRAPH]).tobytes())
+    recorded = (map.metadata.get("global_descriptor") or {}).get("sha256")
+    if recorded and recorded != model.info.sha256:
+        raise RetrievalError(
+            f"{where}: graph sha256 {model.info.sha256[:16]}... is not the one the keyframe descriptors were "
+            f"computed with ({recorded[:16]}...); retrain the map's retrieval (hierloc-export train-retrieval)"
+        )
+    return model
+
+
+def retrieval_model_for(map, config: RetrievalConfig | None = None) -> tuple[GlobalDescriptorModel, str]:
+    """``(model, source)``: the map's own graph where it has one (source ``map``), else the
+    profile's model, the shipped student by default (source ``student``, the fallback)."""
+    if map is not None and map.has(MAP_GRAPH):
+        return map_retrieval_model(map, config), "map"
+    return GlobalDescriptorModel(config), "student"
 
 
 def fit_pca(descriptors: np.ndarray, pca_dim: int) -> tuple[np.ndarray, np.ndarray]:
@@ -278,12 +315,19 @@ class RetrievalPrior:
     """``prior_frames(image_gray, num)``: the ``num`` keyframes most similar to the image.
 
     ``last_timings``: milliseconds of the last call, ``network`` and ``global_search``.
+    ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the fallback).
+    Thread-safe: calls from several threads (a background retrieval beside tracking) take turns.
     """
 
     def __init__(self, map, profile: Profile, model: GlobalDescriptorModel | None = None):
         self.map = map
         self.config = profile.retrieval
-        self.model = model or GlobalDescriptorModel(self.config)
+        if model is None:
+            model, self.descriptor_source = retrieval_model_for(map, self.config)
+        else:
+            self.descriptor_source = "given"
+        self.model = model
+        self._lock = threading.Lock()
         if map.num_keyframes == 0:
             self.index = GlobalIndex(np.zeros((0, 1), np.float32), self.config)
             self.mean = np.zeros(self.model.dim, np.float32)
@@ -303,13 +347,14 @@ class RetrievalPrior:
 
     def prior_frames(self, image_gray: np.ndarray, num: int | None = None) -> np.ndarray:
         num = int(self.config.num_prior_frames if num is None else num)
-        start = time.perf_counter()
-        raw = self.model(image_gray)
-        network = time.perf_counter()
-        if len(self.index) == 0:
-            frames = np.zeros(0, np.int32)
-        else:
-            frames = self.index.search(self._project(raw), num)
-        end = time.perf_counter()
-        self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
+        with self._lock:  # the model's and the projection's buffers are shared
+            start = time.perf_counter()
+            raw = self.model(image_gray)
+            network = time.perf_counter()
+            if len(self.index) == 0:
+                frames = np.zeros(0, np.int32)
+            else:
+                frames = self.index.search(self._project(raw), num)
+            end = time.perf_counter()
+            self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
         return frames

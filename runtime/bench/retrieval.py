@@ -61,7 +61,14 @@ def add_parsers(verbs) -> None:
     p.add_argument("--student-int8", default="default-int8", help="int8 student .onnx (default: the shipped static-int8 one)")
     p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
     p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
-    p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail"])
+    p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map"])
+    p.add_argument(
+        "--map",
+        default=None,
+        help="a hierloc map of the (one) COLMAP-layout dataset: its keyframes are the database, and every method's "
+        "place and prior recall @10/@50 against the oracle are reported (issue 32); adds the method 'map' (the "
+        "map's own retrieval graph) when the map has one",
+    )
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default=None, help="also write the JSON report here")
@@ -94,6 +101,33 @@ def nordland(folder: Path, step: int) -> dict:
         "correct": correct,
         "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries "
         f"(every {step}), {len(summer)} database frames",
+    }
+
+
+def hierloc_map_and_queries(folder: Path, map_path: Path, distance_limit: float | None = None) -> dict:
+    """The map's keyframes (images under ``folder/images``) as the database, the dataset's queries;
+    R@k where the scene's distance is known, and the rankings' place and prior recall."""
+    from ..formats.queries import load_queries_gt
+    from ..map import Map
+
+    map = Map.load(map_path)
+    truth = load_queries_gt(folder / "queries_gt.txt")
+    names, poses = list(truth), list(truth.values())
+    distance_limit = distance_limit if distance_limit is not None else SCENE_DISTANCE.get(folder.name)
+    db_poses = np.asarray(map.keyframe_world_from_camera)
+
+    def correct(q: int, retrieved: np.ndarray) -> np.ndarray:
+        distance = np.linalg.norm(db_poses[retrieved, :3, 3] - poses[q][:3, 3], axis=1)
+        return (distance <= distance_limit) & (db_poses[retrieved, :3, 2] @ poses[q][:3, 2] >= np.cos(np.radians(MAX_ANGLE_DEG)))
+
+    return {
+        "database": [folder / "images" / n for n in map.keyframe_names],
+        "queries": [folder / "images" / n for n in names],
+        "correct": correct if distance_limit is not None else None,
+        "map": map,
+        "truths": poses,
+        "protocol": f"{len(names)} queries vs the {map.num_keyframes} keyframes of {map_path}; place and prior recall "
+        "against the oracle (hierloc.eval.prior_recall)" + (f"; R@k within {distance_limit} m" if distance_limit else ""),
     }
 
 
@@ -216,13 +250,30 @@ def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
 def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim: int) -> dict:
     """Recall@k as the runtime retrieves: PCA fitted on the database (as ``map build`` does),
     inner product of the PCA'd, L2-normalised descriptors; k in RECALL_AT."""
+    top = ranking(database, queries, pca_dim, max(RECALL_AT))
+    hits = np.stack([correct(q, top[q]) for q in range(len(queries))])
+    return {f"R@{k}": round(float(hits[:, :k].any(axis=1).mean()), 4) for k in RECALL_AT}
+
+
+def ranking(database: np.ndarray, queries: np.ndarray, pca_dim: int, num: int) -> np.ndarray:
+    """The top ``num`` database rows of every query, as the runtime retrieves (see :func:`recall`)."""
     from ..retrieval import fit_pca, project
 
     mean, components = fit_pca(database, pca_dim)
     scores = project(queries, mean, components) @ project(database, mean, components).T
-    top = np.argsort(-scores, axis=1, kind="stable")[:, : max(RECALL_AT)]
-    hits = np.stack([correct(q, top[q]) for q in range(len(queries))])
-    return {f"R@{k}": round(float(hits[:, :k].any(axis=1).mean()), 4) for k in RECALL_AT}
+    return np.argsort(-scores, axis=1, kind="stable")[:, :num]
+
+
+def _map_method(map) -> tuple:
+    """The method 'map': the map's own retrieval graph (issue 32), descriptors as the runtime computes them."""
+    from ..retrieval import map_retrieval_model
+
+    model = map_retrieval_model(map)
+
+    def describe(gray):
+        return model(gray).copy()
+
+    return describe, {"model": f"{map.path} (its own retrieval graph)", "name": model.info.name, "dim": model.dim}
 
 
 def search_timing(dim: int, config) -> dict:
@@ -259,12 +310,30 @@ def search_timing(dim: int, config) -> dict:
     return report
 
 
+def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray) -> dict:
+    if "map" not in spec:
+        return {}
+    from ..eval.prior_recall import prior_recall
+
+    top = ranking(database, queries, _pca_dim(), 50)
+    measure = prior_recall(spec["map"], list(top), spec["truths"], at=(10, 50))
+    return {"place_recall": measure["place_recall"], "prior_recall": measure["prior_recall"]}
+
+
+def _pca_dim() -> int:
+    from ..config import RetrievalConfig
+
+    return RetrievalConfig().pca_dim
+
+
 def cmd_retrieval(args) -> int:
     from ..config import RetrievalConfig
     from ..eval.machine import machine_description
 
     cv2.setNumThreads(args.threads)
     folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]
+    if args.map and len(folders) != 1:
+        raise ValueError(f"--map {args.map}: give the one dataset the map was built from (got {len(folders)})")
     methods = _methods(args)
     if not methods:
         raise FileNotFoundError("no retrieval method available to benchmark")
@@ -280,6 +349,12 @@ def cmd_retrieval(args) -> int:
         dataset = folder.name
         if (folder / "summer").is_dir() and (folder / "winter").is_dir():
             spec = nordland(folder, args.nordland_step)
+        elif (folder / "map").is_dir() and args.map:
+            spec = hierloc_map_and_queries(folder, Path(args.map), args.max_distance)
+            if "map" in args.methods and spec["map"].has("retrieval_graph_onnx"):
+                methods = {**methods, "map": _map_method(spec["map"])}
+                report["methods"]["map"] = methods["map"][1]
+                all_times.setdefault("map", [])
         elif (folder / "map").is_dir():
             spec = map_and_queries(folder, args.max_distance)
         else:
@@ -291,7 +366,8 @@ def cmd_retrieval(args) -> int:
             queries, t_q = _describe_all(describe, spec["queries"])
             all_times[name] += t_db + t_q
             entry[name] = {
-                **recall(database, queries, spec["correct"], RetrievalConfig().pca_dim),
+                **(recall(database, queries, spec["correct"], RetrievalConfig().pca_dim) if spec["correct"] else {}),
+                **_map_measures(spec, database, queries),
                 "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
                 "wall_s": round(time.perf_counter() - started, 1),
             }

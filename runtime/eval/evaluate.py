@@ -174,6 +174,23 @@ def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dic
     return results
 
 
+def _add_prior_recall(results, localizers, map, profile, records, queries, gt, images_dir) -> None:
+    """Each method's place and prior recall (issue 32, :mod:`hierloc.eval.prior_recall`)."""
+    from .methods import METHODS
+    from .prior_recall import format_prior_recall, method_prior_recall
+
+    measures = method_prior_recall(map, profile, {m: METHODS[m].prior for m in localizers}, records, queries, gt, images_dir)
+    for method_id, measure in measures.items():
+        results[method_id]["prior_recall"] = measure
+        log.info(
+            "%s prior (%s): used %s; ranking %s",
+            method_id,
+            measure["source"],
+            format_prior_recall(measure["used"]),
+            format_prior_recall(measure.get("ranking", {})) or "-",
+        )
+
+
 def evaluate(
     map,
     images_dir,
@@ -233,6 +250,7 @@ def evaluate(
     localizers, skipped = _make_methods(ids, map, profile, explicit)
     records = _run_interleaved(localizers, profile, queries, gt, images_dir, out_dir, resume, progress)
     results = _summaries(ids, skipped, records, queries, thresholds, out_dir)
+    _add_prior_recall(results, localizers, map, profile, records, queries, gt, images_dir)
     report = {
         "name": name,
         "machine": machine_description(),
@@ -328,7 +346,14 @@ def cmd_evaluate(args) -> int:
                 m: (
                     {"skipped": r["skipped"]}
                     if "skipped" in r
-                    else {"localized": r["localized"], "recall": r["recall"], "total_ms_p50": r["total_ms_p50"]}
+                    else {
+                        "localized": r["localized"],
+                        "recall": r["recall"],
+                        "total_ms_p50": r["total_ms_p50"],
+                        "place_recall": (r.get("prior_recall", {}).get("ranking") or r.get("prior_recall", {}).get("used", {})).get(
+                            "place_recall"
+                        ),
+                    }
                 )
                 for m, r in report["methods"].items()
             }

@@ -79,6 +79,23 @@ def _number(value, digits: int = 1) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+def _prior_rows(row, ran_rows) -> None:
+    """Place and prior recall (issue 32): of the prior frames used, and of the source's ranking."""
+    if not any("prior_recall" in r for r in ran_rows):
+        return
+
+    def cell(r, kind, which):
+        measure = r.get("prior_recall", {}).get(which)
+        if not measure:
+            return "-"
+        return ", ".join(f"{v:.2f} @{n}" if v is not None else f"- @{n}" for n, v in measure[kind].items())
+
+    row("prior source", lambda r, m: r.get("prior_recall", {}).get("source", "-"))
+    for kind, label in (("place_recall", "place recall"), ("prior_recall", "prior recall")):
+        row(f"{label}, prior frames used", lambda r, m, k=kind: cell(r, k, "used"))
+        row(f"{label}, source's ranking", lambda r, m, k=kind: cell(r, k, "ranking"))
+
+
 def markdown_table(report: dict) -> str:
     """The methods as columns, one row per statistic; skipped methods say why under the table."""
     methods = report["methods"]
@@ -113,6 +130,7 @@ def markdown_table(report: dict) -> str:
                 "points matched (p50; first place)",
                 lambda r, m: f"{_number(r.get('place_points_p50'), 0)}; {_number(r.get('first_place_points_p50'), 0)}",
             )
+        _prior_rows(row, [methods[m] for m in ran])
         for stage in STAGES:
             if any(methods[m]["timing_ms"][stage]["p95"] > 0 for m in ran):
                 row(f"{stage} p50 / p95 ms", lambda r, m, s=stage: f"{r['timing_ms'][s]['p50']:.1f} / {r['timing_ms'][s]['p95']:.1f}")

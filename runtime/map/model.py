@@ -142,6 +142,13 @@ class Map:
         """``sift``, ``rootsift`` or ``xfeat``: what ``points_descriptor`` (and the observations') hold."""
         return self.descriptor.kind
 
+    @property
+    def retrieval_source(self) -> str:
+        """What retrieves on this map: its own graph (issue 32), the shipped student, or nothing."""
+        if "retrieval_graph_onnx" in self.arrays:
+            return "the map's own retrieval graph (retrieval_graph_onnx)"
+        return "the shipped student" if "keyframe_global_pca" in self.arrays else "none (no keyframe descriptors)"
+
     def keyframe_camera_model(self, keyframe: int) -> Camera:
         return self.cameras[int(self.arrays["keyframe_camera"][keyframe])]
 
@@ -178,6 +185,8 @@ class Map:
             dims["D"], dims["d"] = (int(v) for v in self.arrays["pca_components"].shape)
         elif "keyframe_global_descriptors" in self.arrays:
             dims["D"] = int(self.arrays["keyframe_global_descriptors"].shape[-1])
+        if "retrieval_graph_onnx" in self.arrays:  # a byte string: any length
+            dims["G"] = int(self.arrays["retrieval_graph_onnx"].shape[0])
         if "d" not in dims and "keyframe_global_pca" in self.arrays:
             dims["d"] = int(self.arrays["keyframe_global_pca"].shape[-1])
         return dims
@@ -308,6 +317,7 @@ class Map:
             "optional_arrays": sorted(set(self.arrays) - set(REQUIRED_ARRAYS)),
             "local_descriptor": {k: v for k, v in self.local_descriptor.items() if k != "settings"},
             "global_descriptor": self.metadata.get("global_descriptor"),
+            "retrieval": self.retrieval_source,
             "integrity": self.integrity,
         }
 

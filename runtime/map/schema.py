@@ -38,6 +38,12 @@ keyframe_obs_descriptor         uint8 Ox128  optional: the descriptor of every o
 points_descriptor_scaled        see below    optional, XFeat: S x P x 64, the point's medoid
                                              descriptor with its keyframes shrunk by each of
                                              ``local_descriptor.scales`` (issue 13)
+retrieval_graph_onnx            uint8 G      optional: the map's own retrieval network, an ONNX
+                                             graph's bytes (issue 32: the student's head trained
+                                             on this map's covisibility, ``hierloc-export
+                                             train-retrieval``); the keyframe descriptors above
+                                             come from it, and the runtime uses it in place of
+                                             the shipped student (checked like every array)
 ==============================  ===========  ==========================================
 
 ``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
@@ -118,6 +124,7 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "points_freak": ("uint8", ("P", 64)),
     "keyframe_obs_descriptor": (LOCAL, ("O", "F")),
     "points_descriptor_scaled": (LOCAL, ("S", "P", "F")),
+    "retrieval_graph_onnx": ("uint8", ("G",)),
 }
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 #: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
