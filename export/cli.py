@@ -6,6 +6,7 @@ hierloc-export distill --images DIR... --teacher densevlad --weights W.pt --out 
 hierloc-export onnx RUN/ --out models/NAME.onnx [--int8 models/NAME_int8.onnx]
 hierloc-export baseline --weights W.pt --out build/baseline.onnx
 hierloc-export quantize MODEL.onnx --static --calibration DIR... --out MODEL_static_int8.onnx
+hierloc-export train-retrieval MAP --images DIR --out NEWMAP [--seed 0]   # the map's own retrieval (issue 32)
 """
 
 from __future__ import annotations
@@ -225,6 +226,31 @@ def cmd_quantize(args) -> int:
     return 0
 
 
+def cmd_train_retrieval(args) -> int:
+    from .map_retrieval import TrainConfig, train_map_retrieval
+
+    for name in ("steps", "batch_size", "refresh_every"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.augmentations < 0 or not 0 < args.positive_share <= 1 or args.lr <= 0 or args.temperature <= 0:
+        raise ValueError("--augmentations >= 0, 0 < --positive-share <= 1, --lr > 0 and --temperature > 0 are required")
+    config = TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        temperature=args.temperature,
+        positive_share=args.positive_share,
+        augmentations=args.augmentations,
+        refresh_every=args.refresh_every,
+        seed=args.seed,
+    )
+    record = train_map_retrieval(
+        args.map, args.images, args.out, base=args.base, config=config, threads=args.threads, progress=not args.no_progress
+    )
+    print(json.dumps(record))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hierloc-export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_log_arguments(parser)
@@ -309,6 +335,32 @@ def build_parser() -> argparse.ArgumentParser:
         help="--static: leading encoder blocks kept fp32 (see onnx_export.STATIC_FP32_BLOCKS)",
     )
     p.set_defaults(func=cmd_quantize)
+
+    p = verbs.add_parser(
+        "train-retrieval",
+        help="train the retrieval head on a map's covisibility (no labels); writes NEWMAP with its own graph",
+    )
+    p.add_argument("map", help="a hierloc map (left untouched)")
+    p.add_argument("--images", required=True, help="folder its keyframe names are relative to (only keyframes are read)")
+    p.add_argument("--out", required=True, help="the new map (written atomically)")
+    p.add_argument(
+        "--base",
+        default="default",
+        help="the graph whose head is trained: default (the runtime's default on this machine: int8 on a CPU), "
+        "default-fp32, default-int8 or a path",
+    )
+    # defaults: hierloc_export.map_retrieval.TrainConfig (kept there; not imported here: it loads torch)
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--temperature", type=float, default=0.05)
+    p.add_argument("--positive-share", type=float, default=0.2, help="share of a positive's points the anchor sees")
+    p.add_argument("--augmentations", type=int, default=2, help="augmented copies of each keyframe")
+    p.add_argument("--refresh-every", type=int, default=10, help="steps between keyframe descriptor refreshes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=cmd_train_retrieval)
     return parser
 
 

@@ -15,6 +15,8 @@ retrieval:
   threads: 1  # one core for the network, one for SIFT beside it (localizer.concurrent; hierloc-bench concurrency)
   num_prior_frames: 10
   pca_dim: 512  # capped by the keyframe count and the model's descriptor dim (256 for the default)
+  whitening: 1.0  # PCA whitening fitted on the map's keyframes (0: plain PCA); tum_rpy_split place recall@10 0.60 -> 0.79 (issue 32)
+  whitening_shrinkage: 0.001  # x the largest variance, added to each before dividing
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
   coarse_dim: 64
   shortlist: 1000

@@ -299,7 +299,7 @@ def build_map(
         if own_executor:
             runner.close()
     if model_info is not None:
-        built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval.pca_dim)
+        built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval)
     stats["assembly_s"] = round(time.perf_counter() - t0, 3)
     stats.update(runner.report(), driver_peak_rss_mb=round(peak_rss_mb(), 1))
     return built, finish_stats(built, stats, started)

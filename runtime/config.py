@@ -101,6 +101,10 @@ class RetrievalConfig:
     threads: int = _num(1, 0, 256)  # one core for the network, one for the local features beside it (0: onnxruntime's default)
     num_prior_frames: int = _num(10, 1, 1000)  # the paper's N
     pca_dim: int = _num(512, 1, 65536)
+    # PCA whitening fitted on the map's keyframes (power p: 0 plain PCA, 1 full whitening) and its
+    # shrinkage (x the largest variance); applied when the map's descriptors are made (issue 32)
+    whitening: float = _num(1.0, 0.0, 1.0)
+    whitening_shrinkage: float = _num(0.001, 0.0, 1.0)
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)

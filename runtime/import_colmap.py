@@ -117,7 +117,7 @@ def import_colmap(
     )
     if model_info is not None:
         descriptors = np.stack([result["global_descriptor"] for result in per_image]).astype(np.float32)
-        built = with_global_descriptor_arrays(built, descriptors, model_info, profile.retrieval.pca_dim)
+        built = with_global_descriptor_arrays(built, descriptors, model_info, profile.retrieval)
     stats = {"keyframes": built.num_keyframes, **map_stats(built), "points_without_freak": without_freak}
     return built, finish_stats(built, stats, started)
 

@@ -82,13 +82,15 @@ class ModelInfo:
     output_name: str
     metadata: dict
 
-    def map_metadata(self, pca_dim: int) -> dict:
+    def map_metadata(self, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> dict:
         return {
             "model": self.name,
             "sha256": self.sha256,
             "descriptor_space": self.descriptor_space,
             "dim": self.dim,
             "pca_dim": int(pca_dim),
+            "whitening": float(whitening),
+            "whitening_shrinkage": float(shrinkage),
             "preprocessing": self.metadata.get("hierloc.preprocessing", ""),
             "search": "inner product on PCA'd, L2-normalised descriptors",
         }
@@ -198,16 +200,28 @@ def retrieval_model_for(map, config: RetrievalConfig | None = None) -> tuple[Glo
     return GlobalDescriptorModel(config), "student"
 
 
-def fit_pca(descriptors: np.ndarray, pca_dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean (D) and components (D x d, d = min(pca_dim, K, D)), highest variance first."""
+def fit_pca(descriptors: np.ndarray, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (D) and components (D x d, d = min(pca_dim, K, D)), highest variance first.
+
+    ``whitening`` p > 0 divides component i by (var_i + shrinkage * var_max) ** (p / 2): fitted on
+    the map's own keyframes, it spreads them apart in the directions they vary least, where the
+    generic descriptor crowds one room's views together (issue 32: place recall@10 on tum_rpy_split
+    0.60 -> 0.79 with p = 1, shrinkage 0.001). The projection costs the same; after it, every
+    dimension has about the same variance (the two-stage search's coarse dims are still the
+    leading ones)."""
     descriptors = np.asarray(descriptors, np.float64)
     k, d = descriptors.shape
     dim = min(int(pca_dim), k, d)
     mean = descriptors.mean(axis=0) if k else np.zeros(d)
     if dim == 0:
         return mean.astype(np.float32), np.zeros((d, 0), np.float32)
-    _, _, vt = np.linalg.svd(descriptors - mean, full_matrices=False)
-    return mean.astype(np.float32), np.ascontiguousarray(vt[:dim].T, dtype=np.float32)
+    _, singular, vt = np.linalg.svd(descriptors - mean, full_matrices=False)
+    components = vt[:dim].T
+    if whitening > 0:
+        variance = singular[:dim] ** 2 / k
+        floor = max(float(shrinkage) * float(variance.max()), 1e-12)
+        components = components / (variance + floor) ** (whitening / 2.0)
+    return mean.astype(np.float32), np.ascontiguousarray(components, dtype=np.float32)
 
 
 def project(descriptors: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
@@ -227,22 +241,27 @@ def add_global_descriptors(map, image_paths: list, profile: Profile, model: Glob
     descriptors = np.empty((len(image_paths), model.dim), np.float32)
     for i, path in enumerate(image_paths):
         descriptors[i] = model(read_image(path))
-    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval.pca_dim)
+    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval)
 
 
-def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, pca_dim: int):
-    """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA and
-    ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once the descriptors exist)."""
+def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, config: RetrievalConfig | int):
+    """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA (the
+    profile's ``retrieval`` section: ``pca_dim``, ``whitening``; an int: that ``pca_dim`` with the
+    default whitening) and ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once
+    the descriptors exist)."""
     if len(descriptors) != map.num_keyframes:
         raise ValueError(f"with_global_descriptor_arrays: {len(descriptors)} descriptors for {map.num_keyframes} keyframes")
-    mean, components = fit_pca(descriptors, pca_dim)
+    if not isinstance(config, RetrievalConfig):
+        config = RetrievalConfig(pca_dim=int(config))
+    whitening, shrinkage = float(config.whitening), float(config.whitening_shrinkage)
+    mean, components = fit_pca(descriptors, config.pca_dim, whitening, shrinkage)
     result = map.with_arrays(
         keyframe_global_descriptors=descriptors,
         pca_mean=mean,
         pca_components=components,
         keyframe_global_pca=project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32),
     )
-    result.metadata["global_descriptor"] = info.map_metadata(components.shape[1])
+    result.metadata["global_descriptor"] = info.map_metadata(components.shape[1], whitening, shrinkage)
     return result
 
 

@@ -69,6 +69,12 @@ def add_parsers(verbs) -> None:
         "place and prior recall @10/@50 against the oracle are reported (issue 32); adds the method 'map' (the "
         "map's own retrieval graph) when the map has one",
     )
+    p.add_argument(
+        "--whitening",
+        type=float,
+        default=None,
+        help="PCA whitening power fitted on each database, 0 (plain PCA) to 1 (default: the default profile's retrieval.whitening)",
+    )
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default=None, help="also write the JSON report here")
@@ -247,7 +253,7 @@ def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
     return np.stack(rows), times
 
 
-def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim: int) -> dict:
+def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim) -> dict:
     """Recall@k as the runtime retrieves: PCA fitted on the database (as ``map build`` does),
     inner product of the PCA'd, L2-normalised descriptors; k in RECALL_AT."""
     top = ranking(database, queries, pca_dim, max(RECALL_AT))
@@ -255,11 +261,14 @@ def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim: int) -> 
     return {f"R@{k}": round(float(hits[:, :k].any(axis=1).mean()), 4) for k in RECALL_AT}
 
 
-def ranking(database: np.ndarray, queries: np.ndarray, pca_dim: int, num: int) -> np.ndarray:
-    """The top ``num`` database rows of every query, as the runtime retrieves (see :func:`recall`)."""
+def ranking(database: np.ndarray, queries: np.ndarray, pca, num: int) -> np.ndarray:
+    """The top ``num`` database rows of every query, as the runtime retrieves (see :func:`recall`);
+    ``pca``: a RetrievalConfig (pca_dim, whitening) or a pca_dim (plain PCA)."""
+    from ..config import RetrievalConfig
     from ..retrieval import fit_pca, project
 
-    mean, components = fit_pca(database, pca_dim)
+    config = pca if isinstance(pca, RetrievalConfig) else RetrievalConfig(pca_dim=int(pca), whitening=0.0)
+    mean, components = fit_pca(database, config.pca_dim, config.whitening, config.whitening_shrinkage)
     scores = project(queries, mean, components) @ project(database, mean, components).T
     return np.argsort(-scores, axis=1, kind="stable")[:, :num]
 
@@ -310,20 +319,14 @@ def search_timing(dim: int, config) -> dict:
     return report
 
 
-def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray) -> dict:
+def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray, pca) -> dict:
     if "map" not in spec:
         return {}
     from ..eval.prior_recall import prior_recall
 
-    top = ranking(database, queries, _pca_dim(), 50)
+    top = ranking(database, queries, pca, 50)
     measure = prior_recall(spec["map"], list(top), spec["truths"], at=(10, 50))
     return {"place_recall": measure["place_recall"], "prior_recall": measure["prior_recall"]}
-
-
-def _pca_dim() -> int:
-    from ..config import RetrievalConfig
-
-    return RetrievalConfig().pca_dim
 
 
 def cmd_retrieval(args) -> int:
@@ -335,11 +338,17 @@ def cmd_retrieval(args) -> int:
     if args.map and len(folders) != 1:
         raise ValueError(f"--map {args.map}: give the one dataset the map was built from (got {len(folders)})")
     methods = _methods(args)
+    pca = RetrievalConfig()
+    if args.whitening is not None:
+        if not 0.0 <= args.whitening <= 1.0:
+            raise ValueError(f"--whitening {args.whitening}: give a power from 0 to 1")
+        pca = RetrievalConfig(whitening=args.whitening)
     if not methods:
         raise FileNotFoundError("no retrieval method available to benchmark")
     report = {
         "machine": machine_description(),
         "threads": args.threads,
+        "pca": {"pca_dim": pca.pca_dim, "whitening": pca.whitening, "whitening_shrinkage": pca.whitening_shrinkage},
         "methods": {k: v[1] for k, v in methods.items()},
         "datasets": {},
         "time_per_image_ms": {},
@@ -366,8 +375,8 @@ def cmd_retrieval(args) -> int:
             queries, t_q = _describe_all(describe, spec["queries"])
             all_times[name] += t_db + t_q
             entry[name] = {
-                **(recall(database, queries, spec["correct"], RetrievalConfig().pca_dim) if spec["correct"] else {}),
-                **_map_measures(spec, database, queries),
+                **(recall(database, queries, spec["correct"], pca) if spec["correct"] else {}),
+                **_map_measures(spec, database, queries, pca),
                 "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
                 "wall_s": round(time.perf_counter() - started, 1),
             }
