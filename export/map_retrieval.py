@@ -351,8 +351,6 @@ def train_map_retrieval(
         **training,
         "positive_pairs": int(positives.sum()),
         "negative_pairs": int(negatives.sum()),
-        "encoder_s": round(encoded_s, 1),
-        "training_s": round(trained_s, 1),
     }
     metadata = {
         "hierloc.name": f"{base_path.stem}+map",
@@ -368,6 +366,8 @@ def train_map_retrieval(
     trained = with_global_descriptor_arrays(trained, descriptors, runtime_model.info, retrieval_config)
     trained.metadata["global_descriptor"]["trained_on_map"] = record
     trained.save(out)
+    # times after the graph: its bytes are the same for the same map, base and seed
+    record["encoder_s"], record["training_s"] = round(encoded_s, 1), round(trained_s, 1)
     record["total_s"] = round(time.perf_counter() - started, 1)
     record["out"] = str(out)
     logger.info("train-retrieval: %s", json.dumps(record))

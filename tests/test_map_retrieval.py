@@ -61,3 +61,113 @@ def test_prior_recall_without_queries():
     }
     with pytest.raises(ValueError, match="2 rankings for 1"):
         prior_recall(map, [[0], [1]], [np.eye(4)])
+
+
+# --- the map's own retrieval graph: stored, checked at load, used; the student as the fallback -------
+def textured_map(tmp_path, observed=OBSERVED):
+    """``line_map`` with a distinct texture per keyframe written under ``tmp_path/images``."""
+    import cv2
+    from helpers import texture
+
+    map = line_map([list(p) for p in observed])
+    images = tmp_path / "images"
+    images.mkdir()
+    for k, name in enumerate(map.keyframe_names):
+        cv2.imwrite(str(images / name), cv2.resize(texture(seed=k), (640, 480), interpolation=cv2.INTER_NEAREST))
+    return map, images
+
+
+def with_own_graph(map, images, model_file: str):
+    """``map`` carrying a shipped graph as its own (descriptors computed with it), as train-retrieval stores one."""
+    from importlib import resources
+    from pathlib import Path
+
+    from hierloc.config import RetrievalConfig
+    from hierloc.images import read_image
+    from hierloc.retrieval import GlobalDescriptorModel, with_global_descriptor_arrays
+
+    graph = (Path(str(resources.files("hierloc.models"))) / model_file).read_bytes()
+    model = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"]), model="own graph", graph=graph)
+    descriptors = np.stack([model(read_image(images / n)).copy() for n in map.keyframe_names])
+    own = map.with_arrays(retrieval_graph_onnx=np.frombuffer(graph, np.uint8))
+    return with_global_descriptor_arrays(own, descriptors, model.info, RetrievalConfig(providers=["cpu"]))
+
+
+@pytest.fixture(scope="module")
+def own_graph_map(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("own_graph")
+    map, images = textured_map(tmp)
+    path = with_own_graph(map, images, "mobilenetvlad_w1_densevlad256_static_int8.onnx").save(tmp / "map")
+    return path, images
+
+
+def test_a_map_with_its_own_graph_retrieves_with_it(own_graph_map):
+    from hierloc.config import load_profile
+    from hierloc.images import read_image
+    from hierloc.retrieval import RetrievalPrior
+
+    path, images = own_graph_map
+    map = Map.load(path)
+    assert map.summary()["retrieval"].startswith("the map's own retrieval graph")
+    prior = RetrievalPrior(map, load_profile("default").replace(retrieval={"providers": ["cpu"]}))
+    assert prior.descriptor_source == "map"
+    for k in (0, 3, 5):  # each keyframe's own image retrieves it first
+        assert prior.prior_frames(read_image(images / map.keyframe_names[k]), 3)[0] == k
+
+
+def test_a_map_without_its_own_graph_falls_back_to_the_student(tmp_path):
+    from hierloc.config import load_profile
+    from hierloc.retrieval import RetrievalPrior, add_global_descriptors
+
+    map, images = textured_map(tmp_path)
+    profile = load_profile("default").replace(retrieval={"providers": ["cpu"]})
+    plain = add_global_descriptors(map, [images / n for n in map.keyframe_names], profile)
+    assert plain.summary()["retrieval"] == "the shipped student"
+    assert RetrievalPrior(plain, profile).descriptor_source == "student"
+
+
+def test_a_flipped_byte_in_the_stored_graph_is_refused(own_graph_map, tmp_path):
+    import shutil
+
+    from hierloc.map import MapError
+
+    path, _ = own_graph_map
+    copy = tmp_path / "map"
+    shutil.copytree(path, copy)
+    file = copy / "retrieval_graph_onnx.npy"
+    data = bytearray(file.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    file.write_bytes(bytes(data))
+    with pytest.raises(MapError, match="retrieval_graph_onnx.npy: checksum mismatch"):
+        Map.load(copy)
+
+
+def test_descriptors_of_another_graph_are_refused(own_graph_map):
+    from hierloc.config import load_profile
+    from hierloc.retrieval import RetrievalError, RetrievalPrior
+
+    path, _ = own_graph_map
+    map = Map.load(path)
+    # the descriptors stay the int8 graph's; the stored graph becomes the fp32 one (a valid graph, not theirs)
+    from importlib import resources
+    from pathlib import Path
+
+    other = (Path(str(resources.files("hierloc.models"))) / "mobilenetvlad_w1_densevlad256.onnx").read_bytes()
+    swapped = map.with_arrays(retrieval_graph_onnx=np.frombuffer(other, np.uint8))
+    with pytest.raises(RetrievalError, match="retrieval_graph_onnx.npy: graph sha256 .* is not the one"):
+        RetrievalPrior(swapped, load_profile("default").replace(retrieval={"providers": ["cpu"]}))
+
+
+def test_whitening_divides_each_component_by_its_spread():
+    from hierloc.retrieval import fit_pca, project
+
+    rng = np.random.default_rng(0)
+    data = rng.standard_normal((200, 6)) * [10.0, 5.0, 2.0, 1.0, 0.5, 0.1]
+    mean, plain = fit_pca(data, 6)
+    _, white = fit_pca(data, 6, whitening=1.0, shrinkage=0.0)
+    spread = ((data - mean) @ white).std(axis=0)
+    assert np.allclose(spread, 1.0, rtol=1e-3)  # every direction now varies alike
+    assert np.allclose(plain / np.linalg.norm(plain, axis=0), white / np.linalg.norm(white, axis=0), atol=1e-5)
+    _, shrunk = fit_pca(data, 6, whitening=1.0, shrinkage=1.0)  # + the largest variance: nearly plain again
+    assert ((data - mean) @ shrunk).std(axis=0)[0] / ((data - mean) @ shrunk).std(axis=0)[-1] > 10
+    assert project(data[:3], mean, white).shape == (3, 6)
