@@ -350,9 +350,8 @@ def cmd_evaluate(args) -> int:
                         "localized": r["localized"],
                         "recall": r["recall"],
                         "total_ms_p50": r["total_ms_p50"],
-                        "place_recall": (r.get("prior_recall", {}).get("ranking") or r.get("prior_recall", {}).get("used", {})).get(
-                            "place_recall"
-                        ),
+                        # of the prior frames the method used (the report has its source's ranking too)
+                        "place_recall": r.get("prior_recall", {}).get("used", {}).get("place_recall"),
                     }
                 )
                 for m, r in report["methods"].items()
