@@ -52,6 +52,23 @@ def cmd_map_upgrade(args) -> int:
     return 0
 
 
+def cmd_map_refit_retrieval(args) -> int:
+    from .config import load_profile
+    from .map import Map
+    from .retrieval import refit_global_pca
+
+    profile = load_profile(args.profile)
+    config = profile.retrieval
+    if args.whitening is not None:
+        if not 0.0 <= args.whitening <= 1.0:
+            raise ValueError(f"--whitening {args.whitening}: give a power from 0 (plain PCA) to 1")
+        config = profile.replace(retrieval={"whitening": args.whitening}).retrieval
+    out = args.out or args.map
+    refit_global_pca(Map.load(args.map, mmap=False), config).save(out)  # atomic
+    print(f"{out}: keyframe descriptors' PCA refitted (whitening {config.whitening}, shrinkage {config.whitening_shrinkage})")
+    return 0
+
+
 def _print_build_stats(stats: dict, out) -> None:
     """A built map's summary: the command's output (stdout)."""
     print(f"map written to {out}")
@@ -310,6 +327,15 @@ def _add_map_verbs(verbs) -> None:
     p = map_verbs.add_parser("verify", help="run the full checks (shapes, ranges, checksums) on a map")
     p.add_argument("map")
     p.set_defaults(func=cmd_map_verify)
+
+    p = map_verbs.add_parser(
+        "refit-retrieval", help="fit the keyframe descriptors' PCA again (the profile's whitening) from the map's own descriptors"
+    )
+    p.add_argument("map")
+    p.add_argument("--out", help="write the refitted map here (default: replace MAP, atomically)")
+    p.add_argument("--profile", default="default", help="its retrieval section: pca_dim, whitening, whitening_shrinkage")
+    p.add_argument("--whitening", type=float, default=None, help="override retrieval.whitening (0 plain PCA .. 1 full)")
+    p.set_defaults(func=cmd_map_refit_retrieval)
 
     p = map_verbs.add_parser("upgrade", help="re-save a map saved by an older hierloc in this hierloc's format version")
     p.add_argument("map")

@@ -253,15 +253,38 @@ def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo,
         raise ValueError(f"with_global_descriptor_arrays: {len(descriptors)} descriptors for {map.num_keyframes} keyframes")
     if not isinstance(config, RetrievalConfig):
         config = RetrievalConfig(pca_dim=int(config))
-    whitening, shrinkage = float(config.whitening), float(config.whitening_shrinkage)
-    mean, components = fit_pca(descriptors, config.pca_dim, whitening, shrinkage)
-    result = map.with_arrays(
-        keyframe_global_descriptors=descriptors,
-        pca_mean=mean,
-        pca_components=components,
-        keyframe_global_pca=project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32),
-    )
-    result.metadata["global_descriptor"] = info.map_metadata(components.shape[1], whitening, shrinkage)
+    result = map.with_arrays(keyframe_global_descriptors=descriptors, **_pca_arrays(descriptors, config))
+    result.metadata["global_descriptor"] = {
+        **info.map_metadata(result.pca_components.shape[1], config.whitening, config.whitening_shrinkage),
+        **_pca_record(result, config),
+    }
+    return result
+
+
+def _pca_arrays(descriptors: np.ndarray, config: RetrievalConfig) -> dict:
+    mean, components = fit_pca(descriptors, config.pca_dim, float(config.whitening), float(config.whitening_shrinkage))
+    projected = project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32)
+    return {"pca_mean": mean, "pca_components": components, "keyframe_global_pca": projected}
+
+
+def _pca_record(map, config: RetrievalConfig) -> dict:
+    return {
+        "pca_dim": int(map.pca_components.shape[1]),
+        "whitening": float(config.whitening),
+        "whitening_shrinkage": float(config.whitening_shrinkage),
+    }
+
+
+def refit_global_pca(map, config: RetrievalConfig):
+    """The map with its keyframe descriptors' PCA fitted again under ``config`` (``pca_dim``,
+    ``whitening``): from the raw descriptors it stores, no image and no network (a map built before
+    whitening gains it this way). The descriptors' model record is kept."""
+    where = getattr(map, "path", None) or "<map>"
+    if not map.has("keyframe_global_descriptors") or not map.metadata.get("global_descriptor"):
+        raise RetrievalError(f"{where}: the map has no keyframe_global_descriptors to fit a PCA on; rebuild it with retrieval")
+    descriptors = np.asarray(map.keyframe_global_descriptors, np.float32)
+    result = map.with_arrays(**_pca_arrays(descriptors, config))
+    result.metadata["global_descriptor"] = {**map.metadata["global_descriptor"], **_pca_record(result, config)}
     return result
 
 

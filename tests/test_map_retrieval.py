@@ -171,3 +171,25 @@ def test_whitening_divides_each_component_by_its_spread():
     _, shrunk = fit_pca(data, 6, whitening=1.0, shrinkage=1.0)  # + the largest variance: nearly plain again
     assert ((data - mean) @ shrunk).std(axis=0)[0] / ((data - mean) @ shrunk).std(axis=0)[-1] > 10
     assert project(data[:3], mean, white).shape == (3, 6)
+
+
+def test_refit_retrieval_whitens_a_map_built_without(tmp_path, run_hierloc):
+    from hierloc.retrieval import project
+
+    rng = np.random.default_rng(1)
+    raw = rng.standard_normal((6, 16)).astype(np.float32) * np.linspace(3, 0.1, 16, dtype=np.float32)
+    map = line_map([list(p) for p in OBSERVED])
+    plain = map.with_arrays(keyframe_global_descriptors=raw)
+    plain.metadata["global_descriptor"] = {"model": "m", "sha256": "s", "descriptor_space": "x", "dim": 16}
+    path = plain.save(tmp_path / "map")
+    assert run_hierloc("map", "refit-retrieval", str(path), "--out", str(tmp_path / "white"))[0] == 0
+    white = Map.load(tmp_path / "white")
+    record = white.metadata["global_descriptor"]
+    assert record["whitening"] == 1.0 and record["model"] == "m" and record["pca_dim"] == 6
+    assert np.allclose(white.keyframe_global_pca, project(raw, white.pca_mean, white.pca_components))
+    spread = ((raw - white.pca_mean) @ white.pca_components).std(axis=0)[:5]  # the 6th: zero variance (6 points)
+    assert np.allclose(spread, spread[0], rtol=0.01)
+    assert run_hierloc("map", "refit-retrieval", str(path), "--out", str(tmp_path / "plain"), "--whitening", "0")[0] == 0
+    assert run_hierloc("map", "refit-retrieval", str(path), "--whitening", "2")[0] != 0  # refused, one line
+    spread = ((raw - Map.load(tmp_path / "plain").pca_mean) @ Map.load(tmp_path / "plain").pca_components).std(axis=0)
+    assert spread[0] > 2 * spread[4]
