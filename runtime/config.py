@@ -166,6 +166,9 @@ class LocalizerConfig:
     places: PlacePolicy = "grown"  # paper: the prior frames' connected components; grown: grown through the covisibility graph
     place_points: int = _num(4000, 1, 10_000_000)  # grown: a place stops growing before it would exceed this many points
     place_max_keyframes: int = _num(80, 1, 1_000_000)  # grown: ... or when it holds this many keyframes
+    # places ordered by a cheap check before the search: the query matched to each place's this many
+    # most observed points (0: the retrieval's order; issue 32; no gain measured under pooled, see DECISIONS)
+    place_check_points: int = _num(0, 0, 100_000)
     place_min_shared: int = _num(3, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
     place_min_new_points: float = _num(0.3, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
     prior_candidates: int = _num(0, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)

@@ -39,7 +39,7 @@ from .governor import GovernedBudget, Governor, NoBudget
 from .images import read_image
 from .inputs import check_camera, query_image
 from .matching import Matcher, PlaceMatcher
-from .places import Correspondences, PlaceSearch
+from .places import Correspondences, PlaceSearch, check_places
 from .pose import PoseStage
 from .priors import PriorStage, make_prior_source
 from .profiler import Profiler
@@ -153,6 +153,7 @@ class Localizer:
         if self.direct_first or fallback:
             whole_map = Place(np.arange(map.num_keyframes, dtype=np.int32), np.arange(map.num_points, dtype=np.int32))
         self.search = PlaceSearch(self.matcher, pose, correspondences, profile.localizer.place_loop, self.profiler, whole_map, fallback)
+        self._track_lengths = None  # the map's, for localizer.place_check_points (computed once, when used)
         self._no_prior = np.zeros(0, np.int32)  # direct first: no prior frames, no network
         self._checked_camera = None  # the last camera that passed hierloc.inputs.check_camera
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
@@ -243,6 +244,7 @@ class Localizer:
         prior = job.wait(self.profiler)
         with self.profiler.stage("clustering"):
             places = self.clusterer(prior)
+            places = self._check_places(places, features, knobs)
         places = places[: knobs.max_places or self.profile.localizer.max_places or len(places)]
         if len(features) == 0:
             places = []
@@ -259,6 +261,16 @@ class Localizer:
         timings = self.profiler.frame_ms()
         budget.observe(timings)
         return self._result(outcome, prior, places, features, knobs, timings)
+
+    def _check_places(self, places, features, knobs: Knobs) -> list:
+        """``localizer.place_check_points``: the places reordered by a cheap match count (issue 32);
+        only with one descriptor per point (per-observation matching has no point subset to check)."""
+        points = self.profile.localizer.place_check_points
+        if points <= 0 or self.profile.matching.descriptors != "medoid" or len(features) == 0:
+            return places
+        if self._track_lengths is None:
+            self._track_lengths = self.map.track_lengths()
+        return check_places(places, features.descriptors, self.matcher, self._track_lengths, points, knobs.epsilon)
 
     def _result(self, outcome, prior, places, features, knobs: Knobs, timings) -> Result:
         estimate = outcome.estimate

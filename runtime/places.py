@@ -24,6 +24,22 @@ import numpy as np
 from .clustering import Place
 
 
+def check_places(places: list, descriptors: np.ndarray, matcher, track_lengths: np.ndarray, num_points: int, epsilon: float) -> list:
+    """``places`` ordered by a cheap check (issue 32), so that a wrong first place costs little: the
+    query's matches to each place's ``num_points`` most observed points (the ones most likely seen
+    again), most first; ties keep the given (retrieval) order. 0 points or one place: as given."""
+    if num_points <= 0 or len(places) < 2 or len(descriptors) == 0:
+        return places
+    counts = np.empty(len(places), np.int64)
+    for i, place in enumerate(places):
+        points = np.asarray(place.point_indices)
+        if len(points) > num_points:
+            points = points[np.argsort(-track_lengths[points], kind="stable")[:num_points]]
+        probe = Place(place.prior_frames, np.ascontiguousarray(points, dtype=np.int32), place.num_retrieved)
+        counts[i] = len(matcher.match(descriptors, probe, epsilon).query)
+    return [places[i] for i in np.argsort(-counts, kind="stable")]
+
+
 class Trial(NamedTuple):
     """One matching + PnP attempt of a frame (a place, or the pooled places)."""
 

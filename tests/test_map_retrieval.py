@@ -193,3 +193,37 @@ def test_refit_retrieval_whitens_a_map_built_without(tmp_path, run_hierloc):
     assert run_hierloc("map", "refit-retrieval", str(path), "--whitening", "2")[0] != 0  # refused, one line
     spread = ((raw - Map.load(tmp_path / "plain").pca_mean) @ Map.load(tmp_path / "plain").pca_components).std(axis=0)
     assert spread[0] > 2 * spread[4]
+
+
+def test_places_ranked_by_a_cheap_check_on_a_fake_similarity():
+    from types import SimpleNamespace
+
+    from hierloc.clustering import Place
+    from hierloc.places import check_places
+
+    class FakeMatcher:
+        """A query that 'matches' exactly the points in ``seen`` (a fake similarity), recording the probes."""
+
+        def __init__(self, seen):
+            self.seen, self.probes = set(seen), []
+
+        def match(self, descriptors, place, epsilon):
+            self.probes.append(list(place.point_indices))
+            hits = [p for p in place.point_indices if p in self.seen]
+            return SimpleNamespace(query=np.arange(len(hits)))
+
+    tracks = np.array([1, 5, 2, 4, 3, 1, 1, 9, 1, 1])  # point 7 is the most observed, then 1, 3, 4
+    places = [
+        Place(np.array([0], np.int32), np.array([0, 1, 2, 3, 4], np.int32)),
+        Place(np.array([1], np.int32), np.array([5, 6, 7, 8], np.int32)),
+    ]
+    descriptors = np.zeros((3, 128), np.uint8)
+    # the query sees point 7 (the second place's most observed): with 2 points checked, it comes first
+    matcher = FakeMatcher({7})
+    assert [p.prior_frames[0] for p in check_places(places, descriptors, matcher, tracks, 2, 0.0)] == [1, 0]
+    assert matcher.probes == [[1, 3], [7, 5]]  # each place's 2 most observed points (ties: the place's order)
+    # ties keep the retrieval's order; no check asked, one place or no keypoints: as given
+    assert check_places(places, descriptors, FakeMatcher(set()), tracks, 2, 0.0) == places
+    assert check_places(places, descriptors, FakeMatcher({7}), tracks, 0, 0.0) == places
+    assert check_places(places[:1], descriptors, FakeMatcher({7}), tracks, 2, 0.0) == places[:1]
+    assert check_places(places, descriptors[:0], FakeMatcher({7}), tracks, 2, 0.0) == places
