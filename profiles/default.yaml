@@ -40,6 +40,7 @@ localizer:
   places: grown  # the paper's policy: places: paper
   place_points: 4000
   place_max_keyframes: 80
+  place_check_points: 0  # places reordered by a cheap match count before the search; no gain under pooled (DECISIONS.md)
   place_min_shared: 3
   place_min_new_points: 0.3
   prior_candidates: 0
