@@ -10,6 +10,11 @@ descriptor space its keyframe descriptors came from (``map.metadata["global_desc
 a model of another space (another network or training) is refused, since its descriptors
 cannot be compared with the map's.
 
+A map may carry its own network (issue 32): ``retrieval_graph_onnx``, the student's graph with a
+head trained on the map's covisibility (``hierloc-export train-retrieval``), from which its keyframe
+descriptors were computed. :class:`RetrievalPrior` then runs that graph (:func:`map_retrieval_model`)
+and the shipped student is the fallback for a map without one; ``descriptor_source`` says which.
+
 Global search: inner product of the PCA'd, L2-normalised query with every keyframe's,
 top-N. Up to ``exhaustive_max_keyframes`` it is exact; above, the first ``coarse_dim`` PCA
 dimensions (those of highest variance) shortlist ``shortlist`` keyframes that are re-ranked on
@@ -18,6 +23,8 @@ all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~1
 
 from __future__ import annotations
 
+import hashlib
+import threading
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -37,6 +44,7 @@ from .inference import PROVIDER_NAMES, SessionError, create_session, gpu_provide
 DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
 DEFAULT_CPU_MODEL = "mobilenetvlad_w1_densevlad256_static_int8.onnx"
 METADATA_FORMAT = "hierloc-global-descriptor-1"
+MAP_GRAPH = "retrieval_graph_onnx"  # the map array holding its own retrieval graph
 INPUT_SHAPE = (1, 1, 480, 640)
 
 
@@ -74,20 +82,23 @@ class ModelInfo:
     output_name: str
     metadata: dict
 
-    def map_metadata(self, pca_dim: int) -> dict:
+    def map_metadata(self, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> dict:
         return {
             "model": self.name,
             "sha256": self.sha256,
             "descriptor_space": self.descriptor_space,
             "dim": self.dim,
             "pca_dim": int(pca_dim),
+            "whitening": float(whitening),
+            "whitening_shrinkage": float(shrinkage),
             "preprocessing": self.metadata.get("hierloc.preprocessing", ""),
             "search": "inner product on PCA'd, L2-normalised descriptors",
         }
 
 
-def check_model(session, path: Path) -> ModelInfo:
-    """Refuse a model whose input, output or metadata is not hierloc's (error names the file)."""
+def check_model(session, path: Path, sha256: str | None = None) -> ModelInfo:
+    """Refuse a model whose input, output or metadata is not hierloc's (error names the file);
+    ``sha256``: of the graph's bytes, when they do not come from ``path`` as a file."""
     metadata = dict(session.get_modelmeta().custom_metadata_map)
     if metadata.get("hierloc.format") != METADATA_FORMAT:
         raise RetrievalError(
@@ -113,7 +124,7 @@ def check_model(session, path: Path) -> ModelInfo:
     return ModelInfo(
         path=path,
         name=metadata.get("hierloc.name", path.stem),
-        sha256=sha256_file(path),
+        sha256=sha256 or sha256_file(path),
         dim=dim,
         descriptor_space=metadata.get("hierloc.descriptor_space", ""),
         input_name=inputs[0].name,
@@ -123,18 +134,24 @@ def check_model(session, path: Path) -> ModelInfo:
 
 
 class GlobalDescriptorModel:
-    """The retrieval network in onnxruntime: ``model(image_gray) -> float32 D`` (a view)."""
+    """The retrieval network in onnxruntime: ``model(image_gray) -> float32 D`` (a view).
 
-    def __init__(self, config: RetrievalConfig | None = None, model: str | None = None):
+    ``graph``: the model's bytes (a map's own graph), ``model`` then names where they come from.
+    One call at a time (its buffers are its own): :class:`RetrievalPrior` serialises callers."""
+
+    def __init__(self, config: RetrievalConfig | None = None, model: str | None = None, graph: bytes | None = None):
         import onnxruntime as ort
 
         self.config = config or RetrievalConfig()
-        self.path = resolve_model_path(model or self.config.model, self.config)
+        if graph is not None:
+            self.path = Path(model or "<retrieval graph>")
+        else:
+            self.path = resolve_model_path(model or self.config.model, self.config)
         try:
-            self.session = create_session(self.path, self.config, "retrieval")
+            self.session = create_session(self.path, self.config, "retrieval", graph=graph)
         except SessionError as error:
             raise RetrievalError(str(error)) from None
-        self.info = check_model(self.session, self.path)
+        self.info = check_model(self.session, self.path, hashlib.sha256(graph).hexdigest() if graph is not None else None)
         self.providers = self.session.get_providers()
         _, _, height, width = INPUT_SHAPE
         self._resized = np.empty((height, width), np.uint8)
@@ -161,16 +178,50 @@ class GlobalDescriptorModel:
         return self._output[0]
 
 
-def fit_pca(descriptors: np.ndarray, pca_dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean (D) and components (D x d, d = min(pca_dim, K, D)), highest variance first."""
+def map_retrieval_model(map, config: RetrievalConfig | None = None) -> GlobalDescriptorModel:
+    """The map's own retrieval network (its ``retrieval_graph_onnx``), checked as any model and
+    against the graph the map's descriptors record (``global_descriptor.sha256``)."""
+    where = Path(getattr(map, "path", None) or "<map>") / f"{MAP_GRAPH}.npy"
+    model = GlobalDescriptorModel(config, model=str(where), graph=np.asarray(map.arrays[MAP_GRAPH]).tobytes())
+    recorded = (map.metadata.get("global_descriptor") or {}).get("sha256")
+    if recorded and recorded != model.info.sha256:
+        raise RetrievalError(
+            f"{where}: graph sha256 {model.info.sha256[:16]}... is not the one the keyframe descriptors were "
+            f"computed with ({recorded[:16]}...); retrain the map's retrieval (hierloc-export train-retrieval)"
+        )
+    return model
+
+
+def retrieval_model_for(map, config: RetrievalConfig | None = None) -> tuple[GlobalDescriptorModel, str]:
+    """``(model, source)``: the map's own graph where it has one (source ``map``), else the
+    profile's model, the shipped student by default (source ``student``, the fallback)."""
+    if map is not None and map.has(MAP_GRAPH):
+        return map_retrieval_model(map, config), "map"
+    return GlobalDescriptorModel(config), "student"
+
+
+def fit_pca(descriptors: np.ndarray, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (D) and components (D x d, d = min(pca_dim, K, D)), highest variance first.
+
+    ``whitening`` p > 0 divides component i by (var_i + shrinkage * var_max) ** (p / 2): fitted on
+    the map's own keyframes, it spreads them apart in the directions they vary least, where the
+    generic descriptor crowds one room's views together (issue 32: place recall@10 on tum_rpy_split
+    0.60 -> 0.79 with p = 1, shrinkage 0.001). The projection costs the same; after it, every
+    dimension has about the same variance (the two-stage search's coarse dims are still the
+    leading ones)."""
     descriptors = np.asarray(descriptors, np.float64)
     k, d = descriptors.shape
     dim = min(int(pca_dim), k, d)
     mean = descriptors.mean(axis=0) if k else np.zeros(d)
     if dim == 0:
         return mean.astype(np.float32), np.zeros((d, 0), np.float32)
-    _, _, vt = np.linalg.svd(descriptors - mean, full_matrices=False)
-    return mean.astype(np.float32), np.ascontiguousarray(vt[:dim].T, dtype=np.float32)
+    _, singular, vt = np.linalg.svd(descriptors - mean, full_matrices=False)
+    components = vt[:dim].T
+    if whitening > 0:
+        variance = singular[:dim] ** 2 / k
+        floor = max(float(shrinkage) * float(variance.max()), 1e-12)
+        components = components / (variance + floor) ** (whitening / 2.0)
+    return mean.astype(np.float32), np.ascontiguousarray(components, dtype=np.float32)
 
 
 def project(descriptors: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
@@ -190,22 +241,50 @@ def add_global_descriptors(map, image_paths: list, profile: Profile, model: Glob
     descriptors = np.empty((len(image_paths), model.dim), np.float32)
     for i, path in enumerate(image_paths):
         descriptors[i] = model(read_image(path))
-    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval.pca_dim)
+    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval)
 
 
-def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, pca_dim: int):
-    """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA and
-    ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once the descriptors exist)."""
+def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, config: RetrievalConfig | int):
+    """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA (the
+    profile's ``retrieval`` section: ``pca_dim``, ``whitening``; an int: that ``pca_dim`` with the
+    default whitening) and ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once
+    the descriptors exist)."""
     if len(descriptors) != map.num_keyframes:
         raise ValueError(f"with_global_descriptor_arrays: {len(descriptors)} descriptors for {map.num_keyframes} keyframes")
-    mean, components = fit_pca(descriptors, pca_dim)
-    result = map.with_arrays(
-        keyframe_global_descriptors=descriptors,
-        pca_mean=mean,
-        pca_components=components,
-        keyframe_global_pca=project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32),
-    )
-    result.metadata["global_descriptor"] = info.map_metadata(components.shape[1])
+    if not isinstance(config, RetrievalConfig):
+        config = RetrievalConfig(pca_dim=int(config))
+    result = map.with_arrays(keyframe_global_descriptors=descriptors, **_pca_arrays(descriptors, config))
+    result.metadata["global_descriptor"] = {
+        **info.map_metadata(result.pca_components.shape[1], config.whitening, config.whitening_shrinkage),
+        **_pca_record(result, config),
+    }
+    return result
+
+
+def _pca_arrays(descriptors: np.ndarray, config: RetrievalConfig) -> dict:
+    mean, components = fit_pca(descriptors, config.pca_dim, float(config.whitening), float(config.whitening_shrinkage))
+    projected = project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32)
+    return {"pca_mean": mean, "pca_components": components, "keyframe_global_pca": projected}
+
+
+def _pca_record(map, config: RetrievalConfig) -> dict:
+    return {
+        "pca_dim": int(map.pca_components.shape[1]),
+        "whitening": float(config.whitening),
+        "whitening_shrinkage": float(config.whitening_shrinkage),
+    }
+
+
+def refit_global_pca(map, config: RetrievalConfig):
+    """The map with its keyframe descriptors' PCA fitted again under ``config`` (``pca_dim``,
+    ``whitening``): from the raw descriptors it stores, no image and no network (a map built before
+    whitening gains it this way). The descriptors' model record is kept."""
+    where = getattr(map, "path", None) or "<map>"
+    if not map.has("keyframe_global_descriptors") or not map.metadata.get("global_descriptor"):
+        raise RetrievalError(f"{where}: the map has no keyframe_global_descriptors to fit a PCA on; rebuild it with retrieval")
+    descriptors = np.asarray(map.keyframe_global_descriptors, np.float32)
+    result = map.with_arrays(**_pca_arrays(descriptors, config))
+    result.metadata["global_descriptor"] = {**map.metadata["global_descriptor"], **_pca_record(result, config)}
     return result
 
 
@@ -278,12 +357,19 @@ class RetrievalPrior:
     """``prior_frames(image_gray, num)``: the ``num`` keyframes most similar to the image.
 
     ``last_timings``: milliseconds of the last call, ``network`` and ``global_search``.
+    ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the fallback).
+    Thread-safe: calls from several threads (a background retrieval beside tracking) take turns.
     """
 
     def __init__(self, map, profile: Profile, model: GlobalDescriptorModel | None = None):
         self.map = map
         self.config = profile.retrieval
-        self.model = model or GlobalDescriptorModel(self.config)
+        if model is None:
+            model, self.descriptor_source = retrieval_model_for(map, self.config)
+        else:
+            self.descriptor_source = "given"
+        self.model = model
+        self._lock = threading.Lock()
         if map.num_keyframes == 0:
             self.index = GlobalIndex(np.zeros((0, 1), np.float32), self.config)
             self.mean = np.zeros(self.model.dim, np.float32)
@@ -303,13 +389,14 @@ class RetrievalPrior:
 
     def prior_frames(self, image_gray: np.ndarray, num: int | None = None) -> np.ndarray:
         num = int(self.config.num_prior_frames if num is None else num)
-        start = time.perf_counter()
-        raw = self.model(image_gray)
-        network = time.perf_counter()
-        if len(self.index) == 0:
-            frames = np.zeros(0, np.int32)
-        else:
-            frames = self.index.search(self._project(raw), num)
-        end = time.perf_counter()
-        self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
+        with self._lock:  # the model's and the projection's buffers are shared
+            start = time.perf_counter()
+            raw = self.model(image_gray)
+            network = time.perf_counter()
+            if len(self.index) == 0:
+                frames = np.zeros(0, np.int32)
+            else:
+                frames = self.index.search(self._project(raw), num)
+            end = time.perf_counter()
+            self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
         return frames

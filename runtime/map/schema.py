@@ -42,6 +42,12 @@ match_words                     float32 WxF  optional, with points_word: the mat
                                              vocabulary's W words (k-means centres of the
                                              points' descriptors; hierloc.match_index)
 points_word                     int32 P      optional: each point's nearest word (0..W-1)
+retrieval_graph_onnx            uint8 G      optional: the map's own retrieval network, an ONNX
+                                             graph's bytes (issue 32: the student's head trained
+                                             on this map's covisibility, ``hierloc-export
+                                             train-retrieval``); the keyframe descriptors above
+                                             come from it, and the runtime uses it in place of
+                                             the shipped student (checked like every array)
 ==============================  ===========  ==========================================
 
 ``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
@@ -124,6 +130,7 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "points_descriptor_scaled": (LOCAL, ("S", "P", "F")),
     "match_words": ("float32", ("W", "F")),
     "points_word": ("int32", ("P",)),
+    "retrieval_graph_onnx": ("uint8", ("G",)),
 }
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 #: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
