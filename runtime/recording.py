@@ -258,7 +258,7 @@ def replay_bag(
     profile = replay_profile(profile, prior, budget_ms, device)
     prior = profile.localizer.prior
     bag = Bag(bag)
-    stream = BagFrames(bag, image_topic, camera_info_topic, camera, None, max_pose_gap, None, profile.features.max_image_pixels)
+    bag_frames = BagFrames(bag, image_topic, camera_info_topic, camera, None, max_pose_gap, None, profile.features.max_image_pixels)
     truth_source = PoseSource(bag, PoseSpec.parse(gt, "--gt"), max_pose_gap, extrinsics) if gt else None
     if prior == "oracle" and truth_source is None:
         raise ValueError("the oracle prior needs ground truth (--gt tf:PARENT:CHILD)")
@@ -283,7 +283,7 @@ def replay_bag(
     bar = Progress(total, "replay", progress)
     try:
         with open(out_path, "w") as handle:
-            for frame in stream:
+            for frame in bag_frames:
                 truth, truth_why = (None, "")
                 if truth_source is not None:
                     truth, truth_why = truth_source.world_from_camera(frame.stamp_ns)

@@ -781,6 +781,10 @@ def test_replay_from_a_bag_as_a_stream_is_tracked(tmp_path, kitti_frames, kitti_
     records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
     assert len(records) == 5 and all(r["tracking_state"] in ("tracking", "relocalizing", "lost") for r in records)
     assert json.loads((tmp_path / "r.json").read_text())["stream"]["frames"] == 5
+    status, _, err = run_hierloc(*base, "--report", tmp_path / "r.json")  # without --stream: every frame alone
+    assert status == 0, err
+    records = [json.loads(line) for line in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert [r["tracking_state"] for r in records] == [None] * 5 and "stream" not in json.loads((tmp_path / "r.json").read_text())
 
 
 def test_bag_build_with_a_work_folder_resumes_every_task(tmp_path, kitti_frames, run_hierloc):
