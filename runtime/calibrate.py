@@ -73,13 +73,33 @@ def load_inputs(args):
     from .images import read_image
     from .map import Map
 
+    from .inputs import inside_folder
+
+    check_data_outputs(args)
     profile = load_profile(args.profile)
     configure_threads(profile)
     built = Map.load(args.map)
     queries = load_dataset_queries(args.queries)
     gt = load_queries_gt(args.gt) if getattr(args, "gt", None) else None
-    images = {name: read_image(Path(args.images) / name) for name, _ in queries}
+    images = {name: read_image(inside_folder(Path(args.images), name, "--images")) for name, _ in queries}
     return profile, built, queries, gt, images
+
+
+#: the most queries a calibration (or a bench verb on its data) takes: each is localized once per setting
+MAX_CALIBRATION_FRAMES = 100_000
+
+
+def check_data_outputs(args) -> None:
+    """``--out`` and ``--report`` of calibrate (and the bench verbs on its data) against every input
+    and each other, and ``--frames`` in range, before anything is read or written (issue 28)."""
+    from .inputs import argument_paths, check_number, check_outputs
+
+    frames = getattr(args, "frames", None)
+    if frames is not None:
+        check_number(frames, "--frames", 0, MAX_CALIBRATION_FRAMES)
+    outputs = [(name, Path(value)) for name, value in (("--out", getattr(args, "out", None)), ("--report", getattr(args, "report", None))) if value]
+    read = argument_paths(args, ("--map", "--images", "--queries", "--gt", "--profile", "--device"))
+    check_outputs(outputs, read, open_folders=("--images",))
 
 
 def report_header() -> dict:

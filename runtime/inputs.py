@@ -316,29 +316,82 @@ def is_pose_record_file(path: Path) -> bool:
     return isinstance(record, dict) and record.get("schema") == 1 and "frame" in record
 
 
-def check_outputs(outputs: list[tuple[str, Path]], inputs: list[tuple[str, Path]] = (), replaced: tuple[str, ...] = ()) -> None:
-    """Refuse, before any work, outputs that cannot be written or would destroy something.
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` (resolved) is ``folder`` or lies under it."""
+    path, folder = Path(os.path.realpath(path)), Path(os.path.realpath(folder))
+    return path == folder or folder in path.parents
 
-    ``outputs``: (what, path) of every file or folder a run writes; ``inputs``: what it reads;
-    ``replaced``: the outputs that are replaced whole (``--latest``): such a file must be ours (a
-    pose record) if it exists. Raises ``ValueError`` naming the argument and the problem."""
+
+def check_outputs(
+    outputs: list[tuple[str, Path]],
+    inputs: list[tuple[str, Path]] = (),
+    replaced: tuple[str, ...] = (),
+    open_folders: tuple[str, ...] = (),
+) -> None:
+    """The one rule of every verb's outputs (issues 23, 28), applied before anything is opened for
+    writing: refuse outputs that cannot be written or would destroy something.
+
+    ``outputs``: (what, path) of every file or folder a run writes; ``inputs``: what it reads (files
+    or folders: a bag, a map, an image folder). Refused: an output that is the same file as an input
+    or as another output (links resolved); an output inside an input folder (a ROS 2 bag, a map, a
+    work folder; ``open_folders``: the input folders an output may be put in, e.g. a drop folder's
+    ``done/``); an output folder that holds an input (replacing it would delete the input); an
+    output inside a hierloc map (the next map save there would delete it). ``replaced``: the
+    outputs that are replaced whole (``--latest``): such a file must be ours (a pose record) if it
+    exists. Raises ``ValueError`` naming the argument and the problem."""
     seen: dict[tuple, str] = {}
+    inputs = [(what, Path(path)) for what, path in inputs if path is not None]
+    outputs = [(what, Path(path)) for what, path in outputs if path is not None]
     for what, path in inputs:
-        if path is not None:
-            seen.setdefault(_identity(Path(path)), what)
+        seen.setdefault(_identity(path), what)
     for what, path in outputs:
-        if path is None:
-            continue
-        path = Path(path)
         identity = _identity(path)
         if identity in seen:
             raise ValueError(f"{what} {path}: the same file as {seen[identity]}; every output needs its own file")
         seen[identity] = what
+        for source, folder in inputs:
+            if source in open_folders or not folder.is_dir():
+                continue
+            if _inside(path, folder):
+                raise ValueError(f"{what} {path}: inside {source} {folder}; an output must not be written into an input")
+        for source, read in inputs:
+            if path.is_dir() and _inside(read, path):
+                raise ValueError(f"{what} {path}: holds {source} {read}; writing it would destroy the input")
         inside = map_containing(path if path.exists() else path.parent)
         if inside is not None:
             raise ValueError(f"{what} {path}: inside the hierloc map {inside}; the next map save there would delete it")
         if what in replaced and path.exists() and not is_pose_record_file(path):
             raise ValueError(f"{what} {path}: exists and is not a hierloc pose record; refusing to replace it")
+    for index, (what, path) in enumerate(outputs):  # a folder output (a map, --work) holding another output
+        for other, other_path in outputs[index + 1 :]:
+            if _inside(other_path, path) or _inside(path, other_path):
+                raise ValueError(f"{other} {other_path} and {what} {path}: one inside the other; every output needs its own place")
+
+
+def source_path(spec: str | None) -> Path | None:
+    """The file or folder a ``--source`` spec reads, where it names one: ``bag:PATH?topic=T``,
+    ``pattern:...``, a video file, an image folder (``None`` for cameras and pipelines)."""
+    if not spec:
+        return None
+    if spec.startswith("bag:"):
+        return Path(spec[4:].partition("?")[0])
+    if spec.startswith(("v4l2:", "gst:", "/dev/")):
+        return None
+    spec = spec[6:] if spec.startswith("watch:") else spec
+    if "%" in spec:
+        return Path(spec).parent
+    return Path(spec) if os.path.exists(spec) else None
+
+
+def argument_paths(args, names: tuple[str, ...]) -> list[tuple[str, Path]]:
+    """``[("--name", Path)]`` of the arguments in ``names`` that are given and name a file or folder
+    (a profile or device name such as ``default`` is not a path)."""
+    found = []
+    for name in names:
+        value = getattr(args, name.lstrip("-").replace("-", "_"), None)
+        if value and not isinstance(value, bool) and os.path.exists(str(value)):
+            found.append((name, Path(str(value))))
+    return found
 
 
 # --- records read back -------------------------------------------------------------------------------

@@ -229,8 +229,17 @@ def replay_bag(
     from .map import Map
     from .metrics import build_report
     from .priors import oracle_prior_frames
-    from .replay import budget_report, replay_profile
+    from .replay import budget_report, check_replay_outputs, replay_profile
 
+    # every output against every input and each other, before the bag is opened (issue 28)
+    check_replay_outputs(
+        Path(out_path),
+        report_path,
+        map,
+        None,
+        [("--bag", Path(bag))] + [(f"--{k}", Path(v)) for k, v in (("profile", profile), ("device", device)) if _is_path(v)],
+        [("--out-tum", out_tum), ("--out-bag", out_bag)],
+    )
     profile = replay_profile(profile, prior, budget_ms, device)
     prior = profile.localizer.prior
     bag = Bag(bag)
@@ -309,6 +318,11 @@ def replay_bag(
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
+
+
+def _is_path(value) -> bool:
+    """Whether an argument that may be a name (a profile, a device) names an existing file."""
+    return isinstance(value, (str, os.PathLike)) and os.path.isfile(value)
 
 
 def bag_message_count(bag, topic: str) -> int:
@@ -408,6 +422,11 @@ def replay_from_args(args) -> dict:
         raise ValueError("--bag replays the bag's images: give it without --images, --queries or --resume")
     if not args.image_topic:
         raise ValueError("--bag needs --image-topic TOPIC")
+    from .inputs import argument_paths
+    from .replay import check_replay_outputs
+
+    read = [("--bag", Path(args.bag))] + argument_paths(args, ("--calibration", "--extrinsics", "--profile", "--device"))
+    check_replay_outputs(Path(args.out), args.report, args.map, None, read, [("--out-tum", args.out_tum), ("--out-bag", args.out_bag)])
     return replay_bag(
         args.map,
         args.bag,

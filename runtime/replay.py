@@ -168,7 +168,7 @@ def replay(
 
     images_dir = Path(images_dir)
     out_path = Path(out_path)
-    queries_arg, gt_arg = queries, gt
+    queries_arg, gt_arg, profile_arg = queries, gt, profile
     if not images_dir.is_dir():
         raise ValueError(f"{images_dir}: image folder not found")
     profile = replay_profile(profile, prior, budget_ms, device)
@@ -176,7 +176,9 @@ def replay(
     queries, gt = replay_inputs(images_dir, queries, camera, gt)
     if prior == "oracle" and gt is None:
         raise ValueError("the oracle prior needs ground truth (--gt queries_gt.txt)")
-    check_replay_outputs(out_path, report_path, map, images_dir, [p for p in (queries_arg, gt_arg) if isinstance(p, (str, os.PathLike))])
+    read = [p for p in (queries_arg, gt_arg) if isinstance(p, (str, os.PathLike))]
+    read += [(f"--{k}", Path(v)) for k, v in (("profile", profile_arg), ("device", device)) if isinstance(v, (str, os.PathLike)) and os.path.isfile(v)]
+    check_replay_outputs(out_path, report_path, map, images_dir, read)
     if localizer is None:
         if not isinstance(map, Map):
             map = Map.load(map)
@@ -243,15 +245,20 @@ def replay(
     return report
 
 
-def check_replay_outputs(out_path: Path, report_path, map, images_dir: Path, read: list) -> None:
-    """``--out`` and ``--report``: two files, neither an input nor inside a hierloc map (:func:`hierloc.inputs.check_outputs`)."""
+def check_replay_outputs(out_path: Path, report_path, map, images_dir: Path | None, read: list, extra_outputs: list = ()) -> None:
+    """Every output of a replay (folder or bag: ``--out``, ``--report``, ``extra_outputs`` such as
+    ``--out-tum``, ``--out-bag``) against every input (``read``: paths or (what, path)) and each
+    other, before anything is opened (:func:`hierloc.inputs.check_outputs`, the one rule). The
+    image folder may receive an output (its images are found by suffix); a bag folder may not."""
     from .inputs import check_outputs
 
-    inputs = [("--images", images_dir)] + [("an input", Path(p)) for p in read]
+    inputs = [("--images", images_dir)] if images_dir is not None else []
+    inputs += [p if isinstance(p, tuple) else ("an input", Path(p)) for p in read]
     if isinstance(map, (str, os.PathLike)):
         inputs.append(("--map", Path(map)))
     outputs = [("--out", out_path)] + ([("--report", Path(report_path))] if report_path is not None else [])
-    check_outputs(outputs, inputs)
+    outputs += [(what, Path(path)) for what, path in extra_outputs if path is not None]
+    check_outputs(outputs, inputs, open_folders=("--images",))
 
 
 def budget_report(records: list[dict], budget_ms: float | None) -> dict:

@@ -387,7 +387,7 @@ def serve(args) -> int:
 
 def check_serve_arguments(args, specs: list[str]) -> None:
     """Every number in range and every output usable, before anything loads (:mod:`hierloc.inputs`)."""
-    from .inputs import check_number, check_outputs, writable_file_problem
+    from .inputs import argument_paths, check_number, check_outputs, source_path, writable_file_problem
 
     check_number(args.poll, "--poll", 0, strict=True)
     check_number(args.idle_exit, "--idle-exit", 0)
@@ -402,18 +402,24 @@ def check_serve_arguments(args, specs: list[str]) -> None:
         if problem:
             raise ValueError(f"--latest {args.latest}: {problem}")
         files.append(("--latest", Path(args.latest)))
+    odometry = getattr(args, "odometry", None)
+    if odometry and odometry.startswith("unix:"):  # hierloc binds (and unlinks a stale socket at) this path
+        files.append(("--odometry", Path(odometry[5:])))
     source = getattr(args, "source", None)
     watch = getattr(args, "watch", None) or (source[6:] if source and source.startswith("watch:") else None)
+    source_file = None if watch else source_path(source)  # a bag (file or ROS 2 folder), a video, a frame folder
     read = (
         [("--map", Path(args.map))]
-        + ([("--source", Path(source))] if source and not watch and os.path.exists(source) else [])
-        + ([("--calibration", Path(args.calibration))] if getattr(args, "calibration", None) else [])
+        + ([("--source", source_file)] if source_file is not None else [])
+        + argument_paths(args, ("--calibration", "--profile", "--device"))
         + ([("--watch", Path(watch))] if watch else [])
     )
     if watch:  # the drop folder's own outputs: --done (a --done that is the folder itself would redo every frame forever)
         files.append(("--done", Path(args.done) if getattr(args, "done", None) else Path(watch) / "done"))
         files.append(("the rejected folder", Path(watch) / "rejected"))
-    check_outputs(files, read, replaced=("--latest",))
+    # a frame folder may receive an output (frames are found by suffix); a ROS 2 bag folder may not
+    open_folders = ("--watch",) + (() if (source or "").startswith("bag:") else ("--source",))
+    check_outputs(files, read, replaced=("--latest",), open_folders=open_folders)
 
 
 def _start_service(args) -> Service:
