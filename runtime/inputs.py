@@ -349,6 +349,9 @@ def check_outputs(
         if identity in seen:
             raise ValueError(f"{what} {path}: the same file as {seen[identity]}; every output needs its own file")
         seen[identity] = what
+        inside = map_containing(path if path.exists() else path.parent)
+        if inside is not None:
+            raise ValueError(f"{what} {path}: inside the hierloc map {inside}; the next map save there would delete it")
         for source, folder in inputs:
             if source in open_folders or not folder.is_dir():
                 continue
@@ -357,9 +360,6 @@ def check_outputs(
         for source, read in inputs:
             if path.is_dir() and _inside(read, path):
                 raise ValueError(f"{what} {path}: holds {source} {read}; writing it would destroy the input")
-        inside = map_containing(path if path.exists() else path.parent)
-        if inside is not None:
-            raise ValueError(f"{what} {path}: inside the hierloc map {inside}; the next map save there would delete it")
         if what in replaced and path.exists() and not is_pose_record_file(path):
             raise ValueError(f"{what} {path}: exists and is not a hierloc pose record; refusing to replace it")
     for index, (what, path) in enumerate(outputs):  # a folder output (a map, --work) holding another output

@@ -31,8 +31,10 @@ each as its own map). Without ``--align`` the map's units are ``arbitrary``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass, field, replace
@@ -196,12 +198,22 @@ def _features_path(work: Path, index: int) -> Path:
     return work / "features" / f"{index:06d}.npz"
 
 
-def _save_features(work: Path, index: int, f: _ImageFeatures) -> None:
+def _image_digest(path: Path) -> str:
+    """The sha256 of an image file: a work folder's features are keyed by what they came from."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _save_features(work: Path, index: int, f: _ImageFeatures, digest: str) -> None:
     from .atomic import write_npz_atomic
 
     write_npz_atomic(
         _features_path(work, index),
         name=np.array(f.name),
+        image_sha256=np.array(digest),
         size=np.array([f.width, f.height]),
         keypoints=f.keypoints,
         descriptors=f.descriptors,
@@ -209,15 +221,29 @@ def _save_features(work: Path, index: int, f: _ImageFeatures) -> None:
     )
 
 
-def _load_features(work: Path, index: int, name: str) -> _ImageFeatures | None:
+def _load_features(work: Path, index: int, name: str, digest: str) -> _ImageFeatures | None:
+    """An earlier run's features of ``name``, when they were computed from this very file
+    (``digest``) and read back whole; a damaged or stale file is logged by name and redone."""
     path = _features_path(work, index)
     if not path.is_file():
         return None
-    with np.load(path, allow_pickle=False) as data:
-        if str(data["name"]) != name:
-            return None
-        width, height = (int(v) for v in data["size"])
-        return _ImageFeatures(name, width, height, data["keypoints"], data["descriptors"], data["sigmas"])
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if str(data["name"]) != name or "image_sha256" not in data or str(data["image_sha256"]) != digest:
+                logger.info("%s: computed from another image (or an older hierloc); redone", path)
+                return None
+            width, height = (int(v) for v in data["size"])
+            keypoints, descriptors, sigmas = data["keypoints"], data["descriptors"], data["sigmas"]
+    except (OSError, ValueError, KeyError, EOFError, TypeError) as error:  # truncated, not a zip, a missing array
+        logger.warning("%s: damaged (%s); its features are computed again", path, type(error).__name__)
+        return None
+    if not (keypoints.ndim == 2 and keypoints.shape[1] == 2 and len(descriptors) == len(keypoints) == len(sigmas)):
+        logger.warning("%s: arrays of inconsistent shapes; its features are computed again", path)
+        return None
+    if not (np.isfinite(keypoints).all() and np.isfinite(sigmas).all()):
+        logger.warning("%s: non-finite keypoints; its features are computed again", path)
+        return None
+    return _ImageFeatures(name, width, height, keypoints, descriptors, sigmas)
 
 
 # --- stage 3: pairs ------------------------------------------------------------------------------
@@ -269,8 +295,9 @@ def read_positions(path, names: list[str]) -> dict[str, np.ndarray]:
         return {image.name: image.world_from_camera[:3, 3] for image in model.images.values()}
     if not path.is_file():
         raise SfmError(f"--align {path}: no such file or COLMAP model folder")
-    lines = [(n, line.strip()) for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1)]
-    lines = [(n, line) for n, line in lines if line and not line.startswith("#")]
+    from .inputs import text_lines
+
+    lines = list(text_lines(path, "--align position file", SfmError))
     if not lines:
         raise SfmError(f"--align {path}: no positions in the file")
     first = lines[0][1].replace(",", " ").split()
@@ -518,18 +545,57 @@ def _open_work(root: Path, options, profile, out) -> tuple[Path, list[str], bool
             logger.warning("--resume: nothing to resume in %s; starting afresh", work)
         elif previous != signature:
             raise SfmError(f"--resume: {work} was made from other images, profile or camera; run without --resume (it starts afresh)")
+    if options.align:  # a missing or bad --align file is refused now, not after the mapping
+        read_positions(options.align, names)
     fresh = not (options.resume and _state(work).get("signature") == signature)
-    if fresh and work.exists():
-        for leftover in ("database.db", "features", "sparse", "models", "state.json", "pairs.txt"):
-            target = work / leftover
-            if target.is_dir():
-                shutil.rmtree(target)
-            elif target.exists():
-                target.unlink()
-    work.mkdir(parents=True, exist_ok=True)
+    if fresh:
+        clear_work_dir(work)
     if fresh:
         _set_state(work, signature=signature)
     return work, names, fresh
+
+
+#: the file that makes a folder hierloc's SfM work folder: it lists what hierloc writes there, and
+#: only what it lists is ever deleted (a user's COLMAP folder given as --work is never emptied)
+WORK_MARKER = "hierloc-sfm-work.json"
+WORK_ENTRIES = ("database.db", "features", "sparse", "models", "state.json", "pairs.txt", "images")
+
+
+def claim_work_dir(work: Path) -> None:
+    """Make ``work`` hierloc's SfM work folder, or refuse it: a file, or a folder that holds
+    anything without :data:`WORK_MARKER` (not ours: nothing in it may be reused or deleted)."""
+    from .atomic import write_json_atomic
+
+    if work.exists() and not work.is_dir():
+        raise SfmError(f"--work {work}: is a file, not a folder; give a new or empty folder (or an earlier build's work folder)")
+    marker = work / WORK_MARKER
+    if work.is_dir() and not marker.is_file():
+        present = sorted(os.listdir(work))
+        if present:
+            shown = ", ".join(present[:5]) + (f" and {len(present) - 5} more" if len(present) > 5 else "")
+            raise SfmError(
+                f"--work {work}: holds {shown} and no {WORK_MARKER}: not a hierloc work folder; refusing to reuse or delete "
+                "anything in it: give a new or empty folder"
+            )
+    if not marker.is_file():
+        work.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(marker, {"written_by": "hierloc map build --sfm", "entries": list(WORK_ENTRIES)})
+
+
+def clear_work_dir(work: Path) -> None:
+    """Delete what an earlier build wrote in ``work`` (:func:`claim_work_dir` first): only the
+    entries the folder's marker lists, which are the ones hierloc writes."""
+    claim_work_dir(work)
+    try:
+        listed = json.loads((work / WORK_MARKER).read_text()).get("entries", [])
+    except (OSError, ValueError, AttributeError):
+        raise SfmError(f"{work / WORK_MARKER}: damaged (not the JSON hierloc writes); remove it only if the folder is hierloc's") from None
+    for entry in [e for e in listed if e in WORK_ENTRIES and e != "images"]:  # images: a bag's, written before this
+        target = work / entry
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        elif target.exists() or target.is_symlink():
+            target.unlink()
 
 
 def _extract_all(root, names, work, fresh, extractor, features_config, options, timer) -> tuple[list, list[dict]]:
@@ -539,7 +605,14 @@ def _extract_all(root, names, work, fresh, extractor, features_config, options, 
     bar = Progress(len(names), "features", options.progress, logger=logger)
     with timer("features_s"):
         for index, name in enumerate(names):
-            found = _load_features(work, index, name) if not fresh else None
+            try:
+                digest = _image_digest(root / name)
+            except OSError as error:
+                logger.warning("skipped: %s: cannot read (%s)", root / name, error.strerror or error)
+                unreadable.append({"name": name, "reason": f"cannot read ({error.strerror or error})"})
+                bar.update()
+                continue
+            found = _load_features(work, index, name, digest) if not fresh else None
             if found is None:
                 try:
                     found = extract_features(root, name, extractor, features_config.max_image_pixels)
@@ -548,7 +621,7 @@ def _extract_all(root, names, work, fresh, extractor, features_config, options, 
                     unreadable.append({"name": name, "reason": str(error)})
                     bar.update()
                     continue
-                _save_features(work, index, found)
+                _save_features(work, index, found, digest)
             features.append(found)
             bar.update()
     return features, unreadable
@@ -921,6 +994,7 @@ def cmd_build_sfm(args) -> int:
 
         if not args.image_topic or args.images or args.poses:
             raise SfmError("--bag ... --sfm: give --image-topic, and neither --images nor --poses (the poses are what SfM finds)")
+        claim_work_dir(Path(args.work or default_work_dir(args.out)))  # before a bag image is written there
         images = Path(args.work or default_work_dir(args.out)) / "images"
         profile = load_profile(args.profile)
         _, camera, bag_source = write_bag_images(

@@ -60,7 +60,7 @@ def test_replay_bag_refuses_outputs_onto_each_other_and_the_map(tmp_path, bag_an
     status, _, stderr = run_hierloc(
         "replay", "--map", map_path, "--bag", bag, "--image-topic", TOPIC, "--out", map_path / "manifest.json", "--prior", "all"
     )
-    assert status == 2 and "inside --map" in stderr
+    assert status == 2 and "inside the hierloc map" in stderr
     ros2 = tmp_path / "ros2bag"
     ros2.mkdir()
     (ros2 / "metadata.yaml").write_text("x")
@@ -86,7 +86,7 @@ def test_calibrate_refuses_out_onto_the_manifest_or_the_query_list(tmp_path, bag
     status, _, stderr = run_hierloc(*common, "--out", queries)
     assert status == 2 and "the same file as --queries" in stderr
     status, _, stderr = run_hierloc(*common, "--out", tmp_path / "d.yaml", "--report", map_path / "manifest.json")
-    assert status == 2 and "inside --map" in stderr
+    assert status == 2 and "inside the hierloc map" in stderr
     status, _, stderr = run_hierloc(*common, "--out", tmp_path / "d.yaml", "--report", tmp_path / "d.yaml")
     assert status == 2 and "--report" in stderr and "the same file as --out" in stderr
     assert queries.read_text() == "x.png PINHOLE 64 48 50 50 32 24\n" and (map_path / "manifest.json").read_bytes() == manifest

@@ -50,26 +50,35 @@ def read_tum_trajectory(path: str | os.PathLike) -> list[tuple[float, np.ndarray
     return [(stamp, T) for _, stamp, T in lines]
 
 
+#: how far a KITTI row's 3x3 part may be from a rotation (``R^T R - I``, largest entry): the
+#: files carry 9-digit decimals, so a real rotation is within 1e-6; a scaled or sheared one is not
+ROTATION_TOLERANCE = 1e-4
+
+
 def read_kitti_trajectory(path: str | os.PathLike) -> list[np.ndarray]:
-    """KITTI poses: one 3x4 row-major ``world_from_camera`` per line."""
+    """KITTI poses: one 3x4 row-major ``world_from_camera`` per line; a 3x3 part that is not a
+    rotation (not orthonormal, or a reflection) is refused with its line, before any work."""
+    from ..inputs import text_lines
+
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: KITTI trajectory not found")
     poses = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
+    for number, line in text_lines(path, "KITTI trajectory"):
         try:
             values = np.array([float(v) for v in line.split()])
         except ValueError:
-            raise ValueError(f"{path}:{number}: not a number in {line!r}") from None
+            raise ValueError(f"{path}:{number}: not a number in {line[:80]!r}") from None
         if values.size != 12 or not np.isfinite(values).all():
             raise ValueError(f"{path}:{number}: expected 12 finite numbers (a 3x4 world_from_camera), got {values.size}")
         T = np.eye(4)
         T[:3] = values.reshape(3, 4)
-        if abs(np.linalg.det(T[:3, :3]) - 1.0) > 1e-3:
-            raise ValueError(f"{path}:{number}: the 3x3 part is not a rotation (det {np.linalg.det(T[:3, :3]):.4f})")
+        R = T[:3, :3]
+        off = float(np.abs(R.T @ R - np.eye(3)).max())
+        if off > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+            raise ValueError(
+                f"{path}:{number}: the 3x3 part is not a rotation (|R^T R - I| = {off:.2g} > {ROTATION_TOLERANCE:g}, det {np.linalg.det(R):.4f})"
+            )
         poses.append(T)
     if not poses:
         raise ValueError(f"{path}: no pose in the KITTI trajectory")
@@ -90,25 +99,32 @@ def stamp_from_name(name: str) -> float | None:
     return value if np.isfinite(value) else None
 
 
-def read_image_list(path: str | os.PathLike) -> list[tuple[float, str]]:
-    """A TUM ``rgb.txt``: ``stamp file`` per line (``#`` comments)."""
+def read_image_list(path: str | os.PathLike, images_dir: Path | None = None) -> list[tuple[float, str]]:
+    """A TUM ``rgb.txt``: ``stamp file`` per line (``#`` comments); each file a relative path inside
+    ``images_dir`` (no ``..``, not absolute: refused with its line, as every image-name surface)."""
+    from ..inputs import inside_folder, text_lines
+
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: image list not found")
     items = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
+    for number, line in text_lines(path, "image list"):
         fields = line.split()
         if len(fields) != 2:
-            raise ValueError(f"{path}:{number}: expected 'stamp file', got {line!r}")
+            raise ValueError(f"{path}:{number}: expected 'stamp file', got {line[:80]!r}")
         try:
             stamp = float(fields[0])
         except ValueError:
             raise ValueError(f"{path}:{number}: stamp {fields[0]!r} is not a number") from None
+        if not np.isfinite(stamp):
+            raise ValueError(f"{path}:{number}: stamp {fields[0]!r} is not finite")
         if items and stamp <= items[-1][0]:
             raise ValueError(f"{path}:{number}: stamp {stamp!r} is not after the previous line's {items[-1][0]!r}")
+        if images_dir is not None:
+            try:
+                inside_folder(images_dir, fields[1], f"--images {images_dir}")
+            except ValueError as error:
+                raise ValueError(f"{path}:{number}: {error}") from None
         items.append((stamp, fields[1]))
     return items
 
@@ -141,7 +157,7 @@ def trajectory_frames(
             )
         return [TrajectoryFrame(i, name, float(i), images_dir / name, T) for i, (name, T) in enumerate(zip(names, poses))]
     if image_list is not None:
-        items = read_image_list(image_list)
+        items = read_image_list(image_list, images_dir)
     else:
         items = []
         for name in list_folder_images(images_dir):
