@@ -25,7 +25,7 @@ task order: the map is the same, array for array (every sha256 in the manifest),
 and any number of workers.
 
 The work directory (``work_dir``, ``--work DIR``; a temporary one otherwise) holds each finished
-task's result, named by the sha256 of the task's inputs (the image's path, size and mtime, the
+task's result, named by the sha256 of the task's inputs (the image file's sha256, the
 camera, the settings; the exact poses and matrices of a pair; the match files of the tracks), so
 a build started again with the same directory redoes only the tasks whose result is missing, and a
 changed setting or image gets new results beside the old. Every file is written atomically
@@ -90,6 +90,15 @@ def task_key(*parts) -> str:
     return digest.hexdigest()[:24]
 
 
+def file_digest(path) -> str:
+    """The sha256 of a file's bytes (an image: what its features task reads)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def write_result(path, **arrays: np.ndarray) -> None:
     """A task's ``.npz`` result: atomic, without an fsync per file (:func:`hierloc.atomic.write_atomic`);
     :func:`result_complete` finds one a power cut left empty."""
@@ -97,18 +106,73 @@ def write_result(path, **arrays: np.ndarray) -> None:
 
 
 def result_complete(path: Path) -> bool:
-    """A finished result: a whole ``.npz`` (its zip directory, at the end, is readable)."""
-    return path.is_file() and zipfile.is_zipfile(path)
+    """A finished, undamaged result, verified before it is reused (issue 28): a ``.npz`` whose
+    zip directory is readable and whose every array passes its CRC (a power cut's empty file, a
+    truncated or overwritten one: redone, never read); a ``.npy`` whose header and length agree."""
+    if not path.is_file():
+        return False
+    try:
+        if path.suffix == ".npz":
+            with zipfile.ZipFile(path) as archive:
+                return archive.testzip() is None and all(n.endswith(".npy") for n in archive.namelist())
+        np.load(path, mmap_mode="r", allow_pickle=False)
+        return True
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, RuntimeError):
+        return False
+
+
+class WorkFolderError(ValueError):
+    """A work-folder result that cannot be read (damaged after it was verified, or by another program)."""
+
+
+def _damaged(path, error) -> WorkFolderError:
+    return WorkFolderError(f"{path}: damaged work-folder result ({type(error).__name__}: {error}); delete it and build again")
 
 
 def _load(path) -> dict:
-    with np.load(path, allow_pickle=False) as data:
-        return {name: data[name] for name in data.files}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: data[name] for name in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        raise _damaged(path, error) from None
 
 
 def _load_some(path, names) -> dict:
-    with np.load(path, allow_pickle=False) as data:
-        return {name: data[name] for name in names if name in data.files}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: data[name] for name in names if name in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        raise _damaged(path, error) from None
+
+
+def _load_array(path, mmap: bool = False) -> np.ndarray:
+    try:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as error:
+        raise _damaged(path, error) from None
+
+
+TRACK_ARRAYS = ("obs_track", "obs_image", "obs_keypoint", "obs_xy", "order", "starts")
+
+
+def tracks_complete(folder: Path) -> dict | None:
+    """The summary of a finished tracks folder whose files all agree with it (``done.json`` is
+    written last); ``None`` when it is missing, damaged or incomplete: the tracks are redone."""
+    try:
+        summary = json.loads((folder / "done.json").read_text())
+        tracks, observations = int(summary["tracks"]), int(summary["observations"])
+        int(summary["conflicts"]), float(summary["union_s"])
+        lengths = {name: len(np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)) for name in TRACK_ARRAYS}
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, TypeError, KeyError, EOFError, AttributeError) as error:
+        logger.warning("%s: damaged (%s); the tracks are computed again", folder, type(error).__name__)
+        return None
+    expected = {name: observations for name in TRACK_ARRAYS if name != "starts"} | {"starts": tracks + 1}
+    if lengths != expected or not result_complete(folder / "geometry.npz"):
+        logger.warning("%s: its files do not agree with done.json; the tracks are computed again", folder)
+        return None
+    return summary
 
 
 # --- stage 1: features ---------------------------------------------------------------------------
@@ -278,11 +342,11 @@ def triangulate_task(out: str, tracks_dir: str, start: int, end: int, config: Bu
     from .triangulation import filter_and_triangulate
 
     folder = Path(tracks_dir)
-    order, starts = (np.load(folder / f"{n}.npy", mmap_mode="r") for n in ("order", "starts"))
+    order, starts = (_load_array(folder / f"{n}.npy", mmap=True) for n in ("order", "starts"))
     selected = np.asarray(order[int(starts[start]) : int(starts[end])])
-    obs_track = np.asarray(np.load(folder / "obs_track.npy", mmap_mode="r")[selected]) - start
-    obs_image = np.asarray(np.load(folder / "obs_image.npy", mmap_mode="r")[selected])
-    obs_xy = np.asarray(np.load(folder / "obs_xy.npy", mmap_mode="r")[selected])
+    obs_track = np.asarray(_load_array(folder / "obs_track.npy", mmap=True)[selected]) - start
+    obs_image = np.asarray(_load_array(folder / "obs_image.npy", mmap=True)[selected])
+    obs_xy = np.asarray(_load_array(folder / "obs_xy.npy", mmap=True)[selected])
     g = _load(folder / "geometry.npz")
     split, points, keep, valid, counts = filter_and_triangulate(
         obs_track, obs_image, obs_xy, g["camera_from_world"], g["K"], g["centres"], config
@@ -304,7 +368,10 @@ class _Stages:
 
 def _run_missing(executor: Executor, stages: _Stages, stage: str, tasks: list[Task], outputs: list[Path]) -> list:
     """Runs the tasks whose output is missing or incomplete; returns their results (None for reused ones)."""
-    missing = [index for index, out in enumerate(outputs) if not (result_complete(out) if out.suffix == ".npz" else out.is_file())]
+    missing = [index for index, out in enumerate(outputs) if not result_complete(out)]
+    damaged = [outputs[i] for i in missing if outputs[i].exists()]
+    if damaged:
+        logger.warning("%d damaged %s result(s) in the work folder (first: %s); computed again", len(damaged), stage, damaged[0])
     stages.record(stage, len(missing), len(tasks) - len(missing))
     results = [None] * len(tasks)
     for index, value in zip(missing, executor.run(stage, [tasks[i] for i in missing])):
@@ -329,6 +396,8 @@ def run_graph(
     """Stages 1-5 on ``executor`` with results in ``work``; the caller assembles the map (stage 6)."""
     from .pairs import Geometry, select_pairs
 
+    if work.exists() and not work.is_dir():
+        raise ValueError(f"--work {work}: is a file, not a folder; give a new folder (or an earlier build's work folder)")
     work.mkdir(parents=True, exist_ok=True)
     stages = _Stages(stats)
     # 1. features
@@ -337,8 +406,7 @@ def run_graph(
     spec_key = asdict(spec)
     for name, path, camera, _ in images:
         try:
-            st = os.stat(path)
-            identity = [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
+            identity = [file_digest(path)]  # by content: a copied or touched image reuses its result, an edited one does not
         except OSError as error:
             raise ValueError(f"{path}: cannot read image of keyframe {name} ({error.strerror or error})") from None
         out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), spec_key)}.npz"
@@ -381,13 +449,15 @@ def run_graph(
     listed = [(int(i), int(j), str(f)) for (i, j), f in zip(all_pairs.tolist(), match_files)]
     tracks_dir = work / "tracks" / task_key("tracks", offsets, [Path(f).name for _, _, f in listed], [p[:2] for p in listed])
     geometry_arrays = {"camera_from_world": geometry.camera_from_world, "K": geometry.K, "centres": geometry.centres}
-    done = tracks_dir / "done.json"
-    stages.record("tracks", 0 if done.exists() else 1, 1 if done.exists() else 0)
-    if not done.exists():
+    summary = tracks_complete(tracks_dir)
+    stages.record("tracks", 0 if summary else 1, 1 if summary else 0)
+    if summary is None:
         executor.run(
             "tracks", [Task("tracks", tracks_task, (str(tracks_dir), offsets, listed, [str(f) for f in feature_files], geometry_arrays))]
         )
-    summary = json.loads(done.read_text())
+        summary = tracks_complete(tracks_dir)
+        if summary is None:
+            raise WorkFolderError(f"{tracks_dir}: the tracks just written cannot be read back")
     stats.update(matches_refused_conflict=summary["conflicts"], tracks=summary["tracks"], track_observations=summary["observations"])
     stats["tracks_s"] = round(time.perf_counter() - t0, 3)
     stats["union_find_s"] = summary["union_s"]
@@ -458,7 +528,7 @@ def _wide_pairs(executor, stages, work: Path, geometry, cameras, depths, nearest
         "size": np.array([[c.width, c.height] for c in cameras], dtype=np.float64),
     }
     geometry_file = work / "wide" / f"{task_key('wide-geometry', *arrays.values())}.npz"
-    if not geometry_file.exists():
+    if not result_complete(geometry_file):
         write_npz_atomic(geometry_file, **arrays)
     settings = (int(config.num_wide_pairs), float(config.wide_pair_angle_deg), float(config.min_view_overlap))
     outputs, tasks = [], []
@@ -471,16 +541,14 @@ def _wide_pairs(executor, stages, work: Path, geometry, cameras, depths, nearest
     existing = {tuple(p) for p in np.asarray(nearest).tolist()}
     chosen = set()
     for out in outputs:
-        chosen.update(tuple(p) for p in np.load(out, allow_pickle=False).tolist())
+        chosen.update(tuple(p) for p in _load_array(out).tolist())
     return np.array(sorted(chosen - existing), dtype=np.int64).reshape(-1, 2)
 
 
 def _triangulate(executor, stages, work: Path, tracks_dir: Path, num_tracks: int, config: BuildConfig, stats: dict) -> dict:
     """Stage 5 over fixed chunks of tracks, put back together in the observations' order."""
     folder = tracks_dir
-    obs_track = np.load(folder / "obs_track.npy")
-    order = np.load(folder / "order.npy")
-    starts = np.load(folder / "starts.npy")
+    obs_track, order, starts = (_load_array(folder / f"{n}.npy") for n in ("obs_track", "order", "starts"))
     settings = {k: v for k, v in asdict(config).items() if k in _TRIANGULATION_SETTINGS}
     outputs, tasks = [], []
     for start in range(0, num_tracks, TRACKS_PER_CHUNK):
@@ -506,8 +574,7 @@ def _triangulate(executor, stages, work: Path, tracks_dir: Path, num_tracks: int
     points = np.concatenate(points) if points else np.zeros((0, 3))
     valid = np.concatenate(valid) if valid else np.zeros(0, dtype=bool)
     stats.update(counts)
-    obs_image = np.load(folder / "obs_image.npy")
-    obs_keypoint = np.load(folder / "obs_keypoint.npy")
+    obs_image, obs_keypoint = (_load_array(folder / f"{n}.npy") for n in ("obs_image", "obs_keypoint"))
     renumbered = np.cumsum(valid)[split[keep]] - 1 if keep.any() else np.zeros(0, dtype=np.int64)
     return {"points": points[valid], "obs_track": renumbered, "obs_image": obs_image[keep], "obs_keypoint": obs_keypoint[keep]}
 

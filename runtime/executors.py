@@ -294,15 +294,43 @@ class PoolExecutor(Executor):
         super().__init__(workers, retries, progress)
         self._pool = None
         self.pool_rebuilds = 0
+        self._abort = False  # stopped (SIGTERM, Ctrl-C, an error): the workers are killed, not waited for
+        self._previous_sigterm = None
 
     def _get_pool(self):
         from concurrent.futures import ProcessPoolExecutor
 
         if self._pool is None:
             self._pool = ProcessPoolExecutor(self.workers, mp_context=_pool_context(), initializer=single_threaded)
+            self._catch_sigterm()
         return self._pool
 
+    def _catch_sigterm(self) -> None:
+        """SIGTERM (systemd, kill) ends the build through Python, so that :meth:`close` stops the
+        workers, the forkserver and the resource tracker (killed outright, they would live on).
+        Only from the main thread, and only where nobody else handles SIGTERM."""
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread() or self._previous_sigterm is not None:
+            return
+        if signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None):
+            return
+
+        def terminate(signum, frame):
+            self._abort = True
+            raise SystemExit(128 + signum)
+
+        self._previous_sigterm = signal.signal(signal.SIGTERM, terminate)
+
     def _submit(self, tasks, indices):
+        try:
+            yield from self._submit_pool(tasks, indices)
+        except BaseException:
+            self._abort = True
+            raise
+
+    def _submit_pool(self, tasks, indices):
         from concurrent.futures import FIRST_COMPLETED, wait
         from concurrent.futures.process import BrokenProcessPool
 
@@ -348,8 +376,40 @@ class PoolExecutor(Executor):
 
     def close(self) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            if self._abort:
+                stop_pool(self._pool)
+            else:
+                self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        if self._previous_sigterm is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, self._previous_sigterm)
+            self._previous_sigterm = None
+
+
+def stop_pool(pool) -> None:
+    """Stop a ``ProcessPoolExecutor`` now: its workers killed (a task is not waited for), then
+    the forkserver and the resource tracker that started with it (both restart on demand)."""
+    import multiprocessing.forkserver
+    import multiprocessing.resource_tracker
+
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=2.0)
+        if process.is_alive():
+            process.kill()
+            process.join(timeout=1.0)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for stop in (multiprocessing.forkserver._forkserver._stop, multiprocessing.resource_tracker._resource_tracker._stop):
+        try:
+            stop()
+        except (OSError, ChildProcessError, AttributeError):
+            pass
+    logger.info("stopped: %d worker(s) ended, the forkserver and the resource tracker with them", len(processes))
 
 
 def _import_ray():
@@ -373,9 +433,15 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             options: dict = {"runtime_env": {"env_vars": dict(THREAD_ENV)}, "include_dashboard": False, "logging_level": "WARNING"}
             if address:
-                ray.init(address=address, **options)
-            else:
-                ray.init(num_cpus=self.workers, **options)
+                check_ray_address(address)  # ray.init waits forever for a cluster that is not there
+            try:
+                if address:
+                    ray.init(address=address, **options)
+                else:
+                    ray.init(num_cpus=self.workers, **options)
+            except (ConnectionError, RuntimeError, ValueError, TimeoutError) as error:
+                where = f"--ray-address {address}" if address else "--executor ray (a local Ray)"
+                raise ValueError(f"{where}: Ray did not start: {str(error).splitlines()[0] if str(error) else type(error).__name__}") from None
             self._started = True
         if address:
             self.workers = int(ray.cluster_resources().get("CPU", self.workers))
@@ -408,6 +474,31 @@ class RayExecutor(Executor):
 
             ray.shutdown()
             self._started = False
+
+
+#: seconds to wait for a Ray cluster's address to answer before refusing it
+RAY_CONNECT_TIMEOUT_S = 10.0
+
+
+def check_ray_address(address: str, timeout_s: float | None = None) -> None:
+    """Refuse, within ``timeout_s``, a ``HOST:PORT`` (or ``ray://HOST:PORT``) that nothing answers
+    on: a TCP connection to it must open (``auto`` is Ray's own lookup of a local cluster)."""
+    import socket
+
+    timeout_s = RAY_CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+    if address == "auto" or address == "local":
+        return
+    target = address.split("://", 1)[1] if "://" in address else address
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"--ray-address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            pass
+    except socket.timeout:
+        raise ValueError(f"--ray-address {address}: no answer within {timeout_s:g} s; is the Ray cluster running and reachable?") from None
+    except OSError as error:
+        raise ValueError(f"--ray-address {address}: cannot connect ({error.strerror or error}); is the Ray cluster running there?") from None
 
 
 def _ray_call(name, fn, args, fault_spec):
