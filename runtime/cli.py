@@ -35,7 +35,12 @@ def cmd_map_info(args) -> int:
 def cmd_map_verify(args) -> int:
     from .map import verify_map
 
+    from .map.model import degenerate_problem
+
     m = verify_map(args.map)
+    problem = degenerate_problem(m)  # whole and checksummed, but it cannot localize anything
+    if problem:
+        raise ValueError(f"{args.map}: degenerate map: {problem}")
     print(
         f"{args.map}: OK ({m.num_keyframes} keyframes, {m.num_points} points, {m.num_observations} observations; integrity: {m.integrity})"
     )
@@ -69,6 +74,7 @@ def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
     from .executors import executor_options
     from .map import check_can_save
+    from .map.model import check_not_degenerate
 
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
         from .sfm import cmd_build_sfm
@@ -94,6 +100,7 @@ def cmd_map_build(args) -> int:
             work_dir=args.work,
             **executor_options(args),
         )
+    check_not_degenerate(built, args.out)  # no build writes an empty or degenerate map (issue 28)
     built.save(args.out)
     _print_build_stats(stats, args.out)
     return 0
@@ -112,6 +119,7 @@ def cmd_map_import_colmap(args) -> int:
     from .executors import executor_options
     from .import_colmap import import_colmap
     from .map import check_can_save
+    from .map.model import check_not_degenerate
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     built, stats = import_colmap(
@@ -124,6 +132,7 @@ def cmd_map_import_colmap(args) -> int:
         database_descriptors=args.database_descriptors,
         **executor_options(args),
     )
+    check_not_degenerate(built, args.out)  # no build writes an empty or degenerate map (issue 28)
     built.save(args.out)
     _print_build_stats(stats, args.out)
     return 0
@@ -135,6 +144,7 @@ def cmd_map_import_kapture(args) -> int:
     from .executors import executor_options
     from .formats.kapture import read_kapture, resolve_kapture_dir
     from .map import check_can_save
+    from .map.model import check_not_degenerate
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     folder = resolve_kapture_dir(args.kapture, "mapping")
@@ -143,6 +153,7 @@ def cmd_map_import_kapture(args) -> int:
         images, load_profile(args.profile), units="metres", retrieval=not args.no_retrieval, work_dir=args.work, **executor_options(args)
     )
     built.metadata["source"] = {"kapture": str(folder)}
+    check_not_degenerate(built, args.out)  # no build writes an empty or degenerate map (issue 28)
     built.save(args.out)
     _print_build_stats(stats, args.out)
     return 0

@@ -7,6 +7,7 @@ which needs the local features for it.
 from __future__ import annotations
 
 import os
+import stat
 
 import cv2
 import numpy as np
@@ -138,7 +139,12 @@ def read_image(path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     (``cv2.imread`` segfaults on a file name that is not valid UTF-8). The size in the header is
     checked against ``max_pixels`` before anything is decoded."""
     try:
-        size = os.path.getsize(path)
+        info = os.stat(path)
+        if stat.S_ISDIR(info.st_mode):
+            raise IsADirectoryError(path)
+        if not stat.S_ISREG(info.st_mode):  # a FIFO or a device would block the read forever
+            raise ValueError(f"{path}: cannot read image (not a regular file: a FIFO, socket or device)")
+        size = info.st_size
         if size > MAX_IMAGE_FILE_BYTES:
             raise ValueError(f"{path}: file is {size} bytes, more than an image may be ({MAX_IMAGE_FILE_BYTES})")
         data = np.fromfile(path, dtype=np.uint8)

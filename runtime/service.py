@@ -308,6 +308,10 @@ class Service:
                 f"stopped after {self.frames} frames ({self.localized} localized, {self.dropped} dropped, "
                 f"{self.failed_frames} bad, {self.io_errors} I/O errors, {self.undelivered} records not delivered)"
             )
+        failure = getattr(self.source, "failure", None)
+        if failure and not self.stopping:  # a source that broke is a failed run, not a finished one
+            log.error(f"the source failed ({failure}); exit status 1")
+            return 1
         return 0
 
 

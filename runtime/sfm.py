@@ -982,6 +982,7 @@ def model_out_path(out, index: int) -> Path:
 def cmd_build_sfm(args) -> int:
     from .config import load_profile
     from .map import check_can_save
+    from .map.model import check_not_degenerate
     from .sources import camera_from_args
 
     _check_arguments(args)
@@ -1023,6 +1024,7 @@ def cmd_build_sfm(args) -> int:
     for index, model in enumerate(models):
         path = model_out_path(args.out, index)
         check_can_save(path)
+        check_not_degenerate(model.map, path)  # no build writes an empty or degenerate map (issue 28)
         if bag_source is not None:
             model.map.metadata["source"] = bag_source
         model.map.save(path)

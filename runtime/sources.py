@@ -28,6 +28,7 @@ import errno
 import os
 import re
 import shutil
+import stat
 import threading
 import time
 from dataclasses import dataclass
@@ -184,6 +185,7 @@ class StreamSource:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.status = "starting"
+        self.failure: str | None = None  # why the capture stopped before the source's end
         self.delivered = 0
         self.max_pixels = DEFAULT_MAX_IMAGE_PIXELS  # features.max_image_pixels: checked on every frame
 
@@ -197,6 +199,7 @@ class StreamSource:
             self._capture()
         except Exception as error:  # the capture thread must not die silently
             self.status = f"capture failed: {type(error).__name__}: {error}"
+            self.failure = self.status  # the service exits non-zero: systemd must see a failed source
             log.error(f"source: {self.status}")
         finally:
             self.slot.close()
@@ -596,6 +599,8 @@ class FolderSource:
 
 # --- --source ------------------------------------------------------------------------------------
 _SEQUENCE = re.compile(r"%0?(\d*)d")
+#: the widest %0Nd an image sequence may have (a 64-bit frame number has 20 digits)
+MAX_SEQUENCE_DIGITS = 20
 
 
 def _sequence_paths(pattern: str) -> list[Path]:
@@ -605,6 +610,8 @@ def _sequence_paths(pattern: str) -> list[Path]:
     if match is None or len(_SEQUENCE.findall(path.name)) != 1:
         raise SourceError(f"{pattern}: an image sequence needs one %d or %0Nd in the file name")
     width = match.group(1)
+    if width and not 1 <= int(width) <= MAX_SEQUENCE_DIGITS:
+        raise SourceError(f"{pattern}: %0{width}d: the number's width must be 1 to {MAX_SEQUENCE_DIGITS} digits")
     digits = rf"\d{{{int(width)}}}" if width else r"\d+"
     regex = re.compile(re.escape(path.name[: match.start()]) + f"({digits})" + re.escape(path.name[match.end() :]) + "$")
     folder = path.parent
@@ -615,9 +622,24 @@ def _sequence_paths(pattern: str) -> list[Path]:
         m = regex.match(entry.name)
         if m:
             found.append((int(m.group(1)), entry))
+    found = [(number, entry) for number, entry in found if _regular(entry)]
     if not found:
         raise SourceError(f"{pattern}: no file matches")
     return [p for _, p in sorted(found)]
+
+
+def _regular(path: Path) -> bool:
+    """Whether a played frame is a regular file (links followed): a FIFO, a socket or a device
+    would block the capture thread on open, so it is skipped with a warning."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return True  # gone or unreadable: read_image reports it as that frame's error
+    if stat.S_ISREG(mode):
+        return True
+    if not stat.S_ISDIR(mode):
+        log.warning(f"{path}: not a regular file (a FIFO, socket or device); skipped")
+    return False
 
 
 def open_source(
@@ -650,7 +672,7 @@ def open_source(
     if "%" in path.name:
         return ImageSequenceSource(_sequence_paths(spec), 10.0 if rate is None else rate, loop, max_pixels)
     if path.is_dir():
-        images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+        images = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".") and _regular(p))
         if not images:
             raise SourceError(f"{path}: no images in this folder ({', '.join(sorted(IMAGE_SUFFIXES))})")
         return ImageSequenceSource(images, 10.0 if rate is None else rate, loop, max_pixels)

@@ -310,6 +310,19 @@ def info_matrices(info) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return get("k").reshape(3, 3), get("d").reshape(-1), get("r").reshape(3, 3), get("p").reshape(3, 4)
 
 
+#: the largest distortion coefficient a camera_info may have: real lenses (plumb_bob, rational,
+#: fisheye) stay within a few units; 1e3 and more is a broken calibration or a hostile message
+MAX_DISTORTION_COEFFICIENT = 1000.0
+#: the least share of the undistorted image whose pixels come from inside the camera's image
+MIN_UNDISTORTED_COVERAGE = 0.5
+
+
+def _map_coverage(map_xy: np.ndarray, width: int, height: int) -> float:
+    """The share of an undistortion map's pixels (CV_16SC2: x, y) that sample inside the image."""
+    x, y = map_xy[..., 0], map_xy[..., 1]
+    return float(np.mean((x >= 0) & (x < width) & (y >= 0) & (y < height)))
+
+
 def undistorter_from_camera_info(info, where: str) -> Undistorter:
     """The undistortion of a ``sensor_msgs/CameraInfo``; an error names the topic and the problem."""
     width, height = int(info.width), int(info.height)
@@ -320,6 +333,14 @@ def undistorter_from_camera_info(info, where: str) -> Undistorter:
     model = str(info.distortion_model)
     if width <= 0 or height <= 0:
         raise BagError(f"{where}: camera_info has no image size ({width}x{height})")
+    for name, matrix in (("K", K), ("D", D), ("R", R), ("P", P)):
+        if not np.isfinite(matrix).all():
+            raise BagError(f"{where}: camera_info {name} is not finite: {matrix.tolist()}; refused (a NaN camera is no camera)")
+    if D.size and np.abs(D).max() > MAX_DISTORTION_COEFFICIENT:
+        raise BagError(
+            f"{where}: camera_info distortion coefficient {float(D[np.abs(D).argmax()]):g} is absurd "
+            f"(|D| <= {MAX_DISTORTION_COEFFICIENT:g} for a real lens); refused"
+        )
     if not (K[0, 0] > 0 and K[1, 1] > 0) or abs(K[0, 1]) > 1e-9 or np.any(K[2] != [0, 0, 1]):
         raise BagError(f"{where}: camera_info K is not [[fx 0 cx] [0 fy cy] [0 0 1]] with fx, fy > 0: {K.tolist()}")
     if int(getattr(info, "binning_x", 0)) > 1 or int(getattr(info, "binning_y", 0)) > 1:
@@ -338,6 +359,12 @@ def undistorter_from_camera_info(info, where: str) -> Undistorter:
             maps = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), new_K, (width, height), cv2.CV_16SC2)
         else:
             maps = cv2.initUndistortRectifyMap(K, D, None, new_K, (width, height), cv2.CV_16SC2)
+        coverage = _map_coverage(maps[0], width, height)
+        if coverage < MIN_UNDISTORTED_COVERAGE:
+            raise BagError(
+                f"{where}: camera_info distortion {model} {D.tolist()} maps {100 * coverage:.0f}% of the undistorted image inside "
+                f"the camera's (at least {100 * MIN_UNDISTORTED_COVERAGE:.0f}% for a real lens); refused as absurd"
+            )
     else:
         new_K = K
     # ROS (OpenCV) pixel centres: the top-left pixel's at 0; hierloc's (COLMAP's) at 0.5.
@@ -431,11 +458,19 @@ class TfTree:
         self.static: dict[str, np.ndarray] = {}
         self.dynamic: dict[str, PoseTrack] = {}
 
-    def add(self, message, static: bool) -> None:
+    def add(self, message, static: bool, where: str = "") -> None:
         for transform in message.transforms:
             parent, child = frame_name(transform.header.frame_id), frame_name(transform.child_frame_id)
             if not parent or not child or parent == child:
                 continue
+            if static:  # a fixed edge: a non-finite one would make every pose through it NaN
+                t, q = transform.transform.translation, transform.transform.rotation
+                values = np.array([t.x, t.y, t.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+                if not np.isfinite(values).all() or np.linalg.norm(values[3:]) < 1e-9:
+                    raise BagError(
+                        f"{where}/tf_static {parent} -> {child}: the transform is not finite (translation {values[:3].tolist()}, "
+                        f"rotation xyzw {values[3:].tolist()}); refused: every pose through it would be wrong"
+                    )
             self.parent.setdefault(child, parent)
             if self.parent[child] != parent:
                 continue  # tf allows one parent per frame; a second is a publisher's mistake: the first stands
@@ -569,7 +604,7 @@ class PoseSource:
             if not present:
                 raise BagError(f"{where}: --poses {spec}: the bag has no /tf or /tf_static topic (topics: {', '.join(sorted(bag.topics))})")
             for message in bag.messages(present):
-                self.tree.add(message.data, static=message.topic == "/tf_static")
+                self.tree.add(message.data, static=message.topic == "/tf_static", where=f"{where}: ")
             self.tree.check(spec.parent, spec.child, f"{where}: --poses {spec}")
             if "optical" not in spec.child:
                 log.warning(
@@ -702,6 +737,11 @@ class BagFrames:
                 current = self._undistorter(message.data)
                 continue
             stamp = stamp_ns(message.data.header)
+            if previous is not None and stamp == previous:
+                raise BagError(
+                    f"{self.bag.path}: {self.image_topic}: message {index} has the header stamp {stamp / 1e9:.9f} s of the image "
+                    "before it (duplicate stamps: a frame recorded twice, or a driver that does not stamp); refused"
+                )
             if previous is not None and stamp < previous:
                 raise BagError(
                     f"{self.bag.path}: {self.image_topic}: message {index} has header stamp {stamp / 1e9:.9f} s, "

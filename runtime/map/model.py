@@ -317,6 +317,32 @@ def verify_map(path: str | os.PathLike) -> Map:
     return Map.load(path, verify=True, strict=True)
 
 
+#: the least a map must hold to localize anything: two keyframes, and more 3D points than a pose
+#: needs inliers (the profiles' localizer.min_inliers is 12); fewer is an empty or degenerate map
+MIN_MAP_KEYFRAMES = 2
+MIN_MAP_POINTS = 20
+
+
+def degenerate_problem(m: Map) -> str:
+    """Why a map cannot localize anything ("" when it can): too few keyframes or points, or no
+    keyframe that sees enough points for a pose. No build writes such a map; ``map verify`` says so."""
+    if m.num_keyframes < MIN_MAP_KEYFRAMES:
+        return f"{m.num_keyframes} keyframe(s); a map needs at least {MIN_MAP_KEYFRAMES}"
+    if m.num_points < MIN_MAP_POINTS:
+        return f"{m.num_points} point(s); a map needs at least {MIN_MAP_POINTS} to localize (a pose needs 12 inliers)"
+    observed = np.diff(np.asarray(m.arrays["keyframe_obs_indptr"]))  # points each keyframe sees
+    if not len(observed) or observed.max() < 12:
+        return f"no keyframe sees 12 points or more (the most: {int(observed.max()) if len(observed) else 0}); no query could be localized"
+    return ""
+
+
+def check_not_degenerate(m: Map, where) -> None:
+    """Refuse (:class:`MapError`) to write or pass an empty or degenerate map (:func:`degenerate_problem`)."""
+    problem = degenerate_problem(m)
+    if problem:
+        raise MapError(f"{where}: degenerate map: {problem}; not written")
+
+
 def _indptr(rows: np.ndarray, num_rows: int) -> np.ndarray:
     if len(rows) and (rows.min() < 0 or rows.max() >= num_rows):
         raise MapError(f"observation index outside 0..{num_rows - 1}")
