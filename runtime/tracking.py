@@ -244,6 +244,7 @@ class Tracker:
     def reset(self) -> None:
         self.motion = MotionModel()
         self.chain: list[StampedPose] = []  # relocalized poses not confirmed yet, oldest first
+        self.chain_evidence: list[ChainEvidence] = []  # per chain pose: what confirms it (chain_confirms)
         self.inlier_ids: np.ndarray | None = None  # of the last consistent pose
         self.without_consistent = 0  # frames since the last consistent pose
         self.since_retrieval = 0  # frames since the network last ran
@@ -384,20 +385,22 @@ class Tracker:
                 if not consistent:
                     log.debug("frame at %.3f s: %s", stamp, why)
             if consistent:
-                self.chain = []
+                self.chain, self.chain_evidence = [], []
                 self.motion.add(pose)
             else:
                 chained = self._odometry_prediction(self.chain[-1], stamp) if self.chain else None
+                evidence = ChainEvidence.of(result)
                 if self.chain and agrees(pose.world_from_camera, stamp, self.chain[-2:], config, chained)[0]:
                     self.chain.append(pose)
+                    self.chain_evidence.append(evidence)
                 else:
-                    self.chain = [pose]
-                if len(self.chain) >= config.confirm:
+                    self.chain, self.chain_evidence = [pose], [evidence]
+                if len(self.chain) >= config.confirm and chain_confirms(self.chain_evidence[-config.confirm :], config):
                     consistent = True
                     self.motion.clear()
                     for confirmed in self.chain[-2:]:
                         self.motion.add(confirmed)
-                    self.chain = []
+                    self.chain, self.chain_evidence = [], []
         if consistent:
             self.without_consistent = 0
             self.inlier_ids = None if result.inlier_point_ids is None else np.asarray(result.inlier_point_ids).copy()
@@ -417,6 +420,40 @@ class Tracker:
             result.tracking_state = "relocalizing"
         else:
             result.tracking_state = "lost"
+
+
+@dataclass
+class ChainEvidence:
+    """What a relocalized pose of a chain brings besides agreeing with its neighbours (issue 28):
+    its inlier count and inlier 3D points."""
+
+    inliers: int
+    points: np.ndarray
+
+    @classmethod
+    def of(cls, result) -> "ChainEvidence":
+        ids = getattr(result, "inlier_point_ids", None)
+        return cls(int(result.num_inliers), np.unique(np.asarray(ids if ids is not None else [], np.int64)))
+
+
+#: the share of the smaller inlier set two successive poses of a chain must have in common: the
+#: same camera a fraction of a second apart sees the same points; two wrong poses rarely do
+CHAIN_MIN_SHARED = 0.2
+
+
+def chain_confirms(evidence: list[ChainEvidence], config) -> bool:
+    """Whether ``stream.confirm`` poses that agree with each other also carry what a chain of wrong
+    relocalizations cannot easily give (issue 28: two wrong poses, 0.88 m off with 23 inliers,
+    agreed and were published ``consistent``): each with at least ``stream.min_inliers`` inliers
+    (as many as a pose must have to be tracked from), and each sharing at least
+    :data:`CHAIN_MIN_SHARED` of its inlier points with the pose before it (the same place seen)."""
+    if any(e.inliers < config.min_inliers for e in evidence):
+        return False
+    for previous, current in zip(evidence, evidence[1:]):
+        smaller = min(len(previous.points), len(current.points))
+        if smaller == 0 or len(np.intersect1d(previous.points, current.points, assume_unique=True)) < CHAIN_MIN_SHARED * smaller:
+            return False
+    return True
 
 
 #: a consistent pose farther than this from the truth is a wrong-but-consistent pose (issue 19)
