@@ -579,3 +579,31 @@ def test_odometry_datagrams_predict_the_stream(tmp_path):
     finally:
         odometry.close()
     assert not (tmp_path / "odom.sock").exists()
+
+
+def test_wrong_relocalizations_that_agree_do_not_confirm_a_chain():
+    """Issue 28 item 15: after a jump, relocalizations with few inliers (23: a wrong place) agree with
+    each other, but a chain is confirmed only by poses with stream.min_inliers inliers that share
+    inlier points (the same place seen): no wrong pose is published consistent."""
+    poses = _smooth(6) + [_pose(30.0 + 0.1 * i) for i in range(6)]
+    weak = {i: 23 for i in range(6, 12)}
+    tracker = Tracker(ScriptedLocalizer(poses, inliers=weak), _config(confirm=3, max_inconsistent=3, retrieval_every=0))
+    results = _run(tracker, 12)
+    assert [r.consistent for r in results[6:]] == [False] * 6
+    assert all(r.tracking_state == "relocalizing" for r in results[6:])
+    # strong poses that see disjoint points (each frame another place) do not confirm either
+    localizer = ScriptedLocalizer(poses)
+    original = localizer.localize
+
+    def elsewhere(frame, *args, **kwargs):
+        result = original(frame, *args, **kwargs)
+        if frame >= 6 and result.success:
+            result.inlier_point_ids = np.arange(1000 * frame, 1000 * frame + 20)
+        return result
+
+    localizer.localize = elsewhere
+    results = _run(Tracker(localizer, _config(confirm=3, max_inconsistent=3, retrieval_every=0)), 12)
+    assert not any(r.consistent for r in results[6:])
+    # the same chain with enough inliers and shared points is confirmed, as before
+    results = _run(Tracker(ScriptedLocalizer(poses), _config(confirm=3, max_inconsistent=3, retrieval_every=0)), 12)
+    assert [r.consistent for r in results[6:]] == [False, False, True, True, True, True]
