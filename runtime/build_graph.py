@@ -117,7 +117,7 @@ def result_complete(path: Path) -> bool:
                 return archive.testzip() is None and all(n.endswith(".npy") for n in archive.namelist())
         np.load(path, mmap_mode="r", allow_pickle=False)
         return True
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, RuntimeError):
+    except Exception:  # numpy's header parser raises what its tokenizer raises (TokenError, SyntaxError, ...)
         return False
 
 
@@ -133,7 +133,7 @@ def _load(path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as data:
             return {name: data[name] for name in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+    except Exception as error:  # whatever a damaged file makes numpy or zipfile raise: named, one line
         raise _damaged(path, error) from None
 
 
@@ -141,14 +141,14 @@ def _load_some(path, names) -> dict:
     try:
         with np.load(path, allow_pickle=False) as data:
             return {name: data[name] for name in names if name in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+    except Exception as error:  # whatever a damaged file makes numpy or zipfile raise: named, one line
         raise _damaged(path, error) from None
 
 
 def _load_array(path, mmap: bool = False) -> np.ndarray:
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as error:
+    except Exception as error:
         raise _damaged(path, error) from None
 
 
@@ -165,7 +165,7 @@ def tracks_complete(folder: Path) -> dict | None:
         lengths = {name: len(np.load(folder / f"{name}.npy", mmap_mode="r", allow_pickle=False)) for name in TRACK_ARRAYS}
     except FileNotFoundError:
         return None
-    except (OSError, ValueError, TypeError, KeyError, EOFError, AttributeError) as error:
+    except Exception as error:  # garbage JSON, a damaged .npy header: redone
         logger.warning("%s: damaged (%s); the tracks are computed again", folder, type(error).__name__)
         return None
     expected = {name: observations for name in TRACK_ARRAYS if name != "starts"} | {"starts": tracks + 1}

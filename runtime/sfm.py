@@ -36,7 +36,6 @@ import json
 import logging
 import os
 import shutil
-import zipfile
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -235,7 +234,7 @@ def _load_features(work: Path, index: int, name: str, digest: str) -> _ImageFeat
                 return None
             width, height = (int(v) for v in data["size"])
             keypoints, descriptors, sigmas = data["keypoints"], data["descriptors"], data["sigmas"]
-    except (OSError, ValueError, KeyError, EOFError, TypeError, zipfile.BadZipFile) as error:  # truncated, not a zip, a missing array
+    except Exception as error:  # truncated, not a zip, a missing array, a damaged .npy header
         logger.warning("%s: damaged (%s); its features are computed again", path, type(error).__name__)
         return None
     if not (keypoints.ndim == 2 and keypoints.shape[1] == 2 and len(descriptors) == len(keypoints) == len(sigmas)):

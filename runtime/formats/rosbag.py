@@ -132,7 +132,7 @@ class Bag:
             self._scan = BagScan(self.path, self.kind, self.store)
             try:
                 topics = self._scan.topics()
-            except BagError as scan_error:
+            except Exception as scan_error:  # BagError, or a damaged record's bytes (UnicodeDecodeError, struct.error)
                 raise BagError(f"{self.path}: cannot read the bag ({error}; scanning it: {scan_error})") from None
             log.warning(f"{self.path}: the bag is not complete ({error}); reading what was written")
             return topics
@@ -160,8 +160,13 @@ class Bag:
         """Yield :class:`Message` of ``topics``, in log-time order, one at a time."""
         wanted = set(topics)
         if self._scan is not None:
-            for topic, msgtype, stamp, raw in self._scan.messages(wanted):
-                yield Message(topic, msgtype, stamp, self._deserialize(raw, msgtype))
+            try:
+                for topic, msgtype, stamp, raw in self._scan.messages(wanted):
+                    yield Message(topic, msgtype, stamp, self._deserialize(raw, msgtype))
+            except BagError:
+                raise
+            except Exception as error:  # a damaged record the scanner trips on: named, one line
+                raise BagError(f"{self.path}: cannot read a record ({type(error).__name__}: {error})") from None
             if self._scan.stopped and self._scan.stopped != self.truncated:
                 log.warning(f"{self.path}: {self._scan.stopped}")
             self.truncated = self._scan.stopped or self.truncated

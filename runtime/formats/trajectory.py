@@ -74,10 +74,12 @@ def read_kitti_trajectory(path: str | os.PathLike) -> list[np.ndarray]:
         T = np.eye(4)
         T[:3] = values.reshape(3, 4)
         R = T[:3, :3]
-        off = float(np.abs(R.T @ R - np.eye(3)).max())
-        if off > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+        with np.errstate(over="ignore", invalid="ignore"):  # 1e308 entries: refused below, not warned about
+            off = float(np.abs(R.T @ R - np.eye(3)).max())
+            determinant = float(np.linalg.det(R))
+        if not off <= ROTATION_TOLERANCE or not determinant > 0:
             raise ValueError(
-                f"{path}:{number}: the 3x3 part is not a rotation (|R^T R - I| = {off:.2g} > {ROTATION_TOLERANCE:g}, det {np.linalg.det(R):.4f})"
+                f"{path}:{number}: the 3x3 part is not a rotation (|R^T R - I| = {off:.2g} > {ROTATION_TOLERANCE:g}, det {determinant:.4f})"
             )
         poses.append(T)
     if not poses:
