@@ -71,9 +71,8 @@ def load_inputs(args):
     from .config import load_profile
     from .formats.queries import load_dataset_queries, load_queries_gt
     from .images import read_image
-    from .map import Map
-
     from .inputs import inside_folder
+    from .map import Map
 
     check_data_outputs(args)
     profile = load_profile(args.profile)
@@ -97,7 +96,9 @@ def check_data_outputs(args) -> None:
     frames = getattr(args, "frames", None)
     if frames is not None:
         check_number(frames, "--frames", 0, MAX_CALIBRATION_FRAMES)
-    outputs = [(name, Path(value)) for name, value in (("--out", getattr(args, "out", None)), ("--report", getattr(args, "report", None))) if value]
+    outputs = [
+        (name, Path(value)) for name, value in (("--out", getattr(args, "out", None)), ("--report", getattr(args, "report", None))) if value
+    ]
     read = argument_paths(args, ("--map", "--images", "--queries", "--gt", "--profile", "--device"))
     check_outputs(outputs, read, open_folders=("--images",))
 

@@ -144,7 +144,10 @@ def read_calibration(path: str | os.PathLike, error=ValueError) -> Camera:
         )
     distortion = np.concatenate([distortion, np.zeros(4)])[:4]
     if np.abs(distortion).max() > MAX_DISTORTION_COEFFICIENT:  # a broken calibration: refused where it enters
-        raise error(f"{where}: distortion_coefficients {distortion.tolist()}: absurd (|k1 k2 p1 p2| <= {MAX_DISTORTION_COEFFICIENT:g} for a real lens)")
+        raise error(
+            f"{where}: distortion_coefficients {distortion.tolist()}: absurd "
+            f"(|k1 k2 p1 p2| <= {MAX_DISTORTION_COEFFICIENT:g} for a real lens)"
+        )
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     # OpenCV's principal point puts the top-left pixel's centre at (0, 0); hierloc's at (0.5, 0.5).
     params = (float(fx), float(fy), float(cx) + 0.5, float(cy) + 0.5)

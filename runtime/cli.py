@@ -34,7 +34,6 @@ def cmd_map_info(args) -> int:
 
 def cmd_map_verify(args) -> int:
     from .map import verify_map
-
     from .map.model import degenerate_problem
 
     m = verify_map(args.map)

@@ -441,7 +441,9 @@ class RayExecutor(Executor):
                     ray.init(num_cpus=self.workers, **options)
             except (ConnectionError, RuntimeError, ValueError, TimeoutError) as error:
                 where = f"--ray-address {address}" if address else "--executor ray (a local Ray)"
-                raise ValueError(f"{where}: Ray did not start: {str(error).splitlines()[0] if str(error) else type(error).__name__}") from None
+                raise ValueError(
+                    f"{where}: Ray did not start: {str(error).splitlines()[0] if str(error) else type(error).__name__}"
+                ) from None
             self._started = True
         if address:
             self.workers = int(ray.cluster_resources().get("CPU", self.workers))
@@ -498,7 +500,9 @@ def check_ray_address(address: str, timeout_s: float | None = None) -> None:
     except socket.timeout:
         raise ValueError(f"--ray-address {address}: no answer within {timeout_s:g} s; is the Ray cluster running and reachable?") from None
     except OSError as error:
-        raise ValueError(f"--ray-address {address}: cannot connect ({error.strerror or error}); is the Ray cluster running there?") from None
+        raise ValueError(
+            f"--ray-address {address}: cannot connect ({error.strerror or error}); is the Ray cluster running there?"
+        ) from None
 
 
 def _ray_call(name, fn, args, fault_spec):

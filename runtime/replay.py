@@ -177,7 +177,11 @@ def replay(
     if prior == "oracle" and gt is None:
         raise ValueError("the oracle prior needs ground truth (--gt queries_gt.txt)")
     read = [p for p in (queries_arg, gt_arg) if isinstance(p, (str, os.PathLike))]
-    read += [(f"--{k}", Path(v)) for k, v in (("profile", profile_arg), ("device", device)) if isinstance(v, (str, os.PathLike)) and os.path.isfile(v)]
+    read += [
+        (f"--{k}", Path(v))
+        for k, v in (("profile", profile_arg), ("device", device))
+        if isinstance(v, (str, os.PathLike)) and os.path.isfile(v)
+    ]
     check_replay_outputs(out_path, report_path, map, images_dir, read)
     if localizer is None:
         if not isinstance(map, Map):

@@ -8,7 +8,6 @@ import json
 
 import numpy as np
 import pytest
-
 from helpers import BagWriter, small_map, texture
 
 S = 10**9
