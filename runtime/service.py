@@ -389,17 +389,27 @@ def serve(args) -> int:
     return service.run(args.max_frames, args.idle_exit)
 
 
+#: the bounds of serve's numbers: a drop folder looked at least hourly, an idle exit within 30
+#: days, 10^12 frames (years at 10 kHz), a played rate up to 10 kHz, a frame budget up to a minute
+MAX_POLL_S = 3600.0
+MAX_WAIT_S = 30 * 86400.0
+MAX_FRAMES = 10**12
+MAX_RATE_HZ = 10_000.0
+MAX_BUDGET_MS = 60_000.0
+
+
 def check_serve_arguments(args, specs: list[str]) -> None:
     """Every number in range and every output usable, before anything loads (:mod:`hierloc.inputs`)."""
     from .inputs import argument_paths, check_number, check_outputs, source_path, writable_file_problem
 
-    check_number(args.poll, "--poll", 0, strict=True)
-    check_number(args.idle_exit, "--idle-exit", 0)
-    check_number(args.max_frames, "--max-frames", 0)
+    # every count and time bounded, the bound in the message (issue 28)
+    check_number(args.poll, "--poll", 0, MAX_POLL_S, strict=True)
+    check_number(args.idle_exit, "--idle-exit", 0, MAX_WAIT_S)
+    check_number(args.max_frames, "--max-frames", 0, MAX_FRAMES)
     if args.rate is not None:
-        check_number(args.rate, "--rate", 0)
+        check_number(args.rate, "--rate", 0, MAX_RATE_HZ)
     if getattr(args, "budget", None) is not None:
-        check_number(args.budget, "--budget", 0, strict=True)
+        check_number(args.budget, "--budget", 0, MAX_BUDGET_MS, strict=True)
     files = [(f"--output {spec}", Path(spec.partition(":")[2])) for spec in specs if spec.partition(":")[0] in ("jsonl", "unix")]
     if args.latest:
         problem = writable_file_problem(Path(args.latest))

@@ -436,3 +436,33 @@ def test_absurd_sequence_width_refused(tmp_path):
     for width in ("99999999999999999999", "21", "00"):
         with pytest.raises(SourceError, match="the number's width must be 1 to 20 digits"):
             open_source(str(tmp_path / "frames" / f"%0{width}d.png"))
+
+
+def test_counts_and_times_are_bounded_with_the_bound_in_the_message(tmp_path, bag_and_map, run_hierloc):
+    bag, map_path = bag_and_map
+    serve = ["serve", "--map", map_path, "--source", f"bag:{bag}?topic={TOPIC}", "--out", tmp_path / "p.jsonl"]
+    for flag, value, bound in [
+        ("--poll", "1e9", "<= 3600"),
+        ("--idle-exit", "1e12", "<= 2.592e+06"),
+        ("--max-frames", "10000000000000", "<= 1e+12"),
+        ("--rate", "1e7", "<= 10000"),
+        ("--budget", "1e9", "<= 60000"),
+    ]:
+        status, _, stderr = run_hierloc(*serve, flag, value)
+        assert status == 2 and f"{flag} must be {bound}" in stderr, (flag, stderr)
+    status, _, stderr = run_hierloc(
+        "replay",
+        "--map",
+        map_path,
+        "--bag",
+        bag,
+        "--image-topic",
+        TOPIC,
+        "--gt",
+        "tf:map:cam",
+        "--max-pose-gap",
+        "1e9",
+        "--out",
+        tmp_path / "p.jsonl",
+    )
+    assert status == 2 and "--max-pose-gap must be > 0 and <= 60 seconds" in stderr

@@ -591,13 +591,17 @@ def parse_extrinsics(text: str | None) -> np.ndarray | None:
     return _matrix(np.concatenate([values[:3], q]))
 
 
+#: the longest gap poses are interpolated across: beyond a minute an interpolation is a guess
+MAX_POSE_GAP_S = 60.0
+
+
 class PoseSource:
     """The poses of a bag per :class:`PoseSpec`, read in one pass over the pose topics only:
     ``world_from_camera(stamp_ns)`` -> (4x4 or None, why not)."""
 
     def __init__(self, bag: Bag, spec: PoseSpec, max_gap_s: float = DEFAULT_MAX_POSE_GAP_S, extrinsics: np.ndarray | None = None):
-        if not (max_gap_s > 0 and np.isfinite(max_gap_s)):
-            raise BagError(f"--max-pose-gap must be > 0 seconds, got {max_gap_s}")
+        if not (0 < max_gap_s <= MAX_POSE_GAP_S):
+            raise BagError(f"--max-pose-gap must be > 0 and <= {MAX_POSE_GAP_S:g} seconds, got {max_gap_s}")
         self.spec, self.max_gap_s = spec, float(max_gap_s)
         self.body_from_camera = extrinsics
         self.tree = TfTree() if spec.kind == "tf" else None

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..geometry import rotmat_to_qvec
 from ..images import IMAGE_SUFFIXES
-from .rosbag import DEFAULT_MAX_POSE_GAP_S, PoseTrack
+from .rosbag import DEFAULT_MAX_POSE_GAP_S, MAX_POSE_GAP_S, PoseTrack
 from .tum import read_tum_lines
 
 FORMATS = ("tum", "kitti")
@@ -148,6 +148,8 @@ def trajectory_frames(
         raise ValueError(f"{images_dir}: image folder not found")
     if fmt not in FORMATS:
         raise ValueError(f"--trajectory-format {fmt!r}: use one of {', '.join(FORMATS)}")
+    if not 0 < max_pose_gap <= MAX_POSE_GAP_S:
+        raise ValueError(f"--max-pose-gap must be > 0 and <= {MAX_POSE_GAP_S:g} seconds, got {max_pose_gap}")
     if fmt == "kitti":
         if image_list is not None:
             raise ValueError("--image-list is for TUM trajectories (KITTI pairs poses with images in name order)")
