@@ -75,6 +75,9 @@ def cmd_map_build(args) -> int:
     from .map import check_can_save
     from .map.model import check_not_degenerate
 
+    from .inputs import check_map_verb_outputs
+
+    check_map_verb_outputs(args)  # --out and --work against every input, before any work (issue 28)
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
         from .sfm import cmd_build_sfm
 
@@ -117,10 +120,12 @@ def _build_profile(args):
 def cmd_map_import_colmap(args) -> int:
     from .executors import executor_options
     from .import_colmap import import_colmap
+    from .inputs import check_map_verb_outputs
     from .map import check_can_save
     from .map.model import check_not_degenerate
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
+    check_map_verb_outputs(args)
     built, stats = import_colmap(
         args.sparse,
         args.database,
@@ -142,10 +147,12 @@ def cmd_map_import_kapture(args) -> int:
     from .config import load_profile
     from .executors import executor_options
     from .formats.kapture import read_kapture, resolve_kapture_dir
+    from .inputs import check_map_verb_outputs
     from .map import check_can_save
     from .map.model import check_not_degenerate
 
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
+    check_map_verb_outputs(args)
     folder = resolve_kapture_dir(args.kapture, "mapping")
     images = read_kapture(folder)
     built, stats = build_map(

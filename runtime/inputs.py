@@ -383,6 +383,24 @@ def source_path(spec: str | None) -> Path | None:
     return Path(spec) if os.path.exists(spec) else None
 
 
+#: what a map verb reads, by argument (the ones a verb does not have are skipped)
+MAP_VERB_INPUTS = (
+    "--images", "--colmap", "--bag", "--trajectory", "--image-list", "--calibration", "--align", "--extrinsics",
+    "--profile", "--sparse", "--database", "--kapture",
+)  # fmt: skip
+
+
+def check_map_verb_outputs(args) -> None:
+    """``map build`` / ``import-*``: the map (``--out``) and the work folder (``--work``; ``--sfm``'s
+    default ``OUT.sfm``) against every input and each other, before any work (issue 28)."""
+    out = Path(args.out)
+    work = getattr(args, "work", None)
+    if work is None and getattr(args, "sfm", False):
+        work = out.parent / f"{out.name}.sfm"
+    outputs = [("--out", out)] + ([("--work", Path(work))] if work is not None else [])
+    check_outputs(outputs, argument_paths(args, MAP_VERB_INPUTS), open_folders=("--images",))
+
+
 def argument_paths(args, names: tuple[str, ...]) -> list[tuple[str, Path]]:
     """``[("--name", Path)]`` of the arguments in ``names`` that are given and name a file or folder
     (a profile or device name such as ``default`` is not a path)."""

@@ -466,3 +466,28 @@ def test_counts_and_times_are_bounded_with_the_bound_in_the_message(tmp_path, ba
         tmp_path / "p.jsonl",
     )
     assert status == 2 and "--max-pose-gap must be > 0 and <= 60 seconds" in stderr
+
+
+def test_map_build_refuses_out_or_work_onto_its_inputs(tmp_path, run_hierloc):
+    images = _texture_folder(tmp_path / "images")
+    trajectory = tmp_path / "t.tum"
+    trajectory.write_text("1.0 0 0 0 0 0 0 1\n2.0 1 0 0 0 0 0 1\n")
+    common = [
+        "map",
+        "build",
+        "--images",
+        images,
+        "--trajectory",
+        trajectory,
+        "--trajectory-format",
+        "tum",
+        "--camera",
+        "PINHOLE 64 48 50 50 32 24",
+    ]
+    status, _, stderr = run_hierloc(*common, "--out", tmp_path / "m", "--work", trajectory)
+    assert status == 2 and "--work" in stderr and "the same file as --trajectory" in stderr
+    status, _, stderr = run_hierloc(*common, "--out", tmp_path / "m", "--work", tmp_path / "m" / "work")
+    assert status == 2 and "one inside the other" in stderr
+    status, _, stderr = run_hierloc(*common, "--out", tmp_path)
+    assert status == 2 and "holds --images" in stderr or "not a hierloc map" in stderr
+    assert trajectory.read_text().startswith("1.0")
