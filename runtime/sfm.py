@@ -997,6 +997,8 @@ def cmd_build_sfm(args) -> int:
             raise SfmError("--bag ... --sfm: give --image-topic, and neither --images nor --poses (the poses are what SfM finds)")
         claim_work_dir(Path(args.work or default_work_dir(args.out)))  # before a bag image is written there
         images = Path(args.work or default_work_dir(args.out)) / "images"
+        if images.is_dir() and not args.resume:  # an earlier bag's images would join this one's
+            shutil.rmtree(images)
         profile = load_profile(args.profile)
         _, camera, bag_source = write_bag_images(
             args.bag, args.image_topic, images, args.sfm_every, args.camera_info_topic, camera, profile.features.max_image_pixels
