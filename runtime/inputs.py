@@ -393,6 +393,10 @@ MAP_VERB_INPUTS = (
 def check_map_verb_outputs(args) -> None:
     """``map build`` / ``import-*``: the map (``--out``) and the work folder (``--work``; ``--sfm``'s
     default ``OUT.sfm``) against every input and each other, before any work (issue 28)."""
+    if hasattr(args, "executor"):  # the flags' own ranges come first (--workers 0 is a flag's problem)
+        from .executors import check_options
+
+        check_options(args.executor, args.workers, args.ray_address)
     out = Path(args.out)
     work = getattr(args, "work", None)
     if work is None and getattr(args, "sfm", False):

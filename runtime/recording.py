@@ -229,17 +229,9 @@ def replay_bag(
     from .map import Map
     from .metrics import build_report
     from .priors import oracle_prior_frames
-    from .replay import budget_report, check_replay_outputs, replay_profile
+    from .replay import budget_report, replay_profile
 
-    # every output against every input and each other, before the bag is opened (issue 28)
-    check_replay_outputs(
-        Path(out_path),
-        report_path,
-        map,
-        None,
-        [("--bag", Path(bag))] + [(f"--{k}", Path(v)) for k, v in (("profile", profile), ("device", device)) if _is_path(v)],
-        [("--out-tum", out_tum), ("--out-bag", out_bag)],
-    )
+    _check_bag_replay_files(map, bag, out_path, report_path, out_tum, out_bag, profile, device)
     profile = replay_profile(profile, prior, budget_ms, device)
     prior = profile.localizer.prior
     bag = Bag(bag)
@@ -318,6 +310,14 @@ def replay_bag(
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
+
+
+def _check_bag_replay_files(map, bag, out_path, report_path, out_tum, out_bag, profile, device) -> None:
+    """Every output of a bag replay against every input and each other, before the bag is opened (issue 28)."""
+    from .replay import check_replay_outputs
+
+    read = [("--bag", Path(bag))] + [(f"--{k}", Path(v)) for k, v in (("profile", profile), ("device", device)) if _is_path(v)]
+    check_replay_outputs(Path(out_path), report_path, map, None, read, [("--out-tum", out_tum), ("--out-bag", out_bag)])
 
 
 def _is_path(value) -> bool:
