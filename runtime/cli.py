@@ -72,10 +72,9 @@ def _print_build_stats(stats: dict, out) -> None:
 def cmd_map_build(args) -> int:
     from .build import build_map_from_colmap
     from .executors import executor_options
+    from .inputs import check_map_verb_outputs
     from .map import check_can_save
     from .map.model import check_not_degenerate
-
-    from .inputs import check_map_verb_outputs
 
     check_map_verb_outputs(args)  # --out and --work against every input, before any work (issue 28)
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
