@@ -56,6 +56,14 @@ def cmd_map_upgrade(args) -> int:
     return 0
 
 
+def cmd_map_view(args) -> int:
+    from .view import write_map_view
+
+    shown = write_map_view(args.map, args.out, args.poses or (), args.truth, args.max_points, args.color_by)
+    print(json.dumps(shown, indent=2))
+    return 0
+
+
 def _print_build_stats(stats: dict, out) -> None:
     """A built map's summary: the command's output (stdout)."""
     print(f"map written to {out}")
@@ -75,12 +83,14 @@ def cmd_map_build(args) -> int:
     from .inputs import check_map_verb_outputs
     from .map import check_can_save
     from .map.model import check_not_degenerate
+    from .options import map_build_mode, refuse_unread
 
+    refuse_unread(args, "map build", map_build_mode(args))
     check_map_verb_outputs(args)  # --out and --work against every input, before any work (issue 28)
     if args.sfm:  # no poses: structure from motion (hierloc.sfm, extra [sfm])
         from .sfm import cmd_build_sfm
 
-        return cmd_build_sfm(args)
+        return cmd_build_sfm(args, _build_profile(args))
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     if args.bag or args.trajectory:  # a recording (issue 20): keyframes chosen from the stream
         from .recording import build_from_args
@@ -176,22 +186,29 @@ def cmd_demo(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    from .options import refuse_unread
     from .replay import replay
 
+    refuse_unread(args, "replay", "--bag" if args.bag else "--images")
     if args.bag:  # a recording (issue 20)
         from .recording import replay_from_args
 
         return _print_replay_summary(replay_from_args(args))
     if not args.images:
-        raise ValueError("give --images DIR (with --queries or --camera), or --bag BAG --image-topic T")
-    if args.camera is not None and args.queries is not None:
-        raise ValueError("give --queries (a camera per query) or --camera (one for every image), not both")
+        raise ValueError("give --images DIR (with --queries, --camera or --calibration), or --bag BAG --image-topic T")
+    if (args.camera is not None or args.calibration is not None) and args.queries is not None:
+        raise ValueError("give --queries (a camera per query) or --camera / --calibration (one for every image), not both")
+    camera = args.camera
+    if args.calibration is not None:
+        from .sources import camera_from_args
+
+        camera = camera_from_args(args.camera, args.calibration)
     report = replay(
         args.map,
         args.images,
         args.out,
         queries=args.queries,
-        camera=args.camera,
+        camera=camera,
         gt=args.gt,
         prior=args.prior,
         profile=args.profile,
@@ -242,6 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_map_verbs(verbs)
     _add_run_verbs(verbs)
     _add_serve_verb(verbs)
+    from .options import record_defaults
+
+    record_defaults(parser)  # every option's default, so that a mode refuses the options it does not read
     return parser
 
 
@@ -327,6 +347,21 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("map")
     p.set_defaults(func=cmd_map_verify)
 
+    p = map_verbs.add_parser("view", help="one self-contained HTML file: the map's points, keyframes and pose records in 3D (extra [plot])")
+    p.add_argument("map")
+    p.add_argument(
+        "--poses",
+        action="extend",
+        nargs="+",
+        metavar="RECORDS.jsonl",
+        help="pose records (serve, replay, evaluate) to draw, one trajectory per file",
+    )
+    p.add_argument("--truth", default=None, help="queries_gt.txt: the truth of records that carry none (colours them by error)")
+    p.add_argument("--max-points", type=int, default=50_000, help="points drawn at most, an even subsample (default 50000)")
+    p.add_argument("--color-by", default="track-length", choices=["track-length", "height"], help="what colours the points")
+    p.add_argument("--out", required=True, help="VIEW.html to write")
+    p.set_defaults(func=cmd_map_view)
+
     p = map_verbs.add_parser("upgrade", help="re-save a map saved by an older hierloc in this hierloc's format version")
     p.add_argument("map")
     p.set_defaults(func=cmd_map_upgrade)
@@ -369,7 +404,11 @@ def _add_run_verbs(verbs) -> None:
     from .recording import add_bag_arguments
 
     add_bag_arguments(p, poses=False)
-    p.add_argument("--calibration", default=None, help="with --bag: OpenCV YAML calibration instead of the camera_info topic")
+    p.add_argument(
+        "--calibration",
+        default=None,
+        help="OpenCV or ROS YAML calibration: one camera for every image (with --bag: instead of camera_info)",
+    )
     p.add_argument("--out-bag", default=None, help="with --bag: write the poses into a new bag (.bag: ROS 1; else a ROS 2 folder, MCAP)")
     p.add_argument("--out-bag-tf", action="store_true", help="with --out-bag: also /tf, FRAME -> hierloc/camera_optical")
     p.add_argument(
@@ -417,9 +456,13 @@ def _add_serve_verb(verbs) -> None:
     )
     p.add_argument("--loop", action="store_true", help="play a video or image sequence again and again")
     p.add_argument(
-        "--output", action="append", default=None, metavar="SPEC", help="jsonl:PATH, unix:PATH, udp:HOST:PORT or stdout; repeatable"
+        "--output",
+        action="append",
+        default=None,
+        metavar="SPEC",
+        help="jsonl:PATH, unix:PATH, udp:HOST:PORT, foxglove:[HOST:]PORT (the live view, extra [live]) or stdout; repeatable",
     )
-    p.add_argument("--allow-remote", action="store_true", help="let udp: send to a non-loopback address")
+    p.add_argument("--allow-remote", action="store_true", help="let udp: send to, and foxglove: serve on, a non-loopback address")
     p.add_argument("--watch", default=None, help="drop folder (same as --source watch:DIR); write frames as dotfiles, then rename")
     p.add_argument("--out", default=None, help="poses.jsonl (same as --output jsonl:PATH)")
     p.add_argument("--latest", default=None, help="file replaced atomically with the newest record")

@@ -440,15 +440,27 @@ def test_absurd_sequence_width_refused(tmp_path):
 
 def test_counts_and_times_are_bounded_with_the_bound_in_the_message(tmp_path, bag_and_map, run_hierloc):
     bag, map_path = bag_and_map
-    serve = ["serve", "--map", map_path, "--source", f"bag:{bag}?topic={TOPIC}", "--out", tmp_path / "p.jsonl"]
-    for flag, value, bound in [
-        ("--poll", "1e9", "<= 3600"),
-        ("--idle-exit", "1e12", "<= 2.592e+06"),
-        ("--max-frames", "10000000000000", "<= 1e+12"),
-        ("--rate", "1e7", "<= 10000"),
-        ("--budget", "1e9", "<= 60000"),
+    (tmp_path / "drop").mkdir()
+    watch = [
+        "serve",
+        "--map",
+        map_path,
+        "--camera",
+        "PINHOLE 64 48 50 50 32 24",
+        "--watch",
+        tmp_path / "drop",
+        "--out",
+        tmp_path / "p.jsonl",
+    ]
+    played = ["serve", "--map", map_path, "--source", f"bag:{bag}?topic={TOPIC}", "--out", tmp_path / "p.jsonl"]
+    for command, flag, value, bound in [
+        (watch, "--poll", "1e9", "<= 3600"),
+        (watch, "--idle-exit", "1e12", "<= 2.592e+06"),
+        (watch, "--max-frames", "10000000000000", "<= 1e+12"),
+        (played, "--rate", "1e7", "<= 10000"),
+        (played, "--budget", "1e9", "<= 60000"),
     ]:
-        status, _, stderr = run_hierloc(*serve, flag, value)
+        status, _, stderr = run_hierloc(*command, flag, value)
         assert status == 2 and f"{flag} must be {bound}" in stderr, (flag, stderr)
     status, _, stderr = run_hierloc(
         "replay",
