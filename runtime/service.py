@@ -311,6 +311,10 @@ class Service:
                 f"stopped after {self.frames} frames ({self.localized} localized, {self.dropped} dropped, "
                 f"{self.failed_frames} bad, {self.io_errors} I/O errors, {self.undelivered} records not delivered)"
             )
+        failure = getattr(self.source, "failure", None)
+        if failure and not self.stopping:  # a source that broke is a failed run, not a finished one
+            log.error(f"the source failed ({failure}); exit status 1")
+            return 1
         return 0
 
 
@@ -388,17 +392,27 @@ def serve(args) -> int:
     return service.run(args.max_frames, args.idle_exit)
 
 
+#: the bounds of serve's numbers: a drop folder looked at least hourly, an idle exit within 30
+#: days, 10^12 frames (years at 10 kHz), a played rate up to 10 kHz, a frame budget up to a minute
+MAX_POLL_S = 3600.0
+MAX_WAIT_S = 30 * 86400.0
+MAX_FRAMES = 10**12
+MAX_RATE_HZ = 10_000.0
+MAX_BUDGET_MS = 60_000.0
+
+
 def check_serve_arguments(args, specs: list[str]) -> None:
     """Every number in range and every output usable, before anything loads (:mod:`hierloc.inputs`)."""
-    from .inputs import check_number, check_outputs, writable_file_problem
+    from .inputs import argument_paths, check_number, check_outputs, source_path, writable_file_problem
 
-    check_number(args.poll, "--poll", 0, strict=True)
-    check_number(args.idle_exit, "--idle-exit", 0)
-    check_number(args.max_frames, "--max-frames", 0)
+    # every count and time bounded, the bound in the message (issue 28)
+    check_number(args.poll, "--poll", 0, MAX_POLL_S, strict=True)
+    check_number(args.idle_exit, "--idle-exit", 0, MAX_WAIT_S)
+    check_number(args.max_frames, "--max-frames", 0, MAX_FRAMES)
     if args.rate is not None:
-        check_number(args.rate, "--rate", 0)
+        check_number(args.rate, "--rate", 0, MAX_RATE_HZ)
     if getattr(args, "budget", None) is not None:
-        check_number(args.budget, "--budget", 0, strict=True)
+        check_number(args.budget, "--budget", 0, MAX_BUDGET_MS, strict=True)
     if getattr(args, "allow_remote", False) and not any(spec.startswith("udp:") for spec in specs):
         raise ValueError("--allow-remote lets a udp: output send off this machine: give it with --output udp:HOST:PORT")
     files = [(f"--output {spec}", Path(spec.partition(":")[2])) for spec in specs if spec.partition(":")[0] in ("jsonl", "unix")]
@@ -407,18 +421,24 @@ def check_serve_arguments(args, specs: list[str]) -> None:
         if problem:
             raise ValueError(f"--latest {args.latest}: {problem}")
         files.append(("--latest", Path(args.latest)))
+    odometry = getattr(args, "odometry", None)
+    if odometry and odometry.startswith("unix:"):  # hierloc binds (and unlinks a stale socket at) this path
+        files.append(("--odometry", Path(odometry[5:])))
     source = getattr(args, "source", None)
     watch = getattr(args, "watch", None) or (source[6:] if source and source.startswith("watch:") else None)
+    source_file = None if watch else source_path(source)  # a bag (file or ROS 2 folder), a video, a frame folder
     read = (
         [("--map", Path(args.map))]
-        + ([("--source", Path(source))] if source and not watch and os.path.exists(source) else [])
-        + ([("--calibration", Path(args.calibration))] if getattr(args, "calibration", None) else [])
+        + ([("--source", source_file)] if source_file is not None else [])
+        + argument_paths(args, ("--calibration", "--profile", "--device"))
         + ([("--watch", Path(watch))] if watch else [])
     )
     if watch:  # the drop folder's own outputs: --done (a --done that is the folder itself would redo every frame forever)
         files.append(("--done", Path(args.done) if getattr(args, "done", None) else Path(watch) / "done"))
         files.append(("the rejected folder", Path(watch) / "rejected"))
-    check_outputs(files, read, replaced=("--latest",))
+    # a frame folder may receive an output (frames are found by suffix); a ROS 2 bag folder may not
+    open_folders = ("--watch",) + (() if (source or "").startswith("bag:") else ("--source",))
+    check_outputs(files, read, replaced=("--latest",), open_folders=open_folders)
 
 
 def _start_service(args) -> Service:
