@@ -716,15 +716,15 @@ def test_wrong_relocalizations_that_agree_do_not_confirm_a_chain():
     assert all(r.tracking_state == "relocalizing" for r in results[6:])
     # strong poses that see disjoint points (each frame another place) do not confirm either
     localizer = ScriptedLocalizer(poses)
-    original = localizer.localize
+    original = localizer.finish  # what the tracker's frame ends with (it composes front / search / finish)
 
-    def elsewhere(frame, *args, **kwargs):
-        result = original(frame, *args, **kwargs)
-        if frame >= 6 and result.success:
-            result.inlier_point_ids = np.arange(1000 * frame, 1000 * frame + 20)
+    def elsewhere(front, outcome):
+        result = original(front, outcome)
+        if front.frame >= 6 and result.success:
+            result.inlier_point_ids = np.arange(1000 * front.frame, 1000 * front.frame + 20)
         return result
 
-    localizer.localize = elsewhere
+    localizer.finish = elsewhere
     results = _run(Tracker(localizer, _config(confirm=3, max_inconsistent=3, retrieval_every=0)), 12)
     assert not any(r.consistent for r in results[6:])
     # the same chain with enough inliers and shared points is confirmed, as before
