@@ -251,9 +251,8 @@ def replay_bag(
     from .formats.rosbag import Bag, BagFrames, PoseSource, PoseSpec
     from .localizer import Localizer
     from .map import Map
-    from .metrics import build_report
     from .priors import oracle_prior_frames
-    from .replay import budget_report, replay_profile
+    from .replay import replay_profile
 
     _check_bag_replay_files(map, bag, out_path, report_path, out_tum, out_bag, profile, device)
     profile = replay_profile(profile, prior, budget_ms, device)
@@ -323,25 +322,7 @@ def replay_bag(
         writer.close()
     if not records:
         raise ValueError(f"{bag.path}: no image on {image_topic}")
-    report = build_report(records, with_ground_truth=truth_source is not None)
-    governor = localizer.profile.governor
-    report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))
-    report["source"] = {"bag": str(bag.path), "image_topic": image_topic, "gt": gt, "stamped": sum("stamp" in r for r in records)}
-    if truth_source is not None:
-        report["source"]["without_truth"] = sum(r.get("truth") is None for r in records)
-    if bag.truncated:
-        report["source"]["truncated"] = bag.truncated
-    if stream:
-        from .tracking import stream_summary
-
-        report["stream"] = stream_summary(records)
-    if writer is not None:
-        report["source"]["out_bag"] = str(out_bag)
-    if out_tum is not None:  # the localized poses at the images' stamps, as evo reads them
-        from .formats.tum import write_tum
-
-        localized_poses = [(r["stamp"], np.asarray(r["world_from_camera"])) for r in records if r["success"]]
-        write_tum(out_tum, localized_poses, comment=f"hierloc replay of {bag.path} {image_topic}; stamps: image header stamps")
+    report = _bag_replay_report(records, localizer, bag, image_topic, gt, truth_source, stream, out_bag, out_tum)
     if report_path is not None:
         write_json_atomic(Path(report_path), report)
     return report
@@ -358,6 +339,33 @@ def _check_bag_replay_files(map, bag, out_path, report_path, out_tum, out_bag, p
 def _is_path(value) -> bool:
     """Whether an argument that may be a name (a profile, a device) names an existing file."""
     return isinstance(value, (str, os.PathLike)) and os.path.isfile(value)
+
+
+def _bag_replay_report(records, localizer, bag, image_topic, gt, truth_source, stream, out_bag, out_tum) -> dict:
+    """A bag replay's report from its records (and its TUM trajectory, ``out_tum``)."""
+    from .metrics import build_report
+    from .replay import budget_report
+
+    report = build_report(records, with_ground_truth=truth_source is not None)
+    governor = localizer.profile.governor
+    report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))
+    report["source"] = {"bag": str(bag.path), "image_topic": image_topic, "gt": gt, "stamped": sum("stamp" in r for r in records)}
+    if truth_source is not None:
+        report["source"]["without_truth"] = sum(r.get("truth") is None for r in records)
+    if bag.truncated:
+        report["source"]["truncated"] = bag.truncated
+    if stream:
+        from .tracking import stream_summary
+
+        report["stream"] = stream_summary(records)
+    if out_bag is not None:
+        report["source"]["out_bag"] = str(out_bag)
+    if out_tum is not None:  # the localized poses at the images' stamps, as evo reads them
+        from .formats.tum import write_tum
+
+        localized_poses = [(r["stamp"], np.asarray(r["world_from_camera"])) for r in records if r["success"]]
+        write_tum(out_tum, localized_poses, comment=f"hierloc replay of {bag.path} {image_topic}; stamps: image header stamps")
+    return report
 
 
 def bag_message_count(bag, topic: str) -> int:
