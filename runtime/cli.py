@@ -315,6 +315,10 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("map")
     p.set_defaults(func=cmd_map_upgrade)
 
+    from .update import add_update_verb  # issue 29: a new session added to a map
+
+    add_update_verb(map_verbs)
+
 
 def _add_run_verbs(verbs) -> None:
     p = verbs.add_parser("demo", help="build the built-in synthetic scene's map and localize its second trajectory")
