@@ -247,6 +247,9 @@ def add_update_verb(map_verbs) -> None:
     p.add_argument("--out", required=True, help="the new map's directory")
     p.add_argument("--profile", default="default", help="profile name or YAML path")
     p.add_argument("--prior", default=None, choices=["retrieval", "all"], help="the prior source (default: the profile's)")
+    p.add_argument(
+        "--no-stream", action="store_true", help="localize each frame alone (images that are not one camera's sequence); every pose counts"
+    )
     p.add_argument("--min-inliers", type=int, default=50, help="fewer PnP inliers: the frame is not added (default 50)")
     p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
@@ -280,6 +283,8 @@ def cmd_map_update(args) -> int:
         raise ValueError(f"{images}: no images")
     base = Map.load(args.map)
     profile = replay_profile(args.profile, args.prior, None)
+    if args.no_stream:
+        profile = profile.replace(stream={"enabled": False})
     built, outcomes, stats = update_map(
         base, frames, camera, profile, str(images), args.min_inliers, args.map_images, work_dir=args.work, **options
     )

@@ -1,0 +1,83 @@
+"""hierloc map update (issue 29): a second session without poses, localized in the map and added."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+CAMERA = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"  # templering's
+
+
+@pytest.fixture(scope="module")
+def updated(dataset, templering_map, tmp_path_factory):
+    """templering's map (its 23 even views) updated with 6 of its queries (odd views, poses
+    withheld) and one frame of noise, which cannot be localized. Views around an object, not a
+    camera's stream (its ground truth rolls by up to 170 degrees between views): --no-stream."""
+    from hierloc.cli import main
+
+    root = dataset("templering")
+    folder = tmp_path_factory.mktemp("session2")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:8]
+    for name in names:
+        (folder / name).symlink_to(root / "images" / name)
+    noise = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
+    cv2.imwrite(str(folder / "zz_noise.png"), noise)
+    out = folder.parent / "updated"
+    args = ["-q", "map", "update", str(templering_map), "--images", str(folder), "--camera", CAMERA, "--out", str(out)]
+    assert main([*args, "--prior", "all", "--no-stream", "--workers", "1"]) == 0
+    return root, names, out
+
+
+def test_update_adds_the_session_near_its_true_poses(updated, templering_map):
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.map import Map
+
+    root, names, out = updated
+    before, after = Map.load(templering_map), Map.load(out)
+    truth = load_queries_gt(root / "queries_gt.txt")
+    added = after.keyframe_names[before.num_keyframes :]
+    assert len(added) == len(names) and set(added) <= set(names)
+    errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(added)]
+    assert np.median(errors) < 0.002 and max(errors) < 0.01  # templering: a ~0.1 m object, localized to ~2 mm
+    assert after.num_points > before.num_points
+    # the new keyframes observe existing points (tracks extended) and new ones
+    new_obs = after.keyframe_obs_point[after.keyframe_obs_indptr[before.num_keyframes] :]
+    assert (new_obs < before.num_points).sum() > 100 and (new_obs >= before.num_points).any()
+
+
+def test_update_keeps_old_arrays_and_records_the_session(updated, templering_map):
+    from hierloc.map import Map
+
+    _, names, out = updated
+    before, after = Map.load(templering_map), Map.load(out)
+    K, P, O = before.num_keyframes, before.num_points, before.num_observations
+    for name in ("keyframe_camera", "keyframe_world_from_camera", "points_xyz", "points_descriptor"):
+        assert np.array_equal(np.asarray(before.arrays[name]), np.asarray(after.arrays[name])[: len(before.arrays[name])]), name
+    # no map images given: the old keyframes saw nothing new, their observation rows are the same
+    assert np.array_equal(after.keyframe_obs_indptr[: K + 1], before.keyframe_obs_indptr)
+    for name in ("keyframe_obs_point", "keyframe_obs_xy", "keyframe_obs_descriptor"):
+        assert np.array_equal(np.asarray(after.arrays[name])[:O], np.asarray(before.arrays[name])), name
+    # every old point keeps its old observations (first, in the same order)
+    lengths = np.diff(before.point_obs_indptr)
+    firsts = after.point_obs_indptr[:P]
+    taken = np.repeat(firsts, lengths) + np.arange(O) - np.repeat(before.point_obs_indptr[:P], lengths)
+    assert np.array_equal(after.point_obs_keyframe[taken], before.point_obs_keyframe)
+    session = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]
+    assert session["frames"] == len(names) + 1 and session["added"] == after.num_keyframes - K
+    assert session["not_localized"] == ["zz_noise.png"]  # listed, never guessed
+    assert "zz_noise.png" not in after.keyframe_names
+    decisions = dict(zip(session["frame"]["name"], session["frame"]["decision"]))
+    assert decisions["zz_noise.png"] == "not localized"
+
+
+def test_update_refuses_bad_input(run_hierloc, templering_map, tmp_path):
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", templering_map, "--camera", CAMERA)
+    assert status != 0 and "the map itself" in err
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o", "--camera", CAMERA)
+    assert status != 0 and "no images" in err
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o")
+    assert status != 0 and "--camera" in err
