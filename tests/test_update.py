@@ -54,17 +54,17 @@ def test_update_keeps_old_arrays_and_records_the_session(updated, templering_map
 
     _, names, out = updated
     before, after = Map.load(templering_map), Map.load(out)
-    K, P, O = before.num_keyframes, before.num_points, before.num_observations
+    K, P, num_obs = before.num_keyframes, before.num_points, before.num_observations
     for name in ("keyframe_camera", "keyframe_world_from_camera", "points_xyz", "points_descriptor"):
         assert np.array_equal(np.asarray(before.arrays[name]), np.asarray(after.arrays[name])[: len(before.arrays[name])]), name
     # no map images given: the old keyframes saw nothing new, their observation rows are the same
     assert np.array_equal(after.keyframe_obs_indptr[: K + 1], before.keyframe_obs_indptr)
     for name in ("keyframe_obs_point", "keyframe_obs_xy", "keyframe_obs_descriptor"):
-        assert np.array_equal(np.asarray(after.arrays[name])[:O], np.asarray(before.arrays[name])), name
+        assert np.array_equal(np.asarray(after.arrays[name])[:num_obs], np.asarray(before.arrays[name])), name
     # every old point keeps its old observations (first, in the same order)
     lengths = np.diff(before.point_obs_indptr)
     firsts = after.point_obs_indptr[:P]
-    taken = np.repeat(firsts, lengths) + np.arange(O) - np.repeat(before.point_obs_indptr[:P], lengths)
+    taken = np.repeat(firsts, lengths) + np.arange(num_obs) - np.repeat(before.point_obs_indptr[:P], lengths)
     assert np.array_equal(after.point_obs_keyframe[taken], before.point_obs_keyframe)
     session = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]
     assert session["frames"] == len(names) + 1 and session["added"] == after.num_keyframes - K
