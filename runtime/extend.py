@@ -129,6 +129,24 @@ def _reprojection(points_xyz, world_from_camera, camera: Camera, xy) -> np.ndarr
     return np.where(local[:, 2] > 0, error, np.inf)
 
 
+def refine_on_points(world_from_camera, points_xyz, xy, camera: Camera) -> np.ndarray:
+    """world_from_camera refined by Levenberg-Marquardt on the reprojection error of 2D-3D matches
+    (``xy`` in the camera's pixels); fewer than 6 matches: unchanged."""
+    import cv2
+
+    if len(xy) < 6:
+        return world_from_camera
+    camera_from_world = invert_pose(world_from_camera)
+    rvec, _ = cv2.Rodrigues(camera_from_world[:3, :3])
+    tvec = camera_from_world[:3, 3].reshape(3, 1).copy()  # (3,): OpenCV reads it wrongly and diverges
+    points = np.asarray(points_xyz, np.float64)
+    rvec, tvec = cv2.solvePnPRefineLM(points, np.asarray(xy, np.float64), camera.K, camera.distortion, rvec, tvec)
+    refined = np.eye(4)
+    refined[:3, :3] = cv2.Rodrigues(rvec)[0]
+    refined[:3, 3] = tvec.ravel()
+    return invert_pose(refined)
+
+
 def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, stats: dict, map_images=None) -> Map:
     """The map with ``new`` keyframes, their links to existing points and their new points."""
     from .pairs import Geometry, select_pairs
@@ -200,6 +218,12 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
         write_result(out, matches=m[free], distances=d[free])
         kept_files.append((int(i), int(j), str(out)))
     obs_link = _verified_links(map, candidates, keypoints, working, poses, config.max_reprojection_px, stats)
+    # every new keyframe's pose refined on all its links (the localizer's inliers and the matches to
+    # old keyframes' points), the links checked again with it, before anything is triangulated
+    for i, (keypoint, point) in obs_link.items():
+        poses[i] = refine_on_points(poses[i], np.asarray(map.points_xyz)[point], keypoints[i][keypoint], working[i])
+    obs_link = _verified_links(map, candidates, keypoints, working, poses, config.max_reprojection_px, stats)
+    geometry = Geometry.of(poses, [_Holder(c) for c in working])
     # 4-5. tracks and new points
     t0 = time.perf_counter()
     counts = np.array([len(keypoints.get(i, ())) for i in range(len(names))])

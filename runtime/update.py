@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import Camera, invert_pose
+from .geometry import Camera
 from .log import Progress, get_logger
 
 logger = get_logger("update")
@@ -140,21 +140,11 @@ def choose_keyframes(outcomes: list[FrameOutcome], build_config, min_inliers: in
 
 def refine_pose(outcome: FrameOutcome) -> np.ndarray:
     """world_from_camera refined on the pose's inliers (Levenberg-Marquardt on the reprojection error)."""
-    import cv2
+    from .extend import refine_on_points
 
-    camera = outcome.working_camera
-    if camera is None or outcome.points_2d is None or len(outcome.points_2d) < 6:
+    if outcome.working_camera is None or outcome.points_2d is None:
         return outcome.world_from_camera
-    camera_from_world = invert_pose(outcome.world_from_camera)
-    rvec, _ = cv2.Rodrigues(camera_from_world[:3, :3])
-    tvec = camera_from_world[:3, 3].reshape(3, 1).copy()  # (3,): OpenCV reads it wrongly and diverges
-    rvec, tvec = cv2.solvePnPRefineLM(
-        np.asarray(outcome.points_3d, np.float64), np.asarray(outcome.points_2d, np.float64), camera.K, camera.distortion, rvec, tvec
-    )
-    refined = np.eye(4)
-    refined[:3, :3] = cv2.Rodrigues(rvec)[0]
-    refined[:3, 3] = tvec.ravel()
-    return invert_pose(refined)
+    return refine_on_points(outcome.world_from_camera, outcome.points_3d, outcome.points_2d, outcome.working_camera)
 
 
 def session_record(source: str, outcomes: list[FrameOutcome], chosen, stats: dict) -> dict:
@@ -250,6 +240,12 @@ def add_update_verb(map_verbs) -> None:
     p.add_argument(
         "--no-stream", action="store_true", help="localize each frame alone (images that are not one camera's sequence); every pose counts"
     )
+    p.add_argument(
+        "--frame-interval",
+        type=float,
+        default=None,
+        help="seconds between frames whose names carry no time (KITTI: a frame number), for the motion model (default: the profile's)",
+    )
     p.add_argument("--min-inliers", type=int, default=50, help="fewer PnP inliers: the frame is not added (default 50)")
     p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
@@ -285,6 +281,8 @@ def cmd_map_update(args) -> int:
     profile = replay_profile(args.profile, args.prior, None)
     if args.no_stream:
         profile = profile.replace(stream={"enabled": False})
+    if args.frame_interval is not None:
+        profile = profile.replace(stream={"frame_interval_s": args.frame_interval})  # checked by the profile's rules
     built, outcomes, stats = update_map(
         base, frames, camera, profile, str(images), args.min_inliers, args.map_images, work_dir=args.work, **options
     )

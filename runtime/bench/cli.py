@@ -11,7 +11,22 @@ import argparse
 import sys
 
 from ..log import add_log_arguments, run_command
-from . import baselines, budget, build_scale, compare, features, localizer, recording, results, retrieval, sequence, sfm, stream, tracking
+from . import (
+    baselines,
+    budget,
+    build_scale,
+    compare,
+    features,
+    grow,
+    localizer,
+    recording,
+    results,
+    retrieval,
+    sequence,
+    sfm,
+    stream,
+    tracking,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     sfm.add_parsers(verbs)
     tracking.add_parsers(verbs)
     build_scale.add_parsers(verbs)
+    grow.add_parsers(verbs)
     return parser
 
 

@@ -1,0 +1,174 @@
+"""``hierloc-bench grow DATASET``: a map grown by a second session (issue 29), against the map built
+from every frame with known poses.
+
+The dataset's map images (known poses) are split into two sessions (``--split alternate``: even and
+odd images in name order, the same ground seen twice; ``halves``: the first and the second half in
+time). Session 1 is built with its poses; session 2's images, poses withheld, go through
+``hierloc map update`` (:func:`hierloc.update.update_map`); the union is built with every pose (the
+rebuild an update saves). Reported: the share of session 2 added, the added keyframes' position and
+rotation errors against their known poses, the dataset's queries replayed on the grown and on the
+full map (recall, and the full map's median error: the localizer's own on this dataset), the times
+of the update and of the rebuild, and the goals of the issue as booleans.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..log import get_logger
+
+logger = get_logger("bench")
+
+THRESHOLDS_M = (0.01, 0.05, 0.1, 0.25, 0.5)
+
+
+def split_sessions(map_images: list, split: str) -> tuple[list, list]:
+    ordered = sorted(map_images, key=lambda image: image[0])
+    if split == "alternate":
+        return ordered[0::2], ordered[1::2]
+    if split == "halves":
+        half = len(ordered) // 2
+        return ordered[:half], ordered[half:]
+    raise ValueError(f"unknown split {split!r}: alternate or halves")
+
+
+def _replay(map, images_dir, queries, gt, profile, folder: Path, label: str) -> dict:
+    from ..replay import replay
+
+    report = replay(map, images_dir, folder / f"{label}.jsonl", queries=queries, gt=gt, profile=profile, progress=False)
+    return {
+        "localized": report["localized"],
+        "queries": report["queries"],
+        "recall": report.get("recall"),
+        "median_position_error_m": report.get("median_position_error_m"),
+        "median_rotation_error_deg": report.get("median_rotation_error_deg"),
+        "total_ms_p50": (report.get("timing_ms") or {}).get("total", {}).get("p50"),
+    }
+
+
+def grow_report(
+    dataset,
+    split: str = "alternate",
+    profile_name: str = "default",
+    workers: int | None = None,
+    min_inliers: int = 50,
+    frame_interval: float | None = None,
+    with_map_images: bool = True,
+) -> dict:
+    from ..build import build_map
+    from ..config import load_profile
+    from ..eval.machine import machine_description
+    from ..formats.dataset import dataset_queries
+    from ..geometry import pose_error
+    from ..update import update_map
+
+    map_images, images_dir, queries, gt = dataset_queries(dataset)
+    first, second = split_sessions(map_images, split)
+    cameras = {image[2] for image in second}
+    if len(cameras) != 1:
+        raise ValueError(f"{dataset}: session 2 has {len(cameras)} cameras; map update takes one camera per session")
+    profile = load_profile(profile_name)
+    if frame_interval is not None:
+        profile = profile.replace(stream={"frame_interval_s": frame_interval})
+    options = {"workers": workers, "progress": False}
+    report: dict = {
+        "dataset": str(dataset),
+        "split": split,
+        "map_images": with_map_images,
+        "frame_interval_s": profile.stream.frame_interval_s,
+        "session_1": len(first),
+        "session_2": len(second),
+        "profile": profile_name,
+    }
+    report["load_1min_before"] = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    base, _ = build_map(first, profile, **options)
+    report["session_1_build_s"] = round(time.perf_counter() - t0, 2)
+    t0 = time.perf_counter()
+    grown, outcomes, stats = update_map(
+        base,
+        [(name, path) for name, path, _, _ in second],
+        cameras.pop(),
+        profile,
+        "session 2",
+        min_inliers,
+        workers=workers,
+        progress=False,
+    )
+    report["update_s"] = round(time.perf_counter() - t0, 2)
+    report["update_localize_s"], report["update_extend_s"] = stats["localize_s"], stats.get("extend_s")
+    t0 = time.perf_counter()
+    full, _ = build_map(map_images, profile, **options)
+    report["rebuild_s"] = round(time.perf_counter() - t0, 2)
+    report["update_over_rebuild"] = round(report["update_s"] / report["rebuild_s"], 3)
+    truth = {name: T for name, _, _, T in second}
+    errors = [
+        pose_error(grown.keyframe_world_from_camera[k], truth[grown.keyframe_names[k]])
+        for k in range(base.num_keyframes, grown.num_keyframes)
+    ]
+    position = [e[0] for e in errors]
+    session = grown.metadata["sessions"][-1]
+    report["session"] = {k: session[k] for k in ("frames", "localized", "confident", "added", "refused", "not_localized")}
+    report["added_share"] = round(len(errors) / len(second), 3)
+    report["added_median_position_error_m"] = float(np.median(position)) if position else None
+    report["added_p90_position_error_m"] = float(np.percentile(position, 90)) if position else None
+    report["added_median_rotation_error_deg"] = float(np.median([e[1] for e in errors])) if errors else None
+    report["maps"] = {
+        name: {"keyframes": m.num_keyframes, "points": m.num_points, "observations": m.num_observations}
+        for name, m in (("session_1", base), ("grown", grown), ("full", full))
+    }
+    with tempfile.TemporaryDirectory(prefix="hierloc-grow-") as folder:
+        replays = {
+            label: _replay(m, images_dir, queries, gt, profile, Path(folder), label) for label, m in (("grown", grown), ("full", full))
+        }
+    report["queries"] = replays
+    own = replays["full"]["median_position_error_m"]
+    recall_grown, recall_full = (replays[label]["recall"] or {} for label in ("grown", "full"))
+    report["recall_difference_points"] = {
+        key: round(100 * (recall_grown.get(key, 0) - recall_full.get(key, 0)), 2) for key in sorted(recall_full)
+    }
+    report["goals"] = {
+        "added_at_least_95_percent": report["added_share"] >= 0.95,
+        "median_error_within_2x_localizer": bool(own and report["added_median_position_error_m"] is not None)
+        and report["added_median_position_error_m"] <= 2 * own,
+        "recall_within_3_points": all(abs(v) <= 3 for v in report["recall_difference_points"].values()),
+        "update_at_most_half_a_rebuild": report["update_over_rebuild"] <= 0.5,
+    }
+    report["load_1min_after"] = os.getloadavg()[0]
+    report["machine"] = machine_description()
+    return report
+
+
+def add_parsers(verbs) -> None:
+    p = verbs.add_parser("grow", help="a map from session 1 updated with session 2's images (no poses) vs the map of every frame")
+    p.add_argument("dataset", help="dataset folder (../shared/data layout)")
+    p.add_argument(
+        "--split", default="alternate", choices=["alternate", "halves"], help="sessions: even/odd map images, or first/second half"
+    )
+    p.add_argument("--profile", default="default")
+    p.add_argument("--workers", type=int, default=None, help="build and update workers (default: every core)")
+    p.add_argument("--min-inliers", type=int, default=50, help="map update's --min-inliers")
+    p.add_argument(
+        "--frame-interval", type=float, default=None, help="map update's --frame-interval (KITTI at 10 Hz, every 4th frame: 0.4)"
+    )
+    p.add_argument("--no-map-images", action="store_true", help="update without the map's images (new points from new keyframes alone)")
+    p.add_argument("--out", default=None, help="write the JSON report here too")
+    p.set_defaults(func=cmd_grow)
+
+
+def cmd_grow(args) -> int:
+    from ..atomic import write_json_atomic
+
+    report = grow_report(
+        args.dataset, args.split, args.profile, args.workers, args.min_inliers, args.frame_interval, not args.no_map_images
+    )
+    if args.out:
+        write_json_atomic(Path(args.out), report)
+    print(json.dumps(report, indent=1))
+    return 0
