@@ -434,6 +434,12 @@ def _add_serve_verb(verbs) -> None:
         metavar="unix:PATH",
         help="the robot's odometry as the stream's motion prediction: a datagram socket hierloc binds (schema: hierloc.odometry)",
     )
+    p.add_argument(
+        "--initial-pose",
+        default=None,
+        metavar="POSE",
+        help="start tracking from this pose, without retrieval: 16 numbers (4x4 world_from_camera, row-major) or 7 (tx ty tz qw qx qy qz)",
+    )
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")
     p.add_argument("--idle-exit", type=float, default=0.0, help="stop after this many idle seconds (0: never)")

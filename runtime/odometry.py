@@ -44,6 +44,8 @@ from .log import get_logger
 log = get_logger("odometry")
 
 SCHEMA = "hierloc-odometry"
+#: a pose hint on the same socket (issue 29): the camera's pose in the map, world_from_camera
+HINT_SCHEMA = "hierloc-pose-hint"
 VERSION = 1
 MAX_DATAGRAM_BYTES = 4096
 #: how far past the newest measurement (seconds) a stamp may be and still be predicted from it
@@ -78,6 +80,46 @@ def parse_measurement(data: bytes) -> tuple[float, np.ndarray]:
     return stamp, pose_matrix(qvec_to_rotmat(quaternion / norm), translation)
 
 
+def parse_message(data: bytes) -> tuple[str, float, np.ndarray]:
+    """``("odometry" | "pose_hint", stamp, 4x4)``: a measurement (:func:`parse_measurement`) or a pose
+    hint, the same fields with ``"schema": "hierloc-pose-hint"`` and the pose world_from_camera (the
+    camera in the map), which the tracker starts from (:meth:`hierloc.tracking.Tracker.set_initial_pose`)."""
+    try:
+        message = json.loads(data.decode("utf-8")) if len(data) <= MAX_DATAGRAM_BYTES else None
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        message = None
+    if isinstance(message, dict) and message.get("schema") == HINT_SCHEMA:
+        text = json.dumps({**message, "schema": SCHEMA}).encode()  # the same fields, checked by one parser
+        stamp, pose = parse_measurement(text)
+        return "pose_hint", stamp, pose
+    stamp, pose = parse_measurement(data)
+    return "odometry", stamp, pose
+
+
+def parse_initial_pose(text: str) -> np.ndarray:
+    """``serve --initial-pose``: 16 numbers (world_from_camera, 4x4 row-major) or 7 (``tx ty tz qw qx
+    qy qz``: the camera centre in the map and its Hamilton quaternion), spaces or commas between."""
+    fields = str(text).replace(",", " ").split()
+    try:
+        values = np.array([float(v) for v in fields], dtype=np.float64)
+    except ValueError:
+        raise ValueError(f"--initial-pose {text!r}: not numbers") from None
+    if not np.isfinite(values).all():
+        raise ValueError(f"--initial-pose {text!r}: not finite")
+    if len(values) == 16:
+        pose = values.reshape(4, 4)
+        rotation = pose[:3, :3]
+        if not np.allclose(pose[3], [0, 0, 0, 1]) or np.abs(rotation.T @ rotation - np.eye(3)).max() > 1e-5 or np.linalg.det(rotation) < 0:
+            raise ValueError(f"--initial-pose {text!r}: not a rigid 4x4 pose (last row 0 0 0 1, a rotation)")
+        return pose
+    if len(values) == 7:
+        norm = float(np.linalg.norm(values[3:]))
+        if norm < 1e-9:
+            raise ValueError(f"--initial-pose {text!r}: the quaternion is zero")
+        return pose_matrix(qvec_to_rotmat(values[3:] / norm), values[:3])
+    raise ValueError(f"--initial-pose {text!r}: give 16 numbers (a 4x4 world_from_camera) or 7 (tx ty tz qw qx qy qz), got {len(values)}")
+
+
 def _interpolate(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
     turn, _ = cv2.Rodrigues(T0[:3, :3].T @ T1[:3, :3])
     step, _ = cv2.Rodrigues(turn * s)
@@ -94,6 +136,18 @@ class OdometryTrack:
         self._lock = threading.Lock()
         self.received = 0
         self.rejected = 0
+        self._hint: tuple[np.ndarray, float] | None = None
+
+    def set_pose_hint(self, stamp: float, world_from_camera: np.ndarray) -> None:
+        """Keep the newest pose hint until the tracker takes it."""
+        with self._lock:
+            self._hint = (np.asarray(world_from_camera, dtype=np.float64), float(stamp))
+
+    def take_pose_hint(self) -> tuple[np.ndarray, float] | None:
+        """The pose hint received since the last call, once (``(world_from_camera, stamp)``), or None."""
+        with self._lock:
+            hint, self._hint = self._hint, None
+        return hint
 
     def add(self, stamp: float, previous_from_current: np.ndarray) -> None:
         """Append one measurement; raises OdometryError for a stamp not after the last one."""
@@ -160,7 +214,12 @@ class OdometryInput(OdometryTrack):
             except OSError:
                 break
             try:
-                self.add(*parse_measurement(data))
+                kind, stamp, pose = parse_message(data)
+                if kind == "pose_hint":
+                    self.set_pose_hint(stamp, pose)
+                    log.info("pose hint received (stamp %.3f)", stamp)
+                else:
+                    self.add(stamp, pose)
             except OdometryError as error:
                 self.rejected += 1
                 if self.rejected <= 10 or self.rejected % 100 == 0:

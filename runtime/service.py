@@ -416,6 +416,15 @@ def check_serve_arguments(args, specs: list[str]) -> None:
     check_outputs(files, read, replaced=("--latest",))
 
 
+def initial_pose_argument(args):
+    """``--initial-pose`` as a 4x4 world_from_camera (None without it), checked before anything loads."""
+    if getattr(args, "initial_pose", None) is None:
+        return None
+    from .odometry import parse_initial_pose
+
+    return parse_initial_pose(args.initial_pose)
+
+
 def _start_service(args) -> Service:
     from .map import Map
     from .outputs import open_output
@@ -432,6 +441,7 @@ def _start_service(args) -> Service:
     if bool(args.source) == bool(args.watch):
         raise ValueError("give the frames once: --source SOURCE or --watch DIR")
     check_serve_arguments(args, specs)
+    initial_pose = initial_pose_argument(args)
     source_spec = args.source or f"watch:{args.watch}"
     profile = serve_profile(args)
     source = open_source(source_spec, args.rate, args.loop, args.done, args.delete, args.poll, profile.features.max_image_pixels, camera)
@@ -452,6 +462,10 @@ def _start_service(args) -> Service:
         with StartupExtender(notify, _tensorrt_in_use(profile)):
             loaded = {"identity": _map_identity(map_path), "map": Map.load(map_path)}
             localizer = warm_localizer(loaded["map"], profile, camera, tracks_source(args, profile, source), odometry)
+        if initial_pose is not None:
+            if not getattr(localizer, "tracks", False):
+                raise ValueError("--initial-pose starts a tracked stream: not with --no-stream, stream.enabled false or the drop folder")
+            localizer.set_initial_pose(initial_pose)
         if getattr(localizer, "tracks", False):
             log.info("tracking the stream (stream.enabled; --no-stream localizes every frame on its own)")
         return _serve(args, notify, camera, source, outputs, map_path, loaded, localizer, odometry)

@@ -250,6 +250,41 @@ class Tracker:
         self.retrieval_stamp: float | None = None
         self.retrieval_next = True  # (a) and (c): the next frame runs the hierarchy
         self.last_stamp: float | None = None
+        self.pose_hint: tuple[np.ndarray, float | None] | None = None
+
+    def set_initial_pose(self, world_from_camera, stamp: float | None = None) -> None:
+        """A pose hint (issue 29: a robot's initial pose, as navigation stacks set one): the stream
+        starts over and its next frame is tracked from this pose, without retrieval (the keyframes
+        nearest to it are its prior, their points its guided window). ``stamp``: when the camera was
+        there (None: one ``stream.frame_interval_s`` before the next frame). The hint is a motion
+        model of one pose, not a published pose: a frame off it by more than the stream's speed
+        limits relocalizes as after any failure."""
+        T = np.asarray(world_from_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError("an initial pose is a finite 4x4 world_from_camera")
+        self.reset()
+        self.pose_hint = (T, None if stamp is None else float(stamp))
+
+    def _apply_pose_hint(self, stamp: float) -> None:
+        taken = getattr(self.odometry, "take_pose_hint", None)  # a hint on the odometry input
+        hint = taken() if taken is not None else None
+        if hint is not None:
+            self.reset()
+            self.pose_hint = hint
+        if self.pose_hint is None:
+            return
+        T, hint_stamp = self.pose_hint
+        self.pose_hint = None
+        if hint_stamp is None or hint_stamp >= stamp:
+            hint_stamp = stamp - float(self.config.frame_interval_s)
+        self.motion.clear()
+        self.motion.add(StampedPose(hint_stamp, T))
+        near = nearest_keyframes(self.localizer.map, T, max(int(self.config.covisible_frames), 1))
+        self.inlier_ids = np.unique(np.concatenate([self.localizer.map.keyframe_points(int(k)) for k in near])) if len(near) else None
+        self.retrieval_next = False
+        self.since_retrieval = 0
+        self.retrieval_stamp = stamp
+        log.info("tracking from an initial pose (%d keyframes near it)", len(near))
 
     @property
     def tracking_share(self) -> float:
@@ -267,6 +302,7 @@ class Tracker:
         if self.last_stamp is not None and stamp < self.last_stamp:
             log.info("stamps went back (%.3f -> %.3f s): a new stream", self.last_stamp, stamp)
             self.reset()
+        self._apply_pose_hint(stamp)
         self.last_stamp = stamp
         predicted, predicted_from = self._predict(stamp)
         check_due = self._check_due(stamp)
