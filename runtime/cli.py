@@ -318,6 +318,9 @@ def _add_map_verbs(verbs) -> None:
     from .update import add_update_verb  # issue 29: a new session added to a map
 
     add_update_verb(map_verbs)
+    from .merge import add_merge_verb  # issue 29: two maps as one
+
+    add_merge_verb(map_verbs)
 
 
 def _add_run_verbs(verbs) -> None:
