@@ -65,6 +65,7 @@ class NewKeyframe:
     link_xy: np.ndarray  # Lx2
     link_point: np.ndarray  # L
     link_camera: Camera | None
+    link_points: np.ndarray | None = None  # Lx3: the map points of the inliers (for the scene depth)
 
 
 class _Holder:
@@ -172,6 +173,9 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
     # 1. features (new keyframes; old ones with --map-images, only those near a new one)
     pairs = select_pairs(poses, config.num_pairs, config.max_view_angle_deg)
     pairs = pairs[(pairs >= old).any(axis=1)]
+    wide = _wide_pairs(map, new, poses, pairs, config)
+    stats["pairs_wide"] = int(len(wide))
+    pairs = np.concatenate([pairs, wide]).reshape(-1, 2)
     wanted = set(pairs.ravel().tolist())
     paths = [p if i in wanted else None for i, p in enumerate(old_paths)] + [k.path for k in new]
     source_cameras = [map.keyframe_camera_model(k) for k in range(old)] + [k.camera for k in new]
@@ -242,6 +246,39 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
     built = _assemble(map, new, names, poses, working, files, obs_link, observations, stats)
     stats["extend_s"] = round(time.perf_counter() - started, 3)
     return built
+
+
+def _wide_pairs(map: Map, new: list[NewKeyframe], poses: np.ndarray, nearest: np.ndarray, config) -> np.ndarray:
+    """Each new keyframe's ``build.num_wide_pairs`` partners (:func:`hierloc.pairs.wide_partners`), the
+    scene depths from the map's points (an old keyframe: the median depth of the points it observes;
+    a new one: of its localization inliers), not from matches as a build must."""
+    from .pairs import wide_partners
+
+    if config.num_wide_pairs <= 0:
+        return np.zeros((0, 2), np.int64)
+    old = map.num_keyframes
+    depths = np.full(len(poses), np.nan)
+    for k in range(len(poses)):
+        points = np.asarray(map.points_xyz)[map.keyframe_points(k)] if k < old else new[k - old].link_points
+        if points is not None and len(points):
+            local = (points - poses[k][:3, 3]) @ poses[k][:3, :3]
+            positive = local[:, 2][local[:, 2] > 0]
+            depths[k] = float(np.median(positive)) if len(positive) else np.nan
+    known = np.isfinite(depths)
+    if not known.any():
+        return np.zeros((0, 2), np.int64)
+    depths = np.where(known, depths, np.median(depths[known]))
+    cameras = [map.keyframe_camera_model(k) for k in range(old)] + [kf.link_camera or kf.camera for kf in new]
+    K = np.stack([c.K for c in cameras])
+    size = np.array([[c.width, c.height] for c in cameras], dtype=np.float64)
+    existing = {tuple(p) for p in np.asarray(nearest).tolist()}
+    chosen = set()
+    for i in range(old, len(poses)):
+        for j in wide_partners(poses, K, size, depths, i, config.num_wide_pairs, config.wide_pair_angle_deg, config.min_view_overlap):
+            pair = (min(i, int(j)), max(i, int(j)))
+            if pair not in existing:
+                chosen.add(pair)
+    return np.array(sorted(chosen), dtype=np.int64).reshape(-1, 2)
 
 
 def _verified_links(map: Map, candidates, keypoints, working, poses, max_px: float, stats: dict) -> dict:

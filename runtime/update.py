@@ -200,7 +200,7 @@ def update_map(
     for o in chosen:
         refined = refine_pose(o)
         o.extra["refined_shift"] = float(np.linalg.norm(refined[:3, 3] - o.world_from_camera[:3, 3]))
-        new.append(NewKeyframe(o.name, o.path, camera, refined, o.points_2d, o.point_ids, o.working_camera))
+        new.append(NewKeyframe(o.name, o.path, camera, refined, o.points_2d, o.point_ids, o.working_camera, o.points_3d))
     own = not isinstance(executor, Executor)
     runner = make_executor(executor, workers, ray_address, progress=progress) if own else executor
     try:

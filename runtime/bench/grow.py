@@ -60,6 +60,7 @@ def grow_report(
     min_inliers: int = 50,
     frame_interval: float | None = None,
     with_map_images: bool = True,
+    keyframe_rule: bool = False,
 ) -> dict:
     from ..build import build_map
     from ..config import load_profile
@@ -76,11 +77,14 @@ def grow_report(
     profile = load_profile(profile_name)
     if frame_interval is not None:
         profile = profile.replace(stream={"frame_interval_s": frame_interval})
+    if not keyframe_rule:  # the full map keeps every frame: so does the update, to compare like with like
+        profile = profile.replace(build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0})
     options = {"workers": workers, "progress": False}
     report: dict = {
         "dataset": str(dataset),
         "split": split,
         "map_images": with_map_images,
+        "keyframe_rule": keyframe_rule,
         "frame_interval_s": profile.stream.frame_interval_s,
         "session_1": len(first),
         "session_2": len(second),
@@ -158,6 +162,11 @@ def add_parsers(verbs) -> None:
         "--frame-interval", type=float, default=None, help="map update's --frame-interval (KITTI at 10 Hz, every 4th frame: 0.4)"
     )
     p.add_argument("--no-map-images", action="store_true", help="update without the map's images (new points from new keyframes alone)")
+    p.add_argument(
+        "--keyframe-rule",
+        action="store_true",
+        help="apply the profile's keyframe rule to session 2 (default: every frame, as the full map)",
+    )
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_grow)
 
