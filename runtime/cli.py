@@ -321,6 +321,9 @@ def _add_map_verbs(verbs) -> None:
     from .merge import add_merge_verb  # issue 29: two maps as one
 
     add_merge_verb(map_verbs)
+    from .prune import add_prune_verb  # issue 29: retiring what changed
+
+    add_prune_verb(map_verbs)
 
 
 def _add_run_verbs(verbs) -> None:
