@@ -107,6 +107,7 @@ def grow_report(
     )
     report["update_s"] = round(time.perf_counter() - t0, 2)
     report["update_localize_s"], report["update_extend_s"] = stats["localize_s"], stats.get("extend_s")
+    report["update_stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float)) and not k.startswith("task")}
     t0 = time.perf_counter()
     full, _ = build_map(map_images, profile, **options)
     report["rebuild_s"] = round(time.perf_counter() - t0, 2)
@@ -129,7 +130,8 @@ def grow_report(
     }
     with tempfile.TemporaryDirectory(prefix="hierloc-grow-") as folder:
         replays = {
-            label: _replay(m, images_dir, queries, gt, profile, Path(folder), label) for label, m in (("grown", grown), ("full", full))
+            label: _replay(m, images_dir, queries, gt, profile, Path(folder), label)
+            for label, m in (("session_1", base), ("grown", grown), ("full", full))
         }
     report["queries"] = replays
     own = replays["full"]["median_position_error_m"]
