@@ -231,7 +231,11 @@ def add_update_verb(map_verbs) -> None:
 
     p = map_verbs.add_parser("update", help="localize a new session's images (no poses) in a map and add them: a new map")
     p.add_argument("map", help="the map to extend (only read)")
-    p.add_argument("--images", required=True, help="the session's images, localized in name order as one camera's stream")
+    p.add_argument("--images", default=None, help="the session's images, localized in name order as one camera's stream")
+    p.add_argument("--bag", default=None, help="or a recording: a ROS 1 .bag or ROS 2 bag folder (extra [ros]), with --image-topic")
+    p.add_argument("--image-topic", default=None, help="sensor_msgs/Image or CompressedImage topic of --bag")
+    p.add_argument("--camera-info-topic", default=None, help="sensor_msgs/CameraInfo topic (default: camera_info beside the image topic)")
+    p.add_argument("--bag-every", type=float, default=0.1, help="seconds between the bag's frames taken (default 0.1; 0: every frame)")
     p.add_argument("--camera", default=None, help='"PINHOLE W H fx fy cx cy" of every image')
     p.add_argument("--calibration", default=None, help="OpenCV or ROS YAML calibration instead of --camera")
     p.add_argument("--out", required=True, help="the new map's directory")
@@ -254,38 +258,73 @@ def add_update_verb(map_verbs) -> None:
     p.set_defaults(func=cmd_map_update)
 
 
+def _bag_frames(args, folder: Path) -> tuple[list, Camera, str]:
+    """``--bag B --image-topic T``: one frame every ``--bag-every`` seconds, decoded and undistorted
+    (:func:`hierloc.recording.write_bag_images`) into ``folder``, named by their stamps in seconds
+    (``<s>.<ms>.png``) so that the stream's motion model has the recording's times."""
+    from .recording import _camera_arg, write_bag_images
+
+    if not args.image_topic:
+        raise ValueError("map update --bag: give --image-topic")
+    if not args.bag_every >= 0:
+        raise ValueError(f"--bag-every must be >= 0, got {args.bag_every}")
+    names, camera, source = write_bag_images(
+        args.bag, args.image_topic, folder, args.bag_every, args.camera_info_topic, _camera_arg(args, False)
+    )
+    frames = []
+    for name in names:
+        stamp_ms = int(Path(name).stem)
+        renamed = folder / f"{stamp_ms // 1000}.{stamp_ms % 1000:03d}.png"
+        (folder / name).rename(renamed)
+        frames.append((renamed.name, renamed))
+    if not frames:
+        raise ValueError(f"{args.bag}: no image on {args.image_topic}")
+    return frames, camera, f"{source['bag']}:{args.image_topic}"
+
+
+def _folder_frames(args) -> tuple[list, Camera, str]:
+    from .replay import list_images
+    from .sources import camera_from_args
+
+    if not args.camera and not args.calibration:
+        raise ValueError('map update: give the intrinsics: --camera "PINHOLE W H fx fy cx cy" or --calibration FILE')
+    images = Path(args.images)
+    if not images.is_dir():
+        raise ValueError(f"{images}: not a folder of images")
+    frames = [(name, images / name) for name in list_images(images)]
+    if not frames:
+        raise ValueError(f"{images}: no images")
+    return frames, camera_from_args(args.camera, args.calibration), str(images)
+
+
 def cmd_map_update(args) -> int:
+    import tempfile
+
     from .executors import executor_options
     from .map import Map, check_can_save
-    from .replay import list_images, replay_profile
-    from .sources import camera_from_args
+    from .replay import replay_profile
 
     options = executor_options(args)
     if args.min_inliers < 4:
         raise ValueError(f"--min-inliers must be at least 4, got {args.min_inliers}")
-    if not args.camera and not args.calibration:
-        raise ValueError('map update: give the intrinsics: --camera "PINHOLE W H fx fy cx cy" or --calibration FILE')
+    if bool(args.images) == bool(args.bag):
+        raise ValueError("map update: give the session once: --images DIR or --bag BAG --image-topic T")
     if Path(args.out).resolve() == Path(args.map).resolve():
         raise ValueError(f"map update: --out {args.out} is the map itself (MAP is never changed: give a new folder)")
     check_can_save(args.out)
-    camera = camera_from_args(args.camera, args.calibration)
-    images = Path(args.images)
-    if not images.is_dir():
-        raise ValueError(f"{images}: not a folder of images")
     if args.map_images is not None and not Path(args.map_images).is_dir():
         raise ValueError(f"{args.map_images}: --map-images is not a folder")
-    frames = [(name, images / name) for name in list_images(images)]
-    if not frames:
-        raise ValueError(f"{images}: no images")
     base = Map.load(args.map)
     profile = replay_profile(args.profile, args.prior, None)
     if args.no_stream:
         profile = profile.replace(stream={"enabled": False})
     if args.frame_interval is not None:
         profile = profile.replace(stream={"frame_interval_s": args.frame_interval})  # checked by the profile's rules
-    built, outcomes, stats = update_map(
-        base, frames, camera, profile, str(images), args.min_inliers, args.map_images, work_dir=args.work, **options
-    )
+    with tempfile.TemporaryDirectory(prefix="hierloc-update-bag-") as temporary:
+        frames, camera, source = _bag_frames(args, Path(temporary)) if args.bag else _folder_frames(args)
+        built, outcomes, stats = update_map(
+            base, frames, camera, profile, source, args.min_inliers, args.map_images, work_dir=args.work, **options
+        )
     built.save(args.out)
     session = built.metadata["sessions"][-1]
     print(f"map written to {args.out}")

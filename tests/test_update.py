@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from hierloc.geometry import Camera
+
 CAMERA = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"  # templering's
 
 
@@ -81,3 +83,36 @@ def test_update_refuses_bad_input(run_hierloc, templering_map, tmp_path):
     assert status != 0 and "no images" in err
     status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o")
     assert status != 0 and "--camera" in err
+
+
+@pytest.mark.slow
+def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
+    """The same six views as a ROS 1 bag (mono8 + camera_info, 0.1 s apart): named by their stamps."""
+    pytest.importorskip("rosbags")
+    from hierloc.formats.bagwriter import BagWriter
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.images import read_image
+    from hierloc.map import Map
+
+    root = dataset("templering")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:8]
+    camera = Camera.from_string(CAMERA)
+    K = camera.K.copy()
+    K[:2, 2] -= 0.5  # ROS pixels
+    writer = BagWriter(tmp_path / "walk.bag", "ros1")
+    for i, name in enumerate(names):
+        stamp = 100 * 10**9 + i * 10**8
+        writer.camera_info("/cam/camera_info", stamp, camera.width, camera.height, K)
+        writer.image("/cam/image_raw", stamp, read_image(root / "images" / name), "mono8")
+    writer.close()
+    args = ["map", "update", templering_map, "--bag", tmp_path / "walk.bag", "--image-topic", "/cam/image_raw", "--out", tmp_path / "new"]
+    status, _, err = run_hierloc(*args, "--bag-every", "0", "--no-stream", "--prior", "all", "--workers", "1")
+    assert status == 0, err
+    before, after = Map.load(templering_map), Map.load(tmp_path / "new")
+    added = after.keyframe_names[before.num_keyframes :]
+    assert added == [f"100.{100 * i:03d}.png" for i in range(len(names))]
+    truth = load_queries_gt(root / "queries_gt.txt")
+    errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(names)]
+    assert np.median(errors) < 0.002
+    assert after.metadata["sessions"][-1]["source"].endswith("walk.bag:/cam/image_raw")
