@@ -19,6 +19,7 @@ from . import (
     features,
     grow,
     localizer,
+    map_scale,
     recording,
     results,
     retrieval,
@@ -47,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     tracking.add_parsers(verbs)
     build_scale.add_parsers(verbs)
     grow.add_parsers(verbs)
+    map_scale.add_parsers(verbs)
     return parser
 
 
