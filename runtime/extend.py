@@ -101,6 +101,20 @@ def _features(runner, stages, work: Path, names, paths, cameras, spec) -> list:
     return files
 
 
+def _source_camera(map: Map, k: int, path) -> Camera:
+    """An old keyframe's camera at its image's size: the map keeps the working-resolution camera."""
+    from .images import image_size_from_header
+
+    working = map.keyframe_camera_model(k)
+    if path is None:
+        return working
+    with open(path, "rb") as handle:
+        size = image_size_from_header(handle.read(65536))
+    if size is None:
+        raise ValueError(f"{path}: cannot read the image size of keyframe {map.keyframe_names[k]}")
+    return working if size == (working.width, working.height) else working.scaled(size[0] / working.width, size[1] / working.height)
+
+
 def _nearest_keypoints(keypoints: np.ndarray, xy: np.ndarray, tolerance: float) -> np.ndarray:
     """Per row of ``xy``, the index of the keypoint within ``tolerance`` pixels (-1: none)."""
     if len(xy) == 0 or len(keypoints) == 0:
@@ -178,7 +192,7 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
     pairs = np.concatenate([pairs, wide]).reshape(-1, 2)
     wanted = set(pairs.ravel().tolist())
     paths = [p if i in wanted else None for i, p in enumerate(old_paths)] + [k.path for k in new]
-    source_cameras = [map.keyframe_camera_model(k) for k in range(old)] + [k.camera for k in new]
+    source_cameras = [_source_camera(map, k, paths[k]) for k in range(old)] + [k.camera for k in new]
     t0 = time.perf_counter()
     files = _features(runner, stages, work, names, paths, source_cameras, spec)
     stats["features_s"] = round(time.perf_counter() - t0, 3)

@@ -102,6 +102,7 @@ def grow_report(
         profile,
         "session 2",
         min_inliers,
+        map_images=images_dir if with_map_images else None,
         workers=workers,
         progress=False,
     )
