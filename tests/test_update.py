@@ -87,7 +87,8 @@ def test_update_refuses_bad_input(run_hierloc, templering_map, tmp_path):
 
 @pytest.mark.slow
 def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
-    """The same six views as a ROS 1 bag (mono8 + camera_info, 0.1 s apart): named by their stamps."""
+    """The same six views as a ROS 1 bag (mono8 + camera_info, 0.1 s apart): named by their stamps;
+    with the map's images (--map-images), old keyframes are matched too and see new points."""
     pytest.importorskip("rosbags")
     from hierloc.formats.bagwriter import BagWriter
     from hierloc.formats.queries import load_queries_gt
@@ -107,7 +108,9 @@ def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
         writer.image("/cam/image_raw", stamp, read_image(root / "images" / name), "mono8")
     writer.close()
     args = ["map", "update", templering_map, "--bag", tmp_path / "walk.bag", "--image-topic", "/cam/image_raw", "--out", tmp_path / "new"]
-    status, _, err = run_hierloc(*args, "--bag-every", "0", "--no-stream", "--prior", "all", "--workers", "1")
+    status, _, err = run_hierloc(
+        *args, "--bag-every", "0", "--no-stream", "--prior", "all", "--workers", "1", "--map-images", root / "images"
+    )
     assert status == 0, err
     before, after = Map.load(templering_map), Map.load(tmp_path / "new")
     added = after.keyframe_names[before.num_keyframes :]
@@ -116,3 +119,9 @@ def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
     errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(names)]
     assert np.median(errors) < 0.002
     assert after.metadata["sessions"][-1]["source"].endswith("walk.bag:/cam/image_raw")
+    assert after.metadata["sessions"][-1]["stats"]["old_keyframes_with_images"] > 0
+    K, P = before.num_keyframes, before.num_points
+    assert np.array_equal(np.asarray(after.points_xyz)[:P], np.asarray(before.points_xyz))
+    assert np.array_equal(np.asarray(after.keyframe_world_from_camera)[:K], np.asarray(before.keyframe_world_from_camera))
+    old_rows = after.keyframe_obs_point[: after.keyframe_obs_indptr[K]]
+    assert len(old_rows) > before.num_observations and (old_rows >= P).any()  # old keyframes see new points
