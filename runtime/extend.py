@@ -52,6 +52,8 @@ from .map import Map
 
 logger = get_logger("update")
 
+LINK_SLACK = 4.0  # the first check of the links to existing points, in build.max_reprojection_px
+
 
 @dataclass
 class NewKeyframe:
@@ -235,11 +237,14 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
         out = work / "update-matches" / f"{task_key('update-matches', path.name, links[i], links[j])}.npz"
         write_result(out, matches=m[free], distances=d[free])
         kept_files.append((int(i), int(j), str(out)))
-    obs_link = _verified_links(map, candidates, keypoints, working, poses, config.max_reprojection_px, stats)
     # every new keyframe's pose refined on all its links (the localizer's inliers and the matches to
-    # old keyframes' points), the links checked again with it, before anything is triangulated
-    for i, (keypoint, point) in obs_link.items():
-        poses[i] = refine_on_points(poses[i], np.asarray(map.points_xyz)[point], keypoints[i][keypoint], working[i])
+    # old keyframes' points), the links checked again with it, before anything is triangulated: first
+    # within LINK_SLACK x the threshold (a localized pose a degree off puts true matches several pixels
+    # away), then within it
+    for slack in (LINK_SLACK, 1.0, 1.0):
+        obs_link = _verified_links(map, candidates, keypoints, working, poses, slack * config.max_reprojection_px, stats)
+        for i, (keypoint, point) in obs_link.items():
+            poses[i] = refine_on_points(poses[i], np.asarray(map.points_xyz)[point], keypoints[i][keypoint], working[i])
     obs_link = _verified_links(map, candidates, keypoints, working, poses, config.max_reprojection_px, stats)
     geometry = Geometry.of(poses, [_Holder(c) for c in working])
     # 4-5. tracks and new points

@@ -152,6 +152,54 @@ def grow_report(
     return report
 
 
+def merge_report(dataset, split: str = "alternate", profile_name: str = "default", workers: int | None = None) -> dict:
+    """Session 2 as a map from its images alone (``map build --sfm``: pycolmap, arbitrary units) merged
+    into session 1's (known poses) by :func:`hierloc.merge.merge_maps`, against the map of every frame."""
+    from ..build import build_map
+    from ..config import load_profile
+    from ..eval.machine import machine_description
+    from ..formats.dataset import dataset_queries
+    from ..geometry import pose_error
+    from ..merge import merge_maps
+    from ..sfm import SfmOptions, build_sfm_maps
+
+    map_images, images_dir, queries, gt = dataset_queries(dataset)
+    first, second = split_sessions(map_images, split)
+    profile = load_profile(profile_name)
+    report: dict = {"dataset": str(dataset), "split": split, "session_1": len(first), "session_2": len(second), "mode": "merge-sfm"}
+    report["load_1min_before"] = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="hierloc-grow-merge-") as folder:
+        folder = Path(folder)
+        (folder / "list.txt").write_text("".join(f"{name}\n" for name, _, _, _ in second))
+        t0 = time.perf_counter()
+        base, _ = build_map(first, profile, workers=workers, progress=False)
+        report["session_1_build_s"] = round(time.perf_counter() - t0, 2)
+        t0 = time.perf_counter()
+        options = SfmOptions(camera=second[0][2], image_list=str(folder / "list.txt"), work_dir=str(folder / "sfm"), progress=False)
+        sfm = build_sfm_maps(images_dir, profile, options)[0].map
+        report["sfm_s"] = round(time.perf_counter() - t0, 2)
+        report["sfm_keyframes"] = sfm.num_keyframes
+        t0 = time.perf_counter()
+        merged, merge = merge_maps(base, sfm, images_dir, profile, progress=False)
+        report["merge_s"] = round(time.perf_counter() - t0, 2)
+        report["merge"] = {k: v for k, v in merge.items() if k != "not_localized"}
+        truth = {name: T for name, _, _, T in second}
+        position = [
+            pose_error(merged.keyframe_world_from_camera[k], truth[merged.keyframe_names[k]])[0]
+            for k in range(base.num_keyframes, merged.num_keyframes)
+        ]
+        report["merged_median_position_error_m"] = float(np.median(position)) if position else None
+        full, _ = build_map(map_images, profile, workers=workers, progress=False)
+        replays = {label: _replay(m, images_dir, queries, gt, profile, folder, label) for label, m in (("merged", merged), ("full", full))}
+    report["queries"] = replays
+    recall_merged, recall_full = (replays[label]["recall"] or {} for label in ("merged", "full"))
+    report["recall_difference_points"] = {k: round(100 * (recall_merged.get(k, 0) - recall_full.get(k, 0)), 2) for k in sorted(recall_full)}
+    report["goals"] = {"recall_within_3_points": all(abs(v) <= 3 for v in report["recall_difference_points"].values())}
+    report["load_1min_after"] = os.getloadavg()[0]
+    report["machine"] = machine_description()
+    return report
+
+
 def add_parsers(verbs) -> None:
     p = verbs.add_parser("grow", help="a map from session 1 updated with session 2's images (no poses) vs the map of every frame")
     p.add_argument("dataset", help="dataset folder (../shared/data layout)")
@@ -166,6 +214,9 @@ def add_parsers(verbs) -> None:
     )
     p.add_argument("--no-map-images", action="store_true", help="update without the map's images (new points from new keyframes alone)")
     p.add_argument(
+        "--merge-sfm", action="store_true", help="instead: session 2 built by --sfm (extra [sfm]) and merged into session 1 (map merge)"
+    )
+    p.add_argument(
         "--keyframe-rule",
         action="store_true",
         help="apply the profile's keyframe rule to session 2 (default: every frame, as the full map)",
@@ -177,6 +228,12 @@ def add_parsers(verbs) -> None:
 def cmd_grow(args) -> int:
     from ..atomic import write_json_atomic
 
+    if args.merge_sfm:
+        report = merge_report(args.dataset, args.split, args.profile, args.workers)
+        if args.out:
+            write_json_atomic(Path(args.out), report)
+        print(json.dumps(report, indent=1))
+        return 0
     report = grow_report(
         args.dataset, args.split, args.profile, args.workers, args.min_inliers, args.frame_interval, not args.no_map_images
     )
