@@ -191,6 +191,9 @@ def update_map(
     refuse_unsupported(map, map.path)
     if not frames:
         raise ValueError("map update: no frames")
+    clash = sorted(set(map.keyframe_names) & {name for name, _ in frames})
+    if clash:  # before any work: a session added twice, or images named as the map's
+        raise ValueError(f"{map.path}: keyframes {clash[:3]} are in the map already (a session added twice?)")
     outcomes = localize_session(map, profile, frames, camera, progress)
     stats: dict = {"frames": len(outcomes), "localize_s": round(time.perf_counter() - started, 3)}
     chosen = choose_keyframes(outcomes, profile.build, min_inliers)
