@@ -193,7 +193,9 @@ def update_map(
         raise ValueError("map update: no frames")
     clash = sorted(set(map.keyframe_names) & {name for name, _ in frames})
     if clash:  # before any work: a session added twice, or images named as the map's
-        raise ValueError(f"{map.path}: keyframes {clash[:3]} are in the map already (a session added twice?)")
+        raise ValueError(
+            f"{map.path}: keyframes {clash[:3]} are in the map already (a session added twice? another recording's names: --prefix)"
+        )
     outcomes = localize_session(map, profile, frames, camera, progress)
     stats: dict = {"frames": len(outcomes), "localize_s": round(time.perf_counter() - started, 3)}
     chosen = choose_keyframes(outcomes, profile.build, min_inliers)
@@ -253,6 +255,7 @@ def add_update_verb(map_verbs) -> None:
         default=None,
         help="seconds between frames whose names carry no time (KITTI: a frame number), for the motion model (default: the profile's)",
     )
+    p.add_argument("--prefix", default="", help="prefixed to the new keyframes' names (another recording's 000000.png: --prefix drive2/)")
     p.add_argument("--min-inliers", type=int, default=50, help="fewer PnP inliers: the frame is not added (default 50)")
     p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
@@ -325,6 +328,7 @@ def cmd_map_update(args) -> int:
         profile = profile.replace(stream={"frame_interval_s": args.frame_interval})  # checked by the profile's rules
     with tempfile.TemporaryDirectory(prefix="hierloc-update-bag-") as temporary:
         frames, camera, source = _bag_frames(args, Path(temporary)) if args.bag else _folder_frames(args)
+        frames = [(args.prefix + name, path) for name, path in frames]
         built, outcomes, stats = update_map(
             base, frames, camera, profile, source, args.min_inliers, args.map_images, work_dir=args.work, **options
         )

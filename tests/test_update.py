@@ -125,3 +125,10 @@ def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
     assert np.array_equal(np.asarray(after.keyframe_world_from_camera)[:K], np.asarray(before.keyframe_world_from_camera))
     old_rows = after.keyframe_obs_point[: after.keyframe_obs_indptr[K]]
     assert len(old_rows) > before.num_observations and (old_rows >= P).any()  # old keyframes see new points
+
+
+def test_a_session_added_twice_is_refused_before_any_work(updated, run_hierloc, tmp_path):
+    _, names, out = updated
+    folder = next(out.parent.glob("session2*"))  # the fixture's session folder
+    status, _, err = run_hierloc("map", "update", out, "--images", folder, "--camera", CAMERA, "--out", tmp_path / "again")
+    assert status != 0 and "added twice" in err and "--prefix" in err and not (tmp_path / "again").exists()
