@@ -408,6 +408,15 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("map")
     p.add_argument("--words", type=int, default=256, help="vocabulary size (default: %(default)s; capped at points / 4)")
     p.set_defaults(func=cmd_map_index)
+    from .update import add_update_verb  # issue 29: a new session added to a map
+
+    add_update_verb(map_verbs)
+    from .merge import add_merge_verb  # issue 29: two maps as one
+
+    add_merge_verb(map_verbs)
+    from .prune import add_prune_verb  # issue 29: retiring what changed
+
+    add_prune_verb(map_verbs)
 
 
 def _add_run_verbs(verbs) -> None:
@@ -531,6 +540,12 @@ def _add_serve_verb(verbs) -> None:
         default=None,
         metavar="unix:PATH",
         help="the robot's odometry as the stream's motion prediction: a datagram socket hierloc binds (schema: hierloc.odometry)",
+    )
+    p.add_argument(
+        "--initial-pose",
+        default=None,
+        metavar="POSE",
+        help="start tracking from this pose, without retrieval: 16 numbers (4x4 world_from_camera, row-major) or 7 (tx ty tz qw qx qy qz)",
     )
     p.add_argument("--poll", type=float, default=0.02, help="seconds between looks at an empty drop folder")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: never)")

@@ -48,6 +48,7 @@ _SERVE = {
     "device",
     "stream",
     "odometry",
+    "initial_pose",
     "max_frames",
     "idle_exit",
 }

@@ -17,9 +17,11 @@ from . import (
     build_scale,
     compare,
     features,
+    grow,
     latency,
     live,
     localizer,
+    map_scale,
     recording,
     results,
     retrieval,
@@ -51,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     build_scale.add_parsers(verbs)
     view.add_parsers(verbs)
     live.add_parsers(verbs)
+    grow.add_parsers(verbs)
+    map_scale.add_parsers(verbs)
     return parser
 
 
