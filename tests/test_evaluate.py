@@ -264,6 +264,7 @@ def test_cli_evaluate(small, tmp_path, capsys):
     assert main([*args, "--name", "the small scene"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["direct_sift"]["recall"].keys() == {"0.01m"}
+    assert summary["direct_sift"]["place_recall"] is None  # every keyframe: no prior to measure (not a recall of 0)
     assert (tmp_path / "out" / "report.md").read_text().splitlines()[0] == "# hierloc evaluate: the small scene"
     assert main([*args[:-2], "0", "--no-plots"]) == 2  # a bad threshold: one line, no traceback
     assert "thresholds must be > 0" in capsys.readouterr().err

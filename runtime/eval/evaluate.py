@@ -187,7 +187,7 @@ def _add_prior_recall(results, localizers, map, profile, records, queries, gt, i
             "%s prior (%s): used %s; ranking %s",
             method_id,
             measure["source"],
-            format_prior_recall(measure["used"]),
+            format_prior_recall(measure.get("used", {})) or "-",
             format_prior_recall(measure.get("ranking", {})) or "-",
         )
 

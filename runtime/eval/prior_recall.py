@@ -114,6 +114,9 @@ def method_prior_recall(map, profile, methods, records, queries, gt, images_dir,
         rankings["oracle"] = [oracle_prior_frames(map, truth, max(at)) for truth in truths]
     result = {}
     for method_id, prior in methods.items():
+        if prior == "all":  # every keyframe, no prior frames: a place recall of 0 would read as a failed prior
+            result[method_id] = {"source": "all keyframes (no prior)"}
+            continue
         used = [records[method_id][name].get("prior_frames") or [] for name, _ in queries]
         entry = {"source": source_names.get(prior, prior), "used": prior_recall(map, used, truths, at=(num,))}
         if prior in rankings:
