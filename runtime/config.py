@@ -105,6 +105,12 @@ class RetrievalConfig:
     # shrinkage (x the largest variance); applied when the map's descriptors are made (issue 32)
     whitening: float = _num(1.0, 0.0, 1.0)
     whitening_shrinkage: float = _num(0.001, 0.0, 1.0)
+    # A second prior from the frame's own local features (hierloc.votes, issue 32): "votes" fuses the
+    # network's fusion_candidates best with the keyframes the keypoints vote for through the map's
+    # vocabulary (reciprocal rank fusion, fusion_weight the votes' share); "none": the network alone.
+    fusion: Literal["none", "votes"] = "none"
+    fusion_weight: float = _num(0.5, 0.0, 1.0)
+    fusion_candidates: int = _num(50, 1, 100_000)
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)

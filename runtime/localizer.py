@@ -41,7 +41,7 @@ from .inputs import check_camera, query_image
 from .matching import Matcher, PlaceMatcher
 from .places import Correspondences, PlaceSearch, check_places
 from .pose import PoseStage
-from .priors import PriorStage, make_prior_source
+from .priors import PriorStage, make_fusion, make_prior_source
 from .profiler import Profiler
 
 
@@ -170,7 +170,8 @@ class Localizer:
         self._checked_camera = None  # the last camera that passed hierloc.inputs.check_camera
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
         select = self.clusterer if profile.localizer.prior == "retrieval" else None
-        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select)
+        fusion = make_fusion(map, profile)  # retrieval.fusion (hierloc.votes): the retrieval source's ranking fused
+        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
         if warm_up:
             self.clusterer.warm_up()
             self.matcher.warm_up()
@@ -262,7 +263,7 @@ class Localizer:
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
-        return self._with_prior(Front(gray, features, budget), job.wait(self.profiler))
+        return self._with_prior(Front(gray, features, budget), job.wait(self.profiler, features))
 
     def reprior(self, front: Front, prior_frames=None) -> Front:
         """The same frame (its features and budget, the profiler's frame still open) with the
@@ -270,7 +271,7 @@ class Localizer:
         frame that failed, relocalized without extracting again."""
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(front.gray, front.budget.knobs.num_prior_frames, False, given=given)
-        return self._with_prior(Front(front.gray, front.features, front.budget), job.wait(self.profiler))
+        return self._with_prior(Front(front.gray, front.features, front.budget), job.wait(self.profiler, front.features))
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
         with self.profiler.stage("clustering"):

@@ -12,6 +12,7 @@ Every source returns int32 keyframe indices, best first.
 
 from __future__ import annotations
 
+import time
 import typing
 from concurrent.futures import Future, ThreadPoolExecutor
 
@@ -57,6 +58,23 @@ class AllSource:
         return self._frames
 
 
+def make_fusion(map, profile):
+    """The profile's ``retrieval.fusion`` for a map (:class:`hierloc.votes.VoteFusion`), or None:
+    ``none``, a prior other than retrieval, or a map without its matching vocabulary (logged)."""
+    config = profile.retrieval
+    if config.fusion == "none" or profile.localizer.prior != "retrieval" or map.num_keyframes == 0:
+        return None
+    from .votes import VoteFusion
+
+    try:
+        return VoteFusion(map, config.fusion_weight, config.fusion_candidates, profile.matching.ratio)
+    except ValueError as error:
+        from .log import get_logger
+
+        get_logger("priors").warning(f"retrieval.fusion {config.fusion!r} off: {error}")
+        return None
+
+
 def make_prior_source(name: str, map, profile):
     """The prior source named in the profile (``oracle`` has none: the caller passes frames)."""
     if name == "all":
@@ -81,25 +99,51 @@ class PriorStage:
     ``start(gray, num, overlap, given)`` returns a job whose ``wait(profiler)`` gives the int32
     prior frames and adds the network's timings to the profiler."""
 
-    def __init__(self, source, concurrent: bool, select=None):
+    def __init__(self, source, concurrent: bool, select=None, fusion=None):
         """``select``: asks the source for ``select.num_candidates(N)`` frames and keeps
         ``select.select_prior(candidates, N)`` (:class:`hierloc.clustering.GrownClusterer`'s diverse
-        prior frames); None: the source's N."""
+        prior frames); None: the source's N. ``fusion`` (:class:`hierloc.votes.VoteFusion`, the
+        profile's ``retrieval.fusion: votes``): the source's ``fusion.candidates`` best reordered
+        with the frame's own votes once its features exist (``wait(profiler, features)``), then
+        selected; None: the source's ranking alone."""
         self.source = source
         self.select = select
+        self.fusion = fusion
         self._worker = ThreadPoolExecutor(1, "hierloc-prior") if concurrent else None
         self._overlap_job: Future | None = None  # the network job of the previous frame
         self._overlap_gray = None  # its own copy of the frame: the caller may reuse its buffer
 
+    def _count(self, num: int) -> int:
+        count = num if self.select is None else self.select.num_candidates(num)
+        return max(count, self.fusion.candidates) if self.fusion is not None else count
+
     def _prior(self, gray: np.ndarray, num: int) -> np.ndarray:
+        """The source's candidates (all of them with fusion: :meth:`_finish` selects)."""
         if self.source is None:
             raise ValueError(
                 "the oracle prior needs the ground truth: compute it with "
                 "hierloc.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
             )
-        if self.select is None:
-            return self.source.prior_frames(gray, num)
-        return self.select.select_prior(self.source.prior_frames(gray, self.select.num_candidates(num)), num)
+        candidates = self.source.prior_frames(gray, self._count(num))
+        if self.fusion is not None or self.select is None:
+            return candidates
+        return self.select.select_prior(candidates, num)
+
+    def _finish(self, num: int):
+        """What the job's candidates become once the frame's features exist: fused and selected."""
+        if self.fusion is None:
+            return None
+
+        def finish(candidates, features, timings):
+            if features is not None and len(features):
+                start = time.perf_counter()
+                count = num if self.select is None else self.select.num_candidates(num)
+                candidates = self.fusion.fuse(candidates, features.descriptors, count)
+                timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
+            candidates = np.asarray(candidates, dtype=np.int32)
+            return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)
+
+        return finish
 
     def _timings(self) -> dict:
         return dict(getattr(self.source, "last_timings", None) or {})
@@ -108,7 +152,7 @@ class PriorStage:
         if given is not None:
             return _PriorJob(lambda: (given, {}))
         if self._worker is None or self.source is None:
-            return _PriorJob(lambda: (self._prior(gray, num), self._timings()))
+            return _PriorJob(lambda: (self._prior(gray, num), self._timings()), self._finish(num))
         if overlap and self._overlap_job is not None:
             previous, self._overlap_job = self._overlap_job, None
 
@@ -118,7 +162,7 @@ class PriorStage:
                 # the network ran beside the previous frame: only its global search is this frame's
                 return prior, {"global_search": timings.get("global_search", 0.0)}
 
-            return _PriorJob(overlapped)
+            return _PriorJob(overlapped, self._finish(num))
         if self._overlap_job is not None:  # stale (the knobs changed), and it reads our buffer
             self._overlap_job.result()
             self._overlap_job = None
@@ -131,7 +175,7 @@ class PriorStage:
                 self._overlap_job.set_result((np.asarray(prior, dtype=np.int32).copy(), {}))
             return prior, self._timings()
 
-        return _PriorJob(beside)
+        return _PriorJob(beside, self._finish(num))
 
     def _submit_copy(self, gray: np.ndarray, num: int) -> Future:
         # One buffer is enough: the previous job's result is always taken before the next is submitted.
@@ -148,11 +192,16 @@ class PriorStage:
 
 
 class _PriorJob:
-    def __init__(self, result):
+    def __init__(self, result, finish=None):
         self._result = result
+        self._finish = finish  # fusion with the frame's features, then selection (PriorStage._finish)
 
-    def wait(self, profiler=None) -> np.ndarray:
+    def wait(self, profiler=None, features=None) -> np.ndarray:
+        """The prior frames; ``features``: the frame's local features, which the fusion (if any) needs."""
         prior, timings = self._result()
+        if self._finish is not None:
+            timings = dict(timings)
+            prior = self._finish(prior, features, timings)
         if profiler is not None:
             for stage in ("network", "global_search"):
                 if timings.get(stage) is not None:

@@ -61,7 +61,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--student-int8", default="default-int8", help="int8 student .onnx (default: the shipped static-int8 one)")
     p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
     p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
-    p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map"])
+    p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map", "votes"])
     p.add_argument(
         "--map",
         default=None,
@@ -74,6 +74,14 @@ def add_parsers(verbs) -> None:
         type=float,
         default=None,
         help="PCA whitening power fitted on each database, 0 (plain PCA) to 1 (default: the default profile's retrieval.whitening)",
+    )
+    p.add_argument(
+        "--fusion-weights",
+        type=float,
+        nargs="+",
+        default=[0.3, 0.5, 0.7],
+        help="with --map: the votes' weights of each network method fused with the frame's own RootSIFT votes "
+        "(hierloc.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
     )
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
@@ -319,14 +327,59 @@ def search_timing(dim: int, config) -> dict:
     return report
 
 
-def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray, pca) -> dict:
+def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray, pca, rankings: dict | None = None, name="") -> dict:
     if "map" not in spec:
         return {}
+    top = ranking(database, queries, pca, 50)
+    if rankings is not None:
+        rankings[name] = top
+    return _measures(spec, list(top))
+
+
+def _measures(spec: dict, rankings: list) -> dict:
     from ..eval.prior_recall import prior_recall
 
-    top = ranking(database, queries, pca, 50)
-    measure = prior_recall(spec["map"], list(top), spec["truths"], at=(10, 50))
+    measure = prior_recall(spec["map"], rankings, spec["truths"], at=(10, 50))
     return {"place_recall": measure["place_recall"], "prior_recall": measure["prior_recall"]}
+
+
+def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
+    """The method 'votes' (the query's own RootSIFT voting through the map's vocabulary, no network)
+    and each network method fused with it (``NAME+votes@W``), as ``retrieval.fusion: votes`` ranks."""
+    from ..config import load_profile
+    from ..features import make_extractor
+    from ..images import read_image
+    from ..votes import KeyframeVotes, fuse_rankings
+
+    profile = load_profile("default")
+    extractor = make_extractor(profile.features)
+    votes = KeyframeVotes(spec["map"], profile.matching.ratio)
+    voted, feature_ms, vote_ms = [], [], []
+    for path in spec["queries"]:
+        gray = read_image(path)
+        start = time.perf_counter()
+        descriptors = extractor(gray).descriptors
+        middle = time.perf_counter()
+        voted.append(votes.rank(descriptors, profile.retrieval.fusion_candidates))
+        vote_ms.append((time.perf_counter() - middle) * 1e3)
+        feature_ms.append((middle - start) * 1e3)
+    entries = {
+        "votes": {
+            **_measures(spec, voted),
+            "median_features_ms": round(float(np.median(feature_ms)), 2),
+            "median_votes_ms": round(float(np.median(vote_ms)), 2),
+            "p90_votes_ms": round(float(np.percentile(vote_ms, 90)), 2),
+        }
+    }
+    for name, top in network_rankings.items():
+        for weight in weights:
+            fused, fuse_ms = [], []
+            for q in range(len(voted)):
+                start = time.perf_counter()
+                fused.append(fuse_rankings(top[q], voted[q], weight, 50))
+                fuse_ms.append((time.perf_counter() - start) * 1e3)
+            entries[f"{name}+votes@{weight:g}"] = {**_measures(spec, fused), "median_fusion_ms": round(float(np.median(fuse_ms)), 3)}
+    return entries
 
 
 def cmd_retrieval(args) -> int:
@@ -369,6 +422,7 @@ def cmd_retrieval(args) -> int:
         else:
             raise ValueError(f"{folder}: neither Nordland (summer/, winter/) nor the COLMAP layout (map/, images/)")
         entry = {"protocol": spec["protocol"]}
+        network_rankings = {}
         for name, (describe, _) in methods.items():
             started = time.perf_counter()
             database, t_db = _describe_all(describe, spec["database"])
@@ -376,11 +430,17 @@ def cmd_retrieval(args) -> int:
             all_times[name] += t_db + t_q
             entry[name] = {
                 **(recall(database, queries, spec["correct"], pca) if spec["correct"] else {}),
-                **_map_measures(spec, database, queries, pca),
+                **_map_measures(spec, database, queries, pca, network_rankings, name),
                 "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
                 "wall_s": round(time.perf_counter() - started, 1),
             }
             logger.info(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}")
+        if "map" in spec and "votes" in args.methods:
+            if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
+                raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")
+            for name, value in votes_entries(spec, network_rankings, args.fusion_weights).items():
+                entry[name] = value
+                logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         report["datasets"][dataset] = entry
     for name, times in all_times.items():
         spread = percentiles(times, (50, 90), digits=2)
