@@ -17,6 +17,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .match_index import _nearest_words, _word_search
+
+#: the nearest words a keypoint is compared in (soft assignment: a match near a word's border is kept)
+WORDS_PER_KEYPOINT = 2
+#: a keyframe's votes over (its points) ** NORMALISE
+NORMALISE = 0.0
 #: reciprocal rank fusion's constant: small, so the first ranks of each list dominate
 RRF_K = 10.0
 
@@ -45,47 +51,44 @@ class KeyframeVotes:
     points of the keypoint's word, ratio test ``ratio``) it observes; ``rank(descriptors, num)``:
     the keyframes with votes, most first. Needs the map's ``match_words`` and ``points_word``."""
 
-    def __init__(self, map, ratio: float = 0.8):
+    def __init__(self, map, ratio: float = 0.8, words_per_keypoint: int = WORDS_PER_KEYPOINT, normalise: float = NORMALISE):
         if not (map.has("match_words") and map.has("points_word")):
             raise ValueError("the map has no matching vocabulary (match_words): rebuild it with hierloc map build")
         self.num_keyframes = int(map.num_keyframes)
         self.ratio_sq = float(ratio) ** 2
         self.words = np.ascontiguousarray(map.match_words, dtype=np.float32)
-        self.word_sqnorm = np.einsum("ij,ij->i", self.words, self.words)
+        self.word_sqnorm = np.einsum("ij,ij->i", self.words, self.words).astype(np.float32)
+        self.words_per_keypoint = int(max(1, min(int(words_per_keypoint), len(self.words))))
         points_word = np.asarray(map.points_word, dtype=np.int64)
         order = np.argsort(points_word, kind="stable")
-        self.word_start = np.searchsorted(points_word[order], np.arange(len(self.words) + 1))
+        self.word_start = np.searchsorted(points_word[order], np.arange(len(self.words) + 1)).astype(np.int64)
         self.point_of_row = order  # the map point of each row of the word-sorted descriptors
         self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
-        self.descriptor_sqnorm = np.einsum("ij,ij->i", self.descriptors, self.descriptors)
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
         self.obs_keyframe = np.asarray(map.point_obs_keyframe, dtype=np.int64)
+        # a keyframe's votes divided by (its points) ** normalise: a keyframe that sees many points
+        # collects chance votes in proportion
+        points_per_keyframe = np.maximum(np.diff(np.asarray(map.keyframe_obs_indptr)), 1).astype(np.float64)
+        self.keyframe_weight = points_per_keyframe ** -float(normalise)
 
     def matched_points(self, descriptors: np.ndarray) -> np.ndarray:
-        """The map point matched by each query keypoint that passes the ratio test (int64)."""
-        query = np.asarray(descriptors, dtype=np.float32)
+        """The map point matched by each query keypoint that passes the ratio test among the
+        points of its ``words_per_keypoint`` nearest words (int64)."""
+        query = np.ascontiguousarray(descriptors, dtype=np.float32)
         if len(query) == 0 or len(self.descriptors) == 0:
             return np.zeros(0, np.int64)
-        word = np.argmin(self.word_sqnorm[None, :] - 2.0 * (query @ self.words.T), axis=1)
-        by_word = np.argsort(word, kind="stable")
-        bounds = np.searchsorted(word[by_word], np.arange(len(self.words) + 1))
-        matched = []
-        for w in np.flatnonzero(np.diff(bounds)):
-            start, end = self.word_start[w], self.word_start[w + 1]
-            if end - start < 2:
-                continue  # no second neighbour: no ratio test
-            rows = query[by_word[bounds[w] : bounds[w + 1]]]
-            distance = self.descriptor_sqnorm[start:end][None, :] - 2.0 * (rows @ self.descriptors[start:end].T)
-            two = np.argpartition(distance, 1, axis=1)[:, :2]
-            d = np.take_along_axis(distance, two, axis=1) + np.einsum("ij,ij->i", rows, rows)[:, None]
-            nearest = np.where(d[:, 0] <= d[:, 1], two[:, 0], two[:, 1])
-            d1, d2 = d.min(axis=1), d.max(axis=1)
-            keep = d1 < self.ratio_sq * d2
-            matched.append(self.point_of_row[start + nearest[keep]])
-        return np.concatenate(matched) if matched else np.zeros(0, np.int64)
+        query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
+        _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
+        best1 = np.empty(len(query), np.float32)
+        best2 = np.empty(len(query), np.float32)
+        index1 = np.empty(len(query), np.int32)
+        column_min = np.empty(len(self.descriptors), np.float32)
+        _word_search(query, query_words, self.descriptors, self.word_start, best1, best2, index1, column_min)
+        keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
+        return self.point_of_row[index1[keep]]
 
     def scores(self, descriptors: np.ndarray) -> np.ndarray:
-        """Votes per keyframe (float64, K)."""
+        """Votes per keyframe (float64, K), normalised by its number of points."""
         points = self.matched_points(descriptors)
         starts, ends = self.obs_indptr[points], self.obs_indptr[points + 1]
         lengths = ends - starts
@@ -93,7 +96,7 @@ class KeyframeVotes:
             return np.zeros(self.num_keyframes)
         offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
         keyframes = self.obs_keyframe[np.arange(lengths.sum()) + offsets]
-        return np.bincount(keyframes, minlength=self.num_keyframes).astype(np.float64)
+        return np.bincount(keyframes, minlength=self.num_keyframes).astype(np.float64) * self.keyframe_weight
 
     def rank(self, descriptors: np.ndarray, num: int) -> np.ndarray:
         """The ``num`` keyframes with the most votes (none without votes), most first; int32."""
