@@ -17,6 +17,9 @@ retrieval:
   pca_dim: 512  # capped by the keyframe count and the model's descriptor dim (256 for the default)
   whitening: 1.0  # PCA whitening fitted on the map's keyframes (0: plain PCA); tum_rpy_split place recall@10 0.60 -> 0.79 (issue 32)
   whitening_shrinkage: 0.001  # x the largest variance, added to each before dividing
+  fusion: none  # votes: the frame's own RootSIFT votes fused with the network's ranking (hierloc.votes); no gain on tum_rpy_split (issue 32)
+  fusion_weight: 0.5  # the votes' share in the reciprocal rank fusion
+  fusion_candidates: 50  # the network's candidates fused, and the voted keyframes kept
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
   coarse_dim: 64
   shortlist: 1000
