@@ -157,3 +157,17 @@ def _gray(path):
     from hierloc.images import read_image
 
     return read_image(path)
+
+
+def test_bench_reports_votes_and_each_network_fused(templering_map, dataset):
+    from hierloc.bench.retrieval import _measures, hierloc_map_and_queries, votes_entries
+
+    spec = hierloc_map_and_queries(dataset("templering"), templering_map)
+    count = spec["map"].num_keyframes
+    reversed_ranking = [np.arange(count)[::-1][:50] for _ in spec["queries"]]
+    entries = votes_entries(spec, {"fake": reversed_ranking}, [0.0, 1.0])
+    assert set(entries) == {"votes", "fake+votes@0", "fake+votes@1"}
+    assert entries["fake+votes@0"]["place_recall"] == _measures(spec, reversed_ranking)["place_recall"]  # weight 0: the network's
+    assert entries["fake+votes@1"]["place_recall"]["10"] == entries["votes"]["place_recall"]["10"]
+    assert entries["votes"]["place_recall"]["10"] >= 0.8  # a small scene: the keypoints find it
+    assert entries["votes"]["median_votes_ms"] > 0
