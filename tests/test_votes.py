@@ -171,3 +171,33 @@ def test_bench_reports_votes_and_each_network_fused(templering_map, dataset):
     assert entries["fake+votes@1"]["place_recall"]["10"] == entries["votes"]["place_recall"]["10"]
     assert entries["votes"]["place_recall"]["10"] >= 0.8  # a small scene: the keypoints find it
     assert entries["votes"]["median_votes_ms"] > 0
+
+
+def test_a_stream_tracks_with_the_fused_prior(dataset, tmp_path):
+    """tum_rpy's first 48 frames (12 keyframes) as a stream with ``retrieval.fusion: votes``: the
+    relocalizations (prior_used retrieval, fused) and the tracked frames localize."""
+    import json
+
+    from hierloc.build import build_map
+    from hierloc.formats.dataset import load_dataset
+    from hierloc.replay import replay
+
+    root = dataset("tum_rpy")
+    images, queries, gt = load_dataset(root)
+    chosen = images[:48:4]
+    built, _ = build_map(chosen, load_profile("default"), progress=False, retrieval=True)
+    inside = sorted((n, c) for n, _, c in queries if chosen[0][0] < n < chosen[-1][0])
+    profile = load_profile("default").replace(retrieval={"fusion": "votes", "fusion_weight": 0.3})
+    from hierloc.localizer import Localizer
+
+    localizer = Localizer(built, profile)
+    assert localizer.prior.fusion is not None
+    out = tmp_path / "stream.jsonl"
+    try:
+        replay(built, root / "images", out, queries=inside, gt=gt, progress=False, stream=True, localizer=localizer)
+    finally:
+        localizer.close()
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert {r["prior_used"] for r in records} >= {"retrieval", "tracking"}
+    good = [r for r in records if r["success"] and r["position_error_m"] <= 0.1]
+    assert len(good) >= 0.8 * len(records)
