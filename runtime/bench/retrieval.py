@@ -40,6 +40,7 @@ SCENE_DISTANCE = {"herzjesu": 3.0, "templering": 0.1}  # metres: "sees the query
 MAX_ANGLE_DEG = 90.0
 RECALL_AT = (1, 5, 10)
 TEACHER_FILE = "densevlad_teacher.npz"
+FUSION_WEIGHTS = [0.3, 0.5, 0.7]  # the votes' weights fused with each network by default (--fusion-weights)
 
 
 def add_parsers(verbs) -> None:
@@ -79,7 +80,7 @@ def add_parsers(verbs) -> None:
         "--fusion-weights",
         type=float,
         nargs="+",
-        default=[0.3, 0.5, 0.7],
+        default=list(FUSION_WEIGHTS),
         help="with --map: the votes' weights of each network method fused with the frame's own RootSIFT votes "
         "(hierloc.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
     )
@@ -390,6 +391,8 @@ def cmd_retrieval(args) -> int:
     folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]
     if args.map and len(folders) != 1:
         raise ValueError(f"--map {args.map}: give the one dataset the map was built from (got {len(folders)})")
+    if args.fusion_weights != FUSION_WEIGHTS and not (args.map and "votes" in args.methods):
+        raise ValueError("--fusion-weights: only with --map and the method votes (the fused rankings need both)")
     methods = _methods(args)
     pca = RetrievalConfig()
     if args.whitening is not None:
