@@ -21,7 +21,7 @@ import numpy as np
 
 from ..geometry import rotmat_to_qvec
 from ..images import IMAGE_SUFFIXES
-from .rosbag import DEFAULT_MAX_POSE_GAP_S, MAX_POSE_GAP_S, PoseTrack
+from .posetrack import DEFAULT_MAX_POSE_GAP_S, MAX_POSE_GAP_S, PoseTrack
 from .tum import read_tum_lines
 
 FORMATS = ("tum", "kitti")
