@@ -230,7 +230,7 @@ def cmd_replay(args) -> int:
         raise ValueError("give --queries (a camera per query) or --camera / --calibration (one for every image), not both")
     camera = args.camera
     if args.calibration is not None:
-        from .sources import camera_from_args
+        from .intrinsics import camera_from_args
 
         camera = camera_from_args(args.camera, args.calibration)
     report = replay(

@@ -173,9 +173,9 @@ def add_prune_verb(map_verbs) -> None:
 def cmd_map_prune(args) -> int:
     from pathlib import Path
 
+    from .intrinsics import camera_from_args
     from .map import Map, check_can_save
     from .replay import list_images, replay_profile
-    from .sources import camera_from_args
     from .update import localize_session
 
     if args.min_views < 1 or args.min_inliers < 4 or not 0 <= args.redundant <= 1:

@@ -399,7 +399,7 @@ def add_trajectory_arguments(p) -> None:
 
 
 def _camera_arg(args, required: bool) -> Camera | None:
-    from .sources import camera_from_args
+    from .intrinsics import camera_from_args
 
     if not args.camera and not getattr(args, "calibration", None):
         if required:

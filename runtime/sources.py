@@ -43,15 +43,12 @@ from . import inputs
 from .atomic import retry_io
 from .geometry import Camera
 from .images import DEFAULT_MAX_IMAGE_PIXELS, IMAGE_SUFFIXES, read_image
+from .intrinsics import SourceError, camera_from_args, check_camera, frame_problem, load_calibration  # noqa: F401 (re-exported: the service's names)
 from .log import get_logger
 
 log = get_logger("sources")
 
 VIDEO_SUFFIXES = {".mp4", ".mkv", ".avi", ".mov", ".webm", ".m4v", ".mjpeg", ".h264", ".h265"}
-
-
-class SourceError(ValueError):
-    """A ``--source``, ``--camera`` or ``--calibration`` that cannot be used."""
 
 
 @dataclass
@@ -63,38 +60,6 @@ class Frame:
     error: str = ""
     path: Path | None = None  # drop-folder frames: the file to retire once its result is written
     stamp: float | None = None  # a recording's header stamp (seconds), for the record's ``stamp``
-
-
-# --- intrinsics ----------------------------------------------------------------------------------
-def load_calibration(path: str | os.PathLike) -> Camera:
-    """A camera from an OpenCV or ROS YAML calibration (:mod:`hierloc.calibration`: size-capped,
-    parsed safely, the distortion model read; fisheye and other models refused by name)."""
-    from .calibration import read_calibration
-
-    return read_calibration(path, SourceError)
-
-
-def check_camera(camera: Camera, where: str) -> None:
-    """:func:`hierloc.inputs.check_camera`, raising :class:`SourceError`."""
-    inputs.check_camera(camera, where, SourceError)
-
-
-def camera_from_args(camera: str | None, calibration: str | None) -> Camera:
-    if bool(camera) == bool(calibration):
-        raise SourceError('give the intrinsics once: --camera "PINHOLE W H fx fy cx cy" or --calibration FILE')
-    if calibration:
-        return load_calibration(calibration)
-    try:
-        result = Camera.from_string(camera)
-    except ValueError as error:
-        raise SourceError(f"--camera: {error}") from None
-    check_camera(result, "--camera")
-    return result
-
-
-def frame_problem(image: np.ndarray, camera: Camera | None, max_pixels: int | None = None) -> str:
-    """Why a frame cannot be localized with these intrinsics ("" when it can): :func:`hierloc.inputs.frame_problem`."""
-    return inputs.frame_problem(image, camera, max_pixels)
 
 
 # --- the one-slot buffer -------------------------------------------------------------------------

@@ -289,8 +289,8 @@ def _bag_frames(args, folder: Path) -> tuple[list, Camera, str]:
 
 
 def _folder_frames(args) -> tuple[list, Camera, str]:
+    from .intrinsics import camera_from_args
     from .replay import list_images
-    from .sources import camera_from_args
 
     if not args.camera and not args.calibration:
         raise ValueError('map update: give the intrinsics: --camera "PINHOLE W H fx fy cx cy" or --calibration FILE')

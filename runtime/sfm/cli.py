@@ -91,9 +91,9 @@ def model_out_path(out, index: int) -> Path:
 
 def cmd_build_sfm(args, profile) -> int:
     """``hierloc map build --sfm``; ``profile``: the build's (``--profile`` with ``--freak``)."""
+    from ..intrinsics import camera_from_args
     from ..map import check_can_save
     from ..map.model import check_not_degenerate
-    from ..sources import camera_from_args
 
     _check_arguments(args)
     import_pycolmap()  # before any work: the message names the extra
