@@ -8,7 +8,7 @@ Sources, by the ``--source`` text:
 * a video file (``run.mp4``), an image sequence (``frames/%06d.png``) or a folder of images (name
   order): played at ``--rate`` Hz as a camera would deliver them; finite unless ``--loop``.
 * ``bag:PATH?topic=/camera/image_raw``: a ROS bag played at its recorded rate or ``--rate``
-  (:class:`BagSource`; the ``[ros]`` extra).
+  (:class:`hierloc.bagsource.BagSource`; the ``[ros]`` extra).
 * ``watch:DIR`` (or ``--watch DIR``): the drop folder. Every frame, in arrival order; the camera
   side writes a dotfile or a temporary name and renames it, so a half-written frame is never read.
 
@@ -34,7 +34,6 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
-from urllib.parse import parse_qs
 
 import cv2
 import numpy as np
@@ -359,82 +358,6 @@ class VideoFileSource(PlayedSource):
 
 
 # --- the drop folder -----------------------------------------------------------------------------
-# --- a ROS bag, played (issue 20) ------------------------------------------------------------
-
-
-# ``hierloc serve --source bag:PATH?topic=/camera/image_raw`` (issue 20): a ROS bag played as the
-# camera delivered it, at its recorded rate (the image header stamps' spacing) or at ``--rate`` Hz
-# (``0``: each frame once the previous one was taken). Options after ``?``, ``&``-separated:
-# ``topic`` (the image topic, required), ``camera_info`` (default: beside the image topic).
-#
-# Each frame is decoded after its tick (a driver's decode counts in the latency, as for played
-# files) and carries its header stamp: the service's records get ``stamp`` (float seconds).
-# Intrinsics come from the camera_info topic (undistorted once per camera) unless ``--camera`` or
-# ``--calibration`` is given.
-def parse_bag_spec(spec: str) -> tuple[Path, str, str | None]:
-    """``bag:PATH?topic=T&camera_info=C`` -> (path, topic, camera_info topic or None)."""
-    body = spec[len("bag:") :]
-    path, _, query = body.partition("?")
-    options = parse_qs(query, keep_blank_values=True)
-    unknown = sorted(set(options) - {"topic", "camera_info"})
-    if not path or unknown or not options.get("topic") or not options["topic"][0]:
-        raise SourceError(f"{spec}: expected bag:PATH?topic=/camera/image_raw[&camera_info=/camera/camera_info]")
-    camera_info = options.get("camera_info", [None])[0] or None
-    return Path(path), options["topic"][0], camera_info
-
-
-class BagSource(StreamSource):
-    finite = True
-
-    def __init__(self, spec: str, rate: float | None = None, loop: bool = False, camera=None, max_pixels: int = 1 << 24):
-        from .formats.rosbag import BagFrames
-
-        super().__init__()
-        path, topic, camera_info = parse_bag_spec(spec)
-        if rate is not None and not (rate >= 0 and np.isfinite(rate)):
-            raise SourceError(f"--rate must be >= 0 Hz, got {rate}")
-        self.frames = BagFrames(path, topic, camera_info, camera, None, max_pixels=max_pixels, lazy=True)
-        self.camera = self.frames.camera
-        self.rate, self.loop = rate, loop
-        self.finite = not loop
-        speed = "its recorded rate" if rate is None else f"{rate:g} Hz"
-        self.status = f"playing {path.name} {topic} at {speed}"
-
-    def _capture(self) -> None:
-        tick = 0
-        start = time.monotonic()
-        while not self._stop.is_set():
-            count, first, loop_start = 0, None, 0.0
-            for frame in self.frames:
-                count += 1
-                if self.rate is None:  # the recorded spacing of the header stamps, from the first frame's arrival
-                    if first is None:
-                        first, loop_start = frame.stamp_ns, time.monotonic()
-                    due = loop_start + (frame.stamp_ns - first) / 1e9
-                elif self.rate > 0:
-                    due = start + tick / self.rate
-                else:
-                    due = None
-                    while not self.slot.empty():  # lockstep: wait until the service took the last one
-                        if self._stop.wait(0.002):
-                            return
-                if due is not None and self._stop.wait(max(0.0, due - time.monotonic())):
-                    return
-                tick += 1
-                capture_time = time.time()
-                try:
-                    decoded = self.frames.decode(frame)
-                    image, error = decoded.image, decoded.problem
-                except (ValueError, OSError, cv2.error) as problem:
-                    image, error = None, str(problem)
-                self._deliver(Frame(self.delivered, frame.name, capture_time, image, error, stamp=frame.stamp))
-                if self._stop.is_set():
-                    return
-            if not self.loop or count == 0:
-                self.status = "ended" if count else "no frames"
-                return
-
-
 def pending_frames(folder: Path) -> list[Path]:
     """Frames waiting in ``folder``, oldest first; a frame that vanishes while listed is skipped
     (dotfiles and temporary names are frames still being written)."""
@@ -620,6 +543,8 @@ def open_source(
     """The source a ``--source`` text names (see the module doc); ``camera``: a bag's intrinsics
     instead of its camera_info topic."""
     if spec.startswith("bag:"):  # a ROS bag (issue 20)
+        from .bagsource import BagSource  # the [ros] extra's reader, only for a bag
+
         return BagSource(spec, rate, loop, camera, max_pixels)
     if spec.startswith("watch:"):
         return FolderSource(Path(spec[6:]), Path(done) if done else None, delete, poll_s, max_pixels)
