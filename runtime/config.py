@@ -216,6 +216,10 @@ class StreamConfig:
     covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
+    # the tracking rung (issue 31): a tracked frame's keypoint budget and working resolution (0: the
+    # profile's / governor's); a tracked frame that fails extracts again at the full setting to relocalize
+    max_keypoints: int = _num(0, 0, 1_000_000)
+    resize_max: int = _num(0, 0, 100_000)
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
     # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
     ratio_neighbourhood: bool = True

@@ -38,7 +38,9 @@ cost model and its own measured ratios: no network (its prior frames are given),
 matching, which compares a keypoint with the place's points in its search window only
 (``points * pi * stream.search_radius_px^2 / working pixels``, at the calibrated matching cost;
 the measured ratios then correct that for the kernel). So the governor may afford a richer
-setting on tracked frames than on the frames that run the network.
+setting on tracked frames than on the frames that run the network. A tracked frame extracts at the
+stream's tracking rung (``stream.max_keypoints`` / ``stream.resize_max``, :func:`tracking_rung`),
+and its model is that rung's.
 
 The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
 """
@@ -149,6 +151,23 @@ class CostModel:
         )
 
 
+def tracking_rung(s: GovernorSetting, stream) -> GovernorSetting:
+    """A rung as a stream's tracked frame runs it: its keypoints and working size capped by
+    ``stream.max_keypoints`` / ``stream.resize_max`` (0: the rung's own), the frame quantities scaled."""
+    keypoints = min(s.max_keypoints, stream.max_keypoints or s.max_keypoints)
+    size = min(s.resize_max, stream.resize_max or s.resize_max)
+    if (keypoints, size) == (s.max_keypoints, s.resize_max):
+        return s
+    scale = size / max(s.resize_max, 1)
+    return dataclasses.replace(
+        s,
+        max_keypoints=keypoints,
+        resize_max=size,
+        keypoints=min(s.keypoints, keypoints),
+        working_mpixels=s.working_mpixels * scale**2,
+    )
+
+
 class Governor:
     def __init__(
         self,
@@ -202,7 +221,7 @@ class Governor:
         self._frame_ratios: deque = deque(maxlen=config.window)
         # A tracked frame's model and ratios (the path changes per frame: begin_frame swaps them in).
         radius = float(profile.stream.search_radius_px)
-        tracking_model = np.array([self.model.tracking_stages_ms(s, radius) for s in self.settings])
+        tracking_model = np.array([self.model.tracking_stages_ms(tracking_rung(s, profile.stream), radius) for s in self.settings])
         self._paths = {
             False: (self._stage_model, self._ratios, self._frame_ratios),
             True: (tracking_model, [deque(maxlen=config.window) for _ in COST_STAGES], deque(maxlen=config.window)),

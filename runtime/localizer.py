@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -116,6 +116,8 @@ class Front:
     budget: object  # the frame's NoBudget / GovernedBudget
     prior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     places: list = field(default_factory=list)
+    camera: object = None  # the query camera (a relocalization after the tracking rung extracts again)
+    reduced: bool = False  # features extracted at the stream's tracking rung (fewer keypoints / a smaller size)
 
 
 class Localizer:
@@ -260,17 +262,33 @@ class Localizer:
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
+        extract = self.tracking_knobs(knobs) if tracking else knobs
         with self.profiler.stage("features"):
-            features = self.extractor(gray, camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
-        return self._with_prior(Front(gray, features, budget), job.wait(self.profiler))
+            features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
+        return self._with_prior(Front(gray, features, budget, camera=camera, reduced=extract != knobs), job.wait(self.profiler))
+
+    def tracking_knobs(self, knobs: Knobs) -> Knobs:
+        """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
+        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``)."""
+        stream = self.profile.stream
+        keypoints = min(knobs.max_keypoints, stream.max_keypoints or knobs.max_keypoints)
+        size = min(knobs.resize_max, stream.resize_max or knobs.resize_max)
+        if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):
+            return knobs
+        return replace(knobs, max_keypoints=keypoints, resize_max=size)
 
     def reprior(self, front: Front, prior_frames=None) -> Front:
         """The same frame (its features and budget, the profiler's frame still open) with the
         profile's prior instead (the network now, on this frame) or ``prior_frames``: a tracked
         frame that failed, relocalized without extracting again."""
         given = self._no_prior if self.direct_first else prior_frames
-        job = self.prior.start(front.gray, front.budget.knobs.num_prior_frames, False, given=given)
-        return self._with_prior(Front(front.gray, front.features, front.budget), job.wait(self.profiler))
+        knobs = front.budget.knobs
+        job = self.prior.start(front.gray, knobs.num_prior_frames, False, given=given)
+        features = front.features
+        if front.reduced:  # the tracking rung's features are too few to relocalize with: the full setting's, now
+            with self.profiler.stage("features"):
+                features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
+        return self._with_prior(Front(front.gray, features, front.budget, camera=front.camera), job.wait(self.profiler))
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
         with self.profiler.stage("clustering"):

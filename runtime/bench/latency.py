@@ -185,7 +185,9 @@ def _split(records, results, thresholds, sift_p50) -> dict:
     return out
 
 
-def latency_report(dataset, map_path=None, profile="default", queries_limit: int = 0, progress: bool = True, records_dir=None) -> dict:
+def latency_report(
+    dataset, map_path=None, profile="default", queries_limit: int = 0, progress: bool = True, records_dir=None, tracking_rung=None
+) -> dict:
     """The report (module doc)."""
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
@@ -214,18 +216,23 @@ def latency_report(dataset, map_path=None, profile="default", queries_limit: int
     sift_before = sift_reference(images, resize_max)
     interval = float(profile.stream.frame_interval_s)
     records, results, sift, threads = {}, {}, {}, {}
-    for mode in ("per_frame", "stream"):
+    # tracking_rung (keypoints, resize_max): a second stream run with that tracking rung, beside the profile's
+    modes = {"per_frame": profile, "stream": profile}
+    if tracking_rung is not None:
+        modes["stream_rung"] = profile.replace(stream={"max_keypoints": int(tracking_rung[0]), "resize_max": int(tracking_rung[1])})
+    for mode, mode_profile in modes.items():
+        streaming = mode != "per_frame"
         # each run with the thread policy its program sets once (hierloc.threads), never per frame
-        threads[mode] = configure_threads(profile, stream=mode == "stream")
-        localizer = Localizer(map, profile)
-        runner = Tracker(localizer) if mode == "stream" else localizer
+        threads[mode] = configure_threads(mode_profile, stream=streaming)
+        localizer = Localizer(map, mode_profile)
+        runner = Tracker(localizer) if streaming else localizer
         interleaved = SiftReference(resize_max)  # beside the run, frame by frame: the same load
         records[mode], results[mode] = [], []
         bar = Progress(len(queries), f"latency {mode}", enabled=progress, logger=log)
         for index, ((name, camera), image) in enumerate(zip(queries, images)):
             interleaved(image)
             started = time.time()
-            if mode == "stream":
+            if streaming:
                 result = runner.localize(image, camera, stamp=stream_stamp(name, index, interval))
             else:
                 result = runner.localize(image, camera)
@@ -247,7 +254,10 @@ def latency_report(dataset, map_path=None, profile="default", queries_limit: int
     for mode in runs:
         runs[mode]["sift_interleaved"] = sift[mode]
         runs[mode]["threads"] = threads[mode]
-    runs["stream"]["frames_by_kind"] = _split(records["stream"], results["stream"], thresholds, sift["stream"]["p50_ms"])
+    for mode in runs.keys() - {"per_frame"}:
+        runs[mode]["frames_by_kind"] = _split(records[mode], results[mode], thresholds, sift[mode]["p50_ms"])
+    if tracking_rung is not None:
+        runs["stream_rung"]["tracking_rung"] = {"max_keypoints": int(tracking_rung[0]), "resize_max": int(tracking_rung[1])}
     return {
         "benchmark": "latency",
         "dataset": root.name,
@@ -280,6 +290,13 @@ def add_parsers(verbs) -> None:
     p.add_argument("--profile", default="default")
     p.add_argument("--queries", type=int, default=0, help="the first N queries in time order (0: all)")
     p.add_argument("--out", default=None, help="write the JSON report here too")
+    p.add_argument(
+        "--tracking-rung",
+        default=None,
+        metavar="KP:PX",
+        help="also a stream run with this tracking rung (stream.max_keypoints:stream.resize_max, 0: the profile's), "
+        "beside the profile's stream run",
+    )
     p.add_argument("--records", default=None, metavar="DIR", help="write each run's records (per_frame, stream .jsonl) here")
     p.set_defaults(func=cmd_latency)
 
@@ -289,7 +306,15 @@ def cmd_latency(args) -> int:
 
     if args.queries < 0:
         raise ValueError("--queries must be >= 0")
-    report = latency_report(args.dataset, args.map, args.profile, args.queries, records_dir=args.records)
+    rung = None
+    if args.tracking_rung is not None:
+        try:
+            rung = tuple(int(v) for v in args.tracking_rung.split(":"))
+        except ValueError:
+            rung = ()
+        if len(rung) != 2 or min(rung) < 0:
+            raise ValueError(f"--tracking-rung must be KP:PX (two integers >= 0), got {args.tracking_rung!r}")
+    report = latency_report(args.dataset, args.map, args.profile, args.queries, records_dir=args.records, tracking_rung=rung)
     if args.out:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))

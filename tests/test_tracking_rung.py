@@ -1,0 +1,75 @@
+"""The stream's tracking rung (issue 31): a tracked frame extracts with stream.max_keypoints /
+stream.resize_max; a tracked frame that fails relocalizes with the full setting's features."""
+
+import numpy as np
+import pytest
+
+from hierloc.config import load_profile
+from hierloc.features import make_extractor
+from hierloc.localizer import Localizer
+from hierloc.tracking import Tracker
+
+
+class RecordingExtractor:
+    """The profile's SIFT, recording what each call asked for (resize_max, max_keypoints)."""
+
+    def __init__(self, profile):
+        self.inner = make_extractor(profile.features, profile.retrieval)
+        self.asked = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+        self.asked.append((resize_max, max_keypoints))
+        return self.inner(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+
+
+@pytest.fixture(scope="module")
+def synthetic(build_synthetic_map):
+    return build_synthetic_map()
+
+
+def _localizer(map, **stream):
+    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, **stream})
+    extractor = RecordingExtractor(profile)
+    return Localizer(map, profile, extractor=extractor), extractor
+
+
+def test_the_tracked_frame_extracts_at_the_rung_and_a_relocalization_at_the_full_setting(synthetic):
+    map, queries = synthetic
+    image, camera, _ = queries[0]
+    localizer, extractor = _localizer(map, max_keypoints=300, resize_max=480)
+    full = (640, 2000)
+    front = localizer.front(image, camera, tracking=True)
+    assert extractor.asked == [(480, 300)] and front.reduced and len(front.features) <= 300
+    again = localizer.reprior(front)  # a failed tracked frame: the hierarchy needs the full features
+    assert extractor.asked[-1] == full and len(again.features) > 300
+    localizer.finish(again, localizer.search_places(again))
+    extractor.asked.clear()
+    localizer.front(image, camera)  # a frame that runs the hierarchy: the full setting
+    assert extractor.asked == [full]
+    # rung 0 (the default): as the profile, and a relocalization reuses the features
+    localizer, extractor = _localizer(map)
+    front = localizer.front(image, camera, tracking=True)
+    localizer.reprior(front)
+    assert extractor.asked == [full] and not front.reduced
+
+
+def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_features(synthetic):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    localizer, extractor = _localizer(map, max_keypoints=500, confirm=1)
+    tracker = Tracker(localizer)
+    tracker.set_initial_pose(truth, stamp=0.0)
+    tracked = tracker.localize(image, camera, stamp=0.1)
+    assert tracked.success and tracked.prior_used == "tracking", tracked.reason
+    assert extractor.asked == [(640, 500)] and tracked.num_keypoints <= 500
+    # an initial pose far from the truth: the guided pass fails, the same frame relocalizes
+    extractor.asked.clear()
+    wrong = truth.copy()
+    wrong[:3, 3] += 50.0
+    tracker.set_initial_pose(wrong, stamp=1.0)
+    result = tracker.localize(image, camera, stamp=1.1)
+    assert extractor.asked == [(640, 500), (640, 2000)]  # the rung's pass, then the full extraction
+    assert result.prior_used != "tracking" and result.num_keypoints > 500
