@@ -44,6 +44,9 @@ DEFAULT_GRID = (
     (5, 9.0, 240, 500, 1, 500, True),
 )
 
+#: The stream's tracking rungs measured (stream.max_keypoints, stream.resize_max, stream.search_radius_px; 0: the
+#: profile's): the profile's own, then smaller working sizes (SIFT's cost follows its pixels, hardly its keypoints).
+DEFAULT_TRACKING_RUNGS = ((0, 0, 0.0), (0, 480, 0.0), (1000, 480, 0.0), (0, 400, 0.0), (0, 480, 16.0))
 
 #: column of each Trial field in the calibration log
 TRIAL = {name: i for i, name in enumerate(Trial._fields)}
@@ -54,6 +57,12 @@ def add_arguments(p) -> None:
     p.add_argument("--out", required=True, help="device cost model YAML to write (e.g. devices/BOARD.yaml; use it with --device)")
     p.add_argument("--name", default=None, help="device name (default: the file's stem)")
     p.add_argument("--frames", type=int, default=60, help="queries used, evenly spaced (0: all)")
+    p.add_argument(
+        "--stream-frames",
+        type=int,
+        default=40,
+        help="the first N queries in time order streamed once per tracking rung (0: no tracking rungs measured)",
+    )
     p.add_argument("--report", default=None, help="also write the calibration report (JSON) here")
     p.set_defaults(func=cmd_calibrate)
 
@@ -176,6 +185,9 @@ def cmd_calibrate(args) -> int:
     profile = profile.replace(governor={"enabled": False})
     out = Path(args.out)
     name = args.name or out.stem
+    if args.stream_frames < 0:
+        raise ValueError("--stream-frames must be >= 0")
+    in_order = sorted(queries, key=lambda q: q[0])[: args.stream_frames]
     if args.frames and args.frames < len(queries):
         pick = np.linspace(0, len(queries) - 1, args.frames).round().astype(int)
         queries = [queries[i] for i in sorted(set(pick))]
@@ -258,6 +270,7 @@ def cmd_calibrate(args) -> int:
         )
     _place_quantities(grid, frames, log)
     device.settings = grid
+    device.tracking_rungs = tracking_rungs(built, profile, in_order, images, gt, threshold) if in_order else []
     report = {
         **report_header(),
         "map": args.map,
@@ -273,10 +286,64 @@ def cmd_calibrate(args) -> int:
         entry["measured_total_ms_p50"] = s.total_ms
     command = (
         f"hierloc calibrate --map {args.map} --images {args.images} --queries {args.queries}"
-        f"{' --gt ' + args.gt if args.gt else ''} --threshold {threshold} --frames {args.frames} --out {args.out}"
+        f"{' --gt ' + args.gt if args.gt else ''} --threshold {threshold} --frames {args.frames} "
+        f"--stream-frames {args.stream_frames} --out {args.out}"
     )
     write_device_file(out, device, command)
     return emit_report(report, args.report)
+
+
+def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=DEFAULT_TRACKING_RUNGS) -> list:
+    """Each tracking rung measured on a stream of ``queries`` (in time order): the tracked frames'
+    per-stage p50 (ms), every frame's total p50, the stream's recall at ``threshold`` (a pose
+    counts when it is within it of ``gt``, or, without ``gt``, when the tracker found one) and
+    the tracked share. One untimed stream of the first queries first (first-call costs)."""
+    from .config import TrackingRung
+    from .geometry import pose_error
+    from .localizer import Localizer
+    from .tracking import Tracker, stream_stamp
+
+    interval = float(profile.stream.frame_interval_s)
+    measured = []
+    for max_keypoints, resize_max, radius in rungs:
+        stream = {"max_keypoints": int(max_keypoints), "resize_max": int(resize_max)}
+        if radius:
+            stream["search_radius_px"] = float(radius)
+        rung_profile = profile.replace(stream=stream)
+        tracker = Tracker(Localizer(built, rung_profile))
+        for index, (name, camera) in enumerate(queries[:3]):  # untimed: buffers, FLANN, numba
+            tracker.localize(images[name], camera, stamp=stream_stamp(name, index, interval))
+        tracker.reset()
+        results = []
+        for index, (name, camera) in enumerate(queries):
+            results.append((name, tracker.localize(images[name], camera, stamp=stream_stamp(name, index, interval))))
+        tracker.close()
+        tracked = [r.timings for _, r in results if r.prior_used == "tracking"]
+        hits = 0
+        for name, r in results:
+            if r.success and gt is not None and name in gt:
+                hits += pose_error(r.world_from_camera, gt[name])[0] <= threshold
+            elif r.success and gt is None:
+                hits += 1
+
+        def p50(stage, rows=tracked):
+            return round(float(np.median([t[stage] for t in rows])), 3) if rows else 0.0
+
+        measured.append(
+            TrackingRung(
+                max_keypoints=int(max_keypoints),
+                resize_max=int(resize_max),
+                search_radius_px=float(rung_profile.stream.search_radius_px),
+                features_ms=p50("features"),
+                matching_ms=p50("matching"),
+                pnp_ms=p50("pnp"),
+                total_ms=p50("total", [r.timings for _, r in results]),
+                recall=round(hits / len(results), 4),
+                tracked_share=round(len(tracked) / len(results), 4),
+            )
+        )
+        print(f"calibrate: tracking rung {max_keypoints}:{resize_max}:{radius or 'profile'} measured", file=sys.stderr)
+    return measured
 
 
 def write_device_file(out: Path, device, command: str = "") -> None:

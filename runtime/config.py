@@ -333,6 +333,30 @@ class MatchingCost:
 
 
 @dataclass
+class TrackingRung:
+    """A stream's tracking rung as ``hierloc calibrate`` measured it (issue 31): the tracked frames'
+    keypoint budget and working size (``stream.max_keypoints`` / ``stream.resize_max``, 0: the
+    profile's) and guided window, their per-stage p50 costs (ms, tracked frames only) and the
+    stream's recall (every frame, relocalizations included) on the calibration queries in order."""
+
+    max_keypoints: int = 0
+    resize_max: int = 0
+    search_radius_px: float = 24.0
+    features_ms: float = 0.0
+    matching_ms: float = 0.0
+    pnp_ms: float = 0.0
+    total_ms: float = 0.0  # p50 over every frame of the stream (tracked and relocalized)
+    recall: float = 0.0
+    tracked_share: float = 0.0
+
+    def validate(self) -> None:
+        _check(min(self.max_keypoints, self.resize_max) >= 0, "max_keypoints and resize_max must be >= 0 (0: the profile's)")
+        _check(self.search_radius_px > 0, "search_radius_px must be > 0")
+        _check(min(self.features_ms, self.matching_ms, self.pnp_ms, self.total_ms) >= 0, "stage costs must be >= 0")
+        _check(0 <= self.recall <= 1 and 0 <= self.tracked_share <= 1, "recall and tracked_share must be in [0, 1]")
+
+
+@dataclass
 class DeviceConfig:
     """A cost model of this device, per stage (ms), fitted by ``hierloc calibrate``.
 
@@ -358,6 +382,8 @@ class DeviceConfig:
     pnp_base_ms: float = 0.0
     pnp_per_mmatch_iteration_ms: float = 0.0
     settings: list[GovernorSetting] = field(default_factory=list)
+    # the stream's tracking rungs measured here (optional: device files written before them load)
+    tracking_rungs: list[TrackingRung] = field(default_factory=list)
 
     def validate(self) -> None:
         costs = (
@@ -383,6 +409,11 @@ class DeviceConfig:
                 raise ProfileError(f"settings[{i}].{error}") from None
         knobs = [s.knobs() for s in self.settings]
         _check(len(set(knobs)) == len(knobs), "settings: two settings have the same knobs")
+        for i, rung in enumerate(self.tracking_rungs):
+            try:
+                rung.validate()
+            except ProfileError as error:
+                raise ProfileError(f"tracking_rungs[{i}].{error}") from None
 
 
 @dataclass

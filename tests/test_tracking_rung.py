@@ -1,10 +1,9 @@
 """The stream's tracking rung (issue 31): a tracked frame extracts with stream.max_keypoints /
 stream.resize_max; a tracked frame that fails relocalizes with the full setting's features."""
 
-import numpy as np
 import pytest
 
-from hierloc.config import load_profile
+from hierloc.config import ProfileError, load_profile
 from hierloc.features import make_extractor
 from hierloc.localizer import Localizer
 from hierloc.tracking import Tracker
@@ -73,3 +72,33 @@ def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_
     result = tracker.localize(image, camera, stamp=1.1)
     assert extractor.asked == [(640, 500), (640, 2000)]  # the rung's pass, then the full extraction
     assert result.prior_used != "tracking" and result.num_keypoints > 500
+
+
+def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_files_still_load(synthetic, tmp_path):
+    import dataclasses
+
+    from helpers import device
+
+    from hierloc.calibrate import tracking_rungs, write_device_file
+    from hierloc.config import load_device
+
+    map, queries = synthetic
+    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0})
+    names = [f"{i:06d}.png" for i in range(len(queries))]
+    images = {n: q[0] for n, q in zip(names, queries)}
+    gt = {n: q[2] for n, q in zip(names, queries)}
+    stream = [(n, q[1]) for n, q in zip(names, queries)]
+    rungs = tracking_rungs(map, profile, stream, images, gt, 0.05, rungs=((0, 0, 0.0), (300, 480, 16.0)))
+    assert [(r.max_keypoints, r.resize_max, r.search_radius_px) for r in rungs] == [(0, 0, 24.0), (300, 480, 16.0)]
+    for r in rungs:
+        assert r.features_ms >= 0 and 0 <= r.recall <= 1 and 0 <= r.tracked_share <= 1 and r.total_ms > 0
+    assert rungs[0].recall > 0  # the synthetic room localizes at the profile's setting
+    table = dataclasses.replace(device(), tracking_rungs=rungs)
+    path = tmp_path / "board.yaml"
+    write_device_file(path, table)  # checks the load-back itself
+    assert load_device(path).tracking_rungs == rungs
+    # a device file written before the tracking rungs (the shipped x86-2core has none) still loads
+    assert load_device("x86-2core").tracking_rungs == []
+    path.write_text(path.read_text().replace("tracked_share: ", "tracked_share: 7", 1))
+    with pytest.raises(ProfileError, match=r"tracking_rungs\[0\]\.recall and tracked_share"):
+        load_device(path)
