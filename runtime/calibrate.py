@@ -46,7 +46,7 @@ DEFAULT_GRID = (
 
 #: The stream's tracking rungs measured (stream.max_keypoints, stream.resize_max, stream.search_radius_px; 0: the
 #: profile's): the profile's own, then smaller working sizes (SIFT's cost follows its pixels, hardly its keypoints).
-DEFAULT_TRACKING_RUNGS = ((0, 0, 0.0), (0, 480, 0.0), (1000, 480, 0.0), (0, 400, 0.0), (0, 480, 16.0))
+DEFAULT_TRACKING_RUNGS = ((0, 0, 0.0), (0, 480, 0.0), (0, 400, 0.0), (0, 480, 16.0))
 
 #: column of each Trial field in the calibration log
 TRIAL = {name: i for i, name in enumerate(Trial._fields)}

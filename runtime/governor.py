@@ -314,15 +314,19 @@ class Governor:
         )
         return cost <= self.remaining_ms()
 
-    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float) -> bool:
+    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float, reextract: bool = False) -> bool:
         """Whether the network and one more place search (matching plus the shortest useful RANSAC)
-        fit in the time left: a tracked frame whose places failed relocalizes only then."""
+        fit in the time left: a tracked frame whose places failed relocalizes only then. ``reextract``:
+        the tracked pass ran at the stream's tracking rung, so the relocalization extracts the
+        setting's features again (their cost counts too)."""
         if not self.config.deadline:
             return True
         ratios = self.stage_ratios()
-        matches = self.setting.matches or keypoints * 0.1
+        s = self.setting
+        matches = s.matches or keypoints * 0.1
+        features = self.model.features_ms(s.working_mpixels, s.keypoints) if reextract else 0.0
         cost = (
-            self.model.prior_ms() * ratios[0]
+            (self.model.prior_ms() + features) * ratios[0]
             + self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
             + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
         )
@@ -397,9 +401,10 @@ class NoBudget:
         deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
-    def relocalization_fits(self, points: int, keypoints: int) -> bool:
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
         """Whether a failed tracked frame may run the hierarchy too (the network, a place search
-        of about ``points``): without a cost model, while the deadline has not passed."""
+        of about ``points``, with ``reextract`` the full features again): without a cost model,
+        while the deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
     def observe(self, timings: dict[str, float]) -> None:
@@ -430,9 +435,11 @@ class GovernedBudget(NoBudget):
         """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
         return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
 
-    def relocalization_fits(self, points: int, keypoints: int) -> bool:
-        """The cost model's say: the network and one more place search fit the time left."""
-        return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(keypoints, points, self.knobs.epsilon)
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
+        """The cost model's say: the network and one more place search (and the features again) fit the time left."""
+        return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(
+            keypoints, points, self.knobs.epsilon, reextract
+        )
 
     def observe(self, timings: dict[str, float]) -> None:
         self.governor.observe(timings)

@@ -454,7 +454,7 @@ class Tracker:
         # The worst frame, bounded: guided passes and one full search of the tracked places have run;
         # the hierarchy (the network and another place search) only when the budget predicts it fits.
         points = max((p.num_points for p in front.places), default=0)
-        if not front.budget.relocalization_fits(points, len(front.features)):
+        if not front.budget.relocalization_fits(points, len(front.features), reextract=getattr(front, "reduced", False)):
             self.retrieval_next = True  # the next frame relocalizes
             result = localizer.finish(front, tracked)
             result.prior_used = "tracking"

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from hierloc.bench import main as bench_main
-from hierloc.calibrate import DEFAULT_GRID, _fit, write_device_file
+from hierloc.calibrate import DEFAULT_GRID, DEFAULT_TRACKING_RUNGS, _fit, write_device_file
 from hierloc.cli import main as hierloc_main
 from hierloc.config import ProfileError, load_device, load_profile
 
@@ -81,7 +81,8 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     root, map_dir = templering
     data = dataset_args(root, map_dir)
     device_path = tmp_path / "devices" / "here.yaml"
-    argv = ["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--out", str(device_path), "--name", "x86-test"]
+    argv = ["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--stream-frames", "4"]
+    argv += ["--out", str(device_path), "--name", "x86-test"]
     assert hierloc_main(argv) == 0
     report = json.loads(capsys.readouterr().out)
     d = load_device(device_path)
@@ -91,6 +92,7 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     # model's cost of a 640x480 frame with 1,000 keypoints must be positive
     assert d.network_ms > 0 and d.features_base_ms + 0.3072 * d.features_per_mpixel_ms + d.features_per_kkeypoint_ms > 0
     assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in d.settings)
+    assert [(r.max_keypoints, r.resize_max) for r in d.tracking_rungs] == [(k, px) for k, px, _ in DEFAULT_TRACKING_RUNGS]
 
     out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"
     args = ["replay", *data, "--budget", "40", "--device", str(device_path), "--out", str(out), "--report", str(rep)]

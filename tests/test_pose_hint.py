@@ -63,7 +63,7 @@ class Scripted:
 
     def _front(self, frame, prior_frames):
         prior = np.asarray(prior_frames if prior_frames is not None else [0, 1], np.int32)
-        budget = SimpleNamespace(relocalization_fits=lambda points, keypoints: True)
+        budget = SimpleNamespace(relocalization_fits=lambda points, keypoints, reextract=False: True)
         given = None if prior_frames is None else list(prior_frames)
         return SimpleNamespace(
             frame=frame, prior=prior, given=given, gray=np.full((4, 4), frame, np.uint8), budget=budget, places=[], features=[]

@@ -249,7 +249,7 @@ class ScriptedLocalizer:
             self._timings["network"] += 50.0
             self._timings["total"] += 50.0
         prior = np.asarray(prior_frames if prior_frames is not None else self.retrieved, np.int32)
-        budget = SimpleNamespace(relocalization_fits=lambda points, keypoints: self.relocalization_fits)
+        budget = SimpleNamespace(relocalization_fits=lambda points, keypoints, reextract=False: self.relocalization_fits)
         return SimpleNamespace(frame=frame, prior=prior, gray=np.full((4, 4), frame, np.uint8), budget=budget, places=[], features=[])
 
     def search_places(self, front, guide=None):

@@ -1,6 +1,7 @@
 """The stream's tracking rung (issue 31): a tracked frame extracts with stream.max_keypoints /
 stream.resize_max; a tracked frame that fails relocalizes with the full setting's features."""
 
+import numpy as np
 import pytest
 
 from hierloc.config import ProfileError, load_profile
@@ -102,3 +103,26 @@ def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_fi
     path.write_text(path.read_text().replace("tracked_share: ", "tracked_share: 7", 1))
     with pytest.raises(ProfileError, match=r"tracking_rungs\[0\]\.recall and tracked_share"):
         load_device(path)
+
+
+def test_the_governor_predicts_tracked_frames_at_the_rung_and_counts_the_reextraction():
+    from helpers import Clock, device
+
+    from hierloc.governor import Governor
+
+    base = load_profile("default").replace(governor={"enabled": True, "frame_budget_ms": 1000.0, "deadline": True})
+    full = Governor(base, device=device(), clock=Clock())
+    rung = Governor(base.replace(stream={"resize_max": 480, "max_keypoints": 500}), device=device(), clock=Clock())
+    full.begin_frame(tracking=True)
+    rung.begin_frame(tracking=True)
+    # tracked features (the model: 5 + 100 ms/Mpx): the 640 px rung at 480 px (the 480 px rung's
+    # pixels), the 480 and 320 px rungs as they are; then their prior-overlap twins, the same
+    np.testing.assert_allclose(rung._stage_model[:, 0], [5 + 100 * 0.1728, 5 + 100 * 0.1728, 5 + 100 * 0.0768] * 2)
+    assert (rung.predicted_ms() < full.predicted_ms()).all()
+    rung.begin_frame(tracking=False)  # a frame that runs the hierarchy: the rungs as calibrated
+    np.testing.assert_allclose(rung._stage_model, full._paths[False][0])
+    # the relocalization after a rung's tracked pass extracts again: it fits a budget the
+    # network alone fits only when the features fit too
+    tight = Governor(base.replace(governor={"frame_budget_ms": 20.0}), device=device(), clock=Clock())
+    tight.begin_frame(tracking=True)
+    assert tight.relocalization_fits(500, 100, 3.0) and not tight.relocalization_fits(500, 100, 3.0, reextract=True)
