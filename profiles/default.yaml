@@ -58,6 +58,11 @@ stream:
   retrieval_every: 10
   background_check: true  # the periodic check runs beside the tracked frame, its verdict the next ready frame's (issue 31)
   search_radius_px: 24.0  # guided matching window at the working resolution
+  # the tracking rung (issue 31, docs/LATENCY.md): tracked frames extract at 480 px (0: features.resize_max), a
+  # failed one extracts again at the full size to relocalize. Stream p50 over a plain SIFT 1.66 -> 1.13x (tum_rpy),
+  # 1.42 -> 1.01x (kitti07), R@5cm within one query of 120; keypoints cost little (SIFT follows its pixels)
+  max_keypoints: 0  # tracked frames' keypoint budget (0: features.max_keypoints)
+  resize_max: 480
   ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 % (min_inliers 100)
   # tum_rpy's 120 queries in order, R@5cm of the stream (per-frame: 100 %): min_inliers 30 and a second pass below
   # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %

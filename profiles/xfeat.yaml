@@ -22,3 +22,5 @@ build:
   # is matched against both scales: virtual_gallery's queries that see the walls at 0.64-0.77x their
   # keyframes' scale went from 1 to 2 of 4 within 5 cm (0.5 as well: no further gain, more matching)
   descriptor_scales: [0.7]
+stream:
+  resize_max: 0  # XFeat's graphs are fixed-size: tracked frames keep the profile's size (the default tracks SIFT at 480)

@@ -533,6 +533,18 @@ PROFILE_RULES = (
         "localizer.fallback: direct and direct_max_points match the points' medoid descriptors: "
         "use matching.descriptors: medoid (observations would match every keyframe's observations)",
     ),
+    ProfileRule(
+        "the tracking rung is within the profile's features",
+        lambda p: p.stream.max_keypoints <= p.features.max_keypoints and p.stream.resize_max <= p.features.resize_max,
+        "stream.max_keypoints and stream.resize_max cap a tracked frame's features: at most features.max_keypoints "
+        "and features.resize_max (0: as the profile)",
+    ),
+    ProfileRule(
+        "XFeat tracks at its graph's size",
+        lambda p: p.features.kind != "xfeat" or p.stream.resize_max in (0, p.features.resize_max),
+        "stream.resize_max: XFeat runs fixed-size graphs (models/xfeat_WxH.onnx): with features.kind: xfeat keep "
+        "stream.resize_max at 0 (fewer keypoints, stream.max_keypoints, are fine)",
+    ),
 )
 
 

@@ -36,6 +36,16 @@ def _localizer(map, **stream):
     return Localizer(map, profile, extractor=extractor), extractor
 
 
+def test_the_default_profile_tracks_at_480_px_and_refuses_rungs_beyond_its_features():
+    profile = load_profile("default")
+    assert (profile.stream.resize_max, profile.stream.max_keypoints) == (480, 0)
+    assert load_profile("xfeat").stream.resize_max == 0  # XFeat's fixed-size graphs
+    with pytest.raises(ProfileError, match="stream.max_keypoints and stream.resize_max cap"):
+        profile.replace(stream={"resize_max": 800})
+    with pytest.raises(ProfileError, match="XFeat runs fixed-size graphs"):
+        load_profile("xfeat").replace(stream={"resize_max": 480})
+
+
 def test_the_tracked_frame_extracts_at_the_rung_and_a_relocalization_at_the_full_setting(synthetic):
     map, queries = synthetic
     image, camera, _ = queries[0]
@@ -49,8 +59,8 @@ def test_the_tracked_frame_extracts_at_the_rung_and_a_relocalization_at_the_full
     extractor.asked.clear()
     localizer.front(image, camera)  # a frame that runs the hierarchy: the full setting
     assert extractor.asked == [full]
-    # rung 0 (the default): as the profile, and a relocalization reuses the features
-    localizer, extractor = _localizer(map)
+    # rung 0: as the profile, and a relocalization reuses the features
+    localizer, extractor = _localizer(map, max_keypoints=0, resize_max=0)
     front = localizer.front(image, camera, tracking=True)
     localizer.reprior(front)
     assert extractor.asked == [full] and not front.reduced
@@ -59,7 +69,7 @@ def test_the_tracked_frame_extracts_at_the_rung_and_a_relocalization_at_the_full
 def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_features(synthetic):
     map, queries = synthetic
     image, camera, truth = queries[0]
-    localizer, extractor = _localizer(map, max_keypoints=500, confirm=1)
+    localizer, extractor = _localizer(map, max_keypoints=500, resize_max=0, confirm=1)
     tracker = Tracker(localizer)
     tracker.set_initial_pose(truth, stamp=0.0)
     tracked = tracker.localize(image, camera, stamp=0.1)
@@ -84,7 +94,7 @@ def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_fi
     from hierloc.config import load_device
 
     map, queries = synthetic
-    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0})
+    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, "resize_max": 0})
     names = [f"{i:06d}.png" for i in range(len(queries))]
     images = {n: q[0] for n, q in zip(names, queries)}
     gt = {n: q[2] for n, q in zip(names, queries)}
@@ -110,7 +120,8 @@ def test_the_governor_predicts_tracked_frames_at_the_rung_and_counts_the_reextra
 
     from hierloc.governor import Governor
 
-    base = load_profile("default").replace(governor={"enabled": True, "frame_budget_ms": 1000.0, "deadline": True})
+    stream = {"resize_max": 0}  # the full setting (the default tracks at 480 px)
+    base = load_profile("default").replace(governor={"enabled": True, "frame_budget_ms": 1000.0, "deadline": True}, stream=stream)
     full = Governor(base, device=device(), clock=Clock())
     rung = Governor(base.replace(stream={"resize_max": 480, "max_keypoints": 500}), device=device(), clock=Clock())
     full.begin_frame(tracking=True)

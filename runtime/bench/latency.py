@@ -9,7 +9,9 @@ In one process, on the dataset's queries in time order:
   fewer on indoor frames);
 * **per frame**: each query localized by a :class:`~hierloc.localizer.Localizer` with the profile's
   prior (the network on every frame); then **stream**: the same frames through a
-  :class:`~hierloc.tracking.Tracker` (tracked frames skip the network); each run with the thread
+  :class:`~hierloc.tracking.Tracker` (tracked frames skip the network); with ``--tracking-rung KP:PX``
+  a second stream run with that tracking rung (``stream.max_keypoints`` / ``stream.resize_max``,
+  e.g. ``0:0``: tracked frames at the full setting) beside the profile's; each run with the thread
   policy its program sets once (:func:`hierloc.threads.configure_threads`), the plain SIFT timed
   frame by frame beside it (its ratios use that p50: the same load);
 * per run: p50/p95 of every profiler stage (over the frames where it ran, with that share) and of
@@ -256,8 +258,9 @@ def latency_report(
         runs[mode]["threads"] = threads[mode]
     for mode in runs.keys() - {"per_frame"}:
         runs[mode]["frames_by_kind"] = _split(records[mode], results[mode], thresholds, sift[mode]["p50_ms"])
-    if tracking_rung is not None:
-        runs["stream_rung"]["tracking_rung"] = {"max_keypoints": int(tracking_rung[0]), "resize_max": int(tracking_rung[1])}
+    for mode in runs.keys() - {"per_frame"}:
+        stream = modes[mode].stream
+        runs[mode]["tracking_rung"] = {"max_keypoints": int(stream.max_keypoints), "resize_max": int(stream.resize_max)}
     return {
         "benchmark": "latency",
         "dataset": root.name,
