@@ -105,6 +105,9 @@ def check_data_outputs(args) -> None:
     frames = getattr(args, "frames", None)
     if frames is not None:
         check_number(frames, "--frames", 0, MAX_CALIBRATION_FRAMES)
+    stream_frames = getattr(args, "stream_frames", None)
+    if stream_frames is not None:
+        check_number(stream_frames, "--stream-frames", 0, MAX_CALIBRATION_FRAMES)
     outputs = [
         (name, Path(value)) for name, value in (("--out", getattr(args, "out", None)), ("--report", getattr(args, "report", None))) if value
     ]
@@ -185,8 +188,6 @@ def cmd_calibrate(args) -> int:
     profile = profile.replace(governor={"enabled": False})
     out = Path(args.out)
     name = args.name or out.stem
-    if args.stream_frames < 0:
-        raise ValueError("--stream-frames must be >= 0")
     in_order = sorted(queries, key=lambda q: q[0])[: args.stream_frames]
     if args.frames and args.frames < len(queries):
         pick = np.linspace(0, len(queries) - 1, args.frames).round().astype(int)

@@ -114,13 +114,13 @@ def test_scale_place_of_size_is_distinct_points_of_consecutive_keyframes():
 @pytest.mark.slow
 def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, capsys):
     out = tmp_path / "latency.json"
-    status = main(["latency", str(dataset("templering")), "--queries", "4", "--out", str(out)])
+    status = main(["latency", str(dataset("templering")), "--queries", "4", "--tracking-rung", "0:0", "--out", str(out)])
     captured = capsys.readouterr()
     assert status == 0, captured.err
     report = json.loads(out.read_text())
     assert report["queries"] == 4 and report["sgemm_one_thread"]["gflops"] > 0
     assert report["sift_reference"]["before"]["frames"] == 4 and report["sift_reference"]["after"]["p50_ms"] > 0
-    for mode in ("per_frame", "stream"):
+    for mode in ("per_frame", "stream", "stream_rung"):
         run = report["runs"][mode]
         assert run["sift_interleaved"]["frames"] == 4
         assert run["timing_ms"]["features"]["share"] == 1.0 and run["timing_ms"]["total"]["p50"] > 0
@@ -128,4 +128,9 @@ def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, c
         assert run["over_sift_p50"]["p50"] == pytest.approx(run["timing_ms"]["total"]["p50"] / sift, abs=2e-3)
     assert report["runs"]["per_frame"]["threads"]["opencv"] == 1  # the network beside the features
     assert report["runs"]["stream"]["threads"]["opencv"] == 2  # stream.tracking_threads, once
+    # the profile's tracking rung (480 px) beside the full setting asked for
+    assert report["runs"]["stream"]["tracking_rung"] == {"max_keypoints": 0, "resize_max": 480}
+    assert report["runs"]["stream_rung"]["tracking_rung"] == {"max_keypoints": 0, "resize_max": 0}
     assert main(["latency", str(dataset("templering")), "--queries", "-1"]) != 0
+    assert main(["latency", str(dataset("templering")), "--tracking-rung", "480"]) != 0
+    assert "--tracking-rung must be KP:PX" in capsys.readouterr().err
