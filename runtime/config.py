@@ -216,10 +216,11 @@ class StreamConfig:
     covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
-    # the tracking rung (issue 31): a tracked frame's keypoint budget and working resolution (0: the
-    # profile's / governor's); a tracked frame that fails extracts again at the full setting to relocalize
+    # the tracking rung (issue 31): a tracked frame's keypoint budget and working resolution, each capped
+    # by the frame's own setting (0: that setting); a tracked frame that fails extracts again at the full
+    # setting to relocalize. 480 px: stream p50 1.66 -> 1.13x a plain SIFT on tum_rpy (docs/LATENCY.md)
     max_keypoints: int = _num(0, 0, 1_000_000)
-    resize_max: int = _num(0, 0, 100_000)
+    resize_max: int = _num(480, 0, 100_000)
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
     # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
     ratio_neighbourhood: bool = True
@@ -534,14 +535,8 @@ PROFILE_RULES = (
         "use matching.descriptors: medoid (observations would match every keyframe's observations)",
     ),
     ProfileRule(
-        "the tracking rung is within the profile's features",
-        lambda p: p.stream.max_keypoints <= p.features.max_keypoints and p.stream.resize_max <= p.features.resize_max,
-        "stream.max_keypoints and stream.resize_max cap a tracked frame's features: at most features.max_keypoints "
-        "and features.resize_max (0: as the profile)",
-    ),
-    ProfileRule(
         "XFeat tracks at its graph's size",
-        lambda p: p.features.kind != "xfeat" or p.stream.resize_max in (0, p.features.resize_max),
+        lambda p: p.features.kind != "xfeat" or p.stream.resize_max == 0 or p.stream.resize_max >= p.features.resize_max,
         "stream.resize_max: XFeat runs fixed-size graphs (models/xfeat_WxH.onnx): with features.kind: xfeat keep "
         "stream.resize_max at 0 (fewer keypoints, stream.max_keypoints, are fine)",
     ),

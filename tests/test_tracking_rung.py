@@ -36,12 +36,10 @@ def _localizer(map, **stream):
     return Localizer(map, profile, extractor=extractor), extractor
 
 
-def test_the_default_profile_tracks_at_480_px_and_refuses_rungs_beyond_its_features():
+def test_the_default_profile_tracks_at_480_px_and_xfeat_at_its_graphs_size():
     profile = load_profile("default")
     assert (profile.stream.resize_max, profile.stream.max_keypoints) == (480, 0)
     assert load_profile("xfeat").stream.resize_max == 0  # XFeat's fixed-size graphs
-    with pytest.raises(ProfileError, match="stream.max_keypoints and stream.resize_max cap"):
-        profile.replace(stream={"resize_max": 800})
     with pytest.raises(ProfileError, match="XFeat runs fixed-size graphs"):
         load_profile("xfeat").replace(stream={"resize_max": 480})
 
@@ -59,6 +57,10 @@ def test_the_tracked_frame_extracts_at_the_rung_and_a_relocalization_at_the_full
     extractor.asked.clear()
     localizer.front(image, camera)  # a frame that runs the hierarchy: the full setting
     assert extractor.asked == [full]
+    # a rung above the frame's setting is that setting (capped); rung 0 is the profile's: either way a
+    # relocalization reuses the features
+    localizer, extractor = _localizer(map, max_keypoints=5000, resize_max=800)
+    assert localizer.tracking_knobs(localizer.knobs) == localizer.knobs
     # rung 0: as the profile, and a relocalization reuses the features
     localizer, extractor = _localizer(map, max_keypoints=0, resize_max=0)
     front = localizer.front(image, camera, tracking=True)
