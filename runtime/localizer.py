@@ -321,7 +321,8 @@ class Localizer:
         self.profiler.end_frame()
         timings = self.profiler.frame_ms()
         front.budget.observe(timings)
-        return self._result(outcome, front.prior, front.places, front.features, front.budget.knobs, timings)
+        knobs = self.tracking_knobs(front.budget.knobs) if front.reduced else front.budget.knobs  # what the features ran with
+        return self._result(outcome, front.prior, front.places, front.features, knobs, timings)
 
     def _check_places(self, places, features, knobs: Knobs) -> list:
         """``localizer.place_check_points``: the places reordered by a cheap match count (issue 32);

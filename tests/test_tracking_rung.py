@@ -77,6 +77,7 @@ def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_
     tracked = tracker.localize(image, camera, stamp=0.1)
     assert tracked.success and tracked.prior_used == "tracking", tracked.reason
     assert extractor.asked == [(640, 500)] and tracked.num_keypoints <= 500
+    assert tracked.setting["max_keypoints"] == 500  # the record says what the features ran with
     # an initial pose far from the truth: the guided pass fails, the same frame relocalizes
     extractor.asked.clear()
     wrong = truth.copy()
@@ -84,7 +85,7 @@ def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_
     tracker.set_initial_pose(wrong, stamp=1.0)
     result = tracker.localize(image, camera, stamp=1.1)
     assert extractor.asked == [(640, 500), (640, 2000)]  # the rung's pass, then the full extraction
-    assert result.prior_used != "tracking" and result.num_keypoints > 500
+    assert result.prior_used != "tracking" and result.num_keypoints > 500 and result.setting["max_keypoints"] == 2000
 
 
 def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_files_still_load(synthetic, tmp_path):
