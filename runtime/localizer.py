@@ -41,7 +41,7 @@ from .inputs import check_camera, query_image
 from .matching import Matcher, PlaceMatcher
 from .places import Correspondences, PlaceSearch, check_places
 from .pose import PoseStage
-from .priors import PriorStage, make_prior_source
+from .priors import PriorStage, make_fusion, make_prior_source
 from .profiler import Profiler
 
 
@@ -172,7 +172,8 @@ class Localizer:
         self._checked_camera = None  # the last camera that passed hierloc.inputs.check_camera
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
         select = self.clusterer if profile.localizer.prior == "retrieval" else None
-        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select)
+        fusion = make_fusion(map, profile)  # retrieval.fusion (hierloc.votes): the retrieval source's ranking fused
+        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
         if warm_up:
             self.clusterer.warm_up()
             self.matcher.warm_up()
@@ -265,7 +266,7 @@ class Localizer:
         extract = self.tracking_knobs(knobs) if tracking else knobs
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
-        return self._with_prior(Front(gray, features, budget, camera=camera, reduced=extract != knobs), job.wait(self.profiler))
+        return self._with_prior(Front(gray, features, budget, camera=camera, reduced=extract != knobs), job.wait(self.profiler, features))
 
     def tracking_knobs(self, knobs: Knobs) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
@@ -280,7 +281,8 @@ class Localizer:
     def reprior(self, front: Front, prior_frames=None) -> Front:
         """The same frame (its features and budget, the profiler's frame still open) with the
         profile's prior instead (the network now, on this frame) or ``prior_frames``: a tracked
-        frame that failed, relocalized without extracting again."""
+        frame that failed, relocalized without extracting again, unless its features are the stream's
+        tracking rung's (``front.reduced``): then the frame's full setting is extracted now."""
         given = self._no_prior if self.direct_first else prior_frames
         knobs = front.budget.knobs
         job = self.prior.start(front.gray, knobs.num_prior_frames, False, given=given)
@@ -288,7 +290,7 @@ class Localizer:
         if front.reduced:  # the tracking rung's features are too few to relocalize with: the full setting's, now
             with self.profiler.stage("features"):
                 features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
-        return self._with_prior(Front(front.gray, features, front.budget, camera=front.camera), job.wait(self.profiler))
+        return self._with_prior(Front(front.gray, features, front.budget, camera=front.camera), job.wait(self.profiler, features))
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
         with self.profiler.stage("clustering"):
