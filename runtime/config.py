@@ -222,6 +222,11 @@ class StreamConfig:
     covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
+    # the tracking rung (issue 31): a tracked frame's keypoint budget and working resolution, each capped
+    # by the frame's own setting (0: that setting); a tracked frame that fails extracts again at the full
+    # setting to relocalize. 480 px: stream p50 1.66 -> 1.13x a plain SIFT on tum_rpy (docs/LATENCY.md)
+    max_keypoints: int = _num(0, 0, 1_000_000)
+    resize_max: int = _num(480, 0, 100_000)
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
     # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
     ratio_neighbourhood: bool = True
@@ -335,6 +340,30 @@ class MatchingCost:
 
 
 @dataclass
+class TrackingRung:
+    """A stream's tracking rung as ``hierloc calibrate`` measured it (issue 31): the tracked frames'
+    keypoint budget and working size (``stream.max_keypoints`` / ``stream.resize_max``, 0: the
+    profile's) and guided window, their per-stage p50 costs (ms, tracked frames only) and the
+    stream's recall (every frame, relocalizations included) on the calibration queries in order."""
+
+    max_keypoints: int = 0
+    resize_max: int = 0
+    search_radius_px: float = 24.0
+    features_ms: float = 0.0
+    matching_ms: float = 0.0
+    pnp_ms: float = 0.0
+    total_ms: float = 0.0  # p50 over every frame of the stream (tracked and relocalized)
+    recall: float = 0.0
+    tracked_share: float = 0.0
+
+    def validate(self) -> None:
+        _check(min(self.max_keypoints, self.resize_max) >= 0, "max_keypoints and resize_max must be >= 0 (0: the profile's)")
+        _check(self.search_radius_px > 0, "search_radius_px must be > 0")
+        _check(min(self.features_ms, self.matching_ms, self.pnp_ms, self.total_ms) >= 0, "stage costs must be >= 0")
+        _check(0 <= self.recall <= 1 and 0 <= self.tracked_share <= 1, "recall and tracked_share must be in [0, 1]")
+
+
+@dataclass
 class DeviceConfig:
     """A cost model of this device, per stage (ms), fitted by ``hierloc calibrate``.
 
@@ -360,6 +389,8 @@ class DeviceConfig:
     pnp_base_ms: float = 0.0
     pnp_per_mmatch_iteration_ms: float = 0.0
     settings: list[GovernorSetting] = field(default_factory=list)
+    # the stream's tracking rungs measured here (optional: device files written before them load)
+    tracking_rungs: list[TrackingRung] = field(default_factory=list)
 
     def validate(self) -> None:
         costs = (
@@ -385,6 +416,11 @@ class DeviceConfig:
                 raise ProfileError(f"settings[{i}].{error}") from None
         knobs = [s.knobs() for s in self.settings]
         _check(len(set(knobs)) == len(knobs), "settings: two settings have the same knobs")
+        for i, rung in enumerate(self.tracking_rungs):
+            try:
+                rung.validate()
+            except ProfileError as error:
+                raise ProfileError(f"tracking_rungs[{i}].{error}") from None
 
 
 @dataclass
@@ -503,6 +539,12 @@ PROFILE_RULES = (
         ),
         "localizer.fallback: direct and direct_max_points match the points' medoid descriptors: "
         "use matching.descriptors: medoid (observations would match every keyframe's observations)",
+    ),
+    ProfileRule(
+        "XFeat tracks at its graph's size",
+        lambda p: p.features.kind != "xfeat" or p.stream.resize_max == 0 or p.stream.resize_max >= p.features.resize_max,
+        "stream.resize_max: XFeat runs fixed-size graphs (models/xfeat_WxH.onnx): with features.kind: xfeat keep "
+        "stream.resize_max at 0 (fewer keypoints, stream.max_keypoints, are fine)",
     ),
 )
 

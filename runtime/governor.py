@@ -38,7 +38,9 @@ cost model and its own measured ratios: no network (its prior frames are given),
 matching, which compares a keypoint with the place's points in its search window only
 (``points * pi * stream.search_radius_px^2 / working pixels``, at the calibrated matching cost;
 the measured ratios then correct that for the kernel). So the governor may afford a richer
-setting on tracked frames than on the frames that run the network.
+setting on tracked frames than on the frames that run the network. A tracked frame extracts at the
+stream's tracking rung (``stream.max_keypoints`` / ``stream.resize_max``, :func:`tracking_rung`),
+and its model is that rung's.
 
 The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
 """
@@ -149,6 +151,23 @@ class CostModel:
         )
 
 
+def tracking_rung(s: GovernorSetting, stream) -> GovernorSetting:
+    """A rung as a stream's tracked frame runs it: its keypoints and working size capped by
+    ``stream.max_keypoints`` / ``stream.resize_max`` (0: the rung's own), the frame quantities scaled."""
+    keypoints = min(s.max_keypoints, stream.max_keypoints or s.max_keypoints)
+    size = min(s.resize_max, stream.resize_max or s.resize_max)
+    if (keypoints, size) == (s.max_keypoints, s.resize_max):
+        return s
+    scale = size / max(s.resize_max, 1)
+    return dataclasses.replace(
+        s,
+        max_keypoints=keypoints,
+        resize_max=size,
+        keypoints=min(s.keypoints, keypoints),
+        working_mpixels=s.working_mpixels * scale**2,
+    )
+
+
 class Governor:
     def __init__(
         self,
@@ -202,7 +221,7 @@ class Governor:
         self._frame_ratios: deque = deque(maxlen=config.window)
         # A tracked frame's model and ratios (the path changes per frame: begin_frame swaps them in).
         radius = float(profile.stream.search_radius_px)
-        tracking_model = np.array([self.model.tracking_stages_ms(s, radius) for s in self.settings])
+        tracking_model = np.array([self.model.tracking_stages_ms(tracking_rung(s, profile.stream), radius) for s in self.settings])
         self._paths = {
             False: (self._stage_model, self._ratios, self._frame_ratios),
             True: (tracking_model, [deque(maxlen=config.window) for _ in COST_STAGES], deque(maxlen=config.window)),
@@ -295,15 +314,19 @@ class Governor:
         )
         return cost <= self.remaining_ms()
 
-    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float) -> bool:
+    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float, reextract: bool = False) -> bool:
         """Whether the network and one more place search (matching plus the shortest useful RANSAC)
-        fit in the time left: a tracked frame whose places failed relocalizes only then."""
+        fit in the time left: a tracked frame whose places failed relocalizes only then. ``reextract``:
+        the tracked pass ran at the stream's tracking rung, so the relocalization extracts the
+        setting's features again (their cost counts too)."""
         if not self.config.deadline:
             return True
         ratios = self.stage_ratios()
-        matches = self.setting.matches or keypoints * 0.1
+        s = self.setting
+        matches = s.matches or keypoints * 0.1
+        features = self.model.features_ms(s.working_mpixels, s.keypoints) if reextract else 0.0
         cost = (
-            self.model.prior_ms() * ratios[0]
+            (self.model.prior_ms() + features) * ratios[0]
             + self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
             + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
         )
@@ -378,9 +401,10 @@ class NoBudget:
         deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
-    def relocalization_fits(self, points: int, keypoints: int) -> bool:
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
         """Whether a failed tracked frame may run the hierarchy too (the network, a place search
-        of about ``points``): without a cost model, while the deadline has not passed."""
+        of about ``points``, with ``reextract`` the full features again): without a cost model,
+        while the deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
     def observe(self, timings: dict[str, float]) -> None:
@@ -411,9 +435,11 @@ class GovernedBudget(NoBudget):
         """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
         return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
 
-    def relocalization_fits(self, points: int, keypoints: int) -> bool:
-        """The cost model's say: the network and one more place search fit the time left."""
-        return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(keypoints, points, self.knobs.epsilon)
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
+        """The cost model's say: the network and one more place search (and the features again) fit the time left."""
+        return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(
+            keypoints, points, self.knobs.epsilon, reextract
+        )
 
     def observe(self, timings: dict[str, float]) -> None:
         self.governor.observe(timings)
