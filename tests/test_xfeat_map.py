@@ -282,7 +282,9 @@ def test_governor_resolutions_are_refused_with_xfeat():
 
     profile = load_profile("x86-2core")
     assert {s.resize_max for s in load_device("x86-2core").settings} - {profile.features.resize_max}  # the ladder moves it
-    xfeat = profile.replace(features={"kind": "xfeat", "root_sift": False}, governor={"enabled": True}, localizer={"prior": "oracle"})
+    xfeat = profile.replace(
+        features={"kind": "xfeat", "root_sift": False}, governor={"enabled": True}, localizer={"prior": "oracle"}, stream={"resize_max": 0}
+    )  # tracked frames at the graphs' size (the profile rule); the governor's ladder is what is refused here
     xfeat_map = tiny_map("xfeat", unit_rows(np.random.default_rng(5), 5))
     with pytest.raises(ValueError, match="XFeat runs fixed-size graphs.*keep every governor setting at resize_max 640"):
         Localizer(xfeat_map, xfeat)
