@@ -1,4 +1,5 @@
-"""The process's thread policy for a profile: OpenCV's threads (SIFT) and matching's BLAS threads.
+"""The process's thread policy for a profile: OpenCV's threads (SIFT) and matching's BLAS threads,
+and the memory allocator's thresholds (:func:`keep_freed_memory`).
 
 Process-wide state, so a program sets it once (``hierloc serve``, ``replay``, ``evaluate``, the
 benchmarks), never a :class:`~hierloc.localizer.Localizer` (several live in one evaluation).
@@ -6,8 +7,34 @@ benchmarks), never a :class:`~hierloc.localizer.Localizer` (several live in one 
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+
 import cv2
 from threadpoolctl import threadpool_limits
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+#: freed memory kept at the heap's top before it goes back to the system, and the size from which a
+#: block is mapped on its own (each frame's SIFT pyramids and buffers stay below both)
+TRIM_THRESHOLD_BYTES = 128 << 20
+MMAP_THRESHOLD_BYTES = 64 << 20
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc keep a frame's freed buffers for the next frame instead of returning them to the
+    system: with its default, adaptive thresholds a fresh process gave the heap's top back after
+    every frame and faulted it in again on the next one (tum_rpy, tracked frames at 480 px: SIFT
+    34.5 ms p50 on a process's first pass over the frames, 20.0 ms once glibc had adapted; 19.4 ms
+    from the first pass with these thresholds). At most TRIM_THRESHOLD_BYTES stay free. False where
+    the C library is not glibc (nothing is changed)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES))
 
 
 def _network_beside(profile) -> bool:
@@ -21,7 +48,9 @@ def configure_threads(profile, stream: bool = False) -> dict:
     took the next frame's cores otherwise). ``stream``: the process tracks a camera stream
     (:mod:`hierloc.tracking`), where most frames run no network beside the features: OpenCV gets
     ``stream.tracking_threads`` (unless ``features.threads`` says otherwise), once for the process,
-    never changed per frame. Returns what was set (0: left as it was)."""
+    never changed per frame. The allocator keeps freed buffers too (:func:`keep_freed_memory`).
+    Returns what was set (0: left as it was)."""
+    allocator = keep_freed_memory()
     opencv = int(profile.features.threads)
     if opencv == 0 and stream and int(profile.stream.tracking_threads):
         opencv = int(profile.stream.tracking_threads)
@@ -34,4 +63,4 @@ def configure_threads(profile, stream: bool = False) -> dict:
         blas = 1
     if blas:
         threadpool_limits(blas, user_api="blas")
-    return {"opencv": opencv, "blas": blas}
+    return {"opencv": opencv, "blas": blas, "allocator": allocator}

@@ -332,7 +332,11 @@ def test_blas_threads_follow_the_network_beside_the_features(profile):
         assert blas_threads() == {2}  # nothing runs beside: untouched
         configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": False}))
         assert blas_threads() == {2}
-        assert configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": True})) == {"opencv": 1, "blas": 1}
+        assert configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": True})) == {
+            "opencv": 1,
+            "blas": 1,
+            "allocator": True,
+        }
         assert blas_threads() == {1}
         configure_threads(profile.replace(localizer={"prior": "oracle"}, matching={"blas_threads": 2}))
         assert blas_threads() == {2}
