@@ -199,12 +199,16 @@ def project(camera_from_world: np.ndarray, K: np.ndarray, points_world: np.ndarr
     return pixels, depth
 
 
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """The angle (degrees) of the rotation between two rotation matrices."""
+    cos = np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)))
+
+
 def pose_error(world_from_camera_estimate: np.ndarray, world_from_camera_truth: np.ndarray) -> tuple[float, float]:
     """(position error in map units, rotation error in degrees) between two poses."""
     dt = float(np.linalg.norm(world_from_camera_estimate[:3, 3] - world_from_camera_truth[:3, 3]))
-    dR = world_from_camera_estimate[:3, :3].T @ world_from_camera_truth[:3, :3]
-    cos = np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)
-    return dt, float(np.degrees(np.arccos(cos)))
+    return dt, rotation_angle_deg(world_from_camera_estimate[:3, :3], world_from_camera_truth[:3, :3])
 
 
 def undistort_points(points_xy: np.ndarray, K: np.ndarray, distortion: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import BuildConfig
+from .geometry import rotation_angle_deg
 
 TAKEN = ("first", "translation", "rotation", "gap", "every")
 
@@ -35,11 +36,6 @@ class Decision:
     @property
     def taken(self) -> bool:
         return self.decision in TAKEN
-
-
-def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    cos = np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.degrees(np.arccos(cos)))
 
 
 class KeyframeSelector:

@@ -98,7 +98,7 @@ def localize_session(map, profile, frames: list[tuple[str, Path]], camera: Camer
 def confirm_chains(outcomes: list[FrameOutcome], config) -> None:
     """Unconfirmed poses that the following poses agree with, up to a consistent one: a
     relocalization the stream confirmed a few frames later (``confirmed_later``)."""
-    from .tracking import StampedPose, agrees
+    from .motion import StampedPose, agrees
 
     for start, outcome in enumerate(outcomes):
         if not outcome.success or outcome.consistent:

@@ -22,7 +22,7 @@ from ..log import get_logger
 
 log = get_logger("bench")
 
-DATASETS = ("herzjesu", "templering", "kitti_b", "virtual_gallery", "kitti07", "tum_rpy")
+DATASETS = ("herzjesu", "templering", "kitti_b", "virtual_gallery", "kitti07", "tum_rpy", "tum_rpy_split")
 #: Datasets hierloc renders itself into the cache (not in ../shared/data): see :func:`dataset_root`.
 GENERATED = ("synthetic_long",)
 PAPER_ORDER = ("mnv_freak", "direct_freak", "mnv_sift", "perfect_sift")  # Table 4 at 0.1 m, worst first
@@ -138,8 +138,8 @@ def results_page(reports: dict, out_dir: Path) -> str:
         "# Results: the paper's baselines and hierloc on the shared datasets",
         "",
         f"Regenerate this page and its plots with `{COMMAND}` (from the repository root, with the",
-        "`[plot]` extra installed and `../shared/data` beside the repository; on the shared 2-core machine kitti07",
-        "and tum_rpy alone took 22 min, the four small sets a few minutes; `--datasets ... synthetic_long` adds the",
+        "`[plot]` extra installed and `../shared/data` beside the repository; on a quiet 2-core x86 the seven default",
+        "datasets took 4 min (2026-12-24), a loaded one several times that; `--datasets ... synthetic_long` adds the",
         "long synthetic sequence, rendered into the cache the first time).",
         "Each dataset: map built from the known poses (`hierloc map build` settings, default profile),",
         "then `hierloc evaluate --methods all` on every query with ground truth, the methods interleaved",
@@ -150,7 +150,7 @@ def results_page(reports: dict, out_dir: Path) -> str:
         f"- machine: {machine.get('cpu')}, {machine.get('logical_cores')} logical cores, {machine.get('memory_gib')} GiB, "
         f"{machine.get('platform')}; Python {machine.get('python')}, numpy {machine.get('numpy')}, "
         f"OpenCV {machine.get('opencv')}, ONNX Runtime {machine.get('onnxruntime')}",
-        "- the machine is shared (other engineers' jobs run beside this one): load averages per dataset are below;",
+        "- the machine may be shared (other jobs beside this one): the load averages per dataset are below;",
         "  compare times within a table (same run), not across tables",
         "",
     ]
