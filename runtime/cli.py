@@ -295,11 +295,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _add_map_verbs(verbs) -> None:
-    from .executors import add_executor_arguments
+FREAK_HELP = (
+    "also describe every point with FREAK for hierloc evaluate's Direct+FREAK baseline (an evaluation map: "
+    "points FREAK cannot describe are dropped)"
+)
 
+
+def _add_map_verbs(verbs) -> None:
     map_parser = verbs.add_parser("map", help="build, import, inspect and verify maps")
     map_verbs = map_parser.add_subparsers(dest="map_verb", required=True)
+    _add_map_build_verb(map_verbs)
+    _add_map_import_verbs(map_verbs)
+    _add_map_upkeep_verbs(map_verbs)
+
+
+def _add_map_build_verb(map_verbs) -> None:
+    from .executors import add_executor_arguments
 
     p = map_verbs.add_parser(
         "build", help="triangulate a map from images with known poses (COLMAP model, bag, trajectory), or from images alone (--sfm)"
@@ -317,12 +328,7 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--profile", default="default", help="profile name or YAML path (features settings)")
     p.add_argument("--units", default=None, help="units of the poses (default: metres; --sfm: arbitrary unless --align)")
     p.add_argument("--no-retrieval", action="store_true", help="do not compute keyframe global descriptors")
-    p.add_argument(
-        "--freak",
-        action="store_true",
-        help="also describe every point with FREAK for hierloc evaluate's Direct+FREAK baseline (an evaluation map: "
-        "points FREAK cannot describe are dropped)",
-    )
+    p.add_argument("--freak", action="store_true", help=FREAK_HELP)
     from .recording import add_bag_arguments, add_trajectory_arguments
     from .sfm import add_arguments as add_sfm_arguments  # light: pycolmap is imported when --sfm runs
 
@@ -338,6 +344,10 @@ def _add_map_verbs(verbs) -> None:
     )
     p.set_defaults(func=cmd_map_build)
 
+
+def _add_map_import_verbs(map_verbs) -> None:
+    from .executors import add_executor_arguments
+
     p = map_verbs.add_parser("import-colmap", help="convert an existing COLMAP reconstruction with 3D points")
     p.add_argument("sparse", help="COLMAP sparse model folder (cameras, images, points3D)")
     p.add_argument("--database", required=True, help="COLMAP database.db with keypoints and descriptors")
@@ -346,12 +356,7 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--units", default="unknown", help="units of the reconstruction")
     p.add_argument("--profile", default="default")
     p.add_argument("--no-retrieval", action="store_true")
-    p.add_argument(
-        "--freak",
-        action="store_true",
-        help="also describe every point with FREAK for hierloc evaluate's Direct+FREAK baseline (an evaluation map: "
-        "points FREAK cannot describe are dropped)",
-    )
+    p.add_argument("--freak", action="store_true", help=FREAK_HELP)
     p.add_argument(
         "--database-descriptors",
         default="sift",
@@ -369,6 +374,9 @@ def _add_map_verbs(verbs) -> None:
     add_executor_arguments(p)
     p.set_defaults(func=cmd_map_import_kapture)
 
+
+def _add_map_upkeep_verbs(map_verbs) -> None:
+    """What is done with a map once built: inspect, check, view, refit, upgrade, index, grow, prune."""
     p = map_verbs.add_parser("info", help="print a map's summary")
     p.add_argument("map")
     p.set_defaults(func=cmd_map_info)
@@ -391,6 +399,7 @@ def _add_map_verbs(verbs) -> None:
     p.add_argument("--color-by", default="track-length", choices=["track-length", "height"], help="what colours the points")
     p.add_argument("--out", required=True, help="VIEW.html to write")
     p.set_defaults(func=cmd_map_view)
+
     p = map_verbs.add_parser(
         "refit-retrieval", help="fit the keyframe descriptors' PCA again (the profile's whitening) from the map's own descriptors"
     )

@@ -335,9 +335,9 @@ class Matcher:
             return 0
         points = point_indices[:num_points]
         query_f32 = self._query_f32[:num_queries]
+        query_f32[...] = query[:num_queries]
         if self.index is not None and epsilon != 0.0 and num_points >= max(self.index_min_points, 2) and table is self.descriptors:
             self.last_method = "index"
-            query_f32[...] = query[:num_queries]
             count, points = self._indexed(query_f32, table, points)
             np.take(points, self._match_local[:count], out=self.match_point[:count], mode="clip")
             return count
@@ -347,7 +347,6 @@ class Matcher:
         np.take(table, points, axis=0, out=place_stored, mode="clip")
         place_f32 = self._place_f32[:num_points]
         place_f32[...] = place_stored
-        query_f32[...] = query[:num_queries]
         if epsilon == 0.0 or num_points <= max(self.exact_limit(epsilon), 2):  # FLANN: k=2
             self.last_method = "exact"
             count = self._exact(query_f32, place_stored, place_f32, num_points)

@@ -64,6 +64,7 @@ class KeyframeVotes:
         self.word_start = np.searchsorted(points_word[order], np.arange(len(self.words) + 1)).astype(np.int64)
         self.point_of_row = order  # the map point of each row of the word-sorted descriptors
         self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
+        self._column_min = np.empty(len(self.descriptors), np.float32)  # the kernel's scratch: once, not per frame
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
         self.obs_keyframe = np.asarray(map.point_obs_keyframe, dtype=np.int64)
         # a keyframe's votes divided by (its points) ** normalise: a keyframe that sees many points
@@ -82,8 +83,7 @@ class KeyframeVotes:
         best1 = np.empty(len(query), np.float32)
         best2 = np.empty(len(query), np.float32)
         index1 = np.empty(len(query), np.int32)
-        column_min = np.empty(len(self.descriptors), np.float32)
-        _word_search(query, query_words, self.descriptors, self.word_start, best1, best2, index1, column_min)
+        _word_search(query, query_words, self.descriptors, self.word_start, best1, best2, index1, self._column_min)
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
         return self.point_of_row[index1[keep]]
 

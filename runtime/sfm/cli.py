@@ -74,13 +74,6 @@ def _check_arguments(args) -> None:
         raise SfmError(f"--sfm-every {args.sfm_every}: must be > 0 seconds")
     if args.align_max_error is not None and not args.align_max_error > 0:
         raise SfmError(f"--align-max-error {args.align_max_error}: must be > 0")
-    # The reconstruction runs in this process (pycolmap's matcher and mapper use every core themselves):
-    # the executor flags of the known-pose builds would be accepted and ignored, so they are refused.
-    given = [flag for flag, value in (("--workers", args.workers), ("--ray-address", args.ray_address)) if value is not None]
-    if args.executor != "local":
-        given.append(f"--executor {args.executor}")
-    if given:
-        raise SfmError(f"--sfm runs in this process (pycolmap uses every core itself): {', '.join(given)} not with --sfm")
 
 
 def model_out_path(out, index: int) -> Path:
