@@ -21,7 +21,8 @@ import zipfile
 from pathlib import Path
 
 from hierloc.atomic import sha256_file, write_bytes_atomic
-from hierloc.log import add_log_arguments, get_logger, run_command
+from hierloc.cli.run import run_command
+from hierloc.log import add_log_arguments, get_logger
 
 logger = get_logger("export")
 

@@ -1,5 +1,5 @@
 """One logger for hierloc: ``logging.getLogger("hierloc")`` and its children (``hierloc.build``,
-``hierloc.service``, ...), one format, set up once by the command-line entry points.
+``hierloc.service``, ...: short names, not the modules'), one format, set up once by the command-line entry points.
 
 A library user who never calls :func:`setup_logging` gets Python's default (warnings and errors
 on stderr). What a command produces (a report, a map summary, JSON lines) is its output on
@@ -83,28 +83,6 @@ def setup_logging(level: int = logging.INFO) -> logging.Logger:
     logger.setLevel(level)
     logger.propagate = False
     return logger
-
-
-def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, errors: tuple = (ValueError, OSError)) -> int:
-    """The one ``main`` of hierloc's command lines: parse, set up logging, run ``args.func``.
-    Expected failures (bad input files, bad profiles) end with one log line and status 2."""
-    from .inputs import finite_arguments
-
-    add_verb_log_arguments(parser)
-    finite_arguments(parser)  # every float argument of every verb refuses nan and inf (issue 23)
-    args = parser.parse_args(argv)
-    setup_logging(level_from_args(args))
-    try:
-        return int(args.func(args) or 0)
-    except errors as error:
-        # Capped: a message built from a hostile file must not flood the journal.
-        message = str(error)
-        if len(message) > MAX_ERROR_CHARS:
-            message = message[: MAX_ERROR_CHARS - 20] + " ... (cut short)"
-        get_logger().error("%s", message)
-        return 2
-    except KeyboardInterrupt:
-        return 130
 
 
 class Progress:

@@ -55,7 +55,7 @@ def test_the_robot_cli_loads_no_benchmark():
     import sys
 
     code = (
-        "import sys, hierloc.cli; hierloc.cli.build_parser(); "
+        "import sys, hierloc.cli.main; hierloc.cli.main.build_parser(); "
         "print(' '.join(sorted(m for m in sys.modules if m.startswith(('hierloc.bench', 'hierloc.eval.')))))"
     )
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
@@ -99,7 +99,7 @@ def test_scale_crossover_interpolates_between_the_bracketing_sizes():
 
 def test_scale_place_of_size_is_distinct_points_of_consecutive_keyframes():
     from hierloc.bench.localizer import _place_of_size
-    from hierloc.synthetic import synthetic_map
+    from hierloc.tools.synthetic import synthetic_map
 
     built = synthetic_map(30, 3000, seed=2)
     first = built.keyframe_points(5)

@@ -7,13 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hierloc.build import build_map, build_map_from_colmap, reprojection_errors
-from hierloc.cli import main
-from hierloc.config import BuildConfig, load_profile
-from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
-from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
-from hierloc.map import Map
-from hierloc.pairs import (
+from hierloc.build.builder import build_map, build_map_from_colmap, reprojection_errors
+from hierloc.build.pairs import (
     fundamental_from_poses,
     keyframe_depths,
     match_ratio_mutual,
@@ -23,7 +18,12 @@ from hierloc.pairs import (
     undistort_keypoints,
     view_overlap,
 )
-from hierloc.triangulation import build_tracks, filter_and_triangulate, medoid_ranks, triangulate_tracks
+from hierloc.build.triangulation import build_tracks, filter_and_triangulate, medoid_ranks, triangulate_tracks
+from hierloc.cli.main import main
+from hierloc.config import BuildConfig, load_profile
+from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
+from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
+from hierloc.map import Map
 
 # Floors measured on this machine (default profile and BuildConfig, 640 px features), with
 # ~30 % margin: templering 4,342 points, herzjesu 7,104 points.
@@ -219,7 +219,7 @@ def test_wide_pairs_give_a_camera_turning_in_place_an_angle():
 
 
 def test_keyframe_depths_from_matches():
-    from hierloc.build import _KeyframeFeatures
+    from hierloc.build.builder import _KeyframeFeatures
 
     poses = np.stack([look_at(np.array([x, 0.0, -4.0]), [0, 0, -1.0]) for x in (0.0, 0.05)])
     camera_from_world = np.stack([invert_pose(T) for T in poses])
@@ -269,7 +269,7 @@ def test_build_refuses_image_of_wrong_size(tmp_path):
 def test_synthetic_room_points_lie_on_its_planes(tmp_path):
     """Data-free end to end: the generated room has exact poses and geometry, so every
     triangulated point must lie on one of its textured planes."""
-    from hierloc.synthetic import build_scene, generate_scene
+    from hierloc.tools.synthetic import build_scene, generate_scene
 
     root = generate_scene(tmp_path / "room", num_map_frames=10, num_query_frames=1)
     m, stats = build_map_from_colmap(root / "map", root / "images", retrieval=False, progress=False)
@@ -460,10 +460,10 @@ def test_density_fix_on_real_data(dataset):
     per-track initialisation and the wide pairs keep far more points than the old rules (nearest
     centres, one DLT per track, per-observation drops) at no worse a reprojection error.
     Measured here: 649 -> 3,668 points, mean error 0.914 -> 0.883 px."""
-    from hierloc.build import Geometry, extract_keyframes, pairs_and_matches, tracks_and_points
+    from hierloc.build.builder import Geometry, extract_keyframes, pairs_and_matches, tracks_and_points
+    from hierloc.build.triangulation import reproject
     from hierloc.features import make_extractor
     from hierloc.formats.colmap import read_model
-    from hierloc.triangulation import reproject
 
     root = dataset("tum_rpy")
     model = read_model(root / "map")
@@ -501,7 +501,7 @@ def test_fast_pair_selection_equals_the_plain_rules():
     plain rules they replace (every candidate sorted stably), on random and gridded poses (ties)."""
     import cv2
 
-    from hierloc.pairs import view_overlap_arrays, wide_partners
+    from hierloc.build.pairs import view_overlap_arrays, wide_partners
 
     def plain_pairs(T, k, angle):
         centres, directions = T[:, :3, 3], T[:, :3, 2]

@@ -10,8 +10,8 @@ from hierloc.config import ProfileError, load_profile
 from hierloc.eval import hloc
 from hierloc.formats.dataset import load_dataset
 from hierloc.geometry import pose_error
-from hierloc.localizer import Localizer
-from hierloc.priors import oracle_prior_frames
+from hierloc.localize.localizer import Localizer
+from hierloc.localize.priors import oracle_prior_frames
 
 pytestmark = pytest.mark.data
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from helpers import CAMERA
 
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.config import MAX_MESSAGE_CHARS, Profile, ProfileError, load_device, load_profile
 
 
@@ -152,7 +152,7 @@ def test_load_device_refuses_a_profile_an_unknown_name_and_bad_values(tmp_path):
 
 
 def test_a_budget_without_a_device_is_refused_not_planned_with_another_machines_costs():
-    from hierloc.governor import budget_profile
+    from hierloc.localize.governor import budget_profile
 
     with pytest.raises(ProfileError, match=r"profile 'default': a frame budget needs this device's cost model.*hierloc calibrate"):
         budget_profile(load_profile("default"), 40.0)

@@ -14,7 +14,7 @@ from hierloc.bench.baselines import (
     add_parsers,
     baselines_report,
 )
-from hierloc.build import build_map
+from hierloc.build.builder import build_map
 from hierloc.config import load_profile
 from hierloc.eval.direct_freak import DirectFreakLocalizer, hamming_two_nearest
 from hierloc.eval.evaluate import default_thresholds

@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from hierloc.build import build_map
+from hierloc.build.builder import build_map
 from hierloc.config import load_profile
 from hierloc.eval.evaluate import OBJECT_THRESHOLDS_M, evaluate
 from hierloc.eval.methods import METHOD_IDS, METHODS, resolve_methods
@@ -124,7 +124,7 @@ def _record(name, error, success=True, inliers=0, found=1, tried=1, total=10.0):
         "success": success,
         "position_error_m": error if success else None,
         "rotation_error_deg": (error * 10 if success else None),
-        "inliers": inliers,  # schema 1 (hierloc.records)
+        "inliers": inliers,  # schema 1 (hierloc.localize.records)
         "places_found": found,
         "places_tried": tried,
         "timings_ms": {"total": total, "features": total / 2},
@@ -235,7 +235,7 @@ def test_plots_skipped_with_the_message_without_matplotlib(small, tmp_path, monk
 
 # --- the command line ----------------------------------------------------------------------------
 def test_cli_evaluate(small, tmp_path, capsys):
-    from hierloc.cli import main
+    from hierloc.cli.main import main
     from hierloc.formats.queries import write_queries_gt, write_query_list
     from hierloc.geometry import invert_pose
 

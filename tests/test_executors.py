@@ -11,9 +11,9 @@ import sys
 import pytest
 from helpers import REPO
 
-from hierloc.build import build_map
-from hierloc.cli import main
-from hierloc.executors import FAULT_ENV, PoolExecutor, SerialExecutor, Task, TaskError, make_executor, task_seed
+from hierloc.build.builder import build_map
+from hierloc.build.executors import FAULT_ENV, PoolExecutor, SerialExecutor, Task, TaskError, make_executor, task_seed
+from hierloc.cli.main import main
 from hierloc.formats.colmap import read_model, write_model
 
 NUM_IMAGES = 5  # templering's first views: a map of ~1,000 points in seconds
@@ -169,7 +169,17 @@ def test_killed_build_resumes_from_its_work_dir(dataset, few_images, reference, 
     names = {name for name, _, _, _ in few_images}
     model.images = {i: image for i, image in model.images.items() if image.name in names}
     write_model(model, tmp_path / "model")
-    command = [sys.executable, "-m", "hierloc.cli", "map", "build", "--colmap", str(tmp_path / "model"), "--images", str(root / "images")]
+    command = [
+        sys.executable,
+        "-m",
+        "hierloc.cli.main",
+        "map",
+        "build",
+        "--colmap",
+        str(tmp_path / "model"),
+        "--images",
+        str(root / "images"),
+    ]
     command += ["--out", str(tmp_path / "map"), "--work", str(tmp_path / "work"), "--workers", "1", "--no-retrieval", "-q"]
     env = {**os.environ, FAULT_ENV: "exit:match:*"}
     killed = subprocess.run(command, env=env, cwd=REPO, capture_output=True, text=True)
@@ -186,15 +196,15 @@ def test_killed_build_resumes_from_its_work_dir(dataset, few_images, reference, 
 
 def test_task_graph_gives_the_in_memory_build(few_images, monkeypatch):
     """The graph (triangulation in chunks of 100 tracks here) against the one-process functions of
-    hierloc.build: the same points, descriptors and FREAK, bit for bit."""
+    hierloc.build.builder: the same points, descriptors and FREAK, bit for bit."""
     import numpy as np
 
-    import hierloc.build_graph
-    from hierloc.build import Geometry, extract_keyframes, pairs_and_matches, point_descriptors, tracks_and_points
+    import hierloc.build.graph
+    from hierloc.build.builder import Geometry, extract_keyframes, pairs_and_matches, point_descriptors, tracks_and_points
     from hierloc.config import load_profile
     from hierloc.features import make_extractor
 
-    monkeypatch.setattr(hierloc.build_graph, "TRACKS_PER_CHUNK", 100)
+    monkeypatch.setattr(hierloc.build.graph, "TRACKS_PER_CHUNK", 100)
     profile = load_profile("default").replace(build={"freak": True})  # an evaluation map: FREAK too
     built, stats = build_map(few_images, profile, progress=False, workers=1, retrieval=False)
     assert stats["tasks_triangulate"] > 5

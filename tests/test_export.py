@@ -109,7 +109,7 @@ def test_export_parity_checker_and_metadata(exported):
 
 def test_runtime_runs_the_export_like_torch(exported):
     from hierloc.config import RetrievalConfig
-    from hierloc.retrieval import GlobalDescriptorModel
+    from hierloc.localize.retrieval import GlobalDescriptorModel
 
     model, out, _, int8 = exported
     runtime = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=str(out))
@@ -184,7 +184,7 @@ def test_collect_images_never_takes_a_query(tmp_path):
 
 def test_static_int8_quantizes_only_the_later_encoder_blocks(exported, tmp_path):
     from hierloc.config import RetrievalConfig
-    from hierloc.retrieval import GlobalDescriptorModel
+    from hierloc.localize.retrieval import GlobalDescriptorModel
     from hierloc_export.onnx_export import quantize_static_int8
 
     _, out, _, _ = exported

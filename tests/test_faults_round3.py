@@ -141,7 +141,7 @@ def test_sfm_work_deletes_only_what_hierloc_wrote(tmp_path, run_hierloc):
     assert sorted(str(p.relative_to(work)) for p in work.rglob("*")) == before
     assert (work / "database.db").read_bytes() == b"user's database"
     # a folder hierloc made (its marker lists what it writes): only those entries go, a user's file stays
-    from hierloc.sfm import WORK_MARKER, clear_work_dir
+    from hierloc.build.sfm import WORK_MARKER, clear_work_dir
 
     ours = tmp_path / "ours"
     ours.mkdir()
@@ -155,7 +155,7 @@ def test_sfm_work_deletes_only_what_hierloc_wrote(tmp_path, run_hierloc):
 
 
 def test_work_that_is_a_file_is_refused_by_name(tmp_path, run_hierloc):
-    from hierloc.build_graph import run_graph
+    from hierloc.build.graph import run_graph
 
     work = tmp_path / "work"
     work.write_text("a file")
@@ -170,7 +170,7 @@ def test_work_that_is_a_file_is_refused_by_name(tmp_path, run_hierloc):
 def test_damaged_work_results_are_redone_or_named(tmp_path, caplog):
     """A truncated or overwritten result fails its CRC check and is redone; tracks whose done.json
     is garbage are redone; a result damaged after the check is named in the error."""
-    from hierloc.build_graph import WorkFolderError, _load, result_complete, tracks_complete, write_result
+    from hierloc.build.graph import WorkFolderError, _load, result_complete, tracks_complete, write_result
 
     path = tmp_path / "features" / "abc.npz"
     write_result(path, keypoints=np.arange(2000, dtype=np.float64).reshape(-1, 2), camera=np.array("PINHOLE 64 48 50 50 32 24"))
@@ -197,7 +197,7 @@ def test_damaged_work_results_are_redone_or_named(tmp_path, caplog):
 
 def test_sfm_damaged_features_are_computed_again(tmp_path, caplog):
     pytest.importorskip("pycolmap")
-    from hierloc.sfm import _ImageFeatures, _load_features, _save_features
+    from hierloc.build.sfm import _ImageFeatures, _load_features, _save_features
 
     f = _ImageFeatures("a.png", 64, 48, np.zeros((5, 2)), np.zeros((5, 128), np.uint8), np.ones(5))
     _save_features(tmp_path, 0, f, "digest-a")
@@ -212,7 +212,7 @@ def test_sfm_damaged_features_are_computed_again(tmp_path, caplog):
 def test_ray_address_unreachable_fails_fast_in_one_line(tmp_path, run_hierloc, monkeypatch):
     import socket
 
-    from hierloc import executors
+    from hierloc.build import executors
 
     with pytest.raises(ValueError, match=r"--ray-address 127.0.0.1:1: cannot connect"):
         executors.check_ray_address("127.0.0.1:1")
@@ -257,7 +257,7 @@ def test_sigterm_stops_the_workers_of_a_build(dataset, tmp_path):
 
     psutil = pytest.importorskip("psutil")
     root = dataset("templering")
-    command = [sys.executable, "-m", "hierloc.cli", "map", "build", "--colmap", str(root / "map"), "--images", str(root / "images")]
+    command = [sys.executable, "-m", "hierloc.cli.main", "map", "build", "--colmap", str(root / "map"), "--images", str(root / "images")]
     command += ["--out", str(tmp_path / "m"), "--workers", "2", "--no-retrieval", "-q"]
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     parent = psutil.Process(process.pid)
@@ -298,7 +298,7 @@ def test_camera_info_nan_or_absurd_distortion_is_refused(tmp_path, bag_and_map, 
 
 
 def test_calibration_with_absurd_distortion_is_refused(tmp_path):
-    from hierloc.calibration import read_calibration
+    from hierloc.formats.calibration import read_calibration
 
     path = tmp_path / "cal.yaml"
     path.write_text(
@@ -418,7 +418,7 @@ def test_fifo_in_a_played_image_folder_is_skipped(tmp_path):
     import os
 
     from hierloc.images import read_image
-    from hierloc.sources import open_source
+    from hierloc.serve.sources import open_source
 
     folder = _texture_folder(tmp_path / "frames", count=2)
     os.mkfifo(folder / "0005.png")
@@ -430,7 +430,7 @@ def test_fifo_in_a_played_image_folder_is_skipped(tmp_path):
 
 
 def test_absurd_sequence_width_refused(tmp_path):
-    from hierloc.sources import SourceError, open_source
+    from hierloc.serve.sources import SourceError, open_source
 
     _texture_folder(tmp_path / "frames", count=1)
     for width in ("99999999999999999999", "21", "00"):

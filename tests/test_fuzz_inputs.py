@@ -20,13 +20,13 @@ import pytest
 import yaml
 from helpers import mutate_bytes, small_map
 
-from hierloc import inputs
+from hierloc.formats import inputs
 from hierloc.formats.colmap import ColmapError, ColmapImage, ColmapModel, ColmapPoint3D, read_model, write_model
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera
-from hierloc.outputs import OutputError, open_output
-from hierloc.service import check_serve_arguments
-from hierloc.sources import SourceError, load_calibration
+from hierloc.serve.service import check_serve_arguments
+from hierloc.serve.sources import SourceError, load_calibration
+from hierloc.stream.outputs import OutputError, open_output
 
 CASES = 250
 TOKENS = [

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from helpers import mutate_bytes, texture
 
-from hierloc.inputs import check_camera
+from hierloc.formats.inputs import check_camera
 
 CASES = 250
 HOSTILE = [float("nan"), float("inf"), -float("inf"), -1.0, 0.0, 1e308, -1e308, 1e-300, 2.0**70, 1e6, -40.0]
@@ -201,7 +201,7 @@ def test_fuzz_trajectory_files(tmp_path):
 def test_fuzz_work_folder_results(tmp_path):
     """A build's task results damaged on disk: refused by the check before reuse (redone), or read
     back whole; a damaged one that passes is read or named (WorkFolderError), never a traceback."""
-    from hierloc.build_graph import WorkFolderError, _load, _load_array, result_complete, tracks_complete, write_result
+    from hierloc.build.graph import WorkFolderError, _load, _load_array, result_complete, tracks_complete, write_result
 
     rng = random.Random(2805)
     arrays = {
@@ -245,7 +245,7 @@ def test_fuzz_work_folder_results(tmp_path):
 
 
 def test_fuzz_sfm_features_results(tmp_path):
-    from hierloc.sfm import _ImageFeatures, _load_features, _save_features
+    from hierloc.build.sfm import _ImageFeatures, _load_features, _save_features
 
     rng = random.Random(2806)
     features = _ImageFeatures("a.png", 64, 48, np.full((8, 2), 3.0), np.zeros((8, 128), np.uint8), np.ones(8))
@@ -261,7 +261,7 @@ def test_fuzz_sfm_features_results(tmp_path):
 
 # --- odometry datagrams --------------------------------------------------------------------------
 def test_fuzz_odometry_datagrams():
-    from hierloc.odometry import OdometryError, parse_measurement
+    from hierloc.serve.odometry import OdometryError, parse_measurement
 
     rng = random.Random(2807)
     message = {

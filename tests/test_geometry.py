@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from helpers import texture, write_manifest, write_png
 
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.features import SiftExtractor
 from hierloc.geometry import (
     Camera,

@@ -10,7 +10,7 @@ from hierloc.config import (
     ProfileError,
     load_profile,
 )
-from hierloc.governor import MIN_POSE_ITERATIONS, CostModel, Governor
+from hierloc.localize.governor import MIN_POSE_ITERATIONS, CostModel, Governor
 
 
 class Clock:
@@ -171,7 +171,7 @@ def test_a_reference_only_device_table_cannot_plan_a_budget(tmp_path):
     from importlib.resources import files
 
     from hierloc.config import ProfileError, load_profile
-    from hierloc.governor import budget_profile
+    from hierloc.localize.governor import budget_profile
 
     measured = (files("hierloc.profiles") / "devices" / "x86-2core.yaml").read_text()
     assert "reference_only: false" in measured

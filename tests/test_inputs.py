@@ -1,4 +1,4 @@
-"""Issue 23: every input surface validated where it enters (hierloc.inputs, hierloc.calibration).
+"""Issue 23: every input surface validated where it enters (hierloc.formats.inputs, hierloc.formats.calibration).
 One test (or more) per item of the issue, then the "decide and document" list. The fuzz tests of
 the same surfaces are in test_fuzz_inputs.py."""
 
@@ -21,11 +21,10 @@ import numpy as np
 import pytest
 from helpers import drop_folder_service, small_map, write_manifest
 
-from hierloc import inputs
-from hierloc import service as service_module
-from hierloc.build import build_map_from_colmap
-from hierloc.cli import main as hierloc_main
+from hierloc.build.builder import build_map_from_colmap
+from hierloc.cli.main import main as hierloc_main
 from hierloc.config import load_profile
+from hierloc.formats import inputs
 from hierloc.formats.colmap import (
     ColmapError,
     ColmapImage,
@@ -39,12 +38,13 @@ from hierloc.formats.kapture import KaptureError, read_kapture
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.formats.tum import read_tum
 from hierloc.geometry import Camera
-from hierloc.localizer import Localizer
+from hierloc.localize.localizer import Localizer
 from hierloc.map import MANIFEST, Map, MapError
-from hierloc.outputs import JsonlOutput, LatestOutput, OutputError, StdoutOutput, open_output
-from hierloc.replay import read_done
-from hierloc.service import Service
-from hierloc.sources import CameraSource, SourceError, VideoFileSource, load_calibration
+from hierloc.serve import service as service_module
+from hierloc.serve.service import Service
+from hierloc.serve.sources import CameraSource, SourceError, VideoFileSource, load_calibration
+from hierloc.stream.outputs import JsonlOutput, LatestOutput, OutputError, StdoutOutput, open_output
+from hierloc.stream.replay import read_done
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
 IDENTITY = "1 0 0 0 0 0 0"
@@ -328,7 +328,7 @@ class _Frames:
 
 
 def service_module_frame(index, image):
-    from hierloc.sources import Frame
+    from hierloc.serve.sources import Frame
 
     return Frame(index, f"camera:{index}", 0.0, image)
 

@@ -24,12 +24,12 @@ websockets_exceptions = pytest.importorskip("websockets.exceptions")
 from helpers import write_png  # noqa: E402
 
 from hierloc.config import load_profile  # noqa: E402
-from hierloc.live import TOPICS  # noqa: E402
-from hierloc.localizer import Localizer  # noqa: E402
-from hierloc.outputs import FoxgloveOutput, JsonlOutput, OutputError, open_output  # noqa: E402
-from hierloc.service import Service  # noqa: E402
-from hierloc.sources import ImageSequenceSource  # noqa: E402
-from hierloc.systemd import Notifier  # noqa: E402
+from hierloc.localize.localizer import Localizer  # noqa: E402
+from hierloc.serve.service import Service  # noqa: E402
+from hierloc.serve.sources import ImageSequenceSource  # noqa: E402
+from hierloc.serve.systemd import Notifier  # noqa: E402
+from hierloc.stream.live import TOPICS  # noqa: E402
+from hierloc.stream.outputs import FoxgloveOutput, JsonlOutput, OutputError, open_output  # noqa: E402
 
 
 class FoxgloveClient:
@@ -179,7 +179,7 @@ class _QuickLocalizer:
         self.profile = load_profile("default")
 
     def localize(self, image, camera):
-        from hierloc.localizer import Result
+        from hierloc.localize.localizer import Result
 
         return Result(True, np.eye(4), np.eye(4), 0, 0, 1, 1, np.zeros(0, np.int32), {"total": 0.1}, 1, 0.0, path="places")
 

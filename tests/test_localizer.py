@@ -9,9 +9,9 @@ from helpers import write_manifest
 from hierloc.config import load_profile
 from hierloc.geometry import pose_error
 from hierloc.images import to_grayscale
-from hierloc.localizer import Localizer, Result
+from hierloc.localize.localizer import Localizer, Result
+from hierloc.localize.priors import oracle_prior_frames
 from hierloc.map import LocalDescriptor
-from hierloc.priors import oracle_prior_frames
 
 
 @pytest.fixture(scope="module")

@@ -63,7 +63,7 @@ def test_quiet_hides_info_and_keeps_warnings(capsys):
 def test_log_flags_after_the_verb(program, argv, level):
     """The README says every verb takes -q / -v / --log-level: before or after the verb."""
     from hierloc.bench.cli import build_parser as bench_parser
-    from hierloc.cli import build_parser
+    from hierloc.cli.main import build_parser
     from hierloc.log import add_verb_log_arguments
 
     parser = build_parser() if program == "hierloc" else bench_parser()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import assert_same, rewrite_array, small_map, write_manifest
 
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.geometry import Camera
 from hierloc.map import MANIFEST, LocalDescriptor, Map, MapError, upgrade_v1, verify_map
 from hierloc.map import store as map_store

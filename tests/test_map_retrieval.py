@@ -84,7 +84,7 @@ def with_own_graph(map, images, model_file: str):
 
     from hierloc.config import RetrievalConfig
     from hierloc.images import read_image
-    from hierloc.retrieval import GlobalDescriptorModel, with_global_descriptor_arrays
+    from hierloc.localize.retrieval import GlobalDescriptorModel, with_global_descriptor_arrays
 
     graph = (Path(str(resources.files("hierloc.models"))) / model_file).read_bytes()
     model = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"]), model="own graph", graph=graph)
@@ -104,7 +104,7 @@ def own_graph_map(tmp_path_factory):
 def test_a_map_with_its_own_graph_retrieves_with_it(own_graph_map):
     from hierloc.config import load_profile
     from hierloc.images import read_image
-    from hierloc.retrieval import RetrievalPrior
+    from hierloc.localize.retrieval import RetrievalPrior
 
     path, images = own_graph_map
     map = Map.load(path)
@@ -117,7 +117,7 @@ def test_a_map_with_its_own_graph_retrieves_with_it(own_graph_map):
 
 def test_a_map_without_its_own_graph_falls_back_to_the_student(tmp_path):
     from hierloc.config import load_profile
-    from hierloc.retrieval import RetrievalPrior, add_global_descriptors
+    from hierloc.localize.retrieval import RetrievalPrior, add_global_descriptors
 
     map, images = textured_map(tmp_path)
     profile = load_profile("default").replace(retrieval={"providers": ["cpu"]})
@@ -144,7 +144,7 @@ def test_a_flipped_byte_in_the_stored_graph_is_refused(own_graph_map, tmp_path):
 
 def test_descriptors_of_another_graph_are_refused(own_graph_map):
     from hierloc.config import load_profile
-    from hierloc.retrieval import RetrievalError, RetrievalPrior
+    from hierloc.localize.retrieval import RetrievalError, RetrievalPrior
 
     path, _ = own_graph_map
     map = Map.load(path)
@@ -159,7 +159,7 @@ def test_descriptors_of_another_graph_are_refused(own_graph_map):
 
 
 def test_whitening_divides_each_component_by_its_spread():
-    from hierloc.retrieval import fit_pca, project
+    from hierloc.localize.retrieval import fit_pca, project
 
     rng = np.random.default_rng(0)
     data = rng.standard_normal((200, 6)) * [10.0, 5.0, 2.0, 1.0, 0.5, 0.1]
@@ -174,7 +174,7 @@ def test_whitening_divides_each_component_by_its_spread():
 
 
 def test_refit_retrieval_whitens_a_map_built_without(tmp_path, run_hierloc):
-    from hierloc.retrieval import project
+    from hierloc.localize.retrieval import project
 
     rng = np.random.default_rng(1)
     raw = rng.standard_normal((6, 16)).astype(np.float32) * np.linspace(3, 0.1, 16, dtype=np.float32)
@@ -198,8 +198,8 @@ def test_refit_retrieval_whitens_a_map_built_without(tmp_path, run_hierloc):
 def test_places_ranked_by_a_cheap_check_on_a_fake_similarity():
     from types import SimpleNamespace
 
-    from hierloc.clustering import Place
-    from hierloc.places import check_places
+    from hierloc.localize.clustering import Place
+    from hierloc.localize.places import check_places
 
     class FakeMatcher:
         """A query that 'matches' exactly the points in ``seen`` (a fake similarity), recording the probes."""

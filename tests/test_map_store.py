@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from helpers import assert_same, rewrite_array, small_map, write_manifest
 
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.map import MANIFEST, Map, MapError, verify_map
 from hierloc.map import store as map_store
 

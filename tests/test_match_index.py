@@ -1,4 +1,4 @@
-"""The matching vocabulary (hierloc.match_index): the same matches as exact search where the words
+"""The matching vocabulary (hierloc.localize.match_index): the same matches as exact search where the words
 separate the points, no match its own candidates' ratio test or mutual check refuses, and the map
 arrays checked at load."""
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from hierloc.config import MatchingConfig
+from hierloc.localize.match_index import assign_words, build_match_words
+from hierloc.localize.matching import Matcher
 from hierloc.map import MapError
-from hierloc.match_index import assign_words, build_match_words
-from hierloc.matching import Matcher
 
 
 def sift_like(rng, n):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hierloc.config import MatchingConfig
-from hierloc.matching import Matcher, flann_checks, match_descriptors
+from hierloc.localize.matching import Matcher, flann_checks, match_descriptors
 
 
 class FakeMap:

@@ -28,7 +28,7 @@ def _carry(T: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def halves(dataset, tmp_path_factory):
-    from hierloc.build import build_map
+    from hierloc.build.builder import build_map
     from hierloc.config import load_profile
     from hierloc.formats.dataset import load_dataset
 

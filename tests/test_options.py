@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from hierloc.cli import build_parser
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import build_parser
+from hierloc.cli.main import main as hierloc_main
 from hierloc.options import ALWAYS, READS, given_options, refuse_unread
 
 TESTS = Path(__file__).parent
@@ -154,12 +154,12 @@ def _capture(monkeypatch, module, name):
 
 def test_map_build_freak_reaches_every_builder(monkeypatch, tmp_path):
     """``--freak`` sets ``build.freak`` for the COLMAP build and for ``--sfm`` (which ignored it, issue 27)."""
-    seen = _capture(monkeypatch, "hierloc.build", "build_map_from_colmap")
+    seen = _capture(monkeypatch, "hierloc.build.builder", "build_map_from_colmap")
     for freak in ([], ["--freak"]):
         assert hierloc_main(["map", "build", "--colmap", "M", "--images", "I", "--out", str(tmp_path / "m"), *freak]) == 2
         assert seen["args"][2].build.freak is bool(freak)
     pytest.importorskip("pycolmap")
-    seen = _capture(monkeypatch, "hierloc.sfm", "build_sfm_maps")
+    seen = _capture(monkeypatch, "hierloc.build.sfm", "build_sfm_maps")
     for freak in ([], ["--freak"]):
         assert hierloc_main(["map", "build", "--images", str(tmp_path), "--sfm", "--out", str(tmp_path / "m"), *freak]) == 2
         assert seen["args"][1].build.freak is bool(freak)
@@ -167,7 +167,7 @@ def test_map_build_freak_reaches_every_builder(monkeypatch, tmp_path):
 
 def test_map_build_sfm_options_reach_the_reconstruction(monkeypatch, tmp_path):
     pytest.importorskip("pycolmap")
-    seen = _capture(monkeypatch, "hierloc.sfm", "build_sfm_maps")
+    seen = _capture(monkeypatch, "hierloc.build.sfm", "build_sfm_maps")
     argv = ["map", "build", "--images", str(tmp_path), "--sfm", "--out", str(tmp_path / "m"), "--camera-per-image", "--sequential", "3"]
     argv += ["--retrieval-pairs", "5", "--exhaustive-max", "9", "--min-pair-matches", "12", "--align", "a.txt", "--align-max-error", "0.5"]
     assert hierloc_main(argv) == 2
@@ -177,14 +177,14 @@ def test_map_build_sfm_options_reach_the_reconstruction(monkeypatch, tmp_path):
 
 
 def test_map_build_bag_camera_info_topic_reaches_the_build(monkeypatch, tmp_path):
-    seen = _capture(monkeypatch, "hierloc.recording", "build_map_from_bag")
+    seen = _capture(monkeypatch, "hierloc.build.recording", "build_map_from_bag")
     argv = ["map", "build", "--bag", "B", "--image-topic", "/i", "--poses", "tf:a:b", "--out", str(tmp_path / "m")]
     assert hierloc_main([*argv, "--camera-info-topic", "/cam/info"]) == 2
     assert seen["args"][4] == "/cam/info"
 
 
 def test_serve_delete_reaches_the_drop_folder(monkeypatch, tmp_path):
-    seen = _capture(monkeypatch, "hierloc.sources", "open_source")
+    seen = _capture(monkeypatch, "hierloc.serve.sources", "open_source")
     (tmp_path / "w").mkdir()
     argv = ["serve", "--map", str(tmp_path / "m"), "--camera", "PINHOLE 64 48 50 50 32 24", "--watch", str(tmp_path / "w")]
     for delete in ([], ["--delete"]):

@@ -3,7 +3,7 @@ import pytest
 
 from hierloc.config import PoseConfig
 from hierloc.geometry import Camera, invert_pose, pose_error, pose_matrix, project, qvec_to_rotmat
-from hierloc.pose import estimate_pose
+from hierloc.localize.pose import estimate_pose
 
 CAMERA = Camera.from_string("PINHOLE 640 480 500 510 320.5 240.5")
 
@@ -86,7 +86,7 @@ class FakeClock:
 
 
 def test_required_iterations_bound():
-    from hierloc.pose import required_iterations
+    from hierloc.localize.pose import required_iterations
 
     # log(1 - 0.99) / log(1 - 0.5^3) = 34.5
     assert required_iterations(0.5, 0.99) == pytest.approx(np.log(0.01) / np.log(1 - 0.125))
@@ -153,7 +153,7 @@ def replace_config(config, **changes):
 
 def test_acceptance_test_values():
     from hierloc.config import LocalizerConfig
-    from hierloc.pose import accepted
+    from hierloc.localize.pose import accepted
 
     config = LocalizerConfig(accept_min_inliers=12, accept_min_inlier_ratio=0.25)
     assert accepted(12, 48, config)  # exactly at both bounds

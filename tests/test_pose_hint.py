@@ -11,10 +11,10 @@ import pytest
 
 from hierloc.config import load_profile
 from hierloc.geometry import Camera, invert_pose, pose_matrix
-from hierloc.localizer import Result
+from hierloc.localize.localizer import Result
 from hierloc.map import Map
-from hierloc.odometry import OdometryTrack, parse_initial_pose, parse_message
-from hierloc.tracking import Tracker
+from hierloc.serve.odometry import OdometryTrack, parse_initial_pose, parse_message
+from hierloc.stream.tracking import Tracker
 
 CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
 

@@ -12,9 +12,9 @@ CAMERA = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"  # templering's
 
 @pytest.fixture(scope="module")
 def session(dataset, templering_map):
+    from hierloc.build.update import localize_session
     from hierloc.map import Map
-    from hierloc.replay import replay_profile
-    from hierloc.update import localize_session
+    from hierloc.stream.replay import replay_profile
 
     root = dataset("templering")
     names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][:8]
@@ -25,7 +25,7 @@ def session(dataset, templering_map):
 
 
 def test_prune_keeps_matched_points_and_drops_unmatched_ones_in_view(session):
-    from hierloc.prune import prune_map
+    from hierloc.build.prune import prune_map
 
     base, outcomes = session
     matched = np.unique(np.concatenate([o.point_ids for o in outcomes if o.success]))
@@ -41,7 +41,7 @@ def test_prune_keeps_matched_points_and_drops_unmatched_ones_in_view(session):
 
 
 def test_prune_drops_redundant_keyframes_only_when_asked(session):
-    from hierloc.prune import REDUNDANT_OBSERVERS, prune_map
+    from hierloc.build.prune import REDUNDANT_OBSERVERS, prune_map
 
     base, outcomes = session
     assert prune_map(base, outcomes, min_views=1000)[1]["keyframes_dropped"] == []

@@ -1,5 +1,5 @@
 """The README is true to the tree (issue 27 item 2): every module of ``runtime/`` is named once in the
-README's module table (top-level modules) or in its subpackage's Layout row, and nothing is named
+README's foundation table (top-level modules) or in its package's Layout row, and nothing is named
 that does not exist."""
 
 import re
@@ -14,7 +14,7 @@ def _modules(folder: Path) -> set[str]:
 
 
 def _subpackages() -> list[Path]:
-    return sorted(p.parent for p in (REPO / "runtime").glob("*/__init__.py"))
+    return sorted(p.parent for p in (REPO / "runtime").rglob("*/__init__.py"))
 
 
 def _named(text: str) -> list[str]:
@@ -29,7 +29,7 @@ def _row(path: str) -> str:
 
 
 def _module_table() -> str:
-    start = README.index("The modules of `runtime/` by role")
+    start = README.index("The foundation, at the top of `runtime/`")
     end = README.index("\n\n", README.index("| role | modules |", start))
     return README[start:end]
 
@@ -44,10 +44,11 @@ def test_every_top_level_module_is_named_once_in_the_module_table():
 def test_every_subpackage_has_one_layout_row_naming_each_of_its_modules_once():
     for package in _subpackages():
         modules = _modules(package)
-        named = [n for n in _named(_row(f"runtime/{package.name}/")) if n in modules]
+        where = package.relative_to(REPO).as_posix() + "/"
+        named = [n for n in _named(_row(where)) if n in modules]
         missing = modules - set(named)
         twice = {n for n in named if named.count(n) > 1}
-        assert not missing and not twice, f"runtime/{package.name}/: missing {sorted(missing)}, named twice {sorted(twice)}"
+        assert not missing and not twice, f"{where}: missing {sorted(missing)}, named twice {sorted(twice)}"
 
 
 def test_every_subpackage_in_the_layout_exists_and_the_readme_has_no_repeated_row():

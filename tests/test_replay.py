@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from helpers import CAMERA, write_png
 
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.config import load_profile
 from hierloc.geometry import invert_pose, pose_to_qt
 from hierloc.images import read_image
 from hierloc.map import Map
 from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
-from hierloc.replay import query_path, read_done, replay
+from hierloc.stream.replay import query_path, read_done, replay
 
 REPORT_KEYS = {
     "queries",
@@ -149,7 +149,7 @@ def test_bad_input_is_a_clear_error(dataset_dir, tmp_path, run_hierloc):
 
 # --- real data ---------------------------------------------------------------------------------
 def _build(dataset, name):
-    from hierloc.build import build_map_from_colmap
+    from hierloc.build.builder import build_map_from_colmap
 
     root = dataset(name)
     built, _ = build_map_from_colmap(root / "map", root / "images", load_profile("default"), progress=False, retrieval=False)
@@ -218,7 +218,7 @@ def test_other_scene_is_not_localized(herzjesu, dataset):
     herzjesu map, with every keyframe as prior and with ten random keyframes: at most 10 % may
     come back localized. (The stairs sample, meant for this, has no colour images.)"""
     from hierloc.formats.colmap import read_model
-    from hierloc.localizer import Localizer
+    from hierloc.localize.localizer import Localizer
 
     _, built = herzjesu
     fountain = dataset("fountain")
@@ -240,7 +240,7 @@ def test_other_scene_is_not_localized(herzjesu, dataset):
 @pytest.mark.data
 def test_virtual_gallery_kapture_queries(dataset, tmp_path):
     """A kapture query folder serves as query list and ground truth (rig cameras composed)."""
-    from hierloc.build import build_map
+    from hierloc.build.builder import build_map
     from hierloc.formats.kapture import read_kapture
 
     root = dataset("virtual_gallery")

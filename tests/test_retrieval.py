@@ -11,8 +11,7 @@ import pytest
 
 from hierloc.config import RetrievalConfig, load_profile
 from hierloc.geometry import Camera
-from hierloc.map import Map
-from hierloc.retrieval import (
+from hierloc.localize.retrieval import (
     GlobalIndex,
     ModelInfo,
     RetrievalError,
@@ -24,6 +23,7 @@ from hierloc.retrieval import (
     resolve_model_path,
     select_providers,
 )
+from hierloc.map import Map
 
 
 def tiny_map(num_keyframes: int) -> Map:
@@ -156,7 +156,7 @@ def test_refuses_a_model_of_another_dimension_or_space():
 def test_provider_selection_falls_back_to_cpu_with_one_log_line(monkeypatch):
     import logging
 
-    from hierloc import inference
+    from hierloc.features import inference
 
     records = []
     handler = logging.Handler()
@@ -236,7 +236,7 @@ GOOD_METADATA = {
     ],
 )
 def test_runtime_refuses_a_model_that_does_not_fit(tmp_path, input_shape, output_dim, metadata, message):
-    from hierloc.retrieval import GlobalDescriptorModel
+    from hierloc.localize.retrieval import GlobalDescriptorModel
 
     path = _write_model(tmp_path / "bad.onnx", input_shape, output_dim, metadata)
     with pytest.raises(RetrievalError, match=message) as error:
@@ -245,7 +245,7 @@ def test_runtime_refuses_a_model_that_does_not_fit(tmp_path, input_shape, output
 
 
 def test_tiny_model_end_to_end_and_map_mismatch(tmp_path):
-    from hierloc.retrieval import GlobalDescriptorModel
+    from hierloc.localize.retrieval import GlobalDescriptorModel
 
     path = _write_model(tmp_path / "tiny.onnx", (1, 1, 480, 640), 4, GOOD_METADATA)
     model = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=str(path))
@@ -328,7 +328,7 @@ def test_densevlad_fit_save_load_round_trip(tmp_path):
 def test_default_model_is_int8_on_cpu_and_fp32_where_a_gpu_provider_runs(monkeypatch):
     import onnxruntime
 
-    from hierloc.retrieval import DEFAULT_CPU_MODEL, DEFAULT_MODEL
+    from hierloc.localize.retrieval import DEFAULT_CPU_MODEL, DEFAULT_MODEL
 
     try:
         resolve_model_path("default-fp32")

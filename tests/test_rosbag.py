@@ -13,7 +13,7 @@ pytest.importorskip("rosbags", reason="the [ros] extra (rosbags) is not installe
 
 from helpers import BagWriter, colmap_dataset_frames  # noqa: E402
 
-from hierloc.build import build_map  # noqa: E402
+from hierloc.build.builder import build_map  # noqa: E402
 from hierloc.config import load_profile  # noqa: E402
 from hierloc.formats.rosbag import (  # noqa: E402
     Bag,
@@ -503,9 +503,9 @@ def _assert_maps_equal(a, b, tolerance=1e-6):
 @pytest.mark.parametrize("kind", ["sqlite3"])
 def test_bag_map_equals_the_folder_map(tmp_path, kitti_frames, kind):
     """The map from a bag equals the map from the same images and poses as a dataset folder (the
-    COLMAP path's builder, hierloc.build.build_map): same keyframes, points within float tolerance.
+    COLMAP path's builder, hierloc.build.builder.build_map): same keyframes, points within float tolerance.
     A 10 Hz tf stream and images between the dataset's frames that move too little are not taken."""
-    from hierloc.recording import build_map_from_bag
+    from hierloc.build.recording import build_map_from_bag
 
     root, frames = kitti_frames
     frames = frames[:4]
@@ -525,8 +525,8 @@ def test_bag_map_equals_the_folder_map(tmp_path, kitti_frames, kind):
 def test_keyframes_from_a_fast_stream(tmp_path, kitti_frames, monkeypatch):
     """A 30 Hz stream of a slow drive: frames closer than keyframe_min_translation to the last
     keyframe are not taken, and the map records each frame's decision."""
-    import hierloc.build as build_module
-    from hierloc.recording import build_map_from_bag
+    import hierloc.build.builder as build_module
+    from hierloc.build.recording import build_map_from_bag
 
     root, frames = kitti_frames
     path = bag_path(tmp_path, "mcap")
@@ -596,7 +596,7 @@ def _query_frames(root, count=3):
 def test_replay_from_a_bag_and_write_back(tmp_path, kitti_frames, kitti_map, run_hierloc, out_name):
     """``hierloc replay --bag``: every record stamped, the same poses as the folder replay of the
     same images, truth from tf; ``--out-bag`` writes PoseWithCovarianceStamped (and /tf) that read back."""
-    from hierloc.replay import replay
+    from hierloc.stream.replay import replay
 
     root, _ = kitti_frames
     queries = _query_frames(root)
@@ -691,7 +691,7 @@ def test_bag_source_plays_at_the_recorded_rate(tmp_path):
     rate the frames come no faster than their stamps' spacing (0.15 s here)."""
     import time
 
-    from hierloc.sources import SourceError, open_source
+    from hierloc.serve.sources import SourceError, open_source
 
     path = bag_path(tmp_path, "mcap")
     writer = BagWriter(path, "mcap")
@@ -744,7 +744,7 @@ def _sfm_bag(tmp_path, dataset, count=6, period=S // 10):
 
 
 def test_bag_images_for_sfm_one_every_interval_with_the_bag_camera(tmp_path, dataset):
-    from hierloc.recording import write_bag_images
+    from hierloc.build.recording import write_bag_images
 
     path, root, frames = _sfm_bag(tmp_path, dataset)
     names, camera, source = write_bag_images(path, TOPIC, tmp_path / "images", 0.25)

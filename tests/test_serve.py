@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.formats.queries import load_dataset_queries
 
 pytestmark = pytest.mark.data
@@ -64,7 +64,7 @@ class Served:
         command = [
             sys.executable,
             "-m",
-            "hierloc.cli",
+            "hierloc.cli.main",
             "serve",
             "--map",
             str(map_dir),
@@ -241,8 +241,8 @@ def test_serve_refuses_bad_arguments(scene, tmp_path, capsys):
 def test_serve_reads_odometry_while_serving(scene, tmp_path):
     """``serve --odometry``: the socket stays bound while the loop runs (a merge had closed it before
     the loop: every datagram lost, issue 27), the stream predicts from it, and it goes with the service."""
-    from hierloc.cli import build_parser
-    from hierloc.service import _start_service
+    from hierloc.cli.main import build_parser
+    from hierloc.serve.service import _start_service
 
     root, work, camera, frames = scene
     socket_path, out = tmp_path / "odom.sock", tmp_path / "poses.jsonl"

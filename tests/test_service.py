@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 from helpers import CAMERA, drop_folder_service, write_png
 
-from hierloc import service as service_module
-from hierloc import sources as sources_module
-from hierloc.cli import main as hierloc_main
+from hierloc.cli.main import main as hierloc_main
 from hierloc.config import load_profile
 from hierloc.geometry import Camera
 from hierloc.images import read_image
-from hierloc.outputs import repair_torn_tail
-from hierloc.sources import pending_frames
-from hierloc.systemd import ServiceError
+from hierloc.serve import service as service_module
+from hierloc.serve import sources as sources_module
+from hierloc.serve.sources import pending_frames
+from hierloc.serve.systemd import ServiceError
+from hierloc.stream.outputs import repair_torn_tail
 
 
 class _Result:
@@ -38,7 +38,7 @@ class _Result:
 
 
 class _Localizer:
-    """Stands in for hierloc.localizer.Localizer: succeeds on bright frames, raises on tiny ones."""
+    """Stands in for hierloc.localize.localizer.Localizer: succeeds on bright frames, raises on tiny ones."""
 
     def __init__(self):
         self.seen = []

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hierloc.sfm import SfmError, SfmOptions, align_similarity, list_images, read_positions, select_pairs, umeyama
+from hierloc.build.sfm import SfmError, SfmOptions, align_similarity, list_images, read_positions, select_pairs, umeyama
 
 try:
     import pycolmap  # noqa: F401
@@ -50,9 +50,9 @@ def sfm_build(dataset, sfm_images, tmp_path_factory):
     """The SfM map of :func:`sfm_images`, aligned to herzjesu's known poses; saved."""
     if not HAVE_PYCOLMAP:
         pytest.skip("pycolmap (the [sfm] extra, x86_64 only) is not installed")
+    from hierloc.build.sfm import build_sfm_maps
     from hierloc.config import load_profile
     from hierloc.geometry import Camera
-    from hierloc.sfm import build_sfm_maps
 
     out = tmp_path_factory.mktemp("sfm_map") / "herzjesu"
     options = SfmOptions(camera=Camera.from_string(CAMERA), align=str(dataset("herzjesu") / "map"), progress=False)
@@ -63,8 +63,8 @@ def sfm_build(dataset, sfm_images, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def known_map(dataset):
-    """The known-pose map of the same 10 images (hierloc.build)."""
-    from hierloc.build import build_map
+    """The known-pose map of the same 10 images (hierloc.build.builder)."""
+    from hierloc.build.builder import build_map
     from hierloc.config import load_profile
     from hierloc.formats.colmap import read_model
 
@@ -123,7 +123,7 @@ def test_queries_localize_against_the_sfm_map_as_against_the_known_pose_map(sfm_
     from hierloc.formats.queries import load_dataset_queries, load_queries_gt
     from hierloc.geometry import pose_error
     from hierloc.images import read_image
-    from hierloc.localizer import Localizer
+    from hierloc.localize.localizer import Localizer
     from hierloc.map import Map
 
     root = dataset("herzjesu")
@@ -147,8 +147,8 @@ def test_queries_localize_against_the_sfm_map_as_against_the_known_pose_map(sfm_
 @needs_pycolmap
 @pytest.mark.slow
 def test_resume_without_align_reuses_the_database_and_says_units_are_arbitrary(sfm_build, sfm_images, run_hierloc, tmp_path):
+    from hierloc.build.sfm import default_work_dir
     from hierloc.map import Map
-    from hierloc.sfm import default_work_dir
 
     out, _ = sfm_build
     work = default_work_dir(out)
@@ -172,7 +172,7 @@ def test_resume_without_align_reuses_the_database_and_says_units_are_arbitrary(s
 
 @needs_pycolmap
 def test_resume_refuses_a_work_folder_of_other_images(sfm_build, dataset, tmp_path, run_hierloc):
-    from hierloc.sfm import default_work_dir
+    from hierloc.build.sfm import default_work_dir
 
     out, _ = sfm_build
     args = ["map", "build", "--sfm", "--images", dataset("herzjesu") / "images", "--max-images", "5", "--out", tmp_path / "m"]
@@ -238,7 +238,7 @@ def test_max_images_takes_evenly_spaced_images(tmp_path):
 
 @needs_pycolmap
 def test_unreadable_images_below_the_minimum_are_named(tmp_path):
-    from hierloc.sfm import build_sfm_maps
+    from hierloc.build.sfm import build_sfm_maps
 
     for n in range(3):
         (tmp_path / f"broken{n}.jpg").write_bytes(b"\xff\xd8 truncated")
@@ -249,7 +249,7 @@ def test_unreadable_images_below_the_minimum_are_named(tmp_path):
 @needs_pycolmap
 def test_images_without_overlap_register_nothing(tmp_path):
     """Noise images: features and chance matches, no verified geometry, no model."""
-    from hierloc.sfm import build_sfm_maps
+    from hierloc.build.sfm import build_sfm_maps
 
     rng = np.random.default_rng(0)
     folder = tmp_path / "noise"

@@ -17,11 +17,11 @@ from hierloc.config import load_profile
 from hierloc.features import Features
 from hierloc.formats.poses import KEYS, encode, make_record
 from hierloc.geometry import Camera, invert_pose, pose_matrix
-from hierloc.governor import Governor
-from hierloc.guided import GuidedMatcher, project_points
-from hierloc.localizer import Result
+from hierloc.localize.governor import Governor
+from hierloc.localize.localizer import Result
 from hierloc.map import Map
-from hierloc.tracking import (
+from hierloc.stream.guided import GuidedMatcher, project_points
+from hierloc.stream.tracking import (
     MotionModel,
     StampedPose,
     Tracker,
@@ -88,7 +88,7 @@ def test_prior_frames_are_the_covisible_keyframes_then_the_nearest_to_the_predic
 
 
 def test_nearest_keyframes_weigh_the_viewing_direction_against_the_position():
-    from hierloc.tracking import nearest_keyframes
+    from hierloc.stream.tracking import nearest_keyframes
 
     turned = pose_matrix(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), [0.0, 0.0, 0.0])  # looks along +x
     poses = np.stack([turned, _pose(0.0), _pose(0.5), _pose(3.0)])
@@ -501,7 +501,7 @@ def test_the_governor_predicts_the_tracking_path_without_the_network():
 def _sequence(dataset, name: str, map_images):
     """A small map (retrieval descriptors included) of ``map_images`` of the dataset, and its
     queries between the first and last map image, in name order (= time order here)."""
-    from hierloc.build import build_map
+    from hierloc.build.builder import build_map
     from hierloc.formats.dataset import load_dataset
 
     root = dataset(name)
@@ -526,7 +526,7 @@ def tum(dataset):
 
 
 def _records(built, images, queries, gt, tmp_path, stream: bool, label: str):
-    from hierloc.replay import replay
+    from hierloc.stream.replay import replay
 
     out = tmp_path / f"{label}.jsonl"
     report = replay(built, images, out, queries=queries, gt=gt, progress=False, stream=stream)
@@ -596,8 +596,8 @@ def test_spliced_order_jumps_ahead_and_keeps_the_original_positions():
 def test_serve_tracks_played_sequences_and_cameras_not_the_drop_folder(tmp_path):
     import cv2
 
-    from hierloc.service import tracks_source
-    from hierloc.sources import FolderSource, ImageSequenceSource
+    from hierloc.serve.service import tracks_source
+    from hierloc.serve.sources import FolderSource, ImageSequenceSource
 
     profile = load_profile("default")
     watch = tmp_path / "incoming"
@@ -648,7 +648,7 @@ def _measurement(stamp, dx=0.0, yaw_deg=0.0, **extra):
 
 
 def test_odometry_track_interpolates_the_motion_between_stamps():
-    from hierloc.odometry import OdometryError, OdometryTrack, parse_measurement
+    from hierloc.serve.odometry import OdometryError, OdometryTrack, parse_measurement
 
     track = OdometryTrack()
     for i in range(4):
@@ -673,7 +673,7 @@ def test_odometry_datagrams_predict_the_stream(tmp_path):
     import socket
     import time
 
-    from hierloc.odometry import OdometryError, open_odometry
+    from hierloc.serve.odometry import OdometryError, open_odometry
 
     with pytest.raises(OdometryError, match="unix:PATH"):
         open_odometry("tcp:1234")

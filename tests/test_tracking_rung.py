@@ -6,8 +6,8 @@ import pytest
 
 from hierloc.config import ProfileError, load_profile
 from hierloc.features import make_extractor
-from hierloc.localizer import Localizer
-from hierloc.tracking import Tracker
+from hierloc.localize.localizer import Localizer
+from hierloc.stream.tracking import Tracker
 
 
 class RecordingExtractor:
@@ -93,8 +93,8 @@ def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_fi
 
     from helpers import device
 
-    from hierloc.calibrate import tracking_rungs, write_device_file
     from hierloc.config import load_device
+    from hierloc.tools.calibrate import tracking_rungs, write_device_file
 
     map, queries = synthetic
     profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, "resize_max": 0})
@@ -121,7 +121,7 @@ def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_fi
 def test_the_governor_predicts_tracked_frames_at_the_rung_and_counts_the_reextraction():
     from helpers import Clock, device
 
-    from hierloc.governor import Governor
+    from hierloc.localize.governor import Governor
 
     stream = {"resize_max": 0}  # the full setting (the default tracks at 480 px)
     base = load_profile("default").replace(governor={"enabled": True, "frame_budget_ms": 1000.0, "deadline": True}, stream=stream)

@@ -18,7 +18,7 @@ def updated(dataset, templering_map, tmp_path_factory):
     """templering's map (its 23 even views) updated with 6 of its queries (odd views, poses
     withheld) and one frame of noise, which cannot be localized. Views around an object, not a
     camera's stream (its ground truth rolls by up to 170 degrees between views): --no-stream."""
-    from hierloc.cli import main
+    from hierloc.cli.main import main
 
     root = dataset("templering")
     folder = tmp_path_factory.mktemp("session2")

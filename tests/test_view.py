@@ -17,7 +17,7 @@ from helpers import external_urls, plot_area_drawn, require_chromium, scene_shar
 
 from hierloc.bench.view import synthetic_map, synthetic_records  # noqa: E402
 from hierloc.formats.poses import encode  # noqa: E402
-from hierloc.view import PLOT_ID, map_figure, write_map_view  # noqa: E402
+from hierloc.tools.view import PLOT_ID, map_figure, write_map_view  # noqa: E402
 
 #: The page reports its traces on the console once drawn (read from chromium's log).
 TRACES_SCRIPT = f"console.log('hierloc-traces ' + document.getElementById('{PLOT_ID}').data.length);"

@@ -7,9 +7,9 @@ import pytest
 
 from hierloc.config import Profile, ProfileError, load_profile
 from hierloc.geometry import Camera, pose_matrix
+from hierloc.localize.priors import PriorStage, make_fusion
+from hierloc.localize.votes import KeyframeVotes, VoteFusion, fuse_rankings
 from hierloc.map import Map
-from hierloc.priors import PriorStage, make_fusion
-from hierloc.votes import KeyframeVotes, VoteFusion, fuse_rankings
 
 
 def _unit(index: int, scale: float) -> np.ndarray:
@@ -127,7 +127,7 @@ def test_prior_stage_fuses_once_features_exist(concurrent):
 
 def test_localizer_with_fusion_on_a_small_map(templering_map, dataset):
     from hierloc.formats.queries import load_dataset_queries
-    from hierloc.localizer import Localizer
+    from hierloc.localize.localizer import Localizer
 
     map = Map.load(templering_map)
     assert map.has("match_words")
@@ -178,9 +178,9 @@ def test_a_stream_tracks_with_the_fused_prior(dataset, tmp_path):
     relocalizations (prior_used retrieval, fused) and the tracked frames localize."""
     import json
 
-    from hierloc.build import build_map
+    from hierloc.build.builder import build_map
     from hierloc.formats.dataset import load_dataset
-    from hierloc.replay import replay
+    from hierloc.stream.replay import replay
 
     root = dataset("tum_rpy")
     images, queries, gt = load_dataset(root)
@@ -188,7 +188,7 @@ def test_a_stream_tracks_with_the_fused_prior(dataset, tmp_path):
     built, _ = build_map(chosen, load_profile("default"), progress=False, retrieval=True)
     inside = sorted((n, c) for n, _, c in queries if chosen[0][0] < n < chosen[-1][0])
     profile = load_profile("default").replace(retrieval={"fusion": "votes", "fusion_weight": 0.3})
-    from hierloc.localizer import Localizer
+    from hierloc.localize.localizer import Localizer
 
     localizer = Localizer(built, profile)
     assert localizer.prior.fusion is not None

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from helpers import write_manifest
 
-from hierloc.cli import main
+from hierloc.cli.main import main
 from hierloc.config import load_profile
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera, pose_error
-from hierloc.localizer import Localizer, check_map_descriptors
+from hierloc.localize.localizer import Localizer, check_map_descriptors
+from hierloc.localize.matching import match_descriptors
+from hierloc.localize.priors import oracle_prior_frames
 from hierloc.map import MANIFEST, Map, MapError, local_descriptor_info
-from hierloc.matching import match_descriptors
-from hierloc.priors import oracle_prior_frames
 
 
 def tiny_map(kind: str, descriptors: np.ndarray, with_observations: bool = False, scaled: dict | None = None) -> Map:
@@ -87,7 +87,7 @@ def test_xfeat_observation_descriptors_round_trip_and_match(tmp_path):
     per-observation path with the mutual check matches them."""
     from types import SimpleNamespace
 
-    from hierloc.matching import Matcher
+    from hierloc.localize.matching import Matcher
 
     rng = np.random.default_rng(3)
     descriptors = unit_rows(rng, 6)
@@ -118,7 +118,7 @@ def test_multiscale_descriptors_round_trip_and_pooled_matching(tmp_path):
     matcher matches the query against every scale and pools the matches, a pair once."""
     from types import SimpleNamespace
 
-    from hierloc.matching import Matcher
+    from hierloc.localize.matching import Matcher
 
     rng = np.random.default_rng(5)
     descriptors, far = unit_rows(rng, 6), unit_rows(rng, 6)

@@ -10,7 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..log import add_log_arguments, run_command
+from ..cli.run import run_command
+from ..log import add_log_arguments
 from . import (
     baselines,
     budget,
