@@ -7,7 +7,7 @@ this module is what keeps that from happening here.
 
 from __future__ import annotations
 
-from ..config import _shipped_names, load_profile
+from ..config import load_profile, shipped_profiles
 
 
 def profile_descriptor_kind(features) -> str:
@@ -25,7 +25,7 @@ def _settings_of(kind: str) -> str:
 
 def _shipped_profile_for(kind: str) -> str | None:
     """The first shipped profile (``default`` first) whose features match a map of ``kind``."""
-    for name in sorted(_shipped_names(), key=lambda n: n != "default"):
+    for name in sorted(shipped_profiles(), key=lambda n: n != "default"):
         try:
             if profile_descriptor_kind(load_profile(name).features) == kind:
                 return name
