@@ -5,7 +5,7 @@ motion; ``replay`` of a folder or a bag; ``serve`` from a camera, a played recor
 folder) accepts the options of all of them. An option its mode does not read would be accepted and
 ignored: the user believes it took effect. So each mode states what it reads (:data:`READS`), and
 :func:`refuse_unread` refuses every other option given a value other than its default, before any
-work, with a one-line reason. ``tests/test_options.py`` checks that the table names every option
+work, with a one-line reason. ``tests/house/test_options.py`` checks that the table names every option
 the parser has, and that each refusal happens.
 """
 

@@ -196,8 +196,8 @@ class BackgroundCheck:
 class Tracker:
     """``Tracker(localizer).localize(image, camera, stamp=...)``: one camera's frames in order.
 
-    Everything else (``profile``, ``map``, ``governor``, ``profiler``, ``close``, ...) is the
-    localizer's. ``reset()`` forgets the stream (a new sequence, a reloaded map)."""
+    ``profile``, ``map``, ``profiler``, ``governor``, ``prior_source``, ``extractor`` and ``search``
+    are the localizer's, read through. ``reset()`` forgets the stream (a new sequence, a reloaded map)."""
 
     tracks = True
 
@@ -232,11 +232,14 @@ class Tracker:
             governor.allow_overlap = False
         self.reset()
 
-    def __getattr__(self, name):
-        # only for what Tracker does not define itself (localizer is set first in __init__)
-        if name == "localizer":
-            raise AttributeError(name)
-        return getattr(self.localizer, name)
+    # What callers read of a localizer, read through (no __getattr__: a misspelt name fails here).
+    profile = property(lambda self: self.localizer.profile)
+    map = property(lambda self: self.localizer.map)
+    profiler = property(lambda self: self.localizer.profiler)
+    governor = property(lambda self: getattr(self.localizer, "governor", None))
+    prior_source = property(lambda self: getattr(self.localizer, "prior_source", None))
+    extractor = property(lambda self: self.localizer.extractor)
+    search = property(lambda self: self.localizer.search)
 
     def close(self) -> None:
         """Stop the background check's worker and the localizer's."""

@@ -14,7 +14,7 @@ from hierloc.cli.main import build_parser
 from hierloc.cli.main import main as hierloc_main
 from hierloc.options import ALWAYS, READS, given_options, refuse_unread
 
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).parents[1]
 
 #: the options whose presence picks the mode: giving one switches modes, it is never "unread"
 SELECTORS = {"map build": {"sfm", "bag", "trajectory"}, "replay": {"bag"}, "serve": {"watch", "source"}}
@@ -109,7 +109,7 @@ def _flags_passed_by_tests() -> set[str]:
     """Every ``--flag`` string constant in the test files (what the tests pass), but this file's
     tables and matrix tests."""
     found = set()
-    for path in TESTS.glob("test_*.py"):
+    for path in TESTS.rglob("test_*.py"):
         tree = ast.parse(path.read_text())
         if path.name == Path(__file__).name:
             tree = ast.Module([n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name not in MATRIX_TESTS], [])

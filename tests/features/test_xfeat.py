@@ -17,7 +17,7 @@ from hierloc.features.xfeat import (
 )
 from hierloc.images import read_image
 
-FIXTURE = Path(__file__).parent / "fixtures" / "xfeat_reference.npz"
+FIXTURE = Path(__file__).parents[1] / "fixtures" / "xfeat_reference.npz"
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +134,7 @@ def test_shipped_graph_sizes_and_refusals(tmp_path):
         resolve_model_path("default", 320, 320)
     with pytest.raises(FeatureError, match="smaller than 32"):
         network_size(640, 20)
-    not_xfeat = Path(__file__).parents[1] / "models" / "mobilenetvlad_w1_densevlad256.onnx"
+    not_xfeat = Path(__file__).parents[2] / "models" / "mobilenetvlad_w1_densevlad256.onnx"
     extractor = XFeatExtractor(FeaturesConfig(kind="xfeat", xfeat_model=str(not_xfeat)), RetrievalConfig(providers=["cpu"]))
     with pytest.raises(FeatureError, match="not a hierloc XFeat model"):
         extractor.network(640, 480)

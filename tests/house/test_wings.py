@@ -7,7 +7,9 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-RUNTIME = Path(__file__).resolve().parents[1] / "runtime"
+import pytest
+
+RUNTIME = Path(__file__).resolve().parents[2] / "runtime"
 
 # Bottom to top: a module may import its own wing and any wing before it in this list.
 WINGS = ["foundation", "config", "features", "map", "formats", "localize", "stream", "serve", "build", "tools", "eval", "cli", "bench"]
@@ -113,3 +115,16 @@ def test_the_check_sees_an_upward_import(tmp_path, monkeypatch):
     monkeypatch.setattr(__import__(__name__), "RUNTIME", fake)
     assert imports_of(fake / "geometry.py") == {"localize.localizer"}
     assert WINGS.index(wing_of("localize.localizer")) > WINGS.index(wing_of("geometry"))
+
+
+def test_the_tests_mirror_the_wings_and_pytest_collects_every_folder():
+    tomllib = pytest.importorskip("tomllib")  # Python 3.11+
+
+    tests = Path(__file__).resolve().parents[1]
+    folders = {p.name for p in tests.iterdir() if p.is_dir() and any(p.glob("test_*.py"))}
+    assert folders <= set(WINGS) | {"house"}, f"test folders that are not wings: {sorted(folders - set(WINGS) - {'house'})}"
+    assert not list(tests.glob("test_*.py")), "a test file outside the wings' folders"
+    # pytest's default norecursedirs has "build": the build wing's tests would silently not run
+    options = tomllib.loads((RUNTIME.parent / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    skipped = set(options.get("norecursedirs", ["build"]))
+    assert not folders & skipped, f"pytest would skip {sorted(folders & skipped)}"

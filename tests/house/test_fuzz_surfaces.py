@@ -3,7 +3,7 @@ compressed images, whole bag files), trajectory files (TUM, KITTI), work-folder 
 build's ``.npz``/``.npy``/``done.json``, SfM features) and odometry datagrams. Seeded, a few
 hundred cases each (a failure names its case and reproduces).
 
-The contract, as tests/test_fuzz_inputs.py: a clean error of the reader's own type (naming the
+The contract, as tests/house/test_fuzz_inputs.py: a clean error of the reader's own type (naming the
 file, the bag and topic, or the datagram's problem), or a result that holds every invariant the
 rest of hierloc relies on (finite cameras and poses, rotations that are rotations, stamps that
 increase, images of the size they claim); never another exception, never a hang."""
