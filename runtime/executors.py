@@ -133,11 +133,37 @@ def call_task(name: str, fn: Callable, args: tuple, fault_spec: str | None = Non
     return fn(*args)
 
 
+def _status_mb(field: bytes) -> float | None:
+    """A ``/proc/self/status`` memory field (``VmHWM``, ``VmRSS``) in MB; None off Linux."""
+    try:
+        with open("/proc/self/status", "rb") as status:
+            for line in status:
+                if line.startswith(field + b":"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def peak_rss_mb() -> float:
-    """This process's peak resident memory (MB)."""
+    """This process's peak resident memory (MB): Linux's ``VmHWM``, the high-water mark of this
+    program's own memory. ``getrusage``'s ``ru_maxrss`` is the fallback (other systems) only:
+    Linux carries it over fork and exec, so a child started by a large parent reported the
+    parent's size (issue 29: a 10,000-keyframe serve "peaked" at 2.65 GB, the benchmark's parent
+    holding the padded map; its own peak was 0.65 GB)."""
+    peak = _status_mb(b"VmHWM")
+    if peak is not None:
+        return peak
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
+
+
+def resident_mb() -> float:
+    """This process's resident memory now (MB; ``VmRSS``, memory-mapped map pages read so far
+    included); the peak where the system has no ``/proc``."""
+    now = _status_mb(b"VmRSS")
+    return now if now is not None else peak_rss_mb()
 
 
 def _measured_call(name: str, fn: Callable, args: tuple, fault_spec: str | None = None) -> tuple:

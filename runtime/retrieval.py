@@ -326,6 +326,7 @@ class GlobalIndex:
         self.shortlist = int(config.shortlist)
         self.coarse = None if self.exhaustive else np.ascontiguousarray(self.database[:, : config.coarse_dim])
         self._scores = np.empty(count, np.float32)
+        self._negated = np.empty(count, np.float32)  # argpartition's key (the best scores smallest), no per-query copy
 
     def __len__(self) -> int:
         return len(self.database)
@@ -341,10 +342,10 @@ class GlobalIndex:
         else:
             coarse = np.dot(self.coarse, query[: self.coarse.shape[1]], out=self._scores)
             keep = min(max(self.shortlist, num), count)
-            candidates = np.argpartition(-coarse, keep - 1)[:keep]
+            candidates = np.argpartition(np.negative(coarse, out=self._negated), keep - 1)[:keep]
             scores = self.database[candidates] @ query
         if num < len(scores):
-            top = np.argpartition(-scores, num - 1)[:num]
+            top = np.argpartition(np.negative(scores, out=self._negated[: len(scores)]), num - 1)[:num]
         else:
             top = np.arange(len(scores))
         # best first; equal scores keep the lower keyframe index first

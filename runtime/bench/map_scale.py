@@ -1,13 +1,22 @@
 """``hierloc-bench map-scale DATASET``: a building's size (issue 29, item 5) on this machine.
 
 The dataset's map (known poses) is padded with synthetic keyframes far from it (a corridor 10 km away:
-``PADDING_POINTS`` new points per keyframe, each seen by two keyframes, random descriptors, random
-global descriptors projected with the map's PCA) up to each ``--keyframes`` count; each padded map is
-saved and then, in a fresh process, loaded (every sha256 checked), made into a localizer and used to
-localize the dataset's queries with the retrieval prior: load time, peak RSS and per-frame total p50,
-the same frames on every size. The global search (:class:`hierloc.retrieval.GlobalIndex`) is timed alone
-at ``--search`` keyframes of random descriptors. Real places stay real: the padding only makes the
-map, its files and its global search large.
+``PADDING_POINTS`` new points per keyframe, each seen by two keyframes, random descriptors) up to each
+``--keyframes`` count; each padded map is saved and then, in a fresh process, loaded (every sha256
+checked), made into a localizer and used to localize the dataset's queries with the retrieval prior:
+load time, resident memory (after the load, after the localizer, the peak: ``VmHWM``, this process's
+own) and per-frame total p50, the same frames on every size. The global search
+(:class:`hierloc.retrieval.GlobalIndex`) is timed alone at ``--search`` keyframes of random
+descriptors, with the serving profile's BLAS threads (:func:`hierloc.threads.configure_threads`).
+
+The padding's retrieval descriptors (``--padding``): ``far`` (default) draws them around the direction
+opposite the real keyframes' mean, so the real queries keep retrieving the real keyframes (the same
+places, the same matching: what a larger map costs, not what a confused retrieval costs; each run
+reports ``padding_prior_share``, the share of prior frames that were padding, to show it held);
+``random`` projects random raw descriptors with the map's PCA: in the 80 whitened dimensions of a
+small map's PCA they outscore the real keyframes for most queries (issue 29: 10k keyframes localized
+8 of 20 where 500 localized 15), a retrieval question, not a scale one. Real places stay real: the
+padding only makes the map, its files and its global search large.
 """
 
 from __future__ import annotations
@@ -29,11 +38,36 @@ logger = get_logger("bench")
 PADDING_POINTS = 100  # new points per synthetic keyframe (kitti07's map: ~108 per keyframe)
 
 
-def padded_map(base, num_keyframes: int, seed: int = 0):
-    """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
-    from ..map import Map
+PADDINGS = ("far", "random")
+
+
+def padding_global_pca(real: np.ndarray, raw: np.ndarray, mean: np.ndarray, components: np.ndarray, padding: str, rng) -> np.ndarray:
+    """The padding keyframes' PCA'd global descriptors (unit rows): ``random`` projects ``raw``;
+    ``far`` scatters them (0.1 of a random unit vector each) around the unit vector opposite the
+    real keyframes' mean, which no real query is near."""
     from ..retrieval import project
 
+    if padding == "random":
+        return project(raw, mean, components)
+    if padding != "far":
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    away = -np.asarray(real, np.float64).mean(axis=0)
+    if not len(real) or np.linalg.norm(away) < 1e-9:
+        away = np.zeros(real.shape[1])
+        away[-1] = 1.0  # the last (least-variance) PCA dimension
+    away /= np.linalg.norm(away)
+    noise = rng.standard_normal((len(raw), real.shape[1]))
+    noise /= np.linalg.norm(noise, axis=1, keepdims=True)
+    rows = away + 0.1 * noise
+    return (rows / np.linalg.norm(rows, axis=1, keepdims=True)).astype(np.float32)
+
+
+def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
+    """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
+    from ..map import Map
+
+    if padding not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
     extra = num_keyframes - base.num_keyframes
     if extra <= 0:
         return base
@@ -57,8 +91,9 @@ def padded_map(base, num_keyframes: int, seed: int = 0):
         raw /= np.linalg.norm(raw, axis=1, keepdims=True)
         optional["keyframe_global_descriptors"] = np.concatenate([np.asarray(base.keyframe_global_descriptors), raw])
         optional["pca_mean"], optional["pca_components"] = np.asarray(base.pca_mean), np.asarray(base.pca_components)
+        real = np.asarray(base.keyframe_global_pca)
         optional["keyframe_global_pca"] = np.concatenate(
-            [np.asarray(base.keyframe_global_pca), project(raw, base.pca_mean, base.pca_components)]
+            [real, padding_global_pca(real, raw, np.asarray(base.pca_mean), np.asarray(base.pca_components), padding, rng)]
         )
     with_obs = base.has("keyframe_obs_descriptor")
     return Map.from_observations(
@@ -83,9 +118,9 @@ def padded_map(base, num_keyframes: int, seed: int = 0):
 
 _CHILD = """
 import json, sys, time
-t0 = time.perf_counter()
 from hierloc.map import Map
-from hierloc.executors import peak_rss_mb
+from hierloc.executors import peak_rss_mb, resident_mb
+from hierloc.localizer import Localizer
 from hierloc.replay import replay
 from hierloc.threads import configure_threads
 from hierloc.config import load_profile
@@ -93,21 +128,37 @@ map_path, images, queries, gt, out = sys.argv[1:6]
 started = time.perf_counter()
 m = Map.load(map_path)
 load_s = time.perf_counter() - started
+after_load = resident_mb()
 profile = load_profile("default")
 configure_threads(profile)
-report = replay(m, images, out, queries=queries, gt=gt, profile=profile, progress=False)
+localizer = Localizer(m, profile)
+after_localizer = resident_mb()
+report = replay(m, images, out, queries=queries, gt=gt, profile=profile, progress=False, localizer=localizer)
+timing = report["timing_ms"]
 print(json.dumps({"keyframes": m.num_keyframes, "points": m.num_points, "load_s": round(load_s, 3),
-    "total_ms_p50": report["timing_ms"]["total"]["p50"], "global_search_ms_p50": report["timing_ms"].get("global_search", {}).get("p50"),
+    "total_ms_p50": timing["total"]["p50"], "matching_ms_p50": timing.get("matching", {}).get("p50"),
+    "global_search_ms_p50": timing.get("global_search", {}).get("p50"),
     "localized": report["localized"], "queries": report["queries"], "recall": report.get("recall"),
-    "peak_rss_mb": round(peak_rss_mb(), 1)}))
+    "rss_after_load_mb": round(after_load, 1), "rss_after_localizer_mb": round(after_localizer, 1),
+    "rss_end_mb": round(resident_mb(), 1), "peak_rss_mb": round(peak_rss_mb(), 1)}))
 """
 
 
+def _prior_frames(poses_file: Path) -> list[list[int]]:
+    """Each query's prior frames, in order, from the child's pose records."""
+    with open(poses_file) as handle:
+        return [list(json.loads(line).get("prior_frames") or []) for line in handle if line.strip()]
+
+
 def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0) -> dict:
-    """GlobalIndex.search p50 (ms) over random unit descriptors at each size."""
+    """GlobalIndex.search p50 (ms) over random unit descriptors at each size, with the serving
+    profile's BLAS threads: two OpenBLAS threads on a shared 2-core machine spent 12 ms on the
+    product that one thread does in 0.7 (issue 29, 100k x 64 coarse stage)."""
     from ..config import load_profile
     from ..retrieval import GlobalIndex
+    from ..threads import configure_threads
 
+    configure_threads(load_profile("default"))  # the serving process's BLAS threads (one beside the network)
     rng = np.random.default_rng(seed)
     out = {}
     for size in sizes:
@@ -124,7 +175,7 @@ def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: 
     return out
 
 
-def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dict:
+def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far") -> dict:
     from ..build import build_map
     from ..config import load_profile
     from ..eval.machine import machine_description
@@ -133,16 +184,16 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dic
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     queries = queries[:num_queries]
-    report: dict = {"dataset": str(dataset), "queries": len(queries), "load_1min_before": os.getloadavg()[0]}
+    report: dict = {"dataset": str(dataset), "queries": len(queries), "padding": padding, "load_1min_before": os.getloadavg()[0]}
     base, _ = build_map(map_images, load_profile("default"), workers=None, progress=False)
     with tempfile.TemporaryDirectory(prefix="hierloc-map-scale-") as folder:
         folder = Path(folder)
         query_list = write_query_list(folder / "queries.txt", queries)
         gt_file = write_queries_gt(folder / "gt.txt", {n: np.linalg.inv(gt[n]) for n, _ in queries})
-        runs = []
+        runs, first_priors = [], []
         for size in sizes:
             t0 = time.perf_counter()
-            padded = padded_map(base, size)
+            padded = padded_map(base, size, padding=padding)
             padded.save(folder / f"map{size}")
             save_s = time.perf_counter() - t0
             size_mb = sum(f.stat().st_size for f in (folder / f"map{size}").iterdir()) / 2**20
@@ -162,6 +213,12 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dic
                 raise RuntimeError(f"map-scale child at {size} keyframes failed: {done.stderr[-2000:]}")
             run = json.loads(done.stdout.strip().splitlines()[-1])
             run.update(build_and_save_s=round(save_s, 2), files_mb=round(size_mb, 1))
+            priors = _prior_frames(folder / "p.jsonl")
+            frames = [f for p in priors for f in p]
+            run["padding_prior_share"] = round(sum(f >= base.num_keyframes for f in frames) / max(len(frames), 1), 3)
+            first_priors = first_priors if runs else priors  # the smallest map's (the sizes' first)
+            if runs:
+                run["same_prior_frames_as_smallest"] = round(sum(a == b for a, b in zip(priors, first_priors)) / max(len(priors), 1), 3)
             runs.append(run)
             (folder / "p.jsonl").unlink(missing_ok=True)
             import shutil
@@ -182,6 +239,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--keyframes", default="500,10000", help="padded map sizes (comma-separated)")
     p.add_argument("--search", default="10000,100000", help="global search sizes (comma-separated)")
     p.add_argument("--queries", type=int, default=40, help="the first N queries, the same at every size")
+    p.add_argument("--padding", choices=PADDINGS, default="far", help="the padding's retrieval descriptors (module docstring)")
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_map_scale)
 
@@ -201,7 +259,8 @@ def cmd_map_scale(args) -> int:
 
     if args.queries < 1:
         raise ValueError("--queries must be >= 1")
-    report = map_scale_report(args.dataset, _sizes(args.keyframes, "--keyframes"), _sizes(args.search, "--search"), args.queries)
+    sizes, search = _sizes(args.keyframes, "--keyframes"), _sizes(args.search, "--search")
+    report = map_scale_report(args.dataset, sizes, search, args.queries, args.padding)
     if args.out:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))

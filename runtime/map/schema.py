@@ -386,18 +386,35 @@ def _mix64(values: np.ndarray) -> np.ndarray:
     return values ^ (values >> np.uint64(31))
 
 
+#: observations hashed per step by :func:`_observation_hashes`: its temporaries (~8 arrays of this many
+#: 8-byte values, ~32 MB) stay bounded however large the map; a whole-map pass at 10,000 keyframes (2M
+#: observations) held ~300 MB at once, the load's peak (issue 29)
+HASH_CHUNK = 1 << 19
+_MASK64 = (1 << 64) - 1
+
+
 def _observation_hashes(
     rows: np.ndarray, indptr: np.ndarray, columns: np.ndarray, xy: np.ndarray, row_is_keyframe: bool, num_points: int
 ) -> tuple[int, int]:
     """Order-free sums over one CSR direction: of hash(keyframe, point) and of hash(keyframe,
     point, keypoint). Equal multisets give equal sums; unequal ones differ but with
-    probability 2^-64 (a check for inconsistent writers, not for forgers: those meet sha256)."""
-    row_of = np.repeat(rows, np.diff(indptr))
-    keyframe, point = (row_of, columns) if row_is_keyframe else (columns, row_of)
-    key = _mix64(keyframe.astype(np.uint64) * np.uint64(num_points + 1) + point.astype(np.uint64))
-    bits = np.ascontiguousarray(xy, dtype=np.float32).view(np.uint32).astype(np.uint64)
-    with_xy = _mix64(key ^ ((bits[:, 0] << np.uint64(32)) | bits[:, 1]))  # key is mixed already
-    return int(key.sum(dtype=np.uint64)), int(with_xy.sum(dtype=np.uint64))
+    probability 2^-64 (a check for inconsistent writers, not for forgers: those meet sha256).
+    Summed over chunks of :data:`HASH_CHUNK` observations (uint64 sums wrap, so the result is
+    the whole pass's, bit for bit)."""
+    indptr = np.asarray(indptr)
+    total_key = total_xy = 0
+    for start in range(0, int(indptr[-1]) if len(indptr) else 0, HASH_CHUNK):
+        end = min(start + HASH_CHUNK, int(indptr[-1]))
+        # the row of each observation start..end-1: the last row whose first observation is at or before it
+        row_of = rows[np.searchsorted(indptr, np.arange(start, end), side="right") - 1]
+        column = np.asarray(columns[start:end])
+        keyframe, point = (row_of, column) if row_is_keyframe else (column, row_of)
+        key = _mix64(keyframe.astype(np.uint64) * np.uint64(num_points + 1) + point.astype(np.uint64))
+        bits = np.ascontiguousarray(xy[start:end], dtype=np.float32).view(np.uint32).astype(np.uint64)
+        with_xy = _mix64(key ^ ((bits[:, 0] << np.uint64(32)) | bits[:, 1]))  # key is mixed already
+        total_key = (total_key + int(key.sum(dtype=np.uint64))) & _MASK64
+        total_xy = (total_xy + int(with_xy.sum(dtype=np.uint64))) & _MASK64
+    return total_key, total_xy
 
 
 def check_csr_directions_agree(root: Path, arrays: dict) -> None:
