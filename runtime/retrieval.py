@@ -336,14 +336,18 @@ class GlobalIndex:
         num = min(int(num), count)
         if num <= 0:
             return np.zeros(0, np.int32)
+        # numpy's own loop (einsum), not BLAS: one thread whatever the process's BLAS threads. Two
+        # OpenBLAS threads on a shared 2-core machine took 32 ms for the 100k x 64 product that one
+        # thread does in 0.8 (issue 29; the serving profile's one thread is the matcher's choice).
+        query = np.ascontiguousarray(query, dtype=np.float32)
         if self.exhaustive:
             candidates = None
-            scores = np.dot(self.database, query, out=self._scores)
+            scores = np.einsum("ij,j->i", self.database, query, out=self._scores)
         else:
-            coarse = np.dot(self.coarse, query[: self.coarse.shape[1]], out=self._scores)
+            coarse = np.einsum("ij,j->i", self.coarse, query[: self.coarse.shape[1]], out=self._scores)
             keep = min(max(self.shortlist, num), count)
             candidates = np.argpartition(np.negative(coarse, out=self._negated), keep - 1)[:keep]
-            scores = self.database[candidates] @ query
+            scores = np.einsum("ij,j->i", self.database[candidates], query)
         if num < len(scores):
             top = np.argpartition(np.negative(scores, out=self._negated[: len(scores)]), num - 1)[:num]
         else:

@@ -343,3 +343,29 @@ def test_default_model_is_int8_on_cpu_and_fp32_where_a_gpu_provider_runs(monkeyp
     cpu_only = load_profile("default").replace(retrieval={"providers": ["cpu"]}).retrieval
     assert resolve_model_path("default", cpu_only).name == DEFAULT_CPU_MODEL
     assert resolve_model_path("default-fp32", cpu_only).name == DEFAULT_MODEL
+
+
+def test_search_equals_a_plain_ranking_and_ignores_blas_threads():
+    """Both paths (exhaustive; coarse shortlist then full scores) rank as a float64 argsort of the
+    same stages does, with one or two BLAS threads (the search does not use BLAS: issue 29)."""
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(4)
+    database = rng.standard_normal((5000, 48)).astype(np.float32)
+    database /= np.linalg.norm(database, axis=1, keepdims=True)
+    database[7] = database[3]  # an exact tie: the lower index first
+    config = RetrievalConfig(exhaustive_max_keyframes=1000, coarse_dim=16, shortlist=300)
+    exhaustive, two_stage = GlobalIndex(database), GlobalIndex(database, config)
+    assert exhaustive.exhaustive and not two_stage.exhaustive
+    wide = database.astype(np.float64)
+    for threads in (1, 2):
+        with threadpool_limits(threads, user_api="blas"):
+            for query in np.vstack([database[3], database[:15] + 0.05 * rng.standard_normal((15, 48)).astype(np.float32)]):
+                query = (query / np.linalg.norm(query)).astype(np.float32)
+                scores = wide @ query
+                expected = np.lexsort((np.arange(len(scores)), -scores))[:10]
+                np.testing.assert_array_equal(exhaustive.search(query, 10), expected)
+                shortlist = np.argsort(-(wide[:, :16] @ query[:16]), kind="stable")[:300]
+                expected = shortlist[np.lexsort((shortlist, -scores[shortlist]))][:10]
+                np.testing.assert_array_equal(two_stage.search(query, 10), expected)
+    np.testing.assert_array_equal(exhaustive.search(database[3], 2), [3, 7])

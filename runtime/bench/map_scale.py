@@ -144,38 +144,67 @@ print(json.dumps({"keyframes": m.num_keyframes, "points": m.num_points, "load_s"
 """
 
 
-def _prior_frames(poses_file: Path) -> list[list[int]]:
-    """Each query's prior frames, in order, from the child's pose records."""
+def _frames(poses_file: Path) -> dict[str, tuple[list[int], float]]:
+    """Each query's prior frames (in order) and total time (ms), from the child's pose records."""
     with open(poses_file) as handle:
-        return [list(json.loads(line).get("prior_frames") or []) for line in handle if line.strip()]
+        records = [json.loads(line) for line in handle if line.strip()]
+    return {r["name"]: (list(r.get("prior_frames") or []), float(r["timings_ms"]["total"])) for r in records}
 
 
-def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0) -> dict:
+def _run_child(map_dir: Path, images_dir, query_list, gt_file, poses: Path) -> tuple[dict, dict]:
+    """One fresh process on one map: its summary line and its per-query frames (:func:`_frames`)."""
+    poses.unlink(missing_ok=True)
+    args = [sys.executable, "-c", _CHILD, str(map_dir), str(images_dir), str(query_list), str(gt_file), str(poses)]
+    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"map-scale child on {map_dir.name} failed: {done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1]), _frames(poses)
+
+
+def same_frames_p50(frames_by_size: list[list[dict]]) -> tuple[list[str], list[float]]:
+    """The queries whose prior frames were the smallest map's in every run of every size, and each
+    size's p50 over them of the per-query median total (over the rounds): the issue's "same frames"."""
+    reference = frames_by_size[0][0]
+    same = [
+        name for name in reference if all(name in run and run[name][0] == reference[name][0] for runs in frames_by_size for run in runs)
+    ]
+    p50s = []
+    for runs in frames_by_size:
+        per_query = [float(np.median([run[name][1] for run in runs])) for name in same]
+        p50s.append(round(float(np.median(per_query)), 3) if per_query else float("nan"))
+    return same, p50s
+
+
+def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0, blas_threads: int | None = None) -> dict:
     """GlobalIndex.search p50 (ms) over random unit descriptors at each size, with the serving
-    profile's BLAS threads: two OpenBLAS threads on a shared 2-core machine spent 12 ms on the
-    product that one thread does in 0.7 (issue 29, 100k x 64 coarse stage)."""
+    profile's BLAS threads (``blas_threads`` to force a count): two OpenBLAS threads on a shared
+    2-core machine spent 12 ms on the product that one thread does in 0.7 (issue 29, 100k x 64)."""
+    from threadpoolctl import threadpool_limits
+
     from ..config import load_profile
     from ..retrieval import GlobalIndex
     from ..threads import configure_threads
 
-    configure_threads(load_profile("default"))  # the serving process's BLAS threads (one beside the network)
+    threads = configure_threads(load_profile("default"))["blas"]  # the serving process's (one beside the network)
     rng = np.random.default_rng(seed)
     out = {}
-    for size in sizes:
-        descriptors = rng.standard_normal((size, dim)).astype(np.float32)
-        descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
-        index = GlobalIndex(descriptors, load_profile("default").retrieval)
-        queries = descriptors[rng.integers(0, size, repeats)] + 0.01 * rng.standard_normal((repeats, dim)).astype(np.float32)
-        times = []
-        for q in queries:
-            t0 = time.perf_counter()
-            index.search(q / np.linalg.norm(q), num)
-            times.append(1000 * (time.perf_counter() - t0))
-        out[str(size)] = round(float(np.median(times)), 3)
+    with threadpool_limits(blas_threads or threads or None, user_api="blas"):
+        for size in sizes:
+            descriptors = rng.standard_normal((size, dim)).astype(np.float32)
+            descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+            index = GlobalIndex(descriptors, load_profile("default").retrieval)
+            queries = descriptors[rng.integers(0, size, repeats)] + 0.01 * rng.standard_normal((repeats, dim)).astype(np.float32)
+            times = []
+            for q in queries:
+                t0 = time.perf_counter()
+                index.search(q / np.linalg.norm(q), num)
+                times.append(1000 * (time.perf_counter() - t0))
+            out[str(size)] = round(float(np.median(times)), 3)
     return out
 
 
-def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far") -> dict:
+def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far", repeats: int = 1) -> dict:
+    """The report (the module docstring); ``repeats``: rounds of one fresh process per size, interleaved."""
     from ..build import build_map
     from ..config import load_profile
     from ..eval.machine import machine_description
@@ -190,44 +219,42 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, paddin
         folder = Path(folder)
         query_list = write_query_list(folder / "queries.txt", queries)
         gt_file = write_queries_gt(folder / "gt.txt", {n: np.linalg.inv(gt[n]) for n, _ in queries})
-        runs, first_priors = [], []
+        saved = []
         for size in sizes:
             t0 = time.perf_counter()
             padded = padded_map(base, size, padding=padding)
             padded.save(folder / f"map{size}")
-            save_s = time.perf_counter() - t0
-            size_mb = sum(f.stat().st_size for f in (folder / f"map{size}").iterdir()) / 2**20
+            saved.append({"build_and_save_s": round(time.perf_counter() - t0, 2)})
+            saved[-1]["files_mb"] = round(sum(f.stat().st_size for f in (folder / f"map{size}").iterdir()) / 2**20, 1)
             del padded
-            args = [
-                sys.executable,
-                "-c",
-                _CHILD,
-                str(folder / f"map{size}"),
-                str(images_dir),
-                str(query_list),
-                str(gt_file),
-                str(folder / "p.jsonl"),
-            ]
-            done = subprocess.run(args, capture_output=True, text=True, check=False)
-            if done.returncode != 0:
-                raise RuntimeError(f"map-scale child at {size} keyframes failed: {done.stderr[-2000:]}")
-            run = json.loads(done.stdout.strip().splitlines()[-1])
-            run.update(build_and_save_s=round(save_s, 2), files_mb=round(size_mb, 1))
-            priors = _prior_frames(folder / "p.jsonl")
-            frames = [f for p in priors for f in p]
-            run["padding_prior_share"] = round(sum(f >= base.num_keyframes for f in frames) / max(len(frames), 1), 3)
-            first_priors = first_priors if runs else priors  # the smallest map's (the sizes' first)
-            if runs:
-                run["same_prior_frames_as_smallest"] = round(sum(a == b for a, b in zip(priors, first_priors)) / max(len(priors), 1), 3)
-            runs.append(run)
-            (folder / "p.jsonl").unlink(missing_ok=True)
-            import shutil
-
-            shutil.rmtree(folder / f"map{size}")
+        # Rounds interleave the sizes, so a shared machine's load falls on every size alike.
+        summaries: list[list[dict]] = [[] for _ in sizes]
+        frames: list[list[dict]] = [[] for _ in sizes]
+        for _ in range(repeats):
+            for i, size in enumerate(sizes):
+                summary, per_query = _run_child(folder / f"map{size}", images_dir, query_list, gt_file, folder / "p.jsonl")
+                summaries[i].append(summary)
+                frames[i].append(per_query)
+    runs = []
+    for i, size in enumerate(sizes):
+        run = dict(summaries[i][-1])  # the last round's counts and recall
+        for key in ("load_s", "total_ms_p50", "matching_ms_p50", "global_search_ms_p50", "peak_rss_mb", "rss_after_load_mb"):
+            values = [s[key] for s in summaries[i] if s.get(key) is not None]
+            run[key] = round(float(np.median(values)), 3) if values else None
+        prior = [f for run_frames in frames[i] for p, _ in run_frames.values() for f in p]
+        run["padding_prior_share"] = round(sum(f >= base.num_keyframes for f in prior) / max(len(prior), 1), 3)
+        run.update(saved[i])
+        runs.append(run)
     report["maps"] = runs
+    report["rounds"] = repeats
     if len(runs) >= 2:
         report["total_p50_ratio_largest_to_smallest"] = round(runs[-1]["total_ms_p50"] / runs[0]["total_ms_p50"], 3)
-    report["global_search_ms_p50"] = search_times(search_sizes)
+        same, p50s = same_frames_p50(frames)
+        report["same_frames"] = {"queries": len(same), "total_ms_p50": dict(zip(map(str, sizes), p50s))}
+        if same:
+            report["same_frames"]["ratio_largest_to_smallest"] = round(p50s[-1] / p50s[0], 3)
+    report["global_search_ms_p50"] = search_times(search_sizes)  # the serving profile's BLAS threads (one)
+    report["global_search_ms_p50_two_blas_threads"] = search_times(search_sizes, blas_threads=2)
     report["load_1min_after"] = os.getloadavg()[0]
     report["machine"] = machine_description()
     return report
@@ -239,6 +266,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--keyframes", default="500,10000", help="padded map sizes (comma-separated)")
     p.add_argument("--search", default="10000,100000", help="global search sizes (comma-separated)")
     p.add_argument("--queries", type=int, default=40, help="the first N queries, the same at every size")
+    p.add_argument("--repeats", type=int, default=1, help="rounds of every size, interleaved (medians reported)")
     p.add_argument("--padding", choices=PADDINGS, default="far", help="the padding's retrieval descriptors (module docstring)")
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_map_scale)
@@ -259,8 +287,10 @@ def cmd_map_scale(args) -> int:
 
     if args.queries < 1:
         raise ValueError("--queries must be >= 1")
+    if args.repeats < 1:
+        raise ValueError("--repeats must be >= 1")
     sizes, search = _sizes(args.keyframes, "--keyframes"), _sizes(args.search, "--search")
-    report = map_scale_report(args.dataset, sizes, search, args.queries, args.padding)
+    report = map_scale_report(args.dataset, sizes, search, args.queries, args.padding, args.repeats)
     if args.out:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))
