@@ -203,6 +203,44 @@ def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: 
     return out
 
 
+def interleaved_stages(map_dirs: list[Path], images_dir, queries, rounds: int) -> dict:
+    """Every map's localizer in this one process, the same frame on each in turn (the order
+    alternating), ``rounds`` times: per-stage p50 (ms) over the frames whose prior frames were the
+    same on every map, and each stage's ratio of the largest map to the smallest. One process and
+    one frame at a time: the machine's load falls on every size alike (the fresh processes' p50s
+    above moved 0.9-1.2x between runs at a load of 9 on 2 cores)."""
+    from ..config import load_profile
+    from ..images import read_image
+    from ..localizer import Localizer
+    from ..map import Map
+    from ..threads import configure_threads
+
+    profile = load_profile("default")
+    configure_threads(profile)
+    localizers = [Localizer(Map.load(d), profile) for d in map_dirs]
+    frames = [(read_image(Path(images_dir) / name), camera) for name, camera in queries]
+    timings: list[list[dict]] = [[] for _ in localizers]
+    priors: list[list[tuple]] = [[] for _ in localizers]
+    for r in range(rounds):
+        for f, (image, camera) in enumerate(frames):
+            order = range(len(localizers)) if (f + r) % 2 == 0 else reversed(range(len(localizers)))
+            for i in order:
+                result = localizers[i].localize(image, camera)
+                timings[i].append(result.timings)
+                priors[i].append(tuple(int(k) for k in result.prior_frames))
+    same = [all(p[j] == priors[0][j] for p in priors) for j in range(len(priors[0]))]
+    stages = {}
+    for stage in timings[0][0]:
+        p50 = [
+            float(np.median([t.get(stage, 0.0) for t, keep in zip(runs, same) if keep])) if any(same) else float("nan") for runs in timings
+        ]
+        stages[stage] = {
+            "p50_ms": [round(v, 3) for v in p50],
+            "ratio_largest_to_smallest": round(p50[-1] / p50[0], 3) if p50[0] > 0 else None,
+        }
+    return {"frames": len(same), "same_prior_frames": int(sum(same)), "stages": stages}
+
+
 def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far", repeats: int = 1) -> dict:
     """The report (the module docstring); ``repeats``: rounds of one fresh process per size, interleaved."""
     from ..build import build_map
@@ -235,6 +273,9 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, paddin
                 summary, per_query = _run_child(folder / f"map{size}", images_dir, query_list, gt_file, folder / "p.jsonl")
                 summaries[i].append(summary)
                 frames[i].append(per_query)
+        interleaved = (
+            interleaved_stages([folder / f"map{size}" for size in sizes], images_dir, queries, repeats) if len(sizes) >= 2 else None
+        )
     runs = []
     for i, size in enumerate(sizes):
         run = dict(summaries[i][-1])  # the last round's counts and recall
@@ -253,6 +294,8 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, paddin
         report["same_frames"] = {"queries": len(same), "total_ms_p50": dict(zip(map(str, sizes), p50s))}
         if same:
             report["same_frames"]["ratio_largest_to_smallest"] = round(p50s[-1] / p50s[0], 3)
+    if interleaved is not None:
+        report["interleaved"] = interleaved  # per-stage, one process, the sizes frame by frame: the per-frame ratio to trust
     report["global_search_ms_p50"] = search_times(search_sizes)  # the serving profile's BLAS threads (one)
     report["global_search_ms_p50_two_blas_threads"] = search_times(search_sizes, blas_threads=2)
     report["load_1min_after"] = os.getloadavg()[0]
