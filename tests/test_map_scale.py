@@ -101,3 +101,13 @@ def test_peak_rss_is_the_process_own_not_its_parent():
     child = subprocess.run(command, capture_output=True, text=True, check=True)
     assert float(child.stdout) < 300, child.stdout
     del held
+
+
+def test_same_frames_keeps_only_queries_with_the_smallest_maps_prior_frames():
+    from hierloc.bench.map_scale import same_frames_p50
+
+    small = [{"a": ([1, 2], 10.0), "b": ([3], 20.0), "c": ([4], 30.0)}, {"a": ([1, 2], 12.0), "b": ([3], 22.0), "c": ([4], 30.0)}]
+    large = [{"a": ([1, 2], 11.0), "b": ([3], 40.0), "c": ([900], 99.0)}, {"a": ([1, 2], 13.0), "b": ([3], 44.0), "c": ([4], 99.0)}]
+    same, p50s = same_frames_p50([small, large])
+    assert same == ["a", "b"]  # c retrieved padding in one round of the large map
+    assert p50s == [16.0, 27.0]  # medians over rounds (a 11 / 12, b 21 / 42), then over the queries
