@@ -3,7 +3,7 @@ map building (:mod:`hierloc.build`) that each task of the build graph (:mod:`hie
 runs, kept apart from both so that neither imports the other.
 
 * pairs from known poses: the nearest keyframes by position and view direction
-  (:func:`select_pairs`, in blocks: linear in the keyframes), and partners chosen for
+  (:func:`select_pairs`: every pair up to 2,048 keyframes, a k-d tree's candidates above), and partners chosen for
   triangulation angle (:func:`wide_partners`);
 * a pair's matches: mutual nearest neighbours with Lowe's ratio test (:func:`match_ratio_mutual`),
   verified against the known epipolar geometry (:func:`fundamental_from_poses`,
@@ -26,8 +26,18 @@ def undistort_keypoints(xy: np.ndarray, camera: Camera) -> np.ndarray:
     return undistort_points(xy, camera.K, camera.distortion)
 
 
-def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_deg: float, block: int = 256) -> np.ndarray:
-    """Unique pairs (i < j): each keyframe's ``num_pairs`` nearest centres with overlapping views."""
+#: keyframes above which :func:`select_pairs` finds each one's neighbours in a k-d tree (the plain
+#: pass compares every keyframe with every other: 16 s at 10,000 keyframes here, O(N^2))
+PAIRS_TREE_ABOVE = 2048
+
+
+def select_pairs(
+    world_from_camera: np.ndarray, num_pairs: int, max_view_angle_deg: float, block: int = 256, tree_above: int = PAIRS_TREE_ABOVE
+) -> np.ndarray:
+    """Unique pairs (i < j): each keyframe's ``num_pairs`` nearest centres with overlapping views
+    (ties by index). Up to ``tree_above`` keyframes every pair is compared (:func:`_pairs_of_rows`);
+    above, candidates come from a k-d tree (:func:`_tree_pairs`) and the same rule picks among them,
+    with the same result."""
     centres = world_from_camera[:, :3, 3]
     directions = world_from_camera[:, :3, 2]
     num = len(centres)
@@ -37,14 +47,28 @@ def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_d
     # Cameras at the same centre (a rotating rig) have no baseline to triangulate with.
     extent = max(float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0))), 1e-12)
     k = min(num_pairs, num - 1)
+    rule = (k, min_cos, 1e-9 * extent)
+    if num > tree_above and k > 0:
+        chosen = _tree_pairs(centres, directions, rule, block)
+    else:
+        chosen = _pairs_of_rows(centres, directions, np.arange(num), rule, block)
+    if not chosen:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.unique(np.concatenate(chosen), axis=0).astype(np.int64).reshape(-1, 2)
+
+
+def _pairs_of_rows(centres, directions, rows, rule, block: int) -> list:
+    """The pairs of keyframes ``rows``, each compared with every keyframe, ``block`` rows at a time
+    (memory O(block x K)); ``rule``: (k, min_cos, min_distance)."""
+    k, min_cos, min_distance = rule
     chosen = []
-    for start in range(0, num, block):  # a block of rows at a time: memory stays O(block x K)
-        rows = np.arange(start, min(num, start + block))
-        distance = np.linalg.norm(centres[None, :, :] - centres[rows, None, :], axis=2)
-        allowed = (directions[rows] @ directions.T >= min_cos) & (distance > 1e-9 * extent)
-        allowed[np.arange(len(rows)), rows] = False
+    for start in range(0, len(rows), block):
+        part = rows[start : start + block]
+        distance = np.linalg.norm(centres[None, :, :] - centres[part, None, :], axis=2)
+        allowed = (directions[part] @ directions.T >= min_cos) & (distance > min_distance)
+        allowed[np.arange(len(part)), part] = False
         masked = np.where(allowed, distance, np.inf)
-        for r, i in enumerate(rows):
+        for r, i in enumerate(part):
             count = min(k, int(allowed[r].sum()))
             if count == 0:
                 continue
@@ -54,9 +78,52 @@ def select_pairs(world_from_camera: np.ndarray, num_pairs: int, max_view_angle_d
             near = np.flatnonzero(masked[r] <= kth)
             nearest = near[np.argsort(masked[r][near], kind="stable")[:count]]
             chosen.append(np.stack([np.minimum(i, nearest), np.maximum(i, nearest)], axis=1))
-    if not chosen:
-        return np.zeros((0, 2), dtype=np.int64)
-    return np.unique(np.concatenate(chosen), axis=0).astype(np.int64).reshape(-1, 2)
+    return chosen
+
+
+def _tree_pairs(centres, directions, rule, block: int) -> list:
+    """:func:`_pairs_of_rows` for every keyframe, the candidates of each its nearest centres in an
+    exact k-d tree (OpenCV FLANN's single k-d tree), widened until the rule's k-th allowed distance
+    lies inside them with a margin for the tree's float32 distances (so no keyframe outside could
+    have been nearer or tied); a keyframe whose allowed neighbours are too few or too far in every
+    widening is compared with every keyframe (the plain pass, for those rows only)."""
+    import cv2
+
+    k, min_cos, min_distance = rule
+    num = len(centres)
+    shifted = centres - centres.mean(axis=0)
+    points = np.ascontiguousarray(shifted, dtype=np.float32)
+    # float32 positions round by ~6e-8 of their size: 1e-5 of it bounds the error of any distance
+    margin = 1e-5 * max(float(np.abs(shifted).max()), 1e-12)
+    # KDTREE_SINGLE: exact; the randomized k-d trees (algorithm 1) missed neighbours even with checks=-1
+    index = cv2.flann_Index(points, dict(algorithm=4, leaf_max_size=10))
+    chosen = []
+    pending = np.arange(num)
+    width = min(num, 4 * k + 8)
+    while len(pending) and width < num:
+        found, squared = index.knnSearch(points[pending], width, params=dict(checks=-1))
+        retry = []
+        for r, i in enumerate(pending):
+            candidates = np.sort(found[r].astype(np.int64))  # by index: ties keep the lower index, as the plain pass
+            distance = np.linalg.norm(centres[None, candidates, :] - centres[[i], None, :], axis=2)[0]
+            allowed = (directions[[i]] @ directions[candidates].T >= min_cos)[0] & (distance > min_distance)
+            allowed[candidates == i] = False
+            masked = np.where(allowed, distance, np.inf)
+            if int(allowed.sum()) < k:
+                retry.append(i)
+                continue
+            kth = np.partition(masked, k - 1)[k - 1]
+            if not kth + margin < np.sqrt(float(squared[r].max())):
+                retry.append(i)  # a keyframe outside the candidates could be as near: widen
+                continue
+            near = np.flatnonzero(masked <= kth)
+            nearest = candidates[near[np.argsort(masked[near], kind="stable")[:k]]]
+            chosen.append(np.stack([np.minimum(i, nearest), np.maximum(i, nearest)], axis=1))
+        pending = np.asarray(retry, dtype=np.int64)
+        width = min(num, width * 4)
+    if len(pending):
+        chosen += _pairs_of_rows(centres, directions, pending, rule, block)
+    return chosen
 
 
 def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int = 5) -> np.ndarray:

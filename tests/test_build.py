@@ -497,8 +497,9 @@ def test_density_fix_on_real_data(dataset):
 
 
 def test_fast_pair_selection_equals_the_plain_rules():
-    """select_pairs (blocked, partition) and wide_partners (overlap a batch at a time) against the
-    plain rules they replace (every candidate sorted stably), on random and gridded poses (ties)."""
+    """select_pairs (blocked, partition; and from a k-d tree's candidates) and wide_partners (overlap a
+    batch at a time) against the plain rules they replace (every candidate sorted stably), on random
+    and gridded poses (ties)."""
     import cv2
 
     from hierloc.pairs import view_overlap_arrays, wide_partners
@@ -531,7 +532,9 @@ def test_fast_pair_selection_equals_the_plain_rules():
             T[j, :3, :3] = cv2.Rodrigues(rng.normal(scale=0.4, size=3))[0]
         T[:, :3, 3] = rng.integers(0, 4, (n, 3)) if trial % 2 else rng.normal(size=(n, 3))
         for k, angle in ((5, 60.0), (1, 30.0), (20, 180.0)):
-            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16), plain_pairs(T, k, angle))
+            expected = plain_pairs(T, k, angle)
+            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16), expected)
+            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16, tree_above=0), expected)  # the k-d tree's candidates
         K = np.tile(np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]]), (n, 1, 1))
         size = np.tile([320.0, 240.0], (n, 1))
         depths = rng.uniform(1, 5, n)
