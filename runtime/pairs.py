@@ -101,29 +101,41 @@ def _tree_pairs(centres, directions, rule, block: int) -> list:
     pending = np.arange(num)
     width = min(num, 4 * k + 8)
     while len(pending) and width < num:
-        found, squared = index.knnSearch(points[pending], width, params=dict(checks=-1))
         retry = []
-        for r, i in enumerate(pending):
-            candidates = np.sort(found[r].astype(np.int64))  # by index: ties keep the lower index, as the plain pass
-            distance = np.linalg.norm(centres[None, candidates, :] - centres[[i], None, :], axis=2)[0]
-            allowed = (directions[[i]] @ directions[candidates].T >= min_cos)[0] & (distance > min_distance)
-            allowed[candidates == i] = False
-            masked = np.where(allowed, distance, np.inf)
-            if int(allowed.sum()) < k:
-                retry.append(i)
-                continue
-            kth = np.partition(masked, k - 1)[k - 1]
-            if not kth + margin < np.sqrt(float(squared[r].max())):
-                retry.append(i)  # a keyframe outside the candidates could be as near: widen
-                continue
-            near = np.flatnonzero(masked <= kth)
-            nearest = candidates[near[np.argsort(masked[near], kind="stable")[:k]]]
-            chosen.append(np.stack([np.minimum(i, nearest), np.maximum(i, nearest)], axis=1))
+        rows_at_once = max(1, (1 << 22) // width)  # the tree's answers stay ~4M entries a call
+        for start in range(0, len(pending), rows_at_once):
+            part = pending[start : start + rows_at_once]
+            found, squared = index.knnSearch(points[part], width, params=dict(checks=-1))
+            retry += _rows_from_candidates(centres, directions, part, found, squared, rule, margin, chosen)
         pending = np.asarray(retry, dtype=np.int64)
         width = min(num, width * 4)
-    if len(pending):
-        chosen += _pairs_of_rows(centres, directions, pending, rule, block)
+    if len(pending):  # blocks of rows kept to ~4M distances (100k keyframes x 256 rows was 600 MB)
+        chosen += _pairs_of_rows(centres, directions, pending, rule, max(1, min(block, (1 << 22) // num)))
     return chosen
+
+
+def _rows_from_candidates(centres, directions, rows, found, squared, rule, margin: float, chosen: list) -> list:
+    """:func:`_tree_pairs`' rule for ``rows`` among the tree's candidates ``found`` (their float32
+    squared distances ``squared``): pairs appended to ``chosen``; returns the rows to widen."""
+    k, min_cos, min_distance = rule
+    retry = []
+    for r, i in enumerate(rows):
+        candidates = np.sort(found[r].astype(np.int64))  # by index: ties keep the lower index, as the plain pass
+        distance = np.linalg.norm(centres[None, candidates, :] - centres[[i], None, :], axis=2)[0]
+        allowed = (directions[[i]] @ directions[candidates].T >= min_cos)[0] & (distance > min_distance)
+        allowed[candidates == i] = False
+        masked = np.where(allowed, distance, np.inf)
+        if int(allowed.sum()) < k:
+            retry.append(i)
+            continue
+        kth = np.partition(masked, k - 1)[k - 1]
+        if not kth + margin < np.sqrt(float(squared[r].max())):
+            retry.append(i)  # a keyframe outside the candidates could be as near: widen
+            continue
+        near = np.flatnonzero(masked <= kth)
+        nearest = candidates[near[np.argsort(masked[near], kind="stable")[:k]]]
+        chosen.append(np.stack([np.minimum(i, nearest), np.maximum(i, nearest)], axis=1))
+    return retry
 
 
 def view_overlap(world_from_camera: np.ndarray, cameras: list, i: int, grid: int = 5) -> np.ndarray:

@@ -241,7 +241,34 @@ def interleaved_stages(map_dirs: list[Path], images_dir, queries, rounds: int) -
     return {"frames": len(same), "same_prior_frames": int(sum(same)), "stages": stages}
 
 
-def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far", repeats: int = 1) -> dict:
+def pair_selection_times(sizes, num_pairs: int = 5, max_view_angle_deg: float = 60.0, plain_up_to: int = 10_000, seed: int = 0) -> dict:
+    """:func:`hierloc.pairs.select_pairs` (seconds) on a corridor of N keyframes (0.2-0.6 m apart,
+    2 m wide, views turned up to ~17 degrees), and the plain every-pair pass it replaces above
+    2,048 keyframes up to ``plain_up_to`` (the same pairs, checked)."""
+    import cv2
+
+    from ..pairs import select_pairs
+
+    rng = np.random.default_rng(seed)
+    out = {}
+    for size in sizes:
+        poses = np.repeat(np.eye(4)[None], size, axis=0)
+        for k in range(size):
+            poses[k, :3, :3] = cv2.Rodrigues(rng.normal(scale=0.3, size=3))[0]
+        poses[:, 0, 3] = np.cumsum(rng.uniform(0.2, 0.6, size))
+        poses[:, 1, 3] = rng.uniform(-1, 1, size)
+        t0 = time.perf_counter()
+        pairs = select_pairs(poses, num_pairs, max_view_angle_deg)
+        row = {"pairs": len(pairs), "seconds": round(time.perf_counter() - t0, 3)}
+        if size <= plain_up_to:
+            t0 = time.perf_counter()
+            plain = select_pairs(poses, num_pairs, max_view_angle_deg, tree_above=size)
+            row.update(plain_seconds=round(time.perf_counter() - t0, 3), same_pairs=bool(np.array_equal(plain, pairs)))
+        out[str(size)] = row
+    return out
+
+
+def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far", repeats: int = 1, pair_sizes=()) -> dict:
     """The report (the module docstring); ``repeats``: rounds of one fresh process per size, interleaved."""
     from ..build import build_map
     from ..config import load_profile
@@ -298,6 +325,8 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, paddin
         report["interleaved"] = interleaved  # per-stage, one process, the sizes frame by frame: the per-frame ratio to trust
     report["global_search_ms_p50"] = search_times(search_sizes)  # the serving profile's BLAS threads (one)
     report["global_search_ms_p50_two_blas_threads"] = search_times(search_sizes, blas_threads=2)
+    if pair_sizes:
+        report["pair_selection"] = pair_selection_times(pair_sizes)
     report["load_1min_after"] = os.getloadavg()[0]
     report["machine"] = machine_description()
     return report
@@ -309,6 +338,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--keyframes", default="500,10000", help="padded map sizes (comma-separated)")
     p.add_argument("--search", default="10000,100000", help="global search sizes (comma-separated)")
     p.add_argument("--queries", type=int, default=40, help="the first N queries, the same at every size")
+    p.add_argument("--pairs", default="10000,100000", help="pair selection sizes (comma-separated; 0: none)")
     p.add_argument("--repeats", type=int, default=1, help="rounds of every size, interleaved (medians reported)")
     p.add_argument("--padding", choices=PADDINGS, default="far", help="the padding's retrieval descriptors (module docstring)")
     p.add_argument("--out", default=None, help="write the JSON report here too")
@@ -333,7 +363,8 @@ def cmd_map_scale(args) -> int:
     if args.repeats < 1:
         raise ValueError("--repeats must be >= 1")
     sizes, search = _sizes(args.keyframes, "--keyframes"), _sizes(args.search, "--search")
-    report = map_scale_report(args.dataset, sizes, search, args.queries, args.padding, args.repeats)
+    pairs = [] if args.pairs.strip() == "0" else _sizes(args.pairs, "--pairs")
+    report = map_scale_report(args.dataset, sizes, search, args.queries, args.padding, args.repeats, pairs)
     if args.out:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))
