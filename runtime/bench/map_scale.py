@@ -171,7 +171,7 @@ def same_frames_p50(frames_by_size: list[list[dict]]) -> tuple[list[str], list[f
     p50s = []
     for runs in frames_by_size:
         per_query = [float(np.median([run[name][1] for run in runs])) for name in same]
-        p50s.append(round(float(np.median(per_query)), 3) if per_query else float("nan"))
+        p50s.append(round(float(np.median(per_query)), 3) if per_query else None)  # None: no query kept its prior frames
     return same, p50s
 
 
@@ -230,10 +230,10 @@ def interleaved_stages(map_dirs: list[Path], images_dir, queries, rounds: int) -
                 priors[i].append(tuple(int(k) for k in result.prior_frames))
     same = [all(p[j] == priors[0][j] for p in priors) for j in range(len(priors[0]))]
     stages = {}
+    if not any(same):  # no frame kept its prior frames on every map: nothing comparable
+        return {"frames": len(same), "same_prior_frames": 0, "stages": stages}
     for stage in timings[0][0]:
-        p50 = [
-            float(np.median([t.get(stage, 0.0) for t, keep in zip(runs, same) if keep])) if any(same) else float("nan") for runs in timings
-        ]
+        p50 = [float(np.median([t.get(stage, 0.0) for t, keep in zip(runs, same) if keep])) for runs in timings]
         stages[stage] = {
             "p50_ms": [round(v, 3) for v in p50],
             "ratio_largest_to_smallest": round(p50[-1] / p50[0], 3) if p50[0] > 0 else None,
