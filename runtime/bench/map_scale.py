@@ -6,7 +6,7 @@ The dataset's map (known poses) is padded with synthetic keyframes far from it (
 checked), made into a localizer and used to localize the dataset's queries with the retrieval prior:
 load time, resident memory (after the load, after the localizer, the peak: ``VmHWM``, this process's
 own) and per-frame total p50, the same frames on every size. The global search
-(:class:`hierloc.retrieval.GlobalIndex`) is timed alone at ``--search`` keyframes of random
+(:class:`hierloc.localize.retrieval.GlobalIndex`) is timed alone at ``--search`` keyframes of random
 descriptors, with the serving profile's BLAS threads (:func:`hierloc.threads.configure_threads`).
 
 The padding's retrieval descriptors (``--padding``): ``far`` (default) draws them around the direction
@@ -45,7 +45,7 @@ def padding_global_pca(real: np.ndarray, raw: np.ndarray, mean: np.ndarray, comp
     """The padding keyframes' PCA'd global descriptors (unit rows): ``random`` projects ``raw``;
     ``far`` scatters them (0.1 of a random unit vector each) around the unit vector opposite the
     real keyframes' mean, which no real query is near."""
-    from ..retrieval import project
+    from ..localize.retrieval import project
 
     if padding == "random":
         return project(raw, mean, components)
@@ -119,9 +119,9 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
 _CHILD = """
 import json, sys, time
 from hierloc.map import Map
-from hierloc.executors import peak_rss_mb, resident_mb
-from hierloc.localizer import Localizer
-from hierloc.replay import replay
+from hierloc.build.executors import peak_rss_mb, resident_mb
+from hierloc.localize.localizer import Localizer
+from hierloc.stream.replay import replay
 from hierloc.threads import configure_threads
 from hierloc.config import load_profile
 map_path, images, queries, gt, out = sys.argv[1:6]
@@ -182,7 +182,7 @@ def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: 
     from threadpoolctl import threadpool_limits
 
     from ..config import load_profile
-    from ..retrieval import GlobalIndex
+    from ..localize.retrieval import GlobalIndex
     from ..threads import configure_threads
 
     threads = configure_threads(load_profile("default"))["blas"]  # the serving process's (one beside the network)
@@ -211,7 +211,7 @@ def interleaved_stages(map_dirs: list[Path], images_dir, queries, rounds: int) -
     above moved 0.9-1.2x between runs at a load of 9 on 2 cores)."""
     from ..config import load_profile
     from ..images import read_image
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
     from ..map import Map
     from ..threads import configure_threads
 
@@ -242,12 +242,12 @@ def interleaved_stages(map_dirs: list[Path], images_dir, queries, rounds: int) -
 
 
 def pair_selection_times(sizes, num_pairs: int = 5, max_view_angle_deg: float = 60.0, plain_up_to: int = 10_000, seed: int = 0) -> dict:
-    """:func:`hierloc.pairs.select_pairs` (seconds) on a corridor of N keyframes (0.2-0.6 m apart,
+    """:func:`hierloc.build.pairs.select_pairs` (seconds) on a corridor of N keyframes (0.2-0.6 m apart,
     2 m wide, views turned up to ~17 degrees), and the plain every-pair pass it replaces above
     2,048 keyframes up to ``plain_up_to`` (the same pairs, checked)."""
     import cv2
 
-    from ..pairs import select_pairs
+    from ..build.pairs import select_pairs
 
     rng = np.random.default_rng(seed)
     out = {}
@@ -270,9 +270,9 @@ def pair_selection_times(sizes, num_pairs: int = 5, max_view_angle_deg: float = 
 
 def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far", repeats: int = 1, pair_sizes=()) -> dict:
     """The report (the module docstring); ``repeats``: rounds of one fresh process per size, interleaved."""
-    from ..build import build_map
+    from ..build.builder import build_map
     from ..config import load_profile
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..formats.queries import write_queries_gt, write_query_list
 
