@@ -272,9 +272,9 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, paddin
     """The report (the module docstring); ``repeats``: rounds of one fresh process per size, interleaved."""
     from ..build.builder import build_map
     from ..config import load_profile
-    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..formats.queries import write_queries_gt, write_query_list
+    from ..machine import machine_description
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     queries = queries[:num_queries]
