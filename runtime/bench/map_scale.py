@@ -1,13 +1,22 @@
 """``hierloc-bench map-scale DATASET``: a building's size (issue 29, item 5) on this machine.
 
 The dataset's map (known poses) is padded with synthetic keyframes far from it (a corridor 10 km away:
-``PADDING_POINTS`` new points per keyframe, each seen by two keyframes, random descriptors, random
-global descriptors projected with the map's PCA) up to each ``--keyframes`` count; each padded map is
-saved and then, in a fresh process, loaded (every sha256 checked), made into a localizer and used to
-localize the dataset's queries with the retrieval prior: load time, peak RSS and per-frame total p50,
-the same frames on every size. The global search (:class:`hierloc.localize.retrieval.GlobalIndex`) is timed alone
-at ``--search`` keyframes of random descriptors. Real places stay real: the padding only makes the
-map, its files and its global search large.
+``PADDING_POINTS`` new points per keyframe, each seen by two keyframes, random descriptors) up to each
+``--keyframes`` count; each padded map is saved and then, in a fresh process, loaded (every sha256
+checked), made into a localizer and used to localize the dataset's queries with the retrieval prior:
+load time, resident memory (after the load, after the localizer, the peak: ``VmHWM``, this process's
+own) and per-frame total p50, the same frames on every size. The global search
+(:class:`hierloc.localize.retrieval.GlobalIndex`) is timed alone at ``--search`` keyframes of random
+descriptors, with the serving profile's BLAS threads (:func:`hierloc.threads.configure_threads`).
+
+The padding's retrieval descriptors (``--padding``): ``far`` (default) draws them around the direction
+opposite the real keyframes' mean, so the real queries keep retrieving the real keyframes (the same
+places, the same matching: what a larger map costs, not what a confused retrieval costs; each run
+reports ``padding_prior_share``, the share of prior frames that were padding, to show it held);
+``random`` projects random raw descriptors with the map's PCA: in the 80 whitened dimensions of a
+small map's PCA they outscore the real keyframes for most queries (issue 29: 10k keyframes localized
+8 of 20 where 500 localized 15), a retrieval question, not a scale one. Real places stay real: the
+padding only makes the map, its files and its global search large.
 """
 
 from __future__ import annotations
@@ -29,11 +38,36 @@ logger = get_logger("bench")
 PADDING_POINTS = 100  # new points per synthetic keyframe (kitti07's map: ~108 per keyframe)
 
 
-def padded_map(base, num_keyframes: int, seed: int = 0):
-    """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
+PADDINGS = ("far", "random")
+
+
+def padding_global_pca(real: np.ndarray, raw: np.ndarray, mean: np.ndarray, components: np.ndarray, padding: str, rng) -> np.ndarray:
+    """The padding keyframes' PCA'd global descriptors (unit rows): ``random`` projects ``raw``;
+    ``far`` scatters them (0.1 of a random unit vector each) around the unit vector opposite the
+    real keyframes' mean, which no real query is near."""
     from ..localize.retrieval import project
+
+    if padding == "random":
+        return project(raw, mean, components)
+    if padding != "far":
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    away = -np.asarray(real, np.float64).mean(axis=0)
+    if not len(real) or np.linalg.norm(away) < 1e-9:
+        away = np.zeros(real.shape[1])
+        away[-1] = 1.0  # the last (least-variance) PCA dimension
+    away /= np.linalg.norm(away)
+    noise = rng.standard_normal((len(raw), real.shape[1]))
+    noise /= np.linalg.norm(noise, axis=1, keepdims=True)
+    rows = away + 0.1 * noise
+    return (rows / np.linalg.norm(rows, axis=1, keepdims=True)).astype(np.float32)
+
+
+def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
+    """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
     from ..map import Map
 
+    if padding not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
     extra = num_keyframes - base.num_keyframes
     if extra <= 0:
         return base
@@ -57,8 +91,9 @@ def padded_map(base, num_keyframes: int, seed: int = 0):
         raw /= np.linalg.norm(raw, axis=1, keepdims=True)
         optional["keyframe_global_descriptors"] = np.concatenate([np.asarray(base.keyframe_global_descriptors), raw])
         optional["pca_mean"], optional["pca_components"] = np.asarray(base.pca_mean), np.asarray(base.pca_components)
+        real = np.asarray(base.keyframe_global_pca)
         optional["keyframe_global_pca"] = np.concatenate(
-            [np.asarray(base.keyframe_global_pca), project(raw, base.pca_mean, base.pca_components)]
+            [real, padding_global_pca(real, raw, np.asarray(base.pca_mean), np.asarray(base.pca_components), padding, rng)]
         )
     with_obs = base.has("keyframe_obs_descriptor")
     return Map.from_observations(
@@ -83,9 +118,9 @@ def padded_map(base, num_keyframes: int, seed: int = 0):
 
 _CHILD = """
 import json, sys, time
-t0 = time.perf_counter()
 from hierloc.map import Map
-from hierloc.build.executors import peak_rss_mb
+from hierloc.build.executors import peak_rss_mb, resident_mb
+from hierloc.localize.localizer import Localizer
 from hierloc.stream.replay import replay
 from hierloc.threads import configure_threads
 from hierloc.config import load_profile
@@ -93,38 +128,148 @@ map_path, images, queries, gt, out = sys.argv[1:6]
 started = time.perf_counter()
 m = Map.load(map_path)
 load_s = time.perf_counter() - started
+after_load = resident_mb()
 profile = load_profile("default")
 configure_threads(profile)
-report = replay(m, images, out, queries=queries, gt=gt, profile=profile, progress=False)
+localizer = Localizer(m, profile)
+after_localizer = resident_mb()
+report = replay(m, images, out, queries=queries, gt=gt, profile=profile, progress=False, localizer=localizer)
+timing = report["timing_ms"]
 print(json.dumps({"keyframes": m.num_keyframes, "points": m.num_points, "load_s": round(load_s, 3),
-    "total_ms_p50": report["timing_ms"]["total"]["p50"], "global_search_ms_p50": report["timing_ms"].get("global_search", {}).get("p50"),
+    "total_ms_p50": timing["total"]["p50"], "matching_ms_p50": timing.get("matching", {}).get("p50"),
+    "global_search_ms_p50": timing.get("global_search", {}).get("p50"),
     "localized": report["localized"], "queries": report["queries"], "recall": report.get("recall"),
-    "peak_rss_mb": round(peak_rss_mb(), 1)}))
+    "rss_after_load_mb": round(after_load, 1), "rss_after_localizer_mb": round(after_localizer, 1),
+    "rss_end_mb": round(resident_mb(), 1), "peak_rss_mb": round(peak_rss_mb(), 1)}))
 """
 
 
-def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0) -> dict:
-    """GlobalIndex.search p50 (ms) over random unit descriptors at each size."""
+def _frames(poses_file: Path) -> dict[str, tuple[list[int], float]]:
+    """Each query's prior frames (in order) and total time (ms), from the child's pose records."""
+    with open(poses_file) as handle:
+        records = [json.loads(line) for line in handle if line.strip()]
+    return {r["name"]: (list(r.get("prior_frames") or []), float(r["timings_ms"]["total"])) for r in records}
+
+
+def _run_child(map_dir: Path, images_dir, query_list, gt_file, poses: Path) -> tuple[dict, dict]:
+    """One fresh process on one map: its summary line and its per-query frames (:func:`_frames`)."""
+    poses.unlink(missing_ok=True)
+    args = [sys.executable, "-c", _CHILD, str(map_dir), str(images_dir), str(query_list), str(gt_file), str(poses)]
+    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise RuntimeError(f"map-scale child on {map_dir.name} failed: {done.stderr[-2000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1]), _frames(poses)
+
+
+def same_frames_p50(frames_by_size: list[list[dict]]) -> tuple[list[str], list[float]]:
+    """The queries whose prior frames were the smallest map's in every run of every size, and each
+    size's p50 over them of the per-query median total (over the rounds): the issue's "same frames"."""
+    reference = frames_by_size[0][0]
+    same = [
+        name for name in reference if all(name in run and run[name][0] == reference[name][0] for runs in frames_by_size for run in runs)
+    ]
+    p50s = []
+    for runs in frames_by_size:
+        per_query = [float(np.median([run[name][1] for run in runs])) for name in same]
+        p50s.append(round(float(np.median(per_query)), 3) if per_query else None)  # None: no query kept its prior frames
+    return same, p50s
+
+
+def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0, blas_threads: int | None = None) -> dict:
+    """GlobalIndex.search p50 (ms) over random unit descriptors at each size, with the serving
+    profile's BLAS threads (``blas_threads`` to force a count): two OpenBLAS threads on a shared
+    2-core machine spent 12 ms on the product that one thread does in 0.7 (issue 29, 100k x 64)."""
+    from threadpoolctl import threadpool_limits
+
     from ..config import load_profile
     from ..localize.retrieval import GlobalIndex
+    from ..threads import configure_threads
+
+    threads = configure_threads(load_profile("default"))["blas"]  # the serving process's (one beside the network)
+    rng = np.random.default_rng(seed)
+    out = {}
+    with threadpool_limits(blas_threads or threads or None, user_api="blas"):
+        for size in sizes:
+            descriptors = rng.standard_normal((size, dim)).astype(np.float32)
+            descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+            index = GlobalIndex(descriptors, load_profile("default").retrieval)
+            queries = descriptors[rng.integers(0, size, repeats)] + 0.01 * rng.standard_normal((repeats, dim)).astype(np.float32)
+            times = []
+            for q in queries:
+                t0 = time.perf_counter()
+                index.search(q / np.linalg.norm(q), num)
+                times.append(1000 * (time.perf_counter() - t0))
+            out[str(size)] = round(float(np.median(times)), 3)
+    return out
+
+
+def interleaved_stages(map_dirs: list[Path], images_dir, queries, rounds: int) -> dict:
+    """Every map's localizer in this one process, the same frame on each in turn (the order
+    alternating), ``rounds`` times: per-stage p50 (ms) over the frames whose prior frames were the
+    same on every map, and each stage's ratio of the largest map to the smallest. One process and
+    one frame at a time: the machine's load falls on every size alike (the fresh processes' p50s
+    above moved 0.9-1.2x between runs at a load of 9 on 2 cores)."""
+    from ..config import load_profile
+    from ..images import read_image
+    from ..localize.localizer import Localizer
+    from ..map import Map
+    from ..threads import configure_threads
+
+    profile = load_profile("default")
+    configure_threads(profile)
+    localizers = [Localizer(Map.load(d), profile) for d in map_dirs]
+    frames = [(read_image(Path(images_dir) / name), camera) for name, camera in queries]
+    timings: list[list[dict]] = [[] for _ in localizers]
+    priors: list[list[tuple]] = [[] for _ in localizers]
+    for r in range(rounds):
+        for f, (image, camera) in enumerate(frames):
+            order = range(len(localizers)) if (f + r) % 2 == 0 else reversed(range(len(localizers)))
+            for i in order:
+                result = localizers[i].localize(image, camera)
+                timings[i].append(result.timings)
+                priors[i].append(tuple(int(k) for k in result.prior_frames))
+    same = [all(p[j] == priors[0][j] for p in priors) for j in range(len(priors[0]))]
+    stages = {}
+    if not any(same):  # no frame kept its prior frames on every map: nothing comparable
+        return {"frames": len(same), "same_prior_frames": 0, "stages": stages}
+    for stage in timings[0][0]:
+        p50 = [float(np.median([t.get(stage, 0.0) for t, keep in zip(runs, same) if keep])) for runs in timings]
+        stages[stage] = {
+            "p50_ms": [round(v, 3) for v in p50],
+            "ratio_largest_to_smallest": round(p50[-1] / p50[0], 3) if p50[0] > 0 else None,
+        }
+    return {"frames": len(same), "same_prior_frames": int(sum(same)), "stages": stages}
+
+
+def pair_selection_times(sizes, num_pairs: int = 5, max_view_angle_deg: float = 60.0, plain_up_to: int = 10_000, seed: int = 0) -> dict:
+    """:func:`hierloc.build.pairs.select_pairs` (seconds) on a corridor of N keyframes (0.2-0.6 m apart,
+    2 m wide, views turned up to ~17 degrees), and the plain every-pair pass it replaces above
+    2,048 keyframes up to ``plain_up_to`` (the same pairs, checked)."""
+    import cv2
+
+    from ..build.pairs import select_pairs
 
     rng = np.random.default_rng(seed)
     out = {}
     for size in sizes:
-        descriptors = rng.standard_normal((size, dim)).astype(np.float32)
-        descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
-        index = GlobalIndex(descriptors, load_profile("default").retrieval)
-        queries = descriptors[rng.integers(0, size, repeats)] + 0.01 * rng.standard_normal((repeats, dim)).astype(np.float32)
-        times = []
-        for q in queries:
+        poses = np.repeat(np.eye(4)[None], size, axis=0)
+        for k in range(size):
+            poses[k, :3, :3] = cv2.Rodrigues(rng.normal(scale=0.3, size=3))[0]
+        poses[:, 0, 3] = np.cumsum(rng.uniform(0.2, 0.6, size))
+        poses[:, 1, 3] = rng.uniform(-1, 1, size)
+        t0 = time.perf_counter()
+        pairs = select_pairs(poses, num_pairs, max_view_angle_deg)
+        row = {"pairs": len(pairs), "seconds": round(time.perf_counter() - t0, 3)}
+        if size <= plain_up_to:
             t0 = time.perf_counter()
-            index.search(q / np.linalg.norm(q), num)
-            times.append(1000 * (time.perf_counter() - t0))
-        out[str(size)] = round(float(np.median(times)), 3)
+            plain = select_pairs(poses, num_pairs, max_view_angle_deg, tree_above=size)
+            row.update(plain_seconds=round(time.perf_counter() - t0, 3), same_pairs=bool(np.array_equal(plain, pairs)))
+        out[str(size)] = row
     return out
 
 
-def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dict:
+def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, padding: str = "far", repeats: int = 1, pair_sizes=()) -> dict:
+    """The report (the module docstring); ``repeats``: rounds of one fresh process per size, interleaved."""
     from ..build.builder import build_map
     from ..config import load_profile
     from ..formats.dataset import dataset_queries
@@ -133,44 +278,55 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dic
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     queries = queries[:num_queries]
-    report: dict = {"dataset": str(dataset), "queries": len(queries), "load_1min_before": os.getloadavg()[0]}
+    report: dict = {"dataset": str(dataset), "queries": len(queries), "padding": padding, "load_1min_before": os.getloadavg()[0]}
     base, _ = build_map(map_images, load_profile("default"), workers=None, progress=False)
     with tempfile.TemporaryDirectory(prefix="hierloc-map-scale-") as folder:
         folder = Path(folder)
         query_list = write_query_list(folder / "queries.txt", queries)
         gt_file = write_queries_gt(folder / "gt.txt", {n: np.linalg.inv(gt[n]) for n, _ in queries})
-        runs = []
+        saved = []
         for size in sizes:
             t0 = time.perf_counter()
-            padded = padded_map(base, size)
+            padded = padded_map(base, size, padding=padding)
             padded.save(folder / f"map{size}")
-            save_s = time.perf_counter() - t0
-            size_mb = sum(f.stat().st_size for f in (folder / f"map{size}").iterdir()) / 2**20
+            saved.append({"build_and_save_s": round(time.perf_counter() - t0, 2)})
+            saved[-1]["files_mb"] = round(sum(f.stat().st_size for f in (folder / f"map{size}").iterdir()) / 2**20, 1)
             del padded
-            args = [
-                sys.executable,
-                "-c",
-                _CHILD,
-                str(folder / f"map{size}"),
-                str(images_dir),
-                str(query_list),
-                str(gt_file),
-                str(folder / "p.jsonl"),
-            ]
-            done = subprocess.run(args, capture_output=True, text=True, check=False)
-            if done.returncode != 0:
-                raise RuntimeError(f"map-scale child at {size} keyframes failed: {done.stderr[-2000:]}")
-            run = json.loads(done.stdout.strip().splitlines()[-1])
-            run.update(build_and_save_s=round(save_s, 2), files_mb=round(size_mb, 1))
-            runs.append(run)
-            (folder / "p.jsonl").unlink(missing_ok=True)
-            import shutil
-
-            shutil.rmtree(folder / f"map{size}")
+        # Rounds interleave the sizes, so a shared machine's load falls on every size alike.
+        summaries: list[list[dict]] = [[] for _ in sizes]
+        frames: list[list[dict]] = [[] for _ in sizes]
+        for _ in range(repeats):
+            for i, size in enumerate(sizes):
+                summary, per_query = _run_child(folder / f"map{size}", images_dir, query_list, gt_file, folder / "p.jsonl")
+                summaries[i].append(summary)
+                frames[i].append(per_query)
+        interleaved = (
+            interleaved_stages([folder / f"map{size}" for size in sizes], images_dir, queries, repeats) if len(sizes) >= 2 else None
+        )
+    runs = []
+    for i, size in enumerate(sizes):
+        run = dict(summaries[i][-1])  # the last round's counts and recall
+        for key in ("load_s", "total_ms_p50", "matching_ms_p50", "global_search_ms_p50", "peak_rss_mb", "rss_after_load_mb"):
+            values = [s[key] for s in summaries[i] if s.get(key) is not None]
+            run[key] = round(float(np.median(values)), 3) if values else None
+        prior = [f for run_frames in frames[i] for p, _ in run_frames.values() for f in p]
+        run["padding_prior_share"] = round(sum(f >= base.num_keyframes for f in prior) / max(len(prior), 1), 3)
+        run.update(saved[i])
+        runs.append(run)
     report["maps"] = runs
+    report["rounds"] = repeats
     if len(runs) >= 2:
         report["total_p50_ratio_largest_to_smallest"] = round(runs[-1]["total_ms_p50"] / runs[0]["total_ms_p50"], 3)
-    report["global_search_ms_p50"] = search_times(search_sizes)
+        same, p50s = same_frames_p50(frames)
+        report["same_frames"] = {"queries": len(same), "total_ms_p50": dict(zip(map(str, sizes), p50s))}
+        if same:
+            report["same_frames"]["ratio_largest_to_smallest"] = round(p50s[-1] / p50s[0], 3)
+    if interleaved is not None:
+        report["interleaved"] = interleaved  # per-stage, one process, the sizes frame by frame: the per-frame ratio to trust
+    report["global_search_ms_p50"] = search_times(search_sizes)  # the serving profile's BLAS threads (one)
+    report["global_search_ms_p50_two_blas_threads"] = search_times(search_sizes, blas_threads=2)
+    if pair_sizes:
+        report["pair_selection"] = pair_selection_times(pair_sizes)
     report["load_1min_after"] = os.getloadavg()[0]
     report["machine"] = machine_description()
     return report
@@ -182,6 +338,9 @@ def add_parsers(verbs) -> None:
     p.add_argument("--keyframes", default="500,10000", help="padded map sizes (comma-separated)")
     p.add_argument("--search", default="10000,100000", help="global search sizes (comma-separated)")
     p.add_argument("--queries", type=int, default=40, help="the first N queries, the same at every size")
+    p.add_argument("--pairs", default="10000,100000", help="pair selection sizes (comma-separated; 0: none)")
+    p.add_argument("--repeats", type=int, default=1, help="rounds of every size, interleaved (medians reported)")
+    p.add_argument("--padding", choices=PADDINGS, default="far", help="the padding's retrieval descriptors (module docstring)")
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_map_scale)
 
@@ -201,7 +360,11 @@ def cmd_map_scale(args) -> int:
 
     if args.queries < 1:
         raise ValueError("--queries must be >= 1")
-    report = map_scale_report(args.dataset, _sizes(args.keyframes, "--keyframes"), _sizes(args.search, "--search"), args.queries)
+    if args.repeats < 1:
+        raise ValueError("--repeats must be >= 1")
+    sizes, search = _sizes(args.keyframes, "--keyframes"), _sizes(args.search, "--search")
+    pairs = [] if args.pairs.strip() == "0" else _sizes(args.pairs, "--pairs")
+    report = map_scale_report(args.dataset, sizes, search, args.queries, args.padding, args.repeats, pairs)
     if args.out:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))

@@ -8,6 +8,11 @@ import numpy as np
 import pytest
 
 from hierloc.build.builder import build_map, build_map_from_colmap, reprojection_errors
+from hierloc.cli.main import main
+from hierloc.config import BuildConfig, load_profile
+from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
+from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
+from hierloc.map import Map
 from hierloc.build.pairs import (
     fundamental_from_poses,
     keyframe_depths,
@@ -19,11 +24,6 @@ from hierloc.build.pairs import (
     view_overlap,
 )
 from hierloc.build.triangulation import build_tracks, filter_and_triangulate, medoid_ranks, triangulate_tracks
-from hierloc.cli.main import main
-from hierloc.config import BuildConfig, load_profile
-from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
-from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
-from hierloc.map import Map
 
 # Floors measured on this machine (default profile and BuildConfig, 640 px features), with
 # ~30 % margin: templering 4,342 points, herzjesu 7,104 points.
@@ -461,9 +461,9 @@ def test_density_fix_on_real_data(dataset):
     centres, one DLT per track, per-observation drops) at no worse a reprojection error.
     Measured here: 649 -> 3,668 points, mean error 0.914 -> 0.883 px."""
     from hierloc.build.builder import Geometry, extract_keyframes, pairs_and_matches, tracks_and_points
-    from hierloc.build.triangulation import reproject
     from hierloc.features import make_extractor
     from hierloc.formats.colmap import read_model
+    from hierloc.build.triangulation import reproject
 
     root = dataset("tum_rpy")
     model = read_model(root / "map")
@@ -497,8 +497,9 @@ def test_density_fix_on_real_data(dataset):
 
 
 def test_fast_pair_selection_equals_the_plain_rules():
-    """select_pairs (blocked, partition) and wide_partners (overlap a batch at a time) against the
-    plain rules they replace (every candidate sorted stably), on random and gridded poses (ties)."""
+    """select_pairs (blocked, partition; and from a k-d tree's candidates) and wide_partners (overlap a
+    batch at a time) against the plain rules they replace (every candidate sorted stably), on random
+    and gridded poses (ties)."""
     import cv2
 
     from hierloc.build.pairs import view_overlap_arrays, wide_partners
@@ -531,7 +532,9 @@ def test_fast_pair_selection_equals_the_plain_rules():
             T[j, :3, :3] = cv2.Rodrigues(rng.normal(scale=0.4, size=3))[0]
         T[:, :3, 3] = rng.integers(0, 4, (n, 3)) if trial % 2 else rng.normal(size=(n, 3))
         for k, angle in ((5, 60.0), (1, 30.0), (20, 180.0)):
-            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16), plain_pairs(T, k, angle))
+            expected = plain_pairs(T, k, angle)
+            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16), expected)
+            np.testing.assert_array_equal(select_pairs(T, k, angle, block=16, tree_above=0), expected)  # the k-d tree's candidates
         K = np.tile(np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]]), (n, 1, 1))
         size = np.tile([320.0, 240.0], (n, 1))
         depths = rng.uniform(1, 5, n)
