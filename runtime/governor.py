@@ -42,6 +42,16 @@ setting on tracked frames than on the frames that run the network. A tracked fra
 stream's tracking rung (``stream.max_keypoints`` / ``stream.resize_max``, :func:`tracking_rung`),
 and its model is that rung's.
 
+With tracking rungs in the device model (``device.tracking_rungs``, measured by ``hierloc calibrate
+--stream-frames``: keypoints, working size, guided window, and each one's tracked-frame stage p50s),
+the governor chooses the tracked frame's rung instead (:class:`RungLadder`): the most accurate rung
+(stream recall, then cheapest) whose tail prediction (the rung's measured stages times the tracked
+frames' own measured/predicted ratios, times their tail factor) fits ``target_fraction * budget``,
+with the same hysteresis as the settings (down at once, up only after ``min_frames`` frames and
+under ``recover_fraction * budget``). The setting is then held on tracked frames (the one the
+frames with the network chose: what a failed tracked frame relocalizes with). Without tracking
+rungs, the profile's rung, as above.
+
 The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
 """
 
@@ -168,6 +178,75 @@ def tracking_rung(s: GovernorSetting, stream) -> GovernorSetting:
     )
 
 
+def step(predicted: np.ndarray, index: int, frames_at: int, config, budget_ms: float) -> tuple[int, str]:
+    """The governor's choice over candidates ordered most accurate first: (new index, decision).
+    Down at once when the current one no longer fits ``target_fraction * budget`` (the first that
+    fits, else the cheapest); up to a more accurate one only after ``config.min_frames`` frames here
+    and only when it is predicted under ``recover_fraction * budget`` (hysteresis)."""
+    target, recover = config.target_fraction * budget_ms, config.recover_fraction * budget_ms
+    if predicted[index] > target:
+        fit = np.flatnonzero(predicted <= target)
+        new = int(fit[0]) if len(fit) else int(np.argmin(predicted))
+        if new == index:
+            return index, ""
+        return new, "down" if predicted[new] < predicted[index] else "switch"
+    comfortable = np.flatnonzero(predicted <= recover)
+    if len(comfortable) and comfortable[0] < index and frames_at >= config.min_frames:
+        return int(comfortable[0]), "up"
+    return index, ""
+
+
+def tail_of(frame_ratios, quantile: float) -> float:
+    """The tail factor of recent measured/predicted frame ratios (1 with fewer than four)."""
+    if len(frame_ratios) < 4:
+        return 1.0
+    return float(np.clip(np.quantile(frame_ratios, quantile), 0.5, 4.0))
+
+
+class RungLadder:
+    """The calibrated tracking rungs a tracked frame may run (``device.tracking_rungs``), most
+    accurate first (stream recall, then predicted cost), each one's stages (``COST_STAGES``: its
+    measured features, the device's clustering, its guided matching and PnP p50s). A rung's 0 is
+    the frame's setting; a rung larger than the setting is capped to it (features scaled by pixels)."""
+
+    def __init__(self, rungs, device: DeviceConfig, profile: Profile):
+        limits = profile.features
+        kept = [r for r in rungs if r.max_keypoints <= limits.max_keypoints and r.resize_max <= limits.resize_max]
+        if limits.kind == "xfeat":  # fixed-size graphs: only rungs at the profile's size
+            kept = [r for r in kept if r.resize_max in (0, limits.resize_max)]
+        self.full_size = int(limits.resize_max)  # the size a rung's 0 was calibrated at (the profile's)
+        self.clustering_ms = float(device.clustering_ms)
+        cost = [r.features_ms + self.clustering_ms + r.matching_ms + r.pnp_ms for r in kept]
+        order = sorted(range(len(kept)), key=lambda i: (-kept[i].recall, cost[i]))
+        self.rungs = [kept[i] for i in order]
+        stream = profile.stream
+        own = (int(stream.max_keypoints), int(stream.resize_max), float(stream.search_radius_px))
+
+        def distance(r):  # the profile's own rung, else the nearest working size
+            size, own_size = r.resize_max or self.full_size, own[1] or self.full_size
+            return (r.max_keypoints, r.resize_max, r.search_radius_px) != own, abs(np.log(size / own_size))
+
+        self.index = int(min(range(len(self.rungs)), key=lambda i: distance(self.rungs[i]))) if self.rungs else 0
+        self.frames_at = 0
+        self.changes = 0
+
+    def __len__(self) -> int:
+        return len(self.rungs)
+
+    @property
+    def rung(self):
+        return self.rungs[self.index]
+
+    def stages_ms(self, setting: GovernorSetting) -> np.ndarray:
+        """rungs x ``COST_STAGES`` of a tracked frame at ``setting`` (before online correction)."""
+        rows = []
+        for r in self.rungs:
+            calibrated = r.resize_max or self.full_size
+            size = min(calibrated, setting.resize_max)
+            rows.append([r.features_ms * (size / calibrated) ** 2, self.clustering_ms, r.matching_ms, r.pnp_ms])
+        return np.array(rows, dtype=np.float64)
+
+
 class Governor:
     def __init__(
         self,
@@ -226,6 +305,9 @@ class Governor:
             False: (self._stage_model, self._ratios, self._frame_ratios),
             True: (tracking_model, [deque(maxlen=config.window) for _ in COST_STAGES], deque(maxlen=config.window)),
         }
+        #: the calibrated tracking rungs (empty: tracked frames run the profile's stream rung)
+        self.ladder = RungLadder(self.device.tracking_rungs, self.device, profile)
+        self._observed_model: np.ndarray | None = None  # the tracked frame's rung stages (the rung path)
         self.tracking = False
         self._frames_at_setting = 0
         self._frame_start = 0.0
@@ -254,9 +336,19 @@ class Governor:
         return np.array([float(np.median(r)) if r else 1.0 for r in self._ratios])
 
     def tail_factor(self) -> float:
-        if len(self._frame_ratios) < 4:
-            return 1.0
-        return float(np.clip(np.quantile(self._frame_ratios, self.config.tail_quantile), 0.5, 4.0))
+        return tail_of(self._frame_ratios, self.config.tail_quantile)
+
+    @property
+    def tracking_rung(self):
+        """The rung of the tracked frame in progress (:class:`~hierloc.config.TrackingRung`), or None:
+        not a tracked frame, or no calibrated rungs (the profile's stream rung)."""
+        return self.ladder.rung if self.tracking and len(self.ladder) else None
+
+    def predicted_rung_ms(self) -> np.ndarray:
+        """Predicted tracked-frame time (tail) of every calibrated rung at the current setting."""
+        ratios, frame_ratios = self._paths[True][1:]
+        stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
+        return (self.ladder.stages_ms(self.setting) * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
 
     def predicted_ms(self) -> np.ndarray:
         """Predicted frame time (tail) of every candidate, in ``self.settings`` order."""
@@ -268,7 +360,11 @@ class Governor:
         tracked frame, predicted and measured with the tracking path's model."""
         self.tracking = bool(tracking)
         self._stage_model, self._ratios, self._frame_ratios = self._paths[self.tracking]
-        self._decide()
+        self._observed_model = None
+        if self.tracking and len(self.ladder):
+            self._decide_rung()  # the setting is held: the tracked frame's cost is its rung's
+        else:
+            self._decide()
         self._frame_start = self.clock()
         return self.setting
 
@@ -276,19 +372,20 @@ class Governor:
         predicted = self.predicted_ms()
         if not self.allow_overlap:
             predicted[self.num_regular :] = np.inf
-        fit = np.flatnonzero(predicted <= self.config.target_fraction * self.budget_ms)
-        comfortable = np.flatnonzero(predicted <= self.config.recover_fraction * self.budget_ms)
-        decision = ""
-        if predicted[self.index] > self.config.target_fraction * self.budget_ms:
-            new = int(fit[0]) if len(fit) else int(np.argmin(predicted))
-            if new != self.index:
-                decision = "down" if predicted[new] < predicted[self.index] else "switch"
-        elif len(comfortable) and comfortable[0] < self.index and self._frames_at_setting >= self.config.min_frames:
-            new, decision = int(comfortable[0]), "up"
+        new, decision = step(predicted, self.index, self._frames_at_setting, self.config, self.budget_ms)
         if decision:
             self.index = new
             self._frames_at_setting = 0
             self.changes += 1
+
+    def _decide_rung(self) -> None:
+        ladder = self.ladder
+        new, decision = step(self.predicted_rung_ms(), ladder.index, ladder.frames_at, self.config, self.budget_ms)
+        if decision:
+            ladder.index = new
+            ladder.frames_at = 0
+            ladder.changes += 1
+        self._observed_model = ladder.stages_ms(self.setting)[ladder.index]
 
     # --- within a frame --------------------------------------------------------------------
     def elapsed_ms(self) -> float:
@@ -325,6 +422,7 @@ class Governor:
         s = self.setting
         matches = s.matches or keypoints * 0.1
         features = self.model.features_ms(s.working_mpixels, s.keypoints) if reextract else 0.0
+        keypoints = max(keypoints, s.keypoints) if reextract else keypoints  # the full setting's keypoints match next
         cost = (
             (self.model.prior_ms() + features) * ratios[0]
             + self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
@@ -344,19 +442,29 @@ class Governor:
         return int(np.clip(allowed, MIN_POSE_ITERATIONS, cap))
 
     # --- after a frame ---------------------------------------------------------------------
-    def observe(self, timings: dict[str, float]) -> None:
-        """Take the frame's measured stage times (ms, the profiler's names) into account."""
+    def observe(self, timings: dict[str, float], relocalized: bool = False) -> None:
+        """Take the frame's measured stage times (ms, the profiler's names) into account.
+        ``relocalized``: a tracked frame that ran the hierarchy too (the network, another place
+        search): with calibrated rungs its time is not the rung's (``relocalization_fits`` bounds
+        it), so it teaches the rung ratios nothing."""
+        rung_path = self._observed_model is not None
+        if rung_path and relocalized:
+            self.ladder.frames_at += 1
+            return
         total = float(timings.get("total", 0.0))
         back = [float(timings.get(k, 0.0)) for k in ("clustering", "matching", "pnp")]
         measured = np.array([max(total - sum(back), 0.0), *back])
-        model = self._stage_model[self.index]
+        model = self._observed_model if rung_path else self._stage_model[self.index]
         for ratios, m, p in zip(self._ratios, measured, model):
             if p > 0.05:  # a stage the model gives ~0 ms carries no ratio
                 ratios.append(m / p)
         predicted = float((model * self.stage_ratios()).sum())
         if predicted > 0:
             self._frame_ratios.append(total / predicted)
-        self._frames_at_setting += 1
+        if rung_path:
+            self.ladder.frames_at += 1
+        else:
+            self._frames_at_setting += 1
 
 
 def budget_profile(profile: Profile, budget_ms: float | None, device: str | None = None) -> Profile:
@@ -382,10 +490,15 @@ class NoBudget:
     place after the first (:meth:`stop_before`) and for the RANSAC cap (:meth:`pose_iterations`),
     and hands it the frame's timings (:meth:`observe`)."""
 
+    #: the tracked frame's calibrated tracking rung (:class:`~hierloc.config.TrackingRung`): its
+    #: keypoints, working size and guided window; None: the profile's stream rung
+    rung = None
+
     def __init__(self, knobs, deadline: float | None = None, clock=time.perf_counter):
         self.knobs = knobs
         self.deadline = deadline
         self.clock = clock
+        self.relocalizing = False  # a tracked frame that runs the hierarchy too (Localizer.reprior)
 
     def stop_before(self, index: int, points: int, tried: int, keypoints: int) -> str:
         """Why place ``index`` (of ``points`` points) must not be started ("" when it may)."""
@@ -421,6 +534,7 @@ class GovernedBudget(NoBudget):
             deadline = governor.deadline()
         super().__init__(knobs, deadline, governor.clock)
         self.governor = governor
+        self.rung = governor.tracking_rung
 
     def stop_before(self, index: int, points: int, tried: int, keypoints: int) -> str:
         why = super().stop_before(index, points, tried, keypoints)
@@ -442,4 +556,4 @@ class GovernedBudget(NoBudget):
         )
 
     def observe(self, timings: dict[str, float]) -> None:
-        self.governor.observe(timings)
+        self.governor.observe(timings, relocalized=self.relocalizing)

@@ -263,15 +263,16 @@ class Localizer:
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
-        extract = self.tracking_knobs(knobs) if tracking else knobs
+        extract = self.tracking_knobs(knobs, budget.rung) if tracking else knobs
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
         return self._with_prior(Front(gray, features, budget, camera=camera, reduced=extract != knobs), job.wait(self.profiler, features))
 
-    def tracking_knobs(self, knobs: Knobs) -> Knobs:
+    def tracking_knobs(self, knobs: Knobs, rung=None) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
-        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``)."""
-        stream = self.profile.stream
+        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``), or by the governor's
+        calibrated ``rung`` (a :class:`~hierloc.config.TrackingRung`) when it chose one."""
+        stream = self.profile.stream if rung is None else rung
         keypoints = min(knobs.max_keypoints, stream.max_keypoints or knobs.max_keypoints)
         size = min(knobs.resize_max, stream.resize_max or knobs.resize_max)
         if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):
@@ -285,6 +286,7 @@ class Localizer:
         tracking rung's (``front.reduced``): then the frame's full setting is extracted now."""
         given = self._no_prior if self.direct_first else prior_frames
         knobs = front.budget.knobs
+        front.budget.relocalizing = True  # its time is not the tracking rung's (the governor's rung ratios)
         job = self.prior.start(front.gray, knobs.num_prior_frames, False, given=given)
         features = front.features
         if front.reduced:  # the tracking rung's features are too few to relocalize with: the full setting's, now
@@ -323,7 +325,9 @@ class Localizer:
         self.profiler.end_frame()
         timings = self.profiler.frame_ms()
         front.budget.observe(timings)
-        knobs = self.tracking_knobs(front.budget.knobs) if front.reduced else front.budget.knobs  # what the features ran with
+        budget = front.budget
+        # what the features ran with
+        knobs = self.tracking_knobs(budget.knobs, getattr(budget, "rung", None)) if front.reduced else budget.knobs
         return self._result(outcome, front.prior, front.places, front.features, knobs, timings)
 
     def _check_places(self, places, features, knobs: Knobs) -> list:

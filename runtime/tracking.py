@@ -431,6 +431,8 @@ class Tracker:
                 return None
             points = places[0].point_indices if len(places) == 1 else np.unique(np.concatenate([p.point_indices for p in places]))
             place = Place(np.asarray(frames, np.int32), points)
+            rung = getattr(budget, "rung", None)  # the governor's calibrated rung: its window too
+            self.guided.radius = float(rung.search_radius_px) if rung is not None else float(self.config.search_radius_px)
             self.guided.prepare(features, camera_from_world)
             outcome = self.guided_search.run(features, [place], budget)
             if outcome.estimate is not None and outcome.estimate.num_inliers < refine_below:
