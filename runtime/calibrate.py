@@ -298,14 +298,18 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     """Each tracking rung measured on a stream of ``queries`` (in time order): the tracked frames'
     per-stage p50 (ms), every frame's total p50, the stream's recall at ``threshold`` (a pose
     counts when it is within it of ``gt``, or, without ``gt``, when the tracker found one) and
-    the tracked share. One untimed stream of the first queries first (first-call costs)."""
+    the tracked share. One tracker per rung, interleaved frame by frame in a rotating order (as the
+    settings are: a shared machine's load swings then move every rung alike), with the thread policy
+    of a process that tracks a stream (``stream.tracking_threads``, what ``replay --stream`` and
+    ``serve`` set). One untimed stream of the first queries first (first-call costs)."""
     from .config import TrackingRung
     from .geometry import pose_error
     from .localizer import Localizer
     from .tracking import Tracker, stream_stamp
 
     interval = float(profile.stream.frame_interval_s)
-    measured = []
+    configure_threads(profile, stream=True)  # once, for the streams below (never per frame)
+    trackers, rung_profiles = [], []
     for max_keypoints, resize_max, radius in rungs:
         stream = {"max_keypoints": int(max_keypoints), "resize_max": int(resize_max)}
         if radius:
@@ -315,10 +319,17 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
         for index, (name, camera) in enumerate(queries[:3]):  # untimed: buffers, FLANN, numba
             tracker.localize(images[name], camera, stamp=stream_stamp(name, index, interval))
         tracker.reset()
-        results = []
-        for index, (name, camera) in enumerate(queries):
-            results.append((name, tracker.localize(images[name], camera, stamp=stream_stamp(name, index, interval))))
+        trackers.append(tracker)
+        rung_profiles.append(rung_profile)
+    streams = [[] for _ in rungs]
+    for index, (name, camera) in enumerate(queries):
+        for k in range(len(trackers)):
+            i = (index + k) % len(trackers)
+            streams[i].append((name, trackers[i].localize(images[name], camera, stamp=stream_stamp(name, index, interval))))
+    for tracker in trackers:
         tracker.close()
+    measured = []
+    for (max_keypoints, resize_max, radius), rung_profile, results in zip(rungs, rung_profiles, streams):
         tracked = [r.timings for _, r in results if r.prior_used == "tracking"]
         hits = 0
         for name, r in results:

@@ -45,7 +45,7 @@ and its model is that rung's.
 With tracking rungs in the device model (``device.tracking_rungs``, measured by ``hierloc calibrate
 --stream-frames``: keypoints, working size, guided window, and each one's tracked-frame stage p50s),
 the governor chooses the tracked frame's rung instead (:class:`RungLadder`): the most accurate rung
-(stream recall, then cheapest) whose tail prediction (the rung's measured stages times the tracked
+(stream recall, then tracked share, then cheapest) whose tail prediction (the rung's measured stages times the tracked
 frames' own measured/predicted ratios, times their tail factor) fits ``target_fraction * budget``,
 with the same hysteresis as the settings (down at once, up only after ``min_frames`` frames and
 under ``recover_fraction * budget``). The setting is then held on tracked frames (the one the
@@ -205,7 +205,7 @@ def tail_of(frame_ratios, quantile: float) -> float:
 
 class RungLadder:
     """The calibrated tracking rungs a tracked frame may run (``device.tracking_rungs``), most
-    accurate first (stream recall, then predicted cost), each one's stages (``COST_STAGES``: its
+    accurate first (stream recall, then tracked share, then predicted cost), each one's stages (``COST_STAGES``: its
     measured features, the device's clustering, its guided matching and PnP p50s). A rung's 0 is
     the frame's setting; a rung larger than the setting is capped to it (features scaled by pixels)."""
 
@@ -217,7 +217,9 @@ class RungLadder:
         self.full_size = int(limits.resize_max)  # the size a rung's 0 was calibrated at (the profile's)
         self.clustering_ms = float(device.clustering_ms)
         cost = [r.features_ms + self.clustering_ms + r.matching_ms + r.pnp_ms for r in kept]
-        order = sorted(range(len(kept)), key=lambda i: (-kept[i].recall, cost[i]))
+        # a failed tracked frame relocalizes (the network, the full features again, another search):
+        # at equal recall, the rung that kept more frames tracked has the better worst frame
+        order = sorted(range(len(kept)), key=lambda i: (-kept[i].recall, -kept[i].tracked_share, cost[i]))
         self.rungs = [kept[i] for i in order]
         stream = profile.stream
         own = (int(stream.max_keypoints), int(stream.resize_max), float(stream.search_radius_px))

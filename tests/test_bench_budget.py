@@ -202,3 +202,37 @@ def test_budget_report_and_plot(templering, tmp_path, capsys):
         assert "matplotlib is not installed" in report["plot"]
     else:
         assert (tmp_path / "budget.png").stat().st_size > 0
+
+
+def test_budget_stream_with_a_device_model_reports_tracked_frames_and_rungs(templering, tmp_path, capsys):
+    """``budget --stream --device``: every run a tracker; the governed one plans with the device file
+    given, its tracked frames at the rungs it holds; recall at more thresholds; bad shares refused."""
+    root, map_dir = templering
+    out = tmp_path / "stream.json"
+    argv = ["budget", *dataset_args(root, map_dir), "--threshold", "0.002", "--recall-at", "0.004", "--frames", "22"]
+    argv += ["--stream", "--device", "x86-2core", "--fractions", "0.5", "--plot", str(tmp_path / "b.png"), "--out", str(out)]
+    assert bench_main(argv) == 0
+    report = json.loads(out.read_text())
+    assert report["mode"] == "stream" and report["device"] == "x86-2core"
+    runs = {r["run"]: r for r in report["runs"]}
+    assert set(runs) == {"unconstrained", "50% of p50"}
+    governed = runs["50% of p50"]
+    assert set(governed["recall_at"]) == {"0.002", "0.004"} and governed["recall_at"]["0.002"] == governed["recall"]
+    frames = report["per_frame"]["50% of p50"]
+    tracked = [row for row in frames if row[3]]
+    assert governed["tracked_share"] == pytest.approx(len(tracked) / len(frames), abs=1e-4)
+    # a frame that began tracked names the calibrated rung it ran (the shipped model has them; one
+    # that then relocalized too), a frame that ran the hierarchy from the start none
+    shipped = load_device("x86-2core").tracking_rungs
+    rungs = {(r.max_keypoints, r.resize_max, r.search_radius_px) for r in shipped}
+    began_tracked = [row for row in frames if row[4] is not None]
+    assert all(row[4] is not None for row in tracked) and all(tuple(row[4]) in rungs for row in began_tracked)
+    assert sum(governed["tracking_rungs_used"].values()) == len(began_tracked) >= len(tracked)
+    assert runs["unconstrained"]["tracking_rungs_used"] == {} and runs["unconstrained"]["over_budget_fraction"] is None
+    over = sum(row[0] > row[1] for row in frames) / len(frames)
+    assert governed["over_budget_fraction"] == pytest.approx(over, abs=1e-4)
+    capsys.readouterr()
+    assert bench_main(argv[:-2] + ["--budgets", "50"]) != 0
+    assert "--budgets and --fractions exclude each other" in capsys.readouterr().err
+    assert bench_main([a if a != "0.5" else "-1" for a in argv]) != 0
+    assert "--fractions must be > 0" in capsys.readouterr().err

@@ -132,6 +132,15 @@ def test_rungs_outside_the_profile_are_not_candidates():
     profile = load_profile("default").replace(governor={"enabled": True}, features={"resize_max": 400, "max_keypoints": 1000})
     g = Governor(dataclasses.replace(profile, device=table), clock=Clock())
     assert [(r.max_keypoints, r.resize_max) for r in g.ladder.rungs] == [(0, 0), (0, 400), (500, 320)]
+    # at equal recall: the rung that kept more frames tracked first (a failed one relocalizes), then the cheaper
+    tied = [dataclasses.replace(r, recall=1.0, tracked_share=share) for r, share in zip(rungs(), (0.8, 0.9, 0.8, 0.8))]
+    g = Governor(
+        dataclasses.replace(
+            load_profile("default").replace(governor={"enabled": True}), device=dataclasses.replace(table, tracking_rungs=tied)
+        ),
+        clock=Clock(),
+    )
+    assert [(r.max_keypoints, r.resize_max) for r in g.ladder.rungs] == [(0, 480), (500, 320), (0, 400), (0, 0)]
 
 
 # --- end to end: the localizer extracts at the rung, the tracker matches in its window ---------------

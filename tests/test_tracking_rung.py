@@ -111,8 +111,11 @@ def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_fi
     path = tmp_path / "board.yaml"
     write_device_file(path, table)  # checks the load-back itself
     assert load_device(path).tracking_rungs == rungs
-    # a device file written before the tracking rungs (the shipped x86-2core has none) still loads
-    assert load_device("x86-2core").tracking_rungs == []
+    # a device file written before the tracking rungs (no tracking_rungs key) still loads
+    older = tmp_path / "older.yaml"
+    older.write_text(path.read_text().split("tracking_rungs:")[0])
+    assert load_device(older).tracking_rungs == [] and load_device(older).settings == table.settings
+    assert load_device("x86-2core").tracking_rungs  # the shipped model has them (calibrated on tum_rpy)
     path.write_text(path.read_text().replace("tracked_share: ", "tracked_share: 7", 1))
     with pytest.raises(ProfileError, match=r"tracking_rungs\[0\]\.recall and tracked_share"):
         load_device(path)

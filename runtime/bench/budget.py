@@ -5,9 +5,12 @@
   the network's time.
 * ``calibrate``: the operator's ``hierloc calibrate`` (:mod:`hierloc.calibrate`), also here.
 * ``budget``: the governor holding budgets (default: the unconstrained p50 and 75 % and 50 % of
-  it, from a pilot pass), all budgets and the unconstrained run interleaved frame by frame; per
-  budget the share of frames over it after a warm-up, the recall and median error kept, the
-  settings chosen over time, and a PNG plot when matplotlib is installed.
+  it, from a pilot pass; ``--fractions``: other shares), all budgets and the unconstrained run
+  interleaved frame by frame; per budget the share of frames over it after a warm-up, the recall
+  (``--recall-at``: at more thresholds) and median error kept, the settings chosen over time, and a
+  PNG plot when matplotlib is installed. ``--stream``: every run tracks the queries as a camera
+  stream (tracked frames apart in the report, and the tracking rungs the governor chose);
+  ``--device``: the device cost model the governed runs plan with.
 
 Every report starts with the machine description and the load average (the machine is shared).
 """
@@ -43,7 +46,21 @@ def add_parsers(verbs) -> None:
     p.add_argument(
         "--budgets", type=float, nargs="+", default=None, help="budgets in ms (default: the unconstrained p50, 75 %% and 50 %% of it)"
     )
+    p.add_argument(
+        "--fractions",
+        type=float,
+        nargs="+",
+        default=None,
+        help="budgets as shares of the unconstrained run's p50 (default: 1 0.75 0.5)",
+    )
     p.add_argument("--frames", type=int, default=0, help="frames (the query list cycled to reach it; 0: the list once)")
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help="every run tracks the queries as one camera's stream (hierloc.tracking; the order given, stamped as replay --stream)",
+    )
+    p.add_argument("--device", default=None, help="device cost model the governed runs plan with (default: the profile's governor.device)")
+    p.add_argument("--recall-at", type=float, nargs="+", default=None, help="also the recall at these thresholds (map units)")
     p.add_argument("--plot", default=None, help="PNG path (default: beside --out, or budget.png)")
     p.add_argument("--out", default=None)
     p.set_defaults(func=cmd_budget)
@@ -116,82 +133,101 @@ def cmd_concurrency(args) -> int:
 
 
 # --- budget --------------------------------------------------------------------------------
+def _budget_runner(localizer, stream: bool):
+    """``localize(image, camera, f, name)`` of one run: the localizer alone, or a stream's tracker
+    around it (the queries as a camera's frames, stamped as ``replay --stream`` stamps them)."""
+    if not stream:
+        return localizer, lambda image, camera, f, name: localizer.localize(image, camera)
+    from ..tracking import Tracker, stream_stamp
+
+    tracker = Tracker(localizer)
+    interval = float(localizer.profile.stream.frame_interval_s)
+    return tracker, lambda image, camera, f, name: tracker.localize(image, camera, stamp=stream_stamp(name, f, interval))
+
+
+def _budget_record(result, localizer, error, budget) -> dict:
+    governor = localizer.governor
+    rung = governor.tracking_rung if governor is not None else None
+    return {
+        "total": result.timings["total"],
+        "error": error,
+        "setting": result.setting,
+        "reason": result.reason,
+        "budget": budget,
+        "tracked": result.prior_used == "tracking",
+        "rung": None if rung is None else [rung.max_keypoints, rung.resize_max, rung.search_radius_px],
+    }
+
+
+def _check_budget_arguments(args) -> tuple:
+    """(shares, fixed budgets): ``--fractions`` and ``--budgets`` exclude each other; each > 0."""
+    if args.budgets and args.fractions:
+        raise ValueError("--budgets and --fractions exclude each other (fixed ms, or shares of the unconstrained p50)")
+    for flag, values in (("--budgets", args.budgets), ("--fractions", args.fractions), ("--recall-at", args.recall_at)):
+        if values and not all(np.isfinite(v) and v > 0 for v in values):
+            raise ValueError(f"{flag} must be > 0, got {values}")
+    if args.budgets:
+        return None, list(args.budgets)
+    return tuple(args.fractions or (1.0, 0.75, 0.5)), None
+
+
 def cmd_budget(args) -> int:
     from ..geometry import pose_error
+    from ..governor import budget_profile
     from ..localizer import Localizer
+    from ..threads import configure_threads
 
+    fractions, budgets = _check_budget_arguments(args)
     profile, built, queries, gt, images = load_inputs(args)
-    profile = profile.replace(governor={"enabled": False})
+    profile = budget_profile(profile.replace(governor={"enabled": False}), None, args.device)
+    if args.stream:
+        configure_threads(profile, stream=True)  # the policy of a process that tracks a stream, once
     sequence = list(queries)
     if args.frames:
         sequence = [queries[i % len(queries)] for i in range(args.frames)]
     free = Localizer(built, profile)
     if free.prior_source is None:
         raise ValueError("budget needs the retrieval prior (a map with keyframe descriptors and a model)")
+    free_runner, free_localize = _budget_runner(free, args.stream)
     # Default budgets: shares of the unconstrained p50 *now* (the median of its last RUNNING frames,
     # interleaved with the governed runs, seeded by a pilot), so that a shared machine's load
     # swings move the budget and the pipeline alike; --budgets: fixed milliseconds.
-    fractions = None if args.budgets else (1.0, 0.75, 0.5)
-    pilot = [free.localize(images[n], c).timings["total"] for n, c in sequence[: WARM_UP_FRAMES + 5]]
+    pilot = [free_localize(images[n], c, f, n).timings["total"] for f, (n, c) in enumerate(sequence[: WARM_UP_FRAMES + 5])]
+    if args.stream:
+        free_runner.reset()  # the measured stream starts at its first frame, as the governed ones
     pilot_p50 = float(np.median(pilot[5:]))
-    budgets = list(args.budgets) if args.budgets else [round(f * pilot_p50, 1) for f in fractions]
+    budgets = budgets or [round(f * pilot_p50, 1) for f in fractions]
     recent = list(pilot[-RUNNING:])
-    runs = [("unconstrained", None, free)]
+    runs = [("unconstrained", None, free, free_runner, free_localize)]
     for i, b in enumerate(budgets):
         governed = Localizer(built, profile.replace(governor={"enabled": True, "frame_budget_ms": float(b)}))
-        runs.append((f"{fractions[i]:.0%} of p50" if fractions else f"{b:g} ms", i, governed))
-    records = {label: [] for label, _, _ in runs}
+        runs.append((f"{fractions[i]:.0%} of p50" if fractions else f"{b:g} ms", i, governed, *_budget_runner(governed, args.stream)))
+    records = {run[0]: [] for run in runs}
     started = time.perf_counter()
     for f, (qname, camera) in enumerate(sequence):
         now_p50 = float(np.median(recent))
         for k in range(len(runs)):
-            label, index, localizer = runs[(f + k) % len(runs)]
+            label, index, localizer, _, localize = runs[(f + k) % len(runs)]
             budget = None
             if index is not None:
                 budget = fractions[index] * now_p50 if fractions else budgets[index]
                 localizer.governor.budget_ms = budget
-            result = localizer.localize(images[qname], camera)
+            result = localize(images[qname], camera, f, qname)
             error = pose_error(result.world_from_camera, gt[qname])[0] if result.success and qname in gt else None
-            records[label].append(
-                {"total": result.timings["total"], "error": error, "setting": result.setting, "reason": result.reason, "budget": budget}
-            )
+            records[label].append(_budget_record(result, localizer, error, budget))
             if index is None:
                 recent = (recent + [result.timings["total"]])[-RUNNING:]
         if (f + 1) % 20 == 0:
             print(f"budget: frame {f + 1}/{len(sequence)} ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
-    threshold = float(args.threshold)
-    summary = []
-    free_recall = None
-    for label, budget, localizer in runs:
-        rows = records[label]
-        after = rows[WARM_UP_FRAMES:] if len(rows) > WARM_UP_FRAMES else rows
-        errors = [r["error"] for r in rows if r["error"] is not None]
-        recall = sum(e <= threshold for e in errors) / len(rows)
-        if budget is None:
-            free_recall = recall
-        knobs = [tuple(r["setting"].values()) for r in rows]
-        budget = None if budget is None else float(np.median([r["budget"] for r in rows]))
-        entry = {
-            "run": label,
-            "budget_ms_median": budget,
-            "frames": len(rows),
-            "total_ms_p50": percentile([r["total"] for r in rows]),
-            "total_ms_p95": percentile([r["total"] for r in rows], 95),
-            "over_budget_fraction_after_warm_up": (round(sum(r["total"] > r["budget"] for r in after) / len(after), 4) if budget else None),
-            "recall": round(recall, 4),
-            "recall_kept": round(recall / free_recall, 3) if free_recall else None,
-            "median_error": percentile(errors),
-            "deadline_stops": sum("deadline" in r["reason"] for r in rows),
-            "setting_changes": int(sum(a != b for a, b in itertools.pairwise(knobs))),
-            "settings_used": {str(list(k)): knobs.count(k) for k in sorted(set(knobs))},
-        }
-        summary.append(entry)
-    for _, _, localizer in runs:
-        localizer.close()
+    for run in runs:
+        run[3].close()
+    thresholds = [float(args.threshold), *(args.recall_at or [])]
     report = {
         **report_header(),
         "map": args.map,
-        "threshold": threshold,
+        "mode": "stream" if args.stream else "per_frame",
+        "device": profile.governor.device or None,
+        "threshold": float(args.threshold),
         "warm_up_frames": WARM_UP_FRAMES,
         "pilot_unconstrained_p50_ms": pilot_p50,
         "budgets": (
@@ -199,16 +235,58 @@ def cmd_budget(args) -> int:
             if fractions
             else f"fixed {budgets} ms"
         ),
-        "runs": summary,
+        "runs": [_budget_summary(label, records[label], thresholds, records["unconstrained"]) for label, *_ in runs],
         "setting_keys": list(next(iter(records.values()))[0]["setting"].keys()),
         "per_frame": {
-            label: [[round(r["total"], 2), r["budget"] and round(r["budget"], 2), list(r["setting"].values())] for r in rows]
+            label: [
+                [round(r["total"], 2), r["budget"] and round(r["budget"], 2), list(r["setting"].values()), r["tracked"], r["rung"]]
+                for r in rows
+            ]
             for label, rows in records.items()
         },
     }
     plot = args.plot or (str(Path(args.out).with_suffix(".png")) if args.out else "budget.png")
-    report["plot"] = _plot(records, runs, plot)
+    report["plot"] = _plot(records, [run[:3] for run in runs], plot)
     return emit_report(report, args.out)
+
+
+def _budget_summary(label: str, rows: list, thresholds: list, free_rows: list) -> dict:
+    """One run's line of the budget report: frame time, the share over its budget (after the
+    warm-up, and of every frame; a stream's tracked and other frames apart), recall at each
+    threshold and kept against the unconstrained run, the settings and tracking rungs used."""
+
+    def recall(of, threshold):
+        return sum(r["error"] is not None and r["error"] <= threshold for r in of) / len(of) if of else 0.0
+
+    def over(of):
+        return round(sum(r["total"] > r["budget"] for r in of) / len(of), 4) if of else None
+
+    after = rows[WARM_UP_FRAMES:] if len(rows) > WARM_UP_FRAMES else rows
+    governed = rows[0]["budget"] is not None
+    errors = [r["error"] for r in rows if r["error"] is not None]
+    knobs = [tuple(r["setting"].values()) for r in rows]
+    rungs = [tuple(r["rung"]) for r in rows if r["rung"] is not None]
+    free_recall = recall(free_rows, thresholds[0])
+    return {
+        "run": label,
+        "budget_ms_median": float(np.median([r["budget"] for r in rows])) if governed else None,
+        "frames": len(rows),
+        "total_ms_p50": percentile([r["total"] for r in rows]),
+        "total_ms_p95": percentile([r["total"] for r in rows], 95),
+        "over_budget_fraction_after_warm_up": over(after) if governed else None,
+        "over_budget_fraction": over(rows) if governed else None,
+        "over_budget_fraction_tracked": over([r for r in rows if r["tracked"]]) if governed else None,
+        "over_budget_fraction_not_tracked": over([r for r in rows if not r["tracked"]]) if governed else None,
+        "tracked_share": round(sum(r["tracked"] for r in rows) / len(rows), 4),
+        "recall": round(recall(rows, thresholds[0]), 4),
+        "recall_at": {f"{t:g}": round(recall(rows, t), 4) for t in thresholds},
+        "recall_kept": round(recall(rows, thresholds[0]) / free_recall, 3) if free_recall else None,
+        "median_error": percentile(errors),
+        "deadline_stops": sum("deadline" in r["reason"] for r in rows),
+        "setting_changes": int(sum(a != b for a, b in itertools.pairwise(knobs))),
+        "settings_used": {str(list(k)): knobs.count(k) for k in sorted(set(knobs))},
+        "tracking_rungs_used": {str(list(k)): rungs.count(k) for k in sorted(set(rungs))},
+    }
 
 
 def _plot(records, runs, path: str) -> str:
