@@ -45,8 +45,10 @@ DEFAULT_GRID = (
 )
 
 #: The stream's tracking rungs measured (stream.max_keypoints, stream.resize_max, stream.search_radius_px; 0: the
-#: profile's): the profile's own, then smaller working sizes (SIFT's cost follows its pixels, hardly its keypoints).
-DEFAULT_TRACKING_RUNGS = ((0, 0, 0.0), (0, 480, 0.0), (0, 400, 0.0), (0, 480, 16.0))
+#: profile's): the profile's own, then smaller working sizes (SIFT's cost follows its pixels, hardly its keypoints),
+#: down to 240 px: a budget of half the free stream's p50 needs the tracked frame's features at about a third of
+#: the 480 px rung's (tum_rpy, loaded: the 400 px rung alone was over it).
+DEFAULT_TRACKING_RUNGS = ((0, 0, 0.0), (0, 480, 0.0), (0, 400, 0.0), (0, 480, 16.0), (0, 320, 0.0), (0, 240, 0.0))
 
 #: column of each Trial field in the calibration log
 TRIAL = {name: i for i, name in enumerate(Trial._fields)}

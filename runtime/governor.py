@@ -205,27 +205,32 @@ def tail_of(frame_ratios, quantile: float) -> float:
 
 class RungLadder:
     """The calibrated tracking rungs a tracked frame may run (``device.tracking_rungs``), most
-    accurate first (stream recall, then tracked share, then predicted cost), each one's stages (``COST_STAGES``: its
-    measured features, the device's clustering, its guided matching and PnP p50s). A rung's 0 is
-    the frame's setting; a rung larger than the setting is capped to it (features scaled by pixels)."""
+    accurate first (stream recall, then tracked share, then predicted cost), each one's stages
+    (``COST_STAGES``: its measured features, the device's clustering, its guided matching and PnP
+    p50s). A rung's 0 is the profile's own (``features.max_keypoints`` / ``resize_max``, as
+    ``hierloc calibrate`` measured it): a rung is its own size, not capped by the frame's setting
+    (the setting of the frames with the network shrinks when the network is slow; a tracked frame
+    has none). Rungs beyond the profile's limits are not candidates."""
 
     def __init__(self, rungs, device: DeviceConfig, profile: Profile):
         limits = profile.features
         kept = [r for r in rungs if r.max_keypoints <= limits.max_keypoints and r.resize_max <= limits.resize_max]
         if limits.kind == "xfeat":  # fixed-size graphs: only rungs at the profile's size
             kept = [r for r in kept if r.resize_max in (0, limits.resize_max)]
-        self.full_size = int(limits.resize_max)  # the size a rung's 0 was calibrated at (the profile's)
-        self.clustering_ms = float(device.clustering_ms)
-        cost = [r.features_ms + self.clustering_ms + r.matching_ms + r.pnp_ms for r in kept]
+        full_size = int(limits.resize_max)
+        clustering = float(device.clustering_ms)
+        stages = [[r.features_ms, clustering, r.matching_ms, r.pnp_ms] for r in kept]
         # a failed tracked frame relocalizes (the network, the full features again, another search):
         # at equal recall, the rung that kept more frames tracked has the better worst frame
-        order = sorted(range(len(kept)), key=lambda i: (-kept[i].recall, -kept[i].tracked_share, cost[i]))
+        order = sorted(range(len(kept)), key=lambda i: (-kept[i].recall, -kept[i].tracked_share, sum(stages[i])))
         self.rungs = [kept[i] for i in order]
+        #: rungs x ``COST_STAGES`` (ms, before online correction)
+        self.stages = np.array([stages[i] for i in order], dtype=np.float64).reshape(len(order), len(COST_STAGES))
         stream = profile.stream
         own = (int(stream.max_keypoints), int(stream.resize_max), float(stream.search_radius_px))
 
         def distance(r):  # the profile's own rung, else the nearest working size
-            size, own_size = r.resize_max or self.full_size, own[1] or self.full_size
+            size, own_size = r.resize_max or full_size, own[1] or full_size
             return (r.max_keypoints, r.resize_max, r.search_radius_px) != own, abs(np.log(size / own_size))
 
         self.index = int(min(range(len(self.rungs)), key=lambda i: distance(self.rungs[i]))) if self.rungs else 0
@@ -238,15 +243,6 @@ class RungLadder:
     @property
     def rung(self):
         return self.rungs[self.index]
-
-    def stages_ms(self, setting: GovernorSetting) -> np.ndarray:
-        """rungs x ``COST_STAGES`` of a tracked frame at ``setting`` (before online correction)."""
-        rows = []
-        for r in self.rungs:
-            calibrated = r.resize_max or self.full_size
-            size = min(calibrated, setting.resize_max)
-            rows.append([r.features_ms * (size / calibrated) ** 2, self.clustering_ms, r.matching_ms, r.pnp_ms])
-        return np.array(rows, dtype=np.float64)
 
 
 class Governor:
@@ -296,6 +292,7 @@ class Governor:
         #: whether the overlap twins may be chosen (a stream's tracker turns them off: its tracked
         #: frames skip the network, so the previous frame's prior would be several frames old)
         self.allow_overlap = True
+        self._overlap = np.array([s.prior_overlap for s in self.settings], dtype=bool)
         self._stage_model = np.array([self.model.stages_ms(s) for s in self.settings])  # settings x stages
         self.index = self._start_index(profile)
         self._ratios = [deque(maxlen=config.window) for _ in COST_STAGES]
@@ -347,10 +344,10 @@ class Governor:
         return self.ladder.rung if self.tracking and len(self.ladder) else None
 
     def predicted_rung_ms(self) -> np.ndarray:
-        """Predicted tracked-frame time (tail) of every calibrated rung at the current setting."""
+        """Predicted tracked-frame time (tail) of every calibrated rung, in ``ladder.rungs`` order."""
         ratios, frame_ratios = self._paths[True][1:]
         stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
-        return (self.ladder.stages_ms(self.setting) * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
+        return (self.ladder.stages * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
 
     def predicted_ms(self) -> np.ndarray:
         """Predicted frame time (tail) of every candidate, in ``self.settings`` order."""
@@ -372,8 +369,8 @@ class Governor:
 
     def _decide(self) -> None:
         predicted = self.predicted_ms()
-        if not self.allow_overlap:
-            predicted[self.num_regular :] = np.inf
+        if not self.allow_overlap:  # the twins, and the calibrated settings with the prior overlap too
+            predicted[self._overlap] = np.inf
         new, decision = step(predicted, self.index, self._frames_at_setting, self.config, self.budget_ms)
         if decision:
             self.index = new
@@ -387,7 +384,7 @@ class Governor:
             ladder.index = new
             ladder.frames_at = 0
             ladder.changes += 1
-        self._observed_model = ladder.stages_ms(self.setting)[ladder.index]
+        self._observed_model = ladder.stages[ladder.index]
 
     # --- within a frame --------------------------------------------------------------------
     def elapsed_ms(self) -> float:

@@ -117,7 +117,9 @@ class Front:
     prior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     places: list = field(default_factory=list)
     camera: object = None  # the query camera (a relocalization after the tracking rung extracts again)
-    reduced: bool = False  # features extracted at the stream's tracking rung (fewer keypoints / a smaller size)
+    # features extracted at the stream's tracking rung, not the setting's (fewer keypoints, another size):
+    # a relocalization of the frame extracts the setting's
+    reduced: bool = False
 
 
 class Localizer:
@@ -270,9 +272,16 @@ class Localizer:
 
     def tracking_knobs(self, knobs: Knobs, rung=None) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
-        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``), or by the governor's
-        calibrated ``rung`` (a :class:`~hierloc.config.TrackingRung`) when it chose one."""
-        stream = self.profile.stream if rung is None else rung
+        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``), or the governor's
+        calibrated ``rung`` (a :class:`~hierloc.config.TrackingRung`) when it chose one: its own
+        keypoints and size (0: the profile's, as calibrated), whatever the frame's setting."""
+        if rung is not None:
+            features = self.profile.features
+            keypoints, size = rung.max_keypoints or features.max_keypoints, rung.resize_max or features.resize_max
+            if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):
+                return knobs
+            return replace(knobs, max_keypoints=int(keypoints), resize_max=int(size))
+        stream = self.profile.stream
         keypoints = min(knobs.max_keypoints, stream.max_keypoints or knobs.max_keypoints)
         size = min(knobs.resize_max, stream.resize_max or knobs.resize_max)
         if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):

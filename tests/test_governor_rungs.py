@@ -214,3 +214,36 @@ def test_at_most_one_full_place_search_after_a_failed_guided_pass_unless_the_bud
     assert counts[1e-3] == (1, 1, 1, "tracking")
     # with room: the relocalization's search too, its prior now the profile's (here: every keyframe)
     assert counts[1e5] == (2, 1, 2, "all")
+
+
+def test_a_rung_is_its_own_size_whatever_the_setting_and_a_stream_never_takes_an_overlap_setting(synthetic):
+    """A tight budget pushes the setting of the frames that run the hierarchy down (here to 320 px);
+    the tracked frame's rung is extracted at its own size (400 px, keypoints 0: the profile's), and
+    a relocalization of it extracts the setting's. A stream's governor takes no prior-overlap setting,
+    calibrated ones included (the tracked frames skip the network: the previous prior is stale)."""
+    from hierloc.features import make_extractor
+    from hierloc.localizer import Localizer
+    from hierloc.tracking import Tracker
+
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    table = dataclasses.replace(device(), tracking_rungs=rungs())
+    overlap = dataclasses.replace(table.settings[2], prior_overlap=True, recall=0.99)  # a calibrated overlap setting
+    table = dataclasses.replace(table, settings=[*table.settings, overlap])
+    profile = load_profile("default").replace(
+        localizer={"prior": "all"}, governor={"enabled": True, "frame_budget_ms": 28.0}, stream={"retrieval_every": 0}
+    )
+    localizer = Localizer(map, dataclasses.replace(profile, device=table), extractor=Counting(make_extractor(profile.features)))
+    tracker = Tracker(localizer)
+    governor = localizer.governor
+    for _ in range(3):
+        GovernedBudget(governor)  # 25.2 ms: the 320 px setting (21.7), not its overlap twin (recall 0.99)
+        assert not governor.setting.prior_overlap and governor.setting.resize_max == 320
+    tracker.set_initial_pose(truth, stamp=0.0)
+    result = tracker.localize(image, camera, stamp=0.1)
+    assert result.prior_used == "tracking" and result.success, result.reason
+    assert localizer.extractor.calls == [{"resize_max": 400, "max_keypoints": 2000}]  # the 400 px rung (23.5 ms), above the setting
+    front = localizer.front(image, camera, tracking=True)
+    localizer.reprior(front)
+    assert localizer.extractor.calls[-1] == {"resize_max": 320, "max_keypoints": 1000}  # a relocalization: the setting's
+    tracker.close()
