@@ -3,7 +3,7 @@
 * ``concurrency``: SIFT then the network (one after the other) vs the network in a thread beside
   SIFT, for several thread splits, interleaved frame by frame; the latency saved as a share of
   the network's time.
-* ``calibrate``: the operator's ``hierloc calibrate`` (:mod:`hierloc.calibrate`), also here.
+* ``calibrate``: the operator's ``hierloc calibrate`` (:mod:`hierloc.tools.calibrate`), also here.
 * ``budget``: the governor holding budgets (default: the unconstrained p50 and 75 % and 50 % of
   it, from a pilot pass; ``--fractions``: other shares), all budgets and the unconstrained run
   interleaved frame by frame; per budget the share of frames over it after a warm-up, the recall
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import calibrate
-from ..calibrate import data_arguments, emit_report, load_inputs, percentile, report_header
+from ..tools import calibrate
+from ..tools.calibrate import data_arguments, emit_report, load_inputs, percentile, report_header
 
 WARM_UP_FRAMES = 20
 RUNNING = 21  # frames of the unconstrained run whose median sets the default (relative) budgets
@@ -57,7 +57,7 @@ def add_parsers(verbs) -> None:
     p.add_argument(
         "--stream",
         action="store_true",
-        help="every run tracks the queries as one camera's stream (hierloc.tracking; the order given, stamped as replay --stream)",
+        help="every run tracks the queries as one camera's stream (hierloc.stream.tracking; the order given, stamped as replay --stream)",
     )
     p.add_argument("--device", default=None, help="device cost model the governed runs plan with (default: the profile's governor.device)")
     p.add_argument("--recall-at", type=float, nargs="+", default=None, help="also the recall at these thresholds (map units)")
@@ -71,7 +71,7 @@ def cmd_concurrency(args) -> int:
     import cv2
 
     from ..features import make_extractor
-    from ..retrieval import RetrievalPrior
+    from ..localize.retrieval import RetrievalPrior
 
     profile, built, queries, _, images = load_inputs(args)
     names = [n for n, _ in queries][: args.frames or None]
@@ -138,7 +138,7 @@ def _budget_runner(localizer, stream: bool):
     around it (the queries as a camera's frames, stamped as ``replay --stream`` stamps them)."""
     if not stream:
         return localizer, lambda image, camera, f, name: localizer.localize(image, camera)
-    from ..tracking import Tracker, stream_stamp
+    from ..stream.tracking import Tracker, stream_stamp
 
     tracker = Tracker(localizer)
     interval = float(localizer.profile.stream.frame_interval_s)
@@ -173,8 +173,8 @@ def _check_budget_arguments(args) -> tuple:
 
 def cmd_budget(args) -> int:
     from ..geometry import pose_error
-    from ..governor import budget_profile
-    from ..localizer import Localizer
+    from ..localize.governor import budget_profile
+    from ..localize.localizer import Localizer
     from ..threads import configure_threads
 
     fractions, budgets = _check_budget_arguments(args)
