@@ -32,7 +32,7 @@ from ..geometry import Camera
 from ..images import read_image
 from .keyframes import KeyframeSelector
 from ..log import Progress, get_logger
-from ..localize.records import frame_record, with_truth
+from ..stream.sequence import PoseLog, run_frame
 from ..threads import configure_threads
 
 log = get_logger("recording")
@@ -273,47 +273,39 @@ def replay_bag(
         from ..stream.tracking import Tracker
 
         localizer = Tracker(localizer)
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
     writer = (
         PoseBagWriter(out_bag, frame_id=(truth_source.world_frame if truth_source else "") or "map", tf=out_bag_tf) if out_bag else None
     )
-    records, localized = [], 0
+    localized = 0
     total = bag_message_count(bag, image_topic)
     bar = Progress(total, "replay", progress)
     try:
-        with open(out_path, "w") as handle:
+        with PoseLog(out_path) as poses:
             for frame in bag_frames:
                 truth, truth_why = (None, "")
                 if truth_source is not None:
                     truth, truth_why = truth_source.world_from_camera(frame.stamp_ns)
-                started = time.time()
-                result = None
                 if frame.image is None:
-                    record = frame_record(localizer, frame.index, frame.name, started, reason=f"bad input: {frame.problem}")
+                    load, problem = None, f"bad input: {frame.problem}"
                 elif prior == "oracle" and truth is None:
-                    record = frame_record(
-                        localizer, frame.index, frame.name, started, reason=f"no ground truth for the oracle prior: {truth_why}"
-                    )
+                    load, problem = None, f"no ground truth for the oracle prior: {truth_why}"
                 else:
-                    prior_frames = oracle_prior_frames(map, truth, num_prior) if prior == "oracle" else None
-                    if stream:  # the header stamp is the stream's clock
-                        result = localizer.localize(frame.image, frame.camera, prior_frames=prior_frames, stamp=frame.stamp)
-                    else:
-                        result = localizer.localize(frame.image, frame.camera, prior_frames=prior_frames)
-                    record = frame_record(localizer, frame.index, frame.name, started, result)
-                record["stamp"] = frame.stamp  # the header stamp, on failed frames too
-                if truth_source is not None:
-                    with_truth(record, truth)
-                handle.write(json.dumps(record) + "\n")
-                handle.flush()
+                    load, problem = (lambda image=frame.image: image), ""
+                prior_frames = oracle_prior_frames(map, truth, num_prior) if prior == "oracle" and truth is not None else None
+                if stream:  # the header stamp is the stream's clock
+                    localize = lambda image, f=frame, p=prior_frames: localizer.localize(image, f.camera, prior_frames=p, stamp=f.stamp)  # noqa: E731
+                else:
+                    localize = lambda image, f=frame, p=prior_frames: localizer.localize(image, f.camera, prior_frames=p)  # noqa: E731
+                record, result = run_frame(
+                    localizer, frame.index, frame.name, localize, load, truth, truth_source is not None, frame.stamp, problem
+                )  # the header stamp on every record, failed frames too
+                poses.write(record)
                 if writer is not None:
                     writer.write(record, frame.stamp_ns)
-                records.append(record)
                 localized += bool(record["success"])
                 last_ms = result.timings["total"] if result is not None else 0.0
-                bar.update(note=f"{len(records)}/{total} done, {localized} localized, last {last_ms:.0f} ms")
-            os.fsync(handle.fileno())
+                bar.update(note=f"{len(poses.records)}/{total} done, {localized} localized, last {last_ms:.0f} ms")
+            records = poses.records
     except BaseException:
         if writer is not None:
             writer.abort()

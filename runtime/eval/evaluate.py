@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -101,54 +100,50 @@ def _make_methods(ids, map, profile, explicit: bool):
 
 def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir: Path, resume: bool, progress: bool) -> dict:
     """Every method on every query, frame by frame; each record fsync'ed to
-    ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones)."""
+    ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones). A query whose image
+    cannot be read gets a failed record in every method (``bad input: ...``), and the run goes on."""
+    from contextlib import ExitStack
+
     from ..formats.inputs import inside_folder
     from ..images import read_image
-    from ..localize.records import frame_record, with_truth
-    from ..stream.replay import read_done
+    from ..stream.sequence import PoseLog, run_frame
     from ..stream.tracking import stream_stamp
     from .methods import METHODS
 
-    records, handles = {}, {}
     # What each method's records name as their profile and prior (schema-1 context).
     owners = {m: SimpleNamespace(profile=profile.replace(localizer={"prior": METHODS[m].prior})) for m in localizers}
-    out_dir.mkdir(parents=True, exist_ok=True)
     index_of = {n: i for i, (n, _) in enumerate(queries)}
-    try:
-        for method_id in localizers:
-            path = out_dir / method_id / "poses.jsonl"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            # each resumed record checked (schema 1, its pose and errors), naming the line (issue 23)
-            done = read_done(path, truth=True, required=("inliers", "places_found", "places_tried")) if resume else []
-            kept = [r for r in done if r["name"] in index_of]
-            records[method_id] = {r["name"]: r for r in kept}
-            handles[method_id] = open(path, "a" if resume else "w")
-        todo = sum(1 for m in localizers for n, _ in queries if n not in records[m])
+    with ExitStack() as stack:
+        # each resumed record checked (schema 1, its pose and errors), naming the line (issue 23)
+        logs = {
+            m: stack.enter_context(
+                PoseLog(out_dir / m / "poses.jsonl", resume, truth=True, required=("inliers", "places_found", "places_tried"))
+            )
+            for m in localizers
+        }
+        todo = sum(1 for m in localizers for n, _ in queries if n not in logs[m])
         bar = Progress(todo, "evaluate", enabled=progress, logger=log)
         for name_, camera in queries:
-            pending = [m for m in localizers if name_ not in records[m]]
+            pending = [m for m in localizers if name_ not in logs[m]]
             if not pending:
                 continue
-            image = read_image(inside_folder(images_dir, name_, "--images"), profile.features.max_image_pixels)
-            truth = gt[name_]
+            try:  # read once for every method
+                image, problem = read_image(inside_folder(images_dir, name_, "--images"), profile.features.max_image_pixels), ""
+            except ValueError as error:
+                image, problem = None, f"bad input: {error}"
+            truth, index = gt[name_], index_of[name_]
             for method_id in pending:
-                started = time.time()
                 if METHODS[method_id].stream:  # one camera's stream: the query's capture time
-                    stamp = stream_stamp(name_, index_of[name_], profile.stream.frame_interval_s)
-                    result = localizers[method_id](image, camera, truth, stamp=stamp)
+                    stamp = stream_stamp(name_, index, profile.stream.frame_interval_s)
+                    localize = lambda image, m=method_id, s=stamp: localizers[m](image, camera, truth, stamp=s)  # noqa: E731
                 else:
-                    result = localizers[method_id](image, camera, truth)
-                record = with_truth(frame_record(owners[method_id], index_of[name_], name_, started, result), truth)
-                handle = handles[method_id]
-                handle.write(json.dumps(record) + "\n")
-                handle.flush()
-                os.fsync(handle.fileno())
-                records[method_id][name_] = record
+                    localize = lambda image, m=method_id: localizers[m](image, camera, truth)  # noqa: E731
+                load = None if image is None else (lambda: image)
+                record, _ = run_frame(owners[method_id], index, name_, localize, load, truth, with_errors=True, problem=problem)
+                logs[method_id].write(record)
                 bar.update(1, f"{method_id} {name_}")
-    finally:
-        for handle in handles.values():
-            handle.close()
-    return records
+    kept = {m: {r["name"]: r for r in logs[m].records if r["name"] in index_of} for m in localizers}
+    return kept
 
 
 def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dict:

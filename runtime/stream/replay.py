@@ -22,9 +22,7 @@ and ``settings_over_time``.
 
 from __future__ import annotations
 
-import json
 import os
-import time
 from pathlib import Path
 
 from ..atomic import write_json_atomic
@@ -32,42 +30,15 @@ from ..config import Profile, load_profile
 from ..geometry import Camera
 from ..images import IMAGE_SUFFIXES, read_image
 from ..localize.governor import budget_profile
-from ..localize.records import frame_record, with_truth
 from ..log import Progress
 from ..threads import configure_threads
-from .outputs import repair_torn_tail
+from .sequence import PoseLog, run_frame
 
 
 def list_images(images_dir: Path) -> list[str]:
     """Image files under ``images_dir`` (recursive), as sorted relative paths."""
     names = [str(p.relative_to(images_dir)) for p in images_dir.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
     return sorted(names)
-
-
-def read_done(out_path: Path, truth: bool = False, required: tuple[str, ...] = ()) -> list[dict]:
-    """The records already in a poses.jsonl; a torn last line (a crash mid-write) is cut off.
-    Each must be a pose record (:func:`hierloc.formats.inputs.record_problem`; ``truth``: with its errors
-    when localized; ``required``: numeric keys it must have) and each name appear once: anything else is refused, naming the line."""
-    from ..formats.inputs import UniqueKeys, numbered_lines, record_problem
-
-    if not out_path.exists():
-        return []
-    repair_torn_tail(out_path)  # the service's repairer: cut, fsync'ed, logged
-    records = []
-    names = UniqueKeys("query name")
-    for number, line in numbered_lines(out_path, "pose record file"):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{out_path}:{number}: not a JSON line ({error}); remove it or run without --resume") from None
-        problem = record_problem(record, truth, required)
-        if problem:
-            raise ValueError(f"{out_path}:{number}: not a hierloc pose record ({problem}); remove it or run without --resume")
-        names.add(record["name"], f"{out_path}:{number}")
-        records.append(record)
-    return records
 
 
 def _kapture_records(path):
@@ -204,14 +175,12 @@ def replay(
         def localize(image, camera, prior_frames=None, index=0, name=""):
             return localizer.localize(image, camera, prior_frames=prior_frames)
 
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    records = read_done(out_path) if resume else []
-    done = {r["name"] for r in records}
-    todo = [(index, name, cam) for index, (name, cam) in enumerate(queries) if name not in done]
-    localized = sum(1 for r in records if r.get("success"))
-    total = len(records) + len(todo)
-    bar = Progress(len(todo), "replay", progress)
-    with open(out_path, "a" if resume else "w") as handle:
+    with PoseLog(out_path, resume) as log:
+        todo = [(index, name, cam) for index, (name, cam) in enumerate(queries) if name not in log]
+        localized = sum(1 for r in log.records if r.get("success"))
+        total = len(log.records) + len(todo)
+        bar = Progress(len(todo), "replay", progress)
+        max_pixels = localizer.profile.features.max_image_pixels
         for index, name, query_camera in todo:
             truth = gt.get(name) if gt is not None else None
             prior_frames = None
@@ -219,24 +188,20 @@ def replay(
                 if truth is None:
                     raise ValueError(f"oracle prior: no ground truth for query {name!r}")
                 prior_frames = oracle_prior_frames(map, truth, num_prior)
-            started = time.time()
-            try:
-                image = read_image(query_path(images_dir, name), localizer.profile.features.max_image_pixels)
-                result = localize(image, query_camera, prior_frames, index, name)
-            except ValueError as error:  # a missing, empty, corrupt or oversized image; wrong intrinsics
-                record = frame_record(localizer, index, name, started, reason=f"bad input: {error}")
-                result = None
-            else:
-                record = frame_record(localizer, index, name, started, result)
-            if gt is not None:  # a run without ground truth has no accuracy keys
-                with_truth(record, truth)
-            handle.write(json.dumps(record) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-            records.append(record)
+            record, result = run_frame(
+                localizer,
+                index,
+                name,
+                lambda image: localize(image, query_camera, prior_frames, index, name),
+                lambda: read_image(query_path(images_dir, name), max_pixels),
+                truth,
+                with_errors=gt is not None,  # a run without ground truth has no accuracy keys
+            )
+            log.write(record)
             localized += bool(record["success"])
             last_ms = result.timings["total"] if result is not None else 0.0
-            bar.update(note=f"{len(records)}/{total} done, {localized} localized, last {last_ms:.0f} ms")
+            bar.update(note=f"{len(log.records)}/{total} done, {localized} localized, last {last_ms:.0f} ms")
+        records = log.records
     report = build_report(records, with_ground_truth=gt is not None)
     governor = localizer.profile.governor
     report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))

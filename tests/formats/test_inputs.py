@@ -44,7 +44,7 @@ from hierloc.serve import service as service_module
 from hierloc.serve.service import Service
 from hierloc.serve.sources import CameraSource, SourceError, VideoFileSource, load_calibration
 from hierloc.stream.outputs import JsonlOutput, LatestOutput, OutputError, StdoutOutput, open_output
-from hierloc.stream.replay import read_done
+from hierloc.stream.sequence import read_done
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
 IDENTITY = "1 0 0 0 0 0 0"

@@ -14,7 +14,8 @@ from hierloc.geometry import invert_pose, pose_to_qt
 from hierloc.images import read_image
 from hierloc.map import Map
 from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
-from hierloc.stream.replay import query_path, read_done, replay
+from hierloc.stream.replay import query_path, replay
+from hierloc.stream.sequence import read_done
 
 REPORT_KEYS = {
     "queries",
