@@ -15,12 +15,14 @@ class Knobs:
     budget, places tried, the RANSAC cap, stream overlap. From the profile (:meth:`of_profile`),
     the governor's rung (:meth:`GovernorSetting.to_knobs`) or the caller; ``Result.setting``."""
 
-    num_prior_frames: int = 10
-    epsilon: float = 3.0
-    resize_max: int = 640
+    num_prior_frames: int = 10  # the paper's N
+    epsilon: float = 3.0  # the paper's ε
+    resize_max: int = 640  # query working resolution (longer side, px): what moves SIFT's cost
     max_keypoints: int = 2000
-    max_places: int = 0  # 0: all
-    pose_iterations: int = 10_000
+    max_places: int = 0  # places tried at most (0: all)
+    pose_iterations: int = 10_000  # RANSAC iteration cap
+    # Stream overlap: the network of frame k runs beside all of frame k (SIFT, matching, PnP) and
+    # frame k uses frame k-1's prior frames (the robot moved one frame since: measured in recall).
     prior_overlap: bool = False
 
     @classmethod
@@ -43,20 +45,12 @@ class Knobs:
 KNOB_FIELDS = tuple(f.name for f in dataclasses.fields(Knobs))
 
 
-@dataclass
-class GovernorSetting:
-    """One candidate setting of the governor (a rung): its :class:`Knobs` (the first seven
-    fields, flat as the device profiles write them) and what calibration measured for it."""
+@dataclass(frozen=True)
+class GovernorSetting(Knobs):
+    """One candidate setting of the governor (a rung): its :class:`Knobs` (inherited, so one record:
+    the first seven fields, flat as the device files write them) and what calibration measured for
+    it (frozen like the knobs: calibration makes a new one with ``dataclasses.replace``)."""
 
-    num_prior_frames: int = 10  # the paper's N
-    epsilon: float = 3.0  # the paper's ε
-    resize_max: int = 640  # query working resolution (longer side, px): what moves SIFT's cost
-    max_keypoints: int = 2000
-    max_places: int = 0  # places tried at most (0: all)
-    pose_iterations: int = 10_000  # RANSAC iteration cap
-    # Stream overlap: the network of frame k runs beside all of frame k (SIFT, matching, PnP) and
-    # frame k uses frame k-1's prior frames (the robot moved one frame since: measured in recall).
-    prior_overlap: bool = False
     # measured at calibration (hierloc calibrate), medians over the calibration frames
     recall: float = 0.0  # the governor's order: the most accurate setting that fits wins
     keypoints: float = 0.0

@@ -11,6 +11,7 @@ The data arguments and report helpers here are shared with ``hierloc-bench concu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -257,11 +258,14 @@ def cmd_calibrate(args) -> int:
         rows = frames[i]
         errors = [r[4] for r in rows if r[4] is not None]
         recall = sum(e <= threshold for e in errors) / len(rows) if rows else 0.0
-        s.recall = round(float(recall), 4)
-        s.keypoints = round(float(np.median([r[1] for r in rows])), 1)
-        s.working_mpixels = round(float(np.median([r[2] for r in rows])), 4)
-        s.places_tried = round(float(np.mean([r[3] for r in rows])), 3)
-        s.total_ms = round(float(np.median([r[0]["total"] for r in rows])), 3)
+        s = grid[i] = dataclasses.replace(  # a setting is a frozen record: the measured one replaces it
+            s,
+            recall=round(float(recall), 4),
+            keypoints=round(float(np.median([r[1] for r in rows])), 1),
+            working_mpixels=round(float(np.median([r[2] for r in rows])), 4),
+            places_tried=round(float(np.mean([r[3] for r in rows])), 3),
+            total_ms=round(float(np.median([r[0]["total"] for r in rows])), 3),
+        )
         per_setting.append(
             {
                 "knobs": s.to_knobs().as_dict(),
@@ -399,10 +403,13 @@ def _place_quantities(grid, frames, log) -> None:
         position += int(tried)
     for i, s in enumerate(grid):
         rows = log[rows_of[i]] if rows_of[i] and position == len(log) else np.zeros((0, len(Trial._fields)))
-        s.place_points = round(float(np.median(rows[:, TRIAL["points"]])), 1) if len(rows) else 0.0
-        s.matches = round(float(np.median(rows[:, TRIAL["matches"]])), 1) if len(rows) else 0.0
         posed = rows[rows[:, TRIAL["iterations"]] > 0] if len(rows) else rows
-        s.pose_iterations_run = round(float(np.median(posed[:, TRIAL["iterations"]])), 1) if len(posed) else 0.0
+        grid[i] = dataclasses.replace(
+            s,
+            place_points=round(float(np.median(rows[:, TRIAL["points"]])), 1) if len(rows) else 0.0,
+            matches=round(float(np.median(rows[:, TRIAL["matches"]])), 1) if len(rows) else 0.0,
+            pose_iterations_run=round(float(np.median(posed[:, TRIAL["iterations"]])), 1) if len(posed) else 0.0,
+        )
 
 
 def to_dict_device(device) -> dict:
