@@ -217,13 +217,13 @@ class BuildConfig:
 
     resize_max: int | None = _num(None, 64, 16384)  # longer side for map features; None: the profile's (query) size
     num_pairs: int = _num(5, 1, 1000)  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
-    max_view_angle_deg: float = _num(60.0, 0.0, 180.0)  # optical axes further apart than this do not overlap
+    max_view_angle_deg: float = _num(60.0, 0.0, 180.0, above=True)  # optical axes further apart than this do not overlap
     num_wide_pairs: int = _num(5, 0, 1000)  # more partners per keyframe chosen for triangulation angle (docs/DECISIONS.md)
     wide_pair_angle_deg: float = _num(4.0, 0.0, 90.0)  # ... the angle their baseline should make at the scene depth
     min_view_overlap: float = _num(0.5, 0.0, 1.0)  # fraction of a keyframe's view the partner sees (far points)
-    ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio (on L2 distances)
-    epipolar_px: float = _num(2.0, 0.0, 100.0)  # Sampson distance to the known epipolar geometry
-    max_reprojection_px: float = _num(2.0, 0.0, 100.0)  # per observation, at the working resolution
+    ratio: float = _num(0.8, 0.0, 1.0, above=True)  # Lowe's ratio (on L2 distances)
+    epipolar_px: float = _num(2.0, 0.0, 100.0, above=True)  # Sampson distance to the known epipolar geometry
+    max_reprojection_px: float = _num(2.0, 0.0, 100.0, above=True)  # per observation, at the working resolution
     min_triangulation_angle_deg: float = _num(1.5, 0.0, 90.0)  # the widest pair of rays of a point
     refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
     max_points_per_track: int = _num(3, 0, 100)  # points per track from its best two-view samples; 0: one DLT over all
@@ -241,19 +241,11 @@ class BuildConfig:
     keyframe_max_gap_s: float = _num(0.0, 0.0, 1e6)
 
     def validate(self) -> None:
-        _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")
         _check(len(self.descriptor_scales) <= 4, f"descriptor_scales: at most 4, got {len(self.descriptor_scales)}")
         _check(
             all(s < 1.0 for s in self.descriptor_scales) and len(set(self.descriptor_scales)) == len(self.descriptor_scales),
             f"descriptor_scales must be distinct factors below 1 (1 is the map's own scale), got {self.descriptor_scales}",
         )
-        _check(self.num_pairs > 0, "num_pairs must be > 0")
-        _check(0 < self.max_view_angle_deg <= 180, "max_view_angle_deg must be in (0, 180]")
-        _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
-        _check(self.epipolar_px > 0, "epipolar_px must be > 0")
-        _check(self.max_reprojection_px > 0, "max_reprojection_px must be > 0")
-        _check(self.min_triangulation_angle_deg >= 0, "min_triangulation_angle_deg must be >= 0")
-        _check(self.refine_iterations >= 0, "refine_iterations must be >= 0")
 
 
 @dataclass

@@ -62,8 +62,6 @@ from .motion import (  # noqa: F401 (re-exported: the stream's motion model live
 
 log = get_logger("tracking")
 
-TRACKING_STATES = ("tracking", "relocalizing", "lost")
-PREDICTED_FROM = ("motion", "odometry", "none")
 
 _STAMP = re.compile(r"^\d+\.\d+$")
 
