@@ -20,6 +20,9 @@ retrieval:
   fusion: none  # votes: the frame's own RootSIFT votes fused with the network's ranking (hierloc.votes); no gain on tum_rpy_split (issue 32)
   fusion_weight: 0.5  # the votes' share in the reciprocal rank fusion
   fusion_candidates: 50  # the network's candidates fused, and the voted keyframes kept
+  rerank: none  # pose: the network's rerank_candidates ordered by a P3P pose from the frame's keypoints (hierloc.votes; issue 32)
+  rerank_candidates: 50
+  rerank_iterations: 300  # RANSAC iterations of that pose
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
   coarse_dim: 64
   shortlist: 1000

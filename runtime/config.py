@@ -111,6 +111,14 @@ class RetrievalConfig:
     fusion: Literal["none", "votes"] = "none"
     fusion_weight: float = _num(0.5, 0.0, 1.0)
     fusion_candidates: int = _num(50, 1, 100_000)
+    # Geometric re-ranking of the network's rerank_candidates best once the frame's features exist
+    # (hierloc.votes.GeometricRerank, issue 32): "pose": the keypoints matched through the map's
+    # vocabulary to the candidates' points, one P3P RANSAC (rerank_iterations, pose.reprojection_error_px)
+    # and the candidates ordered by that pose as the oracle orders keyframes; "inliers": one RANSAC a
+    # candidate, ordered by its inliers; "none": the network's order. After the fusion when both are on.
+    rerank: Literal["none", "pose", "inliers"] = "none"
+    rerank_candidates: int = _num(50, 1, 100_000)
+    rerank_iterations: int = _num(300, 1, 1_000_000)
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)

@@ -199,6 +199,19 @@ def project(camera_from_world: np.ndarray, K: np.ndarray, points_world: np.ndarr
     return pixels, depth
 
 
+def rank_views_by_pose(world_from_cameras: np.ndarray, world_from_camera: np.ndarray, max_angle_deg: float = 60.0) -> np.ndarray:
+    """Indices of ``world_from_cameras`` (M x 4 x 4) ordered as seen from ``world_from_camera``: those
+    looking within ``max_angle_deg`` of its optical axis by camera-centre distance, then the others by
+    angle (int64). Position alone would pick a view facing away; direction alone one across the scene."""
+    poses = np.asarray(world_from_cameras, dtype=np.float64).reshape(-1, 4, 4)
+    distance = np.linalg.norm(poses[:, :3, 3] - world_from_camera[:3, 3], axis=1)
+    cos_angle = np.clip(poses[:, :3, 2] @ world_from_camera[:3, 2], -1.0, 1.0)
+    facing = cos_angle >= np.cos(np.radians(max_angle_deg))
+    near = np.flatnonzero(facing)[np.argsort(distance[facing], kind="stable")]
+    rest = np.flatnonzero(~facing)[np.argsort(-cos_angle[~facing], kind="stable")]
+    return np.concatenate([near, rest]).astype(np.int64)
+
+
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """The angle (degrees) of the rotation between two rotation matrices."""
     cos = np.clip((np.trace(R_a.T @ R_b) - 1.0) / 2.0, -1.0, 1.0)

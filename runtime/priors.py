@@ -19,6 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from .config import PriorSource
+from .geometry import rank_views_by_pose
 
 PRIOR_SOURCES = typing.get_args(PriorSource)
 
@@ -37,16 +38,7 @@ def oracle_prior_frames(map, world_from_camera: np.ndarray, num: int, max_angle_
     poses = np.asarray(map.keyframe_world_from_camera)
     if len(poses) == 0:
         return np.zeros(0, dtype=np.int32)
-    centres = poses[:, :3, 3]
-    axes = poses[:, :3, 2]
-    query_centre = world_from_camera[:3, 3]
-    query_axis = world_from_camera[:3, 2]
-    distance = np.linalg.norm(centres - query_centre, axis=1)
-    cos_angle = np.clip(axes @ query_axis, -1.0, 1.0)
-    facing = cos_angle >= np.cos(np.radians(max_angle_deg))
-    near = np.flatnonzero(facing)[np.argsort(distance[facing], kind="stable")]
-    rest = np.flatnonzero(~facing)[np.argsort(-cos_angle[~facing], kind="stable")]
-    return np.concatenate([near, rest])[: int(num)].astype(np.int32)
+    return rank_views_by_pose(poses, np.asarray(world_from_camera, np.float64), max_angle_deg)[: int(num)].astype(np.int32)
 
 
 class AllSource:
@@ -59,20 +51,52 @@ class AllSource:
 
 
 def make_fusion(map, profile):
-    """The profile's ``retrieval.fusion`` for a map (:class:`hierloc.votes.VoteFusion`), or None:
-    ``none``, a prior other than retrieval, or a map without its matching vocabulary (logged)."""
+    """What reorders the network's candidates once the frame's features exist, or None: the
+    profile's ``retrieval.fusion`` (:class:`hierloc.votes.VoteFusion`) and ``retrieval.rerank``
+    (:class:`hierloc.votes.GeometricRerank`), the rerank after the fusion when both are on; None for
+    neither, a prior other than retrieval, or a map without its matching vocabulary (logged)."""
     config = profile.retrieval
-    if config.fusion == "none" or profile.localizer.prior != "retrieval" or map.num_keyframes == 0:
+    if (config.fusion == "none" and config.rerank == "none") or profile.localizer.prior != "retrieval" or map.num_keyframes == 0:
         return None
-    from .votes import VoteFusion
+    from .votes import GeometricRerank, VoteFusion
 
+    steps = []
     try:
-        return VoteFusion(map, config.fusion_weight, config.fusion_candidates, profile.matching.ratio)
+        if config.fusion != "none":
+            steps.append(VoteFusion(map, config.fusion_weight, config.fusion_candidates, profile.matching.ratio))
+        if config.rerank != "none":
+            pose = profile.pose
+            steps.append(
+                GeometricRerank(
+                    map,
+                    config.rerank,
+                    config.rerank_candidates,
+                    profile.matching.ratio,
+                    config.rerank_iterations,
+                    pose.reprojection_error_px,
+                    pose.min_inliers,
+                )
+            )
     except ValueError as error:
         from .log import get_logger
 
-        get_logger("priors").warning(f"retrieval.fusion {config.fusion!r} off: {error}")
+        get_logger("priors").warning(f"retrieval.fusion {config.fusion!r} / rerank {config.rerank!r} off: {error}")
         return None
+    return steps[0] if len(steps) == 1 else ReorderChain(steps)
+
+
+class ReorderChain:
+    """Several reorderings of the candidates in turn (``reorder(network, features, num)``): each
+    but the last keeps the most candidates any of them asks for."""
+
+    def __init__(self, steps):
+        self.steps = list(steps)
+        self.candidates = max(step.candidates for step in self.steps)
+
+    def reorder(self, network, features, num: int):
+        for step in self.steps[:-1]:
+            network = step.reorder(network, features, max(int(num), self.candidates))
+        return self.steps[-1].reorder(network, features, num)
 
 
 def make_prior_source(name: str, map, profile):
@@ -102,10 +126,11 @@ class PriorStage:
     def __init__(self, source, concurrent: bool, select=None, fusion=None):
         """``select``: asks the source for ``select.num_candidates(N)`` frames and keeps
         ``select.select_prior(candidates, N)`` (:class:`hierloc.clustering.GrownClusterer`'s diverse
-        prior frames); None: the source's N. ``fusion`` (:class:`hierloc.votes.VoteFusion`, the
-        profile's ``retrieval.fusion: votes``): the source's ``fusion.candidates`` best reordered
-        with the frame's own votes once its features exist (``wait(profiler, features)``), then
-        selected; None: the source's ranking alone."""
+        prior frames); None: the source's N. ``fusion`` (:func:`make_fusion`: the profile's
+        ``retrieval.fusion: votes`` and/or ``retrieval.rerank``): the source's ``fusion.candidates``
+        best reordered with the frame's own features once they exist (``wait(profiler, features)``;
+        its time counted in the frame's ``global_search``), then selected; None: the source's
+        ranking alone."""
         self.source = source
         self.select = select
         self.fusion = fusion
@@ -138,7 +163,7 @@ class PriorStage:
             if features is not None and len(features):
                 start = time.perf_counter()
                 count = num if self.select is None else self.select.num_candidates(num)
-                candidates = self.fusion.fuse(candidates, features.descriptors, count)
+                candidates = self.fusion.reorder(candidates, features, count)
                 timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
             candidates = np.asarray(candidates, dtype=np.int32)
             return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)

@@ -11,12 +11,20 @@ fused with the network's ranking.
   network's top candidates and the voted ranking: ``(1 - w) / (k + rank_network) + w / (k +
   rank_votes)`` (ranks from 1; a frame absent from a list gets nothing from it). Ranks, not
   scores: the network's cosine and a vote count share no scale.
+* **geometric re-ranking** (:class:`GeometricRerank`, ``retrieval.rerank``): the same vocabulary
+  matches, kept where a candidate keyframe observes the point, give 2D-3D correspondences; ``pose``:
+  one P3P RANSAC on those of all candidates, and the candidates ordered by the verified pose as the
+  oracle orders keyframes (facing within 60 degrees by camera-centre distance,
+  :func:`hierloc.geometry.rank_views_by_pose`); ``inliers``: one RANSAC a candidate, ordered by its
+  inliers (ties: the network's order). No verified pose (too few inliers): the network's order.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
+from .geometry import invert_pose, pose_matrix, rank_views_by_pose
 from .match_index import _nearest_words, _word_search
 
 #: the nearest words a keypoint is compared in (soft assignment: a match near a word's border is kept)
@@ -75,9 +83,14 @@ class KeyframeVotes:
     def matched_points(self, descriptors: np.ndarray) -> np.ndarray:
         """The map point matched by each query keypoint that passes the ratio test among the
         points of its ``words_per_keypoint`` nearest words (int64)."""
+        return self.matches(descriptors)[1]
+
+    def matches(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(keypoints, points)`` (int64, parallel): each query keypoint that passes the ratio test
+        among the points of its ``words_per_keypoint`` nearest words, and its nearest point."""
         query = np.ascontiguousarray(descriptors, dtype=np.float32)
         if len(query) == 0 or len(self.descriptors) == 0:
-            return np.zeros(0, np.int64)
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
         query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
         _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
         best1 = np.empty(len(query), np.float32)
@@ -85,17 +98,23 @@ class KeyframeVotes:
         index1 = np.empty(len(query), np.int32)
         _word_search(query, query_words, self.descriptors, self.word_start, best1, best2, index1, self._column_min)
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
-        return self.point_of_row[index1[keep]]
+        return np.flatnonzero(keep).astype(np.int64), self.point_of_row[index1[keep]]
+
+    def observers(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows, keyframes)``: for each observation of ``points[row]``, the row and its keyframe."""
+        starts = self.obs_indptr[points]
+        lengths = self.obs_indptr[points + 1] - starts
+        total = int(lengths.sum())
+        if total == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+        return np.repeat(np.arange(len(points)), lengths), self.obs_keyframe[np.arange(total) + offsets]
 
     def scores(self, descriptors: np.ndarray) -> np.ndarray:
         """Votes per keyframe (float64, K), normalised by its number of points."""
-        points = self.matched_points(descriptors)
-        starts, ends = self.obs_indptr[points], self.obs_indptr[points + 1]
-        lengths = ends - starts
-        if lengths.sum() == 0:
+        _, keyframes = self.observers(self.matched_points(descriptors))
+        if len(keyframes) == 0:
             return np.zeros(self.num_keyframes)
-        offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-        keyframes = self.obs_keyframe[np.arange(lengths.sum()) + offsets]
         return np.bincount(keyframes, minlength=self.num_keyframes).astype(np.float64) * self.keyframe_weight
 
     def rank(self, descriptors: np.ndarray, num: int) -> np.ndarray:
@@ -117,3 +136,108 @@ class VoteFusion:
     def fuse(self, network: np.ndarray, descriptors: np.ndarray, num: int) -> np.ndarray:
         voted = self.votes.rank(descriptors, self.candidates)
         return fuse_rankings(network, voted, self.weight, num)
+
+    def reorder(self, network: np.ndarray, features, num: int) -> np.ndarray:
+        """:class:`hierloc.priors.PriorStage`'s call: :meth:`fuse` on the frame's descriptors."""
+        return self.fuse(network, features.descriptors, num)
+
+
+#: a candidate needs this many correspondences for its own RANSAC (mode ``inliers``): P3P's 4, and some
+MIN_CANDIDATE_MATCHES = 6
+#: RANSAC's confidence (OpenCV asserts 0 < c < 1): a ranking, not the frame's pose, so it stops early
+RERANK_CONFIDENCE = 0.99
+
+
+class GeometricRerank:
+    """The profile's ``retrieval.rerank`` (``pose`` or ``inliers``): the network's ``candidates``
+    best reordered by the geometry of the frame's matches to their points
+    (``reorder(network, features, num)``; the rest of ``network`` follows unchanged).
+    ``last``: what the last frame did (``matches``, ``inliers``, ``verified``)."""
+
+    def __init__(self, map, mode: str, candidates: int, ratio: float, iterations: int, threshold_px: float, min_inliers: int):
+        if mode not in ("pose", "inliers"):
+            raise ValueError(f"retrieval.rerank {mode!r}: use none, pose or inliers")
+        self.votes = KeyframeVotes(map, ratio)
+        self.mode = mode
+        self.candidates = int(candidates)
+        self.iterations = int(iterations)
+        self.threshold_px = float(threshold_px)
+        self.min_inliers = int(min_inliers)
+        self.points_xyz = np.asarray(map.points_xyz, dtype=np.float64)
+        self.keyframe_poses = np.asarray(map.keyframe_world_from_camera, dtype=np.float64)
+        self._rank = np.full(self.votes.num_keyframes, -1, np.int64)  # keyframe -> its place among the candidates
+        self.last: dict = {}
+
+    def correspondences(self, top: np.ndarray, features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(keypoints, points, rows, candidate)``: the vocabulary matches (parallel keypoint and map
+        point indices) and, per observation of a matched point by a candidate, the match's row and
+        the candidate's index in ``top``, sorted by candidate."""
+        keypoints, points = self.votes.matches(features.descriptors)
+        rows, keyframes = self.votes.observers(points)
+        self._rank[top] = np.arange(len(top))
+        candidate = self._rank[keyframes]
+        self._rank[top] = -1
+        keep = candidate >= 0
+        rows, candidate = rows[keep], candidate[keep]
+        order = np.argsort(candidate, kind="stable")
+        return keypoints, points, rows[order], candidate[order]
+
+    def _ransac(self, points_3d, points_2d, camera) -> tuple[np.ndarray | None, int]:
+        """``(world_from_camera or None, inliers)`` of one P3P RANSAC."""
+        if len(points_3d) < 4:
+            return None, 0
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                points_3d,
+                points_2d,
+                camera.K,
+                camera.distortion,
+                iterationsCount=self.iterations,
+                reprojectionError=self.threshold_px,
+                confidence=RERANK_CONFIDENCE,
+                flags=cv2.SOLVEPNP_P3P,
+            )
+        except cv2.error:
+            return None, 0
+        if not ok or inliers is None:
+            return None, 0
+        camera_from_world = pose_matrix(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+        return invert_pose(camera_from_world), len(inliers)
+
+    def reorder(self, network: np.ndarray, features, num: int) -> np.ndarray:
+        """The first ``num`` of ``network`` (int, best first) with its ``candidates`` best reordered
+        (int32); no keypoints or no candidates: the network's order."""
+        network = np.asarray(network, dtype=np.int64).reshape(-1)
+        top, rest = network[: self.candidates], network[self.candidates :]
+        self.last = {"matches": 0, "inliers": 0, "verified": False}
+        if len(top) == 0 or features is None or len(features) == 0:
+            return network[: int(num)].astype(np.int32)
+        keypoints, points, rows, candidate = self.correspondences(top, features)
+        points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
+        points_3d = self.points_xyz[points]
+        if self.mode == "pose":
+            order = self._by_pose(top, np.unique(rows), points_2d, points_3d, features.camera)
+        else:
+            order = self._by_inliers(len(top), rows, candidate, points_2d, points_3d, features.camera)
+        return np.concatenate([top[order], rest])[: int(num)].astype(np.int32)
+
+    def _by_pose(self, top, used, points_2d, points_3d, camera) -> np.ndarray:
+        """The candidates as seen from the pose of all their correspondences (``used`` rows)."""
+        pose, inliers = self._ransac(points_3d[used], points_2d[used], camera)
+        verified = pose is not None and inliers >= self.min_inliers
+        self.last = {"matches": int(len(used)), "inliers": int(inliers), "verified": bool(verified)}
+        if not verified:
+            return np.arange(len(top))
+        return rank_views_by_pose(self.keyframe_poses[top], pose)
+
+    def _by_inliers(self, count, rows, candidate, points_2d, points_3d, camera) -> np.ndarray:
+        """The candidates by the inliers of each one's own RANSAC (ties: the network's order)."""
+        score = np.zeros(count, np.int64)
+        bounds = np.searchsorted(candidate, np.arange(count + 1))
+        for c in range(count):
+            mine = rows[bounds[c] : bounds[c + 1]]
+            if len(mine) >= MIN_CANDIDATE_MATCHES:
+                _, score[c] = self._ransac(points_3d[mine], points_2d[mine], camera)
+        score[score < self.min_inliers] = 0  # unverified: behind every verified one, in the network's order
+        self.last = {"matches": int(len(np.unique(rows))), "inliers": int(score.max(initial=0)), "verified": bool(score.any())}
+        return np.argsort(-score, kind="stable")

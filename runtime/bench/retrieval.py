@@ -6,7 +6,9 @@ Methods, all run in the same process on the same images:
 * ``student_fp32`` / ``student_int8``: MobileNetVLAD in onnxruntime (the default fp32 model and
   its static int8 variant, the CPU default);
 * ``baseline``: the ImageNet MobileNetV2 encoder with global max pooling, in onnxruntime;
-* ``thumbnail``: a patch-normalised 32x24 thumbnail (the trivial reference).
+* ``thumbnail``: a patch-normalised 32x24 thumbnail (the trivial reference);
+* with ``--map``: ``votes`` (the frame's own RootSIFT votes, and each network fused with them) and
+  ``rerank`` (each network's top 50 re-ranked by the geometry of the frame's matches, ``--rerank-modes``).
 
 Datasets (``../shared/data``):
 
@@ -41,6 +43,8 @@ MAX_ANGLE_DEG = 90.0
 RECALL_AT = (1, 5, 10)
 TEACHER_FILE = "densevlad_teacher.npz"
 FUSION_WEIGHTS = [0.3, 0.5, 0.7]  # the votes' weights fused with each network by default (--fusion-weights)
+METHODS = ("teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map", "votes", "rerank")
+RERANK_MODES = ("pose", "inliers")  # retrieval.rerank's modes measured by default (--rerank-modes)
 
 
 def add_parsers(verbs) -> None:
@@ -62,7 +66,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--student-int8", default="default-int8", help="int8 student .onnx (default: the shipped static-int8 one)")
     p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
     p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
-    p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map", "votes"])
+    p.add_argument("--methods", nargs="+", default=list(METHODS))
     p.add_argument(
         "--map",
         default=None,
@@ -83,6 +87,15 @@ def add_parsers(verbs) -> None:
         default=list(FUSION_WEIGHTS),
         help="with --map: the votes' weights of each network method fused with the frame's own RootSIFT votes "
         "(hierloc.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
+    )
+    p.add_argument(
+        "--rerank-modes",
+        nargs="+",
+        choices=list(RERANK_MODES),
+        default=list(RERANK_MODES),
+        help="with --map and the method rerank: each network method's top 50 re-ranked by the geometry of the "
+        "frame's RootSIFT matches to their points (hierloc.votes.GeometricRerank, retrieval.rerank), each reported "
+        "as NAME+rerank:MODE with its ms a frame (the query intrinsics: queries_with_intrinsics.txt)",
     )
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
@@ -122,7 +135,7 @@ def nordland(folder: Path, step: int) -> dict:
 def hierloc_map_and_queries(folder: Path, map_path: Path, distance_limit: float | None = None) -> dict:
     """The map's keyframes (images under ``folder/images``) as the database, the dataset's queries;
     R@k where the scene's distance is known, and the rankings' place and prior recall."""
-    from ..formats.queries import load_queries_gt
+    from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..map import Map
 
     map = Map.load(map_path)
@@ -135,9 +148,12 @@ def hierloc_map_and_queries(folder: Path, map_path: Path, distance_limit: float 
         distance = np.linalg.norm(db_poses[retrieved, :3, 3] - poses[q][:3, 3], axis=1)
         return (distance <= distance_limit) & (db_poses[retrieved, :3, 2] @ poses[q][:3, 2] >= np.cos(np.radians(MAX_ANGLE_DEG)))
 
+    intrinsics = folder / "queries_with_intrinsics.txt"
+    cameras = dict(load_dataset_queries(intrinsics)) if intrinsics.is_file() else {}
     return {
         "database": [folder / "images" / n for n in map.keyframe_names],
         "queries": [folder / "images" / n for n in names],
+        "cameras": [cameras.get(n) for n in names],  # None: no intrinsics (the geometric re-ranking needs them)
         "correct": correct if distance_limit is not None else None,
         "map": map,
         "truths": poses,
@@ -383,6 +399,38 @@ def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
     return entries
 
 
+def rerank_entries(spec: dict, network_rankings: dict, modes) -> dict:
+    """Each network method's top 50 re-ranked geometrically (``NAME+rerank:MODE``), as
+    ``retrieval.rerank: MODE`` reorders them in the localizer, with the re-rank's ms a frame."""
+    from ..config import load_profile
+    from ..features import make_extractor
+    from ..images import read_image
+    from ..priors import make_fusion
+
+    if any(camera is None for camera in spec["cameras"]):
+        logger.warning("skipping the geometric re-ranking: the dataset has no queries_with_intrinsics.txt for every query")
+        return {}
+    profile = load_profile("default")
+    extractor = make_extractor(profile.features, profile.retrieval)
+    rerankers = {mode: make_fusion(spec["map"], profile.replace(retrieval={"rerank": mode, "fusion": "none"})) for mode in modes}
+    if any(r is None for r in rerankers.values()):
+        logger.warning("skipping the geometric re-ranking: the map has no matching vocabulary (match_words)")
+        return {}
+    reranked = {(name, mode): [] for name in network_rankings for mode in modes}
+    times = {key: [] for key in reranked}
+    for q, (path, camera) in enumerate(zip(spec["queries"], spec["cameras"])):
+        features = extractor(read_image(path), camera)
+        for (name, mode), out in reranked.items():
+            start = time.perf_counter()
+            out.append(rerankers[mode].reorder(network_rankings[name][q], features, 50))
+            times[(name, mode)].append((time.perf_counter() - start) * 1e3)
+    entries = {}
+    for (name, mode), out in reranked.items():
+        spread = percentiles(times[(name, mode)], (50, 90), digits=2)
+        entries[f"{name}+rerank:{mode}"] = {**_measures(spec, out), "median_rerank_ms": spread["p50"], "p90_rerank_ms": spread["p90"]}
+    return entries
+
+
 def cmd_retrieval(args) -> int:
     from ..config import RetrievalConfig
     from ..eval.machine import machine_description
@@ -391,6 +439,8 @@ def cmd_retrieval(args) -> int:
     folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]
     if args.map and len(folders) != 1:
         raise ValueError(f"--map {args.map}: give the one dataset the map was built from (got {len(folders)})")
+    if args.rerank_modes != list(RERANK_MODES) and not (args.map and "rerank" in args.methods):
+        raise ValueError("--rerank-modes: only with --map and the method rerank (the re-ranking needs the map)")
     if args.fusion_weights != FUSION_WEIGHTS and not (args.map and "votes" in args.methods):
         raise ValueError("--fusion-weights: only with --map and the method votes (the fused rankings need both)")
     methods = _methods(args)
@@ -442,6 +492,10 @@ def cmd_retrieval(args) -> int:
             if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
                 raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")
             for name, value in votes_entries(spec, network_rankings, args.fusion_weights).items():
+                entry[name] = value
+                logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
+        if "map" in spec and "rerank" in args.methods:
+            for name, value in rerank_entries(spec, network_rankings, args.rerank_modes).items():
                 entry[name] = value
                 logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         report["datasets"][dataset] = entry
