@@ -58,7 +58,7 @@ def test_verified_geometry_moves_ahead_of_more_raw_matches(mode):
     map, features = two_keyframe_scene()
     rerank = _rerank(map, mode)
     keypoints, _, rows, candidate = rerank.correspondences(np.array([FAR, NEAR]), features)
-    assert np.bincount(candidate).tolist() == [50, 40]  # the far keyframe has twice the raw matches
+    assert np.bincount(candidate).tolist() == [50, 40]  # the far keyframe has more raw matches
     np.testing.assert_array_equal(rerank.reorder(np.array([FAR, NEAR]), features, 10), [NEAR, FAR])
     assert rerank.last["verified"] and rerank.last["inliers"] >= 40
     np.testing.assert_array_equal(rerank.reorder(np.array([NEAR, FAR]), features, 1), [NEAR])
