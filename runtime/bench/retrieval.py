@@ -97,6 +97,12 @@ def add_parsers(verbs) -> None:
         "frame's RootSIFT matches to their points (hierloc.votes.GeometricRerank, retrieval.rerank), each reported "
         "as NAME+rerank:MODE with its ms a frame (the query intrinsics: queries_with_intrinsics.txt)",
     )
+    p.add_argument(
+        "--profile",
+        default="default",
+        help="with --map: the profile whose local features, matching ratio, retrieval.rerank_* and localizer prior "
+        "selection (prior_candidates, prior_min_new_points) the votes and rerank methods use (default: default)",
+    )
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", default=None, help="also write the JSON report here")
@@ -360,7 +366,7 @@ def _measures(spec: dict, rankings: list) -> dict:
     return {"place_recall": measure["place_recall"], "prior_recall": measure["prior_recall"]}
 
 
-def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
+def votes_entries(spec: dict, network_rankings: dict, weights, profile=None) -> dict:
     """The method 'votes' (the query's own RootSIFT voting through the map's vocabulary, no network)
     and each network method fused with it (``NAME+votes@W``), as ``retrieval.fusion: votes`` ranks."""
     from ..config import load_profile
@@ -368,7 +374,7 @@ def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
     from ..images import read_image
     from ..votes import KeyframeVotes, fuse_rankings
 
-    profile = load_profile("default")
+    profile = profile or load_profile("default")
     extractor = make_extractor(profile.features)
     votes = KeyframeVotes(spec["map"], profile.matching.ratio)
     voted, feature_ms, vote_ms = [], [], []
@@ -399,10 +405,14 @@ def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
     return entries
 
 
-def rerank_entries(spec: dict, network_rankings: dict, modes) -> dict:
+def rerank_entries(spec: dict, network_rankings: dict, modes, profile=None) -> dict:
     """Each network method's top 50 re-ranked geometrically (``NAME+rerank:MODE``), as
-    ``retrieval.rerank: MODE`` reorders them in the localizer, with the re-rank's ms a frame."""
+    ``retrieval.rerank: MODE`` reorders them in the localizer, with the re-rank's ms a frame;
+    ``prior_frames``: the measures of the N prior frames the profile's localizer keeps of that
+    ranking (its clusterer's selection, ``localizer.prior_candidates`` / ``prior_min_new_points``)."""
+    from ..clustering import make_clusterer
     from ..config import load_profile
+    from ..eval.prior_recall import prior_recall
     from ..features import make_extractor
     from ..images import read_image
     from ..priors import make_fusion
@@ -410,9 +420,14 @@ def rerank_entries(spec: dict, network_rankings: dict, modes) -> dict:
     if any(camera is None for camera in spec["cameras"]):
         logger.warning("skipping the geometric re-ranking: the dataset has no queries_with_intrinsics.txt for every query")
         return {}
-    profile = load_profile("default")
+    profile = profile or load_profile("default")
     extractor = make_extractor(profile.features, profile.retrieval)
-    rerankers = {mode: make_fusion(spec["map"], profile.replace(retrieval={"rerank": mode, "fusion": "none"})) for mode in modes}
+    num = int(profile.retrieval.num_prior_frames)
+    clusterer = make_clusterer(spec["map"], profile.localizer, max(num * 2, 32))
+    rerankers = {
+        mode: make_fusion(spec["map"], profile.replace(retrieval={"rerank": mode, "fusion": "none"}, localizer={"prior": "retrieval"}))
+        for mode in modes
+    }
     if any(r is None for r in rerankers.values()):
         logger.warning("skipping the geometric re-ranking: the map has no matching vocabulary (match_words)")
         return {}
@@ -427,7 +442,14 @@ def rerank_entries(spec: dict, network_rankings: dict, modes) -> dict:
     entries = {}
     for (name, mode), out in reranked.items():
         spread = percentiles(times[(name, mode)], (50, 90), digits=2)
-        entries[f"{name}+rerank:{mode}"] = {**_measures(spec, out), "median_rerank_ms": spread["p50"], "p90_rerank_ms": spread["p90"]}
+        kept = [clusterer.select_prior(ranking, num) for ranking in out]
+        used = prior_recall(spec["map"], kept, spec["truths"], at=(num,))
+        entries[f"{name}+rerank:{mode}"] = {
+            **_measures(spec, out),
+            "prior_frames": {"place_recall": used["place_recall"], "prior_recall": used["prior_recall"]},
+            "median_rerank_ms": spread["p50"],
+            "p90_rerank_ms": spread["p90"],
+        }
     return entries
 
 
@@ -444,6 +466,13 @@ def cmd_retrieval(args) -> int:
     if args.fusion_weights != FUSION_WEIGHTS and not (args.map and "votes" in args.methods):
         raise ValueError("--fusion-weights: only with --map and the method votes (the fused rankings need both)")
     methods = _methods(args)
+    profile = None
+    if args.profile != "default" and not (args.map and ("votes" in args.methods or "rerank" in args.methods)):
+        raise ValueError("--profile: only with --map and the method votes or rerank (the methods it configures)")
+    if args.map:
+        from ..config import load_profile
+
+        profile = load_profile(args.profile)
     pca = RetrievalConfig()
     if args.whitening is not None:
         if not 0.0 <= args.whitening <= 1.0:
@@ -491,11 +520,11 @@ def cmd_retrieval(args) -> int:
         if "map" in spec and "votes" in args.methods:
             if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
                 raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")
-            for name, value in votes_entries(spec, network_rankings, args.fusion_weights).items():
+            for name, value in votes_entries(spec, network_rankings, args.fusion_weights, profile).items():
                 entry[name] = value
                 logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         if "map" in spec and "rerank" in args.methods:
-            for name, value in rerank_entries(spec, network_rankings, args.rerank_modes).items():
+            for name, value in rerank_entries(spec, network_rankings, args.rerank_modes, profile).items():
                 entry[name] = value
                 logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         report["datasets"][dataset] = entry
