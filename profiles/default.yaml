@@ -20,7 +20,7 @@ retrieval:
   fusion: none  # votes: the frame's own RootSIFT votes fused with the network's ranking (hierloc.votes); no gain on tum_rpy_split (issue 32)
   fusion_weight: 0.5  # the votes' share in the reciprocal rank fusion
   fusion_candidates: 50  # the network's candidates fused, and the voted keyframes kept
-  rerank: none  # pose: the network's rerank_candidates ordered by a P3P pose from the frame's keypoints (hierloc.votes; issue 32)
+  rerank: pose  # the network's rerank_candidates ordered by a P3P pose from the frame's keypoints (hierloc.votes); tum_rpy_split place recall@10 0.79 -> 0.93 with localizer.prior_min_new_points (issue 32)
   rerank_candidates: 50
   rerank_iterations: 300  # RANSAC iterations of that pose
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
@@ -51,7 +51,8 @@ localizer:
   place_check_points: 0  # places reordered by a cheap match count before the search; no gain under pooled (DECISIONS.md)
   place_min_shared: 3
   place_min_new_points: 0.3
-  prior_candidates: 0
+  prior_candidates: 50  # the N prior frames chosen from the (re-ranked) 50 best, each adding new points (issue 32)
+  prior_min_new_points: 0.5
 governor:
   enabled: false
   frame_budget_ms: 451.0

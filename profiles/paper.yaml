@@ -5,6 +5,8 @@ base: default
 name: paper
 features:
   root_sift: false
+retrieval:
+  rerank: none  # the network's order, as the paper (the geometric re-ranking is the default's, issue 32)
 matching:
   descriptors: medoid
   rule: ratio

@@ -116,7 +116,7 @@ class RetrievalConfig:
     # vocabulary to the candidates' points, one P3P RANSAC (rerank_iterations, pose.reprojection_error_px)
     # and the candidates ordered by that pose as the oracle orders keyframes; "inliers": one RANSAC a
     # candidate, ordered by its inliers; "none": the network's order. After the fusion when both are on.
-    rerank: Literal["none", "pose", "inliers"] = "none"
+    rerank: Literal["none", "pose", "inliers"] = "pose"
     rerank_candidates: int = _num(50, 1, 100_000)
     rerank_iterations: int = _num(300, 1, 1_000_000)
     tensorrt_fp16: bool = True
@@ -190,8 +190,8 @@ class LocalizerConfig:
     place_check_points: int = _num(0, 0, 100_000)
     place_min_shared: int = _num(3, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
     place_min_new_points: float = _num(0.3, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
-    prior_candidates: int = _num(0, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)
-    prior_min_new_points: float = _num(0.0, 0.0, 1.0)  # grown: a candidate with fewer new observations than this share is skipped
+    prior_candidates: int = _num(50, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)
+    prior_min_new_points: float = _num(0.5, 0.0, 1.0)  # grown: a candidate with fewer new observations than this share is skipped
 
     def validate(self) -> None:
         """Each field's range or choices are its check."""

@@ -166,7 +166,8 @@ class PriorStage:
                 candidates = self.fusion.reorder(candidates, features, count)
                 timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
             candidates = np.asarray(candidates, dtype=np.int32)
-            return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)
+            # [:num] after selecting too: the paper's clusterer keeps every candidate it is given
+            return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)[:num]
 
         return finish
 

@@ -103,7 +103,9 @@ def test_rank_views_by_pose_is_the_oracles_rule():
 
 def test_rerank_profile_fields_are_validated(tmp_path):
     map, _ = two_keyframe_scene()
-    assert Profile().retrieval.rerank == "none" and make_fusion(map, Profile()) is None
+    assert Profile().retrieval.rerank == "pose" and isinstance(make_fusion(map, Profile()), GeometricRerank)  # the default
+    assert make_fusion(map, Profile().replace(retrieval={"rerank": "none"})) is None
+    assert load_profile("paper").retrieval.rerank == "none"  # the paper's pipeline: the network's order
     path = tmp_path / "p.yaml"
     for text, field in (
         ("rerank: geometric", "rerank"),
@@ -157,7 +159,10 @@ def test_the_option_changes_the_localizers_prior_frames(templering_map, dataset)
     reversed_ranking = FixedSource(np.arange(map.num_keyframes)[::-1])
     runs = {}
     for mode in ("none", "pose"):
-        profile = load_profile("default").replace(retrieval={"rerank": mode, "num_prior_frames": 5})
+        # the localizer's diverse selection off: the prior frames are the (re-ranked) ranking's first 5
+        profile = load_profile("default").replace(
+            retrieval={"rerank": mode, "num_prior_frames": 5}, localizer={"prior_candidates": 0, "prior_min_new_points": 0.0}
+        )
         localizer = Localizer(map, profile, prior_source=reversed_ranking)
         try:
             runs[mode] = localizer.localize(image, camera)
