@@ -77,14 +77,14 @@ def test_reciprocal_rank_fusion_order():
 
 
 def test_fusion_profile_fields_are_validated(tmp_path):
-    profile = Profile()
+    profile = Profile().replace(retrieval={"rerank": "none"})  # the default's geometric re-ranking off: the fusion alone
     assert profile.retrieval.fusion == "none" and make_fusion(tiny_map(), profile) is None
     for text, field in (("fusion: bag", "fusion"), ("fusion_weight: 1.5", "fusion_weight"), ("fusion_candidates: 0", "fusion_candidates")):
         path = tmp_path / "p.yaml"
         path.write_text(f"retrieval:\n  {text}\n")
         with pytest.raises(ProfileError, match=field):
             load_profile(path)
-    path.write_text("retrieval:\n  fusion: votes\n  fusion_weight: 0.25\n")
+    path.write_text("retrieval:\n  fusion: votes\n  fusion_weight: 0.25\n  rerank: none\n")
     fusion = make_fusion(tiny_map(), load_profile(path))
     assert isinstance(fusion, VoteFusion) and fusion.weight == 0.25 and fusion.candidates == 50
     oracle = load_profile(path).replace(localizer={"prior": "oracle"})
@@ -134,7 +134,11 @@ def test_localizer_with_fusion_on_a_small_map(templering_map, dataset):
     name, camera = load_dataset_queries(dataset("templering"))[0]
     image = dataset("templering") / "images" / name
     reversed_ranking = FixedSource(np.arange(map.num_keyframes)[::-1])  # a poor network: the wrong end first
-    profile = load_profile("default").replace(retrieval={"fusion": "votes", "fusion_weight": 1.0, "num_prior_frames": 5})
+    # the fusion alone: the default's geometric re-ranking and diverse selection off
+    plain_prior = {"prior_candidates": 0, "prior_min_new_points": 0.0}
+    profile = load_profile("default").replace(
+        retrieval={"fusion": "votes", "fusion_weight": 1.0, "num_prior_frames": 5, "rerank": "none"}, localizer=plain_prior
+    )
     localizer = Localizer(map, profile, prior_source=reversed_ranking)
     try:
         result = localizer.localize(image, camera)
@@ -145,7 +149,8 @@ def test_localizer_with_fusion_on_a_small_map(templering_map, dataset):
         assert result.timings["global_search"] > 0.0  # the votes and the fusion are the frame's search
     finally:
         localizer.close()
-    plain = Localizer(map, load_profile("default").replace(retrieval={"num_prior_frames": 5}), prior_source=reversed_ranking)
+    plain_profile = load_profile("default").replace(retrieval={"num_prior_frames": 5, "rerank": "none"}, localizer=plain_prior)
+    plain = Localizer(map, plain_profile, prior_source=reversed_ranking)
     try:
         assert plain.prior.fusion is None
         np.testing.assert_array_equal(plain.localize(image, camera).prior_frames, np.arange(map.num_keyframes)[::-1][:5])
