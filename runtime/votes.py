@@ -11,8 +11,9 @@ fused with the network's ranking.
   network's top candidates and the voted ranking: ``(1 - w) / (k + rank_network) + w / (k +
   rank_votes)`` (ranks from 1; a frame absent from a list gets nothing from it). Ranks, not
   scores: the network's cosine and a vote count share no scale.
-* **geometric re-ranking** (:class:`GeometricRerank`, ``retrieval.rerank``): the same vocabulary
-  matches, kept where a candidate keyframe observes the point, give 2D-3D correspondences; ``pose``:
+* **geometric re-ranking** (:class:`GeometricRerank`, ``retrieval.rerank``): the keypoints matched
+  the same way to the points the candidate keyframes observe (those alone: the cost is bounded by
+  the candidates, not the map) give 2D-3D correspondences; ``pose``:
   one P3P RANSAC on those of all candidates, and the candidates ordered by the verified pose as the
   oracle orders keyframes (facing within 60 degrees by camera-centre distance,
   :func:`hierloc.geometry.rank_views_by_pose`); ``inliers``: one RANSAC a candidate, ordered by its
@@ -71,6 +72,9 @@ class KeyframeVotes:
         order = np.argsort(points_word, kind="stable")
         self.word_start = np.searchsorted(points_word[order], np.arange(len(self.words) + 1)).astype(np.int64)
         self.point_of_row = order  # the map point of each row of the word-sorted descriptors
+        self.row_of_point = np.empty_like(order)
+        self.row_of_point[order] = np.arange(len(order))
+        self.row_word = points_word[order]  # ascending
         self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
         self._column_min = np.empty(len(self.descriptors), np.float32)  # the kernel's scratch: once, not per frame
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
@@ -85,20 +89,27 @@ class KeyframeVotes:
         points of its ``words_per_keypoint`` nearest words (int64)."""
         return self.matches(descriptors)[1]
 
-    def matches(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def matches(self, descriptors: np.ndarray, among: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(keypoints, points)`` (int64, parallel): each query keypoint that passes the ratio test
-        among the points of its ``words_per_keypoint`` nearest words, and its nearest point."""
+        among the points of its ``words_per_keypoint`` nearest words, and its nearest point;
+        ``among`` (map point indices): only those points are compared (the rest of the map unread)."""
         query = np.ascontiguousarray(descriptors, dtype=np.float32)
-        if len(query) == 0 or len(self.descriptors) == 0:
+        rows, word_start = None, self.word_start
+        if among is not None:
+            rows = np.sort(self.row_of_point[np.asarray(among, dtype=np.int64)])  # still word by word
+            word_start = np.searchsorted(self.row_word[rows], np.arange(len(self.words) + 1)).astype(np.int64)
+        points = self.descriptors if rows is None else self.descriptors[rows]
+        if len(query) == 0 or len(points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
         _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
         best1 = np.empty(len(query), np.float32)
         best2 = np.empty(len(query), np.float32)
         index1 = np.empty(len(query), np.int32)
-        _word_search(query, query_words, self.descriptors, self.word_start, best1, best2, index1, self._column_min)
+        _word_search(query, query_words, points, word_start, best1, best2, index1, self._column_min[: len(points)])
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
-        return np.flatnonzero(keep).astype(np.int64), self.point_of_row[index1[keep]]
+        matched = index1[keep] if rows is None else rows[index1[keep]]
+        return np.flatnonzero(keep).astype(np.int64), self.point_of_row[matched]
 
     def observers(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(rows, keyframes)``: for each observation of ``points[row]``, the row and its keyframe."""
@@ -166,13 +177,17 @@ class GeometricRerank:
         self.points_xyz = np.asarray(map.points_xyz, dtype=np.float64)
         self.keyframe_poses = np.asarray(map.keyframe_world_from_camera, dtype=np.float64)
         self._rank = np.full(self.votes.num_keyframes, -1, np.int64)  # keyframe -> its place among the candidates
+        self.keyframe_indptr = np.asarray(map.keyframe_obs_indptr, dtype=np.int64)
+        self.keyframe_point = np.asarray(map.keyframe_obs_point, dtype=np.int64)
         self.last: dict = {}
 
     def correspondences(self, top: np.ndarray, features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(keypoints, points, rows, candidate)``: the vocabulary matches (parallel keypoint and map
         point indices) and, per observation of a matched point by a candidate, the match's row and
         the candidate's index in ``top``, sorted by candidate."""
-        keypoints, points = self.votes.matches(features.descriptors)
+        seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
+        among = np.unique(np.concatenate(seen)) if seen else np.zeros(0, np.int64)
+        keypoints, points = self.votes.matches(features.descriptors, among)  # the candidates' points only
         rows, keyframes = self.votes.observers(points)
         self._rank[top] = np.arange(len(top))
         candidate = self._rank[keyframes]

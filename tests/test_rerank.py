@@ -174,3 +174,15 @@ def test_the_option_changes_the_localizers_prior_frames(templering_map, dataset)
     oracle = oracle_prior_frames(map, truth, 5).tolist()
     assert int(runs["pose"].prior_frames[0]) in oracle  # the verified pose found the query's neighbours
     assert runs["pose"].timings["global_search"] > runs["none"].timings["global_search"]
+
+
+def test_matches_among_a_subset_of_points():
+    map, features = two_keyframe_scene()
+    votes = GeometricRerank(map, "pose", 50, 0.8, 300, 8.0, 12).votes
+    keypoints, points = votes.matches(features.descriptors)
+    np.testing.assert_array_equal(points, keypoints)  # each keypoint its own point
+    among = np.arange(40, 90)  # the far keyframe's points only
+    keypoints, points = votes.matches(features.descriptors, among)
+    np.testing.assert_array_equal(points, np.arange(40, 90))
+    np.testing.assert_array_equal(keypoints, np.arange(40, 90))
+    assert len(votes.matches(features.descriptors, np.zeros(0, np.int64))[0]) == 0
