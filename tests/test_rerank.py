@@ -186,3 +186,21 @@ def test_matches_among_a_subset_of_points():
     np.testing.assert_array_equal(points, np.arange(40, 90))
     np.testing.assert_array_equal(keypoints, np.arange(40, 90))
     assert len(votes.matches(features.descriptors, np.zeros(0, np.int64))[0]) == 0
+
+
+@pytest.mark.slow
+def test_bench_reports_each_network_reranked(templering_map, dataset):
+    from hierloc.bench.retrieval import _measures, hierloc_map_and_queries, rerank_entries
+
+    spec = hierloc_map_and_queries(dataset("templering"), templering_map)
+    assert all(camera is not None for camera in spec["cameras"])
+    count = spec["map"].num_keyframes
+    reversed_ranking = [np.arange(count)[::-1][:50] for _ in spec["queries"]]
+    entries = rerank_entries(spec, {"fake": reversed_ranking}, ["pose"], load_profile("default"))
+    assert set(entries) == {"fake+rerank:pose"}
+    entry = entries["fake+rerank:pose"]
+    assert entry["prior_recall"]["10"] >= _measures(spec, reversed_ranking)["prior_recall"]["10"]
+    assert entry["place_recall"]["10"] >= 0.8  # a small scene: the pose finds it
+    assert entry["prior_frames"]["place_recall"]["10"] is not None and entry["median_rerank_ms"] > 0
+    no_cameras = {**spec, "cameras": [None] * len(spec["queries"])}
+    assert rerank_entries(no_cameras, {"fake": reversed_ranking}, ["pose"]) == {}  # no intrinsics: skipped
