@@ -172,7 +172,8 @@ class Localizer:
         self._checked_camera = None  # the last camera that passed hierloc.inputs.check_camera
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
         select = self.clusterer if profile.localizer.prior == "retrieval" else None
-        fusion = make_fusion(map, profile)  # retrieval.fusion / rerank (hierloc.votes): the retrieval source's ranking reordered
+        # retrieval.fusion / rerank (hierloc.votes): the retrieval source's ranking reordered with the frame's own features
+        fusion = make_fusion(map, profile, self.extractor.descriptor_dim)
         self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
         if warm_up:
             self.clusterer.warm_up()

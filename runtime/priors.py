@@ -50,13 +50,19 @@ class AllSource:
         return self._frames
 
 
-def make_fusion(map, profile):
+def make_fusion(map, profile, descriptor_dim: int | None = None):
     """What reorders the network's candidates once the frame's features exist, or None: the
     profile's ``retrieval.fusion`` (:class:`hierloc.votes.VoteFusion`) and ``retrieval.rerank``
     (:class:`hierloc.votes.GeometricRerank`), the rerank after the fusion when both are on; None for
-    neither, a prior other than retrieval, or a map without its matching vocabulary (logged)."""
+    neither, a prior other than retrieval, or a map without its matching vocabulary (logged), or
+    local features of another ``descriptor_dim`` than its vocabulary's (a baseline's FREAK: logged)."""
     config = profile.retrieval
     if (config.fusion == "none" and config.rerank == "none") or profile.localizer.prior != "retrieval" or map.num_keyframes == 0:
+        return None
+    if descriptor_dim is not None and map.has("match_words") and int(np.asarray(map.match_words).shape[1]) != int(descriptor_dim):
+        from .log import get_logger
+
+        get_logger("priors").info(f"retrieval.fusion / rerank off: {descriptor_dim}-dim local features, the map's vocabulary is of another")
         return None
     from .votes import GeometricRerank, VoteFusion
 

@@ -123,6 +123,8 @@ def test_rerank_profile_fields_are_validated(tmp_path):
     assert isinstance(both, ReorderChain) and isinstance(both.steps[0], VoteFusion) and both.steps[-1] is not None
     assert both.candidates == 50  # the fusion's 50: the rerank then sees them
     assert make_fusion(map, load_profile(path).replace(localizer={"prior": "oracle"})) is None
+    assert make_fusion(map, load_profile(path), descriptor_dim=64) is None  # a baseline's FREAK: not the vocabulary's
+    assert make_fusion(map, load_profile(path), descriptor_dim=128) is not None
 
 
 class FixedSource:
