@@ -20,7 +20,7 @@ Datasets (``../shared/data``):
 
 The time per image covers resizing and the network (or DenseVLAD); the global search is timed
 apart, at 1,400 and 100,000 keyframes (random unit vectors with a PCA-like spectrum), exact and
-two-stage (see :mod:`hierloc.retrieval`).
+two-stage (see :mod:`hierloc.localize.retrieval`).
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def add_parsers(verbs) -> None:
         nargs="+",
         default=list(FUSION_WEIGHTS),
         help="with --map: the votes' weights of each network method fused with the frame's own RootSIFT votes "
-        "(hierloc.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
+        "(hierloc.localize.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
     )
     p.add_argument(
         "--rerank-modes",
@@ -94,7 +94,7 @@ def add_parsers(verbs) -> None:
         choices=list(RERANK_MODES),
         default=list(RERANK_MODES),
         help="with --map and the method rerank: each network method's top 50 re-ranked by the geometry of the "
-        "frame's RootSIFT matches to their points (hierloc.votes.GeometricRerank, retrieval.rerank), each reported "
+        "frame's RootSIFT matches to their points (hierloc.localize.votes.GeometricRerank, retrieval.rerank), each reported "
         "as NAME+rerank:MODE with its ms a frame (the query intrinsics: queries_with_intrinsics.txt)",
     )
     p.add_argument(
@@ -213,7 +213,7 @@ class Thumbnail:
 
 def _onnx_method(path: str, threads: int):
     from ..config import RetrievalConfig
-    from ..retrieval import GlobalDescriptorModel
+    from ..localize.retrieval import GlobalDescriptorModel
 
     model = GlobalDescriptorModel(RetrievalConfig(model=path, providers=["cpu"], threads=threads))
 
@@ -234,7 +234,7 @@ def _onnx_method(path: str, threads: int):
 def _methods(args) -> dict:
     from importlib import resources
 
-    from ..retrieval import resolve_model_path
+    from ..localize.retrieval import resolve_model_path
 
     models_dir = Path(str(resources.files("hierloc.models")))
     methods = {}
@@ -296,7 +296,7 @@ def ranking(database: np.ndarray, queries: np.ndarray, pca, num: int) -> np.ndar
     """The top ``num`` database rows of every query, as the runtime retrieves (see :func:`recall`);
     ``pca``: a RetrievalConfig (pca_dim, whitening) or a pca_dim (plain PCA)."""
     from ..config import RetrievalConfig
-    from ..retrieval import fit_pca, project
+    from ..localize.retrieval import fit_pca, project
 
     config = pca if isinstance(pca, RetrievalConfig) else RetrievalConfig(pca_dim=int(pca), whitening=0.0)
     mean, components = fit_pca(database, config.pca_dim, config.whitening, config.whitening_shrinkage)
@@ -306,7 +306,7 @@ def ranking(database: np.ndarray, queries: np.ndarray, pca, num: int) -> np.ndar
 
 def _map_method(map) -> tuple:
     """The method 'map': the map's own retrieval graph (issue 32), descriptors as the runtime computes them."""
-    from ..retrieval import map_retrieval_model
+    from ..localize.retrieval import map_retrieval_model
 
     model = map_retrieval_model(map)
 
@@ -317,7 +317,7 @@ def _map_method(map) -> tuple:
 
 
 def search_timing(dim: int, config) -> dict:
-    from ..retrieval import GlobalIndex
+    from ..localize.retrieval import GlobalIndex
 
     rng = np.random.default_rng(0)
     spectrum = np.geomspace(1.0, 0.05, dim).astype(np.float32)
@@ -372,7 +372,7 @@ def votes_entries(spec: dict, network_rankings: dict, weights, profile=None) -> 
     from ..config import load_profile
     from ..features import make_extractor
     from ..images import read_image
-    from ..votes import KeyframeVotes, fuse_rankings
+    from ..localize.votes import KeyframeVotes, fuse_rankings
 
     profile = profile or load_profile("default")
     extractor = make_extractor(profile.features)
@@ -410,12 +410,12 @@ def rerank_entries(spec: dict, network_rankings: dict, modes, profile=None) -> d
     ``retrieval.rerank: MODE`` reorders them in the localizer, with the re-rank's ms a frame;
     ``prior_frames``: the measures of the N prior frames the profile's localizer keeps of that
     ranking (its clusterer's selection, ``localizer.prior_candidates`` / ``prior_min_new_points``)."""
-    from ..clustering import make_clusterer
+    from ..localize.clustering import make_clusterer
     from ..config import load_profile
     from ..eval.prior_recall import prior_recall
     from ..features import make_extractor
     from ..images import read_image
-    from ..priors import make_fusion
+    from ..localize.priors import make_fusion
 
     if any(camera is None for camera in spec["cameras"]):
         logger.warning("skipping the geometric re-ranking: the dataset has no queries_with_intrinsics.txt for every query")
@@ -455,7 +455,7 @@ def rerank_entries(spec: dict, network_rankings: dict, modes, profile=None) -> d
 
 def cmd_retrieval(args) -> int:
     from ..config import RetrievalConfig
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
 
     cv2.setNumThreads(args.threads)
     folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]

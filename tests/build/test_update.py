@@ -1,0 +1,134 @@
+"""hierloc map update (issue 29): a second session without poses, localized in the map and added."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hierloc.geometry import Camera
+
+CAMERA = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"  # templering's
+
+
+@pytest.fixture(scope="module")
+def updated(dataset, templering_map, tmp_path_factory):
+    """templering's map (its 23 even views) updated with 6 of its queries (odd views, poses
+    withheld) and one frame of noise, which cannot be localized. Views around an object, not a
+    camera's stream (its ground truth rolls by up to 170 degrees between views): --no-stream."""
+    from hierloc.cli.main import main
+
+    root = dataset("templering")
+    folder = tmp_path_factory.mktemp("session2")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:8]
+    for name in names:
+        (folder / name).symlink_to(root / "images" / name)
+    noise = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
+    cv2.imwrite(str(folder / "zz_noise.png"), noise)
+    out = folder.parent / "updated"
+    args = ["-q", "map", "update", str(templering_map), "--images", str(folder), "--camera", CAMERA, "--out", str(out)]
+    assert main([*args, "--prior", "all", "--no-stream", "--workers", "1"]) == 0
+    return root, names, out
+
+
+def test_update_adds_the_session_near_its_true_poses(updated, templering_map):
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.map import Map
+
+    root, names, out = updated
+    before, after = Map.load(templering_map), Map.load(out)
+    truth = load_queries_gt(root / "queries_gt.txt")
+    added = after.keyframe_names[before.num_keyframes :]
+    assert len(added) == len(names) and set(added) <= set(names)
+    errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(added)]
+    assert np.median(errors) < 0.002 and max(errors) < 0.01  # templering: a ~0.1 m object, localized to ~2 mm
+    assert after.num_points > before.num_points
+    # the new keyframes observe existing points (tracks extended) and new ones
+    new_obs = after.keyframe_obs_point[after.keyframe_obs_indptr[before.num_keyframes] :]
+    assert (new_obs < before.num_points).sum() > 100 and (new_obs >= before.num_points).any()
+
+
+def test_update_keeps_old_arrays_and_records_the_session(updated, templering_map):
+    from hierloc.map import Map
+
+    _, names, out = updated
+    before, after = Map.load(templering_map), Map.load(out)
+    K, P, num_obs = before.num_keyframes, before.num_points, before.num_observations
+    for name in ("keyframe_camera", "keyframe_world_from_camera", "points_xyz", "points_descriptor"):
+        assert np.array_equal(np.asarray(before.arrays[name]), np.asarray(after.arrays[name])[: len(before.arrays[name])]), name
+    # no map images given: the old keyframes saw nothing new, their observation rows are the same
+    assert np.array_equal(after.keyframe_obs_indptr[: K + 1], before.keyframe_obs_indptr)
+    for name in ("keyframe_obs_point", "keyframe_obs_xy", "keyframe_obs_descriptor"):
+        assert np.array_equal(np.asarray(after.arrays[name])[:num_obs], np.asarray(before.arrays[name])), name
+    # every old point keeps its old observations (first, in the same order)
+    lengths = np.diff(before.point_obs_indptr)
+    firsts = after.point_obs_indptr[:P]
+    taken = np.repeat(firsts, lengths) + np.arange(num_obs) - np.repeat(before.point_obs_indptr[:P], lengths)
+    assert np.array_equal(after.point_obs_keyframe[taken], before.point_obs_keyframe)
+    session = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]
+    assert session["frames"] == len(names) + 1 and session["added"] == after.num_keyframes - K
+    assert session["not_localized"] == ["zz_noise.png"]  # listed, never guessed
+    assert "zz_noise.png" not in after.keyframe_names
+    decisions = dict(zip(session["frame"]["name"], session["frame"]["decision"]))
+    assert decisions["zz_noise.png"] == "not localized"
+
+
+def test_update_refuses_bad_input(run_hierloc, templering_map, tmp_path):
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", templering_map, "--camera", CAMERA)
+    assert status != 0 and "the map itself" in err
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o", "--camera", CAMERA)
+    assert status != 0 and "no images" in err
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o")
+    assert status != 0 and "--camera" in err
+
+
+@pytest.mark.slow
+def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
+    """The same six views as a ROS 1 bag (mono8 + camera_info, 0.1 s apart): named by their stamps;
+    with the map's images (--map-images), old keyframes are matched too and see new points."""
+    pytest.importorskip("rosbags")
+    from hierloc.formats.bagwriter import BagWriter
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.images import read_image
+    from hierloc.map import Map
+
+    root = dataset("templering")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:8]
+    camera = Camera.from_string(CAMERA)
+    K = camera.K.copy()
+    K[:2, 2] -= 0.5  # ROS pixels
+    writer = BagWriter(tmp_path / "walk.bag", "ros1")
+    for i, name in enumerate(names):
+        stamp = 100 * 10**9 + i * 10**8
+        writer.camera_info("/cam/camera_info", stamp, camera.width, camera.height, K)
+        writer.image("/cam/image_raw", stamp, read_image(root / "images" / name), "mono8")
+    writer.close()
+    args = ["map", "update", templering_map, "--bag", tmp_path / "walk.bag", "--image-topic", "/cam/image_raw", "--out", tmp_path / "new"]
+    status, _, err = run_hierloc(
+        *args, "--bag-every", "0", "--no-stream", "--prior", "all", "--workers", "1", "--map-images", root / "images"
+    )
+    assert status == 0, err
+    before, after = Map.load(templering_map), Map.load(tmp_path / "new")
+    added = after.keyframe_names[before.num_keyframes :]
+    assert added == [f"100.{100 * i:03d}.png" for i in range(len(names))]
+    truth = load_queries_gt(root / "queries_gt.txt")
+    errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(names)]
+    assert np.median(errors) < 0.002
+    assert after.metadata["sessions"][-1]["source"].endswith("walk.bag:/cam/image_raw")
+    assert after.metadata["sessions"][-1]["stats"]["old_keyframes_with_images"] > 0
+    K, P = before.num_keyframes, before.num_points
+    assert np.array_equal(np.asarray(after.points_xyz)[:P], np.asarray(before.points_xyz))
+    assert np.array_equal(np.asarray(after.keyframe_world_from_camera)[:K], np.asarray(before.keyframe_world_from_camera))
+    old_rows = after.keyframe_obs_point[: after.keyframe_obs_indptr[K]]
+    assert len(old_rows) > before.num_observations and (old_rows >= P).any()  # old keyframes see new points
+
+
+def test_a_session_added_twice_is_refused_before_any_work(updated, run_hierloc, tmp_path):
+    _, names, out = updated
+    folder = next(out.parent.glob("session2*"))  # the fixture's session folder
+    status, _, err = run_hierloc("map", "update", out, "--images", folder, "--camera", CAMERA, "--out", tmp_path / "again")
+    assert status != 0 and "added twice" in err and "--prefix" in err and not (tmp_path / "again").exists()

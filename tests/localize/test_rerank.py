@@ -1,0 +1,208 @@
+"""Geometric re-ranking of the network's candidates with the frame's own matches (issue 32,
+``retrieval.rerank``, :class:`hierloc.localize.votes.GeometricRerank`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hierloc.config import Profile, ProfileError, load_profile
+from hierloc.features.base import Features
+from hierloc.geometry import Camera, invert_pose, pose_matrix, project, rank_views_by_pose
+from hierloc.map import Map
+from hierloc.localize.priors import PriorStage, ReorderChain, make_fusion, oracle_prior_frames
+from hierloc.localize.votes import GeometricRerank, VoteFusion
+
+CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+NEAR, FAR = 0, 1  # keyframe 0 beside the query; keyframe 1 five metres off
+
+
+def two_keyframe_scene(seed: int = 0, consistent: int = 40, inconsistent: int = 50):
+    """A query at the origin looking along +z. Keyframe NEAR (10 cm away) observes ``consistent``
+    points whose query keypoints are their true projections; keyframe FAR (5 m away, same
+    direction) observes ``inconsistent`` points, more of them, matched to keypoints at random
+    pixels: more raw matches, no geometry. Every point has its own descriptor, and the query's
+    descriptors are the points' own (each keypoint matches its point)."""
+    rng = np.random.default_rng(seed)
+    count = consistent + inconsistent
+    xyz = np.column_stack([rng.uniform(-2, 2, count), rng.uniform(-1.5, 1.5, count), rng.uniform(4, 8, count)])
+    descriptors = rng.integers(0, 256, (count, 128)).astype(np.uint8)
+    query_pose = np.eye(4)
+    pixels, _ = project(invert_pose(query_pose), CAMERA.K, xyz)
+    pixels[consistent:] = np.column_stack([rng.uniform(0, 640, inconsistent), rng.uniform(0, 480, inconsistent)])
+    obs_keyframe = np.array([NEAR] * consistent + [FAR] * inconsistent)
+    map = Map.from_observations(
+        keyframe_names=["near.png", "far.png"],
+        cameras=[CAMERA],
+        keyframe_camera=np.zeros(2, np.int32),
+        keyframe_world_from_camera=np.stack([pose_matrix(np.eye(3), [0.1, 0, 0]), pose_matrix(np.eye(3), [5.0, 0, 0])]),
+        points_xyz=xyz,
+        points_descriptor=descriptors,
+        obs_keyframe=obs_keyframe,
+        obs_point=np.arange(count),
+        obs_xy=np.full((count, 2), 100.0),
+        descriptor="rootsift",
+        match_words=descriptors[:1].astype(np.float32),  # one word: every point compared
+        points_word=np.zeros(count, np.int32),
+    )
+    features = Features(pixels, descriptors, np.ones(count, np.float32), CAMERA, 1.0)
+    return map, features
+
+
+def _rerank(map, mode: str, candidates: int = 50) -> GeometricRerank:
+    return GeometricRerank(map, mode, candidates, ratio=0.8, iterations=300, threshold_px=8.0, min_inliers=12)
+
+
+@pytest.mark.parametrize("mode", ["pose", "inliers"])
+def test_verified_geometry_moves_ahead_of_more_raw_matches(mode):
+    map, features = two_keyframe_scene()
+    rerank = _rerank(map, mode)
+    keypoints, _, rows, candidate = rerank.correspondences(np.array([FAR, NEAR]), features)
+    assert np.bincount(candidate).tolist() == [50, 40]  # the far keyframe has more raw matches
+    np.testing.assert_array_equal(rerank.reorder(np.array([FAR, NEAR]), features, 10), [NEAR, FAR])
+    assert rerank.last["verified"] and rerank.last["inliers"] >= 40
+    np.testing.assert_array_equal(rerank.reorder(np.array([NEAR, FAR]), features, 1), [NEAR])
+
+
+def test_unverified_geometry_keeps_the_network_order():
+    map, features = two_keyframe_scene(consistent=5, inconsistent=50)  # 5 consistent: under min_inliers
+    for mode in ("pose", "inliers"):
+        rerank = _rerank(map, mode)
+        np.testing.assert_array_equal(rerank.reorder(np.array([FAR, NEAR]), features, 10), [FAR, NEAR])
+        assert not rerank.last["verified"]
+
+
+def test_only_the_candidates_are_reordered():
+    map, features = two_keyframe_scene()
+    rerank = _rerank(map, "pose", candidates=1)  # only FAR is a candidate: NEAR's matches are not used
+    np.testing.assert_array_equal(rerank.reorder(np.array([FAR, NEAR]), features, 10), [FAR, NEAR])
+    assert rerank.last["matches"] == 50
+
+
+def test_empty_input():
+    map, features = two_keyframe_scene()
+    none = Features(np.zeros((0, 2)), np.zeros((0, 128), np.uint8), np.zeros(0, np.float32), CAMERA, 1.0)
+    for mode in ("pose", "inliers"):
+        rerank = _rerank(map, mode)
+        out = rerank.reorder(np.array([FAR, NEAR]), none, 10)
+        assert out.dtype == np.int32
+        np.testing.assert_array_equal(out, [FAR, NEAR])  # no keypoints: the network's order
+        np.testing.assert_array_equal(rerank.reorder(np.array([FAR, NEAR]), None, 10), [FAR, NEAR])
+        assert len(rerank.reorder(np.zeros(0, np.int32), features, 10)) == 0  # no candidates
+    with pytest.raises(ValueError, match="rerank"):
+        GeometricRerank(map, "votes", 50, 0.8, 300, 8.0, 12)
+
+
+def test_rank_views_by_pose_is_the_oracles_rule():
+    map, _ = two_keyframe_scene()
+    away = pose_matrix(np.diag([-1.0, 1.0, -1.0]), [0.0, 0, 0])  # facing the other way: last
+    poses = np.stack([np.asarray(map.keyframe_world_from_camera)[FAR], away, np.asarray(map.keyframe_world_from_camera)[NEAR]])
+    np.testing.assert_array_equal(rank_views_by_pose(poses, np.eye(4)), [2, 0, 1])
+    np.testing.assert_array_equal(oracle_prior_frames(map, np.eye(4), 2), [NEAR, FAR])
+
+
+def test_rerank_profile_fields_are_validated(tmp_path):
+    map, _ = two_keyframe_scene()
+    assert Profile().retrieval.rerank == "pose" and isinstance(make_fusion(map, Profile()), GeometricRerank)  # the default
+    assert make_fusion(map, Profile().replace(retrieval={"rerank": "none"})) is None
+    assert load_profile("paper").retrieval.rerank == "none"  # the paper's pipeline: the network's order
+    path = tmp_path / "p.yaml"
+    for text, field in (
+        ("rerank: geometric", "rerank"),
+        ("rerank_candidates: 0", "rerank_candidates"),
+        ("rerank_iterations: 0", "rerank_iterations"),
+    ):
+        path.write_text(f"retrieval:\n  {text}\n")
+        with pytest.raises(ProfileError, match=field):
+            load_profile(path)
+    path.write_text("retrieval:\n  rerank: inliers\n  rerank_candidates: 20\n")
+    rerank = make_fusion(map, load_profile(path))
+    assert isinstance(rerank, GeometricRerank) and rerank.mode == "inliers" and rerank.candidates == 20
+    assert rerank.threshold_px == Profile().pose.reprojection_error_px and rerank.min_inliers == Profile().pose.min_inliers
+    both = make_fusion(map, load_profile(path).replace(retrieval={"fusion": "votes"}))
+    assert isinstance(both, ReorderChain) and isinstance(both.steps[0], VoteFusion) and both.steps[-1] is not None
+    assert both.candidates == 50  # the fusion's 50: the rerank then sees them
+    assert make_fusion(map, load_profile(path).replace(localizer={"prior": "oracle"})) is None
+    assert make_fusion(map, load_profile(path), descriptor_dim=64) is None  # a baseline's FREAK: not the vocabulary's
+    assert make_fusion(map, load_profile(path), descriptor_dim=128) is not None
+
+
+class FixedSource:
+    def __init__(self, ranking):
+        self.ranking = np.asarray(ranking, np.int32)
+
+    def prior_frames(self, image_gray, num):
+        return self.ranking[:num]
+
+
+@pytest.mark.parametrize("concurrent", [False, True])
+def test_prior_stage_reranks_once_features_exist(concurrent):
+    map, features = two_keyframe_scene()
+    stage = PriorStage(FixedSource([FAR, NEAR]), concurrent, fusion=_rerank(map, "pose"))
+    try:
+        gray = np.zeros((8, 8), np.uint8)
+        np.testing.assert_array_equal(stage.start(gray, 2).wait(None, features), [NEAR, FAR])
+        np.testing.assert_array_equal(stage.start(gray, 2).wait(None, None), [FAR, NEAR])  # no features yet: the network's
+    finally:
+        stage.close()
+
+
+def test_the_option_changes_the_localizers_prior_frames(templering_map, dataset):
+    """templering with a poor network (keyframes in reverse order): ``rerank: pose`` brings the
+    keyframes nearest the query's true pose among the candidates first, and is timed in the frame's
+    global_search; ``none`` keeps the network's frames."""
+    from hierloc.formats.queries import load_dataset_queries, load_queries_gt
+    from hierloc.localize.localizer import Localizer
+
+    map = Map.load(templering_map)
+    name, camera = load_dataset_queries(dataset("templering"))[0]
+    truth = load_queries_gt(dataset("templering") / "queries_gt.txt")[name]
+    image = dataset("templering") / "images" / name
+    reversed_ranking = FixedSource(np.arange(map.num_keyframes)[::-1])
+    runs = {}
+    for mode in ("none", "pose"):
+        # the localizer's diverse selection off: the prior frames are the (re-ranked) ranking's first 5
+        profile = load_profile("default").replace(
+            retrieval={"rerank": mode, "num_prior_frames": 5}, localizer={"prior_candidates": 0, "prior_min_new_points": 0.0}
+        )
+        localizer = Localizer(map, profile, prior_source=reversed_ranking)
+        try:
+            runs[mode] = localizer.localize(image, camera)
+        finally:
+            localizer.close()
+    np.testing.assert_array_equal(runs["none"].prior_frames, np.arange(map.num_keyframes)[::-1][:5])
+    assert runs["pose"].success
+    assert runs["pose"].prior_frames.tolist() != runs["none"].prior_frames.tolist()
+    oracle = oracle_prior_frames(map, truth, 5).tolist()
+    assert int(runs["pose"].prior_frames[0]) in oracle  # the verified pose found the query's neighbours
+    assert runs["pose"].timings["global_search"] > runs["none"].timings["global_search"]
+
+
+def test_matches_among_a_subset_of_points():
+    map, features = two_keyframe_scene()
+    votes = GeometricRerank(map, "pose", 50, 0.8, 300, 8.0, 12).votes
+    keypoints, points = votes.matches(features.descriptors)
+    np.testing.assert_array_equal(points, keypoints)  # each keypoint its own point
+    among = np.arange(40, 90)  # the far keyframe's points only
+    keypoints, points = votes.matches(features.descriptors, among)
+    np.testing.assert_array_equal(points, np.arange(40, 90))
+    np.testing.assert_array_equal(keypoints, np.arange(40, 90))
+    assert len(votes.matches(features.descriptors, np.zeros(0, np.int64))[0]) == 0
+
+
+@pytest.mark.slow
+def test_bench_reports_each_network_reranked(templering_map, dataset):
+    from hierloc.bench.retrieval import _measures, hierloc_map_and_queries, rerank_entries
+
+    spec = hierloc_map_and_queries(dataset("templering"), templering_map)
+    assert all(camera is not None for camera in spec["cameras"])
+    count = spec["map"].num_keyframes
+    reversed_ranking = [np.arange(count)[::-1][:50] for _ in spec["queries"]]
+    entries = rerank_entries(spec, {"fake": reversed_ranking}, ["pose"], load_profile("default"))
+    assert set(entries) == {"fake+rerank:pose"}
+    entry = entries["fake+rerank:pose"]
+    assert entry["prior_recall"]["10"] >= _measures(spec, reversed_ranking)["prior_recall"]["10"]
+    assert entry["place_recall"]["10"] >= 0.8  # a small scene: the pose finds it
+    assert entry["prior_frames"]["place_recall"]["10"] is not None and entry["median_rerank_ms"] > 0
+    no_cameras = {**spec, "cameras": [None] * len(spec["queries"])}
+    assert rerank_entries(no_cameras, {"fake": reversed_ranking}, ["pose"]) == {}  # no intrinsics: skipped
