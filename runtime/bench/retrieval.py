@@ -410,11 +410,11 @@ def rerank_entries(spec: dict, network_rankings: dict, modes, profile=None) -> d
     ``retrieval.rerank: MODE`` reorders them in the localizer, with the re-rank's ms a frame;
     ``prior_frames``: the measures of the N prior frames the profile's localizer keeps of that
     ranking (its clusterer's selection, ``localizer.prior_candidates`` / ``prior_min_new_points``)."""
-    from ..localize.clustering import make_clusterer
     from ..config import load_profile
     from ..eval.prior_recall import prior_recall
     from ..features import make_extractor
     from ..images import read_image
+    from ..localize.clustering import make_clusterer
     from ..localize.priors import make_fusion
 
     if any(camera is None for camera in spec["cameras"]):

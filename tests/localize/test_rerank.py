@@ -9,9 +9,9 @@ import pytest
 from hierloc.config import Profile, ProfileError, load_profile
 from hierloc.features.base import Features
 from hierloc.geometry import Camera, invert_pose, pose_matrix, project, rank_views_by_pose
-from hierloc.map import Map
 from hierloc.localize.priors import PriorStage, ReorderChain, make_fusion, oracle_prior_frames
 from hierloc.localize.votes import GeometricRerank, VoteFusion
+from hierloc.map import Map
 
 CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
 NEAR, FAR = 0, 1  # keyframe 0 beside the query; keyframe 1 five metres off
