@@ -191,7 +191,7 @@ def _prepare(root, map_images, parsed, base_profile, base_map) -> dict:
         if m.is_hloc:
             ok, why = hloc.available()
             if ok:
-                m.runner = hloc.HlocReference(base_map, [path for _, path, _, _ in map_images], base_profile)
+                m.runner = hloc.HlocReference(base_map, [kf.path for kf in map_images], base_profile)
             else:
                 m.skipped = why
             continue
@@ -297,7 +297,7 @@ def compare_report(
     base_profile = load_profile("default")
     configure_threads(base_profile)
     base_map = map_for(root, map_images, base_profile, retrieval=True)
-    if base_map.keyframe_names != [name for name, _, _, _ in map_images]:
+    if base_map.keyframe_names != [kf.name for kf in map_images]:
         raise ValueError(f"{root}: cached map keyframes differ from the dataset's")
     build_s = _prepare(root, map_images, parsed, base_profile, base_map)
     retrieval, retrieval_error = None, ""

@@ -29,7 +29,7 @@ THRESHOLDS_M = (0.01, 0.05, 0.1, 0.25, 0.5)
 
 
 def split_sessions(map_images: list, split: str) -> tuple[list, list]:
-    ordered = sorted(map_images, key=lambda image: image[0])
+    ordered = sorted(map_images, key=lambda kf: kf.name)
     if split == "alternate":
         return ordered[0::2], ordered[1::2]
     if split == "halves":
@@ -71,7 +71,7 @@ def grow_report(
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     first, second = split_sessions(map_images, split)
-    cameras = {image[2] for image in second}
+    cameras = {kf.camera for kf in second}
     if len(cameras) != 1:
         raise ValueError(f"{dataset}: session 2 has {len(cameras)} cameras; map update takes one camera per session")
     profile = load_profile(profile_name)
@@ -97,7 +97,7 @@ def grow_report(
     t0 = time.perf_counter()
     grown, outcomes, stats = update_map(
         base,
-        [(name, path) for name, path, _, _ in second],
+        [(kf.name, kf.path) for kf in second],
         cameras.pop(),
         profile,
         "session 2",
@@ -113,7 +113,7 @@ def grow_report(
     full, _ = build_map(map_images, profile, **options)
     report["rebuild_s"] = round(time.perf_counter() - t0, 2)
     report["update_over_rebuild"] = round(report["update_s"] / report["rebuild_s"], 3)
-    truth = {name: T for name, _, _, T in second}
+    truth = {kf.name: kf.world_from_camera for kf in second}
     errors = [
         pose_error(grown.keyframe_world_from_camera[k], truth[grown.keyframe_names[k]])
         for k in range(base.num_keyframes, grown.num_keyframes)
@@ -170,12 +170,12 @@ def merge_report(dataset, split: str = "alternate", profile_name: str = "default
     report["load_1min_before"] = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="hierloc-grow-merge-") as folder:
         folder = Path(folder)
-        (folder / "list.txt").write_text("".join(f"{name}\n" for name, _, _, _ in second))
+        (folder / "list.txt").write_text("".join(f"{kf.name}\n" for kf in second))
         t0 = time.perf_counter()
         base, _ = build_map(first, profile, workers=workers, progress=False)
         report["session_1_build_s"] = round(time.perf_counter() - t0, 2)
         t0 = time.perf_counter()
-        options = SfmOptions(camera=second[0][2], image_list=str(folder / "list.txt"), work_dir=str(folder / "sfm"), progress=False)
+        options = SfmOptions(camera=second[0].camera, image_list=str(folder / "list.txt"), work_dir=str(folder / "sfm"), progress=False)
         sfm = build_sfm_maps(images_dir, profile, options)[0].map
         report["sfm_s"] = round(time.perf_counter() - t0, 2)
         report["sfm_keyframes"] = sfm.num_keyframes
@@ -183,7 +183,7 @@ def merge_report(dataset, split: str = "alternate", profile_name: str = "default
         merged, merge = merge_maps(base, sfm, images_dir, profile, progress=False)
         report["merge_s"] = round(time.perf_counter() - t0, 2)
         report["merge"] = {k: v for k, v in merge.items() if k != "not_localized"}
-        truth = {name: T for name, _, _, T in second}
+        truth = {kf.name: kf.world_from_camera for kf in second}
         position = [
             pose_error(merged.keyframe_world_from_camera[k], truth[merged.keyframe_names[k]])[0]
             for k in range(base.num_keyframes, merged.num_keyframes)

@@ -1,6 +1,6 @@
 """Map building: triangulate a hierloc map from images with known poses, or import one.
 
-``build_map(images, profile)`` runs, for keyframes ``(name, path, camera, world_from_camera)``:
+``build_map(keyframes, profile)`` runs, for :class:`hierloc.map.Keyframe` s (an image, its camera, its known pose):
 
 1. local features per keyframe (``features.kind``: SIFT, or XFeat via :mod:`hierloc.features.xfeat`; the
    profile's features settings, at the profile's ``build.resize_max`` (:class:`hierloc.config.BuildConfig`)
@@ -42,9 +42,8 @@
 
 ``build_map`` runs these steps as the tasks of :mod:`hierloc.build.graph` (per image, per pair,
 per chunk of tracks) on an executor of :mod:`hierloc.build.executors` (in-process, a process pool, Ray),
-with results in a work directory that makes a build resumable; the map is the same on any of them.
-The in-memory functions here (``extract_keyframes``, ``pairs_and_matches``, ``tracks_and_points``,
-``point_descriptors``) do the same steps in one process; the tests compare against them.
+with results in a work directory that makes a build resumable; the map is the same on any of them
+(the tests hold a recorded build's array hashes to it, ``tests/build/recorded_builds.json``).
 Tracks and triangulation (4-5) live in :mod:`hierloc.build.triangulation`, FREAK (7) in
 :mod:`hierloc.features.freak`; :mod:`hierloc.build.import_colmap` converts an existing COLMAP reconstruction
 instead; the ``hierloc map`` verbs are in :mod:`hierloc.cli.main`.
@@ -52,196 +51,44 @@ instead; the ``hierloc map`` verbs are in :mod:`hierloc.cli.main`.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..config import BuildConfig, Profile, load_profile
-from .executors import FAULT_ENV, Executor, call_task, make_executor, peak_rss_mb
 from ..features import make_extractor
-from ..features.freak import FREAK_BYTES, best_freak_observation, compute_freak, create_freak
+from ..features.freak import FREAK_BYTES, best_freak_observation
 from ..geometry import Camera, invert_pose
-from ..images import read_image
-from ..log import Progress, get_logger
-from ..map import Map, local_descriptor_info
 from ..localize.match_index import build_match_words
-from .pairs import (
-    Geometry,
-    fundamental_from_poses,
-    keyframe_depths,
-    match_ratio_mutual,
-    sampson_distance,
-    select_pairs,
-    select_wide_pairs,
-    undistort_keypoints,
-)
 from ..localize.retrieval import GlobalDescriptorModel, with_global_descriptor_arrays
-from .triangulation import build_tracks, filter_and_triangulate, medoid_ranks
+from ..log import get_logger
+from ..map import Keyframe, Map, keyframe_list, local_descriptor_info
+from .executors import FAULT_ENV, Executor, call_task, make_executor, peak_rss_mb
+from .triangulation import medoid_ranks
 
 logger = get_logger("build")
 
 
-# --- features ------------------------------------------------------------------------------------
-@dataclass
-class _KeyframeFeatures:
-    keypoints: np.ndarray  # float64 Nx2, hierloc pixels of the working image
-    descriptors: np.ndarray  # uint8 Nx128
-    camera: Camera  # working-resolution camera
-    freak: np.ndarray | None  # uint8 Nx64
-    freak_valid: np.ndarray | None  # bool N
-    scaled: np.ndarray | None = None  # XFeat, build.descriptor_scales: float32 SxNx64
-
-
-def extract_keyframes(images, extractor, with_freak: bool, progress: bool, scales=()) -> list[_KeyframeFeatures]:
-    freak = create_freak() if with_freak else None
-    bar = Progress(len(images), "features", progress)
-    results = []
-    for name, path, camera, _ in images:
-        image = read_image(path, extractor.config.max_image_pixels)
-        if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
-            raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but its camera says {camera.width}x{camera.height}")
-        # Resized here, by the extractor's rule, so that FREAK sees the very image SIFT saw.
-        working = extractor.resize_to_working(image)
-        features = extractor(working, camera)
-        freak_descriptors = freak_valid = None
-        if freak is not None:
-            freak_descriptors, freak_valid = compute_freak(freak, working, features.keypoints, features.scales)
-        scaled = extractor.describe_scaled(working, features.keypoints, scales) if scales else None
-        results.append(_KeyframeFeatures(features.keypoints, features.descriptors, features.camera, freak_descriptors, freak_valid, scaled))
-        bar.update()
-    return results
-
-
-# --- the stages of build_map --------------------------------------------------------------------
-def match_pairs(keyframes, geometry: Geometry, pairs, config: BuildConfig, progress: bool, stats: dict) -> list:
-    """Ratio + mutual matches of each pair, kept under the Sampson distance ``epipolar_px`` to the
-    known relative pose: ``[(i, j, Mx2 keypoint indices, descriptor distances)]``."""
-    bar = Progress(len(pairs), "matching", progress)
-    matches = []
-    for i, j in pairs:
-        m, descriptor_distance = match_ratio_mutual(keyframes[i].descriptors, keyframes[j].descriptors, config.ratio, return_distance=True)
-        stats["ratio_matches"] += len(m)
-        if len(m):
-            F = fundamental_from_poses(geometry.camera_from_world[i], geometry.K[i], geometry.camera_from_world[j], geometry.K[j])
-            epipolar = sampson_distance(
-                F,
-                undistort_keypoints(keyframes[i].keypoints[m[:, 0]], keyframes[i].camera),
-                undistort_keypoints(keyframes[j].keypoints[m[:, 1]], keyframes[j].camera),
-            )
-            verified = epipolar <= config.epipolar_px
-            m, descriptor_distance = m[verified], descriptor_distance[verified]
-        stats["verified_matches"] += len(m)
-        if len(m):
-            matches.append((int(i), int(j), m, descriptor_distance))
-        bar.update()
-    return matches
-
-
-def pairs_and_matches(keyframes, geometry: Geometry, config: BuildConfig, progress: bool, stats: dict) -> list:
-    """Stages 2-3: the nearest pairs matched first; their matches give each keyframe's scene depth,
-    which picks the wide pairs (:func:`select_wide_pairs`), matched next."""
-    pairs = select_pairs(geometry.world_from_camera, config.num_pairs, config.max_view_angle_deg)
-    stats.update(pairs_nearest=int(len(pairs)), ratio_matches=0, verified_matches=0)
-    matches = match_pairs(keyframes, geometry, pairs, config, progress, stats)
-    wide = np.zeros((0, 2), dtype=np.int64)
-    if config.num_wide_pairs > 0 and matches:
-        depths = keyframe_depths(matches, keyframes, geometry.camera_from_world, geometry.centres)
-        cameras = [kf.camera for kf in keyframes]
-        every = select_wide_pairs(
-            geometry.world_from_camera, cameras, depths, pairs, config.num_wide_pairs, config.wide_pair_angle_deg, config.min_view_overlap
-        )
-        nearest = {tuple(p) for p in pairs.tolist()}
-        wide = np.array([p for p in every.tolist() if tuple(p) not in nearest], dtype=np.int64).reshape(-1, 2)
-        matches += match_pairs(keyframes, geometry, wide, config, progress, stats)
-    stats["pairs_wide"] = int(len(wide))
-    stats["pairs"] = stats["pairs_nearest"] + stats["pairs_wide"]
-    return matches
-
-
-@dataclass
-class _Observations:
-    """The map's points and their observations (track ids 0..P-1)."""
-
-    points: np.ndarray  # Px3, shifted world
-    obs_track: np.ndarray
-    obs_image: np.ndarray
-    obs_global: np.ndarray  # index into the keyframes' concatenated keypoints
-
-    def subset(self, has_point: np.ndarray) -> np.ndarray:
-        """Keep the points where ``has_point``, renumbered; returns the kept-observation mask."""
-        obs_keep, self.obs_track = renumber_points(has_point, self.obs_track)
-        self.obs_image, self.obs_global = self.obs_image[obs_keep], self.obs_global[obs_keep]
-        self.points = self.points[has_point]
-        return obs_keep
-
-
-def tracks_and_points(keyframes, geometry: Geometry, matches: list, config: BuildConfig, stats: dict) -> _Observations:
-    """Stages 4-5: tracks from the verified matches, triangulated and filtered."""
-    offsets = np.concatenate([[0], np.cumsum([len(kf.keypoints) for kf in keyframes])]).astype(np.int64)
-    obs_track, obs_image, obs_keypoint, conflicts = build_tracks(offsets, matches)
-    stats.update(matches_refused_conflict=int(conflicts), tracks=int(obs_track.max()) + 1 if len(obs_track) else 0)
-    stats["track_observations"] = int(len(obs_track))
-    all_pinhole_xy = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes]) if offsets[-1] else np.zeros((0, 2))
-    obs_global = offsets[obs_image] + obs_keypoint
-    obs_track, points, keep, valid_track, counts = filter_and_triangulate(
-        obs_track, obs_image, all_pinhole_xy[obs_global], geometry.camera_from_world, geometry.K, geometry.centres, config
-    )
-    stats.update(counts)
-    observations = _Observations(points, obs_track[keep], obs_image[keep], obs_global[keep])
-    observations.obs_track = np.cumsum(valid_track)[observations.obs_track] - 1
-    observations.points = points[valid_track]
-    return observations
-
-
-def point_descriptors(keyframes, observations: _Observations, with_freak: bool, scales: list, dim: int, stats: dict) -> dict:
-    """Stages 6-7: per point the medoid descriptor (and per scale), FREAK at the best-ranked
-    observation FREAK can describe; points without one are dropped here (``points_without_freak``)."""
-    all_desc = np.concatenate([kf.descriptors for kf in keyframes]) if keyframes else np.zeros((0, dim), np.float32)
-    ranks = medoid_ranks(observations.obs_track, all_desc[observations.obs_global], len(observations.points))
-    out = {"points_freak": None, "points_descriptor_scaled": None}
-    stats["points_without_freak"] = 0
-    if with_freak:
-        obs_freak = np.concatenate([kf.freak for kf in keyframes])[observations.obs_global]
-        obs_valid = np.concatenate([kf.freak_valid for kf in keyframes])[observations.obs_global]
-        out["points_freak"], has, obs_keep = points_freak(observations.obs_track, ranks, obs_valid, obs_freak)
-        stats["points_without_freak"] = int((~has).sum())
-        observations.subset(has)
-        ranks = ranks[obs_keep]
-    num_points = len(observations.points)
-    medoid = np.zeros(num_points, dtype=np.int64)
-    medoid[observations.obs_track[ranks == 0]] = np.flatnonzero(ranks == 0)
-    out["points_descriptor"] = all_desc[observations.obs_global[medoid]] if num_points else np.zeros((0, dim), np.float32)
-    out["obs_descriptor"] = all_desc[observations.obs_global]
-    if scales:
-        # Per scale, the medoid of the observations' descriptors at that scale (step 6 per scale).
-        all_scaled = np.concatenate([kf.scaled for kf in keyframes], axis=1)
-        out["points_descriptor_scaled"] = np.zeros((len(scales), num_points, dim), np.float32)
-        for index in range(len(scales)):
-            scaled_obs = all_scaled[index][observations.obs_global]
-            scaled_ranks = medoid_ranks(observations.obs_track, scaled_obs, num_points)
-            out["points_descriptor_scaled"][index, observations.obs_track[scaled_ranks == 0]] = scaled_obs[scaled_ranks == 0]
-    return out
-
-
-def working_cameras(keyframes) -> tuple[list[Camera], np.ndarray]:
-    """The distinct working cameras and each keyframe's index into them."""
-    cameras: list[Camera] = []
-    keyframe_camera = []
-    for kf in keyframes:
-        if kf.camera not in cameras:
-            cameras.append(kf.camera)
-        keyframe_camera.append(cameras.index(kf.camera))
-    return cameras, np.array(keyframe_camera, dtype=np.int32)
-
-
 # --- the entry function --------------------------------------------------------------------------
+def working_cameras(cameras: list[Camera]) -> tuple[list[Camera], np.ndarray]:
+    """The distinct working cameras and each keyframe's index into them."""
+    distinct: list[Camera] = []
+    keyframe_camera = []
+    for camera in cameras:
+        if camera not in distinct:
+            distinct.append(camera)
+        keyframe_camera.append(distinct.index(camera))
+    return distinct, np.array(keyframe_camera, dtype=np.int32)
+
+
 def build_map(
-    images,
+    keyframes: list[Keyframe],
     profile: Profile | None = None,
     units: str = "metres",
     progress: bool = True,
@@ -252,7 +99,7 @@ def build_map(
     work_dir=None,
     ray_address: str | None = None,
 ) -> tuple[Map, dict]:
-    """Triangulate a map from ``[(name, image path, Camera, world_from_camera)]`` -> (Map, stats).
+    """Triangulate a map from ``[Keyframe]`` (:class:`hierloc.map.Keyframe`) -> (Map, stats).
 
     The stages run as tasks (:mod:`hierloc.build.graph`) on ``executor``: ``"local"`` with
     ``workers`` processes (1: in this process; None: every core), ``"ray"`` (``ray_address``:
@@ -265,8 +112,8 @@ def build_map(
     started = time.perf_counter()
     profile = profile or load_profile("default")
     config = config or profile.build
-    images = [(str(n), Path(p), c, np.asarray(T, dtype=np.float64)) for n, p, c, T in images]
-    if not images:
+    keyframes = keyframe_list(keyframes, "build_map")
+    if not keyframes:
         raise ValueError("build_map: no images")
     features_config = profile.features
     if config.resize_max is not None:
@@ -278,23 +125,24 @@ def build_map(
     if scales and features_config.kind != "xfeat":
         raise ValueError("build.descriptor_scales applies to XFeat maps only (SIFT is scale-invariant already)")
     model_info = _retrieval_model_info(profile) if retrieval else None
-    stats: dict = {"keyframes": len(images)}
+    stats: dict = {"keyframes": len(keyframes)}
     if ray_address and work_dir is None:
         logger.warning("--ray-address without --work: tasks on other machines cannot read this machine's temporary folder")
     own_executor = not isinstance(executor, Executor)
     runner = make_executor(executor, workers, ray_address, progress=progress) if own_executor else executor
     stats.update(runner.describe())
     try:
-        with tempfile.TemporaryDirectory(prefix="hierloc-build-") as temporary:
-            work = Path(work_dir) if work_dir is not None else Path(temporary)
+        # A temporary work folder only without --work: with one, nothing of the build lives
+        # outside it (a second run, or every node of a Ray cluster, finds the same files).
+        with _work_folder(work_dir) as work:
             graph = run_graph(
-                images, features_config, profile.retrieval, config, with_freak, scales, model_info is not None, runner, work, stats
+                keyframes, features_config, profile.retrieval, config, with_freak, scales, model_info is not None, runner, work, stats
             )
             t0 = time.perf_counter()
             built = call_task(
                 "assembly",
                 _assemble,
-                (images, graph, extractor, features_config, config, with_freak, scales, units, stats),
+                (keyframes, graph, extractor, features_config, config, with_freak, scales, units, stats),
                 os.environ.get(FAULT_ENV),
             )
     finally:
@@ -312,6 +160,15 @@ def build_map(
     return built, finish_stats(built, stats, started)
 
 
+@contextlib.contextmanager
+def _work_folder(work_dir):
+    if work_dir is not None:
+        yield Path(work_dir)
+        return
+    with tempfile.TemporaryDirectory(prefix="hierloc-build-") as temporary:
+        yield Path(temporary)
+
+
 def _retrieval_model_info(profile: Profile):
     """The retrieval model's info, or None (a warning) when there is no model: the map is still
     usable with prior ``all``."""
@@ -323,7 +180,15 @@ def _retrieval_model_info(profile: Profile):
 
 
 def _assemble(
-    images, graph, extractor, features_config, config: BuildConfig, with_freak: bool, scales: list, units: str, stats: dict
+    keyframes: list[Keyframe],
+    graph,
+    extractor,
+    features_config,
+    config: BuildConfig,
+    with_freak: bool,
+    scales: list,
+    units: str,
+    stats: dict,
 ) -> Map:
     """Stage 6: per point the medoid descriptor (and per scale), FREAK at the best-ranked
     observation FREAK can describe (points without one dropped: ``points_without_freak``), the map."""
@@ -361,12 +226,12 @@ def _assemble(
         for index in range(len(scales)):
             scaled_ranks = medoid_ranks(obs_track, obs_scaled[index], num_points)
             scaled[index, obs_track[scaled_ranks == 0]] = obs_scaled[index][scaled_ranks == 0]
-    cameras, keyframe_camera = working_cameras([_Working(c) for c in graph.cameras_working])
+    cameras, keyframe_camera = working_cameras(graph.cameras_working)
     built = Map.from_observations(
-        keyframe_names=[name for name, _, _, _ in images],
+        keyframe_names=[kf.name for kf in keyframes],
         cameras=cameras,
         keyframe_camera=keyframe_camera,
-        keyframe_world_from_camera=np.stack([T for _, _, _, T in images]),
+        keyframe_world_from_camera=np.stack([kf.world_from_camera for kf in keyframes]),
         points_xyz=points + graph.origin,
         points_descriptor=points_descriptor,
         obs_keyframe=obs_image,
@@ -388,11 +253,6 @@ def _assemble(
     )
     stats.update(map_stats(built), working_cameras=[c.to_string() for c in cameras])
     return built
-
-
-@dataclass
-class _Working:
-    camera: Camera
 
 
 # --- helpers shared with hierloc.build.import_colmap ---------------------------------------------------
@@ -470,8 +330,8 @@ def build_map_from_colmap(model_dir, images_dir, profile: Profile | None = None,
     model = read_model(model_dir)
     images_dir = Path(images_dir)
     # image names stay inside --images (no ../, not absolute), as replay's query names (issue 23)
-    images = [
-        (image.name, inside_folder(images_dir, image.name, "--images"), model.cameras[image.camera_id], image.world_from_camera)
+    keyframes = [
+        Keyframe(image.name, inside_folder(images_dir, image.name, "--images"), model.cameras[image.camera_id], image.world_from_camera)
         for _, image in sorted(model.images.items())
     ]
-    return build_map(images, profile, **kwargs)
+    return build_map(keyframes, profile, **kwargs)

@@ -48,31 +48,23 @@ from .graph import (
 )
 from ..geometry import Camera, invert_pose
 from ..log import get_logger
-from ..map import Map
+from ..map import Keyframe, Map
 
 logger = get_logger("update")
 
 LINK_SLACK = 4.0  # the first check of the links to existing points, in build.max_reprojection_px
 
 
-@dataclass
-class NewKeyframe:
-    """A keyframe to add: its image, the camera of the original image, its refined pose, and the
-    localizer's inliers (working-image pixels in ``link_camera``, map point ids)."""
+@dataclass(frozen=True, eq=False)
+class NewKeyframe(Keyframe):
+    """A keyframe to add (:class:`hierloc.map.Keyframe`: its image, the camera of the original
+    image, its refined pose) and the localizer's inliers (working-image pixels in ``link_camera``,
+    map point ids)."""
 
-    name: str
-    path: Path
-    camera: Camera
-    world_from_camera: np.ndarray
-    link_xy: np.ndarray  # Lx2
-    link_point: np.ndarray  # L
-    link_camera: Camera | None
+    link_xy: np.ndarray | None = None  # Lx2
+    link_point: np.ndarray | None = None  # L
+    link_camera: Camera | None = None
     link_points: np.ndarray | None = None  # Lx3: the map points of the inliers (for the scene depth)
-
-
-class _Holder:
-    def __init__(self, camera: Camera):
-        self.camera = camera
 
 
 def refuse_unsupported(map: Map, where) -> None:
@@ -209,7 +201,7 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
     pairs = np.array([p for p in pairs.tolist() if files[p[0]] is not None and files[p[1]] is not None], dtype=np.int64).reshape(-1, 2)
     # 2. matching on the known poses
     t0 = time.perf_counter()
-    geometry = Geometry.of(poses, [_Holder(c) for c in working])
+    geometry = Geometry.of(poses, working)
     placeholder = [f if f is not None else Path("none") for f in files]
     match_files = _match(runner, stages, work, pairs, names, placeholder, geometry, config)
     stats.update(pairs=int(len(pairs)), matching_s=round(time.perf_counter() - t0, 3))
@@ -246,7 +238,7 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
         for i, (keypoint, point) in obs_link.items():
             poses[i] = refine_on_points(poses[i], np.asarray(map.points_xyz)[point], keypoints[i][keypoint], working[i])
     obs_link = _verified_links(map, candidates, keypoints, working, poses, config.max_reprojection_px, stats)
-    geometry = Geometry.of(poses, [_Holder(c) for c in working])
+    geometry = Geometry.of(poses, working)
     # 4-5. tracks and new points
     t0 = time.perf_counter()
     counts = np.array([len(keypoints.get(i, ())) for i in range(len(names))])

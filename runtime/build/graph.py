@@ -300,9 +300,10 @@ class GraphResult:
 
 
 def run_graph(
-    images, features_config, accelerator, config: BuildConfig, with_freak, scales, retrieval, executor, work: Path, stats
+    keyframes, features_config, accelerator, config: BuildConfig, with_freak, scales, retrieval, executor, work: Path, stats
 ) -> GraphResult:
-    """Stages 1-5 on ``executor`` with results in ``work``; the caller assembles the map (stage 6)."""
+    """Stages 1-5 for ``keyframes`` (:class:`hierloc.map.Keyframe`) on ``executor`` with results in
+    ``work``; the caller assembles the map (stage 6)."""
     from .pairs import Geometry, select_pairs
 
     if work.exists() and not work.is_dir():
@@ -313,16 +314,17 @@ def run_graph(
     spec = FeatureSpec(features_config, replace(accelerator, threads=1), bool(with_freak), tuple(scales), bool(retrieval))
     feature_files, tasks = [], []
     spec_key = asdict(spec)
-    for name, path, camera, _ in images:
+    for kf in keyframes:
         try:
             # Keyed by the image's content, not its path or time: a recording's keyframes written
             # again by a second run (or read from another node's mount) are the same task.
-            identity = [sha256_file(path)]
+            identity = [sha256_file(kf.path)]
         except OSError as error:
-            raise ValueError(f"{path}: cannot read image of keyframe {name} ({error.strerror or error})") from None
-        out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), spec_key)}.npz"
+            raise ValueError(f"{kf.path}: cannot read image of keyframe {kf.name} ({error.strerror or error})") from None
+        camera_text = kf.camera.to_string()  # a task's arguments stay small and plain: pickled per task
+        out = work / "features" / f"{task_key('features', kf.name, identity, camera_text, spec_key)}.npz"
         feature_files.append(out)
-        tasks.append(Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), spec)))
+        tasks.append(Task(f"features:{kf.name}", features_task, (str(out), str(kf.path), camera_text, spec)))
     t0 = time.perf_counter()
     _run_missing(executor, stages, "features", tasks, feature_files)
     stats["features_s"] = round(time.perf_counter() - t0, 3)
@@ -334,15 +336,15 @@ def run_graph(
 
     # 2-3. pairs and matching
     t0 = time.perf_counter()
-    geometry = Geometry.of(np.stack([T for _, _, _, T in images]), [_CameraHolder(c) for c in cameras])
-    names = [name for name, _, _, _ in images]
+    geometry = Geometry.of(np.stack([kf.world_from_camera for kf in keyframes]), cameras)
+    names = [kf.name for kf in keyframes]
     nearest = select_pairs(geometry.world_from_camera, config.num_pairs, config.max_view_angle_deg)
     match_files = _match(executor, stages, work, nearest, names, feature_files, geometry, config)
     stats.update(pairs_nearest=int(len(nearest)))
     wide = np.zeros((0, 2), dtype=np.int64)
     summaries = [_load_some(f, MATCH_COUNTS) for f in match_files]  # the counts only: the matches stay on disk
     if config.num_wide_pairs > 0 and any(int(s["verified_matches"]) for s in summaries):
-        depths = _keyframe_depths(nearest, match_files, len(images))
+        depths = _keyframe_depths(nearest, match_files, len(keyframes))
         wide = _wide_pairs(executor, stages, work, geometry, cameras, depths, nearest, config)
         wide_files = _match(executor, stages, work, wide, names, feature_files, geometry, config)
         match_files += wide_files
@@ -381,13 +383,6 @@ def run_graph(
     if retrieval:
         globals_ = np.stack([_load_some(f, ("global_descriptor",))["global_descriptor"] for f in feature_files]).astype(np.float32)
     return GraphResult(cameras, feature_files, observations, geometry.origin, globals_)
-
-
-class _CameraHolder:
-    """The ``.camera`` that :class:`hierloc.build.pairs.Geometry` reads from a keyframe."""
-
-    def __init__(self, camera: Camera):
-        self.camera = camera
 
 
 def _match(executor, stages, work: Path, pairs, names, feature_files, geometry, config) -> list[Path]:

@@ -163,30 +163,6 @@ def view_overlap_arrays(world_from_camera: np.ndarray, K: np.ndarray, size: np.n
     return inside.mean(axis=1)
 
 
-def keyframe_depths(matches: list, keyframes: list, camera_from_world: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Per keyframe, the scene depth seen by its verified matches: 1 / the median inverse depth of
-    their two-view midpoints (inverse depth: its noise is symmetric at small baselines, where a
-    depth's is not); NaN for a keyframe without matches."""
-    inverse = [[] for _ in keyframes]
-    for i, j, m, _ in matches:
-        rays = []
-        for k, column in ((i, 0), (j, 1)):
-            xy = undistort_keypoints(keyframes[k].keypoints[m[:, column]], keyframes[k].camera)
-            local = np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(keyframes[k].camera.K).T
-            rays.append(local @ camera_from_world[k, :3, :3])  # world directions, camera z = 1
-        a, b = rays
-        baseline = centres[j] - centres[i]
-        # closest points of the rays c_i + s a and c_j + t b: s is the depth along i's axis (a_z = 1)
-        aa, bb, ab = (a * a).sum(1), (b * b).sum(1), (a * b).sum(1)
-        ad, bd = a @ baseline, b @ baseline
-        denominator = aa * bb - ab * ab
-        s_inverse = denominator / np.where(np.abs(ad * bb - ab * bd) > 1e-300, ad * bb - ab * bd, np.nan)
-        t_inverse = denominator / np.where(np.abs(ab * ad - aa * bd) > 1e-300, ab * ad - aa * bd, np.nan)
-        inverse[i].append(s_inverse[np.isfinite(s_inverse)])
-        inverse[j].append(t_inverse[np.isfinite(t_inverse)])
-    return median_depths(inverse)
-
-
 def median_depths(inverse: list[list[np.ndarray]]) -> np.ndarray:
     """Per keyframe, the scene depth at which its baselines are judged: 1 / the median of its
     matches' inverse depths (NaN without matches or with a median behind the camera)."""
@@ -299,9 +275,10 @@ class Geometry:
     centres: np.ndarray  # Kx3, shifted world
 
     @classmethod
-    def of(cls, world_from_camera: np.ndarray, keyframes: list) -> "Geometry":
+    def of(cls, world_from_camera: np.ndarray, cameras: list) -> "Geometry":
+        """From each keyframe's pose and its working camera."""
         origin = world_from_camera[:, :3, 3].mean(axis=0)
         shifted = world_from_camera.copy()
         shifted[:, :3, 3] -= origin
         camera_from_world = np.stack([invert_pose(T) for T in shifted])
-        return cls(world_from_camera, origin, camera_from_world, np.stack([kf.camera.K for kf in keyframes]), shifted[:, :3, 3])
+        return cls(world_from_camera, origin, camera_from_world, np.stack([camera.K for camera in cameras]), shifted[:, :3, 3])

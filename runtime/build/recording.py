@@ -4,8 +4,9 @@ trajectory.
 * :func:`build_map_from_bag` / :func:`build_map_from_trajectory`: the frames of the stream, with
   their poses, go through the keyframe selection (:mod:`hierloc.build.keyframes`), and the keyframes
   through :func:`hierloc.build.builder.build_map`, the one builder of ``hierloc map build --colmap``: a bag's
-  keyframes are decoded (and undistorted) once and written losslessly (PNG) into a temporary folder,
-  so the builder reads exactly the pixels it would read from a dataset folder. The manifest keeps
+  keyframes are decoded (and undistorted) once and written losslessly (PNG) into ``WORK/keyframes``
+  (``--work``; a temporary folder without one), so the builder reads exactly the pixels it would read
+  from a dataset folder, and a second run or another node of a Ray cluster finds the same images. The manifest keeps
   ``metadata.source`` (the recording, topic, poses) and ``metadata.keyframe_selection`` (every
   frame's decision).
 * :func:`replay_bag`: every image of a topic localized, one schema-1 record per image (the replay's
@@ -32,15 +33,17 @@ from ..geometry import Camera
 from ..images import read_image
 from .keyframes import KeyframeSelector
 from ..log import Progress, get_logger
+from ..map import Keyframe
 from ..localize.records import frame_record, with_truth
 from ..threads import configure_threads
 
 log = get_logger("recording")
 
 
-def _select_and_build(frames, profile: Profile, decode, source: dict, units: str, retrieval: bool, progress: bool, build_options=None):
-    """``frames``: (index, name, stamp, world_from_camera or None, camera, problem) in stream order;
-    ``decode(frame, folder)`` -> the keyframe's image path (or raises ValueError: a bad image)."""
+def _select_and_build(frames, profile: Profile, keyframe_of, source: dict, units: str, retrieval: bool, progress: bool, build_options=None):
+    """``frames``: the stream's frames in order (each with ``index``, ``name``, ``stamp``,
+    ``world_from_camera`` or None, ``problem``); ``keyframe_of(frame, folder)`` -> the chosen frame's
+    :class:`hierloc.map.Keyframe` (or raises ValueError: a bad image)."""
     from .builder import build_map
 
     selector = KeyframeSelector.from_config(profile.build)
@@ -50,18 +53,15 @@ def _select_and_build(frames, profile: Profile, decode, source: dict, units: str
     with _keyframe_folder(work_dir) as folder:
         keyframes = []
         for frame in frames:
-            index, name, stamp, T, camera, problem = frame[:6]
-            if problem:
-                selector.skip(index, name, stamp, problem.split(":")[0], problem)
+            if frame.problem:
+                selector.skip(frame.index, frame.name, frame.stamp, frame.problem.split(":")[0], frame.problem)
                 continue
-            if not selector.consider(index, name, stamp, T):
+            if not selector.consider(frame.index, frame.name, frame.stamp, frame.world_from_camera):
                 continue
             try:
-                path = decode(frame, Path(folder))
+                keyframes.append(keyframe_of(frame, Path(folder)))
             except ValueError as error:
                 selector.untake("bad image", str(error))
-                continue
-            keyframes.append((name, path, camera, T))
         counts = selector.counts()
         log.info(f"{source.get('bag') or source.get('images')}: {len(selector.decisions)} frames, {len(keyframes)} keyframes ({counts})")
         if len(keyframes) < 2:
@@ -115,12 +115,8 @@ def build_map_from_bag(
         bag, image_topic, camera_info_topic, camera, poses, max_pose_gap, extrinsics, profile.features.max_image_pixels, lazy=True
     )
 
-    def frames():
-        for frame in stream:
-            yield (frame.index, frame.name, frame.stamp, frame.world_from_camera, frame.camera, frame.problem, frame)
-
-    def decode(item, folder: Path) -> Path:
-        frame = stream.decode(item[6])
+    def keyframe_of(lazy, folder: Path) -> Keyframe:
+        frame = stream.decode(lazy)
         if frame.image is None:
             raise ValueError(frame.problem)
         path = folder / frame.name
@@ -128,7 +124,7 @@ def build_map_from_bag(
         if not ok:
             raise OSError(f"{path}: cannot encode a keyframe image")
         write_bytes_atomic(path, data.tobytes())  # a killed run leaves no torn image in the work folder
-        return path
+        return Keyframe(frame.name, path, lazy.camera, lazy.world_from_camera, lazy.stamp)
 
     source = {
         "bag": str(bag.path),
@@ -141,7 +137,7 @@ def build_map_from_bag(
     }
     if stream.undistorters:
         source["camera_info"] = stream.undistorters[0][1].source
-    built, stats = _select_and_build(frames(), profile, decode, source, units, retrieval, progress, build_options)
+    built, stats = _select_and_build(stream, profile, keyframe_of, source, units, retrieval, progress, build_options)
     if bag.truncated:
         built.metadata["source"]["truncated"] = bag.truncated
     stats.update({f"bag_{k}": v for k, v in stream.stats.items()})
@@ -201,21 +197,16 @@ def build_map_from_trajectory(
     items = trajectory_frames(images_dir, trajectory, fmt, image_list, max_pose_gap)
     max_pixels = profile.features.max_image_pixels
 
-    def frames():
-        for f in items:
-            yield (f.index, f.name, f.stamp, f.world_from_camera, camera, f.problem, f)
-
-    def decode(item, folder: Path) -> Path:
-        path = item[6].path
-        image = read_image(path, max_pixels)  # a bad image is one frame not taken, not the end of the build
+    def keyframe_of(frame, folder: Path) -> Keyframe:
+        image = read_image(frame.path, max_pixels)  # a bad image is one frame not taken, not the end of the build
         if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
-            raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]} but the camera says {camera.width}x{camera.height}")
-        return path
+            raise ValueError(f"{frame.path}: image is {image.shape[1]}x{image.shape[0]} but the camera says {camera.width}x{camera.height}")
+        return Keyframe(frame.name, frame.path, camera, frame.world_from_camera, frame.stamp)
 
     source = {"images": str(images_dir), "trajectory": str(trajectory), "trajectory_format": fmt, "camera": camera.to_string()}
     if image_list is not None:
         source["image_list"] = str(image_list)
-    return _select_and_build(frames(), profile, decode, source, units, retrieval, progress, build_options)
+    return _select_and_build(items, profile, keyframe_of, source, units, retrieval, progress, build_options)
 
 
 # --- replay --------------------------------------------------------------------------------------

@@ -205,7 +205,8 @@ def update_map(
     for o in chosen:
         refined = refine_pose(o)
         o.extra["refined_shift"] = float(np.linalg.norm(refined[:3, 3] - o.world_from_camera[:3, 3]))
-        new.append(NewKeyframe(o.name, o.path, camera, refined, o.points_2d, o.point_ids, o.working_camera, o.points_3d))
+        links = {"link_xy": o.points_2d, "link_point": o.point_ids, "link_camera": o.working_camera, "link_points": o.points_3d}
+        new.append(NewKeyframe(o.name, o.path, camera, refined, o.stamp, **links))
     own = not isinstance(executor, Executor)
     runner = make_executor(executor, workers, ray_address, progress=progress) if own else executor
     try:

@@ -11,9 +11,10 @@ from pathlib import Path
 def load_dataset(root) -> tuple[list, list, dict]:
     """``(map_images, queries, gt)`` of a dataset folder.
 
-    ``map_images``: ``[(name, path, Camera, world_from_camera)]`` for ``build.build_map``;
+    ``map_images``: ``[Keyframe]`` (:class:`hierloc.map.Keyframe`) for ``build.build_map``;
     ``queries``: ``[(name, image path, Camera)]``; ``gt``: ``{name: world_from_camera}``.
     """
+    from ..map.keyframe import Keyframe
     from .colmap import read_model
     from .queries import load_dataset_queries, load_queries_gt
 
@@ -21,7 +22,7 @@ def load_dataset(root) -> tuple[list, list, dict]:
     if (root / "mapping" / "sensors").is_dir():
         from .kapture import read_kapture
 
-        map_images = [tuple(image) for image in read_kapture(root / "mapping")]
+        map_images = read_kapture(root / "mapping")
         records = read_kapture(root / "query", require_poses=False) if (root / "query" / "sensors").is_dir() else []
         queries = [(r.name, r.path, r.camera) for r in records]
         gt = {r.name: r.world_from_camera for r in records}
@@ -31,7 +32,7 @@ def load_dataset(root) -> tuple[list, list, dict]:
     model = read_model(root / "map")
     images_dir = root / "images"
     map_images = [
-        (image.name, images_dir / image.name, model.cameras[image.camera_id], image.world_from_camera)
+        Keyframe(image.name, images_dir / image.name, model.cameras[image.camera_id], image.world_from_camera)
         for _, image in sorted(model.images.items())
     ]
     queries = [(name, images_dir / name, camera) for name, camera in load_dataset_queries(root)]

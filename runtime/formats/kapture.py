@@ -17,25 +17,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
+from ..map.keyframe import Keyframe
 from .inputs import UniqueKeys, inside_folder, quote, text_lines
 
 
 class KaptureError(ValueError):
     """A kapture file is missing or malformed."""
-
-
-class KaptureImage(NamedTuple):
-    """One camera record with its pose; unpacks as ``build_map``'s ``(name, path, camera, pose)``."""
-
-    name: str  # the record's image path, relative to records_data (unique in a kapture)
-    path: Path
-    camera: Camera
-    world_from_camera: np.ndarray
 
 
 def _rows(path: Path, min_fields: int):
@@ -107,7 +98,7 @@ def read_trajectories(path: Path) -> dict[tuple[int, str], np.ndarray]:
     return poses
 
 
-def read_kapture(kapture_dir: str | os.PathLike, require_poses: bool = True) -> list[KaptureImage]:
+def read_kapture(kapture_dir: str | os.PathLike, require_poses: bool = True) -> list[Keyframe]:
     """Every camera record of a kapture folder with its intrinsics and ``world_from_camera``.
 
     A record's pose comes from the trajectory of its camera at that timestamp, or from its
@@ -151,7 +142,8 @@ def read_kapture(kapture_dir: str | os.PathLike, require_poses: bool = True) -> 
             if require_poses:
                 raise KaptureError(f"{where}: no pose for camera {sensor_id!r} at timestamp {timestamp} in trajectories.txt")
             continue
-        images.append(KaptureImage(image_name, image_path, cameras[sensor_id], invert_pose(camera_from_world)))
+        # the record's image path (relative to records_data, unique in a kapture) names the keyframe
+        images.append(Keyframe(image_name, image_path, cameras[sensor_id], invert_pose(camera_from_world)))
     return images
 
 

@@ -1,6 +1,8 @@
 """The localization map: :class:`Map` (:mod:`.model`), its format and rules (:mod:`.schema`),
-its directory on disk (:mod:`.store`). The format is described in :mod:`hierloc.map.schema`."""
+its directory on disk (:mod:`.store`), the :class:`Keyframe` every builder takes (:mod:`.keyframe`).
+The format is described in :mod:`hierloc.map.schema`."""
 
+from .keyframe import Keyframe, keyframe_list
 from .model import Map, verify_map
 from .schema import (
     ALL_ARRAYS,
@@ -29,10 +31,12 @@ __all__ = [
     "MANIFEST_CHECKSUM",
     "OPTIONAL_ARRAYS",
     "REQUIRED_ARRAYS",
+    "Keyframe",
     "LocalDescriptor",
     "Map",
     "MapError",
     "check_can_save",
+    "keyframe_list",
     "local_descriptor_info",
     "upgrade_v1",
     "verify_map",
