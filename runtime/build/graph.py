@@ -137,7 +137,7 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
 # --- stage 2: matching ---------------------------------------------------------------------------
 def pair_inverse_depths(xy_a, camera_a: Camera, xy_b, camera_b: Camera, camera_from_world_a, camera_from_world_b, centre_a, centre_b):
     """The inverse depths (along each camera's axis) of the two-view midpoints of matched keypoints
-    (:func:`hierloc.build.pairs.keyframe_depths`, for one pair); non-finite ones left out."""
+    (per pair: :func:`hierloc.build.pairs.median_depths` gives each keyframe's depth from them); non-finite ones left out."""
     from .pairs import undistort_keypoints
 
     rays = []

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from hierloc.build.builder import build_map, build_map_from_colmap, reprojection_errors
-from hierloc.cli.main import main
-from hierloc.config import BuildConfig, load_profile
-from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
-from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
-from hierloc.map import Map
 from hierloc.build.pairs import (
     fundamental_from_poses,
-    keyframe_depths,
     match_ratio_mutual,
+    median_depths,
     sampson_distance,
     select_pairs,
     select_wide_pairs,
@@ -24,6 +20,11 @@ from hierloc.build.pairs import (
     view_overlap,
 )
 from hierloc.build.triangulation import build_tracks, filter_and_triangulate, medoid_ranks, triangulate_tracks
+from hierloc.cli.main import main
+from hierloc.config import BuildConfig, load_profile
+from hierloc.formats.colmap import ColmapImage, ColmapModel, ColmapPoint3D, DatabaseImage, write_database, write_model
+from hierloc.geometry import Camera, invert_pose, pose_matrix, pose_to_qt, project
+from hierloc.map import Keyframe, Map
 
 # Floors measured on this machine (default profile and BuildConfig, 640 px features), with
 # ~30 % margin: templering 4,342 points, herzjesu 7,104 points.
@@ -219,17 +220,20 @@ def test_wide_pairs_give_a_camera_turning_in_place_an_angle():
 
 
 def test_keyframe_depths_from_matches():
-    from hierloc.build.builder import _KeyframeFeatures
+    """A pair's matches give each side's inverse depths (the graph's match task), their median the
+    keyframe's scene depth."""
+    from hierloc.build.graph import pair_inverse_depths
 
     poses = np.stack([look_at(np.array([x, 0.0, -4.0]), [0, 0, -1.0]) for x in (0.0, 0.05)])
     camera_from_world = np.stack([invert_pose(T) for T in poses])
     camera = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.5, 240.5))
     points = np.random.default_rng(5).uniform([-0.4, -0.3, -1.2], [0.4, 0.3, -0.8], (60, 3))  # 2.8-3.2 m in front
-    keyframes = [_KeyframeFeatures(project(c, K, points)[0], np.zeros((60, 128), np.uint8), camera, None, None) for c in camera_from_world]
-    matches = [(0, 1, np.stack([np.arange(60), np.arange(60)], axis=1), np.zeros(60))]
-    depths = keyframe_depths(matches, keyframes, camera_from_world, poses[:, :3, 3])
+    (xy_a, _), (xy_b, _) = (project(c, K, points) for c in camera_from_world)
+    inverse_a, inverse_b = pair_inverse_depths(xy_a, camera, xy_b, camera, *camera_from_world, *poses[:, :3, 3])
+    depths = median_depths([[inverse_a], [inverse_b], []])
     expected = [1.0 / np.median(1.0 / project(c, K, points)[1]) for c in camera_from_world]
-    np.testing.assert_allclose(depths, expected, rtol=1e-6)
+    np.testing.assert_allclose(depths[:2], expected, rtol=1e-6)
+    assert np.isnan(depths[2])  # a keyframe without matches has no depth
 
 
 def test_medoid_is_the_most_central_descriptor():
@@ -248,7 +252,7 @@ def test_single_keyframe_gives_an_empty_map(tmp_path):
     image = (np.random.default_rng(3).uniform(0, 255, (120, 160))).astype(np.uint8)
     cv2.imwrite(str(tmp_path / "a.png"), image)
     camera = Camera("PINHOLE", 160, 120, (100.0, 100.0, 80.0, 60.0))
-    m, stats = build_map([("a.png", tmp_path / "a.png", camera, np.eye(4))], retrieval=False, progress=False)
+    m, stats = build_map([Keyframe("a.png", tmp_path / "a.png", camera, np.eye(4))], retrieval=False, progress=False)
     assert (m.num_keyframes, m.num_points, stats["pairs"]) == (1, 0, 0)
     m.save(tmp_path / "map")
     loaded = Map.load(tmp_path / "map", verify=True)
@@ -262,7 +266,7 @@ def test_build_refuses_image_of_wrong_size(tmp_path):
     cv2.imwrite(str(tmp_path / "a.png"), np.zeros((100, 100), np.uint8))
     camera = Camera("PINHOLE", 160, 120, (100.0, 100.0, 80.0, 60.0))
     with pytest.raises(ValueError, match=r"a\.png: image is 100x100 but its camera says 160x120"):
-        build_map([("a.png", tmp_path / "a.png", camera, np.eye(4))], retrieval=False, progress=False)
+        build_map([Keyframe("a.png", tmp_path / "a.png", camera, np.eye(4))], retrieval=False, progress=False)
 
 
 @pytest.mark.slow
@@ -460,40 +464,32 @@ def test_density_fix_on_real_data(dataset):
     per-track initialisation and the wide pairs keep far more points than the old rules (nearest
     centres, one DLT per track, per-observation drops) at no worse a reprojection error.
     Measured here: 649 -> 3,668 points, mean error 0.914 -> 0.883 px."""
-    from hierloc.build.builder import Geometry, extract_keyframes, pairs_and_matches, tracks_and_points
-    from hierloc.features import make_extractor
     from hierloc.formats.colmap import read_model
-    from hierloc.build.triangulation import reproject
 
     root = dataset("tum_rpy")
     model = read_model(root / "map")
     first = [im for _, im in sorted(model.images.items())][:60]
-    images = [(im.name, root / "images" / im.name, model.cameras[im.camera_id], im.world_from_camera) for im in first]
+    images = [Keyframe(im.name, root / "images" / im.name, model.cameras[im.camera_id], im.world_from_camera) for im in first]
     profile = load_profile("default")
-    keyframes = extract_keyframes(images, make_extractor(profile.features, profile.retrieval), False, False)
-    geometry = Geometry.of(np.stack([T for *_, T in images]), keyframes)
-    pinhole = np.concatenate([undistort_keypoints(kf.keypoints, kf.camera) for kf in keyframes])
     result = {}
-    for name, config in (("old", replace(profile.build, num_wide_pairs=0, max_points_per_track=0)), ("new", profile.build)):
-        stats = {}
-        observations = tracks_and_points(keyframes, geometry, pairs_and_matches(keyframes, geometry, config, False, stats), config, stats)
-        errors, depth = reproject(
-            observations.points,
-            observations.obs_track,
-            observations.obs_image,
-            pinhole[observations.obs_global],
-            geometry.camera_from_world,
-            geometry.K,
-        )
-        assert (depth > 0).all() and errors.max() <= config.max_reprojection_px
-        # every track is accounted for: points = tracks - without a point + splits - each filter
-        dropped = stats.get("tracks_without_point", 0) + stats["points_dropped_reprojection"] + stats["points_dropped_angle"]
-        assert len(observations.points) == stats["tracks"] - dropped + stats.get("points_from_splits", 0)
-        result[name] = (len(observations.points), errors.mean(), stats)
+    with tempfile.TemporaryDirectory() as work:  # one work folder: the second build reuses the features
+        for name, config in (("old", replace(profile.build, num_wide_pairs=0, max_points_per_track=0)), ("new", profile.build)):
+            built, stats = build_map(images, profile, config=config, retrieval=False, progress=False, work_dir=work)
+            errors = reprojection_errors(built)
+            assert errors.max() <= config.max_reprojection_px + 1e-6
+            camera_z = [
+                (built.points_xyz[built.keyframe_points(k)] - T[:3, 3]) @ T[:3, 2] for k, T in enumerate(built.keyframe_world_from_camera)
+            ]
+            assert (np.concatenate(camera_z) > 0).all()  # every point in front of the keyframes that see it
+            # every track is accounted for: points = tracks - without a point + splits - each filter
+            dropped = stats.get("tracks_without_point", 0) + stats["points_dropped_reprojection"] + stats["points_dropped_angle"]
+            assert built.num_points == stats["tracks"] - dropped + stats.get("points_from_splits", 0)
+            result[name] = (built.num_points, errors.mean(), stats)
     (old_points, old_error, old_stats), (new_points, new_error, new_stats) = result["old"], result["new"]
     assert new_points >= 3 * old_points
     assert new_error <= old_error
     assert new_stats["pairs_wide"] > 0 and new_stats["pairs_nearest"] == old_stats["pairs_nearest"]
+    assert new_stats["tasks_features_reused"] == len(images)
 
 
 def test_fast_pair_selection_equals_the_plain_rules():

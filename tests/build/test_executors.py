@@ -7,7 +7,10 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
+from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import REPO
 
@@ -15,6 +18,7 @@ from hierloc.build.builder import build_map
 from hierloc.build.executors import FAULT_ENV, PoolExecutor, SerialExecutor, Task, TaskError, make_executor, task_seed
 from hierloc.cli.main import main
 from hierloc.formats.colmap import read_model, write_model
+from hierloc.map import Keyframe
 
 NUM_IMAGES = 5  # templering's first views: a map of ~1,000 points in seconds
 
@@ -86,7 +90,9 @@ def few_images(dataset):
     root = dataset("templering")
     model = read_model(root / "map")
     chosen = sorted(model.images.items())[:NUM_IMAGES]
-    return [(image.name, root / "images" / image.name, model.cameras[image.camera_id], image.world_from_camera) for _, image in chosen]
+    return [
+        Keyframe(image.name, root / "images" / image.name, model.cameras[image.camera_id], image.world_from_camera) for _, image in chosen
+    ]
 
 
 def array_hashes(built, folder) -> dict:
@@ -166,7 +172,7 @@ def test_killed_build_resumes_from_its_work_dir(dataset, few_images, reference, 
     and ``hierloc map build`` started again with the same --work finishes the map."""
     root = dataset("templering")
     model = read_model(root / "map")
-    names = {name for name, _, _, _ in few_images}
+    names = {kf.name for kf in few_images}
     model.images = {i: image for i, image in model.images.items() if image.name in names}
     write_model(model, tmp_path / "model")
     command = [
@@ -194,31 +200,34 @@ def test_killed_build_resumes_from_its_work_dir(dataset, few_images, reference, 
     assert stats["tasks_features_reused"] == NUM_IMAGES and stats["tasks_match_reused"] == 0
 
 
-def test_task_graph_gives_the_in_memory_build(few_images, monkeypatch):
-    """The graph (triangulation in chunks of 100 tracks here) against the one-process functions of
-    hierloc.build.builder: the same points, descriptors and FREAK, bit for bit."""
-    import numpy as np
+def test_task_graph_gives_the_recorded_build(few_images, monkeypatch):
+    """The graph, with triangulation in chunks of 100 tracks here, against a build recorded before
+    issue 27 item 6 (``recorded_builds.json``: every array's sha256 in the manifest, and the stats;
+    the one-process builder this replaced gave those very arrays): the same points, descriptors and
+    FREAK, bit for bit. The record holds for its OpenCV and numpy (SIFT's keypoints are theirs)."""
+    import cv2
 
     import hierloc.build.graph
-    from hierloc.build.builder import Geometry, extract_keyframes, pairs_and_matches, point_descriptors, tracks_and_points
     from hierloc.config import load_profile
-    from hierloc.features import make_extractor
 
+    record = json.loads((REPO / "tests" / "build" / "recorded_builds.json").read_text())
+    recorded, versions = record["templering_first_5_freak"], record["recorded_with"]
+    if (cv2.__version__, np.__version__) != (versions["opencv"], versions["numpy"]):
+        pytest.skip(f"recorded with OpenCV {versions['opencv']} and numpy {versions['numpy']}: record it again for these")
     monkeypatch.setattr(hierloc.build.graph, "TRACKS_PER_CHUNK", 100)
     profile = load_profile("default").replace(build={"freak": True})  # an evaluation map: FREAK too
     built, stats = build_map(few_images, profile, progress=False, workers=1, retrieval=False)
-    assert stats["tasks_triangulate"] > 5
-    extractor = make_extractor(profile.features, profile.retrieval)
-    keyframes = extract_keyframes(few_images, extractor, True, False)
-    geometry = Geometry.of(np.stack([T for *_, T in few_images]), keyframes)
-    memory_stats: dict = {}
-    observations = tracks_and_points(
-        keyframes, geometry, pairs_and_matches(keyframes, geometry, profile.build, False, memory_stats), profile.build, memory_stats
-    )
-    descriptors = point_descriptors(keyframes, observations, True, [], extractor.descriptor_dim, memory_stats)
-    np.testing.assert_array_equal(built.points_xyz, observations.points + geometry.origin)
-    np.testing.assert_array_equal(built.points_descriptor, descriptors["points_descriptor"])
-    np.testing.assert_array_equal(built.points_freak, descriptors["points_freak"])
-    assert built.num_observations == len(observations.obs_track)
-    for key in ("pairs", "verified_matches", "tracks", "points_from_splits", "points_dropped_angle", "points_without_freak"):
-        assert stats[key] == memory_stats[key], key
+    assert stats["tasks_triangulate"] > 5 and built.has("points_freak")
+    assert built.keyframe_names == recorded["keyframes"]
+    with tempfile.TemporaryDirectory() as folder:
+        hashes = {name: entry["sha256"] for name, entry in array_hashes(built, Path(folder) / "map").items()}
+    assert hashes == recorded["arrays"]
+    assert {key: stats[key] for key in recorded["stats"]} == recorded["stats"]
+
+
+def test_builders_take_keyframes_not_tuples(few_images):
+    kf = few_images[0]
+    with pytest.raises(TypeError, match="build_map: expected hierloc.map.Keyframe items, got tuple"):
+        build_map([(kf.name, kf.path, kf.camera, kf.world_from_camera)], progress=False, retrieval=False)
+    assert not kf.world_from_camera.flags.writeable  # a keyframe's pose cannot change under a build
+    np.testing.assert_allclose(kf.camera_from_world @ kf.world_from_camera, np.eye(4), atol=1e-12)

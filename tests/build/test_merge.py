@@ -33,15 +33,17 @@ def halves(dataset, tmp_path_factory):
     from hierloc.formats.dataset import load_dataset
 
     root = dataset("templering")
-    images = sorted(load_dataset(root)[0], key=lambda image: image[0])
+    images = sorted(load_dataset(root)[0], key=lambda kf: kf.name)
     T = _b_from_world()
     profile = load_profile("default")
     a, _ = build_map(images[0::2], profile, progress=False, retrieval=False)
-    b, _ = build_map([(n, p, c, _carry(T, W)) for n, p, c, W in images[1::2]], profile, progress=False, retrieval=False, units="arbitrary")
+    b, _ = build_map(
+        [kf.moved(_carry(T, kf.world_from_camera)) for kf in images[1::2]], profile, progress=False, retrieval=False, units="arbitrary"
+    )
     folder = tmp_path_factory.mktemp("halves")
     a.save(folder / "a")
     b.save(folder / "b")
-    return root, {n: W for n, _, _, W in images}, folder
+    return root, {kf.name: kf.world_from_camera for kf in images}, folder
 
 
 def test_merge_of_two_halves_puts_b_where_the_full_map_has_it(halves, run_hierloc):

@@ -67,13 +67,14 @@ def known_map(dataset):
     from hierloc.build.builder import build_map
     from hierloc.config import load_profile
     from hierloc.formats.colmap import read_model
+    from hierloc.map import Keyframe
 
     root = dataset("herzjesu")
     model = read_model(root / "map")
-    images = [(i.name, root / "images" / i.name, model.cameras[i.camera_id], i.world_from_camera) for i in model.images.values()]
+    images = [Keyframe(i.name, root / "images" / i.name, model.cameras[i.camera_id], i.world_from_camera) for i in model.images.values()]
     # no keyframe descriptors and no FREAK: the queries are matched against every keyframe (prior "all")
     config = replace(load_profile("default").build, freak=False)
-    built, _ = build_map([im for im in images if im[0] in MAP_IMAGES], progress=False, retrieval=False, config=config)
+    built, _ = build_map([kf for kf in images if kf.name in MAP_IMAGES], progress=False, retrieval=False, config=config)
     return built
 
 

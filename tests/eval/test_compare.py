@@ -29,7 +29,7 @@ def test_hloc_reference_on_templering(templering):
     from hierloc.images import read_image
 
     built, map_images, queries, gt = templering
-    reference = hloc.HlocReference(built, [path for _, path, _, _ in map_images], load_profile("default"))
+    reference = hloc.HlocReference(built, [kf.path for kf in map_images], load_profile("default"))
     # Every map observation is found again among the re-extracted keypoints.
     assert reference.lifted_fraction > 0.99
     within = 0

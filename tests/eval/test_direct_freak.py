@@ -36,7 +36,7 @@ def _view(name: str) -> int:
 @pytest.fixture(scope="module")
 def templering(dataset):
     map_images, queries, gt = load_dataset(dataset("templering"))
-    subset = [image for image in map_images if _view(image[0]) in MAP_VIEWS]
+    subset = [kf for kf in map_images if _view(kf.name) in MAP_VIEWS]
     built, _ = build_map(subset, load_profile("default").replace(build={"freak": True}), progress=False, retrieval=False)
     queries = [q for q in queries if _view(q[0]) in QUERY_VIEWS]
     images = {name: read_image(path) for name, path, _ in queries}
@@ -142,7 +142,7 @@ def test_bench_is_a_front_of_evaluate(templering, dataset, tmp_path):
 def test_kapture_dataset_and_parser(dataset):
     map_images, queries, gt = load_dataset(dataset("virtual_gallery"))
     assert len(map_images) == 12 and len(queries) == 4 and set(gt) == {q[0] for q in queries}
-    assert all(T.shape == (4, 4) for _, _, _, T in map_images)
+    assert all(kf.world_from_camera.shape == (4, 4) for kf in map_images)
     parser = argparse.ArgumentParser()
     add_parsers(parser.add_subparsers(dest="verb"))
     args = parser.parse_args(["baselines", "x", "--thresholds", "0.1", "0.2"])

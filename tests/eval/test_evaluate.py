@@ -33,7 +33,7 @@ def small(dataset, tmp_path_factory):
     root = dataset("templering")
     map_images, queries, gt = load_dataset(root)
     evaluation = load_profile("default").replace(build={"freak": True})  # FREAK for the Direct+FREAK baseline
-    built, _ = build_map([i for i in map_images if _view(i[0]) in MAP_VIEWS], evaluation, progress=False, retrieval=True)
+    built, _ = build_map([kf for kf in map_images if _view(kf.name) in MAP_VIEWS], evaluation, progress=False, retrieval=True)
     queries = [(name, camera) for name, _, camera in queries if _view(name) in QUERY_VIEWS]
     return built, root / "images", queries, gt
 

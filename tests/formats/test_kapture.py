@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hierloc.build.builder import build_map, fundamental_from_poses, match_ratio_mutual, reprojection_errors, sampson_distance
+from hierloc.build.builder import build_map, reprojection_errors
+from hierloc.build.pairs import fundamental_from_poses, match_ratio_mutual, sampson_distance
 from hierloc.cli.main import main
 from hierloc.config import load_profile
 from hierloc.features import SiftExtractor

@@ -28,6 +28,7 @@ from hierloc.formats.rosbag import (  # noqa: E402
 )
 from hierloc.geometry import Camera, invert_pose, pose_matrix, qvec_to_rotmat, rotmat_to_qvec  # noqa: E402
 from hierloc.images import read_image  # noqa: E402
+from hierloc.map import Keyframe  # noqa: E402
 
 S = 10**9
 TOPIC = "/cam/image_raw"
@@ -514,7 +515,7 @@ def test_bag_map_equals_the_folder_map(tmp_path, kitti_frames, kind):
     topic = TOPIC + "/compressed" if kind == "ros1" else TOPIC
     profile = load_profile("default")
     built, stats = build_map_from_bag(path, topic, "tf:map:camera_optical", profile, retrieval=False, progress=False)
-    folder, _ = build_map([(n, root / "images" / n, c, T) for n, T, c in frames], profile, retrieval=False, progress=False)
+    folder, _ = build_map([Keyframe(n, root / "images" / n, c, T) for n, T, c in frames], profile, retrieval=False, progress=False)
     assert built.num_keyframes == len(frames) and built.num_points > 30
     _assert_maps_equal(built, folder)
     selection = built.metadata["keyframe_selection"]
@@ -546,10 +547,10 @@ def test_keyframes_from_a_fast_stream(tmp_path, kitti_frames, monkeypatch):
     def fake_build(images, profile, **kwargs):  # the selection is what is tested here, not triangulation
         seen["images"] = images
         return build_module.Map.from_observations(
-            keyframe_names=[n for n, _, _, _ in images],
-            cameras=[images[0][2]],
+            keyframe_names=[kf.name for kf in images],
+            cameras=[images[0].camera],
             keyframe_camera=np.zeros(len(images), np.int32),
-            keyframe_world_from_camera=np.stack([T for _, _, _, T in images]),
+            keyframe_world_from_camera=np.stack([kf.world_from_camera for kf in images]),
             points_xyz=np.zeros((0, 3)),
             points_descriptor=np.zeros((0, 128), np.float32),
             obs_keyframe=np.zeros(0, np.int64),
@@ -569,15 +570,17 @@ def test_keyframes_from_a_fast_stream(tmp_path, kitti_frames, monkeypatch):
     assert record["frames"] == 32 and record["counts"]["no pose"] == 1
     assert record["counts"]["near"] == 31 - built.num_keyframes
     assert record["decision"][0] == "first" and set(record["decision"]) <= {"first", "translation", "near", "no pose"}
-    for _, image_path, _, _ in seen["images"]:  # keyframe images decoded losslessly
-        np.testing.assert_array_equal(read_image(image_path), gray) if image_path.exists() else None
+    for kf in seen["images"]:  # keyframe images decoded losslessly, at their frames' stamps
+        assert kf.stamp is not None and kf.stamp < 2.0
+        np.testing.assert_array_equal(read_image(kf.path), gray) if kf.path.exists() else None
 
 
 # --- replay and write-back -----------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def kitti_map(tmp_path_factory, kitti_frames):
     root, frames = kitti_frames
-    built, _ = build_map([(n, root / "images" / n, c, T) for n, T, c in frames], load_profile("default"), retrieval=False, progress=False)
+    keyframes = [Keyframe(n, root / "images" / n, c, T) for n, T, c in frames]
+    built, _ = build_map(keyframes, load_profile("default"), retrieval=False, progress=False)
     path = tmp_path_factory.mktemp("map") / "kitti"
     built.save(path)
     return path
@@ -787,24 +790,49 @@ def test_replay_from_a_bag_as_a_stream_is_tracked(tmp_path, kitti_frames, kitti_
     assert [r["tracking_state"] for r in records] == [None] * 5 and "stream" not in json.loads((tmp_path / "r.json").read_text())
 
 
-def test_bag_build_with_a_work_folder_resumes_every_task(tmp_path, kitti_frames, run_hierloc):
+def test_bag_build_with_a_work_folder_resumes_every_task(tmp_path, kitti_frames, run_hierloc, monkeypatch):
     """``map build --bag ... --work W`` twice (issue 27 item 6): the keyframe images live in W and
-    tasks are keyed by the images' bytes, so the second run reuses every features and match task."""
+    tasks are keyed by the images' bytes, so the second run extracts no features and matches no
+    pair (counted where the tasks run), and gives the same map. Nothing of either run lives in a
+    temporary folder (every node of a Ray cluster reads W)."""
+    import tempfile
+
+    import hierloc.build.graph as graph
+
     root, frames = kitti_frames
     path = bag_path(tmp_path, "ros2")
     write_drive(path, "ros2", frames[:4], root / "images")
     argv = ["map", "build", "--bag", path, "--image-topic", TOPIC, "--poses", "tf:map:camera_optical", "--no-retrieval"]
     argv += ["--work", tmp_path / "work", "--workers", "1"]
-    stats = []
+    calls = {"features": 0, "match": 0}
+
+    def counted(stage, task):
+        def run(*args):
+            calls[stage] += 1
+            return task(*args)
+
+        return run
+
+    def no_temporary_folder(*args, **kwargs):
+        raise AssertionError("a temporary folder during a build with --work")
+
+    monkeypatch.setattr(graph, "features_task", counted("features", graph.features_task))
+    monkeypatch.setattr(graph, "match_task", counted("match", graph.match_task))
+    monkeypatch.setattr(tempfile, "TemporaryDirectory", no_temporary_folder)
+    stats, runs = [], []
     for out in ("m1", "m2"):
         status, stdout, err = run_hierloc(*argv, "--out", tmp_path / out)
         assert status == 0, err
         stats.append(dict(re.findall(r"(tasks_\w+)=(\d+)", stdout)))
+        runs.append(dict(calls))
+        calls.update(features=0, match=0)
     assert len(list((tmp_path / "work" / "keyframes").glob("*.png"))) == 4  # in the work folder, not a temporary one
     first, second = stats
-    assert int(first["tasks_features"]) == 4 and first["tasks_features_reused"] == "0"
+    assert runs[0]["features"] == int(first["tasks_features"]) == 4 and first["tasks_features_reused"] == "0"
+    assert runs[0]["match"] == int(first["tasks_match"]) > 0
+    assert runs[1] == {"features": 0, "match": 0}  # the second run: no extraction, no matching
     assert second["tasks_features_reused"] == second["tasks_features"] == "4"
-    assert int(second["tasks_match"]) > 0 and second["tasks_match_reused"] == second["tasks_match"]
+    assert second["tasks_match_reused"] == second["tasks_match"] == first["tasks_match"]
     from helpers import assert_same
 
     from hierloc.map import Map

@@ -20,7 +20,7 @@ from hierloc.formats.trajectory import (
 )
 from hierloc.formats.tum import write_tum
 from hierloc.geometry import pose_matrix, qvec_to_rotmat
-from hierloc.map import Map
+from hierloc.map import Keyframe, Map
 
 
 def test_tum_refuses_duplicates_and_stamps_going_backwards(tmp_path):
@@ -120,7 +120,7 @@ def test_tum_folder_map_equals_the_dataset_map(tmp_path, dataset, run_hierloc):
     assert status == 0, err
     built = Map.load(tmp_path / "map")
     profile = load_profile("default")
-    folder, _ = build_map([(n, root / "images" / n, c, T) for n, T, c in frames], profile, retrieval=False, progress=False)
+    folder, _ = build_map([Keyframe(n, root / "images" / n, c, T) for n, T, c in frames], profile, retrieval=False, progress=False)
     assert built.keyframe_names == folder.keyframe_names and built.num_points == folder.num_points > 30
     np.testing.assert_allclose(built.keyframe_world_from_camera, folder.keyframe_world_from_camera, atol=1e-6)
     np.testing.assert_allclose(built.points_xyz, folder.points_xyz, atol=1e-4)

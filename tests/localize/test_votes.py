@@ -186,7 +186,7 @@ def test_a_stream_tracks_with_the_fused_prior(dataset, tmp_path):
     images, queries, gt = load_dataset(root)
     chosen = images[:48:4]
     built, _ = build_map(chosen, load_profile("default"), progress=False, retrieval=True)
-    inside = sorted((n, c) for n, _, c in queries if chosen[0][0] < n < chosen[-1][0])
+    inside = sorted((n, c) for n, _, c in queries if chosen[0].name < n < chosen[-1].name)
     profile = load_profile("default").replace(retrieval={"fusion": "votes", "fusion_weight": 0.3})
     from hierloc.localize.localizer import Localizer
 

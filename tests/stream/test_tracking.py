@@ -508,7 +508,7 @@ def _sequence(dataset, name: str, map_images):
     images, queries, gt = load_dataset(root)
     chosen = map_images(images)
     built, _ = build_map(chosen, load_profile("default"), progress=False, retrieval=True)
-    first, last = chosen[0][0], chosen[-1][0]
+    first, last = chosen[0].name, chosen[-1].name
     inside = sorted((n, c) for n, _, c in queries if first < n < last)
     return built, root / "images", inside, gt
 
