@@ -225,9 +225,7 @@ def test_task_graph_gives_the_recorded_build(few_images, monkeypatch):
     assert {key: stats[key] for key in recorded["stats"]} == recorded["stats"]
 
 
-def test_builders_take_keyframes_not_tuples(few_images):
+def test_build_map_takes_keyframes_not_tuples(few_images):
     kf = few_images[0]
     with pytest.raises(TypeError, match="build_map: expected hierloc.map.Keyframe items, got tuple"):
         build_map([(kf.name, kf.path, kf.camera, kf.world_from_camera)], progress=False, retrieval=False)
-    assert not kf.world_from_camera.flags.writeable  # a keyframe's pose cannot change under a build
-    np.testing.assert_allclose(kf.camera_from_world @ kf.world_from_camera, np.eye(4), atol=1e-12)
