@@ -473,7 +473,8 @@ def test_density_fix_on_real_data(dataset):
     profile = load_profile("default")
     result = {}
     with tempfile.TemporaryDirectory() as work:  # one work folder: the second build reuses the features
-        for name, config in (("old", replace(profile.build, num_wide_pairs=0, max_points_per_track=0)), ("new", profile.build)):
+        build = replace(profile.build, match_words=0)  # the points are compared here, not the matching vocabulary
+        for name, config in (("old", replace(build, num_wide_pairs=0, max_points_per_track=0)), ("new", build)):
             built, stats = build_map(images, profile, config=config, retrieval=False, progress=False, work_dir=work)
             errors = reprojection_errors(built)
             assert errors.max() <= config.max_reprojection_px + 1e-6
