@@ -13,16 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import Profile, load_profile
+from ..features import root_sift
+from ..features.freak import FREAK_BYTES, compute_freak, create_freak
+from ..formats.colmap import ColmapError, read_database, read_model
+from ..images import read_image
+from ..localize.retrieval import with_global_descriptor_arrays
+from ..map import Map
 from .builder import _retrieval_model_info, finish_stats, map_stats, renumber_points
 from .builder import points_freak as shared_points_freak
-from ..config import Profile, load_profile
 from .executors import Task, make_executor
-from ..features import root_sift
-from ..formats.colmap import ColmapError, read_database, read_model
-from ..features.freak import FREAK_BYTES, compute_freak, create_freak
-from ..images import read_image
-from ..map import Map
-from ..localize.retrieval import with_global_descriptor_arrays
 from .triangulation import medoid_ranks
 
 

@@ -428,8 +428,8 @@ def _import(model_dir, database, root, profile, extractor, features_config, by_n
     from dataclasses import asdict
 
     from ...formats.colmap import DatabaseImage
-    from ..import_colmap import import_colmap
     from ...map import local_descriptor_info
+    from ..import_colmap import import_colmap
 
     rows = {}
     for image_id in reconstruction.reg_image_ids():
