@@ -42,6 +42,7 @@ from .build_graph import (
     _Stages,
     _triangulate,
     features_task,
+    result_complete,
     task_key,
     tracks_task,
     write_result,
@@ -85,8 +86,13 @@ def refuse_unsupported(map: Map, where) -> None:
         raise ValueError(f"{where}: the map has XFeat's scaled descriptors: map update does not compute them yet")
 
 
-def _features(runner, stages, work: Path, names, paths, cameras, spec) -> list:
+def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None) -> list:
+    """Each image's features file (``features/KEY.npz``, a build's task key); ``known``: name ->
+    :class:`hierloc.features.Features` the localization pass extracted at the build's setting,
+    written as the file (with the global descriptor when ``spec.retrieval``) instead of a task."""
+    known = known or {}
     files, tasks = [], []
+    written = 0
     for name, path, camera in zip(names, paths, cameras):
         if path is None:
             files.append(None)
@@ -98,9 +104,29 @@ def _features(runner, stages, work: Path, names, paths, cameras, spec) -> list:
         identity = [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
         out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), asdict(spec))}.npz"
         files.append(out)
+        if name in known and not result_complete(out):
+            _write_known_features(out, known[name], path, spec)
+            written += 1
         tasks.append((out, Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), spec))))
     _run_missing(runner, stages, "features", [t for _, t in tasks], [o for o, _ in tasks])
+    stages.stats["features_from_localization"] = stages.stats.get("features_from_localization", 0) + written
     return files
+
+
+def _write_known_features(out: Path, features, path, spec) -> None:
+    """A features file from the localization pass's features (what :func:`features_task` writes;
+    the retrieval network, when the map has it, runs here on the image: local features are not
+    extracted again)."""
+    arrays = {"keypoints": features.keypoints, "descriptors": features.descriptors, "camera": np.array(features.camera.to_string())}
+    if spec.retrieval:
+        from .build_graph import _cached
+        from .images import read_image
+        from .retrieval import GlobalDescriptorModel
+
+        model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
+        image = read_image(Path(path), spec.features.max_image_pixels)
+        arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+    write_result(out, **arrays)
 
 
 def _source_camera(map: Map, k: int, path) -> Camera:
@@ -164,8 +190,12 @@ def refine_on_points(world_from_camera, points_xyz, xy, camera: Camera) -> np.nd
     return invert_pose(refined)
 
 
-def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, stats: dict, map_images=None) -> Map:
-    """The map with ``new`` keyframes, their links to existing points and their new points."""
+def extend_map(
+    map: Map, new: list[NewKeyframe], profile, runner, work: Path, stats: dict, map_images=None, known_features=None, keyframe_paths=None
+) -> Map:
+    """The map with ``new`` keyframes, their links to existing points and their new points.
+    ``known_features``: name -> the localization pass's features (see :func:`_features`);
+    ``keyframe_paths``: name -> image of old keyframes not in ``map_images`` (an earlier round's)."""
     from .pairs import Geometry, select_pairs
 
     started = time.perf_counter()
@@ -181,7 +211,9 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
     old_paths = [None] * old
     if map_images is not None:
         old_paths = [Path(map_images) / n if (Path(map_images) / n).is_file() else None for n in map.keyframe_names]
-        stats["old_keyframes_with_images"] = sum(p is not None for p in old_paths)
+    if keyframe_paths:
+        old_paths = [keyframe_paths.get(n, p) for n, p in zip(map.keyframe_names, old_paths)]
+    stats["old_keyframes_with_images"] = sum(p is not None for p in old_paths)
     poses = np.concatenate([np.asarray(map.keyframe_world_from_camera), np.stack([k.world_from_camera for k in new])])
     retrieval = map.has("pca_components")
     spec = FeatureSpec(features_config, replace(profile.retrieval, threads=1), False, (), retrieval)
@@ -196,7 +228,7 @@ def extend_map(map: Map, new: list[NewKeyframe], profile, runner, work: Path, st
     paths = [p if i in wanted else None for i, p in enumerate(old_paths)] + [k.path for k in new]
     source_cameras = [_source_camera(map, k, paths[k]) for k in range(old)] + [k.camera for k in new]
     t0 = time.perf_counter()
-    files = _features(runner, stages, work, names, paths, source_cameras, spec)
+    files = _features(runner, stages, work, names, paths, source_cameras, spec, known_features)
     stats["features_s"] = round(time.perf_counter() - t0, 3)
     keypoints, working = {}, []
     for i, f in enumerate(files):

@@ -58,22 +58,84 @@ class FrameOutcome:
         return self.success and bool(self.consistent or self.confirmed_later)
 
 
-def localize_session(map, profile, frames: list[tuple[str, Path]], camera: Camera, progress: bool = True) -> list[FrameOutcome]:
-    """Each frame of ``[(name, path)]`` localized in order (a tracked stream when ``stream.enabled``)."""
+class FeatureCache:
+    """The localizer's extractor, once per frame: the features of the frame named by :attr:`frame`
+    at a given (resize_max, max_keypoints) are extracted the first time and returned from here after
+    (a later round's localization, a relocalization of the same frame). :attr:`features` keeps, per
+    frame, those extracted at the map build's setting (``build_setting``): the update's new keyframes
+    take them as they are (:func:`hierloc.extend.extend_map`'s ``known_features``)."""
+
+    def __init__(self, extractor, build_setting: tuple[int, int]):
+        self.extractor = extractor
+        self.build_setting = build_setting
+        self.frame: str | None = None
+        self.extracted = 0  # calls that reached the extractor
+        self._by_setting: dict = {}
+        self.features: dict = {}
+
+    def __getattr__(self, name):  # kind, descriptor_dim, config, warm_up, ... of the extractor
+        return getattr(self.extractor, name)
+
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+        key = (self.frame, resize_max, max_keypoints)
+        if self.frame is None or key not in self._by_setting:
+            features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+            self.extracted += 1
+            if self.frame is None:
+                return features
+            self._by_setting[key] = features
+            if (resize_max, max_keypoints) == self.build_setting:
+                self.features[self.frame] = features
+        return self._by_setting[key]
+
+
+def make_feature_cache(profile) -> FeatureCache:
+    from .features import make_extractor
+
+    build_size = profile.build.resize_max if profile.build.resize_max is not None else profile.features.resize_max
+    return FeatureCache(make_extractor(profile.features, profile.retrieval), (int(build_size), int(profile.features.max_keypoints)))
+
+
+def localize_session(
+    map,
+    profile,
+    frames: list[tuple[str, Path]],
+    camera: Camera,
+    progress: bool = True,
+    cache: FeatureCache | None = None,
+    stop_after_failures: int = 0,
+    indices: list[int] | None = None,
+) -> list[FrameOutcome]:
+    """Each frame of ``[(name, path)]`` localized in order (a tracked stream when ``stream.enabled``).
+    ``cache``: the extractor (features once per frame across calls); ``stop_after_failures``: after
+    that many frames in a row not localized, the rest are left out of the result (0: never), for
+    a caller that localizes them again once the map has grown toward them; ``indices``: the frames'
+    places in the whole session (their stamps when names carry no time; default 0, 1, ...)."""
     from .images import read_image
     from .localizer import Localizer
     from .tracking import Tracker, stream_stamp
 
-    localizer = Localizer(map, profile)  # refuses a prior that cannot run, with the reason
+    localizer = Localizer(map, profile, extractor=cache)  # refuses a prior that cannot run, with the reason
+    if cache is not None:  # the check Localizer makes of its own extractor
+        from .compat import check_map_descriptors
+
+        check_map_descriptors(map, profile, localizer._descriptor_space())
     tracker = Tracker(localizer) if profile.stream.enabled else None
     interval = float(profile.stream.frame_interval_s)
     outcomes = []
+    failures = 0
     bar = Progress(len(frames), "localize", progress)
     try:
-        for index, (name, path) in enumerate(frames):
+        for position, (name, path) in enumerate(frames):
+            index = indices[position] if indices is not None else position
+            if stop_after_failures and failures >= stop_after_failures:
+                break
             outcome = FrameOutcome(index, name, Path(path), stream_stamp(name, index, interval))
             outcomes.append(outcome)
+            failures += 1
             bar.update()
+            if cache is not None:
+                cache.frame = name
             try:
                 image = read_image(path, profile.features.max_image_pixels)
             except ValueError as error:
@@ -86,11 +148,14 @@ def localize_session(map, profile, frames: list[tuple[str, Path]], camera: Camer
             outcome.success, outcome.reason, outcome.inliers = bool(result.success), result.reason, int(result.num_inliers)
             outcome.consistent = result.consistent if tracker else True
             if result.success:
+                failures = 0
                 outcome.world_from_camera = np.asarray(result.world_from_camera, dtype=np.float64)
                 outcome.points_2d, outcome.points_3d = result.inlier_points_2d, result.inlier_points_3d
                 outcome.point_ids, outcome.working_camera = result.inlier_point_ids, result.working_camera
     finally:
         localizer.close()
+        if cache is not None:
+            cache.frame = None
     confirm_chains(outcomes, profile.stream)
     return outcomes
 
@@ -180,47 +245,109 @@ def update_map(
     work_dir=None,
     ray_address=None,
     progress: bool = True,
+    max_rounds: int = 8,
+    stop_after_failures: int = 10,
 ):
-    """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added."""
+    """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added.
+
+    In rounds: the frames not added yet are localized in the map as it has grown so far (a round
+    stops ``stop_after_failures`` frames in a row after the last pose: those are beyond the map's
+    reach until it grows toward them), the confident ones added; until a round adds none, or
+    ``max_rounds``. The localizer's features are kept per frame (:class:`FeatureCache`): no frame's
+    local features are extracted twice, across rounds or for the map."""
     import tempfile
 
     from .executors import Executor, make_executor
-    from .extend import NewKeyframe, extend_map, refuse_unsupported
+    from .extend import refuse_unsupported
 
     started = time.perf_counter()
     refuse_unsupported(map, map.path)
     if not frames:
         raise ValueError("map update: no frames")
+    if max_rounds < 1:
+        raise ValueError(f"map update: max_rounds must be >= 1, got {max_rounds}")
     clash = sorted(set(map.keyframe_names) & {name for name, _ in frames})
     if clash:  # before any work: a session added twice, or images named as the map's
         raise ValueError(
             f"{map.path}: keyframes {clash[:3]} are in the map already (a session added twice? another recording's names: --prefix)"
         )
-    outcomes = localize_session(map, profile, frames, camera, progress)
-    stats: dict = {"frames": len(outcomes), "localize_s": round(time.perf_counter() - started, 3)}
-    chosen = choose_keyframes(outcomes, profile.build, min_inliers)
-    if not chosen:
+    # every frame's features at the build's setting: a tracked frame's smaller rung would be a second extraction
+    profile = profile.replace(stream={"resize_max": 0, "max_keypoints": 0})
+    cache = make_feature_cache(profile)
+    own = not isinstance(executor, Executor)
+    runner = make_executor(executor, workers, ray_address, progress=progress) if own else executor
+    stats: dict = {"frames": len(frames), "localize_s": 0.0, "extend_s": 0.0}
+    final: dict[int, FrameOutcome] = {}
+    added: list[FrameOutcome] = []
+    paths = {name: Path(path) for name, path in frames}
+    rounds = []
+    grown = map
+    try:
+        with tempfile.TemporaryDirectory(prefix="hierloc-update-") as temporary:
+            work = Path(work_dir) if work_dir is not None else Path(temporary)
+            work.mkdir(parents=True, exist_ok=True)
+            for round_index in range(max_rounds):
+                done = {o.index for o in added}
+                pending = [i for i in range(len(frames)) if i not in done]
+                if not pending:
+                    break
+                t0 = time.perf_counter()
+                last = round_index == max_rounds - 1
+                outcomes = localize_session(
+                    grown, profile, [frames[i] for i in pending], camera, progress, cache, 0 if last else stop_after_failures, pending
+                )
+                localize_s = time.perf_counter() - t0
+                final.update({o.index: o for o in outcomes})
+                chosen = choose_keyframes(outcomes, profile.build, min_inliers)
+                record = {"round": round_index + 1, "localized": len(outcomes), "added": len(chosen), "localize_s": round(localize_s, 3)}
+                rounds.append(record)
+                stats["localize_s"] += localize_s
+                if not chosen:
+                    if len(outcomes) < len(pending) and not last:  # stopped early: the rest once more, to the end
+                        continue
+                    break
+                t0 = time.perf_counter()
+                grown = _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added)
+                record["extend_s"] = round(time.perf_counter() - t0, 3)
+                stats["extend_s"] += record["extend_s"]
+                added.extend(chosen)
+    finally:
+        if own:
+            runner.close()
+    if not added:
+        outcomes = [final[i] for i in sorted(final)]
         raise ValueError(f"map update: no frame of {source} was localized confidently in {map.path} ({_refusals(outcomes)})")
+    outcomes = [final.get(i) or FrameOutcome(i, n, Path(p), 0.0, reason="not reached") for i, (n, p) in enumerate(frames)]
+    for o in outcomes:
+        if not o.decision:
+            o.decision, o.detail = "not localized", o.reason
+    stats.update(rounds=len(rounds), features_extracted=cache.extracted)
+    stats.update(localize_s=round(stats["localize_s"], 3), extend_s=round(stats["extend_s"], 3))
+    stats["update_time_s"] = round(time.perf_counter() - started, 3)
+    sessions = list(map.metadata.get("sessions") or [])
+    sessions.append(session_record(source, outcomes, added, stats) | {"rounds": rounds})
+    grown.metadata["sessions"] = sessions
+    return grown, outcomes, stats
+
+
+def _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added):
+    """``grown`` with the ``chosen`` frames: their poses refined on their inliers, their features the
+    localization's (``cache``), the earlier rounds' keyframes' images known by name (``paths``)."""
+    from .extend import NewKeyframe, extend_map
+
     new = []
     for o in chosen:
         refined = refine_pose(o)
         o.extra["refined_shift"] = float(np.linalg.norm(refined[:3, 3] - o.world_from_camera[:3, 3]))
         new.append(NewKeyframe(o.name, o.path, camera, refined, o.points_2d, o.point_ids, o.working_camera, o.points_3d))
-    own = not isinstance(executor, Executor)
-    runner = make_executor(executor, workers, ray_address, progress=progress) if own else executor
-    try:
-        with tempfile.TemporaryDirectory(prefix="hierloc-update-") as temporary:
-            work = Path(work_dir) if work_dir is not None else Path(temporary)
-            work.mkdir(parents=True, exist_ok=True)
-            built = extend_map(map, new, profile, runner, work, stats, map_images)
-    finally:
-        if own:
-            runner.close()
-    stats["update_time_s"] = round(time.perf_counter() - started, 3)
-    sessions = list(built.metadata.get("sessions") or [])
-    sessions.append(session_record(source, outcomes, chosen, stats))
-    built.metadata["sessions"] = sessions
-    return built, outcomes, stats
+    known = {o.name: cache.features[o.name] for o in chosen if o.name in cache.features}
+    earlier = {o.name: paths[o.name] for o in added}
+    round_stats: dict = {}
+    built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier)
+    for key, value in round_stats.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "extend_s":
+            stats[key] = round(stats.get(key, 0) + value, 3)
+    return built
 
 
 def _refusals(outcomes) -> str:
