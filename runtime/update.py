@@ -42,6 +42,7 @@ class FrameOutcome:
     success: bool = False
     consistent: bool | None = None
     confirmed_later: bool = False
+    confirmed_by_keyframes: bool = False  # agrees with the motion through the session's keyframes added before
     inliers: int = 0
     reason: str = ""
     world_from_camera: np.ndarray | None = None
@@ -55,7 +56,7 @@ class FrameOutcome:
 
     @property
     def confident_pose(self) -> bool:
-        return self.success and bool(self.consistent or self.confirmed_later)
+        return self.success and bool(self.consistent or self.confirmed_later or self.confirmed_by_keyframes)
 
 
 class FeatureCache:
@@ -178,6 +179,34 @@ def confirm_chains(outcomes: list[FrameOutcome], config) -> None:
             chain.append(StampedPose(later.stamp, later.world_from_camera))
 
 
+def confirm_by_keyframes(outcomes: list[FrameOutcome], added: list[FrameOutcome], config, min_inliers: int) -> None:
+    """A pose the stream left unconfirmed (a relocalization whose chain broke, the start of a round)
+    is confirmed when it agrees (:func:`hierloc.motion.agrees`, the stream's own test) with the
+    motion through the two keyframes of this session added before it in time, or the two after it
+    (time reversed), the nearer of them at most ``stream.confirm`` frame intervals away."""
+    from .motion import StampedPose, agrees
+
+    if len(added) < 2:
+        return
+    ordered = sorted(added, key=lambda o: o.stamp)
+    stamps = np.array([o.stamp for o in ordered])
+    reach = max(int(config.confirm), 1) * float(config.frame_interval_s)
+    for o in outcomes:
+        if not o.success or o.confident_pose or o.inliers < min_inliers:
+            continue
+        at = int(np.searchsorted(stamps, o.stamp))
+        sides = []
+        if at >= 2 and o.stamp - stamps[at - 1] <= reach:
+            sides.append(([StampedPose(k.stamp, k.world_from_camera) for k in ordered[at - 2 : at]], o.stamp))
+        if at + 2 <= len(ordered) and stamps[at] - o.stamp <= reach:
+            after = ordered[at : at + 2][::-1]
+            sides.append(([StampedPose(-k.stamp, k.world_from_camera) for k in after], -o.stamp))
+        for history, stamp in sides:
+            if agrees(o.world_from_camera, stamp, history, config)[0]:
+                o.confirmed_by_keyframes = True
+                break
+
+
 def choose_keyframes(outcomes: list[FrameOutcome], build_config, min_inliers: int):
     """The keyframe rule over the confident frames; every frame gets its decision and reason."""
     from .keyframes import KeyframeSelector
@@ -210,6 +239,32 @@ def refine_pose(outcome: FrameOutcome) -> np.ndarray:
     if outcome.working_camera is None or outcome.points_2d is None:
         return outcome.world_from_camera
     return refine_on_points(outcome.world_from_camera, outcome.points_3d, outcome.points_2d, outcome.working_camera)
+
+
+def refine_after_triangulation(built, first: int) -> int:
+    """Keyframes ``first..`` of ``built`` refined (motion only, Levenberg-Marquardt) on all their
+    observations once their new points are triangulated: the existing points and the new ones that
+    other keyframes see too; a pose is kept only when its median reprojection error does not grow.
+    Returns how many poses changed."""
+    from .extend import _reprojection, refine_on_points
+
+    poses = np.array(built.keyframe_world_from_camera)
+    lengths = np.diff(np.asarray(built.point_obs_indptr))
+    changed = 0
+    for k in range(first, built.num_keyframes):
+        start, end = int(built.keyframe_obs_indptr[k]), int(built.keyframe_obs_indptr[k + 1])
+        point = np.asarray(built.keyframe_obs_point[start:end], np.int64)
+        shared = lengths[point] >= 2
+        point, xy = point[shared], np.asarray(built.keyframe_obs_xy[start:end], np.float64)[shared]
+        if len(point) < 6:
+            continue
+        camera, xyz = built.keyframe_camera_model(k), np.asarray(built.points_xyz)[point]
+        refined = refine_on_points(poses[k], xyz, xy, camera)
+        if np.median(_reprojection(xyz, refined, camera, xy)) <= np.median(_reprojection(xyz, poses[k], camera, xy)):
+            changed += int(not np.allclose(refined, poses[k]))
+            poses[k] = refined
+    built.arrays["keyframe_world_from_camera"] = poses
+    return changed
 
 
 def session_record(source: str, outcomes: list[FrameOutcome], chosen, stats: dict) -> dict:
@@ -298,6 +353,7 @@ def update_map(
                 )
                 localize_s = time.perf_counter() - t0
                 final.update({o.index: o for o in outcomes})
+                confirm_by_keyframes(outcomes, added, profile.stream, min_inliers)
                 chosen = choose_keyframes(outcomes, profile.build, min_inliers)
                 record = {"round": round_index + 1, "localized": len(outcomes), "added": len(chosen), "localize_s": round(localize_s, 3)}
                 rounds.append(record)
@@ -344,6 +400,9 @@ def _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cac
     earlier = {o.name: paths[o.name] for o in added}
     round_stats: dict = {}
     built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier)
+    round_stats["refined_after_triangulation"] = refine_after_triangulation(built, grown.num_keyframes)
+    for k, o in enumerate(chosen):  # the next round's neighbour checks use the poses the map keeps
+        o.world_from_camera = np.array(built.keyframe_world_from_camera[grown.num_keyframes + k])
     for key, value in round_stats.items():
         if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "extend_s":
             stats[key] = round(stats.get(key, 0) + value, 3)
