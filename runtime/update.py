@@ -79,11 +79,11 @@ class FeatureCache:
 
     def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
         key = (self.frame, resize_max, max_keypoints)
-        if self.frame is None or key not in self._by_setting:
+        if self.frame is None:  # the localizer's warm-up: no frame of the session
+            return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+        if key not in self._by_setting:
             features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
             self.extracted += 1
-            if self.frame is None:
-                return features
             self._by_setting[key] = features
             if (resize_max, max_keypoints) == self.build_setting:
                 self.features[self.frame] = features

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import cv2
@@ -29,8 +30,39 @@ def updated(dataset, templering_map, tmp_path_factory):
     cv2.imwrite(str(folder / "zz_noise.png"), noise)
     out = folder.parent / "updated"
     args = ["-q", "map", "update", str(templering_map), "--images", str(folder), "--camera", CAMERA, "--out", str(out)]
-    assert main([*args, "--prior", "all", "--no-stream", "--workers", "1"]) == 0
+    from hierloc.features.sift import SiftExtractor
+
+    extracted: list[bytes] = []  # every local-feature extraction of the update: the image's bytes
+    original = SiftExtractor.__call__
+
+    def counted(self, image, *args, **kwargs):
+        extracted.append(hashlib.sha1(np.ascontiguousarray(image)).digest())
+        return original(self, image, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(SiftExtractor, "__call__", counted)
+        assert main([*args, "--prior", "all", "--no-stream", "--workers", "1", "--executor", "local"]) == 0
+    UPDATE_EXTRACTIONS[:] = extracted
     return root, names, out
+
+
+UPDATE_EXTRACTIONS: list[bytes] = []
+
+
+def test_update_extracts_each_new_frame_once(updated):
+    """The localization pass's features are the new keyframes' (and a later round's): each frame's
+    image goes through the extractor once, the one that cannot be localized included (any other
+    call is the localizer's warm-up on an image of its own)."""
+    from hierloc.images import read_image
+
+    root, names, out = updated
+    folder = next(out.parent.glob("session2*"))
+    frames = {hashlib.sha1(read_image(folder / name)).digest(): name for name in [*names, "zz_noise.png"]}
+    counts = {name: UPDATE_EXTRACTIONS.count(digest) for digest, name in frames.items()}
+    assert counts == {name: 1 for name in frames.values()}
+    stats = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]["stats"]
+    assert stats["features_extracted"] == len(frames) and stats["features_from_localization"] == len(names)
+    assert stats["tasks_features"] == stats["tasks_features_reused"]  # no features task ran: none extracted in a worker
 
 
 def test_update_adds_the_session_near_its_true_poses(updated, templering_map):
@@ -132,3 +164,50 @@ def test_a_session_added_twice_is_refused_before_any_work(updated, run_hierloc, 
     folder = next(out.parent.glob("session2*"))  # the fixture's session folder
     status, _, err = run_hierloc("map", "update", out, "--images", folder, "--camera", CAMERA, "--out", tmp_path / "again")
     assert status != 0 and "added twice" in err and "--prefix" in err and not (tmp_path / "again").exists()
+
+
+def _outcome(index, stamp, x, inliers=200, consistent=False):
+    from hierloc.update import FrameOutcome
+
+    pose = np.eye(4)
+    pose[0, 3] = x
+    name = f"{stamp:.3f}.png"
+    return FrameOutcome(index, name, None, stamp, success=True, consistent=consistent, inliers=inliers, world_from_camera=pose)
+
+
+def test_an_unconfirmed_pose_is_confirmed_only_by_the_motion_through_added_keyframes():
+    """A pose the stream left unconfirmed counts when it continues the motion of the session's
+    keyframes added before it (or after it, in reverse), near them in time; a jump does not."""
+    from hierloc.config import load_profile
+    from hierloc.update import confirm_by_keyframes
+
+    stream = load_profile("default").stream  # confirm 3 x 0.2 s reach; 0.15 m deviation
+    added = [_outcome(i, 0.1 * i, 0.1 * i, consistent=True) for i in range(4)]  # 1 m/s along x, 0.0-0.3 s
+    follows, jumps, late, weak = _outcome(4, 0.4, 0.41), _outcome(5, 0.5, 1.5), _outcome(6, 1.5, 1.5), _outcome(7, 0.4, 0.4, inliers=20)
+    before = _outcome(8, -0.1, -0.1)  # confirmed by the two after it, in reverse time
+    confirm_by_keyframes([follows, jumps, late, weak, before], added, stream, min_inliers=50)
+    assert follows.confident_pose and before.confident_pose
+    assert not jumps.confident_pose and not late.confident_pose and not weak.confident_pose
+
+
+def test_the_feature_cache_extracts_once_per_frame_and_setting():
+    from hierloc.update import FeatureCache
+
+    calls = []
+
+    class Counting:
+        kind = "sift"
+
+        def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+            calls.append((resize_max, max_keypoints))
+            return object()
+
+    cache = FeatureCache(Counting(), (640, 2000))
+    assert cache.kind == "sift"
+    cache(None, resize_max=640, max_keypoints=2000)  # a warm-up (no frame): passed through, not kept
+    cache.frame = "a.png"
+    first = cache(None, resize_max=640, max_keypoints=2000)
+    assert cache(None, resize_max=640, max_keypoints=2000) is first
+    small = cache(None, resize_max=480, max_keypoints=2000)  # another setting: its own extraction, not the build's
+    assert small is not first and cache.features == {"a.png": first}
+    assert cache.extracted == 2 and len(calls) == 3
