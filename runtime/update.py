@@ -106,12 +106,14 @@ def localize_session(
     cache: FeatureCache | None = None,
     stop_after_failures: int = 0,
     indices: list[int] | None = None,
+    min_inliers: int | None = None,
 ) -> list[FrameOutcome]:
     """Each frame of ``[(name, path)]`` localized in order (a tracked stream when ``stream.enabled``).
     ``cache``: the extractor (features once per frame across calls); ``stop_after_failures``: after
     that many frames in a row not localized, the rest are left out of the result (0: never), for
     a caller that localizes them again once the map has grown toward them; ``indices``: the frames'
-    places in the whole session (their stamps when names carry no time; default 0, 1, ...)."""
+    places in the whole session (their stamps when names carry no time; default 0, 1, ...);
+    ``min_inliers``: an update's floor, for :func:`confirm_chains`."""
     from .images import read_image
     from .localizer import Localizer
     from .tracking import Tracker, stream_stamp
@@ -157,26 +159,40 @@ def localize_session(
         localizer.close()
         if cache is not None:
             cache.frame = None
-    confirm_chains(outcomes, profile.stream)
+    confirm_chains(outcomes, profile.stream, min_inliers)
     return outcomes
 
 
-def confirm_chains(outcomes: list[FrameOutcome], config) -> None:
+def confirm_chains(outcomes: list[FrameOutcome], config, min_inliers: int | None = None) -> None:
     """Unconfirmed poses that the following poses agree with, up to a consistent one: a
-    relocalization the stream confirmed a few frames later (``confirmed_later``)."""
+    relocalization the stream confirmed a few frames later (``confirmed_later``). With
+    ``min_inliers`` (an update), also a chain of ``stream.confirm`` poses in a row, each with that
+    many inliers and each agreeing with the motion of the ones before it: the stream's confirmation
+    of a relocalization, which its tracked poses' own inlier floor (``stream.min_inliers``) can keep
+    from ever publishing where the map is thin."""
     from .motion import StampedPose, agrees
 
+    need = max(int(config.confirm), 1)
     for start, outcome in enumerate(outcomes):
         if not outcome.success or outcome.consistent:
             continue
         chain = [StampedPose(outcome.stamp, outcome.world_from_camera)]
-        for later in outcomes[start + 1 : start + 1 + max(int(config.confirm), 1)]:
+        strong = [outcome] if min_inliers is not None and outcome.inliers >= min_inliers else []
+        for later in outcomes[start + 1 : start + 1 + need]:
             if not later.success or not agrees(later.world_from_camera, later.stamp, chain[-2:], config)[0]:
                 break
             if later.consistent:
                 outcome.confirmed_later = True
                 break
             chain.append(StampedPose(later.stamp, later.world_from_camera))
+            if strong and later.inliers >= min_inliers:
+                strong.append(later)
+            else:
+                strong = []
+            if len(strong) >= need:
+                for o in strong:
+                    o.confirmed_later = True
+                break
 
 
 def confirm_by_keyframes(outcomes: list[FrameOutcome], added: list[FrameOutcome], config, min_inliers: int) -> None:
@@ -300,7 +316,7 @@ def update_map(
     work_dir=None,
     ray_address=None,
     progress: bool = True,
-    max_rounds: int = 8,
+    max_rounds: int = 20,
     stop_after_failures: int = 10,
 ):
     """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added.
@@ -348,9 +364,9 @@ def update_map(
                     break
                 t0 = time.perf_counter()
                 last = round_index == max_rounds - 1
-                outcomes = localize_session(
-                    grown, profile, [frames[i] for i in pending], camera, progress, cache, 0 if last else stop_after_failures, pending
-                )
+                stop = 0 if last else stop_after_failures
+                todo = [frames[i] for i in pending]
+                outcomes = localize_session(grown, profile, todo, camera, progress, cache, stop, pending, min_inliers)
                 localize_s = time.perf_counter() - t0
                 final.update({o.index: o for o in outcomes})
                 confirm_by_keyframes(outcomes, added, profile.stream, min_inliers)
