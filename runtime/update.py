@@ -3,19 +3,28 @@ poses, localized against the map by hierloc itself and added to it.
 
 1. The frames (name order) are one camera's stream: :class:`hierloc.tracking.Tracker` around
    :class:`hierloc.localizer.Localizer` (``stream.enabled``; per frame otherwise), so tracking carries
-   the session through frames retrieval alone would miss.
+   the session through frames retrieval alone would miss. Every frame is extracted at the map build's
+   setting (the stream's smaller tracking rung is off here) through :class:`FeatureCache`: once per
+   frame, and the new keyframes' features files are those features (nothing extracted twice).
 2. A frame is confident when it has a pose that the stream calls consistent, or that the next
    frames confirm (a relocalization's first ``stream.confirm - 1`` poses are published unconfirmed;
-   they count when the poses after them agree with them by :func:`hierloc.tracking.agrees` up to a
-   consistent one), with at least ``--min-inliers`` PnP inliers. The confident frames go through the
-   keyframe rule (:class:`hierloc.keyframes.KeyframeSelector`, ``build.keyframe_min_*``).
+   they count when the poses after them agree with them by :func:`hierloc.motion.agrees` up to a
+   consistent one, or when ``stream.confirm`` agreeing poses in a row each have ``--min-inliers``),
+   or that agrees with the motion through this session's keyframes added before (or after) it;
+   always with at least ``--min-inliers`` PnP inliers. The confident frames go through the keyframe
+   rule (:class:`hierloc.keyframes.KeyframeSelector`, ``build.keyframe_min_*``).
 3. Each chosen keyframe's pose is refined on its inliers to the map's points (Levenberg-Marquardt,
    ``cv2.solvePnPRefineLM``); :mod:`hierloc.extend` adds them to the map (links to existing points,
-   new points triangulated).
-4. The new map is saved atomically to ``--out`` (MAP is only read), its manifest's
+   new points triangulated); then each is refined again on all its observations that other keyframes
+   share (:func:`refine_after_triangulation`, motion only).
+4. In rounds (``--max-rounds``): the frames not added are localized again in the grown map, which now
+   reaches toward them (a round stops ``--stop-after-failures`` frames in a row after its last pose),
+   until a round adds none. A session that drives onto new ground grows the map like odometry: its
+   poses drift with the rounds (no loop closure; ``hierloc-bench grow`` reports the error per round).
+5. The new map is saved atomically to ``--out`` (MAP is only read), its manifest's
    ``metadata.sessions`` gaining this session: the recording, when, the counts (frames, localized,
-   added, refused) and every frame's decision with its reason; frames it could not localize are
-   listed by name, never guessed.
+   added, refused), the rounds, and every frame's decision with its reason and round; frames it
+   could not localize are listed by name, never guessed.
 """
 
 from __future__ import annotations
@@ -299,7 +308,12 @@ def session_record(source: str, outcomes: list[FrameOutcome], chosen, stats: dic
         "refused": refused,
         "not_localized": [o.name for o in outcomes if not o.success],
         "stats": {k: v for k, v in stats.items() if isinstance(v, (int, float, str))},
-        "frame": {"name": [o.name for o in outcomes], "decision": [o.decision for o in outcomes], "detail": [o.detail for o in outcomes]},
+        "frame": {
+            "name": [o.name for o in outcomes],
+            "decision": [o.decision for o in outcomes],
+            "detail": [o.detail for o in outcomes],
+            "round": [int(o.extra.get("round", 0)) for o in outcomes],  # the round that added it (0: not added)
+        },
     }
 
 
@@ -378,6 +392,8 @@ def update_map(
                     if len(outcomes) < len(pending) and not last:  # stopped early: the rest once more, to the end
                         continue
                     break
+                for o in chosen:
+                    o.extra["round"] = round_index + 1
                 t0 = time.perf_counter()
                 grown = _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added)
                 record["extend_s"] = round(time.perf_counter() - t0, 3)
@@ -460,6 +476,18 @@ def add_update_verb(map_verbs) -> None:
     p.add_argument("--prefix", default="", help="prefixed to the new keyframes' names (another recording's 000000.png: --prefix drive2/)")
     p.add_argument("--min-inliers", type=int, default=50, help="fewer PnP inliers: the frame is not added (default 50)")
     p.add_argument(
+        "--max-rounds",
+        type=int,
+        default=20,
+        help="rounds of localizing the frames not added yet in the grown map (default 20; 1: one pass over the session)",
+    )
+    p.add_argument(
+        "--stop-after-failures",
+        type=int,
+        default=10,
+        help="a round stops after this many frames in a row not localized, the rest left to the next round (default 10; 0: never)",
+    )
+    p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
     )
     add_executor_arguments(p)
@@ -515,6 +543,8 @@ def cmd_map_update(args) -> int:
     options = executor_options(args)
     if args.min_inliers < 4:
         raise ValueError(f"--min-inliers must be at least 4, got {args.min_inliers}")
+    if args.max_rounds < 1 or args.stop_after_failures < 0:
+        raise ValueError(f"--max-rounds must be >= 1 and --stop-after-failures >= 0, got {args.max_rounds}, {args.stop_after_failures}")
     if bool(args.images) == bool(args.bag):
         raise ValueError("map update: give the session once: --images DIR or --bag BAG --image-topic T")
     if Path(args.out).resolve() == Path(args.map).resolve():
@@ -532,12 +562,23 @@ def cmd_map_update(args) -> int:
         frames, camera, source = _bag_frames(args, Path(temporary)) if args.bag else _folder_frames(args)
         frames = [(args.prefix + name, path) for name, path in frames]
         built, outcomes, stats = update_map(
-            base, frames, camera, profile, source, args.min_inliers, args.map_images, work_dir=args.work, **options
+            base,
+            frames,
+            camera,
+            profile,
+            source,
+            args.min_inliers,
+            args.map_images,
+            work_dir=args.work,
+            max_rounds=args.max_rounds,
+            stop_after_failures=args.stop_after_failures,
+            **options,
         )
     built.save(args.out)
     session = built.metadata["sessions"][-1]
     print(f"map written to {args.out}")
     print(f"  frames: {session['frames']}, localized: {session['localized']}, added: {session['added']}, refused: {session['refused']}")
+    print(f"  rounds: {len(session['rounds'])}, added per round: {[r['added'] for r in session['rounds']]}")
     print(f"  keyframes: {built.num_keyframes} ({base.num_keyframes} before), points: {built.num_points} ({base.num_points} before)")
     for name in session["not_localized"]:
         reason = next(o.reason for o in outcomes if o.name == name)

@@ -211,3 +211,39 @@ def test_the_feature_cache_extracts_once_per_frame_and_setting():
     small = cache(None, resize_max=480, max_keypoints=2000)  # another setting: its own extraction, not the build's
     assert small is not first and cache.features == {"a.png": first}
     assert cache.extracted == 2 and len(calls) == 3
+
+
+@pytest.mark.slow
+def test_update_grows_onto_new_ground_in_rounds(dataset):
+    """kitti07: a map of 8 frames (known poses) and the next 10 frames of the drive without poses: the
+    first ones overlap the map, the last ones only the frames added before them, so rounds are needed;
+    the added keyframes near their known poses, each frame extracted once, the old points unchanged."""
+    from hierloc.build import build_map
+    from hierloc.config import load_profile
+    from hierloc.formats.dataset import dataset_queries
+    from hierloc.geometry import pose_error
+    from hierloc.update import update_map
+
+    map_images, images_dir, _, _ = dataset_queries(dataset("kitti07"))
+    ordered = sorted(map_images, key=lambda image: image[0])
+    first, second = ordered[:8], ordered[8:18]  # frames 0-14 and 16-34, every second frame (~1.6 m apart)
+    profile = load_profile("default").replace(
+        stream={"frame_interval_s": 0.2}, build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0}
+    )
+    base, _ = build_map(first, profile, workers=1, progress=False)
+    grown, outcomes, stats = update_map(base, [(n, p) for n, p, _, _ in second], second[0][2], profile, "drive", workers=1, progress=False)
+    truth = {name: T for name, _, _, T in second}
+    added = grown.keyframe_names[base.num_keyframes :]
+    assert len(added) >= 5 and stats["rounds"] >= 2
+    rounds = grown.metadata["sessions"][-1]["frame"]["round"]
+    assert max(rounds) >= 2  # some frame was added only once the map had grown toward it
+    errors = []
+    for k, name in enumerate(added):
+        position, rotation = pose_error(grown.keyframe_world_from_camera[base.num_keyframes + k], truth[name])
+        errors.append(position)
+        assert rotation < 1.0, (name, position, rotation)
+    # beside the map: as any query; further on, the drift of a map grown onto new ground (no loop
+    # closure, see hierloc.update; measured 0.01 -> 0.68 m over these frames), bounded here
+    assert max(errors[:2]) < 0.05 and max(errors) < 0.75, errors
+    assert stats["features_extracted"] == len(second)
+    assert np.array_equal(np.asarray(grown.points_xyz)[: base.num_points], np.asarray(base.points_xyz))

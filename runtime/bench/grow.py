@@ -125,6 +125,15 @@ def grow_report(
     report["added_median_position_error_m"] = float(np.median(position)) if position else None
     report["added_p90_position_error_m"] = float(np.percentile(position, 90)) if position else None
     report["added_median_rotation_error_deg"] = float(np.median([e[1] for e in errors])) if errors else None
+    # per round of the update: a map grown toward new ground drifts with the rounds (no loop closure)
+    added_round = dict(zip(session["frame"]["name"], session["frame"].get("round", [])))
+    by_round: dict[int, list] = {}
+    for k, e in zip(range(base.num_keyframes, grown.num_keyframes), position):
+        by_round.setdefault(int(added_round.get(grown.keyframe_names[k], 0)), []).append(e)
+    report["added_by_round"] = [
+        {"round": r, "added": len(v), "median_position_error_m": round(float(np.median(v)), 4)} for r, v in sorted(by_round.items())
+    ]
+    report["update_rounds"] = session.get("rounds")
     report["maps"] = {
         name: {"keyframes": m.num_keyframes, "points": m.num_points, "observations": m.num_observations}
         for name, m in (("session_1", base), ("grown", grown), ("full", full))
