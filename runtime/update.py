@@ -119,7 +119,7 @@ def localize_session(
 ) -> list[FrameOutcome]:
     """Each frame of ``[(name, path)]`` localized in order (a tracked stream when ``stream.enabled``).
     ``cache``: the extractor (features once per frame across calls); ``stop_after_failures``: after
-    that many frames in a row not localized, the rest are left out of the result (0: never), for
+    that many frames in a row not localized (or with fewer than ``min_inliers``), the rest are left out of the result (0: never), for
     a caller that localizes them again once the map has grown toward them; ``indices``: the frames'
     places in the whole session (their stamps when names carry no time; default 0, 1, ...);
     ``min_inliers``: an update's floor, for :func:`confirm_chains`."""
@@ -159,8 +159,9 @@ def localize_session(
             result = tracker.localize(image, camera, stamp=outcome.stamp) if tracker else localizer.localize(image, camera)
             outcome.success, outcome.reason, outcome.inliers = bool(result.success), result.reason, int(result.num_inliers)
             outcome.consistent = result.consistent if tracker else True
-            if result.success:
+            if result.success and result.num_inliers >= (min_inliers or 0):  # a pose an update could add
                 failures = 0
+            if result.success:
                 outcome.world_from_camera = np.asarray(result.world_from_camera, dtype=np.float64)
                 outcome.points_2d, outcome.points_3d = result.inlier_points_2d, result.inlier_points_3d
                 outcome.point_ids, outcome.working_camera = result.inlier_point_ids, result.working_camera
@@ -335,8 +336,9 @@ def update_map(
 ):
     """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added.
 
-    In rounds: the frames not added yet are localized in the map as it has grown so far (a round
-    stops ``stop_after_failures`` frames in a row after the last pose: those are beyond the map's
+    In rounds: the frames not added yet are localized in the map as it has grown so far (the first
+    round goes through the whole session; a later one stops ``stop_after_failures`` frames in a row
+    after the last pose that could be added: those are beyond the map's
     reach until it grows toward them), the confident ones added; until a round adds none, or
     ``max_rounds``. The localizer's features are kept per frame (:class:`FeatureCache`): no frame's
     local features are extracted twice, across rounds or for the map."""
@@ -371,6 +373,7 @@ def update_map(
         with tempfile.TemporaryDirectory(prefix="hierloc-update-") as temporary:
             work = Path(work_dir) if work_dir is not None else Path(temporary)
             work.mkdir(parents=True, exist_ok=True)
+            full_pass = False  # the next round goes to the end of the session (the last one stopped early, adding none)
             for round_index in range(max_rounds):
                 done = {o.index for o in added}
                 pending = [i for i in range(len(frames)) if i not in done]
@@ -378,7 +381,7 @@ def update_map(
                     break
                 t0 = time.perf_counter()
                 last = round_index == max_rounds - 1
-                stop = 0 if last else stop_after_failures
+                stop = 0 if round_index == 0 or last or full_pass else stop_after_failures  # the first round: all the map can give
                 todo = [frames[i] for i in pending]
                 outcomes = localize_session(grown, profile, todo, camera, progress, cache, stop, pending, min_inliers)
                 localize_s = time.perf_counter() - t0
@@ -388,8 +391,10 @@ def update_map(
                 record = {"round": round_index + 1, "localized": len(outcomes), "added": len(chosen), "localize_s": round(localize_s, 3)}
                 rounds.append(record)
                 stats["localize_s"] += localize_s
+                full_pass = False
                 if not chosen:
                     if len(outcomes) < len(pending) and not last:  # stopped early: the rest once more, to the end
+                        full_pass = True
                         continue
                     break
                 for o in chosen:
