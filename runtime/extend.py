@@ -42,7 +42,6 @@ from .build_graph import (
     _Stages,
     _triangulate,
     features_task,
-    result_complete,
     task_key,
     tracks_task,
     write_result,
@@ -88,8 +87,8 @@ def refuse_unsupported(map: Map, where) -> None:
 
 def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None) -> list:
     """Each image's features file (``features/KEY.npz``, a build's task key); ``known``: name ->
-    :class:`hierloc.features.Features` the localization pass extracted at the build's setting,
-    written as the file (with the global descriptor when ``spec.retrieval``) instead of a task."""
+    :class:`hierloc.features.Features` the localization pass extracted at the build's setting:
+    their file is written from them (:func:`known_features_task`), nothing extracted again."""
     known = known or {}
     files, tasks = [], []
     written = 0
@@ -104,20 +103,23 @@ def _features(runner, stages, work: Path, names, paths, cameras, spec, known=Non
         identity = [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
         out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), asdict(spec))}.npz"
         files.append(out)
-        if name in known and not result_complete(out):
-            _write_known_features(out, known[name], path, spec)
+        if name in known:
             written += 1
+            f = known[name]
+            arguments = (str(out), str(path), f.keypoints, f.descriptors, f.camera.to_string(), spec)
+            tasks.append((out, Task(f"features:{name}", known_features_task, arguments)))
+            continue
         tasks.append((out, Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), spec))))
     _run_missing(runner, stages, "features", [t for _, t in tasks], [o for o, _ in tasks])
     stages.stats["features_from_localization"] = stages.stats.get("features_from_localization", 0) + written
     return files
 
 
-def _write_known_features(out: Path, features, path, spec) -> None:
-    """A features file from the localization pass's features (what :func:`features_task` writes;
-    the retrieval network, when the map has it, runs here on the image: local features are not
-    extracted again)."""
-    arrays = {"keypoints": features.keypoints, "descriptors": features.descriptors, "camera": np.array(features.camera.to_string())}
+def known_features_task(out: str, path: str, keypoints, descriptors, camera_text: str, spec) -> None:
+    """A features file (what :func:`features_task` writes) from the localization pass's features:
+    the local features as they are; the retrieval network, when the map has it, runs here on the
+    image (a task, so on the executors beside the old keyframes' features)."""
+    arrays = {"keypoints": keypoints, "descriptors": descriptors, "camera": np.array(camera_text)}
     if spec.retrieval:
         from .build_graph import _cached
         from .images import read_image

@@ -52,7 +52,8 @@ UPDATE_EXTRACTIONS: list[bytes] = []
 def test_update_extracts_each_new_frame_once(updated):
     """The localization pass's features are the new keyframes' (and a later round's): each frame's
     image goes through the extractor once, the one that cannot be localized included (any other
-    call is the localizer's warm-up on an image of its own)."""
+    call is the localizer's warm-up on an image of its own; --workers 1 runs the features tasks in
+    this process, where they are counted too)."""
     from hierloc.images import read_image
 
     root, names, out = updated
@@ -62,7 +63,6 @@ def test_update_extracts_each_new_frame_once(updated):
     assert counts == {name: 1 for name in frames.values()}
     stats = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]["stats"]
     assert stats["features_extracted"] == len(frames) and stats["features_from_localization"] == len(names)
-    assert stats["tasks_features"] == stats["tasks_features_reused"]  # no features task ran: none extracted in a worker
 
 
 def test_update_adds_the_session_near_its_true_poses(updated, templering_map):
