@@ -42,6 +42,7 @@ from .build_graph import (
     _Stages,
     _triangulate,
     features_task,
+    result_complete,
     task_key,
     tracks_task,
     write_result,
@@ -85,14 +86,18 @@ def refuse_unsupported(map: Map, where) -> None:
         raise ValueError(f"{where}: the map has XFeat's scaled descriptors: map update does not compute them yet")
 
 
-def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None) -> list:
+def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None, num_old: int = 0) -> list:
     """Each image's features file (``features/KEY.npz``, a build's task key); ``known``: name ->
     :class:`hierloc.features.Features` the localization pass extracted at the build's setting:
-    their file is written from them (:func:`known_features_task`), nothing extracted again."""
+    their file is written from them (:func:`known_features_task`), nothing extracted again. The
+    first ``num_old`` (the map's keyframes) have their global descriptors in the map already: not
+    computed again."""
     known = known or {}
     files, tasks = [], []
     written = 0
-    for name, path, camera in zip(names, paths, cameras):
+    old_spec = replace(spec, retrieval=False)
+    for index, (name, path, camera) in enumerate(zip(names, paths, cameras)):
+        image_spec = old_spec if index < num_old else spec
         if path is None:
             files.append(None)
             continue
@@ -101,15 +106,18 @@ def _features(runner, stages, work: Path, names, paths, cameras, spec, known=Non
         except OSError as error:
             raise ValueError(f"{path}: cannot read image of keyframe {name} ({error.strerror or error})") from None
         identity = [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
-        out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), asdict(spec))}.npz"
+        out = work / "features" / f"{task_key('features', name, identity, camera.to_string(), asdict(image_spec))}.npz"
+        full = work / "features" / f"{task_key('features', name, identity, camera.to_string(), asdict(spec))}.npz"
+        if image_spec is not spec and result_complete(full):  # an earlier round's new keyframe: its file has it all
+            out = full
         files.append(out)
         if name in known:
             written += 1
             f = known[name]
-            arguments = (str(out), str(path), f.keypoints, f.descriptors, f.camera.to_string(), spec)
+            arguments = (str(out), str(path), f.keypoints, f.descriptors, f.camera.to_string(), image_spec)
             tasks.append((out, Task(f"features:{name}", known_features_task, arguments)))
             continue
-        tasks.append((out, Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), spec))))
+        tasks.append((out, Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), image_spec))))
     _run_missing(runner, stages, "features", [t for _, t in tasks], [o for o, _ in tasks])
     stages.stats["features_from_localization"] = stages.stats.get("features_from_localization", 0) + written
     return files
@@ -193,11 +201,21 @@ def refine_on_points(world_from_camera, points_xyz, xy, camera: Camera) -> np.nd
 
 
 def extend_map(
-    map: Map, new: list[NewKeyframe], profile, runner, work: Path, stats: dict, map_images=None, known_features=None, keyframe_paths=None
+    map: Map,
+    new: list[NewKeyframe],
+    profile,
+    runner,
+    work: Path,
+    stats: dict,
+    map_images=None,
+    known_features=None,
+    keyframe_paths=None,
+    keyframe_cameras=None,
 ) -> Map:
     """The map with ``new`` keyframes, their links to existing points and their new points.
     ``known_features``: name -> the localization pass's features (see :func:`_features`);
-    ``keyframe_paths``: name -> image of old keyframes not in ``map_images`` (an earlier round's)."""
+    ``keyframe_paths``: name -> image of old keyframes not in ``map_images`` (an earlier round's),
+    ``keyframe_cameras``: name -> the camera of that image (as it was given: the same file key)."""
     from .pairs import Geometry, select_pairs
 
     started = time.perf_counter()
@@ -228,9 +246,10 @@ def extend_map(
     pairs = np.concatenate([pairs, wide]).reshape(-1, 2)
     wanted = set(pairs.ravel().tolist())
     paths = [p if i in wanted else None for i, p in enumerate(old_paths)] + [k.path for k in new]
-    source_cameras = [_source_camera(map, k, paths[k]) for k in range(old)] + [k.camera for k in new]
+    given = keyframe_cameras or {}
+    source_cameras = [given.get(names[k]) or _source_camera(map, k, paths[k]) for k in range(old)] + [k.camera for k in new]
     t0 = time.perf_counter()
-    files = _features(runner, stages, work, names, paths, source_cameras, spec, known_features)
+    files = _features(runner, stages, work, names, paths, source_cameras, spec, known_features, old)
     stats["features_s"] = round(time.perf_counter() - t0, 3)
     keypoints, working = {}, []
     for i, f in enumerate(files):

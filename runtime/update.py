@@ -436,7 +436,7 @@ def _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cac
     known = {o.name: cache.features[o.name] for o in chosen if o.name in cache.features}
     earlier = {o.name: paths[o.name] for o in added}
     round_stats: dict = {}
-    built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier)
+    built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier, {o.name: camera for o in added})
     round_stats["refined_after_triangulation"] = refine_after_triangulation(built, grown.num_keyframes)
     for k, o in enumerate(chosen):  # the next round's neighbour checks use the poses the map keeps
         o.world_from_camera = np.array(built.keyframe_world_from_camera[grown.num_keyframes + k])

@@ -246,4 +246,7 @@ def test_update_grows_onto_new_ground_in_rounds(dataset):
     # closure, see hierloc.update; measured 0.01 -> 0.68 m over these frames), bounded here
     assert max(errors[:2]) < 0.05 and max(errors) < 0.75, errors
     assert stats["features_extracted"] == len(second)
+    # the features tasks that ran are the new keyframes' files from the localization's features: an
+    # earlier round's keyframe, old in the next round, is read from its file, not extracted again
+    assert stats["tasks_features"] - stats["tasks_features_reused"] == stats["features_from_localization"] == len(added)
     assert np.array_equal(np.asarray(grown.points_xyz)[: base.num_points], np.asarray(base.points_xyz))
