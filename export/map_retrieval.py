@@ -308,10 +308,10 @@ def train_map_retrieval(
     """Train ``map_path``'s retrieval on its keyframes (images under ``images_dir``) and save the map
     with its own graph and recomputed descriptors to ``out`` (atomically; ``map_path`` untouched)."""
     from hierloc.config import RetrievalConfig
-    from hierloc.inputs import inside_folder
+    from hierloc.formats.inputs import inside_folder
     from hierloc.map import Map
     from hierloc.map.store import check_can_save
-    from hierloc.retrieval import GlobalDescriptorModel, resolve_model_path, with_global_descriptor_arrays
+    from hierloc.localize.retrieval import GlobalDescriptorModel, resolve_model_path, with_global_descriptor_arrays
 
     config = config or TrainConfig()
     retrieval_config = retrieval_config or RetrievalConfig()  # the keyframe descriptors' PCA and whitening

@@ -2,7 +2,7 @@
 
 The graph has one input ``image`` (float32 1x1x480x640, see :data:`student.PREPROCESSING`) and
 one output ``descriptor`` (float32 1xD, L2-normalised). hierloc's runtime reads the metadata
-below and refuses a model without it (:mod:`hierloc.retrieval`).
+below and refuses a model without it (:mod:`hierloc.localize.retrieval`).
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ retrieval:
   pca_dim: 512  # capped by the keyframe count and the model's descriptor dim (256 for the default)
   whitening: 1.0  # PCA whitening fitted on the map's keyframes (0: plain PCA); tum_rpy_split place recall@10 0.60 -> 0.79 (issue 32)
   whitening_shrinkage: 0.001  # x the largest variance, added to each before dividing
-  fusion: none  # votes: the frame's own RootSIFT votes fused with the network's ranking (hierloc.votes); no gain on tum_rpy_split (issue 32)
+  fusion: none  # votes: the frame's own RootSIFT votes fused with the network's ranking (hierloc.localize.votes); no gain on tum_rpy_split (issue 32)
   fusion_weight: 0.5  # the votes' share in the reciprocal rank fusion
   fusion_candidates: 50  # the network's candidates fused, and the voted keyframes kept
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
@@ -53,7 +53,7 @@ governor:
   enabled: false
   frame_budget_ms: 451.0
   recover_fraction: 0.8  # climb back to a richer (N, epsilon) only when predicted under 80 % of the budget
-# Issue 19, a camera stream (hierloc.tracking): track from the last confirmed pose (no network),
+# Issue 19, a camera stream (hierloc.stream.tracking): track from the last confirmed pose (no network),
 # the hierarchy after a failure, a low-inlier frame and every retrieval_every frames; a pose is
 # published consistent only when it agrees with the motion model or confirms a relocalization.
 stream:

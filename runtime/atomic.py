@@ -18,7 +18,7 @@ What does not, and why:
   lines back. Replacing the whole file per line would cost O(lines) per frame.
 * ``hierloc serve``'s ``--latest`` file is replaced through here too; its drop-folder frames are
   moved (rename, or copy + fsync + rename across filesystems), not rewritten.
-* Map building's task results (``--work``, :mod:`hierloc.build_graph`) are renamed into place
+* Map building's task results (``--work``, :mod:`hierloc.build.graph`) are renamed into place
   without an fsync each (measured 28 ms per file here under load, against 2 ms to write it): a
   result a power cut left empty is found incomplete when the build resumes, and redone.
 * ``numba_setup`` writes an empty probe file to test that a cache directory is writable.
@@ -45,7 +45,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], object], f
     """``write(handle)`` fills a temporary file beside ``path``; it is fsync'ed and renamed onto
     ``path`` only if ``write`` returns (an exception leaves ``path`` as it was). ``fsync=False``:
     still never a torn file for a reader, but a power cut may leave an empty one: for caches that
-    check what they read back (map building's task results, :mod:`hierloc.build_graph`)."""
+    check what they read back (map building's task results, :mod:`hierloc.build.graph`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, temp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)

@@ -1,6 +1,6 @@
 """Image files and arrays as hierloc reads them: the header check before decoding, grayscale.
 
-Used by capture (:mod:`hierloc.sources`), replay, the service, retrieval and map building, none of
+Used by capture (:mod:`hierloc.serve.sources`), replay, the service, retrieval and map building, none of
 which needs the local features for it.
 """
 

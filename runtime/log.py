@@ -1,5 +1,5 @@
-"""One logger for hierloc: ``logging.getLogger("hierloc")`` and its children (``hierloc.build``,
-``hierloc.service``, ...), one format, set up once by the command-line entry points.
+"""One logger for hierloc: ``logging.getLogger("hierloc")`` and its children (``hierloc.build.builder``,
+``hierloc.serve.service``, ...), one format, set up once by the command-line entry points.
 
 A library user who never calls :func:`setup_logging` gets Python's default (warnings and errors
 on stderr). What a command produces (a report, a map summary, JSON lines) is its output on
@@ -88,7 +88,7 @@ def setup_logging(level: int = logging.INFO) -> logging.Logger:
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, errors: tuple = (ValueError, OSError)) -> int:
     """The one ``main`` of hierloc's command lines: parse, set up logging, run ``args.func``.
     Expected failures (bad input files, bad profiles) end with one log line and status 2."""
-    from .inputs import finite_arguments
+    from .formats.inputs import finite_arguments
 
     add_verb_log_arguments(parser)
     finite_arguments(parser)  # every float argument of every verb refuses nan and inf (issue 23)

@@ -55,7 +55,7 @@ def timing_summary(timings: list[dict]) -> dict:
 
 
 def build_report(records: list[dict], with_ground_truth: bool) -> dict:
-    """The replay report from the per-query JSON records (see :mod:`hierloc.replay`).
+    """The replay report from the per-query JSON records (see :mod:`hierloc.stream.replay`).
 
     Keys: ``queries``, ``localized``, ``recall``, ``recall_pose``, ``precision``, ``median_position_error_m``,
     ``median_rotation_error_deg``, ``timing_ms``; the accuracy keys only with ground truth.

@@ -2,7 +2,7 @@
 and the memory allocator's thresholds (:func:`keep_freed_memory`).
 
 Process-wide state, so a program sets it once (``hierloc serve``, ``replay``, ``evaluate``, the
-benchmarks), never a :class:`~hierloc.localizer.Localizer` (several live in one evaluation).
+benchmarks), never a :class:`~hierloc.localize.localizer.Localizer` (several live in one evaluation).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def configure_threads(profile, stream: bool = False) -> dict:
     the retrieval network runs beside the local features: one core each on a 2-core robot, measured
     fastest by ``hierloc-bench concurrency``; OpenBLAS's idle workers spin after each product and
     took the next frame's cores otherwise). ``stream``: the process tracks a camera stream
-    (:mod:`hierloc.tracking`), where most frames run no network beside the features: OpenCV gets
+    (:mod:`hierloc.stream.tracking`), where most frames run no network beside the features: OpenCV gets
     ``stream.tracking_threads`` (unless ``features.threads`` says otherwise), once for the process,
     never changed per frame. The allocator keeps freed buffers too (:func:`keep_freed_memory`).
     Returns what was set (0: left as it was)."""

@@ -43,7 +43,7 @@ def templering_map(dataset, tmp_path_factory) -> Path:
     """templering's whole map, built once per session by ``hierloc map build`` (default profile,
     no retrieval descriptors), at ``<session tmp>/templering/map``. Shared: a test that changes a
     map copies this one first."""
-    from hierloc.cli import main as hierloc_main
+    from hierloc.cli.main import main as hierloc_main
 
     root = dataset("templering")
     out = tmp_path_factory.mktemp("templering") / "map"
@@ -73,7 +73,7 @@ def build_synthetic_map_fixture():
 def run_hierloc(capsys):
     """``run_hierloc("replay", "--map", path, ...)`` -> (status, stdout, stderr) of the ``hierloc``
     command line run in-process; arguments are str()'d (paths may be given as they are)."""
-    from hierloc.cli import main
+    from hierloc.cli.main import main
 
     def run(*argv):
         capsys.readouterr()  # what came before is not this command's

@@ -27,7 +27,7 @@ def build_synthetic_map(num_map_frames=16, num_query_frames=4, seed=0):
     depth buffer is a 3D point; it is also observed in the next keyframe where it projects
     visibly (so neighbouring keyframes share points and clustering has work to do).
     Returns (map, [(query image, camera, world_from_camera)])."""
-    from hierloc.synthetic import build_scene, render_view
+    from hierloc.tools.synthetic import build_scene, render_view
 
     scene = build_scene(num_map_frames, num_query_frames, seed=seed)
     camera = scene.map_camera
@@ -193,11 +193,11 @@ class Clock:
 
 
 def drop_folder_service(localizer, camera, watch, out=None, latest=None, done=None, delete=False, poll_s=0.001, **kwargs):
-    """A :class:`hierloc.service.Service` on a drop folder with a JSON-lines log and/or a latest
+    """A :class:`hierloc.serve.service.Service` on a drop folder with a JSON-lines log and/or a latest
     file: the sources and outputs ``hierloc serve --watch DIR --out F --latest L`` builds."""
-    from hierloc.outputs import JsonlOutput, LatestOutput
-    from hierloc.service import Service
-    from hierloc.sources import FolderSource
+    from hierloc.stream.outputs import JsonlOutput, LatestOutput
+    from hierloc.serve.service import Service
+    from hierloc.serve.sources import FolderSource
 
     profile = getattr(localizer, "profile", None)
     limit = {"max_pixels": profile.features.max_image_pixels} if profile is not None else {}

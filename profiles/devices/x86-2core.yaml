@@ -1,7 +1,7 @@
 # Device cost model written by hierloc calibrate (hierloc calibrate on DEMO300_MAP (40 queries x 15 settings), 2026-12-17, load average 4.7).
 # Regenerate: hierloc calibrate --map DEMO300_MAP --images DEMO300/images --queries DEMO300/queries_with_intrinsics.txt --gt DEMO300/queries_gt.txt --threshold 0.1 --frames 40 --out profiles/devices/x86-2core.yaml --name x86-2core
 # The calibration data: the synthetic demo scene at 60 map / 300 query frames (60 keyframes, 17,372 points), made with
-#   python -c "from hierloc.synthetic import generate_scene; generate_scene('DEMO300', num_map_frames=60, num_query_frames=300)"
+#   python -c "from hierloc.tools.synthetic import generate_scene; generate_scene('DEMO300', num_map_frames=60, num_query_frames=300)"
 #   hierloc map build --colmap DEMO300/map --images DEMO300/images --out DEMO300_MAP
 # Measured on the shared 2-core x86 development machine at a 1-minute load of 4.7-6.3 (other jobs beside it):
 # absolute times are ~2x a quiet run's; the governor corrects them online (measured/predicted per stage).

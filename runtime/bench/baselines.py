@@ -63,7 +63,7 @@ def add_parsers(verbs) -> None:
 # --- the dataset ---------------------------------------------------------------------------------
 def dataset_map(root, map_images, profile, map=None, save_map=None, progress: bool = True):
     """``(Map, source, build seconds)``: ``map`` (a Map or a path) or one built from the known poses."""
-    from ..build import build_map
+    from ..build.builder import build_map
     from ..map import Map
 
     started = time.perf_counter()

@@ -3,7 +3,7 @@
 * ``concurrency``: SIFT then the network (one after the other) vs the network in a thread beside
   SIFT, for several thread splits, interleaved frame by frame; the latency saved as a share of
   the network's time.
-* ``calibrate``: the operator's ``hierloc calibrate`` (:mod:`hierloc.calibrate`), also here.
+* ``calibrate``: the operator's ``hierloc calibrate`` (:mod:`hierloc.tools.calibrate`), also here.
 * ``budget``: the governor holding budgets (default: the unconstrained p50 and 75 % and 50 % of
   it, from a pilot pass), all budgets and the unconstrained run interleaved frame by frame; per
   budget the share of frames over it after a warm-up, the recall and median error kept, the
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import calibrate
-from ..calibrate import data_arguments, emit_report, load_inputs, percentile, report_header
+from ..tools import calibrate
+from ..tools.calibrate import data_arguments, emit_report, load_inputs, percentile, report_header
 
 WARM_UP_FRAMES = 20
 RUNNING = 21  # frames of the unconstrained run whose median sets the default (relative) budgets
@@ -54,7 +54,7 @@ def cmd_concurrency(args) -> int:
     import cv2
 
     from ..features import make_extractor
-    from ..retrieval import RetrievalPrior
+    from ..localize.retrieval import RetrievalPrior
 
     profile, built, queries, _, images = load_inputs(args)
     names = [n for n, _ in queries][: args.frames or None]
@@ -118,7 +118,7 @@ def cmd_concurrency(args) -> int:
 # --- budget --------------------------------------------------------------------------------
 def cmd_budget(args) -> int:
     from ..geometry import pose_error
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
 
     profile, built, queries, gt, images = load_inputs(args)
     profile = profile.replace(governor={"enabled": False})

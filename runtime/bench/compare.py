@@ -118,7 +118,7 @@ def dataset_dir(name: str) -> Path:
         return long_sequence()[0]
     if name != "demo":
         return Path(name)
-    from ..demo import DEMO_SCENE, default_cache_dir, prepare_scene
+    from ..tools.demo import DEMO_SCENE, default_cache_dir, prepare_scene
 
     scene_dir, _, _ = prepare_scene(default_cache_dir(), DEMO_SCENE, quiet=True)
     return scene_dir
@@ -126,7 +126,7 @@ def dataset_dir(name: str) -> Path:
 
 def map_for(root: Path, map_images, profile, retrieval: bool):
     """The map of ``root`` for this profile's ``features`` and ``build`` sections (cached)."""
-    from ..build import build_map
+    from ..build.builder import build_map
     from ..config import to_dict
     from ..map import Map, MapError
 
@@ -184,7 +184,7 @@ def _prepare(root, map_images, parsed, base_profile, base_map) -> dict:
     that cannot run gets ``skipped``. Returns the maps' sizes per method."""
     from ..config import to_dict
     from ..eval import hloc
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
 
     build_s = {}
     for m in parsed:
@@ -280,10 +280,10 @@ def compare_report(
 ) -> dict:
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.dataset import load_dataset
     from ..images import read_image
-    from ..priors import make_prior_source, oracle_prior_frames
+    from ..localize.priors import make_prior_source, oracle_prior_frames
 
     root = dataset_dir(dataset)
     map_images, queries, gt = load_dataset(root)

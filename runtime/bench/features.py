@@ -43,7 +43,7 @@ def _dir_bytes(path: Path) -> int:
 
 
 def _map_for(kind: str, name: str, map_images, maps_dir: Path | None):
-    from ..build import build_map
+    from ..build.builder import build_map
     from ..config import load_profile
     from ..map import Map
 
@@ -90,9 +90,9 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     from ..formats.dataset import load_dataset
     from ..geometry import pose_error
     from ..images import read_image
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
     from ..metrics import accuracy
-    from ..priors import oracle_prior_frames
+    from ..localize.priors import oracle_prior_frames
 
     root = Path(dataset)
     maps_dir = Path(maps_dir) if maps_dir else None
@@ -179,7 +179,7 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
 
 
 def cmd_features(args) -> int:
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
 
     report = {"machine": machine_description(), "datasets": {}}
     for dataset in args.datasets:

@@ -4,7 +4,7 @@ from every frame with known poses.
 The dataset's map images (known poses) are split into two sessions (``--split alternate``: even and
 odd images in name order, the same ground seen twice; ``halves``: the first and the second half in
 time). Session 1 is built with its poses; session 2's images, poses withheld, go through
-``hierloc map update`` (:func:`hierloc.update.update_map`); the union is built with every pose (the
+``hierloc map update`` (:func:`hierloc.build.update.update_map`); the union is built with every pose (the
 rebuild an update saves). Reported: the share of session 2 added, the added keyframes' position and
 rotation errors against their known poses, the dataset's queries replayed on the grown and on the
 full map (recall, and the full map's median error: the localizer's own on this dataset), the times
@@ -39,7 +39,7 @@ def split_sessions(map_images: list, split: str) -> tuple[list, list]:
 
 
 def _replay(map, images_dir, queries, gt, profile, folder: Path, label: str) -> dict:
-    from ..replay import replay
+    from ..stream.replay import replay
 
     report = replay(map, images_dir, folder / f"{label}.jsonl", queries=queries, gt=gt, profile=profile, progress=False)
     return {
@@ -62,12 +62,12 @@ def grow_report(
     with_map_images: bool = True,
     keyframe_rule: bool = False,
 ) -> dict:
-    from ..build import build_map
+    from ..build.builder import build_map
     from ..config import load_profile
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..geometry import pose_error
-    from ..update import update_map
+    from ..build.update import update_map
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     first, second = split_sessions(map_images, split)
@@ -163,14 +163,14 @@ def grow_report(
 
 def merge_report(dataset, split: str = "alternate", profile_name: str = "default", workers: int | None = None) -> dict:
     """Session 2 as a map from its images alone (``map build --sfm``: pycolmap, arbitrary units) merged
-    into session 1's (known poses) by :func:`hierloc.merge.merge_maps`, against the map of every frame."""
-    from ..build import build_map
+    into session 1's (known poses) by :func:`hierloc.build.merge.merge_maps`, against the map of every frame."""
+    from ..build.builder import build_map
     from ..config import load_profile
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..geometry import pose_error
-    from ..merge import merge_maps
-    from ..sfm import SfmOptions, build_sfm_maps
+    from ..build.merge import merge_maps
+    from ..build.sfm import SfmOptions, build_sfm_maps
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     first, second = split_sessions(map_images, split)

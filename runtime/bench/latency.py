@@ -7,9 +7,9 @@ In one process, on the dataset's queries in time order:
   runs, after them, interleaved with each run, and once with the profile's
   ``features.contrast_threshold`` (the pipeline's keypoint count: OpenCV's default 0.04 finds far
   fewer on indoor frames);
-* **per frame**: each query localized by a :class:`~hierloc.localizer.Localizer` with the profile's
+* **per frame**: each query localized by a :class:`~hierloc.localize.localizer.Localizer` with the profile's
   prior (the network on every frame); then **stream**: the same frames through a
-  :class:`~hierloc.tracking.Tracker` (tracked frames skip the network); with ``--tracking-rung KP:PX``
+  :class:`~hierloc.stream.tracking.Tracker` (tracked frames skip the network); with ``--tracking-rung KP:PX``
   a second stream run with that tracking rung (``stream.max_keypoints`` / ``stream.resize_max``,
   e.g. ``0:0``: tracked frames at the full setting) beside the profile's; each run with the thread
   policy its program sets once (:func:`hierloc.threads.configure_threads`), the plain SIFT timed
@@ -193,12 +193,12 @@ def latency_report(
     """The report (module doc)."""
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..images import read_image
-    from ..localizer import Localizer
-    from ..records import frame_record, with_truth
+    from ..localize.localizer import Localizer
+    from ..localize.records import frame_record, with_truth
     from ..threads import configure_threads
-    from ..tracking import Tracker, stream_stamp
+    from ..stream.tracking import Tracker, stream_stamp
     from .baselines import dataset_map, dataset_queries
 
     root = Path(dataset)

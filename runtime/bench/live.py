@@ -1,6 +1,6 @@
 """``hierloc-bench live``: what the live view (``serve --output foxglove:PORT``) costs per frame.
 
-Three services (:class:`hierloc.service.Service`, each with a jsonl output, one localizer) process
+Three services (:class:`hierloc.serve.service.Service`, each with a jsonl output, one localizer) process
 each of a dataset's query frames in turn, the order rotating per frame, so that all three see the
 same frames under the same machine load:
 
@@ -85,10 +85,10 @@ def _wait_for(condition, timeout_s: float) -> bool:
 
 def _services(localizer, camera, paths, work: Path):
     """The three cases' services (one localizer), the foxglove outputs, and the viewer process."""
-    from ..outputs import JsonlOutput, open_output
-    from ..service import Service
-    from ..sources import ImageSequenceSource
-    from ..systemd import Notifier
+    from ..stream.outputs import JsonlOutput, open_output
+    from ..serve.service import Service
+    from ..serve.sources import ImageSequenceSource
+    from ..serve.systemd import Notifier
 
     services, lives = {}, {}
     for case in CASES:
@@ -109,13 +109,13 @@ CASES = ("A_no_output", "B_no_viewer", "C_viewer")
 
 def cmd_live(args) -> int:
     from ..config import load_profile
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.queries import load_dataset_queries
     from ..images import read_image
-    from ..live import foxglove_problem
+    from ..stream.live import foxglove_problem
     from ..map import Map
-    from ..service import warm_localizer
-    from ..sources import Frame
+    from ..serve.service import warm_localizer
+    from ..serve.sources import Frame
 
     problem = foxglove_problem()
     if problem:

@@ -94,16 +94,16 @@ def _emit(report: dict, out: str | None) -> int:
 
 
 def cmd_localize(args) -> int:
-    from ..build import build_map_from_colmap
+    from ..build.builder import build_map_from_colmap
     from ..config import load_profile
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_error
     from ..images import read_image
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
     from ..map import Map
     from ..metrics import timing_summary
-    from ..priors import oracle_prior_frames
+    from ..localize.priors import oracle_prior_frames
 
     root = Path(args.dataset)
     profile = load_profile(args.profile).replace(localizer={"prior": args.prior})
@@ -240,7 +240,7 @@ def _crossover(sizes: list[int], times_ms: list[float], budget_ms: float) -> dic
 def _scale_clustering(built, args, rng) -> list[dict]:
     """Clustering at the paper's N: what places today's priors give (their size is why the
     matching part of ``scale`` sets place sizes itself)."""
-    from ..clustering import Clusterer
+    from ..localize.clustering import Clusterer
 
     clusterer = Clusterer(built, max(args.num_prior))
     clusterer.warm_up()
@@ -269,7 +269,7 @@ def _scale_matchers(built, profile, args, sets) -> dict:
     """One matcher per rule, buffers for the largest set, the overrides of the command line."""
     import dataclasses
 
-    from ..matching import Matcher
+    from ..localize.matching import Matcher
 
     largest = min(max(n for _, n in sets), built.num_points)
     matchers = {}
@@ -286,7 +286,7 @@ def _scale_matchers(built, profile, args, sets) -> dict:
 
 def _scale_matching(built, args, rng, sets, matchers):
     """Every (set, rule, epsilon) timed on the same queries, interleaved within each frame."""
-    from ..synthetic import random_sift_descriptors
+    from ..tools.synthetic import random_sift_descriptors
 
     times = {(kind, n, rule, e): [] for kind, n in sets for rule in args.rule for e in args.epsilon}
     true_rate = {key: [] for key in times}
@@ -333,8 +333,8 @@ def cmd_scale(args) -> int:
     import os
 
     from ..config import load_profile
-    from ..eval.machine import machine_description
-    from ..synthetic import synthetic_map
+    from ..machine import machine_description
+    from ..tools.synthetic import synthetic_map
 
     load_before = os.getloadavg()
     started = time.perf_counter()

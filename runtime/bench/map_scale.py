@@ -5,7 +5,7 @@ The dataset's map (known poses) is padded with synthetic keyframes far from it (
 global descriptors projected with the map's PCA) up to each ``--keyframes`` count; each padded map is
 saved and then, in a fresh process, loaded (every sha256 checked), made into a localizer and used to
 localize the dataset's queries with the retrieval prior: load time, peak RSS and per-frame total p50,
-the same frames on every size. The global search (:class:`hierloc.retrieval.GlobalIndex`) is timed alone
+the same frames on every size. The global search (:class:`hierloc.localize.retrieval.GlobalIndex`) is timed alone
 at ``--search`` keyframes of random descriptors. Real places stay real: the padding only makes the
 map, its files and its global search large.
 """
@@ -32,7 +32,7 @@ PADDING_POINTS = 100  # new points per synthetic keyframe (kitti07's map: ~108 p
 def padded_map(base, num_keyframes: int, seed: int = 0):
     """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
     from ..map import Map
-    from ..retrieval import project
+    from ..localize.retrieval import project
 
     extra = num_keyframes - base.num_keyframes
     if extra <= 0:
@@ -85,8 +85,8 @@ _CHILD = """
 import json, sys, time
 t0 = time.perf_counter()
 from hierloc.map import Map
-from hierloc.executors import peak_rss_mb
-from hierloc.replay import replay
+from hierloc.build.executors import peak_rss_mb
+from hierloc.stream.replay import replay
 from hierloc.threads import configure_threads
 from hierloc.config import load_profile
 map_path, images, queries, gt, out = sys.argv[1:6]
@@ -106,7 +106,7 @@ print(json.dumps({"keyframes": m.num_keyframes, "points": m.num_points, "load_s"
 def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0) -> dict:
     """GlobalIndex.search p50 (ms) over random unit descriptors at each size."""
     from ..config import load_profile
-    from ..retrieval import GlobalIndex
+    from ..localize.retrieval import GlobalIndex
 
     rng = np.random.default_rng(seed)
     out = {}
@@ -125,9 +125,9 @@ def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: 
 
 
 def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dict:
-    from ..build import build_map
+    from ..build.builder import build_map
     from ..config import load_profile
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..formats.queries import write_queries_gt, write_query_list
 

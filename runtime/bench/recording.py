@@ -65,7 +65,7 @@ def _recall(report: dict) -> dict:
 
 
 def cmd_recording(args) -> int:
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..formats.bagwriter import write_drive
     from ..formats.colmap import read_model
     from ..formats.queries import load_dataset_queries, load_queries_gt
@@ -129,9 +129,9 @@ def cmd_recording(args) -> int:
 
 
 def _maps(args, dataset: Path, map_bag: Path, image_topic: str, work: Path) -> dict:
-    from ..build import build_map_from_colmap
+    from ..build.builder import build_map_from_colmap
     from ..config import load_profile
-    from ..recording import build_map_from_bag
+    from ..build.recording import build_map_from_bag
 
     profile = load_profile(args.profile)
     started = time.perf_counter()
@@ -161,8 +161,8 @@ def _maps(args, dataset: Path, map_bag: Path, image_topic: str, work: Path) -> d
 
 
 def _replays(args, dataset: Path, query_bag: Path, image_topic: str, work: Path) -> dict:
-    from ..recording import replay_bag
-    from ..replay import replay
+    from ..build.recording import replay_bag
+    from ..stream.replay import replay
 
     bag = replay_bag(
         work / "bag_map", query_bag, image_topic, work / "bag_poses.jsonl", gt="tf:map:camera_optical",
@@ -189,7 +189,7 @@ def _reading_cost(args, query_bag: Path, image_topic: str, query_frames, work: P
     from ..config import load_profile
     from ..formats.rosbag import BagFrames
     from ..images import read_image
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
     from ..map import Map
     from ..threads import configure_threads
 

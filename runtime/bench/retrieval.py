@@ -18,7 +18,7 @@ Datasets (``../shared/data``):
 
 The time per image covers resizing and the network (or DenseVLAD); the global search is timed
 apart, at 1,400 and 100,000 keyframes (random unit vectors with a PCA-like spectrum), exact and
-two-stage (see :mod:`hierloc.retrieval`).
+two-stage (see :mod:`hierloc.localize.retrieval`).
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def add_parsers(verbs) -> None:
         nargs="+",
         default=list(FUSION_WEIGHTS),
         help="with --map: the votes' weights of each network method fused with the frame's own RootSIFT votes "
-        "(hierloc.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
+        "(hierloc.localize.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
     )
     p.add_argument("--nordland-step", type=int, default=1, help="every K-th nordland query (database stays complete)")
     p.add_argument("--threads", type=int, default=2)
@@ -191,7 +191,7 @@ class Thumbnail:
 
 def _onnx_method(path: str, threads: int):
     from ..config import RetrievalConfig
-    from ..retrieval import GlobalDescriptorModel
+    from ..localize.retrieval import GlobalDescriptorModel
 
     model = GlobalDescriptorModel(RetrievalConfig(model=path, providers=["cpu"], threads=threads))
 
@@ -212,7 +212,7 @@ def _onnx_method(path: str, threads: int):
 def _methods(args) -> dict:
     from importlib import resources
 
-    from ..retrieval import resolve_model_path
+    from ..localize.retrieval import resolve_model_path
 
     models_dir = Path(str(resources.files("hierloc.models")))
     methods = {}
@@ -274,7 +274,7 @@ def ranking(database: np.ndarray, queries: np.ndarray, pca, num: int) -> np.ndar
     """The top ``num`` database rows of every query, as the runtime retrieves (see :func:`recall`);
     ``pca``: a RetrievalConfig (pca_dim, whitening) or a pca_dim (plain PCA)."""
     from ..config import RetrievalConfig
-    from ..retrieval import fit_pca, project
+    from ..localize.retrieval import fit_pca, project
 
     config = pca if isinstance(pca, RetrievalConfig) else RetrievalConfig(pca_dim=int(pca), whitening=0.0)
     mean, components = fit_pca(database, config.pca_dim, config.whitening, config.whitening_shrinkage)
@@ -284,7 +284,7 @@ def ranking(database: np.ndarray, queries: np.ndarray, pca, num: int) -> np.ndar
 
 def _map_method(map) -> tuple:
     """The method 'map': the map's own retrieval graph (issue 32), descriptors as the runtime computes them."""
-    from ..retrieval import map_retrieval_model
+    from ..localize.retrieval import map_retrieval_model
 
     model = map_retrieval_model(map)
 
@@ -295,7 +295,7 @@ def _map_method(map) -> tuple:
 
 
 def search_timing(dim: int, config) -> dict:
-    from ..retrieval import GlobalIndex
+    from ..localize.retrieval import GlobalIndex
 
     rng = np.random.default_rng(0)
     spectrum = np.geomspace(1.0, 0.05, dim).astype(np.float32)
@@ -350,7 +350,7 @@ def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
     from ..config import load_profile
     from ..features import make_extractor
     from ..images import read_image
-    from ..votes import KeyframeVotes, fuse_rankings
+    from ..localize.votes import KeyframeVotes, fuse_rankings
 
     profile = load_profile("default")
     extractor = make_extractor(profile.features)
@@ -385,7 +385,7 @@ def votes_entries(spec: dict, network_rankings: dict, weights) -> dict:
 
 def cmd_retrieval(args) -> int:
     from ..config import RetrievalConfig
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
 
     cv2.setNumThreads(args.threads)
     folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]

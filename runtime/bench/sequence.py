@@ -5,7 +5,7 @@
 
 The shared datasets stop at 358 keyframes; the hierarchy's cost and benefit show on larger maps,
 where the 10 retrieved frames of a densely recorded sequence are near-duplicates of each other.
-:func:`hierloc.synthetic.generate_long_sequence` renders one (a robot driving laps of a ring
+:func:`hierloc.tools.synthetic.generate_long_sequence` renders one (a robot driving laps of a ring
 corridor, ~2 laps of 1,000 frames 7.5 cm apart, and a second pass for queries) in the layout of
 ``../shared/data``, so ``hierloc-bench baselines OUT``, ``hierloc evaluate`` and ``compare`` take it
 as they take a real set. Without OUT it goes to the cache (``$HIERLOC_CACHE/synthetic/<name>``),
@@ -27,7 +27,7 @@ NAME = "synthetic_long"  # what results and compare call it
 
 
 def add_parsers(verbs) -> None:
-    from ..synthetic import LONG_SEQUENCE
+    from ..tools.synthetic import LONG_SEQUENCE
 
     p = verbs.add_parser("synthetic", help="write the synthetic long sequence (a robot's dense recording) as a dataset folder")
     p.add_argument("out", nargs="?", default=None, help="dataset folder to write (default: in the cache, see the module doc)")
@@ -65,7 +65,7 @@ def cache_dir(parameters: dict) -> Path:
 def long_sequence(out=None, rebuild: bool = False, **parameters) -> tuple[Path, float, bool]:
     """The long sequence's folder (``out``, or its cache folder), generated if missing or made with
     other parameters -> (path, seconds spent generating, whether generated now)."""
-    from ..synthetic import LONG_SEQUENCE, ensure_long_sequence
+    from ..tools.synthetic import LONG_SEQUENCE, ensure_long_sequence
 
     wanted = {**LONG_SEQUENCE, **parameters}
     return ensure_long_sequence(Path(out) if out else cache_dir(wanted), rebuild=rebuild, **wanted)

@@ -1,4 +1,4 @@
-"""``hierloc-bench sfm DATASET...``: the SfM map (:mod:`hierloc.sfm`) beside pycolmap's own pipeline
+"""``hierloc-bench sfm DATASET...``: the SfM map (:mod:`hierloc.build.sfm`) beside pycolmap's own pipeline
 (``extract_features`` + ``match_exhaustive`` + ``incremental_mapping``) on the same images in the
 same run, and beside the known-pose map on the same queries (issue 21's table).
 
@@ -34,17 +34,17 @@ def _dataset_images(dataset: Path):
         cameras = set(model.cameras.values())
         return dataset / "images", names, (next(iter(cameras)) if len(cameras) == 1 else None), dataset / "map"
     folder = dataset / "mapping" if (dataset / "mapping").is_dir() else dataset / "images"
-    from ..sfm import list_images
+    from ..build.sfm import list_images
 
     return folder, list_images(folder), None, None
 
 
 def _pycolmap_pipeline(images: Path, names: list, camera, work: Path) -> dict:
     """pycolmap's own SfM on the same images: SIFT extraction, exhaustive matching (with its
-    verification), incremental mapping with the same mapper settings as :mod:`hierloc.sfm`."""
+    verification), incremental mapping with the same mapper settings as :mod:`hierloc.build.sfm`."""
     import pycolmap
 
-    from ..sfm import MIN_IMAGES
+    from ..build.sfm import MIN_IMAGES
 
     if work.exists():
         shutil.rmtree(work)
@@ -84,7 +84,7 @@ def _pycolmap_pipeline(images: Path, names: list, camera, work: Path) -> dict:
 
 
 def _recall(map_path: Path, dataset: Path, out: Path, thresholds) -> dict:
-    from ..replay import replay
+    from ..stream.replay import replay
 
     report = replay(
         map_path, dataset / "images", out, queries=dataset / "queries_with_intrinsics.txt", gt=dataset / "queries_gt.txt", progress=False
@@ -103,11 +103,11 @@ def _recall(map_path: Path, dataset: Path, out: Path, thresholds) -> dict:
 
 
 def benchmark_dataset(dataset: Path, out: Path, profile_name: str = "default", max_images: int | None = None) -> dict:
-    from ..build import build_map_from_colmap
+    from ..build.builder import build_map_from_colmap
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
-    from ..eval.machine import machine_description
-    from ..sfm import SfmOptions, build_sfm_maps
+    from ..machine import machine_description
+    from ..build.sfm import SfmOptions, build_sfm_maps
 
     dataset = Path(dataset)
     out = Path(out) / dataset.name
@@ -125,7 +125,7 @@ def benchmark_dataset(dataset: Path, out: Path, profile_name: str = "default", m
         camera_per_image=camera is None,
         image_list=str(image_list),
         align=str(model_dir) if model_dir else None,
-        work_dir=str(out / "hierloc.sfm"),
+        work_dir=str(out / "hierloc.build.sfm"),
         progress=False,
     )
     t0 = time.perf_counter()

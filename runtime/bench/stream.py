@@ -1,6 +1,6 @@
 """``hierloc-bench soak``: the service's loop on a played camera, for thousands of frames.
 
-Runs :class:`hierloc.service.Service` in this process on real frames played at ``--rate-factor``
+Runs :class:`hierloc.serve.service.Service` in this process on real frames played at ``--rate-factor``
 times the processing rate (measured first, in the same run, on ``--calibrate`` frames; 0 plays
 each frame once the previous one was taken) and reports:
 
@@ -25,8 +25,8 @@ import numpy as np
 import psutil
 
 from ..atomic import write_json_atomic
-from ..eval.machine import machine_description
-from ..outputs import VolatileOutput
+from ..machine import machine_description
+from ..stream.outputs import VolatileOutput
 
 
 class _Collector(VolatileOutput):
@@ -116,9 +116,9 @@ def cmd_soak(args) -> int:
     from ..config import load_profile
     from ..formats.queries import load_dataset_queries
     from ..map import Map
-    from ..service import Service, warm_localizer
-    from ..sources import ImageSequenceSource
-    from ..systemd import Notifier
+    from ..serve.service import Service, warm_localizer
+    from ..serve.sources import ImageSequenceSource
+    from ..serve.systemd import Notifier
 
     root = Path(args.dataset)
     queries = load_dataset_queries(root)

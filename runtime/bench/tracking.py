@@ -3,7 +3,7 @@ interleaved, then a spliced copy of it with jumps (issue 19's table).
 
 * **in order**: the dataset's queries in name order (time order for TUM stamps and KITTI frame
   numbers), each frame localized by the per-frame localizer (``mnv_sift``) and by the
-  :class:`~hierloc.tracking.Tracker` (``mnv_sift_stream``) one after the other, so both see the
+  :class:`~hierloc.stream.tracking.Tracker` (``mnv_sift_stream``) one after the other, so both see the
   same machine load; per mode: p50/p95 per stage and total, recall at the thresholds, the share
   of frames where the network ran, tracked frames, guided frames, wrong-but-consistent poses
   (consistent and more than 0.5 m off), unconfirmed poses published;
@@ -39,7 +39,7 @@ def _load() -> list[float]:
 
 def mode_summary(records: list[dict], thresholds) -> dict:
     from ..eval.report import summarize
-    from ..tracking import stream_summary
+    from ..stream.tracking import stream_summary
 
     summary = summarize(records, thresholds)
     stream = stream_summary(records)
@@ -74,12 +74,12 @@ def tracking_report(
     """The report (module doc); ``records_dir``: each run's schema-1 records as ``<run>.jsonl`` there."""
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
     from ..images import read_image
-    from ..localizer import Localizer
-    from ..records import frame_record, with_truth
+    from ..localize.localizer import Localizer
+    from ..localize.records import frame_record, with_truth
     from ..threads import configure_threads
-    from ..tracking import Tracker, stream_stamp
+    from ..stream.tracking import Tracker, stream_stamp
     from .baselines import dataset_map, dataset_queries
 
     root = Path(dataset)

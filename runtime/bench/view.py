@@ -78,7 +78,7 @@ def open_time_ms(chromium: str, html: Path, timeout_s: float = 120.0) -> tuple[f
 
 def floor_page(path: Path) -> Path:
     """A one-point 3D plot: what the browser needs for plotly.js and a WebGL context alone."""
-    from ..view import _go, figure_html
+    from ..tools.view import _go, figure_html
 
     go = _go()
     path.write_text(figure_html(go.Figure(go.Scatter3d(x=[0, 1], y=[0, 1], z=[0, 1])), post_script=TIMING_SCRIPT))
@@ -120,7 +120,7 @@ def synthetic_map(num_keyframes: int, num_points: int, seed: int = 0, offset=(0.
 def synthetic_records(map, count: int, seed: int = 1) -> list[dict]:
     """Replay-like records near the map's keyframes, with truth and errors (one in ten failed)."""
     from ..formats.poses import make_record
-    from ..records import with_truth
+    from ..localize.records import with_truth
 
     rng = np.random.default_rng(seed)
     poses = np.asarray(map.arrays["keyframe_world_from_camera"])
@@ -137,7 +137,7 @@ def synthetic_records(map, count: int, seed: int = 1) -> list[dict]:
 
 def run_view_bench(args) -> int:
     from ..formats.poses import encode
-    from ..view import write_map_view
+    from ..tools.view import write_map_view
 
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
@@ -182,7 +182,7 @@ def run_view_bench(args) -> int:
             report["browser"] = subprocess.run([chromium, "--version"], capture_output=True, text=True).stdout.strip()
     import os
 
-    from ..eval.machine import machine_description
+    from ..machine import machine_description
 
     report["machine"] = machine_description()
     report["load_average"] = [round(x, 2) for x in os.getloadavg()]

@@ -6,16 +6,16 @@ Pipeline per frame:
 
 1. SIFT keypoints of the query (:class:`hierloc.features.SiftExtractor`, the profile's working
    resolution, the same detector as the localizer);
-2. FREAK at those keypoints with :func:`hierloc.freak.compute_freak`, the function that made the
+2. FREAK at those keypoints with :func:`hierloc.features.freak.compute_freak`, the function that made the
    map's ``points_freak``, on the same working image; keypoints whose pattern leaves the image
    get no descriptor and are not matched;
 3. the two nearest map points in Hamming distance through :class:`hierloc.eval.freak_index.FreakIndex`
    (FLANN LSH; it does not scan every point per query feature), and Lowe's ratio test on them;
 4. covisibility filtering, as maplab does after its descriptor search: every match votes for the
    keyframes that observe its point; the ``max_voted_keyframes`` most-voted keyframes are grouped
-   into places by :class:`hierloc.clustering.Clusterer` (keyframes sharing points), and the matches
+   into places by :class:`hierloc.localize.clustering.Clusterer` (keyframes sharing points), and the matches
    whose point lies in a place are that place's candidate set, largest first;
-5. PnP-RANSAC + refinement (:func:`hierloc.pose.estimate_pose`, the profile's ``pose``) on each
+5. PnP-RANSAC + refinement (:func:`hierloc.localize.pose.estimate_pose`, the profile's ``pose``) on each
    candidate set in turn (at most ``max_places``) until one gives a valid pose.
 
 How close this is to maplab's (the paper's Direct+FREAK): maplab projects FREAK into a learned
@@ -41,12 +41,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..clustering import Clusterer
+from ..localize.clustering import Clusterer
 from ..features import SiftExtractor
-from ..freak import FREAK_BYTES, compute_freak, create_freak
+from ..features.freak import FREAK_BYTES, compute_freak, create_freak
 from ..images import to_grayscale
-from ..localizer import Result
-from ..pose import estimate_pose
+from ..localize.localizer import Result
+from ..localize.pose import estimate_pose
 from ..profiler import Profiler
 from .freak_index import FreakIndex, FreakIndexConfig, hamming_two_nearest
 
@@ -64,7 +64,7 @@ class DirectFreakConfig:
 
 
 class DirectFreakLocalizer:
-    """``DirectFreakLocalizer(map, profile).localize(image, camera) -> hierloc.localizer.Result``."""
+    """``DirectFreakLocalizer(map, profile).localize(image, camera) -> hierloc.localize.localizer.Result``."""
 
     def __init__(self, map, profile, config: DirectFreakConfig | None = None, warm_up: bool = True):
         if not map.has("points_freak"):

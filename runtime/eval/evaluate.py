@@ -7,7 +7,7 @@
   ``perfect_sift``, ``direct_sift``, ``mnv_sift_stream`` (the queries in the list's order as one
   tracked stream: run it on a sequence's queries), ``hloc``); ``all`` is every one that can run here, the
   others are listed in the report with the reason;
-* queries and ground truth as :mod:`hierloc.replay` reads them (``queries_with_intrinsics.txt`` +
+* queries and ground truth as :mod:`hierloc.stream.replay` reads them (``queries_with_intrinsics.txt`` +
   ``queries_gt.txt``, or a kapture ``query/`` folder for both);
 * the methods are **interleaved frame by frame** (each query is run by every method before the
   next), so their times are measured under the same machine load;
@@ -103,10 +103,10 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
     """Every method on every query, frame by frame; each record fsync'ed to
     ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones)."""
     from ..images import read_image
-    from ..inputs import inside_folder
-    from ..records import frame_record, with_truth
-    from ..replay import read_done
-    from ..tracking import stream_stamp
+    from ..formats.inputs import inside_folder
+    from ..localize.records import frame_record, with_truth
+    from ..stream.replay import read_done
+    from ..stream.tracking import stream_stamp
     from .methods import METHODS
 
     records, handles = {}, {}
@@ -154,7 +154,7 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
 def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dict:
     """Per method: the report's summary and failures, and its ``trajectory.tum``."""
     from ..formats.tum import write_tum
-    from ..tracking import stream_summary
+    from ..stream.tracking import stream_summary
     from .report import summarize
 
     results = {}
@@ -213,9 +213,9 @@ def evaluate(
     """
     from ..atomic import write_json_atomic, write_text_atomic
     from ..config import load_profile
-    from ..inputs import check_number, check_outputs
+    from ..formats.inputs import check_number, check_outputs
     from ..map import Map
-    from .machine import machine_description
+    from ..machine import machine_description
     from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
     from .report import html_report, markdown_report
 

@@ -27,7 +27,7 @@ import numpy as np
 from ..features import SiftExtractor
 from ..geometry import invert_pose
 from ..images import read_image, to_grayscale
-from ..localizer import Result
+from ..localize.localizer import Result
 from ..profiler import Profiler
 
 MAX_ERROR_PX = 12.0  # hloc's localize_sfm default (ransac.max_error)
@@ -135,7 +135,7 @@ class HlocReference:
     def localize(self, image, camera, prior_frames) -> Result:
         import pycolmap
 
-        from ..pairs import match_ratio_mutual
+        from ..build.pairs import match_ratio_mutual
 
         profiler = self.profiler
         profiler.begin_frame()
@@ -194,7 +194,7 @@ class HlocLocalizer:
     with the prior frames of the profile's prior source (retrieval, as ``mnv_sift``)."""
 
     def __init__(self, map, profile, keyframe_paths=None):
-        from ..priors import make_prior_source
+        from ..localize.priors import make_prior_source
 
         name = profile.localizer.prior if profile.localizer.prior != "oracle" else "retrieval"
         self.prior_source = make_prior_source(name, map, profile)  # ValueError/OSError when it cannot run

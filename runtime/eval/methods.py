@@ -2,7 +2,7 @@
 
 A method has an ``id``, a ``title`` (the paper's name), the paper's Recall@0.1m where the paper
 has one, ``available(map) -> (bool, reason)`` and ``make(map, profile) -> localize`` where
-``localize(image, camera, truth) -> hierloc.localizer.Result`` (``truth``: the query's ground
+``localize(image, camera, truth) -> hierloc.localize.localizer.Result`` (``truth``: the query's ground
 truth ``world_from_camera``, used by the oracle prior only).
 
 ========================  ==============================================================
@@ -14,7 +14,7 @@ truth ``world_from_camera``, used by the oracle prior only).
 ``perfect_sift``          the oracle prior (N keyframes nearest the ground truth): upper bound
 ``direct_sift``           every keyframe as prior frames: the brute-force reference
 ``mnv_sift_stream``       ``mnv_sift`` with the queries, in the list's order, as one camera's
-                          stream (:class:`hierloc.tracking.Tracker`: tracking prior, guided
+                          stream (:class:`hierloc.stream.tracking.Tracker`: tracking prior, guided
                           matching, consistency); ``localize`` takes the query's ``stamp``
 ``hloc``                  the hloc-style reference (issue 8: same prior frames, 2D-2D matching
                           lifted to 3D, pycolmap's pose); looked up as
@@ -72,8 +72,8 @@ def _retrieval_and_freak(map) -> tuple[bool, str]:
 # --- the hierarchical localizer, SIFT ------------------------------------------------------------
 def _make_hierarchical(prior: str):
     def make(map, profile):
-        from ..localizer import Localizer
-        from ..priors import oracle_prior_frames
+        from ..localize.localizer import Localizer
+        from ..localize.priors import oracle_prior_frames
 
         localizer = Localizer(map, profile.replace(localizer={"prior": prior}))
         num = int(profile.retrieval.num_prior_frames)
@@ -93,8 +93,8 @@ def _make_hierarchical(prior: str):
 
 
 def _make_stream(map, profile):
-    from ..localizer import Localizer
-    from ..tracking import Tracker
+    from ..localize.localizer import Localizer
+    from ..stream.tracking import Tracker
 
     tracker = Tracker(Localizer(map, profile.replace(localizer={"prior": "retrieval"})))
     return lambda image, camera, truth, stamp=None: tracker.localize(image, camera, stamp=stamp)
@@ -107,7 +107,7 @@ class FreakFeatures:
 
     def __init__(self, features_config):
         from ..features import SiftExtractor
-        from ..freak import create_freak
+        from ..features.freak import create_freak
 
         self.sift = SiftExtractor(features_config)
         self.freak = create_freak()
@@ -117,7 +117,7 @@ class FreakFeatures:
 
     def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
         from ..features import Features
-        from ..freak import compute_freak
+        from ..features.freak import compute_freak
         from ..images import to_grayscale
 
         original = to_grayscale(image)
@@ -151,9 +151,9 @@ class FreakPlaceMatcher:
         hamming_two_nearest(probe, probe)
 
     def match(self, query_descriptors, place, epsilon=None):
-        """:class:`hierloc.matching.PlaceMatcher`; the quality (PROSAC's order) is the Hamming
+        """:class:`hierloc.localize.matching.PlaceMatcher`; the quality (PROSAC's order) is the Hamming
         distance: smaller is better, as the ratio it stands for."""
-        from ..matching import Matches
+        from ..localize.matching import Matches
         from .freak_index import hamming_two_nearest
 
         points = np.asarray(place.point_indices, dtype=np.int64)
@@ -164,7 +164,7 @@ class FreakPlaceMatcher:
 
 
 def _make_mnv_freak(map, profile):
-    from ..localizer import Localizer
+    from ..localize.localizer import Localizer
     from .direct_freak import DirectFreakConfig
 
     # The localizer's loop (prior, places, matching, PnP) with FREAK in place of SIFT.

@@ -9,7 +9,7 @@
 Without matplotlib :func:`plots_available` says how to get it and nothing is drawn.
 
 :func:`poses_view`: report.html's 3D view (plotly, the same extra): the map and every method's
-poses, coloured by position error (:mod:`hierloc.view`).
+poses, coloured by position error (:mod:`hierloc.tools.view`).
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def plot_topview(map, queries: list[dict], path, threshold_m: float | None = Non
 
 def poses_view(map, records: dict, titles: dict) -> tuple[str, str]:
     """(report.html's 3D view as an HTML ``<div>`` with plotly.js inlined, "") or ("", why not)."""
-    from ..view import figure_html, map_figure, plotly_problem
+    from ..tools.view import figure_html, map_figure, plotly_problem
 
     problem = plotly_problem()
     if problem:

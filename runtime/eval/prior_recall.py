@@ -1,6 +1,6 @@
 """How good a prior is, against the oracle's keyframes (issue 32): place recall and prior recall.
 
-The oracle (:func:`hierloc.priors.oracle_prior_frames`) ranks the keyframes facing within 60
+The oracle (:func:`hierloc.localize.priors.oracle_prior_frames`) ranks the keyframes facing within 60
 degrees of the true pose by camera-centre distance. For N prior frames of a query:
 
 * **place recall @N**: the share of queries whose N prior frames include one that shares at least
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..priors import oracle_prior_frames
+from ..localize.priors import oracle_prior_frames
 
 PLACE_SHARE = 0.2
 PLACE_ORACLE_FRAMES = 3
@@ -92,8 +92,8 @@ def method_prior_recall(map, profile, methods, records, queries, gt, images_dir,
     retrieval network's top 50, or the oracle's). ``methods``: id -> prior (``retrieval``,
     ``oracle``, ``all``); ``all`` ranks nothing (every keyframe is its prior)."""
     from ..images import read_image
-    from ..inputs import inside_folder
-    from ..priors import make_prior_source
+    from ..formats.inputs import inside_folder
+    from ..localize.priors import make_prior_source
 
     num = int(profile.retrieval.num_prior_frames)
     at = tuple(sorted({num, 50}))

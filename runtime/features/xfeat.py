@@ -3,7 +3,7 @@ post-processing in numba.
 
 The graph (``models/xfeat_WxH.onnx``, exported by ``hierloc-export xfeat``) has a static input
 1x1xHxW (H, W multiples of 32) so that TensorRT can build one engine for it; it runs under the
-provider policy shared with the retrieval student (:mod:`hierloc.inference`). A frame is resized
+provider policy shared with the retrieval student (:mod:`hierloc.features.inference`). A frame is resized
 to the profile's working resolution (``features.resize_max``, as for SIFT), then to the graph's
 size: the working size times ``features.xfeat_input_scale`` (1.25 in ``profiles/xfeat.yaml``), the
 largest multiples of 32 within it (as the reference's ``preprocess_tensor``); the frame is resized
@@ -45,7 +45,7 @@ import numpy as np
 
 from ..config import FeaturesConfig, RetrievalConfig
 from ..images import to_grayscale
-from ..inference import SessionError, create_session
+from .inference import SessionError, create_session
 from ..numba_setup import njit
 from .base import ExtractorBase, Features, camera_for, working_size
 

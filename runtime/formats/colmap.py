@@ -22,7 +22,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
-from ..inputs import UniqueKeys, numbered_lines, quote, text_lines
+from .inputs import UniqueKeys, numbered_lines, quote, text_lines
 
 
 class ColmapError(ValueError):

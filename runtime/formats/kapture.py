@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..geometry import CAMERA_MODELS, Camera, invert_pose, pose_from_qt
-from ..inputs import UniqueKeys, inside_folder, quote, text_lines
+from .inputs import UniqueKeys, inside_folder, quote, text_lines
 
 
 class KaptureError(ValueError):

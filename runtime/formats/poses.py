@@ -80,7 +80,7 @@ def make_record(
         "prior": context.get("prior"),
         "budget_ms": context.get("budget_ms"),
         "timings_ms": result.get("timings_ms", {}),
-        # A stream's state (hierloc.tracking); a single frame: the profile's prior, not judged.
+        # A stream's state (hierloc.stream.tracking); a single frame: the profile's prior, not judged.
         "prior_used": result.get("prior_used") or context.get("prior"),
         "tracking_state": result.get("tracking_state"),
         "consistent": result.get("consistent"),

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import Camera, invert_pose, pose_from_qt, rotmat_to_qvec
-from ..inputs import UniqueKeys, quote, text_lines
+from .inputs import UniqueKeys, quote, text_lines
 from .colmap import ColmapError
 
 

@@ -58,7 +58,7 @@ ROTATION_TOLERANCE = 1e-4
 def read_kitti_trajectory(path: str | os.PathLike) -> list[np.ndarray]:
     """KITTI poses: one 3x4 row-major ``world_from_camera`` per line; a 3x3 part that is not a
     rotation (not orthonormal, or a reflection) is refused with its line, before any work."""
-    from ..inputs import text_lines
+    from .inputs import text_lines
 
     path = Path(path)
     if not path.is_file():
@@ -104,7 +104,7 @@ def stamp_from_name(name: str) -> float | None:
 def read_image_list(path: str | os.PathLike, images_dir: Path | None = None) -> list[tuple[float, str]]:
     """A TUM ``rgb.txt``: ``stamp file`` per line (``#`` comments); each file a relative path inside
     ``images_dir`` (no ``..``, not absolute: refused with its line, as every image-name surface)."""
-    from ..inputs import inside_folder, text_lines
+    from .inputs import inside_folder, text_lines
 
     path = Path(path)
     if not path.is_file():

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..atomic import write_text_atomic
 from ..geometry import pose_matrix, qvec_to_rotmat, rotmat_to_qvec
-from ..inputs import UniqueKeys, numbered_lines, quote
+from .inputs import UniqueKeys, numbered_lines, quote
 
 HEADER = "# timestamp tx ty tz qx qy qz qw  (world_from_camera)"
 

@@ -40,7 +40,7 @@ points_descriptor_scaled        see below    optional, XFeat: S x P x 64, the po
                                              ``local_descriptor.scales`` (issue 13)
 match_words                     float32 WxF  optional, with points_word: the matching
                                              vocabulary's W words (k-means centres of the
-                                             points' descriptors; hierloc.match_index)
+                                             points' descriptors; hierloc.localize.match_index)
 points_word                     int32 P      optional: each point's nearest word (0..W-1)
 retrieval_graph_onnx            uint8 G      optional: the map's own retrieval network, an ONNX
                                              graph's bytes (issue 32: the student's head trained
@@ -65,7 +65,7 @@ on disk. A version-1 manifest (whose record could be
 missing, partial or null: maps saved before issue 8 are SIFT without per-observation descriptors,
 maps saved before issue 13 have no ``descriptor_space`` and ``settings``) is read through
 :func:`upgrade_v1`, the one place that knows version 1; ``hierloc map upgrade`` re-saves it.
-:func:`hierloc.localizer.check_map_descriptors` refuses a profile whose features do not fit the
+:func:`hierloc.localize.localizer.check_map_descriptors` refuses a profile whose features do not fit the
 map (another kind, SIFT vs RootSIFT, other XFeat weights; with ``matching.descriptors:
 observations``, a map without per-observation descriptors), naming the profile to use.
 float16 for XFeat: the descriptors are unit vectors with components within +-1, where float16

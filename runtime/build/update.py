@@ -1,0 +1,591 @@
+"""``hierloc map update MAP --images DIR --out NEW`` (issue 29): a new session's frames, without
+poses, localized against the map by hierloc itself and added to it.
+
+1. The frames (name order) are one camera's stream: :class:`hierloc.stream.tracking.Tracker` around
+   :class:`hierloc.localize.localizer.Localizer` (``stream.enabled``; per frame otherwise), so tracking carries
+   the session through frames retrieval alone would miss. Every frame is extracted at the map build's
+   setting (the stream's smaller tracking rung is off here) through :class:`FeatureCache`: once per
+   frame, and the new keyframes' features files are those features (nothing extracted twice).
+2. A frame is confident when it has a pose that the stream calls consistent, or that the next
+   frames confirm (a relocalization's first ``stream.confirm - 1`` poses are published unconfirmed;
+   they count when the poses after them agree with them by :func:`hierloc.stream.motion.agrees` up to a
+   consistent one, or when ``stream.confirm`` agreeing poses in a row each have ``--min-inliers``),
+   or that agrees with the motion through this session's keyframes added before (or after) it;
+   always with at least ``--min-inliers`` PnP inliers. The confident frames go through the keyframe
+   rule (:class:`hierloc.build.keyframes.KeyframeSelector`, ``build.keyframe_min_*``).
+3. Each chosen keyframe's pose is refined on its inliers to the map's points (Levenberg-Marquardt,
+   ``cv2.solvePnPRefineLM``); :mod:`hierloc.build.extend` adds them to the map (links to existing points,
+   new points triangulated); then each is refined again on all its observations that other keyframes
+   share (:func:`refine_after_triangulation`, motion only).
+4. In rounds (``--max-rounds``): the frames not added are localized again in the grown map, which now
+   reaches toward them (a round stops ``--stop-after-failures`` frames in a row after its last pose),
+   until a round adds none. A session that drives onto new ground grows the map like odometry: its
+   poses drift with the rounds (no loop closure; ``hierloc-bench grow`` reports the error per round).
+5. The new map is saved atomically to ``--out`` (MAP is only read), its manifest's
+   ``metadata.sessions`` gaining this session: the recording, when, the counts (frames, localized,
+   added, refused), the rounds, and every frame's decision with its reason and round; frames it
+   could not localize are listed by name, never guessed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import Camera
+from ..log import Progress, get_logger
+
+logger = get_logger("update")
+
+
+@dataclass
+class FrameOutcome:
+    index: int
+    name: str
+    path: Path
+    stamp: float
+    success: bool = False
+    consistent: bool | None = None
+    confirmed_later: bool = False
+    confirmed_by_keyframes: bool = False  # agrees with the motion through the session's keyframes added before
+    inliers: int = 0
+    reason: str = ""
+    world_from_camera: np.ndarray | None = None
+    points_2d: np.ndarray | None = None
+    points_3d: np.ndarray | None = None
+    point_ids: np.ndarray | None = None
+    working_camera: Camera | None = None
+    decision: str = ""
+    detail: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def confident_pose(self) -> bool:
+        return self.success and bool(self.consistent or self.confirmed_later or self.confirmed_by_keyframes)
+
+
+class FeatureCache:
+    """The localizer's extractor, once per frame: the features of the frame named by :attr:`frame`
+    at a given (resize_max, max_keypoints) are extracted the first time and returned from here after
+    (a later round's localization, a relocalization of the same frame). :attr:`features` keeps, per
+    frame, those extracted at the map build's setting (``build_setting``): the update's new keyframes
+    take them as they are (:func:`hierloc.build.extend.extend_map`'s ``known_features``)."""
+
+    def __init__(self, extractor, build_setting: tuple[int, int]):
+        self.extractor = extractor
+        self.build_setting = build_setting
+        self.frame: str | None = None
+        self.extracted = 0  # calls that reached the extractor
+        self._by_setting: dict = {}
+        self.features: dict = {}
+
+    def __getattr__(self, name):  # kind, descriptor_dim, config, warm_up, ... of the extractor
+        return getattr(self.extractor, name)
+
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+        key = (self.frame, resize_max, max_keypoints)
+        if self.frame is None:  # the localizer's warm-up: no frame of the session
+            return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+        if key not in self._by_setting:
+            features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+            self.extracted += 1
+            self._by_setting[key] = features
+            if (resize_max, max_keypoints) == self.build_setting:
+                self.features[self.frame] = features
+        return self._by_setting[key]
+
+
+def make_feature_cache(profile) -> FeatureCache:
+    from ..features import make_extractor
+
+    build_size = profile.build.resize_max if profile.build.resize_max is not None else profile.features.resize_max
+    return FeatureCache(make_extractor(profile.features, profile.retrieval), (int(build_size), int(profile.features.max_keypoints)))
+
+
+def localize_session(
+    map,
+    profile,
+    frames: list[tuple[str, Path]],
+    camera: Camera,
+    progress: bool = True,
+    cache: FeatureCache | None = None,
+    stop_after_failures: int = 0,
+    indices: list[int] | None = None,
+    min_inliers: int | None = None,
+) -> list[FrameOutcome]:
+    """Each frame of ``[(name, path)]`` localized in order (a tracked stream when ``stream.enabled``).
+    ``cache``: the extractor (features once per frame across calls); ``stop_after_failures``: after
+    that many frames in a row not localized (or with fewer than ``min_inliers``), the rest are left out of the result (0: never), for
+    a caller that localizes them again once the map has grown toward them; ``indices``: the frames'
+    places in the whole session (their stamps when names carry no time; default 0, 1, ...);
+    ``min_inliers``: an update's floor, for :func:`confirm_chains`."""
+    from ..images import read_image
+    from ..localize.localizer import Localizer
+    from ..stream.tracking import Tracker, stream_stamp
+
+    localizer = Localizer(map, profile, extractor=cache)  # refuses a prior that cannot run, with the reason
+    if cache is not None:  # the check Localizer makes of its own extractor
+        from ..localize.compat import check_map_descriptors
+
+        check_map_descriptors(map, profile, localizer._descriptor_space())
+    tracker = Tracker(localizer) if profile.stream.enabled else None
+    interval = float(profile.stream.frame_interval_s)
+    outcomes = []
+    failures = 0
+    bar = Progress(len(frames), "localize", progress)
+    try:
+        for position, (name, path) in enumerate(frames):
+            index = indices[position] if indices is not None else position
+            if stop_after_failures and failures >= stop_after_failures:
+                break
+            outcome = FrameOutcome(index, name, Path(path), stream_stamp(name, index, interval))
+            outcomes.append(outcome)
+            failures += 1
+            bar.update()
+            if cache is not None:
+                cache.frame = name
+            try:
+                image = read_image(path, profile.features.max_image_pixels)
+            except ValueError as error:
+                outcome.reason = f"bad image: {error}"
+                continue
+            if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
+                outcome.reason = f"bad image: {image.shape[1]}x{image.shape[0]}, the camera says {camera.width}x{camera.height}"
+                continue
+            result = tracker.localize(image, camera, stamp=outcome.stamp) if tracker else localizer.localize(image, camera)
+            outcome.success, outcome.reason, outcome.inliers = bool(result.success), result.reason, int(result.num_inliers)
+            outcome.consistent = result.consistent if tracker else True
+            if result.success and result.num_inliers >= (min_inliers or 0):  # a pose an update could add
+                failures = 0
+            if result.success:
+                outcome.world_from_camera = np.asarray(result.world_from_camera, dtype=np.float64)
+                outcome.points_2d, outcome.points_3d = result.inlier_points_2d, result.inlier_points_3d
+                outcome.point_ids, outcome.working_camera = result.inlier_point_ids, result.working_camera
+    finally:
+        localizer.close()
+        if cache is not None:
+            cache.frame = None
+    confirm_chains(outcomes, profile.stream, min_inliers)
+    return outcomes
+
+
+def confirm_chains(outcomes: list[FrameOutcome], config, min_inliers: int | None = None) -> None:
+    """Unconfirmed poses that the following poses agree with, up to a consistent one: a
+    relocalization the stream confirmed a few frames later (``confirmed_later``). With
+    ``min_inliers`` (an update), also a chain of ``stream.confirm`` poses in a row, each with that
+    many inliers and each agreeing with the motion of the ones before it: the stream's confirmation
+    of a relocalization, which its tracked poses' own inlier floor (``stream.min_inliers``) can keep
+    from ever publishing where the map is thin."""
+    from ..stream.motion import StampedPose, agrees
+
+    need = max(int(config.confirm), 1)
+    for start, outcome in enumerate(outcomes):
+        if not outcome.success or outcome.consistent:
+            continue
+        chain = [StampedPose(outcome.stamp, outcome.world_from_camera)]
+        strong = [outcome] if min_inliers is not None and outcome.inliers >= min_inliers else []
+        for later in outcomes[start + 1 : start + 1 + need]:
+            if not later.success or not agrees(later.world_from_camera, later.stamp, chain[-2:], config)[0]:
+                break
+            if later.consistent:
+                outcome.confirmed_later = True
+                break
+            chain.append(StampedPose(later.stamp, later.world_from_camera))
+            if strong and later.inliers >= min_inliers:
+                strong.append(later)
+            else:
+                strong = []
+            if len(strong) >= need:
+                for o in strong:
+                    o.confirmed_later = True
+                break
+
+
+def confirm_by_keyframes(outcomes: list[FrameOutcome], added: list[FrameOutcome], config, min_inliers: int) -> None:
+    """A pose the stream left unconfirmed (a relocalization whose chain broke, the start of a round)
+    is confirmed when it agrees (:func:`hierloc.stream.motion.agrees`, the stream's own test) with the
+    motion through the two keyframes of this session added before it in time, or the two after it
+    (time reversed), the nearer of them at most ``stream.confirm`` frame intervals away."""
+    from ..stream.motion import StampedPose, agrees
+
+    if len(added) < 2:
+        return
+    ordered = sorted(added, key=lambda o: o.stamp)
+    stamps = np.array([o.stamp for o in ordered])
+    reach = max(int(config.confirm), 1) * float(config.frame_interval_s)
+    for o in outcomes:
+        if not o.success or o.confident_pose or o.inliers < min_inliers:
+            continue
+        at = int(np.searchsorted(stamps, o.stamp))
+        sides = []
+        if at >= 2 and o.stamp - stamps[at - 1] <= reach:
+            sides.append(([StampedPose(k.stamp, k.world_from_camera) for k in ordered[at - 2 : at]], o.stamp))
+        if at + 2 <= len(ordered) and stamps[at] - o.stamp <= reach:
+            after = ordered[at : at + 2][::-1]
+            sides.append(([StampedPose(-k.stamp, k.world_from_camera) for k in after], -o.stamp))
+        for history, stamp in sides:
+            if agrees(o.world_from_camera, stamp, history, config)[0]:
+                o.confirmed_by_keyframes = True
+                break
+
+
+def choose_keyframes(outcomes: list[FrameOutcome], build_config, min_inliers: int):
+    """The keyframe rule over the confident frames; every frame gets its decision and reason."""
+    from .keyframes import KeyframeSelector
+
+    selector = KeyframeSelector.from_config(build_config)
+    chosen = []
+    for o in outcomes:
+        if not o.success:
+            o.decision, o.detail = "not localized", o.reason
+        elif not o.confident_pose:
+            o.decision, o.detail = "unconfirmed", "a pose the stream did not confirm"
+        elif o.inliers < min_inliers:
+            o.decision, o.detail = "few inliers", f"{o.inliers} < --min-inliers {min_inliers}"
+        elif selector.consider(o.index, o.name, o.stamp, o.world_from_camera):
+            decision = selector.decisions[-1]
+            o.decision, o.detail = "added", decision.decision
+            chosen.append(o)
+            continue
+        else:
+            o.decision, o.detail = "near", selector.decisions[-1].detail
+            continue
+        selector.skip(o.index, o.name, o.stamp, o.decision, o.detail)
+    return chosen
+
+
+def refine_pose(outcome: FrameOutcome) -> np.ndarray:
+    """world_from_camera refined on the pose's inliers (Levenberg-Marquardt on the reprojection error)."""
+    from .extend import refine_on_points
+
+    if outcome.working_camera is None or outcome.points_2d is None:
+        return outcome.world_from_camera
+    return refine_on_points(outcome.world_from_camera, outcome.points_3d, outcome.points_2d, outcome.working_camera)
+
+
+def refine_after_triangulation(built, first: int) -> int:
+    """Keyframes ``first..`` of ``built`` refined (motion only, Levenberg-Marquardt) on all their
+    observations once their new points are triangulated: the existing points and the new ones that
+    other keyframes see too; a pose is kept only when its median reprojection error does not grow.
+    Returns how many poses changed."""
+    from .extend import _reprojection, refine_on_points
+
+    poses = np.array(built.keyframe_world_from_camera)
+    lengths = np.diff(np.asarray(built.point_obs_indptr))
+    changed = 0
+    for k in range(first, built.num_keyframes):
+        start, end = int(built.keyframe_obs_indptr[k]), int(built.keyframe_obs_indptr[k + 1])
+        point = np.asarray(built.keyframe_obs_point[start:end], np.int64)
+        shared = lengths[point] >= 2
+        point, xy = point[shared], np.asarray(built.keyframe_obs_xy[start:end], np.float64)[shared]
+        if len(point) < 6:
+            continue
+        camera, xyz = built.keyframe_camera_model(k), np.asarray(built.points_xyz)[point]
+        refined = refine_on_points(poses[k], xyz, xy, camera)
+        if np.median(_reprojection(xyz, refined, camera, xy)) <= np.median(_reprojection(xyz, poses[k], camera, xy)):
+            changed += int(not np.allclose(refined, poses[k]))
+            poses[k] = refined
+    built.arrays["keyframe_world_from_camera"] = poses
+    return changed
+
+
+def session_record(source: str, outcomes: list[FrameOutcome], chosen, stats: dict) -> dict:
+    """What the manifest keeps of a session (``metadata.sessions[-1]``)."""
+    refused: dict[str, int] = {}
+    for o in outcomes:
+        if o.decision not in ("added", "near"):
+            refused[o.decision] = refused.get(o.decision, 0) + 1
+    return {
+        "source": source,
+        "when": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "frames": len(outcomes),
+        "localized": sum(o.success for o in outcomes),
+        "confident": sum(o.confident_pose for o in outcomes),
+        "added": len(chosen),
+        "refused": refused,
+        "not_localized": [o.name for o in outcomes if not o.success],
+        "stats": {k: v for k, v in stats.items() if isinstance(v, (int, float, str))},
+        "frame": {
+            "name": [o.name for o in outcomes],
+            "decision": [o.decision for o in outcomes],
+            "detail": [o.detail for o in outcomes],
+            "round": [int(o.extra.get("round", 0)) for o in outcomes],  # the round that added it (0: not added)
+        },
+    }
+
+
+def update_map(
+    map,
+    frames,
+    camera: Camera,
+    profile,
+    source: str,
+    min_inliers: int = 50,
+    map_images=None,
+    workers: int | None = 1,
+    executor="local",
+    work_dir=None,
+    ray_address=None,
+    progress: bool = True,
+    max_rounds: int = 20,
+    stop_after_failures: int = 10,
+):
+    """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added.
+
+    In rounds: the frames not added yet are localized in the map as it has grown so far (the first
+    round goes through the whole session; a later one stops ``stop_after_failures`` frames in a row
+    after the last pose that could be added: those are beyond the map's
+    reach until it grows toward them), the confident ones added; until a round adds none, or
+    ``max_rounds``. The localizer's features are kept per frame (:class:`FeatureCache`): no frame's
+    local features are extracted twice, across rounds or for the map."""
+    import tempfile
+
+    from .executors import Executor, make_executor
+    from .extend import refuse_unsupported
+
+    started = time.perf_counter()
+    refuse_unsupported(map, map.path)
+    if not frames:
+        raise ValueError("map update: no frames")
+    if max_rounds < 1:
+        raise ValueError(f"map update: max_rounds must be >= 1, got {max_rounds}")
+    clash = sorted(set(map.keyframe_names) & {name for name, _ in frames})
+    if clash:  # before any work: a session added twice, or images named as the map's
+        raise ValueError(
+            f"{map.path}: keyframes {clash[:3]} are in the map already (a session added twice? another recording's names: --prefix)"
+        )
+    # every frame's features at the build's setting: a tracked frame's smaller rung would be a second extraction
+    profile = profile.replace(stream={"resize_max": 0, "max_keypoints": 0})
+    cache = make_feature_cache(profile)
+    own = not isinstance(executor, Executor)
+    runner = make_executor(executor, workers, ray_address, progress=progress) if own else executor
+    stats: dict = {"frames": len(frames), "localize_s": 0.0, "extend_s": 0.0}
+    final: dict[int, FrameOutcome] = {}
+    added: list[FrameOutcome] = []
+    paths = {name: Path(path) for name, path in frames}
+    rounds = []
+    grown = map
+    try:
+        with tempfile.TemporaryDirectory(prefix="hierloc-update-") as temporary:
+            work = Path(work_dir) if work_dir is not None else Path(temporary)
+            work.mkdir(parents=True, exist_ok=True)
+            full_pass = False  # the next round goes to the end of the session (the last one stopped early, adding none)
+            for round_index in range(max_rounds):
+                done = {o.index for o in added}
+                pending = [i for i in range(len(frames)) if i not in done]
+                if not pending:
+                    break
+                t0 = time.perf_counter()
+                last = round_index == max_rounds - 1
+                stop = 0 if round_index == 0 or last or full_pass else stop_after_failures  # the first round: all the map can give
+                todo = [frames[i] for i in pending]
+                outcomes = localize_session(grown, profile, todo, camera, progress, cache, stop, pending, min_inliers)
+                localize_s = time.perf_counter() - t0
+                final.update({o.index: o for o in outcomes})
+                confirm_by_keyframes(outcomes, added, profile.stream, min_inliers)
+                chosen = choose_keyframes(outcomes, profile.build, min_inliers)
+                record = {"round": round_index + 1, "localized": len(outcomes), "added": len(chosen), "localize_s": round(localize_s, 3)}
+                rounds.append(record)
+                stats["localize_s"] += localize_s
+                full_pass = False
+                if not chosen:
+                    if len(outcomes) < len(pending) and not last:  # stopped early: the rest once more, to the end
+                        full_pass = True
+                        continue
+                    break
+                for o in chosen:
+                    o.extra["round"] = round_index + 1
+                t0 = time.perf_counter()
+                grown = _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added)
+                record["extend_s"] = round(time.perf_counter() - t0, 3)
+                stats["extend_s"] += record["extend_s"]
+                added.extend(chosen)
+    finally:
+        if own:
+            runner.close()
+    if not added:
+        outcomes = [final[i] for i in sorted(final)]
+        raise ValueError(f"map update: no frame of {source} was localized confidently in {map.path} ({_refusals(outcomes)})")
+    outcomes = [final.get(i) or FrameOutcome(i, n, Path(p), 0.0, reason="not reached") for i, (n, p) in enumerate(frames)]
+    for o in outcomes:
+        if not o.decision:
+            o.decision, o.detail = "not localized", o.reason
+    stats.update(rounds=len(rounds), features_extracted=cache.extracted)
+    stats.update(localize_s=round(stats["localize_s"], 3), extend_s=round(stats["extend_s"], 3))
+    stats["update_time_s"] = round(time.perf_counter() - started, 3)
+    sessions = list(map.metadata.get("sessions") or [])
+    sessions.append(session_record(source, outcomes, added, stats) | {"rounds": rounds})
+    grown.metadata["sessions"] = sessions
+    return grown, outcomes, stats
+
+
+def _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added):
+    """``grown`` with the ``chosen`` frames: their poses refined on their inliers, their features the
+    localization's (``cache``), the earlier rounds' keyframes' images known by name (``paths``)."""
+    from .extend import NewKeyframe, extend_map
+
+    new = []
+    for o in chosen:
+        refined = refine_pose(o)
+        o.extra["refined_shift"] = float(np.linalg.norm(refined[:3, 3] - o.world_from_camera[:3, 3]))
+        new.append(NewKeyframe(o.name, o.path, camera, refined, o.points_2d, o.point_ids, o.working_camera, o.points_3d))
+    known = {o.name: cache.features[o.name] for o in chosen if o.name in cache.features}
+    earlier = {o.name: paths[o.name] for o in added}
+    round_stats: dict = {}
+    built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier, {o.name: camera for o in added})
+    round_stats["refined_after_triangulation"] = refine_after_triangulation(built, grown.num_keyframes)
+    for k, o in enumerate(chosen):  # the next round's neighbour checks use the poses the map keeps
+        o.world_from_camera = np.array(built.keyframe_world_from_camera[grown.num_keyframes + k])
+    for key, value in round_stats.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "extend_s":
+            stats[key] = round(stats.get(key, 0) + value, 3)
+    return built
+
+
+def _refusals(outcomes) -> str:
+    counts: dict[str, int] = {}
+    for o in outcomes:
+        counts[o.decision] = counts.get(o.decision, 0) + 1
+    return ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+
+
+# --- the verb ------------------------------------------------------------------------------------
+def add_update_verb(map_verbs) -> None:
+    from .executors import add_executor_arguments
+
+    p = map_verbs.add_parser("update", help="localize a new session's images (no poses) in a map and add them: a new map")
+    p.add_argument("map", help="the map to extend (only read)")
+    p.add_argument("--images", default=None, help="the session's images, localized in name order as one camera's stream")
+    p.add_argument("--bag", default=None, help="or a recording: a ROS 1 .bag or ROS 2 bag folder (extra [ros]), with --image-topic")
+    p.add_argument("--image-topic", default=None, help="sensor_msgs/Image or CompressedImage topic of --bag")
+    p.add_argument("--camera-info-topic", default=None, help="sensor_msgs/CameraInfo topic (default: camera_info beside the image topic)")
+    p.add_argument("--bag-every", type=float, default=0.1, help="seconds between the bag's frames taken (default 0.1; 0: every frame)")
+    p.add_argument("--camera", default=None, help='"PINHOLE W H fx fy cx cy" of every image')
+    p.add_argument("--calibration", default=None, help="OpenCV or ROS YAML calibration instead of --camera")
+    p.add_argument("--out", required=True, help="the new map's directory")
+    p.add_argument("--profile", default="default", help="profile name or YAML path")
+    p.add_argument("--prior", default=None, choices=["retrieval", "all"], help="the prior source (default: the profile's)")
+    p.add_argument(
+        "--no-stream", action="store_true", help="localize each frame alone (images that are not one camera's sequence); every pose counts"
+    )
+    p.add_argument(
+        "--frame-interval",
+        type=float,
+        default=None,
+        help="seconds between frames whose names carry no time (KITTI: a frame number), for the motion model (default: the profile's)",
+    )
+    p.add_argument("--prefix", default="", help="prefixed to the new keyframes' names (another recording's 000000.png: --prefix drive2/)")
+    p.add_argument("--min-inliers", type=int, default=50, help="fewer PnP inliers: the frame is not added (default 50)")
+    p.add_argument(
+        "--max-rounds",
+        type=int,
+        default=20,
+        help="rounds of localizing the frames not added yet in the grown map (default 20; 1: one pass over the session)",
+    )
+    p.add_argument(
+        "--stop-after-failures",
+        type=int,
+        default=10,
+        help="a round stops after this many frames in a row not localized, the rest left to the next round (default 10; 0: never)",
+    )
+    p.add_argument(
+        "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
+    )
+    add_executor_arguments(p)
+    p.set_defaults(func=cmd_map_update)
+
+
+def _bag_frames(args, folder: Path) -> tuple[list, Camera, str]:
+    """``--bag B --image-topic T``: one frame every ``--bag-every`` seconds, decoded and undistorted
+    (:func:`hierloc.build.recording.write_bag_images`) into ``folder``, named by their stamps in seconds
+    (``<s>.<ms>.png``) so that the stream's motion model has the recording's times."""
+    from .recording import _camera_arg, write_bag_images
+
+    if not args.image_topic:
+        raise ValueError("map update --bag: give --image-topic")
+    if not args.bag_every >= 0:
+        raise ValueError(f"--bag-every must be >= 0, got {args.bag_every}")
+    names, camera, source = write_bag_images(
+        args.bag, args.image_topic, folder, args.bag_every, args.camera_info_topic, _camera_arg(args, False)
+    )
+    frames = []
+    for name in names:
+        stamp_ms = int(Path(name).stem)
+        renamed = folder / f"{stamp_ms // 1000}.{stamp_ms % 1000:03d}.png"
+        (folder / name).rename(renamed)
+        frames.append((renamed.name, renamed))
+    if not frames:
+        raise ValueError(f"{args.bag}: no image on {args.image_topic}")
+    return frames, camera, f"{source['bag']}:{args.image_topic}"
+
+
+def _folder_frames(args) -> tuple[list, Camera, str]:
+    from ..formats.intrinsics import camera_from_args
+    from ..stream.replay import list_images
+
+    if not args.camera and not args.calibration:
+        raise ValueError('map update: give the intrinsics: --camera "PINHOLE W H fx fy cx cy" or --calibration FILE')
+    images = Path(args.images)
+    if not images.is_dir():
+        raise ValueError(f"{images}: not a folder of images")
+    frames = [(name, images / name) for name in list_images(images)]
+    if not frames:
+        raise ValueError(f"{images}: no images")
+    return frames, camera_from_args(args.camera, args.calibration), str(images)
+
+
+def cmd_map_update(args) -> int:
+    import tempfile
+
+    from .executors import executor_options
+    from ..map import Map, check_can_save
+    from ..stream.replay import replay_profile
+
+    options = executor_options(args)
+    if args.min_inliers < 4:
+        raise ValueError(f"--min-inliers must be at least 4, got {args.min_inliers}")
+    if args.max_rounds < 1 or args.stop_after_failures < 0:
+        raise ValueError(f"--max-rounds must be >= 1 and --stop-after-failures >= 0, got {args.max_rounds}, {args.stop_after_failures}")
+    if bool(args.images) == bool(args.bag):
+        raise ValueError("map update: give the session once: --images DIR or --bag BAG --image-topic T")
+    if Path(args.out).resolve() == Path(args.map).resolve():
+        raise ValueError(f"map update: --out {args.out} is the map itself (MAP is never changed: give a new folder)")
+    check_can_save(args.out)
+    if args.map_images is not None and not Path(args.map_images).is_dir():
+        raise ValueError(f"{args.map_images}: --map-images is not a folder")
+    base = Map.load(args.map)
+    profile = replay_profile(args.profile, args.prior, None)
+    if args.no_stream:
+        profile = profile.replace(stream={"enabled": False})
+    if args.frame_interval is not None:
+        profile = profile.replace(stream={"frame_interval_s": args.frame_interval})  # checked by the profile's rules
+    with tempfile.TemporaryDirectory(prefix="hierloc-update-bag-") as temporary:
+        frames, camera, source = _bag_frames(args, Path(temporary)) if args.bag else _folder_frames(args)
+        frames = [(args.prefix + name, path) for name, path in frames]
+        built, outcomes, stats = update_map(
+            base,
+            frames,
+            camera,
+            profile,
+            source,
+            args.min_inliers,
+            args.map_images,
+            work_dir=args.work,
+            max_rounds=args.max_rounds,
+            stop_after_failures=args.stop_after_failures,
+            **options,
+        )
+    built.save(args.out)
+    session = built.metadata["sessions"][-1]
+    print(f"map written to {args.out}")
+    print(f"  frames: {session['frames']}, localized: {session['localized']}, added: {session['added']}, refused: {session['refused']}")
+    print(f"  rounds: {len(session['rounds'])}, added per round: {[r['added'] for r in session['rounds']]}")
+    print(f"  keyframes: {built.num_keyframes} ({base.num_keyframes} before), points: {built.num_points} ({base.num_points} before)")
+    for name in session["not_localized"]:
+        reason = next(o.reason for o in outcomes if o.name == name)
+        print(f"  not localized: {name}: {reason}")
+    return 0

@@ -1,0 +1,363 @@
+"""The profile's sections (``profiles/*.yaml``), one dataclass each, the rules between sections, and
+the profile as a mapping and back."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from ..safe_yaml import YamlRefused, load_yaml
+from .device import DeviceConfig, GovernorSetting, Knobs, MatchingCost, TrackingRung
+from .fields import ProfileError, _build, _cap, _check, _check_choices, _check_ranges, _num
+
+
+FeatureKind = Literal["sift", "xfeat"]
+
+
+PriorSource = Literal["retrieval", "oracle", "all"]
+
+
+PlacePolicy = Literal["paper", "grown"]  # localizer.places: hierloc.localize.clustering.make_clusterer
+
+
+PLACE_POLICIES = typing.get_args(PlacePolicy)
+
+
+@dataclass
+class FeaturesConfig:
+    kind: FeatureKind = "sift"  # sift (OpenCV) | xfeat (ONNX, runs on the accelerator when there is one)
+    max_keypoints: int = _num(2000, 1, 100_000)
+    resize_max: int = _num(640, 64, 16384)  # longer image side the query is resized to (intrinsics follow)
+    # refuse images above this many pixels before decoding (a 30000x30000 PNG needs 2 GB); 16 MP
+    # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
+    max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
+    # sift only
+    contrast_threshold: float = _num(0.02, 1e-6, 1.0)
+    edge_threshold: float = _num(10.0, 1.0, 1000.0)
+    root_sift: bool = True  # RootSIFT (issue 8, option 2: templering R@5mm 0.83 -> 0.92); the map records it
+    threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: 1 beside the network (concurrent), else OpenCV's default
+    # xfeat only: "default" = the shipped models/xfeat_WxH.onnx for the working size, or a path;
+    # the graph runs under the retrieval section's providers (one policy, one TensorRT cache)
+    xfeat_model: str = "default"
+    detection_threshold: float = _num(0.05, 0.0, 1.0, above=True, below=True)  # the reference's; a keypoint score (softmax)
+    xfeat_subpixel: bool = False  # refine keypoints on the heatmap (3x3 centroid, <= 0.5 px); off: the reference's
+    # the network input over the working image (then the largest multiples of 32): XFeat's keypoints
+    # and descriptors are 8-pixel cells of its input, so a larger input sees finer structure; the
+    # reference's multi-scale XFeat* takes 80 % of its features at 1.3x. Keypoints stay in working pixels.
+    xfeat_input_scale: float = _num(1.0, 0.25, 4.0)
+
+    def validate(self) -> None:
+        # XFeat descriptors are not SIFT's: a RootSIFT setting inherited from a base profile
+        # (default has it) would be silently ignored, and the map records what really ran
+        _check(
+            not (self.kind == "xfeat" and self.root_sift),
+            "root_sift applies to SIFT only: set features.root_sift: false with kind: xfeat (as profiles/xfeat.yaml does)",
+        )
+
+
+@dataclass
+class RetrievalConfig:
+    model: str = "default"  # path to an .onnx, or "default": the student shipped in models/
+    providers: list[Literal["tensorrt", "cuda", "cpu"]] = field(default_factory=lambda: ["tensorrt", "cuda", "cpu"])
+    threads: int = _num(1, 0, 256)  # one core for the network, one for the local features beside it (0: onnxruntime's default)
+    num_prior_frames: int = _num(10, 1, 1000)  # the paper's N
+    pca_dim: int = _num(512, 1, 65536)
+    # PCA whitening fitted on the map's keyframes (power p: 0 plain PCA, 1 full whitening) and its
+    # shrinkage (x the largest variance); applied when the map's descriptors are made (issue 32)
+    whitening: float = _num(1.0, 0.0, 1.0)
+    whitening_shrinkage: float = _num(0.001, 0.0, 1.0)
+    # A second prior from the frame's own local features (hierloc.localize.votes, issue 32): "votes" fuses the
+    # network's fusion_candidates best with the keyframes the keypoints vote for through the map's
+    # vocabulary (reciprocal rank fusion, fusion_weight the votes' share); "none": the network alone.
+    fusion: Literal["none", "votes"] = "none"
+    fusion_weight: float = _num(0.5, 0.0, 1.0)
+    fusion_candidates: int = _num(50, 1, 100_000)
+    tensorrt_fp16: bool = True
+    tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
+    tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)
+    # global search: exact up to this many keyframes; above, the first coarse_dim PCA dims
+    # shortlist `shortlist` keyframes, re-ranked on all dims (a full pass is memory-bound)
+    exhaustive_max_keyframes: int = _num(20000, 0, 100_000_000)
+    coarse_dim: int = _num(64, 1, 65536)
+    shortlist: int = _num(1000, 1, 1_000_000)
+
+    def validate(self) -> None:
+        _check(len(self.providers) > 0, "providers must name at least one")
+
+
+@dataclass
+class MatchingConfig:
+    epsilon: float = _num(3.0, 0.0, 100.0)  # the paper's approximation factor; 0 = exact nearest neighbours
+    ratio: float = _num(0.8, 0.0, 1.0, above=True)  # Lowe's ratio test on descriptor distances
+    max_place_points: int = _num(100_000, 1, 10_000_000)  # buffers are sized for this; larger places are truncated
+    exact_points_per_check: int = _num(250, 0, 1_000_000)  # exact search when points <= this x FLANN checks (default.yaml)
+    flann_trees: int = _num(4, 1, 64)  # randomized k-d trees of the approximate path (epsilon > 0)
+    flann_checks_base: int = _num(256, 1, 1_000_000)  # approximate path: checks = base / (1 + epsilon)
+    # Why each default is what it is (measured): docs/DECISIONS.md, by field.
+    descriptors: Literal["medoid", "observations"] = "medoid"  # one descriptor per 3D point, or each prior keyframe's observations
+    rule: Literal["ratio", "mutual"] = "mutual"  # Lowe's ratio test, or it and the point's nearest query must be this one
+    blas_threads: int = _num(0, 0, 1024)  # threads of the exact search's BLAS; 0: 1 beside the network, else the library's
+    # The map's vocabulary (match_words, points_word; hierloc.localize.match_index), used when epsilon > 0:
+    # each keypoint compared with the points of its index_words nearest words (0: never; exact search);
+    # places with fewer than index_min_points points are matched exactly.
+    index_words: int = _num(8, 0, 64)
+    index_min_points: int = _num(1000, 0, 10_000_000)
+
+    def validate(self) -> None:
+        """Each field's range is its check (``_num``)."""
+
+
+@dataclass
+class PoseConfig:
+    # Why each default is what it is (measured): docs/DECISIONS.md, by field.
+    solver: Literal["p3p", "magsac", "usac"] = "usac"  # P3P RANSAC (the paper), USAC_MAGSAC, or PROSAC-ordered USAC in rounds
+    reprojection_error_px: float = _num(12.0, 0.0, 100.0, above=True)  # RANSAC threshold, working-resolution pixels
+    iterations: int = _num(10_000, 1, 1_000_000)  # cap over all rounds
+    confidence: float = _num(0.9999, 0.0, 1.0, above=True, below=True)  # OpenCV asserts 0 < confidence < 1
+    min_inliers: int = _num(12, 4, 100_000)
+    refine: bool = True
+    refine_anneal_px: float = _num(0.75, 0.0, 100.0)  # further LM fits on the inliers within T/2, T/4, ... down to this; 0: off
+    round_iterations: int = _num(1000, 1, 1_000_000)  # usac: iterations per round (the clock is read between rounds)
+    max_time_ms: float = _num(20.0, 0.0, 1e6)  # usac: time cap of one place's PnP (0: none); the frame deadline also applies
+
+    def validate(self) -> None:
+        """Each field's range is its check (``_num``)."""
+
+
+@dataclass
+class LocalizerConfig:
+    prior: PriorSource = "retrieval"
+    # Why each default is what it is (measured): docs/DECISIONS.md, by field.
+    place_loop: Literal["first", "best", "pooled"] = "pooled"  # first valid place (the paper), best of all, or one PnP over all
+    max_places: int = _num(0, 0, 10_000)  # 0: no limit
+    accept_min_inliers: int = _num(12, 4, 100_000)  # a pose is accepted with this many inliers (and pose.min_inliers)
+    accept_min_inlier_ratio: float = _num(0.0, 0.0, 1.0)  # ... and inliers / matches of at least this
+    concurrent: bool = True  # run the retrieval network in a thread beside the local features (both release the GIL)
+    fallback: Literal["none", "direct"] = "none"  # direct: every map point when every place failed, if the budget fits it
+    direct_max_points: int = _num(0, 0, 100_000_000)  # direct first (no prior, no places) on maps of at most this many points
+    places: PlacePolicy = "grown"  # paper: the prior frames' connected components; grown: grown through the covisibility graph
+    place_points: int = _num(4000, 1, 10_000_000)  # grown: a place stops growing before it would exceed this many points
+    place_max_keyframes: int = _num(80, 1, 1_000_000)  # grown: ... or when it holds this many keyframes
+    # places ordered by a cheap check before the search: the query matched to each place's this many
+    # most observed points (0: the retrieval's order; issue 32; no gain measured under pooled, see DECISIONS)
+    place_check_points: int = _num(0, 0, 100_000)
+    place_min_shared: int = _num(3, 1, 1_000_000)  # grown: a keyframe joins only if it sees >= this many of the place's points
+    place_min_new_points: float = _num(0.3, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
+    prior_candidates: int = _num(0, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)
+    prior_min_new_points: float = _num(0.0, 0.0, 1.0)  # grown: a candidate with fewer new observations than this share is skipped
+
+    def validate(self) -> None:
+        """Each field's range or choices are its check."""
+
+
+@dataclass
+class GovernorConfig:
+    enabled: bool = False
+    frame_budget_ms: float = _num(451.0, 0.0, 600_000.0, above=True)  # the paper's total on a Jetson TX2
+    recover_fraction: float = _num(0.8, 0.0, 1.0, above=True)  # climb back only if the richer setting is predicted under this share
+    min_frames: int = _num(8, 1, 100_000)  # frames at a setting before the governor may climb to a richer one
+    target_fraction: float = _num(0.9, 0.0, 1.0, above=True)  # a setting fits when its predicted (tail) cost is under this share
+    window: int = _num(32, 1, 100_000)  # frames of measured/predicted ratios kept (per stage, and the frame's tail)
+    tail_quantile: float = _num(0.9, 0.5, 1.0, below=True)  # predictions aim at this quantile of the frame time, not its median
+    deadline: bool = True  # within a frame: stop trying places that cannot fit, cap RANSAC by time left
+    device: str = ""  # the device cost model: a shipped one by name (profiles/devices/NAME.yaml) or a .yaml path
+
+    def validate(self) -> None:
+        _check(
+            self.recover_fraction <= self.target_fraction,
+            "recover_fraction must be <= target_fraction (hysteresis: climb only with margin)",
+        )
+
+
+@dataclass
+class StreamConfig:
+    """Issue 19, a camera stream (:mod:`hierloc.stream.tracking`): track while it is safe, relocalize with
+    the hierarchy when it is not. Speeds are metres and degrees per second of capture time."""
+
+    enabled: bool = True  # serve tracks cameras and played sequences (the drop folder stays per-frame: serve --stream)
+    retrieval_every: int = _num(10, 0, 1_000_000)  # the network runs as a background check every this many frames (0: never)
+    retrieval_every_s: float = _num(0.0, 0.0, 86_400.0)  # ... or once this many seconds passed since it last ran (0: off)
+    # the check on a tracked frame runs in a worker thread, its verdict taken when ready (true), or
+    # the frame runs the hierarchy itself (false: the network on the frame's critical path)
+    background_check: bool = True
+    covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
+    nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
+    search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
+    # the tracking rung (issue 31): a tracked frame's keypoint budget and working resolution, each capped
+    # by the frame's own setting (0: that setting); a tracked frame that fails extracts again at the full
+    # setting to relocalize. 480 px: stream p50 1.66 -> 1.13x a plain SIFT on tum_rpy (docs/LATENCY.md)
+    max_keypoints: int = _num(0, 0, 1_000_000)
+    resize_max: int = _num(480, 0, 100_000)
+    # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
+    # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
+    ratio_neighbourhood: bool = True
+    min_inliers: int = _num(100, 4, 100_000)  # fewer guided inliers: the full place search; fewer in the end: retrieval next frame
+    refine_below_inliers: int = _num(300, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
+    confirm: int = _num(3, 1, 100)  # successive agreeing poses that confirm a relocalization
+    max_inconsistent: int = _num(3, 1, 100_000)  # frames without a consistent pose before the tracker drops its state
+    max_speed: float = _num(20.0, 0.0, 1_000.0, above=True)  # m/s from the last consistent pose
+    max_angular_speed: float = _num(180.0, 0.0, 100_000.0, above=True)  # deg/s off the motion model's predicted rotation
+    max_deviation_m: float = _num(0.15, 0.0, 1_000.0)  # distance from the constant-velocity prediction (pose noise) ...
+    max_acceleration: float = _num(5.0, 0.0, 1_000.0)  # ... + max_acceleration * dt^2 / 2 (m/s^2)
+    frame_interval_s: float = _num(0.2, 0.0, 3_600.0, above=True)  # seconds between frames that carry no stamp
+    # OpenCV threads (SIFT) of a process that tracks a stream, set once (hierloc.threads): most of its
+    # frames run no network beside the features (0: the per-frame policy, one beside the network)
+    tracking_threads: int = _num(2, 0, 1024)
+
+    def validate(self) -> None:
+        """Each field's range is its check."""
+
+
+@dataclass
+class ProfilerConfig:
+    window: int = _num(512, 1, 1_000_000)  # frames kept in the ring buffer
+
+    def validate(self) -> None:
+        """Each field's range is its check."""
+
+
+@dataclass
+class BuildConfig:
+    """Map building from known poses (``hierloc map build``, ``import-kapture``): the ``build:``
+    section of a profile."""
+
+    resize_max: int | None = _num(None, 64, 16384)  # longer side for map features; None: the profile's (query) size
+    num_pairs: int = _num(5, 1, 1000)  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
+    max_view_angle_deg: float = _num(60.0, 0.0, 180.0)  # optical axes further apart than this do not overlap
+    num_wide_pairs: int = _num(5, 0, 1000)  # more partners per keyframe chosen for triangulation angle (docs/DECISIONS.md)
+    wide_pair_angle_deg: float = _num(4.0, 0.0, 90.0)  # ... the angle their baseline should make at the scene depth
+    min_view_overlap: float = _num(0.5, 0.0, 1.0)  # fraction of a keyframe's view the partner sees (far points)
+    ratio: float = _num(0.8, 0.0, 1.0)  # Lowe's ratio (on L2 distances)
+    epipolar_px: float = _num(2.0, 0.0, 100.0)  # Sampson distance to the known epipolar geometry
+    max_reprojection_px: float = _num(2.0, 0.0, 100.0)  # per observation, at the working resolution
+    min_triangulation_angle_deg: float = _num(1.5, 0.0, 90.0)  # the widest pair of rays of a point
+    refine_iterations: int = _num(3, 0, 100)  # Gauss-Newton steps per triangulation
+    max_points_per_track: int = _num(3, 0, 100)  # points per track from its best two-view samples; 0: one DLT over all
+    triangulation_samples: int = _num(100, 1, 100000)  # two-view samples tried per point (all pairs below this)
+    freak: bool = False  # FREAK per point (points_freak): evaluation maps of the Direct+FREAK baseline only (map build --freak)
+    observation_descriptors: bool = True  # every observation's descriptor (keyframe_obs_descriptor), for matching.descriptors: observations
+    match_words: int = _num(256, 0, 65536)  # the matching vocabulary's words (hierloc.localize.match_index); 0: none (exact matching)
+    # XFeat only: each point also described with its keyframes shrunk by these factors (docs/DECISIONS.md)
+    descriptor_scales: list[float] = field(default_factory=list, metadata={"range": (0.25, 1.0)})
+    # Keyframes chosen from a stream (a bag, an image folder with a trajectory; issue 20, hierloc.build.keyframes):
+    # a frame becomes a keyframe when it moved this far (map units) or turned this much (degrees) from the
+    # last keyframe, or when the last keyframe is older than keyframe_max_gap_s (0: no time rule).
+    keyframe_min_translation: float = _num(0.1, 0.0, 1e6)
+    keyframe_min_rotation_deg: float = _num(5.0, 0.0, 180.0)
+    keyframe_max_gap_s: float = _num(0.0, 0.0, 1e6)
+
+    def validate(self) -> None:
+        _check(self.resize_max is None or self.resize_max >= 64, "resize_max must be >= 64 or null")
+        _check(len(self.descriptor_scales) <= 4, f"descriptor_scales: at most 4, got {len(self.descriptor_scales)}")
+        _check(
+            all(s < 1.0 for s in self.descriptor_scales) and len(set(self.descriptor_scales)) == len(self.descriptor_scales),
+            f"descriptor_scales must be distinct factors below 1 (1 is the map's own scale), got {self.descriptor_scales}",
+        )
+        _check(self.num_pairs > 0, "num_pairs must be > 0")
+        _check(0 < self.max_view_angle_deg <= 180, "max_view_angle_deg must be in (0, 180]")
+        _check(0 < self.ratio <= 1, "ratio must be in (0, 1]")
+        _check(self.epipolar_px > 0, "epipolar_px must be > 0")
+        _check(self.max_reprojection_px > 0, "max_reprojection_px must be > 0")
+        _check(self.min_triangulation_angle_deg >= 0, "min_triangulation_angle_deg must be >= 0")
+        _check(self.refine_iterations >= 0, "refine_iterations must be >= 0")
+
+
+@dataclass
+class Profile:
+    name: str = "default"
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
+    localizer: LocalizerConfig = field(default_factory=LocalizerConfig)
+    governor: GovernorConfig = field(default_factory=GovernorConfig)
+    stream: StreamConfig = field(default_factory=StreamConfig)
+    profiler: ProfilerConfig = field(default_factory=ProfilerConfig)
+    build: BuildConfig = field(default_factory=BuildConfig)
+    # The device's cost model, given in memory (tests, benchmarks); from files it is a device file of
+    # its own, named by governor.device (load_device), never a profile section.
+    device: DeviceConfig | None = None
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if dataclasses.is_dataclass(value):
+                try:
+                    _check_ranges(value)
+                    _check_choices(value)
+                    value.validate()
+                except ProfileError as error:
+                    raise ProfileError(f"{f.name}.{error}") from None
+        for rule in PROFILE_RULES:
+            _check(rule.holds(self), rule.message)
+
+    def replace(self, **sections: dict) -> "Profile":
+        """A copy with some keys overridden, e.g. ``profile.replace(matching={"epsilon": 0})``."""
+        merged = to_dict(self)
+        for section, values in sections.items():
+            if isinstance(values, dict) and isinstance(merged.get(section), dict):
+                merged[section].update(values)
+            else:
+                merged[section] = values
+        return from_dict(merged, "<override>")
+
+
+@dataclass(frozen=True)
+class ProfileRule:
+    """A rule between sections, checked by :meth:`Profile.validate` (named, so each is written once)."""
+
+    name: str
+    holds: typing.Callable[[Profile], bool]
+    message: str
+
+
+PROFILE_RULES = (
+    ProfileRule(
+        "descriptor scales are XFeat's",
+        lambda p: not (p.build.descriptor_scales and p.features.kind != "xfeat"),
+        "build.descriptor_scales applies to features.kind xfeat only (SIFT's scale space is scale-invariant already)",
+    ),
+    ProfileRule(
+        "the direct rung matches medoids",
+        lambda p: (
+            not ((p.localizer.fallback == "direct" or p.localizer.direct_max_points > 0) and p.matching.descriptors == "observations")
+        ),
+        "localizer.fallback: direct and direct_max_points match the points' medoid descriptors: "
+        "use matching.descriptors: medoid (observations would match every keyframe's observations)",
+    ),
+    ProfileRule(
+        "XFeat tracks at its graph's size",
+        lambda p: p.features.kind != "xfeat" or p.stream.resize_max == 0 or p.stream.resize_max >= p.features.resize_max,
+        "stream.resize_max: XFeat runs fixed-size graphs (models/xfeat_WxH.onnx): with features.kind: xfeat keep "
+        "stream.resize_max at 0 (fewer keypoints, stream.max_keypoints, are fine)",
+    ),
+)
+
+
+def to_dict(profile: Profile) -> dict:
+    return dataclasses.asdict(profile)
+
+
+def from_dict(data: dict, source: str = "<dict>") -> Profile:
+    try:
+        if not isinstance(data, dict):
+            raise ProfileError(f"a profile must be a mapping of sections, got {type(data).__name__}")
+        data = {k: v for k, v in data.items() if k != "base"}
+        if data.get("device") is not None and source.endswith((".yaml", ".yml")):
+            raise ProfileError(
+                "device: a device cost model is a file of its own (devices/NAME.yaml, as hierloc calibrate "
+                "writes it), not a profile section: move the section's contents into such a file and set "
+                "governor.device: PATH (or pass --device PATH)"
+            )
+        profile = _build(Profile, data, "")
+        profile.validate()
+    except ProfileError as error:
+        raise ProfileError(_cap(f"{source}: {error}")) from None
+    return profile

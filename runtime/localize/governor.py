@@ -1,0 +1,445 @@
+"""The frame-budget governor: picks, before each frame, the most accurate setting predicted to fit.
+
+A *setting* is one rung of the device profile's ladder (``device.settings``, written by
+``hierloc calibrate``): N prior frames, ε, the query working resolution, the keypoint
+budget, the places tried and the RANSAC iteration cap, with the recall and the frame quantities
+(keypoints, points per place, matches, places tried) measured for it on the calibration data.
+
+Before each frame the governor predicts each stage's cost of every candidate from the device's
+cost model (:class:`hierloc.config.DeviceConfig`):
+
+* front: the ``features`` stage (``features_base_ms + features_per_mpixel_ms * Mpx +
+  features_per_kkeypoint_ms * kkeypoints``) beside the network
+  (their max when the localizer runs them concurrently, else their sum; features alone for a setting
+  with ``prior_overlap``, where the network runs beside the whole frame);
+* clustering; per place tried, matching (``base + per_mpair * keypoints * points / 1e6`` at the
+  nearest calibrated ε) and PnP (``base + per_mmatch_iteration * matches * iterations / 1e6``);
+
+then multiplies each stage by the median of its recent measured/predicted ratios (the robot may
+be hot, busy or slower than when it was calibrated), and the frame by the ``tail_quantile`` of the
+recent frame ratios (so the *tail* of the frame time fits, not only its median). The chosen
+setting is the most accurate one (highest calibrated recall, then cheapest) predicted under
+``target_fraction * budget``. Hysteresis: it steps down at once when the current setting no longer
+fits; it climbs to a more accurate setting only after ``min_frames`` frames at the current one and
+only when the richer one is predicted under ``recover_fraction * budget`` (< ``target_fraction``),
+so a constant load never makes it flap.
+
+A network slower than the budget fits no setting that waits for it: every setting then has a
+twin with the prior overlap (the previous frame's prior frames, the network beside the whole frame,
+:class:`hierloc.localize.priors.PriorStage`), chosen only when no setting with the frame's own network fits
+(``allow_overlap``; a stream's tracker turns them off).
+
+Within a frame (``governor.deadline``), the localizer asks :meth:`Governor.place_fits` before every
+place after the first (stop when the next cannot fit) and :meth:`Governor.pose_iterations` for the
+RANSAC cap that the time left allows.
+
+A stream's tracked frame (:mod:`hierloc.stream.tracking`, ``begin_frame(tracking=True)``) has its own
+cost model and its own measured ratios: no network (its prior frames are given), and guided
+matching, which compares a keypoint with the place's points in its search window only
+(``points * pi * stream.search_radius_px^2 / working pixels``, at the calibrated matching cost;
+the measured ratios then correct that for the kernel). So the governor may afford a richer
+setting on tracked frames than on the frames that run the network. A tracked frame extracts at the
+stream's tracking rung (``stream.max_keypoints`` / ``stream.resize_max``, :func:`tracking_rung`),
+and its model is that rung's.
+
+The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+from ..config import DeviceConfig, GovernorSetting, Profile, ProfileError
+from ..config import load_device as config_load_device
+
+log = logging.getLogger("hierloc")
+
+COST_STAGES = ("front", "clustering", "matching", "pnp")  # the cost model's stages (front: network beside the features)
+MIN_POSE_ITERATIONS = 50  # fewer P3P samples than this rarely find a pose at 30 % inliers
+
+#: The paper's Jetson TX2 numbers (Sarlin et al. 2018, Tables 3 and 5): a labelled reference for
+#: reports, never used as this device's model.
+PAPER_TX2 = {
+    "stages_ms": {"network": 55, "global_search": 2, "features": 77, "matching": 210, "pnp": 32, "total": 451},
+    "num_prior_frames_ms": {5: 278, 10: 451, 20: 521},
+    "epsilon_ms": {9.0: 206, 3.0: 451, 0.5: 910},
+    "epsilon_recall_0.1m": {9.0: 0.329, 3.0: 0.385, 0.5: 0.386},
+}
+
+
+def device_model(profile: Profile) -> DeviceConfig:
+    """The device cost model the governor plans with: the profile's in memory (tests,
+    benchmarks), else the device file ``governor.device`` names. None is refused: a governor
+    planning with another machine's costs would miss every budget without saying why."""
+    if profile.device is not None:
+        return profile.device
+    if not profile.governor.device:
+        raise ProfileError(
+            f"profile {profile.name!r}: a frame budget needs this device's cost model (governor.device): measure it with "
+            "`hierloc calibrate --map M --images DIR --queries LIST --out devices/BOARD.yaml` and pass --device "
+            "devices/BOARD.yaml (on a 2-core x86 like the one it was measured on: --device x86-2core)"
+        )
+    device = config_load_device(profile.governor.device)
+    if device.reference_only:  # e.g. the paper's TX2 table: its board cannot run hierloc
+        raise ProfileError(
+            f"device {device.name!r} ({profile.governor.device}) is a published reference table, not measured on a device "
+            "hierloc runs on: calibrate this one (`hierloc calibrate ... --out devices/BOARD.yaml`) and pass --device"
+        )
+    return device
+
+
+class CostModel:
+    """Per-stage predictions of the device model (milliseconds, before online correction)."""
+
+    def __init__(self, device: DeviceConfig, with_network: bool = True, concurrent: bool = True):
+        self.device = device
+        self.with_network = with_network
+        self.concurrent = concurrent and device.concurrent
+        self._matching = sorted(device.matching, key=lambda c: c.epsilon)
+
+    def features_ms(self, working_mpixels: float, keypoints: float) -> float:
+        d = self.device
+        return d.features_base_ms + d.features_per_mpixel_ms * working_mpixels + d.features_per_kkeypoint_ms * keypoints / 1e3
+
+    def prior_ms(self) -> float:
+        return self.device.network_ms + self.device.global_search_ms if self.with_network else 0.0
+
+    def front_ms(self, working_mpixels: float, keypoints: float) -> float:
+        features, prior = self.features_ms(working_mpixels, keypoints), self.prior_ms()
+        return max(features, prior) if self.concurrent else features + prior
+
+    def matching_place_ms(self, epsilon: float, keypoints: float, place_points: float) -> float:
+        if not self._matching:
+            return 0.0
+        cost = min(self._matching, key=lambda c: abs(np.log1p(c.epsilon) - np.log1p(epsilon)))
+        return cost.base_ms + cost.per_mpair_ms * keypoints * place_points / 1e6
+
+    def pnp_place_ms(self, matches: float, iterations: float) -> float:
+        d = self.device
+        return d.pnp_base_ms + d.pnp_per_mmatch_iteration_ms * matches * iterations / 1e6
+
+    def tracking_stages_ms(self, s: GovernorSetting, search_radius_px: float) -> np.ndarray:
+        """``COST_STAGES`` of a tracked frame: the features alone, guided matching over the points
+        in each keypoint's window (one pooled place), PnP."""
+        share = min(1.0, np.pi * search_radius_px**2 / max(s.working_mpixels * 1e6, 1.0))
+        points = s.places_tried * s.place_points * share
+        return np.array(
+            [
+                self.features_ms(s.working_mpixels, s.keypoints),
+                self.device.clustering_ms,
+                self.matching_place_ms(s.epsilon, s.keypoints, points),
+                self.pnp_place_ms(s.matches, s.pose_iterations_run or s.pose_iterations),
+            ]
+        )
+
+    def stages_ms(self, s: GovernorSetting) -> np.ndarray:
+        """Predicted ms of ``COST_STAGES`` for one setting, from its calibrated frame quantities."""
+        front = self.features_ms(s.working_mpixels, s.keypoints) if s.prior_overlap else self.front_ms(s.working_mpixels, s.keypoints)
+        return np.array(
+            [
+                front,
+                self.device.clustering_ms,
+                s.places_tried * self.matching_place_ms(s.epsilon, s.keypoints, s.place_points),
+                s.places_tried * self.pnp_place_ms(s.matches, s.pose_iterations_run or s.pose_iterations),
+            ]
+        )
+
+
+def tracking_rung(s: GovernorSetting, stream) -> GovernorSetting:
+    """A rung as a stream's tracked frame runs it: its keypoints and working size capped by
+    ``stream.max_keypoints`` / ``stream.resize_max`` (0: the rung's own), the frame quantities scaled."""
+    keypoints = min(s.max_keypoints, stream.max_keypoints or s.max_keypoints)
+    size = min(s.resize_max, stream.resize_max or s.resize_max)
+    if (keypoints, size) == (s.max_keypoints, s.resize_max):
+        return s
+    scale = size / max(s.resize_max, 1)
+    return dataclasses.replace(
+        s,
+        max_keypoints=keypoints,
+        resize_max=size,
+        keypoints=min(s.keypoints, keypoints),
+        working_mpixels=s.working_mpixels * scale**2,
+    )
+
+
+class Governor:
+    def __init__(
+        self,
+        profile: Profile,
+        clock=time.perf_counter,
+        device: DeviceConfig | None = None,
+        with_network: bool = True,
+        concurrent: bool | None = None,
+    ):
+        config = profile.governor
+        self.config = config
+        self.budget_ms = float(config.frame_budget_ms)
+        self.clock = clock
+        self.device = device or device_model(profile)
+        concurrent = profile.localizer.concurrent if concurrent is None else concurrent
+        self.model = CostModel(self.device, with_network, concurrent)
+        # The profile's limits: buffers are sized for features.max_keypoints, the map was built at
+        # features.resize_max; settings beyond them are not candidates.
+        limits = profile.features
+        settings = [s for s in self.device.settings if s.max_keypoints <= limits.max_keypoints and s.resize_max <= limits.resize_max]
+        if not settings:
+            raise ProfileError(
+                f"device {self.device.name!r}: no setting within the profile's limits "
+                f"(max_keypoints <= {limits.max_keypoints}, resize_max <= {limits.resize_max})"
+            )
+        sizes = sorted({int(s.resize_max) for s in settings} - {int(limits.resize_max)})
+        if limits.kind == "xfeat" and sizes:
+            raise ProfileError(
+                f"profile {profile.name!r}: governor settings change resize_max to {sizes}, but XFeat runs "
+                f"fixed-size graphs (models/xfeat_WxH.onnx, {limits.resize_max} px wide): with "
+                f"features.kind: xfeat keep every governor setting at resize_max {limits.resize_max}"
+            )
+        base = [float(self.model.stages_ms(s).sum()) for s in settings]
+        order = sorted(range(len(settings)), key=lambda i: (-settings[i].recall, base[i]))
+        #: candidates, most accurate first; then each one's prior-overlap twin (below)
+        self.settings: list[GovernorSetting] = [settings[i] for i in order]
+        # A network slower than the budget fits no setting that waits for it: each setting without
+        # the prior overlap gets a twin with it (frame k uses frame k-1's prior frames; the network
+        # runs beside the whole frame), taken only when no setting with the frame's own network fits.
+        self.num_regular = len(self.settings)
+        if with_network and self.model.concurrent:
+            known = {s.knobs() for s in self.settings if s.prior_overlap}
+            twins = [dataclasses.replace(s, prior_overlap=True) for s in self.settings if not s.prior_overlap]
+            self.settings += [t for t in twins if t.knobs() not in known]
+        #: whether the overlap twins may be chosen (a stream's tracker turns them off: its tracked
+        #: frames skip the network, so the previous frame's prior would be several frames old)
+        self.allow_overlap = True
+        self._stage_model = np.array([self.model.stages_ms(s) for s in self.settings])  # settings x stages
+        self.index = self._start_index(profile)
+        self._ratios = [deque(maxlen=config.window) for _ in COST_STAGES]
+        self._frame_ratios: deque = deque(maxlen=config.window)
+        # A tracked frame's model and ratios (the path changes per frame: begin_frame swaps them in).
+        radius = float(profile.stream.search_radius_px)
+        tracking_model = np.array([self.model.tracking_stages_ms(tracking_rung(s, profile.stream), radius) for s in self.settings])
+        self._paths = {
+            False: (self._stage_model, self._ratios, self._frame_ratios),
+            True: (tracking_model, [deque(maxlen=config.window) for _ in COST_STAGES], deque(maxlen=config.window)),
+        }
+        self.tracking = False
+        self._frames_at_setting = 0
+        self._frame_start = 0.0
+        self.changes = 0
+
+    def _start_index(self, profile: Profile) -> int:
+        """The candidate nearest the profile's own (N, ε) at full resolution."""
+        n, e = profile.retrieval.num_prior_frames, profile.matching.epsilon
+
+        def distance(s):
+            return (
+                abs(np.log(s.num_prior_frames / n))
+                + abs(np.log1p(s.epsilon) - np.log1p(e))
+                + abs(np.log(s.resize_max / profile.features.resize_max))
+                - 1e-3 * s.recall
+            )
+
+        return int(min(range(len(self.settings)), key=lambda i: distance(self.settings[i])))
+
+    # --- predictions ---------------------------------------------------------------------
+    @property
+    def setting(self) -> GovernorSetting:
+        return self.settings[self.index]
+
+    def stage_ratios(self) -> np.ndarray:
+        return np.array([float(np.median(r)) if r else 1.0 for r in self._ratios])
+
+    def tail_factor(self) -> float:
+        if len(self._frame_ratios) < 4:
+            return 1.0
+        return float(np.clip(np.quantile(self._frame_ratios, self.config.tail_quantile), 0.5, 4.0))
+
+    def predicted_ms(self) -> np.ndarray:
+        """Predicted frame time (tail) of every candidate, in ``self.settings`` order."""
+        return (self._stage_model * self.stage_ratios()).sum(axis=1) * self.tail_factor()
+
+    # --- before a frame --------------------------------------------------------------------
+    def begin_frame(self, tracking: bool = False) -> GovernorSetting:
+        """Choose the frame's setting (and start the in-frame clock); ``tracking``: a stream's
+        tracked frame, predicted and measured with the tracking path's model."""
+        self.tracking = bool(tracking)
+        self._stage_model, self._ratios, self._frame_ratios = self._paths[self.tracking]
+        self._decide()
+        self._frame_start = self.clock()
+        return self.setting
+
+    def _decide(self) -> None:
+        predicted = self.predicted_ms()
+        if not self.allow_overlap:
+            predicted[self.num_regular :] = np.inf
+        fit = np.flatnonzero(predicted <= self.config.target_fraction * self.budget_ms)
+        comfortable = np.flatnonzero(predicted <= self.config.recover_fraction * self.budget_ms)
+        decision = ""
+        if predicted[self.index] > self.config.target_fraction * self.budget_ms:
+            new = int(fit[0]) if len(fit) else int(np.argmin(predicted))
+            if new != self.index:
+                decision = "down" if predicted[new] < predicted[self.index] else "switch"
+        elif len(comfortable) and comfortable[0] < self.index and self._frames_at_setting >= self.config.min_frames:
+            new, decision = int(comfortable[0]), "up"
+        if decision:
+            self.index = new
+            self._frames_at_setting = 0
+            self.changes += 1
+
+    # --- within a frame --------------------------------------------------------------------
+    def elapsed_ms(self) -> float:
+        return (self.clock() - self._frame_start) * 1e3
+
+    def deadline(self) -> float:
+        """The frame's deadline as a value of ``clock`` (the localizer's and PnP's hook)."""
+        return self._frame_start + self.config.target_fraction * self.budget_ms / 1e3
+
+    def remaining_ms(self) -> float:
+        return self.config.target_fraction * self.budget_ms - self.elapsed_ms()
+
+    def place_fits(self, keypoints: int, place_points: int, epsilon: float, places_tried: int) -> bool:
+        """Whether one more place (matching plus the shortest useful RANSAC) fits in the time left.
+        The first place is always tried: skipping it is a certain failure."""
+        if not self.config.deadline or places_tried == 0:
+            return True
+        ratios = self.stage_ratios()
+        matches = self.setting.matches or keypoints * 0.1
+        cost = (
+            self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
+            + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
+        )
+        return cost <= self.remaining_ms()
+
+    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float, reextract: bool = False) -> bool:
+        """Whether the network and one more place search (matching plus the shortest useful RANSAC)
+        fit in the time left: a tracked frame whose places failed relocalizes only then. ``reextract``:
+        the tracked pass ran at the stream's tracking rung, so the relocalization extracts the
+        setting's features again (their cost counts too)."""
+        if not self.config.deadline:
+            return True
+        ratios = self.stage_ratios()
+        s = self.setting
+        matches = s.matches or keypoints * 0.1
+        features = self.model.features_ms(s.working_mpixels, s.keypoints) if reextract else 0.0
+        cost = (
+            (self.model.prior_ms() + features) * ratios[0]
+            + self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
+            + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
+        )
+        return cost <= self.remaining_ms()
+
+    def pose_iterations(self, matches: int, cap: int) -> int:
+        """The RANSAC iteration cap that the time left allows (at least ``MIN_POSE_ITERATIONS``)."""
+        if not self.config.deadline:
+            return int(cap)
+        ratio = self.stage_ratios()[3]
+        per_iteration = self.device.pnp_per_mmatch_iteration_ms * matches / 1e6 * ratio
+        if per_iteration <= 0:
+            return int(cap)
+        allowed = (self.remaining_ms() - self.device.pnp_base_ms * ratio) / per_iteration
+        return int(np.clip(allowed, MIN_POSE_ITERATIONS, cap))
+
+    # --- after a frame ---------------------------------------------------------------------
+    def observe(self, timings: dict[str, float]) -> None:
+        """Take the frame's measured stage times (ms, the profiler's names) into account."""
+        total = float(timings.get("total", 0.0))
+        back = [float(timings.get(k, 0.0)) for k in ("clustering", "matching", "pnp")]
+        measured = np.array([max(total - sum(back), 0.0), *back])
+        model = self._stage_model[self.index]
+        for ratios, m, p in zip(self._ratios, measured, model):
+            if p > 0.05:  # a stage the model gives ~0 ms carries no ratio
+                ratios.append(m / p)
+        predicted = float((model * self.stage_ratios()).sum())
+        if predicted > 0:
+            self._frame_ratios.append(total / predicted)
+        self._frames_at_setting += 1
+
+
+def budget_profile(profile: Profile, budget_ms: float | None, device: str | None = None) -> Profile:
+    """``--budget MS [--device D]`` of replay and serve: the governor on at that budget with that
+    device cost model (``None``: as the profile has it). The device file is read here, so a bad
+    one is refused before any work."""
+    if device:
+        config_load_device(device)
+        profile = profile.replace(governor={"device": str(device)})
+    if budget_ms is None:
+        return profile
+    if not math.isfinite(budget_ms) or not budget_ms > 0:
+        raise ValueError(f"--budget must be > 0 ms, got {budget_ms}")
+    profile = profile.replace(governor={"enabled": True, "frame_budget_ms": float(budget_ms)})
+    device_model(profile)  # refused now, not at the first frame
+    return profile
+
+
+# --- the frame's budget, as the localizer sees it ----------------------------------------------
+class NoBudget:
+    """A frame's :class:`~hierloc.config.Knobs` and optional deadline (a ``clock()`` value),
+    with no governor: the profile's knobs, or the caller's. The localizer asks it before each
+    place after the first (:meth:`stop_before`) and for the RANSAC cap (:meth:`pose_iterations`),
+    and hands it the frame's timings (:meth:`observe`)."""
+
+    def __init__(self, knobs, deadline: float | None = None, clock=time.perf_counter):
+        self.knobs = knobs
+        self.deadline = deadline
+        self.clock = clock
+
+    def stop_before(self, index: int, points: int, tried: int, keypoints: int) -> str:
+        """Why place ``index`` (of ``points`` points) must not be started ("" when it may)."""
+        if self.deadline is not None and tried and self.clock() >= self.deadline:
+            return f"deadline passed after {tried} place(s)"
+        return ""
+
+    def pose_iterations(self, matches: int, cap: int) -> int:
+        return int(cap)
+
+    def direct_fits(self, points: int, keypoints: int) -> bool:
+        """Whether matching the whole map (``points``) may start: without a cost model, while the
+        deadline has not passed."""
+        return self.deadline is None or self.clock() < self.deadline
+
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
+        """Whether a failed tracked frame may run the hierarchy too (the network, a place search
+        of about ``points``, with ``reextract`` the full features again): without a cost model,
+        while the deadline has not passed."""
+        return self.deadline is None or self.clock() < self.deadline
+
+    def observe(self, timings: dict[str, float]) -> None:
+        """Nothing learns from the frame."""
+
+
+class GovernedBudget(NoBudget):
+    """The governor's rung for this frame, its deadline (unless the caller gives one), and its
+    in-frame hooks: a place predicted not to fit is not started, RANSAC is capped by the time left."""
+
+    def __init__(self, governor: Governor, deadline: float | None = None, tracking: bool = False):
+        knobs = governor.begin_frame(tracking).to_knobs()
+        if deadline is None and governor.config.deadline:
+            deadline = governor.deadline()
+        super().__init__(knobs, deadline, governor.clock)
+        self.governor = governor
+
+    def stop_before(self, index: int, points: int, tried: int, keypoints: int) -> str:
+        why = super().stop_before(index, points, tried, keypoints)
+        if not why and not self.governor.place_fits(keypoints, points, self.knobs.epsilon, tried):
+            why = f"deadline: place {index} cannot fit in the budget"
+        return why
+
+    def pose_iterations(self, matches: int, cap: int) -> int:
+        return self.governor.pose_iterations(matches, cap)
+
+    def direct_fits(self, points: int, keypoints: int) -> bool:
+        """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
+        return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
+
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
+        """The cost model's say: the network and one more place search (and the features again) fit the time left."""
+        return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(
+            keypoints, points, self.knobs.epsilon, reextract
+        )
+
+    def observe(self, timings: dict[str, float]) -> None:
+        self.governor.observe(timings)

@@ -1,0 +1,366 @@
+"""The localizer: one query image + prior frames -> a 6-DoF pose (or a reason it failed).
+
+Pipeline per frame (Sarlin et al. 2018, Fig. 2): local features (SIFT or XFeat) on the query at the working resolution ->
+N prior frames (retrieval, or given by the caller) -> covisibility clustering into places ->
+for each place, in order: 2D-3D matching against the place's points (``matching.rule``: ratio
+test, or ratio test + mutual check; ``matching.descriptors``: the points' medoid descriptors or
+every observation of the place's keyframes), then PnP in RANSAC + refinement (``pose.solver``).
+``localizer.place_loop``: ``first``, the paper: the first place whose pose passes the acceptance
+test (``localizer.accept_*``) ends the search; ``best``: every place, the most inliers wins;
+``pooled``: the matches of every place in one PnP (hloc's pose_from_cluster). A ``deadline``
+given to :meth:`Localizer.localize` stops the loop (and further PnP rounds) once passed.
+
+Five lines from a ROS node or a test harness::
+
+    from hierloc.map import Map
+    from hierloc.config import load_profile
+    from hierloc.localize.localizer import Localizer
+    localizer = Localizer(Map.load("map/"), load_profile("default"))
+    result = localizer.localize(gray_image, camera)   # result.success, result.world_from_camera
+
+All buffers (clustering tables, matching blocks, 2D/3D match arrays) are allocated in the
+constructor from the profile, and the numba kernels are compiled (or loaded from the cache)
+there too, so the first frame costs what the others do.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .clustering import Place, make_clusterer
+from .compat import check_map_descriptors
+from ..config import GovernorSetting, Knobs
+from ..features import Extractor, make_extractor
+from .governor import GovernedBudget, Governor, NoBudget
+from ..images import read_image
+from ..formats.inputs import check_camera, query_image
+from .matching import Matcher, PlaceMatcher
+from .places import Correspondences, PlaceSearch, check_places
+from .pose import PoseStage
+from .priors import PriorStage, make_fusion, make_prior_source
+from ..profiler import Profiler
+
+
+@dataclass
+class Result:
+    success: bool
+    world_from_camera: np.ndarray | None  # 4x4 float64, see hierloc.geometry
+    camera_from_world: np.ndarray | None
+    num_inliers: int
+    num_matches: int  # matches of the place that gave the pose (or of the last place tried)
+    places_found: int
+    places_tried: int
+    prior_frames: np.ndarray  # int32 keyframe indices used, best first
+    timings: dict[str, float]  # milliseconds per profiler stage
+    num_prior_frames: int  # N used
+    epsilon: float  # matching epsilon used
+    reason: str = ""  # why it failed ("" on success)
+    num_keypoints: int = 0
+    place: int = -1  # index of the place that gave the pose (-1: none, or the pooled places)
+    place_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    setting: dict = field(default_factory=dict)  # the knobs this frame ran with (hierloc.config.Knobs)
+    trials: list = field(default_factory=list)  # hierloc.localize.places.Trial per matching + PnP attempt
+    place_points: list = field(default_factory=list)  # points of each place tried, in the order tried (issue 18)
+    path: str = ""  # what gave the pose: "places" (the hierarchy) or "direct" (every map point); "" on failure
+    # The pose's inlier matches (working-image pixels, map points) and the working camera they
+    # are in: what a consumer needs for the pose covariance (hierloc.localize.covariance).
+    inlier_points_2d: np.ndarray | None = None
+    inlier_points_3d: np.ndarray | None = None
+    inlier_point_ids: np.ndarray | None = None  # their map point ids (the tracker's covisibility prior)
+    working_camera: object = None
+    # A stream's state (issue 19, hierloc.stream.tracking); a single frame has none of it: prior_used
+    # "" (the record says the profile's prior), tracking_state and consistent None (not judged).
+    prior_used: str = ""  # tracking, retrieval, oracle, all
+    tracking_state: str | None = None  # tracking, relocalizing, lost
+    consistent: bool | None = None
+    predicted_from: str = "none"  # motion, odometry, none
+
+    def to_dict(self) -> dict:
+        """JSON-ready: poses as nested lists, arrays as lists of ints."""
+        return {
+            "success": self.success,
+            "world_from_camera": None if self.world_from_camera is None else self.world_from_camera.tolist(),
+            "camera_from_world": None if self.camera_from_world is None else self.camera_from_world.tolist(),
+            "num_inliers": int(self.num_inliers),
+            "num_matches": int(self.num_matches),
+            "num_keypoints": int(self.num_keypoints),
+            "places_found": int(self.places_found),
+            "places_tried": int(self.places_tried),
+            "place": int(self.place),
+            "prior_frames": [int(f) for f in self.prior_frames],
+            "num_prior_frames": int(self.num_prior_frames),
+            "epsilon": float(self.epsilon),
+            "timings_ms": {k: round(float(v), 3) for k, v in self.timings.items()},
+            "setting": dict(self.setting),
+            "path": self.path,
+            "place_points": [int(n) for n in self.place_points],
+            "reason": self.reason,
+            "prior_used": self.prior_used,
+            "tracking_state": self.tracking_state,
+            "consistent": self.consistent,
+            "predicted_from": self.predicted_from,
+        }
+
+
+@dataclass
+class Front:
+    """One frame's work before the place search (:meth:`Localizer.front`): the tracker's guided pass
+    and a relocalization of the same frame share it (features extracted once)."""
+
+    gray: np.ndarray
+    features: object  # hierloc.features.Features
+    budget: object  # the frame's NoBudget / GovernedBudget
+    prior: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    places: list = field(default_factory=list)
+    camera: object = None  # the query camera (a relocalization after the tracking rung extracts again)
+    reduced: bool = False  # features extracted at the stream's tracking rung (fewer keypoints / a smaller size)
+
+
+class Localizer:
+    def __init__(
+        self,
+        map,
+        profile,
+        prior_source=None,
+        warm_up: bool = True,
+        clock=time.perf_counter,
+        extractor: Extractor | None = None,
+        matcher: PlaceMatcher | None = None,
+    ):
+        """``prior_source``: an object with ``prior_frames(image_gray, num)`` (and optionally
+        ``last_timings``); default: the profile's ``localizer.prior``. ``extractor`` (an
+        :class:`~hierloc.features.Extractor`) and ``matcher`` (a :class:`~hierloc.localize.matching.PlaceMatcher`):
+        the profile's by default; a baseline passes its own (FREAK).
+
+        Raises ``ValueError`` naming the reason when the profile cannot run on this map (its
+        local features do not fit the map's descriptors; ``retrieval`` without the model or
+        without keyframe descriptors in the map and no ``prior_source``): refused here, not on
+        every frame. ``clock``: seconds, for deadlines and the PnP time cap (tests inject one).
+        Process-wide thread settings are the program's (:func:`hierloc.threads.configure_threads`)."""
+        self.map = map
+        self.profile = profile
+        self.clock = clock
+        self.governor = (
+            Governor(profile, clock=clock, with_network=profile.localizer.prior == "retrieval") if profile.governor.enabled else None
+        )
+        rungs = self.governor.settings if self.governor else []
+        max_prior = max([profile.retrieval.num_prior_frames] + [s.num_prior_frames for s in rungs])
+        self.knobs = Knobs.of_profile(profile)
+        self.extractor = extractor or make_extractor(profile.features, profile.retrieval)
+        if extractor is None:
+            check_map_descriptors(map, profile, self._descriptor_space())
+        self.clusterer = make_clusterer(map, profile.localizer, max(max_prior * 2, 32))
+        max_keypoints = int(profile.features.max_keypoints)
+        self.matcher = matcher or Matcher(map, profile.matching, max_keypoints, max_frames=max(max_prior, 1))
+        self.profiler = Profiler(profile.profiler.window)
+        # Pooled / per-observation matching can give a query keypoint several matches.
+        correspondences = Correspondences(map.points_xyz, max_keypoints * max(max_prior, 1))
+        pose = PoseStage(profile.pose, profile.localizer, self.profiler, clock)
+        #: direct first: the map is small enough to be matched whole (localizer.direct_max_points)
+        self.direct_first = 0 < map.num_points <= profile.localizer.direct_max_points
+        fallback = profile.localizer.fallback == "direct"
+        whole_map = None
+        if self.direct_first or fallback:
+            whole_map = Place(np.arange(map.num_keyframes, dtype=np.int32), np.arange(map.num_points, dtype=np.int32))
+        self.search = PlaceSearch(self.matcher, pose, correspondences, profile.localizer.place_loop, self.profiler, whole_map, fallback)
+        self._track_lengths = None  # the map's, for localizer.place_check_points (computed once, when used)
+        self._no_prior = np.zeros(0, np.int32)  # direct first: no prior frames, no network
+        self._checked_camera = None  # the last camera that passed hierloc.formats.inputs.check_camera
+        # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
+        select = self.clusterer if profile.localizer.prior == "retrieval" else None
+        fusion = make_fusion(map, profile)  # retrieval.fusion (hierloc.localize.votes): the retrieval source's ranking fused
+        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
+        if warm_up:
+            self.clusterer.warm_up()
+            self.matcher.warm_up()
+
+    def _descriptor_space(self) -> str | None:
+        """XFeat: the weights of the map camera's graph, creating its session now (not on the first frame)."""
+        if self.profile.features.kind != "xfeat" or not self.map.cameras:
+            return None
+        from ..features.xfeat import MissingGraphError
+
+        try:
+            return self.extractor.descriptor_space(self.map.cameras[0].width, self.map.cameras[0].height)
+        except MissingGraphError:
+            return None  # no graph for that size; a query of another size may still have one
+
+    def _profile_prior_source(self):
+        prior = self.profile.localizer.prior
+        try:
+            return make_prior_source(prior, self.map, self.profile)
+        except (ValueError, OSError) as error:
+            raise ValueError(
+                f"prior {prior!r} cannot run on this map: {error}; build the map with keyframe global descriptors "
+                "(hierloc map build computes them with the profile's retrieval model), use prior 'all' or 'oracle', or pass prior_source"
+            ) from None
+
+    @property
+    def prior_source(self):
+        return self.prior.source
+
+    @property
+    def num_prior_frames(self) -> int:
+        return self.governor.setting.num_prior_frames if self.governor else self.knobs.num_prior_frames
+
+    @property
+    def epsilon(self) -> float:
+        return self.governor.setting.epsilon if self.governor else self.knobs.epsilon
+
+    def close(self) -> None:
+        """Stop the prior worker thread (a replaced localizer: SIGHUP's reload)."""
+        self.prior.close()
+
+    def budget(self, setting=None, deadline: float | None = None, tracking: bool = False):
+        """The frame's :class:`~hierloc.localize.governor.NoBudget` or :class:`~hierloc.localize.governor.GovernedBudget`:
+        a forced ``setting`` (knobs or a governor rung) runs as given, with no governor; ``tracking``:
+        a stream's tracked frame (the governor's tracking cost model)."""
+        if setting is not None:
+            knobs = setting.to_knobs() if isinstance(setting, GovernorSetting) else setting
+            return NoBudget(knobs, deadline, self.clock)
+        if self.governor is not None:
+            return GovernedBudget(self.governor, deadline, tracking)
+        return NoBudget(self.knobs, deadline, self.clock)
+
+    def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting=None, guide=None) -> Result:
+        """Localize one image (grayscale or BGR array, or an image file; ``camera`` describes it).
+
+        ``prior_frames`` given (e.g. the oracle prior computed by an evaluation harness) are
+        used as they are; otherwise the profile's prior source supplies N of them.
+        ``deadline``: a value of ``self.clock`` (``time.perf_counter`` unless injected) after
+        which no further place is tried and no further PnP round starts (the frame-budget hook
+        for the governor); the place being tried when it passes still finishes. With the
+        governor on, the deadline is its budget's, and a place predicted not to fit is not started.
+        ``setting`` (:class:`~hierloc.config.Knobs` or a governor rung) forces the knobs for this
+        frame; by default the governor chooses them, or the profile's are used.
+        ``guide`` (a stream's tracker, :mod:`hierloc.stream.tracking`): ``guide(features, places, budget)``
+        searches the places first (guided matching with a predicted pose) and returns a
+        :class:`~hierloc.localize.places.SearchOutcome` with a pose, or None for the full search.
+
+        The same as :meth:`front`, :meth:`search_places` and :meth:`finish`: a caller that may search one
+        frame twice (the tracker: guided, then relocalized) composes those and extracts once.
+        """
+        front = self.front(image, camera, prior_frames, deadline, setting, tracking=guide is not None)
+        return self.finish(front, self.search_places(front, guide))
+
+    def front(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False) -> Front:
+        """A frame's work before the place search (checks, budget, local features, prior frames
+        beside them, places), done once: the profiler's frame is open until :meth:`finish`."""
+        if camera is None:
+            raise ValueError("localize() needs the query camera (intrinsics of the image given)")
+        if camera is not self._checked_camera:  # the one camera check of every path (issue 23)
+            self._checked_camera = check_camera(camera, "localize(camera=...)")
+        if isinstance(image, (str, os.PathLike)):
+            image = read_image(image, self.profile.features.max_image_pixels)
+        # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
+        gray = query_image(image, self.profile.features.max_image_pixels)
+        self.profiler.begin_frame()
+        budget = self.budget(setting, deadline, tracking=tracking)
+        knobs = budget.knobs
+        given = self._no_prior if self.direct_first else prior_frames
+        job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
+        extract = self.tracking_knobs(knobs) if tracking else knobs
+        with self.profiler.stage("features"):
+            features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
+        return self._with_prior(Front(gray, features, budget, camera=camera, reduced=extract != knobs), job.wait(self.profiler, features))
+
+    def tracking_knobs(self, knobs: Knobs) -> Knobs:
+        """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
+        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``)."""
+        stream = self.profile.stream
+        keypoints = min(knobs.max_keypoints, stream.max_keypoints or knobs.max_keypoints)
+        size = min(knobs.resize_max, stream.resize_max or knobs.resize_max)
+        if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):
+            return knobs
+        return replace(knobs, max_keypoints=keypoints, resize_max=size)
+
+    def reprior(self, front: Front, prior_frames=None) -> Front:
+        """The same frame (its features and budget, the profiler's frame still open) with the
+        profile's prior instead (the network now, on this frame) or ``prior_frames``: a tracked
+        frame that failed, relocalized without extracting again, unless its features are the stream's
+        tracking rung's (``front.reduced``): then the frame's full setting is extracted now."""
+        given = self._no_prior if self.direct_first else prior_frames
+        knobs = front.budget.knobs
+        job = self.prior.start(front.gray, knobs.num_prior_frames, False, given=given)
+        features = front.features
+        if front.reduced:  # the tracking rung's features are too few to relocalize with: the full setting's, now
+            with self.profiler.stage("features"):
+                features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
+        return self._with_prior(Front(front.gray, features, front.budget, camera=front.camera), job.wait(self.profiler, features))
+
+    def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
+        with self.profiler.stage("clustering"):
+            places = self.clusterer(prior)
+            places = self._check_places(places, front.features, front.budget.knobs)
+        front.prior = prior
+        front.places = places[: front.budget.knobs.max_places or self.profile.localizer.max_places or len(places)]
+        if len(front.features) == 0:
+            front.places = []
+        return front
+
+    def search_places(self, front: Front, guide=None):
+        """The place search of a :class:`Front` (``guide`` first, as in :meth:`localize`): a
+        :class:`~hierloc.localize.places.SearchOutcome`; the profiler's frame stays open."""
+        features, places, budget = front.features, front.places, front.budget
+        outcome = None
+        if guide is not None and len(features):  # a direct-first map is tracked in the whole map
+            outcome = guide(features, places or ([self.search.direct] if self.direct_first else []), budget)
+        if outcome is None and self.direct_first and len(features):
+            outcome = self.search.run_direct(features, budget)
+        elif outcome is None:
+            outcome = self.search.run(features, places, budget)
+        if len(features) == 0:
+            outcome.reason = "no keypoints in the query image"
+        return outcome
+
+    def finish(self, front: Front, outcome) -> Result:
+        """Close the profiler's frame (its timings: everything since :meth:`front`), tell the
+        budget, and make the :class:`Result` of ``outcome`` on ``front``."""
+        self.profiler.end_frame()
+        timings = self.profiler.frame_ms()
+        front.budget.observe(timings)
+        knobs = self.tracking_knobs(front.budget.knobs) if front.reduced else front.budget.knobs  # what the features ran with
+        return self._result(outcome, front.prior, front.places, front.features, knobs, timings)
+
+    def _check_places(self, places, features, knobs: Knobs) -> list:
+        """``localizer.place_check_points``: the places reordered by a cheap match count (issue 32);
+        only with one descriptor per point (per-observation matching has no point subset to check)."""
+        points = self.profile.localizer.place_check_points
+        if points <= 0 or self.profile.matching.descriptors != "medoid" or len(features) == 0:
+            return places
+        if self._track_lengths is None:
+            self._track_lengths = self.map.track_lengths()
+        return check_places(places, features.descriptors, self.matcher, self._track_lengths, points, knobs.epsilon)
+
+    def _result(self, outcome, prior, places, features, knobs: Knobs, timings) -> Result:
+        estimate = outcome.estimate
+        found = estimate is not None
+        return Result(
+            success=found,
+            world_from_camera=estimate.world_from_camera if found else None,
+            camera_from_world=estimate.camera_from_world if found else None,
+            num_inliers=estimate.num_inliers if found else 0,
+            num_matches=outcome.num_matches,
+            places_found=len(places),
+            places_tried=outcome.tried,
+            prior_frames=prior.copy(),
+            timings=timings,
+            num_prior_frames=len(prior),
+            epsilon=float(knobs.epsilon),
+            reason="" if found else (outcome.reason or "no valid pose"),
+            num_keypoints=len(features),
+            place=outcome.place,
+            place_frames=outcome.place_frames,
+            setting=knobs.as_dict(),
+            trials=outcome.trials,
+            path=outcome.path,
+            place_points=[p.num_points for p in places[: outcome.tried]],
+            inlier_points_2d=outcome.inliers_2d,
+            inlier_points_3d=outcome.inliers_3d,
+            inlier_point_ids=outcome.inlier_ids,
+            working_camera=features.camera if found else None,
+        )

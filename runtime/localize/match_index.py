@@ -1,0 +1,205 @@
+"""A coarse vocabulary over the map's point descriptors, with per-place inverted lists: 2D-3D
+matching that compares each keypoint with a few words' points, not with every point of the place.
+
+The idea is Active Search's (Sattler, Leibe, Kobbelt, TPAMI 2017: a visual vocabulary assigns
+the query's descriptors to words and each is compared only with the 3D points of its word),
+with a coarse vocabulary and soft assignment of the query, as in IVF search (Jegou et al.):
+
+* **built once with the map** (:func:`build_match_words`): k-means (OpenCV) on the points'
+  descriptors gives ``match_words`` (W x F float32, the words' centres) and each point's nearest
+  word, ``points_word`` (int32 P); both are map arrays, checked at load like the others
+  (:mod:`hierloc.map.schema`). A map without them matches exactly (:mod:`hierloc.localize.matching`).
+* **per frame**: each query keypoint's ``matching.index_words`` nearest words (one small
+  Q x W product, once per frame for all its places);
+* **per place**: the place's points sorted by word (a counting sort, O(points)); each keypoint
+  is compared (exact L2, numba) with the points of its words only, about
+  ``index_words / W`` of the place; the ratio test and the mutual check run on what was
+  compared: a keypoint's two nearest among its words' points, a point's nearest among the
+  keypoints that visited its word.
+
+What it can miss, and why that is rare for the matches that count: a point whose word is not
+among the keypoint's few nearest words is never compared. A match that passes the ratio test is
+much closer to its point than to anything else, so its point almost always shares one of the
+keypoint's nearest words; ``hierloc-bench matching`` measures the share of exact matches kept
+and the inliers against exact matching on real places. Where the second neighbour is missed the
+ratio test sees a larger d2 than exact search would; the mutual check (the default rule) and
+PnP's RANSAC remove what that lets through.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..numba_setup import njit
+
+#: descriptors k-means sees at most (a uniform sample): the vocabulary is coarse, more adds little
+KMEANS_SAMPLE = 60_000
+KMEANS_ITERATIONS = 12
+ASSIGN_BLOCK = 8192  # points per block when assigning the whole map to its words
+
+
+def assign_words(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """Each descriptor's nearest word (int32), in blocks (BLAS)."""
+    words = np.ascontiguousarray(words, dtype=np.float32)
+    word_sqnorm = np.einsum("ij,ij->i", words, words)
+    out = np.empty(len(descriptors), dtype=np.int32)
+    for start in range(0, len(descriptors), ASSIGN_BLOCK):
+        block = np.asarray(descriptors[start : start + ASSIGN_BLOCK], dtype=np.float32)
+        distance = word_sqnorm[None, :] - 2.0 * (block @ words.T)
+        out[start : start + len(block)] = np.argmin(distance, axis=1)
+    return out
+
+
+def build_match_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``(match_words W x F float32, points_word int32 P)``: k-means on (a sample of) the points'
+    descriptors, W = ``min(num_words, P // 4)`` (at least 1), every point then assigned to its
+    nearest word. Deterministic for a seed."""
+    descriptors = np.asarray(descriptors)
+    count = len(descriptors)
+    num_words = int(max(1, min(int(num_words), count // 4)))
+    if count == 0:
+        return np.zeros((0, descriptors.shape[1]), np.float32), np.zeros(0, np.int32)
+    rng = np.random.default_rng(seed)
+    sample = descriptors if count <= KMEANS_SAMPLE else descriptors[np.sort(rng.choice(count, KMEANS_SAMPLE, replace=False))]
+    sample = np.ascontiguousarray(sample, dtype=np.float32)
+    cv2.setRNGSeed(int(seed))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, KMEANS_ITERATIONS, 0.5)
+    _, _, centres = cv2.kmeans(sample, num_words, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    centres = np.ascontiguousarray(centres, dtype=np.float32)
+    return centres, assign_words(descriptors, centres)
+
+
+@njit(cache=True, nogil=True)
+def _nearest_words(gram, word_sqnorm, count, out):
+    """Per row of ``gram`` (q . c), the ``count`` words of smallest |c|^2 - 2 q.c, nearest first."""
+    best = np.empty(count, dtype=np.float32)
+    for i in range(gram.shape[0]):
+        filled = 0
+        for w in range(gram.shape[1]):
+            d = word_sqnorm[w] - 2.0 * gram[i, w]
+            if filled < count:
+                k = filled
+                filled += 1
+            elif d < best[count - 1]:
+                k = count - 1
+            else:
+                continue
+            while k > 0 and best[k - 1] > d:  # insertion into the sorted few
+                best[k] = best[k - 1]
+                out[i, k] = out[i, k - 1]
+                k -= 1
+            best[k] = d
+            out[i, k] = w
+        for k in range(filled, count):
+            out[i, k] = -1
+
+
+@njit(cache=True, nogil=True)
+def _bucket_by_word(place_word, num_words, word_start, order):
+    """Counting sort of a place's points by word: ``order`` lists them word by word, the points
+    of word w at ``order[word_start[w]:word_start[w + 1]]``."""
+    for w in range(num_words + 1):
+        word_start[w] = 0
+    for j in range(place_word.shape[0]):
+        word_start[place_word[j] + 1] += 1
+    for w in range(num_words):
+        word_start[w + 1] += word_start[w]
+    fill = word_start[:num_words].copy()
+    for j in range(place_word.shape[0]):
+        w = place_word[j]
+        order[fill[w]] = j
+        fill[w] += 1
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _word_search(query, query_words, place, word_start, best1, best2, index1, column_min):
+    """Each query row against the place rows (sorted by word) of its words: its two smallest
+    squared distances (``best1``, ``best2``, ``index1``: the row of the nearest, -1: none), and
+    per place row the smallest squared distance of any query that compared it (``column_min``)."""
+    dim = query.shape[1]
+    for j in range(column_min.shape[0]):
+        column_min[j] = np.inf
+    for i in range(query.shape[0]):
+        b1 = np.inf
+        b2 = np.inf
+        arg = -1
+        for k in range(query_words.shape[1]):
+            w = query_words[i, k]
+            if w < 0:
+                continue
+            for j in range(word_start[w], word_start[w + 1]):
+                d = np.float32(0.0)
+                for t in range(dim):
+                    diff = query[i, t] - place[j, t]
+                    d += diff * diff
+                if d < b1:
+                    b2 = b1
+                    b1 = d
+                    arg = j
+                elif d < b2:
+                    b2 = d
+                if d < column_min[j]:
+                    column_min[j] = d
+        best1[i] = b1
+        best2[i] = b2
+        # one point compared: no ratio test possible, so no match (exact search would have had a d2)
+        index1[i] = arg if b2 < np.inf else -1
+
+
+class WordIndex:
+    """The map's vocabulary and the per-frame / per-place work of matching through it, with
+    buffers sized once (``max_queries`` keypoints, ``capacity`` place points)."""
+
+    def __init__(self, words: np.ndarray, points_word: np.ndarray, words_per_query: int, max_queries: int, capacity: int):
+        self.words = np.ascontiguousarray(words, dtype=np.float32)
+        self.points_word = points_word  # int32 P (may be memory-mapped)
+        self.num_words = len(self.words)
+        self.words_per_query = int(max(1, min(int(words_per_query), self.num_words)))
+        self.word_sqnorm = np.einsum("ij,ij->i", self.words, self.words).astype(np.float32)
+        self._gram = np.empty((max_queries, self.num_words), dtype=np.float32)
+        self.query_words = np.empty((max_queries, self.words_per_query), dtype=np.int32)
+        self._assigned = np.empty((max_queries, self.words.shape[1]), dtype=np.float32)  # the query last assigned
+        self._assigned_count = -1
+        self._place_word = np.empty(capacity, dtype=np.int32)
+        self.word_start = np.empty(self.num_words + 1, dtype=np.int64)
+        self.order = np.empty(capacity, dtype=np.int64)
+
+    def assign(self, query_f32: np.ndarray) -> np.ndarray:
+        """The query's nearest words (Q x words_per_query); computed once for a frame's query
+        (the places of one frame share it: the same descriptors are recognised and reused)."""
+        count = len(query_f32)
+        if count != self._assigned_count or not np.array_equal(self._assigned[:count], query_f32):
+            gram = self._gram[:count]
+            np.matmul(query_f32, self.words.T, out=gram)
+            _nearest_words(gram, self.word_sqnorm, self.words_per_query, self.query_words[:count])
+            self._assigned[:count] = query_f32
+            self._assigned_count = count
+        return self.query_words[:count]
+
+    def sort_place(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(order, word_start)``: the place's points (indices into ``points``) word by word."""
+        count = len(points)
+        place_word = self._place_word[:count]
+        np.take(self.points_word, points, out=place_word, mode="clip")
+        order = self.order[:count]
+        _bucket_by_word(place_word, self.num_words, self.word_start, order)
+        return order, self.word_start
+
+    def warm_up(self, dim: int) -> None:
+        """Compile (or load from the cache) the kernels now."""
+        query = np.zeros((1, dim), dtype=np.float32)
+        self.assign(query)
+        self._assigned_count = -1
+        order, start = self.sort_place(np.zeros(1, dtype=np.int32) if len(self.points_word) else np.zeros(0, dtype=np.int32))
+        best = np.empty(1, np.float32)
+        _word_search(
+            query,
+            self.query_words[:1],
+            np.zeros((max(len(order), 1), dim), np.float32),
+            start,
+            best,
+            best.copy(),
+            np.empty(1, np.int32),
+            np.empty(len(order), np.float32),
+        )

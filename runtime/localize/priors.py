@@ -1,0 +1,209 @@
+"""Sources of prior frames: the N map keyframes a query is matched against.
+
+* ``retrieval``: global-descriptor retrieval (:class:`hierloc.localize.retrieval.RetrievalPrior`, the
+  paper's pipeline); needs the retrieval model and a map that carries keyframe descriptors.
+* ``oracle``: the keyframes nearest to the ground-truth pose, in position and viewing direction
+  (the paper's "Perfect" baseline). Needs the ground truth, so it is for evaluation only: the
+  caller computes it with :func:`oracle_prior_frames` and passes it to ``localize``.
+* ``all``: every keyframe (direct matching against the whole map, clustered into places).
+
+Every source returns int32 keyframe indices, best first.
+"""
+
+from __future__ import annotations
+
+import time
+import typing
+from concurrent.futures import Future, ThreadPoolExecutor
+
+import numpy as np
+
+from ..config import PriorSource
+
+PRIOR_SOURCES = typing.get_args(PriorSource)
+
+
+def all_prior_frames(map) -> np.ndarray:
+    return np.arange(map.num_keyframes, dtype=np.int32)
+
+
+def oracle_prior_frames(map, world_from_camera: np.ndarray, num: int, max_angle_deg: float = 60.0) -> np.ndarray:
+    """The ``num`` keyframes nearest to a (ground-truth) pose in position and viewing direction.
+
+    Keyframes looking within ``max_angle_deg`` of the query's optical axis are ranked by camera
+    centre distance; if fewer than ``num`` qualify, the others follow, ranked by angle. Position
+    alone would pick a keyframe facing away; direction alone one across the scene.
+    """
+    poses = np.asarray(map.keyframe_world_from_camera)
+    if len(poses) == 0:
+        return np.zeros(0, dtype=np.int32)
+    centres = poses[:, :3, 3]
+    axes = poses[:, :3, 2]
+    query_centre = world_from_camera[:3, 3]
+    query_axis = world_from_camera[:3, 2]
+    distance = np.linalg.norm(centres - query_centre, axis=1)
+    cos_angle = np.clip(axes @ query_axis, -1.0, 1.0)
+    facing = cos_angle >= np.cos(np.radians(max_angle_deg))
+    near = np.flatnonzero(facing)[np.argsort(distance[facing], kind="stable")]
+    rest = np.flatnonzero(~facing)[np.argsort(-cos_angle[~facing], kind="stable")]
+    return np.concatenate([near, rest])[: int(num)].astype(np.int32)
+
+
+class AllSource:
+    def __init__(self, map):
+        self._frames = all_prior_frames(map)
+        self.last_timings = {}
+
+    def prior_frames(self, image_gray: np.ndarray, num: int) -> np.ndarray:
+        return self._frames
+
+
+def make_fusion(map, profile):
+    """The profile's ``retrieval.fusion`` for a map (:class:`hierloc.localize.votes.VoteFusion`), or None:
+    ``none``, a prior other than retrieval, or a map without its matching vocabulary (logged)."""
+    config = profile.retrieval
+    if config.fusion == "none" or profile.localizer.prior != "retrieval" or map.num_keyframes == 0:
+        return None
+    from .votes import VoteFusion
+
+    try:
+        return VoteFusion(map, config.fusion_weight, config.fusion_candidates, profile.matching.ratio)
+    except ValueError as error:
+        from ..log import get_logger
+
+        get_logger("priors").warning(f"retrieval.fusion {config.fusion!r} off: {error}")
+        return None
+
+
+def make_prior_source(name: str, map, profile):
+    """The prior source named in the profile (``oracle`` has none: the caller passes frames)."""
+    if name == "all":
+        return AllSource(map)
+    if name == "retrieval":
+        from .retrieval import RetrievalPrior
+
+        return RetrievalPrior(map, profile)  # ValueError/OSError: no model, no keyframe descriptors
+    if name == "oracle":
+        return None
+    raise ValueError(f"unknown prior source {name!r}; use one of {PRIOR_SOURCES}")
+
+
+class PriorStage:
+    """The prior frames of each frame, from ``source`` (``prior_frames(gray, num)``, optionally
+    ``last_timings``): in a worker thread beside the local features when ``concurrent`` (ONNX
+    Runtime and OpenCV release the GIL: one core each), else after them.
+
+    With the knobs' ``prior_overlap`` (a stream), frame k takes frame k-1's prior frames and its
+    own network job runs beside all of frame k, serving frame k+1; the first such frame runs its
+    own job beside its features and keeps the result for the next one.
+    ``start(gray, num, overlap, given)`` returns a job whose ``wait(profiler)`` gives the int32
+    prior frames and adds the network's timings to the profiler."""
+
+    def __init__(self, source, concurrent: bool, select=None, fusion=None):
+        """``select``: asks the source for ``select.num_candidates(N)`` frames and keeps
+        ``select.select_prior(candidates, N)`` (:class:`hierloc.localize.clustering.GrownClusterer`'s diverse
+        prior frames); None: the source's N. ``fusion`` (:class:`hierloc.localize.votes.VoteFusion`, the
+        profile's ``retrieval.fusion: votes``): the source's ``fusion.candidates`` best reordered
+        with the frame's own votes once its features exist (``wait(profiler, features)``), then
+        selected; None: the source's ranking alone."""
+        self.source = source
+        self.select = select
+        self.fusion = fusion
+        self._worker = ThreadPoolExecutor(1, "hierloc-prior") if concurrent else None
+        self._overlap_job: Future | None = None  # the network job of the previous frame
+        self._overlap_gray = None  # its own copy of the frame: the caller may reuse its buffer
+
+    def _count(self, num: int) -> int:
+        count = num if self.select is None else self.select.num_candidates(num)
+        return max(count, self.fusion.candidates) if self.fusion is not None else count
+
+    def _prior(self, gray: np.ndarray, num: int) -> np.ndarray:
+        """The source's candidates (all of them with fusion: :meth:`_finish` selects)."""
+        if self.source is None:
+            raise ValueError(
+                "the oracle prior needs the ground truth: compute it with "
+                "hierloc.localize.priors.oracle_prior_frames(map, world_from_camera, N) and pass prior_frames"
+            )
+        candidates = self.source.prior_frames(gray, self._count(num))
+        if self.fusion is not None or self.select is None:
+            return candidates
+        return self.select.select_prior(candidates, num)
+
+    def _finish(self, num: int):
+        """What the job's candidates become once the frame's features exist: fused and selected."""
+        if self.fusion is None:
+            return None
+
+        def finish(candidates, features, timings):
+            if features is not None and len(features):
+                start = time.perf_counter()
+                count = num if self.select is None else self.select.num_candidates(num)
+                candidates = self.fusion.fuse(candidates, features.descriptors, count)
+                timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
+            candidates = np.asarray(candidates, dtype=np.int32)
+            return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)
+
+        return finish
+
+    def _timings(self) -> dict:
+        return dict(getattr(self.source, "last_timings", None) or {})
+
+    def start(self, gray: np.ndarray, num: int, overlap: bool = False, given=None) -> _PriorJob:
+        if given is not None:
+            return _PriorJob(lambda: (given, {}))
+        if self._worker is None or self.source is None:
+            return _PriorJob(lambda: (self._prior(gray, num), self._timings()), self._finish(num))
+        if overlap and self._overlap_job is not None:
+            previous, self._overlap_job = self._overlap_job, None
+
+            def overlapped():
+                prior, timings = previous.result()
+                self._overlap_job = self._submit_copy(gray, num)
+                # the network ran beside the previous frame: only its global search is this frame's
+                return prior, {"global_search": timings.get("global_search", 0.0)}
+
+            return _PriorJob(overlapped, self._finish(num))
+        if self._overlap_job is not None:  # stale (the knobs changed), and it reads our buffer
+            self._overlap_job.result()
+            self._overlap_job = None
+        pending = self._worker.submit(self._prior, gray, num)
+
+        def beside():
+            prior = pending.result()
+            if overlap:  # the first overlapped frame: served to the next as if its job ran beside this one
+                self._overlap_job = Future()
+                self._overlap_job.set_result((np.asarray(prior, dtype=np.int32).copy(), {}))
+            return prior, self._timings()
+
+        return _PriorJob(beside, self._finish(num))
+
+    def _submit_copy(self, gray: np.ndarray, num: int) -> Future:
+        # One buffer is enough: the previous job's result is always taken before the next is submitted.
+        if self._overlap_gray is None or self._overlap_gray.shape != gray.shape:
+            self._overlap_gray = np.empty_like(gray)
+        own = self._overlap_gray
+        np.copyto(own, gray)
+        return self._worker.submit(lambda: (self._prior(own, num), self._timings()))
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.shutdown(wait=True)
+            self._worker = None
+
+
+class _PriorJob:
+    def __init__(self, result, finish=None):
+        self._result = result
+        self._finish = finish  # fusion with the frame's features, then selection (PriorStage._finish)
+
+    def wait(self, profiler=None, features=None) -> np.ndarray:
+        """The prior frames; ``features``: the frame's local features, which the fusion (if any) needs."""
+        prior, timings = self._result()
+        if self._finish is not None:
+            timings = dict(timings)
+            prior = self._finish(prior, features, timings)
+        if profiler is not None:
+            for stage in ("network", "global_search"):
+                if timings.get(stage) is not None:
+                    profiler.add_ms(stage, float(timings[stage]))
+        return np.asarray(prior, dtype=np.int32).reshape(-1)

@@ -1,0 +1,402 @@
+"""Global-descriptor retrieval: the N prior keyframes of a query (the first stage of the paper).
+
+The network (MobileNetVLAD, exported by ``hierloc-export``) runs in onnxruntime under the provider
+policy shared with the local-feature network (:mod:`hierloc.features.inference`: TensorRT > CUDA > CPU,
+one engine cache). Input and output live in buffers allocated once and bound with IOBinding.
+
+A model is accepted only with hierloc's metadata (written by ``hierloc-export onnx``): input
+float32 1x1x480x640, output float32 1xD, ``hierloc.descriptor_dim`` = D. A map records the
+descriptor space its keyframe descriptors came from (``map.metadata["global_descriptor"]``);
+a model of another space (another network or training) is refused, since its descriptors
+cannot be compared with the map's.
+
+A map may carry its own network (issue 32): ``retrieval_graph_onnx``, the student's graph with a
+head trained on the map's covisibility (``hierloc-export train-retrieval``), from which its keyframe
+descriptors were computed. :class:`RetrievalPrior` then runs that graph (:func:`map_retrieval_model`)
+and the shipped student is the fallback for a map without one; ``descriptor_source`` says which.
+
+Global search: inner product of the PCA'd, L2-normalised query with every keyframe's,
+top-N. Up to ``exhaustive_max_keyframes`` it is exact; above, the first ``coarse_dim`` PCA
+dimensions (those of highest variance) shortlist ``shortlist`` keyframes that are re-ranked on
+all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~16 ms here).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..atomic import sha256_file
+from ..config import Profile, RetrievalConfig
+from ..images import read_image, to_grayscale
+from ..features.inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
+
+# "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own
+# fp16 engine from it) and to the static-int8 graph on CPU-only machines, where it is measured
+# 1.5x faster (models/README.md). Both share one descriptor space, so maps built with either work.
+DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
+DEFAULT_CPU_MODEL = "mobilenetvlad_w1_densevlad256_static_int8.onnx"
+METADATA_FORMAT = "hierloc-global-descriptor-1"
+MAP_GRAPH = "retrieval_graph_onnx"  # the map array holding its own retrieval graph
+INPUT_SHAPE = (1, 1, 480, 640)
+
+
+class RetrievalError(ValueError):
+    """A retrieval model or map does not fit (wrong shape, metadata or descriptor space)."""
+
+
+def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Path:
+    """A model path. Shipped students in ``hierloc.models``: ``"default-fp32"``, ``"default-int8"``
+    (static int8, for CPUs), and ``"default"``: fp32 when ``config`` names a GPU provider this
+    onnxruntime has, else int8 (fp32 if the int8 file is absent). Anything else is a path."""
+    if model in ("default", "default-fp32", "default-int8"):
+        shipped = Path(str(resources.files("hierloc.models")))
+        cpu_only = model == "default-int8" or (model == "default" and not gpu_provider_available(config))
+        path = shipped / (DEFAULT_CPU_MODEL if cpu_only else DEFAULT_MODEL)
+        if model == "default" and not path.is_file():
+            path = shipped / DEFAULT_MODEL
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: the default retrieval model is missing; build it with hierloc-export (see models/README.md)")
+        return path
+    path = Path(model).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: retrieval model not found")
+    return path
+
+
+@dataclass
+class ModelInfo:
+    path: Path
+    name: str
+    sha256: str
+    dim: int
+    descriptor_space: str
+    input_name: str
+    output_name: str
+    metadata: dict
+
+    def map_metadata(self, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> dict:
+        return {
+            "model": self.name,
+            "sha256": self.sha256,
+            "descriptor_space": self.descriptor_space,
+            "dim": self.dim,
+            "pca_dim": int(pca_dim),
+            "whitening": float(whitening),
+            "whitening_shrinkage": float(shrinkage),
+            "preprocessing": self.metadata.get("hierloc.preprocessing", ""),
+            "search": "inner product on PCA'd, L2-normalised descriptors",
+        }
+
+
+def check_model(session, path: Path, sha256: str | None = None) -> ModelInfo:
+    """Refuse a model whose input, output or metadata is not hierloc's (error names the file);
+    ``sha256``: of the graph's bytes, when they do not come from ``path`` as a file."""
+    metadata = dict(session.get_modelmeta().custom_metadata_map)
+    if metadata.get("hierloc.format") != METADATA_FORMAT:
+        raise RetrievalError(
+            f"{path}: not a hierloc retrieval model (metadata hierloc.format is "
+            f"{metadata.get('hierloc.format')!r}, expected {METADATA_FORMAT!r}); export it with hierloc-export onnx"
+        )
+    inputs, outputs = session.get_inputs(), session.get_outputs()
+    if len(inputs) != 1 or len(outputs) != 1:
+        raise RetrievalError(f"{path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")
+    if tuple(inputs[0].shape) != INPUT_SHAPE or inputs[0].type != "tensor(float)":
+        raise RetrievalError(
+            f"{path}: input {inputs[0].name!r} is {inputs[0].type} {inputs[0].shape}, expected tensor(float) {list(INPUT_SHAPE)}"
+        )
+    try:
+        dim = int(metadata["hierloc.descriptor_dim"])
+    except (KeyError, ValueError):
+        raise RetrievalError(f"{path}: metadata hierloc.descriptor_dim is missing or not an integer") from None
+    if tuple(outputs[0].shape) != (1, dim) or outputs[0].type != "tensor(float)":
+        raise RetrievalError(
+            f"{path}: output {outputs[0].name!r} is {outputs[0].type} {outputs[0].shape}, "
+            f"expected tensor(float) [1, {dim}] (hierloc.descriptor_dim)"
+        )
+    return ModelInfo(
+        path=path,
+        name=metadata.get("hierloc.name", path.stem),
+        sha256=sha256 or sha256_file(path),
+        dim=dim,
+        descriptor_space=metadata.get("hierloc.descriptor_space", ""),
+        input_name=inputs[0].name,
+        output_name=outputs[0].name,
+        metadata=metadata,
+    )
+
+
+class GlobalDescriptorModel:
+    """The retrieval network in onnxruntime: ``model(image_gray) -> float32 D`` (a view).
+
+    ``graph``: the model's bytes (a map's own graph), ``model`` then names where they come from.
+    One call at a time (its buffers are its own): :class:`RetrievalPrior` serialises callers."""
+
+    def __init__(self, config: RetrievalConfig | None = None, model: str | None = None, graph: bytes | None = None):
+        import onnxruntime as ort
+
+        self.config = config or RetrievalConfig()
+        if graph is not None:
+            self.path = Path(model or "<retrieval graph>")
+        else:
+            self.path = resolve_model_path(model or self.config.model, self.config)
+        try:
+            self.session = create_session(self.path, self.config, "retrieval", graph=graph)
+        except SessionError as error:
+            raise RetrievalError(str(error)) from None
+        self.info = check_model(self.session, self.path, hashlib.sha256(graph).hexdigest() if graph is not None else None)
+        self.providers = self.session.get_providers()
+        _, _, height, width = INPUT_SHAPE
+        self._resized = np.empty((height, width), np.uint8)
+        self._input = np.empty(INPUT_SHAPE, np.float32)
+        self._output = np.empty((1, self.info.dim), np.float32)
+        self._binding = self.session.io_binding()
+        self._binding.bind_cpu_input(self.info.input_name, self._input)
+        self._binding.bind_ortvalue_output(self.info.output_name, ort.OrtValue.ortvalue_from_numpy(self._output))
+
+    @property
+    def dim(self) -> int:
+        return self.info.dim
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """The descriptor of a grayscale (or BGR) image; valid until the next call."""
+        gray = to_grayscale(image)
+        if gray.size == 0:
+            raise ValueError("retrieval: empty image")
+        _, _, height, width = INPUT_SHAPE
+        interpolation = cv2.INTER_AREA if gray.shape[1] > width else cv2.INTER_LINEAR
+        cv2.resize(gray, (width, height), dst=self._resized, interpolation=interpolation)
+        np.copyto(self._input[0, 0], self._resized)
+        self.session.run_with_iobinding(self._binding)
+        return self._output[0]
+
+
+def map_retrieval_model(map, config: RetrievalConfig | None = None) -> GlobalDescriptorModel:
+    """The map's own retrieval network (its ``retrieval_graph_onnx``), checked as any model and
+    against the graph the map's descriptors record (``global_descriptor.sha256``)."""
+    where = Path(getattr(map, "path", None) or "<map>") / f"{MAP_GRAPH}.npy"
+    model = GlobalDescriptorModel(config, model=str(where), graph=np.asarray(map.arrays[MAP_GRAPH]).tobytes())
+    recorded = (map.metadata.get("global_descriptor") or {}).get("sha256")
+    if recorded and recorded != model.info.sha256:
+        raise RetrievalError(
+            f"{where}: graph sha256 {model.info.sha256[:16]}... is not the one the keyframe descriptors were "
+            f"computed with ({recorded[:16]}...); retrain the map's retrieval (hierloc-export train-retrieval)"
+        )
+    return model
+
+
+def retrieval_model_for(map, config: RetrievalConfig | None = None) -> tuple[GlobalDescriptorModel, str]:
+    """``(model, source)``: the map's own graph where it has one (source ``map``), else the
+    profile's model, the shipped student by default (source ``student``, the fallback)."""
+    if map is not None and map.has(MAP_GRAPH):
+        return map_retrieval_model(map, config), "map"
+    return GlobalDescriptorModel(config), "student"
+
+
+def fit_pca(descriptors: np.ndarray, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (D) and components (D x d, d = min(pca_dim, K, D)), highest variance first.
+
+    ``whitening`` p > 0 divides component i by (var_i + shrinkage * var_max) ** (p / 2): fitted on
+    the map's own keyframes, it spreads them apart in the directions they vary least, where the
+    generic descriptor crowds one room's views together (issue 32: place recall@10 on tum_rpy_split
+    0.60 -> 0.79 with p = 1, shrinkage 0.001). The projection costs the same; after it, every
+    dimension has about the same variance (the two-stage search's coarse dims are still the
+    leading ones)."""
+    descriptors = np.asarray(descriptors, np.float64)
+    k, d = descriptors.shape
+    dim = min(int(pca_dim), k, d)
+    mean = descriptors.mean(axis=0) if k else np.zeros(d)
+    if dim == 0:
+        return mean.astype(np.float32), np.zeros((d, 0), np.float32)
+    _, singular, vt = np.linalg.svd(descriptors - mean, full_matrices=False)
+    components = vt[:dim].T
+    if whitening > 0:
+        variance = singular[:dim] ** 2 / k
+        floor = max(float(shrinkage) * float(variance.max()), 1e-12)
+        components = components / (variance + floor) ** (whitening / 2.0)
+    return mean.astype(np.float32), np.ascontiguousarray(components, dtype=np.float32)
+
+
+def project(descriptors: np.ndarray, mean: np.ndarray, components: np.ndarray) -> np.ndarray:
+    projected = (np.atleast_2d(descriptors) - mean) @ components
+    norms = np.linalg.norm(projected, axis=1, keepdims=True)
+    return (projected / np.maximum(norms, 1e-12)).astype(np.float32)
+
+
+def add_global_descriptors(map, image_paths: list, profile: Profile, model: GlobalDescriptorModel | None = None):
+    """The map with keyframe descriptors, their PCA and ``metadata["global_descriptor"]``.
+
+    ``image_paths`` are the keyframe images in keyframe order (one per keyframe).
+    """
+    if len(image_paths) != map.num_keyframes:
+        raise ValueError(f"add_global_descriptors: {len(image_paths)} images for {map.num_keyframes} keyframes")
+    model = model or GlobalDescriptorModel(profile.retrieval)
+    descriptors = np.empty((len(image_paths), model.dim), np.float32)
+    for i, path in enumerate(image_paths):
+        descriptors[i] = model(read_image(path))
+    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval)
+
+
+def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, config: RetrievalConfig | int):
+    """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA (the
+    profile's ``retrieval`` section: ``pca_dim``, ``whitening``; an int: that ``pca_dim`` with the
+    default whitening) and ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once
+    the descriptors exist)."""
+    if len(descriptors) != map.num_keyframes:
+        raise ValueError(f"with_global_descriptor_arrays: {len(descriptors)} descriptors for {map.num_keyframes} keyframes")
+    if not isinstance(config, RetrievalConfig):
+        config = RetrievalConfig(pca_dim=int(config))
+    result = map.with_arrays(keyframe_global_descriptors=descriptors, **_pca_arrays(descriptors, config))
+    result.metadata["global_descriptor"] = {
+        **info.map_metadata(result.pca_components.shape[1], config.whitening, config.whitening_shrinkage),
+        **_pca_record(result, config),
+    }
+    return result
+
+
+def _pca_arrays(descriptors: np.ndarray, config: RetrievalConfig) -> dict:
+    mean, components = fit_pca(descriptors, config.pca_dim, float(config.whitening), float(config.whitening_shrinkage))
+    projected = project(descriptors, mean, components) if len(descriptors) else np.zeros((0, components.shape[1]), np.float32)
+    return {"pca_mean": mean, "pca_components": components, "keyframe_global_pca": projected}
+
+
+def _pca_record(map, config: RetrievalConfig) -> dict:
+    return {
+        "pca_dim": int(map.pca_components.shape[1]),
+        "whitening": float(config.whitening),
+        "whitening_shrinkage": float(config.whitening_shrinkage),
+    }
+
+
+def refit_global_pca(map, config: RetrievalConfig):
+    """The map with its keyframe descriptors' PCA fitted again under ``config`` (``pca_dim``,
+    ``whitening``): from the raw descriptors it stores, no image and no network (a map built before
+    whitening gains it this way). The descriptors' model record is kept."""
+    where = getattr(map, "path", None) or "<map>"
+    if not map.has("keyframe_global_descriptors") or not map.metadata.get("global_descriptor"):
+        raise RetrievalError(f"{where}: the map has no keyframe_global_descriptors to fit a PCA on; rebuild it with retrieval")
+    descriptors = np.asarray(map.keyframe_global_descriptors, np.float32)
+    result = map.with_arrays(**_pca_arrays(descriptors, config))
+    result.metadata["global_descriptor"] = {**map.metadata["global_descriptor"], **_pca_record(result, config)}
+    return result
+
+
+def check_map_fits_model(map, info: ModelInfo) -> None:
+    """Refuse a map whose descriptors did not come from this model's descriptor space."""
+    where = getattr(map, "path", None) or "<map>"
+    for name in ("keyframe_global_pca", "pca_mean", "pca_components"):
+        if not map.has(name):
+            raise RetrievalError(
+                f"{where}: the map has no {name}; rebuild it with keyframe global descriptors "
+                "(hierloc map build computes them with the profile's retrieval model)"
+            )
+    recorded = map.metadata.get("global_descriptor") or {}
+    if int(map.pca_mean.shape[0]) != info.dim or int(recorded.get("dim", info.dim)) != info.dim:
+        raise RetrievalError(
+            f"{where}: the map's global descriptors have dimension {int(map.pca_mean.shape[0])}, the model {info.path} outputs {info.dim}"
+        )
+    space = recorded.get("descriptor_space", "")
+    if space and info.descriptor_space and space != info.descriptor_space:
+        raise RetrievalError(
+            f"{where}: the map's descriptors come from model {recorded.get('model')!r} "
+            f"(descriptor space {space}), not from {info.path} ({info.name}, {info.descriptor_space}); "
+            "rebuild the map's descriptors with this model or set retrieval.model to the map's"
+        )
+    if not space and recorded.get("sha256") and recorded["sha256"] != info.sha256:
+        raise RetrievalError(
+            f"{where}: the map's descriptors come from a model with sha256 {recorded['sha256']}, not {info.path} ({info.sha256})"
+        )
+
+
+class GlobalIndex:
+    """Top-N keyframes by inner product on PCA'd, L2-normalised descriptors."""
+
+    def __init__(self, keyframe_pca: np.ndarray, config: RetrievalConfig | None = None):
+        config = config or RetrievalConfig()
+        self.database = np.ascontiguousarray(keyframe_pca, dtype=np.float32)
+        count, dim = self.database.shape
+        self.exhaustive = count <= config.exhaustive_max_keyframes or dim <= config.coarse_dim
+        self.shortlist = int(config.shortlist)
+        self.coarse = None if self.exhaustive else np.ascontiguousarray(self.database[:, : config.coarse_dim])
+        self._scores = np.empty(count, np.float32)
+
+    def __len__(self) -> int:
+        return len(self.database)
+
+    def search(self, query: np.ndarray, num: int) -> np.ndarray:
+        count = len(self.database)
+        num = min(int(num), count)
+        if num <= 0:
+            return np.zeros(0, np.int32)
+        if self.exhaustive:
+            candidates = None
+            scores = np.dot(self.database, query, out=self._scores)
+        else:
+            coarse = np.dot(self.coarse, query[: self.coarse.shape[1]], out=self._scores)
+            keep = min(max(self.shortlist, num), count)
+            candidates = np.argpartition(-coarse, keep - 1)[:keep]
+            scores = self.database[candidates] @ query
+        if num < len(scores):
+            top = np.argpartition(-scores, num - 1)[:num]
+        else:
+            top = np.arange(len(scores))
+        # best first; equal scores keep the lower keyframe index first
+        keys = candidates[top] if candidates is not None else top
+        order = np.lexsort((keys, -scores[top]))
+        return keys[order].astype(np.int32)
+
+
+class RetrievalPrior:
+    """``prior_frames(image_gray, num)``: the ``num`` keyframes most similar to the image.
+
+    ``last_timings``: milliseconds of the last call, ``network`` and ``global_search``.
+    ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the fallback).
+    Thread-safe: calls from several threads (a background retrieval beside tracking) take turns.
+    """
+
+    def __init__(self, map, profile: Profile, model: GlobalDescriptorModel | None = None):
+        self.map = map
+        self.config = profile.retrieval
+        if model is None:
+            model, self.descriptor_source = retrieval_model_for(map, self.config)
+        else:
+            self.descriptor_source = "given"
+        self.model = model
+        self._lock = threading.Lock()
+        if map.num_keyframes == 0:
+            self.index = GlobalIndex(np.zeros((0, 1), np.float32), self.config)
+            self.mean = np.zeros(self.model.dim, np.float32)
+            self.components = np.zeros((self.model.dim, 1), np.float32)
+        else:
+            check_map_fits_model(map, self.model.info)
+            self.mean = np.ascontiguousarray(map.pca_mean, np.float32)
+            self.components = np.ascontiguousarray(map.pca_components, np.float32)
+            self.index = GlobalIndex(map.keyframe_global_pca, self.config)
+        self._projected = np.empty(self.components.shape[1], np.float32)
+        self.last_timings: dict[str, float] = {}
+
+    def _project(self, raw: np.ndarray) -> np.ndarray:
+        np.dot(raw - self.mean, self.components, out=self._projected)
+        self._projected /= max(float(np.linalg.norm(self._projected)), 1e-12)
+        return self._projected
+
+    def prior_frames(self, image_gray: np.ndarray, num: int | None = None) -> np.ndarray:
+        num = int(self.config.num_prior_frames if num is None else num)
+        with self._lock:  # the model's and the projection's buffers are shared
+            start = time.perf_counter()
+            raw = self.model(image_gray)
+            network = time.perf_counter()
+            if len(self.index) == 0:
+                frames = np.zeros(0, np.int32)
+            else:
+                frames = self.index.search(self._project(raw), num)
+            end = time.perf_counter()
+            self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
+        return frames

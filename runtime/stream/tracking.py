@@ -1,0 +1,524 @@
+"""A camera stream (issue 19): track while it is safe, relocalize with the hierarchy when it is
+not, and say which.
+
+:class:`Tracker` wraps a :class:`~hierloc.localize.localizer.Localizer` and keeps the stream's state
+between frames. Per frame:
+
+1. **Prior.** With a confirmed pose to track from, the prior frames are the keyframes that
+   observe the most of the last pose's inlier points (the map's covisibility,
+   ``stream.covisible_frames``) plus the keyframes nearest to the predicted pose in position and
+   viewing direction (``stream.nearest_frames``); the network does not run (``prior_used:
+   tracking``). The profile's prior (retrieval: the paper's hierarchy) runs instead (a) when there
+   is no confirmed pose, after a failure or a frame with fewer than ``stream.min_inliers``
+   inliers, (b) every ``stream.retrieval_every`` frames (or ``retrieval_every_s`` seconds) as a
+   background check, and (c) on the frame after a check whose prior frames share none with the
+   tracked ones (the check disagrees).
+2. **Motion model and guided matching.** A constant-velocity prediction from the last two
+   consistent poses (:class:`MotionModel`) gives the frame's pose; the tracked places' points are
+   projected with it and each keypoint is matched only within ``stream.search_radius_px``
+   (:mod:`hierloc.stream.guided`), and once more with the pose found when that had fewer than
+   ``stream.refine_below_inliers`` inliers. Fewer than ``stream.min_inliers`` inliers: the full place search on
+   the same places; no pose at all, or one off the motion model: the hierarchy on the same frame
+   (its time is the frame's).
+3. **Consistency.** A pose is ``consistent`` when it agrees with the motion model
+   (:func:`agrees`): reached from the last consistent pose at no more than ``stream.max_speed``,
+   within ``max_deviation_m + max_acceleration * dt^2 / 2`` of the constant-velocity prediction
+   once a velocity is known, and within ``max_angular_speed * dt`` of the predicted rotation. A
+   pose that does not starts (or extends) a chain of relocalized poses; ``stream.confirm``
+   successive poses of a chain that agree with each other confirm it (the chain becomes the
+   motion model). Unconfirmed poses are published with ``consistent: false`` and nothing is
+   tracked from them. ``stream.max_inconsistent`` frames in a row without a consistent pose drop
+   the motion model (a kidnapped camera): only a confirmed chain starts tracking again.
+
+Every result carries ``prior_used`` (``tracking``, or the profile's prior), ``tracking_state``
+(after the frame: ``tracking`` with a consistent pose, ``relocalizing`` while a motion model or a
+chain is held, ``lost`` with neither), ``consistent`` and ``predicted_from`` (``odometry`` where
+an odometry input (:mod:`hierloc.serve.odometry`) covers the frame's stamp: the last consistent pose
+moved by the measured motion, held to the same tolerances; else ``motion``; ``none`` without a
+motion model). Stamps are capture times in seconds (:func:`stream_stamp` for recordings).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..localize.clustering import Place
+from .guided import GuidedMatcher
+from ..log import get_logger
+from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
+    ChainEvidence,
+    MotionModel,
+    StampedPose,
+    agrees,
+    chain_confirms,
+    predict,
+)
+from ..localize.places import PlaceSearch
+
+log = get_logger("tracking")
+
+TRACKING_STATES = ("tracking", "relocalizing", "lost")
+PREDICTED_FROM = ("motion", "odometry", "none")
+
+_STAMP = re.compile(r"^\d+\.\d+$")
+
+
+def stream_stamp(name: str, index: int, interval_s: float) -> float:
+    """A recorded frame's capture time: its name's stem when that is a decimal number of seconds
+    (TUM's ``1305031229.564425.jpg``), else ``index * interval_s`` (KITTI's ``000001.png`` is a
+    frame number, not a time)."""
+    stem = str(name).rsplit("/", 1)[-1]
+    stem = stem.rsplit(".", 1)[0] if "." in stem else stem
+    if _STAMP.match(stem):
+        return float(stem)
+    return float(index) * float(interval_s)
+
+
+def covisible_frames(map, point_ids: np.ndarray, num: int) -> np.ndarray:
+    """The ``num`` keyframes that observe the most of ``point_ids`` (most first; ties by index)."""
+    point_ids = np.asarray(point_ids, dtype=np.int64)
+    if num <= 0 or len(point_ids) == 0:
+        return np.zeros(0, np.int32)
+    indptr = np.asarray(map.arrays["point_obs_indptr"])
+    observers = np.asarray(map.arrays["point_obs_keyframe"])
+    starts, ends = indptr[point_ids], indptr[point_ids + 1]
+    lengths = ends - starts
+    # the observations of every point, gathered without a Python loop
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    keyframes = observers[np.arange(int(lengths.sum())) + offsets]
+    counts = np.bincount(keyframes, minlength=map.num_keyframes)
+    seen = np.flatnonzero(counts)
+    order = seen[np.lexsort((seen, -counts[seen]))]
+    return order[:num].astype(np.int32)
+
+
+#: how a keyframe's viewing direction weighs against its position in :func:`nearest_keyframes`:
+#: a radian of optical-axis angle counts as this many metres (a camera turning in place, TUM's
+#: rpy, is ranked by direction; one driving along a road, KITTI, by position)
+METRES_PER_RADIAN = 1.0
+
+
+def nearest_keyframes(map, world_from_camera: np.ndarray, num: int, metres_per_radian: float = METRES_PER_RADIAN) -> np.ndarray:
+    """The ``num`` keyframes nearest to a pose: camera centre distance plus the optical axes'
+    angle (``metres_per_radian``), nearest first."""
+    poses = np.asarray(map.keyframe_world_from_camera)
+    if len(poses) == 0 or num <= 0:
+        return np.zeros(0, np.int32)
+    distance = np.linalg.norm(poses[:, :3, 3] - world_from_camera[:3, 3], axis=1)
+    angle = np.arccos(np.clip(poses[:, :3, 2] @ world_from_camera[:3, 2], -1.0, 1.0))
+    score = distance + metres_per_radian * angle
+    count = min(int(num), len(score))
+    best = np.argpartition(score, count - 1)[:count]
+    return best[np.argsort(score[best], kind="stable")].astype(np.int32)
+
+
+def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covisible: int, num_nearest: int) -> np.ndarray:
+    """Prior frames of a tracked frame: the covisible keyframes of the last pose's inliers, then
+    the keyframes nearest to the predicted pose that are not among them (int32, best first)."""
+    covisible = covisible_frames(map, point_ids, num_covisible)
+    if num_nearest <= 0 or predicted_world_from_camera is None:
+        return covisible
+    nearest = nearest_keyframes(map, predicted_world_from_camera, num_nearest + len(covisible))
+    extra = nearest[~np.isin(nearest, covisible)][:num_nearest]
+    return np.concatenate([covisible, extra]).astype(np.int32)
+
+
+@dataclass
+class CheckVerdict:
+    """A background retrieval check, judged: the frame it ran on (the tracker's frame count and
+    stream generation), its retrieved frames, whether they share any with that frame's tracked
+    prior frames, and the network's time (ms, off the frame's critical path)."""
+
+    frame: int
+    generation: int
+    retrieved: np.ndarray
+    agrees: bool
+    network_ms: float
+
+
+class BackgroundCheck:
+    """The periodic retrieval check of a tracked frame (step 1 (b)) in a worker thread: the network
+    runs beside the frame (ONNX Runtime releases the GIL) and its verdict is taken when ready, by a
+    later frame, never blocking one. One job at a time, on its own copy of the frame: the prior
+    source keeps buffers, so the tracker waits for a pending job before it runs the network itself."""
+
+    def __init__(self, source, num: int):
+        self.source = source
+        self.num = int(num)
+        self._worker = ThreadPoolExecutor(1, "hierloc-check")
+        self._job: tuple[Future, int, int, np.ndarray] | None = None
+        self._gray: np.ndarray | None = None
+
+    @property
+    def pending(self) -> bool:
+        return self._job is not None
+
+    def start(self, gray: np.ndarray, frame: int, generation: int, tracked_frames: np.ndarray) -> bool:
+        """Start a check of ``gray`` (copied) unless one is pending; whether it started."""
+        if self._job is not None:
+            return False
+        if self._gray is None or self._gray.shape != gray.shape:
+            self._gray = np.empty_like(gray)
+        np.copyto(self._gray, gray)
+        own = self._gray
+
+        def run():
+            started = time.perf_counter()
+            frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
+            return frames, (time.perf_counter() - started) * 1e3
+
+        self._job = (self._worker.submit(run), frame, generation, np.asarray(tracked_frames, np.int32).copy())
+        return True
+
+    def take(self, wait: bool = False) -> CheckVerdict | None:
+        """The pending check's verdict once it is done (``wait``: block until it is), else None.
+        A check that failed (the source raised) is logged and dropped."""
+        if self._job is None or not (wait or self._job[0].done()):
+            return None
+        future, frame, generation, tracked = self._job
+        self._job = None
+        try:
+            retrieved, network_ms = future.result()
+        except Exception as error:  # a failed check must not stop the stream: the next one runs later
+            log.warning("background retrieval check of frame %d failed: %s", frame, error)
+            return None
+        return CheckVerdict(frame, generation, retrieved, bool(np.isin(retrieved, tracked).any()), network_ms)
+
+    def close(self) -> None:
+        self._worker.shutdown(wait=True)
+
+
+class Tracker:
+    """``Tracker(localizer).localize(image, camera, stamp=...)``: one camera's frames in order.
+
+    Everything else (``profile``, ``map``, ``governor``, ``profiler``, ``close``, ...) is the
+    localizer's. ``reset()`` forgets the stream (a new sequence, a reloaded map)."""
+
+    tracks = True
+
+    def __init__(self, localizer, config=None, odometry=None):
+        """``odometry``: an :class:`~hierloc.serve.odometry.OdometryTrack` (``relative(t0, t1)``), the
+        prediction where it covers the frame's stamp."""
+        self.localizer = localizer
+        self.config = config or localizer.profile.stream
+        self.odometry = odometry
+        profile = localizer.profile
+        max_points = max(int(localizer.map.num_points), 1)
+        self.guided = GuidedMatcher(
+            localizer.map,
+            profile.matching,
+            self.config.search_radius_px,
+            profile.features.max_keypoints,
+            max_points,
+            self.config.ratio_neighbourhood,
+        )
+        search = localizer.search
+        self.guided_search = PlaceSearch(self.guided, search.pose, search.correspondences, "pooled", localizer.profiler)
+        self.guided.warm_up()
+        self.frames = 0
+        self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
+        self.generation = 0  # counts resets: a check started before one judges nothing after it
+        self.last_check: CheckVerdict | None = None
+        source = getattr(localizer, "prior_source", None)
+        background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
+        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames) if background else None
+        governor = getattr(localizer, "governor", None)
+        if governor is not None:  # the prior overlap would hand a relocalization a stale prior
+            governor.allow_overlap = False
+        self.reset()
+
+    def __getattr__(self, name):
+        # only for what Tracker does not define itself (localizer is set first in __init__)
+        if name == "localizer":
+            raise AttributeError(name)
+        return getattr(self.localizer, name)
+
+    def close(self) -> None:
+        """Stop the background check's worker and the localizer's."""
+        if self.check is not None:
+            self.check.close()
+        self.localizer.close()
+
+    def reset(self) -> None:
+        self.generation = getattr(self, "generation", 0) + 1
+        self.motion = MotionModel()
+        self.chain: list[StampedPose] = []  # relocalized poses not confirmed yet, oldest first
+        self.chain_evidence: list[ChainEvidence] = []  # per chain pose: what confirms it (chain_confirms)
+        self.inlier_ids: np.ndarray | None = None  # of the last consistent pose
+        self.without_consistent = 0  # frames since the last consistent pose
+        self.since_retrieval = 0  # frames since the network last ran
+        self.retrieval_stamp: float | None = None
+        self.retrieval_next = True  # (a) and (c): the next frame runs the hierarchy
+        self.last_stamp: float | None = None
+        self.pose_hint: tuple[np.ndarray, float | None] | None = None
+
+    def set_initial_pose(self, world_from_camera, stamp: float | None = None) -> None:
+        """A pose hint (issue 29: a robot's initial pose, as navigation stacks set one): the stream
+        starts over and its next frame is tracked from this pose, without retrieval (the keyframes
+        nearest to it are its prior, their points its guided window). ``stamp``: when the camera was
+        there (None: one ``stream.frame_interval_s`` before the next frame). The hint is a motion
+        model of one pose, not a published pose: a frame off it by more than the stream's speed
+        limits relocalizes as after any failure."""
+        T = np.asarray(world_from_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError("an initial pose is a finite 4x4 world_from_camera")
+        self.reset()
+        self.pose_hint = (T, None if stamp is None else float(stamp))
+
+    def _apply_pose_hint(self, stamp: float) -> None:
+        taken = getattr(self.odometry, "take_pose_hint", None)  # a hint on the odometry input
+        hint = taken() if taken is not None else None
+        if hint is not None:
+            self.reset()
+            self.pose_hint = hint
+        if self.pose_hint is None:
+            return
+        T, hint_stamp = self.pose_hint
+        self.pose_hint = None
+        if hint_stamp is None or hint_stamp >= stamp:
+            hint_stamp = stamp - float(self.config.frame_interval_s)
+        self.motion.clear()
+        self.motion.add(StampedPose(hint_stamp, T))
+        near = nearest_keyframes(self.localizer.map, T, max(int(self.config.covisible_frames), 1))
+        self.inlier_ids = np.unique(np.concatenate([self.localizer.map.keyframe_points(int(k)) for k in near])) if len(near) else None
+        self.retrieval_next = False
+        self.since_retrieval = 0
+        self.retrieval_stamp = stamp
+        log.info("tracking from an initial pose (%d keyframes near it)", len(near))
+
+    @property
+    def tracking_share(self) -> float:
+        return self.tracked_frames / self.frames if self.frames else 0.0
+
+    # --- one frame ------------------------------------------------------------------------------
+    def localize(self, image, camera, prior_frames=None, deadline=None, setting=None, stamp: float | None = None):
+        """The frame's :class:`~hierloc.localize.localizer.Result` with the stream's fields set.
+        ``stamp``: capture time (s); None: the last one + ``stream.frame_interval_s``.
+        ``prior_frames``: for a relocalization with a caller's prior (the oracle)."""
+        config = self.config
+        if stamp is None:
+            stamp = 0.0 if self.last_stamp is None else self.last_stamp + config.frame_interval_s
+        stamp = float(stamp)
+        if self.last_stamp is not None and stamp < self.last_stamp:
+            log.info("stamps went back (%.3f -> %.3f s): a new stream", self.last_stamp, stamp)
+            self.reset()
+        self._apply_pose_hint(stamp)
+        self.last_stamp = stamp
+        predicted, predicted_from = self._predict(stamp)
+        check_due = self._check_due(stamp)
+        trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
+        tracked_frames = None
+        if trackable:
+            tracked_frames = tracking_prior_frames(
+                self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames
+            )
+        self._take_check(wait=False)  # a check that finished since the last frame
+        background = check_due and self.check is not None and prior_frames is None
+        if trackable and not self.retrieval_next and (background or not check_due):
+            result = self._track(
+                image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, background
+            )
+        else:
+            self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
+            result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
+            if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
+                self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
+        self.frames += 1
+        result.predicted_from = predicted_from
+        self._judge(result, stamp, predicted if predicted_from == "odometry" else None)
+        return result
+
+    def _odometry_prediction(self, last: StampedPose, stamp: float):
+        if self.odometry is None:
+            return None
+        motion = self.odometry.relative(last.stamp, stamp)
+        return None if motion is None else last.world_from_camera @ motion
+
+    def _predict(self, stamp: float):
+        """(predicted world_from_camera or None, what predicted it)."""
+        if not self.motion:
+            return None, "none"
+        measured = self._odometry_prediction(self.motion.history[-1], stamp)
+        if measured is not None:
+            return measured, "odometry"
+        return self.motion.predict(stamp), "motion"
+
+    def _check_due(self, stamp: float) -> bool:
+        config = self.config
+        if config.retrieval_every and self.since_retrieval + 1 >= config.retrieval_every:
+            return True
+        return bool(
+            config.retrieval_every_s and self.retrieval_stamp is not None and stamp - self.retrieval_stamp >= config.retrieval_every_s
+        )
+
+    def _track(self, image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, check=False):
+        """A tracked frame: guided matching in the tracked places; with no pose, or one off the motion
+        model (a jump?), the hierarchy on this very frame, with the features already extracted (its
+        time is the frame's: one profiler frame from the features to the pose). ``check``: the
+        periodic retrieval check starts in the background on this frame."""
+        localizer, config = self.localizer, self.config
+        front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True)
+        if check and self.check.start(front.gray, self.frames, self.generation, tracked_frames):
+            # -1: this frame's judgement counts it as the first frame since the network ran
+            self.since_retrieval, self.retrieval_stamp = -1, stamp
+        tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
+        measured = predicted if predicted_from == "odometry" else None
+        if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
+            self.tracked_frames += 1
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            return result
+        # The worst frame, bounded: guided passes and one full search of the tracked places have run;
+        # the hierarchy (the network and another place search) only when the budget predicts it fits.
+        points = max((p.num_points for p in front.places), default=0)
+        if not front.budget.relocalization_fits(points, len(front.features), reextract=getattr(front, "reduced", False)):
+            self.retrieval_next = True  # the next frame relocalizes
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            self.tracked_frames += tracked.estimate is not None
+            result.reason = result.reason and f"{result.reason} (no relocalization: it cannot fit in the budget)"
+            return result
+        self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
+        again = localizer.reprior(front, prior_frames)
+        outcome = localizer.search_places(again)
+        if outcome.estimate is None and tracked.estimate is not None:  # the tracked pose, judged (inconsistent) below
+            self.tracked_frames += 1
+            result = localizer.finish(front, tracked)
+            result.prior_used = "tracking"
+            self._retrieved(stamp)  # the network ran on this frame
+        else:
+            result = self._relocalize(again, stamp, outcome)
+        result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
+        return result
+
+    def _relocalize(self, front, stamp, outcome=None):
+        """The profile's prior (the hierarchy) on a frame's :class:`~hierloc.localize.localizer.Front`."""
+        localizer = self.localizer
+        result = localizer.finish(front, localizer.search_places(front) if outcome is None else outcome)
+        result.prior_used = localizer.profile.localizer.prior
+        self._retrieved(stamp)
+        return result
+
+    def _take_check(self, wait: bool) -> None:
+        """Judge a finished background check: its retrieved frames share none with the tracked prior
+        frames of the frame it ran on, so the next frame runs the hierarchy (step 1 (c)). A check
+        started before a reset (another stream) is dropped unjudged."""
+        verdict = None if self.check is None else self.check.take(wait)
+        if verdict is None or verdict.generation != self.generation:
+            return
+        self.last_check = verdict
+        if not verdict.agrees:
+            log.debug("background check of frame %d: retrieved frames share none with the tracked ones", verdict.frame)
+            self.retrieval_next = True
+
+    def _retrieved(self, stamp: float) -> None:
+        self.since_retrieval = 0
+        self.retrieval_stamp = stamp
+        self.retrieval_next = False
+
+    def _guide(self, predicted_world_from_camera, frames):
+        camera_from_world = np.linalg.inv(predicted_world_from_camera)
+        min_inliers = self.config.min_inliers
+        refine_below = self.config.refine_below_inliers
+
+        def guide(features, places, budget):
+            if not places:
+                return None
+            points = places[0].point_indices if len(places) == 1 else np.unique(np.concatenate([p.point_indices for p in places]))
+            place = Place(np.asarray(frames, np.int32), points)
+            self.guided.prepare(features, camera_from_world)
+            outcome = self.guided_search.run(features, [place], budget)
+            if outcome.estimate is not None and outcome.estimate.num_inliers < refine_below:
+                # Again with the pose just found (ORB-SLAM's "track local map"): the windows now sit
+                # where the points are, so the keypoints the prediction's error pushed out come back.
+                self.guided.prepare(features, outcome.estimate.camera_from_world)
+                again = self.guided_search.run(features, [place], budget)
+                if again.estimate is not None and again.estimate.num_inliers >= outcome.estimate.num_inliers:
+                    again.trials = outcome.trials + again.trials
+                    again.tried += outcome.tried
+                    outcome = again
+            if outcome.estimate is None or outcome.estimate.num_inliers < min_inliers:
+                return None  # too few: the full place search
+            outcome.path = "guided"
+            return outcome
+
+        return guide
+
+    def _judge(self, result, stamp: float, measured=None) -> None:
+        """Consistency, confirmation, and the state the next frame starts from."""
+        config = self.config
+        if result.prior_used == "tracking":
+            self.since_retrieval += 1
+        consistent = False
+        if result.success:
+            pose = StampedPose(stamp, np.asarray(result.world_from_camera, dtype=np.float64))
+            keep = self.motion and self.without_consistent < config.max_inconsistent
+            if keep:
+                consistent, why = self.motion.agrees(pose.world_from_camera, stamp, config, measured)
+                if not consistent:
+                    log.debug("frame at %.3f s: %s", stamp, why)
+            if consistent:
+                self.chain, self.chain_evidence = [], []
+                self.motion.add(pose)
+            else:
+                chained = self._odometry_prediction(self.chain[-1], stamp) if self.chain else None
+                evidence = ChainEvidence.of(result)
+                if self.chain and agrees(pose.world_from_camera, stamp, self.chain[-2:], config, chained)[0]:
+                    self.chain.append(pose)
+                    self.chain_evidence.append(evidence)
+                else:
+                    self.chain, self.chain_evidence = [pose], [evidence]
+                if len(self.chain) >= config.confirm and chain_confirms(self.chain_evidence[-config.confirm :], config):
+                    consistent = True
+                    self.motion.clear()
+                    for confirmed in self.chain[-2:]:
+                        self.motion.add(confirmed)
+                    self.chain, self.chain_evidence = [], []
+        if consistent:
+            self.without_consistent = 0
+            self.inlier_ids = None if result.inlier_point_ids is None else np.asarray(result.inlier_point_ids).copy()
+            if result.num_inliers < config.min_inliers:
+                self.retrieval_next = True  # (a) a low-inlier frame
+        else:
+            self.without_consistent += 1
+            self.retrieval_next = True  # (a) a failure, or a pose nothing may be tracked from
+            if self.without_consistent >= config.max_inconsistent and self.motion:
+                log.info("no consistent pose for %d frames: dropping the motion model (kidnapped?)", self.without_consistent)
+                self.motion.clear()
+                self.inlier_ids = None
+        result.consistent = bool(consistent) if result.success else False
+        if consistent:
+            result.tracking_state = "tracking"
+        elif self.motion or self.chain:
+            result.tracking_state = "relocalizing"
+        else:
+            result.tracking_state = "lost"
+
+
+#: a consistent pose farther than this from the truth is a wrong-but-consistent pose (issue 19)
+WRONG_POSE_M = 0.5
+
+
+def stream_summary(records, wrong_m: float = WRONG_POSE_M) -> dict:
+    """A stream's share of tracked frames (the network skipped), of frames where the network ran,
+    of consistent poses, the unconfirmed poses published, and (records with the truth) the
+    consistent poses more than ``wrong_m`` off, from its schema-1 records."""
+    records = list(records)
+    count = len(records)
+
+    def share(test) -> float | None:
+        return round(sum(1 for r in records if test(r)) / count, 4) if count else None
+
+    return {
+        "frames": count,
+        "tracking_share": share(lambda r: r.get("prior_used") == "tracking"),
+        "network_share": share(lambda r: float((r.get("timings_ms") or {}).get("network", 0.0)) > 0.0),
+        "consistent_share": share(lambda r: r.get("consistent") is True),
+        "unconfirmed_poses": sum(1 for r in records if r.get("success") and r.get("consistent") is False),
+        "wrong_consistent_poses": sum(1 for r in records if r.get("consistent") is True and (r.get("position_error_m") or 0.0) > wrong_m),
+    }

@@ -1,0 +1,252 @@
+"""hierloc map update (issue 29): a second session without poses, localized in the map and added."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from hierloc.geometry import Camera
+
+CAMERA = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"  # templering's
+
+
+@pytest.fixture(scope="module")
+def updated(dataset, templering_map, tmp_path_factory):
+    """templering's map (its 23 even views) updated with 6 of its queries (odd views, poses
+    withheld) and one frame of noise, which cannot be localized. Views around an object, not a
+    camera's stream (its ground truth rolls by up to 170 degrees between views): --no-stream."""
+    from hierloc.cli.main import main
+
+    root = dataset("templering")
+    folder = tmp_path_factory.mktemp("session2")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:8]
+    for name in names:
+        (folder / name).symlink_to(root / "images" / name)
+    noise = np.random.default_rng(0).integers(0, 255, (480, 640), dtype=np.uint8)
+    cv2.imwrite(str(folder / "zz_noise.png"), noise)
+    out = folder.parent / "updated"
+    args = ["-q", "map", "update", str(templering_map), "--images", str(folder), "--camera", CAMERA, "--out", str(out)]
+    from hierloc.features.sift import SiftExtractor
+
+    extracted: list[bytes] = []  # every local-feature extraction of the update: the image's bytes
+    original = SiftExtractor.__call__
+
+    def counted(self, image, *args, **kwargs):
+        extracted.append(hashlib.sha1(np.ascontiguousarray(image)).digest())
+        return original(self, image, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(SiftExtractor, "__call__", counted)
+        assert main([*args, "--prior", "all", "--no-stream", "--workers", "1", "--executor", "local"]) == 0
+    UPDATE_EXTRACTIONS[:] = extracted
+    return root, names, out
+
+
+UPDATE_EXTRACTIONS: list[bytes] = []
+
+
+def test_update_extracts_each_new_frame_once(updated):
+    """The localization pass's features are the new keyframes' (and a later round's): each frame's
+    image goes through the extractor once, the one that cannot be localized included (any other
+    call is the localizer's warm-up on an image of its own; --workers 1 runs the features tasks in
+    this process, where they are counted too)."""
+    from hierloc.images import read_image
+
+    root, names, out = updated
+    folder = next(out.parent.glob("session2*"))
+    frames = {hashlib.sha1(read_image(folder / name)).digest(): name for name in [*names, "zz_noise.png"]}
+    counts = {name: UPDATE_EXTRACTIONS.count(digest) for digest, name in frames.items()}
+    assert counts == {name: 1 for name in frames.values()}
+    stats = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]["stats"]
+    assert stats["features_extracted"] == len(frames) and stats["features_from_localization"] == len(names)
+
+
+def test_update_adds_the_session_near_its_true_poses(updated, templering_map):
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.map import Map
+
+    root, names, out = updated
+    before, after = Map.load(templering_map), Map.load(out)
+    truth = load_queries_gt(root / "queries_gt.txt")
+    added = after.keyframe_names[before.num_keyframes :]
+    assert len(added) == len(names) and set(added) <= set(names)
+    errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(added)]
+    assert np.median(errors) < 0.002 and max(errors) < 0.01  # templering: a ~0.1 m object, localized to ~2 mm
+    assert after.num_points > before.num_points
+    # the new keyframes observe existing points (tracks extended) and new ones
+    new_obs = after.keyframe_obs_point[after.keyframe_obs_indptr[before.num_keyframes] :]
+    assert (new_obs < before.num_points).sum() > 100 and (new_obs >= before.num_points).any()
+
+
+def test_update_keeps_old_arrays_and_records_the_session(updated, templering_map):
+    from hierloc.map import Map
+
+    _, names, out = updated
+    before, after = Map.load(templering_map), Map.load(out)
+    K, P, num_obs = before.num_keyframes, before.num_points, before.num_observations
+    for name in ("keyframe_camera", "keyframe_world_from_camera", "points_xyz", "points_descriptor"):
+        assert np.array_equal(np.asarray(before.arrays[name]), np.asarray(after.arrays[name])[: len(before.arrays[name])]), name
+    # no map images given: the old keyframes saw nothing new, their observation rows are the same
+    assert np.array_equal(after.keyframe_obs_indptr[: K + 1], before.keyframe_obs_indptr)
+    for name in ("keyframe_obs_point", "keyframe_obs_xy", "keyframe_obs_descriptor"):
+        assert np.array_equal(np.asarray(after.arrays[name])[:num_obs], np.asarray(before.arrays[name])), name
+    # every old point keeps its old observations (first, in the same order)
+    lengths = np.diff(before.point_obs_indptr)
+    firsts = after.point_obs_indptr[:P]
+    taken = np.repeat(firsts, lengths) + np.arange(num_obs) - np.repeat(before.point_obs_indptr[:P], lengths)
+    assert np.array_equal(after.point_obs_keyframe[taken], before.point_obs_keyframe)
+    session = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]
+    assert session["frames"] == len(names) + 1 and session["added"] == after.num_keyframes - K
+    assert session["not_localized"] == ["zz_noise.png"]  # listed, never guessed
+    assert "zz_noise.png" not in after.keyframe_names
+    decisions = dict(zip(session["frame"]["name"], session["frame"]["decision"]))
+    assert decisions["zz_noise.png"] == "not localized"
+
+
+def test_update_refuses_bad_input(run_hierloc, templering_map, tmp_path):
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", templering_map, "--camera", CAMERA)
+    assert status != 0 and "the map itself" in err
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o", "--camera", CAMERA)
+    assert status != 0 and "no images" in err
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o")
+    assert status != 0 and "--camera" in err
+
+
+@pytest.mark.slow
+def test_update_from_a_bag(dataset, templering_map, tmp_path, run_hierloc):
+    """The same six views as a ROS 1 bag (mono8 + camera_info, 0.1 s apart): named by their stamps;
+    with the map's images (--map-images), old keyframes are matched too and see new points."""
+    pytest.importorskip("rosbags")
+    from hierloc.formats.bagwriter import BagWriter
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.images import read_image
+    from hierloc.map import Map
+
+    root = dataset("templering")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:8]
+    camera = Camera.from_string(CAMERA)
+    K = camera.K.copy()
+    K[:2, 2] -= 0.5  # ROS pixels
+    writer = BagWriter(tmp_path / "walk.bag", "ros1")
+    for i, name in enumerate(names):
+        stamp = 100 * 10**9 + i * 10**8
+        writer.camera_info("/cam/camera_info", stamp, camera.width, camera.height, K)
+        writer.image("/cam/image_raw", stamp, read_image(root / "images" / name), "mono8")
+    writer.close()
+    args = ["map", "update", templering_map, "--bag", tmp_path / "walk.bag", "--image-topic", "/cam/image_raw", "--out", tmp_path / "new"]
+    status, _, err = run_hierloc(
+        *args, "--bag-every", "0", "--no-stream", "--prior", "all", "--workers", "1", "--map-images", root / "images"
+    )
+    assert status == 0, err
+    before, after = Map.load(templering_map), Map.load(tmp_path / "new")
+    added = after.keyframe_names[before.num_keyframes :]
+    assert added == [f"100.{100 * i:03d}.png" for i in range(len(names))]
+    truth = load_queries_gt(root / "queries_gt.txt")
+    errors = [pose_error(after.keyframe_world_from_camera[before.num_keyframes + i], truth[n])[0] for i, n in enumerate(names)]
+    assert np.median(errors) < 0.002
+    assert after.metadata["sessions"][-1]["source"].endswith("walk.bag:/cam/image_raw")
+    assert after.metadata["sessions"][-1]["stats"]["old_keyframes_with_images"] > 0
+    K, P = before.num_keyframes, before.num_points
+    assert np.array_equal(np.asarray(after.points_xyz)[:P], np.asarray(before.points_xyz))
+    assert np.array_equal(np.asarray(after.keyframe_world_from_camera)[:K], np.asarray(before.keyframe_world_from_camera))
+    old_rows = after.keyframe_obs_point[: after.keyframe_obs_indptr[K]]
+    assert len(old_rows) > before.num_observations and (old_rows >= P).any()  # old keyframes see new points
+
+
+def test_a_session_added_twice_is_refused_before_any_work(updated, run_hierloc, tmp_path):
+    _, names, out = updated
+    folder = next(out.parent.glob("session2*"))  # the fixture's session folder
+    status, _, err = run_hierloc("map", "update", out, "--images", folder, "--camera", CAMERA, "--out", tmp_path / "again")
+    assert status != 0 and "added twice" in err and "--prefix" in err and not (tmp_path / "again").exists()
+
+
+def _outcome(index, stamp, x, inliers=200, consistent=False):
+    from hierloc.build.update import FrameOutcome
+
+    pose = np.eye(4)
+    pose[0, 3] = x
+    name = f"{stamp:.3f}.png"
+    return FrameOutcome(index, name, None, stamp, success=True, consistent=consistent, inliers=inliers, world_from_camera=pose)
+
+
+def test_an_unconfirmed_pose_is_confirmed_only_by_the_motion_through_added_keyframes():
+    """A pose the stream left unconfirmed counts when it continues the motion of the session's
+    keyframes added before it (or after it, in reverse), near them in time; a jump does not."""
+    from hierloc.config import load_profile
+    from hierloc.build.update import confirm_by_keyframes
+
+    stream = load_profile("default").stream  # confirm 3 x 0.2 s reach; 0.15 m deviation
+    added = [_outcome(i, 0.1 * i, 0.1 * i, consistent=True) for i in range(4)]  # 1 m/s along x, 0.0-0.3 s
+    follows, jumps, late, weak = _outcome(4, 0.4, 0.41), _outcome(5, 0.5, 1.5), _outcome(6, 1.5, 1.5), _outcome(7, 0.4, 0.4, inliers=20)
+    before = _outcome(8, -0.1, -0.1)  # confirmed by the two after it, in reverse time
+    confirm_by_keyframes([follows, jumps, late, weak, before], added, stream, min_inliers=50)
+    assert follows.confident_pose and before.confident_pose
+    assert not jumps.confident_pose and not late.confident_pose and not weak.confident_pose
+
+
+def test_the_feature_cache_extracts_once_per_frame_and_setting():
+    from hierloc.build.update import FeatureCache
+
+    calls = []
+
+    class Counting:
+        kind = "sift"
+
+        def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+            calls.append((resize_max, max_keypoints))
+            return object()
+
+    cache = FeatureCache(Counting(), (640, 2000))
+    assert cache.kind == "sift"
+    cache(None, resize_max=640, max_keypoints=2000)  # a warm-up (no frame): passed through, not kept
+    cache.frame = "a.png"
+    first = cache(None, resize_max=640, max_keypoints=2000)
+    assert cache(None, resize_max=640, max_keypoints=2000) is first
+    small = cache(None, resize_max=480, max_keypoints=2000)  # another setting: its own extraction, not the build's
+    assert small is not first and cache.features == {"a.png": first}
+    assert cache.extracted == 2 and len(calls) == 3
+
+
+@pytest.mark.slow
+def test_update_grows_onto_new_ground_in_rounds(dataset):
+    """kitti07: a map of 8 frames (known poses) and the next 10 frames of the drive without poses: the
+    first ones overlap the map, the last ones only the frames added before them, so rounds are needed;
+    the added keyframes near their known poses, each frame extracted once, the old points unchanged."""
+    from hierloc.build.builder import build_map
+    from hierloc.config import load_profile
+    from hierloc.formats.dataset import dataset_queries
+    from hierloc.geometry import pose_error
+    from hierloc.build.update import update_map
+
+    map_images, images_dir, _, _ = dataset_queries(dataset("kitti07"))
+    ordered = sorted(map_images, key=lambda image: image[0])
+    first, second = ordered[:8], ordered[8:18]  # frames 0-14 and 16-34, every second frame (~1.6 m apart)
+    profile = load_profile("default").replace(
+        stream={"frame_interval_s": 0.2}, build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0}
+    )
+    base, _ = build_map(first, profile, workers=1, progress=False)
+    grown, outcomes, stats = update_map(base, [(n, p) for n, p, _, _ in second], second[0][2], profile, "drive", workers=1, progress=False)
+    truth = {name: T for name, _, _, T in second}
+    added = grown.keyframe_names[base.num_keyframes :]
+    assert len(added) >= 5 and stats["rounds"] >= 2
+    rounds = grown.metadata["sessions"][-1]["frame"]["round"]
+    assert max(rounds) >= 2  # some frame was added only once the map had grown toward it
+    errors = []
+    for k, name in enumerate(added):
+        position, rotation = pose_error(grown.keyframe_world_from_camera[base.num_keyframes + k], truth[name])
+        errors.append(position)
+        assert rotation < 1.0, (name, position, rotation)
+    # beside the map: as any query; further on, the drift of a map grown onto new ground (no loop
+    # closure, see hierloc.build.update; measured 0.01 -> 0.68 m over these frames), bounded here
+    assert max(errors[:2]) < 0.05 and max(errors) < 0.75, errors
+    assert stats["features_extracted"] == len(second)
+    # the features tasks that ran are the new keyframes' files from the localization's features: an
+    # earlier round's keyframe, old in the next round, is read from its file, not extracted again
+    assert stats["tasks_features"] - stats["tasks_features_reused"] == stats["features_from_localization"] == len(added)
+    assert np.array_equal(np.asarray(grown.points_xyz)[: base.num_points], np.asarray(base.points_xyz))

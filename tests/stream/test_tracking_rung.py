@@ -1,0 +1,142 @@
+"""The stream's tracking rung (issue 31): a tracked frame extracts with stream.max_keypoints /
+stream.resize_max; a tracked frame that fails relocalizes with the full setting's features."""
+
+import numpy as np
+import pytest
+
+from hierloc.config import ProfileError, load_profile
+from hierloc.features import make_extractor
+from hierloc.localize.localizer import Localizer
+from hierloc.stream.tracking import Tracker
+
+
+class RecordingExtractor:
+    """The profile's SIFT, recording what each call asked for (resize_max, max_keypoints)."""
+
+    def __init__(self, profile):
+        self.inner = make_extractor(profile.features, profile.retrieval)
+        self.asked = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+        self.asked.append((resize_max, max_keypoints))
+        return self.inner(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+
+
+@pytest.fixture(scope="module")
+def synthetic(build_synthetic_map):
+    return build_synthetic_map()
+
+
+def _localizer(map, **stream):
+    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, **stream})
+    extractor = RecordingExtractor(profile)
+    return Localizer(map, profile, extractor=extractor), extractor
+
+
+def test_the_default_profile_tracks_at_480_px_and_xfeat_at_its_graphs_size():
+    profile = load_profile("default")
+    assert (profile.stream.resize_max, profile.stream.max_keypoints) == (480, 0)
+    assert load_profile("xfeat").stream.resize_max == 0  # XFeat's fixed-size graphs
+    with pytest.raises(ProfileError, match="XFeat runs fixed-size graphs"):
+        load_profile("xfeat").replace(stream={"resize_max": 480})
+
+
+def test_the_tracked_frame_extracts_at_the_rung_and_a_relocalization_at_the_full_setting(synthetic):
+    map, queries = synthetic
+    image, camera, _ = queries[0]
+    localizer, extractor = _localizer(map, max_keypoints=300, resize_max=480)
+    full = (640, 2000)
+    front = localizer.front(image, camera, tracking=True)
+    assert extractor.asked == [(480, 300)] and front.reduced and len(front.features) <= 300
+    again = localizer.reprior(front)  # a failed tracked frame: the hierarchy needs the full features
+    assert extractor.asked[-1] == full and len(again.features) > 300
+    localizer.finish(again, localizer.search_places(again))
+    extractor.asked.clear()
+    localizer.front(image, camera)  # a frame that runs the hierarchy: the full setting
+    assert extractor.asked == [full]
+    # a rung above the frame's setting is that setting (capped); rung 0 is the profile's: either way a
+    # relocalization reuses the features
+    localizer, extractor = _localizer(map, max_keypoints=5000, resize_max=800)
+    assert localizer.tracking_knobs(localizer.knobs) == localizer.knobs
+    # rung 0: as the profile, and a relocalization reuses the features
+    localizer, extractor = _localizer(map, max_keypoints=0, resize_max=0)
+    front = localizer.front(image, camera, tracking=True)
+    localizer.reprior(front)
+    assert extractor.asked == [full] and not front.reduced
+
+
+def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_features(synthetic):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    localizer, extractor = _localizer(map, max_keypoints=500, resize_max=0, confirm=1)
+    tracker = Tracker(localizer)
+    tracker.set_initial_pose(truth, stamp=0.0)
+    tracked = tracker.localize(image, camera, stamp=0.1)
+    assert tracked.success and tracked.prior_used == "tracking", tracked.reason
+    assert extractor.asked == [(640, 500)] and tracked.num_keypoints <= 500
+    assert tracked.setting["max_keypoints"] == 500  # the record says what the features ran with
+    # an initial pose far from the truth: the guided pass fails, the same frame relocalizes
+    extractor.asked.clear()
+    wrong = truth.copy()
+    wrong[:3, 3] += 50.0
+    tracker.set_initial_pose(wrong, stamp=1.0)
+    result = tracker.localize(image, camera, stamp=1.1)
+    assert extractor.asked == [(640, 500), (640, 2000)]  # the rung's pass, then the full extraction
+    assert result.prior_used != "tracking" and result.num_keypoints > 500 and result.setting["max_keypoints"] == 2000
+
+
+def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_files_still_load(synthetic, tmp_path):
+    import dataclasses
+
+    from helpers import device
+
+    from hierloc.tools.calibrate import tracking_rungs, write_device_file
+    from hierloc.config import load_device
+
+    map, queries = synthetic
+    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, "resize_max": 0})
+    names = [f"{i:06d}.png" for i in range(len(queries))]
+    images = {n: q[0] for n, q in zip(names, queries)}
+    gt = {n: q[2] for n, q in zip(names, queries)}
+    stream = [(n, q[1]) for n, q in zip(names, queries)]
+    rungs = tracking_rungs(map, profile, stream, images, gt, 0.05, rungs=((0, 0, 0.0), (300, 480, 16.0)))
+    assert [(r.max_keypoints, r.resize_max, r.search_radius_px) for r in rungs] == [(0, 0, 24.0), (300, 480, 16.0)]
+    for r in rungs:
+        assert r.features_ms >= 0 and 0 <= r.recall <= 1 and 0 <= r.tracked_share <= 1 and r.total_ms > 0
+    assert rungs[0].recall > 0  # the synthetic room localizes at the profile's setting
+    table = dataclasses.replace(device(), tracking_rungs=rungs)
+    path = tmp_path / "board.yaml"
+    write_device_file(path, table)  # checks the load-back itself
+    assert load_device(path).tracking_rungs == rungs
+    # a device file written before the tracking rungs (the shipped x86-2core has none) still loads
+    assert load_device("x86-2core").tracking_rungs == []
+    path.write_text(path.read_text().replace("tracked_share: ", "tracked_share: 7", 1))
+    with pytest.raises(ProfileError, match=r"tracking_rungs\[0\]\.recall and tracked_share"):
+        load_device(path)
+
+
+def test_the_governor_predicts_tracked_frames_at_the_rung_and_counts_the_reextraction():
+    from helpers import Clock, device
+
+    from hierloc.localize.governor import Governor
+
+    stream = {"resize_max": 0}  # the full setting (the default tracks at 480 px)
+    base = load_profile("default").replace(governor={"enabled": True, "frame_budget_ms": 1000.0, "deadline": True}, stream=stream)
+    full = Governor(base, device=device(), clock=Clock())
+    rung = Governor(base.replace(stream={"resize_max": 480, "max_keypoints": 500}), device=device(), clock=Clock())
+    full.begin_frame(tracking=True)
+    rung.begin_frame(tracking=True)
+    # tracked features (the model: 5 + 100 ms/Mpx): the 640 px rung at 480 px (the 480 px rung's
+    # pixels), the 480 and 320 px rungs as they are; then their prior-overlap twins, the same
+    np.testing.assert_allclose(rung._stage_model[:, 0], [5 + 100 * 0.1728, 5 + 100 * 0.1728, 5 + 100 * 0.0768] * 2)
+    assert (rung.predicted_ms() < full.predicted_ms()).all()
+    rung.begin_frame(tracking=False)  # a frame that runs the hierarchy: the rungs as calibrated
+    np.testing.assert_allclose(rung._stage_model, full._paths[False][0])
+    # the relocalization after a rung's tracked pass extracts again: it fits a budget the
+    # network alone fits only when the features fit too
+    tight = Governor(base.replace(governor={"frame_budget_ms": 20.0}), device=device(), clock=Clock())
+    tight.begin_frame(tracking=True)
+    assert tight.relocalization_fits(500, 100, 3.0) and not tight.relocalization_fits(500, 100, 3.0, reextract=True)
