@@ -309,9 +309,9 @@ def train_map_retrieval(
     with its own graph and recomputed descriptors to ``out`` (atomically; ``map_path`` untouched)."""
     from hierloc.config import RetrievalConfig
     from hierloc.formats.inputs import inside_folder
+    from hierloc.localize.retrieval import GlobalDescriptorModel, resolve_model_path, with_global_descriptor_arrays
     from hierloc.map import Map
     from hierloc.map.store import check_can_save
-    from hierloc.localize.retrieval import GlobalDescriptorModel, resolve_model_path, with_global_descriptor_arrays
 
     config = config or TrainConfig()
     retrieval_config = retrieval_config or RetrievalConfig()  # the keyframe descriptors' PCA and whitening

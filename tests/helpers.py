@@ -195,9 +195,9 @@ class Clock:
 def drop_folder_service(localizer, camera, watch, out=None, latest=None, done=None, delete=False, poll_s=0.001, **kwargs):
     """A :class:`hierloc.serve.service.Service` on a drop folder with a JSON-lines log and/or a latest
     file: the sources and outputs ``hierloc serve --watch DIR --out F --latest L`` builds."""
-    from hierloc.stream.outputs import JsonlOutput, LatestOutput
     from hierloc.serve.service import Service
     from hierloc.serve.sources import FolderSource
+    from hierloc.stream.outputs import JsonlOutput, LatestOutput
 
     profile = getattr(localizer, "profile", None)
     limit = {"max_pixels": profile.features.max_image_pixels} if profile is not None else {}

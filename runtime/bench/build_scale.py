@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from ..atomic import write_json_atomic
-from ..machine import machine_description
 from ..log import get_logger
+from ..machine import machine_description
 
 logger = get_logger("bench")
 PARALLEL_STAGES = ("features", "match", "wide_pairs", "triangulate")  # task stages, any number of workers
@@ -123,7 +123,17 @@ def run_build(folder: Path, executor: str, workers: int, profile: str, retrieval
     """``hierloc map build`` of the tiled dataset in a fresh process with a fresh --work."""
     with tempfile.TemporaryDirectory(prefix="hierloc-scale-run-") as scratch:
         out = Path(scratch) / "map"
-        command = [sys.executable, "-m", "hierloc.cli.main", "map", "build", "--colmap", str(folder / "map"), "--images", str(folder / "images")]
+        command = [
+            sys.executable,
+            "-m",
+            "hierloc.cli.main",
+            "map",
+            "build",
+            "--colmap",
+            str(folder / "map"),
+            "--images",
+            str(folder / "images"),
+        ]
         command += ["--out", str(out), "--work", str(Path(scratch) / "work"), "--executor", executor, "--workers", str(workers)]
         command += ["--profile", profile, "-q"] + ([] if retrieval else ["--no-retrieval"])
         before = load1()

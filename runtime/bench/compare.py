@@ -280,10 +280,10 @@ def compare_report(
 ) -> dict:
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
-    from ..machine import machine_description
     from ..formats.dataset import load_dataset
     from ..images import read_image
     from ..localize.priors import make_prior_source, oracle_prior_frames
+    from ..machine import machine_description
 
     root = dataset_dir(dataset)
     map_images, queries, gt = load_dataset(root)

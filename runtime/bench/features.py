@@ -91,8 +91,8 @@ def features_report(dataset, maps_dir=None, repeats: int = 1) -> dict:
     from ..geometry import pose_error
     from ..images import read_image
     from ..localize.localizer import Localizer
-    from ..metrics import accuracy
     from ..localize.priors import oracle_prior_frames
+    from ..metrics import accuracy
 
     root = Path(dataset)
     maps_dir = Path(maps_dir) if maps_dir else None

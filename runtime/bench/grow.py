@@ -63,11 +63,11 @@ def grow_report(
     keyframe_rule: bool = False,
 ) -> dict:
     from ..build.builder import build_map
+    from ..build.update import update_map
     from ..config import load_profile
-    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..geometry import pose_error
-    from ..build.update import update_map
+    from ..machine import machine_description
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     first, second = split_sessions(map_images, split)
@@ -165,12 +165,12 @@ def merge_report(dataset, split: str = "alternate", profile_name: str = "default
     """Session 2 as a map from its images alone (``map build --sfm``: pycolmap, arbitrary units) merged
     into session 1's (known poses) by :func:`hierloc.build.merge.merge_maps`, against the map of every frame."""
     from ..build.builder import build_map
-    from ..config import load_profile
-    from ..machine import machine_description
-    from ..formats.dataset import dataset_queries
-    from ..geometry import pose_error
     from ..build.merge import merge_maps
     from ..build.sfm import SfmOptions, build_sfm_maps
+    from ..config import load_profile
+    from ..formats.dataset import dataset_queries
+    from ..geometry import pose_error
+    from ..machine import machine_description
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     first, second = split_sessions(map_images, split)

@@ -193,12 +193,12 @@ def latency_report(
     """The report (module doc)."""
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
-    from ..machine import machine_description
     from ..images import read_image
     from ..localize.localizer import Localizer
     from ..localize.records import frame_record, with_truth
-    from ..threads import configure_threads
+    from ..machine import machine_description
     from ..stream.tracking import Tracker, stream_stamp
+    from ..threads import configure_threads
     from .baselines import dataset_map, dataset_queries
 
     root = Path(dataset)

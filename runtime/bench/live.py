@@ -85,10 +85,10 @@ def _wait_for(condition, timeout_s: float) -> bool:
 
 def _services(localizer, camera, paths, work: Path):
     """The three cases' services (one localizer), the foxglove outputs, and the viewer process."""
-    from ..stream.outputs import JsonlOutput, open_output
     from ..serve.service import Service
     from ..serve.sources import ImageSequenceSource
     from ..serve.systemd import Notifier
+    from ..stream.outputs import JsonlOutput, open_output
 
     services, lives = {}, {}
     for case in CASES:
@@ -109,13 +109,13 @@ CASES = ("A_no_output", "B_no_viewer", "C_viewer")
 
 def cmd_live(args) -> int:
     from ..config import load_profile
-    from ..machine import machine_description
     from ..formats.queries import load_dataset_queries
     from ..images import read_image
-    from ..stream.live import foxglove_problem
+    from ..machine import machine_description
     from ..map import Map
     from ..serve.service import warm_localizer
     from ..serve.sources import Frame
+    from ..stream.live import foxglove_problem
 
     problem = foxglove_problem()
     if problem:

@@ -96,14 +96,14 @@ def _emit(report: dict, out: str | None) -> int:
 def cmd_localize(args) -> int:
     from ..build.builder import build_map_from_colmap
     from ..config import load_profile
-    from ..machine import machine_description
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_error
     from ..images import read_image
     from ..localize.localizer import Localizer
+    from ..localize.priors import oracle_prior_frames
+    from ..machine import machine_description
     from ..map import Map
     from ..metrics import timing_summary
-    from ..localize.priors import oracle_prior_frames
 
     root = Path(args.dataset)
     profile = load_profile(args.profile).replace(localizer={"prior": args.prior})

@@ -31,8 +31,8 @@ PADDING_POINTS = 100  # new points per synthetic keyframe (kitti07's map: ~108 p
 
 def padded_map(base, num_keyframes: int, seed: int = 0):
     """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
-    from ..map import Map
     from ..localize.retrieval import project
+    from ..map import Map
 
     extra = num_keyframes - base.num_keyframes
     if extra <= 0:
@@ -127,9 +127,9 @@ def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: 
 def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40) -> dict:
     from ..build.builder import build_map
     from ..config import load_profile
-    from ..machine import machine_description
     from ..formats.dataset import dataset_queries
     from ..formats.queries import write_queries_gt, write_query_list
+    from ..machine import machine_description
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
     queries = queries[:num_queries]

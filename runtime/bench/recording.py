@@ -65,11 +65,11 @@ def _recall(report: dict) -> dict:
 
 
 def cmd_recording(args) -> int:
-    from ..machine import machine_description
     from ..formats.bagwriter import write_drive
     from ..formats.colmap import read_model
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_matrix, qvec_to_rotmat
+    from ..machine import machine_description
 
     dataset = Path(args.dataset)
     model = read_model(dataset / "map")
@@ -130,8 +130,8 @@ def cmd_recording(args) -> int:
 
 def _maps(args, dataset: Path, map_bag: Path, image_topic: str, work: Path) -> dict:
     from ..build.builder import build_map_from_colmap
-    from ..config import load_profile
     from ..build.recording import build_map_from_bag
+    from ..config import load_profile
 
     profile = load_profile(args.profile)
     started = time.perf_counter()

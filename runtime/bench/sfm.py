@@ -104,10 +104,10 @@ def _recall(map_path: Path, dataset: Path, out: Path, thresholds) -> dict:
 
 def benchmark_dataset(dataset: Path, out: Path, profile_name: str = "default", max_images: int | None = None) -> dict:
     from ..build.builder import build_map_from_colmap
+    from ..build.sfm import SfmOptions, build_sfm_maps
     from ..config import load_profile
     from ..eval.evaluate import default_thresholds
     from ..machine import machine_description
-    from ..build.sfm import SfmOptions, build_sfm_maps
 
     dataset = Path(dataset)
     out = Path(out) / dataset.name

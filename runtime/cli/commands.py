@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import sys
 
 
 def cmd_map_info(args) -> int:
@@ -63,8 +61,8 @@ def cmd_map_view(args) -> int:
 
 
 def cmd_map_index(args) -> int:
-    from ..map import Map
     from ..localize.match_index import build_match_words
+    from ..map import Map
 
     if args.words < 1:
         raise ValueError(f"--words must be >= 1, got {args.words}")
@@ -77,8 +75,8 @@ def cmd_map_index(args) -> int:
 
 def cmd_map_refit_retrieval(args) -> int:
     from ..config import load_profile
-    from ..map import Map
     from ..localize.retrieval import refit_global_pca
+    from ..map import Map
 
     profile = load_profile(args.profile)
     config = profile.retrieval
@@ -181,10 +179,10 @@ def cmd_map_import_colmap(args) -> int:
 
 def cmd_map_import_kapture(args) -> int:
     from ..build.builder import build_map
-    from ..config import load_profile
     from ..build.executors import executor_options
-    from ..formats.kapture import read_kapture, resolve_kapture_dir
+    from ..config import load_profile
     from ..formats.inputs import check_map_verb_outputs
+    from ..formats.kapture import read_kapture, resolve_kapture_dir
     from ..map import check_can_save
     from ..map.model import check_not_degenerate
 

@@ -4,23 +4,22 @@ stage module. Logs go to stderr (``--log-level``, ``-v``, ``-q``); what a verb p
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
 
 from ..log import add_log_arguments, run_command
 from .commands import (
-    cmd_map_info,
-    cmd_map_verify,
-    cmd_map_upgrade,
-    cmd_map_view,
-    cmd_map_index,
-    cmd_map_refit_retrieval,
+    cmd_demo,
     cmd_map_build,
     cmd_map_import_colmap,
     cmd_map_import_kapture,
-    cmd_demo,
+    cmd_map_index,
+    cmd_map_info,
+    cmd_map_refit_retrieval,
+    cmd_map_upgrade,
+    cmd_map_verify,
+    cmd_map_view,
     cmd_replay,
     cmd_serve,
 )
@@ -174,7 +173,9 @@ def _add_map_upkeep_verbs(map_verbs) -> None:
     p.add_argument("map")
     p.set_defaults(func=cmd_map_upgrade)
 
-    p = map_verbs.add_parser("index", help="add (or replace) the matching vocabulary of a map (hierloc.localize.match_index; map build adds it)")
+    p = map_verbs.add_parser(
+        "index", help="add (or replace) the matching vocabulary of a map (hierloc.localize.match_index; map build adds it)"
+    )
     p.add_argument("map")
     p.add_argument("--words", type=int, default=256, help="vocabulary size (default: %(default)s; capped at points / 4)")
     p.set_defaults(func=cmd_map_index)

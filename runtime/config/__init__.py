@@ -9,7 +9,40 @@ The package: ``fields`` (typed fields and their checks), ``device`` (device cost
 
 from __future__ import annotations
 
-from .fields import MAX_BASE_DEPTH, MAX_MESSAGE_CHARS, MAX_PROFILE_BYTES, ProfileError, _build, _cap, _check, _check_choices, _check_ranges, _choice_message, _coerce, _num, _short  # noqa: F401
-from .device import DeviceConfig, GovernorSetting, KNOB_FIELDS, Knobs, MatchingCost, TrackingRung  # noqa: F401
-from .sections import BuildConfig, FeatureKind, FeaturesConfig, GovernorConfig, LocalizerConfig, MatchingConfig, PLACE_POLICIES, PROFILE_RULES, PlacePolicy, PoseConfig, PriorSource, Profile, ProfileRule, ProfilerConfig, RetrievalConfig, StreamConfig, from_dict, to_dict  # noqa: F401
+from .device import KNOB_FIELDS, DeviceConfig, GovernorSetting, Knobs, MatchingCost, TrackingRung  # noqa: F401
+from .fields import (  # noqa: F401
+    MAX_BASE_DEPTH,
+    MAX_MESSAGE_CHARS,
+    MAX_PROFILE_BYTES,
+    ProfileError,
+    _build,
+    _cap,
+    _check,
+    _check_choices,
+    _check_ranges,
+    _choice_message,
+    _coerce,
+    _num,
+    _short,
+)
 from .load import _load, _read_yaml, _shipped_devices, _shipped_names, device_path, load_device, load_profile, profile_path  # noqa: F401
+from .sections import (  # noqa: F401
+    PLACE_POLICIES,
+    PROFILE_RULES,
+    BuildConfig,
+    FeatureKind,
+    FeaturesConfig,
+    GovernorConfig,
+    LocalizerConfig,
+    MatchingConfig,
+    PlacePolicy,
+    PoseConfig,
+    PriorSource,
+    Profile,
+    ProfilerConfig,
+    ProfileRule,
+    RetrievalConfig,
+    StreamConfig,
+    from_dict,
+    to_dict,
+)

@@ -4,17 +4,9 @@ frame runs with, the governor's calibrated settings (rungs), matching costs and 
 from __future__ import annotations
 
 import dataclasses
-import math
-import os
-import types
-import typing
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
-from typing import Literal
 
-from ..safe_yaml import YamlRefused, load_yaml
-from .fields import _check, _num
+from .fields import _check
 
 
 @dataclass(frozen=True)

@@ -6,15 +6,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import types
 import typing
-from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
+from dataclasses import field
 from typing import Literal
-
-from ..safe_yaml import YamlRefused, load_yaml
 
 
 class ProfileError(ValueError):

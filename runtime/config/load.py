@@ -4,14 +4,9 @@ chains, size and encoding caps, YAML through the one safe reader."""
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import types
-import typing
-from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Literal
 
 from ..safe_yaml import YamlRefused, load_yaml
 from .device import DeviceConfig

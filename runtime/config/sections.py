@@ -4,19 +4,12 @@ the profile as a mapping and back."""
 from __future__ import annotations
 
 import dataclasses
-import math
-import os
-import types
 import typing
 from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 from typing import Literal
 
-from ..safe_yaml import YamlRefused, load_yaml
-from .device import DeviceConfig, GovernorSetting, Knobs, MatchingCost, TrackingRung
+from .device import DeviceConfig
 from .fields import ProfileError, _build, _cap, _check, _check_choices, _check_ranges, _num
-
 
 FeatureKind = Literal["sift", "xfeat"]
 

@@ -41,10 +41,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..localize.clustering import Clusterer
 from ..features import SiftExtractor
 from ..features.freak import FREAK_BYTES, compute_freak, create_freak
 from ..images import to_grayscale
+from ..localize.clustering import Clusterer
 from ..localize.localizer import Result
 from ..localize.pose import estimate_pose
 from ..profiler import Profiler

@@ -102,8 +102,8 @@ def _make_methods(ids, map, profile, explicit: bool):
 def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir: Path, resume: bool, progress: bool) -> dict:
     """Every method on every query, frame by frame; each record fsync'ed to
     ``<method>/poses.jsonl`` as it is made (``resume`` keeps the done ones)."""
-    from ..images import read_image
     from ..formats.inputs import inside_folder
+    from ..images import read_image
     from ..localize.records import frame_record, with_truth
     from ..stream.replay import read_done
     from ..stream.tracking import stream_stamp
@@ -214,8 +214,8 @@ def evaluate(
     from ..atomic import write_json_atomic, write_text_atomic
     from ..config import load_profile
     from ..formats.inputs import check_number, check_outputs
-    from ..map import Map
     from ..machine import machine_description
+    from ..map import Map
     from .methods import METHODS, PAPER_RECALL_0_1M, resolve_methods
     from .report import html_report, markdown_report
 

@@ -91,8 +91,8 @@ def method_prior_recall(map, profile, methods, records, queries, gt, images_dir,
     ``prior_frames``, at the profile's N) and of its source's own ranking at N and at 50 (the
     retrieval network's top 50, or the oracle's). ``methods``: id -> prior (``retrieval``,
     ``oracle``, ``all``); ``all`` ranks nothing (every keyframe is its prior)."""
-    from ..images import read_image
     from ..formats.inputs import inside_folder
+    from ..images import read_image
     from ..localize.priors import make_prior_source
 
     num = int(profile.retrieval.num_prior_frames)

@@ -45,9 +45,9 @@ import numpy as np
 
 from ..config import FeaturesConfig, RetrievalConfig
 from ..images import to_grayscale
-from .inference import SessionError, create_session
 from ..numba_setup import njit
 from .base import ExtractorBase, Features, camera_for, working_size
+from .inference import SessionError, create_session
 
 METADATA_FORMAT = "hierloc-local-features-1"
 OUTPUT_NAMES = ("descriptors", "keypoint_logits", "reliability")

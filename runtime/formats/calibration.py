@@ -31,8 +31,8 @@ import re
 import numpy as np
 
 from ..geometry import Camera
-from .inputs import MAX_CALIBRATION_BYTES, check_camera, read_text
 from ..safe_yaml import YamlRefused, load_yaml
+from .inputs import MAX_CALIBRATION_BYTES, check_camera, read_text
 
 PLUMB_BOB = ("plumb_bob", "radtan", "radial-tangential", "opencv", "pinhole", "none", "")
 FISHEYE = ("equidistant", "fisheye", "kannala_brandt", "kannala-brandt", "opencv_fisheye", "kb4")

@@ -8,8 +8,8 @@ import os
 
 import numpy as np
 
-from . import inputs
 from ..geometry import Camera
+from . import inputs
 
 
 class SourceError(ValueError):

@@ -15,8 +15,8 @@ import numpy as np
 
 from ..atomic import write_bytes_atomic
 from ..geometry import Camera, invert_pose, pose_from_qt, rotmat_to_qvec
-from .inputs import UniqueKeys, quote, text_lines
 from .colmap import ColmapError
+from .inputs import UniqueKeys, quote, text_lines
 
 
 def load_dataset_queries(dataset_dir: str | os.PathLike) -> list[tuple[str, Camera]]:

@@ -31,18 +31,18 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .clustering import Place, make_clusterer
-from .compat import check_map_descriptors
 from ..config import GovernorSetting, Knobs
 from ..features import Extractor, make_extractor
-from .governor import GovernedBudget, Governor, NoBudget
-from ..images import read_image
 from ..formats.inputs import check_camera, query_image
+from ..images import read_image
+from ..profiler import Profiler
+from .clustering import Place, make_clusterer
+from .compat import check_map_descriptors
+from .governor import GovernedBudget, Governor, NoBudget
 from .matching import Matcher, PlaceMatcher
 from .places import Correspondences, PlaceSearch, check_places
 from .pose import PoseStage
 from .priors import PriorStage, make_fusion, make_prior_source
-from ..profiler import Profiler
 
 
 @dataclass

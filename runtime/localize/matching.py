@@ -65,8 +65,8 @@ import cv2
 import numpy as np
 
 from ..config import MatchingConfig
-from .match_index import WordIndex, _word_search
 from ..numba_setup import njit
+from .match_index import WordIndex, _word_search
 
 CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) stays in memory
 FLANN_INDEX_KDTREE = 1

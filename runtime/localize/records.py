@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 
-from .covariance import pose_covariance
 from ..formats.poses import make_record
 from ..geometry import pose_error, undistort_points
 from ..log import get_logger
+from .covariance import pose_covariance
 
 log = get_logger("records")
 

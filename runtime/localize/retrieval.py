@@ -35,8 +35,8 @@ import numpy as np
 
 from ..atomic import sha256_file
 from ..config import Profile, RetrievalConfig
-from ..images import read_image, to_grayscale
 from ..features.inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
+from ..images import read_image, to_grayscale
 
 # "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own
 # fp16 engine from it) and to the static-int8 graph on CPU-only machines, where it is measured

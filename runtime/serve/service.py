@@ -44,9 +44,9 @@ import numpy as np
 
 from ..formats.poses import encode
 from ..images import DEFAULT_MAX_IMAGE_PIXELS
+from ..localize.records import frame_record, setting_of
 from ..log import get_logger
 from ..stream.outputs import LatestOutput, Output
-from ..localize.records import frame_record, setting_of
 from .sources import Source, frame_problem
 from .systemd import Notifier, StartupExtender, take_lock
 

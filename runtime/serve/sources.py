@@ -38,11 +38,11 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from ..formats import inputs
 from ..atomic import retry_io
+from ..formats import inputs
+from ..formats.intrinsics import SourceError, camera_from_args, check_camera, frame_problem, load_calibration  # noqa: F401 (re-exported: the service's names)
 from ..geometry import Camera
 from ..images import DEFAULT_MAX_IMAGE_PIXELS, IMAGE_SUFFIXES, read_image
-from ..formats.intrinsics import SourceError, camera_from_args, check_camera, frame_problem, load_calibration  # noqa: F401 (re-exported: the service's names)
 from ..log import get_logger
 
 log = get_logger("sources")

@@ -31,8 +31,8 @@ import sys
 from pathlib import Path
 from typing import Protocol
 
-from ..formats import inputs
 from ..atomic import retry_io, write_bytes_atomic
+from ..formats import inputs
 from ..log import get_logger
 
 log = get_logger("outputs")

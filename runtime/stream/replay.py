@@ -30,12 +30,12 @@ from pathlib import Path
 from ..atomic import write_json_atomic
 from ..config import Profile, load_profile
 from ..geometry import Camera
-from ..localize.governor import budget_profile
 from ..images import IMAGE_SUFFIXES, read_image
-from ..log import Progress
-from .outputs import repair_torn_tail
+from ..localize.governor import budget_profile
 from ..localize.records import frame_record, with_truth
+from ..log import Progress
 from ..threads import configure_threads
+from .outputs import repair_torn_tail
 
 
 def list_images(images_dir: Path) -> list[str]:
@@ -162,9 +162,9 @@ def replay(
     gains ``stream`` (:func:`hierloc.stream.tracking.stream_summary`).
     """
     from ..localize.localizer import Localizer
+    from ..localize.priors import oracle_prior_frames
     from ..map import Map
     from ..metrics import build_report
-    from ..localize.priors import oracle_prior_frames
 
     images_dir = Path(images_dir)
     out_path = Path(out_path)

@@ -48,8 +48,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..localize.clustering import Place
-from .guided import GuidedMatcher
+from ..localize.places import PlaceSearch
 from ..log import get_logger
+from .guided import GuidedMatcher
 from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
     ChainEvidence,
     MotionModel,
@@ -58,7 +59,6 @@ from .motion import (  # noqa: F401 (re-exported: the stream's motion model live
     chain_confirms,
     predict,
 )
-from ..localize.places import PlaceSearch
 
 log = get_logger("tracking")
 

@@ -78,9 +78,9 @@ def data_arguments(p, gt: bool) -> None:
 
 def load_inputs(args):
     from ..config import load_profile
+    from ..formats.inputs import inside_folder
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..images import read_image
-    from ..formats.inputs import inside_folder
     from ..map import Map
 
     check_data_outputs(args)

@@ -25,8 +25,8 @@ from pathlib import Path
 
 from ..atomic import sha256_file
 from ..config import Profile, load_profile, to_dict
-from ..log import get_logger
 from ..localize.retrieval import resolve_model_path
+from ..log import get_logger
 
 logger = get_logger("demo")
 

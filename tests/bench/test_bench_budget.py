@@ -7,9 +7,9 @@ import json
 import pytest
 
 from hierloc.bench import main as bench_main
-from hierloc.tools.calibrate import DEFAULT_GRID, DEFAULT_TRACKING_RUNGS, _fit, write_device_file
 from hierloc.cli.main import main as hierloc_main
 from hierloc.config import ProfileError, load_device, load_profile
+from hierloc.tools.calibrate import DEFAULT_GRID, DEFAULT_TRACKING_RUNGS, _fit, write_device_file
 
 
 def test_device_table_round_trips_through_the_loader(tmp_path):

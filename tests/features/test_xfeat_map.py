@@ -14,9 +14,9 @@ from hierloc.config import load_profile
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera, pose_error
 from hierloc.localize.localizer import Localizer, check_map_descriptors
-from hierloc.map import MANIFEST, Map, MapError, local_descriptor_info
 from hierloc.localize.matching import match_descriptors
 from hierloc.localize.priors import oracle_prior_frames
+from hierloc.map import MANIFEST, Map, MapError, local_descriptor_info
 
 
 def tiny_map(kind: str, descriptors: np.ndarray, with_observations: bool = False, scaled: dict | None = None) -> Map:

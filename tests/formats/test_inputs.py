@@ -21,11 +21,10 @@ import numpy as np
 import pytest
 from helpers import drop_folder_service, small_map, write_manifest
 
-from hierloc.formats import inputs
-from hierloc.serve import service as service_module
 from hierloc.build.builder import build_map_from_colmap
 from hierloc.cli.main import main as hierloc_main
 from hierloc.config import load_profile
+from hierloc.formats import inputs
 from hierloc.formats.colmap import (
     ColmapError,
     ColmapImage,
@@ -41,10 +40,11 @@ from hierloc.formats.tum import read_tum
 from hierloc.geometry import Camera
 from hierloc.localize.localizer import Localizer
 from hierloc.map import MANIFEST, Map, MapError
-from hierloc.stream.outputs import JsonlOutput, LatestOutput, OutputError, StdoutOutput, open_output
-from hierloc.stream.replay import read_done
+from hierloc.serve import service as service_module
 from hierloc.serve.service import Service
 from hierloc.serve.sources import CameraSource, SourceError, VideoFileSource, load_calibration
+from hierloc.stream.outputs import JsonlOutput, LatestOutput, OutputError, StdoutOutput, open_output
+from hierloc.stream.replay import read_done
 
 CAMERA = "PINHOLE 64 48 50 50 32 24"
 IDENTITY = "1 0 0 0 0 0 0"

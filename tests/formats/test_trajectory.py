@@ -9,6 +9,7 @@ import pytest
 from helpers import colmap_dataset_frames
 
 from hierloc.build.builder import build_map
+from hierloc.build.keyframes import KeyframeSelector
 from hierloc.config import load_profile
 from hierloc.formats.trajectory import (
     read_image_list,
@@ -19,7 +20,6 @@ from hierloc.formats.trajectory import (
 )
 from hierloc.formats.tum import write_tum
 from hierloc.geometry import pose_matrix, qvec_to_rotmat
-from hierloc.build.keyframes import KeyframeSelector
 from hierloc.map import Map
 
 

@@ -24,9 +24,9 @@ from hierloc.formats import inputs
 from hierloc.formats.colmap import ColmapError, ColmapImage, ColmapModel, ColmapPoint3D, read_model, write_model
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera
-from hierloc.stream.outputs import OutputError, open_output
 from hierloc.serve.service import check_serve_arguments
 from hierloc.serve.sources import SourceError, load_calibration
+from hierloc.stream.outputs import OutputError, open_output
 
 CASES = 250
 TOKENS = [

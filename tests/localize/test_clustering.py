@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from hierloc.localize.clustering import Clusterer, GrownClusterer, cluster_places, make_clusterer
 from hierloc.geometry import Camera
+from hierloc.localize.clustering import Clusterer, GrownClusterer, cluster_places, make_clusterer
 from hierloc.map import Map
 
 

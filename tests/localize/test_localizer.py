@@ -10,8 +10,8 @@ from hierloc.config import load_profile
 from hierloc.geometry import pose_error
 from hierloc.images import to_grayscale
 from hierloc.localize.localizer import Localizer, Result
-from hierloc.map import LocalDescriptor
 from hierloc.localize.priors import oracle_prior_frames
+from hierloc.map import LocalDescriptor
 
 
 @pytest.fixture(scope="module")

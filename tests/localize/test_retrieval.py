@@ -11,7 +11,6 @@ import pytest
 
 from hierloc.config import RetrievalConfig, load_profile
 from hierloc.geometry import Camera
-from hierloc.map import Map
 from hierloc.localize.retrieval import (
     GlobalIndex,
     ModelInfo,
@@ -24,6 +23,7 @@ from hierloc.localize.retrieval import (
     resolve_model_path,
     select_providers,
 )
+from hierloc.map import Map
 
 
 def tiny_map(num_keyframes: int) -> Map:

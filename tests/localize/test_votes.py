@@ -7,9 +7,9 @@ import pytest
 
 from hierloc.config import Profile, ProfileError, load_profile
 from hierloc.geometry import Camera, pose_matrix
-from hierloc.map import Map
 from hierloc.localize.priors import PriorStage, make_fusion
 from hierloc.localize.votes import KeyframeVotes, VoteFusion, fuse_rankings
+from hierloc.map import Map
 
 
 def _unit(index: int, scale: float) -> np.ndarray:

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from hierloc.config import MatchingConfig
-from hierloc.map import MapError
 from hierloc.localize.match_index import assign_words, build_match_words
 from hierloc.localize.matching import Matcher
+from hierloc.map import MapError
 
 
 def sift_like(rng, n):

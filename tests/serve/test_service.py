@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 from helpers import CAMERA, drop_folder_service, write_png
 
-from hierloc.serve import service as service_module
-from hierloc.serve import sources as sources_module
 from hierloc.cli.main import main as hierloc_main
 from hierloc.config import load_profile
 from hierloc.geometry import Camera
 from hierloc.images import read_image
-from hierloc.stream.outputs import repair_torn_tail
+from hierloc.serve import service as service_module
+from hierloc.serve import sources as sources_module
 from hierloc.serve.sources import pending_frames
 from hierloc.serve.systemd import ServiceError
+from hierloc.stream.outputs import repair_torn_tail
 
 
 class _Result:

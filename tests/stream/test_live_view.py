@@ -24,12 +24,12 @@ websockets_exceptions = pytest.importorskip("websockets.exceptions")
 from helpers import write_png  # noqa: E402
 
 from hierloc.config import load_profile  # noqa: E402
-from hierloc.stream.live import TOPICS  # noqa: E402
 from hierloc.localize.localizer import Localizer  # noqa: E402
-from hierloc.stream.outputs import FoxgloveOutput, JsonlOutput, OutputError, open_output  # noqa: E402
 from hierloc.serve.service import Service  # noqa: E402
 from hierloc.serve.sources import ImageSequenceSource  # noqa: E402
 from hierloc.serve.systemd import Notifier  # noqa: E402
+from hierloc.stream.live import TOPICS  # noqa: E402
+from hierloc.stream.outputs import FoxgloveOutput, JsonlOutput, OutputError, open_output  # noqa: E402
 
 
 class FoxgloveClient:

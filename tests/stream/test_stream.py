@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 from helpers import REPO
 
-from hierloc.localize.covariance import pose_covariance, reprojection_jacobian
 from hierloc.formats.poses import KEYS, encode, make_record
 from hierloc.geometry import Camera, pose_matrix, qvec_to_rotmat
-from hierloc.stream.outputs import JsonlOutput, OutputError, UdpOutput, UnixOutput, open_output, repair_torn_tail
+from hierloc.localize.covariance import pose_covariance, reprojection_jacobian
 from hierloc.serve.sources import (
     CameraSource,
     Frame,
@@ -29,6 +28,7 @@ from hierloc.serve.sources import (
     open_source,
 )
 from hierloc.serve.systemd import Notifier, StartupExtender
+from hierloc.stream.outputs import JsonlOutput, OutputError, UdpOutput, UnixOutput, open_output, repair_torn_tail
 
 
 def _images(folder, count, size=(24, 32)):

@@ -18,9 +18,9 @@ from hierloc.features import Features
 from hierloc.formats.poses import KEYS, encode, make_record
 from hierloc.geometry import Camera, invert_pose, pose_matrix
 from hierloc.localize.governor import Governor
-from hierloc.stream.guided import GuidedMatcher, project_points
 from hierloc.localize.localizer import Result
 from hierloc.map import Map
+from hierloc.stream.guided import GuidedMatcher, project_points
 from hierloc.stream.tracking import (
     MotionModel,
     StampedPose,

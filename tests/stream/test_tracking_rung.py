@@ -93,8 +93,8 @@ def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_fi
 
     from helpers import device
 
-    from hierloc.tools.calibrate import tracking_rungs, write_device_file
     from hierloc.config import load_device
+    from hierloc.tools.calibrate import tracking_rungs, write_device_file
 
     map, queries = synthetic
     profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, "resize_max": 0})

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from hierloc.tools import demo
 from hierloc.cli.main import main
+from hierloc.tools import demo
 
 # 12 map frames (30 degrees apart) and 6 queries: enough overlap, a few seconds to build.
 SMALL = {"num_map_frames": 12, "num_query_frames": 6, "seed": 1}
@@ -57,8 +57,8 @@ def _poses(cache, profile):
 
 
 def test_prior_is_retrieval_when_it_can_run_else_all(monkeypatch):
-    from hierloc.localize import retrieval
     from hierloc.config import load_profile
+    from hierloc.localize import retrieval
     from hierloc.tools.synthetic import synthetic_map
 
     small_map = synthetic_map(8, 300, seed=0)

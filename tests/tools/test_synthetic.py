@@ -8,11 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from hierloc.tools import synthetic
 from hierloc.formats.colmap import read_model
 from hierloc.formats.queries import load_dataset_queries, load_queries_gt
 from hierloc.geometry import Camera, invert_pose, project
 from hierloc.map import Map, verify_map
+from hierloc.tools import synthetic
 from hierloc.tools.synthetic import Plane, build_scene, generate_scene, look_pose, render_view, synthetic_map
 
 # Small scenes keep the file fast; the renderer does not depend on the image size.
