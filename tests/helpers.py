@@ -16,6 +16,7 @@ import numpy as np
 from hierloc.config import DeviceConfig, GovernorSetting, MatchingCost, load_profile
 from hierloc.features import SiftExtractor
 from hierloc.geometry import Camera, invert_pose, pose_matrix
+from hierloc.localize.retrieval import fit_pca, project
 from hierloc.map import MANIFEST, MANIFEST_CHECKSUM, Map
 from hierloc.map import schema as map_schema
 
@@ -329,3 +330,34 @@ def external_urls(html: str) -> list[str]:
     """http(s) URLs that a script, link, img or iframe tag would load."""
     tags = re.findall(r"<(?:script|link|img|iframe)\b[^>]*>", html, flags=re.IGNORECASE)
     return [url for tag in tags for url in re.findall(r"(?:src|href)\s*=\s*[\"']?(https?://[^\"'\s>]+)", tag, flags=re.IGNORECASE)]
+
+
+# --- tiny maps with chosen global descriptors (retrieval and map-scale tests) -------------------
+def tiny_map(num_keyframes: int) -> Map:
+    camera = Camera.from_string("PINHOLE 640 480 500 500 320 240")
+    poses = np.repeat(np.eye(4)[None], num_keyframes, axis=0)
+    num_points = 2
+    return Map.from_observations(
+        keyframe_names=[f"k{i}.png" for i in range(num_keyframes)],
+        cameras=[camera],
+        keyframe_camera=np.zeros(num_keyframes, np.int32),
+        keyframe_world_from_camera=poses,
+        points_xyz=np.zeros((num_points, 3)),
+        points_descriptor=np.zeros((num_points, 128), np.uint8),
+        obs_keyframe=np.zeros(0, np.int64),
+        obs_point=np.zeros(0, np.int64),
+        obs_xy=np.zeros((0, 2), np.float32),
+    )
+
+
+def map_with_descriptors(descriptors: np.ndarray, pca_dim: int, space: str = "space-a") -> Map:
+    m = tiny_map(len(descriptors))
+    mean, components = fit_pca(descriptors, pca_dim)
+    m = m.with_arrays(
+        keyframe_global_descriptors=descriptors,
+        pca_mean=mean,
+        pca_components=components,
+        keyframe_global_pca=project(descriptors, mean, components),
+    )
+    m.metadata["global_descriptor"] = {"model": "stub", "dim": descriptors.shape[1], "descriptor_space": space}
+    return m

@@ -30,7 +30,7 @@ def test_padding_appends_far_keyframes_and_keeps_the_map():
 def test_far_padding_keeps_every_real_keyframe_ahead_of_the_padding():
     """--padding far: each real keyframe's own descriptor, as a query, scores every real keyframe it
     is retrieved with above all padding (what keeps the real queries' prior frames real)."""
-    from test_retrieval import map_with_descriptors
+    from helpers import map_with_descriptors
 
     rng = np.random.default_rng(3)
     real = rng.standard_normal((12, 24)).astype(np.float32)

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import map_with_descriptors, tiny_map
 
 from hierloc.config import RetrievalConfig, load_profile
-from hierloc.geometry import Camera
 from hierloc.localize.retrieval import (
     GlobalIndex,
     ModelInfo,
@@ -19,28 +19,9 @@ from hierloc.localize.retrieval import (
     add_global_descriptors,
     check_map_fits_model,
     fit_pca,
-    project,
     resolve_model_path,
     select_providers,
 )
-from hierloc.map import Map
-
-
-def tiny_map(num_keyframes: int) -> Map:
-    camera = Camera.from_string("PINHOLE 640 480 500 500 320 240")
-    poses = np.repeat(np.eye(4)[None], num_keyframes, axis=0)
-    num_points = 2
-    return Map.from_observations(
-        keyframe_names=[f"k{i}.png" for i in range(num_keyframes)],
-        cameras=[camera],
-        keyframe_camera=np.zeros(num_keyframes, np.int32),
-        keyframe_world_from_camera=poses,
-        points_xyz=np.zeros((num_points, 3)),
-        points_descriptor=np.zeros((num_points, 128), np.uint8),
-        obs_keyframe=np.zeros(0, np.int64),
-        obs_point=np.zeros(0, np.int64),
-        obs_xy=np.zeros((0, 2), np.float32),
-    )
 
 
 class StubModel:
@@ -56,19 +37,6 @@ class StubModel:
 
     def __call__(self, image):
         return self.next
-
-
-def map_with_descriptors(descriptors: np.ndarray, pca_dim: int, space: str = "space-a") -> Map:
-    m = tiny_map(len(descriptors))
-    mean, components = fit_pca(descriptors, pca_dim)
-    m = m.with_arrays(
-        keyframe_global_descriptors=descriptors,
-        pca_mean=mean,
-        pca_components=components,
-        keyframe_global_pca=project(descriptors, mean, components),
-    )
-    m.metadata["global_descriptor"] = {"model": "stub", "dim": descriptors.shape[1], "descriptor_space": space}
-    return m
 
 
 # --- global search ----------------------------------------------------------------------------
