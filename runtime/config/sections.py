@@ -174,6 +174,12 @@ class StreamConfig:
     # the check on a tracked frame runs in a worker thread, its verdict taken when ready (true), or
     # the frame runs the hierarchy itself (false: the network on the frame's critical path)
     background_check: bool = True
+    # a relocalization under a budget the network does not fit (issue 31 item 3): prior frames that need
+    # no network now, the network started in the background: the latest check's retrieved frames when it
+    # ran at most this many frames ago, and the keyframes around the last pose, this many times the
+    # tracked frames' covisible_frames / nearest_frames
+    background_prior_frames: int = _num(10, 0, 1_000_000)
+    background_widen: int = _num(2, 1, 1_000)
     covisible_frames: int = _num(10, 1, 10_000)  # keyframes seeing the most of the last pose's inliers
     nearest_frames: int = _num(5, 0, 10_000)  # + keyframes nearest to the predicted pose (position, viewing direction)
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel

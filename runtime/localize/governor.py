@@ -52,6 +52,15 @@ under ``recover_fraction * budget``). The setting is then held on tracked frames
 frames with the network chose: what a failed tracked frame relocalizes with). Without tracking
 rungs, the profile's rung, as above.
 
+A frame whose prior frames are given (``begin_frame(given_prior=True)``: a stream's relocalization
+from the last background check's retrieved frames or the keyframes around its last pose, the network
+off the critical path, :mod:`hierloc.stream.tracking`) is predicted without the network (its front is
+its features), with the measured ratios of the frames with the network, and keeps its own place on
+the ladder (its own index and hysteresis): a relocalization the network no longer slows down is not
+held at the cheapest setting the frames with the network had to take. :meth:`Governor.network_fits`
+says whether any setting that waits for the network fits the budget (the tracker's choice between
+the network now and a prior that needs none).
+
 The clock is injectable (``clock=``, seconds, monotonic), so decisions are tested without timing.
 """
 
@@ -295,6 +304,10 @@ class Governor:
         self._overlap = np.array([s.prior_overlap for s in self.settings], dtype=bool)
         self._stage_model = np.array([self.model.stages_ms(s) for s in self.settings])  # settings x stages
         self.index = self._start_index(profile)
+        #: the ladder position and frames there of each path: the frames with the network (and the
+        #: tracked frames, which hold their setting) and the frames with a given prior (no network)
+        self._positions = {"network": [self.index, 0], "given": [self.index, 0]}
+        self._position = "network"
         self._ratios = [deque(maxlen=config.window) for _ in COST_STAGES]
         self._frame_ratios: deque = deque(maxlen=config.window)
         # A tracked frame's model and ratios (the path changes per frame: begin_frame swaps them in).
@@ -304,6 +317,13 @@ class Governor:
             False: (self._stage_model, self._ratios, self._frame_ratios),
             True: (tracking_model, [deque(maxlen=config.window) for _ in COST_STAGES], deque(maxlen=config.window)),
         }
+        # A given prior (no network): the features alone in front, as the overlap twins, with its own
+        # front ratios (the frames with the network measure the network there, the tracked frames their
+        # rung against another model) and tail; its place search is what a frame with the network runs:
+        # it learns from (and into) those ratios.
+        given_model = np.array([self.model.stages_ms(dataclasses.replace(s, prior_overlap=True)) for s in self.settings])
+        given_ratios = [deque(maxlen=config.window), *self._ratios[1:]]
+        self._paths["given"] = (given_model, given_ratios, deque(maxlen=config.window))
         #: the calibrated tracking rungs (empty: tracked frames run the profile's stream rung)
         self.ladder = RungLadder(self.device.tracking_rungs, self.device, profile)
         self._observed_model: np.ndarray | None = None  # the tracked frame's rung stages (the rung path)
@@ -354,11 +374,30 @@ class Governor:
         return (self._stage_model * self.stage_ratios()).sum(axis=1) * self.tail_factor()
 
     # --- before a frame --------------------------------------------------------------------
-    def begin_frame(self, tracking: bool = False) -> GovernorSetting:
+    def network_fits(self) -> bool:
+        """Whether a setting that waits for the frame's own network (no overlap twin) is predicted
+        (tail) under ``target_fraction * budget``; True without a network."""
+        if not self.model.with_network:
+            return True
+        model, ratios, frame_ratios = self._paths[False]
+        stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
+        predicted = (model * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
+        return bool((predicted[~self._overlap] <= self.config.target_fraction * self.budget_ms).any())
+
+    def _use_position(self, name: str) -> None:
+        """Keep the current path's ladder position and take ``name``'s."""
+        self._positions[self._position] = [self.index, self._frames_at_setting]
+        self._position = name
+        self.index, self._frames_at_setting = self._positions[name]
+
+    def begin_frame(self, tracking: bool = False, given_prior: bool = False) -> GovernorSetting:
         """Choose the frame's setting (and start the in-frame clock); ``tracking``: a stream's
-        tracked frame, predicted and measured with the tracking path's model."""
+        tracked frame, predicted and measured with the tracking path's model; ``given_prior`` (not
+        tracking): the frame's prior frames need no network, its own model and ladder position."""
         self.tracking = bool(tracking)
-        self._stage_model, self._ratios, self._frame_ratios = self._paths[self.tracking]
+        given = bool(given_prior) and not self.tracking
+        self._use_position("given" if given else "network")
+        self._stage_model, self._ratios, self._frame_ratios = self._paths["given" if given else self.tracking]
         self._observed_model = None
         if self.tracking and len(self.ladder):
             self._decide_rung()  # the setting is held: the tracked frame's cost is its rung's
@@ -366,6 +405,22 @@ class Governor:
             self._decide()
         self._frame_start = self.clock()
         return self.setting
+
+    def _given_predicted_ms(self) -> np.ndarray:
+        model, ratios, frame_ratios = self._paths["given"]
+        stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
+        predicted = (model * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
+        if not self.allow_overlap:
+            predicted[self._overlap] = np.inf
+        return predicted
+
+    def given_prior_setting(self) -> GovernorSetting:
+        """Within a frame (a failed tracked frame that relocalizes with prior frames that need no
+        network): the most accurate setting whose given-prior prediction (features again, the place
+        search) fits the time left, else the cheapest. Neither the frame's clock nor a ladder position moves."""
+        predicted = self._given_predicted_ms()
+        fit = np.flatnonzero(predicted <= self.remaining_ms())
+        return self.settings[int(fit[0]) if len(fit) else int(np.argmin(predicted))]
 
     def _decide(self) -> None:
         predicted = self.predicted_ms()
@@ -410,11 +465,12 @@ class Governor:
         )
         return cost <= self.remaining_ms()
 
-    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float, reextract: bool = False) -> bool:
+    def relocalization_fits(self, keypoints: int, place_points: int, epsilon: float, reextract: bool = False, network: bool = True) -> bool:
         """Whether the network and one more place search (matching plus the shortest useful RANSAC)
         fit in the time left: a tracked frame whose places failed relocalizes only then. ``reextract``:
         the tracked pass ran at the stream's tracking rung, so the relocalization extracts the
-        setting's features again (their cost counts too)."""
+        setting's features again (their cost counts too). ``network`` False: prior frames that need
+        no network (the stream's background prior), so only the features and the search count."""
         if not self.config.deadline:
             return True
         ratios = self.stage_ratios()
@@ -423,7 +479,7 @@ class Governor:
         features = self.model.features_ms(s.working_mpixels, s.keypoints) if reextract else 0.0
         keypoints = max(keypoints, s.keypoints) if reextract else keypoints  # the full setting's keypoints match next
         cost = (
-            (self.model.prior_ms() + features) * ratios[0]
+            ((self.model.prior_ms() if network else 0.0) + features) * ratios[0]
             + self.model.matching_place_ms(epsilon, keypoints, place_points) * ratios[2]
             + self.model.pnp_place_ms(matches, MIN_POSE_ITERATIONS) * ratios[3]
         )
@@ -513,11 +569,14 @@ class NoBudget:
         deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
-    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
-        """Whether a failed tracked frame may run the hierarchy too (the network, a place search
-        of about ``points``, with ``reextract`` the full features again): without a cost model,
-        while the deadline has not passed."""
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False, network: bool = True) -> bool:
+        """Whether a failed tracked frame may run the hierarchy too (the network unless ``network``
+        is False, a place search of about ``points``, with ``reextract`` the full features again):
+        without a cost model, while the deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
+
+    def use_given_prior(self) -> None:
+        """A relocalization with prior frames that need no network: the same knobs (no governor)."""
 
     def observe(self, timings: dict[str, float]) -> None:
         """Nothing learns from the frame."""
@@ -527,8 +586,8 @@ class GovernedBudget(NoBudget):
     """The governor's rung for this frame, its deadline (unless the caller gives one), and its
     in-frame hooks: a place predicted not to fit is not started, RANSAC is capped by the time left."""
 
-    def __init__(self, governor: Governor, deadline: float | None = None, tracking: bool = False):
-        knobs = governor.begin_frame(tracking).to_knobs()
+    def __init__(self, governor: Governor, deadline: float | None = None, tracking: bool = False, given_prior: bool = False):
+        knobs = governor.begin_frame(tracking, given_prior).to_knobs()
         if deadline is None and governor.config.deadline:
             deadline = governor.deadline()
         super().__init__(knobs, deadline, governor.clock)
@@ -548,11 +607,17 @@ class GovernedBudget(NoBudget):
         """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
         return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
 
-    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False) -> bool:
-        """The cost model's say: the network and one more place search (and the features again) fit the time left."""
+    def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False, network: bool = True) -> bool:
+        """The cost model's say: the network (unless ``network`` is False) and one more place search
+        (and the features again) fit the time left."""
         return super().relocalization_fits(points, keypoints) and self.governor.relocalization_fits(
-            keypoints, points, self.knobs.epsilon, reextract
+            keypoints, points, self.knobs.epsilon, reextract, network
         )
+
+    def use_given_prior(self) -> None:
+        """A failed tracked frame relocalizes with prior frames that need no network: the knobs the
+        time left affords that (:meth:`Governor.given_prior_setting`), not the held setting."""
+        self.knobs = self.governor.given_prior_setting().to_knobs()
 
     def observe(self, timings: dict[str, float]) -> None:
         self.governor.observe(timings, relocalized=self.relocalizing)

@@ -120,6 +120,7 @@ class Front:
     # features extracted at the stream's tracking rung, not the setting's (fewer keypoints, another size):
     # a relocalization of the frame extracts the setting's
     reduced: bool = False
+    extracted: Knobs | None = None  # what the features ran with (None: the budget's knobs)
 
 
 class Localizer:
@@ -217,15 +218,16 @@ class Localizer:
         """Stop the prior worker thread (a replaced localizer: SIGHUP's reload)."""
         self.prior.close()
 
-    def budget(self, setting=None, deadline: float | None = None, tracking: bool = False):
+    def budget(self, setting=None, deadline: float | None = None, tracking: bool = False, given_prior: bool = False):
         """The frame's :class:`~hierloc.localize.governor.NoBudget` or :class:`~hierloc.localize.governor.GovernedBudget`:
         a forced ``setting`` (knobs or a governor rung) runs as given, with no governor; ``tracking``:
-        a stream's tracked frame (the governor's tracking cost model)."""
+        a stream's tracked frame (the governor's tracking cost model); ``given_prior``: the frame's
+        prior frames are given (no network runs: the governor's model without it)."""
         if setting is not None:
             knobs = setting.to_knobs() if isinstance(setting, GovernorSetting) else setting
             return NoBudget(knobs, deadline, self.clock)
         if self.governor is not None:
-            return GovernedBudget(self.governor, deadline, tracking)
+            return GovernedBudget(self.governor, deadline, tracking, given_prior)
         return NoBudget(self.knobs, deadline, self.clock)
 
     def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting=None, guide=None) -> Result:
@@ -261,14 +263,15 @@ class Localizer:
         # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
         gray = query_image(image, self.profile.features.max_image_pixels)
         self.profiler.begin_frame()
-        budget = self.budget(setting, deadline, tracking=tracking)
+        budget = self.budget(setting, deadline, tracking=tracking, given_prior=prior_frames is not None)
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         extract = self.tracking_knobs(knobs, budget.rung) if tracking else knobs
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
-        return self._with_prior(Front(gray, features, budget, camera=camera, reduced=extract != knobs), job.wait(self.profiler, features))
+        front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
+        return self._with_prior(front, job.wait(self.profiler, features))
 
     def tracking_knobs(self, knobs: Knobs, rung=None) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
@@ -294,14 +297,21 @@ class Localizer:
         frame that failed, relocalized without extracting again, unless its features are the stream's
         tracking rung's (``front.reduced``): then the frame's full setting is extracted now."""
         given = self._no_prior if self.direct_first else prior_frames
+        extracted = front.extracted or front.budget.knobs
+        if given is not None:  # no network now: the knobs the time left affords without it (the governor's)
+            front.budget.use_given_prior()
         knobs = front.budget.knobs
         front.budget.relocalizing = True  # its time is not the tracking rung's (the governor's rung ratios)
         job = self.prior.start(front.gray, knobs.num_prior_frames, False, given=given)
         features = front.features
-        if front.reduced:  # the tracking rung's features are too few to relocalize with: the full setting's, now
+        # the tracking rung's features are too few to relocalize with (or the knobs changed): the setting's, now
+        if front.reduced or (extracted.resize_max, extracted.max_keypoints) != (knobs.resize_max, knobs.max_keypoints):
             with self.profiler.stage("features"):
                 features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
-        return self._with_prior(Front(front.gray, features, front.budget, camera=front.camera), job.wait(self.profiler, features))
+        again = Front(
+            front.gray, features, front.budget, camera=front.camera, extracted=knobs if features is not front.features else extracted
+        )
+        return self._with_prior(again, job.wait(self.profiler, features))
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
         with self.profiler.stage("clustering"):

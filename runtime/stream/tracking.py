@@ -222,6 +222,7 @@ class Tracker:
         self.guided.warm_up()
         self.frames = 0
         self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
+        self.offpath_frames = 0  # relocalizations from a prior that needed no network on the frame (prior_used background)
         self.generation = 0  # counts resets: a check started before one judges nothing after it
         self.last_check: CheckVerdict | None = None
         source = getattr(localizer, "prior_source", None)
@@ -322,10 +323,15 @@ class Tracker:
             )
         self._take_check(wait=False)  # a check that finished since the last frame
         background = check_due and self.check is not None and prior_frames is None
+        offpath = None
+        if not (trackable and not self.retrieval_next and (background or not check_due)) and prior_frames is None:
+            offpath = self._offpath_prior(predicted, setting)  # None: the network now (it fits, or nothing else)
         if trackable and not self.retrieval_next and (background or not check_due):
             result = self._track(
                 image, camera, prior_frames, deadline, setting, stamp, predicted, predicted_from, tracked_frames, background
             )
+        elif offpath is not None:
+            result = self._relocalize_offpath(self.localizer.front(image, camera, offpath, deadline, setting), stamp)
         else:
             self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
             result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
@@ -379,7 +385,16 @@ class Tracker:
         # The worst frame, bounded: guided passes and one full search of the tracked places have run;
         # the hierarchy (the network and another place search) only when the budget predicts it fits.
         points = max((p.num_points for p in front.places), default=0)
-        if not front.budget.relocalization_fits(points, len(front.features), reextract=getattr(front, "reduced", False)):
+        reextract = getattr(front, "reduced", False)
+        network_fits = front.budget.relocalization_fits(points, len(front.features), reextract=reextract)
+        offpath = None if network_fits or prior_frames is not None else self._offpath_prior(predicted, setting, network_fits=False)
+        if offpath is not None and front.budget.relocalization_fits(points, len(front.features), reextract=reextract, network=False):
+            # the network does not fit but a prior that needs none does: relocalize now, the network in the background
+            again = localizer.reprior(front, offpath)
+            result = self._relocalize_offpath(again, stamp)
+            result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
+            return result
+        if not network_fits:
             self.retrieval_next = True  # the next frame relocalizes
             result = localizer.finish(front, tracked)
             result.prior_used = "tracking"
@@ -405,6 +420,57 @@ class Tracker:
         result = localizer.finish(front, localizer.search_places(front) if outcome is None else outcome)
         result.prior_used = localizer.profile.localizer.prior
         self._retrieved(stamp)
+        return result
+
+    # --- the network off the critical path (issue 31 item 3) ---------------------------------------
+    def _network_fits(self, setting) -> bool:
+        """Whether a relocalization may wait for its own network: no governor (or a forced setting),
+        no background worker, or the governor predicts a setting with the network fits the budget."""
+        governor = self.governor
+        if setting is not None or governor is None or self.check is None:
+            return True
+        return governor.network_fits()
+
+    def _offpath_prior(self, predicted, setting, network_fits: bool | None = None):
+        """Prior frames for a relocalization that need no network now, when the network does not fit
+        the budget (else None: the network on the frame, as without a budget): the latest finished
+        background check's retrieved frames if it ran within ``stream.background_prior_frames`` frames,
+        then the keyframes covisible with the last consistent pose's inliers and those nearest to the
+        predicted pose (or the last relocalized one), ``stream.background_widen`` times the tracked
+        frames' numbers; with neither, an older check's frames (this stream's). None with nothing at all."""
+        fits = self._network_fits(setting) if network_fits is None else network_fits
+        if fits or self.check is None:
+            return None
+        self._take_check(wait=False)
+        config = self.config
+        check = self.last_check if self.last_check is not None and self.last_check.generation == self.generation else None
+        fresh = check is not None and self.frames - check.frame <= config.background_prior_frames
+        parts = [check.retrieved] if fresh else []
+        anchor = predicted if predicted is not None else (self.chain[-1].world_from_camera if self.chain else None)
+        widen = max(int(config.background_widen), 1)
+        if self.inlier_ids is not None and len(self.inlier_ids):
+            parts.append(covisible_frames(self.localizer.map, self.inlier_ids, config.covisible_frames * widen))
+        if anchor is not None:
+            parts.append(nearest_keyframes(self.localizer.map, anchor, (config.covisible_frames + config.nearest_frames) * widen))
+        if not parts and check is not None:
+            parts = [check.retrieved]  # lost: an older check of this stream is still a place to look
+        if not parts:
+            return None
+        frames = np.concatenate([np.asarray(p, np.int32) for p in parts])
+        _, first = np.unique(frames, return_index=True)
+        return frames[np.sort(first)]  # each once, in the order found (the check's first)
+
+    def _relocalize_offpath(self, front, stamp):
+        """A relocalization with prior frames that needed no network (:meth:`_offpath_prior`); the
+        network starts in the background on this frame, so a later frame has a fresh prior. Its pose
+        is judged as any relocalization's (consistent with the motion model, or confirmed by a chain)."""
+        localizer = self.localizer
+        result = localizer.finish(front, localizer.search_places(front))
+        result.prior_used = "background"
+        self.offpath_frames += 1
+        if self.check.start(front.gray, self.frames, self.generation, front.prior):
+            self.since_retrieval, self.retrieval_stamp = 0, stamp
+        self.retrieval_next = False  # the judgement decides (a failure or an unconfirmed pose: again)
         return result
 
     def _take_check(self, wait: bool) -> None:
@@ -487,8 +553,11 @@ class Tracker:
         if consistent:
             self.without_consistent = 0
             self.inlier_ids = None if result.inlier_point_ids is None else np.asarray(result.inlier_point_ids).copy()
-            if result.num_inliers < config.min_inliers:
-                self.retrieval_next = True  # (a) a low-inlier frame
+            # (a) a low-inlier frame: the hierarchy next, unless this one relocalized from the background
+            # prior (the network is checking it now): then the next frame tracks from it, with the tracked
+            # frames' guided search, rather than relocalize again at the setting that gave it few inliers
+            if result.num_inliers < config.min_inliers and result.prior_used != "background":
+                self.retrieval_next = True
         else:
             self.without_consistent += 1
             self.retrieval_next = True  # (a) a failure, or a pose nothing may be tracked from
