@@ -60,6 +60,10 @@ stream:
   enabled: true  # serve: cameras and played sequences (the drop folder: serve --stream)
   retrieval_every: 10
   background_check: true  # the periodic check runs beside the tracked frame, its verdict the next ready frame's (issue 31)
+  # under a budget the network does not fit, a relocalization uses the last check's frames (if at most this many
+  # frames old) and the keyframes around the last pose (this many times covisible/nearest_frames); the network in the background
+  background_prior_frames: 10
+  background_widen: 2
   search_radius_px: 24.0  # guided matching window at the working resolution
   # the tracking rung (issue 31, docs/LATENCY.md): tracked frames extract at 480 px (0: features.resize_max), a
   # failed one extracts again at the full size to relocalize. Stream p50 over a plain SIFT 1.66 -> 1.13x (tum_rpy),
