@@ -155,6 +155,7 @@ def _budget_record(result, localizer, error, budget) -> dict:
         "reason": result.reason,
         "budget": budget,
         "tracked": result.prior_used == "tracking",
+        "background": result.prior_used == "background",
         "rung": None if rung is None else [rung.max_keypoints, rung.resize_max, rung.search_radius_px],
     }
 
@@ -278,6 +279,8 @@ def _budget_summary(label: str, rows: list, thresholds: list, free_rows: list) -
         "over_budget_fraction_tracked": over([r for r in rows if r["tracked"]]) if governed else None,
         "over_budget_fraction_not_tracked": over([r for r in rows if not r["tracked"]]) if governed else None,
         "tracked_share": round(sum(r["tracked"] for r in rows) / len(rows), 4),
+        # a stream's relocalizations with the network off the critical path (prior_used background)
+        "background_share": round(sum(r["background"] for r in rows) / len(rows), 4),
         "recall": round(recall(rows, thresholds[0]), 4),
         "recall_at": {f"{t:g}": round(recall(rows, t), 4) for t in thresholds},
         "recall_kept": round(recall(rows, thresholds[0]) / free_recall, 3) if free_recall else None,
