@@ -293,9 +293,11 @@ class Localizer:
 
     def reprior(self, front: Front, prior_frames=None) -> Front:
         """The same frame (its features and budget, the profiler's frame still open) with the
-        profile's prior instead (the network now, on this frame) or ``prior_frames``: a tracked
-        frame that failed, relocalized without extracting again, unless its features are the stream's
-        tracking rung's (``front.reduced``): then the frame's full setting is extracted now."""
+        profile's prior instead (the network now, on this frame) or ``prior_frames`` (no network: the
+        knobs the governor affords without it, :meth:`~hierloc.localize.governor.GovernedBudget.use_given_prior`):
+        a tracked frame that failed, relocalized without extracting again when its features are at the
+        knobs' working size with at least their keypoint budget (the record then says the features'
+        budget); else (the stream's tracking rung at another size) the knobs' features are extracted now."""
         given = self._no_prior if self.direct_first else prior_frames
         extracted = front.extracted or front.budget.knobs
         if given is not None:  # no network now: the knobs the time left affords without it (the governor's)
@@ -304,13 +306,14 @@ class Localizer:
         front.budget.relocalizing = True  # its time is not the tracking rung's (the governor's rung ratios)
         job = self.prior.start(front.gray, knobs.num_prior_frames, False, given=given)
         features = front.features
-        # the tracking rung's features are too few to relocalize with (or the knobs changed): the setting's, now
-        if front.reduced or (extracted.resize_max, extracted.max_keypoints) != (knobs.resize_max, knobs.max_keypoints):
+        if extracted.resize_max == knobs.resize_max and extracted.max_keypoints >= knobs.max_keypoints:
+            if extracted.max_keypoints != knobs.max_keypoints:  # reused: what the features ran with
+                knobs = front.budget.knobs = replace(knobs, max_keypoints=extracted.max_keypoints)
+        else:  # the tracking rung's features are not the setting's (another size, fewer): the setting's, now
             with self.profiler.stage("features"):
                 features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
-        again = Front(
-            front.gray, features, front.budget, camera=front.camera, extracted=knobs if features is not front.features else extracted
-        )
+            extracted = knobs
+        again = Front(front.gray, features, front.budget, camera=front.camera, extracted=extracted)
         return self._with_prior(again, job.wait(self.profiler, features))
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:

@@ -6,6 +6,7 @@ fake clock."""
 
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -36,6 +37,21 @@ class OffpathLocalizer(ScriptedLocalizer):
         return front
 
 
+class Counting:
+    """An extractor wrapped, recording each call's keyword arguments."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.calls = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, *args, **kwargs):
+        self.calls.append(kwargs)
+        return self.inner(*args, **kwargs)
+
+
 def _tracker(localizer, **config):
     values = {"confirm": 1, "retrieval_every": 0, "covisible_frames": 1, "nearest_frames": 1, "background_widen": 1, **config}
     return Tracker(localizer, _config(**values))
@@ -45,6 +61,14 @@ def _settle(tracker):
     """Let a started check finish (a real frame takes longer than the worker needs to be scheduled)."""
     if tracker.check.pending:
         tracker.check._job[0].result(10.0)
+
+
+def _started(source, count: int) -> list:
+    """The frames the gated network was given, once ``count`` jobs reached it (a worker thread starts them)."""
+    deadline = time.monotonic() + 10.0
+    while len(source.seen) < count and time.monotonic() < deadline:
+        time.sleep(0.001)
+    return source.seen
 
 
 def test_a_failed_tracked_frame_without_budget_for_the_network_relocalizes_from_the_background_prior():
@@ -72,7 +96,7 @@ def test_a_late_background_result_is_used_for_the_next_frame_and_never_for_a_wro
     localizer = OffpathLocalizer(_smooth(12), answer=[5], tracked_fails={3, 4, 5, 6})
     tracker = _tracker(localizer)
     results = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(4)]
-    assert results[3].prior_used == "background" and tracker.check.pending and localizer.prior_source.seen == [3]
+    assert results[3].prior_used == "background" and tracker.check.pending and _started(localizer.prior_source, 1) == [3]
     results.append(tracker.localize(4, CAMERA, stamp=0.4))  # the check is not done: frame 4 does not wait for it
     assert results[4].prior_used == "background" and 5 not in results[4].prior_frames and tracker.check.pending
     localizer.prior_source.gate.set()
@@ -81,8 +105,8 @@ def test_a_late_background_result_is_used_for_the_next_frame_and_never_for_a_wro
     assert results[5].prior_frames[0] == 5  # ... and is frame 5's prior, first
     assert tracker.last_check.frame == 3 and localizer.synchronous == [0]
     # a check started before a reset (here an initial pose: another generation) is never a prior after it
-    assert localizer.prior_source.seen == [3, 5]  # frame 5 started the next check (the gate is open)
     _settle(tracker)
+    assert localizer.prior_source.seen == [3, 5]  # frame 5 started the next check (the gate is open)
     tracker.set_initial_pose(_pose(0.6), stamp=0.55)
     after = tracker.localize(6, CAMERA, stamp=0.6)  # its tracked pass fails: relocalized without the network
     assert after.prior_used == "background" and 5 not in after.prior_frames
@@ -142,3 +166,33 @@ def test_the_governor_plans_a_given_prior_without_the_network_and_keeps_its_own_
     fast = device()
     assert Governor(profile, device=fast, clock=Clock()).network_fits()
     assert np.isfinite(governor.predicted_ms()).all()
+
+
+def test_a_relocalized_tracked_frame_reuses_its_features_when_the_rung_is_the_settings_size(build_synthetic_map):
+    """A rung at the setting's working size with more keypoints (here 320 px, the profile's 2,000
+    against the setting's 1,000): the relocalization reuses the frame's features (one extraction) and
+    its record says what they ran with; another size extracts again (tests/localize/test_governor_rungs.py)."""
+    import dataclasses
+
+    from hierloc.config import TrackingRung
+    from hierloc.features import make_extractor
+    from hierloc.localize.localizer import Localizer
+
+    map, queries = build_synthetic_map()
+    image, camera, _ = queries[0]
+    rung = TrackingRung(0, 320, 24.0, features_ms=9.0, matching_ms=2.0, pnp_ms=2.0, total_ms=15.0, recall=1.0, tracked_share=0.9)
+    table = dataclasses.replace(device(), tracking_rungs=[rung])
+    profile = load_profile("default").replace(
+        localizer={"prior": "all"}, governor={"enabled": True, "frame_budget_ms": 28.0}, stream={"retrieval_every": 0}
+    )
+    localizer = Localizer(map, dataclasses.replace(profile, device=table), extractor=Counting(make_extractor(profile.features)))
+    for _ in range(3):  # frames with the network push the setting down to 320 px / 1,000 keypoints (the budget)
+        localizer.budget()
+    assert (localizer.governor.setting.resize_max, localizer.governor.setting.max_keypoints) == (320, 1000)
+    front = localizer.front(image, camera, tracking=True)
+    assert localizer.extractor.calls == [{"resize_max": 320, "max_keypoints": 2000}] and front.budget.knobs.max_keypoints == 1000
+    again = localizer.reprior(front)
+    assert len(localizer.extractor.calls) == 1 and again.features is front.features
+    result = localizer.finish(again, localizer.search_places(again))
+    assert result.setting["resize_max"] == 320 and result.setting["max_keypoints"] == 2000
+    localizer.close()
