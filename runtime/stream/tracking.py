@@ -223,6 +223,7 @@ class Tracker:
         self.frames = 0
         self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
         self.offpath_frames = 0  # relocalizations from a prior that needed no network on the frame (prior_used background)
+        self._offpath_job = None  # (gray, frame, prior frames, stamp) of this frame's background relocalization
         self.generation = 0  # counts resets: a check started before one judges nothing after it
         self.last_check: CheckVerdict | None = None
         source = getattr(localizer, "prior_source", None)
@@ -340,6 +341,7 @@ class Tracker:
         self.frames += 1
         result.predicted_from = predicted_from
         self._judge(result, stamp, predicted if predicted_from == "odometry" else None)
+        self._after_offpath(result)
         return result
 
     def _odometry_prediction(self, last: StampedPose, stamp: float):
@@ -461,17 +463,29 @@ class Tracker:
         return frames[np.sort(first)]  # each once, in the order found (the check's first)
 
     def _relocalize_offpath(self, front, stamp):
-        """A relocalization with prior frames that needed no network (:meth:`_offpath_prior`); the
-        network starts in the background on this frame, so a later frame has a fresh prior. Its pose
-        is judged as any relocalization's (consistent with the motion model, or confirmed by a chain)."""
+        """A relocalization with prior frames that needed no network (:meth:`_offpath_prior`). Its pose
+        is judged as any relocalization's (consistent with the motion model, or confirmed by a chain);
+        then the network starts in the background on this frame (:meth:`_after_offpath`)."""
         localizer = self.localizer
         result = localizer.finish(front, localizer.search_places(front))
         result.prior_used = "background"
         self.offpath_frames += 1
-        if self.check.start(front.gray, self.frames, self.generation, front.prior):
-            self.since_retrieval, self.retrieval_stamp = 0, stamp
+        self._offpath_job = (front.gray, self.frames, front.prior, stamp)
         self.retrieval_next = False  # the judgement decides (a failure or an unconfirmed pose: again)
         return result
+
+    def _after_offpath(self, result) -> None:
+        """After a background relocalization's judgement: the network in the background on its frame,
+        so a later frame has a fresh prior (a failure, an unconfirmed pose) or the pose is checked (a
+        consistent one with fewer than ``stream.min_inliers`` inliers, tracked from next). A consistent
+        pose with enough inliers needs neither: the network would only take a core from the next
+        tracked frames (2 cores: the network beside a tracked frame's features slows them)."""
+        job, self._offpath_job = self._offpath_job, None
+        if job is None or (result.consistent and result.num_inliers >= self.config.min_inliers):
+            return
+        gray, frame, prior, stamp = job
+        if self.check.start(gray, frame, self.generation, prior):
+            self.since_retrieval, self.retrieval_stamp = 0, stamp
 
     def _take_check(self, wait: bool) -> None:
         """Judge a finished background check: its retrieved frames share none with the tracked prior

@@ -72,7 +72,8 @@ def _started(source, count: int) -> list:
 
 
 def test_a_failed_tracked_frame_without_budget_for_the_network_relocalizes_from_the_background_prior():
-    localizer = OffpathLocalizer(_smooth(7), answer=[1, 2], tracked_fails={4})  # the check agrees (shares keyframe 1)
+    # frame 4's relocalized pose has 50 inliers (< stream.min_inliers): the network checks it in the background
+    localizer = OffpathLocalizer(_smooth(7), answer=[1, 2], tracked_fails={4}, inliers={4: 50})  # the check agrees (keyframe 1)
     localizer.prior_source.gate.set()
     tracker = _tracker(localizer)
     results = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(7)]
@@ -86,14 +87,25 @@ def test_a_failed_tracked_frame_without_budget_for_the_network_relocalizes_from_
     assert set(failed.prior_frames.tolist()) <= {0, 1} and len(failed.prior_frames)
     _settle(tracker)
     assert localizer.prior_source.seen == [4]  # ... which started in the background on frame 4's own image
+    # consistent, and tracked from next (not relocalized again at the setting that gave it few inliers)
     assert failed.consistent is True and [r.prior_used for r in results[5:]] == ["tracking", "tracking"]
     assert tracker.last_check.frame == 4 and tracker.last_check.agrees
+    tracker.close()
+    # with as many inliers as a tracked pose needs, a consistent relocalization starts no network at all
+    # (it would only take a core from the next tracked frames)
+    localizer = OffpathLocalizer(_smooth(7), answer=[1, 2], tracked_fails={4})
+    localizer.prior_source.gate.set()
+    tracker = _tracker(localizer)
+    results = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(7)]
+    assert results[4].prior_used == "background" and results[4].consistent and not tracker.check.pending
+    assert localizer.prior_source.seen == [] and localizer.synchronous == [0]
     tracker.close()
 
 
 def test_a_late_background_result_is_used_for_the_next_frame_and_never_for_a_wrong_one():
     # tracked frames 3-6 fail: each relocalizes without the network; the check of frame 3 answers keyframe 5
-    localizer = OffpathLocalizer(_smooth(12), answer=[5], tracked_fails={3, 4, 5, 6})
+    # (with few inliers each: consistent poses the network checks in the background)
+    localizer = OffpathLocalizer(_smooth(12), answer=[5], tracked_fails={3, 4, 5, 6}, inliers=dict.fromkeys(range(3, 7), 50))
     tracker = _tracker(localizer)
     results = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(4)]
     assert results[3].prior_used == "background" and tracker.check.pending and _started(localizer.prior_source, 1) == [3]
@@ -112,7 +124,7 @@ def test_a_late_background_result_is_used_for_the_next_frame_and_never_for_a_wro
     assert after.prior_used == "background" and 5 not in after.prior_frames
     assert tracker.last_check.frame == 3 and tracker.last_check.generation != tracker.generation  # frame 5's: dropped
     # nor is a check older than stream.background_prior_frames frames
-    localizer = OffpathLocalizer(_smooth(12), answer=[5], tracked_fails={3, 6})
+    localizer = OffpathLocalizer(_smooth(12), answer=[5], tracked_fails={3, 6}, inliers={3: 50, 6: 50})
     localizer.prior_source.gate.set()
     tracker = _tracker(localizer, background_prior_frames=1)
     results = [tracker.localize(i, CAMERA, stamp=0.1 * i) for i in range(4)]
