@@ -31,7 +31,7 @@ REDUNDANT_OBSERVERS = 3  # other keyframes that must observe a point for it to c
 def view_counts(map, outcomes, min_inliers: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Per point: localized frames that had it in view, frames that matched it; and the frames used."""
     from ..geometry import invert_pose
-    from ..stream.tracking import nearest_keyframes
+    from ..stream.lookout import nearest_keyframes
 
     in_view = np.zeros(map.num_points, np.int64)
     matched = np.zeros(map.num_points, np.int64)

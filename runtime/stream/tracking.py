@@ -41,9 +41,6 @@ motion model). Stamps are capture times in seconds (:func:`stream_stamp` for rec
 from __future__ import annotations
 
 import re
-import time
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,6 +48,7 @@ from ..localize.clustering import Place
 from ..localize.places import PlaceSearch
 from ..log import get_logger
 from .guided import GuidedMatcher
+from .lookout import BackgroundCheck, CheckVerdict, covisible_frames, nearest_keyframes, tracking_prior_frames
 from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
     ChainEvidence,
     MotionModel,
@@ -75,120 +73,6 @@ def stream_stamp(name: str, index: int, interval_s: float) -> float:
     if _STAMP.match(stem):
         return float(stem)
     return float(index) * float(interval_s)
-
-
-def covisible_frames(map, point_ids: np.ndarray, num: int) -> np.ndarray:
-    """The ``num`` keyframes that observe the most of ``point_ids`` (most first; ties by index)."""
-    point_ids = np.asarray(point_ids, dtype=np.int64)
-    if num <= 0 or len(point_ids) == 0:
-        return np.zeros(0, np.int32)
-    indptr = np.asarray(map.arrays["point_obs_indptr"])
-    observers = np.asarray(map.arrays["point_obs_keyframe"])
-    starts, ends = indptr[point_ids], indptr[point_ids + 1]
-    lengths = ends - starts
-    # the observations of every point, gathered without a Python loop
-    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
-    keyframes = observers[np.arange(int(lengths.sum())) + offsets]
-    counts = np.bincount(keyframes, minlength=map.num_keyframes)
-    seen = np.flatnonzero(counts)
-    order = seen[np.lexsort((seen, -counts[seen]))]
-    return order[:num].astype(np.int32)
-
-
-#: how a keyframe's viewing direction weighs against its position in :func:`nearest_keyframes`:
-#: a radian of optical-axis angle counts as this many metres (a camera turning in place, TUM's
-#: rpy, is ranked by direction; one driving along a road, KITTI, by position)
-METRES_PER_RADIAN = 1.0
-
-
-def nearest_keyframes(map, world_from_camera: np.ndarray, num: int, metres_per_radian: float = METRES_PER_RADIAN) -> np.ndarray:
-    """The ``num`` keyframes nearest to a pose: camera centre distance plus the optical axes'
-    angle (``metres_per_radian``), nearest first."""
-    poses = np.asarray(map.keyframe_world_from_camera)
-    if len(poses) == 0 or num <= 0:
-        return np.zeros(0, np.int32)
-    distance = np.linalg.norm(poses[:, :3, 3] - world_from_camera[:3, 3], axis=1)
-    angle = np.arccos(np.clip(poses[:, :3, 2] @ world_from_camera[:3, 2], -1.0, 1.0))
-    score = distance + metres_per_radian * angle
-    count = min(int(num), len(score))
-    best = np.argpartition(score, count - 1)[:count]
-    return best[np.argsort(score[best], kind="stable")].astype(np.int32)
-
-
-def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covisible: int, num_nearest: int) -> np.ndarray:
-    """Prior frames of a tracked frame: the covisible keyframes of the last pose's inliers, then
-    the keyframes nearest to the predicted pose that are not among them (int32, best first)."""
-    covisible = covisible_frames(map, point_ids, num_covisible)
-    if num_nearest <= 0 or predicted_world_from_camera is None:
-        return covisible
-    nearest = nearest_keyframes(map, predicted_world_from_camera, num_nearest + len(covisible))
-    extra = nearest[~np.isin(nearest, covisible)][:num_nearest]
-    return np.concatenate([covisible, extra]).astype(np.int32)
-
-
-@dataclass
-class CheckVerdict:
-    """A background retrieval check, judged: the frame it ran on (the tracker's frame count and
-    stream generation), its retrieved frames, whether they share any with that frame's tracked
-    prior frames, and the network's time (ms, off the frame's critical path)."""
-
-    frame: int
-    generation: int
-    retrieved: np.ndarray
-    agrees: bool
-    network_ms: float
-
-
-class BackgroundCheck:
-    """The periodic retrieval check of a tracked frame (step 1 (b)) in a worker thread: the network
-    runs beside the frame (ONNX Runtime releases the GIL) and its verdict is taken when ready, by a
-    later frame, never blocking one. One job at a time, on its own copy of the frame: the prior
-    source keeps buffers, so the tracker waits for a pending job before it runs the network itself."""
-
-    def __init__(self, source, num: int):
-        self.source = source
-        self.num = int(num)
-        self._worker = ThreadPoolExecutor(1, "hierloc-check")
-        self._job: tuple[Future, int, int, np.ndarray] | None = None
-        self._gray: np.ndarray | None = None
-
-    @property
-    def pending(self) -> bool:
-        return self._job is not None
-
-    def start(self, gray: np.ndarray, frame: int, generation: int, tracked_frames: np.ndarray) -> bool:
-        """Start a check of ``gray`` (copied) unless one is pending; whether it started."""
-        if self._job is not None:
-            return False
-        if self._gray is None or self._gray.shape != gray.shape:
-            self._gray = np.empty_like(gray)
-        np.copyto(self._gray, gray)
-        own = self._gray
-
-        def run():
-            started = time.perf_counter()
-            frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
-            return frames, (time.perf_counter() - started) * 1e3
-
-        self._job = (self._worker.submit(run), frame, generation, np.asarray(tracked_frames, np.int32).copy())
-        return True
-
-    def take(self, wait: bool = False) -> CheckVerdict | None:
-        """The pending check's verdict once it is done (``wait``: block until it is), else None.
-        A check that failed (the source raised) is logged and dropped."""
-        if self._job is None or not (wait or self._job[0].done()):
-            return None
-        future, frame, generation, tracked = self._job
-        self._job = None
-        try:
-            retrieved, network_ms = future.result()
-        except Exception as error:  # a failed check must not stop the stream: the next one runs later
-            log.warning("background retrieval check of frame %d failed: %s", frame, error)
-            return None
-        return CheckVerdict(frame, generation, retrieved, bool(np.isin(retrieved, tracked).any()), network_ms)
-
-    def close(self) -> None:
-        self._worker.shutdown(wait=True)
 
 
 class Tracker:

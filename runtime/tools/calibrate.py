@@ -287,7 +287,7 @@ def cmd_calibrate(args) -> int:
         "settings": per_setting,
     }
     for entry, s in zip(per_setting, grid):
-        from ..localize.governor import CostModel
+        from ..localize.costs import CostModel
 
         entry["model_total_ms"] = round(float(CostModel(device, True, device.concurrent).stages_ms(s).sum()), 3)
         entry["measured_total_ms_p50"] = s.total_ms

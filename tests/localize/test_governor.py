@@ -10,7 +10,8 @@ from hierloc.config import (
     ProfileError,
     load_profile,
 )
-from hierloc.localize.governor import MIN_POSE_ITERATIONS, CostModel, Governor
+from hierloc.localize.costs import CostModel
+from hierloc.localize.governor import MIN_POSE_ITERATIONS, Governor
 
 
 class Clock:

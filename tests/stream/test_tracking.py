@@ -88,7 +88,7 @@ def test_prior_frames_are_the_covisible_keyframes_then_the_nearest_to_the_predic
 
 
 def test_nearest_keyframes_weigh_the_viewing_direction_against_the_position():
-    from hierloc.stream.tracking import nearest_keyframes
+    from hierloc.stream.lookout import nearest_keyframes
 
     turned = pose_matrix(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), [0.0, 0.0, 0.0])  # looks along +x
     poses = np.stack([turned, _pose(0.0), _pose(0.5), _pose(3.0)])
