@@ -6,6 +6,7 @@ hierloc-export distill --images DIR... --teacher densevlad --weights W.pt --out 
 hierloc-export onnx RUN/ --out models/NAME.onnx [--int8 models/NAME_int8.onnx]
 hierloc-export baseline --weights W.pt --out build/baseline.onnx
 hierloc-export quantize MODEL.onnx --static --calibration DIR... --out MODEL_static_int8.onnx
+hierloc-export resize MODEL.onnx --size 288x384 --out MODEL_288x384.onnx   # another static input (issue 31)
 hierloc-export train-retrieval MAP --images DIR --out NEWMAP [--seed 0]   # the map's own retrieval (issue 32)
 """
 
@@ -227,6 +228,16 @@ def cmd_quantize(args) -> int:
     return 0
 
 
+def cmd_resize(args) -> int:
+    from .onnx_export import resize_input
+
+    match = re.fullmatch(r"(\d+)x(\d+)", args.size)
+    if not match:
+        raise ValueError(f"--size {args.size!r}: expected HEIGHTxWIDTH, e.g. 288x384")
+    print(json.dumps(resize_input(args.model, args.out, int(match[1]), int(match[2])), indent=2))
+    return 0
+
+
 def cmd_train_retrieval(args) -> int:
     from .map_retrieval import TrainConfig, train_map_retrieval
 
@@ -336,6 +347,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="--static: leading encoder blocks kept fp32 (see onnx_export.STATIC_FP32_BLOCKS)",
     )
     p.set_defaults(func=cmd_quantize)
+
+    p = verbs.add_parser("resize", help="the fp32 retrieval graph at another static input size (its own descriptor space)")
+    p.add_argument("model", help="an fp32 graph of hierloc-export onnx (quantize the resized graph afterwards)")
+    p.add_argument("--size", required=True, metavar="HxW", help="input height x width, multiples of 32 (e.g. 288x384)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_resize)
 
     p = verbs.add_parser(
         "train-retrieval",

@@ -211,13 +211,15 @@ def quantize_static_int8(
         raise ValueError("static int8 needs calibration images (--calibration DIR...)")
     source = onnx.load(str(fp32_path))
 
+    height, width = graph_input_size(source, fp32_path)  # a resized graph is calibrated at its own size
+
     class Reader(CalibrationDataReader):
         def __init__(self):
             self._paths = iter(calibration_images)
 
         def get_next(self):
             path = next(self._paths, None)
-            return None if path is None else {INPUT_NAME: to_input(read_image(path))[None, None]}
+            return None if path is None else {INPUT_NAME: to_input(read_image(path), height, width)[None, None]}
 
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as temp:
@@ -245,6 +247,7 @@ def quantize_static_int8(
             "quantized": f"encoder Conv/Clip/Add from block {fp32_blocks} on",
             "fp32": f"encoder blocks 0-{fp32_blocks - 1}, NetVLAD, projection",
             "calibration_images": len(calibration_images),
+            "calibration_input": [height, width],
         }
     )
     hints = json.loads(metadata.get("hierloc.providers", "{}") or "{}")
@@ -261,3 +264,72 @@ def quantize_static_int8(
         "fp32_blocks": fp32_blocks,
         "calibration_images": len(calibration_images),
     }
+
+
+def graph_input_size(model: onnx.ModelProto, path) -> tuple[int, int]:
+    """(height, width) of a retrieval graph's static 1x1xHxW input."""
+    dims = [d.dim_value if d.HasField("dim_value") else None for d in model.graph.input[0].type.tensor_type.shape.dim]
+    if len(dims) != 4 or dims[:2] != [1, 1] or not all(dims[2:]):
+        raise ValueError(f"{path}: input is {dims}, expected a static 1x1xHxW image")
+    return int(dims[2]), int(dims[3])
+
+
+# The encoder's stride: below it the last layer has no spatial extent to pool. Other sizes need no
+# multiple of it: a stride-2 layer of an odd size rounds up (240x320 -> 8x10 at the 320-channel layer).
+INPUT_STRIDE = 32
+
+
+def resize_input(source_path: str | Path, out: str | Path, height: int, width: int) -> dict:
+    """The fp32 retrieval graph with a different static input size (``height`` x ``width``, at least
+    32), for a CPU where the 480x640 network dominates the frame (issue 31).
+
+    Same weights: the encoder is convolutional and NetVLAD pools over all positions; the export's
+    reshapes are ``(N, C, -1)`` from the tensor's own shape, so only the input dims change and ONNX
+    shape inference (strict) must carry the new size through every node. A graph where the size was
+    folded into a constant (onnxruntime's quantization pre-processing folds ``/netvlad/Expand``'s
+    shape to 1x320x15x20) is refused: resize the fp32 graph and quantize that.
+
+    The descriptors are not those of the 480x640 graph (the network sees the scene at another scale),
+    so the graph gets its own ``hierloc.descriptor_space`` (the source's + ``@HxW``) and a map built
+    with one size is refused by the other (``hierloc.localize.retrieval.check_map_fits_model``)."""
+    from onnx import shape_inference
+
+    source_path, out = Path(source_path), Path(out)
+    if height < INPUT_STRIDE or width < INPUT_STRIDE:
+        raise ValueError(f"--size {height}x{width}: height and width must be at least {INPUT_STRIDE}")
+    model = onnx.load(str(source_path))
+    metadata = {p.key: p.value for p in model.metadata_props}
+    if metadata.get("hierloc.format") != METADATA_FORMAT:
+        raise ValueError(f"{source_path}: not a hierloc retrieval graph (hierloc.format {metadata.get('hierloc.format')!r})")
+    if "hierloc.quantization" in metadata:
+        raise ValueError(f"{source_path}: a quantized graph (its shapes are folded at its size); resize the fp32 graph and quantize it")
+    old_height, old_width = graph_input_size(model, source_path)
+    if (height, width) == (old_height, old_width):
+        raise ValueError(f"{source_path}: the graph's input is already {height}x{width}")
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    dims[2].dim_value, dims[3].dim_value = height, width
+    del model.graph.value_info[:]
+    try:
+        model = shape_inference.infer_shapes(model, check_type=True, strict_mode=True)
+    except Exception as error:  # onnx's InferenceError names the node that kept the old size
+        raise ValueError(f"{source_path}: the graph does not run at {height}x{width}: {error}") from None
+    output = [d.dim_value for d in model.graph.output[0].type.tensor_type.shape.dim]
+    dim = int(metadata["hierloc.descriptor_dim"])
+    if output != [1, dim]:
+        raise ValueError(f"{source_path}: at {height}x{width} the output is {output}, expected [1, {dim}]")
+    base = metadata.get("hierloc.name", source_path.stem).removesuffix(f"_{old_height}x{old_width}")
+    space = metadata.get("hierloc.descriptor_space", "").split("@")[0]
+    metadata.update(
+        {
+            "hierloc.name": f"{base}_{height}x{width}",
+            "hierloc.descriptor_space": f"{space}@{height}x{width}",
+            "hierloc.input": json.dumps({"name": INPUT_NAME, "shape": [1, 1, height, width], "dtype": "float32"}),
+            "hierloc.preprocessing": PREPROCESSING.replace("640x480", f"{width}x{height}").replace("1x1x480x640", f"1x1x{height}x{width}"),
+            "hierloc.resized_from": json.dumps({"file": source_path.name, "sha256": sha256(source_path), "input": [old_height, old_width]}),
+        }
+    )
+    _set_metadata(model, metadata)
+    model.doc_string = f"hierloc retrieval network {metadata['hierloc.name']}: {metadata['hierloc.preprocessing']}"
+    onnx.checker.check_model(model, full_check=True)
+    _atomic_save(model, out)
+    return {"path": str(out), "bytes": out.stat().st_size, "sha256": sha256(out), "input": [1, 1, height, width]}

@@ -209,7 +209,8 @@ class ImageNetMaxPool(nn.Module):
         return F.normalize(pooled, dim=1)
 
 
-def to_input(gray: np.ndarray) -> np.ndarray:
-    """The student's preprocessing (see :data:`PREPROCESSING`): 480x640 float32 [0, 255]."""
-    interpolation = cv2.INTER_AREA if gray.shape[1] > INPUT_WIDTH else cv2.INTER_LINEAR
-    return cv2.resize(gray, (INPUT_WIDTH, INPUT_HEIGHT), interpolation=interpolation).astype(np.float32)
+def to_input(gray: np.ndarray, height: int = INPUT_HEIGHT, width: int = INPUT_WIDTH) -> np.ndarray:
+    """The student's preprocessing (see :data:`PREPROCESSING`): 480x640 (or a resized graph's
+    ``height`` x ``width``) float32 [0, 255], as the runtime's ``GlobalDescriptorModel``."""
+    interpolation = cv2.INTER_AREA if gray.shape[1] > width else cv2.INTER_LINEAR
+    return cv2.resize(gray, (width, height), interpolation=interpolation).astype(np.float32)

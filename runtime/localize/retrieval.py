@@ -5,10 +5,12 @@ policy shared with the local-feature network (:mod:`hierloc.features.inference`:
 one engine cache). Input and output live in buffers allocated once and bound with IOBinding.
 
 A model is accepted only with hierloc's metadata (written by ``hierloc-export onnx``): input
-float32 1x1x480x640, output float32 1xD, ``hierloc.descriptor_dim`` = D. A map records the
-descriptor space its keyframe descriptors came from (``map.metadata["global_descriptor"]``);
-a model of another space (another network or training) is refused, since its descriptors
-cannot be compared with the map's.
+float32 1x1xHxW (static; 480x640 as exported, smaller where ``hierloc-export resize`` made it: the
+size is read from the graph, and its ``hierloc.input`` metadata must say the same), output float32
+1xD, ``hierloc.descriptor_dim`` = D. A map records the descriptor space its keyframe descriptors
+came from and the input size (``map.metadata["global_descriptor"]``, ``input_size``; a map without
+one was built at 480x640, the only size before); a model of another space (another network or
+training) or another input size is refused, since its descriptors cannot be compared with the map's.
 
 A map may carry its own network (issue 32): ``retrieval_graph_onnx``, the student's graph with a
 head trained on the map's covisibility (``hierloc-export train-retrieval``), from which its keyframe
@@ -24,6 +26,8 @@ all dimensions, since a full pass over 100,000 x 256 float32 is memory-bound (~1
 from __future__ import annotations
 
 import hashlib
+import json
+import re
 import threading
 import time
 from dataclasses import dataclass
@@ -45,25 +49,40 @@ DEFAULT_MODEL = "mobilenetvlad_w1_densevlad256.onnx"
 DEFAULT_CPU_MODEL = "mobilenetvlad_w1_densevlad256_static_int8.onnx"
 METADATA_FORMAT = "hierloc-global-descriptor-1"
 MAP_GRAPH = "retrieval_graph_onnx"  # the map array holding its own retrieval graph
-INPUT_SHAPE = (1, 1, 480, 640)
+# The input size of every graph before resized ones existed: what a map without ``input_size`` was built at.
+EXPORTED_INPUT_SIZE = (480, 640)
+_SHIPPED_NAMES = ("default", "default-fp32", "default-int8")
 
 
 class RetrievalError(ValueError):
     """A retrieval model or map does not fit (wrong shape, metadata or descriptor space)."""
 
 
+def _shipped_name(model: str) -> tuple[str, str] | None:
+    """``("default", "")`` for ``default``, ``("default-int8", "_288x384")`` for ``default-int8@288x384``."""
+    name, _, size = model.partition("@")
+    if name not in _SHIPPED_NAMES or (size and not re.fullmatch(r"[1-9]\d*x[1-9]\d*", size)):
+        return None
+    return name, f"_{size}" if size else ""
+
+
 def resolve_model_path(model: str, config: RetrievalConfig | None = None) -> Path:
     """A model path. Shipped students in ``hierloc.models``: ``"default-fp32"``, ``"default-int8"``
     (static int8, for CPUs), and ``"default"``: fp32 when ``config`` names a GPU provider this
-    onnxruntime has, else int8 (fp32 if the int8 file is absent). Anything else is a path."""
-    if model in ("default", "default-fp32", "default-int8"):
+    onnxruntime has, else int8 (fp32 if the int8 file is absent). ``NAME@HxW`` (e.g.
+    ``default@288x384``): the same choice among the graphs of input HxW (``hierloc-export resize``,
+    models/README.md). Anything else is a path."""
+    shipped_name = _shipped_name(model)
+    if shipped_name is not None:
+        name, suffix = shipped_name
         shipped = Path(str(resources.files("hierloc.models")))
-        cpu_only = model == "default-int8" or (model == "default" and not gpu_provider_available(config))
-        path = shipped / (DEFAULT_CPU_MODEL if cpu_only else DEFAULT_MODEL)
-        if model == "default" and not path.is_file():
-            path = shipped / DEFAULT_MODEL
+        fp32 = shipped / DEFAULT_MODEL.replace(".onnx", f"{suffix}.onnx")
+        cpu_only = name == "default-int8" or (name == "default" and not gpu_provider_available(config))
+        path = shipped / DEFAULT_CPU_MODEL.replace("_static_int8.onnx", f"{suffix}_static_int8.onnx") if cpu_only else fp32
+        if name == "default" and not path.is_file():
+            path = fp32
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: the default retrieval model is missing; build it with hierloc-export (see models/README.md)")
+            raise FileNotFoundError(f"{path}: the retrieval model {model!r} is missing; build it with hierloc-export (models/README.md)")
         return path
     path = Path(model).expanduser()
     if not path.is_file():
@@ -81,12 +100,14 @@ class ModelInfo:
     input_name: str
     output_name: str
     metadata: dict
+    input_size: tuple[int, int] = EXPORTED_INPUT_SIZE  # (height, width) of the graph's input
 
     def map_metadata(self, pca_dim: int, whitening: float = 0.0, shrinkage: float = 0.0) -> dict:
         return {
             "model": self.name,
             "sha256": self.sha256,
             "descriptor_space": self.descriptor_space,
+            "input_size": list(self.input_size),
             "dim": self.dim,
             "pca_dim": int(pca_dim),
             "whitening": float(whitening),
@@ -108,10 +129,7 @@ def check_model(session, path: Path, sha256: str | None = None) -> ModelInfo:
     inputs, outputs = session.get_inputs(), session.get_outputs()
     if len(inputs) != 1 or len(outputs) != 1:
         raise RetrievalError(f"{path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")
-    if tuple(inputs[0].shape) != INPUT_SHAPE or inputs[0].type != "tensor(float)":
-        raise RetrievalError(
-            f"{path}: input {inputs[0].name!r} is {inputs[0].type} {inputs[0].shape}, expected tensor(float) {list(INPUT_SHAPE)}"
-        )
+    input_size = _input_size(inputs[0], metadata, path)
     try:
         dim = int(metadata["hierloc.descriptor_dim"])
     except (KeyError, ValueError):
@@ -130,7 +148,28 @@ def check_model(session, path: Path, sha256: str | None = None) -> ModelInfo:
         input_name=inputs[0].name,
         output_name=outputs[0].name,
         metadata=metadata,
+        input_size=input_size,
     )
+
+
+def _input_size(graph_input, metadata: dict, path: Path) -> tuple[int, int]:
+    """(height, width) of a static float 1x1xHxW input that its ``hierloc.input`` metadata (when the
+    graph has it) states too: a graph whose dims were edited without ``hierloc-export resize`` would
+    keep the 480x640 descriptor space under another size."""
+    shape = list(graph_input.shape)
+    static = len(shape) == 4 and all(isinstance(d, int) and d > 0 for d in shape)
+    if not static or shape[:2] != [1, 1] or graph_input.type != "tensor(float)":
+        raise RetrievalError(f"{path}: input {graph_input.name!r} is {graph_input.type} {shape}, expected a static float [1, 1, H, W]")
+    try:
+        stated = json.loads(metadata["hierloc.input"])["shape"] if "hierloc.input" in metadata else shape
+    except (ValueError, KeyError, TypeError):
+        raise RetrievalError(f"{path}: metadata hierloc.input is not JSON with a shape") from None
+    if list(stated) != shape:
+        raise RetrievalError(
+            f"{path}: the graph's input is {shape} but its metadata hierloc.input says {stated}; "
+            "change the size with hierloc-export resize (it gives the graph its own descriptor space)"
+        )
+    return int(shape[2]), int(shape[3])
 
 
 class GlobalDescriptorModel:
@@ -153,9 +192,9 @@ class GlobalDescriptorModel:
             raise RetrievalError(str(error)) from None
         self.info = check_model(self.session, self.path, hashlib.sha256(graph).hexdigest() if graph is not None else None)
         self.providers = self.session.get_providers()
-        _, _, height, width = INPUT_SHAPE
+        height, width = self.info.input_size
         self._resized = np.empty((height, width), np.uint8)
-        self._input = np.empty(INPUT_SHAPE, np.float32)
+        self._input = np.empty((1, 1, height, width), np.float32)
         self._output = np.empty((1, self.info.dim), np.float32)
         self._binding = self.session.io_binding()
         self._binding.bind_cpu_input(self.info.input_name, self._input)
@@ -170,7 +209,7 @@ class GlobalDescriptorModel:
         gray = to_grayscale(image)
         if gray.size == 0:
             raise ValueError("retrieval: empty image")
-        _, _, height, width = INPUT_SHAPE
+        height, width = self.info.input_size
         interpolation = cv2.INTER_AREA if gray.shape[1] > width else cv2.INTER_LINEAR
         cv2.resize(gray, (width, height), dst=self._resized, interpolation=interpolation)
         np.copyto(self._input[0, 0], self._resized)
@@ -301,6 +340,13 @@ def check_map_fits_model(map, info: ModelInfo) -> None:
     if int(map.pca_mean.shape[0]) != info.dim or int(recorded.get("dim", info.dim)) != info.dim:
         raise RetrievalError(
             f"{where}: the map's global descriptors have dimension {int(map.pca_mean.shape[0])}, the model {info.path} outputs {info.dim}"
+        )
+    size = tuple(recorded.get("input_size", EXPORTED_INPUT_SIZE))
+    if size != tuple(info.input_size):
+        raise RetrievalError(
+            f"{where}: the map's descriptors were computed at a {size[0]}x{size[1]} network input, the model "
+            f"{info.path} takes {info.input_size[0]}x{info.input_size[1]}; set retrieval.model to the map's size "
+            f"(e.g. default@{size[0]}x{size[1]}) or rebuild the map's descriptors with this model"
         )
     space = recorded.get("descriptor_space", "")
     if space and info.descriptor_space and space != info.descriptor_space:

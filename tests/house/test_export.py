@@ -182,6 +182,34 @@ def test_collect_images_never_takes_a_query(tmp_path):
         collect_images([str(dataset / "images")], [str(tmp_path)])
 
 
+def test_resized_graph_runs_like_torch_at_its_size(exported, tmp_path):
+    """issue 31: the same weights at a 240x320 input give torch's descriptor of a 240x320 image, under
+    their own descriptor space; a quantized graph (shapes folded at its size) is refused."""
+    from hierloc.config import RetrievalConfig
+    from hierloc.localize.retrieval import GlobalDescriptorModel
+    from hierloc_export.onnx_export import resize_input
+
+    model, out, _, int8 = exported
+    report = resize_input(out, tmp_path / "small.onnx", 240, 320)
+    loaded = onnx.load(report["path"])
+    assert [d.dim_value for d in loaded.graph.input[0].type.tensor_type.shape.dim] == [1, 1, 240, 320]
+    meta = {p.key: p.value for p in loaded.metadata_props}
+    assert "320x240" in meta["hierloc.preprocessing"] and "480" not in meta["hierloc.preprocessing"]
+    assert json.loads(meta["hierloc.input"])["shape"] == [1, 1, 240, 320]
+    runtime = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=report["path"])
+    full = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=str(out))
+    assert runtime.info.input_size == (240, 320) and runtime.info.descriptor_space == full.info.descriptor_space + "@240x320"
+    rng = np.random.default_rng(4)
+    image = cv2.GaussianBlur(rng.integers(0, 255, (240, 320), dtype=np.uint8), (0, 0), 3)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(image.astype(np.float32))[None, None]).numpy()[0]
+    assert np.abs(runtime(image) - expected).max() < 1e-4
+    with pytest.raises(ValueError, match="a quantized graph"):
+        resize_input(int8["path"], tmp_path / "q.onnx", 240, 320)
+    with pytest.raises(ValueError, match="already 480x640"):
+        resize_input(out, tmp_path / "same.onnx", 480, 640)
+
+
 def test_static_int8_quantizes_only_the_later_encoder_blocks(exported, tmp_path):
     from hierloc.config import RetrievalConfig
     from hierloc.localize.retrieval import GlobalDescriptorModel

@@ -230,7 +230,8 @@ GOOD_METADATA = {
 @pytest.mark.parametrize(
     "input_shape, output_dim, metadata, message",
     [
-        ((1, 1, 240, 320), 4, GOOD_METADATA, r"input 'image' is .*expected tensor\(float\) \[1, 1, 480, 640\]"),
+        ((1, 1, "H", "W"), 4, GOOD_METADATA, r"input 'image' is .*expected a static float \[1, 1, H, W\]"),
+        ((1, 1, 240, 320), 4, {**GOOD_METADATA, "hierloc.input": '{"shape": [1, 1, 480, 640]}'}, "hierloc-export resize"),
         ((1, 1, 480, 640), 4, {**GOOD_METADATA, "hierloc.descriptor_dim": "8"}, r"output 'descriptor' .*\[1, 8\]"),
         ((1, 1, 480, 640), 4, {k: v for k, v in GOOD_METADATA.items() if k != "hierloc.format"}, "not a hierloc retrieval model"),
     ],
@@ -266,6 +267,49 @@ def test_tiny_model_end_to_end_and_map_mismatch(tmp_path):
     assert built.metadata["global_descriptor"]["pca_dim"] == 3
     with pytest.raises(RetrievalError, match="descriptor space"):
         RetrievalPrior(built, profile.replace(retrieval={"model": str(other)}))
+
+
+def test_input_size_comes_from_the_graph_and_a_map_of_another_size_is_refused(tmp_path):
+    """issue 31: a resized graph (its own size in its dims and metadata) runs at that size, records it in
+    the map, and a map built at another size (480x640 when the map records none) is refused."""
+    from hierloc.localize.retrieval import GlobalDescriptorModel
+
+    small_meta = {**GOOD_METADATA, "hierloc.input": '{"name": "image", "shape": [1, 1, 240, 320], "dtype": "float32"}'}
+    small = _write_model(tmp_path / "small.onnx", (1, 1, 240, 320), 4, small_meta)
+    model = GlobalDescriptorModel(RetrievalConfig(providers=["cpu"], threads=1), model=str(small))
+    assert model.info.input_size == (240, 320) and model._input.shape == (1, 1, 240, 320)
+    np.testing.assert_allclose(model(np.full((480, 640), 50, np.uint8)), 50 * np.linspace(-1, 1, 4), rtol=1e-5)
+    import cv2
+
+    images = []
+    for i, level in enumerate((20, 120, 220)):
+        images.append(tmp_path / f"k{i}.png")
+        cv2.imwrite(str(images[-1]), np.full((48, 64), level, np.uint8))
+    small_profile = load_profile("default").replace(retrieval={"model": str(small), "providers": ["cpu"]})
+    built = add_global_descriptors(tiny_map(3), images, small_profile)
+    assert built.metadata["global_descriptor"]["input_size"] == [240, 320]
+    RetrievalPrior(built, small_profile)  # same size: accepted
+    big = _write_model(tmp_path / "big.onnx", (1, 1, 480, 640), 4, GOOD_METADATA)  # same space string on purpose
+    big_profile = small_profile.replace(retrieval={"model": str(big)})
+    with pytest.raises(RetrievalError, match=r"computed at a 240x320 network input.*takes 480x640.*default@240x320"):
+        RetrievalPrior(built, big_profile)
+    legacy = add_global_descriptors(tiny_map(3), images, big_profile)
+    del legacy.metadata["global_descriptor"]["input_size"]  # a map from before: built at 480x640
+    RetrievalPrior(legacy, big_profile)
+    with pytest.raises(RetrievalError, match=r"computed at a 480x640 network input.*takes 240x320"):
+        RetrievalPrior(legacy, small_profile)
+
+
+def test_shipped_model_names_with_a_size(monkeypatch):
+    from hierloc.localize import retrieval
+
+    monkeypatch.setattr(retrieval, "gpu_provider_available", lambda config=None: False)
+    with pytest.raises(FileNotFoundError, match=r"_999x999_static_int8.onnx: the retrieval model 'default-int8@999x999' is missing"):
+        resolve_model_path("default-int8@999x999")
+    with pytest.raises(FileNotFoundError, match=r"densevlad256_999x999.onnx: .*'default-fp32@999x999'"):
+        resolve_model_path("default-fp32@999x999")
+    with pytest.raises(FileNotFoundError, match="default@big"):  # not a size: a path
+        resolve_model_path("default@big")
 
 
 def test_missing_model_file_is_named(tmp_path):
