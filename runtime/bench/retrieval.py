@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from pathlib import Path
 
@@ -60,6 +61,14 @@ def add_parsers(verbs) -> None:
     )
     p.add_argument("--student", default="default-fp32", help="fp32 student .onnx (default: the shipped one)")
     p.add_argument("--student-int8", default="default-int8", help="int8 student .onnx (default: the shipped static-int8 one)")
+    p.add_argument(
+        "--input-sizes",
+        nargs="+",
+        default=[],
+        metavar="HxW",
+        help="also the shipped students resized to these inputs (hierloc-export resize; issue 31), as methods "
+        "student_fp32@HxW / student_int8@HxW in the same run; needs --student/--student-int8 as shipped names",
+    )
     p.add_argument("--baseline", default="build/models/imagenet_mobilenetv2_maxpool.onnx")
     p.add_argument("--teacher", default=None, help="DenseVLAD .npz (default: models/ or build/models/densevlad_teacher.npz)")
     p.add_argument("--methods", nargs="+", default=["teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map", "votes"])
@@ -209,6 +218,24 @@ def _onnx_method(path: str, threads: int):
     }
 
 
+def _resized_students(args, wanted: set) -> dict:
+    """``student_fp32@HxW`` / ``student_int8@HxW`` for every ``--input-sizes`` entry: the shipped graphs
+    of that input (``default-fp32@HxW``, ``default-int8@HxW``; a missing one is an error)."""
+    from ..localize.retrieval import resolve_model_path
+
+    methods = {}
+    for size in args.input_sizes:
+        if not re.fullmatch(r"[1-9]\d*x[1-9]\d*", size):
+            raise ValueError(f"--input-sizes {size!r}: expected HEIGHTxWIDTH, e.g. 288x384")
+        for method, flag, model in (("student_fp32", "--student", args.student), ("student_int8", "--student-int8", args.student_int8)):
+            if method not in wanted:
+                continue
+            if model not in ("default-fp32", "default-int8"):
+                raise ValueError(f"--input-sizes takes the shipped students' resized graphs; {flag} is {model!r}")
+            methods[f"{method}@{size}"] = _onnx_method(str(resolve_model_path(f"{model}@{size}")), args.threads)
+    return methods
+
+
 def _methods(args) -> dict:
     from importlib import resources
 
@@ -240,6 +267,8 @@ def _methods(args) -> dict:
             methods["student_int8"] = _onnx_method(str(resolve_model_path(args.student_int8)), args.threads)
         except FileNotFoundError as error:
             logger.warning(f"skipping student_int8: {error}")
+    if student is not None:
+        methods.update(_resized_students(args, wanted))
     if "baseline" in wanted:
         if Path(args.baseline).is_file():
             methods["baseline"] = _onnx_method(args.baseline, args.threads)

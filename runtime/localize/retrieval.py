@@ -343,10 +343,11 @@ def check_map_fits_model(map, info: ModelInfo) -> None:
         )
     size = tuple(recorded.get("input_size", EXPORTED_INPUT_SIZE))
     if size != tuple(info.input_size):
+        shipped = "default" if size == EXPORTED_INPUT_SIZE else f"default@{size[0]}x{size[1]}"
         raise RetrievalError(
             f"{where}: the map's descriptors were computed at a {size[0]}x{size[1]} network input, the model "
             f"{info.path} takes {info.input_size[0]}x{info.input_size[1]}; set retrieval.model to the map's size "
-            f"(e.g. default@{size[0]}x{size[1]}) or rebuild the map's descriptors with this model"
+            f"(the shipped student's: {shipped}) or rebuild the map's descriptors with this model"
         )
     space = recorded.get("descriptor_space", "")
     if space and info.descriptor_space and space != info.descriptor_space:

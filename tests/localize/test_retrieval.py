@@ -291,12 +291,12 @@ def test_input_size_comes_from_the_graph_and_a_map_of_another_size_is_refused(tm
     RetrievalPrior(built, small_profile)  # same size: accepted
     big = _write_model(tmp_path / "big.onnx", (1, 1, 480, 640), 4, GOOD_METADATA)  # same space string on purpose
     big_profile = small_profile.replace(retrieval={"model": str(big)})
-    with pytest.raises(RetrievalError, match=r"computed at a 240x320 network input.*takes 480x640.*default@240x320"):
+    with pytest.raises(RetrievalError, match=r"computed at a 240x320 network input.*takes 480x640.*: default@240x320\)"):
         RetrievalPrior(built, big_profile)
     legacy = add_global_descriptors(tiny_map(3), images, big_profile)
     del legacy.metadata["global_descriptor"]["input_size"]  # a map from before: built at 480x640
     RetrievalPrior(legacy, big_profile)
-    with pytest.raises(RetrievalError, match=r"computed at a 480x640 network input.*takes 240x320"):
+    with pytest.raises(RetrievalError, match=r"computed at a 480x640 network input.*takes 240x320.*: default\)"):
         RetrievalPrior(legacy, small_profile)
 
 
