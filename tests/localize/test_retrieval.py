@@ -312,6 +312,25 @@ def test_shipped_model_names_with_a_size(monkeypatch):
         resolve_model_path("default@big")
 
 
+def test_shipped_small_input_graphs_and_their_profile():
+    """issue 31: profile small-retrieval names the shipped 288x384 graphs; both run at that size, share one
+    descriptor space (the default's + @288x384) and differ from the 480x640 student's."""
+    from hierloc.localize.retrieval import GlobalDescriptorModel
+
+    profile = load_profile("small-retrieval")
+    assert profile.retrieval.model == "default@288x384"
+    infos = {}
+    for name in ("default-fp32@288x384", "default-int8@288x384", "default-int8"):
+        model = GlobalDescriptorModel(RetrievalConfig(model=name, providers=["cpu"], threads=1))
+        infos[name] = model.info
+        image = np.random.default_rng(0).integers(0, 256, (480, 640), dtype=np.uint8)
+        assert np.isclose(np.linalg.norm(model(image)), 1.0, atol=1e-4)
+    assert infos["default-fp32@288x384"].input_size == infos["default-int8@288x384"].input_size == (288, 384)
+    assert infos["default-int8"].input_size == (480, 640)
+    space = infos["default-int8@288x384"].descriptor_space
+    assert space == infos["default-fp32@288x384"].descriptor_space == infos["default-int8"].descriptor_space + "@288x384"
+
+
 def test_missing_model_file_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="nothing.onnx"):
         resolve_model_path(str(tmp_path / "nothing.onnx"))
