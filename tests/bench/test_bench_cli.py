@@ -134,3 +134,15 @@ def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, c
     assert main(["latency", str(dataset("templering")), "--queries", "-1"]) != 0
     assert main(["latency", str(dataset("templering")), "--tracking-rung", "480"]) != 0
     assert "--tracking-rung must be KP:PX" in capsys.readouterr().err
+
+
+@pytest.mark.data
+def test_retrieval_bench_runs_the_resized_students_beside_the_default(dataset, capsys):
+    """issue 31: --input-sizes adds the shipped graphs of that input as methods of the same run."""
+    status = main(["retrieval", str(dataset("templering")), "--methods", "student_int8", "--input-sizes", "288x384", "--threads", "1"])
+    report = json.loads(capsys.readouterr().out)
+    assert status == 0 and set(report["methods"]) == {"student_int8", "student_int8@288x384"}
+    assert report["methods"]["student_int8@288x384"]["name"] == "mobilenetvlad_w1_densevlad256_288x384_static_int8"
+    assert report["time_per_image_ms"]["student_int8@288x384"]["images"] == report["time_per_image_ms"]["student_int8"]["images"] > 0
+    assert main(["retrieval", str(dataset("templering")), "--student-int8", "x.onnx", "--input-sizes", "288x384"]) != 0
+    assert "--student-int8 is 'x.onnx'" in capsys.readouterr().err
