@@ -92,7 +92,7 @@ def covisibility_supervision(map, positive_share: float = 0.2, negative_share: f
 
 # --- augmentations: what a robot's query differs by -------------------------------------------------
 def augment(gray: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A 480x640 uint8 image seen otherwise: shifted and zoomed (viewpoint), rolled, exposed and
+    """A network-sized uint8 image seen otherwise: shifted and zoomed (viewpoint), rolled, exposed and
     blurred differently; each drawn from ``rng``."""
     height, width = gray.shape
     scale = rng.uniform(0.7, 1.0)
@@ -207,12 +207,13 @@ def encode_keyframes(session, images: list[Path], config: TrainConfig, progress:
 
     rng = np.random.default_rng(config.seed)
     input_name = session.get_inputs()[0].name
+    height, width = session.get_inputs()[0].shape[2:]  # 480x640, or a resized graph's (hierloc-export resize)
     views = 1 + config.augmentations
     features = descriptors = None
     bar = Progress(len(images) * views, "train-retrieval: encoder", enabled=progress, logger=logger)
     for k, path in enumerate(images):
         gray = to_grayscale(read_image(path))
-        clean = cv2.resize(gray, (640, 480), interpolation=cv2.INTER_AREA if gray.shape[1] > 640 else cv2.INTER_LINEAR)
+        clean = cv2.resize(gray, (width, height), interpolation=cv2.INTER_AREA if gray.shape[1] > width else cv2.INTER_LINEAR)
         for v in range(views):
             image = clean if v == 0 else augment(clean, rng)
             descriptor, encoded = session.run(None, {input_name: image.astype(np.float32)[None, None]})
