@@ -114,13 +114,9 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
     owners = {m: SimpleNamespace(profile=profile.replace(localizer={"prior": METHODS[m].prior})) for m in localizers}
     index_of = {n: i for i, (n, _) in enumerate(queries)}
     with ExitStack() as stack:
-        # each resumed record checked (schema 1, its pose and errors), naming the line (issue 23)
-        logs = {
-            m: stack.enter_context(
-                PoseLog(out_dir / m / "poses.jsonl", resume, truth=True, required=("inliers", "places_found", "places_tried"))
-            )
-            for m in localizers
-        }
+        # each resumed record checked (schema 1, its pose and errors), naming the line (issue 23); a bad
+        # frame's record has no place counts (it never reached the localizer)
+        logs = {m: stack.enter_context(PoseLog(out_dir / m / "poses.jsonl", resume, truth=True, required=("inliers",))) for m in localizers}
         todo = sum(1 for m in localizers for n, _ in queries if n not in logs[m])
         bar = Progress(todo, "evaluate", enabled=progress, logger=log)
         for name_, camera in queries:

@@ -52,7 +52,7 @@ def summarize(records: list[dict], thresholds) -> dict:
         "median_position_error_m": _median(position),
         "median_rotation_error_deg": _median(rotation),
         "inlier_matches": _mean([r["inliers"] for r in localized]),
-        "places_retrieved": _mean([r["places_found"] for r in records]),
+        "places_retrieved": _mean([r["places_found"] for r in records if "places_found" in r]),  # of the frames that reached the localizer
         "places_evaluated_until_success": _mean([r["places_tried"] for r in localized]),
         "place_points_p50": _median([sum(r["place_points"]) for r in records if r.get("place_points")]),
         "first_place_points_p50": _median([r["place_points"][0] for r in records if r.get("place_points")]),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import builtins
 import json
 import re
+import shutil
 
 import numpy as np
 import pytest
@@ -282,3 +283,26 @@ def test_records_carry_the_place_sizes_the_report_reads():
     record.update(position_error_m=0.01, rotation_error_deg=0.1, places_found=2, places_tried=2)
     row = summarize([record], (0.05,))
     assert row["place_points_p50"] == 420 and row["first_place_points_p50"] == 300
+
+
+def test_a_query_image_that_cannot_be_read_is_recorded_in_every_method_and_the_run_goes_on(small, tmp_path):
+    # issue 27 item 5: evaluate's frames go through hierloc.stream.sequence like replay's; a bad image
+    # used to end the whole run
+    built, images, queries, gt = small
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for name, _ in queries:
+        shutil.copyfile(images / name, folder / name)
+    broken = queries[1][0]
+    (folder / broken).write_bytes(b"not an image")
+    report = evaluate(built, folder, queries, gt, tmp_path / "out", methods=["perfect_sift", "direct_sift"], progress=False, plots=False)
+    for method in ("perfect_sift", "direct_sift"):
+        records = [json.loads(line) for line in (tmp_path / "out" / method / "poses.jsonl").read_text().splitlines()]
+        assert [r["name"] for r in records] == [n for n, _ in queries]
+        bad = records[1]
+        assert not bad["success"] and "bad input" in bad["reason"] and broken in bad["reason"]
+        assert bad["truth"] is not None and bad["position_error_m"] is None
+        assert records[0]["success"] and records[2]["success"]
+        assert report["methods"][method]["queries"] == 3 and report["methods"][method]["localized"] == 2
+    again = evaluate(built, folder, queries, gt, tmp_path / "out", methods=["perfect_sift"], resume=True, progress=False, plots=False)
+    assert again["methods"]["perfect_sift"]["localized"] == 2  # resumed past the bad frame's record, nothing re-run
