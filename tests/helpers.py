@@ -361,3 +361,18 @@ def map_with_descriptors(descriptors: np.ndarray, pca_dim: int, space: str = "sp
     )
     m.metadata["global_descriptor"] = {"model": "stub", "dim": descriptors.shape[1], "descriptor_space": space}
     return m
+
+
+class Counting:
+    """A callable (an extractor) wrapped, recording each call's keyword arguments (``resize_max``, ...)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.calls = []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def __call__(self, *args, **kwargs):
+        self.calls.append(kwargs)
+        return self.inner(*args, **kwargs)

@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from helpers import Clock, device
+from helpers import Clock, Counting, device
 
 from hierloc.config import TrackingRung, load_profile
 from hierloc.localize.governor import GovernedBudget, Governor
@@ -147,21 +147,6 @@ def test_rungs_outside_the_profile_are_not_candidates():
 @pytest.fixture(scope="module")
 def synthetic(build_synthetic_map):
     return build_synthetic_map()
-
-
-class Counting:
-    """Wraps a callable object, recording each call's keyword arguments (``resize_max``, ...)."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.calls = []
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def __call__(self, *args, **kwargs):
-        self.calls.append(kwargs)
-        return self.inner(*args, **kwargs)
 
 
 def _tracker(map, budget_ms, rung_table, **stream):

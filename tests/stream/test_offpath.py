@@ -10,7 +10,7 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
-from helpers import Clock, device
+from helpers import Clock, Counting, device
 from test_tracking import CAMERA, GatedSource, ScriptedLocalizer, _config, _pose, _smooth
 
 from hierloc.config import load_profile
@@ -35,21 +35,6 @@ class OffpathLocalizer(ScriptedLocalizer):
         front = super()._front(frame, prior_frames, network)
         front.budget = SimpleNamespace(relocalization_fits=lambda points, keypoints, reextract=False, network=True: not network)
         return front
-
-
-class Counting:
-    """An extractor wrapped, recording each call's keyword arguments."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.calls = []
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    def __call__(self, *args, **kwargs):
-        self.calls.append(kwargs)
-        return self.inner(*args, **kwargs)
 
 
 def _tracker(localizer, **config):
