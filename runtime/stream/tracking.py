@@ -262,10 +262,7 @@ class Tracker:
         tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
         measured = predicted if predicted_from == "odometry" else None
         if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
-            self.tracked_frames += 1
-            result = localizer.finish(front, tracked)
-            result.prior_used = "tracking"
-            return result
+            return self._finish_tracked(front, tracked)
         # The worst frame, bounded: guided passes and one full search of the tracked places have run;
         # the hierarchy (the network and another place search) only when the budget predicts it fits.
         points = max((p.num_points for p in front.places), default=0)
@@ -280,22 +277,26 @@ class Tracker:
             return result
         if not network_fits:
             self.retrieval_next = True  # the next frame relocalizes
-            result = localizer.finish(front, tracked)
-            result.prior_used = "tracking"
-            self.tracked_frames += tracked.estimate is not None
+            result = self._finish_tracked(front, tracked, counted=tracked.estimate is not None)
             result.reason = result.reason and f"{result.reason} (no relocalization: it cannot fit in the budget)"
             return result
         self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
         again = localizer.reprior(front, prior_frames)
         outcome = localizer.search_places(again)
         if outcome.estimate is None and tracked.estimate is not None:  # the tracked pose, judged (inconsistent) below
-            self.tracked_frames += 1
-            result = localizer.finish(front, tracked)
-            result.prior_used = "tracking"
+            result = self._finish_tracked(front, tracked)
             self._retrieved(stamp)  # the network ran on this frame
         else:
             result = self._relocalize(again, stamp, outcome)
         result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
+        return result
+
+    def _finish_tracked(self, front, tracked, counted: bool = True):
+        """The tracked places' outcome as the frame's result (``prior_used: tracking``); ``counted``:
+        the frame counts as tracked (``tracking_share``)."""
+        self.tracked_frames += bool(counted)
+        result = self.localizer.finish(front, tracked)
+        result.prior_used = "tracking"
         return result
 
     def _relocalize(self, front, stamp, outcome=None):
