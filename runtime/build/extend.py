@@ -78,13 +78,15 @@ def refuse_unsupported(map: Map, where) -> None:
         raise ValueError(f"{where}: the map has XFeat's scaled descriptors: map update does not compute them yet")
 
 
-def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None, num_old: int = 0) -> list:
+def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None, num_old: int = 0, known_global=None) -> list:
     """Each image's features file (``features/KEY.npz``, a build's task key); ``known``: name ->
     :class:`hierloc.features.Features` the localization pass extracted at the build's setting:
-    their file is written from them (:func:`known_features_task`), nothing extracted again. The
-    first ``num_old`` (the map's keyframes) have their global descriptors in the map already: not
-    computed again."""
+    their file is written from them (:func:`known_features_task`), nothing extracted again;
+    ``known_global``: name -> the raw global descriptor the localization's network computed with the
+    map's retrieval model: the network does not run again. The first ``num_old`` (the map's
+    keyframes) have their global descriptors in the map already: not computed again."""
     known = known or {}
+    known_global = known_global or {}
     files, tasks = [], []
     written = 0
     old_spec = replace(spec, retrieval=False)
@@ -106,21 +108,26 @@ def _features(runner, stages, work: Path, names, paths, cameras, spec, known=Non
         if name in known:
             written += 1
             f = known[name]
-            arguments = (str(out), str(path), f.keypoints, f.descriptors, f.camera.to_string(), image_spec)
+            arguments = (str(out), str(path), f.keypoints, f.descriptors, f.camera.to_string(), image_spec, known_global.get(name))
             tasks.append((out, Task(f"features:{name}", known_features_task, arguments)))
             continue
         tasks.append((out, Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), image_spec))))
     _run_missing(runner, stages, "features", [t for _, t in tasks], [o for o, _ in tasks])
     stages.stats["features_from_localization"] = stages.stats.get("features_from_localization", 0) + written
+    reused = sum(name in known and name in known_global for name in names[num_old:])
+    stages.stats["global_descriptors_from_localization"] = stages.stats.get("global_descriptors_from_localization", 0) + reused
     return files
 
 
-def known_features_task(out: str, path: str, keypoints, descriptors, camera_text: str, spec) -> None:
+def known_features_task(out: str, path: str, keypoints, descriptors, camera_text: str, spec, global_descriptor=None) -> None:
     """A features file (what :func:`features_task` writes) from the localization pass's features:
-    the local features as they are; the retrieval network, when the map has it, runs here on the
-    image (a task, so on the executors beside the old keyframes' features)."""
+    the local features as they are; the global descriptor, when the map has them, the one the
+    localization computed (``global_descriptor``), or the retrieval network run here on the image
+    (a task, so on the executors beside the old keyframes' features)."""
     arrays = {"keypoints": keypoints, "descriptors": descriptors, "camera": np.array(camera_text)}
-    if spec.retrieval:
+    if spec.retrieval and global_descriptor is not None:
+        arrays["global_descriptor"] = np.asarray(global_descriptor, dtype=np.float32)
+    elif spec.retrieval:
         from ..images import read_image
         from ..localize.retrieval import GlobalDescriptorModel
         from .graph import _cached
@@ -203,11 +210,13 @@ def extend_map(
     known_features=None,
     keyframe_paths=None,
     keyframe_cameras=None,
+    known_global=None,
 ) -> Map:
     """The map with ``new`` keyframes, their links to existing points and their new points.
     ``known_features``: name -> the localization pass's features (see :func:`_features`);
     ``keyframe_paths``: name -> image of old keyframes not in ``map_images`` (an earlier round's),
-    ``keyframe_cameras``: name -> the camera of that image (as it was given: the same file key)."""
+    ``keyframe_cameras``: name -> the camera of that image (as it was given: the same file key);
+    ``known_global``: name -> a new keyframe's raw global descriptor from the localization (its model the map's)."""
     from .pairs import Geometry, select_pairs
 
     started = time.perf_counter()
@@ -241,7 +250,7 @@ def extend_map(
     given = keyframe_cameras or {}
     source_cameras = [given.get(names[k]) or _source_camera(map, k, paths[k]) for k in range(old)] + [k.camera for k in new]
     t0 = time.perf_counter()
-    files = _features(runner, stages, work, names, paths, source_cameras, spec, known_features, old)
+    files = _features(runner, stages, work, names, paths, source_cameras, spec, known_features, old, known_global)
     stats["features_s"] = round(time.perf_counter() - t0, 3)
     keypoints, working = {}, []
     for i, f in enumerate(files):

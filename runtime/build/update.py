@@ -80,8 +80,11 @@ class FeatureCache:
         self.build_setting = build_setting
         self.frame: str | None = None
         self.extracted = 0  # calls that reached the extractor
+        self.networked = 0  # calls that reached a retrieval network (global descriptors)
         self._by_setting: dict = {}
         self.features: dict = {}
+        self._digest: dict[str, bytes] = {}  # frame -> its image's digest (the image the prior sees too)
+        self._global: dict[tuple[str, bytes], np.ndarray] = {}  # (model sha256, image digest) -> raw descriptor
 
     def __getattr__(self, name):  # kind, descriptor_dim, config, warm_up, ... of the extractor
         return getattr(self.extractor, name)
@@ -90,6 +93,8 @@ class FeatureCache:
         key = (self.frame, resize_max, max_keypoints)
         if self.frame is None:  # the localizer's warm-up: no frame of the session
             return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+        if self.frame not in self._digest and isinstance(image, np.ndarray):
+            self._digest[self.frame] = _digest(image)
         if key not in self._by_setting:
             features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
             self.extracted += 1
@@ -97,6 +102,44 @@ class FeatureCache:
             if (resize_max, max_keypoints) == self.build_setting:
                 self.features[self.frame] = features
         return self._by_setting[key]
+
+    def cached_model(self, model) -> CachedGlobalModel:
+        """``model`` (a retrieval network) computing each image's descriptor once across rounds."""
+        return CachedGlobalModel(model, self)
+
+    def global_descriptor(self, name: str, sha256: str | None) -> np.ndarray | None:
+        """The raw global descriptor the localization computed for frame ``name`` with the model
+        whose graph has ``sha256`` (None: not computed, or with another model)."""
+        digest = self._digest.get(name)
+        return None if digest is None or sha256 is None else self._global.get((sha256, digest))
+
+
+def _digest(image) -> bytes:
+    import hashlib
+
+    array = np.ascontiguousarray(image)
+    return hashlib.sha1(array.view(np.uint8).reshape(-1)).digest() + repr(array.shape).encode()
+
+
+class CachedGlobalModel:
+    """A retrieval network (:class:`hierloc.localize.retrieval.GlobalDescriptorModel`) that keeps each
+    image's descriptor in the :class:`FeatureCache`, keyed by the image's digest, not the frame's name:
+    a stream's prior job may still run on frame k while frame k+1 is being extracted. A later round
+    relocalizing the frame, and the features file of a new keyframe, take it from there."""
+
+    def __init__(self, model, cache: FeatureCache):
+        self.model = model
+        self.cache = cache
+
+    def __getattr__(self, name):  # info, dim, providers, ... of the model
+        return getattr(self.model, name)
+
+    def __call__(self, image):
+        key = (self.model.info.sha256, _digest(image))
+        if key not in self.cache._global:
+            self.cache._global[key] = np.array(self.model(image), dtype=np.float32)  # the model's buffer is reused
+            self.cache.networked += 1
+        return self.cache._global[key]
 
 
 def make_feature_cache(profile) -> FeatureCache:
@@ -125,6 +168,7 @@ def localize_session(
     ``min_inliers``: an update's floor, for :func:`confirm_chains`."""
     from ..images import read_image
     from ..localize.localizer import Localizer
+    from ..localize.retrieval import GlobalDescriptorModel
     from ..stream.tracking import Tracker, stream_stamp
 
     localizer = Localizer(map, profile, extractor=cache)  # refuses a prior that cannot run, with the reason
@@ -132,6 +176,8 @@ def localize_session(
         from ..localize.compat import check_map_descriptors
 
         check_map_descriptors(map, profile, localizer._descriptor_space())
+    if cache is not None and isinstance(getattr(localizer.prior_source, "model", None), GlobalDescriptorModel):
+        localizer.prior_source.model = cache.cached_model(localizer.prior_source.model)  # once per image across rounds
     tracker = Tracker(localizer) if profile.stream.enabled else None
     interval = float(profile.stream.frame_interval_s)
     outcomes = []
@@ -165,6 +211,9 @@ def localize_session(
                 outcome.world_from_camera = np.asarray(result.world_from_camera, dtype=np.float64)
                 outcome.points_2d, outcome.points_3d = result.inlier_points_2d, result.inlier_points_3d
                 outcome.point_ids, outcome.working_camera = result.inlier_point_ids, result.working_camera
+            # the keyframes it was searched in: a later round tries it again when new keyframes are covisible with them
+            searched = [np.asarray(f, np.int64).ravel() for f in (result.prior_frames, result.place_frames) if f is not None]
+            outcome.extra["searched"] = np.unique(np.concatenate(searched)) if searched else np.zeros(0, np.int64)
     finally:
         localizer.close()
         if cache is not None:
@@ -231,6 +280,39 @@ def confirm_by_keyframes(outcomes: list[FrameOutcome], added: list[FrameOutcome]
             if agrees(o.world_from_camera, stamp, history, config)[0]:
                 o.confirmed_by_keyframes = True
                 break
+
+
+def frames_to_retry(pending, last_try: dict, tried_at: dict, grown, first_new: int, added, reach: int) -> list[int]:
+    """The ``pending`` frames (session indices) worth localizing in ``grown`` now: those never tried,
+    and those near a keyframe added since their last try (``tried_at``: the map's keyframe count
+    then; ``last_try``: their :class:`FrameOutcome`), in time (at most ``reach`` frames apart in the
+    session; ``reach`` 0: any) or by covisibility (the new keyframe shares points with a keyframe the
+    frame was searched in). The map is unchanged elsewhere: another try would give the same answer.
+    ``added``: this session's keyframes so far, keyframe ``first_new + j`` of ``grown`` being ``added[j]``."""
+    covisible: dict[int, np.ndarray] = {}
+
+    def covisible_with(k: int) -> np.ndarray:  # the keyframes sharing a point with keyframe k
+        if k not in covisible:
+            points = np.asarray(grown.keyframe_points(k), np.int64)
+            indptr = np.asarray(grown.arrays["point_obs_indptr"], np.int64)
+            starts, lengths = indptr[points], indptr[points + 1] - indptr[points]
+            rows = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(int(lengths.sum()))
+            covisible[k] = np.unique(np.asarray(grown.arrays["point_obs_keyframe"])[rows])
+        return covisible[k]
+
+    retry = []
+    for i in pending:
+        if i not in tried_at:
+            retry.append(i)
+            continue
+        since = range(tried_at[i], grown.num_keyframes)  # the keyframes added since its last try
+        searched = last_try[i].extra.get("searched", np.zeros(0, np.int64)) if i in last_try else np.zeros(0, np.int64)
+        for k in since:
+            near = not reach or abs(added[k - first_new].index - i) <= reach
+            if near or np.isin(covisible_with(k), searched).any():
+                retry.append(i)
+                break
+    return retry
 
 
 def choose_keyframes(outcomes: list[FrameOutcome], build_config, min_inliers: int):
@@ -374,26 +456,30 @@ def update_map(
             work = Path(work_dir) if work_dir is not None else Path(temporary)
             work.mkdir(parents=True, exist_ok=True)
             full_pass = False  # the next round goes to the end of the session (the last one stopped early, adding none)
+            tried_at: dict[int, int] = {}  # frame -> the map's keyframe count when it was last localized
             for round_index in range(max_rounds):
                 done = {o.index for o in added}
                 pending = [i for i in range(len(frames)) if i not in done]
-                if not pending:
+                changed = frames_to_retry(pending, final, tried_at, grown, map.num_keyframes, added, stop_after_failures)
+                if not changed:
                     break
                 t0 = time.perf_counter()
                 last = round_index == max_rounds - 1
                 stop = 0 if round_index == 0 or last or full_pass else stop_after_failures  # the first round: all the map can give
-                todo = [frames[i] for i in pending]
-                outcomes = localize_session(grown, profile, todo, camera, progress, cache, stop, pending, min_inliers)
+                todo = [frames[i] for i in changed]
+                outcomes = localize_session(grown, profile, todo, camera, progress, cache, stop, changed, min_inliers)
                 localize_s = time.perf_counter() - t0
                 final.update({o.index: o for o in outcomes})
+                tried_at.update({o.index: grown.num_keyframes for o in outcomes})
                 confirm_by_keyframes(outcomes, added, profile.stream, min_inliers)
                 chosen = choose_keyframes(outcomes, profile.build, min_inliers)
                 record = {"round": round_index + 1, "localized": len(outcomes), "added": len(chosen), "localize_s": round(localize_s, 3)}
+                record["unchanged"] = len(pending) - len(changed)  # not localized again: nothing near them was added
                 rounds.append(record)
                 stats["localize_s"] += localize_s
                 full_pass = False
                 if not chosen:
-                    if len(outcomes) < len(pending) and not last:  # stopped early: the rest once more, to the end
+                    if len(outcomes) < len(changed) and not last:  # stopped early: the rest once more, to the end
                         full_pass = True
                         continue
                     break
@@ -414,7 +500,7 @@ def update_map(
     for o in outcomes:
         if not o.decision:
             o.decision, o.detail = "not localized", o.reason
-    stats.update(rounds=len(rounds), features_extracted=cache.extracted)
+    stats.update(rounds=len(rounds), features_extracted=cache.extracted, global_descriptors_computed=cache.networked)
     stats.update(localize_s=round(stats["localize_s"], 3), extend_s=round(stats["extend_s"], 3))
     stats["update_time_s"] = round(time.perf_counter() - started, 3)
     sessions = list(map.metadata.get("sessions") or [])
@@ -435,9 +521,14 @@ def _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cac
         links = {"link_xy": o.points_2d, "link_point": o.point_ids, "link_camera": o.working_camera, "link_points": o.points_3d}
         new.append(NewKeyframe(o.name, o.path, camera, refined, o.stamp, **links))
     known = {o.name: cache.features[o.name] for o in chosen if o.name in cache.features}
+    # the localization's global descriptors, when its network is the one the map's descriptors come from
+    sha256 = (grown.metadata.get("global_descriptor") or {}).get("sha256")
+    known_global = {o.name: cache.global_descriptor(o.name, sha256) for o in chosen}
+    known_global = {name: d for name, d in known_global.items() if d is not None}
     earlier = {o.name: paths[o.name] for o in added}
     round_stats: dict = {}
-    built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier, {o.name: camera for o in added})
+    cameras = {o.name: camera for o in added}
+    built = extend_map(grown, new, profile, runner, work, round_stats, map_images, known, earlier, cameras, known_global)
     round_stats["refined_after_triangulation"] = refine_after_triangulation(built, grown.num_keyframes)
     for k, o in enumerate(chosen):  # the next round's neighbour checks use the poses the map keeps
         o.world_from_camera = np.array(built.keyframe_world_from_camera[grown.num_keyframes + k])

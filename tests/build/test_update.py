@@ -252,3 +252,72 @@ def test_update_grows_onto_new_ground_in_rounds(dataset):
     # earlier round's keyframe, old in the next round, is read from its file, not extracted again
     assert stats["tasks_features"] - stats["tasks_features_reused"] == stats["features_from_localization"] == len(added)
     assert np.array_equal(np.asarray(grown.points_xyz)[: base.num_points], np.asarray(base.points_xyz))
+
+
+class _GrowingMap:
+    """A stand-in for a map in :func:`update_map`'s rounds: base keyframes 0-4, then the session's
+    frames in the order added; every new keyframe shares a point with base keyframe 1 alone."""
+
+    path = "fake-map"
+
+    def __init__(self, session_frames=()):
+        self.session_frames = list(session_frames)  # the session indices of the keyframes added
+        self.num_keyframes = 5 + len(self.session_frames)
+        self.keyframe_names = [f"base{k}" for k in range(5)] + [f"{i:03d}.png" for i in self.session_frames]
+        self.metadata = {}
+        # point k: base keyframe k's own (k < 5); point 5 + j: new keyframe 5 + j's, seen by base keyframe 1 too
+        seen_by = [[k] for k in range(5)] + [[1, 5 + j] for j in range(len(self.session_frames))]
+        self.arrays = {
+            "point_obs_indptr": np.cumsum([0] + [len(s) for s in seen_by]),
+            "point_obs_keyframe": np.array([k for s in seen_by for k in s], np.int32),
+        }
+
+    def has(self, name):
+        return False
+
+    def keyframe_points(self, k):
+        return np.array([k])
+
+
+def test_a_later_round_localizes_again_only_frames_near_what_was_added(monkeypatch):
+    """30 frames: 0-4 overlap the map, each later one is localized once a keyframe within 2 frames of it
+    is in the map (the session grows the map up to frame 12), 13-29 never. A frame is localized again
+    only when a keyframe added since its last try is within --stop-after-failures frames of it (3), or
+    shares points with a keyframe it was searched in (frame 25: base keyframe 1, which every new keyframe
+    sees): frames 16-24 and 26-29 are localized once, in the first round; frame 25 in every round."""
+    from hierloc.build import update
+    from hierloc.build.update import FrameOutcome
+    from hierloc.config import load_profile
+
+    calls: dict[int, int] = {}
+
+    def fake_localize(grown, profile, todo, camera, progress, cache, stop, indices, min_inliers):
+        outcomes = []
+        for (name, path), i in zip(todo, indices):
+            calls[i] = calls.get(i, 0) + 1
+            near = i < 5 or any(abs(i - j) <= 2 for j in grown.session_frames)
+            pose = np.eye(4)
+            pose[0, 3] = 0.1 * i
+            ok = near and i <= 12
+            o = FrameOutcome(i, name, path, 0.1 * i, success=ok, consistent=ok, inliers=200 if ok else 0, world_from_camera=pose)
+            o.reason = "" if ok else "no valid pose"
+            o.extra["searched"] = np.array([1 if i == 25 else 3])
+            outcomes.append(o)
+        return outcomes
+
+    def fake_extend(grown, chosen, *args):
+        return _GrowingMap(grown.session_frames + [o.index for o in chosen])
+
+    monkeypatch.setattr(update, "localize_session", fake_localize)
+    monkeypatch.setattr(update, "_extend", fake_extend)
+    profile = load_profile("default").replace(build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0})
+    frames = [(f"{i:03d}.png", f"/nowhere/{i:03d}.png") for i in range(30)]
+    camera = Camera.from_string(CAMERA)
+    grown, outcomes, stats = update.update_map(_GrowingMap(), frames, camera, profile, "fake", workers=1, progress=False, stop_after_failures=3)
+    assert sorted(grown.session_frames) == list(range(13))
+    rounds = grown.metadata["sessions"][-1]["rounds"]
+    assert [r["added"] for r in rounds[:-1]] == [5, 2, 2, 2, 2] and rounds[-1]["added"] == 0
+    assert all(calls[i] == 1 for i in [*range(16, 25), *range(26, 30)]), calls  # nothing near them changed
+    assert calls[25] == len(rounds)  # covisible with every round's new keyframes
+    assert calls[13] >= 2 and calls[7] == 3  # tried again as the map reached them (7: rounds 1, 2, 3)
+    assert rounds[1]["unchanged"] == 25 - 4  # round 2: of 25 pending, 5-7 (near frame 4) and 25 tried
