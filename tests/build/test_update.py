@@ -313,7 +313,9 @@ def test_a_later_round_localizes_again_only_frames_near_what_was_added(monkeypat
     profile = load_profile("default").replace(build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0})
     frames = [(f"{i:03d}.png", f"/nowhere/{i:03d}.png") for i in range(30)]
     camera = Camera.from_string(CAMERA)
-    grown, outcomes, stats = update.update_map(_GrowingMap(), frames, camera, profile, "fake", workers=1, progress=False, stop_after_failures=3)
+    grown, outcomes, stats = update.update_map(
+        _GrowingMap(), frames, camera, profile, "fake", workers=1, progress=False, stop_after_failures=3
+    )
     assert sorted(grown.session_frames) == list(range(13))
     rounds = grown.metadata["sessions"][-1]["rounds"]
     assert [r["added"] for r in rounds[:-1]] == [5, 2, 2, 2, 2] and rounds[-1]["added"] == 0
