@@ -78,7 +78,9 @@ def refuse_unsupported(map: Map, where) -> None:
         raise ValueError(f"{where}: the map has XFeat's scaled descriptors: map update does not compute them yet")
 
 
-def _features(runner, stages, work: Path, names, paths, cameras, spec, known=None, num_old: int = 0, known_global=None) -> list:
+def _features(
+    runner, stages, work: Path, names, paths, cameras, spec, known=None, num_old: int = 0, known_global=None, task=features_task
+) -> list:
     """Each image's features file (``features/KEY.npz``, a build's task key); ``known``: name ->
     :class:`hierloc.features.Features` the localization pass extracted at the build's setting:
     their file is written from them (:func:`known_features_task`), nothing extracted again;
@@ -111,7 +113,7 @@ def _features(runner, stages, work: Path, names, paths, cameras, spec, known=Non
             arguments = (str(out), str(path), f.keypoints, f.descriptors, f.camera.to_string(), image_spec, known_global.get(name))
             tasks.append((out, Task(f"features:{name}", known_features_task, arguments)))
             continue
-        tasks.append((out, Task(f"features:{name}", features_task, (str(out), str(path), camera.to_string(), image_spec))))
+        tasks.append((out, Task(f"features:{name}", task, (str(out), str(path), camera.to_string(), image_spec))))
     _run_missing(runner, stages, "features", [t for _, t in tasks], [o for o, _ in tasks])
     stages.stats["features_from_localization"] = stages.stats.get("features_from_localization", 0) + written
     reused = sum(name in known and name in known_global for name in names[num_old:])
@@ -134,6 +136,53 @@ def known_features_task(out: str, path: str, keypoints, descriptors, camera_text
 
         model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         image = read_image(Path(path), spec.features.max_image_pixels)
+        arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+    write_result(out, **arrays)
+
+
+def feature_spec(map: Map, profile) -> FeatureSpec:
+    """What the update's features tasks compute: the build's local features (``build.resize_max``), and
+    the global descriptor when the map has keyframe descriptors."""
+    features_config = profile.features
+    if profile.build.resize_max is not None:
+        features_config = replace(features_config, resize_max=int(profile.build.resize_max))
+    return FeatureSpec(features_config, replace(profile.retrieval, threads=1), False, (), map.has("pca_components"))
+
+
+def session_features(runner, work: Path, frames, camera: Camera, spec: FeatureSpec, stats: dict) -> dict:
+    """name -> features file of every frame ``[(name, path)]`` of a session, extracted on the executors
+    (in parallel, as a build does) before the session is localized: the localization reads them
+    (:class:`hierloc.build.update.FeatureCache`) and the new keyframes' files are these (the same task keys)."""
+    stages = _Stages(stats)
+    names, paths = [n for n, _ in frames], [Path(p) for _, p in frames]
+    files = _features(runner, stages, work, names, paths, [camera] * len(names), spec, task=session_features_task)
+    return dict(zip(names, files))
+
+
+def session_features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> None:
+    """:func:`hierloc.build.graph.features_task`'s file (no FREAK, no scaled descriptors: update refuses
+    those maps) with the keypoints' scales too, for the localizer's :class:`hierloc.features.Features`."""
+    from ..features import make_extractor
+    from ..images import read_image
+    from .graph import _cached
+
+    extractor = _cached("extractor", (spec.features, spec.accelerator), lambda: make_extractor(spec.features, spec.accelerator))
+    camera = Camera.from_string(camera_text)
+    try:
+        image = read_image(Path(path), extractor.config.max_image_pixels)
+    except ValueError as error:  # the localization reports the frame's bad image; no features here
+        write_result(out, error=np.array(str(error)))
+        return
+    if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
+        write_result(out, error=np.array(f"{image.shape[1]}x{image.shape[0]}, the camera says {camera.width}x{camera.height}"))
+        return
+    features = extractor(image, camera)  # as the localizer extracts a frame: the whole image, resized by the extractor
+    arrays = {"keypoints": features.keypoints, "descriptors": features.descriptors, "camera": np.array(features.camera.to_string())}
+    arrays["scales"] = np.asarray(features.scales, np.float32)
+    if spec.retrieval:
+        from ..localize.retrieval import GlobalDescriptorModel
+
+        model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
     write_result(out, **arrays)
 
@@ -221,9 +270,6 @@ def extend_map(
 
     started = time.perf_counter()
     config = profile.build
-    features_config = profile.features
-    if config.resize_max is not None:
-        features_config = replace(features_config, resize_max=int(config.resize_max))
     old = map.num_keyframes
     names = list(map.keyframe_names) + [k.name for k in new]
     clash = sorted(set(map.keyframe_names) & {k.name for k in new})
@@ -236,8 +282,7 @@ def extend_map(
         old_paths = [keyframe_paths.get(n, p) for n, p in zip(map.keyframe_names, old_paths)]
     stats["old_keyframes_with_images"] = sum(p is not None for p in old_paths)
     poses = np.concatenate([np.asarray(map.keyframe_world_from_camera), np.stack([k.world_from_camera for k in new])])
-    retrieval = map.has("pca_components")
-    spec = FeatureSpec(features_config, replace(profile.retrieval, threads=1), False, (), retrieval)
+    spec = feature_spec(map, profile)
     stages = _Stages(stats)
     # 1. features (new keyframes; old ones with --map-images, only those near a new one)
     pairs = select_pairs(poses, config.num_pairs, config.max_view_angle_deg)

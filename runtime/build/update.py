@@ -81,6 +81,9 @@ class FeatureCache:
         self.frame: str | None = None
         self.extracted = 0  # calls that reached the extractor
         self.networked = 0  # calls that reached a retrieval network (global descriptors)
+        self.loaded = 0  # features read from the session's features files
+        self._files: dict = {}
+        self._files_sha256: str | None = None
         self._by_setting: dict = {}
         self.features: dict = {}
         self._digest: dict[str, bytes] = {}  # frame -> its image's digest (the image the prior sees too)
@@ -95,6 +98,10 @@ class FeatureCache:
             return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
         if self.frame not in self._digest and isinstance(image, np.ndarray):
             self._digest[self.frame] = _digest(image)
+        if key not in self._by_setting and (resize_max, max_keypoints) == self.build_setting and self.frame in self._files:
+            loaded = self._load(self.frame, image)
+            if loaded is not None:
+                self._by_setting[key] = loaded
         if key not in self._by_setting:
             features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
             self.extracted += 1
@@ -102,6 +109,26 @@ class FeatureCache:
             if (resize_max, max_keypoints) == self.build_setting:
                 self.features[self.frame] = features
         return self._by_setting[key]
+
+    def preload(self, files: dict, global_sha256: str | None) -> None:
+        """Features files (name -> path, :func:`hierloc.build.extend.session_features`) extracted at the
+        build's setting before the localization: read instead of extracting; their global descriptors
+        (computed with the model whose graph has ``global_sha256``) serve that model's calls."""
+        self._files, self._files_sha256 = dict(files), global_sha256
+
+    def _load(self, name: str, image):
+        from ..features import Features
+        from .graph import _load_some
+
+        data = _load_some(self._files[name], ("keypoints", "descriptors", "scales", "camera", "global_descriptor"))
+        if "keypoints" not in data or "scales" not in data:  # the task could not read the image: the localization says why
+            return None
+        camera = Camera.from_string(str(data["camera"]))
+        features = Features(data["keypoints"], data["descriptors"], data["scales"], camera, camera.width / image.shape[1])
+        if "global_descriptor" in data and self._files_sha256:
+            self._global.setdefault((self._files_sha256, self._digest[name]), data["global_descriptor"])
+        self.loaded += 1
+        return features
 
     def cached_model(self, model) -> CachedGlobalModel:
         """``model`` (a retrieval network) computing each image's descriptor once across rounds."""
@@ -427,7 +454,7 @@ def update_map(
     import tempfile
 
     from .executors import Executor, make_executor
-    from .extend import refuse_unsupported
+    from .extend import feature_spec, refuse_unsupported, session_features
 
     started = time.perf_counter()
     refuse_unsupported(map, map.path)
@@ -455,6 +482,14 @@ def update_map(
         with tempfile.TemporaryDirectory(prefix="hierloc-update-") as temporary:
             work = Path(work_dir) if work_dir is not None else Path(temporary)
             work.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            # every frame's features (and global descriptor) on the executors first, in parallel as a build's
+            spec = feature_spec(map, profile)
+            prefetch: dict = {}
+            files = session_features(runner, work, frames, camera, spec, prefetch)
+            cache.preload(files, _files_model_sha256(map) if spec.retrieval else None)
+            stats["session_features_s"] = round(time.perf_counter() - t0, 3)
+            stats["session_features_extracted"] = prefetch.get("tasks_features", 0) - prefetch.get("tasks_features_reused", 0)
             full_pass = False  # the next round goes to the end of the session (the last one stopped early, adding none)
             tried_at: dict[int, int] = {}  # frame -> the map's keyframe count when it was last localized
             for round_index in range(max_rounds):
@@ -500,13 +535,22 @@ def update_map(
     for o in outcomes:
         if not o.decision:
             o.decision, o.detail = "not localized", o.reason
-    stats.update(rounds=len(rounds), features_extracted=cache.extracted, global_descriptors_computed=cache.networked)
+    stats.update(rounds=len(rounds), features_extracted=cache.extracted + stats["session_features_extracted"])
+    stats.update(features_read=cache.loaded, global_descriptors_computed=cache.networked)
     stats.update(localize_s=round(stats["localize_s"], 3), extend_s=round(stats["extend_s"], 3))
     stats["update_time_s"] = round(time.perf_counter() - started, 3)
     sessions = list(map.metadata.get("sessions") or [])
     sessions.append(session_record(source, outcomes, added, stats) | {"rounds": rounds})
     grown.metadata["sessions"] = sessions
     return grown, outcomes, stats
+
+
+def _files_model_sha256(map) -> str | None:
+    """The graph whose descriptors the features tasks compute (the profile's model, as a build's) when
+    the localizer's prior runs it too: the map has no graph of its own (else its own runs)."""
+    from ..localize.retrieval import MAP_GRAPH
+
+    return None if map.has(MAP_GRAPH) else (map.metadata.get("global_descriptor") or {}).get("sha256")
 
 
 def _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added):

@@ -50,10 +50,10 @@ UPDATE_EXTRACTIONS: list[bytes] = []
 
 
 def test_update_extracts_each_new_frame_once(updated):
-    """The localization pass's features are the new keyframes' (and a later round's): each frame's
-    image goes through the extractor once, the one that cannot be localized included (any other
-    call is the localizer's warm-up on an image of its own; --workers 1 runs the features tasks in
-    this process, where they are counted too)."""
+    """The session's features tasks (before the localization, on the executors) are both what the
+    localization reads and the new keyframes' files: each frame's image goes through the extractor
+    once, the one that cannot be localized included (any other call is the localizer's warm-up on an
+    image of its own; --workers 1 runs the features tasks in this process, where they are counted)."""
     from hierloc.images import read_image
 
     root, names, out = updated
@@ -62,7 +62,8 @@ def test_update_extracts_each_new_frame_once(updated):
     counts = {name: UPDATE_EXTRACTIONS.count(digest) for digest, name in frames.items()}
     assert counts == {name: 1 for name in frames.values()}
     stats = json.loads((out / "manifest.json").read_text())["metadata"]["sessions"][-1]["stats"]
-    assert stats["features_extracted"] == len(frames) and stats["features_from_localization"] == len(names)
+    assert stats["features_extracted"] == stats["session_features_extracted"] == stats["features_read"] == len(frames)
+    assert stats["features_from_localization"] == 0 and stats["tasks_features"] == stats["tasks_features_reused"]  # no second file
 
 
 def test_update_adds_the_session_near_its_true_poses(updated, templering_map):
@@ -247,10 +248,10 @@ def test_update_grows_onto_new_ground_in_rounds(dataset):
     # beside the map: as any query; further on, the drift of a map grown onto new ground (no loop
     # closure, see hierloc.build.update; measured 0.01 -> 0.68 m over these frames), bounded here
     assert max(errors[:2]) < 0.05 and max(errors) < 0.75, errors
-    assert stats["features_extracted"] == len(second)
-    # the features tasks that ran are the new keyframes' files from the localization's features: an
-    # earlier round's keyframe, old in the next round, is read from its file, not extracted again
-    assert stats["tasks_features"] - stats["tasks_features_reused"] == stats["features_from_localization"] == len(added)
+    assert stats["features_extracted"] == stats["session_features_extracted"] == len(second)
+    # the new keyframes' files are the session's features tasks': an earlier round's keyframe, old in
+    # the next round, is read from its file too, nothing extracted again
+    assert stats["tasks_features"] == stats["tasks_features_reused"] and stats["features_from_localization"] == 0
     assert np.array_equal(np.asarray(grown.points_xyz)[: base.num_points], np.asarray(base.points_xyz))
 
 
@@ -285,7 +286,7 @@ def test_a_later_round_localizes_again_only_frames_near_what_was_added(monkeypat
     only when a keyframe added since its last try is within --stop-after-failures frames of it (3), or
     shares points with a keyframe it was searched in (frame 25: base keyframe 1, which every new keyframe
     sees): frames 16-24 and 26-29 are localized once, in the first round; frame 25 in every round."""
-    from hierloc.build import update
+    from hierloc.build import extend, update
     from hierloc.build.update import FrameOutcome
     from hierloc.config import load_profile
 
@@ -310,6 +311,7 @@ def test_a_later_round_localizes_again_only_frames_near_what_was_added(monkeypat
 
     monkeypatch.setattr(update, "localize_session", fake_localize)
     monkeypatch.setattr(update, "_extend", fake_extend)
+    monkeypatch.setattr(extend, "session_features", lambda *args: {})  # no images: nothing to extract
     profile = load_profile("default").replace(build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0})
     frames = [(f"{i:03d}.png", f"/nowhere/{i:03d}.png") for i in range(30)]
     camera = Camera.from_string(CAMERA)
