@@ -98,7 +98,8 @@ def _same_points(b, outcomes, inlier_keyframes) -> dict:
 
 def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int = 50, max_error=None, similarity=False, progress=True):
     """(merged Map, report): B localized in A, carried into A's frame, same points merged."""
-    from .extend import refuse_unsupported
+    from .extend import _reprojection, refuse_unsupported
+    from .update import refine_pose
 
     started = time.perf_counter()
     for m in (a, b):
@@ -147,7 +148,31 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
         for bp, ap in same.items()
         if np.linalg.norm(np.asarray(b.points_xyz[bp]) @ T[:3, :3].T + T[:3, 3] - np.asarray(a.points_xyz[ap])) <= fit["threshold"]
     }
-    merged = _assemble(a, b, fit["a_from_b"], same)
+    # the similarity carries B's own distortion along (an SfM map's drift: decimetres on kitti07): a B
+    # keyframe localized in A (a fit inlier) whose carried pose puts the A points it matched further
+    # than the PnP's inlier threshold (pose.reprojection_error_px, median) from its keypoints takes its
+    # pose in A, refined on those inliers (the fit's own error, a tenth of a degree, is 4-7 px at
+    # templering's focal length: those keep B's pose); B's points are then triangulated again from
+    # B's observations with the poses kept
+    poses = _carry(T, b.keyframe_world_from_camera)
+    reposed = []
+    for i in np.flatnonzero(inliers):
+        o = good[i]
+        carried = _reprojection(o.points_3d, poses[o.index], o.working_camera, o.points_2d)
+        if np.median(carried) > profile.pose.reprojection_error_px:
+            poses[o.index] = refine_pose(o)
+            reposed.append(o)
+    # a localized pose is a few pixels off at a long focal length: refined with B's points, twice (the
+    # points triangulated again with the refined poses), within the PnP's threshold, then the build's
+    for max_px in (profile.pose.reprojection_error_px, profile.build.max_reprojection_px * 2) if reposed else ():
+        points_b, obs_keep = retriangulate(b, poses, profile.build, max_px)
+        _refine_reposed(b, poses, reposed, points_b, obs_keep)
+    points_b, obs_keep = retriangulate(b, poses, profile.build, profile.build.max_reprojection_px)
+    reposed = [o.name for o in reposed]
+    kept = np.isfinite(points_b[:, 0])
+    report.update(keyframes_reposed=reposed, points_retriangulated=int(kept.sum()), points_dropped=int((~kept).sum()))
+    same = {bp: ap for bp, ap in same.items() if kept[bp]}  # one that failed goes with its observations
+    merged = _assemble(a, b, poses, same, points_b, obs_keep)
     report.update(
         points_merged=len(same), keyframes=merged.num_keyframes, points=merged.num_points, merge_s=round(time.perf_counter() - started, 3)
     )
@@ -166,20 +191,85 @@ def _carry(T: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     return out
 
 
-def _assemble(a, b, a_from_b: np.ndarray, same: dict):
+def _refine_reposed(b, poses: np.ndarray, reposed, points_b: np.ndarray, obs_keep: np.ndarray) -> None:
+    """Each re-posed keyframe's pose (``poses``, in place) refined on its kept observations of B's points
+    (triangulated with the other keyframes too) and its inlier matches to A's points."""
+    from .extend import refine_on_points
+
+    for o in reposed:
+        k = o.index
+        start, end = int(b.keyframe_obs_indptr[k]), int(b.keyframe_obs_indptr[k + 1])
+        mine = np.flatnonzero(obs_keep[start:end]) + start
+        camera = b.keyframe_camera_model(k)
+        scale = camera.width / o.working_camera.width
+        xyz = np.concatenate([points_b[np.asarray(b.keyframe_obs_point)[mine]], np.asarray(o.points_3d, np.float64)])
+        xy = np.concatenate([np.asarray(b.keyframe_obs_xy, np.float64)[mine], np.asarray(o.points_2d, np.float64) * scale])
+        poses[k] = refine_on_points(poses[k], xyz, xy, camera)
+
+
+def retriangulate(b, poses: np.ndarray, config, max_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """B's points from B's observations with B's keyframes at ``poses`` (A's frame): the point nearest
+    its observations' rays (least squares), then again on the observations within ``max_px`` of it
+    (in front of the camera). Returns the points (NaN: fewer than two
+    such observations, or rays at less than ``build.min_triangulation_angle_deg``) and the mask of B's
+    observations kept."""
+    import cv2
+
+    indptr = np.asarray(b.keyframe_obs_indptr)
+    obs_keyframe = np.repeat(np.arange(b.num_keyframes), np.diff(indptr))
+    obs_point = np.asarray(b.keyframe_obs_point, np.int64)
+    xy = np.asarray(b.keyframe_obs_xy, np.float64)
+    normalized = np.zeros_like(xy)
+    focal = np.zeros(len(xy))
+    keyframe_camera = np.asarray(b.keyframe_camera)
+    for index, camera in enumerate(b.cameras):
+        rows = np.flatnonzero(keyframe_camera[obs_keyframe] == index)
+        if len(rows):
+            normalized[rows] = cv2.undistortPoints(xy[rows].reshape(-1, 1, 2), camera.K, camera.distortion).reshape(-1, 2)
+            focal[rows] = np.sqrt(camera.K[0, 0] * camera.K[1, 1])
+    rotation, centre = poses[obs_keyframe, :3, :3], poses[obs_keyframe, :3, 3]
+    rays = np.einsum("nij,nj->ni", rotation, np.concatenate([normalized, np.ones((len(xy), 1))], axis=1))
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    keep = np.ones(len(xy), bool)
+    points = np.full((b.num_points, 3), np.nan)
+    for _ in range(2):
+        projector = np.eye(3) - rays[:, :, None] * rays[:, None, :]  # the distance to a ray: |(I - d d^T)(X - c)|
+        lhs, rhs = np.zeros((b.num_points, 3, 3)), np.zeros((b.num_points, 3))
+        np.add.at(lhs, obs_point[keep], projector[keep])
+        np.add.at(rhs, obs_point[keep], np.einsum("nij,nj->ni", projector[keep], centre[keep]))
+        count = np.bincount(obs_point[keep], minlength=b.num_points)
+        smallest = np.linalg.eigvalsh(lhs)[:, 0] / np.maximum(count, 1)
+        # two rays at angle a: smallest eigenvalue (1 - cos a) / 2 (the widest pair dominates a longer track)
+        wide = (count >= 2) & (smallest >= (1 - np.cos(np.radians(config.min_triangulation_angle_deg))) / 2 / np.maximum(count - 1, 1))
+        points[:] = np.nan
+        points[wide] = np.linalg.solve(lhs[wide], rhs[wide][:, :, None])[:, :, 0]
+        local = np.einsum("nji,nj->ni", rotation, points[obs_point] - centre)  # camera_from_world: R^T (X - c)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            error = focal * np.linalg.norm(local[:, :2] / local[:, 2:3] - normalized, axis=1)
+            keep = np.isfinite(error) & (local[:, 2] > 0) & (error <= max_px)
+    count = np.bincount(obs_point[keep], minlength=b.num_points)
+    points[count < 2] = np.nan
+    return points, keep & (count[obs_point] >= 2)
+
+
+def _assemble(a, b, b_poses: np.ndarray, same: dict, points_b: np.ndarray, obs_keep: np.ndarray):
+    """A's arrays, then B's: its keyframes at ``b_poses``, its points at ``points_b`` (NaN: dropped with
+    their observations) but the ``same`` ones (B point -> A point), its observations in ``obs_keep``."""
     from ..map import Map
 
-    keep = np.ones(b.num_points, bool)
+    keep = np.isfinite(points_b[:, 0])
     target = np.full(b.num_points, -1, np.int64)
     for b_point, a_point in same.items():
         keep[b_point], target[b_point] = False, a_point
     target[keep] = a.num_points + np.arange(int(keep.sum()))
     b_obs_keyframe = np.repeat(np.arange(b.num_keyframes), np.diff(np.asarray(b.keyframe_obs_indptr))) + a.num_keyframes
     b_obs_point = target[np.asarray(b.keyframe_obs_point)]
-    # one observation per (keyframe, point): two B points merged into one A point seen by one keyframe
-    _, first = np.unique(b_obs_keyframe * (a.num_points + b.num_points + 1) + b_obs_point, return_index=True)
+    # B's observations its check kept, of points kept or merged; one per (keyframe, point): two B points
+    # merged into one A point seen by one keyframe
+    valid = np.flatnonzero((b_obs_point >= 0) & np.asarray(obs_keep, bool))
+    _, first = np.unique(b_obs_keyframe[valid] * (a.num_points + b.num_points + 1) + b_obs_point[valid], return_index=True)
     single = np.zeros(len(b_obs_point), bool)
-    single[first] = True
+    single[valid[first]] = True
     a_obs_keyframe = np.repeat(np.arange(a.num_keyframes), np.diff(np.asarray(a.keyframe_obs_indptr)))
     cameras: list[Camera] = list(a.cameras)
     b_camera = []
@@ -198,7 +288,7 @@ def _assemble(a, b, a_from_b: np.ndarray, same: dict):
     elif a.has("pca_components"):
         logger.warning("map merge: %s has no keyframe global descriptors of A's model: the merged map has none", b.path)
     with_obs = a.has("keyframe_obs_descriptor") and b.has("keyframe_obs_descriptor")
-    points_b = np.asarray(b.points_xyz)[keep] @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+    points_b = points_b[keep]
     metadata = dict(a.metadata)
     if not optional:
         metadata.pop("global_descriptor", None)
@@ -206,9 +296,7 @@ def _assemble(a, b, a_from_b: np.ndarray, same: dict):
         keyframe_names=list(a.keyframe_names) + list(b.keyframe_names),
         cameras=cameras,
         keyframe_camera=np.concatenate([np.asarray(a.keyframe_camera), np.asarray(b_camera, np.int32)[np.asarray(b.keyframe_camera)]]),
-        keyframe_world_from_camera=np.concatenate(
-            [np.asarray(a.keyframe_world_from_camera), _carry(a_from_b, b.keyframe_world_from_camera)]
-        ),
+        keyframe_world_from_camera=np.concatenate([np.asarray(a.keyframe_world_from_camera), b_poses]),
         points_xyz=np.concatenate([np.asarray(a.points_xyz), points_b]),
         points_descriptor=np.concatenate([np.asarray(a.points_descriptor), np.asarray(b.points_descriptor)[keep]]),
         obs_keyframe=np.concatenate([a_obs_keyframe, b_obs_keyframe[single]]),

@@ -83,6 +83,7 @@ class FeatureCache:
         self.networked = 0  # calls that reached a retrieval network (global descriptors)
         self.loaded = 0  # features read from the session's features files
         self._files: dict = {}
+        self._by_digest: dict[bytes, str] = {}
         self._files_sha256: str | None = None
         self._by_setting: dict = {}
         self.features: dict = {}
@@ -116,17 +117,30 @@ class FeatureCache:
         (computed with the model whose graph has ``global_sha256``) serve that model's calls."""
         self._files, self._files_sha256 = dict(files), global_sha256
 
+    def note(self, name: str, image) -> None:
+        """Frame ``name`` is ``image``: the retrieval network's calls on it find its features file's descriptor."""
+        digest = _digest(image)
+        self._digest[name], self._by_digest[digest] = digest, name
+
+    def file_global_descriptor(self, sha256: str, digest: bytes):
+        """The global descriptor in the features file of the frame whose image has ``digest``, when the
+        files' model is the one whose graph has ``sha256`` (else None)."""
+        name = self._by_digest.get(digest)
+        if name not in self._files or sha256 != self._files_sha256:
+            return None
+        from .graph import _load_some
+
+        return _load_some(self._files[name], ("global_descriptor",)).get("global_descriptor")
+
     def _load(self, name: str, image):
         from ..features import Features
         from .graph import _load_some
 
-        data = _load_some(self._files[name], ("keypoints", "descriptors", "scales", "camera", "global_descriptor"))
+        data = _load_some(self._files[name], ("keypoints", "descriptors", "scales", "camera"))
         if "keypoints" not in data or "scales" not in data:  # the task could not read the image: the localization says why
             return None
         camera = Camera.from_string(str(data["camera"]))
         features = Features(data["keypoints"], data["descriptors"], data["scales"], camera, camera.width / image.shape[1])
-        if "global_descriptor" in data and self._files_sha256:
-            self._global.setdefault((self._files_sha256, self._digest[name]), data["global_descriptor"])
         self.loaded += 1
         return features
 
@@ -164,8 +178,11 @@ class CachedGlobalModel:
     def __call__(self, image):
         key = (self.model.info.sha256, _digest(image))
         if key not in self.cache._global:
-            self.cache._global[key] = np.array(self.model(image), dtype=np.float32)  # the model's buffer is reused
-            self.cache.networked += 1
+            known = self.cache.file_global_descriptor(*key)
+            if known is None:
+                known = np.array(self.model(image), dtype=np.float32)  # the model's buffer is reused
+                self.cache.networked += 1
+            self.cache._global[key] = known
         return self.cache._global[key]
 
 
@@ -193,6 +210,7 @@ def localize_session(
     a caller that localizes them again once the map has grown toward them; ``indices``: the frames'
     places in the whole session (their stamps when names carry no time; default 0, 1, ...);
     ``min_inliers``: an update's floor, for :func:`confirm_chains`."""
+    from ..formats.inputs import query_image
     from ..images import read_image
     from ..localize.localizer import Localizer
     from ..localize.retrieval import GlobalDescriptorModel
@@ -229,6 +247,9 @@ def localize_session(
             if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
                 outcome.reason = f"bad image: {image.shape[1]}x{image.shape[0]}, the camera says {camera.width}x{camera.height}"
                 continue
+            if cache is not None:  # the image as the localizer takes it, known by its digest before the prior's thread runs
+                image = query_image(image, profile.features.max_image_pixels)
+                cache.note(name, image)
             result = tracker.localize(image, camera, stamp=outcome.stamp) if tracker else localizer.localize(image, camera)
             outcome.success, outcome.reason, outcome.inliers = bool(result.success), result.reason, int(result.num_inliers)
             outcome.consistent = result.consistent if tracker else True
