@@ -150,16 +150,15 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
     }
     # the similarity carries B's own distortion along (an SfM map's drift: decimetres on kitti07): a B
     # keyframe localized in A (a fit inlier) whose carried pose puts the A points it matched further
-    # than the PnP's inlier threshold (pose.reprojection_error_px, median) from its keypoints takes its
-    # pose in A, refined on those inliers (the fit's own error, a tenth of a degree, is 4-7 px at
-    # templering's focal length: those keep B's pose); B's points are then triangulated again from
-    # B's observations with the poses kept
+    # than build.max_reprojection_px (median) from its keypoints takes its pose in A, refined on those
+    # inliers (it then has the localizer's own error: templering up to 1.9 cm / 1.8 deg, where an exact
+    # B carried by the fit was 5 mm off); B's points are then triangulated again from B's observations
     poses = _carry(T, b.keyframe_world_from_camera)
     reposed = []
     for i in np.flatnonzero(inliers):
         o = good[i]
         carried = _reprojection(o.points_3d, poses[o.index], o.working_camera, o.points_2d)
-        if np.median(carried) > profile.pose.reprojection_error_px:
+        if np.median(carried) > profile.build.max_reprojection_px:
             poses[o.index] = refine_pose(o)
             reposed.append(o)
     # a localized pose is a few pixels off at a long focal length: refined with B's points, twice (the

@@ -60,12 +60,16 @@ def test_merge_of_two_halves_puts_b_where_the_full_map_has_it(halves, run_hierlo
     assert fit["kind"] == "similarity" and fit["scale"] == pytest.approx(1 / SCALE, rel=0.01)
     assert fit["inliers"] >= 8 and fit["median_residual"] < 0.01
     errors = {name: pose_error(merged.keyframe_world_from_camera[k], truth[name]) for k, name in enumerate(merged.keyframe_names)}
+    # B keyframes whose carried pose misses the A points they matched by more than 2 px take the pose
+    # localized in A (its error, not the fit's: up to 2 cm here); the others keep B's, within 1 cm / 1 deg.
     # templeR0040's recorded pose is rolled 180 deg from what its image shows (the A points it matches
-    # reproject ~360 px off with it, 0.3 px with the pose localized in A): B, built on it, carries it
-    # there; the merge takes the localized pose for it alone (the others' carried poses agree with A)
-    assert merged.metadata["merges"][-1]["keyframes_reposed"] == ["templeR0040.png"]
-    assert max(e[0] for e in errors.values()) < 0.01  # the full map's positions, within 1 cm
-    assert max(e[1] for name, e in errors.items() if name != "templeR0040.png") < 1.0  # and rotations, within 1 deg
+    # reproject ~360 px off with it, 0.3 px with the pose localized in A): it is re-posed, its rotation
+    # is not the record's
+    reposed = set(merged.metadata["merges"][-1]["keyframes_reposed"])
+    assert "templeR0040.png" in reposed and len(reposed) < b.num_keyframes
+    assert max(e[0] for e in errors.values()) < 0.02 and max(e[0] for n, e in errors.items() if n not in reposed) < 0.01
+    assert max(e[1] for name, e in errors.items() if name != "templeR0040.png") < 2.0
+    assert max(e[1] for name, e in errors.items() if name not in reposed) < 1.0
     # same points merged: fewer points than both maps', each merged B point's observations on an A point
     # B's points triangulated again with the poses kept: those without two observations within
     # build.max_reprojection_px of them are dropped (few: B's poses are the full map's)
@@ -88,10 +92,11 @@ def test_merge_is_refused_when_the_overlap_is_too_small(halves, run_hierloc):
 
 
 def test_a_bent_half_takes_its_poses_from_a_and_its_points_again(halves):
-    """B in arbitrary units and bent as an SfM map drifts (every other keyframe turned 1.5 deg about its
-    own centre, B's points left as they were): no similarity fits those keyframes (40 px at templering's
+    """B in arbitrary units and bent as an SfM map drifts (every other keyframe turned 3 deg about its
+    own centre, B's points left as they were): no similarity fits those keyframes (80 px at templering's
     focal length), so they take the poses localized in A, and B's points are triangulated again with them;
-    the merged keyframes are the full map's within 1 cm / 1 deg (the carried poses were 1.5 deg off)."""
+    the merged keyframes are the full map's within the localizer's error (2 cm / 2 deg here; the
+    carried poses of the bent ones were 3 deg off, 80 px)."""
     import cv2
 
     from hierloc.build.merge import merge_maps
@@ -102,14 +107,14 @@ def test_a_bent_half_takes_its_poses_from_a_and_its_points_again(halves):
     root, truth, folder = halves
     a, b = Map.load(folder / "a"), Map.load(folder / "b")
     poses = np.array(b.keyframe_world_from_camera)
-    turn = cv2.Rodrigues(np.array([np.radians(1.5), 0.0, 0.0]))[0]
+    turn = cv2.Rodrigues(np.array([np.radians(3.0), 0.0, 0.0]))[0]
     bent = [b.keyframe_names[k] for k in range(1, b.num_keyframes, 2)]
     poses[1::2, :3, :3] = poses[1::2, :3, :3] @ turn
     b.arrays["keyframe_world_from_camera"] = poses
     profile = load_profile("default").replace(localizer={"prior": "all"})
     merged, report = merge_maps(a, b, root / "images", profile, progress=False)
-    assert set(bent) <= set(report["keyframes_reposed"]) <= set(bent) | {"templeR0040.png"}  # see the test above
+    assert set(bent) <= set(report["keyframes_reposed"])
     errors = {name: pose_error(merged.keyframe_world_from_camera[k], truth[name]) for k, name in enumerate(merged.keyframe_names)}
-    assert max(e[0] for e in errors.values()) < 0.01
-    assert max(e[1] for name, e in errors.items() if name != "templeR0040.png") < 1.0
+    assert max(e[0] for e in errors.values()) < 0.02  # the localizer's own error (see the test above)
+    assert max(e[1] for name, e in errors.items() if name != "templeR0040.png") < 2.0
     assert report["points_retriangulated"] > 0.9 * b.num_points and report["points_merged"] > 100
