@@ -238,13 +238,29 @@ def cmd_grow(args) -> int:
     from ..atomic import write_json_atomic
 
     if args.merge_sfm:
+        update_only = {
+            "--min-inliers": args.min_inliers != 50,
+            "--frame-interval": args.frame_interval is not None,
+            "--no-map-images": args.no_map_images,
+            "--keyframe-rule": args.keyframe_rule,
+        }
+        given = [flag for flag, used in update_only.items() if used]
+        if given:
+            raise ValueError(f"grow --merge-sfm: {', '.join(given)} apply to map update, not to the merge")
         report = merge_report(args.dataset, args.split, args.profile, args.workers)
         if args.out:
             write_json_atomic(Path(args.out), report)
         print(json.dumps(report, indent=1))
         return 0
     report = grow_report(
-        args.dataset, args.split, args.profile, args.workers, args.min_inliers, args.frame_interval, not args.no_map_images
+        args.dataset,
+        args.split,
+        args.profile,
+        args.workers,
+        args.min_inliers,
+        args.frame_interval,
+        not args.no_map_images,
+        args.keyframe_rule,
     )
     if args.out:
         write_json_atomic(Path(args.out), report)

@@ -104,8 +104,9 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
     started = time.perf_counter()
     for m in (a, b):
         refuse_unsupported(m, m.path)
+    a_name, b_name = a.path or "map A", b.path or "map B"  # a map in memory (hierloc-bench grow --merge-sfm) has no folder
     if a.descriptor.kind != b.descriptor.kind or a.descriptor.dim != b.descriptor.dim:
-        raise ValueError(f"map merge: {a.path} holds {a.descriptor.kind} descriptors, {b.path} {b.descriptor.kind}: one kind only")
+        raise ValueError(f"map merge: {a_name} holds {a.descriptor.kind} descriptors, {b_name} {b.descriptor.kind}: one kind only")
     clash = sorted(set(a.keyframe_names) & set(b.keyframe_names))
     if clash:
         raise ValueError(f"map merge: keyframes {clash[:3]} are in both maps (merging a map with itself?)")
@@ -116,7 +117,7 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
     report["not_localized"] = {o.name: o.reason for o in outcomes if not o.success}
     if len(good) < max(min_keyframes, 3):
         raise ValueError(
-            f"map merge: only {len(good)} of {b.num_keyframes} keyframes of {b.path} localized in {a.path} with >= {min_inliers} "
+            f"map merge: only {len(good)} of {b.num_keyframes} keyframes of {b_name} localized in {a_name} with >= {min_inliers} "
             f"inliers (--min-keyframes {min_keyframes}): the overlap is too small to trust"
         )
     source = np.stack([np.asarray(b.keyframe_world_from_camera[o.index])[:3, 3] for o in good])
@@ -137,7 +138,7 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
     }
     if inliers.sum() < max(min_keyframes, 3):
         raise ValueError(
-            f"map merge: {int(inliers.sum())} of {len(good)} localized keyframes of {b.path} agree on one transform "
+            f"map merge: {int(inliers.sum())} of {len(good)} localized keyframes of {b_name} agree on one transform "
             f"(--min-keyframes {min_keyframes}): the overlap is too small to trust"
         )
     same = _same_points(b, outcomes, {good[i].index for i in np.flatnonzero(inliers)})

@@ -146,3 +146,11 @@ def test_retrieval_bench_runs_the_resized_students_beside_the_default(dataset, c
     assert report["time_per_image_ms"]["student_int8@288x384"]["images"] == report["time_per_image_ms"]["student_int8"]["images"] > 0
     assert main(["retrieval", str(dataset("templering")), "--student-int8", "x.onnx", "--input-sizes", "288x384"]) != 0
     assert "--student-int8 is 'x.onnx'" in capsys.readouterr().err
+
+
+def test_grow_merge_sfm_refuses_the_update_options(capsys):
+    """``grow --merge-sfm`` runs no map update: its options are refused, not ignored (before any work)."""
+    for flag in (["--keyframe-rule"], ["--no-map-images"], ["--min-inliers", "30"], ["--frame-interval", "0.4"]):
+        status = main(["grow", "no-such-dataset", "--merge-sfm", *flag])
+        err = capsys.readouterr().err
+        assert status != 0 and flag[0] in err and "not to the merge" in err, (flag, err)
