@@ -162,11 +162,8 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
         if np.median(carried) > profile.build.max_reprojection_px:
             poses[o.index] = refine_pose(o)
             reposed.append(o)
-    # a localized pose is a few pixels off at a long focal length: refined with B's points, twice (the
-    # points triangulated again with the refined poses), within the PnP's threshold, then the build's
-    for max_px in (profile.pose.reprojection_error_px, profile.build.max_reprojection_px * 2) if reposed else ():
-        points_b, obs_keep = retriangulate(b, poses, profile.build, max_px)
-        _refine_reposed(b, poses, reposed, points_b, obs_keep)
+    # (refining the re-posed keyframes on B's points as well was measured worse: kitti07 --sfm merged
+    # keyframes 1.45 -> 1.78 cm median, queries within 5 cm 97.5 -> 95 %: it pulls them toward the SfM's drift)
     points_b, obs_keep = retriangulate(b, poses, profile.build, profile.build.max_reprojection_px)
     reposed = [o.name for o in reposed]
     kept = np.isfinite(points_b[:, 0])
@@ -189,22 +186,6 @@ def _carry(T: np.ndarray, world_from_camera: np.ndarray) -> np.ndarray:
     out[:, :3, :3] = R @ out[:, :3, :3]
     out[:, :3, 3] = out[:, :3, 3] @ T[:3, :3].T + T[:3, 3]
     return out
-
-
-def _refine_reposed(b, poses: np.ndarray, reposed, points_b: np.ndarray, obs_keep: np.ndarray) -> None:
-    """Each re-posed keyframe's pose (``poses``, in place) refined on its kept observations of B's points
-    (triangulated with the other keyframes too) and its inlier matches to A's points."""
-    from .extend import refine_on_points
-
-    for o in reposed:
-        k = o.index
-        start, end = int(b.keyframe_obs_indptr[k]), int(b.keyframe_obs_indptr[k + 1])
-        mine = np.flatnonzero(obs_keep[start:end]) + start
-        camera = b.keyframe_camera_model(k)
-        scale = camera.width / o.working_camera.width
-        xyz = np.concatenate([points_b[np.asarray(b.keyframe_obs_point)[mine]], np.asarray(o.points_3d, np.float64)])
-        xy = np.concatenate([np.asarray(b.keyframe_obs_xy, np.float64)[mine], np.asarray(o.points_2d, np.float64) * scale])
-        poses[k] = refine_on_points(poses[k], xyz, xy, camera)
 
 
 def retriangulate(b, poses: np.ndarray, config, max_px: float) -> tuple[np.ndarray, np.ndarray]:

@@ -72,10 +72,10 @@ def test_merge_of_two_halves_puts_b_where_the_full_map_has_it(halves, run_hierlo
     assert max(e[1] for name, e in errors.items() if name not in reposed) < 1.0
     # same points merged: fewer points than both maps', each merged B point's observations on an A point
     # B's points triangulated again with the poses kept: those without two observations within
-    # build.max_reprojection_px of them are dropped (few: B's poses are the full map's)
+    # build.max_reprojection_px of them are dropped (few: 72 of 965 here, by the re-posed keyframes)
     record = merged.metadata["merges"][-1]
     merges, dropped = record["points_merged"], record["points_dropped"]
-    assert merges > 100 and dropped < 0.05 * b.num_points and merged.num_points == a.num_points + b.num_points - merges - dropped
+    assert merges > 100 and dropped < 0.15 * b.num_points and merged.num_points == a.num_points + b.num_points - merges - dropped
     for name in ("points_xyz", "points_descriptor", "keyframe_world_from_camera"):
         assert np.array_equal(np.asarray(merged.arrays[name])[: len(a.arrays[name])], np.asarray(a.arrays[name])), name
     shared = merged.point_obs_keyframe[merged.point_obs_indptr[0] : merged.point_obs_indptr[a.num_points]]
@@ -117,4 +117,7 @@ def test_a_bent_half_takes_its_poses_from_a_and_its_points_again(halves):
     errors = {name: pose_error(merged.keyframe_world_from_camera[k], truth[name]) for k, name in enumerate(merged.keyframe_names)}
     assert max(e[0] for e in errors.values()) < 0.02  # the localizer's own error (see the test above)
     assert max(e[1] for name, e in errors.items() if name != "templeR0040.png") < 2.0
-    assert report["points_retriangulated"] > 0.9 * b.num_points and report["points_merged"] > 100
+    # the localized poses are 1-7 px off at templering's focal length (1520 px): B's observations from
+    # them beyond build.max_reprojection_px go, and about half of B's points with them (kitti07: 8 %)
+    assert report["points_retriangulated"] > 0.4 * b.num_points and report["points_merged"] > 100
+    assert merged.num_points == a.num_points + b.num_points - report["points_merged"] - report["points_dropped"]
