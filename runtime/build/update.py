@@ -3,9 +3,11 @@ poses, localized against the map by hierloc itself and added to it.
 
 1. The frames (name order) are one camera's stream: :class:`hierloc.stream.tracking.Tracker` around
    :class:`hierloc.localize.localizer.Localizer` (``stream.enabled``; per frame otherwise), so tracking carries
-   the session through frames retrieval alone would miss. Every frame is extracted at the map build's
-   setting (the stream's smaller tracking rung is off here) through :class:`FeatureCache`: once per
-   frame, and the new keyframes' features files are those features (nothing extracted twice).
+   the session through frames retrieval alone would miss. Every frame's features (the map build's
+   setting: the stream's smaller tracking rung is off here) and global descriptor are computed first,
+   by the executors' features tasks (:func:`hierloc.build.extend.session_features`, in parallel as a
+   build's); the localizer reads them (:mod:`hierloc.build.session_features`), and the new keyframes'
+   features files are those files (nothing extracted twice).
 2. A frame is confident when it has a pose that the stream calls consistent, or that the next
    frames confirm (a relocalization's first ``stream.confirm - 1`` poses are published unconfirmed;
    they count when the poses after them agree with them by :func:`hierloc.stream.motion.agrees` up to a
@@ -19,7 +21,9 @@ poses, localized against the map by hierloc itself and added to it.
    share (:func:`refine_after_triangulation`, motion only).
 4. In rounds (``--max-rounds``): the frames not added are localized again in the grown map, which now
    reaches toward them (a round stops ``--stop-after-failures`` frames in a row after its last pose),
-   until a round adds none. A session that drives onto new ground grows the map like odometry: its
+   until a round adds none; only the frames near a keyframe added since their last try, in time (within
+   ``--stop-after-failures`` frames) or by covisibility (:func:`frames_to_retry`): elsewhere the map
+   is what it was, and another try would give the same answer. A session that drives onto new ground grows the map like odometry: its
    poses drift with the rounds (no loop closure; ``hierloc-bench grow`` reports the error per round).
 5. The new map is saved atomically to ``--out`` (MAP is only read), its manifest's
    ``metadata.sessions`` gaining this session: the recording, when, the counts (frames, localized,
@@ -38,6 +42,7 @@ import numpy as np
 
 from ..geometry import Camera
 from ..log import Progress, get_logger
+from .session_features import FeatureCache, make_feature_cache
 
 logger = get_logger("update")
 
@@ -66,131 +71,6 @@ class FrameOutcome:
     @property
     def confident_pose(self) -> bool:
         return self.success and bool(self.consistent or self.confirmed_later or self.confirmed_by_keyframes)
-
-
-class FeatureCache:
-    """The localizer's extractor, once per frame: the features of the frame named by :attr:`frame`
-    at a given (resize_max, max_keypoints) are extracted the first time and returned from here after
-    (a later round's localization, a relocalization of the same frame). :attr:`features` keeps, per
-    frame, those extracted at the map build's setting (``build_setting``): the update's new keyframes
-    take them as they are (:func:`hierloc.build.extend.extend_map`'s ``known_features``)."""
-
-    def __init__(self, extractor, build_setting: tuple[int, int]):
-        self.extractor = extractor
-        self.build_setting = build_setting
-        self.frame: str | None = None
-        self.extracted = 0  # calls that reached the extractor
-        self.networked = 0  # calls that reached a retrieval network (global descriptors)
-        self.loaded = 0  # features read from the session's features files
-        self._files: dict = {}
-        self._by_digest: dict[bytes, str] = {}
-        self._files_sha256: str | None = None
-        self._by_setting: dict = {}
-        self.features: dict = {}
-        self._digest: dict[str, bytes] = {}  # frame -> its image's digest (the image the prior sees too)
-        self._global: dict[tuple[str, bytes], np.ndarray] = {}  # (model sha256, image digest) -> raw descriptor
-
-    def __getattr__(self, name):  # kind, descriptor_dim, config, warm_up, ... of the extractor
-        return getattr(self.extractor, name)
-
-    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
-        key = (self.frame, resize_max, max_keypoints)
-        if self.frame is None:  # the localizer's warm-up: no frame of the session
-            return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
-        if self.frame not in self._digest and isinstance(image, np.ndarray):
-            self._digest[self.frame] = _digest(image)
-        if key not in self._by_setting and (resize_max, max_keypoints) == self.build_setting and self.frame in self._files:
-            loaded = self._load(self.frame, image)
-            if loaded is not None:
-                self._by_setting[key] = loaded
-        if key not in self._by_setting:
-            features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
-            self.extracted += 1
-            self._by_setting[key] = features
-            if (resize_max, max_keypoints) == self.build_setting:
-                self.features[self.frame] = features
-        return self._by_setting[key]
-
-    def preload(self, files: dict, global_sha256: str | None) -> None:
-        """Features files (name -> path, :func:`hierloc.build.extend.session_features`) extracted at the
-        build's setting before the localization: read instead of extracting; their global descriptors
-        (computed with the model whose graph has ``global_sha256``) serve that model's calls."""
-        self._files, self._files_sha256 = dict(files), global_sha256
-
-    def note(self, name: str, image) -> None:
-        """Frame ``name`` is ``image``: the retrieval network's calls on it find its features file's descriptor."""
-        digest = _digest(image)
-        self._digest[name], self._by_digest[digest] = digest, name
-
-    def file_global_descriptor(self, sha256: str, digest: bytes):
-        """The global descriptor in the features file of the frame whose image has ``digest``, when the
-        files' model is the one whose graph has ``sha256`` (else None)."""
-        name = self._by_digest.get(digest)
-        if name not in self._files or sha256 != self._files_sha256:
-            return None
-        from .graph import _load_some
-
-        return _load_some(self._files[name], ("global_descriptor",)).get("global_descriptor")
-
-    def _load(self, name: str, image):
-        from ..features import Features
-        from .graph import _load_some
-
-        data = _load_some(self._files[name], ("keypoints", "descriptors", "scales", "camera"))
-        if "keypoints" not in data or "scales" not in data:  # the task could not read the image: the localization says why
-            return None
-        camera = Camera.from_string(str(data["camera"]))
-        features = Features(data["keypoints"], data["descriptors"], data["scales"], camera, camera.width / image.shape[1])
-        self.loaded += 1
-        return features
-
-    def cached_model(self, model) -> CachedGlobalModel:
-        """``model`` (a retrieval network) computing each image's descriptor once across rounds."""
-        return CachedGlobalModel(model, self)
-
-    def global_descriptor(self, name: str, sha256: str | None) -> np.ndarray | None:
-        """The raw global descriptor the localization computed for frame ``name`` with the model
-        whose graph has ``sha256`` (None: not computed, or with another model)."""
-        digest = self._digest.get(name)
-        return None if digest is None or sha256 is None else self._global.get((sha256, digest))
-
-
-def _digest(image) -> bytes:
-    import hashlib
-
-    array = np.ascontiguousarray(image)
-    return hashlib.sha1(array.view(np.uint8).reshape(-1)).digest() + repr(array.shape).encode()
-
-
-class CachedGlobalModel:
-    """A retrieval network (:class:`hierloc.localize.retrieval.GlobalDescriptorModel`) that keeps each
-    image's descriptor in the :class:`FeatureCache`, keyed by the image's digest, not the frame's name:
-    a stream's prior job may still run on frame k while frame k+1 is being extracted. A later round
-    relocalizing the frame, and the features file of a new keyframe, take it from there."""
-
-    def __init__(self, model, cache: FeatureCache):
-        self.model = model
-        self.cache = cache
-
-    def __getattr__(self, name):  # info, dim, providers, ... of the model
-        return getattr(self.model, name)
-
-    def __call__(self, image):
-        key = (self.model.info.sha256, _digest(image))
-        if key not in self.cache._global:
-            known = self.cache.file_global_descriptor(*key)
-            if known is None:
-                known = np.array(self.model(image), dtype=np.float32)  # the model's buffer is reused
-                self.cache.networked += 1
-            self.cache._global[key] = known
-        return self.cache._global[key]
-
-
-def make_feature_cache(profile) -> FeatureCache:
-    from ..features import make_extractor
-
-    build_size = profile.build.resize_max if profile.build.resize_max is not None else profile.features.resize_max
-    return FeatureCache(make_extractor(profile.features, profile.retrieval), (int(build_size), int(profile.features.max_keypoints)))
 
 
 def localize_session(
@@ -647,7 +527,8 @@ def add_update_verb(map_verbs) -> None:
         "--stop-after-failures",
         type=int,
         default=10,
-        help="a round stops after this many frames in a row not localized, the rest left to the next round (default 10; 0: never)",
+        help="a round stops after this many frames in a row not localized, the rest left to the next round; a later round "
+        "tries again only frames this near a keyframe added since (or covisible with one) (default 10; 0: never stops, any distance)",
     )
     p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
