@@ -6,14 +6,19 @@ Methods, all run in the same process on the same images:
 * ``student_fp32`` / ``student_int8``: MobileNetVLAD in onnxruntime (the default fp32 model and
   its static int8 variant, the CPU default);
 * ``baseline``: the ImageNet MobileNetV2 encoder with global max pooling, in onnxruntime;
-* ``thumbnail``: a patch-normalised 32x24 thumbnail (the trivial reference);
+* ``thumbnail``: a patch-normalised 32x24 thumbnail (:mod:`hierloc.localize.thumbnail`, the trivial reference);
+* ``fused``: each network method's cosine and the thumbnail's, summed with the thumbnail's weight
+  ``w`` (``NAME+thumbnail@W``, as ``retrieval.thumbnail_weight`` retrieves) and, the alternative
+  measured, their reciprocal rank fusion (``NAME+thumbnail:rrf@W``), for every ``--thumbnail-weights`` w;
 * with ``--map``: ``votes`` (the frame's own RootSIFT votes, and each network fused with them) and
   ``rerank`` (each network's top 50 re-ranked by the geometry of the frame's matches, ``--rerank-modes``).
 
 Datasets (``../shared/data``):
 
 * ``nordland``: winter queries against the summer database (all 1788 frames); a retrieved frame
-  is correct within +-2 frames. ``--nordland-step K`` keeps every K-th query.
+  is correct within +-2 frames. ``--nordland-step K`` keeps every K-th query. Every method is also
+  reported on each half of the stretch (``first_half``, ``second_half``: queries of frames below and
+  from the middle), so that a weight chosen on one half is judged on the other.
 * ``herzjesu``, ``templering``: queries against the map images; a retrieved keyframe is correct
   when its camera centre is within the dataset's distance of the query's and its viewing
   direction within 90 degrees.
@@ -44,7 +49,8 @@ MAX_ANGLE_DEG = 90.0
 RECALL_AT = (1, 5, 10)
 TEACHER_FILE = "densevlad_teacher.npz"
 FUSION_WEIGHTS = [0.3, 0.5, 0.7]  # the votes' weights fused with each network by default (--fusion-weights)
-METHODS = ("teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "map", "votes", "rerank")
+METHODS = ("teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "fused", "map", "votes", "rerank")
+THUMBNAIL_WEIGHTS = [0.5, 0.6, 0.7, 0.8]  # the thumbnail's weights fused with each network by default (--thumbnail-weights)
 RERANK_MODES = ("pose", "inliers")  # retrieval.rerank's modes measured by default (--rerank-modes)
 
 
@@ -98,6 +104,14 @@ def add_parsers(verbs) -> None:
         "(hierloc.localize.votes, retrieval.fusion: votes), each reported as NAME+votes@W",
     )
     p.add_argument(
+        "--thumbnail-weights",
+        type=float,
+        nargs="+",
+        default=list(THUMBNAIL_WEIGHTS),
+        help="with the methods fused and thumbnail: the thumbnail's weights w in (1 - w) cos_network + w cos_thumbnail "
+        "(retrieval.thumbnail_weight) and in the rank fusion, each reported as NAME+thumbnail@W and NAME+thumbnail:rrf@W",
+    )
+    p.add_argument(
         "--rerank-modes",
         nargs="+",
         choices=list(RERANK_MODES),
@@ -138,10 +152,15 @@ def nordland(folder: Path, step: int) -> dict:
     def correct(q: int, retrieved: np.ndarray) -> np.ndarray:
         return np.abs(database_index[retrieved] - queries[q]) <= 2
 
+    middle = len(winter) // 2
     return {
         "database": summer,
         "queries": [winter[i] for i in queries],
         "correct": correct,
+        "halves": {
+            "first_half": [q for q, i in enumerate(queries) if i < middle],
+            "second_half": [q for q, i in enumerate(queries) if i >= middle],
+        },
         "protocol": f"winter vs summer, correct within +-2 frames; {len(queries)} of {len(winter)} queries "
         f"(every {step}), {len(summer)} database frames",
     }
@@ -208,16 +227,14 @@ def map_and_queries(folder: Path, distance_limit: float | None = None) -> dict:
 
 # --- methods ------------------------------------------------------------------------------------
 class Thumbnail:
-    """Patch-normalised 32x24 thumbnail, the trivial reference."""
+    """Patch-normalised 32x24 thumbnail, the trivial reference (the runtime's, :mod:`hierloc.localize.thumbnail`)."""
 
     name = "thumbnail"
 
     def __call__(self, gray: np.ndarray) -> np.ndarray:
-        small = cv2.resize(gray, (32, 24), interpolation=cv2.INTER_AREA).astype(np.float32)
-        patches = small.reshape(3, 8, 4, 8).transpose(0, 2, 1, 3).reshape(12, 64)
-        patches = (patches - patches.mean(axis=1, keepdims=True)) / (patches.std(axis=1, keepdims=True) + 1e-3)
-        flat = patches.reshape(-1)
-        return flat / (np.linalg.norm(flat) + 1e-12)
+        from ..localize.thumbnail import thumbnail_descriptor
+
+        return thumbnail_descriptor(gray)
 
 
 def _onnx_method(path: str, threads: int):
@@ -313,24 +330,65 @@ def _describe_all(describe, paths) -> tuple[np.ndarray, list[float]]:
     return np.stack(rows), times
 
 
-def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim) -> dict:
+def recall(database: np.ndarray, queries: np.ndarray, correct, pca_dim, halves: dict | None = None) -> dict:
     """Recall@k as the runtime retrieves: PCA fitted on the database (as ``map build`` does),
     inner product of the PCA'd, L2-normalised descriptors; k in RECALL_AT."""
-    top = ranking(database, queries, pca_dim, max(RECALL_AT))
-    hits = np.stack([correct(q, top[q]) for q in range(len(queries))])
-    return {f"R@{k}": round(float(hits[:, :k].any(axis=1).mean()), 4) for k in RECALL_AT}
+    return recall_of_top(ranking(database, queries, pca_dim, max(RECALL_AT)), correct, halves)
+
+
+def recall_of_top(top: np.ndarray, correct, halves: dict | None = None) -> dict:
+    """Recall@k (k in RECALL_AT) of the rankings ``top`` (Q x >= 10), and of each of ``halves``' query subsets."""
+    hits = np.stack([correct(q, top[q]) for q in range(len(top))])
+
+    def of(rows):
+        return {f"R@{k}": round(float(hits[rows, :k].any(axis=1).mean()), 4) if len(rows) else None for k in RECALL_AT}
+
+    return {**of(np.arange(len(top))), **{name: of(np.asarray(rows, int)) for name, rows in (halves or {}).items()}}
 
 
 def ranking(database: np.ndarray, queries: np.ndarray, pca, num: int) -> np.ndarray:
     """The top ``num`` database rows of every query, as the runtime retrieves (see :func:`recall`);
     ``pca``: a RetrievalConfig (pca_dim, whitening) or a pca_dim (plain PCA)."""
+
+    database, queries = projected(database, queries, pca)
+    return np.argsort(-(queries @ database.T), axis=1, kind="stable")[:, :num]
+
+
+def projected(database: np.ndarray, queries: np.ndarray, pca) -> tuple[np.ndarray, np.ndarray]:
+    """Both descriptor sets PCA'd (fitted on the database, as ``map build`` does) and L2-normalised."""
     from ..config import RetrievalConfig
     from ..localize.retrieval import fit_pca, project
 
     config = pca if isinstance(pca, RetrievalConfig) else RetrievalConfig(pca_dim=int(pca), whitening=0.0)
     mean, components = fit_pca(database, config.pca_dim, config.whitening, config.whitening_shrinkage)
-    scores = project(queries, mean, components) @ project(database, mean, components).T
-    return np.argsort(-scores, axis=1, kind="stable")[:, :num]
+    return project(database, mean, components), project(queries, mean, components)
+
+
+def fused_entries(spec: dict, described: dict, weights, pca, rankings: dict) -> dict:
+    """Each network method fused with the thumbnail: ``NAME+thumbnail@W``, the weighted sum of the two
+    cosines as the runtime retrieves (:func:`hierloc.localize.thumbnail.fused_scores`), and
+    ``NAME+thumbnail:rrf@W``, their reciprocal rank fusion; the summed rankings join ``rankings``
+    (the re-ranking's input)."""
+    from ..localize.thumbnail import fused_scores, reciprocal_rank_fusion
+
+    thumb_db, thumb_q = projected(*described["thumbnail"], pca)
+    entries = {}
+    for name, (database, queries) in described.items():
+        if name == "thumbnail":
+            continue
+        net_db, net_q = projected(database, queries, pca)
+        for weight in weights:
+            summed = fused_scores(net_db, net_q, thumb_db, thumb_q, weight)
+            ranked = reciprocal_rank_fusion(net_q @ net_db.T, thumb_q @ thumb_db.T, weight)
+            for key, scores in ((f"{name}+thumbnail@{weight:g}", summed), (f"{name}+thumbnail:rrf@{weight:g}", ranked)):
+                top = np.argsort(-scores, axis=1, kind="stable")[:, :50]
+                entries[key] = {
+                    **(recall_of_top(top, spec["correct"], spec.get("halves")) if spec["correct"] else {}),
+                    **(_measures(spec, list(top)) if "map" in spec else {}),
+                }
+                if ":rrf" not in key:
+                    rankings[key] = top
+    return entries
 
 
 def _map_method(map) -> tuple:
@@ -494,6 +552,10 @@ def cmd_retrieval(args) -> int:
         raise ValueError("--rerank-modes: only with --map and the method rerank (the re-ranking needs the map)")
     if args.fusion_weights != FUSION_WEIGHTS and not (args.map and "votes" in args.methods):
         raise ValueError("--fusion-weights: only with --map and the method votes (the fused rankings need both)")
+    if args.thumbnail_weights != THUMBNAIL_WEIGHTS and not {"fused", "thumbnail"} <= set(args.methods):
+        raise ValueError("--thumbnail-weights: only with the methods fused and thumbnail (the fused rankings need both)")
+    if not all(0.0 <= w <= 1.0 for w in args.thumbnail_weights):
+        raise ValueError(f"--thumbnail-weights {args.thumbnail_weights}: give weights from 0 to 1")
     methods = _methods(args)
     profile = None
     if args.profile != "default" and not (args.map and ("votes" in args.methods or "rerank" in args.methods)):
@@ -533,19 +595,24 @@ def cmd_retrieval(args) -> int:
         else:
             raise ValueError(f"{folder}: neither Nordland (summer/, winter/) nor the COLMAP layout (map/, images/)")
         entry = {"protocol": spec["protocol"]}
-        network_rankings = {}
+        network_rankings, described = {}, {}
         for name, (describe, _) in methods.items():
             started = time.perf_counter()
             database, t_db = _describe_all(describe, spec["database"])
             queries, t_q = _describe_all(describe, spec["queries"])
             all_times[name] += t_db + t_q
+            described[name] = (database, queries)
             entry[name] = {
-                **(recall(database, queries, spec["correct"], pca) if spec["correct"] else {}),
+                **(recall(database, queries, spec["correct"], pca, spec.get("halves")) if spec["correct"] else {}),
                 **_map_measures(spec, database, queries, pca, network_rankings, name),
                 "median_ms_per_image": round(float(np.median(t_db + t_q)), 2),
                 "wall_s": round(time.perf_counter() - started, 1),
             }
             logger.info(f"{dataset:10s} {name:13s} {json.dumps(entry[name])}")
+        if "fused" in args.methods and "thumbnail" in described and len(described) > 1:
+            for name, value in fused_entries(spec, described, args.thumbnail_weights, pca, network_rankings).items():
+                entry[name] = value
+                logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         if "map" in spec and "votes" in args.methods:
             if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
                 raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")

@@ -149,7 +149,7 @@ def build_map(
         if own_executor:
             runner.close()
     if model_info is not None:
-        built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval)
+        built = with_global_descriptor_arrays(built, graph.global_descriptors, model_info, profile.retrieval, graph.thumbnails)
     if config.match_words and built.num_points:
         t_words = time.perf_counter()
         words, points_word = build_match_words(built.points_descriptor, config.match_words)

@@ -422,6 +422,7 @@ def _assemble(map: Map, new, names, poses, working, files, obs_link, observation
         optional["pca_mean"], optional["pca_components"] = np.asarray(map.pca_mean), np.asarray(map.pca_components)
         projected = project(added.astype(np.float32), np.asarray(map.pca_mean), np.asarray(map.pca_components))
         optional["keyframe_global_pca"] = np.concatenate([np.asarray(map.keyframe_global_pca), projected])
+    optional.update(_added_thumbnails(map, [files[i] for i in range(map.num_keyframes, len(names))]))
     stats.update(keyframes_added=len(new), points_added=int(num_new), observations_of_existing_points=int(len(link_point)))
     return Map.from_observations(
         keyframe_names=names,
@@ -434,8 +435,22 @@ def _assemble(map: Map, new, names, poses, working, files, obs_link, observation
         obs_point=np.concatenate(obs_point),
         obs_xy=np.concatenate(obs_xy).astype(np.float32),
         units=map.units,
-        metadata=dict(map.metadata),
+        metadata={k: v for k, v in map.metadata.items() if k != "thumbnail_descriptor" or "keyframe_thumbnail" in optional},
         obs_descriptor=np.concatenate(obs_desc) if with_obs_descriptor else None,
         descriptor=map.descriptor,
         **optional,
     )
+
+
+def _added_thumbnails(map, files) -> dict:
+    """The map's thumbnail arrays with the new keyframes' thumbnails (from their features files)
+    appended; none (the extended map falls back to the network alone) where the map or a file has none."""
+    from ..localize.retrieval import thumbnail_arrays_with
+
+    if not map.has("keyframe_thumbnail"):
+        return {}
+    loaded = [_load_some(f, ("thumbnail",)).get("thumbnail") for f in files]
+    if any(t is None for t in loaded):
+        logger.warning("map update: new keyframes without thumbnails: the map keeps none (hierloc map refit-retrieval --images adds them)")
+        return {}
+    return thumbnail_arrays_with(map, np.stack(loaded) if loaded else np.zeros((0, 768), np.float32))

@@ -36,7 +36,7 @@ or ``.npy``:
 * ``features/KEY.npz``: ``keypoints`` float64 Nx2 (hierloc pixels of the working image),
   ``descriptors`` (uint8 Nx128 SIFT / float32 Nx64 XFeat), ``camera`` (the working camera,
   ``Camera.to_string``), optional ``freak`` uint8 Nx64 + ``freak_valid`` bool N, ``scaled`` float32
-  SxNxD, ``global_descriptor`` float32 D;
+  SxNxD, ``global_descriptor`` float32 D and ``thumbnail`` float32 768 (hierloc.localize.thumbnail);
 * ``matches/KEY.npz``: ``matches`` int64 Mx2 (keypoint indices in A, B), ``distances`` float32 M,
   ``ratio_matches`` (before the epipolar check), ``verified_matches`` (M), ``inverse_depth_a`` / ``_b``
   float64 (of the verified matches' two-view midpoints, finite ones);
@@ -110,7 +110,7 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
     """Stage 1 for one image: reads ``path``, writes ``out`` (``features/KEY.npz``)."""
     from ..features import make_extractor
     from ..features.freak import compute_freak, create_freak
-    from ..images import read_image
+    from ..images import read_image, to_grayscale
 
     extractor = _cached("extractor", (spec.features, spec.accelerator), lambda: make_extractor(spec.features, spec.accelerator))
     camera = Camera.from_string(camera_text)
@@ -128,9 +128,11 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
         arrays["scaled"] = extractor.describe_scaled(working, features.keypoints, list(spec.scales))
     if spec.retrieval:
         from ..localize.retrieval import GlobalDescriptorModel
+        from ..localize.thumbnail import thumbnail_descriptor
 
         model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
     write_result(out, **arrays)
 
 
@@ -297,6 +299,7 @@ class GraphResult:
     observations: dict  # points (shifted world), obs_track, obs_image, obs_keypoint
     origin: np.ndarray
     global_descriptors: np.ndarray | None
+    thumbnails: np.ndarray | None = None  # K x 768, with the global descriptors (hierloc.localize.thumbnail)
 
 
 def run_graph(
@@ -379,10 +382,12 @@ def run_graph(
     t0 = time.perf_counter()
     observations = _triangulate(executor, stages, work, tracks_dir, summary["tracks"], config, stats)
     stats["triangulation_s"] = round(time.perf_counter() - t0, 3)
-    globals_ = None
+    globals_ = thumbnails = None
     if retrieval:
-        globals_ = np.stack([_load_some(f, ("global_descriptor",))["global_descriptor"] for f in feature_files]).astype(np.float32)
-    return GraphResult(cameras, feature_files, observations, geometry.origin, globals_)
+        loaded = [_load_some(f, ("global_descriptor", "thumbnail")) for f in feature_files]
+        globals_ = np.stack([data["global_descriptor"] for data in loaded]).astype(np.float32)
+        thumbnails = np.stack([data["thumbnail"] for data in loaded]).astype(np.float32)
+    return GraphResult(cameras, feature_files, observations, geometry.origin, globals_, thumbnails)
 
 
 def _match(executor, stages, work: Path, pairs, names, feature_files, geometry, config) -> list[Path]:

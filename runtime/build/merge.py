@@ -197,11 +197,17 @@ def _assemble(a, b, a_from_b: np.ndarray, same: dict):
         optional["keyframe_global_pca"] = np.concatenate([np.asarray(a.keyframe_global_pca), project(raw, a.pca_mean, a.pca_components)])
     elif a.has("pca_components"):
         logger.warning("map merge: %s has no keyframe global descriptors of A's model: the merged map has none", b.path)
+    if optional and a.has("keyframe_thumbnail") and b.has("keyframe_thumbnail"):
+        from ..localize.retrieval import thumbnail_arrays_with
+
+        optional.update(thumbnail_arrays_with(a, b.keyframe_thumbnail))
     with_obs = a.has("keyframe_obs_descriptor") and b.has("keyframe_obs_descriptor")
     points_b = np.asarray(b.points_xyz)[keep] @ a_from_b[:3, :3].T + a_from_b[:3, 3]
     metadata = dict(a.metadata)
     if not optional:
         metadata.pop("global_descriptor", None)
+    if "keyframe_thumbnail" not in optional:
+        metadata.pop("thumbnail_descriptor", None)
     return Map.from_observations(
         keyframe_names=list(a.keyframe_names) + list(b.keyframe_names),
         cameras=cameras,

@@ -118,10 +118,10 @@ def subset_map(map, keep_keyframe: np.ndarray, keep_point: np.ndarray, keep_obs:
     obs_keyframe = np.repeat(np.arange(map.num_keyframes), np.diff(np.asarray(map.keyframe_obs_indptr)))
     obs_point = np.asarray(map.keyframe_obs_point, np.int64)
     optional = {}
-    for name in ("keyframe_global_descriptors", "keyframe_global_pca"):
+    for name in ("keyframe_global_descriptors", "keyframe_global_pca", "keyframe_thumbnail", "keyframe_thumbnail_pca"):
         if map.has(name):
             optional[name] = np.asarray(map.arrays[name])[keep_keyframe]
-    for name in ("pca_mean", "pca_components"):
+    for name in ("pca_mean", "pca_components", "thumbnail_pca_mean", "thumbnail_pca_components"):
         if map.has(name):
             optional[name] = np.asarray(map.arrays[name])
     if map.has("points_freak"):

@@ -74,6 +74,10 @@ class RetrievalConfig:
     rerank: Literal["none", "pose", "inliers"] = "pose"
     rerank_candidates: int = _num(50, 1, 100_000)
     rerank_iterations: int = _num(300, 1, 1_000_000)
+    # The thumbnail's share of the global similarity (hierloc.localize.thumbnail, issue 32): (1 - w) x the
+    # network's cosine + w x the 32x24 thumbnail's, both PCA'd on the map; 0: the network alone. A map
+    # without the thumbnail arrays (built before them) uses the network alone whatever w.
+    thumbnail_weight: float = _num(0.0, 0.0, 1.0)
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)

@@ -17,6 +17,11 @@ head trained on the map's covisibility (``hierloc-export train-retrieval``), fro
 descriptors were computed. :class:`RetrievalPrior` then runs that graph (:func:`map_retrieval_model`)
 and the shipped student is the fallback for a map without one; ``descriptor_source`` says which.
 
+A map may also store every keyframe's 32x24 thumbnail (``keyframe_thumbnail`` and its own PCA, issue
+32, :mod:`hierloc.localize.thumbnail`): with ``retrieval.thumbnail_weight`` w > 0 the query's
+similarity to a keyframe is (1 - w) x the network's cosine + w x the thumbnail's; a map without them
+falls back to the network alone (``RetrievalPrior.similarity`` says which).
+
 Global search: inner product of the PCA'd, L2-normalised query with every keyframe's,
 top-N. Up to ``exhaustive_max_keyframes`` it is exact; above, the first ``coarse_dim`` PCA
 dimensions (those of highest variance) shortlist ``shortlist`` keyframes that are re-ranked on
@@ -41,6 +46,10 @@ from ..atomic import sha256_file
 from ..config import Profile, RetrievalConfig
 from ..features.inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
 from ..images import read_image, to_grayscale
+from ..log import get_logger
+from .thumbnail import THUMBNAIL_ARRAYS, THUMBNAIL_DIM, THUMBNAIL_KIND, fused_database, fused_query, thumbnail_descriptor
+
+logger = get_logger("retrieval")
 
 # "default" resolves to the fp32 graph where TensorRT or CUDA can run it (TensorRT builds its own
 # fp16 engine from it) and to the static-int8 graph on CPU-only machines, where it is measured
@@ -278,16 +287,20 @@ def add_global_descriptors(map, image_paths: list, profile: Profile, model: Glob
         raise ValueError(f"add_global_descriptors: {len(image_paths)} images for {map.num_keyframes} keyframes")
     model = model or GlobalDescriptorModel(profile.retrieval)
     descriptors = np.empty((len(image_paths), model.dim), np.float32)
+    thumbnails = np.empty((len(image_paths), THUMBNAIL_DIM), np.float32)
     for i, path in enumerate(image_paths):
-        descriptors[i] = model(read_image(path))
-    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval)
+        image = read_image(path)
+        descriptors[i] = model(image)
+        thumbnails[i] = thumbnail_descriptor(to_grayscale(image))
+    return with_global_descriptor_arrays(map, descriptors, model.info, profile.retrieval, thumbnails)
 
 
-def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, config: RetrievalConfig | int):
+def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo, config: RetrievalConfig | int, thumbnails=None):
     """The map with keyframe ``descriptors`` (KxD, computed by ``info``'s model), their PCA (the
     profile's ``retrieval`` section: ``pca_dim``, ``whitening``; an int: that ``pca_dim`` with the
     default whitening) and ``metadata["global_descriptor"]`` (:func:`add_global_descriptors` once
-    the descriptors exist)."""
+    the descriptors exist); with ``thumbnails`` (K x 768, :func:`thumbnail_descriptor` of each
+    keyframe image) also the thumbnail arrays (:func:`with_thumbnail_arrays`)."""
     if len(descriptors) != map.num_keyframes:
         raise ValueError(f"with_global_descriptor_arrays: {len(descriptors)} descriptors for {map.num_keyframes} keyframes")
     if not isinstance(config, RetrievalConfig):
@@ -297,7 +310,51 @@ def with_global_descriptor_arrays(map, descriptors: np.ndarray, info: ModelInfo,
         **info.map_metadata(result.pca_components.shape[1], config.whitening, config.whitening_shrinkage),
         **_pca_record(result, config),
     }
+    return result if thumbnails is None else with_thumbnail_arrays(result, thumbnails, config)
+
+
+def with_thumbnail_arrays(map, thumbnails: np.ndarray, config: RetrievalConfig):
+    """The map with its keyframes' thumbnails (K x 768), their own PCA fitted on them under ``config``
+    (``pca_dim``, ``whitening``, as the network's) and ``metadata["thumbnail_descriptor"]``."""
+    thumbnails = np.asarray(thumbnails, np.float32)
+    if thumbnails.shape != (map.num_keyframes, THUMBNAIL_DIM):
+        raise ValueError(f"with_thumbnail_arrays: thumbnails of shape {thumbnails.shape}, expected ({map.num_keyframes}, {THUMBNAIL_DIM})")
+    pca = _pca_arrays(thumbnails, config)
+    result = map.with_arrays(
+        keyframe_thumbnail=thumbnails,
+        thumbnail_pca_mean=pca["pca_mean"],
+        thumbnail_pca_components=pca["pca_components"],
+        keyframe_thumbnail_pca=pca["keyframe_global_pca"],
+    )
+    result.metadata["thumbnail_descriptor"] = {
+        "kind": THUMBNAIL_KIND,
+        "dim": THUMBNAIL_DIM,
+        "pca_dim": int(pca["pca_components"].shape[1]),
+        "whitening": float(config.whitening),
+        "whitening_shrinkage": float(config.whitening_shrinkage),
+    }
     return result
+
+
+def thumbnail_arrays_with(map, added: np.ndarray) -> dict:
+    """The map's four thumbnail arrays with keyframes' thumbnails ``added`` (N x 768) appended, projected
+    by the map's own thumbnail PCA (as new keyframes' global descriptors are: ``map update``, ``merge``)."""
+    added = np.asarray(added, np.float32).reshape(-1, THUMBNAIL_DIM)
+    mean, components = np.asarray(map.thumbnail_pca_mean), np.asarray(map.thumbnail_pca_components)
+    return {
+        "keyframe_thumbnail": np.concatenate([np.asarray(map.keyframe_thumbnail), added]),
+        "thumbnail_pca_mean": mean,
+        "thumbnail_pca_components": components,
+        "keyframe_thumbnail_pca": np.concatenate([np.asarray(map.keyframe_thumbnail_pca), project(added, mean, components)]),
+    }
+
+
+def keyframe_thumbnails(image_paths) -> np.ndarray:
+    """K x 768: the thumbnail descriptor of each image (:func:`hierloc.localize.thumbnail.thumbnail_descriptor`)."""
+    out = np.empty((len(image_paths), THUMBNAIL_DIM), np.float32)
+    for i, path in enumerate(image_paths):
+        out[i] = thumbnail_descriptor(to_grayscale(read_image(path)))
+    return out
 
 
 def _pca_arrays(descriptors: np.ndarray, config: RetrievalConfig) -> dict:
@@ -314,17 +371,21 @@ def _pca_record(map, config: RetrievalConfig) -> dict:
     }
 
 
-def refit_global_pca(map, config: RetrievalConfig):
+def refit_global_pca(map, config: RetrievalConfig, thumbnails: np.ndarray | None = None):
     """The map with its keyframe descriptors' PCA fitted again under ``config`` (``pca_dim``,
     ``whitening``): from the raw descriptors it stores, no image and no network (a map built before
-    whitening gains it this way). The descriptors' model record is kept."""
+    whitening gains it this way). The descriptors' model record is kept. The thumbnails' PCA too,
+    from ``thumbnails`` (K x 768, :func:`keyframe_thumbnails`: how a map built before them gains
+    them) or else from the map's own ``keyframe_thumbnail``."""
     where = getattr(map, "path", None) or "<map>"
     if not map.has("keyframe_global_descriptors") or not map.metadata.get("global_descriptor"):
         raise RetrievalError(f"{where}: the map has no keyframe_global_descriptors to fit a PCA on; rebuild it with retrieval")
     descriptors = np.asarray(map.keyframe_global_descriptors, np.float32)
     result = map.with_arrays(**_pca_arrays(descriptors, config))
     result.metadata["global_descriptor"] = {**map.metadata["global_descriptor"], **_pca_record(result, config)}
-    return result
+    if thumbnails is None and map.has("keyframe_thumbnail"):
+        thumbnails = map.keyframe_thumbnail
+    return result if thumbnails is None else with_thumbnail_arrays(result, thumbnails, config)
 
 
 def check_map_fits_model(map, info: ModelInfo) -> None:
@@ -408,8 +469,9 @@ class GlobalIndex:
 class RetrievalPrior:
     """``prior_frames(image_gray, num)``: the ``num`` keyframes most similar to the image.
 
-    ``last_timings``: milliseconds of the last call, ``network`` and ``global_search``.
-    ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the fallback).
+    ``last_timings``: milliseconds of the last call, ``network`` and ``global_search`` (with the thumbnail
+    where it is fused). ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the
+    fallback); ``similarity``: that, with ``+thumbnail@W`` where the thumbnail is fused (weight W).
     Thread-safe: calls from several threads (a background retrieval beside tracking) take turns.
     """
 
@@ -422,6 +484,8 @@ class RetrievalPrior:
             self.descriptor_source = "given"
         self.model = model
         self._lock = threading.Lock()
+        self.thumbnail_weight = self._thumbnail_weight(map)
+        self.similarity = self.descriptor_source + (f"+thumbnail@{self.thumbnail_weight:g}" if self.thumbnail_weight else "")
         if map.num_keyframes == 0:
             self.index = GlobalIndex(np.zeros((0, 1), np.float32), self.config)
             self.mean = np.zeros(self.model.dim, np.float32)
@@ -430,9 +494,27 @@ class RetrievalPrior:
             check_map_fits_model(map, self.model.info)
             self.mean = np.ascontiguousarray(map.pca_mean, np.float32)
             self.components = np.ascontiguousarray(map.pca_components, np.float32)
-            self.index = GlobalIndex(map.keyframe_global_pca, self.config)
+            database = map.keyframe_global_pca
+            if self.thumbnail_weight:
+                self.thumb_mean = np.ascontiguousarray(map.thumbnail_pca_mean, np.float32)
+                self.thumb_components = np.ascontiguousarray(map.thumbnail_pca_components, np.float32)
+                database = fused_database(database, map.keyframe_thumbnail_pca, self.thumbnail_weight, self.config.coarse_dim)
+            self.index = GlobalIndex(database, self.config)
         self._projected = np.empty(self.components.shape[1], np.float32)
+        self._fused = np.empty(self.index.database.shape[1], np.float32)
         self.last_timings: dict[str, float] = {}
+
+    def _thumbnail_weight(self, map) -> float:
+        """``retrieval.thumbnail_weight``, or 0 (the network alone, said once) for a map without the thumbnail arrays."""
+        weight = float(self.config.thumbnail_weight)
+        if weight and map.num_keyframes and not all(map.has(name) for name in THUMBNAIL_ARRAYS):
+            where = getattr(map, "path", None) or "<map>"
+            logger.info(
+                f"{where}: no keyframe thumbnails (a map built before them): retrieval by the network alone, not fused "
+                f"with the thumbnail (retrieval.thumbnail_weight {weight:g}); hierloc map refit-retrieval --images adds them"
+            )
+            return 0.0
+        return weight if map.num_keyframes else 0.0
 
     def _project(self, raw: np.ndarray) -> np.ndarray:
         np.dot(raw - self.mean, self.components, out=self._projected)
@@ -447,6 +529,12 @@ class RetrievalPrior:
             network = time.perf_counter()
             if len(self.index) == 0:
                 frames = np.zeros(0, np.int32)
+            elif self.thumbnail_weight:
+                thumb = thumbnail_descriptor(to_grayscale(image_gray)) - self.thumb_mean
+                thumb = thumb @ self.thumb_components
+                thumb /= max(float(np.linalg.norm(thumb)), 1e-12)
+                query = fused_query(self._project(raw), thumb, self.config.coarse_dim, out=self._fused)
+                frames = self.index.search(query, num)
             else:
                 frames = self.index.search(self._project(raw), num)
             end = time.perf_counter()

@@ -189,6 +189,9 @@ class Map:
             dims["G"] = int(self.arrays["retrieval_graph_onnx"].shape[0])
         if "d" not in dims and "keyframe_global_pca" in self.arrays:
             dims["d"] = int(self.arrays["keyframe_global_pca"].shape[-1])
+        for name in ("thumbnail_pca_components", "keyframe_thumbnail_pca"):
+            if "t" not in dims and name in self.arrays:
+                dims["t"] = int(self.arrays[name].shape[-1])
         if "match_words" in self.arrays:
             dims["W"] = int(self.arrays["match_words"].shape[0])
         return dims
@@ -207,6 +210,14 @@ class Map:
                     root / "points_word.npy",
                     f"word index out of range: values span {int(words.min())}..{int(words.max())}, valid 0..{count - 1}",
                 )
+
+    def _check_thumbnail(self, root: Path) -> None:
+        """The thumbnail descriptor (issue 32) comes whole: its keyframe array, PCA and projections."""
+        names = ("keyframe_thumbnail", "thumbnail_pca_mean", "thumbnail_pca_components", "keyframe_thumbnail_pca")
+        present = [name in self.arrays for name in names]
+        if any(present) and not all(present):
+            missing = names[present.index(False)]
+            raise fail(root / f"{missing}.npy", "the thumbnail descriptor needs all of " + ", ".join(names) + "; this one is missing")
 
     def _check_scaled(self, root: Path) -> None:
         scales = self.descriptor.scales
@@ -244,6 +255,7 @@ class Map:
         ):
             raise fail(root / "keyframe_camera.npy", f"camera index outside 0..{len(self.cameras) - 1}")
         self._check_words(root)
+        self._check_thumbnail(root)
         check_csr(root, "keyframe_obs", self.arrays["keyframe_obs_indptr"], self.arrays["keyframe_obs_point"], dims["P"])
         check_csr(root, "point_obs", self.arrays["point_obs_indptr"], self.arrays["point_obs_keyframe"], dims["K"])
         check_csr_directions_agree(root, self.arrays)

@@ -48,6 +48,13 @@ retrieval_graph_onnx            uint8 G      optional: the map's own retrieval n
                                              train-retrieval``); the keyframe descriptors above
                                              come from it, and the runtime uses it in place of
                                              the shipped student (checked like every array)
+keyframe_thumbnail              float32 Kx768  optional, all four or none: each keyframe's
+                                             patch-normalised 32x24 thumbnail (issue 32,
+                                             hierloc.localize.thumbnail), fused with the
+                                             network's similarity (retrieval.thumbnail_weight)
+thumbnail_pca_mean              float32 768  its PCA, fitted on the keyframes (as pca_*)
+thumbnail_pca_components        float32 768xt
+keyframe_thumbnail_pca          float32 Kxt  PCA'd, L2-normalised keyframe thumbnails
 ==============================  ===========  ==========================================
 
 ``manifest.local_descriptor`` says what the local descriptors are (one record for every kind):
@@ -131,6 +138,10 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "match_words": ("float32", ("W", "F")),
     "points_word": ("int32", ("P",)),
     "retrieval_graph_onnx": ("uint8", ("G",)),
+    "keyframe_thumbnail": ("float32", ("K", 768)),
+    "thumbnail_pca_mean": ("float32", (768,)),
+    "thumbnail_pca_components": ("float32", (768, "t")),
+    "keyframe_thumbnail_pca": ("float32", ("K", "t")),
 }
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 #: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
