@@ -97,6 +97,8 @@ def cmd_map_index(args) -> int:
 
 
 def cmd_map_refit_retrieval(args) -> int:
+    from pathlib import Path
+
     from ..config import load_profile
     from ..localize.retrieval import refit_global_pca
     from ..map import Map
@@ -108,8 +110,21 @@ def cmd_map_refit_retrieval(args) -> int:
             raise ValueError(f"--whitening {args.whitening}: give a power from 0 (plain PCA) to 1")
         config = profile.replace(retrieval={"whitening": args.whitening}).retrieval
     out = args.out or args.map
-    refit_global_pca(Map.load(args.map, mmap=False), config).save(out)  # atomic
-    print(f"{out}: keyframe descriptors' PCA refitted (whitening {config.whitening}, shrinkage {config.whitening_shrinkage})")
+    map = Map.load(args.map, mmap=False)
+    thumbnails = None
+    if args.images is not None:
+        from ..formats.inputs import inside_folder
+        from ..localize.retrieval import keyframe_thumbnails
+
+        images = Path(args.images)
+        if not images.is_dir():
+            raise FileNotFoundError(f"{images}: --images is not a folder")
+        thumbnails = keyframe_thumbnails([inside_folder(images, name, "--images") for name in map.keyframe_names])
+    refitted = refit_global_pca(map, config, thumbnails)
+    refitted.save(out)  # atomic
+    added = " and the keyframes' thumbnails added" if thumbnails is not None else ""
+    fused = "thumbnail PCA refitted too" if refitted.has("keyframe_thumbnail") else "no thumbnails (--images adds them)"
+    print(f"{out}: keyframe descriptors' PCA refitted (whitening {config.whitening}, shrinkage {config.whitening_shrinkage}){added}; {fused}")
     return 0
 
 

@@ -169,6 +169,12 @@ def _add_map_upkeep_verbs(map_verbs) -> None:
     p.add_argument("--out", help="write the refitted map here (default: replace MAP, atomically)")
     p.add_argument("--profile", default="default", help="its retrieval section: pca_dim, whitening, whitening_shrinkage")
     p.add_argument("--whitening", type=float, default=None, help="override retrieval.whitening (0 plain PCA .. 1 full)")
+    p.add_argument(
+        "--images",
+        default=None,
+        help="the keyframe images' folder (names as the map's keyframes): compute each keyframe's 32x24 thumbnail and store "
+        "it with its PCA, for retrieval.thumbnail_weight (a map built before the thumbnails gains them this way)",
+    )
     p.set_defaults(func=cmd_map_refit_retrieval)
 
     p = map_verbs.add_parser("upgrade", help="re-save a map saved by an older hierloc in this hierloc's format version")

@@ -102,7 +102,7 @@ def method_prior_recall(map, profile, methods, records, queries, gt, images_dir,
     source_names: dict[str, str] = {}
     if "retrieval" in methods.values():
         source = make_prior_source("retrieval", map, profile)
-        source_names["retrieval"] = getattr(source, "descriptor_source", "student")
+        source_names["retrieval"] = getattr(source, "similarity", getattr(source, "descriptor_source", "student"))
         rankings["retrieval"] = []
         for name, _ in queries:
             image = read_image(inside_folder(images_dir, name, "--images"), profile.features.max_image_pixels)

@@ -347,6 +347,8 @@ class Map:
             "optional_arrays": sorted(set(self.arrays) - set(REQUIRED_ARRAYS)),
             "local_descriptor": {k: v for k, v in self.local_descriptor.items() if k != "settings"},
             "global_descriptor": self.metadata.get("global_descriptor"),
+            # the keyframes' thumbnails (issue 32), fused with the network by retrieval.thumbnail_weight; null: none
+            "thumbnail_descriptor": self.metadata.get("thumbnail_descriptor") if "keyframe_thumbnail_pca" in self.arrays else None,
             "retrieval": self.retrieval_source,
             "integrity": self.integrity,
         }
