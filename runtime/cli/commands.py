@@ -124,7 +124,8 @@ def cmd_map_refit_retrieval(args) -> int:
     refitted.save(out)  # atomic
     added = " and the keyframes' thumbnails added" if thumbnails is not None else ""
     fused = "thumbnail PCA refitted too" if refitted.has("keyframe_thumbnail") else "no thumbnails (--images adds them)"
-    print(f"{out}: keyframe descriptors' PCA refitted (whitening {config.whitening}, shrinkage {config.whitening_shrinkage}){added}; {fused}")
+    settings = f"whitening {config.whitening}, shrinkage {config.whitening_shrinkage}"
+    print(f"{out}: keyframe descriptors' PCA refitted ({settings}){added}; {fused}")
     return 0
 
 

@@ -77,6 +77,7 @@ class KeyframeVotes:
         self.row_word = points_word[order]  # ascending
         self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
         self._column_min = np.empty(len(self.descriptors), np.float32)  # the kernel's scratch: once, not per frame
+        self._row_mask = np.zeros(len(self.descriptors), bool)  # rows_of's scratch, all False between calls
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
         self.obs_keyframe = np.asarray(map.point_obs_keyframe, dtype=np.int64)
         # a keyframe's votes divided by (its points) ** normalise: a keyframe that sees many points
@@ -96,7 +97,7 @@ class KeyframeVotes:
         query = np.ascontiguousarray(descriptors, dtype=np.float32)
         rows, word_start = None, self.word_start
         if among is not None:
-            rows = np.sort(self.row_of_point[np.asarray(among, dtype=np.int64)])  # still word by word
+            rows = self.rows_of(among)
             word_start = np.searchsorted(self.row_word[rows], np.arange(len(self.words) + 1)).astype(np.int64)
         points = self.descriptors if rows is None else self.descriptors[rows]
         if len(query) == 0 or len(points) == 0:
@@ -110,6 +111,15 @@ class KeyframeVotes:
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
         matched = index1[keep] if rows is None else rows[index1[keep]]
         return np.flatnonzero(keep).astype(np.int64), self.point_of_row[matched]
+
+    def rows_of(self, points: np.ndarray) -> np.ndarray:
+        """The word-sorted rows of ``points`` (map point indices, repeats allowed), ascending and unique:
+        a mask over the rows, not a sort (issue 32: ``np.unique`` of a re-rank's 13k observations
+        took 0.5 ms of its ~4 a frame, the mask 0.02)."""
+        self._row_mask[self.row_of_point[np.asarray(points, dtype=np.int64)]] = True
+        rows = np.flatnonzero(self._row_mask)
+        self._row_mask[rows] = False  # reset only what was set
+        return rows
 
     def observers(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(rows, keyframes)``: for each observation of ``points[row]``, the row and its keyframe."""
@@ -185,9 +195,7 @@ class GeometricRerank:
         """``(keypoints, points, rows, candidate)``: the vocabulary matches (parallel keypoint and map
         point indices) and, per observation of a matched point by a candidate, the match's row and
         the candidate's index in ``top``, sorted by candidate."""
-        seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
-        among = np.unique(np.concatenate(seen)) if seen else np.zeros(0, np.int64)
-        keypoints, points = self.votes.matches(features.descriptors, among)  # the candidates' points only
+        keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top))  # the candidates' points only
         rows, keyframes = self.votes.observers(points)
         self._rank[top] = np.arange(len(top))
         candidate = self._rank[keyframes]
@@ -196,6 +204,11 @@ class GeometricRerank:
         rows, candidate = rows[keep], candidate[keep]
         order = np.argsort(candidate, kind="stable")
         return keypoints, points, rows[order], candidate[order]
+
+    def _candidate_points(self, top: np.ndarray) -> np.ndarray:
+        """The points the candidate keyframes observe (repeats kept: :meth:`KeyframeVotes.rows_of` drops them)."""
+        seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
+        return np.concatenate(seen) if seen else np.zeros(0, np.int64)
 
     def _ransac(self, points_3d, points_2d, camera) -> tuple[np.ndarray | None, int]:
         """``(world_from_camera or None, inliers)`` of one P3P RANSAC."""
@@ -227,20 +240,23 @@ class GeometricRerank:
         self.last = {"matches": 0, "inliers": 0, "verified": False}
         if len(top) == 0 or features is None or len(features) == 0:
             return network[: int(num)].astype(np.int32)
-        keypoints, points, rows, candidate = self.correspondences(top, features)
-        points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
-        points_3d = self.points_xyz[points]
         if self.mode == "pose":
-            order = self._by_pose(top, np.unique(rows), points_2d, points_3d, features.camera)
+            # every point matched is one a candidate observes (the search was limited to those), so the
+            # pose takes every match: no need for the observers (issue 32: the same RANSAC input, cheaper)
+            keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top))
+            points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
+            order = self._by_pose(top, points_2d, self.points_xyz[points], features.camera)
         else:
-            order = self._by_inliers(len(top), rows, candidate, points_2d, points_3d, features.camera)
+            keypoints, points, rows, candidate = self.correspondences(top, features)
+            points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
+            order = self._by_inliers(len(top), rows, candidate, points_2d, self.points_xyz[points], features.camera)
         return np.concatenate([top[order], rest])[: int(num)].astype(np.int32)
 
-    def _by_pose(self, top, used, points_2d, points_3d, camera) -> np.ndarray:
-        """The candidates as seen from the pose of all their correspondences (``used`` rows)."""
-        pose, inliers = self._ransac(points_3d[used], points_2d[used], camera)
+    def _by_pose(self, top, points_2d, points_3d, camera) -> np.ndarray:
+        """The candidates as seen from the pose of all their correspondences."""
+        pose, inliers = self._ransac(points_3d, points_2d, camera)
         verified = pose is not None and inliers >= self.min_inliers
-        self.last = {"matches": int(len(used)), "inliers": int(inliers), "verified": bool(verified)}
+        self.last = {"matches": int(len(points_3d)), "inliers": int(inliers), "verified": bool(verified)}
         if not verified:
             return np.arange(len(top))
         return rank_views_by_pose(self.keyframe_poses[top], pose)
