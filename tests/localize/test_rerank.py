@@ -206,3 +206,21 @@ def test_bench_reports_each_network_reranked(templering_map, dataset):
     assert entry["prior_frames"]["place_recall"]["10"] is not None and entry["median_rerank_ms"] > 0
     no_cameras = {**spec, "cameras": [None] * len(spec["queries"])}
     assert rerank_entries(no_cameras, {"fake": reversed_ranking}, ["pose"]) == {}  # no intrinsics: skipped
+
+
+def test_pose_mode_takes_every_correspondence_of_the_candidates():
+    """The pose mode's matches (no observers) are exactly the rows the correspondences give,
+    and the candidates' rows come unique and ascending, repeats dropped, the mask left clear."""
+    map, features = two_keyframe_scene()
+    rerank = _rerank(map, "pose")
+    top = np.array([FAR, NEAR])
+    keypoints, points, rows, _ = rerank.correspondences(top, features)
+    fast_keypoints, fast_points = rerank.votes.matches(features.descriptors, rerank._candidate_points(top))
+    np.testing.assert_array_equal(np.unique(rows), np.arange(len(points)))  # every match is a candidate's point
+    np.testing.assert_array_equal(fast_keypoints, keypoints)
+    np.testing.assert_array_equal(fast_points, points)
+    votes = rerank.votes
+    repeated = np.array([7, 3, 7, 0, 3], np.int64)
+    np.testing.assert_array_equal(votes.rows_of(repeated), np.sort(votes.row_of_point[[0, 3, 7]]))
+    assert not votes._row_mask.any()
+    assert len(votes.rows_of(np.zeros(0, np.int64))) == 0
