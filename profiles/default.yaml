@@ -23,6 +23,7 @@ retrieval:
   rerank: pose  # the network's rerank_candidates ordered by a P3P pose from the frame's keypoints (hierloc.localize.votes); tum_rpy_split place recall@10 0.79 -> 0.93 with localizer.prior_min_new_points (issue 32)
   rerank_candidates: 50
   rerank_iterations: 300  # RANSAC iterations of that pose
+  thumbnail_weight: 0.0  # the 32x24 thumbnail's share of the similarity (the map stores it); 0.7 (profile seasons): Nordland R@5 15 -> 56 %, tum_rpy_split place recall 0.93 -> 0.86 (issue 32)
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
   coarse_dim: 64
   shortlist: 1000

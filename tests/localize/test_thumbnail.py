@@ -186,3 +186,38 @@ def test_refit_adds_thumbnails_to_an_old_map_and_keeps_them(tmp_path, run_hierlo
     assert again.metadata["thumbnail_descriptor"]["whitening"] == 0.0
     status, _, err = run_hierloc("map", "refit-retrieval", tmp_path / "old", "--images", tmp_path / "none", "--out", tmp_path / "x")
     assert status != 0 and "--images is not a folder" in err
+
+
+def test_bench_fused_entries_on_a_known_case():
+    """``hierloc-bench retrieval``'s fused method: the weighted sum and the rank fusion of a network and
+    the thumbnail, R@k over all queries and each half, the sums handed on to the re-ranking."""
+    from hierloc.bench.retrieval import fused_entries
+
+    rng = np.random.default_rng(9)
+    network = rng.standard_normal((20, 6)).astype(np.float32)
+    thumbs = rng.standard_normal((20, 5)).astype(np.float32)
+    # queries 0-3: the network finds them (thumbnail noise), 4-7: the thumbnail does (network noise)
+    queries_net = np.concatenate([network[:4], rng.standard_normal((4, 6))]).astype(np.float32)
+    queries_thumb = np.concatenate([rng.standard_normal((4, 5)), thumbs[4:8]]).astype(np.float32)
+    spec = {"correct": lambda q, retrieved: retrieved == q, "halves": {"first_half": [0, 1, 2, 3], "second_half": [4, 5, 6, 7]}}
+    rankings = {}
+    described = {"student": (network, queries_net), "thumbnail": (thumbs, queries_thumb)}
+    entries = fused_entries(spec, described, [0.0, 1.0], RetrievalConfig(whitening=0.0), rankings)
+    assert entries["student+thumbnail@0"]["first_half"]["R@1"] == 1.0
+    assert entries["student+thumbnail@1"]["second_half"]["R@1"] == 1.0
+    assert entries["student+thumbnail:rrf@1"]["second_half"]["R@1"] == 1.0
+    assert set(rankings) == {"student+thumbnail@0", "student+thumbnail@1"} and rankings["student+thumbnail@0"].shape == (8, 20)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--methods", "student_int8", "--thumbnail-weights", "0.5"], "only with the methods fused and thumbnail"),
+        (["--methods", "thumbnail", "fused", "--thumbnail-weights", "1.5"], "give weights from 0 to 1"),
+    ],
+)
+def test_bench_refuses_thumbnail_weights_it_cannot_use(argv, message, capsys):
+    from hierloc.bench import main as bench_main
+
+    assert bench_main(["retrieval", "unused-dataset", *argv]) != 0
+    assert message in capsys.readouterr().err
