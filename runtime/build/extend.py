@@ -121,13 +121,15 @@ def known_features_task(out: str, path: str, keypoints, descriptors, camera_text
     image (a task, so on the executors beside the old keyframes' features)."""
     arrays = {"keypoints": keypoints, "descriptors": descriptors, "camera": np.array(camera_text)}
     if spec.retrieval:
-        from ..images import read_image
+        from ..images import read_image, to_grayscale
         from ..localize.retrieval import GlobalDescriptorModel
+        from ..localize.thumbnail import thumbnail_descriptor
         from .graph import _cached
 
         model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         image = read_image(Path(path), spec.features.max_image_pixels)
         arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
     write_result(out, **arrays)
 
 

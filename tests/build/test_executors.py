@@ -229,3 +229,15 @@ def test_build_map_takes_keyframes_not_tuples(few_images):
     kf = few_images[0]
     with pytest.raises(TypeError, match="build_map: expected hierloc.map.Keyframe items, got tuple"):
         build_map([(kf.name, kf.path, kf.camera, kf.world_from_camera)], progress=False, retrieval=False)
+
+
+def test_build_stores_each_keyframes_thumbnail(few_images):
+    """issue 32: the features task computes the keyframe's 32x24 thumbnail beside its global
+    descriptor; the map keeps both, each with its PCA."""
+    from hierloc.images import read_image, to_grayscale
+    from hierloc.localize.thumbnail import thumbnail_descriptor
+
+    built, _ = build_map(few_images[:4], progress=False, workers=1)
+    expected = np.stack([thumbnail_descriptor(to_grayscale(read_image(kf.path))) for kf in few_images[:4]])
+    np.testing.assert_allclose(built.keyframe_thumbnail, expected, atol=1e-6)
+    assert built.keyframe_thumbnail_pca.shape[0] == 4 and built.metadata["thumbnail_descriptor"]["dim"] == 768
