@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
 import cv2
 from threadpoolctl import threadpool_limits
@@ -41,11 +42,21 @@ def _network_beside(profile) -> bool:
     return bool(profile.localizer.concurrent) and profile.localizer.prior == "retrieval"
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS tells it, else the count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
 def configure_threads(profile, stream: bool = False) -> dict:
-    """Apply ``features.threads`` and ``matching.blas_threads`` (0 = auto: one thread each when
-    the retrieval network runs beside the local features: one core each on a 2-core robot, measured
-    fastest by ``hierloc-bench concurrency``; OpenBLAS's idle workers spin after each product and
-    took the next frame's cores otherwise). ``stream``: the process tracks a camera stream
+    """Apply ``features.threads`` and ``matching.blas_threads`` (0 = auto). Beside the retrieval
+    network SIFT gets every usable core and the network its own one thread (``retrieval.threads``):
+    the OS shares the cores while both run, and SIFT has them all once the network is done (quiet
+    2-core x86, ``hierloc-bench concurrency``, tum_rpy, 120 frames: front p50 35.7 ms against 48.9 ms
+    with one SIFT thread, docs/DECISIONS.md). BLAS keeps one thread beside the network: OpenBLAS's
+    idle workers spin after each product and took the next frame's cores otherwise. ``stream``: the process tracks a camera stream
     (:mod:`hierloc.stream.tracking`), where most frames run no network beside the features: OpenCV gets
     ``stream.tracking_threads`` (unless ``features.threads`` says otherwise), once for the process,
     never changed per frame. The allocator keeps freed buffers too (:func:`keep_freed_memory`).
@@ -55,7 +66,7 @@ def configure_threads(profile, stream: bool = False) -> dict:
     if opencv == 0 and stream and int(profile.stream.tracking_threads):
         opencv = int(profile.stream.tracking_threads)
     elif opencv == 0 and _network_beside(profile):
-        opencv = 1
+        opencv = usable_cores()
     if opencv:
         cv2.setNumThreads(opencv)
     blas = int(profile.matching.blas_threads)

@@ -121,7 +121,7 @@ def make_prior_source(name: str, map, profile):
 class PriorStage:
     """The prior frames of each frame, from ``source`` (``prior_frames(gray, num)``, optionally
     ``last_timings``): in a worker thread beside the local features when ``concurrent`` (ONNX
-    Runtime and OpenCV release the GIL: one core each), else after them.
+    Runtime and OpenCV release the GIL), else after them.
 
     With the knobs' ``prior_overlap`` (a stream), frame k takes frame k-1's prior frames and its
     own network job runs beside all of frame k, serving frame k+1; the first such frame runs its

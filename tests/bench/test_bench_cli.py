@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hierloc.bench import main
+from hierloc.threads import usable_cores
 
 
 @pytest.mark.slow
@@ -126,7 +127,8 @@ def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, c
         assert run["timing_ms"]["features"]["share"] == 1.0 and run["timing_ms"]["total"]["p50"] > 0
         sift = run["sift_interleaved"]["p50_ms"]
         assert run["over_sift_p50"]["p50"] == pytest.approx(run["timing_ms"]["total"]["p50"] / sift, abs=2e-3)
-    assert report["runs"]["per_frame"]["threads"]["opencv"] == 1  # the network beside the features
+    # every core for SIFT, the network beside it on its own thread
+    assert report["runs"]["per_frame"]["threads"]["opencv"] == usable_cores()
     assert report["runs"]["stream"]["threads"]["opencv"] == 2  # stream.tracking_threads, once
     # the profile's tracking rung (480 px) beside the full setting asked for
     assert report["runs"]["stream"]["tracking_rung"] == {"max_keypoints": 0, "resize_max": 480}

@@ -318,7 +318,7 @@ def test_blas_threads_follow_the_network_beside_the_features(profile):
     (configure_threads), never by building a Localizer; restored afterwards."""
     from threadpoolctl import threadpool_info, threadpool_limits
 
-    from hierloc.threads import configure_threads
+    from hierloc.threads import configure_threads, usable_cores
 
     def blas_threads():
         return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
@@ -333,7 +333,7 @@ def test_blas_threads_follow_the_network_beside_the_features(profile):
         configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": False}))
         assert blas_threads() == {2}
         assert configure_threads(profile.replace(localizer={"prior": "retrieval", "concurrent": True})) == {
-            "opencv": 1,
+            "opencv": usable_cores(),
             "blas": 1,
             "allocator": True,
         }
