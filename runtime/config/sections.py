@@ -29,7 +29,7 @@ class FeaturesConfig:
     contrast_threshold: float = _num(0.02, 1e-6, 1.0)
     edge_threshold: float = _num(10.0, 1.0, 1000.0)
     root_sift: bool = True  # RootSIFT (issue 8, option 2: templering R@5mm 0.83 -> 0.92); the map records it
-    threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: every usable core beside the network (concurrent), else OpenCV's default
+    threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: every usable core beside the network, else OpenCV's default
     # xfeat only: "default" = the shipped models/xfeat_WxH.onnx for the working size, or a path;
     # the graph runs under the retrieval section's providers (one policy, one TensorRT cache)
     xfeat_model: str = "default"

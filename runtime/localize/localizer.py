@@ -176,7 +176,8 @@ class Localizer:
         # Retrieved candidates go through the clusterer's choice of N diverse prior frames (localizer.prior_candidates).
         select = self.clusterer if profile.localizer.prior == "retrieval" else None
         # retrieval.fusion / rerank (hierloc.localize.votes): the retrieval source's ranking reordered with the frame's own features
-        fusion = make_fusion(map, profile, self.extractor.descriptor_dim)
+        # (the re-rank assigns the frame's words through the place matching's index: once a frame)
+        fusion = make_fusion(map, profile, self.extractor.descriptor_dim, getattr(self.matcher, "index", None))
         self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
         if warm_up:
             self.clusterer.warm_up()

@@ -50,7 +50,7 @@ class AllSource:
         return self._frames
 
 
-def make_fusion(map, profile, descriptor_dim: int | None = None):
+def make_fusion(map, profile, descriptor_dim: int | None = None, word_index=None):
     """What reorders the network's candidates once the frame's features exist, or None: the
     profile's ``retrieval.fusion`` (:class:`hierloc.localize.votes.VoteFusion`) and ``retrieval.rerank``
     (:class:`hierloc.localize.votes.GeometricRerank`), the rerank after the fusion when both are on; None for
@@ -81,6 +81,7 @@ def make_fusion(map, profile, descriptor_dim: int | None = None):
                     config.rerank_iterations,
                     pose.reprojection_error_px,
                     pose.min_inliers,
+                    word_index,
                 )
             )
     except ValueError as error:

@@ -89,10 +89,24 @@ class KeyframeVotes:
         points of its ``words_per_keypoint`` nearest words (int64)."""
         return self.matches(descriptors)[1]
 
-    def matches(self, descriptors: np.ndarray, among: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def shares_words(self, word_index) -> bool:
+        """Whether ``word_index`` (the place matching's :class:`~hierloc.localize.match_index.WordIndex`)
+        assigns this vocabulary's words, at least ``words_per_keypoint`` of them nearest first."""
+        words = getattr(word_index, "words", None)
+        return (
+            words is not None
+            and words.shape == self.words.shape
+            and word_index.words_per_query >= self.words_per_keypoint
+            and np.array_equal(words, self.words)
+        )
+
+    def matches(self, descriptors: np.ndarray, among: np.ndarray | None = None, word_index=None) -> tuple[np.ndarray, np.ndarray]:
         """``(keypoints, points)`` (int64, parallel): each query keypoint that passes the ratio test
         among the points of its ``words_per_keypoint`` nearest words, and its nearest point;
-        ``among`` (map point indices): only those points are compared (the rest of the map unread)."""
+        ``among`` (map point indices): only those points are compared (the rest of the map unread).
+        ``word_index`` (one :meth:`shares_words` accepted): the query's words come from its
+        ``assign``, which keeps them for the place matching of the same frame (one product of the
+        keypoints with the vocabulary a frame, not two)."""
         query = np.ascontiguousarray(descriptors, dtype=np.float32)
         rows, word_start = None, self.word_start
         if among is not None:
@@ -101,8 +115,11 @@ class KeyframeVotes:
         points = self.descriptors if rows is None else self.descriptors[rows]
         if len(query) == 0 or len(points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
-        _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
+        if word_index is not None and len(query) <= len(word_index.query_words):
+            query_words = np.ascontiguousarray(word_index.assign(query)[:, : self.words_per_keypoint])
+        else:
+            query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
+            _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
         best1 = np.empty(len(query), np.float32)
         best2 = np.empty(len(query), np.float32)
         index1 = np.empty(len(query), np.int32)
@@ -163,12 +180,18 @@ class GeometricRerank:
     """The profile's ``retrieval.rerank`` (``pose`` or ``inliers``): the network's ``candidates``
     best reordered by the geometry of the frame's matches to their points
     (``reorder(network, features, num)``; the rest of ``network`` follows unchanged).
-    ``last``: what the last frame did (``matches``, ``inliers``, ``verified``)."""
+    ``last``: what the last frame did (``matches``, ``inliers``, ``verified``). Every keypoint is
+    matched: every 2nd / 4th of tum_rpy_split's (600 / 300 of ~1,300) kept the prior frames' place
+    recall@10 at 0.89 / 0.87 instead of 0.93."""
 
-    def __init__(self, map, mode: str, candidates: int, ratio: float, iterations: int, threshold_px: float, min_inliers: int):
+    def __init__(
+        self, map, mode: str, candidates: int, ratio: float, iterations: int, threshold_px: float, min_inliers: int, word_index=None
+    ):
         if mode not in ("pose", "inliers"):
             raise ValueError(f"retrieval.rerank {mode!r}: use none, pose or inliers")
         self.votes = KeyframeVotes(map, ratio)
+        # the place matching's vocabulary index, when it is this one: the frame's words assigned once
+        self.word_index = word_index if word_index is not None and self.votes.shares_words(word_index) else None
         self.mode = mode
         self.candidates = int(candidates)
         self.iterations = int(iterations)
@@ -179,15 +202,20 @@ class GeometricRerank:
         self._rank = np.full(self.votes.num_keyframes, -1, np.int64)  # keyframe -> its place among the candidates
         self.keyframe_indptr = np.asarray(map.keyframe_obs_indptr, dtype=np.int64)
         self.keyframe_point = np.asarray(map.keyframe_obs_point, dtype=np.int64)
+        self._among = np.zeros(len(self.points_xyz), np.bool_)  # the candidates' points, marked per frame
         self.last: dict = {}
 
     def correspondences(self, top: np.ndarray, features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(keypoints, points, rows, candidate)``: the vocabulary matches (parallel keypoint and map
         point indices) and, per observation of a matched point by a candidate, the match's row and
         the candidate's index in ``top``, sorted by candidate."""
+        # the candidates' points, by marking (their lists overlap; a sort of all of them cost more)
         seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
-        among = np.unique(np.concatenate(seen)) if seen else np.zeros(0, np.int64)
-        keypoints, points = self.votes.matches(features.descriptors, among)  # the candidates' points only
+        if seen:
+            self._among[np.concatenate(seen)] = True
+        among = np.flatnonzero(self._among)
+        self._among[among] = False
+        keypoints, points = self.votes.matches(features.descriptors, among, self.word_index)  # the candidates' points only
         rows, keyframes = self.votes.observers(points)
         self._rank[top] = np.arange(len(top))
         candidate = self._rank[keyframes]

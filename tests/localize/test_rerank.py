@@ -178,6 +178,50 @@ def test_the_option_changes_the_localizers_prior_frames(templering_map, dataset)
     assert runs["pose"].timings["global_search"] > runs["none"].timings["global_search"]
 
 
+def test_the_place_matchings_words_are_assigned_once_and_change_nothing(templering_map, dataset):
+    """The localizer's re-rank takes the frame's words from the place matching's WordIndex (its
+    8 nearest, the first 2 of them): the same matches as its own assignment, and one product of
+    the keypoints with the vocabulary for the frame (the matching finds them assigned)."""
+    from hierloc.formats.queries import load_dataset_queries
+    from hierloc.images import read_image
+    from hierloc.localize.localizer import Localizer
+    from hierloc.localize.match_index import WordIndex
+
+    map = Map.load(templering_map)
+    name, camera = load_dataset_queries(dataset("templering"))[0]
+    localizer = Localizer(map, load_profile("default"), prior_source=FixedSource(np.arange(map.num_keyframes)))
+    try:
+        index, rerank = localizer.matcher.index, localizer.prior.fusion
+        assert isinstance(index, WordIndex) and rerank.word_index is index
+        features = localizer.extractor(read_image(dataset("templering") / "images" / name), camera)
+        among = np.arange(0, map.num_points, 3)
+        alone = rerank.votes.matches(features.descriptors, among)
+        shared = rerank.votes.matches(features.descriptors, among, index)
+        assert len(alone[0]) > 50
+        for mine, theirs in zip(alone, shared):
+            np.testing.assert_array_equal(mine, theirs)
+        products = []
+        original = np.matmul
+
+        def counting(a, b, *args, **kwargs):
+            if getattr(b, "shape", None) == index.words.T.shape:
+                products.append(a.shape)
+            return original(a, b, *args, **kwargs)
+
+        index._assigned_count = -1  # forget the frame above
+        np.matmul = counting
+        try:
+            assert localizer.localize(read_image(dataset("templering") / "images" / name), camera).success
+        finally:
+            np.matmul = original
+        assert len(products) == 1  # the re-rank's; the place matching found the words assigned
+    finally:
+        localizer.close()
+    # a vocabulary of another size is not shared
+    other = WordIndex(np.zeros((3, 128), np.float32), np.zeros(1, np.int32), 8, 10, 10)
+    assert not rerank.votes.shares_words(other)
+
+
 def test_matches_among_a_subset_of_points():
     map, features = two_keyframe_scene()
     votes = GeometricRerank(map, "pose", 50, 0.8, 300, 8.0, 12).votes
