@@ -50,7 +50,7 @@ class AllSource:
         return self._frames
 
 
-def make_fusion(map, profile, descriptor_dim: int | None = None):
+def make_fusion(map, profile, descriptor_dim: int | None = None, word_index=None):
     """What reorders the network's candidates once the frame's features exist, or None: the
     profile's ``retrieval.fusion`` (:class:`hierloc.localize.votes.VoteFusion`) and ``retrieval.rerank``
     (:class:`hierloc.localize.votes.GeometricRerank`), the rerank after the fusion when both are on; None for
@@ -81,6 +81,7 @@ def make_fusion(map, profile, descriptor_dim: int | None = None):
                     config.rerank_iterations,
                     pose.reprojection_error_px,
                     pose.min_inliers,
+                    word_index,
                 )
             )
     except ValueError as error:
@@ -121,7 +122,7 @@ def make_prior_source(name: str, map, profile):
 class PriorStage:
     """The prior frames of each frame, from ``source`` (``prior_frames(gray, num)``, optionally
     ``last_timings``): in a worker thread beside the local features when ``concurrent`` (ONNX
-    Runtime and OpenCV release the GIL: one core each), else after them.
+    Runtime and OpenCV release the GIL), else after them.
 
     With the knobs' ``prior_overlap`` (a stream), frame k takes frame k-1's prior frames and its
     own network job runs beside all of frame k, serving frame k+1; the first such frame runs its

@@ -77,7 +77,6 @@ class KeyframeVotes:
         self.row_word = points_word[order]  # ascending
         self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
         self._column_min = np.empty(len(self.descriptors), np.float32)  # the kernel's scratch: once, not per frame
-        self._row_mask = np.zeros(len(self.descriptors), bool)  # rows_of's scratch, all False between calls
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
         self.obs_keyframe = np.asarray(map.point_obs_keyframe, dtype=np.int64)
         # a keyframe's votes divided by (its points) ** normalise: a keyframe that sees many points
@@ -90,20 +89,37 @@ class KeyframeVotes:
         points of its ``words_per_keypoint`` nearest words (int64)."""
         return self.matches(descriptors)[1]
 
-    def matches(self, descriptors: np.ndarray, among: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def shares_words(self, word_index) -> bool:
+        """Whether ``word_index`` (the place matching's :class:`~hierloc.localize.match_index.WordIndex`)
+        assigns this vocabulary's words, at least ``words_per_keypoint`` of them nearest first."""
+        words = getattr(word_index, "words", None)
+        return (
+            words is not None
+            and words.shape == self.words.shape
+            and word_index.words_per_query >= self.words_per_keypoint
+            and np.array_equal(words, self.words)
+        )
+
+    def matches(self, descriptors: np.ndarray, among: np.ndarray | None = None, word_index=None) -> tuple[np.ndarray, np.ndarray]:
         """``(keypoints, points)`` (int64, parallel): each query keypoint that passes the ratio test
         among the points of its ``words_per_keypoint`` nearest words, and its nearest point;
-        ``among`` (map point indices): only those points are compared (the rest of the map unread)."""
+        ``among`` (map point indices): only those points are compared (the rest of the map unread).
+        ``word_index`` (one :meth:`shares_words` accepted): the query's words come from its
+        ``assign``, which keeps them for the place matching of the same frame (one product of the
+        keypoints with the vocabulary a frame, not two)."""
         query = np.ascontiguousarray(descriptors, dtype=np.float32)
         rows, word_start = None, self.word_start
         if among is not None:
-            rows = self.rows_of(among)
+            rows = np.sort(self.row_of_point[np.asarray(among, dtype=np.int64)])  # still word by word
             word_start = np.searchsorted(self.row_word[rows], np.arange(len(self.words) + 1)).astype(np.int64)
         points = self.descriptors if rows is None else self.descriptors[rows]
         if len(query) == 0 or len(points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
-        _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
+        if word_index is not None and len(query) <= len(word_index.query_words):
+            query_words = np.ascontiguousarray(word_index.assign(query)[:, : self.words_per_keypoint])
+        else:
+            query_words = np.empty((len(query), self.words_per_keypoint), np.int32)
+            _nearest_words(query @ self.words.T, self.word_sqnorm, self.words_per_keypoint, query_words)
         best1 = np.empty(len(query), np.float32)
         best2 = np.empty(len(query), np.float32)
         index1 = np.empty(len(query), np.int32)
@@ -111,15 +127,6 @@ class KeyframeVotes:
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
         matched = index1[keep] if rows is None else rows[index1[keep]]
         return np.flatnonzero(keep).astype(np.int64), self.point_of_row[matched]
-
-    def rows_of(self, points: np.ndarray) -> np.ndarray:
-        """The word-sorted rows of ``points`` (map point indices, repeats allowed), ascending and unique:
-        a mask over the rows, not a sort (issue 32: ``np.unique`` of a re-rank's 13k observations
-        took 0.5 ms of its ~4 a frame, the mask 0.02)."""
-        self._row_mask[self.row_of_point[np.asarray(points, dtype=np.int64)]] = True
-        rows = np.flatnonzero(self._row_mask)
-        self._row_mask[rows] = False  # reset only what was set
-        return rows
 
     def observers(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(rows, keyframes)``: for each observation of ``points[row]``, the row and its keyframe."""
@@ -173,12 +180,18 @@ class GeometricRerank:
     """The profile's ``retrieval.rerank`` (``pose`` or ``inliers``): the network's ``candidates``
     best reordered by the geometry of the frame's matches to their points
     (``reorder(network, features, num)``; the rest of ``network`` follows unchanged).
-    ``last``: what the last frame did (``matches``, ``inliers``, ``verified``)."""
+    ``last``: what the last frame did (``matches``, ``inliers``, ``verified``). Every keypoint is
+    matched: every 2nd / 4th of tum_rpy_split's (600 / 300 of ~1,300) kept the prior frames' place
+    recall@10 at 0.89 / 0.87 instead of 0.93."""
 
-    def __init__(self, map, mode: str, candidates: int, ratio: float, iterations: int, threshold_px: float, min_inliers: int):
+    def __init__(
+        self, map, mode: str, candidates: int, ratio: float, iterations: int, threshold_px: float, min_inliers: int, word_index=None
+    ):
         if mode not in ("pose", "inliers"):
             raise ValueError(f"retrieval.rerank {mode!r}: use none, pose or inliers")
         self.votes = KeyframeVotes(map, ratio)
+        # the place matching's vocabulary index, when it is this one: the frame's words assigned once
+        self.word_index = word_index if word_index is not None and self.votes.shares_words(word_index) else None
         self.mode = mode
         self.candidates = int(candidates)
         self.iterations = int(iterations)
@@ -189,13 +202,14 @@ class GeometricRerank:
         self._rank = np.full(self.votes.num_keyframes, -1, np.int64)  # keyframe -> its place among the candidates
         self.keyframe_indptr = np.asarray(map.keyframe_obs_indptr, dtype=np.int64)
         self.keyframe_point = np.asarray(map.keyframe_obs_point, dtype=np.int64)
+        self._among = np.zeros(len(self.points_xyz), np.bool_)  # the candidates' points, marked per frame
         self.last: dict = {}
 
     def correspondences(self, top: np.ndarray, features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(keypoints, points, rows, candidate)``: the vocabulary matches (parallel keypoint and map
         point indices) and, per observation of a matched point by a candidate, the match's row and
         the candidate's index in ``top``, sorted by candidate."""
-        keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top))  # the candidates' points only
+        keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top), self.word_index)  # theirs only
         rows, keyframes = self.votes.observers(points)
         self._rank[top] = np.arange(len(top))
         candidate = self._rank[keyframes]
@@ -206,9 +220,14 @@ class GeometricRerank:
         return keypoints, points, rows[order], candidate[order]
 
     def _candidate_points(self, top: np.ndarray) -> np.ndarray:
-        """The points the candidate keyframes observe (repeats kept: :meth:`KeyframeVotes.rows_of` drops them)."""
+        """The points the candidate keyframes observe, unique and ascending, by marking (their lists
+        overlap; a sort of all of them cost more)."""
         seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
-        return np.concatenate(seen) if seen else np.zeros(0, np.int64)
+        if seen:
+            self._among[np.concatenate(seen)] = True
+        among = np.flatnonzero(self._among)
+        self._among[among] = False
+        return among
 
     def _ransac(self, points_3d, points_2d, camera) -> tuple[np.ndarray | None, int]:
         """``(world_from_camera or None, inliers)`` of one P3P RANSAC."""
@@ -242,8 +261,8 @@ class GeometricRerank:
             return network[: int(num)].astype(np.int32)
         if self.mode == "pose":
             # every point matched is one a candidate observes (the search was limited to those), so the
-            # pose takes every match: no need for the observers (issue 32: the same RANSAC input, cheaper)
-            keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top))
+            # pose takes every match: no observers, no sort by candidate (issue 32: the same RANSAC input)
+            keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top), self.word_index)
             points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
             order = self._by_pose(top, points_2d, self.points_xyz[points], features.camera)
         else:
