@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal
 
 from .fields import ProfileError, _check
 
@@ -95,6 +96,10 @@ class MatchingCost:
         _check(self.base_ms >= 0 and self.per_mpair_ms >= 0, "matching costs must be >= 0")
 
 
+#: what a tracked frame runs (``TrackingRung.kind``, ``stream.tracking``)
+TRACKING_KINDS = ("features", "flow")
+
+
 @dataclass
 class TrackingRung:
     """A stream's tracking rung as ``hierloc calibrate`` measured it (issue 31): the tracked frames'
@@ -111,8 +116,13 @@ class TrackingRung:
     total_ms: float = 0.0  # p50 over every frame of the stream (tracked and relocalized)
     recall: float = 0.0
     tracked_share: float = 0.0
+    # "features": SIFT at this size, guided matching, PnP; "flow" (hierloc.stream.flow): the last inliers
+    # tracked by optical flow, PnP (features_ms: the flow's p50, matching_ms 0), with a SIFT pass at this
+    # rung's size and window when the flow fails or every stream.flow_max_frames frames
+    kind: Literal["features", "flow"] = "features"
 
     def validate(self) -> None:
+        _check(self.kind in TRACKING_KINDS, f"kind must be one of {', '.join(TRACKING_KINDS)}, got {self.kind!r}")
         _check(min(self.max_keypoints, self.resize_max) >= 0, "max_keypoints and resize_max must be >= 0 (0: the profile's)")
         _check(self.search_radius_px > 0, "search_radius_px must be > 0")
         _check(min(self.features_ms, self.matching_ms, self.pnp_ms, self.total_ms) >= 0, "stage costs must be >= 0")

@@ -211,9 +211,18 @@ class StreamConfig:
     # OpenCV threads (SIFT) of a process that tracks a stream, set once (hierloc.threads): most of its
     # frames run no network beside the features (0: the per-frame policy, one beside the network)
     tracking_threads: int = _num(2, 0, 1024)
+    # a tracked frame without a governor's rung (issue 31, hierloc.stream.flow): "features" (SIFT at the
+    # tracking rung, guided matching, PnP) or "flow" (the last inliers tracked by Lucas-Kanade optical flow
+    # into the frame, PnP; a SIFT pass at the tracking rung when that fails or every flow_max_frames frames).
+    # Under a budget the governor's calibrated rung says which (device tracking_rungs, kind)
+    tracking: Literal["features", "flow"] = "features"
+    flow_max_frames: int = _num(10, 1, 100_000)  # flow frames in a row before a SIFT pass refreshes the tracks (they only shrink)
+    flow_window_px: int = _num(21, 3, 255)  # Lucas-Kanade window (px, per pyramid level)
+    flow_levels: int = _num(3, 0, 10)  # pyramid levels above the image
+    flow_max_error_px: float = _num(1.0, 0.0, 100.0, above=True)  # forward-backward: a track must come back this close
 
     def validate(self) -> None:
-        """Each field's range is its check."""
+        """Each field's range or choices are its check."""
 
 
 @dataclass

@@ -125,7 +125,9 @@ class RungLadder:
     p50s). A rung's 0 is the profile's own (``features.max_keypoints`` / ``resize_max``, as
     ``hierloc calibrate`` measured it): a rung is its own size, not capped by the frame's setting
     (the setting of the frames with the network shrinks when the network is slow; a tracked frame
-    has none). Rungs beyond the profile's limits are not candidates."""
+    has none). Rungs beyond the profile's limits are not candidates. A flow rung (``kind: flow``,
+    :mod:`hierloc.stream.flow`) is ordered as any other: its features stage is the optical flow, its
+    size and window those of the SIFT pass that refreshes its tracks."""
 
     def __init__(self, rungs, device: DeviceConfig, profile: Profile):
         limits = profile.features
@@ -142,11 +144,11 @@ class RungLadder:
         #: rungs x ``COST_STAGES`` (ms, before online correction)
         self.stages = np.array([stages[i] for i in order], dtype=np.float64).reshape(len(order), len(COST_STAGES))
         stream = profile.stream
-        own = (int(stream.max_keypoints), int(stream.resize_max), float(stream.search_radius_px))
+        own = (int(stream.max_keypoints), int(stream.resize_max), float(stream.search_radius_px), stream.tracking)
 
-        def distance(r):  # the profile's own rung, else the nearest working size
+        def distance(r):  # the profile's own rung, else its kind at the nearest working size
             size, own_size = r.resize_max or full_size, own[1] or full_size
-            return (r.max_keypoints, r.resize_max, r.search_radius_px) != own, abs(np.log(size / own_size))
+            return (r.max_keypoints, r.resize_max, r.search_radius_px, r.kind) != own, r.kind != own[3], abs(np.log(size / own_size))
 
         self.index = int(min(range(len(self.rungs)), key=lambda i: distance(self.rungs[i]))) if self.rungs else 0
         self.frames_at = 0

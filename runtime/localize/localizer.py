@@ -252,9 +252,27 @@ class Localizer:
         front = self.front(image, camera, prior_frames, deadline, setting, tracking=guide is not None)
         return self.finish(front, self.search_places(front, guide))
 
-    def front(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False) -> Front:
+    def front(
+        self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False, opened=None
+    ) -> Front:
         """A frame's work before the place search (checks, budget, local features, prior frames
-        beside them, places), done once: the profiler's frame is open until :meth:`finish`."""
+        beside them, places), done once: the profiler's frame is open until :meth:`finish`.
+        ``opened``: the frame's ``(gray, budget)`` from :meth:`open_frame` (a stream's flow frame
+        that fell back to features): not checked or budgeted again."""
+        gray, budget = opened if opened is not None else self.open_frame(image, camera, prior_frames, deadline, setting, tracking)
+        knobs = budget.knobs
+        given = self._no_prior if self.direct_first else prior_frames
+        job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
+        extract = self.tracking_knobs(knobs, budget.rung) if tracking else knobs
+        with self.profiler.stage("features"):
+            features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
+        front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
+        return self._with_prior(front, job.wait(self.profiler, features))
+
+    def open_frame(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False):
+        """A frame's checks, grayscale image and budget, the profiler's frame opened: ``(gray,
+        budget)``, what :meth:`front` starts from (a stream's flow frame, :mod:`hierloc.stream.flow`,
+        needs no more before its pose)."""
         if camera is None:
             raise ValueError("localize() needs the query camera (intrinsics of the image given)")
         if camera is not self._checked_camera:  # the one camera check of every path (issue 23)
@@ -264,15 +282,7 @@ class Localizer:
         # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
         gray = query_image(image, self.profile.features.max_image_pixels)
         self.profiler.begin_frame()
-        budget = self.budget(setting, deadline, tracking=tracking, given_prior=prior_frames is not None)
-        knobs = budget.knobs
-        given = self._no_prior if self.direct_first else prior_frames
-        job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
-        extract = self.tracking_knobs(knobs, budget.rung) if tracking else knobs
-        with self.profiler.stage("features"):
-            features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
-        front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
-        return self._with_prior(front, job.wait(self.profiler, features))
+        return gray, self.budget(setting, deadline, tracking=tracking, given_prior=prior_frames is not None)
 
     def tracking_knobs(self, knobs: Knobs, rung=None) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung

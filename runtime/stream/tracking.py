@@ -44,9 +44,12 @@ import re
 
 import numpy as np
 
+from ..features.base import Features
 from ..localize.clustering import Place
+from ..localize.localizer import Front
 from ..localize.places import PlaceSearch
 from ..log import get_logger
+from .flow import FlowTracker, flow_frame
 from .guided import GuidedMatcher
 from .lookout import BackgroundCheck, CheckVerdict, covisible_frames, nearest_keyframes, tracking_prior_frames
 from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
@@ -114,6 +117,12 @@ class Tracker:
         governor = getattr(localizer, "governor", None)
         if governor is not None:  # the prior overlap would hand a relocalization a stale prior
             governor.allow_overlap = False
+        self.flow = FlowTracker(self.config)
+        rungs = governor.ladder.rungs if governor is not None else []
+        #: whether a tracked frame may run the flow rung (the profile's, or a calibrated one): only
+        #: then does a frame keep its image and inliers for the next
+        self.flow_possible = self.config.tracking == "flow" or any(r.kind == "flow" for r in rungs)
+        self.flow_frames = 0  # frames whose pose came from the optical flow (path flow)
         self.reset()
 
     # What callers read of a localizer, read through (no __getattr__: a misspelt name fails here).
@@ -143,6 +152,8 @@ class Tracker:
         self.retrieval_next = True  # (a) and (c): the next frame runs the hierarchy
         self.last_stamp: float | None = None
         self.pose_hint: tuple[np.ndarray, float | None] | None = None
+        self.flow_tracks = None  # hierloc.stream.flow.FlowTracks of the last consistent pose (None: none to follow)
+        self._frame_gray = self._frame_camera = None  # this frame's image and camera: the tracks it leaves
 
     def set_initial_pose(self, world_from_camera, stamp: float | None = None) -> None:
         """A pose hint (issue 29: a robot's initial pose, as navigation stacks set one): the stream
@@ -196,6 +207,7 @@ class Tracker:
             self.reset()
         self._apply_pose_hint(stamp)
         self.last_stamp = stamp
+        self._frame_gray = None
         predicted, predicted_from = self._predict(stamp)
         check_due = self._check_due(stamp)
         trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
@@ -255,12 +267,19 @@ class Tracker:
         time is the frame's: one profiler frame from the features to the pose). ``check``: the
         periodic retrieval check starts in the background on this frame."""
         localizer, config = self.localizer, self.config
-        front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True)
-        if check and self.check.start(front.gray, self.frames, self.generation, tracked_frames):
+        opened = localizer.open_frame(image, camera, tracked_frames, deadline, setting, tracking=True)
+        if check and self.check.start(opened[0], self.frames, self.generation, tracked_frames):
             # -1: this frame's judgement counts it as the first frame since the network ran
             self.since_retrieval, self.retrieval_stamp = -1, stamp
-        tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
         measured = predicted if predicted_from == "odometry" else None
+        budget = opened[1]
+        if (budget.rung.kind if budget.rung is not None else config.tracking) == "flow":
+            result = self._track_flow(opened, camera, predicted, stamp, measured)
+            if result is not None:
+                return result
+            budget.relocalizing = True  # a SIFT pass on the flow rung: not the rung's cost (the governor's ratios)
+        front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True, opened=opened)
+        tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
         if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
             return self._finish_tracked(front, tracked)
         # The worst frame, bounded: guided passes and one full search of the tracked places have run;
@@ -291,9 +310,48 @@ class Tracker:
         result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
         return result
 
+    def _track_flow(self, opened, camera, predicted, stamp, measured):
+        """A flow frame (:mod:`hierloc.stream.flow`): the last consistent pose's tracks into this
+        image, PnP; its result when that pose has ``stream.min_inliers`` inliers and agrees with the
+        motion model, else None (the SIFT pass next, on the same frame). None without tracks to follow
+        or after ``stream.flow_max_frames`` flow frames in a row (a SIFT pass refreshes them)."""
+        tracks, config = self.flow_tracks, self.config
+        if tracks is None or len(tracks) < config.min_inliers or tracks.flow_frames >= config.flow_max_frames:
+            return None
+        gray, budget = opened
+        pose = self.localizer.search.pose
+        outcome, flowed = flow_frame(self.flow, tracks, gray, camera, np.linalg.inv(predicted), pose, budget, self.profiler)
+        estimate = outcome.estimate
+        if estimate is None or estimate.num_inliers < config.min_inliers:
+            log.debug("flow frame: %s", outcome.reason or f"{estimate.num_inliers} inliers (< {config.min_inliers})")
+            return None
+        if not self.motion.agrees(estimate.world_from_camera, stamp, config, measured)[0]:
+            return None
+        count = len(flowed.point_ids)
+        features = Features(flowed.points_2d, np.zeros((count, 0), np.uint8), np.ones(count, np.float32), camera, 1.0)
+        self.flow_frames += 1
+        return self._finish_tracked(Front(gray, features, budget, camera=camera), outcome)
+
+    def _keep_tracks(self, result) -> None:
+        """The tracks a consistent pose leaves for the next frame's flow (its inliers, its image)."""
+        if not self.flow_possible or self._frame_gray is None or not result.success:
+            self.flow_tracks = None
+            return
+        after = self.flow_tracks.flow_frames + 1 if result.path == "flow" and self.flow_tracks is not None else 0
+        self.flow_tracks = self.flow.keep(
+            self._frame_gray,
+            self._frame_camera,
+            result.working_camera,
+            result.inlier_points_2d,
+            result.inlier_point_ids,
+            result.inlier_points_3d,
+            flow_frames=after,
+        )
+
     def _finish_tracked(self, front, tracked, counted: bool = True):
         """The tracked places' outcome as the frame's result (``prior_used: tracking``); ``counted``:
         the frame counts as tracked (``tracking_share``)."""
+        self._frame_gray, self._frame_camera = front.gray, front.camera
         self.tracked_frames += bool(counted)
         result = self.localizer.finish(front, tracked)
         result.prior_used = "tracking"
@@ -302,6 +360,7 @@ class Tracker:
     def _relocalize(self, front, stamp, outcome=None):
         """The profile's prior (the hierarchy) on a frame's :class:`~hierloc.localize.localizer.Front`."""
         localizer = self.localizer
+        self._frame_gray, self._frame_camera = front.gray, front.camera
         result = localizer.finish(front, localizer.search_places(front) if outcome is None else outcome)
         result.prior_used = localizer.profile.localizer.prior
         self._retrieved(stamp)
@@ -350,6 +409,7 @@ class Tracker:
         is judged as any relocalization's (consistent with the motion model, or confirmed by a chain);
         then the network starts in the background on this frame (:meth:`_after_offpath`)."""
         localizer = self.localizer
+        self._frame_gray, self._frame_camera = front.gray, front.camera
         result = localizer.finish(front, localizer.search_places(front))
         result.prior_used = "background"
         self.offpath_frames += 1
@@ -450,6 +510,7 @@ class Tracker:
         if consistent:
             self.without_consistent = 0
             self.inlier_ids = None if result.inlier_point_ids is None else np.asarray(result.inlier_point_ids).copy()
+            self._keep_tracks(result)
             # (a) a low-inlier frame: the hierarchy next, unless this one relocalized from the background
             # prior (the network is checking it now): then the next frame tracks from it, with the tracked
             # frames' guided search, rather than relocalize again at the setting that gave it few inliers
@@ -457,6 +518,7 @@ class Tracker:
                 self.retrieval_next = True
         else:
             self.without_consistent += 1
+            self.flow_tracks = None  # a failed frame leaves no tracks: the next flow starts from a consistent pose
             self.retrieval_next = True  # (a) a failure, or a pose nothing may be tracked from
             if self.without_consistent >= config.max_inconsistent and self.motion:
                 log.info("no consistent pose for %d frames: dropping the motion model (kidnapped?)", self.without_consistent)

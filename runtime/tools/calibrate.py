@@ -49,7 +49,17 @@ DEFAULT_GRID = (
 #: profile's): the profile's own, then smaller working sizes (SIFT's cost follows its pixels, hardly its keypoints),
 #: down to 240 px: a budget of half the free stream's p50 needs the tracked frame's features at about a third of
 #: the 480 px rung's (tum_rpy, loaded: the 400 px rung alone was over it).
-DEFAULT_TRACKING_RUNGS = ((0, 0, 0.0), (0, 480, 0.0), (0, 400, 0.0), (0, 480, 16.0), (0, 320, 0.0), (0, 240, 0.0))
+#: (max_keypoints, resize_max, guided window (0: the profile's)[, kind]); a flow rung's size and window
+#: are its refreshing SIFT pass's (hierloc.stream.flow)
+DEFAULT_TRACKING_RUNGS = (
+    (0, 0, 0.0),
+    (0, 480, 0.0),
+    (0, 400, 0.0),
+    (0, 480, 16.0),
+    (0, 320, 0.0),
+    (0, 240, 0.0),
+    (0, 240, 0.0, "flow"),
+)
 
 #: column of each Trial field in the calibration log
 TRIAL = {name: i for i, name in enumerate(Trial._fields)}
@@ -307,7 +317,9 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     the tracked share. One tracker per rung, interleaved frame by frame in a rotating order (as the
     settings are: a shared machine's load swings then move every rung alike), with the thread policy
     of a process that tracks a stream (``stream.tracking_threads``, what ``replay --stream`` and
-    ``serve`` set). One untimed stream of the first queries first (first-call costs)."""
+    ``serve`` set). One untimed stream of the first queries first (first-call costs). A flow rung's
+    stages are its flow frames' (``path: flow``: the flow as features, its PnP; the SIFT passes that
+    refresh its tracks or follow a failed flow teach the governor nothing, as relocalizations)."""
     from ..config import TrackingRung
     from ..geometry import pose_error
     from ..localize.localizer import Localizer
@@ -316,8 +328,9 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     interval = float(profile.stream.frame_interval_s)
     configure_threads(profile, stream=True)  # once, for the streams below (never per frame)
     trackers, rung_profiles = [], []
-    for max_keypoints, resize_max, radius in rungs:
-        stream = {"max_keypoints": int(max_keypoints), "resize_max": int(resize_max)}
+    rungs = [(*rung, "features")[:4] for rung in rungs]
+    for max_keypoints, resize_max, radius, kind in rungs:
+        stream = {"max_keypoints": int(max_keypoints), "resize_max": int(resize_max), "tracking": kind}
         if radius:
             stream["search_radius_px"] = float(radius)
         rung_profile = profile.replace(stream=stream)
@@ -335,8 +348,10 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     for tracker in trackers:
         tracker.close()
     measured = []
-    for (max_keypoints, resize_max, radius), rung_profile, results in zip(rungs, rung_profiles, streams):
+    for (max_keypoints, resize_max, radius, kind), rung_profile, results in zip(rungs, rung_profiles, streams):
         tracked = [r.timings for _, r in results if r.prior_used == "tracking"]
+        flowed = [r.timings for _, r in results if r.path == "flow"]
+        timed = flowed if kind == "flow" and flowed else tracked
         hits = 0
         for name, r in results:
             if r.success and gt is not None and name in gt:
@@ -344,7 +359,7 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
             elif r.success and gt is None:
                 hits += 1
 
-        def p50(stage, rows=tracked):
+        def p50(stage, rows=timed):
             return round(float(np.median([t[stage] for t in rows])), 3) if rows else 0.0
 
         measured.append(
@@ -358,9 +373,11 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
                 total_ms=p50("total", [r.timings for _, r in results]),
                 recall=round(hits / len(results), 4),
                 tracked_share=round(len(tracked) / len(results), 4),
+                kind=kind,
             )
         )
-        print(f"calibrate: tracking rung {max_keypoints}:{resize_max}:{radius or 'profile'} measured", file=sys.stderr)
+        flow = f" flow ({len(flowed)} of {len(tracked)} tracked frames)" if kind == "flow" else ""
+        print(f"calibrate: tracking rung {max_keypoints}:{resize_max}:{radius or 'profile'}{flow} measured", file=sys.stderr)
     return measured
 
 
