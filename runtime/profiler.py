@@ -1,6 +1,7 @@
 """Per-stage wall time of the localizer, in a fixed-size ring buffer.
 
-Stages (milliseconds in reports): ``network`` and ``global_search`` (retrieval), ``features`` (local features: SIFT or XFeat; a stream's flow frame: its optical flow),
+Stages (milliseconds in reports): ``network`` and ``global_search`` (retrieval), ``features`` (local features: SIFT or XFeat;
+a stream's flow frame: its optical flow, :mod:`hierloc.stream.flow`),
 ``clustering``, ``matching`` and ``pnp`` (summed over the places tried), ``total``.
 Times are ``time.perf_counter_ns`` differences written into one preallocated int64 array of
 ``window x stages``; recording a frame allocates nothing. Statistics are computed on demand.
