@@ -156,7 +156,8 @@ def _budget_record(result, localizer, error, budget) -> dict:
         "budget": budget,
         "tracked": result.prior_used == "tracking",
         "background": result.prior_used == "background",
-        "rung": None if rung is None else [rung.max_keypoints, rung.resize_max, rung.search_radius_px],
+        "flow": result.path == "flow",  # a tracked frame whose pose came from the optical flow (hierloc.stream.flow)
+        "rung": None if rung is None else [rung.max_keypoints, rung.resize_max, rung.search_radius_px, rung.kind],
     }
 
 
@@ -281,6 +282,9 @@ def _budget_summary(label: str, rows: list, thresholds: list, free_rows: list) -
         "tracked_share": round(sum(r["tracked"] for r in rows) / len(rows), 4),
         # a stream's relocalizations with the network off the critical path (prior_used background)
         "background_share": round(sum(r["background"] for r in rows) / len(rows), 4),
+        # a stream's flow frames (the flow rung's pose, no features) and the share of them over the budget
+        "flow_share": round(sum(r["flow"] for r in rows) / len(rows), 4),
+        "over_budget_fraction_flow": over([r for r in rows if r["flow"]]) if governed else None,
         "recall": round(recall(rows, thresholds[0]), 4),
         "recall_at": {f"{t:g}": round(recall(rows, t), 4) for t in thresholds},
         "recall_kept": round(recall(rows, thresholds[0]) / free_recall, 3) if free_recall else None,

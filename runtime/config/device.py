@@ -117,8 +117,8 @@ class TrackingRung:
     recall: float = 0.0
     tracked_share: float = 0.0
     # "features": SIFT at this size, guided matching, PnP; "flow" (hierloc.stream.flow): the last inliers
-    # tracked by optical flow, PnP (features_ms: the flow's p50, matching_ms 0), with a SIFT pass at this
-    # rung's size and window when the flow fails or every stream.flow_max_frames frames
+    # tracked by optical flow, PnP, with a SIFT pass at this rung's size and window when the flow fails or
+    # every stream.flow_max_frames frames (its stages: all its tracked frames' p50s, as any rung's)
     kind: Literal["features", "flow"] = "features"
 
     def validate(self) -> None:

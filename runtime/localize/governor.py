@@ -136,7 +136,8 @@ class RungLadder:
             kept = [r for r in kept if r.resize_max in (0, limits.resize_max)]
         full_size = int(limits.resize_max)
         clustering = float(device.clustering_ms)
-        stages = [[r.features_ms, clustering, r.matching_ms, r.pnp_ms] for r in kept]
+        # a flow frame clusters no places (its tracks carry their points)
+        stages = [[r.features_ms, 0.0 if r.kind == "flow" else clustering, r.matching_ms, r.pnp_ms] for r in kept]
         # a failed tracked frame relocalizes (the network, the full features again, another search):
         # at equal recall, the rung that kept more frames tracked has the better worst frame
         order = sorted(range(len(kept)), key=lambda i: (-kept[i].recall, -kept[i].tracked_share, sum(stages[i])))

@@ -130,19 +130,20 @@ class FlowTracker:
         )
 
 
-def flow_frame(flow: FlowTracker, tracks: FlowTracks, gray, camera, camera_from_world, pose_stage, budget, profiler):
+def flow_frame(flow: FlowTracker, tracks: FlowTracks, gray, camera, camera_from_world, pose_stage, budget, profiler, min_tracks: int = 0):
     """One flow frame: ``tracks`` into ``gray`` (the profiler's ``features`` stage: the frame's 2D
     measurements are the tracks), then ``pose_stage``'s PnP on the
     tracked 2D-3D pairs (stage ``pnp``, the budget's RANSAC cap): ``(SearchOutcome, FlowResult)``,
-    the outcome's path ``flow``, its inliers in ``camera``'s pixels; no pose: its reason says why."""
+    the outcome's path ``flow``, its inliers in ``camera``'s pixels; no pose: its reason says why.
+    Fewer than ``min_tracks`` surviving tracks: no PnP (it could not give the inliers asked)."""
     from ..localize.places import SearchOutcome
 
     with profiler.stage("features"):
         flowed = flow.track(tracks, gray, camera, camera_from_world)
     count = len(flowed.point_ids)
     outcome = SearchOutcome(num_matches=count, tried=1)
-    if not count:
-        outcome.reason = f"flow: none of {flowed.tried} tracks survived"
+    if not count or count < min_tracks:
+        outcome.reason = f"flow: {count} of {flowed.tried} tracks survived (< {max(min_tracks, 1)})"
         return outcome, flowed
     iterations = budget.pose_iterations(count, int(budget.knobs.pose_iterations))
     estimate, why, _ = pose_stage.solve(flowed.points_2d, flowed.points_3d, flowed.errors, camera, "flow", budget.deadline, iterations)

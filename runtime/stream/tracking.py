@@ -19,7 +19,9 @@ between frames. Per frame:
    (:mod:`hierloc.stream.guided`), and once more with the pose found when that had fewer than
    ``stream.refine_below_inliers`` inliers. Fewer than ``stream.min_inliers`` inliers: the full place search on
    the same places; no pose at all, or one off the motion model: the hierarchy on the same frame
-   (its time is the frame's).
+   (its time is the frame's). A flow rung (``stream.tracking: flow`` or the governor's, :mod:`hierloc.stream.flow`)
+   first follows the last consistent pose's inliers into the frame by optical flow, PnP on them; the
+   guided pass above only when that fails or after ``stream.flow_max_frames`` flow frames in a row.
 3. **Consistency.** A pose is ``consistent`` when it agrees with the motion model
    (:func:`agrees`): reached from the last consistent pose at no more than ``stream.max_speed``,
    within ``max_deviation_m + max_acceleration * dt^2 / 2`` of the constant-velocity prediction
@@ -276,8 +278,7 @@ class Tracker:
         if (budget.rung.kind if budget.rung is not None else config.tracking) == "flow":
             result = self._track_flow(opened, camera, predicted, stamp, measured)
             if result is not None:
-                return result
-            budget.relocalizing = True  # a SIFT pass on the flow rung: not the rung's cost (the governor's ratios)
+                return result  # else the SIFT pass: the flow rung's cost too (calibrated so, taught so)
         front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True, opened=opened)
         tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
         if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
@@ -320,7 +321,8 @@ class Tracker:
             return None
         gray, budget = opened
         pose = self.localizer.search.pose
-        outcome, flowed = flow_frame(self.flow, tracks, gray, camera, np.linalg.inv(predicted), pose, budget, self.profiler)
+        camera_from_world = np.linalg.inv(predicted)
+        outcome, flowed = flow_frame(self.flow, tracks, gray, camera, camera_from_world, pose, budget, self.profiler, config.min_inliers)
         estimate = outcome.estimate
         if estimate is None or estimate.num_inliers < config.min_inliers:
             log.debug("flow frame: %s", outcome.reason or f"{estimate.num_inliers} inliers (< {config.min_inliers})")

@@ -318,8 +318,10 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     settings are: a shared machine's load swings then move every rung alike), with the thread policy
     of a process that tracks a stream (``stream.tracking_threads``, what ``replay --stream`` and
     ``serve`` set). One untimed stream of the first queries first (first-call costs). A flow rung's
-    stages are its flow frames' (``path: flow``: the flow as features, its PnP; the SIFT passes that
-    refresh its tracks or follow a failed flow teach the governor nothing, as relocalizations)."""
+    stages are those of all its tracked frames too: its flow frames (the flow as features, no
+    matching), the SIFT passes that refresh its tracks and those after a failed flow (the flow and the
+    SIFT pass): what a tracked frame at that rung costs on this stream (the flow frames' own p50 is
+    printed beside)."""
     from ..config import TrackingRung
     from ..geometry import pose_error
     from ..localize.localizer import Localizer
@@ -351,7 +353,6 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     for (max_keypoints, resize_max, radius, kind), rung_profile, results in zip(rungs, rung_profiles, streams):
         tracked = [r.timings for _, r in results if r.prior_used == "tracking"]
         flowed = [r.timings for _, r in results if r.path == "flow"]
-        timed = flowed if kind == "flow" and flowed else tracked
         hits = 0
         for name, r in results:
             if r.success and gt is not None and name in gt:
@@ -359,7 +360,7 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
             elif r.success and gt is None:
                 hits += 1
 
-        def p50(stage, rows=timed):
+        def p50(stage, rows=tracked):
             return round(float(np.median([t[stage] for t in rows])), 3) if rows else 0.0
 
         measured.append(
@@ -376,7 +377,7 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
                 kind=kind,
             )
         )
-        flow = f" flow ({len(flowed)} of {len(tracked)} tracked frames)" if kind == "flow" else ""
+        flow = f" ({len(flowed)} of {len(tracked)} tracked frames by flow, {p50('total', flowed)} ms p50)" if kind == "flow" else ""
         print(f"calibrate: tracking rung {max_keypoints}:{resize_max}:{radius or 'profile'}{flow} measured", file=sys.stderr)
     return measured
 
