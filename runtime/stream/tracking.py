@@ -120,7 +120,7 @@ class Tracker:
         if governor is not None:  # the prior overlap would hand a relocalization a stale prior
             governor.allow_overlap = False
         self.flow = FlowTracker(self.config)
-        rungs = governor.ladder.rungs if governor is not None else []
+        rungs = getattr(getattr(governor, "ladder", None), "rungs", [])  # a stand-in governor may have none
         #: whether a tracked frame may run the flow rung (the profile's, or a calibrated one): only
         #: then does a frame keep its image and inliers for the next
         self.flow_possible = self.config.tracking == "flow" or any(r.kind == "flow" for r in rungs)
@@ -269,17 +269,22 @@ class Tracker:
         time is the frame's: one profiler frame from the features to the pose). ``check``: the
         periodic retrieval check starts in the background on this frame."""
         localizer, config = self.localizer, self.config
-        opened = localizer.open_frame(image, camera, tracked_frames, deadline, setting, tracking=True)
-        if check and self.check.start(opened[0], self.frames, self.generation, tracked_frames):
-            # -1: this frame's judgement counts it as the first frame since the network ran
-            self.since_retrieval, self.retrieval_stamp = -1, stamp
         measured = predicted if predicted_from == "odometry" else None
-        budget = opened[1]
-        if (budget.rung.kind if budget.rung is not None else config.tracking) == "flow":
-            result = self._track_flow(opened, camera, predicted, stamp, measured)
-            if result is not None:
-                return result  # else the SIFT pass: the flow rung's cost too (calibrated so, taught so)
-        front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True, opened=opened)
+        opened = None  # (gray, budget) where a flow rung may run: the budget says first whether this frame does
+        if self.flow_possible:
+            opened = localizer.open_frame(image, camera, tracked_frames, deadline, setting, tracking=True)
+            rung = opened[1].rung
+            if (rung.kind if rung is not None else config.tracking) == "flow":
+                self._start_check(check, opened[0], stamp, tracked_frames)
+                result = self._track_flow(opened, camera, predicted, stamp, measured)
+                if result is not None:
+                    return result  # else the SIFT pass: the flow rung's cost too (calibrated so, taught so)
+                check = False  # started
+        if opened is None:
+            front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True)
+        else:
+            front = localizer.front(image, camera, tracked_frames, deadline, setting, tracking=True, opened=opened)
+        self._start_check(check, front.gray, stamp, tracked_frames)
         tracked = localizer.search_places(front, guide=self._guide(predicted, tracked_frames))
         if tracked.estimate is not None and self.motion.agrees(tracked.estimate.world_from_camera, stamp, config, measured)[0]:
             return self._finish_tracked(front, tracked)
@@ -311,6 +316,12 @@ class Tracker:
         result.reason = result.reason and f"{result.reason} (tracking: {tracked.reason or 'no valid pose'})"
         return result
 
+    def _start_check(self, check: bool, gray, stamp: float, tracked_frames) -> None:
+        """The periodic retrieval check in the background on this tracked frame (when ``check``)."""
+        if check and self.check.start(gray, self.frames, self.generation, tracked_frames):
+            # -1: this frame's judgement counts it as the first frame since the network ran
+            self.since_retrieval, self.retrieval_stamp = -1, stamp
+
     def _track_flow(self, opened, camera, predicted, stamp, measured):
         """A flow frame (:mod:`hierloc.stream.flow`): the last consistent pose's tracks into this
         image, PnP; its result when that pose has ``stream.min_inliers`` inliers and agrees with the
@@ -334,6 +345,11 @@ class Tracker:
         self.flow_frames += 1
         return self._finish_tracked(Front(gray, features, budget, camera=camera), outcome)
 
+    def _note_frame(self, front) -> None:
+        """The frame's image and camera, for the tracks its pose may leave (only where flow may run)."""
+        if self.flow_possible:
+            self._frame_gray, self._frame_camera = front.gray, front.camera
+
     def _keep_tracks(self, result) -> None:
         """The tracks a consistent pose leaves for the next frame's flow (its inliers, its image)."""
         if not self.flow_possible or self._frame_gray is None or not result.success:
@@ -353,7 +369,7 @@ class Tracker:
     def _finish_tracked(self, front, tracked, counted: bool = True):
         """The tracked places' outcome as the frame's result (``prior_used: tracking``); ``counted``:
         the frame counts as tracked (``tracking_share``)."""
-        self._frame_gray, self._frame_camera = front.gray, front.camera
+        self._note_frame(front)
         self.tracked_frames += bool(counted)
         result = self.localizer.finish(front, tracked)
         result.prior_used = "tracking"
@@ -362,7 +378,7 @@ class Tracker:
     def _relocalize(self, front, stamp, outcome=None):
         """The profile's prior (the hierarchy) on a frame's :class:`~hierloc.localize.localizer.Front`."""
         localizer = self.localizer
-        self._frame_gray, self._frame_camera = front.gray, front.camera
+        self._note_frame(front)
         result = localizer.finish(front, localizer.search_places(front) if outcome is None else outcome)
         result.prior_used = localizer.profile.localizer.prior
         self._retrieved(stamp)
@@ -411,7 +427,7 @@ class Tracker:
         is judged as any relocalization's (consistent with the motion model, or confirmed by a chain);
         then the network starts in the background on this frame (:meth:`_after_offpath`)."""
         localizer = self.localizer
-        self._frame_gray, self._frame_camera = front.gray, front.camera
+        self._note_frame(front)
         result = localizer.finish(front, localizer.search_places(front))
         result.prior_used = "background"
         self.offpath_frames += 1

@@ -92,7 +92,8 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     # model's cost of a 640x480 frame with 1,000 keypoints must be positive
     assert d.network_ms > 0 and d.features_base_ms + 0.3072 * d.features_per_mpixel_ms + d.features_per_kkeypoint_ms > 0
     assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in d.settings)
-    assert [(r.max_keypoints, r.resize_max) for r in d.tracking_rungs] == [(k, px) for k, px, _ in DEFAULT_TRACKING_RUNGS]
+    assert [(r.max_keypoints, r.resize_max) for r in d.tracking_rungs] == [(k, px) for k, px, *_ in DEFAULT_TRACKING_RUNGS]
+    assert [r.kind for r in d.tracking_rungs] == [(*rung, "features")[3] for rung in DEFAULT_TRACKING_RUNGS]  # the flow rung too
 
     out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"
     args = ["replay", *data, "--budget", "40", "--device", str(device_path), "--out", str(out), "--report", str(rep)]
