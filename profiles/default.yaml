@@ -74,6 +74,9 @@ stream:
   # 1.42 -> 1.01x (kitti07), R@5cm within one query of 120; keypoints cost little (SIFT follows its pixels)
   max_keypoints: 0  # tracked frames' keypoint budget (0: features.max_keypoints)
   resize_max: 480
+  # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
+  # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
+  tracking: features
   ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 % (min_inliers 100)
   # tum_rpy's 120 queries in order, R@5cm of the stream (per-frame: 100 %): min_inliers 30 and a second pass below
   # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %

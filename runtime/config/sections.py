@@ -216,7 +216,9 @@ class StreamConfig:
     # into the frame, PnP; a SIFT pass at the tracking rung when that fails or every flow_max_frames frames).
     # Under a budget the governor's calibrated rung says which (device tracking_rungs, kind)
     tracking: Literal["features", "flow"] = "features"
-    flow_max_frames: int = _num(10, 1, 100_000)  # flow frames in a row before a SIFT pass refreshes the tracks (they only shrink)
+    # flow frames in a row before a SIFT pass refreshes the tracks (they only shrink): tum_rpy, stream.tracking flow,
+    # R@5cm 94.2 % at 1 and 3 (36 and 49 flow frames of 120), 92.5 % at 10 and 30 (50: the set runs out first)
+    flow_max_frames: int = _num(3, 1, 100_000)
     flow_window_px: int = _num(21, 3, 255)  # Lucas-Kanade window (px, per pyramid level)
     flow_levels: int = _num(3, 0, 10)  # pyramid levels above the image
     flow_max_error_px: float = _num(1.0, 0.0, 100.0, above=True)  # forward-backward: a track must come back this close
