@@ -61,12 +61,13 @@ def grow_report(
     frame_interval: float | None = None,
     with_map_images: bool = True,
     keyframe_rule: bool = False,
+    adjust: str = "off",
 ) -> dict:
+    """``adjust``: off, on (map update --adjust), or both (the two updates of the same session 1,
+    the adjusted one's entries under ``adjusted``, its queries as ``grown_adjusted``)."""
     from ..build.builder import build_map
-    from ..build.update import update_map
     from ..config import load_profile
     from ..formats.dataset import dataset_queries
-    from ..geometry import pose_error
     from ..machine import machine_description
 
     map_images, images_dir, queries, gt = dataset_queries(dataset)
@@ -89,30 +90,84 @@ def grow_report(
         "session_1": len(first),
         "session_2": len(second),
         "profile": profile_name,
+        "adjust": adjust,
     }
+    if adjust not in ("off", "on", "both"):
+        raise ValueError(f"adjust must be off, on or both, got {adjust!r}")
     report["load_1min_before"] = os.getloadavg()[0]
     t0 = time.perf_counter()
     base, _ = build_map(first, profile, **options)
     report["session_1_build_s"] = round(time.perf_counter() - t0, 2)
+    camera = cameras.pop()
+    update_images = images_dir if with_map_images else None
+    variants = {"off": [False], "on": [True], "both": [False, True]}[adjust]
+    grown_maps = {}
+    for adjusted in variants:
+        grown, measured = _update_and_measure(base, second, camera, profile, min_inliers, update_images, workers, adjusted)
+        grown_maps["grown_adjusted" if adjusted and adjust == "both" else "grown"] = grown
+        if adjusted and adjust == "both":
+            report["adjusted"] = measured
+        else:
+            report.update(measured)
+    t0 = time.perf_counter()
+    full, _ = build_map(map_images, profile, **options)
+    report["rebuild_s"] = round(time.perf_counter() - t0, 2)
+    maps = {"session_1": base, **grown_maps, "full": full}
+    report["maps"] = {
+        name: {"keyframes": m.num_keyframes, "points": m.num_points, "observations": m.num_observations} for name, m in maps.items()
+    }
+    with tempfile.TemporaryDirectory(prefix="hierloc-grow-") as folder:
+        replays = {label: _replay(m, images_dir, queries, gt, profile, Path(folder), label) for label, m in maps.items()}
+    report["queries"] = replays
+    own = replays["full"]["median_position_error_m"]
+    recall_full = replays["full"]["recall"] or {}
+    for label in grown_maps:
+        recall = replays[label]["recall"] or {}
+        difference = {key: round(100 * (recall.get(key, 0) - recall_full.get(key, 0)), 2) for key in sorted(recall_full)}
+        (report["adjusted"] if label == "grown_adjusted" else report)["recall_difference_points"] = difference
+    for entries in [report] + ([report["adjusted"]] if "adjusted" in report else []):
+        entries["goals"] = _goals(entries, own, report["rebuild_s"])
+    report["load_1min_after"] = os.getloadavg()[0]
+    report["machine"] = machine_description()
+    return report
+
+
+def _goals(entries: dict, own, rebuild_s: float) -> dict:
+    """The issue's goals for one update's entries (``own``: the full map's median query error)."""
+    entries["update_over_rebuild"] = round(entries["update_s"] / rebuild_s, 3)
+    median = entries["added_median_position_error_m"]
+    return {
+        "added_at_least_95_percent": entries["added_share"] >= 0.95,
+        "median_error_within_2x_localizer": bool(own and median is not None) and median <= 2 * own,
+        "recall_within_3_points": all(abs(v) <= 3 for v in entries["recall_difference_points"].values()),
+        "update_at_most_half_a_rebuild": entries["update_over_rebuild"] <= 0.5,
+    }
+
+
+def _update_and_measure(base, second, camera, profile, min_inliers, map_images, workers, adjust: bool) -> tuple:
+    """(grown map, its report entries): session 2 through :func:`hierloc.build.update.update_map`
+    (with ``adjust``: its bundle adjustment), the added keyframes' errors against their known poses."""
+    from ..build.update import update_map
+    from ..geometry import pose_error
+
+    report: dict = {"adjust": adjust}
     t0 = time.perf_counter()
     grown, outcomes, stats = update_map(
         base,
         [(kf.name, kf.path) for kf in second],
-        cameras.pop(),
+        camera,
         profile,
         "session 2",
         min_inliers,
-        map_images=images_dir if with_map_images else None,
+        map_images=map_images,
         workers=workers,
         progress=False,
+        adjust=adjust,
     )
     report["update_s"] = round(time.perf_counter() - t0, 2)
     report["update_localize_s"], report["update_extend_s"] = stats["localize_s"], stats.get("extend_s")
+    report["update_adjust_s"] = stats.get("adjust_s")
     report["update_stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float)) and not k.startswith("task")}
-    t0 = time.perf_counter()
-    full, _ = build_map(map_images, profile, **options)
-    report["rebuild_s"] = round(time.perf_counter() - t0, 2)
-    report["update_over_rebuild"] = round(report["update_s"] / report["rebuild_s"], 3)
     truth = {kf.name: kf.world_from_camera for kf in second}
     errors = [
         pose_error(grown.keyframe_world_from_camera[k], truth[grown.keyframe_names[k]])
@@ -134,31 +189,7 @@ def grow_report(
         {"round": r, "added": len(v), "median_position_error_m": round(float(np.median(v)), 4)} for r, v in sorted(by_round.items())
     ]
     report["update_rounds"] = session.get("rounds")
-    report["maps"] = {
-        name: {"keyframes": m.num_keyframes, "points": m.num_points, "observations": m.num_observations}
-        for name, m in (("session_1", base), ("grown", grown), ("full", full))
-    }
-    with tempfile.TemporaryDirectory(prefix="hierloc-grow-") as folder:
-        replays = {
-            label: _replay(m, images_dir, queries, gt, profile, Path(folder), label)
-            for label, m in (("session_1", base), ("grown", grown), ("full", full))
-        }
-    report["queries"] = replays
-    own = replays["full"]["median_position_error_m"]
-    recall_grown, recall_full = (replays[label]["recall"] or {} for label in ("grown", "full"))
-    report["recall_difference_points"] = {
-        key: round(100 * (recall_grown.get(key, 0) - recall_full.get(key, 0)), 2) for key in sorted(recall_full)
-    }
-    report["goals"] = {
-        "added_at_least_95_percent": report["added_share"] >= 0.95,
-        "median_error_within_2x_localizer": bool(own and report["added_median_position_error_m"] is not None)
-        and report["added_median_position_error_m"] <= 2 * own,
-        "recall_within_3_points": all(abs(v) <= 3 for v in report["recall_difference_points"].values()),
-        "update_at_most_half_a_rebuild": report["update_over_rebuild"] <= 0.5,
-    }
-    report["load_1min_after"] = os.getloadavg()[0]
-    report["machine"] = machine_description()
-    return report
+    return grown, report
 
 
 def merge_report(dataset, split: str = "alternate", profile_name: str = "default", workers: int | None = None) -> dict:
@@ -230,6 +261,12 @@ def add_parsers(verbs) -> None:
         action="store_true",
         help="apply the profile's keyframe rule to session 2 (default: every frame, as the full map)",
     )
+    p.add_argument(
+        "--adjust",
+        default="off",
+        choices=["off", "on", "both"],
+        help="map update's --adjust (bundle adjustment, extra [sfm]): off (default), on, or both (two updates, compared)",
+    )
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_grow)
 
@@ -238,13 +275,23 @@ def cmd_grow(args) -> int:
     from ..atomic import write_json_atomic
 
     if args.merge_sfm:
+        if args.adjust != "off":
+            raise ValueError("hierloc-bench grow: --adjust is for the update, not --merge-sfm")
         report = merge_report(args.dataset, args.split, args.profile, args.workers)
         if args.out:
             write_json_atomic(Path(args.out), report)
         print(json.dumps(report, indent=1))
         return 0
     report = grow_report(
-        args.dataset, args.split, args.profile, args.workers, args.min_inliers, args.frame_interval, not args.no_map_images
+        args.dataset,
+        args.split,
+        args.profile,
+        args.workers,
+        args.min_inliers,
+        args.frame_interval,
+        not args.no_map_images,
+        args.keyframe_rule,
+        args.adjust,
     )
     if args.out:
         write_json_atomic(Path(args.out), report)

@@ -333,6 +333,7 @@ def update_map(
     progress: bool = True,
     max_rounds: int = 20,
     stop_after_failures: int = 10,
+    adjust: bool = False,
 ):
     """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added.
 
@@ -341,7 +342,8 @@ def update_map(
     after the last pose that could be added: those are beyond the map's
     reach until it grows toward them), the confident ones added; until a round adds none, or
     ``max_rounds``. The localizer's features are kept per frame (:class:`FeatureCache`): no frame's
-    local features are extracted twice, across rounds or for the map."""
+    local features are extracted twice, across rounds or for the map. ``adjust``: after each round, a
+    bundle adjustment of what the session added (:func:`hierloc.build.adjust.adjust_session`, pycolmap)."""
     import tempfile
 
     from .executors import Executor, make_executor
@@ -349,6 +351,10 @@ def update_map(
 
     started = time.perf_counter()
     refuse_unsupported(map, map.path)
+    if adjust:  # before any work: pycolmap is an offline extra
+        from .adjust import adjust_session, import_pycolmap
+
+        import_pycolmap()
     if not frames:
         raise ValueError("map update: no frames")
     if max_rounds < 1:
@@ -402,6 +408,8 @@ def update_map(
                 t0 = time.perf_counter()
                 grown = _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added)
                 record["extend_s"] = round(time.perf_counter() - t0, 3)
+                if adjust:
+                    grown, record["adjust"] = adjust_session(grown, map, added + chosen, profile.build, stats)
                 stats["extend_s"] += record["extend_s"]
                 added.extend(chosen)
     finally:
@@ -414,7 +422,7 @@ def update_map(
     for o in outcomes:
         if not o.decision:
             o.decision, o.detail = "not localized", o.reason
-    stats.update(rounds=len(rounds), features_extracted=cache.extracted)
+    stats.update(rounds=len(rounds), features_extracted=cache.extracted, adjusted=adjust)
     stats.update(localize_s=round(stats["localize_s"], 3), extend_s=round(stats["extend_s"], 3))
     stats["update_time_s"] = round(time.perf_counter() - started, 3)
     sessions = list(map.metadata.get("sessions") or [])
@@ -495,6 +503,11 @@ def add_update_verb(map_verbs) -> None:
     )
     p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
+    )
+    p.add_argument(
+        "--adjust",
+        action="store_true",
+        help="after each round, bundle adjust the new keyframes and points against the map held fixed (pycolmap, extra [sfm]; default off)",
     )
     add_executor_arguments(p)
     p.set_defaults(func=cmd_map_update)
@@ -578,6 +591,7 @@ def cmd_map_update(args) -> int:
             work_dir=args.work,
             max_rounds=args.max_rounds,
             stop_after_failures=args.stop_after_failures,
+            adjust=args.adjust,
             **options,
         )
     built.save(args.out)
@@ -586,6 +600,12 @@ def cmd_map_update(args) -> int:
     print(f"  frames: {session['frames']}, localized: {session['localized']}, added: {session['added']}, refused: {session['refused']}")
     print(f"  rounds: {len(session['rounds'])}, added per round: {[r['added'] for r in session['rounds']]}")
     print(f"  keyframes: {built.num_keyframes} ({base.num_keyframes} before), points: {built.num_points} ({base.num_points} before)")
+    if args.adjust:
+        last = next((r["adjust"] for r in reversed(session["rounds"]) if "adjust" in r), {})  # the whole session's
+        rms = f"{last.get('rms_before_px')} -> {last.get('rms_after_px')} px"
+        print(
+            f"  adjusted: reprojection rms {rms}, {last.get('iterations')} iterations, {last.get('points_dropped', 0)} new points dropped"
+        )
     for name in session["not_localized"]:
         reason = next(o.reason for o in outcomes if o.name == name)
         print(f"  not localized: {name}: {reason}")
