@@ -99,6 +99,21 @@ def _reconstruction(pycolmap, map, keyframes, points, obs_keyframe, obs_point, o
     return reconstruction, ids
 
 
+def _problem_rows(involved, obs_keyframe, obs_point, first_keyframe: int, first_point: int, num_points: int) -> np.ndarray:
+    """The observations the problem holds: those ``involved``, and for an old point that only one new
+    keyframe sees, one of its old observations (pycolmap wants two per point; constant point, constant
+    pose: it changes nothing). A new point with fewer than two observations stays out (and as it is)."""
+    counts = np.bincount(obs_point[involved], minlength=num_points)
+    old_point = np.arange(num_points) < first_point
+    lonely = (counts == 1) & old_point
+    candidates = np.flatnonzero(~involved & lonely[obs_point] & (obs_keyframe < first_keyframe))
+    _, first = np.unique(obs_point[candidates], return_index=True)
+    rows = involved.copy()
+    rows[candidates[first]] = True
+    enough = np.bincount(obs_point[rows], minlength=num_points) >= 2
+    return rows & enough[obs_point]
+
+
 def adjust_added(map, first_keyframe: int, first_point: int, build_config, threads: int = -1):
     """(map, record): ``map`` with its keyframes ``first_keyframe..`` and points ``first_point..``
     bundle adjusted against the rest held fixed, the new observations checked again. Nothing new: the
@@ -112,12 +127,13 @@ def adjust_added(map, first_keyframe: int, first_point: int, build_config, threa
         return map, record
     pycolmap = import_pycolmap()
     pycolmap.logging.minloglevel = 0 if logger.isEnabledFor(logging.DEBUG) else 2
-    keyframe, point, xy = obs_keyframe[involved], obs_point[involved], obs_xy[involved]
-    keyframes = np.unique(keyframe)
-    points = np.unique(point)
     xyz_before = np.asarray(map.points_xyz, np.float64)
     poses_before = np.asarray(map.keyframe_world_from_camera, np.float64)
-    error_before = _errors(map, poses_before, keyframe, point, xy, xyz_before)
+    error_before = _errors(map, poses_before, obs_keyframe[involved], obs_point[involved], obs_xy[involved], xyz_before)
+    rows = _problem_rows(involved, obs_keyframe, obs_point, first_keyframe, first_point, map.num_points)
+    keyframe, point, xy = obs_keyframe[rows], obs_point[rows], obs_xy[rows]
+    keyframes = np.unique(keyframe)
+    points = np.unique(point)
     reconstruction, ids = _reconstruction(pycolmap, map, keyframes, points, keyframe, point, xy)
     config = pycolmap.BundleAdjustmentConfig()
     for k in keyframes.tolist():
@@ -139,6 +155,7 @@ def adjust_added(map, first_keyframe: int, first_point: int, build_config, threa
     ceres = summary.ceres_summary
     record.update(
         observations=int(involved.sum()),
+        anchor_observations=int((rows & ~involved).sum()),
         constant_keyframes=int((keyframes < first_keyframe).sum()),
         constant_points=int((points < first_point).sum()),
         loss=f"{LOSS.lower()} {LOSS_SCALE_PX} px",
@@ -160,7 +177,7 @@ def adjust_added(map, first_keyframe: int, first_point: int, build_config, threa
         camera_from_world[:3, :] = reconstruction.image(k + 1).cam_from_world().matrix()
         poses[k] = invert_pose(camera_from_world)
     xyz = xyz_before.copy()
-    for p in points[points >= first_point].tolist():
+    for p in points[points >= first_point].tolist():  # a new point in the problem has two observations
         xyz[p] = reconstruction.point3D(ids[p]).xyz
     shifts = np.linalg.norm(poses[first_keyframe:, :3, 3] - poses_before[first_keyframe:, :3, 3], axis=1)
     record.update(pose_shift_median=float(np.median(shifts)), pose_shift_max=float(shifts.max()))

@@ -19,7 +19,7 @@ OLD_POINTS, NEW_POINTS = 150, 50
 def _scene(seed: int = 0):
     """(map, true poses, true points): keyframes 0.1 m apart along x looking down z, points 4-8 m away;
     the old keyframes see the old points, the last old one and the new ones see the new points too
-    (0.3 px noise). The new keyframes' poses are a few cm off, the new points 2 cm off, as an update
+    (0.3 px noise), the last new one not the first 50 old points. The new keyframes' poses are a few cm off, the new points 2 cm off, as an update
     hands them over; the old ones are exact."""
     from hierloc.map import Map
 
@@ -30,6 +30,8 @@ def _scene(seed: int = 0):
     obs_keyframe, obs_point, obs_xy = [], [], []
     for k in range(OLD + NEW):
         seen = np.arange(OLD_POINTS + NEW_POINTS) if k >= OLD - 1 else np.arange(OLD_POINTS)
+        if k == OLD + 1:  # old points only one new keyframe sees (one observation of them in the problem)
+            seen = seen[50:]
         camera_from_world = invert_pose(truth[k])
         local = points[seen] @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
         uv = local[:, :2] / local[:, 2:] @ CAMERA.K[:2, :2].T + CAMERA.K[:2, 2]
@@ -98,7 +100,8 @@ def test_adjustment_brings_perturbed_new_keyframes_back_and_keeps_the_old_arrays
     )
     assert (angles[OLD_POINTS:] >= config.min_triangulation_angle_deg).all()
     # the record of the session's manifest
-    assert record["adjusted"] and record["constant_keyframes"] == 1 and record["constant_points"] == OLD_POINTS
+    assert record["adjusted"] and record["constant_points"] == OLD_POINTS
+    assert record["anchor_observations"] == 50 and record["constant_keyframes"] == 2  # keyframe 3, and 0 for the anchors
     assert record["final_cost"] < record["initial_cost"] and record["iterations"] >= 1
     assert record["rms_before_px"] > 1.0 and record["rms_after_px"] < 0.6  # 0.3 px noise per axis
     json.dumps(record)
