@@ -19,8 +19,8 @@ OLD_POINTS, NEW_POINTS = 150, 50
 def _scene(seed: int = 0):
     """(map, true poses, true points): keyframes 0.1 m apart along x looking down z, points 4-8 m away;
     the old keyframes see the old points, the last old one and the new ones see the new points too
-    (0.3 px noise), the last new one not the first 50 old points. The new keyframes' poses are a few cm off, the new points 2 cm off, as an update
-    hands them over; the old ones are exact."""
+    (0.3 px noise), the last new one not the first 50 old points. The new keyframes' poses are a few cm
+    off, the new points 2 cm off, as an update hands them over; the old ones are exact."""
     from hierloc.map import Map
 
     rng = np.random.default_rng(seed)
@@ -146,3 +146,38 @@ def test_adjust_without_pycolmap_is_refused_in_one_line(monkeypatch, tmp_path, r
     status, out, err = run_hierloc(*args, "--out", tmp_path / "new", "--adjust")
     assert status != 0 and ADJUST_EXTRA in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.slow
+def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustment(dataset, templering_map, tmp_path, run_hierloc):
+    """templering's map updated with 4 of its queries (poses withheld), --adjust: the added keyframes
+    within millimetres of their true poses, every old array as it was, the manifest's rounds carry the
+    adjustment (rms after <= before)."""
+    pytest.importorskip("pycolmap")
+    from hierloc.formats.queries import load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.map import Map
+
+    root = dataset("templering")
+    names = [line.split()[0] for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][2:6]
+    (tmp_path / "session").mkdir()
+    for name in names:
+        (tmp_path / "session" / name).symlink_to(root / "images" / name)
+    camera = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"
+    args = ["-q", "map", "update", templering_map, "--images", tmp_path / "session", "--camera", camera, "--out", tmp_path / "new"]
+    status, out, err = run_hierloc(*args, "--adjust", "--prior", "all", "--no-stream", "--workers", "1", "--executor", "local")
+    assert status == 0, err
+    before, after = Map.load(templering_map), Map.load(tmp_path / "new")
+    truth = load_queries_gt(root / "queries_gt.txt")
+    K, P = before.num_keyframes, before.num_points
+    errors = [pose_error(after.keyframe_world_from_camera[k], truth[after.keyframe_names[k]])[0] for k in range(K, after.num_keyframes)]
+    assert len(errors) == len(names) and np.median(errors) < 0.002 and max(errors) < 0.01
+    for name in ("keyframe_camera", "keyframe_world_from_camera", "points_xyz", "points_descriptor"):
+        assert np.array_equal(np.asarray(before.arrays[name]), np.asarray(after.arrays[name])[: len(before.arrays[name])]), name
+    assert np.array_equal(after.keyframe_obs_indptr[: K + 1], before.keyframe_obs_indptr)  # no map images: old rows as they were
+    assert after.num_points > P
+    session = json.loads((tmp_path / "new" / "manifest.json").read_text())["metadata"]["sessions"][-1]
+    records = [r["adjust"] for r in session["rounds"] if "adjust" in r]
+    assert records and session["stats"]["adjusted"] and all(r["adjusted"] for r in records)
+    assert all(r["rms_after_px"] <= r["rms_before_px"] + 1e-9 and r["final_cost"] <= r["initial_cost"] for r in records)
+    assert "adjusted: reprojection rms" in out
