@@ -148,7 +148,6 @@ def test_adjust_without_pycolmap_is_refused_in_one_line(monkeypatch, tmp_path, r
     assert not (tmp_path / "new").exists()
 
 
-@pytest.mark.slow
 def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustment(dataset, templering_map, tmp_path, run_hierloc):
     """templering's map updated with 4 of its queries (poses withheld), --adjust: the added keyframes
     within millimetres of their true poses, every old array as it was, the manifest's rounds carry the
