@@ -221,17 +221,24 @@ def _checked(map, poses, xyz, first_keyframe: int, first_point: int, build_confi
     adjusted = _with_geometry(map, poses, xyz)
     if dropped["observations_dropped"]:
         adjusted = subset_map(adjusted, np.ones(map.num_keyframes, bool), keep_point, keep_obs)
+        if adjusted.cameras != map.cameras:  # subset_map drops cameras no keyframe uses: keep the map's list
+            arrays = dict(adjusted.arrays, keyframe_camera=np.asarray(map.arrays["keyframe_camera"]))
+            adjusted = _rebuilt(adjusted, map.cameras, arrays)
     return adjusted, dropped
 
 
 def _with_geometry(map, poses, xyz):
     """The same map with these keyframe poses and point positions (every other array shared)."""
-    from ..map import Map
-
     arrays = dict(map.arrays)
     arrays["keyframe_world_from_camera"] = np.asarray(poses, np.float64)
     arrays["points_xyz"] = np.asarray(xyz, np.float64)
-    return Map(list(map.keyframe_names), list(map.cameras), arrays, units=map.units, metadata=dict(map.metadata), descriptor=map.descriptor)
+    return _rebuilt(map, map.cameras, arrays)
+
+
+def _rebuilt(map, cameras, arrays):
+    from ..map import Map
+
+    return Map(list(map.keyframe_names), list(cameras), arrays, units=map.units, metadata=dict(map.metadata), descriptor=map.descriptor)
 
 
 def adjust_session(grown, base, outcomes, build_config, stats: dict):

@@ -16,7 +16,7 @@ OLD, NEW = 4, 2  # keyframes
 OLD_POINTS, NEW_POINTS = 150, 50
 
 
-def _scene(seed: int = 0):
+def _scene(seed: int = 0, cameras=(CAMERA,)):
     """(map, true poses, true points): keyframes 0.1 m apart along x looking down z, points 4-8 m away;
     the old keyframes see the old points, the last old one and the new ones see the new points too
     (0.3 px noise), the last new one not the first 50 old points. The new keyframes' poses are a few cm
@@ -46,8 +46,8 @@ def _scene(seed: int = 0):
     xyz[OLD_POINTS:] += rng.normal(0, 0.02, (NEW_POINTS, 3))
     built = Map.from_observations(
         keyframe_names=[f"k{k}.png" for k in range(OLD + NEW)],
-        cameras=[CAMERA],
-        keyframe_camera=np.zeros(OLD + NEW, np.int32),
+        cameras=list(cameras),
+        keyframe_camera=np.full(OLD + NEW, list(cameras).index(CAMERA), np.int32),
         keyframe_world_from_camera=given,
         points_xyz=xyz,
         points_descriptor=rng.integers(0, 256, (len(xyz), 128), dtype=np.uint8),
@@ -105,6 +105,19 @@ def test_adjustment_brings_perturbed_new_keyframes_back_and_keeps_the_old_arrays
     assert record["final_cost"] < record["initial_cost"] and record["iterations"] >= 1
     assert record["rms_before_px"] > 1.0 and record["rms_after_px"] < 0.6  # 0.3 px noise per axis
     json.dumps(record)
+
+
+def test_a_camera_no_keyframe_uses_keeps_its_place():
+    """The checks drop observations (a new map is assembled): the map's camera list and every
+    keyframe's camera index stay as they were, an unused camera first included."""
+    pytest.importorskip("pycolmap")
+    from hierloc.build.adjust import adjust_added
+
+    unused = Camera("PINHOLE", 320, 240, (250.0, 250.0, 160.0, 120.0))
+    before, _, _ = _scene(cameras=(unused, CAMERA))
+    after, record = adjust_added(before, OLD, OLD_POINTS, _build_config())
+    assert record["observations_dropped"] > 0
+    assert after.cameras == before.cameras and np.array_equal(after.keyframe_camera, before.keyframe_camera)
 
 
 def test_an_empty_update_is_a_no_op():
