@@ -13,7 +13,8 @@ little. Afterwards the new observations are checked again as the triangulation c
 ``build.max_reprojection_px``; a new point left with fewer than two observations, or whose widest pair
 of rays is narrower than ``build.min_triangulation_angle_deg``, is dropped. What it did is returned as
 a record (the session's manifest keeps it per round): iterations, initial and final cost, the
-reprojection rms before and after, the pose shifts, what the checks dropped.
+reprojection rms before and after (the same observations) and of those the checks kept, the pose
+shifts, what the checks dropped.
 """
 
 from __future__ import annotations
@@ -181,14 +182,15 @@ def adjust_added(map, first_keyframe: int, first_point: int, build_config, threa
         xyz[p] = reconstruction.point3D(ids[p]).xyz
     shifts = np.linalg.norm(poses[first_keyframe:, :3, 3] - poses_before[first_keyframe:, :3, 3], axis=1)
     record.update(pose_shift_median=float(np.median(shifts)), pose_shift_max=float(shifts.max()))
+    # rms after: the same observations as before; rms kept: those the checks keep
+    record["rms_after_px"] = _rms(_errors(map, poses, obs_keyframe[involved], obs_point[involved], obs_xy[involved], xyz))
     adjusted, dropped = _checked(map, poses, xyz, first_keyframe, first_point, build_config)
     record.update(dropped)
     final = _observations(adjusted)
-    involved = (final[0] >= first_keyframe) | (final[1] >= first_point)
-    after = _errors(
-        adjusted, np.asarray(adjusted.keyframe_world_from_camera), *(a[involved] for a in final), np.asarray(adjusted.points_xyz)
-    )
-    record.update(adjusted=True, rms_after_px=_rms(after), adjust_s=round(time.perf_counter() - started, 3))
+    kept = (final[0] >= first_keyframe) | (final[1] >= first_point)
+    geometry = np.asarray(adjusted.keyframe_world_from_camera), np.asarray(adjusted.points_xyz)
+    record["rms_kept_px"] = _rms(_errors(adjusted, geometry[0], *(a[kept] for a in final), geometry[1]))
+    record.update(adjusted=True, adjust_s=round(time.perf_counter() - started, 3))
     return adjusted, record
 
 

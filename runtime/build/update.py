@@ -603,7 +603,7 @@ def cmd_map_update(args) -> int:
     print(f"  keyframes: {built.num_keyframes} ({base.num_keyframes} before), points: {built.num_points} ({base.num_points} before)")
     if args.adjust:
         last = next((r["adjust"] for r in reversed(session["rounds"]) if "adjust" in r), {})  # the whole session's
-        rms = f"{last.get('rms_before_px')} -> {last.get('rms_after_px')} px"
+        rms = f"{last.get('rms_before_px')} -> {last.get('rms_after_px')} px ({last.get('rms_kept_px')} px kept)"
         print(
             f"  adjusted: reprojection rms {rms}, {last.get('iterations')} iterations, {last.get('points_dropped', 0)} new points dropped"
         )

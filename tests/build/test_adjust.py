@@ -164,7 +164,7 @@ def test_adjust_without_pycolmap_is_refused_in_one_line(monkeypatch, tmp_path, r
 def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustment(dataset, templering_map, tmp_path, run_hierloc):
     """templering's map updated with 4 of its queries (poses withheld), --adjust: the added keyframes
     within millimetres of their true poses, every old array as it was, the manifest's rounds carry the
-    adjustment (rms after <= before)."""
+    adjustment (its robust cost down; the rms of the observations kept not above the rms before)."""
     pytest.importorskip("pycolmap")
     from hierloc.formats.queries import load_queries_gt
     from hierloc.geometry import pose_error
@@ -191,5 +191,5 @@ def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustme
     session = json.loads((tmp_path / "new" / "manifest.json").read_text())["metadata"]["sessions"][-1]
     records = [r["adjust"] for r in session["rounds"] if "adjust" in r]
     assert records and session["stats"]["adjusted"] and all(r["adjusted"] for r in records)
-    assert all(r["rms_after_px"] <= r["rms_before_px"] + 1e-9 and r["final_cost"] <= r["initial_cost"] for r in records)
+    assert all(r["final_cost"] <= r["initial_cost"] and r["rms_kept_px"] <= r["rms_before_px"] for r in records)
     assert "adjusted: reprojection rms" in out
