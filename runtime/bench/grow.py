@@ -63,8 +63,9 @@ def grow_report(
     keyframe_rule: bool = False,
     adjust: str = "off",
 ) -> dict:
-    """``adjust``: off, on (map update --adjust), or both (the two updates of the same session 1,
-    the adjusted one's entries under ``adjusted``, its queries as ``grown_adjusted``)."""
+    """``adjust``: map update's ``--adjust`` (off, rounds, end), or several, comma-separated: as many
+    updates of the same session 1, the first's entries at the top, every one's under ``variants``
+    (its queries as ``grown`` for the first, ``grown_<mode>`` for the others)."""
     from ..build.builder import build_map
     from ..config import load_profile
     from ..formats.dataset import dataset_queries
@@ -90,25 +91,22 @@ def grow_report(
         "session_1": len(first),
         "session_2": len(second),
         "profile": profile_name,
-        "adjust": adjust,
+        "adjust_modes": adjust,
     }
-    if adjust not in ("off", "on", "both"):
-        raise ValueError(f"adjust must be off, on or both, got {adjust!r}")
+    modes = adjust.split(",")
+    if not modes or any(m not in ("off", "rounds", "end") for m in modes) or len(set(modes)) != len(modes):
+        raise ValueError(f"--adjust: off, rounds or end, or several of them comma-separated, got {adjust!r}")
     report["load_1min_before"] = os.getloadavg()[0]
     t0 = time.perf_counter()
     base, _ = build_map(first, profile, **options)
     report["session_1_build_s"] = round(time.perf_counter() - t0, 2)
     camera = cameras.pop()
     update_images = images_dir if with_map_images else None
-    variants = {"off": [False], "on": [True], "both": [False, True]}[adjust]
-    grown_maps = {}
-    for adjusted in variants:
-        grown, measured = _update_and_measure(base, second, camera, profile, min_inliers, update_images, workers, adjusted)
-        grown_maps["grown_adjusted" if adjusted and adjust == "both" else "grown"] = grown
-        if adjusted and adjust == "both":
-            report["adjusted"] = measured
-        else:
-            report.update(measured)
+    grown_maps, variants = {}, {}
+    for mode in modes:
+        grown, variants[mode] = _update_and_measure(base, second, camera, profile, min_inliers, update_images, workers, mode)
+        grown_maps["grown" if mode == modes[0] else f"grown_{mode}"] = grown
+    report.update(variants[modes[0]])
     t0 = time.perf_counter()
     full, _ = build_map(map_images, profile, **options)
     report["rebuild_s"] = round(time.perf_counter() - t0, 2)
@@ -121,12 +119,15 @@ def grow_report(
     report["queries"] = replays
     own = replays["full"]["median_position_error_m"]
     recall_full = replays["full"]["recall"] or {}
-    for label in grown_maps:
+    for mode, label in zip(modes, grown_maps):
         recall = replays[label]["recall"] or {}
-        difference = {key: round(100 * (recall.get(key, 0) - recall_full.get(key, 0)), 2) for key in sorted(recall_full)}
-        (report["adjusted"] if label == "grown_adjusted" else report)["recall_difference_points"] = difference
-    for entries in [report] + ([report["adjusted"]] if "adjusted" in report else []):
-        entries["goals"] = _goals(entries, own, report["rebuild_s"])
+        variants[mode]["recall_difference_points"] = {
+            key: round(100 * (recall.get(key, 0) - recall_full.get(key, 0)), 2) for key in sorted(recall_full)
+        }
+        variants[mode]["goals"] = _goals(variants[mode], own, report["rebuild_s"])
+    report.update(variants[modes[0]])
+    if len(modes) > 1:
+        report["variants"] = variants
     report["load_1min_after"] = os.getloadavg()[0]
     report["machine"] = machine_description()
     return report
@@ -144,7 +145,7 @@ def _goals(entries: dict, own, rebuild_s: float) -> dict:
     }
 
 
-def _update_and_measure(base, second, camera, profile, min_inliers, map_images, workers, adjust: bool) -> tuple:
+def _update_and_measure(base, second, camera, profile, min_inliers, map_images, workers, adjust: str) -> tuple:
     """(grown map, its report entries): session 2 through :func:`hierloc.build.update.update_map`
     (with ``adjust``: its bundle adjustment), the added keyframes' errors against their known poses."""
     from ..build.update import update_map
@@ -264,8 +265,8 @@ def add_parsers(verbs) -> None:
     p.add_argument(
         "--adjust",
         default="off",
-        choices=["off", "on", "both"],
-        help="map update's --adjust (bundle adjustment, extra [sfm]): off (default), on, or both (two updates, compared)",
+        help="map update's --adjust (bundle adjustment, extra [sfm]): off (default), rounds, end, or several "
+        "comma-separated (off,rounds,end: as many updates of the same session 1, compared)",
     )
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_grow)

@@ -244,9 +244,10 @@ def _rebuilt(map, cameras, arrays):
 
 
 def adjust_session(grown, base, outcomes, build_config, stats: dict):
-    """(map, record) after a round of ``map update --adjust``: every keyframe and point this session
-    added so far (those past ``base``'s) adjusted against ``base``'s, so that the next round localizes
-    against adjusted keyframes and the last round's adjustment is one over the whole session; the
+    """(map, record) after a round of ``map update --adjust rounds`` (or once, ``end``): every keyframe
+    and point this session added so far (those past ``base``'s) adjusted against ``base``'s, so that
+    the next round localizes against adjusted keyframes and the last round's adjustment is one over
+    the whole session; the
     ``outcomes`` added (FrameOutcome, by name) take their keyframes' adjusted poses (the next round's
     motion checks use them); ``stats`` gains ``adjust_s``."""
     adjusted, record = adjust_added(grown, base.num_keyframes, base.num_points, build_config)

@@ -334,7 +334,7 @@ def update_map(
     progress: bool = True,
     max_rounds: int = 20,
     stop_after_failures: int = 10,
-    adjust: bool = False,
+    adjust: str = "off",
 ):
     """(new Map, outcomes, stats): ``frames`` ``[(name, path)]`` localized in ``map`` and added.
 
@@ -343,8 +343,9 @@ def update_map(
     after the last pose that could be added: those are beyond the map's
     reach until it grows toward them), the confident ones added; until a round adds none, or
     ``max_rounds``. The localizer's features are kept per frame (:class:`FeatureCache`): no frame's
-    local features are extracted twice, across rounds or for the map. ``adjust``: after each round, a
-    bundle adjustment of what the session added (:func:`hierloc.build.adjust.adjust_session`, pycolmap)."""
+    local features are extracted twice, across rounds or for the map. ``adjust``: ``rounds`` (after each
+    round) or ``end`` (once), a bundle adjustment of what the session added
+    (:func:`hierloc.build.adjust.adjust_session`, pycolmap); ``off``: none."""
     import tempfile
 
     from .executors import Executor, make_executor
@@ -352,7 +353,9 @@ def update_map(
 
     started = time.perf_counter()
     refuse_unsupported(map, map.path)
-    if adjust:  # before any work: pycolmap is an offline extra
+    if adjust not in ("off", "rounds", "end"):
+        raise ValueError(f"map update: adjust must be off, rounds or end, got {adjust!r}")
+    if adjust != "off":  # before any work: pycolmap is an offline extra
         from .adjust import adjust_session, import_pycolmap
 
         import_pycolmap()
@@ -409,13 +412,15 @@ def update_map(
                 t0 = time.perf_counter()
                 grown = _extend(grown, chosen, camera, profile, runner, work, stats, map_images, cache, paths, added)
                 record["extend_s"] = round(time.perf_counter() - t0, 3)
-                if adjust:
+                if adjust == "rounds":
                     grown, record["adjust"] = adjust_session(grown, map, added + chosen, profile.build, stats)
                 stats["extend_s"] += record["extend_s"]
                 added.extend(chosen)
     finally:
         if own:
             runner.close()
+    if adjust == "end" and added:  # once, over the whole session: kept with the last round that added
+        grown, next(r for r in reversed(rounds) if r["added"])["adjust"] = adjust_session(grown, map, added, profile.build, stats)
     if not added:
         outcomes = [final[i] for i in sorted(final)]
         raise ValueError(f"map update: no frame of {source} was localized confidently in {map.path} ({_refusals(outcomes)})")
@@ -507,8 +512,10 @@ def add_update_verb(map_verbs) -> None:
     )
     p.add_argument(
         "--adjust",
-        action="store_true",
-        help="after each round, bundle adjust the new keyframes and points against the map held fixed (pycolmap, extra [sfm]; default off)",
+        default="off",
+        choices=["off", "rounds", "end"],
+        help="bundle adjust the new keyframes and points against the map held fixed (pycolmap, extra [sfm]): "
+        "after each round, or once at the end (default off)",
     )
     add_executor_arguments(p)
     p.set_defaults(func=cmd_map_update)
@@ -601,7 +608,7 @@ def cmd_map_update(args) -> int:
     print(f"  frames: {session['frames']}, localized: {session['localized']}, added: {session['added']}, refused: {session['refused']}")
     print(f"  rounds: {len(session['rounds'])}, added per round: {[r['added'] for r in session['rounds']]}")
     print(f"  keyframes: {built.num_keyframes} ({base.num_keyframes} before), points: {built.num_points} ({base.num_points} before)")
-    if args.adjust:
+    if args.adjust != "off":
         last = next((r["adjust"] for r in reversed(session["rounds"]) if "adjust" in r), {})  # the whole session's
         rms = f"{last.get('rms_before_px')} -> {last.get('rms_after_px')} px ({last.get('rms_kept_px')} px kept)"
         print(

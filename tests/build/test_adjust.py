@@ -156,12 +156,22 @@ def test_adjust_without_pycolmap_is_refused_in_one_line(monkeypatch, tmp_path, r
     (tmp_path / "images").mkdir()
     write_png(tmp_path / "images" / "a.png")
     args = ["map", "update", tmp_path / "map", "--images", tmp_path / "images", "--camera", "PINHOLE 64 48 50 50 32 24"]
-    status, out, err = run_hierloc(*args, "--out", tmp_path / "new", "--adjust")
+    status, out, err = run_hierloc(*args, "--out", tmp_path / "new", "--adjust", "rounds")
     assert status != 0 and ADJUST_EXTRA in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "new").exists()
 
 
-def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustment(dataset, templering_map, tmp_path, run_hierloc):
+def test_update_map_refuses_an_unknown_adjust_mode():
+    from helpers import small_map
+
+    from hierloc.build.update import update_map
+
+    with pytest.raises(ValueError, match="adjust must be off, rounds or end"):
+        update_map(small_map(freak=False), [("a.png", "a.png")], CAMERA, None, "test", adjust="yes")
+
+
+@pytest.mark.parametrize("mode", ["rounds", "end"])
+def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustment(mode, dataset, templering_map, tmp_path, run_hierloc):
     """templering's map updated with 4 of its queries (poses withheld), --adjust: the added keyframes
     within millimetres of their true poses, every old array as it was, the manifest's rounds carry the
     adjustment (its robust cost down; the rms of the observations kept not above the rms before)."""
@@ -177,7 +187,7 @@ def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustme
         (tmp_path / "session" / name).symlink_to(root / "images" / name)
     camera = "PINHOLE 640 480 1520.4 1525.9 302.82 247.37"
     args = ["-q", "map", "update", templering_map, "--images", tmp_path / "session", "--camera", camera, "--out", tmp_path / "new"]
-    status, out, err = run_hierloc(*args, "--adjust", "--prior", "all", "--no-stream", "--workers", "1", "--executor", "local")
+    status, out, err = run_hierloc(*args, "--adjust", mode, "--prior", "all", "--no-stream", "--workers", "1", "--executor", "local")
     assert status == 0, err
     before, after = Map.load(templering_map), Map.load(tmp_path / "new")
     truth = load_queries_gt(root / "queries_gt.txt")
@@ -190,6 +200,8 @@ def test_update_with_adjust_on_templering_keeps_the_map_and_records_the_adjustme
     assert after.num_points > P
     session = json.loads((tmp_path / "new" / "manifest.json").read_text())["metadata"]["sessions"][-1]
     records = [r["adjust"] for r in session["rounds"] if "adjust" in r]
-    assert records and session["stats"]["adjusted"] and all(r["adjusted"] for r in records)
+    assert records and session["stats"]["adjusted"] == mode and all(r["adjusted"] for r in records)
+    if mode == "end":
+        assert len(records) == 1 and records[0]["keyframes"] == len(names)
     assert all(r["final_cost"] <= r["initial_cost"] and r["rms_kept_px"] <= r["rms_before_px"] for r in records)
     assert "adjusted: reprojection rms" in out
