@@ -16,8 +16,9 @@ poses, localized against the map by hierloc itself and added to it.
 3. Each chosen keyframe's pose is refined on its inliers to the map's points (Levenberg-Marquardt,
    ``cv2.solvePnPRefineLM``); :mod:`hierloc.build.extend` adds them to the map (links to existing points,
    new points triangulated); then each is refined again on all its observations that other keyframes
-   share (:func:`refine_after_triangulation`, motion only). ``--adjust`` (pycolmap): each round ends with a bundle
-   adjustment of every keyframe and point the session added, the map's own held fixed (:mod:`hierloc.build.adjust`).
+   share (:func:`refine_after_triangulation`, motion only). ``--adjust rounds|end`` (pycolmap): each round, or the
+   update, ends with a bundle adjustment of every keyframe and point the session added, the map's own held
+   fixed (:mod:`hierloc.build.adjust`).
 4. In rounds (``--max-rounds``): the frames not added are localized again in the grown map, which now
    reaches toward them (a round stops ``--stop-after-failures`` frames in a row after its last pose),
    until a round adds none. A session that drives onto new ground grows the map like odometry: its
