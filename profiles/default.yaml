@@ -23,6 +23,7 @@ retrieval:
   rerank: pose  # the network's rerank_candidates ordered by a P3P pose from the frame's keypoints (hierloc.localize.votes); tum_rpy_split place recall@10 0.79 -> 0.93 with localizer.prior_min_new_points (issue 32)
   rerank_candidates: 50
   rerank_iterations: 300  # RANSAC iterations of that pose
+  thumbnail_weight: 0.0  # the 32x24 thumbnail's share of the similarity (the map stores it); 0.7 (profile seasons): Nordland R@5 15 -> 56 %, tum_rpy_split place recall 0.93 -> 0.86 (issue 32)
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
   coarse_dim: 64
   shortlist: 1000
@@ -74,6 +75,9 @@ stream:
   # 1.42 -> 1.01x (kitti07), R@5cm within one query of 120; keypoints cost little (SIFT follows its pixels)
   max_keypoints: 0  # tracked frames' keypoint budget (0: features.max_keypoints)
   resize_max: 480
+  # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
+  # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
+  tracking: features
   ratio_neighbourhood: true  # the guided ratio test against the window's 3 x 3 cells: tum_rpy R@5cm 96.7 -> 97.5 % (min_inliers 100)
   # tum_rpy's 120 queries in order, R@5cm of the stream (per-frame: 100 %): min_inliers 30 and a second pass below
   # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %

@@ -127,16 +127,19 @@ def known_features_task(out: str, path: str, keypoints, descriptors, camera_text
     localization computed (``global_descriptor``), or the retrieval network run here on the image
     (a task, so on the executors beside the old keyframes' features)."""
     arrays = {"keypoints": keypoints, "descriptors": descriptors, "camera": np.array(camera_text)}
-    if spec.retrieval and global_descriptor is not None:
-        arrays["global_descriptor"] = np.asarray(global_descriptor, dtype=np.float32)
-    elif spec.retrieval:
-        from ..images import read_image
+    if spec.retrieval:
+        from ..images import read_image, to_grayscale
         from ..localize.retrieval import GlobalDescriptorModel
+        from ..localize.thumbnail import thumbnail_descriptor
         from .graph import _cached
 
-        model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         image = read_image(Path(path), spec.features.max_image_pixels)
-        arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+        if global_descriptor is not None:
+            arrays["global_descriptor"] = np.asarray(global_descriptor, dtype=np.float32)
+        else:
+            model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
+            arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
     write_result(out, **arrays)
 
 
@@ -179,11 +182,14 @@ def session_features_task(out: str, path: str, camera_text: str, spec: FeatureSp
     features = extractor(image, camera)  # as the localizer extracts a frame: the whole image, resized by the extractor
     arrays = {"keypoints": features.keypoints, "descriptors": features.descriptors, "camera": np.array(features.camera.to_string())}
     arrays["scales"] = np.asarray(features.scales, np.float32)
-    if spec.retrieval:
+    if spec.retrieval:  # as features_task: the global descriptor and the thumbnail (hierloc.localize.thumbnail)
+        from ..images import to_grayscale
         from ..localize.retrieval import GlobalDescriptorModel
+        from ..localize.thumbnail import thumbnail_descriptor
 
         model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
         arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
+        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
     write_result(out, **arrays)
 
 
@@ -476,6 +482,7 @@ def _assemble(map: Map, new, names, poses, working, files, obs_link, observation
         optional["pca_mean"], optional["pca_components"] = np.asarray(map.pca_mean), np.asarray(map.pca_components)
         projected = project(added.astype(np.float32), np.asarray(map.pca_mean), np.asarray(map.pca_components))
         optional["keyframe_global_pca"] = np.concatenate([np.asarray(map.keyframe_global_pca), projected])
+    optional.update(_added_thumbnails(map, [files[i] for i in range(map.num_keyframes, len(names))]))
     stats.update(keyframes_added=len(new), points_added=int(num_new), observations_of_existing_points=int(len(link_point)))
     return Map.from_observations(
         keyframe_names=names,
@@ -488,8 +495,22 @@ def _assemble(map: Map, new, names, poses, working, files, obs_link, observation
         obs_point=np.concatenate(obs_point),
         obs_xy=np.concatenate(obs_xy).astype(np.float32),
         units=map.units,
-        metadata=dict(map.metadata),
+        metadata={k: v for k, v in map.metadata.items() if k != "thumbnail_descriptor" or "keyframe_thumbnail" in optional},
         obs_descriptor=np.concatenate(obs_desc) if with_obs_descriptor else None,
         descriptor=map.descriptor,
         **optional,
     )
+
+
+def _added_thumbnails(map, files) -> dict:
+    """The map's thumbnail arrays with the new keyframes' thumbnails (from their features files)
+    appended; none (the extended map falls back to the network alone) where the map or a file has none."""
+    from ..localize.retrieval import thumbnail_arrays_with
+
+    if not map.has("keyframe_thumbnail"):
+        return {}
+    loaded = [_load_some(f, ("thumbnail",)).get("thumbnail") for f in files]
+    if any(t is None for t in loaded):
+        logger.warning("map update: new keyframes without thumbnails: the map keeps none (hierloc map refit-retrieval --images adds them)")
+        return {}
+    return thumbnail_arrays_with(map, np.stack(loaded) if loaded else np.zeros((0, 768), np.float32))
