@@ -187,7 +187,7 @@ def _add_map_upkeep_verbs(map_verbs) -> None:
     p.add_argument("map")
     p.add_argument("--words", type=int, default=256, help="vocabulary size (default: %(default)s; capped at points / 4)")
     p.set_defaults(func=cmd_map_index)
-    from ..build.update import add_update_verb  # issue 29: a new session added to a map
+    from ..build.update_cli import add_update_verb  # issue 29: a new session added to a map
 
     add_update_verb(map_verbs)
     from ..build.merge import add_merge_verb  # issue 29: two maps as one
