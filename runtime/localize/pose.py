@@ -177,6 +177,28 @@ def estimate_pose(
     return estimate
 
 
+def refine_pose(points_2d: np.ndarray, points_3d: np.ndarray, camera, config, camera_from_world: np.ndarray) -> PoseEstimate:
+    """No RANSAC: the matches within ``config.reprojection_error_px`` of their pixels under a known
+    pose (``camera_from_world``, e.g. the first guided pass's) are its inliers, refined and recounted
+    as a RANSAC pose's are (:func:`_finish`). A failure with fewer than ``config.min_inliers``."""
+    points_2d = np.ascontiguousarray(points_2d, dtype=np.float64).reshape(-1, 2)
+    points_3d = np.ascontiguousarray(points_3d, dtype=np.float64).reshape(-1, 3)
+    if len(points_2d) < max(config.min_inliers, 4):
+        return _failure(f"too few matches ({len(points_2d)} < {max(config.min_inliers, 4)})")
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(camera_from_world[:3, :3], dtype=np.float64))
+    tvec = np.ascontiguousarray(camera_from_world[:3, 3], dtype=np.float64).reshape(3, 1)
+    projected, _ = cv2.projectPoints(points_3d, rvec, tvec, camera.K, camera.distortion)
+    errors = np.linalg.norm(projected.reshape(-1, 2) - points_2d, axis=1)
+    inliers = np.flatnonzero(errors < config.reprojection_error_px).astype(np.int32)
+    if len(inliers) < config.min_inliers:
+        return _failure(
+            f"{len(inliers)} matches within {config.reprojection_error_px} px of the seed pose (< {config.min_inliers})", len(inliers)
+        )
+    estimate = _finish(points_2d, points_3d, camera.K, camera.distortion, config, rvec, tvec, inliers)
+    estimate.iterations, estimate.rounds = 0, 0
+    return estimate
+
+
 def _finish(points_2d, points_3d, K, distortion, config, rvec, tvec, inliers) -> PoseEstimate:
     """Refinement on the inliers, recount, cheirality and finiteness checks."""
     inliers = inliers.reshape(-1).astype(np.int32)

@@ -22,12 +22,14 @@ rows and the distance loop vectorizes (issue 31: 45 ms p50 as a scalar loop over
 
 from __future__ import annotations
 
+import contextlib
 import time
 
 import cv2
 import numpy as np
 
 from ..localize.matching import Matches
+from ..localize.pose import accepted, refine_pose
 from ..numba_setup import njit
 
 #: points nearer than this (metres, camera z) are not projected
@@ -297,3 +299,40 @@ class GuidedMatcher:
                 self.match_ratio,
             )
         )
+
+
+class SeededPose:
+    """The second guided pass's pose stage (``stream.refine_seeded``): that pass matches with the first
+    pass's pose, so its matches are mostly inliers of a pose known already; instead of RANSAC, the
+    matches within the reprojection threshold of that pose (:attr:`seed`, ``camera_from_world``) are
+    refined as a RANSAC pose is (:func:`hierloc.localize.pose.refine_pose`). With no seed, or too few
+    matches near it: the wrapped :class:`~hierloc.localize.pose.PoseStage`'s RANSAC. ``seeded``
+    counts the poses refined from a seed (what tests and benchmarks read)."""
+
+    def __init__(self, stage):
+        self.stage = stage
+        self.seed: np.ndarray | None = None
+        self.seeded = 0
+
+    config = property(lambda self: self.stage.config)
+    accept = property(lambda self: self.stage.accept)
+
+    def need(self, num_matches: int) -> int:
+        return self.stage.need(num_matches)
+
+    def solve(self, points_2d, points_3d, quality, camera, label: str, deadline=None, iterations: int | None = None):
+        """As :meth:`PoseStage.solve <hierloc.localize.pose.PoseStage.solve>`: (estimate or None, why, iterations)."""
+        seed, self.seed = self.seed, None  # one seed, one solve
+        if seed is None:
+            return self.stage.solve(points_2d, points_3d, quality, camera, label, deadline, iterations)
+        num_matches = len(points_2d)
+        need = self.stage.need(num_matches)
+        if num_matches < need:
+            return None, f"{label}: {num_matches} matches (< {need})", 0
+        profiler = self.stage.profiler
+        with profiler.stage("pnp") if profiler is not None else contextlib.nullcontext():
+            estimate = refine_pose(points_2d, points_3d, camera, self.stage.config, seed)
+        if not estimate.success or not accepted(estimate.num_inliers, num_matches, self.stage.accept):
+            return self.stage.solve(points_2d, points_3d, quality, camera, label, deadline, iterations)
+        self.seeded += 1
+        return estimate, "", 1  # one "iteration": the seed (the Trial's 0 means no PnP ran)

@@ -52,7 +52,7 @@ from ..localize.localizer import Front
 from ..localize.places import PlaceSearch
 from ..log import get_logger
 from .flow import FlowTracker, flow_frame
-from .guided import GuidedMatcher
+from .guided import GuidedMatcher, SeededPose
 from .lookout import BackgroundCheck, CheckVerdict, covisible_frames, nearest_keyframes, tracking_prior_frames
 from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
     ChainEvidence,
@@ -106,6 +106,8 @@ class Tracker:
         )
         search = localizer.search
         self.guided_search = PlaceSearch(self.guided, search.pose, search.correspondences, "pooled", localizer.profiler)
+        self.refine_pose = SeededPose(search.pose)  # the second pass's PnP (stream.refine_seeded)
+        self.refine_search = PlaceSearch(self.guided, self.refine_pose, search.correspondences, "pooled", localizer.profiler)
         self.guided.warm_up()
         self.frames = 0
         self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
@@ -483,7 +485,9 @@ class Tracker:
                 # Again with the pose just found (ORB-SLAM's "track local map"): the windows now sit
                 # where the points are, so the keypoints the prediction's error pushed out come back.
                 self.guided.prepare(features, outcome.estimate.camera_from_world)
-                again = self.guided_search.run(features, [place], budget)
+                self.guided.radius *= float(self.config.refine_radius_scale)  # the pose found is off by less
+                self.refine_pose.seed = outcome.estimate.camera_from_world if self.config.refine_seeded else None
+                again = self.refine_search.run(features, [place], budget)
                 if again.estimate is not None and again.estimate.num_inliers >= outcome.estimate.num_inliers:
                     again.trials = outcome.trials + again.trials
                     again.tried += outcome.tried
