@@ -83,6 +83,10 @@ stream:
   # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %
   min_inliers: 100  # guided poses with fewer inliers were the inaccurate ones (0.37 m off with 36, where per-frame had 690)
   refine_below_inliers: 300  # a second guided pass from the pose found below this many inliers
+  # that second pass made cheap (issue 31, docs/LATENCY.md): half the window (the pose found is off by far less than the
+  # prediction) and a PnP that refines the first pass's pose instead of RANSAC (RANSAC when it fails)
+  refine_radius_scale: 0.5
+  refine_seeded: true
   confirm: 3
   max_inconsistent: 3
   max_speed: 20.0  # m/s: a car; tum_rpy's hand-held camera moves < 0.2 m/s, kitti07 < 8.5 m/s

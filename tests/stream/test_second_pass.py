@@ -93,8 +93,8 @@ def test_the_second_pass_matches_in_the_tighter_window_and_refines_the_first_pos
     assert outcome.estimate.iterations == 0 and len(outcome.trials) == 2
 
 
-def test_the_default_second_pass_is_todays_window_and_ransac():
-    outcome, truth, tracker, windows = _guided()
+def test_without_the_cuts_the_second_pass_is_the_first_passs_window_and_ransac():
+    outcome, truth, tracker, windows = _guided(refine_radius_scale=1.0, refine_seeded=False)
     radius = tracker.profile.stream.search_radius_px
     assert windows == [radius, radius] and tracker.refine_pose.seeded == 0
     assert all(t.iterations > 1 for t in outcome.trials)  # RANSAC in both passes
