@@ -478,6 +478,11 @@ class NoBudget:
         deadline has not passed."""
         return self.deadline is None or self.clock() < self.deadline
 
+    def second_pass_fits(self, predicted_ms: float) -> bool:
+        """Whether a tracked frame's second guided pass, predicted to take ``predicted_ms``, ends
+        before the deadline (none: it fits)."""
+        return self.deadline is None or self.clock() + float(predicted_ms) / 1e3 <= self.deadline
+
     def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False, network: bool = True) -> bool:
         """Whether a failed tracked frame may run the hierarchy too (the network unless ``network``
         is False, a place search of about ``points``, with ``reextract`` the full features again):

@@ -301,6 +301,23 @@ class GuidedMatcher:
         )
 
 
+def second_pass_due(outcome, config, budget) -> bool | None:
+    """Whether a tracked frame's first guided pass (``outcome``) is followed by a second from its pose:
+    None when none is wanted (no pose, or ``stream.refine_below_inliers`` inliers or more); True when
+    the pose has fewer than ``stream.min_inliers`` (without it the frame fails: the full place search
+    costs more) or the frame's budget predicts the second pass ends before its deadline
+    (``second_pass_fits``, predicted at the first pass's matching + PnP time: the second, in a
+    window no larger, costs no more); False: wanted, but it does not fit (the first pass's pose stands)."""
+    estimate = outcome.estimate
+    if estimate is None or estimate.num_inliers >= config.refine_below_inliers:
+        return None
+    if estimate.num_inliers < config.min_inliers or not outcome.trials:
+        return True
+    fits = getattr(budget, "second_pass_fits", None)
+    first = outcome.trials[-1]
+    return True if fits is None else bool(fits(first.match_ms + first.pnp_ms))
+
+
 class SeededPose:
     """The second guided pass's pose stage (``stream.refine_seeded``): that pass matches with the first
     pass's pose, so its matches are mostly inliers of a pose known already; instead of RANSAC, the

@@ -17,7 +17,8 @@ between frames. Per frame:
    consistent poses (:class:`MotionModel`) gives the frame's pose; the tracked places' points are
    projected with it and each keypoint is matched only within ``stream.search_radius_px``
    (:mod:`hierloc.stream.guided`), and once more with the pose found when that had fewer than
-   ``stream.refine_below_inliers`` inliers. Fewer than ``stream.min_inliers`` inliers: the full place search on
+   ``stream.refine_below_inliers`` inliers (cheaply: :func:`~hierloc.stream.guided.second_pass_due`,
+   :class:`~hierloc.stream.guided.SeededPose`). Fewer than ``stream.min_inliers`` inliers: the full place search on
    the same places; no pose at all, or one off the motion model: the hierarchy on the same frame
    (its time is the frame's). A flow rung (``stream.tracking: flow`` or the governor's, :mod:`hierloc.stream.flow`)
    first follows the last consistent pose's inliers into the frame by optical flow, PnP on them; the
@@ -52,7 +53,7 @@ from ..localize.localizer import Front
 from ..localize.places import PlaceSearch
 from ..log import get_logger
 from .flow import FlowTracker, flow_frame
-from .guided import GuidedMatcher, SeededPose
+from .guided import GuidedMatcher, SeededPose, second_pass_due
 from .lookout import BackgroundCheck, CheckVerdict, covisible_frames, nearest_keyframes, tracking_prior_frames
 from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
     ChainEvidence,
@@ -107,6 +108,7 @@ class Tracker:
         search = localizer.search
         self.guided_search = PlaceSearch(self.guided, search.pose, search.correspondences, "pooled", localizer.profiler)
         self.refine_pose = SeededPose(search.pose)  # the second pass's PnP (stream.refine_seeded)
+        self.second_passes_skipped = 0  # frames whose second guided pass did not fit the budget
         self.refine_search = PlaceSearch(self.guided, self.refine_pose, search.correspondences, "pooled", localizer.profiler)
         self.guided.warm_up()
         self.frames = 0
@@ -470,7 +472,6 @@ class Tracker:
     def _guide(self, predicted_world_from_camera, frames):
         camera_from_world = np.linalg.inv(predicted_world_from_camera)
         min_inliers = self.config.min_inliers
-        refine_below = self.config.refine_below_inliers
 
         def guide(features, places, budget):
             if not places:
@@ -481,7 +482,9 @@ class Tracker:
             self.guided.radius = float(rung.search_radius_px) if rung is not None else float(self.config.search_radius_px)
             self.guided.prepare(features, camera_from_world)
             outcome = self.guided_search.run(features, [place], budget)
-            if outcome.estimate is not None and outcome.estimate.num_inliers < refine_below:
+            due = second_pass_due(outcome, self.config, budget)
+            self.second_passes_skipped += due is False  # a pose with enough inliers, the second pass not in the budget
+            if due:
                 # Again with the pose just found (ORB-SLAM's "track local map"): the windows now sit
                 # where the points are, so the keypoints the prediction's error pushed out come back.
                 self.guided.prepare(features, outcome.estimate.camera_from_world)

@@ -14,10 +14,10 @@ from hierloc.features import Features
 from hierloc.geometry import Camera, invert_pose, pose_error, pose_matrix
 from hierloc.localize.clustering import Place
 from hierloc.localize.governor import NoBudget
-from hierloc.localize.places import Correspondences
+from hierloc.localize.places import Correspondences, Trial
 from hierloc.localize.pose import PoseStage
 from hierloc.profiler import Profiler
-from hierloc.stream.guided import SeededPose, project_points
+from hierloc.stream.guided import SeededPose, project_points, second_pass_due
 from hierloc.stream.tracking import Tracker
 
 CAMERA = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
@@ -130,3 +130,51 @@ def test_seeded_same_accuracy_as_ransac_and_a_wrong_seed_falls_back_to_ransac():
     assert seeded_stage.seeded == 1 and granted > 1
     dt, _ = pose_error(fallback.world_from_camera, truth)
     assert dt < 0.01
+
+
+class _Clock:
+    """A fake clock (seconds) the budget reads: a test sets the time left before the deadline."""
+
+    def __init__(self, now: float = 100.0):
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _first_pass(inliers: int, match_ms: float = 2.0, pnp_ms: float = 1.0):
+    trial = Trial(3.0, 400, 4000, inliers, 1000, match_ms, pnp_ms)
+    return SimpleNamespace(estimate=SimpleNamespace(num_inliers=inliers), trials=[trial])
+
+
+def test_the_second_pass_is_skipped_only_when_the_budget_says_it_does_not_fit():
+    config = load_profile("default").stream  # min_inliers 100, refine_below_inliers 300
+    clock = _Clock()
+    knobs = Knobs.of_profile(load_profile("default"))
+    budget = NoBudget(knobs, deadline=clock.now + 0.010, clock=clock)  # 10 ms left
+    assert second_pass_due(_first_pass(150), config, budget) is True  # 3 ms predicted: it fits
+    assert second_pass_due(_first_pass(150, match_ms=8.0, pnp_ms=2.5), config, budget) is False  # 10.5 ms: it does not
+    clock.now += 0.008  # 2 ms left: the 3 ms pass no longer fits ...
+    assert second_pass_due(_first_pass(150), config, budget) is False
+    assert second_pass_due(_first_pass(60), config, budget) is True  # ... unless the frame fails without it
+    assert second_pass_due(_first_pass(300), config, budget) is None  # enough inliers: none wanted
+    assert second_pass_due(SimpleNamespace(estimate=None, trials=[]), config, budget) is None
+    assert second_pass_due(_first_pass(150, match_ms=1e6), config, NoBudget(knobs)) is True  # no deadline: it fits
+
+
+def test_a_tracked_frame_past_its_budget_keeps_the_first_pass_pose():
+    truth, xyz, descriptors, features = _scene()
+    tracker = Tracker(_Localizer(xyz, descriptors, refine_below_inliers=10_000, min_inliers=20))
+    predicted = truth @ pose_matrix(_rotation_y(1.5), [0.04, 0.0, 0.0])
+    place = Place(np.zeros(1, np.int32), np.arange(len(xyz), dtype=np.int32))
+    clock = _Clock()
+    knobs = Knobs.of_profile(tracker.profile)
+    passes = []
+    run = tracker.refine_search.run
+    tracker.refine_search.run = lambda *args: passes.append(1) or run(*args)
+    outcome = tracker._guide(predicted, np.zeros(1, np.int32))(features, [place], NoBudget(knobs, clock.now - 1.0, clock))
+    assert outcome is not None and not passes and tracker.second_passes_skipped == 1  # deadline passed: one pass
+    assert len(outcome.trials) == 1
+    outcome = tracker._guide(predicted, np.zeros(1, np.int32))(features, [place], NoBudget(knobs, clock.now + 1.0, clock))
+    assert outcome is not None and passes == [1] and tracker.second_passes_skipped == 1  # a second left: two passes
+    assert len(outcome.trials) == 2
