@@ -209,7 +209,8 @@ def cmd_budget(args) -> int:
     for f, (qname, camera) in enumerate(sequence):
         now_p50 = float(np.median(recent))
         for k in range(len(runs)):
-            label, index, localizer, _, localize = runs[(f + k) % len(runs)]
+            label, index, localizer, runner, localize = runs[(f + k) % len(runs)]
+            skipped = getattr(runner, "second_passes_skipped", 0)
             budget = None
             if index is not None:
                 budget = fractions[index] * now_p50 if fractions else budgets[index]
@@ -217,6 +218,7 @@ def cmd_budget(args) -> int:
             result = localize(images[qname], camera, f, qname)
             error = pose_error(result.world_from_camera, gt[qname])[0] if result.success and qname in gt else None
             records[label].append(_budget_record(result, localizer, error, budget))
+            records[label][-1]["second_pass_skipped"] = getattr(runner, "second_passes_skipped", 0) > skipped
             if index is None:
                 recent = (recent + [result.timings["total"]])[-RUNNING:]
         if (f + 1) % 20 == 0:
@@ -285,6 +287,8 @@ def _budget_summary(label: str, rows: list, thresholds: list, free_rows: list) -
         # a stream's flow frames (the flow rung's pose, no features) and the share of them over the budget
         "flow_share": round(sum(r["flow"] for r in rows) / len(rows), 4),
         "over_budget_fraction_flow": over([r for r in rows if r["flow"]]) if governed else None,
+        # a stream's tracked frames whose second guided pass did not fit the budget (the first pass's pose stands)
+        "second_pass_skipped_share": round(sum(r.get("second_pass_skipped", False) for r in rows) / len(rows), 4),
         "recall": round(recall(rows, thresholds[0]), 4),
         "recall_at": {f"{t:g}": round(recall(rows, t), 4) for t in thresholds},
         "recall_kept": round(recall(rows, thresholds[0]) / free_recall, 3) if free_recall else None,

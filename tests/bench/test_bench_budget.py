@@ -224,6 +224,10 @@ def test_budget_stream_with_a_device_model_reports_tracked_frames_and_rungs(temp
     assert governed["tracked_share"] == pytest.approx(len(tracked) / len(frames), abs=1e-4)
     # relocalizations with the network off the critical path: only where a budget is (no governor, no such frame)
     assert 0 <= governed["background_share"] <= 1 - governed["tracked_share"] and runs["unconstrained"]["background_share"] == 0
+    # second guided passes skipped for the budget: only where a budget is, and only on tracked frames
+    assert (
+        0 <= governed["second_pass_skipped_share"] <= governed["tracked_share"] and runs["unconstrained"]["second_pass_skipped_share"] == 0
+    )
     # a frame that began tracked names the calibrated rung it ran (the shipped model has them; one
     # that then relocalized too), a frame that ran the hierarchy from the start none
     shipped = load_device("x86-2core").tracking_rungs
