@@ -83,9 +83,10 @@ stream:
   # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %
   min_inliers: 100  # guided poses with fewer inliers were the inaccurate ones (0.37 m off with 36, where per-frame had 690)
   refine_below_inliers: 300  # a second guided pass from the pose found below this many inliers
-  # that second pass made cheap (issue 31, docs/LATENCY.md): three quarters of the window (the pose found is off by less than the
-  # prediction) and a PnP that refines the first pass's pose instead of RANSAC (RANSAC when it fails)
-  refine_radius_scale: 0.75
+  # that second pass made cheap (issue 31, docs/LATENCY.md): a PnP that refines the first pass's pose instead of RANSAC
+  # (RANSAC when it fails); its window stays the frame's: 0.75 saved 0.7 ms a tracked 240 px frame but cost the
+  # budgeted stream's R@5cm a frame of 120 in some runs (0.958 -> 0.950, twice 0.942), 0.5 two frames in every run
+  refine_radius_scale: 1.0
   refine_seeded: true
   confirm: 3
   max_inconsistent: 3

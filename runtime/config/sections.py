@@ -206,7 +206,7 @@ class StreamConfig:
     min_inliers: int = _num(100, 4, 100_000)  # fewer guided inliers: the full place search; fewer in the end: retrieval next frame
     refine_below_inliers: int = _num(300, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
     # that second pass's window, this fraction of the frame's (the pose found is off by far less than the prediction)
-    refine_radius_scale: float = _num(0.75, 0.0, 1.0, above=True)
+    refine_radius_scale: float = _num(1.0, 0.0, 1.0, above=True)
     refine_seeded: bool = True  # that second pass's PnP refines the first pass's pose (no RANSAC; RANSAC when it fails)
     confirm: int = _num(3, 1, 100)  # successive agreeing poses that confirm a relocalization
     max_inconsistent: int = _num(3, 1, 100_000)  # frames without a consistent pose before the tracker drops its state
