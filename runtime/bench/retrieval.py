@@ -370,7 +370,7 @@ def fused_entries(spec: dict, described: dict, weights, pca, rankings: dict) -> 
     cosines as the runtime retrieves (:func:`hierloc.localize.thumbnail.fused_scores`), and
     ``NAME+thumbnail:rrf@W``, their reciprocal rank fusion; the summed rankings join ``rankings``
     (the re-ranking's input)."""
-    from ..localize.thumbnail import fused_scores, reciprocal_rank_fusion
+    from ..localize.thumbnail import fused_scores
 
     thumb_db, thumb_q = projected(*described["thumbnail"], pca)
     entries = {}
@@ -390,6 +390,20 @@ def fused_entries(spec: dict, described: dict, weights, pca, rankings: dict) -> 
                 if ":rrf" not in key:
                     rankings[key] = top
     return entries
+
+
+def reciprocal_rank_fusion(scores_a: np.ndarray, scores_b: np.ndarray, weight: float, k: float = 60.0) -> np.ndarray:
+    """Rank fusion, the alternative to the runtime's summed cosines, measured here only: (1 - w) / (k + rank_a) + w / (k + rank_b)
+    over every database row (Q x K scores in, Q x K fused scores out; ranks from 1)."""
+    scores_a, scores_b = np.atleast_2d(scores_a), np.atleast_2d(scores_b)
+
+    def ranks(scores):
+        order = np.argsort(-scores, axis=1, kind="stable")
+        out = np.empty_like(order)
+        np.put_along_axis(out, order, np.arange(1, scores.shape[1] + 1)[None, :].repeat(len(scores), 0), axis=1)
+        return out
+
+    return (1.0 - weight) / (k + ranks(scores_a)) + weight / (k + ranks(scores_b))
 
 
 def _map_method(map) -> tuple:

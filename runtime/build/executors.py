@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..log import get_logger
+from ..threads import usable_cores
 
 logger = get_logger("executors")
 
@@ -64,14 +65,6 @@ class Task:
     name: str  # what the task works on, for messages: "features:IMAGE", "match:IMAGE_A|IMAGE_B"
     fn: Callable
     args: tuple = ()
-
-
-def default_workers() -> int:
-    """The cores this process may run on (``os.sched_getaffinity``), else ``os.cpu_count``."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def task_seed(name: str) -> int:
@@ -539,7 +532,7 @@ def _ray_call(name, fn, args, fault_spec):
 def make_executor(executor: str = "local", workers: int | None = None, address: str | None = None, retries: int = 2, progress: bool = True):
     """The executor for ``--executor``/``--workers``/``--ray-address`` (``workers`` None: every core)."""
     check_options(executor, workers, address)
-    workers = default_workers() if workers is None else int(workers)
+    workers = usable_cores() if workers is None else int(workers)
     if executor == "ray":
         return RayExecutor(workers, address, retries, progress)
     if workers == 1:

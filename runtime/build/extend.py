@@ -45,6 +45,7 @@ from .graph import (
     _Stages,
     _triangulate,
     features_task,
+    global_arrays,
     result_complete,
     task_key,
     tracks_task,
@@ -128,18 +129,9 @@ def known_features_task(out: str, path: str, keypoints, descriptors, camera_text
     (a task, so on the executors beside the old keyframes' features)."""
     arrays = {"keypoints": keypoints, "descriptors": descriptors, "camera": np.array(camera_text)}
     if spec.retrieval:
-        from ..images import read_image, to_grayscale
-        from ..localize.retrieval import GlobalDescriptorModel
-        from ..localize.thumbnail import thumbnail_descriptor
-        from .graph import _cached
+        from ..images import read_image
 
-        image = read_image(Path(path), spec.features.max_image_pixels)
-        if global_descriptor is not None:
-            arrays["global_descriptor"] = np.asarray(global_descriptor, dtype=np.float32)
-        else:
-            model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
-            arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
-        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
+        arrays.update(global_arrays(read_image(Path(path), spec.features.max_image_pixels), spec, global_descriptor))
     write_result(out, **arrays)
 
 
@@ -182,14 +174,8 @@ def session_features_task(out: str, path: str, camera_text: str, spec: FeatureSp
     features = extractor(image, camera)  # as the localizer extracts a frame: the whole image, resized by the extractor
     arrays = {"keypoints": features.keypoints, "descriptors": features.descriptors, "camera": np.array(features.camera.to_string())}
     arrays["scales"] = np.asarray(features.scales, np.float32)
-    if spec.retrieval:  # as features_task: the global descriptor and the thumbnail (hierloc.localize.thumbnail)
-        from ..images import to_grayscale
-        from ..localize.retrieval import GlobalDescriptorModel
-        from ..localize.thumbnail import thumbnail_descriptor
-
-        model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
-        arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
-        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
+    if spec.retrieval:  # as features_task: the global descriptor and the thumbnail
+        arrays.update(global_arrays(image, spec))
     write_result(out, **arrays)
 
 

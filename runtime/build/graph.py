@@ -110,7 +110,7 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
     """Stage 1 for one image: reads ``path``, writes ``out`` (``features/KEY.npz``)."""
     from ..features import make_extractor
     from ..features.freak import compute_freak, create_freak
-    from ..images import read_image, to_grayscale
+    from ..images import read_image
 
     extractor = _cached("extractor", (spec.features, spec.accelerator), lambda: make_extractor(spec.features, spec.accelerator))
     camera = Camera.from_string(camera_text)
@@ -127,13 +127,25 @@ def features_task(out: str, path: str, camera_text: str, spec: FeatureSpec) -> N
     if spec.scales:
         arrays["scaled"] = extractor.describe_scaled(working, features.keypoints, list(spec.scales))
     if spec.retrieval:
-        from ..localize.retrieval import GlobalDescriptorModel
-        from ..localize.thumbnail import thumbnail_descriptor
-
-        model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
-        arrays["global_descriptor"] = np.array(model(image), dtype=np.float32)
-        arrays["thumbnail"] = thumbnail_descriptor(to_grayscale(image)).astype(np.float32)
+        arrays.update(global_arrays(image, spec))
     write_result(out, **arrays)
+
+
+def global_arrays(image, spec: FeatureSpec, global_descriptor=None) -> dict:
+    """A features file's retrieval arrays for ``image``: its raw global descriptor (``global_descriptor``
+    when one was computed already, else the network's, cached per worker) and its thumbnail
+    (:mod:`hierloc.localize.thumbnail`)."""
+    from ..images import to_grayscale
+    from ..localize.retrieval import GlobalDescriptorModel
+    from ..localize.thumbnail import thumbnail_descriptor
+
+    if global_descriptor is None:
+        model = _cached("retrieval", spec.accelerator, lambda: GlobalDescriptorModel(spec.accelerator))
+        global_descriptor = model(image)
+    return {
+        "global_descriptor": np.array(global_descriptor, dtype=np.float32),
+        "thumbnail": thumbnail_descriptor(to_grayscale(image)).astype(np.float32),
+    }
 
 
 # --- stage 2: matching ---------------------------------------------------------------------------

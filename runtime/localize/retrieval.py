@@ -498,6 +498,7 @@ class RetrievalPrior:
             if self.thumbnail_weight:
                 self.thumb_mean = np.ascontiguousarray(map.thumbnail_pca_mean, np.float32)
                 self.thumb_components = np.ascontiguousarray(map.thumbnail_pca_components, np.float32)
+                self._thumb_projected = np.empty(self.thumb_components.shape[1], np.float32)
                 database = fused_database(database, map.keyframe_thumbnail_pca, self.thumbnail_weight, self.config.coarse_dim)
             self.index = GlobalIndex(database, self.config)
         self._projected = np.empty(self.components.shape[1], np.float32)
@@ -517,9 +518,7 @@ class RetrievalPrior:
         return weight if map.num_keyframes else 0.0
 
     def _project(self, raw: np.ndarray) -> np.ndarray:
-        np.dot(raw - self.mean, self.components, out=self._projected)
-        self._projected /= max(float(np.linalg.norm(self._projected)), 1e-12)
-        return self._projected
+        return _project_into(raw, self.mean, self.components, self._projected)
 
     def prior_frames(self, image_gray: np.ndarray, num: int | None = None) -> np.ndarray:
         num = int(self.config.num_prior_frames if num is None else num)
@@ -530,9 +529,8 @@ class RetrievalPrior:
             if len(self.index) == 0:
                 frames = np.zeros(0, np.int32)
             elif self.thumbnail_weight:
-                thumb = thumbnail_descriptor(to_grayscale(image_gray)) - self.thumb_mean
-                thumb = thumb @ self.thumb_components
-                thumb /= max(float(np.linalg.norm(thumb)), 1e-12)
+                thumb = thumbnail_descriptor(to_grayscale(image_gray))
+                thumb = _project_into(thumb, self.thumb_mean, self.thumb_components, self._thumb_projected)
                 query = fused_query(self._project(raw), thumb, self.config.coarse_dim, out=self._fused)
                 frames = self.index.search(query, num)
             else:
@@ -540,3 +538,10 @@ class RetrievalPrior:
             end = time.perf_counter()
             self.last_timings = {"network": (network - start) * 1e3, "global_search": (end - network) * 1e3}
         return frames
+
+
+def _project_into(raw: np.ndarray, mean: np.ndarray, components: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``raw``'s PCA projection, L2-normalised, into the preallocated ``out`` (a query's, every frame)."""
+    np.dot(raw - mean, components, out=out)
+    out /= max(float(np.linalg.norm(out)), 1e-12)
+    return out

@@ -76,17 +76,3 @@ def fused_query(student: np.ndarray, thumb: np.ndarray, coarse_dim: int, out: np
     out[lead_s + lead_t : len(student) + lead_t] = student[lead_s:]
     out[len(student) + lead_t :] = thumb[lead_t:]
     return out
-
-
-def reciprocal_rank_fusion(scores_a: np.ndarray, scores_b: np.ndarray, weight: float, k: float = 60.0) -> np.ndarray:
-    """Rank fusion, the alternative measured (``hierloc-bench retrieval``): (1 - w) / (k + rank_a) + w / (k + rank_b)
-    over every database row (Q x K scores in, Q x K fused scores out; ranks from 1)."""
-    scores_a, scores_b = np.atleast_2d(scores_a), np.atleast_2d(scores_b)
-
-    def ranks(scores):
-        order = np.argsort(-scores, axis=1, kind="stable")
-        out = np.empty_like(order)
-        np.put_along_axis(out, order, np.arange(1, scores.shape[1] + 1)[None, :].repeat(len(scores), 0), axis=1)
-        return out
-
-    return (1.0 - weight) / (k + ranks(scores_a)) + weight / (k + ranks(scores_b))

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from ..geometry import OPENCV_PIXEL_OFFSET
+from .guided import project_points
 
 
 @dataclass
@@ -84,22 +85,15 @@ class FlowTracker:
             int(flow_frames),
         )
 
-    def initial_positions(self, tracks: FlowTracks, camera, camera_from_world, size) -> np.ndarray:
+    def initial_positions(self, tracks: FlowTracks, camera, camera_from_world) -> np.ndarray:
         """Where each track starts in the new image (OpenCV pixels, float32): its 3D point projected
         with the predicted pose, or its previous position where that projection is behind the camera
         or off the image."""
         start = tracks.points_2d.copy()
         if camera_from_world is None:
             return start
-        R, t = camera_from_world[:3, :3], camera_from_world[:3, 3]
-        depth = tracks.points_3d @ R[2] + t[2]
-        rvec, _ = cv2.Rodrigues(np.ascontiguousarray(R))
-        projected, _ = cv2.projectPoints(tracks.points_3d, rvec, t.astype(np.float64), camera.K, camera.distortion)
-        projected = projected.reshape(-1, 2) - OPENCV_PIXEL_OFFSET
-        width, height = size
-        ok = (depth > 0) & np.isfinite(projected).all(axis=1)
-        ok &= (projected[:, 0] >= 0) & (projected[:, 0] < width) & (projected[:, 1] >= 0) & (projected[:, 1] < height)
-        start[ok] = projected[ok]
+        uv, kept = project_points(tracks.points_3d, np.asarray(camera_from_world, np.float64), camera, 0.0)  # guided matching's
+        start[kept] = uv - OPENCV_PIXEL_OFFSET
         return start
 
     def track(self, tracks: FlowTracks, gray: np.ndarray, camera, camera_from_world=None) -> FlowResult:
@@ -111,7 +105,7 @@ class FlowTracker:
         if tracks.gray.shape[:2] != gray.shape[:2]:
             return empty  # another image size: nothing to follow
         previous, current = tracks.gray, np.ascontiguousarray(gray)
-        start = self.initial_positions(tracks, camera, camera_from_world, (gray.shape[1], gray.shape[0]))
+        start = self.initial_positions(tracks, camera, camera_from_world)
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         options = dict(winSize=self.window, maxLevel=self.levels, criteria=self.criteria, flags=flags)
         forward, status, _ = cv2.calcOpticalFlowPyrLK(previous, current, tracks.points_2d, start.copy(), **options)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from helpers import map_with_descriptors, tiny_map
 
+from hierloc.bench.retrieval import reciprocal_rank_fusion
 from hierloc.config import ProfileError, RetrievalConfig, load_profile
 from hierloc.localize.retrieval import (
     GlobalIndex,
@@ -24,7 +25,6 @@ from hierloc.localize.thumbnail import (
     fused_database,
     fused_query,
     fused_scores,
-    reciprocal_rank_fusion,
     thumbnail_descriptor,
 )
 from hierloc.map import Map, MapError

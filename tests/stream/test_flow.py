@@ -74,11 +74,11 @@ def test_the_motion_models_projection_is_where_a_track_starts():
     predicted = flat.track(tracks, second, camera, moved_camera(30, 0))
     assert len(predicted.point_ids) == len(tracks)
     np.testing.assert_allclose(predicted.points_2d, tracks.points_2d + [30.5, 0.5], atol=0.05)
-    start = flat.initial_positions(tracks, camera, moved_camera(30, 0), (320, 240))
+    start = flat.initial_positions(tracks, camera, moved_camera(30, 0))
     np.testing.assert_allclose(start, tracks.points_2d + [30, 0], atol=1e-3)
     # a point behind the predicted camera starts where it was
     behind = dataclasses.replace(tracks, points_3d=tracks.points_3d * [1, 1, -1])
-    np.testing.assert_allclose(flat.initial_positions(behind, camera, moved_camera(30, 0), (320, 240)), tracks.points_2d)
+    np.testing.assert_allclose(flat.initial_positions(behind, camera, moved_camera(30, 0)), tracks.points_2d)
 
 
 def test_the_forward_backward_check_drops_a_track_that_slid_onto_something_else():
