@@ -84,7 +84,6 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
     obs_keyframe = np.concatenate([keyframe, other]) + base.num_keyframes
     obs_point = np.concatenate([own, own]) + base.num_points
     dim, dtype = base.descriptor.dim, base.descriptor.dtype
-    indptr = np.asarray(base.keyframe_obs_indptr)
     optional = {}
     if base.has("pca_components"):
         raw = rng.standard_normal((extra, base.pca_mean.shape[0])).astype(np.float32)
@@ -103,7 +102,7 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
         keyframe_world_from_camera=np.concatenate([np.asarray(base.keyframe_world_from_camera), poses]),
         points_xyz=np.concatenate([np.asarray(base.points_xyz), points]),
         points_descriptor=np.concatenate([np.asarray(base.points_descriptor), rng.integers(0, 256, (len(points), dim)).astype(dtype)]),
-        obs_keyframe=np.concatenate([np.repeat(np.arange(base.num_keyframes), np.diff(indptr)), obs_keyframe]),
+        obs_keyframe=np.concatenate([base.observation_keyframes(), obs_keyframe]),
         obs_point=np.concatenate([np.asarray(base.keyframe_obs_point, np.int64), obs_point]),
         obs_xy=np.concatenate([np.asarray(base.keyframe_obs_xy), rng.uniform(0, 400, (len(obs_point), 2))]).astype(np.float32),
         units=base.units,

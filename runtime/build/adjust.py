@@ -47,8 +47,7 @@ def import_pycolmap():
 
 def _observations(map) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(keyframe, point, xy) of every observation, keyframe-major as the map keeps them."""
-    indptr = np.asarray(map.keyframe_obs_indptr)
-    keyframe = np.repeat(np.arange(map.num_keyframes), np.diff(indptr))
+    keyframe = map.observation_keyframes()
     return keyframe, np.asarray(map.keyframe_obs_point, np.int64), np.asarray(map.keyframe_obs_xy, np.float64)
 
 

@@ -423,8 +423,7 @@ def _assemble(map: Map, new, names, poses, working, files, obs_link, observation
     from .triangulation import medoid_ranks
 
     old_points = map.num_points
-    indptr = np.asarray(map.keyframe_obs_indptr)
-    obs_keyframe = [np.repeat(np.arange(map.num_keyframes), np.diff(indptr))]
+    obs_keyframe = [map.observation_keyframes()]
     obs_point = [np.asarray(map.keyframe_obs_point, np.int64)]
     obs_xy = [np.asarray(map.keyframe_obs_xy)]
     with_obs_descriptor = map.has("keyframe_obs_descriptor")

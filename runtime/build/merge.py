@@ -193,11 +193,12 @@ def retriangulate(b, poses: np.ndarray, config, max_px: float) -> tuple[np.ndarr
     its observations' rays (least squares), then again on the observations within ``max_px`` of it
     (in front of the camera). Returns the points (NaN: fewer than two
     such observations, or rays at less than ``build.min_triangulation_angle_deg``) and the mask of B's
-    observations kept."""
+    observations kept. Not the build's :func:`hierloc.build.triangulation.filter_and_triangulate`
+    (DLT + Gauss-Newton): measured in its place, kitti07 alternate --merge-sfm (quiet, 2026-12-24)
+    kept queries within 5 cm at 96.25 % against this one's 97.5 %."""
     import cv2
 
-    indptr = np.asarray(b.keyframe_obs_indptr)
-    obs_keyframe = np.repeat(np.arange(b.num_keyframes), np.diff(indptr))
+    obs_keyframe = b.observation_keyframes()
     obs_point = np.asarray(b.keyframe_obs_point, np.int64)
     xy = np.asarray(b.keyframe_obs_xy, np.float64)
     normalized = np.zeros_like(xy)
@@ -243,7 +244,7 @@ def _assemble(a, b, b_poses: np.ndarray, same: dict, points_b: np.ndarray, obs_k
     for b_point, a_point in same.items():
         keep[b_point], target[b_point] = False, a_point
     target[keep] = a.num_points + np.arange(int(keep.sum()))
-    b_obs_keyframe = np.repeat(np.arange(b.num_keyframes), np.diff(np.asarray(b.keyframe_obs_indptr))) + a.num_keyframes
+    b_obs_keyframe = b.observation_keyframes() + a.num_keyframes
     b_obs_point = target[np.asarray(b.keyframe_obs_point)]
     # B's observations its check kept, of points kept or merged; one per (keyframe, point): two B points
     # merged into one A point seen by one keyframe
@@ -251,7 +252,7 @@ def _assemble(a, b, b_poses: np.ndarray, same: dict, points_b: np.ndarray, obs_k
     _, first = np.unique(b_obs_keyframe[valid] * (a.num_points + b.num_points + 1) + b_obs_point[valid], return_index=True)
     single = np.zeros(len(b_obs_point), bool)
     single[valid[first]] = True
-    a_obs_keyframe = np.repeat(np.arange(a.num_keyframes), np.diff(np.asarray(a.keyframe_obs_indptr)))
+    a_obs_keyframe = a.observation_keyframes()
     cameras: list[Camera] = list(a.cameras)
     b_camera = []
     for camera in b.cameras:

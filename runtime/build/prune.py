@@ -84,7 +84,7 @@ def prune_map(map, outcomes, min_views: int = 5, redundant: float = 0.0, min_inl
     keep_keyframe[dropped_keyframes] = False
     if not keep_keyframe.any():
         raise ValueError("map prune: every keyframe would go (lower --redundant)")
-    obs_keyframe = np.repeat(np.arange(map.num_keyframes), np.diff(np.asarray(map.keyframe_obs_indptr)))
+    obs_keyframe = map.observation_keyframes()
     obs_point = np.asarray(map.keyframe_obs_point, np.int64)
     keep_obs = keep_point[obs_point] & keep_keyframe[obs_keyframe]
     # a point needs two observations to stay a point
@@ -115,7 +115,7 @@ def subset_map(map, keep_keyframe: np.ndarray, keep_point: np.ndarray, keep_obs:
 
     new_keyframe = np.cumsum(keep_keyframe) - 1
     new_point = np.cumsum(keep_point) - 1
-    obs_keyframe = np.repeat(np.arange(map.num_keyframes), np.diff(np.asarray(map.keyframe_obs_indptr)))
+    obs_keyframe = map.observation_keyframes()
     obs_point = np.asarray(map.keyframe_obs_point, np.int64)
     optional = {}
     for name in ("keyframe_global_descriptors", "keyframe_global_pca", "keyframe_thumbnail", "keyframe_thumbnail_pca"):

@@ -122,6 +122,11 @@ class Map:
     def num_observations(self) -> int:
         return int(self.arrays["keyframe_obs_point"].shape[0])
 
+    def observation_keyframes(self) -> np.ndarray:
+        """The keyframe of each observation (int64), in the keyframe-major order the map keeps them
+        (parallel to ``keyframe_obs_point`` / ``keyframe_obs_xy``)."""
+        return np.repeat(np.arange(self.num_keyframes), np.diff(np.asarray(self.keyframe_obs_indptr)))
+
     def __getattr__(self, name: str) -> np.ndarray:
         # Arrays read as attributes (map.points_xyz); __getattr__ runs only for missing names.
         arrays = self.__dict__.get("arrays")
