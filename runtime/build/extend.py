@@ -491,6 +491,7 @@ def _added_thumbnails(map, files) -> dict:
     """The map's thumbnail arrays with the new keyframes' thumbnails (from their features files)
     appended; none (the extended map falls back to the network alone) where the map or a file has none."""
     from ..localize.retrieval import thumbnail_arrays_with
+    from ..localize.thumbnail import THUMBNAIL_DIM
 
     if not map.has("keyframe_thumbnail"):
         return {}
@@ -498,4 +499,4 @@ def _added_thumbnails(map, files) -> dict:
     if any(t is None for t in loaded):
         logger.warning("map update: new keyframes without thumbnails: the map keeps none (hierloc map refit-retrieval --images adds them)")
         return {}
-    return thumbnail_arrays_with(map, np.stack(loaded) if loaded else np.zeros((0, 768), np.float32))
+    return thumbnail_arrays_with(map, np.stack(loaded) if loaded else np.zeros((0, THUMBNAIL_DIM), np.float32))

@@ -219,15 +219,13 @@ def frames_to_retry(pending, last_try: dict, tried_at: dict, grown, first_new: i
     session; ``reach`` 0: any) or by covisibility (the new keyframe shares points with a keyframe the
     frame was searched in). The map is unchanged elsewhere: another try would give the same answer.
     ``added``: this session's keyframes so far, keyframe ``first_new + j`` of ``grown`` being ``added[j]``."""
+    from ..stream.lookout import covisible_frames
+
     covisible: dict[int, np.ndarray] = {}
 
-    def covisible_with(k: int) -> np.ndarray:  # the keyframes sharing a point with keyframe k
+    def covisible_with(k: int) -> np.ndarray:  # the keyframes sharing a point with keyframe k (k too)
         if k not in covisible:
-            points = np.asarray(grown.keyframe_points(k), np.int64)
-            indptr = np.asarray(grown.arrays["point_obs_indptr"], np.int64)
-            starts, lengths = indptr[points], indptr[points + 1] - indptr[points]
-            rows = np.repeat(starts - np.cumsum(lengths) + lengths, lengths) + np.arange(int(lengths.sum()))
-            covisible[k] = np.unique(np.asarray(grown.arrays["point_obs_keyframe"])[rows])
+            covisible[k] = covisible_frames(grown, grown.keyframe_points(k), grown.num_keyframes)
         return covisible[k]
 
     retry = []

@@ -22,12 +22,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..map.schema import THUMBNAIL_ARRAYS  # noqa: F401 (the map's arrays of this descriptor, re-exported)
+
 THUMBNAIL_SIZE = (32, 24)  # width, height
 THUMBNAIL_PATCH = 8
 THUMBNAIL_DIM = THUMBNAIL_SIZE[0] * THUMBNAIL_SIZE[1]
 THUMBNAIL_KIND = "patch-normalised 32x24 grayscale thumbnail, 8x8 patches, INTER_AREA"
-#: the map's arrays of the thumbnail descriptor (hierloc.map.schema), all or none
-THUMBNAIL_ARRAYS = ("keyframe_thumbnail", "thumbnail_pca_mean", "thumbnail_pca_components", "keyframe_thumbnail_pca")
 
 
 def thumbnail_descriptor(gray: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from .schema import (
     MANIFEST,
     POSE_CONVENTION,
     REQUIRED_ARRAYS,
+    THUMBNAIL_ARRAYS,
     LocalDescriptor,
     MapError,
     check_csr,
@@ -218,7 +219,7 @@ class Map:
 
     def _check_thumbnail(self, root: Path) -> None:
         """The thumbnail descriptor (issue 32) comes whole: its keyframe array, PCA and projections."""
-        names = ("keyframe_thumbnail", "thumbnail_pca_mean", "thumbnail_pca_components", "keyframe_thumbnail_pca")
+        names = THUMBNAIL_ARRAYS
         present = [name in self.arrays for name in names]
         if any(present) and not all(present):
             missing = names[present.index(False)]

@@ -143,6 +143,8 @@ OPTIONAL_ARRAYS: dict[str, tuple[str, tuple]] = {
     "thumbnail_pca_components": ("float32", (768, "t")),
     "keyframe_thumbnail_pca": ("float32", ("K", "t")),
 }
+#: the thumbnail descriptor's arrays (hierloc.localize.thumbnail): all four or none
+THUMBNAIL_ARRAYS = ("keyframe_thumbnail", "thumbnail_pca_mean", "thumbnail_pca_components", "keyframe_thumbnail_pca")
 ALL_ARRAYS = {**REQUIRED_ARRAYS, **OPTIONAL_ARRAYS}
 #: kind -> (dtype stored, dim) of ``points_descriptor`` and ``keyframe_obs_descriptor``
 LOCAL_DESCRIPTORS = {"sift": ("uint8", 128), "rootsift": ("uint8", 128), "xfeat": ("float16", 64)}
