@@ -75,9 +75,53 @@ def _gather_sorted(order, uv, point_ids, point_descriptors, sorted_uv, sorted_id
 
 
 @njit(cache=True, nogil=True, fastmath=True)
+def _scan_points(query, q0, count, uv, descriptors, start, stop, radius_sq, wide_ratio, keypoints, best1, best2, index1, point_best):
+    """Keypoints ``q0 .. q0 + count - 1`` (``count`` <= 4, one cell's: the same window) against the
+    points ``start:stop``: each point's row is read once for the four, four sums in one loop."""
+    dim = query.shape[1]
+    last = q0 + count - 1
+    q1 = min(q0 + 1, last)
+    q2 = min(q0 + 2, last)
+    q3 = min(q0 + 3, last)
+    for k in range(start, stop):
+        d0 = np.float32(0.0)
+        d1 = np.float32(0.0)
+        d2 = np.float32(0.0)
+        d3 = np.float32(0.0)
+        for f in range(dim):
+            x = descriptors[k, f]
+            e0 = query[q0, f] - x
+            e1 = query[q1, f] - x
+            e2 = query[q2, f] - x
+            e3 = query[q3, f] - x
+            d0 += e0 * e0
+            d1 += e1 * e1
+            d2 += e2 * e2
+            d3 += e3 * e3
+        for j in range(count):
+            d = d0 if j == 0 else (d1 if j == 1 else (d2 if j == 2 else d3))
+            i = q0 + j
+            du = uv[k, 0] - keypoints[i, 0]
+            dv = uv[k, 1] - keypoints[i, 1]
+            inside = du * du + dv * dv <= radius_sq
+            if not inside and not wide_ratio:
+                continue
+            # top two over every point scanned; the nearest must lie in the window
+            if d < best1[i]:
+                best2[i] = best1[i]
+                best1[i] = d
+                index1[i] = k if inside else -1
+            elif d < best2[i]:
+                best2[i] = d
+            # a select, not a branch: ``inside`` is a coin toss the branch predictor loses (~40 % of the kernel)
+            point_best[k] = min(point_best[k], d if inside else np.float32(np.inf))
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def guided_match_kernel(
     keypoints,
     query,
+    keypoint_of_row,
     uv,
     point_ids,
     descriptors,
@@ -92,6 +136,7 @@ def guided_match_kernel(
     best1,
     best2,
     index1,
+    row_of_keypoint,
     out_query,
     out_point,
     out_distance,
@@ -100,65 +145,61 @@ def guided_match_kernel(
     """Match each keypoint to the points projected within ``radius`` of it. The points come in
     cell order (:func:`_bucket`, :func:`_gather_sorted`): ``uv[k]`` is the pixel of map point
     ``point_ids[k]``, ``descriptors[k]`` its float32 descriptor, cell ``c`` holds rows
-    ``cell_start[c]:cell_start[c + 1]``; ``query``: the keypoints' float32 descriptors. Squared
-    distances in float32 over contiguous rows (vectorized: ``fastmath``). ``best1``, ``best2``,
-    ``index1``: per-keypoint work buffers, ``point_best`` per projected point. Returns the number of
-    matches written to ``out_*`` (``out_point``: map point ids)."""
+    ``cell_start[c]:cell_start[c + 1]``. The keypoints come in cell order too: row ``r`` of
+    ``keypoints`` / ``query`` (float32 descriptors) is keypoint ``keypoint_of_row[r]``, so the
+    keypoints of one cell, which share their 3 x 3 cells, are scanned four at a time
+    (:func:`_scan_points`; issue 31: the tracked frame's matching was a distance loop per pair).
+    Squared distances in float32 over contiguous rows (vectorized: ``fastmath``). ``best1``,
+    ``best2``, ``index1``: per-row work buffers, ``row_of_keypoint`` per keypoint, ``point_best``
+    per projected point. Returns the number of matches written to ``out_*`` in keypoint order
+    (``out_query``: keypoint indices, ``out_point``: map point ids)."""
     num_queries = keypoints.shape[0]
     num_points = uv.shape[0]
-    dim = query.shape[1]
     radius_sq = radius * radius
     for k in range(num_points):
         point_best[k] = np.inf
-    for i in range(num_queries):
-        x = keypoints[i, 0]
-        y = keypoints[i, 1]
-        cx = int(x // radius)
-        cy = int(y // radius)
-        b1 = np.float32(np.inf)
-        b2 = np.float32(np.inf)
-        arg = -1
-        for gy in range(max(cy - 1, 0), min(cy + 2, grid_h)):
-            for gx in range(max(cx - 1, 0), min(cx + 2, grid_w)):
-                c = gy * grid_w + gx
-                for k in range(cell_start[c], cell_start[c + 1]):
-                    du = uv[k, 0] - x
-                    dv = uv[k, 1] - y
-                    inside = du * du + dv * dv <= radius_sq
-                    if not inside and not wide_ratio:
-                        continue
-                    d = np.float32(0.0)
-                    for f in range(dim):
-                        e = query[i, f] - descriptors[k, f]
-                        d += e * e
-                    # top two over every point scanned; the nearest must lie in the window
-                    if d < b1:
-                        b2 = b1
-                        b1 = d
-                        arg = k if inside else -1
-                    elif d < b2:
-                        b2 = d
-                    if inside and d < point_best[k]:
-                        point_best[k] = d
-        best1[i] = b1
-        best2[i] = b2
-        index1[i] = arg
+    for r in range(num_queries):
+        best1[r] = np.inf
+        best2[r] = np.inf
+        index1[r] = -1
+        row_of_keypoint[keypoint_of_row[r]] = r
+    r = 0
+    while r < num_queries:
+        cx = int(keypoints[r, 0] // radius)
+        cy = int(keypoints[r, 1] // radius)
+        end = r + 1
+        while end < num_queries and int(keypoints[end, 0] // radius) == cx and int(keypoints[end, 1] // radius) == cy:
+            end += 1
+        x0 = max(cx - 1, 0)
+        x1 = min(cx + 2, grid_w)
+        if x0 < x1:
+            for gy in range(max(cy - 1, 0), min(cy + 2, grid_h)):
+                # a row's three cells are consecutive rows of the sorted points
+                start = cell_start[gy * grid_w + x0]
+                stop = cell_start[gy * grid_w + x1]
+                for q0 in range(r, end, 4):
+                    group = min(4, end - q0)
+                    _scan_points(
+                        query, q0, group, uv, descriptors, start, stop, radius_sq, wide_ratio, keypoints, best1, best2, index1, point_best
+                    )
+        r = end
     ratio_sq = ratio * ratio
     count = 0
     for i in range(num_queries):
-        k = index1[i]
+        r = row_of_keypoint[i]
+        k = index1[r]
         if k < 0:
             continue
-        if not best1[i] < ratio_sq * best2[i]:
+        if not best1[r] < ratio_sq * best2[r]:
             continue
-        if mutual and best1[i] > point_best[k]:
+        if mutual and best1[r] > point_best[k]:
             continue
         out_query[count] = i
         out_point[count] = point_ids[k]
-        distance = np.sqrt(best1[i])
+        distance = np.sqrt(best1[r])
         out_distance[count] = distance
-        if np.isfinite(best2[i]) and best2[i] > 0:
-            out_ratio[count] = distance / np.sqrt(best2[i])
+        if np.isfinite(best2[r]) and best2[r] > 0:
+            out_ratio[count] = distance / np.sqrt(best2[r])
         else:
             out_ratio[count] = ratio
         count += 1
@@ -209,6 +250,9 @@ class GuidedMatcher:
         self._best1 = np.empty(capacity, np.float32)
         self._best2 = np.empty(capacity, np.float32)
         self._index1 = np.empty(capacity, np.int64)
+        self._keypoint_of_row = np.empty(capacity, np.int64)
+        self._row_of_keypoint = np.empty(capacity, np.int64)
+        self._sorted_keypoints = np.empty((capacity, 2), np.float64)
         dim = self.points_descriptor.shape[1] if self.points_descriptor.ndim == 2 else 128
         self._query = np.empty((capacity, dim), np.float32)
         points = max(int(max_points), 1)
@@ -273,12 +317,21 @@ class GuidedMatcher:
         _bucket(uv_shifted, self.radius, grid_w, grid_h, self._cells, self._order)
         sorted_uv, sorted_ids, descriptors = self._sorted_uv[:count], self._sorted_ids[:count], self._sorted_descriptors[:count]
         _gather_sorted(self._order[:count], uv_shifted, point_ids, self.points_descriptor, sorted_uv, sorted_ids, descriptors)
-        query = self._query[: len(keypoints_shifted)]
-        query[...] = query_descriptors[: len(keypoints_shifted)]
+        # the keypoints in cell order too (row-major, as the grid), a cell's keypoints in their own order
+        num_keypoints = len(keypoints_shifted)
+        cell_x = (keypoints_shifted[:, 0] // self.radius).astype(np.int64)
+        cells = (keypoints_shifted[:, 1] // self.radius).astype(np.int64) * (grid_w + 2) + cell_x
+        keypoint_of_row = self._keypoint_of_row[:num_keypoints]
+        keypoint_of_row[...] = np.argsort(cells, kind="stable")
+        sorted_keypoints = self._sorted_keypoints[:num_keypoints]
+        np.take(keypoints_shifted, keypoint_of_row, axis=0, out=sorted_keypoints)
+        query = self._query[:num_keypoints]
+        query[...] = query_descriptors[:num_keypoints][keypoint_of_row]
         return int(
             guided_match_kernel(
-                keypoints_shifted,
+                sorted_keypoints,
                 query,
+                keypoint_of_row,
                 sorted_uv,
                 sorted_ids,
                 descriptors,
@@ -293,6 +346,7 @@ class GuidedMatcher:
                 self._best1,
                 self._best2,
                 self._index1,
+                self._row_of_keypoint,
                 self.match_query,
                 self.match_point,
                 self.match_distance,

@@ -178,6 +178,54 @@ def test_guided_matching_keeps_the_ratio_test_and_the_mutual_check_in_the_window
     assert matches.query.tolist() == [1] and matches.point.tolist() == [0]
 
 
+def _guided_reference(keypoints, query, uv, descriptors, radius, ratio, mutual, wide):
+    """Guided matching written out pair by pair (numpy): the rules of hierloc.stream.guided."""
+    shift = radius
+    cells_of = lambda xy: np.floor((np.asarray(xy) + shift) / radius).astype(int)  # noqa: E731
+    point_cell, key_cell = cells_of(uv), cells_of(keypoints)
+    grid_w = int(np.ceil((CAMERA.width + 2 * radius) / radius))
+    grid_h = int(np.ceil((CAMERA.height + 2 * radius) / radius))
+    point_cell = np.column_stack([np.clip(point_cell[:, 0], 0, grid_w - 1), np.clip(point_cell[:, 1], 0, grid_h - 1)])
+    dist = ((query[:, None, :].astype(np.float64) - descriptors[None, :, :].astype(np.float64)) ** 2).sum(-1)
+    inside = ((keypoints[:, None, :] - uv[None, :, :]) ** 2).sum(-1) <= radius**2
+    scanned = (np.abs(key_cell[:, None, :] - point_cell[None, :, :]) <= 1).all(-1)
+    candidates = scanned & (inside | wide)
+    point_best = np.where(inside & scanned, dist, np.inf).min(axis=0)
+    found = {}
+    for i in range(len(keypoints)):
+        d = np.where(candidates[i], dist[i], np.inf)
+        order = np.argsort(d, kind="stable")
+        best, second = d[order[0]], d[order[1]] if len(d) > 1 else np.inf
+        k = order[0]
+        if not np.isfinite(best) or not inside[i, k] or not best < ratio**2 * second:
+            continue
+        if mutual and best > point_best[k]:
+            continue
+        found[i] = k
+    return found
+
+
+def test_guided_matching_equals_the_rules_written_out_with_many_keypoints_a_cell():
+    # keypoints crowd the cells: the kernel scans a cell's keypoints four at a time
+    rng = np.random.default_rng(3)
+    fake_map, xyz, descriptors = _wall(num=300, seed=4)
+    xyz[:, :2] *= 0.3  # ~150 x 110 px of the image: cells with four keypoints or more
+    uv, kept = project_points(xyz, np.eye(4), CAMERA, 0.0)
+    near = rng.integers(0, len(uv), 250)
+    keypoints = uv[near] + rng.normal(0.0, 6.0, (len(near), 2))
+    query = np.clip(descriptors[near].astype(np.int32) + rng.integers(-20, 21, (len(near), 128)), 0, 255).astype(np.uint8)
+    place = SimpleNamespace(point_indices=kept)
+    profile = load_profile("default")
+    for wide in (False, True):
+        matcher = GuidedMatcher(fake_map, profile.matching, 12.0, len(keypoints), len(xyz), wide_ratio=wide)
+        matcher.prepare(_features(keypoints, query), np.eye(4))
+        matches = matcher.match(query, place)
+        expected = _guided_reference(keypoints, query, uv, descriptors[kept], 12.0, profile.matching.ratio, True, wide)
+        assert matches.query.tolist() == sorted(expected)  # in keypoint order
+        assert dict(zip(matches.query.tolist(), matches.point.tolist())) == {i: int(kept[k]) for i, k in expected.items()}
+        assert len(expected) > 50
+
+
 # --- the motion model and the consistency rule --------------------------------------------------
 def test_constant_velocity_prediction():
     history = [StampedPose(0.0, _pose(0.0, yaw_deg=0.0)), StampedPose(0.1, _pose(0.2, yaw_deg=3.0))]
