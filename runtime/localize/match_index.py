@@ -113,38 +113,92 @@ def _bucket_by_word(place_word, num_words, word_start, order):
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _word_search(query, query_words, place, word_start, best1, best2, index1, column_min):
+def _scan_word(query, rows, first, count, place, start, stop, best1, best2, index1, column_min):
+    """Queries ``rows[first:first + count]`` (``count`` <= 4, all of one word) against the place
+    rows ``start:stop`` of that word: each place row read once for the four, four sums in one loop."""
+    dim = query.shape[1]
+    last = first + count - 1
+    i0 = rows[first]
+    i1 = rows[min(first + 1, last)]
+    i2 = rows[min(first + 2, last)]
+    i3 = rows[min(first + 3, last)]
+    for j in range(start, stop):
+        d0 = np.float32(0.0)
+        d1 = np.float32(0.0)
+        d2 = np.float32(0.0)
+        d3 = np.float32(0.0)
+        for t in range(dim):
+            x = place[j, t]
+            e0 = query[i0, t] - x
+            e1 = query[i1, t] - x
+            e2 = query[i2, t] - x
+            e3 = query[i3, t] - x
+            d0 += e0 * e0
+            d1 += e1 * e1
+            d2 += e2 * e2
+            d3 += e3 * e3
+        nearest = d0
+        for g in range(count):
+            d = d0 if g == 0 else (d1 if g == 1 else (d2 if g == 2 else d3))
+            i = rows[first + g]
+            if d < best1[i]:
+                best2[i] = best1[i]
+                best1[i] = d
+                index1[i] = j
+            elif d < best2[i]:
+                best2[i] = d
+            nearest = min(nearest, d)
+        # a select, not a branch per query: the place row's nearest query among the four
+        column_min[j] = min(column_min[j], nearest)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _word_search(query, query_words, place, word_start, best1, best2, index1, column_min, word_query_start, word_queries):
     """Each query row against the place rows (sorted by word) of its words: its two smallest
     squared distances (``best1``, ``best2``, ``index1``: the row of the nearest, -1: none), and
-    per place row the smallest squared distance of any query that compared it (``column_min``)."""
-    dim = query.shape[1]
+    per place row the smallest squared distance of any query that compared it (``column_min``).
+    Word by word (issue 31): the queries of a word (``word_queries[word_query_start[w]:
+    word_query_start[w + 1]]``, filled here: scratch of ``len(word_start)`` and ``query_words.size``)
+    are scanned four at a time against its points, each point's row read once for four. A query's
+    words are distinct, so each (query, point) pair is compared once, as query by query."""
+    num_words = word_start.shape[0] - 1
+    num_queries = query.shape[0]
     for j in range(column_min.shape[0]):
         column_min[j] = np.inf
-    for i in range(query.shape[0]):
-        b1 = np.inf
-        b2 = np.inf
-        arg = -1
+    for i in range(num_queries):
+        best1[i] = np.inf
+        best2[i] = np.inf
+        index1[i] = -1
+    # counting sort of the (query, word) pairs by word
+    for w in range(num_words + 1):
+        word_query_start[w] = 0
+    for i in range(num_queries):
         for k in range(query_words.shape[1]):
             w = query_words[i, k]
-            if w < 0:
-                continue
-            for j in range(word_start[w], word_start[w + 1]):
-                d = np.float32(0.0)
-                for t in range(dim):
-                    diff = query[i, t] - place[j, t]
-                    d += diff * diff
-                if d < b1:
-                    b2 = b1
-                    b1 = d
-                    arg = j
-                elif d < b2:
-                    b2 = d
-                if d < column_min[j]:
-                    column_min[j] = d
-        best1[i] = b1
-        best2[i] = b2
-        # one point compared: no ratio test possible, so no match (exact search would have had a d2)
-        index1[i] = arg if b2 < np.inf else -1
+            if w >= 0:
+                word_query_start[w + 1] += 1
+    for w in range(num_words):
+        word_query_start[w + 1] += word_query_start[w]
+    for i in range(num_queries):
+        for k in range(query_words.shape[1]):
+            w = query_words[i, k]
+            if w >= 0:
+                word_queries[word_query_start[w]] = i
+                word_query_start[w] += 1
+    for w in range(num_words, 0, -1):  # the fill moved each start to the next word's: back by one
+        word_query_start[w] = word_query_start[w - 1]
+    word_query_start[0] = 0
+    for w in range(num_words):
+        start, stop = word_start[w], word_start[w + 1]
+        if start == stop:
+            continue
+        for first in range(word_query_start[w], word_query_start[w + 1], 4):
+            count = min(4, word_query_start[w + 1] - first)
+            _scan_word(query, word_queries, first, count, place, start, stop, best1, best2, index1, column_min)
+    # one point compared: no ratio test possible, so no match (exact search would have had a d2)
+    for i in range(num_queries):
+        if not best2[i] < np.inf:
+            index1[i] = -1
 
 
 class WordIndex:
@@ -164,6 +218,9 @@ class WordIndex:
         self._place_word = np.empty(capacity, dtype=np.int32)
         self.word_start = np.empty(self.num_words + 1, dtype=np.int64)
         self.order = np.empty(capacity, dtype=np.int64)
+        # the word search's scratch: the queries of each word (hierloc.localize.match_index._word_search)
+        self.word_query_start = np.empty(self.num_words + 1, dtype=np.int64)
+        self.word_queries = np.empty(max_queries * self.words_per_query, dtype=np.int32)
 
     def assign(self, query_f32: np.ndarray) -> np.ndarray:
         """The query's nearest words (Q x words_per_query); computed once for a frame's query
@@ -202,4 +259,6 @@ class WordIndex:
             best.copy(),
             np.empty(1, np.int32),
             np.empty(len(order), np.float32),
+            self.word_query_start,
+            self.word_queries,
         )

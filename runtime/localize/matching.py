@@ -430,7 +430,10 @@ class Matcher:
         query_words = self.index.assign(query_f32)
         best1, best2, index1 = self._best1[:num_queries], self._best2[:num_queries], self._index1[:num_queries]
         column_min = self._column_min[:num_points]
-        _word_search(query_f32, query_words, place_f32, word_start, best1, best2, index1, column_min)
+        index = self.index
+        _word_search(
+            query_f32, query_words, place_f32, word_start, best1, best2, index1, column_min, index.word_query_start, index.word_queries
+        )
         zeros = self._query_sqnorm[:num_queries]  # the kernel's distances are whole: no |q|^2 to add
         zeros.fill(0.0)
         ratio_sq = np.float32(self.config.ratio) ** 2

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hierloc.config import MatchingConfig
-from hierloc.localize.match_index import assign_words, build_match_words
+from hierloc.localize.match_index import _word_search, assign_words, build_match_words
 from hierloc.localize.matching import Matcher
 from hierloc.map import MapError
 
@@ -94,6 +94,38 @@ def test_index_matches_pass_the_ratio_test_and_mutual_check_of_what_they_compare
     eq, ep, _ = exact(query, place)
     kept = len(set(zip(q.tolist(), p.tolist())) & set(zip(eq.tolist(), ep.tolist()))) / len(eq)
     assert kept > 0.8
+
+
+def test_the_word_search_scans_a_words_queries_four_at_a_time_as_it_scans_them_one_by_one():
+    # 40 queries, 3 words each of 6 (crowded: each word is among ~20 queries' words), 60 place
+    # points sorted by word; the result written out query by query in numpy
+    rng = np.random.default_rng(5)
+    num_words, dim = 6, 16
+    query = rng.normal(size=(40, dim)).astype(np.float32)
+    query_words = np.array([rng.choice(num_words, 3, replace=False) for _ in range(40)], np.int32)
+    query_words[7, 2] = -1  # fewer words than the others
+    point_word = np.sort(rng.integers(0, num_words, 60))
+    place = rng.normal(size=(60, dim)).astype(np.float32)
+    place[11] = place[10]  # an exact twin: a query nearest to it has no ratio
+    word_start = np.searchsorted(point_word, np.arange(num_words + 1)).astype(np.int64)
+    best1, best2 = np.empty(40, np.float32), np.empty(40, np.float32)
+    index1, column_min = np.empty(40, np.int32), np.empty(60, np.float32)
+    _word_search(
+        query, query_words, place, word_start, best1, best2, index1, column_min, np.empty(num_words + 1, np.int64), np.empty(120, np.int32)
+    )
+    dist = ((query[:, None, :].astype(np.float64) - place[None, :, :]) ** 2).sum(-1)
+    compared = np.zeros_like(dist, bool)
+    for i, words in enumerate(query_words):
+        compared[i] = np.isin(point_word, words[words >= 0])
+    masked = np.where(compared, dist, np.inf)
+    order = np.sort(masked, axis=1)
+    np.testing.assert_allclose(best1, order[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(best2, order[:, 1], rtol=1e-5)
+    nearest = np.where(np.isfinite(order[:, 1]), masked.argmin(axis=1), -1)
+    twins = np.isin(nearest, [10, 11])  # either twin is the nearest, the ratio test refuses both
+    assert (index1[~twins] == nearest[~twins]).all() and np.isin(index1[twins], [10, 11]).all()
+    np.testing.assert_allclose(column_min, masked.min(axis=0), rtol=1e-5)
+    assert (np.bincount(query_words[query_words >= 0], minlength=num_words) >= 4).all()  # every word scans a group of four
 
 
 def test_small_places_epsilon_zero_and_maps_without_words_match_exactly():
