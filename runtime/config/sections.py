@@ -78,6 +78,10 @@ class RetrievalConfig:
     # network's cosine + w x the 32x24 thumbnail's, both PCA'd on the map; 0: the network alone. A map
     # without the thumbnail arrays (built before them) uses the network alone whatever w.
     thumbnail_weight: float = _num(0.0, 0.0, 1.0)
+    # How the thumbnail is fused: "fixed", the weight above (0: not at all); "adaptive", each query weighs
+    # the two by how far each one's best score stands out of its scores over the map (query-adaptive late
+    # fusion, hierloc.localize.thumbnail.adaptive_scores), thumbnail_weight then unused (it must be 0).
+    thumbnail_fusion: Literal["fixed", "adaptive"] = "fixed"
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)
@@ -89,6 +93,11 @@ class RetrievalConfig:
 
     def validate(self) -> None:
         _check(len(self.providers) > 0, "providers must name at least one")
+        _check(
+            not (self.thumbnail_fusion == "adaptive" and self.thumbnail_weight),
+            f"thumbnail_weight {self.thumbnail_weight:g} is the fixed fusion's weight: with thumbnail_fusion: adaptive "
+            "each query weighs the thumbnail itself; set thumbnail_weight: 0 or thumbnail_fusion: fixed",
+        )
 
 
 @dataclass

@@ -19,8 +19,10 @@ and the shipped student is the fallback for a map without one; ``descriptor_sour
 
 A map may also store every keyframe's 32x24 thumbnail (``keyframe_thumbnail`` and its own PCA, issue
 32, :mod:`hierloc.localize.thumbnail`): with ``retrieval.thumbnail_weight`` w > 0 the query's
-similarity to a keyframe is (1 - w) x the network's cosine + w x the thumbnail's; a map without them
-falls back to the network alone (``RetrievalPrior.similarity`` says which).
+similarity to a keyframe is (1 - w) x the network's cosine + w x the thumbnail's; with
+``retrieval.thumbnail_fusion: adaptive`` each query weighs the two by its own scores
+(:class:`~hierloc.localize.thumbnail.AdaptiveIndex`); a map without them falls back to the network
+alone (``RetrievalPrior.similarity`` says which).
 
 Global search: inner product of the PCA'd, L2-normalised query with every keyframe's,
 top-N. Up to ``exhaustive_max_keyframes`` it is exact; above, the first ``coarse_dim`` PCA
@@ -47,7 +49,7 @@ from ..config import Profile, RetrievalConfig
 from ..features.inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
 from ..images import read_image, to_grayscale
 from ..log import get_logger
-from .thumbnail import THUMBNAIL_ARRAYS, THUMBNAIL_DIM, THUMBNAIL_KIND, fused_database, fused_query, thumbnail_descriptor
+from .thumbnail import THUMBNAIL_ARRAYS, THUMBNAIL_DIM, THUMBNAIL_KIND, AdaptiveIndex, fused_database, fused_query, thumbnail_descriptor
 
 logger = get_logger("retrieval")
 
@@ -471,7 +473,8 @@ class RetrievalPrior:
 
     ``last_timings``: milliseconds of the last call, ``network`` and ``global_search`` (with the thumbnail
     where it is fused). ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the
-    fallback); ``similarity``: that, with ``+thumbnail@W`` where the thumbnail is fused (weight W).
+    fallback); ``similarity``: that, with ``+thumbnail@W`` where the thumbnail is fused (weight W), or
+    ``+thumbnail:adaptive`` (each query's weights, :class:`~hierloc.localize.thumbnail.AdaptiveIndex`)
     Thread-safe: calls from several threads (a background retrieval beside tracking) take turns.
     """
 
@@ -484,8 +487,10 @@ class RetrievalPrior:
             self.descriptor_source = "given"
         self.model = model
         self._lock = threading.Lock()
-        self.thumbnail_weight = self._thumbnail_weight(map)
-        self.similarity = self.descriptor_source + (f"+thumbnail@{self.thumbnail_weight:g}" if self.thumbnail_weight else "")
+        self.fusion = self._thumbnail_fusion(map)  # none, fixed or adaptive
+        self.thumbnail_weight = float(self.config.thumbnail_weight) if self.fusion == "fixed" else 0.0
+        suffix = {"none": "", "fixed": f"+thumbnail@{self.thumbnail_weight:g}", "adaptive": "+thumbnail:adaptive"}
+        self.similarity = self.descriptor_source + suffix[self.fusion]
         if map.num_keyframes == 0:
             self.index = GlobalIndex(np.zeros((0, 1), np.float32), self.config)
             self.mean = np.zeros(self.model.dim, np.float32)
@@ -495,27 +500,38 @@ class RetrievalPrior:
             self.mean = np.ascontiguousarray(map.pca_mean, np.float32)
             self.components = np.ascontiguousarray(map.pca_components, np.float32)
             database = map.keyframe_global_pca
-            if self.thumbnail_weight:
+            if self.fusion != "none":
                 self.thumb_mean = np.ascontiguousarray(map.thumbnail_pca_mean, np.float32)
                 self.thumb_components = np.ascontiguousarray(map.thumbnail_pca_components, np.float32)
                 self._thumb_projected = np.empty(self.thumb_components.shape[1], np.float32)
+            if self.fusion == "fixed":
                 database = fused_database(database, map.keyframe_thumbnail_pca, self.thumbnail_weight, self.config.coarse_dim)
-            self.index = GlobalIndex(database, self.config)
+            if self.fusion == "adaptive":  # the two similarities apart, weighed per query
+                self.index = AdaptiveIndex(database, map.keyframe_thumbnail_pca, self.config)
+            else:
+                self.index = GlobalIndex(database, self.config)
         self._projected = np.empty(self.components.shape[1], np.float32)
-        self._fused = np.empty(self.index.database.shape[1], np.float32)
+        self._fused = np.empty(self.index.database.shape[1], np.float32) if self.fusion == "fixed" else None
         self.last_timings: dict[str, float] = {}
 
-    def _thumbnail_weight(self, map) -> float:
-        """``retrieval.thumbnail_weight``, or 0 (the network alone, said once) for a map without the thumbnail arrays."""
-        weight = float(self.config.thumbnail_weight)
-        if weight and map.num_keyframes and not all(map.has(name) for name in THUMBNAIL_ARRAYS):
+    def _thumbnail_fusion(self, map) -> str:
+        """``adaptive`` (``retrieval.thumbnail_fusion``), ``fixed`` (a ``thumbnail_weight`` > 0) or ``none``: for an
+        empty map, or one without the thumbnail arrays (the network alone, said once)."""
+        if self.config.thumbnail_fusion == "adaptive":
+            fusion, setting = "adaptive", "retrieval.thumbnail_fusion adaptive"
+        else:
+            fusion, setting = (
+                ("fixed" if self.config.thumbnail_weight else "none"),
+                f"retrieval.thumbnail_weight {self.config.thumbnail_weight:g}",
+            )
+        if fusion != "none" and map.num_keyframes and not all(map.has(name) for name in THUMBNAIL_ARRAYS):
             where = getattr(map, "path", None) or "<map>"
             logger.info(
                 f"{where}: no keyframe thumbnails (a map built before them): retrieval by the network alone, not fused "
-                f"with the thumbnail (retrieval.thumbnail_weight {weight:g}); hierloc map refit-retrieval --images adds them"
+                f"with the thumbnail ({setting}); hierloc map refit-retrieval --images adds them"
             )
-            return 0.0
-        return weight if map.num_keyframes else 0.0
+            return "none"
+        return fusion if map.num_keyframes else "none"
 
     def _project(self, raw: np.ndarray) -> np.ndarray:
         return _project_into(raw, self.mean, self.components, self._projected)
@@ -528,11 +544,14 @@ class RetrievalPrior:
             network = time.perf_counter()
             if len(self.index) == 0:
                 frames = np.zeros(0, np.int32)
-            elif self.thumbnail_weight:
+            elif self.fusion != "none":
                 thumb = thumbnail_descriptor(to_grayscale(image_gray))
                 thumb = _project_into(thumb, self.thumb_mean, self.thumb_components, self._thumb_projected)
-                query = fused_query(self._project(raw), thumb, self.config.coarse_dim, out=self._fused)
-                frames = self.index.search(query, num)
+                if self.fusion == "adaptive":
+                    frames = self.index.search(self._project(raw), thumb, num)
+                else:
+                    query = fused_query(self._project(raw), thumb, self.config.coarse_dim, out=self._fused)
+                    frames = self.index.search(query, num)
             else:
                 frames = self.index.search(self._project(raw), num)
             end = time.perf_counter()

@@ -14,7 +14,21 @@ Both cosines are inner products of PCA'd, L2-normalised vectors, so the fused se
 product over the two concatenated, the keyframes' parts scaled by their weights
 (:func:`fused_database`, :func:`fused_query`); the concatenation puts the leading PCA dims of both first,
 so the two-stage search's coarse shortlist sees both descriptors. A map without the thumbnail arrays
-(built before them) falls back to the network alone, and says so (``RetrievalPrior.fusion``).
+(built before them) falls back to the network alone, and says so (``RetrievalPrior.similarity``).
+
+No fixed w is good both indoors and across seasons, so ``retrieval.thumbnail_fusion: adaptive`` weighs
+the two per query by the shape of each one's own sorted scores (query-adaptive late fusion, Zheng et
+al., CVPR 2015): a source that recognises the place has an L-shaped curve (a few high scores, then a
+drop), a confused one a flat curve. Each source's ``n = retrieval.adaptive_curve_ranks`` best scores
+``s_1 >= ... >= s_n`` are normalised to ``c_j = (s_j - s_n) / (s_1 - s_n)`` (1 at the top, 0 at rank n),
+the source's weight is the inverse of the area under that curve, ``w = 1 / mean_j c_j`` (n for an
+L, about 1 for a flat curve), and the fused score of keyframe k is::
+
+    s_k = sum over the two sources of  w / (w_network + w_thumbnail) * (cos_k - s_n) / (s_1 - s_n)
+
+i.e. per query a weighted sum of the two cosines (:func:`adaptive_coefficients`), the normalisation
+making the two cosines' ranges comparable. It needs both similarities apart (two inner products and
+a partial sort of each, O(K)), not one over the concatenation.
 """
 
 from __future__ import annotations
@@ -76,3 +90,95 @@ def fused_query(student: np.ndarray, thumb: np.ndarray, coarse_dim: int, out: np
     out[lead_s + lead_t : len(student) + lead_t] = student[lead_s:]
     out[len(student) + lead_t :] = thumb[lead_t:]
     return out
+
+
+def standardised(scores: np.ndarray, mean: np.ndarray, deviation: np.ndarray) -> np.ndarray:
+    """``(scores - mean) / deviation`` per query row (0 where a source's scores have no spread)."""
+    safe = np.where(deviation > 1e-9, deviation, np.inf)
+    return (np.atleast_2d(scores) - np.reshape(mean, (-1, 1))) / np.reshape(safe, (-1, 1))
+
+
+def adaptive_weights(network_z: np.ndarray, thumb_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each source's share per query row, from its standardised scores over all keyframes (Q x K' each,
+    K' the keyframes scored, which must hold each source's best): its best score's z (how far the best
+    stands out of the rest: an L-shaped curve's is high, a flat one's low), over the two's sum; equal
+    shares where neither stands out (a single keyframe, equal scores)."""
+    best = [np.maximum(np.atleast_2d(z).max(axis=1, initial=0.0), 0.0) for z in (network_z, thumb_z)]
+    total = best[0] + best[1]
+    share = np.where(total > 1e-9, best[0] / np.where(total > 1e-9, total, 1.0), 0.5)
+    return share.astype(np.float32), (1.0 - share).astype(np.float32)
+
+
+def adaptive_scores(network: np.ndarray, thumb: np.ndarray) -> np.ndarray:
+    """The query-adaptive fusion of the two similarity matrices over every keyframe (Q x K each, or K;
+    Q x K out): each source's scores standardised over the keyframes, weighted by its share
+    (:func:`adaptive_weights`). Per query it is a weighted sum of the two cosines plus a constant."""
+    network, thumb = np.atleast_2d(np.asarray(network, np.float64)), np.atleast_2d(np.asarray(thumb, np.float64))
+    if network.shape != thumb.shape:
+        raise ValueError(f"adaptive fusion: the network's scores are {network.shape}, the thumbnail's {thumb.shape}")
+    network_z = standardised(network, network.mean(axis=1), network.std(axis=1))
+    thumb_z = standardised(thumb, thumb.mean(axis=1), thumb.std(axis=1))
+    share_n, share_t = adaptive_weights(network_z, thumb_z)
+    return (share_n[:, None] * network_z + share_t[:, None] * thumb_z).astype(np.float32)
+
+
+class AdaptiveIndex:
+    """Top-N keyframes by :func:`adaptive_scores` of the query's two PCA'd descriptors, as
+    :class:`hierloc.localize.retrieval.GlobalIndex` searches one: exact up to ``exhaustive_max_keyframes``;
+    above, each source's first ``coarse_dim`` dims shortlist its ``shortlist`` best, and both sources are
+    scored on the union. Each source's mean and deviation over ALL keyframes come from its moments
+    (the database's mean row and second-moment matrix: mean = q.m, var = q'Mq - mean^2, O(d^2) a query),
+    so the two-stage search standardises exactly as the full pass does.
+
+    ``last_shares``: the network's and the thumbnail's share in the last query."""
+
+    def __init__(self, network: np.ndarray, thumb: np.ndarray, config):
+        self.databases = [np.ascontiguousarray(db, dtype=np.float32) for db in (network, thumb)]
+        count = len(self.databases[0])
+        if len(self.databases[1]) != count:
+            raise ValueError(f"adaptive fusion: {count} network rows but {len(self.databases[1])} thumbnail rows")
+        self.moments = [
+            (db.mean(axis=0, dtype=np.float64), (db.T.astype(np.float64) @ db) / max(count, 1)) if count else (None, None)
+            for db in self.databases
+        ]
+        dims = min(db.shape[1] for db in self.databases)
+        self.exhaustive = count <= config.exhaustive_max_keyframes or dims <= config.coarse_dim
+        self.coarse_dim, self.shortlist = int(config.coarse_dim), int(config.shortlist)
+        self.coarse = None if self.exhaustive else [np.ascontiguousarray(db[:, : self.coarse_dim]) for db in self.databases]
+        self.last_shares = (0.5, 0.5)
+
+    def __len__(self) -> int:
+        return len(self.databases[0])
+
+    def _candidates(self, queries: list[np.ndarray], num: int) -> np.ndarray | None:
+        """None (every keyframe) or the union of each source's coarse shortlist."""
+        if self.exhaustive:
+            return None
+        keep = min(max(self.shortlist, num), len(self))
+        picked = []
+        for coarse, query in zip(self.coarse, queries):
+            scores = np.einsum("ij,j->i", coarse, query[: coarse.shape[1]])
+            picked.append(np.argpartition(-scores, keep - 1)[:keep])
+        return np.union1d(*picked)
+
+    def search(self, network_query: np.ndarray, thumb_query: np.ndarray, num: int) -> np.ndarray:
+        num = min(int(num), len(self))
+        if num <= 0:
+            return np.zeros(0, np.int32)
+        queries = [np.ascontiguousarray(q, dtype=np.float32) for q in (network_query, thumb_query)]
+        candidates = self._candidates(queries, num)
+        standard = []
+        for db, (mean_row, second), query in zip(self.databases, self.moments, queries):
+            # numpy's own loop (einsum), not BLAS: one thread, as GlobalIndex (issue 29)
+            scores = np.einsum("ij,j->i", db if candidates is None else db[candidates], query)
+            q64 = query.astype(np.float64)
+            mean = float(q64 @ mean_row)
+            deviation = float(np.sqrt(max(float(q64 @ second @ q64) - mean * mean, 0.0)))
+            standard.append(standardised(scores, np.array([mean]), np.array([deviation]))[0])
+        share_n, share_t = adaptive_weights(standard[0][None], standard[1][None])
+        self.last_shares = (float(share_n[0]), float(share_t[0]))
+        fused = share_n[0] * standard[0] + share_t[0] * standard[1]
+        top = np.argpartition(-fused, num - 1)[:num] if num < len(fused) else np.arange(len(fused))
+        keys = candidates[top] if candidates is not None else top
+        order = np.lexsort((keys, -fused[top]))  # best first; equal scores keep the lower keyframe index first
+        return keys[order].astype(np.int32)
