@@ -10,6 +10,10 @@ Methods, all run in the same process on the same images:
 * ``fused``: each network method's cosine and the thumbnail's, summed with the thumbnail's weight
   ``w`` (``NAME+thumbnail@W``, as ``retrieval.thumbnail_weight`` retrieves) and, the alternative
   measured, their reciprocal rank fusion (``NAME+thumbnail:rrf@W``), for every ``--thumbnail-weights`` w;
+* ``adaptive``: each network method and the thumbnail fused per query (``NAME+thumbnail:adaptive@P``, as
+  ``retrieval.thumbnail_fusion: adaptive`` retrieves with ``thumbnail_adaptive_power`` P, for every
+  ``--adaptive-powers`` P; :class:`hierloc.localize.thumbnail.AdaptiveIndex`),
+  with its search's ms a query and the thumbnail's mean share;
 * with ``--map``: ``votes`` (the frame's own RootSIFT votes, and each network fused with them) and
   ``rerank`` (each network's top 50 re-ranked by the geometry of the frame's matches, ``--rerank-modes``).
 
@@ -41,6 +45,7 @@ import numpy as np
 
 from ..log import get_logger
 from ..profiler import percentiles
+from .adaptive import adaptive_entries, adaptive_search_timing
 from .reranked import _measures, rerank_entries, votes_entries  # noqa: F401 (the tests' names here too)
 
 logger = get_logger("bench")
@@ -50,7 +55,7 @@ MAX_ANGLE_DEG = 90.0
 RECALL_AT = (1, 5, 10)
 TEACHER_FILE = "densevlad_teacher.npz"
 FUSION_WEIGHTS = [0.3, 0.5, 0.7]  # the votes' weights fused with each network by default (--fusion-weights)
-METHODS = ("teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "fused", "map", "votes", "rerank")
+METHODS = ("teacher", "student_fp32", "student_int8", "baseline", "thumbnail", "fused", "adaptive", "map", "votes", "rerank")
 THUMBNAIL_WEIGHTS = [0.5, 0.6, 0.7, 0.8]  # the thumbnail's weights fused with each network by default (--thumbnail-weights)
 RERANK_MODES = ("pose", "inliers")  # retrieval.rerank's modes measured by default (--rerank-modes)
 
@@ -111,6 +116,14 @@ def add_parsers(verbs) -> None:
         default=list(THUMBNAIL_WEIGHTS),
         help="with the methods fused and thumbnail: the thumbnail's weights w in (1 - w) cos_network + w cos_thumbnail "
         "(retrieval.thumbnail_weight) and in the rank fusion, each reported as NAME+thumbnail@W and NAME+thumbnail:rrf@W",
+    )
+    p.add_argument(
+        "--adaptive-powers",
+        type=float,
+        nargs="+",
+        default=None,
+        help="with the methods adaptive and thumbnail: the powers P of the query-adaptive fusion "
+        "(retrieval.thumbnail_adaptive_power), each reported as NAME+thumbnail:adaptive@P (default: the default profile's)",
     )
     p.add_argument(
         "--rerank-modes",
@@ -475,6 +488,10 @@ def cmd_retrieval(args) -> int:
         raise ValueError("--fusion-weights: only with --map and the method votes (the fused rankings need both)")
     if args.thumbnail_weights != THUMBNAIL_WEIGHTS and not {"fused", "thumbnail"} <= set(args.methods):
         raise ValueError("--thumbnail-weights: only with the methods fused and thumbnail (the fused rankings need both)")
+    if args.adaptive_powers is not None and not {"adaptive", "thumbnail"} <= set(args.methods):
+        raise ValueError("--adaptive-powers: only with the methods adaptive and thumbnail (the fused rankings need both)")
+    if not all(0.0 <= power <= 64.0 for power in args.adaptive_powers or []):
+        raise ValueError(f"--adaptive-powers {args.adaptive_powers}: give powers from 0 to 64")
     if not all(0.0 <= w <= 1.0 for w in args.thumbnail_weights):
         raise ValueError(f"--thumbnail-weights {args.thumbnail_weights}: give weights from 0 to 1")
     methods = _methods(args)
@@ -534,6 +551,13 @@ def cmd_retrieval(args) -> int:
             for name, value in fused_entries(spec, described, args.thumbnail_weights, pca, network_rankings).items():
                 entry[name] = value
                 logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
+        if "adaptive" in args.methods and "thumbnail" in described and len(described) > 1:
+            sources = {name: projected(database, queries, pca) for name, (database, queries) in described.items()}
+            of_top = (lambda top: recall_of_top(top, spec["correct"], spec.get("halves"))) if spec["correct"] else None
+            powers = args.adaptive_powers or [RetrievalConfig().thumbnail_adaptive_power]
+            for name, value in adaptive_entries(spec, sources, network_rankings, powers, of_top).items():
+                entry[name] = value
+                logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         if "map" in spec and "votes" in args.methods:
             if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
                 raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")
@@ -556,6 +580,8 @@ def cmd_retrieval(args) -> int:
     dims = [v[1].get("dim") for k, v in methods.items() if k.startswith("student")]
     config = RetrievalConfig()
     report["global_search"] = search_timing(min(int(dims[0]) if dims else 256, config.pca_dim), config)
+    if "adaptive" in args.methods and "thumbnail" in report["methods"]:
+        report["adaptive_search"] = adaptive_search_timing(config)
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:

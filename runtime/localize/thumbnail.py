@@ -92,24 +92,57 @@ def fused_query(student: np.ndarray, thumb: np.ndarray, coarse_dim: int, out: np
     return out
 
 
+# Keyframes (evenly spaced) whose own curves against the map make a source's reference: the median
+# of 200 is stable (Nordland's 1788: 4.32 / 4.31 against 4.32 / 4.21 from all) and costs 200 x K x d once.
+REFERENCE_KEYFRAMES = 200
+
+
 def standardised(scores: np.ndarray, mean: np.ndarray, deviation: np.ndarray) -> np.ndarray:
     """``(scores - mean) / deviation`` per query row (0 where a source's scores have no spread)."""
     safe = np.where(deviation > 1e-9, deviation, np.inf)
     return (np.atleast_2d(scores) - np.reshape(mean, (-1, 1))) / np.reshape(safe, (-1, 1))
 
 
-def adaptive_weights(network_z: np.ndarray, thumb_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each source's share per query row, from its standardised scores over all keyframes (Q x K' each,
-    K' the keyframes scored, which must hold each source's best): its best score's z (how far the best
-    stands out of the rest: an L-shaped curve's is high, a flat one's low), over the two's sum; equal
-    shares where neither stands out (a single keyframe, equal scores)."""
-    best = [np.maximum(np.atleast_2d(z).max(axis=1, initial=0.0), 0.0) for z in (network_z, thumb_z)]
-    total = best[0] + best[1]
-    share = np.where(total > 1e-9, best[0] / np.where(total > 1e-9, total, 1.0), 0.5)
+def source_reference(database: np.ndarray, rows: int = REFERENCE_KEYFRAMES) -> float:
+    """How far a source's best score stands out when it recognises a place of this map: the median over
+    ``rows`` evenly spaced keyframes of the best z of each one's scores against the other keyframes
+    (standardised over those). 1 where no keyframe's scores have a spread (fewer than 3 keyframes)."""
+    database = np.asarray(database, np.float32)
+    count = len(database)
+    if count < 3:
+        return 1.0
+    picked = np.unique(np.linspace(0, count - 1, min(int(rows), count)).round().astype(np.int64))
+    scores = (database[picked] @ database.T).astype(np.float64)
+    rows_at = np.arange(len(picked))
+    own = scores[rows_at, picked]
+    mean = (scores.sum(axis=1) - own) / (count - 1)
+    deviation = np.sqrt(np.maximum(((scores**2).sum(axis=1) - own**2) / (count - 1) - mean**2, 0.0))
+    scores[rows_at, picked] = -np.inf
+    spread = deviation > 1e-9
+    best = (scores.max(axis=1)[spread] - mean[spread]) / deviation[spread]
+    reference = float(np.median(best)) if len(best) else 0.0
+    return reference if reference > 1e-9 else 1.0
+
+
+def adaptive_weights(
+    network_z: np.ndarray, thumb_z: np.ndarray, references=(1.0, 1.0), power: float = 4.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each source's share per query row, from its standardised scores (Q x K' each, K' the keyframes
+    scored, which must hold each source's best): its confidence, the best score's z (an L-shaped curve's
+    is high, a flat one's low) over the source's reference (:func:`source_reference`: its best z on the
+    map's own keyframes), raised to ``power``, over the two's sum; equal shares where neither stands
+    out (a single keyframe, equal scores) or ``power`` is 0."""
+    confidence = [
+        (np.maximum(np.atleast_2d(z).max(axis=1, initial=0.0), 0.0) / float(reference)) ** float(power)
+        for z, reference in zip((network_z, thumb_z), references)
+    ]
+    total = confidence[0] + confidence[1]
+    usable = total > 1e-12
+    share = np.where(usable, confidence[0] / np.where(usable, total, 1.0), 0.5)
     return share.astype(np.float32), (1.0 - share).astype(np.float32)
 
 
-def adaptive_scores(network: np.ndarray, thumb: np.ndarray) -> np.ndarray:
+def adaptive_scores(network: np.ndarray, thumb: np.ndarray, references=(1.0, 1.0), power: float = 4.0) -> np.ndarray:
     """The query-adaptive fusion of the two similarity matrices over every keyframe (Q x K each, or K;
     Q x K out): each source's scores standardised over the keyframes, weighted by its share
     (:func:`adaptive_weights`). Per query it is a weighted sum of the two cosines plus a constant."""
@@ -118,7 +151,7 @@ def adaptive_scores(network: np.ndarray, thumb: np.ndarray) -> np.ndarray:
         raise ValueError(f"adaptive fusion: the network's scores are {network.shape}, the thumbnail's {thumb.shape}")
     network_z = standardised(network, network.mean(axis=1), network.std(axis=1))
     thumb_z = standardised(thumb, thumb.mean(axis=1), thumb.std(axis=1))
-    share_n, share_t = adaptive_weights(network_z, thumb_z)
+    share_n, share_t = adaptive_weights(network_z, thumb_z, references, power)
     return (share_n[:, None] * network_z + share_t[:, None] * thumb_z).astype(np.float32)
 
 
@@ -128,7 +161,8 @@ class AdaptiveIndex:
     above, each source's first ``coarse_dim`` dims shortlist its ``shortlist`` best, and both sources are
     scored on the union. Each source's mean and deviation over ALL keyframes come from its moments
     (the database's mean row and second-moment matrix: mean = q.m, var = q'Mq - mean^2, O(d^2) a query),
-    so the two-stage search standardises exactly as the full pass does.
+    so the two-stage search standardises exactly as the full pass does; each source's reference
+    (:func:`source_reference`) is computed here, once.
 
     ``last_shares``: the network's and the thumbnail's share in the last query."""
 
@@ -137,10 +171,9 @@ class AdaptiveIndex:
         count = len(self.databases[0])
         if len(self.databases[1]) != count:
             raise ValueError(f"adaptive fusion: {count} network rows but {len(self.databases[1])} thumbnail rows")
-        self.moments = [
-            (db.mean(axis=0, dtype=np.float64), (db.T.astype(np.float64) @ db) / max(count, 1)) if count else (None, None)
-            for db in self.databases
-        ]
+        self.moments = [(db.mean(axis=0, dtype=np.float64), (db.T.astype(np.float64) @ db) / max(count, 1)) for db in self.databases]
+        self.references = tuple(source_reference(db) for db in self.databases)
+        self.power = float(config.thumbnail_adaptive_power)
         dims = min(db.shape[1] for db in self.databases)
         self.exhaustive = count <= config.exhaustive_max_keyframes or dims <= config.coarse_dim
         self.coarse_dim, self.shortlist = int(config.coarse_dim), int(config.shortlist)
@@ -173,9 +206,9 @@ class AdaptiveIndex:
             scores = np.einsum("ij,j->i", db if candidates is None else db[candidates], query)
             q64 = query.astype(np.float64)
             mean = float(q64 @ mean_row)
-            deviation = float(np.sqrt(max(float(q64 @ second @ q64) - mean * mean, 0.0)))
+            deviation = float(np.sqrt(max(float(np.einsum("i,i->", np.einsum("ij,j->i", second, q64), q64)) - mean * mean, 0.0)))
             standard.append(standardised(scores, np.array([mean]), np.array([deviation]))[0])
-        share_n, share_t = adaptive_weights(standard[0][None], standard[1][None])
+        share_n, share_t = adaptive_weights(standard[0][None], standard[1][None], self.references, self.power)
         self.last_shares = (float(share_n[0]), float(share_t[0]))
         fused = share_n[0] * standard[0] + share_t[0] * standard[1]
         top = np.argpartition(-fused, num - 1)[:num] if num < len(fused) else np.arange(len(fused))
