@@ -171,7 +171,9 @@ class AdaptiveIndex:
         count = len(self.databases[0])
         if len(self.databases[1]) != count:
             raise ValueError(f"adaptive fusion: {count} network rows but {len(self.databases[1])} thumbnail rows")
-        self.moments = [(db.mean(axis=0, dtype=np.float64), (db.T.astype(np.float64) @ db) / max(count, 1)) for db in self.databases]
+        self.moments = [
+            (db.sum(axis=0, dtype=np.float64) / max(count, 1), (db.T.astype(np.float64) @ db) / max(count, 1)) for db in self.databases
+        ]
         self.references = tuple(source_reference(db) for db in self.databases)
         self.power = float(config.thumbnail_adaptive_power)
         dims = min(db.shape[1] for db in self.databases)
