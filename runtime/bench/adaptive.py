@@ -70,7 +70,9 @@ def adaptive_search_timing(config) -> dict:
         for _ in range(2):
             rows = rng.standard_normal((count, dim)).astype(np.float32) * spectrum
             sources.append(rows / np.linalg.norm(rows, axis=1, keepdims=True))
-        index = AdaptiveIndex(*sources, config)
+        start = time.perf_counter()
+        index = AdaptiveIndex(*sources, config)  # the moments and the references, once a map
+        report[f"{count}_setup_ms"] = round((time.perf_counter() - start) * 1e3, 1)
         times = []
         for q in rng.choice(count, 30, replace=False):
             start = time.perf_counter()

@@ -17,18 +17,20 @@ so the two-stage search's coarse shortlist sees both descriptors. A map without 
 (built before them) falls back to the network alone, and says so (``RetrievalPrior.similarity``).
 
 No fixed w is good both indoors and across seasons, so ``retrieval.thumbnail_fusion: adaptive`` weighs
-the two per query by the shape of each one's own sorted scores (query-adaptive late fusion, Zheng et
-al., CVPR 2015): a source that recognises the place has an L-shaped curve (a few high scores, then a
-drop), a confused one a flat curve. Each source's ``n = retrieval.adaptive_curve_ranks`` best scores
-``s_1 >= ... >= s_n`` are normalised to ``c_j = (s_j - s_n) / (s_1 - s_n)`` (1 at the top, 0 at rank n),
-the source's weight is the inverse of the area under that curve, ``w = 1 / mean_j c_j`` (n for an
-L, about 1 for a flat curve), and the fused score of keyframe k is::
+the two per query (query-adaptive late fusion, Zheng et al., CVPR 2015: a source that recognises the
+place has an L-shaped sorted curve, a few high scores and then a drop; a confused one a flat curve).
+Each source's cosines to the K keyframes are standardised, ``z_k = (cos_k - mean) / deviation`` over
+all K (exact in the two-stage search too: from the database's moments), and its confidence is how far
+its best stands out, ``max_k z_k``, over how far it stands out on the map's own keyframes (its
+reference, :func:`source_reference`: the median over 200 keyframes of each one's best z against the
+others; a source whose keyframes all look alike to it, as the thumbnail's do in a room filmed slowly,
+needs a higher best to be trusted). With ``c = (max z / reference) ** p`` (``p =
+retrieval.thumbnail_adaptive_power``), the fused score is::
 
-    s_k = sum over the two sources of  w / (w_network + w_thumbnail) * (cos_k - s_n) / (s_1 - s_n)
+    s_k = (c_network * z_network_k + c_thumbnail * z_thumbnail_k) / (c_network + c_thumbnail)
 
-i.e. per query a weighted sum of the two cosines (:func:`adaptive_coefficients`), the normalisation
-making the two cosines' ranges comparable. It needs both similarities apart (two inner products and
-a partial sort of each, O(K)), not one over the concatenation.
+per query a weighted sum of the two cosines (plus a constant). It needs the two similarities apart
+(:class:`AdaptiveIndex`: two inner products, O(K d), and two d x d quadratic forms for the deviations).
 """
 
 from __future__ import annotations
@@ -171,8 +173,9 @@ class AdaptiveIndex:
         count = len(self.databases[0])
         if len(self.databases[1]) != count:
             raise ValueError(f"adaptive fusion: {count} network rows but {len(self.databases[1])} thumbnail rows")
+        # float32 products (a 100k-keyframe map's two 512 x 512 take seconds in float64), kept in float64
         self.moments = [
-            (db.sum(axis=0, dtype=np.float64) / max(count, 1), (db.T.astype(np.float64) @ db) / max(count, 1)) for db in self.databases
+            (db.sum(axis=0, dtype=np.float64) / max(count, 1), (db.T @ db).astype(np.float64) / max(count, 1)) for db in self.databases
         ]
         self.references = tuple(source_reference(db) for db in self.databases)
         self.power = float(config.thumbnail_adaptive_power)
