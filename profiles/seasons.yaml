@@ -6,6 +6,8 @@
 # and MNV+SIFT Recall @ 5 cm 85.7 -> 83.2 % (docs/DECISIONS.md, retrieval.thumbnail_weight). The map needs
 # the thumbnails: `hierloc map build` stores them; `hierloc map refit-retrieval MAP --images DIR` adds them
 # to an older map (one without them falls back to the network alone, and says so).
+# retrieval.thumbnail_fusion: adaptive (no fixed w, each query weighs the two) reaches 55.7 % on that held-out
+# half and keeps the indoor prior (tum_rpy_split 0.94), but not the default's 5 cm recall there (docs/DECISIONS.md).
 base: default
 name: seasons
 retrieval:
