@@ -474,14 +474,8 @@ def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray, pca, ra
     return _measures(spec, list(top))
 
 
-def cmd_retrieval(args) -> int:
-    from ..config import RetrievalConfig
-    from ..machine import machine_description
-
-    cv2.setNumThreads(args.threads)
-    folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]
-    if args.map and len(folders) != 1:
-        raise ValueError(f"--map {args.map}: give the one dataset the map was built from (got {len(folders)})")
+def _refuse_unused_flags(args) -> None:
+    """A flag whose methods are not run, or a value out of its range, is refused (it would change nothing)."""
     if args.rerank_modes != list(RERANK_MODES) and not (args.map and "rerank" in args.methods):
         raise ValueError("--rerank-modes: only with --map and the method rerank (the re-ranking needs the map)")
     if args.fusion_weights != FUSION_WEIGHTS and not (args.map and "votes" in args.methods):
@@ -494,6 +488,17 @@ def cmd_retrieval(args) -> int:
         raise ValueError(f"--adaptive-powers {args.adaptive_powers}: give powers from 0 to 64")
     if not all(0.0 <= w <= 1.0 for w in args.thumbnail_weights):
         raise ValueError(f"--thumbnail-weights {args.thumbnail_weights}: give weights from 0 to 1")
+
+
+def cmd_retrieval(args) -> int:
+    from ..config import RetrievalConfig
+    from ..machine import machine_description
+
+    cv2.setNumThreads(args.threads)
+    folders = [Path(d) for d in args.datasets] or [_data_root(None) / name for name in ("nordland", "herzjesu", "templering")]
+    if args.map and len(folders) != 1:
+        raise ValueError(f"--map {args.map}: give the one dataset the map was built from (got {len(folders)})")
+    _refuse_unused_flags(args)
     methods = _methods(args)
     profile = None
     if args.profile != "default" and not (args.map and ("votes" in args.methods or "rerank" in args.methods)):
