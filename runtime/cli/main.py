@@ -173,7 +173,8 @@ def _add_map_upkeep_verbs(map_verbs) -> None:
         "--images",
         default=None,
         help="the keyframe images' folder (names as the map's keyframes): compute each keyframe's 32x24 thumbnail and store "
-        "it with its PCA, for the thumbnail fusion (retrieval.thumbnail_weight, thumbnail_fusion; a map built before the thumbnails gains them this way)",
+        "it with its PCA, for the thumbnail fusion (retrieval.thumbnail_weight, thumbnail_fusion; "
+        "a map built before the thumbnails gains them this way)",
     )
     p.set_defaults(func=cmd_map_refit_retrieval)
 
