@@ -474,7 +474,7 @@ class RetrievalPrior:
     ``last_timings``: milliseconds of the last call, ``network`` and ``global_search`` (with the thumbnail
     where it is fused). ``descriptor_source``: ``map`` (the map's own graph, issue 32) or ``student`` (the
     fallback); ``similarity``: that, with ``+thumbnail@W`` where the thumbnail is fused (weight W), or
-    ``+thumbnail:adaptive`` (each query's weights, :class:`~hierloc.localize.thumbnail.AdaptiveIndex`)
+    ``+thumbnail:adaptive`` (each query's weights, :class:`~hierloc.localize.thumbnail.AdaptiveIndex`).
     Thread-safe: calls from several threads (a background retrieval beside tracking) take turns.
     """
 
