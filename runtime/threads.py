@@ -10,6 +10,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 from threadpoolctl import threadpool_limits
@@ -48,6 +50,24 @@ def usable_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return max(1, os.cpu_count() or 1)
+
+
+_split_lock = threading.Lock()
+_split_pool: ThreadPoolExecutor | None = None
+
+
+def second_core() -> ThreadPoolExecutor | None:
+    """One worker thread, shared by the process, for the second half of a frame's split kernels (the
+    vocabulary's word assignment and search, :mod:`hierloc.localize.match_index`), or None on one usable
+    core. Those run after the features, when the network beside them is done and SIFT's threads idle, on
+    one core otherwise (issue 31); a split waits for its half, so callers in several threads queue."""
+    global _split_pool
+    if usable_cores() < 2:
+        return None
+    with _split_lock:
+        if _split_pool is None:
+            _split_pool = ThreadPoolExecutor(1, thread_name_prefix="hierloc-split")
+        return _split_pool
 
 
 def configure_threads(profile, stream: bool = False) -> dict:

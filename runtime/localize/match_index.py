@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from ..numba_setup import njit
+from ..threads import second_core
 
 #: descriptors k-means sees at most (a uniform sample): the vocabulary is coarse, more adds little
 KMEANS_SAMPLE = 60_000
@@ -201,6 +202,46 @@ def _word_search(query, query_words, place, word_start, best1, best2, index1, co
             index1[i] = -1
 
 
+#: a frame's queries split in two halves, one on :func:`hierloc.threads.second_core`, from this many: below,
+#: the hand-off (~0.05 ms) costs more than half of the kernel saves
+SPLIT_MIN_QUERIES = 256
+
+
+class WordSearch:
+    """:func:`_word_search` with its scratch, sized once and grown when a call needs more, over two
+    cores where there are two (:func:`hierloc.threads.second_core`): each half of the queries on its own
+    thread (their best distances are their own), each with its own per-point minimum, merged after."""
+
+    def __init__(self, num_words: int, entries: int = 0, capacity: int = 0):
+        self._starts = [np.empty(num_words + 1, np.int64) for _ in range(2)]
+        self._queries = [np.empty(entries, np.int32) for _ in range(2)]
+        self._column_min = np.empty(capacity, np.float32)  # the second half's per-point minimum
+
+    def __call__(self, query, query_words, place, word_start, best1, best2, index1, column_min) -> None:
+        count = len(query)
+        if len(self._queries[0]) < query_words.size:
+            self._queries = [np.empty(query_words.size, np.int32) for _ in range(2)]
+        pool = second_core() if count >= SPLIT_MIN_QUERIES else None
+        if pool is None:
+            _word_search(query, query_words, place, word_start, best1, best2, index1, column_min, self._starts[0], self._queries[0])
+            return
+        if len(self._column_min) < len(column_min):
+            self._column_min = np.empty(len(column_min), np.float32)
+        half, other = count // 2, self._column_min[: len(column_min)]
+        pending = pool.submit(
+            _word_search,
+            *(query[:half], query_words[:half], place, word_start, best1[:half], best2[:half], index1[:half], other),
+            *(self._starts[1], self._queries[1]),
+        )
+        rest = slice(half, count)
+        _word_search(
+            *(query[rest], query_words[rest], place, word_start, best1[rest], best2[rest], index1[rest], column_min),
+            *(self._starts[0], self._queries[0]),
+        )
+        pending.result()
+        np.minimum(column_min, other, out=column_min)
+
+
 class WordIndex:
     """The map's vocabulary and the per-frame / per-place work of matching through it, with
     buffers sized once (``max_queries`` keypoints, ``capacity`` place points)."""
@@ -218,21 +259,28 @@ class WordIndex:
         self._place_word = np.empty(capacity, dtype=np.int32)
         self.word_start = np.empty(self.num_words + 1, dtype=np.int64)
         self.order = np.empty(capacity, dtype=np.int64)
-        # the word search's scratch: the queries of each word (hierloc.localize.match_index._word_search)
-        self.word_query_start = np.empty(self.num_words + 1, dtype=np.int64)
-        self.word_queries = np.empty(max_queries * self.words_per_query, dtype=np.int32)
+        self.search = WordSearch(self.num_words, max_queries * self.words_per_query, capacity)  # a place's word search
 
     def assign(self, query_f32: np.ndarray) -> np.ndarray:
         """The query's nearest words (Q x words_per_query); computed once for a frame's query
         (the places of one frame share it: the same descriptors are recognised and reused)."""
         count = len(query_f32)
         if count != self._assigned_count or not np.array_equal(self._assigned[:count], query_f32):
-            gram = self._gram[:count]
-            np.matmul(query_f32, self.words.T, out=gram)
-            _nearest_words(gram, self.word_sqnorm, self.words_per_query, self.query_words[:count])
+            pool = second_core() if count >= SPLIT_MIN_QUERIES else None
+            if pool is None:
+                self._assign_rows(query_f32, 0, count)
+            else:  # the first half on the second core (the product and the choice release the GIL)
+                pending = pool.submit(self._assign_rows, query_f32, 0, count // 2)
+                self._assign_rows(query_f32, count // 2, count)
+                pending.result()
             self._assigned[:count] = query_f32
             self._assigned_count = count
         return self.query_words[:count]
+
+    def _assign_rows(self, query_f32: np.ndarray, start: int, stop: int) -> None:
+        gram = self._gram[start:stop]
+        np.matmul(query_f32[start:stop], self.words.T, out=gram)
+        _nearest_words(gram, self.word_sqnorm, self.words_per_query, self.query_words[start:stop])
 
     def sort_place(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(order, word_start)``: the place's points (indices into ``points``) word by word."""
@@ -250,15 +298,5 @@ class WordIndex:
         self._assigned_count = -1
         order, start = self.sort_place(np.zeros(1, dtype=np.int32) if len(self.points_word) else np.zeros(0, dtype=np.int32))
         best = np.empty(1, np.float32)
-        _word_search(
-            query,
-            self.query_words[:1],
-            np.zeros((max(len(order), 1), dim), np.float32),
-            start,
-            best,
-            best.copy(),
-            np.empty(1, np.int32),
-            np.empty(len(order), np.float32),
-            self.word_query_start,
-            self.word_queries,
-        )
+        place = np.zeros((max(len(order), 1), dim), np.float32)
+        self.search(query, self.query_words[:1], place, start, best, best.copy(), np.empty(1, np.int32), np.empty(len(order), np.float32))

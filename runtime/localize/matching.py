@@ -66,7 +66,7 @@ import numpy as np
 
 from ..config import MatchingConfig
 from ..numba_setup import njit
-from .match_index import WordIndex, _word_search
+from .match_index import WordIndex
 
 CHUNK = 4096  # points per BLAS block: Q x CHUNK float32 (32 MB at Q = 2000) stays in memory
 FLANN_INDEX_KDTREE = 1
@@ -430,10 +430,7 @@ class Matcher:
         query_words = self.index.assign(query_f32)
         best1, best2, index1 = self._best1[:num_queries], self._best2[:num_queries], self._index1[:num_queries]
         column_min = self._column_min[:num_points]
-        index = self.index
-        _word_search(
-            query_f32, query_words, place_f32, word_start, best1, best2, index1, column_min, index.word_query_start, index.word_queries
-        )
+        self.index.search(query_f32, query_words, place_f32, word_start, best1, best2, index1, column_min)
         zeros = self._query_sqnorm[:num_queries]  # the kernel's distances are whole: no |q|^2 to add
         zeros.fill(0.0)
         ratio_sq = np.float32(self.config.ratio) ** 2

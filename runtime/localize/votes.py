@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from ..geometry import invert_pose, pose_matrix, rank_views_by_pose
-from .match_index import _nearest_words, _word_search
+from .match_index import WordSearch, _nearest_words
 
 #: the nearest words a keypoint is compared in (soft assignment: a match near a word's border is kept)
 WORDS_PER_KEYPOINT = 2
@@ -77,8 +77,7 @@ class KeyframeVotes:
         self.row_word = points_word[order]  # ascending
         self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
         self._column_min = np.empty(len(self.descriptors), np.float32)  # the kernel's scratch: once, not per frame
-        self._word_query_start = np.empty(len(self.words) + 1, np.int64)
-        self._word_queries = np.empty(0, np.int32)  # grown to the first frame's keypoints x words
+        self._search = WordSearch(len(self.words))  # its scratch grown to the first frame's keypoints
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
         self.obs_keyframe = np.asarray(map.point_obs_keyframe, dtype=np.int64)
         # a keyframe's votes divided by (its points) ** normalise: a keyframe that sees many points
@@ -125,10 +124,7 @@ class KeyframeVotes:
         best1 = np.empty(len(query), np.float32)
         best2 = np.empty(len(query), np.float32)
         index1 = np.empty(len(query), np.int32)
-        if len(self._word_queries) < query_words.size:  # the word search's scratch, grown to the frame's keypoints
-            self._word_queries = np.empty(query_words.size, np.int32)
-        column_min = self._column_min[: len(points)]
-        _word_search(query, query_words, points, word_start, best1, best2, index1, column_min, self._word_query_start, self._word_queries)
+        self._search(query, query_words, points, word_start, best1, best2, index1, self._column_min[: len(points)])
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
         matched = index1[keep] if rows is None else rows[index1[keep]]
         return np.flatnonzero(keep).astype(np.int64), self.point_of_row[matched]

@@ -214,7 +214,9 @@ def test_the_place_matchings_words_are_assigned_once_and_change_nothing(templeri
             assert localizer.localize(read_image(dataset("templering") / "images" / name), camera).success
         finally:
             np.matmul = original
-        assert len(products) == 1  # the re-rank's; the place matching found the words assigned
+        # the re-rank's (in two halves on two cores: hierloc.threads.second_core); the place matching
+        # found the words assigned: every keypoint's row once
+        assert sum(shape[0] for shape in products) == len(features) and 1 <= len(products) <= 2
     finally:
         localizer.close()
     # a vocabulary of another size is not shared

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from hierloc.config import MatchingConfig
-from hierloc.localize.match_index import _word_search, assign_words, build_match_words
+from hierloc.localize import match_index
+from hierloc.localize.match_index import WordIndex, WordSearch, _word_search, assign_words, build_match_words
 from hierloc.localize.matching import Matcher
 from hierloc.map import MapError
 
@@ -126,6 +127,40 @@ def test_the_word_search_scans_a_words_queries_four_at_a_time_as_it_scans_them_o
     assert (index1[~twins] == nearest[~twins]).all() and np.isin(index1[twins], [10, 11]).all()
     np.testing.assert_allclose(column_min, masked.min(axis=0), rtol=1e-5)
     assert (np.bincount(query_words[query_words >= 0], minlength=num_words) >= 4).all()  # every word scans a group of four
+
+
+def test_a_split_over_two_cores_gives_the_one_threads_words_and_matches(monkeypatch):
+    # a frame's queries in two halves, one on the second core's worker (forced here: CI may have one)
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(6)
+    num_words, dim, count = 16, 32, 700  # over SPLIT_MIN_QUERIES
+    words = rng.normal(size=(num_words, dim)).astype(np.float32)
+    query = rng.normal(size=(count, dim)).astype(np.float32)
+    place = rng.normal(size=(300, dim)).astype(np.float32)
+    point_word = np.sort(rng.integers(0, num_words, 300)).astype(np.int32)
+    word_start = np.searchsorted(point_word, np.arange(num_words + 1)).astype(np.int64)
+
+    def run():
+        index = WordIndex(words, point_word, 3, count, 300)
+        query_words = index.assign(query).copy()
+        out = [np.empty(count, np.float32), np.empty(count, np.float32), np.empty(count, np.int32), np.empty(300, np.float32)]
+        WordSearch(num_words)(query, query_words, place, word_start, *out)
+        return [query_words, *out]
+
+    monkeypatch.setattr(match_index, "second_core", lambda: None)
+    alone = run()
+    pool = ThreadPoolExecutor(1)
+    submitted = []
+    monkeypatch.setattr(match_index, "second_core", lambda: submitted.append(1) or pool)
+    try:
+        split = run()
+    finally:
+        pool.shutdown()
+    assert len(submitted) == 2  # the assignment and the search were split
+    for mine, theirs in zip(alone, split):
+        np.testing.assert_array_equal(mine, theirs)
+    assert (alone[3] < np.inf).sum() > 200  # most place points compared by some query
 
 
 def test_small_places_epsilon_zero_and_maps_without_words_match_exactly():
