@@ -24,8 +24,8 @@ retrieval:
   rerank_candidates: 50
   rerank_iterations: 300  # RANSAC iterations of that pose
   thumbnail_weight: 0.0  # the 32x24 thumbnail's share of the similarity (the map stores it); 0.7 (profile seasons): Nordland R@5 15 -> 56 %, tum_rpy_split place recall 0.93 -> 0.86 (issue 32)
-  thumbnail_fusion: fixed  # adaptive (thumbnail_weight 0): the two weighed per query (hierloc.localize.thumbnail); Nordland held-out R@5 55.7 % (thumbnail 51.2), tum_rpy_split prior place recall 0.94, but MNV+SIFT 84.0 % at 5 cm there (Perfect+SIFT 86.6): not the default (issue 32)
-  thumbnail_adaptive_power: 4.0  # adaptive's sharpness, chosen on Nordland's first half (docs/DECISIONS.md)
+  thumbnail_fusion: adaptive  # the network and the thumbnail weighed per query (hierloc.localize.thumbnail): Nordland held-out R@5 15.1 -> 54.5 % (thumbnail 51.2), tum_rpy_split prior place recall 0.93, MNV+SIFT within 1 point of Perfect+SIFT on tum_rpy, tum_rpy_split, kitti07 (issue 32)
+  thumbnail_adaptive_power: 8.0  # 4 was best on Nordland's first half but cost tum_rpy_split 2 queries at 5 cm; 8 keeps them (docs/DECISIONS.md)
   exhaustive_max_keyframes: 20000  # exact search up to here; two-stage (coarse_dim, shortlist) above
   coarse_dim: 64
   shortlist: 1000

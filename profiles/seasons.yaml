@@ -6,9 +6,10 @@
 # and MNV+SIFT Recall @ 5 cm 85.7 -> 83.2 % (docs/DECISIONS.md, retrieval.thumbnail_weight). The map needs
 # the thumbnails: `hierloc map build` stores them; `hierloc map refit-retrieval MAP --images DIR` adds them
 # to an older map (one without them falls back to the network alone, and says so).
-# retrieval.thumbnail_fusion: adaptive (no fixed w, each query weighs the two) reaches 55.7 % on that held-out
-# half and keeps the indoor prior (tum_rpy_split 0.94), but not the default's 5 cm recall there (docs/DECISIONS.md).
+# The default's adaptive fusion (no fixed w, each query weighs the two) reaches 54.5 % on that held-out half and
+# keeps the indoor prior; this fixed w trades the indoor prior for 2 points more across seasons (docs/DECISIONS.md).
 base: default
 name: seasons
 retrieval:
+  thumbnail_fusion: fixed
   thumbnail_weight: 0.7

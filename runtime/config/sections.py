@@ -81,10 +81,10 @@ class RetrievalConfig:
     # How the thumbnail is fused: "fixed", the weight above (0: not at all); "adaptive", each query weighs
     # the two by how far each one's best score stands out of its scores over the map (query-adaptive late
     # fusion, hierloc.localize.thumbnail.adaptive_scores), thumbnail_weight then unused (it must be 0).
-    thumbnail_fusion: Literal["fixed", "adaptive"] = "fixed"
+    thumbnail_fusion: Literal["fixed", "adaptive"] = "adaptive"
     # adaptive: a source's share grows as (its best z / its best z on the map's own keyframes) ** this power;
-    # 0: equal shares of the standardised scores. 4 chosen on the first half of Nordland (docs/DECISIONS.md).
-    thumbnail_adaptive_power: float = _num(4.0, 0.0, 64.0)
+    # 0: equal shares of the standardised scores. 8 (docs/DECISIONS.md: Nordland's first half, then indoors).
+    thumbnail_adaptive_power: float = _num(8.0, 0.0, 64.0)
     tensorrt_fp16: bool = True
     tensorrt_cache_dir: str = "~/.cache/hierloc/tensorrt"
     tensorrt_workspace_mb: int = _num(1024, 1, 1 << 20)

@@ -42,7 +42,7 @@ from .governor import GovernedBudget, Governor, NoBudget
 from .matching import Matcher, PlaceMatcher
 from .places import Correspondences, PlaceSearch, check_places
 from .pose import PoseStage
-from .priors import PriorStage, make_fusion, make_prior_source
+from .priors import PriorStage, make_fusion, make_prior_source, shares_word_index
 
 
 @dataclass
@@ -179,6 +179,7 @@ class Localizer:
         # (the re-rank assigns the frame's words through the place matching's index: once a frame)
         fusion = make_fusion(map, profile, self.extractor.descriptor_dim, getattr(self.matcher, "index", None))
         self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
+        self._words_early = shares_word_index(fusion) and hasattr(self.matcher, "assign_words")
         if warm_up:
             self.clusterer.warm_up()
             self.matcher.warm_up()
@@ -268,7 +269,7 @@ class Localizer:
         with self.profiler.stage("features"):
             features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
         front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
-        return self._with_prior(front, job.wait(self.profiler, features))
+        return self._with_prior(front, self._wait_prior(job, features, given is None and not tracking))
 
     def open_frame(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False):
         """A frame's checks, grayscale image and budget, the profiler's frame opened: ``(gray,
@@ -326,7 +327,16 @@ class Localizer:
                 features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
             extracted = knobs
         again = Front(front.gray, features, front.budget, camera=front.camera, extracted=extracted)
-        return self._with_prior(again, job.wait(self.profiler, features))
+        return self._with_prior(again, self._wait_prior(job, features, given is None))
+
+    def _wait_prior(self, job, features, retrieving: bool) -> np.ndarray:
+        """The frame's prior frames (``job``'s), the frame's vocabulary words assigned first where the
+        re-rank takes them from the place matching's index (:attr:`_words_early`): while the network may
+        still run (kitti07's 640 x 193 frames: SIFT 13 ms, the network 20 ms beside it), not after it
+        (issue 31). The assignment is the frame's either way (cached: the re-rank and the places reuse it)."""
+        if retrieving and self._words_early and len(features):
+            self.matcher.assign_words(features.descriptors)
+        return job.wait(self.profiler, features)
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
         with self.profiler.stage("clustering"):

@@ -281,6 +281,16 @@ class Matcher:
             if self.index is not None:
                 self.index.warm_up(self.descriptors.shape[1])
 
+    def assign_words(self, query_descriptors: np.ndarray) -> None:
+        """The query's words in the map's vocabulary, now (kept for the frame: its places and the re-rank
+        find them assigned); nothing without a vocabulary."""
+        num_queries = min(len(query_descriptors), self.max_queries)
+        if self.index is None or num_queries == 0:
+            return
+        query_f32 = self._query_f32[:num_queries]
+        query_f32[...] = query_descriptors[:num_queries]
+        self.index.assign(query_f32)
+
     def match(self, query_descriptors: np.ndarray, place, epsilon: float) -> Matches:
         """:class:`PlaceMatcher`: the query against ``place`` (its points' descriptors, or with
         ``matching.descriptors: observations`` every observation of its keyframes)."""

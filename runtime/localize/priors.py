@@ -92,6 +92,13 @@ def make_fusion(map, profile, descriptor_dim: int | None = None, word_index=None
     return steps[0] if len(steps) == 1 else ReorderChain(steps)
 
 
+def shares_word_index(fusion) -> bool:
+    """Whether ``fusion`` (:func:`make_fusion`'s) assigns the frame's words through the place matching's
+    vocabulary index (a :class:`hierloc.localize.votes.GeometricRerank` that shares it)."""
+    steps = getattr(fusion, "steps", [fusion])
+    return any(getattr(step, "word_index", None) is not None for step in steps)
+
+
 class ReorderChain:
     """Several reorderings of the candidates in turn (``reorder(network, features, num)``): each
     but the last keeps the most candidates any of them asks for."""

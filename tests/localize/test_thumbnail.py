@@ -98,7 +98,7 @@ def _fused_map(images, descriptors):
 
 
 def _profile(weight: float):
-    return load_profile("default").replace(retrieval={"thumbnail_weight": weight})
+    return load_profile("default").replace(retrieval={"thumbnail_fusion": "fixed", "thumbnail_weight": weight})
 
 
 def test_prior_frames_fuse_the_two_similarities():
