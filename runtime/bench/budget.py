@@ -210,7 +210,7 @@ def cmd_budget(args) -> int:
         now_p50 = float(np.median(recent))
         for k in range(len(runs)):
             label, index, localizer, runner, localize = runs[(f + k) % len(runs)]
-            skipped = getattr(runner, "second_passes_skipped", 0)
+            skipped, weak = getattr(runner, "second_passes_skipped", 0), getattr(runner, "weak_guided_kept", 0)
             budget = None
             if index is not None:
                 budget = fractions[index] * now_p50 if fractions else budgets[index]
@@ -219,6 +219,7 @@ def cmd_budget(args) -> int:
             error = pose_error(result.world_from_camera, gt[qname])[0] if result.success and qname in gt else None
             records[label].append(_budget_record(result, localizer, error, budget))
             records[label][-1]["second_pass_skipped"] = getattr(runner, "second_passes_skipped", 0) > skipped
+            records[label][-1]["weak_guided_kept"] = getattr(runner, "weak_guided_kept", 0) > weak  # stream.budget_min_inliers
             if index is None:
                 recent = (recent + [result.timings["total"]])[-RUNNING:]
         if (f + 1) % 20 == 0:
@@ -289,6 +290,7 @@ def _budget_summary(label: str, rows: list, thresholds: list, free_rows: list) -
         "over_budget_fraction_flow": over([r for r in rows if r["flow"]]) if governed else None,
         # a stream's tracked frames whose second guided pass did not fit the budget (the first pass's pose stands)
         "second_pass_skipped_share": round(sum(r.get("second_pass_skipped", False) for r in rows) / len(rows), 4),
+        "weak_guided_kept_share": round(sum(r.get("weak_guided_kept", False) for r in rows) / len(rows), 4),
         "recall": round(recall(rows, thresholds[0]), 4),
         "recall_at": {f"{t:g}": round(recall(rows, t), 4) for t in thresholds},
         "recall_kept": round(recall(rows, thresholds[0]) / free_recall, 3) if free_recall else None,

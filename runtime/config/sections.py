@@ -216,6 +216,10 @@ class StreamConfig:
     # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
     ratio_neighbourhood: bool = True
     min_inliers: int = _num(100, 4, 100_000)  # fewer guided inliers: the full place search; fewer in the end: retrieval next frame
+    # ... unless the frame's budget cannot afford that place search: a guided pose with at least this many
+    # inliers then stands (issue 31: at a 240 px rung most frames over the budget were guided poses of
+    # 70-99 inliers searched again, ending with as many); 0: never (the full search is tried)
+    budget_min_inliers: int = _num(50, 0, 100_000)
     refine_below_inliers: int = _num(300, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
     # that second pass's window, this fraction of the frame's (the pose found is off by far less than the prediction)
     refine_radius_scale: float = _num(1.0, 0.0, 1.0, above=True)

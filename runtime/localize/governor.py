@@ -483,6 +483,11 @@ class NoBudget:
         before the deadline (none: it fits)."""
         return self.deadline is None or self.clock() + float(predicted_ms) / 1e3 <= self.deadline
 
+    def search_fits(self, points: int, keypoints: int) -> bool:
+        """Whether a place search of ``points`` may start after a tracked frame's guided pass: without a
+        cost model, while the deadline has not passed."""
+        return self.deadline is None or self.clock() < self.deadline
+
     def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False, network: bool = True) -> bool:
         """Whether a failed tracked frame may run the hierarchy too (the network unless ``network``
         is False, a place search of about ``points``, with ``reextract`` the full features again):
@@ -520,6 +525,10 @@ class GovernedBudget(NoBudget):
     def direct_fits(self, points: int, keypoints: int) -> bool:
         """The cost model's say: matching every point plus the shortest useful RANSAC fits the time left."""
         return super().direct_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
+
+    def search_fits(self, points: int, keypoints: int) -> bool:
+        """The cost model's say: matching ``points`` plus the shortest useful RANSAC fits the time left."""
+        return super().search_fits(points, keypoints) and self.governor.place_fits(keypoints, points, self.knobs.epsilon, 1)
 
     def relocalization_fits(self, points: int, keypoints: int, reextract: bool = False, network: bool = True) -> bool:
         """The cost model's say: the network (unless ``network`` is False) and one more place search

@@ -114,6 +114,7 @@ class Tracker:
         self.frames = 0
         self.tracked_frames = 0  # frames whose prior was the tracking prior (the network skipped)
         self.offpath_frames = 0  # relocalizations from a prior that needed no network on the frame (prior_used background)
+        self.weak_guided_kept = 0  # guided poses under stream.min_inliers kept because the budget had no place search left
         self._offpath_job = None  # (gray, frame, prior frames, stamp) of this frame's background relocalization
         self.generation = 0  # counts resets: a check started before one judges nothing after it
         self.last_check: CheckVerdict | None = None
@@ -471,7 +472,6 @@ class Tracker:
 
     def _guide(self, predicted_world_from_camera, frames):
         camera_from_world = np.linalg.inv(predicted_world_from_camera)
-        min_inliers = self.config.min_inliers
 
         def guide(features, places, budget):
             if not places:
@@ -495,12 +495,27 @@ class Tracker:
                     again.trials = outcome.trials + again.trials
                     again.tried += outcome.tried
                     outcome = again
-            if outcome.estimate is None or outcome.estimate.num_inliers < min_inliers:
+            if outcome.estimate is None or not self._guided_stands(outcome.estimate.num_inliers, place, features, budget):
                 return None  # too few: the full place search
             outcome.path = "guided"
             return outcome
 
         return guide
+
+    def _guided_stands(self, inliers: int, place, features, budget) -> bool:
+        """Whether a guided pose of ``inliers`` is the frame's: ``stream.min_inliers`` or more, or
+        ``stream.budget_min_inliers`` or more where the frame's budget cannot afford the place search
+        (``search_fits``; counted in :attr:`weak_guided_kept`)."""
+        config = self.config
+        if inliers >= config.min_inliers:
+            return True
+        fits = getattr(budget, "search_fits", None)
+        if not config.budget_min_inliers or inliers < config.budget_min_inliers or fits is None:
+            return False
+        if fits(place.num_points, len(features)):
+            return False
+        self.weak_guided_kept += 1
+        return True
 
     def _judge(self, result, stamp: float, measured=None) -> None:
         """Consistency, confirmation, and the state the next frame starts from."""

@@ -178,3 +178,36 @@ def test_a_tracked_frame_past_its_budget_keeps_the_first_pass_pose():
     outcome = tracker._guide(predicted, np.zeros(1, np.int32))(features, [place], NoBudget(knobs, clock.now + 1.0, clock))
     assert outcome is not None and passes == [1] and tracker.second_passes_skipped == 1  # a second left: two passes
     assert len(outcome.trials) == 2
+
+
+@pytest.mark.parametrize(
+    "inliers, budget_min, fits, kept",
+    [
+        (120, 50, True, True),  # stream.min_inliers or more: always the frame's
+        (70, 50, False, True),  # fewer, but the budget has no place search left: it stands
+        (70, 50, True, False),  # the place search fits: it runs
+        (40, 50, False, False),  # under stream.budget_min_inliers: never
+        (70, 0, False, False),  # 0: the rule is off
+    ],
+)
+def test_a_weaker_guided_pose_stands_only_where_the_budget_cannot_afford_the_place_search(inliers, budget_min, fits, kept):
+    config = load_profile("default").stream
+    config = SimpleNamespace(min_inliers=config.min_inliers, budget_min_inliers=budget_min)
+    tracker = SimpleNamespace(config=config, weak_guided_kept=0)
+    asked = []
+
+    def search_fits(points, keypoints):
+        asked.append((points, keypoints))
+        return fits
+
+    budget = SimpleNamespace(search_fits=search_fits)
+    place = Place(np.arange(3, dtype=np.int32), np.arange(800, dtype=np.int32))
+    features = np.zeros((300, 2))  # len() is what the rule reads: 300 keypoints
+    assert Tracker._guided_stands(tracker, inliers, place, features, budget) is kept
+    assert tracker.weak_guided_kept == int(kept and inliers < config.min_inliers)
+    if budget_min and config.budget_min_inliers <= inliers < config.min_inliers:
+        assert asked == [(800, 300)]
+    # without a budget (NoBudget: no deadline) the place search always fits: the weaker pose never stands
+    assert Tracker._guided_stands(tracker, inliers, place, features, NoBudget(Knobs.of_profile(load_profile("default")))) is (
+        inliers >= config.min_inliers
+    )
