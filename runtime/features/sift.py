@@ -7,6 +7,7 @@ import numpy as np
 
 from ..config import FeaturesConfig
 from ..geometry import Camera, opencv_to_pixel
+from ..numba_setup import njit
 from .base import ExtractorBase, Features
 
 
@@ -27,7 +28,6 @@ class SiftExtractor(ExtractorBase):
             sigma=1.6,
             descriptorType=cv2.CV_8U,
         )
-        self._root_buffer = np.empty((self.config.max_keypoints, 128), dtype=np.float32)
         self._nfeatures = int(self.config.max_keypoints)
 
     @property
@@ -62,22 +62,29 @@ class SiftExtractor(ExtractorBase):
             if descriptors.dtype != np.uint8:
                 descriptors = np.clip(descriptors, 0, 255).astype(np.uint8)
             if self.config.root_sift:
-                descriptors = root_sift(descriptors, self._root_buffer)
+                descriptors = root_sift(descriptors)
         return Features(xy, np.ascontiguousarray(descriptors), sizes, working_camera, scale_x)
 
 
-def root_sift(descriptors: np.ndarray, buffer: np.ndarray | None = None) -> np.ndarray:
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
     """RootSIFT (Arandjelovic & Zisserman 2012): L1-normalise, square root, requantised to uint8
-    as x512 (COLMAP's L1_ROOT quantisation). ``buffer``: float32 scratch of at least N x 128, so
-    a frame allocates only the uint8 result."""
-    n = len(descriptors)
-    d = np.empty((n, descriptors.shape[1]), np.float32) if buffer is None or len(buffer) < n else buffer[:n]
-    d[...] = descriptors
-    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
-    np.sqrt(d, out=d)
-    d *= 512.0
-    np.round(d, out=d)
-    np.clip(d, 0, 255, out=d)
-    out = np.empty((n, descriptors.shape[1]), np.uint8)
-    out[...] = d
+    as x512 (COLMAP's L1_ROOT quantisation), in float32 as numpy would (the sums of uint8 values are
+    exact in any order, division and square root correctly rounded, halves to even): one pass a row
+    (:func:`_root_sift_rows`; issue 31: numpy's six passes over a frame's 2,000 cost twice its 0.17 ms)."""
+    descriptors = np.ascontiguousarray(descriptors)
+    out = np.empty(descriptors.shape, np.uint8)
+    if descriptors.size:
+        _root_sift_rows(descriptors, out)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _root_sift_rows(descriptors, out):
+    for i in range(descriptors.shape[0]):
+        total = np.float32(0.0)
+        for j in range(descriptors.shape[1]):
+            total += np.float32(descriptors[i, j])
+        total = max(total, np.float32(1e-12))
+        for j in range(descriptors.shape[1]):
+            value = np.rint(np.sqrt(np.float32(descriptors[i, j]) / total) * np.float32(512.0))
+            out[i, j] = np.uint8(min(max(value, np.float32(0.0)), np.float32(255.0)))
