@@ -335,7 +335,8 @@ class Localizer:
         still run (kitti07's 640 x 193 frames: SIFT 13 ms, the network 20 ms beside it), not after it
         (issue 31). The assignment is the frame's either way (cached: the re-rank and the places reuse it)."""
         if retrieving and self._words_early and len(features):
-            self.matcher.assign_words(features.descriptors)
+            with self.profiler.stage("matching"):  # the place matching's vocabulary words, the re-rank's too
+                self.matcher.assign_words(features.descriptors)
         return job.wait(self.profiler, features)
 
     def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
