@@ -70,6 +70,16 @@ def second_core() -> ThreadPoolExecutor | None:
         return _split_pool
 
 
+def _forget_split_pool() -> None:
+    # a forked child has the pool but not its thread: a submit would wait forever; it makes its own
+    global _split_pool
+    _split_pool = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_split_pool)
+
+
 def configure_threads(profile, stream: bool = False) -> dict:
     """Apply ``features.threads`` and ``matching.blas_threads`` (0 = auto). Beside the retrieval
     network SIFT gets every usable core and the network its own one thread (``retrieval.threads``):

@@ -1,25 +1,32 @@
-"""hierloc.threads: the allocator's thresholds (the thread policy is tested in test_localizer.py)."""
+"""The process's thread policy (hierloc.threads): the split kernels' one shared worker."""
 
-import ctypes
-import platform
+from __future__ import annotations
+
+import os
 
 import pytest
 
 from hierloc import threads
 
 
-@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
-def test_keep_freed_memory_sets_glibc_thresholds():
-    assert threads.keep_freed_memory() is True
-
-
-def test_keep_freed_memory_changes_nothing_without_mallopt(monkeypatch):
-    class NoMallopt:
-        def __init__(self, *_):
-            pass
-
-        def __getattr__(self, name):
-            raise AttributeError(name)  # a C library that is not glibc (musl has no mallopt symbol here)
-
-    monkeypatch.setattr(ctypes, "CDLL", NoMallopt)
-    assert threads.keep_freed_memory() is False
+def test_the_split_worker_is_one_per_process_and_a_forked_child_makes_its_own(monkeypatch):
+    monkeypatch.setattr(threads, "usable_cores", lambda: 1)
+    assert threads.second_core() is None  # one core: nothing to split over
+    monkeypatch.setattr(threads, "usable_cores", lambda: 2)
+    pool = threads.second_core()
+    assert pool is threads.second_core() and pool.submit(lambda: 7).result(timeout=5) == 7
+    if not hasattr(os, "fork"):
+        pytest.skip("no fork here")
+    reader, writer = os.pipe()
+    child = os.fork()
+    if child == 0:  # the child inherits the pool object, not its thread: it must not wait on it
+        try:
+            own = threads.second_core()
+            ok = own is not pool and own.submit(lambda: 8).result(timeout=5) == 8
+            os.write(writer, b"1" if ok else b"0")
+        finally:
+            os._exit(0)
+    os.close(writer)
+    answer = os.read(reader, 1)
+    os.waitpid(child, 0)
+    assert answer == b"1"
