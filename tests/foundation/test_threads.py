@@ -1,12 +1,30 @@
-"""The process's thread policy (hierloc.threads): the split kernels' one shared worker."""
+"""hierloc.threads: the allocator's thresholds and the split kernels' one shared worker (the thread policy
+is tested in test_localizer.py)."""
 
-from __future__ import annotations
-
+import ctypes
 import os
+import platform
 
 import pytest
 
 from hierloc import threads
+
+
+@pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
+def test_keep_freed_memory_sets_glibc_thresholds():
+    assert threads.keep_freed_memory() is True
+
+
+def test_keep_freed_memory_changes_nothing_without_mallopt(monkeypatch):
+    class NoMallopt:
+        def __init__(self, *_):
+            pass
+
+        def __getattr__(self, name):
+            raise AttributeError(name)  # a C library that is not glibc (musl has no mallopt symbol here)
+
+    monkeypatch.setattr(ctypes, "CDLL", NoMallopt)
+    assert threads.keep_freed_memory() is False
 
 
 def test_the_split_worker_is_one_per_process_and_a_forked_child_makes_its_own(monkeypatch):
