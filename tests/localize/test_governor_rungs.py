@@ -186,7 +186,7 @@ def test_at_most_one_full_place_search_after_a_failed_guided_pass_unless_the_bud
     wrong[:3, 3] += 50.0
     counts = {}
     for budget_ms in (1e-3, 1e5):  # nothing more fits / everything fits
-        tracker, extractor = _tracker(map, budget_ms, [], resize_max=0)
+        tracker, extractor = _tracker(map, budget_ms, [], resize_max=0, max_keypoints=0)  # the tracked frame at the full setting
         search = Counting(tracker.localizer.search.run)
         tracker.localizer.search.run = search
         prior = Counting(tracker.localizer.prior.start)
