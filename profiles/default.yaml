@@ -75,7 +75,7 @@ stream:
   # the tracking rung (issue 31, docs/LATENCY.md): tracked frames extract at 480 px (0: features.resize_max), a
   # failed one extracts again at the full size to relocalize. Stream p50 over a plain SIFT 1.66 -> 1.13x (tum_rpy),
   # 1.42 -> 1.01x (kitti07), R@5cm within one query of 120; keypoints cost little (SIFT follows its pixels)
-  max_keypoints: 1000  # tracked frames' keypoint budget (0: features.max_keypoints): the corridor's frames filled 2,000, stream p50 1.53 -> 1.23x a plain SIFT; tum_rpy, kitti07 (under 1,000 at 480 px) unchanged (docs/LATENCY.md)
+  max_keypoints: 1500  # tracked frames' keypoint budget (0: features.max_keypoints): the corridor's frames filled 2,000, stream p50 1.53 -> 1.43x a plain SIFT (1,000: 1.23x, but tum_rpy_split's tracked stream R@5cm 90.8 -> 88.2 %); tum_rpy, kitti07 unchanged (docs/DECISIONS.md)
   resize_max: 480
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
   # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it

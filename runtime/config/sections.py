@@ -209,9 +209,10 @@ class StreamConfig:
     search_radius_px: float = _num(24.0, 1.0, 10_000.0)  # guided matching window around a point's predicted pixel
     # the tracking rung (issue 31): a tracked frame's keypoint budget and working resolution, each capped
     # by the frame's own setting (0: that setting); a tracked frame that fails extracts again at the full
-    # setting to relocalize. 480 px: stream p50 1.66 -> 1.13x a plain SIFT on tum_rpy (docs/LATENCY.md); 1,000
-    # keypoints: the synthetic corridor's textured frames filled the 2,000 (stream p50 1.53 -> 1.23x, docs/LATENCY.md)
-    max_keypoints: int = _num(1000, 0, 1_000_000)
+    # setting to relocalize. 480 px: stream p50 1.66 -> 1.13x a plain SIFT on tum_rpy (docs/LATENCY.md); 1,500
+    # keypoints: the synthetic corridor's textured frames filled the 2,000 (stream p50 1.53 -> 1.43x; 1,000: 1.23x
+    # but tum_rpy_split's tracked stream lost 3 queries at 5 cm, docs/DECISIONS.md)
+    max_keypoints: int = _num(1500, 0, 1_000_000)
     resize_max: int = _num(480, 0, 100_000)
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
     # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)

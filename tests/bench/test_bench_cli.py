@@ -131,7 +131,7 @@ def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, c
     assert report["runs"]["per_frame"]["threads"]["opencv"] == usable_cores()
     assert report["runs"]["stream"]["threads"]["opencv"] == 2  # stream.tracking_threads, once
     # the profile's tracking rung (480 px) beside the full setting asked for
-    assert report["runs"]["stream"]["tracking_rung"] == {"max_keypoints": 1000, "resize_max": 480}
+    assert report["runs"]["stream"]["tracking_rung"] == {"max_keypoints": 1500, "resize_max": 480}
     assert report["runs"]["stream_rung"]["tracking_rung"] == {"max_keypoints": 0, "resize_max": 0}
     assert main(["latency", str(dataset("templering")), "--queries", "-1"]) != 0
     assert main(["latency", str(dataset("templering")), "--tracking-rung", "480"]) != 0

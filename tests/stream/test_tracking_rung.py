@@ -38,7 +38,7 @@ def _localizer(map, **stream):
 
 def test_the_default_profile_tracks_at_480_px_and_xfeat_at_its_graphs_size():
     profile = load_profile("default")
-    assert (profile.stream.resize_max, profile.stream.max_keypoints) == (480, 1000)
+    assert (profile.stream.resize_max, profile.stream.max_keypoints) == (480, 1500)
     assert load_profile("xfeat").stream.resize_max == 0  # XFeat's fixed-size graphs
     with pytest.raises(ProfileError, match="XFeat runs fixed-size graphs"):
         load_profile("xfeat").replace(stream={"resize_max": 480})
