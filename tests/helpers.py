@@ -16,7 +16,7 @@ import numpy as np
 from hierloc.config import DeviceConfig, GovernorSetting, MatchingCost, load_profile
 from hierloc.features import SiftExtractor
 from hierloc.geometry import Camera, invert_pose, pose_matrix
-from hierloc.localize.retrieval import fit_pca, project
+from hierloc.localize.retrieval import ModelInfo, fit_pca, project
 from hierloc.map import MANIFEST, MANIFEST_CHECKSUM, Map
 from hierloc.map import schema as map_schema
 
@@ -376,3 +376,15 @@ class Counting:
     def __call__(self, *args, **kwargs):
         self.calls.append(kwargs)
         return self.inner(*args, **kwargs)
+
+
+class StubModel:
+    """Stands in for the retrieval network: returns a chosen descriptor (``next``)."""
+
+    def __init__(self, dim: int):
+        self.info = ModelInfo(Path("stub.onnx"), "stub", "0" * 64, dim, "space-a", "image", "descriptor", {})
+        self.dim = dim
+        self.next = np.zeros(dim, np.float32)
+
+    def __call__(self, image):
+        return self.next

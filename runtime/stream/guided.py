@@ -77,7 +77,9 @@ def _gather_sorted(order, uv, point_ids, point_descriptors, sorted_uv, sorted_id
 @njit(cache=True, nogil=True, fastmath=True)
 def _scan_points(query, q0, count, uv, descriptors, start, stop, radius_sq, wide_ratio, keypoints, best1, best2, index1, point_best):
     """Keypoints ``q0 .. q0 + count - 1`` (``count`` <= 4, one cell's: the same window) against the
-    points ``start:stop``: each point's row is read once for the four, four sums in one loop."""
+    points ``start:stop``: each point's row is read once for the four, four sums in one loop (written out
+    here and in :func:`hierloc.localize.match_index._scan_word`: a shared numba helper returning the four
+    sums ran 24 % slower, 0.73 -> 0.90 ms a call, even inlined)."""
     dim = query.shape[1]
     last = q0 + count - 1
     q1 = min(q0 + 1, last)

@@ -5,15 +5,14 @@ stands out against how far it stands out on the map's own keyframes."""
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from helpers import map_with_descriptors, tiny_map
+from helpers import StubModel, map_with_descriptors, tiny_map
 
 from hierloc.config import ProfileError, RetrievalConfig, load_profile
-from hierloc.localize.retrieval import ModelInfo, RetrievalPrior, project, with_thumbnail_arrays
+from hierloc.localize.retrieval import RetrievalPrior, project, with_thumbnail_arrays
 from hierloc.localize.thumbnail import (
     AdaptiveIndex,
     adaptive_scores,
@@ -22,18 +21,6 @@ from hierloc.localize.thumbnail import (
     standardised,
     thumbnail_descriptor,
 )
-
-
-class StubModel:
-    """Stands in for the network: returns a chosen descriptor (``next``)."""
-
-    def __init__(self, dim: int):
-        self.info = ModelInfo(Path("stub.onnx"), "stub", "0" * 64, dim, "space-a", "image", "descriptor", {})
-        self.dim = dim
-        self.next = np.zeros(dim, np.float32)
-
-    def __call__(self, image):
-        return self.next
 
 
 def _z(row):

@@ -3,18 +3,16 @@
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from helpers import map_with_descriptors, tiny_map
+from helpers import StubModel, map_with_descriptors, tiny_map
 
 from hierloc.bench.retrieval import reciprocal_rank_fusion
 from hierloc.config import ProfileError, RetrievalConfig, load_profile
 from hierloc.localize.retrieval import (
     GlobalIndex,
-    ModelInfo,
     RetrievalPrior,
     project,
     refit_global_pca,
@@ -28,18 +26,6 @@ from hierloc.localize.thumbnail import (
     thumbnail_descriptor,
 )
 from hierloc.map import Map, MapError
-
-
-class StubModel:
-    """Stands in for the network: returns a chosen descriptor (``next``)."""
-
-    def __init__(self, dim: int):
-        self.info = ModelInfo(Path("stub.onnx"), "stub", "0" * 64, dim, "space-a", "image", "descriptor", {})
-        self.dim = dim
-        self.next = np.zeros(dim, np.float32)
-
-    def __call__(self, image):
-        return self.next
 
 
 def test_fused_scores_on_a_known_case():
