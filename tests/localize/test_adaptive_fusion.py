@@ -4,12 +4,10 @@ stands out against how far it stands out on the map's own keyframes."""
 
 from __future__ import annotations
 
-import logging
-
 import cv2
 import numpy as np
 import pytest
-from helpers import StubModel, map_with_descriptors, tiny_map
+from helpers import StubModel, map_with_descriptors
 
 from hierloc.config import ProfileError, RetrievalConfig, load_profile
 from hierloc.localize.retrieval import RetrievalPrior, project, with_thumbnail_arrays
@@ -141,22 +139,6 @@ def test_prior_frames_weigh_the_two_per_query():
     expected = adaptive_scores(m.keyframe_global_pca @ network_q, m.keyframe_thumbnail_pca @ thumb_q, references, 4.0)[0]
     assert prior.prior_frames(query_image, 10).tolist() == np.argsort(-expected, kind="stable").tolist()
     assert set(prior.last_timings) == {"network", "global_search"}
-
-
-def test_a_map_without_thumbnails_falls_back_to_the_network_alone(caplog):
-    rng = np.random.default_rng(5)
-    descriptors = rng.standard_normal((8, 16)).astype(np.float32)
-    m = map_with_descriptors(descriptors, pca_dim=512)
-    model = StubModel(16)
-    model.next = descriptors[5] + 0.1
-    with caplog.at_level(logging.INFO, logger="hierloc"):
-        prior = RetrievalPrior(m, _adaptive(), model=model)
-    assert prior.fusion == "none" and prior.similarity == "given"
-    assert "no keyframe thumbnails" in caplog.text and "thumbnail_fusion adaptive" in caplog.text
-    alone = RetrievalPrior(m, load_profile("default"), model=model)
-    image = _images(1)[0]
-    assert prior.prior_frames(image, 8).tolist() == alone.prior_frames(image, 8).tolist()
-    assert RetrievalPrior(tiny_map(0), _adaptive(), model=StubModel(8)).prior_frames(image, 5).shape == (0,)
 
 
 @pytest.mark.parametrize(

@@ -105,19 +105,28 @@ def test_prior_frames_fuse_the_two_similarities():
     assert prior.prior_frames(query_image, 10).tolist() == np.argsort(-expected, kind="stable").tolist()
 
 
-def test_a_map_without_thumbnails_falls_back_to_the_network_and_says_so(caplog):
+@pytest.mark.parametrize(
+    "retrieval, said",
+    [
+        ({"thumbnail_fusion": "fixed", "thumbnail_weight": 0.8}, "thumbnail_weight 0.8"),
+        ({"thumbnail_fusion": "adaptive", "thumbnail_weight": 0.0}, "thumbnail_fusion adaptive"),
+    ],
+)
+def test_a_map_without_thumbnails_falls_back_to_the_network_and_says_so(caplog, retrieval, said):
     rng = np.random.default_rng(5)
     descriptors = rng.standard_normal((8, 16)).astype(np.float32)
     m = map_with_descriptors(descriptors, pca_dim=512)
     model = StubModel(16)
     model.next = descriptors[5] + 0.1
+    profile = load_profile("default").replace(retrieval=retrieval)
     with caplog.at_level(logging.INFO, logger="hierloc"):
-        prior = RetrievalPrior(m, _profile(0.8), model=model)
-    assert prior.thumbnail_weight == 0.0 and prior.similarity == "given"
-    assert "no keyframe thumbnails" in caplog.text and "network alone" in caplog.text
+        prior = RetrievalPrior(m, profile, model=model)
+    assert prior.fusion == "none" and prior.thumbnail_weight == 0.0 and prior.similarity == "given"
+    assert "no keyframe thumbnails" in caplog.text and "network alone" in caplog.text and said in caplog.text
     alone = RetrievalPrior(m, _profile(0.0), model=model)
     image = _images(1)[0]
     assert prior.prior_frames(image, 8).tolist() == alone.prior_frames(image, 8).tolist()
+    assert RetrievalPrior(tiny_map(0), profile, model=StubModel(8)).prior_frames(image, 5).shape == (0,)
 
 
 def test_empty_map_and_empty_query():
