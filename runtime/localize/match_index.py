@@ -203,7 +203,7 @@ def _word_search(query, query_words, place, word_start, best1, best2, index1, co
 
 
 #: a frame's queries split in two halves, one on :func:`hierloc.threads.second_core`, from this many: below,
-#: the hand-off (~0.05 ms) costs more than half of the kernel saves
+#: the hand-off (a submit and its result: 0.03 ms here) costs more than half of the kernel saves
 SPLIT_MIN_QUERIES = 256
 
 
