@@ -332,8 +332,9 @@ class Localizer:
     def _wait_prior(self, job, features, retrieving: bool) -> np.ndarray:
         """The frame's prior frames (``job``'s), the frame's vocabulary words assigned first where the
         re-rank takes them from the place matching's index (:attr:`_words_early`): while the network may
-        still run (kitti07's 640 x 193 frames: SIFT 13 ms, the network 20 ms beside it), not after it
-        (issue 31). The assignment is the frame's either way (cached: the re-rank and the places reuse it)."""
+        still run, not after it (issue 31). The assignment is the frame's either way (cached: the re-rank
+        and the places reuse it), so results are identical; measured per frame, alternating frame by frame:
+        tum_rpy total p50 41.7 -> 41.0 ms, kitti07 unchanged (its SIFT and network keep both cores busy)."""
         if retrieving and self._words_early and len(features):
             with self.profiler.stage("matching"):  # the place matching's vocabulary words, the re-rank's too
                 self.matcher.assign_words(features.descriptors)
