@@ -54,6 +54,7 @@ def usable_cores() -> int:
 
 _split_lock = threading.Lock()
 _split_pool: ThreadPoolExecutor | None = None
+_split_decided = False
 
 
 def second_core() -> ThreadPoolExecutor | None:
@@ -61,19 +62,19 @@ def second_core() -> ThreadPoolExecutor | None:
     vocabulary's word assignment and search, :mod:`hierloc.localize.match_index`), or None on one usable
     core. Those run after the features, when the network beside them is done and SIFT's threads idle, on
     one core otherwise (issue 31); a split waits for its half, so callers in several threads queue."""
-    global _split_pool
-    if usable_cores() < 2:
-        return None
-    with _split_lock:
-        if _split_pool is None:
-            _split_pool = ThreadPoolExecutor(1, thread_name_prefix="hierloc-split")
-        return _split_pool
+    global _split_pool, _split_decided
+    if not _split_decided:  # the cores counted once, at the first frame (a system call each time otherwise)
+        with _split_lock:
+            if not _split_decided:
+                _split_pool = ThreadPoolExecutor(1, thread_name_prefix="hierloc-split") if usable_cores() >= 2 else None
+                _split_decided = True
+    return _split_pool
 
 
 def _forget_split_pool() -> None:
     # a forked child has the pool but not its thread: a submit would wait forever; it makes its own
-    global _split_pool
-    _split_pool = None
+    global _split_pool, _split_decided
+    _split_pool, _split_decided = None, False
 
 
 if hasattr(os, "register_at_fork"):

@@ -80,7 +80,7 @@ class RetrievalConfig:
     thumbnail_weight: float = _num(0.0, 0.0, 1.0)
     # How the thumbnail is fused: "fixed", the weight above (0: not at all); "adaptive", each query weighs
     # the two by how far each one's best score stands out of its scores over the map (query-adaptive late
-    # fusion, hierloc.localize.thumbnail.adaptive_scores), thumbnail_weight then unused (it must be 0).
+    # fusion, hierloc.localize.thumbnail.AdaptiveIndex), thumbnail_weight then unused (it must be 0).
     thumbnail_fusion: Literal["fixed", "adaptive"] = "adaptive"
     # adaptive: a source's share grows as (its best z / its best z on the map's own keyframes) ** this power;
     # 0: equal shares of the standardised scores. 8 (docs/DECISIONS.md: Nordland's first half, then indoors).

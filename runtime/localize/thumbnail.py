@@ -144,21 +144,8 @@ def adaptive_weights(
     return share.astype(np.float32), (1.0 - share).astype(np.float32)
 
 
-def adaptive_scores(network: np.ndarray, thumb: np.ndarray, references=(1.0, 1.0), power: float = 4.0) -> np.ndarray:
-    """The query-adaptive fusion of the two similarity matrices over every keyframe (Q x K each, or K;
-    Q x K out): each source's scores standardised over the keyframes, weighted by its share
-    (:func:`adaptive_weights`). Per query it is a weighted sum of the two cosines plus a constant."""
-    network, thumb = np.atleast_2d(np.asarray(network, np.float64)), np.atleast_2d(np.asarray(thumb, np.float64))
-    if network.shape != thumb.shape:
-        raise ValueError(f"adaptive fusion: the network's scores are {network.shape}, the thumbnail's {thumb.shape}")
-    network_z = standardised(network, network.mean(axis=1), network.std(axis=1))
-    thumb_z = standardised(thumb, thumb.mean(axis=1), thumb.std(axis=1))
-    share_n, share_t = adaptive_weights(network_z, thumb_z, references, power)
-    return (share_n[:, None] * network_z + share_t[:, None] * thumb_z).astype(np.float32)
-
-
 class AdaptiveIndex:
-    """Top-N keyframes by :func:`adaptive_scores` of the query's two PCA'd descriptors, as
+    """Top-N keyframes by the query-adaptive fusion (module doc) of the query's two PCA'd descriptors, as
     :class:`hierloc.localize.retrieval.GlobalIndex` searches one: exact up to ``exhaustive_max_keyframes``;
     above, each source's first ``coarse_dim`` dims shortlist its ``shortlist`` best, and both sources are
     scored on the union. Each source's mean and deviation over ALL keyframes come from its moments

@@ -28,8 +28,12 @@ def test_keep_freed_memory_changes_nothing_without_mallopt(monkeypatch):
 
 
 def test_the_split_worker_is_one_per_process_and_a_forked_child_makes_its_own(monkeypatch):
+    # the cores are counted once a process: each case from an undecided process (monkeypatch restores it)
+    monkeypatch.setattr(threads, "_split_pool", None)
+    monkeypatch.setattr(threads, "_split_decided", False)
     monkeypatch.setattr(threads, "usable_cores", lambda: 1)
     assert threads.second_core() is None  # one core: nothing to split over
+    monkeypatch.setattr(threads, "_split_decided", False)
     monkeypatch.setattr(threads, "usable_cores", lambda: 2)
     pool = threads.second_core()
     assert pool is threads.second_core() and pool.submit(lambda: 7).result(timeout=5) == 7

@@ -13,7 +13,6 @@ from hierloc.config import ProfileError, RetrievalConfig, load_profile
 from hierloc.localize.retrieval import RetrievalPrior, project, with_thumbnail_arrays
 from hierloc.localize.thumbnail import (
     AdaptiveIndex,
-    adaptive_scores,
     adaptive_weights,
     source_reference,
     standardised,
@@ -24,6 +23,18 @@ from hierloc.localize.thumbnail import (
 def _z(row):
     row = np.asarray(row, np.float64)
     return standardised(row, np.array([row.mean()]), np.array([row.std()]))
+
+
+def adaptive_scores(network: np.ndarray, thumb: np.ndarray, references=(1.0, 1.0), power: float = 4.0) -> np.ndarray:
+    """The fusion written out over every keyframe, what the index is checked against: the two similarity
+    matrices (Q x K each, or K) standardised per query, weighted by each source's share (Q x K out)."""
+    network, thumb = np.atleast_2d(np.asarray(network, np.float64)), np.atleast_2d(np.asarray(thumb, np.float64))
+    if network.shape != thumb.shape:
+        raise ValueError(f"adaptive fusion: the network's scores are {network.shape}, the thumbnail's {thumb.shape}")
+    network_z = standardised(network, network.mean(axis=1), network.std(axis=1))
+    thumb_z = standardised(thumb, thumb.mean(axis=1), thumb.std(axis=1))
+    share_n, share_t = adaptive_weights(network_z, thumb_z, references, power)
+    return (share_n[:, None] * network_z + share_t[:, None] * thumb_z).astype(np.float32)
 
 
 def test_an_l_shaped_curve_gets_more_weight_than_a_flat_one_exactly():
