@@ -5,6 +5,8 @@ frames share any with the tracked ones?) and its retrieved frames, taken by a la
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -78,6 +80,26 @@ class CheckVerdict:
     network_ms: float
 
 
+#: the nice value of the background check's thread: the network yields the cores to the frame's own
+#: SIFT and matching threads and takes what they leave (tum_rpy, a budget of half the free stream's
+#: p50, 120 frames: 5-7 % of frames over at nice 0, 3-6 % at 19, in alternating runs). Not SCHED_IDLE: a
+#: frame that must wait for a pending check (the network is the frame's now) would then wait behind a
+#: thread that never runs while other processes keep the cores busy; at 19 it still gets its share.
+CHECK_NICE = 19
+
+
+def _lower_priority() -> None:
+    """The calling thread's nice value to :data:`CHECK_NICE` (Linux: a thread's own; elsewhere, or
+    where refused, the thread keeps its priority)."""
+    get_id = getattr(threading, "get_native_id", None)
+    if get_id is None or not hasattr(os, "setpriority"):
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, get_id(), CHECK_NICE)
+    except OSError as error:  # a sandbox may refuse it: the check still runs, at the frame's priority
+        log.debug("background check at normal priority: %s", error)
+
+
 class BackgroundCheck:
     """The periodic retrieval check of a tracked frame (step 1 (b)) in a worker thread: the network
     runs beside the frame (ONNX Runtime releases the GIL) and its verdict is taken when ready, by a
@@ -87,7 +109,7 @@ class BackgroundCheck:
     def __init__(self, source, num: int):
         self.source = source
         self.num = int(num)
-        self._worker = ThreadPoolExecutor(1, "hierloc-check")
+        self._worker = ThreadPoolExecutor(1, "hierloc-check", initializer=_lower_priority)
         self._job: tuple[Future, int, int, np.ndarray] | None = None
         self._gray: np.ndarray | None = None
 

@@ -100,11 +100,12 @@ class ChainEvidence:
 
     inliers: int
     points: np.ndarray
+    needed: int = 0  # the inliers this pose needs (the tracker's bar for its frame); 0: stream.min_inliers
 
     @classmethod
-    def of(cls, result) -> "ChainEvidence":
+    def of(cls, result, needed: int = 0) -> "ChainEvidence":
         ids = getattr(result, "inlier_point_ids", None)
-        return cls(int(result.num_inliers), np.unique(np.asarray(ids if ids is not None else [], np.int64)))
+        return cls(int(result.num_inliers), np.unique(np.asarray(ids if ids is not None else [], np.int64)), int(needed))
 
 
 #: the share of the smaller inlier set two successive poses of a chain must have in common: the
@@ -116,9 +117,9 @@ def chain_confirms(evidence: list[ChainEvidence], config) -> bool:
     """Whether ``stream.confirm`` poses that agree with each other also carry what a chain of wrong
     relocalizations cannot easily give (issue 28: two wrong poses, 0.88 m off with 23 inliers,
     agreed and were published ``consistent``): each with at least ``stream.min_inliers`` inliers
-    (as many as a pose must have to be tracked from), and each sharing at least
+    (as many as a pose must have to be tracked from; its ``needed`` where the tracker set one), and each sharing at least
     :data:`CHAIN_MIN_SHARED` of its inlier points with the pose before it (the same place seen)."""
-    if any(e.inliers < config.min_inliers for e in evidence):
+    if any(e.inliers < (e.needed or config.min_inliers) for e in evidence):
         return False
     for previous, current in zip(evidence, evidence[1:]):
         smaller = min(len(previous.points), len(current.points))

@@ -124,6 +124,8 @@ class Tracker:
         governor = getattr(localizer, "governor", None)
         if governor is not None:  # the prior overlap would hand a relocalization a stale prior
             governor.allow_overlap = False
+        if hasattr(localizer, "frame_contrast"):  # a stream's frames, tracked and relocalized: stream.contrast_threshold
+            localizer.frame_contrast = float(self.config.contrast_threshold) or None
         self.flow = FlowTracker(self.config)
         rungs = getattr(getattr(governor, "ladder", None), "rungs", [])  # a stand-in governor may have none
         #: whether a tracked frame may run the flow rung (the profile's, or a calibrated one): only
@@ -517,12 +519,30 @@ class Tracker:
         self.weak_guided_kept += 1
         return True
 
+    def _inlier_bar(self, setting: dict) -> int:
+        """The inliers a pose needs to be tracked from and to confirm a chain (a flow frame keeps
+        ``stream.min_inliers``: its tracks at 240 x 72 px drifted 5-9 cm with 50-90 inliers):
+        ``stream.min_inliers``, or ``stream.budget_min_inliers`` (when lower and not 0) where a governor
+        ran the frame with fewer pixels or keypoints than the profile's. The bar was set for the
+        profile's frames; a budget that shrinks them shrinks the inliers too (kitti07 under half the
+        free stream's p50: 240 x 72 frames at 500 keypoints gave 50-110 inliers, 0.3-4 cm off, and a
+        chain of them confirmed only at its 57th frame, every frame relocalized until then)."""
+        config = self.config
+        low = int(config.budget_min_inliers)
+        if self.governor is None or not low or low >= config.min_inliers or not setting:
+            return int(config.min_inliers)
+        limits = self.localizer.profile.features
+        smaller = int(setting.get("resize_max", limits.resize_max)) < int(limits.resize_max)
+        fewer = int(setting.get("max_keypoints", limits.max_keypoints)) < int(limits.max_keypoints)
+        return low if smaller or fewer else int(config.min_inliers)
+
     def _judge(self, result, stamp: float, measured=None) -> None:
         """Consistency, confirmation, and the state the next frame starts from."""
         config = self.config
         if result.prior_used == "tracking":
             self.since_retrieval += 1
         consistent = False
+        bar = self._inlier_bar(result.setting)
         if result.success:
             pose = StampedPose(stamp, np.asarray(result.world_from_camera, dtype=np.float64))
             keep = self.motion and self.without_consistent < config.max_inconsistent
@@ -535,7 +555,7 @@ class Tracker:
                 self.motion.add(pose)
             else:
                 chained = self._odometry_prediction(self.chain[-1], stamp) if self.chain else None
-                evidence = ChainEvidence.of(result)
+                evidence = ChainEvidence.of(result, bar)
                 if self.chain and agrees(pose.world_from_camera, stamp, self.chain[-2:], config, chained)[0]:
                     self.chain.append(pose)
                     self.chain_evidence.append(evidence)
@@ -554,7 +574,7 @@ class Tracker:
             # (a) a low-inlier frame: the hierarchy next, unless this one relocalized from the background
             # prior (the network is checking it now): then the next frame tracks from it, with the tracked
             # frames' guided search, rather than relocalize again at the setting that gave it few inliers
-            if result.num_inliers < config.min_inliers and result.prior_used != "background":
+            if result.num_inliers < bar and result.prior_used != "background":
                 self.retrieval_next = True
         else:
             self.without_consistent += 1

@@ -48,7 +48,10 @@ DEFAULT_GRID = (
 #: The stream's tracking rungs measured (stream.max_keypoints, stream.resize_max, stream.search_radius_px; 0: the
 #: profile's): the profile's own, then smaller working sizes (SIFT's cost follows its pixels, hardly its keypoints),
 #: down to 240 px: a budget of half the free stream's p50 needs the tracked frame's features at about a third of
-#: the 480 px rung's (tum_rpy, loaded: the 400 px rung alone was over it).
+#: the 480 px rung's (tum_rpy, loaded: the 400 px rung alone was over it). The 320 and 240 px rungs also with
+#: the window scaled to their size (the profile's 24 px is set at 480 px; a prediction off by so many 480 px
+#: pixels is off by half as many at 240): kitti07's 240 x 72 frames, guided matching 3.0 -> 1.9 ms a tracked
+#: frame at 12 px, as many frames tracked (48-50 of 80).
 #: (max_keypoints, resize_max, guided window (0: the profile's)[, kind]); a flow rung's size and window
 #: are its refreshing SIFT pass's (hierloc.stream.flow)
 DEFAULT_TRACKING_RUNGS = (
@@ -58,6 +61,8 @@ DEFAULT_TRACKING_RUNGS = (
     (0, 480, 16.0),
     (0, 320, 0.0),
     (0, 240, 0.0),
+    (0, 320, 16.0),
+    (0, 240, 12.0),
     (0, 240, 0.0, "flow"),
 )
 

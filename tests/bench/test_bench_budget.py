@@ -231,7 +231,7 @@ def test_budget_stream_with_a_device_model_reports_tracked_frames_and_rungs(temp
     # a frame that began tracked names the calibrated rung it ran (the shipped model has them; one
     # that then relocalized too), a frame that ran the hierarchy from the start none
     shipped = load_device("x86-2core").tracking_rungs
-    rungs = {(r.max_keypoints, r.resize_max, r.search_radius_px) for r in shipped}
+    rungs = {(r.max_keypoints, r.resize_max, r.search_radius_px, r.kind) for r in shipped}
     began_tracked = [row for row in frames if row[4] is not None]
     assert all(row[4] is not None for row in tracked) and all(tuple(row[4]) in rungs for row in began_tracked)
     assert sum(governed["tracking_rungs_used"].values()) == len(began_tracked) >= len(tracked)

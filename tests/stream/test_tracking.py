@@ -778,3 +778,92 @@ def test_wrong_relocalizations_that_agree_do_not_confirm_a_chain():
     # the same chain with enough inliers and shared points is confirmed, as before
     results = _run(Tracker(ScriptedLocalizer(poses), _config(confirm=3, max_inconsistent=3, retrieval_every=0)), 12)
     assert [r.consistent for r in results[6:]] == [False, False, True, True, True, True]
+
+
+class _ShrunkLocalizer(ScriptedLocalizer):
+    """ScriptedLocalizer whose frames ran at ``setting`` (the knobs a governor chose), under a
+    stand-in governor when ``governed``."""
+
+    def __init__(self, poses, setting, governed=True, **kw):
+        super().__init__(poses, **kw)
+        self.setting = setting
+        self.governor = SimpleNamespace() if governed else None
+
+    def finish(self, front, outcome):
+        result = super().finish(front, outcome)
+        result.setting = dict(self.setting)
+        return result
+
+
+@pytest.mark.parametrize(
+    "setting, governed, confirmed",
+    [
+        ({"resize_max": 240, "max_keypoints": 500}, True, True),  # the budget shrank the frame: 60 inliers confirm
+        ({"resize_max": 640, "max_keypoints": 1000}, True, True),  # fewer keypoints alone shrink it too
+        ({"resize_max": 640, "max_keypoints": 2000}, True, False),  # the profile's own frame: min_inliers (100)
+        ({"resize_max": 240, "max_keypoints": 500}, False, False),  # no governor: min_inliers
+    ],
+)
+def test_a_chain_of_frames_a_budget_shrank_confirms_with_budget_min_inliers(setting, governed, confirmed):
+    """Issue 31: under half the free stream's p50, kitti07's 240 x 72 relocalizations had 50-110
+    inliers, 1-4 cm off, and a chain of them waited 57 frames for three of 100: a frame the governor
+    shrank needs ``stream.budget_min_inliers`` (50) to confirm a chain and to be tracked from."""
+    poses = _smooth(8)
+    weak = {i: 60 for i in range(8)}
+    tracker = Tracker(_ShrunkLocalizer(poses, setting, governed, inliers=weak), _config(confirm=3, retrieval_every=0))
+    results = _run(tracker, 8)
+    if confirmed:
+        assert [r.consistent for r in results[:4]] == [False, False, True, True]
+        assert results[3].prior_used == "tracking"  # tracked from the confirmed chain, not relocalized again
+    else:
+        assert not any(r.consistent for r in results)
+    # under budget_min_inliers nothing confirms, shrunk or not
+    weaker = {i: 40 for i in range(8)}
+    tracker = Tracker(_ShrunkLocalizer(poses, setting, governed, inliers=weaker), _config(confirm=3, retrieval_every=0))
+    assert not any(r.consistent for r in _run(tracker, 8))
+
+
+def test_the_inlier_bar_is_budget_min_inliers_only_where_a_governor_shrank_the_frame():
+    profile = load_profile("default")  # features 640 px, 2,000 keypoints; stream min 100, budget min 50
+
+    def bar(setting, governed=True, **stream):
+        config = profile.replace(stream=stream).stream
+        tracker = SimpleNamespace(
+            config=config, governor=SimpleNamespace() if governed else None, localizer=SimpleNamespace(profile=profile)
+        )
+        return Tracker._inlier_bar(tracker, setting)
+
+    assert bar({"resize_max": 240, "max_keypoints": 2000}) == 50
+    assert bar({"resize_max": 640, "max_keypoints": 500}) == 50
+    assert bar({"resize_max": 640, "max_keypoints": 2000}) == 100
+    assert bar({}) == 100  # no setting recorded: the profile's bar
+    assert bar({"resize_max": 240, "max_keypoints": 500}, governed=False) == 100
+    assert bar({"resize_max": 240, "max_keypoints": 500}, budget_min_inliers=0) == 100  # 0: the rule is off
+    assert bar({"resize_max": 240, "max_keypoints": 500}, budget_min_inliers=120) == 100  # never above min_inliers
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "setpriority"), reason="per-thread nice values are a POSIX call")
+def test_the_background_check_runs_its_network_at_a_lower_priority_than_the_frame():
+    """Issue 31: the periodic check's network yields the cores to the frame's SIFT (its thread at nice
+    CHECK_NICE); the frame's own thread keeps its priority."""
+    import os
+
+    from hierloc.stream.lookout import CHECK_NICE, BackgroundCheck
+
+    seen = []
+
+    class Source:
+        def prior_frames(self, gray, num):
+            seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+            return np.arange(num)
+
+    own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    check = BackgroundCheck(Source(), 3)
+    try:
+        assert check.start(np.zeros((4, 4), np.uint8), 0, 0, np.arange(2))
+        verdict = check.take(wait=True)
+    finally:
+        check.close()
+    assert verdict is not None and list(verdict.retrieved) == [0, 1, 2] and verdict.agrees
+    assert seen == [CHECK_NICE] and own < CHECK_NICE
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == own
