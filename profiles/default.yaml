@@ -9,6 +9,10 @@ features:
   resize_max: 640
   max_image_pixels: 16777216  # 16 MP: larger images are refused from their header, before decoding
   root_sift: true  # the map records it (docs/DECISIONS.md: features.root_sift)
+  # SIFT's contrast threshold of a frame localized on its own (per frame); a map's features are build.contrast_threshold's
+  # (0.02), a stream's frames stream.contrast_threshold's (0.02). 0.03 finds ~0.7x the keypoints: tum_rpy per frame
+  # 1.94 -> 1.73x a plain SIFT, R@5cm 99.2 -> 98.3 % (one query of 120; docs/DECISIONS.md)
+  contrast_threshold: 0.03
 retrieval:
   model: default
   providers: [tensorrt, cuda, cpu]
@@ -77,6 +81,7 @@ stream:
   # 1.42 -> 1.01x (kitti07), R@5cm within one query of 120; keypoints cost little (SIFT follows its pixels)
   max_keypoints: 1500  # tracked frames' keypoint budget (0: features.max_keypoints): the corridor's frames filled 2,000, stream p50 1.53 -> 1.43x a plain SIFT (1,000: 1.23x, but tum_rpy_split's tracked stream R@5cm 90.8 -> 88.2 %); tum_rpy, kitti07 unchanged (docs/DECISIONS.md)
   resize_max: 480
+  contrast_threshold: 0.02  # a stream's frames' SIFT, tracked or not (0: features'): 0.03 cost tum_rpy_split's stream R@5cm 89.9 -> 87.4 %
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
   # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
   tracking: features
@@ -97,3 +102,5 @@ stream:
   max_angular_speed: 180.0  # deg/s off the constant-rate rotation: tum_rpy's hand-held turns reach 127 deg/s off it at 5 Hz
   max_deviation_m: 0.15  # + max_acceleration dt^2/2 off the constant-velocity position: kitti07 0.12 m at 5 Hz, tum_rpy 0.04
   max_acceleration: 5.0
+build:
+  contrast_threshold: 0.02  # map features (null: features.contrast_threshold): the shared maps were built so, queried at 0.03 (docs/DECISIONS.md)

@@ -32,7 +32,7 @@ def build_synthetic_map(num_map_frames=16, num_query_frames=4, seed=0):
 
     scene = build_scene(num_map_frames, num_query_frames, seed=seed)
     camera = scene.map_camera
-    extractor = SiftExtractor(load_profile("default").features)
+    extractor = SiftExtractor(load_profile("default").map_features())  # a map's features
     K = camera.K
     depths, xyz, descriptors, obs_keyframe, obs_point, obs_xy = [], [], [], [], [], []
     camera_from_world = scene.map_camera_from_world

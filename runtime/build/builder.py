@@ -115,9 +115,7 @@ def build_map(
     keyframes = keyframe_list(keyframes, "build_map")
     if not keyframes:
         raise ValueError("build_map: no images")
-    features_config = profile.features
-    if config.resize_max is not None:
-        features_config = replace(features_config, resize_max=int(config.resize_max))
+    features_config = replace(profile, build=config).map_features()  # build.resize_max, build.contrast_threshold
     extractor = make_extractor(features_config, profile.retrieval)
     # FREAK (the Direct+FREAK baseline) describes SIFT keypoints; an XFeat map has none
     with_freak = config.freak and features_config.kind == "sift"

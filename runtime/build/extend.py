@@ -136,12 +136,9 @@ def known_features_task(out: str, path: str, keypoints, descriptors, camera_text
 
 
 def feature_spec(map: Map, profile) -> FeatureSpec:
-    """What the update's features tasks compute: the build's local features (``build.resize_max``), and
-    the global descriptor when the map has keyframe descriptors."""
-    features_config = profile.features
-    if profile.build.resize_max is not None:
-        features_config = replace(features_config, resize_max=int(profile.build.resize_max))
-    return FeatureSpec(features_config, replace(profile.retrieval, threads=1), False, (), map.has("pca_components"))
+    """What the update's features tasks compute: the build's local features (:meth:`~hierloc.config.Profile.map_features`),
+    and the global descriptor when the map has keyframe descriptors."""
+    return FeatureSpec(profile.map_features(), replace(profile.retrieval, threads=1), False, (), map.has("pca_components"))
 
 
 def session_features(runner, work: Path, frames, camera: Camera, spec: FeatureSpec, stats: dict) -> dict:

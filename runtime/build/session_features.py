@@ -36,21 +36,27 @@ class FeatureCache:
     def __getattr__(self, name):  # kind, descriptor_dim, config, warm_up, ... of the extractor
         return getattr(self.extractor, name)
 
-    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
-        key = (self.frame, resize_max, max_keypoints)
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None, contrast_threshold=None):
+        own = getattr(getattr(self.extractor, "config", None), "contrast_threshold", None)  # the map's (build)
+        contrast_threshold = own if contrast_threshold is None else contrast_threshold
+        key = (self.frame, resize_max, max_keypoints, contrast_threshold)
+        # the build's own features: at its size and keypoints, at the map's contrast (a stream asks for its own)
+        at_build = (resize_max, max_keypoints) == self.build_setting and contrast_threshold == own
         if self.frame is None:  # the localizer's warm-up: no frame of the session
-            return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+            return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints, contrast_threshold=contrast_threshold)
         if self.frame not in self._digest and isinstance(image, np.ndarray):
             self._digest[self.frame] = _digest(image)
-        if key not in self._by_setting and (resize_max, max_keypoints) == self.build_setting and self.frame in self._files:
+        if key not in self._by_setting and at_build and self.frame in self._files:
             loaded = self._load(self.frame, image)
             if loaded is not None:
                 self._by_setting[key] = loaded
         if key not in self._by_setting:
-            features = self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+            features = self.extractor(
+                image, camera, resize_max=resize_max, max_keypoints=max_keypoints, contrast_threshold=contrast_threshold
+            )
             self.extracted += 1
             self._by_setting[key] = features
-            if (resize_max, max_keypoints) == self.build_setting:
+            if at_build:
                 self.features[self.frame] = features
         return self._by_setting[key]
 
@@ -132,5 +138,5 @@ class CachedGlobalModel:
 def make_feature_cache(profile) -> FeatureCache:
     from ..features import make_extractor
 
-    build_size = profile.build.resize_max if profile.build.resize_max is not None else profile.features.resize_max
-    return FeatureCache(make_extractor(profile.features, profile.retrieval), (int(build_size), int(profile.features.max_keypoints)))
+    features = profile.map_features()  # a session's frames become keyframes: the map's features
+    return FeatureCache(make_extractor(features, profile.retrieval), (int(features.resize_max), int(features.max_keypoints)))

@@ -26,7 +26,9 @@ class FeaturesConfig:
     # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
     max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
     # sift only
-    contrast_threshold: float = _num(0.02, 1e-6, 1.0)
+    # a frame localized on its own (per frame); a map's features are build.contrast_threshold's, a
+    # stream's frames (tracked and relocalized) stream.contrast_threshold's (docs/DECISIONS.md)
+    contrast_threshold: float = _num(0.03, 1e-6, 1.0)
     edge_threshold: float = _num(10.0, 1.0, 1000.0)
     root_sift: bool = True  # RootSIFT (issue 8, option 2: templering R@5mm 0.83 -> 0.92); the map records it
     threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: every usable core beside the network, else OpenCV's default
@@ -214,6 +216,7 @@ class StreamConfig:
     # but tum_rpy_split's tracked stream lost 3 queries at 5 cm, docs/DECISIONS.md)
     max_keypoints: int = _num(1500, 0, 1_000_000)
     resize_max: int = _num(480, 0, 100_000)
+    contrast_threshold: float = _num(0.02, 0.0, 1.0)  # a stream's frames' SIFT contrast threshold, tracked or not (0: features')
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the
     # radius), not only those in its window: tum_rpy R@5cm 96.7 -> 97.5 % (120 queries, min_inliers 100, no second pass)
     ratio_neighbourhood: bool = True
@@ -266,6 +269,8 @@ class BuildConfig:
     section of a profile."""
 
     resize_max: int | None = _num(None, 64, 16384)  # longer side for map features; None: the profile's (query) size
+    # SIFT's contrast threshold for map features; None: features.contrast_threshold (the queries')
+    contrast_threshold: float | None = _num(0.02, 1e-6, 1.0)
     num_pairs: int = _num(5, 1, 1000)  # nearest keyframes matched per keyframe (10: same accuracy, 2x the time)
     max_view_angle_deg: float = _num(60.0, 0.0, 180.0, above=True)  # optical axes further apart than this do not overlap
     num_wide_pairs: int = _num(5, 0, 1000)  # more partners per keyframe chosen for triangulation angle (docs/DECISIONS.md)
@@ -326,6 +331,16 @@ class Profile:
                     raise ProfileError(f"{f.name}.{error}") from None
         for rule in PROFILE_RULES:
             _check(rule.holds(self), rule.message)
+
+    def map_features(self) -> FeaturesConfig:
+        """The local features a map is built with: ``features`` at ``build.resize_max`` and
+        ``build.contrast_threshold`` where they are set (every builder: a map, an update, SfM)."""
+        build, features = self.build, self.features
+        if build.resize_max is not None:
+            features = dataclasses.replace(features, resize_max=int(build.resize_max))
+        if build.contrast_threshold is not None:
+            features = dataclasses.replace(features, contrast_threshold=float(build.contrast_threshold))
+        return features
 
     def replace(self, **sections: dict) -> "Profile":
         """A copy with some keys overridden, e.g. ``profile.replace(matching={"epsilon": 0})``."""

@@ -115,7 +115,7 @@ class FreakFeatures:
     kind = "freak"
     descriptor_dim = 64  # bytes: 512 bits
 
-    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None, contrast_threshold=None):
         from ..features import Features
         from ..features.freak import compute_freak
         from ..images import to_grayscale
@@ -124,7 +124,7 @@ class FreakFeatures:
         # Resize here, as the builder does, so FREAK sees the very image SIFT saw (the extractor
         # scales the camera to the image it is given).
         gray = self.sift.resize_to_working(original, resize_max)
-        features = self.sift(gray, camera, max_keypoints=max_keypoints)
+        features = self.sift(gray, camera, max_keypoints=max_keypoints, contrast_threshold=contrast_threshold)
         descriptors, valid = compute_freak(self.freak, gray, features.keypoints, features.scales)
         keep = np.flatnonzero(valid)
         return Features(

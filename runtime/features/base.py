@@ -38,7 +38,12 @@ class Extractor(Protocol):
     descriptor_dim: int
 
     def __call__(
-        self, image: np.ndarray, camera: Camera | None = None, resize_max: int | None = None, max_keypoints: int | None = None
+        self,
+        image: np.ndarray,
+        camera: Camera | None = None,
+        resize_max: int | None = None,
+        max_keypoints: int | None = None,
+        contrast_threshold: float | None = None,
     ) -> Features: ...
 
 

@@ -29,6 +29,7 @@ class SiftExtractor(ExtractorBase):
             descriptorType=cv2.CV_8U,
         )
         self._nfeatures = int(self.config.max_keypoints)
+        self._contrast = float(self.config.contrast_threshold)
 
     @property
     def descriptor_kind(self) -> str:
@@ -41,13 +42,23 @@ class SiftExtractor(ExtractorBase):
         return None
 
     def __call__(
-        self, image: np.ndarray, camera: Camera | None = None, resize_max: int | None = None, max_keypoints: int | None = None
+        self,
+        image: np.ndarray,
+        camera: Camera | None = None,
+        resize_max: int | None = None,
+        max_keypoints: int | None = None,
+        contrast_threshold: float | None = None,
     ) -> Features:
-        """``resize_max`` and ``max_keypoints`` override the config for this call (the governor's knobs)."""
+        """``resize_max``, ``max_keypoints`` and ``contrast_threshold`` override the config for this
+        call (the governor's knobs; a stream's tracked frames, ``stream.contrast_threshold``)."""
         max_keypoints = int(max_keypoints or self.config.max_keypoints)
         if max_keypoints != self._nfeatures:
             self._sift.setNFeatures(max_keypoints)
             self._nfeatures = max_keypoints
+        contrast = float(contrast_threshold or self.config.contrast_threshold)
+        if contrast != self._contrast:
+            self._sift.setContrastThreshold(contrast)
+            self._contrast = contrast
         gray, working_camera, scale_x = self.prepare(image, camera, resize_max)
         keypoints, descriptors = self._sift.detectAndCompute(gray, None)
         if descriptors is None or len(keypoints) == 0:

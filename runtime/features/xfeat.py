@@ -476,10 +476,13 @@ class XFeatExtractor(ExtractorBase):
         """Create the session and compile the kernels for frames of this (original) size."""
         self(np.zeros((height, width), np.uint8))
 
-    def __call__(self, image: np.ndarray, camera=None, resize_max: int | None = None, max_keypoints: int | None = None):
+    def __call__(
+        self, image: np.ndarray, camera=None, resize_max: int | None = None, max_keypoints: int | None = None, contrast_threshold=None
+    ):
         """``resize_max`` and ``max_keypoints`` override the config for this call (the governor's
         knobs, as SIFT's): another working size needs its own graph (:func:`resolve_model_path`);
-        ``max_keypoints`` keeps the best ones, at most the config's (the buffers' size)."""
+        ``max_keypoints`` keeps the best ones, at most the config's (the buffers' size).
+        ``contrast_threshold`` is SIFT's (XFeat has none: its detection_threshold stays)."""
         gray = to_grayscale(image)
         height, width = gray.shape
         camera = camera_for(camera, width, height)  # the aspect rule SIFT applies, too

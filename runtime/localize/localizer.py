@@ -154,6 +154,9 @@ class Localizer:
         max_prior = max([profile.retrieval.num_prior_frames] + [s.num_prior_frames for s in rungs])
         self.knobs = Knobs.of_profile(profile)
         self.extractor = extractor or make_extractor(profile.features, profile.retrieval)
+        #: SIFT's contrast threshold of this localizer's frames (None: ``features.contrast_threshold``);
+        #: a stream's tracker sets ``stream.contrast_threshold`` for every frame it localizes
+        self.frame_contrast: float | None = None
         if extractor is None:
             check_map_descriptors(map, profile, self._descriptor_space())
         self.clusterer = make_clusterer(map, profile.localizer, max(max_prior * 2, 32))
@@ -267,7 +270,9 @@ class Localizer:
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
         extract = self.tracking_knobs(knobs, budget.rung) if tracking else knobs
         with self.profiler.stage("features"):
-            features = self.extractor(gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints)
+            features = self.extractor(
+                gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints, contrast_threshold=self.frame_contrast
+            )
         front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
         return self._with_prior(front, self._wait_prior(job, features, given is None and not tracking))
 
@@ -324,7 +329,13 @@ class Localizer:
                 knobs = front.budget.knobs = replace(knobs, max_keypoints=extracted.max_keypoints)
         else:  # the tracking rung's features are not the setting's (another size, fewer): the setting's, now
             with self.profiler.stage("features"):
-                features = self.extractor(front.gray, front.camera, resize_max=knobs.resize_max, max_keypoints=knobs.max_keypoints)
+                features = self.extractor(
+                    front.gray,
+                    front.camera,
+                    resize_max=knobs.resize_max,
+                    max_keypoints=knobs.max_keypoints,
+                    contrast_threshold=self.frame_contrast,
+                )
             extracted = knobs
         again = Front(front.gray, features, front.budget, camera=front.camera, extracted=extracted)
         return self._with_prior(again, self._wait_prior(job, features, given is None))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -198,8 +199,9 @@ def test_the_feature_cache_extracts_once_per_frame_and_setting():
 
     class Counting:
         kind = "sift"
+        config = SimpleNamespace(contrast_threshold=0.02)  # the map's
 
-        def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+        def __call__(self, image, camera=None, resize_max=None, max_keypoints=None, contrast_threshold=None):
             calls.append((resize_max, max_keypoints))
             return object()
 
@@ -212,6 +214,10 @@ def test_the_feature_cache_extracts_once_per_frame_and_setting():
     small = cache(None, resize_max=480, max_keypoints=2000)  # another setting: its own extraction, not the build's
     assert small is not first and cache.features == {"a.png": first}
     assert cache.extracted == 2 and len(calls) == 3
+    # a stream asks for its contrast: the map's is the build's features, another is not
+    assert cache(None, resize_max=640, max_keypoints=2000, contrast_threshold=0.02) is first and cache.extracted == 2
+    other = cache(None, resize_max=640, max_keypoints=2000, contrast_threshold=0.03)
+    assert other is not first and cache.features == {"a.png": first} and cache.extracted == 3
 
 
 @pytest.mark.slow

@@ -172,7 +172,7 @@ def test_a_tracked_frame_extracts_and_matches_with_the_governors_rung(synthetic)
     tracker.set_initial_pose(truth, stamp=0.0)
     result = tracker.localize(image, camera, stamp=0.1)
     assert result.prior_used == "tracking" and result.success, result.reason
-    assert extractor.calls == [{"resize_max": 320, "max_keypoints": 500}]
+    assert extractor.calls == [{"resize_max": 320, "max_keypoints": 500, "contrast_threshold": 0.02}]  # stream.contrast_threshold
     assert tracker.guided.radius == 16.0 and result.setting["resize_max"] == 320
     tracker.close()
 
@@ -227,8 +227,14 @@ def test_a_rung_is_its_own_size_whatever_the_setting_and_a_stream_never_takes_an
     tracker.set_initial_pose(truth, stamp=0.0)
     result = tracker.localize(image, camera, stamp=0.1)
     assert result.prior_used == "tracking" and result.success, result.reason
-    assert localizer.extractor.calls == [{"resize_max": 400, "max_keypoints": 2000}]  # the 400 px rung (23.5 ms), above the setting
+    assert localizer.extractor.calls == [
+        {"resize_max": 400, "max_keypoints": 2000, "contrast_threshold": 0.02}
+    ]  # the 400 px rung (23.5 ms), above the setting
     front = localizer.front(image, camera, tracking=True)
     localizer.reprior(front)
-    assert localizer.extractor.calls[-1] == {"resize_max": 320, "max_keypoints": 1000}  # a relocalization: the setting's
+    assert localizer.extractor.calls[-1] == {
+        "resize_max": 320,
+        "max_keypoints": 1000,
+        "contrast_threshold": 0.02,
+    }  # a relocalization: the setting's
     tracker.close()

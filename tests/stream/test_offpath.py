@@ -187,7 +187,8 @@ def test_a_relocalized_tracked_frame_reuses_its_features_when_the_rung_is_the_se
         localizer.budget()
     assert (localizer.governor.setting.resize_max, localizer.governor.setting.max_keypoints) == (320, 1000)
     front = localizer.front(image, camera, tracking=True)
-    assert localizer.extractor.calls == [{"resize_max": 320, "max_keypoints": 2000}] and front.budget.knobs.max_keypoints == 1000
+    tracked = {"resize_max": 320, "max_keypoints": 2000, "contrast_threshold": None}  # no tracker: the features' contrast
+    assert localizer.extractor.calls == [tracked] and front.budget.knobs.max_keypoints == 1000
     again = localizer.reprior(front)
     assert len(localizer.extractor.calls) == 1 and again.features is front.features
     result = localizer.finish(again, localizer.search_places(again))

@@ -16,13 +16,15 @@ class RecordingExtractor:
     def __init__(self, profile):
         self.inner = make_extractor(profile.features, profile.retrieval)
         self.asked = []
+        self.contrasts = []
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
-    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None):
+    def __call__(self, image, camera=None, resize_max=None, max_keypoints=None, contrast_threshold=None):
         self.asked.append((resize_max, max_keypoints))
-        return self.inner(image, camera, resize_max=resize_max, max_keypoints=max_keypoints)
+        self.contrasts.append(contrast_threshold)
+        return self.inner(image, camera, resize_max=resize_max, max_keypoints=max_keypoints, contrast_threshold=contrast_threshold)
 
 
 @pytest.fixture(scope="module")
@@ -143,3 +145,23 @@ def test_the_governor_predicts_tracked_frames_at_the_rung_and_counts_the_reextra
     tight = Governor(base.replace(governor={"frame_budget_ms": 20.0}), device=device(), clock=Clock())
     tight.begin_frame(tracking=True)
     assert tight.relocalization_fits(500, 100, 3.0) and not tight.relocalization_fits(500, 100, 3.0, reextract=True)
+
+
+def test_a_streams_frames_extract_at_the_streams_contrast_and_a_frame_alone_at_the_features(synthetic):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    localizer, extractor = _localizer(map, contrast_threshold=0.015)
+    localizer.front(image, camera)  # a frame on its own: features.contrast_threshold
+    assert extractor.contrasts == [None]
+    tracker = Tracker(localizer)  # a stream's frames, tracked and relocalized: stream.contrast_threshold
+    tracker.set_initial_pose(truth, stamp=0.0)
+    assert tracker.localize(image, camera, stamp=0.1).prior_used == "tracking"
+    wrong = truth.copy()
+    wrong[:3, 3] += 50.0
+    tracker.set_initial_pose(wrong, stamp=1.0)
+    assert tracker.localize(image, camera, stamp=1.1).prior_used != "tracking"  # relocalized, extracted again
+    assert extractor.contrasts == [None, 0.015, 0.015, 0.015] and len(extractor.asked) == 4
+    tracker.close()
+    localizer, extractor = _localizer(map, contrast_threshold=0.0)  # 0: the features' in a stream too
+    Tracker(localizer).localize(image, camera, stamp=0.0)
+    assert extractor.contrasts == [None]

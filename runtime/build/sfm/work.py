@@ -7,7 +7,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -34,9 +34,7 @@ class _ImageFeatures:
 def _extractor(profile):
     from ...features import make_extractor
 
-    features = profile.features
-    if profile.build.resize_max is not None:  # map features at build.resize_max, as hierloc.build.builder
-        features = replace(features, resize_max=int(profile.build.resize_max))
+    features = profile.map_features()  # as hierloc.build.builder: build.resize_max, build.contrast_threshold
     return make_extractor(features, profile.retrieval), features
 
 
