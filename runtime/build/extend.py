@@ -415,6 +415,7 @@ def _verified_links(map: Map, candidates, keypoints, working, poses, max_px: flo
 
 
 def _assemble(map: Map, new, names, poses, working, files, obs_link, observations, stats) -> Map:
+    from ..localize.match_index import carried_vocabulary
     from ..localize.retrieval import project
     from .graph import gather_observations
     from .triangulation import medoid_ranks
@@ -465,6 +466,7 @@ def _assemble(map: Map, new, names, poses, working, files, obs_link, observation
         projected = project(added.astype(np.float32), np.asarray(map.pca_mean), np.asarray(map.pca_components))
         optional["keyframe_global_pca"] = np.concatenate([np.asarray(map.keyframe_global_pca), projected])
     optional.update(_added_thumbnails(map, [files[i] for i in range(map.num_keyframes, len(names))]))
+    optional.update(carried_vocabulary(map, added_descriptors=new_descriptor))
     stats.update(keyframes_added=len(new), points_added=int(num_new), observations_of_existing_points=int(len(link_point)))
     return Map.from_observations(
         keyframe_names=names,

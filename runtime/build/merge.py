@@ -237,6 +237,7 @@ def retriangulate(b, poses: np.ndarray, config, max_px: float) -> tuple[np.ndarr
 def _assemble(a, b, b_poses: np.ndarray, same: dict, points_b: np.ndarray, obs_keep: np.ndarray):
     """A's arrays, then B's: its keyframes at ``b_poses``, its points at ``points_b`` (NaN: dropped with
     their observations) but the ``same`` ones (B point -> A point), its observations in ``obs_keep``."""
+    from ..localize.match_index import carried_vocabulary
     from ..map import Map
 
     keep = np.isfinite(points_b[:, 0])
@@ -274,6 +275,7 @@ def _assemble(a, b, b_poses: np.ndarray, same: dict, points_b: np.ndarray, obs_k
 
         optional.update(thumbnail_arrays_with(a, b.keyframe_thumbnail))
     with_obs = a.has("keyframe_obs_descriptor") and b.has("keyframe_obs_descriptor")
+    optional.update(carried_vocabulary(a, added_descriptors=np.asarray(b.points_descriptor)[keep]))  # B's points in A's words
     points_b = points_b[keep]
     metadata = dict(a.metadata)
     if not optional:

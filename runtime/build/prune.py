@@ -111,6 +111,7 @@ def prune_map(map, outcomes, min_views: int = 5, redundant: float = 0.0, min_inl
 
 def subset_map(map, keep_keyframe: np.ndarray, keep_point: np.ndarray, keep_obs: np.ndarray):
     """The map with only these keyframes, points and observations (keyframe-major order), renumbered."""
+    from ..localize.match_index import carried_vocabulary
     from ..map import Map
 
     new_keyframe = np.cumsum(keep_keyframe) - 1
@@ -124,6 +125,7 @@ def subset_map(map, keep_keyframe: np.ndarray, keep_point: np.ndarray, keep_obs:
     for name in ("pca_mean", "pca_components", "thumbnail_pca_mean", "thumbnail_pca_components"):
         if map.has(name):
             optional[name] = np.asarray(map.arrays[name])
+    optional.update(carried_vocabulary(map, keep_point=keep_point))
     if map.has("points_freak"):
         optional["points_freak"] = np.asarray(map.points_freak)[keep_point]
     if map.has("points_descriptor_scaled"):

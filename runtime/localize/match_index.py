@@ -52,6 +52,23 @@ def assign_words(descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
     return out
 
 
+def carried_vocabulary(map, keep_point=None, added_descriptors=None) -> dict:
+    """The matching vocabulary (``match_words``, ``points_word``) of a map made from ``map`` (an update,
+    a merge, a prune): the words unchanged, the kept points' words (``keep_point``: a boolean mask, None:
+    all), then ``added_descriptors`` (the new points', in their order) assigned to their nearest words.
+    ``{}`` where ``map`` has none. Without it such a map lost the word index and the re-rank: tum_rpy_split
+    grown by its second half, queries 38 -> 50 ms p50 (exact matching, issue 29)."""
+    if not (map.has("match_words") and map.has("points_word")):
+        return {}
+    words = np.ascontiguousarray(map.match_words, dtype=np.float32)
+    points_word = np.asarray(map.points_word, dtype=np.int32)
+    if keep_point is not None:
+        points_word = points_word[np.asarray(keep_point, dtype=bool)]
+    if added_descriptors is not None and len(added_descriptors):
+        points_word = np.concatenate([points_word, assign_words(np.asarray(added_descriptors), words)])
+    return {"match_words": words, "points_word": np.ascontiguousarray(points_word, dtype=np.int32)}
+
+
 def build_match_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """``(match_words W x F float32, points_word int32 P)``: k-means on (a sample of) the points'
     descriptors, W = ``min(num_words, P // 4)`` (at least 1), every point then assigned to its

@@ -361,13 +361,19 @@ def second_pass_due(outcome, config, budget) -> bool | None:
     """Whether a tracked frame's first guided pass (``outcome``) is followed by a second from its pose:
     None when none is wanted (no pose, or ``stream.refine_below_inliers`` inliers or more); True when
     the pose has fewer than ``stream.min_inliers`` (without it the frame fails: the full place search
-    costs more) or the frame's budget predicts the second pass ends before its deadline
-    (``second_pass_fits``, predicted at the first pass's matching + PnP time: the second, in a
-    window no larger, costs no more); False: wanted, but it does not fit (the first pass's pose stands)."""
+    costs more; under a governor's budget fewer than ``stream.budget_min_inliers``, as a weaker pose
+    stands there when the place search does not fit) or the frame's budget predicts the second pass
+    ends before its deadline (``second_pass_fits``, predicted at the first pass's matching + PnP time:
+    the second, in a window no larger, costs no more); False: wanted, but it does not fit (the first
+    pass's pose stands). Issue 31: kitti07 under half the free stream's p50 (7.7 ms, 240 x 72 frames of
+    60-99 inliers), the second pass forced below 100: 13 % of frames over the budget; not: 5 %, R@5cm 100 % both."""
     estimate = outcome.estimate
     if estimate is None or estimate.num_inliers >= config.refine_below_inliers:
         return None
-    if estimate.num_inliers < config.min_inliers or not outcome.trials:
+    must = config.min_inliers
+    if config.budget_min_inliers and getattr(budget, "governor", None) is not None:
+        must = min(must, config.budget_min_inliers)
+    if estimate.num_inliers < must or not outcome.trials:
         return True
     fits = getattr(budget, "second_pass_fits", None)
     first = outcome.trials[-1]

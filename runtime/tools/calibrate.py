@@ -63,8 +63,12 @@ DEFAULT_TRACKING_RUNGS = (
     (0, 240, 0.0),
     (0, 320, 16.0),
     (0, 240, 12.0),
-    (0, 240, 0.0, "flow"),
 )
+#: the optical-flow rung (``--flow-rung``), measured only when asked: calibrated on a free stream, whose
+#: relocalizations leave hundreds of inliers to follow, it predicted 5 ms for kitti07's tracked frames; under
+#: half the free stream's p50 the frames it followed had 60-120 (the flow needs stream.min_inliers), most
+#: fell back to a SIFT pass after the flow, and 53 % of frames were over the budget (5 % without the rung)
+FLOW_RUNG = (0, 240, 0.0, "flow")
 
 #: column of each Trial field in the calibration log
 TRIAL = {name: i for i, name in enumerate(Trial._fields)}
@@ -80,6 +84,11 @@ def add_arguments(p) -> None:
         type=int,
         default=40,
         help="the first N queries in time order streamed once per tracking rung (0: no tracking rungs measured)",
+    )
+    p.add_argument(
+        "--flow-rung",
+        action="store_true",
+        help="also measure the optical-flow tracking rung (hierloc.stream.flow; off: it did not hold a budget, docs/LATENCY.md)",
     )
     p.add_argument("--report", default=None, help="also write the calibration report (JSON) here")
     p.set_defaults(func=cmd_calibrate)
@@ -292,7 +301,8 @@ def cmd_calibrate(args) -> int:
         )
     _place_quantities(grid, frames, log)
     device.settings = grid
-    device.tracking_rungs = tracking_rungs(built, profile, in_order, images, gt, threshold) if in_order else []
+    rungs = DEFAULT_TRACKING_RUNGS + ((FLOW_RUNG,) if getattr(args, "flow_rung", False) else ())
+    device.tracking_rungs = tracking_rungs(built, profile, in_order, images, gt, threshold, rungs) if in_order else []
     report = {
         **report_header(),
         "map": args.map,

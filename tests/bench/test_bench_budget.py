@@ -9,7 +9,7 @@ import pytest
 from hierloc.bench import main as bench_main
 from hierloc.cli.main import main as hierloc_main
 from hierloc.config import ProfileError, load_device, load_profile
-from hierloc.tools.calibrate import DEFAULT_GRID, DEFAULT_TRACKING_RUNGS, _fit, write_device_file
+from hierloc.tools.calibrate import DEFAULT_GRID, DEFAULT_TRACKING_RUNGS, FLOW_RUNG, _fit, write_device_file
 
 
 def test_device_table_round_trips_through_the_loader(tmp_path):
@@ -81,7 +81,7 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     root, map_dir = templering
     data = dataset_args(root, map_dir)
     device_path = tmp_path / "devices" / "here.yaml"
-    argv = ["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--stream-frames", "4"]
+    argv = ["calibrate", *data, "--threshold", "0.002", "--frames", "2", "--stream-frames", "4", "--flow-rung"]
     argv += ["--out", str(device_path), "--name", "x86-test"]
     assert hierloc_main(argv) == 0
     report = json.loads(capsys.readouterr().out)
@@ -92,8 +92,10 @@ def test_calibrate_then_replay_with_budget(templering, tmp_path, capsys):
     # model's cost of a 640x480 frame with 1,000 keypoints must be positive
     assert d.network_ms > 0 and d.features_base_ms + 0.3072 * d.features_per_mpixel_ms + d.features_per_kkeypoint_ms > 0
     assert all(0 <= s.recall <= 1 and s.keypoints > 0 for s in d.settings)
-    assert [(r.max_keypoints, r.resize_max) for r in d.tracking_rungs] == [(k, px) for k, px, *_ in DEFAULT_TRACKING_RUNGS]
-    assert [r.kind for r in d.tracking_rungs] == [(*rung, "features")[3] for rung in DEFAULT_TRACKING_RUNGS]  # the flow rung too
+    rungs = (*DEFAULT_TRACKING_RUNGS, FLOW_RUNG)  # --flow-rung: the optical-flow rung too, last
+    assert [(r.max_keypoints, r.resize_max) for r in d.tracking_rungs] == [(k, px) for k, px, *_ in rungs]
+    assert [r.kind for r in d.tracking_rungs] == [(*rung, "features")[3] for rung in rungs] and d.tracking_rungs[-1].kind == "flow"
+    assert all(r.kind == "features" for r in d.tracking_rungs[:-1])
 
     out, rep = tmp_path / "poses.jsonl", tmp_path / "report.json"
     args = ["replay", *data, "--budget", "40", "--device", str(device_path), "--out", str(out), "--report", str(rep)]

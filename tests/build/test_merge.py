@@ -76,7 +76,8 @@ def test_merge_of_two_halves_puts_b_where_the_full_map_has_it(halves, run_hierlo
     record = merged.metadata["merges"][-1]
     merges, dropped = record["points_merged"], record["points_dropped"]
     assert merges > 100 and dropped < 0.15 * b.num_points and merged.num_points == a.num_points + b.num_points - merges - dropped
-    for name in ("points_xyz", "points_descriptor", "keyframe_world_from_camera"):
+    assert np.array_equal(merged.match_words, a.match_words) and len(merged.points_word) == merged.num_points  # A's words
+    for name in ("points_xyz", "points_descriptor", "keyframe_world_from_camera", "points_word"):
         assert np.array_equal(np.asarray(merged.arrays[name])[: len(a.arrays[name])], np.asarray(a.arrays[name])), name
     shared = merged.point_obs_keyframe[merged.point_obs_indptr[0] : merged.point_obs_indptr[a.num_points]]
     assert (shared >= a.num_keyframes).sum() > 100  # A's points seen by B's keyframes now

@@ -34,6 +34,7 @@ def test_prune_keeps_matched_points_and_drops_unmatched_ones_in_view(session):
     assert pruned.num_points < base.num_points and report["points_dropped"] == base.num_points - pruned.num_points
     assert np.isin(matched, kept).all()  # every matched point stays ...
     assert np.array_equal(np.asarray(pruned.points_xyz), np.asarray(base.points_xyz)[kept])  # ... as it was
+    assert np.array_equal(np.asarray(pruned.points_word), np.asarray(base.points_word)[kept])  # in its word
     # a higher bar drops fewer; a bar no point reaches drops none
     assert prune_map(base, outcomes, min_views=4)[1]["points_dropped"] < report["points_dropped"]
     assert prune_map(base, outcomes, min_views=1000)[0].num_points == base.num_points

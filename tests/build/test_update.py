@@ -259,6 +259,9 @@ def test_update_grows_onto_new_ground_in_rounds(dataset):
     # the next round, is read from its file too, nothing extracted again
     assert stats["tasks_features"] == stats["tasks_features_reused"] and stats["features_from_localization"] == 0
     assert np.array_equal(np.asarray(grown.points_xyz)[: base.num_points], np.asarray(base.points_xyz))
+    # the vocabulary carried: the same words, the old points' words kept, every new point given one
+    assert np.array_equal(grown.match_words, base.match_words) and len(grown.points_word) == grown.num_points
+    assert np.array_equal(np.asarray(grown.points_word)[: base.num_points], np.asarray(base.points_word))
 
 
 class _GrowingMap:

@@ -160,6 +160,14 @@ def test_the_second_pass_is_skipped_only_when_the_budget_says_it_does_not_fit():
     assert second_pass_due(_first_pass(300), config, budget) is None  # enough inliers: none wanted
     assert second_pass_due(SimpleNamespace(estimate=None, trials=[]), config, budget) is None
     assert second_pass_due(_first_pass(150, match_ms=1e6), config, NoBudget(knobs)) is True  # no deadline: it fits
+    # under a governor's budget a pose of stream.budget_min_inliers (50) or more may stand without the second
+    # pass (where the place search does not fit either): below 100 it is no longer forced, below 50 it is
+    governed = NoBudget(knobs, deadline=clock.now + 0.002, clock=clock)  # 2 ms left
+    governed.governor = object()
+    assert second_pass_due(_first_pass(60), config, governed) is False
+    assert second_pass_due(_first_pass(40), config, governed) is True
+    assert second_pass_due(_first_pass(60, match_ms=0.5, pnp_ms=0.5), config, governed) is True  # 1 ms: it fits
+    assert second_pass_due(_first_pass(60), config.__class__(**{**config.__dict__, "budget_min_inliers": 0}), governed) is True
 
 
 def test_a_tracked_frame_past_its_budget_keeps_the_first_pass_pose():
