@@ -9,10 +9,10 @@ features:
   resize_max: 640
   max_image_pixels: 16777216  # 16 MP: larger images are refused from their header, before decoding
   root_sift: true  # the map records it (docs/DECISIONS.md: features.root_sift)
-  # SIFT's contrast threshold of a frame localized on its own (per frame); a map's features are build.contrast_threshold's
-  # (0.02), a stream's frames stream.contrast_threshold's (0.02). 0.03 finds ~0.7x the keypoints: tum_rpy per frame
-  # 1.94 -> 1.73x a plain SIFT, R@5cm 99.2 -> 98.3 % (one query of 120; docs/DECISIONS.md)
-  contrast_threshold: 0.03
+  # SIFT's contrast threshold of a frame localized on its own (per frame); a map's features are build.contrast_threshold's,
+  # a stream's frames stream.contrast_threshold's. 0.03 here: tum_rpy per frame 1.94 -> 1.73x a plain SIFT, but in
+  # hierloc-bench results MNV+SIFT R@5cm tum_rpy 99.2 -> 96.7 %, tum_rpy_split 89.1 -> 86.6 % (docs/DECISIONS.md)
+  contrast_threshold: 0.02
 retrieval:
   model: default
   providers: [tensorrt, cuda, cpu]
@@ -103,4 +103,4 @@ stream:
   max_deviation_m: 0.15  # + max_acceleration dt^2/2 off the constant-velocity position: kitti07 0.12 m at 5 Hz, tum_rpy 0.04
   max_acceleration: 5.0
 build:
-  contrast_threshold: 0.02  # map features (null: features.contrast_threshold): the shared maps were built so, queried at 0.03 (docs/DECISIONS.md)
+  contrast_threshold: 0.02  # map features (null: features.contrast_threshold): a map keeps its keypoints when the queries' threshold changes

@@ -39,7 +39,7 @@ def _load() -> list[float]:
 
 def mode_summary(records: list[dict], thresholds) -> dict:
     from ..eval.report import summarize
-    from ..stream.tracking import stream_summary
+    from ..stream.summary import stream_summary
 
     summary = summarize(records, thresholds)
     stream = stream_summary(records)

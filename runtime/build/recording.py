@@ -232,7 +232,7 @@ def replay_bag(
 ) -> dict:
     """Localize every image of ``image_topic``; ``stream``: the images are one camera's stream,
     tracked (:class:`hierloc.stream.tracking.Tracker`) at their header stamps, and the report gains
-    ``stream`` (:func:`hierloc.stream.tracking.stream_summary`); ``gt``: the bag's poses (``tf:PARENT:CHILD`` or
+    ``stream`` (:func:`hierloc.stream.summary.stream_summary`); ``gt``: the bag's poses (``tf:PARENT:CHILD`` or
     ``topic:/odom`` with ``extrinsics``) as ground truth. Returns the report (also written to
     ``report_path``); ``out_bag``: the poses as ``geometry_msgs/PoseWithCovarianceStamped``;
     ``out_tum``: the localized poses as a TUM trajectory (``trajectory.tum``) at the image stamps."""
@@ -336,7 +336,7 @@ def _bag_replay_report(records, localizer, bag, image_topic, gt, truth_source, s
     if bag.truncated:
         report["source"]["truncated"] = bag.truncated
     if stream:
-        from ..stream.tracking import stream_summary
+        from ..stream.summary import stream_summary
 
         report["stream"] = stream_summary(records)
     if out_bag is not None:

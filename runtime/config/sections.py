@@ -28,7 +28,7 @@ class FeaturesConfig:
     # sift only
     # a frame localized on its own (per frame); a map's features are build.contrast_threshold's, a
     # stream's frames (tracked and relocalized) stream.contrast_threshold's (docs/DECISIONS.md)
-    contrast_threshold: float = _num(0.03, 1e-6, 1.0)
+    contrast_threshold: float = _num(0.02, 1e-6, 1.0)
     edge_threshold: float = _num(10.0, 1.0, 1000.0)
     root_sift: bool = True  # RootSIFT (issue 8, option 2: templering R@5mm 0.83 -> 0.92); the map records it
     threads: int = _num(0, 0, 1024)  # cv2.setNumThreads for SIFT; 0: every usable core beside the network, else OpenCV's default

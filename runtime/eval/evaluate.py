@@ -145,7 +145,7 @@ def _run_interleaved(localizers, profile, queries, gt, images_dir: Path, out_dir
 def _summaries(ids, skipped, records, queries, thresholds, out_dir: Path) -> dict:
     """Per method: the report's summary and failures, and its ``trajectory.tum``."""
     from ..formats.tum import write_tum
-    from ..stream.tracking import stream_summary
+    from ..stream.summary import stream_summary
     from .report import summarize
 
     results = {}

@@ -130,7 +130,7 @@ def replay(
     (its map and profile win). The report is also returned when ``report_path`` is ``None``.
     ``stream``: the queries in the order given are one camera's stream, tracked
     (:class:`hierloc.stream.tracking.Tracker`; stamps: :func:`hierloc.stream.tracking.stream_stamp`); the report
-    gains ``stream`` (:func:`hierloc.stream.tracking.stream_summary`).
+    gains ``stream`` (:func:`hierloc.stream.summary.stream_summary`).
     """
     from ..localize.localizer import Localizer
     from ..localize.priors import oracle_prior_frames
@@ -206,7 +206,7 @@ def replay(
     governor = localizer.profile.governor
     report.update(budget_report(records, float(governor.frame_budget_ms) if governor.enabled else None))
     if stream:
-        from .tracking import stream_summary
+        from .summary import stream_summary
 
         report["stream"] = stream_summary(records)
     if report_path is not None:

@@ -591,29 +591,3 @@ class Tracker:
             result.tracking_state = "relocalizing"
         else:
             result.tracking_state = "lost"
-
-
-#: a consistent pose farther than this from the truth is a wrong-but-consistent pose (issue 19)
-WRONG_POSE_M = 0.5
-
-
-def stream_summary(records, wrong_m: float = WRONG_POSE_M) -> dict:
-    """A stream's share of tracked frames (the network skipped), of frames where the network ran, of
-    relocalizations with the network off the critical path (``background``),
-    of consistent poses, the unconfirmed poses published, and (records with the truth) the
-    consistent poses more than ``wrong_m`` off, from its schema-1 records."""
-    records = list(records)
-    count = len(records)
-
-    def share(test) -> float | None:
-        return round(sum(1 for r in records if test(r)) / count, 4) if count else None
-
-    return {
-        "frames": count,
-        "tracking_share": share(lambda r: r.get("prior_used") == "tracking"),
-        "network_share": share(lambda r: float((r.get("timings_ms") or {}).get("network", 0.0)) > 0.0),
-        "background_share": share(lambda r: r.get("prior_used") == "background"),
-        "consistent_share": share(lambda r: r.get("consistent") is True),
-        "unconfirmed_poses": sum(1 for r in records if r.get("success") and r.get("consistent") is False),
-        "wrong_consistent_poses": sum(1 for r in records if r.get("consistent") is True and (r.get("position_error_m") or 0.0) > wrong_m),
-    }

@@ -38,10 +38,11 @@ def test_a_call_contrast_overrides_the_config_for_that_call_only():
 
 def test_maps_the_hierarchy_and_tracked_frames_have_their_own_contrast():
     profile = load_profile("default")
-    assert profile.features.contrast_threshold == 0.03  # frames with the hierarchy
-    assert profile.build.contrast_threshold == 0.02 and profile.map_features().contrast_threshold == 0.02
-    assert profile.stream.contrast_threshold == 0.02
+    assert profile.features.contrast_threshold == profile.build.contrast_threshold == profile.stream.contrast_threshold == 0.02
+    # per frame at 0.03: the map's features stay at build.contrast_threshold
+    faster = profile.replace(features={"contrast_threshold": 0.03})
+    assert faster.features.contrast_threshold == 0.03 and faster.map_features().contrast_threshold == 0.02
     # build.contrast_threshold None: the queries' (features') value; build.resize_max too
-    other = profile.replace(build={"contrast_threshold": None, "resize_max": 320})
+    other = faster.replace(build={"contrast_threshold": None, "resize_max": 320})
     assert other.map_features().contrast_threshold == 0.03 and other.map_features().resize_max == 320
     assert other.map_features().max_keypoints == profile.features.max_keypoints

@@ -21,6 +21,7 @@ from hierloc.localize.governor import Governor
 from hierloc.localize.localizer import Result
 from hierloc.map import Map
 from hierloc.stream.guided import GuidedMatcher, project_points
+from hierloc.stream.summary import stream_summary
 from hierloc.stream.tracking import (
     MotionModel,
     StampedPose,
@@ -29,7 +30,6 @@ from hierloc.stream.tracking import (
     covisible_frames,
     predict,
     stream_stamp,
-    stream_summary,
     tracking_prior_frames,
 )
 
