@@ -221,12 +221,17 @@ def test_the_feature_cache_extracts_once_per_frame_and_setting():
 
 
 @pytest.mark.slow
-def test_update_grows_onto_new_ground_in_rounds(dataset):
+def test_update_grows_onto_new_ground_in_rounds(dataset, monkeypatch):
     """kitti07: a map of 8 frames (known poses) and the next 10 frames of the drive without poses: the
     first ones overlap the map, the last ones only the frames added before them, so rounds are needed;
     the added keyframes near their known poses, each frame extracted once, the old points unchanged."""
+    import hierloc.build.update as update
     from hierloc.build.builder import build_map
     from hierloc.build.update import update_map
+
+    profiles = []
+    localize_session = update.localize_session
+    monkeypatch.setattr(update, "localize_session", lambda m, p, *a, **k: profiles.append(p) or localize_session(m, p, *a, **k))
     from hierloc.config import load_profile
     from hierloc.formats.dataset import dataset_queries
     from hierloc.geometry import pose_error
@@ -244,6 +249,9 @@ def test_update_grows_onto_new_ground_in_rounds(dataset):
     truth = {k.name: k.world_from_camera for k in second}
     added = grown.keyframe_names[base.num_keyframes :]
     assert len(added) >= 5 and stats["rounds"] >= 2
+    # every round localizes without the re-rank (at the map's frontier it ordered the new keyframes first)
+    assert len(profiles) == stats["rounds"] and all(p.retrieval.rerank == "none" for p in profiles)
+    assert profile.retrieval.rerank == "pose"  # the caller's profile unchanged
     rounds = grown.metadata["sessions"][-1]["frame"]["round"]
     assert max(rounds) >= 2  # some frame was added only once the map had grown toward it
     errors = []
