@@ -365,11 +365,8 @@ def update_map(
     _check_request(map, frames, max_rounds, adjust)
     if adjust != "off":
         from .adjust import adjust_session
-    # every frame's features at the build's setting: a tracked frame's smaller rung would be a second extraction.
-    # No re-rank of the session's priors: at the map's frontier (a later round's frames, seen mostly by the
-    # keyframes the update just added) its pose from the candidates' points ordered those keyframes first and
-    # the places lost inliers (tum_rpy_split's second half, no map images: 74 of 90 frames added with it,
-    # 90 without; the grown map's own queries keep it)
+    # the features at the build's setting (a smaller tracking rung: a second extraction); no re-rank (at the map's
+    # frontier it put the keyframes just added first: tum_rpy_split, no map images, 74 -> 90 of 90 frames added)
     profile = profile.replace(stream={"resize_max": 0, "max_keypoints": 0}, retrieval={"rerank": "none"})
     cache = make_feature_cache(profile)
     own = not isinstance(executor, Executor)
