@@ -50,7 +50,7 @@ class SiftExtractor(ExtractorBase):
         contrast_threshold: float | None = None,
     ) -> Features:
         """``resize_max``, ``max_keypoints`` and ``contrast_threshold`` override the config for this
-        call (the governor's knobs; a stream's tracked frames, ``stream.contrast_threshold``)."""
+        call (the governor's knobs; a stream's frames, ``stream.contrast_threshold``)."""
         max_keypoints = int(max_keypoints or self.config.max_keypoints)
         if max_keypoints != self._nfeatures:
             self._sift.setNFeatures(max_keypoints)
