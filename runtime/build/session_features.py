@@ -21,6 +21,8 @@ class FeatureCache:
     def __init__(self, extractor, build_setting: tuple[int, int]):
         self.extractor = extractor
         self.build_setting = build_setting
+        # the map's contrast threshold (the extractor's): a call without one, or with it, is the build's
+        self.build_contrast = getattr(getattr(extractor, "config", None), "contrast_threshold", None)
         self.frame: str | None = None
         self.extracted = 0  # calls that reached the extractor
         self.networked = 0  # calls that reached a retrieval network (global descriptors)
@@ -37,11 +39,10 @@ class FeatureCache:
         return getattr(self.extractor, name)
 
     def __call__(self, image, camera=None, resize_max=None, max_keypoints=None, contrast_threshold=None):
-        own = getattr(getattr(self.extractor, "config", None), "contrast_threshold", None)  # the map's (build)
-        contrast_threshold = own if contrast_threshold is None else contrast_threshold
+        contrast_threshold = self.build_contrast if contrast_threshold is None else contrast_threshold
         key = (self.frame, resize_max, max_keypoints, contrast_threshold)
         # the build's own features: at its size and keypoints, at the map's contrast (a stream asks for its own)
-        at_build = (resize_max, max_keypoints) == self.build_setting and contrast_threshold == own
+        at_build = (resize_max, max_keypoints) == self.build_setting and contrast_threshold == self.build_contrast
         if self.frame is None:  # the localizer's warm-up: no frame of the session
             return self.extractor(image, camera, resize_max=resize_max, max_keypoints=max_keypoints, contrast_threshold=contrast_threshold)
         if self.frame not in self._digest and isinstance(image, np.ndarray):

@@ -89,13 +89,12 @@ CHECK_NICE = 19
 
 
 def _lower_priority() -> None:
-    """The calling thread's nice value to :data:`CHECK_NICE` (Linux: a thread's own; elsewhere, or
-    where refused, the thread keeps its priority)."""
-    get_id = getattr(threading, "get_native_id", None)
-    if get_id is None or not hasattr(os, "setpriority"):
+    """The calling thread's nice value to :data:`CHECK_NICE` (Linux: a thread's own; without
+    ``setpriority``, or where refused, the thread keeps its priority)."""
+    if not hasattr(os, "setpriority"):
         return
     try:
-        os.setpriority(os.PRIO_PROCESS, get_id(), CHECK_NICE)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), CHECK_NICE)
     except OSError as error:  # a sandbox may refuse it: the check still runs, at the frame's priority
         log.debug("background check at normal priority: %s", error)
 
