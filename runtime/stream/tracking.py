@@ -162,7 +162,7 @@ class Tracker:
         self.last_stamp: float | None = None
         self.pose_hint: tuple[np.ndarray, float | None] | None = None
         self.flow_tracks = None  # hierloc.stream.flow.FlowTracks of the last consistent pose (None: none to follow)
-        self._frame_gray = self._frame_camera = None  # this frame's image and camera: the tracks it leaves
+        self._frame_gray = self._frame_camera = self._due_check = None  # the tracks it leaves; (gray, frame, stamp, tracked): the check due
 
     def set_initial_pose(self, world_from_camera, stamp: float | None = None) -> None:
         """A pose hint (issue 29: a robot's initial pose, as navigation stacks set one): the stream
@@ -216,7 +216,7 @@ class Tracker:
             self.reset()
         self._apply_pose_hint(stamp)
         self.last_stamp = stamp
-        self._frame_gray = None
+        self._frame_gray = self._due_check = None  # (a frame that raised leaves no check behind)
         predicted, predicted_from = self._predict(stamp)
         check_due = self._check_due(stamp)
         trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
@@ -245,6 +245,7 @@ class Tracker:
         result.predicted_from = predicted_from
         self._judge(result, stamp, predicted if predicted_from == "odometry" else None)
         self._after_offpath(result)
+        self._launch_check()
         return result
 
     def _odometry_prediction(self, last: StampedPose, stamp: float):
@@ -324,10 +325,16 @@ class Tracker:
         return result
 
     def _start_check(self, check: bool, gray, stamp: float, tracked_frames) -> None:
-        """The periodic retrieval check in the background on this tracked frame (when ``check``)."""
-        if check and self.check.start(gray, self.frames, self.generation, tracked_frames):
-            # -1: this frame's judgement counts it as the first frame since the network ran
-            self.since_retrieval, self.retrieval_stamp = -1, stamp
+        """The periodic check of this tracked frame (when ``check``), started once its pose is out
+        (:meth:`_launch_check`): its matching and PnP do not share the cores with the network, and a
+        check frame that relocalizes runs the network once (not its check's, then its own)."""
+        if check:
+            self._due_check = (gray, self.frames, stamp, tracked_frames)
+
+    def _launch_check(self) -> None:
+        due, self._due_check = self._due_check, None
+        if due is not None and self.check.start(due[0], due[1], self.generation, due[3]):
+            self.since_retrieval, self.retrieval_stamp = 0, due[2]
 
     def _track_flow(self, opened, camera, predicted, stamp, measured):
         """A flow frame (:mod:`hierloc.stream.flow`): the last consistent pose's tracks into this
@@ -468,9 +475,8 @@ class Tracker:
             self.retrieval_next = True
 
     def _retrieved(self, stamp: float) -> None:
-        self.since_retrieval = 0
-        self.retrieval_stamp = stamp
-        self.retrieval_next = False
+        self._due_check = None  # the network ran on the frame: its check is done
+        self.since_retrieval, self.retrieval_stamp, self.retrieval_next = 0, stamp, False
 
     def _guide(self, predicted_world_from_camera, frames):
         camera_from_world = np.linalg.inv(predicted_world_from_camera)

@@ -380,6 +380,31 @@ def test_a_background_check_never_delays_the_tracked_frame_and_a_late_verdict_is
     tracker.close()
 
 
+def test_the_check_starts_once_its_frame_is_done_and_not_on_a_frame_that_ran_the_network():
+    # frame 3 is due: its place search runs before the check starts (the network does not share the
+    # cores with the frame's own matching and PnP); the check then runs on frame 3's image
+    localizer, tracker = _background([1, 2], nearest_frames=0, covisible_frames=2)
+    localizer.prior_source.gate.set()
+    pending_at_search = []
+    search = localizer.search_places
+    localizer.search_places = lambda front, guide=None: (pending_at_search.append(tracker.check.pending), search(front, guide))[1]
+    _run(tracker, 4)
+    assert pending_at_search == [False] * 4 and tracker.check.pending
+    tracker.check._job[0].result(10.0)
+    assert localizer.prior_source.seen == [3] and tracker.since_retrieval == 0
+    tracker.close()
+    # frame 3's tracked pass fails: it relocalizes with the network on the frame, and no check runs beside it
+    localizer = ScriptedLocalizer(_smooth(8), tracked_fails={3})
+    localizer.prior_source = GatedSource([1, 2])
+    localizer.prior_source.gate.set()
+    tracker = Tracker(localizer, _config(confirm=1, retrieval_every=3, nearest_frames=0, covisible_frames=2))
+    results = _run(tracker, 5)
+    assert results[3].prior_used == "retrieval" and results[3].timings["network"] == 50.0  # the network once, on the frame
+    assert not tracker.check.pending and localizer.prior_source.seen == []
+    assert [r.prior_used for r in results[4:]] == ["tracking"]
+    tracker.close()
+
+
 def test_an_agreeing_check_keeps_tracking_and_a_check_from_before_a_reset_is_dropped():
     localizer, tracker = _background([2, 4], nearest_frames=0, covisible_frames=2)  # shares frame 2 with the tracked ones
     localizer.prior_source.gate.set()
