@@ -191,12 +191,31 @@ def _source_camera(map: Map, k: int, path) -> Camera:
 
 
 def _nearest_keypoints(keypoints: np.ndarray, xy: np.ndarray, tolerance: float) -> np.ndarray:
-    """Per row of ``xy``, the index of the keypoint within ``tolerance`` pixels (-1: none)."""
+    """Per row of ``xy``, the index of the nearest keypoint when it is within ``tolerance`` pixels
+    (-1: none; ties: the lowest index). Only the keypoints within ``tolerance`` in x are compared
+    (sorted by x): not the whole distance matrix (8,000 keypoints x 4,000 rows would be 0.5 GB)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    keypoints = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
+    found = np.full(len(xy), -1, dtype=np.int64)
     if len(xy) == 0 or len(keypoints) == 0:
-        return np.full(len(xy), -1, dtype=np.int64)
-    d2 = ((xy[:, None, :] - keypoints[None, :, :]) ** 2).sum(-1)
-    best = d2.argmin(axis=1)
-    return np.where(d2[np.arange(len(xy)), best] <= tolerance * tolerance, best, -1)
+        return found
+    order = np.argsort(keypoints[:, 0], kind="stable")
+    x = keypoints[order, 0]
+    low = np.searchsorted(x, xy[:, 0] - tolerance, side="left")
+    counts = np.searchsorted(x, xy[:, 0] + tolerance, side="right") - low
+    row = np.repeat(np.arange(len(xy)), counts)
+    if len(row) == 0:
+        return found
+    within = np.arange(len(row)) - np.repeat(np.cumsum(counts) - counts, counts)
+    candidate = order[np.repeat(low, counts) + within]
+    d2 = ((xy[row] - keypoints[candidate]) ** 2).sum(axis=1)
+    near = d2 <= tolerance * tolerance
+    row, candidate, d2 = row[near], candidate[near], d2[near]
+    best = np.lexsort((candidate, d2, row))  # per row: the smallest distance, then the lowest index
+    first = np.ones(len(best), bool)
+    first[1:] = row[best][1:] != row[best][:-1]
+    found[row[best][first]] = candidate[best][first]
+    return found
 
 
 def _old_links(map: Map, k: int, keypoints: np.ndarray) -> np.ndarray:

@@ -342,3 +342,26 @@ def test_a_later_round_localizes_again_only_frames_near_what_was_added(monkeypat
     assert calls[25] == len(rounds)  # covisible with every round's new keyframes
     assert calls[13] >= 2 and calls[7] == 3  # tried again as the map reached them (7: rounds 1, 2, 3)
     assert rounds[1]["unchanged"] == 25 - 4  # round 2: of 25 pending, 5-7 (near frame 4) and 25 tried
+
+
+def test_nearest_keypoints_are_the_full_distance_matrixs_without_building_it():
+    from hierloc.build.extend import _nearest_keypoints
+
+    keypoints = np.array([[10.0, 10.0], [10.0, 10.0], [10.3, 10.0], [50.0, 20.0]])  # 0 and 1 tie
+    xy = np.array([[10.0, 10.0], [10.25, 10.0], [50.0, 20.6], [30.0, 30.0]])
+    assert _nearest_keypoints(keypoints, xy, 0.5).tolist() == [0, 2, -1, -1]  # ties: the lowest index
+    assert _nearest_keypoints(keypoints, xy, 0.01).tolist() == [0, -1, -1, -1]
+    assert _nearest_keypoints(keypoints, np.zeros((0, 2)), 0.5).shape == (0,)
+    assert _nearest_keypoints(np.zeros((0, 2)), xy, 0.5).tolist() == [-1] * 4
+
+    def written_out(keypoints, xy, tolerance):  # the whole matrix, as it used to be computed
+        d2 = ((xy[:, None, :] - keypoints[None, :, :]) ** 2).sum(-1)
+        best = d2.argmin(axis=1)
+        return np.where(d2[np.arange(len(xy)), best] <= tolerance**2, best, -1)
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        keypoints = np.round(rng.random((int(rng.integers(1, 80)), 2)) * 20, 1)
+        xy = keypoints[rng.integers(0, len(keypoints), 40)] + np.round(rng.normal(0, 0.3, (40, 2)), 2)
+        for tolerance in (0.01, 0.5, 2.0):
+            assert np.array_equal(_nearest_keypoints(keypoints, xy, tolerance), written_out(keypoints, xy, tolerance))
