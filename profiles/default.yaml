@@ -80,6 +80,10 @@ stream:
   # failed one extracts again at the full size to relocalize. Stream p50 over a plain SIFT 1.66 -> 1.13x (tum_rpy),
   # 1.42 -> 1.01x (kitti07), R@5cm within one query of 120; keypoints cost little (SIFT follows its pixels)
   max_keypoints: 1500  # tracked frames' keypoint budget (0: features.max_keypoints): the corridor's frames filled 2,000, stream p50 1.53 -> 1.43x a plain SIFT (1,000: 1.23x, but tum_rpy_split's tracked stream R@5cm 90.8 -> 88.2 %); tum_rpy, kitti07 unchanged (docs/DECISIONS.md)
+  # ... 1,000 after a consistent pose with 500 inliers or more: the corridor's stream p50 1.46-1.49 -> 1.25-1.27x a
+  # plain SIFT, every recall cell of hierloc-bench results kept (at 300: tum_rpy's tracked stream lost one query)
+  rich_inliers: 500
+  rich_max_keypoints: 1000
   resize_max: 480
   contrast_threshold: 0.02  # a stream's frames' SIFT, tracked or not (0: features'): 0.03 cost tum_rpy_split's stream R@5cm 89.9 -> 87.4 %
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,

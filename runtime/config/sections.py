@@ -215,6 +215,10 @@ class StreamConfig:
     # keypoints: the synthetic corridor's textured frames filled the 2,000 (stream p50 1.53 -> 1.43x; 1,000: 1.23x
     # but tum_rpy_split's tracked stream lost 3 queries at 5 cm, docs/DECISIONS.md)
     max_keypoints: int = _num(1500, 0, 1_000_000)
+    # ... and at most rich_max_keypoints after a consistent pose with rich_inliers inliers or more (0: off):
+    # a frame that follows so many needs fewer keypoints to keep min_inliers (docs/DECISIONS.md)
+    rich_inliers: int = _num(500, 0, 1_000_000)
+    rich_max_keypoints: int = _num(1000, 0, 1_000_000)
     resize_max: int = _num(480, 0, 100_000)
     contrast_threshold: float = _num(0.02, 0.0, 1.0)  # a stream's frames' SIFT contrast threshold, tracked or not (0: features')
     # the guided ratio test against every point of the 3 x 3 cells around the keypoint (cells of the

@@ -157,6 +157,9 @@ class Localizer:
         #: SIFT's contrast threshold of this localizer's frames (None: ``features.contrast_threshold``);
         #: a stream's tracker sets ``stream.contrast_threshold`` for every frame it localizes
         self.frame_contrast: float | None = None
+        #: a tracked frame's keypoint cap below ``stream.max_keypoints`` (None: none), the tracker's
+        #: ``stream.rich_max_keypoints`` after a pose with ``stream.rich_inliers`` inliers
+        self.tracking_keypoints: int | None = None
         if extractor is None:
             check_map_descriptors(map, profile, self._descriptor_space())
         self.clusterer = make_clusterer(map, profile.localizer, max(max_prior * 2, 32))
@@ -293,7 +296,8 @@ class Localizer:
 
     def tracking_knobs(self, knobs: Knobs, rung=None) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung
-        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``), or the governor's
+        (``stream.max_keypoints`` / ``stream.resize_max``, 0: as ``knobs``; the keypoints also by
+        :attr:`tracking_keypoints` when the tracker set it), or the governor's
         calibrated ``rung`` (a :class:`~hierloc.config.TrackingRung`) when it chose one: its own
         keypoints and size (0: the profile's, as calibrated), whatever the frame's setting."""
         if rung is not None:
@@ -303,7 +307,8 @@ class Localizer:
                 return knobs
             return replace(knobs, max_keypoints=int(keypoints), resize_max=int(size))
         stream = self.profile.stream
-        keypoints = min(knobs.max_keypoints, stream.max_keypoints or knobs.max_keypoints)
+        cap = min((c for c in (stream.max_keypoints, self.tracking_keypoints) if c), default=0)  # the lower, set ones
+        keypoints = min(knobs.max_keypoints, cap or knobs.max_keypoints)
         size = min(knobs.resize_max, stream.resize_max or knobs.resize_max)
         if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):
             return knobs

@@ -65,8 +65,6 @@ from .motion import (  # noqa: F401 (re-exported: the stream's motion model live
 )
 
 log = get_logger("tracking")
-
-
 _STAMP = re.compile(r"^\d+\.\d+$")
 
 
@@ -221,6 +219,8 @@ class Tracker:
         check_due = self._check_due(stamp)
         trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
         tracked_frames = None
+        rich = config.rich_inliers and trackable and len(self.inlier_ids) >= config.rich_inliers  # the last pose had plenty
+        self.localizer.tracking_keypoints = int(config.rich_max_keypoints) if rich else None  # (stream.rich_inliers)
         if trackable:
             tracked_frames = tracking_prior_frames(
                 self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames

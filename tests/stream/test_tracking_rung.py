@@ -90,6 +90,28 @@ def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_
     assert result.prior_used != "tracking" and result.num_keypoints > 500 and result.setting["max_keypoints"] == 2000
 
 
+def test_a_tracked_frame_after_a_pose_with_many_inliers_extracts_at_most_rich_max_keypoints(synthetic):
+    map, queries = synthetic
+    image, camera, truth = queries[0]
+    asked = {}
+    for rich_inliers in (10, 10**6, 0):  # the hint's keyframes see more than 10 points, never a million
+        localizer, extractor = _localizer(map, max_keypoints=1500, resize_max=0, rich_inliers=rich_inliers, rich_max_keypoints=400)
+        tracker = Tracker(localizer)
+        tracker.set_initial_pose(truth, stamp=0.0)  # the next frame tracks from the points of the keyframes near it
+        result = tracker.localize(image, camera, stamp=0.1)
+        assert result.prior_used == "tracking", result.reason
+        asked[rich_inliers] = extractor.asked[0]
+    assert asked == {10: (640, 400), 10**6: (640, 1500), 0: (640, 1500)}
+    assert load_profile("default").stream.rich_inliers == 500 and load_profile("default").stream.rich_max_keypoints == 1000
+    # the cap only lowers the stream's own: never above stream.max_keypoints
+    localizer, _ = _localizer(map, max_keypoints=300, resize_max=0)
+    localizer.tracking_keypoints = 1000
+    assert localizer.tracking_knobs(localizer.knobs).max_keypoints == 300
+    localizer, _ = _localizer(map, max_keypoints=0, resize_max=0)  # 0: the features' 2,000, then the cap
+    localizer.tracking_keypoints = 1000
+    assert localizer.tracking_knobs(localizer.knobs).max_keypoints == 1000
+
+
 def test_calibrate_measures_tracking_rungs_that_write_and_load_and_old_device_files_still_load(synthetic, tmp_path):
     import dataclasses
 
