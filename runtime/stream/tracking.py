@@ -153,6 +153,7 @@ class Tracker:
         self.chain: list[StampedPose] = []  # relocalized poses not confirmed yet, oldest first
         self.chain_evidence: list[ChainEvidence] = []  # per chain pose: what confirms it (chain_confirms)
         self.inlier_ids: np.ndarray | None = None  # of the last consistent pose
+        self.last_inliers = 0  # its inliers (a pose hint's keyframe points are none)
         self.without_consistent = 0  # frames since the last consistent pose
         self.since_retrieval = 0  # frames since the network last ran
         self.retrieval_stamp: float | None = None
@@ -218,13 +219,10 @@ class Tracker:
         predicted, predicted_from = self._predict(stamp)
         check_due = self._check_due(stamp)
         trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
-        tracked_frames = None
-        rich = config.rich_inliers and trackable and len(self.inlier_ids) >= config.rich_inliers  # the last pose had plenty
+        rich = config.rich_inliers and trackable and self.last_inliers >= config.rich_inliers  # the last pose had plenty
         self.localizer.tracking_keypoints = int(config.rich_max_keypoints) if rich else None  # (stream.rich_inliers)
-        if trackable:
-            tracked_frames = tracking_prior_frames(
-                self.localizer.map, self.inlier_ids, predicted, config.covisible_frames, config.nearest_frames
-            )
+        near = (config.covisible_frames, config.nearest_frames)
+        tracked_frames = tracking_prior_frames(self.localizer.map, self.inlier_ids, predicted, *near) if trackable else None
         self._take_check(wait=False)  # a check that finished since the last frame
         background = check_due and self.check is not None and prior_frames is None
         offpath = None
@@ -576,6 +574,7 @@ class Tracker:
         if consistent:
             self.without_consistent = 0
             self.inlier_ids = None if result.inlier_point_ids is None else np.asarray(result.inlier_point_ids).copy()
+            self.last_inliers = int(result.num_inliers)
             self._keep_tracks(result)
             # (a) a low-inlier frame: the hierarchy next, unless this one relocalized from the background
             # prior (the network is checking it now): then the next frame tracks from it, with the tracked

@@ -92,17 +92,25 @@ def test_a_stream_tracks_with_the_rung_and_relocalizes_a_failed_frame_with_full_
 
 def test_a_tracked_frame_after_a_pose_with_many_inliers_extracts_at_most_rich_max_keypoints(synthetic):
     map, queries = synthetic
-    image, camera, truth = queries[0]
+    first, camera, _ = queries[0]
     asked = {}
-    for rich_inliers in (10, 10**6, 0):  # the hint's keyframes see more than 10 points, never a million
-        localizer, extractor = _localizer(map, max_keypoints=1500, resize_max=0, rich_inliers=rich_inliers, rich_max_keypoints=400)
+    for rich_inliers in (10, 10**6, 0):
+        localizer, extractor = _localizer(
+            map, max_keypoints=1500, resize_max=0, confirm=1, rich_inliers=rich_inliers, rich_max_keypoints=400
+        )
         tracker = Tracker(localizer)
-        tracker.set_initial_pose(truth, stamp=0.0)  # the next frame tracks from the points of the keyframes near it
-        result = tracker.localize(image, camera, stamp=0.1)
-        assert result.prior_used == "tracking", result.reason
-        asked[rich_inliers] = extractor.asked[0]
+        relocalized = tracker.localize(first, camera, stamp=0.0)  # the hierarchy: a consistent pose (confirm 1)
+        assert relocalized.consistent and relocalized.num_inliers >= 100, relocalized.reason  # stream.min_inliers: tracked next
+        tracked = tracker.localize(first, camera, stamp=0.1)  # the camera still
+        assert tracked.prior_used == "tracking", tracked.reason
+        asked[rich_inliers] = extractor.asked[-1]
     assert asked == {10: (640, 400), 10**6: (640, 1500), 0: (640, 1500)}
     assert load_profile("default").stream.rich_inliers == 500 and load_profile("default").stream.rich_max_keypoints == 1000
+    # a pose hint's keyframe points are no inliers: the frame after it extracts at stream.max_keypoints
+    localizer, extractor = _localizer(map, max_keypoints=1500, resize_max=0, rich_inliers=10, rich_max_keypoints=400)
+    tracker = Tracker(localizer)
+    tracker.set_initial_pose(queries[0][2], stamp=0.0)
+    assert tracker.localize(first, camera, stamp=0.1).prior_used == "tracking" and extractor.asked == [(640, 1500)]
     # the cap only lowers the stream's own: never above stream.max_keypoints
     localizer, _ = _localizer(map, max_keypoints=300, resize_max=0)
     localizer.tracking_keypoints = 1000
