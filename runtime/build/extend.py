@@ -210,11 +210,11 @@ def _nearest_keypoints(keypoints: np.ndarray, xy: np.ndarray, tolerance: float) 
     candidate = order[np.repeat(low, counts) + within]
     d2 = ((xy[row] - keypoints[candidate]) ** 2).sum(axis=1)
     near = d2 <= tolerance * tolerance
-    row, candidate, d2 = row[near], candidate[near], d2[near]
-    best = np.lexsort((candidate, d2, row))  # per row: the smallest distance, then the lowest index
-    first = np.ones(len(best), bool)
-    first[1:] = row[best][1:] != row[best][:-1]
-    found[row[best][first]] = candidate[best][first]
+    best = np.lexsort((candidate[near], d2[near], row[near]))  # per row: the smallest distance, then the lowest index
+    row, candidate = row[near][best], candidate[near][best]
+    first = np.ones(len(row), bool)
+    first[1:] = row[1:] != row[:-1]
+    found[row[first]] = candidate[first]
     return found
 
 

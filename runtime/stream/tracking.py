@@ -331,8 +331,9 @@ class Tracker:
 
     def _launch_check(self) -> None:
         due, self._due_check = self._due_check, None
-        if due is not None and self.check.start(due[0], due[1], self.generation, due[3]):
-            self.since_retrieval, self.retrieval_stamp = 0, due[2]
+        gray, frame, stamp, tracked_frames = due or (None,) * 4
+        if due is not None and self.check.start(gray, frame, self.generation, tracked_frames):
+            self.since_retrieval, self.retrieval_stamp = 0, stamp
 
     def _track_flow(self, opened, camera, predicted, stamp, measured):
         """A flow frame (:mod:`hierloc.stream.flow`): the last consistent pose's tracks into this
