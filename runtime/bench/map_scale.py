@@ -64,6 +64,7 @@ def padding_global_pca(real: np.ndarray, raw: np.ndarray, mean: np.ndarray, comp
 
 def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
     """``base`` with synthetic keyframes appended up to ``num_keyframes`` (see the module docstring)."""
+    from ..localize.match_index import carried_vocabulary
     from ..map import Map
 
     if padding not in PADDINGS:
@@ -94,6 +95,11 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
         optional["keyframe_global_pca"] = np.concatenate(
             [real, padding_global_pca(real, raw, np.asarray(base.pca_mean), np.asarray(base.pca_components), padding, rng)]
         )
+    optional.update(_padding_retrieval_extras(base, extra, padding, rng))
+    padding_descriptors = rng.integers(0, 256, (len(points), dim)).astype(dtype)
+    # the padding's points go to their nearest words: the padded map matches and re-ranks through the
+    # vocabulary as a built one does (without it every place took exact matching, 21 instead of ~3 ms)
+    optional.update(carried_vocabulary(base, added_descriptors=padding_descriptors))
     with_obs = base.has("keyframe_obs_descriptor")
     return Map.from_observations(
         keyframe_names=list(base.keyframe_names) + [f"synthetic/{k:06d}.png" for k in range(extra)],
@@ -101,7 +107,7 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
         keyframe_camera=np.concatenate([np.asarray(base.keyframe_camera), np.zeros(extra, np.int32)]),
         keyframe_world_from_camera=np.concatenate([np.asarray(base.keyframe_world_from_camera), poses]),
         points_xyz=np.concatenate([np.asarray(base.points_xyz), points]),
-        points_descriptor=np.concatenate([np.asarray(base.points_descriptor), rng.integers(0, 256, (len(points), dim)).astype(dtype)]),
+        points_descriptor=np.concatenate([np.asarray(base.points_descriptor), padding_descriptors]),
         obs_keyframe=np.concatenate([base.observation_keyframes(), obs_keyframe]),
         obs_point=np.concatenate([np.asarray(base.keyframe_obs_point, np.int64), obs_point]),
         obs_xy=np.concatenate([np.asarray(base.keyframe_obs_xy), rng.uniform(0, 400, (len(obs_point), 2))]).astype(np.float32),
@@ -113,6 +119,27 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
         descriptor=base.descriptor,
         **optional,
     )
+
+
+def _padding_retrieval_extras(base, extra: int, padding: str, rng) -> dict:
+    """The base map's thumbnail arrays with ``extra`` padding keyframes' rows (their PCA'd rows as
+    :func:`padding_global_pca` makes the network's: the adaptive fusion searches both), and its own
+    retrieval graph as it is: the padded map retrieves as the base map does. ``{}`` for what it lacks."""
+    from ..localize.thumbnail import THUMBNAIL_DIM
+    from ..map.schema import THUMBNAIL_ARRAYS
+
+    out = {}
+    if base.has("retrieval_graph_onnx"):
+        out["retrieval_graph_onnx"] = np.asarray(base.retrieval_graph_onnx)
+    if all(base.has(name) for name in THUMBNAIL_ARRAYS):
+        raw = rng.standard_normal((extra, THUMBNAIL_DIM)).astype(np.float32)
+        raw /= np.linalg.norm(raw, axis=1, keepdims=True)  # a thumbnail descriptor is L2-normalised
+        mean, components = np.asarray(base.thumbnail_pca_mean), np.asarray(base.thumbnail_pca_components)
+        real = np.asarray(base.keyframe_thumbnail_pca)
+        out["keyframe_thumbnail"] = np.concatenate([np.asarray(base.keyframe_thumbnail), raw])
+        out["thumbnail_pca_mean"], out["thumbnail_pca_components"] = mean, components
+        out["keyframe_thumbnail_pca"] = np.concatenate([real, padding_global_pca(real, raw, mean, components, padding, rng)])
+    return out
 
 
 _CHILD = """
@@ -174,29 +201,43 @@ def same_frames_p50(frames_by_size: list[list[dict]]) -> tuple[list[str], list[f
     return same, p50s
 
 
-def search_times(sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0, blas_threads: int | None = None) -> dict:
-    """GlobalIndex.search p50 (ms) over random unit descriptors at each size, with the serving
+def search_times(
+    sizes, dim: int = 256, num: int = 10, repeats: int = 50, seed: int = 0, blas_threads: int | None = None, thumbnail_dim: int = 0
+) -> dict:
+    """The global index's search p50 (ms) over random unit descriptors at each size, with the serving
     profile's BLAS threads (``blas_threads`` to force a count): two OpenBLAS threads on a shared
-    2-core machine spent 12 ms on the product that one thread does in 0.7 (issue 29, 100k x 64)."""
+    2-core machine spent 12 ms on the product that one thread does in 0.7 (issue 29, 100k x 64).
+    ``dim``: the network's raw descriptor dim; ``thumbnail_dim`` > 0 (the thumbnail's raw dim): the
+    default profile's index, the network and the keyframes' thumbnails fused per query
+    (:class:`hierloc.localize.thumbnail.AdaptiveIndex`); 0: the network's alone
+    (:class:`hierloc.localize.retrieval.GlobalIndex`). Each database has the dims of a map of that size."""
     from threadpoolctl import threadpool_limits
 
     from ..config import load_profile
     from ..localize.retrieval import GlobalIndex
+    from ..localize.thumbnail import AdaptiveIndex
     from ..threads import configure_threads
 
     threads = configure_threads(load_profile("default"))["blas"]  # the serving process's (one beside the network)
+    config = load_profile("default").retrieval
     rng = np.random.default_rng(seed)
+
+    def unit(rows: np.ndarray) -> np.ndarray:
+        return (rows / np.linalg.norm(rows, axis=-1, keepdims=True)).astype(np.float32)
+
     out = {}
     with threadpool_limits(blas_threads or threads or None, user_api="blas"):
         for size in sizes:
-            descriptors = rng.standard_normal((size, dim)).astype(np.float32)
-            descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
-            index = GlobalIndex(descriptors, load_profile("default").retrieval)
-            queries = descriptors[rng.integers(0, size, repeats)] + 0.01 * rng.standard_normal((repeats, dim)).astype(np.float32)
+            # a map of this size has its PCA's dims (min of pca_dim, the keyframes and the raw descriptor's)
+            dims = [min(int(config.pca_dim), size, d) for d in ((dim, thumbnail_dim) if thumbnail_dim else (dim,))]
+            databases = [unit(rng.standard_normal((size, d))) for d in dims]
+            index = AdaptiveIndex(*databases, config) if thumbnail_dim else GlobalIndex(databases[0], config)
+            picks = rng.integers(0, size, repeats)
+            queries = [unit(db[picks] + 0.01 * rng.standard_normal(db[picks].shape)) for db in databases]
             times = []
-            for q in queries:
+            for r in range(repeats):
                 t0 = time.perf_counter()
-                index.search(q / np.linalg.norm(q), num)
+                index.search(*(q[r] for q in queries), num)
                 times.append(1000 * (time.perf_counter() - t0))
             out[str(size)] = round(float(np.median(times)), 3)
     return out
@@ -322,8 +363,19 @@ def map_scale_report(dataset, sizes, search_sizes, num_queries: int = 40, paddin
             report["same_frames"]["ratio_largest_to_smallest"] = round(p50s[-1] / p50s[0], 3)
     if interleaved is not None:
         report["interleaved"] = interleaved  # per-stage, one process, the sizes frame by frame: the per-frame ratio to trust
-    report["global_search_ms_p50"] = search_times(search_sizes)  # the serving profile's BLAS threads (one)
-    report["global_search_ms_p50_two_blas_threads"] = search_times(search_sizes, blas_threads=2)
+    # the default profile's index (network and thumbnail, adaptive) for the candidates the localizer asks for
+    # (the re-rank's: it reorders them with the frame's features, timed in the frames above), and the network's alone
+    profile = load_profile("default")
+    retrieval = profile.retrieval
+    asked = max(retrieval.num_prior_frames, profile.localizer.prior_candidates, retrieval.rerank_candidates)
+    fused = base.has("thumbnail_pca_components") and retrieval.thumbnail_fusion == "adaptive"
+    thumb_dim = int(base.thumbnail_pca_components.shape[0]) if fused else 0
+    dim = int(base.pca_components.shape[0]) if base.has("pca_components") else 256
+    report["global_search"] = {"candidates": int(asked), "raw_dims": [dim, thumb_dim], "index": "adaptive" if thumb_dim else "network"}
+    timed = {"dim": dim, "num": asked, "thumbnail_dim": thumb_dim}
+    report["global_search_ms_p50"] = search_times(search_sizes, **timed)  # BLAS threads: the serving profile's (one)
+    report["global_search_ms_p50_two_blas_threads"] = search_times(search_sizes, blas_threads=2, **timed)
+    report["network_index_ms_p50"] = search_times(search_sizes, dim=dim, num=asked)
     if pair_sizes:
         report["pair_selection"] = pair_selection_times(pair_sizes)
     report["load_1min_after"] = os.getloadavg()[0]

@@ -75,8 +75,13 @@ class KeyframeVotes:
         self.row_of_point = np.empty_like(order)
         self.row_of_point[order] = np.arange(len(order))
         self.row_word = points_word[order]  # ascending
-        self.descriptors = np.ascontiguousarray(np.asarray(map.points_descriptor)[order], dtype=np.float32)
-        self._column_min = np.empty(len(self.descriptors), np.float32)  # the kernel's scratch: once, not per frame
+        # as stored (uint8 for SIFT), word by word: a float32 copy of a 10,000-keyframe map's million
+        # points held 512 MB; the candidates' rows are gathered and widened per frame instead (below)
+        self.stored = np.ascontiguousarray(np.asarray(map.points_descriptor)[order])
+        self._everything: np.ndarray | None = None  # float32 of every row: made once, for a search of the whole map
+        self._gathered = np.empty((0, self.stored.shape[1]), self.stored.dtype)  # the candidates' rows: grown, kept
+        self._widened = np.empty((0, self.stored.shape[1]), np.float32)
+        self._column_min = np.empty(len(self.stored), np.float32)  # the kernel's scratch: once, not per frame
         self._search = WordSearch(len(self.words))  # its scratch grown to the first frame's keypoints
         self.obs_indptr = np.asarray(map.point_obs_indptr, dtype=np.int64)
         self.obs_keyframe = np.asarray(map.point_obs_keyframe, dtype=np.int64)
@@ -113,7 +118,7 @@ class KeyframeVotes:
         if among is not None:
             rows = np.sort(self.row_of_point[np.asarray(among, dtype=np.int64)])  # still word by word
             word_start = np.searchsorted(self.row_word[rows], np.arange(len(self.words) + 1)).astype(np.int64)
-        points = self.descriptors if rows is None else self.descriptors[rows]
+        points = self._every_row() if rows is None else self._rows(rows)
         if len(query) == 0 or len(points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         if word_index is not None and len(query) <= len(word_index.query_words):
@@ -128,6 +133,25 @@ class KeyframeVotes:
         keep = (index1 >= 0) & (best1 < self.ratio_sq * best2)
         matched = index1[keep] if rows is None else rows[index1[keep]]
         return np.flatnonzero(keep).astype(np.int64), self.point_of_row[matched]
+
+    def _rows(self, rows: np.ndarray) -> np.ndarray:
+        """The descriptors of ``rows`` as float32 (a view of a buffer kept for the next frame): gathered as
+        stored, then widened (the values exact: uint8 and float16 fit float32), a quarter of the reads of a
+        float32 gather (the corridor's 39k candidate points: 2.5 ms gathered as float32)."""
+        count = len(rows)
+        if len(self._gathered) < count:
+            size = max(count, 2 * len(self._gathered))
+            self._gathered = np.empty((size, self.stored.shape[1]), self.stored.dtype)
+            self._widened = np.empty((size, self.stored.shape[1]), np.float32)
+        gathered, widened = self._gathered[:count], self._widened[:count]
+        np.take(self.stored, rows, axis=0, out=gathered, mode="clip")
+        widened[...] = gathered
+        return widened
+
+    def _every_row(self) -> np.ndarray:
+        if self._everything is None:  # the whole-map search (votes): every row widened once
+            self._everything = np.ascontiguousarray(self.stored, dtype=np.float32)
+        return self._everything
 
     def observers(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(rows, keyframes)``: for each observation of ``points[row]``, the row and its keyframe."""

@@ -49,6 +49,34 @@ def test_far_padding_keeps_every_real_keyframe_ahead_of_the_padding():
         padded_map(base, 400, padding="near")
 
 
+def test_padding_carries_the_vocabulary_and_the_thumbnails():
+    """A padded map matches and retrieves as a built one does: its padding points have their nearest
+    words, its padding keyframes thumbnails (without them every place took exact matching and the
+    re-rank was off: the 10,000-keyframe figures were not the default pipeline's)."""
+    from hierloc.config import load_profile
+    from hierloc.localize.match_index import assign_words, build_match_words
+    from hierloc.localize.retrieval import with_thumbnail_arrays
+
+    rng = np.random.default_rng(5)
+    base = small_map(freak=False)
+    words, points_word = build_match_words(np.asarray(base.points_descriptor), 4)
+    thumbnails = rng.standard_normal((base.num_keyframes, 768)).astype(np.float32)
+    base = base.with_arrays(match_words=words, points_word=points_word)
+    base = with_thumbnail_arrays(base, thumbnails, load_profile("default").retrieval)
+    padded = padded_map(base, 40)
+    np.testing.assert_array_equal(padded.match_words, words)
+    assert len(padded.points_word) == padded.num_points
+    np.testing.assert_array_equal(np.asarray(padded.points_word)[: base.num_points], points_word)
+    extra = np.asarray(padded.points_descriptor)[base.num_points :]
+    np.testing.assert_array_equal(np.asarray(padded.points_word)[base.num_points :], assign_words(extra, words))
+    for name in ("keyframe_thumbnail", "keyframe_thumbnail_pca"):
+        assert len(padded.arrays[name]) == 40, name
+        np.testing.assert_array_equal(np.asarray(padded.arrays[name])[: base.num_keyframes], np.asarray(base.arrays[name]))
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(padded.keyframe_thumbnail_pca)[base.num_keyframes :], axis=1), 1.0, atol=1e-5)
+    bare = padded_map(small_map(freak=False), 40)  # a map without them: none made up
+    assert not bare.has("match_words") and not bare.has("keyframe_thumbnail")
+
+
 def test_observation_hashes_in_chunks_equal_the_whole_pass(monkeypatch):
     """The load's CSR-directions check sums its hashes chunk by chunk: the same sums as one pass over
     every observation, and a changed keypoint is still caught."""

@@ -52,6 +52,25 @@ def test_votes_on_a_known_map():
     np.testing.assert_array_equal(votes.rank(only_point_3, 10), [0])  # keyframes without votes left out
 
 
+def test_votes_keep_the_stored_descriptors_and_widen_only_the_candidates_rows():
+    # a float32 copy of every point was 512 MB at 10,000 keyframes: the rows stay uint8, a search
+    # among some points widens theirs, exactly (the same matches as the float32 copy gave)
+    map = tiny_map()
+    votes = KeyframeVotes(map, ratio=0.8)
+    assert votes.stored.dtype == np.uint8 and votes.stored.shape == (4, 128)
+    query = np.stack([_unit(0, 10), _unit(2, 100), _unit(2, 99), _unit(2, 100) + _unit(3, 50)]).astype(np.uint8)
+    keypoints, points = votes.matches(query, among=np.array([2, 3]))
+    np.testing.assert_array_equal(keypoints, [1, 2, 3])
+    np.testing.assert_array_equal(points, [2, 2, 3])
+    assert votes._everything is None  # a candidates' search never widened the whole map
+    keypoints, points = votes.matches(query, among=np.array([0, 1, 2, 3]))
+    np.testing.assert_array_equal(points, [0, 2, 2, 3])
+    np.testing.assert_array_equal(votes.matches(query)[1], points)  # the whole map: the same matches
+    assert votes._everything is not None and votes._everything.dtype == np.float32
+    empty = votes.matches(query, among=np.zeros(0, np.int64))
+    assert len(empty[0]) == 0 and len(empty[1]) == 0
+
+
 def test_votes_without_query_features_or_vocabulary():
     votes = KeyframeVotes(tiny_map())
     empty = np.zeros((0, 128), np.uint8)
