@@ -49,6 +49,7 @@ from ..config import Profile, RetrievalConfig
 from ..features.inference import PROVIDER_NAMES, SessionError, create_session, gpu_provider_available, select_providers  # noqa: F401 (re-exported)
 from ..images import read_image, to_grayscale
 from ..log import get_logger
+from .coarse import CoarseCodes
 from .thumbnail import THUMBNAIL_ARRAYS, THUMBNAIL_DIM, THUMBNAIL_KIND, AdaptiveIndex, fused_database, fused_query, thumbnail_descriptor
 
 logger = get_logger("retrieval")
@@ -434,7 +435,9 @@ class GlobalIndex:
         count, dim = self.database.shape
         self.exhaustive = count <= config.exhaustive_max_keyframes or dim <= config.coarse_dim
         self.shortlist = int(config.shortlist)
-        self.coarse = None if self.exhaustive else np.ascontiguousarray(self.database[:, : config.coarse_dim])
+        self.coarse = None if self.exhaustive else CoarseCodes(self.database[:, : config.coarse_dim])  # int8: a quarter of the reads
+        if self.coarse is not None:
+            self.coarse.warm_up()
         self._scores = np.empty(count, np.float32)
         self._negated = np.empty(count, np.float32)  # argpartition's key (the best scores smallest), no per-query copy
 
@@ -454,7 +457,7 @@ class GlobalIndex:
             candidates = None
             scores = np.einsum("ij,j->i", self.database, query, out=self._scores)
         else:
-            coarse = np.einsum("ij,j->i", self.coarse, query[: self.coarse.shape[1]], out=self._scores)
+            coarse = self.coarse.scores(query, self._scores)
             keep = min(max(self.shortlist, num), count)
             candidates = np.argpartition(np.negative(coarse, out=self._negated), keep - 1)[:keep]
             scores = np.einsum("ij,j->i", self.database[candidates], query)

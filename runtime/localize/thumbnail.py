@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 
 from ..map.schema import THUMBNAIL_ARRAYS  # noqa: F401 (the map's arrays of this descriptor, re-exported)
+from .coarse import CoarseCodes
 
 THUMBNAIL_SIZE = (32, 24)  # width, height
 THUMBNAIL_PATCH = 8
@@ -169,7 +170,10 @@ class AdaptiveIndex:
         dims = min(db.shape[1] for db in self.databases)
         self.exhaustive = count <= config.exhaustive_max_keyframes or dims <= config.coarse_dim
         self.coarse_dim, self.shortlist = int(config.coarse_dim), int(config.shortlist)
-        self.coarse = None if self.exhaustive else [np.ascontiguousarray(db[:, : self.coarse_dim]) for db in self.databases]
+        self.coarse = None if self.exhaustive else [CoarseCodes(db[:, : self.coarse_dim]) for db in self.databases]  # int8 (coarse.py)
+        for codes in self.coarse or ():
+            codes.warm_up()
+        self._coarse_scores = np.empty(count if self.coarse else 0, np.float32)
         self.last_shares = (0.5, 0.5)
 
     def __len__(self) -> int:
@@ -182,8 +186,8 @@ class AdaptiveIndex:
         keep = min(max(self.shortlist, num), len(self))
         picked = []
         for coarse, query in zip(self.coarse, queries):
-            scores = np.einsum("ij,j->i", coarse, query[: coarse.shape[1]])
-            picked.append(np.argpartition(-scores, keep - 1)[:keep])
+            scores = coarse.scores(query, self._coarse_scores)
+            picked.append(np.argpartition(np.negative(scores, out=scores), keep - 1)[:keep])
         return np.union1d(*picked)
 
     def search(self, network_query: np.ndarray, thumb_query: np.ndarray, num: int) -> np.ndarray:

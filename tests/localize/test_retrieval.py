@@ -377,8 +377,8 @@ def test_default_model_is_int8_on_cpu_and_fp32_where_a_gpu_provider_runs(monkeyp
 
 
 def test_search_equals_a_plain_ranking_and_ignores_blas_threads():
-    """Both paths (exhaustive; coarse shortlist then full scores) rank as a float64 argsort of the
-    same stages does, with one or two BLAS threads (the search does not use BLAS: issue 29)."""
+    """Both paths (exhaustive; coarse shortlist from the int8 codes, then full scores) rank as a
+    float64 argsort of the same stages does, with one or two BLAS threads (the search does not use BLAS: issue 29)."""
     from threadpoolctl import threadpool_limits
 
     rng = np.random.default_rng(4)
@@ -396,7 +396,9 @@ def test_search_equals_a_plain_ranking_and_ignores_blas_threads():
                 scores = wide @ query
                 expected = np.lexsort((np.arange(len(scores)), -scores))[:10]
                 np.testing.assert_array_equal(exhaustive.search(query, 10), expected)
-                shortlist = np.argsort(-(wide[:, :16] @ query[:16]), kind="stable")[:300]
+                # the shortlist: the int8 codes' product (hierloc.localize.coarse), not the float32 dims'
+                coarse = two_stage.coarse.codes.astype(np.float64) @ (query[:16].astype(np.float64) * two_stage.coarse.scale)
+                shortlist = np.argsort(-coarse, kind="stable")[:300]
                 expected = shortlist[np.lexsort((shortlist, -scores[shortlist]))][:10]
                 np.testing.assert_array_equal(two_stage.search(query, 10), expected)
     np.testing.assert_array_equal(exhaustive.search(database[3], 2), [3, 7])
