@@ -1,7 +1,8 @@
 """Where a tracked frame looks (issue 19, issue 31 item 3): the keyframes covisible with the last
 pose's inliers and those nearest to the predicted pose (the tracking prior, no network), and the
 background check: the retrieval network run beside the stream on one frame, its verdict (do its
-frames share any with the tracked ones?) and its retrieved frames, taken by a later frame when ready."""
+frames share the place of the tracked ones? :func:`shares_place`) and its retrieved frames, taken by a
+later frame when ready."""
 
 from __future__ import annotations
 
@@ -36,6 +37,25 @@ def covisible_frames(map, point_ids: np.ndarray, num: int) -> np.ndarray:
     return order[:num].astype(np.int32)
 
 
+def shares_place(map, retrieved, tracked, min_shared: float) -> bool:
+    """Whether ``retrieved`` keyframes and ``tracked`` ones are one place: a keyframe in both, or a
+    retrieved keyframe with at least ``min_shared`` of its points observed by the tracked keyframes
+    (the share place recall counts, issue 32). Frames alone are too strict for a weak network: near
+    the right place it retrieves the neighbours of the tracked keyframes, not them."""
+    retrieved, tracked = np.asarray(retrieved, np.int64), np.asarray(tracked, np.int64)
+    if len(retrieved) == 0 or len(tracked) == 0:
+        return False
+    if np.isin(retrieved, tracked).any():
+        return True
+    indptr, points = np.asarray(map.keyframe_obs_indptr), np.asarray(map.keyframe_obs_point)
+    seen = np.unique(np.concatenate([points[indptr[k] : indptr[k + 1]] for k in tracked]))
+    for k in retrieved:
+        own = points[indptr[k] : indptr[k + 1]]
+        if len(own) and np.isin(own, seen, assume_unique=False).mean() >= min_shared:
+            return True
+    return False
+
+
 #: how a keyframe's viewing direction weighs against its position in :func:`nearest_keyframes`:
 #: a radian of optical-axis angle counts as this many metres (a camera turning in place, TUM's
 #: rpy, is ranked by direction; one driving along a road, KITTI, by position)
@@ -67,11 +87,35 @@ def tracking_prior_frames(map, point_ids, predicted_world_from_camera, num_covis
     return np.concatenate([covisible, extra]).astype(np.int32)
 
 
+def offpath_prior_frames(map, config, check, frame: int, inlier_ids, anchor) -> np.ndarray | None:
+    """The prior frames of a relocalization that runs no network (the tracker's, under a budget the
+    network does not fit): ``check``'s retrieved frames (a :class:`CheckVerdict` of this stream, or
+    None) if it ran within ``stream.background_prior_frames`` frames of ``frame``, then the keyframes
+    covisible with ``inlier_ids`` (the last consistent pose's) and those nearest to ``anchor`` (a pose,
+    or None), ``stream.background_widen`` times the tracked frames' numbers; with neither, an older
+    check's frames. Each once, in the order found (the check's first); None with nothing at all."""
+    fresh = check is not None and frame - check.frame <= config.background_prior_frames
+    parts = [check.retrieved] if fresh else []
+    widen = max(int(config.background_widen), 1)
+    if inlier_ids is not None and len(inlier_ids):
+        parts.append(covisible_frames(map, inlier_ids, config.covisible_frames * widen))
+    if anchor is not None:
+        parts.append(nearest_keyframes(map, anchor, (config.covisible_frames + config.nearest_frames) * widen))
+    if not parts and check is not None:
+        parts = [check.retrieved]  # lost: an older check of this stream is still a place to look
+    if not parts:
+        return None
+    frames = np.concatenate([np.asarray(p, np.int32) for p in parts])
+    _, first = np.unique(frames, return_index=True)
+    return frames[np.sort(first)]
+
+
 @dataclass
 class CheckVerdict:
     """A background retrieval check, judged: the frame it ran on (the tracker's frame count and
-    stream generation), its retrieved frames, whether they share any with that frame's tracked
-    prior frames, and the network's time (ms, off the frame's critical path)."""
+    stream generation), its retrieved frames, whether they share the place of that frame's tracked
+    prior frames (:class:`BackgroundCheck`'s ``agrees``), and the network's time (ms, off the frame's
+    critical path)."""
 
     frame: int
     generation: int
@@ -103,11 +147,14 @@ class BackgroundCheck:
     """The periodic retrieval check of a tracked frame (step 1 (b)) in a worker thread: the network
     runs beside the frame (ONNX Runtime releases the GIL) and its verdict is taken when ready, by a
     later frame, never blocking one. One job at a time, on its own copy of the frame: the prior
-    source keeps buffers, so the tracker waits for a pending job before it runs the network itself."""
+    source keeps buffers, so the tracker waits for a pending job before it runs the network itself.
+    ``agrees(retrieved, tracked)``: the verdict (the tracker's: :func:`shares_place` on its map; None:
+    a tracked frame among the retrieved ones)."""
 
-    def __init__(self, source, num: int):
+    def __init__(self, source, num: int, agrees=None):
         self.source = source
         self.num = int(num)
+        self.agrees = agrees or (lambda retrieved, tracked: bool(np.isin(retrieved, tracked).any()))
         self._worker = ThreadPoolExecutor(1, "hierloc-check", initializer=_lower_priority)
         self._job: tuple[Future, int, int, np.ndarray] | None = None
         self._gray: np.ndarray | None = None
@@ -145,7 +192,7 @@ class BackgroundCheck:
         except Exception as error:  # a failed check must not stop the stream: the next one runs later
             log.warning("background retrieval check of frame %d failed: %s", frame, error)
             return None
-        return CheckVerdict(frame, generation, retrieved, bool(np.isin(retrieved, tracked).any()), network_ms)
+        return CheckVerdict(frame, generation, retrieved, bool(self.agrees(retrieved, tracked)), network_ms)
 
     def close(self) -> None:
         self._worker.shutdown(wait=True)

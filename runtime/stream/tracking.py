@@ -11,8 +11,9 @@ between frames. Per frame:
    tracking``). The profile's prior (retrieval: the paper's hierarchy) runs instead (a) when there
    is no confirmed pose, after a failure or a frame with fewer than ``stream.min_inliers``
    inliers, (b) every ``stream.retrieval_every`` frames (or ``retrieval_every_s`` seconds) as a
-   background check, and (c) on the frame after a check whose prior frames share none with the
-   tracked ones (the check disagrees).
+   background check, and (c) on the frame after a check whose prior frames share no place with the
+   tracked ones (:func:`~hierloc.stream.lookout.shares_place`, ``stream.check_min_shared``), or after
+   a relocalization that found neither the tracked frames nor a pose on the motion model.
 2. **Motion model and guided matching.** A constant-velocity prediction from the last two
    consistent poses (:class:`MotionModel`) gives the frame's pose; the tracked places' points are
    projected with it and each keypoint is matched only within ``stream.search_radius_px``
@@ -54,7 +55,7 @@ from ..localize.places import PlaceSearch
 from ..log import get_logger
 from .flow import FlowTracker, flow_frame
 from .guided import GuidedMatcher, SeededPose, second_pass_due
-from .lookout import BackgroundCheck, CheckVerdict, covisible_frames, nearest_keyframes, tracking_prior_frames
+from .lookout import BackgroundCheck, CheckVerdict, nearest_keyframes, offpath_prior_frames, shares_place, tracking_prior_frames
 from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
     ChainEvidence,
     MotionModel,
@@ -118,7 +119,8 @@ class Tracker:
         self.last_check: CheckVerdict | None = None
         source = getattr(localizer, "prior_source", None)
         background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
-        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames) if background else None
+        place = lambda retrieved, tracked: shares_place(localizer.map, retrieved, tracked, self.config.check_min_shared)  # noqa: E731
+        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames, place) if background else None
         governor = getattr(localizer, "governor", None)
         if governor is not None:  # the prior overlap would hand a relocalization a stale prior
             governor.allow_overlap = False
@@ -217,6 +219,7 @@ class Tracker:
         self.last_stamp = stamp
         self._frame_gray = self._due_check = None  # (a frame that raised leaves no check behind)
         predicted, predicted_from = self._predict(stamp)
+        measured = predicted if predicted_from == "odometry" else None
         check_due = self._check_due(stamp)
         trackable = predicted is not None and self.inlier_ids is not None and len(self.inlier_ids) > 0
         rich = config.rich_inliers and trackable and self.last_inliers >= config.rich_inliers  # the last pose had plenty
@@ -237,11 +240,12 @@ class Tracker:
         else:
             self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
             result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
-            if tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any():
-                self.retrieval_next = True  # (c) the check's places are not the tracked place's: look again
+            elsewhere = tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any()
+            if elsewhere and not self._on_motion(result, stamp, measured):  # (c) the places are not the tracked place's,
+                self.retrieval_next = True  # nor the pose where tracking was: look again
         self.frames += 1
         result.predicted_from = predicted_from
-        self._judge(result, stamp, predicted if predicted_from == "odometry" else None)
+        self._judge(result, stamp, measured)
         self._after_offpath(result)
         self._launch_check()
         return result
@@ -417,23 +421,9 @@ class Tracker:
         if fits or self.check is None:
             return None
         self._take_check(wait=False)
-        config = self.config
         check = self.last_check if self.last_check is not None and self.last_check.generation == self.generation else None
-        fresh = check is not None and self.frames - check.frame <= config.background_prior_frames
-        parts = [check.retrieved] if fresh else []
         anchor = predicted if predicted is not None else (self.chain[-1].world_from_camera if self.chain else None)
-        widen = max(int(config.background_widen), 1)
-        if self.inlier_ids is not None and len(self.inlier_ids):
-            parts.append(covisible_frames(self.localizer.map, self.inlier_ids, config.covisible_frames * widen))
-        if anchor is not None:
-            parts.append(nearest_keyframes(self.localizer.map, anchor, (config.covisible_frames + config.nearest_frames) * widen))
-        if not parts and check is not None:
-            parts = [check.retrieved]  # lost: an older check of this stream is still a place to look
-        if not parts:
-            return None
-        frames = np.concatenate([np.asarray(p, np.int32) for p in parts])
-        _, first = np.unique(frames, return_index=True)
-        return frames[np.sort(first)]  # each once, in the order found (the check's first)
+        return offpath_prior_frames(self.localizer.map, self.config, check, self.frames, self.inlier_ids, anchor)
 
     def _relocalize_offpath(self, front, stamp):
         """A relocalization with prior frames that needed no network (:meth:`_offpath_prior`). Its pose
@@ -472,6 +462,10 @@ class Tracker:
         if not verdict.agrees:
             log.debug("background check of frame %d: retrieved frames share none with the tracked ones", verdict.frame)
             self.retrieval_next = True
+
+    def _on_motion(self, result, stamp: float, measured=None) -> bool:
+        """Whether ``result``'s pose agrees with the motion model (what :meth:`_judge` calls consistent)."""
+        return bool(result.success and self.motion and self.motion.agrees(result.world_from_camera, stamp, self.config, measured)[0])
 
     def _retrieved(self, stamp: float) -> None:
         self._due_check = None  # the network ran on the frame: its check is done
