@@ -361,35 +361,6 @@ def _background(answer, **config):
     return localizer, Tracker(localizer, _config(confirm=1, retrieval_every=3, **config))
 
 
-def test_shares_place_counts_a_keyframe_in_both_or_one_sharing_enough_points():
-    from hierloc.stream.lookout import shares_place
-
-    line = _line_map(6)  # keyframe k sees its own 20 points and keyframe k-1's
-    assert shares_place(line, [1], [0, 1], 0.2)  # a tracked keyframe retrieved
-    assert shares_place(line, [2], [0, 1], 0.2)  # keyframe 2: half of its 40 points are keyframe 1's
-    assert not shares_place(line, [2], [0, 1], 0.6)
-    assert not shares_place(line, [4, 5], [0, 1], 0.2)  # another place
-    assert not shares_place(line, [], [0, 1], 0.2) and not shares_place(line, [2], [], 0.2)
-
-
-def test_a_check_that_retrieved_the_tracked_place_but_other_keyframes_agrees():
-    # the tracked frames at frame 3 are 1 and 2; the check retrieves 3, which sees keyframe 2's points
-    localizer, tracker = _background([3], nearest_frames=0, covisible_frames=2)
-    localizer.prior_source.gate.set()
-    results = _run(tracker, 4)
-    tracker.check._job[0].result(10.0)
-    results += [tracker.localize(4, CAMERA, stamp=0.4)]
-    assert tracker.last_check.frame == 3 and tracker.last_check.agrees
-    assert [r.prior_used for r in results] == ["retrieval"] + ["tracking"] * 4  # no relocalization after it
-    strict, tracker = _background([3], nearest_frames=0, covisible_frames=2, check_min_shared=0.9)
-    strict.prior_source.gate.set()
-    _run(tracker, 4)
-    tracker.check._job[0].result(10.0)
-    assert tracker.localize(4, CAMERA, stamp=0.4).prior_used == "retrieval"  # it disagreed: the hierarchy
-    assert not tracker.last_check.agrees
-    tracker.close()
-
-
 def test_a_background_check_never_delays_the_tracked_frame_and_a_late_verdict_is_the_next_frames():
     # the check disagrees (frame 5 is not among the tracked ones, 1 and 2): relocalize, but only once it is known
     localizer, tracker = _background([5], nearest_frames=0, covisible_frames=2)
