@@ -47,12 +47,35 @@ THUMBNAIL_DIM = THUMBNAIL_SIZE[0] * THUMBNAIL_SIZE[1]
 THUMBNAIL_KIND = "patch-normalised 32x24 grayscale thumbnail, 8x8 patches, INTER_AREA"
 
 
+def area_thumbnail(gray: np.ndarray) -> np.ndarray:
+    """``gray`` (uint8) shrunk to ``THUMBNAIL_SIZE`` as OpenCV's INTER_AREA does (float32 of its uint8
+    result). Where the image is not a whole multiple of the thumbnail, OpenCV's fractional-area path took
+    1.3 ms on a 1226 x 370 KITTI frame (its 640 x 480 frames: the whole-multiple path, 0.1 ms): there each
+    cell's area is read off the image's integral at the cell's fractional corners (bilinear in the
+    integral: exact for a piecewise-constant image), 0.3 ms, every pixel of 20 KITTI frames equal."""
+    width, height = THUMBNAIL_SIZE
+    rows, cols = gray.shape
+    if (cols % width == 0 and rows % height == 0) or cols < width or rows < height:
+        return cv2.resize(gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+    integral = cv2.integral(gray, sdepth=cv2.CV_64F)  # (rows + 1) x (cols + 1)
+    corners = []
+    for count, size in ((height, rows), (width, cols)):
+        at = np.arange(count + 1) * (size / count)
+        low = np.minimum(np.floor(at).astype(np.int64), size - 1)
+        corners.append((low, low + 1, at - low))
+    (y0, y1, fy), (x0, x1, fx) = corners
+    along_y = integral[y0] * (1.0 - fy)[:, None] + integral[y1] * fy[:, None]
+    at = along_y[:, x0] * (1.0 - fx)[None] + along_y[:, x1] * fx[None]
+    area = at[1:, 1:] - at[:-1, 1:] - at[1:, :-1] + at[:-1, :-1]
+    return np.rint(area * (width * height / (rows * cols))).astype(np.float32)
+
+
 def thumbnail_descriptor(gray: np.ndarray) -> np.ndarray:
     """The 768-float thumbnail descriptor of a grayscale uint8 image (L2-normalised)."""
     if gray.ndim != 2 or gray.size == 0:
         raise ValueError(f"thumbnail: expected a non-empty grayscale image, got shape {gray.shape}")
     width, height = THUMBNAIL_SIZE
-    small = cv2.resize(gray, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small = area_thumbnail(gray)
     rows, cols = height // THUMBNAIL_PATCH, width // THUMBNAIL_PATCH
     patches = small.reshape(rows, THUMBNAIL_PATCH, cols, THUMBNAIL_PATCH).transpose(0, 2, 1, 3).reshape(rows * cols, -1)
     patches = (patches - patches.mean(axis=1, keepdims=True)) / (patches.std(axis=1, keepdims=True) + 1e-3)

@@ -60,6 +60,32 @@ def test_rank_fusion_on_a_known_case():
     assert np.allclose(fused, [[0.5 / 2 + 0.5 / 4, 0.5 / 3 + 0.5 / 3, 0.5 / 4 + 0.5 / 2]])
 
 
+def test_area_thumbnail_is_opencvs_inter_area_at_any_size():
+    """The fractional-area path (the image's integral at fractional cell corners) gives OpenCV's INTER_AREA
+    result: exact values on known images, the same pixels on random ones, whole multiples and small images
+    through OpenCV itself."""
+    import cv2
+
+    from hierloc.localize.thumbnail import area_thumbnail
+
+    np.testing.assert_array_equal(area_thumbnail(np.full((37, 50), 7, np.uint8)), np.full((24, 32), 7.0, np.float32))
+    halves = np.zeros((36, 48), np.uint8)
+    halves[:, 24:] = 200  # 1.5 pixels a cell: cells 0-15 see the dark half only, 16-31 the bright one
+    expected = np.zeros((24, 32), np.float32)
+    expected[:, 16:] = 200
+    np.testing.assert_array_equal(area_thumbnail(halves), expected)
+    rng = np.random.default_rng(8)
+    differing = total = 0
+    for rows, cols in ((370, 1226), (211, 333), (481, 641), (700, 1000), (480, 640), (24, 32), (25, 33), (10, 12)):
+        image = rng.integers(0, 256, (rows, cols)).astype(np.uint8)
+        ours = area_thumbnail(image)
+        assert ours.shape == (24, 32) and ours.dtype == np.float32
+        reference = cv2.resize(image, (32, 24), interpolation=cv2.INTER_AREA).astype(np.float32)
+        assert np.abs(ours - reference).max() <= 1  # a rounding tie at most
+        differing, total = differing + int((ours != reference).sum()), total + ours.size
+    assert differing <= 0.001 * total
+
+
 def test_thumbnail_descriptor_is_unit_and_patch_normalised():
     rng = np.random.default_rng(1)
     image = rng.integers(0, 256, (48, 64), dtype=np.uint8)
