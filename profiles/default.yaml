@@ -72,7 +72,7 @@ stream:
   retrieval_every: 10
   background_check: true  # the periodic check runs beside the tracked frame, its verdict the next ready frame's (issue 31)
   # the check agrees when it retrieved a tracked keyframe or one sharing 20 % of its points with them (the place): by
-  # frames alone the corridor's checks disagreed 9 times of 12 while tracking was right (stream p95 2.4 -> 1.4x a SIFT)
+  # frames alone the corridor's checks disagreed 7 times of 12 while tracking was right (stream p95 2.4 -> 1.4x a SIFT)
   check_min_shared: 0.2
   # under a budget the network does not fit, a relocalization uses the last check's frames (if at most this many
   # frames old) and the keyframes around the last pose (this many times covisible/nearest_frames); the network in the background

@@ -218,8 +218,9 @@ def search_times(
     from ..localize.thumbnail import AdaptiveIndex
     from ..threads import configure_threads
 
-    threads = configure_threads(load_profile("default"))["blas"]  # the serving process's (one beside the network)
-    config = load_profile("default").retrieval
+    profile = load_profile("default")
+    threads = configure_threads(profile)["blas"]  # the serving process's (one beside the network)
+    config = profile.retrieval
     rng = np.random.default_rng(seed)
 
     def unit(rows: np.ndarray) -> np.ndarray:

@@ -202,7 +202,7 @@ class StreamConfig:
     background_check: bool = True
     # a check agrees with the tracked frames when it retrieved one of them or a keyframe that shares this much of its
     # points with them (the place, as place recall counts it): by frame alone the corridor's network missed the tracked
-    # keyframes in 9 of 12 checks while tracking was right, each a relocalization (stream p95 2.4x a plain SIFT)
+    # keyframes in 7 of 12 checks while tracking was right, each a relocalization (stream p95 2.4x a plain SIFT)
     check_min_shared: float = _num(0.2, 0.0, 1.0, above=True)
     # a relocalization under a budget the network does not fit (issue 31 item 3): prior frames that need
     # no network now, the network started in the background: the latest check's retrieved frames when it

@@ -51,7 +51,7 @@ def shares_place(map, retrieved, tracked, min_shared: float) -> bool:
     seen = np.unique(np.concatenate([points[indptr[k] : indptr[k + 1]] for k in tracked]))
     for k in retrieved:
         own = points[indptr[k] : indptr[k + 1]]
-        if len(own) and np.isin(own, seen, assume_unique=False).mean() >= min_shared:
+        if len(own) and np.isin(own, seen).mean() >= min_shared:
             return True
     return False
 

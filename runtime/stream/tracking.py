@@ -45,6 +45,7 @@ motion model). Stamps are capture times in seconds (:func:`stream_stamp` for rec
 from __future__ import annotations
 
 import re
+from functools import partial
 
 import numpy as np
 
@@ -119,7 +120,7 @@ class Tracker:
         self.last_check: CheckVerdict | None = None
         source = getattr(localizer, "prior_source", None)
         background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
-        place = lambda retrieved, tracked: shares_place(localizer.map, retrieved, tracked, self.config.check_min_shared)  # noqa: E731
+        place = partial(shares_place, localizer.map, min_shared=self.config.check_min_shared)  # (retrieved, tracked)
         self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames, place) if background else None
         governor = getattr(localizer, "governor", None)
         if governor is not None:  # the prior overlap would hand a relocalization a stale prior

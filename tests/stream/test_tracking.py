@@ -530,7 +530,7 @@ def test_retrieval_runs_every_n_frames_after_low_inliers_and_when_the_check_disa
     used = [r.prior_used for r in _run(tracker, 8)]
     assert used[:5] == ["retrieval", "tracking", "tracking", "retrieval", "retrieval"]
     # ... but a pose where tracking would have been is the tracked place, whatever frames found it:
-    # tracking goes on (the corridor: a second relocalization after 4 of its 9 checks, each 2.4x a SIFT)
+    # tracking goes on (the corridor: a second relocalization after each of its 7 disagreeing checks, each 2.4x a SIFT)
     localizer = ScriptedLocalizer(_smooth(8), retrieved=(5,))
     tracker = Tracker(localizer, _config(confirm=1, retrieval_every=3, nearest_frames=0, covisible_frames=2))
     used = [r.prior_used for r in _run(tracker, 8)]
