@@ -97,6 +97,10 @@ stream:
   # 100 inliers 93.3 %; 100 without a second pass 97.5 %; 60 / 300: 98.3 %; 100 / 300: 99.2 %
   min_inliers: 100  # guided poses with fewer inliers were the inaccurate ones (0.37 m off with 36, where per-frame had 690)
   budget_min_inliers: 50  # under a budget with no place search left, a guided pose of 50-99 inliers stands: tum_rpy budget 50 % of p50, 89.2 -> 90.8-92.5 % of frames inside, R@5cm 94.2 % either way (docs/LATENCY.md)
+  # a relocalization (the hierarchy ran on the frame) under min_inliers with at least this many inliers is tracked
+  # from: on the next frame the hierarchy finds what it found. tum_rpy_split's stream: network frames 25 -> 16, R@5cm
+  # 90.8 -> 91.6 %; tum_rpy 10 -> 8 (R@1cm one query less); kitti07, the corridor unchanged (100: as before; docs/DECISIONS.md)
+  relocalized_min_inliers: 30
   refine_below_inliers: 300  # a second guided pass from the pose found below this many inliers
   # that second pass made cheap (issue 31, docs/LATENCY.md): a PnP that refines the first pass's pose instead of RANSAC
   # (RANSAC when it fails); its window stays the frame's: 0.75 saved 0.7 ms a tracked 240 px frame but cost the

@@ -233,6 +233,9 @@ class StreamConfig:
     # inliers then stands (issue 31: at a 240 px rung most frames over the budget were guided poses of
     # 70-99 inliers searched again, ending with as many); 0: never (the full search is tried)
     budget_min_inliers: int = _num(50, 0, 100_000)
+    # a consistent relocalization (the hierarchy ran on the frame) with fewer inliers than min_inliers is tracked
+    # from on the next frame when it has at least this many; fewer: the hierarchy again (min_inliers or more: always)
+    relocalized_min_inliers: int = _num(30, 0, 100_000)
     refine_below_inliers: int = _num(300, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
     # that second pass's window, this fraction of the frame's (the pose found is off by far less than the prediction)
     refine_radius_scale: float = _num(1.0, 0.0, 1.0, above=True)

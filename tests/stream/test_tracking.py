@@ -537,6 +537,26 @@ def test_retrieval_runs_every_n_frames_after_low_inliers_and_when_the_check_disa
     assert used[:5] == ["retrieval", "tracking", "tracking", "retrieval", "tracking"]
 
 
+def test_a_relocalization_under_min_inliers_is_tracked_from_when_it_has_relocalized_min_inliers():
+    # frame 3's tracked pass finds no pose: it relocalizes on the same frame, with 40 inliers (min_inliers 100)
+    def used(relocalized_min_inliers, inliers):
+        localizer = ScriptedLocalizer(_smooth(7), tracked_fails={3}, inliers=inliers)
+        config = _config(confirm=1, retrieval_every=0, min_inliers=100, relocalized_min_inliers=relocalized_min_inliers)
+        results = _run(Tracker(localizer, config), 7)
+        assert results[3].prior_used == "retrieval" and results[3].consistent
+        return [r.prior_used for r in results[3:]]
+
+    # at 30 the 40-inlier relocalization is tracked from: the hierarchy does not run again on frame 4
+    assert used(30, {3: 40}) == ["retrieval"] + ["tracking"] * 3
+    # ... a 20-inlier one is not, nor one at 100 (the bar itself): the hierarchy again
+    assert used(30, {3: 20}) == ["retrieval", "retrieval", "tracking", "tracking"]
+    assert used(100, {3: 40}) == ["retrieval", "retrieval", "tracking", "tracking"]
+    # a tracked frame under min_inliers still sends the next frame to the hierarchy (rule (a))
+    localizer = ScriptedLocalizer(_smooth(5), inliers={2: 40})
+    config = _config(confirm=1, retrieval_every=0, min_inliers=100, relocalized_min_inliers=30)
+    assert [r.prior_used for r in _run(Tracker(localizer, config), 5)] == ["retrieval", "tracking", "tracking", "retrieval", "tracking"]
+
+
 def test_stamps_that_go_back_start_a_new_stream():
     tracker = Tracker(ScriptedLocalizer(_smooth(6)), _config(confirm=1, retrieval_every=0))
     _run(tracker, 3)
