@@ -135,16 +135,21 @@ class KeyframeVotes:
         return np.flatnonzero(keep).astype(np.int64), self.point_of_row[matched]
 
     def _rows(self, rows: np.ndarray) -> np.ndarray:
-        """The descriptors of ``rows`` as float32 (a view of a buffer kept for the next frame): gathered as
-        stored, then widened (the values exact: uint8 and float16 fit float32), a quarter of the reads of a
-        float32 gather (the corridor's 39k candidate points: 2.5 ms gathered as float32)."""
+        """The descriptors of ``rows`` for the word search (a view of a buffer kept for the next frame),
+        gathered as stored: uint8 rows go to the kernel as they are, which widens each value as it reads
+        it (the corridor's 39k candidate points: 2.5 ms gathered as float32, 1.3 gathered as uint8 and
+        widened into a second buffer, re-rank 5.1 -> 4.0 ms without that buffer); other dtypes (float16)
+        are widened to float32 here (exact either way)."""
         count = len(rows)
         if len(self._gathered) < count:
-            size = max(count, 2 * len(self._gathered))
-            self._gathered = np.empty((size, self.stored.shape[1]), self.stored.dtype)
-            self._widened = np.empty((size, self.stored.shape[1]), np.float32)
-        gathered, widened = self._gathered[:count], self._widened[:count]
+            self._gathered = np.empty((max(count, 2 * len(self._gathered)), self.stored.shape[1]), self.stored.dtype)
+        gathered = self._gathered[:count]
         np.take(self.stored, rows, axis=0, out=gathered, mode="clip")
+        if gathered.dtype == np.uint8:
+            return gathered
+        if len(self._widened) < count:
+            self._widened = np.empty((len(self._gathered), self.stored.shape[1]), np.float32)
+        widened = self._widened[:count]
         widened[...] = gathered
         return widened
 

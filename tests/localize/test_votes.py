@@ -7,6 +7,7 @@ import pytest
 
 from hierloc.config import Profile, ProfileError, load_profile
 from hierloc.geometry import Camera, pose_matrix
+from hierloc.localize.match_index import WordSearch
 from hierloc.localize.priors import PriorStage, make_fusion
 from hierloc.localize.votes import KeyframeVotes, VoteFusion, fuse_rankings
 from hierloc.map import Map
@@ -69,6 +70,30 @@ def test_votes_keep_the_stored_descriptors_and_widen_only_the_candidates_rows():
     assert votes._everything is not None and votes._everything.dtype == np.float32
     empty = votes.matches(query, among=np.zeros(0, np.int64))
     assert len(empty[0]) == 0 and len(empty[1]) == 0
+
+
+def test_the_word_search_reads_uint8_rows_as_their_float32_widening():
+    # the re-rank hands the kernel the candidates' rows as stored (uint8), not widened to float32 first:
+    # every distance, neighbour and per-point minimum is the float32 copy's, bit for bit
+    rng = np.random.default_rng(3)
+    words, dim = 6, 128
+    place = rng.integers(0, 256, (300, dim), dtype=np.uint8)
+    word_start = np.searchsorted(np.sort(rng.integers(0, words, len(place))), np.arange(words + 1)).astype(np.int64)
+    query = rng.integers(0, 256, (37, dim)).astype(np.float32)
+    query_words = np.stack([rng.permutation(words)[:2] for _ in range(len(query))]).astype(np.int32)
+    outputs = []
+    for rows in (place, place.astype(np.float32)):
+        best1, best2 = np.empty(len(query), np.float32), np.empty(len(query), np.float32)
+        index1, column_min = np.empty(len(query), np.int32), np.empty(len(place), np.float32)
+        WordSearch(words)(query, query_words, rows, word_start, best1, best2, index1, column_min)
+        outputs.append((best1, best2, index1, column_min))
+    for uint8_out, float_out in zip(*outputs):
+        np.testing.assert_array_equal(uint8_out, float_out)
+    assert (outputs[0][2] >= 0).all()  # every query found a neighbour (no empty case hiding a difference)
+    # and the votes' candidates search widens nothing: the gathered rows go to the kernel as they are
+    votes = KeyframeVotes(tiny_map(), ratio=0.8)
+    votes.matches(np.stack([_unit(0, 10), _unit(2, 100)]).astype(np.uint8), among=np.array([2, 3]))
+    assert len(votes._widened) == 0 and len(votes._gathered) >= 2
 
 
 def test_votes_without_query_features_or_vocabulary():
