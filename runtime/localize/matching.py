@@ -435,8 +435,11 @@ class Matcher:
         np.take(points, order, out=sorted_points, mode="clip")
         place_stored = self._place_stored[:num_points]
         np.take(table, sorted_points, axis=0, out=place_stored, mode="clip")
-        place_f32 = self._place_f32[:num_points]
-        place_f32[...] = place_stored
+        if place_stored.dtype == np.uint8:  # the kernel widens each value as it reads it (the same distances)
+            place_f32 = place_stored
+        else:
+            place_f32 = self._place_f32[:num_points]
+            place_f32[...] = place_stored
         query_words = self.index.assign(query_f32)
         best1, best2, index1 = self._best1[:num_queries], self._best2[:num_queries], self._index1[:num_queries]
         column_min = self._column_min[:num_points]

@@ -97,6 +97,24 @@ def test_index_matches_pass_the_ratio_test_and_mutual_check_of_what_they_compare
     assert kept > 0.8
 
 
+def test_a_uint8_map_is_searched_as_stored_with_its_float32_copys_matches():
+    # the place's rows go to the word search as the map stores them (uint8, widened as the kernel reads
+    # them): the same matches, distances and ratios as a float32 copy of the map, whose rows are widened first
+    rng = np.random.default_rng(5)
+    points = sift_like(rng, 2000)
+    query = np.clip(points[:400].astype(int) + rng.integers(-12, 13, (400, 128)), 0, 255).astype(np.uint8)
+    words, points_word = build_match_words(points, 32)
+    place = rng.permutation(len(points))[:1500].astype(np.int32)
+    results = []
+    for table in (points, points.astype(np.float32)):
+        matcher = Matcher(vocabulary_map(table, words, points_word), config("mutual", index_words=3), len(query))
+        results.append([a.copy() for a in matcher(query, place)])
+        assert matcher.last_method == "index"
+    assert len(results[0][0]) > 100
+    for stored, widened in zip(*results):
+        np.testing.assert_array_equal(stored, widened)
+
+
 def test_the_word_search_scans_a_words_queries_four_at_a_time_as_it_scans_them_one_by_one():
     # 40 queries, 3 words each of 6 (crowded: each word is among ~20 queries' words), 60 place
     # points sorted by word; the result written out query by query in numpy
