@@ -61,8 +61,9 @@ def _bucket(uv, cell, grid_w, grid_h, cell_start, order):
 
 @njit(cache=True, nogil=True)
 def _gather_sorted(order, uv, point_ids, point_descriptors, sorted_uv, sorted_ids, sorted_descriptors):
-    """The projected points in cell order, their descriptors as contiguous float32 rows: the kernel
-    then reads each cell's points from consecutive memory (the map's rows are scattered)."""
+    """The projected points in cell order, their descriptors as contiguous rows (as the map stores
+    them: uint8 for SIFT, a quarter of float32's bytes): the kernel then reads each cell's points from
+    consecutive memory (the map's rows are scattered)."""
     dim = sorted_descriptors.shape[1]
     for k in range(order.shape[0]):
         j = order[k]
@@ -71,7 +72,7 @@ def _gather_sorted(order, uv, point_ids, point_descriptors, sorted_uv, sorted_id
         p = point_ids[j]
         sorted_ids[k] = p
         for f in range(dim):
-            sorted_descriptors[k, f] = np.float32(point_descriptors[p, f])
+            sorted_descriptors[k, f] = point_descriptors[p, f]
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -91,7 +92,7 @@ def _scan_points(query, q0, count, uv, descriptors, start, stop, radius_sq, wide
         d2 = np.float32(0.0)
         d3 = np.float32(0.0)
         for f in range(dim):
-            x = descriptors[k, f]
+            x = np.float32(descriptors[k, f])  # uint8 rows widened as read, exactly
             e0 = query[q0, f] - x
             e1 = query[q1, f] - x
             e2 = query[q2, f] - x
@@ -262,7 +263,8 @@ class GuidedMatcher:
         self._order = np.empty(points, np.int64)
         self._sorted_uv = np.empty((points, 2), np.float64)
         self._sorted_ids = np.empty(points, np.int64)
-        self._sorted_descriptors = np.empty((points, dim), np.float32)
+        stored = np.uint8 if self.points_descriptor.dtype == np.uint8 else np.float32
+        self._sorted_descriptors = np.empty((points, dim), stored)  # the kernel widens uint8 as it reads
         self._cells = np.zeros(1, np.int64)
         self._features = None
         self._camera_from_world = None

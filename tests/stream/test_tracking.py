@@ -218,6 +218,7 @@ def test_guided_matching_equals_the_rules_written_out_with_many_keypoints_a_cell
     profile = load_profile("default")
     for wide in (False, True):
         matcher = GuidedMatcher(fake_map, profile.matching, 12.0, len(keypoints), len(xyz), wide_ratio=wide)
+        assert matcher._sorted_descriptors.dtype == descriptors.dtype == np.uint8  # the rows as stored, widened as read
         matcher.prepare(_features(keypoints, query), np.eye(4))
         matches = matcher.match(query, place)
         expected = _guided_reference(keypoints, query, uv, descriptors[kept], 12.0, profile.matching.ratio, True, wide)
