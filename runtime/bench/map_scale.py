@@ -96,7 +96,7 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
             [real, padding_global_pca(real, raw, np.asarray(base.pca_mean), np.asarray(base.pca_components), padding, rng)]
         )
     optional.update(_padding_retrieval_extras(base, extra, padding, rng))
-    padding_descriptors = rng.integers(0, 256, (len(points), dim)).astype(dtype)
+    padding_descriptors = _random_descriptors(rng, len(points), dim, dtype)
     # the padding's points go to their nearest words: the padded map matches and re-ranks through the
     # vocabulary as a built one does (without it every place took exact matching, 21 instead of ~3 ms)
     optional.update(carried_vocabulary(base, added_descriptors=padding_descriptors))
@@ -113,12 +113,20 @@ def padded_map(base, num_keyframes: int, seed: int = 0, padding: str = "far"):
         obs_xy=np.concatenate([np.asarray(base.keyframe_obs_xy), rng.uniform(0, 400, (len(obs_point), 2))]).astype(np.float32),
         units=base.units,
         metadata=dict(base.metadata),
-        obs_descriptor=np.concatenate([np.asarray(base.keyframe_obs_descriptor), rng.integers(0, 256, (len(obs_point), dim)).astype(dtype)])
+        obs_descriptor=np.concatenate([np.asarray(base.keyframe_obs_descriptor), _random_descriptors(rng, len(obs_point), dim, dtype)])
         if with_obs
         else None,
         descriptor=base.descriptor,
         **optional,
     )
+
+
+def _random_descriptors(rng, rows: int, dim: int, dtype) -> np.ndarray:
+    """Random descriptor rows in [0, 256), drawn in ``dtype`` itself when it is uint8: drawn as int64
+    and cast, a 100,000-keyframe padding's 20 million observations took 20 GB before the cast."""
+    if np.dtype(dtype) == np.uint8:
+        return rng.integers(0, 256, (rows, dim), dtype=np.uint8)
+    return rng.integers(0, 256, (rows, dim)).astype(dtype)
 
 
 def _padding_retrieval_extras(base, extra: int, padding: str, rng) -> dict:

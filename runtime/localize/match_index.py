@@ -314,6 +314,7 @@ class WordIndex:
         self.assign(query)
         self._assigned_count = -1
         order, start = self.sort_place(np.zeros(1, dtype=np.int32) if len(self.points_word) else np.zeros(0, dtype=np.int32))
-        best = np.empty(1, np.float32)
-        place = np.zeros((max(len(order), 1), dim), np.float32)
-        self.search(query, self.query_words[:1], place, start, best, best.copy(), np.empty(1, np.int32), np.empty(len(order), np.float32))
+        best, index, column_min = np.empty(1, np.float32), np.empty(1, np.int32), np.empty(len(order), np.float32)
+        for dtype in (np.float32, np.uint8):  # a float map's rows, and SIFT's as stored (read as they are)
+            place = np.zeros((max(len(order), 1), dim), dtype)
+            self.search(query, self.query_words[:1], place, start, best, best.copy(), index, column_min)

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ..geometry import invert_pose, pose_matrix, rank_views_by_pose
+from ..numba_setup import njit
 from .match_index import WordSearch, _nearest_words
 
 #: the nearest words a keypoint is compared in (soft assignment: a match near a word's border is kept)
@@ -206,6 +207,21 @@ MIN_CANDIDATE_MATCHES = 6
 RERANK_CONFIDENCE = 0.99
 
 
+@njit(cache=True, nogil=True)
+def _first_marks(points, marks, out) -> int:
+    """``points`` without repeats into ``out`` (first occurrences, in order); ``marks`` (all False) is
+    set at them and cleared again: the work is ``points``', not the map's. Returns the count."""
+    count = 0
+    for p in points:
+        if not marks[p]:
+            marks[p] = True
+            out[count] = p
+            count += 1
+    for i in range(count):
+        marks[out[i]] = False
+    return count
+
+
 class GeometricRerank:
     """The profile's ``retrieval.rerank`` (``pose`` or ``inliers``): the network's ``candidates``
     best reordered by the geometry of the frame's matches to their points
@@ -233,6 +249,7 @@ class GeometricRerank:
         self.keyframe_indptr = np.asarray(map.keyframe_obs_indptr, dtype=np.int64)
         self.keyframe_point = np.asarray(map.keyframe_obs_point, dtype=np.int64)
         self._among = np.zeros(len(self.points_xyz), np.bool_)  # the candidates' points, marked per frame
+        _first_marks(np.zeros(0, np.int64), self._among, np.zeros(0, np.int64))  # compiled (or loaded) now, not on a frame
         self.last: dict = {}
 
     def correspondences(self, top: np.ndarray, features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -250,14 +267,16 @@ class GeometricRerank:
         return keypoints, points, rows[order], candidate[order]
 
     def _candidate_points(self, top: np.ndarray) -> np.ndarray:
-        """The points the candidate keyframes observe, unique and ascending, by marking (their lists
-        overlap; a sort of all of them cost more)."""
+        """The points the candidate keyframes observe, each once, in the order first seen (the search
+        sorts them by word), by marking: their lists overlap, and a sort of all of them cost more. The
+        marks are read back at the points marked, not over the map (at 100,000 keyframes, 10 million
+        points, a scan of every mark took ~2 ms a frame)."""
         seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
-        if seen:
-            self._among[np.concatenate(seen)] = True
-        among = np.flatnonzero(self._among)
-        self._among[among] = False
-        return among
+        if not seen:
+            return np.zeros(0, np.int64)
+        candidates = np.ascontiguousarray(np.concatenate(seen), dtype=np.int64)
+        among = np.empty(len(candidates), np.int64)
+        return among[: _first_marks(candidates, self._among, among)]
 
     def _ransac(self, points_3d, points_2d, camera) -> tuple[np.ndarray | None, int]:
         """``(world_from_camera or None, inliers)`` of one P3P RANSAC."""

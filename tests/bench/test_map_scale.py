@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from helpers import small_map
 
-from hierloc.bench.map_scale import PADDING_POINTS, padded_map
+from hierloc.bench.map_scale import PADDING_POINTS, _random_descriptors, padded_map
 from hierloc.map import Map
 
 
@@ -75,6 +75,16 @@ def test_padding_carries_the_vocabulary_and_the_thumbnails():
     np.testing.assert_allclose(np.linalg.norm(np.asarray(padded.keyframe_thumbnail_pca)[base.num_keyframes :], axis=1), 1.0, atol=1e-5)
     bare = padded_map(small_map(freak=False), 40)  # a map without them: none made up
     assert not bare.has("match_words") and not bare.has("keyframe_thumbnail")
+
+
+def test_padding_descriptors_are_drawn_in_their_own_dtype():
+    # drawn as int64 and cast, a 100,000-keyframe padding's 20 million observations took 20 GB: killed for memory
+    rng = np.random.default_rng(0)
+    rows = _random_descriptors(rng, 1000, 128, np.uint8)
+    assert rows.dtype == np.uint8 and rows.shape == (1000, 128) and rows.min() == 0 and rows.max() == 255
+    half = _random_descriptors(rng, 10, 64, np.float16)
+    assert half.dtype == np.float16 and (half >= 0).all() and (half < 256).all() and (half == np.round(half)).all()
+    assert _random_descriptors(rng, 0, 128, np.uint8).shape == (0, 128)
 
 
 def test_observation_hashes_in_chunks_equal_the_whole_pass(monkeypatch):

@@ -256,7 +256,7 @@ def test_bench_reports_each_network_reranked(templering_map, dataset):
 
 def test_pose_mode_takes_every_correspondence_of_the_candidates():
     """The pose mode's matches (no observers) are exactly the rows the correspondences give:
-    every match is a point a candidate observes; the candidates' points come unique and ascending."""
+    every match is a point a candidate observes; the candidates' points come each once, in the order first seen."""
     map, features = two_keyframe_scene()
     rerank = _rerank(map, "pose")
     top = np.array([FAR, NEAR])
@@ -266,4 +266,8 @@ def test_pose_mode_takes_every_correspondence_of_the_candidates():
     np.testing.assert_array_equal(fast_keypoints, keypoints)
     np.testing.assert_array_equal(fast_points, points)
     np.testing.assert_array_equal(rerank._candidate_points(np.array([NEAR, NEAR])), np.arange(40))
+    both = rerank._candidate_points(top)  # FAR's points first, then NEAR's not seen yet: the marks, not a sort
+    observed = np.concatenate([map.keyframe_points(k) for k in top])
+    _, first = np.unique(observed, return_index=True)
+    np.testing.assert_array_equal(both, observed[np.sort(first)])
     assert not rerank._among.any() and len(rerank._candidate_points(np.zeros(0, np.int64))) == 0
