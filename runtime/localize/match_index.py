@@ -146,7 +146,7 @@ def _scan_word(query, rows, first, count, place, start, stop, best1, best2, inde
         d2 = np.float32(0.0)
         d3 = np.float32(0.0)
         for t in range(dim):
-            x = np.float32(place[j, t])  # uint8 rows (the re-rank's, as stored) widened here, exactly
+            x = np.float32(place[j, t])  # the map's uint8 rows as stored (re-rank, indexed places), widened exactly
             e0 = query[i0, t] - x
             e1 = query[i1, t] - x
             e2 = query[i2, t] - x
