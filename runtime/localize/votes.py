@@ -274,7 +274,7 @@ class GeometricRerank:
         seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in top]
         if not seen:
             return np.zeros(0, np.int64)
-        candidates = np.ascontiguousarray(np.concatenate(seen), dtype=np.int64)
+        candidates = np.concatenate(seen)  # int64, as keyframe_point
         among = np.empty(len(candidates), np.int64)
         return among[: _first_marks(candidates, self._among, among)]
 

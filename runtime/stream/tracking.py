@@ -577,10 +577,9 @@ class Tracker:
             # frames' guided search, rather than relocalize again at the setting that gave it few inliers;
             # nor after a relocalization with stream.relocalized_min_inliers: the hierarchy has just run on
             # this very frame, and on the next it finds what it found, at the network's cost
-            relocalized = result.prior_used != "tracking"
-            if result.num_inliers < bar and result.prior_used != "background":
-                if not relocalized or result.num_inliers < int(config.relocalized_min_inliers):
-                    self.retrieval_next = True
+            weak = result.num_inliers < bar and result.prior_used != "background"
+            if weak and (result.prior_used == "tracking" or result.num_inliers < int(config.relocalized_min_inliers)):
+                self.retrieval_next = True
         else:
             self.without_consistent += 1
             self.flow_tracks = None  # a failed frame leaves no tracks: the next flow starts from a consistent pose
