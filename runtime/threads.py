@@ -12,6 +12,7 @@ import ctypes.util
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 
 import cv2
 from threadpoolctl import threadpool_limits
@@ -55,14 +56,34 @@ def usable_cores() -> int:
 _split_lock = threading.Lock()
 _split_pool: ThreadPoolExecutor | None = None
 _split_decided = False
+_background_jobs = 0  # background jobs holding a core now (a stream's retrieval check)
+
+
+@contextmanager
+def holding_a_core():
+    """A background job's span (a stream's retrieval check, :mod:`hierloc.stream.lookout`): while one
+    runs, :func:`second_core` gives None and a frame's split kernels run on its own core. Split, the
+    frame's half waited behind the network for the other core: tum_rpy's tracked frames that searched a
+    place beside a check took 5-10 ms to match against 2 (issue 31, docs/LATENCY.md)."""
+    global _background_jobs
+    with _split_lock:
+        _background_jobs += 1
+    try:
+        yield
+    finally:
+        with _split_lock:
+            _background_jobs -= 1
 
 
 def second_core() -> ThreadPoolExecutor | None:
     """One worker thread, shared by the process, for the second half of a frame's split kernels (the
     vocabulary's word assignment and search, :mod:`hierloc.localize.match_index`), or None on one usable
     core. Those run after the features, when the network beside them is done and SIFT's threads idle, on
-    one core otherwise (issue 31); a split waits for its half, so callers in several threads queue."""
+    one core otherwise (issue 31); a split waits for its half, so callers in several threads queue.
+    None too while a background job holds a core (:func:`holding_a_core`)."""
     global _split_pool, _split_decided
+    if _background_jobs:
+        return None
     if not _split_decided:  # the cores counted once, at the first frame (a system call each time otherwise)
         with _split_lock:
             if not _split_decided:

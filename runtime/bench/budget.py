@@ -10,7 +10,12 @@
   (``--recall-at``: at more thresholds) and median error kept, the settings chosen over time, and a
   PNG plot when matplotlib is installed. ``--stream``: every run tracks the queries as a camera
   stream (tracked frames apart in the report, and the tracking rungs the governor chose);
-  ``--device``: the device cost model the governed runs plan with.
+  ``--device``: the device cost model the governed runs plan with. Before each run's frame the other
+  runs' background retrieval checks are waited for (outside every frame's clock): a robot runs one
+  localizer, and another run's network beside this one's frame is the benchmark's load, not the
+  robot's; each run's own check still runs beside its own next frames. ``--rate HZ``: each run is a
+  camera at that rate (:class:`Pacer`), so a stream's background check runs between its frames as it
+  does on a robot, not into the next frame; without it the frames run back to back.
 
 Every report starts with the machine description and the load average (the machine is shared).
 """
@@ -60,6 +65,12 @@ def add_parsers(verbs) -> None:
         help="every run tracks the queries as one camera's stream (hierloc.stream.tracking; the order given, stamped as replay --stream)",
     )
     p.add_argument("--device", default=None, help="device cost model the governed runs plan with (default: the profile's governor.device)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=0.0,
+        help="each run's frames start at this camera rate (Hz), the runs phase-shifted within a period (0: back to back)",
+    )
     p.add_argument("--recall-at", type=float, nargs="+", default=None, help="also the recall at these thresholds (map units)")
     p.add_argument("--plot", default=None, help="PNG path (default: beside --out, or budget.png)")
     p.add_argument("--out", default=None)
@@ -133,6 +144,37 @@ def cmd_concurrency(args) -> int:
 
 
 # --- budget --------------------------------------------------------------------------------
+class Pacer:
+    """Frame ``f`` of the run at position ``p`` (of ``runs``) starts no earlier than ``start + (f + p / runs) /
+    rate``: each run is a camera at ``rate`` Hz, the runs phase-shifted by ``1 / (rate * runs)`` so that
+    one run's background work (a stream's retrieval check, launched when a frame's pose is out) has its own
+    camera's gap and is not the next run's load. A frame due while the one before it still runs starts at
+    once (every frame is measured, none dropped) and is counted late. ``rate`` 0: back to back."""
+
+    def __init__(self, rate: float, runs: int, clock=time.perf_counter, sleep=time.sleep):
+        self.period = 1.0 / rate if rate > 0 else 0.0
+        self.runs, self.clock, self.sleep = int(runs), clock, sleep
+        self.start = None
+        self.frames = self.late = 0
+
+    def wait(self, frame: int, position: int = 0) -> None:
+        if not self.period:
+            return
+        now = self.clock()
+        if self.start is None:
+            self.start = now
+        due = self.start + (frame + position / self.runs) * self.period
+        self.frames += 1
+        if due > now:
+            self.sleep(due - now)
+        elif frame or position:  # the first frame defines the clock
+            self.late += int(now - due > 0.001)  # a millisecond behind is on time (the sleep's own jitter)
+
+    @property
+    def late_share(self) -> float | None:
+        return round(self.late / self.frames, 4) if self.period and self.frames else None
+
+
 def _budget_runner(localizer, stream: bool):
     """``localize(image, camera, f, name)`` of one run: the localizer alone, or a stream's tracker
     around it (the queries as a camera's frames, stamped as ``replay --stream`` stamps them)."""
@@ -180,6 +222,8 @@ def cmd_budget(args) -> int:
     from ..threads import configure_threads
 
     fractions, budgets = _check_budget_arguments(args)
+    if not (np.isfinite(args.rate) and args.rate >= 0):
+        raise ValueError(f"--rate must be >= 0 (Hz; 0: back to back), got {args.rate}")
     profile, built, queries, gt, images = load_inputs(args)
     profile = budget_profile(profile.replace(governor={"enabled": False}), None, args.device)
     if args.stream:
@@ -194,7 +238,11 @@ def cmd_budget(args) -> int:
     # Default budgets: shares of the unconstrained p50 *now* (the median of its last RUNNING frames,
     # interleaved with the governed runs, seeded by a pilot), so that a shared machine's load
     # swings move the budget and the pipeline alike; --budgets: fixed milliseconds.
-    pilot = [free_localize(images[n], c, f, n).timings["total"] for f, (n, c) in enumerate(sequence[: WARM_UP_FRAMES + 5])]
+    pilot_pacer = Pacer(args.rate, 1)  # the pilot's frames at the same camera rate
+    pilot = []
+    for f, (n, c) in enumerate(sequence[: WARM_UP_FRAMES + 5]):
+        pilot_pacer.wait(f)
+        pilot.append(free_localize(images[n], c, f, n).timings["total"])
     if args.stream:
         free_runner.reset()  # the measured stream starts at its first frame, as the governed ones
     pilot_p50 = float(np.median(pilot[5:]))
@@ -205,6 +253,7 @@ def cmd_budget(args) -> int:
         governed = Localizer(built, profile.replace(governor={"enabled": True, "frame_budget_ms": float(b)}))
         runs.append((f"{fractions[i]:.0%} of p50" if fractions else f"{b:g} ms", i, governed, *_budget_runner(governed, args.stream)))
     records = {run[0]: [] for run in runs}
+    pacer = Pacer(args.rate, len(runs))
     started = time.perf_counter()
     for f, (qname, camera) in enumerate(sequence):
         now_p50 = float(np.median(recent))
@@ -215,6 +264,10 @@ def cmd_budget(args) -> int:
             if index is not None:
                 budget = fractions[index] * now_p50 if fractions else budgets[index]
                 localizer.governor.budget_ms = budget
+            for other in runs:  # another stream's background network is not this one's load (a robot runs one)
+                if other[3] is not runner and getattr(other[3], "check", None) is not None:
+                    other[3].check.settle()
+            pacer.wait(f, k)
             result = localize(images[qname], camera, f, qname)
             error = pose_error(result.world_from_camera, gt[qname])[0] if result.success and qname in gt else None
             records[label].append(_budget_record(result, localizer, error, budget))
@@ -234,6 +287,8 @@ def cmd_budget(args) -> int:
         "device": profile.governor.device or None,
         "threshold": float(args.threshold),
         "warm_up_frames": WARM_UP_FRAMES,
+        "rate_hz": float(args.rate) or None,  # None: back to back
+        "late_start_share": pacer.late_share,  # frames that started after their camera time (the runs outran the period)
         "pilot_unconstrained_p50_ms": pilot_p50,
         "budgets": (
             f"shares {list(fractions)} of the unconstrained run's running p50 (last {RUNNING} frames)"

@@ -9,12 +9,13 @@ from __future__ import annotations
 import os
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..log import get_logger
+from ..threads import holding_a_core
 
 log = get_logger("tracking")
 
@@ -173,9 +174,10 @@ class BackgroundCheck:
         own = self._gray
 
         def run():
-            started = time.perf_counter()
-            frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
-            return frames, (time.perf_counter() - started) * 1e3
+            with holding_a_core():  # the frames' split kernels keep to their own core meanwhile
+                started = time.perf_counter()
+                frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
+                return frames, (time.perf_counter() - started) * 1e3
 
         self._job = (self._worker.submit(run), frame, generation, np.asarray(tracked_frames, np.int32).copy())
         return True
@@ -193,6 +195,12 @@ class BackgroundCheck:
             log.warning("background retrieval check of frame %d failed: %s", frame, error)
             return None
         return CheckVerdict(frame, generation, retrieved, bool(self.agrees(retrieved, tracked)), network_ms)
+
+    def settle(self) -> None:
+        """Block until the pending check (if any) has finished; its verdict stays for :meth:`take`
+        (a benchmark running several streams in one process keeps one's network out of another's frame)."""
+        if self._job is not None:
+            wait([self._job[0]])
 
     def close(self) -> None:
         self._worker.shutdown(wait=True)

@@ -245,3 +245,35 @@ def test_budget_stream_with_a_device_model_reports_tracked_frames_and_rungs(temp
     assert "--budgets and --fractions exclude each other" in capsys.readouterr().err
     assert bench_main([a if a != "0.5" else "-1" for a in argv]) != 0
     assert "--fractions must be > 0" in capsys.readouterr().err
+
+
+def test_the_pacer_starts_each_runs_frames_at_its_camera_time_phase_shifted():
+    """``budget --rate``: frame f of the run at position p starts at start + (f + p / runs) / rate; a frame
+    due while the one before still runs starts at once and is counted late; rate 0 never waits."""
+    from hierloc.bench.budget import Pacer
+
+    now, slept = [100.0], []
+
+    def sleep(seconds):
+        slept.append(round(seconds, 6))
+        now[0] += seconds
+
+    pacer = Pacer(10.0, 2, clock=lambda: now[0], sleep=sleep)  # 100 ms a frame, two runs 50 ms apart
+    pacer.wait(0, 0)  # the clock starts here
+    now[0] += 0.020  # run 0's frame took 20 ms
+    pacer.wait(0, 1)  # due at 50 ms: sleeps 30
+    now[0] += 0.080  # run 1's frame took 80 ms: now 130 ms, past frame 1 of run 0 (100 ms)
+    pacer.wait(1, 0)
+    pacer.wait(1, 1)  # due at 150 ms: sleeps 20
+    assert slept == [0.03, 0.02]
+    assert pacer.frames == 4 and pacer.late == 1 and pacer.late_share == 0.25
+    idle = Pacer(0.0, 2, clock=lambda: now[0], sleep=sleep)
+    idle.wait(5, 1)
+    assert slept == [0.03, 0.02] and idle.late_share is None
+
+
+def test_budget_rate_is_validated(templering, tmp_path, capsys):
+    root, map_dir = templering
+    argv = ["budget", *dataset_args(root, map_dir), "--threshold", "0.002", "--rate", "-1", "--out", str(tmp_path / "b.json")]
+    assert bench_main(argv) == 2
+    assert "--rate must be >= 0" in capsys.readouterr().err

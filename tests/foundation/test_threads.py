@@ -52,3 +52,23 @@ def test_the_split_worker_is_one_per_process_and_a_forked_child_makes_its_own(mo
     answer = os.read(reader, 1)
     os.waitpid(child, 0)
     assert answer == b"1"
+
+
+def test_no_split_while_a_background_job_holds_a_core(monkeypatch):
+    """Issue 31: a frame's split half waited behind a stream's retrieval check for the other core; while
+    a job holds one, the split kernels get no pool, and get it back once every such job has ended."""
+    monkeypatch.setattr(threads, "_split_pool", None)
+    monkeypatch.setattr(threads, "_split_decided", False)
+    monkeypatch.setattr(threads, "usable_cores", lambda: 2)
+    pool = threads.second_core()
+    assert pool is not None
+    with threads.holding_a_core():
+        assert threads.second_core() is None
+        with threads.holding_a_core():  # two streams' checks at once
+            assert threads.second_core() is None
+        assert threads.second_core() is None  # one still runs
+    assert threads.second_core() is pool
+    with pytest.raises(RuntimeError):
+        with threads.holding_a_core():
+            raise RuntimeError("a check that failed")
+    assert threads.second_core() is pool  # a failed job gives its core back

@@ -897,6 +897,40 @@ def test_the_inlier_bar_is_budget_min_inliers_only_where_a_governor_shrank_the_f
     assert bar({"resize_max": 240, "max_keypoints": 500}, budget_min_inliers=120) == 100  # never above min_inliers
 
 
+def test_the_background_check_holds_a_core_and_settles_without_taking_its_verdict(monkeypatch):
+    """While the check's network runs, the frame's split kernels get no second core
+    (:func:`hierloc.threads.holding_a_core`); ``settle`` waits for the check and leaves its verdict to ``take``."""
+    from hierloc import threads
+    from hierloc.stream.lookout import BackgroundCheck
+
+    monkeypatch.setattr(threads, "_split_pool", None)
+    monkeypatch.setattr(threads, "_split_decided", False)
+    monkeypatch.setattr(threads, "usable_cores", lambda: 2)  # a pool to withhold, whatever this machine has
+    release, inside = threading.Event(), []
+
+    class Source:
+        def prior_frames(self, gray, num):
+            inside.append(threads.second_core())
+            release.wait(5)
+            return np.arange(num)
+
+    check = BackgroundCheck(Source(), 3)
+    try:
+        check.settle()  # nothing pending: returns at once
+        assert check.start(np.zeros((4, 4), np.uint8), 7, 0, np.arange(2))
+        assert check.take() is None  # still running
+        threading.Timer(0.05, release.set).start()
+        check.settle()
+        assert check.pending  # settled, not taken
+        verdict = check.take()
+    finally:
+        release.set()
+        check.close()
+    assert inside == [None] and threads.second_core() is not None
+    assert verdict is not None and verdict.frame == 7 and list(verdict.retrieved) == [0, 1, 2]
+    assert not check.pending and threads._background_jobs == 0
+
+
 @pytest.mark.skipif(not hasattr(__import__("os"), "setpriority"), reason="per-thread nice values are a POSIX call")
 def test_the_background_check_runs_its_network_at_a_lower_priority_than_the_frame():
     """Issue 31: the periodic check's network yields the cores to the frame's SIFT (its thread at nice
