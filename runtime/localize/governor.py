@@ -69,6 +69,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import statistics
 import time
 from collections import deque
 
@@ -115,7 +116,17 @@ def tail_of(frame_ratios, quantile: float) -> float:
     """The tail factor of recent measured/predicted frame ratios (1 with fewer than four)."""
     if len(frame_ratios) < 4:
         return 1.0
-    return float(np.clip(np.quantile(frame_ratios, quantile), 0.5, 4.0))
+    return min(max(_quantile(frame_ratios, quantile), 0.5), 4.0)
+
+
+def _quantile(values, q: float) -> float:
+    """``np.quantile(values, q)`` (its default, linear method, to the last bit) on a few dozen Python
+    floats in ~1 us against numpy's ~25 (an array made from a deque each call; issue 31)."""
+    ordered = sorted(values)
+    at = (len(ordered) - 1) * q
+    low = math.floor(at)
+    a, b, t = ordered[low], ordered[min(low + 1, len(ordered) - 1)], at - low
+    return float(b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t)  # numpy's lerp, both halves
 
 
 class RungLadder:
@@ -240,6 +251,8 @@ class Governor:
         self._frames_at_setting = 0
         self._frame_start = 0.0
         self.changes = 0
+        self._observed = 0  # counts observe()'s changes to the ratios: the key of the cached medians
+        self._cache: dict = {}
 
     def _start_index(self, profile: Profile) -> int:
         """The candidate nearest the profile's own (N, ε) at full resolution."""
@@ -261,10 +274,29 @@ class Governor:
         return self.settings[self.index]
 
     def stage_ratios(self) -> np.ndarray:
-        return np.array([float(np.median(r)) if r else 1.0 for r in self._ratios])
+        return self._medians(self._ratios)
 
     def tail_factor(self) -> float:
-        return tail_of(self._frame_ratios, self.config.tail_quantile)
+        return self._tail(self._frame_ratios)
+
+    def _medians(self, ratios) -> np.ndarray:
+        """Each stage's median measured/predicted ratio in ``ratios`` (1 with none), computed once per
+        observed frame: the governor asks for them several times a frame, and each median of a deque
+        cost ~15 us (0.3 ms of a 7 ms kitti07 tracked frame, issue 31). Read-only: shared between calls."""
+        cached = self._cache.get(id(ratios))
+        if cached is None or cached[0] != self._observed:
+            values = np.array([statistics.median(r) if r else 1.0 for r in ratios])  # np.median's value, 15-40x sooner
+            values.setflags(write=False)
+            cached = self._cache[id(ratios)] = (self._observed, values)
+        return cached[1]
+
+    def _tail(self, frame_ratios) -> float:
+        """:func:`tail_of` ``frame_ratios``, once per observed frame (as :meth:`_medians`)."""
+        key = ("tail", id(frame_ratios))
+        cached = self._cache.get(key)
+        if cached is None or cached[0] != self._observed:
+            cached = self._cache[key] = (self._observed, tail_of(frame_ratios, self.config.tail_quantile))
+        return cached[1]
 
     @property
     def tracking_rung(self):
@@ -275,8 +307,7 @@ class Governor:
     def predicted_rung_ms(self) -> np.ndarray:
         """Predicted tracked-frame time (tail) of every calibrated rung, in ``ladder.rungs`` order."""
         ratios, frame_ratios = self._paths[True][1:]
-        stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
-        return (self.ladder.stages * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
+        return (self.ladder.stages * self._medians(ratios)).sum(axis=1) * self._tail(frame_ratios)
 
     def predicted_ms(self) -> np.ndarray:
         """Predicted frame time (tail) of every candidate, in ``self.settings`` order."""
@@ -289,8 +320,7 @@ class Governor:
         if not self.model.with_network:
             return True
         model, ratios, frame_ratios = self._paths[False]
-        stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
-        predicted = (model * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
+        predicted = (model * self._medians(ratios)).sum(axis=1) * self._tail(frame_ratios)
         return bool((predicted[~self._overlap] <= self.config.target_fraction * self.budget_ms).any())
 
     def _use_position(self, name: str) -> None:
@@ -317,8 +347,7 @@ class Governor:
 
     def _given_predicted_ms(self) -> np.ndarray:
         model, ratios, frame_ratios = self._paths["given"]
-        stage_ratios = np.array([float(np.median(r)) if r else 1.0 for r in ratios])
-        predicted = (model * stage_ratios).sum(axis=1) * tail_of(frame_ratios, self.config.tail_quantile)
+        predicted = (model * self._medians(ratios)).sum(axis=1) * self._tail(frame_ratios)
         if not self.allow_overlap:
             predicted[self._overlap] = np.inf
         return predicted
@@ -422,9 +451,11 @@ class Governor:
         for ratios, m, p in zip(self._ratios, measured, model):
             if p > 0.05:  # a stage the model gives ~0 ms carries no ratio
                 ratios.append(m / p)
+        self._observed += 1  # every cached median and tail is stale now
         predicted = float((model * self.stage_ratios()).sum())
         if predicted > 0:
             self._frame_ratios.append(total / predicted)
+            self._observed += 1
         if rung_path:
             self.ladder.frames_at += 1
         else:

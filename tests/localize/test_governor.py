@@ -151,6 +151,31 @@ def test_records_measured_ratios_per_stage():
     timings["total"] += 2.0 * g.model.stages_ms(g.setting)[2]
     g.observe(timings)
     np.testing.assert_allclose(g.stage_ratios(), [1.0, 1.0, 3.0, 1.0])
+    # the medians are cached between frames and follow every observed one: matching 3, 3 and 1 -> 3
+    assert g.stage_ratios() is g.stage_ratios()
+    g.begin_frame()
+    g.observe(timings)
+    g.begin_frame()
+    g.observe(model_timings(g, 1.0))
+    np.testing.assert_allclose(g.stage_ratios(), [1.0, 1.0, 3.0, 1.0])
+    g.begin_frame()
+    g.observe(model_timings(g, 1.0))  # 3, 3, 1, 1: the median of four is the middle pair's mean
+    np.testing.assert_allclose(g.stage_ratios(), [1.0, 1.0, 2.0, 1.0])
+    with pytest.raises(ValueError):
+        g.stage_ratios()[2] = 5.0  # shared between callers: read-only
+
+
+def test_the_tail_quantile_is_numpys_to_the_last_bit():
+    from hierloc.localize.governor import _quantile, tail_of
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        values = list(rng.lognormal(0.0, 0.5, int(rng.integers(4, 40))))
+        q = float(rng.choice([0.5, 0.8, 0.9, 0.95, rng.random()]))
+        assert _quantile(values, q) == float(np.quantile(values, q))
+    assert _quantile([1.0, 2.0, 3.0, 4.0], 0.5) == 2.5 and _quantile([1.0, 2.0, 3.0, 4.0], 1.0) == 4.0
+    assert tail_of([1.0, 1.0, 1.0], 0.9) == 1.0  # fewer than four: no tail yet
+    assert tail_of([9.0] * 4, 0.9) == 4.0 and tail_of([0.1] * 4, 0.9) == 0.5  # clipped
 
 
 def test_device_validation_names_the_key():
