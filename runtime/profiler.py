@@ -56,9 +56,16 @@ class Profiler:
         self._started = 0
 
     # --- recording (no allocation) ------------------------------------------------------
-    def begin_frame(self) -> None:
+    def begin_frame(self, started_ns: int | None = None) -> None:
+        """Open a frame, started now or at ``started_ns`` (``time.perf_counter_ns``: a caller's work before)."""
         self._current[:] = 0
-        self._started = time.perf_counter_ns()
+        self._started = time.perf_counter_ns() if started_ns is None else int(started_ns)
+
+    def amend_total(self, total_ns: int) -> None:
+        """The frame just recorded took ``total_ns`` in all (its caller's work after :meth:`end_frame` too)."""
+        self._current[STAGE_INDEX["total"]] = total_ns
+        if self._frames:
+            self._ns[(self._frames - 1) % self.window, STAGE_INDEX["total"]] = total_ns
 
     def add(self, stage: str, nanoseconds: int) -> None:
         self._current[STAGE_INDEX[stage]] += nanoseconds

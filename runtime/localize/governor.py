@@ -329,8 +329,9 @@ class Governor:
         self._position = name
         self.index, self._frames_at_setting = self._positions[name]
 
-    def begin_frame(self, tracking: bool = False, given_prior: bool = False) -> GovernorSetting:
-        """Choose the frame's setting (and start the in-frame clock); ``tracking``: a stream's
+    def begin_frame(self, tracking: bool = False, given_prior: bool = False, started: float | None = None) -> GovernorSetting:
+        """Choose the frame's setting (and start the in-frame clock, or take ``started``, a value of
+        ``clock`` when the caller's frame began); ``tracking``: a stream's
         tracked frame, predicted and measured with the tracking path's model; ``given_prior`` (not
         tracking): the frame's prior frames need no network, its own model and ladder position."""
         self.tracking = bool(tracking)
@@ -342,7 +343,7 @@ class Governor:
             self._decide_rung()  # the setting is held: the tracked frame's cost is its rung's
         else:
             self._decide()
-        self._frame_start = self.clock()
+        self._frame_start = self.clock() if started is None else float(started)
         return self.setting
 
     def _given_predicted_ms(self) -> np.ndarray:
@@ -536,8 +537,8 @@ class GovernedBudget(NoBudget):
     """The governor's rung for this frame, its deadline (unless the caller gives one), and its
     in-frame hooks: a place predicted not to fit is not started, RANSAC is capped by the time left."""
 
-    def __init__(self, governor: Governor, deadline: float | None = None, tracking: bool = False, given_prior: bool = False):
-        knobs = governor.begin_frame(tracking, given_prior).to_knobs()
+    def __init__(self, governor: Governor, deadline: float | None = None, tracking: bool = False, given_prior: bool = False, started=None):
+        knobs = governor.begin_frame(tracking, given_prior, started).to_knobs()
         if deadline is None and governor.config.deadline:
             deadline = governor.deadline()
         super().__init__(knobs, deadline, governor.clock)

@@ -160,6 +160,8 @@ class Localizer:
         #: a tracked frame's keypoint cap below ``stream.max_keypoints`` (None: none), the tracker's
         #: ``stream.rich_max_keypoints`` after a pose with ``stream.rich_inliers`` inliers
         self.tracking_keypoints: int | None = None
+        self._entered: tuple[float, int] | None = None  # (clock, perf_counter_ns) of a caller's frame (enter_frame)
+        self._entered_ns: int | None = None
         if extractor is None:
             check_map_descriptors(map, profile, self._descriptor_space())
         self.clusterer = make_clusterer(map, profile.localizer, max(max_prior * 2, 32))
@@ -227,16 +229,17 @@ class Localizer:
         """Stop the prior worker thread (a replaced localizer: SIGHUP's reload)."""
         self.prior.close()
 
-    def budget(self, setting=None, deadline: float | None = None, tracking: bool = False, given_prior: bool = False):
+    def budget(self, setting=None, deadline: float | None = None, tracking: bool = False, given_prior: bool = False, started=None):
         """The frame's :class:`~hierloc.localize.governor.NoBudget` or :class:`~hierloc.localize.governor.GovernedBudget`:
         a forced ``setting`` (knobs or a governor rung) runs as given, with no governor; ``tracking``:
         a stream's tracked frame (the governor's tracking cost model); ``given_prior``: the frame's
-        prior frames are given (no network runs: the governor's model without it)."""
+        prior frames are given (no network runs: the governor's model without it); ``started``: a value of
+        ``clock`` when the frame began (the governor's in-frame clock; None: now)."""
         if setting is not None:
             knobs = setting.to_knobs() if isinstance(setting, GovernorSetting) else setting
             return NoBudget(knobs, deadline, self.clock)
         if self.governor is not None:
-            return GovernedBudget(self.governor, deadline, tracking, given_prior)
+            return GovernedBudget(self.governor, deadline, tracking, given_prior, started)
         return NoBudget(self.knobs, deadline, self.clock)
 
     def localize(self, image: np.ndarray, camera, prior_frames=None, deadline: float | None = None, setting=None, guide=None) -> Result:
@@ -257,6 +260,7 @@ class Localizer:
         The same as :meth:`front`, :meth:`search_places` and :meth:`finish`: a caller that may search one
         frame twice (the tracker: guided, then relocalized) composes those and extracts once.
         """
+        self._entered = None  # its own frame, from here (not a stream frame's that raised before its features)
         front = self.front(image, camera, prior_frames, deadline, setting, tracking=guide is not None)
         return self.finish(front, self.search_places(front, guide))
 
@@ -291,8 +295,27 @@ class Localizer:
             image = read_image(image, self.profile.features.max_image_pixels)
         # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
         gray = query_image(image, self.profile.features.max_image_pixels)
-        self.profiler.begin_frame()
-        return gray, self.budget(setting, deadline, tracking=tracking, given_prior=prior_frames is not None)
+        entered, self._entered = self._entered, None  # a caller's frame (enter_frame) began before
+        self.profiler.begin_frame(None if entered is None else entered[1])
+        started = None if entered is None else entered[0]
+        return gray, self.budget(setting, deadline, tracking=tracking, given_prior=prior_frames is not None, started=started)
+
+    def enter_frame(self) -> None:
+        """A caller's frame begins now: the next frame's total and its budget's clock count from here, the
+        caller's own work before the localizer's included (a stream's tracker: its prediction, the tracking
+        prior, the checks: 0.3-0.8 ms of a tracked frame, uncounted before; :meth:`close_frame` ends it)."""
+        self._entered = (self.clock(), time.perf_counter_ns())
+        self._entered_ns = self._entered[1]
+
+    def close_frame(self, result: Result) -> Result:
+        """The frame since :meth:`enter_frame` ends now: its total (``result.timings``, the profiler's)
+        includes the caller's work after the pose too (a stream's judgement, its check's launch)."""
+        entered_ns, self._entered, self._entered_ns = self._entered_ns, None, None
+        if entered_ns is not None:
+            total_ns = time.perf_counter_ns() - entered_ns
+            self.profiler.amend_total(total_ns)
+            result.timings["total"] = total_ns / 1e6
+        return result
 
     def tracking_knobs(self, knobs: Knobs, rung=None) -> Knobs:
         """A tracked frame's extraction: ``knobs`` capped by the stream's tracking rung

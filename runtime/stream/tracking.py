@@ -210,6 +210,7 @@ class Tracker:
         ``stamp``: capture time (s); None: the last one + ``stream.frame_interval_s``.
         ``prior_frames``: for a relocalization with a caller's prior (the oracle)."""
         config = self.config
+        self.localizer.enter_frame()  # the frame's total and budget count this tracker's own work too
         if stamp is None:
             stamp = 0.0 if self.last_stamp is None else self.last_stamp + config.frame_interval_s
         stamp = float(stamp)
@@ -249,7 +250,7 @@ class Tracker:
         self._judge(result, stamp, measured)
         self._after_offpath(result)
         self._launch_check()
-        return result
+        return self.localizer.close_frame(result)
 
     def _odometry_prediction(self, last: StampedPose, stamp: float):
         if self.odometry is None:

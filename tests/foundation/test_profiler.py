@@ -69,3 +69,23 @@ def test_percentiles_exact_values_keys_and_empty():
     assert percentiles([0.1234567, 0.2], qs=(50, 90), digits=2) == {"p50": 0.16, "p90": 0.19}
     assert percentiles([]) == {"p50": None, "p95": None}
     assert percentiles([], empty=0.0) == {"p50": 0.0, "p95": 0.0}
+
+
+def test_a_frame_may_start_before_begin_frame_and_its_total_be_amended():
+    """A caller's frame (a stream's tracker) starts before the localizer's part of it and ends after it:
+    ``begin_frame(started_ns)`` counts from the caller's start, ``amend_total`` sets the frame's whole time."""
+    import time
+
+    profiler = Profiler(window=4)
+    profiler.begin_frame(time.perf_counter_ns() - 50_000_000)  # began 50 ms ago
+    profiler.end_frame()
+    assert profiler.frame_ms()["total"] >= 50.0
+    profiler.amend_total(70_000_000)
+    assert profiler.frame_ms()["total"] == 70.0 and profiler.recent_ms("total", 1).tolist() == [70.0]
+    profiler.begin_frame()
+    profiler.end_frame()
+    assert profiler.frame_ms()["total"] < 50.0  # the next frame starts at its own begin_frame
+    np.testing.assert_allclose(profiler.recent_ms("total", 2)[:1], [70.0])
+    empty = Profiler(window=2)
+    empty.amend_total(5_000_000)  # no frame recorded yet: only the current one
+    assert empty.num_frames == 0 and empty.frame_ms()["total"] == 5.0

@@ -255,3 +255,16 @@ def test_a_relocalization_after_a_failed_tracked_pass_needs_the_network_and_a_pl
     clock.now += 0.060  # 30 ms left
     assert not g.relocalization_fits(2000, 5000, 3.0)
     assert g.relocalization_fits(2000, 1000, 3.0)  # 10 + 5 + 1.15
+
+
+def test_the_in_frame_clock_starts_where_the_callers_frame_began():
+    """A stream's tracker does its own work before the localizer's (``Localizer.enter_frame``): the budget's
+    time left counts from then, not from the governor's ``begin_frame``."""
+    g, clock = make(budget=100.0)
+    clock.now = 10.0
+    g.begin_frame()
+    assert g.remaining_ms() == pytest.approx(g.config.target_fraction * 100.0)
+    clock.now = 20.0
+    g.begin_frame(started=20.0 - 0.030)  # the caller's frame began 30 ms ago
+    assert g.remaining_ms() == pytest.approx(g.config.target_fraction * 100.0 - 30.0)
+    assert g.deadline() == pytest.approx(19.97 + g.config.target_fraction * 0.1)

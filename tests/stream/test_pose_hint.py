@@ -73,6 +73,12 @@ class Scripted:
         self.calls.append((front.frame, "tracking" if guide is not None else "retrieval", front.given))
         return SimpleNamespace(estimate=SimpleNamespace(world_from_camera=self.poses[front.frame], num_inliers=200), reason="")
 
+    def enter_frame(self):  # the tracker's frame clock (Localizer.enter_frame): the script's totals stand
+        pass
+
+    def close_frame(self, result):
+        return result
+
     def finish(self, front, outcome):
         pose = outcome.estimate.world_from_camera
         return Result(

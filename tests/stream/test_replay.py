@@ -10,7 +10,7 @@ from helpers import CAMERA, write_png
 
 from hierloc.cli.main import main as hierloc_main
 from hierloc.config import load_profile
-from hierloc.geometry import invert_pose, pose_to_qt
+from hierloc.geometry import Camera, invert_pose, pose_to_qt
 from hierloc.images import read_image
 from hierloc.map import Map
 from hierloc.metrics import THRESHOLDS_M, accuracy, build_report, threshold_key
@@ -337,3 +337,37 @@ def test_replay_refuses_query_names_outside_images(saved, tmp_path):
     with pytest.raises(ValueError, match="not a relative path inside --images"):
         query_path(images, "a\0b.png")
     assert query_path(images, "sub/q.png") == images / "sub" / "q.png"
+
+
+@pytest.mark.data
+def test_a_stream_frames_total_counts_the_trackers_own_work(templering, monkeypatch):
+    """Issue 31: the tracker's work before the localizer's (its prediction, the tracking prior, the checks)
+    and after the pose (the judgement) was outside the frame's total: 0.3-0.8 ms a tracked frame. A
+    prediction made to take 300 ms shows in every frame's total, and in the budget's in-frame clock."""
+    import time
+
+    from hierloc.localize.localizer import Localizer
+    from hierloc.stream.tracking import Tracker
+
+    root, built = templering
+    queries = [line.split() for line in (root / "queries_with_intrinsics.txt").read_text().splitlines() if line.strip()][:3]
+    localizer = Localizer(built, load_profile("default").replace(localizer={"prior": "all"}))  # a map without descriptors
+    tracker = Tracker(localizer)
+    predict = Tracker._predict
+
+    def slow_predict(self, stamp):
+        time.sleep(0.3)
+        return predict(self, stamp)
+
+    monkeypatch.setattr(Tracker, "_predict", slow_predict)
+    try:
+        for index, (name, *camera) in enumerate(queries):
+            started = time.perf_counter()
+            result = tracker.localize(root / "images" / name, Camera.from_string(" ".join(camera)), stamp=index * 0.1)
+            wall = (time.perf_counter() - started) * 1e3
+            assert 300.0 <= result.timings["total"] <= wall
+            assert localizer.profiler.frame_ms()["total"] == pytest.approx(result.timings["total"])
+    finally:
+        tracker.close()
+    direct = localizer.localize(root / "images" / queries[0][0], Camera.from_string(" ".join(queries[0][1:])))
+    assert direct.timings["total"] < 300.0  # a direct call is its own frame: no tracker's start carried over

@@ -336,6 +336,12 @@ class ScriptedLocalizer:
     def close(self):
         pass
 
+    def enter_frame(self):  # the tracker's frame clock (Localizer.enter_frame): the script's totals stand
+        pass
+
+    def close_frame(self, result):
+        return result
+
     def localize(self, frame, camera, prior_frames=None, deadline=None, setting=None, guide=None):
         front = self.front(frame, camera, prior_frames, deadline, setting, tracking=guide is not None)
         return self.finish(front, self.search_places(front, guide))
