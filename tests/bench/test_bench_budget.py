@@ -3,6 +3,7 @@ replay --budget and the budget report on a small real dataset (CLI smoke tests, 
 
 import dataclasses
 import json
+import time
 
 import pytest
 
@@ -213,10 +214,15 @@ def test_budget_stream_with_a_device_model_reports_tracked_frames_and_rungs(temp
     root, map_dir = templering
     out = tmp_path / "stream.json"
     argv = ["budget", *dataset_args(root, map_dir), "--threshold", "0.002", "--recall-at", "0.004", "--frames", "22"]
-    argv += ["--stream", "--device", "x86-2core", "--fractions", "0.5", "--plot", str(tmp_path / "b.png"), "--out", str(out)]
+    argv += ["--stream", "--device", "x86-2core", "--fractions", "0.5", "--rate", "20"]
+    argv += ["--plot", str(tmp_path / "b.png"), "--out", str(out)]
+    started = time.perf_counter()
     assert bench_main(argv) == 0
     report = json.loads(out.read_text())
     assert report["mode"] == "stream" and report["device"] == "x86-2core"
+    # --rate 20: each run a 20 Hz camera, the pilot's 25 frames and the 22 measured ones at least 50 ms apart
+    assert report["rate_hz"] == 20.0 and 0.0 <= report["late_start_share"] <= 1.0
+    assert time.perf_counter() - started >= (25 - 1 + 22 - 1) * 0.05
     runs = {r["run"]: r for r in report["runs"]}
     assert set(runs) == {"unconstrained", "50% of p50"}
     governed = runs["50% of p50"]
