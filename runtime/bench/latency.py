@@ -322,3 +322,44 @@ def cmd_latency(args) -> int:
         write_json_atomic(Path(args.out), report)
     print(json.dumps(report, indent=1))
     return 0
+
+
+def latency_markdown(reports: dict) -> list[str]:
+    """The ``hierloc-bench results`` page's section for :func:`latency_report` reports (name -> report):
+    per dataset the plain SIFT, each run's total against it, and every stage's p50 (issue 31)."""
+    if not reports:
+        return []
+    lines = [
+        "## A frame's cost against its own features",
+        "",
+        "`hierloc-bench latency DATASET --map MAP` on each map above, after its evaluation (issue 31). Each ratio divides",
+        f"by a plain OpenCV SIFT ({SIFT_FEATURES:,} features, {SIFT_THREADS} threads, OpenCV's contrast) timed between the run's",
+        "frames, on the same frames at the same size; *per frame*: the hierarchy on every frame (`hierloc replay`);",
+        "*stream*: the queries tracked as one camera's stream (`replay --stream`), whose `total` includes the tracker's",
+        "own work. Times are of this run only: compare ratios, not milliseconds across runs.",
+        "",
+        "| dataset | plain SIFT p50 (per frame / stream run) | per frame p50 / p95 | over SIFT | stream p50 / p95 | over SIFT "
+        "| network frames (stream) | sgemm, 1 thread |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    stages = ("features", "network", "global_search", "clustering", "matching", "pnp", "total")
+    detail = [f"| dataset | run | {' | '.join(stages)} |", "|---|---|" + "---|" * len(stages)]
+    for name, report in reports.items():
+        runs = report["runs"]
+        frame, stream = runs["per_frame"], runs["stream"]
+
+        def pair(run, key="timing_ms"):
+            total = run[key]["total"] if key == "timing_ms" else run[key]
+            return f"{total['p50']:.1f} / {total['p95']:.1f} ms" if key == "timing_ms" else f"{total['p50']:.2f} / {total['p95']:.2f}x"
+
+        lines.append(
+            f"| {name} | {frame['sift_interleaved']['p50_ms']:.1f} / {stream['sift_interleaved']['p50_ms']:.1f} ms | {pair(frame)} | "
+            f"{frame['over_sift_p50']['p50']:.2f}x | "
+            f"{pair(stream)} | {pair(stream, 'over_sift_p50')} | {100 * stream.get('network_share', 0.0):.1f} % | "
+            f"{report['sgemm_one_thread']['gflops']:.0f} GFLOP/s |"
+        )
+        for label, run in (("per frame", frame), ("stream", stream)):
+            cells = [f"{run['timing_ms'][s]['p50']:.2f}" if s in run["timing_ms"] else "-" for s in stages]
+            detail.append(f"| {name} | {label} | {' | '.join(cells)} |")
+    caption = "Every stage's p50 (ms), over the frames that ran it (a stream's network and global search: its relocalizations):"
+    return [*lines, "", caption, "", *detail, ""]

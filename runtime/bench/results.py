@@ -7,8 +7,9 @@ into the cache the first time): build the map from the known poses (``--reuse-ma
 built last time from the cache), run ``hierloc evaluate`` with every method that can run here
 (:func:`hierloc.bench.baselines.baselines_report`), and write one page: the machine, the table of
 each dataset, its ``cdf.png`` and ``topview.png`` (under ``OUT/results/<dataset>/``), and where
-the ordering of the methods agrees with the paper's Table 4. The evaluation's own files (poses,
-trajectories, report.json) stay in the cache: ``$HIERLOC_CACHE/results/<dataset>/``.
+the ordering of the methods agrees with the paper's Table 4; for the larger maps (``--latency``) a
+frame's cost against a plain SIFT (:func:`hierloc.bench.latency.latency_report`, issue 31). The
+evaluation's own files (poses, trajectories, report.json) stay in the cache: ``$HIERLOC_CACHE/results/<dataset>/``.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ DATASETS = ("herzjesu", "templering", "kitti_b", "virtual_gallery", "kitti07", "
 GENERATED = ("synthetic_long",)
 PAPER_ORDER = ("mnv_freak", "direct_freak", "mnv_sift", "perfect_sift")  # Table 4 at 0.1 m, worst first
 COMMAND = "hierloc-bench results --out docs/"
+#: the datasets whose map is also timed against a plain SIFT (``hierloc-bench latency``, issue 31): the larger ones
+LATENCY = ("kitti07", "tum_rpy", "tum_rpy_split")
 
 
 def add_parsers(verbs) -> None:
@@ -36,6 +39,13 @@ def add_parsers(verbs) -> None:
     p.add_argument("--datasets", nargs="+", default=list(DATASETS), help=f"default: %(default)s; also {', '.join(GENERATED)}")
     p.add_argument("--profile", default="default")
     p.add_argument("--reuse-maps", action="store_true", help="use the maps built by the last run (from the cache)")
+    p.add_argument(
+        "--latency",
+        nargs="*",
+        default=None,
+        help=f"also time these datasets' maps against a plain SIFT (hierloc-bench latency; default: {' '.join(LATENCY)} where "
+        "evaluated; none given: no latency section)",
+    )
     p.set_defaults(func=cmd_results)
 
 
@@ -129,7 +139,7 @@ light) reaches the paper's scale of keyframes. That changes what separates the m
 """
 
 
-def results_page(reports: dict, out_dir: Path) -> str:
+def results_page(reports: dict, out_dir: Path, latency: dict | None = None) -> str:
     from ..eval.report import format_threshold, markdown_table
 
     any_report = next(iter(reports.values()))
@@ -138,9 +148,9 @@ def results_page(reports: dict, out_dir: Path) -> str:
         "# Results: the paper's baselines and hierloc on the shared datasets",
         "",
         f"Regenerate this page and its plots with `{COMMAND}` (from the repository root, with the",
-        "`[plot]` extra installed and `../shared/data` beside the repository; on a quiet 2-core x86 the seven default",
-        "datasets took 4 min (2026-12-24), a loaded one several times that; `--datasets ... synthetic_long` adds the",
-        "long synthetic sequence, rendered into the cache the first time).",
+        "`[plot]` extra installed and `../shared/data` beside the repository; on this 2-core x86 the seven default",
+        "datasets and the three latency runs took 5 min 22 s (2026-12-24), a loaded machine several times that;",
+        "`--datasets ... synthetic_long` adds the long synthetic sequence, rendered into the cache the first time).",
         "Each dataset: map built from the known poses (`hierloc map build` settings, default profile),",
         "then `hierloc evaluate --methods all` on every query with ground truth, the methods interleaved",
         "frame by frame so that they share the machine's load. Recall: share of all queries localized within",
@@ -174,6 +184,9 @@ def results_page(reports: dict, out_dir: Path) -> str:
         for plot in ("cdf", "topview"):
             if (out_dir / "results" / name / f"{plot}.png").is_file():
                 lines += [f"![{name} {plot}](results/{name}/{plot}.png)", ""]
+    from .latency import latency_markdown
+
+    lines += latency_markdown(latency or {})
     lines.append(WHY)
     return "\n".join(lines)
 
@@ -199,7 +212,10 @@ def cmd_results(args) -> int:
 
     out_dir = Path(args.out)
     data = _data(args.data)
-    reports = {}
+    timed = [n for n in LATENCY if n in args.datasets] if args.latency is None else list(args.latency)
+    if set(timed) - set(args.datasets):
+        raise ValueError(f"--latency {' '.join(sorted(set(timed) - set(args.datasets)))}: not among --datasets (it times their maps)")
+    reports, latency = {}, {}
     for name in args.datasets:
         root = dataset_root(data, name)
         cache = _cache() / name
@@ -216,6 +232,11 @@ def cmd_results(args) -> int:
         for key, path in report.get("plots", {}).items():
             shutil.copyfile(path, plots / f"{key}.png")
         reports[name] = report
-    write_text_atomic(out_dir / "RESULTS.md", results_page(reports, out_dir))
+        if name in timed:
+            from .latency import latency_report
+
+            log.info("results: %s against a plain SIFT", name)
+            latency[name] = latency_report(root, str(map_dir), args.profile, progress=False)
+    write_text_atomic(out_dir / "RESULTS.md", results_page(reports, out_dir, latency))
     print(f"wrote {out_dir / 'RESULTS.md'}")
     return 0

@@ -156,3 +156,35 @@ def test_grow_merge_sfm_refuses_the_update_options(capsys):
         status = main(["grow", "no-such-dataset", "--merge-sfm", *flag])
         err = capsys.readouterr().err
         assert status != 0 and flag[0] in err and "not to the merge" in err, (flag, err)
+
+
+def _latency_run(total_p50, total_p95, sift_p50, network_share=None):
+    stages = {"features": {"p50": 20.0, "p95": 25.0, "share": 1.0}, "total": {"p50": total_p50, "p95": total_p95, "share": 1.0}}
+    run = {
+        "timing_ms": stages,
+        "sift_interleaved": {"p50_ms": sift_p50},
+        "over_sift_p50": {"p50": round(total_p50 / sift_p50, 3), "p95": round(total_p95 / sift_p50, 3)},
+    }
+    return run if network_share is None else {**run, "network_share": network_share}
+
+
+def test_the_results_page_gives_the_latency_table_of_each_timed_map():
+    """Issue 31: the latency table in docs/RESULTS.md (``hierloc-bench results --latency``): exact cells on a known
+    report, a stage a run did not time as "-", nothing without reports."""
+    from hierloc.bench.latency import latency_markdown
+
+    report = {"runs": {"per_frame": _latency_run(40.0, 50.0, 20.0), "stream": _latency_run(25.0, 36.0, 20.0, 0.05)}}
+    report["sgemm_one_thread"] = {"gflops": 79.2}
+    lines = latency_markdown({"tum_rpy": report})
+    assert lines[0] == "## A frame's cost against its own features"
+    row = next(line for line in lines if line.startswith("| tum_rpy | 20.0"))
+    assert row == "| tum_rpy | 20.0 / 20.0 ms | 40.0 / 50.0 ms | 2.00x | 25.0 / 36.0 ms | 1.25 / 1.80x | 5.0 % | 79 GFLOP/s |"
+    assert "| tum_rpy | per frame | 20.00 | - | - | - | - | - | 40.00 |" in lines
+    assert "| tum_rpy | stream | 20.00 | - | - | - | - | - | 25.00 |" in lines
+    assert latency_markdown({}) == []
+
+
+def test_results_refuses_a_latency_dataset_it_does_not_evaluate(tmp_path, capsys):
+    assert main(["results", "--out", str(tmp_path), "--datasets", "herzjesu", "--latency", "tum_rpy"]) == 2
+    assert "--latency tum_rpy: not among --datasets" in capsys.readouterr().err
+    assert not (tmp_path / "RESULTS.md").exists()  # refused before any work
