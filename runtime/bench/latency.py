@@ -344,19 +344,17 @@ def latency_markdown(reports: dict) -> list[str]:
     ]
     stages = ("features", "network", "global_search", "clustering", "matching", "pnp", "total")
     detail = [f"| dataset | run | {' | '.join(stages)} |", "|---|---|" + "---|" * len(stages)]
+
+    def total_ms(run) -> str:
+        return f"{run['timing_ms']['total']['p50']:.1f} / {run['timing_ms']['total']['p95']:.1f} ms"
+
     for name, report in reports.items():
-        runs = report["runs"]
-        frame, stream = runs["per_frame"], runs["stream"]
-
-        def pair(run, key="timing_ms"):
-            total = run[key]["total"] if key == "timing_ms" else run[key]
-            return f"{total['p50']:.1f} / {total['p95']:.1f} ms" if key == "timing_ms" else f"{total['p50']:.2f} / {total['p95']:.2f}x"
-
+        frame, stream = report["runs"]["per_frame"], report["runs"]["stream"]
+        over = stream["over_sift_p50"]
         lines.append(
-            f"| {name} | {frame['sift_interleaved']['p50_ms']:.1f} / {stream['sift_interleaved']['p50_ms']:.1f} ms | {pair(frame)} | "
-            f"{frame['over_sift_p50']['p50']:.2f}x | "
-            f"{pair(stream)} | {pair(stream, 'over_sift_p50')} | {100 * stream.get('network_share', 0.0):.1f} % | "
-            f"{report['sgemm_one_thread']['gflops']:.0f} GFLOP/s |"
+            f"| {name} | {frame['sift_interleaved']['p50_ms']:.1f} / {stream['sift_interleaved']['p50_ms']:.1f} ms | {total_ms(frame)} | "
+            f"{frame['over_sift_p50']['p50']:.2f}x | {total_ms(stream)} | {over['p50']:.2f} / {over['p95']:.2f}x | "
+            f"{100 * stream.get('network_share', 0.0):.1f} % | {report['sgemm_one_thread']['gflops']:.0f} GFLOP/s |"
         )
         for label, run in (("per frame", frame), ("stream", stream)):
             cells = [f"{run['timing_ms'][s]['p50']:.2f}" if s in run["timing_ms"] else "-" for s in stages]

@@ -209,6 +209,7 @@ def dataset_root(data: Path, name: str) -> Path:
 def cmd_results(args) -> int:
     from ..atomic import write_text_atomic
     from .baselines import baselines_report
+    from .latency import latency_report
 
     out_dir = Path(args.out)
     data = _data(args.data)
@@ -233,8 +234,6 @@ def cmd_results(args) -> int:
             shutil.copyfile(path, plots / f"{key}.png")
         reports[name] = report
         if name in timed:
-            from .latency import latency_report
-
             log.info("results: %s against a plain SIFT", name)
             latency[name] = latency_report(root, str(map_dir), args.profile, progress=False)
     write_text_atomic(out_dir / "RESULTS.md", results_page(reports, out_dir, latency))

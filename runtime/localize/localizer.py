@@ -160,7 +160,8 @@ class Localizer:
         #: a tracked frame's keypoint cap below ``stream.max_keypoints`` (None: none), the tracker's
         #: ``stream.rich_max_keypoints`` after a pose with ``stream.rich_inliers`` inliers
         self.tracking_keypoints: int | None = None
-        self._entered: tuple[float, int] | None = None  # (clock, perf_counter_ns) of a caller's frame (enter_frame)
+        # a caller's frame (enter_frame): its start on ``clock`` (taken by open_frame) and in perf_counter_ns (close_frame)
+        self._entered: float | None = None
         self._entered_ns: int | None = None
         if extractor is None:
             check_map_descriptors(map, profile, self._descriptor_space())
@@ -295,17 +296,15 @@ class Localizer:
             image = read_image(image, self.profile.features.max_image_pixels)
         # None, wrong types and depths refused; uint16 scaled, not clipped; the size capped
         gray = query_image(image, self.profile.features.max_image_pixels)
-        entered, self._entered = self._entered, None  # a caller's frame (enter_frame) began before
-        self.profiler.begin_frame(None if entered is None else entered[1])
-        started = None if entered is None else entered[0]
+        started, self._entered = self._entered, None  # a caller's frame (enter_frame) began before
+        self.profiler.begin_frame(None if started is None else self._entered_ns)
         return gray, self.budget(setting, deadline, tracking=tracking, given_prior=prior_frames is not None, started=started)
 
     def enter_frame(self) -> None:
         """A caller's frame begins now: the next frame's total and its budget's clock count from here, the
         caller's own work before the localizer's included (a stream's tracker: its prediction, the tracking
         prior, the checks: 0.3-0.8 ms of a tracked frame, uncounted before; :meth:`close_frame` ends it)."""
-        self._entered = (self.clock(), time.perf_counter_ns())
-        self._entered_ns = self._entered[1]
+        self._entered, self._entered_ns = self.clock(), time.perf_counter_ns()
 
     def close_frame(self, result: Result) -> Result:
         """The frame since :meth:`enter_frame` ends now: its total (``result.timings``, the profiler's)
