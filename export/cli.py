@@ -214,8 +214,8 @@ def cmd_quantize(args) -> int:
     from .onnx_export import quantize_int8, quantize_static_int8
 
     if not args.static:
-        if args.calibration:
-            raise ValueError("--calibration is for --static (dynamic int8 needs no calibration)")
+        if args.calibration or args.calibrate_method != "minmax":
+            raise ValueError("--calibration and --calibrate-method are for --static (dynamic int8 needs no calibration)")
         print(json.dumps(quantize_int8(args.model, args.out), indent=2))
         return 0
     from .distill import collect_images
@@ -224,7 +224,7 @@ def cmd_quantize(args) -> int:
         raise ValueError("--static needs --calibration DIR... (training images, never evaluation queries)")
     per_folder = max(1, args.calibration_images // len(args.calibration))
     images = [path for path, _ in collect_images(args.calibration, args.exclude_queries or [], per_folder)]
-    print(json.dumps(quantize_static_int8(args.model, args.out, images, args.fp32_blocks), indent=2))
+    print(json.dumps(quantize_static_int8(args.model, args.out, images, args.fp32_blocks, args.calibrate_method), indent=2))
     return 0
 
 
@@ -345,6 +345,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=4,
         help="--static: leading encoder blocks kept fp32 (see onnx_export.STATIC_FP32_BLOCKS)",
+    )
+    p.add_argument(
+        "--calibrate-method",
+        choices=("minmax", "average"),
+        default="minmax",
+        help="--static: each activation's range over all images (minmax) or the moving average of their ranges",
     )
     p.set_defaults(func=cmd_quantize)
 

@@ -193,10 +193,20 @@ def _static_excluded_nodes(model: onnx.ModelProto, fp32_blocks: int) -> list[str
     return [n.name for n in model.graph.node if not n.name.startswith("/features/") or n.name.startswith(early)]
 
 
+#: activation calibration of the static int8 graph (onnxruntime's MinMax calibrater): ``minmax`` takes each
+#: tensor's range over every calibration image, ``average`` the moving average of the images' ranges (a few
+#: bright, high-contrast images then no longer set the step of every image's activations)
+CALIBRATION_METHODS = ("minmax", "average")
+
+
 def quantize_static_int8(
-    fp32_path: str | Path, out: str | Path, calibration_images: list[str | Path], fp32_blocks: int = STATIC_FP32_BLOCKS
+    fp32_path: str | Path,
+    out: str | Path,
+    calibration_images: list[str | Path],
+    fp32_blocks: int = STATIC_FP32_BLOCKS,
+    calibrate_method: str = "minmax",
 ) -> dict:
-    """Static int8 (QDQ; weights int8 per channel, activations uint8, min-max calibration) of the
+    """Static int8 (QDQ; weights int8 per channel, activations uint8, ``calibrate_method`` calibration) of the
     encoder's convolutions from block ``fp32_blocks`` on, calibrated on ``calibration_images``
     (training images, never evaluation queries). CPU only: TensorRT takes the fp32 graph."""
     import tempfile
@@ -209,6 +219,8 @@ def quantize_static_int8(
     fp32_path, out = Path(fp32_path), Path(out)
     if not calibration_images:
         raise ValueError("static int8 needs calibration images (--calibration DIR...)")
+    if calibrate_method not in CALIBRATION_METHODS:
+        raise ValueError(f"--calibrate-method {calibrate_method!r}: one of {', '.join(CALIBRATION_METHODS)}")
     source = onnx.load(str(fp32_path))
 
     height, width = graph_input_size(source, fp32_path)  # a resized graph is calibrated at its own size
@@ -237,13 +249,15 @@ def quantize_static_int8(
             op_types_to_quantize=["Conv", "Clip", "Add"],
             nodes_to_exclude=_static_excluded_nodes(onnx.load(str(prepared)), fp32_blocks),
             calibrate_method=CalibrationMethod.MinMax,
+            # (onnxruntime's histogram methods, percentile and entropy, ran out of 23 GiB at this input here)
+            extra_options={"CalibMovingAverage": True, "CalibMovingAverageConstant": 0.01} if calibrate_method == "average" else {},
         )
         model = onnx.load(str(quantized))
     metadata = {p.key: p.value for p in source.metadata_props}
     metadata["hierloc.name"] = metadata.get("hierloc.name", fp32_path.stem) + "_static_int8"
     metadata["hierloc.quantization"] = json.dumps(
         {
-            "kind": "static int8 (onnxruntime quantize_static, QDQ, per-channel int8 weights, uint8 activations, min-max)",
+            "kind": f"static int8 (onnxruntime quantize_static, QDQ, per-channel int8 weights, uint8 activations, {calibrate_method})",
             "quantized": f"encoder Conv/Clip/Add from block {fp32_blocks} on",
             "fp32": f"encoder blocks 0-{fp32_blocks - 1}, NetVLAD, projection",
             "calibration_images": len(calibration_images),
@@ -262,6 +276,7 @@ def quantize_static_int8(
         "bytes": out.stat().st_size,
         "sha256": sha256(out),
         "fp32_blocks": fp32_blocks,
+        "calibrate_method": calibrate_method,
         "calibration_images": len(calibration_images),
     }
 

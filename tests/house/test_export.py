@@ -242,6 +242,43 @@ def test_static_int8_quantizes_only_the_later_encoder_blocks(exported, tmp_path)
     assert static(image).shape == (32,) and np.isclose(np.linalg.norm(static(image)), 1.0, atol=1e-4)
 
 
+def test_static_int8_average_calibration_narrows_the_activation_ranges(exported, tmp_path):
+    """``average``: each activation's range is the mean of the images' ranges, so no wider than the
+    global (minmax) one anywhere and narrower where the images differ; an unknown method is refused."""
+    from hierloc_export.onnx_export import quantize_static_int8
+
+    _, out, _, _ = exported
+    rng = np.random.default_rng(6)
+    paths = []
+    for i, contrast in enumerate((10, 60, 250)):  # a low-contrast image beside bright, busy ones
+        path = tmp_path / f"calibration_{i}.png"
+        noise = rng.integers(0, contrast + 1, (240, 320), dtype=np.uint8)
+        cv2.imwrite(str(path), cv2.GaussianBlur(noise, (0, 0), 2))
+        paths.append(path)
+    with pytest.raises(ValueError, match="calibrate-method 'percentile'"):
+        quantize_static_int8(out, tmp_path / "bad.onnx", paths, calibrate_method="percentile")
+    scales = {}
+    for method in ("minmax", "average"):
+        report = quantize_static_int8(out, tmp_path / f"{method}.onnx", paths, fp32_blocks=4, calibrate_method=method)
+        assert report["calibrate_method"] == method
+        model = onnx.load(report["path"])
+        meta = {p.key: p.value for p in model.metadata_props}
+        assert method in json.loads(meta["hierloc.quantization"])["kind"]
+        initializers = {t.name: onnx.numpy_helper.to_array(t) for t in model.graph.initializer}
+        scales[method] = {n.input[0]: float(initializers[n.input[1]]) for n in model.graph.node if n.op_type == "QuantizeLinear"}
+    assert scales["minmax"].keys() == scales["average"].keys() and scales["minmax"]
+    ratios = np.array([scales["average"][k] / scales["minmax"][k] for k in scales["minmax"]])
+    assert (ratios <= 1.0 + 1e-6).all() and (ratios < 0.9).any()
+
+
+def test_quantize_refuses_a_calibration_method_without_static(exported, tmp_path, capsys):
+    from hierloc_export.cli import main
+
+    _, out, _, _ = exported
+    assert main(["quantize", str(out), "--out", str(tmp_path / "q.onnx"), "--calibrate-method", "average"]) == 2
+    assert "--calibrate-method" in capsys.readouterr().err and not (tmp_path / "q.onnx").exists()
+
+
 def test_distill_checks_inputs_before_any_work(tmp_path, capsys):
     from hierloc_export.cli import main
 
