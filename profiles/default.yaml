@@ -60,6 +60,7 @@ localizer:
   place_min_new_points: 0.3
   prior_candidates: 50  # the N prior frames chosen from the (re-ranked) 50 best, each adding new points (issue 32)
   prior_min_new_points: 0.5
+  rerank_pose_min_inliers: 200  # the re-rank's verified pose, refined on its matches, is the frame's with this many inliers (0: off; DECISIONS.md)
 governor:
   enabled: false
   frame_budget_ms: 451.0

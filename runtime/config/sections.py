@@ -165,6 +165,9 @@ class LocalizerConfig:
     place_min_new_points: float = _num(0.3, 0.0, 1.0)  # grown: a keyframe adding fewer new observations than this share is skipped
     prior_candidates: int = _num(50, 0, 100_000)  # grown: frames retrieved to choose the N prior frames from (<= N: N)
     prior_min_new_points: float = _num(0.5, 0.0, 1.0)  # grown: a candidate with fewer new observations than this share is skipped
+    # a frame whose re-rank verified a pose (retrieval.rerank: pose) takes it, refined on the re-rank's matches, when
+    # it then has this many inliers: no place search (0: always the place search; DECISIONS.md)
+    rerank_pose_min_inliers: int = _num(200, 0, 1_000_000)
 
     def validate(self) -> None:
         """Each field's range or choices are its check."""

@@ -34,14 +34,15 @@ import numpy as np
 from ..config import GovernorSetting, Knobs
 from ..features import Extractor, make_extractor
 from ..formats.inputs import check_camera, query_image
+from ..geometry import invert_pose
 from ..images import read_image
 from ..profiler import Profiler
 from .clustering import Place, make_clusterer
 from .compat import check_map_descriptors
 from .governor import GovernedBudget, Governor, NoBudget
 from .matching import Matcher, PlaceMatcher
-from .places import Correspondences, PlaceSearch, check_places
-from .pose import PoseStage
+from .places import Correspondences, PlaceSearch, SearchOutcome, check_places
+from .pose import PoseStage, accepted, refine_pose
 from .priors import PriorStage, make_fusion, make_prior_source, shares_word_index
 
 
@@ -121,6 +122,7 @@ class Front:
     # a relocalization of the frame extracts the setting's
     reduced: bool = False
     extracted: Knobs | None = None  # what the features ran with (None: the budget's knobs)
+    verified: dict | None = None  # the re-rank's verified pose and matches (priors.verified_rerank), if any
 
 
 class Localizer:
@@ -282,7 +284,7 @@ class Localizer:
                 gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints, contrast_threshold=self.frame_contrast
             )
         front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
-        return self._with_prior(front, self._wait_prior(job, features, given is None and not tracking))
+        return self._with_prior(front, self._wait_prior(job, features, given is None and not tracking), job)
 
     def open_frame(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False):
         """A frame's checks, grayscale image and budget, the profiler's frame opened: ``(gray,
@@ -365,7 +367,7 @@ class Localizer:
                 )
             extracted = knobs
         again = Front(front.gray, features, front.budget, camera=front.camera, extracted=extracted)
-        return self._with_prior(again, self._wait_prior(job, features, given is None))
+        return self._with_prior(again, self._wait_prior(job, features, given is None), job)
 
     def _wait_prior(self, job, features, retrieving: bool) -> np.ndarray:
         """The frame's prior frames (``job``'s), the frame's vocabulary words assigned first where the
@@ -378,7 +380,8 @@ class Localizer:
                 self.matcher.assign_words(features.descriptors)
         return job.wait(self.profiler, features)
 
-    def _with_prior(self, front: Front, prior: np.ndarray) -> Front:
+    def _with_prior(self, front: Front, prior: np.ndarray, job=None) -> Front:
+        front.verified = getattr(job, "verified", None)
         with self.profiler.stage("clustering"):
             places = self.clusterer(prior)
             places = self._check_places(places, front.features, front.budget.knobs)
@@ -398,10 +401,36 @@ class Localizer:
         if outcome is None and self.direct_first and len(features):
             outcome = self.search.run_direct(features, budget)
         elif outcome is None:
-            outcome = self.search.run(features, places, budget)
+            outcome = self._rerank_pose(front) or self.search.run(features, places, budget)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
         return outcome
+
+    def _rerank_pose(self, front: Front):
+        """The frame's pose from its re-rank (``localizer.rerank_pose_min_inliers``): the verified P3P pose refined
+        on the re-rank's matches (those to the 50 candidates' points, each through the ratio test) as a seeded pass
+        is, a :class:`~hierloc.localize.places.SearchOutcome` when accepted with that many inliers; else None (the
+        place search). Its matches already cover the places: per frame 3-8 % faster on the shared maps,
+        recall within a point where the bar holds (DECISIONS.md)."""
+        verified, bar = front.verified, int(self.profile.localizer.rerank_pose_min_inliers)
+        if verified is None or bar <= 0 or len(verified["point_ids"]) < bar:
+            return None
+        points_2d, point_ids = verified["points_2d"], np.asarray(verified["point_ids"], dtype=np.int64)
+        points_3d = np.asarray(self.map.points_xyz, dtype=np.float64)[point_ids]
+        with self.profiler.stage("pnp"):
+            estimate = refine_pose(points_2d, points_3d, front.features.camera, self.profile.pose, invert_pose(verified["world_from_camera"]))
+        if not estimate.success or estimate.num_inliers < bar or not accepted(estimate.num_inliers, len(point_ids), self.profile.localizer):
+            return None
+        inliers = estimate.inliers
+        return SearchOutcome(
+            estimate=estimate,
+            place_frames=np.asarray(front.prior, dtype=np.int32).copy(),
+            num_matches=len(point_ids),
+            inliers_2d=points_2d[inliers].copy(),
+            inliers_3d=points_3d[inliers],
+            inlier_ids=point_ids[inliers],
+            path="rerank",
+        )
 
     def finish(self, front: Front, outcome) -> Result:
         """Close the profiler's frame (its timings: everything since :meth:`front`), tell the

@@ -102,7 +102,9 @@ class SearchOutcome:
     inliers_2d: np.ndarray | None = None
     inliers_3d: np.ndarray | None = None
     inlier_ids: np.ndarray | None = None  # map point ids of the inliers
-    path: str = ""  # what gave the pose: "places", "direct" (every map point), "guided" (hierloc.stream.tracking); "" without a pose
+    # what gave the pose: "places", "direct" (every map point), "guided" (hierloc.stream.tracking), "rerank" (the
+    # re-rank's verified pose, Localizer._rerank_pose), "flow" (hierloc.stream.flow); "" without a pose
+    path: str = ""
 
 
 class PlaceSearch:

@@ -99,6 +99,16 @@ def shares_word_index(fusion) -> bool:
     return any(getattr(step, "word_index", None) is not None for step in steps)
 
 
+def verified_rerank(fusion) -> dict | None:
+    """The last reordering's verified re-rank pose (:class:`hierloc.localize.votes.GeometricRerank`'s
+    ``last`` with ``world_from_camera``, ``points_2d``, ``point_ids``), or None."""
+    for step in getattr(fusion, "steps", [fusion]):
+        last = getattr(step, "last", None) or {}
+        if last.get("verified") and "point_ids" in last:
+            return last
+    return None
+
+
 class ReorderChain:
     """Several reorderings of the candidates in turn (``reorder(network, features, num)``): each
     but the last keeps the most candidates any of them asks for."""
@@ -179,6 +189,7 @@ class PriorStage:
                 count = num if self.select is None else self.select.num_candidates(num)
                 candidates = self.fusion.reorder(candidates, features, count)
                 timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
+                finish.verified = verified_rerank(self.fusion)  # this frame's, read in its own thread
             candidates = np.asarray(candidates, dtype=np.int32)
             # [:num] after selecting too: the paper's clusterer keeps every candidate it is given
             return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)[:num]
@@ -235,6 +246,7 @@ class _PriorJob:
     def __init__(self, result, finish=None):
         self._result = result
         self._finish = finish  # fusion with the frame's features, then selection (PriorStage._finish)
+        self.verified: dict | None = None  # the frame's verified re-rank pose and its matches (after wait)
 
     def wait(self, profiler=None, features=None) -> np.ndarray:
         """The prior frames; ``features``: the frame's local features, which the fusion (if any) needs."""
@@ -242,6 +254,7 @@ class _PriorJob:
         if self._finish is not None:
             timings = dict(timings)
             prior = self._finish(prior, features, timings)
+            self.verified = getattr(self._finish, "verified", None)
         if profiler is not None:
             for stage in ("network", "global_search"):
                 if timings.get(stage) is not None:

@@ -314,6 +314,8 @@ class GeometricRerank:
             keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top), self.word_index)
             points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
             order = self._by_pose(top, points_2d, self.points_xyz[points], features.camera)
+            if self.last["verified"]:  # the frame's pose may come from these (localizer.rerank_pose_min_inliers)
+                self.last.update(points_2d=points_2d, point_ids=points)
         else:
             keypoints, points, rows, candidate = self.correspondences(top, features)
             points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
@@ -327,6 +329,7 @@ class GeometricRerank:
         self.last = {"matches": int(len(points_3d)), "inliers": int(inliers), "verified": bool(verified)}
         if not verified:
             return np.arange(len(top))
+        self.last["world_from_camera"] = pose
         return rank_views_by_pose(self.keyframe_poses[top], pose)
 
     def _by_inliers(self, count, rows, candidate, points_2d, points_3d, camera) -> np.ndarray:

@@ -9,7 +9,8 @@ import pytest
 from hierloc.config import Profile, ProfileError, load_profile
 from hierloc.features.base import Features
 from hierloc.geometry import Camera, invert_pose, pose_matrix, project, rank_views_by_pose
-from hierloc.localize.priors import PriorStage, ReorderChain, make_fusion, oracle_prior_frames
+from hierloc.localize.pose import refine_pose
+from hierloc.localize.priors import PriorStage, ReorderChain, make_fusion, oracle_prior_frames, verified_rerank
 from hierloc.localize.votes import GeometricRerank, VoteFusion
 from hierloc.map import Map
 
@@ -271,3 +272,102 @@ def test_pose_mode_takes_every_correspondence_of_the_candidates():
     _, first = np.unique(observed, return_index=True)
     np.testing.assert_array_equal(both, observed[np.sort(first)])
     assert not rerank._among.any() and len(rerank._candidate_points(np.zeros(0, np.int64))) == 0
+
+
+# The re-rank's verified pose as the frame's (``localizer.rerank_pose_min_inliers``): refined on the re-rank's own
+# matches instead of a place search when it then holds the bar; the place search otherwise.
+def test_a_verified_rerank_keeps_its_pose_and_matches():
+    map, features = two_keyframe_scene(consistent=40, inconsistent=50)
+    rerank = _rerank(map, "pose")
+    rerank.reorder(np.array([FAR, NEAR]), features, 2)
+    last = verified_rerank(rerank)
+    assert last is not None and last["verified"]
+    # the 40 consistent points (the first 40) are among the matches, at their own keypoints
+    ids = np.asarray(last["point_ids"])
+    assert len(ids) == len(last["points_2d"]) == 90 and set(range(40)) <= set(ids.tolist())
+    np.testing.assert_array_equal(last["points_2d"], features.keypoints[ids])  # keypoint i is point i's
+    np.testing.assert_allclose(last["world_from_camera"][:3, 3], [0.0, 0.0, 0.0], atol=1e-6)  # the query is at the origin
+    assert verified_rerank(ReorderChain([rerank])) is last
+
+
+def test_an_unverified_or_absent_rerank_gives_none():
+    map, features = two_keyframe_scene(consistent=5, inconsistent=50)  # too few consistent points to verify
+    rerank = _rerank(map, "pose")
+    rerank.reorder(np.array([FAR, NEAR]), features, 2)
+    assert verified_rerank(rerank) is None
+    assert verified_rerank(None) is None
+    empty = _rerank(map, "pose")
+    no_keypoints = Features(np.zeros((0, 2)), np.zeros((0, 128), np.uint8), np.zeros(0, np.float32), CAMERA, 1.0)
+    np.testing.assert_array_equal(empty.reorder(np.array([FAR, NEAR]), no_keypoints, 2), [FAR, NEAR])
+    assert verified_rerank(empty) is None
+
+
+@pytest.mark.parametrize("concurrent", [False, True])
+def test_each_job_carries_its_own_frames_verified_pose(concurrent):
+    """A job sees the re-rank of its own frame only: none without features, none for a given prior, even right
+    after a frame that verified one."""
+    map, features = two_keyframe_scene()
+    stage = PriorStage(FixedSource([FAR, NEAR]), concurrent, fusion=_rerank(map, "pose"))
+    gray = np.zeros((8, 8), np.uint8)
+    try:
+        job = stage.start(gray, 2)
+        job.wait(None, features)
+        assert job.verified is not None and job.verified["verified"]
+        given = stage.start(gray, 2, given=np.array([NEAR], np.int32))
+        given.wait(None, features)
+        assert given.verified is None
+        bare = stage.start(gray, 2)
+        bare.wait(None, None)
+        assert bare.verified is None
+    finally:
+        stage.close()
+
+
+def _localize(map, image, camera, bar: int, monkeypatch=None):
+    from hierloc.localize.localizer import Localizer
+
+    profile = load_profile("default").replace(localizer={"rerank_pose_min_inliers": bar})
+    localizer = Localizer(map, profile, prior_source=FixedSource(np.arange(map.num_keyframes)))  # the fixture has no network
+    try:
+        if monkeypatch is not None:  # the place search must not run
+            monkeypatch.setattr(localizer.search, "run", lambda *a, **k: pytest.fail("the place search ran"))
+        front = localizer.front(image, camera)
+        return localizer.finish(front, localizer.search_places(front)), front
+    finally:
+        localizer.close()
+
+
+def test_the_frames_pose_is_the_reranks_refined_without_a_place_search(templering_map, dataset, monkeypatch):
+    from hierloc.formats.queries import load_dataset_queries, load_queries_gt
+    from hierloc.geometry import pose_error
+    from hierloc.map import Map
+
+    map = Map.load(templering_map)
+    name, camera = load_dataset_queries(dataset("templering"))[0]
+    truth = load_queries_gt(dataset("templering") / "queries_gt.txt")[name]
+    image = dataset("templering") / "images" / name
+    placed, _ = _localize(map, image, camera, 0)
+    assert placed.success and placed.path == "places"
+    result, front = _localize(map, image, camera, 12, monkeypatch)
+    assert result.success and result.path == "rerank"
+    verified = front.verified
+    points_3d = np.asarray(map.points_xyz, np.float64)[verified["point_ids"]]
+    expected = refine_pose(
+        verified["points_2d"], points_3d, front.features.camera, load_profile("default").pose, invert_pose(verified["world_from_camera"])
+    )
+    np.testing.assert_array_equal(result.world_from_camera, expected.world_from_camera)  # exactly that refinement
+    assert result.num_inliers == expected.num_inliers and result.num_matches == len(verified["point_ids"])
+    np.testing.assert_array_equal(result.inlier_point_ids, np.asarray(verified["point_ids"])[expected.inliers])
+    np.testing.assert_array_equal(result.place_frames, front.prior)
+    assert pose_error(result.world_from_camera, truth)[0] < 0.01  # templering's scale: centimetres are a lot
+    # a bar over what the refined pose holds: the place search, as with the option off
+    higher, _ = _localize(map, image, camera, expected.num_inliers + 1)
+    assert higher.path == "places" and np.array_equal(higher.world_from_camera, placed.world_from_camera)
+
+
+def test_the_bar_is_validated(tmp_path):
+    path = tmp_path / "p.yaml"
+    path.write_text("localizer:\n  rerank_pose_min_inliers: -1\n")
+    with pytest.raises(ProfileError, match="rerank_pose_min_inliers"):
+        load_profile(path)
+    assert load_profile("default").localizer.rerank_pose_min_inliers == 200
