@@ -417,8 +417,9 @@ class Localizer:
             return None
         points_2d, point_ids = verified["points_2d"], np.asarray(verified["point_ids"], dtype=np.int64)
         points_3d = np.asarray(self.map.points_xyz, dtype=np.float64)[point_ids]
+        seed = invert_pose(verified["world_from_camera"])
         with self.profiler.stage("pnp"):
-            estimate = refine_pose(points_2d, points_3d, front.features.camera, self.profile.pose, invert_pose(verified["world_from_camera"]))
+            estimate = refine_pose(points_2d, points_3d, front.features.camera, self.profile.pose, seed)
         if not estimate.success or estimate.num_inliers < bar or not accepted(estimate.num_inliers, len(point_ids), self.profile.localizer):
             return None
         inliers = estimate.inliers
