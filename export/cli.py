@@ -340,18 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", nargs="+", metavar="DIR", help="--static: training image folders (recursive)")
     p.add_argument("--calibration-images", type=int, default=100, help="--static: about this many, evenly spread over the folders")
     p.add_argument("--exclude-queries", nargs="*", metavar="DATASET", help="--static: never calibrate on these datasets' queries")
-    p.add_argument(
-        "--fp32-blocks",
-        type=int,
-        default=4,
-        help="--static: leading encoder blocks kept fp32 (see onnx_export.STATIC_FP32_BLOCKS)",
-    )
-    p.add_argument(
-        "--calibrate-method",
-        choices=("minmax", "average"),
-        default="minmax",
-        help="--static: each activation's range over all images (minmax) or the moving average of their ranges",
-    )
+    p.add_argument("--fp32-blocks", type=int, default=4, help="--static: leading encoder blocks kept fp32 (onnx_export.STATIC_FP32_BLOCKS)")
+    ranges = "--static: each activation's range over all images (minmax) or the mean of the images' ranges (average)"
+    p.add_argument("--calibrate-method", choices=("minmax", "average"), default="minmax", help=ranges)
     p.set_defaults(func=cmd_quantize)
 
     p = verbs.add_parser("resize", help="the fp32 retrieval graph at another static input size (its own descriptor space)")
