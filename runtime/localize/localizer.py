@@ -410,7 +410,7 @@ class Localizer:
         """The frame's pose from its re-rank (``localizer.rerank_pose_min_inliers``): the verified P3P pose refined
         on the re-rank's matches (those to the 50 candidates' points, each through the ratio test) as a seeded pass
         is, a :class:`~hierloc.localize.places.SearchOutcome` when accepted with that many inliers; else None (the
-        place search). Its matches already cover the places: per frame 3-8 % faster on the shared maps,
+        place search). Its matches already cover the places: per frame 0-8 % faster on the shared maps,
         recall within a point where the bar holds (DECISIONS.md)."""
         verified, bar = front.verified, int(self.profile.localizer.rerank_pose_min_inliers)
         if verified is None or bar <= 0 or len(verified["point_ids"]) < bar:
