@@ -54,6 +54,8 @@ def summarize(records: list[dict], thresholds) -> dict:
         "inlier_matches": _mean([r["inliers"] for r in localized]),
         "places_retrieved": _mean([r["places_found"] for r in records if "places_found" in r]),  # of the frames that reached the localizer
         "places_evaluated_until_success": _mean([r["places_tried"] for r in localized]),
+        # the localized frames whose pose was the re-rank's (localizer.rerank_pose_min_inliers): no place was evaluated
+        "posed_by_rerank": _mean([float(r.get("path") == "rerank") for r in localized]),
         "place_points_p50": _median([sum(r["place_points"]) for r in records if r.get("place_points")]),
         "first_place_points_p50": _median([r["place_points"][0] for r in records if r.get("place_points")]),
         "timing_ms": timing,
@@ -82,6 +84,10 @@ def format_length(metres) -> str:
 
 def _number(value, digits: int = 1) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _share(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f} %"
 
 
 def _prior_rows(row, ran_rows) -> None:
@@ -130,6 +136,8 @@ def markdown_table(report: dict) -> str:
         row("inlier matches (mean, localized)", lambda r, m: _number(r["inlier_matches"]))
         row("places retrieved (mean)", lambda r, m: _number(r["places_retrieved"], 2))
         row("places evaluated until success (mean)", lambda r, m: _number(r["places_evaluated_until_success"], 2))
+        if any(methods[m].get("posed_by_rerank") for m in ran):
+            row("posed by the re-rank, no place evaluated (localized)", lambda r, m: _share(r.get("posed_by_rerank")))
         if any(methods[m].get("place_points_p50") is not None for m in ran):
             row(
                 "points matched (p50; first place)",

@@ -119,8 +119,9 @@ def test_missing_ground_truth_is_a_clear_error(small, tmp_path):
 
 
 # --- the report's metrics ------------------------------------------------------------------------
-def _record(name, error, success=True, inliers=0, found=1, tried=1, total=10.0):
+def _record(name, error, success=True, inliers=0, found=1, tried=1, total=10.0, path="places"):
     return {
+        "path": path if success else "",
         "name": name,
         "success": success,
         "position_error_m": error if success else None,
@@ -136,7 +137,7 @@ def test_report_metrics_equal_a_hand_computation():
     records = [
         _record("a", 0.03, inliers=100, found=2, tried=1, total=10.0),
         _record("b", 0.07, inliers=50, found=3, tried=2, total=20.0),
-        _record("c", 0.20, inliers=30, found=1, tried=1, total=30.0),
+        _record("c", 0.20, inliers=30, found=1, tried=0, total=30.0, path="rerank"),
         _record("d", None, success=False, found=4, tried=4, total=40.0),
         _record("e", 0.5, inliers=20, found=1, tried=1, total=50.0),
     ]
@@ -149,15 +150,20 @@ def test_report_metrics_equal_a_hand_computation():
     assert row["median_rotation_error_deg"] == pytest.approx((0.7 + 2.0) / 2)
     assert row["inlier_matches"] == pytest.approx((100 + 50 + 30 + 20) / 4)
     assert row["places_retrieved"] == pytest.approx((2 + 3 + 1 + 4 + 1) / 5)  # every query
-    assert row["places_evaluated_until_success"] == pytest.approx((1 + 2 + 1 + 1) / 4)  # localized only
+    assert row["places_evaluated_until_success"] == pytest.approx((1 + 2 + 0 + 1) / 4)  # localized only
+    assert row["posed_by_rerank"] == pytest.approx(1 / 4)  # c: the re-rank's pose, of the 4 localized
     assert row["timing_ms"]["total"] == {"p50": 30.0, "p95": pytest.approx(48.0)}  # numpy's linear percentile
     assert row["total_ms_p50"] == 30.0 and row["timing_ms"]["pnp"] == {"p50": 0.0, "p95": 0.0}
+    placed = summarize([_record("a", 0.03), _record("b", 0.07)], (0.05, 0.1, 0.25))
+    table = markdown_table({"methods": {"mnv_sift": row, "perfect_sift": placed}, "thresholds_m": [0.05, 0.1, 0.25]})
+    assert "| posed by the re-rank, no place evaluated (localized) | 25.0 % | 0.0 % |" in table
+    assert "posed by the re-rank" not in markdown_table({"methods": {"perfect_sift": placed}, "thresholds_m": [0.05, 0.1, 0.25]})
 
 
 def test_report_of_nothing_localized_and_empty():
     row = summarize([_record("a", None, success=False)], (0.1,))
     assert row["recall"] == {"0.1m": 0.0} == row["precision"]
-    assert row["median_position_error_m"] is None and row["inlier_matches"] is None
+    assert row["median_position_error_m"] is None and row["inlier_matches"] is None and row["posed_by_rerank"] is None
     assert summarize([], (0.1,))["queries"] == 0
 
 
