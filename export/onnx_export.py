@@ -194,8 +194,8 @@ def _static_excluded_nodes(model: onnx.ModelProto, fp32_blocks: int) -> list[str
 
 
 #: activation calibration of the static int8 graph (onnxruntime's MinMax calibrater): ``minmax`` takes each
-#: tensor's range over every calibration image, ``average`` the moving average of the images' ranges (a few
-#: bright, high-contrast images then no longer set the step of every image's activations)
+#: tensor's range over every calibration image, ``average`` the mean of the images' ranges (its moving-average
+#: option; a few bright, high-contrast images then no longer set the step of every image's activations)
 CALIBRATION_METHODS = ("minmax", "average")
 
 
@@ -250,7 +250,7 @@ def quantize_static_int8(
             nodes_to_exclude=_static_excluded_nodes(onnx.load(str(prepared)), fp32_blocks),
             calibrate_method=CalibrationMethod.MinMax,
             # (onnxruntime's histogram methods, percentile and entropy, ran out of 23 GiB at this input here)
-            extra_options={"CalibMovingAverage": True, "CalibMovingAverageConstant": 0.01} if calibrate_method == "average" else {},
+            extra_options={"CalibMovingAverage": True} if calibrate_method == "average" else {},
         )
         model = onnx.load(str(quantized))
     metadata = {p.key: p.value for p in source.metadata_props}

@@ -415,8 +415,7 @@ class Localizer:
         verified, bar = front.verified, int(self.profile.localizer.rerank_pose_min_inliers)
         if verified is None or bar <= 0 or len(verified["point_ids"]) < bar:
             return None
-        points_2d, point_ids = verified["points_2d"], np.asarray(verified["point_ids"], dtype=np.int64)
-        points_3d = np.asarray(self.map.points_xyz, dtype=np.float64)[point_ids]
+        points_2d, points_3d, point_ids = verified["points_2d"], verified["points_3d"], verified["point_ids"]
         seed = invert_pose(verified["world_from_camera"])
         with self.profiler.stage("pnp"):
             estimate = refine_pose(points_2d, points_3d, front.features.camera, self.profile.pose, seed)
@@ -427,7 +426,7 @@ class Localizer:
             estimate=estimate,
             place_frames=np.asarray(front.prior, dtype=np.int32).copy(),
             num_matches=len(point_ids),
-            inliers_2d=points_2d[inliers].copy(),
+            inliers_2d=points_2d[inliers],
             inliers_3d=points_3d[inliers],
             inlier_ids=point_ids[inliers],
             path="rerank",

@@ -101,7 +101,7 @@ def shares_word_index(fusion) -> bool:
 
 def verified_rerank(fusion) -> dict | None:
     """The last reordering's verified re-rank pose (:class:`hierloc.localize.votes.GeometricRerank`'s
-    ``last`` with ``world_from_camera``, ``points_2d``, ``point_ids``), or None."""
+    ``last`` with ``world_from_camera``, ``points_2d``, ``points_3d``, ``point_ids``), or None."""
     for step in getattr(fusion, "steps", [fusion]):
         last = getattr(step, "last", None) or {}
         if last.get("verified") and "point_ids" in last:

@@ -312,10 +312,10 @@ class GeometricRerank:
             # every point matched is one a candidate observes (the search was limited to those), so the
             # pose takes every match: no observers, no sort by candidate (issue 32: the same RANSAC input)
             keypoints, points = self.votes.matches(features.descriptors, self._candidate_points(top), self.word_index)
-            points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
-            order = self._by_pose(top, points_2d, self.points_xyz[points], features.camera)
+            points_2d, points_3d = np.asarray(features.keypoints, dtype=np.float64)[keypoints], self.points_xyz[points]
+            order = self._by_pose(top, points_2d, points_3d, features.camera)
             if self.last["verified"]:  # the frame's pose may come from these (localizer.rerank_pose_min_inliers)
-                self.last.update(points_2d=points_2d, point_ids=points)
+                self.last.update(points_2d=points_2d, points_3d=points_3d, point_ids=points)
         else:
             keypoints, points, rows, candidate = self.correspondences(top, features)
             points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]
