@@ -2,7 +2,8 @@
 process pool, or on a Ray cluster. Not a scheduler: the pool and Ray do the scheduling; this
 module gives them one interface, retries and progress.
 
-* ``workers == 1``: :class:`SerialExecutor`, in this process (no start-up, easiest to debug).
+* ``workers == 1``: :class:`SerialExecutor`, in this process (no start-up, easiest to debug); not with
+  ``executor="ray"``, where it is the local Ray's one CPU.
 * ``executor="local"`` (the default, no extra): :class:`PoolExecutor`, a
   ``concurrent.futures.ProcessPoolExecutor`` of ``workers`` processes started with ``forkserver``
   (``spawn`` where there is none): a worker never inherits the driver's threads or locks.
@@ -552,7 +553,11 @@ def check_options(executor: str, workers: int | None, address: str | None) -> No
 def add_executor_arguments(parser, work: bool = True) -> None:
     """``--workers``, ``--executor``, ``--ray-address`` (and ``--work``) of the map verbs."""
     parser.add_argument(
-        "--workers", type=int, default=None, help="worker processes (default: every core this process may use; 1: in-process)"
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default: every core this process may use; 1: in-process; with --executor ray: the local Ray's "
+        "CPUs, 1 included; refused with --ray-address, the cluster's own)",
     )
     parser.add_argument(
         "--executor", default="local", choices=EXECUTORS, help="local: a process pool (default); ray: Ray (extra [cluster])"

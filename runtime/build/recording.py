@@ -365,7 +365,11 @@ def add_bag_arguments(p, poses: bool) -> None:
     """The options that read a bag, shared by ``map build`` and ``replay``."""
     p.add_argument("--bag", default=None, help="a ROS 1 .bag, or a ROS 2 bag folder (SQLite .db3 or .mcap); extra [ros]")
     p.add_argument("--image-topic", default=None, help="sensor_msgs/Image or CompressedImage topic, e.g. /camera/image_raw")
-    p.add_argument("--camera-info-topic", default=None, help="sensor_msgs/CameraInfo topic (default: camera_info beside the image topic)")
+    p.add_argument(
+        "--camera-info-topic",
+        default=None,
+        help="sensor_msgs/CameraInfo topic (default: camera_info beside the image topic; not with --camera/--calibration)",
+    )
     if poses:
         p.add_argument("--poses", default=None, help="tf:PARENT:CHILD (e.g. tf:map:camera_optical) or topic:/odom")
     p.add_argument("--max-pose-gap", type=float, default=0.2, help="seconds: poses are interpolated only between samples this close")

@@ -18,7 +18,11 @@ def add_update_verb(map_verbs) -> None:
     p.add_argument("--images", default=None, help="the session's images, localized in name order as one camera's stream")
     p.add_argument("--bag", default=None, help="or a recording: a ROS 1 .bag or ROS 2 bag folder (extra [ros]), with --image-topic")
     p.add_argument("--image-topic", default=None, help="sensor_msgs/Image or CompressedImage topic of --bag")
-    p.add_argument("--camera-info-topic", default=None, help="sensor_msgs/CameraInfo topic (default: camera_info beside the image topic)")
+    p.add_argument(
+        "--camera-info-topic",
+        default=None,
+        help="sensor_msgs/CameraInfo topic (default: camera_info beside the image topic; not with --camera/--calibration)",
+    )
     p.add_argument("--bag-every", type=float, default=0.1, help="seconds between the bag's frames taken (default 0.1; 0: every frame)")
     p.add_argument("--camera", default=None, help='"PINHOLE W H fx fy cx cy" of every image')
     p.add_argument("--calibration", default=None, help="OpenCV or ROS YAML calibration instead of --camera")
@@ -32,7 +36,8 @@ def add_update_verb(map_verbs) -> None:
         "--frame-interval",
         type=float,
         default=None,
-        help="seconds between frames whose names carry no time (KITTI: a frame number), for the motion model (default: the profile's)",
+        help="seconds between frames whose names carry no time (KITTI: a frame number), for the stream's motion model (and "
+        "build.keyframe_max_gap_s); refused with --no-stream where nothing reads it (default: the profile's)",
     )
     p.add_argument("--prefix", default="", help="prefixed to the new keyframes' names (another recording's 000000.png: --prefix drive2/)")
     p.add_argument("--min-inliers", type=int, default=50, help="fewer PnP inliers: the frame is not added (default 50)")
@@ -47,7 +52,8 @@ def add_update_verb(map_verbs) -> None:
         type=int,
         default=10,
         help="a round stops after this many frames in a row not localized, the rest left to the next round; a later round "
-        "tries again only frames this near a keyframe added since (or covisible with one) (default 10; 0: never stops, any distance)",
+        "tries again only frames this near a keyframe added since (or covisible with one) (default 10; 0: never stops, any distance; "
+        "refused with --max-rounds 1)",
     )
     p.add_argument(
         "--map-images", default=None, help="the map's own images: old keyframes near new ones are matched too (new points with them)"
@@ -106,23 +112,30 @@ def cmd_map_update(args) -> int:
     import tempfile
 
     from ..map import Map, check_can_save
+    from ..options import map_update_mode, refuse_unread
     from ..stream.replay import replay_profile
     from .executors import executor_options
 
+    if bool(args.images) == bool(args.bag):
+        raise ValueError("map update: give the session once: --images DIR or --bag BAG --image-topic T")
+    profile = replay_profile(args.profile, args.prior, None)  # its keyframe rule says whether the frames' times count alone
+    refuse_unread(args, "map update", map_update_mode(args, profile.build.keyframe_max_gap_s > 0))
     options = executor_options(args)
     if args.min_inliers < 4:
         raise ValueError(f"--min-inliers must be at least 4, got {args.min_inliers}")
     if args.max_rounds < 1 or args.stop_after_failures < 0:
         raise ValueError(f"--max-rounds must be >= 1 and --stop-after-failures >= 0, got {args.max_rounds}, {args.stop_after_failures}")
-    if bool(args.images) == bool(args.bag):
-        raise ValueError("map update: give the session once: --images DIR or --bag BAG --image-topic T")
     if Path(args.out).resolve() == Path(args.map).resolve():
         raise ValueError(f"map update: --out {args.out} is the map itself (MAP is never changed: give a new folder)")
     check_can_save(args.out)
     if args.map_images is not None and not Path(args.map_images).is_dir():
         raise ValueError(f"{args.map_images}: --map-images is not a folder")
     base = Map.load(args.map)
-    profile = replay_profile(args.profile, args.prior, None)
+    if args.map_images is not None and not any((Path(args.map_images) / name).is_file() for name in base.keyframe_names):
+        raise ValueError(
+            f"map update: --map-images {args.map_images} does nothing: it holds none of the {base.num_keyframes} keyframe images "
+            f"of {args.map} (by the keyframes' names); refused"
+        )
     if args.no_stream:
         profile = profile.replace(stream={"enabled": False})
     if args.frame_interval is not None:

@@ -76,8 +76,10 @@ def cmd_map_upgrade(args) -> int:
 
 
 def cmd_map_view(args) -> int:
+    from ..options import refuse_unread
     from ..tools.view import write_map_view
 
+    refuse_unread(args, "map view")
     shown = write_map_view(args.map, args.out, args.poses or (), args.truth, args.max_points, args.color_by)
     print(json.dumps(shown, indent=2))
     return 0
@@ -183,11 +185,19 @@ def cmd_map_build(args) -> int:
 
 def _build_profile(args):
     """``--profile`` with ``--freak``: the paper's Direct+FREAK baseline needs FREAK per point, which
-    drops the points FREAK cannot describe: an evaluation map's option, never a production map's."""
+    drops the points FREAK cannot describe: an evaluation map's option, never a production map's.
+    FREAK describes SIFT keypoints: with another profile's features (XFeat) it is refused, before any work."""
     from ..config import load_profile
 
     profile = load_profile(args.profile)
-    return profile.replace(build={"freak": True}) if getattr(args, "freak", False) else profile
+    if not getattr(args, "freak", False):
+        return profile
+    if profile.features.kind != "sift":
+        raise ValueError(
+            f"--freak does nothing with --profile {args.profile}: FREAK describes SIFT keypoints, its features are "
+            f"{profile.features.kind}; refused"
+        )
+    return profile.replace(build={"freak": True})
 
 
 def cmd_map_import_colmap(args) -> int:
@@ -195,7 +205,9 @@ def cmd_map_import_colmap(args) -> int:
     from ..build.import_colmap import import_colmap
     from ..map import check_can_save
     from ..map.model import check_not_degenerate
+    from ..options import refuse_unread
 
+    refuse_unread(args, "map import-colmap")
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     check_map_verb_outputs(args)
     built, stats = import_colmap(
@@ -221,7 +233,9 @@ def cmd_map_import_kapture(args) -> int:
     from ..formats.kapture import read_kapture, resolve_kapture_dir
     from ..map import check_can_save
     from ..map.model import check_not_degenerate
+    from ..options import refuse_unread
 
+    refuse_unread(args, "map import-kapture")
     check_can_save(args.out)  # refuse a non-map --out before the build, not after it
     check_map_verb_outputs(args)
     folder = resolve_kapture_dir(args.kapture, "mapping")
@@ -248,10 +262,10 @@ def cmd_demo(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from ..options import refuse_unread
+    from ..options import refuse_unread, replay_mode
     from ..stream.replay import replay
 
-    refuse_unread(args, "replay", "--bag" if args.bag else "--images")
+    refuse_unread(args, "replay", replay_mode(args))
     if args.bag:  # a recording (issue 20)
         from ..build.recording import replay_from_args
 

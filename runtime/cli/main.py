@@ -156,7 +156,7 @@ def _add_map_upkeep_verbs(map_verbs) -> None:
         metavar="RECORDS.jsonl",
         help="pose records (serve, replay, evaluate) to draw, one trajectory per file",
     )
-    p.add_argument("--truth", default=None, help="queries_gt.txt: the truth of records that carry none (colours them by error)")
+    p.add_argument("--truth", default=None, help="queries_gt.txt: the truth of --poses records that carry none (colours them by error)")
     p.add_argument("--max-points", type=int, default=50_000, help="points drawn at most, an even subsample (default 50000)")
     p.add_argument("--color-by", default="track-length", choices=["track-length", "height"], help="what colours the points")
     p.add_argument("--out", required=True, help="VIEW.html to write")
@@ -298,7 +298,7 @@ def _add_serve_verb(verbs) -> None:
     p.add_argument("--watch", default=None, help="drop folder (same as --source watch:DIR); write frames as dotfiles, then rename")
     p.add_argument("--out", default=None, help="poses.jsonl (same as --output jsonl:PATH)")
     p.add_argument("--latest", default=None, help="file replaced atomically with the newest record")
-    p.add_argument("--done", default=None, help="drop folder: where processed frames go (default: WATCH/done)")
+    p.add_argument("--done", default=None, help="drop folder: where processed frames go (default: WATCH/done; not with --delete)")
     p.add_argument("--delete", action="store_true", help="drop folder: delete processed frames instead")
     p.add_argument("--profile", default="default", help="profile name or YAML path (read again on SIGHUP)")
     p.add_argument(
