@@ -38,7 +38,7 @@ from hierloc.atomic import write_atomic, write_json_atomic, write_npz_atomic
 from hierloc.images import IMAGE_SUFFIXES, read_image
 
 from .onnx_export import export_graph
-from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features, to_input
+from .student import INPUT_HEIGHT, INPUT_WIDTH, MobileNetVLAD, StudentConfig, load_imagenet_features, read_torch_file, to_input
 from .teacher import teacher_targets
 
 
@@ -130,21 +130,25 @@ def build_student(config: DistillConfig, output_dim: int) -> MobileNetVLAD:
 def load_run(run_dir: str | Path, checkpoint: str = "last") -> tuple[MobileNetVLAD, dict]:
     """The student of a run (eval mode) and the run's config.json (with the epoch exported).
 
-    ``checkpoint``: ``best`` (lowest held-out loss; the last one when the run has no best.pt)
-    or ``last``.
+    ``checkpoint``: ``best`` (lowest held-out loss, ``best.pt``; refused where the run has none,
+    rather than exporting the last epoch in its place) or ``last``.
     """
     run_dir = Path(run_dir)
-    config_file, checkpoint_file = run_dir / "config.json", run_dir / "checkpoint.pt"
-    if checkpoint == "best" and (run_dir / "best.pt").is_file():
-        checkpoint_file = run_dir / "best.pt"
-    elif checkpoint not in ("best", "last"):
+    if checkpoint not in ("best", "last"):
         raise ValueError(f"checkpoint must be best or last, got {checkpoint!r}")
+    config_file, checkpoint_file = run_dir / "config.json", run_dir / "checkpoint.pt"
     for file in (config_file, checkpoint_file):
         if not file.is_file():
             raise FileNotFoundError(f"{file}: not found (is {run_dir} a distillation run?)")
+    if checkpoint == "best":
+        checkpoint_file = run_dir / "best.pt"
+        if not checkpoint_file.is_file():
+            raise FileNotFoundError(f"{checkpoint_file}: not found: --checkpoint best needs the run's best.pt (last: its last epoch)")
     info = json.loads(config_file.read_text())
     model = MobileNetVLAD(StudentConfig(**info["student"]))
-    state = torch.load(checkpoint_file, map_location="cpu", weights_only=True)
+    state = read_torch_file(checkpoint_file, "checkpoint")
+    if "model" not in state or "epoch" not in state:
+        raise ValueError(f"{checkpoint_file}: not a checkpoint of hierloc-export distill (no model or epoch)")
     model.load_state_dict(state["model"])
     info["exported_checkpoint"] = {
         "file": checkpoint_file.name,
@@ -264,7 +268,7 @@ def _teacher_targets_cached(config: DistillConfig, images, run_dir: Path, log):
         log(f"teacher: reusing {len(targets)} targets from {targets_file}")
         return targets, teacher_info
     start = time.perf_counter()
-    targets, teacher_info = teacher_targets(config.teacher, images, run_dir, log)
+    targets, teacher_info = teacher_targets(config.teacher, images, run_dir, log, seed=config.seed)
     write_npz_atomic(targets_file, names=np.array(names), descriptors=targets, teacher=np.array(json.dumps(teacher_info)))
     log(f"teacher: {len(targets)} descriptors of dim {targets.shape[1]} in {time.perf_counter() - start:.0f} s")
     return targets, teacher_info
@@ -274,7 +278,7 @@ def _student(config: DistillConfig, dim: int, log):
     """The student, its encoder from ImageNet weights when ``config.weights`` names them."""
     model = build_student(config, dim)
     if config.weights:
-        state = torch.load(config.weights, map_location="cpu", weights_only=True)
+        state = read_torch_file(config.weights)
         log(
             f"encoder: {load_imagenet_features(model, state, config.slice_weights)} ImageNet tensors from {config.weights}"
             + (" (sliced to width %g)" % config.width if config.slice_weights and config.width != 1.0 else "")
@@ -329,13 +333,56 @@ def _train_epoch(optimiser, shuffled: np.ndarray, batch_size: int, batch) -> flo
     return total / max(count, 1)
 
 
+#: what a run directory's cache, targets and checkpoint were made with: a resumed run must give the same
+#: (the epochs, learning rates, batch size and augmentations may change: they are read again on every run)
+FIXED_FOR_A_RUN = {
+    "width": "--width",
+    "clusters": "clusters",
+    "trainable_from": "--trainable-from",
+    "seed": "--seed",
+    "weights": "--weights",
+    "slice_weights": "--slice-weights",
+    "teacher": "--teacher",
+}
+
+
+def _same_option(key: str, old, new) -> bool:
+    if key == "weights":
+        return (old or "") == (new or "") or (bool(old) and bool(new) and Path(old).resolve() == Path(new).resolve())
+    if key == "teacher":
+        (old_kind, _, old_file), (new_kind, _, new_file) = str(old).partition(":"), str(new).partition(":")
+        return old_kind == new_kind and _same_option("weights", old_file, new_file)
+    return old == new
+
+
+def check_resume(config: DistillConfig, run_dir: str | Path) -> None:
+    """A ``run_dir`` that holds a run (its ``config.json``) is resumed only with the options it was started
+    with (:data:`FIXED_FOR_A_RUN`): another one would be ignored (its targets or trunk features reused) or
+    clash with the checkpoint."""
+    config_file = Path(run_dir) / "config.json"
+    if not config_file.is_file():
+        return
+    try:
+        started = json.loads(config_file.read_text())["distill"]
+    except (ValueError, KeyError, TypeError):
+        raise ValueError(f"{config_file}: not the config.json of hierloc-export distill; give a new --out") from None
+    current = asdict(config)
+    for key, flag in FIXED_FOR_A_RUN.items():
+        if key in started and not _same_option(key, started[key], current[key]):
+            raise ValueError(
+                f"{run_dir}: the run was started with {flag} {started[key]!r}, this command gives {current[key]!r}; "
+                "resume with the same, or give a new --out"
+            )
+
+
 def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_resume(config, run_dir)
     torch.manual_seed(config.seed)
     record = _recorder(run_dir / "log.jsonl", log)
 
     images = collect_images(config.images, config.excluded_queries, config.images_per_folder)
+    run_dir.mkdir(parents=True, exist_ok=True)  # after the listing: no empty run directory for a folder of no images
     targets, teacher_info = _teacher_targets_cached(config, images, run_dir, log)
     model = _student(config, targets.shape[1], log)
     info = {

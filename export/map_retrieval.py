@@ -30,6 +30,7 @@ from torch import nn
 
 from hierloc.log import Progress, get_logger
 
+from .onnx_export import read_retrieval_graph
 from .student import NetVLAD
 
 logger = get_logger("export")
@@ -322,7 +323,15 @@ def train_map_retrieval(
     if not images_dir.is_dir():
         raise ValueError(f"{images_dir}: image folder not found")
     check_can_save(out)
-    torch.set_num_threads(max(1, threads))
+    if threads < 1:
+        raise ValueError(f"--threads {threads}: at least 1")
+    base_path = resolve_model_path(base, RetrievalConfig(providers=["cpu"]))
+    model = read_retrieval_graph(base_path, "--base")  # before the map and any image: a wrong --base fails first
+    try:
+        encoder_output_name(model)
+    except ValueError as error:
+        raise ValueError(f"{base_path}: --base: {error}") from None
+    torch.set_num_threads(threads)
     started = time.perf_counter()
     map = Map.load(map_path)
     if map.num_keyframes < 2:
@@ -331,8 +340,6 @@ def train_map_retrieval(
     absent = [p for p in images if not p.is_file()]
     if absent:
         raise ValueError(f"{absent[0]}: keyframe image not found ({len(absent)} of {len(images)} missing under {images_dir})")
-    base_path = resolve_model_path(base, RetrievalConfig(providers=["cpu"]))
-    model = onnx.load(str(base_path))
     positives, negatives = covisibility_supervision(map, config.positive_share)
     features, base_descriptors = encode_keyframes(encoder_session(model, threads), images, config, progress)
     weights = head_initializers(model, *_clusters_dim(model, features))

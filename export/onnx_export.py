@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -103,6 +104,25 @@ def weights_digest(model: onnx.ModelProto) -> str:
     return digest.hexdigest()
 
 
+def read_retrieval_graph(path: str | Path, what: str = "MODEL", quantized: bool = True) -> onnx.ModelProto:
+    """The retrieval graph at ``path`` (``hierloc-export onnx``/``baseline``/``resize``/``quantize``), with
+    one-line errors naming the file and ``what`` it was given as: missing, not ONNX, not a hierloc
+    retrieval graph, or (``quantized=False``) already quantized."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} not found")
+    try:
+        model = onnx.load(str(path))
+    except Exception as error:  # protobuf's DecodeError and friends: not a ValueError, and no file name
+        raise ValueError(f"{path}: {what} is not an ONNX model ({type(error).__name__}: {error})") from None
+    metadata = {p.key: p.value for p in model.metadata_props}
+    if metadata.get("hierloc.format") != METADATA_FORMAT:
+        raise ValueError(f"{path}: {what} is not a hierloc retrieval graph (hierloc.format {metadata.get('hierloc.format')!r})")
+    if not quantized and "hierloc.quantization" in metadata:
+        raise ValueError(f"{path}: {what} is already quantized ({metadata['hierloc.quantization'][:80]}); quantize the fp32 graph")
+    return model
+
+
 def export_onnx(module: torch.nn.Module, out: str | Path, name: str, extra_metadata: dict | None = None) -> dict:
     """Export ``module`` at 1x1x480x640, check it, store the metadata; returns a parity report."""
     out = Path(out)
@@ -160,7 +180,7 @@ def quantize_int8(fp32_path: str | Path, out: str | Path) -> dict:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     fp32_path, out = Path(fp32_path), Path(out)
-    source = onnx.load(str(fp32_path))
+    source = read_retrieval_graph(fp32_path, quantized=False)
     temp = out.with_name(f".{out.name}.quant")
     out.parent.mkdir(parents=True, exist_ok=True)
     quantize_dynamic(str(fp32_path), str(temp), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)
@@ -186,6 +206,16 @@ def quantize_int8(fp32_path: str | Path, out: str | Path) -> dict:
 # NetVLAD, the projection and the final L2 stay fp32 too: the soft assignment
 # (alpha ~30) and the intra-normalisation amplify quantisation error.
 STATIC_FP32_BLOCKS = 4
+
+
+def check_fp32_blocks(model: onnx.ModelProto, fp32_blocks: int, path) -> None:
+    """``fp32_blocks`` leaves at least the graph's last encoder block to quantize (more would
+    quantize nothing and still be labelled static int8)."""
+    blocks = {int(m[1]) for n in model.graph.node if (m := re.match(r"/features/features\.(\d+)/", n.name))}
+    if not blocks:
+        raise ValueError(f"{path}: no /features/features.N/ encoder blocks: not a MobileNetV2 export, nothing for --static to quantize")
+    if not 0 <= fp32_blocks <= max(blocks):
+        raise ValueError(f"--fp32-blocks {fp32_blocks}: {path} has encoder blocks 0-{max(blocks)}; keep 0 to {max(blocks)} of them fp32")
 
 
 def _static_excluded_nodes(model: onnx.ModelProto, fp32_blocks: int) -> list[str]:
@@ -221,7 +251,8 @@ def quantize_static_int8(
         raise ValueError("static int8 needs calibration images (--calibration DIR...)")
     if calibrate_method not in CALIBRATION_METHODS:
         raise ValueError(f"--calibrate-method {calibrate_method!r}: one of {', '.join(CALIBRATION_METHODS)}")
-    source = onnx.load(str(fp32_path))
+    source = read_retrieval_graph(fp32_path, quantized=False)
+    check_fp32_blocks(source, fp32_blocks, fp32_path)
 
     height, width = graph_input_size(source, fp32_path)  # a resized graph is calibrated at its own size
 
@@ -312,10 +343,8 @@ def resize_input(source_path: str | Path, out: str | Path, height: int, width: i
     source_path, out = Path(source_path), Path(out)
     if height < INPUT_STRIDE or width < INPUT_STRIDE:
         raise ValueError(f"--size {height}x{width}: height and width must be at least {INPUT_STRIDE}")
-    model = onnx.load(str(source_path))
+    model = read_retrieval_graph(source_path)
     metadata = {p.key: p.value for p in model.metadata_props}
-    if metadata.get("hierloc.format") != METADATA_FORMAT:
-        raise ValueError(f"{source_path}: not a hierloc retrieval graph (hierloc.format {metadata.get('hierloc.format')!r})")
     if "hierloc.quantization" in metadata:
         raise ValueError(f"{source_path}: a quantized graph (its shapes are folded at its size); resize the fp32 graph and quantize it")
     old_height, old_width = graph_input_size(model, source_path)

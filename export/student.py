@@ -18,6 +18,7 @@ Layer names follow the flat layout of torchvision's ImageNet MobileNetV2 weights
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -155,6 +156,21 @@ class MobileNetVLAD(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.projection(self.vlad(image)), dim=1)
+
+
+def read_torch_file(path, what: str = "--weights") -> dict:
+    """The dict a ``.pt`` file holds (``torch.load``, ``weights_only``), with one-line errors naming the file
+    and ``what`` it was given as (a missing file, or one that is not a torch weights file)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: {what} file not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch's unpickling errors are many pages long and of many types
+        raise ValueError(f"{path}: {what} is not a torch weights file (torch.load: {type(error).__name__})") from None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path}: {what} holds a {type(state).__name__}, not a dict of tensors")
+    return state
 
 
 def load_imagenet_features(model: MobileNetVLAD, state_dict: dict[str, torch.Tensor], slice_to_width: bool = False) -> int:

@@ -40,13 +40,39 @@ def load_descriptor_file(path: str | Path) -> dict[str, np.ndarray]:
     return dict(zip(names, descriptors / norms))
 
 
+TEACHER_KINDS = ("densevlad", "npz")
+
+
+def check_teacher(spec: str) -> None:
+    """``--teacher`` refused before any work: an unknown kind, ``npz`` without a file, a file that is
+    missing or not one of its kind (the same loaders as :func:`teacher_targets`)."""
+    kind, _, argument = spec.partition(":")
+    if kind not in TEACHER_KINDS:
+        raise ValueError(f"--teacher {spec!r}: unknown teacher; use densevlad, densevlad:FILE.npz or npz:FILE.npz")
+    if kind == "npz" and not argument:
+        raise ValueError("--teacher npz:FILE.npz needs a file")
+    if not argument:
+        return
+    if not Path(argument).is_file():
+        raise FileNotFoundError(f"{argument}: --teacher {kind} file not found")
+    try:
+        DenseVLAD.load(argument) if kind == "densevlad" else load_descriptor_file(argument)
+    except Exception as error:  # numpy's errors of a file that is no .npz name neither the file nor the flag
+        message = str(error)
+        if not message.startswith(argument):
+            message = f"{argument}: --teacher {kind}: not a readable .npz file ({type(error).__name__})"
+        raise ValueError(message) from None
+
+
 def teacher_targets(
     spec: str,
     images: list[tuple[Path, str]],
     run_dir: Path,
     log=print,
+    seed: int = 0,
 ) -> tuple[np.ndarray, dict]:
-    """Target descriptors (float32 N x D, L2-normalised) for ``images`` [(path, relative name)]."""
+    """Target descriptors (float32 N x D, L2-normalised) for ``images`` [(path, relative name)];
+    ``seed``: the DenseVLAD fit's sampling and k-means (``densevlad``, fitted here)."""
     kind, _, argument = spec.partition(":")
     if kind == "npz":
         if not argument:
@@ -67,8 +93,8 @@ def teacher_targets(
             targets = np.stack([teacher(g) for g in gray])
             source = str(argument)
         else:
-            log(f"teacher: fitting DenseVLAD on {len(gray)} images")
-            teacher, targets = fit_densevlad(gray, DenseVLADConfig())
+            log(f"teacher: fitting DenseVLAD on {len(gray)} images (seed {seed})")
+            teacher, targets = fit_densevlad(gray, DenseVLADConfig(), seed=seed)
             source = str(teacher.save(run_dir / "teacher.npz"))
         return targets.astype(np.float32), {"kind": "densevlad", "file": source, "config": teacher.config.__dict__}
     raise ValueError(f"unknown teacher {spec!r}; use densevlad, densevlad:FILE.npz or npz:FILE.npz")
