@@ -27,6 +27,9 @@ retrieval:
   rerank: pose  # the network's rerank_candidates ordered by a P3P pose from the frame's keypoints (hierloc.localize.votes); tum_rpy_split place recall@10 0.79 -> 0.93 with localizer.prior_min_new_points (issue 32)
   rerank_candidates: 50
   rerank_iterations: 300  # RANSAC iterations of that pose
+  cascade: thumbnail  # the thumbnail's rerank_candidates re-ranked first; the network only where they verify no pose (DECISIONS.md, issue 31)
+  cascade_min_inliers: 250  # the first pass's RANSAC inliers that stand for the network
+  cascade_min_share: 0.34  # under this share of recent frames standing, the network beside the features again (a first pass that fails costs ~10 %)
   thumbnail_weight: 0.0  # the 32x24 thumbnail's share of the similarity (the map stores it); 0.7 (profile seasons): Nordland R@5 15 -> 56 %, tum_rpy_split place recall 0.93 -> 0.86 (issue 32)
   thumbnail_fusion: adaptive  # the network and the thumbnail weighed per query (hierloc.localize.thumbnail): Nordland held-out R@5 15.1 -> 54.5 % (thumbnail 51.2), tum_rpy_split prior place recall 0.93, MNV+SIFT within 1 point of Perfect+SIFT on tum_rpy, tum_rpy_split, kitti07 (issue 32)
   thumbnail_adaptive_power: 8.0  # 4 was best on Nordland's first half but cost tum_rpy_split 2 queries at 5 cm; 8 keeps them (docs/DECISIONS.md)
@@ -90,6 +93,7 @@ stream:
   rich_max_keypoints: 1000
   resize_max: 480
   contrast_threshold: 0.02  # a stream's frames' SIFT, tracked or not (0: features'): 0.03 cost tum_rpy_split's stream R@5cm 89.9 -> 87.4 %
+  cascade: false  # retrieval.cascade for relocalizations: off (most fall back after a weak tracked frame; DECISIONS.md)
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
   # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
   tracking: features

@@ -7,6 +7,7 @@ features:
   root_sift: false
 retrieval:
   rerank: none  # the network's order, as the paper (the geometric re-ranking is the default's, issue 32)
+  cascade: none  # the network on every frame, as the paper
   thumbnail_fusion: fixed  # the network alone, as the paper (the default weighs the thumbnail in per query, issue 32)
   thumbnail_weight: 0.0
 matching:

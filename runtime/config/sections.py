@@ -76,6 +76,15 @@ class RetrievalConfig:
     rerank: Literal["none", "pose", "inliers"] = "pose"
     rerank_candidates: int = _num(50, 1, 100_000)
     rerank_iterations: int = _num(300, 1, 1_000_000)
+    # A first pass that needs no network (hierloc.localize.priors.ThumbnailFirst, issue 31 item 3): "thumbnail":
+    # the frame's thumbnail's rerank_candidates nearest keyframes re-ranked with its features first; a pose verified
+    # there with cascade_min_inliers RANSAC inliers stands (its prior frames; the network does not run); otherwise
+    # the network runs then, alone on the cores. "none": the network beside the local features on every frame.
+    # While the first pass stands on fewer than cascade_min_share of the last 16 frames that tried it, the network
+    # runs beside the features again (one frame in 8 tries the first pass; 0: every frame tries it).
+    cascade: Literal["none", "thumbnail"] = "thumbnail"
+    cascade_min_inliers: int = _num(250, 1, 1_000_000)
+    cascade_min_share: float = _num(0.34, 0.0, 1.0)
     # The thumbnail's share of the global similarity (hierloc.localize.thumbnail, issue 32): (1 - w) x the
     # network's cosine + w x the 32x24 thumbnail's, both PCA'd on the map; 0: the network alone. A map
     # without the thumbnail arrays (built before them) uses the network alone whatever w.
@@ -253,6 +262,9 @@ class StreamConfig:
     # OpenCV threads (SIFT) of a process that tracks a stream, set once (hierloc.threads): most of its
     # frames run no network beside the features (0: the per-frame policy, one beside the network)
     tracking_threads: int = _num(2, 0, 1024)
+    # retrieval.cascade for the stream's relocalizations too (false: the network beside their features, as without
+    # the cascade; tum_rpy_split, 13 of 16 relocalizations falling back: p95 1.97-2.12x -> 2.30-2.32x a plain SIFT)
+    cascade: bool = False
     # a tracked frame without a governor's rung (issue 31, hierloc.stream.flow): "features" (SIFT at the
     # tracking rung, guided matching, PnP) or "flow" (the last inliers tracked by Lucas-Kanade optical flow
     # into the frame, PnP; a SIFT pass at the tracking rung when that fails or every flow_max_frames frames).

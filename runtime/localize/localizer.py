@@ -43,7 +43,7 @@ from .governor import GovernedBudget, Governor, NoBudget
 from .matching import Matcher, PlaceMatcher
 from .places import Correspondences, PlaceSearch, SearchOutcome, check_places
 from .pose import PoseStage, accepted, refine_pose
-from .priors import PriorStage, make_fusion, make_prior_source, shares_word_index
+from .priors import PriorStage, make_first_pass, make_fusion, make_prior_source, shares_word_index
 
 
 @dataclass
@@ -189,7 +189,12 @@ class Localizer:
         # retrieval.fusion / rerank (hierloc.localize.votes): the retrieval source's ranking reordered with the frame's own features
         # (the re-rank assigns the frame's words through the place matching's index: once a frame)
         fusion = make_fusion(map, profile, self.extractor.descriptor_dim, getattr(self.matcher, "index", None))
-        self.prior = PriorStage(prior_source or self._profile_prior_source(), profile.localizer.concurrent, select, fusion)
+        source = prior_source or self._profile_prior_source()
+        # retrieval.cascade: the thumbnail's candidates first, the network only for the frames they verify no pose for
+        first = make_first_pass(map, profile, source, fusion, governed=self.governor is not None)
+        retrieval = profile.retrieval
+        cascade = (first, retrieval.cascade_min_inliers, retrieval.cascade_min_share)
+        self.prior = PriorStage(source, profile.localizer.concurrent, select, fusion, *cascade)
         self._words_early = shares_word_index(fusion) and hasattr(self.matcher, "assign_words")
         if warm_up:
             self.clusterer.warm_up()

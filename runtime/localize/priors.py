@@ -14,14 +14,20 @@ from __future__ import annotations
 
 import time
 import typing
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import numpy as np
 
 from ..config import PriorSource
 from ..geometry import rank_views_by_pose
+from ..map.schema import THUMBNAIL_ARRAYS
 
 PRIOR_SOURCES = typing.get_args(PriorSource)
+#: retrieval.cascade: the first passes its share is counted over, and how often a frame tries it while the share
+#: is under retrieval.cascade_min_share
+CASCADE_WINDOW = 16
+CASCADE_PROBE_EVERY = 8
 
 
 def all_prior_frames(map) -> np.ndarray:
@@ -123,6 +129,57 @@ class ReorderChain:
         return self.steps[-1].reorder(network, features, num)
 
 
+class ThumbnailFirst:
+    """``retrieval.cascade: thumbnail``'s first pass: ``prior_frames(gray, num)``, the ``num`` keyframes whose
+    32x24 thumbnails (PCA'd on the map, :mod:`hierloc.localize.thumbnail`) are nearest the frame's: no network.
+    ``last_timings``: its ``global_search``."""
+
+    def __init__(self, map, config):
+        from .retrieval import GlobalIndex
+        from .thumbnail import thumbnail_descriptor
+
+        self._describe = thumbnail_descriptor
+        self.mean = np.ascontiguousarray(map.thumbnail_pca_mean, np.float32)
+        self.components = np.ascontiguousarray(map.thumbnail_pca_components, np.float32)
+        self.index = GlobalIndex(map.keyframe_thumbnail_pca, config)
+        self._projected = np.empty(self.components.shape[1], np.float32)
+        self.last_timings: dict[str, float] = {}
+
+    def prior_frames(self, image_gray: np.ndarray, num: int) -> np.ndarray:
+        start = time.perf_counter()
+        np.dot(self._describe(image_gray) - self.mean, self.components, out=self._projected)
+        self._projected /= max(float(np.linalg.norm(self._projected)), 1e-12)
+        frames = self.index.search(self._projected, num)
+        self.last_timings = {"global_search": (time.perf_counter() - start) * 1e3}
+        return frames
+
+
+def make_first_pass(map, profile, source, fusion, governed: bool) -> ThumbnailFirst | None:
+    """The profile's ``retrieval.cascade`` first pass, or None: off, or it cannot stand in for the network here
+    (logged once): the prior is not the network's (a baseline's or a caller's source), no re-rank pose to verify
+    (``retrieval.rerank: pose`` and ``localizer.rerank_pose_min_inliers`` > 0), a governor (its cost model plans the
+    network on every relocalization), or a map without keyframe thumbnails."""
+    from .retrieval import RetrievalPrior
+
+    if profile.retrieval.cascade == "none" or not isinstance(source, RetrievalPrior) or map.num_keyframes == 0:
+        return None
+    steps = getattr(fusion, "steps", [fusion])
+    why = ""
+    if not any(getattr(step, "mode", None) == "pose" for step in steps) or profile.localizer.rerank_pose_min_inliers <= 0:
+        why = "it needs the re-rank's pose (retrieval.rerank: pose, localizer.rerank_pose_min_inliers > 0)"
+    elif governed:
+        why = "the governor plans the network on every relocalization"
+    elif not all(map.has(name) for name in THUMBNAIL_ARRAYS):
+        why = "the map has no keyframe thumbnails (hierloc map refit-retrieval --images adds them)"
+    if why:
+        from ..log import get_logger
+
+        get_logger("priors").info(f"retrieval.cascade {profile.retrieval.cascade} not used: {why}")
+        return None
+    source.alone()  # the network's session for the frames the first pass does not stand for: now, not on a frame
+    return ThumbnailFirst(map, profile.retrieval)
+
+
 def make_prior_source(name: str, map, profile):
     """The prior source named in the profile (``oracle`` has none: the caller passes frames)."""
     if name == "all":
@@ -147,17 +204,25 @@ class PriorStage:
     ``start(gray, num, overlap, given)`` returns a job whose ``wait(profiler)`` gives the int32
     prior frames and adds the network's timings to the profiler."""
 
-    def __init__(self, source, concurrent: bool, select=None, fusion=None):
+    def __init__(self, source, concurrent: bool, select=None, fusion=None, first=None, first_bar: int = 0, first_min_share: float = 0.0):
         """``select``: asks the source for ``select.num_candidates(N)`` frames and keeps
         ``select.select_prior(candidates, N)`` (:class:`hierloc.localize.clustering.GrownClusterer`'s diverse
         prior frames); None: the source's N. ``fusion`` (:func:`make_fusion`: the profile's
         ``retrieval.fusion: votes`` and/or ``retrieval.rerank``): the source's ``fusion.candidates``
         best reordered with the frame's own features once they exist (``wait(profiler, features)``;
         its time counted in the frame's ``global_search``), then selected; None: the source's
-        ranking alone."""
+        ranking alone. ``first`` (:func:`make_first_pass`, with the fusion's re-rank pose): its candidates are
+        re-ranked first, and the network runs only when that verifies no pose of ``first_bar`` inliers
+        (:class:`_CascadeJob`), while the first pass stood on at least ``first_min_share`` of the last
+        :data:`CASCADE_WINDOW` frames it ran on (:meth:`_first_pass_pays`)."""
         self.source = source
         self.select = select
         self.fusion = fusion
+        self.first = first if fusion is not None and source is not None else None
+        self.first_bar = int(first_bar)
+        self.first_min_share = float(first_min_share)
+        self._first_stood: deque[bool] = deque(maxlen=CASCADE_WINDOW)  # the last first passes: did each stand
+        self._since_probe = 0
         self._worker = ThreadPoolExecutor(1, "hierloc-prior") if concurrent else None
         self._overlap_job: Future | None = None  # the network job of the previous frame
         self._overlap_gray = None  # its own copy of the frame: the caller may reuse its buffer
@@ -202,6 +267,8 @@ class PriorStage:
     def start(self, gray: np.ndarray, num: int, overlap: bool = False, given=None) -> _PriorJob:
         if given is not None:
             return _PriorJob(lambda: (given, {}))
+        if self.first is not None and not overlap and self._first_pass_pays():
+            return _CascadeJob(self, gray, num)
         if self._worker is None or self.source is None:
             return _PriorJob(lambda: (self._prior(gray, num), self._timings()), self._finish(num))
         if overlap and self._overlap_job is not None:
@@ -227,6 +294,20 @@ class PriorStage:
             return prior, self._timings()
 
         return _PriorJob(beside, self._finish(num))
+
+    def _first_pass_pays(self) -> bool:
+        """Whether this frame tries the first pass: it stood on ``first_min_share`` of the last frames that tried
+        it (or fewer have), else once every :data:`CASCADE_PROBE_EVERY` frames (the scene may have changed).
+        A frame it does not stand for pays the network after its features instead of beside them: ~10 % more
+        (tum_rpy_split, 16 % standing: per frame p50 1.88x -> 2.06x a plain SIFT; DECISIONS.md)."""
+        stood = self._first_stood
+        if len(stood) < stood.maxlen or sum(stood) >= self.first_min_share * len(stood):
+            return True
+        self._since_probe += 1
+        if self._since_probe < CASCADE_PROBE_EVERY:
+            return False
+        self._since_probe = 0
+        return True
 
     def _submit_copy(self, gray: np.ndarray, num: int) -> Future:
         # One buffer is enough: the previous job's result is always taken before the next is submitted.
@@ -255,6 +336,48 @@ class _PriorJob:
             timings = dict(timings)
             prior = self._finish(prior, features, timings)
             self.verified = getattr(self._finish, "verified", None)
+        if profiler is not None:
+            for stage in ("network", "global_search"):
+                if timings.get(stage) is not None:
+                    profiler.add_ms(stage, float(timings[stage]))
+        return np.asarray(prior, dtype=np.int32).reshape(-1)
+
+
+class _CascadeJob:
+    """``retrieval.cascade``: once the frame's features exist, the first pass's candidates (the thumbnail's, no
+    network) re-ranked with them; when that verifies a pose with the stage's ``first_bar`` RANSAC inliers, those
+    are the prior frames and the pose (the localizer refines and judges it, ``_rerank_pose``) and the network does
+    not run. Otherwise the network runs now, alone on the cores (``alone=True``: its own session with every
+    core), and its candidates are re-ranked as without the cascade. ``first_pass``: whether the first pass stood."""
+
+    def __init__(self, stage: PriorStage, gray: np.ndarray, num: int):
+        self.stage, self.gray, self.num = stage, gray, int(num)
+        self.verified: dict | None = None
+        self.first_pass = False
+
+    def wait(self, profiler=None, features=None) -> np.ndarray:
+        stage, timings = self.stage, {}
+        if features is not None and len(features):
+            finish = stage._finish(self.num)
+            candidates = stage.first.prior_frames(self.gray, stage._count(self.num))
+            timings = dict(getattr(stage.first, "last_timings", None) or {})
+            prior = finish(candidates, features, timings)
+            verified = getattr(finish, "verified", None)
+            self.first_pass = verified is not None and int(verified.get("inliers", 0)) >= stage.first_bar
+            stage._first_stood.append(self.first_pass)
+            if self.first_pass:
+                self.verified = verified
+                return self._done(prior, timings, profiler)
+        finish = stage._finish(self.num)
+        candidates = stage.source.prior_frames(self.gray, stage._count(self.num), alone=True)
+        network = dict(stage.source.last_timings)
+        network["global_search"] = network.get("global_search", 0.0) + timings.get("global_search", 0.0)
+        prior = finish(candidates, features, network)
+        self.verified = getattr(finish, "verified", None)
+        return self._done(prior, network, profiler)
+
+    @staticmethod
+    def _done(prior, timings: dict, profiler) -> np.ndarray:
         if profiler is not None:
             for stage in ("network", "global_search"):
                 if timings.get(stage) is not None:

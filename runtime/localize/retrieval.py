@@ -37,7 +37,7 @@ import json
 import re
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -489,6 +489,7 @@ class RetrievalPrior:
         else:
             self.descriptor_source = "given"
         self.model = model
+        self._alone: GlobalDescriptorModel | None = None  # alone(): made when the cascade first needs it
         self._lock = threading.Lock()
         self.fusion = self._thumbnail_fusion(map)  # none, fixed or adaptive
         self.thumbnail_weight = float(self.config.thumbnail_weight) if self.fusion == "fixed" else 0.0
@@ -539,11 +540,22 @@ class RetrievalPrior:
     def _project(self, raw: np.ndarray) -> np.ndarray:
         return _project_into(raw, self.mean, self.components, self._projected)
 
-    def prior_frames(self, image_gray: np.ndarray, num: int | None = None) -> np.ndarray:
+    def alone(self) -> GlobalDescriptorModel:
+        """The network as it runs with nothing beside it (``retrieval.cascade``'s second pass): the same graph
+        in a session with every usable core, made once; a given model is its own."""
+        if self._alone is None:
+            from ..threads import usable_cores
+
+            given = self.descriptor_source == "given"
+            self._alone = self.model if given else retrieval_model_for(self.map, replace(self.config, threads=usable_cores()))[0]
+        return self._alone
+
+    def prior_frames(self, image_gray: np.ndarray, num: int | None = None, alone: bool = False) -> np.ndarray:
+        """``alone``: the network runs in :meth:`alone`'s session (nothing else runs beside it)."""
         num = int(self.config.num_prior_frames if num is None else num)
         with self._lock:  # the model's and the projection's buffers are shared
             start = time.perf_counter()
-            raw = self.model(image_gray)
+            raw = (self.alone() if alone else self.model)(image_gray)
             network = time.perf_counter()
             if len(self.index) == 0:
                 frames = np.zeros(0, np.int32)

@@ -205,14 +205,29 @@ def _working_mpixels(camera, resize_max: int) -> float:
     return round(camera.width * scale) * round(camera.height * scale) / 1e6
 
 
+def _refuse_ignored(args) -> None:
+    """``--threshold`` without ``--gt`` (every pose found counts: no error to hold to it) and ``--flow-rung``
+    with ``--stream-frames 0`` (no tracking rung is measured) would change nothing: refused, before any work."""
+    from ..options import given_options
+
+    given = given_options(args)
+    if "threshold" in given and not args.gt:
+        raise ValueError("calibrate: --threshold: only with --gt (without ground truth every pose found counts); refused")
+    if "flow_rung" in given and not args.stream_frames:
+        raise ValueError("calibrate: --flow-rung: only with --stream-frames > 0 (no tracking rung is measured); refused")
+
+
 def cmd_calibrate(args) -> int:
     from ..config import DeviceConfig, MatchingCost
     from ..geometry import pose_error
     from ..localize.localizer import Localizer
     from ..profiler import STAGES
 
+    _refuse_ignored(args)
     profile, built, queries, gt, images = load_inputs(args)
-    profile = profile.replace(governor={"enabled": False})
+    # the pipeline a governor runs: no governor of its own, and the network on every frame (a governed localizer
+    # takes no retrieval.cascade: its model plans the network)
+    profile = profile.replace(governor={"enabled": False}, retrieval={"cascade": "none"})
     out = Path(args.out)
     name = args.name or out.stem
     in_order = sorted(queries, key=lambda q: q[0])[: args.stream_frames]
