@@ -45,7 +45,7 @@ def add_parsers(verbs) -> None:
     p = verbs.add_parser("baselines", help="the paper's methods and the hloc-style reference on a dataset (hierloc evaluate)")
     p.add_argument("dataset", help="dataset folder (COLMAP layout of ../shared/data, or kapture mapping/ + query/)")
     p.add_argument("--map", default=None, help="an existing hierloc map with points_freak (default: build one)")
-    p.add_argument("--save-map", default=None, help="write the map built from the dataset here")
+    p.add_argument("--save-map", default=None, help="write the map built from the dataset here (refused with --map)")
     p.add_argument("--profile", default="default")
     p.add_argument("--methods", nargs="+", default=["all"], choices=[*METHOD_IDS, "all"])
     p.add_argument(
@@ -110,6 +110,9 @@ def baselines_report(
 
 
 def cmd_baselines(args) -> int:
+    from .options import refuse_ignored
+
+    refuse_ignored(args, "baselines")
     report = baselines_report(args.dataset, args.map, args.profile, args.methods, args.thresholds, args.save_map, work=args.work)
     print(json.dumps(report, indent=1))
     if args.out:

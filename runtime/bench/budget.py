@@ -83,7 +83,9 @@ def cmd_concurrency(args) -> int:
 
     from ..features import make_extractor
     from ..localize.retrieval import RetrievalPrior
+    from .options import refuse_ignored
 
+    refuse_ignored(args, "concurrency")  # its data arguments are budget's: --gt and --threshold score nothing here
     profile, built, queries, _, images = load_inputs(args)
     names = [n for n, _ in queries][: args.frames or None]
     cameras = dict(queries)

@@ -32,6 +32,7 @@ from . import (
     tracking,
     view,
 )
+from .options import record_defaults
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_parsers(verbs)
     grow.add_parsers(verbs)
     map_scale.add_parsers(verbs)
+    record_defaults(parser)  # every option's default, so that a verb refuses the options it does not read (bench/options.py)
     return parser
 
 

@@ -274,18 +274,10 @@ def add_parsers(verbs) -> None:
 
 def cmd_grow(args) -> int:
     from ..atomic import write_json_atomic
+    from .options import refuse_ignored
 
+    refuse_ignored(args, "grow")  # --merge-sfm runs no map update: its options are refused
     if args.merge_sfm:
-        update_only = {
-            "--min-inliers": args.min_inliers != 50,
-            "--frame-interval": args.frame_interval is not None,
-            "--no-map-images": args.no_map_images,
-            "--keyframe-rule": args.keyframe_rule,
-            "--adjust": args.adjust != "off",
-        }
-        given = [flag for flag, used in update_only.items() if used]
-        if given:
-            raise ValueError(f"grow --merge-sfm: {', '.join(given)} apply to map update, not to the merge")
         report = merge_report(args.dataset, args.split, args.profile, args.workers)
         if args.out:
             write_json_atomic(Path(args.out), report)

@@ -26,6 +26,7 @@ import numpy as np
 from ..log import get_logger
 from ..profiler import percentiles
 from ..threads import configure_threads
+from .options import refuse_ignored
 
 logger = get_logger("bench")
 
@@ -35,7 +36,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("dataset", help="dataset folder: map/ (COLMAP, known poses), images/, query list, queries_gt.txt")
     p.add_argument("--map", default=None, help="an existing hierloc map (default: build one from DATASET/map)")
     p.add_argument("--prior", default="oracle", choices=["retrieval", "oracle", "all"])
-    p.add_argument("--num-prior", type=int, nargs="+", default=[10], help="N values (ignored by --prior all)")
+    p.add_argument("--num-prior", type=int, nargs="+", default=[10], help="N values (refused with --prior all: every keyframe)")
     p.add_argument("--epsilon", type=float, nargs="+", default=[3.0])
     p.add_argument(
         "--loop",
@@ -105,6 +106,7 @@ def cmd_localize(args) -> int:
     from ..map import Map
     from ..metrics import timing_summary
 
+    refuse_ignored(args, "localize")
     root = Path(args.dataset)
     profile = load_profile(args.profile).replace(localizer={"prior": args.prior})
     started = time.perf_counter()
@@ -293,9 +295,9 @@ def _scale_matching(built, args, rng, sets, matchers):
     agreement = {key: [] for key in times}
     methods = {key: set() for key in times}
     sizes_seen = {key: [] for key in times}
-    for frame in range(args.frames):
+    for frame in range(max(args.frames, args.direct_frames)):  # --direct-frames above --frames: direct sets alone after
         for kind, wanted in sets:
-            if kind == "direct" and frame >= args.direct_frames:
+            if frame >= (args.direct_frames if kind == "direct" else args.frames):
                 continue
             size = min(wanted, built.num_points)
             # direct matching: the planted matches come from a place of the smallest size
@@ -336,6 +338,7 @@ def cmd_scale(args) -> int:
     from ..machine import machine_description
     from ..tools.synthetic import synthetic_map
 
+    refuse_ignored(args, "scale")
     load_before = os.getloadavg()
     started = time.perf_counter()
     built = synthetic_map(args.keyframes, args.points, seed=0)

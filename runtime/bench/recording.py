@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+STEPS = ("maps", "replay", "reading", "memory")  # --steps, in the order they run
+
 
 def add_parsers(verbs) -> None:
     p = verbs.add_parser("recording", help="maps and replays from ROS bags vs the dataset-folder path (issue 20)")
@@ -40,7 +42,7 @@ def add_parsers(verbs) -> None:
     p.add_argument(
         "--steps",
         default="maps,replay,reading,memory",
-        help="comma-separated: maps, replay, reading, memory (replay and reading need maps' in --work)",
+        help="comma-separated: maps, replay, reading, memory (replay and reading without maps: those of an earlier run's --work)",
     )
     p.add_argument("--work", default=None, help="folder for the bags and maps (default: a temporary one)")
     p.add_argument("--out", default=None, help="also write the report here")
@@ -70,7 +72,14 @@ def cmd_recording(args) -> int:
     from ..formats.queries import load_dataset_queries, load_queries_gt
     from ..geometry import pose_matrix, qvec_to_rotmat
     from ..machine import machine_description
+    from .options import refuse_ignored
 
+    steps = set(args.steps.split(","))
+    if steps - set(STEPS):
+        raise ValueError(f"--steps {args.steps!r}: comma-separated steps of {', '.join(STEPS)}")
+    if steps & {"replay", "reading"} and "maps" not in steps and not args.work:
+        raise ValueError(f"--steps {args.steps}: replay and reading use the maps of an earlier run's --work: give it, or the step maps")
+    refuse_ignored(args, "recording")
     dataset = Path(args.dataset)
     model = read_model(dataset / "map")
     images = dataset / "images"
@@ -102,11 +111,15 @@ def cmd_recording(args) -> int:
         suffix = "_compressed" if args.compressed else ""
         map_bag = work / (f"map{suffix}.bag" if args.map_kind == "ros1" else f"map{suffix}_bag")
         query_bag = work / (f"queries{suffix}.bag" if args.replay_kind == "ros1" else f"queries{suffix}_bag")
-        steps = set(args.steps.split(","))
-        for path, frames, kind in ((map_bag, map_frames, args.map_kind), (query_bag, query_frames, args.replay_kind)):
+        bags = {}  # the bags a step reads
+        if "maps" in steps:
+            bags["map"] = (map_bag, map_frames, args.map_kind)
+        if steps & {"replay", "reading"}:
+            bags["queries"] = (query_bag, query_frames, args.replay_kind)
+        for path, frames, kind in bags.values():
             if not path.exists():
                 write_drive(path, kind, frames, body_from_camera, compressed=args.compressed, topic=topic)
-        report["bags"] = {"map": f"{args.map_kind}, {len(map_frames)} images", "queries": f"{args.replay_kind}, {len(query_frames)} images"}
+        report["bags"] = {name: f"{kind}, {len(frames)} images" for name, (_, frames, kind) in bags.items()}
         if "maps" in steps:
             report["maps"] = _maps(args, dataset, map_bag, image_topic, work)
         if "replay" in steps:

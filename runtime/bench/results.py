@@ -210,7 +210,9 @@ def cmd_results(args) -> int:
     from ..atomic import write_text_atomic
     from .baselines import baselines_report
     from .latency import latency_report
+    from .options import refuse_ignored
 
+    refuse_ignored(args, "results")
     out_dir = Path(args.out)
     data = _data(args.data)
     timed = [n for n in LATENCY if n in args.datasets] if args.latency is None else list(args.latency)

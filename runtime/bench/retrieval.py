@@ -46,6 +46,7 @@ import numpy as np
 from ..log import get_logger
 from ..profiler import percentiles
 from .adaptive import adaptive_entries, adaptive_search_timing
+from .options import refuse_ignored
 from .reranked import _measures, rerank_entries, votes_entries  # noqa: F401 (the tests' names here too)
 
 logger = get_logger("bench")
@@ -475,19 +476,16 @@ def _map_measures(spec: dict, database: np.ndarray, queries: np.ndarray, pca, ra
 
 
 def _refuse_unused_flags(args) -> None:
-    """A flag whose methods are not run, or a value out of its range, is refused (it would change nothing)."""
-    if args.rerank_modes != list(RERANK_MODES) and not (args.map and "rerank" in args.methods):
-        raise ValueError("--rerank-modes: only with --map and the method rerank (the re-ranking needs the map)")
-    if args.fusion_weights != FUSION_WEIGHTS and not (args.map and "votes" in args.methods):
-        raise ValueError("--fusion-weights: only with --map and the method votes (the fused rankings need both)")
-    if args.thumbnail_weights != THUMBNAIL_WEIGHTS and not {"fused", "thumbnail"} <= set(args.methods):
-        raise ValueError("--thumbnail-weights: only with the methods fused and thumbnail (the fused rankings need both)")
-    if args.adaptive_powers is not None and not {"adaptive", "thumbnail"} <= set(args.methods):
-        raise ValueError("--adaptive-powers: only with the methods adaptive and thumbnail (the fused rankings need both)")
+    """A value out of its range is refused, and so is a flag whose methods or datasets are not run (it would change nothing)."""
     if not all(0.0 <= power <= 64.0 for power in args.adaptive_powers or []):
         raise ValueError(f"--adaptive-powers {args.adaptive_powers}: give powers from 0 to 64")
     if not all(0.0 <= w <= 1.0 for w in args.thumbnail_weights):
         raise ValueError(f"--thumbnail-weights {args.thumbnail_weights}: give weights from 0 to 1")
+    if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
+        raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")
+    if args.whitening is not None and not 0.0 <= args.whitening <= 1.0:
+        raise ValueError(f"--whitening {args.whitening}: give a power from 0 to 1")
+    refuse_ignored(args, "retrieval")  # hierloc.bench.options: what each method and dataset reads
 
 
 def cmd_retrieval(args) -> int:
@@ -501,16 +499,12 @@ def cmd_retrieval(args) -> int:
     _refuse_unused_flags(args)
     methods = _methods(args)
     profile = None
-    if args.profile != "default" and not (args.map and ("votes" in args.methods or "rerank" in args.methods)):
-        raise ValueError("--profile: only with --map and the method votes or rerank (the methods it configures)")
     if args.map:
         from ..config import load_profile
 
         profile = load_profile(args.profile)
     pca = RetrievalConfig()
     if args.whitening is not None:
-        if not 0.0 <= args.whitening <= 1.0:
-            raise ValueError(f"--whitening {args.whitening}: give a power from 0 to 1")
         pca = RetrievalConfig(whitening=args.whitening)
     if not methods:
         raise FileNotFoundError("no retrieval method available to benchmark")
@@ -564,8 +558,6 @@ def cmd_retrieval(args) -> int:
                 entry[name] = value
                 logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")
         if "map" in spec and "votes" in args.methods:
-            if not all(0.0 <= w <= 1.0 for w in args.fusion_weights):
-                raise ValueError(f"--fusion-weights {args.fusion_weights}: give weights from 0 to 1")
             for name, value in votes_entries(spec, network_rankings, args.fusion_weights, profile).items():
                 entry[name] = value
                 logger.info(f"{dataset:10s} {name:13s} {json.dumps(value)}")

@@ -83,12 +83,11 @@ def _pycolmap_pipeline(images: Path, names: list, camera, work: Path) -> dict:
     }
 
 
-def _recall(map_path: Path, dataset: Path, out: Path, thresholds) -> dict:
+def _recall(map_path: Path, dataset: Path, out: Path, thresholds, profile) -> dict:
     from ..stream.replay import replay
 
-    report = replay(
-        map_path, dataset / "images", out, queries=dataset / "queries_with_intrinsics.txt", gt=dataset / "queries_gt.txt", progress=False
-    )
+    queries, gt = dataset / "queries_with_intrinsics.txt", dataset / "queries_gt.txt"
+    report = replay(map_path, dataset / "images", out, queries=queries, gt=gt, profile=profile, progress=False)
     errors = []
     for line in out.read_text().splitlines():
         record = json.loads(line)
@@ -164,8 +163,8 @@ def benchmark_dataset(dataset: Path, out: Path, profile_name: str = "default", m
         known.save(known_path)
         thresholds = default_thresholds(known)
         result["thresholds_m"] = list(thresholds)
-        result["recall_sfm_map"] = _recall(sfm_map, dataset, out / "sfm_poses.jsonl", thresholds)
-        result["recall_known_map"] = _recall(known_path, dataset, out / "known_poses.jsonl", thresholds)
+        result["recall_sfm_map"] = _recall(sfm_map, dataset, out / "sfm_poses.jsonl", thresholds, profile)
+        result["recall_known_map"] = _recall(known_path, dataset, out / "known_poses.jsonl", thresholds, profile)
     result["load_1min"] = [round(load_start, 2), round(os.getloadavg()[0], 2)]
     result["machine"] = machine_description()
     return result

@@ -60,9 +60,10 @@ def mode_summary(records: list[dict], thresholds) -> dict:
 def spliced_order(count: int, segment: int, jump: int) -> list[tuple[int, int]]:
     """``[(query index, position in the original sequence)]``: segments of ``segment`` queries,
     each starting ``jump`` queries after the previous one's end (wrapping around), played at the
-    original sequence's positions 0, 1, 2, ... (its stamps)."""
+    original sequence's positions 0, 1, 2, ... (its stamps). ``segment`` 0: no spliced run (``[]``);
+    ``jump`` 0: the segments back to back (a fresh stream of the sequence, cut where the jumps would be)."""
     order, start = [], 0
-    while len(order) < count:
+    while segment and len(order) < count:
         order.extend((start + i) % count for i in range(segment))
         start = (start + segment + jump) % count
     return [(q, position) for position, q in enumerate(order[:count])]
@@ -113,7 +114,7 @@ def tracking_report(
 
     # the spliced stream: a fresh tracker, the original sequence's stamps
     spliced_tracker = Tracker(Localizer(map, profile))
-    order = spliced_order(len(queries), segment, jump) if segment and jump else []
+    order = spliced_order(len(queries), segment, jump)
     spliced = []
     bar = Progress(len(order), "tracking spliced", enabled=progress, logger=log)
     for query, position in order:
@@ -179,7 +180,7 @@ def add_parsers(verbs) -> None:
     p.add_argument("--profile", default="default")
     p.add_argument("--queries", type=int, default=0, help="the first N queries in order (0: all)")
     p.add_argument("--segment", type=int, default=20, help="spliced: queries per segment (0: no spliced run)")
-    p.add_argument("--jump", type=int, default=30, help="spliced: queries skipped between segments")
+    p.add_argument("--jump", type=int, default=30, help="spliced: queries skipped between segments (0: none; refused with --segment 0)")
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.add_argument("--records", default=None, metavar="DIR", help="write each run's records (per_frame, stream, spliced .jsonl) here")
     p.set_defaults(func=cmd_tracking)
@@ -187,9 +188,11 @@ def add_parsers(verbs) -> None:
 
 def cmd_tracking(args) -> int:
     from ..atomic import write_json_atomic
+    from .options import refuse_ignored
 
     if args.segment < 0 or args.jump < 0 or args.queries < 0:
         raise ValueError("--segment, --jump and --queries must be >= 0")
+    refuse_ignored(args, "tracking")
     report = tracking_report(args.dataset, args.map, args.profile, args.queries, args.segment, args.jump, records_dir=args.records)
     if args.out:
         write_json_atomic(Path(args.out), report)

@@ -138,7 +138,9 @@ def synthetic_records(map, count: int, seed: int = 1) -> list[dict]:
 def run_view_bench(args) -> int:
     from ..formats.poses import encode
     from ..tools.view import write_map_view
+    from .options import refuse_ignored
 
+    refuse_ignored(args, "view")
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         if args.map:
