@@ -225,8 +225,7 @@ def cmd_calibrate(args) -> int:
 
     _refuse_ignored(args)
     profile, built, queries, gt, images = load_inputs(args)
-    # the pipeline a governor runs: no governor of its own, and the network on every frame (a governed localizer
-    # takes no retrieval.cascade: its model plans the network)
+    # what a governor runs: no governor of its own, the network on every frame (a governed localizer has no cascade)
     profile = profile.replace(governor={"enabled": False}, retrieval={"cascade": "none"})
     out = Path(args.out)
     name = args.name or out.stem
