@@ -159,9 +159,8 @@ def make_first_pass(map, profile, source, fusion, governed: bool) -> ThumbnailFi
     (logged once): the prior is not the network's (a baseline's or a caller's source), no re-rank pose to verify
     (``retrieval.rerank: pose`` and ``localizer.rerank_pose_min_inliers`` > 0), a governor (its cost model plans the
     network on every relocalization), or a map without keyframe thumbnails."""
-    from .retrieval import RetrievalPrior
-
-    if profile.retrieval.cascade == "none" or not isinstance(source, RetrievalPrior) or map.num_keyframes == 0:
+    # the network's source runs alone when the first pass does not stand (RetrievalPrior.alone)
+    if profile.retrieval.cascade == "none" or not callable(getattr(source, "alone", None)) or map.num_keyframes == 0:
         return None
     steps = getattr(fusion, "steps", [fusion])
     why = ""

@@ -13,8 +13,11 @@ from hierloc.threads import usable_cores
 def test_localize_with_the_retrieval_prior_on_templering(dataset, tmp_path, capsys):
     """The bench builds its map with keyframe descriptors when the prior is retrieval (it used to
     build one without and end in a traceback)."""
-    out = tmp_path / "report.json"
-    status = main(["localize", str(dataset("templering")), "--prior", "retrieval", "--num-prior", "5", "--out", str(out)])
+    out, profile = tmp_path / "report.json", tmp_path / "network.yaml"
+    profile.write_text("base: default\nretrieval:\n  cascade: none\n")  # the network on every frame (not the thumbnail's first pass)
+    status = main(
+        ["localize", str(dataset("templering")), "--prior", "retrieval", "--num-prior", "5", "--profile", str(profile), "--out", str(out)]
+    )
     captured = capsys.readouterr()
     assert status == 0, captured.err
     assert "--no-retrieval" not in captured.err

@@ -65,7 +65,9 @@ def test_every_method_returns_poses(small, tmp_path):
             assert timestamp == record["frame"] and record["schema"] == 1
             np.testing.assert_allclose(pose, record["world_from_camera"], atol=1e-9)
     assert report["methods"]["direct_freak"]["timing_ms"]["network"]["p50"] == 0.0
-    assert report["methods"]["mnv_sift"]["timing_ms"]["network"]["p50"] > 0.0
+    # MNV retrieves: its global search (the thumbnail's first pass or the network's, and the re-rank) ran on every frame
+    assert report["methods"]["mnv_sift"]["timing_ms"]["global_search"]["p50"] > 0.0
+    assert report["methods"]["direct_freak"]["timing_ms"].get("global_search", {"p50": 0.0})["p50"] == 0.0
     assert json.loads((tmp_path / "report.json").read_text())["methods"].keys() == report["methods"].keys()
     table = (tmp_path / "report.md").read_text()
     assert "| Recall @ 5 mm |" in table and "Direct+FREAK" in table
