@@ -52,7 +52,8 @@ def summarize(records: list[dict], thresholds) -> dict:
         "median_position_error_m": _median(position),
         "median_rotation_error_deg": _median(rotation),
         "inlier_matches": _mean([r["inliers"] for r in localized]),
-        "places_retrieved": _mean([r["places_found"] for r in records if "places_found" in r]),  # of the frames that reached the localizer
+        # of the frames that reached the localizer and formed places (one the re-rank's pose stood for formed none)
+        "places_retrieved": _mean([r["places_found"] for r in records if "places_found" in r and r.get("path") != "rerank"]),
         "places_evaluated_until_success": _mean([r["places_tried"] for r in localized]),
         # the localized frames whose pose was the re-rank's (localizer.rerank_pose_min_inliers): no place was evaluated
         "posed_by_rerank": _mean([float(r.get("path") == "rerank") for r in localized]),

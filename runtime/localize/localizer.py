@@ -123,6 +123,7 @@ class Front:
     reduced: bool = False
     extracted: Knobs | None = None  # what the features ran with (None: the budget's knobs)
     verified: dict | None = None  # the re-rank's verified pose and matches (priors.verified_rerank), if any
+    posed: object = None  # its outcome where that pose stands (Localizer._rerank_pose): no places were formed
 
 
 class Localizer:
@@ -387,6 +388,12 @@ class Localizer:
 
     def _with_prior(self, front: Front, prior: np.ndarray, job=None) -> Front:
         front.verified = getattr(job, "verified", None)
+        front.prior = prior
+        # a frame whose re-rank pose stands forms no places (the corridor: clustering 2.5 ms p50 a frame)
+        front.posed = self._rerank_pose(front) if front.verified is not None else None
+        if front.posed is not None:
+            front.places = []
+            return front
         with self.profiler.stage("clustering"):
             places = self.clusterer(prior)
             places = self._check_places(places, front.features, front.budget.knobs)
@@ -406,7 +413,7 @@ class Localizer:
         if outcome is None and self.direct_first and len(features):
             outcome = self.search.run_direct(features, budget)
         elif outcome is None:
-            outcome = self._rerank_pose(front) or self.search.run(features, places, budget)
+            outcome = front.posed or self.search.run(features, places, budget)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
         return outcome

@@ -139,7 +139,7 @@ def test_report_metrics_equal_a_hand_computation():
     records = [
         _record("a", 0.03, inliers=100, found=2, tried=1, total=10.0),
         _record("b", 0.07, inliers=50, found=3, tried=2, total=20.0),
-        _record("c", 0.20, inliers=30, found=1, tried=0, total=30.0, path="rerank"),
+        _record("c", 0.20, inliers=30, found=0, tried=0, total=30.0, path="rerank"),  # the re-rank's pose: no places formed
         _record("d", None, success=False, found=4, tried=4, total=40.0),
         _record("e", 0.5, inliers=20, found=1, tried=1, total=50.0),
     ]
@@ -151,7 +151,7 @@ def test_report_metrics_equal_a_hand_computation():
     assert row["median_position_error_m"] == pytest.approx((0.07 + 0.20) / 2)
     assert row["median_rotation_error_deg"] == pytest.approx((0.7 + 2.0) / 2)
     assert row["inlier_matches"] == pytest.approx((100 + 50 + 30 + 20) / 4)
-    assert row["places_retrieved"] == pytest.approx((2 + 3 + 1 + 4 + 1) / 5)  # every query
+    assert row["places_retrieved"] == pytest.approx((2 + 3 + 4 + 1) / 4)  # every query that formed places (not c)
     assert row["places_evaluated_until_success"] == pytest.approx((1 + 2 + 0 + 1) / 4)  # localized only
     assert row["posed_by_rerank"] == pytest.approx(1 / 4)  # c: the re-rank's pose, of the 4 localized
     assert row["timing_ms"]["total"] == {"p50": 30.0, "p95": pytest.approx(48.0)}  # numpy's linear percentile

@@ -329,8 +329,9 @@ def _localize(map, image, camera, bar: int, monkeypatch=None):
     profile = load_profile("default").replace(localizer={"rerank_pose_min_inliers": bar})
     localizer = Localizer(map, profile, prior_source=FixedSource(np.arange(map.num_keyframes)))  # the fixture has no network
     try:
-        if monkeypatch is not None:  # the place search must not run
+        if monkeypatch is not None:  # the place search must not run, nor any place be formed
             monkeypatch.setattr(localizer.search, "run", lambda *a, **k: pytest.fail("the place search ran"))
+            monkeypatch.setattr(localizer, "clusterer", lambda *a, **k: pytest.fail("places were formed"))
         front = localizer.front(image, camera)
         return localizer.finish(front, localizer.search_places(front)), front
     finally:
@@ -349,7 +350,7 @@ def test_the_frames_pose_is_the_reranks_refined_without_a_place_search(templerin
     placed, _ = _localize(map, image, camera, 0)
     assert placed.success and placed.path == "places"
     result, front = _localize(map, image, camera, 12, monkeypatch)
-    assert result.success and result.path == "rerank"
+    assert result.success and result.path == "rerank" and result.places_found == 0 and front.places == []
     verified = front.verified
     points_3d = np.asarray(map.points_xyz, np.float64)[verified["point_ids"]]
     expected = refine_pose(
