@@ -8,8 +8,8 @@ Per method (``report.json`` ``"methods": {id: ...}``; threshold keys as replay's
   localized ones), :func:`hierloc.metrics.accuracy`;
 * ``median_position_error_m``, ``median_rotation_error_deg`` over the localized queries;
 * the paper's Table 2 statistics: ``inlier_matches`` (mean inliers of the localized queries),
-  ``places_retrieved`` (mean places found per query), ``places_evaluated_until_success`` (mean
-  places tried by the localized queries);
+  ``places_retrieved`` (mean places found per query that formed places: not one the re-rank's pose stood
+  for), ``places_evaluated_until_success`` (mean places tried by the localized queries);
 * ``place_points_p50``: the median over queries of the points matched (the places tried, summed;
   issue 18), and ``first_place_points_p50``: the median size of the first place tried;
 * ``timing_ms``: p50 / p95 per profiler stage over all queries (failed ones cost time too);
