@@ -397,7 +397,6 @@ class Localizer:
         with self.profiler.stage("clustering"):
             places = self.clusterer(prior)
             places = self._check_places(places, front.features, front.budget.knobs)
-        front.prior = prior
         front.places = places[: front.budget.knobs.max_places or self.profile.localizer.max_places or len(places)]
         if len(front.features) == 0:
             front.places = []

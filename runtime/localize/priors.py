@@ -135,10 +135,10 @@ class ThumbnailFirst:
     ``last_timings``: its ``global_search``."""
 
     def __init__(self, map, config):
-        from .retrieval import GlobalIndex
+        from .retrieval import GlobalIndex, _project_into
         from .thumbnail import thumbnail_descriptor
 
-        self._describe = thumbnail_descriptor
+        self._describe, self._project = thumbnail_descriptor, _project_into
         self.mean = np.ascontiguousarray(map.thumbnail_pca_mean, np.float32)
         self.components = np.ascontiguousarray(map.thumbnail_pca_components, np.float32)
         self.index = GlobalIndex(map.keyframe_thumbnail_pca, config)
@@ -147,9 +147,7 @@ class ThumbnailFirst:
 
     def prior_frames(self, image_gray: np.ndarray, num: int) -> np.ndarray:
         start = time.perf_counter()
-        np.dot(self._describe(image_gray) - self.mean, self.components, out=self._projected)
-        self._projected /= max(float(np.linalg.norm(self._projected)), 1e-12)
-        frames = self.index.search(self._projected, num)
+        frames = self.index.search(self._project(self._describe(image_gray), self.mean, self.components, self._projected), num)
         self.last_timings = {"global_search": (time.perf_counter() - start) * 1e3}
         return frames
 
@@ -335,11 +333,16 @@ class _PriorJob:
             timings = dict(timings)
             prior = self._finish(prior, features, timings)
             self.verified = getattr(self._finish, "verified", None)
-        if profiler is not None:
-            for stage in ("network", "global_search"):
-                if timings.get(stage) is not None:
-                    profiler.add_ms(stage, float(timings[stage]))
-        return np.asarray(prior, dtype=np.int32).reshape(-1)
+        return _counted(prior, timings, profiler)
+
+
+def _counted(prior, timings: dict, profiler) -> np.ndarray:
+    """A job's prior frames (int32), its network and global search times added to the frame's ``profiler``."""
+    if profiler is not None:
+        for stage in ("network", "global_search"):
+            if timings.get(stage) is not None:
+                profiler.add_ms(stage, float(timings[stage]))
+    return np.asarray(prior, dtype=np.int32).reshape(-1)
 
 
 class _CascadeJob:
@@ -366,19 +369,11 @@ class _CascadeJob:
             stage._first_stood.append(self.first_pass)
             if self.first_pass:
                 self.verified = verified
-                return self._done(prior, timings, profiler)
+                return _counted(prior, timings, profiler)
         finish = stage._finish(self.num)
         candidates = stage.source.prior_frames(self.gray, stage._count(self.num), alone=True)
         network = dict(stage.source.last_timings)
         network["global_search"] = network.get("global_search", 0.0) + timings.get("global_search", 0.0)
         prior = finish(candidates, features, network)
         self.verified = getattr(finish, "verified", None)
-        return self._done(prior, network, profiler)
-
-    @staticmethod
-    def _done(prior, timings: dict, profiler) -> np.ndarray:
-        if profiler is not None:
-            for stage in ("network", "global_search"):
-                if timings.get(stage) is not None:
-                    profiler.add_ms(stage, float(timings[stage]))
-        return np.asarray(prior, dtype=np.int32).reshape(-1)
+        return _counted(prior, network, profiler)

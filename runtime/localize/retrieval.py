@@ -542,12 +542,13 @@ class RetrievalPrior:
 
     def alone(self) -> GlobalDescriptorModel:
         """The network as it runs with nothing beside it (``retrieval.cascade``'s second pass): the same graph
-        in a session with every usable core, made once; a given model is its own."""
+        in a session with every usable core, made once; a given model, or one with those threads already, is its own."""
         if self._alone is None:
             from ..threads import usable_cores
 
-            given = self.descriptor_source == "given"
-            self._alone = self.model if given else retrieval_model_for(self.map, replace(self.config, threads=usable_cores()))[0]
+            cores = usable_cores()
+            own = self.descriptor_source == "given" or int(self.config.threads) == cores
+            self._alone = self.model if own else retrieval_model_for(self.map, replace(self.config, threads=cores))[0]
         return self._alone
 
     def prior_frames(self, image_gray: np.ndarray, num: int | None = None, alone: bool = False) -> np.ndarray:
