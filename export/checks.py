@@ -57,6 +57,7 @@ def check_distill_options(args) -> None:
     if not 0 <= args.trainable_from <= ENCODER_BLOCKS:
         raise ValueError(f"--trainable-from {args.trainable_from}: 0 (every encoder block trains) to {ENCODER_BLOCKS} (none)")
     at_least(args, {"images_per_folder": 0, "augmentations": 0, "epochs": 0, "batch_size": 1})
+    distill_input_size(args)
     for name in ("width", "lr", "encoder_lr"):
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be above 0")
@@ -149,6 +150,17 @@ def resize_size(args) -> tuple[int, int]:
         raise ValueError(f"--size {args.size!r}: expected HEIGHTxWIDTH, e.g. 288x384")
     refuse_same_file(args.out, "--out", args.model, "MODEL")
     return int(match[1]), int(match[2])
+
+
+def distill_input_size(args) -> tuple[int, int]:
+    """``distill --input-size HxW``: multiples of 32 (the encoder's stride), at least 32."""
+    match = re.fullmatch(r"(\d+)x(\d+)", args.input_size)
+    if not match:
+        raise ValueError(f"--input-size {args.input_size!r}: expected HEIGHTxWIDTH, e.g. 288x384")
+    height, width = int(match[1]), int(match[2])
+    if height < 32 or width < 32 or height % 32 or width % 32:
+        raise ValueError(f"--input-size {args.input_size}: height and width must be multiples of 32 (the encoder's stride), at least 32")
+    return height, width
 
 
 def check_train_retrieval(args) -> None:

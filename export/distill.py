@@ -7,7 +7,9 @@ To fit a CPU budget of minutes, the encoder blocks before ``trainable_from`` kee
 weights and are run once per image (and per augmented copy) with onnxruntime at the full
 480x640 input; their outputs are cached in ``RUN/cache/``. Training then updates the remaining
 encoder blocks, NetVLAD and the projection on the cached features. With ``trainable_from=0``
-the whole network trains on augmented images decoded on the fly (slow on a CPU).
+the whole network trains on augmented images decoded on the fly (slow on a CPU). ``input_size``
+(480x640 by default) is the size the images are resized to for the trunk: a head distilled at a
+smaller input (288x384) serves the graph that ``hierloc-export resize`` makes of the export.
 
 The default, ``trainable_from=18``, trains no encoder block: NetVLAD (centroids from k-means of
 the encoder's features, as NetVLAD initialises) and the projection (started by ridge regression
@@ -50,6 +52,8 @@ class DistillConfig:
     # the projection train on cached features: minutes on a CPU); 17: also the 320-channel block
     trainable_from: int = 18
     augmentations: int = 2  # augmented copies per image, besides the clean one
+    # height, width of the trunk's input: the runtime graph's (hierloc-export resize), not the export's 480x640
+    input_size: list[int] = field(default_factory=lambda: [INPUT_HEIGHT, INPUT_WIDTH])
     epochs: int = 30
     batch_size: int = 32
     lr: float = 1e-3  # NetVLAD and projection
@@ -103,7 +107,7 @@ def collect_images(folders: list[str], excluded_datasets: list[str] = (), per_fo
 
 
 def augment(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Photometric and mild geometric change of a 480x640 float image (targets stay clean)."""
+    """Photometric and mild geometric change of a float image at the trunk's input size (targets stay clean)."""
     h, w = image.shape
     scale = rng.uniform(0.85, 1.0)
     ch, cw = int(h * scale * rng.uniform(0.95, 1.05)), int(w * scale)
@@ -181,7 +185,8 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
             return cached
     cache_dir.mkdir(parents=True, exist_ok=True)
     trunk_file = cache_dir / "trunk.onnx"
-    dummy = torch.zeros(1, 1, INPUT_HEIGHT, INPUT_WIDTH)
+    height, width = config.input_size
+    dummy = torch.zeros(1, 1, height, width)
     export_graph(_Trunk(model, config.trainable_from).eval(), (dummy,), trunk_file, ["image"], ["features"])
     options = ort.SessionOptions()
     options.intra_op_num_threads = int(os.environ.get("HIERLOC_THREADS", "2"))
@@ -190,7 +195,7 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
     start = time.perf_counter()
     out = None
     for i, (path, _) in enumerate(images):
-        clean = to_input(read_image(path))
+        clean = to_input(read_image(path), height, width)
         for copy in range(copies):
             image = clean if copy == 0 else augment(clean, rng)
             features = session.run(None, {"image": image[None, None]})[0][0]
@@ -343,6 +348,7 @@ FIXED_FOR_A_RUN = {
     "weights": "--weights",
     "slice_weights": "--slice-weights",
     "teacher": "--teacher",
+    "input_size": "--input-size",
 }
 
 
@@ -366,6 +372,7 @@ def check_resume(config: DistillConfig, run_dir: str | Path) -> None:
         started = json.loads(config_file.read_text())["distill"]
     except (ValueError, KeyError, TypeError):
         raise ValueError(f"{config_file}: not the config.json of hierloc-export distill; give a new --out") from None
+    started = {"input_size": [INPUT_HEIGHT, INPUT_WIDTH], **started}  # a run from before --input-size: 480x640
     current = asdict(config)
     for key, flag in FIXED_FOR_A_RUN.items():
         if key in started and not _same_option(key, started[key], current[key]):
@@ -407,7 +414,7 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
             return torch.from_numpy(np.asarray(cache[np.sort(sample_indices)], np.float32))
         batch = []
         for s in sample_indices:
-            clean = to_input(read_image(images[s // copies][0]))
+            clean = to_input(read_image(images[s // copies][0]), *config.input_size)
             batch.append(clean if s % copies == 0 else augment(clean, rng))
         return model.normalise_input(torch.from_numpy(np.stack(batch)[:, None]))
 

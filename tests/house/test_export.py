@@ -140,11 +140,20 @@ def test_distill_runs_logs_and_resumes(tmp_path):
     targets = rng.standard_normal((12, 16)).astype(np.float32)
     np.savez(tmp_path / "teacher.npz", names=np.array(names), descriptors=targets)
     config = DistillConfig(
-        width=0.35, augmentations=1, epochs=1, batch_size=8, teacher=f"npz:{tmp_path / 'teacher.npz'}", images=[str(folder)]
+        width=0.35,
+        augmentations=1,
+        epochs=1,
+        batch_size=8,
+        teacher=f"npz:{tmp_path / 'teacher.npz'}",
+        images=[str(folder)],
+        input_size=[128, 160],  # the trunk at the graph's runtime size (hierloc-export resize), not 480x640
     )
     run = tmp_path / "run"
     lines = []
     distill(config, run, log=lines.append)
+    cache = np.load(run / "cache" / "trunk_features.npy", mmap_mode="r")
+    assert cache.shape[0] == 24 and cache.shape[2:] == (4, 5)  # 12 images x (clean + 1 copy), stride 32
+    assert json.loads((run / "config.json").read_text())["distill"]["input_size"] == [128, 160]
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [entry["epoch"] for entry in log] == [-1, 0]
     assert all(np.isfinite(entry["train_loss"]) for entry in log)

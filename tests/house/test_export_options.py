@@ -182,6 +182,8 @@ DISTILL_REFUSALS = [
     (["--teacher", "densevlad:{txt}"], "--teacher densevlad: not a readable .npz file"),
     (["--weights", "{txt}"], "--weights is not a torch weights file"),
     (["--weights", "{wrong}"], "--weights do not fit the student"),
+    (["--input-size", "300x400"], "--input-size 300x400: height and width must be multiples of 32"),
+    (["--input-size", "288"], "--input-size '288': expected HEIGHTxWIDTH"),
 ]
 
 
@@ -206,6 +208,7 @@ def test_distill_refuses_to_resume_a_run_with_other_fixed_options(folders, capsy
     base = ["distill", "--images", folders / "images", "--out", run]
     refused([*base, "--seed", "1"], capsys, "the run was started with --seed 0, this command gives 1")
     refused([*base, "--weights", folders / "w.pt"], capsys, "the run was started with --weights ''")
+    refused([*base, "--input-size", "288x384"], capsys, "the run was started with --input-size [480, 640], this command gives [288, 384]")
     # the epochs may change (the learning rate is read again every epoch): past the check, to the images
     refused([*base, "--epochs", "5"], capsys, "no images found")
 
