@@ -163,6 +163,27 @@ def distill_input_size(args) -> tuple[int, int]:
     return height, width
 
 
+def check_init_head(args) -> None:
+    """``distill --init-head``: a graph whose head fits a student of ``--width`` (its projection's dimension is
+    the graph's; the teacher's must match it, checked when the targets exist), before any work."""
+    from .distill import load_head
+    from .student import MobileNetVLAD, StudentConfig
+
+    path = Path(args.init_head)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: --init-head graph not found")
+    import onnx
+
+    try:
+        weights = {i.name: list(i.dims) for i in onnx.load(str(path)).graph.initializer}
+    except Exception as error:
+        raise ValueError(f"{path}: --init-head: not a readable ONNX graph ({type(error).__name__})") from None
+    dim = weights.get("projection.weight", [0])[0]
+    if not dim:
+        raise ValueError(f"{path}: --init-head: the graph has no projection.weight (an fp32 graph of hierloc-export onnx is needed)")
+    load_head(path, MobileNetVLAD(StudentConfig(width=args.width, output_dim=dim)))
+
+
 def check_train_retrieval(args) -> None:
     at_least(args, {"steps": 1, "batch_size": 1, "refresh_every": 1, "threads": 1, "augmentations": 0})
     if not 0 < args.positive_share <= 1 or args.lr <= 0 or args.temperature <= 0:

@@ -103,6 +103,8 @@ def _check_distill_inputs(args) -> None:
             raise FileNotFoundError(f"{dataset}: --exclude-queries needs a dataset folder with queries_with_intrinsics.txt")
     if args.weights:
         checks.check_distill_weights(args)
+    if args.init_head:
+        checks.check_init_head(args)
 
 
 def cmd_xfeat(args) -> int:
@@ -149,6 +151,7 @@ def cmd_distill(args) -> int:
         images_per_folder=args.images_per_folder,
         excluded_queries=excluded,
         input_size=list(checks.distill_input_size(args)),
+        init_head=args.init_head or "",
     )
     distill(config, args.out, log=logger.info)
     return 0
@@ -177,6 +180,7 @@ def cmd_onnx(args) -> int:
                     for k in ("images", "excluded_queries", "images_per_folder", "epochs", "trainable_from", "augmentations")
                 },
                 "input_size": info["distill"].get("input_size", [480, 640]),  # runs before the option: 480x640
+                "init_head": info["distill"].get("init_head", ""),
                 "num_images": info.get("num_images"),
                 "checkpoint": info["exported_checkpoint"],
             }
@@ -292,6 +296,12 @@ def _add_distill(verbs) -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--encoder-lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--init-head",
+        metavar="GRAPH.onnx",
+        help="start NetVLAD and the projection from this fp32 graph's (e.g. the shipped student) instead of k-means "
+        "and ridge regression: a trained head fine-tuned at another --input-size",
+    )
     p.add_argument(
         "--input-size",
         default="480x640",

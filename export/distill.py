@@ -54,6 +54,7 @@ class DistillConfig:
     augmentations: int = 2  # augmented copies per image, besides the clean one
     # height, width of the trunk's input: the runtime graph's (hierloc-export resize), not the export's 480x640
     input_size: list[int] = field(default_factory=lambda: [INPUT_HEIGHT, INPUT_WIDTH])
+    init_head: str = ""  # an exported graph whose NetVLAD and projection start the run ("": k-means and ridge)
     epochs: int = 30
     batch_size: int = 32
     lr: float = 1e-3  # NetVLAD and projection
@@ -213,6 +214,44 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
 
 
 # --- initialisation -----------------------------------------------------------------------------
+def load_head(path: str | Path, model: MobileNetVLAD) -> str:
+    """NetVLAD (assignment, centroids) and the projection of an fp32 retrieval graph (``hierloc-export onnx``,
+    e.g. the shipped student) copied into ``model``, whose encoder and sizes must be the graph's: a run that
+    fine-tunes a trained head, at another ``--input-size``, instead of starting from k-means and ridge
+    regression. The centroids are the graph's one constant of their shape (``centroids[None]``, folded by the
+    export). Returns what was loaded; refused, naming the file, for a graph without such a head or of
+    another shape (a quantized graph keeps no float weights by these names)."""
+    import onnx
+    from onnx import numpy_helper
+
+    try:
+        graph = onnx.load(str(path))
+    except Exception as error:  # onnx's DecodeError names neither the file nor the flag
+        raise ValueError(f"{path}: --init-head: not a readable ONNX graph ({type(error).__name__})") from None
+    arrays = {i.name: numpy_helper.to_array(i) for i in graph.graph.initializer}
+    netvlad, projection = model.netvlad, model.projection
+    wanted = {
+        "netvlad.assign.weight": netvlad.assign.weight,
+        "netvlad.assign.bias": netvlad.assign.bias,
+        "projection.weight": projection.weight,
+        "projection.bias": projection.bias,
+    }
+    for name, parameter in wanted.items():
+        if name not in arrays:
+            raise ValueError(f"{path}: --init-head: the graph has no {name} (an fp32 graph of hierloc-export onnx is needed)")
+        if tuple(arrays[name].shape) != tuple(parameter.shape):
+            raise ValueError(f"{path}: --init-head: {name} is {list(arrays[name].shape)}, this student's {list(parameter.shape)}")
+    shape = (1, *netvlad.centroids.shape)
+    centroids = [a for name, a in arrays.items() if tuple(a.shape) == shape and name not in wanted]
+    if len(centroids) != 1:
+        raise ValueError(f"{path}: --init-head: {len(centroids)} constants of the centroids' shape {list(shape)}, expected one")
+    with torch.no_grad():
+        for name, parameter in wanted.items():
+            parameter.copy_(torch.from_numpy(arrays[name].copy()))
+        netvlad.centroids.copy_(torch.from_numpy(centroids[0][0].copy()))
+    return f"NetVLAD ({netvlad.clusters} clusters) and projection ({projection.weight.shape[0]}-d) from {path}"
+
+
 @torch.no_grad()
 def _initialise_head(model, config, head_inputs, targets, log, validation_inputs=None, validation_targets=None) -> None:
     """NetVLAD centroids from k-means of encoder features; projection by ridge regression."""
@@ -349,11 +388,12 @@ FIXED_FOR_A_RUN = {
     "slice_weights": "--slice-weights",
     "teacher": "--teacher",
     "input_size": "--input-size",
+    "init_head": "--init-head",
 }
 
 
 def _same_option(key: str, old, new) -> bool:
-    if key == "weights":
+    if key in ("weights", "init_head"):
         return (old or "") == (new or "") or (bool(old) and bool(new) and Path(old).resolve() == Path(new).resolve())
     if key == "teacher":
         (old_kind, _, old_file), (new_kind, _, new_file) = str(old).partition(":"), str(new).partition(":")
@@ -372,7 +412,7 @@ def check_resume(config: DistillConfig, run_dir: str | Path) -> None:
         started = json.loads(config_file.read_text())["distill"]
     except (ValueError, KeyError, TypeError):
         raise ValueError(f"{config_file}: not the config.json of hierloc-export distill; give a new --out") from None
-    started = {"input_size": [INPUT_HEIGHT, INPUT_WIDTH], **started}  # a run from before --input-size: 480x640
+    started = {"input_size": [INPUT_HEIGHT, INPUT_WIDTH], "init_head": "", **started}  # runs from before the options
     current = asdict(config)
     for key, flag in FIXED_FOR_A_RUN.items():
         if key in started and not _same_option(key, started[key], current[key]):
@@ -437,6 +477,8 @@ def distill(config: DistillConfig, run_dir: str | Path, log=print) -> Path:
         optimiser.load_state_dict(checkpoint["optimiser"])
         first_epoch = int(checkpoint["epoch"]) + 1
         log(f"resume: from epoch {first_epoch} ({checkpoint_file})")
+    elif config.init_head:  # a trained head to fine-tune (at another --input-size), not k-means and ridge regression
+        log(f"init: {load_head(config.init_head, model)}")
     else:
         # all training images when their trunk features are cached, a subset when decoded on the fly
         init_images = np.sort(training_images if frozen else rng.choice(training_images, min(256, len(training_images)), replace=False))

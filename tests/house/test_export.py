@@ -167,6 +167,36 @@ def test_distill_runs_logs_and_resumes(tmp_path):
         assert model(torch.zeros(1, 1, 64, 64)).shape == (1, 16)
 
 
+def test_distill_can_start_from_an_exported_head(exported, tmp_path):
+    """distill --init-head: NetVLAD (with its folded centroids) and the projection come from the graph, exactly,
+    instead of k-means and ridge regression; a head of another size is refused, naming the file."""
+    from hierloc_export.distill import DistillConfig, distill, load_head, load_run
+
+    model, out, _, int8 = exported
+    folder = tmp_path / "images"
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    names = []
+    for i in range(4):
+        cv2.imwrite(str(folder / f"{i}.png"), cv2.GaussianBlur(rng.integers(0, 255, (48, 64), dtype=np.uint8), (0, 0), 2))
+        names.append(f"{tmp_path.name}/images/{i}.png")
+    np.savez(tmp_path / "t.npz", names=np.array(names), descriptors=rng.standard_normal((4, 32)).astype(np.float32))
+    config = DistillConfig(width=0.35, augmentations=0, epochs=0, teacher=f"npz:{tmp_path / 't.npz'}", images=[str(folder)])
+    config.input_size, config.init_head = [96, 128], str(out)
+    lines = []
+    distill(config, tmp_path / "run", log=lines.append)
+    assert any(line.startswith("init: NetVLAD (32 clusters) and projection (32-d) from") for line in lines)
+    started, _ = load_run(tmp_path / "run")
+    for name, tensor in model.state_dict().items():
+        if name.startswith(("netvlad.", "projection.")):
+            assert torch.equal(started.state_dict()[name], tensor), name
+    wider = MobileNetVLAD(StudentConfig(width=0.35, output_dim=16))
+    with pytest.raises(ValueError, match=r"tiny_student.onnx: --init-head: projection.weight is \[32, "):
+        load_head(out, wider)
+    with pytest.raises(ValueError, match="--init-head: the graph has no projection.weight"):
+        load_head(int8["path"], wider)  # dynamic int8: the projection's weights are quantized under other names
+
+
 def test_teacher_file_must_cover_every_image(tmp_path):
     from hierloc_export.teacher import teacher_targets
 

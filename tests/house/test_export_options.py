@@ -184,6 +184,8 @@ DISTILL_REFUSALS = [
     (["--weights", "{wrong}"], "--weights do not fit the student"),
     (["--input-size", "300x400"], "--input-size 300x400: height and width must be multiples of 32"),
     (["--input-size", "288"], "--input-size '288': expected HEIGHTxWIDTH"),
+    (["--init-head", "{txt}"], "--init-head: not a readable ONNX graph"),
+    (["--init-head", "{missing}"], "--init-head graph not found"),
 ]
 
 
@@ -191,7 +193,7 @@ DISTILL_REFUSALS = [
 def test_distill_refuses_before_any_work(folders, capsys, options, expected):
     (folders / "weights.txt").write_text("not torch")
     torch.save({"features.1.conv.0.weight": torch.zeros(3, 3)}, folders / "wrong.pt")
-    paths = {"w": folders / "w.pt", "txt": folders / "weights.txt", "wrong": folders / "wrong.pt"}
+    paths = {"w": folders / "w.pt", "txt": folders / "weights.txt", "wrong": folders / "wrong.pt", "missing": folders / "no.onnx"}
     options = [o.format(**paths) for o in options]
     run = folders / "run"
     refused(["distill", "--images", folders / "images", "--out", run, *options], capsys, expected)
