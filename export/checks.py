@@ -180,7 +180,7 @@ def check_init_head(args) -> None:
         raise ValueError(f"{path}: --init-head: not a readable ONNX graph ({type(error).__name__})") from None
     dim = weights.get("projection.weight", [0])[0]
     if not dim:
-        raise ValueError(f"{path}: --init-head: the graph has no projection.weight (an fp32 graph of hierloc-export onnx is needed)")
+        raise ValueError(f"{path}: --init-head: the graph has no projection.weight (a graph of hierloc-export onnx is needed)")
     load_head(path, MobileNetVLAD(StudentConfig(width=args.width, output_dim=dim)))
 
 

@@ -299,8 +299,9 @@ def _add_distill(verbs) -> None:
     p.add_argument(
         "--init-head",
         metavar="GRAPH.onnx",
-        help="start NetVLAD and the projection from this fp32 graph's (e.g. the shipped student) instead of k-means "
-        "and ridge regression: a trained head fine-tuned at another --input-size",
+        help="start NetVLAD and the projection from this graph's (e.g. the shipped student, with the same --weights: "
+        "the head fits the encoder it was trained on) instead of k-means and ridge regression: a trained head "
+        "fine-tuned at another --input-size",
     )
     p.add_argument(
         "--input-size",

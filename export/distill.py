@@ -9,7 +9,9 @@ weights and are run once per image (and per augmented copy) with onnxruntime at 
 encoder blocks, NetVLAD and the projection on the cached features. With ``trainable_from=0``
 the whole network trains on augmented images decoded on the fly (slow on a CPU). ``input_size``
 (480x640 by default) is the size the images are resized to for the trunk: a head distilled at a
-smaller input (288x384) serves the graph that ``hierloc-export resize`` makes of the export.
+smaller input (288x384) serves the graph that ``hierloc-export resize`` makes of the export;
+``init_head`` starts NetVLAD and the projection from an exported graph's (fine-tuning the shipped head
+there) instead of the initialisation below.
 
 The default, ``trainable_from=18``, trains no encoder block: NetVLAD (centroids from k-means of
 the encoder's features, as NetVLAD initialises) and the projection (started by ridge regression
@@ -215,12 +217,13 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
 
 # --- initialisation -----------------------------------------------------------------------------
 def load_head(path: str | Path, model: MobileNetVLAD) -> str:
-    """NetVLAD (assignment, centroids) and the projection of an fp32 retrieval graph (``hierloc-export onnx``,
-    e.g. the shipped student) copied into ``model``, whose encoder and sizes must be the graph's: a run that
-    fine-tunes a trained head, at another ``--input-size``, instead of starting from k-means and ridge
-    regression. The centroids are the graph's one constant of their shape (``centroids[None]``, folded by the
-    export). Returns what was loaded; refused, naming the file, for a graph without such a head or of
-    another shape (a quantized graph keeps no float weights by these names)."""
+    """NetVLAD (assignment, centroids) and the projection of a retrieval graph (``hierloc-export onnx``, e.g. the
+    shipped student) copied into ``model``: a run that fine-tunes a trained head, at another ``--input-size``,
+    instead of starting from k-means and ridge regression. Only the head is read: it fits the encoder it was
+    trained on (the shipped one's is ImageNet's, frozen: the same ``--weights``). The centroids are the graph's
+    one constant of their shape (``centroids[None]``, folded by the export). Returns what was loaded; refused,
+    naming the file, for a graph without such a head or of another shape (the dynamic-int8 graph's quantized
+    projection; the static-int8 graph keeps its head in float and is read as the fp32 one)."""
     import onnx
     from onnx import numpy_helper
 
@@ -238,7 +241,7 @@ def load_head(path: str | Path, model: MobileNetVLAD) -> str:
     }
     for name, parameter in wanted.items():
         if name not in arrays:
-            raise ValueError(f"{path}: --init-head: the graph has no {name} (an fp32 graph of hierloc-export onnx is needed)")
+            raise ValueError(f"{path}: --init-head: the graph has no {name} (a graph of hierloc-export onnx is needed)")
         if tuple(arrays[name].shape) != tuple(parameter.shape):
             raise ValueError(f"{path}: --init-head: {name} is {list(arrays[name].shape)}, this student's {list(parameter.shape)}")
     shape = (1, *netvlad.centroids.shape)
