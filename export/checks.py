@@ -166,22 +166,14 @@ def distill_input_size(args) -> tuple[int, int]:
 def check_init_head(args) -> None:
     """``distill --init-head``: a graph whose head fits a student of ``--width`` (its projection's dimension is
     the graph's; the teacher's must match it, checked when the targets exist), before any work."""
-    from .distill import load_head
+    from .distill import load_head, read_head
     from .student import MobileNetVLAD, StudentConfig
 
     path = Path(args.init_head)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: --init-head graph not found")
-    import onnx
-
-    try:
-        weights = {i.name: list(i.dims) for i in onnx.load(str(path)).graph.initializer}
-    except Exception as error:
-        raise ValueError(f"{path}: --init-head: not a readable ONNX graph ({type(error).__name__})") from None
-    dim = weights.get("projection.weight", [0])[0]
-    if not dim:
-        raise ValueError(f"{path}: --init-head: the graph has no projection.weight (a graph of hierloc-export onnx is needed)")
-    load_head(path, MobileNetVLAD(StudentConfig(width=args.width, output_dim=dim)))
+    head = read_head(path)
+    load_head(path, MobileNetVLAD(StudentConfig(width=args.width, output_dim=head["projection.weight"].shape[0])), head)
 
 
 def check_train_retrieval(args) -> None:

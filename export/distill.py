@@ -216,14 +216,15 @@ def _cache_trunk_features(model, config, images, cache_dir: Path, log) -> np.nda
 
 
 # --- initialisation -----------------------------------------------------------------------------
-def load_head(path: str | Path, model: MobileNetVLAD) -> str:
-    """NetVLAD (assignment, centroids) and the projection of a retrieval graph (``hierloc-export onnx``, e.g. the
-    shipped student) copied into ``model``: a run that fine-tunes a trained head, at another ``--input-size``,
-    instead of starting from k-means and ridge regression. Only the head is read: it fits the encoder it was
-    trained on (the shipped one's is ImageNet's, frozen: the same ``--weights``). The centroids are the graph's
-    one constant of their shape (``centroids[None]``, folded by the export). Returns what was loaded; refused,
-    naming the file, for a graph without such a head or of another shape (the dynamic-int8 graph's quantized
-    projection; the static-int8 graph keeps its head in float and is read as the fp32 one)."""
+HEAD_NAMES = ("netvlad.assign.weight", "netvlad.assign.bias", "projection.weight", "projection.bias")
+
+
+def read_head(path: str | Path) -> dict[str, np.ndarray]:
+    """NetVLAD (assignment, ``centroids``) and the projection of a retrieval graph (``hierloc-export onnx``, e.g.
+    the shipped student), read once. The centroids are the graph's one constant of their shape (``centroids[None]``,
+    folded by the export: 1 x the assignment's clusters x channels). Refused, naming the file, for a graph without
+    such a head (the dynamic-int8 graph's quantized projection; the static-int8 graph keeps its head in float and
+    reads as the fp32 one)."""
     import onnx
     from onnx import numpy_helper
 
@@ -232,26 +233,31 @@ def load_head(path: str | Path, model: MobileNetVLAD) -> str:
     except Exception as error:  # onnx's DecodeError names neither the file nor the flag
         raise ValueError(f"{path}: --init-head: not a readable ONNX graph ({type(error).__name__})") from None
     arrays = {i.name: numpy_helper.to_array(i) for i in graph.graph.initializer}
-    netvlad, projection = model.netvlad, model.projection
-    wanted = {
-        "netvlad.assign.weight": netvlad.assign.weight,
-        "netvlad.assign.bias": netvlad.assign.bias,
-        "projection.weight": projection.weight,
-        "projection.bias": projection.bias,
-    }
-    for name, parameter in wanted.items():
+    for name in HEAD_NAMES:
         if name not in arrays:
             raise ValueError(f"{path}: --init-head: the graph has no {name} (a graph of hierloc-export onnx is needed)")
-        if tuple(arrays[name].shape) != tuple(parameter.shape):
-            raise ValueError(f"{path}: --init-head: {name} is {list(arrays[name].shape)}, this student's {list(parameter.shape)}")
-    shape = (1, *netvlad.centroids.shape)
-    centroids = [a for name, a in arrays.items() if tuple(a.shape) == shape and name not in wanted]
+    shape = (1, *arrays["netvlad.assign.weight"].shape[:2])
+    centroids = [a for name, a in arrays.items() if a.shape == shape and name not in HEAD_NAMES]
     if len(centroids) != 1:
         raise ValueError(f"{path}: --init-head: {len(centroids)} constants of the centroids' shape {list(shape)}, expected one")
+    return {name: arrays[name] for name in HEAD_NAMES} | {"centroids": centroids[0][0]}
+
+
+def load_head(path: str | Path, model: MobileNetVLAD, head: dict | None = None) -> str:
+    """:func:`read_head`'s head (or ``head``, read already) copied into ``model``: a run that fine-tunes a trained
+    head, at another ``--input-size``, instead of starting from k-means and ridge regression. Only the head is
+    read: it fits the encoder it was trained on (the shipped one's is ImageNet's, frozen: the same ``--weights``).
+    Returns what was loaded; refused, naming the file, for a head of another shape than the student's."""
+    head = read_head(path) if head is None else head
+    netvlad, projection = model.netvlad, model.projection
+    parameters = dict(zip(HEAD_NAMES, (netvlad.assign.weight, netvlad.assign.bias, projection.weight, projection.bias)))
+    parameters["centroids"] = netvlad.centroids
+    for name, parameter in parameters.items():
+        if tuple(head[name].shape) != tuple(parameter.shape):
+            raise ValueError(f"{path}: --init-head: {name} is {list(head[name].shape)}, this student's {list(parameter.shape)}")
     with torch.no_grad():
-        for name, parameter in wanted.items():
-            parameter.copy_(torch.from_numpy(arrays[name].copy()))
-        netvlad.centroids.copy_(torch.from_numpy(centroids[0][0].copy()))
+        for name, parameter in parameters.items():
+            parameter.copy_(torch.from_numpy(head[name].copy()))
     return f"NetVLAD ({netvlad.clusters} clusters) and projection ({projection.weight.shape[0]}-d) from {path}"
 
 

@@ -390,7 +390,7 @@ class Localizer:
         front.verified = getattr(job, "verified", None)
         front.prior = prior
         # a frame whose re-rank pose stands forms no places (the corridor: clustering 2.5 ms p50 a frame)
-        front.posed = self._rerank_pose(front) if front.verified is not None else None
+        front.posed = self._rerank_pose(front)  # None without a verified re-rank pose
         if front.posed is not None:
             front.places = []
             return front
