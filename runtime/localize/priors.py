@@ -292,6 +292,14 @@ class PriorStage:
 
         return _PriorJob(beside, self._finish(num))
 
+    def drop_first(self) -> None:
+        """No first pass from now on (a stream's relocalizations: ``stream.cascade: false``), and the network's
+        session made for it given back (:meth:`RetrievalPrior.release_alone`: ~30 MB here, never run in a stream)."""
+        self.first = None
+        release = getattr(self.source, "release_alone", None)
+        if callable(release):
+            release()
+
     def _first_pass_pays(self) -> bool:
         """Whether this frame tries the first pass: it stood on ``first_min_share`` of the last frames that tried
         it (or fewer have), else once every :data:`CASCADE_PROBE_EVERY` frames (the scene may have changed).

@@ -551,6 +551,11 @@ class RetrievalPrior:
             self._alone = self.model if own else retrieval_model_for(self.map, replace(self.config, threads=cores))[0]
         return self._alone
 
+    def release_alone(self) -> None:
+        """Drops :meth:`alone`'s own session (the caller runs no first pass: nothing asks for it); made again if asked."""
+        with self._lock:
+            self._alone = None
+
     def prior_frames(self, image_gray: np.ndarray, num: int | None = None, alone: bool = False) -> np.ndarray:
         """``alone``: the network runs in :meth:`alone`'s session (nothing else runs beside it)."""
         num = int(self.config.num_prior_frames if num is None else num)

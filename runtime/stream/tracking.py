@@ -128,7 +128,7 @@ class Tracker:
         if hasattr(localizer, "frame_contrast"):  # a stream's frames, tracked and relocalized: stream.contrast_threshold
             localizer.frame_contrast = float(self.config.contrast_threshold) or None
         if not self.config.cascade and hasattr(localizer, "prior"):  # stream.cascade: relocalizations run the network beside
-            localizer.prior.first = None  # the features (retrieval.cascade's first pass seldom stands after a weak tracked frame)
+            localizer.prior.drop_first()  # the features (retrieval.cascade's first pass seldom stands after a weak tracked frame)
         self.flow = FlowTracker(self.config)
         rungs = getattr(getattr(governor, "ladder", None), "rungs", [])  # a stand-in governor may have none
         #: whether a tracked frame may run the flow rung (the profile's, or a calibrated one): only

@@ -220,3 +220,16 @@ def test_a_streams_relocalizations_keep_the_network_beside_the_features_unless_s
         first = localizer.prior.first = object()  # as a retrieval map's first pass
         Tracker(localizer).close()
         assert (localizer.prior.first is first) == kept
+
+
+def test_dropping_the_first_pass_gives_back_the_networks_session_made_for_it():
+    m = _scene_with_retrieval()
+    profile = load_profile("default")
+    fusion = make_fusion(m, profile)
+    source = RetrievalPrior(m, profile, model=StubModel(16))
+    stage = PriorStage(source, False, fusion=fusion, first=make_first_pass(m, profile, source, fusion, governed=False))
+    assert isinstance(stage.first, ThumbnailFirst) and source._alone is source.model  # made with the first pass
+    stage.drop_first()
+    assert stage.first is None and source._alone is None
+    assert source.alone() is source.model and source._alone is source.model  # asked for again: made again
+    PriorStage(FixedSource([0]), False, fusion=fusion, first=object()).drop_first()  # a source without a session of its own
