@@ -274,17 +274,27 @@ class Localizer:
         return self.finish(front, self.search_places(front, guide))
 
     def front(
-        self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False, opened=None
+        self,
+        image,
+        camera,
+        prior_frames=None,
+        deadline: float | None = None,
+        setting=None,
+        tracking: bool = False,
+        opened=None,
+        reduced: bool = False,
     ) -> Front:
         """A frame's work before the place search (checks, budget, local features, prior frames
         beside them, places), done once: the profiler's frame is open until :meth:`finish`.
         ``opened``: the frame's ``(gray, budget)`` from :meth:`open_frame` (a stream's flow frame
-        that fell back to features): not checked or budgeted again."""
+        that fell back to features): not checked or budgeted again. ``reduced``: a relocalization (the
+        prior as the frame's, not tracked) whose features are extracted at the tracking rung's size
+        (``stream.weak_relocalize_reduced``)."""
         gray, budget = opened if opened is not None else self.open_frame(image, camera, prior_frames, deadline, setting, tracking)
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
-        extract = self.tracking_knobs(knobs, budget.rung) if tracking else knobs
+        extract = self.tracking_knobs(knobs, budget.rung) if tracking or reduced else knobs
         with self.profiler.stage("features"):
             features = self.extractor(
                 gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints, contrast_threshold=self.frame_contrast

@@ -57,14 +57,7 @@ from ..log import get_logger
 from .flow import FlowTracker, flow_frame
 from .guided import GuidedMatcher, SeededPose, second_pass_due
 from .lookout import BackgroundCheck, CheckVerdict, nearest_keyframes, offpath_prior_frames, shares_place, tracking_prior_frames
-from .motion import (  # noqa: F401 (re-exported: the stream's motion model lives in hierloc.stream.motion)
-    ChainEvidence,
-    MotionModel,
-    StampedPose,
-    agrees,
-    chain_confirms,
-    predict,
-)
+from .motion import ChainEvidence, MotionModel, StampedPose, agrees, chain_confirms, predict  # noqa: F401 (re-exported: the motion model)
 
 log = get_logger("tracking")
 _STAMP = re.compile(r"^\d+\.\d+$")
@@ -243,7 +236,9 @@ class Tracker:
             result = self._relocalize_offpath(self.localizer.front(image, camera, offpath, deadline, setting), stamp)
         else:
             self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
-            result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting), stamp)
+            # stream.weak_relocalize_reduced: the rung's features after a consistent weak frame (a governor keeps its setting)
+            reduced = bool(config.weak_relocalize_reduced and trackable and not self.without_consistent and self.governor is None)
+            result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting, reduced=reduced), stamp)
             elsewhere = tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any()
             if elsewhere and not self._on_motion(result, stamp, measured):  # (c) the places are not the tracked place's,
                 self.retrieval_next = True  # nor the pose where tracking was: look again

@@ -55,7 +55,7 @@ class Scripted:
 
     # What the Tracker composes a frame of (front, reprior, search_places, finish): one call is
     # recorded per place search, with the prior frames it was given (None: the network's).
-    def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False):
+    def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False, reduced=False):
         return self._front(frame, prior_frames)
 
     def reprior(self, front, prior_frames=None):

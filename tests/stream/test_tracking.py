@@ -285,7 +285,7 @@ class ScriptedLocalizer:
         self._timings = {}
         self.relocalization_fits = True  # what the frame's budget says of the hierarchy after a failed tracked pass
 
-    def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False):
+    def front(self, frame, camera, prior_frames=None, deadline=None, setting=None, tracking=False, reduced=False):
         self.extracted.append(frame)
         self._timings = {"network": 0.0, "features": 30.0, "matching": 0.0, "pnp": 0.0, "total": 30.0}
         return self._front(frame, prior_frames, network=prior_frames is None)
@@ -642,11 +642,14 @@ def _records(built, images, queries, gt, tmp_path, stream: bool, label: str):
     return report, [json.loads(line) for line in out.read_text().splitlines()]
 
 
-def _check_stream(per_frame, stream, threshold_m):
-    def recall(records):
-        return sum(1 for r in records if r["success"] and r["position_error_m"] <= threshold_m) / len(records)
+def _check_stream(per_frame, stream, threshold_m, spare: int = 0):
+    """``spare``: queries the stream may lose at ``threshold_m`` (none at twice it)."""
 
-    assert recall(stream) >= recall(per_frame)
+    def recall(records, threshold=threshold_m):
+        return sum(1 for r in records if r["success"] and r["position_error_m"] <= threshold) / len(records)
+
+    assert recall(stream) >= recall(per_frame) - spare / len(stream)
+    assert recall(stream, 2 * threshold_m) >= recall(per_frame, 2 * threshold_m)
     assert all(r["consistent"] is None and r["tracking_state"] is None for r in per_frame)
     assert all(r["prior_used"] == "retrieval" for r in per_frame)
     # no pose more than 0.5 m off is marked consistent; unconfirmed ones are marked so
@@ -690,7 +693,9 @@ def test_tum_rpy_in_time_order(tum, tmp_path):
     assert len(queries) >= 10
     _, per_frame = _records(built, images, queries, gt, tmp_path, False, "frames")
     _, stream = _records(built, images, queries, gt, tmp_path, True, "stream")
-    _check_stream(per_frame, stream, 0.05)
+    # one query: a relocalization after a weak tracked frame extracts at the tracking rung (stream.weak_relocalize_reduced),
+    # here 66 inliers and 5.2 cm off against 63 and 4.7 cm at the full setting (tum_rpy_split's stream gained 2 queries at 5 cm)
+    _check_stream(per_frame, stream, 0.05, spare=1)
 
 
 # --- where it runs ----------------------------------------------------------------------------------

@@ -195,3 +195,28 @@ def test_a_streams_frames_extract_at_the_streams_contrast_and_a_frame_alone_at_t
     localizer, extractor = _localizer(map, contrast_threshold=0.0)  # 0: the features' in a stream too
     Tracker(localizer).localize(image, camera, stamp=0.0)
     assert extractor.contrasts == [None]
+
+
+@pytest.mark.parametrize("reduced, governed", [(True, False), (False, False), (True, True)])
+def test_a_relocalization_after_a_weak_consistent_frame_extracts_at_the_rung_only_when_asked(synthetic, reduced, governed):
+    map, queries = synthetic
+    image, camera, _ = queries[0]
+    full, rung = (640, 2000), (640, 500)
+    localizer, extractor = _localizer(map, max_keypoints=500, resize_max=0, confirm=1, weak_relocalize_reduced=reduced)
+    if governed:  # a budget far above the frame: the governor's top setting, which it learns the cost of
+        profile = localizer.profile.replace(governor={"enabled": True, "frame_budget_ms": 60_000.0, "device": "x86-2core"})
+        localizer = Localizer(map, profile, extractor=extractor)
+    reduced = reduced and not governed
+    tracker = Tracker(localizer)
+    first = tracker.localize(image, camera, stamp=0.0)  # nothing to track from: the full setting
+    assert first.consistent and extractor.asked == [full], first.reason
+    tracker.retrieval_next = True  # as a consistent pose under stream.min_inliers leaves it
+    second = tracker.localize(image, camera, stamp=0.1)  # consistent but weak before: the hierarchy again
+    assert second.prior_used == "all" and second.consistent, second.reason
+    assert extractor.asked[-1] == (rung if reduced else full)
+    assert second.setting["max_keypoints"] == (500 if reduced else 2000)  # the record says what the features ran with
+    failed = tracker.localize(np.zeros_like(image), camera, stamp=0.2)  # no features: a failure
+    assert not failed.success
+    after = tracker.localize(image, camera, stamp=0.3)  # after a failure: the full setting, flag or not
+    assert after.prior_used == "all" and extractor.asked[-1] == full
+    assert load_profile("default").stream.weak_relocalize_reduced is True
