@@ -106,11 +106,12 @@ stream:
   # from: on the next frame the hierarchy finds what it found. tum_rpy_split's stream: network frames 25 -> 16, R@5cm
   # 90.8 -> 91.6 %; tum_rpy 10 -> 8 (R@1cm one query less); kitti07, the corridor unchanged (100: as before; docs/DECISIONS.md)
   relocalized_min_inliers: 30
-  # ... and a relocalization after a consistent weak frame extracts at the tracking rung below (480 px, 1,500
-  # keypoints), not at the full setting (after a failure, with no pose, under a governor: the full setting).
-  # tum_rpy_split's stream p95 over a plain SIFT 2.22 / 2.24 -> 1.83 / 1.69x, R@1 / 5 / 10 cm 16.0 / 89.1 / 98.3 ->
-  # 16.8 / 90.8 / 100 %; tum_rpy R@5cm 99.2 -> 98.3 % (one query of 120); kitti07, the corridor: no such frame
-  weak_relocalize_reduced: true
+  # ... and a relocalization near a pose (after a consistent weak frame, or a chain's next pose) extracts at the
+  # tracking rung below (480 px, 1,500 keypoints), not at the full setting (after a failure with no chain, with no
+  # pose at all, under a governor: the full setting). tum_rpy_split's stream p95 over a plain SIFT 2.22 / 2.24 ->
+  # 1.83 / 1.69x, R@1 / 5 / 10 cm 16.0 / 89.1 / 98.3 -> 16.8 / 90.8 / 100 %; tum_rpy R@5cm 99.2 -> 98.3 % (one
+  # query of 120); a stream's first chain: kitti07 and tum_rpy_split as before, tum_rpy confirmed a frame earlier
+  relocalize_at_rung: true
   refine_below_inliers: 300  # a second guided pass from the pose found below this many inliers
   # that second pass made cheap (issue 31, docs/LATENCY.md): a PnP that refines the first pass's pose instead of RANSAC
   # (RANSAC when it fails); its window stays the frame's: 0.75 saved 0.7 ms a tracked 240 px frame but cost the

@@ -248,11 +248,12 @@ class StreamConfig:
     # a consistent relocalization (the hierarchy ran on the frame) with fewer inliers than min_inliers is tracked
     # from on the next frame when it has at least this many; fewer: the hierarchy again (min_inliers or more: always)
     relocalized_min_inliers: int = _num(30, 0, 100_000)
-    # a relocalization after a consistent but weak frame (fewer than min_inliers: the hierarchy next) extracts at the
-    # tracking rung (stream.max_keypoints / resize_max) instead of the frame's full setting; after a failure, or with no
-    # pose to track from, or under a governor (its setting, whose cost it learns), the full setting as before.
-    # tum_rpy_split's stream p95 2.22-2.24 -> 1.69-1.83x a plain SIFT (docs/DECISIONS.md)
-    weak_relocalize_reduced: bool = True
+    # a relocalization near a pose extracts at the tracking rung (stream.max_keypoints / resize_max) instead of the
+    # frame's full setting: after a consistent but weak frame (fewer than min_inliers: the hierarchy next), or while a
+    # chain of relocalized poses awaits its confirmation; after a failure with no chain, with no pose at all, or under a
+    # governor (its setting, whose cost it learns) the full setting. tum_rpy_split's stream p95 2.22-2.24 -> 1.69-1.83x
+    # a plain SIFT (docs/DECISIONS.md)
+    relocalize_at_rung: bool = True
     refine_below_inliers: int = _num(300, 0, 100_000)  # guided matching again with the pose found when it had fewer inliers
     # that second pass's window, this fraction of the frame's (the pose found is off by far less than the prediction)
     refine_radius_scale: float = _num(1.0, 0.0, 1.0, above=True)

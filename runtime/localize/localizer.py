@@ -289,7 +289,7 @@ class Localizer:
         ``opened``: the frame's ``(gray, budget)`` from :meth:`open_frame` (a stream's flow frame
         that fell back to features): not checked or budgeted again. ``reduced``: a relocalization (the
         prior as the frame's, not tracked) whose features are extracted at the tracking rung's size
-        (``stream.weak_relocalize_reduced``)."""
+        (``stream.relocalize_at_rung``)."""
         gray, budget = opened if opened is not None else self.open_frame(image, camera, prior_frames, deadline, setting, tracking)
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames

@@ -236,8 +236,9 @@ class Tracker:
             result = self._relocalize_offpath(self.localizer.front(image, camera, offpath, deadline, setting), stamp)
         else:
             self._take_check(wait=prior_frames is None)  # the network is the frame's now: one job at a time
-            # stream.weak_relocalize_reduced: the rung's features after a consistent weak frame (a governor keeps its setting)
-            reduced = bool(config.weak_relocalize_reduced and trackable and not self.without_consistent and self.governor is None)
+            # stream.relocalize_at_rung: near a pose (after a consistent weak frame, or a chain's next), the rung's features
+            close_by = (trackable and not self.without_consistent) or bool(self.chain)
+            reduced = bool(config.relocalize_at_rung and close_by and self.governor is None)
             result = self._relocalize(self.localizer.front(image, camera, prior_frames, deadline, setting, reduced=reduced), stamp)
             elsewhere = tracked_frames is not None and len(tracked_frames) and not np.isin(result.prior_frames, tracked_frames).any()
             if elsewhere and not self._on_motion(result, stamp, measured):  # (c) the places are not the tracked place's,

@@ -693,7 +693,7 @@ def test_tum_rpy_in_time_order(tum, tmp_path):
     assert len(queries) >= 10
     _, per_frame = _records(built, images, queries, gt, tmp_path, False, "frames")
     _, stream = _records(built, images, queries, gt, tmp_path, True, "stream")
-    # one query: a relocalization after a weak tracked frame extracts at the tracking rung (stream.weak_relocalize_reduced),
+    # one query: a relocalization after a weak tracked frame extracts at the tracking rung (stream.relocalize_at_rung),
     # here 66 inliers and 5.2 cm off against 63 and 4.7 cm at the full setting (tum_rpy_split's stream gained 2 queries at 5 cm)
     _check_stream(per_frame, stream, 0.05, spare=1)
 

@@ -202,7 +202,7 @@ def test_a_relocalization_after_a_weak_consistent_frame_extracts_at_the_rung_onl
     map, queries = synthetic
     image, camera, _ = queries[0]
     full, rung = (640, 2000), (640, 500)
-    localizer, extractor = _localizer(map, max_keypoints=500, resize_max=0, confirm=1, weak_relocalize_reduced=reduced)
+    localizer, extractor = _localizer(map, max_keypoints=500, resize_max=0, confirm=1, relocalize_at_rung=reduced)
     if governed:  # a budget far above the frame: the governor's top setting, which it learns the cost of
         profile = localizer.profile.replace(governor={"enabled": True, "frame_budget_ms": 60_000.0, "device": "x86-2core"})
         localizer = Localizer(map, profile, extractor=extractor)
@@ -219,4 +219,16 @@ def test_a_relocalization_after_a_weak_consistent_frame_extracts_at_the_rung_onl
     assert not failed.success
     after = tracker.localize(image, camera, stamp=0.3)  # after a failure: the full setting, flag or not
     assert after.prior_used == "all" and extractor.asked[-1] == full
-    assert load_profile("default").stream.weak_relocalize_reduced is True
+    assert load_profile("default").stream.relocalize_at_rung is True
+
+
+@pytest.mark.parametrize("at_rung", [True, False])
+def test_a_chains_next_relocalization_extracts_at_the_rung(synthetic, at_rung):
+    map, queries = synthetic
+    image, camera, _ = queries[0]
+    localizer, extractor = _localizer(map, max_keypoints=500, resize_max=0, confirm=3, relocalize_at_rung=at_rung)
+    tracker = Tracker(localizer)
+    first = tracker.localize(image, camera, stamp=0.0)  # a chain of one: unconfirmed, nothing to track from
+    assert first.success and not first.consistent and extractor.asked == [(640, 2000)], first.reason
+    second = tracker.localize(image, camera, stamp=0.1)  # the chain's next pose: near the first
+    assert second.prior_used == "all" and extractor.asked[-1] == ((640, 500) if at_rung else (640, 2000))
