@@ -294,7 +294,8 @@ class PriorStage:
 
     def drop_first(self) -> None:
         """No first pass from now on (a stream's relocalizations: ``stream.cascade: false``), and the network's
-        session made for it given back (:meth:`RetrievalPrior.release_alone`: ~30 MB here, never run in a stream)."""
+        session made for it given back (:meth:`RetrievalPrior.release_alone`; never run in a stream: a tum_rpy stream's
+        RSS after 40 frames 437 -> 421 MB, 2026-12-25)."""
         self.first = None
         release = getattr(self.source, "release_alone", None)
         if callable(release):
