@@ -204,7 +204,9 @@ def test_task_graph_gives_the_recorded_build(few_images, monkeypatch):
     """The graph, with triangulation in chunks of 100 tracks here, against a build recorded before
     issue 27 item 6 (``recorded_builds.json``: every array's sha256 in the manifest, and the stats;
     the one-process builder this replaced gave those very arrays): the same points, descriptors and
-    FREAK, bit for bit. The record holds for its OpenCV and numpy (SIFT's keypoints are theirs)."""
+    FREAK, bit for bit. The record holds for its OpenCV and numpy (SIFT's keypoints are theirs); SIFT's
+    descriptors also follow the CPU (OpenCV dispatches their code to AVX512_SKX where it can): on a CPU
+    without it, those arrays are checked against their own record and every other array against the first."""
     import cv2
 
     import hierloc.build.graph
@@ -221,8 +223,24 @@ def test_task_graph_gives_the_recorded_build(few_images, monkeypatch):
     assert built.keyframe_names == recorded["keyframes"]
     with tempfile.TemporaryDirectory() as folder:
         hashes = {name: entry["sha256"] for name, entry in array_hashes(built, Path(folder) / "map").items()}
-    assert hashes == recorded["arrays"]
+    expected = dict(recorded["arrays"])
+    if not _dispatches_avx512_skx(cv2.getCPUFeaturesLine()):
+        expected.update(recorded["descriptors_without_avx512_skx"]["arrays"])
+    assert set(expected) - set(recorded["arrays"]) == set()  # the second record replaces, never adds
+    assert hashes == expected
     assert {key: stats[key] for key in recorded["stats"]} == recorded["stats"]
+
+
+def _dispatches_avx512_skx(features_line: str) -> bool:
+    """OpenCV's CPU features line: ``*`` marks a dispatched (not baseline) feature, a trailing ``?`` one this CPU lacks."""
+    return "AVX512-SKX" in (token.lstrip("*") for token in features_line.split())
+
+
+def test_the_cpu_features_line_says_whether_sift_runs_avx512():
+    assert _dispatches_avx512_skx("SSE SSE2 SSE3 *SSE4.1 *AVX2 *AVX512-SKX *AVX512-CLX?")
+    assert not _dispatches_avx512_skx("SSE SSE2 SSE3 *SSE4.1 *AVX2 *AVX_VNNI? *AVX512-SKX? *AVX512-CLX?")  # this AMD EPYC's
+    assert _dispatches_avx512_skx("SSE SSE2 SSE3 AVX2 AVX512-SKX")  # a baseline build
+    assert not _dispatches_avx512_skx("")
 
 
 def test_build_map_takes_keyframes_not_tuples(few_images):
