@@ -8,7 +8,9 @@ time). Session 1 is built with its poses; session 2's images, poses withheld, go
 rebuild an update saves). Reported: the share of session 2 added, the added keyframes' position and
 rotation errors against their known poses, the dataset's queries replayed on the grown and on the
 full map (recall, and the full map's median error: the localizer's own on this dataset), the times
-of the update and of the rebuild, and the goals of the issue as booleans.
+of the update and of the rebuild, and the goals of the issue as booleans. ``--repeats N``: the update
+and the rebuild timed N times in turns, the ratio their median (one pair swung 0.55-0.61x on a
+shared 2-core host, docs/DECISIONS.md).
 """
 
 from __future__ import annotations
@@ -62,10 +64,13 @@ def grow_report(
     with_map_images: bool = True,
     keyframe_rule: bool = False,
     adjust: str = "off",
+    repeats: int = 1,
 ) -> dict:
     """``adjust``: map update's ``--adjust`` (off, rounds, end), or several, comma-separated: as many
     updates of the same session 1, the first's entries at the top, every one's under ``variants``
-    (its queries as ``grown`` for the first, ``grown_<mode>`` for the others)."""
+    (its queries as ``grown`` for the first, ``grown_<mode>`` for the others). ``repeats``: the first
+    mode's update and the rebuild timed this many times in turns (``update_over_rebuild_runs``), the
+    ratio the goal judges their median."""
     from ..build.builder import build_map
     from ..config import load_profile
     from ..formats.dataset import dataset_queries
@@ -96,6 +101,8 @@ def grow_report(
     modes = adjust.split(",")
     if not modes or any(m not in ("off", "rounds", "end") for m in modes) or len(set(modes)) != len(modes):
         raise ValueError(f"--adjust: off, rounds or end, or several of them comma-separated, got {adjust!r}")
+    if repeats < 1:
+        raise ValueError(f"--repeats must be at least 1, got {repeats}")
     report["load_1min_before"] = os.getloadavg()[0]
     t0 = time.perf_counter()
     base, _ = build_map(first, profile, **options)
@@ -110,6 +117,13 @@ def grow_report(
     t0 = time.perf_counter()
     full, _ = build_map(map_images, profile, **options)
     report["rebuild_s"] = round(time.perf_counter() - t0, 2)
+    ratios = [variants[modes[0]]["update_s"] / report["rebuild_s"]]
+    for _ in range(repeats - 1):  # the update and the rebuild again, in turns: the host's drift lands on both
+        update_s = _timed_update(base, second, camera, profile, min_inliers, update_images, workers, modes[0])
+        t0 = time.perf_counter()
+        build_map(map_images, profile, **options)
+        ratios.append(update_s / (time.perf_counter() - t0))
+    report["update_over_rebuild_runs"] = [round(r, 3) for r in ratios]
     maps = {"session_1": base, **grown_maps, "full": full}
     report["maps"] = {
         name: {"keyframes": m.num_keyframes, "points": m.num_points, "observations": m.num_observations} for name, m in maps.items()
@@ -124,7 +138,7 @@ def grow_report(
         variants[mode]["recall_difference_points"] = {
             key: round(100 * (recall.get(key, 0) - recall_full.get(key, 0)), 2) for key in sorted(recall_full)
         }
-        variants[mode]["goals"] = _goals(variants[mode], own, report["rebuild_s"])
+        variants[mode]["goals"] = _goals(variants[mode], own, report["rebuild_s"], ratios if mode == modes[0] else None)
     report.update(variants[modes[0]])
     if len(modes) > 1:
         report["variants"] = variants
@@ -133,9 +147,11 @@ def grow_report(
     return report
 
 
-def _goals(entries: dict, own, rebuild_s: float) -> dict:
-    """The issue's goals for one update's entries (``own``: the full map's median query error)."""
-    entries["update_over_rebuild"] = round(entries["update_s"] / rebuild_s, 3)
+def _goals(entries: dict, own, rebuild_s: float, ratios=None) -> dict:
+    """The issue's goals for one update's entries (``own``: the full map's median query error; ``ratios``:
+    update / rebuild of every timed pair, their median the cost)."""
+    ratio = float(np.median(ratios)) if ratios else entries["update_s"] / rebuild_s
+    entries["update_over_rebuild"] = round(ratio, 3)
     median = entries["added_median_position_error_m"]
     return {
         "added_at_least_95_percent": entries["added_share"] >= 0.95,
@@ -143,6 +159,26 @@ def _goals(entries: dict, own, rebuild_s: float) -> dict:
         "recall_within_3_points": all(abs(v) <= 3 for v in entries["recall_difference_points"].values()),
         "update_at_most_half_a_rebuild": entries["update_over_rebuild"] <= 0.5,
     }
+
+
+def _timed_update(base, second, camera, profile, min_inliers, map_images, workers, adjust: str) -> float:
+    """Seconds of one more update of ``base`` with ``second`` (the map it gives is not kept)."""
+    from ..build.update import update_map
+
+    t0 = time.perf_counter()
+    update_map(
+        base,
+        [(kf.name, kf.path) for kf in second],
+        camera,
+        profile,
+        "session 2",
+        min_inliers,
+        map_images=map_images,
+        workers=workers,
+        progress=False,
+        adjust=adjust,
+    )
+    return time.perf_counter() - t0
 
 
 def _update_and_measure(base, second, camera, profile, min_inliers, map_images, workers, adjust: str) -> tuple:
@@ -268,6 +304,12 @@ def add_parsers(verbs) -> None:
         help="map update's --adjust (bundle adjustment, extra [sfm]): off (default), rounds, end, or several "
         "comma-separated (off,rounds,end: as many updates of the same session 1, compared)",
     )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="time the update and the rebuild this many times in turns; the cost is their ratios' median",
+    )
     p.add_argument("--out", default=None, help="write the JSON report here too")
     p.set_defaults(func=cmd_grow)
 
@@ -293,6 +335,7 @@ def cmd_grow(args) -> int:
         not args.no_map_images,
         args.keyframe_rule,
         args.adjust,
+        args.repeats,
     )
     if args.out:
         write_json_atomic(Path(args.out), report)

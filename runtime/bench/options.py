@@ -117,7 +117,7 @@ RULES: dict[str, Callable[[argparse.Namespace], list[Rule]]] = {
     "view": lambda args: [(("keyframes", "points"), not args.map, "only without --map (they size the synthetic map)")],
     "grow": lambda args: [
         (
-            ("min_inliers", "frame_interval", "no_map_images", "keyframe_rule", "adjust"),
+            ("min_inliers", "frame_interval", "no_map_images", "keyframe_rule", "adjust", "repeats"),
             not args.merge_sfm,
             "apply to map update, not to the merge (--merge-sfm)",
         )

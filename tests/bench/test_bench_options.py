@@ -90,6 +90,7 @@ REFUSED = [
     (["view", "--map", "no-map", "--keyframes", "10"], "--keyframes"),
     (["view", "--map", "no-map", "--points", "10"], "--points"),
     (["grow", "no-data", "--merge-sfm", "--adjust", "end"], "--adjust"),
+    (["grow", "no-data", "--merge-sfm", "--repeats", "3"], "--repeats"),
     (["retrieval", "no-data", "--methods", "thumbnail", "--student", "x.onnx"], "--student"),
     (["retrieval", "no-data", "--methods", "student_fp32", "--student-int8", "x.onnx"], "--student-int8"),
     (["retrieval", "no-data", "--methods", "thumbnail", "--input-sizes", "288x384"], "--input-sizes"),
