@@ -161,47 +161,31 @@ def _goals(entries: dict, own, rebuild_s: float, ratios=None) -> dict:
     }
 
 
-def _timed_update(base, second, camera, profile, min_inliers, map_images, workers, adjust: str) -> float:
-    """Seconds of one more update of ``base`` with ``second`` (the map it gives is not kept)."""
+def _run_update(base, second, camera, profile, min_inliers, map_images, workers, adjust: str) -> tuple:
+    """(grown map, outcomes, stats, seconds): session 2 through :func:`hierloc.build.update.update_map`."""
     from ..build.update import update_map
 
     t0 = time.perf_counter()
-    update_map(
-        base,
-        [(kf.name, kf.path) for kf in second],
-        camera,
-        profile,
-        "session 2",
-        min_inliers,
-        map_images=map_images,
-        workers=workers,
-        progress=False,
-        adjust=adjust,
+    frames = [(kf.name, kf.path) for kf in second]
+    grown, outcomes, stats = update_map(
+        base, frames, camera, profile, "session 2", min_inliers, map_images=map_images, workers=workers, progress=False, adjust=adjust
     )
-    return time.perf_counter() - t0
+    return grown, outcomes, stats, time.perf_counter() - t0
+
+
+def _timed_update(*args) -> float:
+    """Seconds of one more update (:func:`_run_update`'s arguments; the map it gives is not kept)."""
+    return _run_update(*args)[3]
 
 
 def _update_and_measure(base, second, camera, profile, min_inliers, map_images, workers, adjust: str) -> tuple:
     """(grown map, its report entries): session 2 through :func:`hierloc.build.update.update_map`
     (with ``adjust``: its bundle adjustment), the added keyframes' errors against their known poses."""
-    from ..build.update import update_map
     from ..geometry import pose_error
 
     report: dict = {"adjust": adjust}
-    t0 = time.perf_counter()
-    grown, outcomes, stats = update_map(
-        base,
-        [(kf.name, kf.path) for kf in second],
-        camera,
-        profile,
-        "session 2",
-        min_inliers,
-        map_images=map_images,
-        workers=workers,
-        progress=False,
-        adjust=adjust,
-    )
-    report["update_s"] = round(time.perf_counter() - t0, 2)
+    grown, outcomes, stats, seconds = _run_update(base, second, camera, profile, min_inliers, map_images, workers, adjust)
+    report["update_s"] = round(seconds, 2)
     report["update_localize_s"], report["update_extend_s"] = stats["localize_s"], stats.get("extend_s")
     report["update_adjust_s"] = stats.get("adjust_s")
     report["update_stats"] = {k: v for k, v in stats.items() if isinstance(v, (int, float)) and not k.startswith("task")}
