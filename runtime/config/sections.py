@@ -78,12 +78,17 @@ class RetrievalConfig:
     rerank_iterations: int = _num(300, 1, 1_000_000)
     # A first pass that needs no network (hierloc.localize.priors.ThumbnailFirst, issue 31 item 3): "thumbnail":
     # the frame's thumbnail's rerank_candidates nearest keyframes re-ranked with its features first; a pose verified
-    # there with cascade_min_inliers RANSAC inliers stands (its prior frames; the network does not run); otherwise
-    # the network runs then, alone on the cores. "none": the network beside the local features on every frame.
-    # While the first pass stands on fewer than cascade_min_share of the last 16 frames that tried it, the network
-    # runs beside the features again (one frame in 8 tries the first pass; 0: every frame tries it).
+    # there with cascade_prior_min_inliers RANSAC inliers stands (its prior frames, and its pose at
+    # cascade_min_inliers; the network does not run); otherwise the network runs then, alone on the cores. "none":
+    # the network beside the local features on every frame. While the first pass stands on fewer than
+    # cascade_min_share of the last 16 frames that tried it (or were judged by the network's verified pose instead),
+    # the network runs beside the features again (one frame in 8 tries the first pass; 0: every frame tries it).
     cascade: Literal["none", "thumbnail"] = "thumbnail"
     cascade_min_inliers: int = _num(250, 1, 1_000_000)
+    # The first pass's verified RANSAC inliers at which its re-ranked candidates stand for the network's as the
+    # prior frames (the place search then runs on them, no network); its pose is the frame's only at
+    # cascade_min_inliers. The lower of the two applies (a pose that stands stands for the prior too).
+    cascade_prior_min_inliers: int = _num(100, 1, 1_000_000)
     cascade_min_share: float = _num(0.34, 0.0, 1.0)
     # The thumbnail's share of the global similarity (hierloc.localize.thumbnail, issue 32): (1 - w) x the
     # network's cosine + w x the 32x24 thumbnail's, both PCA'd on the map; 0: the network alone. A map

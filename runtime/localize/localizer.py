@@ -194,7 +194,7 @@ class Localizer:
         # retrieval.cascade: the thumbnail's candidates first, the network only for the frames they verify no pose for
         first = make_first_pass(map, profile, source, fusion, governed=self.governor is not None)
         retrieval = profile.retrieval
-        cascade = (first, retrieval.cascade_min_inliers, retrieval.cascade_min_share)
+        cascade = (first, retrieval.cascade_min_inliers, retrieval.cascade_min_share, retrieval.cascade_prior_min_inliers)
         self.prior = PriorStage(source, profile.localizer.concurrent, select, fusion, *cascade)
         self._words_early = shares_word_index(fusion) and hasattr(self.matcher, "assign_words")
         if warm_up:

@@ -201,7 +201,17 @@ class PriorStage:
     ``start(gray, num, overlap, given)`` returns a job whose ``wait(profiler)`` gives the int32
     prior frames and adds the network's timings to the profiler."""
 
-    def __init__(self, source, concurrent: bool, select=None, fusion=None, first=None, first_bar: int = 0, first_min_share: float = 0.0):
+    def __init__(
+        self,
+        source,
+        concurrent: bool,
+        select=None,
+        fusion=None,
+        first=None,
+        first_bar: int = 0,
+        first_min_share: float = 0.0,
+        prior_bar=None,
+    ):
         """``select``: asks the source for ``select.num_candidates(N)`` frames and keeps
         ``select.select_prior(candidates, N)`` (:class:`hierloc.localize.clustering.GrownClusterer`'s diverse
         prior frames); None: the source's N. ``fusion`` (:func:`make_fusion`: the profile's
@@ -211,12 +221,15 @@ class PriorStage:
         ranking alone. ``first`` (:func:`make_first_pass`, with the fusion's re-rank pose): its candidates are
         re-ranked first, and the network runs only when that verifies no pose of ``first_bar`` inliers
         (:class:`_CascadeJob`), while the first pass stood on at least ``first_min_share`` of the last
-        :data:`CASCADE_WINDOW` frames it ran on (:meth:`_first_pass_pays`)."""
+        :data:`CASCADE_WINDOW` frames it ran on (:meth:`_first_pass_pays`). ``prior_bar`` (at most ``first_bar``;
+        None: ``first_bar``): the verified inliers at which the first pass's candidates stand for the network's as
+        the prior frames, its pose passed on only at ``first_bar``."""
         self.source = source
         self.select = select
         self.fusion = fusion
         self.first = first if fusion is not None and source is not None else None
         self.first_bar = int(first_bar)
+        self.prior_bar = self.first_bar if prior_bar is None else min(int(prior_bar), self.first_bar)
         self.first_min_share = float(first_min_share)
         self._first_stood: deque[bool] = deque(maxlen=CASCADE_WINDOW)  # the last first passes: did each stand
         self._since_probe = 0
@@ -264,8 +277,32 @@ class PriorStage:
     def start(self, gray: np.ndarray, num: int, overlap: bool = False, given=None) -> _PriorJob:
         if given is not None:
             return _PriorJob(lambda: (given, {}))
-        if self.first is not None and not overlap and self._first_pass_pays():
+        if self.first is None or overlap:
+            return self._network_job(gray, num, overlap)
+        if self._first_pass_pays():
             return _CascadeJob(self, gray, num)
+        job = self._network_job(gray, num, overlap)
+        job.judge = lambda verified, features, timings: self._judge_first_pass(gray, num, verified, features, timings)
+        return job
+
+    def _judge_first_pass(self, gray: np.ndarray, num: int, verified, features, timings: dict) -> None:
+        """On a frame the network ran for beside its features (the first pass under its share), whether the
+        first pass would have stood, counted with the frames that tried it: the network's verified pose's inliers
+        among the points the thumbnail's candidates observe (:meth:`~hierloc.localize.votes.GeometricRerank.inliers_among`),
+        at least ``prior_bar``. Without it the share learnt only from one frame in :data:`CASCADE_PROBE_EVERY`, and
+        after a stretch the first pass failed on it took 48 frames or more to try it again (tum_rpy_split: 57
+        of 119 frames without the network where 76 would have stood; DECISIONS.md). Nothing is counted where the
+        network's re-rank verified no pose."""
+        rerank = next((step for step in getattr(self.fusion, "steps", [self.fusion]) if getattr(step, "mode", None) == "pose"), None)
+        if verified is None or rerank is None or features is None or len(features) == 0:
+            return
+        start = time.perf_counter()
+        top = self.first.prior_frames(gray, self._count(num))[: rerank.candidates]
+        self._first_stood.append(rerank.inliers_among(top, verified, features.camera) >= self.prior_bar)
+        timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
+
+    def _network_job(self, gray: np.ndarray, num: int, overlap: bool) -> _PriorJob:
+        """The network's job: beside the features on the worker (or here without one), or the overlap's."""
         if self._worker is None or self.source is None:
             return _PriorJob(lambda: (self._prior(gray, num), self._timings()), self._finish(num))
         if overlap and self._overlap_job is not None:
@@ -334,6 +371,7 @@ class _PriorJob:
         self._result = result
         self._finish = finish  # fusion with the frame's features, then selection (PriorStage._finish)
         self.verified: dict | None = None  # the frame's verified re-rank pose and its matches (after wait)
+        self.judge = None  # judge(verified, features, timings): would the cascade's first pass have stood (PriorStage)
 
     def wait(self, profiler=None, features=None) -> np.ndarray:
         """The prior frames; ``features``: the frame's local features, which the fusion (if any) needs."""
@@ -342,6 +380,8 @@ class _PriorJob:
             timings = dict(timings)
             prior = self._finish(prior, features, timings)
             self.verified = getattr(self._finish, "verified", None)
+            if self.judge is not None:
+                self.judge(self.verified, features, timings)
         return _counted(prior, timings, profiler)
 
 
@@ -356,10 +396,11 @@ def _counted(prior, timings: dict, profiler) -> np.ndarray:
 
 class _CascadeJob:
     """``retrieval.cascade``: once the frame's features exist, the first pass's candidates (the thumbnail's, no
-    network) re-ranked with them; when that verifies a pose with the stage's ``first_bar`` RANSAC inliers, those
-    are the prior frames and the pose (the localizer refines and judges it, ``_rerank_pose``) and the network does
-    not run. Otherwise the network runs now, alone on the cores (``alone=True``: its own session with every
-    core), and its candidates are re-ranked as without the cascade. ``first_pass``: whether the first pass stood."""
+    network) re-ranked with them; when that verifies a pose with the stage's ``prior_bar`` RANSAC inliers, those
+    are the prior frames, with the pose too at ``first_bar`` (the localizer refines and judges it, ``_rerank_pose``;
+    under it the place search runs on them), and the network does not run. Otherwise the network runs now, alone
+    on the cores (``alone=True``: its own session with every core), and its candidates are re-ranked as without
+    the cascade. ``first_pass``: whether the first pass stood."""
 
     def __init__(self, stage: PriorStage, gray: np.ndarray, num: int):
         self.stage, self.gray, self.num = stage, gray, int(num)
@@ -374,10 +415,12 @@ class _CascadeJob:
             timings = dict(getattr(stage.first, "last_timings", None) or {})
             prior = finish(candidates, features, timings)
             verified = getattr(finish, "verified", None)
-            self.first_pass = verified is not None and int(verified.get("inliers", 0)) >= stage.first_bar
+            inliers = int(verified.get("inliers", 0)) if verified is not None else 0
+            self.first_pass = verified is not None and inliers >= stage.prior_bar
             stage._first_stood.append(self.first_pass)
             if self.first_pass:
-                self.verified = verified
+                # its prior frames stand for the network's; its pose only at the pose bar (else the place search)
+                self.verified = verified if inliers >= stage.first_bar else None
                 return _counted(prior, timings, profiler)
         finish = stage._finish(self.num)
         candidates = stage.source.prior_frames(self.gray, stage._count(self.num), alone=True)

@@ -278,6 +278,26 @@ class GeometricRerank:
         among = np.empty(len(candidates), np.int64)
         return among[: _first_marks(candidates, self._among, among)]
 
+    def inliers_among(self, top: np.ndarray, verified: dict, camera) -> int:
+        """Of a verified pose's matches (``last`` of a frame, with its pose), the inliers whose point a keyframe
+        of ``top`` observes: about what a re-rank of ``top`` alone would have verified (its search limited to
+        their points; ``retrieval.cascade``'s estimate on a frame that did not try its first pass)."""
+        seen = [self.keyframe_point[self.keyframe_indptr[k] : self.keyframe_indptr[k + 1]] for k in np.asarray(top, np.int64)]
+        ids = np.asarray(verified.get("point_ids", ()), np.int64)
+        if not seen or len(ids) == 0:
+            return 0
+        camera_from_world = invert_pose(np.asarray(verified["world_from_camera"], np.float64))
+        rvec = cv2.Rodrigues(np.ascontiguousarray(camera_from_world[:3, :3]))[0]
+        projected = cv2.projectPoints(
+            np.asarray(verified["points_3d"], np.float64), rvec, camera_from_world[:3, 3].copy(), camera.K, camera.distortion
+        )[0]
+        inlier = np.linalg.norm(projected.reshape(-1, 2) - np.asarray(verified["points_2d"], np.float64), axis=1) < self.threshold_px
+        observed = np.concatenate(seen)
+        self._among[observed] = True
+        count = int(self._among[ids[inlier]].sum())
+        self._among[observed] = False  # all False again, as _candidate_points expects
+        return count
+
     def _ransac(self, points_3d, points_2d, camera) -> tuple[np.ndarray | None, int]:
         """``(world_from_camera or None, inliers)`` of one P3P RANSAC."""
         if len(points_3d) < 4:

@@ -202,10 +202,7 @@ def test_a_first_pass_that_rarely_stands_gives_way_to_the_network_beside_the_fea
 
 
 def test_the_share_field_is_validated(tmp_path):
-    path = tmp_path / "p.yaml"
-    path.write_text("retrieval:\n  cascade_min_share: 1.5\n")
-    with pytest.raises(ProfileError, match="cascade_min_share"):
-        load_profile(path)
+    _refused(tmp_path, "retrieval:\n  cascade_min_share: 1.5\n", "cascade_min_share")
     assert load_profile("default").retrieval.cascade_min_share == pytest.approx(0.34)
 
 
@@ -233,3 +230,85 @@ def test_dropping_the_first_pass_gives_back_the_networks_session_made_for_it():
     assert stage.first is None and source._alone is None
     assert source.alone() is source.model and source._alone is source.model  # asked for again: made again
     PriorStage(FixedSource([0]), False, fusion=fusion, first=object()).drop_first()  # a source without a session of its own
+
+
+def test_a_first_pass_between_the_prior_bar_and_the_pose_bar_gives_the_prior_frames_not_the_pose():
+    # about 40 verified inliers (NEAR's points): over a prior bar of 30, under a pose bar of 1000
+    stage, source, features = _stage(bar=1000)
+    stage.prior_bar = 30
+    job = stage.start(GRAY, 2)
+    np.testing.assert_array_equal(job.wait(None, features), [NEAR, FAR])
+    assert source.calls == [] and job.first_pass and job.verified is None  # no network; the place search runs
+    stage.prior_bar = 41
+    job = stage.start(GRAY, 2)
+    job.wait(None, features)
+    assert source.calls == [True] and not job.first_pass  # under both bars: the network, alone
+
+
+def test_the_prior_bar_is_at_most_the_pose_bar():
+    stage = PriorStage(FixedSource([0]), False, first_bar=250, prior_bar=300)
+    assert stage.prior_bar == 250
+    assert PriorStage(FixedSource([0]), False, first_bar=250).prior_bar == 250  # not given: the pose bar's
+
+
+def _refused(tmp_path, text: str, field: str) -> None:
+    path = tmp_path / "p.yaml"
+    path.write_text(text)
+    with pytest.raises(ProfileError, match=field):
+        load_profile(path)
+
+
+def test_the_prior_bar_field_is_validated_and_reaches_the_localizers_stage(tmp_path):
+    from hierloc.localize.localizer import Localizer
+
+    _refused(tmp_path, "retrieval:\n  cascade_prior_min_inliers: 0\n", "cascade_prior_min_inliers")
+    assert load_profile("default").retrieval.cascade_prior_min_inliers == 100
+    scene = two_keyframe_scene()[0]
+    for retrieval, bars in (({}, (250, 100)), ({"cascade_min_inliers": 80}, (80, 80)), ({"cascade_prior_min_inliers": 150}, (250, 150))):
+        profile = load_profile("default").replace(localizer={"prior": "all"}, retrieval=retrieval)
+        stage = Localizer(scene, profile, warm_up=False).prior
+        assert (stage.first_bar, stage.prior_bar) == bars  # the lower bar applies to the prior
+
+
+def test_inliers_among_counts_the_verified_inliers_a_set_of_keyframes_observes():
+    map, features = two_keyframe_scene()
+    rerank = _rerank(map, "pose")
+    rerank.reorder(np.array([FAR, NEAR]), features, 2)
+    verified = dict(rerank.last)
+    assert verified["verified"] and verified["inliers"] == 40  # NEAR's 40 true projections
+    assert rerank.inliers_among(np.array([NEAR]), verified, features.camera) == 40
+    assert rerank.inliers_among(np.array([FAR]), verified, features.camera) == 0  # its matches are no inliers
+    assert rerank.inliers_among(np.array([FAR, NEAR]), verified, features.camera) == 40
+    assert rerank.inliers_among(np.zeros(0, np.int64), verified, features.camera) == 0
+    assert not rerank._among.any()  # the scratch marks are cleared for the next frame's search
+
+
+def test_frames_the_network_ran_for_count_whether_the_first_pass_would_have_stood():
+    from hierloc.localize.priors import CASCADE_WINDOW
+
+    map, features = two_keyframe_scene()
+    source = CountingSource([FAR, NEAR])
+    stage = PriorStage(source, False, fusion=_rerank(map, "pose"), first=FixedSource([NEAR, FAR]), first_bar=30, first_min_share=0.34)
+    stage._first_stood.extend([False] * CASCADE_WINDOW)  # after a stretch where it failed: the network beside the features
+    kinds = []
+    for _ in range(8):
+        job = stage.start(GRAY, 2)
+        job.wait(None, features)
+        kinds.append("first" if hasattr(job, "first_pass") else "network")
+    # each network frame's pose had its 40 inliers among the thumbnail's candidates' points: counted as standing,
+    # so after 6 of 16 (>= 0.34) the first pass is tried again, before the one-in-8 probe
+    assert kinds == ["network"] * 6 + ["first"] * 2
+    assert source.calls == [False] * 6 and list(stage._first_stood)[-8:] == [True] * 8
+    failing = PriorStage(
+        CountingSource([FAR, NEAR]), False, fusion=_rerank(map, "pose"), first=FixedSource([FAR]), first_bar=30, first_min_share=0.34
+    )
+    primed = [True] * 5 + [False] * (CASCADE_WINDOW - 5)  # 5 of 16 standing: under 0.34, the network beside
+    failing._first_stood.extend(primed)
+    failing.start(GRAY, 2).wait(None, features)
+    assert sum(failing._first_stood) == 4  # one judged frame in, the oldest out: the thumbnail's keyframe saw no inlier
+    unverified = PriorStage(
+        CountingSource([FAR, NEAR]), False, fusion=_rerank(map, "pose"), first=FixedSource([NEAR]), first_bar=30, first_min_share=0.34
+    )
+    unverified._first_stood.extend(primed)
+    unverified.start(GRAY, 2).wait(None, None)  # no features: no verified pose to judge by, nothing counted
+    assert list(unverified._first_stood) == primed
