@@ -228,6 +228,8 @@ class PriorStage:
         self.select = select
         self.fusion = fusion
         self.first = first if fusion is not None and source is not None else None
+        # the fusion's pose re-rank, which judges the first pass on the network's frames (_judge_first_pass)
+        self._pose_rerank = next((step for step in getattr(fusion, "steps", [fusion]) if getattr(step, "mode", None) == "pose"), None)
         self.first_bar = int(first_bar)
         self.prior_bar = self.first_bar if prior_bar is None else min(int(prior_bar), self.first_bar)
         self.first_min_share = float(first_min_share)
@@ -293,7 +295,7 @@ class PriorStage:
         after a stretch the first pass failed on it took 48 frames or more to try it again (tum_rpy_split: 57
         of 119 frames without the network where 76 would have stood; DECISIONS.md). Nothing is counted where the
         network's re-rank verified no pose."""
-        rerank = next((step for step in getattr(self.fusion, "steps", [self.fusion]) if getattr(step, "mode", None) == "pose"), None)
+        rerank = self._pose_rerank
         if verified is None or rerank is None or features is None or len(features) == 0:
             return
         start = time.perf_counter()
