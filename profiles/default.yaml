@@ -79,6 +79,7 @@ stream:
   # the check agrees when it retrieved a tracked keyframe or one sharing 20 % of its points with them (the place): by
   # frames alone the corridor's checks disagreed 7 times of 12 while tracking was right (stream p95 2.4 -> 1.4x a SIFT)
   check_min_shared: 0.2
+  check_first: thumbnail  # the check's first pass: keyframe thumbnails, the network only where they disagree (kitti07 budget 92-93 -> 100 % inside; DECISIONS.md)
   # under a budget the network does not fit, a relocalization uses the last check's frames (if at most this many
   # frames old) and the keyframes around the last pose (this many times covisible/nearest_frames); the network in the background
   background_prior_frames: 10

@@ -217,7 +217,7 @@ def latency_report(
     resize_max = int(profile.features.resize_max)
     sift_before = sift_reference(images, resize_max)
     interval = float(profile.stream.frame_interval_s)
-    records, results, sift, threads = {}, {}, {}, {}
+    records, results, sift, threads, checks = {}, {}, {}, {}, {}
     # tracking_rung (keypoints, resize_max): a second stream run with that tracking rung, beside the profile's
     modes = {"per_frame": profile, "stream": profile}
     if tracking_rung is not None:
@@ -241,6 +241,9 @@ def latency_report(
             records[mode].append(with_truth(frame_record(localizer, index, name, started, result), gt[name]))
             results[mode].append(result)
             bar.update(1, name)
+        check = getattr(runner, "check", None)  # a stream's background checks: what decided each (stream.check_first)
+        if check is not None:
+            checks[mode] = {"by_first_pass": check.by_first, "by_network": check.by_network}
         runner.close()
         sift[mode] = interleaved.summary()
     # the pipeline's keypoint count (OpenCV's default contrast finds far fewer on indoor frames)
@@ -261,6 +264,7 @@ def latency_report(
     for mode in runs.keys() - {"per_frame"}:
         stream = modes[mode].stream
         runs[mode]["tracking_rung"] = {"max_keypoints": int(stream.max_keypoints), "resize_max": int(stream.resize_max)}
+        runs[mode]["background_checks"] = checks.get(mode)
     return {
         "benchmark": "latency",
         "dataset": root.name,

@@ -221,6 +221,11 @@ class StreamConfig:
     # points with them (the place, as place recall counts it): by frame alone the corridor's network missed the tracked
     # keyframes in 7 of 12 checks while tracking was right, each a relocalization (stream p95 2.4x a plain SIFT)
     check_min_shared: float = _num(0.2, 0.0, 1.0, above=True)
+    # the check's first pass (issue 31): the keyframe thumbnails nearest the frame's (no network); the network runs
+    # only where their frames do not agree with the tracked ones. "none": the network on every check. kitti07, a
+    # budget of half the free stream's p50: 92-93 % -> 100 % of frames inside after the warm-up, no check's network
+    # holding a core beside the tracked frames (docs/DECISIONS.md); a map without thumbnails checks with the network
+    check_first: Literal["thumbnail", "none"] = "thumbnail"
     # a relocalization under a budget the network does not fit (issue 31 item 3): prior frames that need
     # no network now, the network started in the background: the latest check's retrieved frames when it
     # ran at most this many frames ago, and the keyframes around the last pose, this many times the

@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..localize.priors import ThumbnailFirst
 from ..log import get_logger
+from ..map.schema import THUMBNAIL_ARRAYS
 from ..threads import holding_a_core
 
 log = get_logger("tracking")
@@ -115,14 +117,16 @@ def offpath_prior_frames(map, config, check, frame: int, inlier_ids, anchor) -> 
 class CheckVerdict:
     """A background retrieval check, judged: the frame it ran on (the tracker's frame count and
     stream generation), its retrieved frames, whether they share the place of that frame's tracked
-    prior frames (:class:`BackgroundCheck`'s ``agrees``), and the network's time (ms, off the frame's
-    critical path)."""
+    prior frames (:class:`BackgroundCheck`'s ``agrees``), the check's time (ms, off the frame's
+    critical path) and what retrieved them: ``network``, or ``first`` (the cheap first pass, which
+    agreed, so the network did not run)."""
 
     frame: int
     generation: int
     retrieved: np.ndarray
     agrees: bool
     network_ms: float
+    by: str = "network"
 
 
 #: the nice value of the background check's thread: the network yields the cores to the frame's own
@@ -150,15 +154,36 @@ class BackgroundCheck:
     later frame, never blocking one. One job at a time, on its own copy of the frame: the prior
     source keeps buffers, so the tracker waits for a pending job before it runs the network itself.
     ``agrees(retrieved, tracked)``: the verdict (the tracker's: :func:`shares_place` on its map; None:
-    a tracked frame among the retrieved ones)."""
+    a tracked frame among the retrieved ones).
 
-    def __init__(self, source, num: int, agrees=None):
+    ``first`` (``prior_frames(gray, num)``, no network: ``stream.check_first``'s keyframe thumbnails,
+    :class:`hierloc.localize.priors.ThumbnailFirst`) is asked first; where its frames agree with the tracked
+    ones that is the verdict, and the network runs only where they do not. A network beside a tracked frame
+    holds one of two cores: kitti07's tracked frames beside it took 10-50 % longer, the frame budget's
+    misses (docs/DECISIONS.md). ``by_first`` / ``by_network`` count the checks each decided."""
+
+    def __init__(self, source, num: int, agrees=None, first=None):
         self.source = source
         self.num = int(num)
         self.agrees = agrees or (lambda retrieved, tracked: bool(np.isin(retrieved, tracked).any()))
+        self.first = first
+        self.by_first = 0
+        self.by_network = 0
         self._worker = ThreadPoolExecutor(1, "hierloc-check", initializer=_lower_priority)
         self._job: tuple[Future, int, int, np.ndarray] | None = None
         self._gray: np.ndarray | None = None
+
+    @staticmethod
+    def first_pass(map, profile):
+        """The check's first pass (``stream.check_first``): the map's keyframe thumbnails in their own
+        :class:`~hierloc.localize.priors.ThumbnailFirst` (the check's thread keeps its buffers), or None: off,
+        or a map without thumbnails (logged; every check runs the network)."""
+        if profile.stream.check_first == "none":
+            return None
+        if not all(map.has(name) for name in THUMBNAIL_ARRAYS):
+            log.info("stream.check_first thumbnail not used: the map has no keyframe thumbnails (every check runs the network)")
+            return None
+        return ThumbnailFirst(map, profile.retrieval)
 
     @property
     def pending(self) -> bool:
@@ -172,14 +197,19 @@ class BackgroundCheck:
             self._gray = np.empty_like(gray)
         np.copyto(self._gray, gray)
         own = self._gray
+        tracked = np.asarray(tracked_frames, np.int32).copy()
 
         def run():
+            started = time.perf_counter()
+            if self.first is not None:
+                frames = np.asarray(self.first.prior_frames(own, self.num), dtype=np.int32).copy()
+                if self.agrees(frames, tracked):  # judged here: the network's verdict is not needed
+                    return frames, (time.perf_counter() - started) * 1e3, "first"
             with holding_a_core():  # the frames' split kernels keep to their own core meanwhile
-                started = time.perf_counter()
                 frames = np.asarray(self.source.prior_frames(own, self.num), dtype=np.int32).copy()
-                return frames, (time.perf_counter() - started) * 1e3
+                return frames, (time.perf_counter() - started) * 1e3, "network"
 
-        self._job = (self._worker.submit(run), frame, generation, np.asarray(tracked_frames, np.int32).copy())
+        self._job = (self._worker.submit(run), frame, generation, tracked)
         return True
 
     def take(self, wait: bool = False) -> CheckVerdict | None:
@@ -190,11 +220,15 @@ class BackgroundCheck:
         future, frame, generation, tracked = self._job
         self._job = None
         try:
-            retrieved, network_ms = future.result()
+            retrieved, network_ms, by = future.result()
         except Exception as error:  # a failed check must not stop the stream: the next one runs later
             log.warning("background retrieval check of frame %d failed: %s", frame, error)
             return None
-        return CheckVerdict(frame, generation, retrieved, bool(self.agrees(retrieved, tracked)), network_ms)
+        if by == "first":
+            self.by_first += 1
+            return CheckVerdict(frame, generation, retrieved, True, network_ms, by)
+        self.by_network += 1
+        return CheckVerdict(frame, generation, retrieved, bool(self.agrees(retrieved, tracked)), network_ms, by)
 
     def settle(self) -> None:
         """Block until the pending check (if any) has finished; its verdict stays for :meth:`take`

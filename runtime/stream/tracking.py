@@ -114,7 +114,8 @@ class Tracker:
         source = getattr(localizer, "prior_source", None)
         background = self.config.background_check and profile.localizer.prior == "retrieval" and source is not None
         place = partial(shares_place, localizer.map, min_shared=self.config.check_min_shared)  # (retrieved, tracked)
-        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames, place) if background else None
+        first = BackgroundCheck.first_pass(localizer.map, profile) if background else None  # stream.check_first
+        self.check = BackgroundCheck(source, profile.retrieval.num_prior_frames, place, first) if background else None
         governor = getattr(localizer, "governor", None)
         if governor is not None:  # the prior overlap would hand a relocalization a stale prior
             governor.allow_overlap = False

@@ -360,10 +360,16 @@ def tracking_rungs(built, profile, queries, images, gt, threshold: float, rungs=
     configure_threads(profile, stream=True)  # once, for the streams below (never per frame)
     trackers, rung_profiles = [], []
     rungs = [(*rung, "features")[:4] for rung in rungs]
+    own_size = int(profile.stream.resize_max or profile.features.resize_max)
     for max_keypoints, resize_max, radius, kind in rungs:
         stream = {"max_keypoints": int(max_keypoints), "resize_max": int(resize_max), "tracking": kind}
         if radius:
             stream["search_radius_px"] = float(radius)
+        if 0 < int(resize_max) < own_size and profile.stream.budget_min_inliers:
+            # a rung under the stream's own size runs only where that one does not fit the budget, and there a guided
+            # pose of stream.budget_min_inliers stands (Tracker._guided_stands, _inlier_bar): measured so. At the
+            # stream's bar kitti07's 240 x 72 frames never tracked (50-99 inliers), and the rung's stages read 0 ms
+            stream["min_inliers"] = min(int(profile.stream.budget_min_inliers), int(profile.stream.min_inliers))
         rung_profile = profile.replace(stream=stream)
         tracker = Tracker(Localizer(built, rung_profile))
         for index, (name, camera) in enumerate(queries[:3]):  # untimed: buffers, FLANN, numba

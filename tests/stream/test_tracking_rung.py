@@ -232,3 +232,34 @@ def test_a_chains_next_relocalization_extracts_at_the_rung(synthetic, at_rung):
     assert first.success and not first.consistent and extractor.asked == [(640, 2000)], first.reason
     second = tracker.localize(image, camera, stamp=0.1)  # the chain's next pose: near the first
     assert second.prior_used == "all" and extractor.asked[-1] == ((640, 500) if at_rung else (640, 2000))
+
+
+def test_rungs_under_the_streams_size_are_calibrated_with_the_budgets_inlier_bar(synthetic, monkeypatch):
+    """A governor runs a rung smaller than the stream's own only where that one does not fit, and there a guided
+    pose of ``stream.budget_min_inliers`` stands: the calibration's stream of that rung keeps the same bar (at the
+    stream's own, kitti07's 240 px frames never tracked and the rung was written with 0 ms stages)."""
+    from hierloc.stream import tracking
+    from hierloc.tools.calibrate import tracking_rungs
+
+    bars = {}
+
+    class Recording(tracking.Tracker):
+        def __init__(self, localizer, *args, **kwargs):
+            stream = localizer.profile.stream
+            bars[(stream.max_keypoints, stream.resize_max)] = stream.min_inliers
+            super().__init__(localizer, *args, **kwargs)
+
+    monkeypatch.setattr(tracking, "Tracker", Recording)
+    map, queries = synthetic
+    names = [f"{i:06d}.png" for i in range(3)]
+    images = {n: q[0] for n, q in zip(names, queries)}
+    stream = [(n, q[1]) for n, q in zip(names, queries)]
+    rungs = ((0, 0, 0.0), (0, 480, 0.0), (300, 320, 12.0))
+    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, "resize_max": 480})
+    measured = tracking_rungs(map, profile, stream, images, None, 0.05, rungs=rungs)
+    assert len(measured) == 3
+    assert bars == {(0, 0): 100, (0, 480): 100, (300, 320): 50}  # the stream's 480 px and the full size keep 100
+    bars.clear()
+    off = profile.replace(stream={"budget_min_inliers": 0})  # the rule off: every rung at the stream's bar
+    tracking_rungs(map, off, stream, images, None, 0.05, rungs=rungs)
+    assert set(bars.values()) == {100}
