@@ -279,8 +279,12 @@ def cmd_budget(args) -> int:
                 recent = (recent + [result.timings["total"]])[-RUNNING:]
         if (f + 1) % 20 == 0:
             print(f"budget: frame {f + 1}/{len(sequence)} ({time.perf_counter() - started:.0f} s)", file=sys.stderr)
-    for run in runs:
-        run[3].close()
+    checks = {}  # a stream's background checks per run: what decided each (stream.check_first)
+    for label, _, _, runner, _ in runs:
+        check = getattr(runner, "check", None)
+        if check is not None:
+            checks[label] = {"by_first_pass": check.by_first, "by_network": check.by_network}
+        runner.close()
     thresholds = [float(args.threshold), *(args.recall_at or [])]
     report = {
         **report_header(),
@@ -297,7 +301,10 @@ def cmd_budget(args) -> int:
             if fractions
             else f"fixed {budgets} ms"
         ),
-        "runs": [_budget_summary(label, records[label], thresholds, records["unconstrained"]) for label, *_ in runs],
+        "runs": [
+            {**_budget_summary(label, records[label], thresholds, records["unconstrained"]), "background_checks": checks.get(label)}
+            for label, *_ in runs
+        ],
         "setting_keys": list(next(iter(records.values()))[0]["setting"].keys()),
         "per_frame": {
             label: [

@@ -246,6 +246,10 @@ def test_budget_stream_with_a_device_model_reports_tracked_frames_and_rungs(temp
     assert runs["unconstrained"]["tracking_rungs_used"] == {} and runs["unconstrained"]["over_budget_fraction"] is None
     over = sum(row[0] > row[1] for row in frames) / len(frames)
     assert governed["over_budget_fraction"] == pytest.approx(over, abs=1e-4)
+    # every run a tracker: its background checks counted by what decided them
+    for run in runs.values():
+        checks = run["background_checks"]
+        assert set(checks) == {"by_first_pass", "by_network"} and all(isinstance(v, int) and v >= 0 for v in checks.values())
     capsys.readouterr()
     assert bench_main(argv[:-2] + ["--budgets", "50"]) != 0
     assert "--budgets and --fractions exclude each other" in capsys.readouterr().err

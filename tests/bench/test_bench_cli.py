@@ -136,6 +136,10 @@ def test_latency_runs_both_modes_against_the_sift_reference(dataset, tmp_path, c
     # the profile's tracking rung (480 px) beside the full setting asked for
     assert report["runs"]["stream"]["tracking_rung"] == {"max_keypoints": 1500, "resize_max": 480}
     assert report["runs"]["stream_rung"]["tracking_rung"] == {"max_keypoints": 0, "resize_max": 0}
+    # each stream's background checks, by what decided them (4 frames: none due yet, but counted)
+    for mode in ("stream", "stream_rung"):
+        assert report["runs"][mode]["background_checks"] == {"by_first_pass": 0, "by_network": 0}
+    assert "background_checks" not in report["runs"]["per_frame"]
     assert main(["latency", str(dataset("templering")), "--queries", "-1"]) != 0
     assert main(["latency", str(dataset("templering")), "--tracking-rung", "480"]) != 0
     assert "--tracking-rung must be KP:PX" in capsys.readouterr().err
