@@ -125,7 +125,7 @@ class CheckVerdict:
     generation: int
     retrieved: np.ndarray
     agrees: bool
-    network_ms: float
+    check_ms: float
     by: str = "network"
 
 
@@ -220,15 +220,15 @@ class BackgroundCheck:
         future, frame, generation, tracked = self._job
         self._job = None
         try:
-            retrieved, network_ms, by = future.result()
+            retrieved, check_ms, by = future.result()
         except Exception as error:  # a failed check must not stop the stream: the next one runs later
             log.warning("background retrieval check of frame %d failed: %s", frame, error)
             return None
         if by == "first":
             self.by_first += 1
-            return CheckVerdict(frame, generation, retrieved, True, network_ms, by)
+            return CheckVerdict(frame, generation, retrieved, True, check_ms, by)
         self.by_network += 1
-        return CheckVerdict(frame, generation, retrieved, bool(self.agrees(retrieved, tracked)), network_ms, by)
+        return CheckVerdict(frame, generation, retrieved, bool(self.agrees(retrieved, tracked)), check_ms, by)
 
     def settle(self) -> None:
         """Block until the pending check (if any) has finished; its verdict stays for :meth:`take`
