@@ -283,7 +283,7 @@ def cmd_budget(args) -> int:
     for label, _, _, runner, _ in runs:
         check = getattr(runner, "check", None)
         if check is not None:
-            checks[label] = {"by_first_pass": check.by_first, "by_network": check.by_network}
+            checks[label] = check.counts()
         runner.close()
     thresholds = [float(args.threshold), *(args.recall_at or [])]
     report = {

@@ -243,7 +243,7 @@ def latency_report(
             bar.update(1, name)
         check = getattr(runner, "check", None)  # a stream's background checks: what decided each (stream.check_first)
         if check is not None:
-            checks[mode] = {"by_first_pass": check.by_first, "by_network": check.by_network}
+            checks[mode] = check.counts()
         runner.close()
         sift[mode] = interleaved.summary()
     # the pipeline's keypoint count (OpenCV's default contrast finds far fewer on indoor frames)

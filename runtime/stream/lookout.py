@@ -159,8 +159,9 @@ class BackgroundCheck:
     ``first`` (``prior_frames(gray, num)``, no network: ``stream.check_first``'s keyframe thumbnails,
     :class:`hierloc.localize.priors.ThumbnailFirst`) is asked first; where its frames agree with the tracked
     ones that is the verdict, and the network runs only where they do not. A network beside a tracked frame
-    holds one of two cores: kitti07's tracked frames beside it took 10-50 % longer, the frame budget's
-    misses (docs/DECISIONS.md). ``by_first`` / ``by_network`` count the checks each decided."""
+    holds one of two cores: kitti07's tracked frames right after a check's launch took 7-28 % longer than the
+    frame before, the frame budget's misses (docs/DECISIONS.md). ``by_first`` / ``by_network`` count the checks
+    each decided (:meth:`counts`)."""
 
     def __init__(self, source, num: int, agrees=None, first=None):
         self.source = source
@@ -184,6 +185,10 @@ class BackgroundCheck:
             log.info("stream.check_first thumbnail not used: the map has no keyframe thumbnails (every check runs the network)")
             return None
         return ThumbnailFirst(map, profile.retrieval)
+
+    def counts(self) -> dict:
+        """The checks judged so far, by what decided them (the benchmarks' ``background_checks``)."""
+        return {"by_first_pass": self.by_first, "by_network": self.by_network}
 
     @property
     def pending(self) -> bool:

@@ -68,7 +68,7 @@ def test_a_first_pass_that_agrees_is_the_verdict_and_the_network_does_not_run():
     assert verdict.agrees and verdict.by == "first" and verdict.frame == 5
     assert verdict.retrieved.dtype == np.int32 and verdict.retrieved.tolist() == [2, 7, 9]
     assert len(first.calls) == 1 and network.calls == []
-    assert (check.by_first, check.by_network) == (1, 0)
+    assert check.counts() == {"by_first_pass": 1, "by_network": 0}
 
 
 def test_a_first_pass_that_disagrees_leaves_the_verdict_to_the_network():
