@@ -5,6 +5,7 @@ base: default
 name: paper
 features:
   root_sift: false
+  rich_inliers: 0  # every frame at the full keypoint budget, as the paper (the default's per-frame cap, issue 31)
 retrieval:
   rerank: none  # the network's order, as the paper (the geometric re-ranking is the default's, issue 32)
   cascade: none  # the network on every frame, as the paper

@@ -9,6 +9,7 @@ features:
   kind: xfeat
   root_sift: false  # SIFT only (the default turns it on); refused together with kind: xfeat
   max_keypoints: 2000
+  rich_inliers: 0  # no per-frame cap: XFeat's graph costs the same at any budget (the cap saves SIFT's descriptors, issue 31)
   resize_max: 640
   # the network sees the working image at 1.25x (templering 640x480 -> an 800x576 input): measured
   # against 1.0, recall at the first threshold rose on templering .62 -> .71, kitti_b .60 -> .84,

@@ -365,9 +365,9 @@ def update_map(
     _check_request(map, frames, max_rounds, adjust)
     if adjust != "off":
         from .adjust import adjust_session
-    # the features at the build's setting (a smaller tracking rung: a second extraction); no re-rank (at the map's
+    # the features at the build's setting (a smaller tracking rung or a rich frame's cap: a second extraction); no re-rank (at the map's
     # frontier it put the keyframes just added first: tum_rpy_split, no map images, 74 -> 90 of 90 frames added)
-    profile = profile.replace(stream={"resize_max": 0, "max_keypoints": 0}, retrieval={"rerank": "none"})
+    profile = profile.replace(stream={"resize_max": 0, "max_keypoints": 0}, retrieval={"rerank": "none"}, features={"rich_inliers": 0})
     cache = make_feature_cache(profile)
     own = not isinstance(executor, Executor)
     runner = make_executor(executor, workers, ray_address, progress=progress) if own else executor

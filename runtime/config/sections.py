@@ -25,6 +25,12 @@ class FeaturesConfig:
     # refuse images above this many pixels before decoding (a 30000x30000 PNG needs 2 GB); 16 MP
     # leaves a Jetson's shared memory for the rest while taking any camera a robot carries
     max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
+    # a frame on its own (per frame, no governor, no forced setting) extracts at most rich_max_keypoints after
+    # one whose pose had rich_inliers inliers or more (0: off; a stream's frames follow stream.rich_*): the
+    # synthetic corridor's frames filled the 2,000 with ~700 inliers, per frame 1.85 -> 1.65x a plain SIFT
+    # (docs/DECISIONS.md); a cap on every frame lost tum_rpy_split two queries at 5 cm
+    rich_inliers: int = _num(500, 0, 1_000_000)
+    rich_max_keypoints: int = _num(1500, 0, 1_000_000)
     # sift only
     # a frame localized on its own (per frame); a map's features are build.contrast_threshold's, a
     # stream's frames (tracked and relocalized) stream.contrast_threshold's (docs/DECISIONS.md)

@@ -122,6 +122,7 @@ class Front:
     # a relocalization of the frame extracts the setting's
     reduced: bool = False
     extracted: Knobs | None = None  # what the features ran with (None: the budget's knobs)
+    rich: bool = False  # a frame on its own, extracted at the localizer's rich_keypoints (fewer than the setting's)
     verified: dict | None = None  # the re-rank's verified pose and matches (priors.verified_rerank), if any
     posed: object = None  # its outcome where that pose stands (Localizer._rerank_pose): no places were formed
 
@@ -163,6 +164,11 @@ class Localizer:
         #: a tracked frame's keypoint cap below ``stream.max_keypoints`` (None: none), the tracker's
         #: ``stream.rich_max_keypoints`` after a pose with ``stream.rich_inliers`` inliers
         self.tracking_keypoints: int | None = None
+        #: a frame on its own extracts at most this many keypoints (None: the setting's): ``features.rich_max_keypoints``
+        #: after a pose with ``features.rich_inliers`` inliers (:meth:`_note_richness`); a stream's tracker turns
+        #: :attr:`frames_on_their_own` off (its frames follow ``stream.rich_*``)
+        self.rich_keypoints: int | None = None
+        self.frames_on_their_own = True
         # a caller's frame (enter_frame): its start on ``clock`` (taken by open_frame) and in perf_counter_ns (close_frame)
         self._entered: float | None = None
         self._entered_ns: int | None = None
@@ -294,12 +300,16 @@ class Localizer:
         knobs = budget.knobs
         given = self._no_prior if self.direct_first else prior_frames
         job = self.prior.start(gray, knobs.num_prior_frames, knobs.prior_overlap, given=given)
-        extract = self.tracking_knobs(knobs, budget.rung) if tracking or reduced else knobs
+        if tracking or reduced:
+            extract = self.tracking_knobs(knobs, budget.rung)
+        else:
+            extract = self._rich_knobs(knobs, setting is None and self.governor is None)
         with self.profiler.stage("features"):
             features = self.extractor(
                 gray, camera, resize_max=extract.resize_max, max_keypoints=extract.max_keypoints, contrast_threshold=self.frame_contrast
             )
-        front = Front(gray, features, budget, camera=camera, reduced=extract != knobs, extracted=extract)
+        rich = not (tracking or reduced) and extract != knobs
+        front = Front(gray, features, budget, camera=camera, reduced=extract != knobs and not rich, extracted=extract, rich=rich)
         return self._with_prior(front, self._wait_prior(job, features, given is None and not tracking), job)
 
     def open_frame(self, image, camera, prior_frames=None, deadline: float | None = None, setting=None, tracking: bool = False):
@@ -353,6 +363,22 @@ class Localizer:
         if (keypoints, size) == (knobs.max_keypoints, knobs.resize_max):
             return knobs
         return replace(knobs, max_keypoints=keypoints, resize_max=size)
+
+    def _rich_knobs(self, knobs: Knobs, free: bool) -> Knobs:
+        """A frame on its own: ``knobs`` with at most :attr:`rich_keypoints` keypoints where ``free`` (neither a
+        forced setting nor a governor's rung: those run as given). SIFT keeps the strongest keypoints, so the
+        cap drops the weakest of a textured frame, whose predecessor posed with plenty to spare."""
+        cap = self.rich_keypoints
+        if not free or not self.frames_on_their_own or not cap or knobs.max_keypoints <= cap:
+            return knobs
+        return replace(knobs, max_keypoints=int(cap))
+
+    def _note_richness(self, result: Result) -> None:
+        """The next frame on its own extracts at most ``features.rich_max_keypoints`` after a pose with
+        ``features.rich_inliers`` inliers (0: off); any other outcome lifts the cap."""
+        features = self.profile.features
+        rich = features.rich_inliers > 0 and result.success and result.num_inliers >= features.rich_inliers
+        self.rich_keypoints = int(features.rich_max_keypoints) if rich and features.rich_max_keypoints > 0 else None
 
     def reprior(self, front: Front, prior_frames=None) -> Front:
         """The same frame (its features and budget, the profiler's frame still open) with the
@@ -461,8 +487,16 @@ class Localizer:
         front.budget.observe(timings)
         budget = front.budget
         # what the features ran with
-        knobs = self.tracking_knobs(budget.knobs, getattr(budget, "rung", None)) if front.reduced else budget.knobs
-        return self._result(outcome, front.prior, front.places, front.features, knobs, timings)
+        if front.rich:
+            knobs = front.extracted
+        elif front.reduced:
+            knobs = self.tracking_knobs(budget.knobs, getattr(budget, "rung", None))
+        else:
+            knobs = budget.knobs
+        result = self._result(outcome, front.prior, front.places, front.features, knobs, timings)
+        if self.frames_on_their_own:
+            self._note_richness(result)
+        return result
 
     def _check_places(self, places, features, knobs: Knobs) -> list:
         """``localizer.place_check_points``: the places reordered by a cheap match count (issue 32);

@@ -86,6 +86,7 @@ class Tracker:
         """``odometry``: an :class:`~hierloc.serve.odometry.OdometryTrack` (``relative(t0, t1)``), the
         prediction where it covers the frame's stamp."""
         self.localizer = localizer
+        localizer.frames_on_their_own = False  # features.rich_*: its frames follow stream.rich_* instead
         self.config = config or localizer.profile.stream
         self.odometry = odometry
         profile = localizer.profile

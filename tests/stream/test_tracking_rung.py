@@ -33,7 +33,10 @@ def synthetic(build_synthetic_map):
 
 
 def _localizer(map, **stream):
-    profile = load_profile("default").replace(localizer={"prior": "all"}, stream={"retrieval_every": 0, **stream})
+    # driven here as a stream's tracker drives it: no per-frame keypoint cap (features.rich_*, tests/localize/test_rich_keypoints.py)
+    profile = load_profile("default").replace(
+        localizer={"prior": "all"}, stream={"retrieval_every": 0, **stream}, features={"rich_inliers": 0}
+    )
     extractor = RecordingExtractor(profile)
     return Localizer(map, profile, extractor=extractor), extractor
 
