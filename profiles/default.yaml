@@ -9,7 +9,7 @@ features:
   resize_max: 640
   max_image_pixels: 16777216  # 16 MP: larger images are refused from their header, before decoding
   # a frame on its own extracts at most rich_max_keypoints after a pose with rich_inliers inliers (0: off; not under a
-  # governor or a forced setting; a stream's frames: stream.rich_*): the corridor per frame 1.85 -> 1.65x (docs/DECISIONS.md)
+  # governor or a forced setting; a stream's frames: stream.rich_*): the corridor per frame 1.74-1.82 -> 1.65-1.66x (docs/DECISIONS.md)
   rich_inliers: 500
   rich_max_keypoints: 1500
   root_sift: true  # the map records it (docs/DECISIONS.md: features.root_sift)

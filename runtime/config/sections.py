@@ -27,7 +27,7 @@ class FeaturesConfig:
     max_image_pixels: int = _num(1 << 24, 1, 1 << 30)
     # a frame on its own (per frame, no governor, no forced setting) extracts at most rich_max_keypoints after
     # one whose pose had rich_inliers inliers or more (0: off; a stream's frames follow stream.rich_*): the
-    # synthetic corridor's frames filled the 2,000 with ~700 inliers, per frame 1.85 -> 1.65x a plain SIFT
+    # synthetic corridor's frames filled the 2,000 with ~700 inliers, per frame 1.74-1.82 -> 1.65-1.66x a plain SIFT
     # (docs/DECISIONS.md); a cap on every frame lost tum_rpy_split two queries at 5 cm
     rich_inliers: int = _num(500, 0, 1_000_000)
     rich_max_keypoints: int = _num(1500, 0, 1_000_000)
