@@ -69,6 +69,7 @@ localizer:
   prior_candidates: 50  # the N prior frames chosen from the (re-ranked) 50 best, each adding new points (issue 32)
   prior_min_new_points: 0.5
   rerank_pose_min_inliers: 200  # the re-rank's verified pose, refined on its matches, is the frame's with this many inliers (0: off; DECISIONS.md)
+  rerank_fallback: true  # a frame on its own whose places by that pose gave none searches those of the order the re-rank was given
 governor:
   enabled: false
   frame_budget_ms: 451.0
@@ -99,7 +100,7 @@ stream:
   rich_max_keypoints: 1000
   resize_max: 480
   contrast_threshold: 0.02  # a stream's frames' SIFT, tracked or not (0: features'): 0.03 cost tum_rpy_split's stream R@5cm 89.9 -> 87.4 %
-  cascade: false  # retrieval.cascade for relocalizations: off (most fall back after a weak tracked frame; DECISIONS.md)
+  cascade: true  # retrieval.cascade for relocalizations too: the network on fewer of them (tum_rpy_split 17 -> 10 of 119), recall the same (DECISIONS.md)
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
   # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
   tracking: features

@@ -188,6 +188,9 @@ class LocalizerConfig:
     # a frame whose re-rank verified a pose (retrieval.rerank: pose) takes it, refined on the re-rank's matches, when
     # it then has this many inliers: no place search (0: always the place search; DECISIONS.md)
     rerank_pose_min_inliers: int = _num(200, 0, 1_000_000)
+    # a frame on its own whose places, ordered by that verified pose, gave no pose searches the places of the order the
+    # re-rank was given (a wrong verified pose moves the right keyframes out; DECISIONS.md)
+    rerank_fallback: bool = True
 
     def validate(self) -> None:
         """Each field's range or choices are its check."""
@@ -285,8 +288,9 @@ class StreamConfig:
     # frames run no network beside the features (0: the per-frame policy, one beside the network)
     tracking_threads: int = _num(2, 0, 1024)
     # retrieval.cascade for the stream's relocalizations too (false: the network beside their features, as without
-    # the cascade; tum_rpy_split, 13 of 16 relocalizations falling back: p95 1.97-2.12x -> 2.30-2.32x a plain SIFT)
-    cascade: bool = False
+    # the cascade). Since the first pass's candidates stand from cascade_prior_min_inliers, the network runs on
+    # fewer relocalizations (tum_rpy_split 17 -> 10 of 119, tum_rpy 8 -> 3), every recall cell the same (DECISIONS.md)
+    cascade: bool = True
     # a tracked frame without a governor's rung (issue 31, hierloc.stream.flow): "features" (SIFT at the
     # tracking rung, guided matching, PnP) or "flow" (the last inliers tracked by Lucas-Kanade optical flow
     # into the frame, PnP; a SIFT pass at the tracking rung when that fails or every flow_max_frames frames).

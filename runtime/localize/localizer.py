@@ -125,6 +125,8 @@ class Front:
     rich: bool = False  # a frame on its own, extracted at the localizer's rich_keypoints (fewer than the setting's)
     verified: dict | None = None  # the re-rank's verified pose and matches (priors.verified_rerank), if any
     posed: object = None  # its outcome where that pose stands (Localizer._rerank_pose): no places were formed
+    # the prior frames of the order the re-rank was given, where its verified pose reordered them (priors.PriorStage)
+    unreranked: np.ndarray | None = None
 
 
 class Localizer:
@@ -425,6 +427,8 @@ class Localizer:
     def _with_prior(self, front: Front, prior: np.ndarray, job=None) -> Front:
         front.verified = getattr(job, "verified", None)
         front.prior = prior
+        unreranked = getattr(job, "unreranked", None)
+        front.unreranked = None if unreranked is None or np.array_equal(unreranked, prior) else unreranked
         # a frame whose re-rank pose stands forms no places (the corridor: clustering 2.5 ms p50 a frame)
         front.posed = self._rerank_pose(front)  # None without a verified re-rank pose
         if front.posed is not None:
@@ -449,8 +453,36 @@ class Localizer:
             outcome = self.search.run_direct(features, budget)
         elif outcome is None:
             outcome = front.posed or self.search.run(features, places, budget)
+            if outcome.estimate is None and front.unreranked is not None and self._unreranked_fallback and len(features):
+                outcome = self._search_unreranked(front, outcome)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
+        return outcome
+
+    @property
+    def _unreranked_fallback(self) -> bool:
+        return self.frames_on_their_own and bool(self.profile.localizer.rerank_fallback)
+
+    def _search_unreranked(self, front: Front, failed):
+        """``localizer.rerank_fallback``: a frame on its own whose places, in the order of its re-rank's verified pose,
+        gave no pose searches the places of the order the re-rank was given, where the budget says a search fits. A
+        wrong verified pose (tum_rpy, a blurred frame: 26 of 48 RANSAC inliers) moved the right keyframe (the network's
+        first) out of the prior frames. The frame's record then gives those prior frames and places; a failure keeps
+        the first search's, its reason extended."""
+        features, budget = front.features, front.budget
+        with self.profiler.stage("clustering"):
+            places = self._check_places(self.clusterer(front.unreranked), features, budget.knobs)
+        places = places[: budget.knobs.max_places or self.profile.localizer.max_places or len(places)]
+        if not places or not budget.search_fits(sum(p.num_points for p in places), len(features)):
+            return failed
+        outcome = self.search.run(features, places, budget)
+        outcome.tried += failed.tried
+        outcome.trials = failed.trials + outcome.trials
+        if outcome.estimate is None:
+            failed.reason = f"{failed.reason or 'no valid pose'}; before the re-rank's order: {outcome.reason or 'no valid pose'}"
+            failed.tried, failed.trials = outcome.tried, outcome.trials
+            return failed
+        front.prior, front.places = front.unreranked, places
         return outcome
 
     def _rerank_pose(self, front: Front):

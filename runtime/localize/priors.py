@@ -260,16 +260,23 @@ class PriorStage:
         if self.fusion is None:
             return None
 
+        def selected(candidates):
+            candidates = np.asarray(candidates, dtype=np.int32)
+            # [:num] after selecting too: the paper's clusterer keeps every candidate it is given
+            return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)[:num]
+
         def finish(candidates, features, timings):
+            finish.unreranked = None
             if features is not None and len(features):
                 start = time.perf_counter()
                 count = num if self.select is None else self.select.num_candidates(num)
                 candidates = self.fusion.reorder(candidates, features, count)
                 timings["global_search"] = timings.get("global_search", 0.0) + (time.perf_counter() - start) * 1e3
                 finish.verified = verified_rerank(self.fusion)  # this frame's, read in its own thread
-            candidates = np.asarray(candidates, dtype=np.int32)
-            # [:num] after selecting too: the paper's clusterer keeps every candidate it is given
-            return candidates[:num] if self.select is None else self.select.select_prior(candidates, num)[:num]
+                given = (finish.verified or {}).get("given")
+                if given is not None:  # the prior frames had the re-rank's pose not reordered them (rerank_fallback)
+                    finish.unreranked = selected(given)
+            return selected(candidates)
 
         return finish
 
@@ -373,6 +380,7 @@ class _PriorJob:
         self._result = result
         self._finish = finish  # fusion with the frame's features, then selection (PriorStage._finish)
         self.verified: dict | None = None  # the frame's verified re-rank pose and its matches (after wait)
+        self.unreranked: np.ndarray | None = None  # the prior frames before that pose reordered them (after wait)
         self.judge = None  # judge(verified, features, timings): would the cascade's first pass have stood (PriorStage)
 
     def wait(self, profiler=None, features=None) -> np.ndarray:
@@ -382,6 +390,7 @@ class _PriorJob:
             timings = dict(timings)
             prior = self._finish(prior, features, timings)
             self.verified = getattr(self._finish, "verified", None)
+            self.unreranked = getattr(self._finish, "unreranked", None)
             if self.judge is not None:
                 self.judge(self.verified, features, timings)
         return _counted(prior, timings, profiler)
@@ -407,6 +416,7 @@ class _CascadeJob:
     def __init__(self, stage: PriorStage, gray: np.ndarray, num: int):
         self.stage, self.gray, self.num = stage, gray, int(num)
         self.verified: dict | None = None
+        self.unreranked: np.ndarray | None = None
         self.first_pass = False
 
     def wait(self, profiler=None, features=None) -> np.ndarray:
@@ -423,6 +433,7 @@ class _CascadeJob:
             if self.first_pass:
                 # its prior frames stand for the network's; its pose only at the pose bar (else the place search)
                 self.verified = verified if inliers >= stage.first_bar else None
+                self.unreranked = getattr(finish, "unreranked", None)
                 return _counted(prior, timings, profiler)
         finish = stage._finish(self.num)
         candidates = stage.source.prior_frames(self.gray, stage._count(self.num), alone=True)
@@ -430,4 +441,5 @@ class _CascadeJob:
         network["global_search"] = network.get("global_search", 0.0) + timings.get("global_search", 0.0)
         prior = finish(candidates, features, network)
         self.verified = getattr(finish, "verified", None)
+        self.unreranked = getattr(finish, "unreranked", None)
         return _counted(prior, network, profiler)

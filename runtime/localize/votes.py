@@ -335,7 +335,8 @@ class GeometricRerank:
             points_2d, points_3d = np.asarray(features.keypoints, dtype=np.float64)[keypoints], self.points_xyz[points]
             order = self._by_pose(top, points_2d, points_3d, features.camera)
             if self.last["verified"]:  # the frame's pose may come from these (localizer.rerank_pose_min_inliers)
-                self.last.update(points_2d=points_2d, points_3d=points_3d, point_ids=points)
+                # ... and the order it was given: the localizer's search falls back to it (localizer.rerank_fallback)
+                self.last.update(points_2d=points_2d, points_3d=points_3d, point_ids=points, given=network[: int(num)].astype(np.int32))
         else:
             keypoints, points, rows, candidate = self.correspondences(top, features)
             points_2d = np.asarray(features.keypoints, dtype=np.float64)[keypoints]

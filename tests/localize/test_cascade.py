@@ -206,13 +206,13 @@ def test_the_share_field_is_validated(tmp_path):
     assert load_profile("default").retrieval.cascade_min_share == pytest.approx(0.34)
 
 
-def test_a_streams_relocalizations_keep_the_network_beside_the_features_unless_stream_cascade():
+def test_a_streams_relocalizations_take_the_first_pass_unless_stream_cascade_is_off():
     from hierloc.localize.localizer import Localizer
     from hierloc.stream.tracking import Tracker
 
     default = load_profile("default")
-    assert default.stream.cascade is False
-    for stream, kept in (({}, False), ({"cascade": True}, True)):
+    assert default.stream.cascade is True
+    for stream, kept in (({}, True), ({"cascade": False}, False)):
         localizer = Localizer(two_keyframe_scene()[0], default.replace(localizer={"prior": "all"}, stream=stream), warm_up=False)
         first = localizer.prior.first = object()  # as a retrieval map's first pass
         Tracker(localizer).close()
