@@ -101,6 +101,7 @@ stream:
   resize_max: 480
   contrast_threshold: 0.02  # a stream's frames' SIFT, tracked or not (0: features'): 0.03 cost tum_rpy_split's stream R@5cm 89.9 -> 87.4 %
   cascade: true  # retrieval.cascade for relocalizations too: the network on fewer of them (tum_rpy_split 17 -> 10 of 119), recall the same (DECISIONS.md)
+  cascade_prior_min_inliers: 40  # ... its candidates standing from 40 verified inliers (0: the retrieval's 100): tum_rpy_split's network frames 10 -> 1
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
   # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
   tracking: features

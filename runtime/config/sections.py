@@ -291,6 +291,10 @@ class StreamConfig:
     # the cascade). Since the first pass's candidates stand from cascade_prior_min_inliers, the network runs on
     # fewer relocalizations (tum_rpy_split 17 -> 10 of 119, tum_rpy 8 -> 3), every recall cell the same (DECISIONS.md)
     cascade: bool = True
+    # ... with the first pass's candidates standing for the network's from this many verified inliers (0: the
+    # retrieval's cascade_prior_min_inliers): a relocalization follows a weak frame, whose frames hold few inliers
+    # (tum_rpy_split's 36-96), and the tracker checks its pose against the motion (DECISIONS.md)
+    cascade_prior_min_inliers: int = _num(40, 0, 1_000_000)
     # a tracked frame without a governor's rung (issue 31, hierloc.stream.flow): "features" (SIFT at the
     # tracking rung, guided matching, PnP) or "flow" (the last inliers tracked by Lucas-Kanade optical flow
     # into the frame, PnP; a SIFT pass at the tracking rung when that fails or every flow_max_frames frames).

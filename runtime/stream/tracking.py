@@ -124,6 +124,8 @@ class Tracker:
             localizer.frame_contrast = float(self.config.contrast_threshold) or None
         if not self.config.cascade and hasattr(localizer, "prior"):  # stream.cascade: relocalizations run the network beside
             localizer.prior.drop_first()  # the features (retrieval.cascade's first pass seldom stands after a weak tracked frame)
+        elif self.config.cascade_prior_min_inliers and getattr(getattr(localizer, "prior", None), "first", None) is not None:
+            localizer.prior.prior_bar = min(int(self.config.cascade_prior_min_inliers), localizer.prior.first_bar)
         self.flow = FlowTracker(self.config)
         rungs = getattr(getattr(governor, "ladder", None), "rungs", [])  # a stand-in governor may have none
         #: whether a tracked frame may run the flow rung (the profile's, or a calibrated one): only

@@ -219,6 +219,30 @@ def test_a_streams_relocalizations_take_the_first_pass_unless_stream_cascade_is_
         assert (localizer.prior.first is first) == kept
 
 
+@pytest.mark.parametrize("bar, expected", [(None, 40), (0, 100), (30, 30), (400, 250)])
+def test_a_streams_first_pass_stands_at_the_streams_prior_bar(bar, expected):
+    """``stream.cascade_prior_min_inliers``: the bar at which a relocalization's first-pass candidates stand (0: the
+    retrieval's), never over the pose bar."""
+    from hierloc.localize.localizer import Localizer
+    from hierloc.stream.tracking import Tracker
+
+    default = load_profile("default")
+    assert default.stream.cascade_prior_min_inliers == 40
+    stream = {} if bar is None else {"cascade_prior_min_inliers": bar}
+    localizer = Localizer(two_keyframe_scene()[0], default.replace(localizer={"prior": "all"}, stream=stream), warm_up=False)
+    localizer.prior.first, localizer.prior.first_bar, localizer.prior.prior_bar = object(), 250, 100  # a retrieval map's
+    Tracker(localizer).close()
+    assert localizer.prior.prior_bar == expected
+    without = Localizer(two_keyframe_scene()[0], default.replace(localizer={"prior": "all"}), warm_up=False)
+    without.prior.prior_bar = 100
+    Tracker(without).close()  # no first pass: nothing to set
+    assert without.prior.first is None and without.prior.prior_bar == 100
+
+
+def test_the_streams_prior_bar_is_validated(tmp_path):
+    _refused(tmp_path, "stream:\n  cascade_prior_min_inliers: -1\n", "cascade_prior_min_inliers")
+
+
 def test_dropping_the_first_pass_gives_back_the_networks_session_made_for_it():
     m = _scene_with_retrieval()
     profile = load_profile("default")
