@@ -33,7 +33,7 @@ retrieval:
   rerank_iterations: 300  # RANSAC iterations of that pose
   cascade: thumbnail  # the thumbnail's rerank_candidates re-ranked first; the network only where they verify no pose (DECISIONS.md, issue 31)
   cascade_min_inliers: 250  # the first pass's RANSAC inliers at which its pose is the frame's
-  cascade_prior_min_inliers: 100  # ... and at which its candidates stand for the network's as the prior frames (the place search runs on them; issue 31)
+  cascade_prior_min_inliers: 80  # ... and at which its candidates stand for the network's as the prior frames (the place search runs on them; issue 31)
   cascade_min_share: 0.34  # under this share of recent frames standing, the network beside the features again (a first pass that fails costs ~10 %)
   thumbnail_weight: 0.0  # the 32x24 thumbnail's share of the similarity (the map stores it); 0.7 (profile seasons): Nordland R@5 15 -> 56 %, tum_rpy_split place recall 0.93 -> 0.86 (issue 32)
   thumbnail_fusion: adaptive  # the network and the thumbnail weighed per query (hierloc.localize.thumbnail): Nordland held-out R@5 15.1 -> 54.5 % (thumbnail 51.2), tum_rpy_split prior place recall 0.93, MNV+SIFT within 1 point of Perfect+SIFT on tum_rpy, tum_rpy_split, kitti07 (issue 32)
@@ -101,7 +101,7 @@ stream:
   resize_max: 480
   contrast_threshold: 0.02  # a stream's frames' SIFT, tracked or not (0: features'): 0.03 cost tum_rpy_split's stream R@5cm 89.9 -> 87.4 %
   cascade: true  # retrieval.cascade for relocalizations too: the network on fewer of them (tum_rpy_split 17 -> 10 of 119), recall the same (DECISIONS.md)
-  cascade_prior_min_inliers: 40  # ... its candidates standing from 40 verified inliers (0: the retrieval's 100): tum_rpy_split's network frames 10 -> 1
+  cascade_prior_min_inliers: 40  # ... its candidates standing from 40 verified inliers (0: the retrieval's 80): tum_rpy_split's network frames 10 -> 1
   # a tracked frame by optical flow instead of SIFT (hierloc.stream.flow): "flow" lost R@5cm on tum_rpy (98.3 -> 92.5 %,
   # docs/LATENCY.md), so the free stream extracts; a governor's calibrated flow rung (device tracking_rungs) may still run it
   tracking: features

@@ -93,8 +93,9 @@ class RetrievalConfig:
     cascade_min_inliers: int = _num(250, 1, 1_000_000)
     # The first pass's verified RANSAC inliers at which its re-ranked candidates stand for the network's as the
     # prior frames (the place search then runs on them, no network); its pose is the frame's only at
-    # cascade_min_inliers. The lower of the two applies (a pose that stands stands for the prior too).
-    cascade_prior_min_inliers: int = _num(100, 1, 1_000_000)
+    # cascade_min_inliers. The lower of the two applies (a pose that stands stands for the prior too). 80: tum_rpy_split
+    # per frame 1.75-1.86x -> 1.61x a plain SIFT, the network on fewer frames (DECISIONS.md)
+    cascade_prior_min_inliers: int = _num(80, 1, 1_000_000)
     cascade_min_share: float = _num(0.34, 0.0, 1.0)
     # The thumbnail's share of the global similarity (hierloc.localize.thumbnail, issue 32): (1 - w) x the
     # network's cosine + w x the 32x24 thumbnail's, both PCA'd on the map; 0: the network alone. A map

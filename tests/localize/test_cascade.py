@@ -286,9 +286,9 @@ def test_the_prior_bar_field_is_validated_and_reaches_the_localizers_stage(tmp_p
     from hierloc.localize.localizer import Localizer
 
     _refused(tmp_path, "retrieval:\n  cascade_prior_min_inliers: 0\n", "cascade_prior_min_inliers")
-    assert load_profile("default").retrieval.cascade_prior_min_inliers == 100
+    assert load_profile("default").retrieval.cascade_prior_min_inliers == 80
     scene = two_keyframe_scene()[0]
-    for retrieval, bars in (({}, (250, 100)), ({"cascade_min_inliers": 80}, (80, 80)), ({"cascade_prior_min_inliers": 150}, (250, 150))):
+    for retrieval, bars in (({}, (250, 80)), ({"cascade_min_inliers": 80}, (80, 80)), ({"cascade_prior_min_inliers": 150}, (250, 150))):
         profile = load_profile("default").replace(localizer={"prior": "all"}, retrieval=retrieval)
         stage = Localizer(scene, profile, warm_up=False).prior
         assert (stage.first_bar, stage.prior_bar) == bars  # the lower bar applies to the prior
