@@ -434,10 +434,7 @@ class Localizer:
         if front.posed is not None:
             front.places = []
             return front
-        with self.profiler.stage("clustering"):
-            places = self.clusterer(prior)
-            places = self._check_places(places, front.features, front.budget.knobs)
-        front.places = places[: front.budget.knobs.max_places or self.profile.localizer.max_places or len(places)]
+        front.places = self._places(prior, front.features, front.budget.knobs)
         if len(front.features) == 0:
             front.places = []
         return front
@@ -470,9 +467,7 @@ class Localizer:
         first) out of the prior frames. The frame's record then gives those prior frames and places; a failure keeps
         the first search's, its reason extended."""
         features, budget = front.features, front.budget
-        with self.profiler.stage("clustering"):
-            places = self._check_places(self.clusterer(front.unreranked), features, budget.knobs)
-        places = places[: budget.knobs.max_places or self.profile.localizer.max_places or len(places)]
+        places = self._places(front.unreranked, features, budget.knobs)
         if not places or not budget.search_fits(sum(p.num_points for p in places), len(features)):
             return failed
         outcome = self.search.run(features, places, budget)
@@ -529,6 +524,12 @@ class Localizer:
         if self.frames_on_their_own:
             self._note_richness(result)
         return result
+
+    def _places(self, prior: np.ndarray, features, knobs: Knobs) -> list:
+        """The places of ``prior`` (clustered, checked), as many as the knobs and the profile allow."""
+        with self.profiler.stage("clustering"):
+            places = self._check_places(self.clusterer(prior), features, knobs)
+        return places[: knobs.max_places or self.profile.localizer.max_places or len(places)]
 
     def _check_places(self, places, features, knobs: Knobs) -> list:
         """``localizer.place_check_points``: the places reordered by a cheap match count (issue 32);
