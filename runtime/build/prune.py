@@ -75,8 +75,15 @@ def redundant_keyframes(map, keep_point: np.ndarray, fraction: float) -> list[in
 
 
 def prune_map(map, outcomes, min_views: int = 5, redundant: float = 0.0, min_inliers: int = 50, source: str = ""):
-    """(pruned Map, report)."""
+    """(pruned Map, report). A session none of whose frames was localized confidently with ``min_inliers``
+    judges no point: refused (ValueError), unless ``redundant`` asks for the keyframe culling alone, which
+    needs no session; an unchanged map written as a pruned one would pass for a success."""
     in_view, matched, used = view_counts(map, outcomes, min_inliers)
+    if used == 0 and redundant <= 0:
+        raise ValueError(
+            f"map prune: no frame of {source or 'the session'} ({len(outcomes)} frames) was localized confidently in "
+            f"{map.path} with {min_inliers} inliers: nothing to judge its points by (no map written)"
+        )
     stale = (in_view >= min_views) & (matched == 0)
     keep_point = ~stale
     dropped_keyframes = redundant_keyframes(map, keep_point, redundant)

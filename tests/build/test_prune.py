@@ -52,3 +52,15 @@ def test_prune_drops_redundant_keyframes_only_when_asked(session):
     assert not set(dropped) & set(pruned.keyframe_names)
     # what a dropped keyframe saw is still seen: each of its remaining points by >= 2 keyframes
     assert (pruned.track_lengths() >= 2).all() and REDUNDANT_OBSERVERS == 3
+
+
+def test_a_session_that_localized_no_frame_is_refused_unless_only_the_culling_is_asked(session):
+    from hierloc.build.prune import prune_map
+
+    base, outcomes = session
+    with pytest.raises(ValueError, match="no frame of later.*8 frames.*nothing to judge"):
+        prune_map(base, outcomes, min_inliers=100_000, source="later")  # no frame reaches the bar: none used
+    pruned, report, _ = prune_map(base, outcomes, min_views=1000, redundant=0.2, min_inliers=100_000)
+    assert report["frames_used"] == 0 and report["keyframes_dropped"] and pruned.num_points <= base.num_points
+    with pytest.raises(ValueError, match="the session"):
+        prune_map(base, [], min_inliers=50)
