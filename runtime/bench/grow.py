@@ -8,7 +8,9 @@ time). Session 1 is built with its poses; session 2's images, poses withheld, go
 rebuild an update saves). Reported: the share of session 2 added, the added keyframes' position and
 rotation errors against their known poses, the dataset's queries replayed on the grown and on the
 full map (recall, and the full map's median error: the localizer's own on this dataset), the times
-of the update and of the rebuild, and the goals of the issue as booleans. ``--repeats N``: the update
+of the update and of the rebuild, and the goals of the issue as booleans; ``floor_over_rebuild``: the
+update's share that comes before any extension (the session's features and its localization: on two halves
+of a small scene about 0.44x of a rebuild here, so the 0.5x goal leaves the extension ~0.06x). ``--repeats N``: the update
 and the rebuild timed N times in turns, the ratio their median (one pair swung 0.55-0.61x on a
 shared 2-core host, docs/DECISIONS.md).
 """
@@ -152,6 +154,11 @@ def _goals(entries: dict, own, rebuild_s: float, ratios=None) -> dict:
     update / rebuild of every timed pair, their median the cost)."""
     ratio = float(np.median(ratios)) if ratios else entries["update_s"] / rebuild_s
     entries["update_over_rebuild"] = round(ratio, 3)
+    # what any update that localizes every frame pays before it extends the map: the session's own
+    # features (the rebuild extracts the same images) and the localization, over the rebuild
+    session_s, localize_s = (entries.get("update_stats") or {}).get("session_features_s"), entries.get("update_localize_s")
+    if session_s is not None and localize_s is not None:
+        entries["floor_over_rebuild"] = round((session_s + localize_s) / rebuild_s, 3)
     median = entries["added_median_position_error_m"]
     return {
         "added_at_least_95_percent": entries["added_share"] >= 0.95,

@@ -18,6 +18,16 @@ def test_the_cost_goal_judges_the_median_of_the_timed_pairs():
     assert goals["update_at_most_half_a_rebuild"] is False  # median 0.52
 
 
+def test_the_floor_is_the_sessions_features_and_localization_over_the_rebuild():
+    entries = {"update_s": 7.0, "added_share": 1.0, "added_median_position_error_m": 0.01, "recall_difference_points": {}}
+    judged = dict(entries, update_localize_s=1.5, update_stats={"session_features_s": 2.5})
+    grow._goals(judged, 0.01, 10.0)
+    assert judged["floor_over_rebuild"] == 0.4
+    bare = dict(entries)
+    grow._goals(bare, 0.01, 10.0)  # without the stages' times: no floor
+    assert "update_over_rebuild" in bare and "floor_over_rebuild" not in bare
+
+
 class _Clock:
     def __init__(self):
         self.now = 0.0
