@@ -70,6 +70,7 @@ localizer:
   prior_min_new_points: 0.5
   rerank_pose_min_inliers: 200  # the re-rank's verified pose, refined on its matches, is the frame's with this many inliers (0: off; DECISIONS.md)
   rerank_fallback: true  # a frame on its own whose places by that pose gave none searches those of the order the re-rank was given
+  rerank_fallback_below_inliers: 100  # ... or gave a pose under 100 inliers: the pose with more inliers stands
 governor:
   enabled: false
   frame_budget_ms: 451.0

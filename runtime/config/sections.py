@@ -192,6 +192,9 @@ class LocalizerConfig:
     # a frame on its own whose places, ordered by that verified pose, gave no pose searches the places of the order the
     # re-rank was given (a wrong verified pose moves the right keyframes out; DECISIONS.md)
     rerank_fallback: bool = True
+    # ... and so does one whose pose there had fewer inliers than this; the pose with more inliers stands (0: only
+    # after no pose; issue 31/32, DECISIONS.md)
+    rerank_fallback_below_inliers: int = _num(100, 0, 1_000_000)
 
     def validate(self) -> None:
         """Each field's range or choices are its check."""

@@ -450,7 +450,7 @@ class Localizer:
             outcome = self.search.run_direct(features, budget)
         elif outcome is None:
             outcome = front.posed or self.search.run(features, places, budget)
-            if outcome.estimate is None and front.unreranked is not None and self._unreranked_fallback and len(features):
+            if front.unreranked is not None and self._unreranked_fallback and len(features) and self._weak(outcome):
                 outcome = self._search_unreranked(front, outcome)
         if len(features) == 0:
             outcome.reason = "no keypoints in the query image"
@@ -460,25 +460,33 @@ class Localizer:
     def _unreranked_fallback(self) -> bool:
         return self.frames_on_their_own and bool(self.profile.localizer.rerank_fallback)
 
-    def _search_unreranked(self, front: Front, failed):
+    def _weak(self, outcome) -> bool:
+        """No pose, or one under ``localizer.rerank_fallback_below_inliers`` inliers (0: only no pose)."""
+        below = int(self.profile.localizer.rerank_fallback_below_inliers)
+        return outcome.estimate is None or outcome.estimate.num_inliers < below
+
+    def _search_unreranked(self, front: Front, first):
         """``localizer.rerank_fallback``: a frame on its own whose places, in the order of its re-rank's verified pose,
-        gave no pose searches the places of the order the re-rank was given, where the budget says a search fits. A
-        wrong verified pose (tum_rpy, a blurred frame: 26 of 48 RANSAC inliers) moved the right keyframe (the network's
-        first) out of the prior frames. The frame's record then gives those prior frames and places; a failure keeps
-        the first search's, its reason extended."""
+        gave no pose, or a weak one (:meth:`_weak`), searches the places of the order the re-rank was given, where the
+        budget says a search fits; the pose with more inliers stands. A wrong verified pose (tum_rpy, a blurred frame:
+        26 of 48 RANSAC inliers) moved the right keyframe (the network's first) out of the prior frames; on
+        tum_rpy_split a weak one put a frame 10-12 cm off on 38 inliers. The frame's record then gives the prior frames
+        and places of the pose kept and the places of both searches; a double failure keeps the first search's
+        reason, extended."""
         features, budget = front.features, front.budget
         places = self._places(front.unreranked, features, budget.knobs)
         if not places or not budget.search_fits(sum(p.num_points for p in places), len(features)):
-            return failed
-        outcome = self.search.run(features, places, budget)
-        outcome.tried += failed.tried
-        outcome.trials = failed.trials + outcome.trials
-        if outcome.estimate is None:
-            failed.reason = f"{failed.reason or 'no valid pose'}; before the re-rank's order: {outcome.reason or 'no valid pose'}"
-            failed.tried, failed.trials = outcome.tried, outcome.trials
-            return failed
-        front.prior, front.places = front.unreranked, places
-        return outcome
+            return first
+        second = self.search.run(features, places, budget)
+        tried, trials = first.tried + second.tried, first.trials + second.trials
+        if second.estimate is not None and (first.estimate is None or second.estimate.num_inliers > first.estimate.num_inliers):
+            second.tried, second.trials = tried, trials
+            front.prior, front.places = front.unreranked, places
+            return second
+        if first.estimate is None:
+            first.reason = f"{first.reason or 'no valid pose'}; before the re-rank's order: {second.reason or 'no valid pose'}"
+        first.tried, first.trials = tried, trials
+        return first
 
     def _rerank_pose(self, front: Front):
         """The frame's pose from its re-rank (``localizer.rerank_pose_min_inliers``): the verified P3P pose refined

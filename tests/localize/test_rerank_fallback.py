@@ -1,6 +1,7 @@
 """``localizer.rerank_fallback``: a frame on its own whose places, in the order of its re-rank's verified pose, gave
-no pose searches the places of the order the re-rank was given (issue 32: a wrong verified pose moved the right
-keyframe out of the prior frames)."""
+no pose, or one under ``localizer.rerank_fallback_below_inliers`` inliers, searches the places of the order the re-rank
+was given, and the pose with more inliers stands (issue 32: a wrong verified pose moved the right keyframe out of the
+prior frames)."""
 
 from __future__ import annotations
 
@@ -47,12 +48,13 @@ def test_the_job_gives_the_prior_frames_before_the_reorder(concurrent):
         stage.close()
 
 
-def _localizer(templering_map, fallback: bool = True):
+def _localizer(templering_map, fallback: bool = True, below: int = 100):
     from hierloc.map import Map
 
     map = Map.load(templering_map)
     # no re-rank pose taken: the frame forms its places and searches them
-    profile = load_profile("default").replace(localizer={"rerank_pose_min_inliers": 0, "rerank_fallback": fallback})
+    options = {"rerank_pose_min_inliers": 0, "rerank_fallback": fallback, "rerank_fallback_below_inliers": below}
+    profile = load_profile("default").replace(localizer=options)
     return Localizer(map, profile, prior_source=FixedSource(np.arange(map.num_keyframes)))
 
 
@@ -126,6 +128,56 @@ def test_no_second_search_where_it_does_not_apply(templering_map, dataset, why):
         localizer.close()
 
 
+def _weak_first(localizer, first_inliers: int, second_inliers: int | None):
+    """The real search, its pose's inlier count set to ``first_inliers`` on the first call and to ``second_inliers``
+    on the second (None: the second's own)."""
+    real, calls = localizer.search.run, []
+
+    def run(features, places, budget):
+        calls.append([p.prior_frames.copy() for p in places])
+        outcome = real(features, places, budget)
+        assert outcome.estimate is not None  # templering: every search gives a pose
+        count = first_inliers if len(calls) == 1 else second_inliers
+        if count is not None:
+            outcome.estimate.num_inliers = count
+        return outcome
+
+    localizer.search.run = run
+    return calls
+
+
+def test_a_weak_pose_is_searched_again_and_the_pose_with_more_inliers_stands(templering_map, dataset):
+    localizer = _localizer(templering_map, below=100)
+    try:
+        front = _front(localizer, dataset, [3, 2, 1, 0])
+        calls = _weak_first(localizer, 40, None)
+        result = localizer.finish(front, localizer.search_places(front))
+        assert len(calls) == 2 and result.success and result.num_inliers > 40
+        np.testing.assert_array_equal(result.prior_frames, [3, 2, 1, 0])  # the second search's prior found it
+        assert result.places_tried >= 2
+        front = _front(localizer, dataset, [3, 2, 1, 0])
+        prior = front.prior.copy()
+        calls = _weak_first(localizer, 40, 25)  # the second pose is weaker: the first stands
+        result = localizer.finish(front, localizer.search_places(front))
+        assert len(calls) == 2 and result.success and result.num_inliers == 40 and result.reason == ""
+        np.testing.assert_array_equal(result.prior_frames, prior)
+        assert result.places_tried >= 2  # both searches' places count
+    finally:
+        localizer.close()
+
+
+@pytest.mark.parametrize("first, below", [(100, 100), (40, 0)])
+def test_a_pose_at_the_bar_or_with_the_bar_off_is_not_searched_again(templering_map, dataset, first, below):
+    localizer = _localizer(templering_map, below=below)
+    try:
+        front = _front(localizer, dataset, [3, 2, 1, 0])
+        calls = _weak_first(localizer, first, None)
+        result = localizer.finish(front, localizer.search_places(front))
+        assert len(calls) == 1 and result.success and result.num_inliers == first
+    finally:
+        localizer.close()
+
+
 def test_an_order_equal_to_the_prior_is_not_searched_again():
     from hierloc.localize.localizer import Front
 
@@ -141,9 +193,13 @@ def test_an_order_equal_to_the_prior_is_not_searched_again():
     np.testing.assert_array_equal(front.unreranked, [1, 2])
 
 
-def test_the_option_is_a_boolean(tmp_path):
+def test_the_option_is_a_boolean_and_its_bar_a_count(tmp_path):
     assert load_profile("default").localizer.rerank_fallback is True
+    assert load_profile("default").localizer.rerank_fallback_below_inliers == 100
     path = tmp_path / "p.yaml"
     path.write_text("localizer:\n  rerank_fallback: 3\n")
     with pytest.raises(ProfileError, match="rerank_fallback"):
+        load_profile(path)
+    path.write_text("localizer:\n  rerank_fallback_below_inliers: -1\n")
+    with pytest.raises(ProfileError, match="rerank_fallback_below_inliers"):
         load_profile(path)
