@@ -4,7 +4,8 @@
   (the paper's); ``recall_pose``: within a position and a rotation threshold both;
 * precision at a threshold: share of **localized** queries within it;
 * median position / rotation errors over the localized queries;
-* timing: p50 / p95 per profiler stage over all queries (failed ones cost time too).
+* timing: p50 / p95 per profiler stage over all queries (failed ones cost time too);
+* the errors' common offset (:func:`common_offset`): a diagnostic of the ground truth against the map.
 """
 
 from __future__ import annotations
@@ -49,6 +50,34 @@ def pose_recall(errors, num_queries: int, thresholds=POSE_THRESHOLDS) -> dict:
     }
 
 
+#: fewer localized queries with ground truth: no common offset (a median of one or two is the errors themselves)
+MIN_OFFSET_QUERIES = 5
+
+
+def common_offset(records: list[dict], thresholds=THRESHOLDS_M) -> dict | None:
+    """The position error every localized query shares: the per-axis median of its camera centre minus the
+    truth's (map units), ``vector_m`` and ``length_m``, and ``recall`` (share of all queries, as
+    :func:`accuracy`) with that vector taken off every localized query's error. None under
+    :data:`MIN_OFFSET_QUERIES` localized queries with their truth.
+
+    A diagnostic, not a result: the vector is fitted on the queries it is judged on. It tells a ground
+    truth offset from the map's frame, which no localizer can see: on tum_rpy_split (map from the
+    sequence's first half, queries from its second) every method, the oracle's prior and the pycolmap
+    reference included, is 1.3-2.5 cm off along about the same direction, against 0.1-0.2 cm on tum_rpy
+    (map and queries interleaved), so its 5 cm cells measure that offset too (docs/DECISIONS.md, issue 32)."""
+    pairs = [
+        (np.asarray(r["world_from_camera"], np.float64)[:3, 3], np.asarray(r["truth"], np.float64)[:3, 3])
+        for r in records
+        if r.get("success") and r.get("truth") is not None and r.get("world_from_camera") is not None
+    ]
+    if len(pairs) < MIN_OFFSET_QUERIES:
+        return None
+    errors = np.array([estimate - truth for estimate, truth in pairs])
+    vector = np.median(errors, axis=0)
+    recall, _ = accuracy(np.linalg.norm(errors - vector, axis=1), len(records), thresholds)
+    return {"vector_m": [float(v) for v in vector], "length_m": float(np.linalg.norm(vector)), "recall": recall}
+
+
 def timing_summary(timings: list[dict]) -> dict:
     """``{stage: {"p50": ms, "p95": ms}}`` over the given per-query timing dicts."""
     return {stage: percentiles([t.get(stage, 0.0) for t in timings], empty=0.0) for stage in STAGES}
@@ -58,7 +87,7 @@ def build_report(records: list[dict], with_ground_truth: bool) -> dict:
     """The replay report from the per-query JSON records (see :mod:`hierloc.stream.replay`).
 
     Keys: ``queries``, ``localized``, ``recall``, ``recall_pose``, ``precision``, ``median_position_error_m``,
-    ``median_rotation_error_deg``, ``timing_ms``; the accuracy keys only with ground truth.
+    ``median_rotation_error_deg``, ``common_offset``, ``timing_ms``; the accuracy keys only with ground truth.
     """
     localized = [r for r in records if r.get("success")]
     report: dict = {"queries": len(records), "localized": len(localized)}
@@ -76,5 +105,6 @@ def build_report(records: list[dict], with_ground_truth: bool) -> dict:
         report["recall_pose"] = pose_recall(pairs, len(records))
         report["median_position_error_m"] = float(np.median(position)) if position else None
         report["median_rotation_error_deg"] = float(np.median(rotation)) if rotation else None
+        report["common_offset"] = common_offset(records)
     report["timing_ms"] = timing_summary([r.get("timings_ms", {}) for r in records])
     return report

@@ -52,6 +52,7 @@ def _replay(map, images_dir, queries, gt, profile, folder: Path, label: str) -> 
         "recall": report.get("recall"),
         "median_position_error_m": report.get("median_position_error_m"),
         "median_rotation_error_deg": report.get("median_rotation_error_deg"),
+        "common_offset": report.get("common_offset"),  # a grown map's frame against the ground truth's (a diagnostic)
         "total_ms_p50": (report.get("timing_ms") or {}).get("total", {}).get("p50"),
     }
 

@@ -7,6 +7,8 @@ Per method (``report.json`` ``"methods": {id: ...}``; threshold keys as replay's
 * ``recall`` (share of all queries within the threshold) and ``precision`` (share of the
   localized ones), :func:`hierloc.metrics.accuracy`;
 * ``median_position_error_m``, ``median_rotation_error_deg`` over the localized queries;
+* ``common_offset``: the errors' common vector and the recall without it (:func:`hierloc.metrics.common_offset`,
+  a diagnostic of the ground truth against the map);
 * the paper's Table 2 statistics: ``inlier_matches`` (mean inliers of the localized queries),
   ``places_retrieved`` (mean places found per query that formed places: not one the re-rank's pose stood
   for), ``places_evaluated_until_success`` (mean places tried by the localized queries);
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..metrics import accuracy, threshold_key, timing_summary
+from ..metrics import accuracy, common_offset, threshold_key, timing_summary
 from ..profiler import STAGES
 
 
@@ -51,6 +53,7 @@ def summarize(records: list[dict], thresholds) -> dict:
         "precision": precision,
         "median_position_error_m": _median(position),
         "median_rotation_error_deg": _median(rotation),
+        "common_offset": common_offset(records, thresholds),
         "inlier_matches": _mean([r["inliers"] for r in localized]),
         # of the frames that reached the localizer and formed places (one the re-rank's pose stood for formed none)
         "places_retrieved": _mean([r["places_found"] for r in records if "places_found" in r and r.get("path") != "rerank"]),
@@ -108,6 +111,14 @@ def _prior_rows(row, ran_rows) -> None:
         row(f"{label}, source's ranking", lambda r, m, k=kind: cell(r, k, "ranking"))
 
 
+def _offset_cell(offset: dict | None, thresholds) -> str:
+    """``1.6 cm; 90.8 / 100.0 / 100.0 %``: the common offset's length, then the recall at each threshold without it."""
+    if not offset:
+        return "-"
+    recall = " / ".join(f"{100 * offset['recall'][threshold_key(t)]:.1f}" for t in thresholds)
+    return f"{format_length(offset['length_m'])}; {recall} %"
+
+
 def markdown_table(report: dict) -> str:
     """The methods as columns, one row per statistic; skipped methods say why under the table."""
     methods = report["methods"]
@@ -134,6 +145,8 @@ def markdown_table(report: dict) -> str:
             "median rotation error",
             lambda r, m: "-" if r["median_rotation_error_deg"] is None else f"{r['median_rotation_error_deg']:.2f}°",
         )
+        if any(methods[m].get("common_offset") for m in ran):
+            row("errors' common offset; recall without it (a diagnostic)", lambda r, m: _offset_cell(r.get("common_offset"), thresholds))
         row("inlier matches (mean, localized)", lambda r, m: _number(r["inlier_matches"]))
         row("places retrieved (mean)", lambda r, m: _number(r["places_retrieved"], 2))
         row("places evaluated until success (mean)", lambda r, m: _number(r["places_evaluated_until_success"], 2))

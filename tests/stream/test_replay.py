@@ -25,6 +25,7 @@ REPORT_KEYS = {
     "precision",
     "median_position_error_m",
     "median_rotation_error_deg",
+    "common_offset",
     "timing_ms",
     "budget_ms",
     "over_budget_fraction",
