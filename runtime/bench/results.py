@@ -133,12 +133,13 @@ light) reaches the paper's scale of keyframes. That changes what separates the m
   every point, the prior restricts FREAK to the retrieved places. On these small maps the prior
   restricts little, and the covisibility filter of Direct+FREAK and the place loop of MNV+FREAK
   select about the same points, so the two are close, and their order can flip by a query.
-- **tum_rpy_split's ground truth is offset from its map.** The map comes from the sequence's first half and the
+- **tum_rpy_split's queries disagree with its map's frame.** The map comes from the sequence's first half and the
   queries from its second; every method, the oracle's prior and the pycolmap reference included, is off along
   about the same direction by 1.3-2.5 cm (the row "errors' common offset": the per-axis median of the errors;
   0.1-0.3 cm on the other datasets but kitti_b's 0.7-0.9 cm). Taken off, the 5 cm cells rise by 1.7-19 points. That
   vector is fitted on the queries it is judged on, so it is a diagnostic, never a result; but it says that a
-  query or two at 5 cm there is the ground truth's, not the localizer's.
+  query or two at 5 cm there is the map's frame against the ground truth (its first half's poses, or the points
+  triangulated from them over the ~0.2 m the camera translates), not the localizer's.
 - **Templering is an object** (~10 cm): its thresholds are 2 / 5 / 10 mm, not the paper's metres.
 - Few queries (4-25 per dataset): one query is 4-25 percentage points, so orders within a few
   points are ties in all but name.
