@@ -60,12 +60,12 @@ def common_offset(records: list[dict], thresholds=THRESHOLDS_M) -> dict | None:
     :func:`accuracy`) with that vector taken off every localized query's error. None under
     :data:`MIN_OFFSET_QUERIES` localized queries with their truth.
 
-    A diagnostic, not a result: the vector is fitted on the queries it is judged on. It tells a map
-    whose frame and the queries' ground truth disagree (the known poses it was built from, or the points
-    triangulated from them), which no localizer can see: on tum_rpy_split (map from the
-    sequence's first half, queries from its second) every method, the oracle's prior and the pycolmap
-    reference included, is 1.3-2.5 cm off along about the same direction, against 0.1-0.2 cm on tum_rpy
-    (map and queries interleaved), so its 5 cm cells measure that offset too (docs/DECISIONS.md, issue 32)."""
+    A diagnostic, not a result: the vector is fitted on the queries it is judged on. It tells a map whose
+    frame and the queries' ground truth disagree (the known poses it was built from, or the points
+    triangulated from them), which no localizer can see. On tum_rpy_split (map from the sequence's first
+    half, queries from its second) every method, the oracle's prior and the pycolmap reference included,
+    is 1.3-2.5 cm off along about the same direction, against 0.1-0.2 cm on tum_rpy (map and queries
+    interleaved), so its 5 cm cells measure that offset too (docs/DECISIONS.md, issue 32)."""
     pairs = [
         (np.asarray(r["world_from_camera"], np.float64)[:3, 3], np.asarray(r["truth"], np.float64)[:3, 3])
         for r in records
