@@ -53,6 +53,20 @@ def _localize_keyframes(a, b, images: Path, profile, progress: bool) -> list:
     return sorted(outcomes, key=lambda o: o.index)
 
 
+#: a carried pose stands where its median reprojection error on the A points its keyframe matched is
+#: within this factor of the localized pose's own (and within ``build.max_reprojection_px``)
+CARRIED_MAX_RATIO = 2.0
+
+
+def carried_pose_stands(carried_px: float, localized_px: float, max_px: float) -> bool:
+    """Whether a B keyframe keeps its pose carried by the fit (medians of the reprojection errors, in
+    pixels, on the A points it matched, with the carried and with the localized pose). The bar alone
+    (``max_px``) let 6 of kitti07's 40 --sfm keyframes keep carried poses 17-44 cm off: a camera moved
+    along its optical axis moves distant points little (medians 1.98-2.00 px, against 0.40-0.73 px
+    localized); with the ratio all 40 take the localized pose (1.1 cm median, 5.5 cm at most)."""
+    return carried_px <= max_px and carried_px <= CARRIED_MAX_RATIO * localized_px
+
+
 def fit_transform(source: np.ndarray, target: np.ndarray, rigid: bool, max_error: float | None) -> dict:
     """A from B: a robust similarity (:func:`hierloc.build.sfm.align_similarity`), refitted without scale
     on its inliers when ``rigid``."""
@@ -67,6 +81,9 @@ def fit_transform(source: np.ndarray, target: np.ndarray, rigid: bool, max_error
         R = U @ S @ Vt
         t = mu_t - R @ mu_s
         fit.update(scale=1.0, rotation=R, translation=t, residuals=np.linalg.norm(source @ R.T + t - target, axis=1))
+    # agreement is within the threshold: where no sample agreed, align_similarity keeps every point (for
+    # --align, whose residuals then say so), which a merge must not count as an overlap
+    fit["inliers"] = fit["inliers"] & (fit["residuals"] <= fit["threshold"])
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = fit["scale"] * fit["rotation"], fit["translation"]
     fit["a_from_b"] = T
@@ -99,7 +116,6 @@ def _same_points(b, outcomes, inlier_keyframes) -> dict:
 def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int = 50, max_error=None, similarity=False, progress=True):
     """(merged Map, report): B localized in A, carried into A's frame, same points merged."""
     from .extend import _reprojection, refuse_unsupported
-    from .update import refine_pose
 
     started = time.perf_counter()
     for m in (a, b):
@@ -132,14 +148,21 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
         "a_from_b": fit["a_from_b"].tolist(),
         "inliers": int(inliers.sum()),
         "threshold": float(fit["threshold"]),
-        "median_residual": float(np.median(residuals[inliers])),
-        "max_residual": float(residuals[inliers].max()),
+        "median_residual": float(np.median(residuals[inliers])) if inliers.any() else None,
+        "max_residual": float(residuals[inliers].max()) if inliers.any() else None,
         "outliers": [good[i].name for i in np.flatnonzero(~inliers)],
     }
     if inliers.sum() < max(min_keyframes, 3):
+        from .sfm import umeyama
+
+        scale, rotation, translation = umeyama(source, target)
+        overall = float(np.median(np.linalg.norm(source @ rotation.T * scale + translation - target, axis=1)))
         raise ValueError(
             f"map merge: {int(inliers.sum())} of {len(good)} localized keyframes of {b_name} agree on one transform "
-            f"(--min-keyframes {min_keyframes}): the overlap is too small to trust"
+            f"within {fit['threshold']:.4g} {a.units} (--max-error; default 5 % of their centres' spread) "
+            f"(--min-keyframes {min_keyframes}): the overlap is too small to trust; one similarity fitted to all of them "
+            f"leaves a median residual of {overall:.4g} {a.units} (where their centres span less than the localizer's "
+            f"error, a camera turning in place, a larger --max-error may fit)"
         )
     same = _same_points(b, outcomes, {good[i].index for i in np.flatnonzero(inliers)})
     # the same point in both frames: where the transform puts it near the A point (within the fit's threshold)
@@ -150,17 +173,20 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
         if np.linalg.norm(np.asarray(b.points_xyz[bp]) @ T[:3, :3].T + T[:3, 3] - np.asarray(a.points_xyz[ap])) <= fit["threshold"]
     }
     # the similarity carries B's own distortion along (an SfM map's drift: decimetres on kitti07): a B
-    # keyframe localized in A (a fit inlier) whose carried pose puts the A points it matched further
-    # than build.max_reprojection_px (median) from its keypoints takes its pose in A, refined on those
-    # inliers (it then has the localizer's own error: templering up to 1.9 cm / 1.8 deg, where an exact
-    # B carried by the fit was 5 mm off); B's points are then triangulated again from B's observations
+    # keyframe localized in A (a fit inlier) whose carried pose does not explain the A points it matched
+    # (:func:`carried_pose_stands`) takes its pose in A as the localizer refined it (it then has the
+    # localizer's own error: templering up to 1.9 cm / 1.8 deg, where an exact B carried by the fit was
+    # 5 mm off); B's points are then triangulated again from B's observations
     poses = _carry(T, b.keyframe_world_from_camera)
     reposed = []
     for i in np.flatnonzero(inliers):
         o = good[i]
         carried = _reprojection(o.points_3d, poses[o.index], o.working_camera, o.points_2d)
-        if np.median(carried) > profile.build.max_reprojection_px:
-            poses[o.index] = refine_pose(o)
+        localized = _reprojection(o.points_3d, o.world_from_camera, o.working_camera, o.points_2d)
+        if not carried_pose_stands(float(np.median(carried)), float(np.median(localized)), profile.build.max_reprojection_px):
+            # the localizer's pose as it is: Levenberg-Marquardt again on all its RANSAC inliers (within
+            # pose.reprojection_error_px, 12 px) undid its annealed fit (kitti07 --sfm: 1.08 -> 1.52 cm median)
+            poses[o.index] = np.asarray(o.world_from_camera, np.float64)
             reposed.append(o)
     # (refining the re-posed keyframes on B's points as well was measured worse: kitti07 --sfm merged
     # keyframes 1.45 -> 1.78 cm median, queries within 5 cm 97.5 -> 95 %: it pulls them toward the SfM's drift)

@@ -90,9 +90,24 @@ def test_merge_is_refused_when_the_overlap_is_too_small(halves, run_hierloc):
     assert status != 0 and "too small to trust" in err and not (folder / "d").exists()
     status, _, err = run_hierloc(*args[:-2], "--out", folder / "a")
     assert status != 0 and "input map" in err
+    # no keyframe within --max-error of one transform: refused, with the residual a fit to all of them leaves
+    status, _, err = run_hierloc(*args, "--max-error", "1e-9")
+    assert status != 0 and "agree on one transform within 1e-09 metres" in err and "median residual of" in err
+    assert not (folder / "d").exists()
 
 
-def test_a_bent_half_takes_its_poses_from_a_and_its_points_again(halves):
+def test_a_carried_pose_stands_only_where_it_explains_the_matches_as_the_localized_one_does():
+    from hierloc.build.merge import CARRIED_MAX_RATIO, carried_pose_stands
+
+    assert carried_pose_stands(0.6, 0.4, 2.0)  # an exact B: about the localized pose's own error
+    assert carried_pose_stands(0.0, 0.0, 2.0)
+    assert not carried_pose_stands(2.5, 2.0, 2.0)  # over build.max_reprojection_px
+    # kitti07's --sfm half: under the bar, but 17-44 cm off along the optical axis
+    assert not carried_pose_stands(1.98, 0.52, 2.0)
+    assert carried_pose_stands(CARRIED_MAX_RATIO * 0.5, 0.5, 2.0) and not carried_pose_stands(CARRIED_MAX_RATIO * 0.5 + 1e-9, 0.5, 2.0)
+
+
+def test_a_bent_half_takes_its_poses_from_a_and_its_points_again(halves, monkeypatch):
     """B in arbitrary units and bent as an SfM map drifts (every other keyframe turned 3 deg about its
     own centre, B's points left as they were): no similarity fits those keyframes (80 px at templering's
     focal length), so they take the poses localized in A, and B's points are triangulated again with them;
@@ -113,8 +128,21 @@ def test_a_bent_half_takes_its_poses_from_a_and_its_points_again(halves):
     poses[1::2, :3, :3] = poses[1::2, :3, :3] @ turn
     b.arrays["keyframe_world_from_camera"] = poses
     profile = load_profile("default").replace(localizer={"prior": "all"})
+    import hierloc.build.update as update
+
+    localized, localize_session = {}, update.localize_session
+
+    def recorded(*args, **kwargs):  # the localizations merge_maps makes, kept to compare
+        outcomes = localize_session(*args, **kwargs)
+        localized.update({o.name: o.world_from_camera for o in outcomes if o.success})
+        return outcomes
+
+    monkeypatch.setattr(update, "localize_session", recorded)
     merged, report = merge_maps(a, b, root / "images", profile, progress=False)
     assert set(bent) <= set(report["keyframes_reposed"])
+    # a re-posed keyframe takes the localizer's pose as it is (no second refinement on its 12 px inliers)
+    for name in report["keyframes_reposed"]:
+        assert np.array_equal(merged.keyframe_world_from_camera[merged.keyframe_names.index(name)], localized[name]), name
     errors = {name: pose_error(merged.keyframe_world_from_camera[k], truth[name]) for k, name in enumerate(merged.keyframe_names)}
     assert max(e[0] for e in errors.values()) < 0.02  # the localizer's own error (see the test above)
     assert max(e[1] for name, e in errors.items() if name != "templeR0040.png") < 2.0

@@ -310,6 +310,17 @@ def test_alignment_recovers_a_similarity_despite_outliers():
         align_similarity(source[:2], target[:2])
 
 
+def test_alignment_with_no_sample_inside_the_threshold_keeps_every_point():
+    """Noise far over ``max_error``: no 3-point fit holds even its own points (the first sample's count
+    was 0, and the adaptive stop divided by log(1) = 0: OverflowError, tum_rpy_split's merge); all
+    points are kept, and the residuals say how far off they are."""
+    rng = np.random.default_rng(2)
+    source = rng.normal(size=(12, 3))
+    target = 2.0 * source + rng.normal(scale=0.5, size=(12, 3))
+    fit = align_similarity(source, target, max_error=1e-6)
+    assert fit["inliers"].all() and fit["residuals"].shape == (12,) and np.median(fit["residuals"]) > 0.1
+
+
 def test_positions_from_csv_tum_and_colmap(tmp_path, dataset):
     csv = tmp_path / "gps.csv"
     csv.write_text("name,x,y,z\na.png,1,2,3\nb.png, 4, 5, 6\n")

@@ -122,8 +122,12 @@ def align_similarity(source: np.ndarray, target: np.ndarray, max_error: float | 
         if inliers.sum() > best_count:
             best, best_count = inliers, int(inliers.sum())
             # RANSAC's adaptive stop: enough samples to draw an all-inlier one with 99.9 % confidence
+            # (a sample that fits none of the points, not even its own three, says nothing: keep drawing)
             all_inliers = (best_count / num) ** 3
-            needed = 1 if all_inliers >= 1 else int(np.ceil(np.log(1e-3) / np.log1p(-min(all_inliers, 1 - 1e-12))))
+            if all_inliers >= 1:
+                needed = 1
+            elif all_inliers > 0:
+                needed = int(np.ceil(np.log(1e-3) / np.log1p(-all_inliers)))
     if best.sum() < 3:
         best = np.ones(num, bool)  # nothing agrees within the threshold: all, and the residuals say so
     for _ in range(10):
