@@ -132,9 +132,16 @@ def merge_maps(a, b, images, profile, min_keyframes: int = 5, min_inliers: int =
     report = {"b_keyframes": b.num_keyframes, "localized": sum(o.success for o in outcomes), "confident": len(good)}
     report["not_localized"] = {o.name: o.reason for o in outcomes if not o.success}
     if len(good) < max(min_keyframes, 3):
+        from .update import common_reasons
+
+        missing = sum(o.reason == "no image" for o in outcomes)
+        if missing == b.num_keyframes:
+            raise ValueError(f"map merge: {images} holds none of the {b.num_keyframes} keyframe images of {b_name} (--images: B's images)")
+        reasons = common_reasons(outcomes)
         raise ValueError(
             f"map merge: only {len(good)} of {b.num_keyframes} keyframes of {b_name} localized in {a_name} with >= {min_inliers} "
             f"inliers (--min-keyframes {min_keyframes}): the overlap is too small to trust"
+            + (f"; not localized: {reasons}" if reasons else "")
         )
     source = np.stack([np.asarray(b.keyframe_world_from_camera[o.index])[:3, 3] for o in good])
     target = np.stack([o.world_from_camera[:3, 3] for o in good])

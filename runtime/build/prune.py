@@ -80,9 +80,13 @@ def prune_map(map, outcomes, min_views: int = 5, redundant: float = 0.0, min_inl
     needs no session; an unchanged map written as a pruned one would pass for a success."""
     in_view, matched, used = view_counts(map, outcomes, min_inliers)
     if used == 0 and redundant <= 0:
+        from .update import common_reasons
+
+        reasons = common_reasons(outcomes)
         raise ValueError(
             f"map prune: no frame of {source or 'the session'} ({len(outcomes)} frames) was localized confidently in "
             f"{map.path} with {min_inliers} inliers: nothing to judge its points by (no map written)"
+            + (f"; not localized: {reasons}" if reasons else "")
         )
     stale = (in_view >= min_views) & (matched == 0)
     keep_point = ~stale

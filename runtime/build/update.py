@@ -363,6 +363,7 @@ def update_map(
     started = time.perf_counter()
     refuse_unsupported(map, map.path)
     _check_request(map, frames, max_rounds, adjust)
+    _check_prior(map, profile)
     if adjust != "off":
         from .adjust import adjust_session
     # the features at the build's setting (a smaller tracking rung or a rich frame's cap: a second extraction); no re-rank (at the map's
@@ -467,6 +468,17 @@ def _check_request(map, frames, max_rounds: int, adjust: str) -> None:
         )
 
 
+def _check_prior(map, profile) -> None:
+    """The localizer's prior must run on the map, asked before the session's features (minutes for a long
+    session), not after them."""
+    from ..localize.localizer import profile_prior_source
+
+    source = profile_prior_source(map, profile)
+    close = getattr(source, "close", None)
+    if close is not None:
+        close()
+
+
 def _files_model_sha256(map) -> str | None:
     """The graph whose descriptors the features tasks compute (the profile's model, as a build's) when
     the localizer's prior runs it too: the map has no graph of its own (else its own runs)."""
@@ -508,7 +520,18 @@ def _refusals(outcomes) -> str:
     counts: dict[str, int] = {}
     for o in outcomes:
         counts[o.decision] = counts.get(o.decision, 0) + 1
-    return ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+    decided = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+    reasons = common_reasons(outcomes)
+    return f"{decided}; {reasons}" if reasons else decided
+
+
+def common_reasons(outcomes, top: int = 3) -> str:
+    """The commonest reasons frames were not localized, with their counts (``bad image: 1226x370, the
+    camera says 640x193: 160 frames``): a refusal that names the frames' problem, not only their number."""
+    from collections import Counter
+
+    counts = Counter(o.reason or "no reason given" for o in outcomes if not o.success)
+    return "; ".join(f"{reason}: {n} frame{'s' * (n != 1)}" for reason, n in counts.most_common(top))
 
 
 # --- the verb ------------------------------------------------------------------------------------

@@ -129,6 +129,19 @@ class Front:
     unreranked: np.ndarray | None = None
 
 
+def profile_prior_source(map, profile):
+    """The profile's prior source on ``map``; ValueError naming why it cannot run there (a caller with
+    work to do before its first frame, ``map update``'s features, asks first)."""
+    prior = profile.localizer.prior
+    try:
+        return make_prior_source(prior, map, profile)
+    except (ValueError, OSError) as error:
+        raise ValueError(
+            f"prior {prior!r} cannot run on this map: {error}; build the map with keyframe global descriptors "
+            "(hierloc map build computes them with the profile's retrieval model), use prior 'all' or 'oracle', or pass prior_source"
+        ) from None
+
+
 class Localizer:
     def __init__(
         self,
@@ -221,14 +234,7 @@ class Localizer:
             return None  # no graph for that size; a query of another size may still have one
 
     def _profile_prior_source(self):
-        prior = self.profile.localizer.prior
-        try:
-            return make_prior_source(prior, self.map, self.profile)
-        except (ValueError, OSError) as error:
-            raise ValueError(
-                f"prior {prior!r} cannot run on this map: {error}; build the map with keyframe global descriptors "
-                "(hierloc map build computes them with the profile's retrieval model), use prior 'all' or 'oracle', or pass prior_source"
-            ) from None
+        return profile_prior_source(self.map, self.profile)
 
     @property
     def prior_source(self):

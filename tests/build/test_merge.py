@@ -94,6 +94,9 @@ def test_merge_is_refused_when_the_overlap_is_too_small(halves, run_hierloc):
     status, _, err = run_hierloc(*args, "--max-error", "1e-9")
     assert status != 0 and "agree on one transform within 1e-09 metres" in err and "median residual of" in err
     assert not (folder / "d").exists()
+    (folder / "no-images").mkdir(exist_ok=True)  # B's images not where --images says
+    status, _, err = run_hierloc(*args[:4], "--images", folder / "no-images", *args[6:])
+    assert status != 0 and "holds none of the 11 keyframe images" in err and not (folder / "d").exists()
 
 
 def test_a_carried_pose_stands_only_where_it_explains_the_matches_as_the_localized_one_does():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -64,3 +66,6 @@ def test_a_session_that_localized_no_frame_is_refused_unless_only_the_culling_is
     assert report["frames_used"] == 0 and report["keyframes_dropped"] and pruned.num_points <= base.num_points
     with pytest.raises(ValueError, match="the session"):
         prune_map(base, [], min_inliers=50)
+    bad = [replace(o, success=False, reason="bad image: 64x48, the camera says 640x480") for o in outcomes]
+    with pytest.raises(ValueError, match="not localized: bad image: 64x48, the camera says 640x480: 8 frames"):
+        prune_map(base, bad, source="later")

@@ -117,6 +117,44 @@ def test_update_refuses_bad_input(run_hierloc, templering_map, tmp_path):
     assert status != 0 and "no images" in err
     status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o")
     assert status != 0 and "--camera" in err
+    for name in ("a.png", "b.png"):  # images of another size than --camera says: the refusal names the problem
+        cv2.imwrite(str(tmp_path / name), np.zeros((48, 64), np.uint8))
+    # a prior that cannot run on the map (no global descriptors): refused before the session's features
+    status, _, err = run_hierloc("map", "update", templering_map, "--images", tmp_path, "--out", tmp_path / "o", "--camera", CAMERA)
+    assert status != 0 and "prior 'retrieval' cannot run on this map" in err and "features:" not in err
+    status, _, err = run_hierloc(
+        "map",
+        "update",
+        templering_map,
+        "--images",
+        tmp_path,
+        "--out",
+        tmp_path / "o",
+        "--camera",
+        CAMERA,
+        "--prior",
+        "all",
+        "--workers",
+        "1",
+    )
+    assert (
+        status != 0
+        and "no frame of" in err
+        and f"bad image: 64x48, the camera says {CAMERA.split()[1]}x{CAMERA.split()[2]}: 2 frames" in err
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_common_reasons_counts_the_frames_not_localized():
+    from hierloc.build.update import FrameOutcome, common_reasons
+
+    outcomes = [
+        FrameOutcome(i, f"{i}.png", None, 0.0, reason=r) for i, r in enumerate(["no valid pose", "bad image: x", "no valid pose", ""])
+    ]
+    outcomes.append(FrameOutcome(4, "4.png", None, 0.0, success=True))
+    assert common_reasons(outcomes) == "no valid pose: 2 frames; bad image: x: 1 frame; no reason given: 1 frame"
+    assert common_reasons(outcomes, top=1) == "no valid pose: 2 frames"
+    assert common_reasons([]) == "" and common_reasons(outcomes[4:]) == ""
 
 
 @pytest.mark.slow
@@ -328,6 +366,7 @@ def test_a_later_round_localizes_again_only_frames_near_what_was_added(monkeypat
 
     monkeypatch.setattr(update, "localize_session", fake_localize)
     monkeypatch.setattr(update, "_extend", fake_extend)
+    monkeypatch.setattr(update, "_check_prior", lambda *args: None)  # a fake map: no prior to run
     monkeypatch.setattr(extend, "session_features", lambda *args: {})  # no images: nothing to extract
     profile = load_profile("default").replace(build={"keyframe_min_translation": 0.0, "keyframe_min_rotation_deg": 0.0})
     frames = [(f"{i:03d}.png", f"/nowhere/{i:03d}.png") for i in range(30)]
