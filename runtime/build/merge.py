@@ -13,6 +13,9 @@
    B keyframe's observation of it was a PnP inlier of that A point (the keypoint at the same pixel:
    the same extractor on the same image), by majority over B's keyframes: its observations move to
    the A point and it is dropped. A's arrays come first, unchanged.
+4. A B keyframe whose carried pose does not explain the A points it matched (:func:`carried_pose_stands`:
+   an SfM map's drift, which no similarity fits) takes the pose the localizer found in A, and B's points
+   are triangulated again from B's observations with the poses kept (:func:`retriangulate`).
 """
 
 from __future__ import annotations
