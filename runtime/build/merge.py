@@ -65,7 +65,7 @@ def carried_pose_stands(carried_px: float, localized_px: float, max_px: float) -
     """Whether a B keyframe keeps its pose carried by the fit (medians of the reprojection errors, in
     pixels, on the A points it matched, with the carried and with the localized pose). The bar alone
     (``max_px``) let 6 of kitti07's 40 --sfm keyframes keep carried poses 17-44 cm off: a camera moved
-    along its optical axis moves distant points little (medians 1.98-2.00 px, against 0.40-0.73 px
+    along its optical axis moves distant points little (medians 1.98-2.00 px, against 0.34-0.64 px
     localized); with the ratio all 40 take the localized pose (1.1 cm median, 5.5 cm at most)."""
     return carried_px <= max_px and carried_px <= CARRIED_MAX_RATIO * localized_px
 
